@@ -1,0 +1,127 @@
+//! `flexrec info`: what a file holds.
+
+use anyhow::Context;
+use flexrec_schemas::mcap_io::McapReader;
+use flexrec_schemas::summary::FileSummary;
+use std::path::PathBuf;
+
+/// Arguments of `flexrec info`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// The MCAP file to summarise (finalized or not: files without a summary are scanned).
+    pub file: PathBuf,
+    /// Print the summary as JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Formats ns since the Unix epoch as RFC 3339 UTC.
+pub fn utc(ns: u64) -> String {
+    chrono::DateTime::from_timestamp((ns / 1_000_000_000) as i64, (ns % 1_000_000_000) as u32)
+        .map(|t| t.format("%Y-%m-%dT%H:%M:%S%.6fZ").to_string())
+        .unwrap_or_else(|| format!("{ns} ns"))
+}
+
+/// The SMPTE timecode (time of day, UTC) of `ns` at `fps` frames per second, non-drop.
+pub fn timecode(ns: u64, fps: u32) -> String {
+    let ns_of_day = ns % (86_400 * 1_000_000_000);
+    let secs = ns_of_day / 1_000_000_000;
+    let frame = (ns_of_day % 1_000_000_000) * u64::from(fps) / 1_000_000_000;
+    format!("{:02}:{:02}:{:02}:{:02}", secs / 3600, secs / 60 % 60, secs % 60, frame)
+}
+
+fn bytes(n: u64) -> String {
+    match n {
+        n if n >= 1 << 30 => format!("{:.2} GiB", n as f64 / (1u64 << 30) as f64),
+        n if n >= 1 << 20 => format!("{:.2} MiB", n as f64 / (1u64 << 20) as f64),
+        n if n >= 1 << 10 => format!("{:.1} KiB", n as f64 / 1024.0),
+        n => format!("{n} B"),
+    }
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let reader = McapReader::open(&args.file)?;
+    let bar = crate::progress::bytes_bar(reader.len(), "reading");
+    let summary = FileSummary::read(&reader, |done| bar.set_position(done))?;
+    bar.finish_and_clear();
+    if args.json {
+        let mut value = serde_json::to_value(&summary).context("serializing the summary")?;
+        if let Some(obj) = value.as_object_mut() {
+            obj.insert("duration_s".into(), summary.duration_s().into());
+            if let (Some(s), Some(e)) = (summary.start_ns, summary.end_ns) {
+                let fps = ltc_fps(&summary);
+                obj.insert("start_utc".into(), utc(s).into());
+                obj.insert("end_utc".into(), utc(e).into());
+                obj.insert("start_timecode".into(), timecode(s, fps).into());
+                obj.insert("end_timecode".into(), timecode(e, fps).into());
+            }
+        }
+        println!("{}", serde_json::to_string_pretty(&value)?);
+        return Ok(());
+    }
+    print!("{}", render_text(&summary));
+    Ok(())
+}
+
+fn ltc_fps(summary: &FileSummary) -> u32 {
+    summary
+        .metadata
+        .get(flexrec_schemas::mcap_io::SESSION_METADATA)
+        .and_then(|m| m.get("ltc_fps"))
+        .and_then(|f| f.parse::<f64>().ok())
+        .map(|f| f.round() as u32)
+        .filter(|f| *f > 0)
+        .unwrap_or(30)
+}
+
+fn render_text(s: &FileSummary) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let state = if s.finalized { "finalized" } else { "not finalized: no summary section" };
+    let _ = writeln!(out, "file:        {} ({}, {state})", s.path, bytes(s.file_bytes));
+    let _ = writeln!(out, "profile:     {}", s.profile);
+    let _ = writeln!(out, "library:     {}", s.library);
+    let fps = ltc_fps(s);
+    if let (Some(start), Some(end)) = (s.start_ns, s.end_ns) {
+        let _ = writeln!(out, "start:       {}  TC {}", utc(start), timecode(start, fps));
+        let _ = writeln!(out, "end:         {}  TC {}", utc(end), timecode(end, fps));
+    }
+    let _ = writeln!(out, "duration:    {:.3} s", s.duration_s());
+    let _ = writeln!(out, "messages:    {}", s.message_count);
+    let width = s.topics.iter().map(|t| t.topic.len()).max().unwrap_or(5).max(5);
+    let type_width = s.topics.iter().map(|t| t.type_name.len()).max().unwrap_or(4).max(4);
+    let _ = writeln!(out, "topics:      {}", s.topics.len());
+    let _ = writeln!(
+        out,
+        "  {:width$}  {:type_width$}  {:>8}  {:>9}  {:>5}  {:>10}",
+        "topic", "type", "count", "rate Hz", "gaps", "bytes"
+    );
+    for t in &s.topics {
+        let _ = writeln!(
+            out,
+            "  {:width$}  {:type_width$}  {:>8}  {:>9.2}  {:>5}  {:>10}",
+            t.topic,
+            t.type_name,
+            t.message_count,
+            t.rate_hz,
+            t.sequence_gaps,
+            bytes(t.bytes)
+        );
+    }
+    if !s.metadata.is_empty() {
+        let _ = writeln!(out, "metadata:");
+        for (name, values) in &s.metadata {
+            let _ = writeln!(out, "  {name}:");
+            for (k, v) in values {
+                let _ = writeln!(out, "    {k}: {v}");
+            }
+        }
+    }
+    if !s.attachments.is_empty() {
+        let _ = writeln!(out, "attachments:");
+        for a in &s.attachments {
+            let _ = writeln!(out, "  {} ({}, {})", a.name, a.media_type, bytes(a.bytes));
+        }
+    }
+    out
+}

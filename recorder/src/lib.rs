@@ -1,0 +1,3 @@
+//! Capture: the device stand-in processes, the MCAP writer and the `flexrec session` main job.
+
+pub use flexrec_sim as sim;

@@ -1,0 +1,30 @@
+//! ROS 2 message types, their CDR encoding and the MCAP file layer that every flexrec crate shares.
+//!
+//! - [`msgs`]: Rust types of the message set (`schemas/msg/*.msg` is the source of truth).
+//! - [`cdr`]: XCDR1 little-endian encoding with the encapsulation header.
+//! - [`registry`]: the `ros2msg` schema text ROS 2 tools expect.
+//! - [`mcap_io`]: the typed MCAP writer and reader, session metadata and attachments.
+//! - [`summary`]: what `flexrec info` shows about a file.
+
+pub mod cdr;
+mod error;
+pub mod mcap_io;
+pub mod msgs;
+pub mod registry;
+pub mod sample;
+pub mod summary;
+
+pub use error::{Error, Result};
+pub use msgs::*;
+
+/// A message of the flexrec message set: serde-encodable to CDR, with a ROS 2 type name.
+pub trait RosMessage: serde::Serialize + serde::de::DeserializeOwned {
+    /// Full ROS 2 type name, e.g. `sensor_msgs/msg/Image`.
+    const TYPE_NAME: &'static str;
+
+    /// The `ros2msg` schema text of this type (definition plus dependencies).
+    fn schema_text() -> String {
+        registry::schema_text(Self::TYPE_NAME)
+            .unwrap_or_else(|e| panic!("built-in definition of {} is broken: {e}", Self::TYPE_NAME))
+    }
+}

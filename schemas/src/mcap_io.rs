@@ -1,0 +1,883 @@
+//! The typed MCAP writer and reader of flexrec files (ROS 2 profile).
+//!
+//! The writer registers each topic once (schema `ros2msg`, message encoding `cdr`, channel metadata
+//! `offered_qos_profiles`), then writes CDR payloads with the stream's own sequence number. The
+//! reader streams a file front to back through `mcap`'s sans-io linear reader, so it reads files
+//! without a summary section, and reports where a damaged file breaks.
+
+use crate::{Error, Result, RosMessage, cdr, registry};
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::{BufWriter, Read, Seek, Write};
+use std::marker::PhantomData;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// MCAP profile of every flexrec file.
+pub const PROFILE: &str = "ros2";
+/// Schema encoding of every flexrec schema.
+pub const SCHEMA_ENCODING: &str = "ros2msg";
+/// Message encoding of every flexrec channel.
+pub const MESSAGE_ENCODING: &str = "cdr";
+/// Name of the session metadata record.
+pub const SESSION_METADATA: &str = "flexrec.session";
+/// Name of the final drop-accounting metadata record.
+pub const STREAM_STATUS_METADATA: &str = "flexrec.stream_status";
+/// Name of the alignment metadata record written by `flexrec align`.
+pub const ALIGNMENT_METADATA: &str = "flexrec.alignment";
+
+/// Chunk compression of a writer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Compression {
+    /// Chunks stored as they are.
+    None,
+    /// LZ4 frames: fast, for depth and raw images.
+    Lz4,
+    /// Zstandard: smaller, for everything else.
+    #[default]
+    Zstd,
+}
+
+impl std::str::FromStr for Compression {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "none" => Ok(Self::None),
+            "lz4" => Ok(Self::Lz4),
+            "zstd" => Ok(Self::Zstd),
+            other => Err(format!("unknown compression `{other}` (none, lz4, zstd)")),
+        }
+    }
+}
+
+/// Options of a [`McapWriter`].
+#[derive(Debug, Clone)]
+pub struct WriterOptions {
+    chunk_size: u64,
+    compression: Compression,
+    compression_level: u32,
+    library: String,
+}
+
+impl Default for WriterOptions {
+    fn default() -> Self {
+        Self {
+            chunk_size: 4 * 1024 * 1024,
+            compression: Compression::Zstd,
+            compression_level: 1,
+            library: format!("flexrec {}", env!("CARGO_PKG_VERSION")),
+        }
+    }
+}
+
+impl WriterOptions {
+    /// Options with the defaults below.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Uncompressed bytes after which a chunk is closed. Default: 4 MiB.
+    pub fn chunk_size(mut self, bytes: u64) -> Self {
+        self.chunk_size = bytes.max(1024);
+        self
+    }
+    /// Chunk compression. Default: [`Compression::Zstd`].
+    pub fn compression(mut self, compression: Compression) -> Self {
+        self.compression = compression;
+        self
+    }
+    /// Compression level (zstd level; lz4 ignores it). Default: 1, fast enough for live capture.
+    pub fn compression_level(mut self, level: u32) -> Self {
+        self.compression_level = level;
+        self
+    }
+    /// The `library` string of the MCAP header. Default: `flexrec <version>`.
+    pub fn library(mut self, library: impl Into<String>) -> Self {
+        self.library = library.into();
+        self
+    }
+}
+
+/// Quality of service a topic was offered with, as rosbag2 records it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Qos {
+    /// Reliable, volatile: sensor and robot streams.
+    #[default]
+    Reliable,
+    /// Best effort, volatile.
+    BestEffort,
+    /// Reliable, transient local: latched topics such as `/tf_static`.
+    Latched,
+}
+
+impl Qos {
+    /// The `offered_qos_profiles` YAML rosbag2 writes into channel metadata.
+    pub fn offered_qos_profiles(self) -> String {
+        let (reliability, durability) = match self {
+            Qos::Reliable => (1, 2),
+            Qos::BestEffort => (2, 2),
+            Qos::Latched => (1, 1),
+        };
+        let never = "\n    sec: 2147483647\n    nsec: 4294967295";
+        format!(
+            "- history: 3\n  depth: 0\n  reliability: {reliability}\n  durability: {durability}\n  deadline:{never}\n  lifespan:{never}\n  liveliness: 1\n  liveliness_lease_duration:{never}\n  avoid_ros_namespace_conventions: false"
+        )
+    }
+}
+
+/// A registered topic of message type `M`, returned by [`McapWriter::add_topic`].
+#[derive(Debug)]
+pub struct Topic<M> {
+    channel_id: u16,
+    _type: PhantomData<fn(M)>,
+}
+
+impl<M> Clone for Topic<M> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<M> Copy for Topic<M> {}
+
+impl<M> Topic<M> {
+    /// The MCAP channel id.
+    pub fn channel_id(&self) -> u16 {
+        self.channel_id
+    }
+}
+
+/// An attachment (calibration file, template mesh, ...).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Attachment {
+    /// File name, e.g. `calibration.json`.
+    pub name: String,
+    /// Media type, e.g. `application/json`, `model/obj`.
+    pub media_type: String,
+    /// Session-timebase time it refers to, ns.
+    pub log_time_ns: u64,
+    /// When it was created, ns since the Unix epoch.
+    pub create_time_ns: u64,
+    /// Contents.
+    pub data: Vec<u8>,
+}
+
+struct ChannelState {
+    topic: String,
+    next_sequence: u32,
+}
+
+/// Typed MCAP writer of the ROS 2 profile.
+pub struct McapWriter<W: Write + Seek> {
+    inner: mcap::Writer<W>,
+    path: PathBuf,
+    schemas: HashMap<String, u16>,
+    topics: HashMap<String, (u16, String)>,
+    channels: HashMap<u16, ChannelState>,
+    buffer: Vec<u8>,
+    messages_written: u64,
+}
+
+impl<W: Write + Seek> std::fmt::Debug for McapWriter<W> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("McapWriter")
+            .field("path", &self.path)
+            .field("topics", &self.topics.len())
+            .field("messages_written", &self.messages_written)
+            .finish()
+    }
+}
+
+impl McapWriter<BufWriter<File>> {
+    /// Creates (or truncates) `path` and starts an MCAP file in it.
+    pub fn create(path: impl AsRef<Path>, options: WriterOptions) -> Result<Self> {
+        let path = path.as_ref().to_path_buf();
+        let file = File::create(&path).map_err(|source| Error::Io {
+            path: path.clone(),
+            source,
+        })?;
+        Self::new(BufWriter::with_capacity(1 << 20, file), path, options)
+    }
+}
+
+impl<W: Write + Seek> McapWriter<W> {
+    /// Starts an MCAP file in `writer`; `path` names it in errors.
+    pub fn new(writer: W, path: impl Into<PathBuf>, options: WriterOptions) -> Result<Self> {
+        let path = path.into();
+        let compression = match options.compression {
+            Compression::None => None,
+            Compression::Lz4 => Some(mcap::Compression::Lz4),
+            Compression::Zstd => Some(mcap::Compression::Zstd),
+        };
+        let inner = mcap::WriteOptions::new()
+            .profile(PROFILE)
+            .library(options.library.clone())
+            .compression(compression)
+            .compression_level(options.compression_level)
+            .chunk_size(Some(options.chunk_size))
+            .create(writer)
+            .map_err(|source| Error::McapWrite {
+                path: path.clone(),
+                source,
+            })?;
+        Ok(Self {
+            inner,
+            path,
+            schemas: HashMap::new(),
+            topics: HashMap::new(),
+            channels: HashMap::new(),
+            buffer: Vec::with_capacity(1 << 16),
+            messages_written: 0,
+        })
+    }
+
+    fn mcap_err(&self, source: mcap::McapError) -> Error {
+        Error::McapWrite {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    /// Registers `topic` carrying `M`. Registering the same topic again with the same type
+    /// returns the same handle; with another type it is an error.
+    pub fn add_topic<M: RosMessage>(&mut self, topic: &str, qos: Qos) -> Result<Topic<M>> {
+        let channel_id = self.add_topic_by_name(topic, M::TYPE_NAME, qos)?;
+        Ok(Topic {
+            channel_id,
+            _type: PhantomData,
+        })
+    }
+
+    /// Registers `topic` carrying the message type named `type_name` (`pkg/msg/Type`), for
+    /// writers that forward already-encoded payloads. Returns the channel id.
+    pub fn add_topic_by_name(&mut self, topic: &str, type_name: &str, qos: Qos) -> Result<u16> {
+        let type_name = registry::full_name(type_name);
+        if let Some((id, existing)) = self.topics.get(topic) {
+            if *existing == type_name {
+                return Ok(*id);
+            }
+            return Err(Error::Topic {
+                topic: topic.to_string(),
+                reason: format!("already registered as {existing}, cannot also carry {type_name}"),
+            });
+        }
+        let schema_id = match self.schemas.get(&type_name) {
+            Some(id) => *id,
+            None => {
+                let text = registry::schema_text(&type_name)?;
+                let id = self
+                    .inner
+                    .add_schema(&type_name, SCHEMA_ENCODING, text.as_bytes())
+                    .map_err(|e| self.mcap_err(e))?;
+                self.schemas.insert(type_name.clone(), id);
+                id
+            }
+        };
+        let mut metadata = BTreeMap::new();
+        metadata.insert("offered_qos_profiles".to_string(), qos.offered_qos_profiles());
+        let id = self
+            .inner
+            .add_channel(schema_id, topic, MESSAGE_ENCODING, &metadata)
+            .map_err(|e| self.mcap_err(e))?;
+        self.topics.insert(topic.to_string(), (id, type_name));
+        self.channels.insert(
+            id,
+            ChannelState {
+                topic: topic.to_string(),
+                next_sequence: 0,
+            },
+        );
+        Ok(id)
+    }
+
+    /// Writes `msg` on `topic` with the next sequence number of that topic.
+    pub fn write<M: RosMessage>(
+        &mut self,
+        topic: &Topic<M>,
+        log_time_ns: u64,
+        publish_time_ns: u64,
+        msg: &M,
+    ) -> Result<()> {
+        let sequence = self
+            .channels
+            .get(&topic.channel_id)
+            .map(|c| c.next_sequence)
+            .unwrap_or(0);
+        self.write_with_sequence(topic, sequence, log_time_ns, publish_time_ns, msg)
+    }
+
+    /// Writes `msg` on `topic` with the stream's own `sequence` number (gaps stay visible).
+    pub fn write_with_sequence<M: RosMessage>(
+        &mut self,
+        topic: &Topic<M>,
+        sequence: u32,
+        log_time_ns: u64,
+        publish_time_ns: u64,
+        msg: &M,
+    ) -> Result<()> {
+        let mut buffer = std::mem::take(&mut self.buffer);
+        buffer.clear();
+        let encoded = cdr::encode_into(msg, &mut buffer);
+        let result = encoded.and_then(|()| {
+            self.write_raw(topic.channel_id, sequence, log_time_ns, publish_time_ns, &buffer)
+        });
+        self.buffer = buffer;
+        result
+    }
+
+    /// Writes an already-encoded CDR payload on channel `channel_id`.
+    pub fn write_raw(
+        &mut self,
+        channel_id: u16,
+        sequence: u32,
+        log_time_ns: u64,
+        publish_time_ns: u64,
+        cdr_payload: &[u8],
+    ) -> Result<()> {
+        let Some(state) = self.channels.get_mut(&channel_id) else {
+            return Err(Error::Topic {
+                topic: format!("<channel {channel_id}>"),
+                reason: "written before it was registered".to_string(),
+            });
+        };
+        state.next_sequence = sequence.wrapping_add(1);
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence,
+            log_time: log_time_ns,
+            publish_time: publish_time_ns,
+        };
+        self.inner
+            .write_to_known_channel(&header, cdr_payload)
+            .map_err(|e| self.mcap_err(e))?;
+        self.messages_written += 1;
+        Ok(())
+    }
+
+    /// The topic of channel `channel_id`, if registered.
+    pub fn topic_name(&self, channel_id: u16) -> Option<&str> {
+        self.channels.get(&channel_id).map(|c| c.topic.as_str())
+    }
+
+    /// Messages written so far.
+    pub fn messages_written(&self) -> u64 {
+        self.messages_written
+    }
+
+    /// Writes a metadata record (`flexrec.session`, `flexrec.stream_status`, ...).
+    pub fn add_metadata(&mut self, name: &str, values: &BTreeMap<String, String>) -> Result<()> {
+        let metadata = mcap::records::Metadata {
+            name: name.to_string(),
+            metadata: values.clone(),
+        };
+        self.inner
+            .write_metadata(&metadata)
+            .map_err(|e| self.mcap_err(e))
+    }
+
+    /// Writes an attachment.
+    pub fn attach(&mut self, attachment: &Attachment) -> Result<()> {
+        let record = mcap::Attachment {
+            log_time: attachment.log_time_ns,
+            create_time: attachment.create_time_ns,
+            name: attachment.name.clone(),
+            media_type: attachment.media_type.clone(),
+            data: std::borrow::Cow::Borrowed(&attachment.data),
+        };
+        self.inner.attach(&record).map_err(|e| self.mcap_err(e))
+    }
+
+    /// Closes the current chunk and flushes it to the file, so a crash after this call loses
+    /// nothing written before it.
+    pub fn flush(&mut self) -> Result<()> {
+        self.inner.flush().map_err(|e| self.mcap_err(e))
+    }
+
+    /// Writes the summary section and footer; the file is complete and indexed afterwards.
+    pub fn finish(mut self) -> Result<W> {
+        self.inner.finish().map_err(|e| self.mcap_err(e))?;
+        Ok(self.inner.into_inner())
+    }
+}
+
+/// A schema as stored in a file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SchemaInfo {
+    /// Schema id.
+    pub id: u16,
+    /// Type name, e.g. `sensor_msgs/msg/Image`.
+    pub name: String,
+    /// Schema encoding, `ros2msg` for flexrec files.
+    pub encoding: String,
+    /// Schema text.
+    pub data: Vec<u8>,
+}
+
+/// A channel as stored in a file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChannelInfo {
+    /// Channel id.
+    pub id: u16,
+    /// Topic name.
+    pub topic: String,
+    /// Message encoding, `cdr` for flexrec files.
+    pub message_encoding: String,
+    /// Schema of the channel, when it has one.
+    pub schema: Option<Arc<SchemaInfo>>,
+    /// Channel metadata (`offered_qos_profiles`).
+    pub metadata: BTreeMap<String, String>,
+}
+
+impl ChannelInfo {
+    /// The channel's message type name, or `""` without a schema.
+    pub fn type_name(&self) -> &str {
+        self.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("")
+    }
+}
+
+/// A message read from a file, payload still encoded.
+#[derive(Debug, Clone)]
+pub struct RawMessage {
+    /// Its channel.
+    pub channel: Arc<ChannelInfo>,
+    /// The stream's sequence number.
+    pub sequence: u32,
+    /// Session timebase, ns since the Unix epoch.
+    pub log_time_ns: u64,
+    /// The device's own clock, ns.
+    pub publish_time_ns: u64,
+    /// The CDR payload.
+    pub data: Vec<u8>,
+}
+
+impl RawMessage {
+    /// Decodes the payload as `M`, checking the channel's type.
+    pub fn decode<M: RosMessage>(&self) -> Result<M> {
+        let found = self.channel.type_name();
+        if found != M::TYPE_NAME {
+            return Err(Error::ChannelType {
+                topic: self.channel.topic.clone(),
+                expected: M::TYPE_NAME.to_string(),
+                found: found.to_string(),
+            });
+        }
+        cdr::decode(&self.data)
+    }
+}
+
+/// Everything a front-to-back read of a file meets, in file order.
+#[derive(Debug, Clone)]
+pub enum FileEvent {
+    /// The header record.
+    Header {
+        /// Profile, `ros2` for flexrec files.
+        profile: String,
+        /// The writing library.
+        library: String,
+    },
+    /// A channel seen for the first time.
+    Channel(Arc<ChannelInfo>),
+    /// A message.
+    Message(RawMessage),
+    /// A metadata record.
+    Metadata {
+        /// Record name.
+        name: String,
+        /// Key-value pairs.
+        values: BTreeMap<String, String>,
+    },
+    /// An attachment.
+    Attachment(Attachment),
+    /// The data section ended and a summary followed (the file was finalized).
+    DataEnd,
+}
+
+/// Which messages a read yields.
+#[derive(Debug, Clone, Default)]
+pub struct ReadFilter {
+    topics: Option<Vec<String>>,
+    start_ns: Option<u64>,
+    end_ns: Option<u64>,
+}
+
+impl ReadFilter {
+    /// All messages of all topics.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Only these topics. Default: every topic.
+    pub fn topics<S: Into<String>>(mut self, topics: impl IntoIterator<Item = S>) -> Self {
+        self.topics = Some(topics.into_iter().map(Into::into).collect());
+        self
+    }
+    /// Only messages with `log_time >= start_ns`. Default: from the first message.
+    pub fn start_ns(mut self, start_ns: u64) -> Self {
+        self.start_ns = Some(start_ns);
+        self
+    }
+    /// Only messages with `log_time < end_ns`. Default: to the last message.
+    pub fn end_ns(mut self, end_ns: u64) -> Self {
+        self.end_ns = Some(end_ns);
+        self
+    }
+    /// Whether a message passes.
+    pub fn accepts(&self, topic: &str, log_time_ns: u64) -> bool {
+        self.topics
+            .as_ref()
+            .is_none_or(|t| t.iter().any(|x| x == topic))
+            && self.start_ns.is_none_or(|s| log_time_ns >= s)
+            && self.end_ns.is_none_or(|e| log_time_ns < e)
+    }
+}
+
+/// Streaming reader of an MCAP file: front to back, no summary needed.
+#[derive(Debug)]
+pub struct McapReader {
+    path: PathBuf,
+    len: u64,
+}
+
+impl McapReader {
+    /// Opens `path` and checks the MCAP magic.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref().to_path_buf();
+        let io_err = |source| Error::Io {
+            path: path.clone(),
+            source,
+        };
+        let mut file = File::open(&path).map_err(io_err)?;
+        let len = file.metadata().map_err(io_err)?.len();
+        let mut magic = [0u8; 8];
+        let got = read_full(&mut file, &mut magic).map_err(io_err)?;
+        if got < 8 || magic != *b"\x89MCAP0\r\n" {
+            return Err(Error::Corrupt {
+                path_display: path.display().to_string(),
+                path: path.clone(),
+                reason: "not an MCAP file (the first 8 bytes are not the MCAP magic)".to_string(),
+                offset: 0,
+                messages: 0,
+                last: String::new(),
+            });
+        }
+        Ok(Self { path, len })
+    }
+
+    /// The file's path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The file's size in bytes.
+    pub fn len(&self) -> u64 {
+        self.len
+    }
+
+    /// Whether the file is empty (never true for an opened MCAP file).
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Every record of the file, front to back.
+    pub fn events(&self) -> Result<FileEvents> {
+        let file = File::open(&self.path).map_err(|source| Error::Io {
+            path: self.path.clone(),
+            source,
+        })?;
+        Ok(FileEvents {
+            path: self.path.clone(),
+            file,
+            reader: mcap::sans_io::linear_reader::LinearReader::new(),
+            schemas: HashMap::new(),
+            channels: HashMap::new(),
+            offset: 0,
+            messages: 0,
+            last_log_time_ns: None,
+            done: false,
+        })
+    }
+
+    /// The messages passing `filter`, front to back.
+    pub fn messages(&self, filter: ReadFilter) -> Result<impl Iterator<Item = Result<RawMessage>>> {
+        Ok(self.events()?.filter_map(move |event| match event {
+            Ok(FileEvent::Message(m)) if filter.accepts(&m.channel.topic, m.log_time_ns) => {
+                Some(Ok(m))
+            }
+            Ok(_) => None,
+            Err(e) => Some(Err(e)),
+        }))
+    }
+
+    /// The messages of `topic` decoded as `M`.
+    pub fn typed<M: RosMessage>(
+        &self,
+        topic: &str,
+    ) -> Result<impl Iterator<Item = Result<(RawMessage, M)>>> {
+        let path = self.path.clone();
+        Ok(self
+            .messages(ReadFilter::new().topics([topic]))?
+            .map(move |m| {
+                let m = m?;
+                let decoded = m.decode::<M>().map_err(|e| Error::Message {
+                    path: path.clone(),
+                    topic: m.channel.topic.clone(),
+                    log_time_ns: m.log_time_ns,
+                    source: Box::new(e),
+                })?;
+                Ok((m, decoded))
+            }))
+    }
+}
+
+fn read_full(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut got = 0;
+    while got < buf.len() {
+        match file.read(&mut buf[got..])? {
+            0 => break,
+            n => got += n,
+        }
+    }
+    Ok(got)
+}
+
+/// Iterator over the records of a file; see [`McapReader::events`].
+pub struct FileEvents {
+    path: PathBuf,
+    file: File,
+    reader: mcap::sans_io::linear_reader::LinearReader,
+    schemas: HashMap<u16, Arc<SchemaInfo>>,
+    channels: HashMap<u16, Arc<ChannelInfo>>,
+    offset: u64,
+    messages: u64,
+    last_log_time_ns: Option<u64>,
+    done: bool,
+}
+
+impl std::fmt::Debug for FileEvents {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FileEvents")
+            .field("path", &self.path)
+            .field("offset", &self.offset)
+            .field("messages", &self.messages)
+            .finish()
+    }
+}
+
+impl FileEvents {
+    fn corrupt(&mut self, reason: String) -> Error {
+        self.done = true;
+        Error::Corrupt {
+            path: self.path.clone(),
+            path_display: self.path.display().to_string(),
+            reason,
+            offset: self.offset,
+            messages: self.messages,
+            last: self
+                .last_log_time_ns
+                .map(|t| format!(", last log time {t} ns"))
+                .unwrap_or_default(),
+        }
+    }
+
+    /// Messages yielded so far.
+    pub fn messages_read(&self) -> u64 {
+        self.messages
+    }
+
+    /// Bytes of the file consumed so far.
+    pub fn bytes_read(&self) -> u64 {
+        self.offset
+    }
+
+    fn handle(&mut self, opcode: u8, data: &[u8]) -> std::result::Result<Option<FileEvent>, String> {
+        use mcap::records::Record;
+        let record = mcap::parse_record(opcode, data).map_err(|e| format!("bad record: {e}"))?;
+        Ok(match record {
+            Record::Header(h) => Some(FileEvent::Header {
+                profile: h.profile,
+                library: h.library,
+            }),
+            Record::Schema { header, data } => {
+                self.schemas.entry(header.id).or_insert_with(|| {
+                    Arc::new(SchemaInfo {
+                        id: header.id,
+                        name: header.name,
+                        encoding: header.encoding,
+                        data: data.into_owned(),
+                    })
+                });
+                None
+            }
+            Record::Channel(c) => {
+                if self.channels.contains_key(&c.id) {
+                    return Ok(None);
+                }
+                let schema = if c.schema_id == 0 {
+                    None
+                } else {
+                    Some(self.schemas.get(&c.schema_id).cloned().ok_or_else(|| {
+                        format!("channel {} ({}) names unknown schema {}", c.id, c.topic, c.schema_id)
+                    })?)
+                };
+                let info = Arc::new(ChannelInfo {
+                    id: c.id,
+                    topic: c.topic,
+                    message_encoding: c.message_encoding,
+                    schema,
+                    metadata: c.metadata,
+                });
+                self.channels.insert(info.id, info.clone());
+                Some(FileEvent::Channel(info))
+            }
+            Record::Message { header, data } => {
+                let channel = self.channels.get(&header.channel_id).cloned().ok_or_else(|| {
+                    format!(
+                        "message {} names unknown channel {}",
+                        header.sequence, header.channel_id
+                    )
+                })?;
+                self.messages += 1;
+                self.last_log_time_ns = Some(header.log_time);
+                Some(FileEvent::Message(RawMessage {
+                    channel,
+                    sequence: header.sequence,
+                    log_time_ns: header.log_time,
+                    publish_time_ns: header.publish_time,
+                    data: data.into_owned(),
+                }))
+            }
+            Record::Metadata(m) => Some(FileEvent::Metadata {
+                name: m.name,
+                values: m.metadata,
+            }),
+            Record::Attachment { header, data, .. } => Some(FileEvent::Attachment(Attachment {
+                name: header.name,
+                media_type: header.media_type,
+                log_time_ns: header.log_time,
+                create_time_ns: header.create_time,
+                data: data.into_owned(),
+            })),
+            Record::DataEnd(_) => Some(FileEvent::DataEnd),
+            _ => None,
+        })
+    }
+}
+
+impl Iterator for FileEvents {
+    type Item = Result<FileEvent>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.done {
+            return None;
+        }
+        loop {
+            let event = match self.reader.next_event() {
+                None => {
+                    self.done = true;
+                    return None;
+                }
+                Some(Err(e)) => {
+                    let reason = match e {
+                        mcap::McapError::UnexpectedEof => {
+                            "the file ends in the middle of a record (truncated: the recording did not finish)".to_string()
+                        }
+                        other => other.to_string(),
+                    };
+                    return Some(Err(self.corrupt(reason)));
+                }
+                Some(Ok(event)) => event,
+            };
+            match event {
+                mcap::sans_io::linear_reader::LinearReadEvent::ReadRequest(need) => {
+                    let buf = self.reader.insert(need.max(1 << 16));
+                    match self.file.read(buf) {
+                        Ok(n) => {
+                            self.offset += n as u64;
+                            self.reader.notify_read(n);
+                        }
+                        Err(e) => {
+                            return Some(Err(self.corrupt(format!("read error: {e}"))));
+                        }
+                    }
+                }
+                mcap::sans_io::linear_reader::LinearReadEvent::Record { opcode, data } => {
+                    let data = data.to_vec();
+                    match self.handle(opcode, &data) {
+                        Ok(Some(event)) => return Some(Ok(event)),
+                        Ok(None) => continue,
+                        Err(reason) => return Some(Err(self.corrupt(reason))),
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// What [`recover`] salvaged.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RecoverReport {
+    /// Messages copied.
+    pub messages: u64,
+    /// Metadata records copied.
+    pub metadata: u64,
+    /// Attachments copied.
+    pub attachments: u64,
+    /// Why reading stopped early, when it did.
+    pub stopped: Option<String>,
+}
+
+/// Copies every readable record of a damaged (truncated, unfinished) file into a new, finalized
+/// file at `output`. The input is not modified.
+pub fn recover(input: &Path, output: &Path, options: WriterOptions) -> Result<RecoverReport> {
+    let reader = McapReader::open(input)?;
+    let mut writer = McapWriter::create(output, options)?;
+    let mut ids: HashMap<u16, u16> = HashMap::new();
+    let mut report = RecoverReport {
+        messages: 0,
+        metadata: 0,
+        attachments: 0,
+        stopped: None,
+    };
+    for event in reader.events()? {
+        match event {
+            Ok(FileEvent::Channel(c)) => {
+                let id = writer.add_topic_by_name(&c.topic, c.type_name(), qos_of(&c))?;
+                ids.insert(c.id, id);
+            }
+            Ok(FileEvent::Message(m)) => {
+                let id = ids[&m.channel.id];
+                writer.write_raw(id, m.sequence, m.log_time_ns, m.publish_time_ns, &m.data)?;
+                report.messages += 1;
+            }
+            Ok(FileEvent::Metadata { name, values }) => {
+                writer.add_metadata(&name, &values)?;
+                report.metadata += 1;
+            }
+            Ok(FileEvent::Attachment(a)) => {
+                writer.attach(&a)?;
+                report.attachments += 1;
+            }
+            Ok(_) => {}
+            Err(e) => {
+                report.stopped = Some(e.to_string());
+                break;
+            }
+        }
+    }
+    writer.finish()?;
+    Ok(report)
+}
+
+/// The [`Qos`] a channel's `offered_qos_profiles` metadata describes (reliable when absent).
+pub fn qos_of(channel: &ChannelInfo) -> Qos {
+    let profile = channel
+        .metadata
+        .get("offered_qos_profiles")
+        .map(String::as_str)
+        .unwrap_or("");
+    if profile.contains("durability: 1") {
+        Qos::Latched
+    } else if profile.contains("reliability: 2") {
+        Qos::BestEffort
+    } else {
+        Qos::Reliable
+    }
+}

@@ -1,0 +1,99 @@
+//! `flexrec_msgs`: the project's own messages.
+
+use super::geometry_msgs::{Point, Vector3};
+use super::std_msgs::Header;
+use serde::{Deserialize, Serialize};
+
+/// `flexrec_msgs/msg/Timecode`: one decoded SMPTE 12M linear timecode frame.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Timecode {
+    /// `stamp`: host clock of the reader at the frame's first edge; `frame_id`: the LTC source.
+    pub header: Header,
+    /// Hours, 0-23.
+    pub hours: u8,
+    /// Minutes, 0-59.
+    pub minutes: u8,
+    /// Seconds, 0-59.
+    pub seconds: u8,
+    /// Frame within the second.
+    pub frames: u8,
+    /// Nominal frame rate, frames per second: 24, 25, 29.97 or 30.
+    pub rate: f64,
+    /// Drop-frame counting (29.97 fps).
+    pub drop_frame: bool,
+    /// Colour-frame flag.
+    pub color_frame: bool,
+    /// The eight 4-bit user-bit groups, group 1 in the least significant nibble.
+    pub user_bits: u32,
+    /// Host clock at the frame's first edge, ns.
+    pub host_time_ns: i64,
+    /// Audio sample index of the frame's first edge (sub-sample).
+    pub sample_position: f64,
+    /// Audio sample rate, Hz.
+    pub sample_rate: u32,
+}
+
+/// `flexrec_msgs/msg/Contact`: stick-object contact as the robot PC estimates it.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Contact {
+    /// Stamp and frame of `point` and `normal`.
+    pub header: Header,
+    /// Whether the stick touches the object.
+    pub in_contact: bool,
+    /// Contact point, m.
+    pub point: Point,
+    /// Unit surface normal at the contact, out of the object.
+    pub normal: Vector3,
+    /// Contact force along the normal, N.
+    pub normal_force_n: f64,
+}
+
+/// `flexrec_msgs/msg/TriangleMesh`: a triangle mesh, metres.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TriangleMesh {
+    /// Stamp and frame.
+    pub header: Header,
+    /// Vertex positions, m.
+    pub vertices: Vec<Point>,
+    /// Three vertex indices per triangle, counter-clockwise seen from outside.
+    pub triangles: Vec<u32>,
+    /// Optional per-vertex colours (r, g, b bytes per vertex); empty when absent.
+    #[serde(with = "serde_bytes")]
+    pub vertex_colors: Vec<u8>,
+}
+
+/// `flexrec_msgs/msg/StreamCounters`: delivery counters of one stream.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StreamCounters {
+    /// Topic name.
+    pub topic: String,
+    /// Samples the device published.
+    pub published: u64,
+    /// Samples the writer received.
+    pub received: u64,
+    /// Sequence numbers missing at the writer.
+    pub sequence_gaps: u64,
+    /// Samples lost in transport.
+    pub transport_dropped: u64,
+    /// Samples the writer discarded because it fell behind.
+    pub writer_dropped: u64,
+    /// Samples waiting in the writer's queue.
+    pub queue_depth: u32,
+    /// False once the publishing device is gone.
+    pub alive: bool,
+}
+
+/// `flexrec_msgs/msg/StreamStatus`: per-stream delivery accounting.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StreamStatus {
+    /// Stamp (session timebase) and frame.
+    pub header: Header,
+    /// One entry per recorded stream.
+    pub streams: Vec<StreamCounters>,
+}
+
+super::ros_message!(Timecode, "flexrec_msgs/msg/Timecode");
+super::ros_message!(Contact, "flexrec_msgs/msg/Contact");
+super::ros_message!(TriangleMesh, "flexrec_msgs/msg/TriangleMesh");
+super::ros_message!(StreamCounters, "flexrec_msgs/msg/StreamCounters");
+super::ros_message!(StreamStatus, "flexrec_msgs/msg/StreamStatus");

@@ -1,0 +1,1 @@
+//! Integration tests across the flexrec crates; the tests live in `tests/`.
