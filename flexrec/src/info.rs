@@ -27,7 +27,13 @@ pub fn timecode(ns: u64, fps: u32) -> String {
     let ns_of_day = ns % (86_400 * 1_000_000_000);
     let secs = ns_of_day / 1_000_000_000;
     let frame = (ns_of_day % 1_000_000_000) * u64::from(fps) / 1_000_000_000;
-    format!("{:02}:{:02}:{:02}:{:02}", secs / 3600, secs / 60 % 60, secs % 60, frame)
+    format!(
+        "{:02}:{:02}:{:02}:{:02}",
+        secs / 3600,
+        secs / 60 % 60,
+        secs % 60,
+        frame
+    )
 }
 
 fn bytes(n: u64) -> String {
@@ -77,19 +83,45 @@ fn ltc_fps(summary: &FileSummary) -> u32 {
 fn render_text(s: &FileSummary) -> String {
     use std::fmt::Write;
     let mut out = String::new();
-    let state = if s.finalized { "finalized" } else { "not finalized: no summary section" };
-    let _ = writeln!(out, "file:        {} ({}, {state})", s.path, bytes(s.file_bytes));
+    let state = if s.finalized {
+        "finalized"
+    } else {
+        "not finalized: no summary section"
+    };
+    let _ = writeln!(
+        out,
+        "file:        {} ({}, {state})",
+        s.path,
+        bytes(s.file_bytes)
+    );
     let _ = writeln!(out, "profile:     {}", s.profile);
     let _ = writeln!(out, "library:     {}", s.library);
     let fps = ltc_fps(s);
     if let (Some(start), Some(end)) = (s.start_ns, s.end_ns) {
-        let _ = writeln!(out, "start:       {}  TC {}", utc(start), timecode(start, fps));
+        let _ = writeln!(
+            out,
+            "start:       {}  TC {}",
+            utc(start),
+            timecode(start, fps)
+        );
         let _ = writeln!(out, "end:         {}  TC {}", utc(end), timecode(end, fps));
     }
     let _ = writeln!(out, "duration:    {:.3} s", s.duration_s());
     let _ = writeln!(out, "messages:    {}", s.message_count);
-    let width = s.topics.iter().map(|t| t.topic.len()).max().unwrap_or(5).max(5);
-    let type_width = s.topics.iter().map(|t| t.type_name.len()).max().unwrap_or(4).max(4);
+    let width = s
+        .topics
+        .iter()
+        .map(|t| t.topic.len())
+        .max()
+        .unwrap_or(5)
+        .max(5);
+    let type_width = s
+        .topics
+        .iter()
+        .map(|t| t.type_name.len())
+        .max()
+        .unwrap_or(4)
+        .max(4);
     let _ = writeln!(out, "topics:      {}", s.topics.len());
     let _ = writeln!(
         out,

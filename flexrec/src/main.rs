@@ -2,7 +2,11 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench;
+mod bench_ltc;
+mod capture;
 mod info;
+mod ltc;
 mod progress;
 mod recover;
 mod sample;
@@ -20,12 +24,22 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Run a simulated capture session end to end: every device process and the writer, on this host.
+    Session(capture::SessionArgs),
+    /// Run one device stand-in process (started by `flexrec session`).
+    Device(capture::DeviceArgs),
+    /// Record a session's streams from the bus into an MCAP file.
+    Record(capture::RecordArgs),
     /// Summarise an MCAP file: profile, time span, topics with counts, rates, gaps; metadata.
     Info(info::Args),
     /// Write the small sample MCAP that holds every flexrec message type (deterministic).
     SampleLog(sample::Args),
     /// Copy every readable message of a truncated or unfinished file into a valid one.
     Recover(recover::Args),
+    /// SMPTE linear timecode: encode LTC audio to WAV, decode LTC from WAV.
+    Ltc(ltc::Args),
+    /// Benchmarks that print measured speed and accuracy against their targets.
+    Bench(bench::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -36,9 +50,14 @@ fn main() -> std::process::ExitCode {
         .with_target(false)
         .init();
     let result = match cli.command {
+        Command::Session(args) => capture::session(args),
+        Command::Device(args) => capture::device(args),
+        Command::Record(args) => capture::record_cmd(args),
         Command::Info(args) => info::run(args),
         Command::SampleLog(args) => sample::run(args),
         Command::Recover(args) => recover::run(args),
+        Command::Ltc(args) => ltc::run(args),
+        Command::Bench(args) => bench::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

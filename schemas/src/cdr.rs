@@ -20,10 +20,11 @@ pub fn encode<M: RosMessage>(msg: &M) -> Result<Vec<u8>> {
 /// Encodes `msg` into `out` (appending), header first. With a writer over a pre-allocated buffer
 /// (e.g. a shared-memory sample) no intermediate copy is made.
 pub fn encode_into<M: RosMessage, W: std::io::Write>(msg: &M, mut out: W) -> Result<()> {
-    out.write_all(&CDR_LE_HEADER).map_err(|e| Error::CdrEncode {
-        type_name: M::TYPE_NAME,
-        source: e.into(),
-    })?;
+    out.write_all(&CDR_LE_HEADER)
+        .map_err(|e| Error::CdrEncode {
+            type_name: M::TYPE_NAME,
+            source: e.into(),
+        })?;
     cdr_encoding::to_writer::<M, LittleEndian, _>(out, msg).map_err(|source| Error::CdrEncode {
         type_name: M::TYPE_NAME,
         source,

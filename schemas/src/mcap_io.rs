@@ -58,6 +58,7 @@ pub struct WriterOptions {
     compression: Compression,
     compression_level: u32,
     library: String,
+    summary: bool,
 }
 
 impl Default for WriterOptions {
@@ -67,6 +68,7 @@ impl Default for WriterOptions {
             compression: Compression::Zstd,
             compression_level: 1,
             library: format!("flexrec {}", env!("CARGO_PKG_VERSION")),
+            summary: true,
         }
     }
 }
@@ -89,6 +91,12 @@ impl WriterOptions {
     /// Compression level (zstd level; lz4 ignores it). Default: 1, fast enough for live capture.
     pub fn compression_level(mut self, level: u32) -> Self {
         self.compression_level = level;
+        self
+    }
+    /// Whether `finish` writes the summary section (indexes, statistics). Without it readers
+    /// must scan the file. Default: true.
+    pub fn summary(mut self, summary: bool) -> Self {
+        self.summary = summary;
         self
     }
     /// The `library` string of the MCAP header. Default: `flexrec <version>`.
@@ -163,8 +171,29 @@ pub struct Attachment {
 
 struct ChannelState {
     topic: String,
+    type_name: String,
     next_sequence: u32,
 }
+
+/// A typed message as it is written, handed to a writer's tap (see [`McapWriter::set_tap`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TapRecord {
+    /// Topic name.
+    pub topic: String,
+    /// Full ROS 2 type name.
+    pub type_name: String,
+    /// Sequence number written.
+    pub sequence: u32,
+    /// Log time written, ns.
+    pub log_time_ns: u64,
+    /// Publish time written, ns.
+    pub publish_time_ns: u64,
+    /// The message value before encoding, as JSON (serde's data model of the Rust type).
+    pub value: serde_json::Value,
+}
+
+/// A callback receiving every typed message a writer writes.
+pub type Tap = Box<dyn FnMut(TapRecord)>;
 
 /// Typed MCAP writer of the ROS 2 profile.
 pub struct McapWriter<W: Write + Seek> {
@@ -175,6 +204,7 @@ pub struct McapWriter<W: Write + Seek> {
     channels: HashMap<u16, ChannelState>,
     buffer: Vec<u8>,
     messages_written: u64,
+    tap: Option<Tap>,
 }
 
 impl<W: Write + Seek> std::fmt::Debug for McapWriter<W> {
@@ -214,6 +244,12 @@ impl<W: Write + Seek> McapWriter<W> {
             .compression(compression)
             .compression_level(options.compression_level)
             .chunk_size(Some(options.chunk_size))
+            .emit_summary_records(options.summary)
+            .emit_summary_offsets(options.summary)
+            .emit_statistics(options.summary)
+            .emit_chunk_indexes(options.summary)
+            .emit_attachment_indexes(options.summary)
+            .emit_metadata_indexes(options.summary)
             .create(writer)
             .map_err(|source| Error::McapWrite {
                 path: path.clone(),
@@ -227,6 +263,7 @@ impl<W: Write + Seek> McapWriter<W> {
             channels: HashMap::new(),
             buffer: Vec::with_capacity(1 << 16),
             messages_written: 0,
+            tap: None,
         })
     }
 
@@ -273,7 +310,10 @@ impl<W: Write + Seek> McapWriter<W> {
             }
         };
         let mut metadata = BTreeMap::new();
-        metadata.insert("offered_qos_profiles".to_string(), qos.offered_qos_profiles());
+        metadata.insert(
+            "offered_qos_profiles".to_string(),
+            qos.offered_qos_profiles(),
+        );
         let id = self
             .inner
             .add_channel(schema_id, topic, MESSAGE_ENCODING, &metadata)
@@ -283,6 +323,7 @@ impl<W: Write + Seek> McapWriter<W> {
             id,
             ChannelState {
                 topic: topic.to_string(),
+                type_name: self.topics[topic].1.clone(),
                 next_sequence: 0,
             },
         );
@@ -314,11 +355,29 @@ impl<W: Write + Seek> McapWriter<W> {
         publish_time_ns: u64,
         msg: &M,
     ) -> Result<()> {
+        if let Some(tap) = self.tap.as_mut()
+            && let Some(state) = self.channels.get(&topic.channel_id)
+        {
+            tap(TapRecord {
+                topic: state.topic.clone(),
+                type_name: state.type_name.clone(),
+                sequence,
+                log_time_ns,
+                publish_time_ns,
+                value: serde_json::to_value(msg).unwrap_or(serde_json::Value::Null),
+            });
+        }
         let mut buffer = std::mem::take(&mut self.buffer);
         buffer.clear();
         let encoded = cdr::encode_into(msg, &mut buffer);
         let result = encoded.and_then(|()| {
-            self.write_raw(topic.channel_id, sequence, log_time_ns, publish_time_ns, &buffer)
+            self.write_raw(
+                topic.channel_id,
+                sequence,
+                log_time_ns,
+                publish_time_ns,
+                &buffer,
+            )
         });
         self.buffer = buffer;
         result
@@ -351,6 +410,12 @@ impl<W: Write + Seek> McapWriter<W> {
             .map_err(|e| self.mcap_err(e))?;
         self.messages_written += 1;
         Ok(())
+    }
+
+    /// Hands every typed message written from now on to `tap`, before encoding: for exporting
+    /// what was meant to be written (the outside-reader checks compare against it).
+    pub fn set_tap(&mut self, tap: Tap) {
+        self.tap = Some(tap);
     }
 
     /// The topic of channel `channel_id`, if registered.
@@ -585,7 +650,10 @@ impl McapReader {
         Ok(FileEvents {
             path: self.path.clone(),
             file,
-            reader: mcap::sans_io::linear_reader::LinearReader::new(),
+            reader: mcap::sans_io::linear_reader::LinearReader::new_with_options(
+                mcap::sans_io::linear_reader::LinearReaderOptions::default()
+                    .with_validate_chunk_crcs(true),
+            ),
             schemas: HashMap::new(),
             channels: HashMap::new(),
             offset: 0,
@@ -687,7 +755,11 @@ impl FileEvents {
         self.offset
     }
 
-    fn handle(&mut self, opcode: u8, data: &[u8]) -> std::result::Result<Option<FileEvent>, String> {
+    fn handle(
+        &mut self,
+        opcode: u8,
+        data: &[u8],
+    ) -> std::result::Result<Option<FileEvent>, String> {
         use mcap::records::Record;
         let record = mcap::parse_record(opcode, data).map_err(|e| format!("bad record: {e}"))?;
         Ok(match record {
@@ -714,7 +786,10 @@ impl FileEvents {
                     None
                 } else {
                     Some(self.schemas.get(&c.schema_id).cloned().ok_or_else(|| {
-                        format!("channel {} ({}) names unknown schema {}", c.id, c.topic, c.schema_id)
+                        format!(
+                            "channel {} ({}) names unknown schema {}",
+                            c.id, c.topic, c.schema_id
+                        )
                     })?)
                 };
                 let info = Arc::new(ChannelInfo {
@@ -728,12 +803,16 @@ impl FileEvents {
                 Some(FileEvent::Channel(info))
             }
             Record::Message { header, data } => {
-                let channel = self.channels.get(&header.channel_id).cloned().ok_or_else(|| {
-                    format!(
-                        "message {} names unknown channel {}",
-                        header.sequence, header.channel_id
-                    )
-                })?;
+                let channel = self
+                    .channels
+                    .get(&header.channel_id)
+                    .cloned()
+                    .ok_or_else(|| {
+                        format!(
+                            "message {} names unknown channel {}",
+                            header.sequence, header.channel_id
+                        )
+                    })?;
                 self.messages += 1;
                 self.last_log_time_ns = Some(header.log_time);
                 Some(FileEvent::Message(RawMessage {

@@ -8,33 +8,102 @@ use crate::{Error, Result};
 
 /// Every definition under `schemas/msg/`, as `("pkg/Type", text)`.
 pub const DEFINITIONS: &[(&str, &str)] = &[
-    ("builtin_interfaces/Time", include_str!("../msg/builtin_interfaces/Time.msg")),
-    ("std_msgs/Header", include_str!("../msg/std_msgs/Header.msg")),
-    ("geometry_msgs/Point", include_str!("../msg/geometry_msgs/Point.msg")),
-    ("geometry_msgs/Vector3", include_str!("../msg/geometry_msgs/Vector3.msg")),
-    ("geometry_msgs/Quaternion", include_str!("../msg/geometry_msgs/Quaternion.msg")),
-    ("geometry_msgs/Pose", include_str!("../msg/geometry_msgs/Pose.msg")),
-    ("geometry_msgs/PoseStamped", include_str!("../msg/geometry_msgs/PoseStamped.msg")),
-    ("geometry_msgs/Wrench", include_str!("../msg/geometry_msgs/Wrench.msg")),
-    ("geometry_msgs/WrenchStamped", include_str!("../msg/geometry_msgs/WrenchStamped.msg")),
-    ("geometry_msgs/PointStamped", include_str!("../msg/geometry_msgs/PointStamped.msg")),
-    ("geometry_msgs/Transform", include_str!("../msg/geometry_msgs/Transform.msg")),
+    (
+        "builtin_interfaces/Time",
+        include_str!("../msg/builtin_interfaces/Time.msg"),
+    ),
+    (
+        "std_msgs/Header",
+        include_str!("../msg/std_msgs/Header.msg"),
+    ),
+    (
+        "geometry_msgs/Point",
+        include_str!("../msg/geometry_msgs/Point.msg"),
+    ),
+    (
+        "geometry_msgs/Vector3",
+        include_str!("../msg/geometry_msgs/Vector3.msg"),
+    ),
+    (
+        "geometry_msgs/Quaternion",
+        include_str!("../msg/geometry_msgs/Quaternion.msg"),
+    ),
+    (
+        "geometry_msgs/Pose",
+        include_str!("../msg/geometry_msgs/Pose.msg"),
+    ),
+    (
+        "geometry_msgs/PoseStamped",
+        include_str!("../msg/geometry_msgs/PoseStamped.msg"),
+    ),
+    (
+        "geometry_msgs/Wrench",
+        include_str!("../msg/geometry_msgs/Wrench.msg"),
+    ),
+    (
+        "geometry_msgs/WrenchStamped",
+        include_str!("../msg/geometry_msgs/WrenchStamped.msg"),
+    ),
+    (
+        "geometry_msgs/PointStamped",
+        include_str!("../msg/geometry_msgs/PointStamped.msg"),
+    ),
+    (
+        "geometry_msgs/Transform",
+        include_str!("../msg/geometry_msgs/Transform.msg"),
+    ),
     (
         "geometry_msgs/TransformStamped",
         include_str!("../msg/geometry_msgs/TransformStamped.msg"),
     ),
-    ("tf2_msgs/TFMessage", include_str!("../msg/tf2_msgs/TFMessage.msg")),
-    ("sensor_msgs/Image", include_str!("../msg/sensor_msgs/Image.msg")),
-    ("sensor_msgs/CompressedImage", include_str!("../msg/sensor_msgs/CompressedImage.msg")),
-    ("sensor_msgs/RegionOfInterest", include_str!("../msg/sensor_msgs/RegionOfInterest.msg")),
-    ("sensor_msgs/CameraInfo", include_str!("../msg/sensor_msgs/CameraInfo.msg")),
-    ("sensor_msgs/PointField", include_str!("../msg/sensor_msgs/PointField.msg")),
-    ("sensor_msgs/PointCloud2", include_str!("../msg/sensor_msgs/PointCloud2.msg")),
-    ("flexrec_msgs/Timecode", include_str!("../msg/flexrec_msgs/Timecode.msg")),
-    ("flexrec_msgs/Contact", include_str!("../msg/flexrec_msgs/Contact.msg")),
-    ("flexrec_msgs/TriangleMesh", include_str!("../msg/flexrec_msgs/TriangleMesh.msg")),
-    ("flexrec_msgs/StreamCounters", include_str!("../msg/flexrec_msgs/StreamCounters.msg")),
-    ("flexrec_msgs/StreamStatus", include_str!("../msg/flexrec_msgs/StreamStatus.msg")),
+    (
+        "tf2_msgs/TFMessage",
+        include_str!("../msg/tf2_msgs/TFMessage.msg"),
+    ),
+    (
+        "sensor_msgs/Image",
+        include_str!("../msg/sensor_msgs/Image.msg"),
+    ),
+    (
+        "sensor_msgs/CompressedImage",
+        include_str!("../msg/sensor_msgs/CompressedImage.msg"),
+    ),
+    (
+        "sensor_msgs/RegionOfInterest",
+        include_str!("../msg/sensor_msgs/RegionOfInterest.msg"),
+    ),
+    (
+        "sensor_msgs/CameraInfo",
+        include_str!("../msg/sensor_msgs/CameraInfo.msg"),
+    ),
+    (
+        "sensor_msgs/PointField",
+        include_str!("../msg/sensor_msgs/PointField.msg"),
+    ),
+    (
+        "sensor_msgs/PointCloud2",
+        include_str!("../msg/sensor_msgs/PointCloud2.msg"),
+    ),
+    (
+        "flexrec_msgs/Timecode",
+        include_str!("../msg/flexrec_msgs/Timecode.msg"),
+    ),
+    (
+        "flexrec_msgs/Contact",
+        include_str!("../msg/flexrec_msgs/Contact.msg"),
+    ),
+    (
+        "flexrec_msgs/TriangleMesh",
+        include_str!("../msg/flexrec_msgs/TriangleMesh.msg"),
+    ),
+    (
+        "flexrec_msgs/StreamCounters",
+        include_str!("../msg/flexrec_msgs/StreamCounters.msg"),
+    ),
+    (
+        "flexrec_msgs/StreamStatus",
+        include_str!("../msg/flexrec_msgs/StreamStatus.msg"),
+    ),
 ];
 
 const PRIMITIVES: &[&str] = &[

@@ -39,14 +39,26 @@ pub const SAMPLE_TOPICS: &[(&str, &str, f64)] = &[
     ("/robot/contact", "flexrec_msgs/msg/Contact", 120.0),
     ("/robot/stick_tip", "geometry_msgs/msg/PointStamped", 120.0),
     ("/ltc/timecode", "flexrec_msgs/msg/Timecode", 30.0),
-    ("/cam_color/image_raw/compressed", "sensor_msgs/msg/CompressedImage", 10.0),
+    (
+        "/cam_color/image_raw/compressed",
+        "sensor_msgs/msg/CompressedImage",
+        10.0,
+    ),
     ("/cam_color/camera_info", "sensor_msgs/msg/CameraInfo", 10.0),
     ("/cam_depth/image_raw", "sensor_msgs/msg/Image", 10.0),
     ("/cam_depth/camera_info", "sensor_msgs/msg/CameraInfo", 10.0),
     ("/cam_rgbd/color/image_raw", "sensor_msgs/msg/Image", 10.0),
-    ("/cam_rgbd/depth/points", "sensor_msgs/msg/PointCloud2", 10.0),
+    (
+        "/cam_rgbd/depth/points",
+        "sensor_msgs/msg/PointCloud2",
+        10.0,
+    ),
     ("/object/mesh", "flexrec_msgs/msg/TriangleMesh", 10.0),
-    ("/flexrec/stream_status", "flexrec_msgs/msg/StreamStatus", 1.0),
+    (
+        "/flexrec/stream_status",
+        "flexrec_msgs/msg/StreamStatus",
+        1.0,
+    ),
 ];
 
 /// SplitMix64: a tiny deterministic generator for the sample's sensor noise.
@@ -109,7 +121,11 @@ fn shade(u: u32, v: u32, phase: f64, noise: &mut Noise) -> (f64, [u8; 3]) {
     if disc >= 0.0 {
         let t = b - disc.sqrt();
         let p = [d[0] * t, d[1] * t, d[2] * t];
-        let n = [p[0] / BALL_RADIUS_M, p[1] / BALL_RADIUS_M, (p[2] - BALL_CENTRE_Z_M) / BALL_RADIUS_M];
+        let n = [
+            p[0] / BALL_RADIUS_M,
+            p[1] / BALL_RADIUS_M,
+            (p[2] - BALL_CENTRE_Z_M) / BALL_RADIUS_M,
+        ];
         let light = (0.3 + 0.7 * (-n[0] * 0.4 - n[1] * 0.5 - n[2] * 0.77).max(0.0)).min(1.0);
         let stripes = ((n[0].atan2(n[2]) * 4.0 + phase).sin() > 0.0) as u8 as f64;
         let base = [200.0 - 80.0 * stripes, 60.0 + 120.0 * stripes, 40.0];
@@ -148,7 +164,11 @@ fn ball_mesh(t_ns: u64) -> TriangleMesh {
     // A UV sphere, 12 rings x 24 segments, squashed a little over time.
     let (rings, segments) = (12u32, 24u32);
     let squash = 1.0 - 0.05 * ((t_ns as f64 * 1e-9) * std::f64::consts::PI).sin().abs();
-    let mut vertices = vec![Point { x: 0.0, y: 0.0, z: BALL_RADIUS_M * squash }];
+    let mut vertices = vec![Point {
+        x: 0.0,
+        y: 0.0,
+        z: BALL_RADIUS_M * squash,
+    }];
     for r in 1..rings {
         let theta = std::f64::consts::PI * r as f64 / rings as f64;
         for s in 0..segments {
@@ -160,7 +180,11 @@ fn ball_mesh(t_ns: u64) -> TriangleMesh {
             });
         }
     }
-    vertices.push(Point { x: 0.0, y: 0.0, z: -BALL_RADIUS_M * squash });
+    vertices.push(Point {
+        x: 0.0,
+        y: 0.0,
+        z: -BALL_RADIUS_M * squash,
+    });
     let south = vertices.len() as u32 - 1;
     let ring = |r: u32, s: u32| 1 + (r - 1) * segments + (s % segments);
     let mut triangles = Vec::new();
@@ -170,7 +194,12 @@ fn ball_mesh(t_ns: u64) -> TriangleMesh {
     }
     for r in 1..rings - 1 {
         for s in 0..segments {
-            let (a, b, c, d) = (ring(r, s), ring(r, s + 1), ring(r + 1, s), ring(r + 1, s + 1));
+            let (a, b, c, d) = (
+                ring(r, s),
+                ring(r, s + 1),
+                ring(r + 1, s),
+                ring(r + 1, s + 1),
+            );
             triangles.extend_from_slice(&[a, c, b, b, c, d]);
         }
     }
@@ -231,12 +260,22 @@ fn point_cloud(t_ns: u64, frame: &Frame) -> PointCloud2 {
     }
 }
 
-fn transform(parent: &str, child: &str, t_ns: u64, xyz: [f64; 3], rotation: Quaternion) -> TransformStamped {
+fn transform(
+    parent: &str,
+    child: &str,
+    t_ns: u64,
+    xyz: [f64; 3],
+    rotation: Quaternion,
+) -> TransformStamped {
     TransformStamped {
         header: header(t_ns, parent),
         child_frame_id: child.to_string(),
         transform: Transform {
-            translation: Vector3 { x: xyz[0], y: xyz[1], z: xyz[2] },
+            translation: Vector3 {
+                x: xyz[0],
+                y: xyz[1],
+                z: xyz[2],
+            },
             rotation,
         },
     }
@@ -245,11 +284,24 @@ fn transform(parent: &str, child: &str, t_ns: u64, xyz: [f64; 3], rotation: Quat
 /// Optical frame looking along world +x from the origin's -x side: z forward = world +x.
 fn optical_rotation() -> Quaternion {
     // Rotation taking optical axes (x right, y down, z forward) to world (x forward, y left, z up).
-    Quaternion { x: -0.5, y: 0.5, z: -0.5, w: 0.5 }
+    Quaternion {
+        x: -0.5,
+        y: 0.5,
+        z: -0.5,
+        w: 0.5,
+    }
 }
 
 /// Writes the sample session into `writer`.
 pub fn write_sample<W: Write + Seek>(writer: W) -> Result<W> {
+    write_sample_tapped(writer, None)
+}
+
+/// Writes the sample session into `writer`, handing every message to `tap` when given.
+pub fn write_sample_tapped<W: Write + Seek>(
+    writer: W,
+    tap: Option<crate::mcap_io::Tap>,
+) -> Result<W> {
     let mut mcap = McapWriter::new(
         writer,
         "<sample>",
@@ -259,6 +311,9 @@ pub fn write_sample<W: Write + Seek>(writer: W) -> Result<W> {
             .chunk_size(1 << 20)
             .library("flexrec sample-log"),
     )?;
+    if let Some(tap) = tap {
+        mcap.set_tap(tap);
+    }
     let tf_static = mcap.add_topic::<TFMessage>("/tf_static", Qos::Latched)?;
     let tf = mcap.add_topic::<TFMessage>("/tf", Qos::Reliable)?;
     let ee_pose = mcap.add_topic::<PoseStamped>("/robot/ee_pose", Qos::Reliable)?;
@@ -266,7 +321,8 @@ pub fn write_sample<W: Write + Seek>(writer: W) -> Result<W> {
     let contact = mcap.add_topic::<Contact>("/robot/contact", Qos::Reliable)?;
     let stick_tip = mcap.add_topic::<PointStamped>("/robot/stick_tip", Qos::Reliable)?;
     let timecode = mcap.add_topic::<Timecode>("/ltc/timecode", Qos::Reliable)?;
-    let color_jpeg = mcap.add_topic::<CompressedImage>("/cam_color/image_raw/compressed", Qos::BestEffort)?;
+    let color_jpeg =
+        mcap.add_topic::<CompressedImage>("/cam_color/image_raw/compressed", Qos::BestEffort)?;
     let color_info = mcap.add_topic::<CameraInfo>("/cam_color/camera_info", Qos::Reliable)?;
     let depth = mcap.add_topic::<Image>("/cam_depth/image_raw", Qos::BestEffort)?;
     let depth_info = mcap.add_topic::<CameraInfo>("/cam_depth/camera_info", Qos::Reliable)?;
@@ -281,7 +337,10 @@ pub fn write_sample<W: Write + Seek>(writer: W) -> Result<W> {
         ("protocol", "poke"),
         ("sequence", "0"),
         ("config_hash", "sample"),
-        ("software_version", concat!("flexrec ", env!("CARGO_PKG_VERSION"))),
+        (
+            "software_version",
+            concat!("flexrec ", env!("CARGO_PKG_VERSION")),
+        ),
         ("ltc_fps", "30"),
     ] {
         session.insert(k.to_string(), v.to_string());
@@ -336,10 +395,22 @@ pub fn write_sample<W: Write + Seek>(writer: W) -> Result<W> {
                 let angle = i as f64 * 0.01;
                 let pos = [0.15 * angle.cos(), 0.15 * angle.sin(), 0.0];
                 let pose = Pose {
-                    position: Point { x: pos[0], y: pos[1], z: pos[2] },
+                    position: Point {
+                        x: pos[0],
+                        y: pos[1],
+                        z: pos[2],
+                    },
                     orientation: quat_z(angle + std::f64::consts::PI),
                 };
-                mcap.write(&ee_pose, t, device, &PoseStamped { header: header(t, "world"), pose })?;
+                mcap.write(
+                    &ee_pose,
+                    t,
+                    device,
+                    &PoseStamped {
+                        header: header(t, "world"),
+                        pose,
+                    },
+                )?;
                 mcap.write(
                     &tf,
                     t,
@@ -357,12 +428,24 @@ pub fn write_sample<W: Write + Seek>(writer: W) -> Result<W> {
                     &WrenchStamped {
                         header: header(t, "ee"),
                         wrench: Wrench {
-                            force: Vector3 { x: 0.0, y: 0.0, z: force_n },
-                            torque: Vector3 { x: 0.192 * force_n * 0.01, y: 0.0, z: 0.0 },
+                            force: Vector3 {
+                                x: 0.0,
+                                y: 0.0,
+                                z: force_n,
+                            },
+                            torque: Vector3 {
+                                x: 0.192 * force_n * 0.01,
+                                y: 0.0,
+                                z: 0.0,
+                            },
                         },
                     },
                 )?;
-                let surface = Point { x: pos[0] * 0.66, y: pos[1] * 0.66, z: 0.0 };
+                let surface = Point {
+                    x: pos[0] * 0.66,
+                    y: pos[1] * 0.66,
+                    z: 0.0,
+                };
                 let len = (pos[0] * pos[0] + pos[1] * pos[1]).sqrt();
                 mcap.write(
                     &contact,
@@ -372,11 +455,23 @@ pub fn write_sample<W: Write + Seek>(writer: W) -> Result<W> {
                         header: header(t, "world"),
                         in_contact: i % 120 < 60,
                         point: surface,
-                        normal: Vector3 { x: pos[0] / len, y: pos[1] / len, z: 0.0 },
+                        normal: Vector3 {
+                            x: pos[0] / len,
+                            y: pos[1] / len,
+                            z: 0.0,
+                        },
                         normal_force_n: force_n,
                     },
                 )?;
-                mcap.write(&stick_tip, t, device, &PointStamped { header: header(t, "world"), point: surface })?;
+                mcap.write(
+                    &stick_tip,
+                    t,
+                    device,
+                    &PointStamped {
+                        header: header(t, "world"),
+                        point: surface,
+                    },
+                )?;
             }
             1 => {
                 let frame_of_day = (t / ltc_period) % (24 * 3600 * 30);
@@ -409,16 +504,29 @@ pub fn write_sample<W: Write + Seek>(writer: W) -> Result<W> {
                 let frame = render(i, &mut noise);
                 let mut jpeg = Vec::new();
                 jpeg_encoder::Encoder::new(&mut jpeg, 85)
-                    .encode(&frame.rgb, WIDTH as u16, HEIGHT as u16, jpeg_encoder::ColorType::Rgb)
+                    .encode(
+                        &frame.rgb,
+                        WIDTH as u16,
+                        HEIGHT as u16,
+                        jpeg_encoder::ColorType::Rgb,
+                    )
                     .map_err(|e| Error::Jpeg(e.to_string()))?;
                 mcap.write(
                     &color_jpeg,
                     t,
                     device,
-                    &CompressedImage { header: header(t, "cam_color_optical"), format: "jpeg".to_string(), data: jpeg },
+                    &CompressedImage {
+                        header: header(t, "cam_color_optical"),
+                        format: "jpeg".to_string(),
+                        data: jpeg,
+                    },
                 )?;
                 mcap.write(&color_info, t, device, &camera_info(t, "cam_color_optical"))?;
-                let depth_bytes = frame.depth_mm.iter().flat_map(|d| d.to_le_bytes()).collect();
+                let depth_bytes = frame
+                    .depth_mm
+                    .iter()
+                    .flat_map(|d| d.to_le_bytes())
+                    .collect();
                 mcap.write(
                     &depth,
                     t,
@@ -469,7 +577,15 @@ pub fn write_sample<W: Write + Seek>(writer: W) -> Result<W> {
                         }
                     })
                     .collect();
-                mcap.write(&status, t, t, &StreamStatus { header: header(t, "flexrec"), streams })?;
+                mcap.write(
+                    &status,
+                    t,
+                    t,
+                    &StreamStatus {
+                        header: header(t, "flexrec"),
+                        streams,
+                    },
+                )?;
             }
         }
     }

@@ -1,7 +1,7 @@
 //! What `flexrec info` reports about a file, computed in one front-to-back pass.
 
-use crate::mcap_io::{FileEvent, McapReader};
 use crate::Result;
+use crate::mcap_io::{FileEvent, McapReader};
 use serde::Serialize;
 use std::collections::BTreeMap;
 
@@ -109,13 +109,27 @@ impl FileSummary {
                 }
                 FileEvent::Message(m) => {
                     summary.message_count += 1;
-                    summary.start_ns = Some(summary.start_ns.map_or(m.log_time_ns, |s| s.min(m.log_time_ns)));
-                    summary.end_ns = Some(summary.end_ns.map_or(m.log_time_ns, |e| e.max(m.log_time_ns)));
+                    summary.start_ns = Some(
+                        summary
+                            .start_ns
+                            .map_or(m.log_time_ns, |s| s.min(m.log_time_ns)),
+                    );
+                    summary.end_ns = Some(
+                        summary
+                            .end_ns
+                            .map_or(m.log_time_ns, |e| e.max(m.log_time_ns)),
+                    );
                     let t = &mut summary.topics[index[&m.channel.id]];
                     t.message_count += 1;
                     t.bytes += m.data.len() as u64;
-                    t.first_log_time_ns = Some(t.first_log_time_ns.map_or(m.log_time_ns, |f| f.min(m.log_time_ns)));
-                    t.last_log_time_ns = Some(t.last_log_time_ns.map_or(m.log_time_ns, |l| l.max(m.log_time_ns)));
+                    t.first_log_time_ns = Some(
+                        t.first_log_time_ns
+                            .map_or(m.log_time_ns, |f| f.min(m.log_time_ns)),
+                    );
+                    t.last_log_time_ns = Some(
+                        t.last_log_time_ns
+                            .map_or(m.log_time_ns, |l| l.max(m.log_time_ns)),
+                    );
                     if let Some(prev) = t.last_sequence {
                         let step = m.sequence.wrapping_sub(prev);
                         // A step beyond half the range is a reordering, not a gap.

@@ -5,6 +5,7 @@ use super::std_msgs::Header;
 use serde::{Deserialize, Serialize};
 
 /// `flexrec_msgs/msg/Timecode`: one decoded SMPTE 12M linear timecode frame.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Timecode {
     /// `stamp`: host clock of the reader at the frame's first edge; `frame_id`: the LTC source.
@@ -34,6 +35,7 @@ pub struct Timecode {
 }
 
 /// `flexrec_msgs/msg/Contact`: stick-object contact as the robot PC estimates it.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Contact {
     /// Stamp and frame of `point` and `normal`.
@@ -49,6 +51,7 @@ pub struct Contact {
 }
 
 /// `flexrec_msgs/msg/TriangleMesh`: a triangle mesh, metres.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct TriangleMesh {
     /// Stamp and frame.
@@ -63,6 +66,7 @@ pub struct TriangleMesh {
 }
 
 /// `flexrec_msgs/msg/StreamCounters`: delivery counters of one stream.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct StreamCounters {
     /// Topic name.
@@ -84,6 +88,7 @@ pub struct StreamCounters {
 }
 
 /// `flexrec_msgs/msg/StreamStatus`: per-stream delivery accounting.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct StreamStatus {
     /// Stamp (session timebase) and frame.

@@ -4,6 +4,7 @@ use super::std_msgs::Header;
 use serde::{Deserialize, Serialize};
 
 /// `geometry_msgs/msg/Point`, metres.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Point {
     /// x, m.
@@ -15,6 +16,7 @@ pub struct Point {
 }
 
 /// `geometry_msgs/msg/Vector3`.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Vector3 {
     /// x component.
@@ -26,6 +28,7 @@ pub struct Vector3 {
 }
 
 /// `geometry_msgs/msg/Quaternion`, Hamilton convention, `w` the scalar part.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Quaternion {
     /// i component.
@@ -50,6 +53,7 @@ impl Default for Quaternion {
 }
 
 /// `geometry_msgs/msg/Pose`.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Pose {
     /// Position, m.
@@ -59,6 +63,7 @@ pub struct Pose {
 }
 
 /// `geometry_msgs/msg/PoseStamped`.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct PoseStamped {
     /// Stamp and frame.
@@ -68,6 +73,7 @@ pub struct PoseStamped {
 }
 
 /// `geometry_msgs/msg/Wrench`: force (N) and torque (N m).
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Wrench {
     /// Force, N.
@@ -77,6 +83,7 @@ pub struct Wrench {
 }
 
 /// `geometry_msgs/msg/WrenchStamped`.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct WrenchStamped {
     /// Stamp and frame.
@@ -86,6 +93,7 @@ pub struct WrenchStamped {
 }
 
 /// `geometry_msgs/msg/PointStamped`.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct PointStamped {
     /// Stamp and frame.
@@ -95,6 +103,7 @@ pub struct PointStamped {
 }
 
 /// `geometry_msgs/msg/Transform`: the pose of a child frame in its parent.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Transform {
     /// Translation, m.
@@ -104,6 +113,7 @@ pub struct Transform {
 }
 
 /// `geometry_msgs/msg/TransformStamped`.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct TransformStamped {
     /// Stamp and parent frame.

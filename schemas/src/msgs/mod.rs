@@ -19,3 +19,111 @@ macro_rules! ros_message {
     };
 }
 pub(crate) use ros_message;
+
+#[cfg(test)]
+mod tests {
+    //! Every message type survives a CDR round trip, byte for byte.
+
+    use super::*;
+    use crate::{RosMessage, cdr};
+    use proptest::prelude::*;
+
+    fn round_trip<M: RosMessage + std::fmt::Debug>(msg: &M) -> Result<(), TestCaseError> {
+        let bytes = cdr::encode(msg).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        prop_assert_eq!(&bytes[..4], &cdr::CDR_LE_HEADER[..]);
+        prop_assert_eq!(bytes.len(), cdr::encoded_len(msg).expect("length"));
+        let back: M = cdr::decode(&bytes).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let again = cdr::encode(&back).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        prop_assert_eq!(bytes, again, "{:?} did not survive", msg);
+        Ok(())
+    }
+
+    macro_rules! round_trips {
+        ($($name:ident: $ty:ty,)*) => {
+            proptest! {
+                #![proptest_config(ProptestConfig::with_cases(64))]
+                $(
+                    #[test]
+                    fn $name(msg in any::<$ty>()) {
+                        round_trip(&msg)?;
+                        // A truncated payload is an error, never a panic.
+                        let bytes = cdr::encode(&msg).expect("encode");
+                        for cut in [0, 3, 4, bytes.len() / 2, bytes.len() - 1] {
+                            if cut < bytes.len() {
+                                prop_assert!(cdr::decode::<$ty>(&bytes[..cut]).is_err(), "prefix of {} bytes decoded", cut);
+                            }
+                        }
+                    }
+                )*
+            }
+        };
+    }
+
+    round_trips! {
+        time: builtin_interfaces::Time,
+        header: std_msgs::Header,
+        point: geometry_msgs::Point,
+        vector3: geometry_msgs::Vector3,
+        quaternion: geometry_msgs::Quaternion,
+        pose: geometry_msgs::Pose,
+        pose_stamped: geometry_msgs::PoseStamped,
+        wrench: geometry_msgs::Wrench,
+        wrench_stamped: geometry_msgs::WrenchStamped,
+        point_stamped: geometry_msgs::PointStamped,
+        transform: geometry_msgs::Transform,
+        transform_stamped: geometry_msgs::TransformStamped,
+        tf_message: tf2_msgs::TFMessage,
+        image: sensor_msgs::Image,
+        compressed_image: sensor_msgs::CompressedImage,
+        region_of_interest: sensor_msgs::RegionOfInterest,
+        camera_info: sensor_msgs::CameraInfo,
+        point_field: sensor_msgs::PointField,
+        point_cloud2: sensor_msgs::PointCloud2,
+        timecode: flexrec_msgs::Timecode,
+        contact: flexrec_msgs::Contact,
+        triangle_mesh: flexrec_msgs::TriangleMesh,
+        stream_counters: flexrec_msgs::StreamCounters,
+        stream_status: flexrec_msgs::StreamStatus,
+    }
+
+    #[test]
+    fn every_definition_has_a_rust_type_and_a_schema() {
+        let names = [
+            <builtin_interfaces::Time as RosMessage>::TYPE_NAME,
+            <std_msgs::Header as RosMessage>::TYPE_NAME,
+            <geometry_msgs::Point as RosMessage>::TYPE_NAME,
+            <geometry_msgs::Vector3 as RosMessage>::TYPE_NAME,
+            <geometry_msgs::Quaternion as RosMessage>::TYPE_NAME,
+            <geometry_msgs::Pose as RosMessage>::TYPE_NAME,
+            <geometry_msgs::PoseStamped as RosMessage>::TYPE_NAME,
+            <geometry_msgs::Wrench as RosMessage>::TYPE_NAME,
+            <geometry_msgs::WrenchStamped as RosMessage>::TYPE_NAME,
+            <geometry_msgs::PointStamped as RosMessage>::TYPE_NAME,
+            <geometry_msgs::Transform as RosMessage>::TYPE_NAME,
+            <geometry_msgs::TransformStamped as RosMessage>::TYPE_NAME,
+            <tf2_msgs::TFMessage as RosMessage>::TYPE_NAME,
+            <sensor_msgs::Image as RosMessage>::TYPE_NAME,
+            <sensor_msgs::CompressedImage as RosMessage>::TYPE_NAME,
+            <sensor_msgs::RegionOfInterest as RosMessage>::TYPE_NAME,
+            <sensor_msgs::CameraInfo as RosMessage>::TYPE_NAME,
+            <sensor_msgs::PointField as RosMessage>::TYPE_NAME,
+            <sensor_msgs::PointCloud2 as RosMessage>::TYPE_NAME,
+            <flexrec_msgs::Timecode as RosMessage>::TYPE_NAME,
+            <flexrec_msgs::Contact as RosMessage>::TYPE_NAME,
+            <flexrec_msgs::TriangleMesh as RosMessage>::TYPE_NAME,
+            <flexrec_msgs::StreamCounters as RosMessage>::TYPE_NAME,
+            <flexrec_msgs::StreamStatus as RosMessage>::TYPE_NAME,
+        ];
+        assert_eq!(names.len(), crate::registry::DEFINITIONS.len());
+        for name in names {
+            crate::registry::schema_text(name).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let short = crate::registry::short_name(name);
+            assert!(
+                crate::registry::DEFINITIONS
+                    .iter()
+                    .any(|(n, _)| *n == short),
+                "{name} has no .msg definition"
+            );
+        }
+    }
+}

@@ -4,6 +4,7 @@ use super::std_msgs::Header;
 use serde::{Deserialize, Serialize};
 
 /// `sensor_msgs/msg/Image`: an uncompressed image.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Image {
     /// Capture instant (mid-exposure) and optical frame.
@@ -24,6 +25,7 @@ pub struct Image {
 }
 
 /// `sensor_msgs/msg/CompressedImage`: an encoded image (JPEG, PNG).
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct CompressedImage {
     /// Capture instant (mid-exposure) and optical frame.
@@ -36,6 +38,7 @@ pub struct CompressedImage {
 }
 
 /// `sensor_msgs/msg/RegionOfInterest`.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct RegionOfInterest {
     /// Leftmost column.
@@ -51,6 +54,7 @@ pub struct RegionOfInterest {
 }
 
 /// `sensor_msgs/msg/CameraInfo`: intrinsics and distortion of a camera.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraInfo {
     /// Stamp and optical frame.
@@ -96,6 +100,7 @@ impl Default for CameraInfo {
 }
 
 /// `sensor_msgs/msg/PointField`: one field of a point-cloud record.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct PointField {
     /// Field name (`x`, `y`, `z`, `rgb`, ...).
@@ -128,6 +133,7 @@ impl PointField {
 }
 
 /// `sensor_msgs/msg/PointCloud2`: a packed point cloud.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct PointCloud2 {
     /// Stamp and frame.

@@ -4,6 +4,7 @@ use super::builtin_interfaces::Time;
 use serde::{Deserialize, Serialize};
 
 /// `std_msgs/msg/Header`: capture instant and coordinate frame of a message.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Header {
     /// Capture instant (mid-exposure for cameras), on the clock the topic documents.

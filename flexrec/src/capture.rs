@@ -1,0 +1,309 @@
+//! `flexrec session`, `flexrec device` and `flexrec record`: the capture commands.
+
+use anyhow::Context;
+use flexrec_recorder::plan::SessionPlan;
+use flexrec_recorder::session::{SessionOptions, run_session};
+use flexrec_recorder::sim::Protocol;
+use flexrec_recorder::streams::DeviceKind;
+use flexrec_recorder::writer::{RecordOptions, RecordStats, record};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+/// What is recorded: the object, protocol, sequences and the simulated clocks.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PlanArgs {
+    /// Object from the PokeFlex table (e.g. sponge, foam_dice, plush_moon).
+    #[arg(long, default_value = "sponge")]
+    pub object: String,
+    /// Protocol: poke (the stick presses the object) or drop (free fall from about 2 m).
+    #[arg(long, value_enum, default_value = "poke")]
+    pub protocol: ProtocolArg,
+    /// Sequences to record [default: the object's own count, 4-8 pokes or 3 drops].
+    #[arg(long)]
+    pub sequences: Option<u32>,
+    /// Seed of everything random: the same seed gives the same session.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Kinect PC clock offset against LTC at the session start, seconds [default: 3.25].
+    #[arg(long)]
+    pub kinect_clock_offset: Option<f64>,
+    /// Kinect PC clock drift against LTC, ppm [default: 390].
+    #[arg(long)]
+    pub kinect_clock_drift_ppm: Option<f64>,
+    /// LTC instant of the session start, ns since the Unix epoch [default: now, to the second].
+    #[arg(long)]
+    pub ltc_start_ns: Option<i64>,
+}
+
+/// The protocol on the command line.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum ProtocolArg {
+    /// Poke the object with the end effector's stick.
+    Poke,
+    /// Drop the object from about 2 m.
+    Drop,
+}
+
+impl PlanArgs {
+    /// The session plan these arguments describe.
+    pub fn plan(&self) -> anyhow::Result<SessionPlan> {
+        let protocol = match self.protocol {
+            ProtocolArg::Poke => Protocol::Poke,
+            ProtocolArg::Drop => Protocol::Drop,
+        };
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)?
+            .as_secs() as i64;
+        let mut plan = SessionPlan::new(
+            &self.object,
+            protocol,
+            self.ltc_start_ns.unwrap_or(now * 1_000_000_000),
+        );
+        plan.seed = self.seed;
+        plan.sequences =
+            flexrec_recorder::sim::world::sequences_per_object(self.seed, &self.object, protocol);
+        if let Some(n) = self.sequences {
+            anyhow::ensure!(n >= 1, "--sequences must be at least 1, got {n}");
+            plan.sequences = n;
+        }
+        if let Some(offset_s) = self.kinect_clock_offset {
+            anyhow::ensure!(
+                offset_s.is_finite() && offset_s.abs() < 86_400.0,
+                "--kinect-clock-offset {offset_s} s is out of range"
+            );
+            plan.kinect_offset_ns = (offset_s * 1e9).round() as i64;
+        }
+        if let Some(ppm) = self.kinect_clock_drift_ppm {
+            anyhow::ensure!(
+                ppm.is_finite() && ppm.abs() < 10_000.0,
+                "--kinect-clock-drift-ppm {ppm} is out of range"
+            );
+            plan.kinect_drift_ppm = ppm;
+        }
+        // Validate the plan (object name, clocks) before anything starts.
+        plan.worlds()
+            .with_context(|| format!("object {}", self.object))?;
+        Ok(plan)
+    }
+}
+
+/// Arguments of `flexrec session`.
+#[derive(Debug, clap::Args)]
+pub struct SessionArgs {
+    #[command(flatten)]
+    pub plan: PlanArgs,
+    /// Output file [default: session-<UTC timestamp>.mcap].
+    #[arg(short, long)]
+    pub out: Option<PathBuf>,
+    /// Also write the ground truth (meshes, contact, clocks, capture instants) to this JSON file.
+    #[arg(long)]
+    pub truth: Option<PathBuf>,
+    /// Run the devices as fast as they can instead of at wall-clock pace (timestamps stay exact).
+    #[arg(long)]
+    pub fast: bool,
+}
+
+/// Arguments of `flexrec device`.
+#[derive(Debug, clap::Args)]
+pub struct DeviceArgs {
+    /// Which machine to stand in for.
+    #[arg(value_enum)]
+    pub kind: DeviceKind,
+    #[command(flatten)]
+    pub plan: PlanArgs,
+    /// Bus domain of the session (the writer's `--domain`).
+    #[arg(long)]
+    pub domain: String,
+    /// Wall-clock instant (ns since the Unix epoch) of the session's LTC start [default: now].
+    #[arg(long)]
+    pub wall_start_unix_ns: Option<i64>,
+    /// Stream as fast as possible instead of at wall-clock pace.
+    #[arg(long)]
+    pub fast: bool,
+}
+
+/// Arguments of `flexrec record`.
+#[derive(Debug, clap::Args)]
+pub struct RecordArgs {
+    #[command(flatten)]
+    pub plan: PlanArgs,
+    /// Bus domain to record from (the devices' `--domain`).
+    #[arg(long)]
+    pub domain: String,
+    /// Output file.
+    #[arg(short, long)]
+    pub out: PathBuf,
+}
+
+fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+    })
+    .context("installing the Ctrl-C handler")?;
+    Ok(stop)
+}
+
+fn progress_bar(total_s: f64) -> ProgressBar {
+    let bar = ProgressBar::new((total_s * 1000.0) as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] [{bar:30}] {percent:>3}% (eta {eta}) {msg}",
+        )
+        .expect("a valid template")
+        .progress_chars("=> "),
+    );
+    bar.enable_steady_tick(Duration::from_millis(250));
+    bar
+}
+
+fn describe(stats: &RecordStats, file: &std::path::Path) -> String {
+    let size = std::fs::metadata(file).map(|m| m.len()).unwrap_or(0);
+    let mbps = if stats.elapsed_s > 0.0 {
+        stats.bytes_written as f64 / stats.elapsed_s / 1e6
+    } else {
+        0.0
+    };
+    let dropped: u64 = stats
+        .streams
+        .iter()
+        .map(|s| s.transport_dropped + s.writer_dropped)
+        .sum();
+    format!(
+        "{:.1} MB/s, file {:.1} MB, {} messages, {} dropped",
+        mbps,
+        size as f64 / 1e6,
+        stats.messages_written,
+        dropped
+    )
+}
+
+/// `flexrec session`.
+pub fn session(args: SessionArgs) -> anyhow::Result<()> {
+    let plan = args.plan.plan()?;
+    let out = args.out.unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "session-{}.mcap",
+            chrono::Utc::now().format("%Y%m%dT%H%M%SZ")
+        ))
+    });
+    let exe = std::env::current_exe().context("locating the flexrec executable")?;
+    let worlds = plan.worlds()?;
+    let end = worlds
+        .last()
+        .map(|w| w.session_end_ltc_ns())
+        .unwrap_or(plan.ltc_start_ns);
+    let total_s = (end - plan.ltc_start_ns) as f64 * 1e-9;
+    let starts: Vec<i64> = worlds.iter().map(|w| w.session_start_ltc_ns()).collect();
+    drop(worlds);
+    tracing::info!(
+        "session: {} {} x{} (seed {}), {:.1} s of lab time, writing {}",
+        plan.object,
+        plan.protocol.as_str(),
+        plan.sequences,
+        plan.seed,
+        total_s,
+        out.display()
+    );
+    if !args.fast {
+        tracing::info!(
+            "devices pace themselves on simulated time: where rendering is slower than real time they fall behind, and every timestamp stays exact"
+        );
+    }
+    let stop = stop_flag()?;
+    let bar = progress_bar(total_s);
+    let options = SessionOptions::new(plan.clone(), &out, exe)
+        .truth(args.truth.clone())
+        .realtime(!args.fast);
+    let out_for_progress = out.clone();
+    let report = run_session(&options, &stop, |stats| {
+        if let Some(t) = stats.last_log_time_ns {
+            bar.set_position(((t - plan.ltc_start_ns).max(0) as f64 * 1e-6) as u64);
+            let k = starts.iter().filter(|s| **s <= t).count().max(1);
+            bar.set_message(format!(
+                "sequence {k}/{}, {}",
+                starts.len(),
+                describe(stats, &out_for_progress)
+            ));
+        }
+    })?;
+    bar.finish_and_clear();
+    let stats = &report.record.stats;
+    println!("wrote {} ({})", out.display(), describe(stats, &out));
+    println!(
+        "{:<40} {:>8} {:>8} {:>6}",
+        "stream", "received", "dropped", "alive"
+    );
+    for s in &stats.streams {
+        println!(
+            "{:<40} {:>8} {:>8} {:>6}",
+            s.topic,
+            s.received,
+            s.transport_dropped + s.writer_dropped,
+            s.alive
+        );
+    }
+    for (device, topic) in &report.record.died {
+        println!(
+            "device {device} died (noticed on {topic}); its gap is recorded in flexrec.stream_status"
+        );
+    }
+    for (device, status) in &report.failed_devices {
+        println!("device {device} failed: {status}");
+    }
+    if report.record.interrupted {
+        println!("interrupted: the file is finalized and valid up to the stop");
+    }
+    Ok(())
+}
+
+/// `flexrec device`.
+pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
+    let plan = args.plan.plan()?;
+    let mut options = flexrec_recorder::device::DeviceOptions::new(args.kind, plan, args.domain)
+        .realtime(!args.fast);
+    if let Some(w) = args.wall_start_unix_ns {
+        options = options.wall_start_unix_ns(w);
+    }
+    let stop = stop_flag()?;
+    let report = flexrec_recorder::device::run_device(&options, &stop)
+        .with_context(|| format!("device {}", args.kind))?;
+    let total: u64 = report.published.values().sum();
+    tracing::info!(
+        "device {}: published {total} samples, max lag {:.3} s",
+        args.kind,
+        report.max_lag_s
+    );
+    Ok(())
+}
+
+/// `flexrec record`.
+pub fn record_cmd(args: RecordArgs) -> anyhow::Result<()> {
+    let plan = args.plan.plan()?;
+    let streams = flexrec_recorder::device::plan_streams(&plan)?;
+    let stop = stop_flag()?;
+    let options = RecordOptions::new(&args.out, &args.domain, streams)
+        .metadata(
+            flexrec_schemas::mcap_io::SESSION_METADATA,
+            flexrec_recorder::session::session_metadata(&plan),
+        )
+        .tf_static(
+            plan.ltc_start_ns,
+            flexrec_recorder::session::static_transforms(&plan, plan.ltc_start_ns)?,
+        );
+    let report = record(options, &stop, |s| {
+        tracing::info!("{}", describe(s, &args.out))
+    })?;
+    println!(
+        "wrote {} ({} messages)",
+        args.out.display(),
+        report.stats.messages_written
+    );
+    Ok(())
+}

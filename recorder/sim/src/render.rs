@@ -1,0 +1,1718 @@
+//! Scene composition for the simulated cameras: the static lab (room, table, sync screen) is
+//! ray-cast exactly through each lens model once per static camera pose and cached; every frame
+//! copies the cache, rasterizes the deformed object (textured in template coordinates so the
+//! pattern moves with the surface), fills the sync screen with the exposure-weighted blend of the
+//! timecodes it showed, blends the transparent stick and adds sensor noise. Depth frames get
+//! range-dependent noise and lose pixels at grazing incidence, at depth edges and outside the
+//! range; the acrylic stick returns nothing.
+//!
+//! Clocks: exposure windows are LTC nanoseconds (`ltc_time_ns`).
+
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
+
+use crate::camera::{Camera, DepthSensor, Intrinsics, default_rig};
+use crate::clock::StreamKind;
+use crate::error::SimError;
+use crate::mesh::TriMesh;
+use crate::raster::{
+    Cull, NoiseField, ScreenVertex, Texture, fast_floor, mix64, rasterize_triangle, value_noise,
+};
+use crate::scene::{CameraId, SceneLayout, ScreenPlacement, TablePlane};
+use crate::screen::{DisplayedTimecode, ScreenTexture, SyncScreenTiming, Timecode};
+use crate::world::{StickState, World, WorldState};
+
+/// Pixel label: nothing hit.
+pub const LABEL_NONE: u8 = 0;
+/// Pixel label: lab floor.
+pub const LABEL_FLOOR: u8 = 1;
+/// Pixel label: lab wall.
+pub const LABEL_WALL: u8 = 2;
+/// Pixel label: lab ceiling.
+pub const LABEL_CEILING: u8 = 3;
+/// Pixel label: table top.
+pub const LABEL_TABLE: u8 = 4;
+/// Pixel label: the sync screen's display area.
+pub const LABEL_SCREEN_DISPLAY: u8 = 5;
+/// Pixel label: the sync screen's bezel or back.
+pub const LABEL_SCREEN_FRAME: u8 = 6;
+/// Pixel label: the deformable object.
+pub const LABEL_OBJECT: u8 = 7;
+/// Transient label of table pixels already darkened by the object's shadow this frame.
+const LABEL_TABLE_SHADOWED: u8 = 0x40 | LABEL_TABLE;
+/// Flag or-ed into a depth view's label where the surface is seen at grazing incidence.
+pub const LABEL_GRAZING: u8 = 0x80;
+
+/// Width of the black bezel around the screen's display area, metres.
+pub const SCREEN_BEZEL_M: f64 = 0.012;
+/// Sub-samples per axis used to anti-alias the screen's digits (so 4 x 4 per pixel).
+const SCREEN_SUBSAMPLES: usize = 4;
+/// Width of the screen texture, texels.
+const SCREEN_TEXTURE_WIDTH: usize = 384;
+/// Output DN of the screen's dark background.
+pub const SCREEN_DARK_DN: f32 = 12.0;
+/// Output DN of the screen's lit digits.
+pub const SCREEN_BRIGHT_DN: f32 = 238.0;
+/// Nearest depth at which geometry is rasterized, metres.
+const NEAR_M: f64 = 0.01;
+/// Half extent of the lab room around the origin, metres.
+const ROOM_HALF_M: f32 = 2.6;
+/// Ceiling height above the floor, metres.
+const ROOM_HEIGHT_M: f32 = 2.9;
+/// Rings along the stick mesh (so the part behind a D405's near plane is dropped in short pieces).
+const STICK_RINGS: usize = 12;
+/// Sides of the stick mesh.
+const STICK_SIDES: usize = 20;
+
+/// Options of the renderer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderConfig {
+    seed: u64,
+    color_noise_sigma_dn: f32,
+    depth_noise: bool,
+    object_albedo: [f32; 3],
+    screen_timing: SyncScreenTiming,
+}
+
+impl Default for RenderConfig {
+    fn default() -> Self {
+        RenderConfig {
+            seed: 0,
+            color_noise_sigma_dn: 2.0,
+            depth_noise: true,
+            object_albedo: [0.80, 0.33, 0.07],
+            screen_timing: SyncScreenTiming::default(),
+        }
+    }
+}
+
+/// Builder for [`RenderConfig`].
+#[derive(Debug, Clone, Default)]
+pub struct RenderConfigBuilder {
+    config: RenderConfig,
+}
+
+impl RenderConfigBuilder {
+    /// Seed of all sensor noise. Default 0.
+    pub fn seed(mut self, seed: u64) -> Self {
+        self.config.seed = seed;
+        self
+    }
+
+    /// Standard deviation of the per-channel colour noise, digital numbers. Default 2.0.
+    pub fn color_noise_sigma_dn(mut self, sigma: f32) -> Self {
+        self.config.color_noise_sigma_dn = sigma;
+        self
+    }
+
+    /// Whether depth images get the sensor's range-dependent noise. Default true.
+    pub fn depth_noise(mut self, on: bool) -> Self {
+        self.config.depth_noise = on;
+        self
+    }
+
+    /// Linear RGB albedo of the object's light texture cells, each in 0..=1. Default
+    /// `[0.80, 0.33, 0.07]` (orange foam).
+    pub fn object_albedo(mut self, rgb: [f32; 3]) -> Self {
+        self.config.object_albedo = rgb;
+        self
+    }
+
+    /// Timing of the sync screen. Default [`SyncScreenTiming::default`] (60 Hz, 25 ms latency).
+    pub fn screen_timing(mut self, timing: SyncScreenTiming) -> Self {
+        self.config.screen_timing = timing;
+        self
+    }
+
+    /// Validates and returns the options.
+    pub fn build(self) -> Result<RenderConfig, SimError> {
+        let c = &self.config;
+        if !(0.0..=40.0).contains(&c.color_noise_sigma_dn) {
+            return Err(SimError::InvalidConfig {
+                field: "render color_noise_sigma_dn",
+                value: c.color_noise_sigma_dn.to_string(),
+                message: "must be in 0..=40 DN".to_string(),
+            });
+        }
+        if c.object_albedo.iter().any(|v| !(0.0..=1.0).contains(v)) {
+            return Err(SimError::InvalidConfig {
+                field: "render object_albedo",
+                value: format!("{:?}", c.object_albedo),
+                message: "each channel must be in 0..=1".to_string(),
+            });
+        }
+        Ok(self.config)
+    }
+}
+
+impl RenderConfig {
+    /// A builder starting from the defaults.
+    pub fn builder() -> RenderConfigBuilder {
+        RenderConfigBuilder::default()
+    }
+
+    /// The sync screen timing.
+    pub fn screen_timing(&self) -> &SyncScreenTiming {
+        &self.screen_timing
+    }
+}
+
+/// One sample of the screen's display area seen by a pixel: the pixel and the texels its
+/// sub-samples hit.
+#[derive(Debug, Clone, Copy)]
+struct ScreenPixel {
+    pixel: u32,
+    texels: [u32; SCREEN_SUBSAMPLES * SCREEN_SUBSAMPLES],
+}
+
+/// Linear light to 8-bit output (gamma 2.2) lookup.
+#[derive(Debug, Clone)]
+struct ToneCurve {
+    lut: Vec<u8>,
+}
+
+const TONE_STEPS: usize = 4096;
+const TONE_MAX: f32 = 1.5;
+
+impl ToneCurve {
+    fn new() -> Self {
+        let lut = (0..TONE_STEPS)
+            .map(|i| {
+                let lin = (i as f32 / (TONE_STEPS - 1) as f32 * TONE_MAX).min(1.0);
+                (lin.powf(1.0 / 2.2) * 255.0).round() as u8
+            })
+            .collect();
+        ToneCurve { lut }
+    }
+
+    #[inline]
+    fn map(&self, lin: f32) -> u8 {
+        let i = (lin * ((TONE_STEPS - 1) as f32 / TONE_MAX)) as i32;
+        self.lut[i.clamp(0, TONE_STEPS as i32 - 1) as usize]
+    }
+}
+
+/// Lights of the lab: ambient plus two directional lights (directions toward the lights, world).
+const AMBIENT: f32 = 0.28;
+/// Unit vectors: (0.26, -0.45, 0.85) and (-0.62, -0.25, 0.74) normalised.
+const LIGHTS: [([f32; 3], f32); 2] = [
+    ([0.260_97, -0.451_68, 0.853_16], 0.78),
+    ([-0.621_71, -0.250_69, 0.742_04], 0.32),
+];
+
+fn normalize3(v: [f32; 3]) -> [f32; 3] {
+    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    if n > 0.0 {
+        [v[0] / n, v[1] / n, v[2] / n]
+    } else {
+        v
+    }
+}
+
+fn lambert(n: [f32; 3]) -> f32 {
+    let mut s = AMBIENT;
+    for (l, i) in LIGHTS {
+        s += i * (n[0] * l[0] + n[1] * l[1] + n[2] * l[2]).max(0.0);
+    }
+    s
+}
+
+/// The static lab seen by the cameras.
+#[derive(Debug, Clone)]
+struct Environment {
+    table: TablePlane,
+    screen: ScreenPlacement,
+    floor_z: f32,
+    /// Rows of `screen_from_world` rotation.
+    screen_rot: [[f32; 3]; 3],
+    screen_center: [f32; 3],
+    wood: Texture,
+    concrete: Texture,
+    plaster: Texture,
+    /// Lambert factors of the plane surfaces: floor, ceiling, walls -x, +x, -y, +y, table, screen front.
+    shade: [f32; 8],
+    tex_w: usize,
+    tex_h: usize,
+}
+
+/// What a background ray hits.
+#[derive(Debug, Clone, Copy)]
+struct Hit {
+    t: f32,
+    label: u8,
+    normal: [f32; 3],
+    point: [f32; 3],
+    shade: f32,
+}
+
+impl Environment {
+    fn new(table: TablePlane, screen: ScreenPlacement, seed: u64) -> Self {
+        // 512 x 512 texels of 2 mm: the table's wood repeats every 1.024 m. Planks 128 mm wide
+        // along x with dark joints; growth-ring streaks along each plank, gently warped.
+        let wood = Texture::from_fn(512, 512, |x, y| {
+            let (fx, fy) = (x as f32, y as f32);
+            let plank = y / 64;
+            let in_plank = y % 64;
+            let shift = (mix64(seed ^ plank as u64) % 512) as f32;
+            let warp = value_noise(fx + shift, fy, 128.0, 4, seed ^ 1) * 10.0
+                + value_noise(fx, fy, 32.0, 16, seed ^ 2) * 2.0;
+            let rings = (fy + warp) * (96.0 / 512.0) + (plank as f32) * 0.37;
+            let phase = rings - rings.floor();
+            let ring = (1.0 - (2.0 * phase - 1.0).abs()).powi(4);
+            let streak = value_noise(fx * 0.125 + shift, fy, 2.0, 256, seed ^ 3);
+            let grain = value_noise(fx, fy, 2.0, 256, seed ^ 5);
+            let tone = value_noise(fx + shift, fy, 256.0, 2, seed ^ 4);
+            let t =
+                (0.8 - 0.35 * ring - 0.15 * streak + 0.08 * grain - 0.25 * tone).clamp(0.0, 1.0);
+            let joint = if in_plank == 0 { 0.45 } else { 1.0 };
+            let light = [0.58, 0.40, 0.23];
+            let dark = [0.36, 0.21, 0.10];
+            [0, 1, 2].map(|k| (dark[k] + (light[k] - dark[k]) * t) * joint)
+        });
+        let concrete = Texture::from_fn(512, 512, |x, y| {
+            let (fx, fy) = (x as f32, y as f32);
+            let n = 0.6 * value_noise(fx, fy, 64.0, 8, seed ^ 4)
+                + 0.3 * value_noise(fx, fy, 8.0, 64, seed ^ 5)
+                + 0.1 * value_noise(fx, fy, 2.0, 256, seed ^ 6);
+            let g = 0.22 + 0.12 * n;
+            [g, g * 0.98, g * 0.95]
+        });
+        let plaster = Texture::from_fn(512, 512, |x, y| {
+            let (fx, fy) = (x as f32, y as f32);
+            let n = 0.7 * value_noise(fx, fy, 128.0, 4, seed ^ 7)
+                + 0.3 * value_noise(fx, fy, 4.0, 128, seed ^ 8);
+            let g = 0.92 + 0.08 * n;
+            [0.55 * g, 0.58 * g, 0.60 * g]
+        });
+        let rot = screen.pose.rotation.to_rotation_matrix();
+        let m = rot.matrix().transpose();
+        let screen_rot = [0, 1, 2].map(|r| [0, 1, 2].map(|c| m[(r, c)] as f32));
+        let c = screen.pose.translation.vector;
+        let facing = screen.facing_normal_world();
+        let shade = [
+            lambert([0.0, 0.0, 1.0]),
+            lambert([0.0, 0.0, -1.0]),
+            lambert([1.0, 0.0, 0.0]),
+            lambert([-1.0, 0.0, 0.0]),
+            lambert([0.0, 1.0, 0.0]),
+            lambert([0.0, -1.0, 0.0]),
+            lambert([0.0, 0.0, 1.0]),
+            lambert([facing.x as f32, facing.y as f32, facing.z as f32]),
+        ];
+        let tex_w = SCREEN_TEXTURE_WIDTH;
+        let tex_h =
+            ((tex_w as f64 * screen.height_m / screen.width_m).round() as usize).clamp(16, 2048);
+        Environment {
+            table,
+            screen,
+            floor_z: (table.top_z_m - table.height_above_floor_m) as f32,
+            screen_rot,
+            screen_center: [c.x as f32, c.y as f32, c.z as f32],
+            wood,
+            concrete,
+            plaster,
+            shade,
+            tex_w,
+            tex_h,
+        }
+    }
+
+    /// Screen-local coordinates of a world point.
+    #[inline]
+    fn to_screen(&self, p: [f32; 3]) -> [f32; 3] {
+        let d = [
+            p[0] - self.screen_center[0],
+            p[1] - self.screen_center[1],
+            p[2] - self.screen_center[2],
+        ];
+        let r = &self.screen_rot;
+        [0, 1, 2].map(|i| r[i][0] * d[0] + r[i][1] * d[1] + r[i][2] * d[2])
+    }
+
+    /// Texel index of the display area at screen-local `(x, y)`, or `None` outside it.
+    #[inline]
+    fn display_texel(&self, x: f32, y: f32) -> Option<u32> {
+        let u = (x / self.screen.width_m as f32 + 0.5) * self.tex_w as f32;
+        let v = (y / self.screen.height_m as f32 + 0.5) * self.tex_h as f32;
+        if u >= 0.0 && v >= 0.0 && (u as usize) < self.tex_w && (v as usize) < self.tex_h {
+            Some((v as usize * self.tex_w + u as usize) as u32)
+        } else {
+            None
+        }
+    }
+
+    /// Casts a ray `o + t d` (t = optical-axis depth when `d` has unit camera z).
+    #[inline]
+    fn cast(&self, o: [f32; 3], d: [f32; 3], test_screen: bool) -> Hit {
+        let floor_z = self.floor_z;
+        let ceil_z = floor_z + ROOM_HEIGHT_M;
+        // Exit of the room box.
+        let (tx, lx) = if d[0] > 0.0 {
+            ((ROOM_HALF_M - o[0]) / d[0], 3)
+        } else {
+            ((-ROOM_HALF_M - o[0]) / d[0], 2)
+        };
+        let (ty, ly) = if d[1] > 0.0 {
+            ((ROOM_HALF_M - o[1]) / d[1], 5)
+        } else {
+            ((-ROOM_HALF_M - o[1]) / d[1], 4)
+        };
+        let inv_dz = 1.0 / d[2];
+        let (tz, lz) = if d[2] > 0.0 {
+            ((ceil_z - o[2]) * inv_dz, 1)
+        } else {
+            ((floor_z - o[2]) * inv_dz, 0)
+        };
+        let (mut t, mut surface) = (tx, lx);
+        if ty < t {
+            t = ty;
+            surface = ly;
+        }
+        if tz < t {
+            t = tz;
+            surface = lz;
+        }
+        // Table top (seen from above).
+        let top = self.table.top_z_m as f32;
+        if d[2] < 0.0 && o[2] > top {
+            let tt = (top - o[2]) * inv_dz;
+            if tt < t {
+                let x = o[0] + tt * d[0];
+                let y = o[1] + tt * d[1];
+                if x.abs() <= 0.5 * self.table.size_x_m as f32
+                    && y.abs() <= 0.5 * self.table.size_y_m as f32
+                {
+                    t = tt;
+                    surface = 6;
+                }
+            }
+        }
+        const SURFACES: [(u8, [f32; 3]); 7] = [
+            (LABEL_FLOOR, [0.0, 0.0, 1.0]),
+            (LABEL_CEILING, [0.0, 0.0, -1.0]),
+            (LABEL_WALL, [1.0, 0.0, 0.0]),
+            (LABEL_WALL, [-1.0, 0.0, 0.0]),
+            (LABEL_WALL, [0.0, 1.0, 0.0]),
+            (LABEL_WALL, [0.0, -1.0, 0.0]),
+            (LABEL_TABLE, [0.0, 0.0, 1.0]),
+        ];
+        let (mut label, mut normal) = SURFACES[surface];
+        let mut shade = self.shade[surface];
+        // Sync screen (a flat panel; the display faces local -z).
+        let n = self.screen_rot[2];
+        let denom = n[0] * d[0] + n[1] * d[1] + n[2] * d[2];
+        if test_screen && denom.abs() > 1e-9 {
+            let c = self.screen_center;
+            let ts = (n[0] * (c[0] - o[0]) + n[1] * (c[1] - o[1]) + n[2] * (c[2] - o[2])) / denom;
+            if ts > 0.0 && ts < t {
+                let p = [o[0] + ts * d[0], o[1] + ts * d[1], o[2] + ts * d[2]];
+                let l = self.to_screen(p);
+                let hw = 0.5 * self.screen.width_m as f32;
+                let hh = 0.5 * self.screen.height_m as f32;
+                let b = SCREEN_BEZEL_M as f32;
+                if l[0].abs() <= hw + b && l[1].abs() <= hh + b {
+                    t = ts;
+                    let front = denom > 0.0;
+                    label = if front && l[0].abs() <= hw && l[1].abs() <= hh {
+                        LABEL_SCREEN_DISPLAY
+                    } else {
+                        LABEL_SCREEN_FRAME
+                    };
+                    normal = if front { [-n[0], -n[1], -n[2]] } else { n };
+                    shade = if front { self.shade[7] } else { lambert(n) };
+                }
+            }
+        }
+        Hit {
+            t,
+            label,
+            normal,
+            point: [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]],
+            shade,
+        }
+    }
+
+    /// Linear colour of a background hit (the display area gets its dark level; the frame fills it).
+    #[inline]
+    fn shade_hit(&self, h: &Hit, footprint_m: f32) -> [f32; 3] {
+        let p = h.point;
+        let albedo = match h.label {
+            LABEL_TABLE => self
+                .wood
+                .sample(p[0] * 500.0, p[1] * 500.0, footprint_m * 500.0),
+            LABEL_FLOOR => self
+                .concrete
+                .sample(p[0] * 250.0, p[1] * 250.0, footprint_m * 250.0),
+            LABEL_CEILING => [0.5, 0.5, 0.5],
+            LABEL_WALL => {
+                let along = if h.normal[0] != 0.0 { p[1] } else { p[0] };
+                self.plaster
+                    .sample(along * 200.0, p[2] * 200.0, footprint_m * 200.0)
+            }
+            LABEL_SCREEN_FRAME => [0.03, 0.03, 0.035],
+            _ => [0.0, 0.0, 0.0],
+        };
+        // Overhead lamp pool over the table.
+        let pool = if h.normal[2] > 0.5 {
+            let r2 = p[0] * p[0] + p[1] * p[1];
+            0.75 + 0.45 / (1.0 + r2 * (1.2 + 0.72 * r2))
+        } else {
+            1.0
+        };
+        let s = h.shade * pool;
+        [albedo[0] * s, albedo[1] * s, albedo[2] * s]
+    }
+}
+
+/// Renders the static background of one view through its lens model into the given buffers and
+/// lists the pixels that see the screen's display area.
+#[allow(clippy::too_many_arguments)]
+fn render_background(
+    env: &Environment,
+    tone: &ToneCurve,
+    intr: &Intrinsics,
+    world_from_cam: &Isometry3<f64>,
+    grazing_cos: Option<f32>,
+    mut color: Option<&mut [u8]>,
+    inv_z: &mut [f32],
+    label: &mut [u8],
+    screen: &mut Vec<ScreenPixel>,
+) {
+    let (w, h) = (intr.width as usize, intr.height as usize);
+    let pixel_angle = (1.0 / intr.fx.min(intr.fy)) as f32;
+    let rot = world_from_cam.rotation.to_rotation_matrix();
+    let r = rot.matrix();
+    let rm = [0, 1, 2].map(|i| [0, 1, 2].map(|j| r[(i, j)] as f32));
+    let t = world_from_cam.translation.vector;
+    let o = [t.x as f32, t.y as f32, t.z as f32];
+    screen.clear();
+    let pinhole = intr.distortion == crate::camera::Distortion::None;
+    let (cx, cy, inv_fx, inv_fy) = (
+        intr.cx as f32,
+        intr.cy as f32,
+        (1.0 / intr.fx) as f32,
+        (1.0 / intr.fy) as f32,
+    );
+    let ray_of = |u: f64, v: f64| -> [f32; 3] {
+        match intr.pixel_to_ray(u, v) {
+            Some(r) => [r.x as f32, r.y as f32, 1.0],
+            None => [0.0, 0.0, 1.0],
+        }
+    };
+    // Pixels that can see the screen: the bounding box of its projected corners (bezel included,
+    // with a margin for the lens model); all pixels if a corner is behind the camera.
+    let (screen_rows, screen_cols) = {
+        let cam_from_world = world_from_cam.inverse();
+        let s = &env.screen;
+        let (hw, hh) = (
+            0.5 * s.width_m + SCREEN_BEZEL_M,
+            0.5 * s.height_m + SCREEN_BEZEL_M,
+        );
+        let corners = [(-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh)]
+            .map(|(x, y)| intr.project(&(cam_from_world * (s.pose * Point3::new(x, y, 0.0)))));
+        if corners.iter().all(Option::is_some) {
+            let px: Vec<_> = corners.iter().flatten().collect();
+            let lo_x = px.iter().map(|p| p.x).fold(f64::MAX, f64::min) - 4.0;
+            let hi_x = px.iter().map(|p| p.x).fold(f64::MIN, f64::max) + 4.0;
+            let lo_y = px.iter().map(|p| p.y).fold(f64::MAX, f64::min) - 4.0;
+            let hi_y = px.iter().map(|p| p.y).fold(f64::MIN, f64::max) + 4.0;
+            let clamp = |v: f64, hi: usize| v.clamp(0.0, hi as f64) as usize;
+            (
+                clamp(lo_y, h)..clamp(hi_y + 1.0, h),
+                clamp(lo_x, w)..clamp(hi_x + 1.0, w),
+            )
+        } else {
+            (0..h, 0..w)
+        }
+    };
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            let rc = if pinhole {
+                [(x as f32 - cx) * inv_fx, (y as f32 - cy) * inv_fy, 1.0]
+            } else {
+                ray_of(x as f64, y as f64)
+            };
+            let d = [
+                rm[0][0] * rc[0] + rm[0][1] * rc[1] + rm[0][2],
+                rm[1][0] * rc[0] + rm[1][1] * rc[1] + rm[1][2],
+                rm[2][0] * rc[0] + rm[2][1] * rc[1] + rm[2][2],
+            ];
+            let hit = env.cast(o, d, screen_rows.contains(&y) && screen_cols.contains(&x));
+            inv_z[i] = 1.0 / hit.t;
+            let mut l = hit.label;
+            if let Some(min_cos) = grazing_cos {
+                let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                let cos =
+                    -(hit.normal[0] * d[0] + hit.normal[1] * d[1] + hit.normal[2] * d[2]) / len;
+                if cos < min_cos {
+                    l |= LABEL_GRAZING;
+                }
+            }
+            label[i] = l;
+            if let Some(c) = color.as_deref_mut() {
+                // Pixel footprint on the surface: depth x pixel angle, widened for obliquity.
+                let footprint = 1.5 * hit.t * pixel_angle;
+                let lin = env.shade_hit(&hit, footprint);
+                c[3 * i] = tone.map(lin[0]);
+                c[3 * i + 1] = tone.map(lin[1]);
+                c[3 * i + 2] = tone.map(lin[2]);
+                if hit.label == LABEL_SCREEN_DISPLAY {
+                    let mut texels = [0u32; SCREEN_SUBSAMPLES * SCREEN_SUBSAMPLES];
+                    let mut k = 0;
+                    for sy in 0..SCREEN_SUBSAMPLES {
+                        for sx in 0..SCREEN_SUBSAMPLES {
+                            let du = (sx as f64 + 0.5) / SCREEN_SUBSAMPLES as f64 - 0.5;
+                            let dv = (sy as f64 + 0.5) / SCREEN_SUBSAMPLES as f64 - 0.5;
+                            let rs = ray_of(x as f64 + du, y as f64 + dv);
+                            let ds =
+                                [0, 1, 2].map(|a| rm[a][0] * rs[0] + rm[a][1] * rs[1] + rm[a][2]);
+                            let n = env.screen_rot[2];
+                            let c0 = env.screen_center;
+                            let denom = n[0] * ds[0] + n[1] * ds[1] + n[2] * ds[2];
+                            let ts = (n[0] * (c0[0] - o[0])
+                                + n[1] * (c0[1] - o[1])
+                                + n[2] * (c0[2] - o[2]))
+                                / denom;
+                            let p = [0, 1, 2].map(|a| o[a] + ts * ds[a]);
+                            let lp = env.to_screen(p);
+                            texels[k] = env.display_texel(lp[0], lp[1]).unwrap_or_else(|| {
+                                env.display_texel(
+                                    lp[0].clamp(
+                                        -0.4999 * env.screen.width_m as f32,
+                                        0.4999 * env.screen.width_m as f32,
+                                    ),
+                                    lp[1].clamp(
+                                        -0.4999 * env.screen.height_m as f32,
+                                        0.4999 * env.screen.height_m as f32,
+                                    ),
+                                )
+                                .unwrap_or(0)
+                            });
+                            k += 1;
+                        }
+                    }
+                    screen.push(ScreenPixel {
+                        pixel: i as u32,
+                        texels,
+                    });
+                }
+            }
+        }
+    }
+}
+
+/// A pixel rectangle `[x0, x1) x [y0, y1)`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Rect {
+    x0: usize,
+    y0: usize,
+    x1: usize,
+    y1: usize,
+}
+
+impl Rect {
+    fn union(a: Option<Rect>, b: Rect) -> Rect {
+        match a {
+            None => b,
+            Some(a) => Rect {
+                x0: a.x0.min(b.x0),
+                y0: a.y0.min(b.y0),
+                x1: a.x1.max(b.x1),
+                y1: a.y1.max(b.y1),
+            },
+        }
+    }
+
+    /// The bounding rectangle of the valid projected vertices, clamped to the image.
+    fn of_vertices(v: &[ScreenVertex], w: usize, h: usize) -> Option<Rect> {
+        let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
+        for p in v.iter().filter(|p| p.inv_z > 0.0) {
+            x0 = x0.min(p.x);
+            y0 = y0.min(p.y);
+            x1 = x1.max(p.x);
+            y1 = y1.max(p.y);
+        }
+        if x0 > x1 {
+            return None;
+        }
+        let clamp = |v: f32, hi: usize| {
+            (fast_floor(v.clamp(-1.0, hi as f32 + 1.0)).max(0) as usize).min(hi)
+        };
+        let r = Rect {
+            x0: clamp(x0 - 1.0, w),
+            y0: clamp(y0 - 1.0, h),
+            x1: clamp(x1 + 2.0, w),
+            y1: clamp(y1 + 2.0, h),
+        };
+        (r.x0 < r.x1 && r.y0 < r.y1).then_some(r)
+    }
+}
+
+/// One image stream rendered by the renderer (a colour stream, a depth stream, or both when they
+/// share an imager as on the D405).
+///
+/// The background (everything but the object, the stick and the screen's content) is cached per
+/// pose in `bg_*`; the working buffers equal the cache except inside `dirty`, the rectangle the
+/// previous frame drew into, which is restored before drawing the next frame.
+#[derive(Debug)]
+struct View {
+    intr: Intrinsics,
+    color_out: bool,
+    depth: Option<DepthSensor>,
+    /// `colour_optical_from_view_optical`: identity for colour views.
+    color_from_view: Isometry3<f64>,
+    cache_key: Option<(TablePlane, ScreenPlacement, Isometry3<f64>)>,
+    bg_color: Vec<u8>,
+    bg_inv_z: Vec<f32>,
+    bg_label: Vec<u8>,
+    screen: Vec<ScreenPixel>,
+    color: Vec<u8>,
+    inv_z: Vec<f32>,
+    label: Vec<u8>,
+    dirty: Option<Rect>,
+    out_color: Vec<u8>,
+    depth_mm: Vec<u16>,
+    projected: Vec<ScreenVertex>,
+    world_from_view: Isometry3<f64>,
+}
+
+impl View {
+    fn new(
+        intr: Intrinsics,
+        color_out: bool,
+        depth: Option<DepthSensor>,
+        color_from_view: Isometry3<f64>,
+    ) -> Self {
+        let n = intr.width as usize * intr.height as usize;
+        let color_len = if color_out { 3 * n } else { 0 };
+        View {
+            intr,
+            color_out,
+            depth,
+            color_from_view,
+            cache_key: None,
+            bg_color: vec![0; color_len],
+            bg_inv_z: vec![0.0; n],
+            bg_label: vec![0; n],
+            screen: Vec::new(),
+            color: vec![0; color_len],
+            inv_z: vec![0.0; n],
+            label: vec![0; n],
+            dirty: None,
+            out_color: vec![0; color_len],
+            depth_mm: if depth.is_some() {
+                vec![0; n]
+            } else {
+                Vec::new()
+            },
+            projected: Vec::new(),
+            world_from_view: Isometry3::identity(),
+        }
+    }
+
+    /// Grows the dirty rectangle by the bounding box of the vertices just projected.
+    fn mark_dirty(&mut self) {
+        let (w, h) = (self.intr.width as usize, self.intr.height as usize);
+        if let Some(r) = Rect::of_vertices(&self.projected, w, h) {
+            self.dirty = Some(Rect::union(self.dirty, r));
+        }
+    }
+}
+
+/// Per-camera bookkeeping: which views make up its streams.
+#[derive(Debug)]
+struct CameraSlot {
+    camera: Camera,
+    color_view: usize,
+    depth_view: Option<usize>,
+    blend: Vec<DisplayedTimecode>,
+}
+
+/// Reused per-frame geometry buffers.
+#[derive(Debug, Default)]
+struct Scratch {
+    normals: Vec<[f32; 3]>,
+    stick_vertices: Vec<Point3<f64>>,
+    stick_normals: Vec<[f32; 3]>,
+    stick_triangles: Vec<[u32; 3]>,
+    /// The object flattened onto the table along the key light (planar projected shadow).
+    shadow_vertices: Vec<Point3<f64>>,
+}
+
+/// Cache of screen textures by displayed timecode frame number.
+#[derive(Debug)]
+struct ScreenTextureCache {
+    entries: Vec<(i64, u64, ScreenTexture)>,
+    clock: u64,
+}
+
+impl ScreenTextureCache {
+    fn get(&mut self, frame_index: i64, w: usize, h: usize) -> usize {
+        self.clock += 1;
+        if let Some(i) = self
+            .entries
+            .iter()
+            .position(|e| e.0 == frame_index && e.2.width == w && e.2.height == h)
+        {
+            self.entries[i].1 = self.clock;
+            return i;
+        }
+        let slot = if self.entries.len() < 8 {
+            self.entries
+                .push((frame_index, self.clock, ScreenTexture::new(w, h)));
+            self.entries.len() - 1
+        } else {
+            let (i, _) = self
+                .entries
+                .iter()
+                .enumerate()
+                .min_by_key(|(_, e)| e.1)
+                .expect("cache is not empty");
+            if self.entries[i].2.width != w || self.entries[i].2.height != h {
+                self.entries[i].2 = ScreenTexture::new(w, h);
+            }
+            i
+        };
+        self.entries[slot].0 = frame_index;
+        self.entries[slot].1 = self.clock;
+        self.entries[slot]
+            .2
+            .draw(&Timecode::from_frame_index(frame_index));
+        slot
+    }
+}
+
+/// A rendered colour image, borrowed from the renderer until its next render call.
+#[derive(Debug, Clone, Copy)]
+pub struct ColorFrame<'a> {
+    /// Intrinsics of the image.
+    pub intrinsics: &'a Intrinsics,
+    /// The image, rgb8, row-major, `width * height * 3` bytes.
+    pub rgb8: &'a [u8],
+    /// Ground-truth label per pixel (`LABEL_*`).
+    pub labels: &'a [u8],
+    /// The colour optical frame in the world during the exposure.
+    pub world_from_camera: Isometry3<f64>,
+    /// Exposure start, LTC ns.
+    pub exposure_start_ltc_ns: i64,
+    /// Exposure end, LTC ns.
+    pub exposure_end_ltc_ns: i64,
+    /// The timecodes the sync screen showed during the exposure and their weights (the image
+    /// shows exactly this blend).
+    pub screen_blend: &'a [DisplayedTimecode],
+}
+
+/// A rendered depth image, borrowed from the renderer until its next render call.
+#[derive(Debug, Clone, Copy)]
+pub struct DepthFrame<'a> {
+    /// Intrinsics of the image.
+    pub intrinsics: &'a Intrinsics,
+    /// Depth along the optical axis, millimetres, 0 = no return; row-major.
+    pub depth_mm: &'a [u16],
+    /// Ground-truth label per pixel (`LABEL_*`, with `LABEL_GRAZING` or-ed in).
+    pub labels: &'a [u8],
+    /// The depth optical frame in the world during the exposure.
+    pub world_from_camera: Isometry3<f64>,
+    /// Exposure start, LTC ns.
+    pub exposure_start_ltc_ns: i64,
+    /// Exposure end, LTC ns.
+    pub exposure_end_ltc_ns: i64,
+}
+
+/// The streams of one camera rendered by one call.
+#[derive(Debug, Clone, Copy)]
+pub struct CameraFrame<'a> {
+    /// Which camera.
+    pub camera: CameraId,
+    /// The colour image, if requested.
+    pub color: Option<ColorFrame<'a>>,
+    /// The depth image, if requested and the camera has depth.
+    pub depth: Option<DepthFrame<'a>>,
+}
+
+/// The camera renderer for one session: owns the cameras, cached backgrounds and reused buffers.
+#[derive(Debug)]
+pub struct LabRenderer {
+    config: RenderConfig,
+    env: Environment,
+    tone: ToneCurve,
+    noise: NoiseField,
+    slots: Vec<CameraSlot>,
+    views: Vec<View>,
+    /// Texture coordinates per object vertex: template (rest) positions, metres.
+    object_uvw: Vec<[f32; 3]>,
+    scratch: Scratch,
+    textures: ScreenTextureCache,
+}
+
+impl LabRenderer {
+    /// A renderer for `cameras` in `layout`. `object_template` is the undeformed object mesh in its
+    /// template frame: its vertex positions are the texture coordinates, so every deformed mesh
+    /// rendered later must have the same vertex count.
+    pub fn new(
+        cameras: Vec<Camera>,
+        layout: &SceneLayout,
+        object_template: &TriMesh,
+        config: RenderConfig,
+    ) -> Result<Self, SimError> {
+        let mut slots = Vec::with_capacity(cameras.len());
+        let mut views = Vec::new();
+        for camera in cameras {
+            camera.validate()?;
+            if slots.iter().any(|s: &CameraSlot| s.camera.id == camera.id) {
+                return Err(SimError::InvalidConfig {
+                    field: "render cameras",
+                    value: camera.id.as_str().to_string(),
+                    message: "camera listed twice".to_string(),
+                });
+            }
+            let color_view = views.len();
+            let shared = camera.depth.as_ref().is_some_and(|d| {
+                d.intrinsics == camera.color && d.color_from_depth == Isometry3::identity()
+            });
+            let depth_view = match camera.depth {
+                Some(d) if shared => {
+                    views.push(View::new(
+                        camera.color,
+                        true,
+                        Some(d),
+                        Isometry3::identity(),
+                    ));
+                    Some(color_view)
+                }
+                Some(d) => {
+                    views.push(View::new(camera.color, true, None, Isometry3::identity()));
+                    views.push(View::new(d.intrinsics, false, Some(d), d.color_from_depth));
+                    Some(color_view + 1)
+                }
+                None => {
+                    views.push(View::new(camera.color, true, None, Isometry3::identity()));
+                    None
+                }
+            };
+            slots.push(CameraSlot {
+                camera,
+                color_view,
+                depth_view,
+                blend: Vec::with_capacity(8),
+            });
+        }
+        let object_uvw = object_template
+            .vertices
+            .iter()
+            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+            .collect();
+        Ok(LabRenderer {
+            noise: NoiseField::new(config.seed, config.color_noise_sigma_dn),
+            env: Environment::new(layout.table, layout.screen, config.seed),
+            tone: ToneCurve::new(),
+            config,
+            slots,
+            views,
+            object_uvw,
+            scratch: Scratch::default(),
+            textures: ScreenTextureCache {
+                entries: Vec::new(),
+                clock: 0,
+            },
+        })
+    }
+
+    /// The default six-camera rig rendering a simulated session: the session's layout and object
+    /// template, and the exposures of its clock model.
+    pub fn for_world(world: &World, config: RenderConfig) -> Result<Self, SimError> {
+        let clocks = &world.config().clocks;
+        let mut rig = default_rig(world.layout())?;
+        for camera in &mut rig {
+            let exposure = match camera.id {
+                c if c.is_kinect() => clocks.kinect_color_exposure_ns,
+                c if c.is_d405() => clocks.d405_exposure_ns,
+                _ => clocks.mvs_exposure_ns,
+            };
+            camera.exposure_ns = u64::try_from(exposure).map_err(|_| SimError::InvalidConfig {
+                field: "clocks exposure_ns",
+                value: exposure.to_string(),
+                message: format!("negative exposure for {}", camera.id.as_str()),
+            })?;
+        }
+        Self::new(rig, world.layout(), world.template(), config)
+    }
+
+    /// The cameras, in the order given to [`LabRenderer::new`].
+    pub fn cameras(&self) -> impl Iterator<Item = &Camera> {
+        self.slots.iter().map(|s| &s.camera)
+    }
+
+    /// One camera by id.
+    pub fn camera(&self, id: CameraId) -> Option<&Camera> {
+        self.slots
+            .iter()
+            .find(|s| s.camera.id == id)
+            .map(|s| &s.camera)
+    }
+
+    /// The renderer's options.
+    pub fn config(&self) -> &RenderConfig {
+        &self.config
+    }
+
+    /// Renders all streams of `camera` (colour, and depth where it has one) observing `world`,
+    /// with exposures of the camera's `exposure_ns` starting at `exposure_start_ltc_ns`. Suits
+    /// the D405, whose colour and depth come from one imager at one instant.
+    pub fn render(
+        &mut self,
+        camera: CameraId,
+        world: &WorldState,
+        exposure_start_ltc_ns: i64,
+    ) -> Result<CameraFrame<'_>, SimError> {
+        let exposure_ns = self
+            .camera(camera)
+            .ok_or_else(|| SimError::UnknownCamera(camera.as_str().to_string()))?
+            .exposure_ns as i64;
+        self.render_streams(
+            camera,
+            true,
+            true,
+            world,
+            exposure_start_ltc_ns,
+            exposure_start_ltc_ns + exposure_ns,
+        )
+    }
+
+    /// Renders one stream of `camera` observing `world` (which the caller samples at the
+    /// exposure's middle) for the exposure window `[exposure_start_ltc_ns, exposure_end_ltc_ns)`.
+    /// The other stream of the returned frame is `None`.
+    pub fn render_stream(
+        &mut self,
+        camera: CameraId,
+        stream: StreamKind,
+        world: &WorldState,
+        exposure_start_ltc_ns: i64,
+        exposure_end_ltc_ns: i64,
+    ) -> Result<CameraFrame<'_>, SimError> {
+        let color = stream == StreamKind::Color;
+        self.render_streams(
+            camera,
+            color,
+            !color,
+            world,
+            exposure_start_ltc_ns,
+            exposure_end_ltc_ns,
+        )
+    }
+
+    fn render_streams(
+        &mut self,
+        camera: CameraId,
+        want_color: bool,
+        want_depth: bool,
+        world: &WorldState,
+        exposure_start_ltc_ns: i64,
+        exposure_end: i64,
+    ) -> Result<CameraFrame<'_>, SimError> {
+        let slot_index = self
+            .slots
+            .iter()
+            .position(|s| s.camera.id == camera)
+            .ok_or_else(|| SimError::UnknownCamera(camera.as_str().to_string()))?;
+        if want_depth && !want_color && self.slots[slot_index].depth_view.is_none() {
+            return Err(SimError::InvalidConfig {
+                field: "render stream",
+                value: format!("{}/depth", camera.as_str()),
+                message: "this camera has no depth stream".to_string(),
+            });
+        }
+        if world.object_mesh_world.vertices.len() != self.object_uvw.len() {
+            return Err(SimError::Mesh {
+                name: "object_mesh_world".to_string(),
+                message: format!(
+                    "has {} vertices, the renderer's object template has {}",
+                    world.object_mesh_world.vertices.len(),
+                    self.object_uvw.len()
+                ),
+            });
+        }
+        if let Some(t) = world
+            .object_mesh_world
+            .triangles
+            .iter()
+            .flatten()
+            .find(|&&i| i as usize >= self.object_uvw.len())
+        {
+            return Err(SimError::Mesh {
+                name: "object_mesh_world".to_string(),
+                message: format!(
+                    "triangle index {t} out of range ({} vertices)",
+                    self.object_uvw.len()
+                ),
+            });
+        }
+        let ee = match (
+            &world.robot,
+            self.slots[slot_index].camera.mount.is_moving(),
+        ) {
+            (Some(r), _) => r.ee_pose,
+            (None, false) => Isometry3::identity(),
+            (None, true) => {
+                return Err(SimError::InvalidConfig {
+                    field: "render world.robot",
+                    value: "None".to_string(),
+                    message: format!(
+                        "camera {} rides on the end effector but the world has no robot",
+                        camera.as_str()
+                    ),
+                });
+            }
+        };
+        if world.table != self.env.table || world.screen != self.env.screen {
+            self.env = Environment::new(world.table, world.screen, self.config.seed);
+        }
+        {
+            let slot = &mut self.slots[slot_index];
+            self.config.screen_timing.exposure_blend_into(
+                exposure_start_ltc_ns,
+                exposure_end,
+                &mut slot.blend,
+            )?;
+        }
+        compute_vertex_normals(&world.object_mesh_world, &mut self.scratch.normals);
+        flatten_shadow(
+            &world.object_mesh_world,
+            world.table.top_z_m,
+            &mut self.scratch.shadow_vertices,
+        );
+        if let Some(robot) = &world.robot {
+            build_stick(&robot.stick, &mut self.scratch);
+        } else {
+            self.scratch.stick_vertices.clear();
+            self.scratch.stick_triangles.clear();
+        }
+        let world_from_color = self.slots[slot_index].camera.world_from_color(&ee);
+        let frame_key = mix64(
+            self.config.seed ^ mix64((slot_index as u64) << 56 ^ exposure_start_ltc_ns as u64),
+        );
+
+        let color_view = self.slots[slot_index].color_view;
+        let depth_view = self.slots[slot_index].depth_view;
+        let shared = depth_view == Some(color_view);
+        let view_ids = [
+            (want_color || (shared && want_depth)).then_some(color_view),
+            depth_view.filter(|&d| want_depth && d != color_view),
+        ];
+        for (k, vid) in view_ids.iter().enumerate() {
+            let Some(vid) = *vid else { continue };
+            let view = &mut self.views[vid];
+            view.world_from_view = world_from_color * view.color_from_view;
+            prepare_background(&self.env, &self.tone, view);
+            if view.color_out {
+                cast_shadow(view, &world.object_mesh_world, &self.scratch);
+            }
+            rasterize_object(
+                view,
+                world,
+                &self.object_uvw,
+                &self.scratch,
+                &self.tone,
+                self.config.object_albedo,
+            );
+            if view.color_out {
+                let slot = &self.slots[slot_index];
+                fill_screen(
+                    view,
+                    &slot.blend,
+                    &mut self.textures,
+                    self.env.tex_w,
+                    self.env.tex_h,
+                );
+                blend_stick(view, &self.scratch);
+                self.noise.add_color_noise(
+                    &view.color,
+                    &mut view.out_color,
+                    mix64(frame_key ^ 0xc0),
+                );
+            }
+            if let Some(d) = view.depth {
+                finalize_depth(
+                    view,
+                    &d,
+                    &self.noise,
+                    self.config.depth_noise,
+                    mix64(frame_key ^ 0xde ^ k as u64),
+                );
+            }
+        }
+
+        let slot = &self.slots[slot_index];
+        let color = want_color.then(|| {
+            let v = &self.views[color_view];
+            ColorFrame {
+                intrinsics: &v.intr,
+                rgb8: &v.out_color,
+                labels: &v.label,
+                world_from_camera: world_from_color,
+                exposure_start_ltc_ns,
+                exposure_end_ltc_ns: exposure_end,
+                screen_blend: &slot.blend,
+            }
+        });
+        let depth = depth_view.filter(|_| want_depth).map(|d| {
+            let v = &self.views[d];
+            DepthFrame {
+                intrinsics: &v.intr,
+                depth_mm: &v.depth_mm,
+                labels: &v.label,
+                world_from_camera: v.world_from_view,
+                exposure_start_ltc_ns,
+                exposure_end_ltc_ns: exposure_end,
+            }
+        });
+        Ok(CameraFrame {
+            camera,
+            color,
+            depth,
+        })
+    }
+}
+
+/// Brings the view's working buffers back to its background: re-rendering the cached background
+/// when the pose or the lab changed (every frame for a moving D405, never for a fixed camera), or
+/// else restoring only the rectangle the previous frame drew into.
+fn prepare_background(env: &Environment, tone: &ToneCurve, view: &mut View) {
+    let grazing = view.depth.map(|d| d.min_incidence_cos as f32);
+    let key = (env.table, env.screen, view.world_from_view);
+    if view.cache_key.as_ref() != Some(&key) {
+        let color = if view.color_out {
+            Some(&mut view.bg_color[..])
+        } else {
+            None
+        };
+        render_background(
+            env,
+            tone,
+            &view.intr,
+            &view.world_from_view,
+            grazing,
+            color,
+            &mut view.bg_inv_z,
+            &mut view.bg_label,
+            &mut view.screen,
+        );
+        view.cache_key = Some(key);
+        if view.color_out {
+            view.color.copy_from_slice(&view.bg_color);
+        }
+        view.inv_z.copy_from_slice(&view.bg_inv_z);
+        view.label.copy_from_slice(&view.bg_label);
+        view.dirty = None;
+        return;
+    }
+    if let Some(r) = view.dirty.take() {
+        let w = view.intr.width as usize;
+        for y in r.y0..r.y1 {
+            let (a, b) = (y * w + r.x0, y * w + r.x1);
+            view.inv_z[a..b].copy_from_slice(&view.bg_inv_z[a..b]);
+            view.label[a..b].copy_from_slice(&view.bg_label[a..b]);
+            if view.color_out {
+                view.color[3 * a..3 * b].copy_from_slice(&view.bg_color[3 * a..3 * b]);
+            }
+        }
+    }
+}
+
+/// Area-weighted vertex normals into a reused buffer.
+fn compute_vertex_normals(mesh: &TriMesh, out: &mut Vec<[f32; 3]>) {
+    out.clear();
+    out.resize(mesh.vertices.len(), [0.0; 3]);
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|i| mesh.vertices[i as usize]);
+        let n = (b - a).cross(&(c - a));
+        for &i in t {
+            let o = &mut out[i as usize];
+            o[0] += n.x as f32;
+            o[1] += n.y as f32;
+            o[2] += n.z as f32;
+        }
+    }
+    for n in out.iter_mut() {
+        *n = normalize3(*n);
+    }
+}
+
+/// The stick as a tessellated open cylinder with a cap at the tip, world frame.
+fn build_stick(stick: &StickState, s: &mut Scratch) {
+    s.stick_vertices.clear();
+    s.stick_normals.clear();
+    s.stick_triangles.clear();
+    let axis = stick.tip_world - stick.base_world;
+    let len = axis.norm();
+    if len <= 0.0 {
+        return;
+    }
+    let z = axis / len;
+    let helper = if z.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let x = z.cross(&helper).normalize();
+    let y = z.cross(&x);
+    for ring in 0..=STICK_RINGS {
+        let c = stick.base_world + axis * (ring as f64 / STICK_RINGS as f64);
+        for side in 0..STICK_SIDES {
+            let a = side as f64 / STICK_SIDES as f64 * std::f64::consts::TAU;
+            let n = x * a.cos() + y * a.sin();
+            s.stick_vertices.push(c + n * stick.radius_m);
+            s.stick_normals.push([n.x as f32, n.y as f32, n.z as f32]);
+        }
+    }
+    let idx = |ring: usize, side: usize| (ring * STICK_SIDES + side % STICK_SIDES) as u32;
+    for ring in 0..STICK_RINGS {
+        for side in 0..STICK_SIDES {
+            let (a, b) = (idx(ring, side), idx(ring, side + 1));
+            let (c, d) = (idx(ring + 1, side), idx(ring + 1, side + 1));
+            // Counter-clockwise seen from outside (normal = radial).
+            s.stick_triangles.push([a, b, d]);
+            s.stick_triangles.push([a, d, c]);
+        }
+    }
+    let tip_center = s.stick_vertices.len() as u32;
+    s.stick_vertices.push(stick.tip_world);
+    s.stick_normals.push([z.x as f32, z.y as f32, z.z as f32]);
+    for side in 0..STICK_SIDES {
+        s.stick_triangles.push([
+            idx(STICK_RINGS, side),
+            idx(STICK_RINGS, side + 1),
+            tip_center,
+        ]);
+    }
+}
+
+/// Projects the object's vertices onto the table plane along the key light (1 mm above it).
+fn flatten_shadow(mesh: &TriMesh, table_z: f64, out: &mut Vec<Point3<f64>>) {
+    let l = LIGHTS[0].0;
+    let l = Vector3::new(f64::from(l[0]), f64::from(l[1]), f64::from(l[2]));
+    out.clear();
+    out.extend(mesh.vertices.iter().map(|p| {
+        let h = (p.z - table_z).max(0.0);
+        let q = p - l * (h / l.z);
+        Point3::new(q.x, q.y, table_z + 0.001)
+    }));
+}
+
+/// Darkens the table where the object blocks the key light (each pixel once; on the table only).
+fn cast_shadow(view: &mut View, mesh: &TriMesh, scratch: &Scratch) {
+    let mut projected = std::mem::take(&mut view.projected);
+    project_points(view, &scratch.shadow_vertices, &mut projected);
+    view.projected = projected;
+    view.mark_dirty();
+    let projected = std::mem::take(&mut view.projected);
+    let (w, h) = (view.intr.width as usize, view.intr.height as usize);
+    // Key light blocked: the remaining light is ambient plus the fill light.
+    let keep = (AMBIENT + LIGHTS[1].1 * LIGHTS[1].0[2])
+        / (AMBIENT + LIGHTS[1].1 * LIGHTS[1].0[2] + LIGHTS[0].1 * LIGHTS[0].0[2]);
+    // Output DN are gamma-encoded (2.2), so the linear ratio applies to DN as its 1/2.2 power.
+    let keep = (keep.powf(1.0 / 2.2) * 256.0) as u16;
+    let rect = Rect::of_vertices(&projected, w, h);
+    let View {
+        color,
+        inv_z,
+        label,
+        ..
+    } = view;
+    for tri in &mesh.triangles {
+        let v = tri.map(|i| projected[i as usize]);
+        rasterize_triangle(w, h, &v, Cull::None, inv_z, false, |idx, _, _| {
+            if label[idx] == LABEL_TABLE {
+                label[idx] = LABEL_TABLE_SHADOWED;
+                for c in &mut color[3 * idx..3 * idx + 3] {
+                    *c = ((u16::from(*c) * keep) >> 8) as u8;
+                }
+            }
+        });
+    }
+    if let Some(r) = rect {
+        for y in r.y0..r.y1 {
+            for l in &mut label[y * w + r.x0..y * w + r.x1] {
+                if *l == LABEL_TABLE_SHADOWED {
+                    *l = LABEL_TABLE;
+                }
+            }
+        }
+    }
+    view.projected = projected;
+}
+
+/// Camera-from-world as an `f32` rotation and translation.
+fn cam_from_world_f32(world_from_cam: &Isometry3<f64>) -> ([[f32; 3]; 3], [f32; 3]) {
+    let inv = world_from_cam.inverse();
+    let m: Matrix3<f64> = *inv.rotation.to_rotation_matrix().matrix();
+    let t = inv.translation.vector;
+    (
+        [0, 1, 2].map(|i| [0, 1, 2].map(|j| m[(i, j)] as f32)),
+        [t.x as f32, t.y as f32, t.z as f32],
+    )
+}
+
+/// Projects world points into the view (through its lens model) into `out`.
+fn project_points(view: &View, points: &[Point3<f64>], out: &mut Vec<ScreenVertex>) {
+    let inv = view.world_from_view.inverse();
+    out.clear();
+    for p in points {
+        let pc = inv * p;
+        if pc.z <= NEAR_M {
+            out.push(ScreenVertex {
+                x: 0.0,
+                y: 0.0,
+                inv_z: -1.0,
+            });
+            continue;
+        }
+        match view.intr.project(&pc) {
+            Some(px) => out.push(ScreenVertex {
+                x: px.x as f32,
+                y: px.y as f32,
+                inv_z: (1.0 / pc.z) as f32,
+            }),
+            None => out.push(ScreenVertex {
+                x: 0.0,
+                y: 0.0,
+                inv_z: -1.0,
+            }),
+        }
+    }
+}
+
+/// Rasterizes the object into the view: colour (shaded, textured) and labels with grazing flags.
+fn rasterize_object(
+    view: &mut View,
+    world: &WorldState,
+    uvw: &[[f32; 3]],
+    scratch: &Scratch,
+    tone: &ToneCurve,
+    albedo: [f32; 3],
+) {
+    let mesh = &world.object_mesh_world;
+    let mut projected = std::mem::take(&mut view.projected);
+    project_points(view, &mesh.vertices, &mut projected);
+    view.projected = projected;
+    view.mark_dirty();
+    let projected = std::mem::take(&mut view.projected);
+    let (w, h) = (view.intr.width as usize, view.intr.height as usize);
+    let (rot, trans) = cam_from_world_f32(&view.world_from_view);
+    let min_cos = view.depth.map(|d| d.min_incidence_cos as f32);
+    let color_out = view.color_out;
+    let View {
+        color,
+        inv_z,
+        label,
+        ..
+    } = view;
+    let normals = &scratch.normals;
+    for tri in &mesh.triangles {
+        let [i0, i1, i2] = tri.map(|i| i as usize);
+        let v = [projected[i0], projected[i1], projected[i2]];
+        let mut tri_label = LABEL_OBJECT;
+        if let Some(min_cos) = min_cos {
+            let p = [i0, i1, i2].map(|i| {
+                let q = mesh.vertices[i];
+                let q = [q.x as f32, q.y as f32, q.z as f32];
+                [0, 1, 2].map(|r| rot[r][0] * q[0] + rot[r][1] * q[1] + rot[r][2] * q[2] + trans[r])
+            });
+            let e1 = [p[1][0] - p[0][0], p[1][1] - p[0][1], p[1][2] - p[0][2]];
+            let e2 = [p[2][0] - p[0][0], p[2][1] - p[0][1], p[2][2] - p[0][2]];
+            let n = normalize3([
+                e1[1] * e2[2] - e1[2] * e2[1],
+                e1[2] * e2[0] - e1[0] * e2[2],
+                e1[0] * e2[1] - e1[1] * e2[0],
+            ]);
+            let c = normalize3([0, 1, 2].map(|k| (p[0][k] + p[1][k] + p[2][k]) / 3.0));
+            let cos = -(n[0] * c[0] + n[1] * c[1] + n[2] * c[2]);
+            if cos < min_cos {
+                tri_label |= LABEL_GRAZING;
+            }
+        }
+        let (n0, n1, n2) = (normals[i0], normals[i1], normals[i2]);
+        let (t0, t1, t2) = (uvw[i0], uvw[i1], uvw[i2]);
+        rasterize_triangle(w, h, &v, Cull::Back, inv_z, true, |idx, b, _| {
+            label[idx] = tri_label;
+            if color_out {
+                let n = normalize3([0, 1, 2].map(|k| b[0] * n0[k] + b[1] * n1[k] + b[2] * n2[k]));
+                let t = [0, 1, 2].map(|k| b[0] * t0[k] + b[1] * t1[k] + b[2] * t2[k]);
+                let a = object_texture(t, albedo);
+                let s = lambert(n);
+                color[3 * idx] = tone.map(a[0] * s);
+                color[3 * idx + 1] = tone.map(a[1] * s);
+                color[3 * idx + 2] = tone.map(a[2] * s);
+            }
+        });
+    }
+    view.projected = projected;
+}
+
+/// Procedural surface texture in template coordinates (metres): a 22 mm 3D checker of the albedo
+/// and a darker shade, each cell tinted slightly, with thin dark seams between cells.
+#[inline]
+fn object_texture(t: [f32; 3], albedo: [f32; 3]) -> [f32; 3] {
+    const CELL: f32 = 0.022;
+    let g = [t[0] / CELL, t[1] / CELL, t[2] / CELL];
+    let ci = [fast_floor(g[0]), fast_floor(g[1]), fast_floor(g[2])];
+    let c = [ci[0] as f32, ci[1] as f32, ci[2] as f32];
+    let parity = (ci[0] + ci[1] + ci[2]) & 1;
+    let h = mix64(
+        ((c[0] as i64 as u64) << 42)
+            ^ ((c[1] as i64 as u64 & 0x1f_ffff) << 21)
+            ^ (c[2] as i64 as u64 & 0x1f_ffff),
+    );
+    let tint = 0.85 + 0.15 * ((h >> 40) as f32 / (1u64 << 24) as f32);
+    let f = [g[0] - c[0], g[1] - c[1], g[2] - c[2]];
+    let edge = f.iter().map(|&v| v.min(1.0 - v)).fold(1.0f32, f32::min);
+    let seam = if edge < 0.05 { 0.55 } else { 1.0 };
+    let k = if parity == 0 { 1.0 } else { 0.45 } * tint * seam;
+    [
+        albedo[0] * k,
+        albedo[1] * k * (0.9 + 0.2 * (1 - parity) as f32),
+        albedo[2] * k,
+    ]
+}
+
+/// Paints the sync screen's display area with the exposure-weighted blend of the shown values,
+/// where the object does not cover it.
+fn fill_screen(
+    view: &mut View,
+    blend: &[DisplayedTimecode],
+    cache: &mut ScreenTextureCache,
+    tex_w: usize,
+    tex_h: usize,
+) {
+    if view.screen.is_empty() {
+        return;
+    }
+    // Up to 8 blended textures (an exposure shorter than 8 refreshes); weights beyond that are
+    // folded into the last one kept.
+    let mut slots = [(0usize, 0.0f32); 8];
+    let mut n = 0;
+    for d in blend {
+        if n < slots.len() {
+            slots[n] = (cache.get(d.frame_index, tex_w, tex_h), d.weight as f32);
+            n += 1;
+        } else {
+            slots[n - 1].1 += d.weight as f32;
+        }
+    }
+    let scale = 1.0 / (255.0 * (SCREEN_SUBSAMPLES * SCREEN_SUBSAMPLES) as f32);
+    for sp in &view.screen {
+        let idx = sp.pixel as usize;
+        if view.label[idx] != LABEL_SCREEN_DISPLAY {
+            continue;
+        }
+        let mut lum = 0.0f32;
+        for &(tex, w) in &slots[..n] {
+            let texels = &cache.entries[tex].2.texels;
+            let sum: u32 = sp
+                .texels
+                .iter()
+                .map(|&t| u32::from(texels[t as usize]))
+                .sum();
+            lum += w * sum as f32 * scale;
+        }
+        let dn = SCREEN_DARK_DN + lum * (SCREEN_BRIGHT_DN - SCREEN_DARK_DN);
+        let v = (dn + 0.5).clamp(0.0, 255.0) as u8;
+        view.color[3 * idx] = v;
+        view.color[3 * idx + 1] = v;
+        view.color[3 * idx + 2] = v;
+    }
+}
+
+/// Blends the transparent acrylic stick over the colour image: faint in its middle, brighter
+/// toward its silhouette (Fresnel), hidden where the object is in front. Writes no depth.
+fn blend_stick(view: &mut View, scratch: &Scratch) {
+    if scratch.stick_triangles.is_empty() {
+        return;
+    }
+    let mut projected = std::mem::take(&mut view.projected);
+    project_points(view, &scratch.stick_vertices, &mut projected);
+    view.projected = projected;
+    view.mark_dirty();
+    let projected = std::mem::take(&mut view.projected);
+    let eye = view.world_from_view.translation.vector;
+    let (w, h) = (view.intr.width as usize, view.intr.height as usize);
+    let View { color, inv_z, .. } = view;
+    for tri in &scratch.stick_triangles {
+        let [i0, i1, i2] = tri.map(|i| i as usize);
+        let v = [projected[i0], projected[i1], projected[i2]];
+        let cos = [i0, i1, i2].map(|i| {
+            let p = scratch.stick_vertices[i];
+            let d = normalize3([
+                (eye.x - p.x) as f32,
+                (eye.y - p.y) as f32,
+                (eye.z - p.z) as f32,
+            ]);
+            let n = scratch.stick_normals[i];
+            (n[0] * d[0] + n[1] * d[1] + n[2] * d[2]).abs()
+        });
+        rasterize_triangle(w, h, &v, Cull::Back, inv_z, false, |idx, b, _| {
+            let c = (b[0] * cos[0] + b[1] * cos[1] + b[2] * cos[2]).clamp(0.0, 1.0);
+            let rim = (1.0 - c).powi(3);
+            let alpha = 0.06 + 0.5 * rim;
+            let tint = [225.0, 235.0, 240.0];
+            for k in 0..3 {
+                let o = f32::from(color[3 * idx + k]);
+                color[3 * idx + k] = (o + (tint[k] - o) * alpha + 0.5) as u8;
+            }
+        });
+    }
+    view.projected = projected;
+}
+
+/// Turns the view's inverse-depth buffer into the sensor's depth image: invalid at grazing
+/// incidence, at depth edges and outside the range; range-dependent Gaussian noise; millimetres.
+fn finalize_depth(
+    view: &mut View,
+    d: &DepthSensor,
+    noise: &NoiseField,
+    with_noise: bool,
+    key: u64,
+) {
+    let (w, h) = (view.intr.width as usize, view.intr.height as usize);
+    let (min_z, max_z) = (d.min_range_m as f32, d.max_range_m as f32);
+    let (s0, s2) = (d.noise_sigma_0_m as f32, d.noise_sigma_z2_per_m as f32);
+    let jump = d.edge_jump_fraction as f32;
+    let offset = (key >> 11) as usize;
+    let inv_z = &view.inv_z;
+    let label = &view.label;
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            let iz = inv_z[i];
+            let out = &mut view.depth_mm[i];
+            if label[i] & LABEL_GRAZING != 0 || iz <= 0.0 {
+                *out = 0;
+                continue;
+            }
+            let z = 1.0 / iz;
+            if !(min_z..=max_z).contains(&z) {
+                *out = 0;
+                continue;
+            }
+            // Flying-pixel filter: a 4-neighbour n whose depth jumps by more than `jump * z`;
+            // |1/a - 1/b| > jump / b  <=>  |b - a| > jump * a  for inverse depths a (n), b (here).
+            let jumps = |n: usize| (iz - inv_z[n]).abs() > jump * inv_z[n];
+            let edge = (x > 0 && jumps(i - 1))
+                || (x + 1 < w && jumps(i + 1))
+                || (y > 0 && jumps(i - w))
+                || (y + 1 < h && jumps(i + w));
+            if edge {
+                *out = 0;
+                continue;
+            }
+            let zn = if with_noise {
+                z + (s0 + s2 * z * z) * noise.normal(offset.wrapping_add(i))
+            } else {
+                z
+            };
+            *out = (zn * 1000.0 + 0.5).clamp(1.0, 65535.0) as u16;
+        }
+    }
+}
+
+/// Achieved render rate of one camera.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraRenderRate {
+    /// Which camera.
+    pub camera: CameraId,
+    /// Frames rendered (colour, plus depth where the camera has it).
+    pub frames: usize,
+    /// Wall time spent rendering them, seconds.
+    pub seconds: f64,
+    /// Achieved frames per second.
+    pub frames_per_s: f64,
+    /// The rate the device streams at, Hz.
+    pub required_hz: f64,
+    /// `frames_per_s / required_hz` (>= 1: keeps up on one core).
+    pub ratio: f64,
+}
+
+/// Result of [`bench_render`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderBench {
+    /// Per camera.
+    pub cameras: Vec<CameraRenderRate>,
+    /// Real-time ratio of all cameras together on one core:
+    /// `1 / sum(required_hz / frames_per_s)` (>= 1: the whole rig renders in real time).
+    pub all_cameras_ratio: f64,
+}
+
+/// Renders `frames_per_camera` frames of every camera of `renderer`, cycling through `worlds`
+/// (world `k` observed by every camera's frame `k`, exposures starting at the world's LTC time),
+/// and reports the achieved rates. The first frame of each camera (which builds its cached
+/// background) is rendered before timing starts.
+pub fn bench_render(
+    renderer: &mut LabRenderer,
+    worlds: &[WorldState],
+    frames_per_camera: usize,
+) -> Result<RenderBench, SimError> {
+    if worlds.is_empty() || frames_per_camera == 0 {
+        return Err(SimError::InvalidConfig {
+            field: "bench_render",
+            value: format!("{} worlds, {frames_per_camera} frames", worlds.len()),
+            message: "needs at least one world state and one frame".to_string(),
+        });
+    }
+    let ids: Vec<(CameraId, f64)> = renderer
+        .cameras()
+        .map(|c| (c.id, c.frame_rate_hz))
+        .collect();
+    for (id, _) in &ids {
+        renderer.render(*id, &worlds[0], worlds[0].ltc_time_ns)?;
+    }
+    let mut seconds = vec![0.0f64; ids.len()];
+    for k in 0..frames_per_camera {
+        let world = &worlds[k % worlds.len()];
+        for (j, (id, _)) in ids.iter().enumerate() {
+            let start = Instant::now();
+            let frame = renderer.render(*id, world, world.ltc_time_ns)?;
+            std::hint::black_box(frame.color.map(|c| c.rgb8[0]));
+            seconds[j] += start.elapsed().as_secs_f64();
+        }
+    }
+    let cameras: Vec<CameraRenderRate> = ids
+        .iter()
+        .zip(&seconds)
+        .map(|(&(camera, required_hz), &s)| {
+            let frames_per_s = frames_per_camera as f64 / s.max(1e-12);
+            CameraRenderRate {
+                camera,
+                frames: frames_per_camera,
+                seconds: s,
+                frames_per_s,
+                required_hz,
+                ratio: frames_per_s / required_hz,
+            }
+        })
+        .collect();
+    let load: f64 = cameras.iter().map(|c| c.required_hz / c.frames_per_s).sum();
+    Ok(RenderBench {
+        cameras,
+        all_cameras_ratio: 1.0 / load,
+    })
+}
+
+/// [`bench_render`] on a simulated session: the default rig, `frames_per_camera` world states
+/// spread evenly over the protocol (so the D405s move with the robot), exposures from the
+/// session's clock model.
+pub fn bench_world(
+    world: &World,
+    config: RenderConfig,
+    frames_per_camera: usize,
+) -> Result<RenderBench, SimError> {
+    let mut renderer = LabRenderer::for_world(world, config)?;
+    let start = world.protocol_start_ltc_ns();
+    let span_ns = (world.protocol_duration_s() * 1e9) as i64;
+    let n = frames_per_camera.max(1) as i64;
+    let states: Vec<WorldState> = (0..n)
+        .map(|k| world.state_at(start + span_ns * k / n))
+        .collect();
+    bench_render(&mut renderer, &states, frames_per_camera)
+}

@@ -1,0 +1,407 @@
+//! The sync screen: a monitor showing the running LTC timecode (30 fps, non-drop) in large
+//! seven-segment digits, refreshed at 60 Hz with a display latency, and the exposure arithmetic that
+//! says which displayed values a camera frame integrates and with which weights.
+//!
+//! Clock: all times are LTC nanoseconds since timecode 00:00:00:00 (`ltc_time_ns`).
+
+use std::fmt;
+
+use crate::error::SimError;
+
+const NS_PER_S: i128 = 1_000_000_000;
+/// Timecode frames per second (non-drop).
+pub const TIMECODE_FPS: u32 = 30;
+const FRAMES_PER_DAY: i64 = 24 * 3600 * TIMECODE_FPS as i64;
+
+/// A 30 fps non-drop SMPTE timecode `HH:MM:SS:FF`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Timecode {
+    /// Hours, 0-23.
+    pub hours: u8,
+    /// Minutes, 0-59.
+    pub minutes: u8,
+    /// Seconds, 0-59.
+    pub seconds: u8,
+    /// Frames, 0-29.
+    pub frames: u8,
+}
+
+impl Timecode {
+    /// The timecode of frame number `frame` counted from 00:00:00:00, wrapping at 24 h.
+    pub fn from_frame_index(frame: i64) -> Self {
+        let f = frame.rem_euclid(FRAMES_PER_DAY);
+        let fps = i64::from(TIMECODE_FPS);
+        Timecode {
+            hours: (f / (3600 * fps)) as u8,
+            minutes: (f / (60 * fps) % 60) as u8,
+            seconds: (f / fps % 60) as u8,
+            frames: (f % fps) as u8,
+        }
+    }
+
+    /// The timecode running at `ltc_time_ns`.
+    pub fn at_ltc_ns(ltc_time_ns: i64) -> Self {
+        Self::from_frame_index(frame_index_at(ltc_time_ns))
+    }
+
+    /// Frame number counted from 00:00:00:00.
+    pub fn frame_index(&self) -> i64 {
+        let fps = i64::from(TIMECODE_FPS);
+        ((i64::from(self.hours) * 60 + i64::from(self.minutes)) * 60 + i64::from(self.seconds))
+            * fps
+            + i64::from(self.frames)
+    }
+
+    /// The eight digits in display order.
+    pub fn digits(&self) -> [u8; 8] {
+        [
+            self.hours / 10,
+            self.hours % 10,
+            self.minutes / 10,
+            self.minutes % 10,
+            self.seconds / 10,
+            self.seconds % 10,
+            self.frames / 10,
+            self.frames % 10,
+        ]
+    }
+}
+
+impl fmt::Display for Timecode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{:02}:{:02}:{:02}:{:02}",
+            self.hours, self.minutes, self.seconds, self.frames
+        )
+    }
+}
+
+/// Timecode frame number (unwrapped) running at `ltc_time_ns`.
+pub fn frame_index_at(ltc_time_ns: i64) -> i64 {
+    (i128::from(ltc_time_ns) * i128::from(TIMECODE_FPS)).div_euclid(NS_PER_S) as i64
+}
+
+/// One displayed value inside an exposure window and the fraction of the exposure it was shown.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DisplayedTimecode {
+    /// Unwrapped timecode frame number shown.
+    pub frame_index: i64,
+    /// The timecode shown.
+    pub timecode: Timecode,
+    /// Fraction of the exposure window during which it was shown (weights sum to 1).
+    pub weight: f64,
+}
+
+/// Timing of the sync screen.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SyncScreenTiming {
+    refresh_hz: u32,
+    latency_ns: i64,
+    refresh_phase_ns: i64,
+}
+
+impl Default for SyncScreenTiming {
+    fn default() -> Self {
+        SyncScreenTiming {
+            refresh_hz: 60,
+            latency_ns: 25_000_000,
+            refresh_phase_ns: 0,
+        }
+    }
+}
+
+/// Builder for [`SyncScreenTiming`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SyncScreenTimingBuilder {
+    timing: SyncScreenTiming,
+}
+
+impl SyncScreenTimingBuilder {
+    /// Display refresh rate, Hz. Default 60.
+    pub fn refresh_hz(mut self, hz: u32) -> Self {
+        self.timing.refresh_hz = hz;
+        self
+    }
+
+    /// Display latency: a refresh at time `r` shows the timecode of `r - latency`. Default 25 ms.
+    pub fn latency_ns(mut self, ns: i64) -> Self {
+        self.timing.latency_ns = ns;
+        self
+    }
+
+    /// LTC time of refresh number 0; refreshes happen at `phase + floor(k * 1e9 / refresh_hz)`.
+    /// Default 0.
+    pub fn refresh_phase_ns(mut self, ns: i64) -> Self {
+        self.timing.refresh_phase_ns = ns;
+        self
+    }
+
+    /// Validates and returns the timing.
+    pub fn build(self) -> Result<SyncScreenTiming, SimError> {
+        let t = self.timing;
+        if t.refresh_hz == 0 || t.refresh_hz > 1000 {
+            return Err(SimError::InvalidConfig {
+                field: "sync screen refresh_hz",
+                value: t.refresh_hz.to_string(),
+                message: "must be 1..=1000 Hz".to_string(),
+            });
+        }
+        if !(0..=1_000_000_000).contains(&t.latency_ns) {
+            return Err(SimError::InvalidConfig {
+                field: "sync screen latency_ns",
+                value: t.latency_ns.to_string(),
+                message: "must be 0..=1e9 ns".to_string(),
+            });
+        }
+        Ok(t)
+    }
+}
+
+impl SyncScreenTiming {
+    /// A builder starting from the defaults (60 Hz, 25 ms latency, phase 0).
+    pub fn builder() -> SyncScreenTimingBuilder {
+        SyncScreenTimingBuilder::default()
+    }
+
+    /// Refresh rate, Hz.
+    pub fn refresh_hz(&self) -> u32 {
+        self.refresh_hz
+    }
+
+    /// Display latency, ns.
+    pub fn latency_ns(&self) -> i64 {
+        self.latency_ns
+    }
+
+    /// LTC time of refresh number `k`.
+    pub fn refresh_time_ns(&self, k: i64) -> i64 {
+        self.refresh_phase_ns
+            + (i128::from(k) * NS_PER_S).div_euclid(i128::from(self.refresh_hz)) as i64
+    }
+
+    /// Number of the last refresh at or before `ltc_time_ns`.
+    pub fn last_refresh_index(&self, ltc_time_ns: i64) -> i64 {
+        let d = i128::from(ltc_time_ns - self.refresh_phase_ns);
+        let mut k = (d * i128::from(self.refresh_hz)).div_euclid(NS_PER_S) as i64;
+        while self.refresh_time_ns(k + 1) <= ltc_time_ns {
+            k += 1;
+        }
+        while self.refresh_time_ns(k) > ltc_time_ns {
+            k -= 1;
+        }
+        k
+    }
+
+    /// Timecode frame number on the screen during refresh `k`.
+    fn frame_shown_by_refresh(&self, k: i64) -> i64 {
+        frame_index_at(self.refresh_time_ns(k) - self.latency_ns)
+    }
+
+    /// Timecode frame number on the screen at `ltc_time_ns`.
+    pub fn displayed_frame_index(&self, ltc_time_ns: i64) -> i64 {
+        self.frame_shown_by_refresh(self.last_refresh_index(ltc_time_ns))
+    }
+
+    /// The timecode on the screen at `ltc_time_ns`.
+    pub fn displayed_at(&self, ltc_time_ns: i64) -> Timecode {
+        Timecode::from_frame_index(self.displayed_frame_index(ltc_time_ns))
+    }
+
+    /// The distinct values shown during the exposure window `[t0, t1)` (LTC ns) with the fraction
+    /// of the window each was shown, in display order. Errors if the window is empty.
+    pub fn exposure_blend(
+        &self,
+        t0_ns: i64,
+        t1_ns: i64,
+    ) -> Result<Vec<DisplayedTimecode>, SimError> {
+        let mut out = Vec::new();
+        self.exposure_blend_into(t0_ns, t1_ns, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`SyncScreenTiming::exposure_blend`] into a reusable vector (cleared first).
+    pub fn exposure_blend_into(
+        &self,
+        t0_ns: i64,
+        t1_ns: i64,
+        out: &mut Vec<DisplayedTimecode>,
+    ) -> Result<(), SimError> {
+        out.clear();
+        if t1_ns <= t0_ns {
+            return Err(SimError::InvalidConfig {
+                field: "exposure window",
+                value: format!("[{t0_ns}, {t1_ns}) ns"),
+                message: "the window must end after it starts".to_string(),
+            });
+        }
+        let total = (t1_ns - t0_ns) as f64;
+        let mut k = self.last_refresh_index(t0_ns);
+        let mut seg_start = t0_ns;
+        while seg_start < t1_ns {
+            let seg_end = self.refresh_time_ns(k + 1).min(t1_ns);
+            let frame = self.frame_shown_by_refresh(k);
+            let w = (seg_end - seg_start) as f64 / total;
+            match out.last_mut() {
+                Some(last) if last.frame_index == frame => last.weight += w,
+                _ => out.push(DisplayedTimecode {
+                    frame_index: frame,
+                    timecode: Timecode::from_frame_index(frame),
+                    weight: w,
+                }),
+            }
+            seg_start = seg_end;
+            k += 1;
+        }
+        Ok(())
+    }
+}
+
+/// Luminance texture of the screen's display area showing one timecode: 0 = dark, 255 = lit.
+/// Row-major, `width x height`, row 0 at the top of the display.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScreenTexture {
+    /// Texture width, texels.
+    pub width: usize,
+    /// Texture height, texels.
+    pub height: usize,
+    /// Luminance texels.
+    pub texels: Vec<u8>,
+}
+
+/// Seven-segment bits per digit (a b c d e f g = bits 0..6).
+const SEGMENTS: [u8; 10] = [
+    0b011_1111, // 0
+    0b000_0110, // 1
+    0b101_1011, // 2
+    0b100_1111, // 3
+    0b110_0110, // 4
+    0b110_1101, // 5
+    0b111_1101, // 6
+    0b000_0111, // 7
+    0b111_1111, // 8
+    0b110_1111, // 9
+];
+
+/// Layout of the digits on the display, in texels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DigitLayout {
+    /// Left edge of each of the 8 digit cells.
+    pub digit_x: [usize; 8],
+    /// Top edge of the digit cells.
+    pub top: usize,
+    /// Digit cell width.
+    pub cell_w: usize,
+    /// Digit cell height.
+    pub cell_h: usize,
+    /// Stroke thickness.
+    pub stroke: usize,
+}
+
+impl DigitLayout {
+    /// The digit layout for a texture of the given size: `HH:MM:SS:FF` centred, filling about 92% of
+    /// the width.
+    pub fn for_texture(width: usize, height: usize) -> Self {
+        // Units: a digit cell is 1.0 wide, a colon cell 0.45, gaps 0.18 between cells.
+        let gap = 0.18;
+        let colon = 0.45;
+        let units = 8.0 + 3.0 * colon + 10.0 * gap;
+        let mut cell_w = (width as f64 * 0.92 / units).floor();
+        let mut cell_h = (cell_w * 1.75).floor();
+        if cell_h > height as f64 * 0.8 {
+            cell_h = (height as f64 * 0.8).floor();
+            cell_w = (cell_h / 1.75).floor();
+        }
+        let total = cell_w * units;
+        let mut x = (width as f64 - total) / 2.0;
+        let mut digit_x = [0usize; 8];
+        for (i, dx) in digit_x.iter_mut().enumerate() {
+            *dx = x.round() as usize;
+            x += cell_w + gap * cell_w;
+            if i % 2 == 1 && i < 7 {
+                x += (colon + gap) * cell_w;
+            }
+        }
+        DigitLayout {
+            digit_x,
+            top: ((height as f64 - cell_h) / 2.0).round() as usize,
+            cell_w: cell_w as usize,
+            cell_h: cell_h as usize,
+            stroke: ((cell_w * 0.2).round() as usize).max(1),
+        }
+    }
+
+    /// Rectangles `(x0, y0, x1, y1)` (exclusive ends) of segment `seg` (0 = a .. 6 = g) of digit
+    /// cell `i`.
+    pub fn segment_rect(&self, i: usize, seg: usize) -> (usize, usize, usize, usize) {
+        let (x0, y0) = (self.digit_x[i], self.top);
+        let (w, h, t) = (self.cell_w, self.cell_h, self.stroke);
+        let mid = y0 + (h - t) / 2;
+        match seg {
+            0 => (x0 + t, y0, x0 + w - t, y0 + t),
+            1 => (x0 + w - t, y0 + t, x0 + w, mid),
+            2 => (x0 + w - t, mid + t, x0 + w, y0 + h - t),
+            3 => (x0 + t, y0 + h - t, x0 + w - t, y0 + h),
+            4 => (x0, mid + t, x0 + t, y0 + h - t),
+            5 => (x0, y0 + t, x0 + t, mid),
+            _ => (x0 + t, mid, x0 + w - t, mid + t),
+        }
+    }
+
+    /// Colon dot rectangles between digit pairs (`k` = 0, 1, 2; `lower` selects the lower dot).
+    pub fn colon_rect(&self, k: usize, lower: bool) -> (usize, usize, usize, usize) {
+        let right_of = self.digit_x[2 * k + 1] + self.cell_w;
+        let next = self.digit_x[2 * k + 2];
+        let cx = (right_of + next) / 2;
+        let t = self.stroke;
+        let y = if lower {
+            self.top + self.cell_h * 7 / 10
+        } else {
+            self.top + self.cell_h * 3 / 10 - t
+        };
+        (cx - t / 2, y, cx - t / 2 + t, y + t)
+    }
+}
+
+impl ScreenTexture {
+    /// A dark texture of the given size.
+    pub fn new(width: usize, height: usize) -> Self {
+        ScreenTexture {
+            width,
+            height,
+            texels: vec![0; width * height],
+        }
+    }
+
+    /// Draws `tc` into the texture (clearing it first).
+    pub fn draw(&mut self, tc: &Timecode) {
+        self.texels.fill(0);
+        let layout = DigitLayout::for_texture(self.width, self.height);
+        for (i, d) in tc.digits().iter().enumerate() {
+            let bits = SEGMENTS[usize::from(*d)];
+            for seg in 0..7 {
+                if bits & (1 << seg) != 0 {
+                    self.fill(layout.segment_rect(i, seg));
+                }
+            }
+        }
+        for k in 0..3 {
+            self.fill(layout.colon_rect(k, false));
+            self.fill(layout.colon_rect(k, true));
+        }
+    }
+
+    fn fill(&mut self, (x0, y0, x1, y1): (usize, usize, usize, usize)) {
+        for y in y0..y1.min(self.height) {
+            let row = &mut self.texels[y * self.width..(y + 1) * self.width];
+            for t in &mut row[x0.min(self.width)..x1.min(self.width)] {
+                *t = 255;
+            }
+        }
+    }
+}
+
+/// Whether segment `seg` (0 = a .. 6 = g) of digit value `d` is lit.
+pub fn segment_lit(d: u8, seg: usize) -> bool {
+    SEGMENTS[usize::from(d % 10)] & (1 << seg) != 0
+}

@@ -1,0 +1,61 @@
+//! The error type of `flexrec-recorder`.
+
+/// Everything that can go wrong capturing a session.
+#[derive(Debug, thiserror::Error)]
+pub enum RecorderError {
+    /// The simulated lab refused a configuration or a query.
+    #[error("simulated lab: {0}")]
+    Sim(#[from] flexrec_sim::SimError),
+    /// The bus failed.
+    #[error("bus: {0}")]
+    Bus(#[from] flexrec_bus::BusError),
+    /// Encoding or writing the file failed.
+    #[error("{0}")]
+    Schemas(#[from] flexrec_schemas::Error),
+    /// LTC or clock mapping failed.
+    #[error("sync: {0}")]
+    Sync(#[from] flexrec_sync::SyncError),
+    /// A configuration value is out of range or inconsistent.
+    #[error("configuration: {field}: {reason}")]
+    Config {
+        /// The option or TOML key.
+        field: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A configuration file could not be read or parsed.
+    #[error("{path}: {reason}")]
+    ConfigFile {
+        /// The file.
+        path: std::path::PathBuf,
+        /// Why it failed.
+        reason: String,
+    },
+    /// A device process could not be started or failed.
+    #[error("device {device}: {reason}")]
+    Device {
+        /// The device (`robot-pc`, `kinect-pc`, `ltc-reader`, `mvs`).
+        device: String,
+        /// What happened.
+        reason: String,
+    },
+    /// JPEG encoding failed.
+    #[error("JPEG encoding of {topic} failed: {reason}")]
+    Jpeg {
+        /// The topic.
+        topic: String,
+        /// The encoder's message.
+        reason: String,
+    },
+    /// An I/O error on a file.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+/// Result with [`RecorderError`].
+pub type Result<T, E = RecorderError> = std::result::Result<T, E>;

@@ -1,0 +1,109 @@
+//! The per-sample header that travels in shared memory in front of every payload.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// `flags` bit: `log_time_ns` holds a session-timebase time.
+pub const FLAG_LOG_TIME_VALID: u32 = 1;
+
+/// The bits of `flags` the bus itself uses; the upper 16 bits are free for the application
+/// ([`SampleTimes::with_user_flags`]).
+pub const BUS_FLAGS_MASK: u32 = 0xffff;
+
+/// The per-sample header. `#[repr(C)]` and free of pointers, so it lives in shared memory next to the payload.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct SampleHeader {
+    /// Stream sequence number: per publisher, starts at 0, +1 per sample sent.
+    pub seq: u64,
+    /// The sample's time on the device's own clock, in nanoseconds.
+    pub device_time_ns: i64,
+    /// The sample's time on the session timebase in nanoseconds, if `flags & FLAG_LOG_TIME_VALID`; else 0.
+    pub log_time_ns: i64,
+    /// Meaningful payload bytes (the loaned slice may be longer when the payload was serialised in place).
+    pub payload_len: u64,
+    /// Bit flags: the lower 16 bits are the bus's (`FLAG_*`), the upper 16 the application's.
+    pub flags: u32,
+    /// Zero; keeps the header a multiple of 8 bytes.
+    pub reserved: u32,
+}
+
+impl SampleHeader {
+    /// The session-timebase time, if the device knew it.
+    pub fn log_time_ns(&self) -> Option<i64> {
+        (self.flags & FLAG_LOG_TIME_VALID != 0).then_some(self.log_time_ns)
+    }
+
+    /// The application's 16 flag bits.
+    pub fn user_flags(&self) -> u16 {
+        (self.flags >> 16) as u16
+    }
+}
+
+/// The times (and application flags) a publisher attaches to one sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct SampleTimes {
+    /// The sample's time on the device's own clock, in nanoseconds.
+    pub device_time_ns: i64,
+    /// The sample's time on the session timebase in nanoseconds, if the device knows it.
+    pub log_time_ns: Option<i64>,
+    /// The application's 16 flag bits.
+    pub user_flags: u16,
+}
+
+impl SampleTimes {
+    /// A sample stamped only with the device clock.
+    pub fn device(device_time_ns: i64) -> Self {
+        Self {
+            device_time_ns,
+            log_time_ns: None,
+            user_flags: 0,
+        }
+    }
+
+    /// Adds the session-timebase time. Default: none.
+    pub fn with_log_time(mut self, log_time_ns: i64) -> Self {
+        self.log_time_ns = Some(log_time_ns);
+        self
+    }
+
+    /// Sets the application's 16 flag bits. Default: 0.
+    pub fn with_user_flags(mut self, flags: u16) -> Self {
+        self.user_flags = flags;
+        self
+    }
+
+    pub(crate) fn header(&self, seq: u64, payload_len: usize) -> SampleHeader {
+        let mut flags = u32::from(self.user_flags) << 16;
+        if self.log_time_ns.is_some() {
+            flags |= FLAG_LOG_TIME_VALID;
+        }
+        SampleHeader {
+            seq,
+            device_time_ns: self.device_time_ns,
+            log_time_ns: self.log_time_ns.unwrap_or(0),
+            payload_len: payload_len as u64,
+            flags,
+            reserved: 0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn header_carries_times_and_flags() {
+        let h = SampleTimes::device(-5)
+            .with_log_time(77)
+            .with_user_flags(0xbeef)
+            .header(9, 100);
+        assert_eq!((h.seq, h.device_time_ns, h.payload_len), (9, -5, 100));
+        assert_eq!(h.log_time_ns(), Some(77));
+        assert_eq!(h.user_flags(), 0xbeef);
+        let h = SampleTimes::device(1).header(0, 0);
+        assert_eq!(h.log_time_ns(), None);
+        assert_eq!(h.log_time_ns, 0);
+        assert_eq!(std::mem::size_of::<SampleHeader>(), 40);
+    }
+}

@@ -1,0 +1,877 @@
+//! The same-host transport: iceoryx2 zero-copy shared memory.
+//!
+//! One publish-subscribe service per topic carries `[u8]` slices with a [`SampleHeader`] user header; the
+//! slice length is dynamic (a publisher's reservation grows to the next power of two on demand). One event
+//! service per domain wakes receivers: a publisher notifies it after every sample that reached a receiver,
+//! and the receiver sleeps on an iceoryx2 `WaitSet` until then, so an idle receiver costs no CPU.
+//!
+//! Ports use the `ipc_threadsafe` service type: the same inter-process shared-memory transport as `ipc`,
+//! with ports that are `Send`, so a device may create its publisher on one thread and run it on another.
+//!
+//! Liveness comes from iceoryx2's node monitoring: every process on the bus owns a node; when its process
+//! dies the node turns dead, the receiver notices on its next liveness check, reports which device died,
+//! and removes the dead node's stale resources.
+
+use std::mem::MaybeUninit;
+use std::ops::ControlFlow;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use iceoryx2::identifiers::{UniqueNodeId, UniquePublisherId};
+use iceoryx2::node::{NodeState, NodeView};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2::prelude::{
+    AllocationStrategy, BackpressureStrategy, CallbackProgression, Config, EventId, FileName, Node,
+    NodeBuilder, NodeName, PortFactory as _, SemanticString, ServiceName, SignalHandlingMode,
+    WaitSetBuilder, ipc_threadsafe,
+};
+use iceoryx2::sample_mut::SampleMut;
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
+use iceoryx2::service::port_factory::{event as event_factory, publish_subscribe};
+use iceoryx2::waitset::WaitSetRunResult;
+
+use crate::error::BusError;
+use crate::header::{SampleHeader, SampleTimes};
+use crate::stats::{PublisherStats, SeqTracker, TopicStats};
+use crate::topic::{BusDomain, TopicSpec};
+use crate::writer::SliceWriter;
+use crate::{BusEvent, PeerInfo, Publisher, Receiver, RunEnd, Transport};
+
+type Svc = ipc_threadsafe::Service;
+type PubSubService = publish_subscribe::PortFactory<Svc, [u8], SampleHeader>;
+type EventService = event_factory::PortFactory<Svc>;
+type IoxPublisherPort = iceoryx2::port::publisher::Publisher<Svc, [u8], SampleHeader>;
+type IoxSubscriberPort = iceoryx2::port::subscriber::Subscriber<Svc, [u8], SampleHeader>;
+
+/// The largest payload the bus carries (the header stores lengths as `u64`; shared memory is the real limit).
+pub const MAX_PAYLOAD_LEN: usize = 1 << 31;
+
+/// The service name of a domain's wake-up event (`~` cannot occur in a ROS topic, so it never collides).
+const WAKE_SERVICE: &str = "flexrec/~wake";
+/// The service name of a domain's attach acknowledgement: receivers notify it after attaching to new
+/// publishers, reliable publishers wait for it before their first sample.
+const ATTACHED_SERVICE: &str = "flexrec/~attached";
+/// Wake-up event id of a new publisher's hello (data wake-ups use the default id 0).
+const HELLO_EVENT: EventId = EventId::new(1);
+/// Notifiers and nodes a domain's wake-up service admits (one notifier per publisher).
+const WAKE_MAX_NOTIFIERS: usize = 256;
+/// Listeners a domain's wake-up service admits (one per receiver).
+const WAKE_MAX_LISTENERS: usize = 16;
+/// Samples a publisher may hold loaned at once.
+const MAX_LOANED: usize = 2;
+/// Samples a receiver holds at once (one is handed to the handler at a time).
+const MAX_BORROWED: usize = 2;
+
+/// The iceoryx2 transport of one process in one domain: owns the process's bus node.
+#[derive(Debug)]
+pub struct IoxTransport {
+    domain: BusDomain,
+    node_name: String,
+    config: Config,
+    node: Node<Svc>,
+    liveness_interval: Duration,
+}
+
+impl IoxTransport {
+    /// Joins `domain` as the node `node_name` (the device or process name that liveness reports give when
+    /// this process dies; at most 128 bytes).
+    pub fn new(domain: &BusDomain, node_name: &str) -> Result<Self, BusError> {
+        let config = domain_config(domain)?;
+        let name = NodeName::new(node_name).map_err(|e| BusError::InvalidNodeName {
+            name: node_name.to_owned(),
+            reason: format!("{e:?}"),
+        })?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(|e| BusError::CreateNode {
+                domain: domain.name().to_owned(),
+                node: node_name.to_owned(),
+                reason: format!("{e:?}"),
+            })?;
+        Ok(Self {
+            domain: domain.clone(),
+            node_name: node_name.to_owned(),
+            config,
+            node,
+            liveness_interval: Duration::from_millis(200),
+        })
+    }
+
+    /// How often receivers created by this transport check whether their publishers' processes are alive.
+    /// Default: 200 ms.
+    pub fn liveness_interval(mut self, interval: Duration) -> Self {
+        self.liveness_interval = interval.max(Duration::from_millis(1));
+        self
+    }
+
+    /// The domain.
+    pub fn domain(&self) -> &BusDomain {
+        &self.domain
+    }
+
+    /// This process's node name.
+    pub fn node_name(&self) -> &str {
+        &self.node_name
+    }
+
+    fn open_topic(&self, spec: &TopicSpec) -> Result<PubSubService, BusError> {
+        let service = spec.service_name();
+        let open_err = |reason: String| BusError::OpenService {
+            topic: spec.name().to_owned(),
+            service: service.clone(),
+            reason,
+        };
+        let name = ServiceName::new(&service).map_err(|e| open_err(format!("{e:?}")))?;
+        let depth = spec.qos().depth();
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<[u8]>()
+            .user_header::<SampleHeader>()
+            .enable_safe_overflow(spec.qos().overwrites_oldest())
+            .subscriber_max_buffer_size(depth)
+            .subscriber_max_borrowed_samples(MAX_BORROWED)
+            .history_size(0)
+            .max_publishers(spec.publisher_limit())
+            .max_subscribers(spec.subscriber_limit())
+            .open_or_create()
+            .map_err(|e| open_err(format!("{e:?}")))
+    }
+
+    /// The domain's wake-up service (`ATTACHED_SERVICE` has the roles swapped: one notifier per receiver,
+    /// one listener per publisher).
+    fn open_event(&self, service: &str, topic: &str) -> Result<EventService, BusError> {
+        let open_err = |reason: String| BusError::OpenService {
+            topic: topic.to_owned(),
+            service: service.to_owned(),
+            reason,
+        };
+        let name = ServiceName::new(service).map_err(|e| open_err(format!("{e:?}")))?;
+        let (notifiers, listeners) = if service == WAKE_SERVICE {
+            (WAKE_MAX_NOTIFIERS, WAKE_MAX_LISTENERS)
+        } else {
+            (WAKE_MAX_LISTENERS, WAKE_MAX_NOTIFIERS)
+        };
+        self.node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(notifiers)
+            .max_listeners(listeners)
+            .max_nodes(WAKE_MAX_NOTIFIERS + WAKE_MAX_LISTENERS)
+            .open_or_create()
+            .map_err(|e| open_err(format!("{e:?}")))
+    }
+}
+
+fn domain_config(domain: &BusDomain) -> Result<Config, BusError> {
+    let mut config = Config::default();
+    config.global.prefix =
+        FileName::new(domain.file_prefix().as_bytes()).map_err(|e| BusError::InvalidDomain {
+            domain: domain.name().to_owned(),
+            reason: if matches!(
+                e,
+                iceoryx2::prelude::SemanticStringError::ExceedsMaximumLength
+            ) {
+                "too long for a file name prefix"
+            } else {
+                "not usable as a file name prefix"
+            },
+        })?;
+    // Dead nodes are cleaned up by receivers only, after they have reported them: otherwise any process
+    // joining the domain could erase a crashed device before the recorder noticed it.
+    config.global.node.cleanup_dead_nodes_on_creation = false;
+    config.global.node.cleanup_dead_nodes_on_destruction = false;
+    config.global.service.cleanup_dead_nodes_on_open = false;
+    Ok(config)
+}
+
+impl Transport for IoxTransport {
+    type Publisher = IoxPublisher;
+    type Receiver = IoxReceiver;
+
+    fn publisher(&self, spec: &TopicSpec) -> Result<IoxPublisher, BusError> {
+        let service = self.open_topic(spec)?;
+        let port_err = |port, reason: String| BusError::CreatePort {
+            topic: spec.name().to_owned(),
+            port,
+            reason,
+        };
+        let backpressure = if spec.qos().overwrites_oldest() {
+            BackpressureStrategy::DiscardData
+        } else {
+            BackpressureStrategy::RetryUntilDelivered
+        };
+        let delivery_timeouts = Arc::new(AtomicU64::new(0));
+        let timeouts = Arc::clone(&delivery_timeouts);
+        let block_timeout = spec.reliable_block_timeout();
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(spec.initial_len())
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(MAX_LOANED)
+            .backpressure_strategy(backpressure)
+            .set_backpressure_handler(move |info: &BackpressureInfo| {
+                if info.elapsed_time < block_timeout {
+                    BackpressureAction::Retry
+                } else {
+                    timeouts.fetch_add(1, Ordering::Relaxed);
+                    BackpressureAction::DiscardData
+                }
+            })
+            .create()
+            .map_err(|e| port_err("publisher", format!("{e:?}")))?;
+        let wake = self.open_event(WAKE_SERVICE, spec.name())?;
+        let notifier = wake
+            .notifier_builder()
+            .create()
+            .map_err(|e| port_err("notifier", format!("{e:?}")))?;
+        let attached = self.open_event(ATTACHED_SERVICE, spec.name())?;
+        let attached_listener = attached
+            .listener_builder()
+            .create()
+            .map_err(|e| port_err("listener", format!("{e:?}")))?;
+        // A receiver attaches to a publisher on its first drain after the publisher appeared; until then a
+        // reliable publisher cannot hold back for it, and samples beyond its queue depth would be lost.
+        // So say hello and, for reliable topics, wait until every connected receiver has acknowledged.
+        let receivers = service.dynamic_config().number_of_subscribers();
+        notifier
+            .notify_with_custom_event_id(HELLO_EVENT)
+            .map_err(|e| BusError::Notify {
+                topic: spec.name().to_owned(),
+                reason: format!("{e:?}"),
+            })?;
+        if !spec.qos().overwrites_oldest() && receivers > 0 {
+            let deadline = Instant::now() + spec.reliable_block_timeout();
+            let mut acks = 0u64;
+            while acks < receivers as u64 {
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    tracing::warn!(
+                        topic = spec.name(),
+                        acks,
+                        receivers,
+                        "bus receivers did not acknowledge a new reliable publisher in time"
+                    );
+                    break;
+                }
+                attached_listener
+                    .timed_wait(|activation| acks += activation.count, left)
+                    .map_err(|e| port_err("listener", format!("{e:?}")))?;
+            }
+        }
+        tracing::debug!(topic = spec.name(), node = %self.node_name, "bus publisher ready");
+        Ok(IoxPublisher {
+            spec: spec.clone(),
+            service,
+            publisher,
+            _wake: wake,
+            notifier,
+            _attached: (attached, attached_listener),
+            stats: PublisherStats::default(),
+            delivery_timeouts,
+        })
+    }
+
+    fn receiver(&self, specs: &[TopicSpec]) -> Result<IoxReceiver, BusError> {
+        let mut ports = Vec::with_capacity(specs.len());
+        let mut stats = Vec::with_capacity(specs.len());
+        for spec in specs {
+            let service = self.open_topic(spec)?;
+            let subscriber = service
+                .subscriber_builder()
+                .buffer_size(spec.qos().depth())
+                .create()
+                .map_err(|e| BusError::CreatePort {
+                    topic: spec.name().to_owned(),
+                    port: "subscriber",
+                    reason: format!("{e:?}"),
+                })?;
+            stats.push(TopicStats::new(spec.name(), subscriber.buffer_size()));
+            ports.push(TopicPort {
+                service,
+                subscriber,
+                tracker: SeqTracker::default(),
+                known: Vec::new(),
+            });
+        }
+        let wake = self.open_event(WAKE_SERVICE, WAKE_SERVICE)?;
+        let listener = wake
+            .listener_builder()
+            .create()
+            .map_err(|e| BusError::CreatePort {
+                topic: WAKE_SERVICE.to_owned(),
+                port: "listener",
+                reason: format!("{e:?}"),
+            })?;
+        let attached = self.open_event(ATTACHED_SERVICE, ATTACHED_SERVICE)?;
+        let ack = attached
+            .notifier_builder()
+            .create()
+            .map_err(|e| BusError::CreatePort {
+                topic: ATTACHED_SERVICE.to_owned(),
+                port: "notifier",
+                reason: format!("{e:?}"),
+            })?;
+        Ok(IoxReceiver {
+            wake: Wake {
+                _service: wake,
+                listener,
+                _attached: attached,
+                ack,
+            },
+            state: ReceiverState {
+                domain: self.domain.clone(),
+                config: self.config.clone(),
+                specs: specs.to_vec(),
+                ports,
+                stats,
+                liveness_interval: self.liveness_interval,
+                last_liveness: None,
+            },
+        })
+    }
+}
+
+/// A publisher of one topic. Sequence numbers start at 0 and grow by one per sample sent.
+#[derive(Debug)]
+pub struct IoxPublisher {
+    spec: TopicSpec,
+    service: PubSubService,
+    publisher: IoxPublisherPort,
+    _wake: EventService,
+    notifier: Notifier<Svc>,
+    _attached: (EventService, Listener<Svc>),
+    stats: PublisherStats,
+    delivery_timeouts: Arc<AtomicU64>,
+}
+
+impl IoxPublisher {
+    fn check_len(&self, len: usize) -> Result<(), BusError> {
+        if len > MAX_PAYLOAD_LEN {
+            return Err(BusError::PayloadTooLarge {
+                topic: self.spec.name().to_owned(),
+                len,
+                max: MAX_PAYLOAD_LEN,
+            });
+        }
+        Ok(())
+    }
+
+    /// Loans `len` bytes (at least one: the transport has no empty slices; `payload_len` says 0 then).
+    fn loan_uninit(
+        &self,
+        len: usize,
+    ) -> Result<SampleMutUninit<Svc, [MaybeUninit<u8>], SampleHeader>, BusError> {
+        self.check_len(len)?;
+        self.publisher
+            .loan_slice_uninit(len.max(1))
+            .map_err(|e| BusError::Loan {
+                topic: self.spec.name().to_owned(),
+                len,
+                reason: format!("{e:?}"),
+            })
+    }
+
+    fn send(
+        &mut self,
+        sample: SampleMut<Svc, [u8], SampleHeader>,
+        len: usize,
+    ) -> Result<u64, BusError> {
+        let seq = self.stats.published;
+        let delivered = sample.send().map_err(|e| BusError::Send {
+            topic: self.spec.name().to_owned(),
+            seq,
+            reason: format!("{e:?}"),
+        })?;
+        self.stats.published += 1;
+        self.stats.bytes += len as u64;
+        if delivered == 0 {
+            self.stats.sent_without_receiver += 1;
+        } else {
+            self.notifier.notify().map_err(|e| BusError::Notify {
+                topic: self.spec.name().to_owned(),
+                reason: format!("{e:?}"),
+            })?;
+        }
+        Ok(seq)
+    }
+}
+
+impl Publisher for IoxPublisher {
+    fn topic(&self) -> &TopicSpec {
+        &self.spec
+    }
+
+    fn publish_with<F: FnOnce(&mut [u8])>(
+        &mut self,
+        len: usize,
+        times: SampleTimes,
+        fill: F,
+    ) -> Result<u64, BusError> {
+        let mut sample = self.loan_uninit(len)?.write_from_fn(|_| 0u8);
+        *sample.user_header_mut() = times.header(self.stats.published, len);
+        fill(&mut sample.payload_mut()[..len]);
+        self.send(sample, len)
+    }
+
+    fn publish_with_writer<F>(
+        &mut self,
+        max_len: usize,
+        times: SampleTimes,
+        write: F,
+    ) -> Result<u64, BusError>
+    where
+        F: FnOnce(&mut SliceWriter<'_>) -> std::io::Result<()>,
+    {
+        let mut sample = self.loan_uninit(max_len)?;
+        let loaned = &mut sample.payload_mut()[..max_len];
+        let mut writer = SliceWriter::new(loaned);
+        let outcome = write(&mut writer);
+        let written = writer.finish();
+        if let Err(source) = outcome {
+            return Err(BusError::Serialize {
+                topic: self.spec.name().to_owned(),
+                max_len,
+                source,
+            });
+        }
+        // The loan can be longer than `max_len` (an empty payload still loans one byte).
+        for byte in &mut sample.payload_mut()[max_len..] {
+            byte.write(0);
+        }
+        *sample.user_header_mut() = times.header(self.stats.published, written);
+        let sample = assume_init(sample);
+        self.send(sample, written)
+    }
+
+    fn publish_bytes(&mut self, bytes: &[u8], times: SampleTimes) -> Result<u64, BusError> {
+        let len = bytes.len();
+        let mut sample = self.loan_uninit(len)?;
+        *sample.user_header_mut() = times.header(self.stats.published, len);
+        let sample = if len == 0 {
+            sample.write_from_fn(|_| 0u8)
+        } else {
+            sample.write_from_slice(bytes)
+        };
+        self.send(sample, len)
+    }
+
+    fn receivers(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+
+    fn stats(&self) -> PublisherStats {
+        PublisherStats {
+            delivery_timeouts: self.delivery_timeouts.load(Ordering::Relaxed),
+            ..self.stats
+        }
+    }
+}
+
+/// Marks a loaned sample whose payload has been completely written as initialised.
+#[allow(unsafe_code)]
+fn assume_init(
+    sample: SampleMutUninit<Svc, [MaybeUninit<u8>], SampleHeader>,
+) -> SampleMut<Svc, [u8], SampleHeader> {
+    // SAFETY: the only caller, `publish_with_writer`, has initialised every byte of the loan:
+    // `SliceWriter::finish` writes the bytes of `..max_len` the writer did not, and the loop after it
+    // writes everything past `max_len`.
+    unsafe { sample.assume_init() }
+}
+
+#[derive(Debug)]
+struct Wake {
+    _service: EventService,
+    listener: Listener<Svc>,
+    _attached: EventService,
+    ack: Notifier<Svc>,
+}
+
+impl Wake {
+    /// Consumes pending wake-ups; returns whether a new publisher said hello.
+    fn consume(&self, domain: &BusDomain) -> Result<bool, BusError> {
+        let mut hello = false;
+        self.listener
+            .try_wait(|activation| hello |= activation.id == HELLO_EVENT)
+            .map_err(|e| BusError::Wait {
+                domain: domain.name().to_owned(),
+                reason: format!("{e:?}"),
+            })?;
+        Ok(hello)
+    }
+
+    /// Tells waiting reliable publishers that this receiver has attached to them (call after a drain).
+    fn acknowledge(&self, domain: &BusDomain) -> Result<(), BusError> {
+        self.ack.notify().map(|_| ()).map_err(|e| BusError::Wait {
+            domain: domain.name().to_owned(),
+            reason: format!("cannot acknowledge new publishers: {e:?}"),
+        })
+    }
+}
+
+#[derive(Debug)]
+struct KnownPublisher {
+    publisher_id: UniquePublisherId,
+    node_id: UniqueNodeId,
+    peer: PeerInfo,
+}
+
+#[derive(Debug)]
+struct TopicPort {
+    service: PubSubService,
+    subscriber: IoxSubscriberPort,
+    tracker: SeqTracker<UniquePublisherId>,
+    known: Vec<KnownPublisher>,
+}
+
+#[derive(Debug)]
+struct ReceiverState {
+    domain: BusDomain,
+    config: Config,
+    specs: Vec<TopicSpec>,
+    ports: Vec<TopicPort>,
+    stats: Vec<TopicStats>,
+    liveness_interval: Duration,
+    last_liveness: Option<Instant>,
+}
+
+type Handler<'h> = dyn FnMut(BusEvent<'_>) -> ControlFlow<()> + 'h;
+
+impl ReceiverState {
+    /// Takes every queued sample of every topic, round-robin one queue's worth per topic and round, so a
+    /// busy camera cannot starve the other topics. Returns the samples delivered and whether the handler
+    /// asked to stop.
+    fn drain(&mut self, on_event: &mut Handler<'_>) -> Result<(usize, ControlFlow<()>), BusError> {
+        let mut total = 0;
+        let mut first_round = true;
+        loop {
+            let mut round = 0;
+            for (topic, port) in self.ports.iter_mut().enumerate() {
+                let stats = &mut self.stats[topic];
+                let mut taken = 0;
+                while taken < stats.queue_capacity.max(1) {
+                    let sample = port.subscriber.receive().map_err(|e| BusError::Receive {
+                        topic: stats.topic.clone(),
+                        reason: format!("{e:?}"),
+                    })?;
+                    let Some(sample) = sample else { break };
+                    taken += 1;
+                    let header = *sample.user_header();
+                    let payload = sample.payload();
+                    let Some(payload) = usize::try_from(header.payload_len)
+                        .ok()
+                        .and_then(|len| payload.get(..len))
+                    else {
+                        stats.malformed += 1;
+                        tracing::warn!(
+                            topic = %stats.topic,
+                            seq = header.seq,
+                            payload_len = header.payload_len,
+                            slice_len = payload.len(),
+                            "bus sample claims more payload than it carries; skipped"
+                        );
+                        continue;
+                    };
+                    port.tracker
+                        .observe(stats, sample.origin(), header.seq, payload.len());
+                    let flow = on_event(BusEvent::Sample {
+                        topic,
+                        header,
+                        payload,
+                    });
+                    if flow.is_break() {
+                        return Ok((total + round + taken, flow));
+                    }
+                }
+                if first_round {
+                    stats.queue_high_water = stats.queue_high_water.max(taken);
+                }
+                round += taken;
+            }
+            first_round = false;
+            total += round;
+            if round == 0 {
+                return Ok((total, ControlFlow::Continue(())));
+            }
+        }
+    }
+
+    fn liveness_due(&self) -> bool {
+        self.last_liveness
+            .is_none_or(|t| t.elapsed() >= self.liveness_interval)
+    }
+
+    /// Compares every topic's connected publishers with the domain's node list: reports publishers that
+    /// joined, left cleanly, or whose process died, then removes the stale resources of dead nodes.
+    fn check_liveness(&mut self, on_event: &mut Handler<'_>) -> Result<ControlFlow<()>, BusError> {
+        self.last_liveness = Some(Instant::now());
+        let mut nodes: Vec<(UniqueNodeId, bool, PeerInfo)> = Vec::new();
+        let mut dead_views = Vec::new();
+        Node::<Svc>::list(&self.config, |state| {
+            match state {
+                NodeState::Alive(view) => {
+                    nodes.push((*view.id(), false, peer_info(view.details())));
+                }
+                NodeState::Dead(view) => {
+                    nodes.push((*view.id(), true, peer_info(view.details())));
+                    dead_views.push(view);
+                }
+                NodeState::Inaccessible(_) | NodeState::Undefined(_) => {}
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| BusError::Liveness {
+            domain: self.domain.name().to_owned(),
+            reason: format!("{e:?}"),
+        })?;
+
+        let mut flow = ControlFlow::Continue(());
+        for (topic, port) in self.ports.iter_mut().enumerate() {
+            let stats = &mut self.stats[topic];
+            let mut current: Vec<(UniquePublisherId, UniqueNodeId)> = Vec::new();
+            port.service.dynamic_config().list_publishers(|details| {
+                current.push((details.publisher_id, details.node_id));
+                CallbackProgression::Continue
+            });
+            for &(publisher_id, node_id) in &current {
+                if port.known.iter().any(|k| k.publisher_id == publisher_id) {
+                    continue;
+                }
+                let peer = nodes
+                    .iter()
+                    .find(|(id, _, _)| *id == node_id)
+                    .map(|(_, _, peer)| peer.clone())
+                    .unwrap_or_default();
+                tracing::debug!(topic = %stats.topic, node = %peer.node_name, "bus publisher joined");
+                port.known.push(KnownPublisher {
+                    publisher_id,
+                    node_id,
+                    peer: peer.clone(),
+                });
+                flow = on_event(BusEvent::PublisherJoined { topic, peer });
+            }
+            let mut kept = Vec::with_capacity(port.known.len());
+            for known in port.known.drain(..) {
+                let dead = nodes
+                    .iter()
+                    .any(|(id, dead, _)| *id == known.node_id && *dead);
+                let connected = current.iter().any(|(id, _)| *id == known.publisher_id);
+                if dead {
+                    tracing::warn!(topic = %stats.topic, node = %known.peer.node_name,
+                        pid = ?known.peer.pid, "bus publisher process died");
+                    stats.publishers_died += 1;
+                    port.tracker.forget(known.publisher_id);
+                    flow = on_event(BusEvent::PublisherDied {
+                        topic,
+                        peer: known.peer,
+                    });
+                } else if !connected {
+                    tracing::debug!(topic = %stats.topic, node = %known.peer.node_name, "bus publisher left");
+                    port.tracker.forget(known.publisher_id);
+                    flow = on_event(BusEvent::PublisherLeft {
+                        topic,
+                        peer: known.peer,
+                    });
+                } else {
+                    kept.push(known);
+                }
+            }
+            port.known = kept;
+            stats.publishers_alive = port.known.len();
+        }
+
+        for view in dead_views {
+            let node = peer_info(view.details()).node_name;
+            if let Err(e) = view.try_remove_stale_resources() {
+                tracing::warn!(domain = %self.domain.name(), node = %node,
+                    "cannot remove the stale bus resources of a dead node: {e:?}");
+            }
+        }
+        Ok(flow)
+    }
+}
+
+fn step(
+    wake: &Wake,
+    state: &mut ReceiverState,
+    on_event: &mut Handler<'_>,
+) -> Result<(usize, ControlFlow<()>), BusError> {
+    let hello = wake.consume(&state.domain)?;
+    let (n, flow) = state.drain(on_event)?;
+    if hello {
+        wake.acknowledge(&state.domain)?;
+    }
+    if flow.is_break() || !(hello || state.liveness_due()) {
+        return Ok((n, flow));
+    }
+    Ok((n, state.check_liveness(on_event)?))
+}
+
+fn peer_info(details: &Option<iceoryx2::node::NodeDetails>) -> PeerInfo {
+    match details {
+        Some(d) => PeerInfo {
+            node_name: d.name().as_str().to_owned(),
+            pid: Some(d.process_id().value()),
+        },
+        None => PeerInfo::default(),
+    }
+}
+
+/// A receiver of many topics. Samples are handed to the handler straight out of shared memory, as
+/// `&[u8]` borrowed from the sample, which is released when the handler returns.
+#[derive(Debug)]
+pub struct IoxReceiver {
+    wake: Wake,
+    state: ReceiverState,
+}
+
+impl IoxReceiver {
+    fn wait_err(&self, reason: String) -> BusError {
+        BusError::Wait {
+            domain: self.state.domain.name().to_owned(),
+            reason,
+        }
+    }
+
+    /// Consumes pending wake-ups, drains all topics (which attaches new publishers), acknowledges new
+    /// publishers and checks liveness when one said hello or a check is due.
+    fn step(&mut self, on_event: &mut Handler<'_>) -> Result<(usize, ControlFlow<()>), BusError> {
+        step(&self.wake, &mut self.state, on_event)
+    }
+}
+
+impl Receiver for IoxReceiver {
+    fn topics(&self) -> &[TopicSpec] {
+        &self.state.specs
+    }
+
+    fn poll<F: FnMut(BusEvent<'_>)>(&mut self, mut on_event: F) -> Result<usize, BusError> {
+        let mut handler = |e: BusEvent<'_>| {
+            on_event(e);
+            ControlFlow::Continue(())
+        };
+        Ok(self.step(&mut handler)?.0)
+    }
+
+    fn wait<F: FnMut(BusEvent<'_>)>(
+        &mut self,
+        timeout: Duration,
+        mut on_event: F,
+    ) -> Result<usize, BusError> {
+        let mut handler = |e: BusEvent<'_>| {
+            on_event(e);
+            ControlFlow::Continue(())
+        };
+        let (n, _) = self.step(&mut handler)?;
+        if n > 0 {
+            return Ok(n);
+        }
+        let until_liveness = self
+            .state
+            .last_liveness
+            .map(|t| self.state.liveness_interval.saturating_sub(t.elapsed()))
+            .unwrap_or(Duration::ZERO);
+        let timeout = timeout.min(until_liveness.max(Duration::from_millis(1)));
+        {
+            let waitset = WaitSetBuilder::new()
+                .signal_handling_mode(SignalHandlingMode::Disabled)
+                .create::<Svc>()
+                .map_err(|e| self.wait_err(format!("{e:?}")))?;
+            let _guard = waitset
+                .attach_notification(&self.wake.listener)
+                .map_err(|e| self.wait_err(format!("{e:?}")))?;
+            waitset
+                .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
+                .map_err(|e| self.wait_err(format!("{e:?}")))?;
+        }
+        Ok(self.step(&mut handler)?.0)
+    }
+
+    fn run<F: FnMut(BusEvent<'_>) -> ControlFlow<()>>(
+        &mut self,
+        mut on_event: F,
+    ) -> Result<RunEnd, BusError> {
+        let domain = self.state.domain.name().to_owned();
+        let wait_err = |reason: String| BusError::Wait {
+            domain: domain.clone(),
+            reason,
+        };
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(|e| wait_err(format!("{e:?}")))?;
+        let wake_guard = waitset
+            .attach_notification(&self.wake.listener)
+            .map_err(|e| wait_err(format!("{e:?}")))?;
+        let tick_guard = waitset
+            .attach_interval(self.state.liveness_interval)
+            .map_err(|e| wait_err(format!("{e:?}")))?;
+
+        // Samples queued before the wait started would not raise a new wake-up.
+        self.state.last_liveness = None;
+        if step(&self.wake, &mut self.state, &mut on_event)?
+            .1
+            .is_break()
+        {
+            return Ok(RunEnd::Stopped);
+        }
+
+        let mut failure: Option<BusError> = None;
+        let wake = &self.wake;
+        let state = &mut self.state;
+        let outcome = waitset.wait_and_process(|id| {
+            let mut run_step = || -> Result<ControlFlow<()>, BusError> {
+                let mut flow = ControlFlow::Continue(());
+                if id.has_event_from(&wake_guard) {
+                    flow = step(wake, state, &mut on_event)?.1;
+                }
+                if flow.is_continue() && id.has_event_from(&tick_guard) {
+                    state.last_liveness = None;
+                    flow = step(wake, state, &mut on_event)?.1;
+                    if flow.is_continue() {
+                        flow = on_event(BusEvent::Tick);
+                    }
+                }
+                Ok(flow)
+            };
+            match run_step() {
+                Ok(ControlFlow::Continue(())) => CallbackProgression::Continue,
+                Ok(ControlFlow::Break(())) => CallbackProgression::Stop,
+                Err(e) => {
+                    failure = Some(e);
+                    CallbackProgression::Stop
+                }
+            }
+        });
+        if let Some(e) = failure {
+            return Err(e);
+        }
+        match outcome.map_err(|e| wait_err(format!("{e:?}")))? {
+            WaitSetRunResult::StopRequest | WaitSetRunResult::AllEventsHandled => {
+                Ok(RunEnd::Stopped)
+            }
+            WaitSetRunResult::Interrupt => Ok(RunEnd::Interrupted),
+            WaitSetRunResult::TerminationRequest => Ok(RunEnd::TerminationRequested),
+        }
+    }
+
+    fn check_liveness<F: FnMut(BusEvent<'_>)>(&mut self, mut on_event: F) -> Result<(), BusError> {
+        let mut handler = |e: BusEvent<'_>| {
+            on_event(e);
+            ControlFlow::Continue(())
+        };
+        // Deliver what the dying publishers sent before their resources are removed.
+        self.state.last_liveness = None;
+        let _ = self.step(&mut handler)?;
+        Ok(())
+    }
+
+    fn stats(&self) -> &[TopicStats] {
+        &self.state.stats
+    }
+}

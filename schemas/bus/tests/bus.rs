@@ -1,0 +1,621 @@
+//! Integration tests of the flexrec bus over iceoryx2: across processes, drop accounting, liveness, domains.
+//!
+//! Tests that need a second process start this test binary again with `FLEXREC_BUS_TEST_ROLE` set and only
+//! the `peer_process_entry` test selected; that test then plays the requested publisher role.
+
+use std::ops::ControlFlow;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail, ensure};
+use flexrec_bus::{
+    BusDomain, BusError, BusEvent, IoxReceiver, IoxTransport, Publisher, QosClass, Receiver,
+    SampleHeader, SampleTimes, TopicSpec, Transport,
+};
+
+const ROLE_ENV: &str = "FLEXREC_BUS_TEST_ROLE";
+const FRAME_TOPIC: &str = "/kinect_0/color/image_raw";
+const TICK_TOPIC: &str = "/kinect_0/heartbeat";
+const MAX_FRAME: usize = 3 * 1024 * 1024;
+
+fn unique_domain(test: &str) -> BusDomain {
+    static N: AtomicU32 = AtomicU32::new(0);
+    let n = N.fetch_add(1, Ordering::Relaxed);
+    BusDomain::new(&format!("t{}_{n}_{test}", std::process::id())).unwrap()
+}
+
+fn frame_topic() -> TopicSpec {
+    TopicSpec::new(FRAME_TOPIC, QosClass::Reliable { depth: 4 })
+        .unwrap()
+        .initial_max_len(64 * 1024)
+}
+
+fn tick_topic() -> TopicSpec {
+    TopicSpec::new(TICK_TOPIC, QosClass::BestEffort { depth: 8 }).unwrap()
+}
+
+/// Payload length of sample `seq` in the cross-process stream: small, medium and frame-sized samples,
+/// including empty ones and the 3 MiB maximum.
+fn frame_len(seq: u64) -> usize {
+    match seq % 10 {
+        0 => 0,
+        1 => 1,
+        2 => MAX_FRAME,
+        3 => 1280 * 720 * 3,
+        4 => 1_500_000,
+        _ => ((seq * 7919 * 131) % 1_600_000) as usize,
+    }
+}
+
+fn frame_byte(seq: u64, i: usize) -> u8 {
+    (seq as usize)
+        .wrapping_mul(31)
+        .wrapping_add(i)
+        .wrapping_mul(2654435761) as u8
+        ^ (i >> 8) as u8
+}
+
+fn frame_times(seq: u64) -> SampleTimes {
+    let t = SampleTimes::device(seq as i64 * 1000 - 5).with_user_flags(seq as u16);
+    if seq.is_multiple_of(2) {
+        t.with_log_time(seq as i64 * 7)
+    } else {
+        t
+    }
+}
+
+fn spawn_peer(role: &str) -> anyhow::Result<Child> {
+    Command::new(std::env::current_exe()?)
+        .args([
+            "--exact",
+            "peer_process_entry",
+            "--nocapture",
+            "--test-threads=1",
+        ])
+        .env(ROLE_ENV, role)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .context("spawning the peer process")
+}
+
+fn wait_for_receiver(publisher: &impl Publisher) -> anyhow::Result<()> {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while publisher.receivers() == 0 {
+        ensure!(Instant::now() < deadline, "no receiver connected");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    Ok(())
+}
+
+/// The publisher roles of the peer process.
+fn run_role(role: &str) -> anyhow::Result<()> {
+    let parts: Vec<&str> = role.split(':').collect();
+    match parts.as_slice() {
+        ["frames", domain, count] => {
+            let transport = IoxTransport::new(&BusDomain::new(domain)?, "kinect_0")?;
+            let mut publisher = transport.publisher(&frame_topic())?;
+            wait_for_receiver(&publisher)?;
+            let count: u64 = count.parse()?;
+            let mut scratch = Vec::with_capacity(MAX_FRAME);
+            for seq in 0..count {
+                let len = frame_len(seq);
+                // All three publish paths, in turn.
+                let sent = match seq % 3 {
+                    0 => publisher.publish_with(len, frame_times(seq), |buf| {
+                        for (i, b) in buf.iter_mut().enumerate() {
+                            *b = frame_byte(seq, i);
+                        }
+                    })?,
+                    1 => {
+                        scratch.clear();
+                        scratch.extend((0..len).map(|i| frame_byte(seq, i)));
+                        publisher.publish_bytes(&scratch, frame_times(seq))?
+                    }
+                    _ => publisher.publish_with_writer(len + 4096, frame_times(seq), |w| {
+                        use std::io::Write;
+                        scratch.clear();
+                        scratch.extend((0..len).map(|i| frame_byte(seq, i)));
+                        for chunk in scratch.chunks(10_000) {
+                            w.write_all(chunk)?;
+                        }
+                        Ok(())
+                    })?,
+                };
+                ensure!(sent == seq, "publisher returned seq {sent}, expected {seq}");
+            }
+            Ok(())
+        }
+        ["ticks_forever", domain] => {
+            let transport = IoxTransport::new(&BusDomain::new(domain)?, "kinect_0")?;
+            let mut publisher = transport.publisher(&tick_topic())?;
+            for seq in 0.. {
+                publisher.publish_bytes(&u64::to_le_bytes(seq), SampleTimes::device(seq as i64))?;
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            Ok(())
+        }
+        _ => bail!("unknown role {role:?}"),
+    }
+}
+
+#[test]
+fn peer_process_entry() {
+    // Without the role variable this is the ordinary test run: the role is played only in peer processes.
+    if let Ok(role) = std::env::var(ROLE_ENV)
+        && let Err(e) = run_role(&role)
+    {
+        eprintln!("peer role {role:?} failed: {e:#}");
+        std::process::exit(2);
+    }
+}
+
+#[test]
+fn cross_process_samples_arrive_intact() -> anyhow::Result<()> {
+    let domain = unique_domain("frames");
+    let transport = IoxTransport::new(&domain, "writer")?;
+    let mut receiver = transport.receiver(&[frame_topic()])?;
+    const COUNT: u64 = 120;
+    let mut child = spawn_peer(&format!("frames:{}:{COUNT}", domain.name()))?;
+
+    let mut next = 0u64;
+    let mut failures = Vec::new();
+    let (mut joined, mut left, mut died) = (Vec::new(), Vec::new(), 0);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while next < COUNT && Instant::now() < deadline {
+        receiver.wait(Duration::from_millis(100), |event| match event {
+            BusEvent::Sample {
+                topic,
+                header,
+                payload,
+            } => {
+                let expected_header = SampleHeader {
+                    payload_len: frame_len(next) as u64,
+                    ..frame_times(next)
+                        .with_user_flags(next as u16)
+                        .header_for_test(next)
+                };
+                if topic != 0 || header != expected_header {
+                    failures.push(format!(
+                        "seq {next}: header {header:?}, expected {expected_header:?}"
+                    ));
+                }
+                let len_ok = payload.len() == frame_len(next);
+                let bytes_ok = payload
+                    .iter()
+                    .enumerate()
+                    .all(|(i, b)| *b == frame_byte(next, i));
+                if !len_ok || !bytes_ok {
+                    failures.push(format!(
+                        "seq {next}: payload of {} bytes differs",
+                        payload.len()
+                    ));
+                }
+                next += 1;
+            }
+            BusEvent::PublisherJoined { peer, .. } => joined.push(peer),
+            BusEvent::PublisherLeft { peer, .. } => left.push(peer),
+            BusEvent::PublisherDied { .. } => died += 1,
+            BusEvent::Tick => {}
+        })?;
+    }
+    let status = child.wait()?;
+    ensure!(status.success(), "peer failed: {status}");
+    ensure!(failures.is_empty(), "{failures:#?}");
+    ensure!(next == COUNT, "received {next} of {COUNT} samples");
+
+    // The publisher left when the peer exited; the receiver notices on its next liveness check.
+    receiver.check_liveness(|event| match event {
+        BusEvent::PublisherJoined { peer, .. } => joined.push(peer),
+        BusEvent::PublisherLeft { peer, .. } => left.push(peer),
+        BusEvent::PublisherDied { .. } => died += 1,
+        _ => {}
+    })?;
+    ensure!(
+        joined.len() == 1 && joined[0].node_name == "kinect_0",
+        "joined: {joined:?}"
+    );
+    ensure!(
+        joined[0].pid == Some(child.id() as i32),
+        "joined: {joined:?}"
+    );
+    ensure!(left == joined && died == 0, "left {left:?}, died {died}");
+
+    let stats = &receiver.stats()[0];
+    assert_eq!(stats.topic, FRAME_TOPIC);
+    assert_eq!(stats.received, COUNT);
+    assert_eq!(stats.published_seen, COUNT);
+    assert_eq!(
+        (stats.gaps, stats.missed_at_start, stats.dropped()),
+        (0, 0, 0)
+    );
+    let bytes: u64 = (0..COUNT).map(|s| frame_len(s) as u64).sum();
+    assert_eq!(stats.bytes, bytes);
+    assert_eq!(stats.publishers_alive, 0);
+    Ok(())
+}
+
+/// Rebuilds the header the publisher stamps, from the same times (the crate builds it privately).
+trait HeaderForTest {
+    fn header_for_test(&self, seq: u64) -> SampleHeader;
+}
+
+impl HeaderForTest for SampleTimes {
+    fn header_for_test(&self, seq: u64) -> SampleHeader {
+        SampleHeader {
+            seq,
+            device_time_ns: self.device_time_ns,
+            log_time_ns: self.log_time_ns.unwrap_or(0),
+            payload_len: 0,
+            flags: (u32::from(self.user_flags) << 16)
+                | (u32::from(self.log_time_ns.is_some()) * flexrec_bus::FLAG_LOG_TIME_VALID),
+            reserved: 0,
+        }
+    }
+}
+
+#[test]
+fn reliable_stream_with_slow_receiver_loses_nothing() -> anyhow::Result<()> {
+    let domain = unique_domain("reliable");
+    let spec = TopicSpec::new("/ur5/joint_states", QosClass::Reliable { depth: 8 })?;
+    let writer = IoxTransport::new(&domain, "writer")?;
+    let mut receiver = writer.receiver(std::slice::from_ref(&spec))?;
+    let device = IoxTransport::new(&domain, "ur5")?;
+    let mut publisher = device.publisher(&spec)?;
+    const COUNT: u64 = 300;
+    let sender = std::thread::Builder::new()
+        .name("ur5-publisher".into())
+        .spawn(move || -> Result<(u64, Duration), BusError> {
+            let start = Instant::now();
+            for seq in 0..COUNT {
+                publisher.publish_bytes(&seq.to_le_bytes(), SampleTimes::device(seq as i64))?;
+            }
+            Ok((publisher.stats().published, start.elapsed()))
+        })?;
+
+    let mut seqs = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while (seqs.len() as u64) < COUNT && Instant::now() < deadline {
+        receiver.wait(Duration::from_millis(100), |event| {
+            if let BusEvent::Sample {
+                header, payload, ..
+            } = event
+            {
+                // A slow consumer: 1 ms per sample, far slower than the publisher.
+                std::thread::sleep(Duration::from_millis(1));
+                assert_eq!(payload, header.seq.to_le_bytes());
+                seqs.push(header.seq);
+            }
+        })?;
+    }
+    let (published, send_time) = sender.join().expect("publisher thread panicked")?;
+    assert_eq!(published, COUNT);
+    assert_eq!(seqs, (0..COUNT).collect::<Vec<_>>());
+    let stats = &receiver.stats()[0];
+    assert_eq!((stats.received, stats.dropped()), (COUNT, 0));
+    // The publisher was held back by the full queue rather than dropping: it could not finish before the
+    // receiver had taken all but `depth` samples at 1 ms each.
+    assert!(
+        send_time >= Duration::from_millis(COUNT - 8 - 20),
+        "publisher finished in {send_time:?}: it did not wait for the receiver"
+    );
+    Ok(())
+}
+
+#[test]
+fn best_effort_stream_with_stalled_receiver_counts_drops_exactly() -> anyhow::Result<()> {
+    let domain = unique_domain("besteffort");
+    let spec = TopicSpec::new(
+        "/kinect_1/depth/image_raw",
+        QosClass::BestEffort { depth: 4 },
+    )?
+    .initial_max_len(1024);
+    let writer = IoxTransport::new(&domain, "writer")?;
+    let mut receiver = writer.receiver(std::slice::from_ref(&spec))?;
+    let device = IoxTransport::new(&domain, "kinect_1")?;
+    let mut publisher = device.publisher(&spec)?;
+
+    let mut got = Vec::new();
+    let take = |receiver: &mut IoxReceiver, got: &mut Vec<u64>| -> anyhow::Result<()> {
+        receiver.poll(|event| {
+            if let BusEvent::Sample { header, .. } = event {
+                got.push(header.seq);
+            }
+        })?;
+        Ok(())
+    };
+    publisher.publish_bytes(&[1; 1000], SampleTimes::device(0))?;
+    take(&mut receiver, &mut got)?;
+    assert_eq!(got, [0]);
+
+    // The receiver stalls while the camera keeps going; the camera must never block.
+    const MORE: u64 = 250;
+    for i in 1..=MORE {
+        publisher.publish_with(1000, SampleTimes::device(i as i64), |buf| buf.fill(i as u8))?;
+    }
+    take(&mut receiver, &mut got)?;
+    assert_eq!(
+        got,
+        [0, MORE - 3, MORE - 2, MORE - 1, MORE],
+        "the newest 4 survive"
+    );
+
+    let published = publisher.stats().published;
+    let stats = &receiver.stats()[0];
+    assert_eq!(published, MORE + 1);
+    assert_eq!(stats.published_seen, published);
+    assert_eq!(stats.received, 5);
+    assert_eq!(stats.dropped(), published - stats.received);
+    assert_eq!(
+        (stats.gaps, stats.gap_events, stats.missed_at_start),
+        (MORE - 4, 1, 0)
+    );
+    assert_eq!(stats.queue_capacity, 4);
+    assert_eq!(stats.queue_high_water, 4);
+    Ok(())
+}
+
+#[test]
+fn killed_publisher_process_is_reported_dead() -> anyhow::Result<()> {
+    let domain = unique_domain("kill");
+    let transport =
+        IoxTransport::new(&domain, "writer")?.liveness_interval(Duration::from_millis(50));
+    let mut receiver = transport.receiver(&[tick_topic()])?;
+    let mut child = spawn_peer(&format!("ticks_forever:{}", domain.name()))?;
+    let pid = child.id() as i32;
+
+    let mut samples = 0u64;
+    let mut joined = None;
+    let mut died = None;
+    let mut killed_at = None;
+    let start = Instant::now();
+    let end = receiver.run(|event| {
+        match event {
+            BusEvent::Sample {
+                payload, header, ..
+            } => {
+                assert_eq!(payload, header.seq.to_le_bytes());
+                samples += 1;
+            }
+            BusEvent::PublisherJoined { peer, .. } => joined = Some(peer),
+            BusEvent::PublisherDied { topic, peer } => {
+                assert_eq!(topic, 0);
+                died = Some(peer);
+                return ControlFlow::Break(());
+            }
+            _ => {}
+        }
+        if samples >= 20 && killed_at.is_none() {
+            child.kill().expect("killing the peer");
+            killed_at = Some(Instant::now());
+        }
+        if start.elapsed() > Duration::from_secs(30) {
+            return ControlFlow::Break(());
+        }
+        ControlFlow::Continue(())
+    })?;
+    let _ = child.wait();
+    assert_eq!(end, flexrec_bus::RunEnd::Stopped);
+    let joined = joined.context("publisher never reported as joined")?;
+    let died = died.context("publisher death never reported")?;
+    assert_eq!(joined.node_name, "kinect_0");
+    assert_eq!(died.node_name, "kinect_0");
+    assert_eq!(died.pid, Some(pid));
+    let latency = killed_at.expect("killed").elapsed();
+    assert!(
+        latency < Duration::from_secs(5),
+        "death noticed after {latency:?}"
+    );
+    let stats = &receiver.stats()[0];
+    assert_eq!((stats.publishers_died, stats.publishers_alive), (1, 0));
+    assert!(stats.received >= 20);
+    Ok(())
+}
+
+#[test]
+fn sessions_with_different_domains_do_not_see_each_other() -> anyhow::Result<()> {
+    let a = unique_domain("iso_a");
+    let b = unique_domain("iso_b");
+    let spec = tick_topic();
+    let writer_a = IoxTransport::new(&a, "writer")?;
+    let writer_b = IoxTransport::new(&b, "writer")?;
+    let mut recv_a = writer_a.receiver(std::slice::from_ref(&spec))?;
+    let mut recv_b = writer_b.receiver(std::slice::from_ref(&spec))?;
+    let device_a = IoxTransport::new(&a, "kinect_0")?;
+    let mut publisher = device_a.publisher(&spec)?;
+    assert_eq!(
+        publisher.receivers(),
+        1,
+        "only domain a's receiver is connected"
+    );
+    for seq in 0..6u64 {
+        publisher.publish_bytes(&seq.to_le_bytes(), SampleTimes::device(0))?;
+    }
+    let (mut got_a, mut got_b, mut events_b) = (0, 0, 0);
+    for _ in 0..3 {
+        recv_a.wait(Duration::from_millis(50), |e| {
+            if matches!(e, BusEvent::Sample { .. }) {
+                got_a += 1
+            }
+        })?;
+        recv_b.wait(Duration::from_millis(50), |_| events_b += 1)?;
+    }
+    recv_b.check_liveness(|_| events_b += 1)?;
+    got_b += recv_b.stats()[0].received;
+    assert_eq!(got_a, 6);
+    assert_eq!((got_b, events_b), (0, 0));
+    assert_eq!(recv_a.stats()[0].publishers_alive, 1);
+    assert_eq!(recv_b.stats()[0].publishers_alive, 0);
+    Ok(())
+}
+
+/// CPU time of the calling thread, from /proc (utime + stime, in clock ticks of normally 10 ms).
+fn thread_cpu_ticks() -> anyhow::Result<u64> {
+    let stat = std::fs::read_to_string("/proc/thread-self/stat")?;
+    let after_comm = stat.rsplit_once(')').context("stat format")?.1;
+    let fields: Vec<&str> = after_comm.split_whitespace().collect();
+    // Fields after the command name start at field 3 (state); utime is field 14, stime 15.
+    Ok(fields[11].parse::<u64>()? + fields[12].parse::<u64>()?)
+}
+
+#[test]
+fn idle_receiver_sleeps_instead_of_spinning() -> anyhow::Result<()> {
+    let domain = unique_domain("idle");
+    let transport =
+        IoxTransport::new(&domain, "writer")?.liveness_interval(Duration::from_millis(100));
+    let mut receiver = transport.receiver(&[frame_topic(), tick_topic()])?;
+    let before = thread_cpu_ticks()?;
+    let start = Instant::now();
+    let mut ticks = 0;
+    receiver.run(|event| {
+        if matches!(event, BusEvent::Tick) {
+            ticks += 1;
+        }
+        if start.elapsed() >= Duration::from_secs(2) {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    })?;
+    let used = thread_cpu_ticks()? - before;
+    assert!(ticks >= 10, "only {ticks} liveness ticks in 2 s");
+    // A spinning loop would use about 200 ticks in 2 s; a sleeping one rounds to 0-2.
+    assert!(used <= 4, "idle receiver used {used} CPU ticks in 2 s");
+    Ok(())
+}
+
+#[test]
+fn writer_errors_send_nothing_and_name_the_topic() -> anyhow::Result<()> {
+    let domain = unique_domain("werr");
+    let spec = tick_topic();
+    let writer = IoxTransport::new(&domain, "writer")?;
+    let mut receiver = writer.receiver(std::slice::from_ref(&spec))?;
+    let device = IoxTransport::new(&domain, "dev")?;
+    let mut publisher = device.publisher(&spec)?;
+    let err = publisher
+        .publish_with_writer(8, SampleTimes::device(0), |w| {
+            use std::io::Write;
+            w.write_all(&[0; 20])
+        })
+        .unwrap_err();
+    assert!(
+        matches!(err, BusError::Serialize { max_len: 8, .. }),
+        "{err:?}"
+    );
+    assert!(err.to_string().contains(TICK_TOPIC), "{err}");
+    // In-place serialisation of fewer bytes than loaned carries exactly the bytes written.
+    let seq = publisher.publish_with_writer(64, SampleTimes::device(0), |w| {
+        use std::io::Write;
+        w.write_all(b"cdr")
+    })?;
+    assert_eq!(seq, 0, "the failed sample consumed no sequence number");
+    let mut payloads = Vec::new();
+    receiver.wait(Duration::from_millis(500), |e| {
+        if let BusEvent::Sample { payload, .. } = e {
+            payloads.push(payload.to_vec());
+        }
+    })?;
+    assert_eq!(payloads, [b"cdr".to_vec()]);
+    Ok(())
+}
+
+#[test]
+fn mismatched_qos_on_one_topic_is_a_typed_error() -> anyhow::Result<()> {
+    let domain = unique_domain("qos");
+    let writer = IoxTransport::new(&domain, "writer")?;
+    let _receiver = writer.receiver(&[TopicSpec::new(
+        "/ati/wrench",
+        QosClass::Reliable { depth: 16 },
+    )?])?;
+    let device = IoxTransport::new(&domain, "ati")?;
+    let err = device
+        .publisher(&TopicSpec::new(
+            "/ati/wrench",
+            QosClass::BestEffort { depth: 16 },
+        )?)
+        .unwrap_err();
+    assert!(matches!(err, BusError::OpenService { .. }), "{err:?}");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("/ati/wrench") && msg.contains("flexrec/ati/wrench"),
+        "{msg}"
+    );
+    Ok(())
+}
+
+#[test]
+fn reliable_publisher_gives_up_on_a_wedged_receiver_after_the_block_timeout() -> anyhow::Result<()>
+{
+    let domain = unique_domain("wedged");
+    let spec = TopicSpec::new("/timecode/ltc", QosClass::Reliable { depth: 2 })?
+        .block_timeout(Duration::from_millis(40));
+    let writer = IoxTransport::new(&domain, "writer")?;
+    let mut receiver = writer.receiver(std::slice::from_ref(&spec))?;
+    let device = IoxTransport::new(&domain, "ltc")?;
+    let mut publisher = device.publisher(&spec)?;
+    // A receiver connects to a new publisher on its next drain; before that a publisher cannot block on it.
+    receiver.poll(|_| {})?;
+    let start = Instant::now();
+    for seq in 0..5u64 {
+        publisher.publish_bytes(&seq.to_le_bytes(), SampleTimes::device(0))?;
+    }
+    let blocked = start.elapsed();
+    // Two fit the queue; the next three each waited the block timeout, then were given up.
+    assert_eq!(publisher.stats().delivery_timeouts, 3);
+    assert!(blocked >= Duration::from_millis(3 * 40), "{blocked:?}");
+    let mut seqs = Vec::new();
+    receiver.poll(|e| {
+        if let BusEvent::Sample { header, .. } = e {
+            seqs.push(header.seq)
+        }
+    })?;
+    publisher.publish_bytes(&5u64.to_le_bytes(), SampleTimes::device(0))?;
+    receiver.wait(Duration::from_millis(500), |e| {
+        if let BusEvent::Sample { header, .. } = e {
+            seqs.push(header.seq)
+        }
+    })?;
+    assert_eq!(seqs, [0, 1, 5]);
+    let stats = &receiver.stats()[0];
+    assert_eq!((stats.gaps, stats.dropped()), (3, 3));
+    Ok(())
+}
+
+#[test]
+fn reliable_publisher_starting_at_full_speed_loses_nothing() -> anyhow::Result<()> {
+    let domain = unique_domain("startup");
+    let spec = TopicSpec::new("/ur5/wrench", QosClass::Reliable { depth: 2 })?;
+    let writer = IoxTransport::new(&domain, "writer")?;
+    let mut receiver = writer.receiver(std::slice::from_ref(&spec))?;
+    const COUNT: u64 = 200;
+    let receiving = std::thread::Builder::new()
+        .name("bus-receiver".into())
+        .spawn(move || -> Result<Vec<u64>, BusError> {
+            let mut seqs = Vec::new();
+            let start = Instant::now();
+            receiver.run(|event| {
+                if let BusEvent::Sample { header, .. } = event {
+                    seqs.push(header.seq);
+                }
+                if seqs.len() as u64 == COUNT || start.elapsed() > Duration::from_secs(20) {
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                }
+            })?;
+            Ok(seqs)
+        })?;
+    // The receiver has not attached to this publisher yet; creating it waits for the attach, so sending
+    // at full speed right away must not overflow the two-sample queue.
+    std::thread::sleep(Duration::from_millis(50));
+    let device = IoxTransport::new(&domain, "ur5")?;
+    let mut publisher = device.publisher(&spec)?;
+    for seq in 0..COUNT {
+        publisher.publish_bytes(&seq.to_le_bytes(), SampleTimes::device(0))?;
+    }
+    let seqs = receiving.join().expect("receiver thread panicked")?;
+    assert_eq!(seqs, (0..COUNT).collect::<Vec<_>>());
+    assert_eq!(publisher.stats().delivery_timeouts, 0);
+    Ok(())
+}

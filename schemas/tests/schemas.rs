@@ -1,0 +1,349 @@
+//! The file format: golden CDR bytes, ROS 2 schema text, and MCAP writing and reading.
+
+use flexrec_schemas::builtin_interfaces::Time;
+use flexrec_schemas::geometry_msgs::{
+    Point, PointStamped, Quaternion, Transform, TransformStamped, Vector3,
+};
+use flexrec_schemas::mcap_io::{
+    Attachment, Compression, FileEvent, McapReader, McapWriter, Qos, ReadFilter, WriterOptions,
+};
+use flexrec_schemas::std_msgs::Header;
+use flexrec_schemas::summary::FileSummary;
+use flexrec_schemas::tf2_msgs::TFMessage;
+use flexrec_schemas::{Error, RosMessage, cdr, registry};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+fn f64s(values: &[f64]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+#[test]
+fn golden_time() {
+    let bytes = cdr::encode(&Time { sec: 1, nanosec: 2 }).unwrap();
+    assert_eq!(bytes, [0, 1, 0, 0, 1, 0, 0, 0, 2, 0, 0, 0]);
+}
+
+#[test]
+fn golden_point_stamped_pads_doubles_to_eight_bytes_after_the_header() {
+    let msg = PointStamped {
+        header: Header {
+            stamp: Time { sec: 1, nanosec: 2 },
+            frame_id: "w".into(),
+        },
+        point: Point {
+            x: 1.0,
+            y: 2.0,
+            z: 3.0,
+        },
+    };
+    let mut expected = vec![
+        0, 1, 0, 0, 1, 0, 0, 0, 2, 0, 0, 0, 2, 0, 0, 0, b'w', 0, 0, 0,
+    ];
+    expected.extend(f64s(&[1.0, 2.0, 3.0]));
+    assert_eq!(cdr::encode(&msg).unwrap(), expected);
+}
+
+#[test]
+fn golden_tf_message_sequence_of_structs() {
+    let msg = TFMessage {
+        transforms: vec![TransformStamped {
+            header: Header {
+                stamp: Time { sec: 5, nanosec: 6 },
+                frame_id: "a".into(),
+            },
+            child_frame_id: "b".into(),
+            transform: Transform {
+                translation: Vector3 {
+                    x: 1.0,
+                    y: 2.0,
+                    z: 3.0,
+                },
+                rotation: Quaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w: 1.0,
+                },
+            },
+        }],
+    };
+    let mut expected = vec![0, 1, 0, 0];
+    expected.extend([1, 0, 0, 0, 5, 0, 0, 0, 6, 0, 0, 0, 2, 0, 0, 0, b'a', 0]);
+    expected.extend([0, 0, 2, 0, 0, 0, b'b', 0, 0, 0, 0, 0, 0, 0]);
+    expected.extend(f64s(&[1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0]));
+    let bytes = cdr::encode(&msg).unwrap();
+    assert_eq!(bytes.len(), 4 + 88);
+    assert_eq!(bytes, expected);
+    assert_eq!(cdr::decode::<TFMessage>(&bytes).unwrap(), msg);
+}
+
+#[test]
+fn big_endian_payloads_decode_too() {
+    let be = [0u8, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 2];
+    assert_eq!(
+        cdr::decode::<Time>(&be).unwrap(),
+        Time { sec: 1, nanosec: 2 }
+    );
+}
+
+#[test]
+fn bad_payloads_get_clear_errors() {
+    assert!(matches!(
+        cdr::decode::<Time>(&[0, 1]),
+        Err(Error::CdrTooShort { len: 2 })
+    ));
+    assert!(matches!(
+        cdr::decode::<Time>(&[0, 2, 0, 0, 1, 0, 0, 0, 2, 0, 0, 0]),
+        Err(Error::CdrEncapsulation { kind: 2 })
+    ));
+    let err = cdr::decode::<PointStamped>(&[0, 1, 0, 0, 1, 0, 0, 0]).unwrap_err();
+    assert!(
+        err.to_string().contains("geometry_msgs/msg/PointStamped"),
+        "{err}"
+    );
+}
+
+#[test]
+fn schema_text_lists_every_dependency_after_a_rule() {
+    let text = registry::schema_text("sensor_msgs/msg/CameraInfo").unwrap();
+    let rule = "=".repeat(80);
+    let blocks: Vec<&str> = text.split(&format!("{rule}\n")).collect();
+    assert!(blocks[0].starts_with("std_msgs/Header header\n"));
+    let deps: Vec<&str> = blocks[1..]
+        .iter()
+        .map(|b| b.lines().next().unwrap())
+        .collect();
+    assert_eq!(
+        deps,
+        [
+            "MSG: std_msgs/Header",
+            "MSG: builtin_interfaces/Time",
+            "MSG: sensor_msgs/RegionOfInterest"
+        ]
+    );
+    assert!(!text.contains(&"=".repeat(81)));
+    // Constants are not dependencies; transitive ones are listed once.
+    let cloud = registry::schema_text("sensor_msgs/msg/PointCloud2").unwrap();
+    assert_eq!(cloud.matches("MSG: builtin_interfaces/Time").count(), 1);
+    assert!(cloud.contains("MSG: sensor_msgs/PointField\nuint8 INT8    = 1"));
+    let status =
+        registry::schema_text(flexrec_schemas::flexrec_msgs::StreamStatus::TYPE_NAME).unwrap();
+    assert!(status.contains("MSG: flexrec_msgs/StreamCounters"));
+    assert!(matches!(
+        registry::schema_text("nope_msgs/msg/X"),
+        Err(Error::UnknownType(_))
+    ));
+}
+
+fn write_test_file(path: &Path, options: WriterOptions) -> u64 {
+    let mut w = McapWriter::create(path, options).unwrap();
+    let points = w
+        .add_topic::<PointStamped>("/points", Qos::Reliable)
+        .unwrap();
+    let tf = w
+        .add_topic::<TFMessage>("/tf_static", Qos::Latched)
+        .unwrap();
+    assert_eq!(
+        w.add_topic::<PointStamped>("/points", Qos::Reliable)
+            .unwrap()
+            .channel_id(),
+        points.channel_id()
+    );
+    assert!(w.add_topic::<TFMessage>("/points", Qos::Reliable).is_err());
+    w.write(&tf, 1_000, 1_000, &TFMessage::default()).unwrap();
+    let mut values = BTreeMap::new();
+    values.insert("object".to_string(), "sponge".to_string());
+    w.add_metadata("flexrec.session", &values).unwrap();
+    w.attach(&Attachment {
+        name: "calibration.json".into(),
+        media_type: "application/json".into(),
+        log_time_ns: 1,
+        create_time_ns: 2,
+        data: b"{}".to_vec(),
+    })
+    .unwrap();
+    for i in 0..1_000u64 {
+        // Sequence 500 is missing: a gap of one.
+        let seq = if i < 500 { i } else { i + 1 } as u32;
+        let msg = PointStamped {
+            header: Header::new(i as i64, "world"),
+            point: Point {
+                x: i as f64,
+                y: 0.5,
+                z: -1.0,
+            },
+        };
+        w.write_with_sequence(&points, seq, 1_000_000_000 + i * 10_000_000, 42 + i, &msg)
+            .unwrap();
+    }
+    w.finish().unwrap();
+    1_001
+}
+
+#[test]
+fn writer_and_reader_mirror_each_other() {
+    for compression in [Compression::Zstd, Compression::Lz4, Compression::None] {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.mcap");
+        write_test_file(
+            &path,
+            WriterOptions::new()
+                .compression(compression)
+                .chunk_size(4096),
+        );
+        let reader = McapReader::open(&path).unwrap();
+        let typed: Vec<_> = reader
+            .typed::<PointStamped>("/points")
+            .unwrap()
+            .collect::<Result<_, _>>()
+            .unwrap();
+        assert_eq!(typed.len(), 1_000);
+        let (raw, msg) = &typed[700];
+        assert_eq!(msg.point.x, 700.0);
+        assert_eq!(raw.sequence, 701);
+        assert_eq!(raw.log_time_ns, 1_000_000_000 + 700 * 10_000_000);
+        assert_eq!(raw.publish_time_ns, 742);
+        assert_eq!(raw.channel.type_name(), "geometry_msgs/msg/PointStamped");
+        assert!(raw.channel.metadata["offered_qos_profiles"].contains("reliability: 1"));
+        // Decoding as the wrong type names the topic.
+        let err = raw.decode::<TFMessage>().unwrap_err();
+        assert!(err.to_string().contains("/points"), "{err}");
+        // Time range filter: [2 s, 3 s) holds messages 100..200.
+        let window: Vec<_> = reader
+            .messages(
+                ReadFilter::new()
+                    .topics(["/points"])
+                    .start_ns(2_000_000_000)
+                    .end_ns(3_000_000_000),
+            )
+            .unwrap()
+            .collect::<Result<_, _>>()
+            .unwrap();
+        assert_eq!(window.len(), 100);
+        assert_eq!(window[0].log_time_ns, 2_000_000_000);
+    }
+}
+
+#[test]
+fn summary_counts_rates_gaps_metadata_and_attachments() {
+    let dir = tempfile::tempdir().unwrap();
+    for with_summary in [true, false] {
+        let path = dir.path().join(format!("s{with_summary}.mcap"));
+        write_test_file(&path, WriterOptions::new().summary(with_summary));
+        let s = FileSummary::read(&McapReader::open(&path).unwrap(), |_| {}).unwrap();
+        assert_eq!(s.profile, "ros2");
+        assert_eq!(s.message_count, 1_001);
+        let points = s.topic("/points").unwrap();
+        assert_eq!(points.message_count, 1_000);
+        assert_eq!(points.sequence_gaps, 1);
+        assert!((points.rate_hz - 100.0).abs() < 1e-9, "{}", points.rate_hz);
+        assert_eq!(
+            s.topic("/tf_static").unwrap().type_name,
+            "tf2_msgs/msg/TFMessage"
+        );
+        assert_eq!(s.metadata["flexrec.session"]["object"], "sponge");
+        assert_eq!(s.attachments[0].name, "calibration.json");
+        assert!(s.finalized);
+    }
+}
+
+#[test]
+fn truncated_file_says_where_it_breaks_and_recovers() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("full.mcap");
+    write_test_file(&path, WriterOptions::new().chunk_size(8192));
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+
+    let err = FileSummary::read(&McapReader::open(&cut).unwrap(), |_| {}).unwrap_err();
+    let text = err.to_string();
+    assert!(text.contains("cut.mcap"), "{text}");
+    assert!(text.contains("truncated"), "{text}");
+    assert!(text.contains("flexrec recover"), "{text}");
+    let Error::Corrupt {
+        messages, offset, ..
+    } = err
+    else {
+        panic!("{err:?}")
+    };
+    assert!(messages > 300 && messages < 1_001, "{messages}");
+    assert!(offset > 0 && offset <= bytes.len() as u64);
+
+    let fixed = dir.path().join("fixed.mcap");
+    let report = flexrec_schemas::mcap_io::recover(&cut, &fixed, WriterOptions::new()).unwrap();
+    assert_eq!(report.messages, messages);
+    assert!(report.stopped.unwrap().contains("truncated"));
+    let s = FileSummary::read(&McapReader::open(&fixed).unwrap(), |_| {}).unwrap();
+    assert!(s.finalized);
+    assert_eq!(s.message_count, messages);
+    assert_eq!(s.metadata["flexrec.session"]["object"], "sponge");
+}
+
+#[test]
+fn garbage_is_rejected_with_the_file_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("junk.mcap");
+    std::fs::write(&path, b"this is not an mcap file at all").unwrap();
+    let err = McapReader::open(&path).unwrap_err().to_string();
+    assert!(
+        err.contains("junk.mcap") && err.contains("not an MCAP file"),
+        "{err}"
+    );
+    let missing = McapReader::open(dir.path().join("missing.mcap"))
+        .unwrap_err()
+        .to_string();
+    assert!(missing.contains("missing.mcap"), "{missing}");
+
+    // Valid start, corrupted chunk in the middle.
+    let good = dir.path().join("good.mcap");
+    write_test_file(&good, WriterOptions::new().chunk_size(8192));
+    let mut bytes = std::fs::read(&good).unwrap();
+    // Flip bytes across the data section: chunk contents, their CRCs or record lengths.
+    let len = bytes.len();
+    for b in bytes[len / 4..len / 2].iter_mut().step_by(97) {
+        *b ^= 0xA5;
+    }
+    let bad = dir.path().join("flipped.mcap");
+    std::fs::write(&bad, &bytes).unwrap();
+    let reader = McapReader::open(&bad).unwrap();
+    let mut events = reader.events().unwrap();
+    let mut failed = None;
+    for e in &mut events {
+        if let Err(e) = e {
+            failed = Some(e);
+            break;
+        }
+    }
+    let err = failed
+        .expect("a flipped chunk must not read cleanly")
+        .to_string();
+    assert!(
+        err.contains("flipped.mcap") && err.contains("at byte"),
+        "{err}"
+    );
+}
+
+#[test]
+fn events_come_in_file_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("o.mcap");
+    write_test_file(&path, WriterOptions::new());
+    let reader = McapReader::open(&path).unwrap();
+    let kinds: Vec<&str> = reader
+        .events()
+        .unwrap()
+        .map(|e| match e.unwrap() {
+            FileEvent::Header { .. } => "header",
+            FileEvent::Channel(_) => "channel",
+            FileEvent::Message(_) => "message",
+            FileEvent::Metadata { .. } => "metadata",
+            FileEvent::Attachment(_) => "attachment",
+            FileEvent::DataEnd => "end",
+        })
+        .collect();
+    assert_eq!(kinds[0], "header");
+    assert_eq!(kinds.iter().filter(|k| **k == "message").count(), 1_001);
+    assert_eq!(*kinds.last().unwrap(), "end");
+}

@@ -1,0 +1,14 @@
+//! Clock synchronisation: SMPTE linear timecode, host-clock-to-LTC mapping and offline alignment.
+
+pub mod clock;
+pub mod error;
+pub mod ltc;
+pub mod sim;
+pub mod timecode;
+
+pub use clock::{
+    ClockMapping, LinearClockMapping, LtcClock, LtcTimebase, MapperOptions, MappingStatus,
+    Observation, OnlineClockMapper,
+};
+pub use error::{Result, SyncError};
+pub use timecode::{FrameRate, Timecode};
