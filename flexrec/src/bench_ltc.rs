@@ -294,12 +294,12 @@ fn bench(args: &Args, harness: &LibltcHarness) -> anyhow::Result<()> {
         report.duration_s
     );
     println!(
-        "  mapping error: RMS {:.2} us, max {:.2} us over {} queries; {} frames; fit drift {:+.3} ppm, residual RMS {:.1} us, {} rejected as outliers",
+        "  mapping error: RMS {:.2} us, max {:.2} us over {} queries after 2 s warm-up; {} frames; host clock rate error fitted {:+.3} ppm (true +25); residual RMS {:.1} us; {} stamps rejected as outliers",
         report.mapping_rms_ns / 1e3,
         report.mapping_max_ns / 1e3,
         report.queries,
         report.frames,
-        report.status.drift_ppm,
+        -report.status.drift_ppm,
         report.status.residual_rms_ns / 1e3,
         report.status.rejected
     );

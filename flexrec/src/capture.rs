@@ -36,6 +36,9 @@ pub struct PlanArgs {
     /// LTC instant of the session start, ns since the Unix epoch [default: now, to the second].
     #[arg(long)]
     pub ltc_start_ns: Option<i64>,
+    /// Record only the first SECONDS of lab time [default: every sequence to its end].
+    #[arg(long, value_name = "SECONDS")]
+    pub duration: Option<f64>,
 }
 
 /// The protocol on the command line.
@@ -82,6 +85,10 @@ impl PlanArgs {
                 "--kinect-clock-drift-ppm {ppm} is out of range"
             );
             plan.kinect_drift_ppm = ppm;
+        }
+        if let Some(d) = self.duration {
+            anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be a positive number of seconds, got {d}");
+            plan.max_duration_ns = Some((d * 1e9).round() as i64);
         }
         // Validate the plan (object name, clocks) before anything starts.
         plan.worlds()
@@ -236,19 +243,7 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let stats = &report.record.stats;
     println!("wrote {} ({})", out.display(), describe(stats, &out));
-    println!(
-        "{:<40} {:>8} {:>8} {:>6}",
-        "stream", "received", "dropped", "alive"
-    );
-    for s in &stats.streams {
-        println!(
-            "{:<40} {:>8} {:>8} {:>6}",
-            s.topic,
-            s.received,
-            s.transport_dropped + s.writer_dropped,
-            s.alive
-        );
-    }
+    crate::info::show(&out)?;
     for (device, topic) in &report.record.died {
         println!(
             "device {device} died (noticed on {topic}); its gap is recorded in flexrec.stream_status"

@@ -69,6 +69,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Prints the text summary of `file` (what `flexrec info FILE` shows).
+pub fn show(file: &std::path::Path) -> anyhow::Result<()> {
+    let reader = McapReader::open(file)?;
+    let summary = FileSummary::read(&reader, |_| {})?;
+    print!("{}", render_text(&summary));
+    Ok(())
+}
+
 fn ltc_fps(summary: &FileSummary) -> u32 {
     summary
         .metadata

@@ -228,14 +228,12 @@ pub fn run_device(opts: &DeviceOptions, stop: &AtomicBool) -> Result<DeviceRepor
         }
     }
     let session_start = opts.plan.ltc_start_ns;
-    let session_end = worlds
-        .last()
-        .map(|w| w.session_end_ltc_ns())
-        .unwrap_or(session_start);
+    let session_end = opts.plan.end_ltc_ns(&worlds);
+    events.retain(|(t, _)| *t < session_end);
     if opts.kind == DeviceKind::LtcReader {
         let step = 10_000_000;
         let mut t = session_start;
-        while t <= session_end {
+        while t < session_end {
             events.push((t, Event::Audio));
             t += step;
         }

@@ -27,6 +27,8 @@ pub struct SessionPlan {
     pub kinect_offset_ns: i64,
     /// Kinect PC clock drift, ppm.
     pub kinect_drift_ppm: f64,
+    /// Record only this much lab time from the start, ns (`None`: every sequence to its end).
+    pub max_duration_ns: Option<i64>,
 }
 
 impl SessionPlan {
@@ -42,11 +44,27 @@ impl SessionPlan {
             ltc_start_ns,
             kinect_offset_ns: clocks.kinect_offset_ns,
             kinect_drift_ppm: clocks.kinect_drift_ppm,
+            max_duration_ns: None,
+        }
+    }
+
+    /// The last LTC instant the session records, ns: the end of the last sequence, or the start
+    /// plus `max_duration_ns` when that comes first.
+    pub fn end_ltc_ns(&self, worlds: &[World]) -> i64 {
+        let end = worlds.last().map(|w| w.session_end_ltc_ns()).unwrap_or(self.ltc_start_ns);
+        match self.max_duration_ns {
+            Some(d) => end.min(self.ltc_start_ns + d),
+            None => end,
         }
     }
 
     /// The worlds of the sequences, back to back on one LTC timeline with continuous clocks.
     pub fn worlds(&self) -> Result<Vec<World>> {
+        if let Some(d) = self.max_duration_ns
+            && d <= 0
+        {
+            return Err(RecorderError::Config { field: "--duration".into(), reason: format!("must be positive, got {} s", d as f64 * 1e-9) });
+        }
         if self.sequences == 0 {
             return Err(RecorderError::Config {
                 field: "--sequences".into(),

@@ -74,7 +74,7 @@ pub struct SessionReport {
 
 /// The command-line arguments that make `flexrec device` rebuild `plan`.
 pub fn plan_args(plan: &SessionPlan) -> Vec<String> {
-    vec![
+    let mut args = vec![
         "--object".into(),
         plan.object.clone(),
         "--protocol".into(),
@@ -89,7 +89,12 @@ pub fn plan_args(plan: &SessionPlan) -> Vec<String> {
         format!("{}", plan.kinect_offset_ns as f64 * 1e-9),
         "--kinect-clock-drift-ppm".into(),
         plan.kinect_drift_ppm.to_string(),
-    ]
+    ];
+    if let Some(d) = plan.max_duration_ns {
+        args.push("--duration".into());
+        args.push(format!("{}", d as f64 * 1e-9));
+    }
+    args
 }
 
 /// Static transforms of the rig: fixed cameras in `world`, eye-in-hand cameras in `ee`.
@@ -301,7 +306,29 @@ pub fn run_session(
             ));
         }
         let mut failed = Vec::new();
+        // Wait for the devices; if the session is stopped, stop them too.
+        for (kind, child) in &mut children {
+            loop {
+                match child.try_wait() {
+                    Ok(Some(_)) => break,
+                    Ok(None) if stop.load(std::sync::atomic::Ordering::Relaxed) => {
+                        tracing::info!("stopping device {kind}");
+                        let _ = child.kill();
+                        break;
+                    }
+                    Ok(None) => std::thread::sleep(Duration::from_millis(50)),
+                    Err(e) => {
+                        failed.push((*kind, e.to_string()));
+                        break;
+                    }
+                }
+            }
+        }
         for (kind, mut child) in children {
+            if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let _ = child.wait();
+                continue;
+            }
             match child.wait() {
                 Ok(status) if status.success() => {}
                 Ok(status) => {

@@ -213,11 +213,13 @@ pub fn record(
                 } else {
                     peer.node_name.clone()
                 };
-                tracing::error!(
-                    "device {device} died (noticed on {}): its streams stop here",
-                    opts.streams[topic].topic
-                );
-                died.push((device, opts.streams[topic].topic.clone()));
+                if !died.iter().any(|(d, _)| *d == device) {
+                    tracing::error!(
+                        "device {device} died (noticed on {}): its streams stop here",
+                        opts.streams[topic].topic
+                    );
+                    died.push((device, opts.streams[topic].topic.clone()));
+                }
             }
             BusEvent::Tick => {}
         })?;

@@ -33,7 +33,7 @@ pub struct MappingStatus {
     pub ref_host_ns: i64,
     /// `ltc - host` at `ref_host_ns`.
     pub offset_ns: i64,
-    /// Rate error of the host clock against LTC: `d(ltc - host) / d(host)` in ppm.
+    /// `d(ltc - host) / d(host)` in ppm: negative when the host clock runs fast against LTC.
     pub drift_ppm: f64,
     /// RMS residual of the inliers in the window, ns.
     pub residual_rms_ns: f64,
@@ -55,14 +55,23 @@ pub struct LinearClockMapping {
 impl ClockMapping for LinearClockMapping {
     fn to_ltc_ns(&self, host_time_ns: i64) -> Option<i64> {
         let s = &self.status;
-        let dx = (host_time_ns - s.ref_host_ns) as f64;
-        Some(host_time_ns + s.offset_ns + (s.drift_ppm * 1e-6 * dx).round() as i64)
+        let dx = host_time_ns.wrapping_sub(s.ref_host_ns) as f64;
+        Some(
+            host_time_ns
+                .wrapping_add(s.offset_ns)
+                .wrapping_add((s.drift_ppm * 1e-6 * dx).round() as i64),
+        )
     }
     fn to_host_ns(&self, ltc_time_ns: i64) -> Option<i64> {
         let s = &self.status;
         // ltc - ref - offset = (host - ref) * (1 + drift)
-        let u = (ltc_time_ns - s.offset_ns - s.ref_host_ns) as f64;
-        Some(s.ref_host_ns + (u / (1.0 + s.drift_ppm * 1e-6)).round() as i64)
+        let u = ltc_time_ns
+            .wrapping_sub(s.offset_ns)
+            .wrapping_sub(s.ref_host_ns) as f64;
+        Some(
+            s.ref_host_ns
+                .wrapping_add((u / (1.0 + s.drift_ppm * 1e-6)).round() as i64),
+        )
     }
     fn status(&self) -> Option<MappingStatus> {
         Some(self.status)
@@ -71,6 +80,11 @@ impl ClockMapping for LinearClockMapping {
 
 /// The LTC timebase: turns time-of-day timecode into ns since the Unix epoch on a session date,
 /// following midnight wraps (forwards and, for reverse play, backwards).
+///
+/// The time of day of a frame is its frame count since midnight times the frame duration, so
+/// at 29.97 drop-frame the label 01:00:00;00 is 3599.9964 s after midnight, and a drop-frame
+/// day is 86 399.9136 s long: at the wrap the LTC time jumps forward by 86.4 ms, which the
+/// online mapper treats as a clock jump (it restarts after `reset_after` frames).
 #[derive(Debug, Clone, PartialEq)]
 pub struct LtcTimebase {
     midnight_ns: i64,
@@ -259,7 +273,7 @@ impl OnlineClockMapper {
             self.offset_ref = ltc_time_ns.wrapping_sub(host_time_ns);
         }
         let p = (
-            host_time_ns - self.host_ref,
+            host_time_ns.wrapping_sub(self.host_ref),
             ltc_time_ns
                 .wrapping_sub(host_time_ns)
                 .wrapping_sub(self.offset_ref),
@@ -274,6 +288,11 @@ impl OnlineClockMapper {
             self.rejected += 1;
             self.rejected_recent.push(p);
             if self.rejected_recent.len() >= self.opts.reset_after {
+                tracing::warn!(
+                    "clock mapping restarts: {} consecutive observations off the fit by up to {:.1} ms",
+                    self.rejected_recent.len(),
+                    residual.abs() / 1e6
+                );
                 self.restart();
                 return Observation::Reset;
             }
@@ -297,7 +316,7 @@ impl OnlineClockMapper {
         let raw: Vec<(i64, i64)> = recent
             .iter()
             .map(|&(x, y)| {
-                let host = x + self.host_ref;
+                let host = x.wrapping_add(self.host_ref);
                 (host, y.wrapping_add(self.offset_ref).wrapping_add(host))
             })
             .collect();
@@ -307,7 +326,7 @@ impl OnlineClockMapper {
         }
         for (h, l) in raw {
             let p = (
-                h - self.host_ref,
+                h.wrapping_sub(self.host_ref),
                 l.wrapping_sub(h).wrapping_sub(self.offset_ref),
             );
             self.add(p);
@@ -318,7 +337,7 @@ impl OnlineClockMapper {
         self.points.push_back(p);
         let window_ns = (self.opts.window_s * NS_PER_S as f64) as i64;
         while let Some(&(x, _)) = self.points.front() {
-            if p.0 - x > window_ns {
+            if p.0.wrapping_sub(x) > window_ns {
                 self.points.pop_front();
             } else {
                 break;
@@ -342,7 +361,7 @@ impl OnlineClockMapper {
 impl ClockMapping for OnlineClockMapper {
     fn to_ltc_ns(&self, host_time_ns: i64) -> Option<i64> {
         let fit = self.fit?;
-        let x = (host_time_ns - self.host_ref) as f64;
+        let x = host_time_ns.wrapping_sub(self.host_ref) as f64;
         let y = fit.intercept + fit.slope * x;
         Some(
             host_time_ns
@@ -358,7 +377,7 @@ impl ClockMapping for OnlineClockMapper {
             .wrapping_sub(self.offset_ref)
             .wrapping_sub(self.host_ref) as f64;
         let x = (u - fit.intercept) / (1.0 + fit.slope);
-        Some(self.host_ref + x.round() as i64)
+        Some(self.host_ref.wrapping_add(x.round() as i64))
     }
 
     fn status(&self) -> Option<MappingStatus> {
@@ -367,7 +386,7 @@ impl ClockMapping for OnlineClockMapper {
         let newest = self.points.back().map_or(0, |p| p.0);
         let y_newest = fit.intercept + fit.slope * newest as f64;
         Some(MappingStatus {
-            ref_host_ns: self.host_ref + newest,
+            ref_host_ns: self.host_ref.wrapping_add(newest),
             offset_ns: self.offset_ref.wrapping_add(y_newest.round() as i64),
             drift_ppm: fit.slope * 1e6,
             residual_rms_ns: fit.rms,

@@ -756,8 +756,13 @@ fn libltc_decodes_flexrec_audio() {
             let mut errs = Vec::new();
             for (i, f) in lib.frames.iter().enumerate() {
                 let tc = libltc_tc(&log, f, rate);
-                let k = (tc.frame_count() - start.frame_count()) as usize;
-                let t = &truth[k];
+                let k = (tc.frame_count() - start.frame_count()).rem_euclid(rate.frames_per_day());
+                let Some(t) = truth.get(k as usize) else {
+                    panic!(
+                        "libltc decoded {tc} ({f:?}), not in the encoded range\n{}",
+                        log.lines
+                    );
+                };
                 let bits = t.frame.to_bits(rate);
                 let bit = |n: u32| ((bits >> n) & 1) as u8;
                 log.check(
@@ -785,6 +790,51 @@ fn libltc_decodes_flexrec_audio() {
             // first frame, whose off_start is an initial guess.
             log.check(e.max() <= 2.5, "libltc frame starts within 2.5 samples");
         }
+    }
+}
+
+#[test]
+fn libltc_and_flexrec_agree_on_reverse_play() {
+    let h = harness();
+    let mut log = Log::default();
+    let rate = FrameRate::Fps25;
+    let start = Timecode::parse("07:00:00:00", rate).unwrap();
+    let opts = EncoderOptions::new(48_000, rate)
+        .start(start)
+        .user_bits(0x1357_9bdf)
+        .start_offset_samples(4.0)
+        .analog(Some(AnalogModel::new()));
+    let (mut audio, truth) = encode_duration(opts, 2.0).unwrap();
+    audio.reverse();
+    let lib = log.ok(h.decode(48_000, rate, &audio, 1024), "libltc decode");
+    let (dec, _) = decode_chunked(&log, DecoderOptions::new(48_000), &audio, 1024);
+    log.note(format!(
+        "libltc {} flexrec {} of {}",
+        lib.frames.len(),
+        dec.len(),
+        truth.len()
+    ));
+    log.check(
+        lib.frames.len() + 2 >= truth.len() && dec.len() + 2 >= truth.len(),
+        "both decode reverse audio",
+    );
+    log.check(
+        lib.frames.iter().all(|f| f.reverse != 0),
+        "libltc flags reverse",
+    );
+    log.check(dec.iter().all(|d| d.reverse), "flexrec flags reverse");
+    let lib_tcs: Vec<Timecode> = lib
+        .frames
+        .iter()
+        .map(|f| libltc_tc(&log, f, rate))
+        .collect();
+    for d in &dec {
+        let tc = d.timecode.unwrap();
+        log.check(
+            lib_tcs.contains(&tc) || tc == start,
+            format!("{tc} decoded by flexrec only"),
+        );
+        log.check(d.frame.user_bits == 0x1357_9bdf, "user bits in reverse");
     }
 }
 

@@ -2,6 +2,7 @@
 """Check a flexrec MCAP file with readers flexrec did not write.
 
 Usage: check_mcap.py FILE.mcap EXPECTED.jsonl
+       check_mcap.py FILE.mcap            (decode every message; print counts per topic as JSON)
 
 EXPECTED.jsonl holds one JSON object per message, in file order:
   {"topic": ..., "type": ..., "sequence": ..., "log_time": ..., "publish_time": ..., "msg": {...}}
@@ -86,7 +87,37 @@ def rosbags_store(schemas):
     return store
 
 
+def decode_all(path):
+    """Decodes every message with both readers; prints {"mcap_ros2": {...}, "rosbags": {...}}."""
+    counts = {"mcap_ros2": {}, "rosbags": {}}
+    errors = []
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        schemas = {s.name: s.data.decode() for s in summary.schemas.values()}
+        store = rosbags_store(schemas)
+        factory = DecoderFactory()
+        decoders = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema.id not in decoders:
+                decoders[schema.id] = factory.decoder_for(channel.message_encoding, schema)
+            for name, decode in (("mcap_ros2", lambda d: decoders[schema.id](d)),
+                                 ("rosbags", lambda d: store.deserialize_cdr(d, schema.name))):
+                try:
+                    decode(message.data)
+                    counts[name][channel.topic] = counts[name].get(channel.topic, 0) + 1
+                except Exception as e:
+                    if len(errors) < 20:
+                        errors.append(f"{name} {channel.topic}#{message.sequence}: {e}")
+    counts["errors"] = errors
+    print(json.dumps(counts, sort_keys=True))
+    sys.exit(1 if errors else 0)
+
+
 def main():
+    if len(sys.argv) == 2:
+        decode_all(sys.argv[1])
+        return
     path, expected_path = sys.argv[1], sys.argv[2]
     with open(expected_path) as f:
         expected = [json.loads(line) for line in f if line.strip()]

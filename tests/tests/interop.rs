@@ -305,3 +305,150 @@ fn rerun_converts_the_sample_and_sees_images_pinholes_points_and_transforms() ->
     }
     Ok(())
 }
+
+/// The `flexrec` binary of this build (the workspace builds it beside the test binaries).
+fn flexrec_bin() -> PathBuf {
+    let exe = std::env::current_exe().expect("test binary path");
+    let bin = exe.parent().and_then(Path::parent).map(|d| d.join("flexrec")).expect("target dir");
+    assert!(bin.exists(), "{} is missing: run the tests with `cargo test --workspace`", bin.display());
+    bin
+}
+
+fn info_json(file: &Path) -> Value {
+    let out = run(Command::new(flexrec_bin()).args(["info", "--json"]).arg(file));
+    assert!(out.status.success(), "flexrec info failed on {}", file.display());
+    serde_json::from_slice(&out.stdout).expect("flexrec info --json prints JSON")
+}
+
+/// Nominal rate of a session topic, Hz.
+fn nominal_rate(topic: &str) -> Option<f64> {
+    match topic {
+        "/tf_static" | "/flexrec/stream_status" => None,
+        t if t.starts_with("/robot/") || t == "/tf" => Some(120.0),
+        _ => Some(30.0),
+    }
+}
+
+#[test]
+fn a_short_session_records_every_stream_at_its_rate_and_opens_in_outside_readers() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let file = dir.path().join("session.mcap");
+    let out = run(Command::new(flexrec_bin())
+        .args(["session", "--object", "foam_dice", "--sequences", "1", "--duration", "3", "--seed", "7"])
+        .arg("-o")
+        .arg(&file));
+    assert!(out.status.success(), "flexrec session failed");
+    let info = info_json(&file);
+    assert_eq!(info["finalized"], true);
+    let topics = info["topics"].as_array().expect("topics");
+    assert!(topics.len() >= 27, "{} topics", topics.len());
+    for t in topics {
+        let name = t["topic"].as_str().unwrap_or_default();
+        assert_eq!(t["sequence_gaps"], 0, "{name}: gaps");
+        if let Some(rate) = nominal_rate(name) {
+            let measured = t["rate_hz"].as_f64().unwrap_or(0.0);
+            assert!((measured - rate).abs() <= 0.02 * rate, "{name}: {measured} Hz, expected {rate} Hz +-2%");
+        }
+    }
+    let status = topics.iter().find(|t| t["topic"] == "/flexrec/stream_status").expect("StreamStatus topic");
+    assert!(status["message_count"].as_u64().unwrap_or(0) >= 2);
+    let final_status = info["metadata"]["flexrec.stream_status"].as_object().expect("final stream status");
+    for (topic, line) in final_status {
+        let line = line.as_str().unwrap_or_default();
+        if topic.starts_with('/') {
+            assert!(line.contains("gaps=0 transport_dropped=0 writer_dropped=0"), "{topic}: {line}");
+        }
+    }
+    assert!(info["attachments"].as_array().unwrap().iter().any(|a| a["name"] == "calibration.json"));
+    assert_eq!(info["metadata"]["flexrec.session"]["object"], "foam_dice");
+
+    // Outside readers decode every message.
+    let out = run(Command::new(venv_tool("python")).arg(checker()).arg(&file));
+    assert!(out.status.success(), "outside readers failed to decode the session");
+    let decoded: Value = serde_json::from_slice(&out.stdout)?;
+    for t in topics {
+        let name = t["topic"].as_str().unwrap_or_default();
+        for reader in ["mcap_ros2", "rosbags"] {
+            assert_eq!(decoded[reader][name], t["message_count"], "{reader} on {name}");
+        }
+    }
+    // rerun converts it and sees the cameras, images and clouds.
+    let rrd = dir.path().join("session.rrd");
+    let rerun = venv_tool("rerun");
+    assert!(run(Command::new(&rerun).args(["mcap", "convert"]).arg(&file).arg("-o").arg(&rrd)).status.success());
+    let out = run(Command::new(&rerun).args(["rrd", "print"]).arg(&rrd));
+    let printed = String::from_utf8_lossy(&out.stdout);
+    for archetype in ["EncodedImage:blob", "Image:buffer", "DepthImage:buffer", "Pinhole:image", "Transform3D:translation"] {
+        assert!(printed.contains(archetype), "rerun shows no {archetype}");
+    }
+    Ok(())
+}
+
+fn wait_with_timeout(child: &mut std::process::Child, limit: std::time::Duration) -> std::process::ExitStatus {
+    let start = std::time::Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            return status;
+        }
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            panic!("process did not finish within {limit:?}");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn killing_a_device_keeps_the_recording_going_and_records_the_gap() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let file = dir.path().join("killed.mcap");
+    let mut session = Command::new(flexrec_bin())
+        .args(["session", "--object", "sponge", "--sequences", "1", "--duration", "5"])
+        .arg("-o")
+        .arg(&file)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()?;
+    let pattern = format!("device kinect-pc --domain flexrec_{}_", session.id());
+    // Let the devices stream for a while, then kill the Kinect PC without warning.
+    std::thread::sleep(std::time::Duration::from_secs(8));
+    let killed = run(Command::new("pkill").args(["-KILL", "-f", &pattern]));
+    assert!(killed.status.success(), "no kinect-pc process matched {pattern}");
+    let status = wait_with_timeout(&mut session, std::time::Duration::from_secs(180));
+    let out = session.wait_with_output()?;
+    eprintln!("{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(status.success(), "session exited with {status}");
+    let info = info_json(&file);
+    assert_eq!(info["finalized"], true);
+    let status = info["metadata"]["flexrec.stream_status"].as_object().expect("final status");
+    assert!(status.keys().any(|k| k.starts_with("died.kinect-pc")), "death not recorded: {status:?}");
+    let count = |topic: &str| {
+        info["topics"].as_array().unwrap().iter().find(|t| t["topic"] == topic).map(|t| t["message_count"].as_u64().unwrap()).unwrap_or(0)
+    };
+    assert!(count("/kinect_0/rgb/image_raw/compressed") < 150, "the Kinect streams should stop early");
+    assert_eq!(count("/robot/ee_pose"), 600, "the robot PC goes on to the end");
+    Ok(())
+}
+
+#[test]
+fn sigint_to_the_session_leaves_a_finalized_file() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let file = dir.path().join("interrupted.mcap");
+    let mut session = Command::new(flexrec_bin())
+        .args(["session", "--object", "plush_moon", "--sequences", "2"])
+        .arg("-o")
+        .arg(&file)
+        .spawn()?;
+    std::thread::sleep(std::time::Duration::from_secs(8));
+    assert!(run(Command::new("kill").args(["-INT", &session.id().to_string()])).status.success());
+    let status = wait_with_timeout(&mut session, std::time::Duration::from_secs(60));
+    assert!(status.success(), "session exited with {status} after SIGINT");
+    let info = info_json(&file);
+    assert_eq!(info["finalized"], true);
+    assert_eq!(info["metadata"]["flexrec.stream_status"]["interrupted"], "true");
+    assert!(info["message_count"].as_u64().unwrap() > 100);
+    // No device process outlives the session.
+    let left = Command::new("pgrep").args(["-f", &format!("--domain flexrec_{}_", session.id())]).output()?;
+    assert!(!left.status.success(), "device processes outlived the session: {}", String::from_utf8_lossy(&left.stdout));
+    Ok(())
+}

@@ -50,6 +50,14 @@ pub enum SimError {
         /// Number of frames the camera captures in the session.
         count: u64,
     },
+    /// A robot sample beyond the session was requested.
+    #[error("robot sample {index} is outside the session ({count} samples)")]
+    SampleOutOfRange {
+        /// Requested sample index.
+        index: u64,
+        /// Number of robot samples in the session (0 in drop sessions).
+        count: u64,
+    },
     /// Input to a fit does not have the required shape.
     #[error("stiffness fit: {0}")]
     Fit(String),

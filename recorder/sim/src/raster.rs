@@ -233,10 +233,11 @@ pub fn mix64(mut x: u64) -> u64 {
 }
 
 /// A tiling RGB texture with a box-filtered mip chain, sampled nearest-texel at the level that
-/// matches the pixel footprint (so distant surfaces do not alias).
+/// matches the pixel footprint (so distant surfaces do not alias). Texels are stored encoded
+/// (gamma 1/2.2, 8 bit) so shading them needs only a gain per channel.
 #[derive(Debug, Clone)]
 pub struct Texture {
-    /// Mip levels: width, height, row-major linear RGB texels (0..=255 maps to 0..=1).
+    /// Mip levels: width, height, row-major encoded RGB texels.
     levels: Vec<(usize, usize, Vec<[u8; 3]>)>,
 }
 
@@ -255,7 +256,7 @@ impl Texture {
         let mut base = Vec::with_capacity(width * height);
         for y in 0..height {
             for x in 0..width {
-                base.push(f(x, y).map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8));
+                base.push(f(x, y).map(|c| (c.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0).round() as u8));
             }
         }
         let mut levels = vec![(width, height, base)];
@@ -288,9 +289,9 @@ impl Texture {
     }
 
     /// Nearest-texel sample at level-0 texel coordinates `(u, v)`, wrapping, from the mip level
-    /// whose texels are about `footprint` level-0 texels wide. Returns linear RGB in 0..=1.
+    /// whose texels are about `footprint` level-0 texels wide. Returns the encoded texel.
     #[inline]
-    pub fn sample(&self, u: f32, v: f32, footprint: f32) -> [f32; 3] {
+    pub fn sample(&self, u: f32, v: f32, footprint: f32) -> [u8; 3] {
         let mut level = 0usize;
         let mut f = footprint;
         while f >= 2.0 && level + 1 < self.levels.len() {
@@ -302,13 +303,7 @@ impl Texture {
         // Power-of-two sizes wrap with a mask; `fast_floor` avoids a libm call.
         let x = (fast_floor(u * scale) as usize) & (w - 1);
         let y = (fast_floor(v * scale) as usize) & (h - 1);
-        let t = texels[y * w + x];
-        const K: f32 = 1.0 / 255.0;
-        [
-            f32::from(t[0]) * K,
-            f32::from(t[1]) * K,
-            f32::from(t[2]) * K,
-        ]
+        texels[y * w + x]
     }
 }
 

@@ -170,6 +170,7 @@ struct ScreenPixel {
 #[derive(Debug, Clone)]
 struct ToneCurve {
     lut: Vec<u8>,
+    gain: Vec<u32>,
 }
 
 const TONE_STEPS: usize = 4096;
@@ -183,7 +184,13 @@ impl ToneCurve {
                 (lin.powf(1.0 / 2.2) * 255.0).round() as u8
             })
             .collect();
-        ToneCurve { lut }
+        let gain = (0..TONE_STEPS)
+            .map(|i| {
+                let lin = i as f32 / (TONE_STEPS - 1) as f32 * TONE_MAX;
+                (lin.powf(1.0 / 2.2) * 256.0).round() as u32
+            })
+            .collect();
+        ToneCurve { lut, gain }
     }
 
     #[inline]
@@ -191,6 +198,21 @@ impl ToneCurve {
         let i = (lin * ((TONE_STEPS - 1) as f32 / TONE_MAX)) as i32;
         self.lut[i.clamp(0, TONE_STEPS as i32 - 1) as usize]
     }
+
+    /// The encoded gain of a linear light factor `lin` in 0..=1.5, as 8.8 fixed point: encoding
+    /// is a power law, so `encode(albedo * lin) = encode(albedo) * encode(lin)`, and shading an
+    /// encoded texel is one integer multiply per channel.
+    #[inline]
+    fn gain(&self, lin: f32) -> u32 {
+        let i = (lin * ((TONE_STEPS - 1) as f32 / TONE_MAX)) as i32;
+        self.gain[i.clamp(0, TONE_STEPS as i32 - 1) as usize]
+    }
+}
+
+/// Applies an 8.8 fixed-point gain to an encoded colour, saturating.
+#[inline]
+fn apply_gain(c: [u8; 3], gain: u32) -> [u8; 3] {
+    c.map(|v| ((u32::from(v) * gain) >> 8).min(255) as u8)
 }
 
 /// Lights of the lab: ambient plus two directional lights (directions toward the lights, world).
@@ -202,9 +224,10 @@ const LIGHTS: [([f32; 3], f32); 2] = [
 ];
 
 fn normalize3(v: [f32; 3]) -> [f32; 3] {
-    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-    if n > 0.0 {
-        [v[0] / n, v[1] / n, v[2] / n]
+    let n2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+    if n2 > 0.0 {
+        let inv = 1.0 / n2.sqrt();
+        [v[0] * inv, v[1] * inv, v[2] * inv]
     } else {
         v
     }
@@ -435,7 +458,7 @@ impl Environment {
 
     /// Linear colour of a background hit (the display area gets its dark level; the frame fills it).
     #[inline]
-    fn shade_hit(&self, h: &Hit, footprint_m: f32) -> [f32; 3] {
+    fn shade_hit(&self, h: &Hit, footprint_m: f32, tone: &ToneCurve) -> [u8; 3] {
         let p = h.point;
         let albedo = match h.label {
             LABEL_TABLE => self
@@ -444,14 +467,14 @@ impl Environment {
             LABEL_FLOOR => self
                 .concrete
                 .sample(p[0] * 250.0, p[1] * 250.0, footprint_m * 250.0),
-            LABEL_CEILING => [0.5, 0.5, 0.5],
+            LABEL_CEILING => [186, 186, 186],
             LABEL_WALL => {
                 let along = if h.normal[0] != 0.0 { p[1] } else { p[0] };
                 self.plaster
                     .sample(along * 200.0, p[2] * 200.0, footprint_m * 200.0)
             }
-            LABEL_SCREEN_FRAME => [0.03, 0.03, 0.035],
-            _ => [0.0, 0.0, 0.0],
+            LABEL_SCREEN_FRAME => [52, 52, 56],
+            _ => [0, 0, 0],
         };
         // Overhead lamp pool over the table.
         let pool = if h.normal[2] > 0.5 {
@@ -460,8 +483,7 @@ impl Environment {
         } else {
             1.0
         };
-        let s = h.shade * pool;
-        [albedo[0] * s, albedo[1] * s, albedo[2] * s]
+        apply_gain(albedo, tone.gain(h.shade * pool))
     }
 }
 
@@ -554,44 +576,36 @@ fn render_background(
             if let Some(c) = color.as_deref_mut() {
                 // Pixel footprint on the surface: depth x pixel angle, widened for obliquity.
                 let footprint = 1.5 * hit.t * pixel_angle;
-                let lin = env.shade_hit(&hit, footprint);
-                c[3 * i] = tone.map(lin[0]);
-                c[3 * i + 1] = tone.map(lin[1]);
-                c[3 * i + 2] = tone.map(lin[2]);
+                let enc = env.shade_hit(&hit, footprint, tone);
+                c[3 * i..3 * i + 3].copy_from_slice(&enc);
                 if hit.label == LABEL_SCREEN_DISPLAY {
+                    // Screen-local hit of the pixel centre and its derivatives along u and v
+                    // (the pixel-to-screen map is smooth at pixel scale), then 4 x 4 sub-samples.
+                    let local = |u: f64, v: f64| {
+                        let rs = ray_of(u, v);
+                        let ds = [0, 1, 2].map(|a| rm[a][0] * rs[0] + rm[a][1] * rs[1] + rm[a][2]);
+                        let n = env.screen_rot[2];
+                        let c0 = env.screen_center;
+                        let denom = n[0] * ds[0] + n[1] * ds[1] + n[2] * ds[2];
+                        let ts = (n[0] * (c0[0] - o[0]) + n[1] * (c0[1] - o[1]) + n[2] * (c0[2] - o[2])) / denom;
+                        let lp = env.to_screen([0, 1, 2].map(|a| o[a] + ts * ds[a]));
+                        [lp[0], lp[1]]
+                    };
+                    let (fx, fy) = (x as f64, y as f64);
+                    let l0 = local(fx, fy);
+                    let lu = local(fx + 1.0, fy);
+                    let lv = local(fx, fy + 1.0);
+                    let du = [lu[0] - l0[0], lu[1] - l0[1]];
+                    let dv = [lv[0] - l0[0], lv[1] - l0[1]];
+                    let hw = 0.4999 * env.screen.width_m as f32;
+                    let hh = 0.4999 * env.screen.height_m as f32;
                     let mut texels = [0u32; SCREEN_SUBSAMPLES * SCREEN_SUBSAMPLES];
-                    let mut k = 0;
-                    for sy in 0..SCREEN_SUBSAMPLES {
-                        for sx in 0..SCREEN_SUBSAMPLES {
-                            let du = (sx as f64 + 0.5) / SCREEN_SUBSAMPLES as f64 - 0.5;
-                            let dv = (sy as f64 + 0.5) / SCREEN_SUBSAMPLES as f64 - 0.5;
-                            let rs = ray_of(x as f64 + du, y as f64 + dv);
-                            let ds =
-                                [0, 1, 2].map(|a| rm[a][0] * rs[0] + rm[a][1] * rs[1] + rm[a][2]);
-                            let n = env.screen_rot[2];
-                            let c0 = env.screen_center;
-                            let denom = n[0] * ds[0] + n[1] * ds[1] + n[2] * ds[2];
-                            let ts = (n[0] * (c0[0] - o[0])
-                                + n[1] * (c0[1] - o[1])
-                                + n[2] * (c0[2] - o[2]))
-                                / denom;
-                            let p = [0, 1, 2].map(|a| o[a] + ts * ds[a]);
-                            let lp = env.to_screen(p);
-                            texels[k] = env.display_texel(lp[0], lp[1]).unwrap_or_else(|| {
-                                env.display_texel(
-                                    lp[0].clamp(
-                                        -0.4999 * env.screen.width_m as f32,
-                                        0.4999 * env.screen.width_m as f32,
-                                    ),
-                                    lp[1].clamp(
-                                        -0.4999 * env.screen.height_m as f32,
-                                        0.4999 * env.screen.height_m as f32,
-                                    ),
-                                )
-                                .unwrap_or(0)
-                            });
-                            k += 1;
-                        }
+                    for (k, t) in texels.iter_mut().enumerate() {
+                        let su = ((k % SCREEN_SUBSAMPLES) as f32 + 0.5) / SCREEN_SUBSAMPLES as f32 - 0.5;
+                        let sv = ((k / SCREEN_SUBSAMPLES) as f32 + 0.5) / SCREEN_SUBSAMPLES as f32 - 0.5;
+                        let px = (l0[0] + su * du[0] + sv * dv[0]).clamp(-hw, hw);
+                        let py = (l0[1] + su * du[1] + sv * dv[1]).clamp(-hh, hh);
+                        *t = env.display_texel(px, py).unwrap_or(0);
                     }
                     screen.push(ScreenPixel {
                         pixel: i as u32,
@@ -1410,6 +1424,9 @@ fn rasterize_object(
         ..
     } = view;
     let normals = &scratch.normals;
+    // The two cell albedos, encoded: the light cells and the darker cells' greener tint.
+    let albedo_enc = [[1.0, 1.1, 1.0], [1.0, 0.9, 1.0]]
+        .map(|m: [f32; 3]| [0, 1, 2].map(|c| tone.map((albedo[c] * m[c]).min(1.0))));
     for tri in &mesh.triangles {
         let [i0, i1, i2] = tri.map(|i| i as usize);
         let v = [projected[i0], projected[i1], projected[i2]];
@@ -1434,17 +1451,16 @@ fn rasterize_object(
             }
         }
         let (n0, n1, n2) = (normals[i0], normals[i1], normals[i2]);
+        let albedo_enc = &albedo_enc;
         let (t0, t1, t2) = (uvw[i0], uvw[i1], uvw[i2]);
         rasterize_triangle(w, h, &v, Cull::Back, inv_z, true, |idx, b, _| {
             label[idx] = tri_label;
             if color_out {
                 let n = normalize3([0, 1, 2].map(|k| b[0] * n0[k] + b[1] * n1[k] + b[2] * n2[k]));
                 let t = [0, 1, 2].map(|k| b[0] * t0[k] + b[1] * t1[k] + b[2] * t2[k]);
-                let a = object_texture(t, albedo);
-                let s = lambert(n);
-                color[3 * idx] = tone.map(a[0] * s);
-                color[3 * idx + 1] = tone.map(a[1] * s);
-                color[3 * idx + 2] = tone.map(a[2] * s);
+                let (parity, k) = object_texture(t);
+                let enc = apply_gain(albedo_enc[parity], tone.gain(k * lambert(n)));
+                color[3 * idx..3 * idx + 3].copy_from_slice(&enc);
             }
         });
     }
@@ -1452,29 +1468,25 @@ fn rasterize_object(
 }
 
 /// Procedural surface texture in template coordinates (metres): a 22 mm 3D checker of the albedo
-/// and a darker shade, each cell tinted slightly, with thin dark seams between cells.
+/// and a darker, greener shade, each cell tinted slightly, with thin dark seams between cells.
+/// Returns the cell parity (which of the two albedos) and the linear brightness factor.
 #[inline]
-fn object_texture(t: [f32; 3], albedo: [f32; 3]) -> [f32; 3] {
-    const CELL: f32 = 0.022;
-    let g = [t[0] / CELL, t[1] / CELL, t[2] / CELL];
+fn object_texture(t: [f32; 3]) -> (usize, f32) {
+    const INV_CELL: f32 = 1.0 / 0.022;
+    let g = [t[0] * INV_CELL, t[1] * INV_CELL, t[2] * INV_CELL];
     let ci = [fast_floor(g[0]), fast_floor(g[1]), fast_floor(g[2])];
-    let c = [ci[0] as f32, ci[1] as f32, ci[2] as f32];
-    let parity = (ci[0] + ci[1] + ci[2]) & 1;
+    let parity = ((ci[0] + ci[1] + ci[2]) & 1) as usize;
     let h = mix64(
-        ((c[0] as i64 as u64) << 42)
-            ^ ((c[1] as i64 as u64 & 0x1f_ffff) << 21)
-            ^ (c[2] as i64 as u64 & 0x1f_ffff),
+        ((ci[0] as i64 as u64) << 42)
+            ^ ((ci[1] as i64 as u64 & 0x1f_ffff) << 21)
+            ^ (ci[2] as i64 as u64 & 0x1f_ffff),
     );
     let tint = 0.85 + 0.15 * ((h >> 40) as f32 / (1u64 << 24) as f32);
-    let f = [g[0] - c[0], g[1] - c[1], g[2] - c[2]];
+    let f = [g[0] - ci[0] as f32, g[1] - ci[1] as f32, g[2] - ci[2] as f32];
     let edge = f.iter().map(|&v| v.min(1.0 - v)).fold(1.0f32, f32::min);
     let seam = if edge < 0.05 { 0.55 } else { 1.0 };
     let k = if parity == 0 { 1.0 } else { 0.45 } * tint * seam;
-    [
-        albedo[0] * k,
-        albedo[1] * k * (0.9 + 0.2 * (1 - parity) as f32),
-        albedo[2] * k,
-    ]
+    (parity, k)
 }
 
 /// Paints the sync screen's display area with the exposure-weighted blend of the shown values,
@@ -1622,16 +1634,22 @@ fn finalize_depth(
 pub struct CameraRenderRate {
     /// Which camera.
     pub camera: CameraId,
-    /// Frames rendered (colour, plus depth where the camera has it).
+    /// Frames rendered (all streams of the camera per frame).
     pub frames: usize,
     /// Wall time spent rendering them, seconds.
     pub seconds: f64,
-    /// Achieved frames per second.
+    /// CPU time of the rendering thread spent on them, seconds, where the OS reports it (Linux
+    /// `/proc/thread-self/schedstat`); unlike wall time it does not count time lost to other
+    /// processes on a loaded machine.
+    pub cpu_seconds: Option<f64>,
+    /// Achieved frames per wall-clock second.
     pub frames_per_s: f64,
     /// The rate the device streams at, Hz.
     pub required_hz: f64,
     /// `frames_per_s / required_hz` (>= 1: keeps up on one core).
     pub ratio: f64,
+    /// The same ratio from CPU time, if available.
+    pub cpu_ratio: Option<f64>,
 }
 
 /// Result of [`bench_render`].
@@ -1639,9 +1657,17 @@ pub struct CameraRenderRate {
 pub struct RenderBench {
     /// Per camera.
     pub cameras: Vec<CameraRenderRate>,
-    /// Real-time ratio of all cameras together on one core:
+    /// Real-time ratio of all cameras together on one core (wall time):
     /// `1 / sum(required_hz / frames_per_s)` (>= 1: the whole rig renders in real time).
     pub all_cameras_ratio: f64,
+    /// The same from CPU time, if available.
+    pub all_cameras_cpu_ratio: Option<f64>,
+}
+
+/// CPU time of the calling thread, ns (Linux only).
+fn thread_cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse().ok()
 }
 
 /// Renders `frames_per_camera` frames of every camera of `renderer`, cycling through `worlds`
@@ -1660,42 +1686,50 @@ pub fn bench_render(
             message: "needs at least one world state and one frame".to_string(),
         });
     }
-    let ids: Vec<(CameraId, f64)> = renderer
-        .cameras()
-        .map(|c| (c.id, c.frame_rate_hz))
-        .collect();
+    let ids: Vec<(CameraId, f64)> = renderer.cameras().map(|c| (c.id, c.frame_rate_hz)).collect();
     for (id, _) in &ids {
         renderer.render(*id, &worlds[0], worlds[0].ltc_time_ns)?;
     }
     let mut seconds = vec![0.0f64; ids.len()];
+    let mut cpu_ns = vec![Some(0u64); ids.len()];
     for k in 0..frames_per_camera {
         let world = &worlds[k % worlds.len()];
         for (j, (id, _)) in ids.iter().enumerate() {
+            let cpu_start = thread_cpu_ns();
             let start = Instant::now();
             let frame = renderer.render(*id, world, world.ltc_time_ns)?;
             std::hint::black_box(frame.color.map(|c| c.rgb8[0]));
             seconds[j] += start.elapsed().as_secs_f64();
+            cpu_ns[j] = match (cpu_ns[j], cpu_start, thread_cpu_ns()) {
+                (Some(acc), Some(a), Some(b)) => Some(acc + b.saturating_sub(a)),
+                _ => None,
+            };
         }
     }
     let cameras: Vec<CameraRenderRate> = ids
         .iter()
-        .zip(&seconds)
-        .map(|(&(camera, required_hz), &s)| {
+        .zip(seconds.iter().zip(&cpu_ns))
+        .map(|(&(camera, required_hz), (&s, &cpu))| {
             let frames_per_s = frames_per_camera as f64 / s.max(1e-12);
+            let cpu_seconds = cpu.map(|ns| ns as f64 * 1e-9);
             CameraRenderRate {
                 camera,
                 frames: frames_per_camera,
                 seconds: s,
+                cpu_seconds,
                 frames_per_s,
                 required_hz,
                 ratio: frames_per_s / required_hz,
+                cpu_ratio: cpu_seconds.map(|c| frames_per_camera as f64 / c.max(1e-12) / required_hz),
             }
         })
         .collect();
-    let load: f64 = cameras.iter().map(|c| c.required_hz / c.frames_per_s).sum();
+    let load: f64 = cameras.iter().map(|c| 1.0 / c.ratio).sum();
+    let cpu_load: Option<f64> = cameras.iter().map(|c| c.cpu_ratio.map(|r| 1.0 / r)).sum();
     Ok(RenderBench {
         cameras,
         all_cameras_ratio: 1.0 / load,
+        all_cameras_cpu_ratio: cpu_load.map(|l| 1.0 / l),
     })
 }
 

@@ -585,18 +585,10 @@ impl World {
             ..
         } = &self.motion
         else {
-            return Err(SimError::FrameOutOfRange {
-                camera: "robot",
-                index,
-                count,
-            });
+            return Err(SimError::SampleOutOfRange { index, count });
         };
         if index >= count {
-            return Err(SimError::FrameOutOfRange {
-                camera: "robot",
-                index,
-                count,
-            });
+            return Err(SimError::SampleOutOfRange { index, count });
         }
         let (robot_dev_ns, ltc_time_ns) = self.clocks.robot_sample_instant(index);
         let t = self.protocol_time_s(ltc_time_ns);

@@ -670,45 +670,57 @@ mod cameras {
         );
     }
 
+    /// Prints the render rates of the default rig over a poke session
+    /// (`cargo test -p flexrec-sim --release --test sim -- --ignored print_render_bench --nocapture`).
+    #[test]
+    #[ignore]
+    fn print_render_bench() {
+        let world = World::new(WorldConfig::new("foam_dice")).unwrap();
+        let bench = bench_world(&world, RenderConfig::default(), 90).unwrap();
+        for c in &bench.cameras {
+            eprintln!(
+                "{}: {:.1} frames/s wall ({:.2}x the {} Hz needed), {:.2}x by thread CPU time",
+                c.camera,
+                c.frames_per_s,
+                c.ratio,
+                c.required_hz,
+                c.cpu_ratio.unwrap_or(f64::NAN)
+            );
+        }
+        eprintln!(
+            "all six cameras on one core: {:.2}x real time wall, {:.2}x by CPU time",
+            bench.all_cameras_ratio,
+            bench.all_cameras_cpu_ratio.unwrap_or(f64::NAN)
+        );
+    }
+
     /// Writes every camera's colour and depth image to the temp directory for inspection
     /// (`cargo test -p flexrec-sim --release --test sim -- --ignored write_debug_images`).
     #[test]
     #[ignore]
     fn write_debug_images() {
-        let (layout, template, world) = lab(0.0);
+        let (layout, template, lab_world) = lab(0.0);
         let mut r = renderer(&layout, &template, RenderConfig::default());
+        let session = World::new(WorldConfig::new("plush_volleyball")).unwrap();
+        let mut rs = LabRenderer::for_world(&session, RenderConfig::default()).unwrap();
+        let press = session.protocol_start_ltc_ns() + (session.protocol_duration_s() * 0.3e9) as i64;
+        let session_world = session.state_at(press);
         let dir = std::env::temp_dir();
-        for id in CameraId::ALL {
-            let frame = r
-                .render(id, &world, world.ltc_time_ns + 11_000_000)
-                .unwrap();
-            let c = frame.color.unwrap();
-            write_png(
-                &dir.join(format!("flexrec_sim_{id}_color.png")),
-                c.intrinsics.width,
-                c.intrinsics.height,
-                png::ColorType::Rgb,
-                c.rgb8,
-            );
-            if let Some(d) = frame.depth {
-                let (di, d) = (d.intrinsics, d.depth_mm);
-                let grey: Vec<u8> = d
-                    .iter()
-                    .map(|&v| {
-                        if v == 0 {
-                            0
-                        } else {
-                            (255.0 - (f64::from(v) - 200.0) / 8.0).clamp(1.0, 255.0) as u8
-                        }
-                    })
-                    .collect();
-                write_png(
-                    &dir.join(format!("flexrec_sim_{id}_depth.png")),
-                    di.width,
-                    di.height,
-                    png::ColorType::Grayscale,
-                    &grey,
-                );
+        for (tag, renderer, world) in [("dice", &mut r, &lab_world), ("session", &mut rs, &session_world)] {
+            for id in CameraId::ALL {
+                let frame = renderer.render(id, world, world.ltc_time_ns + 11_000_000).unwrap();
+                let c = frame.color.unwrap();
+                let name = format!("flexrec_sim_{tag}_{id}_color.png");
+                write_png(&dir.join(name), c.intrinsics.width, c.intrinsics.height, png::ColorType::Rgb, c.rgb8);
+                if let Some(d) = frame.depth {
+                    let (di, d) = (d.intrinsics, d.depth_mm);
+                    let grey: Vec<u8> = d
+                        .iter()
+                        .map(|&v| if v == 0 { 0 } else { (255.0 - (f64::from(v) - 200.0) / 8.0).clamp(1.0, 255.0) as u8 })
+                        .collect();
+                    let name = format!("flexrec_sim_{tag}_{id}_depth.png");
+                    write_png(&dir.join(name), di.width, di.height, png::ColorType::Grayscale, &grey);
+                }
             }
         }
     }
@@ -805,35 +817,38 @@ mod world {
     }
 
     #[test]
-    fn ransac_stiffness_from_a_poke_sequence_matches_the_table_for_all_objects() {
+    fn ransac_stiffness_from_every_poke_sequence_matches_the_table_for_all_objects() {
+        let seed = 11;
         for o in all_objects() {
-            let w = poke_world(&o.name, 11, 0);
-            let samples = w.robot_samples();
-            let (d, f) = indentation_and_force(&samples);
-            assert!(
-                d.len() > 100,
-                "{}: only {} samples in contact",
-                o.name,
-                d.len()
-            );
-            let fit = fit_stiffness_ransac(&d, &f, &RansacOptions::default()).expect("fit");
-            let rel = (fit.stiffness_n_per_m - o.stiffness_n_per_m).abs() / o.stiffness_n_per_m;
+            let mut worst: f64 = 0.0;
+            let n = sequences_per_object(seed, &o.name, Protocol::Poke);
+            for sequence in 0..n {
+                let w = poke_world(&o.name, seed, sequence);
+                let (d, f) = indentation_and_force(&w.robot_samples());
+                assert!(
+                    d.len() > 100,
+                    "{} #{sequence}: only {} samples in contact",
+                    o.name,
+                    d.len()
+                );
+                let fit = fit_stiffness_ransac(&d, &f, &RansacOptions::default()).expect("fit");
+                let rel = fit.stiffness_n_per_m / o.stiffness_n_per_m - 1.0;
+                assert!(
+                    rel.abs() < 0.05,
+                    "{} #{sequence}: fitted {:.1} N/m vs table {} N/m",
+                    o.name,
+                    fit.stiffness_n_per_m,
+                    o.stiffness_n_per_m
+                );
+                if rel.abs() > worst.abs() {
+                    worst = rel;
+                }
+            }
             println!(
-                "{:<18} k_table {:>6.0} k_fit {:>8.1} N/m ({:+.2} %), {} of {} inliers, rms {:.3} N",
+                "{:<18} k_table {:>6.0} N/m, {n} sequences, worst fit {:+.2} %",
                 o.name,
                 o.stiffness_n_per_m,
-                fit.stiffness_n_per_m,
-                100.0 * (fit.stiffness_n_per_m / o.stiffness_n_per_m - 1.0),
-                fit.inliers,
-                fit.samples,
-                fit.rms_residual_n
-            );
-            assert!(
-                rel < 0.05,
-                "{}: fitted {:.1} N/m vs table {} N/m",
-                o.name,
-                fit.stiffness_n_per_m,
-                o.stiffness_n_per_m
+                100.0 * worst
             );
         }
     }
@@ -1325,6 +1340,20 @@ mod world {
         )
         .unwrap_err();
         assert!(e.to_string().contains("drop_height_m = 9"), "{e}");
+        let drop = drop_world("sponge", 0, 0);
+        let e = drop.robot_sample(0).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "robot sample 0 is outside the session (0 samples)"
+        );
+        let poke = poke_world("sponge", 0, 0);
+        let n = poke.robot_sample_count();
+        assert!(
+            poke.robot_sample(n)
+                .unwrap_err()
+                .to_string()
+                .contains(&format!("({n} samples)"))
+        );
         let e = World::new(WorldConfig::new("sponge").force_noise_n(-1.0)).unwrap_err();
         assert!(e.to_string().contains("force_noise_n"), "{e}");
         assert!(objects::object("sponge").is_ok());

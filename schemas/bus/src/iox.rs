@@ -15,7 +15,7 @@
 use std::mem::MaybeUninit;
 use std::ops::ControlFlow;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use iceoryx2::identifiers::{UniqueNodeId, UniquePublisherId};
@@ -207,7 +207,8 @@ impl Transport for IoxTransport {
             BackpressureStrategy::RetryUntilDelivered
         };
         let delivery_timeouts = Arc::new(AtomicU64::new(0));
-        let timeouts = Arc::clone(&delivery_timeouts);
+        let wedged = Arc::new(AtomicBool::new(false));
+        let (timeouts, is_wedged) = (Arc::clone(&delivery_timeouts), Arc::clone(&wedged));
         let block_timeout = spec.reliable_block_timeout();
         let publisher = service
             .publisher_builder()
@@ -216,11 +217,14 @@ impl Transport for IoxTransport {
             .max_loaned_samples(MAX_LOANED)
             .backpressure_strategy(backpressure)
             .set_backpressure_handler(move |info: &BackpressureInfo| {
-                if info.elapsed_time < block_timeout {
-                    BackpressureAction::Retry
-                } else {
+                // Once a receiver has stalled past the timeout, later samples do not wait for it again
+                // until one gets through to every receiver (see `IoxPublisher::send`).
+                if is_wedged.load(Ordering::Relaxed) || info.elapsed_time >= block_timeout {
+                    is_wedged.store(true, Ordering::Relaxed);
                     timeouts.fetch_add(1, Ordering::Relaxed);
                     BackpressureAction::DiscardData
+                } else {
+                    BackpressureAction::Retry
                 }
             })
             .create()
@@ -274,6 +278,7 @@ impl Transport for IoxTransport {
             _attached: (attached, attached_listener),
             stats: PublisherStats::default(),
             delivery_timeouts,
+            wedged,
         })
     }
 
@@ -348,6 +353,8 @@ pub struct IoxPublisher {
     _attached: (EventService, Listener<Svc>),
     stats: PublisherStats,
     delivery_timeouts: Arc<AtomicU64>,
+    /// A receiver's queue stayed full past the block timeout and has not taken a sample since.
+    wedged: Arc<AtomicBool>,
 }
 
 impl IoxPublisher {
@@ -390,6 +397,15 @@ impl IoxPublisher {
         })?;
         self.stats.published += 1;
         self.stats.bytes += len as u64;
+        if self.wedged.load(Ordering::Relaxed)
+            && delivered >= self.service.dynamic_config().number_of_subscribers()
+        {
+            tracing::info!(
+                topic = self.spec.name(),
+                "bus receiver is taking samples again"
+            );
+            self.wedged.store(false, Ordering::Relaxed);
+        }
         if delivered == 0 {
             self.stats.sent_without_receiver += 1;
         } else {

@@ -141,9 +141,11 @@ impl TopicSpec {
     }
 
     /// How long a [`QosClass::Reliable`] publisher waits for a receiver whose queue stays full before it gives
-    /// that receiver up for this one sample (counted in `PublisherStats::delivery_timeouts`). A receiver that
-    /// keeps up never gets near it; it keeps a device from hanging forever on a wedged or dead recorder.
-    /// Only the publisher uses it. Default: 1 s.
+    /// that receiver up for this one sample (counted in `PublisherStats::delivery_timeouts`); later samples
+    /// are then given up for it at once, without waiting, until one gets through again. A receiver that
+    /// keeps up never gets near it; it keeps a device from hanging on a wedged or dead recorder. It is also
+    /// how long a new reliable publisher waits for the connected receivers to attach. Only the publisher
+    /// uses it. Default: 1 s.
     pub fn block_timeout(mut self, timeout: std::time::Duration) -> Self {
         self.block_timeout = timeout;
         self

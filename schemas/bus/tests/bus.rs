@@ -548,35 +548,43 @@ fn mismatched_qos_on_one_topic_is_a_typed_error() -> anyhow::Result<()> {
 fn reliable_publisher_gives_up_on_a_wedged_receiver_after_the_block_timeout() -> anyhow::Result<()>
 {
     let domain = unique_domain("wedged");
-    let spec = TopicSpec::new("/timecode/ltc", QosClass::Reliable { depth: 2 })?
-        .block_timeout(Duration::from_millis(40));
+    let timeout = Duration::from_millis(100);
+    let spec =
+        TopicSpec::new("/timecode/ltc", QosClass::Reliable { depth: 2 })?.block_timeout(timeout);
     let writer = IoxTransport::new(&domain, "writer")?;
     let mut receiver = writer.receiver(std::slice::from_ref(&spec))?;
     let device = IoxTransport::new(&domain, "ltc")?;
     let mut publisher = device.publisher(&spec)?;
-    // A receiver connects to a new publisher on its next drain; before that a publisher cannot block on it.
-    receiver.poll(|_| {})?;
+    let mut seqs = Vec::new();
+    let mut take = |receiver: &mut IoxReceiver| -> anyhow::Result<()> {
+        receiver.poll(|e| {
+            if let BusEvent::Sample { header, .. } = e {
+                seqs.push(header.seq)
+            }
+        })?;
+        Ok(())
+    };
+    // The receiver attaches to the new publisher on its next drain.
+    take(&mut receiver)?;
     let start = Instant::now();
     for seq in 0..5u64 {
         publisher.publish_bytes(&seq.to_le_bytes(), SampleTimes::device(0))?;
     }
     let blocked = start.elapsed();
-    // Two fit the queue; the next three each waited the block timeout, then were given up.
+    // Two fit the queue; the third waited the block timeout and was given up, the next two were given up
+    // at once (three waits would take at least 300 ms).
     assert_eq!(publisher.stats().delivery_timeouts, 3);
-    assert!(blocked >= Duration::from_millis(3 * 40), "{blocked:?}");
-    let mut seqs = Vec::new();
-    receiver.poll(|e| {
-        if let BusEvent::Sample { header, .. } = e {
-            seqs.push(header.seq)
-        }
-    })?;
+    assert!(blocked >= timeout && blocked < 3 * timeout, "{blocked:?}");
+    take(&mut receiver)?;
+    // The receiver took samples again: the next full queue makes the publisher wait again.
     publisher.publish_bytes(&5u64.to_le_bytes(), SampleTimes::device(0))?;
-    receiver.wait(Duration::from_millis(500), |e| {
-        if let BusEvent::Sample { header, .. } = e {
-            seqs.push(header.seq)
-        }
-    })?;
-    assert_eq!(seqs, [0, 1, 5]);
+    publisher.publish_bytes(&6u64.to_le_bytes(), SampleTimes::device(0))?;
+    let start = Instant::now();
+    publisher.publish_bytes(&7u64.to_le_bytes(), SampleTimes::device(0))?;
+    assert!(start.elapsed() >= timeout, "{:?}", start.elapsed());
+    assert_eq!(publisher.stats().delivery_timeouts, 4);
+    take(&mut receiver)?;
+    assert_eq!(seqs, [0, 1, 5, 6]);
     let stats = &receiver.stats()[0];
     assert_eq!((stats.gaps, stats.dropped()), (3, 3));
     Ok(())

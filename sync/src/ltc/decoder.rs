@@ -50,8 +50,11 @@ impl DecoderOptions {
             min_amplitude: 0.002,
         }
     }
-    /// The expected frame rate; `None` infers it from the frame duration, the drop-frame flag and
-    /// the highest frame number seen. Default `None`.
+    /// The expected frame rate; `None` infers it: the drop-frame flag means 29.97; otherwise the
+    /// last frame number before a wrap to the next second (23, 24 or 29) decides, and until the
+    /// first wrap the nominal rate nearest the measured frame duration that is consistent with
+    /// the highest frame number seen (so off-speed audio may be labelled with a wrong rate for
+    /// up to one second). Default `None`.
     pub fn rate(mut self, rate: Option<FrameRate>) -> Self {
         self.rate = rate;
         self
@@ -142,6 +145,10 @@ pub struct LtcDecoder {
     bit_counter: u64,
     // Frames.
     max_frame_number: u8,
+    /// (frames, seconds) of the previous frame, for spotting the wrap to the next second.
+    last_label: Option<(u8, u8)>,
+    /// Frames per second seen at a wrap (last frame number + 1).
+    wrap_fps: Option<u8>,
     stats: DecoderStats,
 }
 
@@ -182,6 +189,8 @@ impl LtcDecoder {
             bit_times: Box::new([BitTimes::default(); 128]),
             bit_counter: 0,
             max_frame_number: 0,
+            last_label: None,
+            wrap_fps: None,
             stats: DecoderStats::default(),
             opts,
         })
@@ -333,6 +342,10 @@ impl LtcDecoder {
     }
 
     fn on_timeout(&mut self, n: u64) {
+        tracing::debug!(
+            "no LTC transition for {} samples at sample {n}: re-initialising levels",
+            self.timeout
+        );
         self.reset_bits();
         self.last_edge_time = None;
         self.last_edge_index = n;
@@ -540,6 +553,26 @@ impl LtcDecoder {
             return FrameRate::Fps2997Df;
         }
         self.max_frame_number = self.max_frame_number.max(frame.frames);
+        // A wrap to the next second (forward: last..=0; reverse: 0..=last) names the rate.
+        let label = (frame.frames, frame.seconds);
+        if let Some((f_prev, s_prev)) = self.last_label.replace(label) {
+            let (last, first) = if label.0 == 0 && (s_prev + 1) % 60 == label.1 {
+                (f_prev, 0)
+            } else if f_prev == 0 && (label.1 + 1) % 60 == s_prev {
+                (label.0, 0)
+            } else {
+                (0, 1)
+            };
+            if first == 0 && matches!(last, 23 | 24 | 29) {
+                self.wrap_fps = Some(last + 1);
+            }
+        }
+        match self.wrap_fps {
+            Some(24) => return FrameRate::Fps24,
+            Some(25) => return FrameRate::Fps25,
+            Some(30) => return FrameRate::Fps30,
+            _ => {}
+        }
         let fps = f64::from(self.opts.sample_rate) / samples_per_frame;
         [FrameRate::Fps24, FrameRate::Fps25, FrameRate::Fps30]
             .into_iter()

@@ -4,10 +4,12 @@
 //!
 //! Sample `n` of the output is the continuous signal at time `n` (in samples). Frame `k` starts
 //! (its first transition, the start of bit 0) at exactly
-//! `start_offset_samples + k * sample_rate / (fps * speed)`; each transition is a linear ramp of
-//! width `max(2, rise_time / 0.8)` samples (at most half a bit) centred on the ideal edge, so the
-//! mid-level crossing sits at the true edge time and the two samples either side of it both lie
-//! on the ramp. (A narrower ramp would quantise the edge and lose its sub-sample position.)
+//! `start_offset_samples + k * sample_rate / (fps * speed)`. Each transition is centred on its
+//! ideal time, so the mid-level crossing sits exactly at the true edge:
+//! * without the analogue model, a linear ramp 2 samples wide (a narrower edge would quantise
+//!   to whole samples and lose its sub-sample position);
+//! * with it, a raised-cosine edge whose 10 %-90 % rise time is the configured one (at least 2
+//!   samples wide), which a decoder interpolating linearly between samples does not fit exactly.
 
 use std::collections::VecDeque;
 
@@ -18,6 +20,10 @@ use rand_distr::{Distribution, Normal};
 use crate::error::{Result, SyncError};
 use crate::ltc::frame::{LTC_BITS, LtcFrame};
 use crate::timecode::{FrameRate, Timecode};
+
+/// Fraction of a raised-cosine edge's width between its 10 % and 90 % points:
+/// `(acos(-0.8) - acos(0.8)) / pi`.
+const COSINE_10_90: f64 = 0.590_334_470_601_733;
 
 /// The analogue output stage of a simulated sync box.
 #[derive(Debug, Clone, PartialEq)]
@@ -185,6 +191,7 @@ pub struct LtcEncoder {
     opts: EncoderOptions,
     samples_per_frame: f64,
     ramp_width: f64,
+    cosine_edges: bool,
     /// Edges not yet fully settled: (time in samples, level change).
     edges: VecDeque<(f64, f64)>,
     settled_level: f64,
@@ -243,7 +250,8 @@ impl LtcEncoder {
                     ));
                 }
                 let rise_samples = a.rise_time_us * 1e-6 * f64::from(opts.sample_rate);
-                let width = (rise_samples / 0.8).max(min_width);
+                // A raised cosine rises from 10 % to 90 % over 0.5903 of its width.
+                let width = (rise_samples / COSINE_10_90).max(min_width);
                 if width > half_bit {
                     return Err(bad(
                         "rise_time_us",
@@ -272,6 +280,7 @@ impl LtcEncoder {
         Ok(Self {
             samples_per_frame,
             ramp_width,
+            cosine_edges: opts.analog.is_some(),
             edges: VecDeque::new(),
             settled_level: low,
             generated_level: low,
@@ -356,7 +365,12 @@ impl LtcEncoder {
                 if e - half >= t {
                     break;
                 }
-                v += d * ((t - e) / self.ramp_width + 0.5);
+                let u = (t - e) / self.ramp_width + 0.5;
+                v += d * if self.cosine_edges {
+                    0.5 - 0.5 * (std::f64::consts::PI * u).cos()
+                } else {
+                    u
+                };
             }
             v = v * self.gain + self.dc_offset;
             if let Some((rng, normal)) = &mut self.noise {

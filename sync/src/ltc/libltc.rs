@@ -16,6 +16,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use serde::Deserialize;
 
@@ -61,8 +62,8 @@ pub struct LibltcFrame {
     pub off_start: i64,
     /// libltc's `off_end`.
     pub off_end: i64,
-    /// Non-zero for reverse play.
-    pub reverse: u8,
+    /// Non-zero for reverse play (libltc stores the frame length in samples there).
+    pub reverse: i64,
 }
 
 impl LibltcFrame {
@@ -88,6 +89,18 @@ pub struct LibltcDecode {
 #[derive(Deserialize)]
 struct Done {
     decode_seconds: f64,
+}
+
+/// A file name in the harness directory unique to this process and call (calls may run on
+/// several threads at once).
+fn scratch_name(kind: &str, rate: FrameRate, sample_rate: u32) -> String {
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    format!(
+        "libltc-{kind}-{}-{sample_rate}-{}-{n}.f32",
+        fps_arg(rate),
+        std::process::id()
+    )
 }
 
 fn fps_arg(rate: FrameRate) -> &'static str {
@@ -171,11 +184,7 @@ impl LibltcHarness {
         user_bits: u32,
         filter_us: Option<f64>,
     ) -> Result<Vec<f32>> {
-        let out = self.dir.join(format!(
-            "libltc-enc-{}-{sample_rate}-{}.f32",
-            fps_arg(start.rate),
-            std::process::id()
-        ));
+        let out = self.dir.join(scratch_name("enc", start.rate, sample_rate));
         let mut cmd = Command::new(&self.exe);
         cmd.arg("encode")
             .args(["--rate", &sample_rate.to_string()])
@@ -207,11 +216,7 @@ impl LibltcHarness {
         samples: &[f32],
         chunk: usize,
     ) -> Result<LibltcDecode> {
-        let input = self.dir.join(format!(
-            "libltc-dec-{}-{sample_rate}-{}.f32",
-            fps_arg(rate),
-            std::process::id()
-        ));
+        let input = self.dir.join(scratch_name("dec", rate, sample_rate));
         write_f32(&input, samples)?;
         let stdout = run(Command::new(&self.exe)
             .arg("decode")
