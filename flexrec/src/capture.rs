@@ -87,7 +87,10 @@ impl PlanArgs {
             plan.kinect_drift_ppm = ppm;
         }
         if let Some(d) = self.duration {
-            anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be a positive number of seconds, got {d}");
+            anyhow::ensure!(
+                d.is_finite() && d > 0.0,
+                "--duration must be a positive number of seconds, got {d}"
+            );
             plan.max_duration_ns = Some((d * 1e9).round() as i64);
         }
         // Validate the plan (object name, clocks) before anything starts.

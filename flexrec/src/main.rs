@@ -2,13 +2,18 @@
 
 use clap::{Parser, Subcommand};
 
+mod align_cmd;
 mod bench;
+mod bench_align;
 mod bench_ltc;
+mod bench_record;
+mod bench_replay;
 mod capture;
 mod info;
 mod ltc;
 mod progress;
 mod recover;
+mod replay_cmd;
 mod sample;
 
 /// Record, synchronise and replay multimodal lab capture sessions of deformable objects.
@@ -38,8 +43,15 @@ enum Command {
     Recover(recover::Args),
     /// SMPTE linear timecode: encode LTC audio to WAV, decode LTC from WAV.
     Ltc(ltc::Args),
+    /// Put the Kinect streams on the LTC timebase by reading the sync screen's timecode.
+    Align(align_cmd::Args),
     /// Benchmarks that print measured speed and accuracy against their targets.
     Bench(bench::Args),
+    /// Replay a recording: log it to rerun (--rrd/--spawn/--connect) and/or run plugins
+    /// (--plugin stiffness [--out OUT.mcap]).
+    Replay(replay_cmd::ReplayArgs),
+    /// Republish a recording onto the iceoryx2 bus at the recorded timing (like `ros2 bag play`).
+    Play(replay_cmd::PlayArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -57,7 +69,10 @@ fn main() -> std::process::ExitCode {
         Command::SampleLog(args) => sample::run(args),
         Command::Recover(args) => recover::run(args),
         Command::Ltc(args) => ltc::run(args),
+        Command::Align(args) => align_cmd::run(args),
         Command::Bench(args) => bench::run(args),
+        Command::Replay(args) => replay_cmd::replay(args),
+        Command::Play(args) => replay_cmd::play_cmd(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -7,6 +7,7 @@
 //! - [`writer`]: the bus-to-MCAP writer with drop accounting.
 //! - [`session`]: the main job tying them together.
 
+pub mod bench;
 pub mod convert;
 pub mod device;
 mod error;

@@ -51,7 +51,10 @@ impl SessionPlan {
     /// The last LTC instant the session records, ns: the end of the last sequence, or the start
     /// plus `max_duration_ns` when that comes first.
     pub fn end_ltc_ns(&self, worlds: &[World]) -> i64 {
-        let end = worlds.last().map(|w| w.session_end_ltc_ns()).unwrap_or(self.ltc_start_ns);
+        let end = worlds
+            .last()
+            .map(|w| w.session_end_ltc_ns())
+            .unwrap_or(self.ltc_start_ns);
         match self.max_duration_ns {
             Some(d) => end.min(self.ltc_start_ns + d),
             None => end,
@@ -63,7 +66,10 @@ impl SessionPlan {
         if let Some(d) = self.max_duration_ns
             && d <= 0
         {
-            return Err(RecorderError::Config { field: "--duration".into(), reason: format!("must be positive, got {} s", d as f64 * 1e-9) });
+            return Err(RecorderError::Config {
+                field: "--duration".into(),
+                reason: format!("must be positive, got {} s", d as f64 * 1e-9),
+            });
         }
         if self.sequences == 0 {
             return Err(RecorderError::Config {

@@ -94,10 +94,15 @@ impl Stream {
 
     /// The bus topic of this stream.
     pub fn bus_topic(&self) -> Result<TopicSpec, flexrec_bus::BusError> {
-        let qos = if self.droppable() {
-            QosClass::BestEffort { depth: 8 }
-        } else {
-            QosClass::Reliable { depth: 512 }
+        // Each publisher reserves about 2 * (depth + 2) + 2 slices of `max_bytes`: deep queues
+        // for the small never-drop streams, shallow ones for the large.
+        let qos = match self.class {
+            StreamClass::RawImage | StreamClass::Depth | StreamClass::Jpeg => {
+                QosClass::BestEffort { depth: 8 }
+            }
+            StreamClass::Robot | StreamClass::Timecode => QosClass::Reliable { depth: 512 },
+            StreamClass::CameraInfo => QosClass::Reliable { depth: 64 },
+            StreamClass::Mesh => QosClass::Reliable { depth: 16 },
         };
         Ok(TopicSpec::new(&self.topic, qos)?.initial_max_len(self.max_bytes))
     }

@@ -3,7 +3,9 @@
 
 use crate::Result;
 use crate::streams::Stream;
-use flexrec_bus::{BusDomain, BusEvent, IoxTransport, Receiver, Transport};
+use flexrec_bus::{
+    BusDomain, BusEvent, IoxTransport, Receiver, SampleHeader, TopicStats, Transport,
+};
 use flexrec_schemas::flexrec_msgs::{StreamCounters, StreamStatus};
 use flexrec_schemas::mcap_io::{
     Attachment, McapWriter, Qos, STREAM_STATUS_METADATA, WriterOptions,
@@ -79,6 +81,51 @@ impl RecordOptions {
     }
 }
 
+/// Distribution of publish-to-written latency (device publish call to the sample written into
+/// the MCAP chunk), 10 us buckets up to 1 s.
+#[derive(Debug, Clone)]
+pub struct LatencyHistogram {
+    buckets: Vec<u64>,
+    count: u64,
+}
+
+impl Default for LatencyHistogram {
+    fn default() -> Self {
+        Self {
+            buckets: vec![0; 100_001],
+            count: 0,
+        }
+    }
+}
+
+impl LatencyHistogram {
+    /// Adds one latency, ns (negative values, from clock steps, count as zero).
+    pub fn add(&mut self, latency_ns: i64) {
+        let bucket = (latency_ns.max(0) / 10_000).min(100_000) as usize;
+        self.buckets[bucket] += 1;
+        self.count += 1;
+    }
+    /// Samples counted.
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+    /// The `q` quantile (0..=1), seconds (upper edge of its bucket); `None` when empty.
+    pub fn quantile_s(&self, q: f64) -> Option<f64> {
+        if self.count == 0 {
+            return None;
+        }
+        let target = ((q.clamp(0.0, 1.0) * self.count as f64).ceil() as u64).max(1);
+        let mut seen = 0;
+        for (i, n) in self.buckets.iter().enumerate() {
+            seen += n;
+            if seen >= target {
+                return Some((i + 1) as f64 * 10e-6);
+            }
+        }
+        Some(1.0)
+    }
+}
+
 /// Live counters of a recording, for progress display.
 #[derive(Debug, Clone, Default)]
 pub struct RecordStats {
@@ -92,6 +139,8 @@ pub struct RecordStats {
     pub elapsed_s: f64,
     /// Newest log time written, ns.
     pub last_log_time_ns: Option<i64>,
+    /// Publish-to-written latency.
+    pub latency: LatencyHistogram,
 }
 
 /// How a recording ended.
@@ -105,18 +154,132 @@ pub struct RecordReport {
     pub interrupted: bool,
 }
 
-fn counters(receiver: &impl Receiver, alive: &[bool]) -> Vec<StreamCounters> {
-    receiver
-        .stats()
+fn wall_now_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
+}
+
+/// What the receive thread hands to the writing thread.
+enum Job {
+    /// A sample, copied out of shared memory once.
+    Sample {
+        topic: usize,
+        header: SampleHeader,
+        payload: Vec<u8>,
+    },
+    /// A publisher of `topic` joined.
+    Joined(usize),
+    /// A publisher of `topic` left cleanly.
+    Left(usize),
+    /// A publisher of `topic` died; the device's node name.
+    Died(usize, String),
+    /// The receiver's counters, with the writer-side drops per topic.
+    Stats(Vec<TopicStats>),
+}
+
+/// Samples in flight between the receive thread and the writing thread.
+const QUEUE_SAMPLES: usize = 64;
+
+/// The receive thread: drains the bus into the bounded job queue. Never-drop streams wait for
+/// room (pushing back on their publishers through the bus); droppable streams are counted as
+/// writer drops when the queue is full.
+fn receive_loop(
+    mut receiver: impl Receiver,
+    droppable: Vec<bool>,
+    jobs: std::sync::mpsc::SyncSender<Job>,
+    free: std::sync::mpsc::Receiver<Vec<u8>>,
+    writer_dropped: &[std::sync::atomic::AtomicU64],
+    stop: &AtomicBool,
+    done: &AtomicBool,
+) -> Result<()> {
+    let mut last_stats = Instant::now();
+    while !stop.load(Ordering::Relaxed) && !done.load(Ordering::Relaxed) {
+        let mut closed = false;
+        receiver.wait(Duration::from_millis(50), |event| {
+            let job = match event {
+                BusEvent::Sample {
+                    topic,
+                    header,
+                    payload,
+                } => {
+                    let mut buf = free.try_recv().unwrap_or_default();
+                    buf.clear();
+                    buf.extend_from_slice(payload);
+                    Job::Sample {
+                        topic,
+                        header,
+                        payload: buf,
+                    }
+                }
+                BusEvent::PublisherJoined { topic, .. } => Job::Joined(topic),
+                BusEvent::PublisherLeft { topic, .. } => Job::Left(topic),
+                BusEvent::PublisherDied { topic, peer } => Job::Died(topic, peer.node_name),
+                BusEvent::Tick => return,
+            };
+            let sent = match job {
+                Job::Sample { topic, .. } if droppable[topic] => match jobs.try_send(job) {
+                    Ok(()) => Ok(()),
+                    Err(std::sync::mpsc::TrySendError::Full(_)) => {
+                        writer_dropped[topic].fetch_add(1, Ordering::Relaxed);
+                        Ok(())
+                    }
+                    Err(std::sync::mpsc::TrySendError::Disconnected(_)) => Err(()),
+                },
+                job => jobs.send(job).map_err(|_| ()),
+            };
+            closed |= sent.is_err();
+        })?;
+        if closed {
+            return Ok(());
+        }
+        if last_stats.elapsed() >= Duration::from_millis(200) {
+            last_stats = Instant::now();
+            if jobs.send(Job::Stats(receiver.stats().to_vec())).is_err() {
+                return Ok(());
+            }
+        }
+    }
+    // Final drain and counters.
+    let mut tail = Vec::new();
+    receiver.poll(|event| {
+        if let BusEvent::Sample {
+            topic,
+            header,
+            payload,
+        } = event
+        {
+            tail.push(Job::Sample {
+                topic,
+                header,
+                payload: payload.to_vec(),
+            });
+        }
+    })?;
+    for job in tail {
+        let _ = jobs.send(job);
+    }
+    let _ = jobs.send(Job::Stats(receiver.stats().to_vec()));
+    Ok(())
+}
+
+fn counters_from(
+    stats: &[TopicStats],
+    writer_dropped: &[std::sync::atomic::AtomicU64],
+    alive: &[bool],
+) -> Vec<StreamCounters> {
+    stats
         .iter()
+        .zip(writer_dropped)
         .zip(alive)
-        .map(|(s, alive)| StreamCounters {
+        .map(|((s, w), alive)| StreamCounters {
             topic: s.topic.clone(),
             published: s.published_seen,
             received: s.received,
             sequence_gaps: s.gaps,
             transport_dropped: s.dropped(),
-            writer_dropped: 0,
+            writer_dropped: w.load(Ordering::Relaxed),
             queue_depth: s.queue_high_water as u32,
             alive: *alive,
         })
@@ -124,7 +287,7 @@ fn counters(receiver: &impl Receiver, alive: &[bool]) -> Vec<StreamCounters> {
 }
 
 /// Records until every publisher has left (or died), or `stop` is set. `progress` is called
-/// about every status period.
+/// about every status period. Two threads: `bus-rx` drains the bus, the calling thread writes.
 pub fn record(
     opts: RecordOptions,
     stop: &AtomicBool,
@@ -137,7 +300,7 @@ pub fn record(
         .iter()
         .map(Stream::bus_topic)
         .collect::<std::result::Result<Vec<_>, _>>()?;
-    let mut receiver = transport.receiver(&specs)?;
+    let receiver = transport.receiver(&specs)?;
     let mut mcap = McapWriter::create(&opts.out, opts.writer.clone())?;
     let mut channels = Vec::with_capacity(opts.streams.len());
     for s in &opts.streams {
@@ -156,174 +319,173 @@ pub fn record(
     }
 
     let n = opts.streams.len();
-    let mut joined = vec![false; n];
-    let mut alive_publishers = vec![0usize; n];
-    let mut died: Vec<(String, String)> = Vec::new();
-    let mut stats = RecordStats::default();
-    let mut first_sample: Option<Instant> = None;
-    let mut next_status = Instant::now() + opts.status_period;
-    let started = Instant::now();
-    let mut write_error: Option<crate::RecorderError> = None;
-    let mut interrupted = false;
-    loop {
-        if stop.load(Ordering::Relaxed) {
-            interrupted = true;
-            break;
-        }
-        let mut bytes = 0u64;
-        let mut messages = 0u64;
-        let mut last_log = stats.last_log_time_ns;
-        receiver.wait(Duration::from_millis(100), |event| match event {
-            BusEvent::Sample {
-                topic,
-                header,
-                payload,
-            } => {
-                if write_error.is_some() {
-                    return;
-                }
-                let log_ns = header.log_time_ns().unwrap_or(header.device_time_ns);
-                let result = mcap.write_raw(
-                    channels[topic],
-                    header.seq as u32,
-                    log_ns.max(0) as u64,
-                    header.device_time_ns.max(0) as u64,
+    let droppable: Vec<bool> = opts.streams.iter().map(Stream::droppable).collect();
+    let writer_dropped: Vec<std::sync::atomic::AtomicU64> = (0..n)
+        .map(|_| std::sync::atomic::AtomicU64::new(0))
+        .collect();
+    let (job_tx, job_rx) = std::sync::mpsc::sync_channel::<Job>(QUEUE_SAMPLES);
+    let (free_tx, free_rx) = std::sync::mpsc::sync_channel::<Vec<u8>>(QUEUE_SAMPLES);
+    let done = AtomicBool::new(false);
+
+    std::thread::scope(|scope| -> Result<RecordReport> {
+        let rx_thread = std::thread::Builder::new()
+            .name("bus-rx".into())
+            .spawn_scoped(scope, || {
+                receive_loop(
+                    receiver,
+                    droppable,
+                    job_tx,
+                    free_rx,
+                    &writer_dropped,
+                    stop,
+                    &done,
+                )
+            })
+            .map_err(|e| crate::RecorderError::Device {
+                device: "writer".into(),
+                reason: format!("starting bus-rx: {e}"),
+            })?;
+
+        let mut joined = vec![false; n];
+        let mut alive_publishers = vec![0usize; n];
+        let mut died: Vec<(String, String)> = Vec::new();
+        let mut stats = RecordStats::default();
+        let mut bus_stats: Vec<TopicStats> = Vec::new();
+        let mut first_sample: Option<Instant> = None;
+        let mut next_status = Instant::now() + opts.status_period;
+        let started = Instant::now();
+        let mut result: Result<()> = Ok(());
+        loop {
+            match job_rx.recv_timeout(Duration::from_millis(50)) {
+                Ok(Job::Sample {
+                    topic,
+                    header,
                     payload,
-                );
-                match result {
-                    Ok(()) => {
-                        bytes += payload.len() as u64;
-                        messages += 1;
-                        last_log = Some(last_log.map_or(log_ns, |l: i64| l.max(log_ns)));
+                }) => {
+                    let log_ns = header.log_time_ns().unwrap_or(header.device_time_ns);
+                    if let Err(e) = mcap.write_raw(
+                        channels[topic],
+                        header.seq as u32,
+                        log_ns.max(0) as u64,
+                        header.device_time_ns.max(0) as u64,
+                        &payload,
+                    ) {
+                        result = Err(e.into());
+                        break;
                     }
-                    Err(e) => write_error = Some(e.into()),
+                    stats.latency.add(wall_now_ns() - header.publish_wall_ns);
+                    first_sample.get_or_insert_with(Instant::now);
+                    stats.bytes_written += payload.len() as u64;
+                    stats.messages_written += 1;
+                    stats.last_log_time_ns =
+                        Some(stats.last_log_time_ns.map_or(log_ns, |l| l.max(log_ns)));
+                    let _ = free_tx.try_send(payload);
                 }
-            }
-            BusEvent::PublisherJoined { topic, .. } => {
-                joined[topic] = true;
-                alive_publishers[topic] += 1;
-            }
-            BusEvent::PublisherLeft { topic, .. } => {
-                alive_publishers[topic] = alive_publishers[topic].saturating_sub(1);
-            }
-            BusEvent::PublisherDied { topic, peer } => {
-                alive_publishers[topic] = alive_publishers[topic].saturating_sub(1);
-                let device = if peer.node_name.is_empty() {
-                    "unknown device".to_string()
-                } else {
-                    peer.node_name.clone()
-                };
-                if !died.iter().any(|(d, _)| *d == device) {
-                    tracing::error!(
-                        "device {device} died (noticed on {}): its streams stop here",
-                        opts.streams[topic].topic
-                    );
-                    died.push((device, opts.streams[topic].topic.clone()));
+                Ok(Job::Joined(topic)) => {
+                    joined[topic] = true;
+                    alive_publishers[topic] += 1;
                 }
+                Ok(Job::Left(topic)) => {
+                    alive_publishers[topic] = alive_publishers[topic].saturating_sub(1)
+                }
+                Ok(Job::Died(topic, node)) => {
+                    alive_publishers[topic] = alive_publishers[topic].saturating_sub(1);
+                    let device = if node.is_empty() {
+                        "unknown device".to_string()
+                    } else {
+                        node
+                    };
+                    if !died.iter().any(|(d, _)| *d == device) {
+                        tracing::error!(
+                            "device {device} died (noticed on {}): its streams stop here",
+                            opts.streams[topic].topic
+                        );
+                        died.push((device, opts.streams[topic].topic.clone()));
+                    }
+                }
+                Ok(Job::Stats(s)) => bus_stats = s,
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
             }
-            BusEvent::Tick => {}
+            let now = Instant::now();
+            if now >= next_status {
+                next_status = now + opts.status_period;
+                let alive: Vec<bool> = alive_publishers.iter().map(|a| *a > 0).collect();
+                stats.streams = counters_from(&bus_stats, &writer_dropped, &alive);
+                stats.elapsed_s = first_sample
+                    .map(|f| f.elapsed().as_secs_f64())
+                    .unwrap_or(0.0);
+                if let Some(t) = stats.last_log_time_ns {
+                    let msg = StreamStatus {
+                        header: Header::new(t, "flexrec"),
+                        streams: stats.streams.clone(),
+                    };
+                    if let Err(e) = mcap.write(&status_topic, t as u64, t as u64, &msg) {
+                        result = Err(e.into());
+                        break;
+                    }
+                }
+                // Close the chunk: a crash from here on loses at most one status period.
+                if let Err(e) = mcap.flush() {
+                    result = Err(e.into());
+                    break;
+                }
+                progress(&stats);
+            }
+            let any_joined = joined.iter().any(|j| *j);
+            if any_joined && alive_publishers.iter().all(|a| *a == 0) {
+                done.store(true, Ordering::Relaxed);
+            }
+            if !any_joined && started.elapsed() > opts.join_timeout {
+                tracing::warn!("no device joined within {:?}", opts.join_timeout);
+                done.store(true, Ordering::Relaxed);
+            }
+        }
+        done.store(true, Ordering::Relaxed);
+        drop(job_rx);
+        let rx_result = rx_thread.join().map_err(|_| crate::RecorderError::Device {
+            device: "writer".into(),
+            reason: "bus-rx panicked".into(),
         })?;
-        if let Some(e) = write_error.take() {
-            return Err(e);
+        result?;
+        rx_result?;
+        let interrupted = stop.load(Ordering::Relaxed);
+        let alive: Vec<bool> = alive_publishers.iter().map(|a| *a > 0).collect();
+        stats.streams = counters_from(&bus_stats, &writer_dropped, &alive);
+        stats.elapsed_s = first_sample
+            .map(|f| f.elapsed().as_secs_f64())
+            .unwrap_or(0.0);
+        let t = stats.last_log_time_ns.unwrap_or(0);
+        mcap.write(
+            &status_topic,
+            t as u64,
+            t as u64,
+            &StreamStatus {
+                header: Header::new(t, "flexrec"),
+                streams: stats.streams.clone(),
+            },
+        )?;
+        let mut final_status = BTreeMap::new();
+        for s in &stats.streams {
+            final_status.insert(
+                s.topic.clone(),
+                format!(
+                    "published={} received={} gaps={} transport_dropped={} writer_dropped={} alive={}",
+                    s.published, s.received, s.sequence_gaps, s.transport_dropped, s.writer_dropped, s.alive
+                ),
+            );
         }
-        if messages > 0 && first_sample.is_none() {
-            first_sample = Some(Instant::now());
+        for (device, topic) in &died {
+            final_status.insert(format!("died.{device}"), format!("noticed on {topic}"));
         }
-        stats.bytes_written += bytes;
-        stats.messages_written += messages;
-        stats.last_log_time_ns = last_log;
-        let now = Instant::now();
-        if now >= next_status {
-            next_status = now + opts.status_period;
-            let alive: Vec<bool> = alive_publishers.iter().map(|a| *a > 0).collect();
-            stats.streams = counters(&receiver, &alive);
-            stats.elapsed_s = first_sample
-                .map(|f| f.elapsed().as_secs_f64())
-                .unwrap_or(0.0);
-            if let Some(t) = stats.last_log_time_ns {
-                let msg = StreamStatus {
-                    header: Header::new(t, "flexrec"),
-                    streams: stats.streams.clone(),
-                };
-                mcap.write(&status_topic, t as u64, t as u64, &msg)?;
-            }
-            // Close the chunk: a crash from here on loses at most one status period.
-            mcap.flush()?;
-            progress(&stats);
-        }
-        let any_joined = joined.iter().any(|j| *j);
-        if any_joined && alive_publishers.iter().all(|a| *a == 0) {
-            break;
-        }
-        if !any_joined && started.elapsed() > opts.join_timeout {
-            tracing::warn!("no device joined within {:?}", opts.join_timeout);
-            break;
-        }
-    }
-    // Drain what is still queued.
-    let mut tail_error = None;
-    receiver.poll(|event| {
-        if let BusEvent::Sample {
-            topic,
-            header,
-            payload,
-        } = event
-        {
-            let log_ns = header.log_time_ns().unwrap_or(header.device_time_ns);
-            if let Err(e) = mcap.write_raw(
-                channels[topic],
-                header.seq as u32,
-                log_ns.max(0) as u64,
-                header.device_time_ns.max(0) as u64,
-                payload,
-            ) {
-                tail_error = Some(e);
-            }
-            stats.messages_written += 1;
-            stats.bytes_written += payload.len() as u64;
-            stats.last_log_time_ns = Some(stats.last_log_time_ns.map_or(log_ns, |l| l.max(log_ns)));
-        }
-    })?;
-    if let Some(e) = tail_error {
-        return Err(e.into());
-    }
-    let alive: Vec<bool> = alive_publishers.iter().map(|a| *a > 0).collect();
-    stats.streams = counters(&receiver, &alive);
-    let t = stats.last_log_time_ns.unwrap_or(0);
-    mcap.write(
-        &status_topic,
-        t as u64,
-        t as u64,
-        &StreamStatus {
-            header: Header::new(t, "flexrec"),
-            streams: stats.streams.clone(),
-        },
-    )?;
-    let mut final_status = BTreeMap::new();
-    for s in &stats.streams {
-        final_status.insert(
-            s.topic.clone(),
-            format!(
-                "published={} received={} gaps={} transport_dropped={} writer_dropped={} alive={}",
-                s.published,
-                s.received,
-                s.sequence_gaps,
-                s.transport_dropped,
-                s.writer_dropped,
-                s.alive
-            ),
-        );
-    }
-    for (device, topic) in &died {
-        final_status.insert(format!("died.{device}"), format!("noticed on {topic}"));
-    }
-    final_status.insert("interrupted".into(), interrupted.to_string());
-    mcap.add_metadata(STREAM_STATUS_METADATA, &final_status)?;
-    mcap.finish()?;
-    progress(&stats);
-    Ok(RecordReport {
-        stats,
-        died,
-        interrupted,
+        final_status.insert("interrupted".into(), interrupted.to_string());
+        mcap.add_metadata(STREAM_STATUS_METADATA, &final_status)?;
+        mcap.finish()?;
+        progress(&stats);
+        Ok(RecordReport {
+            stats,
+            died,
+            interrupted,
+        })
     })
 }

@@ -1,5 +1,6 @@
 //! Clock synchronisation: SMPTE linear timecode, host-clock-to-LTC mapping and offline alignment.
 
+pub mod align;
 pub mod clock;
 pub mod error;
 pub mod ltc;

@@ -326,6 +326,16 @@ fn speed_ten_percent_off_nominal() {
                 dec.iter().all(|d| (d.samples_per_frame - spf).abs() < 0.5),
                 "measured frame length",
             );
+            // Without the hint the rate is right from the first wrap to the next second on.
+            let (auto, _) = decode_chunked(&log, DecoderOptions::new(48_000), &audio, 333);
+            let wrap = auto
+                .iter()
+                .position(|d| d.frame.frames == 0 && d.frame.seconds == 11)
+                .expect("a wrap");
+            log.check(
+                auto[wrap..].iter().all(|d| d.rate == rate),
+                "inferred rate after the wrap",
+            );
         }
     }
 }

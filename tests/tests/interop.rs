@@ -309,14 +309,28 @@ fn rerun_converts_the_sample_and_sees_images_pinholes_points_and_transforms() ->
 /// The `flexrec` binary of this build (the workspace builds it beside the test binaries).
 fn flexrec_bin() -> PathBuf {
     let exe = std::env::current_exe().expect("test binary path");
-    let bin = exe.parent().and_then(Path::parent).map(|d| d.join("flexrec")).expect("target dir");
-    assert!(bin.exists(), "{} is missing: run the tests with `cargo test --workspace`", bin.display());
+    let bin = exe
+        .parent()
+        .and_then(Path::parent)
+        .map(|d| d.join("flexrec"))
+        .expect("target dir");
+    assert!(
+        bin.exists(),
+        "{} is missing: run the tests with `cargo test --workspace`",
+        bin.display()
+    );
     bin
 }
 
 fn info_json(file: &Path) -> Value {
-    let out = run(Command::new(flexrec_bin()).args(["info", "--json"]).arg(file));
-    assert!(out.status.success(), "flexrec info failed on {}", file.display());
+    let out = run(Command::new(flexrec_bin())
+        .args(["info", "--json"])
+        .arg(file));
+    assert!(
+        out.status.success(),
+        "flexrec info failed on {}",
+        file.display()
+    );
     serde_json::from_slice(&out.stdout).expect("flexrec info --json prints JSON")
 }
 
@@ -334,7 +348,17 @@ fn a_short_session_records_every_stream_at_its_rate_and_opens_in_outside_readers
     let dir = tempfile::tempdir()?;
     let file = dir.path().join("session.mcap");
     let out = run(Command::new(flexrec_bin())
-        .args(["session", "--object", "foam_dice", "--sequences", "1", "--duration", "3", "--seed", "7"])
+        .args([
+            "session",
+            "--object",
+            "foam_dice",
+            "--sequences",
+            "1",
+            "--duration",
+            "3",
+            "--seed",
+            "7",
+        ])
         .arg("-o")
         .arg(&file));
     assert!(out.status.success(), "flexrec session failed");
@@ -347,44 +371,84 @@ fn a_short_session_records_every_stream_at_its_rate_and_opens_in_outside_readers
         assert_eq!(t["sequence_gaps"], 0, "{name}: gaps");
         if let Some(rate) = nominal_rate(name) {
             let measured = t["rate_hz"].as_f64().unwrap_or(0.0);
-            assert!((measured - rate).abs() <= 0.02 * rate, "{name}: {measured} Hz, expected {rate} Hz +-2%");
+            assert!(
+                (measured - rate).abs() <= 0.02 * rate,
+                "{name}: {measured} Hz, expected {rate} Hz +-2%"
+            );
         }
     }
-    let status = topics.iter().find(|t| t["topic"] == "/flexrec/stream_status").expect("StreamStatus topic");
+    let status = topics
+        .iter()
+        .find(|t| t["topic"] == "/flexrec/stream_status")
+        .expect("StreamStatus topic");
     assert!(status["message_count"].as_u64().unwrap_or(0) >= 2);
-    let final_status = info["metadata"]["flexrec.stream_status"].as_object().expect("final stream status");
+    let final_status = info["metadata"]["flexrec.stream_status"]
+        .as_object()
+        .expect("final stream status");
     for (topic, line) in final_status {
         let line = line.as_str().unwrap_or_default();
         if topic.starts_with('/') {
-            assert!(line.contains("gaps=0 transport_dropped=0 writer_dropped=0"), "{topic}: {line}");
+            assert!(
+                line.contains("gaps=0 transport_dropped=0 writer_dropped=0"),
+                "{topic}: {line}"
+            );
         }
     }
-    assert!(info["attachments"].as_array().unwrap().iter().any(|a| a["name"] == "calibration.json"));
+    assert!(
+        info["attachments"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|a| a["name"] == "calibration.json")
+    );
     assert_eq!(info["metadata"]["flexrec.session"]["object"], "foam_dice");
 
     // Outside readers decode every message.
     let out = run(Command::new(venv_tool("python")).arg(checker()).arg(&file));
-    assert!(out.status.success(), "outside readers failed to decode the session");
+    assert!(
+        out.status.success(),
+        "outside readers failed to decode the session"
+    );
     let decoded: Value = serde_json::from_slice(&out.stdout)?;
     for t in topics {
         let name = t["topic"].as_str().unwrap_or_default();
         for reader in ["mcap_ros2", "rosbags"] {
-            assert_eq!(decoded[reader][name], t["message_count"], "{reader} on {name}");
+            assert_eq!(
+                decoded[reader][name], t["message_count"],
+                "{reader} on {name}"
+            );
         }
     }
     // rerun converts it and sees the cameras, images and clouds.
     let rrd = dir.path().join("session.rrd");
     let rerun = venv_tool("rerun");
-    assert!(run(Command::new(&rerun).args(["mcap", "convert"]).arg(&file).arg("-o").arg(&rrd)).status.success());
+    assert!(
+        run(Command::new(&rerun)
+            .args(["mcap", "convert"])
+            .arg(&file)
+            .arg("-o")
+            .arg(&rrd))
+        .status
+        .success()
+    );
     let out = run(Command::new(&rerun).args(["rrd", "print"]).arg(&rrd));
     let printed = String::from_utf8_lossy(&out.stdout);
-    for archetype in ["EncodedImage:blob", "Image:buffer", "DepthImage:buffer", "Pinhole:image", "Transform3D:translation"] {
+    for archetype in [
+        "EncodedImage:blob",
+        "Image:buffer",
+        "DepthImage:buffer",
+        "Pinhole:image",
+        "Transform3D:translation",
+    ] {
         assert!(printed.contains(archetype), "rerun shows no {archetype}");
     }
     Ok(())
 }
 
-fn wait_with_timeout(child: &mut std::process::Child, limit: std::time::Duration) -> std::process::ExitStatus {
+fn wait_with_timeout(
+    child: &mut std::process::Child,
+    limit: std::time::Duration,
+) -> std::process::ExitStatus {
     let start = std::time::Instant::now();
     loop {
         if let Some(status) = child.try_wait().expect("wait") {
@@ -403,7 +467,15 @@ fn killing_a_device_keeps_the_recording_going_and_records_the_gap() -> Result<()
     let dir = tempfile::tempdir()?;
     let file = dir.path().join("killed.mcap");
     let mut session = Command::new(flexrec_bin())
-        .args(["session", "--object", "sponge", "--sequences", "1", "--duration", "5"])
+        .args([
+            "session",
+            "--object",
+            "sponge",
+            "--sequences",
+            "1",
+            "--duration",
+            "5",
+        ])
         .arg("-o")
         .arg(&file)
         .stdout(std::process::Stdio::piped())
@@ -413,20 +485,45 @@ fn killing_a_device_keeps_the_recording_going_and_records_the_gap() -> Result<()
     // Let the devices stream for a while, then kill the Kinect PC without warning.
     std::thread::sleep(std::time::Duration::from_secs(8));
     let killed = run(Command::new("pkill").args(["-KILL", "-f", &pattern]));
-    assert!(killed.status.success(), "no kinect-pc process matched {pattern}");
+    assert!(
+        killed.status.success(),
+        "no kinect-pc process matched {pattern}"
+    );
     let status = wait_with_timeout(&mut session, std::time::Duration::from_secs(180));
     let out = session.wait_with_output()?;
-    eprintln!("{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    eprintln!(
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(status.success(), "session exited with {status}");
     let info = info_json(&file);
     assert_eq!(info["finalized"], true);
-    let status = info["metadata"]["flexrec.stream_status"].as_object().expect("final status");
-    assert!(status.keys().any(|k| k.starts_with("died.kinect-pc")), "death not recorded: {status:?}");
+    let status = info["metadata"]["flexrec.stream_status"]
+        .as_object()
+        .expect("final status");
+    assert!(
+        status.keys().any(|k| k.starts_with("died.kinect-pc")),
+        "death not recorded: {status:?}"
+    );
     let count = |topic: &str| {
-        info["topics"].as_array().unwrap().iter().find(|t| t["topic"] == topic).map(|t| t["message_count"].as_u64().unwrap()).unwrap_or(0)
+        info["topics"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|t| t["topic"] == topic)
+            .map(|t| t["message_count"].as_u64().unwrap())
+            .unwrap_or(0)
     };
-    assert!(count("/kinect_0/rgb/image_raw/compressed") < 150, "the Kinect streams should stop early");
-    assert_eq!(count("/robot/ee_pose"), 600, "the robot PC goes on to the end");
+    assert!(
+        count("/kinect_0/rgb/image_raw/compressed") < 150,
+        "the Kinect streams should stop early"
+    );
+    assert_eq!(
+        count("/robot/ee_pose"),
+        600,
+        "the robot PC goes on to the end"
+    );
     Ok(())
 }
 
@@ -440,15 +537,258 @@ fn sigint_to_the_session_leaves_a_finalized_file() -> Result<()> {
         .arg(&file)
         .spawn()?;
     std::thread::sleep(std::time::Duration::from_secs(8));
-    assert!(run(Command::new("kill").args(["-INT", &session.id().to_string()])).status.success());
+    assert!(
+        run(Command::new("kill").args(["-INT", &session.id().to_string()]))
+            .status
+            .success()
+    );
     let status = wait_with_timeout(&mut session, std::time::Duration::from_secs(60));
-    assert!(status.success(), "session exited with {status} after SIGINT");
+    assert!(
+        status.success(),
+        "session exited with {status} after SIGINT"
+    );
     let info = info_json(&file);
     assert_eq!(info["finalized"], true);
-    assert_eq!(info["metadata"]["flexrec.stream_status"]["interrupted"], "true");
+    assert_eq!(
+        info["metadata"]["flexrec.stream_status"]["interrupted"],
+        "true"
+    );
     assert!(info["message_count"].as_u64().unwrap() > 100);
     // No device process outlives the session.
-    let left = Command::new("pgrep").args(["-f", &format!("--domain flexrec_{}_", session.id())]).output()?;
-    assert!(!left.status.success(), "device processes outlived the session: {}", String::from_utf8_lossy(&left.stdout));
+    let left = Command::new("pgrep")
+        .args(["-f", &format!("--domain flexrec_{}_", session.id())])
+        .output()?;
+    assert!(
+        !left.status.success(),
+        "device processes outlived the session: {}",
+        String::from_utf8_lossy(&left.stdout)
+    );
     Ok(())
+}
+
+/// `flexrec align`: Kinect clocks from the sync screen, checked against the simulator's truth.
+mod align {
+    use super::*;
+    use flexrec_schemas::mcap_io::{
+        ALIGNMENT_METADATA, Attachment, FileEvent, McapReader, ReadFilter,
+    };
+    use flexrec_schemas::sensor_msgs::{CameraInfo, CompressedImage};
+    use std::collections::HashMap;
+
+    /// Records a 2 s session with a known Kinect clock error; returns (file, truth JSON).
+    fn record(dir: &Path, offset_s: &str, drift_ppm: &str) -> (PathBuf, Value) {
+        let file = dir.join("in.mcap");
+        let truth = dir.join("truth.json");
+        let out = run(Command::new(flexrec_bin())
+            .args([
+                "session",
+                "--object",
+                "sponge",
+                "--sequences",
+                "1",
+                "--duration",
+                "2",
+                "--fast",
+            ])
+            .args([
+                "--kinect-clock-offset",
+                offset_s,
+                "--kinect-clock-drift-ppm",
+                drift_ppm,
+            ])
+            .arg("--truth")
+            .arg(&truth)
+            .arg("-o")
+            .arg(&file));
+        assert!(out.status.success(), "flexrec session failed");
+        let t: Value =
+            serde_json::from_slice(&std::fs::read(&truth).expect("truth")).expect("truth JSON");
+        (file, t)
+    }
+
+    /// True mid-exposure LTC of each Kinect colour frame, by its device timestamp.
+    fn kinect_truth(truth: &Value) -> HashMap<i64, i64> {
+        let worlds = truth.as_array().expect("truth is a list of sequences");
+        let mut out = HashMap::new();
+        for w in worlds {
+            for f in w["frames"].as_array().expect("frames") {
+                let cam = f["camera"].as_str().unwrap_or("");
+                if cam.starts_with("Kinect") && f["stream"] == "Color" {
+                    out.insert(
+                        f["device_timestamp_ns"].as_i64().expect("device ts"),
+                        f["mid_exposure_ltc_ns"].as_i64().expect("mid"),
+                    );
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn aligned_kinect_frames_land_on_their_true_ltc_instants_and_the_rest_is_copied() -> Result<()>
+    {
+        let dir = tempfile::tempdir()?;
+        let (input, truth) = record(dir.path(), "1.75", "320");
+        let before = std::fs::read(&input)?;
+        let output = dir.path().join("out.mcap");
+        let out = run(Command::new(flexrec_bin())
+            .arg("align")
+            .arg(&input)
+            .arg("-o")
+            .arg(&output)
+            .arg("--json"));
+        assert!(out.status.success(), "flexrec align failed");
+        let report: Value = serde_json::from_slice(&out.stdout)?;
+        assert_eq!(std::fs::read(&input)?, before, "the input must not change");
+        assert!(
+            output.with_extension("align.png").exists(),
+            "residual plot next to the output"
+        );
+
+        // Offset and drift against the truth, within the reported 95% intervals.
+        let clock = &truth[0]["clocks"]["kinect_clock"];
+        let true_offset_s = clock["offset_ns"].as_f64().expect("offset") * 1e-9;
+        let ci = report["offset_ci95_s"].as_array().expect("ci");
+        let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+        assert!(
+            lo <= true_offset_s && true_offset_s <= hi,
+            "offset {true_offset_s} outside [{lo}, {hi}]"
+        );
+        let offset_s = report["offset_s"].as_f64().unwrap();
+        assert!(
+            (offset_s - true_offset_s).abs() < 0.013,
+            "offset {offset_s} vs {true_offset_s}"
+        );
+        let sub_frame = report["method"] == "sub-frame";
+        if sub_frame {
+            let drift = report["drift_ppm"].as_f64().unwrap();
+            assert!((drift - 320.0).abs() < 20.0, "drift {drift}");
+        }
+
+        // Every Kinect colour frame: log time = header stamp = LTC near the truth; raw time kept.
+        let truth_by_device = kinect_truth(&truth);
+        let reader = McapReader::open(&output)?;
+        let mut checked = 0;
+        let mut worst_ns = 0i64;
+        for m in reader.messages(ReadFilter::new())? {
+            let m = m?;
+            let topic = m.channel.topic.clone();
+            if topic.starts_with("/kinect_") && topic.ends_with("/rgb/image_raw/compressed") {
+                let img: CompressedImage = m.decode()?;
+                assert_eq!(
+                    img.header.stamp.to_ns() as u64,
+                    m.log_time_ns,
+                    "{topic}: stamp = log time"
+                );
+                let mid = truth_by_device
+                    .get(&(m.publish_time_ns as i64))
+                    .with_context(|| {
+                        format!(
+                            "{topic}: raw Kinect time {} not in the truth",
+                            m.publish_time_ns
+                        )
+                    })?;
+                worst_ns = worst_ns.max((m.log_time_ns as i64 - mid).abs());
+                checked += 1;
+            } else if topic.starts_with("/kinect_") && topic.ends_with("camera_info") {
+                let info: CameraInfo = m.decode()?;
+                assert_eq!(
+                    info.header.stamp.to_ns() as u64,
+                    m.log_time_ns,
+                    "{topic}: stamp = log time"
+                );
+            }
+        }
+        assert!(checked >= 100, "{checked} Kinect colour frames");
+        let bound_ns = if sub_frame { 2_000_000 } else { 13_000_000 };
+        assert!(
+            worst_ns < bound_ns,
+            "worst Kinect frame error {worst_ns} ns ({})",
+            report["method"]
+        );
+
+        // Everything else is unchanged: same topics and counts, plus the alignment record.
+        let (a, b) = (info_json(&input), info_json(&output));
+        let counts = |v: &Value| -> Vec<(String, u64)> {
+            v["topics"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|t| {
+                    (
+                        t["topic"].as_str().unwrap_or("").to_string(),
+                        t["message_count"].as_u64().unwrap_or(0),
+                    )
+                })
+                .collect()
+        };
+        assert_eq!(counts(&a), counts(&b));
+        let mut found = None;
+        for ev in McapReader::open(&output)?.events()? {
+            if let FileEvent::Metadata { name, values } = ev? {
+                if name == ALIGNMENT_METADATA {
+                    found = Some(values);
+                }
+            }
+        }
+        let md = found.context("flexrec.alignment record")?;
+        for key in [
+            "offset_s",
+            "drift_ppm",
+            "offset_sigma_s",
+            "residual_rms_ms",
+            "inlier_share",
+            "frames_used",
+            "method_version",
+        ] {
+            assert!(md.contains_key(key), "alignment record lacks {key}");
+        }
+
+        // Aligning the aligned file is refused and writes nothing.
+        let again = dir.path().join("again.mcap");
+        let out = run(Command::new(flexrec_bin())
+            .arg("align")
+            .arg(&output)
+            .arg("-o")
+            .arg(&again));
+        assert!(!out.status.success());
+        assert!(String::from_utf8_lossy(&out.stderr).contains("already aligned"));
+        assert!(!again.exists());
+
+        // A file without Kinect streams (but with the calibration) is a clear error.
+        let mut calibration = None;
+        for ev in McapReader::open(&input)?.events()? {
+            if let FileEvent::Attachment(a) = ev? {
+                if a.name == "calibration.json" {
+                    calibration = Some(a);
+                }
+            }
+        }
+        let calibration: Attachment = calibration.context("calibration attachment")?;
+        let bare = dir.path().join("bare.mcap");
+        let mut w = McapWriter::create(&bare, WriterOptions::default())?;
+        let topic = w.add_topic::<Point>("/probe/point", Qos::Reliable)?;
+        w.write(
+            &topic,
+            1_000,
+            1_000,
+            &Point {
+                x: 1.0,
+                y: 2.0,
+                z: 3.0,
+            },
+        )?;
+        w.attach(&calibration)?;
+        w.finish()?;
+        let none = dir.path().join("none.mcap");
+        let out = run(Command::new(flexrec_bin())
+            .arg("align")
+            .arg(&bare)
+            .arg("-o")
+            .arg(&none));
+        assert!(!out.status.success());
+        assert!(String::from_utf8_lossy(&out.stderr).contains("no Kinect colour stream"));
+        assert!(!none.exists());
+        Ok(())
+    }
 }

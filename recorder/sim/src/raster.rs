@@ -256,7 +256,9 @@ impl Texture {
         let mut base = Vec::with_capacity(width * height);
         for y in 0..height {
             for x in 0..width {
-                base.push(f(x, y).map(|c| (c.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0).round() as u8));
+                base.push(
+                    f(x, y).map(|c| (c.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0).round() as u8),
+                );
             }
         }
         let mut levels = vec![(width, height, base)];

@@ -10,7 +10,7 @@
 
 use std::time::Instant;
 
-use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
+use nalgebra::{Isometry3, Matrix3, Point2, Point3, Vector3};
 
 use crate::camera::{Camera, DepthSensor, Intrinsics, default_rig};
 use crate::clock::StreamKind;
@@ -39,8 +39,8 @@ pub const LABEL_SCREEN_DISPLAY: u8 = 5;
 pub const LABEL_SCREEN_FRAME: u8 = 6;
 /// Pixel label: the deformable object.
 pub const LABEL_OBJECT: u8 = 7;
-/// Transient label of table pixels already darkened by the object's shadow this frame.
-const LABEL_TABLE_SHADOWED: u8 = 0x40 | LABEL_TABLE;
+/// Transient flag of table pixels already darkened by the object's shadow this frame.
+const LABEL_SHADOWED: u8 = 0x40;
 /// Flag or-ed into a depth view's label where the surface is seen at grazing incidence.
 pub const LABEL_GRAZING: u8 = 0x80;
 
@@ -533,8 +533,10 @@ fn render_background(
         );
         let corners = [(-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh)]
             .map(|(x, y)| intr.project(&(cam_from_world * (s.pose * Point3::new(x, y, 0.0)))));
-        if corners.iter().all(Option::is_some) {
-            let px: Vec<_> = corners.iter().flatten().collect();
+        // Only exact for a pinhole: a lens model can fold far off-axis points back into view, and
+        // distorted cameras are the fixed ones, whose background is rendered once.
+        if pinhole && corners.iter().all(Option::is_some) {
+            let px = corners.map(|c| c.unwrap_or(Point2::origin()));
             let lo_x = px.iter().map(|p| p.x).fold(f64::MAX, f64::min) - 4.0;
             let hi_x = px.iter().map(|p| p.x).fold(f64::MIN, f64::max) + 4.0;
             let lo_y = px.iter().map(|p| p.y).fold(f64::MAX, f64::min) - 4.0;
@@ -587,7 +589,9 @@ fn render_background(
                         let n = env.screen_rot[2];
                         let c0 = env.screen_center;
                         let denom = n[0] * ds[0] + n[1] * ds[1] + n[2] * ds[2];
-                        let ts = (n[0] * (c0[0] - o[0]) + n[1] * (c0[1] - o[1]) + n[2] * (c0[2] - o[2])) / denom;
+                        let ts =
+                            (n[0] * (c0[0] - o[0]) + n[1] * (c0[1] - o[1]) + n[2] * (c0[2] - o[2]))
+                                / denom;
                         let lp = env.to_screen([0, 1, 2].map(|a| o[a] + ts * ds[a]));
                         [lp[0], lp[1]]
                     };
@@ -601,8 +605,10 @@ fn render_background(
                     let hh = 0.4999 * env.screen.height_m as f32;
                     let mut texels = [0u32; SCREEN_SUBSAMPLES * SCREEN_SUBSAMPLES];
                     for (k, t) in texels.iter_mut().enumerate() {
-                        let su = ((k % SCREEN_SUBSAMPLES) as f32 + 0.5) / SCREEN_SUBSAMPLES as f32 - 0.5;
-                        let sv = ((k / SCREEN_SUBSAMPLES) as f32 + 0.5) / SCREEN_SUBSAMPLES as f32 - 0.5;
+                        let su =
+                            ((k % SCREEN_SUBSAMPLES) as f32 + 0.5) / SCREEN_SUBSAMPLES as f32 - 0.5;
+                        let sv =
+                            ((k / SCREEN_SUBSAMPLES) as f32 + 0.5) / SCREEN_SUBSAMPLES as f32 - 0.5;
                         let px = (l0[0] + su * du[0] + sv * dv[0]).clamp(-hw, hw);
                         let py = (l0[1] + su * du[1] + sv * dv[1]).clamp(-hh, hh);
                         *t = env.display_texel(px, py).unwrap_or(0);
@@ -805,7 +811,8 @@ pub struct ColorFrame<'a> {
     pub intrinsics: &'a Intrinsics,
     /// The image, rgb8, row-major, `width * height * 3` bytes.
     pub rgb8: &'a [u8],
-    /// Ground-truth label per pixel (`LABEL_*`).
+    /// Ground-truth label per pixel (`LABEL_*`). For the D405, whose colour and depth share one
+    /// imager, `LABEL_GRAZING` may be or-ed in: mask it off to compare labels.
     pub labels: &'a [u8],
     /// The colour optical frame in the world during the exposure.
     pub world_from_camera: Isometry3<f64>,
@@ -1338,8 +1345,8 @@ fn cast_shadow(view: &mut View, mesh: &TriMesh, scratch: &Scratch) {
     for tri in &mesh.triangles {
         let v = tri.map(|i| projected[i as usize]);
         rasterize_triangle(w, h, &v, Cull::None, inv_z, false, |idx, _, _| {
-            if label[idx] == LABEL_TABLE {
-                label[idx] = LABEL_TABLE_SHADOWED;
+            if label[idx] & !LABEL_GRAZING == LABEL_TABLE {
+                label[idx] |= LABEL_SHADOWED;
                 for c in &mut color[3 * idx..3 * idx + 3] {
                     *c = ((u16::from(*c) * keep) >> 8) as u8;
                 }
@@ -1349,8 +1356,8 @@ fn cast_shadow(view: &mut View, mesh: &TriMesh, scratch: &Scratch) {
     if let Some(r) = rect {
         for y in r.y0..r.y1 {
             for l in &mut label[y * w + r.x0..y * w + r.x1] {
-                if *l == LABEL_TABLE_SHADOWED {
-                    *l = LABEL_TABLE;
+                if *l & LABEL_SHADOWED != 0 {
+                    *l &= !LABEL_SHADOWED;
                 }
             }
         }
@@ -1482,7 +1489,11 @@ fn object_texture(t: [f32; 3]) -> (usize, f32) {
             ^ (ci[2] as i64 as u64 & 0x1f_ffff),
     );
     let tint = 0.85 + 0.15 * ((h >> 40) as f32 / (1u64 << 24) as f32);
-    let f = [g[0] - ci[0] as f32, g[1] - ci[1] as f32, g[2] - ci[2] as f32];
+    let f = [
+        g[0] - ci[0] as f32,
+        g[1] - ci[1] as f32,
+        g[2] - ci[2] as f32,
+    ];
     let edge = f.iter().map(|&v| v.min(1.0 - v)).fold(1.0f32, f32::min);
     let seam = if edge < 0.05 { 0.55 } else { 1.0 };
     let k = if parity == 0 { 1.0 } else { 0.45 } * tint * seam;
@@ -1516,7 +1527,7 @@ fn fill_screen(
     let scale = 1.0 / (255.0 * (SCREEN_SUBSAMPLES * SCREEN_SUBSAMPLES) as f32);
     for sp in &view.screen {
         let idx = sp.pixel as usize;
-        if view.label[idx] != LABEL_SCREEN_DISPLAY {
+        if view.label[idx] & !LABEL_GRAZING != LABEL_SCREEN_DISPLAY {
             continue;
         }
         let mut lum = 0.0f32;
@@ -1686,7 +1697,10 @@ pub fn bench_render(
             message: "needs at least one world state and one frame".to_string(),
         });
     }
-    let ids: Vec<(CameraId, f64)> = renderer.cameras().map(|c| (c.id, c.frame_rate_hz)).collect();
+    let ids: Vec<(CameraId, f64)> = renderer
+        .cameras()
+        .map(|c| (c.id, c.frame_rate_hz))
+        .collect();
     for (id, _) in &ids {
         renderer.render(*id, &worlds[0], worlds[0].ltc_time_ns)?;
     }
@@ -1720,7 +1734,8 @@ pub fn bench_render(
                 frames_per_s,
                 required_hz,
                 ratio: frames_per_s / required_hz,
-                cpu_ratio: cpu_seconds.map(|c| frames_per_camera as f64 / c.max(1e-12) / required_hz),
+                cpu_ratio: cpu_seconds
+                    .map(|c| frames_per_camera as f64 / c.max(1e-12) / required_hz),
             }
         })
         .collect();

@@ -405,3 +405,60 @@ impl ScreenTexture {
 pub fn segment_lit(d: u8, seg: usize) -> bool {
     SEGMENTS[usize::from(d % 10)] & (1 << seg) != 0
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timecode_formats_and_wraps_at_midnight() {
+        let tc = Timecode::at_ltc_ns(((13 * 60 + 7) * 60 + 9) * 1_000_000_000 + 500_000_000);
+        assert_eq!(tc.to_string(), "13:07:09:15");
+        assert_eq!(Timecode::from_frame_index(tc.frame_index()), tc);
+        assert_eq!(
+            Timecode::from_frame_index(24 * 3600 * 30).to_string(),
+            "00:00:00:00"
+        );
+        assert_eq!(Timecode::from_frame_index(-1).to_string(), "23:59:59:29");
+        // Frame boundaries are exact: 1/30 s is not a whole number of ns.
+        assert_eq!(frame_index_at(33_333_333), 0);
+        assert_eq!(frame_index_at(33_333_334), 1);
+    }
+
+    #[test]
+    fn display_lags_by_the_latency_and_holds_between_refreshes() {
+        let t = SyncScreenTiming::builder()
+            .latency_ns(25_000_000)
+            .build()
+            .unwrap();
+        // Refresh 6 at 100 ms shows the timecode of 75 ms (frame 2) until refresh 7 at 116.67 ms.
+        assert_eq!(t.refresh_time_ns(6), 100_000_000);
+        assert_eq!(t.last_refresh_index(116_666_665), 6);
+        assert_eq!(t.last_refresh_index(116_666_666), 7);
+        assert_eq!(t.displayed_frame_index(110_000_000), 2);
+        let zero_latency = SyncScreenTiming::builder().latency_ns(0).build().unwrap();
+        assert_eq!(zero_latency.displayed_frame_index(110_000_000), 3);
+        assert!(SyncScreenTiming::builder().latency_ns(-1).build().is_err());
+    }
+
+    #[test]
+    fn drawn_digits_light_exactly_their_segments() {
+        let mut tex = ScreenTexture::new(384, 218);
+        let tc = Timecode::from_frame_index(((12 * 60 + 34) * 60 + 56) * 30 + 7);
+        tex.draw(&tc);
+        let layout = DigitLayout::for_texture(384, 218);
+        for (i, d) in tc.digits().iter().enumerate() {
+            for seg in 0..7 {
+                let (x0, y0, x1, y1) = layout.segment_rect(i, seg);
+                let v = tex.texels[((y0 + y1) / 2) * tex.width + (x0 + x1) / 2];
+                assert_eq!(
+                    v == 255,
+                    segment_lit(*d, seg),
+                    "digit {i} ({d}) segment {seg}"
+                );
+            }
+        }
+        let lit = tex.texels.iter().filter(|&&v| v == 255).count();
+        assert!(lit > 2000 && lit < tex.texels.len() / 3, "{lit} lit texels");
+    }
+}

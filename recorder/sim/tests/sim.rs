@@ -6,8 +6,8 @@ mod cameras {
     use flexrec_sim::mesh::TriMesh;
     use flexrec_sim::objects;
     use flexrec_sim::render::{
-        DepthFrame, LABEL_OBJECT, LABEL_SCREEN_DISPLAY, LABEL_TABLE, LabRenderer, RenderConfig,
-        SCREEN_BRIGHT_DN, SCREEN_DARK_DN, bench_render, bench_world,
+        DepthFrame, LABEL_GRAZING, LABEL_OBJECT, LABEL_SCREEN_DISPLAY, LABEL_TABLE, LabRenderer,
+        RenderConfig, SCREEN_BRIGHT_DN, SCREEN_DARK_DN, bench_render, bench_world,
     };
     use flexrec_sim::robot::{self, STICK_LENGTH_M, STICK_RADIUS_M};
     use flexrec_sim::scene::{CameraId, SceneLayout};
@@ -276,7 +276,7 @@ mod cameras {
                     .is_some_and(|q: Point2<f64>| {
                         let idx =
                             q.y.round() as usize * color_intr.width as usize + q.x.round() as usize;
-                        color.labels[idx] == LABEL_OBJECT
+                        color.labels[idx] & !LABEL_GRAZING == LABEL_OBJECT
                     });
                 inter += usize::from(depth_says && color_says);
                 union += usize::from(depth_says || color_says);
@@ -511,9 +511,17 @@ mod cameras {
                 .color
                 .unwrap();
             let pose_near = f_near.world_from_camera;
-            let n_near = f_near.labels.iter().filter(|l| **l == LABEL_OBJECT).count();
+            let n_near = f_near
+                .labels
+                .iter()
+                .filter(|l| **l & !LABEL_GRAZING == LABEL_OBJECT)
+                .count();
             let f_far = r.render(id, &far, far.ltc_time_ns).unwrap().color.unwrap();
-            let n_far = f_far.labels.iter().filter(|l| **l == LABEL_OBJECT).count();
+            let n_far = f_far
+                .labels
+                .iter()
+                .filter(|l| **l & !LABEL_GRAZING == LABEL_OBJECT)
+                .count();
             let ee_near = near.robot.unwrap().ee_pose;
             assert!(
                 ((ee_near * mount).translation.vector - pose_near.translation.vector).norm()
@@ -568,8 +576,25 @@ mod cameras {
         let mut r = renderer(&layout, &template, RenderConfig::default());
         for id in CameraId::ALL {
             let frame = r.render(id, &world, world.ltc_time_ns).unwrap();
-            let rgb = frame.color.unwrap().rgb8;
+            let color = frame.color.unwrap();
+            let rgb = color.rgb8;
             let ratio = rgb.len() as f64 / lz4_flex::compress(rgb).len() as f64;
+            let mut jpeg = Vec::new();
+            jpeg_encoder::Encoder::new(&mut jpeg, 90)
+                .encode(
+                    rgb,
+                    color.intrinsics.width as u16,
+                    color.intrinsics.height as u16,
+                    jpeg_encoder::ColorType::Rgb,
+                )
+                .unwrap();
+            let jpeg_ratio = rgb.len() as f64 / jpeg.len() as f64;
+            eprintln!("{id}: colour JPEG q90 ratio {jpeg_ratio:.1}");
+            // Camera footage at quality 90 compresses roughly 5-30x; flat synthetic images far more.
+            assert!(
+                jpeg_ratio > 3.0 && jpeg_ratio < 40.0,
+                "{id}: JPEG ratio {jpeg_ratio:.1}"
+            );
             eprintln!("{id}: colour lz4 ratio {ratio:.2}");
             assert!(
                 ratio < 3.0,
@@ -622,7 +647,11 @@ mod cameras {
                     .color
                     .unwrap();
                 assert_eq!(f.screen_blend, &expected[..], "{id}");
-                let object = f.labels.iter().filter(|l| **l == LABEL_OBJECT).count();
+                let object = f
+                    .labels
+                    .iter()
+                    .filter(|l| **l & !LABEL_GRAZING == LABEL_OBJECT)
+                    .count();
                 assert!(
                     object > 500,
                     "{id} frame {index}: object covers {object} px"
@@ -703,23 +732,47 @@ mod cameras {
         let mut r = renderer(&layout, &template, RenderConfig::default());
         let session = World::new(WorldConfig::new("plush_volleyball")).unwrap();
         let mut rs = LabRenderer::for_world(&session, RenderConfig::default()).unwrap();
-        let press = session.protocol_start_ltc_ns() + (session.protocol_duration_s() * 0.3e9) as i64;
+        let press =
+            session.protocol_start_ltc_ns() + (session.protocol_duration_s() * 0.3e9) as i64;
         let session_world = session.state_at(press);
         let dir = std::env::temp_dir();
-        for (tag, renderer, world) in [("dice", &mut r, &lab_world), ("session", &mut rs, &session_world)] {
+        for (tag, renderer, world) in [
+            ("dice", &mut r, &lab_world),
+            ("session", &mut rs, &session_world),
+        ] {
             for id in CameraId::ALL {
-                let frame = renderer.render(id, world, world.ltc_time_ns + 11_000_000).unwrap();
+                let frame = renderer
+                    .render(id, world, world.ltc_time_ns + 11_000_000)
+                    .unwrap();
                 let c = frame.color.unwrap();
                 let name = format!("flexrec_sim_{tag}_{id}_color.png");
-                write_png(&dir.join(name), c.intrinsics.width, c.intrinsics.height, png::ColorType::Rgb, c.rgb8);
+                write_png(
+                    &dir.join(name),
+                    c.intrinsics.width,
+                    c.intrinsics.height,
+                    png::ColorType::Rgb,
+                    c.rgb8,
+                );
                 if let Some(d) = frame.depth {
                     let (di, d) = (d.intrinsics, d.depth_mm);
                     let grey: Vec<u8> = d
                         .iter()
-                        .map(|&v| if v == 0 { 0 } else { (255.0 - (f64::from(v) - 200.0) / 8.0).clamp(1.0, 255.0) as u8 })
+                        .map(|&v| {
+                            if v == 0 {
+                                0
+                            } else {
+                                (255.0 - (f64::from(v) - 200.0) / 8.0).clamp(1.0, 255.0) as u8
+                            }
+                        })
                         .collect();
                     let name = format!("flexrec_sim_{tag}_{id}_depth.png");
-                    write_png(&dir.join(name), di.width, di.height, png::ColorType::Grayscale, &grey);
+                    write_png(
+                        &dir.join(name),
+                        di.width,
+                        di.height,
+                        png::ColorType::Grayscale,
+                        &grey,
+                    );
                 }
             }
         }

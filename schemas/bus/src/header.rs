@@ -25,6 +25,9 @@ pub struct SampleHeader {
     pub flags: u32,
     /// Zero; keeps the header a multiple of 8 bytes.
     pub reserved: u32,
+    /// Wall clock (`CLOCK_REALTIME`, ns since the Unix epoch) when the publisher sent the sample:
+    /// for measuring publish-to-written latency, not a capture time.
+    pub publish_wall_ns: i64,
 }
 
 impl SampleHeader {
@@ -84,6 +87,10 @@ impl SampleTimes {
             payload_len: payload_len as u64,
             flags,
             reserved: 0,
+            publish_wall_ns: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_nanos() as i64)
+                .unwrap_or(0),
         }
     }
 }
@@ -104,6 +111,7 @@ mod tests {
         let h = SampleTimes::device(1).header(0, 0);
         assert_eq!(h.log_time_ns(), None);
         assert_eq!(h.log_time_ns, 0);
-        assert_eq!(std::mem::size_of::<SampleHeader>(), 40);
+        assert_eq!(std::mem::size_of::<SampleHeader>(), 48);
+        assert!(h.publish_wall_ns > 1_700_000_000_000_000_000);
     }
 }

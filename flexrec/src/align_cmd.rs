@@ -1,0 +1,65 @@
+//! `flexrec align`: put the Kinect streams of a recording on the LTC timebase from the sync
+//! screen's timecode.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use flexrec_sync::align::{self, AlignmentReport, FitOptions};
+
+/// Put the Kinect streams of a recording on the LTC timebase by reading the sync screen.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Input MCAP (never modified).
+    pub input: PathBuf,
+    /// Output MCAP (the residual plot goes next to it, `<output>.align.png`).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Kinect colour exposure time (the camera setting), ms.
+    #[arg(long, default_value_t = 8.0)]
+    pub kinect_exposure_ms: f64,
+    /// Capture-system exposure time (the camera setting), ms.
+    #[arg(long, default_value_t = 2.0)]
+    pub mvs_exposure_ms: f64,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    if args.input == args.output {
+        bail!(
+            "the output {} must differ from the input",
+            args.output.display()
+        );
+    }
+    let options = FitOptions::default()
+        .kinect_exposure_ns(args.kinect_exposure_ms * 1e6)
+        .capture_exposure_ns(args.mvs_exposure_ms * 1e6);
+    let spinner = indicatif::ProgressBar::new_spinner();
+    spinner.set_message(format!(
+        "reading the sync screen in {}",
+        args.input.display()
+    ));
+    spinner.enable_steady_tick(std::time::Duration::from_millis(200));
+    let analysis = align::analyze(&args.input, &options);
+    spinner.finish_and_clear();
+    let analysis = analysis.with_context(|| format!("aligning {}", args.input.display()))?;
+    let report = AlignmentReport::from_analysis(&analysis);
+    let counts = align::rewrite(&args.input, &args.output, &analysis.fit, &report.metadata())
+        .with_context(|| format!("writing {}", args.output.display()))?;
+    let png = args.output.with_extension("align.png");
+    align::report::write_residual_png(&png, &analysis)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("{}", report.summary());
+        println!(
+            "wrote {} ({} Kinect messages retimed, {} copied) and {}",
+            args.output.display(),
+            counts.kinect_messages,
+            counts.other_messages,
+            png.display()
+        );
+    }
+    Ok(())
+}

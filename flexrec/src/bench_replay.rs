@@ -1,0 +1,138 @@
+//! `flexrec bench replay`: replay-to-.rrd speed as a multiple of real time, and `play` timing
+//! error against the recorded timing.
+
+use anyhow::Context;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+/// Arguments of `flexrec bench replay`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Recording to replay [default: record a 3 s simulated session into a temporary directory].
+    #[arg(long)]
+    pub input: Option<PathBuf>,
+    /// Seconds of the session to record when no input is given.
+    #[arg(long, default_value_t = 3.0)]
+    pub duration: f64,
+    /// Seconds of the file to play in the timing benchmark (from its start).
+    #[arg(long, default_value_t = 3.0)]
+    pub play_seconds: f64,
+}
+
+/// Target: replay to .rrd at least this many times faster than real time.
+const REPLAY_TARGET_X: f64 = 5.0;
+/// Target: 99th percentile of the play timing error, µs.
+const PLAY_P99_TARGET_US: f64 = 1000.0;
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let work = std::env::temp_dir().join(format!("flexrec-bench-replay-{}", std::process::id()));
+    std::fs::create_dir_all(&work).with_context(|| format!("creating {}", work.display()))?;
+    let result = bench(&args, &work);
+    let _ = std::fs::remove_dir_all(&work);
+    result
+}
+
+fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
+    let input = match &args.input {
+        Some(p) => p.clone(),
+        None => {
+            let path = work.join("session.mcap");
+            let exe = std::env::current_exe().context("locating the flexrec binary")?;
+            eprintln!(
+                "recording a {} s session into {} ...",
+                args.duration,
+                path.display()
+            );
+            let status = std::process::Command::new(exe)
+                .args([
+                    "session",
+                    "--sequences",
+                    "1",
+                    "--fast",
+                    "--seed",
+                    "1",
+                    "--duration",
+                ])
+                .arg(args.duration.to_string())
+                .arg("-o")
+                .arg(&path)
+                .stdout(std::process::Stdio::null())
+                .status()
+                .context("running flexrec session")?;
+            anyhow::ensure!(status.success(), "flexrec session failed: {status}");
+            path
+        }
+    };
+    let bytes = std::fs::metadata(&input)?.len();
+
+    // Replay to .rrd.
+    let rrd = work.join("bench.rrd");
+    let replay_args = crate::replay_cmd::ReplayArgs {
+        file: input.clone(),
+        rrd: Some(rrd.clone()),
+        spawn: false,
+        connect: None,
+        plugins: vec!["stiffness".into()],
+        out: None,
+        point_stride: 4,
+        no_clouds: false,
+        no_blueprint: false,
+    };
+    let started = Instant::now();
+    let summary = crate::replay_cmd::replay_run(&replay_args, false)?;
+    let wall_s = started.elapsed().as_secs_f64();
+    let session_s = summary.session_duration_s();
+    let rrd_bytes = std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0);
+    let speed = session_s / wall_s;
+    println!(
+        "replay to .rrd ({}, {:.1} MiB, {} messages)",
+        input.display(),
+        bytes as f64 / 1048576.0,
+        summary.messages
+    );
+    println!(
+        "  session {:.3} s replayed in {:.3} s wall: {:.2}x real time (target >= {REPLAY_TARGET_X}x) {}  [{:.0} MiB/s in, .rrd {:.1} MiB]",
+        session_s,
+        wall_s,
+        speed,
+        if speed >= REPLAY_TARGET_X {
+            "PASS"
+        } else {
+            "MISS"
+        },
+        bytes as f64 / 1048576.0 / wall_s,
+        rrd_bytes as f64 / 1048576.0
+    );
+
+    // Play timing.
+    let play_args = crate::replay_cmd::PlayArgs {
+        file: input.clone(),
+        rate: 1.0,
+        looped: false,
+        start: None,
+        end: Some(args.play_seconds.to_string()),
+        topics: Vec::new(),
+        domain: format!("flexrec_bench_play_{}", std::process::id()),
+    };
+    let options = crate::replay_cmd::play_options(&play_args)?;
+    let stop = AtomicBool::new(false);
+    let played =
+        flexrec_replay::play::play(&input, &play_args.domain, &options, &stop, &mut |_, _| {})?;
+    let p50 = played.timing_error_quantile_us(0.5).unwrap_or(f64::NAN);
+    let p99 = played.timing_error_quantile_us(0.99).unwrap_or(f64::NAN);
+    let max = played.timing_error_quantile_us(1.0).unwrap_or(f64::NAN);
+    println!(
+        "play onto the bus ({} samples, first {} s, rate 1)",
+        played.published, args.play_seconds
+    );
+    println!(
+        "  timing error |actual - recorded|: p50 {p50:.0} us, p99 {p99:.0} us (target <= {PLAY_P99_TARGET_US:.0} us) {}, max {max:.0} us",
+        if p99 <= PLAY_P99_TARGET_US {
+            "PASS"
+        } else {
+            "MISS"
+        }
+    );
+    Ok(())
+}

@@ -1,0 +1,219 @@
+//! `flexrec replay` (rerun inspection and plugins) and `flexrec play` (republish onto the bus).
+
+use anyhow::{Context, bail};
+use flexrec_replay::play::{self, PlayOptions};
+use flexrec_replay::{InspectOptions, Replay, RerunTarget};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// Arguments of `flexrec replay`.
+#[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("target").args(["rrd", "spawn", "connect"]).multiple(false)))]
+pub struct ReplayArgs {
+    /// The recording (MCAP).
+    pub file: PathBuf,
+    /// Write the rerun recording to this `.rrd` file.
+    #[arg(long, value_name = "OUT.rrd")]
+    pub rrd: Option<PathBuf>,
+    /// Spawn a rerun viewer (`rerun` on PATH) and stream to it.
+    #[arg(long)]
+    pub spawn: bool,
+    /// Stream to a running rerun viewer, e.g. `rerun+http://127.0.0.1:9876/proxy`.
+    #[arg(long, value_name = "URL")]
+    pub connect: Option<String>,
+    /// Run a built-in plugin (repeatable): `stiffness`.
+    #[arg(long = "plugin", value_name = "NAME")]
+    pub plugins: Vec<String>,
+    /// Write a copy of the input with every plugin output added to this MCAP file.
+    #[arg(long, value_name = "OUT.mcap")]
+    pub out: Option<PathBuf>,
+    /// Deproject every N-th depth pixel in each direction.
+    #[arg(long, default_value_t = 4)]
+    pub point_stride: usize,
+    /// Do not deproject depth images to point clouds.
+    #[arg(long)]
+    pub no_clouds: bool,
+    /// Do not send the default viewer layout.
+    #[arg(long)]
+    pub no_blueprint: bool,
+}
+
+/// Runs `flexrec replay`; returns the pass summary (also used by the benchmark).
+pub fn replay_run(
+    args: &ReplayArgs,
+    show_progress: bool,
+) -> anyhow::Result<flexrec_replay::ReplaySummary> {
+    let target = match (&args.rrd, args.spawn, &args.connect) {
+        (Some(path), _, _) => Some(RerunTarget::Rrd(path.clone())),
+        (None, true, _) => Some(RerunTarget::Spawn),
+        (None, false, Some(url)) => Some(RerunTarget::Connect(url.clone())),
+        (None, false, None) => None,
+    };
+    if target.is_none() && args.plugins.is_empty() {
+        bail!(
+            "nothing to do: give --rrd, --spawn or --connect, and/or --plugin NAME [--out OUT.mcap]"
+        );
+    }
+    if args.out.is_some() && args.plugins.is_empty() {
+        bail!("--out writes plugin outputs: give at least one --plugin");
+    }
+    let mut replay = Replay::new(&args.file);
+    if let Some(target) = &target {
+        let stream = target
+            .open("flexrec")
+            .with_context(|| format!("replaying {}", args.file.display()))?;
+        let options = InspectOptions::new()
+            .point_stride(args.point_stride)
+            .point_clouds(!args.no_clouds)
+            .blueprint(!args.no_blueprint);
+        replay = replay.rerun(stream, options);
+    }
+    for name in &args.plugins {
+        replay = replay.plugin(flexrec_replay::builtin_plugin(name)?);
+    }
+    if let Some(out) = &args.out {
+        replay = replay.out(out);
+    }
+    let total = std::fs::metadata(&args.file)
+        .with_context(|| format!("reading {}", args.file.display()))?
+        .len();
+    let bar = crate::progress::bytes_bar(total, "replay");
+    if !show_progress {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let summary = replay
+        .run(&mut |p| bar.set_position(p.bytes_read))
+        .with_context(|| format!("replaying {}", args.file.display()))?;
+    bar.finish_and_clear();
+    Ok(summary)
+}
+
+/// `flexrec replay`.
+pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
+    let summary = replay_run(&args, true)?;
+    println!("messages:    {}", summary.messages);
+    println!("duration:    {:.3} s", summary.session_duration_s());
+    if let Some(stats) = &summary.inspect {
+        println!(
+            "rerun:       {} images, {} depth images, {} point clouds ({} points), {} meshes",
+            stats.images, stats.depth_images, stats.point_clouds, stats.points, stats.meshes
+        );
+        if let Some(rrd) = &args.rrd {
+            println!("rrd:         {}", rrd.display());
+        }
+    }
+    for (name, frames, results) in &summary.plugins {
+        println!("plugin {name}: {frames} frames");
+        for (k, v) in results {
+            println!("  {k}: {v}");
+        }
+    }
+    if let Some(out) = &args.out {
+        println!(
+            "out:         {} ({} messages)",
+            out.display(),
+            summary.messages_written
+        );
+    }
+    if let Some(reason) = summary.stopped {
+        bail!(
+            "{}: input is damaged; replayed {} messages up to the last good one: {reason}",
+            args.file.display(),
+            summary.messages
+        );
+    }
+    Ok(())
+}
+
+/// Arguments of `flexrec play`.
+#[derive(Debug, clap::Args)]
+pub struct PlayArgs {
+    /// The recording (MCAP).
+    pub file: PathBuf,
+    /// Playback speed as a multiple of the recorded rate.
+    #[arg(long, default_value_t = 1.0)]
+    pub rate: f64,
+    /// Start again at the end, until Ctrl-C.
+    #[arg(long = "loop")]
+    pub looped: bool,
+    /// Start at this LTC timecode (HH:MM:SS:FF) or this many seconds after the first message.
+    #[arg(long, value_name = "TC")]
+    pub start: Option<String>,
+    /// End at this LTC timecode (HH:MM:SS:FF) or this many seconds after the first message.
+    #[arg(long, value_name = "TC")]
+    pub end: Option<String>,
+    /// Only these topics.
+    #[arg(long, num_args = 1..)]
+    pub topics: Vec<String>,
+    /// Bus domain to publish on.
+    #[arg(long, default_value = play::DEFAULT_DOMAIN)]
+    pub domain: String,
+}
+
+/// Builds the play options of `args` (bounds need the file's first log time and frame rate).
+pub fn play_options(args: &PlayArgs) -> anyhow::Result<PlayOptions> {
+    let mut options = PlayOptions::new().rate(args.rate).looped(args.looped);
+    if !args.topics.is_empty() {
+        options = options.topics(args.topics.clone());
+    }
+    if args.start.is_some() || args.end.is_some() {
+        let (first, fps) = first_time_and_fps(&args.file)?;
+        if let Some(s) = &args.start {
+            options = options.start_ns(play::parse_bound(s, first, fps)?);
+        }
+        if let Some(e) = &args.end {
+            options = options.end_ns(play::parse_bound(e, first, fps)?);
+        }
+    }
+    Ok(options)
+}
+
+fn first_time_and_fps(path: &std::path::Path) -> anyhow::Result<(u64, f64)> {
+    use flexrec_schemas::mcap_io::{FileEvent, McapReader, SESSION_METADATA};
+    let reader = McapReader::open(path)?;
+    let mut fps = 30.0;
+    for event in reader.events()? {
+        match event? {
+            FileEvent::Metadata { name, values } if name == SESSION_METADATA => {
+                if let Some(f) = values.get("ltc_fps").and_then(|v| v.parse().ok()) {
+                    fps = f;
+                }
+            }
+            FileEvent::Message(m) => return Ok((m.log_time_ns, fps)),
+            _ => {}
+        }
+    }
+    bail!("{}: no messages", path.display())
+}
+
+/// `flexrec play`.
+pub fn play_cmd(args: PlayArgs) -> anyhow::Result<()> {
+    let options = play_options(&args)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("installing the Ctrl-C handler")?;
+    }
+    let mut count = 0u64;
+    let summary = play::play(&args.file, &args.domain, &options, &stop, &mut |_, _| {
+        count += 1
+    })
+    .with_context(|| format!("playing {}", args.file.display()))?;
+    println!(
+        "published {} samples on domain {} in {} pass(es); timing error p50 {:.0} us, p99 {:.0} us",
+        summary.published,
+        args.domain,
+        summary.passes,
+        summary.timing_error_quantile_us(0.5).unwrap_or(0.0),
+        summary.timing_error_quantile_us(0.99).unwrap_or(0.0)
+    );
+    if let Some(reason) = summary.stopped {
+        bail!(
+            "{}: input is damaged; stopped at the last good message: {reason}",
+            args.file.display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,812 @@
+//! Logging a recorded session to rerun: timelines, the calibrated 3D scene, images, depth, point
+//! clouds, robot data, ground truth and a default blueprint.
+//!
+//! Entity layout (frames follow `/tf_static` and `/tf`, so the D405 frusta move with the end
+//! effector):
+//!
+//! | entity | archetypes |
+//! | --- | --- |
+//! | `world` | `ViewCoordinates` (right-handed, z up) |
+//! | `world/<frame chain>` e.g. `world/ee/d405_0_depth_optical` | `Transform3D` (static or per `/tf`) |
+//! | `…/<camera frame>/image` | `Pinhole`, `EncodedImage` (JPEG) / `Image` (rgb8) / `DepthImage` (mm) |
+//! | `…/<depth frame>/cloud` | `Points3D` deprojected from depth, coloured from the registered rgb8 image |
+//! | `world/ee_trail`, `world/ee_path` | `LineStrips3D`: trailing window of the stick tip, whole path at the end |
+//! | `world/wrench` | `Arrows3D` at the stick tip |
+//! | `world/contact` | `Points3D` while in contact |
+//! | `world/mesh` | `Mesh3D` ground-truth mesh per frame |
+//! | `world/sync_screen` | `LineStrips3D` outline of the sync screen (from `calibration.json`) |
+//! | `plots/force/{x,y,z}`, `plots/torque/{x,y,z}`, `plots/contact/normal_force_n` | `Scalars` |
+//!
+//! Timelines: `session_time` (log time, LTC timebase), `device_time` (publish time, the device
+//! clock) and `frame` (the session frame index at the LTC frame rate since the first message).
+
+use crate::geometry::{
+    self, ColorSource, DepthCloud, Intrinsics, TransformTree, WORLD_FRAME, deproject_depth,
+};
+use crate::{ReplayError, Result};
+use flexrec_schemas::RosMessage;
+use flexrec_schemas::flexrec_msgs::{Contact, TriangleMesh};
+use flexrec_schemas::geometry_msgs::{PoseStamped, WrenchStamped};
+use flexrec_schemas::mcap_io::{Attachment, RawMessage};
+use flexrec_schemas::sensor_msgs::{CameraInfo, CompressedImage, Image};
+use flexrec_schemas::tf2_msgs::TFMessage;
+use nalgebra::Isometry3;
+use std::collections::{HashMap, VecDeque};
+use std::path::PathBuf;
+
+/// Name of the session-timebase timeline (message log time).
+pub const SESSION_TIMELINE: &str = "session_time";
+/// Name of the device-clock timeline (message publish time).
+pub const DEVICE_TIMELINE: &str = "device_time";
+/// Name of the frame-index timeline.
+pub const FRAME_TIMELINE: &str = "frame";
+
+/// Where the rerun stream goes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RerunTarget {
+    /// Write an `.rrd` file.
+    Rrd(PathBuf),
+    /// Spawn a rerun viewer (the `rerun` executable on `PATH`) and stream to it.
+    Spawn,
+    /// Stream to a running viewer or server at this gRPC URL
+    /// (e.g. `rerun+http://127.0.0.1:9876/proxy`).
+    Connect(String),
+}
+
+impl RerunTarget {
+    /// Opens a recording stream named `application_id` on this target.
+    pub fn open(&self, application_id: &'static str) -> Result<rerun::RecordingStream> {
+        let builder = rerun::RecordingStreamBuilder::new(application_id);
+        let stream = match self {
+            RerunTarget::Rrd(path) => builder.save(path),
+            RerunTarget::Spawn => builder.spawn(),
+            RerunTarget::Connect(url) => builder.connect_grpc_opts(url.clone()),
+        };
+        stream.map_err(|e| ReplayError::Rerun(format!("opening {self:?}: {e}")))
+    }
+}
+
+/// Options of an [`Inspector`].
+#[derive(Debug, Clone)]
+pub struct InspectOptions {
+    point_stride: usize,
+    force_scale_m_per_n: f32,
+    trail_samples: usize,
+    trail_every: usize,
+    blueprint: bool,
+    point_clouds: bool,
+}
+
+impl Default for InspectOptions {
+    fn default() -> Self {
+        Self {
+            point_stride: 4,
+            force_scale_m_per_n: 0.01,
+            trail_samples: 240,
+            trail_every: 4,
+            blueprint: true,
+            point_clouds: true,
+        }
+    }
+}
+
+impl InspectOptions {
+    /// Options with the defaults below.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Deproject every `n`-th depth pixel in each direction. Default: 4 (1/16 of the pixels).
+    pub fn point_stride(mut self, n: usize) -> Self {
+        self.point_stride = n.max(1);
+        self
+    }
+    /// Length of the wrench arrow per newton, m. Default: 0.01.
+    pub fn force_scale_m_per_n(mut self, scale: f32) -> Self {
+        self.force_scale_m_per_n = scale;
+        self
+    }
+    /// Tip samples in the trailing path window. Default: 240 (2 s at 120 Hz).
+    pub fn trail_samples(mut self, n: usize) -> Self {
+        self.trail_samples = n.max(2);
+        self
+    }
+    /// Log the trailing path on every `n`-th pose. Default: 4 (30 Hz at 120 Hz poses).
+    pub fn trail_every(mut self, n: usize) -> Self {
+        self.trail_every = n.max(1);
+        self
+    }
+    /// Send the default blueprint (3D scene, camera views, plots). Default: true.
+    pub fn blueprint(mut self, on: bool) -> Self {
+        self.blueprint = on;
+        self
+    }
+    /// Deproject depth images to point clouds. Default: true.
+    pub fn point_clouds(mut self, on: bool) -> Self {
+        self.point_clouds = on;
+        self
+    }
+}
+
+/// What an [`Inspector`] logged.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct InspectStats {
+    /// Messages logged (or used) per topic.
+    pub messages_logged: u64,
+    /// Colour images logged.
+    pub images: u64,
+    /// Depth images logged.
+    pub depth_images: u64,
+    /// Point clouds logged.
+    pub point_clouds: u64,
+    /// Points logged over all clouds.
+    pub points: u64,
+    /// Ground-truth meshes logged.
+    pub meshes: u64,
+    /// Messages skipped because they did not decode (each is warned about).
+    pub undecodable: u64,
+}
+
+struct PendingDepth {
+    msg: RawMessage,
+    image: Image,
+}
+
+/// Logs the records of one session, in file order, to a rerun recording stream.
+pub struct Inspector {
+    rec: rerun::RecordingStream,
+    options: InspectOptions,
+    tree: TransformTree,
+    logged_frames: HashMap<String, bool>,
+    pinholes: HashMap<String, Intrinsics>,
+    intrinsics_by_frame: HashMap<String, Intrinsics>,
+    latest_color: HashMap<String, (u64, Image)>,
+    pending_depth: HashMap<String, PendingDepth>,
+    waiting_for_frames: VecDeque<RawMessage>,
+    trail: VecDeque<[f32; 3]>,
+    path: Vec<[f32; 3]>,
+    poses_seen: u64,
+    first_log_time_ns: Option<u64>,
+    frame_rate_hz: f64,
+    blueprint_sent: bool,
+    cameras: Vec<String>,
+    stats: InspectStats,
+}
+
+impl std::fmt::Debug for Inspector {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Inspector")
+            .field("options", &self.options)
+            .field("stats", &self.stats)
+            .finish()
+    }
+}
+
+/// Messages of unknown frames held back until `/tf_static` names their parents; after this many
+/// they are logged under `world` directly.
+const MAX_WAITING_FOR_FRAMES: usize = 256;
+
+/// Colour and depth samples closer than this are treated as one registered pair.
+const REGISTRATION_WINDOW_NS: u64 = 10_000_000;
+
+impl Inspector {
+    /// An inspector logging to `rec`.
+    pub fn new(rec: rerun::RecordingStream, options: InspectOptions) -> Self {
+        Self {
+            rec,
+            options,
+            tree: TransformTree::new(4),
+            logged_frames: HashMap::new(),
+            pinholes: HashMap::new(),
+            intrinsics_by_frame: HashMap::new(),
+            latest_color: HashMap::new(),
+            pending_depth: HashMap::new(),
+            waiting_for_frames: VecDeque::new(),
+            trail: VecDeque::new(),
+            path: Vec::new(),
+            poses_seen: 0,
+            first_log_time_ns: None,
+            frame_rate_hz: 30.0,
+            blueprint_sent: false,
+            cameras: Vec::new(),
+            stats: InspectStats::default(),
+        }
+    }
+
+    /// The recording stream.
+    pub fn stream(&self) -> &rerun::RecordingStream {
+        &self.rec
+    }
+
+    /// What was logged so far.
+    pub fn stats(&self) -> &InspectStats {
+        &self.stats
+    }
+
+    fn err(e: impl std::fmt::Display) -> ReplayError {
+        ReplayError::Rerun(e.to_string())
+    }
+
+    /// Handles a metadata record (`flexrec.session` sets the frame rate of the frame timeline).
+    pub fn metadata(&mut self, name: &str, values: &std::collections::BTreeMap<String, String>) {
+        if name == flexrec_schemas::mcap_io::SESSION_METADATA
+            && let Some(fps) = values.get("ltc_fps").and_then(|v| v.parse::<f64>().ok())
+            && fps > 0.0
+        {
+            self.frame_rate_hz = fps;
+        }
+        let text: String = values
+            .iter()
+            .map(|(k, v)| format!("- **{k}**: {v}\n"))
+            .collect();
+        let _ = self.rec.log_static(
+            format!("session/{name}"),
+            &rerun::TextDocument::from_markdown(text),
+        );
+    }
+
+    /// Handles an attachment (`calibration.json` gives the sync-screen outline).
+    pub fn attachment(&mut self, attachment: &Attachment) -> Result<()> {
+        if attachment.name != "calibration.json" {
+            return Ok(());
+        }
+        let value: serde_json::Value = serde_json::from_slice(&attachment.data)
+            .map_err(|e| ReplayError::Calibration(format!("not JSON: {e}")))?;
+        if let Some(corners) = value
+            .pointer("/sync_screen/corners_world")
+            .and_then(|c| c.as_array())
+        {
+            let mut outline: Vec<[f32; 3]> = Vec::with_capacity(corners.len() + 1);
+            for (i, corner) in corners.iter().enumerate() {
+                let xyz: Option<Vec<f64>> = corner
+                    .as_array()
+                    .map(|a| a.iter().filter_map(|v| v.as_f64()).collect());
+                match xyz {
+                    Some(p) if p.len() == 3 => {
+                        outline.push([p[0] as f32, p[1] as f32, p[2] as f32])
+                    }
+                    _ => {
+                        return Err(ReplayError::Calibration(format!(
+                            "sync_screen.corners_world[{i}] is {corner}, expected [x, y, z]"
+                        )));
+                    }
+                }
+            }
+            if let Some(first) = outline.first().copied() {
+                outline.push(first);
+            }
+            self.rec
+                .log_static(
+                    "world/sync_screen",
+                    &rerun::LineStrips3D::new([outline])
+                        .with_colors([rerun::Color::from_rgb(255, 255, 255)]),
+                )
+                .map_err(Self::err)?;
+        }
+        Ok(())
+    }
+
+    fn set_time(&mut self, log_time_ns: u64, publish_time_ns: u64) {
+        let first = *self.first_log_time_ns.get_or_insert(log_time_ns);
+        self.rec
+            .set_timestamp_nanos_since_epoch(SESSION_TIMELINE, log_time_ns as i64);
+        self.rec
+            .set_timestamp_nanos_since_epoch(DEVICE_TIMELINE, publish_time_ns as i64);
+        let frame = (log_time_ns.saturating_sub(first) as f64 * self.frame_rate_hz * 1e-9).floor();
+        self.rec.set_time_sequence(FRAME_TIMELINE, frame as i64);
+    }
+
+    /// The entity of `frame` (its chain of parents below `world`), if the chain is known.
+    fn entity_of(&self, frame: &str) -> Option<String> {
+        if frame == WORLD_FRAME {
+            return Some(WORLD_FRAME.to_string());
+        }
+        let chain = self.tree.chain(frame)?;
+        Some(format!("{WORLD_FRAME}/{}", chain.join("/")))
+    }
+
+    /// Handles one message.
+    pub fn message(&mut self, msg: &RawMessage) -> Result<()> {
+        if !self.blueprint_sent {
+            self.blueprint_sent = true;
+            self.rec
+                .log_static(WORLD_FRAME, &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
+                .map_err(Self::err)?;
+        }
+        let result = self.dispatch(msg);
+        match result {
+            Err(ReplayError::Message { reason, .. }) => {
+                self.stats.undecodable += 1;
+                tracing::warn!(
+                    topic = %msg.channel.topic,
+                    log_time_ns = msg.log_time_ns,
+                    "skipped: {reason}"
+                );
+                Ok(())
+            }
+            other => other,
+        }
+    }
+
+    fn decode<M: RosMessage>(msg: &RawMessage) -> Result<M> {
+        msg.decode::<M>().map_err(|e| ReplayError::Message {
+            path: PathBuf::new(),
+            topic: msg.channel.topic.clone(),
+            log_time_ns: msg.log_time_ns,
+            reason: e.to_string(),
+        })
+    }
+
+    fn dispatch(&mut self, msg: &RawMessage) -> Result<()> {
+        use flexrec_schemas::{flexrec_msgs, geometry_msgs, sensor_msgs, tf2_msgs};
+        let type_name = msg.channel.type_name();
+        let topic = msg.channel.topic.as_str();
+        match type_name {
+            t if t == tf2_msgs::TFMessage::TYPE_NAME => {
+                let tf: TFMessage = Self::decode(msg)?;
+                self.transforms(msg, &tf, topic == "/tf_static")?;
+            }
+            t if t == geometry_msgs::PoseStamped::TYPE_NAME => {
+                let pose: PoseStamped = Self::decode(msg)?;
+                self.pose(msg, &pose)?;
+            }
+            t if t == geometry_msgs::WrenchStamped::TYPE_NAME => {
+                let wrench: WrenchStamped = Self::decode(msg)?;
+                self.wrench(msg, &wrench)?;
+            }
+            t if t == flexrec_msgs::Contact::TYPE_NAME => {
+                let contact: Contact = Self::decode(msg)?;
+                self.contact(msg, &contact)?;
+            }
+            t if t == flexrec_msgs::TriangleMesh::TYPE_NAME => {
+                let mesh: TriangleMesh = Self::decode(msg)?;
+                self.set_time(msg.log_time_ns, msg.publish_time_ns);
+                log_mesh(&self.rec, "world/mesh", &mesh, [200, 120, 60])?;
+                self.stats.meshes += 1;
+            }
+            t if t == sensor_msgs::CameraInfo::TYPE_NAME => {
+                let info: CameraInfo = Self::decode(msg)?;
+                if let Some(intr) = Intrinsics::from_camera_info(&info) {
+                    self.intrinsics_by_frame
+                        .insert(info.header.frame_id.clone(), intr);
+                }
+                return Ok(());
+            }
+            t if t == sensor_msgs::CompressedImage::TYPE_NAME
+                || t == sensor_msgs::Image::TYPE_NAME =>
+            {
+                self.image_message(msg)?;
+                return Ok(());
+            }
+            _ => return Ok(()),
+        }
+        self.stats.messages_logged += 1;
+        Ok(())
+    }
+
+    fn transforms(&mut self, msg: &RawMessage, tf: &TFMessage, is_static: bool) -> Result<()> {
+        self.set_time(msg.log_time_ns, msg.publish_time_ns);
+        for t in &tf.transforms {
+            let iso = geometry::transform_to_isometry(&t.transform);
+            let parent = t.header.frame_id.as_str();
+            let child = t.child_frame_id.as_str();
+            if is_static {
+                self.tree.set_static(parent, child, iso);
+            } else {
+                self.tree.push_dynamic(parent, child, msg.log_time_ns, iso);
+            }
+            let Some(entity) = self.entity_of(child) else {
+                continue;
+            };
+            let transform = to_rerun_transform(&iso);
+            if is_static {
+                self.rec
+                    .log_static(entity.clone(), &transform)
+                    .map_err(Self::err)?;
+            } else {
+                self.rec
+                    .log(entity.clone(), &transform)
+                    .map_err(Self::err)?;
+            }
+            self.logged_frames.insert(child.to_string(), true);
+        }
+        // Images that waited for their frame's parent.
+        let waiting: Vec<RawMessage> = self.waiting_for_frames.drain(..).collect();
+        for m in waiting {
+            self.image_message(&m)?;
+        }
+        Ok(())
+    }
+
+    fn pose(&mut self, msg: &RawMessage, pose: &PoseStamped) -> Result<()> {
+        self.set_time(msg.log_time_ns, msg.publish_time_ns);
+        let iso = geometry::pose_to_isometry(&pose.pose);
+        let tip = geometry::stick_tip(&iso);
+        let p = [tip.x as f32, tip.y as f32, tip.z as f32];
+        self.path.push(p);
+        self.trail.push_back(p);
+        while self.trail.len() > self.options.trail_samples {
+            self.trail.pop_front();
+        }
+        self.poses_seen += 1;
+        if self.poses_seen % self.options.trail_every as u64 == 0 {
+            let strip: Vec<[f32; 3]> = self.trail.iter().copied().collect();
+            self.rec
+                .log(
+                    "world/ee_trail",
+                    &rerun::LineStrips3D::new([strip])
+                        .with_colors([rerun::Color::from_rgb(80, 200, 255)]),
+                )
+                .map_err(Self::err)?;
+        }
+        Ok(())
+    }
+
+    fn wrench(&mut self, msg: &RawMessage, w: &WrenchStamped) -> Result<()> {
+        self.set_time(msg.log_time_ns, msg.publish_time_ns);
+        let f = w.wrench.force;
+        let t = w.wrench.torque;
+        for (name, v) in [
+            ("plots/force/x", f.x),
+            ("plots/force/y", f.y),
+            ("plots/force/z", f.z),
+            ("plots/torque/x", t.x),
+            ("plots/torque/y", t.y),
+            ("plots/torque/z", t.z),
+        ] {
+            self.rec
+                .log(name, &rerun::Scalars::new([v]))
+                .map_err(Self::err)?;
+        }
+        if let Some(origin) = self.path.last().copied() {
+            let s = self.options.force_scale_m_per_n;
+            self.rec
+                .log(
+                    "world/wrench",
+                    &rerun::Arrows3D::from_vectors([[
+                        f.x as f32 * s,
+                        f.y as f32 * s,
+                        f.z as f32 * s,
+                    ]])
+                    .with_origins([origin])
+                    .with_colors([rerun::Color::from_rgb(255, 60, 60)]),
+                )
+                .map_err(Self::err)?;
+        }
+        Ok(())
+    }
+
+    fn contact(&mut self, msg: &RawMessage, c: &Contact) -> Result<()> {
+        self.set_time(msg.log_time_ns, msg.publish_time_ns);
+        self.rec
+            .log(
+                "plots/contact/normal_force_n",
+                &rerun::Scalars::new([c.normal_force_n]),
+            )
+            .map_err(Self::err)?;
+        if c.in_contact {
+            self.rec
+                .log(
+                    "world/contact",
+                    &rerun::Points3D::new([[c.point.x as f32, c.point.y as f32, c.point.z as f32]])
+                        .with_radii([0.004])
+                        .with_colors([rerun::Color::from_rgb(255, 220, 0)]),
+                )
+                .map_err(Self::err)?;
+        } else {
+            self.rec
+                .log("world/contact", &rerun::Clear::flat())
+                .map_err(Self::err)?;
+        }
+        Ok(())
+    }
+
+    fn image_message(&mut self, msg: &RawMessage) -> Result<()> {
+        self.image(msg, true)
+    }
+
+    fn image(&mut self, msg: &RawMessage, may_wait: bool) -> Result<()> {
+        let compressed = msg.channel.type_name() == CompressedImage::TYPE_NAME;
+        let (frame_id, raw, jpeg) = if compressed {
+            let img: CompressedImage = Self::decode(msg)?;
+            (img.header.frame_id.clone(), None, Some(img))
+        } else {
+            let img: Image = Self::decode(msg)?;
+            (img.header.frame_id.clone(), Some(img), None)
+        };
+        let entity = match self.entity_of(&frame_id) {
+            Some(e) => e,
+            None if may_wait && self.waiting_for_frames.len() < MAX_WAITING_FOR_FRAMES => {
+                self.waiting_for_frames.push_back(msg.clone());
+                return Ok(());
+            }
+            None => format!("{WORLD_FRAME}/{frame_id}"),
+        };
+        self.set_time(msg.log_time_ns, msg.publish_time_ns);
+        let image_entity = format!("{entity}/image");
+        if let Some(intr) = self.intrinsics_by_frame.get(&frame_id).copied()
+            && self.pinholes.get(&frame_id) != Some(&intr)
+        {
+            self.pinholes.insert(frame_id.clone(), intr);
+            let pinhole = rerun::Pinhole::new([
+                [intr.fx as f32, 0.0, 0.0],
+                [0.0, intr.fy as f32, 0.0],
+                [intr.cx as f32, intr.cy as f32, 1.0],
+            ])
+            .with_resolution([intr.width as f32, intr.height as f32])
+            .with_image_plane_distance(0.1);
+            self.rec
+                .log_static(image_entity.clone(), &pinhole)
+                .map_err(Self::err)?;
+            if !self.cameras.contains(&image_entity) {
+                self.cameras.push(image_entity.clone());
+            }
+        }
+        if let Some(jpeg) = jpeg {
+            self.rec
+                .log(
+                    image_entity,
+                    &rerun::EncodedImage::from_file_contents(jpeg.data)
+                        .with_media_type(rerun::MediaType::JPEG),
+                )
+                .map_err(Self::err)?;
+            self.stats.images += 1;
+            self.stats.messages_logged += 1;
+            return Ok(());
+        }
+        let Some(img) = raw else { return Ok(()) };
+        match img.encoding.as_str() {
+            "rgb8" | "bgr8" | "mono8" => {
+                let (w, h) = (img.width, img.height);
+                let bytes_per_px = if img.encoding == "mono8" { 1 } else { 3 };
+                let tight = dense_rows(&img, bytes_per_px);
+                let archetype = match img.encoding.as_str() {
+                    "rgb8" => rerun::Image::from_rgb24(tight, [w, h]),
+                    "mono8" => rerun::Image::from_l8(tight, [w, h]),
+                    _ => rerun::Image::from_color_model_and_bytes(
+                        tight,
+                        [w, h],
+                        rerun::ColorModel::BGR,
+                        rerun::ChannelDatatype::U8,
+                    ),
+                };
+                self.rec.log(image_entity, &archetype).map_err(Self::err)?;
+                self.stats.images += 1;
+                self.stats.messages_logged += 1;
+                if img.encoding == "rgb8" {
+                    self.color_arrived(msg.log_time_ns, img)?;
+                }
+            }
+            "16UC1" | "mono16" => {
+                let (w, h) = (img.width, img.height);
+                let tight = dense_rows(&img, 2);
+                self.rec
+                    .log(
+                        image_entity,
+                        &rerun::DepthImage::from_gray16(tight, [w, h]).with_meter(1000.0),
+                    )
+                    .map_err(Self::err)?;
+                self.stats.depth_images += 1;
+                self.stats.messages_logged += 1;
+                if self.options.point_clouds {
+                    self.depth_arrived(msg.clone(), img, entity)?;
+                }
+            }
+            other => {
+                tracing::debug!(topic = %msg.channel.topic, "image encoding {other} not shown");
+            }
+        }
+        Ok(())
+    }
+
+    fn color_arrived(&mut self, log_time_ns: u64, img: Image) -> Result<()> {
+        let color_frame = img.header.frame_id.clone();
+        self.latest_color
+            .insert(color_frame.clone(), (log_time_ns, img));
+        let depth_frame = color_frame.replace("_color_", "_depth_");
+        if let Some(pending) = self.pending_depth.remove(&depth_frame) {
+            self.log_cloud(pending)?;
+        }
+        Ok(())
+    }
+
+    fn depth_arrived(&mut self, msg: RawMessage, image: Image, _entity: String) -> Result<()> {
+        let depth_frame = image.header.frame_id.clone();
+        if let Some(previous) = self.pending_depth.remove(&depth_frame) {
+            self.log_cloud(previous)?;
+        }
+        let color_frame = depth_frame.replace("_depth_", "_color_");
+        let registered_now = self
+            .latest_color
+            .get(&color_frame)
+            .is_some_and(|(t, _)| t.abs_diff(msg.log_time_ns) <= REGISTRATION_WINDOW_NS);
+        let has_raw_color = self.latest_color.contains_key(&color_frame);
+        let pending = PendingDepth { msg, image };
+        if registered_now || !has_raw_color {
+            self.log_cloud(pending)
+        } else {
+            self.pending_depth.insert(depth_frame, pending);
+            Ok(())
+        }
+    }
+
+    fn log_cloud(&mut self, pending: PendingDepth) -> Result<()> {
+        let PendingDepth { msg, image } = pending;
+        let depth_frame = image.header.frame_id.clone();
+        let Some(intr) = self.intrinsics_by_frame.get(&depth_frame).copied() else {
+            return Ok(());
+        };
+        let Some(entity) = self.entity_of(&depth_frame) else {
+            return Ok(());
+        };
+        let color_frame = depth_frame.replace("_depth_", "_color_");
+        let color = self.latest_color.get(&color_frame).and_then(|(t, img)| {
+            if t.abs_diff(msg.log_time_ns) > REGISTRATION_WINDOW_NS {
+                return None;
+            }
+            let intrinsics = *self.intrinsics_by_frame.get(&color_frame)?;
+            let color_in_depth = relative_static(&self.tree, &color_frame, &depth_frame)?;
+            Some(ColorSource {
+                color_in_depth,
+                intrinsics,
+                image: img,
+            })
+        });
+        let cloud: DepthCloud = deproject_depth(&image, &intr, self.options.point_stride, color)
+            .map_err(|e| ReplayError::Message {
+                path: PathBuf::new(),
+                topic: msg.channel.topic.clone(),
+                log_time_ns: msg.log_time_ns,
+                reason: e.0,
+            })?;
+        self.set_time(msg.log_time_ns, msg.publish_time_ns);
+        let mut points = rerun::Points3D::new(cloud.points_m.iter().copied()).with_radii([0.002]);
+        if !cloud.colors_rgb.is_empty() {
+            points = points.with_colors(
+                cloud
+                    .colors_rgb
+                    .iter()
+                    .map(|c| rerun::Color::from_rgb(c[0], c[1], c[2])),
+            );
+        }
+        self.rec
+            .log(format!("{entity}/cloud"), &points)
+            .map_err(Self::err)?;
+        self.stats.point_clouds += 1;
+        self.stats.points += cloud.points_m.len() as u64;
+        Ok(())
+    }
+
+    /// Flushes pending work (held depth images, the whole tip path) and sends the blueprint.
+    pub fn finish(&mut self) -> Result<InspectStats> {
+        let waiting: Vec<RawMessage> = self.waiting_for_frames.drain(..).collect();
+        for m in waiting {
+            // Their parents never arrived: log them under `world`.
+            self.image(&m, false)?;
+        }
+        let pending: Vec<PendingDepth> = self.pending_depth.drain().map(|(_, p)| p).collect();
+        for p in pending {
+            self.log_cloud(p)?;
+        }
+        if !self.path.is_empty() {
+            self.rec
+                .log_static(
+                    "world/ee_path",
+                    &rerun::LineStrips3D::new([self.path.clone()])
+                        .with_colors([rerun::Color::from_rgb(40, 120, 200)]),
+                )
+                .map_err(Self::err)?;
+        }
+        if self.options.blueprint {
+            self.send_blueprint()?;
+        }
+        self.rec.flush_blocking().map_err(Self::err)?;
+        Ok(self.stats.clone())
+    }
+
+    fn send_blueprint(&self) -> Result<()> {
+        use rerun::blueprint::{
+            Blueprint, ContainerLike, Grid, Horizontal, Spatial2DView, Spatial3DView,
+            TimeSeriesView, Vertical,
+        };
+        let camera_views: Vec<ContainerLike> = self
+            .cameras
+            .iter()
+            .map(|entity| {
+                let name = entity.rsplit('/').nth(1).unwrap_or(entity).to_string();
+                Spatial2DView::new(name).with_origin(entity.as_str()).into()
+            })
+            .collect();
+        let plots = Vertical::new([
+            TimeSeriesView::new("force (N)")
+                .with_origin("plots/force")
+                .into(),
+            TimeSeriesView::new("torque (N m)")
+                .with_origin("plots/torque")
+                .into(),
+            TimeSeriesView::new("contact")
+                .with_origin("plots/contact")
+                .into(),
+            TimeSeriesView::new("plugins").with_origin("plugins").into(),
+        ]);
+        let left = Vertical::new([
+            Spatial3DView::new("scene").with_origin(WORLD_FRAME).into(),
+            ContainerLike::from(plots),
+        ])
+        .with_row_shares([0.6, 0.4]);
+        let root = Horizontal::new([ContainerLike::from(left), Grid::new(camera_views).into()])
+            .with_column_shares([0.5, 0.5]);
+        Blueprint::new(root)
+            .send(&self.rec, rerun::blueprint::BlueprintActivation::default())
+            .map_err(Self::err)
+    }
+}
+
+/// The pose of frame `a` in frame `b`: directly when both hang off the same parent, else through
+/// the world (any moving part of a shared chain cancels).
+fn relative_static(tree: &TransformTree, a: &str, b: &str) -> Option<Isometry3<f64>> {
+    if tree.parent(a).is_some() && tree.parent(a) == tree.parent(b) {
+        return Some(tree.local(b, 0)?.inverse() * tree.local(a, 0)?);
+    }
+    let a_world = tree.in_world(a, 0)?;
+    let b_world = tree.in_world(b, 0)?;
+    Some(b_world.inverse() * a_world)
+}
+
+/// Copies the rows of `img` without their padding.
+fn dense_rows(img: &Image, bytes_per_px: usize) -> Vec<u8> {
+    let row = img.width as usize * bytes_per_px;
+    let step = img.step as usize;
+    if step == row || img.height == 0 {
+        let mut data = img.data.clone();
+        data.truncate(row * img.height as usize);
+        return data;
+    }
+    let mut out = Vec::with_capacity(row * img.height as usize);
+    for r in 0..img.height as usize {
+        if let Some(slice) = img.data.get(r * step..r * step + row) {
+            out.extend_from_slice(slice);
+        }
+    }
+    out
+}
+
+fn to_rerun_transform(iso: &Isometry3<f64>) -> rerun::Transform3D {
+    let t = iso.translation.vector;
+    let q = iso.rotation.quaternion();
+    rerun::Transform3D::from_translation_rotation(
+        [t.x as f32, t.y as f32, t.z as f32],
+        rerun::Quaternion::from_xyzw([q.i as f32, q.j as f32, q.k as f32, q.w as f32]),
+    )
+}
+
+/// Logs a triangle mesh (world frame) at `entity` with a uniform colour unless it has vertex colours.
+pub fn log_mesh(
+    rec: &rerun::RecordingStream,
+    entity: &str,
+    mesh: &TriangleMesh,
+    rgb: [u8; 3],
+) -> Result<()> {
+    let positions = mesh
+        .vertices
+        .iter()
+        .map(|p| [p.x as f32, p.y as f32, p.z as f32]);
+    let n = mesh.vertices.len() as u32;
+    let triangles: Vec<[u32; 3]> = mesh
+        .triangles
+        .chunks_exact(3)
+        .filter(|t| t.iter().all(|&i| i < n))
+        .map(|t| [t[0], t[1], t[2]])
+        .collect();
+    let mut archetype = rerun::Mesh3D::new(positions).with_triangle_indices(triangles);
+    if mesh.vertex_colors.len() == 3 * mesh.vertices.len() && !mesh.vertices.is_empty() {
+        archetype = archetype.with_vertex_colors(
+            mesh.vertex_colors
+                .chunks_exact(3)
+                .map(|c| rerun::Color::from_rgb(c[0], c[1], c[2])),
+        );
+    } else {
+        archetype = archetype.with_albedo_factor([rgb[0], rgb[1], rgb[2], 255]);
+    }
+    rec.log(entity, &archetype)
+        .map_err(|e| ReplayError::Rerun(e.to_string()))
+}

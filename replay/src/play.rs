@@ -1,0 +1,348 @@
+//! Republishing a recording onto the iceoryx2 bus at the recorded timing, like `ros2 bag play`.
+//!
+//! Each topic becomes a bus topic whose specification follows the channel's recorded QoS
+//! (best effort: queue of 8, overwrite oldest; reliable and latched: queue of 512) and whose
+//! initial payload reservation is the largest payload of the topic in the file (found by a first
+//! pass, [`plan`]). A receiver that wants to subscribe builds the same specs with [`plan`].
+//! Samples carry the recorded publish time as device time and the recorded log time.
+
+use crate::{ReplayError, Result};
+use flexrec_bus::{IoxTransport, Publisher, QosClass, SampleTimes, TopicSpec, Transport};
+use flexrec_schemas::mcap_io::{McapReader, Qos, ReadFilter, qos_of};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Default bus domain of `flexrec play`.
+pub const DEFAULT_DOMAIN: &str = "flexrec_play";
+
+/// Options of [`play`].
+#[derive(Debug, Clone)]
+pub struct PlayOptions {
+    rate: f64,
+    looped: bool,
+    start_ns: Option<u64>,
+    end_ns: Option<u64>,
+    topics: Option<Vec<String>>,
+    spin_ns: u64,
+}
+
+impl Default for PlayOptions {
+    fn default() -> Self {
+        Self {
+            rate: 1.0,
+            looped: false,
+            start_ns: None,
+            end_ns: None,
+            topics: None,
+            spin_ns: 300_000,
+        }
+    }
+}
+
+impl PlayOptions {
+    /// Options with the defaults below.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Playback speed as a multiple of the recorded rate. Default: 1.0.
+    pub fn rate(mut self, rate: f64) -> Self {
+        self.rate = rate;
+        self
+    }
+    /// Start again from the beginning at the end, until stopped. Default: false.
+    pub fn looped(mut self, on: bool) -> Self {
+        self.looped = on;
+        self
+    }
+    /// Only messages with log time >= `ns` (session timebase). Default: from the first message.
+    pub fn start_ns(mut self, ns: u64) -> Self {
+        self.start_ns = Some(ns);
+        self
+    }
+    /// Only messages with log time < `ns`. Default: to the last message.
+    pub fn end_ns(mut self, ns: u64) -> Self {
+        self.end_ns = Some(ns);
+        self
+    }
+    /// Only these topics. Default: every topic.
+    pub fn topics(mut self, topics: Vec<String>) -> Self {
+        self.topics = Some(topics);
+        self
+    }
+    /// Busy-wait this long before each send instead of sleeping, for sub-millisecond timing.
+    /// Default: 300 µs.
+    pub fn spin(mut self, spin: Duration) -> Self {
+        self.spin_ns = spin.as_nanos() as u64;
+        self
+    }
+
+    fn filter(&self) -> ReadFilter {
+        let mut f = ReadFilter::new();
+        if let Some(t) = &self.topics {
+            f = f.topics(t.clone());
+        }
+        if let Some(s) = self.start_ns {
+            f = f.start_ns(s);
+        }
+        if let Some(e) = self.end_ns {
+            f = f.end_ns(e);
+        }
+        f
+    }
+}
+
+/// One topic of a playback plan.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PlannedTopic {
+    /// The bus specification.
+    pub spec: TopicSpec,
+    /// ROS 2 type.
+    pub type_name: String,
+    /// Messages to play.
+    pub messages: u64,
+}
+
+/// The bus topics a file plays on, and the log-time range it covers.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PlayPlan {
+    /// Topics by name.
+    pub topics: BTreeMap<String, PlannedTopic>,
+    /// First and last log time played, ns.
+    pub log_time_range_ns: Option<(u64, u64)>,
+}
+
+/// The bus QoS for a recorded QoS.
+pub fn bus_qos(qos: Qos) -> QosClass {
+    match qos {
+        Qos::BestEffort => QosClass::BestEffort { depth: 8 },
+        Qos::Reliable | Qos::Latched => QosClass::Reliable { depth: 512 },
+    }
+}
+
+/// Reads `path` once to find every topic's spec (recorded QoS, largest payload).
+pub fn plan(path: &Path, options: &PlayOptions) -> Result<PlayPlan> {
+    let reader = McapReader::open(path)?;
+    let mut sizes: BTreeMap<String, (Qos, String, usize, u64)> = BTreeMap::new();
+    let mut range: Option<(u64, u64)> = None;
+    for m in reader.messages(options.filter())? {
+        let m = m?;
+        let entry = sizes
+            .entry(m.channel.topic.clone())
+            .or_insert_with(|| (qos_of(&m.channel), m.channel.type_name().to_string(), 0, 0));
+        entry.2 = entry.2.max(m.data.len());
+        entry.3 += 1;
+        let t = m.log_time_ns;
+        range = Some(range.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
+    }
+    let mut topics = BTreeMap::new();
+    for (topic, (qos, type_name, max_len, messages)) in sizes {
+        let spec = TopicSpec::new(&topic, bus_qos(qos))
+            .map_err(|source| ReplayError::Bus {
+                topic: topic.clone(),
+                source,
+            })?
+            .initial_max_len(max_len.max(1));
+        topics.insert(
+            topic,
+            PlannedTopic {
+                spec,
+                type_name,
+                messages,
+            },
+        );
+    }
+    Ok(PlayPlan {
+        topics,
+        log_time_range_ns: range,
+    })
+}
+
+/// What [`play`] did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PlaySummary {
+    /// Samples published.
+    pub published: u64,
+    /// Passes over the file.
+    pub passes: u64,
+    /// Send-time error against the recorded timing (actual - scheduled), µs, sorted.
+    pub timing_error_us: Vec<f64>,
+    /// Why reading stopped early (damaged input), if it did.
+    pub stopped: Option<String>,
+}
+
+impl PlaySummary {
+    /// The `q` quantile (0..=1) of the absolute timing error, µs.
+    pub fn timing_error_quantile_us(&self, q: f64) -> Option<f64> {
+        if self.timing_error_us.is_empty() {
+            return None;
+        }
+        let mut abs: Vec<f64> = self.timing_error_us.iter().map(|e| e.abs()).collect();
+        abs.sort_by(|a, b| a.total_cmp(b));
+        let i = ((abs.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
+        Some(abs[i])
+    }
+}
+
+/// Plays `path` onto the bus domain `domain` as node `node_name`, until the end (or, looped,
+/// until `stop` is set). `on_sample` sees every published sample's topic and log time.
+pub fn play(
+    path: &Path,
+    domain: &str,
+    options: &PlayOptions,
+    stop: &AtomicBool,
+    on_sample: &mut dyn FnMut(&str, u64),
+) -> Result<PlaySummary> {
+    if !(options.rate.is_finite() && options.rate > 0.0) {
+        return Err(ReplayError::Option {
+            option: "--rate",
+            value: options.rate.to_string(),
+            reason: "must be a positive number".into(),
+        });
+    }
+    let bus_domain = flexrec_bus::BusDomain::new(domain).map_err(|source| ReplayError::Bus {
+        topic: domain.to_string(),
+        source,
+    })?;
+    let plan = plan(path, options)?;
+    let transport =
+        IoxTransport::new(&bus_domain, "flexrec_play").map_err(|source| ReplayError::Bus {
+            topic: domain.to_string(),
+            source,
+        })?;
+    let mut publishers = BTreeMap::new();
+    for (topic, planned) in &plan.topics {
+        let publisher = transport
+            .publisher(&planned.spec)
+            .map_err(|source| ReplayError::Bus {
+                topic: topic.clone(),
+                source,
+            })?;
+        publishers.insert(topic.clone(), publisher);
+    }
+    let mut summary = PlaySummary::default();
+    let Some((first_ns, _)) = plan.log_time_range_ns else {
+        return Ok(summary);
+    };
+    let path_buf: PathBuf = path.to_path_buf();
+    loop {
+        summary.passes += 1;
+        let reader = McapReader::open(&path_buf)?;
+        let start = Instant::now();
+        for m in reader.messages(options.filter())? {
+            if stop.load(Ordering::Relaxed) {
+                return Ok(finish(summary));
+            }
+            let m = match m {
+                Ok(m) => m,
+                Err(e) => {
+                    summary.stopped = Some(e.to_string());
+                    return Ok(finish(summary));
+                }
+            };
+            let offset_ns = (m.log_time_ns.saturating_sub(first_ns) as f64 / options.rate) as u64;
+            let due = start + Duration::from_nanos(offset_ns);
+            wait_until(due, options.spin_ns, stop);
+            let Some(publisher) = publishers.get_mut(&m.channel.topic) else {
+                continue;
+            };
+            let times =
+                SampleTimes::device(m.publish_time_ns as i64).with_log_time(m.log_time_ns as i64);
+            let sent_at = Instant::now();
+            publisher
+                .publish_bytes(&m.data, times)
+                .map_err(|source| ReplayError::Bus {
+                    topic: m.channel.topic.clone(),
+                    source,
+                })?;
+            let error_us = if sent_at >= due {
+                (sent_at - due).as_secs_f64() * 1e6
+            } else {
+                -((due - sent_at).as_secs_f64() * 1e6)
+            };
+            summary.timing_error_us.push(error_us);
+            summary.published += 1;
+            on_sample(&m.channel.topic, m.log_time_ns);
+        }
+        if !options.looped || stop.load(Ordering::Relaxed) {
+            break;
+        }
+    }
+    Ok(finish(summary))
+}
+
+fn finish(mut summary: PlaySummary) -> PlaySummary {
+    summary.timing_error_us.sort_by(|a, b| a.total_cmp(b));
+    summary
+}
+
+fn wait_until(due: Instant, spin_ns: u64, stop: &AtomicBool) {
+    loop {
+        let now = Instant::now();
+        if now >= due || stop.load(Ordering::Relaxed) {
+            return;
+        }
+        let left = due - now;
+        if left.as_nanos() as u64 > spin_ns {
+            std::thread::sleep(
+                (left - Duration::from_nanos(spin_ns)).min(Duration::from_millis(50)),
+            );
+        } else {
+            std::hint::spin_loop();
+        }
+    }
+}
+
+/// Parses a playback bound: `HH:MM:SS:FF` (an LTC timecode of the session's day, at `fps`) or
+/// seconds from the first message (`12.5`). `first_log_time_ns` is the file's first log time.
+pub fn parse_bound(text: &str, first_log_time_ns: u64, fps: f64) -> Result<u64> {
+    let bad = |reason: &str| ReplayError::Option {
+        option: "--start/--end",
+        value: text.to_string(),
+        reason: reason.to_string(),
+    };
+    let parts: Vec<&str> = text.split([':', ';']).collect();
+    if parts.len() == 4 {
+        let n: Vec<u64> = parts
+            .iter()
+            .map(|p| p.parse::<u64>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| bad("timecode fields must be numbers (HH:MM:SS:FF)"))?;
+        if n[0] > 23 || n[1] > 59 || n[2] > 59 || n[3] as f64 >= fps {
+            return Err(bad("timecode out of range"));
+        }
+        let day_ns = 86_400 * 1_000_000_000u64;
+        let day_start = first_log_time_ns - first_log_time_ns % day_ns;
+        let secs = n[0] * 3600 + n[1] * 60 + n[2];
+        return Ok(day_start + secs * 1_000_000_000 + (n[3] as f64 / fps * 1e9).round() as u64);
+    }
+    let secs: f64 = text
+        .parse()
+        .map_err(|_| bad("expected HH:MM:SS:FF or seconds from the start"))?;
+    if !(secs.is_finite() && secs >= 0.0) {
+        return Err(bad("seconds must be >= 0"));
+    }
+    Ok(first_log_time_ns + (secs * 1e9) as u64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bounds_parse_timecodes_and_seconds() {
+        let day = 1_797_120_000_000_000_000u64; // a midnight
+        let first = day + (17 * 3600 + 11 * 60 + 25) * 1_000_000_000 + 966_666_667;
+        assert_eq!(
+            parse_bound("17:11:26:15", first, 30.0).expect("tc"),
+            day + (17 * 3600 + 11 * 60 + 26) * 1_000_000_000 + 500_000_000
+        );
+        assert_eq!(
+            parse_bound("1.5", first, 30.0).expect("s"),
+            first + 1_500_000_000
+        );
+        assert!(parse_bound("25:00:00:00", first, 30.0).is_err());
+        assert!(parse_bound("soon", first, 30.0).is_err());
+    }
+}

@@ -1,0 +1,405 @@
+//! Replay end to end: sessions recorded by the `flexrec` binary are logged to rerun and checked
+//! with the rerun CLI, the stiffness plugin is checked against the object table, damaged input
+//! is replayed up to its last good message, and `play` republishes onto the bus.
+
+use anyhow::{Context, Result, bail, ensure};
+use flexrec_bus::{BusDomain, BusEvent, IoxTransport, Receiver, Transport};
+use flexrec_schemas::mcap_io::{FileEvent, McapReader, ReadFilter};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+fn flexrec_bin() -> PathBuf {
+    let exe = std::env::current_exe().expect("test binary path");
+    let bin = exe
+        .parent()
+        .and_then(Path::parent)
+        .map(|d| d.join("flexrec"))
+        .expect("target dir");
+    assert!(
+        bin.exists(),
+        "{} is missing: run the tests with `cargo test --workspace`",
+        bin.display()
+    );
+    bin
+}
+
+fn venv_tool(name: &str) -> PathBuf {
+    let venv = std::env::var_os("FLEXREC_VENV")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("/var/tmp/flexrec-venv"));
+    let tool = venv.join("bin").join(name);
+    assert!(
+        tool.exists(),
+        "{} is missing: run `bash .ci/setup` (or set FLEXREC_VENV)",
+        tool.display()
+    );
+    tool
+}
+
+/// Runs `cmd`, printing the command line, its output and the files of `dir` when it fails
+/// (unless `expect_failure`).
+fn run_in(cmd: &mut Command, dir: &Path, expect_failure: bool) -> Output {
+    let line = format!("{cmd:?}");
+    let out = cmd
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {line}: {e}"));
+    if out.status.success() == expect_failure {
+        let files: Vec<String> = std::fs::read_dir(dir)
+            .map(|rd| {
+                rd.filter_map(|e| e.ok())
+                    .map(|e| {
+                        let len = e.metadata().map(|m| m.len()).unwrap_or(0);
+                        format!("{} ({len} bytes)", e.path().display())
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        eprintln!(
+            "command: {line}\nstatus: {}\nstdout:\n{}\nstderr:\n{}\nfiles: {files:#?}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr),
+        );
+    }
+    out
+}
+
+fn run(cmd: &mut Command, dir: &Path) -> Result<Output> {
+    let out = run_in(cmd, dir, false);
+    ensure!(out.status.success(), "command failed: {cmd:?}");
+    Ok(out)
+}
+
+/// Records a simulated session of `object` (one sequence) into `dir`.
+fn record(dir: &Path, object: &str, duration_s: Option<f64>) -> Result<PathBuf> {
+    let file = dir.join(format!("{object}.mcap"));
+    let mut cmd = Command::new(flexrec_bin());
+    cmd.args([
+        "session",
+        "--sequences",
+        "1",
+        "--fast",
+        "--seed",
+        "1",
+        "--object",
+        object,
+    ])
+    .arg("-o")
+    .arg(&file);
+    if let Some(d) = duration_s {
+        cmd.arg("--duration").arg(d.to_string());
+    }
+    run(&mut cmd, dir)?;
+    Ok(file)
+}
+
+fn metadata(file: &Path, name: &str) -> Result<std::collections::BTreeMap<String, String>> {
+    let reader = McapReader::open(file)?;
+    for event in reader.events()? {
+        if let FileEvent::Metadata { name: n, values } = event?
+            && n == name
+        {
+            return Ok(values);
+        }
+    }
+    bail!("{}: no metadata record {name}", file.display())
+}
+
+#[test]
+fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let file = record(dir.path(), "sponge", Some(2.0))?;
+    let rrd = dir.path().join("session.rrd");
+    let out = run(
+        Command::new(flexrec_bin())
+            .arg("replay")
+            .arg(&file)
+            .arg("--rrd")
+            .arg(&rrd),
+        dir.path(),
+    )?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("point clouds"), "{stdout}");
+
+    let rerun = venv_tool("rerun");
+    run(
+        Command::new(&rerun).args(["rrd", "verify"]).arg(&rrd),
+        dir.path(),
+    )?;
+    let printed = run(
+        Command::new(&rerun)
+            .args(["rrd", "print", "--verbose"])
+            .arg(&rrd),
+        dir.path(),
+    )?;
+    let printed = String::from_utf8_lossy(&printed.stdout).to_string();
+    for archetype in [
+        "EncodedImage",
+        "Image",
+        "DepthImage",
+        "Points3D",
+        "Pinhole",
+        "Transform3D",
+        "Mesh3D",
+        "Arrows3D",
+        "Scalars",
+        "LineStrips3D",
+        "ViewCoordinates",
+    ] {
+        assert!(printed.contains(archetype), "rerun shows no {archetype}");
+    }
+    for entity in [
+        "/world/ee/d405_0_color_optical/image",
+        "/world/ee/d405_1_depth_optical/cloud",
+        "/world/kinect_0_color_optical/image",
+        "/world/kinect_1_depth_optical/image",
+        "/world/mvs_0_color_optical/image",
+        "/world/ee",
+        "/world/mesh",
+        "/world/wrench",
+        "/world/sync_screen",
+        "/world/ee_path",
+        "/plots/force/z",
+    ] {
+        assert!(printed.contains(entity), "rerun shows no entity {entity}");
+    }
+    for timeline in ["session_time", "device_time", "frame"] {
+        assert!(
+            printed.contains(timeline),
+            "rerun shows no timeline {timeline}"
+        );
+    }
+    Ok(())
+}
+
+/// The object table the simulator uses.
+fn table_stiffness(object: &str) -> Result<f64> {
+    let csv = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../recorder/sim/data/pokeflex_objects.csv"
+    ))?;
+    let mut columns: Option<usize> = None;
+    for line in csv
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+    {
+        let cells: Vec<&str> = line.split(',').collect();
+        match columns {
+            None => {
+                columns = cells.iter().position(|c| *c == "stiffness_n_per_m");
+            }
+            Some(col) if cells[0] == object => {
+                return cells[col]
+                    .parse()
+                    .with_context(|| format!("stiffness of {object}"));
+            }
+            Some(_) => {}
+        }
+    }
+    bail!("{object} is not in the object table")
+}
+
+#[test]
+fn stiffness_plugin_recovers_each_objects_stiffness_within_5_percent() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let python = venv_tool("python");
+    let checker = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/python/check_mcap.py");
+    for object in ["sponge", "foam_dice", "beanbag"] {
+        let file = record(dir.path(), object, None)?;
+        let out_file = dir.path().join(format!("{object}-stiffness.mcap"));
+        let out = run(
+            Command::new(flexrec_bin())
+                .arg("replay")
+                .arg(&file)
+                .args(["--plugin", "stiffness", "--out"])
+                .arg(&out_file),
+            dir.path(),
+        )?;
+        let expected = table_stiffness(object)?;
+        let values = metadata(&out_file, "flexrec.plugin.stiffness")?;
+        let estimate: f64 = values
+            .get("stiffness_n_per_m")
+            .with_context(|| {
+                format!(
+                    "{object}: no estimate in {values:?}; stdout {}",
+                    String::from_utf8_lossy(&out.stdout)
+                )
+            })?
+            .parse()?;
+        let error = (estimate - expected).abs() / expected;
+        eprintln!(
+            "{object}: estimated {estimate:.1} N/m, table {expected} N/m ({:.2} %)",
+            error * 100.0
+        );
+        assert!(
+            error < 0.05,
+            "{object}: estimated {estimate:.1} N/m, table says {expected} N/m ({:.1} % off)",
+            error * 100.0
+        );
+
+        // The output file holds the input streams and the plugin's topics, and outside readers
+        // decode every message of it.
+        let checked = run(
+            Command::new(&python).arg(checker).arg(&out_file),
+            dir.path(),
+        )?;
+        let counts: serde_json::Value = serde_json::from_slice(&checked.stdout)?;
+        let input_ee = McapReader::open(&file)?
+            .messages(ReadFilter::new().topics(["/robot/ee_pose"]))?
+            .count() as u64;
+        for reader in ["mcap_ros2", "rosbags"] {
+            let c = &counts[reader];
+            assert_eq!(
+                c["/robot/ee_pose"].as_u64(),
+                Some(input_ee),
+                "{reader}: {counts}"
+            );
+            assert!(
+                c["/plugins/stiffness/samples"].as_u64().unwrap_or(0) > 50,
+                "{reader}: {counts}"
+            );
+            assert!(
+                c["/plugins/stiffness/estimate"].as_u64().unwrap_or(0) >= 2,
+                "{reader}: {counts}"
+            );
+            assert!(
+                c["/plugins/stiffness/scalars"].as_u64().unwrap_or(0) > 50,
+                "{reader}: {counts}"
+            );
+        }
+        std::fs::remove_file(&file)?;
+        std::fs::remove_file(&out_file)?;
+    }
+    Ok(())
+}
+
+#[test]
+fn damaged_input_replays_up_to_the_last_good_message_and_says_so() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let file = record(dir.path(), "sponge", Some(1.0))?;
+    let bytes = std::fs::read(&file)?;
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10])?;
+    let rrd = dir.path().join("cut.rrd");
+    let out = run_in(
+        Command::new(flexrec_bin())
+            .arg("replay")
+            .arg(&cut)
+            .arg("--rrd")
+            .arg(&rrd),
+        dir.path(),
+        true,
+    );
+    assert!(
+        !out.status.success(),
+        "a truncated file replayed as if complete"
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("cut.mcap"),
+        "the error names no file: {stderr}"
+    );
+    assert!(
+        stderr.contains("last good"),
+        "the error does not say where it stopped: {stderr}"
+    );
+    assert!(
+        stderr.contains("truncated"),
+        "the error does not say why: {stderr}"
+    );
+    // What was read is in a valid recording.
+    let rerun = venv_tool("rerun");
+    run(
+        Command::new(&rerun).args(["rrd", "verify"]).arg(&rrd),
+        dir.path(),
+    )?;
+
+    // Not an MCAP file at all.
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"definitely not mcap")?;
+    let out = run_in(
+        Command::new(flexrec_bin())
+            .arg("replay")
+            .arg(&junk)
+            .arg("--rrd")
+            .arg(&rrd),
+        dir.path(),
+        true,
+    );
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("junk.mcap") && stderr.contains("not an MCAP file"),
+        "{stderr}"
+    );
+    Ok(())
+}
+
+#[test]
+fn play_republishes_onto_the_bus_at_the_recorded_timing() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let file = record(dir.path(), "sponge", Some(1.0))?;
+    let topics = ["/robot/ee_pose", "/robot/wrench"];
+    let options =
+        flexrec_replay::play::PlayOptions::new().topics(topics.map(String::from).to_vec());
+    let plan = flexrec_replay::play::plan(&file, &options)?;
+    let specs: Vec<_> = topics
+        .iter()
+        .map(|t| plan.topics[*t].spec.clone())
+        .collect();
+    let expected: Vec<u64> = McapReader::open(&file)?
+        .messages(ReadFilter::new().topics(topics))?
+        .map(|m| m.map(|m| m.log_time_ns))
+        .collect::<Result<_, _>>()?;
+
+    let domain_name = format!("flexrec_play_test_{}", std::process::id());
+    let domain = BusDomain::new(&domain_name)?;
+    let transport = IoxTransport::new(&domain, "play_test")?;
+    let mut receiver = transport.receiver(&specs)?;
+    let mut child = Command::new(flexrec_bin())
+        .arg("play")
+        .arg(&file)
+        .args(["--domain", &domain_name, "--topics"])
+        .args(topics)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()?;
+    let mut received: Vec<(u64, Instant)> = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while received.len() < expected.len() && Instant::now() < deadline {
+        receiver.wait(Duration::from_millis(50), |event| {
+            if let BusEvent::Sample { header, .. } = event
+                && let Some(t) = header.log_time_ns()
+            {
+                received.push((t as u64, Instant::now()));
+            }
+        })?;
+    }
+    let output = child.wait_with_output()?;
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "play failed: {stdout} {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert!(stdout.contains("timing error"), "{stdout}");
+    let mut got: Vec<u64> = received.iter().map(|(t, _)| *t).collect();
+    got.sort_unstable();
+    let mut want = expected.clone();
+    want.sort_unstable();
+    assert_eq!(
+        got, want,
+        "the bus did not carry every recorded sample once"
+    );
+    // Wall-clock spacing follows the recorded spacing (first to last sample).
+    let (t0, w0) = received.first().copied().expect("samples");
+    let (t1, w1) = received.last().copied().expect("samples");
+    let recorded_s = (t1 - t0) as f64 * 1e-9;
+    let played_s = (w1 - w0).as_secs_f64();
+    assert!(
+        (played_s - recorded_s).abs() < 0.05,
+        "played over {played_s:.3} s, recorded over {recorded_s:.3} s"
+    );
+    Ok(())
+}

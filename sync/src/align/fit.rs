@@ -1,0 +1,706 @@
+//! The clock fit: Kinect PC clock against LTC from the decoded screen values.
+//!
+//! Model (the lab convention): `t_kinect = t_ltc + offset + drift * (t_ltc - t0)`, with `t0` the
+//! session's first LTC instant. The screen switches from value `A` to `A + 1` at LTC
+//! `(A + 1) / 30 s + D` (`D` the display-to-capture delay, calibrated from the LTC-locked
+//! capture-system cameras); a frame of exposure `E` whose mid-exposure is `m` and that shows the
+//! new value for a fraction `w` of its exposure has `m = (A + 1) / 30 s + D + E (w - 0.5)`.
+//! Frames that show one value only say that the change was outside their exposure.
+//!
+//! Fit: consensus on the integer frame grid (RANSAC over all readings, tolerant of whole-frame
+//! and whole-second misreads), then least squares on the blended inliers with MAD rejection, a
+//! curvature test (quadratic term), and a bootstrap for the uncertainties.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::AlignError;
+use super::screen::{DecodedTimecode, FRAMES_PER_DAY, SCREEN_FPS};
+
+/// Blend fractions closer than this to 0 or 1 count as a single displayed value.
+const BLEND_EDGE: f64 = 0.05;
+/// Fewest blended inliers for a sub-frame fit.
+const MIN_BLENDED: usize = 8;
+/// Consensus tolerance, ns (more than half a timecode frame would admit whole-frame misreads).
+const CONSENSUS_TOL_NS: f64 = 15e6;
+
+/// One decoded frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    /// Index of the camera in the caller's list.
+    pub camera: usize,
+    /// The frame's timestamp: Kinect PC clock for Kinect frames, LTC for capture-system frames, ns.
+    pub stamp_ns: i64,
+    /// What the screen showed.
+    pub decoded: DecodedTimecode,
+}
+
+/// Options of the fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitOptions {
+    kinect_exposure_ns: f64,
+    capture_exposure_ns: f64,
+    use_blends: bool,
+    bootstrap_rounds: usize,
+    seed: u64,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        FitOptions {
+            kinect_exposure_ns: 8e6,
+            capture_exposure_ns: 2e6,
+            use_blends: true,
+            bootstrap_rounds: 200,
+            seed: 1,
+        }
+    }
+}
+
+impl FitOptions {
+    /// Kinect colour exposure time (the camera setting), ns. Default 8 ms.
+    pub fn kinect_exposure_ns(mut self, ns: f64) -> Self {
+        self.kinect_exposure_ns = ns;
+        self
+    }
+    /// Capture-system exposure time (the camera setting), ns. Default 2 ms.
+    pub fn capture_exposure_ns(mut self, ns: f64) -> Self {
+        self.capture_exposure_ns = ns;
+        self
+    }
+    /// Use blend fractions for sub-frame precision; `false` gives the frame-level baseline
+    /// (every frame placed at the middle of the value it shows). Default `true`.
+    pub fn use_blends(mut self, on: bool) -> Self {
+        self.use_blends = on;
+        self
+    }
+    /// Bootstrap resamples for the uncertainties. Default 200.
+    pub fn bootstrap_rounds(mut self, n: usize) -> Self {
+        self.bootstrap_rounds = n;
+        self
+    }
+    /// Seed of the consensus and bootstrap sampling. Default 1.
+    pub fn seed(mut self, seed: u64) -> Self {
+        self.seed = seed;
+        self
+    }
+}
+
+/// The display-to-capture delay `D`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DisplayDelay {
+    /// Estimate, ns.
+    pub delay_ns: f64,
+    /// Standard uncertainty, ns.
+    pub sigma_ns: f64,
+    /// Capture-system frames used.
+    pub frames_used: usize,
+    /// `blended` (sub-frame) or `interval` (only single-value frames).
+    pub method: String,
+}
+
+/// One Kinect frame's place in the fit (for the report).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FitResidual {
+    /// Camera index.
+    pub camera: usize,
+    /// LTC time since `t0` from the screen, s.
+    pub ltc_since_t0_s: f64,
+    /// Residual against the fitted line, ns (for single-value frames: distance outside the
+    /// interval they allow, 0 when consistent).
+    pub residual_ns: f64,
+    /// Whether it is a blended frame.
+    pub blended: bool,
+    /// Whether the fit kept it.
+    pub inlier: bool,
+}
+
+/// The fitted clock.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClockFit {
+    /// LTC instant `t0` the offset refers to, ns.
+    pub t0_ltc_ns: i64,
+    /// Offset of the Kinect PC clock at `t0`, ns.
+    pub offset_ns: f64,
+    /// Drift, ppm.
+    pub drift_ppm: f64,
+    /// Standard uncertainty of the offset, ns.
+    pub offset_sigma_ns: f64,
+    /// Standard uncertainty of the drift, ppm.
+    pub drift_sigma_ppm: f64,
+    /// RMS of the inlier residuals, ns.
+    pub residual_rms_ns: f64,
+    /// Share of decoded Kinect frames kept.
+    pub inlier_share: f64,
+    /// Kinect frames the final fit used.
+    pub frames_used: usize,
+    /// Decoded Kinect frames offered.
+    pub frames_decoded: usize,
+    /// `sub-frame` (blended frames) or `frame-interval` (single-value frames only).
+    pub method: String,
+    /// t statistic of a quadratic term (|t| > 5 indicates curvature the linear model misses).
+    pub curvature_t: f64,
+    /// The display delay used.
+    pub display_delay: DisplayDelay,
+    /// Per-frame residuals.
+    pub residuals: Vec<FitResidual>,
+}
+
+impl ClockFit {
+    /// LTC time of a Kinect PC clock reading, ns.
+    pub fn ltc_time_ns(&self, kinect_time_ns: i64) -> i64 {
+        let rel = (kinect_time_ns - self.t0_ltc_ns) as f64 - self.offset_ns;
+        self.t0_ltc_ns + (rel / (1.0 + self.drift_ppm * 1e-6)).round() as i64
+    }
+}
+
+/// Whole timecode frame nearest the clock reading, unwrapping the day.
+fn unwrap_frame(frame_mod_day: i64, stamp_ns: i64) -> i64 {
+    let approx = (i128::from(stamp_ns) * i128::from(SCREEN_FPS) / 1_000_000_000) as i64;
+    let k = ((approx - frame_mod_day) as f64 / FRAMES_PER_DAY as f64).round() as i64;
+    frame_mod_day + k * FRAMES_PER_DAY
+}
+
+/// LTC start of timecode frame `frame`, ns since `t0`.
+fn frame_start_since(frame: i64, t0_ns: i64) -> f64 {
+    let num = i128::from(frame) * 1_000_000_000 - i128::from(SCREEN_FPS) * i128::from(t0_ns);
+    num as f64 / SCREEN_FPS as f64
+}
+
+const FRAME_NS: f64 = 1e9 / SCREEN_FPS as f64;
+
+/// Calibrates `D` from capture-system frames (stamps are LTC).
+pub fn display_delay(
+    obs: &[Observation],
+    t0_ns: i64,
+    options: &FitOptions,
+) -> Result<DisplayDelay, AlignError> {
+    if obs.is_empty() {
+        return Err(AlignError::NoCaptureSystemFrames);
+    }
+    let e = options.capture_exposure_ns;
+    let mut blended = Vec::new();
+    let mut lo = Vec::new();
+    let mut hi = Vec::new();
+    for o in obs {
+        let frame = unwrap_frame(o.decoded.frame_index, o.stamp_ns);
+        let m = (o.stamp_ns - t0_ns) as f64;
+        // Treat a near-complete blend as the next value shown alone.
+        let (a, w) = if o.decoded.blend >= 1.0 - BLEND_EDGE {
+            (frame + 1, 0.0)
+        } else {
+            (frame, o.decoded.blend)
+        };
+        let start = frame_start_since(a, t0_ns);
+        if w > BLEND_EDGE {
+            blended.push(m - (start + FRAME_NS) - e * (w - 0.5));
+        } else {
+            // The value `a` was shown through the exposure: start + D <= m - E/2 and
+            // m + E/2 <= start + 1 frame + D.
+            lo.push(m + e / 2.0 - start - FRAME_NS);
+            hi.push(m - e / 2.0 - start);
+        }
+    }
+    if blended.len() >= 3 {
+        let (mean, sigma, n) = robust_mean(&blended);
+        return Ok(DisplayDelay {
+            delay_ns: mean,
+            sigma_ns: sigma,
+            frames_used: n,
+            method: "blended".into(),
+        });
+    }
+    if lo.len() < 3 {
+        return Err(AlignError::TooFewFrames {
+            what: "capture-system frames showing the screen".into(),
+            needed: 3,
+            found: lo.len() + blended.len(),
+        });
+    }
+    // Robust intersection: ignore the 2% most extreme bounds (misreads).
+    lo.sort_by(f64::total_cmp);
+    hi.sort_by(f64::total_cmp);
+    let k = lo.len() / 50;
+    let (l, h) = (lo[lo.len() - 1 - k], hi[k]);
+    if l > h + 1e6 {
+        return Err(AlignError::Inconsistent {
+            reason: format!(
+                "capture-system frames disagree on the display delay ({:.2} ms > {:.2} ms)",
+                l * 1e-6,
+                h * 1e-6
+            ),
+        });
+    }
+    Ok(DisplayDelay {
+        delay_ns: 0.5 * (l + h),
+        sigma_ns: (0.5 * (h - l)).abs() / 3f64.sqrt(),
+        frames_used: lo.len(),
+        method: "interval".into(),
+    })
+}
+
+/// Mean after 4-MAD rejection around the median: (mean, standard error, kept).
+fn robust_mean(v: &[f64]) -> (f64, f64, usize) {
+    let med = median(v);
+    let mad = median(&v.iter().map(|x| (x - med).abs()).collect::<Vec<_>>());
+    let tol = (4.0 * 1.4826 * mad).max(50_000.0);
+    let kept: Vec<f64> = v
+        .iter()
+        .copied()
+        .filter(|x| (x - med).abs() <= tol)
+        .collect();
+    let n = kept.len() as f64;
+    let mean = kept.iter().sum::<f64>() / n;
+    let var = kept.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    (mean, (var / n).sqrt(), kept.len())
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    if s.is_empty() {
+        return f64::NAN;
+    }
+    s[s.len() / 2]
+}
+
+/// Least squares line `r = a + b x`: (a, b).
+fn line_fit(x: &[f64], r: &[f64]) -> Option<(f64, f64)> {
+    let n = x.len() as f64;
+    if x.len() < 2 {
+        return None;
+    }
+    let mx = x.iter().sum::<f64>() / n;
+    let mr = r.iter().sum::<f64>() / n;
+    let sxx: f64 = x.iter().map(|v| (v - mx).powi(2)).sum();
+    if sxx <= 0.0 {
+        return Some((mr, 0.0));
+    }
+    let sxr: f64 = x.iter().zip(r).map(|(a, b)| (a - mx) * (b - mr)).sum();
+    let b = sxr / sxx;
+    Some((mr - b * mx, b))
+}
+
+/// t statistic of the quadratic coefficient of `r = a + b x + c x^2`.
+fn curvature_t(x: &[f64], r: &[f64]) -> f64 {
+    let n = x.len();
+    if n < 6 {
+        return 0.0;
+    }
+    // Normal equations on scaled x.
+    let s = x.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1.0);
+    let mut a = [[0.0f64; 3]; 3];
+    let mut y = [0.0f64; 3];
+    for (xi, ri) in x.iter().zip(r) {
+        let u = xi / s;
+        let p = [1.0, u, u * u];
+        for i in 0..3 {
+            y[i] += p[i] * ri;
+            for j in 0..3 {
+                a[i][j] += p[i] * p[j];
+            }
+        }
+    }
+    let Some(inv) = invert3(a) else { return 0.0 };
+    let c: [f64; 3] = [0, 1, 2].map(|i| (0..3).map(|j| inv[i][j] * y[j]).sum());
+    let sse: f64 = x
+        .iter()
+        .zip(r)
+        .map(|(xi, ri)| {
+            let u = xi / s;
+            (ri - c[0] - c[1] * u - c[2] * u * u).powi(2)
+        })
+        .sum();
+    let sigma2 = sse / (n - 3) as f64;
+    let se = (sigma2 * inv[2][2]).sqrt();
+    if se > 0.0 { c[2] / se } else { 0.0 }
+}
+
+#[allow(clippy::needless_range_loop)]
+fn invert3(m: [[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
+    let det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
+    if det.abs() < 1e-300 {
+        return None;
+    }
+    let mut r = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            let (a, b) = ((j + 1) % 3, (j + 2) % 3);
+            let (c, d) = ((i + 1) % 3, (i + 2) % 3);
+            r[i][j] = (m[a][c] * m[b][d] - m[a][d] * m[b][c]) / det;
+        }
+    }
+    Some(r)
+}
+
+struct Point {
+    camera: usize,
+    x: f64,
+    r: f64,
+    blended: bool,
+    /// Allowed range of y (single-value frames), ns since t0.
+    y_lo: f64,
+    y_hi: f64,
+    tau: f64,
+}
+
+/// Fits the Kinect clock to the Kinect observations (stamps are Kinect PC clock).
+pub fn fit_clock(
+    kinect: &[Observation],
+    delay: DisplayDelay,
+    t0_ns: i64,
+    options: &FitOptions,
+) -> Result<ClockFit, AlignError> {
+    if kinect.len() < MIN_BLENDED {
+        return Err(AlignError::TooFewFrames {
+            what: "Kinect colour frames with a readable screen".into(),
+            needed: MIN_BLENDED,
+            found: kinect.len(),
+        });
+    }
+    let e = options.kinect_exposure_ns;
+    let d = delay.delay_ns;
+    let pts: Vec<Point> = kinect
+        .iter()
+        .map(|o| {
+            let frame = unwrap_frame(o.decoded.frame_index, o.stamp_ns);
+            let tau = (o.stamp_ns - t0_ns) as f64;
+            let (a, w) = if o.decoded.blend >= 1.0 - BLEND_EDGE {
+                (frame + 1, 0.0)
+            } else {
+                (frame, o.decoded.blend)
+            };
+            let start = frame_start_since(a, t0_ns);
+            let blended = options.use_blends && w > BLEND_EDGE;
+            let (y_lo, y_hi) = (start + d + e / 2.0, start + FRAME_NS + d - e / 2.0);
+            let y = if blended {
+                start + FRAME_NS + d + e * (w - 0.5)
+            } else {
+                0.5 * (y_lo + y_hi)
+            };
+            Point {
+                camera: o.camera,
+                x: y,
+                r: tau - y,
+                blended,
+                y_lo,
+                y_hi,
+                tau,
+            }
+        })
+        .collect();
+    // Consensus: lines through random pairs, scored by inlier count.
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+    let mut best = (0usize, 0.0f64, 0.0f64);
+    for _ in 0..300 {
+        let i = rng.random_range(0..pts.len());
+        let j = rng.random_range(0..pts.len());
+        let (p, q) = (&pts[i], &pts[j]);
+        let b = if (q.x - p.x).abs() > 0.5e9 {
+            (q.r - p.r) / (q.x - p.x)
+        } else {
+            0.0
+        };
+        if b.abs() > 3e-3 {
+            continue;
+        }
+        let a = p.r - b * p.x;
+        let n = pts
+            .iter()
+            .filter(|s| (s.r - a - b * s.x).abs() < CONSENSUS_TOL_NS)
+            .count();
+        if n > best.0 {
+            best = (n, a, b);
+        }
+    }
+    let (_, a0, b0) = best;
+    let mut inlier: Vec<bool> = pts
+        .iter()
+        .map(|s| (s.r - a0 - b0 * s.x).abs() < CONSENSUS_TOL_NS)
+        .collect();
+    let n_consensus = inlier.iter().filter(|v| **v).count();
+    if n_consensus < MIN_BLENDED {
+        return Err(AlignError::TooFewFrames {
+            what: "Kinect frames agreeing on one clock line".into(),
+            needed: MIN_BLENDED,
+            found: n_consensus,
+        });
+    }
+    let blended_idx: Vec<usize> = (0..pts.len())
+        .filter(|&i| inlier[i] && pts[i].blended)
+        .collect();
+    let span_ns = {
+        let xs: Vec<f64> = (0..pts.len())
+            .filter(|&i| inlier[i])
+            .map(|i| pts[i].x)
+            .collect();
+        xs.iter().copied().fold(f64::MIN, f64::max) - xs.iter().copied().fold(f64::MAX, f64::min)
+    }
+    .max(1e9);
+    let (offset, drift, off_sigma, drift_sigma, method, used, curv);
+    if blended_idx.len() >= MIN_BLENDED {
+        // Sub-frame: least squares on blended inliers with MAD rejection.
+        let mut keep = blended_idx.clone();
+        let mut ab = (a0, b0);
+        for _ in 0..4 {
+            let x: Vec<f64> = keep.iter().map(|&i| pts[i].x).collect();
+            let r: Vec<f64> = keep.iter().map(|&i| pts[i].r).collect();
+            ab = line_fit(&x, &r).unwrap_or(ab);
+            let res: Vec<f64> = blended_idx
+                .iter()
+                .map(|&i| (pts[i].r - ab.0 - ab.1 * pts[i].x).abs())
+                .collect();
+            let mad = median(&res);
+            let tol = (4.0 * 1.4826 * mad).max(200_000.0);
+            let next: Vec<usize> = blended_idx
+                .iter()
+                .zip(&res)
+                .filter(|(_, r)| **r <= tol)
+                .map(|(i, _)| *i)
+                .collect();
+            if next == keep || next.len() < MIN_BLENDED {
+                break;
+            }
+            keep = next;
+        }
+        for (i, flag) in inlier.iter_mut().enumerate() {
+            if pts[i].blended {
+                *flag = keep.contains(&i);
+            }
+        }
+        let x: Vec<f64> = keep.iter().map(|&i| pts[i].x).collect();
+        let r: Vec<f64> = keep.iter().map(|&i| pts[i].r).collect();
+        for (xi, ri) in x.iter().zip(&r) {
+            tracing::trace!(
+                "blended point: y {:.6} s since t0, tau - y {:.6} s",
+                xi * 1e-9,
+                ri * 1e-9
+            );
+        }
+        // Bootstrap.
+        let mut offs = Vec::with_capacity(options.bootstrap_rounds);
+        let mut drs = Vec::with_capacity(options.bootstrap_rounds);
+        let (mut bx, mut br) = (vec![0.0; x.len()], vec![0.0; x.len()]);
+        for _ in 0..options.bootstrap_rounds {
+            for k in 0..x.len() {
+                let j = rng.random_range(0..x.len());
+                bx[k] = x[j];
+                br[k] = r[j];
+            }
+            if let Some((a, b)) = line_fit(&bx, &br) {
+                offs.push(a);
+                drs.push(b);
+            }
+        }
+        let sd = |v: &[f64]| {
+            let m = v.iter().sum::<f64>() / v.len().max(1) as f64;
+            (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len().max(2) - 1) as f64).sqrt()
+        };
+        offset = ab.0;
+        drift = ab.1;
+        // The delay's uncertainty moves every frame alike: it adds to the offset.
+        off_sigma = (sd(&offs).powi(2) + delay.sigma_ns.powi(2)).sqrt();
+        drift_sigma = sd(&drs);
+        method = "sub-frame";
+        used = keep.len();
+        curv = curvature_t(&x, &r);
+    } else {
+        // Single-value frames only: the clock is known to within the part of the frame the
+        // exposure leaves free. Offset from the intersection of the allowed ranges.
+        let b = b0.clamp(-2e-3, 2e-3);
+        let mut lo = Vec::new();
+        let mut hi = Vec::new();
+        for (i, p) in pts.iter().enumerate() {
+            if inlier[i] {
+                // tau = y + off + b y  =>  off in [tau - (1+b) y_hi, tau - (1+b) y_lo].
+                lo.push(p.tau - (1.0 + b) * p.y_hi);
+                hi.push(p.tau - (1.0 + b) * p.y_lo);
+            }
+        }
+        lo.sort_by(f64::total_cmp);
+        hi.sort_by(f64::total_cmp);
+        let k = lo.len() / 50;
+        let (l, h) = (lo[lo.len() - 1 - k], hi[k]);
+        let (l, h) = if l <= h { (l, h) } else { (h, l) };
+        offset = 0.5 * (l + h);
+        drift = b;
+        off_sigma = ((0.5 * (h - l)).powi(2) / 3.0 + delay.sigma_ns.powi(2)).sqrt();
+        drift_sigma = (FRAME_NS - e).max(1e6) / span_ns / 3f64.sqrt();
+        method = "frame-interval";
+        used = lo.len();
+        curv = 0.0;
+    }
+    let residuals: Vec<FitResidual> = pts
+        .iter()
+        .zip(&inlier)
+        .map(|(p, &inl)| {
+            let fitted = offset + drift * p.x;
+            let res = if p.blended {
+                p.r - fitted
+            } else {
+                // Distance of the fitted mid-exposure outside the allowed range.
+                let y_fit = (p.tau - offset) / (1.0 + drift);
+                if y_fit < p.y_lo {
+                    y_fit - p.y_lo
+                } else if y_fit > p.y_hi {
+                    y_fit - p.y_hi
+                } else {
+                    0.0
+                }
+            };
+            FitResidual {
+                camera: p.camera,
+                ltc_since_t0_s: p.x * 1e-9,
+                residual_ns: res,
+                blended: p.blended,
+                inlier: inl,
+            }
+        })
+        .collect();
+    let fit_res: Vec<f64> = residuals
+        .iter()
+        .filter(|r| r.inlier && (r.blended || method == "frame-interval"))
+        .map(|r| r.residual_ns)
+        .collect();
+    let rms = (fit_res.iter().map(|v| v * v).sum::<f64>() / fit_res.len().max(1) as f64).sqrt();
+    let inliers = inlier.iter().filter(|v| **v).count();
+    Ok(ClockFit {
+        t0_ltc_ns: t0_ns,
+        offset_ns: offset,
+        drift_ppm: drift * 1e6,
+        offset_sigma_ns: off_sigma,
+        drift_sigma_ppm: drift_sigma * 1e6,
+        residual_rms_ns: rms,
+        inlier_share: inliers as f64 / pts.len() as f64,
+        frames_used: used,
+        frames_decoded: pts.len(),
+        method: method.into(),
+        curvature_t: curv,
+        display_delay: delay,
+        residuals,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Synthetic observations from the model itself (no rendering).
+    fn synth(
+        offset_ns: f64,
+        drift: f64,
+        delay_ns: f64,
+        phase_ns: f64,
+    ) -> (Vec<Observation>, Vec<Observation>) {
+        let t0: i64 = 1_750_000_000_000_000_000;
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let observe = |m_ns: f64, exposure: f64| -> DecodedTimecode {
+            // Value on screen at LTC t (since t0): frame floor((t - D) * 30).
+            let shown = |t: f64| ((t - delay_ns) / FRAME_NS).floor() as i64;
+            let (s, e) = (m_ns - exposure / 2.0, m_ns + exposure / 2.0);
+            let (a, b) = (shown(s), shown(e));
+            let w = if a == b {
+                0.0
+            } else {
+                (e - ((b as f64) * FRAME_NS + delay_ns)) / exposure
+            };
+            let base = t0 / 1_000_000_000 * 30;
+            DecodedTimecode {
+                frame_index: (base + a).rem_euclid(FRAMES_PER_DAY),
+                blend: w,
+                residual_rms: 0.01,
+                confidence: 1.0,
+            }
+        };
+        let mvs = (0..120)
+            .map(|k| {
+                let m = k as f64 * FRAME_NS + 400_000.0;
+                Observation {
+                    camera: 2,
+                    stamp_ns: t0 + m as i64,
+                    decoded: observe(m, 2e6),
+                }
+            })
+            .collect();
+        let kin = (0..240)
+            .map(|k| {
+                // Kinect frames evenly spaced on its own clock.
+                let tau = phase_ns + (k / 2) as f64 * FRAME_NS + (k % 2) as f64 * 160_000.0;
+                let m = (tau - offset_ns) / (1.0 + drift);
+                let mut decoded = observe(m, 8e6);
+                if k % 17 == 3 {
+                    decoded.frame_index += 30; // a misread second
+                }
+                let jitter: f64 = rng.random_range(-20_000.0..20_000.0);
+                Observation {
+                    camera: k % 2,
+                    stamp_ns: t0 + (tau + jitter) as i64,
+                    decoded,
+                }
+            })
+            .collect();
+        (kin, mvs)
+    }
+
+    #[test]
+    fn recovers_offset_and_drift_from_blended_frames_despite_misreads() {
+        // Phase chosen so the Kinect exposures straddle display changes.
+        let (offset, drift) = (2.5e9, 350e-6);
+        for phase in [36_000_000.0, 31_000_000.0] {
+            let (kin, mvs) = synth(offset, drift, 33_333_333.0, offset + phase);
+            let t0 = mvs[0].stamp_ns - 400_000;
+            let opts = FitOptions::default();
+            let delay = display_delay(&mvs, t0, &opts).unwrap();
+            assert!(
+                (delay.delay_ns - 33_333_333.0).abs() < 50_000.0,
+                "{delay:?}"
+            );
+            let fit = fit_clock(&kin, delay, t0, &opts).unwrap();
+            let nb = kin.iter().filter(|o| o.decoded.blend > 0.03).count();
+            assert_eq!(
+                fit.method,
+                "sub-frame",
+                "{nb} blended; {:?}",
+                &fit.residuals[..4]
+            );
+            assert!(
+                (fit.offset_ns - offset).abs() < 100_000.0,
+                "offset {} vs {offset}",
+                fit.offset_ns
+            );
+            assert!(
+                (fit.drift_ppm - 350.0).abs() < 20.0,
+                "drift {}",
+                fit.drift_ppm
+            );
+            assert!(fit.inlier_share < 0.97, "misreads must be rejected");
+        }
+    }
+
+    #[test]
+    fn single_value_frames_give_a_wide_honest_interval() {
+        let (offset, drift) = (-1.2e9, -100e-6);
+        let (kin, mvs) = synth(offset, drift, 33_333_333.0, offset + 50_000_000.0);
+        let t0 = mvs[0].stamp_ns - 400_000;
+        let opts = FitOptions::default();
+        let delay = display_delay(&mvs, t0, &opts).unwrap();
+        let fit = fit_clock(&kin, delay, t0, &opts).unwrap();
+        assert_eq!(fit.method, "frame-interval");
+        assert!((fit.offset_ns - offset).abs() < 1.96 * fit.offset_sigma_ns * 1.8);
+        assert!(fit.offset_sigma_ns > 1e6);
+    }
+
+    #[test]
+    fn too_few_frames_is_an_error() {
+        let (kin, mvs) = synth(0.0, 0.0, 33_333_333.0, 0.0);
+        let t0 = mvs[0].stamp_ns;
+        let opts = FitOptions::default();
+        let delay = display_delay(&mvs, t0, &opts).unwrap();
+        let err = fit_clock(&kin[..3], delay, t0, &opts).unwrap_err();
+        assert!(err.to_string().contains("found 3"), "{err}");
+        assert!(display_delay(&[], t0, &opts).is_err());
+    }
+}

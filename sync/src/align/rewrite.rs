@@ -1,0 +1,115 @@
+//! Writing the aligned copy: Kinect messages get `log_time` and `header.stamp` on the LTC
+//! timebase, their raw Kinect PC times go to `publish_time`; everything else is copied as is.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use flexrec_schemas::cdr;
+use flexrec_schemas::mcap_io::{
+    ALIGNMENT_METADATA, FileEvent, McapReader, McapWriter, WriterOptions, qos_of,
+};
+use flexrec_schemas::sensor_msgs::{CameraInfo, CompressedImage, Image};
+
+use super::{AlignError, ClockFit};
+
+/// Counts of what [`rewrite`] wrote.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RewriteCounts {
+    /// Kinect messages retimed.
+    pub kinect_messages: u64,
+    /// Other messages copied.
+    pub other_messages: u64,
+}
+
+/// Whether a topic belongs to a Kinect (all its streams run on the Kinect PC clock).
+pub fn is_kinect_topic(topic: &str) -> bool {
+    topic.starts_with("/kinect_")
+}
+
+/// Writes `output` from `input` with the Kinect streams retimed by `fit`, adding an
+/// [`ALIGNMENT_METADATA`] record with `metadata`. Writes to a temporary file next to `output` and
+/// renames it at the end, so a failure leaves nothing behind.
+pub fn rewrite(
+    input: &Path,
+    output: &Path,
+    fit: &ClockFit,
+    metadata: &BTreeMap<String, String>,
+) -> Result<RewriteCounts, AlignError> {
+    let reader = McapReader::open(input)?;
+    let tmp = output.with_extension("mcap.partial");
+    let result = (|| {
+        let mut writer = McapWriter::create(&tmp, WriterOptions::default())?;
+        let mut ids: HashMap<u16, u16> = HashMap::new();
+        let mut counts = RewriteCounts::default();
+        for event in reader.events()? {
+            match event? {
+                FileEvent::Channel(c) => {
+                    let id = writer.add_topic_by_name(&c.topic, c.type_name(), qos_of(&c))?;
+                    ids.insert(c.id, id);
+                }
+                FileEvent::Message(m) => {
+                    let id = ids[&m.channel.id];
+                    if is_kinect_topic(&m.channel.topic) {
+                        let raw_ns = m.log_time_ns;
+                        let ltc = fit.ltc_time_ns(raw_ns as i64).max(0) as u64;
+                        let data = restamp(m.channel.type_name(), &m.data, fit)?;
+                        writer.write_raw(id, m.sequence, ltc, raw_ns, &data)?;
+                        counts.kinect_messages += 1;
+                    } else {
+                        writer.write_raw(
+                            id,
+                            m.sequence,
+                            m.log_time_ns,
+                            m.publish_time_ns,
+                            &m.data,
+                        )?;
+                        counts.other_messages += 1;
+                    }
+                }
+                FileEvent::Metadata { name, values } => writer.add_metadata(&name, &values)?,
+                FileEvent::Attachment(a) => writer.attach(&a)?,
+                _ => {}
+            }
+        }
+        writer.add_metadata(ALIGNMENT_METADATA, metadata)?;
+        writer.finish()?;
+        Ok::<_, AlignError>(counts)
+    })();
+    match result {
+        Ok(counts) => {
+            std::fs::rename(&tmp, output).map_err(|source| AlignError::Io {
+                path: output.to_path_buf(),
+                source,
+            })?;
+            Ok(counts)
+        }
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(e)
+        }
+    }
+}
+
+/// Re-encodes a Kinect message with `header.stamp` on LTC; other types pass unchanged.
+fn restamp(type_name: &str, data: &[u8], fit: &ClockFit) -> Result<Vec<u8>, AlignError> {
+    use flexrec_schemas::builtin_interfaces::Time;
+    let fix = |t: Time| Time::from_ns(fit.ltc_time_ns(t.to_ns()));
+    Ok(match type_name {
+        "sensor_msgs/msg/CompressedImage" => {
+            let mut m: CompressedImage = cdr::decode(data)?;
+            m.header.stamp = fix(m.header.stamp);
+            cdr::encode(&m)?
+        }
+        "sensor_msgs/msg/Image" => {
+            let mut m: Image = cdr::decode(data)?;
+            m.header.stamp = fix(m.header.stamp);
+            cdr::encode(&m)?
+        }
+        "sensor_msgs/msg/CameraInfo" => {
+            let mut m: CameraInfo = cdr::decode(data)?;
+            m.header.stamp = fix(m.header.stamp);
+            cdr::encode(&m)?
+        }
+        _ => data.to_vec(),
+    })
+}

@@ -1,0 +1,611 @@
+//! Reading the sync screen: where its digits fall in a camera image (from the calibration) and
+//! a seven-segment reader that decodes `HH:MM:SS:FF`, including frames whose exposure straddles a
+//! display change (two values blended in proportion).
+//!
+//! The reader is hand-written: the lab's screen has a fixed, known seven-segment layout, so the
+//! segment positions are projected from the calibration and each segment's brightness is measured
+//! directly. That is exact, needs no training data, and costs a few hundred pixel reads per frame,
+//! where a general OCR engine would cost milliseconds and could not report blend fractions.
+
+use super::AlignError;
+
+/// Width of the screen texture in texels (the lab screen's layout unit).
+pub const SCREEN_TEXTURE_WIDTH: usize = 384;
+/// Timecode frames per second (non-drop) shown on the screen.
+pub const SCREEN_FPS: i64 = 30;
+/// Timecode frames in a day.
+pub const FRAMES_PER_DAY: i64 = 24 * 3600 * SCREEN_FPS;
+
+/// Seven-segment bits per digit (a b c d e f g = bits 0..6).
+const SEGMENTS: [u8; 10] = [
+    0b011_1111, 0b000_0110, 0b101_1011, 0b100_1111, 0b110_0110, 0b110_1101, 0b111_1101, 0b000_0111,
+    0b111_1111, 0b110_1111,
+];
+
+/// Segments read per frame: 8 digits x 7 segments.
+pub const SEGMENT_COUNT: usize = 56;
+
+/// The segment pattern (1 = lit) of the timecode `frame_index` (frames since midnight, wrapped).
+pub fn segment_pattern(frame_index: i64) -> [f32; SEGMENT_COUNT] {
+    let digits = timecode_digits(frame_index);
+    let mut out = [0.0; SEGMENT_COUNT];
+    for (i, d) in digits.iter().enumerate() {
+        for s in 0..7 {
+            if SEGMENTS[usize::from(*d)] & (1 << s) != 0 {
+                out[i * 7 + s] = 1.0;
+            }
+        }
+    }
+    out
+}
+
+/// The eight displayed digits of `frame_index` (frames since midnight, wrapped at 24 h).
+pub fn timecode_digits(frame_index: i64) -> [u8; 8] {
+    let f = frame_index.rem_euclid(FRAMES_PER_DAY);
+    let (h, m, s, ff) = (
+        f / (3600 * SCREEN_FPS),
+        f / (60 * SCREEN_FPS) % 60,
+        f / SCREEN_FPS % 60,
+        f % SCREEN_FPS,
+    );
+    [
+        h / 10,
+        h % 10,
+        m / 10,
+        m % 10,
+        s / 10,
+        s % 10,
+        ff / 10,
+        ff % 10,
+    ]
+    .map(|d| d as u8)
+}
+
+/// `HH:MM:SS:FF` of `frame_index`.
+pub fn format_timecode(frame_index: i64) -> String {
+    let d = timecode_digits(frame_index);
+    format!(
+        "{}{}:{}{}:{}{}:{}{}",
+        d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7]
+    )
+}
+
+fn frame_index_of(h: i64, m: i64, s: i64, f: i64) -> i64 {
+    ((h * 60 + m) * 60 + s) * SCREEN_FPS + f
+}
+
+/// Digit layout of the screen texture, in texels (the lab screen's specification).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct DigitLayout {
+    digit_x: [f64; 8],
+    top: f64,
+    cell_w: f64,
+    cell_h: f64,
+    stroke: f64,
+}
+
+impl DigitLayout {
+    fn for_texture(width: usize, height: usize) -> Self {
+        let gap = 0.18;
+        let colon = 0.45;
+        let units = 8.0 + 3.0 * colon + 10.0 * gap;
+        let mut cell_w = (width as f64 * 0.92 / units).floor();
+        let mut cell_h = (cell_w * 1.75).floor();
+        if cell_h > height as f64 * 0.8 {
+            cell_h = (height as f64 * 0.8).floor();
+            cell_w = (cell_h / 1.75).floor();
+        }
+        let total = cell_w * units;
+        let mut x = (width as f64 - total) / 2.0;
+        let mut digit_x = [0.0; 8];
+        for (i, dx) in digit_x.iter_mut().enumerate() {
+            *dx = x.round();
+            x += cell_w + gap * cell_w;
+            if i % 2 == 1 && i < 7 {
+                x += (colon + gap) * cell_w;
+            }
+        }
+        DigitLayout {
+            digit_x,
+            top: ((height as f64 - cell_h) / 2.0).round(),
+            cell_w,
+            cell_h,
+            stroke: (cell_w * 0.2).round().max(1.0),
+        }
+    }
+
+    /// `(x0, y0, x1, y1)` of segment `seg` of digit `i`.
+    fn segment_rect(&self, i: usize, seg: usize) -> [f64; 4] {
+        let (x0, y0) = (self.digit_x[i], self.top);
+        let (w, h, t) = (self.cell_w, self.cell_h, self.stroke);
+        let mid = y0 + ((h - t) / 2.0).floor();
+        match seg {
+            0 => [x0 + t, y0, x0 + w - t, y0 + t],
+            1 => [x0 + w - t, y0 + t, x0 + w, mid],
+            2 => [x0 + w - t, mid + t, x0 + w, y0 + h - t],
+            3 => [x0 + t, y0 + h - t, x0 + w - t, y0 + h],
+            4 => [x0, mid + t, x0 + t, y0 + h - t],
+            5 => [x0, y0 + t, x0 + t, mid],
+            _ => [x0 + t, mid, x0 + w - t, mid + t],
+        }
+    }
+
+    /// The two dark counters (inside the digit's upper and lower loops) of digit `i`.
+    fn counter_rects(&self, i: usize) -> [[f64; 4]; 2] {
+        let (x0, y0) = (self.digit_x[i], self.top);
+        let (w, h, t) = (self.cell_w, self.cell_h, self.stroke);
+        let mid = y0 + ((h - t) / 2.0).floor();
+        [
+            [x0 + t, y0 + t, x0 + w - t, mid],
+            [x0 + t, mid + t, x0 + w - t, y0 + h - t],
+        ]
+    }
+
+    /// Colon dot `k` (0..3), upper or lower.
+    fn colon_rect(&self, k: usize, lower: bool) -> [f64; 4] {
+        let right_of = self.digit_x[2 * k + 1] + self.cell_w;
+        let next = self.digit_x[2 * k + 2];
+        let cx = ((right_of + next) / 2.0).floor();
+        let t = self.stroke;
+        let y = if lower {
+            self.top + (self.cell_h * 7.0 / 10.0).floor()
+        } else {
+            self.top + (self.cell_h * 3.0 / 10.0).floor() - t
+        };
+        let x = cx - (t / 2.0).floor();
+        [x, y, x + t, y + t]
+    }
+}
+
+/// A pinhole camera with OpenCV lens distortion and its pose in the world.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraModel {
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Intrinsics `[fx, fy, cx, cy]`, pixels.
+    pub fx_fy_cx_cy: [f64; 4],
+    /// Distortion coefficients (OpenCV order; `plumb_bob` 5 or `rational_polynomial` 8).
+    pub distortion: Vec<f64>,
+    /// `world_from_camera` translation, metres.
+    pub translation_m: [f64; 3],
+    /// `world_from_camera` rotation quaternion `[x, y, z, w]`.
+    pub rotation_xyzw: [f64; 4],
+}
+
+impl CameraModel {
+    /// Pixel `(u, v)` of a world point, or `None` behind the camera.
+    pub fn project_world(&self, p: [f64; 3]) -> Option<[f64; 2]> {
+        let [qx, qy, qz, qw] = self.rotation_xyzw;
+        let n = (qx * qx + qy * qy + qz * qz + qw * qw).sqrt();
+        let (x, y, z, w) = (qx / n, qy / n, qz / n, qw / n);
+        // Rows of R (world_from_camera); camera point = R^T (p - t).
+        let r = [
+            [
+                1.0 - 2.0 * (y * y + z * z),
+                2.0 * (x * y - z * w),
+                2.0 * (x * z + y * w),
+            ],
+            [
+                2.0 * (x * y + z * w),
+                1.0 - 2.0 * (x * x + z * z),
+                2.0 * (y * z - x * w),
+            ],
+            [
+                2.0 * (x * z - y * w),
+                2.0 * (y * z + x * w),
+                1.0 - 2.0 * (x * x + y * y),
+            ],
+        ];
+        let d = [
+            p[0] - self.translation_m[0],
+            p[1] - self.translation_m[1],
+            p[2] - self.translation_m[2],
+        ];
+        let c = [0, 1, 2].map(|j| r[0][j] * d[0] + r[1][j] * d[1] + r[2][j] * d[2]);
+        if c[2] <= 1e-3 {
+            return None;
+        }
+        let (xn, yn) = (c[0] / c[2], c[1] / c[2]);
+        let k = |i: usize| self.distortion.get(i).copied().unwrap_or(0.0);
+        let r2 = xn * xn + yn * yn;
+        let radial = (1.0 + k(0) * r2 + k(1) * r2 * r2 + k(4) * r2 * r2 * r2)
+            / (1.0 + k(5) * r2 + k(6) * r2 * r2 + k(7) * r2 * r2 * r2);
+        let xd = xn * radial + 2.0 * k(2) * xn * yn + k(3) * (r2 + 2.0 * xn * xn);
+        let yd = yn * radial + k(2) * (r2 + 2.0 * yn * yn) + 2.0 * k(3) * xn * yn;
+        let [fx, fy, cx, cy] = self.fx_fy_cx_cy;
+        Some([fx * xd + cx, fy * yd + cy])
+    }
+}
+
+/// The screen's display area in the world: corners top-left, top-right, bottom-right,
+/// bottom-left as seen by a viewer, metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScreenCorners {
+    /// The four corners.
+    pub corners_world_m: [[f64; 3]; 4],
+}
+
+/// Pixel positions (already in the decoded image's scale) at which one camera reads the screen.
+#[derive(Debug, Clone)]
+pub struct ScreenProbe {
+    /// Sample positions per segment (digit-major), `(x, y)` in decoded pixels.
+    segments: Vec<Vec<[f32; 2]>>,
+    /// Sample positions of the always-dark counters.
+    dark: Vec<Vec<[f32; 2]>>,
+    /// Sample positions of the always-lit colon dots.
+    bright: Vec<Vec<[f32; 2]>>,
+    /// Decoded image size the positions refer to.
+    width: usize,
+    height: usize,
+    /// Screen width in decoded pixels (for choosing a decode scale).
+    pub screen_width_px: f64,
+    /// Stroke width in full-resolution pixels.
+    pub stroke_px: f64,
+}
+
+impl ScreenProbe {
+    /// Projects the screen layout into `camera`, for images decoded at `1 / scale_denom` of the
+    /// camera resolution. Errors when the screen is not fully inside the image.
+    pub fn new(
+        camera_name: &str,
+        camera: &CameraModel,
+        screen: &ScreenCorners,
+        scale_denom: u32,
+    ) -> Result<Self, AlignError> {
+        let [tl, tr, _br, bl] = screen.corners_world_m;
+        let dist = |a: [f64; 3], b: [f64; 3]| {
+            ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+        };
+        let (w_m, h_m) = (dist(tl, tr), dist(tl, bl));
+        if !(w_m > 1e-3 && h_m > 1e-3) {
+            return Err(AlignError::Calibration {
+                field: "sync_screen.corners_world".into(),
+                reason: format!("degenerate screen {w_m:.4} x {h_m:.4} m"),
+            });
+        }
+        let tex_w = SCREEN_TEXTURE_WIDTH;
+        let tex_h = ((tex_w as f64 * h_m / w_m).round() as usize).clamp(16, 2048);
+        let layout = DigitLayout::for_texture(tex_w, tex_h);
+        let s = f64::from(scale_denom.max(1));
+        let (width, height) = (
+            (camera.width as usize).div_ceil(scale_denom.max(1) as usize),
+            (camera.height as usize).div_ceil(scale_denom.max(1) as usize),
+        );
+        let to_px = |u: f64, v: f64| -> Option<[f32; 2]> {
+            let (a, b) = (u / tex_w as f64, v / tex_h as f64);
+            let p = [0, 1, 2].map(|i| tl[i] + a * (tr[i] - tl[i]) + b * (bl[i] - tl[i]));
+            let px = camera.project_world(p)?;
+            let (x, y) = ((px[0] + 0.5) / s - 0.5, (px[1] + 0.5) / s - 0.5);
+            (x >= 0.0 && y >= 0.0 && x < (width - 1) as f64 && y < (height - 1) as f64)
+                .then_some([x as f32, y as f32])
+        };
+        // Samples on a grid inside the rectangle, away from its anti-aliased edges.
+        let samples = |r: [f64; 4], inset: f64, n_long: usize| -> Option<Vec<[f32; 2]>> {
+            let (w, h) = (r[2] - r[0], r[3] - r[1]);
+            let (nx, ny) = if w >= h { (n_long, 2) } else { (2, n_long) };
+            let mut out = Vec::with_capacity(nx * ny);
+            for iy in 0..ny {
+                for ix in 0..nx {
+                    let fx = inset + (1.0 - 2.0 * inset) * (ix as f64 + 0.5) / nx as f64;
+                    let fy = inset + (1.0 - 2.0 * inset) * (iy as f64 + 0.5) / ny as f64;
+                    out.push(to_px(r[0] + fx * w, r[1] + fy * h)?);
+                }
+            }
+            Some(out)
+        };
+        let outside = || AlignError::ScreenNotVisible {
+            camera: camera_name.to_string(),
+            reason: "the screen's display area projects outside the image".into(),
+        };
+        let mut segments = Vec::with_capacity(SEGMENT_COUNT);
+        let mut dark = Vec::new();
+        let mut bright = Vec::new();
+        for i in 0..8 {
+            for seg in 0..7 {
+                segments.push(samples(layout.segment_rect(i, seg), 0.3, 4).ok_or_else(outside)?);
+            }
+            for r in layout.counter_rects(i) {
+                dark.push(samples(r, 0.3, 2).ok_or_else(outside)?);
+            }
+        }
+        for k in 0..3 {
+            for lower in [false, true] {
+                bright.push(samples(layout.colon_rect(k, lower), 0.35, 2).ok_or_else(outside)?);
+            }
+        }
+        let a = camera.project_world(tl).ok_or_else(outside)?;
+        let b = camera.project_world(tr).ok_or_else(outside)?;
+        let screen_width_px = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+        Ok(ScreenProbe {
+            segments,
+            dark,
+            bright,
+            width,
+            height,
+            screen_width_px,
+            stroke_px: screen_width_px * layout.stroke / tex_w as f64,
+        })
+    }
+
+    /// Size `(width, height)` of the decoded image the probe expects.
+    pub fn image_size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+
+    /// Rows `[first, last]` of the decoded image the probe reads.
+    pub fn row_span(&self) -> (usize, usize) {
+        let all = self
+            .segments
+            .iter()
+            .chain(&self.dark)
+            .chain(&self.bright)
+            .flatten();
+        let (mut lo, mut hi) = (f32::MAX, 0.0f32);
+        for p in all {
+            lo = lo.min(p[1]);
+            hi = hi.max(p[1]);
+        }
+        (
+            lo.floor() as usize,
+            (hi.ceil() as usize + 1).min(self.height - 1),
+        )
+    }
+
+    /// Reads the screen from a luminance image of [`ScreenProbe::image_size`].
+    pub fn read(&self, luma: &[u8]) -> ScreenReading {
+        if luma.len() < self.width * self.height {
+            return ScreenReading::Unreadable {
+                reason: "image smaller than expected",
+            };
+        }
+        let sample = |p: &[f32; 2]| -> f32 {
+            let (x0, y0) = (p[0].floor(), p[1].floor());
+            let (fx, fy) = (p[0] - x0, p[1] - y0);
+            let i = y0 as usize * self.width + x0 as usize;
+            let (a, b) = (f32::from(luma[i]), f32::from(luma[i + 1]));
+            let (c, d) = (
+                f32::from(luma[i + self.width]),
+                f32::from(luma[i + self.width + 1]),
+            );
+            (a * (1.0 - fx) + b * fx) * (1.0 - fy) + (c * (1.0 - fx) + d * fx) * fy
+        };
+        let mean = |ps: &Vec<[f32; 2]>| ps.iter().map(sample).sum::<f32>() / ps.len() as f32;
+        let mut darks: Vec<f32> = self.dark.iter().map(mean).collect();
+        let mut brights: Vec<f32> = self.bright.iter().map(mean).collect();
+        darks.sort_by(f32::total_cmp);
+        brights.sort_by(f32::total_cmp);
+        let dark = darks[darks.len() / 2];
+        let bright = brights[brights.len() / 2];
+        let contrast = bright - dark;
+        if contrast < 40.0 {
+            return ScreenReading::Unreadable {
+                reason: "no screen contrast",
+            };
+        }
+        let norm = |v: f32| (v - dark) / contrast;
+        // Occlusion: every always-lit dot must be lit and every always-dark counter dark.
+        if norm(brights[0]) < 0.7 || norm(darks[darks.len() - 1]) > 0.3 {
+            return ScreenReading::Unreadable {
+                reason: "screen partly occluded",
+            };
+        }
+        let mut f = [0.0f32; SEGMENT_COUNT];
+        for (out, seg) in f.iter_mut().zip(&self.segments) {
+            *out = norm(mean(seg));
+        }
+        if f.iter().any(|v| !(-0.35..=1.35).contains(v)) {
+            return ScreenReading::Unreadable {
+                reason: "segment brightness out of range",
+            };
+        }
+        match decode_segments(&f) {
+            Some(d) => ScreenReading::Read(d),
+            None => ScreenReading::Unreadable {
+                reason: "segments match no timecode",
+            },
+        }
+    }
+}
+
+/// What one frame shows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ScreenReading {
+    /// A decoded value.
+    Read(DecodedTimecode),
+    /// Nothing trustworthy.
+    Unreadable {
+        /// Why.
+        reason: &'static str,
+    },
+}
+
+/// A decoded screen value: the exposure showed `frame_index` for a fraction `1 - blend` and
+/// `frame_index + 1` for `blend`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DecodedTimecode {
+    /// Timecode frames since midnight (wrapped at 24 h) of the earlier value.
+    pub frame_index: i64,
+    /// Fraction of the exposure that showed the next value, 0..=1.
+    pub blend: f64,
+    /// RMS of the segment residual, in units of the lit-dark contrast.
+    pub residual_rms: f64,
+    /// Confidence 0..=1 from the residual and the margin to the next-best reading.
+    pub confidence: f64,
+}
+
+/// Largest segment residual RMS accepted as a reading.
+const MAX_RESIDUAL_RMS: f64 = 0.12;
+
+/// Decodes normalised segment brightnesses (0 dark, 1 lit) into a timecode and blend fraction.
+pub fn decode_segments(f: &[f32; SEGMENT_COUNT]) -> Option<DecodedTimecode> {
+    // Tentative digits: nearest pure digit per position.
+    let mut digits = [0i64; 8];
+    for (i, out) in digits.iter_mut().enumerate() {
+        let mut best = (f32::MAX, 0);
+        for (d, bits) in SEGMENTS.iter().enumerate() {
+            let e: f32 = (0..7)
+                .map(|s| {
+                    let lit = if bits & (1 << s) != 0 { 1.0 } else { 0.0 };
+                    (f[i * 7 + s] - lit).powi(2)
+                })
+                .sum();
+            if e < best.0 {
+                best = (e, d as i64);
+            }
+        }
+        *out = best.1;
+    }
+    let h = (digits[0] * 10 + digits[1]).min(23);
+    let m = (digits[2] * 10 + digits[3]).min(59);
+    let s = (digits[4] * 10 + digits[5]).min(59);
+    let ff = (digits[6] * 10 + digits[7]).min(29);
+    let mut bases: Vec<i64> = (-2..=2).map(|k| frame_index_of(h, m, s, ff) + k).collect();
+    // Carries blend several digits at once; try the second and minute boundaries nearby.
+    for d in [-10, -9, -1, 0, 1, 9, 10] {
+        let sec = frame_index_of(h, m, s, 0) + d * SCREEN_FPS;
+        let min = frame_index_of(h, m, 0, 0) + d * 60 * SCREEN_FPS;
+        bases.extend([sec - 1, min - 1]);
+    }
+    bases.sort_unstable();
+    bases.dedup();
+    let mut scored: Vec<(f64, i64, f64)> = bases
+        .into_iter()
+        .map(|a| {
+            let pa = segment_pattern(a);
+            let pb = segment_pattern(a + 1);
+            let (mut rd, mut dd) = (0.0f64, 0.0f64);
+            for i in 0..SEGMENT_COUNT {
+                let delta = f64::from(pb[i] - pa[i]);
+                rd += f64::from(f[i] - pa[i]) * delta;
+                dd += delta * delta;
+            }
+            let w = if dd > 0.0 {
+                (rd / dd).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let e: f64 = (0..SEGMENT_COUNT)
+                .map(|i| {
+                    let model = f64::from(pa[i]) + w * f64::from(pb[i] - pa[i]);
+                    (f64::from(f[i]) - model).powi(2)
+                })
+                .sum();
+            ((e / SEGMENT_COUNT as f64).sqrt(), a, w)
+        })
+        .collect();
+    scored.sort_by(|x, y| x.0.total_cmp(&y.0));
+    let (rms, a, mut w) = scored[0];
+    // Refine the blend with the frame's own levels: segments lit (or dark) in both values say
+    // what fully lit and fully dark read in this image, which absorbs blur and glare.
+    let (pa, pb) = (segment_pattern(a), segment_pattern(a + 1));
+    let level = |lit: f32| {
+        let v: Vec<f64> = (0..SEGMENT_COUNT)
+            .filter(|&i| pa[i] == lit && pb[i] == lit)
+            .map(|i| f64::from(f[i]))
+            .collect();
+        (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+    };
+    if let (Some(l0), Some(l1)) = (level(0.0), level(1.0))
+        && l1 - l0 > 0.5
+    {
+        let (mut rd, mut dd) = (0.0f64, 0.0f64);
+        for i in 0..SEGMENT_COUNT {
+            let delta = f64::from(pb[i] - pa[i]);
+            if delta != 0.0 {
+                let fi = (f64::from(f[i]) - l0) / (l1 - l0);
+                rd += (fi - f64::from(pa[i])) * delta;
+                dd += delta * delta;
+            }
+        }
+        if dd > 0.0 {
+            // Unclamped (within noise) so that blends near an edge are not biased inward.
+            w = (rd / dd).clamp(-0.1, 1.1);
+        }
+    }
+    // A blend counts only where the changing segments deviate from both pure values by well
+    // over the noise; otherwise the frame showed one value (which of the two, by the nearer).
+    let changing = (0..SEGMENT_COUNT).filter(|&i| pa[i] != pb[i]).count() as f64;
+    let noise = rms.max(0.015);
+    let (a, w) = if w.min(1.0 - w) * changing.sqrt() < 4.0 * noise {
+        if w >= 0.5 { (a + 1, 0.0) } else { (a, 0.0) }
+    } else {
+        (a, w)
+    };
+    if rms > MAX_RESIDUAL_RMS {
+        return None;
+    }
+    let value = a as f64 + w;
+    let runner_up = scored
+        .iter()
+        .find(|c| (c.1 as f64 + c.2 - value).abs() > 0.5)
+        .map_or(1.0, |c| c.0);
+    let margin = runner_up - rms;
+    if margin < 0.03 {
+        return None;
+    }
+    let confidence = ((1.0 - rms / MAX_RESIDUAL_RMS) * (margin / 0.15).min(1.0)).clamp(0.0, 1.0);
+    Some(DecodedTimecode {
+        frame_index: a.rem_euclid(FRAMES_PER_DAY),
+        blend: w,
+        residual_rms: rms,
+        confidence,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn blend(a: i64, w: f32) -> [f32; SEGMENT_COUNT] {
+        let (pa, pb) = (segment_pattern(a), segment_pattern(a + 1));
+        let mut f = [0.0; SEGMENT_COUNT];
+        for i in 0..SEGMENT_COUNT {
+            f[i] = pa[i] * (1.0 - w) + pb[i] * w;
+        }
+        f
+    }
+
+    #[test]
+    fn decodes_pure_and_blended_values_across_carries() {
+        for (tc, w) in [
+            (frame_index_of(13, 7, 9, 15), 0.0),
+            (frame_index_of(13, 7, 9, 15), 0.37),
+            (frame_index_of(0, 0, 9, 29), 0.5),
+            (frame_index_of(10, 59, 59, 29), 0.45),
+            (frame_index_of(23, 59, 59, 29), 0.8),
+        ] {
+            let d = decode_segments(&blend(tc, w)).expect("decodes");
+            let got = d.frame_index as f64 + d.blend;
+            let want = tc as f64 + f64::from(w);
+            assert!(
+                (got - want).abs() < 1e-4 || (got - want - FRAMES_PER_DAY as f64).abs() < 1e-4,
+                "{} blend {w}: got {} blend {}",
+                format_timecode(tc),
+                format_timecode(d.frame_index),
+                d.blend
+            );
+        }
+    }
+
+    #[test]
+    fn rejects_segments_that_match_no_timecode() {
+        let mut f = segment_pattern(frame_index_of(1, 2, 3, 4));
+        // Light every segment of the frame digits half-way: not a blend of neighbours.
+        for v in &mut f[42..] {
+            *v = 0.5;
+        }
+        assert!(decode_segments(&f).is_none());
+        assert!(decode_segments(&[0.5; SEGMENT_COUNT]).is_none());
+    }
+
+    #[test]
+    fn digits_and_format_wrap_at_midnight() {
+        assert_eq!(format_timecode(-1), "23:59:59:29");
+        assert_eq!(
+            format_timecode(frame_index_of(12, 34, 56, 7)),
+            "12:34:56:07"
+        );
+    }
+}
