@@ -15,6 +15,8 @@ enum BenchCommand {
     Align(crate::bench_align::Args),
     /// Capture path: writer CPU share, drops and latency in real time; bus ingest against an in-process writer.
     Record(crate::bench_record::Args),
+    /// Render rate of every simulated camera against the 30 Hz it needs.
+    Sim(crate::bench_sim::Args),
     /// Replay-to-.rrd speed (multiple of real time) and `play` timing error.
     Replay(crate::bench_replay::Args),
 }
@@ -24,6 +26,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         BenchCommand::Ltc(a) => crate::bench_ltc::run(a),
         BenchCommand::Align(a) => crate::bench_align::run(a),
         BenchCommand::Record(a) => crate::bench_record::run(a),
+        BenchCommand::Sim(a) => crate::bench_sim::run(a),
         BenchCommand::Replay(a) => crate::bench_replay::run(a),
     }
 }

@@ -15,18 +15,18 @@ use std::time::Duration;
 /// What is recorded: the object, protocol, sequences and the simulated clocks.
 #[derive(Debug, Clone, clap::Args)]
 pub struct PlanArgs {
-    /// Object from the PokeFlex table (e.g. sponge, foam_dice, plush_moon).
-    #[arg(long, default_value = "sponge")]
-    pub object: String,
-    /// Protocol: poke (the stick presses the object) or drop (free fall from about 2 m).
-    #[arg(long, value_enum, default_value = "poke")]
-    pub protocol: ProtocolArg,
+    /// Object from the PokeFlex table (e.g. sponge, foam_dice, plush_moon) [default: sponge].
+    #[arg(long)]
+    pub object: Option<String>,
+    /// Protocol: poke (the stick presses the object) or drop (free fall from about 2 m) [default: poke].
+    #[arg(long, value_enum)]
+    pub protocol: Option<ProtocolArg>,
     /// Sequences to record [default: the object's own count, 4-8 pokes or 3 drops].
     #[arg(long)]
     pub sequences: Option<u32>,
-    /// Seed of everything random: the same seed gives the same session.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    /// Seed of everything random: the same seed gives the same session [default: 0].
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Kinect PC clock offset against LTC at the session start, seconds [default: 3.25].
     #[arg(long)]
     pub kinect_clock_offset: Option<f64>,
@@ -51,23 +51,44 @@ pub enum ProtocolArg {
 }
 
 impl PlanArgs {
+    /// Fills the options not given on the command line from a configuration file's `[session]`.
+    pub fn merge(&mut self, file: &flexrec_recorder::config::SessionSection) -> anyhow::Result<()> {
+        self.object = self.object.take().or_else(|| file.object.clone());
+        if self.protocol.is_none()
+            && let Some(p) = &file.protocol
+        {
+            self.protocol = Some(match p.as_str() {
+                "poke" => ProtocolArg::Poke,
+                "drop" => ProtocolArg::Drop,
+                other => anyhow::bail!("[session] protocol = {other:?}: expected \"poke\" or \"drop\""),
+            });
+        }
+        self.sequences = self.sequences.or(file.sequences);
+        self.seed = self.seed.or(file.seed);
+        self.duration = self.duration.or(file.duration_s);
+        self.kinect_clock_offset = self.kinect_clock_offset.or(file.kinect_clock_offset_s);
+        self.kinect_clock_drift_ppm = self.kinect_clock_drift_ppm.or(file.kinect_clock_drift_ppm);
+        Ok(())
+    }
+
     /// The session plan these arguments describe.
     pub fn plan(&self) -> anyhow::Result<SessionPlan> {
-        let protocol = match self.protocol {
+        let protocol = match self.protocol.unwrap_or(ProtocolArg::Poke) {
             ProtocolArg::Poke => Protocol::Poke,
             ProtocolArg::Drop => Protocol::Drop,
         };
+        let object = self.object.clone().unwrap_or_else(|| "sponge".to_string());
+        let seed = self.seed.unwrap_or(0);
         let now = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)?
             .as_secs() as i64;
         let mut plan = SessionPlan::new(
-            &self.object,
+            &object,
             protocol,
             self.ltc_start_ns.unwrap_or(now * 1_000_000_000),
         );
-        plan.seed = self.seed;
-        plan.sequences =
-            flexrec_recorder::sim::world::sequences_per_object(self.seed, &self.object, protocol);
+        plan.seed = seed;
+        plan.sequences = flexrec_recorder::sim::world::sequences_per_object(seed, &object, protocol);
         if let Some(n) = self.sequences {
             anyhow::ensure!(n >= 1, "--sequences must be at least 1, got {n}");
             plan.sequences = n;
@@ -94,8 +115,7 @@ impl PlanArgs {
             plan.max_duration_ns = Some((d * 1e9).round() as i64);
         }
         // Validate the plan (object name, clocks) before anything starts.
-        plan.worlds()
-            .with_context(|| format!("object {}", self.object))?;
+        plan.worlds().with_context(|| format!("object {object}"))?;
         Ok(plan)
     }
 }
@@ -114,6 +134,9 @@ pub struct SessionArgs {
     /// Run the devices as fast as they can instead of at wall-clock pace (timestamps stay exact).
     #[arg(long)]
     pub fast: bool,
+    /// Session configuration (TOML: [session], [devices], [writer]); command-line options win.
+    #[arg(long, value_name = "FILE.toml")]
+    pub config: Option<PathBuf>,
 }
 
 /// Arguments of `flexrec device`.
@@ -195,7 +218,12 @@ fn describe(stats: &RecordStats, file: &std::path::Path) -> String {
 }
 
 /// `flexrec session`.
-pub fn session(args: SessionArgs) -> anyhow::Result<()> {
+pub fn session(mut args: SessionArgs) -> anyhow::Result<()> {
+    let config = match &args.config {
+        Some(path) => flexrec_recorder::config::SessionConfig::load(path)?,
+        None => flexrec_recorder::config::SessionConfig::default(),
+    };
+    args.plan.merge(&config.session)?;
     let plan = args.plan.plan()?;
     let out = args.out.unwrap_or_else(|| {
         PathBuf::from(format!(
@@ -230,7 +258,9 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
     let bar = progress_bar(total_s);
     let options = SessionOptions::new(plan.clone(), &out, exe)
         .truth(args.truth.clone())
-        .realtime(!args.fast);
+        .realtime(!args.fast)
+        .writer_options(config.writer_options())
+        .devices(config.devices.enabled());
     let out_for_progress = out.clone();
     let report = run_session(&options, &stop, |stats| {
         if let Some(t) = stats.last_log_time_ns {

@@ -7,6 +7,7 @@ mod bench;
 mod bench_align;
 mod bench_ltc;
 mod bench_record;
+mod bench_sim;
 mod bench_replay;
 mod capture;
 mod info;

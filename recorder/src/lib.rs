@@ -8,6 +8,7 @@
 //! - [`session`]: the main job tying them together.
 
 pub mod bench;
+pub mod config;
 pub mod convert;
 pub mod device;
 mod error;

@@ -26,6 +26,7 @@ pub struct SessionOptions {
     realtime: bool,
     device_exe: PathBuf,
     writer: WriterOptions,
+    devices: Vec<DeviceKind>,
 }
 
 impl SessionOptions {
@@ -38,6 +39,7 @@ impl SessionOptions {
             realtime: true,
             device_exe: device_exe.into(),
             writer: WriterOptions::new(),
+            devices: DeviceKind::ALL.to_vec(),
         }
     }
     /// Also write the ground truth as JSON to this file (never into the recording). Default: none.
@@ -53,6 +55,11 @@ impl SessionOptions {
     /// MCAP writer options. Default: zstd level 1, 4 MiB chunks.
     pub fn writer_options(mut self, options: WriterOptions) -> Self {
         self.writer = options;
+        self
+    }
+    /// The devices to start (their streams alone are recorded). Default: all four.
+    pub fn devices(mut self, devices: Vec<DeviceKind>) -> Self {
+        self.devices = devices;
         self
     }
     /// The plan.
@@ -235,7 +242,7 @@ pub fn run_session(
     progress: impl FnMut(&RecordStats) + Send,
 ) -> Result<SessionReport> {
     let plan = &opts.plan;
-    let streams = plan_streams(plan)?;
+    let streams: Vec<_> = plan_streams(plan)?.into_iter().filter(|s| opts.devices.contains(&s.device)).collect();
     if let Some(path) = &opts.truth {
         let truths: Vec<_> = plan
             .worlds()?
@@ -292,7 +299,7 @@ pub fn run_session(
         // Give the writer a moment to create its subscriptions before the devices look for it.
         std::thread::sleep(Duration::from_millis(200));
         let mut children = Vec::new();
-        for kind in DeviceKind::ALL {
+        for kind in opts.devices.iter().copied() {
             children.push((
                 kind,
                 spawn_device(

@@ -8,7 +8,7 @@
 
 use crate::{ReplayError, Result};
 use flexrec_bus::{IoxTransport, Publisher, QosClass, SampleTimes, TopicSpec, Transport};
-use flexrec_schemas::mcap_io::{McapReader, Qos, ReadFilter, qos_of};
+use flexrec_schemas::mcap_io::{McapReader, Qos, RawMessage, ReadFilter, qos_of};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -230,25 +230,49 @@ pub fn play(
         summary.passes += 1;
         let reader = McapReader::open(&path_buf)?;
         let start = Instant::now();
-        for m in reader.messages(options.filter())? {
+        let mut order = LogTimeOrder::new(&plan);
+        // A named reader thread decompresses ahead, so chunk decoding never delays a send.
+        let (tx, rx) = std::sync::mpsc::sync_channel::<flexrec_schemas::Result<RawMessage>>(256);
+        let filter = options.filter();
+        let reader_thread = std::thread::Builder::new()
+            .name("play-reader".into())
+            .spawn(move || -> flexrec_schemas::Result<()> {
+                for m in reader.messages(filter)? {
+                    if tx.send(m).is_err() {
+                        break;
+                    }
+                }
+                Ok(())
+            })
+            .map_err(|e| ReplayError::Option {
+                option: "play",
+                value: path_buf.display().to_string(),
+                reason: format!("cannot start the reader thread: {e}"),
+            })?;
+        let mut messages = rx.into_iter();
+        loop {
             if stop.load(Ordering::Relaxed) {
                 return Ok(finish(summary));
             }
-            let m = match m {
-                Ok(m) => m,
-                Err(e) => {
-                    summary.stopped = Some(e.to_string());
-                    return Ok(finish(summary));
+            // Read ahead until the earliest buffered message is certainly the next in log time.
+            while !order.ready() {
+                match messages.next() {
+                    Some(Ok(m)) => order.push(m),
+                    Some(Err(e)) => {
+                        summary.stopped = Some(e.to_string());
+                        order.close();
+                    }
+                    None => order.close(),
                 }
-            };
+            }
+            let Some(m) = order.pop() else { break };
             let offset_ns = (m.log_time_ns.saturating_sub(first_ns) as f64 / options.rate) as u64;
             let due = start + Duration::from_nanos(offset_ns);
             wait_until(due, options.spin_ns, stop);
             let Some(publisher) = publishers.get_mut(&m.channel.topic) else {
                 continue;
             };
-            let times =
-                SampleTimes::device(m.publish_time_ns as i64).with_log_time(m.log_time_ns as i64);
+            let times = SampleTimes::device(m.publish_time_ns as i64).with_log_time(m.log_time_ns as i64);
             let sent_at = Instant::now();
             publisher
                 .publish_bytes(&m.data, times)
@@ -265,11 +289,77 @@ pub fn play(
             summary.published += 1;
             on_sample(&m.channel.topic, m.log_time_ns);
         }
+        drop(messages);
+        match reader_thread.join() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => summary.stopped = Some(e.to_string()),
+            Err(_) => summary.stopped = Some("the reader thread panicked".into()),
+        }
+        if summary.stopped.is_some() {
+            return Ok(finish(summary));
+        }
         if !options.looped || stop.load(Ordering::Relaxed) {
             break;
         }
     }
     Ok(finish(summary))
+}
+
+/// Puts file-order messages into log-time order. Each topic is in log-time order by itself, but
+/// topics interleave out of order in the file (unaligned Kinect clocks are seconds ahead), so the
+/// earliest buffered message is released only once every topic with messages still to come has
+/// been read past it.
+struct LogTimeOrder {
+    heap: std::collections::BinaryHeap<std::cmp::Reverse<(u64, u64)>>,
+    buffered: std::collections::HashMap<u64, RawMessage>,
+    remaining: BTreeMap<String, u64>,
+    last_read_ns: BTreeMap<String, u64>,
+    counter: u64,
+    closed: bool,
+}
+
+impl LogTimeOrder {
+    fn new(plan: &PlayPlan) -> Self {
+        Self {
+            heap: Default::default(),
+            buffered: Default::default(),
+            remaining: plan.topics.iter().map(|(t, p)| (t.clone(), p.messages)).collect(),
+            last_read_ns: BTreeMap::new(),
+            counter: 0,
+            closed: false,
+        }
+    }
+
+    fn push(&mut self, m: RawMessage) {
+        if let Some(n) = self.remaining.get_mut(&m.channel.topic) {
+            *n = n.saturating_sub(1);
+        }
+        self.last_read_ns.insert(m.channel.topic.clone(), m.log_time_ns);
+        self.heap.push(std::cmp::Reverse((m.log_time_ns, self.counter)));
+        self.buffered.insert(self.counter, m);
+        self.counter += 1;
+    }
+
+    fn close(&mut self) {
+        self.closed = true;
+    }
+
+    fn ready(&self) -> bool {
+        if self.closed {
+            return true;
+        }
+        let Some(std::cmp::Reverse((t, _))) = self.heap.peek() else {
+            return false;
+        };
+        self.remaining.iter().all(|(topic, left)| {
+            *left == 0 || self.last_read_ns.get(topic).is_some_and(|last| last >= t)
+        })
+    }
+
+    fn pop(&mut self) -> Option<RawMessage> {
+        let std::cmp::Reverse((_, id)) = self.heap.pop()?;
+        self.buffered.remove(&id)
+    }
 }
 
 fn finish(mut summary: PlaySummary) -> PlaySummary {

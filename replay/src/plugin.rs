@@ -775,9 +775,10 @@ mod tests {
             "test",
             PluginInputs::new("/robot/ee_pose").input(Input::new("/robot/wrench")),
         );
-        let mut seen = Vec::new();
+        let seen = std::cell::RefCell::new(Vec::new());
         let mut collect = |b: &Bundle<'_>| -> Result<()> {
-            seen.push(b.frame.get("/robot/wrench").map(|s| s.log_time_ns));
+            seen.borrow_mut()
+                .push(b.frame.get("/robot/wrench").map(|s| s.log_time_ns));
             Ok(())
         };
         sync.push(&raw(&wrenches, 5, &wrench(1.0)), &mut collect)
@@ -785,10 +786,10 @@ mod tests {
         sync.push(&raw(&poses, 50, &pose(0.0)), &mut collect)
             .expect("push");
         assert!(
-            seen.is_empty(),
+            seen.borrow().is_empty(),
             "a frame was built before the wrench stream caught up"
         );
         sync.flush(&mut collect).expect("flush");
-        assert_eq!(seen, vec![Some(5)]);
+        assert_eq!(*seen.borrow(), vec![Some(5)]);
     }
 }

@@ -71,8 +71,12 @@ fn run(cmd: &mut Command, dir: &Path) -> Result<Output> {
     Ok(out)
 }
 
+/// Sessions of this binary record one at a time (concurrent sessions share the bus).
+static SESSION_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// Records a simulated session of `object` (one sequence) into `dir`.
 fn record(dir: &Path, object: &str, duration_s: Option<f64>) -> Result<PathBuf> {
+    let _one_at_a_time = SESSION_LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let file = dir.join(format!("{object}.mcap"));
     let mut cmd = Command::new(flexrec_bin());
     cmd.args([
@@ -357,7 +361,7 @@ fn play_republishes_onto_the_bus_at_the_recorded_timing() -> Result<()> {
     let domain = BusDomain::new(&domain_name)?;
     let transport = IoxTransport::new(&domain, "play_test")?;
     let mut receiver = transport.receiver(&specs)?;
-    let mut child = Command::new(flexrec_bin())
+    let child = Command::new(flexrec_bin())
         .arg("play")
         .arg(&file)
         .args(["--domain", &domain_name, "--topics"])

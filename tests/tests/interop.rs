@@ -472,30 +472,23 @@ fn killing_a_device_keeps_the_recording_going_and_records_the_gap() -> Result<()
             "--object",
             "sponge",
             "--sequences",
-            "1",
+            "3",
             "--duration",
-            "5",
+            "16",
         ])
         .arg("-o")
         .arg(&file)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::null())
         .spawn()?;
     let pattern = format!("device kinect-pc --domain flexrec_{}_", session.id());
     // Let the devices stream for a while, then kill the Kinect PC without warning.
-    std::thread::sleep(std::time::Duration::from_secs(8));
+    std::thread::sleep(std::time::Duration::from_secs(6));
     let killed = run(Command::new("pkill").args(["-KILL", "-f", &pattern]));
     assert!(
         killed.status.success(),
         "no kinect-pc process matched {pattern}"
     );
     let status = wait_with_timeout(&mut session, std::time::Duration::from_secs(180));
-    let out = session.wait_with_output()?;
-    eprintln!(
-        "{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
     assert!(status.success(), "session exited with {status}");
     let info = info_json(&file);
     assert_eq!(info["finalized"], true);
@@ -515,15 +508,15 @@ fn killing_a_device_keeps_the_recording_going_and_records_the_gap() -> Result<()
             .map(|t| t["message_count"].as_u64().unwrap())
             .unwrap_or(0)
     };
-    assert!(
-        count("/kinect_0/rgb/image_raw/compressed") < 150,
-        "the Kinect streams should stop early"
-    );
-    assert_eq!(
+    // The capture system and the robot PC run to the end (120 Hz against 30 Hz), the Kinects stop.
+    let (kinect, mvs, robot) = (
+        count("/kinect_0/rgb/image_raw/compressed"),
+        count("/mvs/mesh"),
         count("/robot/ee_pose"),
-        600,
-        "the robot PC goes on to the end"
     );
+    assert!(mvs > 300, "the capture system should run to the end, got {mvs} frames");
+    assert!(robot.abs_diff(4 * mvs) <= 8, "robot {robot} samples against {mvs} capture frames");
+    assert!(kinect > 0 && kinect + 30 < mvs, "the Kinect streams should stop early: {kinect} of {mvs} frames");
     Ok(())
 }
 
@@ -629,6 +622,15 @@ mod align {
     {
         let dir = tempfile::tempdir()?;
         let (input, truth) = record(dir.path(), "1.75", "320");
+        let recorded = info_json(&input);
+        assert!(
+            recorded["topics"]
+                .as_array()
+                .expect("topics")
+                .iter()
+                .any(|t| t["topic"] == "/kinect_0/rgb/image_raw/compressed"),
+            "the session recorded no Kinect colour frames"
+        );
         let before = std::fs::read(&input)?;
         let output = dir.path().join("out.mcap");
         let out = run(Command::new(flexrec_bin())
@@ -725,10 +727,10 @@ mod align {
         assert_eq!(counts(&a), counts(&b));
         let mut found = None;
         for ev in McapReader::open(&output)?.events()? {
-            if let FileEvent::Metadata { name, values } = ev? {
-                if name == ALIGNMENT_METADATA {
-                    found = Some(values);
-                }
+            if let FileEvent::Metadata { name, values } = ev?
+                && name == ALIGNMENT_METADATA
+            {
+                found = Some(values);
             }
         }
         let md = found.context("flexrec.alignment record")?;
@@ -758,10 +760,10 @@ mod align {
         // A file without Kinect streams (but with the calibration) is a clear error.
         let mut calibration = None;
         for ev in McapReader::open(&input)?.events()? {
-            if let FileEvent::Attachment(a) = ev? {
-                if a.name == "calibration.json" {
-                    calibration = Some(a);
-                }
+            if let FileEvent::Attachment(a) = ev?
+                && a.name == "calibration.json"
+            {
+                calibration = Some(a);
             }
         }
         let calibration: Attachment = calibration.context("calibration attachment")?;
@@ -791,4 +793,35 @@ mod align {
         assert!(!none.exists());
         Ok(())
     }
+}
+
+#[test]
+fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let config = dir.path().join("lab.toml");
+    std::fs::write(
+        &config,
+        "[session]\nobject = \"foam_dice\"\nsequences = 1\nduration_s = 1.5\n[devices]\nmvs = false\nkinect_pc = false\n[writer]\ncompression = \"lz4\"\nchunk_size_mib = 2\n",
+    )?;
+    let file = dir.path().join("configured.mcap");
+    let out = run(Command::new(flexrec_bin()).args(["session", "--fast", "--config"]).arg(&config).arg("-o").arg(&file));
+    assert!(out.status.success(), "session with a config file failed");
+    let info = info_json(&file);
+    let topics: Vec<&str> = info["topics"].as_array().unwrap().iter().filter_map(|t| t["topic"].as_str()).collect();
+    assert!(topics.contains(&"/robot/ee_pose") && topics.contains(&"/ltc/timecode"), "{topics:?}");
+    assert!(!topics.iter().any(|t| t.starts_with("/mvs") || t.starts_with("/kinect")), "{topics:?}");
+    assert_eq!(info["metadata"]["flexrec.session"]["object"], "foam_dice");
+    // The outside reader sees lz4 chunks.
+    let out = run(Command::new(venv_tool("python")).args([
+        "-c",
+        "import sys; from mcap.reader import make_reader; r = make_reader(open(sys.argv[1], 'rb')); print(sorted({c.compression for c in r.get_summary().chunk_indexes}))",
+    ]).arg(&file));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("'lz4'"), "chunks are not lz4");
+
+    std::fs::write(&config, "[session]\nobjekt = \"foam_dice\"\n")?;
+    let out = run(Command::new(flexrec_bin()).args(["session", "--config"]).arg(&config));
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("lab.toml") && err.contains("objekt") && !err.contains("panicked"), "{err}");
+    Ok(())
 }

@@ -501,9 +501,14 @@ pub fn fit_clock(
         };
         offset = ab.0;
         drift = ab.1;
-        // The delay's uncertainty moves every frame alike: it adds to the offset.
-        off_sigma = (sd(&offs).powi(2) + delay.sigma_ns.powi(2)).sqrt();
-        drift_sigma = sd(&drs);
+        // Beyond the bootstrap's random part: blend fractions carry a systematic error of about
+        // 1.5% of the exposure (blur, JPEG, near-edge blends) that can vary across the span of
+        // the blended frames, and the delay's uncertainty moves every frame alike.
+        let sys_ns = 0.015 * e;
+        let blended_span =
+            x.iter().copied().fold(f64::MIN, f64::max) - x.iter().copied().fold(f64::MAX, f64::min);
+        off_sigma = (sd(&offs).powi(2) + delay.sigma_ns.powi(2) + sys_ns.powi(2)).sqrt();
+        drift_sigma = (sd(&drs).powi(2) + (2.0 * sys_ns / blended_span.max(0.2e9)).powi(2)).sqrt();
         method = "sub-frame";
         used = keep.len();
         curv = curvature_t(&x, &r);
