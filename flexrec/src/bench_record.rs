@@ -183,7 +183,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &payloads,
         args.loops,
         &tmp.join("inprocess.mcap"),
-        flexrec_schemas::mcap_io::WriterOptions::new(),
+        flexrec_schemas::mcap_io::WriterOptions::live_capture(),
     )?;
     let dropped_fast: u64 = fast
         .stats

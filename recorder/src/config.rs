@@ -18,7 +18,7 @@
 //! mvs = true
 //!
 //! [writer]
-//! compression = "zstd"        # none | lz4 | zstd
+//! compression = "lz4"         # none | lz4 | zstd (default lz4 for live capture)
 //! compression_level = 1
 //! chunk_size_mib = 4
 //! ```
@@ -146,7 +146,7 @@ impl SessionConfig {
 
     /// The writer options this configuration asks for.
     pub fn writer_options(&self) -> WriterOptions {
-        let mut options = WriterOptions::new();
+        let mut options = WriterOptions::live_capture();
         if let Some(c) = self.writer.compression {
             options = options.compression(c);
         }

@@ -38,7 +38,7 @@ impl SessionOptions {
             truth: None,
             realtime: true,
             device_exe: device_exe.into(),
-            writer: WriterOptions::new(),
+            writer: WriterOptions::live_capture(),
             devices: DeviceKind::ALL.to_vec(),
         }
     }
@@ -52,7 +52,7 @@ impl SessionOptions {
         self.realtime = realtime;
         self
     }
-    /// MCAP writer options. Default: zstd level 1, 4 MiB chunks.
+    /// MCAP writer options. Default: [`WriterOptions::live_capture`] (LZ4, 4 MiB chunks).
     pub fn writer_options(mut self, options: WriterOptions) -> Self {
         self.writer = options;
         self

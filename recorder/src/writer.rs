@@ -44,7 +44,7 @@ impl RecordOptions {
             metadata: Vec::new(),
             attachments: Vec::new(),
             tf_static: None,
-            writer: WriterOptions::new(),
+            writer: WriterOptions::live_capture(),
             status_period: Duration::from_secs(1),
             join_timeout: Duration::from_secs(60),
         }
@@ -64,7 +64,7 @@ impl RecordOptions {
         self.tf_static = Some((log_time_ns, tf));
         self
     }
-    /// MCAP writer options. Default: [`WriterOptions::default`] (zstd level 1, 4 MiB chunks).
+    /// MCAP writer options. Default: [`WriterOptions::live_capture`] (LZ4, 4 MiB chunks).
     pub fn writer_options(mut self, options: WriterOptions) -> Self {
         self.writer = options;
         self

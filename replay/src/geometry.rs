@@ -52,12 +52,15 @@ pub fn stick_axis(ee_in_world: &Isometry3<f64>) -> Vector3<f64> {
     ee_in_world.rotation * Vector3::z()
 }
 
+/// A dynamic frame: its parent and its time-ordered samples (session time ns, pose in parent).
+type DynamicFrame = (String, VecDeque<(u64, Isometry3<f64>)>);
+
 /// The session's transform tree: static transforms (`/tf_static`) and a time-ordered history of
 /// dynamic ones (`/tf`), each as the child's pose in its parent.
 #[derive(Debug, Default, Clone)]
 pub struct TransformTree {
     statics: HashMap<String, (String, Isometry3<f64>)>,
-    dynamics: HashMap<String, (String, VecDeque<(u64, Isometry3<f64>)>)>,
+    dynamics: HashMap<String, DynamicFrame>,
     history_limit: usize,
 }
 

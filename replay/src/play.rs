@@ -272,7 +272,8 @@ pub fn play(
             let Some(publisher) = publishers.get_mut(&m.channel.topic) else {
                 continue;
             };
-            let times = SampleTimes::device(m.publish_time_ns as i64).with_log_time(m.log_time_ns as i64);
+            let times =
+                SampleTimes::device(m.publish_time_ns as i64).with_log_time(m.log_time_ns as i64);
             let sent_at = Instant::now();
             publisher
                 .publish_bytes(&m.data, times)
@@ -323,7 +324,11 @@ impl LogTimeOrder {
         Self {
             heap: Default::default(),
             buffered: Default::default(),
-            remaining: plan.topics.iter().map(|(t, p)| (t.clone(), p.messages)).collect(),
+            remaining: plan
+                .topics
+                .iter()
+                .map(|(t, p)| (t.clone(), p.messages))
+                .collect(),
             last_read_ns: BTreeMap::new(),
             counter: 0,
             closed: false,
@@ -334,8 +339,10 @@ impl LogTimeOrder {
         if let Some(n) = self.remaining.get_mut(&m.channel.topic) {
             *n = n.saturating_sub(1);
         }
-        self.last_read_ns.insert(m.channel.topic.clone(), m.log_time_ns);
-        self.heap.push(std::cmp::Reverse((m.log_time_ns, self.counter)));
+        self.last_read_ns
+            .insert(m.channel.topic.clone(), m.log_time_ns);
+        self.heap
+            .push(std::cmp::Reverse((m.log_time_ns, self.counter)));
         self.buffered.insert(self.counter, m);
         self.counter += 1;
     }

@@ -78,6 +78,12 @@ impl WriterOptions {
     pub fn new() -> Self {
         Self::default()
     }
+    /// The live-capture policy of `flexrec session`: LZ4 chunks (several times faster than zstd
+    /// on raw images and depth, so the writer keeps up with every camera on one core), 4 MiB.
+    /// Recompress afterwards (or pass `[writer] compression = "zstd"`) for smaller archives.
+    pub fn live_capture() -> Self {
+        Self::default().compression(Compression::Lz4)
+    }
     /// Uncompressed bytes after which a chunk is closed. Default: 4 MiB.
     pub fn chunk_size(mut self, bytes: u64) -> Self {
         self.chunk_size = bytes.max(1024);
@@ -243,6 +249,9 @@ impl<W: Write + Seek> McapWriter<W> {
             .library(options.library.clone())
             .compression(compression)
             .compression_level(options.compression_level)
+            // Compress in the writing thread: predictable CPU use, no worker threads competing
+            // with the devices for cores.
+            .compression_threads(0)
             .chunk_size(Some(options.chunk_size))
             .emit_summary_records(options.summary)
             .emit_summary_offsets(options.summary)

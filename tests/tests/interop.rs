@@ -801,7 +801,7 @@ fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<(
     let config = dir.path().join("lab.toml");
     std::fs::write(
         &config,
-        "[session]\nobject = \"foam_dice\"\nsequences = 1\nduration_s = 1.5\n[devices]\nmvs = false\nkinect_pc = false\n[writer]\ncompression = \"lz4\"\nchunk_size_mib = 2\n",
+        "[session]\nobject = \"foam_dice\"\nsequences = 1\nduration_s = 1.5\n[devices]\nmvs = false\nkinect_pc = false\n[writer]\ncompression = \"zstd\"\nchunk_size_mib = 2\n",
     )?;
     let file = dir.path().join("configured.mcap");
     let out = run(Command::new(flexrec_bin()).args(["session", "--fast", "--config"]).arg(&config).arg("-o").arg(&file));
@@ -811,12 +811,12 @@ fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<(
     assert!(topics.contains(&"/robot/ee_pose") && topics.contains(&"/ltc/timecode"), "{topics:?}");
     assert!(!topics.iter().any(|t| t.starts_with("/mvs") || t.starts_with("/kinect")), "{topics:?}");
     assert_eq!(info["metadata"]["flexrec.session"]["object"], "foam_dice");
-    // The outside reader sees lz4 chunks.
+    // The outside reader sees the zstd chunks the file asked for (live capture defaults to lz4).
     let out = run(Command::new(venv_tool("python")).args([
         "-c",
         "import sys; from mcap.reader import make_reader; r = make_reader(open(sys.argv[1], 'rb')); print(sorted({c.compression for c in r.get_summary().chunk_indexes}))",
     ]).arg(&file));
-    assert!(String::from_utf8_lossy(&out.stdout).contains("'lz4'"), "chunks are not lz4");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("'zstd'"), "chunks are not zstd as configured");
 
     std::fs::write(&config, "[session]\nobjekt = \"foam_dice\"\n")?;
     let out = run(Command::new(flexrec_bin()).args(["session", "--config"]).arg(&config));

@@ -110,6 +110,9 @@ pub struct FitResidual {
     /// Residual against the fitted line, ns (for single-value frames: distance outside the
     /// interval they allow, 0 when consistent).
     pub residual_ns: f64,
+    /// For single-value frames: the range `[lo, hi]` of mid-exposure the frame allows,
+    /// relative to the fitted mid-exposure, ns (`[0, 0]` for blended frames).
+    pub allowed_ns: [f64; 2],
     /// Whether it is a blended frame.
     pub blended: bool,
     /// Whether the fit kept it.
@@ -556,7 +559,13 @@ pub fn fit_clock(
                     0.0
                 }
             };
+            let y_fit = (p.tau - offset) / (1.0 + drift);
             FitResidual {
+                allowed_ns: if p.blended {
+                    [0.0, 0.0]
+                } else {
+                    [p.y_lo - y_fit, p.y_hi - y_fit]
+                },
                 camera: p.camera,
                 ltc_since_t0_s: p.x * 1e-9,
                 residual_ns: res,

@@ -177,8 +177,9 @@ const COLOURS: [[u8; 3]; 6] = [
 ];
 
 /// Draws the residuals over time, one colour per camera (kinect_0 blue, kinect_1 red), blended
-/// frames as filled dots, single-value frames as small ticks, rejected frames grey. Grid: 1 s
-/// vertical, 0.5 ms horizontal (the zero line darker). The y range is ±2 ms.
+/// frames as filled dots, single-value frames as small ticks with a light bar over the range of
+/// mid-exposure they allow, rejected frames grey. Grid: 1 s vertical, a quarter of the y range
+/// horizontal (the zero line darker). The y range is ±2 ms for sub-frame fits, ±20 ms otherwise.
 pub fn write_residual_png(path: &Path, analysis: &Analysis) -> Result<(), AlignError> {
     let (w, h) = (1200usize, 500usize);
     let (l, r, t, b) = (40usize, 20usize, 20usize, 30usize);
@@ -192,15 +193,21 @@ pub fn write_residual_png(path: &Path, analysis: &Analysis) -> Result<(), AlignE
     let res = &analysis.fit.residuals;
     let tmax = res.iter().map(|p| p.ltc_since_t0_s).fold(1.0, f64::max);
     let tmin = res.iter().map(|p| p.ltc_since_t0_s).fold(0.0, f64::min);
-    let ymax_ms = 2.0;
+    // Sub-frame fits: ±2 ms; frame-interval fits: ±20 ms, where the allowed ranges matter.
+    let ymax_ms = if analysis.fit.method == "sub-frame" {
+        2.0
+    } else {
+        20.0
+    };
     let sx = |tv: f64| l as f64 + (tv - tmin) / (tmax - tmin) * (w - l - r) as f64;
     let sy = |ms: f64| {
         t as f64 + (ymax_ms - ms.clamp(-ymax_ms, ymax_ms)) / (2.0 * ymax_ms) * (h - t - b) as f64
     };
     // Grid.
+    let step = ymax_ms / 4.0;
     let mut k = -4;
-    while f64::from(k) * 0.5 <= ymax_ms {
-        let y = sy(f64::from(k) * 0.5) as i64;
+    while f64::from(k) * step <= ymax_ms {
+        let y = sy(f64::from(k) * step) as i64;
         let c = if k == 0 {
             [90, 90, 90]
         } else {
@@ -241,6 +248,15 @@ pub fn write_residual_png(path: &Path, analysis: &Analysis) -> Result<(), AlignE
                 }
             }
         } else {
+            // The range this frame allows, as a light vertical bar, and the residual tick.
+            let light = [c[0] / 2 + 127, c[1] / 2 + 127, c[2] / 2 + 127];
+            let (ya, yb) = (
+                sy(p.allowed_ns[1] * 1e-6) as i64,
+                sy(p.allowed_ns[0] * 1e-6) as i64,
+            );
+            for yy in ya..=yb {
+                put(&mut px, x, yy, light);
+            }
             for d in -3..=3 {
                 put(&mut px, x + d, y, c);
             }
