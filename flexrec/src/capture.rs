@@ -28,10 +28,10 @@ pub struct PlanArgs {
     #[arg(long)]
     pub seed: Option<u64>,
     /// Kinect PC clock offset against LTC at the session start, seconds [default: 3.25].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub kinect_clock_offset: Option<f64>,
     /// Kinect PC clock drift against LTC, ppm [default: 390].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub kinect_clock_drift_ppm: Option<f64>,
     /// LTC instant of the session start, ns since the Unix epoch [default: now, to the second].
     #[arg(long)]
@@ -287,6 +287,22 @@ pub fn session(mut args: SessionArgs) -> anyhow::Result<()> {
     }
     if report.record.interrupted {
         println!("interrupted: the file is finalized and valid up to the stop");
+        return Ok(());
+    }
+    if !report.failed_devices.is_empty() || !report.record.died.is_empty() {
+        let names: Vec<String> = report
+            .failed_devices
+            .iter()
+            .map(|(d, _)| d.to_string())
+            .chain(report.record.died.iter().map(|(d, _)| d.clone()))
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        anyhow::bail!(
+            "session incomplete: device(s) {} failed; {} is valid and records where their streams stop",
+            names.join(", "),
+            out.display()
+        );
     }
     Ok(())
 }

@@ -42,7 +42,7 @@ impl DeviceOptions {
             domain: domain.into(),
             wall_start_unix_ns: None,
             realtime: true,
-            connect_timeout: Duration::from_secs(20),
+            connect_timeout: Duration::from_secs(60),
         }
     }
     /// Wall-clock instant (ns since the Unix epoch) that corresponds to the plan's LTC start, so
@@ -56,7 +56,7 @@ impl DeviceOptions {
         self.realtime = realtime;
         self
     }
-    /// How long to wait for the writer to subscribe before streaming. Default: 20 s.
+    /// How long to wait for the writer to subscribe before streaming. Default: 60 s.
     pub fn connect_timeout(mut self, timeout: Duration) -> Self {
         self.connect_timeout = timeout;
         self

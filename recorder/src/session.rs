@@ -92,10 +92,9 @@ pub fn plan_args(plan: &SessionPlan) -> Vec<String> {
         plan.seed.to_string(),
         "--ltc-start-ns".into(),
         plan.ltc_start_ns.to_string(),
-        "--kinect-clock-offset".into(),
-        format!("{}", plan.kinect_offset_ns as f64 * 1e-9),
-        "--kinect-clock-drift-ppm".into(),
-        plan.kinect_drift_ppm.to_string(),
+        // `--name=value`, so negative values are not taken for options.
+        format!("--kinect-clock-offset={}", plan.kinect_offset_ns as f64 * 1e-9),
+        format!("--kinect-clock-drift-ppm={}", plan.kinect_drift_ppm),
     ];
     if let Some(d) = plan.max_duration_ns {
         args.push("--duration".into());
@@ -156,7 +155,7 @@ fn calibration_json(plan: &SessionPlan) -> Result<Vec<u8>> {
         }
         out.insert(cam.id.as_str().to_string(), entry);
     }
-    let screen = worlds[0].layout().screen.clone();
+    let screen = worlds[0].layout().screen;
     let corners: Vec<[f64; 3]> = screen
         .corners_world()
         .iter()

@@ -139,8 +139,10 @@ pub struct RecordStats {
     pub elapsed_s: f64,
     /// Newest log time written, ns.
     pub last_log_time_ns: Option<i64>,
-    /// Publish-to-written latency.
+    /// Publish-to-written latency (until the sample is in the MCAP chunk, compressed).
     pub latency: LatencyHistogram,
+    /// Publish-to-received latency (until the writer holds the sample, out of shared memory).
+    pub transport_latency: LatencyHistogram,
 }
 
 /// How a recording ended.
@@ -168,6 +170,7 @@ enum Job {
         topic: usize,
         header: SampleHeader,
         payload: Vec<u8>,
+        received_wall_ns: i64,
     },
     /// A publisher of `topic` joined.
     Joined(usize),
@@ -211,6 +214,7 @@ fn receive_loop(
                         topic,
                         header,
                         payload: buf,
+                        received_wall_ns: wall_now_ns(),
                     }
                 }
                 BusEvent::PublisherJoined { topic, .. } => Job::Joined(topic),
@@ -254,6 +258,7 @@ fn receive_loop(
                 topic,
                 header,
                 payload: payload.to_vec(),
+                received_wall_ns: wall_now_ns(),
             });
         }
     })?;
@@ -361,6 +366,7 @@ pub fn record(
                     topic,
                     header,
                     payload,
+                    received_wall_ns,
                 }) => {
                     let log_ns = header.log_time_ns().unwrap_or(header.device_time_ns);
                     if let Err(e) = mcap.write_raw(
@@ -374,6 +380,7 @@ pub fn record(
                         break;
                     }
                     stats.latency.add(wall_now_ns() - header.publish_wall_ns);
+                    stats.transport_latency.add(received_wall_ns - header.publish_wall_ns);
                     first_sample.get_or_insert_with(Instant::now);
                     stats.bytes_written += payload.len() as u64;
                     stats.messages_written += 1;

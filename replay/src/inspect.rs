@@ -428,7 +428,10 @@ impl Inspector {
             self.trail.pop_front();
         }
         self.poses_seen += 1;
-        if self.poses_seen.is_multiple_of(self.options.trail_every as u64) {
+        if self
+            .poses_seen
+            .is_multiple_of(self.options.trail_every as u64)
+        {
             let strip: Vec<[f32; 3]> = self.trail.iter().copied().collect();
             self.rec
                 .log(

@@ -168,9 +168,15 @@ fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
     ] {
         assert!(printed.contains(entity), "rerun shows no entity {entity}");
     }
+    // Chunk headers (-vv) name the timelines.
+    let headers = run(
+        Command::new(&rerun).args(["rrd", "print", "-vv"]).arg(&rrd),
+        dir.path(),
+    )?;
+    let headers = String::from_utf8_lossy(&headers.stdout);
     for timeline in ["session_time", "device_time", "frame"] {
         assert!(
-            printed.contains(timeline),
+            headers.contains(timeline),
             "rerun shows no timeline {timeline}"
         );
     }

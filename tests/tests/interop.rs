@@ -489,7 +489,8 @@ fn killing_a_device_keeps_the_recording_going_and_records_the_gap() -> Result<()
         "no kinect-pc process matched {pattern}"
     );
     let status = wait_with_timeout(&mut session, std::time::Duration::from_secs(180));
-    assert!(status.success(), "session exited with {status}");
+    // A device died: the session says so in its exit status, and the file is still valid.
+    assert_eq!(status.code(), Some(1), "session exited with {status}");
     let info = info_json(&file);
     assert_eq!(info["finalized"], true);
     let status = info["metadata"]["flexrec.stream_status"]
