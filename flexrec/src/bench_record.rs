@@ -168,13 +168,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "    drops                {:>8}                (target 0)",
         dropped
     );
-    let t50 = rt.stats.transport_latency.quantile_s(0.5).unwrap_or(f64::NAN) * 1e3;
-    let t99 = rt.stats.transport_latency.quantile_s(0.99).unwrap_or(f64::NAN) * 1e3;
+    let t50 = rt
+        .stats
+        .transport_latency
+        .quantile_s(0.5)
+        .unwrap_or(f64::NAN)
+        * 1e3;
+    let t99 = rt
+        .stats
+        .transport_latency
+        .quantile_s(0.99)
+        .unwrap_or(f64::NAN)
+        * 1e3;
     println!(
         "    publish-to-written   p50 {p50:.3} ms, p99 {p99:.3} ms (target p99 <= 2 ms), {} samples",
         rt.stats.latency.count()
     );
-    println!("    publish-to-received  p50 {t50:.3} ms, p99 {t99:.3} ms (the bus alone, before compression)");
+    println!(
+        "    publish-to-received  p50 {t50:.3} ms, p99 {t99:.3} ms (the bus alone, before compression)"
+    );
 
     // (b) as fast as possible, against the in-process writer
     let (fast, _, _) = run_pass(true, tmp.join("fast.mcap"))?;

@@ -16,9 +16,15 @@ pub struct Args {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let world = World::new(WorldConfig::new(args.object.clone()))?;
-    println!("rendering {} frames per camera of a {} poke on one core ...", args.frames, args.object);
+    println!(
+        "rendering {} frames per camera of a {} poke on one core ...",
+        args.frames, args.object
+    );
     let bench = bench_world(&world, RenderConfig::default(), args.frames)?;
-    println!("{:<10} {:>10} {:>10} {:>12} {:>12}", "camera", "frames/s", "needs Hz", "ratio wall", "ratio CPU");
+    println!(
+        "{:<10} {:>10} {:>10} {:>12} {:>12}",
+        "camera", "frames/s", "needs Hz", "ratio wall", "ratio CPU"
+    );
     for c in &bench.cameras {
         println!(
             "{:<10} {:>10.1} {:>10.1} {:>12.2} {:>12}",
@@ -26,16 +32,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             c.frames_per_s,
             c.required_hz,
             c.ratio,
-            c.cpu_ratio.map(|r| format!("{r:.2}")).unwrap_or_else(|| "-".into())
+            c.cpu_ratio
+                .map(|r| format!("{r:.2}"))
+                .unwrap_or_else(|| "-".into())
         );
     }
     println!(
         "all cameras on one core: {:.2}x real time (wall), {} (thread CPU); target >= 1.0",
         bench.all_cameras_ratio,
-        bench.all_cameras_cpu_ratio.map(|r| format!("{r:.2}x")).unwrap_or_else(|| "-".into())
+        bench
+            .all_cameras_cpu_ratio
+            .map(|r| format!("{r:.2}x"))
+            .unwrap_or_else(|| "-".into())
     );
     if bench.all_cameras_ratio < 1.0 {
-        println!("below real time: `flexrec session` paces devices on simulated time, so timestamps stay exact while devices fall behind");
+        println!(
+            "below real time: `flexrec session` paces devices on simulated time, so timestamps stay exact while devices fall behind"
+        );
     }
     Ok(())
 }

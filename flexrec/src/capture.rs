@@ -60,7 +60,9 @@ impl PlanArgs {
             self.protocol = Some(match p.as_str() {
                 "poke" => ProtocolArg::Poke,
                 "drop" => ProtocolArg::Drop,
-                other => anyhow::bail!("[session] protocol = {other:?}: expected \"poke\" or \"drop\""),
+                other => {
+                    anyhow::bail!("[session] protocol = {other:?}: expected \"poke\" or \"drop\"")
+                }
             });
         }
         self.sequences = self.sequences.or(file.sequences);
@@ -88,7 +90,8 @@ impl PlanArgs {
             self.ltc_start_ns.unwrap_or(now * 1_000_000_000),
         );
         plan.seed = seed;
-        plan.sequences = flexrec_recorder::sim::world::sequences_per_object(seed, &object, protocol);
+        plan.sequences =
+            flexrec_recorder::sim::world::sequences_per_object(seed, &object, protocol);
         if let Some(n) = self.sequences {
             anyhow::ensure!(n >= 1, "--sequences must be at least 1, got {n}");
             plan.sequences = n;

@@ -69,7 +69,12 @@ pub struct DevicesSection {
 
 impl Default for DevicesSection {
     fn default() -> Self {
-        Self { robot_pc: true, kinect_pc: true, ltc_reader: true, mvs: true }
+        Self {
+            robot_pc: true,
+            kinect_pc: true,
+            ltc_reader: true,
+            mvs: true,
+        }
     }
 }
 
@@ -121,8 +126,14 @@ pub struct SessionConfig {
 impl SessionConfig {
     /// Reads and checks `path`.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| RecorderError::Io { path: path.to_path_buf(), source })?;
-        Self::parse(&text).map_err(|reason| RecorderError::ConfigFile { path: path.to_path_buf(), reason })
+        let text = std::fs::read_to_string(path).map_err(|source| RecorderError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&text).map_err(|reason| RecorderError::ConfigFile {
+            path: path.to_path_buf(),
+            reason,
+        })
     }
 
     /// Parses and checks a configuration text.
@@ -134,12 +145,16 @@ impl SessionConfig {
         if let Some(level) = config.writer.compression_level
             && !(1..=22).contains(&level)
         {
-            return Err(format!("[writer] compression_level = {level}: zstd levels are 1 to 22"));
+            return Err(format!(
+                "[writer] compression_level = {level}: zstd levels are 1 to 22"
+            ));
         }
         if let Some(mib) = config.writer.chunk_size_mib
             && !(1..=1024).contains(&mib)
         {
-            return Err(format!("[writer] chunk_size_mib = {mib}: must be 1 to 1024"));
+            return Err(format!(
+                "[writer] chunk_size_mib = {mib}: must be 1 to 1024"
+            ));
         }
         Ok(config)
     }
@@ -171,7 +186,14 @@ mod tests {
         )
         .unwrap();
         assert_eq!(c.session.object.as_deref(), Some("foam_dice"));
-        assert_eq!(c.devices.enabled(), vec![DeviceKind::RobotPc, DeviceKind::KinectPc, DeviceKind::LtcReader]);
+        assert_eq!(
+            c.devices.enabled(),
+            vec![
+                DeviceKind::RobotPc,
+                DeviceKind::KinectPc,
+                DeviceKind::LtcReader
+            ]
+        );
         assert_eq!(c.writer.compression, Some(Compression::Lz4));
     }
 
@@ -181,7 +203,10 @@ mod tests {
         assert!(e.contains("objekt"), "{e}");
         let e = SessionConfig::parse("[writer]\ncompression = \"brotli\"\n").unwrap_err();
         assert!(e.contains("brotli") || e.contains("compression"), "{e}");
-        let e = SessionConfig::parse("[devices]\nrobot_pc = false\nkinect_pc = false\nltc_reader = false\nmvs = false\n").unwrap_err();
+        let e = SessionConfig::parse(
+            "[devices]\nrobot_pc = false\nkinect_pc = false\nltc_reader = false\nmvs = false\n",
+        )
+        .unwrap_err();
         assert!(e.contains("disabled"), "{e}");
         let e = SessionConfig::parse("[writer]\ncompression_level = 40\n").unwrap_err();
         assert!(e.contains("compression_level"), "{e}");

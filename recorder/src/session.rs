@@ -93,7 +93,10 @@ pub fn plan_args(plan: &SessionPlan) -> Vec<String> {
         "--ltc-start-ns".into(),
         plan.ltc_start_ns.to_string(),
         // `--name=value`, so negative values are not taken for options.
-        format!("--kinect-clock-offset={}", plan.kinect_offset_ns as f64 * 1e-9),
+        format!(
+            "--kinect-clock-offset={}",
+            plan.kinect_offset_ns as f64 * 1e-9
+        ),
         format!("--kinect-clock-drift-ppm={}", plan.kinect_drift_ppm),
     ];
     if let Some(d) = plan.max_duration_ns {
@@ -241,7 +244,10 @@ pub fn run_session(
     progress: impl FnMut(&RecordStats) + Send,
 ) -> Result<SessionReport> {
     let plan = &opts.plan;
-    let streams: Vec<_> = plan_streams(plan)?.into_iter().filter(|s| opts.devices.contains(&s.device)).collect();
+    let streams: Vec<_> = plan_streams(plan)?
+        .into_iter()
+        .filter(|s| opts.devices.contains(&s.device))
+        .collect();
     if let Some(path) = &opts.truth {
         let truths: Vec<_> = plan
             .worlds()?

@@ -380,7 +380,9 @@ pub fn record(
                         break;
                     }
                     stats.latency.add(wall_now_ns() - header.publish_wall_ns);
-                    stats.transport_latency.add(received_wall_ns - header.publish_wall_ns);
+                    stats
+                        .transport_latency
+                        .add(received_wall_ns - header.publish_wall_ns);
                     first_sample.get_or_insert_with(Instant::now);
                     stats.bytes_written += payload.len() as u64;
                     stats.messages_written += 1;

@@ -515,9 +515,18 @@ fn killing_a_device_keeps_the_recording_going_and_records_the_gap() -> Result<()
         count("/mvs/mesh"),
         count("/robot/ee_pose"),
     );
-    assert!(mvs > 300, "the capture system should run to the end, got {mvs} frames");
-    assert!(robot.abs_diff(4 * mvs) <= 8, "robot {robot} samples against {mvs} capture frames");
-    assert!(kinect > 0 && kinect + 30 < mvs, "the Kinect streams should stop early: {kinect} of {mvs} frames");
+    assert!(
+        mvs > 300,
+        "the capture system should run to the end, got {mvs} frames"
+    );
+    assert!(
+        robot.abs_diff(4 * mvs) <= 8,
+        "robot {robot} samples against {mvs} capture frames"
+    );
+    assert!(
+        kinect > 0 && kinect + 30 < mvs,
+        "the Kinect streams should stop early: {kinect} of {mvs} frames"
+    );
     Ok(())
 }
 
@@ -805,24 +814,49 @@ fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<(
         "[session]\nobject = \"foam_dice\"\nsequences = 1\nduration_s = 1.5\n[devices]\nmvs = false\nkinect_pc = false\n[writer]\ncompression = \"zstd\"\nchunk_size_mib = 2\n",
     )?;
     let file = dir.path().join("configured.mcap");
-    let out = run(Command::new(flexrec_bin()).args(["session", "--fast", "--config"]).arg(&config).arg("-o").arg(&file));
+    let out = run(Command::new(flexrec_bin())
+        .args(["session", "--fast", "--config"])
+        .arg(&config)
+        .arg("-o")
+        .arg(&file));
     assert!(out.status.success(), "session with a config file failed");
     let info = info_json(&file);
-    let topics: Vec<&str> = info["topics"].as_array().unwrap().iter().filter_map(|t| t["topic"].as_str()).collect();
-    assert!(topics.contains(&"/robot/ee_pose") && topics.contains(&"/ltc/timecode"), "{topics:?}");
-    assert!(!topics.iter().any(|t| t.starts_with("/mvs") || t.starts_with("/kinect")), "{topics:?}");
+    let topics: Vec<&str> = info["topics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|t| t["topic"].as_str())
+        .collect();
+    assert!(
+        topics.contains(&"/robot/ee_pose") && topics.contains(&"/ltc/timecode"),
+        "{topics:?}"
+    );
+    assert!(
+        !topics
+            .iter()
+            .any(|t| t.starts_with("/mvs") || t.starts_with("/kinect")),
+        "{topics:?}"
+    );
     assert_eq!(info["metadata"]["flexrec.session"]["object"], "foam_dice");
     // The outside reader sees the zstd chunks the file asked for (live capture defaults to lz4).
     let out = run(Command::new(venv_tool("python")).args([
         "-c",
         "import sys; from mcap.reader import make_reader; r = make_reader(open(sys.argv[1], 'rb')); print(sorted({c.compression for c in r.get_summary().chunk_indexes}))",
     ]).arg(&file));
-    assert!(String::from_utf8_lossy(&out.stdout).contains("'zstd'"), "chunks are not zstd as configured");
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("'zstd'"),
+        "chunks are not zstd as configured"
+    );
 
     std::fs::write(&config, "[session]\nobjekt = \"foam_dice\"\n")?;
-    let out = run(Command::new(flexrec_bin()).args(["session", "--config"]).arg(&config));
+    let out = run(Command::new(flexrec_bin())
+        .args(["session", "--config"])
+        .arg(&config));
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("lab.toml") && err.contains("objekt") && !err.contains("panicked"), "{err}");
+    assert!(
+        err.contains("lab.toml") && err.contains("objekt") && !err.contains("panicked"),
+        "{err}"
+    );
     Ok(())
 }
