@@ -170,8 +170,20 @@ fn cross_process_samples_arrive_intact() -> anyhow::Result<()> {
                 header,
                 payload,
             } => {
+                // The publish wall time cannot be predicted; it must be recent and is taken as is.
+                let now_ns = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map(|d| d.as_nanos() as i64)
+                    .unwrap_or(0);
+                if !(now_ns - 120_000_000_000..=now_ns).contains(&header.publish_wall_ns) {
+                    failures.push(format!(
+                        "seq {next}: publish wall time {} is not recent",
+                        header.publish_wall_ns
+                    ));
+                }
                 let expected_header = SampleHeader {
                     payload_len: frame_len(next) as u64,
+                    publish_wall_ns: header.publish_wall_ns,
                     ..frame_times(next)
                         .with_user_flags(next as u16)
                         .header_for_test(next)
@@ -251,6 +263,7 @@ impl HeaderForTest for SampleTimes {
             flags: (u32::from(self.user_flags) << 16)
                 | (u32::from(self.log_time_ns.is_some()) * flexrec_bus::FLAG_LOG_TIME_VALID),
             reserved: 0,
+            publish_wall_ns: 0,
         }
     }
 }
