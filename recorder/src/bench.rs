@@ -90,6 +90,8 @@ pub fn feed(payloads: &Payloads, domain: &str, mode: FeedMode, stop: &AtomicBool
         }
         std::thread::sleep(Duration::from_millis(5));
     }
+    // Let the writer attach before streaming, and drain before the feeder exits (below).
+    std::thread::sleep(Duration::from_millis(250));
     let start = Instant::now();
     let mut sent = 0u64;
     let period_ns = payloads.duration_ns.max(1) + 1_000_000_000 / 30;
@@ -121,6 +123,7 @@ pub fn feed(payloads: &Payloads, domain: &str, mode: FeedMode, stop: &AtomicBool
         }
         pass += 1;
     }
+    std::thread::sleep(Duration::from_secs(1));
     Ok(sent)
 }
 

@@ -22,6 +22,10 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+/// Pause after the writer subscribed and before exiting, so no sample is sent before the writer
+/// attached or dropped before it drained.
+const LINGER: Duration = Duration::from_millis(250);
+
 /// Options of one device process.
 #[derive(Debug, Clone)]
 pub struct DeviceOptions {
@@ -191,6 +195,8 @@ pub fn run_device(opts: &DeviceOptions, stop: &AtomicBool) -> Result<DeviceRepor
         }
         std::thread::sleep(Duration::from_millis(5));
     }
+    // The writer attaches to a new publisher on its next drain: give it that moment.
+    std::thread::sleep(LINGER);
 
     let cameras: Vec<CameraId> = rig
         .cameras
@@ -521,6 +527,9 @@ pub fn run_device(opts: &DeviceOptions, stop: &AtomicBool) -> Result<DeviceRepor
             }
         }
     }
+    // Samples live in this process's shared memory until the writer has taken them: stay until
+    // it has drained (it wakes on every sample and drains at least every 50 ms).
+    std::thread::sleep(LINGER * 4);
     report.published = publishers.published;
     Ok(report)
 }

@@ -263,6 +263,7 @@ pub fn run_session(
             source,
         })?;
     }
+    let devices_finished = std::sync::Arc::new(AtomicBool::new(false));
     let domain = format!(
         "flexrec_{}_{}",
         std::process::id(),
@@ -289,7 +290,8 @@ pub fn run_session(
         .tf_static(
             plan.ltc_start_ns,
             static_transforms(plan, plan.ltc_start_ns)?,
-        );
+        )
+        .sources_finished(devices_finished.clone());
 
     // Devices start streaming two seconds from now, once every process has built its world.
     let wall_start = unix_now_ns() + 2_000_000_000;
@@ -350,6 +352,7 @@ pub fn run_session(
                 Err(e) => failed.push((kind, e.to_string())),
             }
         }
+        devices_finished.store(true, std::sync::atomic::Ordering::Relaxed);
         let record = writer.join().map_err(|_| RecorderError::Device {
             device: "writer".into(),
             reason: "writer thread panicked".into(),

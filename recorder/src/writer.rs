@@ -32,6 +32,7 @@ pub struct RecordOptions {
     writer: WriterOptions,
     status_period: Duration,
     join_timeout: Duration,
+    sources_finished: Option<std::sync::Arc<AtomicBool>>,
 }
 
 impl RecordOptions {
@@ -47,6 +48,7 @@ impl RecordOptions {
             writer: WriterOptions::live_capture(),
             status_period: Duration::from_secs(1),
             join_timeout: Duration::from_secs(60),
+            sources_finished: None,
         }
     }
     /// Adds a metadata record written at the start. Default: none.
@@ -77,6 +79,14 @@ impl RecordOptions {
     /// How long to wait for the first publisher before giving up. Default: 60 s.
     pub fn join_timeout(mut self, timeout: Duration) -> Self {
         self.join_timeout = timeout;
+        self
+    }
+    /// A flag the caller sets once every publishing process has exited (the session does, after
+    /// waiting for its devices): the writer then finishes as soon as the last publisher is gone,
+    /// even if some streams never started. Default: none; the writer finishes when every stream
+    /// has had a publisher and none is left.
+    pub fn sources_finished(mut self, flag: std::sync::Arc<AtomicBool>) -> Self {
+        self.sources_finished = Some(flag);
         self
     }
 }
@@ -357,6 +367,7 @@ pub fn record(
         let mut stats = RecordStats::default();
         let mut bus_stats: Vec<TopicStats> = Vec::new();
         let mut first_sample: Option<Instant> = None;
+        let mut sources_finished_at: Option<Instant> = None;
         let mut next_status = Instant::now() + opts.status_period;
         let started = Instant::now();
         let mut result: Result<()> = Ok(());
@@ -442,8 +453,20 @@ pub fn record(
                 progress(&stats);
             }
             let any_joined = joined.iter().any(|j| *j);
-            if any_joined && alive_publishers.iter().all(|a| *a == 0) {
+            let none_alive = alive_publishers.iter().all(|a| *a == 0);
+            // Finished: every stream had its publisher and all are gone; or the caller says the
+            // publishing processes have exited (then their last samples are drained, and a dead
+            // publisher the liveness check has not reported yet is given two seconds).
+            if joined.iter().all(|j| *j) && none_alive {
                 done.store(true, Ordering::Relaxed);
+            }
+            if let Some(flag) = &opts.sources_finished
+                && flag.load(Ordering::Relaxed)
+            {
+                let since = *sources_finished_at.get_or_insert_with(Instant::now);
+                if none_alive || since.elapsed() > Duration::from_secs(2) {
+                    done.store(true, Ordering::Relaxed);
+                }
             }
             if !any_joined && started.elapsed() > opts.join_timeout {
                 tracing::warn!("no device joined within {:?}", opts.join_timeout);

@@ -838,6 +838,19 @@ fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<(
         "{topics:?}"
     );
     assert_eq!(info["metadata"]["flexrec.session"]["object"], "foam_dice");
+    // As fast as possible, every stream still arrives complete (1.5 s of lab time).
+    let count = |topic: &str| {
+        info["topics"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|t| t["topic"] == topic)
+            .and_then(|t| t["message_count"].as_u64())
+            .unwrap_or(0)
+    };
+    assert_eq!(count("/ltc/timecode"), 45, "timecode frames");
+    assert_eq!(count("/robot/ee_pose"), 180, "robot samples");
+    assert_eq!(count("/d405_0/color/image_raw"), 45, "D405 frames");
     // The outside reader sees the zstd chunks the file asked for (live capture defaults to lz4).
     let out = run(Command::new(venv_tool("python")).args([
         "-c",
