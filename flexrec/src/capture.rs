@@ -236,10 +236,7 @@ pub fn session(mut args: SessionArgs) -> anyhow::Result<()> {
     });
     let exe = std::env::current_exe().context("locating the flexrec executable")?;
     let worlds = plan.worlds()?;
-    let end = worlds
-        .last()
-        .map(|w| w.session_end_ltc_ns())
-        .unwrap_or(plan.ltc_start_ns);
+    let end = plan.end_ltc_ns(&worlds);
     let total_s = (end - plan.ltc_start_ns) as f64 * 1e-9;
     let starts: Vec<i64> = worlds.iter().map(|w| w.session_start_ltc_ns()).collect();
     drop(worlds);

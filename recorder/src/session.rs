@@ -221,6 +221,11 @@ fn spawn_device(
     realtime: bool,
 ) -> Result<Child> {
     let mut cmd = Command::new(exe);
+    // Device processes report problems only, so their lines do not break the session's progress
+    // display; `FLEXREC_LOG` (inherited) overrides this.
+    if std::env::var_os("FLEXREC_LOG").is_none() {
+        cmd.args(["--log", "warn"]);
+    }
     cmd.arg("device")
         .arg(kind.as_str())
         .arg("--domain")
