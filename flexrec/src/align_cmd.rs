@@ -49,17 +49,26 @@ pub fn run(args: Args) -> Result<()> {
         .with_context(|| format!("writing {}", args.output.display()))?;
     let png = args.output.with_extension("align.png");
     align::report::write_residual_png(&png, &analysis)?;
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+    // Written with `writeln!`: a closed pipe (`| head`) ends the output quietly instead of panicking.
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let written = if args.json {
+        writeln!(out, "{}", serde_json::to_string_pretty(&report)?)
     } else {
-        println!("{}", report.summary());
-        println!(
-            "wrote {} ({} Kinect messages retimed, {} copied) and {}",
-            args.output.display(),
-            counts.kinect_messages,
-            counts.other_messages,
-            png.display()
-        );
+        writeln!(out, "{}", report.summary()).and_then(|()| {
+            writeln!(
+                out,
+                "wrote {} ({} Kinect messages retimed, {} copied) and {}",
+                args.output.display(),
+                counts.kinect_messages,
+                counts.other_messages,
+                png.display()
+            )
+        })
+    };
+    match written {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => return Err(e.into()),
+        _ => {}
     }
     Ok(())
 }
