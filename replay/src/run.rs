@@ -1,7 +1,7 @@
 //! One pass over a recording: rerun inspection, plugins and the plugin output file together.
 
 use crate::inspect::{InspectOptions, InspectStats, Inspector};
-use crate::plugin::{OutputItem, Outputs, Plugin, Synchronizer};
+use crate::plugin::{Bundle, OutputItem, Outputs, Plugin, Synchronizer};
 use crate::{ReplayError, Result};
 use flexrec_schemas::RosMessage;
 use flexrec_schemas::mcap_io::{FileEvent, McapReader, McapWriter, Qos, WriterOptions, qos_of};
@@ -214,14 +214,9 @@ impl Replay {
                             channels,
                         } = slot;
                         sync.push(&m, &mut |bundle| {
-                            let mut outputs = Outputs::default();
-                            plugin.process(bundle, &mut outputs)?;
-                            let f = bundle.frame;
-                            emit(
-                                plugin.name(),
-                                outputs,
-                                f.log_time_ns(),
-                                f.reference.publish_time_ns,
+                            process_bundle(
+                                plugin.as_mut(),
+                                bundle,
                                 inspector.as_ref().map(|i| i.stream()),
                                 writer.as_mut(),
                                 channels,
@@ -259,14 +254,9 @@ impl Replay {
                 channels,
             } = slot;
             sync.flush(&mut |bundle| {
-                let mut outputs = Outputs::default();
-                plugin.process(bundle, &mut outputs)?;
-                let f = bundle.frame;
-                emit(
-                    plugin.name(),
-                    outputs,
-                    f.log_time_ns(),
-                    f.reference.publish_time_ns,
+                process_bundle(
+                    plugin.as_mut(),
+                    bundle,
                     inspector.as_ref().map(|i| i.stream()),
                     writer.as_mut(),
                     channels,
@@ -319,6 +309,30 @@ fn same_file(a: &Path, b: &Path) -> bool {
         (Ok(x), Ok(y)) => x == y,
         _ => a == b,
     }
+}
+
+/// Runs `plugin` on one synchronised bundle and emits its outputs at the bundle's reference time.
+fn process_bundle(
+    plugin: &mut dyn Plugin,
+    bundle: &Bundle<'_>,
+    rec: Option<&rerun::RecordingStream>,
+    writer: Option<&mut McapWriter<BufWriter<File>>>,
+    channels: &mut HashMap<String, (u16, u32)>,
+    written: &mut u64,
+) -> Result<()> {
+    let mut outputs = Outputs::default();
+    plugin.process(bundle, &mut outputs)?;
+    let f = bundle.frame;
+    emit(
+        plugin.name(),
+        outputs,
+        f.log_time_ns(),
+        f.reference.publish_time_ns,
+        rec,
+        writer,
+        channels,
+        written,
+    )
 }
 
 #[allow(clippy::too_many_arguments)]
