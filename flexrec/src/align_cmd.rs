@@ -17,11 +17,13 @@ pub struct Args {
     /// Print the report as JSON on stdout.
     #[arg(long)]
     pub json: bool,
-    /// Kinect colour exposure time (the camera setting), ms.
+    /// Kinect colour exposure time (the camera setting), ms. Only used when too few frames span
+    /// two changes of the screen's sub-frame marker to measure it.
     #[arg(long, default_value_t = 8.0)]
     pub kinect_exposure_ms: f64,
-    /// Capture-system exposure time (the camera setting), ms.
-    #[arg(long, default_value_t = 2.0)]
+    /// Capture-system exposure time (the camera setting), ms. Only used when too few frames span
+    /// two changes of the screen's sub-frame marker to measure it.
+    #[arg(long, default_value_t = 5.0)]
     pub mvs_exposure_ms: f64,
 }
 

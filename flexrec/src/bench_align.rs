@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use flexrec_recorder::sim::camera::Camera;
 use flexrec_recorder::sim::clock::{ClockConfig, StreamKind};
 use flexrec_recorder::sim::render::{LabRenderer, RenderConfig};
+use flexrec_recorder::sim::screen::SyncScreenTiming;
 use flexrec_recorder::sim::{CameraId, World, WorldConfig};
 use flexrec_sync::align::fit::{self, FitOptions, Observation};
 use flexrec_sync::align::{CameraModel, CameraReader, ScreenCorners, ScreenReading};
@@ -18,8 +19,8 @@ pub struct Args {
     /// Number of random sessions.
     #[arg(long, default_value_t = 8)]
     pub sessions: usize,
-    /// Seconds of each session rendered.
-    #[arg(long, default_value_t = 4.0)]
+    /// Seconds of each session rendered (a poke sequence lasts 5-6 s; the drift needs a span).
+    #[arg(long, default_value_t = 12.0)]
     pub seconds: f64,
     /// Share of frames whose screen is occluded or unreadable.
     #[arg(long, default_value_t = 0.3)]
@@ -104,11 +105,23 @@ pub fn run(args: Args) -> Result<()> {
             .kinect_drift_ppm(drift_ppm);
         let world = World::new(
             WorldConfig::new(args.object.clone())
+                // The object rests after its poke sequence: the clocks run on.
+                .lead_out_s(args.seconds)
                 .seed(args.seed * 1000 + s as u64)
                 .clocks(clocks),
         )
         .with_context(|| format!("session {s}"))?;
-        let mut renderer = LabRenderer::for_world(&world, RenderConfig::default())?;
+        // The display's latency and refresh phase differ from lab to lab: draw them too.
+        let screen_timing = SyncScreenTiming::builder()
+            .latency_ns(rng.random_range(10_000_000..60_000_000))
+            .refresh_phase_ns(rng.random_range(0..4_166_666))
+            .build()?;
+        let mut renderer = LabRenderer::for_world(
+            &world,
+            RenderConfig::builder()
+                .screen_timing(screen_timing)
+                .build()?,
+        )?;
         let corners = world
             .layout()
             .screen
@@ -166,11 +179,8 @@ pub fn run(args: Args) -> Result<()> {
                     corrupt(&mut rgb, w, bbox, &mut rng);
                 }
                 let mut jpeg = Vec::with_capacity(rgb.len() / 8);
-                jpeg_encoder::Encoder::new(&mut jpeg, 90).encode(
-                    &rgb,
-                    w as u16,
-                    h as u16,
-                    jpeg_encoder::ColorType::Rgb,
+                flexrec_recorder::sim::camera::encode_onboard_jpeg(
+                    &rgb, w as u32, h as u32, &mut jpeg,
                 )?;
                 let t = std::time::Instant::now();
                 let reading = reader.read_jpeg(&jpeg).map_err(anyhow::Error::msg)?;
@@ -210,15 +220,17 @@ pub fn run(args: Args) -> Result<()> {
             .unwrap_or(world.session_start_ltc_ns());
         let blended = kinect_obs
             .iter()
-            .filter(|o| o.decoded.blend > 0.05 && o.decoded.blend < 0.95)
+            .filter(|o| o.decoded.subframe.is_some_and(|sf| sf.count >= 2))
             .count();
         let evaluate = |opts: FitOptions| -> Result<(Vec<f64>, f64, bool, bool, String)> {
             let delay = fit::display_delay(&mvs_obs, t0, &opts)?;
             let f = fit::fit_clock(&kinect_obs, delay, t0, &opts)?;
             tracing::debug!(
-                "display delay {:.3} ms ({}), offset {:.6} s, drift {:.2} ppm",
+                "display delay {:.3} ms ({}), exposures {:.3} / {:.3} ms, offset {:.6} s, drift {:.2} ppm",
                 f.display_delay.delay_ns * 1e-6,
                 f.display_delay.method,
+                f.exposure_ns * 1e-6,
+                f.display_delay.exposure_ns * 1e-6,
                 f.offset_ns * 1e-9,
                 f.drift_ppm
             );
@@ -244,7 +256,7 @@ pub fn run(args: Args) -> Result<()> {
         let (berrors, bde, _, _, _) = evaluate(FitOptions::default().use_blends(false))
             .with_context(|| format!("session {s}: frame-level fit"))?;
         let line = format!(
-            "session {s}: offset {:+.3} s drift {:+.1} ppm -> {method} ({blended} blended of {} decoded Kinect frames, {} capture-system), median |error| {:.3} ms (frame-level {:.3}), drift error {:.2} ppm",
+            "session {s}: offset {:+.3} s drift {:+.1} ppm -> {method} ({blended} with a marker change of {} decoded Kinect frames, {} capture-system), median |error| {:.3} ms (frame-level {:.3}), drift error {:.2} ppm",
             offset_ns as f64 * 1e-9,
             drift_ppm,
             kinect_obs.len(),

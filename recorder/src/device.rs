@@ -418,8 +418,7 @@ pub fn run_device(opts: &DeviceOptions, stop: &AtomicBool) -> Result<DeviceRepor
                     }
                     _ => {
                         let mut jpeg = Vec::with_capacity(color.rgb8.len() / 8);
-                        jpeg_encoder::Encoder::new(&mut jpeg, 90)
-                            .encode(color.rgb8, w as u16, h as u16, jpeg_encoder::ColorType::Rgb)
+                        flexrec_sim::camera::encode_onboard_jpeg(color.rgb8, w, h, &mut jpeg)
                             .map_err(|e| RecorderError::Jpeg {
                                 topic: prefix.clone(),
                                 reason: e.to_string(),

@@ -671,11 +671,11 @@ mod align {
             (offset_s - true_offset_s).abs() < 0.013,
             "offset {offset_s} vs {true_offset_s}"
         );
-        let sub_frame = report["method"] == "sub-frame";
-        if sub_frame {
-            let drift = report["drift_ppm"].as_f64().unwrap();
-            assert!((drift - 320.0).abs() < 20.0, "drift {drift}");
-        }
+        // The screen's sub-frame marker changes at every 240 Hz refresh: every Kinect exposure
+        // (8 ms) spans a change, so the fit is always sub-frame.
+        assert_eq!(report["method"], "sub-frame", "{report}");
+        let drift = report["drift_ppm"].as_f64().unwrap();
+        assert!((drift - 320.0).abs() < 10.0, "drift {drift}");
 
         // Every Kinect colour frame: log time = header stamp = LTC near the truth; raw time kept.
         let truth_by_device = kinect_truth(&truth);
@@ -712,7 +712,7 @@ mod align {
             }
         }
         assert!(checked >= 100, "{checked} Kinect colour frames");
-        let bound_ns = if sub_frame { 2_000_000 } else { 13_000_000 };
+        let bound_ns = 500_000;
         assert!(
             worst_ns < bound_ns,
             "worst Kinect frame error {worst_ns} ns ({})",

@@ -493,7 +493,39 @@ pub const KINECT_EXPOSURE_NS: u64 = 8_000_000;
 /// Default D405 exposure, nanoseconds (the clock model's default, `ClockConfig::d405_exposure_ns`).
 pub const D405_EXPOSURE_NS: u64 = 4_000_000;
 /// Default capture-system exposure, nanoseconds (`ClockConfig::mvs_exposure_ns`).
-pub const CAPTURE_SYSTEM_EXPOSURE_NS: u64 = 2_000_000;
+pub const CAPTURE_SYSTEM_EXPOSURE_NS: u64 = 5_000_000;
+
+/// JPEG quality of the cameras' on-board encoders.
+pub const ONBOARD_JPEG_QUALITY: u8 = 90;
+
+/// Encodes an rgb8 image as the cameras' on-board MJPEG encoders deliver colour (Kinect and
+/// capture system): baseline JPEG at [`ONBOARD_JPEG_QUALITY`], 4:2:2 chroma (16 x 8 pixel MCUs)
+/// and a restart marker after every row of MCUs, as hardware encoders write them so that a
+/// damaged row does not spoil the rest of the frame. (It also lets a reader decode only the rows
+/// it needs.) Appends to `out`.
+pub fn encode_onboard_jpeg(
+    rgb8: &[u8],
+    width: u32,
+    height: u32,
+    out: &mut Vec<u8>,
+) -> Result<(), SimError> {
+    let bad = |message: String| SimError::InvalidConfig {
+        field: "colour image",
+        value: format!("{width}x{height}, {} bytes", rgb8.len()),
+        message,
+    };
+    let (w, h) = (
+        u16::try_from(width).map_err(|_| bad("wider than 65535 px".into()))?,
+        u16::try_from(height).map_err(|_| bad("taller than 65535 px".into()))?,
+    );
+    let mcus_per_row = width.div_ceil(16);
+    let mut encoder = jpeg_encoder::Encoder::new(out, ONBOARD_JPEG_QUALITY);
+    encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::F_2_1);
+    encoder.set_restart_interval(mcus_per_row as u16);
+    encoder
+        .encode(rgb8, w, h, jpeg_encoder::ColorType::Rgb)
+        .map_err(|e| bad(e.to_string()))
+}
 
 /// Offset of the Kinects' eyes from the object rest position (x mirrored for `kinect_1`), metres.
 /// Closer than the layout's placement hint so the sync screen is at least 120 px wide in colour.

@@ -85,7 +85,7 @@ impl Default for ClockConfig {
             robot_drift_ppm: 12.0,
             robot_jitter_ns: 50_000.0,
             d405_exposure_ns: 4_000_000,
-            mvs_exposure_ns: 2_000_000,
+            mvs_exposure_ns: 5_000_000,
         }
     }
 }
@@ -152,7 +152,7 @@ impl ClockConfig {
         self.d405_exposure_ns = v;
         self
     }
-    /// Capture-system exposure. Default 2 ms.
+    /// Capture-system exposure. Default 5 ms (longer than a 240 Hz refresh, so every frame spans a change of the sync screen's marker).
     pub fn mvs_exposure_ns(mut self, v: i64) -> Self {
         self.mvs_exposure_ns = v;
         self

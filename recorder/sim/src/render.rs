@@ -20,7 +20,9 @@ use crate::raster::{
     Cull, NoiseField, ScreenVertex, Texture, fast_floor, mix64, rasterize_triangle, value_noise,
 };
 use crate::scene::{CameraId, SceneLayout, ScreenPlacement, TablePlane};
-use crate::screen::{DisplayedTimecode, ScreenTexture, SyncScreenTiming, Timecode};
+use crate::screen::{
+    DisplayedTimecode, SUBFRAMES_PER_FRAME, ScreenTexture, SyncScreenTiming, Timecode,
+};
 use crate::world::{StickState, World, WorldState};
 
 /// Pixel label: nothing hit.
@@ -119,7 +121,7 @@ impl RenderConfigBuilder {
         self
     }
 
-    /// Timing of the sync screen. Default [`SyncScreenTiming::default`] (60 Hz, 25 ms latency).
+    /// Timing of the sync screen. Default [`SyncScreenTiming::default`] (240 Hz, 23.5 ms latency).
     pub fn screen_timing(mut self, timing: SyncScreenTiming) -> Self {
         self.config.screen_timing = timing;
         self
@@ -761,7 +763,7 @@ struct Scratch {
     shadow_vertices: Vec<Point3<f64>>,
 }
 
-/// Cache of screen textures by displayed timecode frame number.
+/// Cache of screen textures by displayed sub-frame number.
 #[derive(Debug)]
 struct ScreenTextureCache {
     entries: Vec<(i64, u64, ScreenTexture)>,
@@ -769,19 +771,19 @@ struct ScreenTextureCache {
 }
 
 impl ScreenTextureCache {
-    fn get(&mut self, frame_index: i64, w: usize, h: usize) -> usize {
+    fn get(&mut self, subframe_index: i64, w: usize, h: usize) -> usize {
         self.clock += 1;
         if let Some(i) = self
             .entries
             .iter()
-            .position(|e| e.0 == frame_index && e.2.width == w && e.2.height == h)
+            .position(|e| e.0 == subframe_index && e.2.width == w && e.2.height == h)
         {
             self.entries[i].1 = self.clock;
             return i;
         }
         let slot = if self.entries.len() < 8 {
             self.entries
-                .push((frame_index, self.clock, ScreenTexture::new(w, h)));
+                .push((subframe_index, self.clock, ScreenTexture::new(w, h)));
             self.entries.len() - 1
         } else {
             let (i, _) = self
@@ -795,11 +797,13 @@ impl ScreenTextureCache {
             }
             i
         };
-        self.entries[slot].0 = frame_index;
+        self.entries[slot].0 = subframe_index;
         self.entries[slot].1 = self.clock;
-        self.entries[slot]
-            .2
-            .draw(&Timecode::from_frame_index(frame_index));
+        let per_frame = i64::from(SUBFRAMES_PER_FRAME);
+        self.entries[slot].2.draw(
+            &Timecode::from_frame_index(subframe_index.div_euclid(per_frame)),
+            subframe_index.rem_euclid(per_frame) as u8,
+        );
         slot
     }
 }
@@ -1518,7 +1522,7 @@ fn fill_screen(
     let mut n = 0;
     for d in blend {
         if n < slots.len() {
-            slots[n] = (cache.get(d.frame_index, tex_w, tex_h), d.weight as f32);
+            slots[n] = (cache.get(d.subframe_index, tex_w, tex_h), d.weight as f32);
             n += 1;
         } else {
             slots[n - 1].1 += d.weight as f32;

@@ -1,6 +1,13 @@
 //! The sync screen: a monitor showing the running LTC timecode (30 fps, non-drop) in large
-//! seven-segment digits, refreshed at 60 Hz with a display latency, and the exposure arithmetic that
+//! seven-segment digits above a sub-frame marker (a row of eight cells, one lit per eighth of the
+//! timecode frame), refreshed at 240 Hz with a display latency, and the exposure arithmetic that
 //! says which displayed values a camera frame integrates and with which weights.
+//!
+//! Why the marker: a 30 Hz camera looking at a 30 fps timecode sees the same phase of the display
+//! frame after frame, so a short exposure rarely spans a change and the frame is placed only to
+//! within a timecode frame. The marker changes at every refresh of a 240 Hz panel, so an exposure
+//! longer than 4.17 ms always spans at least one change, and the cells' brightness fractions say
+//! where in the exposure it fell.
 //!
 //! Clock: all times are LTC nanoseconds since timecode 00:00:00:00 (`ltc_time_ns`).
 
@@ -11,6 +18,8 @@ use crate::error::SimError;
 const NS_PER_S: i128 = 1_000_000_000;
 /// Timecode frames per second (non-drop).
 pub const TIMECODE_FPS: u32 = 30;
+/// Marker cells per timecode frame: the screen's finest displayed time step is 1/240 s.
+pub const SUBFRAMES_PER_FRAME: u32 = 8;
 const FRAMES_PER_DAY: i64 = 24 * 3600 * TIMECODE_FPS as i64;
 
 /// A 30 fps non-drop SMPTE timecode `HH:MM:SS:FF`.
@@ -82,9 +91,17 @@ pub fn frame_index_at(ltc_time_ns: i64) -> i64 {
     (i128::from(ltc_time_ns) * i128::from(TIMECODE_FPS)).div_euclid(NS_PER_S) as i64
 }
 
+/// Sub-frame number (unwrapped, `frame * 8 + marker cell`) running at `ltc_time_ns`.
+pub fn subframe_index_at(ltc_time_ns: i64) -> i64 {
+    (i128::from(ltc_time_ns) * i128::from(TIMECODE_FPS * SUBFRAMES_PER_FRAME)).div_euclid(NS_PER_S)
+        as i64
+}
+
 /// One displayed value inside an exposure window and the fraction of the exposure it was shown.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DisplayedTimecode {
+    /// Unwrapped sub-frame number shown (`frame_index * 8 + marker cell`).
+    pub subframe_index: i64,
     /// Unwrapped timecode frame number shown.
     pub frame_index: i64,
     /// The timecode shown.
@@ -104,8 +121,8 @@ pub struct SyncScreenTiming {
 impl Default for SyncScreenTiming {
     fn default() -> Self {
         SyncScreenTiming {
-            refresh_hz: 60,
-            latency_ns: 25_000_000,
+            refresh_hz: 240,
+            latency_ns: 23_500_000,
             refresh_phase_ns: 0,
         }
     }
@@ -118,13 +135,14 @@ pub struct SyncScreenTimingBuilder {
 }
 
 impl SyncScreenTimingBuilder {
-    /// Display refresh rate, Hz. Default 60.
+    /// Display refresh rate, Hz. Default 240 (the marker advances at every refresh; at 60 Hz it
+    /// would advance by two cells per refresh).
     pub fn refresh_hz(mut self, hz: u32) -> Self {
         self.timing.refresh_hz = hz;
         self
     }
 
-    /// Display latency: a refresh at time `r` shows the timecode of `r - latency`. Default 25 ms.
+    /// Display latency: a refresh at time `r` shows the timecode of `r - latency`. Default 23.5 ms (a new value first shows at the refresh after it is due).
     pub fn latency_ns(mut self, ns: i64) -> Self {
         self.timing.latency_ns = ns;
         self
@@ -159,7 +177,7 @@ impl SyncScreenTimingBuilder {
 }
 
 impl SyncScreenTiming {
-    /// A builder starting from the defaults (60 Hz, 25 ms latency, phase 0).
+    /// A builder starting from the defaults (240 Hz, 23.5 ms latency, phase 0).
     pub fn builder() -> SyncScreenTimingBuilder {
         SyncScreenTimingBuilder::default()
     }
@@ -193,14 +211,20 @@ impl SyncScreenTiming {
         k
     }
 
-    /// Timecode frame number on the screen during refresh `k`.
-    fn frame_shown_by_refresh(&self, k: i64) -> i64 {
-        frame_index_at(self.refresh_time_ns(k) - self.latency_ns)
+    /// Sub-frame number on the screen during refresh `k`.
+    fn subframe_shown_by_refresh(&self, k: i64) -> i64 {
+        subframe_index_at(self.refresh_time_ns(k) - self.latency_ns)
+    }
+
+    /// Sub-frame number (`frame * 8 + marker cell`) on the screen at `ltc_time_ns`.
+    pub fn displayed_subframe_index(&self, ltc_time_ns: i64) -> i64 {
+        self.subframe_shown_by_refresh(self.last_refresh_index(ltc_time_ns))
     }
 
     /// Timecode frame number on the screen at `ltc_time_ns`.
     pub fn displayed_frame_index(&self, ltc_time_ns: i64) -> i64 {
-        self.frame_shown_by_refresh(self.last_refresh_index(ltc_time_ns))
+        self.displayed_subframe_index(ltc_time_ns)
+            .div_euclid(i64::from(SUBFRAMES_PER_FRAME))
     }
 
     /// The timecode on the screen at `ltc_time_ns`.
@@ -240,11 +264,13 @@ impl SyncScreenTiming {
         let mut seg_start = t0_ns;
         while seg_start < t1_ns {
             let seg_end = self.refresh_time_ns(k + 1).min(t1_ns);
-            let frame = self.frame_shown_by_refresh(k);
+            let sub = self.subframe_shown_by_refresh(k);
+            let frame = sub.div_euclid(i64::from(SUBFRAMES_PER_FRAME));
             let w = (seg_end - seg_start) as f64 / total;
             match out.last_mut() {
-                Some(last) if last.frame_index == frame => last.weight += w,
+                Some(last) if last.subframe_index == sub => last.weight += w,
                 _ => out.push(DisplayedTimecode {
+                    subframe_index: sub,
                     frame_index: frame,
                     timecode: Timecode::from_frame_index(frame),
                     weight: w,
@@ -283,7 +309,7 @@ const SEGMENTS: [u8; 10] = [
     0b110_1111, // 9
 ];
 
-/// Layout of the digits on the display, in texels.
+/// Layout of the digits and the sub-frame marker on the display, in texels.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DigitLayout {
     /// Left edge of each of the 8 digit cells.
@@ -296,11 +322,16 @@ pub struct DigitLayout {
     pub cell_h: usize,
     /// Stroke thickness.
     pub stroke: usize,
+    /// Top edge of the marker row.
+    pub marker_top: usize,
+    /// Height of the marker cells.
+    pub marker_h: usize,
 }
 
 impl DigitLayout {
-    /// The digit layout for a texture of the given size: `HH:MM:SS:FF` centred, filling about 92% of
-    /// the width.
+    /// The layout for a texture of the given size: `HH:MM:SS:FF` filling about 92% of the width,
+    /// the marker row (as wide as the digits, 0.45 digit heights tall, 0.3 below them) under it,
+    /// the two centred together.
     pub fn for_texture(width: usize, height: usize) -> Self {
         // Units: a digit cell is 1.0 wide, a colon cell 0.45, gaps 0.18 between cells.
         let gap = 0.18;
@@ -308,10 +339,12 @@ impl DigitLayout {
         let units = 8.0 + 3.0 * colon + 10.0 * gap;
         let mut cell_w = (width as f64 * 0.92 / units).floor();
         let mut cell_h = (cell_w * 1.75).floor();
-        if cell_h > height as f64 * 0.8 {
-            cell_h = (height as f64 * 0.8).floor();
+        if cell_h * 1.75 > height as f64 * 0.8 {
+            cell_h = (height as f64 * 0.8 / 1.75).floor();
             cell_w = (cell_h / 1.75).floor();
         }
+        let marker_gap = (cell_h * 0.3).floor();
+        let marker_h = (cell_h * 0.45).floor().max(1.0);
         let total = cell_w * units;
         let mut x = (width as f64 - total) / 2.0;
         let mut digit_x = [0usize; 8];
@@ -322,13 +355,28 @@ impl DigitLayout {
                 x += (colon + gap) * cell_w;
             }
         }
+        let top = ((height as f64 - (cell_h + marker_gap + marker_h)) / 2.0).round();
         DigitLayout {
             digit_x,
-            top: ((height as f64 - cell_h) / 2.0).round() as usize,
+            top: top as usize,
             cell_w: cell_w as usize,
             cell_h: cell_h as usize,
             stroke: ((cell_w * 0.2).round() as usize).max(1),
+            marker_top: (top + cell_h + marker_gap) as usize,
+            marker_h: marker_h as usize,
         }
+    }
+
+    /// Rectangle `(x0, y0, x1, y1)` of marker cell `j` (0..8): eight equal cells spanning the
+    /// digits, separated by gaps of a fifth of a cell.
+    pub fn marker_rect(&self, j: usize) -> (usize, usize, usize, usize) {
+        let x0 = self.digit_x[0] as f64;
+        let x1 = (self.digit_x[7] + self.cell_w) as f64;
+        let pitch = (x1 - x0) / SUBFRAMES_PER_FRAME as f64;
+        let gap = pitch * 0.4;
+        let a = (x0 + j as f64 * pitch + gap / 2.0).round() as usize;
+        let b = (x0 + (j + 1) as f64 * pitch - gap / 2.0).round() as usize;
+        (a, self.marker_top, b, self.marker_top + self.marker_h)
     }
 
     /// Rectangles `(x0, y0, x1, y1)` (exclusive ends) of segment `seg` (0 = a .. 6 = g) of digit
@@ -373,8 +421,8 @@ impl ScreenTexture {
         }
     }
 
-    /// Draws `tc` into the texture (clearing it first).
-    pub fn draw(&mut self, tc: &Timecode) {
+    /// Draws `tc` and lights marker cell `subframe` (0..8) (clearing the texture first).
+    pub fn draw(&mut self, tc: &Timecode, subframe: u8) {
         self.texels.fill(0);
         let layout = DigitLayout::for_texture(self.width, self.height);
         for (i, d) in tc.digits().iter().enumerate() {
@@ -389,6 +437,7 @@ impl ScreenTexture {
             self.fill(layout.colon_rect(k, false));
             self.fill(layout.colon_rect(k, true));
         }
+        self.fill(layout.marker_rect(usize::from(subframe) % SUBFRAMES_PER_FRAME as usize));
     }
 
     fn fill(&mut self, (x0, y0, x1, y1): (usize, usize, usize, usize)) {
@@ -428,6 +477,7 @@ mod tests {
     #[test]
     fn display_lags_by_the_latency_and_holds_between_refreshes() {
         let t = SyncScreenTiming::builder()
+            .refresh_hz(60)
             .latency_ns(25_000_000)
             .build()
             .unwrap();
@@ -436,17 +486,51 @@ mod tests {
         assert_eq!(t.last_refresh_index(116_666_665), 6);
         assert_eq!(t.last_refresh_index(116_666_666), 7);
         assert_eq!(t.displayed_frame_index(110_000_000), 2);
-        let zero_latency = SyncScreenTiming::builder().latency_ns(0).build().unwrap();
+        let zero_latency = SyncScreenTiming::builder()
+            .refresh_hz(60)
+            .latency_ns(0)
+            .build()
+            .unwrap();
         assert_eq!(zero_latency.displayed_frame_index(110_000_000), 3);
         assert!(SyncScreenTiming::builder().latency_ns(-1).build().is_err());
+    }
+
+    #[test]
+    fn the_marker_advances_at_every_240_hz_refresh_and_every_kinect_exposure_spans_a_change() {
+        let t = SyncScreenTiming::default();
+        assert_eq!(t.refresh_hz(), 240);
+        // 23.5 ms latency: refresh k (at k / 240 s) renders LTC k / 240 s - 23.5 ms, in sub-frame k - 6.
+        for k in 1_000..1_050 {
+            assert_eq!(t.displayed_subframe_index(t.refresh_time_ns(k)), k - 6);
+            assert_eq!(
+                t.displayed_frame_index(t.refresh_time_ns(k)),
+                (k - 6).div_euclid(8)
+            );
+        }
+        // Any 8 ms window holds two or three values, consecutive sub-frames, weights adding to one.
+        for start in (4_000_000_000i64..4_034_000_000).step_by(370_001) {
+            let b = t.exposure_blend(start, start + 8_000_000).unwrap();
+            assert!((2..=3).contains(&b.len()), "{b:?}");
+            for pair in b.windows(2) {
+                assert_eq!(pair[1].subframe_index, pair[0].subframe_index + 1);
+            }
+            let total: f64 = b.iter().map(|d| d.weight).sum();
+            assert!((total - 1.0).abs() < 1e-12);
+        }
     }
 
     #[test]
     fn drawn_digits_light_exactly_their_segments() {
         let mut tex = ScreenTexture::new(384, 218);
         let tc = Timecode::from_frame_index(((12 * 60 + 34) * 60 + 56) * 30 + 7);
-        tex.draw(&tc);
+        tex.draw(&tc, 5);
         let layout = DigitLayout::for_texture(384, 218);
+        for j in 0..8 {
+            let (x0, y0, x1, y1) = layout.marker_rect(j);
+            assert!(y0 >= layout.top + layout.cell_h && y1 <= 218 && x1 > x0 + 10);
+            let v = tex.texels[((y0 + y1) / 2) * tex.width + (x0 + x1) / 2];
+            assert_eq!(v == 255, j == 5, "marker cell {j}");
+        }
         for (i, d) in tc.digits().iter().enumerate() {
             for seg in 0..7 {
                 let (x0, y0, x1, y1) = layout.segment_rect(i, seg);

@@ -394,36 +394,64 @@ mod cameras {
                 .unwrap();
             assert!(frame.depth.is_none());
             let frame = frame.color.unwrap();
-            assert_eq!(frame.screen_blend.len(), 2, "{id}");
-            let (old, new) = (frame.screen_blend[0], frame.screen_blend[1]);
+            // A 240 Hz screen: the exposure spans the timecode change and possibly one more
+            // refresh (the marker advances at each).
+            let blend = frame.screen_blend;
+            assert!((2..=3).contains(&blend.len()), "{id}: {blend:?}");
+            let old = blend[0];
             assert!(
                 (old.weight - 0.3).abs() < 1e-6,
                 "{id}: old weight {}",
                 old.weight
             );
-            // The last digit (frames units) changes; find a segment lit in exactly one value, and
-            // one lit in both / neither, and check the pixel at its centre.
-            let (od, nd) = (old.timecode.frames % 10, new.timecode.frames % 10);
+            assert_eq!(blend[1].frame_index, old.frame_index + 1, "{id}");
+            for pair in blend.windows(2) {
+                assert_eq!(pair[1].subframe_index, pair[0].subframe_index + 1, "{id}");
+            }
             let w = camera.color.width as usize;
-            let mut checked = 0;
-            for seg in [0usize, 3, 6] {
-                let (x0, y0, x1, y1) = digit_layout.segment_rect(7, seg);
-                let (cu, cv) = (0.5 * (x0 + x1) as f64, 0.5 * (y0 + y1) as f64);
+            let range = f64::from(SCREEN_BRIGHT_DN - SCREEN_DARK_DN);
+            let dn_at = |cu: f64, cv: f64| {
                 let (px, py) = screen_pixel(&layout, &camera, tex_w, tex_h, cu, cv);
                 let idx = py * w + px;
                 assert_eq!(
                     frame.labels[idx], LABEL_SCREEN_DISPLAY,
-                    "{id}: segment pixel is not on the display"
+                    "{id}: probe pixel is not on the display"
                 );
-                let lit = f64::from(u8::from(segment_lit(od, seg))) * old.weight
-                    + f64::from(u8::from(segment_lit(nd, seg))) * new.weight;
-                let expected =
-                    f64::from(SCREEN_DARK_DN) + lit * f64::from(SCREEN_BRIGHT_DN - SCREEN_DARK_DN);
-                let got = f64::from(frame.rgb8[3 * idx]);
+                f64::from(frame.rgb8[3 * idx])
+            };
+            // Each marker cell integrates the weight of the values that light it.
+            for j in 0..8usize {
+                let (x0, y0, x1, y1) = digit_layout.marker_rect(j);
+                let lit: f64 = blend
+                    .iter()
+                    .filter(|d| d.subframe_index.rem_euclid(8) as usize == j)
+                    .map(|d| d.weight)
+                    .sum();
+                let expected = f64::from(SCREEN_DARK_DN) + lit * range;
+                let got = dn_at(0.5 * (x0 + x1) as f64, 0.5 * (y0 + y1) as f64);
+                assert!(
+                    (got - expected).abs() <= 0.06 * range,
+                    "{id}: marker cell {j}: DN {got}, expected {expected:.1}"
+                );
+            }
+            // The last digit (frames units) changes; check segments lit in one value only, in
+            // both or in neither at their centres.
+            let mut checked = 0;
+            for seg in [0usize, 3, 6] {
+                let (x0, y0, x1, y1) = digit_layout.segment_rect(7, seg);
+                let (cu, cv) = (0.5 * (x0 + x1) as f64, 0.5 * (y0 + y1) as f64);
+                let lit: f64 = blend
+                    .iter()
+                    .map(|d| {
+                        f64::from(u8::from(segment_lit(d.timecode.frames % 10, seg))) * d.weight
+                    })
+                    .sum();
+                let expected = f64::from(SCREEN_DARK_DN) + lit * range;
+                let got = dn_at(cu, cv);
                 // Horizontal strokes are only a few pixels thick: allow a little edge coverage.
                 assert!(
-                    (got - expected).abs() <= 0.12 * f64::from(SCREEN_BRIGHT_DN - SCREEN_DARK_DN),
-                    "{id}: segment {seg} ({od}->{nd}): DN {got}, expected {expected:.1}"
+                    (got - expected).abs() <= 0.12 * range,
+                    "{id}: segment {seg}: DN {got}, expected {expected:.1} ({blend:?})"
                 );
                 checked += 1;
             }

@@ -1,14 +1,18 @@
 //! The clock fit: Kinect PC clock against LTC from the decoded screen values.
 //!
 //! Model (the lab convention): `t_kinect = t_ltc + offset + drift * (t_ltc - t0)`, with `t0` the
-//! session's first LTC instant. The screen switches from value `A` to `A + 1` at LTC
-//! `(A + 1) / 30 s + D` (`D` the display-to-capture delay, calibrated from the LTC-locked
-//! capture-system cameras); a frame of exposure `E` whose mid-exposure is `m` and that shows the
-//! new value for a fraction `w` of its exposure has `m = (A + 1) / 30 s + D + E (w - 0.5)`.
-//! Frames that show one value only say that the change was outside their exposure.
+//! session's first LTC instant. The screen's sub-frame marker switches to sub-frame `s` (eighths
+//! of a timecode frame) at LTC `s / 240 s + D` (`D` the display-to-capture delay, calibrated from
+//! the LTC-locked capture-system cameras). A frame of exposure `E` whose mid-exposure is `m` sees
+//! value `s0 + i` replace `s0 + i - 1` after a fraction `c_i` of its exposure (the summed marker
+//! weights before it), so `m = (s0 + i) / 240 s + D - E c_i + E / 2` for every change it spans.
+//! `E` itself is measured where a frame spans two changes: the value between them shows for
+//! `1/240 s / E` of the exposure. Without a readable marker, the digits alone give the same
+//! relation on the 30 fps grid for frames that straddle a timecode change, and single-value
+//! frames only say that the change was outside their exposure (the frame-level baseline).
 //!
 //! Fit: consensus on the integer frame grid (RANSAC over all readings, tolerant of whole-frame
-//! and whole-second misreads), then least squares on the blended inliers with MAD rejection, a
+//! and whole-second misreads), then least squares on the sub-frame inliers with MAD rejection, a
 //! curvature test (quadratic term), and a bootstrap for the uncertainties.
 
 use rand::{Rng, SeedableRng};
@@ -16,7 +20,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::AlignError;
-use super::screen::{DecodedTimecode, FRAMES_PER_DAY, SCREEN_FPS};
+use super::screen::{
+    DecodedTimecode, FRAMES_PER_DAY, SCREEN_FPS, SUBFRAMES_PER_DAY, SUBFRAMES_PER_FRAME,
+    SubframeReading,
+};
 
 /// Blend fractions closer than this to 0 or 1 count as a single displayed value.
 const BLEND_EDGE: f64 = 0.05;
@@ -50,7 +57,7 @@ impl Default for FitOptions {
     fn default() -> Self {
         FitOptions {
             kinect_exposure_ns: 8e6,
-            capture_exposure_ns: 2e6,
+            capture_exposure_ns: 5e6,
             use_blends: true,
             bootstrap_rounds: 200,
             seed: 1,
@@ -59,12 +66,14 @@ impl Default for FitOptions {
 }
 
 impl FitOptions {
-    /// Kinect colour exposure time (the camera setting), ns. Default 8 ms.
+    /// Kinect colour exposure time (the camera setting), ns, used when too few frames span two
+    /// marker changes to measure it. Default 8 ms.
     pub fn kinect_exposure_ns(mut self, ns: f64) -> Self {
         self.kinect_exposure_ns = ns;
         self
     }
-    /// Capture-system exposure time (the camera setting), ns. Default 2 ms.
+    /// Capture-system exposure time (the camera setting), ns, used when too few frames span two
+    /// marker changes to measure it. Default 5 ms.
     pub fn capture_exposure_ns(mut self, ns: f64) -> Self {
         self.capture_exposure_ns = ns;
         self
@@ -96,8 +105,11 @@ pub struct DisplayDelay {
     pub sigma_ns: f64,
     /// Capture-system frames used.
     pub frames_used: usize,
-    /// `blended` (sub-frame) or `interval` (only single-value frames).
+    /// `marker` (sub-frame marker), `blended` (digit blends) or `interval` (only single-value
+    /// frames).
     pub method: String,
+    /// Capture-system exposure used, ns (measured from the marker when possible).
+    pub exposure_ns: f64,
 }
 
 /// One Kinect frame's place in the fit (for the report).
@@ -140,8 +152,10 @@ pub struct ClockFit {
     pub frames_used: usize,
     /// Decoded Kinect frames offered.
     pub frames_decoded: usize,
-    /// `sub-frame` (blended frames) or `frame-interval` (single-value frames only).
+    /// `sub-frame` (marker or blended frames) or `frame-interval` (single-value frames only).
     pub method: String,
+    /// Kinect colour exposure used, ns (measured from the marker when possible).
+    pub exposure_ns: f64,
     /// t statistic of a quadratic term (|t| > 5 indicates curvature the linear model misses).
     pub curvature_t: f64,
     /// The display delay used.
@@ -172,6 +186,60 @@ fn frame_start_since(frame: i64, t0_ns: i64) -> f64 {
 }
 
 const FRAME_NS: f64 = 1e9 / SCREEN_FPS as f64;
+const SUBFRAME_NS: f64 = FRAME_NS / SUBFRAMES_PER_FRAME as f64;
+
+/// Whole sub-frame nearest the clock reading, unwrapping the day.
+fn unwrap_subframe(sub_mod_day: i64, stamp_ns: i64) -> i64 {
+    let per_s = i128::from(SCREEN_FPS * SUBFRAMES_PER_FRAME);
+    let approx = (i128::from(stamp_ns) * per_s / 1_000_000_000) as i64;
+    let k = ((approx - sub_mod_day) as f64 / SUBFRAMES_PER_DAY as f64).round() as i64;
+    sub_mod_day + k * SUBFRAMES_PER_DAY
+}
+
+/// LTC start of sub-frame `s`, ns since `t0`.
+fn subframe_start_since(s: i64, t0_ns: i64) -> f64 {
+    let per_s = i128::from(SCREEN_FPS * SUBFRAMES_PER_FRAME);
+    let num = i128::from(s) * 1_000_000_000 - per_s * i128::from(t0_ns);
+    num as f64 / per_s as f64
+}
+
+/// Frames whose marker reading spans two changes give the exposure: the value between them
+/// shows for one sub-frame. The median over at least 10 such frames, else `default_ns`.
+fn measured_exposure(obs: &[Observation], default_ns: f64) -> f64 {
+    let e: Vec<f64> = obs
+        .iter()
+        .filter_map(|o| o.decoded.subframe)
+        .filter(|sf| sf.count == 3 && (0.2..0.98).contains(&sf.weights[1]))
+        .map(|sf| SUBFRAME_NS / sf.weights[1])
+        .collect();
+    if e.len() >= 10 {
+        median(&e)
+    } else {
+        default_ns
+    }
+}
+
+/// The mid-exposure a marker reading implies, ns since `t0`: the exposure start fitted to the
+/// cells ([`SubframeReading::exposure_start_ns`]) after the first lit value appeared at
+/// `start(s0) + D`, plus half the exposure. `None` unless the exposure spans a change.
+fn marker_mid_exposure(
+    sf: &SubframeReading,
+    stamp_ns: i64,
+    t0_ns: i64,
+    delay_ns: f64,
+    exposure_ns: f64,
+) -> Option<f64> {
+    if sf.count < 2 {
+        return None;
+    }
+    let s0 = unwrap_subframe(sf.first_subframe_index, stamp_ns);
+    Some(
+        subframe_start_since(s0, t0_ns)
+            + delay_ns
+            + sf.exposure_start_ns(SUBFRAME_NS, exposure_ns)
+            + exposure_ns / 2.0,
+    )
+}
 
 /// Calibrates `D` from capture-system frames (stamps are LTC).
 pub fn display_delay(
@@ -182,7 +250,32 @@ pub fn display_delay(
     if obs.is_empty() {
         return Err(AlignError::NoCaptureSystemFrames);
     }
-    let e = options.capture_exposure_ns;
+    let e = if options.use_blends {
+        measured_exposure(obs, options.capture_exposure_ns)
+    } else {
+        options.capture_exposure_ns
+    };
+    if options.use_blends {
+        // Sub-frame marker: each frame's mid-exposure (its LTC stamp) against the changes it saw.
+        let marked: Vec<f64> = obs
+            .iter()
+            .filter_map(|o| {
+                let sf = o.decoded.subframe?;
+                let m = (o.stamp_ns - t0_ns) as f64;
+                Some(m - marker_mid_exposure(&sf, o.stamp_ns, t0_ns, 0.0, e)?)
+            })
+            .collect();
+        if marked.len() >= 3 {
+            let (mean, sigma, n) = robust_mean(&marked);
+            return Ok(DisplayDelay {
+                delay_ns: mean,
+                sigma_ns: sigma,
+                frames_used: n,
+                method: "marker".into(),
+                exposure_ns: e,
+            });
+        }
+    }
     let mut blended = Vec::new();
     let mut lo = Vec::new();
     let mut hi = Vec::new();
@@ -212,6 +305,7 @@ pub fn display_delay(
             sigma_ns: sigma,
             frames_used: n,
             method: "blended".into(),
+            exposure_ns: e,
         });
     }
     if lo.len() < 3 {
@@ -221,12 +315,32 @@ pub fn display_delay(
             found: lo.len() + blended.len(),
         });
     }
-    // Robust intersection: ignore the 2% most extreme bounds (misreads).
-    lo.sort_by(f64::total_cmp);
-    hi.sort_by(f64::total_cmp);
-    let k = lo.len() / 50;
-    let (l, h) = (lo[lo.len() - 1 - k], hi[k]);
-    if l > h + 1e6 {
+    // Robust intersection: the delay most frames' ranges agree on (misread frames give ranges
+    // far away), then the intersection of the ranges that contain it.
+    let mut events: Vec<(f64, i32)> = lo
+        .iter()
+        .zip(&hi)
+        .flat_map(|(&a, &b)| [(a.min(b), 1), (a.max(b), -1)])
+        .collect();
+    events.sort_by(|x, y| x.0.total_cmp(&y.0).then(y.1.cmp(&x.1)));
+    let (mut depth, mut best, mut at) = (0i32, 0i32, 0.0f64);
+    for (x, d) in &events {
+        depth += d;
+        if depth > best {
+            (best, at) = (depth, *x);
+        }
+    }
+    let agreeing: Vec<(f64, f64)> = lo
+        .iter()
+        .zip(&hi)
+        .map(|(&a, &b)| (a.min(b), a.max(b)))
+        .filter(|(a, b)| *a <= at && at <= *b)
+        .collect();
+    let l = agreeing.iter().map(|r| r.0).fold(f64::MIN, f64::max);
+    let h = agreeing.iter().map(|r| r.1).fold(f64::MAX, f64::min);
+    // A change at the very edge of an exposure may be read on either side of it: bounds may
+    // cross by up to one exposure; beyond that the frames contradict each other.
+    if l > h + e + 1e6 {
         return Err(AlignError::Inconsistent {
             reason: format!(
                 "capture-system frames disagree on the display delay ({:.2} ms > {:.2} ms)",
@@ -237,9 +351,10 @@ pub fn display_delay(
     }
     Ok(DisplayDelay {
         delay_ns: 0.5 * (l + h),
-        sigma_ns: (0.5 * (h - l)).abs() / 3f64.sqrt(),
+        sigma_ns: (0.5 * (h - l)).abs().max(0.5 * e) / 3f64.sqrt(),
         frames_used: lo.len(),
         method: "interval".into(),
+        exposure_ns: e,
     })
 }
 
@@ -344,6 +459,8 @@ struct Point {
     x: f64,
     r: f64,
     blended: bool,
+    /// Placed by the sub-frame marker (not by a digit blend).
+    marker: bool,
     /// Allowed range of y (single-value frames), ns since t0.
     y_lo: f64,
     y_hi: f64,
@@ -364,13 +481,34 @@ pub fn fit_clock(
             found: kinect.len(),
         });
     }
-    let e = options.kinect_exposure_ns;
+    let e = if options.use_blends {
+        measured_exposure(kinect, options.kinect_exposure_ns)
+    } else {
+        options.kinect_exposure_ns
+    };
     let d = delay.delay_ns;
     let pts: Vec<Point> = kinect
         .iter()
         .map(|o| {
             let frame = unwrap_frame(o.decoded.frame_index, o.stamp_ns);
             let tau = (o.stamp_ns - t0_ns) as f64;
+            if options.use_blends
+                && let Some(y) = o
+                    .decoded
+                    .subframe
+                    .and_then(|sf| marker_mid_exposure(&sf, o.stamp_ns, t0_ns, d, e))
+            {
+                return Point {
+                    camera: o.camera,
+                    x: y,
+                    r: tau - y,
+                    blended: true,
+                    marker: true,
+                    y_lo: y,
+                    y_hi: y,
+                    tau,
+                };
+            }
             let (a, w) = if o.decoded.blend >= 1.0 - BLEND_EDGE {
                 (frame + 1, 0.0)
             } else {
@@ -389,6 +527,7 @@ pub fn fit_clock(
                 x: y,
                 r: tau - y,
                 blended,
+                marker: false,
                 y_lo,
                 y_hi,
                 tau,
@@ -504,10 +643,14 @@ pub fn fit_clock(
         };
         offset = ab.0;
         drift = ab.1;
-        // Beyond the bootstrap's random part: blend fractions carry a systematic error of about
-        // 1.5% of the exposure (blur, JPEG, near-edge blends) that can vary across the span of
-        // the blended frames, and the delay's uncertainty moves every frame alike.
-        let sys_ns = 0.015 * e;
+        // Beyond the bootstrap's random part: digit blend fractions carry a systematic error of
+        // about 1.5% of the exposure (blur, JPEG, near-edge blends), marker readings about 0.2%
+        // (measured by `flexrec bench align` against the simulator's truth: per-phase biases
+        // within 10 us at 8 ms), which can vary across the span of the frames; the delay's
+        // uncertainty moves every frame alike.
+        let marker_share =
+            keep.iter().filter(|&&i| pts[i].marker).count() as f64 / keep.len().max(1) as f64;
+        let sys_ns = (0.002 * marker_share + 0.015 * (1.0 - marker_share)) * e;
         let blended_span =
             x.iter().copied().fold(f64::MIN, f64::max) - x.iter().copied().fold(f64::MAX, f64::min);
         off_sigma = (sd(&offs).powi(2) + delay.sigma_ns.powi(2) + sys_ns.powi(2)).sqrt();
@@ -592,6 +735,7 @@ pub fn fit_clock(
         frames_used: used,
         frames_decoded: pts.len(),
         method: method.into(),
+        exposure_ns: e,
         curvature_t: curv,
         display_delay: delay,
         residuals,
@@ -627,6 +771,7 @@ mod tests {
                 blend: w,
                 residual_rms: 0.01,
                 confidence: 1.0,
+                subframe: None,
             }
         };
         let mvs = (0..120)
@@ -635,7 +780,7 @@ mod tests {
                 Observation {
                     camera: 2,
                     stamp_ns: t0 + m as i64,
-                    decoded: observe(m, 2e6),
+                    decoded: observe(m, 5e6),
                 }
             })
             .collect();
@@ -692,6 +837,112 @@ mod tests {
             );
             assert!(fit.inlier_share < 0.97, "misreads must be rejected");
         }
+    }
+
+    /// A marker reading from the model: overlaps of the exposure with each sub-frame's display
+    /// interval `[s P + D, (s + 1) P + D)`, plus cell noise.
+    fn marker_reading(
+        m_ns: f64,
+        exposure: f64,
+        delay_ns: f64,
+        t0: i64,
+        noise: &mut impl FnMut() -> f64,
+    ) -> SubframeReading {
+        let start = m_ns - exposure / 2.0;
+        let per_s = (SCREEN_FPS * SUBFRAMES_PER_FRAME) as f64;
+        let abs_start_s = t0 as f64 * 1e-9 + (start - delay_ns) * 1e-9;
+        let s_first = (abs_start_s * per_s).floor() as i64;
+        let mut cells = [0.0f64; 8];
+        let mut weights = [0.0f64; 8];
+        let mut count = 0;
+        for k in 0..4i64 {
+            let s = s_first + k;
+            let a = subframe_start_since(s, t0) + delay_ns;
+            let b = a + SUBFRAME_NS;
+            let w = ((b.min(start + exposure) - a.max(start)).max(0.0)) / exposure;
+            if w > 0.0 {
+                cells[s.rem_euclid(8) as usize] += w;
+                weights[count] = w;
+                count += 1;
+            }
+        }
+        for c in &mut cells {
+            *c += noise();
+        }
+        let first = s_first;
+        SubframeReading {
+            first_subframe_index: first.rem_euclid(SUBFRAMES_PER_DAY),
+            first_cell: first.rem_euclid(8) as usize,
+            weights,
+            count,
+            cells,
+        }
+    }
+
+    #[test]
+    fn the_marker_places_every_frame_to_tens_of_microseconds_and_measures_the_exposure() {
+        let t0: i64 = 1_750_000_000_000_000_000;
+        let (offset, drift, delay) = (-3.1e9, -220e-6, 27_300_000.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut noise = || rng.random_range(-0.004..0.004);
+        let obs = |m: f64, e: f64, stamp: i64, cam: usize, noise: &mut dyn FnMut() -> f64| {
+            let mut n = || noise();
+            let sf = marker_reading(m, e, delay, t0, &mut n);
+            let frame = sf.first_subframe_index.div_euclid(8);
+            Observation {
+                camera: cam,
+                stamp_ns: stamp,
+                decoded: DecodedTimecode {
+                    frame_index: frame,
+                    blend: 0.0,
+                    residual_rms: 0.01,
+                    confidence: 1.0,
+                    subframe: Some(sf),
+                },
+            }
+        };
+        let mvs: Vec<Observation> = (0..240)
+            .map(|k| {
+                let m = k as f64 * FRAME_NS + 1_234_567.0;
+                obs(m, 5e6, t0 + m as i64, 2, &mut noise)
+            })
+            .collect();
+        let mut kin: Vec<Observation> = (0..480)
+            .map(|k| {
+                let tau = offset + 17e6 + (k / 2) as f64 * FRAME_NS + (k % 2) as f64 * 160_000.0;
+                let m = (tau - offset) / (1.0 + drift);
+                obs(m, 8e6, t0 + tau as i64, k % 2, &mut noise)
+            })
+            .collect();
+        // Misread seconds.
+        for o in kin.iter_mut().step_by(23) {
+            if let Some(sf) = &mut o.decoded.subframe {
+                sf.first_subframe_index += 30 * 8;
+            }
+        }
+        let opts = FitOptions::default().kinect_exposure_ns(6e6);
+        let d = display_delay(&mvs, t0, &opts).unwrap();
+        assert_eq!(d.method, "marker");
+        assert!((d.delay_ns - delay).abs() < 10_000.0, "{d:?}");
+        let fit = fit_clock(&kin, d.clone(), t0, &opts).unwrap();
+        assert!(
+            (fit.exposure_ns - 8e6).abs() < 0.01 * 8e6,
+            "exposure {} measured, not the 6 ms option",
+            fit.exposure_ns
+        );
+        assert!(
+            (fit.offset_ns - offset).abs() < 20_000.0,
+            "{}",
+            fit.offset_ns
+        );
+        assert!((fit.drift_ppm + 220.0).abs() < 5.0, "{}", fit.drift_ppm);
+        assert!((fit.offset_ns - offset).abs() < 2.0 * fit.offset_sigma_ns);
+        assert!(fit.inlier_share < 0.97, "misreads rejected");
+        let frame_level = fit_clock(&kin, d, t0, &opts.use_blends(false)).unwrap();
+        assert!(
+            (frame_level.offset_ns - offset).abs() > (fit.offset_ns - offset).abs(),
+            "the marker beats the digits alone"
+        );
     }
 
     #[test]

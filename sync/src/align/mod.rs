@@ -6,6 +6,7 @@
 //! copy of the file with the Kinect messages on the LTC timebase.
 
 pub mod fit;
+pub mod jpeg_rows;
 pub mod report;
 pub mod rewrite;
 pub mod screen;
@@ -209,6 +210,7 @@ pub struct CameraReader {
     probe: ScreenProbe,
     scale_denom: u32,
     full: Vec<u8>,
+    band: Vec<u8>,
     luma: Vec<u8>,
 }
 
@@ -240,22 +242,39 @@ impl CameraReader {
             probe,
             scale_denom,
             full: Vec::new(),
+            band: Vec::new(),
             luma: Vec::new(),
         })
     }
 
-    /// Decodes the JPEG's luminance and reads the screen.
+    /// Decodes the JPEG's luminance and reads the screen. When the JPEG has a restart marker at
+    /// the end of every MCU row, only the band of rows holding the screen is decoded
+    /// ([`jpeg_rows::band`]); otherwise the whole image.
     pub fn read_jpeg(&mut self, jpeg: &[u8]) -> Result<ScreenReading, String> {
         use zune_jpeg::zune_core::colorspace::ColorSpace;
         use zune_jpeg::zune_core::options::DecoderOptions;
+        let s = self.scale_denom as usize;
+        let (r0, r1) = self.probe.row_span();
+        let band = jpeg_rows::band(jpeg, r0 * s, (r1 + 1) * s + s);
+        let (data, first_row): (&[u8], usize) = match &band {
+            Some(b) => (&b.jpeg, b.first_row),
+            None => (jpeg, 0),
+        };
         let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::Luma);
-        let mut dec = zune_jpeg::JpegDecoder::new_with_options(std::io::Cursor::new(jpeg), opts);
+        let mut dec = zune_jpeg::JpegDecoder::new_with_options(std::io::Cursor::new(data), opts);
         dec.decode_headers().map_err(|e| e.to_string())?;
         let info = dec.info().ok_or("no image header")?;
-        let (w, h) = (usize::from(info.width), usize::from(info.height));
+        let (w, rows) = (usize::from(info.width), usize::from(info.height));
+        let h = band.as_ref().map_or(rows, |b| b.height);
         let size = dec.output_buffer_size().ok_or("no output size")?;
-        self.full.resize(size, 0);
-        dec.decode_into(&mut self.full).map_err(|e| e.to_string())?;
+        if size < w * rows {
+            return Err(format!("decoder output {size} bytes for {w}x{rows}"));
+        }
+        self.band.resize(size, 0);
+        dec.decode_into(&mut self.band).map_err(|e| e.to_string())?;
+        self.full.resize(w * h, 0);
+        self.full[first_row * w..(first_row + rows) * w].copy_from_slice(&self.band[..w * rows]);
+        let size = w * h;
         let s = self.scale_denom as usize;
         let (pw, ph) = self.probe.image_size();
         if w.div_ceil(s) != pw || h.div_ceil(s) != ph || size < w * h {

@@ -1,6 +1,9 @@
-//! Reading the sync screen: where its digits fall in a camera image (from the calibration) and
-//! a seven-segment reader that decodes `HH:MM:SS:FF`, including frames whose exposure straddles a
-//! display change (two values blended in proportion).
+//! Reading the sync screen: where its digits and its sub-frame marker fall in a camera image
+//! (from the calibration), a seven-segment reader that decodes `HH:MM:SS:FF`, including frames
+//! whose exposure straddles a display change (two values blended in proportion), and the marker
+//! reader: eight cells under the digits, one lit per eighth of the timecode frame (the screen's
+//! 240 Hz refresh), whose brightness fractions say how long each sub-frame was shown during the
+//! exposure.
 //!
 //! The reader is hand-written: the lab's screen has a fixed, known seven-segment layout, so the
 //! segment positions are projected from the calibration and each segment's brightness is measured
@@ -15,6 +18,10 @@ pub const SCREEN_TEXTURE_WIDTH: usize = 384;
 pub const SCREEN_FPS: i64 = 30;
 /// Timecode frames in a day.
 pub const FRAMES_PER_DAY: i64 = 24 * 3600 * SCREEN_FPS;
+/// Marker cells (sub-frames) per timecode frame.
+pub const SUBFRAMES_PER_FRAME: i64 = 8;
+/// Sub-frames in a day.
+pub const SUBFRAMES_PER_DAY: i64 = FRAMES_PER_DAY * SUBFRAMES_PER_FRAME;
 
 /// Seven-segment bits per digit (a b c d e f g = bits 0..6).
 const SEGMENTS: [u8; 10] = [
@@ -82,6 +89,8 @@ struct DigitLayout {
     cell_w: f64,
     cell_h: f64,
     stroke: f64,
+    marker_top: f64,
+    marker_h: f64,
 }
 
 impl DigitLayout {
@@ -91,10 +100,12 @@ impl DigitLayout {
         let units = 8.0 + 3.0 * colon + 10.0 * gap;
         let mut cell_w = (width as f64 * 0.92 / units).floor();
         let mut cell_h = (cell_w * 1.75).floor();
-        if cell_h > height as f64 * 0.8 {
-            cell_h = (height as f64 * 0.8).floor();
+        if cell_h * 1.75 > height as f64 * 0.8 {
+            cell_h = (height as f64 * 0.8 / 1.75).floor();
             cell_w = (cell_h / 1.75).floor();
         }
+        let marker_gap = (cell_h * 0.3).floor();
+        let marker_h = (cell_h * 0.45).floor().max(1.0);
         let total = cell_w * units;
         let mut x = (width as f64 - total) / 2.0;
         let mut digit_x = [0.0; 8];
@@ -105,13 +116,30 @@ impl DigitLayout {
                 x += (colon + gap) * cell_w;
             }
         }
+        let top = ((height as f64 - (cell_h + marker_gap + marker_h)) / 2.0).round();
         DigitLayout {
             digit_x,
-            top: ((height as f64 - cell_h) / 2.0).round(),
+            top,
             cell_w,
             cell_h,
             stroke: (cell_w * 0.2).round().max(1.0),
+            marker_top: top + cell_h + marker_gap,
+            marker_h,
         }
+    }
+
+    /// `(x0, y0, x1, y1)` of marker cell `j` (0..8).
+    fn marker_rect(&self, j: usize) -> [f64; 4] {
+        let x0 = self.digit_x[0];
+        let x1 = self.digit_x[7] + self.cell_w;
+        let pitch = (x1 - x0) / SUBFRAMES_PER_FRAME as f64;
+        let gap = pitch * 0.4;
+        [
+            (x0 + j as f64 * pitch + gap / 2.0).round(),
+            self.marker_top,
+            (x0 + (j + 1) as f64 * pitch - gap / 2.0).round(),
+            self.marker_top + self.marker_h,
+        ]
     }
 
     /// `(x0, y0, x1, y1)` of segment `seg` of digit `i`.
@@ -236,6 +264,8 @@ pub struct ScreenProbe {
     dark: Vec<Vec<[f32; 2]>>,
     /// Sample positions of the always-lit colon dots.
     bright: Vec<Vec<[f32; 2]>>,
+    /// Sample positions of the eight marker cells.
+    marker: Vec<Vec<[f32; 2]>>,
     /// Decoded image size the positions refer to.
     width: usize,
     height: usize,
@@ -284,7 +314,12 @@ impl ScreenProbe {
         // Samples on a grid inside the rectangle, away from its anti-aliased edges.
         let samples = |r: [f64; 4], inset: f64, n_long: usize| -> Option<Vec<[f32; 2]>> {
             let (w, h) = (r[2] - r[0], r[3] - r[1]);
-            let (nx, ny) = if w >= h { (n_long, 2) } else { (2, n_long) };
+            let n_short = if w.min(h) >= 20.0 { 3 } else { 2 };
+            let (nx, ny) = if w >= h {
+                (n_long, n_short)
+            } else {
+                (n_short, n_long)
+            };
             let mut out = Vec::with_capacity(nx * ny);
             for iy in 0..ny {
                 for ix in 0..nx {
@@ -315,6 +350,9 @@ impl ScreenProbe {
                 bright.push(samples(layout.colon_rect(k, lower), 0.35, 2).ok_or_else(outside)?);
             }
         }
+        let marker = (0..SUBFRAMES_PER_FRAME as usize)
+            .map(|j| samples(layout.marker_rect(j), 0.25, 4).ok_or_else(outside))
+            .collect::<Result<Vec<_>, _>>()?;
         let a = camera.project_world(tl).ok_or_else(outside)?;
         let b = camera.project_world(tr).ok_or_else(outside)?;
         let screen_width_px = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
@@ -322,6 +360,7 @@ impl ScreenProbe {
             segments,
             dark,
             bright,
+            marker,
             width,
             height,
             screen_width_px,
@@ -341,6 +380,7 @@ impl ScreenProbe {
             .iter()
             .chain(&self.dark)
             .chain(&self.bright)
+            .chain(&self.marker)
             .flatten();
         let (mut lo, mut hi) = (f32::MAX, 0.0f32);
         for p in all {
@@ -400,13 +440,141 @@ impl ScreenProbe {
                 reason: "segment brightness out of range",
             };
         }
-        match decode_segments(&f) {
-            Some(d) => ScreenReading::Read(d),
-            None => ScreenReading::Unreadable {
+        let Some(mut d) = decode_segments(&f) else {
+            return ScreenReading::Unreadable {
                 reason: "segments match no timecode",
-            },
+            };
+        };
+        let mut cells = [0.0f64; SUBFRAMES_PER_FRAME as usize];
+        for (c, m) in cells.iter_mut().zip(&self.marker) {
+            *c = f64::from(norm(mean(m)));
         }
+        d.subframe = decode_marker(&cells, d.frame_index as f64 + d.blend);
+        ScreenReading::Read(d)
     }
+}
+
+/// What the marker showed during an exposure: `count` consecutive sub-frames starting at
+/// `first_subframe_index` clearly lit, shown for the fractions `weights[..count]` of the exposure.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SubframeReading {
+    /// Sub-frames since midnight (wrapped at 24 h) of the first clearly lit value.
+    pub first_subframe_index: i64,
+    /// Marker cell of that value.
+    pub first_cell: usize,
+    /// Fractions of the exposure each clearly lit value was shown, in display order.
+    pub weights: [f64; SUBFRAMES_PER_FRAME as usize],
+    /// Number of clearly lit values.
+    pub count: usize,
+    /// All eight cells' brightness as fractions of the exposure (sum 1; unlit cells carry
+    /// noise around 0, kept unclipped so that estimates stay unbiased).
+    pub cells: [f64; SUBFRAMES_PER_FRAME as usize],
+}
+
+impl SubframeReading {
+    /// Start of the exposure, ns after the first clearly lit value appeared on the screen, for a
+    /// screen stepping every `subframe_ns` and an exposure of `exposure_ns`: the least-squares
+    /// fit of the eight cells' brightness to the overlaps of the exposure with each value's
+    /// display interval. Faint neighbours (values shown for a sliver of the exposure) count with
+    /// their measured brightness, not cut off at a threshold.
+    pub fn exposure_start_ns(&self, subframe_ns: f64, exposure_ns: f64) -> f64 {
+        let n = SUBFRAMES_PER_FRAME;
+        let ks: Vec<(i64, usize)> = (-1..=self.count as i64)
+            .map(|k| (k, (self.first_cell as i64 + k).rem_euclid(n) as usize))
+            .collect();
+        let cost = |u: f64| -> f64 {
+            let mut model = [0.0f64; SUBFRAMES_PER_FRAME as usize];
+            for &(k, cell) in &ks {
+                let (a, b) = (k as f64 * subframe_ns, (k + 1) as f64 * subframe_ns);
+                let overlap = (b.min(u + exposure_ns) - a.max(u)).max(0.0);
+                model[cell] += overlap / exposure_ns;
+            }
+            model
+                .iter()
+                .zip(&self.cells)
+                .map(|(m, c)| (m - c).powi(2))
+                .sum()
+        };
+        // Coarse scan over every start that keeps the lit values inside the exposure, then a
+        // ternary search in the best bracket (the cost is piecewise quadratic and convex there).
+        let (lo, hi) = (-exposure_ns, self.count as f64 * subframe_ns);
+        let step = subframe_ns / 64.0;
+        let mut best = (f64::MAX, lo);
+        let mut u = lo;
+        while u <= hi {
+            let c = cost(u);
+            if c < best.0 {
+                best = (c, u);
+            }
+            u += step;
+        }
+        let (mut a, mut b) = (best.1 - step, best.1 + step);
+        for _ in 0..40 {
+            let (m1, m2) = (a + (b - a) / 3.0, b - (b - a) / 3.0);
+            if cost(m1) <= cost(m2) {
+                b = m2;
+            } else {
+                a = m1;
+            }
+        }
+        0.5 * (a + b)
+    }
+}
+
+/// A marker cell darker than this (of the lit-dark contrast) counts as unlit.
+const MARKER_LIT: f64 = 0.04;
+
+/// Decodes the marker cells (normalised brightness, 0 dark, 1 lit) given the digits' reading
+/// `digits_value` (frame number plus blend): the lit cells must be one cyclic run whose
+/// brightness adds to one lit cell. `None` when they are not (occluded, glare, misread).
+pub fn decode_marker(cells: &[f64; 8], digits_value: f64) -> Option<SubframeReading> {
+    let n = cells.len();
+    if cells.iter().any(|c| !(-0.2..=1.2).contains(c)) {
+        return None;
+    }
+    let lit: Vec<bool> = cells.iter().map(|&c| c > MARKER_LIT).collect();
+    let count = lit.iter().filter(|l| **l).count();
+    if count == 0 || count > n - 1 {
+        return None;
+    }
+    // First lit cell after an unlit one: the run's start.
+    let start = (0..n).find(|&j| lit[j] && !lit[(j + n - 1) % n])?;
+    if (0..count).any(|i| !lit[(start + i) % n]) {
+        return None;
+    }
+    if count + 3 > n {
+        return None;
+    }
+    // The marker's own dark level: the cells away from the run (not its neighbours, which may
+    // hold a sliver of exposure) were dark all through the exposure.
+    let far: Vec<f64> = (count + 1..n - 1).map(|i| cells[(start + i) % n]).collect();
+    let dark = far.iter().sum::<f64>() / far.len() as f64;
+    let cells = cells.map(|c| c - dark);
+    // All eight cells: unlit ones add their noise (zero on average) to the lit cell's level.
+    let total: f64 = cells.iter().sum();
+    if !(0.75..=1.25).contains(&total) {
+        return None;
+    }
+    let normalised = cells.map(|c| c / total);
+    let mut weights = [0.0; 8];
+    for (i, w) in weights.iter_mut().take(count).enumerate() {
+        *w = normalised[(start + i) % n];
+    }
+    // The part after a wrap (cell 7 -> 0) belongs to the next timecode frame: the digits' blend
+    // should be that part's weight; the first value's frame is the digits' value minus it.
+    let after_wrap: f64 = (0..count)
+        .filter(|&i| start + i >= n)
+        .map(|i| weights[i])
+        .sum();
+    let frame = (digits_value - after_wrap).round() as i64;
+    Some(SubframeReading {
+        first_subframe_index: (frame * SUBFRAMES_PER_FRAME + start as i64)
+            .rem_euclid(SUBFRAMES_PER_DAY),
+        first_cell: start,
+        weights,
+        count,
+        cells: normalised,
+    })
 }
 
 /// What one frame shows.
@@ -433,6 +601,8 @@ pub struct DecodedTimecode {
     pub residual_rms: f64,
     /// Confidence 0..=1 from the residual and the margin to the next-best reading.
     pub confidence: f64,
+    /// The sub-frame marker's reading, when it is consistent.
+    pub subframe: Option<SubframeReading>,
 }
 
 /// Largest segment residual RMS accepted as a reading.
@@ -551,6 +721,7 @@ pub fn decode_segments(f: &[f32; SEGMENT_COUNT]) -> Option<DecodedTimecode> {
         blend: w,
         residual_rms: rms,
         confidence,
+        subframe: None,
     })
 }
 
@@ -587,6 +758,38 @@ mod tests {
                 d.blend
             );
         }
+    }
+
+    #[test]
+    fn the_marker_gives_the_sub_frame_across_a_timecode_change_and_rejects_what_no_exposure_shows()
+    {
+        let tc = frame_index_of(10, 20, 30, 29);
+        // Cells 6, 7 of frame ..:29, then cell 0 of the next frame (digits blended by 0.3).
+        let mut cells = [0.0; 8];
+        (cells[6], cells[7], cells[0]) = (0.2, 0.5, 0.3);
+        let sf = decode_marker(&cells, tc as f64 + 0.3).expect("decodes");
+        assert_eq!(sf.first_subframe_index, tc * 8 + 6);
+        assert_eq!((sf.count, sf.first_cell), (3, 6));
+        assert_eq!(&sf.weights[..3], &[0.2, 0.5, 0.3]);
+        // An 8 ms exposure: the value between the two changes shows for 1/240 s, 0.5208 of it;
+        // the exposure started 0.2 x 8 ms before the first change.
+        let p = 1e9 / 240.0;
+        let mut cells = [0.0; 8];
+        (cells[6], cells[7], cells[0]) = (0.2, p / 8e6, 0.8 - p / 8e6);
+        let sf = decode_marker(&cells, tc as f64 + 0.3).expect("decodes");
+        let u = sf.exposure_start_ns(p, 8e6);
+        assert!((u - (p - 0.2 * 8e6)).abs() < 1_000.0, "{u}");
+        // No wrap: the digits' frame itself.
+        let mut cells = [0.0; 8];
+        (cells[2], cells[3]) = (0.6, 0.4);
+        let sf = decode_marker(&cells, tc as f64).unwrap();
+        assert_eq!(sf.first_subframe_index, tc * 8 + 2);
+        // Two separate runs, a dark marker, too much light: not a marker reading.
+        let mut split = [0.0; 8];
+        (split[1], split[4]) = (0.5, 0.5);
+        assert!(decode_marker(&split, tc as f64).is_none());
+        assert!(decode_marker(&[0.0; 8], tc as f64).is_none());
+        assert!(decode_marker(&[0.3; 8], tc as f64).is_none());
     }
 
     #[test]
