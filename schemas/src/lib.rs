@@ -4,10 +4,12 @@
 //! - [`cdr`]: XCDR1 little-endian encoding with the encapsulation header.
 //! - [`registry`]: the `ros2msg` schema text ROS 2 tools expect.
 //! - [`mcap_io`]: the typed MCAP writer and reader, session metadata and attachments.
+//! - [`mcap_chunked`]: the capture writer (chunk compression per channel, off the ingest thread).
 //! - [`summary`]: what `flexrec info` shows about a file.
 
 pub mod cdr;
 mod error;
+pub mod mcap_chunked;
 pub mod mcap_io;
 pub mod msgs;
 pub mod registry;
