@@ -180,23 +180,33 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .quantile_s(0.99)
         .unwrap_or(f64::NAN)
         * 1e3;
+    let c50 = rt.stats.chunk_latency.quantile_s(0.5).unwrap_or(f64::NAN) * 1e3;
+    let c99 = rt.stats.chunk_latency.quantile_s(0.99).unwrap_or(f64::NAN) * 1e3;
     println!(
         "    publish-to-written   p50 {p50:.3} ms, p99 {p99:.3} ms (target p99 <= 2 ms), {} samples",
         rt.stats.latency.count()
     );
     println!(
-        "    publish-to-received  p50 {t50:.3} ms, p99 {t99:.3} ms (the bus alone, before compression)"
+        "      written = the sample's MCAP record is in its open chunk's buffer, copied out of shared memory"
+    );
+    println!(
+        "    publish-to-received  p50 {t50:.3} ms, p99 {t99:.3} ms (the bus alone)"
+    );
+    println!(
+        "    chunk close-to-file  p50 {c50:.3} ms, p99 {c99:.3} ms over {} chunks (compressed by mcap-chunks, handed to the OS; chunks close at 4 MiB or every second)",
+        rt.stats.chunk_latency.count()
     );
 
     // (b) as fast as possible, against the in-process writer
     let (fast, _, _) = run_pass(true, tmp.join("fast.mcap"))?;
-    let bus_s = fast.stats.elapsed_s.max(1e-9);
+    // First sample to last sample in the file (see `ingest_seconds`): not the feeder's linger.
+    let bus_s = fast.stats.ingest_s.max(1e-9);
     let bus_mbps = fast.stats.bytes_written as f64 / bus_s / 1e6;
     let reference = ingest_in_process(
         &payloads,
         args.loops,
         &tmp.join("inprocess.mcap"),
-        flexrec_schemas::mcap_io::WriterOptions::live_capture(),
+        flexrec_recorder::writer::ChunkPolicy::default(),
     )?;
     let dropped_fast: u64 = fast
         .stats
@@ -220,6 +230,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!(
         "    ratio                              {:>8.2}      (target >= 0.9)",
         bus_mbps / reference.mb_per_s()
+    );
+    println!(
+        "    both: the same capture writer, chunk policy (per-class compression, 4 MiB chunks), messages and times;"
+    );
+    println!(
+        "    the ratio is what the bus costs: the feeder process copying into shared memory and the writer's receive path"
     );
     if args.dir.is_none() {
         let _ = std::fs::remove_dir_all(&tmp);

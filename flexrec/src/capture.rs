@@ -39,6 +39,9 @@ pub struct PlanArgs {
     /// Record only the first SECONDS of lab time [default: every sequence to its end].
     #[arg(long, value_name = "SECONDS")]
     pub duration: Option<f64>,
+    /// Internal: per-camera settings as JSON (the session passes its `[cameras]` to devices).
+    #[arg(long, hide = true)]
+    pub camera_settings: Option<String>,
 }
 
 /// The protocol on the command line.
@@ -70,6 +73,17 @@ impl PlanArgs {
         self.duration = self.duration.or(file.duration_s);
         self.kinect_clock_offset = self.kinect_clock_offset.or(file.kinect_clock_offset_s);
         self.kinect_clock_drift_ppm = self.kinect_clock_drift_ppm.or(file.kinect_clock_drift_ppm);
+        Ok(())
+    }
+
+    /// Takes the configuration file's `[cameras]` unless the command line carries settings.
+    pub fn merge_cameras(
+        &mut self,
+        cameras: &std::collections::BTreeMap<String, flexrec_recorder::plan::CameraSettings>,
+    ) -> anyhow::Result<()> {
+        if self.camera_settings.is_none() && !cameras.is_empty() {
+            self.camera_settings = Some(serde_json::to_string(cameras)?);
+        }
         Ok(())
     }
 
@@ -117,8 +131,12 @@ impl PlanArgs {
             );
             plan.max_duration_ns = Some((d * 1e9).round() as i64);
         }
-        // Validate the plan (object name, clocks) before anything starts.
+        if let Some(json) = &self.camera_settings {
+            plan.cameras = serde_json::from_str(json).context("--camera-settings")?;
+        }
+        // Validate the plan (object name, clocks, cameras) before anything starts.
         plan.worlds().with_context(|| format!("object {object}"))?;
+        flexrec_recorder::device::check_camera_settings(&plan)?;
         Ok(plan)
     }
 }
@@ -227,6 +245,7 @@ pub fn session(mut args: SessionArgs) -> anyhow::Result<()> {
         None => flexrec_recorder::config::SessionConfig::default(),
     };
     args.plan.merge(&config.session)?;
+    args.plan.merge_cameras(&config.cameras)?;
     let plan = args.plan.plan()?;
     let out = args.out.unwrap_or_else(|| {
         PathBuf::from(format!(
@@ -259,7 +278,7 @@ pub fn session(mut args: SessionArgs) -> anyhow::Result<()> {
     let options = SessionOptions::new(plan.clone(), &out, exe)
         .truth(args.truth.clone())
         .realtime(!args.fast)
-        .writer_options(config.writer_options())
+        .chunk_policy(config.chunk_policy())
         .devices(config.devices.enabled());
     let out_for_progress = out.clone();
     let report = run_session(&options, &stop, |stats| {

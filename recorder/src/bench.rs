@@ -4,7 +4,9 @@
 use crate::streams::Stream;
 use crate::{RecorderError, Result};
 use flexrec_bus::{BusDomain, IoxTransport, Publisher, SampleTimes, Transport};
-use flexrec_schemas::mcap_io::{McapReader, McapWriter, ReadFilter, WriterOptions};
+use crate::writer::ChunkPolicy;
+use flexrec_schemas::mcap_chunked::ChunkedWriter;
+use flexrec_schemas::mcap_io::{McapReader, ReadFilter};
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -143,17 +145,24 @@ impl IngestReport {
     }
 }
 
-/// Writes `payloads` `loops` times straight into an MCAP writer at `out` (no bus): the reference.
+/// Writes `payloads` `loops` times straight into the capture writer at `out` (no bus): the
+/// reference. The same writer, chunk policy, messages and times as the bus path; the clock runs
+/// from the first message to the finished file.
 pub fn ingest_in_process(
     payloads: &Payloads,
     loops: u32,
     out: &Path,
-    options: WriterOptions,
+    policy: ChunkPolicy,
 ) -> Result<IngestReport> {
-    let mut writer = McapWriter::create(out, options)?;
+    let mut writer = ChunkedWriter::create(out, policy.writer_options())?;
     let mut channels = Vec::new();
     for s in &payloads.streams {
-        channels.push(writer.add_topic_by_name(&s.topic, s.type_name, s.mcap_qos())?);
+        channels.push(writer.add_topic_by_name(
+            &s.topic,
+            s.type_name,
+            s.mcap_qos(),
+            policy.for_class(s.class),
+        )?);
     }
     let start = Instant::now();
     let mut bytes = 0;

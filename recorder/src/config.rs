@@ -17,19 +17,34 @@
 //! ltc_reader = true
 //! mvs = true
 //!
-//! [writer]
-//! compression = "lz4"         # none | lz4 | zstd (default lz4 for live capture)
-//! compression_level = 1
+//! [writer]                    # chunk compression per stream class: none | lz4 | zstd
+//! compression_depth = "lz4"   # depth images (default lz4)
+//! compression_raw_image = "lz4" # raw colour images (default lz4)
+//! compression_jpeg = "none"   # JPEG images, already compressed (default none: stored as is)
+//! compression_other = "zstd"  # robot, timecode, camera info, meshes (default lz4)
+//! compression_level = 1       # level of the zstd classes
 //! chunk_size_mib = 4
+//! # compression = "zstd"      # every class at once; the per-class keys above win
+//!
+//!
+//! [cameras.d405_0]            # kinect_0 kinect_1 d405_0 d405_1 mvs_0 mvs_1
+//! width = 424                 # colour resolution (intrinsics scaled with it)
+//! height = 240
+//! depth_width = 424           # depth resolution (cameras with depth)
+//! depth_height = 240
+//! rate_hz = 15                # the native rate divided by a whole number
 //! ```
 //!
-//! Camera resolutions and rates are those of the simulated lab's rig (PokeFlex: Kinect colour
-//! 1280x720 and depth 640x576, D405 848x480, capture system 1280x720; 30 Hz, capture system
-//! 60 Hz for drops) and are not configurable.
+//! Without `[cameras]` the rig is the simulated lab's (PokeFlex: Kinect colour 1280x720 and depth
+//! 640x576, D405 848x480, capture system 1280x720; native rates 30 Hz, capture system 60 Hz for
+//! drops). A rate is realised by publishing every k-th frame of the native schedule, so it must
+//! divide the native rate. Camera keys are checked against the rig when the plan is built
+//! (`flexrec_recorder::device::check_camera_settings`); errors name the key.
 
 use crate::streams::DeviceKind;
 use crate::{RecorderError, Result};
-use flexrec_schemas::mcap_io::{Compression, WriterOptions};
+use crate::writer::ChunkPolicy;
+use flexrec_schemas::mcap_io::Compression;
 use serde::Deserialize;
 use std::path::Path;
 
@@ -100,8 +115,16 @@ impl DevicesSection {
 #[derive(Debug, Clone, Default, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct WriterSection {
-    /// `none`, `lz4` or `zstd`.
+    /// `none`, `lz4` or `zstd` for every stream class.
     pub compression: Option<Compression>,
+    /// Depth images.
+    pub compression_depth: Option<Compression>,
+    /// Raw colour images.
+    pub compression_raw_image: Option<Compression>,
+    /// JPEG images.
+    pub compression_jpeg: Option<Compression>,
+    /// Robot state, timecode, camera info, meshes, transforms, stream status.
+    pub compression_other: Option<Compression>,
     /// zstd level.
     pub compression_level: Option<u32>,
     /// Chunk size, MiB.
@@ -112,6 +135,9 @@ pub struct WriterSection {
 #[derive(Debug, Clone, Default, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SessionConfig {
+    /// Per-camera resolution and rate, `[cameras.<name>]`.
+    #[serde(default)]
+    pub cameras: std::collections::BTreeMap<String, crate::plan::CameraSettings>,
     /// What to record.
     #[serde(default)]
     pub session: SessionSection,
@@ -159,19 +185,32 @@ impl SessionConfig {
         Ok(config)
     }
 
-    /// The writer options this configuration asks for.
-    pub fn writer_options(&self) -> WriterOptions {
-        let mut options = WriterOptions::live_capture();
-        if let Some(c) = self.writer.compression {
-            options = options.compression(c);
+    /// The chunk policy this configuration asks for.
+    pub fn chunk_policy(&self) -> ChunkPolicy {
+        let w = &self.writer;
+        let mut p = ChunkPolicy::default();
+        if let Some(c) = w.compression {
+            p = p.all(c);
         }
-        if let Some(level) = self.writer.compression_level {
-            options = options.compression_level(level);
+        if let Some(c) = w.compression_depth {
+            p = p.depth(c);
         }
-        if let Some(mib) = self.writer.chunk_size_mib {
-            options = options.chunk_size(mib << 20);
+        if let Some(c) = w.compression_raw_image {
+            p = p.raw_image(c);
         }
-        options
+        if let Some(c) = w.compression_jpeg {
+            p = p.jpeg(c);
+        }
+        if let Some(c) = w.compression_other {
+            p = p.other(c);
+        }
+        if let Some(level) = w.compression_level {
+            p = p.zstd_level(level);
+        }
+        if let Some(mib) = w.chunk_size_mib {
+            p = p.chunk_size(mib << 20);
+        }
+        p
     }
 }
 
@@ -198,6 +237,25 @@ mod tests {
     }
 
     #[test]
+    fn per_class_keys_refine_the_file_wide_compression() {
+        use crate::streams::StreamClass;
+        let c = SessionConfig::parse(
+            "[writer]\ncompression = \"zstd\"\ncompression_jpeg = \"none\"\ncompression_depth = \"lz4\"\n",
+        )
+        .unwrap();
+        let p = c.chunk_policy();
+        assert_eq!(p.for_class(StreamClass::Jpeg), Compression::None);
+        assert_eq!(p.for_class(StreamClass::Depth), Compression::Lz4);
+        assert_eq!(p.for_class(StreamClass::RawImage), Compression::Zstd);
+        assert_eq!(p.for_class(StreamClass::Robot), Compression::Zstd);
+        let d = SessionConfig::default().chunk_policy();
+        assert_eq!(d.for_class(StreamClass::Jpeg), Compression::None);
+        assert_eq!(d.for_class(StreamClass::Depth), Compression::Lz4);
+        let c = SessionConfig::parse("[cameras.d405_0]\nwidth = 424\nrate_hz = 15\n").unwrap();
+        assert_eq!(c.cameras["d405_0"].width, Some(424));
+    }
+
+    #[test]
     fn errors_name_the_key() {
         let e = SessionConfig::parse("[session]\nobjekt = \"x\"\n").unwrap_err();
         assert!(e.contains("objekt"), "{e}");
@@ -210,7 +268,9 @@ mod tests {
         assert!(e.contains("disabled"), "{e}");
         let e = SessionConfig::parse("[writer]\ncompression_level = 40\n").unwrap_err();
         assert!(e.contains("compression_level"), "{e}");
-        let e = SessionConfig::parse("[cameras.kinect_0]\nwidth = 640\n").unwrap_err();
-        assert!(e.contains("cameras"), "{e}");
+        let e = SessionConfig::parse("[cameras.kinect_0]\nwidht = 640\n").unwrap_err();
+        assert!(e.contains("widht"), "{e}");
+        let e = SessionConfig::parse("[writer]\ncompression_jpeg = \"jpeg\"\n").unwrap_err();
+        assert!(e.contains("compression_jpeg"), "{e}");
     }
 }

@@ -13,7 +13,7 @@ use flexrec_schemas::sensor_msgs::{CompressedImage, Image};
 use flexrec_schemas::std_msgs::Header;
 use flexrec_schemas::tf2_msgs::TFMessage;
 use flexrec_schemas::{RosMessage, cdr};
-use flexrec_sim::camera::{Camera, default_rig};
+use flexrec_sim::camera::{Camera, Intrinsics, default_rig};
 use flexrec_sim::clock::StreamKind;
 use flexrec_sim::render::{LabRenderer, RenderConfig};
 use flexrec_sim::{CameraId, World};
@@ -84,9 +84,116 @@ struct Rig {
     renderer: LabRenderer,
 }
 
-fn rig(worlds: &[World], seed: u64) -> Result<Rig> {
+/// Scales `intr` to `width` x `height` (principal point on pixel centres, distortion unchanged).
+fn scaled(intr: &Intrinsics, width: Option<u32>, height: Option<u32>) -> Intrinsics {
+    let (w, h) = (width.unwrap_or(intr.width), height.unwrap_or(intr.height));
+    let (sx, sy) = (
+        f64::from(w) / f64::from(intr.width),
+        f64::from(h) / f64::from(intr.height),
+    );
+    Intrinsics {
+        width: w,
+        height: h,
+        fx: intr.fx * sx,
+        fy: intr.fy * sy,
+        cx: (intr.cx + 0.5) * sx - 0.5,
+        cy: (intr.cy + 0.5) * sy - 0.5,
+        distortion: intr.distortion.clone(),
+    }
+}
+
+/// Every k-th frame of the native schedule a camera publishes (1: every frame, unless the plan
+/// sets the camera's rate).
+fn frame_step(plan: &SessionPlan, world: &World, camera: &Camera) -> u64 {
+    if plan
+        .cameras
+        .get(camera.id.as_str())
+        .and_then(|s| s.rate_hz)
+        .is_none()
+    {
+        return 1;
+    }
+    let native = f64::from(world.clocks().fps(camera.id));
+    ((native / camera.frame_rate_hz).round() as u64).max(1)
+}
+
+/// Checks the `[cameras.<name>]` settings of `plan` against the rig; errors name the key.
+pub fn check_camera_settings(plan: &SessionPlan) -> Result<()> {
+    let worlds = plan.worlds()?;
+    plan_rig(plan, &worlds).map(|_| ())
+}
+
+/// The rig of the session: the simulated lab's cameras with the plan's resolution and rate
+/// settings applied.
+pub fn plan_rig(plan: &SessionPlan, worlds: &[World]) -> Result<Vec<Camera>> {
+    let mut cameras = default_rig(worlds[0].layout())?;
+    for name in plan.cameras.keys() {
+        if !cameras.iter().any(|c| c.id.as_str() == name) {
+            let known: Vec<&str> = cameras.iter().map(|c| c.id.as_str()).collect();
+            return Err(RecorderError::Config {
+                field: format!("[cameras.{name}]"),
+                reason: format!("no such camera (the rig has {})", known.join(", ")),
+            });
+        }
+    }
+    for cam in &mut cameras {
+        let Some(set) = plan.cameras.get(cam.id.as_str()) else {
+            continue;
+        };
+        let key = |k: &str| format!("[cameras.{}] {k}", cam.id.as_str());
+        for (k, v) in [
+            ("width", set.width),
+            ("height", set.height),
+            ("depth_width", set.depth_width),
+            ("depth_height", set.depth_height),
+        ] {
+            if let Some(v) = v
+                && !(16..=4096).contains(&v)
+            {
+                return Err(RecorderError::Config {
+                    field: key(k),
+                    reason: format!("{v} pixels: must be 16 to 4096"),
+                });
+            }
+        }
+        cam.color = scaled(&cam.color, set.width, set.height);
+        if set.depth_width.is_some() || set.depth_height.is_some() {
+            let Some(depth) = cam.depth.as_mut() else {
+                return Err(RecorderError::Config {
+                    field: key(if set.depth_width.is_some() {
+                        "depth_width"
+                    } else {
+                        "depth_height"
+                    }),
+                    reason: "this camera has no depth stream".into(),
+                });
+            };
+            depth.intrinsics = scaled(&depth.intrinsics, set.depth_width, set.depth_height);
+        }
+        let native = f64::from(worlds[0].clocks().fps(cam.id));
+        if let Some(rate) = set.rate_hz {
+            let k = (native / rate).round();
+            if !(rate.is_finite() && rate > 0.0 && k >= 1.0 && (native / k - rate).abs() < 1e-6) {
+                return Err(RecorderError::Config {
+                    field: key("rate_hz"),
+                    reason: format!(
+                        "{rate} Hz: must be the camera's native {native} Hz divided by a whole number (e.g. {native}, {}, {})",
+                        native / 2.0,
+                        native / 3.0
+                    ),
+                });
+            }
+            cam.frame_rate_hz = native / k;
+        }
+        cam.validate()?;
+    }
+    Ok(cameras)
+}
+
+fn rig(plan: &SessionPlan, worlds: &[World]) -> Result<Rig> {
     let first = &worlds[0];
-    let cameras = default_rig(first.layout())?;
+    let seed = plan.seed;
+    let cameras = plan_rig(plan, worlds)?;
     let renderer = LabRenderer::new(
         cameras.clone(),
         first.layout(),
@@ -99,7 +206,7 @@ fn rig(worlds: &[World], seed: u64) -> Result<Rig> {
 /// The streams of the session plan (all devices).
 pub fn plan_streams(plan: &SessionPlan) -> Result<Vec<Stream>> {
     let worlds = plan.worlds()?;
-    let cameras = default_rig(worlds[0].layout())?;
+    let cameras = plan_rig(plan, &worlds)?;
     Ok(streams_for(&worlds, &cameras))
 }
 
@@ -162,7 +269,7 @@ fn unix_now_ns() -> i64 {
 /// Runs device `opts.kind` until its streams end or `stop` is set.
 pub fn run_device(opts: &DeviceOptions, stop: &AtomicBool) -> Result<DeviceReport> {
     let worlds = opts.plan.worlds()?;
-    let mut rig = rig(&worlds, opts.plan.seed)?;
+    let mut rig = rig(&opts.plan, &worlds)?;
     let streams: Vec<Stream> = streams_for(&worlds, &rig.cameras)
         .into_iter()
         .filter(|s| s.device == opts.kind)
@@ -220,7 +327,13 @@ pub fn run_device(opts: &DeviceOptions, stop: &AtomicBool) -> Result<DeviceRepor
             }
         }
         for (c, cam) in cameras.iter().enumerate() {
-            for index in 0..world.frame_count(*cam) {
+            let step = rig
+                .cameras
+                .iter()
+                .find(|r| r.id == *cam)
+                .map(|r| frame_step(&opts.plan, world, r))
+                .unwrap_or(1);
+            for index in (0..world.frame_count(*cam)).step_by(step as usize) {
                 let t = world.frame_timing(*cam, StreamKind::Color, index)?;
                 events.push((
                     t.exposure_end_ltc_ns,

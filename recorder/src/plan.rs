@@ -29,6 +29,26 @@ pub struct SessionPlan {
     pub kinect_drift_ppm: f64,
     /// Record only this much lab time from the start, ns (`None`: every sequence to its end).
     pub max_duration_ns: Option<i64>,
+    /// Per-camera resolution and rate overrides, by camera name (`kinect_0`, `d405_1`, ...).
+    #[serde(default)]
+    pub cameras: std::collections::BTreeMap<String, CameraSettings>,
+}
+
+/// Resolution and rate of one camera (`[cameras.<name>]` of the configuration file). Every key
+/// is optional; the rig's value stays where one is missing.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSettings {
+    /// Colour width, pixels (the intrinsics are scaled with it).
+    pub width: Option<u32>,
+    /// Colour height, pixels.
+    pub height: Option<u32>,
+    /// Depth width, pixels (cameras with depth only).
+    pub depth_width: Option<u32>,
+    /// Depth height, pixels (cameras with depth only).
+    pub depth_height: Option<u32>,
+    /// Frame rate, Hz: the camera's native rate divided by a whole number (every k-th frame).
+    pub rate_hz: Option<f64>,
 }
 
 impl SessionPlan {
@@ -45,6 +65,7 @@ impl SessionPlan {
             kinect_offset_ns: clocks.kinect_offset_ns,
             kinect_drift_ppm: clocks.kinect_drift_ppm,
             max_duration_ns: None,
+            cameras: std::collections::BTreeMap::new(),
         }
     }
 

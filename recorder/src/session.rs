@@ -4,11 +4,10 @@
 use crate::device::plan_streams;
 use crate::plan::SessionPlan;
 use crate::streams::DeviceKind;
-use crate::writer::{RecordOptions, RecordReport, RecordStats, record};
+use crate::writer::{ChunkPolicy, RecordOptions, RecordReport, RecordStats, record};
 use crate::{RecorderError, Result, convert};
-use flexrec_schemas::mcap_io::{Attachment, SESSION_METADATA, WriterOptions};
+use flexrec_schemas::mcap_io::{Attachment, SESSION_METADATA};
 use flexrec_schemas::tf2_msgs::TFMessage;
-use flexrec_sim::camera::default_rig;
 use nalgebra::Isometry3;
 use sha2::Digest;
 use std::collections::BTreeMap;
@@ -25,7 +24,7 @@ pub struct SessionOptions {
     truth: Option<PathBuf>,
     realtime: bool,
     device_exe: PathBuf,
-    writer: WriterOptions,
+    writer: ChunkPolicy,
     devices: Vec<DeviceKind>,
 }
 
@@ -38,7 +37,7 @@ impl SessionOptions {
             truth: None,
             realtime: true,
             device_exe: device_exe.into(),
-            writer: WriterOptions::live_capture(),
+            writer: ChunkPolicy::default(),
             devices: DeviceKind::ALL.to_vec(),
         }
     }
@@ -52,9 +51,9 @@ impl SessionOptions {
         self.realtime = realtime;
         self
     }
-    /// MCAP writer options. Default: [`WriterOptions::live_capture`] (LZ4, 4 MiB chunks).
-    pub fn writer_options(mut self, options: WriterOptions) -> Self {
-        self.writer = options;
+    /// Chunk size and compression per stream class. Default: [`ChunkPolicy::default`].
+    pub fn chunk_policy(mut self, policy: ChunkPolicy) -> Self {
+        self.writer = policy;
         self
     }
     /// The devices to start (their streams alone are recorded). Default: all four.
@@ -103,13 +102,17 @@ pub fn plan_args(plan: &SessionPlan) -> Vec<String> {
         args.push("--duration".into());
         args.push(format!("{}", d as f64 * 1e-9));
     }
+    if !plan.cameras.is_empty() {
+        args.push("--camera-settings".into());
+        args.push(serde_json::to_string(&plan.cameras).unwrap_or_default());
+    }
     args
 }
 
 /// Static transforms of the rig: fixed cameras in `world`, eye-in-hand cameras in `ee`.
 pub fn static_transforms(plan: &SessionPlan, stamp_ns: i64) -> Result<TFMessage> {
     let worlds = plan.worlds()?;
-    let cameras = default_rig(worlds[0].layout())?;
+    let cameras = crate::device::plan_rig(plan, &worlds)?;
     let mut transforms = Vec::new();
     let identity = Isometry3::identity();
     for cam in &cameras {
@@ -135,7 +138,7 @@ pub fn static_transforms(plan: &SessionPlan, stamp_ns: i64) -> Result<TFMessage>
 
 fn calibration_json(plan: &SessionPlan) -> Result<Vec<u8>> {
     let worlds = plan.worlds()?;
-    let cameras = default_rig(worlds[0].layout())?;
+    let cameras = crate::device::plan_rig(plan, &worlds)?;
     let identity = Isometry3::identity();
     let mut out = serde_json::Map::new();
     for cam in &cameras {
@@ -276,7 +279,7 @@ pub fn run_session(
     );
     let created = unix_now_ns() as u64;
     let record_opts = RecordOptions::new(&opts.out, &domain, streams)
-        .writer_options(opts.writer.clone())
+        .chunk_policy(opts.writer)
         .metadata(SESSION_METADATA, session_metadata(plan))
         .attachment(Attachment {
             name: "calibration.json".into(),

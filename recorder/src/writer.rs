@@ -2,14 +2,13 @@
 //! until data arrives, and writes one ROS 2-profile MCAP file with per-second drop accounting.
 
 use crate::Result;
-use crate::streams::Stream;
+use crate::streams::{Stream, StreamClass};
 use flexrec_bus::{
-    BusDomain, BusEvent, IoxTransport, Receiver, SampleHeader, TopicStats, Transport,
+    BusDomain, BusEvent, IoxTransport, Receiver, TopicStats, Transport,
 };
 use flexrec_schemas::flexrec_msgs::{StreamCounters, StreamStatus};
-use flexrec_schemas::mcap_io::{
-    Attachment, McapWriter, Qos, STREAM_STATUS_METADATA, WriterOptions,
-};
+use flexrec_schemas::mcap_chunked::{ChunkedOptions, ChunkedReport, ChunkedWriter};
+use flexrec_schemas::mcap_io::{Attachment, Compression, Qos, STREAM_STATUS_METADATA};
 use flexrec_schemas::std_msgs::Header;
 use flexrec_schemas::tf2_msgs::TFMessage;
 use std::collections::BTreeMap;
@@ -29,7 +28,7 @@ pub struct RecordOptions {
     metadata: Vec<(String, BTreeMap<String, String>)>,
     attachments: Vec<Attachment>,
     tf_static: Option<(i64, TFMessage)>,
-    writer: WriterOptions,
+    writer: ChunkPolicy,
     status_period: Duration,
     join_timeout: Duration,
     sources_finished: Option<std::sync::Arc<AtomicBool>>,
@@ -45,7 +44,7 @@ impl RecordOptions {
             metadata: Vec::new(),
             attachments: Vec::new(),
             tf_static: None,
-            writer: WriterOptions::live_capture(),
+            writer: ChunkPolicy::default(),
             status_period: Duration::from_secs(1),
             join_timeout: Duration::from_secs(60),
             sources_finished: None,
@@ -66,9 +65,9 @@ impl RecordOptions {
         self.tf_static = Some((log_time_ns, tf));
         self
     }
-    /// MCAP writer options. Default: [`WriterOptions::live_capture`] (LZ4, 4 MiB chunks).
-    pub fn writer_options(mut self, options: WriterOptions) -> Self {
-        self.writer = options;
+    /// Chunk size and compression per stream class. Default: [`ChunkPolicy::default`].
+    pub fn chunk_policy(mut self, policy: ChunkPolicy) -> Self {
+        self.writer = policy;
         self
     }
     /// How often delivery counters are written and the file flushed. Default: 1 s.
@@ -88,6 +87,91 @@ impl RecordOptions {
     pub fn sources_finished(mut self, flag: std::sync::Arc<AtomicBool>) -> Self {
         self.sources_finished = Some(flag);
         self
+    }
+}
+
+/// How the writer builds chunks: their size, and the compression of each stream class (one open
+/// chunk per distinct compression; see `flexrec_schemas::mcap_chunked`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ChunkPolicy {
+    depth: Compression,
+    raw_image: Compression,
+    jpeg: Compression,
+    other: Compression,
+    zstd_level: u32,
+    chunk_size: u64,
+}
+
+impl Default for ChunkPolicy {
+    fn default() -> Self {
+        Self {
+            depth: Compression::Lz4,
+            raw_image: Compression::Lz4,
+            jpeg: Compression::None,
+            other: Compression::Lz4,
+            zstd_level: 1,
+            chunk_size: 4 << 20,
+        }
+    }
+}
+
+impl ChunkPolicy {
+    /// The defaults below.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Every class at once (the setters below refine it).
+    pub fn all(self, c: Compression) -> Self {
+        self.depth(c).raw_image(c).jpeg(c).other(c)
+    }
+    /// Depth images (16UC1). Default: LZ4.
+    pub fn depth(mut self, c: Compression) -> Self {
+        self.depth = c;
+        self
+    }
+    /// Raw colour images (rgb8). Default: LZ4.
+    pub fn raw_image(mut self, c: Compression) -> Self {
+        self.raw_image = c;
+        self
+    }
+    /// JPEG images: already compressed. Default: none (stored as delivered).
+    pub fn jpeg(mut self, c: Compression) -> Self {
+        self.jpeg = c;
+        self
+    }
+    /// Everything else: robot state, timecode, camera info, meshes, `/tf_static`, the stream
+    /// status. Default: LZ4.
+    pub fn other(mut self, c: Compression) -> Self {
+        self.other = c;
+        self
+    }
+    /// Level of the zstd classes (1 to 22). Default: 1.
+    pub fn zstd_level(mut self, level: u32) -> Self {
+        self.zstd_level = level;
+        self
+    }
+    /// Uncompressed bytes after which a chunk is closed. Default: 4 MiB.
+    pub fn chunk_size(mut self, bytes: u64) -> Self {
+        self.chunk_size = bytes;
+        self
+    }
+    /// The compression of a stream class.
+    pub fn for_class(&self, class: StreamClass) -> Compression {
+        match class {
+            StreamClass::Depth => self.depth,
+            StreamClass::RawImage => self.raw_image,
+            StreamClass::Jpeg => self.jpeg,
+            StreamClass::Robot
+            | StreamClass::Timecode
+            | StreamClass::CameraInfo
+            | StreamClass::Mesh => self.other,
+        }
+    }
+    /// The options of the chunked writer.
+    pub fn writer_options(&self) -> ChunkedOptions {
+        ChunkedOptions::new()
+            .chunk_size(self.chunk_size)
+            .zstd_level(self.zstd_level)
     }
 }
 
@@ -149,10 +233,18 @@ pub struct RecordStats {
     pub elapsed_s: f64,
     /// Newest log time written, ns.
     pub last_log_time_ns: Option<i64>,
-    /// Publish-to-written latency (until the sample is in the MCAP chunk, compressed).
+    /// Publish-to-written latency: from the device's publish call until the sample's record is
+    /// in its open chunk's buffer (copied out of shared memory, in its final byte layout).
     pub latency: LatencyHistogram,
-    /// Publish-to-received latency (until the writer holds the sample, out of shared memory).
+    /// Publish-to-received latency: until the writer's receive callback holds the sample.
     pub transport_latency: LatencyHistogram,
+    /// Close-to-file latency of each chunk: from closing it until the file thread has
+    /// compressed it and handed it to the OS (filled at the end).
+    pub chunk_latency: LatencyHistogram,
+    /// Wall time from the first sample until every sample was in the file, had each chunk been
+    /// closed right after the last sample: the ingest time of an as-fast-as-possible run (filled
+    /// at the end), s.
+    pub ingest_s: f64,
 }
 
 /// How a recording ended.
@@ -173,115 +265,38 @@ fn wall_now_ns() -> i64 {
         .unwrap_or(0)
 }
 
-/// What the receive thread hands to the writing thread.
-enum Job {
-    /// A sample, copied out of shared memory once.
-    Sample {
-        topic: usize,
-        header: SampleHeader,
-        payload: Vec<u8>,
-        received_wall_ns: i64,
-    },
-    /// A publisher of `topic` joined.
-    Joined(usize),
-    /// A publisher of `topic` left cleanly.
-    Left(usize),
-    /// A publisher of `topic` died; the device's node name.
-    Died(usize, String),
-    /// The receiver's counters, with the writer-side drops per topic.
-    Stats(Vec<TopicStats>),
+/// Ingest time of a run: from `first` until the file thread would have written the last sample
+/// (at `last`) had its chunk been closed then. Chunks closed by then end when they were written;
+/// chunks closed later (by a flush or the finish, after an idle wait) are counted at their
+/// compression time, back to back.
+pub fn ingest_seconds(first: Instant, last: Instant, report: &ChunkedReport) -> f64 {
+    let mut end = last;
+    let mut after = Duration::ZERO;
+    for c in &report.chunks {
+        if c.closed_at <= last {
+            end = end.max(c.written_at);
+        } else {
+            after += c.written_at.saturating_duration_since(c.started_at);
+        }
+    }
+    (end + after).saturating_duration_since(first).as_secs_f64()
 }
 
-/// Samples in flight between the receive thread and the writing thread.
-const QUEUE_SAMPLES: usize = 64;
-
-/// The receive thread: drains the bus into the bounded job queue. Never-drop streams wait for
-/// room (pushing back on their publishers through the bus); droppable streams are counted as
-/// writer drops when the queue is full.
-fn receive_loop(
-    mut receiver: impl Receiver,
+/// Per-topic writer-side drops (best-effort samples refused while the file thread was behind).
+struct Ingest {
+    channels: Vec<u16>,
     droppable: Vec<bool>,
-    jobs: std::sync::mpsc::SyncSender<Job>,
-    free: std::sync::mpsc::Receiver<Vec<u8>>,
-    writer_dropped: &[std::sync::atomic::AtomicU64],
-    stop: &AtomicBool,
-    done: &AtomicBool,
-) -> Result<()> {
-    let mut last_stats = Instant::now();
-    while !stop.load(Ordering::Relaxed) && !done.load(Ordering::Relaxed) {
-        let mut closed = false;
-        receiver.wait(Duration::from_millis(50), |event| {
-            let job = match event {
-                BusEvent::Sample {
-                    topic,
-                    header,
-                    payload,
-                } => {
-                    let mut buf = free.try_recv().unwrap_or_default();
-                    buf.clear();
-                    buf.extend_from_slice(payload);
-                    Job::Sample {
-                        topic,
-                        header,
-                        payload: buf,
-                        received_wall_ns: wall_now_ns(),
-                    }
-                }
-                BusEvent::PublisherJoined { topic, .. } => Job::Joined(topic),
-                BusEvent::PublisherLeft { topic, .. } => Job::Left(topic),
-                BusEvent::PublisherDied { topic, peer } => Job::Died(topic, peer.node_name),
-                BusEvent::Tick => return,
-            };
-            let sent = match job {
-                Job::Sample { topic, .. } if droppable[topic] => match jobs.try_send(job) {
-                    Ok(()) => Ok(()),
-                    Err(std::sync::mpsc::TrySendError::Full(_)) => {
-                        writer_dropped[topic].fetch_add(1, Ordering::Relaxed);
-                        Ok(())
-                    }
-                    Err(std::sync::mpsc::TrySendError::Disconnected(_)) => Err(()),
-                },
-                job => jobs.send(job).map_err(|_| ()),
-            };
-            closed |= sent.is_err();
-        })?;
-        if closed {
-            return Ok(());
-        }
-        if last_stats.elapsed() >= Duration::from_millis(200) {
-            last_stats = Instant::now();
-            if jobs.send(Job::Stats(receiver.stats().to_vec())).is_err() {
-                return Ok(());
-            }
-        }
-    }
-    // Final drain and counters.
-    let mut tail = Vec::new();
-    receiver.poll(|event| {
-        if let BusEvent::Sample {
-            topic,
-            header,
-            payload,
-        } = event
-        {
-            tail.push(Job::Sample {
-                topic,
-                header,
-                payload: payload.to_vec(),
-                received_wall_ns: wall_now_ns(),
-            });
-        }
-    })?;
-    for job in tail {
-        let _ = jobs.send(job);
-    }
-    let _ = jobs.send(Job::Stats(receiver.stats().to_vec()));
-    Ok(())
+    writer_dropped: Vec<u64>,
+    joined: Vec<bool>,
+    alive_publishers: Vec<usize>,
+    died: Vec<(String, String)>,
+    first_sample: Option<Instant>,
+    last_sample: Option<Instant>,
 }
 
 fn counters_from(
     stats: &[TopicStats],
-    writer_dropped: &[std::sync::atomic::AtomicU64],
+    writer_dropped: &[u64],
     alive: &[bool],
 ) -> Vec<StreamCounters> {
     stats
@@ -294,15 +309,83 @@ fn counters_from(
             received: s.received,
             sequence_gaps: s.gaps,
             transport_dropped: s.dropped(),
-            writer_dropped: w.load(Ordering::Relaxed),
+            writer_dropped: *w,
             queue_depth: s.queue_high_water as u32,
             alive: *alive,
         })
         .collect()
 }
 
+/// Handles one bus event: a sample goes straight from shared memory into its open chunk.
+fn on_event(
+    event: BusEvent<'_>,
+    mcap: &mut ChunkedWriter,
+    ingest: &mut Ingest,
+    stats: &mut RecordStats,
+    streams: &[Stream],
+) -> flexrec_schemas::Result<()> {
+    match event {
+        BusEvent::Sample {
+            topic,
+            header,
+            payload,
+        } => {
+            let received_wall_ns = wall_now_ns();
+            // The file thread is behind by every chunk it may queue: a best-effort sample is
+            // dropped (and counted) rather than making the never-drop streams wait behind it.
+            if ingest.droppable[topic] && mcap.backlog_full() {
+                ingest.writer_dropped[topic] += 1;
+                return Ok(());
+            }
+            let log_ns = header.log_time_ns().unwrap_or(header.device_time_ns);
+            mcap.write_raw(
+                ingest.channels[topic],
+                header.seq as u32,
+                log_ns.max(0) as u64,
+                header.device_time_ns.max(0) as u64,
+                payload,
+            )?;
+            let now = Instant::now();
+            stats.latency.add(wall_now_ns() - header.publish_wall_ns);
+            stats
+                .transport_latency
+                .add(received_wall_ns - header.publish_wall_ns);
+            ingest.first_sample.get_or_insert(now);
+            ingest.last_sample = Some(now);
+            stats.bytes_written += payload.len() as u64;
+            stats.messages_written += 1;
+            stats.last_log_time_ns = Some(stats.last_log_time_ns.map_or(log_ns, |l| l.max(log_ns)));
+        }
+        BusEvent::PublisherJoined { topic, .. } => {
+            ingest.joined[topic] = true;
+            ingest.alive_publishers[topic] += 1;
+        }
+        BusEvent::PublisherLeft { topic, .. } => {
+            ingest.alive_publishers[topic] = ingest.alive_publishers[topic].saturating_sub(1)
+        }
+        BusEvent::PublisherDied { topic, peer } => {
+            ingest.alive_publishers[topic] = ingest.alive_publishers[topic].saturating_sub(1);
+            let device = if peer.node_name.is_empty() {
+                "unknown device".to_string()
+            } else {
+                peer.node_name
+            };
+            if !ingest.died.iter().any(|(d, _)| *d == device) {
+                tracing::error!(
+                    "device {device} died (noticed on {}): its streams stop here",
+                    streams[topic].topic
+                );
+                ingest.died.push((device, streams[topic].topic.clone()));
+            }
+        }
+        BusEvent::Tick => {}
+    }
+    Ok(())
+}
+
 /// Records until every publisher has left (or died), or `stop` is set. `progress` is called
-/// about every status period. Two threads: `bus-rx` drains the bus, the calling thread writes.
+/// about every status period. The calling thread receives from the bus and copies each sample
+/// into its chunk; the chunked writer's `mcap-chunks` thread compresses and writes the chunks.
 pub fn record(
     opts: RecordOptions,
     stop: &AtomicBool,
@@ -315,13 +398,20 @@ pub fn record(
         .iter()
         .map(Stream::bus_topic)
         .collect::<std::result::Result<Vec<_>, _>>()?;
-    let receiver = transport.receiver(&specs)?;
-    let mut mcap = McapWriter::create(&opts.out, opts.writer.clone())?;
+    let mut receiver = transport.receiver(&specs)?;
+    let policy = opts.writer;
+    let mut mcap = ChunkedWriter::create(&opts.out, policy.writer_options())?;
     let mut channels = Vec::with_capacity(opts.streams.len());
     for s in &opts.streams {
-        channels.push(mcap.add_topic_by_name(&s.topic, s.type_name, s.mcap_qos())?);
+        channels.push(mcap.add_topic_by_name(
+            &s.topic,
+            s.type_name,
+            s.mcap_qos(),
+            policy.for_class(s.class),
+        )?);
     }
-    let status_topic = mcap.add_topic::<StreamStatus>(STREAM_STATUS_TOPIC, Qos::Reliable)?;
+    let status_topic =
+        mcap.add_topic::<StreamStatus>(STREAM_STATUS_TOPIC, Qos::Reliable, policy.other)?;
     for (name, values) in &opts.metadata {
         mcap.add_metadata(name, values)?;
     }
@@ -329,195 +419,135 @@ pub fn record(
         mcap.attach(a)?;
     }
     if let Some((t, tf)) = &opts.tf_static {
-        let topic = mcap.add_topic::<TFMessage>("/tf_static", Qos::Latched)?;
-        mcap.write(&topic, *t as u64, *t as u64, tf)?;
+        let topic = mcap.add_topic::<TFMessage>("/tf_static", Qos::Latched, policy.other)?;
+        mcap.write(topic, *t as u64, *t as u64, tf)?;
     }
 
     let n = opts.streams.len();
-    let droppable: Vec<bool> = opts.streams.iter().map(Stream::droppable).collect();
-    let writer_dropped: Vec<std::sync::atomic::AtomicU64> = (0..n)
-        .map(|_| std::sync::atomic::AtomicU64::new(0))
-        .collect();
-    let (job_tx, job_rx) = std::sync::mpsc::sync_channel::<Job>(QUEUE_SAMPLES);
-    let (free_tx, free_rx) = std::sync::mpsc::sync_channel::<Vec<u8>>(QUEUE_SAMPLES);
-    let done = AtomicBool::new(false);
-
-    std::thread::scope(|scope| -> Result<RecordReport> {
-        let rx_thread = std::thread::Builder::new()
-            .name("bus-rx".into())
-            .spawn_scoped(scope, || {
-                receive_loop(
-                    receiver,
-                    droppable,
-                    job_tx,
-                    free_rx,
-                    &writer_dropped,
-                    stop,
-                    &done,
-                )
-            })
-            .map_err(|e| crate::RecorderError::Device {
-                device: "writer".into(),
-                reason: format!("starting bus-rx: {e}"),
-            })?;
-
-        let mut joined = vec![false; n];
-        let mut alive_publishers = vec![0usize; n];
-        let mut died: Vec<(String, String)> = Vec::new();
-        let mut stats = RecordStats::default();
-        let mut bus_stats: Vec<TopicStats> = Vec::new();
-        let mut first_sample: Option<Instant> = None;
-        let mut sources_finished_at: Option<Instant> = None;
-        let mut next_status = Instant::now() + opts.status_period;
-        let started = Instant::now();
-        let mut result: Result<()> = Ok(());
-        loop {
-            match job_rx.recv_timeout(Duration::from_millis(50)) {
-                Ok(Job::Sample {
-                    topic,
-                    header,
-                    payload,
-                    received_wall_ns,
-                }) => {
-                    let log_ns = header.log_time_ns().unwrap_or(header.device_time_ns);
-                    if let Err(e) = mcap.write_raw(
-                        channels[topic],
-                        header.seq as u32,
-                        log_ns.max(0) as u64,
-                        header.device_time_ns.max(0) as u64,
-                        &payload,
-                    ) {
-                        result = Err(e.into());
-                        break;
-                    }
-                    stats.latency.add(wall_now_ns() - header.publish_wall_ns);
-                    stats
-                        .transport_latency
-                        .add(received_wall_ns - header.publish_wall_ns);
-                    first_sample.get_or_insert_with(Instant::now);
-                    stats.bytes_written += payload.len() as u64;
-                    stats.messages_written += 1;
-                    stats.last_log_time_ns =
-                        Some(stats.last_log_time_ns.map_or(log_ns, |l| l.max(log_ns)));
-                    let _ = free_tx.try_send(payload);
-                }
-                Ok(Job::Joined(topic)) => {
-                    joined[topic] = true;
-                    alive_publishers[topic] += 1;
-                }
-                Ok(Job::Left(topic)) => {
-                    alive_publishers[topic] = alive_publishers[topic].saturating_sub(1)
-                }
-                Ok(Job::Died(topic, node)) => {
-                    alive_publishers[topic] = alive_publishers[topic].saturating_sub(1);
-                    let device = if node.is_empty() {
-                        "unknown device".to_string()
-                    } else {
-                        node
-                    };
-                    if !died.iter().any(|(d, _)| *d == device) {
-                        tracing::error!(
-                            "device {device} died (noticed on {}): its streams stop here",
-                            opts.streams[topic].topic
-                        );
-                        died.push((device, opts.streams[topic].topic.clone()));
-                    }
-                }
-                Ok(Job::Stats(s)) => bus_stats = s,
-                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
-                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
-            }
-            let now = Instant::now();
-            if now >= next_status {
-                next_status = now + opts.status_period;
-                let alive: Vec<bool> = alive_publishers.iter().map(|a| *a > 0).collect();
-                stats.streams = counters_from(&bus_stats, &writer_dropped, &alive);
-                stats.elapsed_s = first_sample
-                    .map(|f| f.elapsed().as_secs_f64())
-                    .unwrap_or(0.0);
-                if let Some(t) = stats.last_log_time_ns {
-                    let msg = StreamStatus {
-                        header: Header::new(t, "flexrec"),
-                        streams: stats.streams.clone(),
-                    };
-                    if let Err(e) = mcap.write(&status_topic, t as u64, t as u64, &msg) {
-                        result = Err(e.into());
-                        break;
-                    }
-                }
-                // Close the chunk: a crash from here on loses at most one status period.
-                if let Err(e) = mcap.flush() {
-                    result = Err(e.into());
-                    break;
-                }
-                progress(&stats);
-            }
-            let any_joined = joined.iter().any(|j| *j);
-            let none_alive = alive_publishers.iter().all(|a| *a == 0);
-            // Finished: every stream had its publisher and all are gone; or the caller says the
-            // publishing processes have exited (then their last samples are drained, and a dead
-            // publisher the liveness check has not reported yet is given two seconds).
-            if joined.iter().all(|j| *j) && none_alive {
-                done.store(true, Ordering::Relaxed);
-            }
-            if let Some(flag) = &opts.sources_finished
-                && flag.load(Ordering::Relaxed)
+    let mut ingest = Ingest {
+        channels,
+        droppable: opts.streams.iter().map(Stream::droppable).collect(),
+        writer_dropped: vec![0; n],
+        joined: vec![false; n],
+        alive_publishers: vec![0; n],
+        died: Vec::new(),
+        first_sample: None,
+        last_sample: None,
+    };
+    let mut stats = RecordStats::default();
+    let mut sources_finished_at: Option<Instant> = None;
+    let mut next_status = Instant::now() + opts.status_period;
+    let started = Instant::now();
+    let mut failed: Option<flexrec_schemas::Error> = None;
+    let streams = &opts.streams;
+    while !stop.load(Ordering::Relaxed) {
+        receiver.wait(Duration::from_millis(50), |event| {
+            if failed.is_none()
+                && let Err(e) = on_event(event, &mut mcap, &mut ingest, &mut stats, streams)
             {
-                let since = *sources_finished_at.get_or_insert_with(Instant::now);
-                if none_alive || since.elapsed() > Duration::from_secs(2) {
-                    done.store(true, Ordering::Relaxed);
-                }
+                failed = Some(e);
             }
-            if !any_joined && started.elapsed() > opts.join_timeout {
-                tracing::warn!("no device joined within {:?}", opts.join_timeout);
-                done.store(true, Ordering::Relaxed);
-            }
-        }
-        done.store(true, Ordering::Relaxed);
-        drop(job_rx);
-        let rx_result = rx_thread.join().map_err(|_| crate::RecorderError::Device {
-            device: "writer".into(),
-            reason: "bus-rx panicked".into(),
         })?;
-        result?;
-        rx_result?;
-        let interrupted = stop.load(Ordering::Relaxed);
-        let alive: Vec<bool> = alive_publishers.iter().map(|a| *a > 0).collect();
-        stats.streams = counters_from(&bus_stats, &writer_dropped, &alive);
-        stats.elapsed_s = first_sample
-            .map(|f| f.elapsed().as_secs_f64())
-            .unwrap_or(0.0);
-        let t = stats.last_log_time_ns.unwrap_or(0);
-        mcap.write(
-            &status_topic,
-            t as u64,
-            t as u64,
-            &StreamStatus {
-                header: Header::new(t, "flexrec"),
-                streams: stats.streams.clone(),
-            },
-        )?;
-        let mut final_status = BTreeMap::new();
-        for s in &stats.streams {
-            final_status.insert(
-                s.topic.clone(),
-                format!(
-                    "published={} received={} gaps={} transport_dropped={} writer_dropped={} alive={}",
-                    s.published, s.received, s.sequence_gaps, s.transport_dropped, s.writer_dropped, s.alive
-                ),
-            );
+        if let Some(e) = failed.take() {
+            return Err(e.into());
         }
-        for (device, topic) in &died {
-            final_status.insert(format!("died.{device}"), format!("noticed on {topic}"));
+        let now = Instant::now();
+        if now >= next_status {
+            next_status = now + opts.status_period;
+            let alive: Vec<bool> = ingest.alive_publishers.iter().map(|a| *a > 0).collect();
+            stats.streams = counters_from(receiver.stats(), &ingest.writer_dropped, &alive);
+            stats.elapsed_s = ingest
+                .first_sample
+                .map(|f| f.elapsed().as_secs_f64())
+                .unwrap_or(0.0);
+            if let Some(t) = stats.last_log_time_ns {
+                let msg = StreamStatus {
+                    header: Header::new(t, "flexrec"),
+                    streams: stats.streams.clone(),
+                };
+                mcap.write(status_topic, t as u64, t as u64, &msg)?;
+            }
+            // Close the chunks: a crash from here on loses at most one status period (plus the
+            // file thread's backlog).
+            mcap.flush()?;
+            progress(&stats);
         }
-        final_status.insert("interrupted".into(), interrupted.to_string());
-        mcap.add_metadata(STREAM_STATUS_METADATA, &final_status)?;
-        mcap.finish()?;
-        progress(&stats);
-        Ok(RecordReport {
-            stats,
-            died,
-            interrupted,
-        })
+        let none_alive = ingest.alive_publishers.iter().all(|a| *a == 0);
+        // Finished: every stream had its publisher and all are gone; or the caller says the
+        // publishing processes have exited (then their last samples are drained, and a dead
+        // publisher the liveness check has not reported yet is given two seconds).
+        if ingest.joined.iter().all(|j| *j) && none_alive {
+            break;
+        }
+        if let Some(flag) = &opts.sources_finished
+            && flag.load(Ordering::Relaxed)
+        {
+            let since = *sources_finished_at.get_or_insert_with(Instant::now);
+            if none_alive || since.elapsed() > Duration::from_secs(2) {
+                break;
+            }
+        }
+        if !ingest.joined.iter().any(|j| *j) && started.elapsed() > opts.join_timeout {
+            tracing::warn!("no device joined within {:?}", opts.join_timeout);
+            break;
+        }
+    }
+    // Final drain.
+    receiver.poll(|event| {
+        if failed.is_none()
+            && let Err(e) = on_event(event, &mut mcap, &mut ingest, &mut stats, streams)
+        {
+            failed = Some(e);
+        }
+    })?;
+    if let Some(e) = failed.take() {
+        return Err(e.into());
+    }
+    let interrupted = stop.load(Ordering::Relaxed);
+    let alive: Vec<bool> = ingest.alive_publishers.iter().map(|a| *a > 0).collect();
+    stats.streams = counters_from(receiver.stats(), &ingest.writer_dropped, &alive);
+    stats.elapsed_s = ingest
+        .first_sample
+        .map(|f| f.elapsed().as_secs_f64())
+        .unwrap_or(0.0);
+    let t = stats.last_log_time_ns.unwrap_or(0);
+    mcap.write(
+        status_topic,
+        t as u64,
+        t as u64,
+        &StreamStatus {
+            header: Header::new(t, "flexrec"),
+            streams: stats.streams.clone(),
+        },
+    )?;
+    let mut final_status = BTreeMap::new();
+    for s in &stats.streams {
+        final_status.insert(
+            s.topic.clone(),
+            format!(
+                "published={} received={} gaps={} transport_dropped={} writer_dropped={} alive={}",
+                s.published, s.received, s.sequence_gaps, s.transport_dropped, s.writer_dropped, s.alive
+            ),
+        );
+    }
+    for (device, topic) in &ingest.died {
+        final_status.insert(format!("died.{device}"), format!("noticed on {topic}"));
+    }
+    final_status.insert("interrupted".into(), interrupted.to_string());
+    mcap.add_metadata(STREAM_STATUS_METADATA, &final_status)?;
+    let report = mcap.finish()?;
+    for c in &report.chunks {
+        stats
+            .chunk_latency
+            .add(c.written_at.saturating_duration_since(c.closed_at).as_nanos() as i64);
+    }
+    if let (Some(first), Some(last)) = (ingest.first_sample, ingest.last_sample) {
+        stats.ingest_s = ingest_seconds(first, last, &report);
+    }
+    progress(&stats);
+    Ok(RecordReport {
+        stats,
+        died: ingest.died,
+        interrupted,
     })
 }

@@ -295,10 +295,17 @@ impl FileLayer {
         let data: &[u8] = match chunk.compression {
             Compression::None => &chunk.records,
             Compression::Lz4 => {
-                let mut enc = lz4_flex::frame::FrameEncoder::new(&mut compressed);
+                // liblz4's frame format at its fast level, without block checksums (the chunk
+                // carries a CRC), as the `mcap` crate writes it.
+                let mut enc = lz4::EncoderBuilder::new()
+                    .level(1)
+                    .block_size(lz4::BlockSize::Max4MB)
+                    .block_checksum(lz4::liblz4::BlockChecksum::NoBlockChecksum)
+                    .build(&mut compressed)
+                    .map_err(|e| self.io(e))?;
                 enc.write_all(&chunk.records).map_err(|e| self.io(e))?;
-                enc.finish()
-                    .map_err(|e| self.io(std::io::Error::other(e)))?;
+                let (_, finished) = enc.finish();
+                finished.map_err(|e| self.io(e))?;
                 &compressed
             }
             Compression::Zstd => {
