@@ -811,7 +811,7 @@ fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<(
     let config = dir.path().join("lab.toml");
     std::fs::write(
         &config,
-        "[session]\nobject = \"foam_dice\"\nsequences = 1\nduration_s = 1.5\n[devices]\nmvs = false\nkinect_pc = false\n[writer]\ncompression = \"zstd\"\nchunk_size_mib = 2\n",
+        "[session]\nobject = \"foam_dice\"\nsequences = 1\nduration_s = 1.5\n[devices]\nmvs = false\nkinect_pc = false\n[writer]\ncompression = \"zstd\"\ncompression_raw_image = \"lz4\"\ncompression_depth = \"none\"\nchunk_size_mib = 2\n[cameras.d405_0]\nwidth = 424\nheight = 240\nrate_hz = 15\n",
     )?;
     let file = dir.path().join("configured.mcap");
     let out = run(Command::new(flexrec_bin())
@@ -850,16 +850,45 @@ fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<(
     };
     assert_eq!(count("/ltc/timecode"), 45, "timecode frames");
     assert_eq!(count("/robot/ee_pose"), 180, "robot samples");
-    assert_eq!(count("/d405_0/color/image_raw"), 45, "D405 frames");
-    // The outside reader sees the zstd chunks the file asked for (live capture defaults to lz4).
-    let out = run(Command::new(venv_tool("python")).args([
-        "-c",
-        "import sys; from mcap.reader import make_reader; r = make_reader(open(sys.argv[1], 'rb')); print(sorted({c.compression for c in r.get_summary().chunk_indexes}))",
-    ]).arg(&file));
-    assert!(
-        String::from_utf8_lossy(&out.stdout).contains("'zstd'"),
-        "chunks are not zstd as configured"
-    );
+    assert_eq!(count("/d405_1/color/image_raw"), 45, "D405 frames at 30 Hz");
+    // d405_0 runs at 15 Hz and 424x240 as configured: every other frame, scaled intrinsics.
+    assert_eq!(count("/d405_0/color/image_raw"), 23, "D405 frames at 15 Hz");
+    let reader = flexrec_schemas::mcap_io::McapReader::open(&file)?;
+    for m in reader.typed::<flexrec_schemas::sensor_msgs::Image>("/d405_0/color/image_raw")? {
+        let (_, image) = m?;
+        assert_eq!((image.width, image.height), (424, 240));
+        assert_eq!(image.data.len(), 424 * 240 * 3);
+    }
+    for m in reader.typed::<flexrec_schemas::sensor_msgs::CameraInfo>("/d405_0/color/camera_info")? {
+        let (_, info) = m?;
+        assert_eq!((info.width, info.height), (424, 240));
+        assert!((info.k[0] - 432.5 * 0.5).abs() < 1e-6, "fx {}", info.k[0]);
+    }
+    // The outside reader (CRCs checked) sees each class in chunks of its configured compression:
+    // raw colour lz4, depth uncompressed, the rest zstd.
+    let script = [
+        "import sys, json, collections",
+        "from mcap.reader import make_reader",
+        "from mcap.stream_reader import StreamReader",
+        "from mcap.records import Chunk, MessageIndex",
+        "topics = {c.id: c.topic for c in make_reader(open(sys.argv[1], 'rb'), validate_crcs=True).get_summary().channels.values()}",
+        "seen = collections.defaultdict(set); last = None",
+        "for r in StreamReader(open(sys.argv[1], 'rb'), emit_chunks=True, validate_crcs=True).records:",
+        "    if isinstance(r, Chunk): last = r.compression",
+        "    elif isinstance(r, MessageIndex): seen[topics[r.channel_id]].add(last)",
+        "print(json.dumps({t: sorted(c) for t, c in seen.items()}))",
+    ]
+    .join("\n");
+    let out = run(Command::new(venv_tool("python")).args(["-c", &script]).arg(&file));
+    assert!(out.status.success(), "outside reader failed on the per-class chunks");
+    let by_topic: Value = serde_json::from_slice(&out.stdout)?;
+    assert_eq!(by_topic["/d405_0/color/image_raw"], serde_json::json!(["lz4"]));
+    assert_eq!(by_topic["/d405_1/depth/image_rect_raw"], serde_json::json!([""]));
+    assert_eq!(by_topic["/robot/ee_pose"], serde_json::json!(["zstd"]));
+    assert_eq!(by_topic["/d405_0/color/camera_info"], serde_json::json!(["zstd"]));
+    // Every message decodes in the outside readers.
+    let out = run(Command::new(venv_tool("python")).arg(checker()).arg(&file));
+    assert!(out.status.success(), "outside readers failed to decode the configured session");
 
     std::fs::write(&config, "[session]\nobjekt = \"foam_dice\"\n")?;
     let out = run(Command::new(flexrec_bin())
@@ -871,5 +900,21 @@ fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<(
         err.contains("lab.toml") && err.contains("objekt") && !err.contains("panicked"),
         "{err}"
     );
+    for (bad, key) in [
+        ("[cameras.d405_0]\nrate_hz = 7\n", "[cameras.d405_0] rate_hz"),
+        ("[cameras.kinect_9]\nwidth = 640\n", "[cameras.kinect_9]"),
+        ("[cameras.mvs_0]\ndepth_width = 640\n", "[cameras.mvs_0] depth_width"),
+        ("[cameras.kinect_0]\nheight = 5\n", "[cameras.kinect_0] height"),
+    ] {
+        std::fs::write(&config, bad)?;
+        let out = run(Command::new(flexrec_bin())
+            .args(["session", "--config"])
+            .arg(&config)
+            .arg("-o")
+            .arg(dir.path().join("never.mcap")));
+        assert!(!out.status.success(), "{bad} accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(key) && !err.contains("panicked"), "{bad}: {err}");
+    }
     Ok(())
 }
