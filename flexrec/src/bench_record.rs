@@ -189,9 +189,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!(
         "      written = the sample's MCAP record is in its open chunk's buffer, copied out of shared memory"
     );
-    println!(
-        "    publish-to-received  p50 {t50:.3} ms, p99 {t99:.3} ms (the bus alone)"
-    );
+    println!("    publish-to-received  p50 {t50:.3} ms, p99 {t99:.3} ms (the bus alone)");
     println!(
         "    chunk close-to-file  p50 {c50:.3} ms, p99 {c99:.3} ms over {} chunks (compressed by mcap-chunks, handed to the OS; chunks close at 4 MiB or every second)",
         rt.stats.chunk_latency.count()

@@ -2,9 +2,9 @@
 //! at the recorded rate or as fast as possible, against the same payloads written in-process.
 
 use crate::streams::Stream;
+use crate::writer::ChunkPolicy;
 use crate::{RecorderError, Result};
 use flexrec_bus::{BusDomain, IoxTransport, Publisher, SampleTimes, Transport};
-use crate::writer::ChunkPolicy;
 use flexrec_schemas::mcap_chunked::ChunkedWriter;
 use flexrec_schemas::mcap_io::{McapReader, ReadFilter};
 use std::path::Path;

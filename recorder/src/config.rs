@@ -42,8 +42,8 @@
 //! (`flexrec_recorder::device::check_camera_settings`); errors name the key.
 
 use crate::streams::DeviceKind;
-use crate::{RecorderError, Result};
 use crate::writer::ChunkPolicy;
+use crate::{RecorderError, Result};
 use flexrec_schemas::mcap_io::Compression;
 use serde::Deserialize;
 use std::path::Path;

@@ -98,7 +98,7 @@ fn scaled(intr: &Intrinsics, width: Option<u32>, height: Option<u32>) -> Intrins
         fy: intr.fy * sy,
         cx: (intr.cx + 0.5) * sx - 0.5,
         cy: (intr.cy + 0.5) * sy - 0.5,
-        distortion: intr.distortion.clone(),
+        distortion: intr.distortion,
     }
 }
 

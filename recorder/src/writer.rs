@@ -3,9 +3,7 @@
 
 use crate::Result;
 use crate::streams::{Stream, StreamClass};
-use flexrec_bus::{
-    BusDomain, BusEvent, IoxTransport, Receiver, TopicStats, Transport,
-};
+use flexrec_bus::{BusDomain, BusEvent, IoxTransport, Receiver, TopicStats, Transport};
 use flexrec_schemas::flexrec_msgs::{StreamCounters, StreamStatus};
 use flexrec_schemas::mcap_chunked::{ChunkedOptions, ChunkedReport, ChunkedWriter};
 use flexrec_schemas::mcap_io::{Attachment, Compression, Qos, STREAM_STATUS_METADATA};
@@ -526,7 +524,12 @@ pub fn record(
             s.topic.clone(),
             format!(
                 "published={} received={} gaps={} transport_dropped={} writer_dropped={} alive={}",
-                s.published, s.received, s.sequence_gaps, s.transport_dropped, s.writer_dropped, s.alive
+                s.published,
+                s.received,
+                s.sequence_gaps,
+                s.transport_dropped,
+                s.writer_dropped,
+                s.alive
             ),
         );
     }
@@ -537,9 +540,11 @@ pub fn record(
     mcap.add_metadata(STREAM_STATUS_METADATA, &final_status)?;
     let report = mcap.finish()?;
     for c in &report.chunks {
-        stats
-            .chunk_latency
-            .add(c.written_at.saturating_duration_since(c.closed_at).as_nanos() as i64);
+        stats.chunk_latency.add(
+            c.written_at
+                .saturating_duration_since(c.closed_at)
+                .as_nanos() as i64,
+        );
     }
     if let (Some(first), Some(last)) = (ingest.first_sample, ingest.last_sample) {
         stats.ingest_s = ingest_seconds(first, last, &report);

@@ -657,7 +657,10 @@ impl ChunkedWriter {
         body.string(topic);
         body.string(MESSAGE_ENCODING);
         body.string_map(&metadata);
-        self.send(FileJob::Record(record(op::CHANNEL, &body), Indexed::Channel))?;
+        self.send(FileJob::Record(
+            record(op::CHANNEL, &body),
+            Indexed::Channel,
+        ))?;
         let chunk = match self.open.iter().position(|c| c.compression == compression) {
             Some(i) => i,
             None => {
@@ -717,10 +720,9 @@ impl ChunkedWriter {
         let index = state.chunk;
         let chunk = &mut self.open[index];
         if chunk.records.capacity() == 0 {
-            chunk.records = self
-                .free
-                .try_recv()
-                .unwrap_or_else(|_| Vec::with_capacity(self.options.chunk_size as usize + (1 << 20)));
+            chunk.records = self.free.try_recv().unwrap_or_else(|_| {
+                Vec::with_capacity(self.options.chunk_size as usize + (1 << 20))
+            });
         }
         let offset = chunk.records.len() as u64;
         let records = &mut chunk.records;
@@ -893,8 +895,8 @@ mod tests {
     fn chunks_per_compression_read_back_through_the_mcap_crate() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("c.mcap");
-        let mut w = ChunkedWriter::create(&path, ChunkedOptions::new().chunk_size(64 * 1024))
-            .unwrap();
+        let mut w =
+            ChunkedWriter::create(&path, ChunkedOptions::new().chunk_size(64 * 1024)).unwrap();
         let raw = w
             .add_topic::<CompressedImage>("/a", Qos::BestEffort, Compression::None)
             .unwrap();
@@ -972,7 +974,10 @@ mod tests {
             let m = m.unwrap();
             let img: CompressedImage = m.decode().unwrap();
             assert_eq!(img.header.stamp.to_ns(), m.publish_time_ns as i64);
-            per_topic.entry(m.channel.topic.clone()).or_default().push(m.sequence);
+            per_topic
+                .entry(m.channel.topic.clone())
+                .or_default()
+                .push(m.sequence);
         }
         for seqs in per_topic.values() {
             assert_eq!(*seqs, (0..200).collect::<Vec<u32>>());

@@ -859,7 +859,9 @@ fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<(
         assert_eq!((image.width, image.height), (424, 240));
         assert_eq!(image.data.len(), 424 * 240 * 3);
     }
-    for m in reader.typed::<flexrec_schemas::sensor_msgs::CameraInfo>("/d405_0/color/camera_info")? {
+    for m in
+        reader.typed::<flexrec_schemas::sensor_msgs::CameraInfo>("/d405_0/color/camera_info")?
+    {
         let (_, info) = m?;
         assert_eq!((info.width, info.height), (424, 240));
         assert!((info.k[0] - 432.5 * 0.5).abs() < 1e-6, "fx {}", info.k[0]);
@@ -879,16 +881,33 @@ fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<(
         "print(json.dumps({t: sorted(c) for t, c in seen.items()}))",
     ]
     .join("\n");
-    let out = run(Command::new(venv_tool("python")).args(["-c", &script]).arg(&file));
-    assert!(out.status.success(), "outside reader failed on the per-class chunks");
+    let out = run(Command::new(venv_tool("python"))
+        .args(["-c", &script])
+        .arg(&file));
+    assert!(
+        out.status.success(),
+        "outside reader failed on the per-class chunks"
+    );
     let by_topic: Value = serde_json::from_slice(&out.stdout)?;
-    assert_eq!(by_topic["/d405_0/color/image_raw"], serde_json::json!(["lz4"]));
-    assert_eq!(by_topic["/d405_1/depth/image_rect_raw"], serde_json::json!([""]));
+    assert_eq!(
+        by_topic["/d405_0/color/image_raw"],
+        serde_json::json!(["lz4"])
+    );
+    assert_eq!(
+        by_topic["/d405_1/depth/image_rect_raw"],
+        serde_json::json!([""])
+    );
     assert_eq!(by_topic["/robot/ee_pose"], serde_json::json!(["zstd"]));
-    assert_eq!(by_topic["/d405_0/color/camera_info"], serde_json::json!(["zstd"]));
+    assert_eq!(
+        by_topic["/d405_0/color/camera_info"],
+        serde_json::json!(["zstd"])
+    );
     // Every message decodes in the outside readers.
     let out = run(Command::new(venv_tool("python")).arg(checker()).arg(&file));
-    assert!(out.status.success(), "outside readers failed to decode the configured session");
+    assert!(
+        out.status.success(),
+        "outside readers failed to decode the configured session"
+    );
 
     std::fs::write(&config, "[session]\nobjekt = \"foam_dice\"\n")?;
     let out = run(Command::new(flexrec_bin())
@@ -901,10 +920,19 @@ fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<(
         "{err}"
     );
     for (bad, key) in [
-        ("[cameras.d405_0]\nrate_hz = 7\n", "[cameras.d405_0] rate_hz"),
+        (
+            "[cameras.d405_0]\nrate_hz = 7\n",
+            "[cameras.d405_0] rate_hz",
+        ),
         ("[cameras.kinect_9]\nwidth = 640\n", "[cameras.kinect_9]"),
-        ("[cameras.mvs_0]\ndepth_width = 640\n", "[cameras.mvs_0] depth_width"),
-        ("[cameras.kinect_0]\nheight = 5\n", "[cameras.kinect_0] height"),
+        (
+            "[cameras.mvs_0]\ndepth_width = 640\n",
+            "[cameras.mvs_0] depth_width",
+        ),
+        (
+            "[cameras.kinect_0]\nheight = 5\n",
+            "[cameras.kinect_0] height",
+        ),
     ] {
         std::fs::write(&config, bad)?;
         let out = run(Command::new(flexrec_bin())
@@ -914,7 +942,10 @@ fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<(
             .arg(dir.path().join("never.mcap")));
         assert!(!out.status.success(), "{bad} accepted");
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains(key) && !err.contains("panicked"), "{bad}: {err}");
+        assert!(
+            err.contains(key) && !err.contains("panicked"),
+            "{bad}: {err}"
+        );
     }
     Ok(())
 }
