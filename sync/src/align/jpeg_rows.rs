@@ -103,7 +103,7 @@ pub fn band(jpeg: &[u8], first_row: usize, last_row: usize) -> Option<JpegBand> 
         return None;
     }
     let mcus_per_row = l.width.div_ceil(l.mcu_w);
-    if mcus_per_row % l.restart_interval != 0 {
+    if !mcus_per_row.is_multiple_of(l.restart_interval) {
         return None;
     }
     let segments_per_row = mcus_per_row / l.restart_interval;
@@ -211,7 +211,7 @@ mod tests {
         for (y0, y1) in [(0, 0), (17, 40), (60, 122), (119, 200)] {
             let b = band(&jpeg, y0, y1).expect("cuttable");
             assert_eq!((b.width, b.height), (w, h));
-            assert!(b.first_row <= y0 && b.first_row % 8 == 0);
+            assert!(b.first_row <= y0 && b.first_row.is_multiple_of(8));
             assert!(b.first_row + b.rows > y1.min(h - 1));
             assert!(b.jpeg.len() < jpeg.len() || (y0 == 0 && y1 >= h - 1));
             let (bw, bh, part) = decode_luma(&b.jpeg);

@@ -23,7 +23,7 @@ pub use screen::{CameraModel, ScreenCorners, ScreenProbe, ScreenReading};
 
 /// Version of the alignment method, recorded in the output.
 pub const METHOD_VERSION: &str =
-    "flexrec-align 1 (seven-segment screen reader, consensus + LS fit)";
+    "flexrec-align 2 (seven-segment + 240 Hz sub-frame marker reader, consensus + LS fit)";
 
 /// Errors of the offline alignment.
 #[derive(Debug, thiserror::Error)]
@@ -322,7 +322,8 @@ pub struct CameraCounts {
     pub frames: usize,
     /// Frames decoded.
     pub decoded: usize,
-    /// Of those, blended.
+    /// Of those, spanning a display change (a marker change, or a digit blend without a
+    /// readable marker).
     pub blended: usize,
     /// Frames rejected as unreadable or occluded.
     pub rejected: usize,
@@ -430,7 +431,11 @@ pub fn analyze(path: &Path, options: &FitOptions) -> Result<Analysis, AlignError
                     d.residual_rms
                 );
                 c.decoded += 1;
-                if d.blend > 0.05 && d.blend < 0.95 {
+                let spans_change = match d.subframe {
+                    Some(sf) => sf.count >= 2,
+                    None => d.blend > 0.05 && d.blend < 0.95,
+                };
+                if spans_change {
                     c.blended += 1;
                 }
                 let o = Observation {

@@ -43,6 +43,10 @@ pub struct AlignmentReport {
     pub display_delay_ms: f64,
     /// Its standard uncertainty, ms.
     pub display_delay_sigma_ms: f64,
+    /// How the delay was calibrated: `marker`, `blended` or `interval`.
+    pub display_delay_method: String,
+    /// Kinect colour exposure used (measured from the marker when possible), ms.
+    pub kinect_exposure_ms: f64,
     /// t statistic of a quadratic term in the clock (|t| > 5: curvature).
     pub curvature_t: f64,
     /// Per-camera reading counts.
@@ -79,6 +83,8 @@ impl AlignmentReport {
             method_version: METHOD_VERSION.into(),
             display_delay_ms: f.display_delay.delay_ns * 1e-6,
             display_delay_sigma_ms: f.display_delay.sigma_ns * 1e-6,
+            display_delay_method: f.display_delay.method.clone(),
+            kinect_exposure_ms: f.exposure_ns * 1e-6,
             curvature_t: f.curvature_t,
             cameras: a.counts.clone(),
             read_frames_per_s: total as f64 / a.read_seconds.max(1e-9),
@@ -107,6 +113,7 @@ impl AlignmentReport {
         put("method", self.method.clone());
         put("method_version", self.method_version.clone());
         put("display_delay_ms", format!("{:.4}", self.display_delay_ms));
+        put("kinect_exposure_ms", format!("{:.4}", self.kinect_exposure_ms));
         put("raw_kinect_time", "publish_time".into());
         put(
             "report_json",
@@ -135,7 +142,7 @@ impl AlignmentReport {
         );
         let _ = writeln!(
             s,
-            "  residual RMS {:.3} ms, inliers {:.1}% ({} used of {} decoded, {} Kinect frames)\n  display delay {:.3} ± {:.3} ms, curvature t = {:.1}{}",
+            "  residual RMS {:.3} ms, inliers {:.1}% ({} used of {} decoded, {} Kinect frames)\n  display delay {:.3} ± {:.3} ms ({}), Kinect exposure {:.3} ms, curvature t = {:.1}{}",
             self.residual_rms_ms,
             self.inlier_share * 100.0,
             self.frames_used,
@@ -143,6 +150,8 @@ impl AlignmentReport {
             self.kinect_frames,
             self.display_delay_ms,
             self.display_delay_sigma_ms,
+            self.display_delay_method,
+            self.kinect_exposure_ms,
             self.curvature_t,
             if self.curvature_t.abs() > 5.0 {
                 " (curvature: the linear model may not hold)"
@@ -153,7 +162,7 @@ impl AlignmentReport {
         for (cam, c) in &self.cameras {
             let _ = writeln!(
                 s,
-                "  {cam:<9} {} frames, {} decoded ({} blended), {} rejected",
+                "  {cam:<9} {} frames, {} decoded ({} spanning a change), {} rejected",
                 c.frames, c.decoded, c.blended, c.rejected
             );
         }
