@@ -71,6 +71,7 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
     let replay_args = crate::replay_cmd::ReplayArgs {
         file: input.clone(),
         rrd: Some(rrd.clone()),
+        rrd_lz4: false,
         spawn: false,
         connect: None,
         plugins: vec!["stiffness".into()],

@@ -16,6 +16,9 @@ pub struct ReplayArgs {
     /// Write the rerun recording to this `.rrd` file.
     #[arg(long, value_name = "OUT.rrd")]
     pub rrd: Option<PathBuf>,
+    /// LZ4-compress the `.rrd` file (smaller; replay takes about twice as long on raw images).
+    #[arg(long, requires = "rrd")]
+    pub rrd_lz4: bool,
     /// Spawn a rerun viewer (`rerun` on PATH) and stream to it.
     #[arg(long)]
     pub spawn: bool,
@@ -45,7 +48,10 @@ pub fn replay_run(
     show_progress: bool,
 ) -> anyhow::Result<flexrec_replay::ReplaySummary> {
     let target = match (&args.rrd, args.spawn, &args.connect) {
-        (Some(path), _, _) => Some(RerunTarget::Rrd(path.clone())),
+        (Some(path), _, _) => Some(RerunTarget::Rrd {
+            path: path.clone(),
+            lz4: args.rrd_lz4,
+        }),
         (None, true, _) => Some(RerunTarget::Spawn),
         (None, false, Some(url)) => Some(RerunTarget::Connect(url.clone())),
         (None, false, None) => None,
@@ -96,8 +102,13 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     println!("duration:    {:.3} s", summary.session_duration_s());
     if let Some(stats) = &summary.inspect {
         println!(
-            "rerun:       {} images, {} depth images, {} point clouds ({} points), {} meshes",
-            stats.images, stats.depth_images, stats.point_clouds, stats.points, stats.meshes
+            "rerun:       {} images, {} depth images, {} point clouds ({} coloured, {} points), {} meshes",
+            stats.images,
+            stats.depth_images,
+            stats.point_clouds,
+            stats.colored_point_clouds,
+            stats.points,
+            stats.meshes
         );
         if let Some(rrd) = &args.rrd {
             println!("rrd:         {}", rrd.display());

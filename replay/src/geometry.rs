@@ -211,6 +211,36 @@ pub struct DepthCloud {
     pub colors_rgb: Vec<[u8; 3]>,
 }
 
+/// A borrowed raster: `height` rows of `step` bytes.
+#[derive(Debug, Clone, Copy)]
+pub struct ImageView<'a> {
+    /// Width, px.
+    pub width: u32,
+    /// Height, px.
+    pub height: u32,
+    /// Bytes per row.
+    pub step: u32,
+    /// ROS encoding (`rgb8`, `16UC1`, ...).
+    pub encoding: &'a str,
+    /// Multi-byte pixels are big-endian.
+    pub big_endian: bool,
+    /// The pixels.
+    pub data: &'a [u8],
+}
+
+impl<'a> From<&'a Image> for ImageView<'a> {
+    fn from(img: &'a Image) -> Self {
+        Self {
+            width: img.width,
+            height: img.height,
+            step: img.step,
+            encoding: &img.encoding,
+            big_endian: img.is_bigendian != 0,
+            data: &img.data,
+        }
+    }
+}
+
 /// A colour image registered to a depth camera: the colour camera's pose in the depth frame,
 /// its intrinsics and the `rgb8` pixels.
 #[derive(Debug, Clone, Copy)]
@@ -220,7 +250,7 @@ pub struct ColorSource<'a> {
     /// Colour intrinsics.
     pub intrinsics: Intrinsics,
     /// The `rgb8` image.
-    pub image: &'a Image,
+    pub image: ImageView<'a>,
 }
 
 /// Why a depth image could not be deprojected.
@@ -231,7 +261,7 @@ pub struct DepthFormatError(pub String);
 /// `intrinsics`, skipping zero (invalid) pixels; colours each point from `color` when given.
 /// Distortion is ignored (the images are treated as rectified).
 pub fn deproject_depth(
-    depth: &Image,
+    depth: &ImageView<'_>,
     intrinsics: &Intrinsics,
     stride: usize,
     color: Option<ColorSource<'_>>,
@@ -263,7 +293,8 @@ pub fn deproject_depth(
             && c.image.data.len() >= c.image.step as usize * c.image.height as usize
     });
     let stride = stride.max(1);
-    let big_endian = depth.is_bigendian != 0;
+    let big_endian = depth.big_endian;
+    let depth_to_color = color.as_ref().map(|c| c.color_in_depth.inverse());
     let mut cloud = DepthCloud::default();
     cloud.points_m.reserve((w / stride + 1) * (h / stride + 1));
     let (ifx, ify) = (1.0 / intrinsics.fx, 1.0 / intrinsics.fy);
@@ -282,10 +313,8 @@ pub fn deproject_depth(
             let z = depth_mm as f64 * 1e-3;
             let x = (u as f64 - intrinsics.cx) * z * ifx;
             let y = (v as f64 - intrinsics.cy) * z * ify;
-            if let Some(c) = &color {
-                let in_color = c
-                    .color_in_depth
-                    .inverse_transform_point(&Point3::new(x, y, z));
+            if let (Some(c), Some(to_color)) = (&color, &depth_to_color) {
+                let in_color = to_color * Point3::new(x, y, z);
                 let rgb = c.intrinsics.project(&in_color).and_then(|(px, py)| {
                     let (cu, cv) = (px.round(), py.round());
                     (cu >= 0.0
@@ -332,7 +361,7 @@ mod tests {
             data,
             ..Image::default()
         };
-        let cloud = deproject_depth(&img, &intr, 1, None).expect("deproject");
+        let cloud = deproject_depth(&ImageView::from(&img), &intr, 1, None).expect("deproject");
         assert_eq!(cloud.points_m.len(), 1);
         let p = cloud.points_m[0];
         let (u, v) = intr

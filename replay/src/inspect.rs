@@ -21,7 +21,8 @@
 //! clock) and `frame` (the session frame index at the LTC frame rate since the first message).
 
 use crate::geometry::{
-    self, ColorSource, DepthCloud, Intrinsics, TransformTree, WORLD_FRAME, deproject_depth,
+    self, ColorSource, DepthCloud, ImageView, Intrinsics, TransformTree, WORLD_FRAME,
+    deproject_depth,
 };
 use crate::{ReplayError, Result};
 use flexrec_schemas::RosMessage;
@@ -44,8 +45,14 @@ pub const FRAME_TIMELINE: &str = "frame";
 /// Where the rerun stream goes.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum RerunTarget {
-    /// Write an `.rrd` file.
-    Rrd(PathBuf),
+    /// Write an `.rrd` file; `lz4` compresses every message (smaller file, several times the
+    /// CPU time of the rest of a replay for raw camera data).
+    Rrd {
+        /// The file.
+        path: PathBuf,
+        /// LZ4-compress the messages.
+        lz4: bool,
+    },
     /// Spawn a rerun viewer (the `rerun` executable on `PATH`) and stream to it.
     Spawn,
     /// Stream to a running viewer or server at this gRPC URL
@@ -58,7 +65,14 @@ impl RerunTarget {
     pub fn open(&self, application_id: &'static str) -> Result<rerun::RecordingStream> {
         let builder = rerun::RecordingStreamBuilder::new(application_id);
         let stream = match self {
-            RerunTarget::Rrd(path) => builder.save(path),
+            RerunTarget::Rrd { path, lz4 } => {
+                let sink = crate::rrd_sink::RrdFileSink::create(path, *lz4)
+                    .map_err(|e| ReplayError::Rerun(format!("creating {}: {e}", path.display())))?;
+                builder.buffered().map(|rec| {
+                    rec.set_sink(Box::new(sink));
+                    rec
+                })
+            }
             RerunTarget::Spawn => builder.spawn(),
             RerunTarget::Connect(url) => builder.connect_grpc_opts(url.clone()),
         };
@@ -138,6 +152,8 @@ pub struct InspectStats {
     pub depth_images: u64,
     /// Point clouds logged.
     pub point_clouds: u64,
+    /// Of those, clouds coloured from a registered colour image.
+    pub colored_point_clouds: u64,
     /// Points logged over all clouds.
     pub points: u64,
     /// Ground-truth meshes logged.
@@ -146,9 +162,106 @@ pub struct InspectStats {
     pub undecodable: u64,
 }
 
+/// Where a message came from and when.
+struct Stamp {
+    topic: String,
+    log_time_ns: u64,
+    publish_time_ns: u64,
+}
+
 struct PendingDepth {
-    msg: RawMessage,
-    image: Image,
+    stamp: Stamp,
+    frame_id: String,
+    raster: Raster,
+}
+
+/// A decoded image kept for registration: its pixels shared with the rerun component that
+/// logged them (no copy).
+struct Raster {
+    width: u32,
+    height: u32,
+    step: u32,
+    bytes_per_px: u32,
+    encoding: String,
+    big_endian: bool,
+    data: rerun::external::arrow::buffer::Buffer,
+}
+
+impl Raster {
+    /// Takes the pixels of `img` (no copy), checking the row layout.
+    fn new(img: Image, bytes_per_px: u32) -> std::result::Result<Self, String> {
+        let row = img.width as u64 * bytes_per_px as u64;
+        let needed = img.step as u64 * img.height as u64;
+        if (img.step as u64) < row || (img.data.len() as u64) < needed {
+            return Err(format!(
+                "{}x{} {} image with step {} needs {} bytes, has {}",
+                img.width,
+                img.height,
+                img.encoding,
+                img.step,
+                needed,
+                img.data.len()
+            ));
+        }
+        Ok(Self {
+            width: img.width,
+            height: img.height,
+            step: img.step,
+            bytes_per_px,
+            encoding: img.encoding,
+            big_endian: img.is_bigendian != 0,
+            data: rerun::external::arrow::buffer::Buffer::from_vec(img.data),
+        })
+    }
+
+    fn view(&self) -> ImageView<'_> {
+        ImageView {
+            width: self.width,
+            height: self.height,
+            step: self.step,
+            encoding: &self.encoding,
+            big_endian: self.big_endian,
+            data: self.data.as_slice(),
+        }
+    }
+
+    /// The pixels without row padding: shared when the rows are dense, else copied.
+    fn dense(&self) -> rerun::external::arrow::buffer::Buffer {
+        let row = (self.width * self.bytes_per_px) as usize;
+        let (step, h) = (self.step as usize, self.height as usize);
+        if step == row {
+            return self.data.slice_with_length(0, row * h);
+        }
+        let mut out = Vec::with_capacity(row * h);
+        for r in 0..h {
+            out.extend_from_slice(&self.data.as_slice()[r * step..r * step + row]);
+        }
+        rerun::external::arrow::buffer::Buffer::from_vec(out)
+    }
+}
+
+/// Decodes a JPEG to an `rgb8` raster.
+fn decode_jpeg_rgb(jpeg: &[u8]) -> std::result::Result<Raster, String> {
+    use zune_jpeg::zune_core::colorspace::ColorSpace;
+    use zune_jpeg::zune_core::options::DecoderOptions;
+    let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut dec = zune_jpeg::JpegDecoder::new_with_options(std::io::Cursor::new(jpeg), opts);
+    dec.decode_headers().map_err(|e| e.to_string())?;
+    let info = dec.info().ok_or("no image header")?;
+    let (w, h) = (u32::from(info.width), u32::from(info.height));
+    let pixels = dec.decode().map_err(|e| e.to_string())?;
+    if pixels.len() < 3 * w as usize * h as usize {
+        return Err(format!("{w}x{h} JPEG decoded to {} bytes", pixels.len()));
+    }
+    Ok(Raster {
+        width: w,
+        height: h,
+        step: 3 * w,
+        bytes_per_px: 3,
+        encoding: "rgb8".into(),
+        big_endian: false,
+        data: rerun::external::arrow::buffer::Buffer::from_vec(pixels),
+    })
 }
 
 /// Logs the records of one session, in file order, to a rerun recording stream.
@@ -159,7 +272,7 @@ pub struct Inspector {
     logged_frames: HashMap<String, bool>,
     pinholes: HashMap<String, Intrinsics>,
     intrinsics_by_frame: HashMap<String, Intrinsics>,
-    latest_color: HashMap<String, (u64, Image)>,
+    latest_color: HashMap<String, (u64, Raster)>,
     pending_depth: HashMap<String, PendingDepth>,
     waiting_for_frames: VecDeque<RawMessage>,
     trail: VecDeque<[f32; 3]>,
@@ -507,6 +620,15 @@ impl Inspector {
         self.image(msg, true)
     }
 
+    fn message_error(msg: &RawMessage, reason: String) -> ReplayError {
+        ReplayError::Message {
+            path: PathBuf::new(),
+            topic: msg.channel.topic.clone(),
+            log_time_ns: msg.log_time_ns,
+            reason,
+        }
+    }
+
     fn image(&mut self, msg: &RawMessage, may_wait: bool) -> Result<()> {
         let compressed = msg.channel.type_name() == CompressedImage::TYPE_NAME;
         let (frame_id, raw, jpeg) = if compressed {
@@ -544,7 +666,34 @@ impl Inspector {
                 self.cameras.push(image_entity.clone());
             }
         }
+        let times = Stamp {
+            topic: msg.channel.topic.clone(),
+            log_time_ns: msg.log_time_ns,
+            publish_time_ns: msg.publish_time_ns,
+        };
         if let Some(jpeg) = jpeg {
+            // Colour for the clouds of a registered depth camera (Kinect): decoded only when a
+            // depth stream of the same camera is known.
+            let depth_frame = frame_id.replace("_color_", "_depth_");
+            let wanted = self.options.point_clouds
+                && depth_frame != frame_id
+                && self.intrinsics_by_frame.contains_key(&depth_frame);
+            let decoded = if wanted {
+                match decode_jpeg_rgb(&jpeg.data) {
+                    Ok(raster) => Some(raster),
+                    Err(reason) => {
+                        self.stats.undecodable += 1;
+                        tracing::warn!(
+                            topic = %msg.channel.topic,
+                            log_time_ns = msg.log_time_ns,
+                            "JPEG not decoded for cloud colours: {reason}"
+                        );
+                        None
+                    }
+                }
+            } else {
+                None
+            };
             self.rec
                 .log(
                     image_entity,
@@ -554,15 +703,21 @@ impl Inspector {
                 .map_err(Self::err)?;
             self.stats.images += 1;
             self.stats.messages_logged += 1;
+            if let Some(raster) = decoded {
+                self.color_arrived(frame_id, msg.log_time_ns, raster)?;
+            }
             return Ok(());
         }
         let Some(img) = raw else { return Ok(()) };
-        match img.encoding.as_str() {
+        let encoding = img.encoding.clone();
+        match encoding.as_str() {
             "rgb8" | "bgr8" | "mono8" => {
-                let (w, h) = (img.width, img.height);
-                let bytes_per_px = if img.encoding == "mono8" { 1 } else { 3 };
-                let tight = dense_rows(&img, bytes_per_px);
-                let archetype = match img.encoding.as_str() {
+                let bytes_per_px = if encoding == "mono8" { 1 } else { 3 };
+                let raster = Raster::new(img, bytes_per_px)
+                    .map_err(|reason| Self::message_error(msg, reason))?;
+                let (w, h) = (raster.width, raster.height);
+                let tight = raster.dense();
+                let archetype = match encoding.as_str() {
                     "rgb8" => rerun::Image::from_rgb24(tight, [w, h]),
                     "mono8" => rerun::Image::from_l8(tight, [w, h]),
                     _ => rerun::Image::from_color_model_and_bytes(
@@ -575,23 +730,36 @@ impl Inspector {
                 self.rec.log(image_entity, &archetype).map_err(Self::err)?;
                 self.stats.images += 1;
                 self.stats.messages_logged += 1;
-                if img.encoding == "rgb8" {
-                    self.color_arrived(msg.log_time_ns, img)?;
+                if encoding == "rgb8" {
+                    self.color_arrived(frame_id, msg.log_time_ns, raster)?;
                 }
             }
             "16UC1" | "mono16" => {
-                let (w, h) = (img.width, img.height);
-                let tight = dense_rows(&img, 2);
+                let raster =
+                    Raster::new(img, 2).map_err(|reason| Self::message_error(msg, reason))?;
+                let (w, h) = (raster.width, raster.height);
+                let archetype = if raster.big_endian {
+                    // rerun's U16 depth is little-endian: swap.
+                    let swapped: Vec<u8> = raster
+                        .dense()
+                        .chunks_exact(2)
+                        .flat_map(|p| [p[1], p[0]])
+                        .collect();
+                    rerun::DepthImage::from_gray16(swapped, [w, h])
+                } else {
+                    rerun::DepthImage::from_gray16(raster.dense(), [w, h])
+                };
                 self.rec
-                    .log(
-                        image_entity,
-                        &rerun::DepthImage::from_gray16(tight, [w, h]).with_meter(1000.0),
-                    )
+                    .log(image_entity, &archetype.with_meter(1000.0))
                     .map_err(Self::err)?;
                 self.stats.depth_images += 1;
                 self.stats.messages_logged += 1;
                 if self.options.point_clouds {
-                    self.depth_arrived(msg.clone(), img, entity)?;
+                    self.depth_arrived(PendingDepth {
+                        stamp: times,
+                        frame_id,
+                        raster,
+                    })?;
                 }
             }
             other => {
@@ -601,30 +769,34 @@ impl Inspector {
         Ok(())
     }
 
-    fn color_arrived(&mut self, log_time_ns: u64, img: Image) -> Result<()> {
-        let color_frame = img.header.frame_id.clone();
-        self.latest_color
-            .insert(color_frame.clone(), (log_time_ns, img));
+    fn color_arrived(
+        &mut self,
+        color_frame: String,
+        log_time_ns: u64,
+        raster: Raster,
+    ) -> Result<()> {
         let depth_frame = color_frame.replace("_color_", "_depth_");
+        self.latest_color.insert(color_frame, (log_time_ns, raster));
         if let Some(pending) = self.pending_depth.remove(&depth_frame) {
             self.log_cloud(pending)?;
         }
         Ok(())
     }
 
-    fn depth_arrived(&mut self, msg: RawMessage, image: Image, _entity: String) -> Result<()> {
-        let depth_frame = image.header.frame_id.clone();
+    fn depth_arrived(&mut self, pending: PendingDepth) -> Result<()> {
+        let depth_frame = pending.frame_id.clone();
         if let Some(previous) = self.pending_depth.remove(&depth_frame) {
             self.log_cloud(previous)?;
         }
         let color_frame = depth_frame.replace("_depth_", "_color_");
+        let t = pending.stamp.log_time_ns;
         let registered_now = self
             .latest_color
             .get(&color_frame)
-            .is_some_and(|(t, _)| t.abs_diff(msg.log_time_ns) <= REGISTRATION_WINDOW_NS);
-        let has_raw_color = self.latest_color.contains_key(&color_frame);
-        let pending = PendingDepth { msg, image };
-        if registered_now || !has_raw_color {
+            .is_some_and(|(tc, _)| tc.abs_diff(t) <= REGISTRATION_WINDOW_NS);
+        // Colour is awaited only from a camera whose colour was seen before.
+        let has_color = self.latest_color.contains_key(&color_frame);
+        if registered_now || !has_color {
             self.log_cloud(pending)
         } else {
             self.pending_depth.insert(depth_frame, pending);
@@ -633,8 +805,11 @@ impl Inspector {
     }
 
     fn log_cloud(&mut self, pending: PendingDepth) -> Result<()> {
-        let PendingDepth { msg, image } = pending;
-        let depth_frame = image.header.frame_id.clone();
+        let PendingDepth {
+            stamp,
+            frame_id: depth_frame,
+            raster,
+        } = pending;
         let Some(intr) = self.intrinsics_by_frame.get(&depth_frame).copied() else {
             return Ok(());
         };
@@ -643,7 +818,7 @@ impl Inspector {
         };
         let color_frame = depth_frame.replace("_depth_", "_color_");
         let color = self.latest_color.get(&color_frame).and_then(|(t, img)| {
-            if t.abs_diff(msg.log_time_ns) > REGISTRATION_WINDOW_NS {
+            if t.abs_diff(stamp.log_time_ns) > REGISTRATION_WINDOW_NS {
                 return None;
             }
             let intrinsics = *self.intrinsics_by_frame.get(&color_frame)?;
@@ -651,19 +826,22 @@ impl Inspector {
             Some(ColorSource {
                 color_in_depth,
                 intrinsics,
-                image: img,
+                image: img.view(),
             })
         });
-        let cloud: DepthCloud = deproject_depth(&image, &intr, self.options.point_stride, color)
-            .map_err(|e| ReplayError::Message {
-                path: PathBuf::new(),
-                topic: msg.channel.topic.clone(),
-                log_time_ns: msg.log_time_ns,
-                reason: e.0,
-            })?;
-        self.set_time(msg.log_time_ns, msg.publish_time_ns);
+        let cloud: DepthCloud =
+            deproject_depth(&raster.view(), &intr, self.options.point_stride, color).map_err(
+                |e| ReplayError::Message {
+                    path: PathBuf::new(),
+                    topic: stamp.topic.clone(),
+                    log_time_ns: stamp.log_time_ns,
+                    reason: e.0,
+                },
+            )?;
+        self.set_time(stamp.log_time_ns, stamp.publish_time_ns);
         let mut points = rerun::Points3D::new(cloud.points_m.iter().copied()).with_radii([0.002]);
         if !cloud.colors_rgb.is_empty() {
+            self.stats.colored_point_clouds += 1;
             points = points.with_colors(
                 cloud
                     .colors_rgb
@@ -678,7 +856,6 @@ impl Inspector {
         self.stats.points += cloud.points_m.len() as u64;
         Ok(())
     }
-
     /// Flushes pending work (held depth images, the whole tip path) and sends the blueprint.
     pub fn finish(&mut self) -> Result<InspectStats> {
         let waiting: Vec<RawMessage> = self.waiting_for_frames.drain(..).collect();
@@ -753,24 +930,6 @@ fn relative_static(tree: &TransformTree, a: &str, b: &str) -> Option<Isometry3<f
     let a_world = tree.in_world(a, 0)?;
     let b_world = tree.in_world(b, 0)?;
     Some(b_world.inverse() * a_world)
-}
-
-/// Copies the rows of `img` without their padding.
-fn dense_rows(img: &Image, bytes_per_px: usize) -> Vec<u8> {
-    let row = img.width as usize * bytes_per_px;
-    let step = img.step as usize;
-    if step == row || img.height == 0 {
-        let mut data = img.data.clone();
-        data.truncate(row * img.height as usize);
-        return data;
-    }
-    let mut out = Vec::with_capacity(row * img.height as usize);
-    for r in 0..img.height as usize {
-        if let Some(slice) = img.data.get(r * step..r * step + row) {
-            out.extend_from_slice(slice);
-        }
-    }
-    out
 }
 
 fn to_rerun_transform(iso: &Isometry3<f64>) -> rerun::Transform3D {

@@ -13,6 +13,7 @@ pub mod geometry;
 pub mod inspect;
 pub mod play;
 pub mod plugin;
+pub mod rrd_sink;
 pub mod run;
 pub mod stiffness;
 

@@ -550,12 +550,10 @@ impl Synchronizer {
                             msg.channel.topic
                         ),
                     })?;
-                        let cloud =
-                            geometry::deproject_depth(&image, intr, stride, None).map_err(|e| {
-                                ReplayError::Plugin {
-                                    plugin: self.plugin_name.clone(),
-                                    reason: format!("{}: {}", msg.channel.topic, e.0),
-                                }
+                        let cloud = geometry::deproject_depth(&(&image).into(), intr, stride, None)
+                            .map_err(|e| ReplayError::Plugin {
+                                plugin: self.plugin_name.clone(),
+                                reason: format!("{}: {}", msg.channel.topic, e.0),
                             })?;
                         let camera_in_world = self.tree.in_world(&frame, msg.log_time_ns);
                         SampleValue::Cloud {

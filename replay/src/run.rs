@@ -147,15 +147,39 @@ impl Replay {
             .collect();
         let mut ids: HashMap<u16, u16> = HashMap::new();
         let mut summary = ReplaySummary::default();
-        let mut events = reader.events()?;
+        let events = reader.events()?;
+        // A named reader thread decompresses ahead while this one decodes and logs.
+        let (tx, rx) = std::sync::mpsc::sync_channel::<(flexrec_schemas::Result<FileEvent>, u64)>(
+            READ_AHEAD_EVENTS,
+        );
+        let reader_thread = std::thread::Builder::new()
+            .name("replay-reader".into())
+            .spawn(move || {
+                let mut events = events;
+                while let Some(event) = events.next() {
+                    let stop = event.is_err();
+                    if tx.send((event, events.bytes_read())).is_err() || stop {
+                        break;
+                    }
+                }
+            })
+            .map_err(|e| ReplayError::Option {
+                option: "replay",
+                value: input.display().to_string(),
+                reason: format!("cannot start the reader thread: {e}"),
+            })?;
+        let mut bytes_read = 0u64;
         let mut last_progress = 0u64;
         let mut out_written = 0u64;
 
         loop {
-            let event = match events.next() {
-                None => break,
-                Some(Ok(e)) => e,
-                Some(Err(e)) => {
+            let event = match rx.recv() {
+                Err(_) => break,
+                Ok((Ok(e), read)) => {
+                    bytes_read = read;
+                    e
+                }
+                Ok((Err(e), _)) => {
                     summary.stopped = Some(e.to_string());
                     break;
                 }
@@ -224,9 +248,8 @@ impl Replay {
                             )
                         })?;
                     }
-                    if summary.messages % 64 == 0 || events.bytes_read() - last_progress > (8 << 20)
-                    {
-                        last_progress = events.bytes_read();
+                    if summary.messages % 64 == 0 || bytes_read - last_progress > (8 << 20) {
+                        last_progress = bytes_read;
                         progress(Progress {
                             bytes_read: last_progress,
                             bytes_total: total,
@@ -237,8 +260,14 @@ impl Replay {
                 FileEvent::Header { .. } | FileEvent::DataEnd => {}
             }
         }
+        drop(rx);
+        if reader_thread.join().is_err() {
+            summary
+                .stopped
+                .get_or_insert_with(|| "the reader thread panicked".into());
+        }
         progress(Progress {
-            bytes_read: events.bytes_read(),
+            bytes_read,
             bytes_total: total,
             messages: summary.messages,
         });
@@ -303,6 +332,9 @@ impl Replay {
         Ok(summary)
     }
 }
+
+/// Events the reader thread may decode ahead of the logging thread.
+const READ_AHEAD_EVENTS: usize = 32;
 
 fn same_file(a: &Path, b: &Path) -> bool {
     match (a.canonicalize(), b.canonicalize()) {

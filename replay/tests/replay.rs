@@ -168,6 +168,15 @@ fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
     ] {
         assert!(printed.contains(entity), "rerun shows no entity {entity}");
     }
+    // Every cloud is coloured from its registered colour image: raw rgb8 (D405) and JPEG (Kinect).
+    for cloud in [
+        "/world/ee/d405_0_depth_optical/cloud",
+        "/world/kinect_0_depth_optical/cloud",
+        "/world/kinect_1_depth_optical/cloud",
+    ] {
+        let colors = format!("{cloud}@Points3D:colors");
+        assert!(printed.contains(&colors), "rerun shows no {colors}");
+    }
     // Chunk headers (-vv) name the timelines.
     let headers = run(
         Command::new(&rerun).args(["rrd", "print", "-vv"]).arg(&rrd),
