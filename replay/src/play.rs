@@ -11,7 +11,8 @@ use flexrec_bus::{IoxTransport, Publisher, QosClass, SampleTimes, TopicSpec, Tra
 use flexrec_schemas::mcap_io::{McapReader, Qos, RawMessage, ReadFilter, qos_of};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 /// Default bus domain of `flexrec play`.
@@ -26,6 +27,7 @@ pub struct PlayOptions {
     end_ns: Option<u64>,
     topics: Option<Vec<String>>,
     spin_ns: u64,
+    realtime: bool,
 }
 
 impl Default for PlayOptions {
@@ -37,6 +39,7 @@ impl Default for PlayOptions {
             end_ns: None,
             topics: None,
             spin_ns: 300_000,
+            realtime: true,
         }
     }
 }
@@ -75,6 +78,15 @@ impl PlayOptions {
     /// Default: 300 µs.
     pub fn spin(mut self, spin: Duration) -> Self {
         self.spin_ns = spin.as_nanos() as u64;
+        self
+    }
+
+    /// Send from a real-time (`SCHED_FIFO`, lowest real-time priority) thread while playing,
+    /// so other work on a busy machine does not delay the sends; the calling thread's policy is
+    /// restored at the end, and playback goes on at normal priority (with a warning) where the
+    /// OS does not permit it. Default: true.
+    pub fn realtime(mut self, on: bool) -> Self {
+        self.realtime = on;
         self
     }
 
@@ -222,6 +234,7 @@ pub fn play(
         publishers.insert(topic.clone(), publisher);
     }
     let mut summary = PlaySummary::default();
+    let _realtime = options.realtime.then(RealtimeGuard::enter);
     let Some((first_ns, _)) = plan.log_time_range_ns else {
         return Ok(summary);
     };
@@ -229,43 +242,74 @@ pub fn play(
     loop {
         summary.passes += 1;
         let reader = McapReader::open(&path_buf)?;
-        let start = Instant::now();
         let mut order = LogTimeOrder::new(&plan);
-        // A named reader thread decompresses ahead, so chunk decoding never delays a send.
-        let (tx, rx) = std::sync::mpsc::sync_channel::<flexrec_schemas::Result<RawMessage>>(256);
+        // A named reader thread decompresses and puts the messages in log-time order ahead of
+        // the sends (reading far ahead for sparse topics included), so neither delays a send.
+        let (tx, rx) = std::sync::mpsc::sync_channel::<flexrec_schemas::Result<RawMessage>>(
+            READ_AHEAD_MESSAGES,
+        );
+        let queued = Arc::new(AtomicUsize::new(0));
+        let reader_done = Arc::new(AtomicBool::new(false));
         let filter = options.filter();
-        let reader_thread = std::thread::Builder::new()
-            .name("play-reader".into())
-            .spawn(move || -> flexrec_schemas::Result<()> {
-                for m in reader.messages(filter)? {
-                    if tx.send(m).is_err() {
-                        break;
+        let reader_thread = {
+            let (queued, reader_done) = (queued.clone(), reader_done.clone());
+            std::thread::Builder::new()
+                .name("play-reader".into())
+                .spawn(move || -> flexrec_schemas::Result<()> {
+                    // Threads inherit the real-time policy: decompression runs at normal priority.
+                    RealtimeGuard::leave();
+                    let _done = SetOnDrop(reader_done);
+                    let mut messages = reader.messages(filter)?;
+                    let mut failed = None;
+                    loop {
+                        while !order.ready() {
+                            match messages.next() {
+                                Some(Ok(m)) => order.push(m),
+                                Some(Err(e)) => {
+                                    failed = Some(e);
+                                    order.close();
+                                }
+                                None => order.close(),
+                            }
+                        }
+                        let Some(m) = order.pop() else { break };
+                        if tx.send(Ok(m)).is_err() {
+                            return Ok(());
+                        }
+                        queued.fetch_add(1, Ordering::Relaxed);
                     }
-                }
-                Ok(())
-            })
-            .map_err(|e| ReplayError::Option {
-                option: "play",
-                value: path_buf.display().to_string(),
-                reason: format!("cannot start the reader thread: {e}"),
-            })?;
-        let mut messages = rx.into_iter();
-        loop {
+                    if let Some(e) = failed {
+                        let _ = tx.send(Err(e));
+                        queued.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Ok(())
+                })
+                .map_err(|e| ReplayError::Option {
+                    option: "play",
+                    value: path_buf.display().to_string(),
+                    reason: format!("cannot start the reader thread: {e}"),
+                })?
+        };
+        // The clock starts once the read-ahead is full (or the file is read).
+        while queued.load(Ordering::Relaxed) < READ_AHEAD_MESSAGES
+            && !reader_done.load(Ordering::Relaxed)
+            && !stop.load(Ordering::Relaxed)
+        {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let start = Instant::now();
+        for item in rx.iter() {
+            queued.fetch_sub(1, Ordering::Relaxed);
             if stop.load(Ordering::Relaxed) {
                 return Ok(finish(summary));
             }
-            // Read ahead until the earliest buffered message is certainly the next in log time.
-            while !order.ready() {
-                match messages.next() {
-                    Some(Ok(m)) => order.push(m),
-                    Some(Err(e)) => {
-                        summary.stopped = Some(e.to_string());
-                        order.close();
-                    }
-                    None => order.close(),
+            let m = match item {
+                Ok(m) => m,
+                Err(e) => {
+                    summary.stopped = Some(e.to_string());
+                    break;
                 }
-            }
-            let Some(m) = order.pop() else { break };
+            };
             let offset_ns = (m.log_time_ns.saturating_sub(first_ns) as f64 / options.rate) as u64;
             let due = start + Duration::from_nanos(offset_ns);
             wait_until(due, options.spin_ns, stop);
@@ -290,7 +334,7 @@ pub fn play(
             summary.published += 1;
             on_sample(&m.channel.topic, m.log_time_ns);
         }
-        drop(messages);
+        drop(rx);
         match reader_thread.join() {
             Ok(Ok(())) => {}
             Ok(Err(e)) => summary.stopped = Some(e.to_string()),
@@ -366,6 +410,87 @@ impl LogTimeOrder {
     fn pop(&mut self) -> Option<RawMessage> {
         let std::cmp::Reverse((_, id)) = self.heap.pop()?;
         self.buffered.remove(&id)
+    }
+}
+
+/// The calling thread runs `SCHED_FIFO` while this lives; its previous policy comes back on drop.
+struct RealtimeGuard {
+    previous: Option<(
+        thread_priority::ThreadSchedulePolicy,
+        thread_priority::ThreadPriority,
+    )>,
+}
+
+impl RealtimeGuard {
+    fn enter() -> Self {
+        use thread_priority::{
+            RealtimeThreadSchedulePolicy, ThreadPriority, ThreadSchedulePolicy,
+            get_current_thread_priority, set_thread_priority_and_policy, thread_native_id,
+            thread_schedule_policy,
+        };
+        let previous = match (thread_schedule_policy(), get_current_thread_priority()) {
+            (Ok(policy), Ok(priority)) => Some((policy, priority)),
+            _ => None,
+        };
+        let fifo = ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo);
+        match set_thread_priority_and_policy(thread_native_id(), ThreadPriority::Min, fifo) {
+            Ok(()) => {
+                tracing::debug!("play: sending from a SCHED_FIFO thread");
+                Self { previous }
+            }
+            Err(e) => {
+                tracing::warn!(
+                    "play: cannot send at real-time priority ({e:?}); timing will suffer on a busy machine"
+                );
+                Self { previous: None }
+            }
+        }
+    }
+}
+
+impl RealtimeGuard {
+    /// Puts the calling thread back on the normal time-sharing policy.
+    fn leave() {
+        use thread_priority::{
+            NormalThreadSchedulePolicy, ThreadPriority, ThreadSchedulePolicy,
+            set_thread_priority_and_policy, thread_native_id, thread_schedule_policy,
+        };
+        if matches!(
+            thread_schedule_policy(),
+            Ok(ThreadSchedulePolicy::Realtime(_))
+        ) {
+            let other = ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Other);
+            if let Err(e) = set_thread_priority_and_policy(
+                thread_native_id(),
+                ThreadPriority::Crossplatform(0u8.try_into().unwrap_or_default()),
+                other,
+            ) {
+                tracing::warn!("play: cannot lower the reader thread's priority: {e:?}");
+            }
+        }
+    }
+}
+
+impl Drop for RealtimeGuard {
+    fn drop(&mut self) {
+        if let Some((policy, priority)) = self.previous.take() {
+            let id = thread_priority::thread_native_id();
+            if let Err(e) = thread_priority::set_thread_priority_and_policy(id, priority, policy) {
+                tracing::warn!("play: cannot restore the thread's scheduling policy: {e:?}");
+            }
+        }
+    }
+}
+
+/// Messages the reader thread keeps ready, in log-time order, ahead of the sends.
+const READ_AHEAD_MESSAGES: usize = 256;
+
+/// Sets the flag when dropped (the reader thread ended, however it ended).
+struct SetOnDrop(Arc<AtomicBool>);
+
+impl Drop for SetOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
     }
 }
 
