@@ -422,3 +422,136 @@ fn play_republishes_onto_the_bus_at_the_recorded_timing() -> Result<()> {
     );
     Ok(())
 }
+
+/// The rerun executable itself (the venv's `bin/rerun` is a Python wrapper that starts it): a
+/// child we can stop by its own id.
+fn rerun_cli_binary() -> PathBuf {
+    let venv = venv_tool("rerun")
+        .parent()
+        .and_then(Path::parent)
+        .map(Path::to_path_buf)
+        .expect("venv dir");
+    let lib = venv.join("lib");
+    std::fs::read_dir(&lib)
+        .ok()
+        .into_iter()
+        .flatten()
+        .filter_map(|e| e.ok())
+        .map(|e| e.path().join("site-packages/rerun_sdk/rerun_cli/rerun"))
+        .find(|p| p.exists())
+        .unwrap_or_else(|| venv.join("bin").join("rerun"))
+}
+
+/// Entity paths of an `.rrd` as `rerun rrd print` lists them.
+fn rrd_entities(rrd: &Path, dir: &Path) -> Result<std::collections::BTreeSet<String>> {
+    let printed = run(
+        Command::new(venv_tool("rerun"))
+            .args(["rrd", "print"])
+            .arg(rrd),
+        dir,
+    )?;
+    Ok(String::from_utf8_lossy(&printed.stdout)
+        .lines()
+        .filter_map(|l| l.split(" - ").nth(1))
+        .filter_map(|rest| rest.split_whitespace().next())
+        .filter(|e| e.starts_with('/'))
+        .map(str::to_string)
+        .collect())
+}
+
+/// Stops the child (by its id) when dropped.
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn replay_connect_streams_every_entity_to_a_running_rerun_server() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sample-logs/flexrec-sample.mcap");
+    // The same pass written to a file is the reference.
+    let reference = dir.path().join("reference.rrd");
+    run(
+        Command::new(flexrec_bin())
+            .arg("replay")
+            .arg(&sample)
+            .arg("--rrd")
+            .arg(&reference),
+        dir.path(),
+    )?;
+    // Blueprint entities carry fresh ids each run: compare the recording's entities.
+    let is_blueprint =
+        |e: &String| e.starts_with("/container/") || e.starts_with("/view/") || e == "/viewport";
+    let expected: std::collections::BTreeSet<String> = rrd_entities(&reference, dir.path())?
+        .into_iter()
+        .filter(|e| !is_blueprint(e))
+        .collect();
+    ensure!(
+        expected.contains("/world/cam_depth_optical/cloud") && expected.contains("/plots/force/z"),
+        "reference replay lacks entities: {expected:?}"
+    );
+
+    // A headless rerun gRPC server on loopback that saves what it receives.
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let saved = dir.path().join("received.rrd");
+    let server = KillOnDrop(
+        Command::new(rerun_cli_binary())
+            .args(["--bind", "127.0.0.1", "--port", &port.to_string(), "--save"])
+            .arg(&saved)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .context("starting the rerun server")?,
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        ensure!(
+            Instant::now() < deadline,
+            "rerun server never listened on {port}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let url = format!("rerun+http://127.0.0.1:{port}/proxy");
+    let out = run(
+        Command::new(flexrec_bin())
+            .arg("replay")
+            .arg(&sample)
+            .arg("--connect")
+            .arg(&url),
+        dir.path(),
+    )?;
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("point clouds"),
+        "replay --connect printed no summary"
+    );
+    // The server writes what it received as it arrives; wait until every entity is there.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let received = loop {
+        let got = if saved.exists() {
+            rrd_entities(&saved, dir.path()).unwrap_or_default()
+        } else {
+            Default::default()
+        };
+        if got.is_superset(&expected) || Instant::now() > deadline {
+            break got;
+        }
+        std::thread::sleep(Duration::from_millis(250));
+    };
+    drop(server);
+    let missing: Vec<&String> = expected.difference(&received).collect();
+    assert!(
+        missing.is_empty(),
+        "entities logged to the file but not received over gRPC: {missing:?}"
+    );
+    assert!(
+        received.contains("/viewport"),
+        "the blueprint did not arrive over gRPC"
+    );
+    Ok(())
+}
