@@ -106,6 +106,22 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
         rrd_bytes as f64 / 1048576.0
     );
 
+    // The same with the .rrd LZ4-compressed (`--rrd-lz4`), for comparison.
+    let lz4_args = crate::replay_cmd::ReplayArgs {
+        rrd_lz4: true,
+        ..replay_args
+    };
+    let started = Instant::now();
+    crate::replay_cmd::replay_run(&lz4_args, false)?;
+    let lz4_wall_s = started.elapsed().as_secs_f64();
+    let lz4_bytes = std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0);
+    println!(
+        "  with --rrd-lz4: {:.3} s wall: {:.2}x real time  [.rrd {:.1} MiB]",
+        lz4_wall_s,
+        session_s / lz4_wall_s,
+        lz4_bytes as f64 / 1048576.0
+    );
+
     // Play timing.
     let play_args = crate::replay_cmd::PlayArgs {
         file: input.clone(),

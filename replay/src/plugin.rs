@@ -287,7 +287,7 @@ pub struct Bundle<'a> {
 pub struct OutputTopic {
     /// Topic name, e.g. `/plugins/stiffness/estimate`.
     pub topic: String,
-    /// ROS 2 type, e.g. `sensor_msgs/msg/PointCloud2`.
+    /// ROS 2 type, e.g. `flexrec_msgs/msg/Scalars`.
     pub type_name: String,
 }
 

@@ -4,8 +4,8 @@ use crate::inspect::{InspectOptions, InspectStats, Inspector};
 use crate::plugin::{Bundle, OutputItem, Outputs, Plugin, Synchronizer};
 use crate::{ReplayError, Result};
 use flexrec_schemas::RosMessage;
+use flexrec_schemas::flexrec_msgs::Scalars;
 use flexrec_schemas::mcap_io::{FileEvent, McapReader, McapWriter, Qos, WriterOptions, qos_of};
-use flexrec_schemas::sensor_msgs::PointCloud2;
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
@@ -437,7 +437,7 @@ fn emit(
     }
     if !scalars.is_empty() {
         let topic = format!("/plugins/{plugin}/scalars");
-        let (id, seq) = channel(w, channels, &topic, PointCloud2::TYPE_NAME)?;
+        let (id, seq) = channel(w, channels, &topic, Scalars::TYPE_NAME)?;
         let msg = crate::stiffness::record(log_time_ns, plugin, &scalars);
         let cdr = flexrec_schemas::cdr::encode(&msg)?;
         w.write_raw(id, seq, log_time_ns, publish_time_ns, &cdr)?;

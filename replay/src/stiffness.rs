@@ -12,7 +12,7 @@ use crate::geometry::{stick_axis, stick_tip};
 use crate::plugin::{Bundle, Input, OutputTopic, Outputs, Plugin, PluginInputs};
 use crate::{ReplayError, Result};
 use flexrec_schemas::RosMessage;
-use flexrec_schemas::sensor_msgs::{PointCloud2, PointField};
+use flexrec_schemas::flexrec_msgs::Scalars;
 use flexrec_schemas::std_msgs::Header;
 use nalgebra::{Point3, Vector3};
 use std::collections::BTreeMap;
@@ -200,32 +200,12 @@ pub fn fit_stiffness_ransac(
     })
 }
 
-/// A one-point `PointCloud2` whose float64 fields are `fields`: a self-describing record every
-/// ROS 2 tool can read.
-pub fn record(stamp_ns: u64, frame_id: &str, fields: &[(&str, f64)]) -> PointCloud2 {
-    let mut data = Vec::with_capacity(8 * fields.len());
-    for (_, v) in fields {
-        data.extend_from_slice(&v.to_le_bytes());
-    }
-    PointCloud2 {
+/// A `flexrec_msgs/Scalars` record of `fields`, stamped `stamp_ns`, produced by `frame_id`.
+pub fn record(stamp_ns: u64, frame_id: &str, fields: &[(&str, f64)]) -> Scalars {
+    Scalars {
         header: Header::new(stamp_ns as i64, frame_id),
-        height: 1,
-        width: 1,
-        fields: fields
-            .iter()
-            .enumerate()
-            .map(|(i, (name, _))| PointField {
-                name: (*name).to_string(),
-                offset: 8 * i as u32,
-                datatype: PointField::FLOAT64,
-                count: 1,
-            })
-            .collect(),
-        is_bigendian: false,
-        point_step: 8 * fields.len() as u32,
-        row_step: 8 * fields.len() as u32,
-        data,
-        is_dense: true,
+        names: fields.iter().map(|(n, _)| (*n).to_string()).collect(),
+        values: fields.iter().map(|(_, v)| *v).collect(),
     }
 }
 
@@ -308,7 +288,7 @@ impl StiffnessPlugin {
     }
 }
 
-fn estimate_record(time_ns: u64, scope: &str, fit: &StiffnessFit) -> PointCloud2 {
+fn estimate_record(time_ns: u64, scope: &str, fit: &StiffnessFit) -> Scalars {
     record(
         time_ns,
         scope,
@@ -339,7 +319,7 @@ impl Plugin for StiffnessPlugin {
             .into_iter()
             .map(|topic| OutputTopic {
                 topic: topic.to_string(),
-                type_name: PointCloud2::TYPE_NAME.to_string(),
+                type_name: Scalars::TYPE_NAME.to_string(),
             })
             .collect()
     }

@@ -104,6 +104,10 @@ pub const DEFINITIONS: &[(&str, &str)] = &[
         "flexrec_msgs/StreamStatus",
         include_str!("../msg/flexrec_msgs/StreamStatus.msg"),
     ),
+    (
+        "flexrec_msgs/Scalars",
+        include_str!("../msg/flexrec_msgs/Scalars.msg"),
+    ),
 ];
 
 const PRIMITIVES: &[&str] = &[

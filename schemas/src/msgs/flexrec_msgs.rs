@@ -97,8 +97,31 @@ pub struct StreamStatus {
     pub streams: Vec<StreamCounters>,
 }
 
+/// `flexrec_msgs/msg/Scalars`: named scalar values of one instant (e.g. plugin outputs).
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Scalars {
+    /// Stamp (session timebase) and the producer in `frame_id`.
+    pub header: Header,
+    /// One name per value; names carry the unit (`stiffness_n_per_m`).
+    pub names: Vec<String>,
+    /// The values, in the order of `names`.
+    pub values: Vec<f64>,
+}
+
+impl Scalars {
+    /// The value named `name`, if present.
+    pub fn get(&self, name: &str) -> Option<f64> {
+        self.names
+            .iter()
+            .position(|n| n == name)
+            .and_then(|i| self.values.get(i).copied())
+    }
+}
+
 super::ros_message!(Timecode, "flexrec_msgs/msg/Timecode");
 super::ros_message!(Contact, "flexrec_msgs/msg/Contact");
 super::ros_message!(TriangleMesh, "flexrec_msgs/msg/TriangleMesh");
 super::ros_message!(StreamCounters, "flexrec_msgs/msg/StreamCounters");
 super::ros_message!(StreamStatus, "flexrec_msgs/msg/StreamStatus");
+super::ros_message!(Scalars, "flexrec_msgs/msg/Scalars");

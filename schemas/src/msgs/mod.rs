@@ -84,6 +84,7 @@ mod tests {
         triangle_mesh: flexrec_msgs::TriangleMesh,
         stream_counters: flexrec_msgs::StreamCounters,
         stream_status: flexrec_msgs::StreamStatus,
+        scalars: flexrec_msgs::Scalars,
     }
 
     #[test]
@@ -113,6 +114,7 @@ mod tests {
             <flexrec_msgs::TriangleMesh as RosMessage>::TYPE_NAME,
             <flexrec_msgs::StreamCounters as RosMessage>::TYPE_NAME,
             <flexrec_msgs::StreamStatus as RosMessage>::TYPE_NAME,
+            <flexrec_msgs::Scalars as RosMessage>::TYPE_NAME,
         ];
         assert_eq!(names.len(), crate::registry::DEFINITIONS.len());
         for name in names {
