@@ -68,10 +68,9 @@ impl RerunTarget {
             RerunTarget::Rrd { path, lz4 } => {
                 let sink = crate::rrd_sink::RrdFileSink::create(path, *lz4)
                     .map_err(|e| ReplayError::Rerun(format!("creating {}: {e}", path.display())))?;
-                builder.buffered().map(|rec| {
-                    rec.set_sink(Box::new(sink));
-                    rec
-                })
+                builder
+                    .buffered()
+                    .inspect(|rec| rec.set_sink(Box::new(sink)))
             }
             RerunTarget::Spawn => builder.spawn(),
             RerunTarget::Connect(url) => builder.connect_grpc_opts(url.clone()),
