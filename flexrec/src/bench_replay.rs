@@ -71,7 +71,7 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
     let replay_args = crate::replay_cmd::ReplayArgs {
         file: input.clone(),
         rrd: Some(rrd.clone()),
-        rrd_lz4: false,
+        rrd_uncompressed: false,
         spawn: false,
         connect: None,
         plugins: vec!["stiffness".into()],
@@ -106,9 +106,9 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
         rrd_bytes as f64 / 1048576.0
     );
 
-    // The same with the .rrd LZ4-compressed (`--rrd-lz4`), for comparison.
+    // The same with the .rrd uncompressed (`--rrd-uncompressed`), for comparison.
     let lz4_args = crate::replay_cmd::ReplayArgs {
-        rrd_lz4: true,
+        rrd_uncompressed: true,
         ..replay_args
     };
     let started = Instant::now();
@@ -116,7 +116,7 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
     let lz4_wall_s = started.elapsed().as_secs_f64();
     let lz4_bytes = std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0);
     println!(
-        "  with --rrd-lz4: {:.3} s wall: {:.2}x real time  [.rrd {:.1} MiB]",
+        "  with --rrd-uncompressed: {:.3} s wall: {:.2}x real time  [.rrd {:.1} MiB]",
         lz4_wall_s,
         session_s / lz4_wall_s,
         lz4_bytes as f64 / 1048576.0

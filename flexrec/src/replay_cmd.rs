@@ -16,9 +16,9 @@ pub struct ReplayArgs {
     /// Write the rerun recording to this `.rrd` file.
     #[arg(long, value_name = "OUT.rrd")]
     pub rrd: Option<PathBuf>,
-    /// LZ4-compress the `.rrd` file (smaller; replay takes about twice as long on raw images).
+    /// Write the `.rrd` file without LZ4 compression (less CPU, ~1.5x the bytes to write).
     #[arg(long, requires = "rrd")]
-    pub rrd_lz4: bool,
+    pub rrd_uncompressed: bool,
     /// Spawn a rerun viewer (`rerun` on PATH) and stream to it.
     #[arg(long)]
     pub spawn: bool,
@@ -50,7 +50,7 @@ pub fn replay_run(
     let target = match (&args.rrd, args.spawn, &args.connect) {
         (Some(path), _, _) => Some(RerunTarget::Rrd {
             path: path.clone(),
-            lz4: args.rrd_lz4,
+            lz4: !args.rrd_uncompressed,
         }),
         (None, true, _) => Some(RerunTarget::Spawn),
         (None, false, Some(url)) => Some(RerunTarget::Connect(url.clone())),
