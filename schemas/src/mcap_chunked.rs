@@ -295,10 +295,11 @@ impl FileLayer {
         let data: &[u8] = match chunk.compression {
             Compression::None => &chunk.records,
             Compression::Lz4 => {
-                // liblz4's frame format at its fast level, without block checksums (the chunk
-                // carries a CRC), as the `mcap` crate writes it.
+                // liblz4's frame format at its fast level, without block or content checksums
+                // (the chunk carries a CRC of the uncompressed records).
                 let mut enc = lz4::EncoderBuilder::new()
                     .level(1)
+                    .checksum(lz4::ContentChecksum::NoChecksum)
                     .block_size(lz4::BlockSize::Max4MB)
                     .block_checksum(lz4::liblz4::BlockChecksum::NoBlockChecksum)
                     .build(&mut compressed)
