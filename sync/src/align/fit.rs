@@ -651,10 +651,14 @@ pub fn fit_clock(
         let marker_share =
             keep.iter().filter(|&&i| pts[i].marker).count() as f64 / keep.len().max(1) as f64;
         let sys_ns = (0.002 * marker_share + 0.015 * (1.0 - marker_share)) * e;
+        // The part of it that changes across the span (what tilts the line): with the marker,
+        // the phase-dependent bias the bench measures, a quarter of the above.
+        let sys_slope_ns = (0.0005 * marker_share + 0.015 * (1.0 - marker_share)) * e;
         let blended_span =
             x.iter().copied().fold(f64::MIN, f64::max) - x.iter().copied().fold(f64::MAX, f64::min);
         off_sigma = (sd(&offs).powi(2) + delay.sigma_ns.powi(2) + sys_ns.powi(2)).sqrt();
-        drift_sigma = (sd(&drs).powi(2) + (2.0 * sys_ns / blended_span.max(0.2e9)).powi(2)).sqrt();
+        drift_sigma =
+            (sd(&drs).powi(2) + (2.0 * sys_slope_ns / blended_span.max(0.2e9)).powi(2)).sqrt();
         method = "sub-frame";
         used = keep.len();
         curv = curvature_t(&x, &r);

@@ -113,7 +113,10 @@ impl AlignmentReport {
         put("method", self.method.clone());
         put("method_version", self.method_version.clone());
         put("display_delay_ms", format!("{:.4}", self.display_delay_ms));
-        put("kinect_exposure_ms", format!("{:.4}", self.kinect_exposure_ms));
+        put(
+            "kinect_exposure_ms",
+            format!("{:.4}", self.kinect_exposure_ms),
+        );
         put("raw_kinect_time", "publish_time".into());
         put(
             "report_json",
@@ -188,7 +191,8 @@ const COLOURS: [[u8; 3]; 6] = [
 /// Draws the residuals over time, one colour per camera (kinect_0 blue, kinect_1 red), blended
 /// frames as filled dots, single-value frames as small ticks with a light bar over the range of
 /// mid-exposure they allow, rejected frames grey. Grid: 1 s vertical, a quarter of the y range
-/// horizontal (the zero line darker). The y range is ±2 ms for sub-frame fits, ±20 ms otherwise.
+/// horizontal (the zero line darker). The y range is the smallest of ±0.1, 0.2, 0.5, 1 and
+/// 2 ms that holds six residual RMS for sub-frame fits, ±20 ms otherwise (logged at info).
 pub fn write_residual_png(path: &Path, analysis: &Analysis) -> Result<(), AlignError> {
     let (w, h) = (1200usize, 500usize);
     let (l, r, t, b) = (40usize, 20usize, 20usize, 30usize);
@@ -202,12 +206,22 @@ pub fn write_residual_png(path: &Path, analysis: &Analysis) -> Result<(), AlignE
     let res = &analysis.fit.residuals;
     let tmax = res.iter().map(|p| p.ltc_since_t0_s).fold(1.0, f64::max);
     let tmin = res.iter().map(|p| p.ltc_since_t0_s).fold(0.0, f64::min);
-    // Sub-frame fits: ±2 ms; frame-interval fits: ±20 ms, where the allowed ranges matter.
+    // Sub-frame fits: the smallest of ±0.1, 0.2, 0.5, 1, 2 ms that holds six residual RMS;
+    // frame-interval fits: ±20 ms, where the allowed ranges matter.
+    let rms_ms = analysis.fit.residual_rms_ns * 1e-6;
     let ymax_ms = if analysis.fit.method == "sub-frame" {
-        2.0
+        [0.1, 0.2, 0.5, 1.0, 2.0]
+            .into_iter()
+            .find(|m| *m >= 6.0 * rms_ms)
+            .unwrap_or(2.0)
     } else {
         20.0
     };
+    tracing::info!(
+        "residual plot {}: y full scale ±{ymax_ms} ms, grid {} ms and 1 s",
+        path.display(),
+        ymax_ms / 4.0
+    );
     let sx = |tv: f64| l as f64 + (tv - tmin) / (tmax - tmin) * (w - l - r) as f64;
     let sy = |ms: f64| {
         t as f64 + (ymax_ms - ms.clamp(-ymax_ms, ymax_ms)) / (2.0 * ymax_ms) * (h - t - b) as f64
