@@ -58,6 +58,8 @@ struct SessionResult {
     baseline_drift_error_ppm: f64,
     offset_covered: bool,
     drift_covered: bool,
+    /// Reported 95% half-widths: offset (ns) and drift (ppm).
+    half_widths: (f64, f64),
     method: String,
     blended: usize,
 }
@@ -222,7 +224,8 @@ pub fn run(args: Args) -> Result<()> {
             .iter()
             .filter(|o| o.decoded.subframe.is_some_and(|sf| sf.count >= 2))
             .count();
-        let evaluate = |opts: FitOptions| -> Result<(Vec<f64>, f64, bool, bool, String)> {
+        type Evaluation = (Vec<f64>, f64, bool, bool, (f64, f64), String);
+        let evaluate = |opts: FitOptions| -> Result<Evaluation> {
             let delay = fit::display_delay(&mvs_obs, t0, &opts)?;
             let f = fit::fit_clock(&kinect_obs, delay, t0, &opts)?;
             tracing::debug!(
@@ -248,12 +251,13 @@ pub fn run(args: Args) -> Result<()> {
                 (f.drift_ppm - drift_ppm).abs(),
                 off_cov,
                 dr_cov,
+                (1.96 * f.offset_sigma_ns, 1.96 * f.drift_sigma_ppm),
                 f.method,
             ))
         };
-        let (errors, de, oc, dc, method) = evaluate(FitOptions::default())
+        let (errors, de, oc, dc, half_widths, method) = evaluate(FitOptions::default())
             .with_context(|| format!("session {s}: sub-frame fit"))?;
-        let (berrors, bde, _, _, _) = evaluate(FitOptions::default().use_blends(false))
+        let (berrors, bde, _, _, _, _) = evaluate(FitOptions::default().use_blends(false))
             .with_context(|| format!("session {s}: frame-level fit"))?;
         let line = format!(
             "session {s}: offset {:+.3} s drift {:+.1} ppm -> {method} ({blended} with a marker change of {} decoded Kinect frames, {} capture-system), median |error| {:.3} ms (frame-level {:.3}), drift error {:.2} ppm",
@@ -273,6 +277,7 @@ pub fn run(args: Args) -> Result<()> {
             baseline_drift_error_ppm: bde,
             offset_covered: oc,
             drift_covered: dc,
+            half_widths,
             method,
             blended,
         });
@@ -291,6 +296,7 @@ pub fn run(args: Args) -> Result<()> {
                 baseline_drift_error_ppm: r.baseline_drift_error_ppm,
                 offset_covered: r.offset_covered,
                 drift_covered: r.drift_covered,
+                half_widths: r.half_widths,
                 method: r.method.clone(),
                 blended: r.blended,
             })
@@ -382,6 +388,19 @@ fn print_summary(args: &Args, results: &[SessionResult], title: &str) {
         oc * 100.0,
         "",
         ">= 95%"
+    );
+    let hw_off: Vec<f64> = results.iter().map(|r| r.half_widths.0).collect();
+    let hw_drift: Vec<f64> = results.iter().map(|r| r.half_widths.1).collect();
+    println!(
+        "{:<34} {:>14} {:>14} {:>10}",
+        "median 95% half-width",
+        format!(
+            "{:.3} ms, {:.2} ppm",
+            quantile(&hw_off, 0.5) * 1e-6,
+            quantile(&hw_drift, 0.5)
+        ),
+        "",
+        ""
     );
     println!(
         "{:<34} {:>13.0}% {:>14} {:>10}",

@@ -272,6 +272,7 @@ pub fn run_session(
         })?;
     }
     let devices_finished = std::sync::Arc::new(AtomicBool::new(false));
+    let device_failures: crate::writer::DeviceFailures = Default::default();
     let domain = format!(
         "flexrec_{}_{}",
         std::process::id(),
@@ -299,7 +300,8 @@ pub fn run_session(
             plan.ltc_start_ns,
             static_transforms(plan, plan.ltc_start_ns)?,
         )
-        .sources_finished(devices_finished.clone());
+        .sources_finished(devices_finished.clone())
+        .device_failures(device_failures.clone());
 
     // Devices start streaming two seconds from now, once every process has built its world.
     let wall_start = unix_now_ns() + 2_000_000_000;
@@ -355,6 +357,9 @@ pub fn run_session(
                 Ok(status) if status.success() => {}
                 Ok(status) => {
                     tracing::error!("device {kind} exited with {status}");
+                    if let Ok(mut f) = device_failures.lock() {
+                        f.push((kind.to_string(), status.to_string()));
+                    }
                     failed.push((kind, status.to_string()));
                 }
                 Err(e) => failed.push((kind, e.to_string())),

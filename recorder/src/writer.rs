@@ -30,8 +30,12 @@ pub struct RecordOptions {
     status_period: Duration,
     join_timeout: Duration,
     sources_finished: Option<std::sync::Arc<AtomicBool>>,
+    device_failures: Option<DeviceFailures>,
     realtime: bool,
 }
+
+/// Devices whose process failed, as `(device, how)`, filled by whoever supervises them.
+pub type DeviceFailures = std::sync::Arc<std::sync::Mutex<Vec<(String, String)>>>;
 
 impl RecordOptions {
     /// Record `streams` from bus domain `domain` into `out`.
@@ -47,8 +51,16 @@ impl RecordOptions {
             status_period: Duration::from_secs(1),
             join_timeout: Duration::from_secs(60),
             sources_finished: None,
+            device_failures: None,
             realtime: true,
         }
+    }
+    /// A list the caller fills with the devices whose process failed (the session does, from
+    /// their exit status): each becomes a `died.<device>` entry of the final status, also when the
+    /// device died before it published anything (so the bus never saw it leave). Default: none.
+    pub fn device_failures(mut self, failures: DeviceFailures) -> Self {
+        self.device_failures = Some(failures);
+        self
     }
     /// Receive at real-time priority (`SCHED_FIFO`, the lowest real-time level) so that a busy
     /// machine does not delay the writer's wake-up when samples arrive; without the permission
@@ -592,6 +604,14 @@ pub fn record(
     }
     for (device, topic) in &ingest.died {
         final_status.insert(format!("died.{device}"), format!("noticed on {topic}"));
+    }
+    if let Some(failures) = &opts.device_failures {
+        let failures = failures.lock().map(|f| f.clone()).unwrap_or_default();
+        for (device, how) in failures {
+            final_status
+                .entry(format!("died.{device}"))
+                .or_insert_with(|| format!("process {how}"));
+        }
     }
     final_status.insert("interrupted".into(), interrupted.to_string());
     mcap.add_metadata(STREAM_STATUS_METADATA, &final_status)?;
