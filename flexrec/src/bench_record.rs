@@ -120,7 +120,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         if fast {
             cmd.arg("--feeder-fast");
         }
-        let options = RecordOptions::new(&out, &domain, streams.clone());
+        let options = RecordOptions::new(&out, &domain, streams.clone()).lossless_bus(fast);
         let stop = AtomicBool::new(false);
         let cpu0 = process_cpu_s().unwrap_or(0.0);
         let wall0 = Instant::now();
@@ -218,7 +218,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         reference.bytes as f64 / 1e6
     );
     println!(
-        "    through iceoryx2 into the writer   {:>8.1} MB/s ({} dropped by best-effort queues)",
+        "    through iceoryx2 into the writer   {:>8.1} MB/s ({} dropped; every stream reliable here)",
         bus_mbps, dropped_fast
     );
     println!(

@@ -80,7 +80,12 @@ pub fn feed(payloads: &Payloads, domain: &str, mode: FeedMode, stop: &AtomicBool
     let transport = IoxTransport::new(&domain, "bench-feeder")?;
     let mut publishers = Vec::with_capacity(payloads.streams.len());
     for s in &payloads.streams {
-        publishers.push(transport.publisher(&s.bus_topic()?)?);
+        // As fast as possible means as fast as the writer takes them: every stream reliable.
+        let spec = match mode {
+            FeedMode::Fast { .. } => s.bus_topic_lossless()?,
+            FeedMode::Realtime { .. } => s.bus_topic()?,
+        };
+        publishers.push(transport.publisher(&spec)?);
     }
     let deadline = Instant::now() + Duration::from_secs(30);
     while publishers.iter().any(|p| p.receivers() == 0) {

@@ -107,6 +107,17 @@ impl Stream {
         Ok(TopicSpec::new(&self.topic, qos)?.initial_max_len(self.max_bytes))
     }
 
+    /// [`Stream::bus_topic`] with every class reliable (the publisher waits while the queue is
+    /// full, nothing is overwritten), queues as deep: for measuring lossless ingest, where a
+    /// best-effort queue would let a fast publisher skip what the writer could not take.
+    pub fn bus_topic_lossless(&self) -> Result<TopicSpec, flexrec_bus::BusError> {
+        let depth = match self.bus_topic()?.qos() {
+            QosClass::BestEffort { depth } | QosClass::Reliable { depth } => depth,
+        };
+        Ok(TopicSpec::new(&self.topic, QosClass::Reliable { depth })?
+            .initial_max_len(self.max_bytes))
+    }
+
     /// The QoS recorded in the file.
     pub fn mcap_qos(&self) -> Qos {
         if self.droppable() {

@@ -32,6 +32,7 @@ pub struct RecordOptions {
     sources_finished: Option<std::sync::Arc<AtomicBool>>,
     device_failures: Option<DeviceFailures>,
     realtime: bool,
+    lossless_bus: bool,
 }
 
 /// Devices whose process failed, as `(device, how)`, filled by whoever supervises them.
@@ -53,6 +54,7 @@ impl RecordOptions {
             sources_finished: None,
             device_failures: None,
             realtime: true,
+            lossless_bus: false,
         }
     }
     /// A list the caller fills with the devices whose process failed (the session does, from
@@ -60,6 +62,14 @@ impl RecordOptions {
     /// device died before it published anything (so the bus never saw it leave). Default: none.
     pub fn device_failures(mut self, failures: DeviceFailures) -> Self {
         self.device_failures = Some(failures);
+        self
+    }
+    /// Subscribe to every stream as reliable ([`Stream::bus_topic_lossless`]) and never drop a
+    /// sample when the file thread is behind (wait for it instead); the publishers must use the
+    /// lossless topics too. For measuring lossless ingest; a capture keeps camera streams best
+    /// effort so a slow writer never stalls a device. Default: off.
+    pub fn lossless_bus(mut self, on: bool) -> Self {
+        self.lossless_bus = on;
         self
     }
     /// Receive at real-time priority (`SCHED_FIFO`, the lowest real-time level) so that a busy
@@ -462,7 +472,13 @@ pub fn record(
     let specs = opts
         .streams
         .iter()
-        .map(Stream::bus_topic)
+        .map(|s| {
+            if opts.lossless_bus {
+                s.bus_topic_lossless()
+            } else {
+                s.bus_topic()
+            }
+        })
         .collect::<std::result::Result<Vec<_>, _>>()?;
     let mut receiver = transport.receiver(&specs)?;
     let _realtime = opts.realtime.then(RealtimeGuard::enter);
@@ -493,7 +509,11 @@ pub fn record(
     let n = opts.streams.len();
     let mut ingest = Ingest {
         channels,
-        droppable: opts.streams.iter().map(Stream::droppable).collect(),
+        droppable: opts
+            .streams
+            .iter()
+            .map(|s| s.droppable() && !opts.lossless_bus)
+            .collect(),
         writer_dropped: vec![0; n],
         joined: vec![false; n],
         alive_publishers: vec![0; n],

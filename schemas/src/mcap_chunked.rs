@@ -106,7 +106,7 @@ impl Default for ChunkedOptions {
             chunk_size: 4 * 1024 * 1024,
             zstd_level: 1,
             library: format!("flexrec {}", env!("CARGO_PKG_VERSION")),
-            chunks_in_flight: 4,
+            chunks_in_flight: 8,
         }
     }
 }
@@ -126,7 +126,9 @@ impl ChunkedOptions {
         self.zstd_level = level.clamp(1, 22) as i32;
         self
     }
-    /// Closed chunks queued for the file thread before closing another one waits. Default: 4.
+    /// Closed chunks queued for the file thread before closing another one waits. Default: 8
+    /// (32 MiB of 4 MiB chunks: the once-a-second flush closes one chunk per compression in use
+    /// at the same moment, on top of those closed by size).
     pub fn chunks_in_flight(mut self, chunks: usize) -> Self {
         self.chunks_in_flight = chunks.max(1);
         self

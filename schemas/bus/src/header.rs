@@ -25,8 +25,9 @@ pub struct SampleHeader {
     pub flags: u32,
     /// Zero; keeps the header a multiple of 8 bytes.
     pub reserved: u32,
-    /// Wall clock (`CLOCK_REALTIME`, ns since the Unix epoch) when the publisher sent the sample:
-    /// for measuring publish-to-written latency, not a capture time.
+    /// Wall clock (`CLOCK_REALTIME`, ns since the Unix epoch) when the publisher sent the sample
+    /// (stamped again at the send, after the payload was written into the loan): for measuring
+    /// publish-to-written latency, not a capture time.
     pub publish_wall_ns: i64,
 }
 
@@ -87,12 +88,17 @@ impl SampleTimes {
             payload_len: payload_len as u64,
             flags,
             reserved: 0,
-            publish_wall_ns: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_nanos() as i64)
-                .unwrap_or(0),
+            publish_wall_ns: wall_now_ns(),
         }
     }
+}
+
+/// `CLOCK_REALTIME` now, ns since the Unix epoch (0 if the clock is before the epoch).
+pub(crate) fn wall_now_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
 }
 
 #[cfg(test)]

@@ -390,6 +390,9 @@ impl IoxPublisher {
         len: usize,
     ) -> Result<u64, BusError> {
         let seq = self.stats.published;
+        let mut sample = sample;
+        // Stamped as the sample is handed over, after its payload was written into the loan.
+        sample.user_header_mut().publish_wall_ns = crate::header::wall_now_ns();
         let delivered = sample.send().map_err(|e| BusError::Send {
             topic: self.spec.name().to_owned(),
             seq,
