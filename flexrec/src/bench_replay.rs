@@ -77,7 +77,6 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
         plugins: vec!["stiffness".into()],
         out: None,
         point_stride: 4,
-        color_reduction: 2,
         no_clouds: false,
         no_blueprint: false,
     };

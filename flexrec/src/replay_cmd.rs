@@ -31,18 +31,9 @@ pub struct ReplayArgs {
     /// Write a copy of the input with every plugin output added to this MCAP file.
     #[arg(long, value_name = "OUT.mcap")]
     pub out: Option<PathBuf>,
-    /// Deproject every N-th depth pixel in each direction (1: every pixel).
-    #[arg(
-        long,
-        visible_alias = "cloud-stride",
-        value_name = "N",
-        default_value_t = 4
-    )]
+    /// Deproject every N-th depth pixel in each direction.
+    #[arg(long, default_value_t = 4)]
     pub point_stride: usize,
-    /// Colour the Kinect clouds from the JPEG decoded reduced N times in each direction (1, 2,
-    /// 4 or 8; DCT-domain scaling, cheaper than a full decode). The logged image is the recorded JPEG.
-    #[arg(long, value_name = "N", default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=8))]
-    pub color_reduction: u32,
     /// Do not deproject depth images to point clouds.
     #[arg(long)]
     pub no_clouds: bool,
@@ -80,7 +71,6 @@ pub fn replay_run(
             .with_context(|| format!("replaying {}", args.file.display()))?;
         let options = InspectOptions::new()
             .point_stride(args.point_stride)
-            .color_reduction(args.color_reduction)
             .point_clouds(!args.no_clouds)
             .blueprint(!args.no_blueprint);
         replay = replay.rerun(stream, options);

@@ -196,23 +196,6 @@ impl Intrinsics {
         })
     }
 
-    /// The intrinsics of the image reduced `factor` times in each direction (pixel centres:
-    /// full-size `u` is reduced `(u + 0.5) / factor - 0.5`), `width` x `height` px.
-    pub fn reduced(&self, factor: u32, width: u32, height: u32) -> Self {
-        if factor <= 1 {
-            return *self;
-        }
-        let f = f64::from(factor);
-        Self {
-            fx: self.fx / f,
-            fy: self.fy / f,
-            cx: (self.cx + 0.5) / f - 0.5,
-            cy: (self.cy + 0.5) / f - 0.5,
-            width,
-            height,
-        }
-    }
-
     /// Projects a camera-frame point to pixel coordinates (`None` behind the camera).
     pub fn project(&self, p: &Point3<f64>) -> Option<(f64, f64)> {
         (p.z > 1e-6).then(|| (self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy))
@@ -389,27 +372,6 @@ mod tests {
             "{u} {v}"
         );
         assert!((p[2] - 0.75).abs() < 1e-6);
-    }
-
-    #[test]
-    fn reduced_intrinsics_map_pixel_centres() {
-        let full = Intrinsics {
-            fx: 600.0,
-            fy: 610.0,
-            cx: 639.5,
-            cy: 359.5,
-            width: 1280,
-            height: 720,
-        };
-        let half = full.reduced(2, 640, 360);
-        let p = Point3::new(0.11, -0.07, 0.9);
-        let (u, v) = full.project(&p).expect("in front");
-        let (uh, vh) = half.project(&p).expect("in front");
-        // Full-size pixels 2k and 2k+1 make reduced pixel k.
-        assert!((uh - ((u + 0.5) / 2.0 - 0.5)).abs() < 1e-9, "{u} {uh}");
-        assert!((vh - ((v + 0.5) / 2.0 - 0.5)).abs() < 1e-9, "{v} {vh}");
-        assert_eq!((half.width, half.height), (640, 360));
-        assert_eq!(full.reduced(1, 1, 1), full);
     }
 
     #[test]

@@ -83,7 +83,6 @@ impl RerunTarget {
 #[derive(Debug, Clone)]
 pub struct InspectOptions {
     point_stride: usize,
-    color_reduction: u32,
     force_scale_m_per_n: f32,
     trail_samples: usize,
     trail_every: usize,
@@ -95,7 +94,6 @@ impl Default for InspectOptions {
     fn default() -> Self {
         Self {
             point_stride: 4,
-            color_reduction: 2,
             force_scale_m_per_n: 0.01,
             trail_samples: 240,
             trail_every: 4,
@@ -113,13 +111,6 @@ impl InspectOptions {
     /// Deproject every `n`-th depth pixel in each direction. Default: 4 (1/16 of the pixels).
     pub fn point_stride(mut self, n: usize) -> Self {
         self.point_stride = n.max(1);
-        self
-    }
-    /// Colour the clouds of JPEG cameras (Kinect) from the image decoded reduced `n` times in
-    /// each direction (1, 2, 4 or 8; scaled while decoding, so cheaper than a full decode); the
-    /// logged image is the recorded JPEG either way. Default: 2.
-    pub fn color_reduction(mut self, n: u32) -> Self {
-        self.color_reduction = n.clamp(1, 8);
         self
     }
     /// Length of the wrench arrow per newton, m. Default: 0.01.
@@ -193,8 +184,6 @@ struct Raster {
     encoding: String,
     big_endian: bool,
     data: rerun::external::arrow::buffer::Buffer,
-    /// The raster is the camera image reduced by this factor in each direction (1: full size).
-    reduction: u32,
 }
 
 impl Raster {
@@ -221,7 +210,6 @@ impl Raster {
             encoding: img.encoding,
             big_endian: img.is_bigendian != 0,
             data: rerun::external::arrow::buffer::Buffer::from_vec(img.data),
-            reduction: 1,
         })
     }
 
@@ -251,27 +239,16 @@ impl Raster {
     }
 }
 
-/// Decodes a JPEG to an `rgb8` raster reduced `reduction` times (1, 2, 4 or 8) in each
-/// direction, scaled in the DCT domain by `jpeg-decoder` (a fraction of a full decode's cost).
-fn decode_jpeg_rgb(jpeg: &[u8], reduction: u32) -> std::result::Result<Raster, String> {
-    let mut dec = jpeg_decoder::Decoder::new(jpeg);
-    dec.read_info().map_err(|e| e.to_string())?;
+/// Decodes a JPEG to an `rgb8` raster.
+fn decode_jpeg_rgb(jpeg: &[u8]) -> std::result::Result<Raster, String> {
+    use zune_jpeg::zune_core::colorspace::ColorSpace;
+    use zune_jpeg::zune_core::options::DecoderOptions;
+    let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut dec = zune_jpeg::JpegDecoder::new_with_options(std::io::Cursor::new(jpeg), opts);
+    dec.decode_headers().map_err(|e| e.to_string())?;
     let info = dec.info().ok_or("no image header")?;
-    let reduction = reduction.clamp(1, 8);
-    let (w, h) = dec
-        .scale(
-            info.width.div_ceil(reduction as u16),
-            info.height.div_ceil(reduction as u16),
-        )
-        .map_err(|e| e.to_string())?;
-    let (w, h) = (u32::from(w), u32::from(h));
-    let actual = u32::from(info.width).div_ceil(w.max(1));
+    let (w, h) = (u32::from(info.width), u32::from(info.height));
     let pixels = dec.decode().map_err(|e| e.to_string())?;
-    let pixels = match dec.info().map(|i| i.pixel_format) {
-        Some(jpeg_decoder::PixelFormat::RGB24) => pixels,
-        Some(jpeg_decoder::PixelFormat::L8) => pixels.iter().flat_map(|&l| [l, l, l]).collect(),
-        other => return Err(format!("JPEG pixel format {other:?} is not RGB or grey")),
-    };
     if pixels.len() < 3 * w as usize * h as usize {
         return Err(format!("{w}x{h} JPEG decoded to {} bytes", pixels.len()));
     }
@@ -283,7 +260,6 @@ fn decode_jpeg_rgb(jpeg: &[u8], reduction: u32) -> std::result::Result<Raster, S
         encoding: "rgb8".into(),
         big_endian: false,
         data: rerun::external::arrow::buffer::Buffer::from_vec(pixels),
-        reduction: actual,
     })
 }
 
@@ -702,7 +678,7 @@ impl Inspector {
                 && depth_frame != frame_id
                 && self.intrinsics_by_frame.contains_key(&depth_frame);
             let decoded = if wanted {
-                match decode_jpeg_rgb(&jpeg.data, self.options.color_reduction) {
+                match decode_jpeg_rgb(&jpeg.data) {
                     Ok(raster) => Some(raster),
                     Err(reason) => {
                         self.stats.undecodable += 1;
@@ -844,11 +820,7 @@ impl Inspector {
             if t.abs_diff(stamp.log_time_ns) > REGISTRATION_WINDOW_NS {
                 return None;
             }
-            let intrinsics = self.intrinsics_by_frame.get(&color_frame)?.reduced(
-                img.reduction,
-                img.width,
-                img.height,
-            );
+            let intrinsics = *self.intrinsics_by_frame.get(&color_frame)?;
             let color_in_depth = relative_static(&self.tree, &color_frame, &depth_frame)?;
             Some(ColorSource {
                 color_in_depth,
