@@ -31,8 +31,13 @@ pub struct ReplayArgs {
     /// Write a copy of the input with every plugin output added to this MCAP file.
     #[arg(long, value_name = "OUT.mcap")]
     pub out: Option<PathBuf>,
-    /// Deproject every N-th depth pixel in each direction.
-    #[arg(long, default_value_t = 4)]
+    /// Deproject every N-th depth pixel in each direction (1: every pixel).
+    #[arg(
+        long,
+        visible_alias = "cloud-stride",
+        value_name = "N",
+        default_value_t = 4
+    )]
     pub point_stride: usize,
     /// Do not deproject depth images to point clouds.
     #[arg(long)]
