@@ -288,52 +288,6 @@ pub struct RecordReport {
     pub interrupted: bool,
 }
 
-/// The calling thread runs `SCHED_FIFO` while this lives; its previous policy comes back on drop.
-struct RealtimeGuard {
-    previous: Option<(
-        thread_priority::ThreadSchedulePolicy,
-        thread_priority::ThreadPriority,
-    )>,
-}
-
-impl RealtimeGuard {
-    fn enter() -> Self {
-        use thread_priority::{
-            RealtimeThreadSchedulePolicy, ThreadPriority, ThreadSchedulePolicy,
-            get_current_thread_priority, set_thread_priority_and_policy, thread_native_id,
-            thread_schedule_policy,
-        };
-        let previous = match (thread_schedule_policy(), get_current_thread_priority()) {
-            (Ok(policy), Ok(priority)) => Some((policy, priority)),
-            _ => None,
-        };
-        let fifo = ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo);
-        match set_thread_priority_and_policy(thread_native_id(), ThreadPriority::Min, fifo) {
-            Ok(()) => {
-                tracing::debug!("writer: receiving on a SCHED_FIFO thread");
-                Self { previous }
-            }
-            Err(e) => {
-                tracing::warn!(
-                    "writer: cannot receive at real-time priority ({e:?}); latency will suffer on a busy machine"
-                );
-                Self { previous: None }
-            }
-        }
-    }
-}
-
-impl Drop for RealtimeGuard {
-    fn drop(&mut self) {
-        if let Some((policy, priority)) = self.previous.take() {
-            let id = thread_priority::thread_native_id();
-            if let Err(e) = thread_priority::set_thread_priority_and_policy(id, priority, policy) {
-                tracing::warn!("writer: cannot restore the thread's scheduling policy: {e:?}");
-            }
-        }
-    }
-}
-
 fn wall_now_ns() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -481,7 +435,9 @@ pub fn record(
         })
         .collect::<std::result::Result<Vec<_>, _>>()?;
     let mut receiver = transport.receiver(&specs)?;
-    let _realtime = opts.realtime.then(RealtimeGuard::enter);
+    let _realtime = opts
+        .realtime
+        .then(|| flexrec_bus::realtime::RealtimeGuard::enter("writer"));
     let policy = opts.writer;
     let mut mcap = ChunkedWriter::create(&opts.out, policy.writer_options())?;
     let mut channels = Vec::with_capacity(opts.streams.len());

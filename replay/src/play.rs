@@ -234,7 +234,9 @@ pub fn play(
         publishers.insert(topic.clone(), publisher);
     }
     let mut summary = PlaySummary::default();
-    let _realtime = options.realtime.then(RealtimeGuard::enter);
+    let _realtime = options
+        .realtime
+        .then(|| flexrec_bus::realtime::RealtimeGuard::enter("play"));
     let Some((first_ns, _)) = plan.log_time_range_ns else {
         return Ok(summary);
     };
@@ -257,7 +259,7 @@ pub fn play(
                 .name("play-reader".into())
                 .spawn(move || -> flexrec_schemas::Result<()> {
                     // Threads inherit the real-time policy: decompression runs at normal priority.
-                    RealtimeGuard::leave();
+                    flexrec_bus::realtime::leave_realtime();
                     let _done = SetOnDrop(reader_done);
                     let mut messages = reader.messages(filter)?;
                     let mut failed = None;
@@ -410,75 +412,6 @@ impl LogTimeOrder {
     fn pop(&mut self) -> Option<RawMessage> {
         let std::cmp::Reverse((_, id)) = self.heap.pop()?;
         self.buffered.remove(&id)
-    }
-}
-
-/// The calling thread runs `SCHED_FIFO` while this lives; its previous policy comes back on drop.
-struct RealtimeGuard {
-    previous: Option<(
-        thread_priority::ThreadSchedulePolicy,
-        thread_priority::ThreadPriority,
-    )>,
-}
-
-impl RealtimeGuard {
-    fn enter() -> Self {
-        use thread_priority::{
-            RealtimeThreadSchedulePolicy, ThreadPriority, ThreadSchedulePolicy,
-            get_current_thread_priority, set_thread_priority_and_policy, thread_native_id,
-            thread_schedule_policy,
-        };
-        let previous = match (thread_schedule_policy(), get_current_thread_priority()) {
-            (Ok(policy), Ok(priority)) => Some((policy, priority)),
-            _ => None,
-        };
-        let fifo = ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo);
-        match set_thread_priority_and_policy(thread_native_id(), ThreadPriority::Min, fifo) {
-            Ok(()) => {
-                tracing::debug!("play: sending from a SCHED_FIFO thread");
-                Self { previous }
-            }
-            Err(e) => {
-                tracing::warn!(
-                    "play: cannot send at real-time priority ({e:?}); timing will suffer on a busy machine"
-                );
-                Self { previous: None }
-            }
-        }
-    }
-}
-
-impl RealtimeGuard {
-    /// Puts the calling thread back on the normal time-sharing policy.
-    fn leave() {
-        use thread_priority::{
-            NormalThreadSchedulePolicy, ThreadPriority, ThreadSchedulePolicy,
-            set_thread_priority_and_policy, thread_native_id, thread_schedule_policy,
-        };
-        if matches!(
-            thread_schedule_policy(),
-            Ok(ThreadSchedulePolicy::Realtime(_))
-        ) {
-            let other = ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Other);
-            if let Err(e) = set_thread_priority_and_policy(
-                thread_native_id(),
-                ThreadPriority::Crossplatform(0u8.try_into().unwrap_or_default()),
-                other,
-            ) {
-                tracing::warn!("play: cannot lower the reader thread's priority: {e:?}");
-            }
-        }
-    }
-}
-
-impl Drop for RealtimeGuard {
-    fn drop(&mut self) {
-        if let Some((policy, priority)) = self.previous.take() {
-            let id = thread_priority::thread_native_id();
-            if let Err(e) = thread_priority::set_thread_priority_and_policy(id, priority, policy) {
-                tracing::warn!("play: cannot restore the thread's scheduling policy: {e:?}");
-            }
-        }
     }
 }
 

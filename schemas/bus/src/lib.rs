@@ -36,6 +36,7 @@ pub mod bench;
 mod error;
 mod header;
 pub mod iox;
+pub mod realtime;
 mod stats;
 mod topic;
 mod writer;
