@@ -224,6 +224,13 @@ impl Transport for IoxTransport {
                     timeouts.fetch_add(1, Ordering::Relaxed);
                     BackpressureAction::DiscardData
                 } else {
+                    // Wait without spinning: a publisher held back by a slow receiver must not
+                    // take the CPU the receiver needs to catch up (two cores are common).
+                    if info.elapsed_time > Duration::from_micros(20) {
+                        std::thread::sleep(Duration::from_micros(50));
+                    } else {
+                        std::thread::yield_now();
+                    }
                     BackpressureAction::Retry
                 }
             })
