@@ -435,11 +435,12 @@ pub fn record(
         })
         .collect::<std::result::Result<Vec<_>, _>>()?;
     let mut receiver = transport.receiver(&specs)?;
+    let policy = opts.writer;
+    let mut mcap = ChunkedWriter::create(&opts.out, policy.writer_options())?;
+    // After the file thread exists: threads inherit the policy, and compression stays normal.
     let _realtime = opts
         .realtime
         .then(|| flexrec_bus::realtime::RealtimeGuard::enter("writer"));
-    let policy = opts.writer;
-    let mut mcap = ChunkedWriter::create(&opts.out, policy.writer_options())?;
     let mut channels = Vec::with_capacity(opts.streams.len());
     for s in &opts.streams {
         channels.push(mcap.add_topic_by_name(
