@@ -534,15 +534,13 @@ pub fn decode_marker(cells: &[f64; 8], digits_value: f64) -> Option<SubframeRead
     }
     let lit: Vec<bool> = cells.iter().map(|&c| c > MARKER_LIT).collect();
     let count = lit.iter().filter(|l| **l).count();
-    if count == 0 || count > n - 1 {
+    // At least one lit cell, and room for two unlit neighbours and a dark reference.
+    if count == 0 || count + 3 > n {
         return None;
     }
-    // First lit cell after an unlit one: the run's start.
+    // First lit cell after an unlit one: the run's start; the lit cells must be that one run.
     let start = (0..n).find(|&j| lit[j] && !lit[(j + n - 1) % n])?;
     if (0..count).any(|i| !lit[(start + i) % n]) {
-        return None;
-    }
-    if count + 3 > n {
         return None;
     }
     // The marker's own dark level: the cells away from the run (not its neighbours, which may
