@@ -2,6 +2,7 @@
 //! error against the recorded timing.
 
 use anyhow::Context;
+use flexrec_replay::rrd_sink::RrdCompression;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -66,11 +67,12 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
     };
     let bytes = std::fs::metadata(&input)?.len();
 
-    // Replay to .rrd.
+    // Replay to .rrd, with the default compression and, for comparison, the two others.
     let rrd = work.join("bench.rrd");
     let replay_args = crate::replay_cmd::ReplayArgs {
         file: input.clone(),
         rrd: Some(rrd.clone()),
+        rrd_compression: RrdCompression::Lz4,
         rrd_uncompressed: false,
         spawn: false,
         connect: None,
@@ -80,47 +82,76 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
         no_clouds: false,
         no_blueprint: false,
     };
-    let started = Instant::now();
-    let summary = crate::replay_cmd::replay_run(&replay_args, false)?;
-    let wall_s = started.elapsed().as_secs_f64();
-    let session_s = summary.session_duration_s();
-    let rrd_bytes = std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0);
-    let speed = session_s / wall_s;
-    println!(
-        "replay to .rrd ({}, {:.1} MiB, {} messages)",
-        input.display(),
-        bytes as f64 / 1048576.0,
-        summary.messages
-    );
-    println!(
-        "  session {:.3} s replayed in {:.3} s wall: {:.2}x real time (target >= {REPLAY_TARGET_X}x) {}  [{:.0} MiB/s in, .rrd {:.1} MiB]",
-        session_s,
-        wall_s,
-        speed,
-        if speed >= REPLAY_TARGET_X {
-            "PASS"
-        } else {
-            "MISS"
-        },
-        bytes as f64 / 1048576.0 / wall_s,
-        rrd_bytes as f64 / 1048576.0
-    );
-
-    // The same with the .rrd uncompressed (`--rrd-uncompressed`), for comparison.
-    let lz4_args = crate::replay_cmd::ReplayArgs {
-        rrd_uncompressed: true,
-        ..replay_args
-    };
-    let started = Instant::now();
-    crate::replay_cmd::replay_run(&lz4_args, false)?;
-    let lz4_wall_s = started.elapsed().as_secs_f64();
-    let lz4_bytes = std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0);
-    println!(
-        "  with --rrd-uncompressed: {:.3} s wall: {:.2}x real time  [.rrd {:.1} MiB]",
-        lz4_wall_s,
-        session_s / lz4_wall_s,
-        lz4_bytes as f64 / 1048576.0
-    );
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let mut first = true;
+    for (mode, label) in [
+        (RrdCompression::Lz4, "--rrd-compression lz4 (default)"),
+        (RrdCompression::Off, "--rrd-compression off"),
+    ] {
+        let _ = std::fs::remove_file(&rrd);
+        let args = crate::replay_cmd::ReplayArgs {
+            rrd_compression: mode,
+            ..replay_args.clone()
+        };
+        let cpu_before = flexrec_recorder::bench::process_cpu_s();
+        let started = Instant::now();
+        let summary = crate::replay_cmd::replay_run(&args, false)?;
+        let wall_s = started.elapsed().as_secs_f64();
+        let cpu_s = flexrec_recorder::bench::process_cpu_s()
+            .zip(cpu_before)
+            .map(|(after, before)| after - before);
+        let session_s = summary.session_duration_s();
+        let rrd_bytes = std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0);
+        let speed = session_s / wall_s;
+        if first {
+            first = false;
+            println!(
+                "replay to .rrd ({}, {:.1} MiB, {} messages, session {:.3} s, {cores} cores)",
+                input.display(),
+                bytes as f64 / 1048576.0,
+                summary.messages,
+                session_s
+            );
+        }
+        let cpu = match cpu_s {
+            Some(c) => format!(
+                "CPU {c:.2} s = {:.2} s per session second, {:.2} of {cores} cores busy",
+                c / session_s,
+                c / wall_s
+            ),
+            None => "CPU time unknown".to_string(),
+        };
+        println!("  {label}:");
+        println!(
+            "    {wall_s:.3} s wall: {speed:.2}x real time{}  [{:.0} MiB/s in, .rrd {:.1} MiB]",
+            if mode == RrdCompression::Lz4 {
+                format!(
+                    " (target >= {REPLAY_TARGET_X}x) {}",
+                    if speed >= REPLAY_TARGET_X {
+                        "PASS"
+                    } else {
+                        "MISS"
+                    }
+                )
+            } else {
+                String::new()
+            },
+            bytes as f64 / 1048576.0 / wall_s,
+            rrd_bytes as f64 / 1048576.0
+        );
+        println!("    {cpu}");
+        if mode == RrdCompression::Lz4
+            && let Some(c) = cpu_s
+        {
+            // What the target needs of this machine: the CPU time spread over every core.
+            let needed_cores = REPLAY_TARGET_X * c / session_s;
+            println!(
+                "    {REPLAY_TARGET_X}x needs {needed_cores:.1} cores fully busy at this CPU cost per session second"
+            );
+        }
+    }
 
     // Play timing.
     let play_args = crate::replay_cmd::PlayArgs {

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Arguments of `flexrec replay`.
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args)]
 #[command(group(clap::ArgGroup::new("target").args(["rrd", "spawn", "connect"]).multiple(false)))]
 pub struct ReplayArgs {
     /// The recording (MCAP).
@@ -16,8 +16,12 @@ pub struct ReplayArgs {
     /// Write the rerun recording to this `.rrd` file.
     #[arg(long, value_name = "OUT.rrd")]
     pub rrd: Option<PathBuf>,
-    /// Write the `.rrd` file without LZ4 compression (less CPU, ~1.5x the bytes to write).
-    #[arg(long, requires = "rrd")]
+    /// How the `.rrd` messages are compressed: `lz4` (every message, as the rerun SDK does) or
+    /// `off` (about 1.5x the bytes, a little less CPU).
+    #[arg(long, requires = "rrd", value_name = "MODE", default_value = "lz4")]
+    pub rrd_compression: flexrec_replay::rrd_sink::RrdCompression,
+    /// Same as `--rrd-compression off`.
+    #[arg(long, requires = "rrd", conflicts_with = "rrd_compression")]
     pub rrd_uncompressed: bool,
     /// Spawn a rerun viewer (`rerun` on PATH) and stream to it.
     #[arg(long)]
@@ -55,7 +59,11 @@ pub fn replay_run(
     let target = match (&args.rrd, args.spawn, &args.connect) {
         (Some(path), _, _) => Some(RerunTarget::Rrd {
             path: path.clone(),
-            lz4: !args.rrd_uncompressed,
+            compression: if args.rrd_uncompressed {
+                flexrec_replay::rrd_sink::RrdCompression::Off
+            } else {
+                args.rrd_compression
+            },
         }),
         (None, true, _) => Some(RerunTarget::Spawn),
         (None, false, Some(url)) => Some(RerunTarget::Connect(url.clone())),

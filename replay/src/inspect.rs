@@ -20,10 +20,8 @@
 //! Timelines: `session_time` (log time, LTC timebase), `device_time` (publish time, the device
 //! clock) and `frame` (the session frame index at the LTC frame rate since the first message).
 
-use crate::geometry::{
-    self, ColorSource, DepthCloud, ImageView, Intrinsics, TransformTree, WORLD_FRAME,
-    deproject_depth,
-};
+use crate::clouds::{CloudJob, CloudPool, ColorFrame, ColorJob, Raster};
+use crate::geometry::{self, Intrinsics, TransformTree, WORLD_FRAME};
 use crate::{ReplayError, Result};
 use flexrec_schemas::RosMessage;
 use flexrec_schemas::flexrec_msgs::{Contact, TriangleMesh};
@@ -45,13 +43,12 @@ pub const FRAME_TIMELINE: &str = "frame";
 /// Where the rerun stream goes.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum RerunTarget {
-    /// Write an `.rrd` file; `lz4` compresses every message (smaller file, several times the
-    /// CPU time of the rest of a replay for raw camera data).
+    /// Write an `.rrd` file.
     Rrd {
         /// The file.
         path: PathBuf,
-        /// LZ4-compress the messages.
-        lz4: bool,
+        /// How its messages are compressed.
+        compression: crate::rrd_sink::RrdCompression,
     },
     /// Spawn a rerun viewer (the `rerun` executable on `PATH`) and stream to it.
     Spawn,
@@ -63,10 +60,18 @@ pub enum RerunTarget {
 impl RerunTarget {
     /// Opens a recording stream named `application_id` on this target.
     pub fn open(&self, application_id: &'static str) -> Result<rerun::RecordingStream> {
-        let builder = rerun::RecordingStreamBuilder::new(application_id);
+        // Rows past 256 KiB (images, depth, clouds, meshes) become chunks of their own: the
+        // batcher then shares their buffers instead of concatenating rows into a new one, and
+        // the viewer can load a single frame.
+        let batching = rerun::log::ChunkBatcherConfig {
+            flush_num_bytes: 256 * 1024,
+            ..rerun::log::ChunkBatcherConfig::DEFAULT
+        };
+        let builder = rerun::RecordingStreamBuilder::new(application_id).batcher_config(batching);
         let stream = match self {
-            RerunTarget::Rrd { path, lz4 } => {
-                let sink = crate::rrd_sink::RrdFileSink::create(path, *lz4)
+            RerunTarget::Rrd { path, compression } => {
+                let options = crate::rrd_sink::RrdSinkOptions::new().compression(*compression);
+                let sink = crate::rrd_sink::RrdFileSink::create(path, options)
                     .map_err(|e| ReplayError::Rerun(format!("creating {}: {e}", path.display())))?;
                 builder
                     .buffered()
@@ -88,6 +93,7 @@ pub struct InspectOptions {
     trail_every: usize,
     blueprint: bool,
     point_clouds: bool,
+    cloud_threads: usize,
 }
 
 impl Default for InspectOptions {
@@ -99,6 +105,10 @@ impl Default for InspectOptions {
             trail_every: 4,
             blueprint: true,
             point_clouds: true,
+            cloud_threads: std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(2)
+                .clamp(1, 8),
         }
     }
 }
@@ -138,6 +148,12 @@ impl InspectOptions {
         self.point_clouds = on;
         self
     }
+    /// Threads building point clouds (colour JPEG decoding, deprojection, logging). Default: the
+    /// available parallelism, at most 8.
+    pub fn cloud_threads(mut self, n: usize) -> Self {
+        self.cloud_threads = n.max(1);
+        self
+    }
 }
 
 /// What an [`Inspector`] logged.
@@ -174,95 +190,6 @@ struct PendingDepth {
     raster: Raster,
 }
 
-/// A decoded image kept for registration: its pixels shared with the rerun component that
-/// logged them (no copy).
-struct Raster {
-    width: u32,
-    height: u32,
-    step: u32,
-    bytes_per_px: u32,
-    encoding: String,
-    big_endian: bool,
-    data: rerun::external::arrow::buffer::Buffer,
-}
-
-impl Raster {
-    /// Takes the pixels of `img` (no copy), checking the row layout.
-    fn new(img: Image, bytes_per_px: u32) -> std::result::Result<Self, String> {
-        let row = img.width as u64 * bytes_per_px as u64;
-        let needed = img.step as u64 * img.height as u64;
-        if (img.step as u64) < row || (img.data.len() as u64) < needed {
-            return Err(format!(
-                "{}x{} {} image with step {} needs {} bytes, has {}",
-                img.width,
-                img.height,
-                img.encoding,
-                img.step,
-                needed,
-                img.data.len()
-            ));
-        }
-        Ok(Self {
-            width: img.width,
-            height: img.height,
-            step: img.step,
-            bytes_per_px,
-            encoding: img.encoding,
-            big_endian: img.is_bigendian != 0,
-            data: rerun::external::arrow::buffer::Buffer::from_vec(img.data),
-        })
-    }
-
-    fn view(&self) -> ImageView<'_> {
-        ImageView {
-            width: self.width,
-            height: self.height,
-            step: self.step,
-            encoding: &self.encoding,
-            big_endian: self.big_endian,
-            data: self.data.as_slice(),
-        }
-    }
-
-    /// The pixels without row padding: shared when the rows are dense, else copied.
-    fn dense(&self) -> rerun::external::arrow::buffer::Buffer {
-        let row = (self.width * self.bytes_per_px) as usize;
-        let (step, h) = (self.step as usize, self.height as usize);
-        if step == row {
-            return self.data.slice_with_length(0, row * h);
-        }
-        let mut out = Vec::with_capacity(row * h);
-        for r in 0..h {
-            out.extend_from_slice(&self.data.as_slice()[r * step..r * step + row]);
-        }
-        rerun::external::arrow::buffer::Buffer::from_vec(out)
-    }
-}
-
-/// Decodes a JPEG to an `rgb8` raster.
-fn decode_jpeg_rgb(jpeg: &[u8]) -> std::result::Result<Raster, String> {
-    use zune_jpeg::zune_core::colorspace::ColorSpace;
-    use zune_jpeg::zune_core::options::DecoderOptions;
-    let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
-    let mut dec = zune_jpeg::JpegDecoder::new_with_options(std::io::Cursor::new(jpeg), opts);
-    dec.decode_headers().map_err(|e| e.to_string())?;
-    let info = dec.info().ok_or("no image header")?;
-    let (w, h) = (u32::from(info.width), u32::from(info.height));
-    let pixels = dec.decode().map_err(|e| e.to_string())?;
-    if pixels.len() < 3 * w as usize * h as usize {
-        return Err(format!("{w}x{h} JPEG decoded to {} bytes", pixels.len()));
-    }
-    Ok(Raster {
-        width: w,
-        height: h,
-        step: 3 * w,
-        bytes_per_px: 3,
-        encoding: "rgb8".into(),
-        big_endian: false,
-        data: rerun::external::arrow::buffer::Buffer::from_vec(pixels),
-    })
-}
-
 /// Logs the records of one session, in file order, to a rerun recording stream.
 pub struct Inspector {
     rec: rerun::RecordingStream,
@@ -271,8 +198,9 @@ pub struct Inspector {
     logged_frames: HashMap<String, bool>,
     pinholes: HashMap<String, Intrinsics>,
     intrinsics_by_frame: HashMap<String, Intrinsics>,
-    latest_color: HashMap<String, (u64, Raster)>,
-    pending_depth: HashMap<String, PendingDepth>,
+    /// Per depth frame: colour frames and depth images waiting to be paired.
+    registration: HashMap<String, Registration>,
+    clouds: Option<CloudPool>,
     waiting_for_frames: VecDeque<RawMessage>,
     trail: VecDeque<[f32; 3]>,
     path: Vec<[f32; 3]>,
@@ -300,6 +228,63 @@ const MAX_WAITING_FOR_FRAMES: usize = 256;
 /// Colour and depth samples closer than this are treated as one registered pair.
 const REGISTRATION_WINDOW_NS: u64 = 10_000_000;
 
+/// At most this many colour frames and this many depth images are held per camera while their
+/// partners are awaited (streams of different chunk classes arrive up to a chunk apart).
+const MAX_HELD_PER_CAMERA: usize = 128;
+
+/// Pairs the colour frames and depth images of one camera. Each stream arrives in log-time
+/// order, but the two can be a chunk apart (they are stored in chunks of different compression
+/// classes), so both sides wait here for their partner.
+#[derive(Default)]
+struct Registration {
+    colors: VecDeque<(u64, ColorFrame)>,
+    depths: VecDeque<PendingDepth>,
+    /// Log time of the latest colour frame seen.
+    last_color_ns: Option<u64>,
+    /// Log time of the latest depth image seen.
+    last_depth_ns: Option<u64>,
+}
+
+impl Registration {
+    /// The colour frame nearest to `t` within the registration window.
+    fn color_near(&self, t: u64) -> Option<ColorFrame> {
+        self.colors
+            .iter()
+            .filter(|(tc, _)| tc.abs_diff(t) <= REGISTRATION_WINDOW_NS)
+            .min_by_key(|(tc, _)| tc.abs_diff(t))
+            .map(|(_, f)| f.clone())
+    }
+
+    /// Whether a colour frame for `t` may still arrive.
+    fn may_still_get_color(&self, t: u64) -> bool {
+        self.last_color_ns
+            .is_none_or(|last| last <= t + REGISTRATION_WINDOW_NS)
+    }
+
+    /// Drops colour frames no depth image (held or still to come) can pair with.
+    fn trim_colors(&mut self) {
+        let oldest_needed = self
+            .depths
+            .front()
+            .map(|d| d.stamp.log_time_ns)
+            .into_iter()
+            .chain(self.last_depth_ns)
+            .min();
+        if let Some(oldest) = oldest_needed {
+            while self
+                .colors
+                .front()
+                .is_some_and(|(t, _)| t + REGISTRATION_WINDOW_NS < oldest)
+            {
+                self.colors.pop_front();
+            }
+        }
+        while self.colors.len() > MAX_HELD_PER_CAMERA {
+            self.colors.pop_front();
+        }
+    }
+}
+
 impl Inspector {
     /// An inspector logging to `rec`.
     pub fn new(rec: rerun::RecordingStream, options: InspectOptions) -> Self {
@@ -310,8 +295,8 @@ impl Inspector {
             logged_frames: HashMap::new(),
             pinholes: HashMap::new(),
             intrinsics_by_frame: HashMap::new(),
-            latest_color: HashMap::new(),
-            pending_depth: HashMap::new(),
+            registration: HashMap::new(),
+            clouds: None,
             waiting_for_frames: VecDeque::new(),
             trail: VecDeque::new(),
             path: Vec::new(),
@@ -398,13 +383,18 @@ impl Inspector {
     }
 
     fn set_time(&mut self, log_time_ns: u64, publish_time_ns: u64) {
-        let first = *self.first_log_time_ns.get_or_insert(log_time_ns);
+        let frame = self.frame_index(log_time_ns);
         self.rec
             .set_timestamp_nanos_since_epoch(SESSION_TIMELINE, log_time_ns as i64);
         self.rec
             .set_timestamp_nanos_since_epoch(DEVICE_TIMELINE, publish_time_ns as i64);
-        let frame = (log_time_ns.saturating_sub(first) as f64 * self.frame_rate_hz * 1e-9).floor();
-        self.rec.set_time_sequence(FRAME_TIMELINE, frame as i64);
+        self.rec.set_time_sequence(FRAME_TIMELINE, frame);
+    }
+
+    /// The `frame` timeline index of `log_time_ns` (the first message is frame 0).
+    fn frame_index(&mut self, log_time_ns: u64) -> i64 {
+        let first = *self.first_log_time_ns.get_or_insert(log_time_ns);
+        (log_time_ns.saturating_sub(first) as f64 * self.frame_rate_hz * 1e-9).floor() as i64
     }
 
     /// The entity of `frame` (its chain of parents below `world`), if the chain is known.
@@ -677,22 +667,8 @@ impl Inspector {
             let wanted = self.options.point_clouds
                 && depth_frame != frame_id
                 && self.intrinsics_by_frame.contains_key(&depth_frame);
-            let decoded = if wanted {
-                match decode_jpeg_rgb(&jpeg.data) {
-                    Ok(raster) => Some(raster),
-                    Err(reason) => {
-                        self.stats.undecodable += 1;
-                        tracing::warn!(
-                            topic = %msg.channel.topic,
-                            log_time_ns = msg.log_time_ns,
-                            "JPEG not decoded for cloud colours: {reason}"
-                        );
-                        None
-                    }
-                }
-            } else {
-                None
-            };
+            // Decoded by the cloud thread that needs it.
+            let kept = wanted.then(|| ColorFrame::Jpeg(std::sync::Arc::new(jpeg.data.clone())));
             self.rec
                 .log(
                     image_entity,
@@ -702,8 +678,8 @@ impl Inspector {
                 .map_err(Self::err)?;
             self.stats.images += 1;
             self.stats.messages_logged += 1;
-            if let Some(raster) = decoded {
-                self.color_arrived(frame_id, msg.log_time_ns, raster)?;
+            if let Some(frame) = kept {
+                self.color_arrived(frame_id, msg.log_time_ns, frame)?;
             }
             return Ok(());
         }
@@ -730,7 +706,8 @@ impl Inspector {
                 self.stats.images += 1;
                 self.stats.messages_logged += 1;
                 if encoding == "rgb8" {
-                    self.color_arrived(frame_id, msg.log_time_ns, raster)?;
+                    let frame = ColorFrame::Raster(std::sync::Arc::new(raster));
+                    self.color_arrived(frame_id, msg.log_time_ns, frame)?;
                 }
             }
             "16UC1" | "mono16" => {
@@ -772,38 +749,65 @@ impl Inspector {
         &mut self,
         color_frame: String,
         log_time_ns: u64,
-        raster: Raster,
+        frame: ColorFrame,
     ) -> Result<()> {
         let depth_frame = color_frame.replace("_color_", "_depth_");
-        self.latest_color.insert(color_frame, (log_time_ns, raster));
-        if let Some(pending) = self.pending_depth.remove(&depth_frame) {
-            self.log_cloud(pending)?;
+        let reg = self.registration.entry(depth_frame).or_default();
+        reg.colors.push_back((log_time_ns, frame));
+        reg.last_color_ns = Some(log_time_ns);
+        // Held depth images this frame pairs with, or that no later colour frame can.
+        let mut ready: Vec<(PendingDepth, Option<ColorFrame>)> = Vec::new();
+        let mut keep = VecDeque::new();
+        while let Some(d) = reg.depths.pop_front() {
+            let t = d.stamp.log_time_ns;
+            if let Some(c) = reg.color_near(t) {
+                ready.push((d, Some(c)));
+            } else if !reg.may_still_get_color(t) {
+                ready.push((d, None));
+            } else {
+                keep.push_back(d);
+            }
+        }
+        reg.depths = keep;
+        reg.trim_colors();
+        for (d, c) in ready {
+            self.log_cloud(d, c)?;
         }
         Ok(())
     }
 
     fn depth_arrived(&mut self, pending: PendingDepth) -> Result<()> {
-        let depth_frame = pending.frame_id.clone();
-        if let Some(previous) = self.pending_depth.remove(&depth_frame) {
-            self.log_cloud(previous)?;
-        }
-        let color_frame = depth_frame.replace("_depth_", "_color_");
+        let color_frame = pending.frame_id.replace("_depth_", "_color_");
+        // Colour is awaited only from a camera that has one (its camera_info or a frame seen).
+        let has_color = self.intrinsics_by_frame.contains_key(&color_frame)
+            || self.registration.contains_key(&pending.frame_id);
+        let reg = self
+            .registration
+            .entry(pending.frame_id.clone())
+            .or_default();
         let t = pending.stamp.log_time_ns;
-        let registered_now = self
-            .latest_color
-            .get(&color_frame)
-            .is_some_and(|(tc, _)| tc.abs_diff(t) <= REGISTRATION_WINDOW_NS);
-        // Colour is awaited only from a camera whose colour was seen before.
-        let has_color = self.latest_color.contains_key(&color_frame);
-        if registered_now || !has_color {
-            self.log_cloud(pending)
+        reg.last_depth_ns = Some(t);
+        let mut ready: Vec<(PendingDepth, Option<ColorFrame>)> = Vec::new();
+        if let Some(c) = reg.color_near(t) {
+            ready.push((pending, Some(c)));
+        } else if !has_color || !reg.may_still_get_color(t) {
+            ready.push((pending, None));
         } else {
-            self.pending_depth.insert(depth_frame, pending);
-            Ok(())
+            reg.depths.push_back(pending);
+            while reg.depths.len() > MAX_HELD_PER_CAMERA {
+                if let Some(oldest) = reg.depths.pop_front() {
+                    ready.push((oldest, None));
+                }
+            }
         }
+        reg.trim_colors();
+        for (d, c) in ready {
+            self.log_cloud(d, c)?;
+        }
+        Ok(())
     }
 
-    fn log_cloud(&mut self, pending: PendingDepth) -> Result<()> {
+    fn log_cloud(&mut self, pending: PendingDepth, color: Option<ColorFrame>) -> Result<()> {
         let PendingDepth {
             stamp,
             frame_id: depth_frame,
@@ -816,45 +820,38 @@ impl Inspector {
             return Ok(());
         };
         let color_frame = depth_frame.replace("_depth_", "_color_");
-        let color = self.latest_color.get(&color_frame).and_then(|(t, img)| {
-            if t.abs_diff(stamp.log_time_ns) > REGISTRATION_WINDOW_NS {
-                return None;
-            }
+        let color = color.and_then(|frame| {
             let intrinsics = *self.intrinsics_by_frame.get(&color_frame)?;
             let color_in_depth = relative_static(&self.tree, &color_frame, &depth_frame)?;
-            Some(ColorSource {
+            Some(ColorJob {
+                frame,
                 color_in_depth,
                 intrinsics,
-                image: img.view(),
             })
         });
-        let cloud: DepthCloud =
-            deproject_depth(&raster.view(), &intr, self.options.point_stride, color).map_err(
-                |e| ReplayError::Message {
-                    path: PathBuf::new(),
-                    topic: stamp.topic.clone(),
-                    log_time_ns: stamp.log_time_ns,
-                    reason: e.0,
-                },
-            )?;
-        self.set_time(stamp.log_time_ns, stamp.publish_time_ns);
-        let mut points = rerun::Points3D::new(cloud.points_m.iter().copied()).with_radii([0.002]);
-        if !cloud.colors_rgb.is_empty() {
-            self.stats.colored_point_clouds += 1;
-            points = points.with_colors(
-                cloud
-                    .colors_rgb
-                    .iter()
-                    .map(|c| rerun::Color::from_rgb(c[0], c[1], c[2])),
-            );
+        let frame_index = self.frame_index(stamp.log_time_ns);
+        let job = CloudJob {
+            topic: stamp.topic,
+            entity,
+            log_time_ns: stamp.log_time_ns,
+            publish_time_ns: stamp.publish_time_ns,
+            frame_index,
+            depth: raster,
+            intrinsics: intr,
+            stride: self.options.point_stride,
+            color,
+        };
+        if self.clouds.is_none() {
+            let pool = CloudPool::new(&self.rec, self.options.cloud_threads)
+                .map_err(|e| ReplayError::Rerun(format!("starting the cloud threads: {e}")))?;
+            self.clouds = Some(pool);
         }
-        self.rec
-            .log(format!("{entity}/cloud"), &points)
-            .map_err(Self::err)?;
-        self.stats.point_clouds += 1;
-        self.stats.points += cloud.points_m.len() as u64;
+        if let Some(pool) = &self.clouds {
+            pool.submit(job);
+        }
         Ok(())
     }
+
     /// Flushes pending work (held depth images, the whole tip path) and sends the blueprint.
     pub fn finish(&mut self) -> Result<InspectStats> {
         let waiting: Vec<RawMessage> = self.waiting_for_frames.drain(..).collect();
@@ -862,9 +859,14 @@ impl Inspector {
             // Their parents never arrived: log them under `world`.
             self.image(&m, false)?;
         }
-        let pending: Vec<PendingDepth> = self.pending_depth.drain().map(|(_, p)| p).collect();
-        for p in pending {
-            self.log_cloud(p)?;
+        // Depth images whose colour never came.
+        let held: Vec<PendingDepth> = self
+            .registration
+            .drain()
+            .flat_map(|(_, reg)| reg.depths)
+            .collect();
+        for p in held {
+            self.log_cloud(p, None)?;
         }
         if !self.path.is_empty() {
             self.rec
@@ -874,6 +876,15 @@ impl Inspector {
                         .with_colors([rerun::Color::from_rgb(40, 120, 200)]),
                 )
                 .map_err(Self::err)?;
+        }
+        if let Some(mut pool) = self.clouds.take() {
+            pool.finish();
+            let c = &pool.counts;
+            use std::sync::atomic::Ordering::Relaxed;
+            self.stats.point_clouds += c.clouds.load(Relaxed);
+            self.stats.colored_point_clouds += c.colored.load(Relaxed);
+            self.stats.points += c.points.load(Relaxed);
+            self.stats.undecodable += c.undecodable.load(Relaxed);
         }
         if self.options.blueprint {
             self.send_blueprint()?;

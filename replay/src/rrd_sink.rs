@@ -1,30 +1,164 @@
-//! A rerun sink writing an `.rrd` file, optionally without LZ4 compression.
+//! A rerun sink writing an `.rrd` file: messages encoded (Arrow IPC + LZ4) on a pool of threads,
+//! written in order with the SDK's footer (the chunk index the viewer loads lazily from).
 //!
-//! The SDK's own `FileSink` always LZ4-compresses every chunk on its writing thread; for raw
-//! camera data that compression costs more CPU than everything else of a replay together, while
-//! the images barely shrink. This sink is the same writing thread around the SDK's `Encoder`,
-//! with the compression a choice.
+//! The SDK's `FileSink` encodes and compresses every chunk on its one writing thread; for raw
+//! camera data that thread alone needs more CPU time than the session lasts. This sink is built
+//! from the SDK's own encoding pieces (`ToTransport`, `Encodable`, `StreamHeader`,
+//! `RrdManifestBuilder`, `StreamFooter`); what it adds is the thread pool and the reordering.
 
-use rerun::external::re_log_encoding::{EncodingOptions, rrd::Encoder};
+use re_log_encoding::{
+    Compression, Encodable as _, EncodingOptions, MessageHeader, MessageKind, RRD_FOURCC,
+    RrdFooter, RrdManifestBuilder, Serializer, StreamFooter, StreamHeader, ToTransport as _,
+};
+use re_protos::external::prost::Message as _;
+use re_protos::log_msg::v1alpha1::log_msg::Msg as TransportMsg;
 use rerun::log::LogMsg;
 use rerun::sink::{LogSink, SinkFlushError};
+use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{BufWriter, Write as _};
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-enum Command {
-    Send(LogMsg),
-    Flush(SyncSender<Result<(), String>>),
-    Finish,
+/// How the messages of an `.rrd` file are compressed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RrdCompression {
+    /// LZ4 for every message (what the SDK's file sink does).
+    #[default]
+    Lz4,
+    /// No compression.
+    Off,
 }
 
-/// Writes the log stream to an `.rrd` file on a named thread (`rrd-writer`).
+impl std::str::FromStr for RrdCompression {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "lz4" => Ok(Self::Lz4),
+            "off" | "none" => Ok(Self::Off),
+            other => Err(format!("unknown .rrd compression {other:?}: lz4 or off")),
+        }
+    }
+}
+
+/// Options of an [`RrdFileSink`].
+#[derive(Debug, Clone)]
+pub struct RrdSinkOptions {
+    compression: RrdCompression,
+    encode_threads: usize,
+}
+
+impl Default for RrdSinkOptions {
+    fn default() -> Self {
+        Self {
+            compression: RrdCompression::Lz4,
+            encode_threads: std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(2)
+                .clamp(1, 8),
+        }
+    }
+}
+
+impl RrdSinkOptions {
+    /// Options with the defaults below.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Message compression. Default: [`RrdCompression::Lz4`].
+    pub fn compression(mut self, compression: RrdCompression) -> Self {
+        self.compression = compression;
+        self
+    }
+    /// Threads encoding (Arrow IPC + LZ4) in parallel. Default: the available parallelism, at
+    /// most 8.
+    pub fn encode_threads(mut self, n: usize) -> Self {
+        self.encode_threads = n.max(1);
+        self
+    }
+}
+
+/// What a sink wrote, by compression.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RrdSinkStats {
+    /// Messages written LZ4-compressed.
+    pub lz4_messages: u64,
+    /// Their Arrow IPC bytes before compression.
+    pub lz4_bytes_in: u64,
+    /// Their bytes after compression.
+    pub lz4_bytes_out: u64,
+    /// Messages written uncompressed.
+    pub raw_messages: u64,
+    /// Their bytes.
+    pub raw_bytes: u64,
+}
+
+struct Job {
+    seq: u64,
+    msg: LogMsg,
+}
+
+struct Encoded {
+    /// The message header and the protobuf message, as written.
+    bytes: Vec<u8>,
+    /// `byte_size_uncompressed` of the transport message (for the footer).
+    uncompressed: u64,
+    /// The chunk for the footer's manifest (data messages only).
+    manifest: Option<(re_log_types::StoreId, re_sorbet::ChunkBatch)>,
+    /// `(compressed, ipc bytes, payload bytes)` of an Arrow message.
+    arrow: Option<(bool, u64, u64)>,
+}
+
+enum ToWriter {
+    Encoded(u64, std::result::Result<Box<Encoded>, String>),
+    Flush(u64, SyncSender<std::result::Result<(), String>>),
+    Finish(u64),
+}
+
+fn encode(compression: Compression, msg: &LogMsg) -> std::result::Result<Encoded, String> {
+    let manifest = match msg {
+        LogMsg::ArrowMsg(store_id, arrow) => {
+            let batch = re_sorbet::ChunkBatch::try_from(&arrow.batch)
+                .map_err(|e| format!("not a rerun chunk: {e}"))?;
+            Some((store_id.clone(), batch))
+        }
+        _ => None,
+    };
+    let transport = msg.to_transport(compression).map_err(|e| e.to_string())?;
+    let arrow = match &transport {
+        TransportMsg::ArrowMsg(a) => Some((
+            compression == Compression::LZ4,
+            a.uncompressed_size,
+            a.payload.len() as u64,
+        )),
+        _ => None,
+    };
+    let mut bytes = Vec::new();
+    transport
+        .to_rrd_bytes(&mut bytes)
+        .map_err(|e| e.to_string())?;
+    Ok(Encoded {
+        bytes,
+        uncompressed: transport.byte_size_uncompressed(),
+        manifest,
+        arrow,
+    })
+}
+
+struct SinkState {
+    next_seq: u64,
+    jobs: Option<SyncSender<Job>>,
+    writer: SyncSender<ToWriter>,
+}
+
+/// Writes the log stream to an `.rrd` file: `rrd-encode-N` threads encode, the `rrd-writer`
+/// thread writes in the order the messages were sent.
 pub struct RrdFileSink {
-    tx: Mutex<SyncSender<Command>>,
-    thread: Mutex<Option<std::thread::JoinHandle<()>>>,
+    state: Mutex<SinkState>,
+    threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
+    stats: Arc<Mutex<RrdSinkStats>>,
     path: PathBuf,
 }
 
@@ -37,80 +171,267 @@ impl std::fmt::Debug for RrdFileSink {
 }
 
 impl RrdFileSink {
-    /// Creates `path` and starts the writing thread; `compress` LZ4-compresses every message.
-    pub fn create(path: &Path, compress: bool) -> std::io::Result<Self> {
-        let options = if compress {
-            EncodingOptions::PROTOBUF_COMPRESSED
-        } else {
-            EncodingOptions::PROTOBUF_UNCOMPRESSED
-        };
-        let file = File::create(path)?;
-        let encoder = Encoder::new_eager(
-            rerun::external::re_build_info::CrateVersion::LOCAL,
-            options,
-            BufWriter::with_capacity(1 << 20, file),
-        )
+    /// Creates `path`, writes the stream header and starts the threads.
+    pub fn create(path: &Path, options: RrdSinkOptions) -> std::io::Result<Self> {
+        let mut file = BufWriter::with_capacity(1 << 20, File::create(path)?);
+        let mut header = Vec::new();
+        StreamHeader {
+            fourcc: RRD_FOURCC,
+            version: rerun::external::re_build_info::CrateVersion::LOCAL.to_bytes(),
+            options: EncodingOptions {
+                compression: match options.compression {
+                    RrdCompression::Lz4 => Compression::LZ4,
+                    RrdCompression::Off => Compression::Off,
+                },
+                serializer: Serializer::Protobuf,
+            },
+        }
+        .to_rrd_bytes(&mut header)
         .map_err(std::io::Error::other)?;
-        let (tx, rx) = sync_channel(1024);
+        file.write_all(&header)?;
+
+        let threads = options.encode_threads;
+        let (job_tx, job_rx) = sync_channel::<Job>(4 * threads);
+        let (writer_tx, writer_rx) = sync_channel::<ToWriter>(4 * threads + 8);
+        let job_rx = Arc::new(Mutex::new(job_rx));
+        let compression = match options.compression {
+            RrdCompression::Lz4 => Compression::LZ4,
+            RrdCompression::Off => Compression::Off,
+        };
+        let stats = Arc::new(Mutex::new(RrdSinkStats::default()));
+        let mut handles = Vec::with_capacity(threads + 1);
+        for i in 0..threads {
+            let (rx, tx) = (job_rx.clone(), writer_tx.clone());
+            handles.push(
+                std::thread::Builder::new()
+                    .name(format!("rrd-encode-{i}"))
+                    .spawn(move || {
+                        loop {
+                            let job = match rx.lock() {
+                                Ok(rx) => rx.recv(),
+                                Err(_) => break,
+                            };
+                            let Ok(Job { seq, msg }) = job else { break };
+                            if tx
+                                .send(ToWriter::Encoded(
+                                    seq,
+                                    encode(compression, &msg).map(Box::new),
+                                ))
+                                .is_err()
+                            {
+                                break;
+                            }
+                        }
+                    })?,
+            );
+        }
         let target = path.display().to_string();
-        let thread = std::thread::Builder::new()
-            .name("rrd-writer".into())
-            .spawn(move || write_loop(encoder, rx, &target))?;
+        let writer_stats = stats.clone();
+        let num_written = header.len() as u64;
+        handles.push(
+            std::thread::Builder::new()
+                .name("rrd-writer".into())
+                .spawn(move || write_loop(file, num_written, writer_rx, &target, &writer_stats))?,
+        );
         Ok(Self {
-            tx: Mutex::new(tx),
-            thread: Mutex::new(Some(thread)),
+            state: Mutex::new(SinkState {
+                next_seq: 0,
+                jobs: Some(job_tx),
+                writer: writer_tx,
+            }),
+            threads: Mutex::new(handles),
+            stats,
             path: path.to_path_buf(),
         })
     }
 
-    fn command(&self, c: Command) -> bool {
-        match self.tx.lock() {
-            Ok(tx) => tx.send(c).is_ok(),
-            Err(_) => false,
-        }
+    /// What was written so far, by compression.
+    pub fn stats(&self) -> RrdSinkStats {
+        self.stats.lock().map(|s| *s).unwrap_or_default()
+    }
+
+    /// A handle on the statistics that outlives the sink (the recording stream owns the sink).
+    pub fn stats_handle(&self) -> Arc<Mutex<RrdSinkStats>> {
+        self.stats.clone()
     }
 }
 
-fn write_loop(mut encoder: Encoder<BufWriter<File>>, rx: Receiver<Command>, target: &str) {
-    let mut failed: Option<String> = None;
-    while let Ok(command) = rx.recv() {
-        match command {
-            Command::Send(msg) => {
-                if failed.is_none()
-                    && let Err(e) = encoder.append(&msg)
-                {
-                    let reason = format!("writing {target}: {e}");
-                    tracing::error!("{reason}");
-                    failed = Some(reason);
-                }
+/// The state of the file being written.
+struct FileState {
+    file: BufWriter<File>,
+    num_written: u64,
+    manifests: HashMap<re_log_types::StoreId, RrdManifestBuilder>,
+    failed: Option<String>,
+}
+
+impl FileState {
+    fn write(&mut self, encoded: std::result::Result<Box<Encoded>, String>, target: &str) {
+        if self.failed.is_some() {
+            return;
+        }
+        let result = encoded.and_then(|e| {
+            let header_len = MessageHeader::ENCODED_SIZE_BYTES as u64;
+            let span = re_span::Span::from_start_len(
+                self.num_written + header_len,
+                e.bytes.len() as u64 - header_len,
+            );
+            self.file
+                .write_all(&e.bytes)
+                .map_err(|err| format!("writing: {err}"))?;
+            self.num_written += e.bytes.len() as u64;
+            if let Some((store, batch)) = &e.manifest {
+                self.manifests
+                    .entry(store.clone())
+                    .or_default()
+                    .append(batch, span, e.uncompressed)
+                    .map_err(|err| format!("indexing a chunk for the footer: {err}"))?;
             }
-            Command::Flush(done) => {
-                let result = match &failed {
-                    Some(reason) => Err(reason.clone()),
-                    None => encoder
-                        .flush_blocking()
-                        .map_err(|e| format!("flushing {target}: {e}")),
-                };
-                let _ = done.send(result);
-            }
-            Command::Finish => break,
+            Ok(())
+        });
+        if let Err(reason) = result {
+            let reason = format!("{target}: {reason}");
+            tracing::error!("{reason}");
+            self.failed = Some(reason);
         }
     }
-    if failed.is_none()
-        && let Err(e) = encoder.finish()
-    {
-        tracing::error!("finishing {target}: {e}");
+
+    /// Writes the footer (chunk index) and the end-of-stream marker, as the SDK's encoder does.
+    fn finish(&mut self) -> std::result::Result<(), String> {
+        if let Some(reason) = &self.failed {
+            return Err(reason.clone());
+        }
+        let manifests = std::mem::take(&mut self.manifests)
+            .into_iter()
+            .map(|(store, builder)| builder.build(store.clone()).map(|m| (store, m)))
+            .collect::<std::result::Result<HashMap<_, _>, _>>()
+            .map_err(|e| format!("building the footer: {e}"))?;
+        let footer = RrdFooter { manifests }
+            .to_transport(())
+            .map_err(|e| format!("encoding the footer: {e}"))?;
+        let mut out = Vec::new();
+        MessageHeader {
+            kind: MessageKind::End,
+            len: footer.encoded_len() as u64,
+        }
+        .to_rrd_bytes(&mut out)
+        .map_err(|e| e.to_string())?;
+        let footer_offset = self.num_written + out.len() as u64;
+        let mut footer_bytes = Vec::new();
+        footer
+            .to_rrd_bytes(&mut footer_bytes)
+            .map_err(|e| e.to_string())?;
+        out.extend_from_slice(&footer_bytes);
+        StreamFooter::from_rrd_footer_bytes(footer_offset, &footer_bytes)
+            .to_rrd_bytes(&mut out)
+            .map_err(|e| e.to_string())?;
+        self.file
+            .write_all(&out)
+            .and_then(|()| self.file.flush())
+            .map_err(|e| format!("writing the footer: {e}"))?;
+        self.num_written += out.len() as u64;
+        Ok(())
+    }
+}
+
+fn write_loop(
+    file: BufWriter<File>,
+    num_written: u64,
+    rx: Receiver<ToWriter>,
+    target: &str,
+    stats: &Mutex<RrdSinkStats>,
+) {
+    let mut state = FileState {
+        file,
+        num_written,
+        manifests: HashMap::new(),
+        failed: None,
+    };
+    let mut pending: BTreeMap<u64, std::result::Result<Box<Encoded>, String>> = BTreeMap::new();
+    let mut next = 0u64;
+    let mut flushes: Vec<(u64, SyncSender<std::result::Result<(), String>>)> = Vec::new();
+    let mut finish_at: Option<u64> = None;
+    loop {
+        match rx.recv() {
+            Ok(ToWriter::Encoded(seq, encoded)) => {
+                pending.insert(seq, encoded);
+            }
+            Ok(ToWriter::Flush(upto, reply)) => flushes.push((upto, reply)),
+            Ok(ToWriter::Finish(upto)) => finish_at = Some(upto),
+            Err(_) => break,
+        }
+        while let Some(encoded) = pending.remove(&next) {
+            if let (Ok(e), Ok(mut s)) = (&encoded, stats.lock())
+                && let Some((compressed, ipc, payload)) = e.arrow
+            {
+                if compressed {
+                    s.lz4_messages += 1;
+                    s.lz4_bytes_in += ipc;
+                    s.lz4_bytes_out += payload;
+                } else {
+                    s.raw_messages += 1;
+                    s.raw_bytes += payload;
+                }
+            }
+            state.write(encoded, target);
+            next += 1;
+        }
+        flushes.retain(|(upto, reply)| {
+            if next < *upto {
+                return true;
+            }
+            let result = match &state.failed {
+                Some(reason) => Err(reason.clone()),
+                None => state
+                    .file
+                    .flush()
+                    .map_err(|e| format!("flushing {target}: {e}")),
+            };
+            let _ = reply.send(result);
+            false
+        });
+        if finish_at.is_some_and(|at| next >= at) {
+            break;
+        }
+    }
+    if let Err(reason) = state.finish() {
+        tracing::error!("finishing {target}: {reason}");
+    }
+    if let Ok(s) = stats.lock() {
+        const MIB: f64 = 1048576.0;
+        tracing::debug!(
+            "{target}: {} messages LZ4 ({:.1} MiB to {:.1} MiB), {} stored as they are ({:.1} MiB)",
+            s.lz4_messages,
+            s.lz4_bytes_in as f64 / MIB,
+            s.lz4_bytes_out as f64 / MIB,
+            s.raw_messages,
+            s.raw_bytes as f64 / MIB
+        );
     }
 }
 
 impl LogSink for RrdFileSink {
     fn send(&self, msg: LogMsg) {
-        self.command(Command::Send(msg));
+        let Ok(mut state) = self.state.lock() else {
+            return;
+        };
+        let seq = state.next_seq;
+        if let Some(jobs) = &state.jobs
+            && jobs.send(Job { seq, msg }).is_ok()
+        {
+            state.next_seq += 1;
+        }
     }
 
     fn flush_blocking(&self, timeout: Duration) -> Result<(), SinkFlushError> {
         let (done_tx, done_rx) = sync_channel(1);
-        if !self.command(Command::Flush(done_tx)) {
+        let sent = match self.state.lock() {
+            Ok(state) => state
+                .writer
+                .send(ToWriter::Flush(state.next_seq, done_tx))
+                .is_ok(),
+            Err(_) => false,
+        };
+        if !sent {
             return Err(SinkFlushError::failed("the .rrd writing thread stopped"));
         }
         let result = if timeout == Duration::MAX {
@@ -132,11 +453,88 @@ impl LogSink for RrdFileSink {
 
 impl Drop for RrdFileSink {
     fn drop(&mut self) {
-        self.command(Command::Finish);
-        if let Ok(mut thread) = self.thread.lock()
-            && let Some(handle) = thread.take()
-        {
-            let _ = handle.join();
+        if let Ok(mut state) = self.state.lock() {
+            // Closing the job queue ends the encoding threads once it is drained.
+            state.jobs = None;
+            let _ = state.writer.send(ToWriter::Finish(state.next_seq));
         }
+        if let Ok(mut threads) = self.threads.lock() {
+            for handle in threads.drain(..) {
+                let _ = handle.join();
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stream_to(
+        path: &Path,
+        options: RrdSinkOptions,
+    ) -> (rerun::RecordingStream, Arc<Mutex<RrdSinkStats>>) {
+        let sink = RrdFileSink::create(path, options).unwrap();
+        let stats = sink.stats_handle();
+        let batching = rerun::log::ChunkBatcherConfig {
+            flush_num_bytes: 256 * 1024,
+            ..rerun::log::ChunkBatcherConfig::DEFAULT
+        };
+        let rec = rerun::RecordingStreamBuilder::new("rrd_sink_test")
+            .batcher_config(batching)
+            .buffered()
+            .unwrap();
+        rec.set_sink(Box::new(sink));
+        (rec, stats)
+    }
+
+    fn log_frames(rec: &rerun::RecordingStream, frames: u64) {
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        for i in 0..frames {
+            rec.set_time_sequence("frame", i as i64);
+            // Noise, as a camera's colour image is at the bit level: LZ4 cannot shrink it.
+            let noise: Vec<u8> = (0..512 * 512 * 3)
+                .map(|_| {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    (x >> 24) as u8
+                })
+                .collect();
+            rec.log("camera/color", &rerun::Image::from_rgb24(noise, [512, 512]))
+                .unwrap();
+            // A depth image that is mostly empty: LZ4 shrinks it many times.
+            let mut depth = vec![0u8; 512 * 512 * 2];
+            depth[..1024].fill(7);
+            rec.log(
+                "camera/depth",
+                &rerun::DepthImage::from_gray16(depth, [512, 512]),
+            )
+            .unwrap();
+        }
+        rec.flush_blocking().unwrap();
+    }
+
+    #[test]
+    fn both_modes_write_the_same_chunks_and_lz4_shrinks_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut sizes = Vec::new();
+        for (name, mode) in [("off", RrdCompression::Off), ("lz4", RrdCompression::Lz4)] {
+            let path = dir.path().join(format!("{name}.rrd"));
+            let (rec, stats) = stream_to(&path, RrdSinkOptions::new().compression(mode));
+            log_frames(&rec, 5);
+            drop(rec);
+            let s = *stats.lock().unwrap();
+            let messages = s.lz4_messages + s.raw_messages;
+            sizes.push((name, messages, std::fs::metadata(&path).unwrap().len()));
+            match mode {
+                RrdCompression::Off => assert_eq!(s.lz4_messages, 0, "{s:?}"),
+                RrdCompression::Lz4 => assert_eq!(s.raw_messages, 0, "{s:?}"),
+            }
+        }
+        // The same chunks whatever the compression; LZ4 only makes the file smaller.
+        assert_eq!(sizes[0].1, sizes[1].1, "{sizes:?}");
+        assert!(sizes[0].1 >= 10, "{sizes:?}");
+        assert!(sizes[1].2 < sizes[0].2, "{sizes:?}");
     }
 }

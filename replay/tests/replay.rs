@@ -125,12 +125,57 @@ fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
     )?;
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("point clouds"), "{stdout}");
+    // `rerun: A images, D depth images, C point clouds (K coloured, P points), M meshes`: every
+    // depth image gives a cloud and every cloud is coloured, but for at most the first frame of
+    // each of the four cameras (its colour stream may not be known yet). Colour JPEGs and depth
+    // images sit in chunks of different compression classes, so this also checks that the
+    // pairing does not depend on the two streams arriving together.
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("rerun:"))
+        .ok_or_else(|| anyhow::anyhow!("no rerun summary in {stdout}"))?;
+    let numbers: Vec<u64> = line
+        .split(|c: char| !c.is_ascii_digit())
+        .filter_map(|w| w.parse().ok())
+        .collect();
+    let [_images, depth, clouds, coloured, _points, _meshes] = numbers[..] else {
+        anyhow::bail!("unexpected summary {line}");
+    };
+    assert!(depth >= 4 && clouds + 4 >= depth, "{line}");
+    assert!(coloured + 4 >= clouds, "clouds left uncoloured: {line}");
 
     let rerun = venv_tool("rerun");
     run(
         Command::new(&rerun).args(["rrd", "verify"]).arg(&rrd),
         dir.path(),
     )?;
+    // The footer (the chunk index the viewer loads lazily from) indexes every data chunk.
+    let stats = run(
+        Command::new(&rerun).args(["rrd", "stats"]).arg(&rrd),
+        dir.path(),
+    )?;
+    let stats = String::from_utf8_lossy(&stats.stdout).to_string()
+        + &String::from_utf8_lossy(&stats.stderr);
+    assert!(
+        stats.contains("Footer manifest") && stats.contains("num_chunks_indexed"),
+        "no footer index: {stats}"
+    );
+    // Uncompressed, the file verifies too.
+    let raw = dir.path().join("session-raw.rrd");
+    run(
+        Command::new(flexrec_bin())
+            .arg("replay")
+            .arg(&file)
+            .arg("--rrd")
+            .arg(&raw)
+            .args(["--rrd-compression", "off", "--no-clouds"]),
+        dir.path(),
+    )?;
+    run(
+        Command::new(&rerun).args(["rrd", "verify"]).arg(&raw),
+        dir.path(),
+    )?;
+    assert!(std::fs::metadata(&raw)?.len() > std::fs::metadata(&rrd)?.len());
     let printed = run(
         Command::new(&rerun)
             .args(["rrd", "print", "--verbose"])

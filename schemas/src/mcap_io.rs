@@ -663,11 +663,8 @@ impl McapReader {
                 mcap::sans_io::linear_reader::LinearReaderOptions::default()
                     .with_validate_chunk_crcs(true),
             ),
-            schemas: HashMap::new(),
-            channels: HashMap::new(),
+            state: ReadState::default(),
             offset: 0,
-            messages: 0,
-            last_log_time_ns: None,
             done: false,
         })
     }
@@ -720,12 +717,19 @@ pub struct FileEvents {
     path: PathBuf,
     file: File,
     reader: mcap::sans_io::linear_reader::LinearReader,
+    state: ReadState,
+    offset: u64,
+    done: bool,
+}
+
+/// What the records read so far declared (kept apart from the reader, whose buffer the record
+/// being handled borrows).
+#[derive(Default)]
+struct ReadState {
     schemas: HashMap<u16, Arc<SchemaInfo>>,
     channels: HashMap<u16, Arc<ChannelInfo>>,
-    offset: u64,
     messages: u64,
     last_log_time_ns: Option<u64>,
-    done: bool,
 }
 
 impl std::fmt::Debug for FileEvents {
@@ -733,7 +737,7 @@ impl std::fmt::Debug for FileEvents {
         f.debug_struct("FileEvents")
             .field("path", &self.path)
             .field("offset", &self.offset)
-            .field("messages", &self.messages)
+            .field("messages", &self.state.messages)
             .finish()
     }
 }
@@ -746,8 +750,9 @@ impl FileEvents {
             path_display: self.path.display().to_string(),
             reason,
             offset: self.offset,
-            messages: self.messages,
+            messages: self.state.messages,
             last: self
+                .state
                 .last_log_time_ns
                 .map(|t| format!(", last log time {t} ns"))
                 .unwrap_or_default(),
@@ -756,14 +761,16 @@ impl FileEvents {
 
     /// Messages yielded so far.
     pub fn messages_read(&self) -> u64 {
-        self.messages
+        self.state.messages
     }
 
     /// Bytes of the file consumed so far.
     pub fn bytes_read(&self) -> u64 {
         self.offset
     }
+}
 
+impl ReadState {
     fn handle(
         &mut self,
         opcode: u8,
@@ -887,8 +894,9 @@ impl Iterator for FileEvents {
                     }
                 }
                 mcap::sans_io::linear_reader::LinearReadEvent::Record { opcode, data } => {
-                    let data = data.to_vec();
-                    match self.handle(opcode, &data) {
+                    // Straight from the reader's buffer: the record is copied once, into the
+                    // event.
+                    match self.state.handle(opcode, data) {
                         Ok(Some(event)) => return Some(Ok(event)),
                         Ok(None) => continue,
                         Err(reason) => return Some(Err(self.corrupt(reason))),

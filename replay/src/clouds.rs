@@ -1,0 +1,275 @@
+//! Point clouds from depth images, built on a pool of threads: the registered colour image
+//! (decoded from JPEG when it is one), the deprojection and the logging of each cloud.
+
+use crate::geometry::{ColorSource, ImageView, Intrinsics, deproject_depth};
+use flexrec_schemas::sensor_msgs::Image;
+use nalgebra::Isometry3;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{SyncSender, sync_channel};
+use std::sync::{Arc, Mutex};
+
+/// A decoded image kept for registration: its pixels shared with the rerun component that
+/// logged them (no copy).
+pub(crate) struct Raster {
+    pub(crate) width: u32,
+    pub(crate) height: u32,
+    step: u32,
+    bytes_per_px: u32,
+    encoding: String,
+    pub(crate) big_endian: bool,
+    data: rerun::external::arrow::buffer::Buffer,
+}
+
+impl Raster {
+    /// Takes the pixels of `img` (no copy), checking the row layout.
+    pub(crate) fn new(img: Image, bytes_per_px: u32) -> std::result::Result<Self, String> {
+        let row = img.width as u64 * bytes_per_px as u64;
+        let needed = img.step as u64 * img.height as u64;
+        if (img.step as u64) < row || (img.data.len() as u64) < needed {
+            return Err(format!(
+                "{}x{} {} image with step {} needs {} bytes, has {}",
+                img.width,
+                img.height,
+                img.encoding,
+                img.step,
+                needed,
+                img.data.len()
+            ));
+        }
+        Ok(Self {
+            width: img.width,
+            height: img.height,
+            step: img.step,
+            bytes_per_px,
+            encoding: img.encoding,
+            big_endian: img.is_bigendian != 0,
+            data: rerun::external::arrow::buffer::Buffer::from_vec(img.data),
+        })
+    }
+
+    pub(crate) fn view(&self) -> ImageView<'_> {
+        ImageView {
+            width: self.width,
+            height: self.height,
+            step: self.step,
+            encoding: &self.encoding,
+            big_endian: self.big_endian,
+            data: self.data.as_slice(),
+        }
+    }
+
+    /// The pixels without row padding: shared when the rows are dense, else copied.
+    pub(crate) fn dense(&self) -> rerun::external::arrow::buffer::Buffer {
+        let row = (self.width * self.bytes_per_px) as usize;
+        let (step, h) = (self.step as usize, self.height as usize);
+        if step == row {
+            return self.data.slice_with_length(0, row * h);
+        }
+        let mut out = Vec::with_capacity(row * h);
+        for r in 0..h {
+            out.extend_from_slice(&self.data.as_slice()[r * step..r * step + row]);
+        }
+        rerun::external::arrow::buffer::Buffer::from_vec(out)
+    }
+}
+
+/// Decodes a JPEG to an `rgb8` raster.
+pub(crate) fn decode_jpeg_rgb(jpeg: &[u8]) -> std::result::Result<Raster, String> {
+    use zune_jpeg::zune_core::colorspace::ColorSpace;
+    use zune_jpeg::zune_core::options::DecoderOptions;
+    let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut dec = zune_jpeg::JpegDecoder::new_with_options(std::io::Cursor::new(jpeg), opts);
+    dec.decode_headers().map_err(|e| e.to_string())?;
+    let info = dec.info().ok_or("no image header")?;
+    let (w, h) = (u32::from(info.width), u32::from(info.height));
+    let pixels = dec.decode().map_err(|e| e.to_string())?;
+    if pixels.len() < 3 * w as usize * h as usize {
+        return Err(format!("{w}x{h} JPEG decoded to {} bytes", pixels.len()));
+    }
+    Ok(Raster {
+        width: w,
+        height: h,
+        step: 3 * w,
+        bytes_per_px: 3,
+        encoding: "rgb8".into(),
+        big_endian: false,
+        data: rerun::external::arrow::buffer::Buffer::from_vec(pixels),
+    })
+}
+
+/// The colour image registered to a depth frame, as it arrived.
+#[derive(Clone)]
+pub(crate) enum ColorFrame {
+    /// Raw pixels (shared with the logged image).
+    Raster(Arc<Raster>),
+    /// A JPEG, decoded by the cloud thread that needs it.
+    Jpeg(Arc<Vec<u8>>),
+}
+
+/// The registration of a colour camera to a depth camera.
+pub(crate) struct ColorJob {
+    pub(crate) frame: ColorFrame,
+    pub(crate) color_in_depth: Isometry3<f64>,
+    pub(crate) intrinsics: Intrinsics,
+}
+
+/// One cloud to build and log.
+pub(crate) struct CloudJob {
+    /// Topic and log time of the depth image (for warnings).
+    pub(crate) topic: String,
+    pub(crate) entity: String,
+    pub(crate) log_time_ns: u64,
+    pub(crate) publish_time_ns: u64,
+    pub(crate) frame_index: i64,
+    pub(crate) depth: Raster,
+    pub(crate) intrinsics: Intrinsics,
+    pub(crate) stride: usize,
+    pub(crate) color: Option<ColorJob>,
+}
+
+/// What the cloud threads did.
+#[derive(Default)]
+pub(crate) struct CloudCounts {
+    pub(crate) clouds: AtomicU64,
+    pub(crate) colored: AtomicU64,
+    pub(crate) points: AtomicU64,
+    pub(crate) undecodable: AtomicU64,
+}
+
+/// The `replay-cloud-N` threads.
+pub(crate) struct CloudPool {
+    rec: rerun::RecordingStream,
+    jobs: Option<SyncSender<CloudJob>>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+    pub(crate) counts: Arc<CloudCounts>,
+}
+
+impl CloudPool {
+    /// Starts `threads` threads logging to `rec`.
+    pub(crate) fn new(rec: &rerun::RecordingStream, threads: usize) -> std::io::Result<Self> {
+        let threads = threads.max(1);
+        let (tx, rx) = sync_channel::<CloudJob>(2 * threads);
+        let rx = Arc::new(Mutex::new(rx));
+        let counts = Arc::new(CloudCounts::default());
+        let mut handles = Vec::with_capacity(threads);
+        for i in 0..threads {
+            let (rx, rec, counts) = (rx.clone(), rec.clone(), counts.clone());
+            handles.push(
+                std::thread::Builder::new()
+                    .name(format!("replay-cloud-{i}"))
+                    .spawn(move || {
+                        loop {
+                            let job = match rx.lock() {
+                                Ok(rx) => rx.recv(),
+                                Err(_) => break,
+                            };
+                            let Ok(job) = job else { break };
+                            build_and_log(&rec, &counts, job);
+                        }
+                    })?,
+            );
+        }
+        Ok(Self {
+            rec: rec.clone(),
+            jobs: Some(tx),
+            threads: handles,
+            counts,
+        })
+    }
+
+    /// Queues a cloud (waits while every thread is busy and the queue is full).
+    pub(crate) fn submit(&self, job: CloudJob) {
+        let job = match &self.jobs {
+            Some(jobs) => match jobs.send(job) {
+                Ok(()) => return,
+                Err(e) => e.0,
+            },
+            None => job,
+        };
+        // The threads are gone: build it on this thread.
+        build_and_log(&self.rec, &self.counts, job);
+    }
+
+    /// Waits for every queued cloud.
+    pub(crate) fn finish(&mut self) {
+        self.jobs = None;
+        for handle in self.threads.drain(..) {
+            let _ = handle.join();
+        }
+    }
+}
+
+impl Drop for CloudPool {
+    fn drop(&mut self) {
+        self.finish();
+    }
+}
+
+fn build_and_log(rec: &rerun::RecordingStream, counts: &CloudCounts, job: CloudJob) {
+    let decoded;
+    let color = match &job.color {
+        None => None,
+        Some(c) => {
+            let raster: Option<&Raster> = match &c.frame {
+                ColorFrame::Raster(r) => Some(r),
+                ColorFrame::Jpeg(bytes) => match decode_jpeg_rgb(bytes) {
+                    Ok(r) => {
+                        decoded = r;
+                        Some(&decoded)
+                    }
+                    Err(reason) => {
+                        counts.undecodable.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(
+                            entity = %job.entity,
+                            log_time_ns = job.log_time_ns,
+                            "colour JPEG not decoded, cloud left uncoloured: {reason}"
+                        );
+                        None
+                    }
+                },
+            };
+            raster.map(|r| ColorSource {
+                color_in_depth: c.color_in_depth,
+                intrinsics: c.intrinsics,
+                image: r.view(),
+            })
+        }
+    };
+    let cloud = match deproject_depth(&job.depth.view(), &job.intrinsics, job.stride, color) {
+        Ok(c) => c,
+        Err(e) => {
+            counts.undecodable.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(
+                topic = %job.topic,
+                log_time_ns = job.log_time_ns,
+                "skipped: {}",
+                e.0
+            );
+            return;
+        }
+    };
+    rec.set_timestamp_nanos_since_epoch(crate::inspect::SESSION_TIMELINE, job.log_time_ns as i64);
+    rec.set_timestamp_nanos_since_epoch(
+        crate::inspect::DEVICE_TIMELINE,
+        job.publish_time_ns as i64,
+    );
+    rec.set_time_sequence(crate::inspect::FRAME_TIMELINE, job.frame_index);
+    let mut points = rerun::Points3D::new(cloud.points_m.iter().copied()).with_radii([0.002]);
+    if !cloud.colors_rgb.is_empty() {
+        counts.colored.fetch_add(1, Ordering::Relaxed);
+        points = points.with_colors(
+            cloud
+                .colors_rgb
+                .iter()
+                .map(|c| rerun::Color::from_rgb(c[0], c[1], c[2])),
+        );
+    }
+    if let Err(e) = rec.log(format!("{}/cloud", job.entity), &points) {
+        tracing::error!(entity = %job.entity, "logging a cloud: {e}");
+        return;
+    }
+    counts.clouds.fetch_add(1, Ordering::Relaxed);
+    counts
+        .points
+        .fetch_add(cloud.points_m.len() as u64, Ordering::Relaxed);
+}
