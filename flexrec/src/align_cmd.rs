@@ -47,8 +47,14 @@ pub fn run(args: Args) -> Result<()> {
     spinner.finish_and_clear();
     let analysis = analysis.with_context(|| format!("aligning {}", args.input.display()))?;
     let report = AlignmentReport::from_analysis(&analysis);
-    let counts = align::rewrite(&args.input, &args.output, &analysis.fit, &report.metadata())
-        .with_context(|| format!("writing {}", args.output.display()))?;
+    let counts = align::rewrite(
+        &args.input,
+        &args.output,
+        &analysis.fit,
+        &analysis.cameras,
+        &report.metadata(),
+    )
+    .with_context(|| format!("writing {}", args.output.display()))?;
     let png = args.output.with_extension("align.png");
     align::report::write_residual_png(&png, &analysis)?;
     // Written with `writeln!`: a closed pipe (`| head`) ends the output quietly instead of panicking.

@@ -107,6 +107,21 @@ impl TransformTree {
             .or_else(|| self.dynamics.get(frame).map(|(p, _)| p.as_str()))
     }
 
+    /// Whether `frame`'s chain up to the world is made of static transforms only.
+    pub fn is_static_chain(&self, frame: &str) -> bool {
+        let mut f = frame;
+        for _ in 0..64 {
+            if f == WORLD_FRAME {
+                return true;
+            }
+            match self.statics.get(f) {
+                Some((parent, _)) => f = parent,
+                None => return false,
+            }
+        }
+        false
+    }
+
     /// Whether `frame` is known (as a child, or as the world).
     pub fn knows(&self, frame: &str) -> bool {
         frame == WORLD_FRAME || self.parent(frame).is_some()

@@ -15,6 +15,9 @@
 //! | `world/contact` | `Points3D` while in contact |
 //! | `world/mesh` | `Mesh3D` ground-truth mesh per frame |
 //! | `world/sync_screen` | `LineStrips3D` outline of the sync screen (from `calibration.json`) |
+//! | `…/<static camera frame>/image/sync_screen` | `LineStrips2D`: where the screen is in that camera's image |
+//! | `plots/alignment/<camera>/{residual_ms,outlier_ms}` | `Scalars`: the alignment fit's residual per Kinect frame (aligned files) |
+//! | `plugins/<name>/<value>` | `Scalars` recorded by a plugin (`/plugins/<name>/scalars` of an `--out` file) |
 //! | `plots/force/{x,y,z}`, `plots/torque/{x,y,z}`, `plots/contact/normal_force_n` | `Scalars` |
 //!
 //! Timelines: `session_time` (log time, LTC timebase), `device_time` (publish time, the device
@@ -209,6 +212,10 @@ pub struct Inspector {
     frame_rate_hz: f64,
     blueprint_sent: bool,
     cameras: Vec<String>,
+    /// Sync-screen corners in the world (from `calibration.json`).
+    screen_corners: Vec<nalgebra::Point3<f64>>,
+    /// Whether the file carried alignment residuals.
+    alignment_plotted: bool,
     stats: InspectStats,
 }
 
@@ -305,6 +312,8 @@ impl Inspector {
             frame_rate_hz: 30.0,
             blueprint_sent: false,
             cameras: Vec::new(),
+            screen_corners: Vec::new(),
+            alignment_plotted: false,
             stats: InspectStats::default(),
         }
     }
@@ -368,6 +377,10 @@ impl Inspector {
                     }
                 }
             }
+            self.screen_corners = outline
+                .iter()
+                .map(|p| nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+                .collect();
             if let Some(first) = outline.first().copied() {
                 outline.push(first);
             }
@@ -465,6 +478,10 @@ impl Inspector {
                 log_mesh(&self.rec, "world/mesh", &mesh, [200, 120, 60])?;
                 self.stats.meshes += 1;
             }
+            t if t == flexrec_msgs::Scalars::TYPE_NAME => {
+                let scalars: flexrec_msgs::Scalars = Self::decode(msg)?;
+                self.scalars(msg, &scalars)?;
+            }
             t if t == sensor_msgs::CameraInfo::TYPE_NAME => {
                 let info: CameraInfo = Self::decode(msg)?;
                 if let Some(intr) = Intrinsics::from_camera_info(&info) {
@@ -515,6 +532,91 @@ impl Inspector {
         let waiting: Vec<RawMessage> = self.waiting_for_frames.drain(..).collect();
         for m in waiting {
             self.image_message(&m)?;
+        }
+        Ok(())
+    }
+
+    /// Recorded scalars: alignment residuals per camera, plugin outputs, anything else under
+    /// `plots/<topic>`.
+    fn scalars(
+        &mut self,
+        msg: &RawMessage,
+        s: &flexrec_schemas::flexrec_msgs::Scalars,
+    ) -> Result<()> {
+        self.set_time(msg.log_time_ns, msg.publish_time_ns);
+        let topic = msg.channel.topic.as_str();
+        if topic == flexrec_schemas::mcap_io::ALIGNMENT_RESIDUALS_TOPIC {
+            let camera = s.header.frame_id.as_str();
+            if let Some(r) = s.get("residual_ms") {
+                // Outliers apart, so the plot shows what the fit used.
+                let name = if s.get("inlier") == Some(0.0) {
+                    "outlier_ms"
+                } else {
+                    "residual_ms"
+                };
+                self.rec
+                    .log(
+                        format!("plots/alignment/{camera}/{name}"),
+                        &rerun::Scalars::new([r]),
+                    )
+                    .map_err(Self::err)?;
+                self.alignment_plotted = true;
+            }
+            return Ok(());
+        }
+        let base = match topic
+            .strip_prefix("/plugins/")
+            .and_then(|t| t.strip_suffix("/scalars"))
+        {
+            Some(plugin) => format!("plugins/{plugin}"),
+            None => format!("plots/{}", topic.trim_start_matches('/')),
+        };
+        for (name, value) in s.names.iter().zip(&s.values) {
+            self.rec
+                .log(format!("{base}/{name}"), &rerun::Scalars::new([*value]))
+                .map_err(Self::err)?;
+        }
+        Ok(())
+    }
+
+    /// Outlines the sync screen in the image of every camera that does not move.
+    fn log_screen_in_cameras(&self) -> Result<()> {
+        if self.screen_corners.len() < 3 {
+            return Ok(());
+        }
+        let mut frames: Vec<(&String, &Intrinsics)> = self.pinholes.iter().collect();
+        frames.sort_by(|a, b| a.0.cmp(b.0));
+        for (frame, intr) in frames {
+            // Colour cameras that do not move (the screen is read in colour images).
+            if !self.tree.is_static_chain(frame) || frame.contains("_depth_") {
+                continue;
+            }
+            let (Some(pose), Some(entity)) = (self.tree.in_world(frame, 0), self.entity_of(frame))
+            else {
+                continue;
+            };
+            let to_camera = pose.inverse();
+            let mut outline: Vec<[f32; 2]> = Vec::with_capacity(self.screen_corners.len() + 1);
+            for corner in &self.screen_corners {
+                match intr.project(&(to_camera * corner)) {
+                    Some((u, v)) => outline.push([u as f32, v as f32]),
+                    None => break,
+                }
+            }
+            let inside = |p: &[f32; 2]| {
+                p[0] >= 0.0 && p[1] >= 0.0 && p[0] < intr.width as f32 && p[1] < intr.height as f32
+            };
+            if outline.len() != self.screen_corners.len() || !outline.iter().any(inside) {
+                continue;
+            }
+            outline.push(outline[0]);
+            self.rec
+                .log_static(
+                    format!("{entity}/image/sync_screen"),
+                    &rerun::LineStrips2D::new([outline])
+                        .with_colors([rerun::Color::from_rgb(255, 255, 0)]),
+                )
+                .map_err(Self::err)?;
         }
         Ok(())
     }
@@ -886,6 +988,7 @@ impl Inspector {
             self.stats.points += c.points.load(Relaxed);
             self.stats.undecodable += c.undecodable.load(Relaxed);
         }
+        self.log_screen_in_cameras()?;
         if self.options.blueprint {
             self.send_blueprint()?;
         }
@@ -906,7 +1009,7 @@ impl Inspector {
                 Spatial2DView::new(name).with_origin(entity.as_str()).into()
             })
             .collect();
-        let plots = Vertical::new([
+        let mut plot_views: Vec<ContainerLike> = vec![
             TimeSeriesView::new("force (N)")
                 .with_origin("plots/force")
                 .into(),
@@ -917,7 +1020,15 @@ impl Inspector {
                 .with_origin("plots/contact")
                 .into(),
             TimeSeriesView::new("plugins").with_origin("plugins").into(),
-        ]);
+        ];
+        if self.alignment_plotted {
+            plot_views.push(
+                TimeSeriesView::new("alignment residual (ms)")
+                    .with_origin("plots/alignment")
+                    .into(),
+            );
+        }
+        let plots = Vertical::new(plot_views);
         let left = Vertical::new([
             Spatial3DView::new("scene").with_origin(WORLD_FRAME).into(),
             ContainerLike::from(plots),

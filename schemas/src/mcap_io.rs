@@ -25,6 +25,10 @@ pub const SESSION_METADATA: &str = "flexrec.session";
 pub const STREAM_STATUS_METADATA: &str = "flexrec.stream_status";
 /// Name of the alignment metadata record written by `flexrec align`.
 pub const ALIGNMENT_METADATA: &str = "flexrec.alignment";
+/// Topic of an aligned file holding one `flexrec_msgs/Scalars` per Kinect colour frame the fit
+/// saw: `header.frame_id` the camera, values `residual_ms`, `allowed_lo_ms`, `allowed_hi_ms`,
+/// `inlier` (1/0) and `blended` (1/0), at the frame's LTC instant.
+pub const ALIGNMENT_RESIDUALS_TOPIC: &str = "/flexrec/alignment/residuals";
 
 /// Chunk compression of a writer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]

@@ -572,8 +572,10 @@ fn sigint_to_the_session_leaves_a_finalized_file() -> Result<()> {
 /// `flexrec align`: Kinect clocks from the sync screen, checked against the simulator's truth.
 mod align {
     use super::*;
+    use flexrec_schemas::flexrec_msgs::Scalars;
     use flexrec_schemas::mcap_io::{
-        ALIGNMENT_METADATA, Attachment, FileEvent, McapReader, ReadFilter,
+        ALIGNMENT_METADATA, ALIGNMENT_RESIDUALS_TOPIC, Attachment, FileEvent, McapReader,
+        ReadFilter,
     };
     use flexrec_schemas::sensor_msgs::{CameraInfo, CompressedImage};
     use std::collections::HashMap;
@@ -719,7 +721,8 @@ mod align {
             report["method"]
         );
 
-        // Everything else is unchanged: same topics and counts, plus the alignment record.
+        // Everything else is unchanged: same topics and counts, plus the residuals topic and the
+        // alignment record.
         let (a, b) = (info_json(&input), info_json(&output));
         let counts = |v: &Value| -> Vec<(String, u64)> {
             v["topics"]
@@ -734,7 +737,65 @@ mod align {
                 })
                 .collect()
         };
-        assert_eq!(counts(&a), counts(&b));
+        let residual_count = report["frames_decoded"].as_u64().expect("frames_decoded");
+        let mut expected = counts(&a);
+        expected.push((ALIGNMENT_RESIDUALS_TOPIC.to_string(), residual_count));
+        let mut got = counts(&b);
+        expected.sort();
+        got.sort();
+        assert_eq!(got, expected);
+
+        // The residuals topic holds the fit: its inlier RMS is the reported one.
+        let mut sum_sq = 0.0;
+        let mut inliers = 0u32;
+        let mut cameras = std::collections::BTreeSet::new();
+        for m in McapReader::open(&output)?
+            .messages(ReadFilter::new().topics([ALIGNMENT_RESIDUALS_TOPIC]))?
+        {
+            let m = m?;
+            let s: Scalars = m.decode()?;
+            assert_eq!(s.header.stamp.to_ns() as u64, m.log_time_ns);
+            cameras.insert(s.header.frame_id.clone());
+            if s.get("inlier") == Some(1.0) {
+                let r = s.get("residual_ms").context("residual_ms")?;
+                sum_sq += r * r;
+                inliers += 1;
+            }
+        }
+        let rms = (sum_sq / inliers.max(1) as f64).sqrt();
+        let reported = report["residual_rms_ms"].as_f64().expect("residual_rms_ms");
+        assert!(
+            (rms - reported).abs() <= 0.01 * reported + 1e-6,
+            "residual RMS {rms} ms from the topic, {reported} ms reported"
+        );
+        assert_eq!(
+            cameras.into_iter().collect::<Vec<_>>(),
+            ["kinect_0", "kinect_1"]
+        );
+
+        // Replay shows the residuals and where the screen is in each static colour camera.
+        let rrd = dir.path().join("aligned.rrd");
+        let out = run(Command::new(flexrec_bin())
+            .arg("replay")
+            .arg(&output)
+            .arg("--rrd")
+            .arg(&rrd)
+            .arg("--no-clouds"));
+        assert!(out.status.success(), "replay of the aligned file failed");
+        let printed = run(Command::new(venv_tool("rerun"))
+            .args(["rrd", "print"])
+            .arg(&rrd));
+        assert!(printed.status.success());
+        let printed = String::from_utf8_lossy(&printed.stdout);
+        for entity in [
+            "/plots/alignment/kinect_0/residual_ms",
+            "/plots/alignment/kinect_1/residual_ms",
+            "/world/kinect_0_color_optical/image/sync_screen",
+            "/world/kinect_1_color_optical/image/sync_screen",
+            "/session/flexrec.alignment",
+        ] {
+            assert!(printed.contains(entity), "rerun shows no {entity}");
+        }
         let mut found = None;
         for ev in McapReader::open(&output)?.events()? {
             if let FileEvent::Metadata { name, values } = ev?

@@ -6,7 +6,8 @@ use std::path::Path;
 
 use flexrec_schemas::cdr;
 use flexrec_schemas::mcap_io::{
-    ALIGNMENT_METADATA, FileEvent, McapReader, McapWriter, WriterOptions, qos_of,
+    ALIGNMENT_METADATA, ALIGNMENT_RESIDUALS_TOPIC, FileEvent, McapReader, McapWriter, Qos,
+    WriterOptions, qos_of,
 };
 use flexrec_schemas::sensor_msgs::{CameraInfo, CompressedImage, Image};
 
@@ -27,12 +28,15 @@ pub fn is_kinect_topic(topic: &str) -> bool {
 }
 
 /// Writes `output` from `input` with the Kinect streams retimed by `fit`, adding an
-/// [`ALIGNMENT_METADATA`] record with `metadata`. Writes to a temporary file next to `output` and
-/// renames it at the end, so a failure leaves nothing behind.
+/// [`ALIGNMENT_METADATA`] record with `metadata` and the per-frame residuals on
+/// [`ALIGNMENT_RESIDUALS_TOPIC`] (`cameras` names the fit's camera indices). Writes to a
+/// temporary file next to `output` and renames it at the end, so a failure leaves nothing
+/// behind.
 pub fn rewrite(
     input: &Path,
     output: &Path,
     fit: &ClockFit,
+    cameras: &[String],
     metadata: &BTreeMap<String, String>,
 ) -> Result<RewriteCounts, AlignError> {
     let reader = McapReader::open(input)?;
@@ -71,6 +75,7 @@ pub fn rewrite(
                 _ => {}
             }
         }
+        write_residuals(&mut writer, fit, cameras)?;
         writer.add_metadata(ALIGNMENT_METADATA, metadata)?;
         writer.finish()?;
         Ok::<_, AlignError>(counts)
@@ -88,6 +93,51 @@ pub fn rewrite(
             Err(e)
         }
     }
+}
+
+/// One `Scalars` per fitted Kinect frame, in LTC order.
+fn write_residuals<W: std::io::Write + std::io::Seek>(
+    writer: &mut McapWriter<W>,
+    fit: &ClockFit,
+    cameras: &[String],
+) -> Result<(), AlignError> {
+    use flexrec_schemas::builtin_interfaces::Time;
+    use flexrec_schemas::flexrec_msgs::Scalars;
+    use flexrec_schemas::std_msgs::Header;
+    let topic = writer.add_topic::<Scalars>(ALIGNMENT_RESIDUALS_TOPIC, Qos::Reliable)?;
+    let mut frames: Vec<_> = fit.residuals.iter().collect();
+    frames.sort_by(|a, b| a.ltc_since_t0_s.total_cmp(&b.ltc_since_t0_s));
+    let flag = |b: bool| if b { 1.0 } else { 0.0 };
+    for r in frames {
+        let t_ns = (fit.t0_ltc_ns + (r.ltc_since_t0_s * 1e9).round() as i64).max(0);
+        let msg = Scalars {
+            header: Header {
+                stamp: Time::from_ns(t_ns),
+                frame_id: cameras
+                    .get(r.camera)
+                    .cloned()
+                    .unwrap_or_else(|| format!("camera_{}", r.camera)),
+            },
+            names: [
+                "residual_ms",
+                "allowed_lo_ms",
+                "allowed_hi_ms",
+                "inlier",
+                "blended",
+            ]
+            .map(String::from)
+            .to_vec(),
+            values: vec![
+                r.residual_ns * 1e-6,
+                r.allowed_ns[0] * 1e-6,
+                r.allowed_ns[1] * 1e-6,
+                flag(r.inlier),
+                flag(r.blended),
+            ],
+        };
+        writer.write(&topic, t_ns as u64, t_ns as u64, &msg)?;
+    }
+    Ok(())
 }
 
 /// Re-encodes a Kinect message with `header.stamp` on LTC; other types pass unchanged.
