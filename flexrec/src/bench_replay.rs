@@ -3,6 +3,7 @@
 
 use anyhow::Context;
 use flexrec_replay::rrd_sink::RrdCompression;
+use flexrec_replay::thread_cpu;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -72,7 +73,7 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
     let replay_args = crate::replay_cmd::ReplayArgs {
         file: input.clone(),
         rrd: Some(rrd.clone()),
-        rrd_compression: RrdCompression::Lz4,
+        rrd_compression: RrdCompression::Auto,
         rrd_uncompressed: false,
         spawn: false,
         connect: None,
@@ -87,7 +88,11 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
         .unwrap_or(1);
     let mut first = true;
     for (mode, label) in [
-        (RrdCompression::Lz4, "--rrd-compression lz4 (default)"),
+        (RrdCompression::Auto, "--rrd-compression auto (default)"),
+        (
+            RrdCompression::Lz4,
+            "--rrd-compression lz4 (every message, as the SDK's file sink)",
+        ),
         (RrdCompression::Off, "--rrd-compression off"),
     ] {
         let _ = std::fs::remove_file(&rrd);
@@ -95,10 +100,16 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
             rrd_compression: mode,
             ..replay_args.clone()
         };
+        let _ = thread_cpu::take_finished();
         let cpu_before = flexrec_recorder::bench::process_cpu_s();
+        let main_before = thread_cpu::current_thread_cpu_s();
         let started = Instant::now();
         let summary = crate::replay_cmd::replay_run(&args, false)?;
         let wall_s = started.elapsed().as_secs_f64();
+        let main_s = thread_cpu::current_thread_cpu_s()
+            .zip(main_before)
+            .map(|(after, before)| after - before);
+        let threads = thread_cpu::take_finished();
         let cpu_s = flexrec_recorder::bench::process_cpu_s()
             .zip(cpu_before)
             .map(|(after, before)| after - before);
@@ -126,7 +137,7 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
         println!("  {label}:");
         println!(
             "    {wall_s:.3} s wall: {speed:.2}x real time{}  [{:.0} MiB/s in, .rrd {:.1} MiB]",
-            if mode == RrdCompression::Lz4 {
+            if mode == RrdCompression::Auto {
                 format!(
                     " (target >= {REPLAY_TARGET_X}x) {}",
                     if speed >= REPLAY_TARGET_X {
@@ -142,7 +153,52 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
             rrd_bytes as f64 / 1048576.0
         );
         println!("    {cpu}");
-        if mode == RrdCompression::Lz4
+        if let (Some(total), Some(main_s)) = (cpu_s, main_s) {
+            // Per thread role: pools summed; the busiest single thread bounds the speed on any
+            // number of cores.
+            let mut roles: Vec<(String, usize, f64, f64)> =
+                vec![("main".into(), 1, main_s, main_s)];
+            for (name, s) in &threads {
+                let role = name
+                    .trim_end_matches(|c: char| c.is_ascii_digit())
+                    .trim_end_matches('-');
+                match roles.iter_mut().find(|r| r.0 == role) {
+                    Some(r) => {
+                        r.1 += 1;
+                        r.2 += s;
+                        r.3 = r.3.max(*s);
+                    }
+                    None => roles.push((role.to_string(), 1, *s, *s)),
+                }
+            }
+            let tracked: f64 = roles.iter().map(|r| r.2).sum();
+            let listed: Vec<String> = roles
+                .iter()
+                .map(|(role, n, sum, _)| {
+                    if *n > 1 {
+                        format!("{role} x{n} {sum:.2}")
+                    } else {
+                        format!("{role} {sum:.2}")
+                    }
+                })
+                .collect();
+            println!(
+                "    threads, CPU s: {}, other (rerun's batcher, exited helpers) {:.2}",
+                listed.join(", "),
+                (total - tracked).max(0.0)
+            );
+            if let Some((role, _, _, max)) = roles
+                .iter()
+                .filter(|r| r.1 == 1)
+                .max_by(|a, b| a.3.total_cmp(&b.3))
+            {
+                println!(
+                    "    busiest single thread: {role} {max:.2} s, so at most {:.1}x on any number of cores",
+                    session_s / max.max(1e-3)
+                );
+            }
+        }
+        if mode == RrdCompression::Auto
             && let Some(c) = cpu_s
         {
             // What the target needs of this machine: the CPU time spread over every core.

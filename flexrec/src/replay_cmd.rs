@@ -16,9 +16,10 @@ pub struct ReplayArgs {
     /// Write the rerun recording to this `.rrd` file.
     #[arg(long, value_name = "OUT.rrd")]
     pub rrd: Option<PathBuf>,
-    /// How the `.rrd` messages are compressed: `lz4` (every message, as the rerun SDK does) or
-    /// `off` (about 1.5x the bytes, a little less CPU).
-    #[arg(long, requires = "rrd", value_name = "MODE", default_value = "lz4")]
+    /// How the `.rrd` messages are compressed: `auto` (LZ4 where it saves at least 10% of an
+    /// entity's bytes: depth, clouds, meshes; noisy colour images and JPEGs are stored as they
+    /// are), `lz4` (every message, as the rerun SDK does) or `off` (~1.5x the bytes).
+    #[arg(long, requires = "rrd", value_name = "MODE", default_value = "auto")]
     pub rrd_compression: flexrec_replay::rrd_sink::RrdCompression,
     /// Same as `--rrd-compression off`.
     #[arg(long, requires = "rrd", conflicts_with = "rrd_compression")]

@@ -166,6 +166,7 @@ impl CloudPool {
                             let Ok(job) = job else { break };
                             build_and_log(&rec, &counts, job);
                         }
+                        crate::thread_cpu::record_current();
                     })?,
             );
         }

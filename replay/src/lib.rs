@@ -17,6 +17,7 @@ pub mod plugin;
 pub mod rrd_sink;
 pub mod run;
 pub mod stiffness;
+pub mod thread_cpu;
 
 pub use error::{ReplayError, Result};
 pub use inspect::{InspectOptions, Inspector, RerunTarget};

@@ -1,10 +1,13 @@
 //! A rerun sink writing an `.rrd` file: messages encoded (Arrow IPC + LZ4) on a pool of threads,
-//! written in order with the SDK's footer (the chunk index the viewer loads lazily from).
+//! LZ4 only where it pays, written in order with the SDK's footer (the chunk index the viewer
+//! loads lazily from).
 //!
-//! The SDK's `FileSink` encodes and compresses every chunk on its one writing thread; for raw
-//! camera data that thread alone needs more CPU time than the session lasts. This sink is built
-//! from the SDK's own encoding pieces (`ToTransport`, `Encodable`, `StreamHeader`,
-//! `RrdManifestBuilder`, `StreamFooter`); what it adds is the thread pool and the reordering.
+//! The SDK's `FileSink` encodes and LZ4-compresses every chunk on its one writing thread; for raw
+//! camera data that thread alone needs more CPU time than the session lasts, and noisy colour
+//! images or JPEGs shrink by 2% or less for a full LZ4 pass. This sink is built from the SDK's own
+//! encoding pieces (`ToTransport`, `Encodable`, `StreamHeader`, `RrdManifestBuilder`,
+//! `StreamFooter`); what it adds is the thread pool, the reordering and the per-message
+//! compression choice, which the rrd format carries in every Arrow message.
 
 use re_log_encoding::{
     Compression, Encodable as _, EncodingOptions, MessageHeader, MessageKind, RRD_FOURCC,
@@ -25,8 +28,11 @@ use std::time::Duration;
 /// How the messages of an `.rrd` file are compressed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum RrdCompression {
-    /// LZ4 for every message (what the SDK's file sink does).
+    /// LZ4 where it saves at least 10% of an entity's bytes (probed on an entity's first large
+    /// message and every 32nd after); messages up to 64 KiB always.
     #[default]
+    Auto,
+    /// LZ4 for every message (what the SDK's file sink does).
     Lz4,
     /// No compression.
     Off,
@@ -36,9 +42,12 @@ impl std::str::FromStr for RrdCompression {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         match s {
+            "auto" => Ok(Self::Auto),
             "lz4" => Ok(Self::Lz4),
             "off" | "none" => Ok(Self::Off),
-            other => Err(format!("unknown .rrd compression {other:?}: lz4 or off")),
+            other => Err(format!(
+                "unknown .rrd compression {other:?}: auto, lz4 or off"
+            )),
         }
     }
 }
@@ -53,7 +62,7 @@ pub struct RrdSinkOptions {
 impl Default for RrdSinkOptions {
     fn default() -> Self {
         Self {
-            compression: RrdCompression::Lz4,
+            compression: RrdCompression::Auto,
             encode_threads: std::thread::available_parallelism()
                 .map(|n| n.get())
                 .unwrap_or(2)
@@ -67,7 +76,7 @@ impl RrdSinkOptions {
     pub fn new() -> Self {
         Self::default()
     }
-    /// Message compression. Default: [`RrdCompression::Lz4`].
+    /// Message compression. Default: [`RrdCompression::Auto`].
     pub fn compression(mut self, compression: RrdCompression) -> Self {
         self.compression = compression;
         self
@@ -95,6 +104,73 @@ pub struct RrdSinkStats {
     pub raw_bytes: u64,
 }
 
+/// Messages up to this size (Arrow memory) are always compressed: cheap, and mostly transforms,
+/// scalars and metadata that shrink well.
+const ALWAYS_COMPRESS_BYTES: usize = 64 * 1024;
+/// An entity whose probe saves less than this fraction of its bytes is stored uncompressed.
+const WORTHWHILE_SAVING: f64 = 0.10;
+/// An incompressible entity is probed again every this many messages.
+const PROBE_EVERY: u64 = 32;
+
+#[derive(Default)]
+struct EntityRatio {
+    messages: u64,
+    incompressible: bool,
+}
+
+/// The compression choice, shared by the encoding threads.
+struct Chooser {
+    mode: RrdCompression,
+    entities: Mutex<HashMap<String, EntityRatio>>,
+}
+
+impl Chooser {
+    fn choose(&self, entity: Option<&str>, arrow_bytes: usize) -> Compression {
+        match self.mode {
+            RrdCompression::Off => Compression::Off,
+            RrdCompression::Lz4 => Compression::LZ4,
+            RrdCompression::Auto => {
+                let Some(entity) = entity else {
+                    return Compression::LZ4;
+                };
+                if arrow_bytes <= ALWAYS_COMPRESS_BYTES {
+                    return Compression::LZ4;
+                }
+                let Ok(mut map) = self.entities.lock() else {
+                    return Compression::LZ4;
+                };
+                let e = map.entry(entity.to_string()).or_default();
+                let n = e.messages;
+                e.messages += 1;
+                if !e.incompressible || n.is_multiple_of(PROBE_EVERY) {
+                    Compression::LZ4
+                } else {
+                    Compression::Off
+                }
+            }
+        }
+    }
+
+    /// Learns from a compressed message of `entity`.
+    fn observe(&self, entity: &str, ipc_bytes: u64, payload_bytes: u64) {
+        if self.mode != RrdCompression::Auto || ipc_bytes as usize <= ALWAYS_COMPRESS_BYTES {
+            return;
+        }
+        if let Ok(mut map) = self.entities.lock() {
+            let e = map.entry(entity.to_string()).or_default();
+            e.incompressible =
+                (payload_bytes as f64) > (1.0 - WORTHWHILE_SAVING) * ipc_bytes as f64;
+            tracing::debug!(
+                entity,
+                ipc_bytes,
+                payload_bytes,
+                incompressible = e.incompressible,
+                "rrd compression probe"
+            );
+        }
+    }
+}
+
 struct Job {
     seq: u64,
     msg: LogMsg,
@@ -117,7 +193,7 @@ enum ToWriter {
     Finish(u64),
 }
 
-fn encode(compression: Compression, msg: &LogMsg) -> std::result::Result<Encoded, String> {
+fn encode(chooser: &Chooser, msg: &LogMsg) -> std::result::Result<Encoded, String> {
     let manifest = match msg {
         LogMsg::ArrowMsg(store_id, arrow) => {
             let batch = re_sorbet::ChunkBatch::try_from(&arrow.batch)
@@ -126,6 +202,14 @@ fn encode(compression: Compression, msg: &LogMsg) -> std::result::Result<Encoded
         }
         _ => None,
     };
+    let entity = manifest
+        .as_ref()
+        .map(|(_, batch)| batch.entity_path().to_string());
+    let arrow_bytes = match msg {
+        LogMsg::ArrowMsg(_, arrow) => arrow.batch.get_array_memory_size(),
+        _ => 0,
+    };
+    let compression = chooser.choose(entity.as_deref(), arrow_bytes);
     let transport = msg.to_transport(compression).map_err(|e| e.to_string())?;
     let arrow = match &transport {
         TransportMsg::ArrowMsg(a) => Some((
@@ -135,6 +219,9 @@ fn encode(compression: Compression, msg: &LogMsg) -> std::result::Result<Encoded
         )),
         _ => None,
     };
+    if let (Some(entity), Some((true, ipc, payload))) = (&entity, arrow) {
+        chooser.observe(entity, ipc, payload);
+    }
     let mut bytes = Vec::new();
     transport
         .to_rrd_bytes(&mut bytes)
@@ -180,7 +267,7 @@ impl RrdFileSink {
             version: rerun::external::re_build_info::CrateVersion::LOCAL.to_bytes(),
             options: EncodingOptions {
                 compression: match options.compression {
-                    RrdCompression::Lz4 => Compression::LZ4,
+                    RrdCompression::Auto | RrdCompression::Lz4 => Compression::LZ4,
                     RrdCompression::Off => Compression::Off,
                 },
                 serializer: Serializer::Protobuf,
@@ -194,14 +281,14 @@ impl RrdFileSink {
         let (job_tx, job_rx) = sync_channel::<Job>(4 * threads);
         let (writer_tx, writer_rx) = sync_channel::<ToWriter>(4 * threads + 8);
         let job_rx = Arc::new(Mutex::new(job_rx));
-        let compression = match options.compression {
-            RrdCompression::Lz4 => Compression::LZ4,
-            RrdCompression::Off => Compression::Off,
-        };
+        let chooser = Arc::new(Chooser {
+            mode: options.compression,
+            entities: Mutex::new(HashMap::new()),
+        });
         let stats = Arc::new(Mutex::new(RrdSinkStats::default()));
         let mut handles = Vec::with_capacity(threads + 1);
         for i in 0..threads {
-            let (rx, tx) = (job_rx.clone(), writer_tx.clone());
+            let (rx, tx, chooser) = (job_rx.clone(), writer_tx.clone(), chooser.clone());
             handles.push(
                 std::thread::Builder::new()
                     .name(format!("rrd-encode-{i}"))
@@ -213,15 +300,13 @@ impl RrdFileSink {
                             };
                             let Ok(Job { seq, msg }) = job else { break };
                             if tx
-                                .send(ToWriter::Encoded(
-                                    seq,
-                                    encode(compression, &msg).map(Box::new),
-                                ))
+                                .send(ToWriter::Encoded(seq, encode(&chooser, &msg).map(Box::new)))
                                 .is_err()
                             {
                                 break;
                             }
                         }
+                        crate::thread_cpu::record_current();
                     })?,
             );
         }
@@ -231,7 +316,10 @@ impl RrdFileSink {
         handles.push(
             std::thread::Builder::new()
                 .name("rrd-writer".into())
-                .spawn(move || write_loop(file, num_written, writer_rx, &target, &writer_stats))?,
+                .spawn(move || {
+                    write_loop(file, num_written, writer_rx, &target, &writer_stats);
+                    crate::thread_cpu::record_current();
+                })?,
         );
         Ok(Self {
             state: Mutex::new(SinkState {
@@ -519,7 +607,11 @@ mod tests {
     fn both_modes_write_the_same_chunks_and_lz4_shrinks_them() {
         let dir = tempfile::tempdir().unwrap();
         let mut sizes = Vec::new();
-        for (name, mode) in [("off", RrdCompression::Off), ("lz4", RrdCompression::Lz4)] {
+        for (name, mode) in [
+            ("off", RrdCompression::Off),
+            ("lz4", RrdCompression::Lz4),
+            ("auto", RrdCompression::Auto),
+        ] {
             let path = dir.path().join(format!("{name}.rrd"));
             let (rec, stats) = stream_to(&path, RrdSinkOptions::new().compression(mode));
             log_frames(&rec, 5);
@@ -530,11 +622,37 @@ mod tests {
             match mode {
                 RrdCompression::Off => assert_eq!(s.lz4_messages, 0, "{s:?}"),
                 RrdCompression::Lz4 => assert_eq!(s.raw_messages, 0, "{s:?}"),
+                RrdCompression::Auto => {}
             }
         }
         // The same chunks whatever the compression; LZ4 only makes the file smaller.
         assert_eq!(sizes[0].1, sizes[1].1, "{sizes:?}");
+        assert_eq!(sizes[0].1, sizes[2].1, "{sizes:?}");
         assert!(sizes[0].1 >= 10, "{sizes:?}");
-        assert!(sizes[1].2 < sizes[0].2, "{sizes:?}");
+        assert!(
+            sizes[1].2 < sizes[0].2 && sizes[2].2 < sizes[0].2,
+            "{sizes:?}"
+        );
+    }
+
+    #[test]
+    fn auto_compresses_what_shrinks_and_stores_noise_as_it_is() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("auto.rrd");
+        let (rec, stats) = stream_to(&path, RrdSinkOptions::new().encode_threads(3));
+        log_frames(&rec, 40);
+        drop(rec);
+        let s = *stats.lock().unwrap();
+        // Each image is its own message: of the 40 noise images only the probes (the first, and
+        // every 32nd after; a few more while the first probes are still running on the other
+        // threads) are compressed; every depth image is.
+        assert!(s.raw_messages >= 34, "{s:?}");
+        assert!(s.raw_bytes >= 34 * 512 * 512 * 3, "{s:?}");
+        assert!(s.lz4_messages >= 40, "{s:?}");
+        let written = std::fs::metadata(&path).unwrap().len();
+        assert!(
+            written < 40 * 512 * 512 * 3 + 40 * 512 * 512 * 2 / 4,
+            "the depth images were not compressed: {written} bytes"
+        );
     }
 }

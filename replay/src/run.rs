@@ -162,6 +162,7 @@ impl Replay {
                         break;
                     }
                 }
+                crate::thread_cpu::record_current();
             })
             .map_err(|e| ReplayError::Option {
                 option: "replay",
