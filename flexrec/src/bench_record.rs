@@ -142,6 +142,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let status = c.wait()?;
             anyhow::ensure!(status.success(), "feeder failed: {status}");
         }
+        if let Ok(d) = flexrec_bus::BusDomain::new(&domain) {
+            let _ = flexrec_bus::remove_domain_files(&d);
+        }
         Ok((report, cpu, wall))
     };
 

@@ -369,7 +369,20 @@ pub fn run_session(
         let record = writer.join().map_err(|_| RecorderError::Device {
             device: "writer".into(),
             reason: "writer thread panicked".into(),
-        })??;
+        });
+        // Every process of the session is gone: nothing of its bus domain is needed any more.
+        match flexrec_bus::BusDomain::new(&domain).map(|d| flexrec_bus::remove_domain_files(&d)) {
+            Ok(Ok(c)) if c.alive_nodes > 0 => {
+                tracing::warn!(
+                    domain,
+                    alive = c.alive_nodes,
+                    "bus domain still in use, left in place"
+                )
+            }
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) | Err(e) => tracing::warn!(domain, "cleaning up the bus domain: {e}"),
+        }
+        let record = record??;
         Ok(SessionReport {
             record,
             failed_devices: failed,

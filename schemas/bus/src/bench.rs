@@ -172,7 +172,10 @@ pub fn throughput(opts: &BenchOptions, mut peer: Command) -> Result<BenchReport,
         return Err(fail(format!("the publisher process failed: {status}")));
     }
     std::hint::black_box(checksum);
-    let stats = &receiver.stats()[0];
+    let stats = receiver.stats()[0].clone();
+    drop(receiver);
+    drop(transport);
+    let _ = crate::remove_domain_files(&domain);
     let elapsed = first.map(|f| last - f).unwrap_or_default();
     let secs = elapsed.as_secs_f64().max(1e-9);
     // The sample that starts the clock is not counted in the rate.

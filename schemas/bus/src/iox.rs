@@ -901,3 +901,61 @@ impl Receiver for IoxReceiver {
         &self.state.stats
     }
 }
+
+/// What [`remove_domain_files`] found and removed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DomainCleanup {
+    /// Nodes of the domain still alive (nothing is removed then).
+    pub alive_nodes: usize,
+    /// Dead nodes whose stale resources were removed.
+    pub dead_nodes: usize,
+    /// Files of the domain removed afterwards (shared memory, events, node records).
+    pub files_removed: usize,
+}
+
+/// Removes what a finished domain left behind: the stale resources of its dead nodes, then every
+/// remaining file named with the domain's prefix in `/dev/shm` and iceoryx2's root directory
+/// (iceoryx2 keeps a few, e.g. one 16-byte management file per domain, which would otherwise pile
+/// up, one per session). Does nothing while a node of the domain is alive. Domain names that
+/// extend this one with `_...` share its prefix: use it for domains unique to one run.
+pub fn remove_domain_files(domain: &BusDomain) -> Result<DomainCleanup, BusError> {
+    let config = domain_config(domain)?;
+    let mut report = DomainCleanup::default();
+    let mut dead = Vec::new();
+    Node::<Svc>::list(&config, |state| {
+        match state {
+            NodeState::Alive(_) => report.alive_nodes += 1,
+            NodeState::Dead(view) => dead.push(view),
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => {}
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| BusError::Liveness {
+        domain: domain.name().to_owned(),
+        reason: format!("{e:?}"),
+    })?;
+    if report.alive_nodes > 0 {
+        return Ok(report);
+    }
+    for view in dead {
+        if view.try_remove_stale_resources().is_ok() {
+            report.dead_nodes += 1;
+        }
+    }
+    let prefix = domain.file_prefix();
+    let root = std::path::PathBuf::from(config.global.root_path().to_string());
+    for dir in [std::path::PathBuf::from("/dev/shm"), root] {
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        for entry in entries.flatten() {
+            if entry.file_name().to_string_lossy().starts_with(&prefix)
+                && std::fs::remove_file(entry.path()).is_ok()
+            {
+                report.files_removed += 1;
+            }
+        }
+    }
+    tracing::debug!(domain = %domain.name(), ?report, "bus domain cleaned up");
+    Ok(report)
+}

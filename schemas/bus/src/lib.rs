@@ -46,7 +46,9 @@ use std::time::Duration;
 
 pub use error::BusError;
 pub use header::{BUS_FLAGS_MASK, FLAG_LOG_TIME_VALID, SampleHeader, SampleTimes};
-pub use iox::{IoxPublisher, IoxReceiver, IoxTransport, MAX_PAYLOAD_LEN};
+pub use iox::{
+    DomainCleanup, IoxPublisher, IoxReceiver, IoxTransport, MAX_PAYLOAD_LEN, remove_domain_files,
+};
 pub use stats::{PublisherStats, TopicStats};
 pub use topic::{BusDomain, MAX_DOMAIN_LEN, MAX_TOPIC_LEN, QosClass, TopicSpec};
 pub use writer::SliceWriter;

@@ -423,6 +423,28 @@ fn killed_publisher_process_is_reported_dead() -> anyhow::Result<()> {
     let stats = &receiver.stats()[0];
     assert_eq!((stats.publishers_died, stats.publishers_alive), (1, 0));
     assert!(stats.received >= 20);
+
+    // Cleaning up: nothing is touched while a node of the domain lives; once the last one is
+    // gone, nothing of the domain is left in /dev/shm, not even what the killed process held.
+    let prefix = domain.file_prefix();
+    let in_shm = || -> usize {
+        std::fs::read_dir("/dev/shm")
+            .map(|d| {
+                d.flatten()
+                    .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+                    .count()
+            })
+            .unwrap_or(0)
+    };
+    let busy = flexrec_bus::remove_domain_files(&domain)?;
+    assert!(busy.alive_nodes >= 1, "{busy:?}");
+    assert_eq!(busy.files_removed, 0, "{busy:?}");
+    drop(receiver);
+    drop(transport);
+    let cleaned = flexrec_bus::remove_domain_files(&domain)?;
+    assert_eq!(cleaned.alive_nodes, 0, "{cleaned:?}");
+    assert!(cleaned.files_removed > 0, "{cleaned:?}");
+    assert_eq!(in_shm(), 0, "files of {} left in /dev/shm", domain.name());
     Ok(())
 }
 
