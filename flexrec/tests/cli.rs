@@ -72,7 +72,7 @@ fn info_json_is_machine_readable() {
     assert!(out.status.success());
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("valid JSON");
     assert_eq!(v["profile"], "ros2");
-    assert_eq!(v["message_count"], 1403);
+    assert_eq!(v["message_count"], 1423);
     assert_eq!(v["start_timecode"], "10:00:00:00");
     assert_eq!(
         v["topics"].as_array().unwrap().len(),

@@ -5,7 +5,9 @@
 
 use crate::mcap_io::{Attachment, Compression, McapWriter, Qos, WriterOptions};
 use crate::msgs::builtin_interfaces::Time;
-use crate::msgs::flexrec_msgs::{Contact, StreamCounters, StreamStatus, Timecode, TriangleMesh};
+use crate::msgs::flexrec_msgs::{
+    Contact, Scalars, StreamCounters, StreamStatus, Timecode, TriangleMesh,
+};
 use crate::msgs::geometry_msgs::{
     Point, PointStamped, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Vector3,
     Wrench, WrenchStamped,
@@ -54,6 +56,11 @@ pub const SAMPLE_TOPICS: &[(&str, &str, f64)] = &[
         10.0,
     ),
     ("/object/mesh", "flexrec_msgs/msg/TriangleMesh", 10.0),
+    (
+        "/plugins/stiffness/scalars",
+        "flexrec_msgs/msg/Scalars",
+        10.0,
+    ),
     (
         "/flexrec/stream_status",
         "flexrec_msgs/msg/StreamStatus",
@@ -329,6 +336,7 @@ pub fn write_sample_tapped<W: Write + Seek>(
     let rgbd_color = mcap.add_topic::<Image>("/cam_rgbd/color/image_raw", Qos::BestEffort)?;
     let rgbd_points = mcap.add_topic::<PointCloud2>("/cam_rgbd/depth/points", Qos::BestEffort)?;
     let mesh = mcap.add_topic::<TriangleMesh>("/object/mesh", Qos::Reliable)?;
+    let scalars = mcap.add_topic::<Scalars>("/plugins/stiffness/scalars", Qos::Reliable)?;
     let status = mcap.add_topic::<StreamStatus>("/flexrec/stream_status", Qos::Reliable)?;
 
     let mut session = BTreeMap::new();
@@ -558,6 +566,20 @@ pub fn write_sample_tapped<W: Write + Seek>(
                 )?;
                 mcap.write(&rgbd_points, t, device, &point_cloud(t, &frame))?;
                 mcap.write(&mesh, t, device, &ball_mesh(t - t0))?;
+                // What the stiffness plugin writes: the ball pressed 1 mm further each frame.
+                let indentation_m = 0.001 * i as f64;
+                mcap.write(
+                    &scalars,
+                    t,
+                    t,
+                    &Scalars {
+                        header: header(t, "stiffness"),
+                        names: ["indentation_m", "force_n", "stiffness_n_per_m"]
+                            .map(String::from)
+                            .to_vec(),
+                        values: vec![indentation_m, 523.0 * indentation_m, 523.0],
+                    },
+                )?;
             }
             _ => {
                 let streams = SAMPLE_TOPICS

@@ -132,10 +132,10 @@ fn python_readers_decode_every_sample_message_to_the_written_values() -> Result<
     );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
-        stdout.contains("rosbags: 1403 messages decoded"),
+        stdout.contains("rosbags: 1423 messages decoded"),
         "{stdout}"
     );
-    assert!(stdout.contains("OK: 1403 messages match"), "{stdout}");
+    assert!(stdout.contains("OK: 1423 messages match"), "{stdout}");
     Ok(())
 }
 
