@@ -15,6 +15,7 @@ pub mod msgs;
 pub mod registry;
 pub mod sample;
 pub mod summary;
+pub mod sync_screen;
 
 pub use error::{Error, Result};
 pub use msgs::*;

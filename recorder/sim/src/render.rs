@@ -51,7 +51,7 @@ pub const SCREEN_BEZEL_M: f64 = 0.012;
 /// Sub-samples per axis used to anti-alias the screen's digits (so 4 x 4 per pixel).
 const SCREEN_SUBSAMPLES: usize = 4;
 /// Width of the screen texture, texels.
-const SCREEN_TEXTURE_WIDTH: usize = 384;
+const SCREEN_TEXTURE_WIDTH: usize = flexrec_schemas::sync_screen::TEXTURE_WIDTH;
 /// Output DN of the screen's dark background.
 pub const SCREEN_DARK_DN: f32 = 12.0;
 /// Output DN of the screen's lit digits.

@@ -11,23 +11,18 @@
 //! where a general OCR engine would cost milliseconds and could not report blend fractions.
 
 use super::AlignError;
+use flexrec_schemas::sync_screen::{self, DigitLayout, SEGMENTS, TexelRect};
 
 /// Width of the screen texture in texels (the lab screen's layout unit).
-pub const SCREEN_TEXTURE_WIDTH: usize = 384;
+pub const SCREEN_TEXTURE_WIDTH: usize = sync_screen::TEXTURE_WIDTH;
 /// Timecode frames per second (non-drop) shown on the screen.
-pub const SCREEN_FPS: i64 = 30;
+pub const SCREEN_FPS: i64 = sync_screen::TIMECODE_FPS as i64;
 /// Timecode frames in a day.
 pub const FRAMES_PER_DAY: i64 = 24 * 3600 * SCREEN_FPS;
 /// Marker cells (sub-frames) per timecode frame.
-pub const SUBFRAMES_PER_FRAME: i64 = 8;
+pub const SUBFRAMES_PER_FRAME: i64 = sync_screen::SUBFRAMES_PER_FRAME as i64;
 /// Sub-frames in a day.
 pub const SUBFRAMES_PER_DAY: i64 = FRAMES_PER_DAY * SUBFRAMES_PER_FRAME;
-
-/// Seven-segment bits per digit (a b c d e f g = bits 0..6).
-const SEGMENTS: [u8; 10] = [
-    0b011_1111, 0b000_0110, 0b101_1011, 0b100_1111, 0b110_0110, 0b110_1101, 0b111_1101, 0b000_0111,
-    0b111_1111, 0b110_1111,
-];
 
 /// Segments read per frame: 8 digits x 7 segments.
 pub const SEGMENT_COUNT: usize = 56;
@@ -81,108 +76,9 @@ fn frame_index_of(h: i64, m: i64, s: i64, f: i64) -> i64 {
     ((h * 60 + m) * 60 + s) * SCREEN_FPS + f
 }
 
-/// Digit layout of the screen texture, in texels (the lab screen's specification).
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct DigitLayout {
-    digit_x: [f64; 8],
-    top: f64,
-    cell_w: f64,
-    cell_h: f64,
-    stroke: f64,
-    marker_top: f64,
-    marker_h: f64,
-}
-
-impl DigitLayout {
-    fn for_texture(width: usize, height: usize) -> Self {
-        let gap = 0.18;
-        let colon = 0.45;
-        let units = 8.0 + 3.0 * colon + 10.0 * gap;
-        let mut cell_w = (width as f64 * 0.92 / units).floor();
-        let mut cell_h = (cell_w * 1.75).floor();
-        if cell_h * 1.75 > height as f64 * 0.8 {
-            cell_h = (height as f64 * 0.8 / 1.75).floor();
-            cell_w = (cell_h / 1.75).floor();
-        }
-        let marker_gap = (cell_h * 0.3).floor();
-        let marker_h = (cell_h * 0.45).floor().max(1.0);
-        let total = cell_w * units;
-        let mut x = (width as f64 - total) / 2.0;
-        let mut digit_x = [0.0; 8];
-        for (i, dx) in digit_x.iter_mut().enumerate() {
-            *dx = x.round();
-            x += cell_w + gap * cell_w;
-            if i % 2 == 1 && i < 7 {
-                x += (colon + gap) * cell_w;
-            }
-        }
-        let top = ((height as f64 - (cell_h + marker_gap + marker_h)) / 2.0).round();
-        DigitLayout {
-            digit_x,
-            top,
-            cell_w,
-            cell_h,
-            stroke: (cell_w * 0.2).round().max(1.0),
-            marker_top: top + cell_h + marker_gap,
-            marker_h,
-        }
-    }
-
-    /// `(x0, y0, x1, y1)` of marker cell `j` (0..8).
-    fn marker_rect(&self, j: usize) -> [f64; 4] {
-        let x0 = self.digit_x[0];
-        let x1 = self.digit_x[7] + self.cell_w;
-        let pitch = (x1 - x0) / SUBFRAMES_PER_FRAME as f64;
-        let gap = pitch * 0.4;
-        [
-            (x0 + j as f64 * pitch + gap / 2.0).round(),
-            self.marker_top,
-            (x0 + (j + 1) as f64 * pitch - gap / 2.0).round(),
-            self.marker_top + self.marker_h,
-        ]
-    }
-
-    /// `(x0, y0, x1, y1)` of segment `seg` of digit `i`.
-    fn segment_rect(&self, i: usize, seg: usize) -> [f64; 4] {
-        let (x0, y0) = (self.digit_x[i], self.top);
-        let (w, h, t) = (self.cell_w, self.cell_h, self.stroke);
-        let mid = y0 + ((h - t) / 2.0).floor();
-        match seg {
-            0 => [x0 + t, y0, x0 + w - t, y0 + t],
-            1 => [x0 + w - t, y0 + t, x0 + w, mid],
-            2 => [x0 + w - t, mid + t, x0 + w, y0 + h - t],
-            3 => [x0 + t, y0 + h - t, x0 + w - t, y0 + h],
-            4 => [x0, mid + t, x0 + t, y0 + h - t],
-            5 => [x0, y0 + t, x0 + t, mid],
-            _ => [x0 + t, mid, x0 + w - t, mid + t],
-        }
-    }
-
-    /// The two dark counters (inside the digit's upper and lower loops) of digit `i`.
-    fn counter_rects(&self, i: usize) -> [[f64; 4]; 2] {
-        let (x0, y0) = (self.digit_x[i], self.top);
-        let (w, h, t) = (self.cell_w, self.cell_h, self.stroke);
-        let mid = y0 + ((h - t) / 2.0).floor();
-        [
-            [x0 + t, y0 + t, x0 + w - t, mid],
-            [x0 + t, mid + t, x0 + w - t, y0 + h - t],
-        ]
-    }
-
-    /// Colon dot `k` (0..3), upper or lower.
-    fn colon_rect(&self, k: usize, lower: bool) -> [f64; 4] {
-        let right_of = self.digit_x[2 * k + 1] + self.cell_w;
-        let next = self.digit_x[2 * k + 2];
-        let cx = ((right_of + next) / 2.0).floor();
-        let t = self.stroke;
-        let y = if lower {
-            self.top + (self.cell_h * 7.0 / 10.0).floor()
-        } else {
-            self.top + (self.cell_h * 3.0 / 10.0).floor() - t
-        };
-        let x = cx - (t / 2.0).floor();
-        [x, y, x + t, y + t]
-    }
+/// A texel rectangle of the shared layout as `[x0, y0, x1, y1]`.
+fn rect_f64((x0, y0, x1, y1): TexelRect) -> [f64; 4] {
+    [x0 as f64, y0 as f64, x1 as f64, y1 as f64]
 }
 
 /// A pinhole camera with OpenCV lens distortion and its pose in the world.
@@ -339,19 +235,23 @@ impl ScreenProbe {
         let mut bright = Vec::new();
         for i in 0..8 {
             for seg in 0..7 {
-                segments.push(samples(layout.segment_rect(i, seg), 0.3, 4).ok_or_else(outside)?);
+                segments.push(
+                    samples(rect_f64(layout.segment_rect(i, seg)), 0.3, 4).ok_or_else(outside)?,
+                );
             }
             for r in layout.counter_rects(i) {
-                dark.push(samples(r, 0.3, 2).ok_or_else(outside)?);
+                dark.push(samples(rect_f64(r), 0.3, 2).ok_or_else(outside)?);
             }
         }
         for k in 0..3 {
             for lower in [false, true] {
-                bright.push(samples(layout.colon_rect(k, lower), 0.35, 2).ok_or_else(outside)?);
+                bright.push(
+                    samples(rect_f64(layout.colon_rect(k, lower)), 0.35, 2).ok_or_else(outside)?,
+                );
             }
         }
         let marker = (0..SUBFRAMES_PER_FRAME as usize)
-            .map(|j| samples(layout.marker_rect(j), 0.25, 4).ok_or_else(outside))
+            .map(|j| samples(rect_f64(layout.marker_rect(j)), 0.25, 4).ok_or_else(outside))
             .collect::<Result<Vec<_>, _>>()?;
         let a = camera.project_world(tl).ok_or_else(outside)?;
         let b = camera.project_world(tr).ok_or_else(outside)?;
@@ -364,7 +264,7 @@ impl ScreenProbe {
             width,
             height,
             screen_width_px,
-            stroke_px: screen_width_px * layout.stroke / tex_w as f64,
+            stroke_px: screen_width_px * layout.stroke as f64 / tex_w as f64,
         })
     }
 
