@@ -236,8 +236,10 @@ const MAX_WAITING_FOR_FRAMES: usize = 256;
 const REGISTRATION_WINDOW_NS: u64 = 10_000_000;
 
 /// At most this many colour frames and this many depth images are held per camera while their
-/// partners are awaited (streams of different chunk classes arrive up to a chunk apart).
+/// partners are awaited (streams of different chunk classes arrive up to a chunk apart)...
 const MAX_HELD_PER_CAMERA: usize = 128;
+/// ... and none older than this behind the newest of its stream (a chunk holds at most 1 s).
+const MAX_HELD_SPAN_NS: u64 = 2_000_000_000;
 
 /// Pairs the colour frames and depth images of one camera. Each stream arrives in log-time
 /// order, but the two can be a chunk apart (they are stored in chunks of different compression
@@ -282,6 +284,15 @@ impl Registration {
                 .colors
                 .front()
                 .is_some_and(|(t, _)| t + REGISTRATION_WINDOW_NS < oldest)
+            {
+                self.colors.pop_front();
+            }
+        }
+        if let Some(newest) = self.last_color_ns {
+            while self
+                .colors
+                .front()
+                .is_some_and(|(t, _)| t + MAX_HELD_SPAN_NS < newest)
             {
                 self.colors.pop_front();
             }
@@ -896,7 +907,12 @@ impl Inspector {
             ready.push((pending, None));
         } else {
             reg.depths.push_back(pending);
-            while reg.depths.len() > MAX_HELD_PER_CAMERA {
+            while reg.depths.len() > MAX_HELD_PER_CAMERA
+                || reg
+                    .depths
+                    .front()
+                    .is_some_and(|d| d.stamp.log_time_ns + MAX_HELD_SPAN_NS < t)
+            {
                 if let Some(oldest) = reg.depths.pop_front() {
                     ready.push((oldest, None));
                 }
