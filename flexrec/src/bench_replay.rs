@@ -73,7 +73,7 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
     let replay_args = crate::replay_cmd::ReplayArgs {
         file: input.clone(),
         rrd: Some(rrd.clone()),
-        rrd_compression: RrdCompression::Auto,
+        rrd_compression: Some(RrdCompression::Auto),
         rrd_uncompressed: false,
         spawn: false,
         connect: None,
@@ -97,7 +97,7 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
     ] {
         let _ = std::fs::remove_file(&rrd);
         let args = crate::replay_cmd::ReplayArgs {
-            rrd_compression: mode,
+            rrd_compression: Some(mode),
             ..replay_args.clone()
         };
         let _ = thread_cpu::take_finished();

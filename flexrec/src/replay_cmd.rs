@@ -19,8 +19,9 @@ pub struct ReplayArgs {
     /// How the `.rrd` messages are compressed: `auto` (LZ4 where it saves at least 10% of an
     /// entity's bytes: depth, clouds, meshes; noisy colour images and JPEGs are stored as they
     /// are), `lz4` (every message, as the rerun SDK does) or `off` (~1.5x the bytes).
-    #[arg(long, requires = "rrd", value_name = "MODE", default_value = "auto")]
-    pub rrd_compression: flexrec_replay::rrd_sink::RrdCompression,
+    /// [default: auto]
+    #[arg(long, requires = "rrd", value_name = "MODE")]
+    pub rrd_compression: Option<flexrec_replay::rrd_sink::RrdCompression>,
     /// Same as `--rrd-compression off`.
     #[arg(long, requires = "rrd", conflicts_with = "rrd_compression")]
     pub rrd_uncompressed: bool,
@@ -63,13 +64,16 @@ pub fn replay_run(
             compression: if args.rrd_uncompressed {
                 flexrec_replay::rrd_sink::RrdCompression::Off
             } else {
-                args.rrd_compression
+                args.rrd_compression.unwrap_or_default()
             },
         }),
         (None, true, _) => Some(RerunTarget::Spawn),
         (None, false, Some(url)) => Some(RerunTarget::Connect(url.clone())),
         (None, false, None) => None,
     };
+    if args.rrd.is_none() && (args.rrd_compression.is_some() || args.rrd_uncompressed) {
+        bail!("--rrd-compression and --rrd-uncompressed apply to an .rrd file: give --rrd OUT.rrd");
+    }
     if target.is_none() && args.plugins.is_empty() {
         bail!(
             "nothing to do: give --rrd, --spawn or --connect, and/or --plugin NAME [--out OUT.mcap]"
