@@ -131,3 +131,29 @@ fn sample_log_regenerates_byte_for_byte() {
         std::fs::read(sample()).unwrap()
     );
 }
+
+#[test]
+fn rrd_options_without_an_rrd_file_are_refused_with_the_fix() {
+    for option in [
+        &["--rrd-compression", "off"][..],
+        &["--rrd-uncompressed"][..],
+    ] {
+        let out = run(flexrec()
+            .arg("replay")
+            .arg(sample())
+            .arg("--connect")
+            .arg("rerun+http://127.0.0.1:1/proxy")
+            .args(option));
+        assert!(!out.status.success(), "{option:?} accepted");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains("give --rrd OUT.rrd"), "{stderr}");
+    }
+    let out = run(flexrec().arg("replay").arg(sample()).args([
+        "--rrd",
+        "x.rrd",
+        "--rrd-compression",
+        "zstd",
+    ]));
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("auto, lz4 or off"));
+}
