@@ -82,11 +82,21 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
         point_stride: 4,
         no_clouds: false,
         no_blueprint: false,
+        threads: None,
     };
+    // Every run reads the input from the page cache: read it once before the first.
+    {
+        use std::io::Read as _;
+        let mut f =
+            std::fs::File::open(&input).with_context(|| format!("reading {}", input.display()))?;
+        let mut buf = vec![0u8; 8 << 20];
+        while f.read(&mut buf)? > 0 {}
+    }
     let cores = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
     let mut first = true;
+    let (mut session_s_default, mut default_wall_s) = (0.0, f64::NAN);
     for (mode, label) in [
         (RrdCompression::Auto, "--rrd-compression auto (default)"),
         (
@@ -116,6 +126,10 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
         let session_s = summary.session_duration_s();
         let rrd_bytes = std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0);
         let speed = session_s / wall_s;
+        if mode == RrdCompression::Auto {
+            session_s_default = session_s;
+            default_wall_s = wall_s;
+        }
         if first {
             first = false;
             println!(
@@ -206,6 +220,32 @@ fn bench(args: &Args, work: &std::path::Path) -> anyhow::Result<()> {
             println!(
                 "    {REPLAY_TARGET_X}x needs {needed_cores:.1} cores fully busy at this CPU cost per session second"
             );
+        }
+    }
+
+    // Scaling: the default run again, pinned to one core (needs `taskset`, util-linux).
+    if cores >= 2 {
+        let _ = std::fs::remove_file(&rrd);
+        let exe = std::env::current_exe().context("locating the flexrec binary")?;
+        let started = Instant::now();
+        let pinned = std::process::Command::new("taskset")
+            .args(["-c", "0"])
+            .arg(&exe)
+            .args(["replay", "--plugin", "stiffness", "--rrd"])
+            .arg(&rrd)
+            .arg(&input)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .status();
+        let pinned_s = started.elapsed().as_secs_f64();
+        match pinned {
+            Ok(status) if status.success() => println!(
+                "  the default run pinned to one core (taskset -c 0): {pinned_s:.3} s wall: {:.2}x real time; {cores} cores make it {:.2}x faster",
+                session_s_default / pinned_s,
+                pinned_s / default_wall_s
+            ),
+            Ok(status) => println!("  pinned to one core: flexrec replay failed ({status})"),
+            Err(e) => println!("  pinned to one core: not measured (taskset: {e})"),
         }
     }
 

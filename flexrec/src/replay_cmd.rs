@@ -48,6 +48,10 @@ pub struct ReplayArgs {
     /// Do not deproject depth images to point clouds.
     #[arg(long)]
     pub no_clouds: bool,
+    /// Threads of each worker pool (building point clouds, encoding the `.rrd`) [default: the
+    /// number of cores, at most 8].
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
     /// Do not send the default viewer layout.
     #[arg(long)]
     pub no_blueprint: bool,
@@ -66,6 +70,7 @@ pub fn replay_run(
             } else {
                 args.rrd_compression.unwrap_or_default()
             },
+            encode_threads: args.threads,
         }),
         (None, true, _) => Some(RerunTarget::Spawn),
         (None, false, Some(url)) => Some(RerunTarget::Connect(url.clone())),
@@ -87,10 +92,13 @@ pub fn replay_run(
         let stream = target
             .open("flexrec")
             .with_context(|| format!("replaying {}", args.file.display()))?;
-        let options = InspectOptions::new()
+        let mut options = InspectOptions::new()
             .point_stride(args.point_stride)
             .point_clouds(!args.no_clouds)
             .blueprint(!args.no_blueprint);
+        if let Some(n) = args.threads {
+            options = options.cloud_threads(n);
+        }
         replay = replay.rerun(stream, options);
     }
     for name in &args.plugins {

@@ -52,6 +52,8 @@ pub enum RerunTarget {
         path: PathBuf,
         /// How its messages are compressed.
         compression: crate::rrd_sink::RrdCompression,
+        /// Encoding threads (`None`: the default of [`crate::rrd_sink::RrdSinkOptions`]).
+        encode_threads: Option<usize>,
     },
     /// Spawn a rerun viewer (the `rerun` executable on `PATH`) and stream to it.
     Spawn,
@@ -72,8 +74,15 @@ impl RerunTarget {
         };
         let builder = rerun::RecordingStreamBuilder::new(application_id).batcher_config(batching);
         let stream = match self {
-            RerunTarget::Rrd { path, compression } => {
-                let options = crate::rrd_sink::RrdSinkOptions::new().compression(*compression);
+            RerunTarget::Rrd {
+                path,
+                compression,
+                encode_threads,
+            } => {
+                let mut options = crate::rrd_sink::RrdSinkOptions::new().compression(*compression);
+                if let Some(n) = encode_threads {
+                    options = options.encode_threads(*n);
+                }
                 let sink = crate::rrd_sink::RrdFileSink::create(path, options)
                     .map_err(|e| ReplayError::Rerun(format!("creating {}: {e}", path.display())))?;
                 builder
