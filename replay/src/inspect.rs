@@ -1118,3 +1118,95 @@ pub fn log_mesh(
     rec.log(entity, &archetype)
         .map_err(|e| ReplayError::Rerun(e.to_string()))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    fn color(tag: u8) -> ColorFrame {
+        ColorFrame::Jpeg(std::sync::Arc::new(vec![tag]))
+    }
+
+    fn tag(frame: &ColorFrame) -> u8 {
+        match frame {
+            ColorFrame::Jpeg(bytes) => bytes[0],
+            ColorFrame::Raster(_) => u8::MAX,
+        }
+    }
+
+    fn depth(t_ns: u64) -> PendingDepth {
+        let img = Image {
+            width: 2,
+            height: 1,
+            step: 4,
+            encoding: "16UC1".into(),
+            data: vec![0; 4],
+            ..Image::default()
+        };
+        PendingDepth {
+            stamp: Stamp {
+                topic: "/d".into(),
+                log_time_ns: t_ns,
+                publish_time_ns: t_ns,
+            },
+            frame_id: "cam_depth_optical".into(),
+            raster: Raster::new(img, 2).expect("raster"),
+        }
+    }
+
+    fn with_colors(times_ns: &[u64]) -> Registration {
+        let mut reg = Registration::default();
+        for (i, &t) in times_ns.iter().enumerate() {
+            reg.colors.push_back((t, color(i as u8)));
+            reg.last_color_ns = Some(t);
+        }
+        reg
+    }
+
+    #[test]
+    fn a_depth_image_pairs_with_the_nearest_colour_frame_within_the_window() {
+        let reg = with_colors(&[0, 33 * MS, 66 * MS]);
+        assert_eq!(reg.color_near(35 * MS).as_ref().map(tag), Some(1));
+        assert_eq!(reg.color_near(62 * MS).as_ref().map(tag), Some(2));
+        // 16 ms from both neighbours: outside the 10 ms window.
+        assert!(reg.color_near(50 * MS).is_none());
+    }
+
+    #[test]
+    fn a_colour_frame_may_still_come_until_the_colour_stream_has_passed() {
+        let reg = with_colors(&[0, 33 * MS, 66 * MS]);
+        // The colour stream is at 66 ms: a depth image at 70 ms may still get its frame...
+        assert!(reg.may_still_get_color(70 * MS));
+        // ... one at 50 ms cannot any more (colour frames arrive in time order).
+        assert!(!reg.may_still_get_color(50 * MS));
+        // Nothing seen yet: wait.
+        assert!(Registration::default().may_still_get_color(0));
+    }
+
+    #[test]
+    fn colour_frames_no_depth_image_can_use_are_dropped() {
+        let mut reg = with_colors(&[0, 33 * MS, 66 * MS, 100 * MS]);
+        reg.last_depth_ns = Some(70 * MS);
+        reg.trim_colors();
+        let kept: Vec<u64> = reg.colors.iter().map(|(t, _)| *t).collect();
+        assert_eq!(kept, [66 * MS, 100 * MS]);
+        // A held depth image keeps the frames around its own time.
+        let mut reg = with_colors(&[0, 33 * MS, 66 * MS, 100 * MS]);
+        reg.last_depth_ns = Some(70 * MS);
+        reg.depths.push_back(depth(30 * MS));
+        reg.trim_colors();
+        assert_eq!(reg.colors.len(), 3, "the frame at 33 ms is still needed");
+    }
+
+    #[test]
+    fn without_depth_images_colour_frames_are_held_for_two_seconds_at_most() {
+        let times: Vec<u64> = (0..150).map(|i| i * 33 * MS).collect();
+        let mut reg = with_colors(&times);
+        reg.trim_colors();
+        let span = reg.colors.back().unwrap().0 - reg.colors.front().unwrap().0;
+        assert!(span <= MAX_HELD_SPAN_NS, "{span} ns held");
+        assert!(reg.colors.len() <= MAX_HELD_PER_CAMERA);
+    }
+}
