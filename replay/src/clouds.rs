@@ -4,9 +4,9 @@
 use crate::geometry::{ColorSource, ImageView, Intrinsics, deproject_depth};
 use flexrec_schemas::sensor_msgs::Image;
 use nalgebra::Isometry3;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{SyncSender, sync_channel};
-use std::sync::{Arc, Mutex};
+use std::sync::mpsc::SyncSender;
 
 /// A decoded image kept for registration: its pixels shared with the rerun component that
 /// logged them (no copy).
@@ -148,28 +148,13 @@ impl CloudPool {
     /// Starts `threads` threads logging to `rec`.
     pub(crate) fn new(rec: &rerun::RecordingStream, threads: usize) -> std::io::Result<Self> {
         let threads = threads.max(1);
-        let (tx, rx) = sync_channel::<CloudJob>(2 * threads);
-        let rx = Arc::new(Mutex::new(rx));
         let counts = Arc::new(CloudCounts::default());
-        let mut handles = Vec::with_capacity(threads);
-        for i in 0..threads {
-            let (rx, rec, counts) = (rx.clone(), rec.clone(), counts.clone());
-            handles.push(
-                std::thread::Builder::new()
-                    .name(format!("replay-cloud-{i}"))
-                    .spawn(move || {
-                        loop {
-                            let job = match rx.lock() {
-                                Ok(rx) => rx.recv(),
-                                Err(_) => break,
-                            };
-                            let Ok(job) = job else { break };
-                            build_and_log(&rec, &counts, job);
-                        }
-                        crate::thread_cpu::record_current();
-                    })?,
-            );
-        }
+        let (worker_rec, worker_counts) = (rec.clone(), counts.clone());
+        let (tx, handles) =
+            crate::workers::spawn("replay-cloud", threads, 2 * threads, move |job| {
+                build_and_log(&worker_rec, &worker_counts, job);
+                true
+            })?;
         Ok(Self {
             rec: rec.clone(),
             jobs: Some(tx),

@@ -18,6 +18,7 @@ pub mod rrd_sink;
 pub mod run;
 pub mod stiffness;
 pub mod thread_cpu;
+mod workers;
 
 pub use error::{ReplayError, Result};
 pub use inspect::{InspectOptions, Inspector, RerunTarget};

@@ -278,38 +278,18 @@ impl RrdFileSink {
         file.write_all(&header)?;
 
         let threads = options.encode_threads;
-        let (job_tx, job_rx) = sync_channel::<Job>(4 * threads);
         let (writer_tx, writer_rx) = sync_channel::<ToWriter>(4 * threads + 8);
-        let job_rx = Arc::new(Mutex::new(job_rx));
         let chooser = Arc::new(Chooser {
             mode: options.compression,
             entities: Mutex::new(HashMap::new()),
         });
         let stats = Arc::new(Mutex::new(RrdSinkStats::default()));
-        let mut handles = Vec::with_capacity(threads + 1);
-        for i in 0..threads {
-            let (rx, tx, chooser) = (job_rx.clone(), writer_tx.clone(), chooser.clone());
-            handles.push(
-                std::thread::Builder::new()
-                    .name(format!("rrd-encode-{i}"))
-                    .spawn(move || {
-                        loop {
-                            let job = match rx.lock() {
-                                Ok(rx) => rx.recv(),
-                                Err(_) => break,
-                            };
-                            let Ok(Job { seq, msg }) = job else { break };
-                            if tx
-                                .send(ToWriter::Encoded(seq, encode(&chooser, &msg).map(Box::new)))
-                                .is_err()
-                            {
-                                break;
-                            }
-                        }
-                        crate::thread_cpu::record_current();
-                    })?,
-            );
-        }
+        let tx = writer_tx.clone();
+        let (job_tx, mut handles) =
+            crate::workers::spawn("rrd-encode", threads, 4 * threads, move |job: Job| {
+                let encoded = encode(&chooser, &job.msg).map(Box::new);
+                tx.send(ToWriter::Encoded(job.seq, encoded)).is_ok()
+            })?;
         let target = path.display().to_string();
         let writer_stats = stats.clone();
         let num_written = header.len() as u64;
@@ -331,11 +311,6 @@ impl RrdFileSink {
             stats,
             path: path.to_path_buf(),
         })
-    }
-
-    /// What was written so far, by compression.
-    pub fn stats(&self) -> RrdSinkStats {
-        self.stats.lock().map(|s| *s).unwrap_or_default()
     }
 
     /// A handle on the statistics that outlives the sink (the recording stream owns the sink).
