@@ -117,10 +117,7 @@ impl Default for InspectOptions {
             trail_every: 4,
             blueprint: true,
             point_clouds: true,
-            cloud_threads: std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(2)
-                .clamp(1, 8),
+            cloud_threads: crate::workers::default_threads(),
         }
     }
 }

@@ -63,10 +63,7 @@ impl Default for RrdSinkOptions {
     fn default() -> Self {
         Self {
             compression: RrdCompression::Auto,
-            encode_threads: std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(2)
-                .clamp(1, 8),
+            encode_threads: crate::workers::default_threads(),
         }
     }
 }

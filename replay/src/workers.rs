@@ -5,6 +5,14 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
+/// Threads of a pool by default: one per core, at most 8.
+pub(crate) fn default_threads() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(2)
+        .clamp(1, 8)
+}
+
 /// Starts `threads` threads named `<name>-<i>` that run `work` on every job sent to the returned
 /// queue (room for `queue` waiting jobs) until the queue is closed or `work` returns `false`.
 /// Each thread records its CPU time when it ends ([`crate::thread_cpu`]).
