@@ -1,1 +1,204 @@
-//! Integration tests across the flexrec crates; the tests live in `tests/`.
+//! The test harness every flexrec integration-test binary shares: where the `flexrec` binary and
+//! the outside readers are, and a [`Harness`] that runs commands in a scratch directory and,
+//! when a test fails, prints every command it ran with its exit status and output and the files
+//! the directory holds. The tests across crates and against outside readers live in `tests/`.
+
+use std::cell::RefCell;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::{Mutex, MutexGuard};
+
+/// The `flexrec` binary of this build (next to the test binary's `deps/` directory), built by
+/// `cargo test --workspace`.
+pub fn flexrec_bin() -> PathBuf {
+    if let Some(bin) = option_env!("CARGO_BIN_EXE_flexrec") {
+        return PathBuf::from(bin);
+    }
+    let exe = std::env::current_exe().expect("the test binary has a path");
+    let bin = exe
+        .parent()
+        .and_then(Path::parent)
+        .map(|d| d.join("flexrec"))
+        .expect("the test binary sits in the target directory");
+    assert!(
+        bin.exists(),
+        "{} is missing: run the tests with `cargo test --workspace` (it builds the binary)",
+        bin.display()
+    );
+    bin
+}
+
+/// The virtualenv of outside readers `.ci/setup` creates (`$FLEXREC_VENV`, default
+/// `/var/tmp/flexrec-venv`).
+pub fn venv() -> PathBuf {
+    std::env::var_os("FLEXREC_VENV")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("/var/tmp/flexrec-venv"))
+}
+
+/// A tool of the virtualenv (`python`, `rerun`, ...), which must exist.
+pub fn venv_tool(name: &str) -> PathBuf {
+    let tool = venv().join("bin").join(name);
+    assert!(
+        tool.exists(),
+        "{} is missing: run `bash .ci/setup` to create the virtualenv of outside readers (or set FLEXREC_VENV)",
+        tool.display()
+    );
+    tool
+}
+
+/// A file of the repository, by its path from the workspace root.
+pub fn repo_file(path: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(path)
+}
+
+/// Sessions record one at a time within a test binary (concurrent device processes on two cores
+/// would each fall far behind their pacing); hold the guard while recording.
+pub fn session_lock() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Runs `cmd` and prints the command line, its exit status and its output (the test runner
+/// shows what a test printed when it fails).
+pub fn run_logged(cmd: &mut Command) -> Output {
+    let shown = format!("{cmd:?}");
+    let out = cmd
+        .output()
+        .unwrap_or_else(|e| panic!("could not start {shown}: {e}"));
+    eprintln!("{}", describe(&shown, &out));
+    out
+}
+
+fn describe(shown: &str, out: &Output) -> String {
+    format!(
+        "$ {shown}\n--- exit: {}\n--- stdout:\n{}\n--- stderr:\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// One test's scratch directory and the log of the commands it ran.
+#[derive(Debug)]
+pub struct Harness {
+    name: String,
+    dir: tempfile::TempDir,
+    log: RefCell<Vec<String>>,
+}
+
+impl Harness {
+    /// A fresh scratch directory for the test `name`.
+    pub fn new(name: &str) -> Self {
+        let dir = tempfile::Builder::new()
+            .prefix(&format!("flexrec-{name}-"))
+            .tempdir()
+            .expect("a temporary directory");
+        Self {
+            name: name.to_string(),
+            dir,
+            log: RefCell::new(Vec::new()),
+        }
+    }
+
+    /// The scratch directory.
+    pub fn dir(&self) -> &Path {
+        self.dir.path()
+    }
+
+    /// A path in the scratch directory.
+    pub fn path(&self, name: &str) -> PathBuf {
+        self.dir.path().join(name)
+    }
+
+    /// The `flexrec` binary as a command, run in the scratch directory.
+    pub fn flexrec(&self) -> Command {
+        let mut cmd = Command::new(flexrec_bin());
+        cmd.current_dir(self.dir());
+        cmd
+    }
+
+    /// The virtualenv's Python as a command, run in the scratch directory.
+    pub fn python(&self) -> Command {
+        let mut cmd = Command::new(venv_tool("python"));
+        cmd.current_dir(self.dir());
+        cmd
+    }
+
+    /// Runs `cmd` and logs it with its output; returns the output whatever the exit status.
+    pub fn output(&self, cmd: &mut Command) -> Output {
+        let shown = format!("{cmd:?}");
+        let out = cmd
+            .output()
+            .unwrap_or_else(|e| panic!("could not start {shown}: {e}"));
+        self.log.borrow_mut().push(describe(&shown, &out));
+        out
+    }
+
+    /// Runs `cmd`, which must succeed (the test fails with the report otherwise).
+    pub fn run(&self, cmd: &mut Command) -> Output {
+        let out = self.output(cmd);
+        assert!(
+            out.status.success(),
+            "{}: command failed: {cmd:?} ({})",
+            self.name,
+            out.status
+        );
+        out
+    }
+
+    /// Runs `cmd`, which must fail; returns its standard error.
+    pub fn run_failing(&self, cmd: &mut Command) -> String {
+        let out = self.output(cmd);
+        assert!(
+            !out.status.success(),
+            "{}: command succeeded but should have failed: {cmd:?}",
+            self.name
+        );
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    }
+
+    /// Adds a line to the failure report (values a test compared, a note).
+    pub fn note(&self, line: impl Into<String>) {
+        self.log.borrow_mut().push(line.into());
+    }
+
+    /// Every command and note so far, and the scratch directory's files with their sizes.
+    pub fn report(&self) -> String {
+        let mut out = format!("=== {} ===\n", self.name);
+        for entry in self.log.borrow().iter() {
+            out.push_str(entry);
+            out.push('\n');
+        }
+        out.push_str(&format!("--- files in {}:\n", self.dir().display()));
+        let mut files = Vec::new();
+        list_files(self.dir(), &mut files);
+        files.sort();
+        for (path, len) in files {
+            out.push_str(&format!("  {} ({len} bytes)\n", path.display()));
+        }
+        out
+    }
+}
+
+fn list_files(dir: &Path, out: &mut Vec<(PathBuf, u64)>) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let path = e.path();
+        if path.is_dir() {
+            list_files(&path, out);
+        } else {
+            out.push((path, e.metadata().map(|m| m.len()).unwrap_or(0)));
+        }
+    }
+}
+
+impl Drop for Harness {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!("{}", self.report());
+        }
+    }
+}

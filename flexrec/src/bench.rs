@@ -1,4 +1,14 @@
 //! `flexrec bench`: benchmarks that print their speed and accuracy targets as measured ratios.
+//! Each benchmark lives in the crate it measures and returns a report; this module parses the
+//! options, draws progress, prints the report and exits non-zero when a target is missed.
+
+use anyhow::Context;
+use flexrec_base::bench::Report;
+use flexrec_recorder::bench::{FeedMode, FeederLauncher};
+use flexrec_recorder::launcher::RunningDevice;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
 
 /// Arguments of `flexrec bench`.
 #[derive(Debug, clap::Args)]
@@ -10,23 +20,277 @@ pub struct Args {
 #[derive(Debug, clap::Subcommand)]
 enum BenchCommand {
     /// LTC decoder accuracy and throughput against libltc, and clock-mapping error.
-    Ltc(crate::bench_ltc::Args),
+    Ltc(LtcArgs),
     /// Offline Kinect alignment from the sync screen: error vs ground truth, frame-level baseline.
-    Align(crate::bench_align::Args),
+    Align(AlignArgs),
     /// Capture path: writer CPU share, drops and latency in real time; bus ingest against an in-process writer.
-    Record(crate::bench_record::Args),
+    Record(RecordArgs),
     /// Render rate of every simulated camera against the 30 Hz it needs.
-    Sim(crate::bench_sim::Args),
+    Sim(SimArgs),
     /// Replay-to-.rrd speed (multiple of real time) and `play` timing error.
-    Replay(crate::bench_replay::Args),
+    Replay(ReplayArgs),
+}
+
+/// Arguments of `flexrec bench ltc`.
+#[derive(Debug, clap::Args)]
+struct LtcArgs {
+    /// Seconds of audio per accuracy case.
+    #[arg(long, default_value_t = 60.0)]
+    seconds: f64,
+    /// Sample rate of the accuracy cases, Hz.
+    #[arg(long, default_value_t = 48_000)]
+    rate: u32,
+    /// Length of the simulated session for the clock mapping, s.
+    #[arg(long, default_value_t = 600.0)]
+    session_s: f64,
+    /// Directory to build the libltc harness in [default: a fresh directory under the system
+    /// temporary directory, removed afterwards].
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
+}
+
+/// Arguments of `flexrec bench align`.
+#[derive(Debug, clap::Args)]
+struct AlignArgs {
+    /// Number of random sessions.
+    #[arg(long, default_value_t = 8)]
+    sessions: usize,
+    /// Seconds of each session rendered (a poke sequence lasts 5-6 s; the drift needs a span).
+    #[arg(long, default_value_t = 12.0)]
+    seconds: f64,
+    /// Share of frames whose screen is occluded or unreadable.
+    #[arg(long, default_value_t = 0.3)]
+    occluded_share: f64,
+    /// Share of decoded frames given a wrong value (misreads).
+    #[arg(long, default_value_t = 0.02)]
+    misread_share: f64,
+    /// Seed of the random sessions.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Object of the sessions.
+    #[arg(long, default_value = "sponge")]
+    object: String,
+}
+
+/// Arguments of `flexrec bench record`.
+#[derive(Debug, clap::Args)]
+struct RecordArgs {
+    /// Seconds of real-time feeding for (a).
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+    /// Passes over the payloads for (b).
+    #[arg(long, default_value_t = 3)]
+    loops: u32,
+    /// A recorded session to take the payloads from [default: record a 2 s session first].
+    #[arg(long)]
+    source: Option<PathBuf>,
+    /// Directory for the bench's files [default: a temporary directory].
+    #[arg(long)]
+    dir: Option<PathBuf>,
+    /// Internal: run as the feeder process on this bus domain.
+    #[arg(long, hide = true)]
+    feeder_domain: Option<String>,
+    /// Internal: the feeder runs as fast as possible.
+    #[arg(long, hide = true)]
+    feeder_fast: bool,
+}
+
+/// Arguments of `flexrec bench sim`.
+#[derive(Debug, clap::Args)]
+struct SimArgs {
+    /// Object to render.
+    #[arg(long, default_value = "foam_dice")]
+    object: String,
+    /// Frames per camera, spread over a poke sequence.
+    #[arg(long, default_value_t = 90)]
+    frames: usize,
+}
+
+/// Arguments of `flexrec bench replay`.
+#[derive(Debug, clap::Args)]
+struct ReplayArgs {
+    /// Recording to replay [default: record a 3 s simulated session into a temporary directory].
+    #[arg(long)]
+    input: Option<PathBuf>,
+    /// Seconds of the session to record when no input is given.
+    #[arg(long, default_value_t = 3.0)]
+    duration: f64,
+    /// Seconds of the file to play in the timing benchmark (from its start).
+    #[arg(long, default_value_t = 3.0)]
+    play_seconds: f64,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    match args.command {
-        BenchCommand::Ltc(a) => crate::bench_ltc::run(a),
-        BenchCommand::Align(a) => crate::bench_align::run(a),
-        BenchCommand::Record(a) => crate::bench_record::run(a),
-        BenchCommand::Sim(a) => crate::bench_sim::run(a),
-        BenchCommand::Replay(a) => crate::bench_replay::run(a),
+    let report = match args.command {
+        BenchCommand::Ltc(a) => {
+            let bar = fraction_bar();
+            let r = flexrec_sync::bench::ltc_bench(
+                &flexrec_sync::bench::LtcBenchOptions::new()
+                    .seconds(a.seconds)
+                    .sample_rate(a.rate)
+                    .session_s(a.session_s)
+                    .work_dir(a.work_dir),
+                &mut |stage, f| {
+                    bar.set_message(stage.to_string());
+                    bar.set_position((f * 1000.0) as u64);
+                },
+            );
+            bar.finish_and_clear();
+            r?
+        }
+        BenchCommand::Align(a) => {
+            let bar = ProgressBar::new(a.sessions as u64);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "bench align [{bar:30}] {pos}/{len} sessions, {elapsed}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            let r = flexrec_recorder::bench::align::align_bench(
+                &flexrec_recorder::bench::align::AlignBenchOptions::new()
+                    .sessions(a.sessions)
+                    .seconds(a.seconds)
+                    .occluded_share(a.occluded_share)
+                    .misread_share(a.misread_share)
+                    .seed(a.seed)
+                    .object(a.object),
+                &mut |done, _, line| {
+                    bar.suspend(|| println!("{line}"));
+                    bar.set_position(done as u64);
+                },
+            );
+            bar.finish_and_clear();
+            r?
+        }
+        BenchCommand::Record(a) => {
+            if let Some(domain) = &a.feeder_domain {
+                return feeder(&a, domain);
+            }
+            println!("bench record: recording, feeding and writing (takes about a minute) ...");
+            flexrec_recorder::bench::record_bench(
+                &flexrec_recorder::bench::RecordBenchOptions::new()
+                    .seconds(a.seconds)
+                    .loops(a.loops)
+                    .source(a.source)
+                    .dir(a.dir),
+                &crate::capture::ExeLauncher::current()?,
+                &ExeFeeder::current(a.seconds, a.loops)?,
+            )?
+        }
+        BenchCommand::Sim(a) => {
+            println!(
+                "rendering {} frames per camera of a {} poke on one core ...",
+                a.frames, a.object
+            );
+            flexrec_recorder::sim::bench::sim_bench(&a.object, a.frames)?
+        }
+        BenchCommand::Replay(a) => {
+            let work = std::env::temp_dir()
+                .join(format!("flexrec-bench-replay-src-{}", std::process::id()));
+            let input = match &a.input {
+                Some(p) => p.clone(),
+                None => {
+                    std::fs::create_dir_all(&work)
+                        .with_context(|| format!("creating {}", work.display()))?;
+                    let path = work.join("session.mcap");
+                    eprintln!(
+                        "recording a {} s session into {} ...",
+                        a.duration,
+                        path.display()
+                    );
+                    flexrec_recorder::bench::record_source_session(
+                        &path,
+                        a.duration,
+                        1,
+                        &crate::capture::ExeLauncher::current()?,
+                    )?;
+                    path
+                }
+            };
+            eprintln!("replaying {} (about ten passes) ...", input.display());
+            let r = flexrec_replay::bench::replay_bench(
+                &input,
+                &flexrec_replay::bench::ReplayBenchOptions::new().play_seconds(a.play_seconds),
+            );
+            let _ = std::fs::remove_dir_all(&work);
+            r?
+        }
+    };
+    finish(&report)
+}
+
+/// Prints `report`; an error (non-zero exit) when a target was missed.
+fn finish(report: &Report) -> anyhow::Result<()> {
+    print!("{}", report.render());
+    let missed = report.missed();
+    if !missed.is_empty() {
+        anyhow::bail!("{}: {} target(s) missed", report.title, missed.len());
+    }
+    Ok(())
+}
+
+fn fraction_bar() -> ProgressBar {
+    let bar = ProgressBar::new(1000);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {percent}% ({eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar
+}
+
+/// The feeder process of `flexrec bench record`.
+fn feeder(a: &RecordArgs, domain: &str) -> anyhow::Result<()> {
+    let source = a.source.as_ref().context("the feeder needs --source")?;
+    let streams = flexrec_recorder::bench::bench_document(None, 0)?.0.streams;
+    let payloads = flexrec_recorder::bench::load_payloads(source, &streams)?;
+    let mode = if a.feeder_fast {
+        FeedMode::Fast { loops: a.loops }
+    } else {
+        FeedMode::Realtime { seconds: a.seconds }
+    };
+    flexrec_recorder::bench::feed(&payloads, domain, mode, &AtomicBool::new(false))?;
+    Ok(())
+}
+
+/// Starts the feeder as `flexrec bench record --feeder-domain ...`.
+struct ExeFeeder {
+    exe: PathBuf,
+    seconds: f64,
+    loops: u32,
+}
+
+impl ExeFeeder {
+    fn current(seconds: f64, loops: u32) -> anyhow::Result<Self> {
+        Ok(Self {
+            exe: std::env::current_exe().context("locating the flexrec executable")?,
+            seconds,
+            loops,
+        })
+    }
+}
+
+impl FeederLauncher for ExeFeeder {
+    fn start_feeder(
+        &self,
+        domain: &str,
+        source: &Path,
+        mode: FeedMode,
+    ) -> flexrec_recorder::Result<Box<dyn RunningDevice>> {
+        let mut cmd = std::process::Command::new(&self.exe);
+        cmd.args(["bench", "record", "--feeder-domain", domain, "--source"])
+            .arg(source)
+            .args(["--seconds", &self.seconds.to_string()])
+            .args(["--loops", &self.loops.to_string()]);
+        if matches!(mode, FeedMode::Fast { .. }) {
+            cmd.arg("--feeder-fast");
+        }
+        let child = cmd
+            .spawn()
+            .map_err(|e| flexrec_recorder::RecorderError::Device {
+                device: "bench-feeder".into(),
+                reason: format!("could not start {}: {e}", self.exe.display()),
+            })?;
+        Ok(Box::new(child))
     }
 }

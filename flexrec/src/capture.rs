@@ -1,19 +1,25 @@
 //! `flexrec session`, `flexrec device` and `flexrec record`: the capture commands.
 
 use anyhow::Context;
+use flexrec_recorder::config::SessionConfig;
+use flexrec_recorder::document::SessionDocument;
+use flexrec_recorder::launcher::{DeviceLauncher, LaunchSpec, RunningDevice};
 use flexrec_recorder::plan::SessionPlan;
 use flexrec_recorder::session::{SessionOptions, run_session};
 use flexrec_recorder::sim::Protocol;
 use flexrec_recorder::streams::DeviceKind;
-use flexrec_recorder::writer::{RecordOptions, RecordStats, record};
+use flexrec_recorder::writer::{ChunkPolicy, RecordStats, record};
 use indicatif::{ProgressBar, ProgressStyle};
-use std::path::PathBuf;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-/// What is recorded: the object, protocol, sequences and the simulated clocks.
-#[derive(Debug, Clone, clap::Args)]
+/// What is recorded: the object, protocol, sequences and the simulated clocks. Each option
+/// overrides the configuration file's `[session]` key of the same meaning.
+#[derive(Debug, Clone, Default, clap::Args)]
 pub struct PlanArgs {
     /// Object from the PokeFlex table (e.g. sponge, foam_dice, plush_moon) [default: sponge].
     #[arg(long)]
@@ -28,20 +34,20 @@ pub struct PlanArgs {
     #[arg(long)]
     pub seed: Option<u64>,
     /// Kinect PC clock offset against LTC at the session start, seconds [default: 3.25].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_name = "SECONDS")]
     pub kinect_clock_offset: Option<f64>,
     /// Kinect PC clock drift against LTC, ppm [default: 390].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_name = "PPM")]
     pub kinect_clock_drift_ppm: Option<f64>,
     /// LTC instant of the session start, ns since the Unix epoch [default: now, to the second].
-    #[arg(long)]
+    #[arg(long, value_name = "NS")]
     pub ltc_start_ns: Option<i64>,
     /// Record only the first SECONDS of lab time [default: every sequence to its end].
     #[arg(long, value_name = "SECONDS")]
     pub duration: Option<f64>,
-    /// Internal: per-camera settings as JSON (the session passes its `[cameras]` to devices).
-    #[arg(long, hide = true)]
-    pub camera_settings: Option<String>,
+    /// The sync screen's delay from frame buffer to photons, ms [default: 23.5].
+    #[arg(long, value_name = "MS")]
+    pub screen_latency_ms: Option<f64>,
 }
 
 /// The protocol on the command line.
@@ -54,90 +60,23 @@ pub enum ProtocolArg {
 }
 
 impl PlanArgs {
-    /// Fills the options not given on the command line from a configuration file's `[session]`.
-    pub fn merge(&mut self, file: &flexrec_recorder::config::SessionSection) -> anyhow::Result<()> {
-        self.object = self.object.take().or_else(|| file.object.clone());
-        if self.protocol.is_none()
-            && let Some(p) = &file.protocol
-        {
-            self.protocol = Some(match p.as_str() {
-                "poke" => ProtocolArg::Poke,
-                "drop" => ProtocolArg::Drop,
-                other => {
-                    anyhow::bail!("[session] protocol = {other:?}: expected \"poke\" or \"drop\"")
-                }
-            });
+    /// The settings given on the command line (unset ones stay unset).
+    pub fn plan(&self) -> SessionPlan {
+        SessionPlan {
+            object: self.object.clone(),
+            protocol: self.protocol.map(|p| match p {
+                ProtocolArg::Poke => Protocol::Poke,
+                ProtocolArg::Drop => Protocol::Drop,
+            }),
+            sequences: self.sequences,
+            seed: self.seed,
+            duration_s: self.duration,
+            kinect_clock_offset_s: self.kinect_clock_offset,
+            kinect_clock_drift_ppm: self.kinect_clock_drift_ppm,
+            ltc_start_ns: self.ltc_start_ns,
+            screen_latency_ms: self.screen_latency_ms,
+            cameras: Default::default(),
         }
-        self.sequences = self.sequences.or(file.sequences);
-        self.seed = self.seed.or(file.seed);
-        self.duration = self.duration.or(file.duration_s);
-        self.kinect_clock_offset = self.kinect_clock_offset.or(file.kinect_clock_offset_s);
-        self.kinect_clock_drift_ppm = self.kinect_clock_drift_ppm.or(file.kinect_clock_drift_ppm);
-        Ok(())
-    }
-
-    /// Takes the configuration file's `[cameras]` unless the command line carries settings.
-    pub fn merge_cameras(
-        &mut self,
-        cameras: &std::collections::BTreeMap<String, flexrec_recorder::plan::CameraSettings>,
-    ) -> anyhow::Result<()> {
-        if self.camera_settings.is_none() && !cameras.is_empty() {
-            self.camera_settings = Some(serde_json::to_string(cameras)?);
-        }
-        Ok(())
-    }
-
-    /// The session plan these arguments describe.
-    pub fn plan(&self) -> anyhow::Result<SessionPlan> {
-        let protocol = match self.protocol.unwrap_or(ProtocolArg::Poke) {
-            ProtocolArg::Poke => Protocol::Poke,
-            ProtocolArg::Drop => Protocol::Drop,
-        };
-        let object = self.object.clone().unwrap_or_else(|| "sponge".to_string());
-        let seed = self.seed.unwrap_or(0);
-        let now = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)?
-            .as_secs() as i64;
-        let mut plan = SessionPlan::new(
-            &object,
-            protocol,
-            self.ltc_start_ns.unwrap_or(now * 1_000_000_000),
-        );
-        plan.seed = seed;
-        plan.sequences =
-            flexrec_recorder::sim::world::sequences_per_object(seed, &object, protocol);
-        if let Some(n) = self.sequences {
-            anyhow::ensure!(n >= 1, "--sequences must be at least 1, got {n}");
-            plan.sequences = n;
-        }
-        if let Some(offset_s) = self.kinect_clock_offset {
-            anyhow::ensure!(
-                offset_s.is_finite() && offset_s.abs() < 86_400.0,
-                "--kinect-clock-offset {offset_s} s is out of range"
-            );
-            plan.kinect_offset_ns = (offset_s * 1e9).round() as i64;
-        }
-        if let Some(ppm) = self.kinect_clock_drift_ppm {
-            anyhow::ensure!(
-                ppm.is_finite() && ppm.abs() < 10_000.0,
-                "--kinect-clock-drift-ppm {ppm} is out of range"
-            );
-            plan.kinect_drift_ppm = ppm;
-        }
-        if let Some(d) = self.duration {
-            anyhow::ensure!(
-                d.is_finite() && d > 0.0,
-                "--duration must be a positive number of seconds, got {d}"
-            );
-            plan.max_duration_ns = Some((d * 1e9).round() as i64);
-        }
-        if let Some(json) = &self.camera_settings {
-            plan.cameras = serde_json::from_str(json).context("--camera-settings")?;
-        }
-        // Validate the plan (object name, clocks, cameras) before anything starts.
-        plan.worlds().with_context(|| format!("object {object}"))?;
-        flexrec_recorder::device::check_camera_settings(&plan)?;
-        Ok(plan)
     }
 }
 
@@ -155,9 +94,15 @@ pub struct SessionArgs {
     /// Run the devices as fast as they can instead of at wall-clock pace (timestamps stay exact).
     #[arg(long)]
     pub fast: bool,
-    /// Session configuration (TOML: [session], [devices], [writer]); command-line options win.
-    #[arg(long, value_name = "FILE.toml")]
+    /// Session configuration: TOML ([session], [devices], [writer], [cameras.NAME]), a session
+    /// document (the `session.json` every recording carries) or a recording (its document);
+    /// command-line options win.
+    #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
+    /// Resolve the session, write its document (the `session.json` a recording carries) to
+    /// FILE and exit without recording.
+    #[arg(long, value_name = "FILE")]
+    pub write_plan: Option<PathBuf>,
 }
 
 /// Arguments of `flexrec device`.
@@ -165,9 +110,11 @@ pub struct SessionArgs {
 pub struct DeviceArgs {
     /// Which machine to stand in for.
     #[arg(value_enum)]
-    pub kind: DeviceKind,
-    #[command(flatten)]
-    pub plan: PlanArgs,
+    pub kind: DeviceArg,
+    /// The session document (JSON, as `flexrec session --write-plan` writes it); `-` reads it
+    /// from standard input, as `flexrec session` hands it over.
+    #[arg(long, value_name = "FILE|-")]
+    pub plan: PathBuf,
     /// Bus domain of the session (the writer's `--domain`).
     #[arg(long)]
     pub domain: String,
@@ -179,11 +126,38 @@ pub struct DeviceArgs {
     pub fast: bool,
 }
 
+/// A machine of the lab on the command line.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum DeviceArg {
+    /// Robot PC: end-effector pose, wrench, contact at 120 Hz; two eye-in-hand D405 RGB-D.
+    RobotPc,
+    /// Kinect PC: two hardware-synced Azure Kinects on a free-running clock.
+    KinectPc,
+    /// LTC reader: decodes the sync box's timecode audio.
+    LtcReader,
+    /// Volumetric capture system: LTC-locked cameras and ground-truth meshes.
+    Mvs,
+}
+
+impl From<DeviceArg> for DeviceKind {
+    fn from(d: DeviceArg) -> Self {
+        match d {
+            DeviceArg::RobotPc => DeviceKind::RobotPc,
+            DeviceArg::KinectPc => DeviceKind::KinectPc,
+            DeviceArg::LtcReader => DeviceKind::LtcReader,
+            DeviceArg::Mvs => DeviceKind::Mvs,
+        }
+    }
+}
+
 /// Arguments of `flexrec record`.
 #[derive(Debug, clap::Args)]
 pub struct RecordArgs {
     #[command(flatten)]
     pub plan: PlanArgs,
+    /// The session document to record [default: resolved from the options above].
+    #[arg(long = "plan", value_name = "FILE", conflicts_with_all = ["object", "protocol", "sequences", "seed"])]
+    pub document: Option<PathBuf>,
     /// Bus domain to record from (the devices' `--domain`).
     #[arg(long)]
     pub domain: String,
@@ -217,7 +191,7 @@ fn progress_bar(total_s: f64) -> ProgressBar {
     bar
 }
 
-fn describe(stats: &RecordStats, file: &std::path::Path) -> String {
+fn describe(stats: &RecordStats, file: &Path) -> String {
     let size = std::fs::metadata(file).map(|m| m.len()).unwrap_or(0);
     let mbps = if stats.elapsed_s > 0.0 {
         stats.bytes_written as f64 / stats.elapsed_s / 1e6
@@ -238,33 +212,107 @@ fn describe(stats: &RecordStats, file: &std::path::Path) -> String {
     )
 }
 
+/// Starts devices as `flexrec device KIND --plan -`, the session document on standard input.
+#[derive(Debug)]
+pub struct ExeLauncher {
+    exe: PathBuf,
+}
+
+impl ExeLauncher {
+    /// Devices run by this very executable.
+    pub fn current() -> anyhow::Result<Self> {
+        Ok(Self {
+            exe: std::env::current_exe().context("locating the flexrec executable")?,
+        })
+    }
+}
+
+impl DeviceLauncher for ExeLauncher {
+    fn launch(&self, spec: &LaunchSpec<'_>) -> flexrec_recorder::Result<Box<dyn RunningDevice>> {
+        let fail = |reason: String| flexrec_recorder::RecorderError::Device {
+            device: spec.kind.to_string(),
+            reason,
+        };
+        let mut cmd = Command::new(&self.exe);
+        // Device processes report problems only, so their lines do not break the session's
+        // progress display; `FLEXREC_LOG` (inherited) overrides this.
+        if std::env::var_os("FLEXREC_LOG").is_none() {
+            cmd.args(["--log", "warn"]);
+        }
+        cmd.args(["device", spec.kind.as_str(), "--domain"])
+            .arg(spec.domain)
+            .args(["--plan", "-"])
+            .arg("--wall-start-unix-ns")
+            .arg(spec.wall_start_unix_ns.to_string());
+        if !spec.realtime {
+            cmd.arg("--fast");
+        }
+        let mut child = cmd
+            .stdin(Stdio::piped())
+            .spawn()
+            .map_err(|e| fail(format!("could not start {}: {e}", self.exe.display())))?;
+        let written = child
+            .stdin
+            .take()
+            .map(|mut stdin| stdin.write_all(spec.document))
+            .unwrap_or_else(|| Err(std::io::Error::other("no stdin pipe")));
+        if let Err(e) = written {
+            let _ = child.kill();
+            return Err(fail(format!("handing over the session document: {e}")));
+        }
+        Ok(Box::new(child))
+    }
+}
+
+/// The configuration of `--config FILE`, or the defaults.
+fn load_config(path: Option<&Path>) -> anyhow::Result<SessionConfig> {
+    Ok(match path {
+        Some(path) => SessionConfig::load(path)?,
+        None => SessionConfig::default(),
+    })
+}
+
+fn now_ns() -> i64 {
+    chrono::Utc::now().timestamp_nanos_opt().unwrap_or(0)
+}
+
 /// `flexrec session`.
-pub fn session(mut args: SessionArgs) -> anyhow::Result<()> {
-    let config = match &args.config {
-        Some(path) => flexrec_recorder::config::SessionConfig::load(path)?,
-        None => flexrec_recorder::config::SessionConfig::default(),
-    };
-    args.plan.merge(&config.session)?;
-    args.plan.merge_cameras(&config.cameras)?;
-    let plan = args.plan.plan()?;
+pub fn session(args: SessionArgs) -> anyhow::Result<()> {
+    let config = load_config(args.config.as_deref())?;
+    let plan = args.plan.plan().or(&config.plan());
+    let (doc, worlds) = SessionDocument::resolve(
+        &plan,
+        &config.devices.enabled(),
+        config.chunk_policy(),
+        now_ns(),
+    )?;
+    if let Some(path) = &args.write_plan {
+        std::fs::write(path, doc.to_json())
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!(
+            "wrote {} (config_hash {}): record it with flexrec session --config {}",
+            path.display(),
+            doc.config_hash(),
+            path.display()
+        );
+        return Ok(());
+    }
     let out = args.out.unwrap_or_else(|| {
         PathBuf::from(format!(
             "session-{}.mcap",
             chrono::Utc::now().format("%Y%m%dT%H%M%SZ")
         ))
     });
-    let exe = std::env::current_exe().context("locating the flexrec executable")?;
-    let worlds = plan.worlds()?;
-    let end = plan.end_ltc_ns(&worlds);
-    let total_s = (end - plan.ltc_start_ns) as f64 * 1e-9;
-    let starts: Vec<i64> = worlds.iter().map(|w| w.session_start_ltc_ns()).collect();
-    drop(worlds);
+    let p = &doc.plan;
+    let start = p.ltc_start_ns();
+    let total_s = (doc.end_ltc_ns - start) as f64 * 1e-9;
+    let starts: Vec<i64> = doc.sequences.iter().map(|s| s.start_ltc_ns).collect();
     tracing::info!(
         "session: {} {} x{} (seed {}), {:.1} s of lab time, writing {}",
-        plan.object,
-        plan.protocol.as_str(),
-        plan.sequences,
-        plan.seed,
+        p.object(),
+        p.protocol().as_str(),
+        p.sequences(),
+        p.seed(),
         total_s,
         out.display()
     );
@@ -275,15 +323,14 @@ pub fn session(mut args: SessionArgs) -> anyhow::Result<()> {
     }
     let stop = stop_flag()?;
     let bar = progress_bar(total_s);
-    let options = SessionOptions::new(plan.clone(), &out, exe)
+    let options = SessionOptions::new(doc.clone(), &out)
         .truth(args.truth.clone())
-        .realtime(!args.fast)
-        .chunk_policy(config.chunk_policy())
-        .devices(config.devices.enabled());
+        .realtime(!args.fast);
     let out_for_progress = out.clone();
-    let report = run_session(&options, &stop, |stats| {
+    let launcher = ExeLauncher::current()?;
+    let report = run_session(&options, &worlds, &launcher, &stop, |stats| {
         if let Some(t) = stats.last_log_time_ns {
-            bar.set_position(((t - plan.ltc_start_ns).max(0) as f64 * 1e-6) as u64);
+            bar.set_position(((t - start).max(0) as f64 * 1e-6) as u64);
             let k = starts.iter().filter(|s| **s <= t).count().max(1);
             bar.set_message(format!(
                 "sequence {k}/{}, {}",
@@ -326,21 +373,36 @@ pub fn session(mut args: SessionArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Reads a session document from `path` (`-`: standard input).
+fn read_document(path: &Path) -> anyhow::Result<SessionDocument> {
+    let (bytes, name) = if path == Path::new("-") {
+        let mut bytes = Vec::new();
+        std::io::stdin()
+            .read_to_end(&mut bytes)
+            .context("reading the session document from standard input")?;
+        (bytes, "stdin".to_string())
+    } else {
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        (bytes, path.display().to_string())
+    };
+    Ok(SessionDocument::from_json(&bytes, &name)?)
+}
+
 /// `flexrec device`.
 pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
-    let plan = args.plan.plan()?;
-    let mut options = flexrec_recorder::device::DeviceOptions::new(args.kind, plan, args.domain)
-        .realtime(!args.fast);
+    let kind = DeviceKind::from(args.kind);
+    let doc = read_document(&args.plan)?;
+    let mut options =
+        flexrec_recorder::device::DeviceOptions::new(kind, doc, args.domain).realtime(!args.fast);
     if let Some(w) = args.wall_start_unix_ns {
         options = options.wall_start_unix_ns(w);
     }
     let stop = stop_flag()?;
     let report = flexrec_recorder::device::run_device(&options, &stop)
-        .with_context(|| format!("device {}", args.kind))?;
+        .with_context(|| format!("device {kind}"))?;
     let total: u64 = report.published.values().sum();
     tracing::info!(
-        "device {}: published {total} samples, max lag {:.3} s",
-        args.kind,
+        "device {kind}: published {total} samples, max lag {:.3} s",
         report.max_lag_s
     );
     Ok(())
@@ -348,18 +410,21 @@ pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
 
 /// `flexrec record`.
 pub fn record_cmd(args: RecordArgs) -> anyhow::Result<()> {
-    let plan = args.plan.plan()?;
-    let streams = flexrec_recorder::device::plan_streams(&plan)?;
+    let (doc, worlds) = match &args.document {
+        Some(path) => {
+            let doc = read_document(path)?;
+            let worlds = doc.worlds()?;
+            (doc, worlds)
+        }
+        None => SessionDocument::resolve(
+            &args.plan.plan(),
+            &DeviceKind::ALL,
+            ChunkPolicy::default(),
+            now_ns(),
+        )?,
+    };
     let stop = stop_flag()?;
-    let options = RecordOptions::new(&args.out, &args.domain, streams)
-        .metadata(
-            flexrec_schemas::mcap_io::SESSION_METADATA,
-            flexrec_recorder::session::session_metadata(&plan),
-        )
-        .tf_static(
-            plan.ltc_start_ns,
-            flexrec_recorder::session::static_transforms(&plan, plan.ltc_start_ns)?,
-        );
+    let options = flexrec_recorder::session::record_options(&doc, &worlds, &args.out, &args.domain);
     let report = record(options, &stop, |s| {
         tracing::info!("{}", describe(s, &args.out))
     })?;

@@ -3,6 +3,7 @@
 use anyhow::Context;
 use flexrec_schemas::mcap_io::McapReader;
 use flexrec_schemas::summary::FileSummary;
+use flexrec_sync::{FrameRate, Timecode};
 use std::path::PathBuf;
 
 /// Arguments of `flexrec info`.
@@ -22,18 +23,10 @@ pub fn utc(ns: u64) -> String {
         .unwrap_or_else(|| format!("{ns} ns"))
 }
 
-/// The SMPTE timecode (time of day, UTC) of `ns` at `fps` frames per second, non-drop.
-pub fn timecode(ns: u64, fps: u32) -> String {
-    let ns_of_day = ns % (86_400 * 1_000_000_000);
-    let secs = ns_of_day / 1_000_000_000;
-    let frame = (ns_of_day % 1_000_000_000) * u64::from(fps) / 1_000_000_000;
-    format!(
-        "{:02}:{:02}:{:02}:{:02}",
-        secs / 3600,
-        secs / 60 % 60,
-        secs % 60,
-        frame
-    )
+/// The SMPTE timecode (time of day, UTC) of `ns` since the Unix epoch at frame rate `rate`.
+pub fn timecode(ns: u64, rate: FrameRate) -> String {
+    let ns_of_day = (ns % (86_400 * 1_000_000_000)) as i64;
+    Timecode::from_ns_since_midnight(ns_of_day, rate).to_string()
 }
 
 fn bytes(n: u64) -> String {
@@ -77,15 +70,14 @@ pub fn show(file: &std::path::Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn ltc_fps(summary: &FileSummary) -> u32 {
+/// The session's LTC rate (`flexrec.session` `ltc_fps`), 30 fps when the file does not say.
+fn ltc_fps(summary: &FileSummary) -> FrameRate {
     summary
         .metadata
         .get(flexrec_schemas::mcap_io::SESSION_METADATA)
         .and_then(|m| m.get("ltc_fps"))
-        .and_then(|f| f.parse::<f64>().ok())
-        .map(|f| f.round() as u32)
-        .filter(|f| *f > 0)
-        .unwrap_or(30)
+        .and_then(|f| f.parse::<FrameRate>().ok())
+        .unwrap_or(FrameRate::Fps30)
 }
 
 fn render_text(s: &FileSummary) -> String {

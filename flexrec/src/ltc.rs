@@ -176,12 +176,7 @@ struct FrameLine {
 fn line_of(d: &DecodedFrame) -> FrameLine {
     let f = &d.frame;
     let timecode = d.timecode.map_or_else(
-        || {
-            format!(
-                "{:02}:{:02}:{:02}?{:02}",
-                f.hours, f.minutes, f.seconds, f.frames
-            )
-        },
+        || flexrec_sync::timecode::format_label(f.hours, f.minutes, f.seconds, f.frames, '?'),
         |t| t.to_string(),
     );
     FrameLine {

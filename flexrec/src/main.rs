@@ -4,11 +4,6 @@ use clap::{Parser, Subcommand};
 
 mod align_cmd;
 mod bench;
-mod bench_align;
-mod bench_ltc;
-mod bench_record;
-mod bench_replay;
-mod bench_sim;
 mod capture;
 mod info;
 mod ltc;

@@ -1,26 +1,7 @@
 //! The `flexrec` command line, run as a user runs it.
 
+use flexrec_integration::Harness;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn flexrec() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_flexrec"))
-}
-
-/// Runs `cmd` and prints the command and its output, so a failure explains itself.
-fn run(cmd: &mut Command) -> Output {
-    let shown = format!("{cmd:?}");
-    let out = cmd
-        .output()
-        .unwrap_or_else(|e| panic!("could not start {shown}: {e}"));
-    eprintln!(
-        "$ {shown}\n--- exit: {}\n--- stdout:\n{}\n--- stderr:\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
 
 fn sample() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../sample-logs/flexrec-sample.mcap")
@@ -28,7 +9,8 @@ fn sample() -> PathBuf {
 
 #[test]
 fn info_lists_every_sample_topic_with_type_count_and_rate() {
-    let out = run(flexrec().arg("info").arg(sample()));
+    let h = Harness::new("info_lists_every_sample_topic_with_type_count_and_rate");
+    let out = h.output(h.flexrec().arg("info").arg(sample()));
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("profile:     ros2"));
@@ -68,7 +50,8 @@ fn info_lists_every_sample_topic_with_type_count_and_rate() {
 
 #[test]
 fn info_json_is_machine_readable() {
-    let out = run(flexrec().args(["info", "--json"]).arg(sample()));
+    let h = Harness::new("info_json_is_machine_readable");
+    let out = h.output(h.flexrec().args(["info", "--json"]).arg(sample()));
     assert!(out.status.success());
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("valid JSON");
     assert_eq!(v["profile"], "ros2");
@@ -83,11 +66,12 @@ fn info_json_is_machine_readable() {
 
 #[test]
 fn info_on_a_truncated_file_explains_and_recover_fixes_it() {
+    let h = Harness::new("info_on_a_truncated_file_explains_and_recover_fixes_it");
     let dir = tempfile::tempdir().unwrap();
     let bytes = std::fs::read(sample()).unwrap();
     let cut = dir.path().join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
-    let out = run(flexrec().arg("info").arg(&cut));
+    let out = h.output(h.flexrec().arg("info").arg(&cut));
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
@@ -97,9 +81,9 @@ fn info_on_a_truncated_file_explains_and_recover_fixes_it() {
     assert!(!err.contains("panicked"), "{err}");
 
     let fixed = dir.path().join("fixed.mcap");
-    let out = run(flexrec().arg("recover").arg(&cut).arg("-o").arg(&fixed));
+    let out = h.output(h.flexrec().arg("recover").arg(&cut).arg("-o").arg(&fixed));
     assert!(out.status.success());
-    let out = run(flexrec().args(["info", "--json"]).arg(&fixed));
+    let out = h.output(h.flexrec().args(["info", "--json"]).arg(&fixed));
     assert!(out.status.success());
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["finalized"], true);
@@ -108,11 +92,12 @@ fn info_on_a_truncated_file_explains_and_recover_fixes_it() {
 
 #[test]
 fn info_on_a_missing_or_foreign_file_names_it() {
+    let h = Harness::new("info_on_a_missing_or_foreign_file_names_it");
     let dir = tempfile::tempdir().unwrap();
     let junk = dir.path().join("notes.txt");
     std::fs::write(&junk, "hello").unwrap();
     for path in [junk, dir.path().join("absent.mcap")] {
-        let out = run(flexrec().arg("info").arg(&path));
+        let out = h.output(h.flexrec().arg("info").arg(&path));
         assert!(!out.status.success());
         let err = String::from_utf8_lossy(&out.stderr);
         let name = path.file_name().unwrap().to_string_lossy().to_string();
@@ -122,9 +107,10 @@ fn info_on_a_missing_or_foreign_file_names_it() {
 
 #[test]
 fn sample_log_regenerates_byte_for_byte() {
+    let h = Harness::new("sample_log_regenerates_byte_for_byte");
     let dir = tempfile::tempdir().unwrap();
     let out_path = dir.path().join("s.mcap");
-    let out = run(flexrec().arg("sample-log").arg("-o").arg(&out_path));
+    let out = h.output(h.flexrec().arg("sample-log").arg("-o").arg(&out_path));
     assert!(out.status.success());
     assert_eq!(
         std::fs::read(&out_path).unwrap(),
@@ -134,21 +120,24 @@ fn sample_log_regenerates_byte_for_byte() {
 
 #[test]
 fn rrd_options_without_an_rrd_file_are_refused_with_the_fix() {
+    let h = Harness::new("rrd_options_without_an_rrd_file_are_refused_with_the_fix");
     for option in [
         &["--rrd-compression", "off"][..],
         &["--rrd-uncompressed"][..],
     ] {
-        let out = run(flexrec()
-            .arg("replay")
-            .arg(sample())
-            .arg("--connect")
-            .arg("rerun+http://127.0.0.1:1/proxy")
-            .args(option));
+        let out = h.output(
+            h.flexrec()
+                .arg("replay")
+                .arg(sample())
+                .arg("--connect")
+                .arg("rerun+http://127.0.0.1:1/proxy")
+                .args(option),
+        );
         assert!(!out.status.success(), "{option:?} accepted");
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(stderr.contains("give --rrd OUT.rrd"), "{stderr}");
     }
-    let out = run(flexrec().arg("replay").arg(sample()).args([
+    let out = h.output(h.flexrec().arg("replay").arg(sample()).args([
         "--rrd",
         "x.rrd",
         "--rrd-compression",
@@ -156,4 +145,189 @@ fn rrd_options_without_an_rrd_file_are_refused_with_the_fix() {
     ]));
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("auto, lz4 or off"));
+}
+
+/// A configuration that shrinks every camera, so a test session renders quickly.
+const SMALL_RIG: &str = "[cameras.kinect_0]\nwidth = 320\nheight = 180\ndepth_width = 160\ndepth_height = 144\n\
+[cameras.kinect_1]\nwidth = 320\nheight = 180\ndepth_width = 160\ndepth_height = 144\n\
+[cameras.d405_0]\nwidth = 212\nheight = 120\ndepth_width = 212\ndepth_height = 120\n\
+[cameras.d405_1]\nwidth = 212\nheight = 120\ndepth_width = 212\ndepth_height = 120\n\
+[cameras.mvs_0]\nwidth = 320\nheight = 180\n[cameras.mvs_1]\nwidth = 320\nheight = 180\n";
+
+fn session_metadata(h: &Harness, file: &Path) -> serde_json::Value {
+    let out = h.run(h.flexrec().args(["info", "--json"]).arg(file));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("valid JSON");
+    v["metadata"]["flexrec.session"].clone()
+}
+
+fn written_hash(stdout: &[u8]) -> String {
+    let text = String::from_utf8_lossy(stdout);
+    text.split("config_hash ")
+        .nth(1)
+        .and_then(|r| r.split(')').next())
+        .unwrap_or_else(|| panic!("no config_hash in {text}"))
+        .to_string()
+}
+
+#[test]
+fn a_recording_carries_its_session_document_and_records_the_same_session_again() {
+    let h = Harness::new("session_document");
+    let _one = flexrec_integration::session_lock();
+    std::fs::write(
+        h.path("small.toml"),
+        format!("[session]\nobject = \"foam_dice\"\nseed = 3\nsequences = 1\nduration_s = 0.6\n{SMALL_RIG}"),
+    )
+    .expect("write config");
+    h.run(h.flexrec().args([
+        "session",
+        "--fast",
+        "--config",
+        "small.toml",
+        "-o",
+        "a.mcap",
+    ]));
+    let a = session_metadata(&h, &h.path("a.mcap"));
+    h.note(format!("a.mcap flexrec.session: {a}"));
+    let hash = a["config_hash"].as_str().expect("config_hash").to_string();
+    assert_eq!(hash.len(), 16);
+    assert_eq!(a["ltc_fps"], "30");
+    assert_eq!(a["simulated"], "true");
+    assert_eq!(a["object"], "foam_dice");
+    assert_eq!(a["document"], "session.json");
+
+    // The recording as configuration: the same document, the same hash, the same file content.
+    h.run(
+        h.flexrec()
+            .args(["session", "--fast", "--config", "a.mcap", "-o", "b.mcap"]),
+    );
+    let b = session_metadata(&h, &h.path("b.mcap"));
+    assert_eq!(b["config_hash"], a["config_hash"], "{b}");
+    let out = h.run(h.flexrec().args(["info", "--json", "a.mcap"]));
+    let ta: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let out = h.run(h.flexrec().args(["info", "--json", "b.mcap"]));
+    let tb: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert_eq!(ta["start_ns"], tb["start_ns"]);
+    for (x, y) in ta["topics"]
+        .as_array()
+        .expect("topics")
+        .iter()
+        .zip(tb["topics"].as_array().expect("topics"))
+    {
+        assert_eq!(x["topic"], y["topic"]);
+        assert_eq!(x["message_count"], y["message_count"], "{}", x["topic"]);
+    }
+
+    // The document on its own: written without recording, read back as the configuration.
+    let out =
+        h.run(
+            h.flexrec()
+                .args(["session", "--config", "a.mcap", "--write-plan", "plan.json"]),
+        );
+    assert_eq!(written_hash(&out.stdout), hash);
+    let out = h.run(h.flexrec().args([
+        "session",
+        "--config",
+        "plan.json",
+        "--write-plan",
+        "again.json",
+    ]));
+    assert_eq!(written_hash(&out.stdout), hash);
+
+    // Any camera, clock or writer setting changes the hash.
+    let mut changed = std::collections::BTreeSet::new();
+    for (what, extra) in [
+        ("clock", vec!["--kinect-clock-drift-ppm", "100"]),
+        ("screen", vec!["--screen-latency-ms", "30"]),
+        ("seed", vec!["--seed", "4"]),
+    ] {
+        let mut cmd = h.flexrec();
+        cmd.args(["session", "--config", "a.mcap", "--write-plan", "x.json"])
+            .args(&extra);
+        let other = written_hash(&h.run(&mut cmd).stdout);
+        assert_ne!(other, hash, "{what} did not change the hash");
+        changed.insert(other);
+    }
+    // Control: the original file with the recording's LTC start gives the recording's hash.
+    let out = h.run(h.flexrec().args([
+        "session",
+        "--config",
+        "small.toml",
+        "--ltc-start-ns",
+        &plan_start(&h),
+        "--write-plan",
+        "control.json",
+    ]));
+    assert_eq!(written_hash(&out.stdout), hash);
+    for (what, toml) in [
+        (
+            "camera",
+            format!(
+                "[session]\nobject = \"foam_dice\"\nseed = 3\nsequences = 1\nduration_s = 0.6\n{}",
+                SMALL_RIG.replacen("width = 212", "width = 200", 1)
+            ),
+        ),
+        (
+            "writer",
+            format!(
+                "[session]\nobject = \"foam_dice\"\nseed = 3\nsequences = 1\nduration_s = 0.6\n[writer]\ncompression_depth = \"zstd\"\n{SMALL_RIG}"
+            ),
+        ),
+    ] {
+        std::fs::write(h.path("other.toml"), toml).expect("write");
+        // The same LTC start as the recording, so only the named setting differs.
+        let out = h.run(h.flexrec().args([
+            "session",
+            "--config",
+            "other.toml",
+            "--ltc-start-ns",
+            &plan_start(&h),
+            "--write-plan",
+            "y.json",
+        ]));
+        let other = written_hash(&out.stdout);
+        assert_ne!(other, hash, "{what} did not change the hash");
+        assert!(
+            changed.insert(other),
+            "{what}: hash collides with another change"
+        );
+    }
+}
+
+/// The LTC start of `plan.json` (the reproduced plan), as the command line takes it.
+fn plan_start(h: &Harness) -> String {
+    let doc: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(h.path("plan.json")).expect("plan.json"))
+            .expect("json");
+    doc["plan"]["ltc_start_ns"].to_string()
+}
+
+#[test]
+fn bad_session_documents_and_configurations_are_refused_naming_the_file() {
+    let h = Harness::new("bad_documents");
+    std::fs::write(
+        h.path("broken.json"),
+        "{\"format\": \"flexrec-session/1\", \"plan\": 3}",
+    )
+    .expect("write");
+    let err = h.run_failing(h.flexrec().args(["session", "--config", "broken.json"]));
+    assert!(
+        err.contains("broken.json") && !err.contains("panicked"),
+        "{err}"
+    );
+    std::fs::write(h.path("typo.toml"), "[session]\nobjekt = \"sponge\"\n").expect("write");
+    let err = h.run_failing(h.flexrec().args(["session", "--config", "typo.toml"]));
+    assert!(err.contains("typo.toml") && err.contains("objekt"), "{err}");
+    let err = h.run_failing(h.flexrec().args(["session", "--config"]).arg(sample()));
+    assert!(err.contains("session.json"), "{err}");
+    let err = h.run_failing(h.flexrec().args(["session", "--sequences", "0"]));
+    assert!(err.contains("sequences"), "{err}");
+    let err = h.run_failing(h.flexrec().args([
+        "device",
+        "kinect-pc",
+        "--plan",
+        "absent.json",
+        "--domain",
+        "d",
+    ]));
+    assert!(err.contains("absent.json"), "{err}");
 }

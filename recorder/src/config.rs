@@ -1,8 +1,10 @@
-//! The session configuration file (`flexrec session --config FILE.toml`). Every key is optional;
-//! command-line options override the file.
+//! The session configuration file (`flexrec session --config FILE`). Every key is optional;
+//! command-line options override the file. `FILE` is a TOML file like the one below, or a session
+//! document (`session.json`, as every recording carries it), or a recording itself (its attached
+//! document): those give back the exact session they describe.
 //!
 //! ```toml
-//! [session]
+//! [session]                   # the plan's keys (flexrec_recorder::plan::SessionPlan)
 //! object = "foam_dice"        # an object of the PokeFlex table
 //! protocol = "poke"           # poke | drop
 //! sequences = 2
@@ -10,6 +12,8 @@
 //! duration_s = 10.0           # record only the first 10 s of lab time
 //! kinect_clock_offset_s = 3.25
 //! kinect_clock_drift_ppm = 390.0
+//! ltc_start_ns = 1773480600000000000  # LTC instant of the start (default: now)
+//! screen_latency_ms = 23.5    # the sync screen's frame-buffer-to-photon delay
 //!
 //! [devices]                   # which device processes to start
 //! robot_pc = true
@@ -38,35 +42,17 @@
 //! Without `[cameras]` the rig is the simulated lab's (PokeFlex: Kinect colour 1280x720 and depth
 //! 640x576, D405 848x480, capture system 1280x720; native rates 30 Hz, capture system 60 Hz for
 //! drops). A rate is realised by publishing every k-th frame of the native schedule, so it must
-//! divide the native rate. Camera keys are checked against the rig when the plan is built
-//! (`flexrec_recorder::device::check_camera_settings`); errors name the key.
+//! divide the native rate. Camera keys are checked against the rig when the plan is resolved
+//! ([`SessionPlan::rig`]); errors name the key.
 
+use crate::document::{DOCUMENT_ATTACHMENT, SessionDocument};
+use crate::plan::SessionPlan;
 use crate::streams::DeviceKind;
 use crate::writer::ChunkPolicy;
 use crate::{RecorderError, Result};
 use flexrec_schemas::mcap_io::Compression;
 use serde::Deserialize;
 use std::path::Path;
-
-/// `[session]`: what to record.
-#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SessionSection {
-    /// Object name.
-    pub object: Option<String>,
-    /// `poke` or `drop`.
-    pub protocol: Option<String>,
-    /// Sequences to record.
-    pub sequences: Option<u32>,
-    /// Seed.
-    pub seed: Option<u64>,
-    /// Lab time to record, s.
-    pub duration_s: Option<f64>,
-    /// Kinect PC clock offset at the start, s.
-    pub kinect_clock_offset_s: Option<f64>,
-    /// Kinect PC clock drift, ppm.
-    pub kinect_clock_drift_ppm: Option<f64>,
-}
 
 /// `[devices]`: which device processes run.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -129,6 +115,25 @@ pub struct WriterSection {
     pub compression_level: Option<u32>,
     /// Chunk size, MiB.
     pub chunk_size_mib: Option<u64>,
+    /// Chunk size, bytes (as a session document records it; `chunk_size_mib` wins).
+    pub chunk_size_bytes: Option<u64>,
+}
+
+impl WriterSection {
+    /// The keys that give `policy`.
+    pub fn from_policy(policy: &ChunkPolicy) -> Self {
+        use crate::streams::StreamClass;
+        Self {
+            compression: None,
+            compression_depth: Some(policy.for_class(StreamClass::Depth)),
+            compression_raw_image: Some(policy.for_class(StreamClass::RawImage)),
+            compression_jpeg: Some(policy.for_class(StreamClass::Jpeg)),
+            compression_other: Some(policy.for_class(StreamClass::Robot)),
+            compression_level: Some(policy.level()),
+            chunk_size_mib: None,
+            chunk_size_bytes: Some(policy.size()),
+        }
+    }
 }
 
 /// The whole configuration file.
@@ -138,9 +143,9 @@ pub struct SessionConfig {
     /// Per-camera resolution and rate, `[cameras.<name>]`.
     #[serde(default)]
     pub cameras: std::collections::BTreeMap<String, crate::plan::CameraSettings>,
-    /// What to record.
+    /// What to record: the plan's keys.
     #[serde(default)]
-    pub session: SessionSection,
+    pub session: SessionPlan,
     /// Which devices run.
     #[serde(default)]
     pub devices: DevicesSection,
@@ -150,21 +155,79 @@ pub struct SessionConfig {
 }
 
 impl SessionConfig {
-    /// Reads and checks `path`.
+    /// Reads and checks `path`: a TOML configuration, a session document (`session.json`, as
+    /// `flexrec session` attaches it to every recording), or a recording whose attached document
+    /// is taken (`.mcap`). A document gives the plan, the devices and the writer policy it was
+    /// recorded with, so the same session is recorded again.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| RecorderError::Io {
+        let bytes = std::fs::read(path).map_err(|source| RecorderError::Io {
             path: path.to_path_buf(),
             source,
         })?;
+        let name = path.display().to_string();
+        if bytes.starts_with(&flexrec_schemas::mcap_io::MCAP_MAGIC) {
+            let reader = flexrec_schemas::mcap_io::McapReader::open(path)?;
+            let attachment = reader
+                .attachment(DOCUMENT_ATTACHMENT)?
+                .ok_or_else(|| RecorderError::ConfigFile {
+                    path: path.to_path_buf(),
+                    reason: format!(
+                        "the recording has no {DOCUMENT_ATTACHMENT} attachment (recorded before flexrec attached its session document)"
+                    ),
+                })?;
+            let doc = SessionDocument::from_json(
+                &attachment.data,
+                &format!("{name} ({DOCUMENT_ATTACHMENT})"),
+            )?;
+            return Ok(Self::from_document(&doc));
+        }
+        let text = String::from_utf8(bytes).map_err(|_| RecorderError::ConfigFile {
+            path: path.to_path_buf(),
+            reason: "not UTF-8 text: expected TOML, a session document (JSON) or an MCAP recording"
+                .into(),
+        })?;
+        if text.trim_start().starts_with('{') {
+            let doc = SessionDocument::from_json(text.as_bytes(), &name)?;
+            return Ok(Self::from_document(&doc));
+        }
         Self::parse(&text).map_err(|reason| RecorderError::ConfigFile {
             path: path.to_path_buf(),
             reason,
         })
     }
 
+    /// The configuration a session document was resolved from.
+    pub fn from_document(doc: &SessionDocument) -> Self {
+        let enabled = |k| doc.devices.contains(&k);
+        Self {
+            cameras: Default::default(),
+            session: doc.plan.clone(),
+            devices: DevicesSection {
+                robot_pc: enabled(DeviceKind::RobotPc),
+                kinect_pc: enabled(DeviceKind::KinectPc),
+                ltc_reader: enabled(DeviceKind::LtcReader),
+                mvs: enabled(DeviceKind::Mvs),
+            },
+            writer: WriterSection::from_policy(&doc.writer),
+        }
+    }
+
+    /// The plan this configuration describes (`[session]` with `[cameras]` folded in).
+    pub fn plan(&self) -> SessionPlan {
+        let mut plan = self.session.clone();
+        for (name, settings) in &self.cameras {
+            plan.cameras.insert(name.clone(), settings.clone());
+        }
+        plan
+    }
+
     /// Parses and checks a configuration text.
     pub fn parse(text: &str) -> std::result::Result<Self, String> {
         let config: SessionConfig = toml::from_str(text).map_err(|e| e.to_string())?;
+        config
+            .session
+            .check()
+            .map_err(|e| format!("[session] {e}"))?;
         if config.devices.enabled().is_empty() {
             return Err("[devices]: every device is disabled, nothing would be recorded".into());
         }
@@ -173,6 +236,13 @@ impl SessionConfig {
         {
             return Err(format!(
                 "[writer] compression_level = {level}: zstd levels are 1 to 22"
+            ));
+        }
+        if let Some(bytes) = config.writer.chunk_size_bytes
+            && !(1024..=1 << 30).contains(&bytes)
+        {
+            return Err(format!(
+                "[writer] chunk_size_bytes = {bytes}: must be 1 KiB to 1 GiB"
             ));
         }
         if let Some(mib) = config.writer.chunk_size_mib
@@ -206,6 +276,9 @@ impl SessionConfig {
         }
         if let Some(level) = w.compression_level {
             p = p.zstd_level(level);
+        }
+        if let Some(bytes) = w.chunk_size_bytes {
+            p = p.chunk_size(bytes);
         }
         if let Some(mib) = w.chunk_size_mib {
             p = p.chunk_size(mib << 20);

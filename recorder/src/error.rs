@@ -31,6 +31,14 @@ pub enum RecorderError {
         /// Why it failed.
         reason: String,
     },
+    /// A session document could not be read or does not fit this flexrec.
+    #[error("session document from {source_name}: {reason}")]
+    Document {
+        /// Where the document came from (a file, `stdin`, a recording).
+        source_name: String,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// A device process could not be started or failed.
     #[error("device {device}: {reason}")]
     Device {

@@ -1,18 +1,21 @@
 //! Capture: the device stand-in processes, the MCAP writer and the `flexrec session` main job.
 //!
-//! - [`plan`]: what a session records; every device rebuilds the same simulated worlds from it.
-//! - [`streams`]: which device publishes which topic, with its bus policy.
-//! - [`device`]: the device loops (robot PC, Kinect PC, LTC reader, capture system).
-//! - [`ltc_source`]: LTC audio into a host and the online host-to-LTC clock mapping.
+//! - [`plan`]: what a session records, as the user sets it; [`document`]: the session resolved
+//!   once (rig, clocks, streams, calibration) and handed to every device process.
+//! - [`streams`]: the stream table (catalogue topics with rates, bus policy and sizes).
+//! - [`device`]: the [`device::Device`] of each lab machine and the one loop that runs them.
+//! - [`launcher`]: how a session starts its device processes.
 //! - [`writer`]: the bus-to-MCAP writer with drop accounting.
 //! - [`session`]: the main job tying them together.
+//! - [`bench`]: `flexrec bench record` and `flexrec bench align`.
 
 pub mod bench;
 pub mod config;
 pub mod convert;
 pub mod device;
+pub mod document;
 mod error;
-pub mod ltc_source;
+pub mod launcher;
 pub mod plan;
 pub mod session;
 pub mod streams;

@@ -1,78 +1,22 @@
-//! The streams of a capture session: which device publishes which topic, its type, rate,
-//! delivery policy on the bus and its size.
+//! The stream table of a session: every catalogue topic the planned devices publish, with its
+//! rate, its bus policy and its largest payload.
 
 use flexrec_bus::{QosClass, TopicSpec};
 use flexrec_schemas::mcap_io::Qos;
-use flexrec_sim::CameraId;
+use flexrec_schemas::topics::{self, TopicInfo};
+use flexrec_sim::camera::Camera;
+use serde::{Deserialize, Serialize};
 
-/// The machines of the lab, one OS process each.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum, serde::Serialize, serde::Deserialize,
-)]
-#[serde(rename_all = "kebab-case")]
-pub enum DeviceKind {
-    /// Robot PC: end-effector pose, wrench, contact at 120 Hz; two eye-in-hand D405 RGB-D at 30 Hz.
-    RobotPc,
-    /// Kinect PC: two hardware-synced Azure Kinect RGB-D at 30 Hz, on its own free-running clock.
-    KinectPc,
-    /// LTC reader: decodes the sync box's linear timecode audio.
-    LtcReader,
-    /// Volumetric capture system: LTC-locked cameras and ground-truth meshes.
-    Mvs,
-}
-
-impl DeviceKind {
-    /// All devices of a session.
-    pub const ALL: [DeviceKind; 4] = [
-        DeviceKind::RobotPc,
-        DeviceKind::KinectPc,
-        DeviceKind::LtcReader,
-        DeviceKind::Mvs,
-    ];
-
-    /// The command-line name, e.g. `robot-pc`.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            DeviceKind::RobotPc => "robot-pc",
-            DeviceKind::KinectPc => "kinect-pc",
-            DeviceKind::LtcReader => "ltc-reader",
-            DeviceKind::Mvs => "mvs",
-        }
-    }
-}
-
-impl std::fmt::Display for DeviceKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-/// What a stream carries, which decides its bus policy and its size.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StreamClass {
-    /// Robot state: never dropped.
-    Robot,
-    /// Timecode: never dropped.
-    Timecode,
-    /// Camera calibration per frame: never dropped (small).
-    CameraInfo,
-    /// Ground-truth meshes: never dropped.
-    Mesh,
-    /// Raw colour images: bounded buffer, counted drops.
-    RawImage,
-    /// Depth images: bounded buffer, counted drops.
-    Depth,
-    /// JPEG images: bounded buffer, counted drops.
-    Jpeg,
-}
+pub use flexrec_schemas::lab::DeviceKind;
+pub use flexrec_schemas::topics::StreamClass;
 
 /// One stream of the session.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Stream {
     /// ROS topic.
     pub topic: String,
     /// ROS 2 type, `pkg/msg/Type`.
-    pub type_name: &'static str,
+    pub type_name: String,
     /// The publishing device.
     pub device: DeviceKind,
     /// Its class.
@@ -83,13 +27,15 @@ pub struct Stream {
     pub max_bytes: usize,
 }
 
+/// Reserved bytes of a camera-info or other small message.
+const SMALL_BYTES: usize = 4096;
+/// Reserved bytes of a ground-truth mesh.
+const MESH_BYTES: usize = 1 << 20;
+
 impl Stream {
     /// Whether the stream may drop samples (counted) when the writer falls behind.
     pub fn droppable(&self) -> bool {
-        matches!(
-            self.class,
-            StreamClass::RawImage | StreamClass::Depth | StreamClass::Jpeg
-        )
+        self.class.droppable()
     }
 
     /// The bus topic of this stream.
@@ -100,7 +46,9 @@ impl Stream {
             StreamClass::RawImage | StreamClass::Depth | StreamClass::Jpeg => {
                 QosClass::BestEffort { depth: 8 }
             }
-            StreamClass::Robot | StreamClass::Timecode => QosClass::Reliable { depth: 512 },
+            StreamClass::Robot | StreamClass::Timecode | StreamClass::Meta => {
+                QosClass::Reliable { depth: 512 }
+            }
             StreamClass::CameraInfo => QosClass::Reliable { depth: 64 },
             StreamClass::Mesh => QosClass::Reliable { depth: 16 },
         };
@@ -111,171 +59,93 @@ impl Stream {
     /// full, nothing is overwritten), queues as deep: for measuring lossless ingest, where a
     /// best-effort queue would let a fast publisher skip what the writer could not take.
     pub fn bus_topic_lossless(&self) -> Result<TopicSpec, flexrec_bus::BusError> {
-        let depth = match self.bus_topic()?.qos() {
-            QosClass::BestEffort { depth } | QosClass::Reliable { depth } => depth,
-        };
+        let depth = self.bus_topic()?.qos().depth();
         Ok(TopicSpec::new(&self.topic, QosClass::Reliable { depth })?
             .initial_max_len(self.max_bytes))
     }
 
     /// The QoS recorded in the file.
     pub fn mcap_qos(&self) -> Qos {
-        if self.droppable() {
-            Qos::BestEffort
-        } else {
-            Qos::Reliable
-        }
+        self.class.qos()
     }
 }
 
-const CAMERA_INFO_BYTES: usize = 4096;
-
-/// The topic prefix of a camera, e.g. `/kinect_0`.
-pub fn camera_prefix(camera: CameraId) -> String {
-    format!("/{}", camera.as_str())
-}
-
-/// The streams of a session, in a fixed order, given each camera's colour/depth sizes and rate.
+/// The streams of a session in a fixed order (device by device, as the catalogue lists them),
+/// given the rig, the capture system's rate and whether the session has a robot.
 pub fn session_streams(
-    cameras: &[flexrec_sim::camera::Camera],
+    devices: &[DeviceKind],
+    cameras: &[Camera],
     mesh_rate_hz: f64,
     robot: bool,
 ) -> Vec<Stream> {
-    let mut s = Vec::new();
-    let mut push = |topic: String, type_name, device, class, rate_hz, max_bytes| {
-        s.push(Stream {
-            topic,
-            type_name,
-            device,
-            class,
-            rate_hz,
-            max_bytes,
-        });
-    };
-    if robot {
-        for (topic, ty) in [
-            ("/robot/ee_pose", "geometry_msgs/msg/PoseStamped"),
-            ("/robot/wrench", "geometry_msgs/msg/WrenchStamped"),
-            ("/robot/contact", "flexrec_msgs/msg/Contact"),
-            ("/tf", "tf2_msgs/msg/TFMessage"),
-        ] {
-            push(
-                topic.to_string(),
-                ty,
-                DeviceKind::RobotPc,
-                StreamClass::Robot,
-                120.0,
-                4096,
-            );
+    let ids: Vec<_> = cameras.iter().map(|c| c.id).collect();
+    let mut out = Vec::new();
+    for device in DeviceKind::ALL.into_iter().filter(|d| devices.contains(d)) {
+        for info in topics::device_topics(device, &ids, robot) {
+            let (rate_hz, max_bytes) = sizing(&info, cameras, mesh_rate_hz);
+            out.push(Stream {
+                topic: info.name,
+                type_name: info.type_name,
+                device,
+                class: info.class,
+                rate_hz,
+                max_bytes,
+            });
         }
     }
-    push(
-        "/ltc/timecode".to_string(),
-        "flexrec_msgs/msg/Timecode",
-        DeviceKind::LtcReader,
-        StreamClass::Timecode,
-        30.0,
-        1024,
-    );
-    for cam in cameras {
-        let p = camera_prefix(cam.id);
-        let (w, h) = (cam.color.width as usize, cam.color.height as usize);
-        let rate = cam.frame_rate_hz;
-        if cam.id.is_kinect() {
-            let dev = DeviceKind::KinectPc;
-            push(
-                format!("{p}/rgb/image_raw/compressed"),
-                "sensor_msgs/msg/CompressedImage",
-                dev,
-                StreamClass::Jpeg,
-                rate,
-                w * h * 3 / 2 + 4096,
-            );
-            push(
-                format!("{p}/rgb/camera_info"),
-                "sensor_msgs/msg/CameraInfo",
-                dev,
-                StreamClass::CameraInfo,
-                rate,
-                CAMERA_INFO_BYTES,
-            );
-        } else if cam.id.is_d405() {
-            let dev = DeviceKind::RobotPc;
-            push(
-                format!("{p}/color/image_raw"),
-                "sensor_msgs/msg/Image",
-                dev,
-                StreamClass::RawImage,
-                rate,
-                w * h * 3 + 4096,
-            );
-            push(
-                format!("{p}/color/camera_info"),
-                "sensor_msgs/msg/CameraInfo",
-                dev,
-                StreamClass::CameraInfo,
-                rate,
-                CAMERA_INFO_BYTES,
-            );
-        } else {
-            let dev = DeviceKind::Mvs;
-            push(
-                format!("{p}/image_raw/compressed"),
-                "sensor_msgs/msg/CompressedImage",
-                dev,
-                StreamClass::Jpeg,
-                rate,
-                w * h * 3 / 2 + 4096,
-            );
-            push(
-                format!("{p}/camera_info"),
-                "sensor_msgs/msg/CameraInfo",
-                dev,
-                StreamClass::CameraInfo,
-                rate,
-                CAMERA_INFO_BYTES,
-            );
+    out
+}
+
+/// Rate and largest payload of a catalogue topic in this rig.
+fn sizing(info: &TopicInfo, cameras: &[Camera], mesh_rate_hz: f64) -> (f64, usize) {
+    let camera =
+        topics::camera_of_topic(&info.name).and_then(|(id, _)| cameras.iter().find(|c| c.id == id));
+    match (info.class, camera) {
+        (StreamClass::Robot, _) => (120.0, SMALL_BYTES),
+        (StreamClass::Timecode, _) => (30.0, 1024),
+        (StreamClass::Mesh, _) => (mesh_rate_hz, MESH_BYTES),
+        (StreamClass::Meta, _) => (1.0, SMALL_BYTES),
+        (StreamClass::CameraInfo, Some(c)) => (c.frame_rate_hz, SMALL_BYTES),
+        (StreamClass::Jpeg, Some(c)) => {
+            let px = c.color.width as usize * c.color.height as usize;
+            (c.frame_rate_hz, px * 3 / 2 + SMALL_BYTES)
         }
-        if let Some(depth) = &cam.depth {
-            let (dw, dh) = (
-                depth.intrinsics.width as usize,
-                depth.intrinsics.height as usize,
-            );
-            let dev = if cam.id.is_kinect() {
-                DeviceKind::KinectPc
-            } else {
-                DeviceKind::RobotPc
-            };
-            let raw = if cam.id.is_kinect() {
-                "image_raw"
-            } else {
-                "image_rect_raw"
-            };
-            push(
-                format!("{p}/depth/{raw}"),
-                "sensor_msgs/msg/Image",
-                dev,
-                StreamClass::Depth,
-                rate,
-                dw * dh * 2 + 4096,
-            );
-            push(
-                format!("{p}/depth/camera_info"),
-                "sensor_msgs/msg/CameraInfo",
-                dev,
-                StreamClass::CameraInfo,
-                rate,
-                CAMERA_INFO_BYTES,
-            );
+        (StreamClass::RawImage, Some(c)) => {
+            let px = c.color.width as usize * c.color.height as usize;
+            (c.frame_rate_hz, px * 3 + SMALL_BYTES)
         }
+        (StreamClass::Depth, Some(c)) => {
+            let px = c
+                .depth
+                .as_ref()
+                .map(|d| d.intrinsics.width as usize * d.intrinsics.height as usize)
+                .unwrap_or(0);
+            (c.frame_rate_hz, px * 2 + SMALL_BYTES)
+        }
+        (_, None) => (30.0, SMALL_BYTES),
     }
-    push(
-        "/mvs/mesh".to_string(),
-        "flexrec_msgs/msg/TriangleMesh",
-        DeviceKind::Mvs,
-        StreamClass::Mesh,
-        mesh_rate_hz,
-        1 << 20,
-    );
-    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_table_covers_every_device_topic_with_sizes_from_the_rig() {
+        let layout = flexrec_sim::SceneLayout::default();
+        let rig = flexrec_sim::camera::default_rig(&layout).expect("rig");
+        let streams = session_streams(&DeviceKind::ALL, &rig, 30.0, true);
+        assert_eq!(streams.len(), 4 + 1 + 2 * 4 + 2 * 4 + 2 * 2 + 1);
+        let color = streams
+            .iter()
+            .find(|s| s.topic == "/d405_0/color/image_raw")
+            .expect("d405 colour");
+        assert_eq!(color.max_bytes, 848 * 480 * 3 + SMALL_BYTES);
+        assert_eq!(color.device, DeviceKind::RobotPc);
+        assert!(color.droppable() && color.mcap_qos() == Qos::BestEffort);
+        let kinect_only = session_streams(&[DeviceKind::KinectPc], &rig, 30.0, true);
+        assert!(kinect_only.iter().all(|s| s.device == DeviceKind::KinectPc));
+        let no_robot = session_streams(&DeviceKind::ALL, &rig, 60.0, false);
+        assert!(!no_robot.iter().any(|s| s.topic.starts_with("/robot")));
+    }
 }

@@ -9,13 +9,11 @@ use flexrec_schemas::mcap_chunked::{ChunkedOptions, ChunkedReport, ChunkedWriter
 use flexrec_schemas::mcap_io::{Attachment, Compression, Qos, STREAM_STATUS_METADATA};
 use flexrec_schemas::std_msgs::Header;
 use flexrec_schemas::tf2_msgs::TFMessage;
+use flexrec_schemas::topics;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
-
-/// Topic of the writer's per-second delivery accounting.
-pub const STREAM_STATUS_TOPIC: &str = "/flexrec/stream_status";
 
 /// Options of [`record`].
 #[derive(Debug, Clone)]
@@ -122,7 +120,8 @@ impl RecordOptions {
 
 /// How the writer builds chunks: their size, and the compression of each stream class (one open
 /// chunk per distinct compression; see `flexrec_schemas::mcap_chunked`).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ChunkPolicy {
     depth: Compression,
     raw_image: Compression,
@@ -194,8 +193,17 @@ impl ChunkPolicy {
             StreamClass::Robot
             | StreamClass::Timecode
             | StreamClass::CameraInfo
-            | StreamClass::Mesh => self.other,
+            | StreamClass::Mesh
+            | StreamClass::Meta => self.other,
         }
+    }
+    /// The zstd level.
+    pub fn level(&self) -> u32 {
+        self.zstd_level
+    }
+    /// The chunk size, bytes.
+    pub fn size(&self) -> u64 {
+        self.chunk_size
     }
     /// The options of the chunked writer.
     pub fn writer_options(&self) -> ChunkedOptions {
@@ -445,13 +453,13 @@ pub fn record(
     for s in &opts.streams {
         channels.push(mcap.add_topic_by_name(
             &s.topic,
-            s.type_name,
+            &s.type_name,
             s.mcap_qos(),
             policy.for_class(s.class),
         )?);
     }
     let status_topic =
-        mcap.add_topic::<StreamStatus>(STREAM_STATUS_TOPIC, Qos::Reliable, policy.other)?;
+        mcap.add_topic::<StreamStatus>(topics::STREAM_STATUS.name(), Qos::Reliable, policy.other)?;
     for (name, values) in &opts.metadata {
         mcap.add_metadata(name, values)?;
     }
@@ -459,7 +467,8 @@ pub fn record(
         mcap.attach(a)?;
     }
     if let Some((t, tf)) = &opts.tf_static {
-        let topic = mcap.add_topic::<TFMessage>("/tf_static", Qos::Latched, policy.other)?;
+        let topic =
+            mcap.add_topic::<TFMessage>(topics::TF_STATIC.name(), Qos::Latched, policy.other)?;
         mcap.write(topic, *t as u64, *t as u64, tf)?;
     }
 

@@ -64,6 +64,14 @@ pub enum ReplayError {
         /// Why it is invalid.
         reason: String,
     },
+    /// A file or directory could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
 }
 
 /// Result alias of the replay crate.

@@ -5,11 +5,8 @@ use flexrec_schemas::sensor_msgs::{CameraInfo, Image};
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use std::collections::{HashMap, VecDeque};
 
-/// Length of the poking stick from the end-effector origin along its z axis, m.
-pub const STICK_LENGTH_M: f64 = 0.192;
-
-/// The root frame of every session.
-pub const WORLD_FRAME: &str = "world";
+/// The stick's length and the root frame, as the lab names them.
+pub use flexrec_schemas::lab::{STICK_LENGTH_M, WORLD_FRAME};
 
 /// A ROS pose as an isometry.
 pub fn pose_to_isometry(pose: &Pose) -> Isometry3<f64> {

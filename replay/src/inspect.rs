@@ -475,7 +475,7 @@ impl Inspector {
         match type_name {
             t if t == tf2_msgs::TFMessage::TYPE_NAME => {
                 let tf: TFMessage = Self::decode(msg)?;
-                self.transforms(msg, &tf, topic == "/tf_static")?;
+                self.transforms(msg, &tf, topic == flexrec_schemas::topics::TF_STATIC.name())?;
             }
             t if t == geometry_msgs::PoseStamped::TYPE_NAME => {
                 let pose: PoseStamped = Self::decode(msg)?;
@@ -562,7 +562,7 @@ impl Inspector {
     ) -> Result<()> {
         self.set_time(msg.log_time_ns, msg.publish_time_ns);
         let topic = msg.channel.topic.as_str();
-        if topic == flexrec_schemas::mcap_io::ALIGNMENT_RESIDUALS_TOPIC {
+        if topic == flexrec_schemas::topics::ALIGNMENT_RESIDUALS.name() {
             let camera = s.header.frame_id.as_str();
             if let Some(r) = s.get("residual_ms") {
                 // Outliers apart, so the plot shows what the fit used.

@@ -8,6 +8,7 @@
 //! - [`play`]: republishing a file onto the iceoryx2 bus at the recorded timing.
 //! - [`geometry`]: poses, the transform tree and depth deprojection.
 
+pub mod bench;
 mod clouds;
 mod error;
 pub mod geometry;

@@ -481,7 +481,7 @@ impl Synchronizer {
         let t = msg.channel.type_name();
         if t == flexrec_schemas::tf2_msgs::TFMessage::TYPE_NAME {
             if let Ok(tf) = msg.decode::<flexrec_schemas::tf2_msgs::TFMessage>() {
-                let is_static = msg.channel.topic == "/tf_static";
+                let is_static = msg.channel.topic == flexrec_schemas::topics::TF_STATIC.name();
                 for tr in &tf.transforms {
                     let iso = geometry::transform_to_isometry(&tr.transform);
                     if is_static {

@@ -217,7 +217,7 @@ impl Replay {
                         None => (t, t),
                         Some((a, b)) => (a.min(t), b.max(t)),
                     });
-                    if m.channel.topic == "/robot/ee_pose" {
+                    if m.channel.topic == flexrec_schemas::topics::robot::EE_POSE.name() {
                         summary.robot_time_range_ns = Some(match summary.robot_time_range_ns {
                             None => (t, t),
                             Some((a, b)) => (a.min(t), b.max(t)),
@@ -414,7 +414,9 @@ fn emit(
         match item {
             OutputItem::Scalar { name, value } => scalars.push((name.as_str(), *value)),
             OutputItem::Mesh { name, mesh } => {
-                let topic = format!("/plugins/{plugin}/{name}");
+                let topic = flexrec_schemas::topics::plugin_mesh(plugin, name)
+                    .name()
+                    .to_string();
                 let (id, seq) = channel(
                     w,
                     channels,
@@ -437,7 +439,9 @@ fn emit(
         }
     }
     if !scalars.is_empty() {
-        let topic = format!("/plugins/{plugin}/scalars");
+        let topic = flexrec_schemas::topics::plugin_scalars(plugin)
+            .name()
+            .to_string();
         let (id, seq) = channel(w, channels, &topic, Scalars::TYPE_NAME)?;
         let msg = crate::stiffness::record(log_time_ns, plugin, &scalars);
         let cdr = flexrec_schemas::cdr::encode(&msg)?;

@@ -14,6 +14,7 @@ use crate::{ReplayError, Result};
 use flexrec_schemas::RosMessage;
 use flexrec_schemas::flexrec_msgs::Scalars;
 use flexrec_schemas::std_msgs::Header;
+use flexrec_schemas::topics;
 use nalgebra::{Point3, Vector3};
 use std::collections::BTreeMap;
 
@@ -84,22 +85,6 @@ pub struct StiffnessFit {
     pub rms_n: f64,
 }
 
-/// SplitMix64: a tiny, well-known generator, enough to draw RANSAC sample pairs reproducibly.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n as u64) as usize
-    }
-}
-
 fn least_squares(d: &[f64], f: &[f64], idx: &[usize]) -> Option<(f64, f64)> {
     let n = idx.len() as f64;
     let (mut sd, mut sf, mut sdd, mut sdf) = (0.0, 0.0, 0.0, 0.0);
@@ -155,10 +140,13 @@ pub fn fit_stiffness_ransac(
             .filter(|&i| (f[i] - (k * d[i] + b)).abs() <= threshold)
             .collect()
     };
-    let mut rng = SplitMix64(options.seed);
+    let mut rng = flexrec_base::SplitMix64::new(options.seed);
     let mut best: Vec<usize> = Vec::new();
     for _ in 0..options.iterations {
-        let (i, j) = (rng.below(n), rng.below(n));
+        let (i, j) = (
+            rng.next_below(n as u64) as usize,
+            rng.next_below(n as u64) as usize,
+        );
         if (d[i] - d[j]).abs() < 1e-6 {
             continue;
         }
@@ -242,11 +230,6 @@ impl Default for StiffnessPlugin {
     }
 }
 
-/// Pose, wrench and contact topics of a session.
-const POSE_TOPIC: &str = "/robot/ee_pose";
-const WRENCH_TOPIC: &str = "/robot/wrench";
-const CONTACT_TOPIC: &str = "/robot/contact";
-
 impl StiffnessPlugin {
     /// A plugin fitting with `options`.
     pub fn new(options: RansacOptions) -> Self {
@@ -308,10 +291,10 @@ impl Plugin for StiffnessPlugin {
     }
 
     fn inputs(&self) -> PluginInputs {
-        PluginInputs::new(POSE_TOPIC)
+        PluginInputs::new(topics::robot::EE_POSE.name())
             .history(crate::plugin::DEFAULT_HISTORY)
-            .input(Input::new(WRENCH_TOPIC).interpolate())
-            .input(Input::new(CONTACT_TOPIC))
+            .input(Input::new(topics::robot::WRENCH.name()).interpolate())
+            .input(Input::new(topics::robot::CONTACT.name()))
     }
 
     fn output_topics(&self) -> Vec<OutputTopic> {
@@ -332,7 +315,7 @@ impl Plugin for StiffnessPlugin {
             return Ok(());
         };
         let in_contact = frame
-            .get(CONTACT_TOPIC)
+            .get(topics::robot::CONTACT.name())
             .and_then(|s| s.contact())
             .is_some_and(|c| c.in_contact);
         if !in_contact {
@@ -341,7 +324,10 @@ impl Plugin for StiffnessPlugin {
             }
             return Ok(());
         }
-        let Some(force) = frame.get(WRENCH_TOPIC).and_then(|s| s.force_n()) else {
+        let Some(force) = frame
+            .get(topics::robot::WRENCH.name())
+            .and_then(|s| s.force_n())
+        else {
             return Ok(());
         };
         let tip = stick_tip(pose);

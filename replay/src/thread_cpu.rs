@@ -1,20 +1,13 @@
 //! CPU time of the replay's own threads, for `flexrec bench replay`: each thread adds its time
-//! when it ends (`/proc/thread-self/stat`, Linux; nothing elsewhere).
+//! when it ends (read by `flexrec_base::cpu`; nothing where the OS does not report it).
 
 use std::sync::Mutex;
 
 static FINISHED: Mutex<Vec<(String, f64)>> = Mutex::new(Vec::new());
 
-/// CPU time (user + system) the calling thread has used, s.
+/// CPU time the calling thread has used, s.
 pub fn current_thread_cpu_s() -> Option<f64> {
-    let stat = std::fs::read_to_string("/proc/thread-self/stat").ok()?;
-    // Fields after the parenthesised name; utime and stime are fields 14 and 15.
-    let rest = stat.rsplit_once(')')?.1;
-    let fields: Vec<&str> = rest.split_whitespace().collect();
-    let utime: f64 = fields.get(11)?.parse().ok()?;
-    let stime: f64 = fields.get(12)?.parse().ok()?;
-    // Clock ticks: 100 per second on Linux (USER_HZ).
-    Some((utime + stime) / 100.0)
+    flexrec_base::cpu::thread_cpu_s()
 }
 
 /// Records the calling thread's CPU time under its name; called by a thread as it ends.

@@ -4,80 +4,31 @@
 
 use anyhow::{Context, Result, bail, ensure};
 use flexrec_bus::{BusDomain, BusEvent, IoxTransport, Receiver, Transport};
+use flexrec_integration::{Harness, flexrec_bin, venv_tool};
 use flexrec_schemas::mcap_io::{FileEvent, McapReader, ReadFilter};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-fn flexrec_bin() -> PathBuf {
-    let exe = std::env::current_exe().expect("test binary path");
-    let bin = exe
-        .parent()
-        .and_then(Path::parent)
-        .map(|d| d.join("flexrec"))
-        .expect("target dir");
-    assert!(
-        bin.exists(),
-        "{} is missing: run the tests with `cargo test --workspace`",
-        bin.display()
-    );
-    bin
+/// Runs `cmd` in the harness (every command and its output are in the failure report).
+fn run_in(cmd: &mut Command, h: &Harness, _expect_failure: bool) -> Output {
+    h.output(cmd)
 }
 
-fn venv_tool(name: &str) -> PathBuf {
-    let venv = std::env::var_os("FLEXREC_VENV")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("/var/tmp/flexrec-venv"));
-    let tool = venv.join("bin").join(name);
-    assert!(
-        tool.exists(),
-        "{} is missing: run `bash .ci/setup` (or set FLEXREC_VENV)",
-        tool.display()
-    );
-    tool
-}
-
-/// Runs `cmd`, printing the command line, its output and the files of `dir` when it fails
-/// (unless `expect_failure`).
-fn run_in(cmd: &mut Command, dir: &Path, expect_failure: bool) -> Output {
-    let line = format!("{cmd:?}");
-    let out = cmd
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run {line}: {e}"));
-    if out.status.success() == expect_failure {
-        let files: Vec<String> = std::fs::read_dir(dir)
-            .map(|rd| {
-                rd.filter_map(|e| e.ok())
-                    .map(|e| {
-                        let len = e.metadata().map(|m| m.len()).unwrap_or(0);
-                        format!("{} ({len} bytes)", e.path().display())
-                    })
-                    .collect()
-            })
-            .unwrap_or_default();
-        eprintln!(
-            "command: {line}\nstatus: {}\nstdout:\n{}\nstderr:\n{}\nfiles: {files:#?}",
-            out.status,
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr),
-        );
+/// Runs `cmd`, which must succeed; prints the harness report when it does not.
+fn run(cmd: &mut Command, h: &Harness) -> Result<Output> {
+    let out = h.output(cmd);
+    if !out.status.success() {
+        eprintln!("{}", h.report());
     }
-    out
-}
-
-fn run(cmd: &mut Command, dir: &Path) -> Result<Output> {
-    let out = run_in(cmd, dir, false);
     ensure!(out.status.success(), "command failed: {cmd:?}");
     Ok(out)
 }
 
-/// Sessions of this binary record one at a time (concurrent sessions share the bus).
-static SESSION_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-/// Records a simulated session of `object` (one sequence) into `dir`.
-fn record(dir: &Path, object: &str, duration_s: Option<f64>) -> Result<PathBuf> {
-    let _one_at_a_time = SESSION_LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    let file = dir.join(format!("{object}.mcap"));
+/// Records a simulated session of `object` (one sequence) into the harness directory.
+fn record(h: &Harness, object: &str, duration_s: Option<f64>) -> Result<PathBuf> {
+    let _one_at_a_time = flexrec_integration::session_lock();
+    let file = h.path(&format!("{object}.mcap"));
     let mut cmd = Command::new(flexrec_bin());
     cmd.args([
         "session",
@@ -94,7 +45,7 @@ fn record(dir: &Path, object: &str, duration_s: Option<f64>) -> Result<PathBuf> 
     if let Some(d) = duration_s {
         cmd.arg("--duration").arg(d.to_string());
     }
-    run(&mut cmd, dir)?;
+    run(&mut cmd, h)?;
     Ok(file)
 }
 
@@ -112,16 +63,16 @@ fn metadata(file: &Path, name: &str) -> Result<std::collections::BTreeMap<String
 
 #[test]
 fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
-    let dir = tempfile::tempdir()?;
-    let file = record(dir.path(), "sponge", Some(2.0))?;
-    let rrd = dir.path().join("session.rrd");
+    let h = Harness::new("replay_to_rrd_passes_rerun_verify_and_holds_every_entity");
+    let file = record(&h, "sponge", Some(2.0))?;
+    let rrd = h.dir().join("session.rrd");
     let out = run(
         Command::new(flexrec_bin())
             .arg("replay")
             .arg(&file)
             .arg("--rrd")
             .arg(&rrd),
-        dir.path(),
+        &h,
     )?;
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("point clouds"), "{stdout}");
@@ -145,15 +96,9 @@ fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
     assert!(coloured + 4 >= clouds, "clouds left uncoloured: {line}");
 
     let rerun = venv_tool("rerun");
-    run(
-        Command::new(&rerun).args(["rrd", "verify"]).arg(&rrd),
-        dir.path(),
-    )?;
+    run(Command::new(&rerun).args(["rrd", "verify"]).arg(&rrd), &h)?;
     // The footer (the chunk index the viewer loads lazily from) indexes every data chunk.
-    let stats = run(
-        Command::new(&rerun).args(["rrd", "stats"]).arg(&rrd),
-        dir.path(),
-    )?;
+    let stats = run(Command::new(&rerun).args(["rrd", "stats"]).arg(&rrd), &h)?;
     let stats = String::from_utf8_lossy(&stats.stdout).to_string()
         + &String::from_utf8_lossy(&stats.stderr);
     assert!(
@@ -161,7 +106,7 @@ fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
         "no footer index: {stats}"
     );
     // Uncompressed, the file verifies too.
-    let raw = dir.path().join("session-raw.rrd");
+    let raw = h.dir().join("session-raw.rrd");
     run(
         Command::new(flexrec_bin())
             .arg("replay")
@@ -169,18 +114,15 @@ fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
             .arg("--rrd")
             .arg(&raw)
             .args(["--rrd-compression", "off", "--no-clouds"]),
-        dir.path(),
+        &h,
     )?;
-    run(
-        Command::new(&rerun).args(["rrd", "verify"]).arg(&raw),
-        dir.path(),
-    )?;
+    run(Command::new(&rerun).args(["rrd", "verify"]).arg(&raw), &h)?;
     assert!(std::fs::metadata(&raw)?.len() > std::fs::metadata(&rrd)?.len());
     let printed = run(
         Command::new(&rerun)
             .args(["rrd", "print", "--verbose"])
             .arg(&rrd),
-        dir.path(),
+        &h,
     )?;
     let printed = String::from_utf8_lossy(&printed.stdout).to_string();
     for archetype in [
@@ -225,7 +167,7 @@ fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
     // Chunk headers (-vv) name the timelines.
     let headers = run(
         Command::new(&rerun).args(["rrd", "print", "-vv"]).arg(&rrd),
-        dir.path(),
+        &h,
     )?;
     let headers = String::from_utf8_lossy(&headers.stdout);
     for timeline in ["session_time", "device_time", "frame"] {
@@ -266,19 +208,19 @@ fn table_stiffness(object: &str) -> Result<f64> {
 
 #[test]
 fn stiffness_plugin_recovers_each_objects_stiffness_within_5_percent() -> Result<()> {
-    let dir = tempfile::tempdir()?;
+    let h = Harness::new("stiffness_plugin_recovers_each_objects_stiffness_within_5_percent");
     let python = venv_tool("python");
     let checker = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/python/check_mcap.py");
     for object in ["sponge", "foam_dice", "beanbag"] {
-        let file = record(dir.path(), object, None)?;
-        let out_file = dir.path().join(format!("{object}-stiffness.mcap"));
+        let file = record(&h, object, None)?;
+        let out_file = h.dir().join(format!("{object}-stiffness.mcap"));
         let out = run(
             Command::new(flexrec_bin())
                 .arg("replay")
                 .arg(&file)
                 .args(["--plugin", "stiffness", "--out"])
                 .arg(&out_file),
-            dir.path(),
+            &h,
         )?;
         let expected = table_stiffness(object)?;
         let values = metadata(&out_file, "flexrec.plugin.stiffness")?;
@@ -304,10 +246,7 @@ fn stiffness_plugin_recovers_each_objects_stiffness_within_5_percent() -> Result
 
         // The output file holds the input streams and the plugin's topics, and outside readers
         // decode every message of it.
-        let checked = run(
-            Command::new(&python).arg(checker).arg(&out_file),
-            dir.path(),
-        )?;
+        let checked = run(Command::new(&python).arg(checker).arg(&out_file), &h)?;
         let counts: serde_json::Value = serde_json::from_slice(&checked.stdout)?;
         let input_ee = McapReader::open(&file)?
             .messages(ReadFilter::new().topics(["/robot/ee_pose"]))?
@@ -340,19 +279,19 @@ fn stiffness_plugin_recovers_each_objects_stiffness_within_5_percent() -> Result
 
 #[test]
 fn damaged_input_replays_up_to_the_last_good_message_and_says_so() -> Result<()> {
-    let dir = tempfile::tempdir()?;
-    let file = record(dir.path(), "sponge", Some(1.0))?;
+    let h = Harness::new("damaged_input_replays_up_to_the_last_good_message_and_says_so");
+    let file = record(&h, "sponge", Some(1.0))?;
     let bytes = std::fs::read(&file)?;
-    let cut = dir.path().join("cut.mcap");
+    let cut = h.dir().join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10])?;
-    let rrd = dir.path().join("cut.rrd");
+    let rrd = h.dir().join("cut.rrd");
     let out = run_in(
         Command::new(flexrec_bin())
             .arg("replay")
             .arg(&cut)
             .arg("--rrd")
             .arg(&rrd),
-        dir.path(),
+        &h,
         true,
     );
     assert!(
@@ -374,13 +313,10 @@ fn damaged_input_replays_up_to_the_last_good_message_and_says_so() -> Result<()>
     );
     // What was read is in a valid recording.
     let rerun = venv_tool("rerun");
-    run(
-        Command::new(&rerun).args(["rrd", "verify"]).arg(&rrd),
-        dir.path(),
-    )?;
+    run(Command::new(&rerun).args(["rrd", "verify"]).arg(&rrd), &h)?;
 
     // Not an MCAP file at all.
-    let junk = dir.path().join("junk.mcap");
+    let junk = h.dir().join("junk.mcap");
     std::fs::write(&junk, b"definitely not mcap")?;
     let out = run_in(
         Command::new(flexrec_bin())
@@ -388,7 +324,7 @@ fn damaged_input_replays_up_to_the_last_good_message_and_says_so() -> Result<()>
             .arg(&junk)
             .arg("--rrd")
             .arg(&rrd),
-        dir.path(),
+        &h,
         true,
     );
     assert!(!out.status.success());
@@ -402,8 +338,8 @@ fn damaged_input_replays_up_to_the_last_good_message_and_says_so() -> Result<()>
 
 #[test]
 fn play_republishes_onto_the_bus_at_the_recorded_timing() -> Result<()> {
-    let dir = tempfile::tempdir()?;
-    let file = record(dir.path(), "sponge", Some(1.0))?;
+    let h = Harness::new("play_republishes_onto_the_bus_at_the_recorded_timing");
+    let file = record(&h, "sponge", Some(1.0))?;
     let topics = ["/robot/ee_pose", "/robot/wrench"];
     let options =
         flexrec_replay::play::PlayOptions::new().topics(topics.map(String::from).to_vec());
@@ -488,12 +424,12 @@ fn rerun_cli_binary() -> PathBuf {
 }
 
 /// Entity paths of an `.rrd` as `rerun rrd print` lists them.
-fn rrd_entities(rrd: &Path, dir: &Path) -> Result<std::collections::BTreeSet<String>> {
+fn rrd_entities(rrd: &Path, h: &Harness) -> Result<std::collections::BTreeSet<String>> {
     let printed = run(
         Command::new(venv_tool("rerun"))
             .args(["rrd", "print"])
             .arg(rrd),
-        dir,
+        h,
     )?;
     Ok(String::from_utf8_lossy(&printed.stdout)
         .lines()
@@ -516,22 +452,22 @@ impl Drop for KillOnDrop {
 
 #[test]
 fn replay_connect_streams_every_entity_to_a_running_rerun_server() -> Result<()> {
-    let dir = tempfile::tempdir()?;
+    let h = Harness::new("replay_connect_streams_every_entity_to_a_running_rerun_server");
     let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sample-logs/flexrec-sample.mcap");
     // The same pass written to a file is the reference.
-    let reference = dir.path().join("reference.rrd");
+    let reference = h.dir().join("reference.rrd");
     run(
         Command::new(flexrec_bin())
             .arg("replay")
             .arg(&sample)
             .arg("--rrd")
             .arg(&reference),
-        dir.path(),
+        &h,
     )?;
     // Blueprint entities carry fresh ids each run: compare the recording's entities.
     let is_blueprint =
         |e: &String| e.starts_with("/container/") || e.starts_with("/view/") || e == "/viewport";
-    let expected: std::collections::BTreeSet<String> = rrd_entities(&reference, dir.path())?
+    let expected: std::collections::BTreeSet<String> = rrd_entities(&reference, &h)?
         .into_iter()
         .filter(|e| !is_blueprint(e))
         .collect();
@@ -544,7 +480,7 @@ fn replay_connect_streams_every_entity_to_a_running_rerun_server() -> Result<()>
     let port = std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()?
         .port();
-    let saved = dir.path().join("received.rrd");
+    let saved = h.dir().join("received.rrd");
     let server = KillOnDrop(
         Command::new(rerun_cli_binary())
             .args(["--bind", "127.0.0.1", "--port", &port.to_string(), "--save"])
@@ -569,7 +505,7 @@ fn replay_connect_streams_every_entity_to_a_running_rerun_server() -> Result<()>
             .arg(&sample)
             .arg("--connect")
             .arg(&url),
-        dir.path(),
+        &h,
     )?;
     assert!(
         String::from_utf8_lossy(&out.stdout).contains("point clouds"),
@@ -579,7 +515,7 @@ fn replay_connect_streams_every_entity_to_a_running_rerun_server() -> Result<()>
     let deadline = Instant::now() + Duration::from_secs(30);
     let received = loop {
         let got = if saved.exists() {
-            rrd_entities(&saved, dir.path()).unwrap_or_default()
+            rrd_entities(&saved, &h).unwrap_or_default()
         } else {
             Default::default()
         };

@@ -6,9 +6,12 @@
 //! - [`mcap_io`]: the typed MCAP writer and reader, session metadata and attachments.
 //! - [`mcap_chunked`]: the capture writer (chunk compression per channel, off the ingest thread).
 //! - [`summary`]: what `flexrec info` shows about a file.
+//! - [`lab`]: the lab's machines, cameras, frames and stick; [`topics`]: the typed topic catalogue.
+//! - [`sync_screen`]: the sync screen's layout (drawn by the simulator, read by the aligner).
 
 pub mod cdr;
 mod error;
+pub mod lab;
 pub mod mcap_chunked;
 pub mod mcap_io;
 pub mod msgs;
@@ -16,6 +19,7 @@ pub mod registry;
 pub mod sample;
 pub mod summary;
 pub mod sync_screen;
+pub mod topics;
 
 pub use error::{Error, Result};
 pub use msgs::*;

@@ -13,6 +13,8 @@ use std::marker::PhantomData;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+/// The 8 bytes every MCAP file starts (and ends) with.
+pub const MCAP_MAGIC: [u8; 8] = *b"\x89MCAP0\r\n";
 /// MCAP profile of every flexrec file.
 pub const PROFILE: &str = "ros2";
 /// Schema encoding of every flexrec schema.
@@ -25,10 +27,6 @@ pub const SESSION_METADATA: &str = "flexrec.session";
 pub const STREAM_STATUS_METADATA: &str = "flexrec.stream_status";
 /// Name of the alignment metadata record written by `flexrec align`.
 pub const ALIGNMENT_METADATA: &str = "flexrec.alignment";
-/// Topic of an aligned file holding one `flexrec_msgs/Scalars` per Kinect colour frame the fit
-/// saw: `header.frame_id` the camera, values `residual_ms`, `allowed_lo_ms`, `allowed_hi_ms`,
-/// `inlier` (1/0) and `blended` (1/0), at the frame's LTC instant.
-pub const ALIGNMENT_RESIDUALS_TOPIC: &str = "/flexrec/alignment/residuals";
 
 /// Chunk compression of a writer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -626,7 +624,7 @@ impl McapReader {
         let len = file.metadata().map_err(io_err)?.len();
         let mut magic = [0u8; 8];
         let got = read_full(&mut file, &mut magic).map_err(io_err)?;
-        if got < 8 || magic != *b"\x89MCAP0\r\n" {
+        if got < 8 || magic != MCAP_MAGIC {
             return Err(Error::Corrupt {
                 path_display: path.display().to_string(),
                 path: path.clone(),
@@ -671,6 +669,19 @@ impl McapReader {
             offset: 0,
             done: false,
         })
+    }
+
+    /// The first attachment named `name`, reading the file from the start until it is found
+    /// (flexrec writes its attachments before the data).
+    pub fn attachment(&self, name: &str) -> Result<Option<Attachment>> {
+        for event in self.events()? {
+            if let FileEvent::Attachment(a) = event?
+                && a.name == name
+            {
+                return Ok(Some(a));
+            }
+        }
+        Ok(None)
     }
 
     /// The messages passing `filter`, front to back.

@@ -68,22 +68,8 @@ pub const SAMPLE_TOPICS: &[(&str, &str, f64)] = &[
     ),
 ];
 
-/// SplitMix64: a tiny deterministic generator for the sample's sensor noise.
-struct Noise(u64);
-
-impl Noise {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [-1, 1).
-    fn symmetric(&mut self) -> f64 {
-        (self.next() >> 11) as f64 / (1u64 << 52) as f64 - 1.0
-    }
-}
+/// The sample's sensor noise: SplitMix64 (uniform in [-1, 1) via `next_symmetric`).
+type Noise = flexrec_base::SplitMix64;
 
 fn header(t_ns: u64, frame: &str) -> Header {
     Header::new(t_ns as i64, frame)
@@ -124,7 +110,7 @@ fn shade(u: u32, v: u32, phase: f64, noise: &mut Noise) -> (f64, [u8; 3]) {
     // Ray-sphere intersection, centre (0, 0, BALL_CENTRE_Z_M).
     let b = d[2] * BALL_CENTRE_Z_M;
     let disc = b * b - (BALL_CENTRE_Z_M * BALL_CENTRE_Z_M - BALL_RADIUS_M * BALL_RADIUS_M);
-    let grain = noise.symmetric() * 6.0;
+    let grain = noise.next_symmetric() * 6.0;
     if disc >= 0.0 {
         let t = b - disc.sqrt();
         let p = [d[0] * t, d[1] * t, d[2] * t];
@@ -160,7 +146,7 @@ fn render(frame_index: u64, noise: &mut Noise) -> Frame {
         for u in 0..WIDTH {
             let (z, c) = shade(u, v, phase, noise);
             rgb.extend_from_slice(&c);
-            let z_noisy = z + noise.symmetric() * 0.0005 * z * z;
+            let z_noisy = z + noise.next_symmetric() * 0.0005 * z * z;
             depth_mm.push((z_noisy * 1000.0).round() as u16);
         }
     }
@@ -384,7 +370,7 @@ pub fn write_sample_tapped<W: Write + Seek>(
         },
     )?;
 
-    let mut noise = Noise(0x5EED_F1E7);
+    let mut noise = Noise::new(0x5EED_F1E7);
     let robot_period = 1_000_000_000 / 120;
     let n_robot = SAMPLE_DURATION_NS / robot_period;
     let camera_period = 100_000_000;
@@ -427,7 +413,7 @@ pub fn write_sample_tapped<W: Write + Seek>(
                         transforms: vec![transform("world", "ee", t, pos, pose.orientation)],
                     },
                 )?;
-                let push = (0.1 + 0.05 * noise.symmetric()).max(0.0);
+                let push = (0.1 + 0.05 * noise.next_symmetric()).max(0.0);
                 let force_n = 523.0 * push * 0.01;
                 mcap.write(
                     &wrench,
@@ -442,7 +428,7 @@ pub fn write_sample_tapped<W: Write + Seek>(
                                 z: force_n,
                             },
                             torque: Vector3 {
-                                x: 0.192 * force_n * 0.01,
+                                x: crate::lab::STICK_LENGTH_M * force_n * 0.01,
                                 y: 0.0,
                                 z: 0.0,
                             },

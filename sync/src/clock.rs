@@ -52,26 +52,20 @@ pub struct LinearClockMapping {
     pub status: MappingStatus,
 }
 
+impl LinearClockMapping {
+    /// The mapping as the shared clock model, with the host as reference and LTC as the clock.
+    pub fn clock(&self) -> flexrec_base::LinearClock {
+        let s = &self.status;
+        flexrec_base::LinearClock::new(s.offset_ns, s.drift_ppm, s.ref_host_ns)
+    }
+}
+
 impl ClockMapping for LinearClockMapping {
     fn to_ltc_ns(&self, host_time_ns: i64) -> Option<i64> {
-        let s = &self.status;
-        let dx = host_time_ns.wrapping_sub(s.ref_host_ns) as f64;
-        Some(
-            host_time_ns
-                .wrapping_add(s.offset_ns)
-                .wrapping_add((s.drift_ppm * 1e-6 * dx).round() as i64),
-        )
+        Some(self.clock().clock_time_ns(host_time_ns))
     }
     fn to_host_ns(&self, ltc_time_ns: i64) -> Option<i64> {
-        let s = &self.status;
-        // ltc - ref - offset = (host - ref) * (1 + drift)
-        let u = ltc_time_ns
-            .wrapping_sub(s.offset_ns)
-            .wrapping_sub(s.ref_host_ns) as f64;
-        Some(
-            s.ref_host_ns
-                .wrapping_add((u / (1.0 + s.drift_ppm * 1e-6)).round() as i64),
-        )
+        Some(self.clock().reference_time_ns(ltc_time_ns))
     }
     fn status(&self) -> Option<MappingStatus> {
         Some(self.status)

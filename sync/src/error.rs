@@ -6,14 +6,10 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum SyncError {
     /// A timecode field is out of range for its frame rate.
-    #[error(
-        "invalid timecode {hours:02}:{minutes:02}:{seconds:02}:{frames:02} at {rate}: {reason}"
-    )]
+    #[error("invalid timecode {label} at {rate}: {reason}")]
     InvalidTimecode {
-        hours: u32,
-        minutes: u32,
-        seconds: u32,
-        frames: u32,
+        /// The label as given, `HH:MM:SS:FF`.
+        label: String,
         rate: String,
         reason: String,
     },

@@ -1,6 +1,7 @@
 //! Clock synchronisation: SMPTE linear timecode, host-clock-to-LTC mapping and offline alignment.
 
 pub mod align;
+pub mod bench;
 pub mod clock;
 pub mod error;
 pub mod ltc;

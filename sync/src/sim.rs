@@ -1,9 +1,14 @@
-//! A simulated LTC-locked session for measuring the clock mapping end to end: a sync box emits
-//! LTC, a sound card with its own sample-clock error digitises it in buffers stamped by a host
-//! clock with offset, drift and scheduling jitter, and [`LtcClock`] maps host time back to LTC
-//! time. The error of that mapping against the simulated truth is the figure of merit.
+//! The sync box's LTC reaching a host: the audio (SMPTE 12M LTC, with an analog noise model)
+//! digitised by a sound card with its own sample-clock error, in buffers the driver stamps with
+//! the host clock (offset, drift, scheduling jitter, late wake-ups), decoded and mapped from host
+//! time to LTC online ([`LtcClock`]).
+//!
+//! [`LtcSource`] is that path: the simulated robot PC and LTC reader record their sessions
+//! through it, and [`simulate_session`] measures its mapping error against the simulated truth
+//! (`flexrec bench ltc`), so the benchmark measures what sessions record.
 
 use chrono::NaiveDate;
+use flexrec_base::LinearClock;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -14,64 +19,52 @@ use crate::clock::{
 };
 use crate::error::{Result, SyncError};
 use crate::ltc::{
-    AnalogModel, AudioBuffer, EncoderOptions, LtcEncoder, LtcReader, ReaderOptions, f32_to_i16,
+    AnalogModel, AudioBuffer, EncoderOptions, LtcEncoder, LtcReader, ReaderOptions, TimecodeSample,
+    f32_to_i16,
 };
 use crate::timecode::{FrameRate, NS_PER_S, Timecode};
 
-/// Options of [`simulate_session`].
+/// How the sync box's LTC reaches a host: the audio, the sound card and the driver's stamps.
 #[derive(Debug, Clone, PartialEq)]
-pub struct SessionSimOptions {
-    duration_s: f64,
+pub struct LtcSourceOptions {
     sample_rate: u32,
     rate: FrameRate,
     buffer_samples: usize,
-    host_offset_ns: i64,
-    host_drift_ppm: f64,
     audio_clock_ppm: f64,
     jitter_us: f64,
     late_probability: f64,
     late_max_us: f64,
     snr_db: Option<f64>,
-    warmup_s: f64,
     seed: u64,
 }
 
-impl Default for SessionSimOptions {
+impl Default for LtcSourceOptions {
     fn default() -> Self {
         Self {
-            duration_s: 600.0,
             sample_rate: 48_000,
             rate: FrameRate::Fps30,
             buffer_samples: 480,
-            host_offset_ns: 12_345 * NS_PER_S + 678_901,
-            host_drift_ppm: 25.0,
             audio_clock_ppm: -15.0,
             jitter_us: 50.0,
             late_probability: 0.02,
             late_max_us: 3_000.0,
             snr_db: Some(30.0),
-            warmup_s: 2.0,
             seed: 1,
         }
     }
 }
 
-impl SessionSimOptions {
-    /// Defaults as stated on each setter.
+impl LtcSourceOptions {
+    /// Defaults as stated on each setter: a lab sound card.
     pub fn new() -> Self {
         Self::default()
-    }
-    /// Session length in seconds. Default 600.
-    pub fn duration_s(mut self, v: f64) -> Self {
-        self.duration_s = v;
-        self
     }
     /// Sound-card sample rate in Hz. Default 48000.
     pub fn sample_rate(mut self, v: u32) -> Self {
         self.sample_rate = v;
         self
     }
-    /// LTC frame rate. Default 30 fps.
+    /// LTC frame rate of the sync box. Default 30 fps.
     pub fn rate(mut self, v: FrameRate) -> Self {
         self.rate = v;
         self
@@ -79,16 +72,6 @@ impl SessionSimOptions {
     /// Samples per sound-card buffer. Default 480 (10 ms at 48 kHz).
     pub fn buffer_samples(mut self, v: usize) -> Self {
         self.buffer_samples = v;
-        self
-    }
-    /// Host clock reading at the session start, ns. Default 12 345.000 678 901 s.
-    pub fn host_offset_ns(mut self, v: i64) -> Self {
-        self.host_offset_ns = v;
-        self
-    }
-    /// Host clock rate error against LTC, ppm. Default 25.
-    pub fn host_drift_ppm(mut self, v: f64) -> Self {
-        self.host_drift_ppm = v;
         self
     }
     /// Sound-card sample clock rate error against LTC, ppm. Default -15.
@@ -116,14 +99,242 @@ impl SessionSimOptions {
         self.snr_db = v;
         self
     }
+    /// Random seed (audio noise, jitter, late stamps). Default 1.
+    pub fn seed(mut self, v: u64) -> Self {
+        self.seed = v;
+        self
+    }
+    /// The sample rate, Hz.
+    pub fn sample_rate_hz(&self) -> u32 {
+        self.sample_rate
+    }
+    /// The LTC frame rate.
+    pub fn frame_rate(&self) -> FrameRate {
+        self.rate
+    }
+}
+
+/// One sound-card buffer as the host's driver delivered it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LtcBuffer {
+    /// True LTC instant of the buffer's first sample, ns since the Unix epoch.
+    pub first_sample_ltc_ns: i64,
+    /// The host clock's true reading at that instant, ns.
+    pub first_sample_host_ns: i64,
+    /// The stamp the driver gave the buffer (host clock plus jitter and lateness), ns.
+    pub stamp_host_ns: i64,
+    /// The frames whose decoding this buffer completed.
+    pub frames: Vec<TimecodeSample>,
+}
+
+/// The sync box's LTC audio arriving at one host, decoded and mapped online.
+#[derive(Debug)]
+pub struct LtcSource {
+    encoder: LtcEncoder,
+    sample_rate: u32,
+    clock: LtcClock,
+    host_clock: LinearClock,
+    audio_start_ltc_ns: i64,
+    audio_rate: f64,
+    samples_done: u64,
+    buffer: Vec<f32>,
+    pcm: Vec<i16>,
+    rng: ChaCha8Rng,
+    jitter: Normal<f64>,
+    late_probability: f64,
+    late_max_ns: f64,
+}
+
+impl LtcSource {
+    /// Audio from the LTC frame boundary at or before `audio_start_ltc_ns` (ns since the Unix
+    /// epoch), read by a host whose clock is `host_clock` (the reference timeline is LTC).
+    pub fn new(
+        audio_start_ltc_ns: i64,
+        host_clock: LinearClock,
+        opts: &LtcSourceOptions,
+    ) -> Result<Self> {
+        if opts.buffer_samples == 0 {
+            return Err(SyncError::InvalidOption {
+                field: "buffer_samples",
+                value: "0".into(),
+                reason: "must be >= 1".into(),
+            });
+        }
+        let day_ns = 86_400 * NS_PER_S;
+        // Start the audio on the LTC frame boundary at or before the requested instant.
+        let since_midnight = audio_start_ltc_ns.rem_euclid(day_ns);
+        let frames = opts.rate.ns_to_frames(since_midnight);
+        let first_frame_ltc_ns =
+            audio_start_ltc_ns - (since_midnight - opts.rate.frames_to_ns(frames));
+        let start = Timecode::from_frame_count(frames, opts.rate);
+        let audio_rate = 1.0 + opts.audio_clock_ppm * 1e-6;
+        // In the sound card's sample domain the LTC runs at speed 1 / audio_rate.
+        let encoder = LtcEncoder::new(
+            EncoderOptions::new(opts.sample_rate, opts.rate)
+                .start(start)
+                .speed(1.0 / audio_rate)
+                .analog(Some(AnalogModel::new().snr_db(opts.snr_db).seed(opts.seed))),
+        )?;
+        let date = chrono::DateTime::from_timestamp(first_frame_ltc_ns.div_euclid(NS_PER_S), 0)
+            .map(|t| t.date_naive())
+            .unwrap_or_default();
+        let reader = LtcReader::new(
+            ReaderOptions::new(opts.sample_rate, LtcTimebase::new(date))
+                .rate(Some(opts.rate))
+                .frame_id("ltc"),
+        )?;
+        let jitter =
+            Normal::new(0.0, opts.jitter_us * 1e3).map_err(|e| SyncError::InvalidOption {
+                field: "jitter_us",
+                value: opts.jitter_us.to_string(),
+                reason: e.to_string(),
+            })?;
+        Ok(Self {
+            encoder,
+            sample_rate: opts.sample_rate,
+            clock: LtcClock::new(reader, OnlineClockMapper::new(MapperOptions::new())?),
+            host_clock,
+            audio_start_ltc_ns: first_frame_ltc_ns,
+            audio_rate,
+            samples_done: 0,
+            buffer: vec![0.0; opts.buffer_samples],
+            pcm: Vec::new(),
+            rng: ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5eed),
+            jitter,
+            late_probability: opts.late_probability,
+            late_max_ns: opts.late_max_us * 1e3,
+        })
+    }
+
+    /// LTC instant of the next audio sample not yet read.
+    pub fn next_sample_ltc_ns(&self) -> i64 {
+        let sr = f64::from(self.encoder_sample_rate());
+        self.audio_start_ltc_ns
+            + (self.samples_done as f64 * 1e9 / (sr * self.audio_rate)).round() as i64
+    }
+
+    fn encoder_sample_rate(&self) -> u32 {
+        self.sample_rate
+    }
+
+    /// LTC length of one buffer, ns.
+    pub fn buffer_ns(&self) -> i64 {
+        let sr = f64::from(self.encoder_sample_rate());
+        (self.buffer.len() as f64 * 1e9 / (sr * self.audio_rate)).round() as i64
+    }
+
+    /// Reads the next buffer: the driver stamps it, the reader decodes it, the mapping learns.
+    pub fn read_buffer(&mut self) -> LtcBuffer {
+        let first_ltc = self.next_sample_ltc_ns();
+        self.encoder.fill(&mut self.buffer);
+        let host_ns = self.host_clock.clock_time_ns(first_ltc);
+        let mut stamp_ns = host_ns as f64 + self.jitter.sample(&mut self.rng);
+        if self.rng.random::<f64>() < self.late_probability {
+            stamp_ns += self.rng.random::<f64>() * self.late_max_ns;
+        }
+        self.pcm = f32_to_i16(&self.buffer);
+        let frames = self
+            .clock
+            .push(stamp_ns.round() as i64, AudioBuffer::I16(&self.pcm));
+        self.samples_done += self.buffer.len() as u64;
+        LtcBuffer {
+            first_sample_ltc_ns: first_ltc,
+            first_sample_host_ns: host_ns,
+            stamp_host_ns: stamp_ns.round() as i64,
+            frames,
+        }
+    }
+
+    /// Reads every buffer that has fully arrived by LTC instant `ltc_ns`; returns the decoded frames.
+    pub fn advance_to(&mut self, ltc_ns: i64) -> Vec<TimecodeSample> {
+        let mut frames = Vec::new();
+        while self.next_sample_ltc_ns() + self.buffer_ns() <= ltc_ns {
+            frames.extend(self.read_buffer().frames);
+        }
+        frames
+    }
+
+    /// The online host-to-LTC mapping.
+    pub fn mapping(&self) -> &LtcClock {
+        &self.clock
+    }
+}
+
+/// Options of [`simulate_session`]: how long, and the host and its sound card.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionSimOptions {
+    duration_s: f64,
+    host_offset_ns: i64,
+    host_drift_ppm: f64,
+    warmup_s: f64,
+    source: LtcSourceOptions,
+}
+
+impl Default for SessionSimOptions {
+    fn default() -> Self {
+        Self {
+            duration_s: 600.0,
+            host_offset_ns: 12_345 * NS_PER_S + 678_901,
+            host_drift_ppm: 25.0,
+            warmup_s: 2.0,
+            source: LtcSourceOptions::default(),
+        }
+    }
+}
+
+impl SessionSimOptions {
+    /// Defaults as stated on each setter.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Session length in seconds. Default 600.
+    pub fn duration_s(mut self, v: f64) -> Self {
+        self.duration_s = v;
+        self
+    }
+    /// Host clock reading minus LTC time of day at the session start, ns. Default 12 345.000 678 901 s.
+    pub fn host_offset_ns(mut self, v: i64) -> Self {
+        self.host_offset_ns = v;
+        self
+    }
+    /// Host clock rate error against LTC, ppm. Default 25.
+    pub fn host_drift_ppm(mut self, v: f64) -> Self {
+        self.host_drift_ppm = v;
+        self
+    }
     /// Seconds before the mapping error is measured. Default 2.
     pub fn warmup_s(mut self, v: f64) -> Self {
         self.warmup_s = v;
         self
     }
-    /// Random seed. Default 1.
+    /// The LTC path (sound card, stamps, audio). Default: [`LtcSourceOptions::default`].
+    pub fn source(mut self, v: LtcSourceOptions) -> Self {
+        self.source = v;
+        self
+    }
+    /// Shorthand for the source's sample rate. Default 48000.
+    pub fn sample_rate(mut self, v: u32) -> Self {
+        self.source = self.source.sample_rate(v);
+        self
+    }
+    /// Shorthand for the source's stamp jitter, us. Default 50.
+    pub fn jitter_us(mut self, v: f64) -> Self {
+        self.source = self.source.jitter_us(v);
+        self
+    }
+    /// Shorthand for the source's late-stamp probability. Default 0.02.
+    pub fn late_probability(mut self, v: f64) -> Self {
+        self.source = self.source.late_probability(v);
+        self
+    }
+    /// Shorthand for the source's SNR, dB. Default 30.
+    pub fn snr_db(mut self, v: Option<f64>) -> Self {
+        self.source = self.source.snr_db(v);
+        self
+    }
+    /// Shorthand for the source's seed. Default 1.
     pub fn seed(mut self, v: u64) -> Self {
-        self.seed = v;
+        self.source = self.source.seed(v);
         self
     }
 }
@@ -145,7 +356,9 @@ pub struct SessionSimReport {
     pub status: MappingStatus,
 }
 
-/// Run the simulated session; `progress` is called with the fraction done.
+/// Runs the simulated session (10:00:00:00 on 2026-12-13 onwards) through [`LtcSource`] and
+/// measures the mapping at every buffer's true host time after the warm-up; `progress` is called
+/// with the fraction done.
 pub fn simulate_session(
     opts: &SessionSimOptions,
     progress: &mut dyn FnMut(f64),
@@ -157,83 +370,51 @@ pub fn simulate_session(
             reason: format!("must exceed the warm-up of {} s", opts.warmup_s),
         });
     }
-    if opts.buffer_samples == 0 {
-        return Err(SyncError::InvalidOption {
-            field: "buffer_samples",
-            value: "0".into(),
-            reason: "must be >= 1".into(),
-        });
-    }
-    let sr = f64::from(opts.sample_rate);
-    let audio_rate = 1.0 + opts.audio_clock_ppm * 1e-6;
-    let host_rate = 1.0 + opts.host_drift_ppm * 1e-6;
-    let start = Timecode::parse("10:00:00:00", opts.rate)?;
-    let first_edge = 10.0;
-    // In the sound card's sample domain the LTC runs at speed 1 / audio_rate.
-    let enc_opts = EncoderOptions::new(opts.sample_rate, opts.rate)
-        .start(start)
-        .speed(1.0 / audio_rate)
-        .start_offset_samples(first_edge)
-        .analog(Some(AnalogModel::new().snr_db(opts.snr_db).seed(opts.seed)));
-    let mut encoder = LtcEncoder::new(enc_opts)?;
     let date = NaiveDate::from_ymd_opt(2026, 12, 13).unwrap_or_default();
-    let timebase = LtcTimebase::new(date);
-    let ltc_at = |tau_s: f64| {
-        timebase.midnight_ns() + start.to_ns_since_midnight() + (tau_s * 1e9).round() as i64
-    };
-    let host_at = |tau_s: f64| opts.host_offset_ns + (tau_s * 1e9 * host_rate).round() as i64;
-    let reader = LtcReader::new(
-        ReaderOptions::new(opts.sample_rate, timebase.clone()).rate(Some(opts.rate)),
-    )?;
-    let mut clock = LtcClock::new(reader, OnlineClockMapper::new(MapperOptions::new())?);
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5eed);
-    let jitter = Normal::new(0.0, opts.jitter_us * 1e3).map_err(|e| SyncError::InvalidOption {
-        field: "jitter_us",
-        value: opts.jitter_us.to_string(),
-        reason: e.to_string(),
-    })?;
-    let total = (opts.duration_s * sr) as u64;
-    let mut buf = vec![0f32; opts.buffer_samples];
+    let start_ltc_ns = LtcTimebase::new(date).midnight_ns() + 10 * 3600 * NS_PER_S;
+    let host_clock = LinearClock::new(
+        opts.host_offset_ns - 10 * 3600 * NS_PER_S,
+        opts.host_drift_ppm,
+        start_ltc_ns,
+    );
+    let mut source = LtcSource::new(start_ltc_ns, host_clock, &opts.source)?;
+    let end_ltc_ns = start_ltc_ns + (opts.duration_s * 1e9) as i64;
+    let warmup_end_ns = start_ltc_ns + (opts.warmup_s * 1e9) as i64;
     let (mut frames, mut queries, mut sq, mut max) = (0u64, 0u64, 0.0f64, 0.0f64);
-    let mut n = 0u64;
+    let mut buffers = 0u64;
     let mut next_progress = 0.0;
-    while n < total {
-        encoder.fill(&mut buf);
-        let tau = (n as f64 - first_edge) / (sr * audio_rate);
-        let mut stamp_ns = host_at(tau) as f64 + jitter.sample(&mut rng);
-        if rng.random::<f64>() < opts.late_probability {
-            stamp_ns += rng.random::<f64>() * opts.late_max_us * 1e3;
-        }
-        let pcm = f32_to_i16(&buf);
-        frames += clock
-            .push(stamp_ns.round() as i64, AudioBuffer::I16(&pcm))
-            .len() as u64;
-        if tau > opts.warmup_s {
+    while source.next_sample_ltc_ns() < end_ltc_ns {
+        let b = source.read_buffer();
+        buffers += 1;
+        frames += b.frames.len() as u64;
+        if b.first_sample_ltc_ns > warmup_end_ns {
             // Query the mapping at this buffer's true host time.
-            if let Some(mapped) = clock.to_ltc_ns(host_at(tau)) {
-                let err = (mapped - ltc_at(tau)) as f64;
+            if let Some(mapped) = source.mapping().to_ltc_ns(b.first_sample_host_ns) {
+                let err = (mapped - b.first_sample_ltc_ns) as f64;
                 sq += err * err;
                 max = max.max(err.abs());
                 queries += 1;
             }
         }
-        n += opts.buffer_samples as u64;
-        let frac = n as f64 / total as f64;
+        let frac =
+            (b.first_sample_ltc_ns - start_ltc_ns) as f64 / (end_ltc_ns - start_ltc_ns) as f64;
         if frac >= next_progress {
             progress(frac.min(1.0));
             next_progress += 0.01;
         }
     }
-    let status = clock.status().ok_or_else(|| SyncError::NoLtc {
-        samples: n,
+    let samples = buffers * opts.source.buffer_samples as u64;
+    let status = source.mapping().status().ok_or_else(|| SyncError::NoLtc {
+        samples,
         reason: "the clock mapping never established".into(),
     })?;
     if queries == 0 {
         return Err(SyncError::NoLtc {
-            samples: n,
+            samples,
             reason: "no mapping queries after warm-up".into(),
         });
     }
+    progress(1.0);
     Ok(SessionSimReport {
         duration_s: opts.duration_s,
         frames,

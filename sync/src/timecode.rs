@@ -159,10 +159,7 @@ impl Timecode {
     /// A validated timecode; errors name the field that is out of range.
     pub fn new(hours: u8, minutes: u8, seconds: u8, frames: u8, rate: FrameRate) -> Result<Self> {
         let err = |reason: String| SyncError::InvalidTimecode {
-            hours: hours.into(),
-            minutes: minutes.into(),
-            seconds: seconds.into(),
-            frames: frames.into(),
+            label: format_label(hours, minutes, seconds, frames, ':'),
             rate: rate.to_string(),
             reason,
         };
@@ -283,16 +280,39 @@ impl Timecode {
     pub fn pred(&self) -> Self {
         self.add_frames(-1)
     }
+
+    /// The eight decimal digits `HHMMSSFF` in display order (the sync screen's digits).
+    pub fn digits(&self) -> [u8; 8] {
+        [self.hours, self.minutes, self.seconds, self.frames]
+            .map(|v| [v / 10, v % 10])
+            .concat()
+            .try_into()
+            .unwrap_or([0; 8])
+    }
+}
+
+/// The timecode the sync screen shows as frame `frame_index`: 30 fps non-drop
+/// (`flexrec_schemas::sync_screen::TIMECODE_FPS`), frames since midnight, wrapping at 24 h.
+pub fn screen_timecode(frame_index: i64) -> Timecode {
+    Timecode::from_frame_count(frame_index, FrameRate::Fps30)
+}
+
+/// `HH:MM:SS<separator>FF`: flexrec's one formatting of a timecode label (`:` non-drop, `;`
+/// drop-frame; `flexrec ltc decode` prints `?` for a frame whose fields are out of range).
+pub fn format_label(hours: u8, minutes: u8, seconds: u8, frames: u8, separator: char) -> String {
+    format!("{hours:02}:{minutes:02}:{seconds:02}{separator}{frames:02}")
 }
 
 impl fmt::Display for Timecode {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let sep = if self.rate.is_drop_frame() { ';' } else { ':' };
-        write!(
-            f,
-            "{:02}:{:02}:{:02}{sep}{:02}",
-            self.hours, self.minutes, self.seconds, self.frames
-        )
+        f.write_str(&format_label(
+            self.hours,
+            self.minutes,
+            self.seconds,
+            self.frames,
+            sep,
+        ))
     }
 }
 

@@ -5,6 +5,7 @@
 //! `/var/tmp/flexrec-venv`).
 
 use anyhow::{Context, Result, bail};
+use flexrec_integration::{flexrec_bin, venv_tool};
 use flexrec_schemas::RosMessage;
 use flexrec_schemas::geometry_msgs::{Point, Vector3};
 use flexrec_schemas::mcap_io::{McapWriter, Qos, TapRecord, WriterOptions};
@@ -15,39 +16,13 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::{Arc, Mutex};
 
-fn venv() -> PathBuf {
-    std::env::var_os("FLEXREC_VENV")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("/var/tmp/flexrec-venv"))
-}
-
-fn venv_tool(name: &str) -> PathBuf {
-    let tool = venv().join("bin").join(name);
-    assert!(
-        tool.exists(),
-        "{} is missing: run `bash .ci/setup` to create the virtualenv of outside readers",
-        tool.display()
-    );
-    tool
-}
-
 fn checker() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_mcap.py")
 }
 
-/// Runs `cmd`; the returned output says everything needed to debug a failure.
+/// Runs `cmd`; the printed output says everything needed to debug a failure.
 fn run(cmd: &mut Command) -> Output {
-    let shown = format!("{cmd:?}");
-    let out = cmd
-        .output()
-        .unwrap_or_else(|e| panic!("could not start {shown}: {e}"));
-    eprintln!(
-        "$ {shown}\n--- exit: {}\n--- stdout:\n{}\n--- stderr:\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
+    flexrec_integration::run_logged(cmd)
 }
 
 /// Replaces uint8[] payloads longer than 32 bytes by `sha256:<hex>`, as the checker does.
@@ -306,22 +281,6 @@ fn rerun_converts_the_sample_and_sees_images_pinholes_points_and_transforms() ->
     Ok(())
 }
 
-/// The `flexrec` binary of this build (the workspace builds it beside the test binaries).
-fn flexrec_bin() -> PathBuf {
-    let exe = std::env::current_exe().expect("test binary path");
-    let bin = exe
-        .parent()
-        .and_then(Path::parent)
-        .map(|d| d.join("flexrec"))
-        .expect("target dir");
-    assert!(
-        bin.exists(),
-        "{} is missing: run the tests with `cargo test --workspace`",
-        bin.display()
-    );
-    bin
-}
-
 fn info_json(file: &Path) -> Value {
     let out = run(Command::new(flexrec_bin())
         .args(["info", "--json"])
@@ -574,10 +533,10 @@ mod align {
     use super::*;
     use flexrec_schemas::flexrec_msgs::Scalars;
     use flexrec_schemas::mcap_io::{
-        ALIGNMENT_METADATA, ALIGNMENT_RESIDUALS_TOPIC, Attachment, FileEvent, McapReader,
-        ReadFilter,
+        ALIGNMENT_METADATA, Attachment, FileEvent, McapReader, ReadFilter,
     };
     use flexrec_schemas::sensor_msgs::{CameraInfo, CompressedImage};
+    use flexrec_schemas::topics::ALIGNMENT_RESIDUALS;
     use std::collections::HashMap;
 
     /// Records a 2 s session with a known Kinect clock error; returns (file, truth JSON).
@@ -739,7 +698,7 @@ mod align {
         };
         let residual_count = report["frames_decoded"].as_u64().expect("frames_decoded");
         let mut expected = counts(&a);
-        expected.push((ALIGNMENT_RESIDUALS_TOPIC.to_string(), residual_count));
+        expected.push((ALIGNMENT_RESIDUALS.name().to_string(), residual_count));
         let mut got = counts(&b);
         expected.sort();
         got.sort();
@@ -750,7 +709,7 @@ mod align {
         let mut inliers = 0u32;
         let mut cameras = std::collections::BTreeSet::new();
         for m in McapReader::open(&output)?
-            .messages(ReadFilter::new().topics([ALIGNMENT_RESIDUALS_TOPIC]))?
+            .messages(ReadFilter::new().topics([ALIGNMENT_RESIDUALS.name()]))?
         {
             let m = m?;
             let s: Scalars = m.decode()?;

@@ -224,20 +224,12 @@ pub struct CameraInfo {
     pub p: [f64; 12],
 }
 
-/// The three kinds of camera in the PokeFlex lab.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-pub enum CameraKind {
-    /// Azure Kinect, eye-to-hand RGB-D (colour and time-of-flight depth from separate imagers).
-    AzureKinect,
-    /// Intel RealSense D405 on the tool, eye-in-hand RGB-D (colour from the left stereo imager,
-    /// so colour and depth share intrinsics and pose).
-    RealSenseD405,
-    /// A colour camera of the LTC-locked multi-view capture system.
-    CaptureSystem,
-}
+/// The three kinds of camera in the PokeFlex lab, named by the lab's catalogue.
+pub use flexrec_schemas::lab::CameraKind;
 
 /// Where a camera is fixed.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Mount {
     /// Fixed in the lab: `world_from_camera` (colour optical frame).
     World(Isometry3<f64>),
@@ -261,7 +253,7 @@ impl Mount {
 }
 
 /// Depth sensor model: intrinsics, pose relative to the colour camera, range and noise.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DepthSensor {
     /// Depth image intrinsics.
     pub intrinsics: Intrinsics,
@@ -290,7 +282,7 @@ impl DepthSensor {
 }
 
 /// One simulated camera: a colour stream, an optional depth stream, a mount and an exposure.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Camera {
     /// Which camera.
     pub id: CameraId,

@@ -13,31 +13,9 @@ use crate::error::{Result, SimError};
 use crate::noise::{Stream, normal_at};
 use crate::scene::CameraId;
 
-/// A free-running clock relative to LTC.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct LinearClock {
-    /// Clock reading minus LTC at `t0_ltc_ns`, ns.
-    pub offset_ns: i64,
-    /// Rate error, parts per million (positive: the clock runs fast).
-    pub drift_ppm: f64,
-    /// The LTC instant the offset refers to (the session's first LTC instant), ns since epoch.
-    pub t0_ltc_ns: i64,
-}
-
-impl LinearClock {
-    /// The clock's (jitter-free) reading at LTC instant `ltc_time_ns`.
-    pub fn device_time_ns(&self, ltc_time_ns: i64) -> i64 {
-        let dt = (ltc_time_ns - self.t0_ltc_ns) as f64;
-        ltc_time_ns + self.offset_ns + (self.drift_ppm * 1e-6 * dt).round() as i64
-    }
-
-    /// The LTC instant at which the clock reads `device_time_ns` (inverse of
-    /// [`LinearClock::device_time_ns`], to within 1 ns).
-    pub fn ltc_time_ns(&self, device_time_ns: i64) -> i64 {
-        let rel = (device_time_ns - self.offset_ns - self.t0_ltc_ns) as f64;
-        self.t0_ltc_ns + (rel / (1.0 + self.drift_ppm * 1e-6)).round() as i64
-    }
-}
+/// A free-running clock relative to LTC: `t_device = t_ltc + offset + drift_ppm·1e-6·(t_ltc − t0)`
+/// (the shared model; the reference timeline here is LTC, the clock a host's).
+pub use flexrec_base::LinearClock;
 
 /// Clock and camera timing parameters of a session.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -297,19 +275,11 @@ impl SessionClocks {
             });
         }
         let t0 = config.session_start_ltc_ns;
-        let kinect_clock = LinearClock {
-            offset_ns: config.kinect_offset_ns,
-            drift_ppm: config.kinect_drift_ppm,
-            t0_ltc_ns: t0,
-        };
-        let robot_clock = LinearClock {
-            offset_ns: config.robot_offset_ns,
-            drift_ppm: config.robot_drift_ppm,
-            t0_ltc_ns: t0,
-        };
+        let kinect_clock = LinearClock::new(config.kinect_offset_ns, config.kinect_drift_ppm, t0);
+        let robot_clock = LinearClock::new(config.robot_offset_ns, config.robot_drift_ppm, t0);
         let kinect_first_mid_device_ns =
-            kinect_clock.device_time_ns(t0) + (phases01[0] * PERIOD_30HZ_NS) as i64;
-        let r0 = robot_clock.device_time_ns(t0);
+            kinect_clock.clock_time_ns(t0) + (phases01[0] * PERIOD_30HZ_NS) as i64;
+        let r0 = robot_clock.clock_time_ns(t0);
         let d405_first_mid_robot_ns = [
             r0 + (phases01[1] * PERIOD_30HZ_NS) as i64,
             r0 + (phases01[2] * PERIOD_30HZ_NS) as i64,
@@ -365,12 +335,12 @@ impl SessionClocks {
                 if stream == StreamKind::Depth {
                     dev += self.config.kinect_depth_delay_ns;
                 }
-                (dev, self.kinect_clock.ltc_time_ns(dev))
+                (dev, self.kinect_clock.reference_time_ns(dev))
             }
             CameraId::D405_0 | CameraId::D405_1 => {
                 let i = usize::from(camera == CameraId::D405_1);
                 let dev = self.d405_first_mid_robot_ns[i] + (k * PERIOD_30HZ_NS).round() as i64;
-                (dev, self.robot_clock.ltc_time_ns(dev))
+                (dev, self.robot_clock.reference_time_ns(dev))
             }
             CameraId::Mvs0 | CameraId::Mvs1 => {
                 // LTC-locked: mid-exposure on the LTC frame grid from the session start.
@@ -421,8 +391,8 @@ impl SessionClocks {
         let exp = self.exposure_ns(camera, stream);
         // Exposure in the device's clock; convert both ends to LTC.
         let to_ltc = |dev: i64| match camera {
-            c if c.is_kinect() => self.kinect_clock.ltc_time_ns(dev),
-            c if c.is_d405() => self.robot_clock.ltc_time_ns(dev),
+            c if c.is_kinect() => self.kinect_clock.reference_time_ns(dev),
+            c if c.is_d405() => self.robot_clock.reference_time_ns(dev),
             _ => dev,
         };
         let (start, end) = (to_ltc(dev_mid - exp / 2), to_ltc(dev_mid - exp / 2 + exp));
@@ -458,7 +428,7 @@ impl SessionClocks {
     pub fn robot_sample_instant(&self, index: u64) -> (i64, i64) {
         let dev = self.robot_first_sample_robot_ns
             + (index as f64 * 1e9 / crate::robot::ROBOT_RATE_HZ).round() as i64;
-        (dev, self.robot_clock.ltc_time_ns(dev))
+        (dev, self.robot_clock.reference_time_ns(dev))
     }
 
     /// Number of robot samples within the session.
@@ -496,21 +466,6 @@ mod tests {
     }
 
     #[test]
-    fn linear_clock_round_trips_and_drifts() {
-        let c = LinearClock {
-            offset_ns: 3_000_000_000,
-            drift_ppm: 390.0,
-            t0_ltc_ns: 1_000_000_000_000,
-        };
-        let t = 1_000_000_000_000 + 10_000_000_000;
-        assert_eq!(c.device_time_ns(t), t + 3_000_000_000 + 3_900_000);
-        for dt in [0i64, 1, 999_999_937, 123_456_789_012] {
-            let ltc = c.t0_ltc_ns + dt;
-            assert!((c.ltc_time_ns(c.device_time_ns(ltc)) - ltc).abs() <= 1);
-        }
-    }
-
-    #[test]
     fn kinect_frames_follow_the_drifting_clock_and_hardware_sync() {
         let s = clocks();
         let n = s.frame_count(CameraId::Kinect0);
@@ -540,7 +495,7 @@ mod tests {
             ((depth.mid_exposure_ltc_ns - f1.mid_exposure_ltc_ns) as f64 - delay_ltc).abs() <= 2.0
         );
         // Device timestamp = Kinect clock at mid-exposure + jitter (20 µs sd, so within 150 µs).
-        let j = f1.device_timestamp_ns - s.kinect_clock.device_time_ns(f1.mid_exposure_ltc_ns);
+        let j = f1.device_timestamp_ns - s.kinect_clock.clock_time_ns(f1.mid_exposure_ltc_ns);
         assert!(j.abs() < 150_000 && j != 0, "{j}");
         assert!(
             f1.exposure_start_ltc_ns < f1.mid_exposure_ltc_ns

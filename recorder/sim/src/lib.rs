@@ -1,5 +1,6 @@
 //! The simulated PokeFlex lab: a deterministic, physically consistent world for the device stand-ins.
 
+pub mod bench;
 pub mod camera;
 pub mod clock;
 pub mod drop;

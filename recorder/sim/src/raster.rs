@@ -224,13 +224,8 @@ pub fn fast_floor(x: f32) -> i32 {
     t.wrapping_sub(i32::from(x < t as f32))
 }
 
-/// SplitMix64 finaliser: a well-mixed 64-bit hash of `x`.
-pub fn mix64(mut x: u64) -> u64 {
-    x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    x ^ (x >> 31)
-}
+/// SplitMix64's output function: a well-mixed 64-bit hash of `x`.
+pub use flexrec_base::rng::mix64;
 
 /// A tiling RGB texture with a box-filtered mip chain, sampled nearest-texel at the level that
 /// matches the pixel footprint (so distant surfaces do not alias). Texels are stored encoded

@@ -21,7 +21,7 @@ use crate::raster::{
 };
 use crate::scene::{CameraId, SceneLayout, ScreenPlacement, TablePlane};
 use crate::screen::{
-    DisplayedTimecode, SUBFRAMES_PER_FRAME, ScreenTexture, SyncScreenTiming, Timecode,
+    DisplayedTimecode, SUBFRAMES_PER_FRAME, ScreenTexture, SyncScreenTiming, screen_timecode,
 };
 use crate::world::{StickState, World, WorldState};
 
@@ -801,7 +801,7 @@ impl ScreenTextureCache {
         self.entries[slot].1 = self.clock;
         let per_frame = i64::from(SUBFRAMES_PER_FRAME);
         self.entries[slot].2.draw(
-            &Timecode::from_frame_index(subframe_index.div_euclid(per_frame)),
+            &screen_timecode(subframe_index.div_euclid(per_frame)),
             subframe_index.rem_euclid(per_frame) as u8,
         );
         slot
@@ -1679,12 +1679,6 @@ pub struct RenderBench {
     pub all_cameras_cpu_ratio: Option<f64>,
 }
 
-/// CPU time of the calling thread, ns (Linux only).
-fn thread_cpu_ns() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    s.split_whitespace().next()?.parse().ok()
-}
-
 /// Renders `frames_per_camera` frames of every camera of `renderer`, cycling through `worlds`
 /// (world `k` observed by every camera's frame `k`, exposures starting at the world's LTC time),
 /// and reports the achieved rates. The first frame of each camera (which builds its cached
@@ -1713,12 +1707,12 @@ pub fn bench_render(
     for k in 0..frames_per_camera {
         let world = &worlds[k % worlds.len()];
         for (j, (id, _)) in ids.iter().enumerate() {
-            let cpu_start = thread_cpu_ns();
+            let cpu_start = flexrec_base::cpu::thread_cpu_ns();
             let start = Instant::now();
             let frame = renderer.render(*id, world, world.ltc_time_ns)?;
             std::hint::black_box(frame.color.map(|c| c.rgb8[0]));
             seconds[j] += start.elapsed().as_secs_f64();
-            cpu_ns[j] = match (cpu_ns[j], cpu_start, thread_cpu_ns()) {
+            cpu_ns[j] = match (cpu_ns[j], cpu_start, flexrec_base::cpu::thread_cpu_ns()) {
                 (Some(acc), Some(a), Some(b)) => Some(acc + b.saturating_sub(a)),
                 _ => None,
             };

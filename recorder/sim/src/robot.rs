@@ -2,10 +2,8 @@
 
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
-/// Length of the acrylic stick from the flange to the tip, metres.
-pub const STICK_LENGTH_M: f64 = 0.192;
-/// Radius of the acrylic stick, metres.
-pub const STICK_RADIUS_M: f64 = 0.010;
+/// The acrylic stick's length (flange to tip) and radius, metres, as the lab names them.
+pub use flexrec_schemas::lab::{STICK_LENGTH_M, STICK_RADIUS_M};
 /// Robot logging rate, Hz.
 pub const ROBOT_RATE_HZ: f64 = 120.0;
 

@@ -5,90 +5,11 @@
 //! convention (camera `x` right, `y` down, `z` along the optical axis) and are given as
 //! `world_from_camera` isometries.
 
-use std::fmt;
-use std::str::FromStr;
-
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::error::SimError;
-
-/// The six simulated cameras.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-pub enum CameraId {
-    /// Azure Kinect, hardware-sync master, on the Kinect PC.
-    Kinect0,
-    /// Azure Kinect, hardware-sync subordinate, on the Kinect PC.
-    Kinect1,
-    /// RealSense D405 on the end-effector mount, on the robot PC.
-    D405_0,
-    /// Second RealSense D405 on the end-effector mount, on the robot PC.
-    D405_1,
-    /// Capture-system (MVS) camera, LTC-locked.
-    Mvs0,
-    /// Second capture-system (MVS) camera, LTC-locked.
-    Mvs1,
-}
-
-impl CameraId {
-    /// All cameras in a fixed order.
-    pub const ALL: [CameraId; 6] = [
-        CameraId::Kinect0,
-        CameraId::Kinect1,
-        CameraId::D405_0,
-        CameraId::D405_1,
-        CameraId::Mvs0,
-        CameraId::Mvs1,
-    ];
-
-    /// The id string used in recordings: `kinect_0`, `kinect_1`, `d405_0`, `d405_1`, `mvs_0`, `mvs_1`.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            CameraId::Kinect0 => "kinect_0",
-            CameraId::Kinect1 => "kinect_1",
-            CameraId::D405_0 => "d405_0",
-            CameraId::D405_1 => "d405_1",
-            CameraId::Mvs0 => "mvs_0",
-            CameraId::Mvs1 => "mvs_1",
-        }
-    }
-
-    /// Whether the camera is one of the two Azure Kinects.
-    pub fn is_kinect(self) -> bool {
-        matches!(self, CameraId::Kinect0 | CameraId::Kinect1)
-    }
-
-    /// Whether the camera is one of the two end-effector D405s.
-    pub fn is_d405(self) -> bool {
-        matches!(self, CameraId::D405_0 | CameraId::D405_1)
-    }
-
-    /// Whether the camera belongs to the LTC-locked capture system.
-    pub fn is_mvs(self) -> bool {
-        matches!(self, CameraId::Mvs0 | CameraId::Mvs1)
-    }
-
-    /// Whether the camera has a depth stream (Kinect and D405).
-    pub fn has_depth(self) -> bool {
-        !self.is_mvs()
-    }
-}
-
-impl fmt::Display for CameraId {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl FromStr for CameraId {
-    type Err = SimError;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        CameraId::ALL
-            .into_iter()
-            .find(|c| c.as_str() == s)
-            .ok_or_else(|| SimError::UnknownCamera(s.to_string()))
-    }
-}
+/// The six cameras, named by the lab's catalogue.
+pub use flexrec_schemas::lab::CameraId;
 
 /// The table: an infinite horizontal support plane for rendering and physics, plus a finite
 /// top for drawing.
@@ -283,14 +204,6 @@ impl SceneLayout {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn camera_ids_round_trip() {
-        for c in CameraId::ALL {
-            assert_eq!(c.as_str().parse::<CameraId>().unwrap(), c);
-        }
-        assert!("kinect_2".parse::<CameraId>().is_err());
-    }
 
     #[test]
     fn screen_faces_the_static_cameras_and_is_in_their_view() {

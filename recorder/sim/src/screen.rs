@@ -11,8 +11,6 @@
 //!
 //! Clock: all times are LTC nanoseconds since timecode 00:00:00:00 (`ltc_time_ns`).
 
-use std::fmt;
-
 use crate::error::SimError;
 
 /// The screen's layout is the lab's specification, shared with the aligner that reads it.
@@ -21,71 +19,10 @@ pub use flexrec_schemas::sync_screen::{
 };
 
 const NS_PER_S: i128 = 1_000_000_000;
-const FRAMES_PER_DAY: i64 = 24 * 3600 * TIMECODE_FPS as i64;
 
-/// A 30 fps non-drop SMPTE timecode `HH:MM:SS:FF`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub struct Timecode {
-    /// Hours, 0-23.
-    pub hours: u8,
-    /// Minutes, 0-59.
-    pub minutes: u8,
-    /// Seconds, 0-59.
-    pub seconds: u8,
-    /// Frames, 0-29.
-    pub frames: u8,
-}
-
-impl Timecode {
-    /// The timecode of frame number `frame` counted from 00:00:00:00, wrapping at 24 h.
-    pub fn from_frame_index(frame: i64) -> Self {
-        let f = frame.rem_euclid(FRAMES_PER_DAY);
-        let fps = i64::from(TIMECODE_FPS);
-        Timecode {
-            hours: (f / (3600 * fps)) as u8,
-            minutes: (f / (60 * fps) % 60) as u8,
-            seconds: (f / fps % 60) as u8,
-            frames: (f % fps) as u8,
-        }
-    }
-
-    /// The timecode running at `ltc_time_ns`.
-    pub fn at_ltc_ns(ltc_time_ns: i64) -> Self {
-        Self::from_frame_index(frame_index_at(ltc_time_ns))
-    }
-
-    /// Frame number counted from 00:00:00:00.
-    pub fn frame_index(&self) -> i64 {
-        let fps = i64::from(TIMECODE_FPS);
-        ((i64::from(self.hours) * 60 + i64::from(self.minutes)) * 60 + i64::from(self.seconds))
-            * fps
-            + i64::from(self.frames)
-    }
-
-    /// The eight digits in display order.
-    pub fn digits(&self) -> [u8; 8] {
-        [
-            self.hours / 10,
-            self.hours % 10,
-            self.minutes / 10,
-            self.minutes % 10,
-            self.seconds / 10,
-            self.seconds % 10,
-            self.frames / 10,
-            self.frames % 10,
-        ]
-    }
-}
-
-impl fmt::Display for Timecode {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "{:02}:{:02}:{:02}:{:02}",
-            self.hours, self.minutes, self.seconds, self.frames
-        )
-    }
-}
+/// The screen's timecode (SMPTE `HH:MM:SS:FF`, 30 fps non-drop: flexrec's one timecode type)
+/// and the value it shows as frame `frame` counted from 00:00:00:00.
+pub use flexrec_sync::timecode::{Timecode, screen_timecode};
 
 /// Timecode frame number (unwrapped) running at `ltc_time_ns`.
 pub fn frame_index_at(ltc_time_ns: i64) -> i64 {
@@ -230,7 +167,7 @@ impl SyncScreenTiming {
 
     /// The timecode on the screen at `ltc_time_ns`.
     pub fn displayed_at(&self, ltc_time_ns: i64) -> Timecode {
-        Timecode::from_frame_index(self.displayed_frame_index(ltc_time_ns))
+        screen_timecode(self.displayed_frame_index(ltc_time_ns))
     }
 
     /// The distinct values shown during the exposure window `[t0, t1)` (LTC ns) with the fraction
@@ -273,7 +210,7 @@ impl SyncScreenTiming {
                 _ => out.push(DisplayedTimecode {
                     subframe_index: sub,
                     frame_index: frame,
-                    timecode: Timecode::from_frame_index(frame),
+                    timecode: screen_timecode(frame),
                     weight: w,
                 }),
             }
@@ -341,14 +278,13 @@ mod tests {
 
     #[test]
     fn timecode_formats_and_wraps_at_midnight() {
-        let tc = Timecode::at_ltc_ns(((13 * 60 + 7) * 60 + 9) * 1_000_000_000 + 500_000_000);
+        let tc = screen_timecode(frame_index_at(
+            ((13 * 60 + 7) * 60 + 9) * 1_000_000_000 + 500_000_000,
+        ));
         assert_eq!(tc.to_string(), "13:07:09:15");
-        assert_eq!(Timecode::from_frame_index(tc.frame_index()), tc);
-        assert_eq!(
-            Timecode::from_frame_index(24 * 3600 * 30).to_string(),
-            "00:00:00:00"
-        );
-        assert_eq!(Timecode::from_frame_index(-1).to_string(), "23:59:59:29");
+        assert_eq!(screen_timecode(tc.frame_count()), tc);
+        assert_eq!(screen_timecode(24 * 3600 * 30).to_string(), "00:00:00:00");
+        assert_eq!(screen_timecode(-1).to_string(), "23:59:59:29");
         // Frame boundaries are exact: 1/30 s is not a whole number of ns.
         assert_eq!(frame_index_at(33_333_333), 0);
         assert_eq!(frame_index_at(33_333_334), 1);
@@ -402,7 +338,7 @@ mod tests {
     #[test]
     fn drawn_digits_light_exactly_their_segments() {
         let mut tex = ScreenTexture::new(384, 218);
-        let tc = Timecode::from_frame_index(((12 * 60 + 34) * 60 + 56) * 30 + 7);
+        let tc = screen_timecode(((12 * 60 + 34) * 60 + 56) * 30 + 7);
         tex.draw(&tc, 5);
         let layout = DigitLayout::for_texture(384, 218);
         for j in 0..8 {

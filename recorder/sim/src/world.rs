@@ -121,6 +121,7 @@ use crate::scene::{CameraId, SceneLayout};
 
 /// The two PokeFlex protocols.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Protocol {
     /// Poking with the robot-held stick (capture system at 30 Hz).
     Poke,

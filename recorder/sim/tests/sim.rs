@@ -12,7 +12,7 @@ mod cameras {
     use flexrec_sim::robot::{self, STICK_LENGTH_M, STICK_RADIUS_M};
     use flexrec_sim::scene::{CameraId, SceneLayout};
     use flexrec_sim::screen::{
-        DigitLayout, SyncScreenTiming, Timecode, frame_index_at, segment_lit,
+        DigitLayout, SyncScreenTiming, frame_index_at, screen_timecode, segment_lit,
     };
     use flexrec_sim::world::{Phase, RobotState, StickState, World, WorldConfig, WorldState};
     use nalgebra::{Isometry3, Point2, Point3, Vector3};
@@ -314,7 +314,7 @@ mod cameras {
         assert_eq!(blend[1].frame_index, blend[0].frame_index + 1);
         assert!((blend[0].weight - 0.375).abs() < 1e-12);
         assert!((blend[1].weight - 0.625).abs() < 1e-12);
-        assert_eq!(blend[0].timecode, Timecode::from_frame_index(shown(k - 1)));
+        assert_eq!(blend[0].timecode, screen_timecode(shown(k - 1)));
         // A window inside one refresh shows a single value; the latency shifts what is shown.
         let single = timing
             .exposure_blend(change + 1_000_000, change + 9_000_000)
@@ -322,7 +322,7 @@ mod cameras {
         assert_eq!(single.len(), 1);
         assert_eq!(single[0].weight, 1.0);
         assert_eq!(
-            timing.displayed_at(change + 1_000_000).frame_index(),
+            timing.displayed_at(change + 1_000_000).frame_count(),
             shown(k) % (24 * 3600 * 30)
         );
         assert!(single[0].frame_index < frame_index_at(change + 1_000_000));
@@ -1326,7 +1326,7 @@ mod world {
         // Timestamps: robot PC clock = LTC + offset + drift, plus jitter.
         let clk = w.clocks().robot_clock;
         for s in &samples {
-            let jitter = s.robot_pc_time_ns - clk.device_time_ns(s.ltc_time_ns);
+            let jitter = s.robot_pc_time_ns - clk.clock_time_ns(s.ltc_time_ns);
             assert!(jitter.abs() < 400_000, "jitter {jitter} ns");
         }
         let dt = (samples[600].ltc_time_ns - samples[0].ltc_time_ns) as f64;
@@ -1355,7 +1355,7 @@ mod world {
             .frame_timing(CameraId::Kinect1, StreamKind::Depth, 100)
             .unwrap();
         let k = w.clocks().kinect_clock;
-        assert!((f.device_timestamp_ns - k.device_time_ns(f.mid_exposure_ltc_ns)).abs() < 150_000);
+        assert!((f.device_timestamp_ns - k.clock_time_ns(f.mid_exposure_ltc_ns)).abs() < 150_000);
         assert!(
             (f.device_timestamp_ns - f.mid_exposure_ltc_ns - k.offset_ns).abs() > 1_000_000,
             "drift visible after 3 s"

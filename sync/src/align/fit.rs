@@ -167,8 +167,16 @@ pub struct ClockFit {
 impl ClockFit {
     /// LTC time of a Kinect PC clock reading, ns.
     pub fn ltc_time_ns(&self, kinect_time_ns: i64) -> i64 {
-        let rel = (kinect_time_ns - self.t0_ltc_ns) as f64 - self.offset_ns;
-        self.t0_ltc_ns + (rel / (1.0 + self.drift_ppm * 1e-6)).round() as i64
+        self.clock().reference_time_ns(kinect_time_ns)
+    }
+
+    /// The fitted Kinect PC clock against LTC (offset rounded to the ns).
+    pub fn clock(&self) -> flexrec_base::LinearClock {
+        flexrec_base::LinearClock::new(
+            self.offset_ns.round() as i64,
+            self.drift_ppm,
+            self.t0_ltc_ns,
+        )
     }
 }
 

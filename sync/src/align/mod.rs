@@ -98,23 +98,21 @@ pub enum AlignError {
     },
 }
 
+/// The camera whose colour stream `topic` is, by the topic catalogue.
+fn color_camera_of(topic: &str) -> Option<flexrec_schemas::lab::CameraId> {
+    flexrec_schemas::topics::camera_of_topic(topic)
+        .filter(|(_, t)| t.color.name() == topic)
+        .map(|(id, _)| id)
+}
+
 /// Whether a topic is a Kinect colour image stream.
 pub fn is_kinect_color_topic(topic: &str) -> bool {
-    topic.starts_with("/kinect_") && topic.ends_with("/rgb/image_raw/compressed")
+    color_camera_of(topic).is_some_and(|c| c.is_kinect())
 }
 
 /// Whether a topic is a capture-system image stream.
 pub fn is_capture_topic(topic: &str) -> bool {
-    topic.starts_with("/mvs_") && topic.ends_with("/image_raw/compressed")
-}
-
-/// Camera name of an image topic (`/kinect_0/rgb/...` -> `kinect_0`).
-pub fn camera_of_topic(topic: &str) -> &str {
-    topic
-        .trim_start_matches('/')
-        .split('/')
-        .next()
-        .unwrap_or("")
+    color_camera_of(topic).is_some_and(|c| c.is_mvs())
 }
 
 /// Parses the `calibration.json` attachment: camera models by name and the screen.
@@ -383,7 +381,9 @@ pub fn analyze(path: &Path, options: &FitOptions) -> Result<Analysis, AlignError
             continue;
         }
         any_kinect |= kinect;
-        let cam = camera_of_topic(topic).to_string();
+        let Some(cam) = color_camera_of(topic).map(|c| c.as_str().to_string()) else {
+            continue;
+        };
         let idx = match cameras.iter().position(|c| *c == cam) {
             Some(i) => i,
             None => {
@@ -426,7 +426,7 @@ pub fn analyze(path: &Path, options: &FitOptions) -> Result<Analysis, AlignError
             ScreenReading::Read(d) => {
                 tracing::trace!(
                     "{cam} stamp {stamp} ns: {} blend {:.3} rms {:.3}",
-                    screen::format_timecode(d.frame_index),
+                    screen::screen_timecode(d.frame_index).to_string(),
                     d.blend,
                     d.residual_rms
                 );

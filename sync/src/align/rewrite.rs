@@ -6,8 +6,7 @@ use std::path::Path;
 
 use flexrec_schemas::cdr;
 use flexrec_schemas::mcap_io::{
-    ALIGNMENT_METADATA, ALIGNMENT_RESIDUALS_TOPIC, FileEvent, McapReader, McapWriter, Qos,
-    WriterOptions, qos_of,
+    ALIGNMENT_METADATA, FileEvent, McapReader, McapWriter, Qos, WriterOptions, qos_of,
 };
 use flexrec_schemas::sensor_msgs::{CameraInfo, CompressedImage, Image};
 
@@ -24,12 +23,12 @@ pub struct RewriteCounts {
 
 /// Whether a topic belongs to a Kinect (all its streams run on the Kinect PC clock).
 pub fn is_kinect_topic(topic: &str) -> bool {
-    topic.starts_with("/kinect_")
+    flexrec_schemas::topics::camera_of_topic(topic).is_some_and(|(c, _)| c.is_kinect())
 }
 
 /// Writes `output` from `input` with the Kinect streams retimed by `fit`, adding an
 /// [`ALIGNMENT_METADATA`] record with `metadata` and the per-frame residuals on
-/// [`ALIGNMENT_RESIDUALS_TOPIC`] (`cameras` names the fit's camera indices). Writes to a
+/// [`flexrec_schemas::topics::ALIGNMENT_RESIDUALS`] (`cameras` names the fit's camera indices). Writes to a
 /// temporary file next to `output` and renames it at the end, so a failure leaves nothing
 /// behind.
 pub fn rewrite(
@@ -104,7 +103,10 @@ fn write_residuals<W: std::io::Write + std::io::Seek>(
     use flexrec_schemas::builtin_interfaces::Time;
     use flexrec_schemas::flexrec_msgs::Scalars;
     use flexrec_schemas::std_msgs::Header;
-    let topic = writer.add_topic::<Scalars>(ALIGNMENT_RESIDUALS_TOPIC, Qos::Reliable)?;
+    let topic = writer.add_topic::<Scalars>(
+        flexrec_schemas::topics::ALIGNMENT_RESIDUALS.name(),
+        Qos::Reliable,
+    )?;
     let mut frames: Vec<_> = fit.residuals.iter().collect();
     frames.sort_by(|a, b| a.ltc_since_t0_s.total_cmp(&b.ltc_since_t0_s));
     let flag = |b: bool| if b { 1.0 } else { 0.0 };

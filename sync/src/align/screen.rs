@@ -11,6 +11,7 @@
 //! where a general OCR engine would cost milliseconds and could not report blend fractions.
 
 use super::AlignError;
+pub use crate::timecode::screen_timecode;
 use flexrec_schemas::sync_screen::{self, DigitLayout, SEGMENTS, TexelRect};
 
 /// Width of the screen texture in texels (the lab screen's layout unit).
@@ -43,33 +44,7 @@ pub fn segment_pattern(frame_index: i64) -> [f32; SEGMENT_COUNT] {
 
 /// The eight displayed digits of `frame_index` (frames since midnight, wrapped at 24 h).
 pub fn timecode_digits(frame_index: i64) -> [u8; 8] {
-    let f = frame_index.rem_euclid(FRAMES_PER_DAY);
-    let (h, m, s, ff) = (
-        f / (3600 * SCREEN_FPS),
-        f / (60 * SCREEN_FPS) % 60,
-        f / SCREEN_FPS % 60,
-        f % SCREEN_FPS,
-    );
-    [
-        h / 10,
-        h % 10,
-        m / 10,
-        m % 10,
-        s / 10,
-        s % 10,
-        ff / 10,
-        ff % 10,
-    ]
-    .map(|d| d as u8)
-}
-
-/// `HH:MM:SS:FF` of `frame_index`.
-pub fn format_timecode(frame_index: i64) -> String {
-    let d = timecode_digits(frame_index);
-    format!(
-        "{}{}:{}{}:{}{}:{}{}",
-        d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7]
-    )
+    screen_timecode(frame_index).digits()
 }
 
 fn frame_index_of(h: i64, m: i64, s: i64, f: i64) -> i64 {
@@ -651,8 +626,8 @@ mod tests {
             assert!(
                 (got - want).abs() < 1e-4 || (got - want - FRAMES_PER_DAY as f64).abs() < 1e-4,
                 "{} blend {w}: got {} blend {}",
-                format_timecode(tc),
-                format_timecode(d.frame_index),
+                screen_timecode(tc),
+                screen_timecode(d.frame_index),
                 d.blend
             );
         }
@@ -703,9 +678,9 @@ mod tests {
 
     #[test]
     fn digits_and_format_wrap_at_midnight() {
-        assert_eq!(format_timecode(-1), "23:59:59:29");
+        assert_eq!(screen_timecode(-1).to_string(), "23:59:59:29");
         assert_eq!(
-            format_timecode(frame_index_of(12, 34, 56, 7)),
+            screen_timecode(frame_index_of(12, 34, 56, 7)).to_string(),
             "12:34:56:07"
         );
     }

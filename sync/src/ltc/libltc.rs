@@ -191,9 +191,12 @@ impl LibltcHarness {
             .args(["--fps", fps_arg(start.rate)])
             .args([
                 "--start",
-                &format!(
-                    "{:02}:{:02}:{:02}:{:02}",
-                    start.hours, start.minutes, start.seconds, start.frames
+                &crate::timecode::format_label(
+                    start.hours,
+                    start.minutes,
+                    start.seconds,
+                    start.frames,
+                    ':',
                 ),
             ])
             .args(["--frames", &frames.to_string()])

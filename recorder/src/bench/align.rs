@@ -2,38 +2,90 @@
 //! truth over many random sessions, next to the frame-level baseline, and the screen reader's
 //! speed.
 
-use anyhow::{Context, Result};
-use flexrec_recorder::sim::camera::Camera;
-use flexrec_recorder::sim::clock::{ClockConfig, StreamKind};
-use flexrec_recorder::sim::render::{LabRenderer, RenderConfig};
-use flexrec_recorder::sim::screen::SyncScreenTiming;
-use flexrec_recorder::sim::{CameraId, World, WorldConfig};
+use crate::{RecorderError, Result};
+use flexrec_base::bench::{Figure, Report, Target, quantile};
+use flexrec_sim::camera::Camera;
+use flexrec_sim::clock::{ClockConfig, StreamKind};
+use flexrec_sim::render::{LabRenderer, RenderConfig};
+use flexrec_sim::screen::SyncScreenTiming;
+use flexrec_sim::{CameraId, World, WorldConfig};
 use flexrec_sync::align::fit::{self, FitOptions, Observation};
 use flexrec_sync::align::{CameraModel, CameraReader, ScreenCorners, ScreenReading};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// Alignment accuracy against ground truth over random simulated sessions.
-#[derive(Debug, clap::Args)]
-pub struct Args {
-    /// Number of random sessions.
-    #[arg(long, default_value_t = 8)]
-    pub sessions: usize,
+/// Options of [`align_bench`].
+#[derive(Debug, Clone)]
+pub struct AlignBenchOptions {
+    sessions: usize,
+    seconds: f64,
+    occluded_share: f64,
+    misread_share: f64,
+    seed: u64,
+    object: String,
+}
+
+impl Default for AlignBenchOptions {
+    fn default() -> Self {
+        Self {
+            sessions: 8,
+            seconds: 12.0,
+            occluded_share: 0.3,
+            misread_share: 0.02,
+            seed: 7,
+            object: "sponge".into(),
+        }
+    }
+}
+
+impl AlignBenchOptions {
+    /// The defaults below.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Number of random sessions. Default: 8.
+    pub fn sessions(mut self, n: usize) -> Self {
+        self.sessions = n.max(1);
+        self
+    }
     /// Seconds of each session rendered (a poke sequence lasts 5-6 s; the drift needs a span).
-    #[arg(long, default_value_t = 12.0)]
-    pub seconds: f64,
-    /// Share of frames whose screen is occluded or unreadable.
-    #[arg(long, default_value_t = 0.3)]
-    pub occluded_share: f64,
-    /// Share of decoded frames given a wrong value (misreads).
-    #[arg(long, default_value_t = 0.02)]
-    pub misread_share: f64,
-    /// Seed of the random sessions.
-    #[arg(long, default_value_t = 7)]
-    pub seed: u64,
-    /// Object of the sessions.
-    #[arg(long, default_value = "sponge")]
-    pub object: String,
+    /// Default: 12.
+    pub fn seconds(mut self, s: f64) -> Self {
+        self.seconds = s;
+        self
+    }
+    /// Share of frames whose screen is occluded or unreadable. Default: 0.3.
+    pub fn occluded_share(mut self, p: f64) -> Self {
+        self.occluded_share = p.clamp(0.0, 1.0);
+        self
+    }
+    /// Share of decoded frames given a wrong value (misreads). Default: 0.02.
+    pub fn misread_share(mut self, p: f64) -> Self {
+        self.misread_share = p.clamp(0.0, 1.0);
+        self
+    }
+    /// Seed of the random sessions. Default: 7.
+    pub fn seed(mut self, seed: u64) -> Self {
+        self.seed = seed;
+        self
+    }
+    /// Object of the sessions. Default: sponge.
+    pub fn object(mut self, object: impl Into<String>) -> Self {
+        self.object = object.into();
+        self
+    }
+}
+
+fn bench_err(session: usize, what: &str, e: impl std::fmt::Display) -> RecorderError {
+    RecorderError::Device {
+        device: format!("bench align session {session}"),
+        reason: format!("{what}: {e}"),
+    }
+}
+
+/// The `q` quantile, NaN when there is nothing to take it of.
+fn q(v: &[f64], p: f64) -> f64 {
+    quantile(v, p).unwrap_or(f64::NAN)
 }
 
 fn camera_model(cam: &Camera) -> CameraModel {
@@ -51,6 +103,7 @@ fn camera_model(cam: &Camera) -> CameraModel {
     }
 }
 
+#[derive(Clone)]
 struct SessionResult {
     errors_ns: Vec<f64>,
     baseline_errors_ns: Vec<f64>,
@@ -84,20 +137,19 @@ fn corrupt(rgb: &mut [u8], width: usize, bbox: [usize; 4], rng: &mut ChaCha8Rng)
     }
 }
 
-pub fn run(args: Args) -> Result<()> {
-    let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
-    let progress = indicatif::ProgressBar::new(args.sessions as u64);
-    progress.set_style(
-        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} sessions, {elapsed}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    progress.set_message("bench align");
+/// Runs `flexrec bench align`; `progress` gets (sessions done, sessions, that session's line).
+pub fn align_bench(
+    opts: &AlignBenchOptions,
+    progress: &mut dyn FnMut(usize, usize, &str),
+) -> Result<Report> {
+    let mut session_lines = Vec::new();
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let mut results = Vec::new();
     let mut read_seconds = 0.0f64;
     let mut kinect_reads = 0usize;
     let mut kinect_total = 0usize;
     let mut kinect_decoded = 0usize;
-    for s in 0..args.sessions {
+    for s in 0..opts.sessions {
         let offset_ns = rng.random_range(-5e9..5e9) as i64;
         let drift_ppm = rng.random_range(-500.0..500.0);
         let start = 1_750_000_000_000_000_000 + rng.random_range(0..3600i64) * 1_000_000_000;
@@ -106,13 +158,13 @@ pub fn run(args: Args) -> Result<()> {
             .kinect_offset_ns(offset_ns)
             .kinect_drift_ppm(drift_ppm);
         let world = World::new(
-            WorldConfig::new(args.object.clone())
+            WorldConfig::new(opts.object.clone())
                 // The object rests after its poke sequence: the clocks run on.
-                .lead_out_s(args.seconds)
-                .seed(args.seed * 1000 + s as u64)
+                .lead_out_s(opts.seconds)
+                .seed(opts.seed * 1000 + s as u64)
                 .clocks(clocks),
         )
-        .with_context(|| format!("session {s}"))?;
+        .map_err(|e| bench_err(s, "world", e))?;
         // The display's latency and refresh phase differ from lab to lab: draw them too.
         let screen_timing = SyncScreenTiming::builder()
             .latency_ns(rng.random_range(10_000_000..60_000_000))
@@ -142,9 +194,13 @@ pub fn run(args: Args) -> Result<()> {
         let mut mvs_obs = Vec::new();
         let mut truth = Vec::new(); // (device_ts, true mid LTC)
         for (ci, &cam) in cams.iter().enumerate() {
-            let camera = renderer.camera(cam).context("camera in the rig")?.clone();
+            let camera = renderer
+                .camera(cam)
+                .ok_or_else(|| bench_err(s, "rig", format!("no camera {cam}")))?
+                .clone();
             let model = camera_model(&camera);
-            let mut reader = CameraReader::new(cam.as_str(), &model, &screen)?;
+            let mut reader = CameraReader::new(cam.as_str(), &model, &screen)
+                .map_err(|e| bench_err(s, "screen reader", e))?;
             let bbox = {
                 let px: Vec<[f64; 2]> = corners
                     .iter()
@@ -161,7 +217,7 @@ pub fn run(args: Args) -> Result<()> {
                     hi_y.min(model.height as usize),
                 ]
             };
-            let n = (world.frame_count(cam) as f64).min(args.seconds * 30.0) as u64;
+            let n = (world.frame_count(cam) as f64).min(opts.seconds * 30.0) as u64;
             for idx in 0..n {
                 let (timing, state) = world.state_for_frame(cam, StreamKind::Color, idx)?;
                 let frame = renderer.render_stream(
@@ -171,21 +227,24 @@ pub fn run(args: Args) -> Result<()> {
                     timing.exposure_start_ltc_ns,
                     timing.exposure_end_ltc_ns,
                 )?;
-                let color = frame.color.context("colour frame")?;
+                let color = frame
+                    .color
+                    .ok_or_else(|| bench_err(s, "render", format!("{cam} rendered no colour")))?;
                 let (w, h) = (
                     color.intrinsics.width as usize,
                     color.intrinsics.height as usize,
                 );
                 let mut rgb = color.rgb8.to_vec();
-                if rng.random_bool(args.occluded_share) {
+                if rng.random_bool(opts.occluded_share) {
                     corrupt(&mut rgb, w, bbox, &mut rng);
                 }
                 let mut jpeg = Vec::with_capacity(rgb.len() / 8);
-                flexrec_recorder::sim::camera::encode_onboard_jpeg(
-                    &rgb, w as u32, h as u32, &mut jpeg,
-                )?;
+                flexrec_sim::camera::encode_onboard_jpeg(&rgb, w as u32, h as u32, &mut jpeg)
+                    .map_err(|e| bench_err(s, "jpeg", e))?;
                 let t = std::time::Instant::now();
-                let reading = reader.read_jpeg(&jpeg).map_err(anyhow::Error::msg)?;
+                let reading = reader
+                    .read_jpeg(&jpeg)
+                    .map_err(|e| bench_err(s, "screen reader", e))?;
                 let is_kinect = cam.is_kinect();
                 if is_kinect {
                     read_seconds += t.elapsed().as_secs_f64();
@@ -197,7 +256,7 @@ pub fn run(args: Args) -> Result<()> {
                     if is_kinect {
                         kinect_decoded += 1;
                     }
-                    if rng.random_bool(args.misread_share) {
+                    if rng.random_bool(opts.misread_share) {
                         let shift = [1, -1, 30, -30, 300][rng.random_range(0..5)];
                         d.frame_index += shift;
                     }
@@ -225,9 +284,9 @@ pub fn run(args: Args) -> Result<()> {
             .filter(|o| o.decoded.subframe.is_some_and(|sf| sf.count >= 2))
             .count();
         type Evaluation = (Vec<f64>, f64, bool, bool, (f64, f64), String);
-        let evaluate = |opts: FitOptions| -> Result<Evaluation> {
-            let delay = fit::display_delay(&mvs_obs, t0, &opts)?;
-            let f = fit::fit_clock(&kinect_obs, delay, t0, &opts)?;
+        let evaluate = |fit_opts: FitOptions| -> std::result::Result<Evaluation, flexrec_sync::align::AlignError> {
+            let delay = fit::display_delay(&mvs_obs, t0, &fit_opts)?;
+            let f = fit::fit_clock(&kinect_obs, delay, t0, &fit_opts)?;
             tracing::debug!(
                 "display delay {:.3} ms ({}), exposures {:.3} / {:.3} ms, offset {:.6} s, drift {:.2} ppm",
                 f.display_delay.delay_ns * 1e-6,
@@ -255,21 +314,22 @@ pub fn run(args: Args) -> Result<()> {
                 f.method,
             ))
         };
-        let (errors, de, oc, dc, half_widths, method) = evaluate(FitOptions::default())
-            .with_context(|| format!("session {s}: sub-frame fit"))?;
+        let (errors, de, oc, dc, half_widths, method) =
+            evaluate(FitOptions::default()).map_err(|e| bench_err(s, "sub-frame fit", e))?;
         let (berrors, bde, _, _, _, _) = evaluate(FitOptions::default().use_blends(false))
-            .with_context(|| format!("session {s}: frame-level fit"))?;
+            .map_err(|e| bench_err(s, "frame-level fit", e))?;
         let line = format!(
             "session {s}: offset {:+.3} s drift {:+.1} ppm -> {method} ({blended} with a marker change of {} decoded Kinect frames, {} capture-system), median |error| {:.3} ms (frame-level {:.3}), drift error {:.2} ppm",
             offset_ns as f64 * 1e-9,
             drift_ppm,
             kinect_obs.len(),
             mvs_obs.len(),
-            quantile(&errors, 0.5) * 1e-6,
-            quantile(&berrors, 0.5) * 1e-6,
+            q(&errors, 0.5) * 1e-6,
+            q(&berrors, 0.5) * 1e-6,
             de
         );
-        progress.suspend(|| println!("{line}"));
+        progress(s + 1, opts.sessions, &line);
+        session_lines.push(line);
         results.push(SessionResult {
             errors_ns: errors,
             baseline_errors_ns: berrors,
@@ -281,54 +341,50 @@ pub fn run(args: Args) -> Result<()> {
             method,
             blended,
         });
-        progress.inc(1);
     }
-    progress.finish_and_clear();
-    print_summary(&args, &results, "all sessions");
-    let sub: Vec<&SessionResult> = results.iter().filter(|r| r.method == "sub-frame").collect();
+    let mut report = Report::new("bench align");
+    let sec = report.section("sessions");
+    for l in session_lines {
+        sec.text(l);
+    }
+    summary(&mut report, opts, &results, "all sessions");
+    let sub: Vec<SessionResult> = results
+        .iter()
+        .filter(|r| r.method == "sub-frame")
+        .cloned()
+        .collect();
     if !sub.is_empty() && sub.len() < results.len() {
-        let owned: Vec<SessionResult> = sub
-            .iter()
-            .map(|r| SessionResult {
-                errors_ns: r.errors_ns.clone(),
-                baseline_errors_ns: r.baseline_errors_ns.clone(),
-                drift_error_ppm: r.drift_error_ppm,
-                baseline_drift_error_ppm: r.baseline_drift_error_ppm,
-                offset_covered: r.offset_covered,
-                drift_covered: r.drift_covered,
-                half_widths: r.half_widths,
-                method: r.method.clone(),
-                blended: r.blended,
-            })
-            .collect();
-        print_summary(
-            &args,
-            &owned,
+        summary(
+            &mut report,
+            opts,
+            &sub,
             "sessions with blended Kinect frames (sub-frame fit)",
         );
     }
-    let fps = kinect_reads as f64 / read_seconds.max(1e-12);
-    println!(
-        "screen reading (JPEG luma decode + read, one core): {fps:.0} Kinect frames/s, target 1000 -> ratio {:.2}",
-        fps / 1000.0
-    );
-    println!(
-        "Kinect frames decoded: {kinect_decoded} of {kinect_total} ({:.1}%)",
-        100.0 * kinect_decoded as f64 / kinect_total.max(1) as f64
-    );
-    Ok(())
+    let reads_per_s = (read_seconds > 0.0).then(|| kinect_reads as f64 / read_seconds);
+    report
+        .section("screen reader")
+        .figure(
+            Figure::maybe(
+                "JPEG luma decode + read, one core",
+                reads_per_s,
+                "Kinect frames/s",
+                "no Kinect frame read",
+            )
+            .target(Target::AtLeast(1000.0)),
+        )
+        .figure(
+            Figure::new(
+                "Kinect frames decoded",
+                100.0 * kinect_decoded as f64 / kinect_total.max(1) as f64,
+                "%",
+            )
+            .note(format!("{kinect_decoded} of {kinect_total}")),
+        );
+    Ok(report)
 }
 
-fn quantile(v: &[f64], q: f64) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    if s.is_empty() {
-        return f64::NAN;
-    }
-    s[((s.len() - 1) as f64 * q).round() as usize]
-}
-
-fn print_summary(args: &Args, results: &[SessionResult], title: &str) {
+fn summary(report: &mut Report, opts: &AlignBenchOptions, results: &[SessionResult], title: &str) {
     let all: Vec<f64> = results
         .iter()
         .flat_map(|r| r.errors_ns.iter().copied())
@@ -342,71 +398,79 @@ fn print_summary(args: &Args, results: &[SessionResult], title: &str) {
     let n = results.len().max(1) as f64;
     let oc = results.iter().filter(|r| r.offset_covered).count() as f64 / n;
     let dc = results.iter().filter(|r| r.drift_covered).count() as f64 / n;
-    println!(
-        "\n{title}: {} sessions x {:.1} s, {:.0}% occluded/unreadable, {:.0}% misreads, {} Kinect frames",
-        results.len(),
-        args.seconds,
-        args.occluded_share * 100.0,
-        args.misread_share * 100.0,
-        all.len()
-    );
-    println!(
-        "{:<34} {:>14} {:>14} {:>10}",
-        "", "sub-frame", "frame-level", "target"
-    );
-    println!(
-        "{:<34} {:>14.3} {:>14.3} {:>10}",
-        "median |time error|, ms",
-        quantile(&all, 0.5) * 1e-6,
-        quantile(&base, 0.5) * 1e-6,
-        "<= 0.5"
-    );
-    println!(
-        "{:<34} {:>14.3} {:>14.3} {:>10}",
-        "p99 |time error|, ms",
-        quantile(&all, 0.99) * 1e-6,
-        quantile(&base, 0.99) * 1e-6,
-        "<= 2"
-    );
-    println!(
-        "{:<34} {:>14.3} {:>14.3} {:>10}",
-        "median |drift error|, ppm",
-        quantile(&drift, 0.5),
-        quantile(&bdrift, 0.5),
-        "<= 0.5"
-    );
-    println!(
-        "{:<34} {:>14.3} {:>14.3} {:>10}",
-        "max |drift error|, ppm",
-        quantile(&drift, 1.0),
-        quantile(&bdrift, 1.0),
-        ""
-    );
-    println!(
-        "{:<34} {:>13.0}% {:>14} {:>10}",
-        "95% interval covers offset",
-        oc * 100.0,
-        "",
-        ">= 95%"
-    );
     let hw_off: Vec<f64> = results.iter().map(|r| r.half_widths.0).collect();
     let hw_drift: Vec<f64> = results.iter().map(|r| r.half_widths.1).collect();
-    println!(
-        "{:<34} {:>14} {:>14} {:>10}",
-        "median 95% half-width",
-        format!(
-            "{:.3} ms, {:.2} ppm",
-            quantile(&hw_off, 0.5) * 1e-6,
-            quantile(&hw_drift, 0.5)
-        ),
-        "",
-        ""
-    );
-    println!(
-        "{:<34} {:>13.0}% {:>14} {:>10}",
-        "95% interval covers drift",
-        dc * 100.0,
-        "",
-        ">= 95%"
-    );
+    let ms = |v: &[f64], p: f64| quantile(v, p).map(|x| x * 1e-6);
+    let sec = report.section(format!(
+        "{title}: {} sessions x {:.1} s, {:.0}% occluded/unreadable, {:.0}% misreads, {} Kinect frames",
+        results.len(),
+        opts.seconds,
+        opts.occluded_share * 100.0,
+        opts.misread_share * 100.0,
+        all.len()
+    ));
+    sec.figure(
+        Figure::maybe(
+            "median |time error|, sub-frame",
+            ms(&all, 0.5),
+            "ms",
+            "no frames",
+        )
+        .target(Target::AtMost(0.5)),
+    )
+    .figure(Figure::maybe(
+        "median |time error|, frame-level baseline",
+        ms(&base, 0.5),
+        "ms",
+        "no frames",
+    ))
+    .figure(
+        Figure::maybe(
+            "p99 |time error|, sub-frame",
+            ms(&all, 0.99),
+            "ms",
+            "no frames",
+        )
+        .target(Target::AtMost(2.0)),
+    )
+    .figure(Figure::maybe(
+        "p99 |time error|, frame-level baseline",
+        ms(&base, 0.99),
+        "ms",
+        "no frames",
+    ))
+    .figure(
+        Figure::maybe(
+            "median |drift error|, sub-frame",
+            quantile(&drift, 0.5),
+            "ppm",
+            "no sessions",
+        )
+        .target(Target::AtMost(0.5)),
+    )
+    .figure(Figure::maybe(
+        "median |drift error|, frame-level baseline",
+        quantile(&bdrift, 0.5),
+        "ppm",
+        "no sessions",
+    ))
+    .figure(Figure::maybe(
+        "max |drift error|, sub-frame",
+        quantile(&drift, 1.0),
+        "ppm",
+        "no sessions",
+    ))
+    .figure(
+        Figure::new("95% interval covers offset", oc * 100.0, "%").target(Target::AtLeast(95.0)),
+    )
+    .figure(Figure::new("95% interval covers drift", dc * 100.0, "%").target(Target::AtLeast(95.0)))
+    .text(format!(
+        "median 95% half-width: {:.3} ms, {:.2} ppm",
+        q(&hw_off, 0.5) * 1e-6,
+        q(&hw_drift, 0.5)
+    ))
+    .text(format!(
+        "decoded Kinect frames whose exposure spans a marker change: {}",
+        results.iter().map(|r| r.blended).sum::<usize>()
+    ));
 }

@@ -1,0 +1,237 @@
+//! What every camera-running machine shares: rendering a frame of one of its cameras and
+//! publishing it with its calibration on the camera's catalogue topics.
+
+use super::DeviceContext;
+use crate::convert;
+use crate::document::SessionDocument;
+use crate::streams::DeviceKind;
+use crate::{RecorderError, Result};
+use flexrec_bus::SampleTimes;
+use flexrec_schemas::lab::CameraId;
+use flexrec_schemas::sensor_msgs::{CompressedImage, Image};
+use flexrec_schemas::std_msgs::Header;
+use flexrec_schemas::topics::{self, CameraTopics, ColorTopic};
+use flexrec_sim::camera::Camera;
+use flexrec_sim::clock::{FrameTiming, StreamKind};
+use flexrec_sim::render::LabRenderer;
+use flexrec_sim::{World, WorldState};
+
+/// How a machine stamps its frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Stamping {
+    /// Its own free-running clock only (the Kinect PC): `log_time` is the device time until
+    /// `flexrec align` rewrites it.
+    DeviceClock,
+    /// LTC-locked (the capture system): the mid-exposure LTC instant.
+    LtcLocked,
+    /// Its host clock mapped to LTC online (the robot PC).
+    LtcMapped,
+}
+
+/// The cameras of one machine with their renderer.
+pub(super) struct Cameras {
+    cameras: Vec<(Camera, CameraTopics)>,
+    renderer: LabRenderer,
+    stamping: Stamping,
+    device: DeviceKind,
+}
+
+impl std::fmt::Debug for Cameras {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Cameras")
+            .field("device", &self.device)
+            .field("cameras", &self.cameras.len())
+            .finish()
+    }
+}
+
+impl Cameras {
+    /// The cameras of `device` in the document's rig.
+    pub(super) fn new(
+        doc: &SessionDocument,
+        worlds: &[World],
+        device: DeviceKind,
+        stamping: Stamping,
+    ) -> Result<Self> {
+        let first = worlds.first().ok_or_else(|| RecorderError::Device {
+            device: device.to_string(),
+            reason: "the session has no sequence".into(),
+        })?;
+        // The renderer holds the whole rig, so every machine's frames carry the same noise
+        // whichever cameras it renders.
+        let renderer = LabRenderer::new(
+            doc.rig.clone(),
+            first.layout(),
+            first.template(),
+            doc.plan.render_config()?,
+        )?;
+        let cameras = doc
+            .cameras_of(device)
+            .into_iter()
+            .map(|c| {
+                let t = topics::camera(c.id);
+                (c, t)
+            })
+            .collect();
+        Ok(Self {
+            cameras,
+            renderer,
+            stamping,
+            device,
+        })
+    }
+
+    /// Every published frame of every camera: `(LTC instant the frame is complete, world,
+    /// camera slot, frame index)`.
+    pub(super) fn schedule(
+        &self,
+        doc: &SessionDocument,
+        worlds: &[World],
+    ) -> Result<Vec<(i64, usize, usize, u64)>> {
+        let mut out = Vec::new();
+        for (w, world) in worlds.iter().enumerate() {
+            for (c, (cam, _)) in self.cameras.iter().enumerate() {
+                let step = doc.plan.frame_step(world, cam).max(1) as usize;
+                for index in (0..world.frame_count(cam.id)).step_by(step) {
+                    let t = world.frame_timing(cam.id, StreamKind::Color, index)?;
+                    out.push((t.exposure_end_ltc_ns, w, c, index));
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// The camera in slot `c`.
+    pub(super) fn id(&self, c: usize) -> CameraId {
+        self.cameras[c].0.id
+    }
+
+    fn stamp(&self, timing: &FrameTiming, ctx: &DeviceContext<'_>) -> (i64, SampleTimes) {
+        let device_ns = timing.device_timestamp_ns;
+        match self.stamping {
+            Stamping::DeviceClock => (device_ns, SampleTimes::device(device_ns)),
+            Stamping::LtcLocked => (
+                timing.mid_exposure_ltc_ns,
+                SampleTimes::device(device_ns).with_log_time(timing.mid_exposure_ltc_ns),
+            ),
+            Stamping::LtcMapped => {
+                let log = ctx.to_ltc_ns(device_ns);
+                (log, SampleTimes::device(device_ns).with_log_time(log))
+            }
+        }
+    }
+
+    /// Renders and publishes frame `index` of the camera in slot `c` (colour, its calibration,
+    /// and depth with its calibration where the camera has depth); returns the colour timing and
+    /// the world at mid-exposure.
+    pub(super) fn publish_frame(
+        &mut self,
+        world: &World,
+        c: usize,
+        index: u64,
+        ctx: &mut DeviceContext<'_>,
+    ) -> Result<(FrameTiming, WorldState)> {
+        let (cam, t) = &self.cameras[c];
+        let (cam, t) = (cam.clone(), t.clone());
+        let id = cam.id;
+        let timing = world.frame_timing(id, StreamKind::Color, index)?;
+        let state = world.state_at(timing.mid_exposure_ltc_ns);
+        let (stamp, times) = self.stamp(&timing, ctx);
+        let frame_name = id.color_frame();
+        let frame = self.renderer.render_stream(
+            id,
+            StreamKind::Color,
+            &state,
+            timing.exposure_start_ltc_ns,
+            timing.exposure_end_ltc_ns,
+        )?;
+        let color = frame.color.ok_or_else(|| RecorderError::Device {
+            device: self.device.to_string(),
+            reason: format!("{id} rendered no colour"),
+        })?;
+        let (w, h) = (color.intrinsics.width, color.intrinsics.height);
+        let header = Header::new(stamp, frame_name.clone());
+        match &t.color {
+            ColorTopic::Raw(topic) => ctx.publish(
+                topic,
+                times,
+                &Image {
+                    header,
+                    height: h,
+                    width: w,
+                    encoding: "rgb8".into(),
+                    is_bigendian: 0,
+                    step: w * 3,
+                    data: color.rgb8.to_vec(),
+                },
+            )?,
+            ColorTopic::Jpeg(topic) => {
+                let mut jpeg = Vec::with_capacity(color.rgb8.len() / 8);
+                flexrec_sim::camera::encode_onboard_jpeg(color.rgb8, w, h, &mut jpeg).map_err(
+                    |e| RecorderError::Jpeg {
+                        topic: topic.name().to_string(),
+                        reason: e.to_string(),
+                    },
+                )?;
+                ctx.publish(
+                    topic,
+                    times,
+                    &CompressedImage {
+                        header,
+                        format: "jpeg".into(),
+                        data: jpeg,
+                    },
+                )?;
+            }
+        }
+        ctx.publish(
+            &t.color_info,
+            times,
+            &convert::camera_info(&cam.color_camera_info(), stamp, &frame_name),
+        )?;
+        if let (Some(depth_info), Some(depth_topic), Some(depth_info_topic)) =
+            (cam.depth_camera_info(), &t.depth, &t.depth_info)
+        {
+            // Depth has its own exposure (the Kinect's is delayed after colour) and stamp.
+            let dt = world.frame_timing(id, StreamKind::Depth, index)?;
+            let depth_state = world.state_at(dt.mid_exposure_ltc_ns);
+            let (dstamp, dtimes) = self.stamp(&dt, ctx);
+            let frame = self.renderer.render_stream(
+                id,
+                StreamKind::Depth,
+                &depth_state,
+                dt.exposure_start_ltc_ns,
+                dt.exposure_end_ltc_ns,
+            )?;
+            let depth = frame.depth.ok_or_else(|| RecorderError::Device {
+                device: self.device.to_string(),
+                reason: format!("{id} rendered no depth"),
+            })?;
+            let depth_frame = id.depth_frame();
+            let (dw, dh) = (depth_info.width, depth_info.height);
+            let mut data = Vec::with_capacity(depth.depth_mm.len() * 2);
+            for d in depth.depth_mm {
+                data.extend_from_slice(&d.to_le_bytes());
+            }
+            ctx.publish(
+                depth_topic,
+                dtimes,
+                &Image {
+                    header: Header::new(dstamp, depth_frame.clone()),
+                    height: dh,
+                    width: dw,
+                    encoding: "16UC1".into(),
+                    is_bigendian: 0,
+                    step: dw * 2,
+                    data,
+                },
+            )?;
+            ctx.publish(
+                depth_info_topic,
+                dtimes,
+                &convert::camera_info(&depth_info, dstamp, &depth_frame),
+            )?;
+        }
+        Ok((timing, state))
+    }
+}

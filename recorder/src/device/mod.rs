@@ -1,0 +1,272 @@
+//! The device stand-ins: one [`Device`] per lab machine (each owns its schedule and what it
+//! publishes), run by one generic loop ([`run_device`]) that creates the publishers, waits for
+//! the writer, paces the events to wall-clock time, handles a stop, and decodes the sync box's
+//! LTC for the machines that read it.
+
+mod camera;
+mod machines;
+
+pub use machines::{KinectPc, LtcReader, Mvs, RobotPc};
+
+use crate::document::SessionDocument;
+use crate::streams::DeviceKind;
+use crate::{RecorderError, Result};
+use flexrec_base::LinearClock;
+use flexrec_bus::{BusDomain, IoxPublisher, IoxTransport, Publisher, SampleTimes, Transport};
+use flexrec_schemas::topics::TopicDef;
+use flexrec_schemas::{RosMessage, cdr};
+use flexrec_sync::ClockMapping;
+use flexrec_sync::ltc::TimecodeSample;
+use flexrec_sync::sim::LtcSource;
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+/// Pause after the writer subscribed and before exiting, so no sample is sent before the writer
+/// attached or dropped before it drained.
+const LINGER: Duration = Duration::from_millis(250);
+/// LTC audio decoded before the session starts, so the clock mapping holds from the first sample.
+const LTC_PREROLL_NS: i64 = 2_000_000_000;
+
+/// One lab machine: what it publishes, and when.
+pub trait Device {
+    /// What happens on the machine at one instant (ordered, so simultaneous events keep a fixed
+    /// order).
+    type Event: Copy + Ord;
+
+    /// Which machine this is.
+    fn kind(&self) -> DeviceKind;
+
+    /// Every event of the session on this machine with its LTC instant, ns (any order).
+    fn schedule(&self) -> Result<Vec<(i64, Self::Event)>>;
+
+    /// The host clock of a machine that decodes the sync box's LTC (against LTC), or `None`.
+    fn ltc_host_clock(&self) -> Option<LinearClock> {
+        None
+    }
+
+    /// Publishes what happens at `event`.
+    fn handle(&mut self, event: Self::Event, ctx: &mut DeviceContext<'_>) -> Result<()>;
+}
+
+/// What a device sees while it handles an event: its publishers and the LTC mapping.
+#[derive(Debug)]
+pub struct DeviceContext<'a> {
+    publishers: &'a mut Publishers,
+    ltc: Option<&'a LtcSource>,
+    decoded: Vec<TimecodeSample>,
+}
+
+impl DeviceContext<'_> {
+    /// Publishes `msg` on `topic` (one of the device's streams), serialised straight into a
+    /// loaned shared-memory sample.
+    pub fn publish<M: RosMessage>(
+        &mut self,
+        topic: &TopicDef<M>,
+        times: SampleTimes,
+        msg: &M,
+    ) -> Result<()> {
+        self.publishers.publish(topic.name(), times, msg)
+    }
+
+    /// The LTC time of a host clock reading from the online mapping, where the machine reads
+    /// LTC and the mapping holds; `host_ns` otherwise.
+    pub fn to_ltc_ns(&self, host_ns: i64) -> i64 {
+        self.ltc
+            .and_then(|s| s.mapping().to_ltc_ns(host_ns))
+            .unwrap_or(host_ns)
+    }
+
+    /// The timecode frames decoded since the previous event.
+    pub fn take_decoded(&mut self) -> Vec<TimecodeSample> {
+        std::mem::take(&mut self.decoded)
+    }
+}
+
+/// Options of one device process.
+#[derive(Debug, Clone)]
+pub struct DeviceOptions {
+    kind: DeviceKind,
+    document: SessionDocument,
+    domain: String,
+    wall_start_unix_ns: Option<i64>,
+    realtime: bool,
+    connect_timeout: Duration,
+}
+
+impl DeviceOptions {
+    /// Device `kind` of the session `document`, on bus domain `domain`.
+    pub fn new(kind: DeviceKind, document: SessionDocument, domain: impl Into<String>) -> Self {
+        Self {
+            kind,
+            document,
+            domain: domain.into(),
+            wall_start_unix_ns: None,
+            realtime: true,
+            connect_timeout: Duration::from_secs(60),
+        }
+    }
+    /// Wall-clock instant (ns since the Unix epoch) that corresponds to the plan's LTC start, so
+    /// all devices run in step. Default: when the device starts streaming.
+    pub fn wall_start_unix_ns(mut self, ns: i64) -> Self {
+        self.wall_start_unix_ns = Some(ns);
+        self
+    }
+    /// Whether to pace the streams to wall-clock time (false: as fast as possible). Default: true.
+    pub fn realtime(mut self, realtime: bool) -> Self {
+        self.realtime = realtime;
+        self
+    }
+    /// How long to wait for the writer to subscribe before streaming. Default: 60 s.
+    pub fn connect_timeout(mut self, timeout: Duration) -> Self {
+        self.connect_timeout = timeout;
+        self
+    }
+}
+
+/// What a device did.
+#[derive(Debug, Clone, Default)]
+pub struct DeviceReport {
+    /// Samples published per topic.
+    pub published: HashMap<String, u64>,
+    /// Largest lag behind wall-clock pacing, seconds.
+    pub max_lag_s: f64,
+    /// Whether the run was stopped early.
+    pub interrupted: bool,
+}
+
+/// The bus publishers of one device, by topic.
+#[derive(Debug)]
+pub struct Publishers {
+    by_topic: HashMap<String, IoxPublisher>,
+    published: HashMap<String, u64>,
+}
+
+impl Publishers {
+    fn publish<M: RosMessage>(&mut self, topic: &str, times: SampleTimes, msg: &M) -> Result<()> {
+        let Some(publisher) = self.by_topic.get_mut(topic) else {
+            return Err(RecorderError::Device {
+                device: "bus".into(),
+                reason: format!("no publisher for {topic}: it is not one of this device's streams"),
+            });
+        };
+        let len = cdr::encoded_len(msg)?;
+        publisher.publish_with(len, times, |buf| {
+            let mut cursor = std::io::Cursor::new(buf);
+            // The length was measured just above, so the encoding fits.
+            let _ = cdr::encode_into(msg, &mut cursor);
+        })?;
+        *self.published.entry(topic.to_string()).or_default() += 1;
+        Ok(())
+    }
+}
+
+fn unix_now_ns() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
+}
+
+/// Runs device `opts.kind` of the session until its streams end or `stop` is set.
+pub fn run_device(opts: &DeviceOptions, stop: &AtomicBool) -> Result<DeviceReport> {
+    let doc = &opts.document;
+    let worlds = doc.worlds()?;
+    match opts.kind {
+        DeviceKind::RobotPc => run_loop(RobotPc::new(doc, worlds)?, opts, stop),
+        DeviceKind::KinectPc => run_loop(KinectPc::new(doc, worlds)?, opts, stop),
+        DeviceKind::LtcReader => run_loop(LtcReader::new(doc, &worlds), opts, stop),
+        DeviceKind::Mvs => run_loop(Mvs::new(doc, worlds)?, opts, stop),
+    }
+}
+
+/// The generic device loop: publishers, the writer handshake, pacing, stop handling and LTC.
+fn run_loop<D: Device>(
+    mut device: D,
+    opts: &DeviceOptions,
+    stop: &AtomicBool,
+) -> Result<DeviceReport> {
+    let doc = &opts.document;
+    let kind = device.kind();
+    let domain = BusDomain::new(&opts.domain)?;
+    let transport = IoxTransport::new(&domain, kind.as_str())?;
+    let mut publishers = Publishers {
+        by_topic: HashMap::new(),
+        published: HashMap::new(),
+    };
+    for s in doc.streams_of(kind) {
+        publishers
+            .by_topic
+            .insert(s.topic.clone(), transport.publisher(&s.bus_topic()?)?);
+    }
+    // Wait for the writer before streaming, so nothing is sent into the void.
+    let deadline = Instant::now() + opts.connect_timeout;
+    while publishers.by_topic.values().any(|p| p.receivers() == 0) {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(DeviceReport {
+                interrupted: true,
+                ..Default::default()
+            });
+        }
+        if Instant::now() > deadline {
+            return Err(RecorderError::Device {
+                device: kind.to_string(),
+                reason: format!("no writer subscribed within {:?}", opts.connect_timeout),
+            });
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // The writer attaches to a new publisher on its next drain: give it that moment.
+    std::thread::sleep(LINGER);
+
+    let session_start = doc.plan.ltc_start_ns();
+    let mut events = device.schedule()?;
+    events.retain(|(t, _)| *t < doc.end_ltc_ns);
+    events.sort();
+
+    let mut ltc = match device.ltc_host_clock() {
+        Some(host_clock) => {
+            let mut source = LtcSource::new(
+                session_start - LTC_PREROLL_NS,
+                host_clock,
+                &doc.plan.ltc_source_options(),
+            )?;
+            source.advance_to(session_start);
+            Some(source)
+        }
+        None => None,
+    };
+
+    let wall_start = opts.wall_start_unix_ns.unwrap_or_else(unix_now_ns);
+    let mut report = DeviceReport::default();
+    for (t, event) in events {
+        if stop.load(Ordering::Relaxed) {
+            report.interrupted = true;
+            break;
+        }
+        if opts.realtime {
+            let due = wall_start + (t - session_start);
+            let now = unix_now_ns();
+            if due > now {
+                std::thread::sleep(Duration::from_nanos((due - now) as u64));
+            } else {
+                report.max_lag_s = report.max_lag_s.max((now - due) as f64 * 1e-9);
+            }
+        }
+        let decoded = match ltc.as_mut() {
+            Some(source) => source.advance_to(t),
+            None => Vec::new(),
+        };
+        let mut ctx = DeviceContext {
+            publishers: &mut publishers,
+            ltc: ltc.as_ref(),
+            decoded,
+        };
+        device.handle(event, &mut ctx)?;
+    }
+    // Samples live in this process's shared memory until the writer has taken them: stay until
+    // it has drained (it wakes on every sample and drains at least every 50 ms).
+    std::thread::sleep(LINGER * 4);
+    report.published = publishers.published;
+    Ok(report)
+}

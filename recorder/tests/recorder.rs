@@ -1,0 +1,173 @@
+//! The writer end to end: samples published on the bus (in this process, as a device would)
+//! land in the file with their sequence numbers, times and payloads; the file carries the session
+//! document, its hash, the calibration and the static transforms; the writer's counters add up.
+
+use flexrec_bus::{BusDomain, IoxTransport, Publisher, SampleTimes, Transport};
+use flexrec_integration::Harness;
+use flexrec_recorder::bench::bench_document;
+use flexrec_recorder::document::{DOCUMENT_ATTACHMENT, SessionDocument};
+use flexrec_recorder::session::record_options;
+use flexrec_recorder::writer::record;
+use flexrec_schemas::flexrec_msgs::{Contact, StreamStatus};
+use flexrec_schemas::geometry_msgs::{Wrench, WrenchStamped};
+use flexrec_schemas::mcap_io::{
+    FileEvent, McapReader, ReadFilter, SESSION_METADATA, STREAM_STATUS_METADATA,
+};
+use flexrec_schemas::std_msgs::Header;
+use flexrec_schemas::tf2_msgs::TFMessage;
+use flexrec_schemas::{cdr, topics};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+const SAMPLES: u64 = 300;
+
+fn wrench(i: u64) -> WrenchStamped {
+    let mut w = Wrench::default();
+    w.force.z = i as f64 * 0.01;
+    WrenchStamped {
+        header: Header::new(1_000 + i as i64, "world"),
+        wrench: w,
+    }
+}
+
+fn contact(i: u64) -> Contact {
+    Contact {
+        header: Header::new(1_000 + i as i64, "world"),
+        in_contact: i.is_multiple_of(2),
+        normal_force_n: i as f64,
+        ..Contact::default()
+    }
+}
+
+#[test]
+fn published_samples_land_in_the_file_with_their_sequence_times_and_the_document() {
+    let h = Harness::new("writer_round_trip");
+    let (doc, worlds) = bench_document(Some(1.0), 0).expect("the bench document resolves");
+    let domain = format!("flexrec_wtest_{}", std::process::id());
+    let out = h.path("rec.mcap");
+    let finished = Arc::new(AtomicBool::new(false));
+    let options = record_options(&doc, &worlds, &out, &domain)
+        .sources_finished(finished.clone())
+        .join_timeout(Duration::from_secs(20));
+    let stop = AtomicBool::new(false);
+    let t0 = doc.plan.ltc_start_ns();
+    let report = std::thread::scope(|s| {
+        let writer = std::thread::Builder::new()
+            .name("writer".into())
+            .spawn_scoped(s, || record(options, &stop, |_| {}))
+            .expect("writer thread");
+        // A device: two of the robot PC's streams, published as it publishes them.
+        let bus = IoxTransport::new(&BusDomain::new(&domain).expect("domain"), "robot-pc")
+            .expect("transport");
+        let spec = |name: &str| {
+            doc.streams
+                .iter()
+                .find(|st| st.topic == name)
+                .expect("a stream of the document")
+                .bus_topic()
+                .expect("a valid topic")
+        };
+        let mut wrenches = bus
+            .publisher(&spec(topics::robot::WRENCH.name()))
+            .expect("publisher");
+        let mut contacts = bus
+            .publisher(&spec(topics::robot::CONTACT.name()))
+            .expect("publisher");
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while wrenches.receivers() == 0 || contacts.receivers() == 0 {
+            assert!(Instant::now() < deadline, "the writer never subscribed");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        std::thread::sleep(Duration::from_millis(250));
+        for i in 0..SAMPLES {
+            let times =
+                SampleTimes::device(5_000 + i as i64).with_log_time(t0 + i as i64 * 8_333_333);
+            wrenches
+                .publish_bytes(&cdr::encode(&wrench(i)).expect("encode"), times)
+                .expect("publish");
+            contacts
+                .publish_bytes(&cdr::encode(&contact(i)).expect("encode"), times)
+                .expect("publish");
+        }
+        std::thread::sleep(Duration::from_millis(300));
+        drop((wrenches, contacts));
+        finished.store(true, Ordering::Relaxed);
+        writer.join().expect("writer thread")
+    })
+    .expect("the writer finishes");
+    h.note(format!("report: {:?}", report.stats.streams));
+    assert!(!report.interrupted);
+
+    let reader = McapReader::open(&out).expect("the file opens");
+    // Every sample, in order, with its sequence number, log and publish time and payload.
+    for topic in [topics::robot::WRENCH.name(), topics::robot::CONTACT.name()] {
+        let msgs: Vec<_> = reader
+            .messages(ReadFilter::new().topics([topic]))
+            .expect("read")
+            .collect::<Result<_, _>>()
+            .expect("every record reads");
+        assert_eq!(msgs.len() as u64, SAMPLES, "{topic}");
+        for (i, m) in msgs.iter().enumerate() {
+            let i = i as u64;
+            assert_eq!(u64::from(m.sequence), i, "{topic}");
+            assert_eq!(m.log_time_ns, (t0 + i as i64 * 8_333_333) as u64, "{topic}");
+            assert_eq!(m.publish_time_ns, 5_000 + i, "{topic}");
+            if topic == topics::robot::WRENCH.name() {
+                assert_eq!(m.decode::<WrenchStamped>().expect("decodes"), wrench(i));
+            } else {
+                assert_eq!(m.decode::<Contact>().expect("decodes"), contact(i));
+            }
+        }
+    }
+    // The writer's own records: per-second status, static transforms, metadata, attachments.
+    let statuses: Vec<StreamStatus> = reader
+        .messages(ReadFilter::new().topics([topics::STREAM_STATUS.name()]))
+        .expect("read")
+        .map(|m| m.expect("reads").decode().expect("decodes"))
+        .collect();
+    assert!(!statuses.is_empty(), "no /flexrec/stream_status message");
+    let tf: Vec<TFMessage> = reader
+        .messages(ReadFilter::new().topics([topics::TF_STATIC.name()]))
+        .expect("read")
+        .map(|m| m.expect("reads").decode().expect("decodes"))
+        .collect();
+    assert_eq!(tf, vec![doc.static_transforms.clone()]);
+    let mut metadata: BTreeMap<String, BTreeMap<String, String>> = BTreeMap::new();
+    let mut attachments = BTreeMap::new();
+    for event in reader.events().expect("events") {
+        match event.expect("reads") {
+            FileEvent::Metadata { name, values } => {
+                metadata.insert(name, values);
+            }
+            FileEvent::Attachment(a) => {
+                attachments.insert(a.name.clone(), a.data);
+            }
+            _ => {}
+        }
+    }
+    let session = &metadata[SESSION_METADATA];
+    assert_eq!(session["config_hash"], doc.config_hash());
+    assert_eq!(session["object"], "sponge");
+    let attached = SessionDocument::from_json(&attachments[DOCUMENT_ATTACHMENT], "the attachment")
+        .expect("the attached document parses");
+    assert_eq!(attached, doc);
+    assert_eq!(attached.config_hash(), session["config_hash"]);
+    let calibration: serde_json::Value =
+        serde_json::from_slice(&attachments["calibration.json"]).expect("calibration JSON");
+    assert_eq!(calibration, doc.calibration);
+    assert!(attachments.contains_key("template_sponge.obj"));
+    // The final counters: what was published was received, nothing lost.
+    let status = &metadata[STREAM_STATUS_METADATA];
+    h.note(format!("{STREAM_STATUS_METADATA}: {status:?}"));
+    for topic in [topics::robot::WRENCH.name(), topics::robot::CONTACT.name()] {
+        let line = &status[topic];
+        assert!(
+            line.contains(&format!("published={SAMPLES}"))
+                && line.contains(&format!("received={SAMPLES}"))
+                && line.contains("gaps=0"),
+            "{topic}: {line}"
+        );
+    }
+}

@@ -1,0 +1,303 @@
+//! `flexrec bench replay`: replay-to-`.rrd` speed as a multiple of real time with each
+//! compression mode, the CPU per thread role, the one-core run and the scaling, and `play`'s
+//! timing error against the recorded timing.
+
+use crate::inspect::{InspectOptions, RerunTarget};
+use crate::play::{self, PlayOptions};
+use crate::rrd_sink::RrdCompression;
+use crate::{Replay, ReplayError, ReplaySummary, Result, thread_cpu};
+use flexrec_base::bench::{Figure, Report, Target};
+use flexrec_base::cpu::process_cpu_s;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+/// Target: replay to .rrd at least this many times faster than real time.
+const REPLAY_TARGET_X: f64 = 5.0;
+/// Target: 99th percentile of the play timing error, µs.
+const PLAY_P99_TARGET_US: f64 = 1000.0;
+
+/// Options of [`replay_bench`].
+#[derive(Debug, Clone)]
+pub struct ReplayBenchOptions {
+    play_seconds: f64,
+    work_dir: Option<PathBuf>,
+}
+
+impl Default for ReplayBenchOptions {
+    fn default() -> Self {
+        Self {
+            play_seconds: 3.0,
+            work_dir: None,
+        }
+    }
+}
+
+impl ReplayBenchOptions {
+    /// The defaults below.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Seconds of the file to play in the timing benchmark (from its start). Default: 3.
+    pub fn play_seconds(mut self, s: f64) -> Self {
+        self.play_seconds = s;
+        self
+    }
+    /// Directory for the `.rrd` files. Default: a temporary directory, removed after.
+    pub fn work_dir(mut self, dir: Option<PathBuf>) -> Self {
+        self.work_dir = dir;
+        self
+    }
+}
+
+/// The replay every run of the bench makes: the default inspection plus the stiffness plugin.
+fn replay_once(input: &Path, rrd: &Path, mode: RrdCompression) -> Result<ReplaySummary> {
+    let stream = RerunTarget::Rrd {
+        path: rrd.to_path_buf(),
+        compression: mode,
+        encode_threads: None,
+    }
+    .open("flexrec")?;
+    Replay::new(input)
+        .rerun(stream, InspectOptions::new())
+        .plugin(crate::builtin_plugin("stiffness")?)
+        .run(&mut |_| {})
+}
+
+/// Runs `flexrec bench replay` on the recording `input`.
+pub fn replay_bench(input: &Path, opts: &ReplayBenchOptions) -> Result<Report> {
+    let (work, remove) = match &opts.work_dir {
+        Some(d) => (d.clone(), false),
+        None => (
+            std::env::temp_dir().join(format!("flexrec-bench-replay-{}", std::process::id())),
+            true,
+        ),
+    };
+    std::fs::create_dir_all(&work).map_err(|e| ReplayError::Io {
+        path: work.clone(),
+        source: e,
+    })?;
+    let result = bench(input, opts, &work);
+    if remove {
+        let _ = std::fs::remove_dir_all(&work);
+    }
+    result
+}
+
+fn bench(input: &Path, opts: &ReplayBenchOptions, work: &Path) -> Result<Report> {
+    let io = |e: std::io::Error| ReplayError::Io {
+        path: input.to_path_buf(),
+        source: e,
+    };
+    let bytes = std::fs::metadata(input).map_err(io)?.len();
+    // Every run reads the input from the page cache: read it once before the first.
+    {
+        use std::io::Read as _;
+        let mut f = std::fs::File::open(input).map_err(io)?;
+        let mut buf = vec![0u8; 8 << 20];
+        while f.read(&mut buf).map_err(io)? > 0 {}
+    }
+    let rrd = work.join("bench.rrd");
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let mut report = Report::new("bench replay");
+    let (mut session_s_default, mut default_wall_s) = (0.0, f64::NAN);
+    for (mode, label) in [
+        (RrdCompression::Auto, "--rrd-compression auto (default)"),
+        (
+            RrdCompression::Lz4,
+            "--rrd-compression lz4 (every message, as the SDK's file sink)",
+        ),
+        (RrdCompression::Off, "--rrd-compression off"),
+    ] {
+        let _ = std::fs::remove_file(&rrd);
+        let _ = thread_cpu::take_finished();
+        let cpu_before = process_cpu_s();
+        let main_before = thread_cpu::current_thread_cpu_s();
+        let started = Instant::now();
+        let summary = replay_once(input, &rrd, mode)?;
+        let wall_s = started.elapsed().as_secs_f64();
+        let main_s = thread_cpu::current_thread_cpu_s()
+            .zip(main_before)
+            .map(|(after, before)| after - before);
+        let threads = thread_cpu::take_finished();
+        let cpu_s = process_cpu_s()
+            .zip(cpu_before)
+            .map(|(after, before)| after - before);
+        let session_s = summary.session_duration_s();
+        let rrd_bytes = std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0);
+        let speed = session_s / wall_s;
+        if mode == RrdCompression::Auto {
+            session_s_default = session_s;
+            default_wall_s = wall_s;
+            report.section("input").text(format!(
+                "{}, {:.1} MiB, {} messages, session {:.3} s, {cores} cores",
+                input.display(),
+                bytes as f64 / 1048576.0,
+                summary.messages,
+                session_s
+            ));
+        }
+        let sec = report.section(format!("replay to .rrd, {label}"));
+        let mut fig = Figure::new("speed", speed, "x real time").note(format!(
+            "{wall_s:.3} s wall, {:.0} MiB/s in, .rrd {:.1} MiB",
+            bytes as f64 / 1048576.0 / wall_s,
+            rrd_bytes as f64 / 1048576.0
+        ));
+        if mode == RrdCompression::Auto {
+            fig = fig.target(Target::AtLeast(REPLAY_TARGET_X));
+        }
+        sec.figure(fig);
+        sec.figure(
+            Figure::maybe(
+                "CPU per session second",
+                cpu_s.map(|c| c / session_s),
+                "s",
+                "no /proc CPU time on this system",
+            )
+            .note(match cpu_s {
+                Some(c) => format!("{c:.2} s CPU, {:.2} of {cores} cores busy", c / wall_s),
+                None => String::new(),
+            }),
+        );
+        if let (Some(total), Some(main_s)) = (cpu_s, main_s) {
+            // Per thread role: pools summed; the busiest single thread bounds the speed on any
+            // number of cores.
+            let mut roles: Vec<(String, usize, f64, f64)> =
+                vec![("main".into(), 1, main_s, main_s)];
+            for (name, s) in &threads {
+                let role = name
+                    .trim_end_matches(|c: char| c.is_ascii_digit())
+                    .trim_end_matches('-');
+                match roles.iter_mut().find(|r| r.0 == role) {
+                    Some(r) => {
+                        r.1 += 1;
+                        r.2 += s;
+                        r.3 = r.3.max(*s);
+                    }
+                    None => roles.push((role.to_string(), 1, *s, *s)),
+                }
+            }
+            let tracked: f64 = roles.iter().map(|r| r.2).sum();
+            let listed: Vec<String> = roles
+                .iter()
+                .map(|(role, n, sum, _)| {
+                    if *n > 1 {
+                        format!("{role} x{n} {sum:.2}")
+                    } else {
+                        format!("{role} {sum:.2}")
+                    }
+                })
+                .collect();
+            sec.text(format!(
+                "threads, CPU s: {}, other (rerun's batcher, exited helpers) {:.2}",
+                listed.join(", "),
+                (total - tracked).max(0.0)
+            ));
+            if let Some((role, _, _, max)) = roles
+                .iter()
+                .filter(|r| r.1 == 1)
+                .max_by(|a, b| a.3.total_cmp(&b.3))
+            {
+                sec.text(format!(
+                    "busiest single thread: {role} {max:.2} s, so at most {:.1}x on any number of cores",
+                    session_s / max.max(1e-3)
+                ));
+            }
+            if mode == RrdCompression::Auto {
+                // What the target needs of this machine: the CPU time spread over every core.
+                sec.text(format!(
+                    "{REPLAY_TARGET_X}x needs {:.1} cores fully busy at this CPU cost per session second",
+                    REPLAY_TARGET_X * total / session_s
+                ));
+            }
+        }
+    }
+
+    // Scaling: the default run again on one core (the replay's threads inherit the affinity of
+    // the thread that starts them).
+    if cores >= 2 {
+        let _ = std::fs::remove_file(&rrd);
+        let pinned = std::thread::Builder::new()
+            .name("bench-one-core".into())
+            .spawn({
+                let (input, rrd) = (input.to_path_buf(), rrd.clone());
+                move || -> Option<Result<f64>> {
+                    let core = core_affinity::get_core_ids()?.into_iter().next()?;
+                    if !core_affinity::set_for_current(core) {
+                        return None;
+                    }
+                    let started = Instant::now();
+                    Some(
+                        replay_once(&input, &rrd, RrdCompression::Auto)
+                            .map(|_| started.elapsed().as_secs_f64()),
+                    )
+                }
+            })
+            .map_err(|e| ReplayError::Io {
+                path: rrd.clone(),
+                source: e,
+            })?
+            .join()
+            .ok()
+            .flatten()
+            .transpose()?;
+        let sec = report.section("the default run on one core");
+        sec.figure(Figure::maybe(
+            "speed",
+            pinned.map(|s| session_s_default / s),
+            "x real time",
+            "could not pin to one core",
+        ));
+        if let Some(s) = pinned {
+            sec.text(format!(
+                "{s:.3} s wall; {cores} cores make it {:.2}x faster",
+                s / default_wall_s
+            ));
+        }
+    }
+
+    // Play timing.
+    let domain = format!("flexrec_bench_play_{}", std::process::id());
+    let end = play::parse_bound(&opts.play_seconds.to_string(), first_log_time(input)?, 30.0)?;
+    let options = PlayOptions::new().end_ns(end);
+    let stop = AtomicBool::new(false);
+    let played = play::play(input, &domain, &options, &stop, &mut |_, _| {})?;
+    let p50 = played.timing_error_quantile_us(0.5);
+    let max = played.timing_error_quantile_us(1.0);
+    report
+        .section(format!(
+            "play onto the bus ({} samples, first {} s, rate 1)",
+            played.published, opts.play_seconds
+        ))
+        .figure(
+            Figure::maybe(
+                "timing error |actual - recorded| p99",
+                played.timing_error_quantile_us(0.99),
+                "us",
+                "nothing played",
+            )
+            .target(Target::AtMost(PLAY_P99_TARGET_US))
+            .note(format!(
+                "p50 {:.0} us, max {:.0} us",
+                p50.unwrap_or(f64::NAN),
+                max.unwrap_or(f64::NAN)
+            )),
+        );
+    Ok(report)
+}
+
+fn first_log_time(path: &Path) -> Result<u64> {
+    let reader = flexrec_schemas::mcap_io::McapReader::open(path)?;
+    match reader
+        .messages(flexrec_schemas::mcap_io::ReadFilter::new())?
+        .next()
+    {
+        Some(m) => Ok(m?.log_time_ns),
+        None => Err(ReplayError::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::other("no messages"),
+        }),
+    }
+}
