@@ -2,5 +2,8 @@
 //! the reconstruction model that runs as a replay plugin.
 
 mod error;
+pub mod mesh;
+pub mod sampling;
+pub mod spatial;
 
 pub use error::{ReconError, Result};
