@@ -294,7 +294,10 @@ mod tests {
     fn box_area_volume_and_unit_cube() {
         let m = unit_box([1.0, 2.0, 3.0], [3.0, 3.0, 7.0]);
         let (area, volume) = (m.surface_area(), m.volume());
-        assert!((area - 2.0 * (2.0 + 8.0 + 4.0)).abs() < 1e-12, "area {area}");
+        assert!(
+            (area - 2.0 * (2.0 + 8.0 + 4.0)).abs() < 1e-12,
+            "area {area}"
+        );
         assert!((volume - 8.0).abs() < 1e-12, "volume {volume}");
         let u = UnitCube::from_mesh(&m).unwrap();
         assert_eq!(u.scale, 4.0);
@@ -311,7 +314,9 @@ mod tests {
         let ok = unit_box([0.0; 3], [1.0; 3]);
         let (mut v, mut t) = ok.clone().into_parts();
         t[3] = [0, 1, 8];
-        let e = Mesh::new(v.clone(), t, "prediction").unwrap_err().to_string();
+        let e = Mesh::new(v.clone(), t, "prediction")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("prediction") && e.contains("triangle 3"), "{e}");
         v[5].y = f64::NAN;
         let e = Mesh::new(v, ok.triangles().to_vec(), "ground truth")

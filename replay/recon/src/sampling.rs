@@ -154,7 +154,10 @@ mod tests {
         let big = s.faces().iter().filter(|&&f| f == 2).count() as f64 / s.len() as f64;
         assert!(s.faces().iter().all(|&f| f != 1), "zero-area face drawn");
         // 3/4 of the area; binomial sd ≈ 0.002.
-        assert!((big - 0.75).abs() < 0.01, "share of the large triangle {big}");
+        assert!(
+            (big - 0.75).abs() < 0.01,
+            "share of the large triangle {big}"
+        );
         // Uniform inside the small triangle: mean at its centroid (2/3, 1/3).
         let small: Vec<_> = s
             .points()
@@ -164,12 +167,21 @@ mod tests {
             .map(|(p, _)| *p)
             .collect();
         let mean = small.iter().fold(Point3::origin(), |a, p| a + p.coords) / small.len() as f64;
-        assert!((mean - Point3::new(2.0 / 3.0, 1.0 / 3.0, 0.0)).norm() < 0.02, "{mean}");
+        assert!(
+            (mean - Point3::new(2.0 / 3.0, 1.0 / 3.0, 0.0)).norm() < 0.02,
+            "{mean}"
+        );
         for (w, (p, f)) in s.barycentric().iter().zip(s.points().iter().zip(s.faces())) {
             assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
-            assert!(w.iter().all(|&x| (0.0..=1.0).contains(&x)), "{w:?} on face {f}");
+            assert!(
+                w.iter().all(|&x| (0.0..=1.0).contains(&x)),
+                "{w:?} on face {f}"
+            );
             if *f == 0 {
-                assert!(p.x >= 0.0 && p.y >= 0.0 && p.x / 2.0 + p.y <= 1.0 + 1e-12, "{p}");
+                assert!(
+                    p.x >= 0.0 && p.y >= 0.0 && p.x / 2.0 + p.y <= 1.0 + 1e-12,
+                    "{p}"
+                );
             }
         }
         // Re-evaluated on a translated copy: the same samples, translated.

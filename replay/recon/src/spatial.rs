@@ -83,8 +83,28 @@ impl MeshIndex {
             point,
             distance_squared: (point - p).norm_squared(),
             face,
-            barycentric: location.barycentric_coordinates().unwrap_or([1.0, 0.0, 0.0]),
+            barycentric: location
+                .barycentric_coordinates()
+                .unwrap_or([1.0, 0.0, 0.0]),
         }
+    }
+
+    /// The closest point of the surface to `p` if it is nearer than `max_distance` (metres):
+    /// the same answer as [`MeshIndex::closest_point`], and cheaper when a bound is known.
+    pub fn closest_point_within(&self, p: &Point3<f64>, max_distance: f64) -> Option<ClosestPoint> {
+        let q = to_parry(p);
+        let (proj, (face, location)) = self
+            .trimesh
+            .project_local_point_and_get_location_with_max_dist(q, false, max_distance)?;
+        let point = from_parry(proj.point);
+        Some(ClosestPoint {
+            point,
+            distance_squared: (point - p).norm_squared(),
+            face,
+            barycentric: location
+                .barycentric_coordinates()
+                .unwrap_or([1.0, 0.0, 0.0]),
+        })
     }
 
     /// The squared distance from `p` to the surface, square metres.
@@ -177,7 +197,11 @@ impl PointIndex {
                 .query(&q)
                 .nearest_one::<SquaredEuclidean<f64>>()
                 .execute(),
-            PointMetric::Manhattan => self.tree.query(&q).nearest_one::<Manhattan<f64>>().execute(),
+            PointMetric::Manhattan => self
+                .tree
+                .query(&q)
+                .nearest_one::<Manhattan<f64>>()
+                .execute(),
         };
         Nearest {
             index: r.item as usize,
@@ -232,7 +256,11 @@ mod tests {
                 .iter()
                 .map(|p| (p - q).abs().sum())
                 .fold(f64::INFINITY, f64::min);
-            assert!((l1.distance - best1).abs() < 1e-15, "{} vs {best1}", l1.distance);
+            assert!(
+                (l1.distance - best1).abs() < 1e-15,
+                "{} vs {best1}",
+                l1.distance
+            );
             assert!(((pts[l1.index] - q).abs().sum() - best1).abs() < 1e-15);
             let r2 = 0.01;
             let mut got = Vec::new();
@@ -266,7 +294,10 @@ mod tests {
         // Below the base: projects onto face 0 (z = 0).
         let c = index.closest_point(&Point3::new(0.2, 0.3, -0.5));
         assert_eq!(c.face, 0);
-        assert!((c.point - Point3::new(0.2, 0.3, 0.0)).norm() < 1e-12, "{c:?}");
+        assert!(
+            (c.point - Point3::new(0.2, 0.3, 0.0)).norm() < 1e-12,
+            "{c:?}"
+        );
         assert!((c.distance_squared - 0.25).abs() < 1e-12);
         let [a, b, cc] = m.triangle_points(c.face as usize);
         let w = c.barycentric;
@@ -277,7 +308,10 @@ mod tests {
         assert!((c.distance_squared - 0.01).abs() < 1e-12, "{c:?}");
         // Beyond a corner.
         let c = index.closest_point(&Point3::new(2.0, -1.0, -1.0));
-        assert!((c.point - Point3::new(1.0, 0.0, 0.0)).norm() < 1e-12, "{c:?}");
+        assert!(
+            (c.point - Point3::new(1.0, 0.0, 0.0)).norm() < 1e-12,
+            "{c:?}"
+        );
         assert!((c.distance_squared - 3.0).abs() < 1e-12);
         let t = m.triangle_points(1);
         let d = point_triangle_distance_squared(&Point3::new(0.5, -2.0, 0.5), &t);

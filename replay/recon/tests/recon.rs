@@ -1,0 +1,888 @@
+//! The mesh metrics against references they do not share code with: analytic volumes, exact
+//! mesh booleans from outside (Python `trimesh` + `manifold3d`, from the virtualenv `.ci/setup`
+//! creates: `$FLEXREC_VENV`, default `/var/tmp/flexrec-venv`), and brute-force O(N·M) loops
+//! written plainly here.
+
+use std::collections::HashMap;
+use std::f64::consts::PI;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use flexrec_recon::metrics::{
+    self, EvalFrame, GroundTruth, MetricOptions, Normalisation, deformation_level, jaccard_index,
+    volume_overlap,
+};
+use flexrec_recon::sampling::sample_surface;
+use flexrec_recon::spatial::MeshIndex;
+use flexrec_recon::{Mesh, ReconError, UnitCube};
+use flexrec_sim::{World, WorldConfig};
+use nalgebra::{Point3, Vector3};
+
+// ---------------------------------------------------------------------------------------------
+// Test meshes.
+
+/// An icosphere of `level` midpoint subdivisions (`10·4^level + 2` vertices), counter-clockwise
+/// seen from outside.
+fn icosphere(level: u32, center: Point3<f64>, radius: f64, what: &str) -> Mesh {
+    let t = (1.0 + 5f64.sqrt()) / 2.0;
+    let mut v: Vec<Vector3<f64>> = [
+        [-1.0, t, 0.0],
+        [1.0, t, 0.0],
+        [-1.0, -t, 0.0],
+        [1.0, -t, 0.0],
+        [0.0, -1.0, t],
+        [0.0, 1.0, t],
+        [0.0, -1.0, -t],
+        [0.0, 1.0, -t],
+        [t, 0.0, -1.0],
+        [t, 0.0, 1.0],
+        [-t, 0.0, -1.0],
+        [-t, 0.0, 1.0],
+    ]
+    .iter()
+    .map(|c| Vector3::from(*c).normalize())
+    .collect();
+    let mut f: Vec<[u32; 3]> = vec![
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
+    ];
+    for _ in 0..level {
+        let mut mid: HashMap<(u32, u32), u32> = HashMap::new();
+        let mut next = Vec::with_capacity(f.len() * 4);
+        for [a, b, c] in f {
+            let mut m = |i: u32, j: u32| {
+                *mid.entry((i.min(j), i.max(j))).or_insert_with(|| {
+                    v.push((v[i as usize] + v[j as usize]).normalize());
+                    (v.len() - 1) as u32
+                })
+            };
+            let (ab, bc, ca) = (m(a, b), m(b, c), m(c, a));
+            next.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
+        }
+        f = next;
+    }
+    let vertices = v.iter().map(|d| center + d * radius).collect();
+    Mesh::new(vertices, f, what).expect("valid icosphere")
+}
+
+/// An axis-aligned box, counter-clockwise seen from outside.
+fn cuboid(min: [f64; 3], max: [f64; 3], what: &str) -> Mesh {
+    let corner = |x: usize, y: usize, z: usize| {
+        Point3::new(
+            [min[0], max[0]][x],
+            [min[1], max[1]][y],
+            [min[2], max[2]][z],
+        )
+    };
+    let vertices = vec![
+        corner(0, 0, 0),
+        corner(1, 0, 0),
+        corner(1, 1, 0),
+        corner(0, 1, 0),
+        corner(0, 0, 1),
+        corner(1, 0, 1),
+        corner(1, 1, 1),
+        corner(0, 1, 1),
+    ];
+    let triangles = vec![
+        [0, 2, 1],
+        [0, 3, 2],
+        [4, 5, 6],
+        [4, 6, 7],
+        [0, 1, 5],
+        [0, 5, 4],
+        [1, 2, 6],
+        [1, 6, 5],
+        [2, 3, 7],
+        [2, 7, 6],
+        [3, 0, 4],
+        [3, 4, 7],
+    ];
+    Mesh::new(vertices, triangles, what).expect("valid box")
+}
+
+fn translated(m: &Mesh, by: Vector3<f64>, what: &str) -> Mesh {
+    m.with_vertices(m.vertices().iter().map(|p| p + by).collect(), what)
+        .expect("translated mesh")
+}
+
+/// A simulated poking session: the template at rest in the world and deformed frames (the
+/// middle of each poke's hold, and the middle of the first press) with their contact points.
+struct SimObject {
+    name: String,
+    template: Mesh,
+    frames: Vec<(Mesh, Point3<f64>)>,
+}
+
+fn sim_object(object: &str) -> SimObject {
+    let world = World::new(WorldConfig::new(object).seed(1)).expect("simulated world");
+    let rest = world
+        .state_at(world.session_start_ltc_ns())
+        .object_mesh_world;
+    let template = Mesh::new(rest.vertices, rest.triangles, format!("{object} template"))
+        .expect("template mesh");
+    let plan = world.poke_plan().expect("a poke session");
+    let mut instants: Vec<(String, f64)> = plan
+        .cycles
+        .iter()
+        .enumerate()
+        .map(|(i, c)| (format!("hold {i}"), 0.5 * (c.press_end_s + c.hold_end_s)))
+        .collect();
+    let c0 = plan.cycles[0];
+    instants.push(("press 0".into(), 0.5 * (c0.contact_s + c0.press_end_s)));
+    let frames = instants
+        .into_iter()
+        .map(|(label, t_s)| {
+            let t_ns = world.protocol_start_ltc_ns() + (t_s * 1e9).round() as i64;
+            let state = world.state_at(t_ns);
+            let contact = state.contact.expect("poke contact");
+            assert!(
+                contact.in_contact && contact.indentation_m > 0.0,
+                "{object} {label}: not in contact at t = {t_s} s"
+            );
+            let m = state.object_mesh_world;
+            let mesh = Mesh::new(m.vertices, m.triangles, format!("{object} {label}"))
+                .expect("deformed mesh");
+            (mesh, contact.point_world)
+        })
+        .collect();
+    SimObject {
+        name: object.into(),
+        template,
+        frames,
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Brute-force references.
+
+/// Closest point of triangle `abc` to `p` (Ericson, Real-Time Collision Detection, 5.1.5).
+fn closest_on_triangle(
+    p: Point3<f64>,
+    a: Point3<f64>,
+    b: Point3<f64>,
+    c: Point3<f64>,
+) -> Point3<f64> {
+    let (ab, ac, ap) = (b - a, c - a, p - a);
+    let (d1, d2) = (ab.dot(&ap), ac.dot(&ap));
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return a;
+    }
+    let bp = p - b;
+    let (d3, d4) = (ab.dot(&bp), ac.dot(&bp));
+    if d3 >= 0.0 && d4 <= d3 {
+        return b;
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        return a + ab * (d1 / (d1 - d3));
+    }
+    let cp = p - c;
+    let (d5, d6) = (ab.dot(&cp), ac.dot(&cp));
+    if d6 >= 0.0 && d5 <= d6 {
+        return c;
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        return a + ac * (d2 / (d2 - d6));
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        return b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)));
+    }
+    let denom = 1.0 / (va + vb + vc);
+    a + ab * (vb * denom) + ac * (vc * denom)
+}
+
+fn tri_dist2(p: Point3<f64>, m: &Mesh, t: usize) -> f64 {
+    let [a, b, c] = m.triangle_points(t);
+    (closest_on_triangle(p, a, b, c) - p).norm_squared()
+}
+
+fn brute_l_pfd(p: &[Point3<f64>], gt: &Mesh, scale: f64) -> f64 {
+    let nf = gt.triangles().len();
+    let mut p_term = 0.0;
+    for &q in p {
+        let mut best = f64::INFINITY;
+        for t in 0..nf {
+            best = best.min(tri_dist2(q, gt, t));
+        }
+        p_term += best;
+    }
+    let mut f_term = 0.0;
+    for t in 0..nf {
+        let mut best = f64::INFINITY;
+        for &q in p {
+            best = best.min(tri_dist2(q, gt, t));
+        }
+        f_term += best;
+    }
+    (p_term / p.len() as f64 + f_term / nf as f64) / (scale * scale)
+}
+
+fn brute_cd_ul1_mm(p: &[Point3<f64>], q: &[Point3<f64>]) -> f64 {
+    let mut sum = 0.0;
+    for a in p {
+        let mut best = f64::INFINITY;
+        for b in q {
+            best = best.min((a.x - b.x).abs() + (a.y - b.y).abs() + (a.z - b.z).abs());
+        }
+        sum += best;
+    }
+    1000.0 * sum / p.len() as f64
+}
+
+#[allow(clippy::too_many_arguments)]
+fn brute_l_roi(
+    p: &[Point3<f64>],
+    q: &[Point3<f64>],
+    contact: Point3<f64>,
+    eps_unit: f64,
+    height_fraction: f64,
+    gt: &Mesh,
+    unit: &UnitCube,
+) -> f64 {
+    let zmin = gt
+        .vertices()
+        .iter()
+        .map(|v| v.z)
+        .fold(f64::INFINITY, f64::min);
+    let zmax = gt
+        .vertices()
+        .iter()
+        .map(|v| v.z)
+        .fold(f64::NEG_INFINITY, f64::max);
+    // In the unit cube, as the paper computes it.
+    let t = unit.to_unit(&contact);
+    let floor = unit
+        .to_unit(&Point3::new(
+            0.0,
+            0.0,
+            zmin + height_fraction * (zmax - zmin),
+        ))
+        .z;
+    let qn: Vec<Point3<f64>> = q.iter().map(|x| unit.to_unit(x)).collect();
+    let mut sum = 0.0;
+    for a in p.iter().map(|x| unit.to_unit(x)) {
+        if (a - t).norm() <= eps_unit && a.z > floor {
+            let mut best = f64::INFINITY;
+            for b in &qn {
+                best = best.min((a - b).norm_squared());
+            }
+            sum += best;
+        }
+    }
+    sum / p.len() as f64
+}
+
+fn assert_rel(what: &str, got: f64, want: f64, tol: f64) {
+    let rel = (got - want).abs() / want.abs().max(1e-300);
+    assert!(
+        rel <= tol,
+        "{what}: got {got:.12e}, reference {want:.12e}, relative error {rel:.3e} > {tol:.1e}"
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// Jaccard index against analytic volumes.
+
+#[test]
+fn jaccard_of_offset_spheres_matches_the_lens_volume() {
+    let r = 0.05;
+    let c = Point3::new(0.42, -0.17, 0.81);
+    let dir = Vector3::new(1.0, 0.6, 0.3).normalize();
+    let a = icosphere(6, c, r, "sphere A");
+    let res = metrics::DEFAULT_JACCARD_RESOLUTION;
+    let mut report = Vec::new();
+    for d_over_r in [0.1, 0.5, 1.0, 1.5, 1.9] {
+        let d = d_over_r * r;
+        let b = icosphere(6, c + dir * d, r, "sphere B");
+        let lens = PI * (4.0 * r + d) * (2.0 * r - d).powi(2) / 12.0;
+        let union = 2.0 * 4.0 / 3.0 * PI * r.powi(3) - lens;
+        let want = lens / union;
+        let o = volume_overlap(&a, &b, res).unwrap();
+        let got = o.jaccard();
+        report.push(format!("d = {d_over_r} r: J {got:.6} analytic {want:.6}"));
+        assert_eq!(o.open_columns, 0, "closed spheres, d = {d_over_r} r");
+        assert_rel(
+            &format!("J of spheres offset by {d_over_r} r (resolution {res})"),
+            got,
+            want,
+            0.005,
+        );
+        // The grid's own volume against the polyhedron's (exact, divergence theorem).
+        assert_rel("grid volume of sphere A", o.volume_a, a.volume(), 0.002);
+    }
+    eprintln!("{}", report.join("\n"));
+}
+
+#[test]
+fn jaccard_of_boxes_is_exact() {
+    // Faces on cell boundaries: the grid integrates exactly.
+    let a = cuboid([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], "box A");
+    let b = cuboid([0.25, 0.5, 0.2], [1.25, 1.5, 1.2], "box B");
+    let o = volume_overlap(&a, &b, 120).unwrap();
+    let (inter, union) = (0.75 * 0.5 * 0.8, 2.0 - 0.75 * 0.5 * 0.8);
+    assert_rel("aligned boxes: intersection", o.intersection, inter, 1e-12);
+    assert_rel("aligned boxes: union", o.union, union, 1e-12);
+    assert_rel("aligned boxes: J", o.jaccard(), inter / union, 1e-12);
+
+    // Faces anywhere: each box's footprint is off by less than one column per side.
+    let a = cuboid([0.013, -0.021, 0.3], [0.117, 0.061, 0.41], "box A");
+    let b = cuboid([0.052, 0.0, 0.33], [0.149, 0.097, 0.45], "box B");
+    let res = metrics::DEFAULT_JACCARD_RESOLUTION;
+    let o = volume_overlap(&a, &b, res).unwrap();
+    let (ia, ib) = ([0.052, 0.0, 0.33], [0.117, 0.061, 0.41]);
+    let inter: f64 = (0..3).map(|k| ib[k] - ia[k]).product();
+    let (va, vb) = (a.volume(), b.volume());
+    let want = inter / (va + vb - inter);
+    let cell = (0.149f64 - 0.013).max(0.097 + 0.021) / res as f64;
+    for (what, got, exact, (wx, wy, h)) in [
+        ("volume A", o.volume_a, va, (0.104, 0.082, 0.11)),
+        ("volume B", o.volume_b, vb, (0.097, 0.097, 0.12)),
+        ("intersection", o.intersection, inter, (0.065, 0.061, 0.08)),
+    ] {
+        let bound = (cell * (wx + wy) + cell * cell) * h;
+        assert!(
+            (got - exact).abs() <= bound,
+            "boxes: {what} {got:.9e} vs exact {exact:.9e}: error above the grid bound {bound:.3e}"
+        );
+    }
+    assert_rel("unaligned boxes: J", o.jaccard(), want, 0.005);
+}
+
+#[test]
+fn jaccard_of_identical_nested_and_disjoint_meshes() {
+    let r = 0.04;
+    let c = Point3::new(0.1, 0.2, 0.3);
+    let a = icosphere(4, c, r, "sphere");
+    assert_eq!(
+        jaccard_index(&a, &a.clone(), 64).unwrap(),
+        1.0,
+        "identical spheres"
+    );
+    assert_eq!(deformation_level(&a, &a, 64).unwrap(), 0.0);
+    // Bounding boxes overlap in x–y, the spheres do not touch.
+    let b = icosphere(
+        4,
+        c + Vector3::new(1.5 * r, 1.5 * r, 0.0),
+        r,
+        "diagonal sphere",
+    );
+    let o = volume_overlap(&a, &b, 128).unwrap();
+    assert_eq!(o.intersection, 0.0, "disjoint spheres: {o:?}");
+    assert_eq!(o.jaccard(), 0.0);
+    assert_eq!(deformation_level(&a, &b, 128).unwrap(), 1.0);
+    // A sphere inside another: J = (r₁/r₂)³ for the polyhedra up to the grid.
+    let inner = icosphere(
+        5,
+        c + Vector3::new(0.005, -0.004, 0.01),
+        0.5 * r,
+        "inner sphere",
+    );
+    let outer = icosphere(5, c, r, "outer sphere");
+    let j = jaccard_index(&inner, &outer, 128).unwrap();
+    assert_rel(
+        "nested spheres: J",
+        j,
+        inner.volume() / outer.volume(),
+        0.005,
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// Jaccard index against exact booleans from outside.
+
+fn venv_python() -> PathBuf {
+    let venv = std::env::var_os("FLEXREC_VENV")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("/var/tmp/flexrec-venv"));
+    let python = venv.join("bin").join("python");
+    assert!(
+        python.exists(),
+        "{} is missing: run `bash .ci/setup` (or set FLEXREC_VENV)",
+        python.display()
+    );
+    python
+}
+
+fn write_obj(path: &Path, m: &Mesh) {
+    let mut s = String::with_capacity(64 * (m.vertices().len() + m.triangles().len()));
+    for v in m.vertices() {
+        // `{}` prints the shortest decimal that reads back to the same f64.
+        s.push_str(&format!("v {} {} {}\n", v.x, v.y, v.z));
+    }
+    for [a, b, c] in m.triangles() {
+        s.push_str(&format!("f {} {} {}\n", a + 1, b + 1, c + 1));
+    }
+    std::fs::write(path, s).unwrap_or_else(|e| panic!("cannot write {}: {e}", path.display()));
+}
+
+/// Exact `(V(A), V(B), V(A ∩ B), V(A ∪ B))` of each pair from manifold3d.
+fn exact_boolean_volumes(pairs: &[(&Mesh, &Mesh)]) -> Vec<[f64; 4]> {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let script =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/python/mesh_boolean_volumes.py");
+    let mut cmd = Command::new(venv_python());
+    cmd.arg(&script);
+    for (i, (a, b)) in pairs.iter().enumerate() {
+        for (k, m) in [(0, a), (1, b)] {
+            let path = dir.path().join(format!("pair{i}-{k}.obj"));
+            write_obj(&path, m);
+            cmd.arg(&path);
+        }
+    }
+    let out = cmd.output().expect("run the boolean script");
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed ({}):\n{}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "boolean script output is not JSON ({e}): {}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    });
+    let rows = json.as_array().expect("a JSON list");
+    assert_eq!(rows.len(), pairs.len(), "one result per pair");
+    rows.iter()
+        .map(|r| {
+            ["volume_a", "volume_b", "intersection", "union"]
+                .map(|k| r[k].as_f64().unwrap_or_else(|| panic!("no {k} in {r}")))
+        })
+        .collect()
+}
+
+#[test]
+fn jaccard_matches_exact_booleans_on_simulated_deformations() {
+    let objects: Vec<SimObject> = [
+        "sponge",
+        "plush_volleyball",
+        "foam_cylinder",
+        "printed_bunny",
+    ]
+    .iter()
+    .map(|o| sim_object(o))
+    .collect();
+    // Template against each deformed frame; two frames against each other; a frame against the
+    // template shifted sideways (a lower J, which discriminates more).
+    let mut owned: Vec<(Mesh, Mesh)> = Vec::new();
+    for o in &objects {
+        for (gt, _) in &o.frames {
+            owned.push((o.template.clone(), gt.clone()));
+        }
+        owned.push((o.frames[0].0.clone(), o.frames[1].0.clone()));
+        let ext = o.template.bounding_box().extent();
+        let shift = Vector3::new(0.08 * ext.x, -0.05 * ext.y, 0.03 * ext.z);
+        owned.push((
+            translated(&o.template, shift, &format!("{} template shifted", o.name)),
+            o.frames[0].0.clone(),
+        ));
+    }
+    let pairs: Vec<(&Mesh, &Mesh)> = owned.iter().map(|(a, b)| (a, b)).collect();
+    let exact = exact_boolean_volumes(&pairs);
+    let res = metrics::DEFAULT_JACCARD_RESOLUTION;
+    let mut report = Vec::new();
+    let mut failures = Vec::new();
+    for ((a, b), [va, vb, vi, vu]) in pairs.iter().zip(&exact) {
+        let o = volume_overlap(a, b, res).unwrap();
+        let (got, want) = (o.jaccard(), vi / vu);
+        let rel = (got - want).abs() / want;
+        let line = format!(
+            "{:<34} vs {:<22} J {got:.5} exact {want:.5} (rel {rel:.1e}); V {:.4e}/{:.4e} exact {va:.4e}/{vb:.4e} m³",
+            a.name(),
+            b.name(),
+            o.volume_a,
+            o.volume_b
+        );
+        if rel > 0.01
+            || (o.volume_a - va).abs() / va > 0.01
+            || (o.volume_b - vb).abs() / vb > 0.01
+            || (deformation_level(a, b, res).unwrap() - (1.0 - got)).abs() > 1e-15
+        {
+            failures.push(line.clone());
+        }
+        report.push(line);
+    }
+    eprintln!("{}", report.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "J or volumes off exact booleans (both within 1 %):\n{}",
+        failures.join("\n")
+    );
+    // The deformations are real: the template differs from every deformed frame.
+    for (line, [_, _, vi, vu]) in report.iter().zip(&exact) {
+        if line.contains("template ") && !line.contains("shifted") {
+            assert!(vi / vu < 0.999, "no deformation to speak of: {line}");
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// CD_UL1, L_PFD, L_ROI against brute force.
+
+/// A small predicted mesh (icosphere with a dent) and a ground truth (a finer, slightly larger
+/// icosphere), `offset` apart.
+fn small_pair(offset: Vector3<f64>) -> (Mesh, Mesh) {
+    let c = Point3::new(0.31, -0.12, 0.07);
+    let base = icosphere(2, c, 0.05, "prediction");
+    let dented: Vec<Point3<f64>> = base
+        .vertices()
+        .iter()
+        .map(|p| {
+            let d = p - c;
+            let push = 0.012 * (-((d.x - 0.05).powi(2) + d.y.powi(2)) / 0.0006).exp();
+            p + offset - Vector3::new(push, 0.0, 0.0)
+        })
+        .collect();
+    let pred = base.with_vertices(dented, "prediction").unwrap();
+    let gt = icosphere(
+        3,
+        c + Vector3::new(0.002, 0.0, -0.001),
+        0.052,
+        "ground truth",
+    );
+    (pred, gt)
+}
+
+#[test]
+fn chamfer_and_face_distances_match_brute_force() {
+    let options = MetricOptions::default()
+        .pred_samples(700)
+        .gt_samples(900)
+        .seed(5)
+        .roi_radius(0.35);
+    for (label, offset) in [
+        ("close", Vector3::zeros()),
+        ("apart", Vector3::new(0.013, -0.009, 0.004)),
+        ("far", Vector3::new(0.08, 0.0, 0.0)),
+    ] {
+        let (pred, gt) = small_pair(offset);
+        let p = sample_surface(
+            &pred,
+            options.get_pred_samples(),
+            options.pred_sample_seed(),
+        )
+        .unwrap();
+        let q = sample_surface(&gt, options.get_gt_samples(), options.gt_sample_seed()).unwrap();
+        let unit = UnitCube::from_mesh(&gt).unwrap();
+        let contact = gt.vertices()[17];
+
+        let cd_want = brute_cd_ul1_mm(p.points(), q.points());
+        let pfd_want = brute_l_pfd(p.points(), &gt, unit.scale);
+        let roi_want = brute_l_roi(
+            p.points(),
+            q.points(),
+            contact,
+            options.get_roi_radius(),
+            options.get_roi_height_fraction(),
+            &gt,
+            &unit,
+        );
+        assert!(roi_want > 0.0 || label == "far", "{label}: empty ROI");
+
+        assert_rel(
+            &format!("{label}: CD_UL1 (mm)"),
+            metrics::cd_ul1_mm(&pred, &gt, &options).unwrap(),
+            cd_want,
+            1e-12,
+        );
+        assert_rel(
+            &format!("{label}: L_PFD"),
+            metrics::l_pfd(&pred, &gt, &options).unwrap(),
+            pfd_want,
+            1e-9,
+        );
+        let roi = metrics::l_roi(&pred, &gt, &contact, &options).unwrap();
+        if roi_want == 0.0 {
+            assert_eq!(roi, 0.0, "{label}: L_ROI");
+        } else {
+            assert_rel(&format!("{label}: L_ROI"), roi, roi_want, 1e-9);
+        }
+
+        // The prepared ground truth and `evaluate` give the same numbers.
+        let prepared = GroundTruth::new(&gt, &options).unwrap();
+        let m = prepared.evaluate(&pred, Some(contact)).unwrap();
+        let once = metrics::evaluate(&pred, &gt, Some(contact), &options).unwrap();
+        assert_eq!(m, once, "{label}: GroundTruth::evaluate vs evaluate");
+        assert_rel(
+            &format!("{label}: evaluate CD_UL1"),
+            m.cd_ul1_mm,
+            cd_want,
+            1e-12,
+        );
+        assert_rel(&format!("{label}: evaluate L_PFD"), m.l_pfd, pfd_want, 1e-9);
+        let roi_eval = m.l_roi.expect("a contact point gives L_ROI");
+        assert!(
+            (roi_eval - roi_want).abs() <= 1e-9 * roi_want,
+            "{label}: evaluate L_ROI {roi_eval:e} vs {roi_want:e}"
+        );
+        assert_eq!(
+            m.j,
+            jaccard_index(&pred, &gt, options.get_jaccard_resolution()).unwrap()
+        );
+        let none = prepared.evaluate(&pred, None).unwrap();
+        assert_eq!(none.l_roi, None, "{label}: no contact point, no L_ROI");
+        eprintln!(
+            "{label}: CD_UL1 {:.4} mm, L_PFD {:.4e}, L_ROI {:.4e}, J {:.4}",
+            m.cd_ul1_mm, m.l_pfd, roi_eval, m.j
+        );
+    }
+}
+
+#[test]
+fn losses_are_computed_in_the_unit_cube() {
+    let (pred, gt) = small_pair(Vector3::new(0.004, 0.002, -0.003));
+    let options = MetricOptions::default().pred_samples(2000).gt_samples(2000);
+    let unit = UnitCube::from_mesh(&gt).unwrap();
+    let world = metrics::l_pfd(&pred, &gt, &options).unwrap();
+    // The same meshes moved into the unit cube first, then scored with an identity cube.
+    let (pn, gn) = (unit.normalise(&pred), unit.normalise(&gt));
+    let identity = UnitCube {
+        center: Point3::origin(),
+        scale: 1.0,
+    };
+    let bb = gn.bounding_box();
+    assert!(
+        (bb.extent().max() - 1.0).abs() < 1e-12 && bb.center().coords.norm() < 1e-12,
+        "normalised ground truth box {bb:?}"
+    );
+    let fixed = options
+        .clone()
+        .normalisation(Normalisation::Fixed(identity));
+    let normalised = metrics::l_pfd(&pn, &gn, &fixed).unwrap();
+    assert_rel(
+        "L_PFD, world vs pre-normalised meshes",
+        world,
+        normalised,
+        1e-9,
+    );
+    let contact = gt.vertices()[40];
+    assert_rel(
+        "L_ROI, world vs pre-normalised meshes",
+        metrics::l_roi(&pred, &gt, &contact, &options).unwrap(),
+        metrics::l_roi(&pn, &gn, &unit.to_unit(&contact), &fixed).unwrap(),
+        1e-9,
+    );
+    // A caller-given cube (the template's) rescales by the ratio of the scales squared.
+    let template_cube = UnitCube::from_mesh(&pred).unwrap();
+    let by_template = metrics::l_pfd(
+        &pred,
+        &gt,
+        &options
+            .clone()
+            .normalisation(Normalisation::Fixed(template_cube)),
+    )
+    .unwrap();
+    assert_rel(
+        "L_PFD in the template's cube",
+        by_template * template_cube.scale.powi(2),
+        world * unit.scale.powi(2),
+        1e-12,
+    );
+    // CD_UL1 is in millimetres of the original scale: shifting by 1 cm along x adds ≤ 10 mm.
+    let far = translated(&pred, Vector3::new(0.2, 0.0, 0.0), "far prediction");
+    let cd_far = metrics::cd_ul1_mm(&far, &gt, &options).unwrap();
+    assert!(cd_far > 100.0, "20 cm away but CD_UL1 {cd_far} mm");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Samples, closest points, errors, throughput.
+
+#[test]
+fn samples_follow_a_deformation_and_lie_on_the_surface() {
+    let o = sim_object("plush_volleyball");
+    let s = sample_surface(&o.template, 3000, 11).unwrap();
+    let (deformed, _) = &o.frames[0];
+    let moved = s.evaluate_on(deformed).unwrap();
+    let index = MeshIndex::new(deformed).unwrap();
+    let mut worst: f64 = 0.0;
+    let mut displaced = 0;
+    for ((p, f), (w, orig)) in moved
+        .iter()
+        .zip(s.faces())
+        .zip(s.barycentric().iter().zip(s.points()))
+    {
+        let [a, b, c] = deformed.triangle_points(*f as usize);
+        let want = Point3::from(a.coords * w[0] + b.coords * w[1] + c.coords * w[2]);
+        assert!(
+            (p - want).norm() < 1e-15,
+            "sample on face {f}: {p} vs {want}"
+        );
+        let cp = index.closest_point(p);
+        worst = worst.max(cp.distance_squared.sqrt());
+        let [a, b, c] = deformed.triangle_points(cp.face as usize);
+        let back = a.coords * cp.barycentric[0]
+            + b.coords * cp.barycentric[1]
+            + c.coords * cp.barycentric[2];
+        assert!(
+            (back - cp.point.coords).norm() < 1e-12,
+            "barycentric of {cp:?}"
+        );
+        if (p - orig).norm() > 1e-4 {
+            displaced += 1;
+        }
+    }
+    assert!(
+        worst < 1e-12,
+        "samples re-evaluated on {}: up to {worst:e} m off it",
+        deformed.name()
+    );
+    assert!(
+        displaced > 30,
+        "only {displaced} samples moved with the poke"
+    );
+    let other = icosphere(2, Point3::origin(), 1.0, "icosphere");
+    let e = s.evaluate_on(&other).unwrap_err();
+    assert!(matches!(e, ReconError::TopologyMismatch { .. }), "{e}");
+}
+
+#[test]
+fn invalid_meshes_and_options_are_errors_naming_them() {
+    let good = icosphere(1, Point3::origin(), 0.05, "ground truth");
+    let (v, t) = good.clone().into_parts();
+
+    let mut bad_t = t.clone();
+    bad_t[7] = [0, 1, v.len() as u32];
+    let e = Mesh::new(v.clone(), bad_t, "prediction")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("prediction") && e.contains("triangle 7"),
+        "bad index: {e}"
+    );
+
+    let mut bad_v = v.clone();
+    bad_v[3].z = f64::NAN;
+    let e = Mesh::new(bad_v, t.clone(), "ground truth")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("ground truth") && e.contains("vertex 3"),
+        "NaN vertex: {e}"
+    );
+    let mut inf_v = v.clone();
+    inf_v[0].x = f64::INFINITY;
+    let e = good
+        .with_vertices(inf_v, "prediction")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("prediction") && e.contains("vertex 0"),
+        "infinite vertex: {e}"
+    );
+
+    let e = Mesh::new(Vec::new(), t.clone(), "/mvs/mesh")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("/mvs/mesh") && e.contains("no vertices"),
+        "empty: {e}"
+    );
+    let e = Mesh::new(v.clone(), Vec::new(), "/mvs/mesh")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no triangles"), "no triangles: {e}");
+
+    // Valid but flat: nothing to sample, no box to normalise by.
+    let flat = Mesh::new(
+        vec![Point3::new(0.1, 0.2, 0.3); 3],
+        vec![[0, 1, 2]],
+        "prediction",
+    )
+    .unwrap();
+    let options = MetricOptions::default().pred_samples(100).gt_samples(100);
+    let e = metrics::evaluate(&flat, &good, None, &options)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("prediction"), "flat prediction: {e}");
+    let flat_gt = Mesh::new(flat.vertices().to_vec(), vec![[0, 1, 2]], "ground truth").unwrap();
+    let e = metrics::evaluate(&good, &flat_gt, None, &options)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("ground truth"), "flat ground truth: {e}");
+    let e = GroundTruth::new(&flat_gt, &options)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("ground truth"), "flat ground truth: {e}");
+
+    for (name, bad) in [
+        ("pred_samples", options.clone().pred_samples(0)),
+        ("roi_radius", options.clone().roi_radius(f64::NAN)),
+        (
+            "roi_height_fraction",
+            options.clone().roi_height_fraction(1.5),
+        ),
+        ("jaccard_resolution", options.clone().jaccard_resolution(0)),
+    ] {
+        let e = metrics::evaluate(&good, &good, None, &bad)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(name), "option {name}: {e}");
+    }
+    let e = metrics::evaluate(
+        &good,
+        &good,
+        Some(Point3::new(f64::NAN, 0.0, 0.0)),
+        &options,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("contact_point"), "NaN contact: {e}");
+}
+
+#[test]
+fn throughput_measures_every_metric() {
+    let (pred, gt) = small_pair(Vector3::new(0.003, 0.0, 0.0));
+    let frames = [
+        EvalFrame {
+            prediction: &pred,
+            ground_truth: &gt,
+            contact_point: Some(gt.vertices()[5]),
+        },
+        EvalFrame {
+            prediction: &gt,
+            ground_truth: &pred,
+            contact_point: None,
+        },
+    ];
+    let options = MetricOptions::default().pred_samples(500).gt_samples(500);
+    let t = metrics::throughput(&frames, &options, 2).unwrap();
+    assert_eq!((t.frames, t.frames_with_contact), (4, 2), "{t:?}");
+    for (what, fps) in [
+        ("J", t.jaccard_fps),
+        ("CD_UL1", t.cd_ul1_fps),
+        ("L_PFD", t.l_pfd_fps),
+        ("L_ROI", t.l_roi_fps),
+        ("evaluate", t.evaluate_fps),
+        ("prepared", t.prepared_fps),
+    ] {
+        assert!(
+            fps.is_finite() && fps > 0.0,
+            "{what}: {fps} frames/s in {t:?}"
+        );
+    }
+    assert!(metrics::throughput(&[], &options, 1).is_err());
+    assert!(metrics::throughput(&frames, &options, 0).is_err());
+}
