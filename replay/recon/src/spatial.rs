@@ -1,6 +1,9 @@
 //! Spatial queries, built once over a mesh or a point set and queried many times: the closest
 //! point on a triangle mesh (a BVH, `parry3d-f64`) and the nearest neighbour in a point set
-//! (a k-d tree, `kiddo`), in the Euclidean or the L1 (Manhattan) metric.
+//! (a k-d tree, `kiddo`), in the Euclidean or the L1 (Manhattan) metric. These are the
+//! general-purpose indexes (any point distribution, single queries, e.g. a training loss's
+//! closest points); the metrics' batched queries over uniformly sampled surfaces go through a
+//! specialised grid instead (`metrics::grid`, where the measurements that led there are).
 //!
 //! `parry3d-f64` rather than the default `f32` `parry3d`: every mesh here is `f64`
 //! (`nalgebra::Point3<f64>`, the simulator's and the metrics' type), the world frame puts objects
@@ -13,9 +16,11 @@ use std::fmt;
 
 use kiddo::{ImmutableKdTree, Manhattan, SquaredEuclidean};
 use nalgebra::Point3;
+use parry3d_f64::bounding_volume::Aabb;
 use parry3d_f64::math::Vector;
+use parry3d_f64::partitioning::{Bvh, BvhBuildStrategy, BvhNode};
 use parry3d_f64::query::{PointQuery, PointQueryWithLocation};
-use parry3d_f64::shape::{TriMesh, Triangle};
+use parry3d_f64::shape::Triangle;
 
 use crate::error::{ReconError, Result};
 use crate::mesh::Mesh;
@@ -43,41 +48,79 @@ pub struct ClosestPoint {
 }
 
 /// A bounding-volume hierarchy over a mesh's triangles, for closest-point queries.
+///
+/// `parry3d-f64`'s [`Bvh`] over the triangles' boxes, searched with squared distances (to a
+/// node's box, then to a leaf's triangle); only the winning triangle's closest point and
+/// barycentric coordinates are worked out. Built directly rather than through parry's
+/// `TriMesh`, which builds the same BVH plus what a collision shape needs: measured with
+/// callgrind on 5 120 triangles, half the instructions to build (13 M against 25 M).
 pub struct MeshIndex {
-    trimesh: TriMesh,
+    bvh: Bvh,
+    triangles: Vec<Triangle>,
 }
 
 impl fmt::Debug for MeshIndex {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("MeshIndex")
-            .field("vertices", &self.trimesh.vertices().len())
-            .field("triangles", &self.trimesh.indices().len())
+            .field("triangles", &self.triangles.len())
             .finish()
     }
+}
+
+/// Squared distance from `q` to the box of `node` (zero inside).
+#[inline]
+fn box_distance_squared(node: &BvhNode, q: Vector) -> f64 {
+    let d = (node.mins() - q).max(q - node.maxs()).max(Vector::ZERO);
+    d.dot(d)
 }
 
 impl MeshIndex {
     /// Builds the BVH over `mesh`'s triangles (O(F log F)).
     pub fn new(mesh: &Mesh) -> Result<MeshIndex> {
-        let vertices = mesh.vertices().iter().map(to_parry).collect();
-        let trimesh =
-            TriMesh::new(vertices, mesh.triangles().to_vec()).map_err(|e| ReconError::Index {
+        let triangles: Vec<Triangle> = (0..mesh.triangles().len())
+            .map(|t| {
+                let [a, b, c] = mesh.triangle_points(t).map(|v| to_parry(&v));
+                Triangle::new(a, b, c)
+            })
+            .collect();
+        let boxes: Vec<Aabb> = triangles
+            .iter()
+            .map(|t| Aabb::new(t.a.min(t.b).min(t.c), t.a.max(t.b).max(t.c)))
+            .collect();
+        let bvh = Bvh::from_leaves(BvhBuildStrategy::Binned, &boxes);
+        if bvh.leaf_count() as usize != triangles.len() {
+            return Err(ReconError::Index {
                 what: mesh.name().into(),
-                reason: e.to_string(),
-            })?;
-        Ok(MeshIndex { trimesh })
+                reason: format!(
+                    "BVH holds {} of {} triangles",
+                    bvh.leaf_count(),
+                    triangles.len()
+                ),
+            });
+        }
+        Ok(MeshIndex { bvh, triangles })
     }
 
     /// Number of indexed triangles.
     pub fn triangle_count(&self) -> usize {
-        self.trimesh.indices().len()
+        self.triangles.len()
     }
 
-    /// The closest point of the surface to `p` (from inside or outside alike: the mesh is
-    /// treated as a surface, not a solid).
-    pub fn closest_point(&self, p: &Point3<f64>) -> ClosestPoint {
-        let q = to_parry(p);
-        let (proj, (face, location)) = self.trimesh.project_local_point_and_get_location(q, false);
+    /// The triangle closest to `q` and its squared distance, if closer than `max_d2`.
+    fn nearest_face(&self, q: Vector, max_d2: f64) -> Option<(u32, f64)> {
+        self.bvh.find_best(
+            max_d2,
+            |node: &BvhNode, _| box_distance_squared(node, q),
+            |leaf, _| {
+                let proj = self.triangles[leaf as usize].project_local_point(q, false);
+                Some((proj.point - q).length_squared())
+            },
+        )
+    }
+
+    fn closest_on_face(&self, p: &Point3<f64>, q: Vector, face: u32) -> ClosestPoint {
+        let (proj, location) =
+            self.triangles[face as usize].project_local_point_and_get_location(q, false);
         let point = from_parry(proj.point);
         ClosestPoint {
             point,
@@ -89,27 +132,26 @@ impl MeshIndex {
         }
     }
 
+    /// The closest point of the surface to `p` (from inside or outside alike: the mesh is
+    /// treated as a surface, not a solid).
+    pub fn closest_point(&self, p: &Point3<f64>) -> ClosestPoint {
+        let q = to_parry(p);
+        let face = self.nearest_face(q, f64::INFINITY).map_or(0, |(f, _)| f);
+        self.closest_on_face(p, q, face)
+    }
+
     /// The closest point of the surface to `p` if it is nearer than `max_distance` (metres):
     /// the same answer as [`MeshIndex::closest_point`], and cheaper when a bound is known.
     pub fn closest_point_within(&self, p: &Point3<f64>, max_distance: f64) -> Option<ClosestPoint> {
         let q = to_parry(p);
-        let (proj, (face, location)) = self
-            .trimesh
-            .project_local_point_and_get_location_with_max_dist(q, false, max_distance)?;
-        let point = from_parry(proj.point);
-        Some(ClosestPoint {
-            point,
-            distance_squared: (point - p).norm_squared(),
-            face,
-            barycentric: location
-                .barycentric_coordinates()
-                .unwrap_or([1.0, 0.0, 0.0]),
-        })
+        let (face, _) = self.nearest_face(q, max_distance * max_distance)?;
+        Some(self.closest_on_face(p, q, face))
     }
 
     /// The squared distance from `p` to the surface, square metres.
     pub fn distance_squared(&self, p: &Point3<f64>) -> f64 {
-        self.closest_point(p).distance_squared
+        self.nearest_face(to_parry(p), f64::INFINITY)
+            .map_or(f64::INFINITY, |(_, d2)| d2)
     }
 }
 
@@ -207,6 +249,16 @@ impl PointIndex {
             index: r.item as usize,
             distance: r.distance,
         }
+    }
+
+    #[doc(hidden)]
+    pub fn batch_sum(&self, ps: &[[f64; 3]]) -> f64 {
+        let r = self
+            .tree
+            .query_batch(ps)
+            .nearest_one::<SquaredEuclidean<f64>>()
+            .execute();
+        (0..ps.len()).map(|i| r[i].distance).sum()
     }
 
     /// Calls `visit(index, squared_distance)` for every indexed point within

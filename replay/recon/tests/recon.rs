@@ -652,6 +652,70 @@ fn chamfer_and_face_distances_match_brute_force() {
 }
 
 #[test]
+fn search_grids_change_speed_not_results() {
+    // GroundTruth::l_pfd sizes its grid of the samples from the area it is told; the answer
+    // must not depend on it, nor on the samples lying far outside the ground truth's grids.
+    let options = MetricOptions::default().pred_samples(400).gt_samples(400);
+    for offset in [
+        Vector3::new(0.006, 0.0, 0.002),
+        Vector3::new(0.9, -0.4, 0.3),
+    ] {
+        let (pred, gt) = small_pair(offset);
+        let prepared = GroundTruth::new(&gt, &options).unwrap();
+        let p = prepared.sample_prediction(&pred).unwrap();
+        let unit = UnitCube::from_mesh(&gt).unwrap();
+        let want = brute_l_pfd(p.points(), &gt, unit.scale);
+        let area = pred.surface_area();
+        for factor in [1e-6, 1e-2, 1.0, 1e2, 1e6] {
+            let got = prepared.l_pfd(p.points(), area * factor).unwrap();
+            assert_rel(
+                &format!("L_PFD, offset {offset:?}, grid sized for {factor} × the area"),
+                got,
+                want,
+                1e-9,
+            );
+        }
+        let q = prepared.samples().points();
+        assert_rel(
+            &format!("CD_UL1 from given samples, offset {offset:?}"),
+            prepared.cd_ul1_mm(p.points()).unwrap(),
+            brute_cd_ul1_mm(p.points(), q),
+            1e-12,
+        );
+    }
+    let (pred, gt) = small_pair(Vector3::zeros());
+    let prepared = GroundTruth::new(&gt, &options).unwrap();
+    assert!(prepared.l_pfd(&[], 1.0).is_err(), "no samples");
+    let e = prepared
+        .cd_ul1_mm(&[Point3::new(0.0, f64::NAN, 0.0)])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("prediction samples"), "NaN sample: {e}");
+    // The general-purpose indexes of a prepared ground truth answer like brute force.
+    let index = prepared.mesh_index().unwrap();
+    let tree = prepared.sample_index().unwrap();
+    for p in pred.vertices().iter().step_by(7) {
+        let want = (0..gt.triangles().len())
+            .map(|t| tri_dist2(*p, &gt, t))
+            .fold(f64::INFINITY, f64::min);
+        assert_rel(
+            "MeshIndex closest point",
+            index.distance_squared(p),
+            want,
+            1e-9,
+        );
+        let n = tree.nearest(p, flexrec_recon::spatial::PointMetric::Manhattan);
+        let want = prepared
+            .samples()
+            .points()
+            .iter()
+            .map(|q| (q - p).abs().sum())
+            .fold(f64::INFINITY, f64::min);
+        assert_rel("PointIndex L1 nearest", n.distance, want, 1e-12);
+    }
+}
+
+#[test]
 fn losses_are_computed_in_the_unit_cube() {
     let (pred, gt) = small_pair(Vector3::new(0.004, 0.002, -0.003));
     let options = MetricOptions::default().pred_samples(2000).gt_samples(2000);

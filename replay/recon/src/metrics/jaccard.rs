@@ -165,16 +165,41 @@ struct Grid {
     ny: usize,
 }
 
-/// Twice the signed area of `(p0, p1, p)`, computed from the lexicographically smaller of `p0`
-/// and `p1` so that the edge seen from its two triangles gives exactly opposite values.
-#[inline]
-fn edge_function(p0: [f64; 2], p1: [f64; 2], p: [f64; 2]) -> f64 {
-    let orient =
-        |u: [f64; 2], v: [f64; 2]| (v[0] - u[0]) * (p[1] - u[1]) - (v[1] - u[1]) * (p[0] - u[0]);
-    if (p0[0], p0[1]) <= (p1[0], p1[1]) {
-        orient(p0, p1)
-    } else {
-        -orient(p1, p0)
+/// The edge function of the directed edge `p0 → p1`: twice the signed area of `(p0, p1, p)`,
+/// set up from the lexicographically smaller end so that the edge seen from its two triangles
+/// gives exactly opposite values, bit for bit.
+#[derive(Debug, Clone, Copy)]
+struct Edge {
+    u: [f64; 2],
+    d: [f64; 2],
+    sign: f64,
+    owned: bool,
+}
+
+impl Edge {
+    #[inline]
+    fn new(p0: [f64; 2], p1: [f64; 2]) -> Edge {
+        let (u, v, sign) = if (p0[0], p0[1]) <= (p1[0], p1[1]) {
+            (p0, p1, 1.0)
+        } else {
+            (p1, p0, -1.0)
+        };
+        Edge {
+            u,
+            d: [v[0] - u[0], v[1] - u[1]],
+            sign,
+            owned: owns_edge(p0, p1),
+        }
+    }
+
+    #[inline]
+    fn eval(&self, p: [f64; 2]) -> f64 {
+        self.sign * (self.d[0] * (p[1] - self.u[1]) - self.d[1] * (p[0] - self.u[0]))
+    }
+
+    #[inline]
+    fn covers(&self, e: f64) -> bool {
+        e > 0.0 || (e == 0.0 && self.owned)
     }
 }
 
@@ -184,11 +209,6 @@ fn edge_function(p0: [f64; 2], p1: [f64; 2], p: [f64; 2]) -> f64 {
 fn owns_edge(p0: [f64; 2], p1: [f64; 2]) -> bool {
     let (dx, dy) = (p1[0] - p0[0], p1[1] - p0[1]);
     dy < 0.0 || (dy == 0.0 && dx > 0.0)
-}
-
-#[inline]
-fn covers(e: f64, owned: bool) -> bool {
-    e > 0.0 || (e == 0.0 && owned)
 }
 
 impl Grid {
@@ -242,7 +262,8 @@ impl Grid {
                 (1i8, [a, c, b])
             };
             let (p2, q2, r2) = ([p.x, p.y], [q.x, q.y], [r.x, r.y]);
-            let own = [owns_edge(q2, r2), owns_edge(r2, p2), owns_edge(p2, q2)];
+            // Opposite p, q, r: their values are the barycentric weights of p, q, r.
+            let (ep, eq, er) = (Edge::new(q2, r2), Edge::new(r2, p2), Edge::new(p2, q2));
             let (lo_x, hi_x) = (p.x.min(q.x).min(r.x), p.x.max(q.x).max(r.x));
             let (lo_y, hi_y) = (p.y.min(q.y).min(r.y), p.y.max(q.y).max(r.y));
             let Some((i0, i1)) = Self::span(self.x0, self.cell, self.nx, lo_x, hi_x) else {
@@ -255,11 +276,16 @@ impl Grid {
                 let y = Self::centre(self.y0, self.cell, j);
                 for i in i0..=i1 {
                     let s = [Self::centre(self.x0, self.cell, i), y];
-                    // Barycentric weights of p, q, r (opposite edges).
-                    let wp = edge_function(q2, r2, s);
-                    let wq = edge_function(r2, p2, s);
-                    let wr = edge_function(p2, q2, s);
-                    if covers(wp, own[0]) && covers(wq, own[1]) && covers(wr, own[2]) {
+                    let wp = ep.eval(s);
+                    if !ep.covers(wp) {
+                        continue;
+                    }
+                    let wq = eq.eval(s);
+                    if !eq.covers(wq) {
+                        continue;
+                    }
+                    let wr = er.eval(s);
+                    if er.covers(wr) {
                         let sum = wp + wq + wr;
                         let z = (wp * p.z + wq * q.z + wr * r.z) / sum;
                         out.push(Crossing {

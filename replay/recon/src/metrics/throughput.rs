@@ -21,11 +21,12 @@ pub struct EvalFrame<'a> {
 }
 
 /// Frames per second of each metric alone and of all of them together, measured on the calling
-/// thread. Every figure includes everything that metric needs per frame (sampling, index
-/// building), as scoring a stream where the ground truth changes every frame would.
+/// thread (wall clock, the best of the rounds). Every figure includes everything that metric
+/// needs per frame (sampling, grids), as scoring a stream where the ground truth changes every
+/// frame would; [`Throughput::prepared_fps`] is the exception.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Throughput {
-    /// Frames scored per measurement (frames × rounds).
+    /// Frames scored per metric (frames × rounds).
     pub frames: usize,
     /// Frames with a contact point among them (the ones `L_ROI` is timed on).
     pub frames_with_contact: usize,
@@ -55,8 +56,9 @@ fn fps(frames: usize, elapsed: Duration) -> f64 {
     }
 }
 
-/// Scores `frames` `rounds` times over with each metric in turn and reports frames per second;
-/// the results are checked to be finite (so the work cannot be optimised away) and discarded.
+/// Scores `frames` `rounds` times over with each metric in turn and reports frames per second
+/// of the fastest round; the results are checked to be finite (so the work cannot be optimised
+/// away) and discarded.
 ///
 /// Fails when `frames` is empty, `rounds` is zero, or a metric fails on a frame.
 pub fn throughput(
@@ -83,14 +85,17 @@ pub fn throughput(
             })
         }
     };
+    // Best round: the least disturbed by whatever else the machine runs.
     let time = |f: &mut dyn FnMut(&EvalFrame<'_>) -> Result<()>| -> Result<Duration> {
-        let start = Instant::now();
+        let mut best = Duration::MAX;
         for _ in 0..rounds {
+            let start = Instant::now();
             for frame in frames {
                 f(frame)?;
             }
+            best = best.min(start.elapsed());
         }
-        Ok(start.elapsed())
+        Ok(best)
     };
     let jaccard = time(&mut |f| {
         let j = jaccard_index(
@@ -131,8 +136,9 @@ pub fn throughput(
         .iter()
         .map(|f| GroundTruth::new(f.ground_truth, options))
         .collect::<Result<_>>()?;
-    let start = Instant::now();
+    let mut prepared_time = Duration::MAX;
     for _ in 0..rounds {
+        let start = Instant::now();
         for (f, gt) in frames.iter().zip(&prepared) {
             let m = gt.evaluate(f.prediction, f.contact_point)?;
             check(
@@ -140,16 +146,17 @@ pub fn throughput(
                 m.j + m.cd_ul1_mm + m.l_pfd + m.l_roi.unwrap_or(0.0),
             )?;
         }
+        prepared_time = prepared_time.min(start.elapsed());
     }
-    let prepared_time = start.elapsed();
+    let per_round = frames.len();
     Ok(Throughput {
         frames: n,
         frames_with_contact: with_contact * rounds,
-        jaccard_fps: fps(n, jaccard),
-        cd_ul1_fps: fps(n, cd),
-        l_pfd_fps: fps(n, pfd),
-        l_roi_fps: fps(with_contact * rounds, roi),
-        evaluate_fps: fps(n, all),
-        prepared_fps: fps(n, prepared_time),
+        jaccard_fps: fps(per_round, jaccard),
+        cd_ul1_fps: fps(per_round, cd),
+        l_pfd_fps: fps(per_round, pfd),
+        l_roi_fps: fps(with_contact, roi),
+        evaluate_fps: fps(per_round, all),
+        prepared_fps: fps(per_round, prepared_time),
     })
 }
