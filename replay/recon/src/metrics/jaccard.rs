@@ -83,22 +83,20 @@ pub fn volume_overlap(a: &Mesh, b: &Mesh, resolution: usize) -> Result<VolumeOve
     grid.rasterise(a, 0, &mut crossings);
     grid.rasterise(b, 1, &mut crossings);
     let columns = grid.nx * grid.ny;
-    let by_column = bucket_by_column(&crossings, columns);
+    let mut by_column = bucket_by_column(&crossings, columns);
 
     let (mut len_a, mut len_b, mut len_i, mut len_u) = (0.0, 0.0, 0.0, 0.0);
     let mut open_columns = 0;
-    let mut column: Vec<Crossing> = Vec::new();
     for c in 0..columns {
         let (start, end) = (by_column.offsets[c], by_column.offsets[c + 1]);
         if start == end {
             continue;
         }
-        column.clear();
-        column.extend_from_slice(&by_column.sorted[start..end]);
-        column.sort_unstable_by(|x, y| x.z.total_cmp(&y.z));
+        let column = &mut by_column.sorted[start..end];
+        sort_by_height(column);
         let mut w = [0i32; 2];
         let mut prev = column[0].z;
-        for x in &column {
+        for x in column.iter() {
             let len = x.z - prev;
             let (ia, ib) = (w[0] > 0, w[1] > 0);
             if ia {
@@ -298,6 +296,24 @@ impl Grid {
                 }
             }
         }
+    }
+}
+
+/// Sorts a column's crossings by height: insertion sort, as columns hold a handful.
+#[inline]
+fn sort_by_height(column: &mut [Crossing]) {
+    if column.len() > 16 {
+        column.sort_unstable_by(|x, y| x.z.total_cmp(&y.z));
+        return;
+    }
+    for i in 1..column.len() {
+        let x = column[i];
+        let mut j = i;
+        while j > 0 && column[j - 1].z > x.z {
+            column[j] = column[j - 1];
+            j -= 1;
+        }
+        column[j] = x;
     }
 }
 

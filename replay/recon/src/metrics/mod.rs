@@ -43,11 +43,12 @@ pub const DEFAULT_PRED_SAMPLES: usize = 5_000;
 /// random surface point to the nearest of `Q`); it is sampled once per ground truth.
 pub const DEFAULT_GT_SAMPLES: usize = 10_000;
 /// Default Jaccard grid: columns along the longer horizontal side of the two meshes' box.
-/// Chosen by measurement (the `metrics_bench` example, 38 pairs of simulated frames against a
-/// 1024-column grid): at 192, `J` is within 0.03 % on average and 0.2 % at worst, the grid
-/// volumes within 0.4 % of the exact polyhedral ones, in about 5 ms a pair; 128 doubles the
-/// worst error for 2 ms less, 512 costs 45 ms.
-pub const DEFAULT_JACCARD_RESOLUTION: usize = 192;
+/// Chosen by measurement (the `metrics_bench` example, 38 pairs of simulated 5 120-triangle
+/// frames against a 1024-column grid): at 128, `J` is within 0.04 % on average and 0.4 % at
+/// worst, the grid volumes within 0.7 % of the exact polyhedral ones, in 3–5 ms a pair; 192
+/// halves the worst error for about twice the time, 96 and below exceed 1 % at worst, 512 costs
+/// ~45 ms.
+pub const DEFAULT_JACCARD_RESOLUTION: usize = 128;
 /// Default ROI radius `ε` around the contact point, unit-cube units (0.1 of the cube's side).
 pub const DEFAULT_ROI_RADIUS: f64 = 0.1;
 /// Default ROI vertical threshold: the fraction of the ground truth's height above its lowest
@@ -103,7 +104,7 @@ impl MetricOptions {
         self
     }
     /// Jaccard grid columns along the longer horizontal side (1 ..= 16384). Default
-    /// [`DEFAULT_JACCARD_RESOLUTION`] (192; see there and [`volume_overlap`]).
+    /// [`DEFAULT_JACCARD_RESOLUTION`] (128; see there and [`volume_overlap`]).
     pub fn jaccard_resolution(mut self, n: usize) -> Self {
         self.jaccard_resolution = n;
         self
