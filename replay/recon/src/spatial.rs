@@ -251,16 +251,6 @@ impl PointIndex {
         }
     }
 
-    #[doc(hidden)]
-    pub fn batch_sum(&self, ps: &[[f64; 3]]) -> f64 {
-        let r = self
-            .tree
-            .query_batch(ps)
-            .nearest_one::<SquaredEuclidean<f64>>()
-            .execute();
-        (0..ps.len()).map(|i| r[i].distance).sum()
-    }
-
     /// Calls `visit(index, squared_distance)` for every indexed point within
     /// `sqrt(radius_squared)` of `p` (inclusive), in no particular order.
     pub fn for_each_within(
