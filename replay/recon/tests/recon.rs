@@ -666,10 +666,14 @@ fn search_grids_change_speed_not_results() {
         let unit = UnitCube::from_mesh(&gt).unwrap();
         let want = brute_l_pfd(p.points(), &gt, unit.scale);
         let area = pred.surface_area();
-        for factor in [1e-6, 1e-2, 1.0, 1e2, 1e6] {
-            let got = prepared.l_pfd(p.points(), area * factor).unwrap();
+        for area in [1e-6, 1e-2, 1.0, 1e2, 1e6]
+            .map(|f| f * area)
+            .into_iter()
+            .chain([0.0, -1.0, f64::NAN, f64::INFINITY])
+        {
+            let got = prepared.l_pfd(p.points(), area).unwrap();
             assert_rel(
-                &format!("L_PFD, offset {offset:?}, grid sized for {factor} × the area"),
+                &format!("L_PFD, offset {offset:?}, grid sized for an area of {area} m²"),
                 got,
                 want,
                 1e-9,
@@ -691,6 +695,31 @@ fn search_grids_change_speed_not_results() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("prediction samples"), "NaN sample: {e}");
+    // A few huge triangles among small ones must not blow up the triangle grid.
+    let mut v = gt.vertices().to_vec();
+    let mut t = gt.triangles().to_vec();
+    let n = v.len() as u32;
+    v.extend([
+        Point3::new(-5.0, -5.0, -1.0),
+        Point3::new(5.0, -5.0, -1.0),
+        Point3::new(0.0, 5.0, 4.0),
+    ]);
+    t.extend([[n, n + 1, n + 2], [n, n + 2, n + 1]]);
+    let sheet = Mesh::new(v, t, "ground truth with a huge sheet").unwrap();
+    let p = sample_surface(&pred, 300, 1).unwrap();
+    let prepared_sheet = GroundTruth::new(&sheet, &options).unwrap();
+    assert_rel(
+        "L_PFD with two huge triangles",
+        prepared_sheet
+            .l_pfd(p.points(), pred.surface_area())
+            .unwrap(),
+        brute_l_pfd(
+            p.points(),
+            &sheet,
+            UnitCube::from_mesh(&sheet).unwrap().scale,
+        ),
+        1e-9,
+    );
     // The general-purpose indexes of a prepared ground truth answer like brute force.
     let index = prepared.mesh_index().unwrap();
     let tree = prepared.sample_index().unwrap();

@@ -52,6 +52,30 @@ impl CellGrid {
             cell *= 1.25;
             d = dims_for(cell);
         }
+        // Items far larger than a cell (a few huge triangles among small ones) would fill many
+        // cells each: coarsen until the entries stay within a budget.
+        let budget = 16 * n + (1 << 20);
+        loop {
+            let probe = CellGrid {
+                origin: extent.min,
+                cell,
+                dims: [d.x, d.y, d.z],
+                starts: Vec::new(),
+                items: Vec::new(),
+            };
+            let entries: usize = (0..n)
+                .map(|i| {
+                    let (lo, hi) = bounds(i);
+                    let (a, b) = probe.cell_range(&lo, &hi);
+                    (0..3).map(|k| b[k] - a[k] + 1).product::<usize>()
+                })
+                .sum();
+            if entries <= budget || d.x * d.y * d.z == 1 {
+                break;
+            }
+            cell *= 1.5;
+            d = dims_for(cell);
+        }
         let mut grid = CellGrid {
             origin: extent.min,
             cell,

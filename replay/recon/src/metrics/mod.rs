@@ -422,11 +422,17 @@ struct PointSet {
 
 impl PointSet {
     fn new(points: &[Point3<f64>], area: f64) -> PointSet {
-        let spacing = spacing(area, points.len());
         let extent = Aabb::from_points(points).unwrap_or(Aabb {
             min: Point3::origin(),
             max: Point3::origin(),
         });
+        // A spacing from a wrong area (zero, negative, NaN, far off) only costs time, but it
+        // must be positive and finite for the searches' growing radii.
+        let floor = (extent.extent().max() * 1e-6).max(1e-12);
+        let spacing = match spacing(area, points.len()) {
+            s if s.is_finite() => s.max(floor),
+            _ => floor,
+        };
         PointSet {
             grid: CellGrid::new(&extent, 2.0 * spacing, points.len(), |i| {
                 (points[i], points[i])
