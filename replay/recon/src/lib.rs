@@ -2,5 +2,6 @@
 //! the reconstruction model that runs as a replay plugin.
 
 mod error;
+pub mod model;
 
 pub use error::{ReconError, Result};

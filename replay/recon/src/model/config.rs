@@ -1,0 +1,322 @@
+//! Architecture sizes and training options, each with a builder.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use super::InputKind;
+use crate::{ReconError, Result};
+
+/// The architecture of a model: everything that fixes its parameter shapes and its outputs.
+/// Stored in every checkpoint. Build one with [`ArchConfig::builder`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ArchConfig {
+    /// The input modality.
+    pub input_kind: InputKind,
+    /// Size of the per-step embeddings and of the per-frame latent.
+    pub embed: usize,
+    /// Attention heads (divides `embed`).
+    pub heads: usize,
+    /// Hidden size of the attention block's feed-forward layer.
+    pub ffn: usize,
+    /// Size of the per-object template shape code.
+    pub shape_code: usize,
+    /// Hidden size of the template shape encoder.
+    pub shape_hidden: usize,
+    /// Width of the point encoder's first (point-wise) layers.
+    pub point_hidden: usize,
+    /// Width of the point encoder's graph layer (before the global max-pool).
+    pub point_graph: usize,
+    /// Neighbours of the point encoder's k-NN graph.
+    pub knn: usize,
+    /// Points per cloud fed to the point encoder (order-independent hash subset).
+    pub cloud_points: usize,
+    /// Coupling blocks of the Real-NVP.
+    pub flow_blocks: usize,
+    /// Hidden size of each coupling MLP.
+    pub flow_hidden: usize,
+    /// Template vertices the flow runs on (`0`: all vertices).
+    pub decimate_to: usize,
+    /// Forces are divided by this (N) before the robot encoder.
+    pub force_scale: f32,
+}
+
+impl ArchConfig {
+    /// A builder with the defaults for `kind`.
+    pub fn builder(kind: InputKind) -> ArchConfigBuilder {
+        ArchConfigBuilder {
+            cfg: ArchConfig {
+                input_kind: kind,
+                embed: 64,
+                heads: 4,
+                ffn: 128,
+                shape_code: 32,
+                shape_hidden: 64,
+                point_hidden: 32,
+                point_graph: 64,
+                knn: 16,
+                cloud_points: if kind == InputKind::PointsSparse {
+                    100
+                } else {
+                    1024
+                },
+                flow_blocks: 6,
+                flow_hidden: 64,
+                decimate_to: 600,
+                force_scale: 20.0,
+            },
+        }
+    }
+
+    /// Checks the sizes.
+    pub fn validate(&self) -> Result<()> {
+        let positive = [
+            ("embed", self.embed),
+            ("heads", self.heads),
+            ("ffn", self.ffn),
+            ("shape_code", self.shape_code),
+            ("shape_hidden", self.shape_hidden),
+            ("point_hidden", self.point_hidden),
+            ("point_graph", self.point_graph),
+            ("knn", self.knn),
+            ("cloud_points", self.cloud_points),
+            ("flow_blocks", self.flow_blocks),
+            ("flow_hidden", self.flow_hidden),
+        ];
+        for (option, v) in positive {
+            if v == 0 {
+                return Err(ReconError::Config {
+                    option,
+                    reason: "must be positive".into(),
+                });
+            }
+        }
+        if !self.embed.is_multiple_of(self.heads) {
+            return Err(ReconError::Config {
+                option: "heads",
+                reason: format!("{} heads do not divide embed {}", self.heads, self.embed),
+            });
+        }
+        if !(self.force_scale.is_finite() && self.force_scale > 0.0) {
+            return Err(ReconError::Config {
+                option: "force_scale",
+                reason: format!("{} is not a positive number", self.force_scale),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Builder of [`ArchConfig`].
+#[derive(Debug, Clone)]
+pub struct ArchConfigBuilder {
+    cfg: ArchConfig,
+}
+
+macro_rules! setters {
+    ($builder:ident, $( $(#[$doc:meta])* $name:ident : $ty:ty ),* $(,)?) => {
+        impl $builder {
+            $(
+                $(#[$doc])*
+                pub fn $name(mut self, v: $ty) -> Self {
+                    self.cfg.$name = v;
+                    self
+                }
+            )*
+        }
+    };
+}
+
+setters!(ArchConfigBuilder,
+    /// Embedding and latent size. Default 64.
+    embed: usize,
+    /// Attention heads. Default 4.
+    heads: usize,
+    /// Feed-forward width of the attention block. Default 128.
+    ffn: usize,
+    /// Template shape code size. Default 32.
+    shape_code: usize,
+    /// Template shape encoder width. Default 64.
+    shape_hidden: usize,
+    /// Point encoder point-wise width. Default 32.
+    point_hidden: usize,
+    /// Point encoder graph-layer width. Default 64.
+    point_graph: usize,
+    /// k of the point encoder's k-NN graph. Default 16.
+    knn: usize,
+    /// Points per cloud seen by the encoder. Default 1024 (100 for `points-sparse`).
+    cloud_points: usize,
+    /// Real-NVP coupling blocks. Default 6.
+    flow_blocks: usize,
+    /// Coupling MLP width. Default 64.
+    flow_hidden: usize,
+    /// Decimated template size the flow runs on, 0 for none. Default 600.
+    decimate_to: usize,
+    /// Force normalisation (N). Default 20.
+    force_scale: f32,
+);
+
+impl ArchConfigBuilder {
+    /// The checked configuration.
+    pub fn build(self) -> Result<ArchConfig> {
+        self.cfg.validate()?;
+        Ok(self.cfg)
+    }
+}
+
+/// Training options. Stored in every checkpoint. Build with [`TrainConfig::builder`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Epochs to train (an epoch is one pass over the training set).
+    pub epochs: usize,
+    /// Examples per optimiser step.
+    pub batch_size: usize,
+    /// Peak learning rate (AdamW).
+    pub lr: f64,
+    /// Final learning rate of the cosine schedule.
+    pub lr_min: f64,
+    /// Linear warm-up steps at the start.
+    pub warmup_steps: usize,
+    /// Decoupled weight decay of AdamW.
+    pub weight_decay: f64,
+    /// Gradient-norm clip (0: none).
+    pub grad_clip: f64,
+    /// Seed of the initialisation, the shuffling and the loss samples.
+    pub seed: u64,
+    /// Samples on the predicted mesh for the losses.
+    pub loss_samples: usize,
+    /// Samples on the ground-truth mesh for the ROI loss.
+    pub gt_samples: usize,
+    /// ROI radius around the contact point (unit frame).
+    pub roi_radius: f32,
+    /// ROI vertical threshold above the template's lowest point (unit frame).
+    pub roi_floor: f32,
+    /// Weight of the ROI loss.
+    pub roi_weight: f32,
+    /// Threads for the loss targets and the k-NN graphs.
+    pub threads: usize,
+    /// Stop after this many optimiser steps in total (0: no limit).
+    pub max_steps: usize,
+    /// Directory of the per-epoch checkpoints (none: no checkpoints).
+    pub checkpoint_dir: Option<PathBuf>,
+    /// Checkpoint to resume from.
+    pub resume_from: Option<PathBuf>,
+}
+
+impl TrainConfig {
+    /// A builder with the defaults.
+    pub fn builder() -> TrainConfigBuilder {
+        TrainConfigBuilder {
+            cfg: TrainConfig {
+                epochs: 20,
+                batch_size: 32,
+                lr: 1e-3,
+                lr_min: 1e-6,
+                warmup_steps: 50,
+                weight_decay: 0.0,
+                grad_clip: 1.0,
+                seed: 0,
+                loss_samples: 2000,
+                gt_samples: 2000,
+                roi_radius: 0.15,
+                roi_floor: 0.05,
+                roi_weight: 0.5,
+                threads: 2,
+                max_steps: 0,
+                checkpoint_dir: None,
+                resume_from: None,
+            },
+        }
+    }
+
+    /// Checks the options.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |option, reason: &str| {
+            Err(ReconError::Config {
+                option,
+                reason: reason.into(),
+            })
+        };
+        if self.epochs == 0 {
+            return bad("epochs", "must be positive");
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size", "must be positive");
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite())
+            || !(self.lr_min >= 0.0 && self.lr_min <= self.lr)
+        {
+            return bad("lr", "needs 0 < lr and 0 <= lr_min <= lr");
+        }
+        if self.loss_samples == 0 || self.gt_samples == 0 {
+            return bad(
+                "loss_samples",
+                "loss_samples and gt_samples must be positive",
+            );
+        }
+        if self.threads == 0 {
+            return bad("threads", "must be positive");
+        }
+        Ok(())
+    }
+}
+
+/// Builder of [`TrainConfig`].
+#[derive(Debug, Clone)]
+pub struct TrainConfigBuilder {
+    cfg: TrainConfig,
+}
+
+setters!(TrainConfigBuilder,
+    /// Epochs. Default 20.
+    epochs: usize,
+    /// Batch size. Default 32 (the paper's).
+    batch_size: usize,
+    /// Peak learning rate. Default 1e-3 (the paper's 1e-4 trains too slowly in the epochs that
+    /// fit one hour on two cores).
+    lr: f64,
+    /// Final cosine learning rate. Default 1e-6.
+    lr_min: f64,
+    /// Linear warm-up steps. Default 50.
+    warmup_steps: usize,
+    /// AdamW weight decay. Default 0 (the paper's).
+    weight_decay: f64,
+    /// Gradient-norm clip, 0 for none. Default 1.0.
+    grad_clip: f64,
+    /// Seed. Default 0.
+    seed: u64,
+    /// Predicted-mesh loss samples. Default 2000.
+    loss_samples: usize,
+    /// Ground-truth samples for the ROI term. Default 2000.
+    gt_samples: usize,
+    /// ROI radius (unit frame). Default 0.15.
+    roi_radius: f32,
+    /// ROI height above the template's lowest point (unit frame). Default 0.05.
+    roi_floor: f32,
+    /// ROI loss weight. Default 0.5 (the paper's).
+    roi_weight: f32,
+    /// Worker threads for loss targets and k-NN graphs. Default 2.
+    threads: usize,
+    /// Step limit over the whole run, 0 for none. Default 0.
+    max_steps: usize,
+);
+
+impl TrainConfigBuilder {
+    /// Directory for the per-epoch checkpoints `epoch-NNNN.safetensors`. Default: none.
+    pub fn checkpoint_dir(mut self, dir: impl Into<PathBuf>) -> Self {
+        self.cfg.checkpoint_dir = Some(dir.into());
+        self
+    }
+
+    /// Resume from this checkpoint (parameters, optimiser moments, epoch). Default: none.
+    pub fn resume_from(mut self, path: impl Into<PathBuf>) -> Self {
+        self.cfg.resume_from = Some(path.into());
+        self
+    }
+
+    /// The checked options.
+    pub fn build(self) -> Result<TrainConfig> {
+        self.cfg.validate()?;
+        Ok(self.cfg)
+    }
+}

@@ -1,0 +1,728 @@
+//! Losses and the training loop.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use nalgebra::Point3;
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+use super::checkpoint::{self, CheckpointInfo};
+use super::config::{ArchConfig, TrainConfig};
+use super::geom::{PreparedGeometry, Template, TriMesh, dist2, surface_samples};
+use super::knn::knn_graph;
+use super::net::{
+    BatchTensors, Net, ROBOT_IN, cloud_input, points_tensor, robot_features, tensor_points,
+};
+use super::params::AdamW;
+use super::targets::{KdTargetQueries, TargetQueries};
+use super::{Example, HISTORY};
+use crate::{ReconError, Result};
+
+/// The loss and its parts (unit frame): `total = pfd + roi_weight · roi`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct LossParts {
+    /// Bidirectional mean squared point–face distance, `L_PFD`.
+    pub pfd: f64,
+    /// Region-of-interest term, `L_ROI`.
+    pub roi: f64,
+    /// The weighted total.
+    pub total: f64,
+}
+
+/// One validation prediction, handed to the [`TrainEvent::Validation`] hook.
+#[derive(Debug, Clone)]
+pub struct ValidationPrediction {
+    /// Index into the validation set.
+    pub example: usize,
+    /// The predicted mesh (world, m; the template's triangles).
+    pub mesh: TriMesh,
+    /// This example's loss.
+    pub loss: LossParts,
+}
+
+/// What [`train`] reports while it runs.
+#[derive(Debug)]
+pub enum TrainEvent<'a> {
+    /// After every optimiser step.
+    Step {
+        /// Epoch (0-based).
+        epoch: usize,
+        /// Step within the epoch (0-based).
+        step: usize,
+        /// Steps per epoch.
+        steps_per_epoch: usize,
+        /// Steps over the whole run (1-based, including resumed ones).
+        global_step: usize,
+        /// This step's loss.
+        loss: f64,
+        /// Mean loss of the epoch so far.
+        running_loss: f64,
+        /// Learning rate used.
+        lr: f64,
+    },
+    /// After the validation pass of an epoch: the predicted meshes, for the metrics.
+    Validation {
+        /// Epoch (0-based).
+        epoch: usize,
+        /// One per validation example, in order.
+        predictions: &'a [ValidationPrediction],
+    },
+    /// At the end of an epoch.
+    Epoch {
+        /// Epoch (0-based).
+        epoch: usize,
+        /// Mean training loss of the epoch.
+        train_loss: f64,
+        /// Mean validation loss (none without a validation set).
+        validation: Option<LossParts>,
+        /// The checkpoint written, if any.
+        checkpoint: Option<&'a Path>,
+        /// Wall time of the epoch (s).
+        seconds: f64,
+    },
+}
+
+/// What a training run did.
+#[derive(Debug, Clone)]
+pub struct TrainReport {
+    /// Epochs completed (over the whole run, resumed ones included).
+    pub epochs: usize,
+    /// Optimiser steps completed (over the whole run).
+    pub steps: usize,
+    /// The loss of every step this call ran.
+    pub step_losses: Vec<f64>,
+    /// Mean training loss per epoch this call ran.
+    pub epoch_train_loss: Vec<f64>,
+    /// Validation loss per epoch this call ran.
+    pub epoch_validation: Vec<LossParts>,
+    /// Mean wall time of an optimiser step (s).
+    pub mean_step_seconds: f64,
+    /// Trainable scalars.
+    pub parameters: usize,
+    /// The last checkpoint written.
+    pub last_checkpoint: Option<PathBuf>,
+}
+
+/// A template prepared for training: geometry plus the loss samples as combinations of
+/// decimated vertices.
+#[derive(Debug)]
+pub(crate) struct TrainTemplate {
+    pub geom: PreparedGeometry,
+    /// `9 × S` indices into the decimated vertices, term-major.
+    sample_idx: Vec<u32>,
+    /// `9 × S` weights.
+    sample_w: Vec<f32>,
+    /// `S` constant offsets.
+    sample_off: Vec<[f32; 3]>,
+    dec_tensor: Tensor,
+}
+
+impl TrainTemplate {
+    fn new(t: &Template, arch: &ArchConfig, samples: usize, seed: u64) -> Result<Self> {
+        let geom = PreparedGeometry::new(t, arch.decimate_to);
+        let bary = surface_samples(&geom.full, &geom.triangles, samples, seed);
+        let s = bary.len();
+        let mut sample_idx = vec![0u32; 9 * s];
+        let mut sample_w = vec![0f32; 9 * s];
+        let mut sample_off = vec![[0f32; 3]; s];
+        for (i, &(tri, w)) in bary.iter().enumerate() {
+            let corners = geom.triangles[tri as usize];
+            for (c, &v) in corners.iter().enumerate() {
+                let carry = geom.carry[v as usize];
+                for j in 0..3 {
+                    sample_idx[(3 * c + j) * s + i] = carry.idx[j];
+                    sample_w[(3 * c + j) * s + i] = w[c] * carry.w[j];
+                }
+                for k in 0..3 {
+                    sample_off[i][k] += w[c] * carry.offset[k];
+                }
+            }
+        }
+        let dec_tensor = points_tensor(&geom.dec)?;
+        Ok(Self {
+            geom,
+            sample_idx,
+            sample_w,
+            sample_off,
+            dec_tensor,
+        })
+    }
+}
+
+/// Per-example loss targets, computed outside autograd.
+struct Targets {
+    /// Closest GT point to each predicted sample.
+    closest: Vec<[f32; 3]>,
+    /// Per GT face: (predicted sample, closest point on the face).
+    faces: Vec<(u32, [f32; 3])>,
+    /// ROI samples and their nearest GT sample.
+    roi: Vec<(u32, [f32; 3])>,
+    parts: LossParts,
+}
+
+fn compute_targets(
+    ex: &Example,
+    tt: &TrainTemplate,
+    pred: &[[f32; 3]],
+    cfg: &TrainConfig,
+    seed: u64,
+) -> Targets {
+    let frame = tt.geom.frame;
+    let gt: Vec<[f32; 3]> = ex
+        .ground_truth
+        .vertices
+        .iter()
+        .map(|p| frame.to_unit([p.x, p.y, p.z]))
+        .collect();
+    let q = KdTargetQueries::new(gt, ex.ground_truth.triangles.clone(), cfg.gt_samples, seed);
+    let closest: Vec<[f32; 3]> = pred.iter().map(|&p| q.closest_point(p)).collect();
+    let faces = q.nearest_predicted_per_triangle(pred);
+    let s = pred.len() as f64;
+    let p2f: f64 = pred
+        .iter()
+        .zip(&closest)
+        .map(|(p, c)| f64::from(dist2(*p, *c)))
+        .sum::<f64>()
+        / s;
+    let f2p: f64 = faces
+        .iter()
+        .map(|&(i, c)| f64::from(dist2(pred[i as usize], c)))
+        .sum::<f64>()
+        / faces.len().max(1) as f64;
+    let mut roi = Vec::new();
+    if let Some(c) = ex.contact {
+        let t = frame.to_unit(c);
+        let r2 = cfg.roi_radius * cfg.roi_radius;
+        let floor = tt.geom.z_min + cfg.roi_floor;
+        for (i, &p) in pred.iter().enumerate() {
+            if dist2(p, t) <= r2 && p[2] > floor {
+                roi.push((i as u32, q.nearest_sample(p)));
+            }
+        }
+    }
+    let roi_loss = roi
+        .iter()
+        .map(|&(i, c)| f64::from(dist2(pred[i as usize], c)))
+        .sum::<f64>()
+        / s;
+    let pfd = p2f + f2p;
+    Targets {
+        closest,
+        faces,
+        roi,
+        parts: LossParts {
+            pfd,
+            roi: roi_loss,
+            total: pfd + f64::from(cfg.roi_weight) * roi_loss,
+        },
+    }
+}
+
+/// Runs `f` over `items` on up to `threads` named scoped threads, keeping the order.
+pub(crate) fn par_map<T: Sync, R: Send>(
+    items: &[T],
+    threads: usize,
+    name: &str,
+    f: impl Fn(usize, &T) -> R + Sync,
+) -> Vec<R> {
+    if threads <= 1 || items.len() <= 1 {
+        return items.iter().enumerate().map(|(i, t)| f(i, t)).collect();
+    }
+    let chunk = items.len().div_ceil(threads);
+    let f = &f;
+    std::thread::scope(|s| {
+        let handles: Vec<_> = items
+            .chunks(chunk)
+            .enumerate()
+            .map(|(c, part)| {
+                std::thread::Builder::new()
+                    .name(format!("{name}-{c}"))
+                    .spawn_scoped(s, move || {
+                        part.iter()
+                            .enumerate()
+                            .map(|(i, t)| f(c * chunk + i, t))
+                            .collect::<Vec<R>>()
+                    })
+                    .expect("spawning a worker thread")
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("a worker thread panicked"))
+            .collect()
+    })
+}
+
+/// The trainer's state shared by training and validation.
+struct Trainer<'a> {
+    net: &'a Net,
+    cfg: &'a TrainConfig,
+    templates: HashMap<usize, Arc<TrainTemplate>>,
+}
+
+fn template_key(t: &Arc<Template>) -> usize {
+    Arc::as_ptr(t) as usize
+}
+
+struct StepOutput {
+    loss: Tensor,
+    parts: Vec<LossParts>,
+    /// Flow outputs per example (decimated vertices, unit frame), for validation.
+    outputs: Vec<Vec<[f32; 3]>>,
+}
+
+impl Trainer<'_> {
+    fn prepare_templates(&mut self, examples: &[Example]) -> Result<()> {
+        for ex in examples {
+            let key = template_key(&ex.template);
+            if !self.templates.contains_key(&key) {
+                let tt = TrainTemplate::new(
+                    &ex.template,
+                    &self.net.arch,
+                    self.cfg.loss_samples,
+                    self.cfg.seed ^ 0xA11CE,
+                )?;
+                tracing::debug!(
+                    template = ex.template.name(),
+                    vertices = tt.geom.full.len(),
+                    decimated = tt.geom.dec.len(),
+                    "prepared template"
+                );
+                self.templates.insert(key, Arc::new(tt));
+            }
+        }
+        Ok(())
+    }
+
+    fn batch_tensors(
+        &self,
+        batch: &[&Example],
+    ) -> Result<(BatchTensors, Vec<Arc<TrainTemplate>>, Vec<usize>)> {
+        let arch = &self.net.arch;
+        let mut uniq: Vec<usize> = Vec::new();
+        let mut template_of = Vec::with_capacity(batch.len());
+        let mut tts = Vec::with_capacity(batch.len());
+        let mut y0 = Vec::new();
+        let mut example_of = Vec::new();
+        let mut offsets = Vec::with_capacity(batch.len());
+        for (e, ex) in batch.iter().enumerate() {
+            let key = template_key(&ex.template);
+            let u = match uniq.iter().position(|&k| k == key) {
+                Some(u) => u,
+                None => {
+                    uniq.push(key);
+                    uniq.len() - 1
+                }
+            };
+            template_of.push(u as u32);
+            let tt = self.templates[&key].clone();
+            offsets.push(y0.len());
+            y0.extend_from_slice(&tt.geom.dec);
+            example_of.extend(std::iter::repeat_n(e as u32, tt.geom.dec.len()));
+            tts.push(tt);
+        }
+        let templates = uniq
+            .iter()
+            .map(|k| self.templates[k].dec_tensor.clone())
+            .collect();
+        let robot = if arch.input_kind.uses_robot() {
+            let mut flat = Vec::with_capacity(batch.len() * HISTORY * ROBOT_IN);
+            for (ex, tt) in batch.iter().zip(&tts) {
+                let steps = ex.history.robot.as_ref().ok_or_else(|| ReconError::Input {
+                    what: "example".into(),
+                    reason: "no robot history".into(),
+                })?;
+                for f in robot_features(steps, &tt.geom.frame, arch.force_scale) {
+                    flat.extend_from_slice(&f);
+                }
+            }
+            Some(Tensor::from_vec(
+                flat,
+                (batch.len(), HISTORY, ROBOT_IN),
+                &Device::Cpu,
+            )?)
+        } else {
+            None
+        };
+        let clouds = if arch.input_kind.uses_points() {
+            let m = arch.cloud_points;
+            let jobs: Vec<(&[[f32; 3]], &TrainTemplate)> = batch
+                .iter()
+                .zip(&tts)
+                .flat_map(|(ex, tt)| ex.history.clouds.iter().map(move |c| (&c[..], &**tt)))
+                .collect();
+            let prepared = par_map(&jobs, self.cfg.threads, "recon-knn", |_, (c, tt)| {
+                let pts = cloud_input(c, &tt.geom.frame, m);
+                let g = knn_graph(&pts, arch.knn);
+                (pts, g)
+            });
+            let mut flat: Vec<f32> = Vec::with_capacity(jobs.len() * m * 3);
+            let mut knn = Vec::with_capacity(jobs.len() * m * arch.knn);
+            for (c, (pts, g)) in prepared.iter().enumerate() {
+                flat.extend(pts.iter().flatten());
+                knn.extend(g.iter().map(|&i| i + (c * m) as u32));
+            }
+            let n = knn.len();
+            Some((
+                Tensor::from_vec(flat, (jobs.len(), m, 3), &Device::Cpu)?,
+                Tensor::from_vec(knn, n, &Device::Cpu)?,
+            ))
+        } else {
+            None
+        };
+        let nb = template_of.len();
+        let ny = example_of.len();
+        Ok((
+            BatchTensors {
+                robot,
+                clouds,
+                templates,
+                template_of: Tensor::from_vec(template_of, nb, &Device::Cpu)?,
+                y0: points_tensor(&y0)?,
+                example_of: Tensor::from_vec(example_of, ny, &Device::Cpu)?,
+            },
+            tts,
+            offsets,
+        ))
+    }
+
+    /// Forward pass, loss targets and the differentiable loss of a batch. `ids` seeds the GT
+    /// samples of each example.
+    fn step(&self, batch: &[&Example], ids: &[usize]) -> Result<StepOutput> {
+        let (bt, tts, offsets) = self.batch_tensors(batch)?;
+        let y = self.net.forward(&bt)?;
+        // Loss samples on the predicted meshes, as combinations of the flow's outputs.
+        let s = self.cfg.loss_samples;
+        let b = batch.len();
+        let mut idx = vec![0u32; 9 * b * s];
+        let mut w = vec![0f32; 9 * b * s];
+        let mut off = Vec::with_capacity(b * s);
+        for (e, tt) in tts.iter().enumerate() {
+            for j in 0..9 {
+                for i in 0..s {
+                    idx[j * b * s + e * s + i] = tt.sample_idx[j * s + i] + offsets[e] as u32;
+                    w[j * b * s + e * s + i] = tt.sample_w[j * s + i];
+                }
+            }
+            off.extend_from_slice(&tt.sample_off);
+        }
+        let gathered = y
+            .index_select(&Tensor::from_vec(idx, 9 * b * s, &Device::Cpu)?, 0)?
+            .reshape((9, b * s, 3))?;
+        let wt = Tensor::from_vec(w, (9, b * s, 1), &Device::Cpu)?;
+        let p = (gathered.broadcast_mul(&wt)?.sum(0)? + points_tensor(&off)?)?;
+        let pv = tensor_points(&p)?;
+        let jobs: Vec<usize> = (0..b).collect();
+        let targets = par_map(&jobs, self.cfg.threads, "recon-loss", |_, &e| {
+            let seed = self.cfg.seed ^ (ids[e] as u64).wrapping_mul(0x9E37_79B9);
+            compute_targets(batch[e], &tts[e], &pv[e * s..(e + 1) * s], self.cfg, seed)
+        });
+        // One weighted sum of squared distances to constant targets.
+        let mut gidx: Vec<u32> = (0..(b * s) as u32).collect();
+        let mut tgt: Vec<[f32; 3]> = Vec::with_capacity(b * s * 2);
+        let mut wts: Vec<f32> = vec![1.0 / (b * s) as f32; b * s];
+        for t in &targets {
+            tgt.extend_from_slice(&t.closest);
+        }
+        let roi_w = self.cfg.roi_weight / (b * s) as f32;
+        for (e, t) in targets.iter().enumerate() {
+            let fw = 1.0 / (b * t.faces.len().max(1)) as f32;
+            for &(i, c) in &t.faces {
+                gidx.push((e * s) as u32 + i);
+                tgt.push(c);
+                wts.push(fw);
+            }
+            for &(i, c) in &t.roi {
+                gidx.push((e * s) as u32 + i);
+                tgt.push(c);
+                wts.push(roi_w);
+            }
+        }
+        let n = gidx.len();
+        let pg = p.index_select(&Tensor::from_vec(gidx, n, &Device::Cpu)?, 0)?;
+        let d2 = (pg - points_tensor(&tgt)?)?.sqr()?.sum(1)?;
+        let loss = (d2 * Tensor::from_vec(wts, n, &Device::Cpu)?)?.sum_all()?;
+        let yv = tensor_points(&y)?;
+        let outputs = tts
+            .iter()
+            .enumerate()
+            .map(|(e, tt)| yv[offsets[e]..offsets[e] + tt.geom.dec.len()].to_vec())
+            .collect();
+        Ok(StepOutput {
+            loss,
+            parts: targets.into_iter().map(|t| t.parts).collect(),
+            outputs,
+        })
+    }
+}
+
+fn lr_at(cfg: &TrainConfig, step: usize, total: usize) -> f64 {
+    if step < cfg.warmup_steps {
+        return cfg.lr * (step + 1) as f64 / cfg.warmup_steps as f64;
+    }
+    let span = total.saturating_sub(cfg.warmup_steps).max(1);
+    let t = ((step - cfg.warmup_steps) as f64 / span as f64).min(1.0);
+    cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1.0 + (std::f64::consts::PI * t).cos())
+}
+
+fn check_examples(set: &[Example], arch: &ArchConfig, what: &str) -> Result<()> {
+    for (i, ex) in set.iter().enumerate() {
+        let name = format!("{what} example {i}");
+        ex.history.validate(arch.input_kind, &name)?;
+        ex.ground_truth
+            .validate(&format!("ground truth of {name}"))?;
+    }
+    Ok(())
+}
+
+/// Trains a model of architecture `arch` on `train_set`, validates on `val_set` after every
+/// epoch, writes `epoch-NNNN.safetensors` into the checkpoint directory after every epoch and
+/// reports through `progress`. With `resume_from`, the parameters, the AdamW moments and the
+/// epoch counter come from that checkpoint (whose architecture must equal `arch`), and
+/// training goes on with the next epoch; the shuffling of epoch `e` depends only on the seed
+/// and `e`, so a resumed run sees the same batches as an uninterrupted one.
+///
+/// The same inputs on the same number of threads give the same result.
+pub fn train(
+    arch: &ArchConfig,
+    cfg: &TrainConfig,
+    train_set: &[Example],
+    val_set: &[Example],
+    progress: &mut dyn FnMut(TrainEvent<'_>),
+) -> Result<TrainReport> {
+    arch.validate()?;
+    cfg.validate()?;
+    if train_set.is_empty() {
+        return Err(ReconError::Input {
+            what: "training set".into(),
+            reason: "is empty".into(),
+        });
+    }
+    check_examples(train_set, arch, "training")?;
+    check_examples(val_set, arch, "validation")?;
+    let (net, mut opt, start_epoch, mut global_step) = match &cfg.resume_from {
+        Some(path) => {
+            let (net, opt, info) = checkpoint::load(path, Some(arch.input_kind))?;
+            if &info.arch != arch {
+                return Err(ReconError::Checkpoint {
+                    path: path.clone(),
+                    expected: format!(
+                        "architecture {}",
+                        serde_json::to_string(arch).unwrap_or_default()
+                    ),
+                    found: format!(
+                        "architecture {}",
+                        serde_json::to_string(&info.arch).unwrap_or_default()
+                    ),
+                });
+            }
+            let opt = match opt {
+                Some(o) => o,
+                None => AdamW::new(&net.params)?,
+            };
+            tracing::info!(path = %path.display(), epoch = info.epoch, "resuming");
+            (net, opt, info.epoch, info.global_step)
+        }
+        None => {
+            let net = Net::new(arch, cfg.seed)?;
+            let opt = AdamW::new(&net.params)?;
+            (net, opt, 0, 0)
+        }
+    };
+    if let Some(dir) = &cfg.checkpoint_dir {
+        std::fs::create_dir_all(dir).map_err(|source| ReconError::Io {
+            path: dir.clone(),
+            source,
+        })?;
+    }
+    let mut trainer = Trainer {
+        net: &net,
+        cfg,
+        templates: HashMap::new(),
+    };
+    trainer.prepare_templates(train_set)?;
+    trainer.prepare_templates(val_set)?;
+    let steps_per_epoch = train_set.len().div_ceil(cfg.batch_size);
+    let mut total_steps = steps_per_epoch * cfg.epochs;
+    if cfg.max_steps > 0 {
+        total_steps = total_steps.min(cfg.max_steps);
+    }
+    tracing::info!(
+        kind = %arch.input_kind,
+        parameters = net.params.count(),
+        steps_per_epoch,
+        total_steps,
+        "training"
+    );
+    let mut report = TrainReport {
+        epochs: start_epoch,
+        steps: global_step,
+        step_losses: Vec::new(),
+        epoch_train_loss: Vec::new(),
+        epoch_validation: Vec::new(),
+        mean_step_seconds: 0.0,
+        parameters: net.params.count(),
+        last_checkpoint: None,
+    };
+    let mut step_time = 0.0;
+    for epoch in start_epoch..cfg.epochs {
+        if global_step >= total_steps {
+            break;
+        }
+        let t_epoch = Instant::now();
+        let mut order: Vec<usize> = (0..train_set.len()).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(
+            cfg.seed.wrapping_add(epoch as u64 * 7919),
+        ));
+        let mut sum = 0.0;
+        let mut count = 0usize;
+        for (step, ids) in order.chunks(cfg.batch_size).enumerate() {
+            if global_step >= total_steps {
+                break;
+            }
+            let t0 = Instant::now();
+            let batch: Vec<&Example> = ids.iter().map(|&i| &train_set[i]).collect();
+            let out = trainer.step(&batch, ids)?;
+            let loss = f64::from(out.loss.to_scalar::<f32>()?);
+            if !loss.is_finite() {
+                return Err(ReconError::Diverged {
+                    epoch,
+                    step: global_step,
+                    reason: format!("loss {loss}"),
+                });
+            }
+            let grads = out.loss.backward()?;
+            let lr = lr_at(cfg, global_step, total_steps);
+            let gnorm = opt.step(&net.params, &grads, lr, cfg.weight_decay, cfg.grad_clip)?;
+            if !gnorm.is_finite() {
+                return Err(ReconError::Diverged {
+                    epoch,
+                    step: global_step,
+                    reason: format!("gradient norm {gnorm}"),
+                });
+            }
+            step_time += t0.elapsed().as_secs_f64();
+            global_step += 1;
+            sum += loss;
+            count += 1;
+            report.step_losses.push(loss);
+            progress(TrainEvent::Step {
+                epoch,
+                step,
+                steps_per_epoch,
+                global_step,
+                loss,
+                running_loss: sum / count as f64,
+                lr,
+            });
+        }
+        let train_loss = sum / count.max(1) as f64;
+        let validation = if val_set.is_empty() {
+            None
+        } else {
+            let preds = validate(&trainer, val_set)?;
+            let n = preds.len() as f64;
+            let mean = LossParts {
+                pfd: preds.iter().map(|p| p.loss.pfd).sum::<f64>() / n,
+                roi: preds.iter().map(|p| p.loss.roi).sum::<f64>() / n,
+                total: preds.iter().map(|p| p.loss.total).sum::<f64>() / n,
+            };
+            progress(TrainEvent::Validation {
+                epoch,
+                predictions: &preds,
+            });
+            report.epoch_validation.push(mean);
+            Some(mean)
+        };
+        report.epochs = epoch + 1;
+        report.steps = global_step;
+        report.epoch_train_loss.push(train_loss);
+        let ckpt = match &cfg.checkpoint_dir {
+            Some(dir) => {
+                let path = dir.join(format!("epoch-{:04}.safetensors", epoch + 1));
+                let info = CheckpointInfo {
+                    format_version: checkpoint::FORMAT_VERSION,
+                    arch: arch.clone(),
+                    train: Some(cfg.clone()),
+                    epoch: epoch + 1,
+                    global_step,
+                    seed: cfg.seed,
+                };
+                checkpoint::save(&path, &net, Some(&opt), &info)?;
+                Some(path)
+            }
+            None => None,
+        };
+        tracing::info!(epoch, train_loss, val = ?validation.map(|v| v.total), "epoch done");
+        progress(TrainEvent::Epoch {
+            epoch,
+            train_loss,
+            validation,
+            checkpoint: ckpt.as_deref(),
+            seconds: t_epoch.elapsed().as_secs_f64(),
+        });
+        if ckpt.is_some() {
+            report.last_checkpoint = ckpt;
+        }
+    }
+    let ran = report.step_losses.len();
+    report.mean_step_seconds = if ran > 0 { step_time / ran as f64 } else { 0.0 };
+    Ok(report)
+}
+
+fn validate(trainer: &Trainer<'_>, val_set: &[Example]) -> Result<Vec<ValidationPrediction>> {
+    let mut preds = Vec::with_capacity(val_set.len());
+    let ids: Vec<usize> = (0..val_set.len()).collect();
+    for chunk in ids.chunks(trainer.cfg.batch_size) {
+        let batch: Vec<&Example> = chunk.iter().map(|&i| &val_set[i]).collect();
+        let out = trainer.step(&batch, chunk)?;
+        for (k, &i) in chunk.iter().enumerate() {
+            let tt = &trainer.templates[&template_key(&val_set[i].template)];
+            let full = tt.geom.carry_vertices(&out.outputs[k]);
+            let vertices: Vec<Point3<f64>> =
+                full.iter().map(|&u| tt.geom.frame.to_world(u)).collect();
+            preds.push(ValidationPrediction {
+                example: i,
+                mesh: TriMesh {
+                    vertices,
+                    triangles: tt.geom.triangles.clone(),
+                },
+                loss: out.parts[k],
+            });
+        }
+    }
+    Ok(preds)
+}
+
+/// The candle forward of `examples` (full-resolution unit-frame vertices), for checking the
+/// fast path against it.
+#[cfg(test)]
+pub(crate) fn candle_predict(
+    net: &Net,
+    cfg: &TrainConfig,
+    examples: &[Example],
+) -> Result<Vec<Vec<[f32; 3]>>> {
+    let mut trainer = Trainer {
+        net,
+        cfg,
+        templates: HashMap::new(),
+    };
+    trainer.prepare_templates(examples)?;
+    let batch: Vec<&Example> = examples.iter().collect();
+    let ids: Vec<usize> = (0..examples.len()).collect();
+    let out = trainer.step(&batch, &ids)?;
+    Ok(examples
+        .iter()
+        .zip(&out.outputs)
+        .map(|(ex, o)| {
+            trainer.templates[&template_key(&ex.template)]
+                .geom
+                .carry_vertices(o)
+        })
+        .collect())
+}
