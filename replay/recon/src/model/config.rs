@@ -195,7 +195,8 @@ pub struct TrainConfig {
     pub roi_weight: f32,
     /// Threads for the loss targets and the k-NN graphs.
     pub threads: usize,
-    /// Stop after this many optimiser steps in total (0: no limit).
+    /// Stop after this many optimiser steps in total (0: no limit); the learning-rate schedule
+    /// still spans `epochs`, so a run stopped early and resumed equals an uninterrupted one.
     pub max_steps: usize,
     /// Directory of the per-epoch checkpoints (none: no checkpoints).
     pub checkpoint_dir: Option<PathBuf>,

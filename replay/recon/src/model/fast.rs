@@ -183,14 +183,12 @@ impl FastPointEncoder {
         let graph = knn_graph(pts, k);
         let ch = h1.nrows();
         let mut g = DMatrix::<f32>::from_element(ch, m, f32::NEG_INFINITY);
-        for i in 0..m {
+        let h1s = h1.as_slice();
+        for (i, dst) in g.as_mut_slice().chunks_exact_mut(ch).enumerate() {
             for &j in &graph[i * k..(i + 1) * k] {
-                let src = h1.column(j as usize);
-                let mut dst = g.column_mut(i);
-                for r in 0..ch {
-                    if src[r] > dst[r] {
-                        dst[r] = src[r];
-                    }
+                let src = &h1s[j as usize * ch..(j as usize + 1) * ch];
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d = d.max(*s);
                 }
             }
         }
@@ -306,6 +304,26 @@ struct FastCoupling {
     w_full: DMatrix<f32>,
     l2: Dense,
     l3: Dense,
+    /// Rows of `l3`, contiguous.
+    l3_rows: Vec<Vec<f32>>,
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    // Eight partial sums so that the loop vectorises.
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 /// The inference model.
@@ -373,14 +391,20 @@ impl Reconstructor {
                 w_full
                     .columns_mut(wx.ncols(), wc.w.ncols())
                     .copy_from(&wc.w);
+                let l3 = Dense::from(&c.l3)?;
+                let l3_rows =
+                    l3.w.row_iter()
+                        .map(|r| r.iter().copied().collect())
+                        .collect();
                 Ok(FastCoupling {
+                    l3,
+                    l3_rows,
                     a: c.a.clone(),
                     b: c.b.clone(),
                     wx,
                     wc,
                     w_full,
                     l2: Dense::from(&c.l2)?,
-                    l3: Dense::from(&c.l3)?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -492,15 +516,21 @@ impl Reconstructor {
     fn flow_chunk(&self, pts: &mut [[f32; 3]], cond: &[f32], biases: &[Vec<f32>]) {
         let n = pts.len();
         for (blk, bias) in self.flow.iter().zip(biases) {
+            let hdim = blk.wx.nrows();
             let h0 = if self.options.fold_bias {
-                let mut h = DMatrix::<f32>::zeros(blk.wx.nrows(), n);
-                for (i, mut col) in h.column_iter_mut().enumerate() {
-                    for (r, v) in col.iter_mut().enumerate() {
-                        let mut s = bias[r];
-                        for (j, &a) in blk.a.iter().enumerate() {
-                            s += blk.wx[(r, j)] * pts[i][a];
+                // h = relu(W_x x_a + (W_z z + b)): |A| multiply-adds per hidden unit.
+                let mut h = DMatrix::<f32>::zeros(hdim, n);
+                let wx = blk.wx.as_slice();
+                for (col, p) in h.as_mut_slice().chunks_exact_mut(hdim).zip(pts.iter()) {
+                    col.copy_from_slice(bias);
+                    for (j, &a) in blk.a.iter().enumerate() {
+                        let x = p[a];
+                        for (v, w) in col.iter_mut().zip(&wx[j * hdim..(j + 1) * hdim]) {
+                            *v += w * x;
                         }
-                        *v = s.max(0.0);
+                    }
+                    for v in col.iter_mut() {
+                        *v = v.max(0.0);
                     }
                 }
                 h
@@ -513,18 +543,19 @@ impl Reconstructor {
                         cond[r - na]
                     }
                 });
-                let mut h = DMatrix::<f32>::zeros(blk.wx.nrows(), n);
+                let mut h = DMatrix::<f32>::zeros(hdim, n);
                 h.gemm(1.0, &blk.w_full, &x, 0.0);
                 add_bias(&mut h, &blk.wc.b, true);
                 h
             };
             let h = blk.l2.apply(&h0, true);
-            let st = blk.l3.apply(&h, false);
+            // The output layer has 2|B| <= 4 rows: explicit dot products over rows of l3.
             let nb = blk.b.len();
-            for (i, p) in pts.iter_mut().enumerate() {
+            for (col, p) in h.as_slice().chunks_exact(hdim).zip(pts.iter_mut()) {
                 for (j, &b) in blk.b.iter().enumerate() {
-                    let s = st[(j, i)].tanh();
-                    p[b] = p[b] * s.exp() + st[(nb + j, i)];
+                    let s = (blk.l3.b[j] + dot(&blk.l3_rows[j], col)).tanh();
+                    let t = blk.l3.b[nb + j] + dot(&blk.l3_rows[nb + j], col);
+                    p[b] = p[b] * s.exp() + t;
                 }
             }
         }
@@ -598,6 +629,8 @@ pub struct Throughput {
     pub frames_per_second: f64,
     /// Mean time per frame (ms).
     pub mean_ms: f64,
+    /// Median time per frame (ms): less sensitive than the mean to other load on the machine.
+    pub median_ms: f64,
 }
 
 /// Measures end-to-end inference frames per second of `model` (with its other options) on
@@ -617,17 +650,22 @@ pub fn measure_throughput(
                 ..model.options
             });
             m.predict(obj, history)?;
+            let n = frames.max(1);
+            let mut times = Vec::with_capacity(n);
             let t0 = Instant::now();
-            for _ in 0..frames.max(1) {
+            for _ in 0..n {
+                let t1 = Instant::now();
                 std::hint::black_box(m.predict(obj, history)?);
+                times.push(t1.elapsed().as_secs_f64());
             }
             let secs = t0.elapsed().as_secs_f64();
-            let n = frames.max(1);
+            times.sort_by(f64::total_cmp);
             Ok(Throughput {
                 threads: t.max(1),
                 frames: n,
                 frames_per_second: n as f64 / secs,
                 mean_ms: 1000.0 * secs / n as f64,
+                median_ms: 1000.0 * times[n / 2],
             })
         })
         .collect()

@@ -548,10 +548,13 @@ pub fn train(
     trainer.prepare_templates(train_set)?;
     trainer.prepare_templates(val_set)?;
     let steps_per_epoch = train_set.len().div_ceil(cfg.batch_size);
-    let mut total_steps = steps_per_epoch * cfg.epochs;
-    if cfg.max_steps > 0 {
-        total_steps = total_steps.min(cfg.max_steps);
-    }
+    // The schedule spans all epochs; `max_steps` only stops early.
+    let total_steps = steps_per_epoch * cfg.epochs;
+    let stop_at = if cfg.max_steps > 0 {
+        total_steps.min(cfg.max_steps)
+    } else {
+        total_steps
+    };
     tracing::info!(
         kind = %arch.input_kind,
         parameters = net.params.count(),
@@ -571,7 +574,7 @@ pub fn train(
     };
     let mut step_time = 0.0;
     for epoch in start_epoch..cfg.epochs {
-        if global_step >= total_steps {
+        if global_step >= stop_at {
             break;
         }
         let t_epoch = Instant::now();
@@ -582,7 +585,7 @@ pub fn train(
         let mut sum = 0.0;
         let mut count = 0usize;
         for (step, ids) in order.chunks(cfg.batch_size).enumerate() {
-            if global_step >= total_steps {
+            if global_step >= stop_at {
                 break;
             }
             let t0 = Instant::now();

@@ -1,0 +1,112 @@
+//! Measures the reconstruction model on synthetic data: inference frames/s per input kind and
+//! speed lever, and the training step time with the projection to 10k examples.
+//!
+//! `cargo run -p flexrec-recon --release --example model_bench -- [infer|train|all] [kind...]`
+
+use std::time::Instant;
+
+use flexrec_recon::model::{
+    ArchConfig, InferenceOptions, InputKind, Reconstructor, TrainConfig, measure_throughput,
+    synthetic, train,
+};
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mode = args.first().map_or("all", String::as_str).to_owned();
+    let kinds: Vec<InputKind> = if args.len() > 1 {
+        args[1..]
+            .iter()
+            .map(|s| s.parse())
+            .collect::<Result<_, _>>()?
+    } else {
+        InputKind::ALL.to_vec()
+    };
+    let radii = [0.09, 0.07, 0.06];
+    let template = synthetic::ellipsoid_template("egg", radii, 4)?;
+    for kind in kinds {
+        let exs = synthetic::examples(&template, radii, 4, kind, 64, 0, 1);
+        if mode == "infer" || mode == "all" {
+            let arch = ArchConfig::builder(kind).build()?;
+            let base = Reconstructor::untrained(&arch, 1)?;
+            let obj = base.prepare(&template);
+            let h = &exs[0].history;
+            let variants = [
+                ("default (fold, decimated)", InferenceOptions::default()),
+                (
+                    "no bias fold",
+                    InferenceOptions::builder().fold_bias(false).build(),
+                ),
+                (
+                    "flow on full template",
+                    InferenceOptions::builder().flow_on_full(true).build(),
+                ),
+                (
+                    "no fold + full template",
+                    InferenceOptions::builder()
+                        .fold_bias(false)
+                        .flow_on_full(true)
+                        .build(),
+                ),
+            ];
+            let frames = if kind.nominal_points() >= 5000 {
+                40
+            } else {
+                300
+            };
+            for (name, o) in variants {
+                let m = base.clone().with_options(o);
+                let r = measure_throughput(&m, &obj, h, frames, &[1, 2])?;
+                println!(
+                    "infer {kind:14} {name:28} flow verts {:5}: 1 thread {:7.1} fps (mean {:.2} ms, median {:.2} ms), 2 threads {:7.1} fps (mean {:.2} ms, median {:.2} ms)",
+                    if o.flow_on_full {
+                        template.mesh().vertices.len()
+                    } else {
+                        obj.flow_vertices()
+                    },
+                    r[0].frames_per_second,
+                    r[0].mean_ms,
+                    r[0].median_ms,
+                    r[1].frames_per_second,
+                    r[1].mean_ms,
+                    r[1].median_ms
+                );
+            }
+        }
+        if mode == "encoder" && kind.uses_points() {
+            for (knn, pts) in [(16, 1024), (8, 1024), (1, 1024), (16, 512), (16, 2048)] {
+                let arch = ArchConfig::builder(kind)
+                    .knn(knn)
+                    .cloud_points(pts)
+                    .build()?;
+                let m = Reconstructor::untrained(&arch, 1)?;
+                let obj = m.prepare(&template);
+                let r = measure_throughput(&m, &obj, &exs[0].history, 40, &[1, 2])?;
+                println!(
+                    "encoder {kind} knn {knn:2} points {pts:4}: 1 thread median {:.2} ms, 2 threads median {:.2} ms",
+                    r[0].median_ms, r[1].median_ms
+                );
+            }
+        }
+        if mode == "train" || mode == "all" {
+            let arch = ArchConfig::builder(kind).build()?;
+            let cfg = TrainConfig::builder()
+                .epochs(1)
+                .max_steps(6)
+                .batch_size(32)
+                .build()?;
+            let t0 = Instant::now();
+            let rep = train(&arch, &cfg, &exs, &[], &mut |_| {})?;
+            let steps_10k = 10_000usize.div_ceil(32);
+            let epoch_s = rep.mean_step_seconds * steps_10k as f64;
+            println!(
+                "train {kind:14} params {:6}  step {:.3} s (batch 32)  epoch of 10k {:.0} s  epochs in 55 min {:.1}  (run {:.1} s)",
+                rep.parameters,
+                rep.mean_step_seconds,
+                epoch_s,
+                55.0 * 60.0 / epoch_s,
+                t0.elapsed().as_secs_f64()
+            );
+        }
+    }
+    Ok(())
+}
