@@ -10,6 +10,17 @@ use flexrec_recon::model::{
     synthetic, train,
 };
 
+/// CPU seconds (user + system) of this process so far, from `/proc/self/stat` (Linux): the
+/// machine is shared, so wall time alone overstates the cost.
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after = stat.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    // Fields 14 and 15 (utime, stime) are at 11 and 12 after the command name; 100 ticks/s.
+    (ticks(11) + ticks(12)) / 100.0
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mode = args.first().map_or("all", String::as_str).to_owned();
@@ -90,21 +101,30 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         if mode == "train" || mode == "all" {
             let arch = ArchConfig::builder(kind).build()?;
             let cfg = TrainConfig::builder()
-                .epochs(1)
+                .epochs(3)
                 .max_steps(6)
                 .batch_size(32)
                 .build()?;
             let t0 = Instant::now();
-            let rep = train(&arch, &cfg, &exs, &[], &mut |_| {})?;
+            let mut cpu_first = None;
+            let rep = train(&arch, &cfg, &exs, &[], &mut |e| {
+                if let flexrec_recon::model::TrainEvent::Step { global_step: 1, .. } = e {
+                    cpu_first = Some(cpu_seconds());
+                }
+            })?;
+            let cpu_step =
+                (cpu_seconds() - cpu_first.unwrap_or(0.0)) / (rep.steps - 1).max(1) as f64;
             let steps_10k = 10_000usize.div_ceil(32);
             let epoch_s = rep.mean_step_seconds * steps_10k as f64;
             println!(
-                "train {kind:14} params {:6}  step {:.3} s (batch 32)  epoch of 10k {:.0} s  epochs in 55 min {:.1}  (run {:.1} s)",
+                "train {kind:14} params {:6}  step {:.3} s wall, {:.3} CPU-s (batch 32)  epoch of 10k {:.0} s  epochs in 55 min {:.1}  (run {:.1} s, {} steps)",
                 rep.parameters,
                 rep.mean_step_seconds,
+                cpu_step,
                 epoch_s,
                 55.0 * 60.0 / epoch_s,
-                t0.elapsed().as_secs_f64()
+                t0.elapsed().as_secs_f64(),
+                rep.steps
             );
         }
     }

@@ -54,11 +54,11 @@ impl ArchConfig {
                 shape_hidden: 64,
                 point_hidden: 32,
                 point_graph: 64,
-                knn: 16,
+                knn: 8,
                 cloud_points: if kind == InputKind::PointsSparse {
                     100
                 } else {
-                    1024
+                    512
                 },
                 flow_blocks: 6,
                 flow_hidden: 64,
@@ -142,9 +142,9 @@ setters!(ArchConfigBuilder,
     point_hidden: usize,
     /// Point encoder graph-layer width. Default 64.
     point_graph: usize,
-    /// k of the point encoder's k-NN graph. Default 16.
+    /// k of the point encoder's k-NN graph. Default 8.
     knn: usize,
-    /// Points per cloud seen by the encoder. Default 1024 (100 for `points-sparse`).
+    /// Points per cloud seen by the encoder. Default 512 (100 for `points-sparse`).
     cloud_points: usize,
     /// Real-NVP coupling blocks. Default 6.
     flow_blocks: usize,
@@ -209,7 +209,7 @@ impl TrainConfig {
     pub fn builder() -> TrainConfigBuilder {
         TrainConfigBuilder {
             cfg: TrainConfig {
-                epochs: 20,
+                epochs: 6,
                 batch_size: 32,
                 lr: 1e-3,
                 lr_min: 1e-6,
@@ -244,9 +244,7 @@ impl TrainConfig {
         if self.batch_size == 0 {
             return bad("batch_size", "must be positive");
         }
-        if !(self.lr > 0.0 && self.lr.is_finite())
-            || !(self.lr_min >= 0.0 && self.lr_min <= self.lr)
-        {
+        if !(self.lr > 0.0 && self.lr.is_finite() && self.lr_min >= 0.0 && self.lr_min <= self.lr) {
             return bad("lr", "needs 0 < lr and 0 <= lr_min <= lr");
         }
         if self.loss_samples == 0 || self.gt_samples == 0 {
@@ -269,7 +267,7 @@ pub struct TrainConfigBuilder {
 }
 
 setters!(TrainConfigBuilder,
-    /// Epochs. Default 20.
+    /// Epochs. Default 6 (measured: about what fits one hour for 10k examples on two shared cores).
     epochs: usize,
     /// Batch size. Default 32 (the paper's).
     batch_size: usize,

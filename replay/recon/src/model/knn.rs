@@ -139,11 +139,11 @@ pub(crate) fn knn_graph(points: &[[f32; 3]], k: usize) -> Vec<u32> {
                 let by = |a: &(f32, u32), b: &(f32, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
                 cand.select_nth_unstable_by(kk - 1, by);
                 cand.truncate(kk);
-                if cand[kk - 1].0 <= covered * covered || r >= g + 1 {
+                if cand[kk - 1].0 <= covered * covered || r > g {
                     cand.sort_unstable_by(by);
                     break;
                 }
-            } else if r >= g + 1 {
+            } else if r > g {
                 break;
             }
             r += 1;

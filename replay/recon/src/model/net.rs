@@ -314,7 +314,9 @@ pub(crate) struct BatchTensors {
     pub template_of: Tensor,
     /// All examples' decimated vertices stacked, `(N_tot, 3)`.
     pub y0: Tensor,
-    /// The example of each stacked vertex, `(N_tot,)` u32.
+    /// One-hot assignment of the stacked vertices to their examples, `(N_tot, B)` f32 (a
+    /// matrix product spreads the per-example biases; its backward is a product too, unlike
+    /// the scatter-add of a gather).
     pub example_of: Tensor,
 }
 
@@ -435,11 +437,12 @@ impl Net {
         Ok(Tensor::cat(&[&latent, &codes], 1)?)
     }
 
-    /// The flow on stacked points `y: (N, 3)` with per-example conditions `(B, C)`.
+    /// The flow on stacked points `y: (N, 3)` with per-example conditions `(B, C)` and the
+    /// `(N, B)` one-hot assignment of points to examples.
     pub fn flow(&self, y: &Tensor, cond: &Tensor, example_of: &Tensor) -> Result<Tensor> {
         let mut y = y.clone();
         for blk in &self.flow {
-            let bias = blk.wc.forward(cond)?.index_select(example_of, 0)?;
+            let bias = example_of.matmul(&blk.wc.forward(cond)?)?;
             let ai = index_tensor(&blk.a)?;
             let xa = y.index_select(&ai, 1)?;
             let h = blk.wx.forward(&xa)?.add(&bias)?.relu()?;

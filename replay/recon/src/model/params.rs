@@ -32,7 +32,7 @@ impl Params {
     pub fn new(seed: u64) -> Self {
         Self {
             entries: Vec::new(),
-            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F_F1E7),
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x005E_ED0F_F1E7),
         }
     }
 

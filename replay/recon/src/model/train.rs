@@ -113,12 +113,11 @@ pub struct TrainReport {
 #[derive(Debug)]
 pub(crate) struct TrainTemplate {
     pub geom: PreparedGeometry,
-    /// `9 × S` indices into the decimated vertices, term-major.
-    sample_idx: Vec<u32>,
-    /// `9 × S` weights.
-    sample_w: Vec<f32>,
-    /// `S` constant offsets.
-    sample_off: Vec<[f32; 3]>,
+    /// The loss samples as a dense `(S, V_dec)` matrix over the decimated vertices (each row
+    /// has at most 9 non-zeros: 3 corners, each carried by 3 decimated vertices).
+    sample_matrix: Tensor,
+    /// `(S, 3)` constant offsets of the samples.
+    sample_off: Tensor,
     dec_tensor: Tensor,
 }
 
@@ -127,29 +126,26 @@ impl TrainTemplate {
         let geom = PreparedGeometry::new(t, arch.decimate_to);
         let bary = surface_samples(&geom.full, &geom.triangles, samples, seed);
         let s = bary.len();
-        let mut sample_idx = vec![0u32; 9 * s];
-        let mut sample_w = vec![0f32; 9 * s];
-        let mut sample_off = vec![[0f32; 3]; s];
+        let nd = geom.dec.len();
+        let mut matrix = vec![0f32; s * nd];
+        let mut off = vec![[0f32; 3]; s];
         for (i, &(tri, w)) in bary.iter().enumerate() {
             let corners = geom.triangles[tri as usize];
             for (c, &v) in corners.iter().enumerate() {
                 let carry = geom.carry[v as usize];
                 for j in 0..3 {
-                    sample_idx[(3 * c + j) * s + i] = carry.idx[j];
-                    sample_w[(3 * c + j) * s + i] = w[c] * carry.w[j];
+                    matrix[i * nd + carry.idx[j] as usize] += w[c] * carry.w[j];
                 }
-                for k in 0..3 {
-                    sample_off[i][k] += w[c] * carry.offset[k];
+                for (o, co) in off[i].iter_mut().zip(carry.offset) {
+                    *o += w[c] * co;
                 }
             }
         }
-        let dec_tensor = points_tensor(&geom.dec)?;
         Ok(Self {
+            sample_matrix: Tensor::from_vec(matrix, (s, nd), &Device::Cpu)?,
+            sample_off: points_tensor(&off)?,
+            dec_tensor: points_tensor(&geom.dec)?,
             geom,
-            sample_idx,
-            sample_w,
-            sample_off,
-            dec_tensor,
         })
     }
 }
@@ -323,7 +319,7 @@ impl Trainer<'_> {
             let tt = self.templates[&key].clone();
             offsets.push(y0.len());
             y0.extend_from_slice(&tt.geom.dec);
-            example_of.extend(std::iter::repeat_n(e as u32, tt.geom.dec.len()));
+            example_of.extend(std::iter::repeat_n(e, tt.geom.dec.len()));
             tts.push(tt);
         }
         let templates = uniq
@@ -377,6 +373,10 @@ impl Trainer<'_> {
         };
         let nb = template_of.len();
         let ny = example_of.len();
+        let mut onehot = vec![0f32; ny * nb];
+        for (i, &e) in example_of.iter().enumerate() {
+            onehot[i * nb + e] = 1.0;
+        }
         Ok((
             BatchTensors {
                 robot,
@@ -384,7 +384,7 @@ impl Trainer<'_> {
                 templates,
                 template_of: Tensor::from_vec(template_of, nb, &Device::Cpu)?,
                 y0: points_tensor(&y0)?,
-                example_of: Tensor::from_vec(example_of, ny, &Device::Cpu)?,
+                example_of: Tensor::from_vec(onehot, (ny, nb), &Device::Cpu)?,
             },
             tts,
             offsets,
@@ -396,57 +396,57 @@ impl Trainer<'_> {
     fn step(&self, batch: &[&Example], ids: &[usize]) -> Result<StepOutput> {
         let (bt, tts, offsets) = self.batch_tensors(batch)?;
         let y = self.net.forward(&bt)?;
-        // Loss samples on the predicted meshes, as combinations of the flow's outputs.
+        // Loss samples on the predicted meshes: a fixed linear map of each example's outputs.
         let s = self.cfg.loss_samples;
         let b = batch.len();
-        let mut idx = vec![0u32; 9 * b * s];
-        let mut w = vec![0f32; 9 * b * s];
-        let mut off = Vec::with_capacity(b * s);
-        for (e, tt) in tts.iter().enumerate() {
-            for j in 0..9 {
-                for i in 0..s {
-                    idx[j * b * s + e * s + i] = tt.sample_idx[j * s + i] + offsets[e] as u32;
-                    w[j * b * s + e * s + i] = tt.sample_w[j * s + i];
-                }
-            }
-            off.extend_from_slice(&tt.sample_off);
-        }
-        let gathered = y
-            .index_select(&Tensor::from_vec(idx, 9 * b * s, &Device::Cpu)?, 0)?
-            .reshape((9, b * s, 3))?;
-        let wt = Tensor::from_vec(w, (9, b * s, 1), &Device::Cpu)?;
-        let p = (gathered.broadcast_mul(&wt)?.sum(0)? + points_tensor(&off)?)?;
+        let per = tts
+            .iter()
+            .enumerate()
+            .map(|(e, tt)| {
+                let ye = y.narrow(0, offsets[e], tt.geom.dec.len())?;
+                Ok(tt.sample_matrix.matmul(&ye)?.add(&tt.sample_off)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let p = Tensor::cat(&per, 0)?;
         let pv = tensor_points(&p)?;
         let jobs: Vec<usize> = (0..b).collect();
         let targets = par_map(&jobs, self.cfg.threads, "recon-loss", |_, &e| {
             let seed = self.cfg.seed ^ (ids[e] as u64).wrapping_mul(0x9E37_79B9);
             compute_targets(batch[e], &tts[e], &pv[e * s..(e + 1) * s], self.cfg, seed)
         });
-        // One weighted sum of squared distances to constant targets.
-        let mut gidx: Vec<u32> = (0..(b * s) as u32).collect();
-        let mut tgt: Vec<[f32; 3]> = Vec::with_capacity(b * s * 2);
-        let mut wts: Vec<f32> = vec![1.0 / (b * s) as f32; b * s];
-        for t in &targets {
-            tgt.extend_from_slice(&t.closest);
-        }
+        // Every term is a weighted squared distance from one sample to a constant target, so
+        // the loss equals sum_i w_i |p_i - T_i|^2 plus a constant, with w_i the sample's total
+        // weight and T_i the weighted mean of its targets: same gradient, no gather.
+        let mut wsum = vec![0f32; b * s];
+        let mut tsum = vec![[0f32; 3]; b * s];
+        let mut add = |i: usize, w: f32, t: [f32; 3]| {
+            wsum[i] += w;
+            for k in 0..3 {
+                tsum[i][k] += w * t[k];
+            }
+        };
+        let point_w = 1.0 / (b * s) as f32;
         let roi_w = self.cfg.roi_weight / (b * s) as f32;
         for (e, t) in targets.iter().enumerate() {
+            for (i, &c) in t.closest.iter().enumerate() {
+                add(e * s + i, point_w, c);
+            }
             let fw = 1.0 / (b * t.faces.len().max(1)) as f32;
             for &(i, c) in &t.faces {
-                gidx.push((e * s) as u32 + i);
-                tgt.push(c);
-                wts.push(fw);
+                add(e * s + i as usize, fw, c);
             }
             for &(i, c) in &t.roi {
-                gidx.push((e * s) as u32 + i);
-                tgt.push(c);
-                wts.push(roi_w);
+                add(e * s + i as usize, roi_w, c);
             }
         }
-        let n = gidx.len();
-        let pg = p.index_select(&Tensor::from_vec(gidx, n, &Device::Cpu)?, 0)?;
-        let d2 = (pg - points_tensor(&tgt)?)?.sqr()?.sum(1)?;
-        let loss = (d2 * Tensor::from_vec(wts, n, &Device::Cpu)?)?.sum_all()?;
+        let tgt: Vec<[f32; 3]> = tsum
+            .iter()
+            .zip(&wsum)
+            .map(|(t, &w)| if w > 0.0 { t.map(|v| v / w) } else { [0.0; 3] })
+            .collect();
+        let n = b * s;
+        let d2 = (&p - points_tensor(&tgt)?)?.sqr()?.sum(1)?;
+        let loss = (d2 * Tensor::from_vec(wsum, n, &Device::Cpu)?)?.sum_all()?;
         let yv = tensor_points(&y)?;
         let outputs = tts
             .iter()
@@ -591,7 +591,8 @@ pub fn train(
             let t0 = Instant::now();
             let batch: Vec<&Example> = ids.iter().map(|&i| &train_set[i]).collect();
             let out = trainer.step(&batch, ids)?;
-            let loss = f64::from(out.loss.to_scalar::<f32>()?);
+            // The exact loss (the tensor differs from it by a constant).
+            let loss = out.parts.iter().map(|p| p.total).sum::<f64>() / out.parts.len() as f64;
             if !loss.is_finite() {
                 return Err(ReconError::Diverged {
                     epoch,
