@@ -8,6 +8,7 @@
 mod error;
 pub mod mesh;
 pub mod metrics;
+pub mod model;
 pub mod sampling;
 pub mod spatial;
 
