@@ -29,6 +29,34 @@ enum BenchCommand {
     Sim(SimArgs),
     /// Replay-to-.rrd speed (multiple of real time) and `play` timing error.
     Replay(ReplayArgs),
+    /// The paper's mesh metrics: frames per second on one core against the 30 fps they score.
+    Eval(EvalBenchArgs),
+    /// Reconstruction models: inference rate on 1 and 2 cores, accuracy on held-out sequences
+    /// and unseen objects against the template baseline, the paper's table beside it.
+    Recon(ReconBenchArgs),
+}
+
+/// Arguments of `flexrec bench eval`.
+#[derive(Debug, clap::Args)]
+struct EvalBenchArgs {
+    /// Timed passes over the frames (the best is reported).
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
+}
+
+/// Arguments of `flexrec bench recon`.
+#[derive(Debug, clap::Args)]
+struct ReconBenchArgs {
+    /// An exported dataset whose test part the models are scored on (`flexrec dataset make
+    /// --split object`, as the shipped models were trained).
+    #[arg(long)]
+    data: PathBuf,
+    /// Directory of the models (`<kind>.safetensors`) [default: the shipped models].
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// Frames scored per set at most (spread evenly over it).
+    #[arg(long, default_value_t = 400)]
+    max_frames: usize,
 }
 
 /// Arguments of `flexrec bench ltc`.
@@ -214,6 +242,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             );
             let _ = std::fs::remove_dir_all(&work);
             r?
+        }
+        BenchCommand::Eval(a) => {
+            println!("bench eval: scoring simulated pokes ...");
+            flexrec_recon::bench::eval_bench(a.rounds)?
+        }
+        BenchCommand::Recon(a) => {
+            let models = a
+                .models
+                .clone()
+                .unwrap_or_else(flexrec_recon::plugin::shipped_models_dir);
+            println!("bench recon: models in {}, data {} ...", models.display(), a.data.display());
+            flexrec_recon::bench::recon_bench(&models, &a.data, a.max_frames)?
         }
     };
     finish(&report)

@@ -8,6 +8,7 @@ mod capture;
 mod info;
 mod ltc;
 mod progress;
+mod recon_cmd;
 mod recover;
 mod replay_cmd;
 mod sample;
@@ -48,6 +49,15 @@ enum Command {
     Replay(replay_cmd::ReplayArgs),
     /// Republish a recording onto the iceoryx2 bus at the recorded timing (like `ros2 bag play`).
     Play(replay_cmd::PlayArgs),
+    /// Export recordings: `flexrec export dataset FILE... -o DIR` (training frames for the
+    /// reconstruction model).
+    Export(recon_cmd::ExportCmd),
+    /// Datasets: `flexrec dataset make -o DIR` records, aligns and exports a simulated dataset.
+    Dataset(recon_cmd::DatasetCmd),
+    /// Score a mesh topic against the ground truth per frame, beside the template baseline.
+    Eval(recon_cmd::EvalArgs),
+    /// The reconstruction model: `flexrec recon train --data DIR --input KIND -o MODEL`.
+    Recon(recon_cmd::ReconCmd),
 }
 
 fn main() -> std::process::ExitCode {
@@ -69,6 +79,10 @@ fn main() -> std::process::ExitCode {
         Command::Bench(args) => bench::run(args),
         Command::Replay(args) => replay_cmd::replay(args),
         Command::Play(args) => replay_cmd::play_cmd(args),
+        Command::Export(args) => recon_cmd::export(args),
+        Command::Dataset(args) => recon_cmd::dataset(args),
+        Command::Eval(args) => recon_cmd::eval(args),
+        Command::Recon(args) => recon_cmd::recon(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -31,7 +31,9 @@ pub struct ReplayArgs {
     /// Stream to a running rerun viewer, e.g. `rerun+http://127.0.0.1:9876/proxy`.
     #[arg(long, value_name = "URL")]
     pub connect: Option<String>,
-    /// Run a built-in plugin (repeatable): `stiffness`.
+    /// Run a plugin (repeatable): `stiffness`; `recon[:MODEL]` (the reconstruction model:
+    /// a flexrec `.safetensors` model, default the shipped one for the file's inputs); `eval[:TOPIC]`
+    /// (per-frame metrics of a mesh topic against the ground truth, default `/plugins/recon/mesh`).
     #[arg(long = "plugin", value_name = "NAME")]
     pub plugins: Vec<String>,
     /// Write a copy of the input with every plugin output added to this MCAP file.
@@ -55,6 +57,33 @@ pub struct ReplayArgs {
     /// Do not send the default viewer layout.
     #[arg(long)]
     pub no_blueprint: bool,
+}
+
+/// The plugin `spec` (`NAME` or `NAME:ARGUMENT`) for replaying `file`: `stiffness`,
+/// `recon[:MODEL]` (a flexrec model file; default: the shipped model for the inputs the file
+/// has) or `eval[:TOPIC]` (default topic `/plugins/recon/mesh`).
+pub fn plugin(spec: &str, file: &std::path::Path) -> anyhow::Result<Box<dyn flexrec_replay::plugin::Plugin>> {
+    let (name, arg) = match spec.split_once(':') {
+        Some((n, a)) => (n, Some(a)),
+        None => (spec, None),
+    };
+    Ok(match name {
+        "recon" => {
+            let model = match arg {
+                Some(path) => std::path::PathBuf::from(path),
+                None => {
+                    let head = flexrec_recon::recording::RecordingHead::read(file)?;
+                    flexrec_recon::plugin::shipped_model(flexrec_recon::plugin::default_model_kind(&head))?
+                }
+            };
+            let source = flexrec_recon::plugin::ModelSource::load(&model, None)
+                .with_context(|| format!("loading the model {}", model.display()))?;
+            Box::new(flexrec_recon::plugin::ReconPlugin::for_file(file, source)?)
+        }
+        "eval" => Box::new(flexrec_recon::eval::EvalPlugin::for_file(file, arg)?),
+        _ if arg.is_none() => flexrec_replay::builtin_plugin(name)?,
+        _ => bail!("plugin {name} takes no argument (got `{spec}`)"),
+    })
 }
 
 /// Runs `flexrec replay`; returns the pass summary (also used by the benchmark).
@@ -102,7 +131,7 @@ pub fn replay_run(
         replay = replay.rerun(stream, options);
     }
     for name in &args.plugins {
-        replay = replay.plugin(flexrec_replay::builtin_plugin(name)?);
+        replay = replay.plugin(plugin(name, &args.file)?);
     }
     if let Some(out) = &args.out {
         replay = replay.out(out);

@@ -146,6 +146,15 @@ impl PluginInputs {
         self.max_buffered = samples.max(2);
         self
     }
+    /// Drops the inputs (not the reference) whose topic is not in `topics` (a file's topics), so
+    /// frames are not held back waiting for a stream the file does not have.
+    pub fn restrict_to<S: std::borrow::Borrow<str> + Ord>(
+        mut self,
+        topics: &std::collections::BTreeSet<S>,
+    ) -> Self {
+        self.others.retain(|i| topics.contains(i.topic.as_str()));
+        self
+    }
     /// Every topic read (reference first).
     pub fn topics(&self) -> Vec<&str> {
         std::iter::once(&self.reference)

@@ -77,6 +77,15 @@ pub enum ReconError {
         /// The underlying error.
         source: std::io::Error,
     },
+    /// A recording could not be read (the file layer's error names the file and offset).
+    #[error(transparent)]
+    File(#[from] flexrec_schemas::Error),
+    /// A replay pass failed.
+    #[error(transparent)]
+    Replay(#[from] flexrec_replay::ReplayError),
+    /// Recording a session failed.
+    #[error(transparent)]
+    Recorder(#[from] flexrec_recorder::RecorderError),
     /// A tensor operation of the model failed (a shape mismatch is a bug in the model code).
     #[error("tensor computation: {0}")]
     Tensor(#[from] candle_core::Error),

@@ -57,6 +57,11 @@ impl Aabb {
         nalgebra::center(&self.min, &self.max)
     }
 
+    /// Whether `p` lies inside the box (boundary included).
+    pub fn contains(&self, p: &Point3<f64>) -> bool {
+        (0..3).all(|i| p[i] >= self.min[i] && p[i] <= self.max[i])
+    }
+
     /// The smallest box holding both `self` and `other`.
     pub fn union(&self, other: &Aabb) -> Aabb {
         Aabb {
@@ -114,6 +119,31 @@ impl Mesh {
             triangles,
             name,
         })
+    }
+
+    /// The mesh of a `flexrec_msgs/TriangleMesh` (three indices per triangle), validated;
+    /// `what` names it in errors.
+    pub fn from_msg(msg: &flexrec_schemas::flexrec_msgs::TriangleMesh, what: &str) -> Result<Mesh> {
+        if msg.triangles.len() % 3 != 0 {
+            return Err(ReconError::Mesh {
+                what: what.to_string(),
+                reason: format!(
+                    "{} triangle indices: not three per triangle",
+                    msg.triangles.len()
+                ),
+            });
+        }
+        let vertices = msg
+            .vertices
+            .iter()
+            .map(|p| Point3::new(p.x, p.y, p.z))
+            .collect();
+        let triangles = msg
+            .triangles
+            .chunks_exact(3)
+            .map(|t| [t[0], t[1], t[2]])
+            .collect();
+        Mesh::new(vertices, triangles, what.to_string())
     }
 
     /// The same triangles with new vertex positions (a deformation of this mesh), validated like

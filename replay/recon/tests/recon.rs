@@ -979,3 +979,150 @@ fn throughput_measures_every_metric() {
     assert!(metrics::throughput(&[], &options, 1).is_err());
     assert!(metrics::throughput(&frames, &options, 0).is_err());
 }
+
+// ---------------------------------------------------------------------------------------------
+// The data pipeline: record -> align -> export, read back as a lab's Python code reads it.
+
+mod pipeline {
+    use super::*;
+    use flexrec_integration::{Harness, repo_file, session_lock};
+    use ndarray::{Array1, Array2, Array3};
+
+    fn npy<A: ndarray_npy::ReadableElement, D: ndarray::Dimension>(
+        dir: &Path,
+        name: &str,
+    ) -> ndarray::Array<A, D> {
+        let path = dir.join(format!("{name}.npy"));
+        ndarray_npy::read_npy(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+    }
+
+    /// Per selected in-contact frame, the distances (mm) of the Kinect points within `radius_m`
+    /// of the contact point to that frame's ground-truth surface; all of them pooled.
+    fn contact_distances_mm(source: &Path, radius_m: f64) -> Vec<f64> {
+        let gt: Array3<f32> = npy(source, "gt_vertices");
+        let faces: Array2<i32> = npy(source, "gt_faces");
+        let kinect: Array3<f32> = npy(source, "kinect_points");
+        let measured: Array1<i32> = npy(source, "kinect_measured");
+        let contact: Array2<f32> = npy(source, "contact_point");
+        let selected: Array1<u8> = npy(source, "selected");
+        let in_contact: Array1<u8> = npy(source, "in_contact");
+        let triangles: Vec<[u32; 3]> = faces
+            .outer_iter()
+            .map(|f| [f[0] as u32, f[1] as u32, f[2] as u32])
+            .collect();
+        let mut out = Vec::new();
+        for r in 0..gt.shape()[0] {
+            if selected[r] == 0 || in_contact[r] == 0 || measured[r] == 0 {
+                continue;
+            }
+            let vertices = gt
+                .index_axis(ndarray::Axis(0), r)
+                .outer_iter()
+                .map(|v| Point3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])))
+                .collect();
+            let mesh = Mesh::new(vertices, triangles.clone(), "ground truth").expect("mesh");
+            let index = MeshIndex::new(&mesh).expect("index");
+            let c = Point3::new(
+                f64::from(contact[[r, 0]]),
+                f64::from(contact[[r, 1]]),
+                f64::from(contact[[r, 2]]),
+            );
+            for p in kinect.index_axis(ndarray::Axis(0), r).outer_iter() {
+                let p = Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+                if (p - c).norm() <= radius_m {
+                    out.push(index.distance_squared(&p).sqrt() * 1e3);
+                }
+            }
+        }
+        out
+    }
+
+    fn median(mut v: Vec<f64>) -> f64 {
+        assert!(!v.is_empty(), "no distances");
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    }
+
+    #[test]
+    fn a_made_dataset_loads_in_numpy_and_trimesh_and_alignment_puts_the_clouds_on_the_mesh() {
+        let h = Harness::new("dataset_pipeline");
+        let _one = session_lock();
+        // Record, align and export one poke of the sponge.
+        h.run(h.flexrec().args([
+            "dataset", "make", "--objects", "sponge", "--sequences", "1", "-o", "data",
+        ]));
+        let manifest: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(h.path("data/manifest.json")).expect("manifest"),
+        )
+        .expect("manifest JSON");
+        h.note(format!("manifest sources: {}", manifest["sources"]));
+        assert_eq!(manifest["format"], "flexrec-dataset/1");
+        assert_eq!(manifest["history"], 5);
+        let source = &manifest["sources"][0];
+        assert_eq!(source["object"], "sponge");
+        assert_eq!(source["aligned"], true);
+        assert!(source["config_hash"].as_str().is_some_and(|h| h.len() == 16));
+        let selected = source["frames_selected"].as_u64().expect("count");
+        assert!(selected >= 20, "only {selected} in-contact frames");
+
+        // A lab's Python code: numpy and trimesh, nothing of flexrec.
+        let out = h.run(
+            h.python()
+                .arg(repo_file("tests/python/check_dataset.py"))
+                .arg("data"),
+        );
+        let summary: serde_json::Value =
+            serde_json::from_slice(&out.stdout).expect("checker JSON");
+        h.note(format!("check_dataset: {summary}"));
+        // Synthetic clouds are sampled on the surface (float32 storage: micrometres).
+        for key in ["synthetic_dense", "synthetic_sparse"] {
+            let m = summary[key]["median_mm"].as_f64().expect("median");
+            assert!(m < 0.05, "{key}: median {m} mm off the surface");
+        }
+        // Kinect points: depth noise (about 1.2 mm at 1 m) and voxel centroids.
+        let kinect = summary["kinect_points"]["median_mm"].as_f64().expect("median");
+        assert!(kinect < 3.0, "Kinect points median {kinect} mm off the surface");
+
+        // Alignment matters: the same recording exported unaligned puts the Kinect clouds of
+        // another instant on each frame; near the contact, where the mesh changes, they miss it.
+        h.run(h.flexrec().args([
+            "export",
+            "dataset",
+            "data/recordings/sponge.mcap",
+            "--force-unaligned",
+            "-o",
+            "unaligned",
+        ]));
+        let src = |dir: &str| {
+            let m: serde_json::Value = serde_json::from_slice(
+                &std::fs::read(h.path(&format!("{dir}/manifest.json"))).expect("manifest"),
+            )
+            .expect("json");
+            h.path(dir).join(m["sources"][0]["dir"].as_str().expect("dir"))
+        };
+        let aligned = median(contact_distances_mm(&src("data"), 0.03));
+        let unaligned = median(contact_distances_mm(&src("unaligned"), 0.03));
+        h.note(format!(
+            "Kinect points within 30 mm of the contact: median {aligned:.2} mm aligned, {unaligned:.2} mm unaligned"
+        ));
+        assert!(aligned < 3.0, "aligned: {aligned} mm");
+        assert!(
+            unaligned > aligned + 1.0 && unaligned > 1.5 * aligned,
+            "unaligned {unaligned} mm is not measurably farther than aligned {aligned} mm"
+        );
+    }
+
+    #[test]
+    fn unexportable_recordings_are_refused_naming_the_fix() {
+        let h = Harness::new("export_refusals");
+        // The sample log has no capture-system mesh topic.
+        let err = h.run_failing(
+            h.flexrec()
+                .args(["export", "dataset"])
+                .arg(repo_file("sample-logs/flexrec-sample.mcap"))
+                .args(["-o", "out"]),
+        );
+        assert!(!err.contains("panicked"), "{err}");
+        assert!(err.contains("flexrec-sample.mcap"), "{err}");
+    }
+}

@@ -165,11 +165,11 @@ impl MetricOptions {
 
     /// The seed of the prediction's samples.
     pub fn pred_sample_seed(&self) -> u64 {
-        splitmix64(self.seed ^ 0x7072_6564) // "pred"
+        flexrec_base::rng::mix64(self.seed ^ 0x7072_6564) // "pred"
     }
     /// The seed of the ground truth's samples.
     pub fn gt_sample_seed(&self) -> u64 {
-        splitmix64(self.seed ^ 0x6774) // "gt"
+        flexrec_base::rng::mix64(self.seed ^ 0x6774) // "gt"
     }
 
     /// Checks every option's range.
@@ -225,15 +225,9 @@ impl MetricOptions {
     }
 }
 
-fn splitmix64(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
 
 /// The four metrics of one prediction against one ground truth.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct MeshMetrics {
     /// Volumetric Jaccard index `J(M_P, M_GT)`, dimensionless (higher is better).
     pub j: f64,

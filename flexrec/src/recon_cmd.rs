@@ -1,0 +1,456 @@
+//! The reconstruction commands: `flexrec export dataset`, `flexrec dataset make`, `flexrec eval`
+//! and `flexrec recon train`.
+
+use anyhow::Context;
+use flexrec_recon::dataset::SplitKind;
+use flexrec_recon::eval::{EvalOptions, EvalReport, evaluate_files, plot_j_vs_deformation};
+use flexrec_recon::export::{ExportOptions, export_dataset};
+use flexrec_recon::input::Sampling;
+use flexrec_recon::make::{MakeOptions, MakeStep, make_dataset};
+use flexrec_recon::model::{ArchConfig, InputKind, TrainConfig, TrainEvent};
+use flexrec_recon::training::{TrainOptions, TrainProgress, train_model};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+
+/// How the export splits frames.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum SplitArg {
+    /// Per object, one validation and one test sequence (drawn with the seed).
+    Sequence,
+    /// The `--holdout` objects are the test set (the paper's unseen-object experiment).
+    Object,
+}
+
+/// Options shared by `export dataset` and `dataset make`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ExportArgs {
+    /// Frames of each history buffer, the current one included (the paper's N; the shipped
+    /// models read 5).
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub history: u32,
+    /// Points of each Kinect cloud.
+    #[arg(long, default_value_t = 5000)]
+    pub points: usize,
+    /// How Kinect clouds are brought to that count: `voxel` (one point per occupied voxel,
+    /// surplus dropped at random) or `farthest` (farthest-point sampling).
+    #[arg(long, default_value = "voxel")]
+    pub sampling: Sampling,
+    /// How frames are split into train, validation and test.
+    #[arg(long, value_enum, default_value = "sequence")]
+    pub split: SplitArg,
+    /// With `--split object`: the held-out objects, comma-separated.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "foam_cylinder,plush_dice,plush_volleyball,sponge"
+    )]
+    pub holdout: Vec<String>,
+    /// Keep frames out of contact too (default: only in-contact frames, as the paper curates).
+    #[arg(long)]
+    pub all_frames: bool,
+    /// Seed of the split and of every random choice.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl ExportArgs {
+    fn options(&self) -> ExportOptions {
+        let split = match self.split {
+            SplitArg::Sequence => SplitKind::Sequence,
+            SplitArg::Object => SplitKind::Object {
+                holdout: self.holdout.clone(),
+            },
+        };
+        ExportOptions::new()
+            .history(self.history as usize)
+            .points(self.points)
+            .sampling(self.sampling)
+            .split(split)
+            .all_frames(self.all_frames)
+            .seed(self.seed)
+    }
+}
+
+/// Arguments of `flexrec export`.
+#[derive(Debug, clap::Args)]
+pub struct ExportCmd {
+    #[command(subcommand)]
+    what: ExportWhat,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum ExportWhat {
+    /// Aligned recordings into paired training frames (one per capture-system frame, the
+    /// ground-truth mesh as the label): NumPy arrays, OBJ templates and a manifest.
+    Dataset(ExportDatasetArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct ExportDatasetArgs {
+    /// Aligned recordings (`flexrec align` output).
+    #[arg(required = true)]
+    files: Vec<PathBuf>,
+    /// Output directory.
+    #[arg(short, long)]
+    out: PathBuf,
+    #[command(flatten)]
+    export: ExportArgs,
+    /// Export recordings that are not aligned (for showing what alignment is worth; the
+    /// Kinect clouds are then taken at the wrong instants).
+    #[arg(long, hide = true)]
+    force_unaligned: bool,
+}
+
+fn fraction_bar(message: &str) -> ProgressBar {
+    let bar = ProgressBar::new(1000);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {percent:>3}% ({elapsed}, eta {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_message(message.to_string());
+    bar
+}
+
+fn print_export(report: &flexrec_recon::export::ExportReport) {
+    let m = &report.manifest;
+    println!(
+        "wrote {} ({} recordings, {} objects)",
+        report.dir.join("manifest.json").display(),
+        m.sources.len(),
+        m.objects.len()
+    );
+    for (part, n) in m.counts() {
+        println!("  {part}: {n} frames");
+    }
+}
+
+/// `flexrec export`.
+pub fn export(args: ExportCmd) -> anyhow::Result<()> {
+    let ExportWhat::Dataset(a) = args.what;
+    let bar = fraction_bar("export");
+    let n = a.files.len();
+    let report = export_dataset(
+        &a.files,
+        &a.out,
+        &a.export.options().allow_unaligned(a.force_unaligned),
+        &mut |k, _, f| {
+            bar.set_message(format!("export {}/{n}", k + 1));
+            bar.set_position(((k as f64 + f) / n as f64 * 1000.0) as u64);
+        },
+    );
+    bar.finish_and_clear();
+    print_export(&report?);
+    Ok(())
+}
+
+/// Arguments of `flexrec dataset`.
+#[derive(Debug, clap::Args)]
+pub struct DatasetCmd {
+    #[command(subcommand)]
+    what: DatasetWhat,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum DatasetWhat {
+    /// Record, align and export a whole simulated dataset (resumable: finished recordings are
+    /// kept).
+    Make(MakeArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct MakeArgs {
+    /// Output directory (recordings go to DIR/recordings).
+    #[arg(short, long)]
+    out: PathBuf,
+    /// Objects: `all` or a comma-separated list.
+    #[arg(long, default_value = "all", value_delimiter = ',')]
+    objects: Vec<String>,
+    /// Sequences per object [default: each object's own count, 4-8].
+    #[arg(long)]
+    sequences: Option<u32>,
+    /// Record only this much lab time per object, s [default: every sequence to its end].
+    #[arg(long, value_name = "SECONDS")]
+    duration: Option<f64>,
+    #[command(flatten)]
+    export: ExportArgs,
+}
+
+/// `flexrec dataset`.
+pub fn dataset(args: DatasetCmd) -> anyhow::Result<()> {
+    let DatasetWhat::Make(a) = args.what;
+    let objects = if a.objects.iter().any(|o| o == "all") {
+        Vec::new()
+    } else {
+        a.objects.clone()
+    };
+    let opts = MakeOptions::new()
+        .objects(objects)
+        .sequences(a.sequences)
+        .duration_s(a.duration)
+        .seed(a.export.seed)
+        .export(a.export.options());
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let bar = fraction_bar("dataset");
+    let started = std::time::Instant::now();
+    let report = make_dataset(
+        &a.out,
+        &opts,
+        &crate::capture::ExeLauncher::current()?,
+        &stop,
+        &mut |step| match step {
+            MakeStep::Record {
+                object,
+                index,
+                count,
+                fraction,
+            } => {
+                bar.set_message(format!("recording {object} ({}/{count})", index + 1));
+                bar.set_position(((index as f64 + fraction) / count as f64 * 1000.0) as u64);
+            }
+            MakeStep::Kept { file } => {
+                bar.suspend(|| println!("kept {}", file.display()));
+            }
+            MakeStep::Align { object } => bar.set_message(format!("aligning {object}")),
+            MakeStep::Export {
+                index,
+                count,
+                fraction,
+            } => {
+                bar.set_message(format!("exporting {}/{count}", index + 1));
+                bar.set_position(((index as f64 + fraction) / count as f64 * 1000.0) as u64);
+            }
+        },
+    );
+    bar.finish_and_clear();
+    let report = report?;
+    print_export(&report.export);
+    println!(
+        "{} recordings ({} made now), {:.1} GB of recordings, {:.2} GB exported, {:.1} min",
+        report.recordings.len(),
+        report.recorded,
+        report.recording_bytes as f64 / 1e9,
+        report.dataset_bytes as f64 / 1e9,
+        started.elapsed().as_secs_f64() / 60.0
+    );
+    Ok(())
+}
+
+/// Arguments of `flexrec eval`.
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Recordings holding the predicted and the ground-truth meshes.
+    #[arg(required = true)]
+    files: Vec<PathBuf>,
+    /// The predicted mesh topic (e.g. `/plugins/recon/mesh`).
+    #[arg(long)]
+    pred: String,
+    /// The ground-truth mesh topic.
+    #[arg(long, default_value = "/mvs/mesh")]
+    gt: String,
+    /// Score frames out of contact too (default: in-contact frames, as the dataset).
+    #[arg(long)]
+    all_frames: bool,
+    /// Print the report (every frame included) as JSON.
+    #[arg(long)]
+    json: bool,
+    /// Where the plot of J against the deformation level goes [default: FILE.eval.png beside
+    /// the first file].
+    #[arg(long, value_name = "OUT.png")]
+    plot: Option<PathBuf>,
+}
+
+fn print_eval(report: &EvalReport) {
+    println!(
+        "{} against {}: {} frames ({} ground-truth frames without a prediction)",
+        report.pred,
+        report.gt,
+        report.all.frames,
+        report.unmatched
+    );
+    println!(
+        "{:<20} {:>6} {:>16} {:>16} {:>18} {:>18} {:>18}",
+        "object", "frames", "J", "template J", "CD_UL1 mm", "template CD mm", "L_PFD x1e3"
+    );
+    let row = |name: &str, s: &flexrec_recon::eval::Summary| {
+        println!(
+            "{:<20} {:>6} {:>7.4} ± {:<6.4} {:>7.4} ± {:<6.4} {:>8.3} ± {:<7.3} {:>8.3} ± {:<7.3} {:>8.3} ± {:<7.3}",
+            name,
+            s.frames,
+            s.j.mean,
+            s.j.std,
+            s.template_j.mean,
+            s.template_j.std,
+            s.cd_ul1_mm.mean,
+            s.cd_ul1_mm.std,
+            s.template_cd_ul1_mm.mean,
+            s.template_cd_ul1_mm.std,
+            s.l_pfd.mean * 1e3,
+            s.l_pfd.std * 1e3,
+        );
+    };
+    for (name, s) in &report.objects {
+        row(name, s);
+    }
+    row("all", &report.all);
+    println!(
+        "share of the template's gap closed: J {:.1}%, CD_UL1 {:.1}%",
+        report.all.gap_closed_j * 100.0,
+        report.all.gap_closed_cd * 100.0
+    );
+}
+
+/// `flexrec eval`.
+pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    let opts = EvalOptions::new(args.pred.clone())
+        .gt(args.gt.clone())
+        .all_frames(args.all_frames);
+    let spinner = ProgressBar::new_spinner();
+    let report = evaluate_files(&args.files, &opts, &mut |n| {
+        spinner.set_message(format!("{n} frames scored"));
+        spinner.tick();
+    });
+    spinner.finish_and_clear();
+    let report = report?;
+    let plot = args
+        .plot
+        .clone()
+        .unwrap_or_else(|| args.files[0].with_extension("eval.png"));
+    plot_j_vs_deformation(&report, &plot)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_eval(&report);
+        println!("plot: {}", plot.display());
+    }
+    Ok(())
+}
+
+/// Arguments of `flexrec recon`.
+#[derive(Debug, clap::Args)]
+pub struct ReconCmd {
+    #[command(subcommand)]
+    what: ReconWhat,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum ReconWhat {
+    /// Train a reconstruction model on an exported dataset, on the CPU.
+    Train(TrainArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct TrainArgs {
+    /// The exported dataset (`flexrec export dataset` or `flexrec dataset make`).
+    #[arg(long)]
+    data: PathBuf,
+    /// What the model reads: robot, points, points-sparse, kinect, robot+kinect.
+    #[arg(long)]
+    input: InputKind,
+    /// The model file (safetensors) written after every epoch.
+    #[arg(short, long)]
+    out: PathBuf,
+    /// Epochs.
+    #[arg(long, default_value_t = 6)]
+    epochs: usize,
+    /// Continue from this checkpoint (parameters and optimiser state).
+    #[arg(long, value_name = "MODEL.safetensors")]
+    resume: Option<PathBuf>,
+    /// Seed of the initial weights and the batch order.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Train on these objects only (comma-separated) [default: every object of the dataset].
+    #[arg(long, value_delimiter = ',')]
+    objects: Option<Vec<String>>,
+    /// Stop after this many optimiser steps in all (for quick checks) [default: every epoch].
+    #[arg(long)]
+    max_steps: Option<usize>,
+}
+
+/// `flexrec recon`.
+pub fn recon(args: ReconCmd) -> anyhow::Result<()> {
+    let ReconWhat::Train(a) = args.what;
+    let arch = ArchConfig::builder(a.input).build()?;
+    // Every epoch's checkpoint goes to OUT.checkpoints/; OUT is the last one.
+    let checkpoints = a.out.with_extension("checkpoints");
+    let mut cfg = TrainConfig::builder()
+        .epochs(a.epochs)
+        .seed(a.seed)
+        .checkpoint_dir(checkpoints.clone());
+    if let Some(r) = &a.resume {
+        cfg = cfg.resume_from(r.clone());
+    }
+    if let Some(n) = a.max_steps {
+        cfg = cfg.max_steps(n);
+    }
+    let cfg = cfg.build()?;
+    let bar = ProgressBar::new(1);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "epoch {msg} [{bar:30}] {pos}/{len} steps ({elapsed}, eta {eta})",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    let started = std::time::Instant::now();
+    let (report, metrics) = train_model(
+        &a.data,
+        &TrainOptions::new(arch, cfg).objects(a.objects.clone()),
+        &mut |p| match p {
+            TrainProgress::Model(TrainEvent::Step {
+                epoch,
+                step,
+                steps_per_epoch,
+                running_loss,
+                ..
+            }) => {
+                bar.set_length(*steps_per_epoch as u64);
+                bar.set_position(*step as u64 + 1);
+                bar.set_message(format!("{} loss {running_loss:.5}", epoch + 1));
+            }
+            TrainProgress::Model(TrainEvent::Epoch {
+                epoch,
+                train_loss,
+                validation,
+                seconds,
+                ..
+            }) => bar.suspend(|| {
+                println!(
+                    "epoch {}: train loss {train_loss:.5}, validation loss {}, {seconds:.0} s",
+                    epoch + 1,
+                    validation
+                        .map(|v| format!("{:.5}", v.total))
+                        .unwrap_or_else(|| "none".into())
+                )
+            }),
+            TrainProgress::Metrics(m) => bar.suspend(|| {
+                println!(
+                    "  validation: J {:.4} (template {:.4}), CD_UL1 {:.2} mm (template {:.2})",
+                    m.j, m.template_j, m.cd_ul1_mm, m.template_cd_ul1_mm
+                )
+            }),
+            TrainProgress::Model(_) => {}
+        },
+    )
+    .with_context(|| format!("training on {}", a.data.display()))?;
+    bar.finish_and_clear();
+    let last = report.last_checkpoint.as_ref().with_context(|| {
+        format!("training wrote no checkpoint into {}", checkpoints.display())
+    })?;
+    std::fs::copy(last, &a.out)
+        .with_context(|| format!("copying {} to {}", last.display(), a.out.display()))?;
+    println!(
+        "wrote {} ({} parameters, {} steps, {:.1} min)",
+        a.out.display(),
+        report.parameters,
+        report.steps,
+        started.elapsed().as_secs_f64() / 60.0
+    );
+    if let Some(last) = metrics.last() {
+        println!(
+            "last validation: J {:.4} (template {:.4}), CD_UL1 {:.2} mm (template {:.2})",
+            last.j, last.template_j, last.cd_ul1_mm, last.template_cd_ul1_mm
+        );
+    }
+    Ok(())
+}
