@@ -2,7 +2,17 @@
 //! speed lever, and the training step time with the projection to 10k examples.
 //!
 //! `cargo run -p flexrec-recon --release --example model_bench -- [infer|train|all] [kind...]`
+//!
+//! The allocator comparison (training step time with the system allocator and with mimalloc,
+//! each in fresh processes, alternating): build both binaries, then run `alloc`:
+//!
+//! ```text
+//! cargo build -p flexrec-recon --release --example model_bench --example model_bench_mimalloc
+//! target/release/examples/model_bench alloc [rounds] [kind...]
+//! ```
 
+use std::path::PathBuf;
+use std::process::Command;
 use std::time::Instant;
 
 use flexrec_recon::model::{
@@ -21,9 +31,133 @@ fn cpu_seconds() -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
-fn main() -> Result<(), Box<dyn std::error::Error>> {
+/// Wall and CPU seconds per training step (batch 32, default architecture), over the steps
+/// after the first.
+fn train_step_seconds(kind: InputKind) -> Result<(f64, f64), Box<dyn std::error::Error>> {
+    let radii = [0.09, 0.07, 0.06];
+    let template = synthetic::ellipsoid_template("egg", radii, 4)?;
+    let exs = synthetic::examples(&template, radii, 4, kind, 64, 0, 1);
+    let arch = ArchConfig::builder(kind).build()?;
+    let cfg = TrainConfig::builder()
+        .epochs(4)
+        .max_steps(7)
+        .batch_size(32)
+        .build()?;
+    let mut first: Option<(Instant, f64)> = None;
+    let mut last = None;
+    train(&arch, &cfg, &exs, &[], &mut |e| {
+        if let flexrec_recon::model::TrainEvent::Step { global_step, .. } = e {
+            let now = (Instant::now(), cpu_seconds());
+            if global_step == 1 {
+                first = Some(now);
+            }
+            last = Some((now, global_step));
+        }
+    })?;
+    let ((t0, c0), ((t1, c1), n)) = (first.ok_or("no step")?, last.ok_or("no step")?);
+    let steps = (n - 1).max(1) as f64;
+    Ok(((t1 - t0).as_secs_f64() / steps, (c1 - c0) / steps))
+}
+
+/// `alloc [rounds] [kind...]`: runs `train-step KIND` in this binary (system allocator) and in
+/// `model_bench_mimalloc` beside it, alternating, and prints the medians.
+fn compare_allocators(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
+    let rounds: usize = args.first().and_then(|a| a.parse().ok()).unwrap_or(3);
+    let skip = usize::from(args.first().is_some_and(|a| a.parse::<usize>().is_ok()));
+    let kinds: Vec<InputKind> = if args.len() > skip {
+        args[skip..]
+            .iter()
+            .map(|s| s.parse())
+            .collect::<Result<_, _>>()?
+    } else {
+        vec![InputKind::Robot, InputKind::Points]
+    };
+    let me = std::env::current_exe()?;
+    let twin: PathBuf = me.with_file_name("model_bench_mimalloc");
+    if !twin.exists() {
+        return Err(format!(
+            "{} is missing: cargo build -p flexrec-recon --release --example model_bench \
+             --example model_bench_mimalloc",
+            twin.display()
+        )
+        .into());
+    }
+    let run = |exe: &PathBuf, kind: InputKind| -> Result<(f64, f64), Box<dyn std::error::Error>> {
+        let out = Command::new(exe)
+            .args(["train-step", kind.name()])
+            .output()?;
+        let text = String::from_utf8_lossy(&out.stdout);
+        let line = text
+            .lines()
+            .find(|l| l.starts_with("train-step "))
+            .ok_or_else(|| {
+                format!(
+                    "{} gave no result: {}",
+                    exe.display(),
+                    String::from_utf8_lossy(&out.stderr)
+                )
+            })?;
+        let f: Vec<f64> = line
+            .split_whitespace()
+            .skip(2)
+            .map(str::parse)
+            .collect::<Result<_, _>>()?;
+        Ok((f[0], f[1]))
+    };
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    for kind in kinds {
+        let (mut sys, mut mi) = (Vec::new(), Vec::new());
+        for r in 0..rounds {
+            // Alternate which goes first, so that drift in the machine's load hits both.
+            let order = if r % 2 == 0 {
+                [false, true]
+            } else {
+                [true, false]
+            };
+            for use_mi in order {
+                let m = run(if use_mi { &twin } else { &me }, kind)?;
+                println!(
+                    "  {kind} round {r} {:8}: {:.3} s wall, {:.3} CPU-s per step",
+                    if use_mi { "mimalloc" } else { "system" },
+                    m.0,
+                    m.1
+                );
+                if use_mi { &mut mi } else { &mut sys }.push(m);
+            }
+        }
+        let (sw, sc) = (
+            median(sys.iter().map(|m| m.0).collect()),
+            median(sys.iter().map(|m| m.1).collect()),
+        );
+        let (mw, mc) = (
+            median(mi.iter().map(|m| m.0).collect()),
+            median(mi.iter().map(|m| m.1).collect()),
+        );
+        println!(
+            "alloc {kind:8} median of {rounds}: system {sw:.3} s wall / {sc:.3} CPU-s, mimalloc {mw:.3} s wall / {mc:.3} CPU-s per step ({:+.1} % wall, {:+.1} % CPU)",
+            100.0 * (mw / sw - 1.0),
+            100.0 * (mc / sc - 1.0)
+        );
+    }
+    Ok(())
+}
+
+/// The benchmark (also the `main` of `model_bench_mimalloc`).
+pub fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mode = args.first().map_or("all", String::as_str).to_owned();
+    if mode == "train-step" {
+        let kind: InputKind = args.get(1).ok_or("train-step KIND")?.parse()?;
+        let (wall, cpu) = train_step_seconds(kind)?;
+        println!("train-step {kind} {wall} {cpu}");
+        return Ok(());
+    }
+    if mode == "alloc" {
+        return compare_allocators(&args[1..]);
+    }
     let kinds: Vec<InputKind> = if args.len() > 1 {
         args[1..]
             .iter()

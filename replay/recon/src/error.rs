@@ -40,6 +40,31 @@ pub enum ReconError {
         /// What the file holds instead.
         found: String,
     },
+    /// An ONNX model file does not follow flexrec's I/O contract (see [`crate::onnx`]) or cannot
+    /// be parsed.
+    #[error("ONNX model {}: expected {expected}, found {found}", path.display())]
+    OnnxModel {
+        /// The model file.
+        path: PathBuf,
+        /// What the contract expects.
+        expected: String,
+        /// What the file holds instead.
+        found: String,
+    },
+    /// The ONNX Runtime library cannot be found or loaded.
+    #[error("ONNX Runtime: {reason}")]
+    OnnxRuntime {
+        /// What was tried and how to fix it.
+        reason: String,
+    },
+    /// Running an ONNX model failed.
+    #[error("ONNX model {}: {reason}", path.display())]
+    OnnxRun {
+        /// The model file.
+        path: PathBuf,
+        /// What went wrong.
+        reason: String,
+    },
     /// Reading or writing a file failed.
     #[error("{}: {source}", path.display())]
     Io {

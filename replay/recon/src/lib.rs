@@ -3,5 +3,6 @@
 
 mod error;
 pub mod model;
+pub mod onnx;
 
 pub use error::{ReconError, Result};

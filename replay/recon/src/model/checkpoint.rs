@@ -15,6 +15,7 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use super::InputKind;
 use super::config::{ArchConfig, TrainConfig};
+use super::geom::PreparedGeometry;
 use super::net::Net;
 use super::params::AdamW;
 use crate::{ReconError, Result};
@@ -110,10 +111,23 @@ pub(crate) fn save(
         "adam_step".to_owned(),
         opt.map_or(0, |o| o.step).to_string(),
     );
+    let tensors = tensors
+        .into_iter()
+        .map(|(n, shape, data)| (n, Dtype::F32, shape, data))
+        .collect::<Vec<_>>();
+    write_file(path, &tensors, meta)
+}
+
+/// Writes a safetensors file (to a temporary file, then renamed over `path`).
+fn write_file(
+    path: &Path,
+    tensors: &[(String, Dtype, Vec<usize>, Vec<u8>)],
+    meta: HashMap<String, String>,
+) -> Result<()> {
     let views = tensors
         .iter()
-        .map(|(n, shape, data)| {
-            TensorView::new(Dtype::F32, shape.clone(), data)
+        .map(|(n, dtype, shape, data)| {
+            TensorView::new(*dtype, shape.clone(), data)
                 .map(|v| (n.clone(), v))
                 .map_err(|e| bad(path, "tensors to write", e.to_string()))
         })
@@ -127,6 +141,60 @@ pub(crate) fn save(
         path: path.to_path_buf(),
         source,
     })
+}
+
+/// The `format` metadata value of an object geometry file
+/// ([`PreparedObject::save_geometry`](super::PreparedObject::save_geometry)).
+pub const OBJECT_FORMAT_NAME: &str = "flexrec-recon-object";
+
+/// Writes what an exported ONNX graph needs of one object (see `tests/python/export_onnx.py`):
+/// tensors `template` (`[V, 3]` f32, unit frame), `subset` (`[Vd]` i64: the full vertex of each
+/// decimated vertex), `carry_index` (`[V, 3]` i64, into `subset`) and `carry_weight` (`[V, 3]`
+/// f32); metadata `format`, `format_version`, `name`, `vertices`, `decimate_to`.
+pub(crate) fn save_object(
+    path: &Path,
+    name: &str,
+    decimate_to: usize,
+    geom: &PreparedGeometry,
+) -> Result<()> {
+    let f32s = |v: &mut dyn Iterator<Item = f32>| v.flat_map(f32::to_le_bytes).collect();
+    let i64s =
+        |v: &mut dyn Iterator<Item = u32>| v.flat_map(|i| i64::from(i).to_le_bytes()).collect();
+    let n = geom.full.len();
+    let tensors = vec![
+        (
+            "template".to_owned(),
+            Dtype::F32,
+            vec![n, 3],
+            f32s(&mut geom.full.iter().flatten().copied()),
+        ),
+        (
+            "subset".to_owned(),
+            Dtype::I64,
+            vec![geom.dec_source.len()],
+            i64s(&mut geom.dec_source.iter().copied()),
+        ),
+        (
+            "carry_index".to_owned(),
+            Dtype::I64,
+            vec![n, 3],
+            i64s(&mut geom.carry.iter().flat_map(|c| c.idx)),
+        ),
+        (
+            "carry_weight".to_owned(),
+            Dtype::F32,
+            vec![n, 3],
+            f32s(&mut geom.carry.iter().flat_map(|c| c.w)),
+        ),
+    ];
+    let meta = HashMap::from([
+        ("format".to_owned(), OBJECT_FORMAT_NAME.to_owned()),
+        ("format_version".to_owned(), FORMAT_VERSION.to_string()),
+        ("name".to_owned(), name.to_owned()),
+        ("vertices".to_owned(), n.to_string()),
+        ("decimate_to".to_owned(), decimate_to.to_string()),
+    ]);
+    write_file(path, &tensors, meta)
 }
 
 mod erased {

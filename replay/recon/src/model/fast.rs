@@ -343,6 +343,7 @@ pub struct Reconstructor {
 #[derive(Debug, Clone)]
 pub struct PreparedObject {
     template: Arc<Template>,
+    decimate_to: usize,
     geom: PreparedGeometry,
     shape_code: Vec<f32>,
 }
@@ -356,6 +357,13 @@ impl PreparedObject {
     /// Vertices the flow runs on (decimated).
     pub fn flow_vertices(&self) -> usize {
         self.geom.dec.len()
+    }
+
+    /// Writes this object's decimation and carry (the file `tests/python/export_onnx.py
+    /// --object` reads to export a model for this template; format in
+    /// [`OBJECT_FORMAT_NAME`](super::OBJECT_FORMAT_NAME)).
+    pub fn save_geometry(&self, path: &Path) -> Result<()> {
+        checkpoint::save_object(path, self.template.name(), self.decimate_to, &self.geom)
     }
 }
 
@@ -457,6 +465,7 @@ impl Reconstructor {
         let shape_code = self.shape.2.apply_vec(&pooled);
         PreparedObject {
             template: template.clone(),
+            decimate_to: self.arch.decimate_to,
             geom,
             shape_code,
         }

@@ -153,6 +153,8 @@ pub(crate) struct PreparedGeometry {
     pub triangles: Vec<[u32; 3]>,
     /// Decimated vertices (a subset of the full ones), unit frame.
     pub dec: Vec<[f32; 3]>,
+    /// The full vertex each decimated vertex is (`dec[i] == full[dec_source[i]]`).
+    pub dec_source: Vec<u32>,
     /// One carry per full vertex.
     pub carry: Vec<Carry>,
     /// Lowest template z in the unit frame.
@@ -171,15 +173,8 @@ impl PreparedGeometry {
             .collect();
         let triangles = template.mesh().triangles.clone();
         let z_min = full.iter().map(|p| p[2]).fold(f32::INFINITY, f32::min);
-        let (dec, carry) = if target == 0 || target >= full.len() {
-            let carry = (0..full.len() as u32)
-                .map(|i| Carry {
-                    idx: [i; 3],
-                    w: [1.0, 0.0, 0.0],
-                    offset: [0.0; 3],
-                })
-                .collect();
-            (full.clone(), carry)
+        let (dec, dec_source, carry) = if target == 0 || target >= full.len() {
+            undecimated(&full)
         } else {
             decimate(&full, &triangles, target)
         };
@@ -188,6 +183,7 @@ impl PreparedGeometry {
             full,
             triangles,
             dec,
+            dec_source,
             carry,
             z_min,
         }
@@ -211,13 +207,24 @@ impl PreparedGeometry {
     }
 }
 
+/// Decimated vertices, the full vertex each one is, and the carry of every full vertex.
+type Decimation = (Vec<[f32; 3]>, Vec<u32>, Vec<Carry>);
+
+/// No decimation: every vertex flows and carries itself.
+fn undecimated(full: &[[f32; 3]]) -> Decimation {
+    let carry = (0..full.len() as u32)
+        .map(|i| Carry {
+            idx: [i; 3],
+            w: [1.0, 0.0, 0.0],
+            offset: [0.0; 3],
+        })
+        .collect();
+    (full.to_vec(), (0..full.len() as u32).collect(), carry)
+}
+
 /// Simplifies with meshoptimizer, keeps the used vertices (a subset of the full ones) and
 /// attaches every full vertex to its closest decimated triangle.
-fn decimate(
-    full: &[[f32; 3]],
-    triangles: &[[u32; 3]],
-    target: usize,
-) -> (Vec<[f32; 3]>, Vec<Carry>) {
+fn decimate(full: &[[f32; 3]], triangles: &[[u32; 3]], target: usize) -> Decimation {
     let indices: Vec<u32> = triangles.iter().flatten().copied().collect();
     // A closed genus-0 mesh has about twice as many triangles as vertices.
     let target_indices = (2 * target * 3).min(indices.len());
@@ -235,17 +242,11 @@ fn decimate(
             full.len(),
             simplified.len() / 3
         );
-        let carry = (0..full.len() as u32)
-            .map(|i| Carry {
-                idx: [i; 3],
-                w: [1.0, 0.0, 0.0],
-                offset: [0.0; 3],
-            })
-            .collect();
-        return (full.to_vec(), carry);
+        return undecimated(full);
     }
     let mut remap = vec![u32::MAX; full.len()];
     let mut dec = Vec::new();
+    let mut dec_source = Vec::new();
     let mut dec_tris = Vec::with_capacity(simplified.len() / 3);
     for tri in simplified.chunks_exact(3) {
         let mut t = [0u32; 3];
@@ -253,6 +254,7 @@ fn decimate(
             if remap[i as usize] == u32::MAX {
                 remap[i as usize] = dec.len() as u32;
                 dec.push(full[i as usize]);
+                dec_source.push(i);
             }
             t[k] = remap[i as usize];
         }
@@ -287,7 +289,7 @@ fn decimate(
             }
         })
         .collect();
-    (dec, carry)
+    (dec, dec_source, carry)
 }
 
 fn combine(points: &[[f32; 3]], idx: [u32; 3], w: [f32; 3]) -> [f32; 3] {
@@ -571,6 +573,9 @@ mod tests {
         let t = Template::new("sphere", mesh).unwrap();
         let g = PreparedGeometry::new(&t, 600);
         assert!(g.dec.len() < 900 && g.dec.len() > 300, "{}", g.dec.len());
+        for (i, &src) in g.dec_source.iter().enumerate() {
+            assert_eq!(g.dec[i], g.full[src as usize]);
+        }
         // The identity flow carries the template onto itself exactly.
         let back = g.carry_vertices(&g.dec);
         for (p, q) in back.iter().zip(&g.full) {

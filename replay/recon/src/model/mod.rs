@@ -26,9 +26,12 @@ use std::fmt;
 use std::str::FromStr;
 use std::sync::Arc;
 
-pub use checkpoint::{CheckpointInfo, FORMAT_NAME, FORMAT_VERSION, read_checkpoint_info};
+pub use checkpoint::{
+    CheckpointInfo, FORMAT_NAME, FORMAT_VERSION, OBJECT_FORMAT_NAME, read_checkpoint_info,
+};
 pub use config::{ArchConfig, ArchConfigBuilder, TrainConfig, TrainConfigBuilder};
 pub use fast::{InferenceOptions, PreparedObject, Reconstructor, Throughput, measure_throughput};
+pub(crate) use geom::fixed_subset;
 pub use geom::{Template, TriMesh, UnitFrame, icosphere};
 pub use targets::{KdTargetQueries, TargetQueries};
 pub use train::{LossParts, TrainEvent, TrainReport, ValidationPrediction, train};
