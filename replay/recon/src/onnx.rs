@@ -36,9 +36,20 @@
 //! `robot`).
 //!
 //! [`OnnxModel::load`] checks the metadata, the input and output names, element types, ranks
-//! and fixed dimensions, and refuses a file that does not fit with
-//! [`ReconError::OnnxModel`](crate::ReconError::OnnxModel), which names the file, what the
-//! contract expects and what the file holds.
+//! and fixed dimensions, and refuses a file that does not fit with [`ReconError::OnnxModel`],
+//! which names the file, what the contract expects and what the file holds.
+//!
+//! # flexrec's own models as ONNX
+//!
+//! `tests/python/export_onnx.py MODEL.safetensors OUT.onnx [--object OBJECT.safetensors]`
+//! writes a checkpoint of any input kind as an ONNX graph of the same computation as
+//! [`Reconstructor`](crate::model::Reconstructor) (built with `onnx.helper`, no PyTorch). The
+//! flow runs on a template decimated per object, and a graph cannot decimate, so a model with
+//! `decimate_to > 0` is exported for one object: the decimated subset and the barycentric
+//! carry, written by [`PreparedObject::save_geometry`](crate::model::PreparedObject), become
+//! constants, the carry offsets are computed from `template`, and `template` is fixed to that
+//! object's vertex count. A model with `decimate_to = 0` exports once for any template. The
+//! point kinds fix `P` to the checkpoint's `cloud_points`.
 //!
 //! # The runtime
 //!
@@ -48,9 +59,10 @@
 //! Python wheel (pinned to [`ONNXRUNTIME_VERSION`] in `tests/python/requirements.txt`; `ort`
 //! refuses a library older than 1.31). Chosen over `tract` (pure Rust) because ONNX Runtime is
 //! the reference implementation a lab checks its PyTorch export against, so any operator
-//! `torch.onnx.export` emits runs, and because `ort` with `load-dynamic` adds 7 small crates to
-//! the build (about 20 s of one core in release), where `tract-onnx` adds 44 (its own linear
-//! algebra kernels, protobuf, FFT), several minutes of compilation on this project's two cores.
+//! `torch.onnx.export` emits runs, and because of the build: `ort` with `load-dynamic` is 8
+//! crates that build in 16 CPU-seconds (release), while `tract-onnx` 0.23 adds 44 crates to
+//! this workspace (its own linear-algebra kernels, protobuf, FFT), whose release build had used
+//! over 10 CPU-minutes before `tract-core` was even done (measured here, December 2026).
 //!
 //! The library is found, in this order: the path in `FLEXREC_ONNXRUNTIME`; the path in
 //! `ORT_DYLIB_PATH` (`ort`'s own variable); `onnxruntime/capi/libonnxruntime.so*` of the
@@ -323,6 +335,12 @@ pub struct OnnxModel {
     /// `Some(p)` if the model reads `points`; `p` is the fixed cloud size, if any.
     points: Option<Option<usize>>,
 }
+
+// Plugins run models from worker threads.
+const _: () = {
+    const fn send_sync<T: Send + Sync>() {}
+    send_sync::<OnnxModel>();
+};
 
 impl fmt::Debug for OnnxModel {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
