@@ -11,7 +11,8 @@
 //! - [`eval`]: `flexrec eval` and the `eval` replay plugin.
 //! - [`bench`]: `flexrec bench eval` and `flexrec bench recon`.
 //! - [`model`]: the reconstruction network (training on the CPU, fast inference);
-//!   [`training`]: training on an exported dataset; [`plugin`]: the model as a replay plugin.
+//!   [`training`]: training on an exported dataset; [`plugin`]: the model as a replay plugin;
+//!   [`onnx`]: models from a lab's own code through ONNX Runtime.
 
 pub mod bench;
 pub mod dataset;
@@ -23,6 +24,7 @@ pub mod make;
 pub mod mesh;
 pub mod metrics;
 pub mod model;
+pub mod onnx;
 pub mod plugin;
 pub mod recording;
 pub mod sampling;
