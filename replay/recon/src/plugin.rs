@@ -8,6 +8,7 @@ use crate::input::{self, CloudOptions, HISTORY};
 use crate::mesh::{Aabb, Mesh, UnitCube};
 use crate::metrics::{GroundTruth, MetricOptions, Normalisation};
 use crate::model::{Cloud, History, InputKind, PreparedObject, Reconstructor, Template, TriMesh};
+use crate::onnx::OnnxModel;
 use crate::recording::RecordingHead;
 use crate::spatial::MeshIndex;
 use crate::{ReconError, Result};
@@ -28,22 +29,29 @@ pub const MESH_NAME: &str = "mesh";
 /// Per-vertex error mapped to colour up to this distance, m (green at 0, red from it on).
 const ERROR_COLOR_RANGE_M: f64 = 0.01;
 
-/// A model the plugin runs.
+/// A model the plugin runs: flexrec's own or an ONNX file following the I/O contract.
 #[derive(Debug)]
 pub enum ModelSource {
     /// A flexrec checkpoint (`.safetensors`).
     Native(Box<Reconstructor>),
+    /// An ONNX model following the contract of [`crate::onnx`].
+    Onnx(Box<OnnxModel>),
 }
 
 impl ModelSource {
     /// Loads `path` (`.onnx` through the ONNX runtime, anything else as a flexrec checkpoint).
     pub fn load(path: &Path, expected: Option<InputKind>) -> Result<Self> {
-        Ok(Self::Native(Box::new(Reconstructor::load(path, expected)?)))
+        if path.extension().is_some_and(|e| e == "onnx") {
+            Ok(Self::Onnx(Box::new(OnnxModel::load(path)?)))
+        } else {
+            Ok(Self::Native(Box::new(Reconstructor::load(path, expected)?)))
+        }
     }
     /// The input kind the model reads.
     pub fn kind(&self) -> InputKind {
         match self {
             Self::Native(m) => m.arch().input_kind,
+            Self::Onnx(m) => m.kind(),
         }
     }
 }
@@ -137,6 +145,7 @@ impl ReconPlugin {
         let template = Template::new(head.object.clone(), TriMesh { vertices, triangles })?;
         let prepared = match &model {
             ModelSource::Native(m) => Some(m.prepare(&template)),
+            ModelSource::Onnx(_) => None,
         };
         let cloud = CloudOptions::default();
         Ok(Self {
@@ -243,6 +252,7 @@ impl ReconPlugin {
                 })?;
                 m.predict(prepared, &history)?
             }
+            ModelSource::Onnx(m) => m.predict(&self.template, &history)?,
         };
         Ok(Some(vertices))
     }
