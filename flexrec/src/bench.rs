@@ -252,7 +252,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .models
                 .clone()
                 .unwrap_or_else(flexrec_recon::plugin::shipped_models_dir);
-            println!("bench recon: models in {}, data {} ...", models.display(), a.data.display());
+            println!(
+                "bench recon: models in {}, data {} ...",
+                models.display(),
+                a.data.display()
+            );
             flexrec_recon::bench::recon_bench(&models, &a.data, a.max_frames)?
         }
     };

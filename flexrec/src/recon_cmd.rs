@@ -263,10 +263,7 @@ pub struct EvalArgs {
 fn print_eval(report: &EvalReport) {
     println!(
         "{} against {}: {} frames ({} ground-truth frames without a prediction)",
-        report.pred,
-        report.gt,
-        report.all.frames,
-        report.unmatched
+        report.pred, report.gt, report.all.frames, report.unmatched
     );
     println!(
         "{:<20} {:>6} {:>16} {:>16} {:>18} {:>18} {:>18}",
@@ -435,7 +432,10 @@ pub fn recon(args: ReconCmd) -> anyhow::Result<()> {
     .with_context(|| format!("training on {}", a.data.display()))?;
     bar.finish_and_clear();
     let last = report.last_checkpoint.as_ref().with_context(|| {
-        format!("training wrote no checkpoint into {}", checkpoints.display())
+        format!(
+            "training wrote no checkpoint into {}",
+            checkpoints.display()
+        )
     })?;
     std::fs::copy(last, &a.out)
         .with_context(|| format!("copying {} to {}", last.display(), a.out.display()))?;

@@ -62,7 +62,10 @@ pub struct ReplayArgs {
 /// The plugin `spec` (`NAME` or `NAME:ARGUMENT`) for replaying `file`: `stiffness`,
 /// `recon[:MODEL]` (a flexrec model file; default: the shipped model for the inputs the file
 /// has) or `eval[:TOPIC]` (default topic `/plugins/recon/mesh`).
-pub fn plugin(spec: &str, file: &std::path::Path) -> anyhow::Result<Box<dyn flexrec_replay::plugin::Plugin>> {
+pub fn plugin(
+    spec: &str,
+    file: &std::path::Path,
+) -> anyhow::Result<Box<dyn flexrec_replay::plugin::Plugin>> {
     let (name, arg) = match spec.split_once(':') {
         Some((n, a)) => (n, Some(a)),
         None => (spec, None),
@@ -73,7 +76,9 @@ pub fn plugin(spec: &str, file: &std::path::Path) -> anyhow::Result<Box<dyn flex
                 Some(path) => std::path::PathBuf::from(path),
                 None => {
                     let head = flexrec_recon::recording::RecordingHead::read(file)?;
-                    flexrec_recon::plugin::shipped_model(flexrec_recon::plugin::default_model_kind(&head))?
+                    flexrec_recon::plugin::shipped_model(
+                        flexrec_recon::plugin::default_model_kind(&head),
+                    )?
                 }
             };
             let source = flexrec_recon::plugin::ModelSource::load(&model, None)

@@ -19,7 +19,12 @@ use std::path::Path;
 const EVAL_TARGET_FPS: f64 = 30.0;
 
 /// The objects of the metric benchmark: one of each shape family.
-const EVAL_OBJECTS: [&str; 4] = ["sponge", "plush_volleyball", "foam_cylinder", "printed_bunny"];
+const EVAL_OBJECTS: [&str; 4] = [
+    "sponge",
+    "plush_volleyball",
+    "foam_cylinder",
+    "printed_bunny",
+];
 
 /// Per object, every poke at its deepest (mid-hold) against the template at rest: the frames
 /// the template baseline scores, with real simulated deformations.
@@ -31,7 +36,9 @@ pub fn baseline_frames() -> Result<Vec<(Mesh, Mesh, Point3<f64>)>> {
             reason: e.to_string(),
         };
         let world = World::new(WorldConfig::new(object).seed(1)).map_err(sim_err)?;
-        let rest = world.state_at(world.session_start_ltc_ns()).object_mesh_world;
+        let rest = world
+            .state_at(world.session_start_ltc_ns())
+            .object_mesh_world;
         let template = Mesh::new(rest.vertices, rest.triangles, format!("{object} template"))?;
         let Some(plan) = world.poke_plan() else {
             continue;
@@ -77,9 +84,13 @@ pub fn eval_bench(rounds: usize) -> Result<Report> {
         opts.get_jaccard_resolution()
     ));
     sec.figure(
-        Figure::new("all four metrics per frame (evaluate)", tp.evaluate_fps, "frames/s")
-            .target(Target::AtLeast(EVAL_TARGET_FPS))
-            .note("ground truth prepared per frame, as a stream needs"),
+        Figure::new(
+            "all four metrics per frame (evaluate)",
+            tp.evaluate_fps,
+            "frames/s",
+        )
+        .target(Target::AtLeast(EVAL_TARGET_FPS))
+        .note("ground truth prepared per frame, as a stream needs"),
     )
     .figure(Figure::new(
         "all four, ground truth prepared once",
@@ -97,14 +108,36 @@ pub fn eval_bench(rounds: usize) -> Result<Report> {
 
 /// The paper's real-data table (all 18 objects; Table "performance"): input, `L_PFD`·1e3,
 /// `L_ROI`·1e3, `CD_UL1` mm, `J`; and its inference rates on an RTX 4090 (Hz).
-const PAPER_TABLE: [(&str, f64, f64, f64, f64, Option<f64>); 7] = [
+type PaperRow = (&'static str, f64, f64, f64, f64, Option<f64>);
+const PAPER_TABLE: [PaperRow; 7] = [
     ("images", 7.34, 7.22, 7.547, 0.791, Some(115.0)),
     ("robot data", 8.47, 5.50, 8.283, 0.779, Some(185.0)),
     ("images + robot data", 6.64, 4.99, 7.025, 0.806, Some(110.0)),
-    ("dense synthetic points (5k)", 4.34, 3.64, 6.185, 0.825, Some(33.0)),
-    ("sparse synthetic points (100)", 4.84, 4.77, 6.445, 0.823, Some(180.0)),
+    (
+        "dense synthetic points (5k)",
+        4.34,
+        3.64,
+        6.185,
+        0.825,
+        Some(33.0),
+    ),
+    (
+        "sparse synthetic points (100)",
+        4.84,
+        4.77,
+        6.445,
+        0.823,
+        Some(180.0),
+    ),
     ("Kinect point clouds", 5.75, 5.00, 6.498, 0.820, None),
-    ("Kinect points + robot data", 5.68, 4.06, 6.615, 0.817, Some(33.0)),
+    (
+        "Kinect points + robot data",
+        5.68,
+        4.06,
+        6.615,
+        0.817,
+        Some(33.0),
+    ),
 ];
 
 /// The paper's rate target for a model kind on its GPU, Hz.
@@ -225,7 +258,9 @@ pub fn recon_bench(models: &Path, data: &Path, max_frames: usize) -> Result<Repo
                 )
                 .note(format!("median {:.2} ms", r.median_ms));
                 if let Some(t) = rate_target(kind) {
-                    f = f.target(Target::AtLeast(t)).note("the paper's RTX 4090 rate");
+                    f = f
+                        .target(Target::AtLeast(t))
+                        .note("the paper's RTX 4090 rate");
                 }
                 sec.figure(f);
             }
@@ -260,7 +295,11 @@ pub fn recon_bench(models: &Path, data: &Path, max_frames: usize) -> Result<Repo
                 a.pfd * 1e3,
                 a.roi * 1e3
             ));
-            let mut fj = Figure::new(format!("{label}: share of the J gap closed"), gj * 100.0, "%");
+            let mut fj = Figure::new(
+                format!("{label}: share of the J gap closed"),
+                gj * 100.0,
+                "%",
+            );
             let mut fc = Figure::new(
                 format!("{label}: share of the CD_UL1 gap closed"),
                 gcd * 100.0,

@@ -83,7 +83,11 @@ pub struct Split {
 
 impl Split {
     /// Assigns every `(object, source, sequence)`.
-    pub fn assign(kind: &SplitKind, sequences: Vec<(String, usize, u32)>, seed: u64) -> Result<Self> {
+    pub fn assign(
+        kind: &SplitKind,
+        sequences: Vec<(String, usize, u32)>,
+        seed: u64,
+    ) -> Result<Self> {
         let mut by_object: BTreeMap<String, Vec<SequenceKey>> = BTreeMap::new();
         for (o, s, q) in sequences {
             by_object.entry(o).or_default().push((s, q));
@@ -112,9 +116,11 @@ impl Split {
             } else {
                 // The same object always draws the same sequences for the same seed.
                 let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
-                    seed ^ flexrec_base::rng::mix64(object.bytes().fold(0u64, |h, b| {
-                        h.wrapping_mul(131).wrapping_add(u64::from(b))
-                    })),
+                    seed ^ flexrec_base::rng::mix64(
+                        object
+                            .bytes()
+                            .fold(0u64, |h, b| h.wrapping_mul(131).wrapping_add(u64::from(b))),
+                    ),
                 );
                 let mut order = seqs.clone();
                 order.shuffle(&mut rng);
@@ -303,7 +309,10 @@ impl Manifest {
         if m.format != DATASET_FORMAT {
             return Err(ReconError::Input {
                 what: path.display().to_string(),
-                reason: format!("format {:?}, this flexrec reads {DATASET_FORMAT:?}", m.format),
+                reason: format!(
+                    "format {:?}, this flexrec reads {DATASET_FORMAT:?}",
+                    m.format
+                ),
             });
         }
         Ok(m)

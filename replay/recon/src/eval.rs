@@ -214,9 +214,13 @@ pub fn evaluate_files(
         });
     }
     let mut objects = BTreeMap::new();
-    let names: std::collections::BTreeSet<String> = frames.iter().map(|f| f.object.clone()).collect();
+    let names: std::collections::BTreeSet<String> =
+        frames.iter().map(|f| f.object.clone()).collect();
     for o in names {
-        objects.insert(o.clone(), Summary::of(frames.iter().filter(|f| f.object == o)));
+        objects.insert(
+            o.clone(),
+            Summary::of(frames.iter().filter(|f| f.object == o)),
+        );
     }
     Ok(EvalReport {
         pred: opts.pred.clone(),
@@ -290,7 +294,10 @@ fn evaluate_file(
             .map(|c| Point3::new(c.point.x, c.point.y, c.point.z));
         let ctx = GroundTruth::new(
             gt,
-            &opts.metrics.clone().normalisation(Normalisation::Fixed(unit)),
+            &opts
+                .metrics
+                .clone()
+                .normalisation(Normalisation::Fixed(unit)),
         )?;
         scores.push(FrameScore {
             file: file.display().to_string(),
@@ -326,7 +333,9 @@ pub struct EvalPlugin {
 
 impl std::fmt::Debug for EvalPlugin {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("EvalPlugin").field("pred", &self.pred).finish()
+        f.debug_struct("EvalPlugin")
+            .field("pred", &self.pred)
+            .finish()
     }
 }
 
@@ -383,11 +392,16 @@ impl Plugin for EvalPlugin {
         let contact = input::contact_point(frame);
         let ctx = GroundTruth::new(
             &gt,
-            &self.metrics.clone().normalisation(Normalisation::Fixed(self.unit)),
+            &self
+                .metrics
+                .clone()
+                .normalisation(Normalisation::Fixed(self.unit)),
         )
         .map_err(fail)?;
         let p = ctx.evaluate(&pred_mesh, contact).map_err(fail)?;
-        let t = ctx.evaluate(&self.head.template_world, contact).map_err(fail)?;
+        let t = ctx
+            .evaluate(&self.head.template_world, contact)
+            .map_err(fail)?;
         for (name, v) in [
             ("j", p.j),
             ("cd_ul1_mm", p.cd_ul1_mm),
@@ -415,8 +429,14 @@ impl Plugin for EvalPlugin {
         BTreeMap::from([
             ("frames_in_contact".to_string(), s.frames.to_string()),
             ("j_mean".to_string(), format!("{:.4}", s.j.mean)),
-            ("template_j_mean".to_string(), format!("{:.4}", s.template_j.mean)),
-            ("cd_ul1_mm_mean".to_string(), format!("{:.3}", s.cd_ul1_mm.mean)),
+            (
+                "template_j_mean".to_string(),
+                format!("{:.4}", s.template_j.mean),
+            ),
+            (
+                "cd_ul1_mm_mean".to_string(),
+                format!("{:.3}", s.cd_ul1_mm.mean),
+            ),
             (
                 "template_cd_ul1_mm_mean".to_string(),
                 format!("{:.3}", s.template_cd_ul1_mm.mean),
@@ -524,7 +544,11 @@ pub fn plot_j_vs_deformation(report: &EvalReport, path: &Path) -> Result<()> {
             .map(|f| (f.d_j(), f.prediction.j))
             .collect();
         chart
-            .draw_series(points.iter().map(|&(x, y)| Circle::new((x, y), 3, color.filled())))
+            .draw_series(
+                points
+                    .iter()
+                    .map(|&(x, y)| Circle::new((x, y), 3, color.filled())),
+            )
             .map_err(|e| fail(&e))?
             .label(format!(
                 "{object}: J {:.3} (template {:.3}), {} frames",

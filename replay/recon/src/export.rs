@@ -164,7 +164,13 @@ impl Collector {
             &format!("{} at {} ns", topics::MVS_MESH.name(), frame.log_time_ns()),
         )?);
         let seed = self.seed ^ (frame.log_time_ns().wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        let kinect = input::kinect_cloud(frame, &self.head.calibration, &self.workspace, &self.cloud, seed)?;
+        let kinect = input::kinect_cloud(
+            frame,
+            &self.head.calibration,
+            &self.workspace,
+            &self.cloud,
+            seed,
+        )?;
         let dense = crate::sampling::sample_surface(&gt, DENSE_POINTS, seed ^ 1)?;
         let sparse = crate::sampling::sample_surface(&gt, SPARSE_POINTS, seed ^ 2)?;
         // Oldest first, ending with this frame; padded with the oldest available at the start.
@@ -276,17 +282,22 @@ pub fn export_dataset(
         if !objects.contains_key(&head.object) {
             std::fs::write(
                 dir.join(&rel),
-                write_obj(template, &format!("flexrec template of {} (world frame, m)", head.object)),
+                write_obj(
+                    template,
+                    &format!("flexrec template of {} (world frame, m)", head.object),
+                ),
             )
             .map_err(|e| io(&dir.join(&rel), e))?;
         }
-        objects.entry(head.object.clone()).or_insert_with(|| ObjectEntry {
-            template: rel,
-            vertices: template.vertices().len(),
-            triangles: template.triangles().len(),
-            unit_cube_center_m: [unit.center.x, unit.center.y, unit.center.z],
-            unit_cube_scale_m: unit.scale,
-        });
+        objects
+            .entry(head.object.clone())
+            .or_insert_with(|| ObjectEntry {
+                template: rel,
+                vertices: template.vertices().len(),
+                triangles: template.triangles().len(),
+                unit_cube_center_m: [unit.center.x, unit.center.y, unit.center.z],
+                unit_cube_scale_m: unit.scale,
+            });
         let collector = Collector {
             history: opts.history,
             inputs: input::plugin_inputs(topics::MVS_MESH.name(), &head.calibration, opts.history)
@@ -350,8 +361,11 @@ pub fn export_dataset(
             .unwrap_or_default(),
     };
     let path = dir.join("manifest.json");
-    std::fs::write(&path, serde_json::to_vec_pretty(&manifest).unwrap_or_default())
-        .map_err(|e| io(&path, e))?;
+    std::fs::write(
+        &path,
+        serde_json::to_vec_pretty(&manifest).unwrap_or_default(),
+    )
+    .map_err(|e| io(&path, e))?;
     Ok(ExportReport {
         manifest,
         dir: dir.to_path_buf(),
@@ -364,8 +378,7 @@ fn run_collector(
     progress: &mut dyn FnMut(f64),
 ) -> Result<Vec<FrameRecord>> {
     // The pass owns the plugin; take its frames back through a shared slot.
-    let slot: Arc<std::sync::Mutex<Option<(Vec<FrameRecord>, Option<ReconError>)>>> =
-        Arc::new(std::sync::Mutex::new(None));
+    let slot: Slot = Arc::new(std::sync::Mutex::new(None));
     let plugin = Finishing {
         inner: collector,
         slot: slot.clone(),
@@ -396,10 +409,13 @@ fn run_collector(
     Ok(frames)
 }
 
+/// Where the collector's frames (or its error) come back from the pass.
+type Slot = Arc<std::sync::Mutex<Option<(Vec<FrameRecord>, Option<ReconError>)>>>;
+
 /// Hands the collector's frames back when the pass finishes.
 struct Finishing {
     inner: Collector,
-    slot: Arc<std::sync::Mutex<Option<(Vec<FrameRecord>, Option<ReconError>)>>>,
+    slot: Slot,
 }
 
 impl Plugin for Finishing {
@@ -544,7 +560,10 @@ fn write_source(
             // The template baseline: the undeformed template against the ground truth.
             let gt_ctx = GroundTruth::new(
                 &f.gt,
-                &opts.metrics.clone().normalisation(Normalisation::Fixed(unit)),
+                &opts
+                    .metrics
+                    .clone()
+                    .normalisation(Normalisation::Fixed(unit)),
             )?;
             let contact = (f.in_contact).then(|| {
                 Point3::new(
@@ -588,6 +607,11 @@ fn write_source(
         frames_stored: n,
         frames_selected: sel.iter().filter(|s| **s == 1).count(),
         frames_by_split: counts,
-        sequences: frames.iter().map(|f| f.sequence).collect::<BTreeSet<_>>().into_iter().collect(),
+        sequences: frames
+            .iter()
+            .map(|f| f.sequence)
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect(),
     })
 }

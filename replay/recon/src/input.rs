@@ -72,14 +72,20 @@ fn pose_of(v: &serde_json::Value, field: &str) -> Result<Isometry3<f64>> {
             .ok_or_else(|| calib_err(field, format!("has no `{key}` array")))?;
         let out: Vec<f64> = a.iter().filter_map(|x| x.as_f64()).collect();
         if out.len() != n || out.iter().any(|x| !x.is_finite()) {
-            return Err(calib_err(field, format!("`{key}` needs {n} finite numbers")));
+            return Err(calib_err(
+                field,
+                format!("`{key}` needs {n} finite numbers"),
+            ));
         }
         Ok(out)
     };
     let t = arr("translation", 3)?;
     let q = arr("rotation_xyzw", 4)?;
     let rot = UnitQuaternion::from_quaternion(Quaternion::new(q[3], q[0], q[1], q[2]));
-    Ok(Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), rot))
+    Ok(Isometry3::from_parts(
+        Translation3::new(t[0], t[1], t[2]),
+        rot,
+    ))
 }
 
 /// Undistorts the normalised image point `(xd, yd)` (plumb-bob `k1 k2 p1 p2 k3`) by fixed-point
@@ -127,7 +133,10 @@ impl Calibration {
                 .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
                 .unwrap_or_default();
             if k.len() != 9 || k[0] <= 0.0 || k[4] <= 0.0 {
-                return Err(calib_err(&field, "needs a 3x3 `k` with positive focal lengths"));
+                return Err(calib_err(
+                    &field,
+                    "needs a 3x3 `k` with positive focal lengths",
+                ));
             }
             let d: Vec<f64> = depth
                 .get("d")
@@ -184,13 +193,21 @@ impl Calibration {
 
 impl DepthCamera {
     /// Deprojects the `16UC1` depth `image` into the world, keeping the points inside `crop`.
-    pub fn deproject_into(&self, image: &Image, crop: &Aabb, out: &mut Vec<Point3<f64>>) -> Result<()> {
+    pub fn deproject_into(
+        &self,
+        image: &Image,
+        crop: &Aabb,
+        out: &mut Vec<Point3<f64>>,
+    ) -> Result<()> {
         let bad = |reason: String| ReconError::Input {
             what: self.topic.clone(),
             reason,
         };
         if image.encoding != "16UC1" && image.encoding != "mono16" {
-            return Err(bad(format!("depth encoding `{}` is not 16UC1", image.encoding)));
+            return Err(bad(format!(
+                "depth encoding `{}` is not 16UC1",
+                image.encoding
+            )));
         }
         if image.width != self.width || image.height != self.height {
             return Err(bad(format!(
@@ -250,7 +267,9 @@ pub fn robot_step(frame: &Frame) -> Option<[f32; ROBOT_FEATURES]> {
     let pose = frame.get(topics::robot::EE_POSE.name())?.pose()?;
     let wrench = frame.get(topics::robot::WRENCH.name())?;
     let (force, torque) = match &*wrench.value {
-        flexrec_replay::plugin::SampleValue::Wrench { force_n, torque_nm } => (*force_n, *torque_nm),
+        flexrec_replay::plugin::SampleValue::Wrench { force_n, torque_nm } => {
+            (*force_n, *torque_nm)
+        }
         _ => return None,
     };
     let contact = frame
@@ -265,10 +284,23 @@ pub fn robot_step(frame: &Frame) -> Option<[f32; ROBOT_FEATURES]> {
     let t = pose.translation.vector;
     let mut f = [0f32; ROBOT_FEATURES];
     let values = [
-        force.x, force.y, force.z, torque.x, torque.y, torque.z, t.x, t.y, t.z, q.x, q.y, q.z,
+        force.x,
+        force.y,
+        force.z,
+        torque.x,
+        torque.y,
+        torque.z,
+        t.x,
+        t.y,
+        t.z,
+        q.x,
+        q.y,
+        q.z,
         q.w,
         if in_contact { 1.0 } else { 0.0 },
-        point[0], point[1], point[2],
+        point[0],
+        point[1],
+        point[2],
     ];
     for (dst, src) in f.iter_mut().zip(values) {
         *dst = src as f32;
@@ -397,7 +429,10 @@ impl CloudOptions {
         let m = Vector3::repeat(self.margin_m);
         let mut min = b.min - m;
         min.z = min.z.max(self.table_clearance_m);
-        Aabb { min, max: b.max + m }
+        Aabb {
+            min,
+            max: b.max + m,
+        }
     }
 }
 
@@ -440,14 +475,22 @@ pub fn kinect_cloud(
         resample(&points, opts.points, opts.sampling, seed)
     };
     Ok(KinectCloud {
-        points: chosen.iter().map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect(),
+        points: chosen
+            .iter()
+            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+            .collect(),
         measured,
     })
 }
 
 /// `points` brought to exactly `n`: sampled down (see [`Sampling`]) or, when fewer, all of them
 /// and then random repeats.
-pub fn resample(points: &[Point3<f64>], n: usize, sampling: Sampling, seed: u64) -> Vec<Point3<f64>> {
+pub fn resample(
+    points: &[Point3<f64>],
+    n: usize,
+    sampling: Sampling,
+    seed: u64,
+) -> Vec<Point3<f64>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     if points.len() <= n {
         let mut out = points.to_vec();
@@ -484,9 +527,12 @@ fn farthest_points(points: &[Point3<f64>], n: usize, rng: &mut ChaCha8Rng) -> Ve
     out
 }
 
-/// Occupied voxels of edge `edge`: the point nearest each voxel's centroid.
+/// A voxel's integer coordinates.
+type VoxelKey = (i32, i32, i32);
+
+/// Occupied voxels of edge `edge`, each as the centroid of its points.
 fn voxelize(points: &[Point3<f64>], edge: f64) -> Vec<Point3<f64>> {
-    let mut cells: HashMap<(i32, i32, i32), (Vector3<f64>, usize, usize)> = HashMap::new();
+    let mut cells: HashMap<VoxelKey, (Vector3<f64>, usize)> = HashMap::new();
     let key = |p: &Point3<f64>| {
         (
             (p.x / edge).floor() as i32,
@@ -494,17 +540,17 @@ fn voxelize(points: &[Point3<f64>], edge: f64) -> Vec<Point3<f64>> {
             (p.z / edge).floor() as i32,
         )
     };
-    for (i, p) in points.iter().enumerate() {
-        let e = cells.entry(key(p)).or_insert((Vector3::zeros(), 0, i));
+    for p in points {
+        let e = cells.entry(key(p)).or_insert((Vector3::zeros(), 0));
         e.0 += p.coords;
         e.1 += 1;
     }
     // The representative of a cell: its centroid (a measured surface point is what a
     // network trained on point sets expects; the centroid of a small cell lies on it to
     // within the noise).
-    let mut out: Vec<((i32, i32, i32), Point3<f64>)> = cells
+    let mut out: Vec<(VoxelKey, Point3<f64>)> = cells
         .into_iter()
-        .map(|(k, (sum, count, _))| (k, Point3::from(sum / count as f64)))
+        .map(|(k, (sum, count))| (k, Point3::from(sum / count as f64)))
         .collect();
     // Deterministic order whatever the hash map did.
     out.sort_by_key(|(k, _)| *k);

@@ -25,25 +25,13 @@ use std::sync::atomic::AtomicBool;
 const FIRST_LTC_START_NS: i64 = 1_767_261_600_000_000_000; // 2026-01-01T10:00:00Z
 
 /// Options of [`make_dataset`].
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct MakeOptions {
     objects: Vec<String>,
     sequences: Option<u32>,
     seed: u64,
     duration_s: Option<f64>,
     export: ExportOptions,
-}
-
-impl Default for MakeOptions {
-    fn default() -> Self {
-        Self {
-            objects: Vec::new(),
-            sequences: None,
-            seed: 0,
-            duration_s: None,
-            export: ExportOptions::default(),
-        }
-    }
 }
 
 impl MakeOptions {
@@ -152,7 +140,8 @@ pub fn object_plan(object: &str, index: usize, opts: &MakeOptions) -> SessionPla
 }
 
 /// The machines the export needs.
-pub const MAKE_DEVICES: [DeviceKind; 3] = [DeviceKind::RobotPc, DeviceKind::KinectPc, DeviceKind::Mvs];
+pub const MAKE_DEVICES: [DeviceKind; 3] =
+    [DeviceKind::RobotPc, DeviceKind::KinectPc, DeviceKind::Mvs];
 
 /// The `config_hash` of a finalized recording, `None` if it is absent, unfinished or foreign.
 fn finished_hash(path: &Path) -> Option<String> {
@@ -235,7 +224,9 @@ pub fn make_dataset(
             if let Some((device, status)) = report.failed_devices.first() {
                 return Err(ReconError::Input {
                     what: partial.display().to_string(),
-                    reason: format!("device {device} failed ({status}); the recording is incomplete"),
+                    reason: format!(
+                        "device {device} failed ({status}); the recording is incomplete"
+                    ),
                 });
             }
             std::fs::rename(&partial, &raw).map_err(|e| io(&raw, e))?;
@@ -267,13 +258,18 @@ pub fn make_dataset(
     }
     let export_opts = opts.export.clone().seed(opts.seed);
     let n = aligned_files.len();
-    let export = export_dataset(&aligned_files, dir, &export_opts, &mut |index, _, fraction| {
-        progress(MakeStep::Export {
-            index,
-            count: n,
-            fraction,
-        })
-    })?;
+    let export = export_dataset(
+        &aligned_files,
+        dir,
+        &export_opts,
+        &mut |index, _, fraction| {
+            progress(MakeStep::Export {
+                index,
+                count: n,
+                fraction,
+            })
+        },
+    )?;
     Ok(MakeReport {
         recording_bytes: dir_bytes(&rec_dir),
         dataset_bytes: dir_bytes(dir).saturating_sub(dir_bytes(&rec_dir)),

@@ -124,7 +124,7 @@ impl Mesh {
     /// The mesh of a `flexrec_msgs/TriangleMesh` (three indices per triangle), validated;
     /// `what` names it in errors.
     pub fn from_msg(msg: &flexrec_schemas::flexrec_msgs::TriangleMesh, what: &str) -> Result<Mesh> {
-        if msg.triangles.len() % 3 != 0 {
+        if !msg.triangles.len().is_multiple_of(3) {
             return Err(ReconError::Mesh {
                 what: what.to_string(),
                 reason: format!(

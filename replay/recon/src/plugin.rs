@@ -142,7 +142,13 @@ impl ReconPlugin {
         }
         let template_mesh = head.template_world.clone();
         let (vertices, triangles) = template_mesh.clone().into_parts();
-        let template = Template::new(head.object.clone(), TriMesh { vertices, triangles })?;
+        let template = Template::new(
+            head.object.clone(),
+            TriMesh {
+                vertices,
+                triangles,
+            },
+        )?;
         let prepared = match &model {
             ModelSource::Native(m) => Some(m.prepare(&template)),
             ModelSource::Onnx(_) => None,
@@ -174,10 +180,12 @@ impl ReconPlugin {
                 } else {
                     input::SPARSE_POINTS
                 };
-                let gt = self.ground_truth_mesh(frame)?.ok_or_else(|| ReconError::Input {
-                    what: self.head.path.display().to_string(),
-                    reason: "no ground-truth mesh at the frame to sample the cloud from".into(),
-                })?;
+                let gt = self
+                    .ground_truth_mesh(frame)?
+                    .ok_or_else(|| ReconError::Input {
+                        what: self.head.path.display().to_string(),
+                        reason: "no ground-truth mesh at the frame to sample the cloud from".into(),
+                    })?;
                 let s = crate::sampling::sample_surface(&gt, n, seed)?;
                 Ok(Arc::from(
                     s.points()
@@ -316,7 +324,10 @@ impl Plugin for ReconPlugin {
             let contact = input::contact_point(bundle.frame);
             let ctx = GroundTruth::new(
                 gt,
-                &self.metrics.clone().normalisation(Normalisation::Fixed(self.unit)),
+                &self
+                    .metrics
+                    .clone()
+                    .normalisation(Normalisation::Fixed(self.unit)),
             )
             .map_err(fail)?;
             let p = ctx.evaluate(&pred, contact).map_err(fail)?;
@@ -370,7 +381,10 @@ impl Plugin for ReconPlugin {
             m.insert("j_mean".into(), format!("{:.4}", mean(|s| s.0)));
             m.insert("template_j_mean".into(), format!("{:.4}", mean(|s| s.1)));
             m.insert("cd_ul1_mm_mean".into(), format!("{:.3}", mean(|s| s.2)));
-            m.insert("template_cd_ul1_mm_mean".into(), format!("{:.3}", mean(|s| s.3)));
+            m.insert(
+                "template_cd_ul1_mm_mean".into(),
+                format!("{:.3}", mean(|s| s.3)),
+            );
         }
         m
     }

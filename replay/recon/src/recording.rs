@@ -74,7 +74,11 @@ pub fn parse_obj(text: &str, what: &str) -> Result<Mesh> {
                     return Err(bad("a face needs three vertices"));
                 }
                 let resolve = |i: i64| -> Result<u32> {
-                    let k = if i < 0 { vertices.len() as i64 + i } else { i - 1 };
+                    let k = if i < 0 {
+                        vertices.len() as i64 + i
+                    } else {
+                        i - 1
+                    };
                     u32::try_from(k).map_err(|_| bad("a face index is out of range"))
                 };
                 // Fan-triangulate polygons.
@@ -123,10 +127,14 @@ impl RecordingHead {
                 _ => {}
             }
         }
-        let calibration = Calibration::parse(attachments.get("calibration.json").ok_or_else(
-            || input_err(path, "has no calibration.json attachment (not a flexrec recording?)"),
-        )?)
-        .map_err(|e| input_err(path, e.to_string()))?;
+        let calibration =
+            Calibration::parse(attachments.get("calibration.json").ok_or_else(|| {
+                input_err(
+                    path,
+                    "has no calibration.json attachment (not a flexrec recording?)",
+                )
+            })?)
+            .map_err(|e| input_err(path, e.to_string()))?;
         let session = metadata.get(SESSION_METADATA);
         let object = session
             .and_then(|m| m.get("object").cloned())

@@ -78,10 +78,14 @@ pub fn load_examples(
         let template = match templates.get(&source.object) {
             Some(t) => t.clone(),
             None => {
-                let entry = manifest.objects.get(&source.object).ok_or_else(|| ReconError::Input {
-                    what: dir.join("manifest.json").display().to_string(),
-                    reason: format!("lists no object {}", source.object),
-                })?;
+                let entry =
+                    manifest
+                        .objects
+                        .get(&source.object)
+                        .ok_or_else(|| ReconError::Input {
+                            what: dir.join("manifest.json").display().to_string(),
+                            reason: format!("lists no object {}", source.object),
+                        })?;
                 let path = dir.join(&entry.template);
                 let text = std::fs::read_to_string(&path).map_err(|e| ReconError::Io {
                     path: path.clone(),
@@ -89,7 +93,13 @@ pub fn load_examples(
                 })?;
                 let mesh = crate::recording::parse_obj(&text, &path.display().to_string())?;
                 let (vertices, triangles) = mesh.into_parts();
-                let t = Template::new(source.object.clone(), TriMesh { vertices, triangles })?;
+                let t = Template::new(
+                    source.object.clone(),
+                    TriMesh {
+                        vertices,
+                        triangles,
+                    },
+                )?;
                 templates.insert(source.object.clone(), t.clone());
                 t
             }
@@ -250,16 +260,22 @@ pub fn train_model(
     }
     let metric_opts = MetricOptions::default().pred_samples(3000).gt_samples(5000);
     let mut metrics = Vec::new();
-    let report = crate::model::train(&opts.arch, &opts.train, &train.examples, &val.examples, &mut |event| {
-        if let TrainEvent::Validation { epoch, predictions } = &event
-            && epoch % opts.metrics_every.max(1) == 0
-            && let Some(m) = validation_metrics(*epoch, predictions, &val, &metric_opts)
-        {
-            metrics.push(m);
-            progress(TrainProgress::Metrics(m));
-        }
-        progress(TrainProgress::Model(&event));
-    })?;
+    let report = crate::model::train(
+        &opts.arch,
+        &opts.train,
+        &train.examples,
+        &val.examples,
+        &mut |event| {
+            if let TrainEvent::Validation { epoch, predictions } = &event
+                && epoch % opts.metrics_every.max(1) == 0
+                && let Some(m) = validation_metrics(*epoch, predictions, &val, &metric_opts)
+            {
+                metrics.push(m);
+                progress(TrainProgress::Metrics(m));
+            }
+            progress(TrainProgress::Model(&event));
+        },
+    )?;
     Ok((report, metrics))
 }
 
@@ -277,9 +293,20 @@ fn validation_metrics(
             "validation ground truth",
         )
         .ok()?;
-        let pred = crate::mesh::Mesh::new(p.mesh.vertices.clone(), p.mesh.triangles.clone(), "prediction").ok()?;
+        let pred = crate::mesh::Mesh::new(
+            p.mesh.vertices.clone(),
+            p.mesh.triangles.clone(),
+            "prediction",
+        )
+        .ok()?;
         let unit = crate::mesh::UnitCube::from_mesh(&pred).ok()?;
-        let ctx = GroundTruth::new(&gt, &metric_opts.clone().normalisation(Normalisation::Fixed(unit))).ok()?;
+        let ctx = GroundTruth::new(
+            &gt,
+            &metric_opts
+                .clone()
+                .normalisation(Normalisation::Fixed(unit)),
+        )
+        .ok()?;
         let m = ctx.evaluate(&pred, None).ok()?;
         j += m.j;
         cd += m.cd_ul1_mm;

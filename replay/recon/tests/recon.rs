@@ -1049,19 +1049,29 @@ mod pipeline {
         let _one = session_lock();
         // Record, align and export one poke of the sponge.
         h.run(h.flexrec().args([
-            "dataset", "make", "--objects", "sponge", "--sequences", "1", "-o", "data",
+            "dataset",
+            "make",
+            "--objects",
+            "sponge",
+            "--sequences",
+            "1",
+            "-o",
+            "data",
         ]));
-        let manifest: serde_json::Value = serde_json::from_slice(
-            &std::fs::read(h.path("data/manifest.json")).expect("manifest"),
-        )
-        .expect("manifest JSON");
+        let manifest: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(h.path("data/manifest.json")).expect("manifest"))
+                .expect("manifest JSON");
         h.note(format!("manifest sources: {}", manifest["sources"]));
         assert_eq!(manifest["format"], "flexrec-dataset/1");
         assert_eq!(manifest["history"], 5);
         let source = &manifest["sources"][0];
         assert_eq!(source["object"], "sponge");
         assert_eq!(source["aligned"], true);
-        assert!(source["config_hash"].as_str().is_some_and(|h| h.len() == 16));
+        assert!(
+            source["config_hash"]
+                .as_str()
+                .is_some_and(|h| h.len() == 16)
+        );
         let selected = source["frames_selected"].as_u64().expect("count");
         assert!(selected >= 20, "only {selected} in-contact frames");
 
@@ -1071,8 +1081,7 @@ mod pipeline {
                 .arg(repo_file("tests/python/check_dataset.py"))
                 .arg("data"),
         );
-        let summary: serde_json::Value =
-            serde_json::from_slice(&out.stdout).expect("checker JSON");
+        let summary: serde_json::Value = serde_json::from_slice(&out.stdout).expect("checker JSON");
         h.note(format!("check_dataset: {summary}"));
         // Synthetic clouds are sampled on the surface (float32 storage: micrometres).
         for key in ["synthetic_dense", "synthetic_sparse"] {
@@ -1080,8 +1089,13 @@ mod pipeline {
             assert!(m < 0.05, "{key}: median {m} mm off the surface");
         }
         // Kinect points: depth noise (about 1.2 mm at 1 m) and voxel centroids.
-        let kinect = summary["kinect_points"]["median_mm"].as_f64().expect("median");
-        assert!(kinect < 3.0, "Kinect points median {kinect} mm off the surface");
+        let kinect = summary["kinect_points"]["median_mm"]
+            .as_f64()
+            .expect("median");
+        assert!(
+            kinect < 3.0,
+            "Kinect points median {kinect} mm off the surface"
+        );
 
         // Alignment matters: the same recording exported unaligned puts the Kinect clouds of
         // another instant on each frame; near the contact, where the mesh changes, they miss it.
@@ -1098,7 +1112,8 @@ mod pipeline {
                 &std::fs::read(h.path(&format!("{dir}/manifest.json"))).expect("manifest"),
             )
             .expect("json");
-            h.path(dir).join(m["sources"][0]["dir"].as_str().expect("dir"))
+            h.path(dir)
+                .join(m["sources"][0]["dir"].as_str().expect("dir"))
         };
         let aligned = median(contact_distances_mm(&src("data"), 0.03));
         let unaligned = median(contact_distances_mm(&src("unaligned"), 0.03));

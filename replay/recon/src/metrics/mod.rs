@@ -225,7 +225,6 @@ impl MetricOptions {
     }
 }
 
-
 /// The four metrics of one prediction against one ground truth.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct MeshMetrics {
