@@ -1,7 +1,17 @@
-//! The mesh metrics against references they do not share code with: analytic volumes, exact
-//! mesh booleans from outside (Python `trimesh` + `manifold3d`, from the virtualenv `.ci/setup`
-//! creates: `$FLEXREC_VENV`, default `/var/tmp/flexrec-venv`), and brute-force O(N·M) loops
-//! written plainly here.
+//! `flexrec-recon` end to end, in one test binary:
+//!
+//! - the mesh metrics against references they do not share code with: analytic volumes, exact
+//!   mesh booleans from outside (Python `trimesh` + `manifold3d`, from the virtualenv
+//!   `.ci/setup` creates: `$FLEXREC_VENV`, default `/var/tmp/flexrec-venv`), and brute-force
+//!   O(N·M) loops written plainly here;
+//! - the model (`model`): training lowers the loss, checkpoints round-trip and resume;
+//! - ONNX models (`onnx`): flexrec's own exported and lab-style ones through ONNX Runtime;
+//! - the data pipeline (`pipeline`): record, align, export, train, the plugin, `flexrec eval`.
+
+#[path = "recon/model.rs"]
+mod model;
+#[path = "recon/onnx.rs"]
+mod onnx;
 
 use std::collections::HashMap;
 use std::f64::consts::PI;
@@ -985,7 +995,7 @@ fn throughput_measures_every_metric() {
 
 mod pipeline {
     use super::*;
-    use flexrec_integration::{Harness, repo_file, session_lock};
+    use flexrec_integration::{Harness, repo_file};
     use ndarray::{Array1, Array2, Array3};
 
     fn npy<A: ndarray_npy::ReadableElement, D: ndarray::Dimension>(
@@ -1046,18 +1056,8 @@ mod pipeline {
     #[test]
     fn a_made_dataset_loads_in_numpy_and_trimesh_and_alignment_puts_the_clouds_on_the_mesh() {
         let h = Harness::new("dataset_pipeline");
-        let _one = session_lock();
-        // Record, align and export one poke of the sponge.
-        h.run(h.flexrec().args([
-            "dataset",
-            "make",
-            "--objects",
-            "sponge",
-            "--sequences",
-            "1",
-            "-o",
-            "data",
-        ]));
+        let data = super::pipeline_fixture::made_dataset();
+        std::os::unix::fs::symlink(data, h.path("data")).expect("link the dataset");
         let manifest: serde_json::Value =
             serde_json::from_slice(&std::fs::read(h.path("data/manifest.json")).expect("manifest"))
                 .expect("manifest JSON");
@@ -1065,7 +1065,7 @@ mod pipeline {
         assert_eq!(manifest["format"], "flexrec-dataset/1");
         assert_eq!(manifest["history"], 5);
         let source = &manifest["sources"][0];
-        assert_eq!(source["object"], "sponge");
+        assert_eq!(source["object"], "foam_dice");
         assert_eq!(source["aligned"], true);
         assert!(
             source["config_hash"]
@@ -1102,7 +1102,7 @@ mod pipeline {
         h.run(h.flexrec().args([
             "export",
             "dataset",
-            "data/recordings/sponge.mcap",
+            "data/recordings/foam_dice.mcap",
             "--force-unaligned",
             "-o",
             "unaligned",
@@ -1139,5 +1139,237 @@ mod pipeline {
         );
         assert!(!err.contains("panicked"), "{err}");
         assert!(err.contains("flexrec-sample.mcap"), "{err}");
+    }
+}
+
+mod pipeline_fixture {
+    use super::*;
+    use flexrec_integration::{Harness, session_lock};
+
+    /// One poke of the foam dice recorded, aligned and exported by `flexrec dataset make`, once
+    /// per test binary (the tests read it; none writes into it).
+    pub fn made_dataset() -> &'static Path {
+        static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+        DIR.get_or_init(|| {
+            let dir =
+                std::env::temp_dir().join(format!("flexrec-recon-data-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            let h = Harness::new("dataset_make");
+            let _one = session_lock();
+            h.run(
+                h.flexrec()
+                    .args([
+                        "dataset",
+                        "make",
+                        "--objects",
+                        "foam_dice",
+                        "--sequences",
+                        "1",
+                        "-o",
+                    ])
+                    .arg(&dir),
+            );
+            dir
+        })
+    }
+}
+
+mod plugin {
+    use super::pipeline_fixture::made_dataset;
+    use flexrec_integration::{Harness, repo_file, venv_tool};
+    use flexrec_recon::dataset::Part;
+    use flexrec_recon::model::{ArchConfig, InputKind, Reconstructor, TrainConfig, TrainEvent};
+    use flexrec_recon::training::{TrainOptions, TrainProgress, load_examples, train_model};
+    use flexrec_schemas::flexrec_msgs::TriangleMesh;
+    use flexrec_schemas::mcap_io::{McapReader, ReadFilter};
+
+    fn predicted_meshes(file: &std::path::Path) -> Vec<TriangleMesh> {
+        let reader = McapReader::open(file).expect("open");
+        reader
+            .messages(ReadFilter::new().topics(["/plugins/recon/mesh"]))
+            .expect("read")
+            .map(|m| m.expect("reads").decode().expect("decodes"))
+            .collect()
+    }
+
+    #[test]
+    fn a_tiny_model_trained_on_the_exported_set_lowers_its_loss_and_round_trips() {
+        let h = Harness::new("train_on_export");
+        let data = made_dataset();
+        let kind = InputKind::Robot;
+        let train = load_examples(data, kind, Part::Train, None).expect("examples");
+        h.note(format!("{} training examples", train.examples.len()));
+        assert!(train.examples.len() >= 20);
+        let arch = ArchConfig::builder(kind)
+            .embed(16)
+            .heads(2)
+            .ffn(32)
+            .shape_code(8)
+            .build()
+            .expect("arch");
+        let cfg = TrainConfig::builder()
+            .epochs(3)
+            .batch_size(8)
+            .loss_samples(500)
+            .gt_samples(500)
+            .checkpoint_dir(h.path("ckpt"))
+            .build()
+            .expect("cfg");
+        let mut losses = Vec::new();
+        let (report, _) = train_model(data, &TrainOptions::new(arch, cfg), &mut |p| {
+            if let TrainProgress::Model(TrainEvent::Step { loss, .. }) = p {
+                losses.push(*loss);
+            }
+        })
+        .expect("trains");
+        h.note(format!("step losses: {losses:?}"));
+        let k = (losses.len() / 4).max(1);
+        let first: f64 = losses[..k].iter().sum::<f64>() / k as f64;
+        let last: f64 = losses[losses.len() - k..].iter().sum::<f64>() / k as f64;
+        assert!(
+            last < 0.9 * first,
+            "loss {first} -> {last}: it did not fall"
+        );
+        let ckpt = report.last_checkpoint.expect("a checkpoint");
+        let model = Reconstructor::load(&ckpt, Some(kind)).expect("loads");
+        let again = Reconstructor::load(&ckpt, Some(kind)).expect("loads");
+        let ex = &train.examples[0];
+        let a = model
+            .predict(&model.prepare(&ex.template), &ex.history)
+            .expect("predicts");
+        let b = again
+            .predict(&again.prepare(&ex.template), &ex.history)
+            .expect("predicts");
+        assert_eq!(a, b);
+        assert_eq!(a.len(), ex.template.mesh().vertices.len());
+        assert!(a.iter().all(|p| p.coords.iter().all(|c| c.is_finite())));
+        // The wrong kind is refused naming the file.
+        let e = Reconstructor::load(&ckpt, Some(InputKind::Points)).expect_err("refused");
+        assert!(e.to_string().contains(&ckpt.display().to_string()), "{e}");
+    }
+
+    #[test]
+    fn the_shipped_models_load_and_the_plugin_beats_the_template_as_flexrec_eval_scores_it() {
+        let h = Harness::new("recon_plugin");
+        let data = made_dataset();
+        let models = flexrec_recon::plugin::shipped_models_dir();
+        let mut shipped = 0;
+        for kind in InputKind::ALL {
+            let path = models.join(format!("{}.safetensors", kind.name().replace('+', "-")));
+            if path.exists() {
+                let m = Reconstructor::load(&path, Some(kind))
+                    .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                assert_eq!(m.arch().input_kind, kind);
+                assert!(std::fs::metadata(&path).expect("size").len() < 10 << 20);
+                shipped += 1;
+            }
+        }
+        assert!(
+            shipped >= 3,
+            "only {shipped} shipped models in {}",
+            models.display()
+        );
+        let aligned = data.join("recordings/foam_dice.aligned.mcap");
+        // The default model for this file's inputs (robot data), every output to a file.
+        h.run(
+            h.flexrec()
+                .args(["replay", "--plugin", "recon", "--out", "pred.mcap"])
+                .arg(&aligned),
+        );
+        let out = h.run(h.flexrec().args([
+            "eval",
+            "pred.mcap",
+            "--pred",
+            "/plugins/recon/mesh",
+            "--json",
+            "--plot",
+            "eval.png",
+        ]));
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+        let all = &report["all"];
+        h.note(format!("eval: {all}"));
+        let frames = all["frames"].as_u64().expect("frames");
+        assert!(frames >= 20, "{frames} frames scored");
+        let j = all["j"]["mean"].as_f64().expect("J");
+        let tj = all["template_j"]["mean"].as_f64().expect("template J");
+        assert!(j > tj, "J {j} is not above the template's {tj}");
+        // Every predicted mesh is a valid mesh of the template's topology.
+        let faces = flexrec_recon::recording::RecordingHead::read(&aligned)
+            .expect("head")
+            .template_world
+            .triangles()
+            .len();
+        for msg in predicted_meshes(&h.path("pred.mcap")) {
+            assert_eq!(msg.triangles.len(), 3 * faces);
+            assert!(
+                msg.vertices
+                    .iter()
+                    .all(|v| v.x.is_finite() && v.y.is_finite() && v.z.is_finite())
+            );
+        }
+        let png = std::fs::read(h.path("eval.png")).expect("the plot");
+        assert!(png.starts_with(b"\x89PNG"), "eval.png is not a PNG");
+    }
+
+    #[test]
+    fn the_shipped_robot_model_gives_the_same_vertices_through_onnx_runtime() {
+        let h = Harness::new("recon_onnx");
+        let data = made_dataset();
+        let model_path =
+            flexrec_recon::plugin::shipped_model(InputKind::Robot).expect("a shipped robot model");
+        let aligned = data.join("recordings/foam_dice.aligned.mcap");
+        let head = flexrec_recon::recording::RecordingHead::read(&aligned).expect("head");
+        let model = Reconstructor::load(&model_path, Some(InputKind::Robot)).expect("loads");
+        let (vertices, triangles) = head.template_world.clone().into_parts();
+        let template = flexrec_recon::model::Template::new(
+            "foam_dice",
+            flexrec_recon::model::TriMesh {
+                vertices,
+                triangles,
+            },
+        )
+        .expect("template");
+        model
+            .prepare(&template)
+            .save_geometry(&h.path("foam_dice.object.safetensors"))
+            .expect("object geometry");
+        h.run(
+            std::process::Command::new(venv_tool("python"))
+                .arg(repo_file("tests/python/export_onnx.py"))
+                .arg(&model_path)
+                .arg(h.path("robot.onnx"))
+                .arg("--object")
+                .arg(h.path("foam_dice.object.safetensors")),
+        );
+        for (model_arg, out) in [
+            (model_path.display().to_string(), "native.mcap"),
+            (h.path("robot.onnx").display().to_string(), "onnx.mcap"),
+        ] {
+            h.run(
+                h.flexrec()
+                    .args(["replay", "--plugin"])
+                    .arg(format!("recon:{model_arg}"))
+                    .args(["--out", out])
+                    .arg(&aligned),
+            );
+        }
+        let (a, b) = (
+            predicted_meshes(&h.path("native.mcap")),
+            predicted_meshes(&h.path("onnx.mcap")),
+        );
+        assert_eq!(a.len(), b.len());
+        assert!(!a.is_empty());
+        let mut worst = 0.0f64;
+        for (x, y) in a.iter().zip(&b) {
+            for (p, q) in x.vertices.iter().zip(&y.vertices) {
+                let d = ((p.x - q.x).powi(2) + (p.y - q.y).powi(2) + (p.z - q.z).powi(2)).sqrt();
+                worst = worst.max(d);
+            }
+        }
+        h.note(format!(
+            "{} frames, largest vertex difference {worst:e} m",
+            a.len()
+        ));
+        assert!(worst < 1e-5, "native and ONNX differ by {worst} m");
     }
 }
