@@ -182,10 +182,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .misread_share(a.misread_share)
                     .seed(a.seed)
                     .object(a.object),
-                &mut |done, _, line| {
-                    bar.suspend(|| println!("{line}"));
-                    bar.set_position(done as u64);
-                },
+                // Each session's line is in the report; the bar only counts.
+                &mut |done, _, _| bar.set_position(done as u64),
             );
             bar.finish_and_clear();
             r?
