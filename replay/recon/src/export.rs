@@ -523,7 +523,9 @@ fn write_source(
             gt[[row, j, 2]] = q.z as f32;
         }
         for (k, &h) in f.history.iter().enumerate() {
-            history[[row, k]] = remap[&h];
+            // A frame stored only for another's history may reach past what is stored: its
+            // own history is then itself (only selected frames' histories are read).
+            history[[row, k]] = remap.get(&h).copied().unwrap_or(row as i32);
             if let Some(r) = frames[h].robot {
                 for (c, x) in r.iter().enumerate() {
                     robot[[row, k, c]] = *x;

@@ -42,6 +42,8 @@ pub fn rewrite(
     let tmp = output.with_extension("mcap.partial");
     let result = (|| {
         let mut writer = McapWriter::create(&tmp, WriterOptions::default())?;
+        // First, so a reader of the file's head knows it is aligned before the first message.
+        writer.add_metadata(ALIGNMENT_METADATA, metadata)?;
         let mut ids: HashMap<u16, u16> = HashMap::new();
         let mut counts = RewriteCounts::default();
         for event in reader.events()? {
@@ -75,7 +77,6 @@ pub fn rewrite(
             }
         }
         write_residuals(&mut writer, fit, cameras)?;
-        writer.add_metadata(ALIGNMENT_METADATA, metadata)?;
         writer.finish()?;
         Ok::<_, AlignError>(counts)
     })();
