@@ -2,6 +2,12 @@
 
 use clap::{Parser, Subcommand};
 
+/// mimalloc as the allocator: training allocates and frees many large tensors per step, which
+/// glibc's allocator maps and unmaps each time (measured: 34% less time per robot training
+/// step, 16% per point-cloud step).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 mod align_cmd;
 mod bench;
 mod capture;

@@ -123,6 +123,28 @@ fn print_export(report: &flexrec_recon::export::ExportReport) {
     for (part, n) in m.counts() {
         println!("  {part}: {n} frames");
     }
+    println!(
+        "template baseline (simulated data; the undeformed template against the ground truth, selected frames):"
+    );
+    println!(
+        "  {:<20} {:>7} {:>8} {:>10} {:>11} {:>11} {:>8} {:>8}",
+        "object", "frames", "J", "CD_UL1 mm", "L_PFD e-3", "L_ROI e-3", "d_J", "max d_J"
+    );
+    for (name, o) in &m.objects {
+        if let Some(b) = &o.template_baseline {
+            println!(
+                "  {:<20} {:>7} {:>8.4} {:>10.3} {:>11.3} {:>11.3} {:>8.4} {:>8.4}",
+                name,
+                b.frames,
+                b.j,
+                b.cd_ul1_mm,
+                b.l_pfd * 1e3,
+                b.l_roi * 1e3,
+                b.d_j,
+                b.d_j_max
+            );
+        }
+    }
 }
 
 /// `flexrec export`.
@@ -291,9 +313,10 @@ fn print_eval(report: &EvalReport) {
     }
     row("all", &report.all);
     println!(
-        "share of the template's gap closed: J {:.1}%, CD_UL1 {:.1}%",
+        "share of the template's gap to a perfect prediction closed: J {:.1}%, CD_UL1 {:.1}% (a perfect prediction scores J 1 and CD_UL1 {:.2} mm: the sampling floor)",
         report.all.gap_closed_j * 100.0,
-        report.all.gap_closed_cd * 100.0
+        report.all.gap_closed_cd * 100.0,
+        report.all.ideal_cd_ul1_mm.mean
     );
 }
 
@@ -422,8 +445,14 @@ pub fn recon(args: ReconCmd) -> anyhow::Result<()> {
             }),
             TrainProgress::Metrics(m) => bar.suspend(|| {
                 println!(
-                    "  validation: J {:.4} (template {:.4}), CD_UL1 {:.2} mm (template {:.2})",
-                    m.j, m.template_j, m.cd_ul1_mm, m.template_cd_ul1_mm
+                    "  validation: J {:.4} (template {:.4}), CD_UL1 {:.2} mm (template {:.2}, a perfect prediction {:.2}); gap closed: J {:.0}%, CD {:.0}%",
+                    m.j,
+                    m.template_j,
+                    m.cd_ul1_mm,
+                    m.template_cd_ul1_mm,
+                    m.ideal_cd_ul1_mm,
+                    100.0 * flexrec_recon::eval::gap_closed(m.j, m.template_j, 1.0),
+                    100.0 * flexrec_recon::eval::gap_closed(m.cd_ul1_mm, m.template_cd_ul1_mm, m.ideal_cd_ul1_mm)
                 )
             }),
             TrainProgress::Model(_) => {}

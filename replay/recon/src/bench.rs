@@ -158,6 +158,7 @@ struct Accuracy {
     roi: f64,
     tj: f64,
     tcd: f64,
+    icd: f64,
 }
 
 fn accuracy(
@@ -175,6 +176,7 @@ fn accuracy(
         roi: 0.0,
         tj: 0.0,
         tcd: 0.0,
+        icd: 0.0,
     };
     let mut roi_n = 0usize;
     let mut prepared = std::collections::BTreeMap::new();
@@ -212,6 +214,7 @@ fn accuracy(
         }
         acc.tj += b.j;
         acc.tcd += b.cd_ul1_mm;
+        acc.icd += ctx.evaluate(&gt, contact)?.cd_ul1_mm;
     }
     if acc.frames == 0 {
         return Ok(None);
@@ -223,6 +226,7 @@ fn accuracy(
     acc.roi /= roi_n.max(1) as f64;
     acc.tj /= n;
     acc.tcd /= n;
+    acc.icd /= n;
     Ok(Some(acc))
 }
 
@@ -284,14 +288,15 @@ pub fn recon_bench(models: &Path, data: &Path, max_frames: usize) -> Result<Repo
                 continue;
             };
             let gj = gap_closed(a.j, a.tj, 1.0);
-            let gcd = gap_closed(a.cd, a.tcd, 0.0);
+            let gcd = gap_closed(a.cd, a.tcd, a.icd);
             sec.text(format!(
-                "{label} ({} frames): J {:.4} (template {:.4}), CD_UL1 {:.2} mm (template {:.2}), L_PFD {:.3}e-3, L_ROI {:.3}e-3",
+                "{label} ({} frames): J {:.4} (template {:.4}), CD_UL1 {:.2} mm (template {:.2}, a perfect prediction {:.2}), L_PFD {:.3}e-3, L_ROI {:.3}e-3",
                 a.frames,
                 a.j,
                 a.tj,
                 a.cd,
                 a.tcd,
+                a.icd,
                 a.pfd * 1e3,
                 a.roi * 1e3
             ));

@@ -176,6 +176,54 @@ pub struct ObjectEntry {
     pub unit_cube_center_m: [f64; 3],
     /// Scale of the unit-cube normalisation (the template's largest extent), m.
     pub unit_cube_scale_m: f64,
+    /// The template baseline over the object's selected frames.
+    pub template_baseline: Option<BaselineSummary>,
+}
+
+/// Means of the template baseline over frames: the undeformed template against the ground truth.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BaselineSummary {
+    /// Frames.
+    pub frames: usize,
+    /// Mean `J`.
+    pub j: f64,
+    /// Mean `CD_UL1`, mm.
+    pub cd_ul1_mm: f64,
+    /// Mean `L_PFD` (unit cube).
+    pub l_pfd: f64,
+    /// Mean `L_ROI` (unit cube; frames in contact).
+    pub l_roi: f64,
+    /// Mean deformation level `d_J = 1 - J`.
+    pub d_j: f64,
+    /// Largest deformation level.
+    pub d_j_max: f64,
+}
+
+impl BaselineSummary {
+    /// The summary of rows `[J, CD_UL1 mm, L_PFD, L_ROI, d_J]` (NaN entries skipped).
+    pub fn of(rows: &[[f32; 5]]) -> Self {
+        let mean = |c: usize| {
+            let v: Vec<f64> = rows
+                .iter()
+                .map(|r| f64::from(r[c]))
+                .filter(|x| x.is_finite())
+                .collect();
+            v.iter().sum::<f64>() / v.len().max(1) as f64
+        };
+        Self {
+            frames: rows.len(),
+            j: mean(0),
+            cd_ul1_mm: mean(1),
+            l_pfd: mean(2),
+            l_roi: mean(3),
+            d_j: mean(4),
+            d_j_max: rows
+                .iter()
+                .map(|r| f64::from(r[4]))
+                .filter(|x| x.is_finite())
+                .fold(0.0, f64::max),
+        }
+    }
 }
 
 /// One exported recording.

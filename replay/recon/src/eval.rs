@@ -74,6 +74,9 @@ pub struct FrameScore {
     pub prediction: MeshMetrics,
     /// The undeformed template against the ground truth.
     pub template: MeshMetrics,
+    /// The ground truth against itself: what a perfect prediction scores (`J` = 1; the sample
+    /// metrics' floor, from sampling both surfaces independently).
+    pub ideal: MeshMetrics,
 }
 
 impl FrameScore {
@@ -126,9 +129,12 @@ pub struct Summary {
     pub template_l_pfd: Stat,
     /// `L_ROI` of the template.
     pub template_l_roi: Stat,
-    /// Share of the template's gap to a perfect `J` the prediction closes.
+    /// `CD_UL1` of a perfect prediction (the ground truth itself), mm: the metric's floor.
+    pub ideal_cd_ul1_mm: Stat,
+    /// Share of the template's gap to a perfect prediction's `J` (1) the prediction closes.
     pub gap_closed_j: f64,
-    /// Share of the template's `CD_UL1` the prediction removes.
+    /// Share of the template's gap to a perfect prediction's `CD_UL1` (the floor) the
+    /// prediction closes.
     pub gap_closed_cd: f64,
 }
 
@@ -140,6 +146,7 @@ impl Summary {
         let tj = s(|f| f.template.j);
         let cd = s(|f| f.prediction.cd_ul1_mm);
         let tcd = s(|f| f.template.cd_ul1_mm);
+        let icd = s(|f| f.ideal.cd_ul1_mm);
         Summary {
             frames: frames.clone().count(),
             j,
@@ -150,13 +157,16 @@ impl Summary {
             template_cd_ul1_mm: tcd,
             template_l_pfd: s(|f| f.template.l_pfd),
             template_l_roi: s(|f| f.template.l_roi.unwrap_or(f64::NAN)),
+            ideal_cd_ul1_mm: icd,
             gap_closed_j: gap_closed(j.mean, tj.mean, 1.0),
-            gap_closed_cd: gap_closed(cd.mean, tcd.mean, 0.0),
+            gap_closed_cd: gap_closed(cd.mean, tcd.mean, icd.mean),
         }
     }
 }
 
-/// `(model - template) / (ideal - template)`: the share of the baseline's gap a model closes.
+/// `(model - template) / (ideal - template)`: the share of the baseline's gap a model closes,
+/// where `ideal` is what a perfect prediction scores (1 for `J`; for the sample metrics the
+/// ground truth scored against itself, their floor).
 pub fn gap_closed(model: f64, template: f64, ideal: f64) -> f64 {
     let gap = ideal - template;
     if gap.abs() < 1e-12 {
@@ -306,6 +316,7 @@ fn evaluate_file(
             in_contact,
             prediction: ctx.evaluate(pred, point)?,
             template: ctx.evaluate(&head.template_world, point)?,
+            ideal: ctx.evaluate(gt, point)?,
         });
         progress(scores.len());
     }
@@ -402,6 +413,7 @@ impl Plugin for EvalPlugin {
         let t = ctx
             .evaluate(&self.head.template_world, contact)
             .map_err(fail)?;
+        let ideal = ctx.evaluate(&gt, contact).map_err(fail)?;
         for (name, v) in [
             ("j", p.j),
             ("cd_ul1_mm", p.cd_ul1_mm),
@@ -420,6 +432,7 @@ impl Plugin for EvalPlugin {
             in_contact: input::in_contact(frame),
             prediction: p,
             template: t,
+            ideal,
         });
         Ok(())
     }

@@ -16,7 +16,8 @@
 //! ```
 
 use crate::dataset::{
-    ArraySpec, DATASET_FORMAT, Manifest, ObjectEntry, SourceEntry, Split, SplitKind,
+    ArraySpec, BaselineSummary, DATASET_FORMAT, Manifest, ObjectEntry, SourceEntry, Split,
+    SplitKind,
 };
 use crate::input::{
     self, CloudOptions, DENSE_POINTS, HISTORY, ROBOT_FEATURES, SPARSE_POINTS, Sampling,
@@ -273,6 +274,7 @@ pub fn export_dataset(
     std::fs::create_dir_all(dir.join("templates")).map_err(|e| io(dir, e))?;
     std::fs::create_dir_all(dir.join("sources")).map_err(|e| io(dir, e))?;
     let mut objects: BTreeMap<String, ObjectEntry> = BTreeMap::new();
+    let mut per_object: BTreeMap<String, Vec<[f32; 5]>> = BTreeMap::new();
     let mut sources = Vec::new();
     let mut collected = Vec::new();
     for (k, head) in heads.iter().enumerate() {
@@ -297,6 +299,7 @@ pub fn export_dataset(
                 triangles: template.triangles().len(),
                 unit_cube_center_m: [unit.center.x, unit.center.y, unit.center.z],
                 unit_cube_scale_m: unit.scale,
+                template_baseline: None,
             });
         let collector = Collector {
             history: opts.history,
@@ -337,8 +340,17 @@ pub fn export_dataset(
         let rel = format!("sources/{k:03}-{stem}");
         let out = dir.join(&rel);
         std::fs::create_dir_all(&out).map_err(|e| io(&out, e))?;
-        let entry = write_source(head, frames, &out, &rel, &split, k, opts)?;
+        let (entry, baselines) = write_source(head, frames, &out, &rel, &split, k, opts)?;
+        per_object
+            .entry(head.object.clone())
+            .or_default()
+            .extend(baselines);
         sources.push(entry);
+    }
+    for (object, rows) in per_object {
+        if let Some(entry) = objects.get_mut(&object) {
+            entry.template_baseline = Some(BaselineSummary::of(&rows));
+        }
     }
     let manifest = Manifest {
         format: DATASET_FORMAT.into(),
@@ -463,7 +475,7 @@ fn write_source(
     split: &Split,
     source: usize,
     opts: &ExportOptions,
-) -> Result<SourceEntry> {
+) -> Result<(SourceEntry, Vec<[f32; 5]>)> {
     // The frames the set uses, and every frame in one of their histories.
     let selected: Vec<bool> = frames
         .iter()
@@ -600,7 +612,11 @@ fn write_source(
     write_npy(out, "in_contact", &in_contact)?;
     write_npy(out, "selected", &sel)?;
     write_npy(out, "split", &split_code)?;
-    Ok(SourceEntry {
+    let baselines: Vec<[f32; 5]> = (0..n)
+        .filter(|&r| sel[r] == 1)
+        .map(|r| std::array::from_fn(|c| baseline[[r, c]]))
+        .collect();
+    let entry = SourceEntry {
         file: head.path.display().to_string(),
         config_hash: head.config_hash.clone(),
         object: head.object.clone(),
@@ -615,5 +631,6 @@ fn write_source(
             .collect::<BTreeSet<_>>()
             .into_iter()
             .collect(),
-    })
+    };
+    Ok((entry, baselines))
 }

@@ -12,7 +12,7 @@ use crate::{ReconError, Result};
 use nalgebra::Point3;
 use ndarray::{Array1, Array2, Array3};
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 fn read<A: ndarray_npy::ReadableElement, D: ndarray::Dimension>(
@@ -230,6 +230,8 @@ pub struct EpochMetrics {
     pub template_j: f64,
     /// Mean `CD_UL1` of the template, mm.
     pub template_cd_ul1_mm: f64,
+    /// Mean `CD_UL1` of a perfect prediction (the ground truth against itself), mm.
+    pub ideal_cd_ul1_mm: f64,
 }
 
 /// What happened during [`train_model`], for progress display.
@@ -258,7 +260,8 @@ pub fn train_model(
             reason: "has no training frames (export more sequences per object)".into(),
         });
     }
-    let metric_opts = MetricOptions::default().pred_samples(3000).gt_samples(5000);
+    // The dataset's template baseline was scored with the default options: so are these.
+    let metric_opts = MetricOptions::default();
     let mut metrics = Vec::new();
     let report = crate::model::train(
         &opts.arch,
@@ -279,27 +282,33 @@ pub fn train_model(
     Ok((report, metrics))
 }
 
+/// Validation frames the per-epoch metrics score at most (about 15 ms each, three times).
+const VALIDATION_METRIC_FRAMES: usize = 300;
+
 fn validation_metrics(
     epoch: usize,
     predictions: &[crate::model::ValidationPrediction],
     val: &DatasetExamples,
     metric_opts: &MetricOptions,
 ) -> Option<EpochMetrics> {
-    let (mut j, mut cd, mut n) = (0.0, 0.0, 0usize);
-    for (p, ex) in predictions.iter().zip(&val.examples) {
+    let (mut j, mut cd, mut tj, mut tcd, mut icd, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0, 0usize);
+    // At most VALIDATION_METRIC_FRAMES frames, spread evenly over the validation set.
+    let step = predictions.len().div_ceil(VALIDATION_METRIC_FRAMES).max(1);
+    for p in predictions.iter().step_by(step) {
+        let ex = val.examples.get(p.example)?;
         let gt = crate::mesh::Mesh::new(
             ex.ground_truth.vertices.clone(),
             ex.ground_truth.triangles.clone(),
             "validation ground truth",
         )
         .ok()?;
-        let pred = crate::mesh::Mesh::new(
-            p.mesh.vertices.clone(),
-            p.mesh.triangles.clone(),
-            "prediction",
-        )
-        .ok()?;
-        let unit = crate::mesh::UnitCube::from_mesh(&pred).ok()?;
+        let t = ex.template.mesh();
+        let template =
+            crate::mesh::Mesh::new(t.vertices.clone(), t.triangles.clone(), "template").ok()?;
+        let pred = template
+            .with_vertices(p.mesh.vertices.clone(), "prediction")
+            .ok()?;
+        let unit = crate::mesh::UnitCube::from_mesh(&template).ok()?;
         let ctx = GroundTruth::new(
             &gt,
             &metric_opts
@@ -307,25 +316,26 @@ fn validation_metrics(
                 .normalisation(Normalisation::Fixed(unit)),
         )
         .ok()?;
-        let m = ctx.evaluate(&pred, None).ok()?;
+        let contact = ex.contact.map(|c| nalgebra::Point3::new(c[0], c[1], c[2]));
+        let m = ctx.evaluate(&pred, contact).ok()?;
         j += m.j;
         cd += m.cd_ul1_mm;
+        let (bj, bcd) = val.baseline.get(p.example).copied()?;
+        tj += bj;
+        tcd += bcd;
+        icd += ctx.evaluate(&gt, contact).ok()?.cd_ul1_mm;
         n += 1;
     }
     if n == 0 {
         return None;
     }
-    let nb = val.baseline.len().max(1) as f64;
+    let n = n as f64;
     Some(EpochMetrics {
         epoch,
-        j: j / n as f64,
-        cd_ul1_mm: cd / n as f64,
-        template_j: val.baseline.iter().map(|b| b.0).sum::<f64>() / nb,
-        template_cd_ul1_mm: val.baseline.iter().map(|b| b.1).sum::<f64>() / nb,
+        j: j / n,
+        cd_ul1_mm: cd / n,
+        template_j: tj / n,
+        template_cd_ul1_mm: tcd / n,
+        ideal_cd_ul1_mm: icd / n,
     })
-}
-
-/// The checkpoint path of a training run writing `out`.
-pub fn checkpoint_path(out: &Path) -> PathBuf {
-    out.to_path_buf()
 }
