@@ -194,6 +194,9 @@ struct MakeArgs {
     /// Record only this much lab time per object, s [default: every sequence to its end].
     #[arg(long, value_name = "SECONDS")]
     duration: Option<f64>,
+    /// Keep each raw recording beside its aligned copy (which already keeps every raw time).
+    #[arg(long)]
+    keep_raw: bool,
     #[command(flatten)]
     export: ExportArgs,
 }
@@ -210,6 +213,7 @@ pub fn dataset(args: DatasetCmd) -> anyhow::Result<()> {
         .objects(objects)
         .sequences(a.sequences)
         .duration_s(a.duration)
+        .keep_raw(a.keep_raw)
         .seed(a.export.seed)
         .export(a.export.options());
     let stop = std::sync::atomic::AtomicBool::new(false);

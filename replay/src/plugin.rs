@@ -77,6 +77,7 @@ pub struct Input {
     topic: String,
     matching: Matching,
     cloud_stride: Option<usize>,
+    max_buffered: Option<usize>,
 }
 
 impl Input {
@@ -86,7 +87,14 @@ impl Input {
             topic: topic.into(),
             matching: Matching::Nearest,
             cloud_stride: None,
+            max_buffered: None,
         }
+    }
+    /// Samples this stream buffers at most while waiting for a match (large images want fewer
+    /// than small robot samples). Default: the plugin's [`PluginInputs::max_buffered`].
+    pub fn max_buffered(mut self, samples: usize) -> Self {
+        self.max_buffered = Some(samples.max(2));
+        self
     }
     /// Interpolate between neighbours instead of taking the nearest sample. Default: nearest.
     pub fn interpolate(mut self) -> Self {
@@ -472,7 +480,7 @@ impl Synchronizer {
         } else if let Some(buffer) = self.buffers.get_mut(&input.topic) {
             let at = buffer.partition_point(|s| s.log_time_ns <= sample.log_time_ns);
             buffer.insert(at, sample);
-            if buffer.len() > self.inputs.max_buffered {
+            if buffer.len() > input.max_buffered.unwrap_or(self.inputs.max_buffered) {
                 buffer.pop_front();
                 self.dropped += 1;
             }

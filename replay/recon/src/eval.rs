@@ -378,6 +378,7 @@ impl Plugin for EvalPlugin {
     fn inputs(&self) -> PluginInputs {
         PluginInputs::new(topics::MVS_MESH.name())
             .history(0)
+            .max_buffered(crate::input::MAX_BUFFERED)
             .input(Input::new(self.pred.clone()))
             .input(Input::new(topics::robot::CONTACT.name()))
             .restrict_to(&self.head.topics)

@@ -247,17 +247,25 @@ impl DepthCamera {
     }
 }
 
+/// Robot samples a stream may buffer while its frames wait (over two minutes at 120 Hz).
+pub const MAX_BUFFERED: usize = 16_384;
+
 /// The replay inputs the model needs: the robot streams interpolated (poses lerp + slerp,
 /// wrenches lerp) and the contact nearest at every `reference` message, and the Kinects' depth
 /// images nearest in time.
 pub fn plugin_inputs(reference: &str, calibration: &Calibration, history: usize) -> PluginInputs {
     let mut inputs = PluginInputs::new(reference)
         .history(history.saturating_sub(1))
+        // A recording made as fast as the devices run has the robot's whole stream long before
+        // the cameras' (file order is arrival order): keep every robot sample until its frame
+        // comes, rather than drop the oldest.
+        .max_buffered(MAX_BUFFERED)
         .input(Input::new(topics::robot::EE_POSE.name()).interpolate())
         .input(Input::new(topics::robot::WRENCH.name()).interpolate())
         .input(Input::new(topics::robot::CONTACT.name()));
     for cam in &calibration.kinect_depth {
-        inputs = inputs.input(Input::new(cam.topic.clone()));
+        // Depth images are 0.7 MB each: at most 20 s of them wait.
+        inputs = inputs.input(Input::new(cam.topic.clone()).max_buffered(600));
     }
     inputs
 }

@@ -4,7 +4,8 @@
 //! for the robot data, the Kinect PC, the capture system; the D405s at their smallest, since the
 //! export does not read them), aligned with `flexrec align`, then everything exported. A
 //! recording whose session document matches the plan, and an aligned file made from it, are not
-//! made again: an interrupted run resumes where it stopped.
+//! made again: an interrupted run resumes where it stopped. The raw recording is removed once its
+//! aligned copy is written (it keeps every raw time), unless asked to keep it.
 
 use crate::export::{ExportOptions, ExportReport, export_dataset};
 use crate::{ReconError, Result};
@@ -32,6 +33,7 @@ pub struct MakeOptions {
     seed: u64,
     duration_s: Option<f64>,
     export: ExportOptions,
+    keep_raw: bool,
 }
 
 impl MakeOptions {
@@ -57,6 +59,13 @@ impl MakeOptions {
     /// Record only this much lab time per object, s. Default: every sequence to its end.
     pub fn duration_s(mut self, d: Option<f64>) -> Self {
         self.duration_s = d;
+        self
+    }
+    /// Keep each raw recording beside its aligned copy. Default: false; the aligned file keeps
+    /// every raw time (`flexrec align` never destroys them), so the raw one is only a second copy
+    /// of 1-3 GB per object.
+    pub fn keep_raw(mut self, keep: bool) -> Self {
+        self.keep_raw = keep;
         self
     }
     /// How the dataset is exported. Default: [`ExportOptions::default`] with the seed above.
@@ -254,6 +263,9 @@ pub fn make_dataset(
             reason: format!("writing the aligned file: {e}"),
         })?;
         std::fs::rename(&partial, &aligned).map_err(|e| io(&aligned, e))?;
+        if !opts.keep_raw {
+            std::fs::remove_file(&raw).map_err(|e| io(&raw, e))?;
+        }
         aligned_files.push(aligned);
     }
     let export_opts = opts.export.clone().seed(opts.seed);
