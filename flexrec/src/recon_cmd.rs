@@ -389,6 +389,16 @@ struct TrainArgs {
     /// Stop after this many optimiser steps in all (for quick checks) [default: every epoch].
     #[arg(long)]
     max_steps: Option<usize>,
+    /// Peak learning rate of the cosine schedule (AdamW) [default: 1e-3].
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Examples per optimiser step [default: 32].
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Threads of the loss targets and k-NN graphs (the tensor library's own threads follow
+    /// RAYON_NUM_THREADS) [default: 2].
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 /// `flexrec recon`.
@@ -406,6 +416,15 @@ pub fn recon(args: ReconCmd) -> anyhow::Result<()> {
     }
     if let Some(n) = a.max_steps {
         cfg = cfg.max_steps(n);
+    }
+    if let Some(lr) = a.lr {
+        cfg = cfg.lr(lr);
+    }
+    if let Some(b) = a.batch_size {
+        cfg = cfg.batch_size(b);
+    }
+    if let Some(t) = a.threads {
+        cfg = cfg.threads(t);
     }
     let cfg = cfg.build()?;
     let bar = ProgressBar::new(1);

@@ -260,7 +260,12 @@ pub fn recon_bench(models: &Path, data: &Path, max_frames: usize) -> Result<Repo
                     r.frames_per_second,
                     "frames/s",
                 )
-                .note(format!("median {:.2} ms", r.median_ms));
+                .note(format!(
+                    "median {:.2} ms: encoder {:.2} ms, decoder {:.2} ms",
+                    r.median_ms,
+                    r.encoder_median_ms,
+                    (r.median_ms - r.encoder_median_ms).max(0.0)
+                ));
                 if let Some(t) = rate_target(kind) {
                     f = f
                         .target(Target::AtLeast(t))

@@ -248,7 +248,10 @@ fn evaluate_file(
     progress: &mut dyn FnMut(usize),
 ) -> Result<(Vec<FrameScore>, usize)> {
     let head = RecordingHead::read(file)?;
-    for topic in [&opts.pred, &opts.gt] {
+    // The head lists the channels declared before the first message: a replay's `--out` file
+    // declares its plugin topics when their first output comes, so the prediction topic is
+    // checked once the file is read.
+    for topic in [&opts.gt] {
         if !head.topics.contains(topic.as_str()) {
             return Err(ReconError::Input {
                 what: file.display().to_string(),
@@ -278,6 +281,15 @@ fn evaluate_file(
         } else if let Ok(c) = m.decode::<Contact>() {
             contacts.push((m.log_time_ns, c));
         }
+    }
+    if preds.is_empty() {
+        return Err(ReconError::Input {
+            what: file.display().to_string(),
+            reason: format!(
+                "has no messages on {} (give the topic of the predicted meshes with --pred)",
+                opts.pred
+            ),
+        });
     }
     gts.sort_by_key(|g| g.0);
     preds.sort_by_key(|p| p.0);
@@ -354,13 +366,9 @@ impl EvalPlugin {
     /// Scores `pred` (default `/plugins/recon/mesh`) of `file`.
     pub fn for_file(file: &Path, pred: Option<&str>) -> Result<Self> {
         let head = RecordingHead::read(file)?;
+        // Not checked against the head: a replay's `--out` file declares its plugin topics when
+        // their first output comes. A topic never seen scores no frames (the summary says so).
         let pred = pred.unwrap_or("/plugins/recon/mesh").to_string();
-        if !head.topics.contains(&pred) {
-            return Err(ReconError::Input {
-                what: file.display().to_string(),
-                reason: format!("has no topic {pred} to score (give --plugin eval:TOPIC)"),
-            });
-        }
         Ok(Self {
             unit: UnitCube::from_mesh(&head.template_world)?,
             head,

@@ -1165,6 +1165,8 @@ mod pipeline_fixture {
                         "foam_dice",
                         "--sequences",
                         "1",
+                        // The alignment test exports the raw recording too.
+                        "--keep-raw",
                         "-o",
                     ])
                     .arg(&dir),

@@ -193,6 +193,10 @@ pub struct TrainConfig {
     pub roi_floor: f32,
     /// Weight of the ROI loss.
     pub roi_weight: f32,
+    /// Weight of the mean (unsquared) closest-point distance, both directions, added to the
+    /// paper's squared losses. Checkpoints from before it train with 0.
+    #[serde(default)]
+    pub distance_weight: f32,
     /// Threads for the loss targets and the k-NN graphs.
     pub threads: usize,
     /// Stop after this many optimiser steps in total (0: no limit); the learning-rate schedule
@@ -222,6 +226,7 @@ impl TrainConfig {
                 roi_radius: 0.15,
                 roi_floor: 0.05,
                 roi_weight: 0.5,
+                distance_weight: 0.01,
                 threads: 2,
                 max_steps: 0,
                 checkpoint_dir: None,
@@ -252,6 +257,9 @@ impl TrainConfig {
                 "loss_samples",
                 "loss_samples and gt_samples must be positive",
             );
+        }
+        if !(self.distance_weight >= 0.0 && self.distance_weight.is_finite()) {
+            return bad("distance_weight", "must be finite and >= 0");
         }
         if self.threads == 0 {
             return bad("threads", "must be positive");
@@ -294,6 +302,12 @@ setters!(TrainConfigBuilder,
     roi_floor: f32,
     /// ROI loss weight. Default 0.5 (the paper's).
     roi_weight: f32,
+    /// Weight of the unsquared distance term (unit frame), 0 for the paper's losses alone.
+    /// Default 0.01: the squared losses hardly see errors of a fraction of a millimetre, and
+    /// models trained on them alone lowered `L_PFD` while scoring below the undeformed
+    /// template in `J` and `CD_UL1` (measured on the simulated set); at 0.01 the term's
+    /// gradient outweighs the squared one for errors below 0.5 % of the object's size.
+    distance_weight: f32,
     /// Worker threads for loss targets and k-NN graphs. Default 2.
     threads: usize,
     /// Step limit over the whole run, 0 for none. Default 0.

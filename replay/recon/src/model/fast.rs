@@ -640,6 +640,10 @@ pub struct Throughput {
     pub mean_ms: f64,
     /// Median time per frame (ms): less sensitive than the mean to other load on the machine.
     pub median_ms: f64,
+    /// Median time of the encoder alone (ms): the history's inputs to the per-frame latent and
+    /// the coupling layers' folded biases; the decoder (the flow on the template's vertices and
+    /// the barycentric carry to the full mesh) takes the rest of `median_ms`.
+    pub encoder_median_ms: f64,
 }
 
 /// Measures end-to-end inference frames per second of `model` (with its other options) on
@@ -669,12 +673,22 @@ pub fn measure_throughput(
             }
             let secs = t0.elapsed().as_secs_f64();
             times.sort_by(f64::total_cmp);
+            let mut enc = Vec::with_capacity(n);
+            for _ in 0..n {
+                let t1 = Instant::now();
+                let cond = m.condition(obj, history)?;
+                let biases: Vec<Vec<f32>> = m.flow.iter().map(|b| b.wc.apply_vec(&cond)).collect();
+                std::hint::black_box(biases);
+                enc.push(t1.elapsed().as_secs_f64());
+            }
+            enc.sort_by(f64::total_cmp);
             Ok(Throughput {
                 threads: t.max(1),
                 frames: n,
                 frames_per_second: n as f64 / secs,
                 mean_ms: 1000.0 * secs / n as f64,
                 median_ms: 1000.0 * times[n / 2],
+                encoder_median_ms: 1000.0 * enc[n / 2],
             })
         })
         .collect()

@@ -68,6 +68,29 @@ impl KdTargetQueries {
         }
     }
 
+    /// The mesh's surface samples (drawn at construction).
+    pub fn samples(&self) -> &[[f32; 3]] {
+        &self.samples
+    }
+
+    /// The closest point of the surface to `p`: its triangle, its barycentric coordinates in
+    /// that triangle and the point itself.
+    pub fn closest_on_surface(&self, p: [f32; 3]) -> (u32, [f32; 3], [f32; 3]) {
+        let mut cand = Vec::with_capacity(self.candidates);
+        self.centroid_index
+            .nearest_n(&p, self.candidates, &mut cand);
+        let mut best = (f32::INFINITY, 0u32, [1.0, 0.0, 0.0], p);
+        for &t in &cand {
+            let (a, b, c) = self.corners(t as usize);
+            let (q, bary) = closest_on_triangle(p, a, b, c);
+            let d = dist2(p, q);
+            if d < best.0 {
+                best = (d, t, bary, q);
+            }
+        }
+        (best.1, best.2, best.3)
+    }
+
     fn corners(&self, t: usize) -> ([f32; 3], [f32; 3], [f32; 3]) {
         let t = self.triangles[t];
         (

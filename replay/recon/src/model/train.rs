@@ -23,13 +23,16 @@ use super::targets::{KdTargetQueries, TargetQueries};
 use super::{Example, HISTORY};
 use crate::{ReconError, Result};
 
-/// The loss and its parts (unit frame): `total = pfd + roi_weight · roi`.
+/// The loss and its parts (unit frame): `total = pfd + roi_weight · roi + distance_weight ·
+/// distance`.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct LossParts {
     /// Bidirectional mean squared point–face distance, `L_PFD`.
     pub pfd: f64,
     /// Region-of-interest term, `L_ROI`.
     pub roi: f64,
+    /// Mean unsquared closest-point distance, both directions (a `CD_UL1` of the samples).
+    pub distance: f64,
     /// The weighted total.
     pub total: f64,
 }
@@ -150,21 +153,32 @@ impl TrainTemplate {
     }
 }
 
+/// Squared epsilon of the unsquared distance term (unit frame: 1e-5 of the object's size).
+const DISTANCE_EPS2: f64 = 1e-10;
+
 /// Per-example loss targets, computed outside autograd.
 struct Targets {
     /// Closest GT point to each predicted sample.
     closest: Vec<[f32; 3]>,
-    /// Per GT face: (predicted sample, closest point on the face).
-    faces: Vec<(u32, [f32; 3])>,
-    /// ROI samples and their nearest GT sample.
+    /// Per GT surface sample: the closest point of the predicted mesh (its full-resolution
+    /// triangle and barycentric coordinates there) and the GT sample itself.
+    gt_to_pred: Vec<(u32, [f32; 3], [f32; 3])>,
+    /// ROI samples and the closest GT point to each.
     roi: Vec<(u32, [f32; 3])>,
     parts: LossParts,
 }
 
+/// The loss targets of one example. Both directions of `L_PFD` use exact closest points on a
+/// surface (predicted samples to the GT surface; GT samples to the predicted surface, as a
+/// differentiable barycentric point of it), and the ROI term the exact closest GT point: a
+/// prediction equal to the ground truth scores exactly 0. (Pairing samples with samples or with
+/// the nearest sample's face leaves a floor of the sample spacing, and on a convex surface a
+/// bias that inflates the mesh by a fraction of a millimetre: as much as the deformations.)
 fn compute_targets(
     ex: &Example,
     tt: &TrainTemplate,
     pred: &[[f32; 3]],
+    pred_full: &[[f32; 3]],
     cfg: &TrainConfig,
     seed: u64,
 ) -> Targets {
@@ -177,19 +191,38 @@ fn compute_targets(
         .collect();
     let q = KdTargetQueries::new(gt, ex.ground_truth.triangles.clone(), cfg.gt_samples, seed);
     let closest: Vec<[f32; 3]> = pred.iter().map(|&p| q.closest_point(p)).collect();
-    let faces = q.nearest_predicted_per_triangle(pred);
+    let on_pred = KdTargetQueries::new(pred_full.to_vec(), tt.geom.triangles.clone(), 0, seed);
+    let gt_to_pred: Vec<(u32, [f32; 3], [f32; 3])> = q
+        .samples()
+        .iter()
+        .map(|&g| {
+            let (tri, bary, _) = on_pred.closest_on_surface(g);
+            (tri, bary, g)
+        })
+        .collect();
     let s = pred.len() as f64;
-    let p2f: f64 = pred
+    let p2f_d2: Vec<f64> = pred
         .iter()
         .zip(&closest)
         .map(|(p, c)| f64::from(dist2(*p, *c)))
-        .sum::<f64>()
-        / s;
-    let f2p: f64 = faces
+        .collect();
+    let f2p_d2: Vec<f64> = gt_to_pred
         .iter()
-        .map(|&(i, c)| f64::from(dist2(pred[i as usize], c)))
-        .sum::<f64>()
-        / faces.len().max(1) as f64;
+        .map(|&(tri, bary, g)| {
+            let t = tt.geom.triangles[tri as usize];
+            let mut x = [0f32; 3];
+            for (c, &v) in t.iter().enumerate() {
+                for (k, xk) in x.iter_mut().enumerate() {
+                    *xk += bary[c] * pred_full[v as usize][k];
+                }
+            }
+            f64::from(dist2(x, g))
+        })
+        .collect();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let root_mean = |v: &[f64]| v.iter().map(|d| d.sqrt()).sum::<f64>() / v.len().max(1) as f64;
+    let (p2f, f2p) = (mean(&p2f_d2), mean(&f2p_d2));
+    let distance = root_mean(&p2f_d2) + root_mean(&f2p_d2);
     let mut roi = Vec::new();
     if let Some(c) = ex.contact {
         let t = frame.to_unit(c);
@@ -197,7 +230,7 @@ fn compute_targets(
         let floor = tt.geom.z_min + cfg.roi_floor;
         for (i, &p) in pred.iter().enumerate() {
             if dist2(p, t) <= r2 && p[2] > floor {
-                roi.push((i as u32, q.nearest_sample(p)));
+                roi.push((i as u32, q.closest_point(p)));
             }
         }
     }
@@ -209,12 +242,15 @@ fn compute_targets(
     let pfd = p2f + f2p;
     Targets {
         closest,
-        faces,
+        gt_to_pred,
         roi,
         parts: LossParts {
             pfd,
             roi: roi_loss,
-            total: pfd + f64::from(cfg.roi_weight) * roi_loss,
+            distance,
+            total: pfd
+                + f64::from(cfg.roi_weight) * roi_loss
+                + f64::from(cfg.distance_weight) * distance,
         },
     }
 }
@@ -409,14 +445,28 @@ impl Trainer<'_> {
             .collect::<Result<Vec<_>>>()?;
         let p = Tensor::cat(&per, 0)?;
         let pv = tensor_points(&p)?;
+        let yv = tensor_points(&y)?;
+        let outputs: Vec<Vec<[f32; 3]>> = tts
+            .iter()
+            .enumerate()
+            .map(|(e, tt)| yv[offsets[e]..offsets[e] + tt.geom.dec.len()].to_vec())
+            .collect();
         let jobs: Vec<usize> = (0..b).collect();
         let targets = par_map(&jobs, self.cfg.threads, "recon-loss", |_, &e| {
             let seed = self.cfg.seed ^ (ids[e] as u64).wrapping_mul(0x9E37_79B9);
-            compute_targets(batch[e], &tts[e], &pv[e * s..(e + 1) * s], self.cfg, seed)
+            let full = tts[e].geom.carry_vertices(&outputs[e]);
+            compute_targets(
+                batch[e],
+                &tts[e],
+                &pv[e * s..(e + 1) * s],
+                &full,
+                self.cfg,
+                seed,
+            )
         });
-        // Every term is a weighted squared distance from one sample to a constant target, so
-        // the loss equals sum_i w_i |p_i - T_i|^2 plus a constant, with w_i the sample's total
-        // weight and T_i the weighted mean of its targets: same gradient, no gather.
+        // The sample terms are each a weighted squared distance from one sample to a constant
+        // target, so they equal sum_i w_i |p_i - T_i|^2 plus a constant, with w_i the sample's
+        // total weight and T_i the weighted mean of its targets: same gradient, no gather.
         let mut wsum = vec![0f32; b * s];
         let mut tsum = vec![[0f32; 3]; b * s];
         let mut add = |i: usize, w: f32, t: [f32; 3]| {
@@ -431,10 +481,6 @@ impl Trainer<'_> {
             for (i, &c) in t.closest.iter().enumerate() {
                 add(e * s + i, point_w, c);
             }
-            let fw = 1.0 / (b * t.faces.len().max(1)) as f32;
-            for &(i, c) in &t.faces {
-                add(e * s + i as usize, fw, c);
-            }
             for &(i, c) in &t.roi {
                 add(e * s + i as usize, roi_w, c);
             }
@@ -446,13 +492,62 @@ impl Trainer<'_> {
             .collect();
         let n = b * s;
         let d2 = (&p - points_tensor(&tgt)?)?.sqr()?.sum(1)?;
-        let loss = (d2 * Tensor::from_vec(wsum, n, &Device::Cpu)?)?.sum_all()?;
-        let yv = tensor_points(&y)?;
-        let outputs = tts
-            .iter()
-            .enumerate()
-            .map(|(e, tt)| yv[offsets[e]..offsets[e] + tt.geom.dec.len()].to_vec())
-            .collect();
+        let mut sample_loss = (d2 * Tensor::from_vec(wsum, n, &Device::Cpu)?)?.sum_all()?;
+        // The unsquared distance term (eps keeps its gradient finite at a distance of 0).
+        let dw = f64::from(self.cfg.distance_weight);
+        let root = |d2: Tensor| -> Result<Tensor> { Ok((d2 + DISTANCE_EPS2)?.sqrt()?) };
+        if dw > 0.0 {
+            let closest: Vec<[f32; 3]> = targets
+                .iter()
+                .flat_map(|t| t.closest.iter().copied())
+                .collect();
+            let d = root((&p - points_tensor(&closest)?)?.sqr()?.sum(1)?)?;
+            sample_loss = (sample_loss + (d.sum_all()? * (dw / n as f64))?)?;
+        }
+        // GT samples to the predicted surface: each closest point is a fixed barycentric
+        // combination of three full vertices, each carried from three decimated outputs, so a
+        // gather of nine output rows with constant weights, plus the carry offsets.
+        let mut idx = Vec::new();
+        let mut w = Vec::new();
+        let mut konst = Vec::new();
+        let mut gts = Vec::new();
+        let mut term_w = Vec::new();
+        for (e, t) in targets.iter().enumerate() {
+            let tt = &tts[e];
+            let tw = 1.0 / (b * t.gt_to_pred.len().max(1)) as f32;
+            for &(tri, bary, g) in &t.gt_to_pred {
+                let mut c0 = [0f32; 3];
+                for (c, &v) in tt.geom.triangles[tri as usize].iter().enumerate() {
+                    let carry = &tt.geom.carry[v as usize];
+                    for j in 0..3 {
+                        idx.push((offsets[e] + carry.idx[j] as usize) as u32);
+                        w.push(bary[c] * carry.w[j]);
+                    }
+                    for (k, ck) in c0.iter_mut().enumerate() {
+                        *ck += bary[c] * carry.offset[k];
+                    }
+                }
+                konst.push(c0);
+                gts.push(g);
+                term_w.push(tw);
+            }
+        }
+        let loss = if gts.is_empty() {
+            sample_loss
+        } else {
+            let m = gts.len();
+            let gathered = y.index_select(&Tensor::from_vec(idx, m * 9, &Device::Cpu)?, 0)?;
+            let weighted =
+                gathered.broadcast_mul(&Tensor::from_vec(w, (m * 9, 1), &Device::Cpu)?)?;
+            let x = (weighted.reshape((m, 9, 3))?.sum(1)? + points_tensor(&konst)?)?;
+            let d2 = (x - points_tensor(&gts)?)?.sqr()?.sum(1)?;
+            let tw = Tensor::from_vec(term_w, m, &Device::Cpu)?;
+            let mut face_loss = (&d2 * &tw)?.sum_all()?;
+            if dw > 0.0 {
+                face_loss = (face_loss + ((root(d2)? * tw)?.sum_all()? * dw)?)?;
+            }
+            (sample_loss + face_loss)?
+        };
         Ok(StepOutput {
             loss,
             parts: targets.into_iter().map(|t| t.parts).collect(),
@@ -634,6 +729,7 @@ pub fn train(
             let mean = LossParts {
                 pfd: preds.iter().map(|p| p.loss.pfd).sum::<f64>() / n,
                 roi: preds.iter().map(|p| p.loss.roi).sum::<f64>() / n,
+                distance: preds.iter().map(|p| p.loss.distance).sum::<f64>() / n,
                 total: preds.iter().map(|p| p.loss.total).sum::<f64>() / n,
             };
             progress(TrainEvent::Validation {
