@@ -72,6 +72,46 @@ impl Aabb {
 }
 
 impl Mesh {
+    /// The axis-aligned box from `min` to `max` (12 triangles, counter-clockwise seen from
+    /// outside); `what` names it in errors.
+    pub fn cuboid(min: [f64; 3], max: [f64; 3], what: impl Into<String>) -> Result<Mesh> {
+        let corner = |x: usize, y: usize, z: usize| {
+            Point3::new(
+                [min[0], max[0]][x],
+                [min[1], max[1]][y],
+                [min[2], max[2]][z],
+            )
+        };
+        let vertices = [
+            (0, 0, 0),
+            (1, 0, 0),
+            (1, 1, 0),
+            (0, 1, 0),
+            (0, 0, 1),
+            (1, 0, 1),
+            (1, 1, 1),
+            (0, 1, 1),
+        ]
+        .into_iter()
+        .map(|(x, y, z)| corner(x, y, z))
+        .collect();
+        let triangles = vec![
+            [0, 2, 1],
+            [0, 3, 2],
+            [4, 5, 6],
+            [4, 6, 7],
+            [0, 1, 5],
+            [0, 5, 4],
+            [1, 2, 6],
+            [1, 6, 5],
+            [2, 3, 7],
+            [2, 7, 6],
+            [3, 0, 4],
+            [3, 4, 7],
+        ];
+        Mesh::new(vertices, triangles, what)
+    }
+
     /// Validates and builds a mesh; `what` names it in errors (`"prediction"`, `"ground truth"`,
     /// a topic, a file).
     ///
@@ -285,44 +325,9 @@ impl UnitCube {
 mod tests {
     use super::*;
 
-    fn unit_box(min: [f64; 3], max: [f64; 3]) -> Mesh {
-        let v = |x: usize, y: usize, z: usize| {
-            Point3::new(
-                [min[0], max[0]][x],
-                [min[1], max[1]][y],
-                [min[2], max[2]][z],
-            )
-        };
-        let vertices = vec![
-            v(0, 0, 0),
-            v(1, 0, 0),
-            v(1, 1, 0),
-            v(0, 1, 0),
-            v(0, 0, 1),
-            v(1, 0, 1),
-            v(1, 1, 1),
-            v(0, 1, 1),
-        ];
-        let triangles = vec![
-            [0, 2, 1],
-            [0, 3, 2],
-            [4, 5, 6],
-            [4, 6, 7],
-            [0, 1, 5],
-            [0, 5, 4],
-            [1, 2, 6],
-            [1, 6, 5],
-            [2, 3, 7],
-            [2, 7, 6],
-            [3, 0, 4],
-            [3, 4, 7],
-        ];
-        Mesh::new(vertices, triangles, "box").unwrap()
-    }
-
     #[test]
     fn box_area_volume_and_unit_cube() {
-        let m = unit_box([1.0, 2.0, 3.0], [3.0, 3.0, 7.0]);
+        let m = Mesh::cuboid([1.0, 2.0, 3.0], [3.0, 3.0, 7.0], "box").unwrap();
         let (area, volume) = (m.surface_area(), m.volume());
         assert!(
             (area - 2.0 * (2.0 + 8.0 + 4.0)).abs() < 1e-12,
@@ -341,7 +346,7 @@ mod tests {
 
     #[test]
     fn invalid_meshes_are_named() {
-        let ok = unit_box([0.0; 3], [1.0; 3]);
+        let ok = Mesh::cuboid([0.0; 3], [1.0; 3], "box").unwrap();
         let (mut v, mut t) = ok.clone().into_parts();
         t[3] = [0, 1, 8];
         let e = Mesh::new(v.clone(), t, "prediction")

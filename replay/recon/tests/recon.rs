@@ -13,7 +13,6 @@ mod model;
 #[path = "recon/onnx.rs"]
 mod onnx;
 
-use std::collections::HashMap;
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -34,99 +33,19 @@ use nalgebra::{Point3, Vector3};
 /// An icosphere of `level` midpoint subdivisions (`10·4^level + 2` vertices), counter-clockwise
 /// seen from outside.
 fn icosphere(level: u32, center: Point3<f64>, radius: f64, what: &str) -> Mesh {
-    let t = (1.0 + 5f64.sqrt()) / 2.0;
-    let mut v: Vec<Vector3<f64>> = [
-        [-1.0, t, 0.0],
-        [1.0, t, 0.0],
-        [-1.0, -t, 0.0],
-        [1.0, -t, 0.0],
-        [0.0, -1.0, t],
-        [0.0, 1.0, t],
-        [0.0, -1.0, -t],
-        [0.0, 1.0, -t],
-        [t, 0.0, -1.0],
-        [t, 0.0, 1.0],
-        [-t, 0.0, -1.0],
-        [-t, 0.0, 1.0],
-    ]
-    .iter()
-    .map(|c| Vector3::from(*c).normalize())
-    .collect();
-    let mut f: Vec<[u32; 3]> = vec![
-        [0, 11, 5],
-        [0, 5, 1],
-        [0, 1, 7],
-        [0, 7, 10],
-        [0, 10, 11],
-        [1, 5, 9],
-        [5, 11, 4],
-        [11, 10, 2],
-        [10, 7, 6],
-        [7, 1, 8],
-        [3, 9, 4],
-        [3, 4, 2],
-        [3, 2, 6],
-        [3, 6, 8],
-        [3, 8, 9],
-        [4, 9, 5],
-        [2, 4, 11],
-        [6, 2, 10],
-        [8, 6, 7],
-        [9, 8, 1],
-    ];
-    for _ in 0..level {
-        let mut mid: HashMap<(u32, u32), u32> = HashMap::new();
-        let mut next = Vec::with_capacity(f.len() * 4);
-        for [a, b, c] in f {
-            let mut m = |i: u32, j: u32| {
-                *mid.entry((i.min(j), i.max(j))).or_insert_with(|| {
-                    v.push((v[i as usize] + v[j as usize]).normalize());
-                    (v.len() - 1) as u32
-                })
-            };
-            let (ab, bc, ca) = (m(a, b), m(b, c), m(c, a));
-            next.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
-        }
-        f = next;
-    }
-    let vertices = v.iter().map(|d| center + d * radius).collect();
-    Mesh::new(vertices, f, what).expect("valid icosphere")
+    let unit = flexrec_sim::shapes::icosphere(level);
+    let vertices = unit
+        .vertices
+        .iter()
+        .map(|d| center + d.coords * radius)
+        .collect();
+    Mesh::new(vertices, unit.triangles, what).expect("valid icosphere")
 }
 
 /// An axis-aligned box, counter-clockwise seen from outside.
+/// An axis-aligned box, counter-clockwise seen from outside.
 fn cuboid(min: [f64; 3], max: [f64; 3], what: &str) -> Mesh {
-    let corner = |x: usize, y: usize, z: usize| {
-        Point3::new(
-            [min[0], max[0]][x],
-            [min[1], max[1]][y],
-            [min[2], max[2]][z],
-        )
-    };
-    let vertices = vec![
-        corner(0, 0, 0),
-        corner(1, 0, 0),
-        corner(1, 1, 0),
-        corner(0, 1, 0),
-        corner(0, 0, 1),
-        corner(1, 0, 1),
-        corner(1, 1, 1),
-        corner(0, 1, 1),
-    ];
-    let triangles = vec![
-        [0, 2, 1],
-        [0, 3, 2],
-        [4, 5, 6],
-        [4, 6, 7],
-        [0, 1, 5],
-        [0, 5, 4],
-        [1, 2, 6],
-        [1, 6, 5],
-        [2, 3, 7],
-        [2, 7, 6],
-        [3, 0, 4],
-        [3, 4, 7],
-    ];
-    Mesh::new(vertices, triangles, what).expect("valid box")
+    Mesh::cuboid(min, max, what).expect("valid box")
 }
 
 fn translated(m: &Mesh, by: Vector3<f64>, what: &str) -> Mesh {
@@ -1228,7 +1147,8 @@ mod plugin {
         let k = (losses.len() / 4).max(1);
         let first: f64 = losses[..k].iter().sum::<f64>() / k as f64;
         let last: f64 = losses[losses.len() - k..].iter().sum::<f64>() / k as f64;
-        // The loss has a floor from sampling the meshes; what falls is the deformation's part.
+        // The loss is 0 exactly at the ground truth (closest points on surfaces, no sampling
+        // floor); on its own training frames it falls.
         assert!(
             last < 0.95 * first,
             "loss {first} -> {last}: it did not fall"

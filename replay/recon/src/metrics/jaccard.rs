@@ -353,48 +353,12 @@ fn bucket_by_column(crossings: &[Crossing], columns: usize) -> Buckets {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::Point3;
-
-    fn cuboid(min: [f64; 3], max: [f64; 3], what: &str) -> Mesh {
-        let v = |x: usize, y: usize, z: usize| {
-            Point3::new(
-                [min[0], max[0]][x],
-                [min[1], max[1]][y],
-                [min[2], max[2]][z],
-            )
-        };
-        let vertices = vec![
-            v(0, 0, 0),
-            v(1, 0, 0),
-            v(1, 1, 0),
-            v(0, 1, 0),
-            v(0, 0, 1),
-            v(1, 0, 1),
-            v(1, 1, 1),
-            v(0, 1, 1),
-        ];
-        let triangles = vec![
-            [0, 2, 1],
-            [0, 3, 2],
-            [4, 5, 6],
-            [4, 6, 7],
-            [0, 1, 5],
-            [0, 5, 4],
-            [1, 2, 6],
-            [1, 6, 5],
-            [2, 3, 7],
-            [2, 7, 6],
-            [3, 0, 4],
-            [3, 4, 7],
-        ];
-        Mesh::new(vertices, triangles, what).unwrap()
-    }
 
     #[test]
     fn shared_edges_are_counted_once() {
         // A square footprint on a grid whose centres lie exactly on the faces' diagonals: the
         // fill rule must count every column once per face, so the volume is exact.
-        let a = cuboid([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], "cube");
+        let a = Mesh::cuboid([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], "cube").unwrap();
         for res in [1, 2, 3, 4, 7, 8, 64] {
             let o = volume_overlap(&a, &a, res).unwrap();
             assert_eq!(o.open_columns, 0, "resolution {res}");
@@ -405,7 +369,7 @@ mod tests {
 
     #[test]
     fn inside_out_and_flat_meshes() {
-        let a = cuboid([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], "cube");
+        let a = Mesh::cuboid([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], "cube").unwrap();
         let (v, t) = a.clone().into_parts();
         let flipped =
             Mesh::new(v, t.iter().map(|&[i, j, k]| [i, k, j]).collect(), "flipped").unwrap();

@@ -478,75 +478,20 @@ fn point_hash(p: [f32; 3]) -> u64 {
 /// An icosphere of the given subdivision level (level 4: 2562 vertices, 5120 triangles), radius
 /// `r` around `centre`: the synthetic template of the tests and benchmarks.
 pub fn icosphere(level: u32, r: f64, centre: [f64; 3]) -> TriMesh {
-    let t = (1.0 + 5f64.sqrt()) / 2.0;
-    let mut v: Vec<[f64; 3]> = vec![
-        [-1.0, t, 0.0],
-        [1.0, t, 0.0],
-        [-1.0, -t, 0.0],
-        [1.0, -t, 0.0],
-        [0.0, -1.0, t],
-        [0.0, 1.0, t],
-        [0.0, -1.0, -t],
-        [0.0, 1.0, -t],
-        [t, 0.0, -1.0],
-        [t, 0.0, 1.0],
-        [-t, 0.0, -1.0],
-        [-t, 0.0, 1.0],
-    ];
-    let mut f: Vec<[u32; 3]> = vec![
-        [0, 11, 5],
-        [0, 5, 1],
-        [0, 1, 7],
-        [0, 7, 10],
-        [0, 10, 11],
-        [1, 5, 9],
-        [5, 11, 4],
-        [11, 10, 2],
-        [10, 7, 6],
-        [7, 1, 8],
-        [3, 9, 4],
-        [3, 4, 2],
-        [3, 2, 6],
-        [3, 6, 8],
-        [3, 8, 9],
-        [4, 9, 5],
-        [2, 4, 11],
-        [6, 2, 10],
-        [8, 6, 7],
-        [9, 8, 1],
-    ];
-    for _ in 0..level {
-        let mut mid = std::collections::HashMap::new();
-        let mut nf = Vec::with_capacity(f.len() * 4);
-        let mut midpoint = |a: u32, b: u32, v: &mut Vec<[f64; 3]>| {
-            *mid.entry((a.min(b), a.max(b))).or_insert_with(|| {
-                let (pa, pb) = (v[a as usize], v[b as usize]);
-                v.push([0, 1, 2].map(|k| 0.5 * (pa[k] + pb[k])));
-                (v.len() - 1) as u32
-            })
-        };
-        for [a, b, c] in f {
-            let ab = midpoint(a, b, &mut v);
-            let bc = midpoint(b, c, &mut v);
-            let ca = midpoint(c, a, &mut v);
-            nf.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
-        }
-        f = nf;
-    }
-    let vertices = v
-        .iter()
-        .map(|p| {
-            let n = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-            Point3::new(
-                centre[0] + r * p[0] / n,
-                centre[1] + r * p[1] / n,
-                centre[2] + r * p[2] / n,
-            )
-        })
-        .collect();
+    let unit = flexrec_recorder::sim::shapes::icosphere(level);
     TriMesh {
-        vertices,
-        triangles: f,
+        vertices: unit
+            .vertices
+            .iter()
+            .map(|p| {
+                Point3::new(
+                    centre[0] + r * p.x,
+                    centre[1] + r * p.y,
+                    centre[2] + r * p.z,
+                )
+            })
+            .collect(),
+        triangles: unit.triangles,
     }
 }
 
