@@ -1193,12 +1193,37 @@ mod plugin {
             models.display()
         );
         let aligned = data.join("recordings/foam_dice.aligned.mcap");
-        // The default model for this file's inputs (robot data), every output to a file.
+        // The default model for this file's inputs (robot data), every output to a file and to
+        // rerun.
         h.run(
             h.flexrec()
-                .args(["replay", "--plugin", "recon", "--out", "pred.mcap"])
+                .args([
+                    "replay",
+                    "--plugin",
+                    "recon",
+                    "--out",
+                    "pred.mcap",
+                    "--rrd",
+                    "pred.rrd",
+                ])
                 .arg(&aligned),
         );
+        // What rerun shows: the predicted mesh coloured by its error, and the metrics beside
+        // the template's.
+        let printed = h.run(
+            std::process::Command::new(venv_tool("rerun"))
+                .args(["rrd", "print"])
+                .arg(h.path("pred.rrd")),
+        );
+        let printed = String::from_utf8_lossy(&printed.stdout);
+        assert!(
+            printed.contains("/world/plugins/recon/mesh - data columns: [Mesh3D:triangle_indices Mesh3D:vertex_colors Mesh3D:vertex_positions]"),
+            "rerun shows no coloured predicted mesh"
+        );
+        for plot in ["j", "template_j", "cd_ul1_mm", "template_cd_ul1_mm"] {
+            let entity = format!("/plugins/recon/{plot} - data columns: [Scalars:scalars]");
+            assert!(printed.contains(&entity), "rerun shows no {entity}");
+        }
         let out = h.run(h.flexrec().args([
             "eval",
             "pred.mcap",
