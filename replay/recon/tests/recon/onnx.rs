@@ -16,38 +16,21 @@ use flexrec_recon::model::{
     ArchConfig, Cloud, Example, History, InputKind, Reconstructor, Template, TrainConfig,
     robot_layout, synthetic, train,
 };
-use flexrec_recon::onnx::{
-    DEFAULT_VENV, ONNXRUNTIME_VERSION, OnnxModel, find_runtime_library_with,
-};
+use flexrec_recon::onnx::{ONNXRUNTIME_VERSION, OnnxModel, find_runtime_library_with};
 use nalgebra::Point3;
 
 const RADII_A: [f64; 3] = [0.08, 0.07, 0.05];
 const RADII_B: [f64; 3] = [0.05, 0.09, 0.065];
 
-fn venv() -> PathBuf {
-    std::env::var_os("FLEXREC_VENV")
-        .filter(|v| !v.is_empty())
-        .map_or_else(|| PathBuf::from(DEFAULT_VENV), PathBuf::from)
-}
+use flexrec_integration::{repo_file, venv, venv_tool};
 
-/// The virtualenv's Python; a missing virtualenv fails the test with the fix.
+/// The virtualenv's Python (the shared harness fails the test with the fix when it is missing).
 fn python() -> PathBuf {
-    let py = venv().join("bin/python3");
-    assert!(
-        py.exists(),
-        "the ONNX tests need flexrec's Python virtualenv at {} (no {}): run `bash .ci/setup`, \
-         which installs tests/python/requirements.txt (onnx, onnxruntime=={ONNXRUNTIME_VERSION}, \
-         safetensors) there, or point FLEXREC_VENV at one",
-        venv().display(),
-        py.display()
-    );
-    py
+    venv_tool("python3")
 }
 
 fn script(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/python")
-        .join(name)
+    repo_file(&format!("tests/python/{name}"))
 }
 
 /// Runs a script of `tests/python` with the virtualenv's Python; returns its exit status
