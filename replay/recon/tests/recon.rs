@@ -13,6 +13,29 @@ mod model;
 #[path = "recon/onnx.rs"]
 mod onnx;
 
+/// A model small enough to train in seconds (the `model` and `onnx` tests).
+fn tiny_arch(
+    kind: flexrec_recon::model::InputKind,
+    flow_blocks: usize,
+    decimate_to: usize,
+) -> flexrec_recon::model::ArchConfig {
+    flexrec_recon::model::ArchConfig::builder(kind)
+        .embed(16)
+        .heads(2)
+        .ffn(32)
+        .shape_code(8)
+        .shape_hidden(16)
+        .point_hidden(8)
+        .point_graph(16)
+        .knn(4)
+        .cloud_points(48)
+        .flow_blocks(flow_blocks)
+        .flow_hidden(24)
+        .decimate_to(decimate_to)
+        .build()
+        .unwrap()
+}
+
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -13,21 +13,7 @@ use flexrec_recon::model::{
 const RADII: [f64; 3] = [0.08, 0.07, 0.05];
 
 fn tiny_arch(kind: InputKind) -> ArchConfig {
-    ArchConfig::builder(kind)
-        .embed(16)
-        .heads(2)
-        .ffn(32)
-        .shape_code(8)
-        .shape_hidden(16)
-        .point_hidden(8)
-        .point_graph(16)
-        .knn(4)
-        .cloud_points(48)
-        .flow_blocks(4)
-        .flow_hidden(24)
-        .decimate_to(150)
-        .build()
-        .unwrap()
+    super::tiny_arch(kind, 4, 150)
 }
 
 fn tiny_config(dir: &Path) -> TrainConfig {

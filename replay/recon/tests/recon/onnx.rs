@@ -53,21 +53,7 @@ fn run_ok(name: &str, args: &[&Path]) {
 }
 
 fn tiny_arch(kind: InputKind, decimate_to: usize) -> ArchConfig {
-    ArchConfig::builder(kind)
-        .embed(16)
-        .heads(2)
-        .ffn(32)
-        .shape_code(8)
-        .shape_hidden(16)
-        .point_hidden(8)
-        .point_graph(16)
-        .knn(4)
-        .cloud_points(48)
-        .flow_blocks(6)
-        .flow_hidden(24)
-        .decimate_to(decimate_to)
-        .build()
-        .unwrap()
+    super::tiny_arch(kind, 6, decimate_to)
 }
 
 /// A model trained a few steps on the synthetic set of template A (`epochs` of 3 steps),
