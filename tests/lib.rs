@@ -52,6 +52,14 @@ pub fn repo_file(path: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(path)
 }
 
+/// `[cameras.*]` settings that shrink every camera of the rig (resolutions only; rates, poses and
+/// sensor models stay), so a test session renders quickly. Append to a configuration file.
+pub const SMALL_RIG_TOML: &str = "[cameras.kinect_0]\nwidth = 320\nheight = 180\ndepth_width = 160\ndepth_height = 144\n\
+[cameras.kinect_1]\nwidth = 320\nheight = 180\ndepth_width = 160\ndepth_height = 144\n\
+[cameras.d405_0]\nwidth = 212\nheight = 120\ndepth_width = 212\ndepth_height = 120\n\
+[cameras.d405_1]\nwidth = 212\nheight = 120\ndepth_width = 212\ndepth_height = 120\n\
+[cameras.mvs_0]\nwidth = 320\nheight = 180\n[cameras.mvs_1]\nwidth = 320\nheight = 180\n";
+
 /// Sessions record one at a time within a test binary (concurrent device processes on two cores
 /// would each fall far behind their pacing); hold the guard while recording.
 pub fn session_lock() -> MutexGuard<'static, ()> {

@@ -316,6 +316,14 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         total_s,
         out.display()
     );
+    let devices: Vec<&str> = doc.devices.iter().map(|d| d.as_str()).collect();
+    tracing::info!("devices: {}", devices.join(", "));
+    if !doc.devices.contains(&DeviceKind::RobotPc) && doc.sequences.iter().all(|s| !s.robot) {
+        tracing::info!(
+            "a {} has no robot in the scene: the robot PC and its eye-in-hand D405s are not started",
+            p.protocol().as_str()
+        );
+    }
     if !args.fast {
         tracing::info!(
             "devices pace themselves on simulated time: where rendering is slower than real time they fall behind, and every timestamp stays exact"
@@ -398,8 +406,11 @@ pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
         options = options.wall_start_unix_ns(w);
     }
     let stop = stop_flag()?;
-    let report = flexrec_recorder::device::run_device(&options, &stop)
-        .with_context(|| format!("device {kind}"))?;
+    let report = flexrec_recorder::device::run_device(&options, &stop).map_err(|e| match e {
+        // Already names the device.
+        flexrec_recorder::RecorderError::Device { .. } => anyhow::Error::from(e),
+        e => anyhow::Error::from(e).context(format!("device {kind}")),
+    })?;
     let total: u64 = report.published.values().sum();
     tracing::info!(
         "device {kind}: published {total} samples, max lag {:.3} s",

@@ -147,12 +147,7 @@ fn rrd_options_without_an_rrd_file_are_refused_with_the_fix() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("auto, lz4 or off"));
 }
 
-/// A configuration that shrinks every camera, so a test session renders quickly.
-const SMALL_RIG: &str = "[cameras.kinect_0]\nwidth = 320\nheight = 180\ndepth_width = 160\ndepth_height = 144\n\
-[cameras.kinect_1]\nwidth = 320\nheight = 180\ndepth_width = 160\ndepth_height = 144\n\
-[cameras.d405_0]\nwidth = 212\nheight = 120\ndepth_width = 212\ndepth_height = 120\n\
-[cameras.d405_1]\nwidth = 212\nheight = 120\ndepth_width = 212\ndepth_height = 120\n\
-[cameras.mvs_0]\nwidth = 320\nheight = 180\n[cameras.mvs_1]\nwidth = 320\nheight = 180\n";
+use flexrec_integration::SMALL_RIG_TOML as SMALL_RIG;
 
 fn session_metadata(h: &Harness, file: &Path) -> serde_json::Value {
     let out = h.run(h.flexrec().args(["info", "--json"]).arg(file));
@@ -330,4 +325,39 @@ fn bad_session_documents_and_configurations_are_refused_naming_the_file() {
         "d",
     ]));
     assert!(err.contains("absent.json"), "{err}");
+}
+
+#[test]
+fn a_drop_session_document_has_no_robot_pc_and_the_robot_pc_refuses_it() {
+    let h = Harness::new("drop_document");
+    let out = h.run(h.flexrec().args([
+        "session",
+        "--protocol",
+        "drop",
+        "--object",
+        "plush_moon",
+        "--write-plan",
+        "drop.json",
+    ]));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("config_hash"));
+    let doc: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(h.path("drop.json")).expect("drop.json"))
+            .expect("json");
+    assert_eq!(
+        doc["devices"],
+        serde_json::json!(["kinect-pc", "ltc-reader", "mvs"])
+    );
+    let err = h.run_failing(h.flexrec().args([
+        "device",
+        "robot-pc",
+        "--plan",
+        "drop.json",
+        "--domain",
+        "drop-document-test",
+    ]));
+    assert!(
+        err.contains("device robot-pc: not part of this drop session (its devices: kinect-pc, ltc-reader, mvs)")
+            && !err.contains("robot-pc: device robot-pc"),
+        "{err}"
+    );
 }

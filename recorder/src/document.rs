@@ -92,7 +92,7 @@ impl SessionDocument {
         }
         let plan = plan.filled(now_ns)?;
         let worlds = plan.worlds()?;
-        let rig = plan.rig(&worlds)?;
+        let mut rig = plan.rig(&worlds)?;
         let sequences = timings(&worlds);
         let mvs_rate = rig
             .iter()
@@ -103,6 +103,22 @@ impl SessionDocument {
         let mut devices = devices.to_vec();
         devices.sort();
         devices.dedup();
+        if !robot {
+            // A drop has no robot in the scene (the lab records drops with the capture system,
+            // the Kinects and the LTC reader): the robot PC and its eye-in-hand cameras are not
+            // part of the session.
+            devices.retain(|d| *d != DeviceKind::RobotPc);
+            rig.retain(|c| !c.mount.is_moving());
+            if devices.is_empty() {
+                return Err(RecorderError::Config {
+                    field: "[devices]".into(),
+                    reason: format!(
+                        "a {} session has no robot, and every other device is disabled",
+                        plan.protocol().as_str()
+                    ),
+                });
+            }
+        }
         let streams = session_streams(&devices, &rig, mvs_rate, robot);
         let ltc_start = plan.ltc_start_ns();
         let doc = SessionDocument {
@@ -373,6 +389,35 @@ mod tests {
         )
         .expect("resolves")
         .0
+    }
+
+    #[test]
+    fn a_drop_document_has_no_robot_pc_and_no_eye_in_hand_cameras() {
+        let mut plan = SessionPlan::new("plush_octopus", Protocol::Drop);
+        plan.sequences = Some(2);
+        let d = doc(&plan);
+        assert_eq!(
+            d.devices,
+            vec![DeviceKind::KinectPc, DeviceKind::LtcReader, DeviceKind::Mvs]
+        );
+        assert!(d.rig.iter().all(|c| !c.mount.is_moving()), "{:?}", d.rig);
+        assert_eq!(d.rig.len(), 4);
+        assert!(d.streams.iter().all(|s| s.device != DeviceKind::RobotPc));
+        let cameras = d.calibration.as_object().expect("calibration");
+        assert!(
+            !cameras.keys().any(|k| k.starts_with("d405")),
+            "{cameras:?}"
+        );
+        assert!(d.sequences.iter().all(|s| s.mvs_fps == 60 && !s.robot));
+        // Only the robot PC enabled: nothing is left to record, and the error says why.
+        let err =
+            SessionDocument::resolve(&plan, &[DeviceKind::RobotPc], ChunkPolicy::default(), 0)
+                .expect_err("nothing to record");
+        assert!(err.to_string().contains("no robot"), "{err}");
+        // A poke keeps all four machines.
+        let mut poke = plan.clone();
+        poke.protocol = Some(Protocol::Poke);
+        assert_eq!(doc(&poke).devices.len(), 4);
     }
 
     #[test]

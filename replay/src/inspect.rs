@@ -222,6 +222,10 @@ pub struct Inspector {
     screen_corners: Vec<nalgebra::Point3<f64>>,
     /// Whether the file carried alignment residuals.
     alignment_plotted: bool,
+    /// Whether robot data (wrench, contact) was plotted: drop sessions have none.
+    robot_plotted: bool,
+    /// Whether a plugin's scalars were plotted.
+    plugins_plotted: bool,
     stats: InspectStats,
 }
 
@@ -331,11 +335,18 @@ impl Inspector {
             cameras: Vec::new(),
             screen_corners: Vec::new(),
             alignment_plotted: false,
+            robot_plotted: false,
+            plugins_plotted: false,
             stats: InspectStats::default(),
         }
     }
 
-    /// The recording stream.
+    /// Plugins log scalars beside this inspector: the blueprint gets their plot view.
+    pub fn expect_plugin_scalars(&mut self) {
+        self.plugins_plotted = true;
+    }
+
+    /// The recording stream everything is logged to.
     pub fn stream(&self) -> &rerun::RecordingStream {
         &self.rec
     }
@@ -585,7 +596,10 @@ impl Inspector {
             .strip_prefix("/plugins/")
             .and_then(|t| t.strip_suffix("/scalars"))
         {
-            Some(plugin) => format!("plugins/{plugin}"),
+            Some(plugin) => {
+                self.plugins_plotted = true;
+                format!("plugins/{plugin}")
+            }
             None => format!("plots/{}", topic.trim_start_matches('/')),
         };
         for (name, value) in s.names.iter().zip(&s.values) {
@@ -667,6 +681,7 @@ impl Inspector {
 
     fn wrench(&mut self, msg: &RawMessage, w: &WrenchStamped) -> Result<()> {
         self.set_time(msg.log_time_ns, msg.publish_time_ns);
+        self.robot_plotted = true;
         let f = w.wrench.force;
         let t = w.wrench.torque;
         for (name, v) in [
@@ -701,6 +716,7 @@ impl Inspector {
 
     fn contact(&mut self, msg: &RawMessage, c: &Contact) -> Result<()> {
         self.set_time(msg.log_time_ns, msg.publish_time_ns);
+        self.robot_plotted = true;
         self.rec
             .log(
                 "plots/contact/normal_force_n",
@@ -1031,18 +1047,24 @@ impl Inspector {
                 Spatial2DView::new(name).with_origin(entity.as_str()).into()
             })
             .collect();
-        let mut plot_views: Vec<ContainerLike> = vec![
-            TimeSeriesView::new("force (N)")
-                .with_origin("plots/force")
-                .into(),
-            TimeSeriesView::new("torque (N m)")
-                .with_origin("plots/torque")
-                .into(),
-            TimeSeriesView::new("contact")
-                .with_origin("plots/contact")
-                .into(),
-            TimeSeriesView::new("plugins").with_origin("plugins").into(),
-        ];
+        // Plots only for what the file holds: a drop has no robot, so no force or contact.
+        let mut plot_views: Vec<ContainerLike> = Vec::new();
+        if self.robot_plotted {
+            plot_views.extend([
+                TimeSeriesView::new("force (N)")
+                    .with_origin("plots/force")
+                    .into(),
+                TimeSeriesView::new("torque (N m)")
+                    .with_origin("plots/torque")
+                    .into(),
+                TimeSeriesView::new("contact")
+                    .with_origin("plots/contact")
+                    .into(),
+            ]);
+        }
+        if self.plugins_plotted {
+            plot_views.push(TimeSeriesView::new("plugins").with_origin("plugins").into());
+        }
         if self.alignment_plotted {
             plot_views.push(
                 TimeSeriesView::new("alignment residual (ms)")
@@ -1050,12 +1072,13 @@ impl Inspector {
                     .into(),
             );
         }
-        let plots = Vertical::new(plot_views);
-        let left = Vertical::new([
-            Spatial3DView::new("scene").with_origin(WORLD_FRAME).into(),
-            ContainerLike::from(plots),
-        ])
-        .with_row_shares([0.6, 0.4]);
+        let scene: ContainerLike = Spatial3DView::new("scene").with_origin(WORLD_FRAME).into();
+        let left = if plot_views.is_empty() {
+            Vertical::new([scene])
+        } else {
+            Vertical::new([scene, ContainerLike::from(Vertical::new(plot_views))])
+                .with_row_shares([0.6, 0.4])
+        };
         let root = Horizontal::new([ContainerLike::from(left), Grid::new(camera_views).into()])
             .with_column_shares([0.5, 0.5]);
         Blueprint::new(root)

@@ -129,7 +129,14 @@ impl Replay {
         }
         let reader = McapReader::open(&input)?;
         let total = reader.len();
-        let mut inspector = rerun.map(|(rec, opts)| Inspector::new(rec, opts));
+        let has_plugins = !plugins.is_empty();
+        let mut inspector = rerun.map(|(rec, opts)| {
+            let mut i = Inspector::new(rec, opts);
+            if has_plugins {
+                i.expect_plugin_scalars();
+            }
+            i
+        });
         let mut writer: Option<McapWriter<BufWriter<File>>> = match &out {
             Some(path) => Some(McapWriter::create(path, WriterOptions::new())?),
             None => None,

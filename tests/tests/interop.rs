@@ -969,3 +969,317 @@ fn a_config_file_selects_devices_and_writer_and_bad_keys_are_named() -> Result<(
     }
     Ok(())
 }
+
+/// Both protocols as whole sessions: every object dropped, one object of each shape class poked,
+/// each file read back by the outside readers; a drop file aligned and replayed into rerun.
+mod protocols {
+    use flexrec_integration::{Harness, SMALL_RIG_TOML, repo_file, session_lock};
+    use serde_json::Value;
+    use std::path::Path;
+
+    /// Nominal release height of a drop (the lowest point above the support), m.
+    const DROP_HEIGHT_M: f64 = 2.0;
+
+    /// Every object of the table with its shape class (`D`, `DxH`, `L`, `LxWxH`).
+    fn objects() -> Vec<(String, String)> {
+        let csv = repo_file("recorder/sim/data/pokeflex_objects.csv");
+        let text = std::fs::read_to_string(&csv).expect("the object table");
+        text.lines()
+            .filter(|l| !l.starts_with('#') && !l.starts_with("name,"))
+            .filter_map(|l| {
+                let mut f = l.split(',');
+                Some((f.next()?.to_string(), f.nth(1)?.to_string()))
+            })
+            .collect()
+    }
+
+    fn info(h: &Harness, file: &str) -> Value {
+        let out = h.run(h.flexrec().args(["info", "--json", file]));
+        serde_json::from_slice(&out.stdout).expect("flexrec info --json prints JSON")
+    }
+
+    fn topic<'a>(info: &'a Value, name: &str) -> Option<&'a Value> {
+        info["topics"]
+            .as_array()
+            .and_then(|t| t.iter().find(|t| t["topic"] == name))
+    }
+
+    /// The outside readers decode every message of `file`: their counts per topic equal
+    /// `flexrec info`'s.
+    fn outside_readers_decode_all(h: &Harness, file: &str, info: &Value) {
+        let out = h.run(
+            h.python()
+                .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_mcap.py"))
+                .arg(file),
+        );
+        let decoded: Value = serde_json::from_slice(&out.stdout).expect("checker JSON");
+        for t in info["topics"].as_array().expect("topics") {
+            let name = t["topic"].as_str().unwrap_or_default();
+            for reader in ["mcap_ros2", "rosbags"] {
+                assert_eq!(
+                    decoded[reader][name], t["message_count"],
+                    "{file}: {reader} on {name}"
+                );
+            }
+        }
+    }
+
+    /// A clean finished session: finalized, no gaps and no drops on any stream.
+    fn assert_clean(file: &str, info: &Value) {
+        assert_eq!(info["finalized"], true, "{file}");
+        for t in info["topics"].as_array().expect("topics") {
+            assert_eq!(t["sequence_gaps"], 0, "{file}: {} gaps", t["topic"]);
+        }
+        for (topic, line) in info["metadata"]["flexrec.stream_status"]
+            .as_object()
+            .expect("final stream status")
+        {
+            let line = line.as_str().unwrap_or_default();
+            if topic.starts_with('/') {
+                assert!(
+                    line.contains("gaps=0 transport_dropped=0 writer_dropped=0"),
+                    "{file}: {topic}: {line}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn every_object_drops_in_a_session_without_a_robot_and_its_mesh_falls_and_rests() {
+        let h = Harness::new("drop_matrix");
+        let _one = session_lock();
+        std::fs::write(
+            h.path("small.toml"),
+            format!("[session]\nsequences = 1\n{SMALL_RIG_TOML}"),
+        )
+        .expect("write config");
+        let objects = objects();
+        assert_eq!(objects.len(), 18, "the object table");
+        for (object, shape) in &objects {
+            let file = format!("{object}.mcap");
+            let out = h.run(h.flexrec().args([
+                "session",
+                "--fast",
+                "--config",
+                "small.toml",
+                "--protocol",
+                "drop",
+                "--object",
+                object,
+                "-o",
+                &file,
+            ]));
+            let stderr = String::from_utf8_lossy(&out.stderr);
+            assert!(
+                stderr.contains("robot PC and its eye-in-hand D405s are not started"),
+                "{object}: the session says why the robot PC is absent"
+            );
+            let info = info(&h, &file);
+            assert_clean(&file, &info);
+            let session = &info["metadata"]["flexrec.session"];
+            assert_eq!(session["protocol"], "drop", "{object}");
+            assert_eq!(session["devices"], "kinect-pc,ltc-reader,mvs", "{object}");
+            let names: Vec<&str> = info["topics"]
+                .as_array()
+                .expect("topics")
+                .iter()
+                .filter_map(|t| t["topic"].as_str())
+                .collect();
+            assert!(
+                !names
+                    .iter()
+                    .any(|t| t.starts_with("/robot") || t.starts_with("/d405") || *t == "/tf"),
+                "{object} ({shape}): a drop records no robot streams: {names:?}"
+            );
+            for t in [
+                "/mvs/mesh",
+                "/mvs_0/image_raw/compressed",
+                "/kinect_0/rgb/image_raw/compressed",
+                "/kinect_1/depth/image_raw",
+                "/ltc/timecode",
+            ] {
+                assert!(names.contains(&t), "{object}: no {t} in {names:?}");
+            }
+            // The capture system at 60 Hz; the Kinects and the LTC reader at 30 Hz.
+            for (t, hz) in [
+                ("/mvs/mesh", 60.0),
+                ("/mvs_1/image_raw/compressed", 60.0),
+                ("/kinect_0/rgb/image_raw/compressed", 30.0),
+                ("/ltc/timecode", 30.0),
+            ] {
+                let rate = topic(&info, t).expect(t)["rate_hz"].as_f64().unwrap_or(0.0);
+                assert!((rate - hz).abs() < 0.02 * hz, "{object}: {t} at {rate} Hz");
+            }
+
+            // The ground-truth mesh, read by an outside reader: 60 Hz, its lowest point falls by
+            // the drop height onto the support and rests there.
+            let out = h.run(
+                h.python()
+                    .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("python/mesh_heights.py"))
+                    .arg(&file),
+            );
+            let m: Value = serde_json::from_slice(&out.stdout).expect("mesh_heights JSON");
+            let z: Vec<f64> = m["lowest_z_m"]
+                .as_array()
+                .expect("heights")
+                .iter()
+                .filter_map(Value::as_f64)
+                .collect();
+            let interval = m["median_interval_ms"].as_f64().unwrap_or(0.0);
+            assert!(
+                (interval - 1000.0 / 60.0).abs() < 0.05,
+                "{object}: mesh every {interval} ms"
+            );
+            assert!(z.len() >= 100, "{object}: {} meshes", z.len());
+            let start = z[0];
+            let lowest = z.iter().copied().fold(f64::INFINITY, f64::min);
+            let tail = &z[z.len() - 10..];
+            let (tail_min, tail_max) = tail
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |a, v| {
+                    (a.0.min(*v), a.1.max(*v))
+                });
+            h.note(format!(
+                "{object}: lowest point {start:.3} m at the start, {lowest:.4} m lowest, last ten {tail_min:.4}..{tail_max:.4} m"
+            ));
+            assert!(
+                (start - lowest - DROP_HEIGHT_M).abs() < 0.1 * DROP_HEIGHT_M,
+                "{object}: fell {:.3} m, expected about {DROP_HEIGHT_M} m",
+                start - lowest
+            );
+            assert!(
+                tail_max - tail_min < 0.002 && tail_max.abs() < 0.01,
+                "{object}: not at rest on the support at the end: {tail:?}"
+            );
+            outside_readers_decode_all(&h, &file, &info);
+            std::fs::remove_file(h.path(&file)).expect("remove");
+        }
+    }
+
+    #[test]
+    fn poke_sessions_of_each_shape_class_record_the_robot_and_a_drop_file_aligns_and_replays() {
+        let h = Harness::new("protocol_flow");
+        let _one = session_lock();
+        std::fs::write(
+            h.path("small.toml"),
+            format!("[session]\nsequences = 1\n{SMALL_RIG_TOML}"),
+        )
+        .expect("write config");
+        let objects = objects();
+        let mut classes = std::collections::BTreeSet::new();
+        for (object, shape) in &objects {
+            if !classes.insert(shape.clone()) {
+                continue;
+            }
+            let file = format!("poke-{object}.mcap");
+            h.run(h.flexrec().args([
+                "session",
+                "--fast",
+                "--config",
+                "small.toml",
+                "--object",
+                object,
+                "--duration",
+                "1.5",
+                "-o",
+                &file,
+            ]));
+            let info = info(&h, &file);
+            assert_clean(&file, &info);
+            assert_eq!(
+                info["metadata"]["flexrec.session"]["devices"], "robot-pc,kinect-pc,ltc-reader,mvs",
+                "{object}"
+            );
+            for (t, hz) in [
+                ("/robot/wrench", 120.0),
+                ("/robot/ee_pose", 120.0),
+                ("/d405_0/color/image_raw", 30.0),
+                ("/mvs/mesh", 30.0),
+            ] {
+                let rate = topic(&info, t).expect(t)["rate_hz"].as_f64().unwrap_or(0.0);
+                assert!((rate - hz).abs() < 0.02 * hz, "{object}: {t} at {rate} Hz");
+            }
+            outside_readers_decode_all(&h, &file, &info);
+        }
+        assert_eq!(classes.len(), 4, "shape classes {classes:?}");
+
+        // A drop file through the offline chain: align (the sync screen is in the Kinect and
+        // capture-system frames as in a poke; at full resolution, where its digits are legible),
+        // then replay into rerun.
+        h.run(h.flexrec().args([
+            "session",
+            "--fast",
+            "--sequences",
+            "1",
+            "--protocol",
+            "drop",
+            "--object",
+            "plush_octopus",
+            "-o",
+            "drop.mcap",
+        ]));
+        let out =
+            h.run(
+                h.flexrec()
+                    .args(["align", "drop.mcap", "-o", "drop.aligned.mcap", "--json"]),
+            );
+        let fit: Value = serde_json::from_slice(&out.stdout).expect("align --json");
+        h.note(format!("align: {fit}"));
+        let aligned = info(&h, "drop.aligned.mcap");
+        assert!(
+            aligned["metadata"]["flexrec.alignment"].is_object(),
+            "no alignment record: {}",
+            aligned["metadata"]
+        );
+        outside_readers_decode_all(&h, "drop.aligned.mcap", &aligned);
+        h.run(
+            h.flexrec()
+                .args(["replay", "drop.aligned.mcap", "--rrd", "drop.rrd"]),
+        );
+        h.run(
+            h.flexrec()
+                .args(["replay", "poke-foam_dice.mcap", "--rrd", "poke.rrd"]),
+        );
+        let print = |rrd: &str| {
+            let out = h.run(
+                std::process::Command::new(flexrec_integration::venv_tool("rerun"))
+                    .current_dir(h.dir())
+                    .args(["rrd", "print", "-vvv", rrd]),
+            );
+            String::from_utf8_lossy(&out.stdout).into_owned()
+        };
+        let drop = print("drop.rrd");
+        let poke = print("poke.rrd");
+        // The poke shows the robot: its entities and its plots.
+        for needle in [
+            "/world/wrench",
+            "/plots/force",
+            "[force (N)]",
+            "/world/mesh",
+        ] {
+            assert!(poke.contains(needle), "the poke replay has no {needle}");
+        }
+        // The drop shows the falling mesh, the Kinects and the capture system, and nothing of a
+        // robot that is not there.
+        for needle in [
+            "/world/mesh",
+            "/world/kinect_0_depth_optical/cloud",
+            "[scene]",
+        ] {
+            assert!(drop.contains(needle), "the drop replay has no {needle}");
+        }
+        for absent in [
+            "/world/wrench",
+            "/world/ee",
+            "/plots/force",
+            "[force (N)]",
+            "[torque (N m)]",
+            "d405",
+        ] {
+            assert!(
+                !drop.contains(absent),
+                "the drop replay shows {absent}, which a drop does not have"
+            );
+        }
+    }
+}

@@ -171,6 +171,20 @@ fn unix_now_ns() -> i64 {
 /// Runs device `opts.kind` of the session until its streams end or `stop` is set.
 pub fn run_device(opts: &DeviceOptions, stop: &AtomicBool) -> Result<DeviceReport> {
     let doc = &opts.document;
+    if !doc.devices.contains(&opts.kind) {
+        return Err(RecorderError::Device {
+            device: opts.kind.to_string(),
+            reason: format!(
+                "not part of this {} session (its devices: {})",
+                doc.plan.protocol().as_str(),
+                doc.devices
+                    .iter()
+                    .map(|d| d.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        });
+    }
     let worlds = doc.worlds()?;
     match opts.kind {
         DeviceKind::RobotPc => run_loop(RobotPc::new(doc, worlds)?, opts, stop),
