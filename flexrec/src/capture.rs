@@ -94,6 +94,10 @@ pub struct SessionArgs {
     /// Run the devices as fast as they can instead of at wall-clock pace (timestamps stay exact).
     #[arg(long)]
     pub fast: bool,
+    /// Record even when the planned file size (printed before the start) exceeds the free
+    /// space where the file goes (default: refuse, naming the options that shrink it).
+    #[arg(long)]
+    pub skip_space_check: bool,
     /// Session configuration: TOML ([session], [devices], [writer], [cameras.NAME]), a session
     /// document (the `session.json` every recording carries) or a recording (its document);
     /// command-line options win.
@@ -316,6 +320,19 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         total_s,
         out.display()
     );
+    let planned = doc.planned_bytes();
+    let free = flexrec_recorder::session::free_bytes(&out).ok();
+    tracing::info!(
+        "planned file size about {:.2} GB ({})",
+        planned as f64 / 1e9,
+        match free {
+            Some(f) => format!("{:.1} GB free there", f as f64 / 1e9),
+            None => "free space unknown".into(),
+        }
+    );
+    if !args.skip_space_check {
+        flexrec_recorder::session::check_disk_space(&doc, &out)?;
+    }
     let devices: Vec<&str> = doc.devices.iter().map(|d| d.as_str()).collect();
     tracing::info!("devices: {}", devices.join(", "));
     if !doc.devices.contains(&DeviceKind::RobotPc) && doc.sequences.iter().all(|s| !s.robot) {

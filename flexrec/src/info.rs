@@ -125,17 +125,18 @@ fn render_text(s: &FileSummary) -> String {
     let _ = writeln!(out, "topics:      {}", s.topics.len());
     let _ = writeln!(
         out,
-        "  {:width$}  {:type_width$}  {:>8}  {:>9}  {:>5}  {:>10}",
-        "topic", "type", "count", "rate Hz", "gaps", "bytes"
+        "  {:width$}  {:type_width$}  {:>8}  {:>9}  {:>9}  {:>5}  {:>10}",
+        "topic", "type", "count", "rate Hz", "mean Hz", "gaps", "bytes"
     );
     for t in &s.topics {
         let _ = writeln!(
             out,
-            "  {:width$}  {:type_width$}  {:>8}  {:>9.2}  {:>5}  {:>10}",
+            "  {:width$}  {:type_width$}  {:>8}  {:>9.2}  {:>9.2}  {:>5}  {:>10}",
             t.topic,
             t.type_name,
             t.message_count,
             t.rate_hz,
+            t.mean_rate_hz,
             t.sequence_gaps,
             bytes(t.bytes)
         );

@@ -43,7 +43,12 @@ fn info_lists_every_sample_topic_with_type_count_and_rate() {
             (measured - rate).abs() <= rate * 0.02,
             "{line}: rate {measured} vs {rate}"
         );
-        assert_eq!(cols[4], "0", "{line}: gaps");
+        let mean: f64 = cols[4].parse().unwrap();
+        assert!(
+            (mean - rate).abs() <= rate * 0.02,
+            "{line}: mean rate {mean} vs {rate}"
+        );
+        assert_eq!(cols[5], "0", "{line}: gaps");
     }
     assert!(text.contains("flexrec.session:") && text.contains("calibration.json"));
 }
@@ -359,5 +364,59 @@ fn a_drop_session_document_has_no_robot_pc_and_the_robot_pc_refuses_it() {
         err.contains("device robot-pc: not part of this drop session (its devices: kinect-pc, ltc-reader, mvs)")
             && !err.contains("robot-pc: device robot-pc"),
         "{err}"
+    );
+}
+
+#[test]
+fn a_session_that_does_not_fit_its_disk_is_refused_with_the_options_that_shrink_it() {
+    let h = Harness::new("disk_space");
+    // A 64 MiB filesystem of its own (tmpfs; needs root, as CI has).
+    let mount = h.path("small-disk");
+    std::fs::create_dir(&mount).expect("mkdir");
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=64m", "tmpfs"])
+        .arg(&mount)
+        .status()
+        .is_ok_and(|s| s.success());
+    if !mounted {
+        eprintln!("skipped: mounting a tmpfs needs root");
+        return;
+    }
+    struct Unmount(std::path::PathBuf);
+    impl Drop for Unmount {
+        fn drop(&mut self) {
+            let _ = std::process::Command::new("umount").arg(&self.0).status();
+        }
+    }
+    let _unmount = Unmount(mount.clone());
+    let out = mount.join("s.mcap");
+    let err = h.run_failing(
+        h.flexrec()
+            .args(["session", "--object", "sponge", "--sequences", "1", "-o"])
+            .arg(&out),
+    );
+    for needle in [
+        "the session needs about",
+        "GB free",
+        "--duration",
+        "--sequences",
+        "recorder/configs/small.toml",
+    ] {
+        assert!(err.contains(needle), "{needle} missing from: {err}");
+    }
+    assert!(!out.exists(), "a refused session writes no file");
+    // The small configuration fits (its planned size is printed first).
+    let out = h.run(
+        h.flexrec()
+            .args(["session", "--fast", "--duration", "1", "--config"])
+            .arg(flexrec_integration::repo_file(
+                "recorder/configs/small.toml",
+            ))
+            .arg("-o")
+            .arg(mount.join("small.mcap")),
+    );
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("planned file size about"),
+        "no planned size printed"
     );
 }

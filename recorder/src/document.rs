@@ -15,6 +15,7 @@ use flexrec_base::LinearClock;
 use flexrec_schemas::lab::{EE_FRAME, WORLD_FRAME};
 use flexrec_schemas::mcap_io::Attachment;
 use flexrec_schemas::tf2_msgs::TFMessage;
+use flexrec_schemas::topics::StreamClass;
 use flexrec_sim::World;
 use flexrec_sim::camera::Camera;
 use nalgebra::Isometry3;
@@ -136,6 +137,28 @@ impl SessionDocument {
             plan,
         };
         Ok((doc, worlds))
+    }
+
+    /// The size the recording will have, estimated from the stream table: every stream at its
+    /// rate over the recorded lab time (the sequences, capped at the end), raw colour and depth
+    /// at their full size (LZ4 gains little on sensor noise), JPEG at a sixth of their bound
+    /// (what the simulated cameras' frames take), everything else at its bound. Bytes.
+    pub fn planned_bytes(&self) -> u64 {
+        let recorded_s: f64 = self
+            .sequences
+            .iter()
+            .map(|s| (s.end_ltc_ns.min(self.end_ltc_ns) - s.start_ltc_ns).max(0) as f64 * 1e-9)
+            .sum();
+        self.streams
+            .iter()
+            .map(|s| {
+                let per_message = match s.class {
+                    StreamClass::Jpeg => s.max_bytes as f64 / 6.0,
+                    _ => s.max_bytes as f64,
+                };
+                s.rate_hz * recorded_s * per_message
+            })
+            .sum::<f64>() as u64
     }
 
     /// The document from its JSON `bytes`; `source` (a file, `stdin`, a recording) names it in
@@ -351,11 +374,21 @@ fn calibration(rig: &[Camera], world: &World) -> serde_json::Value {
         .map(|c| [c.x, c.y, c.z])
         .collect();
     let rest = convert::pose(&world.layout().object_rest_pose);
+    // The template's extent along the object frame's axes (a viewer frames the object with it).
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for v in &world.template().vertices {
+        for (k, c) in [v.x, v.y, v.z].into_iter().enumerate() {
+            lo[k] = lo[k].min(c);
+            hi[k] = hi[k].max(c);
+        }
+    }
+    let size: Vec<f64> = (0..3).map(|k| (hi[k] - lo[k]).max(0.0)).collect();
     serde_json::json!({
         "cameras": out,
         "sync_screen": {"corners_world": corners},
         // Where the template (`template_<object>.obj`, object frame) rests in the world.
-        "object": {"name": world.object().name, "rest_pose": {
+        "object": {"name": world.object().name, "size_m": size, "rest_pose": {
             "translation": [rest.position.x, rest.position.y, rest.position.z],
             "rotation_xyzw": [rest.orientation.x, rest.orientation.y, rest.orientation.z, rest.orientation.w]}},
     })

@@ -55,6 +55,18 @@ pub enum RecorderError {
         /// The encoder's message.
         reason: String,
     },
+    /// The recording would not fit on its filesystem.
+    #[error(
+        "{path}: the session needs about {needed_gb:.1} GB and the filesystem has {free_gb:.1} GB free; shrink it with --duration S, --sequences N or --config recorder/configs/small.toml (reduced cameras), or record elsewhere with -o"
+    )]
+    DiskSpace {
+        /// The output file.
+        path: std::path::PathBuf,
+        /// The planned size, GB.
+        needed_gb: f64,
+        /// Free space where it goes, GB.
+        free_gb: f64,
+    },
     /// An I/O error on a file.
     #[error("{path}: {source}")]
     Io {

@@ -8,7 +8,7 @@ use crate::writer::{RecordOptions, RecordReport, RecordStats, record};
 use crate::{RecorderError, Result};
 use flexrec_schemas::mcap_io::SESSION_METADATA;
 use flexrec_sim::World;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
@@ -205,4 +205,31 @@ pub fn run_session(
             out: opts.out.clone(),
         })
     })
+}
+
+/// Free bytes on the filesystem that will hold `path` (its directory), for unprivileged users.
+pub fn free_bytes(path: &Path) -> Result<u64> {
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => std::path::PathBuf::from("."),
+    };
+    let st = rustix::fs::statvfs(&dir).map_err(|e| RecorderError::Io {
+        path: dir.clone(),
+        source: e.into(),
+    })?;
+    Ok(st.f_bavail.saturating_mul(st.f_frsize))
+}
+
+/// Refuses a session whose planned size (with a tenth as margin) does not fit where `out` goes.
+pub fn check_disk_space(doc: &SessionDocument, out: &Path) -> Result<()> {
+    let needed = doc.planned_bytes() as f64 * 1.1;
+    let free = free_bytes(out)? as f64;
+    if needed > free {
+        return Err(RecorderError::DiskSpace {
+            path: out.to_path_buf(),
+            needed_gb: needed / 1e9,
+            free_gb: free / 1e9,
+        });
+    }
+    Ok(())
 }

@@ -226,6 +226,12 @@ pub struct Inspector {
     robot_plotted: bool,
     /// Whether a plugin's scalars were plotted.
     plugins_plotted: bool,
+    /// Topics of the file's channels, in file order.
+    topics: Vec<String>,
+    /// `calibration.json`, once read.
+    calibration: Option<serde_json::Value>,
+    /// The layout sent before the first message, if the calibration came first.
+    early_layout: Option<crate::layout::Layout>,
     stats: InspectStats,
 }
 
@@ -337,7 +343,18 @@ impl Inspector {
             alignment_plotted: false,
             robot_plotted: false,
             plugins_plotted: false,
+            topics: Vec::new(),
+            calibration: None,
+            early_layout: None,
             stats: InspectStats::default(),
+        }
+    }
+
+    /// Handles a channel record (the layout sent with the first message is built from the
+    /// channels and the calibration).
+    pub fn channel(&mut self, topic: &str) {
+        if !self.topics.iter().any(|t| t == topic) {
+            self.topics.push(topic.to_string());
         }
     }
 
@@ -385,6 +402,7 @@ impl Inspector {
         }
         let value: serde_json::Value = serde_json::from_slice(&attachment.data)
             .map_err(|e| ReplayError::Calibration(format!("not JSON: {e}")))?;
+        self.calibration = Some(value.clone());
         if let Some(corners) = value
             .pointer("/sync_screen/corners_world")
             .and_then(|c| c.as_array())
@@ -454,6 +472,18 @@ impl Inspector {
             self.rec
                 .log_static(WORLD_FRAME, &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
                 .map_err(Self::err)?;
+            // The layout before any data, so a viewer shows it while the file streams in.
+            if self.options.blueprint
+                && let Some(calibration) = &self.calibration
+            {
+                let mut layout = crate::layout::Layout::predict(
+                    self.topics.iter().map(String::as_str),
+                    calibration,
+                );
+                layout.plugins |= self.plugins_plotted;
+                layout.send(&self.rec)?;
+                self.early_layout = Some(layout);
+            }
         }
         let result = self.dispatch(msg);
         match result {
@@ -1034,56 +1064,23 @@ impl Inspector {
         Ok(self.stats.clone())
     }
 
+    /// Sends the layout of what was logged, unless the layout sent before the data already
+    /// shows all of it.
     fn send_blueprint(&self) -> Result<()> {
-        use rerun::blueprint::{
-            Blueprint, ContainerLike, Grid, Horizontal, Spatial2DView, Spatial3DView,
-            TimeSeriesView, Vertical,
+        let seen = crate::layout::Layout {
+            images: self.cameras.clone(),
+            robot: self.robot_plotted,
+            plugins: self.plugins_plotted,
+            alignment: self.alignment_plotted,
+            eye: self
+                .calibration
+                .as_ref()
+                .and_then(crate::layout::Layout::eye),
         };
-        let camera_views: Vec<ContainerLike> = self
-            .cameras
-            .iter()
-            .map(|entity| {
-                let name = entity.rsplit('/').nth(1).unwrap_or(entity).to_string();
-                Spatial2DView::new(name).with_origin(entity.as_str()).into()
-            })
-            .collect();
-        // Plots only for what the file holds: a drop has no robot, so no force or contact.
-        let mut plot_views: Vec<ContainerLike> = Vec::new();
-        if self.robot_plotted {
-            plot_views.extend([
-                TimeSeriesView::new("force (N)")
-                    .with_origin("plots/force")
-                    .into(),
-                TimeSeriesView::new("torque (N m)")
-                    .with_origin("plots/torque")
-                    .into(),
-                TimeSeriesView::new("contact")
-                    .with_origin("plots/contact")
-                    .into(),
-            ]);
+        if self.early_layout.as_ref().is_some_and(|l| l.covers(&seen)) {
+            return Ok(());
         }
-        if self.plugins_plotted {
-            plot_views.push(TimeSeriesView::new("plugins").with_origin("plugins").into());
-        }
-        if self.alignment_plotted {
-            plot_views.push(
-                TimeSeriesView::new("alignment residual (ms)")
-                    .with_origin("plots/alignment")
-                    .into(),
-            );
-        }
-        let scene: ContainerLike = Spatial3DView::new("scene").with_origin(WORLD_FRAME).into();
-        let left = if plot_views.is_empty() {
-            Vertical::new([scene])
-        } else {
-            Vertical::new([scene, ContainerLike::from(Vertical::new(plot_views))])
-                .with_row_shares([0.6, 0.4])
-        };
-        let root = Horizontal::new([ContainerLike::from(left), Grid::new(camera_views).into()])
-            .with_column_shares([0.5, 0.5]);
-        Blueprint::new(root)
-            .send(&self.rec, rerun::blueprint::BlueprintActivation::default())
-            .map_err(Self::err)
+        seen.send(&self.rec)
     }
 }
 

@@ -13,6 +13,7 @@ mod clouds;
 mod error;
 pub mod geometry;
 pub mod inspect;
+pub mod layout;
 pub mod play;
 pub mod plugin;
 pub mod rrd_sink;

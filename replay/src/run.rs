@@ -194,6 +194,9 @@ impl Replay {
             };
             match event {
                 FileEvent::Channel(c) => {
+                    if let Some(i) = inspector.as_mut() {
+                        i.channel(&c.topic);
+                    }
                     if let Some(w) = writer.as_mut() {
                         let id = w.add_topic_by_name(&c.topic, c.type_name(), qos_of(&c))?;
                         ids.insert(c.id, id);

@@ -16,8 +16,12 @@ pub struct TopicSummary {
     pub message_encoding: String,
     /// Messages on the topic.
     pub message_count: u64,
-    /// Messages per second of session time: `(count - 1) / (last - first)`; 0 below two messages.
+    /// The rate the stream runs at: one over the median interval between consecutive log
+    /// times, Hz (pauses between sequences do not lower it); 0 below two messages.
     pub rate_hz: f64,
+    /// Messages per second over the topic's span: `(count - 1) / (last - first)`, Hz; 0 below
+    /// two messages.
+    pub mean_rate_hz: f64,
     /// Sequence numbers missing between consecutive messages.
     pub sequence_gaps: u64,
     /// Payload bytes (encoded CDR).
@@ -28,6 +32,8 @@ pub struct TopicSummary {
     pub last_log_time_ns: Option<u64>,
     #[serde(skip)]
     last_sequence: Option<u32>,
+    #[serde(skip)]
+    log_times_ns: Vec<u64>,
 }
 
 /// An attachment's description.
@@ -138,6 +144,7 @@ impl FileSummary {
                         }
                     }
                     t.last_sequence = Some(m.sequence);
+                    t.log_times_ns.push(m.log_time_ns);
                 }
                 FileEvent::Metadata { name, values } => {
                     summary.metadata.insert(name, values);
@@ -161,7 +168,17 @@ impl FileSummary {
                 && t.message_count > 1
                 && last > first
             {
-                t.rate_hz = (t.message_count - 1) as f64 / ((last - first) as f64 * 1e-9);
+                t.mean_rate_hz = (t.message_count - 1) as f64 / ((last - first) as f64 * 1e-9);
+            }
+            let mut times = std::mem::take(&mut t.log_times_ns);
+            times.sort_unstable();
+            let mut intervals: Vec<u64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+            if !intervals.is_empty() {
+                let mid = intervals.len() / 2;
+                let (_, median, _) = intervals.select_nth_unstable(mid);
+                if *median > 0 {
+                    t.rate_hz = 1e9 / *median as f64;
+                }
             }
         }
         Ok(summary)

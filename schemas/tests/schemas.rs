@@ -249,6 +249,41 @@ fn summary_counts_rates_gaps_metadata_and_attachments() {
 }
 
 #[test]
+fn a_stream_with_pauses_reports_its_device_rate_and_its_mean_rate_apart() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("pauses.mcap");
+    let mut w = McapWriter::create(&path, WriterOptions::new()).unwrap();
+    let points = w
+        .add_topic::<PointStamped>("/robot/points", Qos::Reliable)
+        .unwrap();
+    // Two sequences of 2 s at 120 Hz, 1 s apart (as between the sequences of a session).
+    let period_ns = 1_000_000_000 / 120;
+    let mut t = 5_000_000_000u64;
+    for k in 0..480u64 {
+        if k == 240 {
+            t += 1_000_000_000;
+        }
+        w.write(&points, t, t, &PointStamped::default()).unwrap();
+        t += period_ns;
+    }
+    w.finish().unwrap();
+    let s = FileSummary::read(&McapReader::open(&path).unwrap(), |_| {}).unwrap();
+    let p = s.topic("/robot/points").unwrap();
+    assert!(
+        (p.rate_hz - 120.0).abs() < 0.01,
+        "device rate {}",
+        p.rate_hz
+    );
+    let span_s = (479 * period_ns + 1_000_000_000) as f64 * 1e-9;
+    assert!(
+        (p.mean_rate_hz - 479.0 / span_s).abs() < 0.01,
+        "mean {}",
+        p.mean_rate_hz
+    );
+    assert!(p.mean_rate_hz < 100.0, "{}", p.mean_rate_hz);
+}
+
+#[test]
 fn truncated_file_says_where_it_breaks_and_recovers() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("full.mcap");

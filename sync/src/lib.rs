@@ -5,6 +5,7 @@ pub mod bench;
 pub mod clock;
 pub mod error;
 pub mod ltc;
+pub mod plot;
 pub mod sim;
 pub mod timecode;
 

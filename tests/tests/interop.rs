@@ -613,10 +613,30 @@ mod align {
         assert!(out.status.success(), "flexrec align failed");
         let report: Value = serde_json::from_slice(&out.stdout)?;
         assert_eq!(std::fs::read(&input)?, before, "the input must not change");
-        assert!(
-            output.with_extension("align.png").exists(),
-            "residual plot next to the output"
+        // The residual plot next to the output, read by Pillow: its title, axis labels (with
+        // units), legend and the fit's numbers are drawn where the layout puts them.
+        let png = output.with_extension("align.png");
+        assert!(png.exists(), "residual plot next to the output");
+        let out = run(Command::new(venv_tool("python"))
+            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("python/png_ink.py"))
+            .arg(&png)
+            .args([
+                "title=0.2,0.0,0.8,0.07",
+                "x_label=0.35,0.92,0.65,0.98",
+                "y_label=0.0,0.2,0.03,0.8",
+                "fit_numbers=0.73,0.1,0.98,0.26",
+                "legend=0.08,0.8,0.36,0.88",
+                "plot_area=0.3,0.3,0.6,0.6",
+            ]));
+        let ink: Value = serde_json::from_slice(&out.stdout)?;
+        assert_eq!(
+            (ink["width"].as_u64(), ink["height"].as_u64()),
+            (Some(1400), Some(650))
         );
+        for region in ["title", "x_label", "y_label", "fit_numbers", "legend"] {
+            let share = ink["share"][region].as_f64().unwrap_or(0.0);
+            assert!(share > 0.003, "no text drawn in the plot's {region}: {ink}");
+        }
 
         // Offset and drift against the truth, within the reported 95% intervals.
         let clock = &truth[0]["clocks"]["kinect_clock"];
@@ -1281,5 +1301,151 @@ mod protocols {
                 "the drop replay shows {absent}, which a drop does not have"
             );
         }
+    }
+}
+
+/// What a person sees: the rerun viewer from the pinned wheel renders a replayed session under
+/// Xvfb (mesa's software Vulkan), in flexrec's layout, with the 3D view framed on the object.
+mod viewer {
+    use flexrec_integration::{Harness, SMALL_RIG_TOML, session_lock, venv_tool};
+    use serde_json::Value;
+    use std::path::Path;
+    use std::process::{Child, Command, Stdio};
+    use std::time::{Duration, Instant};
+
+    /// An Xvfb display for the test's lifetime.
+    struct Display {
+        child: Child,
+        name: String,
+    }
+
+    impl Display {
+        fn start() -> Self {
+            let n = 90 + std::process::id() % 100;
+            let name = format!(":{n}");
+            let child = Command::new("Xvfb")
+                .args([
+                    name.as_str(),
+                    "-screen",
+                    "0",
+                    "1920x1200x24",
+                    "-nolisten",
+                    "tcp",
+                ])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .expect("Xvfb (Debian xvfb, installed by .ci/setup)");
+            let socket = format!("/tmp/.X11-unix/X{n}");
+            let deadline = Instant::now() + Duration::from_secs(10);
+            while !Path::new(&socket).exists() {
+                assert!(Instant::now() < deadline, "Xvfb did not open {socket}");
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            Self { child, name }
+        }
+    }
+
+    impl Drop for Display {
+        fn drop(&mut self) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+
+    #[test]
+    fn the_viewer_renders_a_replay_in_the_layout_framed_on_the_object() {
+        let h = Harness::new("screenshot");
+        {
+            let _one = session_lock();
+            std::fs::write(
+                h.path("small.toml"),
+                format!("[session]\nsequences = 1\nduration_s = 2.0\n{SMALL_RIG_TOML}"),
+            )
+            .expect("write config");
+            // The Kinect clock on LTC, so every stream is at the viewer's time cursor.
+            h.run(h.flexrec().args([
+                "session",
+                "--fast",
+                "--config",
+                "small.toml",
+                "--object",
+                "sponge",
+                "--kinect-clock-offset",
+                "0",
+                "--kinect-clock-drift-ppm",
+                "0",
+                "-o",
+                "s.mcap",
+            ]));
+        }
+        h.run(h.flexrec().args(["replay", "s.mcap", "--rrd", "s.rrd"]));
+
+        // The layout the blueprint declares.
+        let out = h.run(
+            Command::new(venv_tool("rerun"))
+                .current_dir(h.dir())
+                .args(["rrd", "print", "-vvv", "s.rrd"]),
+        );
+        let printed = String::from_utf8_lossy(&out.stdout);
+        for view in [
+            "[scene]",
+            "[kinect_0_color_optical]",
+            "[kinect_1_depth_optical]",
+            "[d405_0_color_optical]",
+            "[mvs_1_color_optical]",
+            "[force (N)]",
+            "[torque (N m)]",
+        ] {
+            assert!(
+                printed.contains(view),
+                "the blueprint declares no view {view}"
+            );
+        }
+        assert!(printed.contains("EyeControls3D"), "the 3D view has no eye");
+
+        let display = Display::start();
+        let shot = h.path("shot.png");
+        let mut viewer = Command::new(venv_tool("rerun"));
+        viewer
+            .current_dir(h.dir())
+            .env("DISPLAY", &display.name)
+            .env_remove("WAYLAND_DISPLAY")
+            // A fresh viewer: no blueprint remembered from an earlier run of the app.
+            .env("HOME", h.dir())
+            .env("XDG_DATA_HOME", h.path("xdg-data"))
+            .env("XDG_CONFIG_HOME", h.path("xdg-config"))
+            .args(["--screenshot-to"])
+            .arg(&shot)
+            .args(["--window-size", "1600x1000", "s.rrd"]);
+        // The pinned viewer (0.36.3) saves the screenshot, then panics while shutting down
+        // ("Failed to take store hub from the Viewer"): its exit status says nothing about the
+        // picture, its log and the file do.
+        let out = h.output(&mut viewer);
+        let log = String::from_utf8_lossy(&out.stderr).into_owned()
+            + &String::from_utf8_lossy(&out.stdout);
+        assert!(
+            log.contains("Screenshot saved to") && shot.exists(),
+            "the viewer wrote no screenshot"
+        );
+        let out = h.run(
+            h.python()
+                .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("python/png_ink.py"))
+                .arg(&shot)
+                // The ground-truth mesh's colour (200, 120, 60) in the middle of the 3D view.
+                .arg("object=0.1,0.15,0.45,0.55:200,120,60,40")
+                .arg("whole=0,0,1,1"),
+        );
+        let v: Value = serde_json::from_slice(&out.stdout).expect("png_ink JSON");
+        h.note(format!("screenshot: {v}"));
+        assert!(
+            v["distinct_colours"].as_u64().unwrap_or(0) > 50,
+            "the screenshot is blank: {v}"
+        );
+        let object = v["share"]["object"].as_f64().unwrap_or(0.0);
+        assert!(
+            object > 0.01,
+            "the 3D view does not show the object large enough: {object} of its middle is the mesh colour"
+        );
     }
 }

@@ -467,47 +467,12 @@ impl Plugin for EvalPlugin {
     }
 }
 
-/// Where the plots' font is looked for (`FLEXREC_FONT` first): DejaVu Sans, as Debian's
-/// `fonts-dejavu-core` installs it.
-const FONT_PATHS: [&str; 3] = [
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-];
-
 /// Registers the plots' font once per process.
 fn register_font() -> Result<()> {
-    static REGISTERED: std::sync::OnceLock<std::result::Result<(), String>> =
-        std::sync::OnceLock::new();
-    REGISTERED
-        .get_or_init(|| {
-            let candidates: Vec<PathBuf> = std::env::var_os("FLEXREC_FONT")
-                .map(PathBuf::from)
-                .into_iter()
-                .chain(FONT_PATHS.iter().map(PathBuf::from))
-                .collect();
-            let Some((path, bytes)) = candidates
-                .iter()
-                .find_map(|p| std::fs::read(p).ok().map(|b| (p.clone(), b)))
-            else {
-                return Err(format!(
-                    "no font for the plot: install DejaVu Sans (Debian: fonts-dejavu-core) or set FLEXREC_FONT to a .ttf file (looked at {})",
-                    candidates
-                        .iter()
-                        .map(|p| p.display().to_string())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ));
-            };
-            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-            plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, bytes)
-                .map_err(|_| format!("{} is not a font plotters reads", path.display()))
-        })
-        .clone()
-        .map_err(|reason| ReconError::Input {
-            what: "plot".into(),
-            reason,
-        })
+    flexrec_sync::plot::register_font().map_err(|reason| ReconError::Input {
+        what: "plot".into(),
+        reason,
+    })
 }
 
 /// Draws `J(prediction, GT)` against the deformation level `d_J` per object, with the template

@@ -1,5 +1,5 @@
 //! The alignment report: the `flexrec.alignment` metadata record, a terminal summary and a
-//! residual plot (PNG, drawn directly into an RGB buffer).
+//! residual plot (PNG, drawn with `plotters`).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -179,37 +179,39 @@ impl AlignmentReport {
 }
 
 /// Colours per camera index.
-const COLOURS: [[u8; 3]; 6] = [
-    [31, 119, 180],
-    [214, 39, 40],
-    [44, 160, 44],
-    [148, 103, 189],
-    [255, 127, 14],
-    [23, 190, 207],
+const COLOURS: [(u8, u8, u8); 6] = [
+    (31, 119, 180),
+    (214, 39, 40),
+    (44, 160, 44),
+    (148, 103, 189),
+    (255, 127, 14),
+    (23, 190, 207),
 ];
 
-/// Draws the residuals over time, one colour per camera (kinect_0 blue, kinect_1 red), blended
-/// frames as filled dots, single-value frames as small ticks with a light bar over the range of
-/// mid-exposure they allow, rejected frames grey. Grid: 1 s vertical, a quarter of the y range
-/// horizontal (the zero line darker). The y range is the smallest of ±0.1, 0.2, 0.5, 1 and
-/// 2 ms that holds six residual RMS for sub-frame fits, ±20 ms otherwise (logged at info).
+/// Size of the residual plot, pixels.
+pub const RESIDUAL_PLOT_SIZE: (u32, u32) = (1400, 650);
+
+/// Draws the residuals over time (plotters): one colour per camera with fitted frames
+/// (kinect_0 blue, kinect_1 red), blended frames as filled dots, single-value frames as ticks with a light bar over the
+/// range of mid-exposure they allow, rejected frames grey; a title, axes with units, a legend
+/// and the fit's numbers in the upper right corner. The y range is the smallest of ±0.1, 0.2,
+/// 0.5, 1 and 2 ms that holds six residual RMS for sub-frame fits, ±20 ms otherwise.
 pub fn write_residual_png(path: &Path, analysis: &Analysis) -> Result<(), AlignError> {
-    let (w, h) = (1200usize, 500usize);
-    let (l, r, t, b) = (40usize, 20usize, 20usize, 30usize);
-    let mut px = vec![255u8; w * h * 3];
-    let put = |px: &mut Vec<u8>, x: i64, y: i64, c: [u8; 3]| {
-        if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h {
-            let i = (y as usize * w + x as usize) * 3;
-            px[i..i + 3].copy_from_slice(&c);
-        }
+    use plotters::prelude::*;
+    crate::plot::register_font().map_err(|reason| AlignError::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(reason),
+    })?;
+    let fail = |e: &dyn std::fmt::Display| AlignError::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(format!("drawing the residual plot: {e}")),
     };
-    let res = &analysis.fit.residuals;
+    let fit = &analysis.fit;
+    let res = &fit.residuals;
     let tmax = res.iter().map(|p| p.ltc_since_t0_s).fold(1.0, f64::max);
     let tmin = res.iter().map(|p| p.ltc_since_t0_s).fold(0.0, f64::min);
-    // Sub-frame fits: the smallest of ±0.1, 0.2, 0.5, 1, 2 ms that holds six residual RMS;
-    // frame-interval fits: ±20 ms, where the allowed ranges matter.
-    let rms_ms = analysis.fit.residual_rms_ns * 1e-6;
-    let ymax_ms = if analysis.fit.method == "sub-frame" {
+    let rms_ms = fit.residual_rms_ns * 1e-6;
+    let ymax_ms = if fit.method == "sub-frame" {
         [0.1, 0.2, 0.5, 1.0, 2.0]
             .into_iter()
             .find(|m| *m >= 6.0 * rms_ms)
@@ -218,86 +220,151 @@ pub fn write_residual_png(path: &Path, analysis: &Analysis) -> Result<(), AlignE
         20.0
     };
     tracing::info!(
-        "residual plot {}: y full scale ±{ymax_ms} ms, grid {} ms and 1 s",
-        path.display(),
-        ymax_ms / 4.0
+        "residual plot {}: y full scale ±{ymax_ms} ms",
+        path.display()
     );
-    let sx = |tv: f64| l as f64 + (tv - tmin) / (tmax - tmin) * (w - l - r) as f64;
-    let sy = |ms: f64| {
-        t as f64 + (ymax_ms - ms.clamp(-ymax_ms, ymax_ms)) / (2.0 * ymax_ms) * (h - t - b) as f64
-    };
-    // Grid.
-    let step = ymax_ms / 4.0;
-    let mut k = -4;
-    while f64::from(k) * step <= ymax_ms {
-        let y = sy(f64::from(k) * step) as i64;
-        let c = if k == 0 {
-            [90, 90, 90]
-        } else {
-            [225, 225, 225]
-        };
-        for x in l..w - r {
-            put(&mut px, x as i64, y, c);
+    let root = BitMapBackend::new(path, RESIDUAL_PLOT_SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| fail(&e))?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!(
+                "Kinect clock alignment: residuals of the {} fit ({name})",
+                fit.method
+            ),
+            ("sans-serif", 26),
+        )
+        .margin(20)
+        .x_label_area_size(60)
+        .y_label_area_size(90)
+        .build_cartesian_2d(tmin..tmax * 1.001, -ymax_ms..ymax_ms)
+        .map_err(|e| fail(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("LTC time since the first capture-system frame (s)")
+        .y_desc("residual: screen reading - fitted Kinect clock (ms)")
+        .axis_desc_style(("sans-serif", 18))
+        .label_style(("sans-serif", 15))
+        .draw()
+        .map_err(|e| fail(&e))?;
+    chart
+        .draw_series(LineSeries::new(
+            [(tmin, 0.0), (tmax, 0.0)],
+            RGBColor(90, 90, 90).stroke_width(1),
+        ))
+        .map_err(|e| fail(&e))?;
+    let clamp = |ms: f64| ms.clamp(-ymax_ms, ymax_ms);
+    let mut drawn = 0;
+    for (k, camera) in analysis.cameras.iter().enumerate() {
+        let (r, g, b) = COLOURS[drawn % COLOURS.len()];
+        let colour = RGBColor(r, g, b);
+        let light = RGBColor(r / 2 + 127, g / 2 + 127, b / 2 + 127);
+        let mine: Vec<_> = res.iter().filter(|p| p.camera == k && p.inlier).collect();
+        if mine.is_empty() {
+            continue;
         }
-        k += 1;
-    }
-    let mut s = tmin.ceil();
-    while s <= tmax {
-        let x = sx(s) as i64;
-        for y in t..h - b {
-            put(&mut px, x, y as i64, [225, 225, 225]);
-        }
-        s += 1.0;
-    }
-    for x in l..w - r {
-        put(&mut px, x as i64, (h - b) as i64, [0, 0, 0]);
-    }
-    for y in t..h - b {
-        put(&mut px, l as i64, y as i64, [0, 0, 0]);
-    }
-    for p in res {
-        let (x, y) = (sx(p.ltc_since_t0_s) as i64, sy(p.residual_ns * 1e-6) as i64);
-        let c = if p.inlier {
-            COLOURS[p.camera % COLOURS.len()]
-        } else {
-            [160, 160, 160]
-        };
-        if p.blended {
-            for dy in -2..=2i64 {
-                for dx in -2..=2i64 {
-                    if dx * dx + dy * dy <= 5 {
-                        put(&mut px, x + dx, y + dy, c);
-                    }
+        drawn += 1;
+        // The range a single-value frame allows.
+        chart
+            .draw_series(mine.iter().filter(|p| !p.blended).map(|p| {
+                PathElement::new(
+                    [
+                        (p.ltc_since_t0_s, clamp(p.allowed_ns[0] * 1e-6)),
+                        (p.ltc_since_t0_s, clamp(p.allowed_ns[1] * 1e-6)),
+                    ],
+                    light.stroke_width(1),
+                )
+            }))
+            .map_err(|e| fail(&e))?;
+        let blended = mine.iter().filter(|p| p.blended).count();
+        chart
+            .draw_series(mine.iter().map(|p| {
+                let at = (p.ltc_since_t0_s, clamp(p.residual_ns * 1e-6));
+                if p.blended {
+                    Circle::new(at, 3, colour.filled()).into_dyn()
+                } else {
+                    Cross::new(at, 3, colour.stroke_width(1)).into_dyn()
                 }
-            }
-        } else {
-            // The range this frame allows, as a light vertical bar, and the residual tick.
-            let light = [c[0] / 2 + 127, c[1] / 2 + 127, c[2] / 2 + 127];
-            let (ya, yb) = (
-                sy(p.allowed_ns[1] * 1e-6) as i64,
-                sy(p.allowed_ns[0] * 1e-6) as i64,
-            );
-            for yy in ya..=yb {
-                put(&mut px, x, yy, light);
-            }
-            for d in -3..=3 {
-                put(&mut px, x + d, y, c);
-            }
-        }
+            }))
+            .map_err(|e| fail(&e))?
+            .label(format!(
+                "{camera}: {} frames ({blended} read at sub-frame precision)",
+                mine.len()
+            ))
+            .legend(move |(x, y)| Circle::new((x, y), 5, colour.filled()));
     }
-    let file = std::fs::File::create(path).map_err(|source| AlignError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    let io = |e: png::EncodingError| AlignError::Io {
-        path: path.to_path_buf(),
-        source: std::io::Error::other(e.to_string()),
-    };
-    let mut wr = enc.write_header().map_err(io)?;
-    wr.write_image_data(&px).map_err(io)?;
-    wr.finish().map_err(io)?;
+    let rejected: Vec<_> = res.iter().filter(|p| !p.inlier).collect();
+    if !rejected.is_empty() {
+        let grey = RGBColor(160, 160, 160);
+        chart
+            .draw_series(rejected.iter().map(|p| {
+                Circle::new(
+                    (p.ltc_since_t0_s, clamp(p.residual_ns * 1e-6)),
+                    3,
+                    grey.filled(),
+                )
+            }))
+            .map_err(|e| fail(&e))?
+            .label(format!("rejected as outliers: {} frames", rejected.len()))
+            .legend(move |(x, y)| Circle::new((x, y), 5, grey.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .position(SeriesLabelPosition::LowerLeft)
+        .draw()
+        .map_err(|e| fail(&e))?;
+    // The fit's numbers, upper right.
+    let lines = [
+        format!(
+            "offset {:+.6} s ± {:.3} ms",
+            fit.offset_ns * 1e-9,
+            fit.offset_sigma_ns * 1e-6
+        ),
+        format!(
+            "drift {:+.2} ppm ± {:.2} ppm",
+            fit.drift_ppm, fit.drift_sigma_ppm
+        ),
+        format!("residual RMS {:.3} ms", rms_ms),
+        format!(
+            "inliers {:.1} % ({} of {} frames)",
+            fit.inlier_share * 100.0,
+            fit.frames_used,
+            fit.frames_decoded
+        ),
+    ];
+    let (w, _) = RESIDUAL_PLOT_SIZE;
+    let style = ("sans-serif", 16).into_font().color(&BLACK);
+    let (x0, y0) = (w as i32 - 360, 80);
+    root.draw(&Rectangle::new(
+        [
+            (x0 - 10, y0 - 8),
+            (w as i32 - 30, y0 + 22 * lines.len() as i32),
+        ],
+        ShapeStyle::from(&WHITE.mix(0.9)).filled(),
+    ))
+    .map_err(|e| fail(&e))?;
+    root.draw(&Rectangle::new(
+        [
+            (x0 - 10, y0 - 8),
+            (w as i32 - 30, y0 + 22 * lines.len() as i32),
+        ],
+        BLACK.stroke_width(1),
+    ))
+    .map_err(|e| fail(&e))?;
+    for (i, line) in lines.iter().enumerate() {
+        root.draw(&Text::new(
+            line.clone(),
+            (x0, y0 + 22 * i as i32),
+            style.clone(),
+        ))
+        .map_err(|e| fail(&e))?;
+    }
+    root.present().map_err(|e| fail(&e))?;
     Ok(())
 }
