@@ -55,6 +55,26 @@ pub enum BusError {
         /// The transport's reason.
         reason: String,
     },
+    /// A topic's service exists with a setting other than this process asks for: another
+    /// process on the domain created it from other stream specifications.
+    #[error(
+        "topic {topic} on bus domain {domain:?} exists with {setting} {existing}, this process needs {requested}: \
+         the process that created it uses other stream specifications (another flexrec version, or a \
+         receiver with its own settings); stop it, or use a domain of its own (--domain), and start both \
+         from the same flexrec build"
+    )]
+    ServiceMismatch {
+        /// The topic.
+        topic: String,
+        /// The domain.
+        domain: String,
+        /// Which setting differs.
+        setting: &'static str,
+        /// Its value in the existing service.
+        existing: String,
+        /// The value this process requested.
+        requested: String,
+    },
     /// A publisher, subscriber, notifier or listener port could not be created.
     #[error("cannot create {port} port for topic {topic}: {reason}")]
     CreatePort {

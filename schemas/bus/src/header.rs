@@ -5,6 +5,10 @@ use iceoryx2::prelude::ZeroCopySend;
 /// `flags` bit: `log_time_ns` holds a session-timebase time.
 pub const FLAG_LOG_TIME_VALID: u32 = 1;
 
+/// `flags` bit: `source_seq` holds the sequence number the sample had in the recording it is
+/// replayed from.
+pub const FLAG_SOURCE_SEQ_VALID: u32 = 2;
+
 /// The bits of `flags` the bus itself uses; the upper 16 bits are free for the application
 /// ([`SampleTimes::with_user_flags`]).
 pub const BUS_FLAGS_MASK: u32 = 0xffff;
@@ -23,8 +27,9 @@ pub struct SampleHeader {
     pub payload_len: u64,
     /// Bit flags: the lower 16 bits are the bus's (`FLAG_*`), the upper 16 the application's.
     pub flags: u32,
-    /// Zero; keeps the header a multiple of 8 bytes.
-    pub reserved: u32,
+    /// The sample's sequence number in the recording it is replayed from (an MCAP message
+    /// sequence, 32 bits), if `flags & FLAG_SOURCE_SEQ_VALID`; else 0.
+    pub source_seq: u32,
     /// Wall clock (`CLOCK_REALTIME`, ns since the Unix epoch) when the publisher sent the sample
     /// (stamped again at the send, after the payload was written into the loan): for measuring
     /// publish-to-written latency, not a capture time.
@@ -41,6 +46,11 @@ impl SampleHeader {
     pub fn user_flags(&self) -> u16 {
         (self.flags >> 16) as u16
     }
+
+    /// The sequence number in the recording the sample is replayed from, if it is a replay.
+    pub fn source_seq(&self) -> Option<u32> {
+        (self.flags & FLAG_SOURCE_SEQ_VALID != 0).then_some(self.source_seq)
+    }
 }
 
 /// The times (and application flags) a publisher attaches to one sample.
@@ -52,6 +62,8 @@ pub struct SampleTimes {
     pub log_time_ns: Option<i64>,
     /// The application's 16 flag bits.
     pub user_flags: u16,
+    /// The sequence number in the recording the sample is replayed from.
+    pub source_seq: Option<u32>,
 }
 
 impl SampleTimes {
@@ -61,12 +73,20 @@ impl SampleTimes {
             device_time_ns,
             log_time_ns: None,
             user_flags: 0,
+            source_seq: None,
         }
     }
 
     /// Adds the session-timebase time. Default: none.
     pub fn with_log_time(mut self, log_time_ns: i64) -> Self {
         self.log_time_ns = Some(log_time_ns);
+        self
+    }
+
+    /// Marks the sample as replayed from a recording where it had sequence number `seq`.
+    /// Default: none (a live sample).
+    pub fn with_source_seq(mut self, seq: u32) -> Self {
+        self.source_seq = Some(seq);
         self
     }
 
@@ -81,13 +101,16 @@ impl SampleTimes {
         if self.log_time_ns.is_some() {
             flags |= FLAG_LOG_TIME_VALID;
         }
+        if self.source_seq.is_some() {
+            flags |= FLAG_SOURCE_SEQ_VALID;
+        }
         SampleHeader {
             seq,
             device_time_ns: self.device_time_ns,
             log_time_ns: self.log_time_ns.unwrap_or(0),
             payload_len: payload_len as u64,
             flags,
-            reserved: 0,
+            source_seq: self.source_seq.unwrap_or(0),
             publish_wall_ns: wall_now_ns(),
         }
     }
@@ -117,6 +140,9 @@ mod tests {
         let h = SampleTimes::device(1).header(0, 0);
         assert_eq!(h.log_time_ns(), None);
         assert_eq!(h.log_time_ns, 0);
+        assert_eq!(h.source_seq(), None);
+        let h = SampleTimes::device(1).with_source_seq(41).header(3, 0);
+        assert_eq!((h.seq, h.source_seq()), (3, Some(41)));
         assert_eq!(std::mem::size_of::<SampleHeader>(), 48);
         assert!(h.publish_wall_ns > 1_700_000_000_000_000_000);
     }

@@ -140,7 +140,73 @@ impl IoxTransport {
             .max_publishers(spec.publisher_limit())
             .max_subscribers(spec.subscriber_limit())
             .open_or_create()
-            .map_err(|e| open_err(format!("{e:?}")))
+            .map_err(|e| {
+                self.service_mismatch(spec, &name)
+                    .unwrap_or_else(|| open_err(format!("{e:?}")))
+            })
+    }
+
+    /// When a topic's service exists with settings other than `spec`'s (another process created
+    /// it, from other stream specifications), the first setting that differs, with both values.
+    fn service_mismatch(&self, spec: &TopicSpec, name: &ServiceName) -> Option<BusError> {
+        let existing = self
+            .node
+            .service_builder(name)
+            .publish_subscribe::<[u8]>()
+            .user_header::<SampleHeader>()
+            .open()
+            .ok()?;
+        let config = existing.static_config();
+        let policy = |overwrites: bool| {
+            if overwrites {
+                "best effort (overwrite the oldest)"
+            } else {
+                "reliable (the publisher waits)"
+            }
+        };
+        let (setting, existing, requested) =
+            if config.has_safe_overflow() != spec.qos().overwrites_oldest() {
+                (
+                    "delivery policy",
+                    policy(config.has_safe_overflow()).to_owned(),
+                    policy(spec.qos().overwrites_oldest()).to_owned(),
+                )
+            } else if config.subscriber_max_buffer_size() < spec.qos().depth() {
+                (
+                    "receiver queue depth",
+                    config.subscriber_max_buffer_size().to_string(),
+                    spec.qos().depth().to_string(),
+                )
+            } else if config.max_publishers() < spec.publisher_limit() {
+                (
+                    "publishers admitted",
+                    config.max_publishers().to_string(),
+                    spec.publisher_limit().to_string(),
+                )
+            } else if config.max_subscribers() < spec.subscriber_limit() {
+                (
+                    "receivers admitted",
+                    config.max_subscribers().to_string(),
+                    spec.subscriber_limit().to_string(),
+                )
+            } else if config.subscriber_max_borrowed_samples() < MAX_BORROWED {
+                (
+                    "samples a receiver may hold",
+                    config.subscriber_max_borrowed_samples().to_string(),
+                    MAX_BORROWED.to_string(),
+                )
+            } else if config.history_size() != 0 {
+                ("history", config.history_size().to_string(), "0".to_owned())
+            } else {
+                return None;
+            };
+        Some(BusError::ServiceMismatch {
+            topic: spec.name().to_owned(),
+            domain: self.domain.name().to_owned(),
+            setting,
+            existing,
+            requested,
+        })
     }
 
     /// The domain's wake-up service (`ATTACHED_SERVICE` has the roles swapped: one notifier per receiver,
@@ -958,4 +1024,215 @@ pub fn remove_domain_files(domain: &BusDomain) -> Result<DomainCleanup, BusError
     }
     tracing::debug!(domain = %domain.name(), ?report, "bus domain cleaned up");
     Ok(report)
+}
+
+/// Bus nodes (receiving processes) subscribed to at least one of the `publishers`' topics.
+pub fn receiver_nodes(publishers: &[&IoxPublisher]) -> usize {
+    let mut nodes: Vec<UniqueNodeId> = Vec::new();
+    for publisher in publishers {
+        publisher
+            .service
+            .dynamic_config()
+            .list_subscribers(|details| {
+                if !nodes.contains(&details.node_id) {
+                    nodes.push(details.node_id);
+                }
+                CallbackProgression::Continue
+            });
+    }
+    nodes.len()
+}
+
+/// The start-up handshake for receivers that subscribed after the `publishers` were created: says
+/// hello on the domain and waits until `receivers` acknowledgements arrived (a receiver
+/// acknowledges after a drain, which attaches it to every publisher that existed when the drain
+/// began) or `timeout` passed. Runs two rounds, so an acknowledgement of an earlier hello that
+/// arrives late cannot stand in for a receiver that has not attached yet. Returns the
+/// acknowledgements of the last round; fewer than `receivers` means the timeout passed.
+pub fn handshake(
+    publishers: &[&IoxPublisher],
+    receivers: usize,
+    timeout: Duration,
+) -> Result<u64, BusError> {
+    let Some(first) = publishers.first() else {
+        return Ok(0);
+    };
+    let topic = first.spec.name();
+    let listener = &first._attached.1;
+    let listen_err = |e: String| BusError::CreatePort {
+        topic: topic.to_owned(),
+        port: "listener",
+        reason: e,
+    };
+    let mut acks = 0u64;
+    for _round in 0..2 {
+        for p in publishers {
+            p._attached
+                .1
+                .try_wait(|_| {})
+                .map_err(|e| listen_err(format!("{e:?}")))?;
+        }
+        first
+            .notifier
+            .notify_with_custom_event_id(HELLO_EVENT)
+            .map_err(|e| BusError::Notify {
+                topic: topic.to_owned(),
+                reason: format!("{e:?}"),
+            })?;
+        let deadline = Instant::now() + timeout;
+        acks = 0;
+        while acks < receivers as u64 {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Ok(acks);
+            }
+            listener
+                .timed_wait(|activation| acks += activation.count, left)
+                .map_err(|e| listen_err(format!("{e:?}")))?;
+        }
+    }
+    Ok(acks)
+}
+
+/// The service name of a domain's announcement `name`.
+fn announce_service(name: &str) -> String {
+    format!("flexrec/~announce/{name}")
+}
+
+type AnnounceService = publish_subscribe::PortFactory<Svc, [u8], ()>;
+
+impl IoxTransport {
+    fn open_announce(&self, name: &str) -> Result<AnnounceService, BusError> {
+        let service = announce_service(name);
+        let open_err = |reason: String| BusError::OpenService {
+            topic: format!("announcement {name}"),
+            service: service.clone(),
+            reason,
+        };
+        let service_name = ServiceName::new(&service).map_err(|e| open_err(format!("{e:?}")))?;
+        self.node
+            .service_builder(&service_name)
+            .publish_subscribe::<[u8]>()
+            .enable_safe_overflow(true)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .subscriber_max_borrowed_samples(1)
+            .max_publishers(1)
+            .max_subscribers(WAKE_MAX_LISTENERS)
+            .open_or_create()
+            .map_err(|e| open_err(format!("{e:?}")))
+    }
+
+    /// Publishes `bytes` as the domain's announcement `name` (for example what a player is about to
+    /// publish): every listener gets it, also one that starts listening later, while the
+    /// returned announcer lives and is [`refreshed`](IoxAnnouncer::refresh). One announcer per name
+    /// and domain.
+    pub fn announce(&self, name: &str, bytes: &[u8]) -> Result<IoxAnnouncer, BusError> {
+        let service = self.open_announce(name)?;
+        let topic = format!("announcement {name}");
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(bytes.len().max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| BusError::CreatePort {
+                topic: topic.clone(),
+                port: "publisher",
+                reason: if service.dynamic_config().number_of_publishers() > 0 {
+                    format!("another process announces {name} on this domain ({e:?})")
+                } else {
+                    format!("{e:?}")
+                },
+            })?;
+        let sample = publisher
+            .loan_slice_uninit(bytes.len().max(1))
+            .map_err(|e| BusError::Loan {
+                topic: topic.clone(),
+                len: bytes.len(),
+                reason: format!("{e:?}"),
+            })?;
+        let sample = if bytes.is_empty() {
+            sample.write_from_fn(|_| 0u8)
+        } else {
+            sample.write_from_slice(bytes)
+        };
+        sample.send().map_err(|e| BusError::Send {
+            topic: topic.clone(),
+            seq: 0,
+            reason: format!("{e:?}"),
+        })?;
+        Ok(IoxAnnouncer {
+            topic,
+            service,
+            publisher,
+        })
+    }
+
+    /// Listens for the domain's announcement `name` ([`IoxTransport::announce`]); also counts as a
+    /// listener the announcer sees ([`IoxAnnouncer::listeners`]) while it lives.
+    pub fn announcement_listener(&self, name: &str) -> Result<IoxAnnouncementListener, BusError> {
+        let service = self.open_announce(name)?;
+        let topic = format!("announcement {name}");
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| BusError::CreatePort {
+                topic: topic.clone(),
+                port: "subscriber",
+                reason: format!("{e:?}"),
+            })?;
+        Ok(IoxAnnouncementListener {
+            topic,
+            _service: service,
+            subscriber,
+        })
+    }
+}
+
+/// The sending end of a domain's announcement.
+#[derive(Debug)]
+pub struct IoxAnnouncer {
+    topic: String,
+    service: AnnounceService,
+    publisher: iceoryx2::port::publisher::Publisher<Svc, [u8], ()>,
+}
+
+impl IoxAnnouncer {
+    /// Hands the announcement to listeners that started listening since the last call.
+    pub fn refresh(&self) -> Result<(), BusError> {
+        use iceoryx2::port::update_connections::UpdateConnections as _;
+        self.publisher
+            .update_connections()
+            .map_err(|e| BusError::Send {
+                topic: self.topic.clone(),
+                seq: 0,
+                reason: format!("{e:?}"),
+            })
+    }
+
+    /// Listeners currently listening.
+    pub fn listeners(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+}
+
+/// The receiving end of a domain's announcement.
+#[derive(Debug)]
+pub struct IoxAnnouncementListener {
+    topic: String,
+    _service: AnnounceService,
+    subscriber: iceoryx2::port::subscriber::Subscriber<Svc, [u8], ()>,
+}
+
+impl IoxAnnouncementListener {
+    /// The announcement, if one arrived since the last call.
+    pub fn try_take(&self) -> Result<Option<Vec<u8>>, BusError> {
+        let sample = self.subscriber.receive().map_err(|e| BusError::Receive {
+            topic: self.topic.clone(),
+            reason: format!("{e:?}"),
+        })?;
+        Ok(sample.map(|s| s.payload().to_vec()))
+    }
 }

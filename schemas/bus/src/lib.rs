@@ -45,9 +45,12 @@ use std::ops::ControlFlow;
 use std::time::Duration;
 
 pub use error::BusError;
-pub use header::{BUS_FLAGS_MASK, FLAG_LOG_TIME_VALID, SampleHeader, SampleTimes};
+pub use header::{
+    BUS_FLAGS_MASK, FLAG_LOG_TIME_VALID, FLAG_SOURCE_SEQ_VALID, SampleHeader, SampleTimes,
+};
 pub use iox::{
-    DomainCleanup, IoxPublisher, IoxReceiver, IoxTransport, MAX_PAYLOAD_LEN, remove_domain_files,
+    DomainCleanup, IoxAnnouncementListener, IoxAnnouncer, IoxPublisher, IoxReceiver, IoxTransport,
+    MAX_PAYLOAD_LEN, handshake, receiver_nodes, remove_domain_files,
 };
 pub use stats::{PublisherStats, TopicStats};
 pub use topic::{BusDomain, MAX_DOMAIN_LEN, MAX_TOPIC_LEN, QosClass, TopicSpec};

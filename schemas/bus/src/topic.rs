@@ -72,6 +72,15 @@ pub enum QosClass {
 }
 
 impl QosClass {
+    /// Best effort (overwrite the oldest) when `overwrite_oldest`, else reliable; `depth` samples.
+    pub fn new(overwrite_oldest: bool, depth: usize) -> Self {
+        if overwrite_oldest {
+            QosClass::BestEffort { depth }
+        } else {
+            QosClass::Reliable { depth }
+        }
+    }
+
     /// The receiver queue depth in samples.
     pub fn depth(&self) -> usize {
         match *self {

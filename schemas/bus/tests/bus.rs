@@ -262,7 +262,7 @@ impl HeaderForTest for SampleTimes {
             payload_len: 0,
             flags: (u32::from(self.user_flags) << 16)
                 | (u32::from(self.log_time_ns.is_some()) * flexrec_bus::FLAG_LOG_TIME_VALID),
-            reserved: 0,
+            source_seq: 0,
             publish_wall_ns: 0,
         }
     }
@@ -570,12 +570,100 @@ fn mismatched_qos_on_one_topic_is_a_typed_error() -> anyhow::Result<()> {
             QosClass::BestEffort { depth: 16 },
         )?)
         .unwrap_err();
-    assert!(matches!(err, BusError::OpenService { .. }), "{err:?}");
+    assert!(matches!(err, BusError::ServiceMismatch { .. }), "{err:?}");
     let msg = err.to_string();
     assert!(
-        msg.contains("/ati/wrench") && msg.contains("flexrec/ati/wrench"),
+        msg.contains("/ati/wrench")
+            && msg.contains("delivery policy reliable")
+            && msg.contains("needs best effort")
+            && msg.contains("--domain"),
         "{msg}"
     );
+    // A deeper queue than the existing service holds names both depths.
+    let err = device
+        .publisher(&TopicSpec::new(
+            "/ati/wrench",
+            QosClass::Reliable { depth: 512 },
+        )?)
+        .unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        msg.contains("receiver queue depth 16") && msg.contains("needs 512"),
+        "{msg}"
+    );
+    Ok(())
+}
+
+#[test]
+fn an_announcement_reaches_listeners_that_start_before_and_after_it() -> anyhow::Result<()> {
+    let domain = unique_domain("announce");
+    let early = IoxTransport::new(&domain, "early")?.announcement_listener("play")?;
+    let player = IoxTransport::new(&domain, "player")?;
+    let text = vec![7u8; 300_000];
+    let announcer = player.announce("play", &text)?;
+    assert_eq!(announcer.listeners(), 1);
+    assert_eq!(early.try_take()?.as_deref(), Some(&text[..]));
+    assert_eq!(early.try_take()?, None, "an announcement is taken once");
+    let late_transport = IoxTransport::new(&domain, "late")?;
+    let late = late_transport.announcement_listener("play")?;
+    assert_eq!(announcer.listeners(), 2);
+    announcer.refresh()?;
+    assert_eq!(late.try_take()?.as_deref(), Some(&text[..]));
+    let err = late_transport.announce("play", b"x").unwrap_err();
+    assert!(
+        err.to_string().contains("another process announces play"),
+        "{err}"
+    );
+    Ok(())
+}
+
+#[test]
+fn publishers_wait_for_receivers_that_subscribe_after_them() -> anyhow::Result<()> {
+    let domain = unique_domain("late_receiver");
+    let spec = TopicSpec::new("/ur5/pose", QosClass::Reliable { depth: 2 })?;
+    let device = IoxTransport::new(&domain, "ur5")?;
+    let mut publisher = device.publisher(&spec)?;
+    assert_eq!(flexrec_bus::receiver_nodes(&[&publisher]), 0);
+    assert_eq!(
+        flexrec_bus::handshake(&[&publisher], 1, Duration::from_millis(50))?,
+        0,
+        "nobody acknowledges an empty domain"
+    );
+    const COUNT: u64 = 100;
+    let writer = IoxTransport::new(&domain, "writer")?;
+    let mut receiver = writer.receiver(std::slice::from_ref(&spec))?;
+    let receiving = std::thread::Builder::new()
+        .name("bus-receiver".into())
+        .spawn(move || -> Result<Vec<u64>, BusError> {
+            let mut seqs = Vec::new();
+            let start = Instant::now();
+            receiver.run(|event| {
+                if let BusEvent::Sample { header, .. } = event {
+                    seqs.push(header.seq);
+                }
+                if seqs.len() as u64 == COUNT || start.elapsed() > Duration::from_secs(20) {
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                }
+            })?;
+            Ok(seqs)
+        })?;
+    assert_eq!(flexrec_bus::receiver_nodes(&[&publisher]), 1);
+    assert_eq!(
+        flexrec_bus::handshake(&[&publisher], 1, Duration::from_secs(5))?,
+        1
+    );
+    // Attached: sending at full speed into the two-sample queue loses nothing.
+    for seq in 0..COUNT {
+        publisher.publish_bytes(
+            &seq.to_le_bytes(),
+            SampleTimes::device(0).with_source_seq(7),
+        )?;
+    }
+    let seqs = receiving.join().expect("receiver thread panicked")?;
+    assert_eq!(seqs, (0..COUNT).collect::<Vec<_>>());
+    assert_eq!(publisher.stats().delivery_timeouts, 0);
     Ok(())
 }
 
