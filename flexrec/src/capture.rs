@@ -151,14 +151,26 @@ impl From<DeviceArg> for DeviceKind {
 }
 
 /// Arguments of `flexrec record`.
+///
+/// With a session plan (`--plan FILE` or the plan options) the file carries the session's
+/// metadata, attachments and static transforms; without one it records the catalogue's topics
+/// and nothing it does not know. `--from-play` records what `flexrec play` plays: its topics
+/// and a copy of the played file's metadata and attachments, plus a `flexrec.replay` record.
 #[derive(Debug, clap::Args)]
 pub struct RecordArgs {
     #[command(flatten)]
     pub plan: PlanArgs,
-    /// The session document to record [default: resolved from the options above].
+    /// The session document to record [default: resolved from the options above, when one is
+    /// given; otherwise no session metadata is written].
     #[arg(long = "plan", value_name = "FILE", conflicts_with_all = ["object", "protocol", "sequences", "seed"])]
     pub document: Option<PathBuf>,
-    /// Bus domain to record from (the devices' `--domain`).
+    /// Record what `flexrec play` plays on the domain: wait for the player's announcement, record
+    /// its topics and copy the played file's metadata and attachments (plus a `flexrec.replay`
+    /// record: source, rate, window). Start it before or after the player (`flexrec play
+    /// --wait-for-subscribers 1` waits for it).
+    #[arg(long, conflicts_with_all = ["document", "object", "protocol", "sequences", "seed", "duration", "ltc_start_ns"])]
+    pub from_play: bool,
+    /// Bus domain to record from (the devices' or the player's `--domain`).
     #[arg(long)]
     pub domain: String,
     /// Output file.
@@ -189,6 +201,30 @@ fn progress_bar(total_s: f64) -> ProgressBar {
     );
     bar.enable_steady_tick(Duration::from_millis(250));
     bar
+}
+
+/// The per-topic drops of a finished recording, one line each; empty when nothing was lost.
+fn drop_lines(stats: &RecordStats, droppable: &dyn Fn(&str) -> bool) -> Vec<String> {
+    stats
+        .streams
+        .iter()
+        .filter(|s| s.transport_dropped + s.writer_dropped > 0)
+        .map(|s| {
+            format!(
+                "{}: {} of {} dropped ({} on the bus, {} by the writer; {})",
+                s.topic,
+                s.transport_dropped + s.writer_dropped,
+                s.published,
+                s.transport_dropped,
+                s.writer_dropped,
+                if droppable(&s.topic) {
+                    "best-effort camera topic: the recorder did not keep up"
+                } else {
+                    "reliable topic: its publisher gave up on a stalled recorder"
+                }
+            )
+        })
+        .collect()
 }
 
 fn describe(stats: &RecordStats, file: &Path) -> String {
@@ -410,6 +446,11 @@ pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
 
 /// `flexrec record`.
 pub fn record_cmd(args: RecordArgs) -> anyhow::Result<()> {
+    let stop = stop_flag()?;
+    if args.from_play {
+        return record_from_play(&args, &stop);
+    }
+    let planned = args.document.is_some() || args.plan.plan() != SessionPlan::default();
     let (doc, worlds) = match &args.document {
         Some(path) => {
             let doc = read_document(path)?;
@@ -423,15 +464,129 @@ pub fn record_cmd(args: RecordArgs) -> anyhow::Result<()> {
             now_ns(),
         )?,
     };
-    let stop = stop_flag()?;
-    let options = flexrec_recorder::session::record_options(&doc, &worlds, &args.out, &args.domain);
+    let options = if planned {
+        flexrec_recorder::session::record_options(&doc, &worlds, &args.out, &args.domain)
+    } else {
+        tracing::info!(
+            "no session plan: recording the catalogue's topics without session metadata, \
+             calibration or static transforms (give --plan FILE for a session, --from-play for \
+             what flexrec play plays)"
+        );
+        flexrec_recorder::writer::RecordOptions::new(&args.out, &args.domain, doc.streams.clone())
+            .chunk_policy(doc.writer)
+    };
     let report = record(options, &stop, |s| {
         tracing::info!("{}", describe(s, &args.out))
     })?;
+    let droppable = |topic: &str| {
+        doc.streams
+            .iter()
+            .any(|s| s.topic == topic && s.droppable())
+    };
+    finish_record(&args.out, &report, &droppable);
+    Ok(())
+}
+
+/// Prints what a finished recording wrote and, per topic, what it lost.
+fn finish_record(
+    out: &Path,
+    report: &flexrec_recorder::writer::RecordReport,
+    droppable: &dyn Fn(&str) -> bool,
+) {
+    let drops = drop_lines(&report.stats, droppable);
     println!(
-        "wrote {} ({} messages)",
-        args.out.display(),
-        report.stats.messages_written
+        "wrote {} ({} messages, {} dropped)",
+        out.display(),
+        report.stats.messages_written,
+        report
+            .stats
+            .streams
+            .iter()
+            .map(|s| s.transport_dropped + s.writer_dropped)
+            .sum::<u64>()
     );
+    for line in drops {
+        println!("  {line}");
+    }
+}
+
+/// `flexrec record --from-play`: waits for a player's announcement, then records its topics
+/// into a file that carries the played file's metadata and attachments and a replay record.
+fn record_from_play(args: &RecordArgs, stop: &AtomicBool) -> anyhow::Result<()> {
+    use flexrec_replay::play::{ANNOUNCEMENT, Announcement, REPLAY_METADATA, parse_qos};
+    let domain = flexrec_bus::BusDomain::new(&args.domain)?;
+    let transport = flexrec_bus::IoxTransport::new(&domain, "writer_listen")?;
+    // Kept while recording: a player waiting for its recorders counts this listener.
+    let listener = transport.announcement_listener(ANNOUNCEMENT)?;
+    let started = std::time::Instant::now();
+    let mut said: Option<std::time::Instant> = None;
+    let bytes = loop {
+        if let Some(bytes) = listener.try_take()? {
+            break bytes;
+        }
+        if stop.load(Ordering::Relaxed) {
+            anyhow::bail!(
+                "stopped before a player announced itself on bus domain {}",
+                args.domain
+            );
+        }
+        if said.is_none_or(|t| t.elapsed() >= Duration::from_secs(2)) {
+            said = Some(std::time::Instant::now());
+            tracing::info!(
+                "waiting for flexrec play on bus domain {} ({:.0} s)",
+                args.domain,
+                started.elapsed().as_secs_f64()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let (announcement, attachments) = Announcement::from_bytes(&bytes)?;
+    tracing::info!(
+        "recording {} topics of {} played at {}x",
+        announcement.topics.len(),
+        announcement.source,
+        announcement.rate
+    );
+    let status = flexrec_schemas::topics::STREAM_STATUS;
+    let status_topic = status.name();
+    let mut topics = Vec::new();
+    for t in &announcement.topics {
+        // The recorder writes its own delivery counters on this topic.
+        if t.topic == status_topic {
+            continue;
+        }
+        let qos = parse_qos(&t.qos).with_context(|| {
+            format!(
+                "play announcement: topic {} has QoS {:?} (expected reliable, best_effort or latched)",
+                t.topic, t.qos
+            )
+        })?;
+        topics.push(flexrec_recorder::writer::RecordTopic {
+            topic: t.topic.clone(),
+            type_name: t.type_name.clone(),
+            class: t.class,
+            qos,
+        });
+    }
+    let mut options =
+        flexrec_recorder::writer::RecordOptions::from_topics(&args.out, &args.domain, topics);
+    for (name, values) in announcement.copied_metadata() {
+        options = options.metadata(name, values.clone());
+    }
+    options = options.metadata(REPLAY_METADATA, announcement.replay_metadata());
+    for a in attachments {
+        options = options.attachment(a);
+    }
+    let report = record(options, stop, |s| {
+        tracing::info!("{}", describe(s, &args.out))
+    })?;
+    drop(listener);
+    let droppable = |topic: &str| {
+        announcement
+            .topics
+            .iter()
+            .any(|t| t.topic == topic && t.class.droppable())
+    };
+    finish_record(&args.out, &report, &droppable);
     Ok(())
 }

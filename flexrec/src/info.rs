@@ -38,6 +38,69 @@ fn bytes(n: u64) -> String {
     }
 }
 
+/// Log times before this (one day after the Unix epoch) are not on any session timebase: a
+/// message stamped so was written without a clock (flexrec files before the one-clock rule wrote
+/// a final status at 0).
+const UNTIMED_BEFORE_NS: u64 = 86_400 * 1_000_000_000;
+
+/// The time span `info` reports: from the topics' log times on a timebase, leaving out the
+/// topics whose messages are all stamped before [`UNTIMED_BEFORE_NS`].
+#[derive(Debug, Default)]
+struct Span {
+    /// First and last log time on a timebase, ns.
+    range_ns: Option<(u64, u64)>,
+    /// Topics with messages stamped before any timebase.
+    untimed: Vec<String>,
+    /// Topics lying apart from the busiest topic's span by more than [`APART_NS`].
+    apart: Vec<String>,
+}
+
+/// How far a topic may lie outside the busiest topic's span before `info` says so.
+const APART_NS: u64 = 10_000_000_000;
+
+fn span(s: &FileSummary) -> Span {
+    let mut span = Span::default();
+    for t in &s.topics {
+        let (Some(first), Some(last)) = (t.first_log_time_ns, t.last_log_time_ns) else {
+            continue;
+        };
+        if first < UNTIMED_BEFORE_NS {
+            span.untimed.push(t.topic.clone());
+        }
+        if last < UNTIMED_BEFORE_NS {
+            continue;
+        }
+        let first = if first < UNTIMED_BEFORE_NS {
+            last
+        } else {
+            first
+        };
+        span.range_ns = Some(
+            span.range_ns
+                .map_or((first, last), |(a, b)| (a.min(first), b.max(last))),
+        );
+    }
+    if let Some(busiest) = s
+        .topics
+        .iter()
+        .filter(|t| t.last_log_time_ns.is_some_and(|l| l >= UNTIMED_BEFORE_NS))
+        .max_by_key(|t| t.message_count)
+        && let (Some(b0), Some(b1)) = (busiest.first_log_time_ns, busiest.last_log_time_ns)
+    {
+        for t in &s.topics {
+            let (Some(first), Some(last)) = (t.first_log_time_ns, t.last_log_time_ns) else {
+                continue;
+            };
+            if last >= UNTIMED_BEFORE_NS
+                && (last.saturating_add(APART_NS) < b0 || first > b1.saturating_add(APART_NS))
+            {
+                span.apart.push(t.topic.clone());
+            }
+        }
+    }
+    span
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let reader = McapReader::open(&args.file)?;
     let bar = crate::progress::bytes_bar(reader.len(), "reading");
@@ -46,8 +109,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.json {
         let mut value = serde_json::to_value(&summary).context("serializing the summary")?;
         if let Some(obj) = value.as_object_mut() {
-            obj.insert("duration_s".into(), summary.duration_s().into());
-            if let (Some(s), Some(e)) = (summary.start_ns, summary.end_ns) {
+            let span = span(&summary);
+            let duration_s = span.range_ns.map_or(0.0, |(s, e)| (e - s) as f64 * 1e-9);
+            obj.insert("duration_s".into(), duration_s.into());
+            obj.insert("start_ns".into(), span.range_ns.map(|(s, _)| s).into());
+            obj.insert("end_ns".into(), span.range_ns.map(|(_, e)| e).into());
+            obj.insert("untimed_topics".into(), span.untimed.clone().into());
+            obj.insert("apart_topics".into(), span.apart.clone().into());
+            if let Some((s, e)) = span.range_ns {
                 let fps = ltc_fps(&summary);
                 obj.insert("start_utc".into(), utc(s).into());
                 obj.insert("end_utc".into(), utc(e).into());
@@ -97,16 +166,51 @@ fn render_text(s: &FileSummary) -> String {
     let _ = writeln!(out, "profile:     {}", s.profile);
     let _ = writeln!(out, "library:     {}", s.library);
     let fps = ltc_fps(s);
-    if let (Some(start), Some(end)) = (s.start_ns, s.end_ns) {
+    let span = span(s);
+    match (s.message_count, span.range_ns) {
+        (0, _) => {
+            let _ = writeln!(out, "span:        none (the file holds no messages)");
+        }
+        (1, Some((t, _))) => {
+            let _ = writeln!(out, "time:        {}  TC {}", utc(t), timecode(t, fps));
+            let _ = writeln!(out, "duration:    none (a single message)");
+        }
+        (_, Some((start, end))) => {
+            let _ = writeln!(
+                out,
+                "start:       {}  TC {}",
+                utc(start),
+                timecode(start, fps)
+            );
+            let _ = writeln!(out, "end:         {}  TC {}", utc(end), timecode(end, fps));
+            if start == end {
+                let _ = writeln!(out, "duration:    none (every message at one instant)");
+            } else {
+                let _ = writeln!(out, "duration:    {:.3} s", (end - start) as f64 * 1e-9);
+            }
+        }
+        (_, None) => {
+            let _ = writeln!(
+                out,
+                "span:        none (no message is stamped on a timebase)"
+            );
+        }
+    }
+    if !span.untimed.is_empty() {
         let _ = writeln!(
             out,
-            "start:       {}  TC {}",
-            utc(start),
-            timecode(start, fps)
+            "note:        {} stamped before any timebase (log time near 0, 1970); left out of the span",
+            span.untimed.join(", ")
         );
-        let _ = writeln!(out, "end:         {}  TC {}", utc(end), timecode(end, fps));
     }
-    let _ = writeln!(out, "duration:    {:.3} s", s.duration_s());
+    if !span.apart.is_empty() {
+        let _ = writeln!(
+            out,
+            "note:        {} more than {} s apart from the other topics: written on another clock?",
+            span.apart.join(", "),
+            APART_NS / 1_000_000_000
+        );
+    }
     let _ = writeln!(out, "messages:    {}", s.message_count);
     let width = s
         .topics

@@ -205,9 +205,19 @@ pub struct PlayArgs {
     /// Playback speed as a multiple of the recorded rate.
     #[arg(long, default_value_t = 1.0)]
     pub rate: f64,
-    /// Start again at the end, until Ctrl-C.
+    /// Start again at the end, until Ctrl-C (or `--passes`). The bus sequence numbers go on
+    /// across passes; the recorded log times and sequence numbers repeat.
     #[arg(long = "loop")]
     pub looped: bool,
+    /// With `--loop`: stop after this many passes over the file [default: until Ctrl-C].
+    #[arg(long, value_name = "N", requires = "looped")]
+    pub passes: Option<u64>,
+    /// Before the first sample, wait until N receivers have subscribed to the played topics and
+    /// attached (the bus handshake), printing what it waits for [default: the receivers already
+    /// subscribed and every `flexrec record --from-play` waiting on the domain; 0 does not wait
+    /// for anyone new].
+    #[arg(long, value_name = "N")]
+    pub wait_for_subscribers: Option<usize>,
     /// Start at this LTC timecode (HH:MM:SS:FF) or this many seconds after the first message.
     #[arg(long, value_name = "TC")]
     pub start: Option<String>,
@@ -225,6 +235,12 @@ pub struct PlayArgs {
 /// Builds the play options of `args` (bounds need the file's first log time and frame rate).
 pub fn play_options(args: &PlayArgs) -> anyhow::Result<PlayOptions> {
     let mut options = PlayOptions::new().rate(args.rate).looped(args.looped);
+    if let Some(n) = args.passes {
+        options = options.passes(n);
+    }
+    if let Some(n) = args.wait_for_subscribers {
+        options = options.wait_for_subscribers(n);
+    }
     if !args.topics.is_empty() {
         options = options.topics(args.topics.clone());
     }

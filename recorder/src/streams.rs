@@ -27,6 +27,12 @@ pub struct Stream {
     pub max_bytes: usize,
 }
 
+/// The bus policy of a stream class: best effort for the droppable camera classes, reliable for
+/// the rest, with the class's queue depth.
+pub fn class_qos(class: StreamClass) -> QosClass {
+    QosClass::new(class.droppable(), class.bus_queue_depth())
+}
+
 /// Reserved bytes of a camera-info or other small message.
 const SMALL_BYTES: usize = 4096;
 /// Reserved bytes of a ground-truth mesh.
@@ -38,21 +44,11 @@ impl Stream {
         self.class.droppable()
     }
 
-    /// The bus topic of this stream.
+    /// The bus topic of this stream: policy and queue depth of its class
+    /// ([`StreamClass::bus_queue_depth`], the one table every publisher and receiver uses),
+    /// reserving its largest payload.
     pub fn bus_topic(&self) -> Result<TopicSpec, flexrec_bus::BusError> {
-        // Each publisher reserves about 2 * (depth + 2) + 2 slices of `max_bytes`: deep queues
-        // for the small never-drop streams, shallow ones for the large.
-        let qos = match self.class {
-            StreamClass::RawImage | StreamClass::Depth | StreamClass::Jpeg => {
-                QosClass::BestEffort { depth: 8 }
-            }
-            StreamClass::Robot | StreamClass::Timecode | StreamClass::Meta => {
-                QosClass::Reliable { depth: 512 }
-            }
-            StreamClass::CameraInfo => QosClass::Reliable { depth: 64 },
-            StreamClass::Mesh => QosClass::Reliable { depth: 16 },
-        };
-        Ok(TopicSpec::new(&self.topic, qos)?.initial_max_len(self.max_bytes))
+        Ok(TopicSpec::new(&self.topic, class_qos(self.class))?.initial_max_len(self.max_bytes))
     }
 
     /// [`Stream::bus_topic`] with every class reliable (the publisher waits while the queue is

@@ -2,8 +2,10 @@
 //! until data arrives, and writes one ROS 2-profile MCAP file with per-second drop accounting.
 
 use crate::Result;
-use crate::streams::{Stream, StreamClass};
-use flexrec_bus::{BusDomain, BusEvent, IoxTransport, Receiver, TopicStats, Transport};
+use crate::streams::{Stream, StreamClass, class_qos};
+use flexrec_bus::{
+    BusDomain, BusEvent, IoxTransport, QosClass, Receiver, TopicSpec, TopicStats, Transport,
+};
 use flexrec_schemas::flexrec_msgs::{StreamCounters, StreamStatus};
 use flexrec_schemas::mcap_chunked::{ChunkedOptions, ChunkedReport, ChunkedWriter};
 use flexrec_schemas::mcap_io::{Attachment, Compression, Qos, STREAM_STATUS_METADATA};
@@ -20,7 +22,7 @@ use std::time::{Duration, Instant};
 pub struct RecordOptions {
     out: PathBuf,
     domain: String,
-    streams: Vec<Stream>,
+    streams: Vec<RecordTopic>,
     metadata: Vec<(String, BTreeMap<String, String>)>,
     attachments: Vec<Attachment>,
     tf_static: Option<(i64, TFMessage)>,
@@ -33,16 +35,66 @@ pub struct RecordOptions {
     lossless_bus: bool,
 }
 
+/// One topic the writer records.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordTopic {
+    /// ROS topic.
+    pub topic: String,
+    /// ROS 2 type, `pkg/msg/Type`.
+    pub type_name: String,
+    /// Its class: bus policy and queue depth, whether it may drop, chunk compression.
+    pub class: StreamClass,
+    /// The QoS written into the file's channel (`offered_qos_profiles`).
+    pub qos: Qos,
+}
+
+impl From<&Stream> for RecordTopic {
+    fn from(s: &Stream) -> Self {
+        Self {
+            topic: s.topic.clone(),
+            type_name: s.type_name.clone(),
+            class: s.class,
+            qos: s.mcap_qos(),
+        }
+    }
+}
+
+impl RecordTopic {
+    /// The bus topic the writer subscribes to: the class's policy and queue depth, as every
+    /// publisher of the class uses them; `lossless` makes it reliable at the same depth.
+    pub fn bus_topic(
+        &self,
+        lossless: bool,
+    ) -> std::result::Result<TopicSpec, flexrec_bus::BusError> {
+        let qos = class_qos(self.class);
+        let qos = if lossless {
+            QosClass::Reliable { depth: qos.depth() }
+        } else {
+            qos
+        };
+        TopicSpec::new(&self.topic, qos)
+    }
+}
+
 /// Devices whose process failed, as `(device, how)`, filled by whoever supervises them.
 pub type DeviceFailures = std::sync::Arc<std::sync::Mutex<Vec<(String, String)>>>;
 
 impl RecordOptions {
     /// Record `streams` from bus domain `domain` into `out`.
     pub fn new(out: impl Into<PathBuf>, domain: impl Into<String>, streams: Vec<Stream>) -> Self {
+        Self::from_topics(out, domain, streams.iter().map(RecordTopic::from).collect())
+    }
+
+    /// Record `topics` (for example those a player announced) from bus domain `domain` into `out`.
+    pub fn from_topics(
+        out: impl Into<PathBuf>,
+        domain: impl Into<String>,
+        topics: Vec<RecordTopic>,
+    ) -> Self {
         Self {
             out: out.into(),
             domain: domain.into(),
-            streams,
+            streams: topics,
             metadata: Vec::new(),
             attachments: Vec::new(),
             tf_static: None,
@@ -62,7 +114,7 @@ impl RecordOptions {
         self.device_failures = Some(failures);
         self
     }
-    /// Subscribe to every stream as reliable ([`Stream::bus_topic_lossless`]) and never drop a
+    /// Subscribe to every stream as reliable ([`RecordTopic::bus_topic`]) and never drop a
     /// sample when the file thread is behind (wait for it instead); the publishers must use the
     /// lossless topics too. For measuring lossless ingest; a capture keeps camera streams best
     /// effort so a slow writer never stalls a device. Default: off.
@@ -360,7 +412,7 @@ fn on_event(
     mcap: &mut ChunkedWriter,
     ingest: &mut Ingest,
     stats: &mut RecordStats,
-    streams: &[Stream],
+    streams: &[RecordTopic],
 ) -> flexrec_schemas::Result<()> {
     match event {
         BusEvent::Sample {
@@ -376,9 +428,12 @@ fn on_event(
                 return Ok(());
             }
             let log_ns = header.log_time_ns().unwrap_or(header.device_time_ns);
+            // A replayed sample keeps the sequence number it had in its recording; the bus
+            // sequence (which the gap accounting uses) numbers the replay's own delivery.
+            let sequence = header.source_seq().unwrap_or(header.seq as u32);
             mcap.write_raw(
                 ingest.channels[topic],
-                header.seq as u32,
+                sequence,
                 log_ns.max(0) as u64,
                 header.device_time_ns.max(0) as u64,
                 payload,
@@ -434,13 +489,7 @@ pub fn record(
     let specs = opts
         .streams
         .iter()
-        .map(|s| {
-            if opts.lossless_bus {
-                s.bus_topic_lossless()
-            } else {
-                s.bus_topic()
-            }
-        })
+        .map(|s| s.bus_topic(opts.lossless_bus))
         .collect::<std::result::Result<Vec<_>, _>>()?;
     let mut receiver = transport.receiver(&specs)?;
     let policy = opts.writer;
@@ -454,7 +503,7 @@ pub fn record(
         channels.push(mcap.add_topic_by_name(
             &s.topic,
             &s.type_name,
-            s.mcap_qos(),
+            s.qos,
             policy.for_class(s.class),
         )?);
     }
@@ -478,7 +527,7 @@ pub fn record(
         droppable: opts
             .streams
             .iter()
-            .map(|s| s.droppable() && !opts.lossless_bus)
+            .map(|s| s.class.droppable() && !opts.lossless_bus)
             .collect(),
         writer_dropped: vec![0; n],
         joined: vec![false; n],
@@ -563,16 +612,23 @@ pub fn record(
         .first_sample
         .map(|f| f.elapsed().as_secs_f64())
         .unwrap_or(0.0);
-    let t = stats.last_log_time_ns.unwrap_or(0);
-    mcap.write(
-        status_topic,
-        t as u64,
-        t as u64,
-        &StreamStatus {
-            header: Header::new(t, "flexrec"),
-            streams: stats.streams.clone(),
-        },
-    )?;
+    // Stamped on the data's timebase (its newest log time, else the static transforms' time);
+    // with neither there is no timebase to stamp it on, and the counters go only into the
+    // `flexrec.stream_status` metadata below.
+    if let Some(t) = stats
+        .last_log_time_ns
+        .or(opts.tf_static.as_ref().map(|(t, _)| *t))
+    {
+        mcap.write(
+            status_topic,
+            t as u64,
+            t as u64,
+            &StreamStatus {
+                header: Header::new(t, "flexrec"),
+                streams: stats.streams.clone(),
+            },
+        )?;
+    }
     let mut final_status = BTreeMap::new();
     for s in &stats.streams {
         final_status.insert(

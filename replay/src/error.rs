@@ -46,7 +46,13 @@ pub enum ReplayError {
         /// What went wrong.
         reason: String,
     },
-    /// The bus refused a topic or a sample.
+    /// A player's announcement on the bus cannot be read.
+    #[error("play announcement on the bus: {reason}")]
+    Announcement {
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A bus operation on a topic failed.
     #[error("bus topic {topic}: {source}")]
     Bus {
         /// The topic.

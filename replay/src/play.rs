@@ -1,14 +1,28 @@
 //! Republishing a recording onto the iceoryx2 bus at the recorded timing, like `ros2 bag play`.
 //!
-//! Each topic becomes a bus topic whose specification follows the channel's recorded QoS
-//! (best effort: queue of 8, overwrite oldest; reliable and latched: queue of 512) and whose
-//! initial payload reservation is the largest payload of the topic in the file (found by a first
-//! pass, [`plan`]). A receiver that wants to subscribe builds the same specs with [`plan`].
-//! Samples carry the recorded publish time as device time and the recorded log time.
+//! Each topic becomes a bus topic with the policy and queue depth of its stream class (the
+//! catalogue's, or for other topics one inferred from the type and recorded QoS:
+//! [`flexrec_schemas::topics::class_of_channel`]), the same table devices and `flexrec record`
+//! use, so their services agree whichever process starts first. Its initial payload reservation
+//! is the topic's largest payload in the file (found by a first pass, [`plan`]). A receiver that
+//! wants to subscribe builds the same specs with [`plan`].
+//!
+//! Before it publishes, the player announces on its domain what it plays ([`Announcement`]: the
+//! source file, rate, window, topics, the file's metadata and attachments), and waits for its
+//! receivers with the bus's hello/acknowledge handshake, so a reliable topic loses nothing.
+//! Samples carry the recorded publish time as device time, the recorded log time and the
+//! recorded sequence number (as the source sequence; the bus sequence counts this player's
+//! samples, across passes).
 
 use crate::{ReplayError, Result};
-use flexrec_bus::{IoxTransport, Publisher, QosClass, SampleTimes, TopicSpec, Transport};
-use flexrec_schemas::mcap_io::{McapReader, Qos, RawMessage, ReadFilter, qos_of};
+use flexrec_bus::{
+    IoxPublisher, IoxTransport, Publisher, QosClass, SampleTimes, TopicSpec, Transport,
+};
+use flexrec_schemas::mcap_io::{
+    Attachment, FileEvent, McapReader, Qos, RawMessage, ReadFilter, STREAM_STATUS_METADATA, qos_of,
+};
+use flexrec_schemas::topics::{StreamClass, class_of_channel};
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -17,6 +31,12 @@ use std::time::{Duration, Instant};
 
 /// Default bus domain of `flexrec play`.
 pub const DEFAULT_DOMAIN: &str = "flexrec_play";
+
+/// The name of a player's announcement on its domain ([`flexrec_bus::IoxTransport::announce`]).
+pub const ANNOUNCEMENT: &str = "play";
+
+/// The metadata record a recording of a replay carries: the source file, rate and window.
+pub const REPLAY_METADATA: &str = "flexrec.replay";
 
 /// Options of [`play`].
 #[derive(Debug, Clone)]
@@ -28,6 +48,8 @@ pub struct PlayOptions {
     topics: Option<Vec<String>>,
     spin_ns: u64,
     realtime: bool,
+    passes: Option<u64>,
+    wait_for_subscribers: Option<usize>,
 }
 
 impl Default for PlayOptions {
@@ -40,6 +62,8 @@ impl Default for PlayOptions {
             topics: None,
             spin_ns: 300_000,
             realtime: true,
+            passes: None,
+            wait_for_subscribers: None,
         }
     }
 }
@@ -54,9 +78,24 @@ impl PlayOptions {
         self.rate = rate;
         self
     }
-    /// Start again from the beginning at the end, until stopped. Default: false.
+    /// Start again from the beginning at the end, until stopped (or [`PlayOptions::passes`]
+    /// passes). Default: false.
     pub fn looped(mut self, on: bool) -> Self {
         self.looped = on;
+        self
+    }
+    /// When looping, stop after `n` passes over the file. Default: none (until stopped).
+    pub fn passes(mut self, n: u64) -> Self {
+        self.passes = Some(n.max(1));
+        self
+    }
+    /// Before the first sample, wait until `n` receivers have subscribed (a receiving process
+    /// counts once it subscribes to one of the played topics) and have acknowledged the
+    /// handshake. Default: none, which waits for the receivers present when playback starts and
+    /// for every recorder listening for this player's announcement (`flexrec record
+    /// --from-play`).
+    pub fn wait_for_subscribers(mut self, n: usize) -> Self {
+        self.wait_for_subscribers = Some(n);
         self
     }
     /// Only messages with log time >= `ns` (session timebase). Default: from the first message.
@@ -112,34 +151,64 @@ pub struct PlannedTopic {
     pub spec: TopicSpec,
     /// ROS 2 type.
     pub type_name: String,
+    /// The stream class the bus policy comes from.
+    pub class: StreamClass,
+    /// The QoS the source file recorded.
+    pub qos: Qos,
     /// Messages to play.
     pub messages: u64,
+    /// The largest payload, bytes.
+    pub max_bytes: usize,
 }
 
-/// The bus topics a file plays on, and the log-time range it covers.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// The bus topics a file plays on, the log-time range it covers, and what else the file holds.
+#[derive(Debug, Clone, PartialEq)]
 pub struct PlayPlan {
     /// Topics by name.
     pub topics: BTreeMap<String, PlannedTopic>,
     /// First and last log time played, ns.
     pub log_time_range_ns: Option<(u64, u64)>,
+    /// The file's metadata records, in file order.
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
+    /// The file's attachments, in file order.
+    pub attachments: Vec<Attachment>,
 }
 
-/// The bus QoS for a recorded QoS.
-pub fn bus_qos(qos: Qos) -> QosClass {
-    match qos {
-        Qos::BestEffort => QosClass::BestEffort { depth: 8 },
-        Qos::Reliable | Qos::Latched => QosClass::Reliable { depth: 512 },
-    }
+/// The bus policy of a stream class: the table devices and `flexrec record` use.
+pub fn class_qos(class: StreamClass) -> QosClass {
+    QosClass::new(class.droppable(), class.bus_queue_depth())
 }
 
-/// Reads `path` once to find every topic's spec (recorded QoS, largest payload).
+/// The bus topic of a recorded channel: the policy and queue depth of its class.
+pub fn bus_qos(topic: &str, type_name: &str, qos: Qos) -> QosClass {
+    class_qos(class_of_channel(topic, type_name, qos))
+}
+
+/// Reads `path` once to find every topic's spec (stream class, largest payload), the played
+/// log-time range, the metadata and the attachments.
 pub fn plan(path: &Path, options: &PlayOptions) -> Result<PlayPlan> {
     let reader = McapReader::open(path)?;
+    let filter = options.filter();
     let mut sizes: BTreeMap<String, (Qos, String, usize, u64)> = BTreeMap::new();
     let mut range: Option<(u64, u64)> = None;
-    for m in reader.messages(options.filter())? {
-        let m = m?;
+    let mut metadata = Vec::new();
+    let mut attachments = Vec::new();
+    for event in reader.events()? {
+        let m = match event? {
+            FileEvent::Message(m) => m,
+            FileEvent::Metadata { name, values } => {
+                metadata.push((name, values));
+                continue;
+            }
+            FileEvent::Attachment(a) => {
+                attachments.push(a);
+                continue;
+            }
+            _ => continue,
+        };
+        if !filter.accepts(&m.channel.topic, m.log_time_ns) {
+            continue;
+        }
         let entry = sizes
             .entry(m.channel.topic.clone())
             .or_insert_with(|| (qos_of(&m.channel), m.channel.type_name().to_string(), 0, 0));
@@ -150,7 +219,8 @@ pub fn plan(path: &Path, options: &PlayOptions) -> Result<PlayPlan> {
     }
     let mut topics = BTreeMap::new();
     for (topic, (qos, type_name, max_len, messages)) in sizes {
-        let spec = TopicSpec::new(&topic, bus_qos(qos))
+        let class = class_of_channel(&topic, &type_name, qos);
+        let spec = TopicSpec::new(&topic, class_qos(class))
             .map_err(|source| ReplayError::Bus {
                 topic: topic.clone(),
                 source,
@@ -161,14 +231,253 @@ pub fn plan(path: &Path, options: &PlayOptions) -> Result<PlayPlan> {
             PlannedTopic {
                 spec,
                 type_name,
+                class,
+                qos,
                 messages,
+                max_bytes: max_len,
             },
         );
     }
     Ok(PlayPlan {
         topics,
         log_time_range_ns: range,
+        metadata,
+        attachments,
     })
+}
+
+/// One topic of an [`Announcement`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AnnouncedTopic {
+    /// ROS topic.
+    pub topic: String,
+    /// ROS 2 type, `pkg/msg/Type`.
+    pub type_name: String,
+    /// Its stream class (bus policy and queue depth).
+    pub class: StreamClass,
+    /// The QoS the source recorded: `reliable`, `best_effort` or `latched`.
+    pub qos: String,
+    /// Messages per pass.
+    pub messages: u64,
+    /// The largest payload, bytes.
+    pub max_bytes: usize,
+}
+
+/// An attachment of an [`Announcement`] (its bytes follow the announcement's JSON).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct AnnouncedAttachment {
+    /// File name.
+    pub name: String,
+    /// Media type.
+    pub media_type: String,
+    /// Session-timebase time it refers to, ns.
+    pub log_time_ns: u64,
+    /// When it was created, ns since the Unix epoch.
+    pub create_time_ns: u64,
+    /// Its length, bytes.
+    pub len: usize,
+}
+
+/// What a player announces on its domain before it publishes, so that a recorder can write a
+/// faithful copy: the source, the played window, every topic, the file's metadata and
+/// attachments. On the bus: a little-endian `u32` length, the JSON, then the attachments'
+/// bytes back to back.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Announcement {
+    /// The wire format version ([`Announcement::FORMAT`]).
+    pub format: u32,
+    /// The played file, as given to the player.
+    pub source: String,
+    /// Playback speed as a multiple of the recorded rate.
+    pub rate: f64,
+    /// Passes over the file: 1 without looping, none when looping until stopped.
+    pub passes: Option<u64>,
+    /// The window's start (log time, ns), if one was given.
+    pub start_ns: Option<u64>,
+    /// The window's end (log time, ns, exclusive), if one was given.
+    pub end_ns: Option<u64>,
+    /// Only these topics, if a list was given.
+    pub topic_filter: Option<Vec<String>>,
+    /// First and last log time played, ns.
+    pub log_time_range_ns: Option<(u64, u64)>,
+    /// The topics played.
+    pub topics: Vec<AnnouncedTopic>,
+    /// The source's metadata records.
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
+    /// The source's attachments.
+    pub attachments: Vec<AnnouncedAttachment>,
+}
+
+fn qos_name(qos: Qos) -> &'static str {
+    match qos {
+        Qos::Reliable => "reliable",
+        Qos::BestEffort => "best_effort",
+        Qos::Latched => "latched",
+    }
+}
+
+/// The QoS named by an [`AnnouncedTopic`].
+pub fn parse_qos(name: &str) -> Option<Qos> {
+    match name {
+        "reliable" => Some(Qos::Reliable),
+        "best_effort" => Some(Qos::BestEffort),
+        "latched" => Some(Qos::Latched),
+        _ => None,
+    }
+}
+
+impl Announcement {
+    /// The current wire format.
+    pub const FORMAT: u32 = 1;
+
+    /// The announcement of playing `plan` of `path` with `options`.
+    pub fn new(path: &Path, plan: &PlayPlan, options: &PlayOptions) -> Self {
+        Self {
+            format: Self::FORMAT,
+            source: path.display().to_string(),
+            rate: options.rate,
+            passes: if options.looped {
+                options.passes
+            } else {
+                Some(1)
+            },
+            start_ns: options.start_ns,
+            end_ns: options.end_ns,
+            topic_filter: options.topics.clone(),
+            log_time_range_ns: plan.log_time_range_ns,
+            topics: plan
+                .topics
+                .iter()
+                .map(|(topic, p)| AnnouncedTopic {
+                    topic: topic.clone(),
+                    type_name: p.type_name.clone(),
+                    class: p.class,
+                    qos: qos_name(p.qos).to_string(),
+                    messages: p.messages,
+                    max_bytes: p.max_bytes,
+                })
+                .collect(),
+            metadata: plan.metadata.clone(),
+            attachments: plan
+                .attachments
+                .iter()
+                .map(|a| AnnouncedAttachment {
+                    name: a.name.clone(),
+                    media_type: a.media_type.clone(),
+                    log_time_ns: a.log_time_ns,
+                    create_time_ns: a.create_time_ns,
+                    len: a.data.len(),
+                })
+                .collect(),
+        }
+    }
+
+    /// The bytes on the bus: the JSON's length, the JSON, the attachments' bytes.
+    pub fn to_bytes(&self, attachments: &[Attachment]) -> Vec<u8> {
+        let json = serde_json::to_vec(self).unwrap_or_default();
+        let mut out = Vec::with_capacity(
+            4 + json.len() + attachments.iter().map(|a| a.data.len()).sum::<usize>(),
+        );
+        out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        out.extend_from_slice(&json);
+        for a in attachments {
+            out.extend_from_slice(&a.data);
+        }
+        out
+    }
+
+    /// Decodes [`Announcement::to_bytes`]: the announcement and the attachments with their bytes.
+    pub fn from_bytes(bytes: &[u8]) -> Result<(Self, Vec<Attachment>)> {
+        let bad = |reason: String| ReplayError::Announcement { reason };
+        let len = bytes
+            .get(..4)
+            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+            .ok_or_else(|| {
+                bad(format!(
+                    "{} bytes, shorter than its length field",
+                    bytes.len()
+                ))
+            })?;
+        let json = bytes.get(4..4 + len).ok_or_else(|| {
+            bad(format!(
+                "says {len} bytes of JSON, carries {}",
+                bytes.len() - 4
+            ))
+        })?;
+        let announcement: Announcement = serde_json::from_slice(json)
+            .map_err(|e| bad(format!("not a play announcement: {e}")))?;
+        if announcement.format != Self::FORMAT {
+            return Err(bad(format!(
+                "format {} (this flexrec reads format {}): play and record must be the same flexrec build",
+                announcement.format,
+                Self::FORMAT
+            )));
+        }
+        let mut rest = &bytes[4 + len..];
+        let mut attachments = Vec::with_capacity(announcement.attachments.len());
+        for a in &announcement.attachments {
+            if rest.len() < a.len {
+                return Err(bad(format!(
+                    "attachment {} says {} bytes, {} left",
+                    a.name,
+                    a.len,
+                    rest.len()
+                )));
+            }
+            let (data, tail) = rest.split_at(a.len);
+            rest = tail;
+            attachments.push(Attachment {
+                name: a.name.clone(),
+                media_type: a.media_type.clone(),
+                log_time_ns: a.log_time_ns,
+                create_time_ns: a.create_time_ns,
+                data: data.to_vec(),
+            });
+        }
+        Ok((announcement, attachments))
+    }
+
+    /// The source's metadata a copy carries: every record but the source's own delivery counters
+    /// (`flexrec.stream_status`, which the recorder writes anew) and replay record.
+    pub fn copied_metadata(&self) -> impl Iterator<Item = &(String, BTreeMap<String, String>)> {
+        self.metadata
+            .iter()
+            .filter(|(name, _)| name != STREAM_STATUS_METADATA && name != REPLAY_METADATA)
+    }
+
+    /// The `flexrec.replay` record of a recording of this playback.
+    pub fn replay_metadata(&self) -> BTreeMap<String, String> {
+        let mut m = BTreeMap::new();
+        let opt = |v: Option<u64>| v.map_or_else(|| "none".to_string(), |v| v.to_string());
+        m.insert("source".into(), self.source.clone());
+        m.insert("rate".into(), self.rate.to_string());
+        m.insert(
+            "passes".into(),
+            self.passes
+                .map_or_else(|| "until stopped".to_string(), |p| p.to_string()),
+        );
+        m.insert("window_start_ns".into(), opt(self.start_ns));
+        m.insert("window_end_ns".into(), opt(self.end_ns));
+        if let Some((first, last)) = self.log_time_range_ns {
+            m.insert("first_log_time_ns".into(), first.to_string());
+            m.insert("last_log_time_ns".into(), last.to_string());
+        }
+        m.insert(
+            "topics".into(),
+            self.topic_filter
+                .as_ref()
+                .map_or_else(|| "all".to_string(), |t| t.join(",")),
+        );
+        m.insert(
+            "messages_per_pass".into(),
+            self.topics
+                .iter()
+                .map(|t| t.messages)
+                .sum::<u64>()
+                .to_string(),
+        );
+        m
+    }
 }
 
 /// What [`play`] did.
@@ -233,6 +542,16 @@ pub fn play(
             })?;
         publishers.insert(topic.clone(), publisher);
     }
+    // Announced once every publisher exists: a recorder that subscribes on the announcement
+    // finds them all, and the handshake below attaches it to them at once.
+    let announcement = Announcement::new(path, &plan, options);
+    let announcer = transport
+        .announce(ANNOUNCEMENT, &announcement.to_bytes(&plan.attachments))
+        .map_err(|source| ReplayError::Bus {
+            topic: domain.to_string(),
+            source,
+        })?;
+    wait_for_receivers(&publishers, &announcer, options, stop, domain)?;
     let mut summary = PlaySummary::default();
     let _realtime = options
         .realtime
@@ -318,8 +637,9 @@ pub fn play(
             let Some(publisher) = publishers.get_mut(&m.channel.topic) else {
                 continue;
             };
-            let times =
-                SampleTimes::device(m.publish_time_ns as i64).with_log_time(m.log_time_ns as i64);
+            let times = SampleTimes::device(m.publish_time_ns as i64)
+                .with_log_time(m.log_time_ns as i64)
+                .with_source_seq(m.sequence);
             let sent_at = Instant::now();
             publisher
                 .publish_bytes(&m.data, times)
@@ -345,11 +665,78 @@ pub fn play(
         if summary.stopped.is_some() {
             return Ok(finish(summary));
         }
-        if !options.looped || stop.load(Ordering::Relaxed) {
+        if !options.looped
+            || stop.load(Ordering::Relaxed)
+            || options.passes.is_some_and(|p| summary.passes >= p)
+        {
             break;
         }
+        // A recorder that started listening during the pass gets the announcement now.
+        announcer.refresh().map_err(|source| ReplayError::Bus {
+            topic: domain.to_string(),
+            source,
+        })?;
     }
     Ok(finish(summary))
+}
+
+/// Waits until the receivers playback is for have subscribed and attached (see
+/// [`PlayOptions::wait_for_subscribers`]), saying what it waits for every two seconds.
+fn wait_for_receivers(
+    publishers: &BTreeMap<String, IoxPublisher>,
+    announcer: &flexrec_bus::IoxAnnouncer,
+    options: &PlayOptions,
+    stop: &AtomicBool,
+    domain: &str,
+) -> Result<()> {
+    let bus_err = |source| ReplayError::Bus {
+        topic: domain.to_string(),
+        source,
+    };
+    let list: Vec<&IoxPublisher> = publishers.values().collect();
+    announcer.refresh().map_err(bus_err)?;
+    let wanted = match options.wait_for_subscribers {
+        Some(n) => n,
+        None => flexrec_bus::receiver_nodes(&list).max(announcer.listeners()),
+    };
+    if wanted == 0 || list.is_empty() {
+        return Ok(());
+    }
+    let started = Instant::now();
+    let mut said: Option<Instant> = None;
+    let mut failed_rounds = 0;
+    while !stop.load(Ordering::Relaxed) {
+        announcer.refresh().map_err(bus_err)?;
+        let connected = flexrec_bus::receiver_nodes(&list);
+        if connected >= wanted {
+            let acks = flexrec_bus::handshake(&list, connected, Duration::from_secs(1))
+                .map_err(bus_err)?;
+            if acks >= connected as u64 {
+                tracing::info!(
+                    "{connected} receiver(s) on bus domain {domain} attached after {:.1} s; playing",
+                    started.elapsed().as_secs_f64()
+                );
+                return Ok(());
+            }
+            failed_rounds += 1;
+            if failed_rounds >= 3 {
+                tracing::warn!(
+                    "{connected} receiver(s) on bus domain {domain} subscribed but only {acks}                      acknowledged the handshake (a receiver that is not a flexrec bus receiver?);                      playing anyway: the others may miss the first samples"
+                );
+                return Ok(());
+            }
+            continue;
+        }
+        if said.is_none_or(|t| t.elapsed() >= Duration::from_secs(2)) {
+            said = Some(Instant::now());
+            tracing::info!(
+                "waiting for {wanted} subscriber(s) on bus domain {domain}: {connected} connected \
+                 (e.g. `flexrec record --from-play --domain {domain} -o OUT.mcap`)"
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(())
 }
 
 /// Puts file-order messages into log-time order. Each topic is in log-time order by itself, but

@@ -62,6 +62,20 @@ impl StreamClass {
         )
     }
 
+    /// The receiver queue depth of the stream's bus topic, in samples: deep for the small
+    /// never-drop streams, shallow for the large. Devices, `flexrec record` and `flexrec play`
+    /// all size their bus topics from this (with [`StreamClass::droppable`] as the overflow
+    /// policy), so their services agree whichever process creates them. Each publisher reserves
+    /// about `2 * (depth + 2) + 2` samples of the stream's largest payload.
+    pub fn bus_queue_depth(self) -> usize {
+        match self {
+            StreamClass::RawImage | StreamClass::Depth | StreamClass::Jpeg => 8,
+            StreamClass::Robot | StreamClass::Timecode | StreamClass::Meta => 512,
+            StreamClass::CameraInfo => 64,
+            StreamClass::Mesh => 16,
+        }
+    }
+
     /// The QoS the stream is recorded with.
     pub fn qos(self) -> Qos {
         if self.droppable() {
@@ -316,6 +330,41 @@ pub fn device_topics(device: DeviceKind, cameras: &[CameraId], robot: bool) -> V
     v
 }
 
+/// The class of a recorded channel: the catalogue's for a catalogue topic, otherwise from its
+/// message type and recorded QoS (best-effort images are camera classes, meshes are `Mesh`,
+/// anything else reliable is `Meta`, anything else best effort `RawImage`).
+pub fn class_of_channel(topic: &str, type_name: &str, qos: Qos) -> StreamClass {
+    let fixed = [
+        robot::EE_POSE.info(),
+        robot::WRENCH.info(),
+        robot::CONTACT.info(),
+        robot::TF.info(),
+        LTC_TIMECODE.info(),
+        MVS_MESH.info(),
+        TF_STATIC.info(),
+        STREAM_STATUS.info(),
+        ALIGNMENT_RESIDUALS.info(),
+    ];
+    if let Some(info) = fixed.iter().find(|i| i.name == topic) {
+        return info.class;
+    }
+    if let Some((_, camera)) = camera_of_topic(topic)
+        && let Some(info) = camera.all().into_iter().find(|i| i.name == topic)
+    {
+        return info.class;
+    }
+    let short = type_name.rsplit('/').next().unwrap_or(type_name);
+    match (short, qos) {
+        ("CameraInfo", _) => StreamClass::CameraInfo,
+        ("TriangleMesh", _) => StreamClass::Mesh,
+        ("Timecode", _) => StreamClass::Timecode,
+        ("CompressedImage", Qos::BestEffort) => StreamClass::Jpeg,
+        ("Image", Qos::BestEffort) if topic.contains("depth") => StreamClass::Depth,
+        (_, Qos::BestEffort) => StreamClass::RawImage,
+        _ => StreamClass::Meta,
+    }
+}
+
 /// A plugin's mesh output `/plugins/<plugin>/<name>`.
 pub fn plugin_mesh(plugin: &str, name: &str) -> TopicDef<TriangleMesh> {
     TopicDef::named(format!("/plugins/{plugin}/{name}"), StreamClass::Mesh)
@@ -328,6 +377,48 @@ pub fn plugin_scalars(plugin: &str) -> TopicDef<Scalars> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn channels_are_classed_by_the_catalogue_then_by_type_and_qos() {
+        use super::*;
+        let kinect = camera(CameraId::Kinect0);
+        assert_eq!(
+            class_of_channel(
+                kinect.color.name(),
+                "sensor_msgs/msg/CompressedImage",
+                Qos::BestEffort
+            ),
+            StreamClass::Jpeg
+        );
+        assert_eq!(
+            class_of_channel("/tf_static", "tf2_msgs/msg/TFMessage", Qos::Latched),
+            StreamClass::Meta
+        );
+        assert_eq!(
+            class_of_channel("/mvs/mesh", "flexrec_msgs/msg/TriangleMesh", Qos::Reliable),
+            StreamClass::Mesh
+        );
+        assert_eq!(
+            class_of_channel(
+                "/plugins/recon/mesh",
+                "flexrec_msgs/msg/TriangleMesh",
+                Qos::Reliable
+            ),
+            StreamClass::Mesh
+        );
+        assert_eq!(
+            class_of_channel("/lab/depth", "sensor_msgs/msg/Image", Qos::BestEffort),
+            StreamClass::Depth
+        );
+        assert_eq!(
+            class_of_channel(
+                "/plugins/x/scalars",
+                "flexrec_msgs/msg/Scalars",
+                Qos::Reliable
+            ),
+            StreamClass::Meta
+        );
+    }
+
     use super::*;
 
     #[test]
