@@ -10,6 +10,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
+#[path = "replay/round_trip.rs"]
+mod round_trip;
+
 /// Runs `cmd` in the harness (every command and its output are in the failure report).
 fn run_in(cmd: &mut Command, h: &Harness, _expect_failure: bool) -> Output {
     h.output(cmd)
