@@ -57,24 +57,8 @@ pub enum BusError {
     },
     /// A topic's service exists with a setting other than this process asks for: another
     /// process on the domain created it from other stream specifications.
-    #[error(
-        "topic {topic} on bus domain {domain:?} exists with {setting} {existing}, this process needs {requested}: \
-         the process that created it uses other stream specifications (another flexrec version, or a \
-         receiver with its own settings); stop it, or use a domain of its own (--domain), and start both \
-         from the same flexrec build"
-    )]
-    ServiceMismatch {
-        /// The topic.
-        topic: String,
-        /// The domain.
-        domain: String,
-        /// Which setting differs.
-        setting: &'static str,
-        /// Its value in the existing service.
-        existing: String,
-        /// The value this process requested.
-        requested: String,
-    },
+    #[error("{0}")]
+    ServiceMismatch(Box<ServiceMismatch>),
     /// A publisher, subscriber, notifier or listener port could not be created.
     #[error("cannot create {port} port for topic {topic}: {reason}")]
     CreatePort {
@@ -166,4 +150,25 @@ pub enum BusError {
         /// What went wrong.
         reason: String,
     },
+}
+
+/// The details of [`BusError::ServiceMismatch`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "topic {topic} on bus domain {domain:?} exists with {setting} {existing}, this process needs {requested}: \
+     the process that created it uses other stream specifications (another flexrec version, or a \
+     receiver with its own settings); stop it, or use a domain of its own (--domain), and start both \
+     from the same flexrec build"
+)]
+pub struct ServiceMismatch {
+    /// The topic.
+    pub topic: String,
+    /// The domain.
+    pub domain: String,
+    /// Which setting differs.
+    pub setting: &'static str,
+    /// Its value in the existing service.
+    pub existing: String,
+    /// The value this process requested.
+    pub requested: String,
 }

@@ -33,7 +33,7 @@ use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use iceoryx2::service::port_factory::{event as event_factory, publish_subscribe};
 use iceoryx2::waitset::WaitSetRunResult;
 
-use crate::error::BusError;
+use crate::error::{BusError, ServiceMismatch};
 use crate::header::{SampleHeader, SampleTimes};
 use crate::stats::{PublisherStats, SeqTracker, TopicStats};
 use crate::topic::{BusDomain, TopicSpec};
@@ -200,13 +200,13 @@ impl IoxTransport {
             } else {
                 return None;
             };
-        Some(BusError::ServiceMismatch {
+        Some(BusError::ServiceMismatch(Box::new(ServiceMismatch {
             topic: spec.name().to_owned(),
             domain: self.domain.name().to_owned(),
             setting,
             existing,
             requested,
-        })
+        })))
     }
 
     /// The domain's wake-up service (`ATTACHED_SERVICE` has the roles swapped: one notifier per receiver,

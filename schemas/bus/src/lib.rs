@@ -44,7 +44,7 @@ mod writer;
 use std::ops::ControlFlow;
 use std::time::Duration;
 
-pub use error::BusError;
+pub use error::{BusError, ServiceMismatch};
 pub use header::{
     BUS_FLAGS_MASK, FLAG_LOG_TIME_VALID, FLAG_SOURCE_SEQ_VALID, SampleHeader, SampleTimes,
 };

@@ -570,7 +570,7 @@ fn mismatched_qos_on_one_topic_is_a_typed_error() -> anyhow::Result<()> {
             QosClass::BestEffort { depth: 16 },
         )?)
         .unwrap_err();
-    assert!(matches!(err, BusError::ServiceMismatch { .. }), "{err:?}");
+    assert!(matches!(err, BusError::ServiceMismatch(_)), "{err:?}");
     let msg = err.to_string();
     assert!(
         msg.contains("/ati/wrench")
