@@ -12,11 +12,12 @@
 //! dies the node turns dead, the receiver notices on its next liveness check, reports which device died,
 //! and removes the dead node's stale resources.
 
+use std::collections::BTreeMap;
 use std::mem::MaybeUninit;
 use std::ops::ControlFlow;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime};
 
 use iceoryx2::identifiers::{UniqueNodeId, UniquePublisherId};
 use iceoryx2::node::{NodeState, NodeView};
@@ -902,7 +903,7 @@ impl Receiver for IoxReceiver {
     }
 }
 
-/// What [`remove_domain_files`] found and removed.
+/// What [`remove_domain_files`] and [`remove_stale_domains`] found and removed.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct DomainCleanup {
     /// Nodes of the domain still alive (nothing is removed then).
@@ -911,6 +912,123 @@ pub struct DomainCleanup {
     pub dead_nodes: usize,
     /// Files of the domain removed afterwards (shared memory, events, node records).
     pub files_removed: usize,
+    /// Bytes those files held (their size before removal; shared memory is freed with them).
+    pub bytes_freed: u64,
+}
+
+impl DomainCleanup {
+    fn add(&mut self, other: DomainCleanup) {
+        self.alive_nodes += other.alive_nodes;
+        self.dead_nodes += other.dead_nodes;
+        self.files_removed += other.files_removed;
+        self.bytes_freed += other.bytes_freed;
+    }
+}
+
+/// The directories iceoryx2 keeps a domain's files in: `/dev/shm` (shared memory), its root
+/// directory, and the root's `services/` and `nodes/` trees (one directory per node).
+fn domain_dirs(config: &Config) -> Vec<std::path::PathBuf> {
+    let root = std::path::PathBuf::from(config.global.root_path().to_string());
+    let mut dirs = vec![
+        std::path::PathBuf::from("/dev/shm"),
+        root.clone(),
+        root.join("services"),
+        root.join("nodes"),
+    ];
+    if let Ok(entries) = std::fs::read_dir(root.join("nodes")) {
+        dirs.extend(
+            entries
+                .flatten()
+                .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
+                .map(|e| e.path()),
+        );
+    }
+    dirs
+}
+
+/// Lists the domain's nodes: (alive or inaccessible, dead views).
+fn domain_nodes(
+    domain: &BusDomain,
+    config: &Config,
+) -> Result<(usize, Vec<iceoryx2::node::DeadNodeView<Svc>>), BusError> {
+    let mut alive = 0;
+    let mut dead = Vec::new();
+    Node::<Svc>::list(config, |state| {
+        match state {
+            NodeState::Alive(_) => alive += 1,
+            // Another user's node, or one being set up or cleaned up: not ours to judge.
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => alive += 1,
+            NodeState::Dead(view) => dead.push(view),
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| BusError::Liveness {
+        domain: domain.name().to_owned(),
+        reason: format!("{e:?}"),
+    })?;
+    Ok((alive, dead))
+}
+
+/// Whether `name` belongs to the domain of `prefix`: it starts with it, and with no longer prefix
+/// of `others` (a domain `a_b` shares the prefix of domain `a`).
+fn owned_by(name: &str, prefix: &str, others: &[String]) -> bool {
+    name.starts_with(prefix)
+        && !others
+            .iter()
+            .any(|o| o.len() > prefix.len() && name.starts_with(o.as_str()))
+}
+
+/// The domain's files: how many, and their bytes.
+fn count_prefixed(config: &Config, prefix: &str, others: &[String]) -> (usize, u64) {
+    let (mut files, mut bytes) = (0, 0);
+    for dir in domain_dirs(config) {
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        for entry in entries.flatten() {
+            if owned_by(&entry.file_name().to_string_lossy(), prefix, others)
+                && entry.file_type().is_ok_and(|t| t.is_file())
+            {
+                files += 1;
+                bytes += entry.metadata().map(|m| m.len()).unwrap_or(0);
+            }
+        }
+    }
+    (files, bytes)
+}
+
+/// Removes every file of the domain of `prefix` (see [`owned_by`]) in its directories, then
+/// node directories left empty.
+fn remove_prefixed(config: &Config, prefix: &str, others: &[String]) -> (usize, u64) {
+    let (mut files, mut bytes) = (0, 0);
+    let nodes_dir = std::path::PathBuf::from(config.global.root_path().to_string()).join("nodes");
+    for dir in domain_dirs(config) {
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        let mut emptied = true;
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            let ours = owned_by(&name, prefix, others);
+            let is_file = entry.file_type().is_ok_and(|t| t.is_file());
+            if !(ours && is_file) {
+                emptied = false;
+                continue;
+            }
+            let len = entry.metadata().map(|m| m.len()).unwrap_or(0);
+            if std::fs::remove_file(entry.path()).is_ok() {
+                files += 1;
+                bytes += len;
+            } else {
+                emptied = false;
+            }
+        }
+        // A node's directory holds that node's files only: once they are gone it goes too.
+        if emptied && dir.parent() == Some(nodes_dir.as_path()) {
+            let _ = std::fs::remove_dir(&dir);
+        }
+    }
+    (files, bytes)
 }
 
 /// Removes what a finished domain left behind: the stale resources of its dead nodes, then every
@@ -919,43 +1037,116 @@ pub struct DomainCleanup {
 /// up, one per session). Does nothing while a node of the domain is alive. Domain names that
 /// extend this one with `_...` share its prefix: use it for domains unique to one run.
 pub fn remove_domain_files(domain: &BusDomain) -> Result<DomainCleanup, BusError> {
+    remove_domain_files_except(domain, &[])
+}
+
+fn remove_domain_files_except(
+    domain: &BusDomain,
+    others: &[String],
+) -> Result<DomainCleanup, BusError> {
     let config = domain_config(domain)?;
     let mut report = DomainCleanup::default();
-    let mut dead = Vec::new();
-    Node::<Svc>::list(&config, |state| {
-        match state {
-            NodeState::Alive(_) => report.alive_nodes += 1,
-            NodeState::Dead(view) => dead.push(view),
-            NodeState::Inaccessible(_) | NodeState::Undefined(_) => {}
-        }
-        CallbackProgression::Continue
-    })
-    .map_err(|e| BusError::Liveness {
-        domain: domain.name().to_owned(),
-        reason: format!("{e:?}"),
-    })?;
+    let (alive, dead) = domain_nodes(domain, &config)?;
+    report.alive_nodes = alive;
     if report.alive_nodes > 0 {
         return Ok(report);
     }
+    let prefix = domain.file_prefix();
+    let (files_before, bytes_before) = count_prefixed(&config, &prefix, others);
     for view in dead {
         if view.try_remove_stale_resources().is_ok() {
             report.dead_nodes += 1;
         }
     }
-    let prefix = domain.file_prefix();
-    let root = std::path::PathBuf::from(config.global.root_path().to_string());
-    for dir in [std::path::PathBuf::from("/dev/shm"), root] {
+    remove_prefixed(&config, &prefix, others);
+    // Counted before and after: iceoryx2's dead-node cleanup removes most of them itself.
+    let (files_after, bytes_after) = count_prefixed(&config, &prefix, others);
+    report.files_removed = files_before.saturating_sub(files_after);
+    report.bytes_freed = bytes_before.saturating_sub(bytes_after);
+    tracing::debug!(domain = %domain.name(), ?report, "bus domain cleaned up");
+    Ok(report)
+}
+
+/// The domain prefix (`flexrec_<domain>_`) a file of iceoryx2 is named with, if it is one of
+/// flexrec's: iceoryx2 appends to the prefix a 40-digit hex service hash, a decimal id of 20 or
+/// more digits (node, port and event ids) or `node.details`.
+fn prefix_of(file_name: &str) -> Option<&str> {
+    let rest = file_name.strip_prefix("flexrec_")?;
+    let base = "flexrec_".len();
+    for (i, _) in rest.match_indices('_') {
+        let tail = &rest[i + 1..];
+        let hex = tail.len() >= 40
+            && tail.as_bytes()[..40].iter().all(u8::is_ascii_hexdigit)
+            && tail
+                .as_bytes()
+                .get(40)
+                .is_none_or(|b| *b == b'_' || *b == b'.');
+        let digits = tail.bytes().take_while(u8::is_ascii_digit).count();
+        let id = digits >= 20
+            && tail
+                .as_bytes()
+                .get(digits)
+                .is_none_or(|b| *b == b'_' || *b == b'.');
+        if hex || id || tail == "node.details" {
+            return Some(&file_name[..base + i + 1]);
+        }
+    }
+    None
+}
+
+/// Domains with no file younger than this and no node at all are left alone (their first
+/// process may be starting).
+const FRESH_DOMAIN: Duration = Duration::from_secs(2);
+
+/// Removes the files of every flexrec bus domain on this host whose processes are all dead
+/// (iceoryx2's dead-node cleanup, then the domain's remaining files, as
+/// [`remove_domain_files`]), for example what a killed session left in `/dev/shm`. A domain
+/// with a live (or inaccessible) node is left alone, and so is a domain without any node whose
+/// files are younger than two seconds (its first process may be starting). Returns the sum over
+/// the domains cleaned, with `alive_nodes` the live nodes of the domains left alone.
+pub fn remove_stale_domains() -> Result<DomainCleanup, BusError> {
+    let config = Config::default();
+    let mut prefixes: BTreeMap<String, SystemTime> = BTreeMap::new();
+    for dir in domain_dirs(&config) {
         let Ok(entries) = std::fs::read_dir(&dir) else {
             continue;
         };
         for entry in entries.flatten() {
-            if entry.file_name().to_string_lossy().starts_with(&prefix)
-                && std::fs::remove_file(entry.path()).is_ok()
-            {
-                report.files_removed += 1;
-            }
+            let name = entry.file_name();
+            let Some(prefix) = prefix_of(&name.to_string_lossy()).map(str::to_owned) else {
+                continue;
+            };
+            let modified = entry
+                .metadata()
+                .and_then(|m| m.modified())
+                .unwrap_or(SystemTime::UNIX_EPOCH);
+            let newest = prefixes.entry(prefix).or_insert(modified);
+            *newest = (*newest).max(modified);
         }
     }
-    tracing::debug!(domain = %domain.name(), ?report, "bus domain cleaned up");
-    Ok(report)
+    let all: Vec<String> = prefixes.keys().cloned().collect();
+    let mut total = DomainCleanup::default();
+    let mut domains = 0;
+    for (prefix, newest) in &prefixes {
+        let name = &prefix["flexrec_".len()..prefix.len() - 1];
+        let Ok(domain) = BusDomain::new(name) else {
+            continue;
+        };
+        let config = domain_config(&domain)?;
+        let (alive, dead) = domain_nodes(&domain, &config)?;
+        let fresh = newest.elapsed().unwrap_or_default() < FRESH_DOMAIN;
+        if alive > 0 || (dead.is_empty() && fresh) {
+            total.alive_nodes += alive;
+            continue;
+        }
+        drop(dead);
+        let report = remove_domain_files_except(&domain, &all)?;
+        if report.files_removed > 0 || report.dead_nodes > 0 {
+            domains += 1;
+            tracing::debug!(domain = name, ?report, "stale bus domain removed");
+        }
+        total.add(report);
+    }
+    tracing::debug!(domains, ?total, "stale bus domains cleaned up");
+    Ok(total)
 }

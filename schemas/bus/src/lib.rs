@@ -48,6 +48,7 @@ pub use error::BusError;
 pub use header::{BUS_FLAGS_MASK, FLAG_LOG_TIME_VALID, SampleHeader, SampleTimes};
 pub use iox::{
     DomainCleanup, IoxPublisher, IoxReceiver, IoxTransport, MAX_PAYLOAD_LEN, remove_domain_files,
+    remove_stale_domains,
 };
 pub use stats::{PublisherStats, TopicStats};
 pub use topic::{BusDomain, MAX_DOMAIN_LEN, MAX_TOPIC_LEN, QosClass, TopicSpec};
