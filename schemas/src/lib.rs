@@ -5,11 +5,13 @@
 //! - [`registry`]: the `ros2msg` schema text ROS 2 tools expect.
 //! - [`mcap_io`]: the typed MCAP writer and reader, session metadata and attachments.
 //! - [`mcap_chunked`]: the capture writer (chunk compression per channel, off the ingest thread).
+//! - [`doctor`]: the structural check of a file (`flexrec doctor`).
 //! - [`summary`]: what `flexrec info` shows about a file.
 //! - [`lab`]: the lab's machines, cameras, frames and stick; [`topics`]: the typed topic catalogue.
 //! - [`sync_screen`]: the sync screen's layout (drawn by the simulator, read by the aligner).
 
 pub mod cdr;
+pub mod doctor;
 mod error;
 pub mod lab;
 pub mod mcap_chunked;

@@ -20,6 +20,43 @@ macro_rules! ros_message {
 }
 pub(crate) use ros_message;
 
+fn decodes<M: crate::RosMessage>(data: &[u8]) -> Option<crate::Result<()>> {
+    Some(crate::cdr::decode::<M>(data).map(|_| ()))
+}
+
+/// Decodes a CDR payload as the message type named `type_name` (`pkg/msg/Type`) and discards
+/// it: `None` when the type is not in flexrec's message set.
+pub fn check_cdr(type_name: &str, data: &[u8]) -> Option<crate::Result<()>> {
+    match type_name {
+        "builtin_interfaces/msg/Time" => decodes::<builtin_interfaces::Time>(data),
+        "flexrec_msgs/msg/Contact" => decodes::<flexrec_msgs::Contact>(data),
+        "flexrec_msgs/msg/Scalars" => decodes::<flexrec_msgs::Scalars>(data),
+        "flexrec_msgs/msg/StreamCounters" => decodes::<flexrec_msgs::StreamCounters>(data),
+        "flexrec_msgs/msg/StreamStatus" => decodes::<flexrec_msgs::StreamStatus>(data),
+        "flexrec_msgs/msg/Timecode" => decodes::<flexrec_msgs::Timecode>(data),
+        "flexrec_msgs/msg/TriangleMesh" => decodes::<flexrec_msgs::TriangleMesh>(data),
+        "geometry_msgs/msg/Point" => decodes::<geometry_msgs::Point>(data),
+        "geometry_msgs/msg/PointStamped" => decodes::<geometry_msgs::PointStamped>(data),
+        "geometry_msgs/msg/Pose" => decodes::<geometry_msgs::Pose>(data),
+        "geometry_msgs/msg/PoseStamped" => decodes::<geometry_msgs::PoseStamped>(data),
+        "geometry_msgs/msg/Quaternion" => decodes::<geometry_msgs::Quaternion>(data),
+        "geometry_msgs/msg/Transform" => decodes::<geometry_msgs::Transform>(data),
+        "geometry_msgs/msg/TransformStamped" => decodes::<geometry_msgs::TransformStamped>(data),
+        "geometry_msgs/msg/Vector3" => decodes::<geometry_msgs::Vector3>(data),
+        "geometry_msgs/msg/Wrench" => decodes::<geometry_msgs::Wrench>(data),
+        "geometry_msgs/msg/WrenchStamped" => decodes::<geometry_msgs::WrenchStamped>(data),
+        "sensor_msgs/msg/CameraInfo" => decodes::<sensor_msgs::CameraInfo>(data),
+        "sensor_msgs/msg/CompressedImage" => decodes::<sensor_msgs::CompressedImage>(data),
+        "sensor_msgs/msg/Image" => decodes::<sensor_msgs::Image>(data),
+        "sensor_msgs/msg/PointCloud2" => decodes::<sensor_msgs::PointCloud2>(data),
+        "sensor_msgs/msg/PointField" => decodes::<sensor_msgs::PointField>(data),
+        "sensor_msgs/msg/RegionOfInterest" => decodes::<sensor_msgs::RegionOfInterest>(data),
+        "std_msgs/msg/Header" => decodes::<std_msgs::Header>(data),
+        "tf2_msgs/msg/TFMessage" => decodes::<tf2_msgs::TFMessage>(data),
+        _ => None,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     //! Every message type survives a CDR round trip, byte for byte.
