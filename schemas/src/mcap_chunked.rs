@@ -205,7 +205,72 @@ pub struct ChunkedReport {
     pub file_bytes: u64,
     /// Chunks per compression.
     pub chunks_by_compression: BTreeMap<&'static str, u64>,
+    /// Set when the file system filled up: the file was cut back to its last complete record
+    /// and finalized there.
+    pub disk_full: Option<DiskFull>,
 }
+
+/// What a full file system cost a [`ChunkedWriter`]: the file ends at the last record that was
+/// completely on disk, finalized (summary, footer), and every message after it is counted here.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct DiskFull {
+    /// File size when the write failed, bytes.
+    pub failed_at_bytes: u64,
+    /// Bytes of the data section kept (the file is cut back to here before its summary).
+    pub kept_bytes: u64,
+    /// Messages kept in the file.
+    pub kept_messages: u64,
+    /// Log-time range of the kept messages, ns.
+    pub kept_log_times: Option<(u64, u64)>,
+    /// Messages not written, per channel id (closed chunks that no longer fit, and chunks cut
+    /// back to make room for the summary).
+    pub lost_messages: BTreeMap<u16, u64>,
+    /// The operating system's error.
+    pub reason: String,
+}
+
+impl DiskFull {
+    /// Messages not written, over every channel.
+    pub fn lost_total(&self) -> u64 {
+        self.lost_messages.values().sum()
+    }
+}
+
+/// Whether `e` says the file system (or the user's quota) is full.
+pub fn is_disk_full(e: &Error) -> bool {
+    match e {
+        Error::Io { source, .. } => io_is_full(source),
+        _ => false,
+    }
+}
+
+fn io_is_full(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded
+    )
+}
+
+/// The file thread's state at the end of a complete record: where to cut the file back to when
+/// the disk fills.
+#[derive(Clone)]
+struct Checkpoint {
+    position: u64,
+    crc: crc32fast::Hasher,
+    schemas: usize,
+    channels: usize,
+    chunk_indexes: usize,
+    attachment_indexes: usize,
+    metadata_indexes: usize,
+    message_count: u64,
+    attachment_count: u32,
+    metadata_count: u32,
+    bounds: Option<(u64, u64)>,
+    channel_counts: BTreeMap<u16, u64>,
+}
+
+/// Checkpoints kept (each about a chunk back): enough to make room for a summary.
+const CHECKPOINTS: usize = 64;
 
 fn compression_name(c: Compression) -> &'static str {
     match c {
@@ -235,9 +300,186 @@ struct FileLayer {
     compressed: Vec<u8>,
     report: ChunkedReport,
     recycle: SyncSender<Vec<u8>>,
+    checkpoints: std::collections::VecDeque<Checkpoint>,
+    full: std::sync::Arc<std::sync::Mutex<Option<DiskFull>>>,
 }
 
 impl FileLayer {
+    fn checkpoint(&mut self) {
+        if self.checkpoints.len() == CHECKPOINTS {
+            self.checkpoints.pop_front();
+        }
+        self.checkpoints.push_back(Checkpoint {
+            position: self.position,
+            crc: self.crc.clone(),
+            schemas: self.schemas.len(),
+            channels: self.channels.len(),
+            chunk_indexes: self.chunk_indexes.len(),
+            attachment_indexes: self.attachment_indexes.len(),
+            metadata_indexes: self.metadata_indexes.len(),
+            message_count: self.message_count,
+            attachment_count: self.attachment_count,
+            metadata_count: self.metadata_count,
+            bounds: self.bounds,
+            channel_counts: self.channel_counts.clone(),
+        });
+    }
+
+    fn is_full(&self) -> bool {
+        self.full.lock().map(|f| f.is_some()).unwrap_or(true)
+    }
+
+    fn note_lost(&self, counts: &BTreeMap<u16, u64>) {
+        if let Ok(mut f) = self.full.lock()
+            && let Some(f) = f.as_mut()
+        {
+            for (c, n) in counts {
+                *f.lost_messages.entry(*c).or_default() += n;
+            }
+            f.kept_messages = self.message_count;
+            f.kept_bytes = self.position;
+        }
+    }
+
+    /// The disk is full: drop what is buffered, cut the file back to the newest checkpoint (or,
+    /// with `older`, the one before it: to make room), and from now on discard chunks.
+    fn cut_back(&mut self, source: &std::io::Error, older: bool) -> Result<()> {
+        let failed_at = self.out.get_ref().metadata().map(|m| m.len()).unwrap_or(0);
+        let file = self.out.get_ref().try_clone().map_err(|e| self.io(e))?;
+        let old = std::mem::replace(&mut self.out, BufWriter::with_capacity(1 << 20, file));
+        // Unflushed bytes are dropped: the file is cut back below them anyway.
+        let _ = old.into_parts();
+        if older && self.checkpoints.len() > 1 {
+            self.checkpoints.pop_back();
+        }
+        let Some(cp) = self.checkpoints.back().cloned() else {
+            return Err(Error::Io {
+                path: self.path.clone(),
+                source: std::io::Error::new(source.kind(), source.to_string()),
+            });
+        };
+        let mut lost = self.channel_counts.clone();
+        for (c, n) in &cp.channel_counts {
+            if let Some(l) = lost.get_mut(c) {
+                *l -= (*n).min(*l);
+            }
+        }
+        lost.retain(|_, n| *n > 0);
+        {
+            use std::io::Seek;
+            let f = self.out.get_mut();
+            let cut = f
+                .set_len(cp.position)
+                .and_then(|()| f.seek(std::io::SeekFrom::Start(cp.position)).map(|_| ()));
+            cut.map_err(|e| self.io(e))?;
+        }
+        self.position = cp.position;
+        self.crc = cp.crc;
+        self.schemas.truncate(cp.schemas);
+        self.channels.truncate(cp.channels);
+        self.chunk_indexes.truncate(cp.chunk_indexes);
+        self.attachment_indexes.truncate(cp.attachment_indexes);
+        self.metadata_indexes.truncate(cp.metadata_indexes);
+        self.message_count = cp.message_count;
+        self.attachment_count = cp.attachment_count;
+        self.metadata_count = cp.metadata_count;
+        self.bounds = cp.bounds;
+        self.channel_counts = cp.channel_counts;
+        if let Ok(mut f) = self.full.lock() {
+            let f = f.get_or_insert_with(|| DiskFull {
+                failed_at_bytes: failed_at,
+                reason: source.to_string(),
+                ..DiskFull::default()
+            });
+            f.failed_at_bytes = f.failed_at_bytes.max(failed_at);
+        }
+        self.note_lost(&lost);
+        tracing::debug!(path = %self.path.display(), kept = self.position, "disk full: file cut back");
+        Ok(())
+    }
+
+    /// Handles a job; a full disk cuts the file back (see [`Self::cut_back`]) instead of failing.
+    fn handle_or_cut(&mut self, job: FileJob) -> Result<bool> {
+        if self.is_full() {
+            return self.handle_full(job);
+        }
+        let counts = match &job {
+            FileJob::Chunk(c) => Some(c.chunk.counts.clone()),
+            _ => None,
+        };
+        match self.handle(job) {
+            Ok(go_on) => {
+                self.checkpoint();
+                Ok(go_on)
+            }
+            Err(Error::Io { source, .. }) if io_is_full(&source) => {
+                self.cut_back(&source, false)?;
+                if let Some(counts) = counts {
+                    self.note_lost(&counts);
+                }
+                Ok(true)
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    /// After the disk filled: chunks are counted as lost; metadata, attachments and the summary
+    /// are still written where they fit (older chunks are cut to make room).
+    fn handle_full(&mut self, job: FileJob) -> Result<bool> {
+        match job {
+            FileJob::Chunk(closed) => {
+                self.note_lost(&closed.chunk.counts);
+                let mut records = closed.chunk.records;
+                records.clear();
+                let _ = self.recycle.try_send(records);
+                Ok(true)
+            }
+            FileJob::Flush => Ok(true),
+            FileJob::Finish => Ok(false),
+            job @ FileJob::Record(..) => {
+                match self.handle(job) {
+                    Ok(_) => self.checkpoint(),
+                    Err(Error::Io { source, .. }) if io_is_full(&source) => {
+                        self.cut_back(&source, false)?;
+                    }
+                    Err(e) => return Err(e),
+                }
+                Ok(true)
+            }
+        }
+    }
+
+    /// Writes the summary; on a full disk cuts back one checkpoint at a time until it fits.
+    fn finish_or_cut(mut self) -> Result<ChunkedReport> {
+        loop {
+            match self.write_summary() {
+                Ok(summary_len) => {
+                    self.report.file_bytes = self.position + summary_len;
+                    if let Ok(mut f) = self.full.lock()
+                        && let Some(f) = f.as_mut()
+                    {
+                        f.kept_bytes = self.position;
+                        f.kept_messages = self.message_count;
+                        f.kept_log_times = self.bounds;
+                    }
+                    self.report.disk_full = self.full.lock().ok().and_then(|f| f.clone());
+                    return Ok(self.report);
+                }
+                Err(Error::Io { source, .. }) if io_is_full(&source) => {
+                    let older = self.is_full();
+                    if older && self.checkpoints.len() <= 1 {
+                        return Err(Error::Io {
+                            path: self.path.clone(),
+                            source,
+                        });
+                    }
+                    self.cut_back(&source, older)?;
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
     fn io(&self, source: std::io::Error) -> Error {
         Error::Io {
             path: self.path.clone(),
@@ -398,8 +640,9 @@ impl FileLayer {
         Ok(())
     }
 
-    /// DataEnd, the summary section, the footer and the closing magic.
-    fn finish(mut self) -> Result<ChunkedReport> {
+    /// DataEnd, the summary section, the footer and the closing magic; returns the bytes
+    /// written after the data section.
+    fn write_summary(&mut self) -> Result<u64> {
         let data_crc = self.crc.clone().finalize();
         let mut body = Vec::new();
         body.u32(data_crc);
@@ -460,8 +703,7 @@ impl FileLayer {
         summary.extend_from_slice(MAGIC);
         self.out.write_all(&summary).map_err(|e| self.io(e))?;
         self.out.flush().map_err(|e| self.io(e))?;
-        self.report.file_bytes = self.position + summary.len() as u64;
-        Ok(self.report)
+        Ok(summary.len() as u64)
     }
 }
 
@@ -486,6 +728,7 @@ pub struct ChunkedWriter {
     thread: Option<JoinHandle<Result<ChunkedReport>>>,
     buffer: Vec<u8>,
     messages_written: u64,
+    full: std::sync::Arc<std::sync::Mutex<Option<DiskFull>>>,
 }
 
 impl std::fmt::Debug for ChunkedWriter {
@@ -507,6 +750,7 @@ impl ChunkedWriter {
             source,
         })?;
         let (recycle_tx, free) = sync_channel(options.chunks_in_flight + 2);
+        let full = std::sync::Arc::new(std::sync::Mutex::new(None));
         let mut layer = FileLayer {
             path: path.clone(),
             out: BufWriter::with_capacity(1 << 20, file),
@@ -526,12 +770,15 @@ impl ChunkedWriter {
             compressed: Vec::new(),
             report: ChunkedReport::default(),
             recycle: recycle_tx,
+            checkpoints: std::collections::VecDeque::with_capacity(CHECKPOINTS),
+            full: full.clone(),
         };
         layer.put(MAGIC)?;
         let mut header = Vec::new();
         header.string(PROFILE);
         header.string(&options.library);
         layer.put(&record(op::HEADER, &header))?;
+        layer.checkpoint();
         // Schemas, channels, metadata and attachments share the queue with closed chunks, so
         // the file keeps the order they were written in; only chunks count against the bound.
         let (jobs, rx) = sync_channel::<FileJob>(options.chunks_in_flight + 64);
@@ -542,12 +789,12 @@ impl ChunkedWriter {
             .spawn(move || -> Result<ChunkedReport> {
                 while let Ok(job) = rx.recv() {
                     let is_chunk = matches!(job, FileJob::Chunk(_));
-                    let go_on = layer.handle(job)?;
+                    let go_on = layer.handle_or_cut(job)?;
                     if is_chunk {
                         counter.fetch_sub(1, std::sync::atomic::Ordering::Release);
                     }
                     if !go_on {
-                        return layer.finish();
+                        return layer.finish_or_cut();
                     }
                 }
                 // Dropped without finish: leave the file unfinalized (no summary), as a crash
@@ -572,6 +819,7 @@ impl ChunkedWriter {
             thread: Some(thread),
             buffer: Vec::with_capacity(1 << 16),
             messages_written: 0,
+            full,
         })
     }
 
@@ -844,6 +1092,29 @@ impl ChunkedWriter {
             record(op::ATTACHMENT, &body),
             Indexed::Attachment { index_tail: tail },
         ))
+    }
+
+    /// Set once the file system is full: the file thread has cut the file back to its last
+    /// complete record and discards every chunk from then on (counting its messages); stop
+    /// writing and [`Self::finish`], which still writes the metadata and the summary.
+    pub fn disk_full(&self) -> Option<DiskFull> {
+        self.full.lock().ok().and_then(|f| f.clone())
+    }
+
+    /// Closes the open chunks and waits (up to `timeout`) until the file thread has handled
+    /// every closed chunk, so that [`Self::disk_full`] counts every message written so far.
+    pub fn settle(&mut self, timeout: Duration) -> Result<()> {
+        self.flush()?;
+        let until = Instant::now() + timeout;
+        while self.in_flight.load(std::sync::atomic::Ordering::Acquire) > 0
+            && Instant::now() < until
+        {
+            if self.thread.as_ref().is_none_or(|t| t.is_finished()) {
+                return Err(self.join_error());
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        Ok(())
     }
 
     /// Messages written so far.
