@@ -25,6 +25,9 @@ enum BenchCommand {
     Align(AlignArgs),
     /// Capture path: writer CPU share, drops and latency in real time; bus ingest against an in-process writer.
     Record(RecordArgs),
+    /// Kill anywhere: SIGKILL a session or one of its devices at seeded random instants,
+    /// recover, check the file against what the devices published, and that nothing is left.
+    Crash(CrashArgs),
     /// Render rate of every simulated camera against the 30 Hz it needs.
     Sim(SimArgs),
     /// Replay-to-.rrd speed (multiple of real time) and `play` timing error.
@@ -123,6 +126,31 @@ struct RecordArgs {
     feeder_fast: bool,
 }
 
+/// Arguments of `flexrec bench crash`.
+#[derive(Debug, clap::Args)]
+struct CrashArgs {
+    /// Kill points.
+    #[arg(long, default_value_t = 200)]
+    kills: usize,
+    /// Seed of the kill targets and instants.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Lab time of each session, seconds.
+    #[arg(long, default_value_t = 4.0)]
+    duration: f64,
+    /// Work directory [default: a fresh directory under the system temporary directory; a
+    /// kill point's files are removed once it passed].
+    #[arg(long)]
+    dir: Option<PathBuf>,
+    /// Keep every kill point's files (the killed and the recovered recording, the devices'
+    /// published logs).
+    #[arg(long)]
+    keep: bool,
+    /// Also write the kill points and the verdict as JSON to this file.
+    #[arg(long, value_name = "FILE")]
+    json: Option<PathBuf>,
+}
+
 /// Arguments of `flexrec bench sim`.
 #[derive(Debug, clap::Args)]
 struct SimArgs {
@@ -202,6 +230,47 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 &crate::capture::ExeLauncher::current()?,
                 &ExeFeeder::current(a.seconds, a.loops)?,
             )?
+        }
+        BenchCommand::Crash(a) => {
+            let dir = a.dir.clone().unwrap_or_else(|| {
+                std::env::temp_dir().join(format!("flexrec-bench-crash-{}", std::process::id()))
+            });
+            let exe = std::env::current_exe().context("locating the flexrec executable")?;
+            let options = flexrec_recorder::bench::crash::CrashOptions::new(exe, &dir)
+                .kills(a.kills)
+                .seed(a.seed)
+                .duration_s(a.duration)
+                .keep(a.keep);
+            let bar = ProgressBar::new(a.kills as u64);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "bench crash [{bar:30}] {pos}/{len} kill points, {elapsed} (eta {eta}) {msg}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            let mut failed = 0;
+            let r = flexrec_recorder::bench::crash::crash_bench(&options, &mut |p| {
+                if !p.passed() {
+                    failed += 1;
+                }
+                bar.set_message(format!("{failed} failed"));
+                bar.inc(1);
+            });
+            bar.finish_and_clear();
+            let (report, points) = r?;
+            if let Some(path) = &a.json {
+                let verdict: Vec<serde_json::Value> = report
+                    .figures()
+                    .map(|f| serde_json::json!({"name": f.name, "value": f.value, "unit": f.unit}))
+                    .collect();
+                let json = serde_json::json!({"kill_points": points, "verdict": verdict});
+                std::fs::write(path, format!("{json:#}\n"))
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            if a.dir.is_none() && !a.keep && points.iter().all(|p| p.passed()) {
+                let _ = std::fs::remove_dir_all(&dir);
+            }
+            report
         }
         BenchCommand::Sim(a) => {
             println!(

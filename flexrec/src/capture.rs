@@ -103,6 +103,11 @@ pub struct SessionArgs {
     /// FILE and exit without recording.
     #[arg(long, value_name = "FILE")]
     pub write_plan: Option<PathBuf>,
+    /// Each device also writes every sample it publishes to DIR/<device>.tsv (topic, sequence,
+    /// publish wall time, log time): a record of what was sent, apart from the bus and the
+    /// writer, to check the recording against [default: none].
+    #[arg(long, value_name = "DIR")]
+    pub published_log: Option<PathBuf>,
 }
 
 /// Arguments of `flexrec device`.
@@ -124,6 +129,14 @@ pub struct DeviceArgs {
     /// Stream as fast as possible instead of at wall-clock pace.
     #[arg(long)]
     pub fast: bool,
+    /// Write every published sample to FILE (tab-separated topic, sequence, publish wall time
+    /// ns, log time ns) [default: none].
+    #[arg(long, value_name = "FILE")]
+    pub published_log: Option<PathBuf>,
+    /// Stop when the process that started this device exits (a session starts its devices
+    /// so: an orphan of a killed session ends by itself).
+    #[arg(long)]
+    pub exit_with_parent: bool,
 }
 
 /// A machine of the lab on the command line.
@@ -216,6 +229,7 @@ fn describe(stats: &RecordStats, file: &Path) -> String {
 #[derive(Debug)]
 pub struct ExeLauncher {
     exe: PathBuf,
+    published_log: Option<PathBuf>,
 }
 
 impl ExeLauncher {
@@ -223,7 +237,14 @@ impl ExeLauncher {
     pub fn current() -> anyhow::Result<Self> {
         Ok(Self {
             exe: std::env::current_exe().context("locating the flexrec executable")?,
+            published_log: None,
         })
+    }
+
+    /// Devices log what they publish into `dir` (`<device>.tsv`). Default: none.
+    pub fn published_log(mut self, dir: Option<PathBuf>) -> Self {
+        self.published_log = dir;
+        self
     }
 }
 
@@ -246,6 +267,11 @@ impl DeviceLauncher for ExeLauncher {
             .arg(spec.wall_start_unix_ns.to_string());
         if !spec.realtime {
             cmd.arg("--fast");
+        }
+        cmd.arg("--exit-with-parent");
+        if let Some(dir) = &self.published_log {
+            cmd.arg("--published-log")
+                .arg(dir.join(format!("{}.tsv", spec.kind.as_str())));
         }
         let mut child = cmd
             .stdin(Stdio::piped())
@@ -327,7 +353,10 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         .truth(args.truth.clone())
         .realtime(!args.fast);
     let out_for_progress = out.clone();
-    let launcher = ExeLauncher::current()?;
+    if let Some(dir) = &args.published_log {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let launcher = ExeLauncher::current()?.published_log(args.published_log.clone());
     let report = run_session(&options, &worlds, &launcher, &stop, |stats| {
         if let Some(t) = stats.last_log_time_ns {
             bar.set_position(((t - start).max(0) as f64 * 1e-6) as u64);
@@ -392,8 +421,13 @@ fn read_document(path: &Path) -> anyhow::Result<SessionDocument> {
 pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
     let kind = DeviceKind::from(args.kind);
     let doc = read_document(&args.plan)?;
-    let mut options =
-        flexrec_recorder::device::DeviceOptions::new(kind, doc, args.domain).realtime(!args.fast);
+    let parent = args
+        .exit_with_parent
+        .then(std::os::unix::process::parent_id);
+    let mut options = flexrec_recorder::device::DeviceOptions::new(kind, doc, args.domain)
+        .realtime(!args.fast)
+        .published_log(args.published_log.clone())
+        .exit_with_parent(parent);
     if let Some(w) = args.wall_start_unix_ns {
         options = options.wall_start_unix_ns(w);
     }

@@ -11,6 +11,7 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 mod align_cmd;
 mod bench;
 mod capture;
+mod doctor;
 mod info;
 mod ltc;
 mod progress;
@@ -44,6 +45,13 @@ enum Command {
     SampleLog(sample::Args),
     /// Copy every readable message of a truncated or unfinished file into a valid one.
     Recover(recover::Args),
+    /// Check a file's structure record by record (magic, framing, CRCs, summary against data,
+    /// per-topic sequence and log time, schemas, message decoding); exit 0 clean, 1 problems,
+    /// 2 unreadable.
+    Doctor(doctor::Args),
+    /// Remove the bus files (/dev/shm, iceoryx2's directory) of every flexrec bus domain whose
+    /// processes are all dead (a session does this at its start too).
+    Clean(doctor::CleanArgs),
     /// SMPTE linear timecode: encode LTC audio to WAV, decode LTC from WAV.
     Ltc(ltc::Args),
     /// Put the Kinect streams on the LTC timebase by reading the sync screen's timecode.
@@ -80,6 +88,8 @@ fn main() -> std::process::ExitCode {
         Command::Info(args) => info::run(args),
         Command::SampleLog(args) => sample::run(args),
         Command::Recover(args) => recover::run(args),
+        Command::Doctor(args) => return doctor::run(args),
+        Command::Clean(args) => doctor::clean(args),
         Command::Ltc(args) => ltc::run(args),
         Command::Align(args) => align_cmd::run(args),
         Command::Bench(args) => bench::run(args),

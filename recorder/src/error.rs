@@ -55,6 +55,23 @@ pub enum RecorderError {
         /// The encoder's message.
         reason: String,
     },
+    /// The file system filled up while recording: the file was cut back to its last complete
+    /// record and finalized there (valid, indexed).
+    #[error(
+        "{path}: no space left on device; recording stopped and the file is finalized with the {kept_messages} messages written before the disk filled ({kept_mb:.1} MB, log times spanning {recorded_s:.1} s); {lost_messages} messages that did not fit are counted in its flexrec.stream_status"
+    )]
+    DiskFull {
+        /// The recording.
+        path: std::path::PathBuf,
+        /// Messages in the finalized file.
+        kept_messages: u64,
+        /// Bytes of its data section, MB.
+        kept_mb: f64,
+        /// Log-time span the file holds, seconds.
+        recorded_s: f64,
+        /// Messages received but not written.
+        lost_messages: u64,
+    },
     /// An I/O error on a file.
     #[error("{path}: {source}")]
     Io {

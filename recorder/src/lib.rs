@@ -23,3 +23,9 @@ pub mod writer;
 
 pub use error::{RecorderError, Result};
 pub use flexrec_sim as sim;
+
+/// Removes the bus files (`/dev/shm`, iceoryx2's directory) of every flexrec bus domain whose
+/// processes are all dead; see [`flexrec_bus::remove_stale_domains`].
+pub fn bus_cleanup() -> Result<flexrec_bus::DomainCleanup> {
+    Ok(flexrec_bus::remove_stale_domains()?)
+}

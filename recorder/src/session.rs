@@ -83,6 +83,58 @@ pub fn record_options(
     options
 }
 
+/// Removes what earlier sessions whose processes all died (killed, crashed) left of their bus
+/// domains in `/dev/shm` and iceoryx2's directory, and says how much that freed.
+pub fn clean_stale_bus_domains() {
+    match flexrec_bus::remove_stale_domains() {
+        Ok(c) if c.files_removed > 0 => tracing::info!(
+            "removed {} files ({:.1} MB) of bus domains whose processes are gone ({} dead nodes)",
+            c.files_removed,
+            c.bytes_freed as f64 / 1e6,
+            c.dead_nodes
+        ),
+        Ok(_) => {}
+        Err(e) => tracing::warn!("cleaning up stale bus domains: {e}"),
+    }
+}
+
+/// The most a session can write: every stream at its rate and largest payload for the whole
+/// session (chunk compression and JPEG sizes make the real file smaller), bytes.
+pub fn planned_bytes(doc: &SessionDocument) -> u64 {
+    let seconds = (doc.end_ltc_ns - doc.plan.ltc_start_ns()).max(0) as f64 * 1e-9;
+    let per_second: f64 = doc
+        .streams
+        .iter()
+        .map(|s| s.rate_hz * (s.max_bytes as f64 + 31.0))
+        .sum();
+    (per_second * seconds) as u64
+}
+
+/// Free bytes of the file system holding `path` (its directory), if the OS says.
+pub fn free_bytes(path: &std::path::Path) -> Option<u64> {
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let st = rustix::fs::statvfs(&dir).ok()?;
+    Some(st.f_bavail.saturating_mul(st.f_frsize))
+}
+
+/// Warns when the planned session may not fit on the output's file system.
+fn warn_if_short_of_space(doc: &SessionDocument, out: &std::path::Path) {
+    let (planned, Some(free)) = (planned_bytes(doc), free_bytes(out)) else {
+        return;
+    };
+    if planned > free {
+        tracing::warn!(
+            "{}: the planned session writes up to {:.1} MB (every stream at its largest sample) and the file system has {:.1} MB free; if it fills, the recording stops there with a finalized file",
+            out.display(),
+            planned as f64 / 1e6,
+            free as f64 / 1e6
+        );
+    }
+}
+
 /// Runs the session: launches the devices through `launcher`, records until they finish, writes
 /// the file. `worlds` are the document's (as [`SessionDocument::resolve`] returned them).
 pub fn run_session(
@@ -107,6 +159,8 @@ pub fn run_session(
             source,
         })?;
     }
+    clean_stale_bus_domains();
+    warn_if_short_of_space(doc, &opts.out);
     let devices_finished = std::sync::Arc::new(AtomicBool::new(false));
     let device_failures: crate::writer::DeviceFailures = Default::default();
     let domain = format!(
@@ -170,6 +224,13 @@ pub fn run_session(
                     }
                     Ok(None) if stop.load(Ordering::Relaxed) => {
                         tracing::info!("stopping device {kind}");
+                        child.kill();
+                        break;
+                    }
+                    // The writer ended early (full disk, write error): nothing records the
+                    // devices any more.
+                    Ok(None) if writer.is_finished() => {
+                        tracing::info!("the writer has stopped: stopping device {kind}");
                         child.kill();
                         break;
                     }

@@ -525,6 +525,11 @@ pub fn record(
             mcap.flush()?;
             progress(&stats);
         }
+        if mcap.disk_full().is_some() {
+            // The caller reports it, once, with what was kept.
+            tracing::debug!("{}: disk full, finalizing", opts.out.display());
+            break;
+        }
         let none_alive = ingest.alive_publishers.iter().all(|a| *a == 0);
         // Finished: every stream had its publisher and all are gone; or the caller says the
         // publishing processes have exited (then their last samples are drained, and a dead
@@ -545,8 +550,12 @@ pub fn record(
             break;
         }
     }
-    // Final drain.
+    // Final drain (skipped when the disk is full: nothing more fits).
+    let disk_was_full = mcap.disk_full().is_some();
     receiver.poll(|event| {
+        if disk_was_full {
+            return;
+        }
         if failed.is_none()
             && let Err(e) = on_event(event, &mut mcap, &mut ingest, &mut stats, streams)
         {
@@ -564,15 +573,20 @@ pub fn record(
         .map(|f| f.elapsed().as_secs_f64())
         .unwrap_or(0.0);
     let t = stats.last_log_time_ns.unwrap_or(0);
-    mcap.write(
-        status_topic,
-        t as u64,
-        t as u64,
-        &StreamStatus {
-            header: Header::new(t, "flexrec"),
-            streams: stats.streams.clone(),
-        },
-    )?;
+    if mcap.disk_full().is_none() {
+        mcap.write(
+            status_topic,
+            t as u64,
+            t as u64,
+            &StreamStatus {
+                header: Header::new(t, "flexrec"),
+                streams: stats.streams.clone(),
+            },
+        )?;
+    }
+    // Every closed chunk through the file thread: a full disk has counted what it lost.
+    mcap.settle(Duration::from_secs(30))?;
+    let disk_full = mcap.disk_full();
     let mut final_status = BTreeMap::new();
     for s in &stats.streams {
         final_status.insert(
@@ -585,6 +599,24 @@ pub fn record(
                 s.transport_dropped,
                 s.writer_dropped,
                 s.alive
+            ),
+        );
+    }
+    if let Some(full) = &disk_full {
+        for (s, channel) in stats.streams.iter().zip(&ingest.channels) {
+            let lost = full.lost_messages.get(channel).copied().unwrap_or(0);
+            if lost > 0 {
+                final_status.insert(format!("disk_full_lost.{}", s.topic), lost.to_string());
+            }
+        }
+        final_status.insert(
+            "disk_full".into(),
+            format!(
+                "{}; data section cut back to {} bytes ({} messages kept, {} not written)",
+                full.reason,
+                full.kept_bytes,
+                full.kept_messages,
+                full.lost_total()
             ),
         );
     }
@@ -613,6 +645,17 @@ pub fn record(
         stats.ingest_s = ingest_seconds(first, last, &report);
     }
     progress(&stats);
+    if let Some(full) = report.disk_full {
+        return Err(crate::RecorderError::DiskFull {
+            path: opts.out.clone(),
+            kept_messages: full.kept_messages,
+            kept_mb: full.kept_bytes as f64 / 1e6,
+            recorded_s: full
+                .kept_log_times
+                .map_or(0.0, |(a, b)| b.saturating_sub(a) as f64 * 1e-9),
+            lost_messages: full.lost_total(),
+        });
+    }
     Ok(RecordReport {
         stats,
         died: ingest.died,

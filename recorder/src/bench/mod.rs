@@ -1,8 +1,10 @@
 //! The capture benchmarks: `flexrec bench record` (the bus-to-file path) and `flexrec bench
 //! align` (the offline alignment on simulated sessions: it needs the simulated lab and the
-//! aligner, and this is the crate that has both).
+//! aligner, and this is the crate that has both), and `flexrec bench crash` (kill a session
+//! anywhere, recover, check).
 
 pub mod align;
+pub mod crash;
 mod record;
 
 pub use record::{

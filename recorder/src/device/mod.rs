@@ -92,6 +92,8 @@ pub struct DeviceOptions {
     wall_start_unix_ns: Option<i64>,
     realtime: bool,
     connect_timeout: Duration,
+    published_log: Option<std::path::PathBuf>,
+    parent: Option<u32>,
 }
 
 impl DeviceOptions {
@@ -104,7 +106,24 @@ impl DeviceOptions {
             wall_start_unix_ns: None,
             realtime: true,
             connect_timeout: Duration::from_secs(60),
+            published_log: None,
+            parent: None,
         }
+    }
+    /// Also write every published sample to this file, one line each (`topic`, sequence,
+    /// publish wall time ns, log time ns; tab-separated, flushed every 100 ms): a record of what
+    /// was sent kept apart from the bus and the writer, to check a recording against. Default:
+    /// none.
+    pub fn published_log(mut self, path: Option<std::path::PathBuf>) -> Self {
+        self.published_log = path;
+        self
+    }
+    /// Stop (as on a stop request) once process `pid`, the one that started this device, has
+    /// gone: an orphaned device of a killed session ends by itself within 100 ms of its next
+    /// event. Default: none (the device runs to the end of its schedule).
+    pub fn exit_with_parent(mut self, pid: Option<u32>) -> Self {
+        self.parent = pid;
+        self
     }
     /// Wall-clock instant (ns since the Unix epoch) that corresponds to the plan's LTC start, so
     /// all devices run in step. Default: when the device starts streaming.
@@ -140,6 +159,37 @@ pub struct DeviceReport {
 pub struct Publishers {
     by_topic: HashMap<String, IoxPublisher>,
     published: HashMap<String, u64>,
+    log: Option<PublishedLog>,
+}
+
+/// The out-of-band record of [`DeviceOptions::published_log`].
+#[derive(Debug)]
+struct PublishedLog {
+    path: std::path::PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+    flushed: Instant,
+}
+
+impl PublishedLog {
+    fn write(&mut self, topic: &str, seq: u64, times: &SampleTimes) -> Result<()> {
+        use std::io::Write;
+        let io = |source| RecorderError::Io {
+            path: self.path.clone(),
+            source,
+        };
+        writeln!(
+            self.out,
+            "{topic}\t{seq}\t{}\t{}",
+            unix_now_ns(),
+            times.log_time_ns.unwrap_or(times.device_time_ns)
+        )
+        .map_err(io)?;
+        if self.flushed.elapsed() >= Duration::from_millis(100) {
+            self.out.flush().map_err(io)?;
+            self.flushed = Instant::now();
+        }
+        Ok(())
+    }
 }
 
 impl Publishers {
@@ -151,12 +201,15 @@ impl Publishers {
             });
         };
         let len = cdr::encoded_len(msg)?;
-        publisher.publish_with(len, times, |buf| {
+        let seq = publisher.publish_with(len, times, |buf| {
             let mut cursor = std::io::Cursor::new(buf);
             // The length was measured just above, so the encoding fits.
             let _ = cdr::encode_into(msg, &mut cursor);
         })?;
         *self.published.entry(topic.to_string()).or_default() += 1;
+        if let Some(log) = self.log.as_mut() {
+            log.write(topic, seq, &times)?;
+        }
         Ok(())
     }
 }
@@ -190,9 +243,27 @@ fn run_loop<D: Device>(
     let kind = device.kind();
     let domain = BusDomain::new(&opts.domain)?;
     let transport = IoxTransport::new(&domain, kind.as_str())?;
+    let log = match &opts.published_log {
+        Some(path) => Some(PublishedLog {
+            out: std::io::BufWriter::new(std::fs::File::create(path).map_err(|source| {
+                RecorderError::Io {
+                    path: path.clone(),
+                    source,
+                }
+            })?),
+            path: path.clone(),
+            flushed: Instant::now(),
+        }),
+        None => None,
+    };
     let mut publishers = Publishers {
         by_topic: HashMap::new(),
         published: HashMap::new(),
+        log,
+    };
+    let orphaned = || {
+        opts.parent
+            .is_some_and(|p| std::os::unix::process::parent_id() != p)
     };
     for s in doc.streams_of(kind) {
         publishers
@@ -202,7 +273,7 @@ fn run_loop<D: Device>(
     // Wait for the writer before streaming, so nothing is sent into the void.
     let deadline = Instant::now() + opts.connect_timeout;
     while publishers.by_topic.values().any(|p| p.receivers() == 0) {
-        if stop.load(Ordering::Relaxed) {
+        if stop.load(Ordering::Relaxed) || orphaned() {
             return Ok(DeviceReport {
                 interrupted: true,
                 ..Default::default()
@@ -239,10 +310,21 @@ fn run_loop<D: Device>(
 
     let wall_start = opts.wall_start_unix_ns.unwrap_or_else(unix_now_ns);
     let mut report = DeviceReport::default();
+    let mut parent_checked = Instant::now();
     for (t, event) in events {
         if stop.load(Ordering::Relaxed) {
             report.interrupted = true;
             break;
+        }
+        if parent_checked.elapsed() >= Duration::from_millis(100) {
+            parent_checked = Instant::now();
+            if orphaned() {
+                tracing::warn!(
+                    "device {kind}: the session process that started it is gone; stopping"
+                );
+                report.interrupted = true;
+                break;
+            }
         }
         if opts.realtime {
             let due = wall_start + (t - session_start);
@@ -266,7 +348,16 @@ fn run_loop<D: Device>(
     }
     // Samples live in this process's shared memory until the writer has taken them: stay until
     // it has drained (it wakes on every sample and drains at least every 50 ms).
-    std::thread::sleep(LINGER * 4);
+    if !report.interrupted || !orphaned() {
+        std::thread::sleep(LINGER * 4);
+    }
+    if let Some(log) = publishers.log.as_mut() {
+        use std::io::Write;
+        log.out.flush().map_err(|source| RecorderError::Io {
+            path: log.path.clone(),
+            source,
+        })?;
+    }
     report.published = publishers.published;
     Ok(report)
 }
