@@ -166,6 +166,9 @@ struct Walk {
     /// Messages of the last chunk by uncompressed offset: (channel, log time).
     last_chunk: Option<(u64, HashMap<u64, (u16, u64)>)>,
     unknown_types: BTreeMap<String, u64>,
+    unknown_channels: BTreeMap<u16, u64>,
+    /// The last chunk, when its records could not be read (its indexes are not checked).
+    unreadable_chunk: Option<u64>,
 }
 
 /// Checks `path`; `Err` only when the file cannot be read at all (missing, unreadable, not an
@@ -428,14 +431,23 @@ impl Walk {
     }
 
     fn message(&mut self, at: At, header: &mcap::records::MessageHeader, data: &[u8]) {
+        if let (Some(inner), Some((_, msgs))) = (at.inner, self.last_chunk.as_mut()) {
+            msgs.insert(inner, (header.channel_id, header.log_time));
+        }
         let Some(channel) = self.channels.get(&header.channel_id).cloned() else {
-            self.at(
-                at,
-                format!(
-                    "message (sequence {}) names unknown channel {}",
-                    header.sequence, header.channel_id
-                ),
-            );
+            // Listed once per channel (a lost chunk of channel records would repeat it for
+            // every message after), counted in `unknown_channels`.
+            let seen = self.unknown_channels.entry(header.channel_id).or_default();
+            *seen += 1;
+            if *seen == 1 {
+                self.at(
+                    at,
+                    format!(
+                        "message (sequence {}) names unknown channel {} (later messages of it are counted, not listed)",
+                        header.sequence, header.channel_id
+                    ),
+                );
+            }
             return;
         };
         self.report.messages += 1;
@@ -445,9 +457,6 @@ impl Walk {
             None => (t, t),
             Some((a, b)) => (a.min(t), b.max(t)),
         });
-        if let (Some(inner), Some((_, msgs))) = (at.inner, self.last_chunk.as_mut()) {
-            msgs.insert(inner, (header.channel_id, t));
-        }
         let state = self.state.entry(header.channel_id).or_default();
         let mut problems = Vec::new();
         let mut gap = None;
@@ -515,7 +524,9 @@ impl Walk {
 
     fn chunk(&mut self, at: At, total: u64, header: &mcap::records::ChunkHeader, data: &[u8]) {
         self.report.chunks += 1;
-        self.last_chunk = Some((at.offset, HashMap::new()));
+        // Until its records are read, its message indexes cannot be checked.
+        self.last_chunk = None;
+        self.unreadable_chunk = Some(at.offset);
         self.chunks.insert(
             at.offset,
             ChunkSeen {
@@ -570,6 +581,8 @@ impl Walk {
                 return;
             }
         }
+        self.last_chunk = Some((at.offset, HashMap::new()));
+        self.unreadable_chunk = None;
         let before = self.bounds;
         self.bounds = None;
         let mut p = 0usize;
@@ -617,6 +630,13 @@ impl Walk {
 
     fn message_index(&mut self, at: At, mi: &mcap::records::MessageIndex) {
         let Some((chunk_at, msgs)) = &self.last_chunk else {
+            if let Some(chunk_at) = self.unreadable_chunk
+                && let Some(chunk) = self.chunks.get_mut(&chunk_at)
+            {
+                chunk.indexes.insert(mi.channel_id, at.offset);
+                chunk.indexes_end = at.offset + 15 + mi.records.len() as u64 * 16;
+                return;
+            }
             self.at(at, "message index without a chunk before it");
             return;
         };
@@ -667,6 +687,14 @@ impl Walk {
                     "{topic}: {} sequence gaps, {} messages missing (drops the stream status counts)",
                     t.gaps, t.missing
                 ),
+            );
+        }
+        let channels = std::mem::take(&mut self.unknown_channels);
+        for (c, n) in channels.into_iter().filter(|(_, n)| *n > 1) {
+            self.report.problem(
+                0,
+                None,
+                format!("{n} messages name unknown channel {c} (the first is listed above)"),
             );
         }
         let unknown = std::mem::take(&mut self.unknown_types);

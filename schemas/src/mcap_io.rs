@@ -663,7 +663,10 @@ impl McapReader {
             file,
             reader: mcap::sans_io::linear_reader::LinearReader::new_with_options(
                 mcap::sans_io::linear_reader::LinearReaderOptions::default()
-                    .with_validate_chunk_crcs(true),
+                    .with_validate_chunk_crcs(true)
+                    // A broken length field must not make the reader allocate it: no record is
+                    // longer than the file (or, inside a chunk, than 1 GiB).
+                    .with_record_length_limit((self.len as usize).max(1 << 30)),
             ),
             state: ReadState::default(),
             offset: 0,
