@@ -662,3 +662,83 @@ fn reliable_publisher_starting_at_full_speed_loses_nothing() -> anyhow::Result<(
     assert_eq!(publisher.stats().delivery_timeouts, 0);
     Ok(())
 }
+
+/// Files named with `prefix` in `/dev/shm` and iceoryx2's directories.
+fn domain_files(prefix: &str) -> usize {
+    let root = std::path::PathBuf::from("/tmp/iceoryx2");
+    let mut dirs = vec![
+        std::path::PathBuf::from("/dev/shm"),
+        root.clone(),
+        root.join("services"),
+        root.join("nodes"),
+    ];
+    if let Ok(entries) = std::fs::read_dir(root.join("nodes")) {
+        dirs.extend(entries.flatten().map(|e| e.path()));
+    }
+    dirs.iter()
+        .filter_map(|d| std::fs::read_dir(d).ok())
+        .flat_map(|entries| entries.flatten())
+        .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
+        .count()
+}
+
+#[test]
+fn stale_domains_of_killed_processes_are_removed_and_live_ones_kept() -> anyhow::Result<()> {
+    // A domain whose only process was killed (as a killed session leaves it), and a live domain
+    // whose name extends the dead one's (so its files carry the dead domain's prefix too).
+    let dead = unique_domain("stale");
+    let live = BusDomain::new(&format!("{}_live", dead.name()))?;
+    let live_transport = IoxTransport::new(&live, "writer")?;
+    let mut live_receiver = live_transport.receiver(&[tick_topic()])?;
+    let mut child = spawn_peer(&format!("ticks_forever:{}", dead.name()))?;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while domain_files(&dead.file_prefix()) - domain_files(&live.file_prefix()) < 4 {
+        ensure!(
+            Instant::now() < deadline,
+            "the peer never created its files"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    child.kill()?;
+    child.wait()?;
+    let live_before = domain_files(&live.file_prefix());
+    let dead_before = domain_files(&dead.file_prefix()) - live_before;
+    ensure!(dead_before > 0, "the killed peer left no files");
+
+    let cleaned = flexrec_bus::remove_stale_domains()?;
+    let dead_after = domain_files(&dead.file_prefix()) - domain_files(&live.file_prefix());
+    ensure!(
+        dead_after == 0,
+        "{dead_after} of {dead_before} files of the killed domain left ({cleaned:?})"
+    );
+    ensure!(cleaned.dead_nodes >= 1, "{cleaned:?}");
+    ensure!(cleaned.files_removed >= dead_before, "{cleaned:?}");
+    ensure!(
+        domain_files(&live.file_prefix()) == live_before,
+        "files of the live domain were removed"
+    );
+    // The live domain still works.
+    let publisher_transport = IoxTransport::new(&live, "kinect_0")?;
+    let mut publisher = publisher_transport.publisher(&tick_topic())?;
+    publisher.publish_bytes(&7u64.to_le_bytes(), SampleTimes::device(7))?;
+    let mut got = 0;
+    let until = Instant::now() + Duration::from_secs(5);
+    while got == 0 && Instant::now() < until {
+        live_receiver.wait(Duration::from_millis(50), |e| {
+            if matches!(e, BusEvent::Sample { .. }) {
+                got += 1;
+            }
+        })?;
+    }
+    ensure!(
+        got == 1,
+        "the live domain stopped working after the cleanup"
+    );
+    drop(publisher);
+    drop(publisher_transport);
+    drop(live_receiver);
+    drop(live_transport);
+    flexrec_bus::remove_domain_files(&live)?;
+    Ok(())
+}
