@@ -26,6 +26,7 @@ pub struct RecordOptions {
     tf_static: Option<(i64, TFMessage)>,
     writer: ChunkPolicy,
     status_period: Duration,
+    flush_period: Duration,
     join_timeout: Duration,
     sources_finished: Option<std::sync::Arc<AtomicBool>>,
     device_failures: Option<DeviceFailures>,
@@ -48,6 +49,7 @@ impl RecordOptions {
             tf_static: None,
             writer: ChunkPolicy::default(),
             status_period: Duration::from_secs(1),
+            flush_period: Duration::from_millis(500),
             join_timeout: Duration::from_secs(60),
             sources_finished: None,
             device_failures: None,
@@ -101,6 +103,12 @@ impl RecordOptions {
     /// How often delivery counters are written and the file flushed. Default: 1 s.
     pub fn status_period(mut self, period: Duration) -> Self {
         self.status_period = period;
+        self
+    }
+    /// How often every open chunk is closed and handed to the file thread: a crash loses at
+    /// most this (plus the file thread's backlog). Default: 500 ms.
+    pub fn flush_period(mut self, period: Duration) -> Self {
+        self.flush_period = period.max(Duration::from_millis(10));
         self
     }
     /// How long to wait for the first publisher before giving up. Default: 60 s.
@@ -490,6 +498,7 @@ pub fn record(
     let mut stats = RecordStats::default();
     let mut sources_finished_at: Option<Instant> = None;
     let mut next_status = Instant::now() + opts.status_period;
+    let mut next_flush = Instant::now() + opts.flush_period;
     let started = Instant::now();
     let mut failed: Option<flexrec_schemas::Error> = None;
     let streams = &opts.streams;
@@ -520,10 +529,13 @@ pub fn record(
                 };
                 mcap.write(status_topic, t as u64, t as u64, &msg)?;
             }
-            // Close the chunks: a crash from here on loses at most one status period (plus the
+            progress(&stats);
+        }
+        if now >= next_flush {
+            next_flush = now + opts.flush_period;
+            // Close the chunks: a crash from here on loses at most one flush period (plus the
             // file thread's backlog).
             mcap.flush()?;
-            progress(&stats);
         }
         if mcap.disk_full().is_some() {
             // The caller reports it, once, with what was kept.

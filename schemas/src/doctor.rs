@@ -151,6 +151,9 @@ struct At {
     inner: Option<u64>,
 }
 
+/// A chunk's messages by uncompressed offset: (channel, log time).
+type ChunkMessages = HashMap<u64, (u16, u64)>;
+
 #[derive(Default)]
 struct Walk {
     report: DoctorReport,
@@ -164,7 +167,7 @@ struct Walk {
     attachments: BTreeMap<u64, (u64, String)>,
     metadata: BTreeMap<u64, (u64, String)>,
     /// Messages of the last chunk by uncompressed offset: (channel, log time).
-    last_chunk: Option<(u64, HashMap<u64, (u16, u64)>)>,
+    last_chunk: Option<(u64, ChunkMessages)>,
     unknown_types: BTreeMap<String, u64>,
     unknown_channels: BTreeMap<u16, u64>,
     /// The last chunk, when its records could not be read (its indexes are not checked).

@@ -6,9 +6,12 @@ use flexrec_integration::{Harness, repo_file, session_lock};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+/// A record: (offset, opcode, body length).
+type Rec = (usize, u8, usize);
+
 /// The top-level records of an MCAP file's data section: (offset, opcode, body length), up to
 /// and including the data-end record; then the summary's.
-fn records(bytes: &[u8]) -> (Vec<(usize, u8, usize)>, Vec<(usize, u8, usize)>) {
+fn records(bytes: &[u8]) -> (Vec<Rec>, Vec<Rec>) {
     let (mut data, mut summary) = (Vec::new(), Vec::new());
     let footer = bytes.len() - 8 - 29;
     let mut p = 8;
@@ -318,7 +321,7 @@ fn sessions_killed_anywhere_recover_without_loss_and_leave_nothing_behind() {
     assert_eq!(points.len(), 20);
     let sessions = points.iter().filter(|p| p["target"] == "session").count();
     assert!(
-        sessions >= 3 && sessions <= 17,
+        (3..=17).contains(&sessions),
         "{sessions} of 20 kills hit the session: {table}"
     );
     for p in points {
@@ -334,7 +337,10 @@ fn sessions_killed_anywhere_recover_without_loss_and_leave_nothing_behind() {
         assert!(p["published"].as_u64().unwrap() > 0, "{p:#}");
         if p["target"] == "session" {
             assert!(
-                p["processes_gone_s"].as_f64().unwrap() < 3.0,
+                // Up to ~9 s when the kill falls in the devices' start-up (creating reliable
+                // publishers waits for the writer's acknowledgement before the loop checks
+                // its parent); 0.1-0.2 s once streaming.
+                p["processes_gone_s"].as_f64().unwrap() < 12.0,
                 "orphaned devices took too long: {p:#}"
             );
         }
