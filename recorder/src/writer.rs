@@ -28,6 +28,7 @@ pub struct RecordOptions {
     tf_static: Option<(i64, TFMessage)>,
     writer: ChunkPolicy,
     status_period: Duration,
+    flush_period: Duration,
     join_timeout: Duration,
     sources_finished: Option<std::sync::Arc<AtomicBool>>,
     device_failures: Option<DeviceFailures>,
@@ -100,6 +101,7 @@ impl RecordOptions {
             tf_static: None,
             writer: ChunkPolicy::default(),
             status_period: Duration::from_secs(1),
+            flush_period: Duration::from_millis(500),
             join_timeout: Duration::from_secs(60),
             sources_finished: None,
             device_failures: None,
@@ -153,6 +155,12 @@ impl RecordOptions {
     /// How often delivery counters are written and the file flushed. Default: 1 s.
     pub fn status_period(mut self, period: Duration) -> Self {
         self.status_period = period;
+        self
+    }
+    /// How often every open chunk is closed and handed to the file thread: a crash loses at
+    /// most this (plus the file thread's backlog). Default: 500 ms.
+    pub fn flush_period(mut self, period: Duration) -> Self {
+        self.flush_period = period.max(Duration::from_millis(10));
         self
     }
     /// How long to wait for the first publisher before giving up. Default: 60 s.
@@ -539,6 +547,7 @@ pub fn record(
     let mut stats = RecordStats::default();
     let mut sources_finished_at: Option<Instant> = None;
     let mut next_status = Instant::now() + opts.status_period;
+    let mut next_flush = Instant::now() + opts.flush_period;
     let started = Instant::now();
     let mut failed: Option<flexrec_schemas::Error> = None;
     let streams = &opts.streams;
@@ -569,10 +578,18 @@ pub fn record(
                 };
                 mcap.write(status_topic, t as u64, t as u64, &msg)?;
             }
-            // Close the chunks: a crash from here on loses at most one status period (plus the
+            progress(&stats);
+        }
+        if now >= next_flush {
+            next_flush = now + opts.flush_period;
+            // Close the chunks: a crash from here on loses at most one flush period (plus the
             // file thread's backlog).
             mcap.flush()?;
-            progress(&stats);
+        }
+        if mcap.disk_full().is_some() {
+            // The caller reports it, once, with what was kept.
+            tracing::debug!("{}: disk full, finalizing", opts.out.display());
+            break;
         }
         let none_alive = ingest.alive_publishers.iter().all(|a| *a == 0);
         // Finished: every stream had its publisher and all are gone; or the caller says the
@@ -594,8 +611,12 @@ pub fn record(
             break;
         }
     }
-    // Final drain.
+    // Final drain (skipped when the disk is full: nothing more fits).
+    let disk_was_full = mcap.disk_full().is_some();
     receiver.poll(|event| {
+        if disk_was_full {
+            return;
+        }
         if failed.is_none()
             && let Err(e) = on_event(event, &mut mcap, &mut ingest, &mut stats, streams)
         {
@@ -614,10 +635,11 @@ pub fn record(
         .unwrap_or(0.0);
     // Stamped on the data's timebase (its newest log time, else the static transforms' time);
     // with neither there is no timebase to stamp it on, and the counters go only into the
-    // `flexrec.stream_status` metadata below.
+    // `flexrec.stream_status` metadata below. Not on a full disk: there is no room for it.
     if let Some(t) = stats
         .last_log_time_ns
         .or(opts.tf_static.as_ref().map(|(t, _)| *t))
+        .filter(|_| mcap.disk_full().is_none())
     {
         mcap.write(
             status_topic,
@@ -629,6 +651,9 @@ pub fn record(
             },
         )?;
     }
+    // Every closed chunk through the file thread: a full disk has counted what it lost.
+    mcap.settle(Duration::from_secs(30))?;
+    let disk_full = mcap.disk_full();
     let mut final_status = BTreeMap::new();
     for s in &stats.streams {
         final_status.insert(
@@ -641,6 +666,24 @@ pub fn record(
                 s.transport_dropped,
                 s.writer_dropped,
                 s.alive
+            ),
+        );
+    }
+    if let Some(full) = &disk_full {
+        for (s, channel) in stats.streams.iter().zip(&ingest.channels) {
+            let lost = full.lost_messages.get(channel).copied().unwrap_or(0);
+            if lost > 0 {
+                final_status.insert(format!("disk_full_lost.{}", s.topic), lost.to_string());
+            }
+        }
+        final_status.insert(
+            "disk_full".into(),
+            format!(
+                "{}; data section cut back to {} bytes ({} messages kept, {} not written)",
+                full.reason,
+                full.kept_bytes,
+                full.kept_messages,
+                full.lost_total()
             ),
         );
     }
@@ -669,6 +712,17 @@ pub fn record(
         stats.ingest_s = ingest_seconds(first, last, &report);
     }
     progress(&stats);
+    if let Some(full) = report.disk_full {
+        return Err(crate::RecorderError::DiskFull {
+            path: opts.out.clone(),
+            kept_messages: full.kept_messages,
+            kept_mb: full.kept_bytes as f64 / 1e6,
+            recorded_s: full
+                .kept_log_times
+                .map_or(0.0, |(a, b)| b.saturating_sub(a) as f64 * 1e-9),
+            lost_messages: full.lost_total(),
+        });
+    }
     Ok(RecordReport {
         stats,
         died: ingest.died,
