@@ -18,6 +18,7 @@ mod recon_cmd;
 mod recover;
 mod replay_cmd;
 mod sample;
+mod tools_cmd;
 
 /// Record, synchronise and replay multimodal lab capture sessions of deformable objects.
 #[derive(Debug, Parser)]
@@ -64,6 +65,14 @@ enum Command {
     Eval(recon_cmd::EvalArgs),
     /// The reconstruction model: `flexrec recon train --data DIR --input KIND -o MODEL`.
     Recon(recon_cmd::ReconCmd),
+    /// Copy some topics and/or a time window of a recording into a new file (metadata and
+    /// attachments kept).
+    Filter(tools_cmd::FilterArgs),
+    /// Print a recording's messages decoded, one per line (large arrays elided; --json).
+    Cat(tools_cmd::CatArgs),
+    /// Merge recordings of one session (e.g. one per host) into one file in log-time order,
+    /// dropping duplicates and reporting conflicts.
+    Merge(tools_cmd::MergeArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -89,6 +98,9 @@ fn main() -> std::process::ExitCode {
         Command::Dataset(args) => recon_cmd::dataset(args),
         Command::Eval(args) => recon_cmd::eval(args),
         Command::Recon(args) => recon_cmd::recon(args),
+        Command::Filter(args) => tools_cmd::filter_cmd(args),
+        Command::Cat(args) => tools_cmd::cat_cmd(args),
+        Command::Merge(args) => tools_cmd::merge_cmd(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

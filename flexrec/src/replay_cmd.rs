@@ -57,6 +57,8 @@ pub struct ReplayArgs {
     /// Do not send the default viewer layout.
     #[arg(long)]
     pub no_blueprint: bool,
+    #[command(flatten)]
+    pub select: crate::tools_cmd::SelectArgs,
 }
 
 /// The plugin `spec` (`NAME` or `NAME:ARGUMENT`) for replaying `file`: `stiffness`,
@@ -122,6 +124,9 @@ pub fn replay_run(
         bail!("--out writes plugin outputs: give at least one --plugin");
     }
     let mut replay = Replay::new(&args.file);
+    if !args.select.is_all() {
+        replay = replay.select(args.select.selection(&args.file)?);
+    }
     if let Some(target) = &target {
         let stream = target
             .open("flexrec")

@@ -3,6 +3,9 @@
 use flexrec_integration::Harness;
 use std::path::{Path, PathBuf};
 
+#[path = "cli/tools.rs"]
+mod tools;
+
 fn sample() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../sample-logs/flexrec-sample.mcap")
 }

@@ -6,6 +6,7 @@ use crate::{ReplayError, Result};
 use flexrec_schemas::RosMessage;
 use flexrec_schemas::flexrec_msgs::Scalars;
 use flexrec_schemas::mcap_io::{FileEvent, McapReader, McapWriter, Qos, WriterOptions, qos_of};
+use flexrec_schemas::tools::Selection;
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
@@ -58,6 +59,7 @@ pub struct Replay {
     rerun: Option<(rerun::RecordingStream, InspectOptions)>,
     plugins: Vec<Box<dyn Plugin>>,
     out: Option<PathBuf>,
+    selection: Option<Selection>,
 }
 
 impl std::fmt::Debug for Replay {
@@ -74,6 +76,7 @@ impl std::fmt::Debug for Replay {
                     .collect::<Vec<_>>(),
             )
             .field("out", &self.out)
+            .field("selection", &self.selection)
             .finish()
     }
 }
@@ -92,6 +95,7 @@ impl Replay {
             rerun: None,
             plugins: Vec::new(),
             out: None,
+            selection: None,
         }
     }
     /// Log the session to `stream`. Default: no rerun output.
@@ -109,6 +113,12 @@ impl Replay {
         self.out = Some(path.into());
         self
     }
+    /// Replay only the messages `selection` keeps (topics, log-time window); rerun, the
+    /// plugins and the output file see nothing else. Default: every message.
+    pub fn select(mut self, selection: Selection) -> Self {
+        self.selection = Some(selection);
+        self
+    }
 
     /// Runs the pass. A damaged input ends the pass at the last good message: everything before
     /// is logged, plugins finish and the output file is finalized; the summary says why it
@@ -119,6 +129,7 @@ impl Replay {
             rerun,
             plugins,
             out,
+            selection,
         } = self;
         if out.as_deref().is_some_and(|o| same_file(o, &input)) {
             return Err(ReplayError::Option {
@@ -187,7 +198,9 @@ impl Replay {
             };
             match event {
                 FileEvent::Channel(c) => {
-                    if let Some(w) = writer.as_mut() {
+                    if let Some(w) = writer.as_mut()
+                        && selection.as_ref().is_none_or(|s| s.accepts_topic(&c.topic))
+                    {
                         let id = w.add_topic_by_name(&c.topic, c.type_name(), qos_of(&c))?;
                         ids.insert(c.id, id);
                     }
@@ -211,6 +224,11 @@ impl Replay {
                     }
                 }
                 FileEvent::Message(m) => {
+                    if let Some(s) = &selection
+                        && !s.accepts(&m.channel, m.log_time_ns)
+                    {
+                        continue;
+                    }
                     summary.messages += 1;
                     let t = m.log_time_ns;
                     summary.log_time_range_ns = Some(match summary.log_time_range_ns {

@@ -102,6 +102,47 @@ pub enum Error {
         /// The decoding error.
         source: Box<Error>,
     },
+    /// A topic pattern is not a valid regular expression.
+    #[error("invalid {option} regular expression `{pattern}`: {reason}")]
+    Regex {
+        /// The option or field that carried it (`topics`, `exclude`).
+        option: &'static str,
+        /// The pattern as given.
+        pattern: String,
+        /// The regex compiler's message.
+        reason: String,
+    },
+    /// A time window selects nothing of a file, or is empty.
+    #[error("{path}: {reason}")]
+    Window {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with the window.
+        reason: String,
+    },
+    /// A file's summary section (its indexes) is missing or cannot be read.
+    #[error("{path}: {reason}")]
+    Summary {
+        /// The file.
+        path: PathBuf,
+        /// What is missing or wrong.
+        reason: String,
+    },
+    /// The inputs of a merge disagree (same topic and sequence with other content, same-name
+    /// attachments or metadata with other content, one topic with two schemas).
+    #[error("merge: {count} conflict(s) between the inputs, first: {first}")]
+    MergeConflict {
+        /// Conflicts found.
+        count: u64,
+        /// The first one, described.
+        first: String,
+    },
+    /// A tool was asked to write over one of its inputs.
+    #[error("refusing to overwrite the input {path}: choose another output file")]
+    OutputIsInput {
+        /// The input file.
+        path: PathBuf,
+    },
     /// A channel's schema or encoding is not what the reader expects.
     #[error("topic {topic}: expected {expected}, found {found}")]
     ChannelType {

@@ -8,6 +8,7 @@
 //! - [`summary`]: what `flexrec info` shows about a file.
 //! - [`lab`]: the lab's machines, cameras, frames and stick; [`topics`]: the typed topic catalogue.
 //! - [`sync_screen`]: the sync screen's layout (drawn by the simulator, read by the aligner).
+//! - [`tools`]: the toolbelt over files: filter, merge, cat.
 
 pub mod cdr;
 mod error;
@@ -19,6 +20,7 @@ pub mod registry;
 pub mod sample;
 pub mod summary;
 pub mod sync_screen;
+pub mod tools;
 pub mod topics;
 
 pub use error::{Error, Result};
