@@ -11,6 +11,8 @@ use std::path::{Path, PathBuf};
 
 /// A message as compared: topic, sequence, log time, publish time, payload.
 type Msg = (String, u32, u64, u64, Vec<u8>);
+/// The messages of each topic without the topic: sequence, log time, publish time, payload.
+type ByTopic = BTreeMap<String, Vec<(u32, u64, u64, Vec<u8>)>>;
 
 /// Everything a file holds, read with flexrec's reader.
 #[derive(Debug, Default)]
@@ -47,8 +49,8 @@ fn read(path: &Path) -> Contents {
 
 impl Contents {
     /// Messages per topic in (log time, sequence) order.
-    fn by_topic(&self) -> BTreeMap<String, Vec<(u32, u64, u64, Vec<u8>)>> {
-        let mut map: BTreeMap<String, Vec<(u32, u64, u64, Vec<u8>)>> = BTreeMap::new();
+    fn by_topic(&self) -> ByTopic {
+        let mut map = ByTopic::new();
         for (t, s, l, p, d) in &self.messages {
             map.entry(t.clone())
                 .or_default()

@@ -470,7 +470,7 @@ impl Source {
         let mut file = open(path)?;
         let summary = read_summary(path, &mut file)?.ok_or_else(|| Error::Summary {
             path: path.to_path_buf(),
-            reason: "no summary section (an unfinished recording): merging reads messages in log-time order through the chunk indexes; `flexrec recover` writes a finalized copy".into(),
+            reason: "no summary section (an unfinished or truncated recording): merging reads messages in log-time order through the chunk indexes; `flexrec recover` writes a finalized copy".into(),
         })?;
         let mut schemas = HashMap::new();
         for (id, s) in &summary.schemas {
