@@ -126,7 +126,7 @@ pub fn filter(
     };
     out.metadata(FILTER_METADATA, &record(input, selection, &report))?;
     out.finish()?;
-    tracing::info!(
+    tracing::debug!(
         "{}: kept {} of {} messages, {} of {} channels",
         input.display(),
         report.messages_written,
