@@ -5,6 +5,8 @@ use std::path::{Path, PathBuf};
 
 #[path = "cli/reliability.rs"]
 mod reliability;
+#[path = "cli/tools.rs"]
+mod tools;
 
 fn sample() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../sample-logs/flexrec-sample.mcap")

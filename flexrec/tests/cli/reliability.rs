@@ -251,7 +251,13 @@ fn a_disk_filling_mid_session_ends_it_with_a_finalized_file_and_one_message() {
     let out = h.output(
         h.flexrec()
             // Past the start-up refusal: this test fills the disk on purpose.
-            .args(["session", "--skip-space-check", "--duration", "3", "--config"])
+            .args([
+                "session",
+                "--skip-space-check",
+                "--duration",
+                "3",
+                "--config",
+            ])
             .arg(&config)
             .arg("--out")
             .arg(&out_file),
