@@ -250,21 +250,23 @@ pub fn play_options(args: &PlayArgs) -> anyhow::Result<PlayOptions> {
         options = options.topics(args.topics.clone());
     }
     if args.start.is_some() || args.end.is_some() {
-        let (first, fps) = first_time_and_fps(&args.file)?;
+        let (first, rate) = first_time_and_rate(&args.file)?;
         if let Some(s) = &args.start {
-            options = options.start_ns(play::parse_bound(s, first, fps)?);
+            options = options.start_ns(crate::tools_cmd::bound_ns("--start", s, first, rate)?);
         }
         if let Some(e) = &args.end {
-            options = options.end_ns(play::parse_bound(e, first, fps)?);
+            options = options.end_ns(crate::tools_cmd::bound_ns("--end", e, first, rate)?);
         }
     }
     Ok(options)
 }
 
-fn first_time_and_fps(path: &std::path::Path) -> anyhow::Result<(u64, f64)> {
+/// The file's first log time and its LTC frame rate (`flexrec.session` `ltc_fps`, 30 when the
+/// file does not say).
+fn first_time_and_rate(path: &std::path::Path) -> anyhow::Result<(u64, flexrec_sync::FrameRate)> {
     use flexrec_schemas::mcap_io::{FileEvent, McapReader, SESSION_METADATA};
     let reader = McapReader::open(path)?;
-    let mut fps = 30.0;
+    let mut fps = flexrec_sync::FrameRate::Fps30;
     for event in reader.events()? {
         match event? {
             FileEvent::Metadata { name, values } if name == SESSION_METADATA => {

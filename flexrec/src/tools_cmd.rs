@@ -88,7 +88,12 @@ fn ltc_rate(o: &FileOverview) -> FrameRate {
 /// A window bound: an LTC timecode of the day of `first_ns` (the file's first log time; a
 /// timecode more than 12 h before it is taken on the next day, for sessions over midnight) or
 /// seconds after `first_ns`.
-fn bound_ns(option: &str, text: &str, first_ns: u64, rate: FrameRate) -> anyhow::Result<u64> {
+pub(crate) fn bound_ns(
+    option: &str,
+    text: &str,
+    first_ns: u64,
+    rate: FrameRate,
+) -> anyhow::Result<u64> {
     const DAY: u64 = 86_400_000_000_000;
     if text.contains([':', ';']) {
         let tc = Timecode::parse(text, rate).with_context(|| {

@@ -260,7 +260,7 @@ fn bench(input: &Path, opts: &ReplayBenchOptions, work: &Path) -> Result<Report>
 
     // Play timing.
     let domain = format!("flexrec_bench_play_{}", std::process::id());
-    let end = play::parse_bound(&opts.play_seconds.to_string(), first_log_time(input)?, 30.0)?;
+    let end = first_log_time(input)? + (opts.play_seconds.max(0.0) * 1e9) as u64;
     let options = PlayOptions::new().end_ns(end);
     let stop = AtomicBool::new(false);
     let played = play::play(input, &domain, &options, &stop, &mut |_, _| {})?;
