@@ -219,6 +219,13 @@ fn a_recording_carries_its_session_document_and_records_the_same_session_again()
         .zip(tb["topics"].as_array().expect("topics"))
     {
         assert_eq!(x["topic"], y["topic"]);
+        if x["topic"] == "/flexrec/stream_status" {
+            // The recorder's own status goes out once per second of the recorder's wall clock,
+            // so its count follows how long the (unthrottled, `--fast`) session took to run.
+            assert!(x["message_count"].as_u64() >= Some(1), "{x}");
+            assert!(y["message_count"].as_u64() >= Some(1), "{y}");
+            continue;
+        }
         assert_eq!(x["message_count"], y["message_count"], "{}", x["topic"]);
     }
 
