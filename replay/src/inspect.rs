@@ -1067,11 +1067,19 @@ impl Inspector {
     /// Sends the layout of what was logged, unless the layout sent before the data already
     /// shows all of it.
     fn send_blueprint(&self) -> Result<()> {
+        // What the early layout showed stays where it was; views it lacked come after it.
+        let early = self.early_layout.as_ref();
+        let mut images: Vec<String> = early.map(|l| l.images.clone()).unwrap_or_default();
+        let later: Vec<String> = (self.cameras.iter())
+            .filter(|c| !images.contains(c))
+            .cloned()
+            .collect();
+        images.extend(later);
         let seen = crate::layout::Layout {
-            images: self.cameras.clone(),
-            robot: self.robot_plotted,
-            plugins: self.plugins_plotted,
-            alignment: self.alignment_plotted,
+            images,
+            robot: self.robot_plotted || early.is_some_and(|l| l.robot),
+            plugins: self.plugins_plotted || early.is_some_and(|l| l.plugins),
+            alignment: self.alignment_plotted || early.is_some_and(|l| l.alignment),
             eye: self
                 .calibration
                 .as_ref()

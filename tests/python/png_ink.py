@@ -1,11 +1,12 @@
 #!/usr/bin/env python3
 """Print, as JSON, a PNG's size and the share of matching pixels in each named region.
 
-Usage: png_ink.py FILE.png NAME=X0,Y0,X1,Y1[:R,G,B,TOL] ...
+Usage: png_ink.py FILE.png NAME=X0,Y0,X1,Y1[:R,G,B,TOL|:saturated] ...
 
 Boxes are fractions of the image's width and height (X1/Y1 exclusive), so a HiDPI screenshot
 reads like a plain one. Without a colour a pixel matches when it is dark ("ink": mean of R, G, B
-below 100); with one, when every channel is within TOL of it. Output:
+below 100); with one, when every channel is within TOL of it; with `saturated`, when its
+channels differ by at least 60 (a coloured line or point, not grey text or a dark background). Output:
 {"width": W, "height": H, "share": {NAME: share, ...}, "distinct_colours": N}. Read with
 Pillow, not with flexrec's code.
 """
@@ -27,13 +28,16 @@ def main():
         fx0, fy0, fx1, fy1 = (float(v) for v in box.split(","))
         x0, x1 = int(fx0 * width), int(fx1 * width)
         y0, y1 = int(fy0 * height), int(fy1 * height)
-        target = [int(v) for v in colour.split(",")] if colour else None
+        saturated = colour == "saturated"
+        target = [int(v) for v in colour.split(",")] if colour and not saturated else None
         hit = total = 0
         for y in range(max(0, y0), min(height, y1), 2):
             for x in range(max(0, x0), min(width, x1), 2):
                 r, g, b = px[x, y]
                 total += 1
-                if target is None:
+                if saturated:
+                    hit += max(r, g, b) - min(r, g, b) >= 60
+                elif target is None:
                     hit += (r + g + b) / 3 < 100
                 else:
                     tr, tg, tb, tol = target

@@ -1434,7 +1434,8 @@ mod viewer {
                 .arg(&shot)
                 // The ground-truth mesh's colour (200, 120, 60) in the middle of the 3D view.
                 .arg("object=0.1,0.15,0.45,0.55:200,120,60,40")
-                .arg("whole=0,0,1,1"),
+                .arg("whole=0,0,1,1")
+                .args(PLOTS_AND_SCENE),
         );
         let v: Value = serde_json::from_slice(&out.stdout).expect("png_ink JSON");
         h.note(format!("screenshot: {v}"));
@@ -1447,5 +1448,87 @@ mod viewer {
             object > 0.01,
             "the 3D view does not show the object large enough: {object} of its middle is the mesh colour"
         );
+        let early_scene = v["share"]["scene"].as_f64().unwrap_or(1.0);
+
+        // Everything arrived: a viewer fed live by `replay --connect`, photographed through its
+        // own screenshot API once its picture stops changing. The plots have their lines and the
+        // 3D view its coloured point clouds (the early picture above has neither yet).
+        let port = 19_000 + std::process::id() % 1000;
+        let url = format!("rerun+http://127.0.0.1:{port}/proxy");
+        let mut live = Command::new(venv_tool("rerun"));
+        live.current_dir(h.dir())
+            .env("DISPLAY", &display.name)
+            .env_remove("WAYLAND_DISPLAY")
+            .env("HOME", h.path("live-home"))
+            .env("XDG_DATA_HOME", h.path("live-home/data"))
+            .env("XDG_CONFIG_HOME", h.path("live-home/config"))
+            .args(["--port", &port.to_string(), "--window-size", "1600x1000"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null());
+        let viewer = Viewer(live.spawn().expect("start the rerun viewer"));
+        let shot_tool = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/viewer_shot.py");
+        h.run(
+            h.python()
+                .arg(&shot_tool)
+                .arg(&url)
+                .arg(h.path("ready.png"))
+                .args(["--timeout", "60", "--interval", "1"]),
+        );
+        h.run(h.flexrec().args(["replay", "s.mcap", "--connect", &url]));
+        let out = h.run(
+            h.python()
+                .arg(&shot_tool)
+                .arg(&url)
+                .arg(h.path("loaded.png")),
+        );
+        h.note(format!(
+            "viewer_shot: {}",
+            String::from_utf8_lossy(&out.stdout)
+        ));
+        drop(viewer);
+        let out = h.run(
+            h.python()
+                .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("python/png_ink.py"))
+                .arg(h.path("loaded.png"))
+                .args(PLOTS_AND_SCENE)
+                .arg("object=0.1,0.15,0.45,0.55:200,120,60,40"),
+        );
+        let loaded: Value = serde_json::from_slice(&out.stdout).expect("png_ink JSON");
+        h.note(format!("loaded screenshot: {loaded}"));
+        for plot in ["force", "torque"] {
+            let lines = loaded["share"][plot].as_f64().unwrap_or(0.0);
+            assert!(
+                lines > 0.003,
+                "the {plot} plot draws no lines: {lines} of it is coloured"
+            );
+        }
+        let scene = loaded["share"]["scene"].as_f64().unwrap_or(0.0);
+        assert!(
+            scene > 2.0 * early_scene && scene > 0.04,
+            "the 3D view shows no coloured point clouds: {scene} of it is coloured, {early_scene} before the data arrived"
+        );
+        let object = loaded["share"]["object"].as_f64().unwrap_or(0.0);
+        assert!(
+            object > 0.01,
+            "the loaded 3D view lost the object: {object}"
+        );
+    }
+
+    /// Regions of the 1600x1000 layout, as `png_ink.py` boxes: the inside of the force and
+    /// torque plots and of the 3D view, counting coloured pixels.
+    const PLOTS_AND_SCENE: [&str; 3] = [
+        "force=0.02,0.585,0.13,0.82:saturated",
+        "torque=0.16,0.585,0.27,0.82:saturated",
+        "scene=0,0.06,0.55,0.53:saturated",
+    ];
+
+    /// A viewer process, killed when the test ends either way.
+    struct Viewer(Child);
+
+    impl Drop for Viewer {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
     }
 }

@@ -44,6 +44,12 @@ pub fn rewrite(
         let mut writer = McapWriter::create(&tmp, WriterOptions::default())?;
         // First, so a reader of the file's head knows it is aligned before the first message.
         writer.add_metadata(ALIGNMENT_METADATA, metadata)?;
+        // The residuals' channel before the data too (its messages come at the end): a replay
+        // lays out its views from the channels it has seen when the first message arrives.
+        let residuals = writer.add_topic::<flexrec_schemas::flexrec_msgs::Scalars>(
+            flexrec_schemas::topics::ALIGNMENT_RESIDUALS.name(),
+            Qos::Reliable,
+        )?;
         let mut ids: HashMap<u16, u16> = HashMap::new();
         let mut counts = RewriteCounts::default();
         for event in reader.events()? {
@@ -76,7 +82,7 @@ pub fn rewrite(
                 _ => {}
             }
         }
-        write_residuals(&mut writer, fit, cameras)?;
+        write_residuals(&mut writer, &residuals, fit, cameras)?;
         writer.finish()?;
         Ok::<_, AlignError>(counts)
     })();
@@ -98,16 +104,13 @@ pub fn rewrite(
 /// One `Scalars` per fitted Kinect frame, in LTC order.
 fn write_residuals<W: std::io::Write + std::io::Seek>(
     writer: &mut McapWriter<W>,
+    topic: &flexrec_schemas::mcap_io::Topic<flexrec_schemas::flexrec_msgs::Scalars>,
     fit: &ClockFit,
     cameras: &[String],
 ) -> Result<(), AlignError> {
     use flexrec_schemas::builtin_interfaces::Time;
     use flexrec_schemas::flexrec_msgs::Scalars;
     use flexrec_schemas::std_msgs::Header;
-    let topic = writer.add_topic::<Scalars>(
-        flexrec_schemas::topics::ALIGNMENT_RESIDUALS.name(),
-        Qos::Reliable,
-    )?;
     let mut frames: Vec<_> = fit.residuals.iter().collect();
     frames.sort_by(|a, b| a.ltc_since_t0_s.total_cmp(&b.ltc_since_t0_s));
     let flag = |b: bool| if b { 1.0 } else { 0.0 };
@@ -138,7 +141,7 @@ fn write_residuals<W: std::io::Write + std::io::Seek>(
                 flag(r.blended),
             ],
         };
-        writer.write(&topic, t_ns as u64, t_ns as u64, &msg)?;
+        writer.write(topic, t_ns as u64, t_ns as u64, &msg)?;
     }
     Ok(())
 }
