@@ -13,7 +13,7 @@ use std::time::Instant;
 use nalgebra::{Isometry3, Matrix3, Point2, Point3, Vector3};
 
 use crate::camera::{Camera, DepthSensor, Intrinsics, default_rig};
-use crate::clock::StreamKind;
+use crate::clock::{FrameTiming, StreamKind};
 use crate::error::SimError;
 use crate::mesh::TriMesh;
 use crate::raster::{
@@ -66,6 +66,109 @@ const ROOM_HEIGHT_M: f32 = 2.9;
 const STICK_RINGS: usize = 12;
 /// Sides of the stick mesh.
 const STICK_SIDES: usize = 20;
+
+/// The stages of rendering one frame, timed when profiling is on
+/// ([`LabRenderer::set_profiling`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RenderPhase {
+    /// The world at mid-exposure (the deformed object mesh), by [`LabRenderer::capture`].
+    World,
+    /// Per-frame geometry: vertex normals, the flattened shadow, the stick mesh, the screen blend.
+    Geometry,
+    /// The static lab: restoring the cached background, or ray-casting it where the pose changed.
+    Background,
+    /// The object's shadow on the table.
+    Shadow,
+    /// Rasterizing and shading the object.
+    Object,
+    /// The sync screen's timecode blend.
+    Screen,
+    /// The transparent stick.
+    Stick,
+    /// Colour sensor noise.
+    ColorNoise,
+    /// The depth image: invalidation, flying pixels, range noise, millimetres.
+    Depth,
+}
+
+impl RenderPhase {
+    /// Every phase, in render order.
+    pub const ALL: [RenderPhase; 9] = [
+        RenderPhase::World,
+        RenderPhase::Geometry,
+        RenderPhase::Background,
+        RenderPhase::Shadow,
+        RenderPhase::Object,
+        RenderPhase::Screen,
+        RenderPhase::Stick,
+        RenderPhase::ColorNoise,
+        RenderPhase::Depth,
+    ];
+
+    /// Short name for tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            RenderPhase::World => "world",
+            RenderPhase::Geometry => "geometry",
+            RenderPhase::Background => "background",
+            RenderPhase::Shadow => "shadow",
+            RenderPhase::Object => "object",
+            RenderPhase::Screen => "screen",
+            RenderPhase::Stick => "stick",
+            RenderPhase::ColorNoise => "noise",
+            RenderPhase::Depth => "depth",
+        }
+    }
+}
+
+/// Wall time spent per [`RenderPhase`] since profiling was switched on or last taken, ns.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PhaseTimes {
+    /// Indexed like [`RenderPhase::ALL`].
+    pub wall_ns: [u64; 9],
+}
+
+impl PhaseTimes {
+    /// The time of one phase, ns.
+    pub fn get(&self, phase: RenderPhase) -> u64 {
+        self.wall_ns[phase as usize]
+    }
+    /// Adds `other` to these times.
+    pub fn add(&mut self, other: &PhaseTimes) {
+        for (a, b) in self.wall_ns.iter_mut().zip(other.wall_ns) {
+            *a += b;
+        }
+    }
+    /// Sum over the phases, ns.
+    pub fn total_ns(&self) -> u64 {
+        self.wall_ns.iter().sum()
+    }
+}
+
+/// The running phase clock of a profiling renderer.
+#[derive(Debug, Clone, Copy)]
+struct Profiler {
+    times: PhaseTimes,
+    last: Instant,
+}
+
+/// Restarts the phase clock (the time before it is not attributed).
+#[inline]
+fn prof_start(p: &mut Option<Profiler>) {
+    if let Some(p) = p {
+        p.last = Instant::now();
+    }
+}
+
+/// Attributes the time since the previous mark to `phase`.
+#[inline]
+fn prof_mark(p: &mut Option<Profiler>, phase: RenderPhase) {
+    if let Some(p) = p {
+        let now = Instant::now();
+        p.times.wall_ns[phase as usize] += (now - p.last).as_nanos() as u64;
+        p.last = now;
+    }
+}
 
 /// Options of the renderer.
 #[derive(Debug, Clone, PartialEq)]
@@ -696,6 +799,10 @@ struct View {
     dirty: Option<Rect>,
     out_color: Vec<u8>,
     depth_mm: Vec<u16>,
+    /// Depth and labels of a shared view's depth exposure, kept while its colour exposure
+    /// renders ([`LabRenderer::capture`] of one imager with two exposure windows).
+    held_depth_mm: Vec<u16>,
+    held_label: Vec<u8>,
     projected: Vec<ScreenVertex>,
     world_from_view: Isometry3<f64>,
 }
@@ -729,6 +836,8 @@ impl View {
             } else {
                 Vec::new()
             },
+            held_depth_mm: Vec::new(),
+            held_label: Vec::new(),
             projected: Vec::new(),
             world_from_view: Isometry3::identity(),
         }
@@ -870,6 +979,7 @@ pub struct LabRenderer {
     object_uvw: Vec<[f32; 3]>,
     scratch: Scratch,
     textures: ScreenTextureCache,
+    profile: Option<Profiler>,
 }
 
 impl LabRenderer {
@@ -942,6 +1052,7 @@ impl LabRenderer {
                 entries: Vec::new(),
                 clock: 0,
             },
+            profile: None,
         })
     }
 
@@ -981,6 +1092,23 @@ impl LabRenderer {
     /// The renderer's options.
     pub fn config(&self) -> &RenderConfig {
         &self.config
+    }
+
+    /// Times every render call's phases ([`RenderPhase`]) from now on, or stops. Default off.
+    pub fn set_profiling(&mut self, on: bool) {
+        self.profile = on.then(|| Profiler {
+            times: PhaseTimes::default(),
+            last: Instant::now(),
+        });
+    }
+
+    /// The phase times accumulated since profiling was switched on or last taken (all zero when
+    /// profiling is off), and restarts the count.
+    pub fn take_profile(&mut self) -> PhaseTimes {
+        match &mut self.profile {
+            Some(p) => std::mem::take(&mut p.times),
+            None => PhaseTimes::default(),
+        }
     }
 
     /// Renders all streams of `camera` (colour, and depth where it has one) observing `world`,
@@ -1037,6 +1165,77 @@ impl LabRenderer {
         exposure_start_ltc_ns: i64,
         exposure_end: i64,
     ) -> Result<CameraFrame<'_>, SimError> {
+        let (slot, world_from_color) = self.render_views(
+            camera,
+            want_color,
+            want_depth,
+            world,
+            exposure_start_ltc_ns,
+            exposure_end,
+        )?;
+        let window = (exposure_start_ltc_ns, exposure_end);
+        Ok(self.frame_of(
+            slot,
+            want_color.then_some(window),
+            want_depth.then_some(window),
+            world_from_color,
+        ))
+    }
+
+    /// The frame of slot `slot` from the views' current buffers: colour if `color` (its exposure
+    /// window) is given, depth if `depth` is and the camera has depth.
+    fn frame_of(
+        &self,
+        slot: usize,
+        color: Option<(i64, i64)>,
+        depth: Option<(i64, i64)>,
+        world_from_color: Isometry3<f64>,
+    ) -> CameraFrame<'_> {
+        let slot = &self.slots[slot];
+        let color = color.map(|(start, end)| {
+            let v = &self.views[slot.color_view];
+            ColorFrame {
+                intrinsics: &v.intr,
+                rgb8: &v.out_color,
+                labels: &v.label,
+                world_from_camera: world_from_color,
+                exposure_start_ltc_ns: start,
+                exposure_end_ltc_ns: end,
+                screen_blend: &slot.blend,
+            }
+        });
+        let depth = slot
+            .depth_view
+            .zip(depth)
+            .map(|(d, (start, end))| {
+                let v = &self.views[d];
+                DepthFrame {
+                    intrinsics: &v.intr,
+                    depth_mm: &v.depth_mm,
+                    labels: &v.label,
+                    world_from_camera: v.world_from_view,
+                    exposure_start_ltc_ns: start,
+                    exposure_end_ltc_ns: end,
+                }
+            });
+        CameraFrame {
+            camera: slot.camera.id,
+            color,
+            depth,
+        }
+    }
+
+    /// Renders the requested streams of `camera` into its views; returns the camera's slot and
+    /// its colour optical frame in the world.
+    fn render_views(
+        &mut self,
+        camera: CameraId,
+        want_color: bool,
+        want_depth: bool,
+        world: &WorldState,
+        exposure_start_ltc_ns: i64,
+        exposure_end: i64,
+    ) -> Result<(usize, Isometry3<f64>), SimError> {
         let slot_index = self
             .slots
             .iter()
@@ -1091,6 +1290,7 @@ impl LabRenderer {
                 });
             }
         };
+        prof_start(&mut self.profile);
         if world.table != self.env.table || world.screen != self.env.screen {
             self.env = Environment::new(world.table, world.screen, self.config.seed);
         }
@@ -1130,9 +1330,12 @@ impl LabRenderer {
             let Some(vid) = *vid else { continue };
             let view = &mut self.views[vid];
             view.world_from_view = world_from_color * view.color_from_view;
+            prof_mark(&mut self.profile, RenderPhase::Geometry);
             prepare_background(&self.env, &self.tone, view);
+            prof_mark(&mut self.profile, RenderPhase::Background);
             if view.color_out {
                 cast_shadow(view, &world.object_mesh_world, &self.scratch);
+                prof_mark(&mut self.profile, RenderPhase::Shadow);
             }
             rasterize_object(
                 view,
@@ -1142,6 +1345,7 @@ impl LabRenderer {
                 &self.tone,
                 self.config.object_albedo,
             );
+            prof_mark(&mut self.profile, RenderPhase::Object);
             if view.color_out {
                 let slot = &self.slots[slot_index];
                 fill_screen(
@@ -1151,12 +1355,15 @@ impl LabRenderer {
                     self.env.tex_w,
                     self.env.tex_h,
                 );
+                prof_mark(&mut self.profile, RenderPhase::Screen);
                 blend_stick(view, &self.scratch);
+                prof_mark(&mut self.profile, RenderPhase::Stick);
                 self.noise.add_color_noise(
                     &view.color,
                     &mut view.out_color,
                     mix64(frame_key ^ 0xc0),
                 );
+                prof_mark(&mut self.profile, RenderPhase::ColorNoise);
             }
             if let Some(d) = view.depth {
                 finalize_depth(
@@ -1166,39 +1373,105 @@ impl LabRenderer {
                     self.config.depth_noise,
                     mix64(frame_key ^ 0xde ^ k as u64),
                 );
+                prof_mark(&mut self.profile, RenderPhase::Depth);
             }
         }
+        Ok((slot_index, world_from_color))
+    }
 
-        let slot = &self.slots[slot_index];
-        let color = want_color.then(|| {
-            let v = &self.views[color_view];
-            ColorFrame {
-                intrinsics: &v.intr,
-                rgb8: &v.out_color,
-                labels: &v.label,
-                world_from_camera: world_from_color,
-                exposure_start_ltc_ns,
-                exposure_end_ltc_ns: exposure_end,
-                screen_blend: &slot.blend,
-            }
+    /// Frame `index` of `camera` as its device captures it in `world`: colour over the colour
+    /// exposure, depth (where the camera has it) over the depth exposure, each of the world at
+    /// its own mid-exposure. Returns the frame, both timings and the world at the colour
+    /// mid-exposure.
+    pub fn capture(
+        &mut self,
+        world: &World,
+        camera: CameraId,
+        index: u64,
+    ) -> Result<Capture<'_>, SimError> {
+        let has_depth = self
+            .camera(camera)
+            .ok_or_else(|| SimError::UnknownCamera(camera.as_str().to_string()))?
+            .depth
+            .is_some();
+        let color_timing = world.frame_timing(camera, StreamKind::Color, index)?;
+        prof_start(&mut self.profile);
+        let state = world.state_at(color_timing.mid_exposure_ltc_ns);
+        prof_mark(&mut self.profile, RenderPhase::World);
+        let window = |t: &FrameTiming| (t.exposure_start_ltc_ns, t.exposure_end_ltc_ns);
+        let cw = window(&color_timing);
+        let depth_timing = if has_depth {
+            Some(world.frame_timing(camera, StreamKind::Depth, index)?)
+        } else {
+            None
+        };
+        let slot = self
+            .slots
+            .iter()
+            .position(|s| s.camera.id == camera)
+            .ok_or_else(|| SimError::UnknownCamera(camera.as_str().to_string()))?;
+        let shared = self.slots[slot].depth_view == Some(self.slots[slot].color_view);
+        let same_instant = depth_timing.is_some_and(|d| {
+            window(&d) == cw && d.mid_exposure_ltc_ns == color_timing.mid_exposure_ltc_ns
         });
-        let depth = depth_view.filter(|_| want_depth).map(|d| {
-            let v = &self.views[d];
-            DepthFrame {
-                intrinsics: &v.intr,
-                depth_mm: &v.depth_mm,
-                labels: &v.label,
-                world_from_camera: v.world_from_view,
-                exposure_start_ltc_ns,
-                exposure_end_ltc_ns: exposure_end,
+        let mut held = false;
+        let world_from_color = match depth_timing {
+            // One imager, one exposure (the D405): one render makes both images.
+            Some(_) if shared && same_instant => {
+                self.render_views(camera, true, true, &state, cw.0, cw.1)?.1
             }
-        });
-        Ok(CameraFrame {
-            camera,
-            color,
-            depth,
+            Some(dt) => {
+                prof_start(&mut self.profile);
+                let depth_state = world.state_at(dt.mid_exposure_ltc_ns);
+                prof_mark(&mut self.profile, RenderPhase::World);
+                let dw = window(&dt);
+                if shared {
+                    // One imager, two exposures: depth first, kept aside while colour renders.
+                    self.render_views(camera, false, true, &depth_state, dw.0, dw.1)?;
+                    let v = &mut self.views[self.slots[slot].color_view];
+                    v.held_depth_mm.clone_from(&v.depth_mm);
+                    v.held_label.clone_from(&v.label);
+                    held = true;
+                    self.render_views(camera, true, false, &state, cw.0, cw.1)?.1
+                } else {
+                    let w = self.render_views(camera, true, false, &state, cw.0, cw.1)?.1;
+                    self.render_views(camera, false, true, &depth_state, dw.0, dw.1)?;
+                    w
+                }
+            }
+            None => self.render_views(camera, true, false, &state, cw.0, cw.1)?.1,
+        };
+        let mut frame = self.frame_of(
+            slot,
+            Some(cw),
+            depth_timing.as_ref().map(window),
+            world_from_color,
+        );
+        if held && let Some(d) = frame.depth.as_mut() {
+            let v = &self.views[self.slots[slot].color_view];
+            d.depth_mm = &v.held_depth_mm;
+            d.labels = &v.held_label;
+        }
+        Ok(Capture {
+            frame,
+            color_timing,
+            depth_timing,
+            state,
         })
     }
+}
+
+/// One frame of a camera as its device captures it ([`LabRenderer::capture`]).
+#[derive(Debug, Clone)]
+pub struct Capture<'a> {
+    /// The images (colour always; depth where the camera has it).
+    pub frame: CameraFrame<'a>,
+    /// Timing of the colour image.
+    pub color_timing: FrameTiming,
+    /// Timing of the depth image, where the camera has depth.
+    pub depth_timing: Option<FrameTiming>,
+    /// The world at the colour mid-exposure.
+    pub state: WorldState,
 }
 
 /// Brings the view's working buffers back to its background: re-rendering the cached background

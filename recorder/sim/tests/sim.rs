@@ -717,6 +717,60 @@ mod cameras {
         );
     }
 
+    /// `capture` makes the images a device makes stream by stream: colour of the world at the
+    /// colour mid-exposure, depth at the depth mid-exposure, byte for byte (the D405, whose two
+    /// images share an imager and an exposure, renders once).
+    #[test]
+    fn capture_equals_rendering_each_stream_at_its_own_exposure() {
+        let world = World::new(WorldConfig::new("foam_dice")).unwrap();
+        let mut a = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+        let mut b = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+        for index in [0u64, 75, 110] {
+            for id in CameraId::ALL {
+                let (ct, cs) = world.state_for_frame(id, StreamKind::Color, index).unwrap();
+                let cap = a.capture(&world, id, index).unwrap();
+                assert_eq!(cap.color_timing, ct);
+                assert_eq!(cap.state.ltc_time_ns, cs.ltc_time_ns);
+                let color = b
+                    .render_stream(
+                        id,
+                        StreamKind::Color,
+                        &cs,
+                        ct.exposure_start_ltc_ns,
+                        ct.exposure_end_ltc_ns,
+                    )
+                    .unwrap()
+                    .color
+                    .unwrap();
+                let got = cap.frame.color.unwrap();
+                assert!(got.rgb8 == color.rgb8, "{id} frame {index}: colour differs");
+                assert!(got.labels == color.labels, "{id} frame {index}: labels differ");
+                assert_eq!(got.world_from_camera, color.world_from_camera);
+                if !id.has_depth() {
+                    assert!(cap.frame.depth.is_none() && cap.depth_timing.is_none());
+                    continue;
+                }
+                let (dt, ds) = world.state_for_frame(id, StreamKind::Depth, index).unwrap();
+                assert_eq!(cap.depth_timing, Some(dt));
+                let depth = b
+                    .render_stream(
+                        id,
+                        StreamKind::Depth,
+                        &ds,
+                        dt.exposure_start_ltc_ns,
+                        dt.exposure_end_ltc_ns,
+                    )
+                    .unwrap()
+                    .depth
+                    .unwrap();
+                let got = cap.frame.depth.unwrap();
+                assert!(got.depth_mm == depth.depth_mm, "{id} frame {index}: depth differs");
+                assert!(got.labels == depth.labels, "{id} frame {index}: depth labels differ");
+                assert_eq!(got.exposure_start_ltc_ns, dt.exposure_start_ltc_ns);
+            }
+        }
+    }
+
     #[test]
     fn bench_world_covers_a_whole_protocol() {
         let world = World::new(WorldConfig::new("foam_dice")).unwrap();

@@ -106,21 +106,6 @@ impl Cameras {
         self.cameras[c].0.id
     }
 
-    fn stamp(&self, timing: &FrameTiming, ctx: &DeviceContext<'_>) -> (i64, SampleTimes) {
-        let device_ns = timing.device_timestamp_ns;
-        match self.stamping {
-            Stamping::DeviceClock => (device_ns, SampleTimes::device(device_ns)),
-            Stamping::LtcLocked => (
-                timing.mid_exposure_ltc_ns,
-                SampleTimes::device(device_ns).with_log_time(timing.mid_exposure_ltc_ns),
-            ),
-            Stamping::LtcMapped => {
-                let log = ctx.to_ltc_ns(device_ns);
-                (log, SampleTimes::device(device_ns).with_log_time(log))
-            }
-        }
-    }
-
     /// Renders and publishes frame `index` of the camera in slot `c` (colour, its calibration,
     /// and depth with its calibration where the camera has depth); returns the colour timing and
     /// the world at mid-exposure.
@@ -132,21 +117,16 @@ impl Cameras {
         ctx: &mut DeviceContext<'_>,
     ) -> Result<(FrameTiming, WorldState)> {
         let (cam, t) = &self.cameras[c];
-        let (cam, t) = (cam.clone(), t.clone());
         let id = cam.id;
-        let timing = world.frame_timing(id, StreamKind::Color, index)?;
-        let state = world.state_at(timing.mid_exposure_ltc_ns);
-        let (stamp, times) = self.stamp(&timing, ctx);
+        let device = self.device;
+        let stamping = self.stamping;
+        // Colour and depth in one call: a D405's two images come from one render of its imager.
+        let capture = self.renderer.capture(world, id, index)?;
+        let timing = capture.color_timing;
+        let (stamp, times) = stamp(stamping, &timing, ctx);
         let frame_name = id.color_frame();
-        let frame = self.renderer.render_stream(
-            id,
-            StreamKind::Color,
-            &state,
-            timing.exposure_start_ltc_ns,
-            timing.exposure_end_ltc_ns,
-        )?;
-        let color = frame.color.ok_or_else(|| RecorderError::Device {
-            device: self.device.to_string(),
+        let color = capture.frame.color.ok_or_else(|| RecorderError::Device {
+            device: device.to_string(),
             reason: format!("{id} rendered no colour"),
         })?;
         let (w, h) = (color.intrinsics.width, color.intrinsics.height);
@@ -193,20 +173,13 @@ impl Cameras {
             (cam.depth_camera_info(), &t.depth, &t.depth_info)
         {
             // Depth has its own exposure (the Kinect's is delayed after colour) and stamp.
-            let dt = world.frame_timing(id, StreamKind::Depth, index)?;
-            let depth_state = world.state_at(dt.mid_exposure_ltc_ns);
-            let (dstamp, dtimes) = self.stamp(&dt, ctx);
-            let frame = self.renderer.render_stream(
-                id,
-                StreamKind::Depth,
-                &depth_state,
-                dt.exposure_start_ltc_ns,
-                dt.exposure_end_ltc_ns,
-            )?;
-            let depth = frame.depth.ok_or_else(|| RecorderError::Device {
-                device: self.device.to_string(),
-                reason: format!("{id} rendered no depth"),
-            })?;
+            let (Some(dt), Some(depth)) = (capture.depth_timing, capture.frame.depth) else {
+                return Err(RecorderError::Device {
+                    device: device.to_string(),
+                    reason: format!("{id} rendered no depth"),
+                });
+            };
+            let (dstamp, dtimes) = stamp(stamping, &dt, ctx);
             let depth_frame = id.depth_frame();
             let (dw, dh) = (depth_info.width, depth_info.height);
             let mut data = Vec::with_capacity(depth.depth_mm.len() * 2);
@@ -232,6 +205,23 @@ impl Cameras {
                 &convert::camera_info(&depth_info, dstamp, &depth_frame),
             )?;
         }
-        Ok((timing, state))
+        Ok((timing, capture.state))
+    }
+}
+
+/// How a machine stamping this way stamps a frame of `timing`: the header stamp and the
+/// sample's times.
+fn stamp(stamping: Stamping, timing: &FrameTiming, ctx: &DeviceContext<'_>) -> (i64, SampleTimes) {
+    let device_ns = timing.device_timestamp_ns;
+    match stamping {
+        Stamping::DeviceClock => (device_ns, SampleTimes::device(device_ns)),
+        Stamping::LtcLocked => (
+            timing.mid_exposure_ltc_ns,
+            SampleTimes::device(device_ns).with_log_time(timing.mid_exposure_ltc_ns),
+        ),
+        Stamping::LtcMapped => {
+            let log = ctx.to_ltc_ns(device_ns);
+            (log, SampleTimes::device(device_ns).with_log_time(log))
+        }
     }
 }
