@@ -494,29 +494,14 @@ pub const ONBOARD_JPEG_QUALITY: u8 = 90;
 /// capture system): baseline JPEG at [`ONBOARD_JPEG_QUALITY`], 4:2:2 chroma (16 x 8 pixel MCUs)
 /// and a restart marker after every row of MCUs, as hardware encoders write them so that a
 /// damaged row does not spoil the rest of the frame. (It also lets a reader decode only the rows
-/// it needs.) Appends to `out`.
+/// it needs.) Appends to `out`. The encoder is [`crate::jpeg`].
 pub fn encode_onboard_jpeg(
     rgb8: &[u8],
     width: u32,
     height: u32,
     out: &mut Vec<u8>,
 ) -> Result<(), SimError> {
-    let bad = |message: String| SimError::InvalidConfig {
-        field: "colour image",
-        value: format!("{width}x{height}, {} bytes", rgb8.len()),
-        message,
-    };
-    let (w, h) = (
-        u16::try_from(width).map_err(|_| bad("wider than 65535 px".into()))?,
-        u16::try_from(height).map_err(|_| bad("taller than 65535 px".into()))?,
-    );
-    let mcus_per_row = width.div_ceil(16);
-    let mut encoder = jpeg_encoder::Encoder::new(out, ONBOARD_JPEG_QUALITY);
-    encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::F_2_1);
-    encoder.set_restart_interval(mcus_per_row as u16);
-    encoder
-        .encode(rgb8, w, h, jpeg_encoder::ColorType::Rgb)
-        .map_err(|e| bad(e.to_string()))
+    crate::jpeg::encode_rgb_422(rgb8, width, height, ONBOARD_JPEG_QUALITY, out)
 }
 
 /// Offset of the Kinects' eyes from the object rest position (x mirrored for `kinect_1`), metres.

@@ -5,6 +5,7 @@ pub mod camera;
 pub mod clock;
 pub mod drop;
 pub mod error;
+pub mod jpeg;
 pub mod mesh;
 pub mod noise;
 pub mod objects;
