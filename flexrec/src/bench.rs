@@ -28,8 +28,12 @@ enum BenchCommand {
     /// Kill anywhere: SIGKILL a session or one of its devices at seeded random instants,
     /// recover, check the file against what the devices published, and that nothing is left.
     Crash(CrashArgs),
-    /// Render rate of every simulated camera against the 30 Hz it needs.
+    /// Render rate of every simulated camera against the 30 Hz it needs, and where each
+    /// camera's time goes.
     Sim(SimArgs),
+    /// Real-time factor and drops of a simulated session of the default rig and of
+    /// recorder/configs/small.toml, paced to wall-clock time as `flexrec session` records them.
+    Speed(SpeedArgs),
     /// Replay-to-.rrd speed (multiple of real time) and `play` timing error.
     Replay(ReplayArgs),
     /// The paper's mesh metrics: frames per second on one core against the 30 fps they score.
@@ -154,12 +158,25 @@ struct CrashArgs {
 /// Arguments of `flexrec bench sim`.
 #[derive(Debug, clap::Args)]
 struct SimArgs {
-    /// Object to render.
-    #[arg(long, default_value = "foam_dice")]
+    /// Object to render [default: the default session's].
+    #[arg(long, default_value = "sponge")]
     object: String,
     /// Frames per camera, spread over a poke sequence.
     #[arg(long, default_value_t = 90)]
     frames: usize,
+}
+
+/// Arguments of `flexrec bench speed`.
+#[derive(Debug, clap::Args)]
+struct SpeedArgs {
+    /// Sequences per session (one poke of the default object is about 6 s of lab time and,
+    /// with the default rig, 1.4 GB).
+    #[arg(long, default_value_t = 1)]
+    sequences: u32,
+    /// Directory for the recordings, each removed once measured [default: a temporary
+    /// directory].
+    #[arg(long)]
+    dir: Option<PathBuf>,
 }
 
 /// Arguments of `flexrec bench replay`.
@@ -278,6 +295,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 a.frames, a.object
             );
             flexrec_recorder::sim::bench::sim_bench(&a.object, a.frames)?
+        }
+        BenchCommand::Speed(a) => {
+            let options = flexrec_recorder::bench::speed::SpeedOptions::new()
+                .sequences(a.sequences)
+                .dir(a.dir.clone());
+            flexrec_recorder::bench::speed::speed_bench(
+                &options,
+                &crate::capture::ExeLauncher::current()?,
+                &mut |name| println!("bench speed: recording a session of the {name} ..."),
+            )?
         }
         BenchCommand::Replay(a) => {
             let work = std::env::temp_dir()

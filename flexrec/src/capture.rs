@@ -441,6 +441,7 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
     for (device, status) in &report.failed_devices {
         println!("device {device} failed: {status}");
     }
+    println!("{}", realtime_line(&report, args.fast));
     if report.record.interrupted {
         println!("interrupted: the file is finalized and valid up to the stop");
         return Ok(());
@@ -461,6 +462,23 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The session's closing line: its real-time factor and drops.
+fn realtime_line(report: &flexrec_recorder::session::SessionReport, fast: bool) -> String {
+    let pace = if fast {
+        "as fast as the devices could"
+    } else {
+        "target 1.00x, 0 dropped"
+    };
+    match (report.realtime_factor(), report.streaming_wall_s()) {
+        (Some(f), Some(wall)) => format!(
+            "real time: {f:.2}x ({:.1} s of lab time recorded in {wall:.1} s), {} dropped ({pace})",
+            report.lab_s,
+            report.dropped()
+        ),
+        _ => "real time: unknown (no sample was recorded)".to_string(),
+    }
 }
 
 /// Reads a session document from `path` (`-`: standard input).

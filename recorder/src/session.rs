@@ -56,6 +56,40 @@ pub struct SessionReport {
     pub failed_devices: Vec<(DeviceKind, String)>,
     /// The output file.
     pub out: PathBuf,
+    /// Wall-clock instant the devices were told to start streaming (the session's LTC start),
+    /// ns since the Unix epoch.
+    pub stream_start_unix_ns: i64,
+    /// Lab time the session covers (its LTC start to its end), s.
+    pub lab_s: f64,
+}
+
+impl SessionReport {
+    /// Wall time from the start of streaming until the writer had the last sample, s.
+    pub fn streaming_wall_s(&self) -> Option<f64> {
+        self.record
+            .stats
+            .last_sample_unix_ns
+            .map(|t| (t - self.stream_start_unix_ns) as f64 * 1e-9)
+            .filter(|s| *s > 0.0)
+    }
+
+    /// Lab seconds recorded per wall-clock second: 1 (or a hair above, the last sample being due
+    /// a little before the end) when every device kept up with its schedule, below 1 when the
+    /// devices fell behind (each sample's timestamps stay exact, only later). `None` without a
+    /// sample.
+    pub fn realtime_factor(&self) -> Option<f64> {
+        self.streaming_wall_s().map(|w| self.lab_s / w)
+    }
+
+    /// Samples lost on the bus or by the writer, over all topics.
+    pub fn dropped(&self) -> u64 {
+        self.record
+            .stats
+            .streams
+            .iter()
+            .map(|s| s.transport_dropped + s.writer_dropped)
+            .sum()
+    }
 }
 
 fn unix_now_ns() -> i64 {
@@ -252,6 +286,8 @@ pub fn run_session(
             record,
             failed_devices: failed,
             out: opts.out.clone(),
+            stream_start_unix_ns: wall_start,
+            lab_s: (doc.end_ltc_ns - doc.plan.ltc_start_ns()) as f64 * 1e-9,
         })
     })
 }

@@ -6,6 +6,7 @@
 pub mod align;
 pub mod crash;
 mod record;
+pub mod speed;
 
 pub use record::{
     FeedMode, FeederLauncher, IngestReport, Payloads, RecordBenchOptions, bench_document, feed,

@@ -123,7 +123,7 @@ impl Cameras {
         // Colour and depth in one call: a D405's two images come from one render of its imager.
         let capture = self.renderer.capture(world, id, index)?;
         let timing = capture.color_timing;
-        let (stamp, times) = stamp(stamping, &timing, ctx);
+        let (stamp, times) = stamp_of(stamping, &timing, ctx);
         let frame_name = id.color_frame();
         let color = capture.frame.color.ok_or_else(|| RecorderError::Device {
             device: device.to_string(),
@@ -179,7 +179,7 @@ impl Cameras {
                     reason: format!("{id} rendered no depth"),
                 });
             };
-            let (dstamp, dtimes) = stamp(stamping, &dt, ctx);
+            let (dstamp, dtimes) = stamp_of(stamping, &dt, ctx);
             let depth_frame = id.depth_frame();
             let (dw, dh) = (depth_info.width, depth_info.height);
             let mut data = Vec::with_capacity(depth.depth_mm.len() * 2);
@@ -211,7 +211,7 @@ impl Cameras {
 
 /// How a machine stamping this way stamps a frame of `timing`: the header stamp and the
 /// sample's times.
-fn stamp(stamping: Stamping, timing: &FrameTiming, ctx: &DeviceContext<'_>) -> (i64, SampleTimes) {
+fn stamp_of(stamping: Stamping, timing: &FrameTiming, ctx: &DeviceContext<'_>) -> (i64, SampleTimes) {
     let device_ns = timing.device_timestamp_ns;
     match stamping {
         Stamping::DeviceClock => (device_ns, SampleTimes::device(device_ns)),
