@@ -262,13 +262,11 @@ pub fn sim_report(bench: &CaptureBench, object: &str, frames: usize) -> Report {
         sec.text(line);
     }
     let cpu_known = bench.cameras.iter().all(|c| c.cpu_ms.is_some());
-    sec.figure(
-        Figure::new(
-            "all cameras on one core (wall)",
-            1.0 / bench.wall_cores().max(1e-12),
-            "x real time",
-        ),
-    )
+    sec.figure(Figure::new(
+        "all cameras on one core (wall)",
+        1.0 / bench.wall_cores().max(1e-12),
+        "x real time",
+    ))
     .figure(
         Figure::maybe(
             "all cameras on one core (thread CPU)",

@@ -545,7 +545,11 @@ mod tests {
         for y in 0..h {
             for x in 0..w {
                 let i = (y * w + x) * 3;
-                let edge = if (x / 37 + y / 23) % 2 == 0 { 60.0 } else { 0.0 };
+                let edge = if (x / 37 + y / 23) % 2 == 0 {
+                    60.0
+                } else {
+                    0.0
+                };
                 for c in 0..3 {
                     let smooth = 40.0 + 120.0 * (x as f32 / w as f32) + 30.0 * c as f32;
                     let n = (mix64(seed ^ (i + c) as u64) % 7) as f32 - 3.0;
@@ -595,7 +599,14 @@ mod tests {
     /// averaged chroma make them a little closer), at about the same size.
     #[test]
     fn decodes_as_close_to_the_source_as_the_general_encoder() {
-        for (w, h) in [(1280, 720), (320, 180), (848, 480), (17, 9), (1, 1), (33, 8)] {
+        for (w, h) in [
+            (1280, 720),
+            (320, 180),
+            (848, 480),
+            (17, 9),
+            (1, 1),
+            (33, 8),
+        ] {
             let rgb = test_image(w, h, (w * h) as u64);
             let mut jpeg = Vec::new();
             encode_rgb_422(&rgb, w as u32, h as u32, 90, &mut jpeg).unwrap();
@@ -645,7 +656,11 @@ mod tests {
             .map(|m| m[1] - 0xD0)
             .collect();
         assert_eq!(rst.len(), h / 8 - 1);
-        assert!(rst.iter().enumerate().all(|(i, &m)| usize::from(m) == i % 8));
+        assert!(
+            rst.iter()
+                .enumerate()
+                .all(|(i, &m)| usize::from(m) == i % 8)
+        );
         assert!(data.ends_with(&[0xFF, 0xD9]));
         // Every 0xFF in the entropy-coded data is a stuffed byte, a restart marker or the end.
         for (i, m) in data.windows(2).enumerate() {

@@ -209,6 +209,17 @@ impl NoiseField {
         }
     }
 
+    /// Standard-normal samples `start..start + len` of the depth field (wrapping), as one or two
+    /// slices.
+    pub fn normals(&self, start: usize, len: usize) -> (&[f32], &[f32]) {
+        let s = start & (NORMAL_NOISE_LEN - 1);
+        let first = len.min(NORMAL_NOISE_LEN - s);
+        (
+            &self.normal[s..s + first],
+            &self.normal[..(len - first).min(NORMAL_NOISE_LEN)],
+        )
+    }
+
     /// Standard-normal sample number `i` of the depth field (wrapping).
     #[inline]
     pub fn normal(&self, i: usize) -> f32 {

@@ -364,10 +364,22 @@ struct Environment {
     tex_h: usize,
 }
 
+/// Reciprocal distances from a ray origin to the planes along their axes: room walls x and y
+/// (`[-, +]` side), floor and ceiling, the table top.
+#[derive(Debug, Clone, Copy)]
+struct PlaneInverses {
+    x: [f32; 2],
+    y: [f32; 2],
+    z: [f32; 2],
+    top: f32,
+}
+
 /// What a background ray hits.
 #[derive(Debug, Clone, Copy)]
 struct Hit {
     t: f32,
+    /// `1 / t`.
+    inv_t: f32,
     label: u8,
     normal: [f32; 3],
     point: [f32; 3],
@@ -470,52 +482,59 @@ impl Environment {
         }
     }
 
-    /// Casts a ray `o + t d` (t = optical-axis depth when `d` has unit camera z).
-    #[inline]
-    fn cast(&self, o: [f32; 3], d: [f32; 3], test_screen: bool) -> Hit {
+    /// The reciprocal distances from `o` to the room's planes and the table top along each
+    /// axis, so that [`Environment::cast`] finds the nearest plane by multiplies alone.
+    fn plane_inverses(&self, o: [f32; 3]) -> PlaneInverses {
         let floor_z = self.floor_z;
         let ceil_z = floor_z + ROOM_HEIGHT_M;
-        // Exit of the room box.
-        let (tx, lx) = if d[0] > 0.0 {
-            ((ROOM_HALF_M - o[0]) / d[0], 3)
-        } else {
-            ((-ROOM_HALF_M - o[0]) / d[0], 2)
+        PlaneInverses {
+            x: [1.0 / (-ROOM_HALF_M - o[0]), 1.0 / (ROOM_HALF_M - o[0])],
+            y: [1.0 / (-ROOM_HALF_M - o[1]), 1.0 / (ROOM_HALF_M - o[1])],
+            z: [1.0 / (floor_z - o[2]), 1.0 / (ceil_z - o[2])],
+            top: 1.0 / (self.table.top_z_m as f32 - o[2]),
+        }
+    }
+
+    /// Casts a ray `o + t d` (t = optical-axis depth when `d` has unit camera z) from the origin
+    /// `o` of `inv` ([`Environment::plane_inverses`]). Analytic: the room is a box and the table
+    /// top a rectangle, so the nearest plane is the one of largest `1 / t = d_axis / (plane -
+    /// o_axis)`, with no division per ray but the one that gives the hit point; only pixels near
+    /// the screen (`test_screen`) test it.
+    #[inline]
+    fn cast(&self, o: [f32; 3], d: [f32; 3], inv: &PlaneInverses, test_screen: bool) -> Hit {
+        // Exit of the room box: the largest inverse distance (behind the origin: negative).
+        let pick = |v: f32, i: &[f32; 2], lo: usize| {
+            if v > 0.0 {
+                (v * i[1], lo + 1)
+            } else {
+                (v * i[0], lo)
+            }
         };
-        let (ty, ly) = if d[1] > 0.0 {
-            ((ROOM_HALF_M - o[1]) / d[1], 5)
-        } else {
-            ((-ROOM_HALF_M - o[1]) / d[1], 4)
-        };
-        let inv_dz = 1.0 / d[2];
-        let (tz, lz) = if d[2] > 0.0 {
-            ((ceil_z - o[2]) * inv_dz, 1)
-        } else {
-            ((floor_z - o[2]) * inv_dz, 0)
-        };
-        let (mut t, mut surface) = (tx, lx);
-        if ty < t {
-            t = ty;
+        let (kx, lx) = pick(d[0], &inv.x, 2);
+        let (ky, ly) = pick(d[1], &inv.y, 4);
+        let (kz, lz) = pick(d[2], &inv.z, 0);
+        let (mut k, mut surface) = (kx, lx);
+        if ky > k {
+            k = ky;
             surface = ly;
         }
-        if tz < t {
-            t = tz;
+        if kz > k {
+            k = kz;
             surface = lz;
         }
-        // Table top (seen from above).
-        let top = self.table.top_z_m as f32;
-        if d[2] < 0.0 && o[2] > top {
-            let tt = (top - o[2]) * inv_dz;
-            if tt < t {
-                let x = o[0] + tt * d[0];
-                let y = o[1] + tt * d[1];
-                if x.abs() <= 0.5 * self.table.size_x_m as f32
-                    && y.abs() <= 0.5 * self.table.size_y_m as f32
-                {
-                    t = tt;
-                    surface = 6;
-                }
+        // Table top (seen from above): |o_xy + d_xy / kt| <= half size, times kt > 0.
+        if d[2] < 0.0 && inv.top < 0.0 {
+            let kt = d[2] * inv.top;
+            if kt > k
+                && (o[0] * kt + d[0]).abs() <= 0.5 * self.table.size_x_m as f32 * kt
+                && (o[1] * kt + d[1]).abs() <= 0.5 * self.table.size_y_m as f32 * kt
+            {
+                k = kt;
+                surface = 6;
             }
         }
+        let mut t = 1.0 / k;
+        let mut inv_t = k;
         const SURFACES: [(u8, [f32; 3]); 7] = [
             (LABEL_FLOOR, [0.0, 0.0, 1.0]),
             (LABEL_CEILING, [0.0, 0.0, -1.0]),
@@ -541,6 +560,7 @@ impl Environment {
                 let b = SCREEN_BEZEL_M as f32;
                 if l[0].abs() <= hw + b && l[1].abs() <= hh + b {
                     t = ts;
+                    inv_t = 1.0 / ts;
                     let front = denom > 0.0;
                     label = if front && l[0].abs() <= hw && l[1].abs() <= hh {
                         LABEL_SCREEN_DISPLAY
@@ -554,6 +574,7 @@ impl Environment {
         }
         Hit {
             t,
+            inv_t,
             label,
             normal,
             point: [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]],
@@ -613,6 +634,7 @@ fn render_background(
     let rm = [0, 1, 2].map(|i| [0, 1, 2].map(|j| r[(i, j)] as f32));
     let t = world_from_cam.translation.vector;
     let o = [t.x as f32, t.y as f32, t.z as f32];
+    let planes = env.plane_inverses(o);
     screen.clear();
     let pinhole = intr.distortion == crate::camera::Distortion::None;
     let (cx, cy, inv_fx, inv_fy) = (
@@ -668,14 +690,19 @@ fn render_background(
                 rm[1][0] * rc[0] + rm[1][1] * rc[1] + rm[1][2],
                 rm[2][0] * rc[0] + rm[2][1] * rc[1] + rm[2][2],
             ];
-            let hit = env.cast(o, d, screen_rows.contains(&y) && screen_cols.contains(&x));
-            inv_z[i] = 1.0 / hit.t;
+            let hit = env.cast(
+                o,
+                d,
+                &planes,
+                screen_rows.contains(&y) && screen_cols.contains(&x),
+            );
+            inv_z[i] = hit.inv_t;
             let mut l = hit.label;
             if let Some(min_cos) = grazing_cos {
-                let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                let cos =
-                    -(hit.normal[0] * d[0] + hit.normal[1] * d[1] + hit.normal[2] * d[2]) / len;
-                if cos < min_cos {
+                // cos = -n.d / |d| < min_cos, without the square root (min_cos >= 0).
+                let facing = -(hit.normal[0] * d[0] + hit.normal[1] * d[1] + hit.normal[2] * d[2]);
+                let len2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+                if facing <= 0.0 || facing * facing < min_cos * min_cos * len2 {
                     l |= LABEL_GRAZING;
                 }
             }
@@ -803,6 +830,12 @@ struct View {
     /// renders ([`LabRenderer::capture`] of one imager with two exposure windows).
     held_depth_mm: Vec<u16>,
     held_label: Vec<u8>,
+    /// Whether this frame re-rendered the background (the pose changed).
+    bg_fresh: bool,
+    /// The background's valid depths (0: none) and their noise sigmas, for [`finalize_depth`];
+    /// empty until needed, cleared when the background is re-rendered.
+    bg_depth_z: Vec<f32>,
+    bg_depth_sigma: Vec<f32>,
     projected: Vec<ScreenVertex>,
     world_from_view: Isometry3<f64>,
 }
@@ -838,6 +871,9 @@ impl View {
             },
             held_depth_mm: Vec::new(),
             held_label: Vec::new(),
+            bg_fresh: true,
+            bg_depth_z: Vec::new(),
+            bg_depth_sigma: Vec::new(),
             projected: Vec::new(),
             world_from_view: Isometry3::identity(),
         }
@@ -1204,20 +1240,17 @@ impl LabRenderer {
                 screen_blend: &slot.blend,
             }
         });
-        let depth = slot
-            .depth_view
-            .zip(depth)
-            .map(|(d, (start, end))| {
-                let v = &self.views[d];
-                DepthFrame {
-                    intrinsics: &v.intr,
-                    depth_mm: &v.depth_mm,
-                    labels: &v.label,
-                    world_from_camera: v.world_from_view,
-                    exposure_start_ltc_ns: start,
-                    exposure_end_ltc_ns: end,
-                }
-            });
+        let depth = slot.depth_view.zip(depth).map(|(d, (start, end))| {
+            let v = &self.views[d];
+            DepthFrame {
+                intrinsics: &v.intr,
+                depth_mm: &v.depth_mm,
+                labels: &v.label,
+                world_from_camera: v.world_from_view,
+                exposure_start_ltc_ns: start,
+                exposure_end_ltc_ns: end,
+            }
+        });
         CameraFrame {
             camera: slot.camera.id,
             color,
@@ -1432,14 +1465,20 @@ impl LabRenderer {
                     v.held_depth_mm.clone_from(&v.depth_mm);
                     v.held_label.clone_from(&v.label);
                     held = true;
-                    self.render_views(camera, true, false, &state, cw.0, cw.1)?.1
+                    self.render_views(camera, true, false, &state, cw.0, cw.1)?
+                        .1
                 } else {
-                    let w = self.render_views(camera, true, false, &state, cw.0, cw.1)?.1;
+                    let w = self
+                        .render_views(camera, true, false, &state, cw.0, cw.1)?
+                        .1;
                     self.render_views(camera, false, true, &depth_state, dw.0, dw.1)?;
                     w
                 }
             }
-            None => self.render_views(camera, true, false, &state, cw.0, cw.1)?.1,
+            None => {
+                self.render_views(camera, true, false, &state, cw.0, cw.1)?
+                    .1
+            }
         };
         let mut frame = self.frame_of(
             slot,
@@ -1498,6 +1537,9 @@ fn prepare_background(env: &Environment, tone: &ToneCurve, view: &mut View) {
             &mut view.screen,
         );
         view.cache_key = Some(key);
+        view.bg_fresh = true;
+        view.bg_depth_z.clear();
+        view.bg_depth_sigma.clear();
         if view.color_out {
             view.color.copy_from_slice(&view.bg_color);
         }
@@ -1506,6 +1548,7 @@ fn prepare_background(env: &Environment, tone: &ToneCurve, view: &mut View) {
         view.dirty = None;
         return;
     }
+    view.bg_fresh = false;
     if let Some(r) = view.dirty.take() {
         let w = view.intr.width as usize;
         for y in r.y0..r.y1 {
@@ -1876,45 +1919,161 @@ fn finalize_depth(
     key: u64,
 ) {
     let (w, h) = (view.intr.width as usize, view.intr.height as usize);
-    let (min_z, max_z) = (d.min_range_m as f32, d.max_range_m as f32);
     let (s0, s2) = (d.noise_sigma_0_m as f32, d.noise_sigma_z2_per_m as f32);
-    let jump = d.edge_jump_fraction as f32;
     let offset = (key >> 11) as usize;
+    let model = DepthModel::of(d);
+    // Where the background was not re-rendered, everything outside the rectangle drawn into
+    // this frame (widened by the pixel whose flying-pixel test sees into it) is the background,
+    // whose valid depths and noise sigmas are worked out once: those pixels only get fresh
+    // noise. Bit for bit what the per-pixel model gives.
+    let fast = if view.bg_fresh {
+        None
+    } else {
+        if view.bg_depth_z.len() != w * h {
+            let (mut z_out, mut sig_out) = (vec![0.0f32; w * h], vec![0.0f32; w * h]);
+            for y in 0..h {
+                for x in 0..w {
+                    let i = y * w + x;
+                    if let Some(z) = model.valid_z(&view.bg_inv_z, &view.bg_label, w, h, x, y) {
+                        z_out[i] = z;
+                        sig_out[i] = s0 + s2 * z * z;
+                    }
+                }
+            }
+            view.bg_depth_z = z_out;
+            view.bg_depth_sigma = sig_out;
+        }
+        Some(view.dirty.map(|r| Rect {
+            x0: r.x0.saturating_sub(1),
+            y0: r.y0.saturating_sub(1),
+            x1: (r.x1 + 1).min(w),
+            y1: (r.y1 + 1).min(h),
+        }))
+    };
     let inv_z = &view.inv_z;
     let label = &view.label;
-    for y in 0..h {
-        for x in 0..w {
+    let out = &mut view.depth_mm;
+    let noise_at = |i: usize| {
+        if with_noise {
+            noise.normal(offset.wrapping_add(i))
+        } else {
+            0.0
+        }
+    };
+    let full = |out: &mut [u16], y: usize, xs: std::ops::Range<usize>| {
+        for x in xs {
             let i = y * w + x;
-            let iz = inv_z[i];
-            let out = &mut view.depth_mm[i];
-            if label[i] & LABEL_GRAZING != 0 || iz <= 0.0 {
-                *out = 0;
-                continue;
-            }
-            let z = 1.0 / iz;
-            if !(min_z..=max_z).contains(&z) {
-                *out = 0;
-                continue;
-            }
-            // Flying-pixel filter: a 4-neighbour n whose depth jumps by more than `jump * z`;
-            // |1/a - 1/b| > jump / b  <=>  |b - a| > jump * a  for inverse depths a (n), b (here).
-            let jumps = |n: usize| (iz - inv_z[n]).abs() > jump * inv_z[n];
-            let edge = (x > 0 && jumps(i - 1))
-                || (x + 1 < w && jumps(i + 1))
-                || (y > 0 && jumps(i - w))
-                || (y + 1 < h && jumps(i + w));
-            if edge {
-                *out = 0;
-                continue;
-            }
-            let zn = if with_noise {
-                z + (s0 + s2 * z * z) * noise.normal(offset.wrapping_add(i))
-            } else {
-                z
+            out[i] = match model.valid_z(inv_z, label, w, h, x, y) {
+                Some(z) => depth_mm(z, s0 + s2 * z * z, noise_at(i), with_noise),
+                None => 0,
             };
-            *out = (zn * 1000.0 + 0.5).clamp(1.0, 65535.0) as u16;
+        }
+    };
+    match fast {
+        None => {
+            for y in 0..h {
+                full(out, y, 0..w);
+            }
+        }
+        Some(rect) => {
+            let (bz, bs) = (&view.bg_depth_z, &view.bg_depth_sigma);
+            let cached = |out: &mut [u16], y: usize, xs: std::ops::Range<usize>| {
+                let (a, b) = (y * w + xs.start, y * w + xs.end);
+                if !with_noise {
+                    for (o, &z) in out[a..b].iter_mut().zip(&bz[a..b]) {
+                        *o = if z > 0.0 {
+                            depth_mm(z, 0.0, 0.0, false)
+                        } else {
+                            0
+                        };
+                    }
+                    return;
+                }
+                let (n0, n1) = noise.normals(offset.wrapping_add(a), b - a);
+                let split = a + n0.len();
+                for (run, normals) in [(a..split, n0), (split..b, n1)] {
+                    for (((o, &z), &sigma), &n) in out[run.clone()]
+                        .iter_mut()
+                        .zip(&bz[run.clone()])
+                        .zip(&bs[run])
+                        .zip(normals)
+                    {
+                        *o = if z > 0.0 {
+                            depth_mm(z, sigma, n, true)
+                        } else {
+                            0
+                        };
+                    }
+                }
+            };
+            for y in 0..h {
+                match rect {
+                    Some(r) if (r.y0..r.y1).contains(&y) => {
+                        cached(out, y, 0..r.x0);
+                        full(out, y, r.x0..r.x1);
+                        cached(out, y, r.x1..w);
+                    }
+                    _ => cached(out, y, 0..w),
+                }
+            }
         }
     }
+}
+
+/// A depth sensor's invalidation rules: range, grazing incidence, flying pixels.
+#[derive(Debug, Clone, Copy)]
+struct DepthModel {
+    min_z: f32,
+    max_z: f32,
+    jump: f32,
+}
+
+impl DepthModel {
+    fn of(d: &DepthSensor) -> Self {
+        DepthModel {
+            min_z: d.min_range_m as f32,
+            max_z: d.max_range_m as f32,
+            jump: d.edge_jump_fraction as f32,
+        }
+    }
+
+    /// The depth of pixel `(x, y)` of an inverse-depth image, `None` where the sensor returns
+    /// nothing: no surface, grazing incidence, out of range, or a depth edge.
+    #[inline(always)]
+    fn valid_z(
+        &self,
+        inv_z: &[f32],
+        label: &[u8],
+        w: usize,
+        h: usize,
+        x: usize,
+        y: usize,
+    ) -> Option<f32> {
+        let i = y * w + x;
+        let iz = inv_z[i];
+        if label[i] & LABEL_GRAZING != 0 || iz <= 0.0 {
+            return None;
+        }
+        let z = 1.0 / iz;
+        if !(self.min_z..=self.max_z).contains(&z) {
+            return None;
+        }
+        // Flying-pixel filter: a 4-neighbour n whose depth jumps by more than `jump * z`;
+        // |1/a - 1/b| > jump / b  <=>  |b - a| > jump * a  for inverse depths a (n), b (here).
+        let jumps = |n: usize| (iz - inv_z[n]).abs() > self.jump * inv_z[n];
+        let edge = (x > 0 && jumps(i - 1))
+            || (x + 1 < w && jumps(i + 1))
+            || (y > 0 && jumps(i - w))
+            || (y + 1 < h && jumps(i + w));
+        (!edge).then_some(z)
+    }
+}
+
+/// A valid depth `z` with its noise (`sigma` times a standard-normal sample), millimetres.
+#[inline(always)]
+fn depth_mm(z: f32, sigma: f32, normal: f32, with_noise: bool) -> u16 {
+    let zn = if with_noise { z + sigma * normal } else { z };
+    (zn * 1000.0 + 0.5).clamp(1.0, 65535.0) as u16
 }
 
 /// Achieved render rate of one camera.

@@ -744,7 +744,10 @@ mod cameras {
                     .unwrap();
                 let got = cap.frame.color.unwrap();
                 assert!(got.rgb8 == color.rgb8, "{id} frame {index}: colour differs");
-                assert!(got.labels == color.labels, "{id} frame {index}: labels differ");
+                assert!(
+                    got.labels == color.labels,
+                    "{id} frame {index}: labels differ"
+                );
                 assert_eq!(got.world_from_camera, color.world_from_camera);
                 if !id.has_depth() {
                     assert!(cap.frame.depth.is_none() && cap.depth_timing.is_none());
@@ -764,10 +767,44 @@ mod cameras {
                     .depth
                     .unwrap();
                 let got = cap.frame.depth.unwrap();
-                assert!(got.depth_mm == depth.depth_mm, "{id} frame {index}: depth differs");
-                assert!(got.labels == depth.labels, "{id} frame {index}: depth labels differ");
+                assert!(
+                    got.depth_mm == depth.depth_mm,
+                    "{id} frame {index}: depth differs"
+                );
+                assert!(
+                    got.labels == depth.labels,
+                    "{id} frame {index}: depth labels differ"
+                );
                 assert_eq!(got.exposure_start_ltc_ns, dt.exposure_start_ltc_ns);
             }
+        }
+    }
+
+    /// A fixed camera works out its background's depth once and then only refreshes the noise
+    /// outside what the object covers: the frames equal those of a renderer that has just been
+    /// made (whose first frame computes every pixel), bit for bit.
+    #[test]
+    fn cached_background_depth_equals_depth_computed_afresh() {
+        let world = World::new(WorldConfig::new("foam_dice")).unwrap();
+        let mut warm = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+        let id = CameraId::Kinect0;
+        warm.capture(&world, id, 0).unwrap();
+        for index in [60u64, 90] {
+            let mut fresh = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+            let a = warm
+                .capture(&world, id, index)
+                .unwrap()
+                .frame
+                .depth
+                .unwrap();
+            let b = fresh
+                .capture(&world, id, index)
+                .unwrap()
+                .frame
+                .depth
+                .unwrap();
+            assert!(a.depth_mm == b.depth_mm, "frame {index}: depth differs");
+            assert!(a.depth_mm.iter().filter(|d| **d > 0).count() > a.depth_mm.len() / 3);
         }
     }
 

@@ -65,7 +65,7 @@ impl Cameras {
             first.template(),
             doc.plan.render_config()?,
         )?;
-        let cameras = doc
+        let cameras: Vec<(Camera, CameraTopics)> = doc
             .cameras_of(device)
             .into_iter()
             .map(|c| {
@@ -73,6 +73,16 @@ impl Cameras {
                 (c, t)
             })
             .collect();
+        let mut renderer = renderer;
+        // A fixed camera's first frame ray-casts its static background through the lens model
+        // (hundreds of ms for a Kinect): do it now, before streaming starts, so the first frames
+        // are not late. The renderer keeps nothing of a frame but caches, so what it renders
+        // later is unchanged.
+        for (cam, _) in &cameras {
+            if first.frame_count(cam.id) > 0 {
+                renderer.capture(first, cam.id, 0)?;
+            }
+        }
         Ok(Self {
             cameras,
             renderer,
@@ -211,7 +221,11 @@ impl Cameras {
 
 /// How a machine stamping this way stamps a frame of `timing`: the header stamp and the
 /// sample's times.
-fn stamp_of(stamping: Stamping, timing: &FrameTiming, ctx: &DeviceContext<'_>) -> (i64, SampleTimes) {
+fn stamp_of(
+    stamping: Stamping,
+    timing: &FrameTiming,
+    ctx: &DeviceContext<'_>,
+) -> (i64, SampleTimes) {
     let device_ns = timing.device_timestamp_ns;
     match stamping {
         Stamping::DeviceClock => (device_ns, SampleTimes::device(device_ns)),
