@@ -64,19 +64,19 @@ pub struct SessionReport {
 }
 
 impl SessionReport {
-    /// Wall time from the start of streaming until the writer had the last sample, s.
+    /// Wall time from the start of streaming until the last sample recorded was published, s.
     pub fn streaming_wall_s(&self) -> Option<f64> {
         self.record
             .stats
-            .last_sample_unix_ns
+            .last_publish_unix_ns
             .map(|t| (t - self.stream_start_unix_ns) as f64 * 1e-9)
             .filter(|s| *s > 0.0)
     }
 
-    /// Lab seconds recorded per wall-clock second: 1 (or a hair above, the last sample being due
-    /// a little before the end) when every device kept up with its schedule, below 1 when the
-    /// devices fell behind (each sample's timestamps stay exact, only later). `None` without a
-    /// sample.
+    /// Lab seconds recorded per wall-clock second of publishing: at least 1 (a hair above, the
+    /// last sample being due a little before the end) when every device kept up with its
+    /// schedule, below 1 when the devices fell behind (each sample's timestamps stay exact, only
+    /// later). `None` without a sample.
     pub fn realtime_factor(&self) -> Option<f64> {
         self.streaming_wall_s().map(|w| self.lab_s / w)
     }

@@ -331,8 +331,9 @@ pub struct RecordStats {
     pub elapsed_s: f64,
     /// Newest log time written, ns.
     pub last_log_time_ns: Option<i64>,
-    /// Wall-clock instant the newest sample was written, ns since the Unix epoch.
-    pub last_sample_unix_ns: Option<i64>,
+    /// Latest wall-clock instant a device published a sample that was written, ns since the
+    /// Unix epoch.
+    pub last_publish_unix_ns: Option<i64>,
     /// Publish-to-written latency: from the device's publish call until the sample's record is
     /// in its open chunk's buffer (copied out of shared memory, in its final byte layout).
     pub latency: LatencyHistogram,
@@ -449,9 +450,12 @@ fn on_event(
                 payload,
             )?;
             let now = Instant::now();
-            let wall_now = wall_now_ns();
-            stats.last_sample_unix_ns = Some(wall_now);
-            stats.latency.add(wall_now - header.publish_wall_ns);
+            stats.last_publish_unix_ns = Some(
+                stats
+                    .last_publish_unix_ns
+                    .map_or(header.publish_wall_ns, |t| t.max(header.publish_wall_ns)),
+            );
+            stats.latency.add(wall_now_ns() - header.publish_wall_ns);
             stats
                 .transport_latency
                 .add(received_wall_ns - header.publish_wall_ns);

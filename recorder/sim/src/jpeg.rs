@@ -262,6 +262,8 @@ fn encode_block(
 
 /// One 8-point AAN forward DCT (`jfdctflt`) applied lane-wise to eight rows of eight values: the
 /// transform runs down the rows, once per lane, in place.
+// The lane index walks eight rows at once (`d[k][i]` for every k), which no iterator expresses.
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
 fn dct_lanes(d: &mut [[f32; 8]; 8]) {
     // One scalar body per lane over contiguous lanes: the loop vectoriser turns it into 4-wide

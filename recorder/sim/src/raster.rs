@@ -307,7 +307,18 @@ impl Texture {
             level += 1;
         }
         let (w, h, texels) = &self.levels[level];
-        let scale = 1.0 / (1u32 << level) as f32;
+        // 2^-level, exact, without a division per sample.
+        const SCALE: [f32; 8] = [
+            1.0,
+            0.5,
+            0.25,
+            0.125,
+            0.0625,
+            0.031_25,
+            0.015_625,
+            0.007_812_5,
+        ];
+        let scale = SCALE[level];
         // Power-of-two sizes wrap with a mask; `fast_floor` avoids a libm call.
         let x = (fast_floor(u * scale) as usize) & (w - 1);
         let y = (fast_floor(v * scale) as usize) & (h - 1);

@@ -658,11 +658,16 @@ fn render_background(
             0.5 * s.width_m + SCREEN_BEZEL_M,
             0.5 * s.height_m + SCREEN_BEZEL_M,
         );
-        let corners = [(-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh)]
-            .map(|(x, y)| intr.project(&(cam_from_world * (s.pose * Point3::new(x, y, 0.0)))));
-        // Only exact for a pinhole: a lens model can fold far off-axis points back into view, and
-        // distorted cameras are the fixed ones, whose background is rendered once.
-        if pinhole && corners.iter().all(Option::is_some) {
+        let in_cam = [(-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh)]
+            .map(|(x, y)| cam_from_world * (s.pose * Point3::new(x, y, 0.0)));
+        let corners = in_cam.map(|p| intr.project(&p));
+        if in_cam.iter().all(|p| p.z <= 0.0) {
+            // The panel is wholly behind the camera (as from an eye-in-hand D405 looking down
+            // at the object): no ray reaches it.
+            (0..0, 0..0)
+        } else if pinhole && corners.iter().all(Option::is_some) {
+            // Only exact for a pinhole: a lens model can fold far off-axis points back into
+            // view, and distorted cameras are the fixed ones, whose background is rendered once.
             let px = corners.map(|c| c.unwrap_or(Point2::origin()));
             let lo_x = px.iter().map(|p| p.x).fold(f64::MAX, f64::min) - 4.0;
             let hi_x = px.iter().map(|p| p.x).fold(f64::MIN, f64::max) + 4.0;

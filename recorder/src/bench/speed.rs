@@ -56,7 +56,7 @@ pub struct SpeedCase {
     pub name: String,
     /// Lab time recorded, s.
     pub lab_s: f64,
-    /// Wall time from the start of streaming until the last sample was written, s.
+    /// Wall time from the start of streaming until the last sample recorded was published, s.
     pub wall_s: Option<f64>,
     /// Lab seconds per wall second.
     pub realtime_factor: Option<f64>,
