@@ -63,6 +63,10 @@ pub struct SessionReport {
     pub lab_s: f64,
 }
 
+/// A device publishes a frame once it has rendered it, after the instant it is due: one frame
+/// period (30 Hz) of slack at the end of a session still counts as keeping up.
+pub const ON_TIME_SLACK_S: f64 = 1.0 / 30.0;
+
 impl SessionReport {
     /// Wall time from the start of streaming until the last sample recorded was published, s.
     pub fn streaming_wall_s(&self) -> Option<f64> {
@@ -73,12 +77,14 @@ impl SessionReport {
             .filter(|s| *s > 0.0)
     }
 
-    /// Lab seconds recorded per wall-clock second of publishing: at least 1 (a hair above, the
-    /// last sample being due a little before the end) when every device kept up with its
-    /// schedule, below 1 when the devices fell behind (each sample's timestamps stay exact, only
-    /// later). `None` without a sample.
+    /// Lab seconds recorded per wall-clock second of publishing, the last sample counted on
+    /// time when published within [`ON_TIME_SLACK_S`] of the end: at least 1 when every device
+    /// kept up with its schedule, below 1 when the devices fell behind (each sample's timestamps
+    /// stay exact, only later), above 1 for a session run as fast as possible. `None` without a
+    /// sample.
     pub fn realtime_factor(&self) -> Option<f64> {
-        self.streaming_wall_s().map(|w| self.lab_s / w)
+        self.streaming_wall_s()
+            .map(|w| self.lab_s / (w - ON_TIME_SLACK_S).max(1e-9))
     }
 
     /// Samples lost on the bus or by the writer, over all topics.
