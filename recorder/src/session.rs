@@ -56,6 +56,46 @@ pub struct SessionReport {
     pub failed_devices: Vec<(DeviceKind, String)>,
     /// The output file.
     pub out: PathBuf,
+    /// Wall-clock instant the devices were told to start streaming (the session's LTC start),
+    /// ns since the Unix epoch.
+    pub stream_start_unix_ns: i64,
+    /// Lab time the session covers (its LTC start to its end), s.
+    pub lab_s: f64,
+}
+
+/// A device publishes a frame once it has rendered it, after the instant it is due: one frame
+/// period (30 Hz) of slack at the end of a session still counts as keeping up.
+pub const ON_TIME_SLACK_S: f64 = 1.0 / 30.0;
+
+impl SessionReport {
+    /// Wall time from the start of streaming until the last sample recorded was published, s.
+    pub fn streaming_wall_s(&self) -> Option<f64> {
+        self.record
+            .stats
+            .last_publish_unix_ns
+            .map(|t| (t - self.stream_start_unix_ns) as f64 * 1e-9)
+            .filter(|s| *s > 0.0)
+    }
+
+    /// Lab seconds recorded per wall-clock second of publishing, the last sample counted on
+    /// time when published within [`ON_TIME_SLACK_S`] of the end: at least 1 when every device
+    /// kept up with its schedule, below 1 when the devices fell behind (each sample's timestamps
+    /// stay exact, only later), above 1 for a session run as fast as possible. `None` without a
+    /// sample.
+    pub fn realtime_factor(&self) -> Option<f64> {
+        self.streaming_wall_s()
+            .map(|w| self.lab_s / (w - ON_TIME_SLACK_S).max(1e-9))
+    }
+
+    /// Samples lost on the bus or by the writer, over all topics.
+    pub fn dropped(&self) -> u64 {
+        self.record
+            .stats
+            .streams
+            .iter()
+            .map(|s| s.transport_dropped + s.writer_dropped)
+            .sum()
+    }
 }
 
 fn unix_now_ns() -> i64 {
@@ -252,6 +292,8 @@ pub fn run_session(
             record,
             failed_devices: failed,
             out: opts.out.clone(),
+            stream_start_unix_ns: wall_start,
+            lab_s: (doc.end_ltc_ns - doc.plan.ltc_start_ns()) as f64 * 1e-9,
         })
     })
 }
