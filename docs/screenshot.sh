@@ -14,8 +14,6 @@ trap 'kill "${xvfb:-0}" 2>/dev/null || true; rm -rf "$work"' EXIT
 "$F" align "$work/s.mcap" -o "$work/s.aligned.mcap" >/dev/null
 Xvfb :97 -screen 0 1920x1200x24 -nolisten tcp >/dev/null 2>&1 & xvfb=$!
 sleep 1
-# The pointer outside the viewer's window (a hover tooltip would cover the scene).
-if command -v xdotool >/dev/null; then DISPLAY=:97 xdotool mousemove 1919 1199; fi
 # A fresh viewer (no remembered layout), fed live by `replay --connect`; the picture is taken
 # through the viewer's own screenshot API once everything has arrived and it stops changing.
 port=9897
@@ -24,6 +22,9 @@ HOME="$work" XDG_DATA_HOME="$work/data" XDG_CONFIG_HOME="$work/config" DISPLAY=:
 trap 'kill "${viewer:-0}" "${xvfb:-0}" 2>/dev/null || true; rm -rf "$work"' EXIT
 url="rerun+http://127.0.0.1:$port/proxy"
 "$venv/bin/python" tests/python/viewer_shot.py "$url" "$work/ready.png" --timeout 60 --interval 1 >/dev/null
+# The pointer outside the viewer's window, now that it is open (a hover tooltip would cover
+# a view).
+if command -v xdotool >/dev/null; then DISPLAY=:97 xdotool mousemove 1919 1199; fi
 "$F" replay "$work/s.aligned.mcap" --connect "$url" >/dev/null
 "$venv/bin/python" tests/python/viewer_shot.py "$url" "$work/shot.png" || { cat "$work/viewer.log"; exit 1; }
 "$venv/bin/python" - "$work/shot.png" docs/viewer.png <<'PY'

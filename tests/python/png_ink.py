@@ -43,7 +43,8 @@ def main():
                     tr, tg, tb, tol = target
                     hit += abs(r - tr) <= tol and abs(g - tg) <= tol and abs(b - tb) <= tol
         share[name] = hit / total if total else 0.0
-    colours = len(set(image.resize((200, 125)).getdata()))
+    small = image.resize((200, 125))
+    colours = len({small.getpixel((x, y)) for y in range(small.height) for x in range(small.width)})
     print(json.dumps({"width": width, "height": height, "share": share, "distinct_colours": colours}))
 
 

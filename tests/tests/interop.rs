@@ -1448,11 +1448,10 @@ mod viewer {
             object > 0.01,
             "the 3D view does not show the object large enough: {object} of its middle is the mesh colour"
         );
-        let early_scene = v["share"]["scene"].as_f64().unwrap_or(1.0);
 
         // Everything arrived: a viewer fed live by `replay --connect`, photographed through its
         // own screenshot API once its picture stops changing. The plots have their lines and the
-        // 3D view its coloured point clouds (the early picture above has neither yet).
+        // 3D view its coloured point clouds (a large file's early picture has neither yet).
         let port = 19_000 + std::process::id() % 1000;
         let url = format!("rerun+http://127.0.0.1:{port}/proxy");
         let mut live = Command::new(venv_tool("rerun"));
@@ -1502,10 +1501,11 @@ mod viewer {
                 "the {plot} plot draws no lines: {lines} of it is coloured"
             );
         }
-        let scene = loaded["share"]["scene"].as_f64().unwrap_or(0.0);
+        // The table beside the object: nothing but the Kinects' coloured points lands there.
+        let clouds = loaded["share"]["table"].as_f64().unwrap_or(0.0);
         assert!(
-            scene > 2.0 * early_scene && scene > 0.04,
-            "the 3D view shows no coloured point clouds: {scene} of it is coloured, {early_scene} before the data arrived"
+            clouds > 0.005,
+            "the 3D view shows no coloured point clouds on the table: {clouds} of it is coloured"
         );
         let object = loaded["share"]["object"].as_f64().unwrap_or(0.0);
         assert!(
@@ -1515,11 +1515,11 @@ mod viewer {
     }
 
     /// Regions of the 1600x1000 layout, as `png_ink.py` boxes: the inside of the force and
-    /// torque plots and of the 3D view, counting coloured pixels.
+    /// torque plots and a patch of table in the 3D view, counting coloured pixels.
     const PLOTS_AND_SCENE: [&str; 3] = [
         "force=0.02,0.585,0.13,0.82:saturated",
         "torque=0.16,0.585,0.27,0.82:saturated",
-        "scene=0,0.06,0.55,0.53:saturated",
+        "table=0.08,0.33,0.25,0.5:saturated",
     ];
 
     /// A viewer process, killed when the test ends either way.
