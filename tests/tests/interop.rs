@@ -1294,7 +1294,9 @@ mod protocols {
             "/plots/force",
             "[force (N)]",
             "[torque (N m)]",
-            "d405",
+            // Entity and view names, not a bare "d405": `rrd print -vvv` prints random ids in
+            // hex, which may hold those four characters.
+            "d405_",
         ] {
             assert!(
                 !drop.contains(absent),
