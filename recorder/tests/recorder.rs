@@ -171,3 +171,16 @@ fn published_samples_land_in_the_file_with_their_sequence_times_and_the_document
         );
     }
 }
+
+/// The fuzz corpora (`fuzz/corpus/`) of the session configuration and of bus sample headers
+/// run through the fuzz targets' entry functions without a panic.
+#[test]
+fn fuzz_corpora_of_configurations_and_bus_samples_run_without_a_panic() {
+    use flexrec_recorder::fuzz;
+    for (target, entry) in [
+        ("session_config", fuzz::session_config as fn(&[u8])),
+        ("bus_sample", fuzz::bus_sample),
+    ] {
+        assert!(flexrec_schemas::fuzz::replay_corpus(target, entry) > 0);
+    }
+}

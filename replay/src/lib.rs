@@ -11,6 +11,7 @@
 pub mod bench;
 mod clouds;
 mod error;
+pub mod fuzz;
 pub mod geometry;
 pub mod inspect;
 pub mod layout;

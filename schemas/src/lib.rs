@@ -10,10 +10,12 @@
 //! - [`lab`]: the lab's machines, cameras, frames and stick; [`topics`]: the typed topic catalogue.
 //! - [`sync_screen`]: the sync screen's layout (drawn by the simulator, read by the aligner).
 //! - [`tools`]: the toolbelt over files: filter, merge, cat.
+//! - [`fuzz`]: the fuzz targets' entry points over the input paths (also replayed by the tests).
 
 pub mod cdr;
 pub mod doctor;
 mod error;
+pub mod fuzz;
 pub mod lab;
 pub mod mcap_chunked;
 pub mod mcap_io;

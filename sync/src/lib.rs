@@ -4,6 +4,7 @@ pub mod align;
 pub mod bench;
 pub mod clock;
 pub mod error;
+pub mod fuzz;
 pub mod ltc;
 pub mod plot;
 pub mod sim;

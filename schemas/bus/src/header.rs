@@ -53,6 +53,15 @@ impl SampleHeader {
     }
 }
 
+/// The meaningful payload of a received sample: the first `header.payload_len` bytes of the
+/// loaned `slice`, or `None` when the header claims more than the slice holds (a sample of
+/// another build or a foreign publisher; the receiver skips it and counts it `malformed`).
+pub(crate) fn payload_of<'a>(header: &SampleHeader, slice: &'a [u8]) -> Option<&'a [u8]> {
+    usize::try_from(header.payload_len)
+        .ok()
+        .and_then(|len| slice.get(..len))
+}
+
 /// The times (and application flags) a publisher attaches to one sample.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct SampleTimes {

@@ -656,10 +656,7 @@ impl ReceiverState {
                     taken += 1;
                     let header = *sample.user_header();
                     let payload = sample.payload();
-                    let Some(payload) = usize::try_from(header.payload_len)
-                        .ok()
-                        .and_then(|len| payload.get(..len))
-                    else {
+                    let Some(payload) = crate::header::payload_of(&header, payload) else {
                         stats.malformed += 1;
                         tracing::warn!(
                             topic = %stats.topic,

@@ -34,6 +34,7 @@
 
 pub mod bench;
 mod error;
+pub mod fuzz;
 mod header;
 pub mod iox;
 pub mod realtime;

@@ -20,11 +20,20 @@ pub struct WavAudio {
 /// Read channel `channel` of a WAV file. Integer formats of 8 to 32 bits and 32-bit float are
 /// accepted; anything else, a malformed file or a missing channel is an error naming the file.
 pub fn read_wav(path: &Path, channel: u16) -> Result<WavAudio> {
+    let file = std::fs::File::open(path).map_err(|e| SyncError::Wav {
+        path: path.to_path_buf(),
+        source: hound::Error::IoError(e),
+    })?;
+    read_wav_from(std::io::BufReader::new(file), path, channel)
+}
+
+/// [`read_wav`] of the WAV bytes `input` yields; `path` names them in errors.
+pub fn read_wav_from(input: impl std::io::Read, path: &Path, channel: u16) -> Result<WavAudio> {
     let wav_err = |source| SyncError::Wav {
         path: path.to_path_buf(),
         source,
     };
-    let mut reader = hound::WavReader::open(path).map_err(wav_err)?;
+    let mut reader = hound::WavReader::new(input).map_err(wav_err)?;
     let spec = reader.spec();
     let format = match spec.sample_format {
         hound::SampleFormat::Int => format!("int{}", spec.bits_per_sample),
