@@ -539,3 +539,49 @@ fn replay_connect_streams_every_entity_to_a_running_rerun_server() -> Result<()>
     );
     Ok(())
 }
+
+/// The fuzz corpus (`fuzz/corpus/replay_input/`) of what `replay` and `play` read runs through
+/// the fuzz target's entry function without a panic.
+#[test]
+fn fuzz_corpus_of_replay_input_runs_without_a_panic() {
+    let n =
+        flexrec_schemas::fuzz::replay_corpus("replay_input", flexrec_replay::fuzz::replay_input);
+    assert!(n > 0);
+}
+
+/// A play announcement from another process (`record --from-play` reads it off the bus) that is
+/// short, not JSON, of another format or promising more attachment bytes than it carries is an
+/// error saying which, never a panic.
+#[test]
+fn bad_play_announcements_are_refused_saying_what_is_wrong() {
+    use flexrec_replay::play::{Announcement, PlayOptions, plan};
+    let sample = flexrec_integration::repo_file("sample-logs/flexrec-sample.mcap");
+    let p = plan(&sample, &PlayOptions::new()).expect("plan of the sample");
+    let good = Announcement::new(&sample, &p, &PlayOptions::new());
+    let bytes = good.to_bytes(&p.attachments);
+    let (back, attachments) = Announcement::from_bytes(&bytes).expect("a good announcement");
+    assert_eq!(back, good);
+    assert_eq!(attachments.len(), p.attachments.len());
+    let framed = |json: &[u8]| {
+        let mut b = (json.len() as u32).to_le_bytes().to_vec();
+        b.extend_from_slice(json);
+        b
+    };
+    let mut other = good.clone();
+    other.format = 99;
+    let other_format = framed(&serde_json::to_vec(&other).unwrap());
+    let json_len = u32::from_le_bytes(bytes[..4].try_into().unwrap()) as usize;
+    let cut_attachment = bytes[..4 + json_len + 10].to_vec();
+    for (case, wanted) in [
+        (vec![1u8, 2], "shorter than its length field"),
+        (framed(b"{}")[..5].to_vec(), "says 2 bytes of JSON"),
+        (framed(b"not json"), "not a play announcement"),
+        (other_format, "format 99"),
+        (cut_attachment, "calibration.json says"),
+    ] {
+        let err = Announcement::from_bytes(&case)
+            .expect_err("refused")
+            .to_string();
+        assert!(err.contains(wanted), "`{wanted}` not in: {err}");
+    }
+}

@@ -238,7 +238,7 @@ pub fn doctor(path: &Path) -> Result<DoctorReport> {
         if opcode == 0x0F {
             // DataEnd: its CRC covers everything before it.
             let computed = crc.clone().finalize();
-            match mcap::parse_record(opcode, &body) {
+            match crate::mcap_io::parse_record(opcode, &body) {
                 Ok(mcap::records::Record::DataEnd(d)) => {
                     if d.data_section_crc != 0 && d.data_section_crc != computed {
                         walk.report.problem(
@@ -295,8 +295,14 @@ fn read_up_to(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
     Ok(got)
 }
 
-fn decompress(compression: &str, data: &[u8], size: u64) -> std::result::Result<Vec<u8>, String> {
-    let mut out = Vec::with_capacity(size.min(1 << 28) as usize);
+pub(crate) fn decompress(
+    compression: &str,
+    data: &[u8],
+    size: u64,
+) -> std::result::Result<Vec<u8>, String> {
+    // The declared size is untrusted: reserve no more than a plausible expansion of `data`.
+    let plausible = (data.len() as u64).saturating_mul(256).max(1 << 16);
+    let mut out = Vec::with_capacity(size.min(plausible).min(1 << 28) as usize);
     let limit = size.saturating_add(1);
     let read = match compression {
         "" => {
@@ -338,7 +344,7 @@ impl Walk {
         if opcode >= 0x80 {
             return;
         }
-        let record = match mcap::parse_record(opcode, body) {
+        let record = match crate::mcap_io::parse_record(opcode, body) {
             Ok(r) => r,
             Err(e) => {
                 self.at(at, format!("bad record (opcode {opcode:#04x}): {e}"));
@@ -733,7 +739,7 @@ impl Walk {
             return Ok(());
         }
         let (f_summary_start, f_offsets, f_crc) =
-            match mcap::parse_record(footer[0], &footer[9..29]) {
+            match crate::mcap_io::parse_record(footer[0], &footer[9..29]) {
                 Ok(Record::Footer(f)) if footer[0] == 0x02 => {
                     (f.summary_start, f.summary_offset_start, f.summary_crc)
                 }
@@ -809,7 +815,7 @@ impl Walk {
             let total = 9 + n;
             let group = by_opcode.entry(opcode).or_insert((at, 0));
             group.1 = at + total - group.0;
-            let record = match mcap::parse_record(opcode, body) {
+            let record = match crate::mcap_io::parse_record(opcode, body) {
                 Ok(r) => r,
                 Err(e) => {
                     self.report.problem(

@@ -660,10 +660,13 @@ impl McapReader {
         })?;
         Ok(FileEvents {
             path: self.path.clone(),
+            len: self.len,
             file,
             reader: mcap::sans_io::linear_reader::LinearReader::new_with_options(
                 mcap::sans_io::linear_reader::LinearReaderOptions::default()
-                    .with_validate_chunk_crcs(true)
+                    // Chunks come out whole and are opened here (`ChunkCursor`): the crate's
+                    // own descent into uncompressed chunks trusts the inner records' lengths.
+                    .with_emit_chunks(true)
                     // A broken length field must not make the reader allocate it: no record is
                     // longer than the file (or, inside a chunk, than 1 GiB).
                     .with_record_length_limit((self.len as usize).max(1 << 30)),
@@ -671,6 +674,7 @@ impl McapReader {
             state: ReadState::default(),
             offset: 0,
             done: false,
+            chunk: None,
         })
     }
 
@@ -730,14 +734,170 @@ fn read_full(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
     Ok(got)
 }
 
+/// Parses one MCAP record (`opcode`, `body`) with the `mcap` crate, after checking that every
+/// length-prefixed string of it fits in the body: the crate reserves a string's declared length
+/// before reading it, so a corrupt length field would make it allocate up to 4 GiB.
+pub fn parse_record(
+    opcode: u8,
+    body: &[u8],
+) -> std::result::Result<mcap::records::Record<'_>, String> {
+    check_record_strings(opcode, body)?;
+    mcap::parse_record(opcode, body).map_err(|e| e.to_string())
+}
+
+/// Walks the string fields (and string maps) of record `opcode` and checks each declared length
+/// against the bytes left. A body too short for its fixed fields is left to the parser's own
+/// error.
+pub fn check_record_strings(opcode: u8, body: &[u8]) -> std::result::Result<(), String> {
+    struct Cur<'a> {
+        b: &'a [u8],
+        p: usize,
+    }
+    impl Cur<'_> {
+        fn skip(&mut self, n: usize) -> Option<()> {
+            (self.b.len() - self.p >= n).then(|| self.p += n)
+        }
+        fn u32(&mut self) -> Option<usize> {
+            let v = self.b.get(self.p..self.p + 4)?;
+            self.p += 4;
+            Some(u32::from_le_bytes([v[0], v[1], v[2], v[3]]) as usize)
+        }
+        /// `Err` when the declared length runs past the body; `Ok(None)` when the length
+        /// prefix itself is cut (the parser says so).
+        fn string(&mut self) -> std::result::Result<Option<()>, String> {
+            let at = self.p;
+            let Some(n) = self.u32() else {
+                return Ok(None);
+            };
+            let left = self.b.len() - self.p;
+            if n > left {
+                return Err(format!(
+                    "a string at byte {at} of the record claims {n} bytes, {left} are left"
+                ));
+            }
+            self.p += n;
+            Ok(Some(()))
+        }
+        fn string_map(&mut self) -> std::result::Result<Option<()>, String> {
+            let Some(len) = self.u32() else {
+                return Ok(None);
+            };
+            let end = self.p.saturating_add(len).min(self.b.len());
+            while self.p < end {
+                if self.string()?.is_none() || self.string()?.is_none() {
+                    return Ok(None);
+                }
+            }
+            Ok(Some(()))
+        }
+    }
+    let mut c = Cur { b: body, p: 0 };
+    // `None`: the body ended early, which the parser reports.
+    let walk = |c: &mut Cur<'_>| -> std::result::Result<Option<()>, String> {
+        Ok(match opcode {
+            0x01 => c.string()?.and(c.string()?),
+            0x03 => c.skip(2).and(c.string()?).and(c.string()?),
+            0x04 => c
+                .skip(4)
+                .and(c.string()?)
+                .and(c.string()?)
+                .and(c.string_map()?),
+            0x06 => c.skip(28).and(c.string()?),
+            0x08 => {
+                if c.skip(32).is_none() {
+                    return Ok(None);
+                }
+                let Some(map) = c.u32() else {
+                    return Ok(None);
+                };
+                c.skip(map).and(c.skip(8)).and(c.string()?)
+            }
+            0x09 => c.skip(16).and(c.string()?).and(c.string()?),
+            0x0A => c.skip(40).and(c.string()?).and(c.string()?),
+            0x0C => c.string()?.and(c.string_map()?),
+            0x0D => c.skip(16).and(c.string()?),
+            _ => Some(()),
+        })
+    };
+    walk(&mut c).map(|_| ())
+}
+
 /// Iterator over the records of a file; see [`McapReader::events`].
 pub struct FileEvents {
     path: PathBuf,
+    len: u64,
     file: File,
     reader: mcap::sans_io::linear_reader::LinearReader,
     state: ReadState,
     offset: u64,
     done: bool,
+    /// The chunk whose records are being handed out.
+    chunk: Option<ChunkCursor>,
+}
+
+/// The records of one chunk, decompressed and checked, and how far they have been read.
+struct ChunkCursor {
+    records: Vec<u8>,
+    pos: usize,
+}
+
+/// Largest uncompressed chunk the reader opens.
+const MAX_CHUNK_RECORDS: u64 = 1 << 30;
+
+impl ChunkCursor {
+    /// Decompresses and checks (size, CRC) the chunk record `body`.
+    fn open(body: &[u8]) -> std::result::Result<Self, String> {
+        let mcap::records::Record::Chunk { header, data } = parse_record(0x06, body)? else {
+            return Err("a chunk record that is not a chunk".into());
+        };
+        if header.uncompressed_size > MAX_CHUNK_RECORDS {
+            return Err(format!(
+                "chunk claims {} uncompressed bytes",
+                header.uncompressed_size
+            ));
+        }
+        let records =
+            crate::doctor::decompress(&header.compression, &data, header.uncompressed_size)
+                .map_err(|e| format!("chunk: {e}"))?;
+        if records.len() as u64 != header.uncompressed_size {
+            return Err(format!(
+                "chunk decompresses to {} bytes, its header says {}",
+                records.len(),
+                header.uncompressed_size
+            ));
+        }
+        if header.uncompressed_crc != 0 {
+            let crc = crc32fast::hash(&records);
+            if crc != header.uncompressed_crc {
+                return Err(format!(
+                    "chunk CRC is {:#010x}, its records give {crc:#010x}",
+                    header.uncompressed_crc
+                ));
+            }
+        }
+        Ok(Self { records, pos: 0 })
+    }
+
+    /// The next record (opcode, body), `Ok(None)` at the chunk's end.
+    fn next_record(&mut self) -> std::result::Result<Option<(u8, &[u8])>, String> {
+        let left = self.records.len() - self.pos;
+        if left == 0 {
+            return Ok(None);
+        }
+        if left < 9 {
+            return Err("the chunk ends inside a record header".into());
+        }
+        let at = self.pos;
+        let opcode = self.records[at];
+        let n = u64::from_le_bytes(self.records[at + 1..at + 9].try_into().unwrap_or([0; 8]));
+        if n > (left - 9) as u64 {
+            return Err(format!(
+                "a record (opcode {opcode:#04x}) of {n} bytes runs past the end of its chunk"
+            ));
+        }
+        self.pos = at + 9 + n as usize;
+        Ok(Some((opcode, &self.records[at + 9..self.pos])))
+    }
 }
 
 /// What the records read so far declared (kept apart from the reader, whose buffer the record
@@ -795,7 +955,7 @@ impl ReadState {
         data: &[u8],
     ) -> std::result::Result<Option<FileEvent>, String> {
         use mcap::records::Record;
-        let record = mcap::parse_record(opcode, data).map_err(|e| format!("bad record: {e}"))?;
+        let record = parse_record(opcode, data).map_err(|e| format!("bad record: {e}"))?;
         Ok(match record {
             Record::Header(h) => Some(FileEvent::Header {
                 profile: h.profile,
@@ -882,6 +1042,17 @@ impl Iterator for FileEvents {
             return None;
         }
         loop {
+            if let Some(chunk) = self.chunk.as_mut() {
+                match chunk.next_record() {
+                    Ok(Some((opcode, data))) => match self.state.handle(opcode, data) {
+                        Ok(Some(event)) => return Some(Ok(event)),
+                        Ok(None) => continue,
+                        Err(reason) => return Some(Err(self.corrupt(reason))),
+                    },
+                    Ok(None) => self.chunk = None,
+                    Err(reason) => return Some(Err(self.corrupt(reason))),
+                }
+            }
             let event = match self.reader.next_event() {
                 None => {
                     self.done = true;
@@ -900,7 +1071,13 @@ impl Iterator for FileEvents {
             };
             match event {
                 mcap::sans_io::linear_reader::LinearReadEvent::ReadRequest(need) => {
-                    let buf = self.reader.insert(need.max(1 << 16));
+                    // Not much more than the file had left when opened: a corrupt length must
+                    // not make the reader allocate it (the reads then end at the end of the
+                    // file, which the reader reports as a truncated record).
+                    let left =
+                        usize::try_from(self.len.saturating_sub(self.offset)).unwrap_or(usize::MAX);
+                    let want = need.max(1 << 16).min(left.max(1 << 16));
+                    let buf = self.reader.insert(want);
                     match self.file.read(buf) {
                         Ok(n) => {
                             self.offset += n as u64;
@@ -909,6 +1086,12 @@ impl Iterator for FileEvents {
                         Err(e) => {
                             return Some(Err(self.corrupt(format!("read error: {e}"))));
                         }
+                    }
+                }
+                mcap::sans_io::linear_reader::LinearReadEvent::Record { opcode: 0x06, data } => {
+                    match ChunkCursor::open(data) {
+                        Ok(chunk) => self.chunk = Some(chunk),
+                        Err(reason) => return Some(Err(self.corrupt(reason))),
                     }
                 }
                 mcap::sans_io::linear_reader::LinearReadEvent::Record { opcode, data } => {

@@ -382,3 +382,232 @@ fn events_come_in_file_order() {
     assert_eq!(kinds.iter().filter(|k| **k == "message").count(), 1_001);
     assert_eq!(*kinds.last().unwrap(), "end");
 }
+
+/// The fuzz corpora (`fuzz/corpus/`) run through the fuzz targets' entry functions: every input
+/// the fuzzer kept (and every crash it found, kept as an input) still returns without a panic.
+#[test]
+fn fuzz_corpora_of_the_file_readers_run_without_a_panic() {
+    use flexrec_schemas::fuzz;
+    for (target, entry) in [
+        ("mcap_summary", fuzz::mcap_summary as fn(&[u8])),
+        ("mcap_recover", fuzz::mcap_recover),
+        ("mcap_doctor", fuzz::mcap_doctor),
+        ("cdr", fuzz::cdr),
+    ] {
+        assert!(fuzz::replay_corpus(target, entry) > 0);
+    }
+}
+
+/// Builders of hand-made MCAP records for the fuzzer's regressions.
+mod craft {
+    pub const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+
+    pub fn record(op: u8, body: &[u8]) -> Vec<u8> {
+        let mut r = vec![op];
+        r.extend_from_slice(&(body.len() as u64).to_le_bytes());
+        r.extend_from_slice(body);
+        r
+    }
+
+    pub fn string(s: &str) -> Vec<u8> {
+        let mut b = (s.len() as u32).to_le_bytes().to_vec();
+        b.extend_from_slice(s.as_bytes());
+        b
+    }
+
+    pub fn header() -> Vec<u8> {
+        record(0x01, &[string("ros2"), string("craft")].concat())
+    }
+
+    pub fn schema_and_channel() -> Vec<u8> {
+        let mut s = 1u16.to_le_bytes().to_vec();
+        s.extend(string("geometry_msgs/msg/Point"));
+        s.extend(string("ros2msg"));
+        s.extend(string("float64 x\nfloat64 y\nfloat64 z\n"));
+        let mut c = 1u16.to_le_bytes().to_vec();
+        c.extend(1u16.to_le_bytes());
+        c.extend(string("/p"));
+        c.extend(string("cdr"));
+        c.extend(0u32.to_le_bytes());
+        [record(0x03, &s), record(0x04, &c)].concat()
+    }
+
+    pub fn message(seq: u32, t: u64) -> Vec<u8> {
+        let mut m = 1u16.to_le_bytes().to_vec();
+        m.extend(seq.to_le_bytes());
+        m.extend(t.to_le_bytes());
+        m.extend(t.to_le_bytes());
+        m.extend([0, 1, 0, 0]);
+        m.extend([0u8; 24]);
+        record(0x05, &m)
+    }
+
+    /// An uncompressed chunk holding `records` as they are (no CRC).
+    pub fn chunk(records: &[u8]) -> Vec<u8> {
+        let mut c = 0u64.to_le_bytes().to_vec();
+        c.extend(u64::MAX.to_le_bytes());
+        c.extend((records.len() as u64).to_le_bytes());
+        c.extend(0u32.to_le_bytes());
+        c.extend(string(""));
+        c.extend((records.len() as u64).to_le_bytes());
+        c.extend_from_slice(records);
+        record(0x06, &c)
+    }
+}
+
+/// Fuzzer regression (mcap_summary, mcap_doctor, align_input: out of memory): a string field
+/// whose length prefix claims 4 GiB made the `mcap` crate reserve 4 GiB before finding the
+/// record too short. Every reader now refuses it by the record's size, naming the string.
+#[test]
+fn a_string_length_past_its_record_is_an_error_without_reserving_it() {
+    use flexrec_schemas::mcap_io::{check_record_strings, parse_record};
+    // A metadata record: name claiming 0xFFFFFFF0 bytes.
+    let mut body = 0xFFFF_FFF0u32.to_le_bytes().to_vec();
+    body.extend_from_slice(b"flexrec.session");
+    body.extend(0u32.to_le_bytes());
+    let err = parse_record(0x0C, &body).expect_err("refused");
+    assert!(err.contains("claims 4294967280 bytes"), "{err}");
+    assert!(check_record_strings(0x0C, &body).is_err());
+    // In a channel's metadata map, in a schema's name, in a chunk's compression.
+    let mut channel = vec![1, 0, 1, 0];
+    channel.extend(craft::string("/p"));
+    channel.extend(craft::string("cdr"));
+    channel.extend(16u32.to_le_bytes());
+    channel.extend(0x7FFF_FFFFu32.to_le_bytes());
+    channel.extend([0u8; 12]);
+    assert!(parse_record(0x04, &channel).unwrap_err().contains("claims"));
+    assert!(
+        parse_record(0x03, &[1, 0, 255, 255, 255, 255])
+            .unwrap_err()
+            .contains("claims")
+    );
+    let mut chunk = vec![0u8; 28];
+    chunk.extend(u32::MAX.to_le_bytes());
+    assert!(parse_record(0x06, &chunk).unwrap_err().contains("claims"));
+    // Good records still parse; a record cut inside its fixed fields is the parser's error.
+    assert!(parse_record(0x01, &[craft::string("ros2"), craft::string("x")].concat()).is_ok());
+    assert!(
+        !parse_record(0x0D, &[0u8; 3])
+            .unwrap_err()
+            .contains("claims")
+    );
+
+    // The file readers name it.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("claims.mcap");
+    let bytes = [
+        &craft::MAGIC[..],
+        &craft::header(),
+        &craft::record(0x0C, &body),
+    ]
+    .concat();
+    std::fs::write(&path, &bytes).unwrap();
+    let err = FileSummary::read(&McapReader::open(&path).unwrap(), |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("claims.mcap") && err.contains("claims 4294967280"),
+        "{err}"
+    );
+    let report = flexrec_schemas::doctor::doctor(&path).unwrap();
+    let at = (8 + craft::header().len()) as u64;
+    assert!(
+        report
+            .problems
+            .iter()
+            .any(|p| p.offset == at && p.what.contains("claims")),
+        "{:?}",
+        report.problems
+    );
+    let out = dir.path().join("recovered.mcap");
+    let r = flexrec_schemas::mcap_io::recover(&path, &out, WriterOptions::new()).unwrap();
+    assert!(r.stopped.unwrap().contains("claims"));
+}
+
+/// Fuzzer regression (mcap_summary: `attempt to subtract with overflow` in the `mcap` crate's
+/// linear reader): a record inside an uncompressed chunk whose length runs past the chunk. The
+/// reader opens chunks itself now and says so, at the chunk.
+#[test]
+fn a_record_running_past_its_chunk_is_an_error_naming_the_chunk() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("overrun.mcap");
+    let mut inner = craft::message(0, 10);
+    // The message claims 40 bytes more than the chunk holds.
+    let n = u64::from_le_bytes(inner[1..9].try_into().unwrap()) + 40;
+    inner[1..9].copy_from_slice(&n.to_le_bytes());
+    let bytes = [
+        &craft::MAGIC[..],
+        &craft::header(),
+        &craft::schema_and_channel(),
+        &craft::chunk(&craft::message(0, 5)),
+        &craft::chunk(&inner),
+        &craft::message(1, 20),
+        &craft::message(2, 30),
+    ]
+    .concat();
+    std::fs::write(&path, &bytes).unwrap();
+    let reader = McapReader::open(&path).unwrap();
+    let mut messages = 0;
+    let mut error = None;
+    for e in reader.events().unwrap() {
+        match e {
+            Ok(FileEvent::Message(m)) => {
+                assert_eq!(m.log_time_ns, 5, "nothing after the damage is read");
+                messages += 1;
+            }
+            Ok(_) => {}
+            Err(e) => error = Some(e.to_string()),
+        }
+    }
+    assert_eq!(messages, 1);
+    let error = error.expect("an error");
+    assert!(
+        error.contains("overrun.mcap") && error.contains("runs past the end of its chunk"),
+        "{error}"
+    );
+    // A good uncompressed chunk, then messages outside chunks: all read.
+    let good = dir.path().join("good.mcap");
+    std::fs::write(
+        &good,
+        [
+            &craft::MAGIC[..],
+            &craft::header(),
+            &craft::schema_and_channel(),
+            &craft::chunk(&[craft::message(0, 5), craft::message(1, 6)].concat()),
+            &craft::message(2, 30),
+        ]
+        .concat(),
+    )
+    .unwrap();
+    // (No footer: the file is unfinished, which the reader says after the last message.)
+    let n = McapReader::open(&good)
+        .unwrap()
+        .messages(ReadFilter::new())
+        .unwrap()
+        .map_while(|m| m.ok().map(|m| m.sequence))
+        .collect::<Vec<_>>();
+    assert_eq!(n, vec![0, 1, 2]);
+}
+
+/// Fuzzer regression (mcap_summary: 1.2 GB resident for a 90 KB input): a record claiming up to
+/// 1 GiB in a small file made the reader allocate its buffer for it. Reads are bounded by what
+/// the file holds, and the record is reported as truncated.
+#[test]
+fn a_record_longer_than_its_file_is_truncated_without_buffering_its_length() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("long.mcap");
+    let mut claim = craft::record(0x0C, &[0u8; 16]);
+    claim[1..9].copy_from_slice(&((1u64 << 30) - 1).to_le_bytes());
+    std::fs::write(
+        &path,
+        [&craft::MAGIC[..], &craft::header(), &claim].concat(),
+    )
+    .unwrap();
+    let err = FileSummary::read(&McapReader::open(&path).unwrap(), |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("long.mcap") && err.contains("truncated"),
+        "{err}"
+    );
+}

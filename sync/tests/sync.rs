@@ -1003,3 +1003,144 @@ proptest! {
         prop_assert!((m.to_host_ns(expect).unwrap() - q).abs() <= 2);
     }
 }
+
+/// The fuzz corpora (`fuzz/corpus/`) of the sync crate's inputs run through the fuzz targets'
+/// entry functions: every input the fuzzer kept (crashes included, once fixed) returns.
+#[test]
+fn fuzz_corpora_of_wav_ltc_screen_and_align_input_run_without_a_panic() {
+    use flexrec_sync::fuzz;
+    for (target, entry) in [
+        ("wav", fuzz::wav as fn(&[u8])),
+        ("ltc", fuzz::ltc),
+        ("sync_screen", fuzz::sync_screen),
+        ("align_input", fuzz::align_input),
+    ] {
+        assert!(flexrec_schemas::fuzz::replay_corpus(target, entry) > 0);
+    }
+}
+
+/// `flexrec align`'s inputs: a calibration with a missing or impossible field is an error naming
+/// the field (never a panic, whatever the numbers), and a Kinect frame that is not a JPEG is an
+/// error naming its topic and log time.
+#[test]
+fn bad_calibrations_and_frames_are_errors_naming_the_field_or_the_frame() {
+    use flexrec_schemas::mcap_io::{FileEvent, McapReader, McapWriter, WriterOptions, qos_of};
+    use flexrec_sync::align::{CameraReader, FitOptions, analyze, parse_calibration};
+    let seed = flexrec_schemas::fuzz::corpus_dir("align_input").join("full-2frames.mcap");
+    let good: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(flexrec_schemas::fuzz::corpus_dir("align_input").join("calibration.json"))
+            .unwrap(),
+    )
+    .unwrap();
+    let (cams, screen) = parse_calibration(good.to_string().as_bytes()).expect("the seed parses");
+    assert!(CameraReader::new("kinect_0", &cams["kinect_0"], &screen).is_ok());
+    let with = |path: &str, value: serde_json::Value| {
+        let mut v = good.clone();
+        *v.pointer_mut(path).unwrap_or_else(|| panic!("{path}")) = value;
+        v.to_string()
+    };
+    for (json, field) in [
+        ("not json".to_string(), "(file)"),
+        ("{}".to_string(), "sync_screen.corners_world"),
+        (
+            with("/sync_screen/corners_world", serde_json::json!([[0, 0, 0]])),
+            "sync_screen.corners_world",
+        ),
+        (
+            with("/cameras/kinect_0/color/k", serde_json::json!([1, 2])),
+            "cameras.kinect_0.color.k",
+        ),
+        (
+            with(
+                "/cameras/kinect_0/color/pose/rotation_xyzw",
+                serde_json::json!("x"),
+            ),
+            "cameras.kinect_0.color.pose.rotation_xyzw",
+        ),
+    ] {
+        let err = parse_calibration(json.as_bytes())
+            .expect_err(field)
+            .to_string();
+        assert!(err.contains(field), "`{field}` not in: {err}");
+    }
+    // Numbers that parse but describe no usable camera: refused, never a panic.
+    for (path, value) in [
+        ("/cameras/kinect_0/color/width", serde_json::json!(0)),
+        (
+            "/cameras/kinect_0/color/width",
+            serde_json::json!(5_000_000_000u64),
+        ),
+        ("/cameras/kinect_0/color/height", serde_json::json!(1)),
+        (
+            "/cameras/kinect_0/color/k",
+            serde_json::json!([0, 0, 0, 0, 0, 0, 0, 0, 1]),
+        ),
+        (
+            "/cameras/kinect_0/color/pose/rotation_xyzw",
+            serde_json::json!([0, 0, 0, 0]),
+        ),
+    ] {
+        let refused = match parse_calibration(with(path, value.clone()).as_bytes()) {
+            Err(e) => {
+                assert!(e.to_string().contains("cameras.kinect_0.color"), "{e}");
+                true
+            }
+            Ok((cams, screen)) => {
+                CameraReader::new("kinect_0", &cams["kinect_0"], &screen).is_err()
+            }
+        };
+        assert!(refused, "{path} = {value} gave a reader");
+    }
+
+    // A Kinect frame whose bytes are not a JPEG.
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad-frame.mcap");
+    let reader = McapReader::open(&seed).unwrap();
+    let mut w = McapWriter::create(&bad, WriterOptions::new()).unwrap();
+    let mut ids = std::collections::HashMap::new();
+    let mut broken = None;
+    for e in reader.events().unwrap() {
+        match e.unwrap() {
+            FileEvent::Channel(c) => {
+                let id = w
+                    .add_topic_by_name(&c.topic, c.type_name(), qos_of(&c))
+                    .unwrap();
+                ids.insert(c.id, id);
+            }
+            FileEvent::Message(m) => {
+                let mut data = m.data.clone();
+                if broken.is_none() && m.channel.topic == "/kinect_0/rgb/image_raw/compressed" {
+                    // Keep the CDR framing, zero the JPEG bytes.
+                    let soi = data
+                        .windows(3)
+                        .position(|b| b == [0xFF, 0xD8, 0xFF])
+                        .unwrap();
+                    data[soi..].fill(0);
+                    broken = Some(m.log_time_ns);
+                }
+                w.write_raw(
+                    ids[&m.channel.id],
+                    m.sequence,
+                    m.log_time_ns,
+                    m.publish_time_ns,
+                    &data,
+                )
+                .unwrap();
+            }
+            FileEvent::Attachment(a) => w.attach(&a).unwrap(),
+            FileEvent::Metadata { name, values } => w.add_metadata(&name, &values).unwrap(),
+            _ => {}
+        }
+    }
+    w.finish().unwrap();
+    let err = analyze(&bad, &FitOptions::default())
+        .expect_err("refused")
+        .to_string();
+    let at = broken.expect("a Kinect frame");
+    assert!(
+        err.contains("/kinect_0/rgb/image_raw/compressed")
+            && err.contains(&format!("{at} ns"))
+            && err.contains("JPEG"),
+        "{err}"
+    );
+}

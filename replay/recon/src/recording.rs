@@ -75,11 +75,12 @@ pub fn parse_obj(text: &str, what: &str) -> Result<Mesh> {
                 }
                 let resolve = |i: i64| -> Result<u32> {
                     let k = if i < 0 {
-                        vertices.len() as i64 + i
+                        (vertices.len() as i64).checked_add(i)
                     } else {
-                        i - 1
+                        i.checked_sub(1)
                     };
-                    u32::try_from(k).map_err(|_| bad("a face index is out of range"))
+                    k.and_then(|k| u32::try_from(k).ok())
+                        .ok_or_else(|| bad("a face index is out of range"))
                 };
                 // Fan-triangulate polygons.
                 for k in 1..idx.len() - 1 {

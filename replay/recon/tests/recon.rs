@@ -1344,3 +1344,33 @@ mod plugin {
         assert!(worst < 1e-5, "native and ONNX differ by {worst} m");
     }
 }
+
+/// The template OBJ a recording carries (`template_<object>.obj`): a line that is no vertex or
+/// face, or a face index outside the mesh (any `i64`, negative counting from the end), is an
+/// error naming the file and the line, never a panic.
+#[test]
+fn bad_obj_templates_are_errors_naming_the_line() {
+    use flexrec_recon::recording::parse_obj;
+    let ok = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf -1 -2 -3\nf 1/1/1 2/2/2 4/4/4\n";
+    assert_eq!(parse_obj(ok, "t.obj").unwrap().triangles().len(), 3);
+    for (text, wanted) in [
+        ("v 0 0\n", "line 1: a vertex needs three numbers"),
+        (
+            "v 0 0 0\nv 1 0 0\nf 1 2\n",
+            "line 3: a face needs three vertices",
+        ),
+        (
+            "v 0 0 0\nf 1 1 -9223372036854775808\n",
+            "line 2: a face index is out of range",
+        ),
+        ("v 0 0 0\nf -9223372036854775808 1 1\n", "out of range"),
+        ("v 0 0 0\nf 0 1 1\n", "out of range"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", "triangle 0"),
+    ] {
+        let e = parse_obj(text, "template_x.obj").unwrap_err().to_string();
+        assert!(
+            e.contains("template_x.obj") && e.contains(wanted),
+            "`{wanted}` not in: {e}"
+        );
+    }
+}

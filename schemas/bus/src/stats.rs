@@ -64,7 +64,7 @@ impl TopicStats {
 
     /// Samples published but not received: `gaps + missed_at_start`.
     pub fn dropped(&self) -> u64 {
-        self.gaps + self.missed_at_start
+        self.gaps.saturating_add(self.missed_at_start)
     }
 }
 
@@ -82,25 +82,28 @@ impl<Id: PartialEq + Copy> Default for SeqTracker<Id> {
 
 impl<Id: PartialEq + Copy> SeqTracker<Id> {
     /// Accounts one received sample.
+    ///
+    /// The sequence number comes from another process: any `u64` is counted without overflow
+    /// (the counters saturate).
     pub(crate) fn observe(&mut self, stats: &mut TopicStats, origin: Id, seq: u64, len: usize) {
-        stats.received += 1;
-        stats.bytes += len as u64;
+        stats.received = stats.received.saturating_add(1);
+        stats.bytes = stats.bytes.saturating_add(len as u64);
         stats.last_seq = Some(seq);
         match self.next.iter_mut().find(|(id, _)| *id == origin) {
             None => {
-                stats.missed_at_start += seq;
-                stats.published_seen += seq + 1;
-                self.next.push((origin, seq + 1));
+                stats.missed_at_start = stats.missed_at_start.saturating_add(seq);
+                stats.published_seen = stats.published_seen.saturating_add(seq).saturating_add(1);
+                self.next.push((origin, seq.saturating_add(1)));
             }
             Some((_, next)) => {
                 if seq >= *next {
                     let lost = seq - *next;
                     if lost > 0 {
-                        stats.gaps += lost;
+                        stats.gaps = stats.gaps.saturating_add(lost);
                         stats.gap_events += 1;
                     }
-                    stats.published_seen += seq + 1 - *next;
-                    *next = seq + 1;
+                    stats.published_seen = stats.published_seen.saturating_add(lost + 1);
+                    *next = seq.saturating_add(1);
                 } else {
                     stats.out_of_order += 1;
                 }

@@ -830,3 +830,45 @@ fn stale_domains_of_killed_processes_are_removed_and_live_ones_kept() -> anyhow:
     flexrec_bus::remove_domain_files(&live)?;
     Ok(())
 }
+
+/// Sample headers are written by another process: a header claiming more payload than its
+/// loaned slice is skipped and counted `malformed`, never read past the slice; sequence numbers
+/// anywhere in `u64` (a jump to the end, a restart after a publisher left) are counted, never
+/// overflow.
+#[test]
+fn sample_headers_from_another_process_are_checked_before_use() {
+    use flexrec_bus::SampleHeader;
+    use flexrec_bus::fuzz::{SAMPLE_BYTES, header_bytes, samples};
+    let sample = |origin: u8, seq: u64, payload_len: u64, slice: u16| {
+        let mut b = vec![origin];
+        b.extend_from_slice(&header_bytes(&SampleHeader {
+            seq,
+            payload_len,
+            ..SampleHeader::default()
+        }));
+        b.extend_from_slice(&slice.to_le_bytes());
+        assert_eq!(b.len(), SAMPLE_BYTES);
+        b
+    };
+    let mut input = Vec::new();
+    for s in [
+        sample(1, 0, 10, 16),
+        sample(1, 1, 17, 16), // claims more than it carries
+        sample(1, 2, u64::MAX, 16),
+        sample(1, 3, 16, 16),
+        sample(1, u64::MAX, 4, 16), // the end of the sequence space
+        sample(0x81, 0, 4, 16),     // the publisher left and came back: starts again
+        sample(2, u64::MAX, 4, 16), // a new publisher starting at the end
+    ] {
+        input.extend(s);
+    }
+    let mut delivered = Vec::new();
+    let stats = samples(&input, |h, payload| delivered.push((h.seq, payload.len())));
+    assert_eq!(stats.malformed, 2);
+    assert_eq!(
+        delivered,
+        vec![(0, 10), (3, 16), (u64::MAX, 4), (0, 4), (u64::MAX, 4)]
+    );
+    assert_eq!(stats.received, 5);
+    assert!(stats.gaps >= 2, "{stats:?}");
+}

@@ -436,6 +436,8 @@ pub(crate) fn read_summary(path: &Path, file: &mut File) -> Result<Option<mcap::
         path: path.to_path_buf(),
         source,
     };
+    check_summary_strings(file).map_err(bad)?;
+    file.seek(SeekFrom::Start(0)).map_err(io)?;
     let mut reader = SummaryReader::new();
     while let Some(event) = reader.next_event() {
         let event = match event {
@@ -456,6 +458,43 @@ pub(crate) fn read_summary(path: &Path, file: &mut File) -> Result<Option<mcap::
         }
     }
     Ok(reader.finish())
+}
+
+/// Checks the string fields of every record of `file`'s summary section (found through its
+/// footer) before the `mcap` crate's summary reader parses them: it reserves each string's
+/// declared length first ([`crate::mcap_io::check_record_strings`]). A file without a footer,
+/// or whose footer points nowhere, is left to the reader.
+fn check_summary_strings(file: &mut File) -> std::result::Result<(), String> {
+    let io = |e: std::io::Error| e.to_string();
+    let len = file.metadata().map_err(io)?.len();
+    if len < 8 + 37 {
+        return Ok(());
+    }
+    let footer_at = len - 37;
+    let mut footer = [0u8; 37];
+    file.seek(SeekFrom::Start(footer_at)).map_err(io)?;
+    file.read_exact(&mut footer).map_err(io)?;
+    let summary_start = u64::from_le_bytes(footer[9..17].try_into().unwrap_or([0; 8]));
+    if footer[0] != 0x02 || summary_start == 0 || summary_start >= footer_at {
+        return Ok(());
+    }
+    let mut section = vec![0u8; (footer_at - summary_start) as usize];
+    file.seek(SeekFrom::Start(summary_start)).map_err(io)?;
+    file.read_exact(&mut section).map_err(io)?;
+    let mut p = 0usize;
+    while section.len() - p >= 9 {
+        let n = u64::from_le_bytes(section[p + 1..p + 9].try_into().unwrap_or([0; 8]));
+        let Some(body) = usize::try_from(n)
+            .ok()
+            .and_then(|n| section.get(p + 9..(p + 9).checked_add(n)?))
+        else {
+            return Ok(());
+        };
+        crate::mcap_io::check_record_strings(section[p], body)
+            .map_err(|e| format!("record at byte {}: {e}", summary_start + p as u64))?;
+        p += 9 + body.len();
+    }
+    Ok(())
 }
 
 /// The record starting at byte `offset` of `file` (a metadata or attachment index target).
@@ -486,7 +525,7 @@ pub(crate) fn read_record(
     let mut body = vec![0u8; len as usize];
     file.read_exact(&mut body)
         .map_err(|e| bad(format!("cannot read it: {e}")))?;
-    let record = mcap::parse_record(head[0], &body).map_err(|e| bad(e.to_string()))?;
+    let record = crate::mcap_io::parse_record(head[0], &body).map_err(bad)?;
     Ok(record.into_owned())
 }
 

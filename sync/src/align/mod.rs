@@ -170,9 +170,16 @@ pub fn parse_calibration(
             .pointer("/pose/rotation_xyzw")
             .and_then(|t| floats(t, 4))
             .ok_or_else(|| bad(&field("pose.rotation_xyzw"), "expected 4 numbers"))?;
-        let dim = |f: &str| color.get(f).and_then(|x| x.as_u64()).map(|x| x as u32);
+        let dim = |f: &str| color.get(f).and_then(|x| x.as_u64());
         let (Some(width), Some(height)) = (dim("width"), dim("height")) else {
             return Err(bad(&field("width/height"), "missing"));
+        };
+        let (Ok(width @ 1..), Ok(height @ 1..)) = (u32::try_from(width), u32::try_from(height))
+        else {
+            return Err(bad(
+                &field("width/height"),
+                &format!("{width}x{height} is not an image size"),
+            ));
         };
         out.insert(
             name.clone(),

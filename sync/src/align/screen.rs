@@ -179,7 +179,10 @@ impl ScreenProbe {
             let p = [0, 1, 2].map(|i| tl[i] + a * (tr[i] - tl[i]) + b * (bl[i] - tl[i]));
             let px = camera.project_world(p)?;
             let (x, y) = ((px[0] + 0.5) / s - 0.5, (px[1] + 0.5) / s - 0.5);
-            (x >= 0.0 && y >= 0.0 && x < (width - 1) as f64 && y < (height - 1) as f64)
+            (x >= 0.0
+                && y >= 0.0
+                && x < width.saturating_sub(1) as f64
+                && y < height.saturating_sub(1) as f64)
                 .then_some([x as f32, y as f32])
         };
         // Samples on a grid inside the rectangle, away from its anti-aliased edges.
