@@ -273,6 +273,16 @@ impl ChunkPolicy {
     }
 }
 
+/// The environment variable that makes the writer's file thread a slow disk: it writes at most
+/// this many bytes per second (a test hook, see [`ChunkedOptions::max_write_rate`]).
+pub const SLOW_DISK_ENV: &str = "FLEXREC_SLOW_DISK_BYTES_PER_S";
+
+fn slow_disk_rate() -> Option<u64> {
+    let rate = std::env::var(SLOW_DISK_ENV).ok()?.trim().parse().ok()?;
+    tracing::warn!("{SLOW_DISK_ENV}: the file is written at most {rate} bytes/s (a slow disk)");
+    Some(rate)
+}
+
 /// Distribution of publish-to-written latency (device publish call to the sample written into
 /// the MCAP chunk), 10 us buckets up to 1 s.
 #[derive(Debug, Clone)]
@@ -414,6 +424,43 @@ fn counters_from(
         .collect()
 }
 
+/// The MCAP message fields the writer makes of a bus sample's header (whatever its values: a
+/// header is written by another process).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MessageFields {
+    /// The message sequence: a replayed sample keeps the sequence number it had in its
+    /// recording; else the bus sequence (its low 32 bits; the gap accounting uses all 64).
+    pub sequence: u32,
+    /// `log_time`: the session-timebase time, else the device time; negative times are 0.
+    pub log_time_ns: u64,
+    /// `publish_time`: the device time; negative times are 0.
+    pub publish_time_ns: u64,
+    /// The header's session-timebase time (else device time) as sent, ns.
+    pub header_log_time_ns: i64,
+    /// The publisher's wall clock at the send, ns.
+    pub publish_wall_ns: i64,
+}
+
+impl MessageFields {
+    /// The fields of `header`.
+    pub fn of(header: &flexrec_bus::SampleHeader) -> Self {
+        let log_ns = header.log_time_ns().unwrap_or(header.device_time_ns);
+        Self {
+            sequence: header.source_seq().unwrap_or(header.seq as u32),
+            log_time_ns: log_ns.max(0) as u64,
+            publish_time_ns: header.device_time_ns.max(0) as u64,
+            header_log_time_ns: log_ns,
+            publish_wall_ns: header.publish_wall_ns,
+        }
+    }
+
+    /// Latency from the publisher's send to `now_wall_ns`, ns (saturating: a header's clock
+    /// may be anything).
+    pub fn latency_ns(&self, now_wall_ns: i64) -> i64 {
+        now_wall_ns.saturating_sub(self.publish_wall_ns)
+    }
+}
+
 /// Handles one bus event: a sample goes straight from shared memory into its open chunk.
 fn on_event(
     event: BusEvent<'_>,
@@ -435,26 +482,24 @@ fn on_event(
                 ingest.writer_dropped[topic] += 1;
                 return Ok(());
             }
-            let log_ns = header.log_time_ns().unwrap_or(header.device_time_ns);
-            // A replayed sample keeps the sequence number it had in its recording; the bus
-            // sequence (which the gap accounting uses) numbers the replay's own delivery.
-            let sequence = header.source_seq().unwrap_or(header.seq as u32);
+            let record = MessageFields::of(&header);
             mcap.write_raw(
                 ingest.channels[topic],
-                sequence,
-                log_ns.max(0) as u64,
-                header.device_time_ns.max(0) as u64,
+                record.sequence,
+                record.log_time_ns,
+                record.publish_time_ns,
                 payload,
             )?;
             let now = Instant::now();
-            stats.latency.add(wall_now_ns() - header.publish_wall_ns);
+            stats.latency.add(record.latency_ns(wall_now_ns()));
             stats
                 .transport_latency
-                .add(received_wall_ns - header.publish_wall_ns);
+                .add(record.latency_ns(received_wall_ns));
             ingest.first_sample.get_or_insert(now);
             ingest.last_sample = Some(now);
             stats.bytes_written += payload.len() as u64;
             stats.messages_written += 1;
+            let log_ns = record.header_log_time_ns;
             stats.last_log_time_ns = Some(stats.last_log_time_ns.map_or(log_ns, |l| l.max(log_ns)));
         }
         BusEvent::PublisherJoined { topic, .. } => {
@@ -501,7 +546,10 @@ pub fn record(
         .collect::<std::result::Result<Vec<_>, _>>()?;
     let mut receiver = transport.receiver(&specs)?;
     let policy = opts.writer;
-    let mut mcap = ChunkedWriter::create(&opts.out, policy.writer_options())?;
+    let mut mcap = ChunkedWriter::create(
+        &opts.out,
+        policy.writer_options().max_write_rate(slow_disk_rate()),
+    )?;
     // After the file thread exists: threads inherit the policy, and compression stays normal.
     let _realtime = opts
         .realtime

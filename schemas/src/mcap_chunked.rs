@@ -98,6 +98,7 @@ pub struct ChunkedOptions {
     zstd_level: i32,
     library: String,
     chunks_in_flight: usize,
+    max_write_rate: Option<u64>,
 }
 
 impl Default for ChunkedOptions {
@@ -107,6 +108,7 @@ impl Default for ChunkedOptions {
             zstd_level: 1,
             library: format!("flexrec {}", env!("CARGO_PKG_VERSION")),
             chunks_in_flight: 8,
+            max_write_rate: None,
         }
     }
 }
@@ -131,6 +133,12 @@ impl ChunkedOptions {
     /// at the same moment, on top of those closed by size).
     pub fn chunks_in_flight(mut self, chunks: usize) -> Self {
         self.chunks_in_flight = chunks.max(1);
+        self
+    }
+    /// Holds the file thread so that it writes at most `bytes_per_s` on average, as a slow disk
+    /// would (for testing what a session does when its disk cannot keep up). Default: none.
+    pub fn max_write_rate(mut self, bytes_per_s: Option<u64>) -> Self {
+        self.max_write_rate = bytes_per_s.filter(|r| *r > 0);
         self
     }
     /// The `library` string of the MCAP header. Default: `flexrec <version>`.
@@ -302,6 +310,8 @@ struct FileLayer {
     recycle: SyncSender<Vec<u8>>,
     checkpoints: std::collections::VecDeque<Checkpoint>,
     full: std::sync::Arc<std::sync::Mutex<Option<DiskFull>>>,
+    /// [`ChunkedOptions::max_write_rate`] and when the file thread started.
+    throttle: Option<(u64, std::time::Instant)>,
 }
 
 impl FileLayer {
@@ -398,11 +408,23 @@ impl FileLayer {
         Ok(())
     }
 
+    /// With [`ChunkedOptions::max_write_rate`]: sleeps until the bytes written so far are no
+    /// more than the rate allows.
+    fn hold(&self) {
+        if let Some((rate, start)) = self.throttle {
+            let due = Duration::from_secs_f64(self.position as f64 / rate as f64);
+            if let Some(wait) = due.checked_sub(start.elapsed()) {
+                std::thread::sleep(wait);
+            }
+        }
+    }
+
     /// Handles a job; a full disk cuts the file back (see [`Self::cut_back`]) instead of failing.
     fn handle_or_cut(&mut self, job: FileJob) -> Result<bool> {
         if self.is_full() {
             return self.handle_full(job);
         }
+        self.hold();
         let counts = match &job {
             FileJob::Chunk(c) => Some(c.chunk.counts.clone()),
             _ => None,
@@ -772,6 +794,9 @@ impl ChunkedWriter {
             recycle: recycle_tx,
             checkpoints: std::collections::VecDeque::with_capacity(CHECKPOINTS),
             full: full.clone(),
+            throttle: options
+                .max_write_rate
+                .map(|r| (r, std::time::Instant::now())),
         };
         layer.put(MAGIC)?;
         let mut header = Vec::new();

@@ -421,3 +421,139 @@ fn doctor_and_recover_never_panic_on_mutated_files() {
         }
     }
 }
+
+/// `flexrec_recorder::writer::SLOW_DISK_ENV`: the file thread writes at most this many bytes/s.
+const SLOW_DISK_ENV: &str = "FLEXREC_SLOW_DISK_BYTES_PER_S";
+
+/// Per topic, the counters of the final `flexrec.stream_status` record (`published=90 ...`).
+fn stream_status(info: &serde_json::Value) -> std::collections::BTreeMap<String, [u64; 4]> {
+    let status = info["metadata"]["flexrec.stream_status"]
+        .as_object()
+        .expect("a flexrec.stream_status record");
+    let mut out = std::collections::BTreeMap::new();
+    for (topic, v) in status {
+        let Some(text) = v.as_str().filter(|_| topic.starts_with('/')) else {
+            continue;
+        };
+        let field = |name: &str| {
+            text.split_whitespace()
+                .find_map(|kv| kv.strip_prefix(&format!("{name}=")))
+                .and_then(|n| n.parse::<u64>().ok())
+                .unwrap_or_else(|| panic!("{topic}: no {name} in {text:?}"))
+        };
+        out.insert(
+            topic.clone(),
+            [
+                field("published"),
+                field("received"),
+                field("transport_dropped"),
+                field("writer_dropped"),
+            ],
+        );
+    }
+    out
+}
+
+#[test]
+fn a_slow_disk_drops_camera_samples_counted_and_never_robot_or_timecode_samples() {
+    let h = Harness::new(
+        "a_slow_disk_drops_camera_samples_counted_and_never_robot_or_timecode_samples",
+    );
+    // 212x120 cameras (about 12 MB/s of images in all) onto a disk writing 2 MB/s; 1 MiB chunks
+    // so the backlog drains in a few seconds at the end.
+    let mut toml = String::from("[writer]\nchunk_size_mib = 1\n");
+    for (name, depth) in [
+        ("kinect_0", true),
+        ("kinect_1", true),
+        ("d405_0", true),
+        ("d405_1", true),
+        ("mvs_0", false),
+        ("mvs_1", false),
+    ] {
+        toml.push_str(&format!("[cameras.{name}]\nwidth = 212\nheight = 120\n"));
+        if depth {
+            toml.push_str("depth_width = 212\ndepth_height = 120\n");
+        }
+    }
+    let config = h.path("slow.toml");
+    std::fs::write(&config, toml).unwrap();
+    let file = h.path("slow.mcap");
+    let published = h.path("published");
+    let _guard = session_lock();
+    let out = h.output(
+        h.flexrec()
+            .env(SLOW_DISK_ENV, "2000000")
+            .args(["session", "--duration", "3", "--config"])
+            .arg(&config)
+            .arg("--published-log")
+            .arg(&published)
+            .arg("--out")
+            .arg(&file),
+    );
+    assert!(out.status.success(), "{}", h.report());
+    let (code, v) = doctor_json(&h, &file);
+    assert_eq!(code, 0, "{v:#}\n{}", h.report());
+    let info: serde_json::Value = serde_json::from_slice(
+        &h.run(h.flexrec().args(["info", "--json"]).arg(&file))
+            .stdout,
+    )
+    .expect("info --json");
+    let in_file: std::collections::BTreeMap<String, u64> = info["topics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| {
+            (
+                t["topic"].as_str().unwrap().to_string(),
+                t["message_count"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    let status = stream_status(&info);
+    let is_camera_image = |t: &str| t.contains("image_raw") || t.contains("image_rect_raw");
+    let mut camera_drops = 0;
+    for (topic, [published, received, transport_dropped, writer_dropped]) in &status {
+        let kept = in_file.get(topic).copied().unwrap_or(0);
+        // Every drop is counted: what the bus lost, what the writer refused, the rest is in
+        // the file.
+        assert_eq!(
+            received + transport_dropped,
+            *published,
+            "{topic}: {status:?}"
+        );
+        assert_eq!(received - writer_dropped, kept, "{topic}: {status:?}");
+        if is_camera_image(topic) {
+            camera_drops += transport_dropped + writer_dropped;
+        } else {
+            assert_eq!(
+                (*transport_dropped, *writer_dropped),
+                (0, 0),
+                "{topic} lost samples on a slow disk: {status:?}"
+            );
+        }
+    }
+    assert!(
+        camera_drops > 0,
+        "a 2 MB/s disk under 12 MB/s of images dropped nothing: {status:?}"
+    );
+    // Against what the devices published (out of band): every robot and timecode sample is in
+    // the file.
+    let mut sent: std::collections::BTreeMap<String, u64> = Default::default();
+    for entry in std::fs::read_dir(&published).unwrap() {
+        let text = std::fs::read_to_string(entry.unwrap().path()).unwrap();
+        for line in text.lines() {
+            let topic = line.split('\t').next().unwrap();
+            *sent.entry(topic.to_string()).or_default() += 1;
+        }
+    }
+    for topic in [
+        "/robot/ee_pose",
+        "/robot/wrench",
+        "/robot/contact",
+        "/tf",
+        "/ltc/timecode",
+    ] {
+        assert!(sent[topic] > 80, "{topic}: {sent:?}");
+        assert_eq!(in_file.get(topic), sent.get(topic), "{topic}");
+    }
+}
