@@ -107,6 +107,20 @@ pub struct SessionArgs {
     /// FILE and exit without recording.
     #[arg(long, value_name = "FILE")]
     pub write_plan: Option<PathBuf>,
+    /// Restart a device process that dies during the session (at most --max-restarts times per
+    /// device): it joins the running session, its streams resume with their sequence numbers
+    /// continuing, and the outage is recorded in the file's flexrec.stream_status. Not with
+    /// --fast.
+    #[arg(long, conflicts_with = "fast")]
+    pub restart_devices: bool,
+    /// How many times --restart-devices restarts one device.
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 3,
+        requires = "restart_devices"
+    )]
+    pub max_restarts: u32,
     /// Each device also writes every sample it publishes to DIR/<device>.tsv (topic, sequence,
     /// publish wall time, log time): a record of what was sent, apart from the bus and the
     /// writer, to check the recording against [default: none].
@@ -121,12 +135,24 @@ pub struct DeviceArgs {
     #[arg(value_enum)]
     pub kind: DeviceArg,
     /// The session document (JSON, as `flexrec session --write-plan` writes it); `-` reads it
-    /// from standard input, as `flexrec session` hands it over.
-    #[arg(long, value_name = "FILE|-")]
-    pub plan: PathBuf,
+    /// from standard input, as `flexrec session` hands it over. Required unless `--join` finds
+    /// a running session.
+    #[arg(
+        long,
+        value_name = "FILE|-",
+        required_unless_present = "join",
+        requires = "domain"
+    )]
+    pub plan: Option<PathBuf>,
     /// Bus domain of the session (the writer's `--domain`).
-    #[arg(long)]
-    pub domain: String,
+    #[arg(long, requires = "plan")]
+    pub domain: Option<String>,
+    /// Join a session that is already running, as a device restarted after it died: its
+    /// streams resume from now with their sequence numbers continuing, and the outage is
+    /// recorded. Without `--plan`, the session is found on this host: the only one running, or
+    /// the one SESSION names (its bus domain, its process id, or its join record file).
+    #[arg(long, value_name = "SESSION", num_args = 0..=1, default_missing_value = "")]
+    pub join: Option<String>,
     /// Wall-clock instant (ns since the Unix epoch) of the session's LTC start [default: now].
     #[arg(long)]
     pub wall_start_unix_ns: Option<i64>,
@@ -308,6 +334,9 @@ impl DeviceLauncher for ExeLauncher {
         if !spec.realtime {
             cmd.arg("--fast");
         }
+        if spec.join {
+            cmd.arg("--join");
+        }
         cmd.arg("--exit-with-parent");
         if let Some(dir) = &self.published_log {
             cmd.arg("--published-log")
@@ -412,7 +441,12 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
     let bar = progress_bar(total_s);
     let options = SessionOptions::new(doc.clone(), &out)
         .truth(args.truth.clone())
-        .realtime(!args.fast);
+        .realtime(!args.fast)
+        .restart_devices(if args.restart_devices {
+            args.max_restarts
+        } else {
+            0
+        });
     let out_for_progress = out.clone();
     if let Some(dir) = &args.published_log {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -438,6 +472,17 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
             "device {device} died (noticed on {topic}); its gap is recorded in flexrec.stream_status"
         );
     }
+    for (device, status) in &report.recovered_devices {
+        println!("device {device} exited with {status} and came back: its streams resumed");
+    }
+    for o in &report.record.outages {
+        println!(
+            "outage on {}: {} samples missing over {:.2} s of log time (recorded in flexrec.stream_status)",
+            o.topic,
+            o.lost,
+            o.duration_s()
+        );
+    }
     for (device, status) in &report.failed_devices {
         println!("device {device} failed: {status}");
     }
@@ -446,12 +491,22 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         println!("interrupted: the file is finalized and valid up to the stop");
         return Ok(());
     }
-    if !report.failed_devices.is_empty() || !report.record.died.is_empty() {
+    let recovered: Vec<String> = report
+        .recovered_devices
+        .iter()
+        .map(|(d, _)| d.to_string())
+        .collect();
+    let still_dead = report
+        .record
+        .died
+        .iter()
+        .filter(|(d, _)| !recovered.contains(d));
+    if !report.failed_devices.is_empty() || still_dead.clone().next().is_some() {
         let names: Vec<String> = report
             .failed_devices
             .iter()
             .map(|(d, _)| d.to_string())
-            .chain(report.record.died.iter().map(|(d, _)| d.clone()))
+            .chain(still_dead.map(|(d, _)| d.clone()))
             .collect::<std::collections::BTreeSet<_>>()
             .into_iter()
             .collect();
@@ -499,15 +554,36 @@ fn read_document(path: &Path) -> anyhow::Result<SessionDocument> {
 /// `flexrec device`.
 pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
     let kind = DeviceKind::from(args.kind);
-    let doc = read_document(&args.plan)?;
+    let (doc, domain, mut wall_start, mut fast) = match (&args.plan, &args.domain) {
+        (Some(plan), Some(domain)) => (read_document(plan)?, domain.clone(), None, false),
+        _ => {
+            let selector = args.join.as_deref().filter(|s| !s.is_empty());
+            let record = flexrec_recorder::launcher::JoinRecord::find(selector)?;
+            tracing::info!(
+                "joining the session of process {} on bus domain {}, writing {}",
+                record.pid,
+                record.domain,
+                record.out.display()
+            );
+            (
+                record.session_document()?,
+                record.domain.clone(),
+                Some(record.wall_start_unix_ns),
+                !record.realtime,
+            )
+        }
+    };
+    wall_start = args.wall_start_unix_ns.or(wall_start);
+    fast |= args.fast;
     let parent = args
         .exit_with_parent
         .then(std::os::unix::process::parent_id);
-    let mut options = flexrec_recorder::device::DeviceOptions::new(kind, doc, args.domain)
-        .realtime(!args.fast)
+    let mut options = flexrec_recorder::device::DeviceOptions::new(kind, doc, domain)
+        .realtime(!fast)
         .published_log(args.published_log.clone())
-        .exit_with_parent(parent);
-    if let Some(w) = args.wall_start_unix_ns {
+        .exit_with_parent(parent)
+        .join(args.join.is_some());
+    if let Some(w) = wall_start {
         options = options.wall_start_unix_ns(w);
     }
     let stop = stop_flag()?;
@@ -521,6 +597,12 @@ pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
         "device {kind}: published {total} samples, max lag {:.3} s",
         report.max_lag_s
     );
+    if report.skipped > 0 {
+        tracing::info!(
+            "device {kind}: joined late, {} samples due before it was ready were numbered and not sent",
+            report.skipped
+        );
+    }
     Ok(())
 }
 

@@ -47,6 +47,14 @@ pub enum RecorderError {
         /// What happened.
         reason: String,
     },
+    /// No running session (or more than one) to join.
+    #[error("joining a running session ({dir}): {reason}")]
+    Join {
+        /// Where running sessions leave their join records.
+        dir: std::path::PathBuf,
+        /// What was found.
+        reason: String,
+    },
     /// JPEG encoding failed.
     #[error("JPEG encoding of {topic} failed: {reason}")]
     Jpeg {

@@ -3,8 +3,10 @@
 //! `flexrec device`, handing the session document on standard input; a remote host will be a
 //! launcher that serves the document over the network.
 
-use crate::Result;
+use crate::document::SessionDocument;
 use crate::streams::DeviceKind;
+use crate::{RecorderError, Result};
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 /// What a launched device is told: the session document and how to join this session's bus.
@@ -21,6 +23,9 @@ pub struct LaunchSpec<'a> {
     pub wall_start_unix_ns: i64,
     /// Pace to wall-clock time (false: as fast as possible).
     pub realtime: bool,
+    /// The session is already streaming: a restarted device joins it
+    /// ([`crate::device::DeviceOptions::join`]).
+    pub join: bool,
 }
 
 /// How a device process ended.
@@ -72,4 +77,151 @@ impl RunningDevice for std::process::Child {
         let _ = std::process::Child::kill(self);
         let _ = std::process::Child::wait(self);
     }
+}
+
+/// What a device needs to join a running session (`flexrec device KIND --join`): the session
+/// process leaves one in [`JoinRecord::dir`] while it runs and removes it when it ends; the
+/// record of a killed session is recognised by its dead process and removed by the next one.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct JoinRecord {
+    /// The session process.
+    pub pid: u32,
+    /// The session's bus domain.
+    pub domain: String,
+    /// Wall-clock instant of the session's LTC start, ns since the Unix epoch.
+    pub wall_start_unix_ns: i64,
+    /// Whether the devices pace themselves to wall-clock time.
+    pub realtime: bool,
+    /// The file being recorded.
+    pub out: PathBuf,
+    /// The session document.
+    pub document: serde_json::Value,
+}
+
+impl JoinRecord {
+    /// Where running sessions leave their records: `$TMPDIR/flexrec-sessions`.
+    pub fn dir() -> PathBuf {
+        std::env::temp_dir().join("flexrec-sessions")
+    }
+
+    /// The record file of the session on bus domain `domain`.
+    pub fn path_of(domain: &str) -> PathBuf {
+        Self::dir().join(format!("{domain}.json"))
+    }
+
+    /// Writes the record (atomically: a joining device never reads half of it); returns its
+    /// path.
+    pub fn write(&self) -> Result<PathBuf> {
+        let dir = Self::dir();
+        let io = |path: &Path, source| RecorderError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
+        let path = Self::path_of(&self.domain);
+        let tmp = path.with_extension("json.tmp");
+        let json = serde_json::to_vec(self).map_err(|e| io(&tmp, e.into()))?;
+        std::fs::write(&tmp, json).map_err(|e| io(&tmp, e))?;
+        std::fs::rename(&tmp, &path).map_err(|e| io(&path, e))?;
+        Ok(path)
+    }
+
+    /// Removes the record of the session on `domain` (nothing if there is none).
+    pub fn remove(domain: &str) {
+        let _ = std::fs::remove_file(Self::path_of(domain));
+    }
+
+    /// The session document it carries.
+    pub fn session_document(&self) -> Result<SessionDocument> {
+        let bytes = serde_json::to_vec(&self.document).map_err(|e| RecorderError::Document {
+            source_name: format!("join record of {}", self.domain),
+            reason: e.to_string(),
+        })?;
+        SessionDocument::from_json(&bytes, &format!("join record of {}", self.domain))
+    }
+
+    /// The records of the sessions running now (their process alive), oldest first; records of
+    /// dead sessions are removed on the way.
+    pub fn running() -> Vec<(PathBuf, JoinRecord)> {
+        let Ok(entries) = std::fs::read_dir(Self::dir()) else {
+            return Vec::new();
+        };
+        let mut out = Vec::new();
+        for e in entries.flatten() {
+            let path = e.path();
+            if path.extension().is_none_or(|x| x != "json") {
+                continue;
+            }
+            let record = std::fs::read(&path)
+                .ok()
+                .and_then(|b| serde_json::from_slice::<JoinRecord>(&b).ok());
+            match record {
+                Some(r) if process_alive(r.pid) => out.push((path, r)),
+                // A killed session's record, or one that is not a record at all.
+                _ => {
+                    let _ = std::fs::remove_file(&path);
+                }
+            }
+        }
+        out.sort_by_key(|(_, r)| r.wall_start_unix_ns);
+        out
+    }
+
+    /// The running session `selector` names (its bus domain, its process id, or the path of its
+    /// record), or the only one running when `selector` is `None`.
+    pub fn find(selector: Option<&str>) -> Result<JoinRecord> {
+        let err = |reason: String| RecorderError::Join {
+            dir: Self::dir(),
+            reason,
+        };
+        if let Some(path) = selector.map(Path::new).filter(|p| p.is_file()) {
+            let bytes = std::fs::read(path).map_err(|source| RecorderError::Io {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            return serde_json::from_slice(&bytes)
+                .map_err(|e| err(format!("{}: not a join record: {e}", path.display())));
+        }
+        let running = Self::running();
+        let list = || {
+            running
+                .iter()
+                .map(|(_, r)| format!("{} (pid {}, writing {})", r.domain, r.pid, r.out.display()))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        match selector {
+            Some(sel) => running
+                .iter()
+                .find(|(_, r)| r.domain == sel || r.pid.to_string() == sel)
+                .map(|(_, r)| r.clone())
+                .ok_or_else(|| {
+                    err(format!(
+                        "no running session is {sel:?}; running: {}",
+                        if running.is_empty() {
+                            "none".into()
+                        } else {
+                            list()
+                        }
+                    ))
+                }),
+            None => match running.len() {
+                0 => Err(err(
+                    "no flexrec session is running on this host (start one with flexrec session)"
+                        .into(),
+                )),
+                1 => Ok(running[0].1.clone()),
+                _ => Err(err(format!(
+                    "{} sessions are running, name one with --join DOMAIN: {}",
+                    running.len(),
+                    list()
+                ))),
+            },
+        }
+    }
+}
+
+/// Whether process `pid` exists (on Linux, its `/proc` entry).
+fn process_alive(pid: u32) -> bool {
+    Path::new(&format!("/proc/{pid}")).exists()
 }

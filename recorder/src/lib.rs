@@ -26,7 +26,9 @@ pub use error::{RecorderError, Result};
 pub use flexrec_sim as sim;
 
 /// Removes the bus files (`/dev/shm`, iceoryx2's directory) of every flexrec bus domain whose
-/// processes are all dead; see [`flexrec_bus::remove_stale_domains`].
+/// processes are all dead ([`flexrec_bus::remove_stale_domains`]), and the join records of
+/// sessions that are gone ([`launcher::JoinRecord::running`]).
 pub fn bus_cleanup() -> Result<flexrec_bus::DomainCleanup> {
+    launcher::JoinRecord::running();
     Ok(flexrec_bus::remove_stale_domains()?)
 }

@@ -2,7 +2,7 @@
 //! into one MCAP file, and stop cleanly when they finish, fail or are interrupted.
 
 use crate::document::SessionDocument;
-use crate::launcher::{DeviceLauncher, LaunchSpec, RunningDevice};
+use crate::launcher::{DeviceLauncher, JoinRecord, LaunchSpec, RunningDevice};
 use crate::streams::DeviceKind;
 use crate::writer::{RecordOptions, RecordReport, RecordStats, record};
 use crate::{RecorderError, Result};
@@ -19,6 +19,7 @@ pub struct SessionOptions {
     out: PathBuf,
     truth: Option<PathBuf>,
     realtime: bool,
+    max_restarts: u32,
 }
 
 impl SessionOptions {
@@ -29,6 +30,7 @@ impl SessionOptions {
             out: out.into(),
             truth: None,
             realtime: true,
+            max_restarts: 0,
         }
     }
     /// Also write the ground truth as JSON to this file (never into the recording). Default: none.
@@ -39,6 +41,14 @@ impl SessionOptions {
     /// Pace devices to wall-clock time. Default: true.
     pub fn realtime(mut self, realtime: bool) -> Self {
         self.realtime = realtime;
+        self
+    }
+    /// Restart a device process that dies during the session, at most `n` times per device:
+    /// the new process joins the running session ([`crate::device::DeviceOptions::join`]), its
+    /// streams resume with their numbering continuing, and the outage is recorded. Only for a
+    /// session paced to wall-clock time. Default: 0 (a device that dies stays down).
+    pub fn restart_devices(mut self, n: u32) -> Self {
+        self.max_restarts = n;
         self
     }
     /// The session document.
@@ -52,8 +62,11 @@ impl SessionOptions {
 pub struct SessionReport {
     /// The writer's report.
     pub record: RecordReport,
-    /// Devices that exited with an error, with their exit status.
+    /// Devices that exited with an error and did not come back, with their exit status.
     pub failed_devices: Vec<(DeviceKind, String)>,
+    /// Devices that died and came back (restarted by the session, or joined again by hand),
+    /// with how they had ended; their outages are in `record.outages`.
+    pub recovered_devices: Vec<(DeviceKind, String)>,
     /// The output file.
     pub out: PathBuf,
     /// Wall-clock instant the devices were told to start streaming (the session's LTC start),
@@ -126,7 +139,7 @@ pub fn record_options(
 /// Removes what earlier sessions whose processes all died (killed, crashed) left of their bus
 /// domains in `/dev/shm` and iceoryx2's directory, and says how much that freed.
 pub fn clean_stale_bus_domains() {
-    match flexrec_bus::remove_stale_domains() {
+    match crate::bus_cleanup() {
         Ok(c) if c.files_removed > 0 => tracing::info!(
             "removed {} files ({:.1} MB) of bus domains whose processes are gone ({} dead nodes)",
             c.files_removed,
@@ -196,13 +209,30 @@ pub fn run_session(
         std::process::id(),
         unix_now_ns() % 1_000_000
     );
+    let device_restarts: crate::writer::DeviceFailures = Default::default();
     let record_opts = record_options(doc, worlds, &opts.out, &domain)
         .sources_finished(devices_finished.clone())
-        .device_failures(device_failures.clone());
+        .device_failures(device_failures.clone())
+        .device_restarts(device_restarts.clone());
     let document = doc.to_json();
+    let max_restarts = if opts.realtime { opts.max_restarts } else { 0 };
 
     // Devices start streaming two seconds from now, once every process has built its world.
     let wall_start = unix_now_ns() + 2_000_000_000;
+    // What a device restarted by hand needs to join (`flexrec device KIND --join`).
+    let join = serde_json::from_slice(&document).map(|document| JoinRecord {
+        pid: std::process::id(),
+        domain: domain.clone(),
+        wall_start_unix_ns: wall_start,
+        realtime: opts.realtime,
+        out: opts.out.clone(),
+        document,
+    });
+    match join.map(|j| j.write()) {
+        Ok(Ok(path)) => tracing::debug!("join record {}", path.display()),
+        Ok(Err(e)) => tracing::warn!("no join record for restarted devices: {e}"),
+        Err(e) => tracing::warn!("no join record for restarted devices: {e}"),
+    }
     let record_thread = std::thread::Builder::new().name("writer".into());
     std::thread::scope(|scope| -> Result<SessionReport> {
         let writer = record_thread
@@ -221,6 +251,7 @@ pub fn run_session(
                 domain: &domain,
                 wall_start_unix_ns: wall_start,
                 realtime: opts.realtime,
+                join: false,
             };
             match launcher.launch(&spec) {
                 Ok(child) => children.push((kind, child)),
@@ -231,44 +262,81 @@ pub fn run_session(
                     }
                     devices_finished.store(true, Ordering::Relaxed);
                     let _ = writer.join();
+                    JoinRecord::remove(&domain);
                     return Err(e);
                 }
             }
         }
         let mut failed = Vec::new();
-        // Wait for the devices; if the session is stopped, stop them too.
-        for (kind, child) in &mut children {
-            loop {
+        let mut restarted: Vec<(DeviceKind, String)> = Vec::new();
+        let mut running: Vec<bool> = vec![true; children.len()];
+        // Wait for the devices; restart one that dies (if asked to); if the session is stopped,
+        // stop them too.
+        while running.iter().any(|r| *r) {
+            for (i, (kind, child)) in children.iter_mut().enumerate() {
+                if !running[i] {
+                    continue;
+                }
                 match child.try_wait() {
                     Ok(Some(exit)) => {
-                        if !exit.success && !stop.load(Ordering::Relaxed) {
-                            tracing::error!("device {kind} exited with {}", exit.status);
-                            if let Ok(mut f) = device_failures.lock() {
-                                f.push((kind.to_string(), exit.status.clone()));
-                            }
-                            failed.push((*kind, exit.status));
+                        if exit.success || stop.load(Ordering::Relaxed) {
+                            running[i] = false;
+                            continue;
                         }
-                        break;
+                        let restarts = restarted.iter().filter(|(k, _)| k == kind).count();
+                        if restarts < max_restarts as usize && !writer.is_finished() {
+                            tracing::warn!(
+                                "device {kind} exited with {}: restarting it ({} of at most {max_restarts}); it joins the running session",
+                                exit.status,
+                                restarts + 1
+                            );
+                            let spec = LaunchSpec {
+                                kind: *kind,
+                                document: &document,
+                                domain: &domain,
+                                wall_start_unix_ns: wall_start,
+                                realtime: opts.realtime,
+                                join: true,
+                            };
+                            match launcher.launch(&spec) {
+                                Ok(c) => {
+                                    *child = c;
+                                    if let Ok(mut r) = device_restarts.lock() {
+                                        r.push((kind.to_string(), exit.status.clone()));
+                                    }
+                                    restarted.push((*kind, exit.status));
+                                    continue;
+                                }
+                                Err(e) => tracing::error!("restarting device {kind}: {e}"),
+                            }
+                        }
+                        tracing::error!("device {kind} exited with {}", exit.status);
+                        if let Ok(mut f) = device_failures.lock() {
+                            f.push((kind.to_string(), exit.status.clone()));
+                        }
+                        failed.push((*kind, exit.status));
+                        running[i] = false;
                     }
                     Ok(None) if stop.load(Ordering::Relaxed) => {
                         tracing::info!("stopping device {kind}");
                         child.kill();
-                        break;
+                        running[i] = false;
                     }
                     // The writer ended early (full disk, write error): nothing records the
                     // devices any more.
                     Ok(None) if writer.is_finished() => {
                         tracing::info!("the writer has stopped: stopping device {kind}");
                         child.kill();
-                        break;
+                        running[i] = false;
                     }
-                    Ok(None) => std::thread::sleep(Duration::from_millis(50)),
+                    Ok(None) => {}
                     Err(e) => {
                         failed.push((*kind, e.to_string()));
-                        break;
+                        running[i] = false;
                     }
                 }
             }
+            std::thread::sleep(Duration::from_millis(50));
         }
         devices_finished.store(true, Ordering::Relaxed);
         let record = writer.join().map_err(|_| RecorderError::Device {
@@ -287,10 +355,26 @@ pub fn run_session(
             Ok(Ok(_)) => {}
             Ok(Err(e)) | Err(e) => tracing::warn!(domain, "cleaning up the bus domain: {e}"),
         }
+        JoinRecord::remove(&domain);
         let record = record??;
+        // A device that failed but whose streams resumed afterwards (joined again by hand)
+        // came back.
+        let resumed = |kind: DeviceKind| {
+            doc.streams_of(kind)
+                .into_iter()
+                .any(|s| record.outages.iter().any(|o| o.topic == s.topic))
+        };
+        let (mut recovered, failed): (Vec<_>, Vec<_>) =
+            failed.into_iter().partition(|(k, _)| resumed(*k));
+        recovered.extend(
+            restarted
+                .into_iter()
+                .filter(|(k, _)| !failed.iter().any(|(f, _)| f == k)),
+        );
         Ok(SessionReport {
             record,
             failed_devices: failed,
+            recovered_devices: recovered,
             out: opts.out.clone(),
             stream_start_unix_ns: wall_start,
             lab_s: (doc.end_ltc_ns - doc.plan.ltc_start_ns()) as f64 * 1e-9,

@@ -32,6 +32,7 @@ pub struct RecordOptions {
     join_timeout: Duration,
     sources_finished: Option<std::sync::Arc<AtomicBool>>,
     device_failures: Option<DeviceFailures>,
+    device_restarts: Option<DeviceFailures>,
     realtime: bool,
     lossless_bus: bool,
 }
@@ -105,6 +106,7 @@ impl RecordOptions {
             join_timeout: Duration::from_secs(60),
             sources_finished: None,
             device_failures: None,
+            device_restarts: None,
             realtime: true,
             lossless_bus: false,
         }
@@ -114,6 +116,13 @@ impl RecordOptions {
     /// device died before it published anything (so the bus never saw it leave). Default: none.
     pub fn device_failures(mut self, failures: DeviceFailures) -> Self {
         self.device_failures = Some(failures);
+        self
+    }
+    /// A list the caller fills with the devices it restarted after they died, as `(device, how
+    /// it had ended)`: each becomes a `restarted.<device>` entry of the final status. Default:
+    /// none.
+    pub fn device_restarts(mut self, restarts: DeviceFailures) -> Self {
+        self.device_restarts = Some(restarts);
         self
     }
     /// Subscribe to every stream as reliable ([`RecordTopic::bus_topic`]) and never drop a
@@ -169,9 +178,10 @@ impl RecordOptions {
         self
     }
     /// A flag the caller sets once every publishing process has exited (the session does, after
-    /// waiting for its devices): the writer then finishes as soon as the last publisher is gone,
-    /// even if some streams never started. Default: none; the writer finishes when every stream
-    /// has had a publisher and none is left.
+    /// waiting for its devices): the writer records until then (a device that died may be
+    /// restarted, so no publisher left is not the end), and then finishes as soon as the last
+    /// publisher is gone, even if some streams never started. Default: none; the writer
+    /// finishes when every stream has had a publisher and none is left.
     pub fn sources_finished(mut self, flag: std::sync::Arc<AtomicBool>) -> Self {
         self.sources_finished = Some(flag);
         self
@@ -358,6 +368,27 @@ pub struct RecordStats {
     pub ingest_s: f64,
 }
 
+/// A stream's outage: its publisher went away (a device died) and a later one carried on with
+/// its numbering (the device restarted), so the samples between are known to be missing.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Outage {
+    /// The topic.
+    pub topic: String,
+    /// Samples missing between the last one before and the first one after.
+    pub lost: u64,
+    /// Log time of the last sample before the outage, ns.
+    pub from_log_ns: i64,
+    /// Log time of the first sample after it, ns.
+    pub to_log_ns: i64,
+}
+
+impl Outage {
+    /// Log time between the samples either side, s.
+    pub fn duration_s(&self) -> f64 {
+        self.to_log_ns.saturating_sub(self.from_log_ns) as f64 * 1e-9
+    }
+}
+
 /// How a recording ended.
 #[derive(Debug, Clone)]
 pub struct RecordReport {
@@ -365,6 +396,8 @@ pub struct RecordReport {
     pub stats: RecordStats,
     /// Devices whose process died, with the topic where it was noticed.
     pub died: Vec<(String, String)>,
+    /// Streams that stopped and resumed, in the order they resumed.
+    pub outages: Vec<Outage>,
     /// Whether the recording was interrupted (stop flag or signal).
     pub interrupted: bool,
 }
@@ -403,6 +436,11 @@ struct Ingest {
     died: Vec<(String, String)>,
     first_sample: Option<Instant>,
     last_sample: Option<Instant>,
+    /// Per topic: sequence number and log time of the newest sample.
+    newest: Vec<Option<(u64, i64)>>,
+    /// Per topic: a publisher died or a new one joined since the newest sample.
+    publisher_changed: Vec<bool>,
+    outages: Vec<Outage>,
 }
 
 fn counters_from(
@@ -479,6 +517,26 @@ fn on_event(
             payload,
         } => {
             let received_wall_ns = wall_now_ns();
+            let log_ns = header.log_time_ns().unwrap_or(header.device_time_ns);
+            if std::mem::take(&mut ingest.publisher_changed[topic])
+                && let Some((seq, from)) = ingest.newest[topic]
+                && header.seq > seq
+            {
+                let outage = Outage {
+                    topic: streams[topic].topic.clone(),
+                    lost: header.seq - seq - 1,
+                    from_log_ns: from,
+                    to_log_ns: log_ns,
+                };
+                tracing::warn!(
+                    "{}: streaming again after an outage of {:.2} s of log time ({} samples missing)",
+                    outage.topic,
+                    outage.duration_s(),
+                    outage.lost
+                );
+                ingest.outages.push(outage);
+            }
+            ingest.newest[topic] = Some((header.seq, log_ns));
             // The file thread is behind by every chunk it may queue: a best-effort sample is
             // dropped (and counted) rather than making the never-drop streams wait behind it.
             if ingest.droppable[topic] && mcap.backlog_full() {
@@ -513,12 +571,14 @@ fn on_event(
         BusEvent::PublisherJoined { topic, .. } => {
             ingest.joined[topic] = true;
             ingest.alive_publishers[topic] += 1;
+            ingest.publisher_changed[topic] = true;
         }
         BusEvent::PublisherLeft { topic, .. } => {
             ingest.alive_publishers[topic] = ingest.alive_publishers[topic].saturating_sub(1)
         }
         BusEvent::PublisherDied { topic, peer } => {
             ingest.alive_publishers[topic] = ingest.alive_publishers[topic].saturating_sub(1);
+            ingest.publisher_changed[topic] = true;
             let device = if peer.node_name.is_empty() {
                 "unknown device".to_string()
             } else {
@@ -599,6 +659,9 @@ pub fn record(
         died: Vec::new(),
         first_sample: None,
         last_sample: None,
+        newest: vec![None; n],
+        publisher_changed: vec![false; n],
+        outages: Vec::new(),
     };
     let mut stats = RecordStats::default();
     let mut sources_finished_at: Option<Instant> = None;
@@ -651,14 +714,19 @@ pub fn record(
         // Finished: every stream had its publisher and all are gone; or the caller says the
         // publishing processes have exited (then their last samples are drained, and a dead
         // publisher the liveness check has not reported yet is given two seconds).
-        if ingest.joined.iter().all(|j| *j) && none_alive {
+        if ingest.joined.iter().all(|j| *j) && none_alive && opts.sources_finished.is_none() {
             break;
         }
         if let Some(flag) = &opts.sources_finished
             && flag.load(Ordering::Relaxed)
         {
+            // A device that joined on its own (`flexrec device --join`) is no process of the
+            // caller: it is waited for while it streams.
             let since = *sources_finished_at.get_or_insert_with(Instant::now);
-            if none_alive || since.elapsed() > Duration::from_secs(2) {
+            let idle = ingest
+                .last_sample
+                .is_none_or(|t| t.elapsed() > Duration::from_secs(1));
+            if none_alive || (since.elapsed() > Duration::from_secs(2) && idle) {
                 break;
             }
         }
@@ -754,6 +822,32 @@ pub fn record(
                 .or_insert_with(|| format!("process {how}"));
         }
     }
+    if let Some(restarts) = &opts.device_restarts {
+        let restarts = restarts.lock().map(|f| f.clone()).unwrap_or_default();
+        let mut by_device: BTreeMap<String, Vec<String>> = BTreeMap::new();
+        for (device, how) in restarts {
+            by_device.entry(device).or_default().push(how);
+        }
+        for (device, hows) in by_device {
+            final_status.insert(
+                format!("restarted.{device}"),
+                format!("{} time(s): {}", hows.len(), hows.join("; ")),
+            );
+        }
+    }
+    let mut outages: BTreeMap<&str, Vec<String>> = BTreeMap::new();
+    for o in &ingest.outages {
+        outages.entry(&o.topic).or_default().push(format!(
+            "lost={} duration_s={:.3} from_log_ns={} to_log_ns={}",
+            o.lost,
+            o.duration_s(),
+            o.from_log_ns,
+            o.to_log_ns
+        ));
+    }
+    for (topic, list) in outages {
+        final_status.insert(format!("outage.{topic}"), list.join("; "));
+    }
     final_status.insert("interrupted".into(), interrupted.to_string());
     mcap.add_metadata(STREAM_STATUS_METADATA, &final_status)?;
     let report = mcap.finish()?;
@@ -782,6 +876,7 @@ pub fn record(
     Ok(RecordReport {
         stats,
         died: ingest.died,
+        outages: ingest.outages,
         interrupted,
     })
 }

@@ -557,3 +557,236 @@ fn a_slow_disk_drops_camera_samples_counted_and_never_robot_or_timecode_samples(
         assert_eq!(in_file.get(topic), sent.get(topic), "{topic}");
     }
 }
+
+/// Per topic, the sequence numbers of the messages in `file` in log-time order, read by the
+/// Python `mcap` reader.
+fn sequences(h: &Harness, file: &Path) -> std::collections::BTreeMap<String, Vec<u64>> {
+    let script = "import json,sys\nfrom mcap.reader import make_reader\nout={}\n\
+                  with open(sys.argv[1],'rb') as f:\n    \
+                  for s,c,m in make_reader(f).iter_messages(log_time_order=True):\n        \
+                  out.setdefault(c.topic,[]).append(m.sequence)\n\
+                  print(json.dumps(out))";
+    let out = h.run(h.python().args(["-c", script]).arg(file));
+    serde_json::from_slice(&out.stdout).expect("sequences as JSON")
+}
+
+/// The pid of `flexrec device KIND` started by process `parent`, once it is running.
+fn device_pid(parent: u32, kind: &str) -> Option<u32> {
+    let out = Command::new("pgrep")
+        .args(["-P", &parent.to_string(), "-f", &format!("device {kind}")])
+        .output()
+        .ok()?;
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .next()?
+        .trim()
+        .parse()
+        .ok()
+}
+
+/// Waits until `path` has at least `lines` lines (a device's published log), up to 60 s.
+fn wait_for_lines(path: &Path, lines: usize) {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while std::fs::read_to_string(path).map_or(0, |t| t.lines().count()) < lines {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "{} never reached {lines} lines",
+            path.display()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}
+
+/// Checks a session whose Kinect PC was killed and came back: a clean file, the Kinect topics
+/// numbered on across the outage with exactly the missing samples as their one gap, the outage
+/// and the restart recorded, every other stream whole.
+fn check_resumed_kinect_session(h: &Harness, file: &Path, published: &Path, restarted: bool) {
+    let (code, v) = doctor_json(h, file);
+    assert_eq!(code, 0, "{v:#}\n{}", h.report());
+    check_with_outside_readers(h, file);
+    let info: serde_json::Value =
+        serde_json::from_slice(&h.run(h.flexrec().args(["info", "--json"]).arg(file)).stdout)
+            .expect("info --json");
+    let meta = &info["metadata"]["flexrec.stream_status"];
+    if restarted {
+        let r = meta["restarted.kinect-pc"].as_str().unwrap_or_default();
+        assert!(r.starts_with("1 time(s)"), "{meta:#}");
+    }
+    let status = stream_status(&info);
+    let seqs = sequences(h, file);
+    let sent = std::fs::read_to_string(published.join("kinect-pc.tsv")).unwrap();
+    let mut outages = 0;
+    for topic in [
+        "/kinect_0/rgb/image_raw/compressed",
+        "/kinect_1/depth/image_raw",
+    ] {
+        let s = &seqs[topic];
+        // Numbered on: strictly increasing, one jump.
+        assert!(s.windows(2).all(|w| w[0] < w[1]), "{topic}: {s:?}");
+        let jumps: Vec<(u64, u64)> = s
+            .windows(2)
+            .filter(|w| w[1] > w[0] + 1)
+            .map(|w| (w[0], w[1]))
+            .collect();
+        assert_eq!(jumps.len(), 1, "{topic}: {s:?}");
+        let (before, after) = jumps[0];
+        let lost = after - before - 1;
+        // What the writer recorded: the outage with its duration, and the same count as drops.
+        let outage = meta[format!("outage.{topic}")].as_str().unwrap_or_default();
+        assert!(
+            outage.contains(&format!("lost={lost} ")),
+            "{topic}: {outage:?}"
+        );
+        let duration: f64 = outage
+            .split_whitespace()
+            .find_map(|kv| kv.strip_prefix("duration_s="))
+            .and_then(|d| d.parse().ok())
+            .unwrap_or_else(|| panic!("{topic}: no duration in {outage:?}"));
+        // 30 Hz frames: the outage spans the missing frames and one period more.
+        assert!(
+            (duration - (lost + 1) as f64 / 30.0).abs() < 0.02,
+            "{topic}: {lost} lost over {duration} s"
+        );
+        let [published_n, received, transport_dropped, _] = status[topic];
+        assert_eq!(transport_dropped, lost, "{topic}: {status:?}");
+        assert_eq!(received + transport_dropped, published_n, "{topic}");
+        // Everything the two processes sent is in the file, nothing twice.
+        let sent_seqs: Vec<u64> = sent
+            .lines()
+            .filter(|l| l.split('\t').next() == Some(topic))
+            .map(|l| l.split('\t').nth(1).unwrap().parse().unwrap())
+            .collect();
+        let in_file: Vec<u64> = s.clone();
+        let mut sent_sorted = sent_seqs.clone();
+        sent_sorted.sort();
+        // Samples the killed process published in its last instant may not have reached the
+        // writer; every other one did.
+        let missing: Vec<&u64> = sent_sorted
+            .iter()
+            .filter(|q| !in_file.contains(q))
+            .collect();
+        assert!(
+            missing.len() <= 2,
+            "{topic}: sent {missing:?} not in the file"
+        );
+        outages += 1;
+    }
+    assert_eq!(outages, 2);
+    for (topic, [_, _, transport_dropped, writer_dropped]) in &status {
+        if !topic.starts_with("/kinect_") {
+            assert_eq!((*transport_dropped, *writer_dropped), (0, 0), "{topic}");
+        }
+    }
+}
+
+#[test]
+fn a_device_killed_mid_session_is_restarted_and_its_streams_resume_numbered_on() {
+    let h =
+        Harness::new("a_device_killed_mid_session_is_restarted_and_its_streams_resume_numbered_on");
+    let config = small_config(&h);
+    let file = h.path("restarted.mcap");
+    let published = h.path("published");
+    let _guard = session_lock();
+    let session = h
+        .flexrec()
+        .args([
+            "session",
+            "--duration",
+            "6",
+            "--restart-devices",
+            "--config",
+        ])
+        .arg(&config)
+        .arg("--published-log")
+        .arg(&published)
+        .arg("--out")
+        .arg(&file)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Two seconds into streaming (60 Kinect frames of 4 topics each, two cameras).
+    wait_for_lines(&published.join("kinect-pc.tsv"), 8 * 60);
+    let pid = device_pid(session.id(), "kinect-pc").expect("the Kinect PC's process");
+    h.note(format!("killing the Kinect PC, pid {pid}"));
+    assert!(
+        Command::new("kill")
+            .args(["-9", &pid.to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let out = session.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    h.note(stdout.clone());
+    assert!(out.status.success(), "{}", h.report());
+    assert!(stdout.contains("came back"), "{stdout}");
+    assert!(
+        stdout.contains("outage on /kinect_0/rgb/image_raw/compressed"),
+        "{stdout}"
+    );
+    check_resumed_kinect_session(&h, &file, &published, true);
+}
+
+#[test]
+fn a_device_joined_by_hand_resumes_a_running_session() {
+    let h = Harness::new("a_device_joined_by_hand_resumes_a_running_session");
+    let config = small_config(&h);
+    let file = h.path("joined.mcap");
+    let published = h.path("published");
+    let _guard = session_lock();
+    // Join records go to $TMPDIR: this test's own, so no other session is found.
+    let tmp = h.path("tmp");
+    std::fs::create_dir_all(&tmp).unwrap();
+    // Nothing to join: the error says so and where it looked.
+    let err =
+        h.run_failing(
+            h.flexrec()
+                .env("TMPDIR", &tmp)
+                .args(["device", "kinect-pc", "--join"]),
+        );
+    assert!(err.contains("no flexrec session is running"), "{err}");
+    let session = h
+        .flexrec()
+        .env("TMPDIR", &tmp)
+        .args(["session", "--duration", "6", "--config"])
+        .arg(&config)
+        .arg("--published-log")
+        .arg(&published)
+        .arg("--out")
+        .arg(&file)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_lines(&published.join("kinect-pc.tsv"), 8 * 60);
+    let pid = device_pid(session.id(), "kinect-pc").expect("the Kinect PC's process");
+    assert!(
+        Command::new("kill")
+            .args(["-9", &pid.to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    // The lab's engineer starts it again by hand: it finds the session on its own.
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let joined = h.output(
+        h.flexrec()
+            .env("TMPDIR", &tmp)
+            .args(["device", "kinect-pc", "--join", "--published-log"])
+            .arg(published.join("kinect-pc.tsv")),
+    );
+    assert!(joined.status.success(), "{}", h.report());
+    let out = session.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    h.note(stdout.clone());
+    assert!(out.status.success(), "{}", h.report());
+    assert!(stdout.contains("came back"), "{stdout}");
+    check_resumed_kinect_session(&h, &file, &published, false);
+    // The session is over: its join record is gone.
+    let err =
+        h.run_failing(
+            h.flexrec()
+                .env("TMPDIR", &tmp)
+                .args(["device", "kinect-pc", "--join"]),
+        );
+    assert!(err.contains("no flexrec session is running"), "{err}");
+}

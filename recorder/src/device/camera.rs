@@ -116,6 +116,24 @@ impl Cameras {
         self.cameras[c].0.id
     }
 
+    /// Numbers the samples frame publishing gives the camera in slot `c` (colour, its
+    /// calibration, depth and its calibration where it has depth) without rendering.
+    pub(super) fn skip_frame(&self, c: usize, ctx: &mut DeviceContext<'_>) -> Result<()> {
+        let (cam, t) = &self.cameras[c];
+        match &t.color {
+            ColorTopic::Raw(topic) => ctx.skip(topic)?,
+            ColorTopic::Jpeg(topic) => ctx.skip(topic)?,
+        }
+        ctx.skip(&t.color_info)?;
+        if let (Some(_), Some(depth), Some(depth_info)) =
+            (cam.depth_camera_info(), &t.depth, &t.depth_info)
+        {
+            ctx.skip(depth)?;
+            ctx.skip(depth_info)?;
+        }
+        Ok(())
+    }
+
     /// Renders and publishes frame `index` of the camera in slot `c` (colour, its calibration,
     /// and depth with its calibration where the camera has depth); returns the colour timing and
     /// the world at mid-exposure.

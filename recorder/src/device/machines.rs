@@ -177,6 +177,12 @@ impl Device for RobotPc {
                 .map(|_| ()),
         }
     }
+    fn skip(&mut self, event: CameraEvent, ctx: &mut DeviceContext<'_>) -> Result<()> {
+        match event {
+            CameraEvent::Robot { world, index } => self.publish_robot(world, index, ctx),
+            CameraEvent::Frame { camera, .. } => self.cameras.skip_frame(camera, ctx),
+        }
+    }
 }
 
 /// The Kinect PC: two hardware-synced Azure Kinects on its own free-running clock.
@@ -221,6 +227,12 @@ impl Device for KinectPc {
                 .publish_frame(&self.worlds[world], camera, index, ctx)?;
         }
         Ok(())
+    }
+    fn skip(&mut self, event: CameraEvent, ctx: &mut DeviceContext<'_>) -> Result<()> {
+        match event {
+            CameraEvent::Frame { camera, .. } => self.cameras.skip_frame(camera, ctx),
+            CameraEvent::Robot { .. } => Ok(()),
+        }
     }
 }
 
@@ -280,6 +292,16 @@ impl Device for Mvs {
                     vertex_colors: Vec::new(),
                 },
             )?;
+        }
+        Ok(())
+    }
+    fn skip(&mut self, event: CameraEvent, ctx: &mut DeviceContext<'_>) -> Result<()> {
+        let CameraEvent::Frame { camera, .. } = event else {
+            return Ok(());
+        };
+        self.cameras.skip_frame(camera, ctx)?;
+        if self.cameras.id(camera) == CameraId::Mvs0 {
+            ctx.skip(&topics::MVS_MESH)?;
         }
         Ok(())
     }

@@ -47,6 +47,14 @@ pub trait Device {
 
     /// Publishes what happens at `event`.
     fn handle(&mut self, event: Self::Event, ctx: &mut DeviceContext<'_>) -> Result<()>;
+
+    /// Numbers what `event` would publish without sending it: a device that joins a running
+    /// session passes so over the events it missed, and its sequence numbers go on as if it had
+    /// run all along. The default runs [`Device::handle`], whose publishing only numbers while
+    /// the context skips; devices with costly events (rendering) number their topics directly.
+    fn skip(&mut self, event: Self::Event, ctx: &mut DeviceContext<'_>) -> Result<()> {
+        self.handle(event, ctx)
+    }
 }
 
 /// What a device sees while it handles an event: its publishers and the LTC mapping.
@@ -55,6 +63,7 @@ pub struct DeviceContext<'a> {
     publishers: &'a mut Publishers,
     ltc: Option<&'a LtcSource>,
     decoded: Vec<TimecodeSample>,
+    skipping: bool,
 }
 
 impl DeviceContext<'_> {
@@ -66,7 +75,20 @@ impl DeviceContext<'_> {
         times: SampleTimes,
         msg: &M,
     ) -> Result<()> {
+        if self.skipping {
+            return self.publishers.skip(topic.name());
+        }
         self.publishers.publish(topic.name(), times, msg)
+    }
+
+    /// Numbers one sample of `topic` without sending it (see [`Device::skip`]).
+    pub fn skip<M: RosMessage>(&mut self, topic: &TopicDef<M>) -> Result<()> {
+        self.publishers.skip(topic.name())
+    }
+
+    /// Whether this event is passed over (the device joined after it was due).
+    pub fn is_skipping(&self) -> bool {
+        self.skipping
     }
 
     /// The LTC time of a host clock reading from the online mapping, where the machine reads
@@ -94,6 +116,7 @@ pub struct DeviceOptions {
     connect_timeout: Duration,
     published_log: Option<std::path::PathBuf>,
     parent: Option<u32>,
+    join: bool,
 }
 
 impl DeviceOptions {
@@ -108,12 +131,13 @@ impl DeviceOptions {
             connect_timeout: Duration::from_secs(60),
             published_log: None,
             parent: None,
+            join: false,
         }
     }
     /// Also write every published sample to this file, one line each (`topic`, sequence,
     /// publish wall time ns, log time ns; tab-separated, flushed every 100 ms): a record of what
-    /// was sent kept apart from the bus and the writer, to check a recording against. Default:
-    /// none.
+    /// was sent kept apart from the bus and the writer, to check a recording against; a joining
+    /// device appends to it. Default: none.
     pub fn published_log(mut self, path: Option<std::path::PathBuf>) -> Self {
         self.published_log = path;
         self
@@ -136,6 +160,14 @@ impl DeviceOptions {
         self.realtime = realtime;
         self
     }
+    /// Join a session that is already running (a device restarted after it died): events due
+    /// before the device is ready are passed over, numbered but not sent, so its streams resume
+    /// with their sequence numbers continuing and the outage is the recorded gap. Only with
+    /// wall-clock pacing (an as-fast-as-possible device has no "now" to join at). Default: false.
+    pub fn join(mut self, join: bool) -> Self {
+        self.join = join;
+        self
+    }
     /// How long to wait for the writer to subscribe before streaming. Default: 60 s.
     pub fn connect_timeout(mut self, timeout: Duration) -> Self {
         self.connect_timeout = timeout;
@@ -152,6 +184,9 @@ pub struct DeviceReport {
     pub max_lag_s: f64,
     /// Whether the run was stopped early.
     pub interrupted: bool,
+    /// Samples passed over because the device joined after they were due
+    /// ([`DeviceOptions::join`]).
+    pub skipped: u64,
 }
 
 /// The bus publishers of one device, by topic.
@@ -159,6 +194,7 @@ pub struct DeviceReport {
 pub struct Publishers {
     by_topic: HashMap<String, IoxPublisher>,
     published: HashMap<String, u64>,
+    skipped: u64,
     log: Option<PublishedLog>,
 }
 
@@ -193,13 +229,23 @@ impl PublishedLog {
 }
 
 impl Publishers {
-    fn publish<M: RosMessage>(&mut self, topic: &str, times: SampleTimes, msg: &M) -> Result<()> {
-        let Some(publisher) = self.by_topic.get_mut(topic) else {
-            return Err(RecorderError::Device {
+    fn publisher(&mut self, topic: &str) -> Result<&mut IoxPublisher> {
+        self.by_topic
+            .get_mut(topic)
+            .ok_or_else(|| RecorderError::Device {
                 device: "bus".into(),
                 reason: format!("no publisher for {topic}: it is not one of this device's streams"),
-            });
-        };
+            })
+    }
+
+    fn skip(&mut self, topic: &str) -> Result<()> {
+        self.publisher(topic)?.skip_sequence();
+        self.skipped += 1;
+        Ok(())
+    }
+
+    fn publish<M: RosMessage>(&mut self, topic: &str, times: SampleTimes, msg: &M) -> Result<()> {
+        let publisher = self.publisher(topic)?;
         let len = cdr::encoded_len(msg)?;
         let seq = publisher.publish_with(len, times, |buf| {
             let mut cursor = std::io::Cursor::new(buf);
@@ -259,12 +305,19 @@ fn run_loop<D: Device>(
     let transport = IoxTransport::new(&domain, kind.as_str())?;
     let log = match &opts.published_log {
         Some(path) => Some(PublishedLog {
-            out: std::io::BufWriter::new(std::fs::File::create(path).map_err(|source| {
-                RecorderError::Io {
-                    path: path.clone(),
-                    source,
-                }
-            })?),
+            // A joining device (restarted) adds to what its predecessor logged.
+            out: std::io::BufWriter::new(
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .write(true)
+                    .append(opts.join)
+                    .truncate(!opts.join)
+                    .open(path)
+                    .map_err(|source| RecorderError::Io {
+                        path: path.clone(),
+                        source,
+                    })?,
+            ),
             path: path.clone(),
             flushed: Instant::now(),
         }),
@@ -273,6 +326,7 @@ fn run_loop<D: Device>(
     let mut publishers = Publishers {
         by_topic: HashMap::new(),
         published: HashMap::new(),
+        skipped: 0,
         log,
     };
     let orphaned = || {
@@ -323,6 +377,14 @@ fn run_loop<D: Device>(
     };
 
     let wall_start = opts.wall_start_unix_ns.unwrap_or_else(unix_now_ns);
+    // A joining device starts with the first event due from now on.
+    let join_wall_ns = (opts.join && opts.realtime).then(unix_now_ns);
+    if let Some(now) = join_wall_ns {
+        tracing::info!(
+            "device {kind}: joining the running session {:.2} s after its start; events due before now are numbered, not sent",
+            (now - wall_start) as f64 * 1e-9
+        );
+    }
     let mut report = DeviceReport::default();
     let mut parent_checked = Instant::now();
     for (t, event) in events {
@@ -340,8 +402,9 @@ fn run_loop<D: Device>(
                 break;
             }
         }
-        if opts.realtime {
-            let due = wall_start + (t - session_start);
+        let due = wall_start + (t - session_start);
+        let skipping = join_wall_ns.is_some_and(|now| due < now);
+        if opts.realtime && !skipping {
             let now = unix_now_ns();
             if due > now {
                 std::thread::sleep(Duration::from_nanos((due - now) as u64));
@@ -357,8 +420,13 @@ fn run_loop<D: Device>(
             publishers: &mut publishers,
             ltc: ltc.as_ref(),
             decoded,
+            skipping,
         };
-        device.handle(event, &mut ctx)?;
+        if skipping {
+            device.skip(event, &mut ctx)?;
+        } else {
+            device.handle(event, &mut ctx)?;
+        }
     }
     // Samples live in this process's shared memory until the writer has taken them: stay until
     // it has drained (it wakes on every sample and drains at least every 50 ms).
@@ -373,5 +441,6 @@ fn run_loop<D: Device>(
         })?;
     }
     report.published = publishers.published;
+    report.skipped = publishers.skipped;
     Ok(report)
 }

@@ -351,6 +351,7 @@ impl Transport for IoxTransport {
             notifier,
             _attached: (attached, attached_listener),
             stats: PublisherStats::default(),
+            skipped: 0,
             delivery_timeouts,
             wedged,
         })
@@ -426,12 +427,26 @@ pub struct IoxPublisher {
     notifier: Notifier<Svc>,
     _attached: (EventService, Listener<Svc>),
     stats: PublisherStats,
+    /// Sequence numbers passed over without a sample ([`IoxPublisher::skip_sequence`]).
+    skipped: u64,
     delivery_timeouts: Arc<AtomicU64>,
     /// A receiver's queue stayed full past the block timeout and has not taken a sample since.
     wedged: Arc<AtomicBool>,
 }
 
 impl IoxPublisher {
+    /// Passes over the next sequence number without sending a sample: a device that joins a
+    /// session late (restarted after a crash) numbers its samples as if it had run all along, so
+    /// the numbering continues and the receiver counts the samples of the outage as a gap.
+    pub fn skip_sequence(&mut self) {
+        self.skipped = self.skipped.saturating_add(1);
+    }
+
+    /// The sequence number of the next sample.
+    fn next_seq(&self) -> u64 {
+        self.stats.published.saturating_add(self.skipped)
+    }
+
     fn check_len(&self, len: usize) -> Result<(), BusError> {
         if len > MAX_PAYLOAD_LEN {
             return Err(BusError::PayloadTooLarge {
@@ -463,7 +478,7 @@ impl IoxPublisher {
         sample: SampleMut<Svc, [u8], SampleHeader>,
         len: usize,
     ) -> Result<u64, BusError> {
-        let seq = self.stats.published;
+        let seq = self.next_seq();
         let mut sample = sample;
         // Stamped as the sample is handed over, after its payload was written into the loan.
         sample.user_header_mut().publish_wall_ns = crate::header::wall_now_ns();
@@ -507,7 +522,7 @@ impl Publisher for IoxPublisher {
         fill: F,
     ) -> Result<u64, BusError> {
         let mut sample = self.loan_uninit(len)?.write_from_fn(|_| 0u8);
-        *sample.user_header_mut() = times.header(self.stats.published, len);
+        *sample.user_header_mut() = times.header(self.next_seq(), len);
         fill(&mut sample.payload_mut()[..len]);
         self.send(sample, len)
     }
@@ -537,7 +552,7 @@ impl Publisher for IoxPublisher {
         for byte in &mut sample.payload_mut()[max_len..] {
             byte.write(0);
         }
-        *sample.user_header_mut() = times.header(self.stats.published, written);
+        *sample.user_header_mut() = times.header(self.next_seq(), written);
         let sample = assume_init(sample);
         self.send(sample, written)
     }
@@ -545,7 +560,7 @@ impl Publisher for IoxPublisher {
     fn publish_bytes(&mut self, bytes: &[u8], times: SampleTimes) -> Result<u64, BusError> {
         let len = bytes.len();
         let mut sample = self.loan_uninit(len)?;
-        *sample.user_header_mut() = times.header(self.stats.published, len);
+        *sample.user_header_mut() = times.header(self.next_seq(), len);
         let sample = if len == 0 {
             sample.write_from_fn(|_| 0u8)
         } else {

@@ -51,6 +51,9 @@ pub struct TopicStats {
     pub publishers_alive: usize,
     /// Publishers whose process died while connected.
     pub publishers_died: u64,
+    /// Publishers that joined continuing the numbering of one before them (a device restarted
+    /// during the session): the samples between the two are counted in `gaps`, not as missed.
+    pub resumed: u64,
 }
 
 impl TopicStats {
@@ -72,11 +75,16 @@ impl TopicStats {
 #[derive(Debug)]
 pub(crate) struct SeqTracker<Id: PartialEq + Copy> {
     next: Vec<(Id, u64)>,
+    /// The next sequence number after the newest sample of any publisher seen so far.
+    topic_next: Option<u64>,
 }
 
 impl<Id: PartialEq + Copy> Default for SeqTracker<Id> {
     fn default() -> Self {
-        Self { next: Vec::new() }
+        Self {
+            next: Vec::new(),
+            topic_next: None,
+        }
     }
 }
 
@@ -89,11 +97,27 @@ impl<Id: PartialEq + Copy> SeqTracker<Id> {
         stats.received = stats.received.saturating_add(1);
         stats.bytes = stats.bytes.saturating_add(len as u64);
         stats.last_seq = Some(seq);
+        let after = seq.saturating_add(1);
+        let topic_next = self
+            .topic_next
+            .replace(self.topic_next.map_or(after, |n| n.max(after)));
         match self.next.iter_mut().find(|(id, _)| *id == origin) {
+            // A new publisher that continues the topic's numbering (a restarted device): what
+            // lies between its first sample and the last one of its predecessor is a gap.
+            None if topic_next.is_some_and(|n| n > 0 && seq >= n) => {
+                let lost = seq - topic_next.unwrap_or(0);
+                if lost > 0 {
+                    stats.gaps = stats.gaps.saturating_add(lost);
+                    stats.gap_events += 1;
+                }
+                stats.resumed += 1;
+                stats.published_seen = stats.published_seen.saturating_add(lost + 1);
+                self.next.push((origin, after));
+            }
             None => {
                 stats.missed_at_start = stats.missed_at_start.saturating_add(seq);
                 stats.published_seen = stats.published_seen.saturating_add(seq).saturating_add(1);
-                self.next.push((origin, seq.saturating_add(1)));
+                self.next.push((origin, after));
             }
             Some((_, next)) => {
                 if seq >= *next {
@@ -143,5 +167,31 @@ mod tests {
         t.forget(2);
         t.observe(&mut s, 2, 0, 1);
         assert_eq!(s.published_seen, 16);
+    }
+
+    #[test]
+    fn a_restarted_publisher_continuing_the_numbering_leaves_a_gap_not_a_late_start() {
+        let mut s = TopicStats::new("/t", 4);
+        let mut t = SeqTracker::<u8>::default();
+        for seq in 0..10 {
+            t.observe(&mut s, 1, seq, 10);
+        }
+        // The device died after sample 9 (sample 10 was lost with it) and its restarted
+        // process numbers on from where the session stood when it joined.
+        t.forget(1);
+        for seq in 40..45 {
+            t.observe(&mut s, 2, seq, 10);
+        }
+        assert_eq!(s.resumed, 1);
+        assert_eq!((s.gaps, s.gap_events, s.missed_at_start), (30, 1, 0));
+        assert_eq!(s.published_seen, 45);
+        assert_eq!(s.published_seen - s.received, s.dropped());
+        // Before its death is noticed, the restarted one is still told apart.
+        let mut s = TopicStats::new("/t", 4);
+        let mut t = SeqTracker::<u8>::default();
+        t.observe(&mut s, 1, 0, 1);
+        t.observe(&mut s, 1, 1, 1);
+        t.observe(&mut s, 2, 5, 1);
+        assert_eq!((s.resumed, s.gaps, s.missed_at_start), (1, 3, 0));
     }
 }

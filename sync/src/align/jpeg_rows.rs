@@ -116,7 +116,8 @@ pub fn band(jpeg: &[u8], first_row: usize, last_row: usize) -> Option<JpegBand> 
     // Entropy-coded segments, split at restart markers (0xFF 0xD0..=0xD7); 0xFF 0x00 is a
     // stuffed data byte, 0xFF 0xD9 ends the image.
     let (want0, want1) = (r0 * segments_per_row, (r1 + 1) * segments_per_row);
-    let data = &jpeg[l.scan_start..];
+    // The scan header's length comes from the file: it may claim more than there is.
+    let data = jpeg.get(l.scan_start..)?;
     let mut segments: Vec<(usize, usize)> = Vec::with_capacity(want1 - want0);
     let (mut seg_start, mut index, mut i) = (0usize, 0usize, 0usize);
     while index < want1 {
@@ -144,9 +145,9 @@ pub fn band(jpeg: &[u8], first_row: usize, last_row: usize) -> Option<JpegBand> 
     let rows = (l.height.min((r1 + 1) * l.mcu_h)) - r0 * l.mcu_h;
     let body: usize = segments.iter().map(|(a, b)| b - a + 2).sum();
     let mut out = Vec::with_capacity(l.scan_start + body + 2);
-    out.extend_from_slice(&jpeg[..l.height_at]);
+    out.extend_from_slice(jpeg.get(..l.height_at)?);
     out.extend_from_slice(&u16::try_from(rows).ok()?.to_be_bytes());
-    out.extend_from_slice(&jpeg[l.height_at + 2..l.scan_start]);
+    out.extend_from_slice(jpeg.get(l.height_at + 2..l.scan_start)?);
     for (k, (a, b)) in segments.iter().enumerate() {
         out.extend_from_slice(&data[*a..*b]);
         if k + 1 < segments.len() {
@@ -234,5 +235,21 @@ mod tests {
         assert!(band(b"not a jpeg", 0, 1).is_none());
         let jpeg = encode(&rgb, w, h, Some(4));
         assert!(band(&jpeg[..jpeg.len() / 2], 40, 47).is_none(), "truncated");
+    }
+
+    #[test]
+    fn a_scan_header_claiming_more_bytes_than_the_file_holds_is_no_band() {
+        // Found by the sync_screen fuzz target (its input is in the corpus): the start-of-scan
+        // segment's length pointed past the end of the file.
+        let (w, h) = (64, 48);
+        let mut jpeg = encode(&test_image(w, h), w, h, Some(4));
+        let sos = jpeg
+            .windows(2)
+            .position(|m| m == [0xFF, 0xDA])
+            .expect("a scan");
+        jpeg[sos + 2..sos + 4].copy_from_slice(&0xF000u16.to_be_bytes());
+        assert!(band(&jpeg, 8, 16).is_none());
+        jpeg.truncate(sos + 6);
+        assert!(band(&jpeg, 8, 16).is_none());
     }
 }
