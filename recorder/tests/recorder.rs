@@ -184,3 +184,24 @@ fn fuzz_corpora_of_configurations_and_bus_samples_run_without_a_panic() {
         assert!(flexrec_schemas::fuzz::replay_corpus(target, entry) > 0);
     }
 }
+
+#[test]
+fn a_device_refuses_to_join_a_session_run_as_fast_as_possible() {
+    // Joining means passing over what was due before now; a session run as fast as possible has
+    // no such now, and the device would send its streams again from their start.
+    let (doc, _worlds) = bench_document(Some(1.0), 0).expect("a document");
+    let options = flexrec_recorder::device::DeviceOptions::new(
+        flexrec_recorder::streams::DeviceKind::LtcReader,
+        doc,
+        "flexrec_test_join_fast",
+    )
+    .realtime(false)
+    .join(true);
+    let err = flexrec_recorder::device::run_device(&options, &AtomicBool::new(false))
+        .expect_err("joining a --fast session");
+    let text = err.to_string();
+    assert!(
+        text.contains("ltc-reader") && text.contains("--fast"),
+        "{text}"
+    );
+}

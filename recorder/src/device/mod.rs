@@ -163,7 +163,7 @@ impl DeviceOptions {
     /// Join a session that is already running (a device restarted after it died): events due
     /// before the device is ready are passed over, numbered but not sent, so its streams resume
     /// with their sequence numbers continuing and the outage is the recorded gap. Only with
-    /// wall-clock pacing (an as-fast-as-possible device has no "now" to join at). Default: false.
+    /// wall-clock pacing: [`run_device`] refuses to join as fast as possible. Default: false.
     pub fn join(mut self, join: bool) -> Self {
         self.join = join;
         self
@@ -284,6 +284,14 @@ pub fn run_device(opts: &DeviceOptions, stop: &AtomicBool) -> Result<DeviceRepor
             ),
         });
     }
+    if opts.join && !opts.realtime {
+        return Err(RecorderError::Device {
+            device: opts.kind.to_string(),
+            reason: "cannot join a session run as fast as possible (--fast): it has no wall-clock \
+                     schedule to join at, and the device would send its streams again from the start"
+                .into(),
+        });
+    }
     let worlds = doc.worlds()?;
     match opts.kind {
         DeviceKind::RobotPc => run_loop(RobotPc::new(doc, worlds)?, opts, stop),
@@ -378,7 +386,7 @@ fn run_loop<D: Device>(
 
     let wall_start = opts.wall_start_unix_ns.unwrap_or_else(unix_now_ns);
     // A joining device starts with the first event due from now on.
-    let join_wall_ns = (opts.join && opts.realtime).then(unix_now_ns);
+    let join_wall_ns = opts.join.then(unix_now_ns);
     if let Some(now) = join_wall_ns {
         tracing::info!(
             "device {kind}: joining the running session {:.2} s after its start; events due before now are numbered, not sent",
