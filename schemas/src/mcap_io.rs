@@ -341,6 +341,37 @@ impl<W: Write + Seek> McapWriter<W> {
         Ok(id)
     }
 
+    /// Registers `channel` with its schema and channel records as they are (any type and
+    /// encoding, flexrec's or foreign), for copying a file record by record; returns the new
+    /// channel id.
+    pub fn add_channel_as_is(&mut self, channel: &ChannelInfo) -> Result<u16> {
+        let schema_id = match &channel.schema {
+            Some(s) => self
+                .inner
+                .add_schema(&s.name, &s.encoding, &s.data)
+                .map_err(|e| self.mcap_err(e))?,
+            None => 0,
+        };
+        let id = self
+            .inner
+            .add_channel(
+                schema_id,
+                &channel.topic,
+                &channel.message_encoding,
+                &channel.metadata,
+            )
+            .map_err(|e| self.mcap_err(e))?;
+        self.channels.insert(
+            id,
+            ChannelState {
+                topic: channel.topic.clone(),
+                type_name: channel.type_name().to_string(),
+                next_sequence: 0,
+            },
+        );
+        Ok(id)
+    }
+
     /// Writes `msg` on `topic` with the next sequence number of that topic.
     pub fn write<M: RosMessage>(
         &mut self,
@@ -1135,12 +1166,18 @@ pub fn recover(input: &Path, output: &Path, options: WriterOptions) -> Result<Re
     };
     for event in reader.events()? {
         match event {
+            // Schemas and channels as they are: a foreign type or encoding is copied too.
             Ok(FileEvent::Channel(c)) => {
-                let id = writer.add_topic_by_name(&c.topic, c.type_name(), qos_of(&c))?;
+                let id = writer.add_channel_as_is(&c)?;
                 ids.insert(c.id, id);
             }
             Ok(FileEvent::Message(m)) => {
-                let id = ids[&m.channel.id];
+                let id = match ids.get(&m.channel.id) {
+                    Some(id) => *id,
+                    None => writer.add_channel_as_is(&m.channel).inspect(|id| {
+                        ids.insert(m.channel.id, *id);
+                    })?,
+                };
                 writer.write_raw(id, m.sequence, m.log_time_ns, m.publish_time_ns, &m.data)?;
                 report.messages += 1;
             }

@@ -317,6 +317,101 @@ fn truncated_file_says_where_it_breaks_and_recovers() {
 }
 
 #[test]
+fn recover_copies_foreign_types_and_encodings_as_they_are() {
+    // A truncated file from another tool: a JSON channel without a schema, a protobuf-schema
+    // channel, and a ROS 2 type flexrec does not know.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("foreign.mcap");
+    {
+        let mut w = mcap::WriteOptions::new()
+            .chunk_size(Some(4096))
+            .create(std::io::BufWriter::new(
+                std::fs::File::create(&path).unwrap(),
+            ))
+            .unwrap();
+        let json = w
+            .add_channel(0, "/notes", "json", &BTreeMap::new())
+            .unwrap();
+        let proto_schema = w
+            .add_schema("demo.Pose", "protobuf", b"\x0a\x04demo")
+            .unwrap();
+        let proto = w
+            .add_channel(proto_schema, "/pose_pb", "protobuf", &BTreeMap::new())
+            .unwrap();
+        let ros_schema = w
+            .add_schema("lab_msgs/msg/Gripper", "ros2msg", b"float64 width\n")
+            .unwrap();
+        let ros = w
+            .add_channel(ros_schema, "/gripper", "cdr", &BTreeMap::new())
+            .unwrap();
+        for i in 0..400u64 {
+            for (channel, data) in [
+                (json, format!("{{\"i\":{i}}}").into_bytes()),
+                (proto, vec![8, i as u8]),
+                (
+                    ros,
+                    [0u8, 1, 0, 0]
+                        .into_iter()
+                        .chain((i as f64).to_le_bytes())
+                        .collect(),
+                ),
+            ] {
+                let header = mcap::records::MessageHeader {
+                    channel_id: channel,
+                    sequence: i as u32,
+                    log_time: 1_000 + i * 1_000_000,
+                    publish_time: 1_000 + i * 1_000_000,
+                };
+                w.write_to_known_channel(&header, &data).unwrap();
+            }
+        }
+        w.finish().unwrap();
+    }
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let fixed = dir.path().join("fixed.mcap");
+    let report = flexrec_schemas::mcap_io::recover(&cut, &fixed, WriterOptions::new()).unwrap();
+    assert!(report.messages > 300, "{report:?}");
+    // Every channel keeps its encoding and schema, every message its bytes.
+    let original: Vec<_> = McapReader::open(&path)
+        .unwrap()
+        .messages(ReadFilter::new())
+        .unwrap()
+        .map(|m| m.unwrap())
+        .collect();
+    let recovered: Vec<_> = McapReader::open(&fixed)
+        .unwrap()
+        .messages(ReadFilter::new())
+        .unwrap()
+        .map(|m| m.unwrap())
+        .collect();
+    assert_eq!(recovered.len() as u64, report.messages);
+    for (a, b) in original.iter().zip(&recovered) {
+        assert_eq!(
+            (
+                &a.channel.topic,
+                &a.channel.message_encoding,
+                a.channel.type_name()
+            ),
+            (
+                &b.channel.topic,
+                &b.channel.message_encoding,
+                b.channel.type_name()
+            )
+        );
+        assert_eq!(
+            a.channel.schema.as_ref().map(|s| (&s.encoding, &s.data)),
+            b.channel.schema.as_ref().map(|s| (&s.encoding, &s.data))
+        );
+        assert_eq!(
+            (a.sequence, a.log_time_ns, &a.data),
+            (b.sequence, b.log_time_ns, &b.data)
+        );
+    }
+}
+
+#[test]
 fn garbage_is_rejected_with_the_file_name() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("junk.mcap");
