@@ -92,8 +92,9 @@ pub fn replay_corpus(target: &str, entry: fn(&[u8])) -> usize {
     files.len()
 }
 
-/// `flexrec info` and the toolbelt's reading: the summary pass, the overview (`filter`'s window
-/// check) and `cat` of every message through its Rust type.
+/// `flexrec info` and the toolbelt: the summary pass, the overview (`filter`'s window check),
+/// `cat` of every message through its Rust type, `filter` and `merge` (of the file with itself:
+/// every message a duplicate).
 pub fn mcap_summary(data: &[u8]) {
     let file = ScratchFile::new(data, "mcap");
     if let Ok(reader) = McapReader::open(file.path()) {
@@ -101,6 +102,21 @@ pub fn mcap_summary(data: &[u8]) {
     }
     let _ = tools::overview(file.path());
     let _ = tools::cat::cat(file.path(), &tools::cat::CatOptions::new(), &mut |_| true);
+    let out = file.sibling("mcap");
+    let _ = tools::filter::filter(
+        file.path(),
+        &out,
+        &tools::filter::FilterOptions::new(),
+        &mut |_| {},
+    );
+    let _ = std::fs::remove_file(&out);
+    let inputs = [file.path().to_path_buf(), file.path().to_path_buf()];
+    let _ = tools::merge::merge(
+        &inputs,
+        &out,
+        &tools::merge::MergeOptions::new().force(true),
+        &mut |_| {},
+    );
 }
 
 /// Whether a `doctor` problem is about the messages' content, which `recover` copies as it
