@@ -95,7 +95,8 @@ pub struct KillPoint {
     pub processes_gone_s: Option<f64>,
     /// Processes of the session still running when given up on.
     pub leftover_processes: usize,
-    /// Files of the session's bus domain left after the stale-domain cleanup.
+    /// Files of the session's bus domain (and its join record) left after the stale-domain
+    /// cleanup.
     pub leftover_files: usize,
 }
 
@@ -328,9 +329,23 @@ fn kill_point(
         std::thread::sleep(Duration::from_millis(20));
     }
     let _ = child.wait();
-    // What the next session does at its start.
-    let _ = flexrec_bus::remove_stale_domains();
-    point.leftover_files = domain_files(&format!("flexrec_flexrec_{session_pid}_"));
+    // What the next session does at its start (bus domains, and the join record a killed
+    // session leaves).
+    let _ = crate::bus_cleanup();
+    let join_records = std::fs::read_dir(crate::launcher::JoinRecord::dir())
+        .map(|entries| {
+            entries
+                .flatten()
+                .filter(|e| {
+                    e.file_name()
+                        .to_string_lossy()
+                        .starts_with(&format!("flexrec_{session_pid}_"))
+                })
+                .count()
+        })
+        .unwrap_or(0);
+    point.leftover_files =
+        domain_files(&format!("flexrec_flexrec_{session_pid}_")) + join_records;
 
     let recovered = dir.join("recovered.mcap");
     point.recovered = recovered.clone();
