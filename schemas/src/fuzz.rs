@@ -119,11 +119,15 @@ pub fn mcap_summary(data: &[u8]) {
     );
 }
 
-/// Whether a `doctor` problem is about the messages' content, which `recover` copies as it
-/// finds it (per-topic order of sequence numbers and log times, payloads that do not decode),
-/// rather than about the file's structure.
+/// Whether a `doctor` problem is about the content, which `recover` copies as it finds it
+/// (per-topic order of sequence numbers and log times, payloads that do not decode, the schema
+/// text of a type flexrec does not know), rather than about the file's structure.
 pub fn is_content_problem(what: &str) -> bool {
-    what.contains(": sequence goes back from")
+    // A foreign type's schema text is copied as it is, damage included.
+    let schema_text = what.starts_with("schema ")
+        && (what.contains("): ") || what.ends_with("is not UTF-8 text"));
+    schema_text
+        || what.contains(": sequence goes back from")
         || what.contains("repeated (a duplicate message)")
         || what.contains(": log time goes back by")
         || what.contains(") does not decode: ")

@@ -1166,9 +1166,18 @@ pub fn recover(input: &Path, output: &Path, options: WriterOptions) -> Result<Re
     };
     for event in reader.events()? {
         match event {
-            // Schemas and channels as they are: a foreign type or encoding is copied too.
+            // A flexrec type gets its schema from the registry (which repairs a damaged schema
+            // text); a foreign type or encoding is copied as it is.
             Ok(FileEvent::Channel(c)) => {
-                let id = writer.add_channel_as_is(&c)?;
+                let known = c.message_encoding == MESSAGE_ENCODING
+                    && c.schema.as_ref().is_some_and(|s| {
+                        s.encoding == SCHEMA_ENCODING && registry::schema_text(&s.name).is_ok()
+                    });
+                let id = if known {
+                    writer.add_topic_by_name(&c.topic, c.type_name(), qos_of(&c))?
+                } else {
+                    writer.add_channel_as_is(&c)?
+                };
                 ids.insert(c.id, id);
             }
             Ok(FileEvent::Message(m)) => {

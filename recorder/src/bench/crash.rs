@@ -344,8 +344,7 @@ fn kill_point(
                 .count()
         })
         .unwrap_or(0);
-    point.leftover_files =
-        domain_files(&format!("flexrec_flexrec_{session_pid}_")) + join_records;
+    point.leftover_files = domain_files(&format!("flexrec_flexrec_{session_pid}_")) + join_records;
 
     let recovered = dir.join("recovered.mcap");
     point.recovered = recovered.clone();
