@@ -706,3 +706,51 @@ fn a_record_longer_than_its_file_is_truncated_without_buffering_its_length() {
         "{err}"
     );
 }
+
+/// Fuzzer regression (mcap_summary: out of memory): a summary record that runs into the footer
+/// was left to the `mcap` crate's summary reader unchecked, and a string in it claiming 4 GiB
+/// was reserved before the record ran out. The check now covers every record up to the end of
+/// the file.
+#[test]
+fn a_summary_record_running_into_the_footer_has_its_strings_checked() {
+    let mut file = [
+        &craft::MAGIC[..],
+        &craft::header(),
+        &craft::record(0x0F, &[0; 4]),
+    ]
+    .concat();
+    let summary_start = file.len() as u64;
+    // A channel whose topic claims 0xFFFF_FFF0 bytes; its record's length reaches one byte into
+    // the footer that follows.
+    let mut channel = vec![1, 0, 1, 0];
+    channel.extend(0xFFFF_FFF0u32.to_le_bytes());
+    channel.extend(b"/p");
+    let body_len = channel.len() as u64 + 1;
+    file.push(0x04);
+    file.extend(body_len.to_le_bytes());
+    file.extend(&channel);
+    let mut footer = vec![0x02];
+    footer.extend(20u64.to_le_bytes());
+    footer.extend(summary_start.to_le_bytes());
+    footer.extend(0u64.to_le_bytes());
+    footer.extend(0u32.to_le_bytes());
+    file.extend(&footer);
+    file.extend(craft::MAGIC);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("into-footer.mcap");
+    std::fs::write(&path, &file).unwrap();
+    let err = flexrec_schemas::tools::overview(&path)
+        .expect_err("refused")
+        .to_string();
+    assert!(
+        err.contains("into-footer.mcap") && err.contains("claims 4294967280 bytes"),
+        "{err}"
+    );
+    // The fuzzer's own input, kept in the corpus.
+    let found =
+        flexrec_schemas::fuzz::corpus_dir("mcap_summary").join("oom-summary-record-into-footer");
+    let err = flexrec_schemas::tools::overview(&found)
+        .expect_err("refused")
+        .to_string();
+    assert!(err.contains("claims"), "{err}");
+}

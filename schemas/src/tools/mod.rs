@@ -460,10 +460,10 @@ pub(crate) fn read_summary(path: &Path, file: &mut File) -> Result<Option<mcap::
     Ok(reader.finish())
 }
 
-/// Checks the string fields of every record of `file`'s summary section (found through its
-/// footer) before the `mcap` crate's summary reader parses them: it reserves each string's
-/// declared length first ([`crate::mcap_io::check_record_strings`]). A file without a footer,
-/// or whose footer points nowhere, is left to the reader.
+/// Checks the string fields of every record from `file`'s summary start (found through its
+/// footer) to its end before the `mcap` crate's summary reader parses them: it reserves each
+/// string's declared length first ([`crate::mcap_io::check_record_strings`]). A file without a
+/// footer, or whose footer points nowhere, is left to the reader.
 fn check_summary_strings(file: &mut File) -> std::result::Result<(), String> {
     let io = |e: std::io::Error| e.to_string();
     let len = file.metadata().map_err(io)?.len();
@@ -478,7 +478,10 @@ fn check_summary_strings(file: &mut File) -> std::result::Result<(), String> {
     if footer[0] != 0x02 || summary_start == 0 || summary_start >= footer_at {
         return Ok(());
     }
-    let mut section = vec![0u8; (footer_at - summary_start) as usize];
+    // To the end of the file, not the footer: the reader parses a record that runs into the
+    // footer (or the magic after it) as it finds it, so its strings are checked too. Only a
+    // record running past the end of the file is left unchecked: it cannot be read at all.
+    let mut section = vec![0u8; (len - summary_start) as usize];
     file.seek(SeekFrom::Start(summary_start)).map_err(io)?;
     file.read_exact(&mut section).map_err(io)?;
     let mut p = 0usize;
