@@ -181,10 +181,11 @@ fn a_truncated_file_is_unfinished_for_doctor_and_clean_once_recovered() {
     }
 }
 
-/// The small-camera configuration of the session tests (64x48 everywhere).
-fn small_config(h: &Harness) -> PathBuf {
-    let mut toml = String::new();
-    for (name, depth) in [
+/// A session configuration `name` in the test's directory: `head`, then every camera (and its
+/// depth) at `width` x `height`.
+fn camera_config(h: &Harness, name: &str, head: &str, width: u32, height: u32) -> PathBuf {
+    let mut toml = String::from(head);
+    for (camera, depth) in [
         ("kinect_0", true),
         ("kinect_1", true),
         ("d405_0", true),
@@ -192,14 +193,21 @@ fn small_config(h: &Harness) -> PathBuf {
         ("mvs_0", false),
         ("mvs_1", false),
     ] {
-        toml.push_str(&format!("[cameras.{name}]\nwidth = 64\nheight = 48\n"));
+        toml.push_str(&format!(
+            "[cameras.{camera}]\nwidth = {width}\nheight = {height}\n"
+        ));
         if depth {
-            toml.push_str("depth_width = 64\ndepth_height = 48\n");
+            toml.push_str(&format!("depth_width = {width}\ndepth_height = {height}\n"));
         }
     }
-    let path = h.path("small.toml");
+    let path = h.path(name);
     std::fs::write(&path, toml).unwrap();
     path
+}
+
+/// The small-camera configuration of the session tests (64x48 everywhere).
+fn small_config(h: &Harness) -> PathBuf {
+    camera_config(h, "small.toml", "", 64, 48)
 }
 
 fn check_with_outside_readers(h: &Harness, file: &Path) {
@@ -461,22 +469,7 @@ fn a_slow_disk_drops_camera_samples_counted_and_never_robot_or_timecode_samples(
     );
     // 212x120 cameras (about 12 MB/s of images in all) onto a disk writing 2 MB/s; 1 MiB chunks
     // so the backlog drains in a few seconds at the end.
-    let mut toml = String::from("[writer]\nchunk_size_mib = 1\n");
-    for (name, depth) in [
-        ("kinect_0", true),
-        ("kinect_1", true),
-        ("d405_0", true),
-        ("d405_1", true),
-        ("mvs_0", false),
-        ("mvs_1", false),
-    ] {
-        toml.push_str(&format!("[cameras.{name}]\nwidth = 212\nheight = 120\n"));
-        if depth {
-            toml.push_str("depth_width = 212\ndepth_height = 120\n");
-        }
-    }
-    let config = h.path("slow.toml");
-    std::fs::write(&config, toml).unwrap();
+    let config = camera_config(&h, "slow.toml", "[writer]\nchunk_size_mib = 1\n", 212, 120);
     let file = h.path("slow.mcap");
     let published = h.path("published");
     let _guard = session_lock();
