@@ -672,28 +672,23 @@ fn check_resumed_kinect_session(h: &Harness, file: &Path, published: &Path, rest
     }
 }
 
-#[test]
-fn a_device_killed_mid_session_is_restarted_and_its_streams_resume_numbered_on() {
-    let h =
-        Harness::new("a_device_killed_mid_session_is_restarted_and_its_streams_resume_numbered_on");
-    let config = small_config(&h);
-    let file = h.path("restarted.mcap");
-    let published = h.path("published");
-    let _guard = session_lock();
-    let session = h
-        .flexrec()
-        .args([
-            "session",
-            "--duration",
-            "6",
-            "--restart-devices",
-            "--config",
-        ])
-        .arg(&config)
+/// Starts `session` (a `flexrec session` command, with its own options) for 6 s of lab time
+/// with `config`, recording to `file` with the devices' published logs in `published`; SIGKILLs
+/// the Kinect PC two seconds into streaming and returns the running session.
+fn session_killing_the_kinect_pc(
+    h: &Harness,
+    mut session: Command,
+    config: &Path,
+    file: &Path,
+    published: &Path,
+) -> std::process::Child {
+    let session = session
+        .args(["--duration", "6", "--config"])
+        .arg(config)
         .arg("--published-log")
-        .arg(&published)
+        .arg(published)
         .arg("--out")
-        .arg(&file)
+        .arg(file)
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -708,6 +703,20 @@ fn a_device_killed_mid_session_is_restarted_and_its_streams_resume_numbered_on()
             .unwrap()
             .success()
     );
+    session
+}
+
+#[test]
+fn a_device_killed_mid_session_is_restarted_and_its_streams_resume_numbered_on() {
+    let h =
+        Harness::new("a_device_killed_mid_session_is_restarted_and_its_streams_resume_numbered_on");
+    let config = small_config(&h);
+    let file = h.path("restarted.mcap");
+    let published = h.path("published");
+    let _guard = session_lock();
+    let mut cmd = h.flexrec();
+    cmd.arg("session").arg("--restart-devices");
+    let session = session_killing_the_kinect_pc(&h, cmd, &config, &file, &published);
     let out = session.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     h.note(stdout.clone());
@@ -738,27 +747,9 @@ fn a_device_joined_by_hand_resumes_a_running_session() {
                 .args(["device", "kinect-pc", "--join"]),
         );
     assert!(err.contains("no flexrec session is running"), "{err}");
-    let session = h
-        .flexrec()
-        .env("TMPDIR", &tmp)
-        .args(["session", "--duration", "6", "--config"])
-        .arg(&config)
-        .arg("--published-log")
-        .arg(&published)
-        .arg("--out")
-        .arg(&file)
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    wait_for_lines(&published.join("kinect-pc.tsv"), 8 * 60);
-    let pid = device_pid(session.id(), "kinect-pc").expect("the Kinect PC's process");
-    assert!(
-        Command::new("kill")
-            .args(["-9", &pid.to_string()])
-            .status()
-            .unwrap()
-            .success()
-    );
+    let mut cmd = h.flexrec();
+    cmd.env("TMPDIR", &tmp).arg("session");
+    let session = session_killing_the_kinect_pc(&h, cmd, &config, &file, &published);
     // The lab's engineer starts it again by hand: it finds the session on its own.
     std::thread::sleep(std::time::Duration::from_millis(500));
     let joined = h.output(
