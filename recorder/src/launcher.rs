@@ -156,7 +156,7 @@ impl JoinRecord {
                 .ok()
                 .and_then(|b| serde_json::from_slice::<JoinRecord>(&b).ok());
             match record {
-                Some(r) if process_alive(r.pid) => out.push((path, r)),
+                Some(r) if process_running(r.pid) => out.push((path, r)),
                 // A killed session's record, or one that is not a record at all.
                 _ => {
                     let _ = std::fs::remove_file(&path);
@@ -221,7 +221,13 @@ impl JoinRecord {
     }
 }
 
-/// Whether process `pid` exists (on Linux, its `/proc` entry).
-fn process_alive(pid: u32) -> bool {
-    Path::new(&format!("/proc/{pid}")).exists()
+/// Whether process `pid` still runs (on Linux, from `/proc/PID/stat`; a zombie has ended).
+pub(crate) fn process_running(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(stat) => stat
+            .rsplit_once(')')
+            .and_then(|(_, rest)| rest.split_whitespace().next())
+            .is_some_and(|state| state != "Z" && state != "X"),
+        Err(_) => false,
+    }
 }

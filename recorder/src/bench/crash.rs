@@ -11,6 +11,7 @@
 //! session does at its start), no file of its bus domain.
 
 use crate::document::SessionDocument;
+use crate::launcher::process_running as running;
 use crate::{RecorderError, Result};
 use flexrec_base::SplitMix64;
 use flexrec_base::bench::{Figure, Report, Target};
@@ -133,17 +134,6 @@ fn unix_now_ns() -> i64 {
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_nanos() as i64)
         .unwrap_or(0)
-}
-
-/// Whether process `pid` still runs (a zombie has ended).
-fn running(pid: u32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(stat) => stat
-            .rsplit_once(')')
-            .and_then(|(_, rest)| rest.split_whitespace().next())
-            .is_some_and(|state| state != "Z" && state != "X"),
-        Err(_) => false,
-    }
 }
 
 /// The device processes started by `parent`: (pid, device name).
