@@ -739,14 +739,17 @@ fn a_device_joined_by_hand_resumes_a_running_session() {
     // Join records go to $TMPDIR: this test's own, so no other session is found.
     let tmp = h.path("tmp");
     std::fs::create_dir_all(&tmp).unwrap();
-    // Nothing to join: the error says so and where it looked.
-    let err =
-        h.run_failing(
-            h.flexrec()
-                .env("TMPDIR", &tmp)
-                .args(["device", "kinect-pc", "--join"]),
-        );
-    assert!(err.contains("no flexrec session is running"), "{err}");
+    // Nothing to join: the error says so.
+    let nothing_to_join = || {
+        let err =
+            h.run_failing(
+                h.flexrec()
+                    .env("TMPDIR", &tmp)
+                    .args(["device", "kinect-pc", "--join"]),
+            );
+        assert!(err.contains("no flexrec session is running"), "{err}");
+    };
+    nothing_to_join();
     let mut cmd = h.flexrec();
     cmd.env("TMPDIR", &tmp).arg("session");
     let session = session_killing_the_kinect_pc(&h, cmd, &config, &file, &published);
@@ -766,11 +769,5 @@ fn a_device_joined_by_hand_resumes_a_running_session() {
     assert!(stdout.contains("came back"), "{stdout}");
     check_resumed_kinect_session(&h, &file, &published, false);
     // The session is over: its join record is gone.
-    let err =
-        h.run_failing(
-            h.flexrec()
-                .env("TMPDIR", &tmp)
-                .args(["device", "kinect-pc", "--join"]),
-        );
-    assert!(err.contains("no flexrec session is running"), "{err}");
+    nothing_to_join();
 }
