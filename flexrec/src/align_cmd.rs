@@ -25,6 +25,11 @@ pub struct Args {
     /// two changes of the screen's sub-frame marker to measure it.
     #[arg(long, default_value_t = 5.0)]
     pub mvs_exposure_ms: f64,
+    /// The sync screen's marker rate, Hz (its display's refresh up to 240 Hz). Default: what
+    /// the recording's calibration says (`sync_screen.marker_rate_hz`), 240 Hz where it says
+    /// nothing (recordings made before the rate was recorded).
+    #[arg(long)]
+    pub marker_rate_hz: Option<u32>,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -34,9 +39,20 @@ pub fn run(args: Args) -> Result<()> {
             args.output.display()
         );
     }
-    let options = FitOptions::default()
+    let mut options = FitOptions::default()
         .kinect_exposure_ns(args.kinect_exposure_ms * 1e6)
         .capture_exposure_ns(args.mvs_exposure_ms * 1e6);
+    if let Some(hz) = args.marker_rate_hz {
+        let range = flexrec_schemas::sync_screen::MARKER_RATE_RANGE_HZ;
+        if !range.contains(&hz) {
+            bail!(
+                "--marker-rate-hz {hz}: the screen's marker runs at {}..={} Hz",
+                range.start(),
+                range.end()
+            );
+        }
+        options = options.marker_rate_hz(hz);
+    }
     let spinner = indicatif::ProgressBar::new_spinner();
     spinner.set_message(format!(
         "reading the sync screen in {}",

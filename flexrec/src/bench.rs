@@ -88,10 +88,11 @@ struct LtcArgs {
 #[derive(Debug, clap::Args)]
 struct AlignArgs {
     /// Number of random sessions.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 16)]
     sessions: usize,
-    /// Seconds of each session rendered (a poke sequence lasts 5-6 s; the drift needs a span).
-    #[arg(long, default_value_t = 12.0)]
+    /// Seconds of each session rendered (a poke sequence lasts 5-6 s; the drift needs a span:
+    /// against a free-running display its error falls as 1/span, 0.5 ppm at 12 s, 0.2 at 24 s).
+    #[arg(long, default_value_t = 24.0)]
     seconds: f64,
     /// Share of frames whose screen is occluded or unreadable.
     #[arg(long, default_value_t = 0.3)]
@@ -105,6 +106,10 @@ struct AlignArgs {
     /// Object of the sessions.
     #[arg(long, default_value = "sponge")]
     object: String,
+    /// Refresh rates the sessions' sync displays are drawn from, Hz (each display's clock
+    /// error is drawn within +-100 ppm).
+    #[arg(long, value_delimiter = ',', default_values_t = flexrec_recorder::bench::align::REFRESH_RATES_HZ)]
+    refresh_hz: Vec<u32>,
 }
 
 /// Arguments of `flexrec bench record`.
@@ -226,7 +231,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .occluded_share(a.occluded_share)
                     .misread_share(a.misread_share)
                     .seed(a.seed)
-                    .object(a.object),
+                    .object(a.object)
+                    .refresh_rates_hz(a.refresh_hz),
                 // Each session's line is in the report; the bar only counts.
                 &mut |done, _, _| bar.set_position(done as u64),
             );

@@ -48,6 +48,13 @@ pub struct PlanArgs {
     /// The sync screen's delay from frame buffer to photons, ms [default: 23.5].
     #[arg(long, value_name = "MS")]
     pub screen_latency_ms: Option<f64>,
+    /// The sync screen's display refresh rate, Hz [default: 240]; the rest of the display
+    /// (clock error, phase, jitter, predicted latency) is set in the config's `[screen]`.
+    #[arg(long, value_name = "HZ")]
+    pub screen_refresh_hz: Option<f64>,
+    /// Error of the sync screen's refresh clock against LTC, ppm [default: 0, locked].
+    #[arg(long, allow_negative_numbers = true, value_name = "PPM")]
+    pub screen_clock_ppm: Option<f64>,
 }
 
 /// The protocol on the command line.
@@ -76,6 +83,11 @@ impl PlanArgs {
             ltc_start_ns: self.ltc_start_ns,
             screen_latency_ms: self.screen_latency_ms,
             cameras: Default::default(),
+            screen: flexrec_recorder::plan::ScreenSettings {
+                refresh_hz: self.screen_refresh_hz,
+                clock_ppm: self.screen_clock_ppm,
+                ..Default::default()
+            },
         }
     }
 }

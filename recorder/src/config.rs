@@ -15,6 +15,14 @@
 //! ltc_start_ns = 1773480600000000000  # LTC instant of the start (default: now)
 //! screen_latency_ms = 23.5    # the sync screen's frame-buffer-to-photon delay
 //!
+//! [screen]                    # the lab monitor showing the sync screen (a clock of its own)
+//! refresh_hz = 144            # nominal refresh, Hz (default 240; the marker advances per refresh)
+//! clock_ppm = 35.0            # its refresh clock's error (default 0: locked to LTC)
+//! phase = 0.25                # first refresh after the start, in periods (default 0)
+//! latency_ms = 23.5           # frame buffer to photons (default: screen_latency_ms)
+//! predicted_latency_ms = 20   # what the screen program adds to its present times (default 0)
+//! jitter_us = 50              # photon-instant jitter per refresh, standard deviation (default 0)
+//!
 //! [devices]                   # which device processes to start
 //! robot_pc = true
 //! kinect_pc = true
@@ -143,6 +151,9 @@ pub struct SessionConfig {
     /// Per-camera resolution and rate, `[cameras.<name>]`.
     #[serde(default)]
     pub cameras: std::collections::BTreeMap<String, crate::plan::CameraSettings>,
+    /// The sync screen's display, `[screen]`.
+    #[serde(default)]
+    pub screen: crate::plan::ScreenSettings,
     /// What to record: the plan's keys.
     #[serde(default)]
     pub session: SessionPlan,
@@ -201,6 +212,7 @@ impl SessionConfig {
         let enabled = |k| doc.devices.contains(&k);
         Self {
             cameras: Default::default(),
+            screen: Default::default(),
             session: doc.plan.clone(),
             devices: DevicesSection {
                 robot_pc: enabled(DeviceKind::RobotPc),
@@ -218,6 +230,7 @@ impl SessionConfig {
         for (name, settings) in &self.cameras {
             plan.cameras.insert(name.clone(), settings.clone());
         }
+        plan.screen = self.screen.or(&plan.screen);
         plan
     }
 
@@ -228,6 +241,12 @@ impl SessionConfig {
             .session
             .check()
             .map_err(|e| format!("[session] {e}"))?;
+        crate::plan::SessionPlan {
+            screen: config.screen.clone(),
+            ..Default::default()
+        }
+        .check()
+        .map_err(|e| e.to_string())?;
         if config.devices.enabled().is_empty() {
             return Err("[devices]: every device is disabled, nothing would be recorded".into());
         }
@@ -326,6 +345,48 @@ mod tests {
         assert_eq!(d.for_class(StreamClass::Depth), Compression::Lz4);
         let c = SessionConfig::parse("[cameras.d405_0]\nwidth = 424\nrate_hz = 15\n").unwrap();
         assert_eq!(c.cameras["d405_0"].width, Some(424));
+    }
+
+    #[test]
+    fn the_screen_section_sets_the_display_and_its_errors_name_the_key() {
+        let c = SessionConfig::parse(
+            "[session]\nltc_start_ns = 1773480600000000000\n[screen]\nrefresh_hz = 144\nclock_ppm = -40.0\nphase = 0.5\npredicted_latency_ms = 12\n",
+        )
+        .unwrap();
+        let plan = c.plan();
+        let t = plan.screen_timing().unwrap();
+        assert_eq!(
+            (t.refresh_hz(), t.clock_ppm(), t.marker_rate_hz()),
+            (144.0, -40.0, 144)
+        );
+        // The first refresh after the start comes half a period after it.
+        let start = 1_773_480_600_000_000_000i64;
+        let k = t.last_refresh_index(start);
+        let period = t.refresh_time_ns(k + 2) - t.refresh_time_ns(k + 1);
+        let after = t.refresh_time_ns(k + 1) - start;
+        assert!(
+            (after - period / 2).abs() <= 1,
+            "{after} ns after the start, period {period}"
+        );
+        assert_eq!(t.params().predicted_latency_ms, 12.0);
+        assert_eq!(t.params().display_clock_tolerance_ppm, 100.0);
+        // Without [screen]: the locked 240 Hz panel.
+        let t = SessionConfig::parse("")
+            .unwrap()
+            .plan()
+            .screen_timing()
+            .unwrap();
+        assert_eq!(t, flexrec_sim::screen::SyncScreenTiming::default());
+        for (text, key) in [
+            ("[screen]\nphase = 1.5\n", "phase"),
+            ("[screen]\nrefresh_hz = 0\n", "refresh_hz"),
+            ("[screen]\nclock_ppm = 5000.0\n", "clock_ppm"),
+            ("[screen]\njitter_us = -1.0\n", "jitter_us"),
+            ("[screen]\nrefresh = 60\n", "refresh"),
+        ] {
+            let e = SessionConfig::parse(text).unwrap_err();
+            assert!(e.contains(key), "{text}: {e}");
+        }
     }
 
     #[test]

@@ -129,7 +129,7 @@ impl SessionDocument {
             devices,
             writer,
             static_transforms: static_transforms(&rig, ltc_start),
-            calibration: calibration(&rig, &worlds[0]),
+            calibration: calibration(&rig, &worlds[0], &plan.screen_timing()?.params()),
             end_ltc_ns: plan.end_ltc_ns(&worlds),
             rig,
             sequences,
@@ -343,7 +343,11 @@ fn static_transforms(rig: &[Camera], stamp_ns: i64) -> TFMessage {
 
 /// `calibration.json`: every camera's intrinsics, distortion and pose (in `world`, or on the end
 /// effector `ee`), the sync screen's corners, and where the object's template rests in the world.
-fn calibration(rig: &[Camera], world: &World) -> serde_json::Value {
+fn calibration(
+    rig: &[Camera],
+    world: &World,
+    screen: &flexrec_schemas::sync_screen::ScreenParams,
+) -> serde_json::Value {
     let identity = Isometry3::identity();
     let mut out = serde_json::Map::new();
     for cam in rig {
@@ -386,7 +390,10 @@ fn calibration(rig: &[Camera], world: &World) -> serde_json::Value {
     let size: Vec<f64> = (0..3).map(|k| (hi[k] - lo[k]).max(0.0)).collect();
     serde_json::json!({
         "cameras": out,
-        "sync_screen": {"corners_world": corners},
+        "sync_screen": {"corners_world": corners, "marker_rate_hz": screen.marker_rate_hz,
+            "marker_cells": screen.marker_cells, "refresh_hz": screen.refresh_hz,
+            "predicted_latency_ms": screen.predicted_latency_ms,
+            "display_clock_tolerance_ppm": screen.display_clock_tolerance_ppm},
         // Where the template (`template_<object>.obj`, object frame) rests in the world.
         "object": {"name": world.object().name, "size_m": size, "rest_pose": {
             "translation": [rest.position.x, rest.position.y, rest.position.z],

@@ -53,6 +53,57 @@ pub struct SessionPlan {
     /// Per-camera resolution and rate, by camera name (`[cameras.<name>]` of the file).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub cameras: BTreeMap<String, CameraSettings>,
+    /// The simulated sync screen's display (`[screen]` of the file).
+    #[serde(default, skip_serializing_if = "ScreenSettings::is_unset")]
+    pub screen: ScreenSettings,
+}
+
+/// The simulated lab monitor that shows the sync screen (`[screen]` of the configuration file):
+/// a display with its own refresh clock, as `flexrec screen` drives a real one. Every key is
+/// optional.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScreenSettings {
+    /// Nominal refresh rate, Hz. Default 240.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub refresh_hz: Option<f64>,
+    /// Error of the display's refresh clock, ppm. Default 0 (locked to LTC, as no real monitor
+    /// is).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub clock_ppm: Option<f64>,
+    /// Where the refreshes fall: the first refresh after the session's LTC start comes this
+    /// fraction of a period after it (0..1). Default 0.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub phase: Option<f64>,
+    /// Frame-buffer-to-photon latency, ms. Default: the session's `screen_latency_ms` (23.5).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub latency_ms: Option<f64>,
+    /// The latency the screen program adds to its present times (`flexrec screen
+    /// --latency-ms`), ms. Default 0.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub predicted_latency_ms: Option<f64>,
+    /// Standard deviation of each refresh's photon instant, microseconds. Default 0.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub jitter_us: Option<f64>,
+}
+
+impl ScreenSettings {
+    /// Whether no key is set.
+    pub fn is_unset(&self) -> bool {
+        *self == ScreenSettings::default()
+    }
+
+    /// Each key of `self`, else `other`'s.
+    pub fn or(&self, other: &ScreenSettings) -> ScreenSettings {
+        ScreenSettings {
+            refresh_hz: self.refresh_hz.or(other.refresh_hz),
+            clock_ppm: self.clock_ppm.or(other.clock_ppm),
+            phase: self.phase.or(other.phase),
+            latency_ms: self.latency_ms.or(other.latency_ms),
+            predicted_latency_ms: self.predicted_latency_ms.or(other.predicted_latency_ms),
+            jitter_us: self.jitter_us.or(other.jitter_us),
+        }
+    }
 }
 
 /// Resolution and rate of one camera (`[cameras.<name>]` of the configuration file). Every key
@@ -115,6 +166,7 @@ impl SessionPlan {
                 .entry(name.clone())
                 .or_insert_with(|| settings.clone());
         }
+        self.screen = self.screen.or(&other.screen);
         self
     }
 
@@ -186,6 +238,15 @@ impl SessionPlan {
                 format!("{ms} ms is out of range (0 to 500 ms)"),
             ));
         }
+        if let Some(p) = self.screen.phase
+            && !(p.is_finite() && (0.0..1.0).contains(&p))
+        {
+            return Err(config_err(
+                "[screen] phase",
+                format!("{p} is out of range (0 <= phase < 1 refresh period)"),
+            ));
+        }
+        self.screen_timing()?;
         Ok(())
     }
 
@@ -357,15 +418,50 @@ impl SessionPlan {
         ((native / camera.frame_rate_hz).round() as u64).max(1)
     }
 
+    /// The sync screen's display: `[screen]`, with `screen_latency_ms` as its latency unless
+    /// `[screen] latency_ms` is set. Errors name the key.
+    pub fn screen_timing(&self) -> Result<SyncScreenTiming> {
+        let s = &self.screen;
+        let mut b = SyncScreenTiming::builder();
+        if let Some(hz) = s.refresh_hz {
+            b = b.refresh_hz(hz);
+        }
+        if let Some(ppm) = s.clock_ppm {
+            b = b.clock_ppm(ppm);
+        }
+        if let Some(ms) = s.latency_ms.or(self.screen_latency_ms) {
+            if !ms.is_finite() {
+                return Err(config_err("[screen] latency_ms", format!("{ms} ms")));
+            }
+            b = b.latency_ns((ms * 1e6).round() as i64);
+        }
+        if let Some(ms) = s.predicted_latency_ms {
+            if !ms.is_finite() {
+                return Err(config_err(
+                    "[screen] predicted_latency_ms",
+                    format!("{ms} ms"),
+                ));
+            }
+            b = b.predicted_latency_ns((ms * 1e6).round() as i64);
+        }
+        if let Some(us) = s.jitter_us {
+            b = b.jitter_ns(us * 1e3);
+        }
+        // Unset: refresh 0 at LTC 0 (the locked panel). Set: refresh 0 comes `phase` periods
+        // after the start.
+        if let (Some(p), Some(start)) = (s.phase, self.ltc_start_ns) {
+            let nominal = b.build()?;
+            let period = nominal.refresh_time_ns(1) - nominal.refresh_time_ns(0);
+            b = b.refresh_phase_ns(start + (p * period as f64).round() as i64);
+        }
+        Ok(b.build()?)
+    }
+
     /// The renderer's settings: the seed and the sync screen.
     pub fn render_config(&self) -> Result<RenderConfig> {
-        let mut screen = SyncScreenTiming::builder();
-        if let Some(ms) = self.screen_latency_ms {
-            screen = screen.latency_ns((ms * 1e6).round() as i64);
-        }
         Ok(RenderConfig::builder()
             .seed(self.seed())
-            .screen_timing(screen.build()?)
+            .screen_timing(self.screen_timing()?)
             .build()?)
     }
 

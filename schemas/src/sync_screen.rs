@@ -101,7 +101,15 @@ pub struct ScreenParams {
     /// The frame-buffer-to-photon latency the screen program added to its present times, ms
     /// (0 when it showed the LTC of the present instant).
     pub predicted_latency_ms: f64,
+    /// How far the display's refresh clock may be from LTC, ppm: 0 for a display locked to LTC,
+    /// a monitor's clock tolerance (100 ppm) for a free-running one. What the aligner assumes
+    /// where it cannot measure the display's clock.
+    #[serde(default)]
+    pub display_clock_tolerance_ppm: f64,
 }
+
+/// Clock tolerance of a free-running monitor, ppm.
+pub const FREE_RUNNING_TOLERANCE_PPM: f64 = 100.0;
 
 impl Default for ScreenParams {
     /// The parameters recordings without them were made with: a 240 Hz panel, no prediction.
@@ -111,6 +119,7 @@ impl Default for ScreenParams {
             marker_cells: MARKER_CELLS,
             refresh_hz: f64::from(DEFAULT_MARKER_RATE_HZ),
             predicted_latency_ms: 0.0,
+            display_clock_tolerance_ppm: 0.0,
         }
     }
 }
@@ -150,6 +159,14 @@ impl ScreenParams {
         }
         if !(self.refresh_hz.is_finite() && self.refresh_hz > 0.0) {
             return Err(("sync_screen.refresh_hz", format!("{} Hz", self.refresh_hz)));
+        }
+        if !(self.display_clock_tolerance_ppm.is_finite()
+            && (0.0..=1e4).contains(&self.display_clock_tolerance_ppm))
+        {
+            return Err((
+                "sync_screen.display_clock_tolerance_ppm",
+                format!("{} ppm", self.display_clock_tolerance_ppm),
+            ));
         }
         if !self.predicted_latency_ms.is_finite() {
             return Err((

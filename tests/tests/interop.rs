@@ -588,6 +588,97 @@ mod align {
         out
     }
 
+    /// A lab monitor is no LTC-locked 240 Hz panel: at 144 Hz on its own clock (80 ppm fast),
+    /// with its own phase, latency, jitter and a latency prediction by the screen program, the
+    /// aligner fits the display's refresh timeline from the capture-system frames and still
+    /// places every Kinect frame on its true LTC instant.
+    #[test]
+    fn a_free_running_144_hz_display_is_fitted_and_the_kinect_frames_land_on_their_true_instants()
+    -> Result<()> {
+        let dir = tempfile::tempdir()?;
+        let config = dir.path().join("screen.toml");
+        std::fs::write(
+            &config,
+            "[session]\nobject = \"sponge\"\nsequences = 1\nduration_s = 3.0\n\
+             kinect_clock_offset_s = -2.4\nkinect_clock_drift_ppm = -180.0\n\
+             [screen]\nrefresh_hz = 144\nclock_ppm = 80.0\nphase = 0.37\nlatency_ms = 18.0\n\
+             predicted_latency_ms = 11.0\njitter_us = 30\n",
+        )?;
+        let (input, truth_path) = (dir.path().join("in.mcap"), dir.path().join("truth.json"));
+        let out = run(Command::new(flexrec_bin())
+            .args(["session", "--fast", "--config"])
+            .arg(&config)
+            .arg("--truth")
+            .arg(&truth_path)
+            .arg("-o")
+            .arg(&input));
+        assert!(out.status.success(), "flexrec session failed");
+        let truth: Value = serde_json::from_slice(&std::fs::read(&truth_path)?)?;
+        // The recording says what the screen program knows: the marker rate and its prediction,
+        // not the display's true clock.
+        let calibration = McapReader::open(&input)?
+            .attachment("calibration.json")?
+            .context("calibration.json attachment")?;
+        let calibration: Value = serde_json::from_slice(&calibration.data)?;
+        let screen = &calibration["sync_screen"];
+        assert_eq!(screen["marker_rate_hz"], 144, "{screen}");
+        assert_eq!(screen["predicted_latency_ms"], 11.0, "{screen}");
+        assert!(screen.get("clock_ppm").is_none(), "{screen}");
+
+        let output = dir.path().join("out.mcap");
+        let out = run(Command::new(flexrec_bin())
+            .arg("align")
+            .arg(&input)
+            .arg("-o")
+            .arg(&output)
+            .arg("--json"));
+        assert!(out.status.success(), "flexrec align failed");
+        let report: Value = serde_json::from_slice(&out.stdout)?;
+        assert_eq!(report["marker_rate_hz"], 144, "{report}");
+        assert_eq!(
+            report["display_delay_method"], "display-timeline",
+            "{report}"
+        );
+        let tl = &report["display_timeline"];
+        let ppm = tl["refresh_ppm"].as_f64().context("refresh_ppm")?;
+        assert!(
+            (ppm - 80.0).abs() < 10.0,
+            "display clock {ppm} ppm, truly 80: {tl}"
+        );
+        assert_eq!(report["method"], "sub-frame", "{report}");
+        let drift = report["drift_ppm"].as_f64().context("drift_ppm")?;
+        assert!((drift + 180.0).abs() < 10.0, "drift {drift} ppm: {report}");
+
+        let truth_by_device = kinect_truth(&truth);
+        let mut errors_ns = Vec::new();
+        for m in McapReader::open(&output)?.messages(ReadFilter::new())? {
+            let m = m?;
+            if m.channel.topic.starts_with("/kinect_")
+                && m.channel.topic.ends_with("/rgb/image_raw/compressed")
+            {
+                let mid = truth_by_device
+                    .get(&(m.publish_time_ns as i64))
+                    .context("raw Kinect time not in the truth")?;
+                errors_ns.push((m.log_time_ns as i64 - mid).abs());
+            }
+        }
+        errors_ns.sort_unstable();
+        assert!(
+            errors_ns.len() >= 150,
+            "{} Kinect colour frames",
+            errors_ns.len()
+        );
+        let (median, worst) = (
+            errors_ns[errors_ns.len() / 2],
+            errors_ns[errors_ns.len() - 1],
+        );
+        assert!(
+            median < 300_000 && worst < 1_000_000,
+            "Kinect frame errors: median {median} ns, worst {worst} ns: {report}"
+        );
+        Ok(())
+    }
+
     #[test]
     fn aligned_kinect_frames_land_on_their_true_ltc_instants_and_the_rest_is_copied() -> Result<()>
     {

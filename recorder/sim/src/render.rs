@@ -20,9 +20,7 @@ use crate::raster::{
     Cull, NoiseField, ScreenVertex, Texture, fast_floor, mix64, rasterize_triangle, value_noise,
 };
 use crate::scene::{CameraId, SceneLayout, ScreenPlacement, TablePlane};
-use crate::screen::{
-    DisplayedTimecode, SUBFRAMES_PER_FRAME, ScreenTexture, SyncScreenTiming, screen_timecode,
-};
+use crate::screen::{DisplayedTimecode, ScreenTexture, ShownValue, SyncScreenTiming};
 use crate::world::{StickState, World, WorldState};
 
 /// Pixel label: nothing hit.
@@ -913,27 +911,27 @@ struct Scratch {
     shadow_vertices: Vec<Point3<f64>>,
 }
 
-/// Cache of screen textures by displayed sub-frame number.
+/// Cache of screen textures by displayed value.
 #[derive(Debug)]
 struct ScreenTextureCache {
-    entries: Vec<(i64, u64, ScreenTexture)>,
+    entries: Vec<(ShownValue, u64, ScreenTexture)>,
     clock: u64,
 }
 
 impl ScreenTextureCache {
-    fn get(&mut self, subframe_index: i64, w: usize, h: usize) -> usize {
+    fn get(&mut self, value: ShownValue, w: usize, h: usize) -> usize {
         self.clock += 1;
         if let Some(i) = self
             .entries
             .iter()
-            .position(|e| e.0 == subframe_index && e.2.width == w && e.2.height == h)
+            .position(|e| e.0 == value && e.2.width == w && e.2.height == h)
         {
             self.entries[i].1 = self.clock;
             return i;
         }
         let slot = if self.entries.len() < 8 {
             self.entries
-                .push((subframe_index, self.clock, ScreenTexture::new(w, h)));
+                .push((value, self.clock, ScreenTexture::new(w, h)));
             self.entries.len() - 1
         } else {
             let (i, _) = self
@@ -947,13 +945,9 @@ impl ScreenTextureCache {
             }
             i
         };
-        self.entries[slot].0 = subframe_index;
+        self.entries[slot].0 = value;
         self.entries[slot].1 = self.clock;
-        let per_frame = i64::from(SUBFRAMES_PER_FRAME);
-        self.entries[slot].2.draw(
-            &screen_timecode(subframe_index.div_euclid(per_frame)),
-            subframe_index.rem_euclid(per_frame) as u8,
-        );
+        self.entries[slot].2.draw(&value);
         slot
     }
 }
@@ -1843,7 +1837,7 @@ fn fill_screen(
     let mut n = 0;
     for d in blend {
         if n < slots.len() {
-            slots[n] = (cache.get(d.subframe_index, tex_w, tex_h), d.weight as f32);
+            slots[n] = (cache.get(d.shown(), tex_w, tex_h), d.weight as f32);
             n += 1;
         } else {
             slots[n - 1].1 += d.weight as f32;

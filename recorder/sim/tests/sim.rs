@@ -406,7 +406,7 @@ mod cameras {
             );
             assert_eq!(blend[1].frame_index, old.frame_index + 1, "{id}");
             for pair in blend.windows(2) {
-                assert_eq!(pair[1].subframe_index, pair[0].subframe_index + 1, "{id}");
+                assert_eq!(pair[1].marker_index, pair[0].marker_index + 1, "{id}");
             }
             let w = camera.color.width as usize;
             let range = f64::from(SCREEN_BRIGHT_DN - SCREEN_DARK_DN);
@@ -424,7 +424,7 @@ mod cameras {
                 let (x0, y0, x1, y1) = digit_layout.marker_rect(j);
                 let lit: f64 = blend
                     .iter()
-                    .filter(|d| d.subframe_index.rem_euclid(8) as usize == j)
+                    .filter(|d| d.marker_index.rem_euclid(8) as usize == j)
                     .map(|d| d.weight)
                     .sum();
                 let expected = f64::from(SCREEN_DARK_DN) + lit * range;

@@ -1,6 +1,9 @@
 //! `flexrec bench align`: accuracy of the offline Kinect alignment against the simulator's ground
 //! truth over many random sessions, next to the frame-level baseline, and the screen reader's
-//! speed.
+//! speed. Every session draws its own lab: the Kinect clock, and a free-running sync display
+//! (its clock within +-100 ppm, phase, latency, the latency the screen program predicts; the
+//! refresh rates {60, 120, 144, 240} Hz dealt equally often in random order, so that each has
+//! its share of sessions); the figures are given over all sessions and per refresh rate.
 
 use crate::{RecorderError, Result};
 use flexrec_base::bench::{Figure, Report, Target, quantile};
@@ -23,13 +26,15 @@ pub struct AlignBenchOptions {
     misread_share: f64,
     seed: u64,
     object: String,
+    refresh_rates_hz: Vec<u32>,
 }
 
 impl Default for AlignBenchOptions {
     fn default() -> Self {
         Self {
-            sessions: 8,
-            seconds: 12.0,
+            refresh_rates_hz: REFRESH_RATES_HZ.to_vec(),
+            sessions: 16,
+            seconds: 24.0,
             occluded_share: 0.3,
             misread_share: 0.02,
             seed: 7,
@@ -43,13 +48,21 @@ impl AlignBenchOptions {
     pub fn new() -> Self {
         Self::default()
     }
-    /// Number of random sessions. Default: 8.
+    /// Refresh rates the sessions' displays are drawn from, Hz. Default: 60, 120, 144 and 240.
+    pub fn refresh_rates_hz(mut self, rates: Vec<u32>) -> Self {
+        if !rates.is_empty() {
+            self.refresh_rates_hz = rates;
+        }
+        self
+    }
+    /// Number of random sessions (each draws its display's rate). Default: 16.
     pub fn sessions(mut self, n: usize) -> Self {
         self.sessions = n.max(1);
         self
     }
-    /// Seconds of each session rendered (a poke sequence lasts 5-6 s; the drift needs a span).
-    /// Default: 12.
+    /// Seconds of each session rendered (a poke sequence lasts 5-6 s; the drift needs a span:
+    /// against a free-running display, whose clock only the capture-system frames measure, the
+    /// drift's error falls as 1/span). Default: 24.
     pub fn seconds(mut self, s: f64) -> Self {
         self.seconds = s;
         self
@@ -115,7 +128,15 @@ struct SessionResult {
     half_widths: (f64, f64),
     method: String,
     blended: usize,
+    decoded: usize,
+    refresh_hz: u32,
 }
+
+/// Refresh rates the sessions' displays are drawn from, Hz.
+pub const REFRESH_RATES_HZ: [u32; 4] = [60, 120, 144, 240];
+/// Refresh rates whose figures carry the accuracy targets (at 60 Hz half the frames see no
+/// change: the figures are reported only).
+const TARGET_RATES_HZ: [u32; 2] = [144, 240];
 
 /// Paints a rectangle over part of the screen's bounding box (occlusion) or all of it (glare).
 fn corrupt(rgb: &mut [u8], width: usize, bbox: [usize; 4], rng: &mut ChaCha8Rng) {
@@ -149,6 +170,14 @@ pub fn align_bench(
     let mut kinect_reads = 0usize;
     let mut kinect_total = 0usize;
     let mut kinect_decoded = 0usize;
+    // Every rate equally often (as near as the count allows), in random order.
+    let mut session_rates: Vec<u32> = (0..opts.sessions)
+        .map(|i| opts.refresh_rates_hz[i % opts.refresh_rates_hz.len()])
+        .collect();
+    {
+        use rand::seq::SliceRandom;
+        session_rates.shuffle(&mut ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5c4e));
+    }
     for s in 0..opts.sessions {
         let offset_ns = rng.random_range(-5e9..5e9) as i64;
         let drift_ppm = rng.random_range(-500.0..500.0);
@@ -165,11 +194,24 @@ pub fn align_bench(
                 .clocks(clocks),
         )
         .map_err(|e| bench_err(s, "world", e))?;
-        // The display's latency and refresh phase differ from lab to lab: draw them too.
+        // The display differs from lab to lab: its refresh rate, clock, phase and latency, and
+        // whether the screen program predicts (part of) that latency.
+        let refresh_hz = session_rates[s];
+        let latency_ns = rng.random_range(10_000_000..60_000_000);
+        let predicted_ns = if rng.random_bool(0.5) {
+            rng.random_range(0..latency_ns)
+        } else {
+            0
+        };
         let screen_timing = SyncScreenTiming::builder()
-            .latency_ns(rng.random_range(10_000_000..60_000_000))
-            .refresh_phase_ns(rng.random_range(0..4_166_666))
+            .refresh_hz(refresh_hz)
+            .clock_ppm(rng.random_range(-100.0..100.0))
+            .latency_ns(latency_ns)
+            .predicted_latency_ns(predicted_ns)
+            .jitter_ns(20_000.0)
+            .refresh_phase_ns(rng.random_range(0..1_000_000_000 / i64::from(refresh_hz)))
             .build()?;
+        let marker_rate = screen_timing.marker_rate_hz();
         let mut renderer = LabRenderer::for_world(
             &world,
             RenderConfig::builder()
@@ -288,9 +330,10 @@ pub fn align_bench(
             let delay = fit::display_delay(&mvs_obs, t0, &fit_opts)?;
             let f = fit::fit_clock(&kinect_obs, delay, t0, &fit_opts)?;
             tracing::debug!(
-                "display delay {:.3} ms ({}), exposures {:.3} / {:.3} ms, offset {:.6} s, drift {:.2} ppm",
+                "display delay {:.3} ms ({}, display clock {:?} ppm fitted), exposures {:.3} / {:.3} ms, offset {:.6} s, drift {:.2} ppm",
                 f.display_delay.delay_ns * 1e-6,
                 f.display_delay.method,
+                f.display_delay.timeline.as_ref().map(|t| t.refresh_ppm),
                 f.exposure_ns * 1e-6,
                 f.display_delay.exposure_ns * 1e-6,
                 f.offset_ns * 1e-9,
@@ -314,14 +357,20 @@ pub fn align_bench(
                 f.method,
             ))
         };
+        let fit_options = FitOptions::default()
+            .marker_rate_hz(marker_rate)
+            .display_clock_tolerance_ppm(screen_timing.params().display_clock_tolerance_ppm);
         let (errors, de, oc, dc, half_widths, method) =
-            evaluate(FitOptions::default()).map_err(|e| bench_err(s, "sub-frame fit", e))?;
-        let (berrors, bde, _, _, _, _) = evaluate(FitOptions::default().use_blends(false))
+            evaluate(fit_options).map_err(|e| bench_err(s, "sub-frame fit", e))?;
+        let (berrors, bde, _, _, _, _) = evaluate(fit_options.use_blends(false))
             .map_err(|e| bench_err(s, "frame-level fit", e))?;
         let line = format!(
-            "session {s}: offset {:+.3} s drift {:+.1} ppm -> {method} ({blended} with a marker change of {} decoded Kinect frames, {} capture-system), median |error| {:.3} ms (frame-level {:.3}), drift error {:.2} ppm",
+            "session {s}: offset {:+.3} s drift {:+.1} ppm, display {refresh_hz} Hz {:+.1} ppm latency {:.1} ms (predicted {:.1}) -> {method} ({blended} with a marker change of {} decoded Kinect frames, {} capture-system), median |error| {:.3} ms (frame-level {:.3}), drift error {:.2} ppm",
             offset_ns as f64 * 1e-9,
             drift_ppm,
+            screen_timing.clock_ppm(),
+            latency_ns as f64 * 1e-6,
+            predicted_ns as f64 * 1e-6,
             kinect_obs.len(),
             mvs_obs.len(),
             q(&errors, 0.5) * 1e-6,
@@ -340,6 +389,8 @@ pub fn align_bench(
             half_widths,
             method,
             blended,
+            decoded: kinect_obs.len(),
+            refresh_hz,
         });
     }
     let mut report = Report::new("bench align");
@@ -347,19 +398,25 @@ pub fn align_bench(
     for l in session_lines {
         sec.text(l);
     }
-    summary(&mut report, opts, &results, "all sessions");
-    let sub: Vec<SessionResult> = results
-        .iter()
-        .filter(|r| r.method == "sub-frame")
-        .cloned()
-        .collect();
-    if !sub.is_empty() && sub.len() < results.len() {
-        summary(
-            &mut report,
-            opts,
-            &sub,
-            "sessions with blended Kinect frames (sub-frame fit)",
-        );
+    summary(&mut report, opts, &results, "all sessions", false);
+    let mut rates = opts.refresh_rates_hz.clone();
+    rates.sort_unstable();
+    rates.dedup();
+    for hz in rates {
+        let at: Vec<SessionResult> = results
+            .iter()
+            .filter(|r| r.refresh_hz == hz)
+            .cloned()
+            .collect();
+        if !at.is_empty() {
+            summary(
+                &mut report,
+                opts,
+                &at,
+                &format!("display at {hz} Hz"),
+                TARGET_RATES_HZ.contains(&hz),
+            );
+        }
     }
     let reads_per_s = (read_seconds > 0.0).then(|| kinect_reads as f64 / read_seconds);
     report
@@ -384,7 +441,15 @@ pub fn align_bench(
     Ok(report)
 }
 
-fn summary(report: &mut Report, opts: &AlignBenchOptions, results: &[SessionResult], title: &str) {
+/// One section of figures over `results`; `targets`: whether the accuracy targets apply.
+fn summary(
+    report: &mut Report,
+    opts: &AlignBenchOptions,
+    results: &[SessionResult],
+    title: &str,
+    targets: bool,
+) {
+    let target = |f: Figure, t: Target| if targets { f.target(t) } else { f };
     let all: Vec<f64> = results
         .iter()
         .flat_map(|r| r.errors_ns.iter().copied())
@@ -409,45 +474,45 @@ fn summary(report: &mut Report, opts: &AlignBenchOptions, results: &[SessionResu
         opts.misread_share * 100.0,
         all.len()
     ));
-    sec.figure(
+    sec.figure(target(
         Figure::maybe(
             "median |time error|, sub-frame",
             ms(&all, 0.5),
             "ms",
             "no frames",
-        )
-        .target(Target::AtMost(0.5)),
-    )
+        ),
+        Target::AtMost(0.5),
+    ))
     .figure(Figure::maybe(
         "median |time error|, frame-level baseline",
         ms(&base, 0.5),
         "ms",
         "no frames",
     ))
-    .figure(
+    .figure(target(
         Figure::maybe(
             "p99 |time error|, sub-frame",
             ms(&all, 0.99),
             "ms",
             "no frames",
-        )
-        .target(Target::AtMost(2.0)),
-    )
+        ),
+        Target::AtMost(2.0),
+    ))
     .figure(Figure::maybe(
         "p99 |time error|, frame-level baseline",
         ms(&base, 0.99),
         "ms",
         "no frames",
     ))
-    .figure(
+    .figure(target(
         Figure::maybe(
             "median |drift error|, sub-frame",
             quantile(&drift, 0.5),
             "ppm",
             "no sessions",
-        )
-        .target(Target::AtMost(0.5)),
-    )
+        ),
+        Target::AtMost(0.5),
+    ))
     .figure(Figure::maybe(
         "median |drift error|, frame-level baseline",
         quantile(&bdrift, 0.5),
@@ -460,17 +525,38 @@ fn summary(report: &mut Report, opts: &AlignBenchOptions, results: &[SessionResu
         "ppm",
         "no sessions",
     ))
+    .figure(target(
+        Figure::new("95% interval covers offset", oc * 100.0, "%"),
+        Target::AtLeast(95.0),
+    ))
+    .figure(target(
+        Figure::new("95% interval covers drift", dc * 100.0, "%"),
+        Target::AtLeast(95.0),
+    ))
     .figure(
-        Figure::new("95% interval covers offset", oc * 100.0, "%").target(Target::AtLeast(95.0)),
+        Figure::new(
+            "decoded Kinect frames placed sub-frame (exposure spans a marker change)",
+            100.0 * results.iter().map(|r| r.blended).sum::<usize>() as f64
+                / results.iter().map(|r| r.decoded).sum::<usize>().max(1) as f64,
+            "%",
+        )
+        .note(format!(
+            "{} of {}",
+            results.iter().map(|r| r.blended).sum::<usize>(),
+            results.iter().map(|r| r.decoded).sum::<usize>()
+        )),
     )
-    .figure(Figure::new("95% interval covers drift", dc * 100.0, "%").target(Target::AtLeast(95.0)))
     .text(format!(
         "median 95% half-width: {:.3} ms, {:.2} ppm",
         q(&hw_off, 0.5) * 1e-6,
         q(&hw_drift, 0.5)
     ))
     .text(format!(
-        "decoded Kinect frames whose exposure spans a marker change: {}",
-        results.iter().map(|r| r.blended).sum::<usize>()
+        "fit methods: {}",
+        ["sub-frame", "marker-interval", "frame-interval"]
+            .iter()
+            .map(|m| format!("{m} {}", results.iter().filter(|r| r.method == *m).count()))
+            .collect::<Vec<_>>()
+            .join(", ")
     ));
 }

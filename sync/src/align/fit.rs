@@ -24,6 +24,7 @@ use super::screen::{
     DecodedTimecode, FRAMES_PER_DAY, SCREEN_FPS, SUBFRAMES_PER_DAY, SUBFRAMES_PER_FRAME,
     SubframeReading,
 };
+use flexrec_schemas::sync_screen::{DEFAULT_MARKER_RATE_HZ, MARKER_CELLS};
 
 /// Blend fractions closer than this to 0 or 1 count as a single displayed value.
 const BLEND_EDGE: f64 = 0.05;
@@ -51,6 +52,8 @@ pub struct FitOptions {
     use_blends: bool,
     bootstrap_rounds: usize,
     seed: u64,
+    marker_rate_hz: Option<u32>,
+    display_clock_tolerance_ppm: Option<f64>,
 }
 
 impl Default for FitOptions {
@@ -61,6 +64,8 @@ impl Default for FitOptions {
             use_blends: true,
             bootstrap_rounds: 200,
             seed: 1,
+            marker_rate_hz: None,
+            display_clock_tolerance_ppm: None,
         }
     }
 }
@@ -94,6 +99,31 @@ impl FitOptions {
         self.seed = seed;
         self
     }
+    /// The screen's marker rate, Hz, over what the recording says. Default: the recording's
+    /// (`calibration.json`, `sync_screen.marker_rate_hz`), 240 Hz where it says nothing.
+    pub fn marker_rate_hz(mut self, hz: u32) -> Self {
+        self.marker_rate_hz = Some(hz);
+        self
+    }
+    /// The marker rate set by [`FitOptions::marker_rate_hz`], if any.
+    pub fn marker_rate_override(&self) -> Option<u32> {
+        self.marker_rate_hz
+    }
+    /// How far the display's clock may be from LTC, ppm, where the capture-system frames do not
+    /// measure it (no change in their exposures): it widens the drift's uncertainty. Default:
+    /// the recording's (`sync_screen.display_clock_tolerance_ppm`), 0 (locked) where it says
+    /// nothing.
+    pub fn display_clock_tolerance_ppm(mut self, ppm: f64) -> Self {
+        self.display_clock_tolerance_ppm = Some(ppm);
+        self
+    }
+    /// The tolerance set by [`FitOptions::display_clock_tolerance_ppm`], if any.
+    pub fn display_clock_tolerance_override(&self) -> Option<f64> {
+        self.display_clock_tolerance_ppm
+    }
+    fn rate(&self) -> u32 {
+        self.marker_rate_hz.unwrap_or(DEFAULT_MARKER_RATE_HZ)
+    }
 }
 
 /// The display-to-capture delay `D`.
@@ -110,6 +140,53 @@ pub struct DisplayDelay {
     pub method: String,
     /// Capture-system exposure used, ns (measured from the marker when possible).
     pub exposure_ns: f64,
+    /// The display's refresh timeline (`method` `display-timeline`), when enough capture-system
+    /// frames saw marker changes to fit it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub timeline: Option<DisplayTimeline>,
+}
+
+/// The display's own refresh timeline, fitted from the marker changes the LTC-locked
+/// capture-system frames saw: a change reaches the glass only at a refresh, refreshes follow the
+/// display's clock (`refresh_phase_ns + k * refresh_period_ns`), and a value first shows at the
+/// first refresh at least `value_delay_ns` after its LTC start. A display locked to LTC has the
+/// same timeline with the marker's own period.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DisplayTimeline {
+    /// Marker rate the values follow, Hz.
+    pub marker_rate_hz: u32,
+    /// Glass instant of the grid's refresh 0, ns since `t0`.
+    pub refresh_phase_ns: f64,
+    /// Interval between marker changes on the glass (the refresh period), ns.
+    pub refresh_period_ns: f64,
+    /// The display's clock against the marker rate, ppm (positive: it refreshes fast).
+    pub refresh_ppm: f64,
+    /// Standard uncertainty of `refresh_ppm` (of the grid's period), ppm.
+    #[serde(default)]
+    pub refresh_ppm_sigma: f64,
+    /// Standard uncertainty of the grid's instants at `t0`, ns.
+    #[serde(default)]
+    pub refresh_phase_sigma_ns: f64,
+    /// Delay from a value's LTC start to the earliest refresh that shows it, ns (middle of the
+    /// range every observed change allows).
+    pub value_delay_ns: f64,
+    /// The range of value delays every observed change allows, ns.
+    pub value_delay_range_ns: [f64; 2],
+    /// Marker changes used.
+    pub changes_used: usize,
+    /// RMS of the changes about the refresh grid, ns.
+    pub residual_rms_ns: f64,
+}
+
+impl DisplayTimeline {
+    /// LTC instant (ns since `t0`) at which the value starting at `value_start_ns` (its LTC
+    /// start, ns since `t0`) reaches the glass.
+    pub fn appears_ns(&self, value_start_ns: f64) -> f64 {
+        let k = ((value_start_ns + self.value_delay_ns - self.refresh_phase_ns)
+            / self.refresh_period_ns)
+            .ceil();
+        self.refresh_phase_ns + k * self.refresh_period_ns
+    }
 }
 
 /// One Kinect frame's place in the fit (for the report).
@@ -194,6 +271,7 @@ fn frame_start_since(frame: i64, t0_ns: i64) -> f64 {
 }
 
 const FRAME_NS: f64 = 1e9 / SCREEN_FPS as f64;
+#[cfg(test)]
 const SUBFRAME_NS: f64 = FRAME_NS / SUBFRAMES_PER_FRAME as f64;
 
 /// Whole sub-frame nearest the clock reading, unwrapping the day.
@@ -211,14 +289,76 @@ fn subframe_start_since(s: i64, t0_ns: i64) -> f64 {
     num as f64 / per_s as f64
 }
 
+/// Duration of one marker value at `rate` Hz, ns.
+fn marker_ns(rate: u32) -> f64 {
+    1e9 / f64::from(rate)
+}
+
+/// Marker values per day at `rate` Hz.
+fn markers_per_day(rate: u32) -> i64 {
+    86_400 * i64::from(rate)
+}
+
+/// Whole marker index nearest the clock reading, unwrapping the day.
+fn unwrap_marker(index_mod_day: i64, stamp_ns: i64, rate: u32) -> i64 {
+    if rate == DEFAULT_MARKER_RATE_HZ {
+        return unwrap_subframe(index_mod_day, stamp_ns);
+    }
+    let approx = (i128::from(stamp_ns) * i128::from(rate) / 1_000_000_000) as i64;
+    let per_day = markers_per_day(rate);
+    let k = ((approx - index_mod_day) as f64 / per_day as f64).round() as i64;
+    index_mod_day + k * per_day
+}
+
+/// LTC start of marker value `g` at `rate` Hz, ns since `t0`.
+fn marker_start_since(g: i64, t0_ns: i64, rate: u32) -> f64 {
+    if rate == DEFAULT_MARKER_RATE_HZ {
+        return subframe_start_since(g, t0_ns);
+    }
+    let r = i128::from(rate);
+    let num = i128::from(g) * 1_000_000_000 - r * i128::from(t0_ns);
+    num as f64 / r as f64
+}
+
+/// The marker index (since midnight, wrapped at 24 h) of the first clearly lit value of a
+/// reading at `rate` Hz: the index with the reading's first cell whose run of values, with their
+/// weights, predicts the digits' reading (frame plus blend) best. At 240 Hz the eight cells are
+/// one timecode frame's eighths and the reader's own index is taken.
+pub fn marker_index(sf: &SubframeReading, decoded: &DecodedTimecode, rate: u32) -> i64 {
+    if rate == DEFAULT_MARKER_RATE_HZ {
+        return sf.first_subframe_index;
+    }
+    let cells = i64::from(MARKER_CELLS);
+    let digits = decoded.frame_index as f64 + decoded.blend;
+    let per_frame = f64::from(rate) / SCREEN_FPS as f64;
+    // Frame shown with value g: that of its middle.
+    let frame_of = |g: i64| ((g as f64 + 0.5) / per_frame).floor();
+    let centre = (digits * per_frame).round() as i64;
+    let base = centre - (centre - sf.first_cell as i64).rem_euclid(cells);
+    let mut best = (f64::MAX, base);
+    for j in -3..=3 {
+        let g = base + j * cells;
+        let f0 = frame_of(g);
+        let predicted = f0
+            + (0..sf.count)
+                .map(|i| sf.weights[i] * (frame_of(g + i as i64) - f0))
+                .sum::<f64>();
+        let err = (predicted - digits).abs();
+        if err < best.0 {
+            best = (err, g);
+        }
+    }
+    best.1.rem_euclid(markers_per_day(rate))
+}
+
 /// Frames whose marker reading spans two changes give the exposure: the value between them
-/// shows for one sub-frame. The median over at least 10 such frames, else `default_ns`.
-fn measured_exposure(obs: &[Observation], default_ns: f64) -> f64 {
+/// shows for one marker period. The median over at least 10 such frames, else `default_ns`.
+fn measured_exposure(obs: &[Observation], default_ns: f64, rate: u32) -> f64 {
     let e: Vec<f64> = obs
         .iter()
         .filter_map(|o| o.decoded.subframe)
         .filter(|sf| sf.count == 3 && (0.2..0.98).contains(&sf.weights[1]))
-        .map(|sf| SUBFRAME_NS / sf.weights[1])
+        .map(|sf| marker_ns(rate) / sf.weights[1])
         .collect();
     if e.len() >= 10 {
         median(&e)
@@ -227,26 +367,208 @@ fn measured_exposure(obs: &[Observation], default_ns: f64) -> f64 {
     }
 }
 
-/// The mid-exposure a marker reading implies, ns since `t0`: the exposure start fitted to the
-/// cells ([`SubframeReading::exposure_start_ns`]) after the first lit value appeared at
-/// `start(s0) + D`, plus half the exposure. `None` unless the exposure spans a change.
+/// The mid-exposure a marker reading implies, ns since `t0`, `None` unless the exposure spans a
+/// change. With a display timeline: the exposure start fitted to the cells
+/// ([`SubframeReading::exposure_start_ns`], one refresh period per value) before the change to
+/// the second lit value, which reached the glass at the timeline's refresh for it. Without: the
+/// first lit value appeared at its LTC start plus `D`.
 fn marker_mid_exposure(
+    o: &Observation,
     sf: &SubframeReading,
-    stamp_ns: i64,
     t0_ns: i64,
-    delay_ns: f64,
+    delay: &DisplayDelay,
     exposure_ns: f64,
+    rate: u32,
 ) -> Option<f64> {
     if sf.count < 2 {
         return None;
     }
-    let s0 = unwrap_subframe(sf.first_subframe_index, stamp_ns);
-    Some(
-        subframe_start_since(s0, t0_ns)
-            + delay_ns
-            + sf.exposure_start_ns(SUBFRAME_NS, exposure_ns)
-            + exposure_ns / 2.0,
-    )
+    let g0 = unwrap_marker(marker_index(sf, &o.decoded, rate), o.stamp_ns, rate);
+    match &delay.timeline {
+        Some(tl) => {
+            let period = tl.refresh_period_ns;
+            let change = tl.appears_ns(marker_start_since(g0 + 1, t0_ns, rate));
+            Some(change - period + sf.exposure_start_ns(period, exposure_ns) + exposure_ns / 2.0)
+        }
+        None => Some(
+            marker_start_since(g0, t0_ns, rate)
+                + delay.delay_ns
+                + sf.exposure_start_ns(marker_ns(rate), exposure_ns)
+                + exposure_ns / 2.0,
+        ),
+    }
+}
+
+/// LTC instant (ns since `t0`) at which marker value `g` reached the glass: by the display
+/// timeline, else at its LTC start plus the constant delay.
+fn marker_appears(g: i64, t0_ns: i64, delay: &DisplayDelay, rate: u32) -> f64 {
+    let start = marker_start_since(g, t0_ns, rate);
+    match &delay.timeline {
+        Some(tl) => tl.appears_ns(start),
+        None => start + delay.delay_ns,
+    }
+}
+
+/// For a frame whose marker shows one value through its exposure: the range of mid-exposure it
+/// allows, ns since `t0` (the exposure lies between that value's arrival on the glass and the
+/// next one's). `None` for other readings.
+fn marker_single_range(
+    o: &Observation,
+    sf: &SubframeReading,
+    t0_ns: i64,
+    delay: &DisplayDelay,
+    exposure_ns: f64,
+    rate: u32,
+) -> Option<(f64, f64)> {
+    if sf.count != 1 {
+        return None;
+    }
+    let g = unwrap_marker(marker_index(sf, &o.decoded, rate), o.stamp_ns, rate);
+    let (a, b) = (
+        marker_appears(g, t0_ns, delay, rate),
+        marker_appears(g + 1, t0_ns, delay, rate),
+    );
+    let (lo, hi) = (a + exposure_ns / 2.0, b - exposure_ns / 2.0);
+    Some(if lo <= hi {
+        (lo, hi)
+    } else {
+        (0.5 * (lo + hi), 0.5 * (lo + hi))
+    })
+}
+
+/// Fewest marker changes for a display timeline.
+const MIN_TIMELINE_CHANGES: usize = 20;
+
+/// Fits the refresh grid to the marker changes `(value, LTC instant since t0)` the
+/// capture-system frames saw: refresh numbers assigned over a window that doubles from 2 s
+/// (so a display clock off by hundreds of ppm is followed), least squares with MAD rejection,
+/// then the value delay every change allows. `None` when the changes do not lie on one grid.
+fn fit_timeline(changes: &[(i64, f64)], t0_ns: i64, rate: u32) -> Option<DisplayTimeline> {
+    if changes.len() < MIN_TIMELINE_CHANGES {
+        return None;
+    }
+    let mut c: Vec<(i64, f64)> = changes.to_vec();
+    c.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let nominal = marker_ns(rate);
+    let (first, last) = (c[0].1, c[c.len() - 1].1);
+    let (mut phase, mut period) = (first, nominal);
+    let mut window = 2e9;
+    let mut keep: Vec<bool>;
+    let mut ks: Vec<f64>;
+    loop {
+        let end = first + window;
+        let sel: Vec<usize> = (0..c.len()).filter(|&i| c[i].1 <= end).collect();
+        keep = vec![false; c.len()];
+        ks = c.iter().map(|x| ((x.1 - phase) / period).round()).collect();
+        for &i in &sel {
+            keep[i] = true;
+        }
+        for _ in 0..4 {
+            let x: Vec<f64> = (0..c.len()).filter(|&i| keep[i]).map(|i| ks[i]).collect();
+            let y: Vec<f64> = (0..c.len()).filter(|&i| keep[i]).map(|i| c[i].1).collect();
+            if x.len() < MIN_TIMELINE_CHANGES / 2 {
+                return None;
+            }
+            let (a, b) = line_fit(&x, &y)?;
+            (phase, period) = (a, b);
+            let res: Vec<f64> = sel
+                .iter()
+                .map(|&i| (c[i].1 - a - b * ks[i]).abs())
+                .collect();
+            let tol = (4.0 * 1.4826 * median(&res)).max(30_000.0);
+            for (&i, r) in sel.iter().zip(&res) {
+                keep[i] = *r <= tol;
+            }
+        }
+        if end >= last {
+            break;
+        }
+        window *= 2.0;
+    }
+    if !(period > 0.5 * nominal && period < 2.0 * nominal) {
+        return None;
+    }
+    // Re-express the grid on whole marker periods (a display faster than 240 Hz changes the
+    // marker every n refreshes: the grid is that of the changes).
+    let used: Vec<usize> = (0..c.len()).filter(|&i| keep[i]).collect();
+    let res: Vec<f64> = used
+        .iter()
+        .map(|&i| c[i].1 - phase - period * ks[i])
+        .collect();
+    let rms = (res.iter().map(|r| r * r).sum::<f64>() / res.len() as f64).sqrt();
+    if used.len() < MIN_TIMELINE_CHANGES || rms > period / 6.0 {
+        return None;
+    }
+    // Every change to value g at grid instant c says: c - period < start(g) + delay <= c.
+    let ranges: Vec<(f64, f64)> = used
+        .iter()
+        .map(|&i| {
+            let on_grid = phase + period * ks[i];
+            let start = marker_start_since(c[i].0, t0_ns, rate);
+            (on_grid - period - start, on_grid - start)
+        })
+        .collect();
+    let (lo, hi) = robust_intersection(&ranges)?;
+    // Least-squares standard errors of the grid's period and of its instant at t0 (k = -phase / T).
+    let n = used.len() as f64;
+    let k_mean = used.iter().map(|&i| ks[i]).sum::<f64>() / n;
+    let sxx: f64 = used.iter().map(|&i| (ks[i] - k_mean).powi(2)).sum();
+    let sigma = rms * (n / (n - 2.0).max(1.0)).sqrt();
+    let period_sigma = sigma / sxx.max(1.0).sqrt();
+    let k_t0 = -phase / period;
+    let phase_sigma = sigma * (1.0 / n + (k_t0 - k_mean).powi(2) / sxx.max(1.0)).sqrt();
+    Some(DisplayTimeline {
+        marker_rate_hz: rate,
+        refresh_phase_ns: phase,
+        refresh_period_ns: period,
+        refresh_ppm: (nominal / period - 1.0) * 1e6,
+        refresh_ppm_sigma: period_sigma / period * 1e6,
+        refresh_phase_sigma_ns: phase_sigma,
+        value_delay_ns: 0.5 * (lo + hi),
+        value_delay_range_ns: [lo, hi],
+        changes_used: used.len(),
+        residual_rms_ns: rms,
+    })
+}
+
+/// The range most `ranges` agree on: the point inside the most of them, then the intersection
+/// of those that contain it. `None` for no ranges.
+fn robust_intersection(ranges: &[(f64, f64)]) -> Option<(f64, f64)> {
+    if ranges.is_empty() {
+        return None;
+    }
+    let (l, h) = robust_intersection_raw(ranges);
+    Some((l, h.max(l)))
+}
+
+/// The point inside the most `ranges` and the (possibly crossed) bounds of the intersection of
+/// those containing it.
+fn robust_intersection_raw(ranges: &[(f64, f64)]) -> (f64, f64) {
+    let mut events: Vec<(f64, i32)> = ranges
+        .iter()
+        .flat_map(|&(a, b)| [(a.min(b), 1), (a.max(b), -1)])
+        .collect();
+    events.sort_by(|x, y| x.0.total_cmp(&y.0).then(y.1.cmp(&x.1)));
+    let (mut depth, mut best, mut at) = (0i32, 0i32, 0.0f64);
+    for (x, d) in &events {
+        depth += d;
+        if depth > best {
+            (best, at) = (depth, *x);
+        }
+    }
+    intersection_at(ranges, at)
+}
+
+/// Bounds of the intersection of the `ranges` containing `at`.
+fn intersection_at(ranges: &[(f64, f64)], at: f64) -> (f64, f64) {
+    let agreeing: Vec<(f64, f64)> = ranges
+        .iter()
+        .map(|&(a, b)| (a.min(b), a.max(b)))
+        .filter(|(a, b)| *a <= at && at <= *b)
+        .collect();
+    let l = agreeing.iter().map(|r| r.0).fold(f64::MIN, f64::max);
+    let h = agreeing.iter().map(|r| r.1).fold(f64::MAX, f64::min);
+    (l, h)
 }
 
 /// Calibrates `D` from capture-system frames (stamps are LTC).
@@ -258,30 +580,85 @@ pub fn display_delay(
     if obs.is_empty() {
         return Err(AlignError::NoCaptureSystemFrames);
     }
+    let rate = options.rate();
     let e = if options.use_blends {
-        measured_exposure(obs, options.capture_exposure_ns)
+        measured_exposure(obs, options.capture_exposure_ns, rate)
     } else {
         options.capture_exposure_ns
     };
     if options.use_blends {
-        // Sub-frame marker: each frame's mid-exposure (its LTC stamp) against the changes it saw.
-        let marked: Vec<f64> = obs
+        // Sub-frame marker: each frame's exposure (its LTC stamp is mid-exposure) places the
+        // change to its second lit value on the LTC timebase.
+        let period = marker_ns(rate);
+        let changes: Vec<(i64, f64)> = obs
             .iter()
             .filter_map(|o| {
                 let sf = o.decoded.subframe?;
-                let m = (o.stamp_ns - t0_ns) as f64;
-                Some(m - marker_mid_exposure(&sf, o.stamp_ns, t0_ns, 0.0, e)?)
+                if sf.count < 2 {
+                    return None;
+                }
+                let g0 = unwrap_marker(marker_index(&sf, &o.decoded, rate), o.stamp_ns, rate);
+                let start = (o.stamp_ns - t0_ns) as f64 - e / 2.0;
+                Some((g0 + 1, start + period - sf.exposure_start_ns(period, e)))
             })
             .collect();
-        if marked.len() >= 3 {
-            let (mean, sigma, n) = robust_mean(&marked);
+        if changes.len() >= 3 {
+            let delays: Vec<f64> = changes
+                .iter()
+                .map(|&(g, c)| c - marker_start_since(g, t0_ns, rate))
+                .collect();
+            let (mean, sigma, n) = robust_mean(&delays);
+            let timeline = fit_timeline(&changes, t0_ns, rate);
             return Ok(DisplayDelay {
                 delay_ns: mean,
-                sigma_ns: sigma,
+                // With a timeline, frames are placed on its grid: its uncertainty at t0 is what
+                // moves them all.
+                sigma_ns: timeline
+                    .as_ref()
+                    .map_or(sigma, |tl| tl.refresh_phase_sigma_ns),
                 frames_used: n,
-                method: "marker".into(),
+                method: if timeline.is_some() {
+                    "display-timeline"
+                } else {
+                    "marker"
+                }
+                .into(),
                 exposure_ns: e,
+                timeline,
             });
+        }
+        // No exposure saw a change (a display whose refresh keeps one phase against the
+        // capture cameras, with a period longer than their exposure): each frame that saw one
+        // value through its exposure bounds the delay, start(g) + D <= exposure start and
+        // exposure end <= start(g + 1) + D.
+        let ranges: Vec<(f64, f64)> = obs
+            .iter()
+            .filter_map(|o| {
+                let sf = o.decoded.subframe?;
+                if sf.count != 1 {
+                    return None;
+                }
+                let g = unwrap_marker(marker_index(&sf, &o.decoded, rate), o.stamp_ns, rate);
+                let m = (o.stamp_ns - t0_ns) as f64;
+                Some((
+                    m + e / 2.0 - marker_start_since(g + 1, t0_ns, rate),
+                    m - e / 2.0 - marker_start_since(g, t0_ns, rate),
+                ))
+            })
+            .collect();
+        if ranges.len() >= 3 {
+            let (l, h) = robust_intersection_raw(&ranges);
+            if l <= h + 1e6 {
+                let (l, h) = (l.min(h), l.max(h));
+                return Ok(DisplayDelay {
+                    delay_ns: 0.5 * (l + h),
+                    sigma_ns: (0.5 * (h - l)).max(0.5e6) / 3f64.sqrt(),
+                    frames_used: ranges.len(),
+                    method: "marker-interval".into(),
+                    exposure_ns: e,
+                    timeline: None,
+                });
+            }
         }
     }
     let mut blended = Vec::new();
@@ -314,6 +691,7 @@ pub fn display_delay(
             frames_used: n,
             method: "blended".into(),
             exposure_ns: e,
+            timeline: None,
         });
     }
     if lo.len() < 3 {
@@ -325,27 +703,8 @@ pub fn display_delay(
     }
     // Robust intersection: the delay most frames' ranges agree on (misread frames give ranges
     // far away), then the intersection of the ranges that contain it.
-    let mut events: Vec<(f64, i32)> = lo
-        .iter()
-        .zip(&hi)
-        .flat_map(|(&a, &b)| [(a.min(b), 1), (a.max(b), -1)])
-        .collect();
-    events.sort_by(|x, y| x.0.total_cmp(&y.0).then(y.1.cmp(&x.1)));
-    let (mut depth, mut best, mut at) = (0i32, 0i32, 0.0f64);
-    for (x, d) in &events {
-        depth += d;
-        if depth > best {
-            (best, at) = (depth, *x);
-        }
-    }
-    let agreeing: Vec<(f64, f64)> = lo
-        .iter()
-        .zip(&hi)
-        .map(|(&a, &b)| (a.min(b), a.max(b)))
-        .filter(|(a, b)| *a <= at && at <= *b)
-        .collect();
-    let l = agreeing.iter().map(|r| r.0).fold(f64::MIN, f64::max);
-    let h = agreeing.iter().map(|r| r.1).fold(f64::MAX, f64::min);
+    let ranges: Vec<(f64, f64)> = lo.iter().copied().zip(hi.iter().copied()).collect();
+    let (l, h) = robust_intersection_raw(&ranges);
     // A change at the very edge of an exposure may be read on either side of it: bounds may
     // cross by up to one exposure; beyond that the frames contradict each other.
     if l > h + e + 1e6 {
@@ -363,6 +722,7 @@ pub fn display_delay(
         frames_used: lo.len(),
         method: "interval".into(),
         exposure_ns: e,
+        timeline: None,
     })
 }
 
@@ -489,8 +849,9 @@ pub fn fit_clock(
             found: kinect.len(),
         });
     }
+    let rate = options.rate();
     let e = if options.use_blends {
-        measured_exposure(kinect, options.kinect_exposure_ns)
+        measured_exposure(kinect, options.kinect_exposure_ns, rate)
     } else {
         options.kinect_exposure_ns
     };
@@ -504,7 +865,7 @@ pub fn fit_clock(
                 && let Some(y) = o
                     .decoded
                     .subframe
-                    .and_then(|sf| marker_mid_exposure(&sf, o.stamp_ns, t0_ns, d, e))
+                    .and_then(|sf| marker_mid_exposure(o, &sf, t0_ns, &delay, e, rate))
             {
                 return Point {
                     camera: o.camera,
@@ -514,6 +875,24 @@ pub fn fit_clock(
                     marker: true,
                     y_lo: y,
                     y_hi: y,
+                    tau,
+                };
+            }
+            if options.use_blends
+                && let Some((y_lo, y_hi)) = o
+                    .decoded
+                    .subframe
+                    .and_then(|sf| marker_single_range(o, &sf, t0_ns, &delay, e, rate))
+            {
+                let y = 0.5 * (y_lo + y_hi);
+                return Point {
+                    camera: o.camera,
+                    x: y,
+                    r: tau - y,
+                    blended: false,
+                    marker: true,
+                    y_lo,
+                    y_hi,
                     tau,
                 };
             }
@@ -664,36 +1043,112 @@ pub fn fit_clock(
         let sys_slope_ns = (0.0005 * marker_share + 0.015 * (1.0 - marker_share)) * e;
         let blended_span =
             x.iter().copied().fold(f64::MIN, f64::max) - x.iter().copied().fold(f64::MAX, f64::min);
-        off_sigma = (sd(&offs).powi(2) + delay.sigma_ns.powi(2) + sys_ns.powi(2)).sqrt();
-        drift_sigma =
-            (sd(&drs).powi(2) + (2.0 * sys_slope_ns / blended_span.max(0.2e9)).powi(2)).sqrt();
+        // With a display timeline, every frame is placed against the fitted refresh grid: its
+        // period's error tilts them all (its phase's is the delay's uncertainty).
+        // Without one, a free-running display's unmeasured clock error moves the marker's
+        // changes against LTC at up to its tolerance.
+        let unmeasured = if delay.timeline.is_none() && marker_share > 0.5 {
+            options.display_clock_tolerance_ppm.unwrap_or(0.0) * 1e-6 / 3f64.sqrt()
+        } else {
+            0.0
+        };
+        let grid_slope = delay
+            .timeline
+            .as_ref()
+            .map_or(unmeasured, |tl| tl.refresh_ppm_sigma * 1e-6);
+        off_sigma = (sd(&offs).powi(2)
+            + delay.sigma_ns.powi(2)
+            + sys_ns.powi(2)
+            + (unmeasured * 0.5 * blended_span).powi(2))
+        .sqrt();
+        drift_sigma = (sd(&drs).powi(2)
+            + (2.0 * sys_slope_ns / blended_span.max(0.2e9)).powi(2)
+            + grid_slope.powi(2))
+        .sqrt();
         method = "sub-frame";
         used = keep.len();
         curv = curvature_t(&x, &r);
     } else {
-        // Single-value frames only: the clock is known to within the part of the frame the
-        // exposure leaves free. Offset from the intersection of the allowed ranges.
-        let b = b0.clamp(-2e-3, 2e-3);
-        let mut lo = Vec::new();
-        let mut hi = Vec::new();
-        for (i, p) in pts.iter().enumerate() {
-            if inlier[i] {
-                // tau = y + off + b y  =>  off in [tau - (1+b) y_hi, tau - (1+b) y_lo].
-                lo.push(p.tau - (1.0 + b) * p.y_hi);
-                hi.push(p.tau - (1.0 + b) * p.y_lo);
+        // Single-value frames only: the clock is known to within the part of the value the
+        // exposure leaves free. Each frame bounds the offset for a given drift; the drift whose
+        // bounds leave the widest common range (the centre of the lines every frame allows, as
+        // the frames' phase against the display sweeps), and the offset in the middle of it.
+        let idx: Vec<usize> = (0..pts.len()).filter(|&i| inlier[i]).collect();
+        let k = idx.len() / 50;
+        let bounds = |b: f64| -> (f64, f64) {
+            // tau = y + off + b y  =>  off in [tau - (1+b) y_hi, tau - (1+b) y_lo].
+            let mut lo: Vec<f64> = idx
+                .iter()
+                .map(|&i| pts[i].tau - (1.0 + b) * pts[i].y_hi)
+                .collect();
+            let mut hi: Vec<f64> = idx
+                .iter()
+                .map(|&i| pts[i].tau - (1.0 + b) * pts[i].y_lo)
+                .collect();
+            lo.sort_by(f64::total_cmp);
+            hi.sort_by(f64::total_cmp);
+            (lo[lo.len() - 1 - k], hi[k])
+        };
+        let b_centre = b0.clamp(-2e-3, 2e-3);
+        let (b_min, b_max) = (b_centre - 1.5e-3, b_centre + 1.5e-3);
+        let steps = 600;
+        let scan: Vec<(f64, f64)> = (0..=steps)
+            .map(|j| {
+                let b = b_min + (b_max - b_min) * j as f64 / steps as f64;
+                let (l, h) = bounds(b);
+                (b, h - l)
+            })
+            .collect();
+        let best = scan
+            .iter()
+            .copied()
+            .max_by(|x, y| x.1.total_cmp(&y.1))
+            .unwrap_or((b_centre, 0.0));
+        let step = (b_max - b_min) / steps as f64;
+        let (mut ba, mut bb) = (best.0 - step, best.0 + step);
+        for _ in 0..40 {
+            let (m1, m2) = (ba + (bb - ba) / 3.0, bb - (bb - ba) / 3.0);
+            let (s1, s2) = (bounds(m1), bounds(m2));
+            if s1.1 - s1.0 >= s2.1 - s2.0 {
+                bb = m2;
+            } else {
+                ba = m1;
             }
         }
-        lo.sort_by(f64::total_cmp);
-        hi.sort_by(f64::total_cmp);
-        let k = lo.len() / 50;
-        let (l, h) = (lo[lo.len() - 1 - k], hi[k]);
+        let b = 0.5 * (ba + bb);
+        let (l, h) = bounds(b);
         let (l, h) = if l <= h { (l, h) } else { (h, l) };
         offset = 0.5 * (l + h);
         drift = b;
         off_sigma = ((0.5 * (h - l)).powi(2) / 3.0 + delay.sigma_ns.powi(2)).sqrt();
-        drift_sigma = (FRAME_NS - e).max(1e6) / span_ns / 3f64.sqrt();
-        method = "frame-interval";
-        used = lo.len();
+        // The drifts every frame allows (a common range left), else the spread the frames'
+        // width allows over the span.
+        let feasible: Vec<f64> = scan.iter().filter(|x| x.1 >= 0.0).map(|x| x.0).collect();
+        let widths: Vec<f64> = (0..pts.len())
+            .filter(|&i| inlier[i])
+            .map(|i| pts[i].y_hi - pts[i].y_lo)
+            .collect();
+        let mut interval_drift_sigma = if feasible.len() >= 2 {
+            let range = feasible[feasible.len() - 1] - feasible[0] + step;
+            0.5 * range / 3f64.sqrt()
+        } else {
+            median(&widths).max(1e6) / span_ns / 3f64.sqrt()
+        };
+        let marker_share = (0..pts.len())
+            .filter(|&i| inlier[i] && pts[i].marker)
+            .count() as f64
+            / widths.len().max(1) as f64;
+        if delay.timeline.is_none() && marker_share > 0.5 {
+            let tol = options.display_clock_tolerance_ppm.unwrap_or(0.0) * 1e-6 / 3f64.sqrt();
+            interval_drift_sigma = interval_drift_sigma.hypot(tol);
+        }
+        drift_sigma = interval_drift_sigma;
+        method = if marker_share > 0.5 {
+            "marker-interval"
+        } else {
+            "frame-interval"
+        };
+        used = widths.len();
         curv = 0.0;
     }
     let residuals: Vec<FitResidual> = pts
@@ -934,8 +1389,18 @@ mod tests {
         }
         let opts = FitOptions::default().kinect_exposure_ns(6e6);
         let d = display_delay(&mvs, t0, &opts).unwrap();
-        assert_eq!(d.method, "marker");
+        assert_eq!(d.method, "display-timeline");
         assert!((d.delay_ns - delay).abs() < 10_000.0, "{d:?}");
+        // A display locked to LTC: the grid has the marker's period, and every value shows at
+        // its start plus the delay (anywhere in the one-period range the changes allow).
+        let tl = d.timeline.clone().unwrap();
+        assert!(tl.refresh_ppm.abs() < 5.0, "{tl:?}");
+        let g = 1_750_000_000i64 * 240 + 600;
+        let shown = tl.appears_ns(marker_start_since(g, t0, 240));
+        assert!(
+            (shown - marker_start_since(g, t0, 240) - delay).abs() < 10_000.0,
+            "{tl:?}"
+        );
         let fit = fit_clock(&kin, d.clone(), t0, &opts).unwrap();
         assert!(
             (fit.exposure_ns - 8e6).abs() < 0.01 * 8e6,
@@ -955,6 +1420,204 @@ mod tests {
             (frame_level.offset_ns - offset).abs() > (fit.offset_ns - offset).abs(),
             "the marker beats the digits alone"
         );
+    }
+
+    /// A marker reading of a free-running display: refresh `k` reaches the glass at
+    /// `phase + k T` (ns since `t0`) and shows the value of that instant minus `lag` at `rate`.
+    fn free_running_reading(
+        m_ns: f64,
+        exposure: f64,
+        display: (f64, f64, f64, u32),
+        t0: i64,
+        noise: &mut dyn FnMut() -> f64,
+    ) -> (SubframeReading, DecodedTimecode) {
+        let (phase, period, lag, rate) = display;
+        let start = m_ns - exposure / 2.0;
+        let value_of = |k: i64| {
+            let t = t0 as f64 * 1e-9 + (phase + k as f64 * period - lag) * 1e-9;
+            (
+                (t * f64::from(rate)).floor() as i64,
+                (t * 30.0).floor() as i64,
+            )
+        };
+        let k0 = ((start - phase) / period).floor() as i64;
+        let mut cells = [0.0f64; 8];
+        let mut lit: Vec<(i64, i64, f64)> = Vec::new();
+        for k in k0..k0 + 6 {
+            let (a, b) = (phase + k as f64 * period, phase + (k + 1) as f64 * period);
+            let w = ((b.min(start + exposure) - a.max(start)).max(0.0)) / exposure;
+            if w > 0.0 {
+                let (g, f) = value_of(k);
+                cells[g.rem_euclid(8) as usize] += w;
+                match lit.last_mut() {
+                    Some(l) if l.0 == g => l.2 += w,
+                    _ => lit.push((g, f, w)),
+                }
+            }
+        }
+        for c in &mut cells {
+            *c += noise();
+        }
+        let mut weights = [0.0; 8];
+        for (i, l) in lit.iter().enumerate().take(8) {
+            weights[i] = l.2;
+        }
+        let f0 = lit[0].1;
+        let blend: f64 = lit.iter().filter(|l| l.1 > f0).map(|l| l.2).sum();
+        let sf = SubframeReading {
+            first_subframe_index: -1, // only the 240 Hz reader fills this in
+            first_cell: lit[0].0.rem_euclid(8) as usize,
+            weights,
+            count: lit.len(),
+            cells,
+        };
+        let d = DecodedTimecode {
+            frame_index: f0.rem_euclid(FRAMES_PER_DAY),
+            blend,
+            residual_rms: 0.01,
+            confidence: 1.0,
+            subframe: Some(sf),
+        };
+        (sf, d)
+    }
+
+    #[test]
+    fn a_free_running_display_is_fitted_and_places_the_kinect_frames_at_every_refresh_rate() {
+        let t0: i64 = 1_750_000_000_000_000_000;
+        let (offset, drift) = (1.9e9, 260e-6);
+        for (rate, ppm, lag) in [
+            (144u32, 85.0, 14.2e6),
+            (120, -60.0, 31.0e6),
+            (60, 40.0, 9.0e6),
+        ] {
+            let period = 1e9 / (f64::from(rate) * (1.0 + ppm * 1e-6));
+            let display = (1_111_111.0, period, lag, rate);
+            let mut rng = ChaCha8Rng::seed_from_u64(u64::from(rate));
+            let mut noise = || rng.random_range(-0.004..0.004);
+            // Two LTC-locked capture cameras at 30 Hz, 5 ms exposures, over 20 s.
+            let mvs: Vec<Observation> = (0..1200)
+                .map(|k| {
+                    let m = (k / 2) as f64 * FRAME_NS + 2_500_000.0;
+                    let (_, d) = free_running_reading(m, 5e6, display, t0, &mut noise);
+                    Observation {
+                        camera: 2 + k % 2,
+                        stamp_ns: t0 + m as i64,
+                        decoded: d,
+                    }
+                })
+                .collect();
+            let mut truth = Vec::new();
+            let kin: Vec<Observation> = (0..1200)
+                .map(|k| {
+                    let tau = offset
+                        + 7_300_000.0
+                        + (k / 2) as f64 * FRAME_NS
+                        + (k % 2) as f64 * 160_000.0;
+                    let m = (tau - offset) / (1.0 + drift);
+                    truth.push((t0 + tau as i64, m));
+                    let (_, d) = free_running_reading(m, 8e6, display, t0, &mut noise);
+                    Observation {
+                        camera: k % 2,
+                        stamp_ns: t0 + tau as i64,
+                        decoded: d,
+                    }
+                })
+                .collect();
+            let opts = FitOptions::default().marker_rate_hz(rate);
+            let d = display_delay(&mvs, t0, &opts).unwrap();
+            assert_eq!(d.method, "display-timeline", "{rate} Hz: {d:?}");
+            let tl = d.timeline.clone().unwrap();
+            assert!((tl.refresh_ppm - ppm).abs() < 2.0, "{rate} Hz: {tl:?}");
+            let fit = fit_clock(&kin, d, t0, &opts).unwrap();
+            assert_eq!(fit.method, "sub-frame", "{rate} Hz");
+            let mut err: Vec<f64> = truth
+                .iter()
+                .map(|&(stamp, m)| ((fit.ltc_time_ns(stamp) - t0) as f64 - m).abs())
+                .collect();
+            err.sort_by(f64::total_cmp);
+            let (med, p99) = (err[err.len() / 2], err[err.len() * 99 / 100]);
+            eprintln!(
+                "{rate} Hz: median {med:.0} ns, p99 {p99:.0} ns, {} sub-frame of {}",
+                fit.frames_used,
+                kin.len()
+            );
+            assert!(
+                med < 50_000.0 && p99 < 200_000.0,
+                "{rate} Hz: median {med} ns, p99 {p99} ns"
+            );
+        }
+    }
+
+    #[test]
+    fn capture_frames_that_never_see_a_change_bound_the_delay_honestly() {
+        // A 60 Hz display keeping one phase against the 30 Hz capture cameras, its changes
+        // falling between their 5 ms exposures: the delay is known to within the 11.7 ms the
+        // exposures leave free, and the Kinect fit says so.
+        let t0: i64 = 1_750_000_000_000_000_000;
+        let (offset, drift) = (-0.7e9, 90e-6);
+        let period = 1e9 / (60.0 * (1.0 + 2e-6));
+        let display = (9_000_000.0, period, 17.0e6, 60);
+        let mut rng = ChaCha8Rng::seed_from_u64(60);
+        let mut noise = || rng.random_range(-0.004..0.004);
+        let mvs: Vec<Observation> = (0..600)
+            .map(|k| {
+                let m = k as f64 * FRAME_NS + 2_500_000.0;
+                let (_, d) = free_running_reading(m, 5e6, display, t0, &mut noise);
+                Observation {
+                    camera: 2,
+                    stamp_ns: t0 + m as i64,
+                    decoded: d,
+                }
+            })
+            .collect();
+        assert!(mvs.iter().all(|o| o.decoded.subframe.unwrap().count == 1));
+        let mut truth = Vec::new();
+        let kin: Vec<Observation> = (0..600)
+            .map(|k| {
+                let tau = offset + 3_000_000.0 + k as f64 * FRAME_NS;
+                let m = (tau - offset) / (1.0 + drift);
+                truth.push((t0 + tau as i64, m));
+                let (_, d) = free_running_reading(m, 8e6, display, t0, &mut noise);
+                Observation {
+                    camera: 0,
+                    stamp_ns: t0 + tau as i64,
+                    decoded: d,
+                }
+            })
+            .collect();
+        let opts = FitOptions::default().marker_rate_hz(60);
+        let d = display_delay(&mvs, t0, &opts).unwrap();
+        assert_eq!(d.method, "marker-interval", "{d:?}");
+        assert!(d.sigma_ns > 2e6 && d.sigma_ns < 4e6, "{d:?}");
+        let fit = fit_clock(&kin, d, t0, &opts).unwrap();
+        let worst = truth
+            .iter()
+            .map(|&(stamp, m)| ((fit.ltc_time_ns(stamp) - t0) as f64 - m).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 6.5e6, "worst {worst} ns");
+        let true_offset = offset;
+        assert!(
+            (fit.offset_ns - true_offset).abs() < 1.96 * fit.offset_sigma_ns,
+            "offset {} vs {true_offset} +- {}",
+            fit.offset_ns,
+            1.96 * fit.offset_sigma_ns
+        );
+    }
+
+    #[test]
+    fn old_calibrations_without_screen_parameters_read_as_the_240_hz_screen() {
+        let old = br#"{"cameras": {}, "sync_screen": {"corners_world": [[0,0,0],[1,0,0],[1,1,0],[0,1,0]]}}"#;
+        let p = super::super::parse_screen_params(old).unwrap();
+        assert_eq!(p, flexrec_schemas::sync_screen::ScreenParams::default());
+        let new = br#"{"sync_screen": {"marker_rate_hz": 144, "marker_cells": 8, "refresh_hz": 143.9, "predicted_latency_ms": 12.0}}"#;
+        let p = super::super::parse_screen_params(new).unwrap();
+        assert_eq!((p.marker_rate_hz, p.refresh_hz), (144, 143.9));
+        let bad = br#"{"sync_screen": {"marker_rate_hz": 500}}"#;
+        let e = super::super::parse_screen_params(bad).unwrap_err();
+        assert!(e.to_string().contains("sync_screen.marker_rate_hz"), "{e}");
+        let bad = br#"{"sync_screen": {"marker_rate_hz": "fast"}}"#;
+        let e = super::super::parse_screen_params(bad).unwrap_err();
+        assert!(e.to_string().contains("not a whole number"), "{e}");
     }
 
     #[test]

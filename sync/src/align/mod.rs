@@ -22,8 +22,7 @@ pub use rewrite::rewrite;
 pub use screen::{CameraModel, ScreenCorners, ScreenProbe, ScreenReading};
 
 /// Version of the alignment method, recorded in the output.
-pub const METHOD_VERSION: &str =
-    "flexrec-align 2 (seven-segment + 240 Hz sub-frame marker reader, consensus + LS fit)";
+pub const METHOD_VERSION: &str = "flexrec-align 3 (seven-segment + per-refresh marker reader, display refresh timeline, consensus + LS fit)";
 
 /// Errors of the offline alignment.
 #[derive(Debug, thiserror::Error)]
@@ -201,6 +200,67 @@ pub fn parse_calibration(
     ))
 }
 
+/// The screen's parameters from the `calibration.json` attachment (`sync_screen`): the ones a
+/// recording made before they were recorded leaves out are those of the 240 Hz screen.
+pub fn parse_screen_params(
+    json: &[u8],
+) -> Result<flexrec_schemas::sync_screen::ScreenParams, AlignError> {
+    let bad = |field: &str, reason: String| AlignError::Calibration {
+        field: field.to_string(),
+        reason,
+    };
+    let v: serde_json::Value =
+        serde_json::from_slice(json).map_err(|e| bad("(file)", e.to_string()))?;
+    let mut p = flexrec_schemas::sync_screen::ScreenParams::default();
+    let Some(screen) = v.get("sync_screen") else {
+        return Ok(p);
+    };
+    let int = |key: &str| -> Result<Option<u32>, AlignError> {
+        match screen.get(key) {
+            None => Ok(None),
+            Some(x) => x
+                .as_u64()
+                .and_then(|n| u32::try_from(n).ok())
+                .map(Some)
+                .ok_or_else(|| {
+                    bad(
+                        &format!("sync_screen.{key}"),
+                        format!("{x} is not a whole number"),
+                    )
+                }),
+        }
+    };
+    let num = |key: &str| -> Result<Option<f64>, AlignError> {
+        match screen.get(key) {
+            None => Ok(None),
+            Some(x) => x.as_f64().map(Some).ok_or_else(|| {
+                bad(
+                    &format!("sync_screen.{key}"),
+                    format!("{x} is not a number"),
+                )
+            }),
+        }
+    };
+    if let Some(r) = int("marker_rate_hz")? {
+        p.marker_rate_hz = r;
+        p.refresh_hz = f64::from(r);
+    }
+    if let Some(n) = int("marker_cells")? {
+        p.marker_cells = n;
+    }
+    if let Some(hz) = num("refresh_hz")? {
+        p.refresh_hz = hz;
+    }
+    if let Some(ms) = num("predicted_latency_ms")? {
+        p.predicted_latency_ms = ms;
+    }
+    if let Some(ppm) = num("display_clock_tolerance_ppm")? {
+        p.display_clock_tolerance_ppm = ppm;
+    }
+    p.validate().map_err(|(field, reason)| bad(field, reason))?;
+    Ok(p)
+}
+
 fn floats(v: &serde_json::Value, n: usize) -> Option<Vec<f64>> {
     let a = v.as_array()?;
     let out: Vec<f64> = a.iter().filter_map(|x| x.as_f64()).collect();
@@ -347,6 +407,8 @@ pub struct Analysis {
     pub kinect_frames_read: usize,
     /// Wall time spent reading the screen, s.
     pub read_seconds: f64,
+    /// The screen's marker rate the reading assumed, Hz.
+    pub marker_rate_hz: u32,
 }
 
 /// Reads the screen in all Kinect colour and capture-system frames of `path` and fits the clock.
@@ -369,6 +431,15 @@ pub fn analyze(path: &Path, options: &FitOptions) -> Result<Analysis, AlignError
         reason: format!("{} has no calibration.json attachment", path.display()),
     })?;
     let (models, screen) = parse_calibration(&calibration)?;
+    let params = parse_screen_params(&calibration)?;
+    let rate = options
+        .marker_rate_override()
+        .unwrap_or(params.marker_rate_hz);
+    let mut options = options.marker_rate_hz(rate);
+    if options.display_clock_tolerance_override().is_none() {
+        options = options.display_clock_tolerance_ppm(params.display_clock_tolerance_ppm);
+    }
+    let options = &options;
     let mut cameras: Vec<String> = Vec::new();
     let mut readers: Vec<Option<CameraReader>> = Vec::new();
     let mut counts: BTreeMap<String, CameraCounts> = BTreeMap::new();
@@ -480,5 +551,6 @@ pub fn analyze(path: &Path, options: &FitOptions) -> Result<Analysis, AlignError
         counts,
         kinect_frames_read: kinect_frames,
         read_seconds,
+        marker_rate_hz: rate,
     })
 }

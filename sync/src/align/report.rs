@@ -43,8 +43,15 @@ pub struct AlignmentReport {
     pub display_delay_ms: f64,
     /// Its standard uncertainty, ms.
     pub display_delay_sigma_ms: f64,
-    /// How the delay was calibrated: `marker`, `blended` or `interval`.
+    /// How the delay was calibrated: `display-timeline` (the display's refresh grid fitted),
+    /// `marker` (one constant delay), `blended` or `interval`.
     pub display_delay_method: String,
+    /// The screen's marker rate the reading assumed, Hz.
+    #[serde(default = "default_marker_rate")]
+    pub marker_rate_hz: u32,
+    /// The display's fitted refresh timeline, when the method is `display-timeline`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub display_timeline: Option<super::fit::DisplayTimeline>,
     /// Kinect colour exposure used (measured from the marker when possible), ms.
     pub kinect_exposure_ms: f64,
     /// t statistic of a quadratic term in the clock (|t| > 5: curvature).
@@ -53,6 +60,10 @@ pub struct AlignmentReport {
     pub cameras: BTreeMap<String, CameraCounts>,
     /// Screen reading speed, frames per second of wall time (decode + read).
     pub read_frames_per_s: f64,
+}
+
+fn default_marker_rate() -> u32 {
+    flexrec_schemas::sync_screen::DEFAULT_MARKER_RATE_HZ
 }
 
 impl AlignmentReport {
@@ -84,6 +95,8 @@ impl AlignmentReport {
             display_delay_ms: f.display_delay.delay_ns * 1e-6,
             display_delay_sigma_ms: f.display_delay.sigma_ns * 1e-6,
             display_delay_method: f.display_delay.method.clone(),
+            marker_rate_hz: a.marker_rate_hz,
+            display_timeline: f.display_delay.timeline.clone(),
             kinect_exposure_ms: f.exposure_ns * 1e-6,
             curvature_t: f.curvature_t,
             cameras: a.counts.clone(),
@@ -113,6 +126,14 @@ impl AlignmentReport {
         put("method", self.method.clone());
         put("method_version", self.method_version.clone());
         put("display_delay_ms", format!("{:.4}", self.display_delay_ms));
+        put("marker_rate_hz", self.marker_rate_hz.to_string());
+        if let Some(tl) = &self.display_timeline {
+            put(
+                "display_refresh_period_ms",
+                format!("{:.6}", tl.refresh_period_ns * 1e-6),
+            );
+            put("display_refresh_ppm", format!("{:.2}", tl.refresh_ppm));
+        }
         put(
             "kinect_exposure_ms",
             format!("{:.4}", self.kinect_exposure_ms),
@@ -162,6 +183,20 @@ impl AlignmentReport {
                 ""
             }
         );
+        if let Some(tl) = &self.display_timeline {
+            let _ = writeln!(
+                s,
+                "  display: {} Hz marker, refresh every {:.4} ms ({:+.1} ppm, {} changes, RMS {:.3} ms about the grid), a value shows {:.3} ms (range {:.3} .. {:.3}) after its LTC start at the earliest",
+                self.marker_rate_hz,
+                tl.refresh_period_ns * 1e-6,
+                tl.refresh_ppm,
+                tl.changes_used,
+                tl.residual_rms_ns * 1e-6,
+                tl.value_delay_ns * 1e-6,
+                tl.value_delay_range_ns[0] * 1e-6,
+                tl.value_delay_range_ns[1] * 1e-6
+            );
+        }
         for (cam, c) in &self.cameras {
             let _ = writeln!(
                 s,
