@@ -6,6 +6,7 @@
 //! copy of the file with the Kinect messages on the LTC timebase.
 
 pub mod fit;
+pub mod image;
 pub mod jpeg_rows;
 pub mod report;
 pub mod rewrite;
@@ -85,6 +86,14 @@ pub enum AlignError {
     AlreadyAligned {
         /// File.
         path: PathBuf,
+    },
+    /// A picture given to read the screen off could not be read, or shows no screen.
+    #[error("{}: {reason}", path.display())]
+    Image {
+        /// The picture.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
     },
     /// A JPEG could not be decoded.
     #[error("{topic} at log time {log_time_ns} ns: JPEG: {reason}")]

@@ -168,17 +168,92 @@ impl ScreenProbe {
         }
         let tex_w = SCREEN_TEXTURE_WIDTH;
         let tex_h = ((tex_w as f64 * h_m / w_m).round() as usize).clamp(16, 2048);
-        let layout = DigitLayout::for_texture(tex_w, tex_h);
         let s = f64::from(scale_denom.max(1));
         let (width, height) = (
             (camera.width as usize).div_ceil(scale_denom.max(1) as usize),
             (camera.height as usize).div_ceil(scale_denom.max(1) as usize),
         );
-        let to_px = |u: f64, v: f64| -> Option<[f32; 2]> {
+        let to_px = |u: f64, v: f64| -> Option<[f64; 2]> {
             let (a, b) = (u / tex_w as f64, v / tex_h as f64);
             let p = [0, 1, 2].map(|i| tl[i] + a * (tr[i] - tl[i]) + b * (bl[i] - tl[i]));
             let px = camera.project_world(p)?;
-            let (x, y) = ((px[0] + 0.5) / s - 0.5, (px[1] + 0.5) / s - 0.5);
+            Some([(px[0] + 0.5) / s - 0.5, (px[1] + 0.5) / s - 0.5])
+        };
+        let outside = || AlignError::ScreenNotVisible {
+            camera: camera_name.to_string(),
+            reason: "the screen's display area projects outside the image".into(),
+        };
+        let a = camera.project_world(tl).ok_or_else(outside)?;
+        let b = camera.project_world(tr).ok_or_else(outside)?;
+        let screen_width_px = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+        Self::build(
+            (width, height),
+            tex_h,
+            to_px,
+            screen_width_px,
+            screen_width_px,
+            outside,
+        )
+    }
+
+    /// The probe for a picture of the screen whose texture corners are at `corners_px`
+    /// (top-left, top-right, bottom-right, bottom-left as a viewer sees the screen) in an image
+    /// of `width x height` pixels. Coordinates are pixel edges: `(0, 0)` is the top-left corner
+    /// of the top-left pixel, so a screen filling the image has corners `(0, 0)`, `(width, 0)`,
+    /// `(width, height)`, `(0, height)`. The texture maps onto the quadrilateral by the
+    /// homography of a camera looking at a flat screen. `image_name` names the picture in
+    /// errors.
+    pub fn from_image_corners(
+        image_name: &str,
+        (width, height): (usize, usize),
+        corners_px: [[f64; 2]; 4],
+    ) -> Result<Self, AlignError> {
+        let not_visible = |reason: String| AlignError::ScreenNotVisible {
+            camera: image_name.to_string(),
+            reason,
+        };
+        let [tl, tr, br, bl] = corners_px;
+        let len = |a: [f64; 2], b: [f64; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+        let (w_px, h_px) = (
+            0.5 * (len(tl, tr) + len(bl, br)),
+            0.5 * (len(tl, bl) + len(tr, br)),
+        );
+        if !(w_px >= 32.0 && h_px >= 8.0) {
+            return Err(not_visible(format!(
+                "the screen's corners span {w_px:.1} x {h_px:.1} pixels; the reader needs at                  least 32 x 8"
+            )));
+        }
+        let homography = square_to_quad(corners_px).ok_or_else(|| {
+            not_visible(format!(
+                "the corners {corners_px:?} do not form a convex quadrilateral"
+            ))
+        })?;
+        let tex_w = SCREEN_TEXTURE_WIDTH;
+        let tex_h = ((tex_w as f64 * h_px / w_px).round() as usize).clamp(16, 2048);
+        let to_px = |u: f64, v: f64| -> Option<[f64; 2]> {
+            let [x, y] = apply_homography(&homography, u / tex_w as f64, v / tex_h as f64)?;
+            // Pixel edges to pixel-centre indices.
+            Some([x - 0.5, y - 0.5])
+        };
+        Self::build((width, height), tex_h, to_px, len(tl, tr), w_px, || {
+            not_visible("the screen's corners fall outside the image".into())
+        })
+    }
+
+    /// The probe for a texture of `SCREEN_TEXTURE_WIDTH x tex_h` texels that `to_px` maps to
+    /// decoded-image pixel positions (pixel centres at integers), in an image of `size`.
+    fn build(
+        (width, height): (usize, usize),
+        tex_h: usize,
+        to_px: impl Fn(f64, f64) -> Option<[f64; 2]>,
+        screen_width_px: f64,
+        stroke_scale_px: f64,
+        outside: impl Fn() -> AlignError,
+    ) -> Result<Self, AlignError> {
+        let tex_w = SCREEN_TEXTURE_WIDTH;
+        let layout = DigitLayout::for_texture(tex_w, tex_h);
+        let to_px = |u: f64, v: f64| -> Option<[f32; 2]> {
+            let [x, y] = to_px(u, v)?;
             (x >= 0.0
                 && y >= 0.0
                 && x < width.saturating_sub(1) as f64
@@ -204,36 +279,29 @@ impl ScreenProbe {
             }
             Some(out)
         };
-        let outside = || AlignError::ScreenNotVisible {
-            camera: camera_name.to_string(),
-            reason: "the screen's display area projects outside the image".into(),
-        };
         let mut segments = Vec::with_capacity(SEGMENT_COUNT);
         let mut dark = Vec::new();
         let mut bright = Vec::new();
         for i in 0..8 {
             for seg in 0..7 {
                 segments.push(
-                    samples(rect_f64(layout.segment_rect(i, seg)), 0.3, 4).ok_or_else(outside)?,
+                    samples(rect_f64(layout.segment_rect(i, seg)), 0.3, 4).ok_or_else(&outside)?,
                 );
             }
             for r in layout.counter_rects(i) {
-                dark.push(samples(rect_f64(r), 0.3, 2).ok_or_else(outside)?);
+                dark.push(samples(rect_f64(r), 0.3, 2).ok_or_else(&outside)?);
             }
         }
         for k in 0..3 {
             for lower in [false, true] {
                 bright.push(
-                    samples(rect_f64(layout.colon_rect(k, lower)), 0.35, 2).ok_or_else(outside)?,
+                    samples(rect_f64(layout.colon_rect(k, lower)), 0.35, 2).ok_or_else(&outside)?,
                 );
             }
         }
         let marker = (0..SUBFRAMES_PER_FRAME as usize)
-            .map(|j| samples(rect_f64(layout.marker_rect(j)), 0.25, 4).ok_or_else(outside))
+            .map(|j| samples(rect_f64(layout.marker_rect(j)), 0.25, 4).ok_or_else(&outside))
             .collect::<Result<Vec<_>, _>>()?;
-        let a = camera.project_world(tl).ok_or_else(outside)?;
-        let b = camera.project_world(tr).ok_or_else(outside)?;
-        let screen_width_px = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
         Ok(ScreenProbe {
             segments,
             dark,
@@ -242,7 +310,7 @@ impl ScreenProbe {
             width,
             height,
             screen_width_px,
-            stroke_px: screen_width_px * layout.stroke as f64 / tex_w as f64,
+            stroke_px: stroke_scale_px * layout.stroke as f64 / tex_w as f64,
         })
     }
 
@@ -397,6 +465,66 @@ impl SubframeReading {
         }
         0.5 * (a + b)
     }
+}
+
+/// The homography taking the unit square's corners `(0,0), (1,0), (1,1), (0,1)` to `q`
+/// (Heckbert's square-to-quadrilateral mapping), or `None` when `q` is degenerate or not convex.
+fn square_to_quad(q: [[f64; 2]; 4]) -> Option<[f64; 9]> {
+    // Convex, consistently oriented: the cross products at the four corners share a sign.
+    let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| {
+        (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+    };
+    let c: Vec<f64> = (0..4)
+        .map(|i| cross(q[i], q[(i + 1) % 4], q[(i + 3) % 4]))
+        .collect();
+    if !(c.iter().all(|&v| v > 1e-9) || c.iter().all(|&v| v < -1e-9)) {
+        return None;
+    }
+    let [[x0, y0], [x1, y1], [x2, y2], [x3, y3]] = q;
+    let (sx, sy) = (x0 - x1 + x2 - x3, y0 - y1 + y2 - y3);
+    let (dx1, dx2, dy1, dy2) = (x1 - x2, x3 - x2, y1 - y2, y3 - y2);
+    let den = dx1 * dy2 - dx2 * dy1;
+    if den.abs() < 1e-12 {
+        return None;
+    }
+    let g = (sx * dy2 - dx2 * sy) / den;
+    let h = (dx1 * sy - sx * dy1) / den;
+    Some([
+        x1 - x0 + g * x1,
+        x3 - x0 + h * x3,
+        x0,
+        y1 - y0 + g * y1,
+        y3 - y0 + h * y3,
+        y0,
+        g,
+        h,
+        1.0,
+    ])
+}
+
+/// The image point of unit-square point `(u, v)` under `m`.
+fn apply_homography(m: &[f64; 9], u: f64, v: f64) -> Option<[f64; 2]> {
+    let w = m[6] * u + m[7] * v + m[8];
+    (w.abs() > 1e-12).then(|| {
+        [
+            (m[0] * u + m[1] * v + m[2]) / w,
+            (m[3] * u + m[4] * v + m[5]) / w,
+        ]
+    })
+}
+
+/// The marker index (values since midnight at `marker_rate_hz`) of the value whose lit cell is
+/// `cell`, shown during timecode frame `frame_index` plus `blend` (a reading of the digits):
+/// the index of that cell nearest the middle of the frame. At 240 Hz this is the sub-frame
+/// index `frame * 8 + cell`; at slower rates the row's cycle and the timecode frames do not
+/// line up, and the digits say which cycle it is.
+pub fn marker_index_near(cell: usize, frame_index: i64, blend: f64, marker_rate_hz: u32) -> i64 {
+    let n = SUBFRAMES_PER_FRAME;
+    let rate = f64::from(marker_rate_hz);
+    // The expected index at the middle of the frame the digits show.
+    let x = (frame_index as f64 + blend + 0.5) / SCREEN_FPS as f64 * rate - 0.5;
+    let cell = cell as i64;
+    cell + n * ((x - cell as f64) / n as f64).round() as i64
 }
 
 /// A marker cell darker than this (of the lit-dark contrast) counts as unlit.
@@ -666,6 +794,96 @@ mod tests {
         assert!(decode_marker(&split, tc as f64).is_none());
         assert!(decode_marker(&[0.0; 8], tc as f64).is_none());
         assert!(decode_marker(&[0.3; 8], tc as f64).is_none());
+    }
+
+    /// A picture `w x h` of the screen showing `value` in the quadrilateral `q` (each pixel
+    /// takes the texel its centre maps to, through the inverse homography).
+    fn picture(value: &sync_screen::ShownValue, q: [[f64; 2]; 4], w: usize, h: usize) -> Vec<u8> {
+        let tex_h = 216;
+        let mut tex = vec![0u8; SCREEN_TEXTURE_WIDTH * tex_h];
+        sync_screen::draw_luma(&mut tex, SCREEN_TEXTURE_WIDTH, tex_h, value);
+        let m = square_to_quad(q).expect("convex");
+        // Inverse of the 3x3 matrix by its adjugate.
+        let [a, b, c, d, e, f, g, hh, i] = m;
+        let inv = [
+            e * i - f * hh,
+            c * hh - b * i,
+            b * f - c * e,
+            f * g - d * i,
+            a * i - c * g,
+            c * d - a * f,
+            d * hh - e * g,
+            b * g - a * hh,
+            a * e - b * d,
+        ];
+        let mut img = vec![40u8; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let Some([u, v]) = apply_homography(&inv, x as f64 + 0.5, y as f64 + 0.5) else {
+                    continue;
+                };
+                if (0.0..1.0).contains(&u) && (0.0..1.0).contains(&v) {
+                    let (tx, ty) = (
+                        (u * SCREEN_TEXTURE_WIDTH as f64) as usize,
+                        (v * tex_h as f64) as usize,
+                    );
+                    img[y * w + x] = 20 + tex[ty * SCREEN_TEXTURE_WIDTH + tx] / 4 * 3;
+                }
+            }
+        }
+        img
+    }
+
+    #[test]
+    fn a_picture_of_the_screen_at_image_corners_reads_back_its_value_at_any_marker_rate() {
+        let quads = [
+            [[0.0, 0.0], [960.0, 0.0], [960.0, 540.0], [0.0, 540.0]],
+            // Seen at an angle: the right edge nearer, the whole slightly rotated.
+            [[80.0, 60.0], [880.0, 20.0], [900.0, 520.0], [70.0, 470.0]],
+        ];
+        for q in quads {
+            for rate in [60u32, 144, 240] {
+                for t in [
+                    36_000_123_456_789i64,
+                    45_296_987_654_321,
+                    86_399_990_000_000,
+                ] {
+                    let v = sync_screen::ShownValue::at(t, rate);
+                    let img = picture(&v, q, 960, 540);
+                    let probe =
+                        ScreenProbe::from_image_corners("test.png", (960, 540), q).expect("probe");
+                    let ScreenReading::Read(d) = probe.read(&img) else {
+                        panic!("{q:?} {rate} Hz: unreadable");
+                    };
+                    assert_eq!(d.frame_index, v.frame_index, "{q:?} {rate} Hz t {t}");
+                    let sf = d.subframe.expect("marker");
+                    assert_eq!((sf.first_cell, sf.count), (v.marker_cell(), 1));
+                    assert_eq!(
+                        marker_index_near(sf.first_cell, d.frame_index, d.blend, rate),
+                        v.marker_index,
+                        "{q:?} {rate} Hz t {t}"
+                    );
+                    if rate == 240 {
+                        assert_eq!(sf.first_subframe_index, v.marker_index);
+                    }
+                }
+            }
+        }
+        // Corners outside the image, or not a convex quadrilateral: errors naming the picture.
+        let err = ScreenProbe::from_image_corners(
+            "a.png",
+            (100, 100),
+            [[0.0, 0.0], [200.0, 0.0], [200.0, 100.0], [0.0, 100.0]],
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("a.png"), "{err}");
+        let err = ScreenProbe::from_image_corners(
+            "b.png",
+            (100, 100),
+            [[0.0, 0.0], [100.0, 100.0], [100.0, 0.0], [0.0, 100.0]],
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("convex"), "{err}");
     }
 
     #[test]
