@@ -19,6 +19,7 @@ mod recon_cmd;
 mod recover;
 mod replay_cmd;
 mod sample;
+mod screen_cmd;
 mod tools_cmd;
 
 /// Record, synchronise and replay multimodal lab capture sessions of deformable objects.
@@ -57,6 +58,9 @@ enum Command {
     Ltc(ltc::Args),
     /// Put the Kinect streams on the LTC timebase by reading the sync screen's timecode.
     Align(align_cmd::Args),
+    /// Show the sync screen (timecode and marker) on this host's monitor at its refresh rate,
+    /// driven by LTC (--ltc-wav), for `flexrec align` to read off the cameras' images.
+    Screen(screen_cmd::Args),
     /// Benchmarks that print measured speed and accuracy against their targets.
     Bench(bench::Args),
     /// Replay a recording: log it to rerun (--rrd/--spawn/--connect) and/or run plugins
@@ -101,6 +105,7 @@ fn main() -> std::process::ExitCode {
         Command::Clean(args) => doctor::clean(args),
         Command::Ltc(args) => ltc::run(args),
         Command::Align(args) => align_cmd::run(args),
+        Command::Screen(args) => screen_cmd::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Replay(args) => replay_cmd::replay(args),
         Command::Play(args) => replay_cmd::play_cmd(args),

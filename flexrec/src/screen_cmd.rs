@@ -1,0 +1,114 @@
+//! `flexrec screen`: the sync screen on this host's monitor, driven by LTC.
+
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context as _;
+use flexrec_screen::{ScreenOptions, ScreenStarted, TimeSourceSpec};
+
+/// Arguments of `flexrec screen`.
+#[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("time_source").required(true).args(["ltc_wav"])))]
+pub struct Args {
+    /// Play this LTC recording (WAV) against the host clock from the moment the program starts
+    /// (tests and demos): its first sample is heard at start.
+    #[arg(long, value_name = "FILE")]
+    ltc_wav: Option<PathBuf>,
+    /// With --ltc-wav: host time at which the recording's first sample plays, ns since the
+    /// Unix epoch on this host's real-time clock [default: when the program starts].
+    #[arg(long, value_name = "UNIX_NS", requires = "ltc_wav")]
+    ltc_wav_start_ns: Option<i64>,
+    /// Channel of the LTC in the recording or input (0-based).
+    #[arg(long, default_value_t = 0)]
+    ltc_channel: u16,
+    /// A window of WIDTHxHEIGHT pixels instead of full screen.
+    #[arg(long, value_name = "WxH", value_parser = parse_size)]
+    windowed: Option<(u32, u32)>,
+    /// The display's refresh rate, Hz [default: the rate the monitor reports; 60 when it
+    /// reports none]. The marker advances once per refresh (up to 240 Hz).
+    #[arg(long)]
+    refresh_hz: Option<f64>,
+    /// The display's latency from frame buffer to photons, ms: each refresh shows the LTC
+    /// value at its present instant plus this.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    latency_ms: f64,
+    /// Close after this many seconds [default: run until the window is closed, Escape or q].
+    #[arg(long)]
+    duration_s: Option<f64>,
+    /// Write the screen parameters (JSON, the calibration's `sync_screen` fields) to this file.
+    #[arg(long, value_name = "FILE.json")]
+    params_out: Option<PathBuf>,
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("{s:?}: expected WIDTHxHEIGHT, e.g. 1280x720"))?;
+    let n = |v: &str| {
+        v.trim()
+            .parse::<u32>()
+            .map_err(|e| format!("{s:?}: {v:?} is not a pixel count: {e}"))
+    };
+    Ok((n(w)?, n(h)?))
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let source = match &args.ltc_wav {
+        Some(path) => TimeSourceSpec::Wav {
+            path: path.clone(),
+            channel: args.ltc_channel,
+            start_host_ns: args.ltc_wav_start_ns,
+        },
+        None => anyhow::bail!("no time source: give --ltc-wav"),
+    };
+    let duration = match args.duration_s {
+        Some(s) if !(s.is_finite() && s > 0.0) => {
+            anyhow::bail!("--duration-s {s}: must be a positive number of seconds")
+        }
+        Some(s) => Some(Duration::from_secs_f64(s)),
+        None => None,
+    };
+    let opts = ScreenOptions::new(source)
+        .windowed(args.windowed)
+        .refresh_hz(args.refresh_hz)
+        .latency_ms(args.latency_ms)
+        .duration(duration);
+    let mut write_error = None;
+    let summary = flexrec_screen::run(&opts, |s: &ScreenStarted| {
+        // The file first: whoever reads the printed lines finds it written.
+        if let Some(path) = &args.params_out {
+            let pretty = serde_json::to_string_pretty(&s.params).unwrap_or_default();
+            if let Err(e) = std::fs::write(path, pretty + "\n") {
+                write_error = Some(anyhow::anyhow!("writing {}: {e}", path.display()));
+            }
+        }
+        let json = serde_json::to_string(&s.params).unwrap_or_default();
+        let (w, h) = s.region.window;
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "screen parameters: {json}");
+        let _ = writeln!(
+            out,
+            "refresh {:.3} Hz from {}; marker {} Hz; window {w}x{h}, screen region (corners for \
+             `flexrec align --read-image` of a screenshot): {}",
+            s.params.refresh_hz,
+            s.refresh_from,
+            s.params.marker_rate_hz,
+            s.region.corners_arg()
+        );
+        let _ = out.flush();
+    })
+    .context("flexrec screen")?;
+    if let Some(e) = write_error {
+        return Err(e);
+    }
+    tracing::info!(
+        "closed after {} refreshes ({} dropped, mean interval {})",
+        summary.presented,
+        summary.dropped,
+        summary
+            .interval_ms
+            .map_or("-".to_string(), |v| format!("{v:.3} ms"))
+    );
+    Ok(())
+}
