@@ -5,6 +5,8 @@ use std::path::{Path, PathBuf};
 
 #[path = "cli/reliability.rs"]
 mod reliability;
+#[path = "cli/screen.rs"]
+mod screen;
 #[path = "cli/tools.rs"]
 mod tools;
 
