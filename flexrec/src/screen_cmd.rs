@@ -9,12 +9,16 @@ use flexrec_screen::{ScreenOptions, ScreenStarted, TimeSourceSpec};
 
 /// Arguments of `flexrec screen`.
 #[derive(Debug, clap::Args)]
-#[command(group(clap::ArgGroup::new("time_source").required(true).args(["ltc_wav"])))]
+#[command(group(clap::ArgGroup::new("time_source").required(true).args(["ltc_wav", "bus"])))]
 pub struct Args {
     /// Play this LTC recording (WAV) against the host clock from the moment the program starts
     /// (tests and demos): its first sample is heard at start.
     #[arg(long, value_name = "FILE")]
     ltc_wav: Option<PathBuf>,
+    /// Take the LTC from the LTC reader's `/ltc/timecode` on this bus domain (same host: its
+    /// samples carry this host's real-time clock at each frame's first edge).
+    #[arg(long, value_name = "DOMAIN")]
+    bus: Option<String>,
     /// With --ltc-wav: host time at which the recording's first sample plays, ns since the
     /// Unix epoch on this host's real-time clock [default: when the program starts].
     #[arg(long, value_name = "UNIX_NS", requires = "ltc_wav")]
@@ -54,13 +58,16 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let source = match &args.ltc_wav {
-        Some(path) => TimeSourceSpec::Wav {
+    let source = match (&args.ltc_wav, &args.bus) {
+        (Some(path), None) => TimeSourceSpec::Wav {
             path: path.clone(),
             channel: args.ltc_channel,
             start_host_ns: args.ltc_wav_start_ns,
         },
-        None => anyhow::bail!("no time source: give --ltc-wav"),
+        (None, Some(domain)) => TimeSourceSpec::Bus {
+            domain: domain.clone(),
+        },
+        _ => anyhow::bail!("give one time source: --ltc-wav FILE or --bus DOMAIN"),
     };
     let duration = match args.duration_s {
         Some(s) if !(s.is_finite() && s > 0.0) => {

@@ -97,39 +97,15 @@ fn grab_png(conn: &x11rb::rust_connection::RustConnection, root: u32, out: &Path
     writer.write_image_data(&rgb).expect("png data");
 }
 
-#[test]
-fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
-    let h = Harness::new("screen_screenshots");
-    let Some((_xvfb, display)) = start_xvfb() else {
-        println!("skipped: Xvfb is not installed (.ci/setup installs it)");
-        return;
-    };
-    h.run(h.flexrec().args([
-        "ltc",
-        "encode",
-        "--start",
-        "10:00:00:00",
-        "--duration",
-        "12",
-        "-o",
-        "ltc.wav",
-    ]));
-    // The recording's first sample plays 1.5 s from now, on the host clock.
-    let wav_start_ns = unix_now_ns() + 1_500_000_000;
-    let ltc_at = |host_ns: i64| {
-        LTC_START_S * 1_000_000_000 + (host_ns - wav_start_ns)
-            - (LTC_OFFSET_SAMPLES / SAMPLE_RATE * 1e9).round() as i64
-    };
+/// Starts `flexrec screen` in a window filling the display, with `source_args`; returns the
+/// process and the corners of its screen region it printed.
+fn start_screen(h: &Harness, display: &str, source_args: &[&str]) -> (Killed, String) {
     let mut cmd = h.flexrec();
-    cmd.env("DISPLAY", &display)
+    cmd.env("DISPLAY", display)
         .args([
             "screen",
             "--windowed",
             &format!("{}x{}", WINDOW.0, WINDOW.1),
-            "--ltc-wav",
-            "ltc.wav",
-            "--ltc-wav-start-ns",
-            &wav_start_ns.to_string(),
             "--refresh-hz",
             &REFRESH_HZ.to_string(),
             "--duration-s",
@@ -137,6 +113,7 @@ fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
             "--params-out",
             "params.json",
         ])
+        .args(source_args)
         .stdout(Stdio::piped())
         .stderr(std::fs::File::create(h.path("screen.log")).expect("log file"));
     h.note(format!("started {cmd:?}"));
@@ -163,7 +140,6 @@ fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
         }
         printed.push(line);
     }
-    let corners = corners.unwrap_or_default();
     h.note(format!("flexrec screen printed: {printed:?}"));
     assert!(
         printed[0].starts_with("screen parameters: {\"marker_rate_hz\":60,\"marker_cells\":8,"),
@@ -175,18 +151,23 @@ fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
             .expect("params JSON");
     assert_eq!(params["marker_rate_hz"], 60);
     assert_eq!(params["refresh_hz"], 60.0);
+    (screen, corners.unwrap_or_default())
+}
 
-    let (conn, screen_num) = x11rb::connect(Some(&display)).expect("connect to Xvfb");
+/// Grabs `count` screenshots at uneven steps, reads each with `flexrec align --read-image`
+/// and checks the value against `ltc_at` (host ns to LTC ns since midnight) of the grab.
+fn check_screenshots(
+    h: &Harness,
+    display: &str,
+    corners: &str,
+    count: u64,
+    ltc_at: impl Fn(i64) -> i64,
+) {
+    let (conn, screen_num) = x11rb::connect(Some(display)).expect("connect to Xvfb");
     let root = conn.setup().roots[screen_num].root;
-    // Grabs from 1.2 s into the recording (the clock fit needs 8 frames), at uneven steps.
-    let first_ns = wav_start_ns + 1_200_000_000;
-    while unix_now_ns() < first_ns {
-        std::thread::sleep(Duration::from_millis(10));
-    }
     let period_ns = (1e9 / REFRESH_HZ) as i64;
-    let mut checked = 0;
     let (mut worst_past_ms, mut worst_grab_ms) = (f64::MIN, 0.0f64);
-    for k in 0..12u64 {
+    for k in 0..count {
         std::thread::sleep(Duration::from_millis(137 + 53 * (k % 5)));
         let png = h.path(&format!("shot{k}.png"));
         let before = unix_now_ns();
@@ -197,7 +178,7 @@ fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
             "--read-image",
             png.to_str().expect("utf-8 path"),
             "--corners",
-            &corners,
+            corners,
             "--marker-rate-hz",
             "60",
             "--json",
@@ -233,17 +214,19 @@ fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
             "{}\nshot {k}: the screen showed {window:?}, the grab was at LTC {lo}..{hi}",
             h.report()
         );
-        checked += 1;
         worst_past_ms = worst_past_ms.max((lo - window[1]) as f64 / 1e6);
         worst_grab_ms = worst_grab_ms.max((after - before) as f64 / 1e6);
     }
     println!(
-        "screen: 12 screenshots read back; the grab started at most {worst_past_ms:.3} ms after \
-         the shown value's window ended (refresh period {:.3} ms); longest grab {worst_grab_ms:.1} ms",
+        "screen: {count} screenshots read back; the grab started at most {worst_past_ms:.3} ms \
+         after the shown value's window ended (refresh period {:.3} ms); longest grab \
+         {worst_grab_ms:.1} ms",
         period_ns as f64 / 1e6
     );
-    assert_eq!(checked, 12);
-    // Every refresh on time, by the screen's own count.
+}
+
+/// Waits for the screen to end by itself (`--duration-s`) and checks that it says so.
+fn screen_ends(h: &Harness, mut screen: Killed) {
     let status = screen
         .0
         .wait()
@@ -251,7 +234,136 @@ fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
     let log = std::fs::read_to_string(h.path("screen.log")).unwrap_or_default();
     h.note(format!("screen log:\n{log}"));
     assert!(status.success(), "{}", h.report());
-    assert!(log.contains("closed after"), "{}", h.report());
+    let closed = log.lines().find_map(|l| {
+        l.split_once("closed after ")
+            .map(|(_, rest)| rest.to_string())
+    });
+    assert!(closed.is_some(), "{}", h.report());
+    println!("screen: closed after {}", closed.unwrap_or_default());
+}
+
+/// One screen at a time: two at once on a small machine would late each other's refreshes.
+fn one_screen() -> std::sync::MutexGuard<'static, ()> {
+    static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    ONE.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+#[test]
+fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
+    let _one = one_screen();
+    let h = Harness::new("screen_screenshots");
+    let Some((_xvfb, display)) = start_xvfb() else {
+        println!("skipped: Xvfb is not installed (.ci/setup installs it)");
+        return;
+    };
+    h.run(h.flexrec().args([
+        "ltc",
+        "encode",
+        "--start",
+        "10:00:00:00",
+        "--duration",
+        "14",
+        "-o",
+        "ltc.wav",
+    ]));
+    // The recording's first sample plays 1.5 s from now, on the host clock.
+    let wav_start_ns = unix_now_ns() + 1_500_000_000;
+    let ltc_at = |host_ns: i64| {
+        LTC_START_S * 1_000_000_000 + (host_ns - wav_start_ns)
+            - (LTC_OFFSET_SAMPLES / SAMPLE_RATE * 1e9).round() as i64
+    };
+    let (screen, corners) = start_screen(
+        &h,
+        &display,
+        &[
+            "--ltc-wav",
+            "ltc.wav",
+            "--ltc-wav-start-ns",
+            &wav_start_ns.to_string(),
+        ],
+    );
+    // Grabs from 1.2 s into the recording (the clock fit needs 8 frames).
+    while unix_now_ns() < wav_start_ns + 1_200_000_000 {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    check_screenshots(&h, &display, &corners, 12, ltc_at);
+    screen_ends(&h, screen);
+}
+
+#[test]
+fn the_screen_follows_the_ltc_readers_timecode_on_the_bus() {
+    use flexrec_bus::{Publisher as _, Transport as _};
+    use flexrec_schemas::topics::LTC_TIMECODE;
+    let _one = one_screen();
+    let h = Harness::new("screen_bus");
+    let Some((_xvfb, display)) = start_xvfb() else {
+        println!("skipped: Xvfb is not installed (.ci/setup installs it)");
+        return;
+    };
+    let domain_name = format!("screen_test_{}", std::process::id());
+    let domain = flexrec_bus::BusDomain::new(&domain_name).expect("domain");
+    let class = LTC_TIMECODE.class();
+    let spec = flexrec_bus::TopicSpec::new(
+        LTC_TIMECODE.name(),
+        flexrec_bus::QosClass::new(class.droppable(), class.bus_queue_depth()),
+    )
+    .expect("topic");
+    // An LTC reader on this host: frames at 30 fps, LTC running 3 h 25 min ahead of the host's
+    // time of day, stamped with the host clock at each frame's first edge.
+    const LTC_AHEAD_NS: i64 = (3 * 3600 + 25 * 60) * 1_000_000_000 + 123_456_789;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let reader = {
+        let (stop, domain) = (stop.clone(), domain.clone());
+        std::thread::spawn(move || {
+            let transport = flexrec_bus::IoxTransport::new(&domain, "ltc_reader").expect("node");
+            let mut publisher = transport.publisher(&spec).expect("publisher");
+            let frame_ns = 1_000_000_000 / 30;
+            let mut next = unix_now_ns();
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let ltc_ns = (next + LTC_AHEAD_NS) / frame_ns * frame_ns;
+                let host_ns = ltc_ns - LTC_AHEAD_NS;
+                let tod_s = ltc_ns.rem_euclid(86_400_000_000_000) / 1_000_000_000;
+                let msg = flexrec_schemas::flexrec_msgs::Timecode {
+                    header: flexrec_schemas::std_msgs::Header::new(host_ns, "ltc"),
+                    hours: (tod_s / 3600) as u8,
+                    minutes: (tod_s / 60 % 60) as u8,
+                    seconds: (tod_s % 60) as u8,
+                    frames: (ltc_ns.rem_euclid(1_000_000_000) / frame_ns) as u8,
+                    rate: 30.0,
+                    host_time_ns: host_ns,
+                    sample_rate: 48_000,
+                    ..Default::default()
+                };
+                let len = flexrec_schemas::cdr::encoded_len(&msg).expect("length");
+                publisher
+                    .publish_with(
+                        len,
+                        flexrec_bus::SampleTimes::device(host_ns).with_log_time(ltc_ns),
+                        |buf| {
+                            let _ =
+                                flexrec_schemas::cdr::encode_into(&msg, std::io::Cursor::new(buf));
+                        },
+                    )
+                    .expect("publish");
+                // The frame becomes known a frame after its first edge.
+                next = host_ns + 2 * frame_ns;
+                let wait = next - unix_now_ns();
+                if wait > 0 {
+                    std::thread::sleep(Duration::from_nanos(wait as u64));
+                }
+            }
+        })
+    };
+    std::thread::sleep(Duration::from_millis(300));
+    let (screen, corners) = start_screen(&h, &display, &["--bus", &domain_name]);
+    std::thread::sleep(Duration::from_millis(1500));
+    check_screenshots(&h, &display, &corners, 8, |host_ns| {
+        (host_ns + LTC_AHEAD_NS).rem_euclid(86_400_000_000_000)
+    });
+    screen_ends(&h, screen);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    reader.join().expect("reader thread");
+    let _ = flexrec_bus::iox::remove_domain_files(&domain);
 }
 
 #[test]

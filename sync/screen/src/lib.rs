@@ -60,6 +60,15 @@ pub enum ScreenError {
         /// What failed.
         reason: String,
     },
+    /// The bus could not be joined.
+    #[error("bus domain {domain}: {source}")]
+    Bus {
+        /// The domain.
+        domain: String,
+        /// Cause.
+        #[source]
+        source: flexrec_bus::BusError,
+    },
     /// A time source's thread could not start.
     #[error("starting thread {name}: {source}")]
     Thread {

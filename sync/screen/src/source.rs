@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use flexrec_sync::clock::{ClockMapping, LinearClockMapping, LtcTimebase, MapperOptions};
 use flexrec_sync::ltc::{AudioBuffer, LtcReader, ReaderOptions, TimecodeSample};
-use flexrec_sync::{LtcClock, OnlineClockMapper, Timecode};
+use flexrec_sync::{FrameRate, LtcClock, OnlineClockMapper, Timecode};
 
 use crate::{Result, ScreenError, host_now_ns};
 
@@ -26,6 +26,13 @@ pub enum TimeSourceSpec {
         /// Host time of the first sample, ns since the Unix epoch; `None`: when it starts.
         start_host_ns: Option<i64>,
     },
+    /// The LTC reader's `/ltc/timecode` on the bus domain `domain` of this host: each sample's
+    /// host time (the reader's clock at the frame's first edge, the host's real-time clock) and
+    /// its LTC time.
+    Bus {
+        /// The bus domain.
+        domain: String,
+    },
 }
 
 impl TimeSourceSpec {
@@ -38,6 +45,7 @@ impl TimeSourceSpec {
                     .unwrap_or(path.as_os_str())
                     .to_string_lossy()
             ),
+            TimeSourceSpec::Bus { domain } => format!("bus {domain} /ltc/timecode"),
         }
     }
 }
@@ -115,6 +123,17 @@ impl TimeSource {
                     .spawn(move || wav.play(start_ns, &shared, &stop))
                     .map_err(|source| ScreenError::Thread {
                         name: "screen-ltc-wav",
+                        source,
+                    })?
+            }
+            TimeSourceSpec::Bus { domain } => {
+                let bus = BusListener::open(domain)?;
+                let (shared, stop) = (shared.clone(), stop.clone());
+                std::thread::Builder::new()
+                    .name("screen-ltc-bus".into())
+                    .spawn(move || bus.listen(&shared, &stop))
+                    .map_err(|source| ScreenError::Thread {
+                        name: "screen-ltc-bus",
                         source,
                     })?
             }
@@ -254,6 +273,104 @@ impl WavPlayer {
             ));
         } else {
             s.state = SourceState::Ended;
+        }
+    }
+}
+
+/// The LTC reader's timecode samples from the bus, fed to the clock mapping.
+struct BusListener {
+    domain: String,
+    receiver: flexrec_bus::IoxReceiver,
+    /// Kept for the receiver's lifetime (the node).
+    _transport: flexrec_bus::IoxTransport,
+    mapper: OnlineClockMapper,
+}
+
+impl BusListener {
+    fn open(domain: &str) -> Result<Self> {
+        use flexrec_bus::Transport as _;
+        use flexrec_schemas::topics::LTC_TIMECODE;
+        let bus_err = |e: flexrec_bus::BusError| ScreenError::Bus {
+            domain: domain.to_string(),
+            source: e,
+        };
+        let class = LTC_TIMECODE.class();
+        let spec = flexrec_bus::TopicSpec::new(
+            LTC_TIMECODE.name(),
+            flexrec_bus::QosClass::new(class.droppable(), class.bus_queue_depth()),
+        )
+        .map_err(bus_err)?;
+        let d = flexrec_bus::BusDomain::new(domain).map_err(bus_err)?;
+        let transport = flexrec_bus::IoxTransport::new(&d, "sync_screen").map_err(bus_err)?;
+        let receiver = transport.receiver(&[spec]).map_err(bus_err)?;
+        let mapper =
+            OnlineClockMapper::new(MapperOptions::new()).map_err(|source| ScreenError::Ltc {
+                source_name: format!("bus {domain}"),
+                source,
+            })?;
+        Ok(BusListener {
+            domain: domain.to_string(),
+            receiver,
+            _transport: transport,
+            mapper,
+        })
+    }
+
+    fn listen(mut self, shared: &Mutex<SourceSnapshot>, stop: &AtomicBool) {
+        use flexrec_bus::{BusEvent, Receiver as _};
+        let ns_per_day = flexrec_sync::timecode::NS_PER_DAY;
+        while !stop.load(Ordering::Relaxed) {
+            let mut seen = Vec::new();
+            let mut left = None;
+            let r =
+                self.receiver
+                    .wait(Duration::from_millis(100), |event| match event {
+                        BusEvent::Sample {
+                            header, payload, ..
+                        } => match flexrec_schemas::cdr::decode::<
+                            flexrec_schemas::flexrec_msgs::Timecode,
+                        >(payload)
+                        {
+                            Ok(msg) => seen.push((header.log_time_ns(), msg)),
+                            Err(e) => tracing::warn!("/ltc/timecode sample not decodable: {e}"),
+                        },
+                        BusEvent::PublisherLeft { peer, .. }
+                        | BusEvent::PublisherDied { peer, .. } => left = Some(peer.node_name),
+                        _ => {}
+                    });
+            if let Err(e) = r {
+                lock(shared).state = SourceState::Failed(format!("bus {}: {e}", self.domain));
+                return;
+            }
+            let mut s = lock(shared);
+            for (log_time_ns, msg) in seen {
+                let tc = FrameRate::ALL
+                    .into_iter()
+                    .find(|r| (r.label_fps() - msg.rate).abs() < 0.01)
+                    .and_then(|rate| {
+                        Timecode::new(msg.hours, msg.minutes, msg.seconds, msg.frames, rate).ok()
+                    });
+                let Some(ltc_ns) =
+                    log_time_ns.or_else(|| tc.map(|tc| s.midnight_ns + tc.to_ns_since_midnight()))
+                else {
+                    continue;
+                };
+                if s.frames == 0 {
+                    // Timecode 00:00:00:00 of the day the LTC says, whatever the session date.
+                    s.midnight_ns = ltc_ns - ltc_ns.rem_euclid(ns_per_day);
+                }
+                self.mapper.observe(msg.host_time_ns, ltc_ns);
+                s.frames += 1;
+                if let Some(tc) = tc {
+                    s.last_frame = Some((tc, msg.host_time_ns));
+                }
+            }
+            s.mapping = self.mapper.snapshot();
+            if let Some(node) = left {
+                s.state = SourceState::Failed(format!("the LTC reader {node:?} left the bus"));
+            } else if s.mapping.is_some() && !matches!(s.state, SourceState::Failed(_)) {
+                s.state = SourceState::Locked;
+            }
         }
     }
 }
