@@ -195,7 +195,19 @@ impl App<'_> {
             Some((w, h)) => attrs
                 .with_inner_size(PhysicalSize::new(w, h))
                 .with_resizable(false),
-            None => attrs.with_fullscreen(Some(Fullscreen::Borderless(None))),
+            None => {
+                // Sized and placed as the monitor too: without a window manager to honour the
+                // full-screen request, that is what makes the window cover the display.
+                let monitor = event_loop.primary_monitor();
+                let attrs = attrs.with_fullscreen(Some(Fullscreen::Borderless(monitor.clone())));
+                match monitor {
+                    Some(m) => attrs
+                        .with_inner_size(m.size())
+                        .with_position(m.position())
+                        .with_decorations(false),
+                    None => attrs,
+                }
+            }
         };
         let window = Rc::new(
             event_loop
