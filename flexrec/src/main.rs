@@ -59,7 +59,7 @@ enum Command {
     /// Put the Kinect streams on the LTC timebase by reading the sync screen's timecode.
     Align(align_cmd::Args),
     /// Show the sync screen (timecode and marker) on this host's monitor at its refresh rate,
-    /// driven by LTC (--ltc-wav, --bus), for `flexrec align` to read off the cameras' images.
+    /// driven by LTC (--ltc-input, --bus, --ltc-wav), for `flexrec align` to read off the cameras' images.
     Screen(screen_cmd::Args),
     /// Benchmarks that print measured speed and accuracy against their targets.
     Bench(bench::Args),

@@ -9,12 +9,16 @@ use flexrec_screen::{ScreenOptions, ScreenStarted, TimeSourceSpec};
 
 /// Arguments of `flexrec screen`.
 #[derive(Debug, clap::Args)]
-#[command(group(clap::ArgGroup::new("time_source").required(true).args(["ltc_wav", "bus"])))]
+#[command(group(clap::ArgGroup::new("time_source").required(true).args(["ltc_wav", "bus", "ltc_input"])))]
 pub struct Args {
     /// Play this LTC recording (WAV) against the host clock from the moment the program starts
     /// (tests and demos): its first sample is heard at start.
     #[arg(long, value_name = "FILE")]
     ltc_wav: Option<PathBuf>,
+    /// Decode the sync box's LTC live from this audio input (a device name as the audio
+    /// system lists it, or `default`; --ltc-channel picks the channel).
+    #[arg(long, value_name = "DEVICE")]
+    ltc_input: Option<String>,
     /// Take the LTC from the LTC reader's `/ltc/timecode` on this bus domain (same host: its
     /// samples carry this host's real-time clock at each frame's first edge).
     #[arg(long, value_name = "DOMAIN")]
@@ -58,16 +62,22 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let source = match (&args.ltc_wav, &args.bus) {
-        (Some(path), None) => TimeSourceSpec::Wav {
+    let source = match (&args.ltc_wav, &args.bus, &args.ltc_input) {
+        (None, None, Some(device)) => TimeSourceSpec::Input {
+            device: device.clone(),
+            channel: args.ltc_channel,
+        },
+        (Some(path), None, None) => TimeSourceSpec::Wav {
             path: path.clone(),
             channel: args.ltc_channel,
             start_host_ns: args.ltc_wav_start_ns,
         },
-        (None, Some(domain)) => TimeSourceSpec::Bus {
+        (None, Some(domain), None) => TimeSourceSpec::Bus {
             domain: domain.clone(),
         },
-        _ => anyhow::bail!("give one time source: --ltc-wav FILE or --bus DOMAIN"),
+        _ => anyhow::bail!(
+            "give one time source: --ltc-input DEVICE, --bus DOMAIN or --ltc-wav FILE"
+        ),
     };
     let duration = match args.duration_s {
         Some(s) if !(s.is_finite() && s > 0.0) => {

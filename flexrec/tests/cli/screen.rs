@@ -367,6 +367,26 @@ fn the_screen_follows_the_ltc_readers_timecode_on_the_bus() {
 }
 
 #[test]
+fn an_audio_input_that_is_not_there_is_named_in_the_error() {
+    let h = Harness::new("screen_no_input");
+    let err = h.run_failing(h.flexrec().args([
+        "screen",
+        "--windowed",
+        "640x360",
+        "--ltc-input",
+        "no-such-sound-card",
+        "--duration-s",
+        "1",
+    ]));
+    assert!(
+        err.contains("audio input no-such-sound-card") && err.contains("no such input"),
+        "{err}"
+    );
+    let err = h.run_failing(h.flexrec().args(["screen", "--ltc-wav", "missing.wav"]));
+    assert!(err.contains("missing.wav"), "{err}");
+}
+
+#[test]
 fn read_image_names_the_file_it_cannot_read() {
     let h = Harness::new("read_image_errors");
     let err = h.run_failing(h.flexrec().args(["align", "--read-image", "missing.png"]));

@@ -3,7 +3,7 @@
 //! at its predicted photon instant, with the LTC taken from a recording, the bus or an input.
 //!
 //! - [`source`]: the time sources (an LTC WAV played against the host clock, the LTC reader on
-//!   the bus) feeding the online host-to-LTC clock mapping;
+//!   the bus, an audio input) feeding the online host-to-LTC clock mapping;
 //! - [`render`]: the window's pixels (the screen texture scaled into its region, the status
 //!   strip under it);
 //! - [`pacing`]: the refresh schedule and its measured interval, phase and drops;
@@ -13,6 +13,7 @@
 //! signal on X11, so the presents are paced on the host clock at the display's reported (or the
 //! configured) refresh rate.
 
+mod input;
 pub mod pacing;
 pub mod render;
 pub mod source;
@@ -57,6 +58,14 @@ pub enum ScreenError {
     /// The window system failed (no display, window creation, presenting).
     #[error("window: {reason}")]
     Window {
+        /// What failed.
+        reason: String,
+    },
+    /// The audio input could not be opened.
+    #[error("audio input {device}: {reason}")]
+    Audio {
+        /// The device asked for.
+        device: String,
         /// What failed.
         reason: String,
     },

@@ -26,6 +26,13 @@ pub enum TimeSourceSpec {
         /// Host time of the first sample, ns since the Unix epoch; `None`: when it starts.
         start_host_ns: Option<i64>,
     },
+    /// An audio input (the sync box's LTC on a sound card), decoded live.
+    Input {
+        /// The input device's name as the audio system lists it, or `default`.
+        device: String,
+        /// Channel holding the LTC (0-based).
+        channel: u16,
+    },
     /// The LTC reader's `/ltc/timecode` on the bus domain `domain` of this host: each sample's
     /// host time (the reader's clock at the frame's first edge, the host's real-time clock) and
     /// its LTC time.
@@ -46,6 +53,7 @@ impl TimeSourceSpec {
                     .to_string_lossy()
             ),
             TimeSourceSpec::Bus { domain } => format!("bus {domain} /ltc/timecode"),
+            TimeSourceSpec::Input { device, channel } => format!("input {device} ch {channel}"),
         }
     }
 }
@@ -126,6 +134,9 @@ impl TimeSource {
                         source,
                     })?
             }
+            TimeSourceSpec::Input { device, channel } => {
+                crate::input::start(device, *channel, timebase, shared.clone(), stop.clone())?
+            }
             TimeSourceSpec::Bus { domain } => {
                 let bus = BusListener::open(domain)?;
                 let (shared, stop) = (shared.clone(), stop.clone());
@@ -166,12 +177,12 @@ impl Drop for TimeSource {
     }
 }
 
-fn lock(m: &Mutex<SourceSnapshot>) -> std::sync::MutexGuard<'_, SourceSnapshot> {
+pub(crate) fn lock(m: &Mutex<SourceSnapshot>) -> std::sync::MutexGuard<'_, SourceSnapshot> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// The clock of one source: the LTC reader (decoder plus buffer stamps) and the mapper.
-fn new_clock(sample_rate: u32, timebase: LtcTimebase, name: &str) -> Result<LtcClock> {
+pub(crate) fn new_clock(sample_rate: u32, timebase: LtcTimebase, name: &str) -> Result<LtcClock> {
     let ltc_err = |source| ScreenError::Ltc {
         source_name: name.to_string(),
         source,
@@ -183,7 +194,7 @@ fn new_clock(sample_rate: u32, timebase: LtcTimebase, name: &str) -> Result<LtcC
 }
 
 /// Publishes what a clock decoded into the shared snapshot.
-fn publish(shared: &Mutex<SourceSnapshot>, clock: &LtcClock, frames: &[TimecodeSample]) {
+pub(crate) fn publish(shared: &Mutex<SourceSnapshot>, clock: &LtcClock, frames: &[TimecodeSample]) {
     let mut s = lock(shared);
     s.frames += frames.len() as u64;
     if let Some(f) = frames.last()
