@@ -20,8 +20,9 @@ use crate::{Result, ScreenError, host_now_ns};
 
 /// Refresh rate assumed when the display reports none, Hz.
 const FALLBACK_REFRESH_HZ: f64 = 60.0;
-/// How long before a slot the frame is drawn: the drawing must be done by the slot.
-const DRAW_LEAD_NS: i64 = 3_000_000;
+/// Least time before a slot at which its frame is drawn, ns; the lead grows to twice the
+/// measured drawing time (a large full-screen window), up to 80% of the refresh period.
+const MIN_DRAW_LEAD_NS: i64 = 2_000_000;
 /// Frames between updates of the status text.
 const STATUS_EVERY: u64 = 8;
 
@@ -168,6 +169,8 @@ struct Gfx {
     status: String,
     /// The slot to present next, host ns.
     pending: Option<i64>,
+    /// Smoothed time from starting a frame to its slot's sleep, ns (drawing and the buffer).
+    draw_ns: f64,
 }
 
 struct App<'a> {
@@ -256,6 +259,7 @@ impl App<'_> {
             params,
             status: String::new(),
             pending: None,
+            draw_ns: 0.0,
         };
         resize(&mut gfx, w, h)?;
         (self.on_start)(&ScreenStarted {
@@ -341,6 +345,14 @@ fn instant_of_host(t_ns: i64) -> Instant {
     }
 }
 
+impl Gfx {
+    /// How long before its slot a frame is started.
+    fn draw_lead_ns(&self) -> i64 {
+        let cap = (0.8 * self.clock.period_ns()) as i64;
+        ((2.0 * self.draw_ns) as i64).clamp(MIN_DRAW_LEAD_NS.min(cap), cap.max(MIN_DRAW_LEAD_NS))
+    }
+}
+
 impl ApplicationHandler for App<'_> {
     fn resumed(&mut self, event_loop: &ActiveEventLoop) {
         if self.gfx.is_some() {
@@ -384,18 +396,17 @@ impl ApplicationHandler for App<'_> {
             return;
         };
         let now = host_now_ns();
+        let lead = gfx.draw_lead_ns();
         let slot_ns = match gfx.pending {
             Some(t) => t,
             None => {
-                let t = gfx.clock.next_present_ns(now + DRAW_LEAD_NS);
+                let t = gfx.clock.next_present_ns(now + lead);
                 gfx.pending = Some(t);
                 t
             }
         };
-        if now < slot_ns - DRAW_LEAD_NS {
-            event_loop.set_control_flow(ControlFlow::WaitUntil(instant_of_host(
-                slot_ns - DRAW_LEAD_NS,
-            )));
+        if now < slot_ns - lead {
+            event_loop.set_control_flow(ControlFlow::WaitUntil(instant_of_host(slot_ns - lead)));
             return;
         }
         // Draw the slot's frame: the LTC at the slot's instant plus the display latency.
@@ -413,6 +424,12 @@ impl ApplicationHandler for App<'_> {
         let result = (|| -> std::result::Result<(), softbuffer::SoftBufferError> {
             let mut buffer = gfx.surface.buffer_mut()?;
             gfx.renderer.draw(&mut buffer, value.as_ref(), &gfx.status);
+            let drawn_ns = (host_now_ns() - now) as f64;
+            gfx.draw_ns = if gfx.draw_ns == 0.0 {
+                drawn_ns
+            } else {
+                0.9 * gfx.draw_ns + 0.1 * drawn_ns
+            };
             sleep_until_host(slot_ns);
             buffer.present()
         })();
@@ -429,8 +446,9 @@ impl ApplicationHandler for App<'_> {
             return;
         };
         gfx.clock.presented(host_now_ns());
-        let next = gfx.clock.next_present_ns(host_now_ns() + DRAW_LEAD_NS);
+        let lead = gfx.draw_lead_ns();
+        let next = gfx.clock.next_present_ns(host_now_ns() + lead);
         gfx.pending = Some(next);
-        event_loop.set_control_flow(ControlFlow::WaitUntil(instant_of_host(next - DRAW_LEAD_NS)));
+        event_loop.set_control_flow(ControlFlow::WaitUntil(instant_of_host(next - lead)));
     }
 }
