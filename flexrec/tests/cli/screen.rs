@@ -354,6 +354,19 @@ fn the_screen_follows_the_ltc_readers_timecode_on_the_bus() {
             }
         })
     };
+    // Whatever happens: the reader stops and the domain's files go.
+    struct StopReader(
+        std::sync::Arc<std::sync::atomic::AtomicBool>,
+        flexrec_bus::BusDomain,
+    );
+    impl Drop for StopReader {
+        fn drop(&mut self) {
+            self.0.store(true, std::sync::atomic::Ordering::Relaxed);
+            std::thread::sleep(Duration::from_millis(100));
+            let _ = flexrec_bus::iox::remove_domain_files(&self.1);
+        }
+    }
+    let _stop_reader = StopReader(stop.clone(), domain.clone());
     std::thread::sleep(Duration::from_millis(300));
     let (screen, corners) = start_screen(&h, &display, &["--bus", &domain_name]);
     std::thread::sleep(Duration::from_millis(1500));
@@ -363,7 +376,6 @@ fn the_screen_follows_the_ltc_readers_timecode_on_the_bus() {
     screen_ends(&h, screen);
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     reader.join().expect("reader thread");
-    let _ = flexrec_bus::iox::remove_domain_files(&domain);
 }
 
 #[test]
