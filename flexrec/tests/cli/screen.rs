@@ -1,0 +1,439 @@
+//! `flexrec screen` under Xvfb, read back by `flexrec align --read-image`: screenshots of the
+//! window at known host instants show the LTC of those instants, to within one refresh period
+//! and the grab's own duration.
+
+use flexrec_integration::Harness;
+use std::io::BufRead as _;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use x11rb::connection::Connection as _;
+
+/// LTC start of the test recording, s since midnight (10:00:00:00).
+const LTC_START_S: i64 = 36_000;
+/// The recording's first transition, samples into the file (`flexrec ltc encode`'s default).
+const LTC_OFFSET_SAMPLES: f64 = 10.0;
+const SAMPLE_RATE: f64 = 48_000.0;
+const REFRESH_HZ: f64 = 60.0;
+const WINDOW: (u16, u16) = (1280, 720);
+
+fn unix_now_ns() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
+}
+
+/// A process killed when the test ends, whatever happens.
+struct Killed(Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// An Xvfb display of the window's size for the test's lifetime, on a display number of its
+/// own.
+fn start_xvfb() -> Option<(Killed, String)> {
+    if Command::new("Xvfb").arg("-help").output().is_err() {
+        return None;
+    }
+    let mut n = 300 + std::process::id() % 300;
+    while Path::new(&format!("/tmp/.X11-unix/X{n}")).exists()
+        || Path::new(&format!("/tmp/.X{n}-lock")).exists()
+    {
+        n += 1;
+    }
+    let name = format!(":{n}");
+    let child = Command::new("Xvfb")
+        .args([
+            name.as_str(),
+            "-screen",
+            "0",
+            &format!("{}x{}x24", WINDOW.0, WINDOW.1),
+            "-nolisten",
+            "tcp",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start Xvfb");
+    let xvfb = Killed(child);
+    let socket = format!("/tmp/.X11-unix/X{n}");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !Path::new(&socket).exists() {
+        assert!(Instant::now() < deadline, "Xvfb did not open {socket}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Some((xvfb, name))
+}
+
+/// The root window's pixels (the screen's window covers it: no window manager) as an RGB PNG.
+fn grab_png(conn: &x11rb::rust_connection::RustConnection, root: u32, out: &Path) {
+    use x11rb::protocol::xproto::{ConnectionExt as _, ImageFormat};
+    let (w, h) = WINDOW;
+    let reply = conn
+        .get_image(ImageFormat::Z_PIXMAP, root, 0, 0, w, h, !0)
+        .expect("GetImage request")
+        .reply()
+        .expect("GetImage reply");
+    let rgb: Vec<u8> = reply
+        .data
+        .chunks_exact(4)
+        .flat_map(|p| [p[2], p[1], p[0]])
+        .collect();
+    assert_eq!(
+        rgb.len(),
+        usize::from(w) * usize::from(h) * 3,
+        "32-bit pixels"
+    );
+    let file = std::fs::File::create(out).expect("create screenshot");
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w.into(), h.into());
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    let mut writer = enc.write_header().expect("png header");
+    writer.write_image_data(&rgb).expect("png data");
+}
+
+/// Starts `flexrec screen` in a window filling the display, with `source_args`; returns the
+/// process and the corners of its screen region it printed.
+fn start_screen(h: &Harness, display: &str, source_args: &[&str]) -> (Killed, String) {
+    let mut cmd = h.flexrec();
+    cmd.env("DISPLAY", display)
+        .args([
+            "screen",
+            "--windowed",
+            &format!("{}x{}", WINDOW.0, WINDOW.1),
+            "--refresh-hz",
+            &REFRESH_HZ.to_string(),
+            "--duration-s",
+            "12",
+            "--params-out",
+            "params.json",
+        ])
+        .args(source_args)
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(h.path("screen.log")).expect("log file"));
+    h.note(format!("started {cmd:?}"));
+    let mut screen = Killed(cmd.spawn().expect("start flexrec screen"));
+    // Its start lines: the parameters and the screen region in the window.
+    let stdout = screen.0.stdout.take().expect("stdout");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+        {
+            let _ = tx.send(line);
+        }
+    });
+    let mut corners = None;
+    let mut printed = Vec::new();
+    while corners.is_none() {
+        let line = rx
+            .recv_timeout(Duration::from_secs(20))
+            .unwrap_or_else(|e| panic!("{}\nno screen region printed: {e}", h.report()));
+        if let Some((_, c)) = line.rsplit_once("screenshot): ") {
+            corners = Some(c.trim().to_string());
+        }
+        printed.push(line);
+    }
+    h.note(format!("flexrec screen printed: {printed:?}"));
+    assert!(
+        printed[0].starts_with("screen parameters: {\"marker_rate_hz\":60,\"marker_cells\":8,"),
+        "{}",
+        h.report()
+    );
+    let params: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(h.path("params.json")).expect("params"))
+            .expect("params JSON");
+    assert_eq!(params["marker_rate_hz"], 60);
+    assert_eq!(params["refresh_hz"], 60.0);
+    (screen, corners.unwrap_or_default())
+}
+
+/// Grabs `count` screenshots at uneven steps, reads each with `flexrec align --read-image`
+/// and checks the value against `ltc_at` (host ns to LTC ns since midnight) of the grab.
+fn check_screenshots(
+    h: &Harness,
+    display: &str,
+    corners: &str,
+    count: u64,
+    ltc_at: impl Fn(i64) -> i64,
+) {
+    let (conn, screen_num) = x11rb::connect(Some(display)).expect("connect to Xvfb");
+    let root = conn.setup().roots[screen_num].root;
+    let period_ns = (1e9 / REFRESH_HZ) as i64;
+    let (mut worst_past_ms, mut worst_grab_ms) = (f64::MIN, 0.0f64);
+    for k in 0..count {
+        std::thread::sleep(Duration::from_millis(137 + 53 * (k % 5)));
+        let png = h.path(&format!("shot{k}.png"));
+        let before = unix_now_ns();
+        grab_png(&conn, root, &png);
+        let after = unix_now_ns();
+        let out = h.run(h.flexrec().args([
+            "align",
+            "--read-image",
+            png.to_str().expect("utf-8 path"),
+            "--corners",
+            corners,
+            "--marker-rate-hz",
+            "60",
+            "--json",
+        ]));
+        let r: serde_json::Value = serde_json::from_slice(&out.stdout).expect("reading JSON");
+        let window = [
+            r["ltc_window_ns"][0].as_i64().expect("window start"),
+            r["ltc_window_ns"][1].as_i64().expect("window end"),
+        ];
+        let (lo, hi) = (ltc_at(before), ltc_at(after));
+        h.note(format!(
+            "shot {k}: grab LTC {lo}..{hi} ns ({} us grab), read {} window {window:?} (from {:+.3} ms to {:+.3} ms of the grab), marker {}",
+            (after - before) / 1000,
+            r["timecode"],
+            (window[0] - lo) as f64 / 1e6,
+            (window[1] - hi) as f64 / 1e6,
+            r["marker"]
+        ));
+        assert!(
+            r["marker"].is_object(),
+            "{}\nshot {k}: no marker",
+            h.report()
+        );
+        assert!(
+            r["confidence"].as_f64().unwrap_or(0.0) > 0.5,
+            "{}\nshot {k}: confidence",
+            h.report()
+        );
+        // The grab shows the value of the last refresh before it: that value's window, carried
+        // on for one refresh period, must overlap the grab.
+        assert!(
+            window[0] <= hi && lo < window[1] + period_ns,
+            "{}\nshot {k}: the screen showed {window:?}, the grab was at LTC {lo}..{hi}",
+            h.report()
+        );
+        worst_past_ms = worst_past_ms.max((lo - window[1]) as f64 / 1e6);
+        worst_grab_ms = worst_grab_ms.max((after - before) as f64 / 1e6);
+    }
+    println!(
+        "screen: {count} screenshots read back; the grab started at most {worst_past_ms:.3} ms \
+         after the shown value's window ended (refresh period {:.3} ms); longest grab \
+         {worst_grab_ms:.1} ms",
+        period_ns as f64 / 1e6
+    );
+}
+
+/// Waits for the screen to end by itself (`--duration-s`) and checks that it says so.
+fn screen_ends(h: &Harness, mut screen: Killed) {
+    let status = screen
+        .0
+        .wait()
+        .expect("flexrec screen ends after --duration-s");
+    let log = std::fs::read_to_string(h.path("screen.log")).unwrap_or_default();
+    h.note(format!("screen log:\n{log}"));
+    assert!(status.success(), "{}", h.report());
+    let closed = log.lines().find_map(|l| {
+        l.split_once("closed after ")
+            .map(|(_, rest)| rest.to_string())
+    });
+    assert!(closed.is_some(), "{}", h.report());
+    println!("screen: closed after {}", closed.unwrap_or_default());
+}
+
+/// One screen at a time: two at once on a small machine would late each other's refreshes.
+fn one_screen() -> std::sync::MutexGuard<'static, ()> {
+    static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    ONE.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+#[test]
+fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
+    let _one = one_screen();
+    let h = Harness::new("screen_screenshots");
+    let Some((_xvfb, display)) = start_xvfb() else {
+        println!("skipped: Xvfb is not installed (.ci/setup installs it)");
+        return;
+    };
+    h.run(h.flexrec().args([
+        "ltc",
+        "encode",
+        "--start",
+        "10:00:00:00",
+        "--duration",
+        "14",
+        "-o",
+        "ltc.wav",
+    ]));
+    // The recording's first sample plays 1.5 s from now, on the host clock.
+    let wav_start_ns = unix_now_ns() + 1_500_000_000;
+    let ltc_at = |host_ns: i64| {
+        LTC_START_S * 1_000_000_000 + (host_ns - wav_start_ns)
+            - (LTC_OFFSET_SAMPLES / SAMPLE_RATE * 1e9).round() as i64
+    };
+    let (screen, corners) = start_screen(
+        &h,
+        &display,
+        &[
+            "--ltc-wav",
+            "ltc.wav",
+            "--ltc-wav-start-ns",
+            &wav_start_ns.to_string(),
+        ],
+    );
+    // Grabs from 1.2 s into the recording (the clock fit needs 8 frames).
+    while unix_now_ns() < wav_start_ns + 1_200_000_000 {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    check_screenshots(&h, &display, &corners, 12, ltc_at);
+    screen_ends(&h, screen);
+}
+
+#[test]
+fn the_screen_follows_the_ltc_readers_timecode_on_the_bus() {
+    use flexrec_bus::{Publisher as _, Transport as _};
+    use flexrec_schemas::topics::LTC_TIMECODE;
+    let _one = one_screen();
+    let h = Harness::new("screen_bus");
+    let Some((_xvfb, display)) = start_xvfb() else {
+        println!("skipped: Xvfb is not installed (.ci/setup installs it)");
+        return;
+    };
+    let domain_name = format!("screen_test_{}", std::process::id());
+    let domain = flexrec_bus::BusDomain::new(&domain_name).expect("domain");
+    let class = LTC_TIMECODE.class();
+    let spec = flexrec_bus::TopicSpec::new(
+        LTC_TIMECODE.name(),
+        flexrec_bus::QosClass::new(class.droppable(), class.bus_queue_depth()),
+    )
+    .expect("topic");
+    // An LTC reader on this host: frames at 30 fps, LTC running 3 h 25 min ahead of the host's
+    // time of day, stamped with the host clock at each frame's first edge.
+    const LTC_AHEAD_NS: i64 = (3 * 3600 + 25 * 60) * 1_000_000_000 + 123_456_789;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let reader = {
+        let (stop, domain) = (stop.clone(), domain.clone());
+        std::thread::spawn(move || {
+            let transport = flexrec_bus::IoxTransport::new(&domain, "ltc_reader").expect("node");
+            let mut publisher = transport.publisher(&spec).expect("publisher");
+            let frame_ns = 1_000_000_000 / 30;
+            let mut next = unix_now_ns();
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let ltc_ns = (next + LTC_AHEAD_NS) / frame_ns * frame_ns;
+                let host_ns = ltc_ns - LTC_AHEAD_NS;
+                let tod_s = ltc_ns.rem_euclid(86_400_000_000_000) / 1_000_000_000;
+                let msg = flexrec_schemas::flexrec_msgs::Timecode {
+                    header: flexrec_schemas::std_msgs::Header::new(host_ns, "ltc"),
+                    hours: (tod_s / 3600) as u8,
+                    minutes: (tod_s / 60 % 60) as u8,
+                    seconds: (tod_s % 60) as u8,
+                    frames: (ltc_ns.rem_euclid(1_000_000_000) / frame_ns) as u8,
+                    rate: 30.0,
+                    host_time_ns: host_ns,
+                    sample_rate: 48_000,
+                    ..Default::default()
+                };
+                let len = flexrec_schemas::cdr::encoded_len(&msg).expect("length");
+                publisher
+                    .publish_with(
+                        len,
+                        flexrec_bus::SampleTimes::device(host_ns).with_log_time(ltc_ns),
+                        |buf| {
+                            let _ =
+                                flexrec_schemas::cdr::encode_into(&msg, std::io::Cursor::new(buf));
+                        },
+                    )
+                    .expect("publish");
+                // The frame becomes known a frame after its first edge.
+                next = host_ns + 2 * frame_ns;
+                let wait = next - unix_now_ns();
+                if wait > 0 {
+                    std::thread::sleep(Duration::from_nanos(wait as u64));
+                }
+            }
+        })
+    };
+    // Whatever happens: the reader stops and the domain's files go.
+    struct StopReader(
+        std::sync::Arc<std::sync::atomic::AtomicBool>,
+        flexrec_bus::BusDomain,
+    );
+    impl Drop for StopReader {
+        fn drop(&mut self) {
+            self.0.store(true, std::sync::atomic::Ordering::Relaxed);
+            std::thread::sleep(Duration::from_millis(100));
+            let _ = flexrec_bus::iox::remove_domain_files(&self.1);
+        }
+    }
+    let _stop_reader = StopReader(stop.clone(), domain.clone());
+    std::thread::sleep(Duration::from_millis(300));
+    let (screen, corners) = start_screen(&h, &display, &["--bus", &domain_name]);
+    std::thread::sleep(Duration::from_millis(1500));
+    check_screenshots(&h, &display, &corners, 8, |host_ns| {
+        (host_ns + LTC_AHEAD_NS).rem_euclid(86_400_000_000_000)
+    });
+    screen_ends(&h, screen);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    reader.join().expect("reader thread");
+}
+
+#[test]
+fn an_audio_input_that_is_not_there_is_named_in_the_error() {
+    let h = Harness::new("screen_no_input");
+    let err = h.run_failing(h.flexrec().args([
+        "screen",
+        "--windowed",
+        "640x360",
+        "--ltc-input",
+        "no-such-sound-card",
+        "--duration-s",
+        "1",
+    ]));
+    assert!(
+        err.contains("audio input no-such-sound-card") && err.contains("no such input"),
+        "{err}"
+    );
+    let err = h.run_failing(h.flexrec().args(["screen", "--ltc-wav", "missing.wav"]));
+    assert!(err.contains("missing.wav"), "{err}");
+}
+
+#[test]
+fn read_image_names_the_file_it_cannot_read() {
+    let h = Harness::new("read_image_errors");
+    let err = h.run_failing(h.flexrec().args(["align", "--read-image", "missing.png"]));
+    assert!(
+        err.contains("missing.png") && err.contains("cannot read"),
+        "{err}"
+    );
+    std::fs::write(h.path("notes.png"), "not a picture").expect("write");
+    let err = h.run_failing(h.flexrec().args(["align", "--read-image", "notes.png"]));
+    assert!(
+        err.contains("notes.png") && err.contains("not a PNG or JPEG"),
+        "{err}"
+    );
+    // A grey picture: an image, but no screen in it.
+    let file = std::fs::File::create(h.path("grey.png")).expect("create");
+    let mut enc = png::Encoder::new(file, 64, 48);
+    enc.set_color(png::ColorType::Grayscale);
+    enc.set_depth(png::BitDepth::Eight);
+    let mut w = enc.write_header().expect("header");
+    w.write_image_data(&[128u8; 64 * 48]).expect("data");
+    drop(w);
+    let err = h.run_failing(h.flexrec().args(["align", "--read-image", "grey.png"]));
+    assert!(
+        err.contains("grey.png") && err.contains("no sync screen found"),
+        "{err}"
+    );
+    let err = h.run_failing(h.flexrec().args([
+        "align",
+        "--read-image",
+        "grey.png",
+        "--corners",
+        "0,0,100,0,100,50,0,50",
+    ]));
+    assert!(
+        err.contains("grey.png") && err.contains("outside the image"),
+        "{err}"
+    );
+}
