@@ -28,10 +28,6 @@ pub struct Args {
     /// top-right, bottom-right, bottom-left [default: the screen fills the picture].
     #[arg(long, value_name = "x0,y0,x1,y1,x2,y2,x3,y3", value_parser = parse_corners, requires = "read_image")]
     pub corners: Option<[[f64; 2]; 4]>,
-    /// With --read-image: the marker rate the screen runs at, Hz (`flexrec screen` prints it;
-    /// 240 for recordings without screen parameters).
-    #[arg(long, default_value_t = 240, requires = "read_image")]
-    pub marker_rate_hz: u32,
     /// Kinect colour exposure time (the camera setting), ms. Only used when too few frames span
     /// two changes of the screen's sub-frame marker to measure it.
     #[arg(long, default_value_t = 8.0)]
@@ -40,9 +36,10 @@ pub struct Args {
     /// two changes of the screen's sub-frame marker to measure it.
     #[arg(long, default_value_t = 5.0)]
     pub mvs_exposure_ms: f64,
-    /// The sync screen's marker rate, Hz (its display's refresh up to 240 Hz). Default: what
-    /// the recording's calibration says (`sync_screen.marker_rate_hz`), 240 Hz where it says
-    /// nothing (recordings made before the rate was recorded).
+    /// The sync screen's marker rate, Hz (its display's refresh up to 240 Hz; `flexrec screen`
+    /// prints it). Default: what the recording's calibration says (`sync_screen.marker_rate_hz`),
+    /// 240 Hz where it says nothing (recordings made before the rate was recorded) and for
+    /// --read-image.
     #[arg(long)]
     pub marker_rate_hz: Option<u32>,
 }
@@ -68,7 +65,10 @@ fn parse_corners(s: &str) -> Result<[[f64; 2]; 4], String> {
 /// `flexrec align --read-image`: one picture's reading.
 fn read_image(args: &Args, image: &std::path::Path) -> Result<()> {
     use std::io::Write;
-    let r = align::image::read_image(image, args.corners, args.marker_rate_hz)?;
+    let rate = args
+        .marker_rate_hz
+        .unwrap_or(flexrec_schemas::sync_screen::DEFAULT_MARKER_RATE_HZ);
+    let r = align::image::read_image(image, args.corners, rate)?;
     let mut out = std::io::stdout().lock();
     if args.json {
         writeln!(out, "{}", serde_json::to_string_pretty(&r)?)?;
@@ -131,6 +131,16 @@ fn read_image(args: &Args, image: &std::path::Path) -> Result<()> {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    if let Some(hz) = args.marker_rate_hz {
+        let range = flexrec_schemas::sync_screen::MARKER_RATE_RANGE_HZ;
+        if !range.contains(&hz) {
+            bail!(
+                "--marker-rate-hz {hz}: the screen's marker runs at {}..={} Hz",
+                range.start(),
+                range.end()
+            );
+        }
+    }
     if let Some(image) = &args.read_image {
         return read_image(&args, image);
     }
@@ -144,14 +154,6 @@ pub fn run(args: Args) -> Result<()> {
         .kinect_exposure_ns(args.kinect_exposure_ms * 1e6)
         .capture_exposure_ns(args.mvs_exposure_ms * 1e6);
     if let Some(hz) = args.marker_rate_hz {
-        let range = flexrec_schemas::sync_screen::MARKER_RATE_RANGE_HZ;
-        if !range.contains(&hz) {
-            bail!(
-                "--marker-rate-hz {hz}: the screen's marker runs at {}..={} Hz",
-                range.start(),
-                range.end()
-            );
-        }
         options = options.marker_rate_hz(hz);
     }
     let spinner = indicatif::ProgressBar::new_spinner();

@@ -245,6 +245,7 @@ impl App<'_> {
             marker_cells: flexrec_schemas::sync_screen::MARKER_CELLS,
             refresh_hz,
             predicted_latency_ms: self.opts.latency_ms,
+            display_clock_tolerance_ppm: flexrec_schemas::sync_screen::FREE_RUNNING_TOLERANCE_PPM,
         };
         let size = window.inner_size();
         let (w, h) = match self.opts.windowed {

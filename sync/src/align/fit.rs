@@ -22,9 +22,9 @@ use serde::{Deserialize, Serialize};
 use super::AlignError;
 use super::screen::{
     DecodedTimecode, FRAMES_PER_DAY, SCREEN_FPS, SUBFRAMES_PER_DAY, SUBFRAMES_PER_FRAME,
-    SubframeReading,
+    SubframeReading, marker_index,
 };
-use flexrec_schemas::sync_screen::{DEFAULT_MARKER_RATE_HZ, MARKER_CELLS};
+use flexrec_schemas::sync_screen::DEFAULT_MARKER_RATE_HZ;
 
 /// Blend fractions closer than this to 0 or 1 count as a single displayed value.
 const BLEND_EDGE: f64 = 0.05;
@@ -318,37 +318,6 @@ fn marker_start_since(g: i64, t0_ns: i64, rate: u32) -> f64 {
     let r = i128::from(rate);
     let num = i128::from(g) * 1_000_000_000 - r * i128::from(t0_ns);
     num as f64 / r as f64
-}
-
-/// The marker index (since midnight, wrapped at 24 h) of the first clearly lit value of a
-/// reading at `rate` Hz: the index with the reading's first cell whose run of values, with their
-/// weights, predicts the digits' reading (frame plus blend) best. At 240 Hz the eight cells are
-/// one timecode frame's eighths and the reader's own index is taken.
-pub fn marker_index(sf: &SubframeReading, decoded: &DecodedTimecode, rate: u32) -> i64 {
-    if rate == DEFAULT_MARKER_RATE_HZ {
-        return sf.first_subframe_index;
-    }
-    let cells = i64::from(MARKER_CELLS);
-    let digits = decoded.frame_index as f64 + decoded.blend;
-    let per_frame = f64::from(rate) / SCREEN_FPS as f64;
-    // Frame shown with value g: that of its middle.
-    let frame_of = |g: i64| ((g as f64 + 0.5) / per_frame).floor();
-    let centre = (digits * per_frame).round() as i64;
-    let base = centre - (centre - sf.first_cell as i64).rem_euclid(cells);
-    let mut best = (f64::MAX, base);
-    for j in -3..=3 {
-        let g = base + j * cells;
-        let f0 = frame_of(g);
-        let predicted = f0
-            + (0..sf.count)
-                .map(|i| sf.weights[i] * (frame_of(g + i as i64) - f0))
-                .sum::<f64>();
-        let err = (predicted - digits).abs();
-        if err < best.0 {
-            best = (err, g);
-        }
-    }
-    best.1.rem_euclid(markers_per_day(rate))
 }
 
 /// Frames whose marker reading spans two changes give the exposure: the value between them

@@ -8,7 +8,7 @@ use flexrec_schemas::sync_screen::{self, marker_start_ns};
 use serde::Serialize;
 
 use super::AlignError;
-use super::screen::{ScreenProbe, ScreenReading, marker_index_near, screen_timecode};
+use super::screen::{ScreenProbe, ScreenReading, marker_index, screen_timecode};
 
 /// What the screen reader saw in one picture.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -193,7 +193,7 @@ pub fn read_image(
     let frame_ns = |f: i64| f * 1_000_000_000 / i64::from(sync_screen::TIMECODE_FPS);
     let mut window = [frame_ns(d.frame_index), frame_ns(d.frame_index + 1)];
     let marker = d.subframe.map(|sf| {
-        let m = marker_index_near(sf.first_cell, d.frame_index, d.blend, marker_rate_hz);
+        let m = marker_index(&sf, &d, marker_rate_hz);
         let start = marker_start_ns(m, marker_rate_hz);
         let end = marker_start_ns(m + 1, marker_rate_hz);
         window = [window[0].max(start), window[1].min(end)];

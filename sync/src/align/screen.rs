@@ -513,18 +513,35 @@ fn apply_homography(m: &[f64; 9], u: f64, v: f64) -> Option<[f64; 2]> {
     })
 }
 
-/// The marker index (values since midnight at `marker_rate_hz`) of the value whose lit cell is
-/// `cell`, shown during timecode frame `frame_index` plus `blend` (a reading of the digits):
-/// the index of that cell nearest the middle of the frame. At 240 Hz this is the sub-frame
-/// index `frame * 8 + cell`; at slower rates the row's cycle and the timecode frames do not
-/// line up, and the digits say which cycle it is.
-pub fn marker_index_near(cell: usize, frame_index: i64, blend: f64, marker_rate_hz: u32) -> i64 {
-    let n = SUBFRAMES_PER_FRAME;
-    let rate = f64::from(marker_rate_hz);
-    // The expected index at the middle of the frame the digits show.
-    let x = (frame_index as f64 + blend + 0.5) / SCREEN_FPS as f64 * rate - 0.5;
-    let cell = cell as i64;
-    cell + n * ((x - cell as f64) / n as f64).round() as i64
+/// The marker index (since midnight, wrapped at 24 h) of the first clearly lit value of a
+/// reading at `rate` Hz: the index with the reading's first cell whose run of values, with their
+/// weights, predicts the digits' reading (frame plus blend) best. At 240 Hz the eight cells are
+/// one timecode frame's eighths and the reader's own index is taken.
+pub fn marker_index(sf: &SubframeReading, decoded: &DecodedTimecode, rate: u32) -> i64 {
+    if rate == sync_screen::DEFAULT_MARKER_RATE_HZ {
+        return sf.first_subframe_index;
+    }
+    let cells = i64::from(sync_screen::MARKER_CELLS);
+    let digits = decoded.frame_index as f64 + decoded.blend;
+    let per_frame = f64::from(rate) / SCREEN_FPS as f64;
+    // Frame shown with value g: that of its middle.
+    let frame_of = |g: i64| ((g as f64 + 0.5) / per_frame).floor();
+    let centre = (digits * per_frame).round() as i64;
+    let base = centre - (centre - sf.first_cell as i64).rem_euclid(cells);
+    let mut best = (f64::MAX, base);
+    for j in -3..=3 {
+        let g = base + j * cells;
+        let f0 = frame_of(g);
+        let predicted = f0
+            + (0..sf.count)
+                .map(|i| sf.weights[i] * (frame_of(g + i as i64) - f0))
+                .sum::<f64>();
+        let err = (predicted - digits).abs();
+        if err < best.0 {
+            best = (err, g);
+        }
+    }
+    best.1.rem_euclid(86_400 * i64::from(rate))
 }
 
 /// A marker cell darker than this (of the lit-dark contrast) counts as unlit.
@@ -859,7 +876,7 @@ mod tests {
                     let sf = d.subframe.expect("marker");
                     assert_eq!((sf.first_cell, sf.count), (v.marker_cell(), 1));
                     assert_eq!(
-                        marker_index_near(sf.first_cell, d.frame_index, d.blend, rate),
+                        marker_index(&sf, &d, rate),
                         v.marker_index,
                         "{q:?} {rate} Hz t {t}"
                     );
