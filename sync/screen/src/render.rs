@@ -4,6 +4,8 @@
 
 use flexrec_schemas::sync_screen::{self, ShownValue};
 
+/// Longest status line, characters.
+const STATUS_LINE_CHARS: usize = 100;
 /// Status strip padding between its lines of text, in glyph pixels.
 const STRIP_PAD: usize = 3;
 /// Lines of text in the status strip.
@@ -31,7 +33,9 @@ impl ScreenRegion {
     /// The layout for a window of `width x height` pixels: the status strip along the bottom,
     /// the texture as large as fits above it at one scale for both axes, centred.
     pub fn for_window(width: usize, height: usize) -> Self {
-        let glyph_scale = (height / 360).max(1);
+        // Large enough to read across a room, small enough that a status line (up to
+        // STATUS_LINE_CHARS glyphs) fits the width.
+        let glyph_scale = (height / 360).min(width / (8 * STATUS_LINE_CHARS)).max(1);
         let strip_h = (STATUS_LINES * 8 + (STATUS_LINES + 1) * STRIP_PAD) * glyph_scale;
         let avail_h = height.saturating_sub(strip_h).max(1);
         let width = width.max(1);
@@ -180,11 +184,12 @@ mod tests {
     #[test]
     fn the_texture_fills_the_region_above_the_strip_and_is_drawn_at_its_scale() {
         let r = ScreenRegion::for_window(1280, 720);
-        assert_eq!(r.strip_top, 720 - 50);
-        assert_eq!(r.texture, (384, 201));
+        assert_eq!((r.strip_top, r.glyph_scale), (720 - 25, 1));
+        assert_eq!(r.texture, (384, 209));
         let (x0, y0, w, h) = r.rect;
         assert!(y0 + h <= r.strip_top && x0 + w <= 1280, "{r:?}");
-        assert!(w >= 1278 && h + 2 >= r.strip_top, "{r:?}");
+        // Within the rounding of the texture to whole texels (a texel is 3.3 pixels here).
+        assert!(w + 4 >= 1280 && h + 4 >= r.strip_top, "{r:?}");
         let mut renderer = Renderer::new(r);
         let mut px = vec![0u32; 1280 * 720];
         let v = ShownValue::at(
@@ -193,7 +198,7 @@ mod tests {
         );
         renderer.draw(&mut px, Some(&v), "status\nsecond line");
         // The lit marker cell's centre is white in the window, an unlit one black.
-        let l = DigitLayout::for_texture(384, 201);
+        let l = DigitLayout::for_texture(384, 209);
         let centre = |(a, b, c, d): (usize, usize, usize, usize)| {
             let (tx, ty) = ((a + c) as f64 / 2.0, (b + d) as f64 / 2.0);
             let x = x0 + (tx * w as f64 / 384.0) as usize;

@@ -184,8 +184,14 @@ pub fn read_image(
             return Err(image_err(
                 path,
                 format!(
-                    "no sync screen found at corners {}: {reason}",
-                    corners_text(&corners)
+                    "no sync screen found at corners {}: {reason}{}",
+                    corners_text(&corners),
+                    if corners_px.is_none() {
+                        " (the screen must fill the picture unless --corners says where it is; \
+                         `flexrec screen` prints the corners of its screen region)"
+                    } else {
+                        ""
+                    }
                 ),
             ));
         }
