@@ -178,7 +178,7 @@ pub fn align_bench(
         use rand::seq::SliceRandom;
         session_rates.shuffle(&mut ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5c4e));
     }
-    for s in 0..opts.sessions {
+    for (s, &refresh_hz) in session_rates.iter().enumerate() {
         let offset_ns = rng.random_range(-5e9..5e9) as i64;
         let drift_ppm = rng.random_range(-500.0..500.0);
         let start = 1_750_000_000_000_000_000 + rng.random_range(0..3600i64) * 1_000_000_000;
@@ -196,7 +196,6 @@ pub fn align_bench(
         .map_err(|e| bench_err(s, "world", e))?;
         // The display differs from lab to lab: its refresh rate, clock, phase and latency, and
         // whether the screen program predicts (part of) that latency.
-        let refresh_hz = session_rates[s];
         let latency_ns = rng.random_range(10_000_000..60_000_000);
         let predicted_ns = if rng.random_bool(0.5) {
             rng.random_range(0..latency_ns)
