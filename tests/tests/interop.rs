@@ -570,6 +570,18 @@ mod align {
         (file, t)
     }
 
+    /// `flexrec align INPUT -o OUTPUT --json`: its report.
+    fn align_json(input: &Path, output: &Path) -> Result<Value> {
+        let out = run(Command::new(flexrec_bin())
+            .arg("align")
+            .arg(input)
+            .arg("-o")
+            .arg(output)
+            .arg("--json"));
+        assert!(out.status.success(), "flexrec align failed");
+        Ok(serde_json::from_slice(&out.stdout)?)
+    }
+
     /// True mid-exposure LTC of each Kinect colour frame, by its device timestamp.
     fn kinect_truth(truth: &Value) -> HashMap<i64, i64> {
         let worlds = truth.as_array().expect("truth is a list of sequences");
@@ -626,14 +638,7 @@ mod align {
         assert!(screen.get("clock_ppm").is_none(), "{screen}");
 
         let output = dir.path().join("out.mcap");
-        let out = run(Command::new(flexrec_bin())
-            .arg("align")
-            .arg(&input)
-            .arg("-o")
-            .arg(&output)
-            .arg("--json"));
-        assert!(out.status.success(), "flexrec align failed");
-        let report: Value = serde_json::from_slice(&out.stdout)?;
+        let report = align_json(&input, &output)?;
         assert_eq!(report["marker_rate_hz"], 144, "{report}");
         assert_eq!(
             report["display_delay_method"], "display-timeline",
@@ -695,14 +700,7 @@ mod align {
         );
         let before = std::fs::read(&input)?;
         let output = dir.path().join("out.mcap");
-        let out = run(Command::new(flexrec_bin())
-            .arg("align")
-            .arg(&input)
-            .arg("-o")
-            .arg(&output)
-            .arg("--json"));
-        assert!(out.status.success(), "flexrec align failed");
-        let report: Value = serde_json::from_slice(&out.stdout)?;
+        let report = align_json(&input, &output)?;
         assert_eq!(std::fs::read(&input)?, before, "the input must not change");
         // The residual plot next to the output, read by Pillow: its title, axis labels (with
         // units), legend and the fit's numbers are drawn where the layout puts them.
