@@ -38,13 +38,6 @@ pub fn frame_index_at(ltc_time_ns: i64) -> i64 {
     (i128::from(ltc_time_ns) * i128::from(TIMECODE_FPS)).div_euclid(NS_PER_S) as i64
 }
 
-/// Sub-frame number (unwrapped, `frame * 8 + marker cell` at the default 240 Hz marker rate)
-/// running at `ltc_time_ns`.
-pub fn subframe_index_at(ltc_time_ns: i64) -> i64 {
-    (i128::from(ltc_time_ns) * i128::from(TIMECODE_FPS * SUBFRAMES_PER_FRAME)).div_euclid(NS_PER_S)
-        as i64
-}
-
 /// One displayed value inside an exposure window and the fraction of the exposure it was shown.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DisplayedTimecode {

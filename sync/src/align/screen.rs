@@ -44,7 +44,7 @@ pub fn segment_pattern(frame_index: i64) -> [f32; SEGMENT_COUNT] {
 
 /// The eight displayed digits of `frame_index` (frames since midnight, wrapped at 24 h).
 pub fn timecode_digits(frame_index: i64) -> [u8; 8] {
-    screen_timecode(frame_index).digits()
+    sync_screen::timecode_digits(frame_index)
 }
 
 fn frame_index_of(h: i64, m: i64, s: i64, f: i64) -> i64 {
