@@ -9,8 +9,9 @@
 //! the 2:1 horizontal chroma average folded in, the separable AAN DCT (libjpeg's `jfdctflt`)
 //! written over whole 8-lane rows so that it vectorises, quantization by reciprocal with the DCT
 //! scale folded in, and an entropy coder that visits only the non-zero coefficients (a 64-bit
-//! mask) and writes 32 bits at a time. Safe Rust, no dependencies; decoders see an ordinary
-//! baseline JFIF file.
+//! mask) and writes 32 bits at a time. No dependencies; where the processor has AVX2 the same
+//! code runs compiled for it (wider registers, the same arithmetic, so the same bytes); its one
+//! `unsafe` is the call after the feature check. Decoders see an ordinary baseline JFIF file.
 
 use crate::error::SimError;
 
@@ -306,7 +307,7 @@ fn dct_lanes(d: &mut [[f32; 8]; 8]) {
 
 /// The quantized coefficients of the 8x8 block at column `x0` of the eight plane rows `rows`
 /// (each `stride` long), in zig-zag order; returns the mask of the non-zero ones.
-#[inline(never)]
+#[inline(always)]
 fn transform_block(plane: &[f32], stride: usize, x0: usize, t: &Tables, zz: &mut [i32; 64]) -> u64 {
     let mut b = [[0.0f32; 8]; 8];
     for (y, row) in b.iter_mut().enumerate() {
@@ -361,57 +362,137 @@ const ZIGZAG_T: [usize; 64] = {
 
 /// Converts the eight image rows `y0..y0 + 8` (the last row repeated below the image, the last
 /// column to the right) to level-shifted Y at full and Cb, Cr at half horizontal resolution.
+/// Each row goes through planar `f32` red, green and blue (`planes`, `3 * padded` long) so that
+/// the conversions run over contiguous lanes and vectorise.
 #[allow(clippy::too_many_arguments)]
-#[inline(never)]
+#[inline(always)]
 fn convert_rows(
     rgb: &[u8],
     width: usize,
     height: usize,
     y0: usize,
     padded: usize,
+    planes: &mut [f32],
     yp: &mut [f32],
     cb: &mut [f32],
     cr: &mut [f32],
 ) {
     let half = padded / 2;
+    let (red, rest) = planes.split_at_mut(padded);
+    let (green, blue) = rest.split_at_mut(padded);
     for j in 0..8 {
         let src = (y0 + j).min(height - 1);
         let line = &rgb[src * width * 3..(src + 1) * width * 3];
+        for (((px, r), g), b) in line
+            .chunks_exact(3)
+            .zip(red.iter_mut())
+            .zip(green.iter_mut())
+            .zip(blue.iter_mut())
+        {
+            *r = f32::from(px[0]);
+            *g = f32::from(px[1]);
+            *b = f32::from(px[2]);
+        }
+        // The padding repeats the last column.
+        let last = &line[3 * (width - 1)..];
+        for x in width..padded {
+            red[x] = f32::from(last[0]);
+            green[x] = f32::from(last[1]);
+            blue[x] = f32::from(last[2]);
+        }
         let yrow = &mut yp[j * padded..(j + 1) * padded];
+        for (((yy, &r), &g), &b) in yrow.iter_mut().zip(&*red).zip(&*green).zip(&*blue) {
+            *yy = 0.299 * r + 0.587 * g + 0.114 * b - 128.0;
+        }
         let cbrow = &mut cb[j * half..(j + 1) * half];
         let crrow = &mut cr[j * half..(j + 1) * half];
-        let full_pairs = width / 2;
-        for (((px, yy), b), r) in line
-            .chunks_exact(6)
-            .zip(yrow.chunks_exact_mut(2))
-            .zip(cbrow.iter_mut())
-            .zip(crrow.iter_mut())
-        {
-            let (r0, g0, b0) = (f32::from(px[0]), f32::from(px[1]), f32::from(px[2]));
-            let (r1, g1, b1) = (f32::from(px[3]), f32::from(px[4]), f32::from(px[5]));
-            yy[0] = 0.299 * r0 + 0.587 * g0 + 0.114 * b0 - 128.0;
-            yy[1] = 0.299 * r1 + 0.587 * g1 + 0.114 * b1 - 128.0;
-            let (rs, gs, bs) = (r0 + r1, g0 + g1, b0 + b1);
-            *b = -0.084_368 * rs - 0.165_632 * gs + 0.25 * bs;
-            *r = 0.25 * rs - 0.209_344 * gs - 0.040_656 * bs;
-        }
-        // The right edge: an odd last pixel and the padding repeat the last column.
-        for p in full_pairs..half {
-            let px = |x: usize| {
-                let x = x.min(width - 1) * 3;
-                (
-                    f32::from(line[x]),
-                    f32::from(line[x + 1]),
-                    f32::from(line[x + 2]),
-                )
-            };
-            let (r0, g0, b0) = px(2 * p);
-            let (r1, g1, b1) = px(2 * p + 1);
-            yrow[2 * p] = 0.299 * r0 + 0.587 * g0 + 0.114 * b0 - 128.0;
-            yrow[2 * p + 1] = 0.299 * r1 + 0.587 * g1 + 0.114 * b1 - 128.0;
-            let (rs, gs, bs) = (r0 + r1, g0 + g1, b0 + b1);
+        for p in 0..half {
+            let rs = red[2 * p] + red[2 * p + 1];
+            let gs = green[2 * p] + green[2 * p + 1];
+            let bs = blue[2 * p] + blue[2 * p + 1];
             cbrow[p] = -0.084_368 * rs - 0.165_632 * gs + 0.25 * bs;
             crrow[p] = 0.25 * rs - 0.209_344 * gs - 0.040_656 * bs;
+        }
+    }
+}
+
+/// The entropy-coded segment of one image: the pixels and the tables it is coded with.
+struct Scan<'a> {
+    rgb8: &'a [u8],
+    width: usize,
+    height: usize,
+    luma: &'a Tables,
+    chroma: &'a Tables,
+}
+
+impl Scan<'_> {
+    /// Codes every MCU row into `out` from `bits` on (restart markers between rows): with AVX2
+    /// and BMI2 where the processor has them (the same arithmetic in wider registers, so the
+    /// same bytes), else on the baseline target.
+    fn encode(&self, out: &mut Vec<u8>, bits: &mut Bits) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("bmi2") {
+            // SAFETY: the processor has the features `encode_avx2` is compiled for.
+            #[allow(unsafe_code)]
+            unsafe {
+                self.encode_avx2(out, bits)
+            };
+            return;
+        }
+        self.encode_rows(out, bits);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,bmi1,bmi2,lzcnt")]
+    fn encode_avx2(&self, out: &mut Vec<u8>, bits: &mut Bits) {
+        self.encode_rows(out, bits);
+    }
+
+    #[inline(always)]
+    fn encode_rows(&self, out: &mut Vec<u8>, bits: &mut Bits) {
+        let (w, h) = (self.width, self.height);
+        let mcus_per_row = w.div_ceil(16);
+        let mcu_rows = h.div_ceil(8);
+        let padded = mcus_per_row * 16;
+        let half = padded / 2;
+        let mut yp = vec![0.0f32; 8 * padded];
+        let mut cb = vec![0.0f32; 8 * half];
+        let mut cr = vec![0.0f32; 8 * half];
+        let mut planes = vec![0.0f32; 3 * padded];
+        let mut zz = [0i32; 64];
+        for row in 0..mcu_rows {
+            if row > 0 {
+                reserve(out, bits);
+                bits.flush(out);
+                out[bits.pos] = 0xFF;
+                out[bits.pos + 1] = 0xD0 + ((row - 1) % 8) as u8;
+                bits.pos += 2;
+            }
+            convert_rows(
+                self.rgb8,
+                w,
+                h,
+                row * 8,
+                padded,
+                &mut planes,
+                &mut yp,
+                &mut cb,
+                &mut cr,
+            );
+            let mut dc = [0i32; 3];
+            for m in 0..mcus_per_row {
+                for x0 in [16 * m, 16 * m + 8] {
+                    let mask = transform_block(&yp, padded, x0, self.luma, &mut zz);
+                    reserve(out, bits);
+                    encode_block(out, bits, &zz, mask, &mut dc[0], self.luma);
+                }
+                let mask = transform_block(&cb, half, 8 * m, self.chroma, &mut zz);
+                reserve(out, bits);
+                encode_block(out, bits, &zz, mask, &mut dc[1], self.chroma);
+                let mask = transform_block(&cr, half, 8 * m, self.chroma, &mut zz);
+                reserve(out, bits);
+                encode_block(out, bits, &zz, mask, &mut dc[2], self.chroma);
+            }
         }
     }
 }
@@ -464,7 +545,6 @@ pub fn encode_rgb_422(
         (&CHROMA_AC_BITS, &CHROMA_AC_VALUES),
     );
     let mcus_per_row = w.div_ceil(16);
-    let mcu_rows = h.div_ceil(8);
     // Headers. About a sixth of the raw size is typical for the simulated footage at quality 90.
     out.reserve(rgb8.len() / 6 + 1024);
     out.extend_from_slice(&[0xFF, 0xD8]);
@@ -492,42 +572,19 @@ pub fn encode_rgb_422(
     segment(out, 0xDD, &(mcus_per_row as u16).to_be_bytes());
     segment(out, 0xDA, &[3, 1, 0x00, 2, 0x11, 3, 0x11, 0, 63, 0]);
 
-    let padded = mcus_per_row * 16;
-    let half = padded / 2;
-    let mut yp = vec![0.0f32; 8 * padded];
-    let mut cb = vec![0.0f32; 8 * half];
-    let mut cr = vec![0.0f32; 8 * half];
-    let mut zz = [0i32; 64];
-    // Entropy-coded data goes straight into `out`, grown ahead and cut back at the end.
+    let scan = Scan {
+        rgb8,
+        width: w,
+        height: h,
+        luma: &luma,
+        chroma: &chroma,
+    };
     let mut bits = Bits {
         acc: 0,
         n: 0,
         pos: out.len(),
     };
-    for row in 0..mcu_rows {
-        if row > 0 {
-            reserve(out, &bits);
-            bits.flush(out);
-            out[bits.pos] = 0xFF;
-            out[bits.pos + 1] = 0xD0 + ((row - 1) % 8) as u8;
-            bits.pos += 2;
-        }
-        convert_rows(rgb8, w, h, row * 8, padded, &mut yp, &mut cb, &mut cr);
-        let mut dc = [0i32; 3];
-        for m in 0..mcus_per_row {
-            for x0 in [16 * m, 16 * m + 8] {
-                let mask = transform_block(&yp, padded, x0, &luma, &mut zz);
-                reserve(out, &bits);
-                encode_block(out, &mut bits, &zz, mask, &mut dc[0], &luma);
-            }
-            let mask = transform_block(&cb, half, 8 * m, &chroma, &mut zz);
-            reserve(out, &bits);
-            encode_block(out, &mut bits, &zz, mask, &mut dc[1], &chroma);
-            let mask = transform_block(&cr, half, 8 * m, &chroma, &mut zz);
-            reserve(out, &bits);
-            encode_block(out, &mut bits, &zz, mask, &mut dc[2], &chroma);
-        }
-    }
+    scan.encode(out, &mut bits);
     reserve(out, &bits);
     bits.flush(out);
     out.truncate(bits.pos);
@@ -689,6 +746,49 @@ mod tests {
         let (bw, bh, rows) = decode(&band.jpeg);
         assert_eq!((bw, bh), (w, 80));
         assert!(rows[..] == full[96 * w * 3..176 * w * 3]);
+    }
+
+    #[test]
+    fn the_avx2_build_writes_the_same_bytes_as_the_baseline_build() {
+        for (w, h) in [(1280, 720), (17, 9), (1, 1), (33, 31)] {
+            let rgb = test_image(w, h, 5);
+            let mut dispatched = Vec::new();
+            encode_rgb_422(&rgb, w as u32, h as u32, 90, &mut dispatched).unwrap();
+            // The scan again, through the baseline build of the same code.
+            let luma = Tables::new(&LUMA_Q, 90, &LUMA_DC_BITS, (&LUMA_AC_BITS, &LUMA_AC_VALUES));
+            let chroma = Tables::new(
+                &CHROMA_Q,
+                90,
+                &CHROMA_DC_BITS,
+                (&CHROMA_AC_BITS, &CHROMA_AC_VALUES),
+            );
+            let scan = Scan {
+                rgb8: &rgb,
+                width: w,
+                height: h,
+                luma: &luma,
+                chroma: &chroma,
+            };
+            // Everything up to the end of the scan header (its marker, length and 10 bytes) is
+            // the same.
+            let sos = dispatched
+                .windows(2)
+                .position(|m| m == [0xFF, 0xDA])
+                .expect("a scan header");
+            let sos_end = sos + 2 + 12;
+            let mut baseline = dispatched[..sos_end].to_vec();
+            let mut bits = Bits {
+                acc: 0,
+                n: 0,
+                pos: baseline.len(),
+            };
+            scan.encode_rows(&mut baseline, &mut bits);
+            reserve(&mut baseline, &bits);
+            bits.flush(&mut baseline);
+            baseline.truncate(bits.pos);
+            baseline.extend_from_slice(&[0xFF, 0xD9]);
+            assert!(baseline == dispatched, "{w}x{h}: the two builds differ");
+        }
     }
 
     #[test]

@@ -243,8 +243,17 @@ pub use flexrec_base::rng::mix64;
 /// (gamma 1/2.2, 8 bit) so shading them needs only a gain per channel.
 #[derive(Debug, Clone)]
 pub struct Texture {
-    /// Mip levels: width, height, row-major encoded RGB texels.
-    levels: Vec<(usize, usize, Vec<[u8; 3]>)>,
+    /// Mip levels: width, height, and the encoded RGB texels (the fourth byte unused) in 4 x 4
+    /// tiles of one cache line each, row-major tiles of row-major texels (see [`tiled`]), so a
+    /// row of pixels that crosses the texture in any direction reads few lines.
+    levels: Vec<(usize, usize, Vec<[u8; 4]>)>,
+}
+
+/// Index of texel `(x, y)` of a `w`-wide level in [`Texture`]'s tiled layout (`w` a power of two,
+/// at least 4).
+#[inline(always)]
+fn tiled(x: usize, y: usize, w: usize) -> usize {
+    (((y >> 2) * (w >> 2) + (x >> 2)) << 4) | ((y & 3) << 2) | (x & 3)
 }
 
 impl Texture {
@@ -256,8 +265,8 @@ impl Texture {
         mut f: impl FnMut(usize, usize) -> [f32; 3],
     ) -> Self {
         assert!(
-            width.is_power_of_two() && height.is_power_of_two(),
-            "texture size {width}x{height} is not a power of two"
+            width.is_power_of_two() && height.is_power_of_two() && width >= 4 && height >= 4,
+            "texture size {width}x{height} is not a power of two of at least 4"
         );
         let mut base = Vec::with_capacity(width * height);
         for y in 0..height {
@@ -267,11 +276,11 @@ impl Texture {
                 );
             }
         }
-        let mut levels = vec![(width, height, base)];
-        while levels.len() < 8 {
-            let (w, h, prev) = levels.last().expect("at least one level");
+        let mut rows = vec![(width, height, base)];
+        while rows.len() < 8 {
+            let (w, h, prev) = rows.last().expect("at least one level");
             let (w, h) = (*w, *h);
-            if w < 2 || h < 2 || w % 2 == 1 || h % 2 == 1 {
+            if w < 8 || h < 8 {
                 break;
             }
             let (nw, nh) = (w / 2, h / 2);
@@ -291,9 +300,38 @@ impl Texture {
                     );
                 }
             }
-            levels.push((nw, nh, next));
+            rows.push((nw, nh, next));
         }
+        let levels = rows
+            .into_iter()
+            .map(|(w, h, texels)| {
+                let mut t = vec![[0u8; 4]; w * h];
+                for (i, c) in texels.iter().enumerate() {
+                    t[tiled(i % w, i / w, w)] = [c[0], c[1], c[2], 0];
+                }
+                (w, h, t)
+            })
+            .collect();
         Texture { levels }
+    }
+
+    /// Width and height of level 0.
+    pub fn size(&self) -> (usize, usize) {
+        (self.levels[0].0, self.levels[0].1)
+    }
+
+    /// Number of mip levels.
+    pub fn level_count(&self) -> usize {
+        self.levels.len()
+    }
+
+    /// The texel at integer coordinates `(x, y)` of mip `level`, wrapping: what
+    /// [`Texture::sample`] reads once it has chosen the level and floored the coordinates.
+    #[inline(always)]
+    pub fn texel(&self, level: usize, x: i32, y: i32) -> [u8; 3] {
+        let (w, h, texels) = &self.levels[level];
+        let t = texels[tiled((x as usize) & (w - 1), (y as usize) & (h - 1), *w)];
+        [t[0], t[1], t[2]]
     }
 
     /// Nearest-texel sample at level-0 texel coordinates `(u, v)`, wrapping, from the mip level
@@ -322,7 +360,8 @@ impl Texture {
         // Power-of-two sizes wrap with a mask; `fast_floor` avoids a libm call.
         let x = (fast_floor(u * scale) as usize) & (w - 1);
         let y = (fast_floor(v * scale) as usize) & (h - 1);
-        texels[y * w + x]
+        let t = texels[tiled(x, y, *w)];
+        [t[0], t[1], t[2]]
     }
 }
 

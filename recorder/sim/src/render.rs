@@ -10,7 +10,7 @@
 
 use std::time::Instant;
 
-use nalgebra::{Isometry3, Matrix3, Point2, Point3, Vector3};
+use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 
 use crate::camera::{Camera, DepthSensor, Intrinsics, default_rig};
 use crate::clock::{FrameTiming, StreamKind};
@@ -423,6 +423,12 @@ impl Environment {
             let g = 0.92 + 0.08 * n;
             [0.55 * g, 0.58 * g, 0.60 * g]
         });
+        debug_assert!(
+            [&wood, &concrete, &plaster]
+                .iter()
+                .all(|t| t.level_count() == MIP_LEVELS),
+            "background_lanes unrolls the mip choice for {MIP_LEVELS} levels"
+        );
         let rot = screen.pose.rotation.to_rotation_matrix();
         let m = rot.matrix().transpose();
         let screen_rot = [0, 1, 2].map(|r| [0, 1, 2].map(|c| m[(r, c)] as f32));
@@ -612,9 +618,294 @@ impl Environment {
 }
 
 /// Renders the static background of one view through its lens model into the given buffers and
-/// lists the pixels that see the screen's display area.
+/// lists the pixels that see the screen's display area: compiled for AVX2 where the processor
+/// has it (the same arithmetic in wider registers, so the same pixels), else for the baseline.
 #[allow(clippy::too_many_arguments)]
 fn render_background(
+    env: &Environment,
+    tone: &ToneCurve,
+    intr: &Intrinsics,
+    world_from_cam: &Isometry3<f64>,
+    grazing_cos: Option<f32>,
+    color: Option<&mut [u8]>,
+    inv_z: &mut [f32],
+    label: &mut [u8],
+    screen: &mut Vec<ScreenPixel>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the processor has the features `render_background_avx2` is compiled for.
+        #[allow(unsafe_code)]
+        unsafe {
+            render_background_avx2(
+                env,
+                tone,
+                intr,
+                world_from_cam,
+                grazing_cos,
+                color,
+                inv_z,
+                label,
+                screen,
+            )
+        };
+        return;
+    }
+    render_background_impl(
+        env,
+        tone,
+        intr,
+        world_from_cam,
+        grazing_cos,
+        color,
+        inv_z,
+        label,
+        screen,
+        true,
+    );
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+fn render_background_avx2(
+    env: &Environment,
+    tone: &ToneCurve,
+    intr: &Intrinsics,
+    world_from_cam: &Isometry3<f64>,
+    grazing_cos: Option<f32>,
+    color: Option<&mut [u8]>,
+    inv_z: &mut [f32],
+    label: &mut [u8],
+    screen: &mut Vec<ScreenPixel>,
+) {
+    render_background_impl(
+        env,
+        tone,
+        intr,
+        world_from_cam,
+        grazing_cos,
+        color,
+        inv_z,
+        label,
+        screen,
+        true,
+    );
+}
+
+/// Pixels of a background row computed together by [`background_lanes`].
+const LANES: usize = 8;
+
+/// Mip levels of the background textures (512 texels down to 4).
+const MIP_LEVELS: usize = 8;
+
+/// What [`background_lanes`] needs of a pinhole view: the ray origin and rotation, the
+/// intrinsics, the room's plane inverses and the grazing threshold.
+struct LaneView {
+    o: [f32; 3],
+    rm: [[f32; 3]; 3],
+    cx: f32,
+    cy: f32,
+    inv_fx: f32,
+    inv_fy: f32,
+    pixel_angle: f32,
+    planes: PlaneInverses,
+    grazing_cos: Option<f32>,
+}
+
+/// The background of pixels `x0..x0 + n` (n <= [`LANES`]) of row `y` of a pinhole view (buffer
+/// index `start` for `x0`), for pixels that cannot see the screen: [`Environment::cast`], the grazing test and
+/// [`Environment::shade_hit`] written lane by lane without branches (the same operations in the
+/// same order, so the same values), so that they vectorise; only the texel and tone lookups
+/// are done per pixel.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn background_lanes(
+    env: &Environment,
+    tone: &ToneCurve,
+    v: &LaneView,
+    y: usize,
+    x0: usize,
+    n: usize,
+    start: usize,
+    color: Option<&mut [u8]>,
+    inv_z: &mut [f32],
+    label: &mut [u8],
+) {
+    // Surfaces as in `Environment::cast`: 0 floor, 1 ceiling, 2..=5 walls -x, +x, -y, +y,
+    // 6 table. Every per-surface value is a select, not a table lookup, so that the loop
+    // vectorises.
+    let (o, rm, inv) = (v.o, &v.rm, &v.planes);
+    let hx = 0.5 * env.table.size_x_m as f32;
+    let hy = 0.5 * env.table.size_y_m as f32;
+    let rc1 = (y as f32 - v.cy) * v.inv_fy;
+    let sh = env.shade;
+    let mut k_out = [0.0f32; LANES];
+    let mut label_out = [0u8; LANES];
+    let mut tex = [0u8; LANES];
+    let mut level = [0u32; LANES];
+    let mut tx = [0i32; LANES];
+    let mut ty = [0i32; LANES];
+    let mut gain = [0u32; LANES];
+    let grazing = v.grazing_cos.unwrap_or(-1.0);
+    for i in 0..LANES {
+        let rc0 = ((x0 + i) as f32 - v.cx) * v.inv_fx;
+        let d0 = rm[0][0] * rc0 + rm[0][1] * rc1 + rm[0][2];
+        let d1 = rm[1][0] * rc0 + rm[1][1] * rc1 + rm[1][2];
+        let d2 = rm[2][0] * rc0 + rm[2][1] * rc1 + rm[2][2];
+        let kx = if d0 > 0.0 {
+            d0 * inv.x[1]
+        } else {
+            d0 * inv.x[0]
+        };
+        let lx: u32 = if d0 > 0.0 { 3 } else { 2 };
+        let ky = if d1 > 0.0 {
+            d1 * inv.y[1]
+        } else {
+            d1 * inv.y[0]
+        };
+        let ly: u32 = if d1 > 0.0 { 5 } else { 4 };
+        let kz = if d2 > 0.0 {
+            d2 * inv.z[1]
+        } else {
+            d2 * inv.z[0]
+        };
+        let lz: u32 = if d2 > 0.0 { 1 } else { 0 };
+        let mut k = kx;
+        let mut s = lx;
+        let y_wins = ky > k;
+        k = if y_wins { ky } else { k };
+        s = if y_wins { ly } else { s };
+        let z_wins = kz > k;
+        k = if z_wins { kz } else { k };
+        s = if z_wins { lz } else { s };
+        let kt = d2 * inv.top;
+        let on_table = (d2 < 0.0)
+            & (inv.top < 0.0)
+            & (kt > k)
+            & ((o[0] * kt + d0).abs() <= hx * kt)
+            & ((o[1] * kt + d1).abs() <= hy * kt);
+        k = if on_table { kt } else { k };
+        s = if on_table { 6 } else { s };
+        let t = 1.0 / k;
+        // The surface's normal.
+        let n0 = if s == 2 {
+            1.0
+        } else if s == 3 {
+            -1.0
+        } else {
+            0.0f32
+        };
+        let n1 = if s == 4 {
+            1.0
+        } else if s == 5 {
+            -1.0
+        } else {
+            0.0f32
+        };
+        let n2 = if s == 0 || s == 6 {
+            1.0
+        } else if s == 1 {
+            -1.0
+        } else {
+            0.0f32
+        };
+        let mut l = if s == 0 {
+            LABEL_FLOOR
+        } else if s == 1 {
+            LABEL_CEILING
+        } else if s == 6 {
+            LABEL_TABLE
+        } else {
+            LABEL_WALL
+        };
+        if v.grazing_cos.is_some() {
+            let facing = -(n0 * d0 + n1 * d1 + n2 * d2);
+            let len2 = d0 * d0 + d1 * d1 + d2 * d2;
+            let graze = (facing <= 0.0) | (facing * facing < grazing * grazing * len2);
+            l |= if graze { LABEL_GRAZING } else { 0 };
+        }
+        k_out[i] = k;
+        label_out[i] = l;
+        // Shading (`Environment::shade_hit`): the texture, its coordinates and mip level (the
+        // footprint halved while it is at least two texels), and the light.
+        let p = [o[0] + t * d0, o[1] + t * d1, o[2] + t * d2];
+        let footprint = 1.5 * t * v.pixel_angle;
+        // 0: wood (table), 1: concrete (floor), 2: plaster (walls), 3: the ceiling's grey.
+        let id: u8 = if s == 6 {
+            0
+        } else if s == 0 {
+            1
+        } else if s == 1 {
+            3
+        } else {
+            2
+        };
+        let scale = if s == 6 {
+            500.0
+        } else if s == 0 {
+            250.0
+        } else {
+            200.0f32
+        };
+        let along = if n0 != 0.0 { p[1] } else { p[0] };
+        let tu = if s == 6 || s == 0 { p[0] } else { along };
+        let tv = if s == 6 || s == 0 { p[1] } else { p[2] };
+        let (u, w, mut f) = (tu * scale, tv * scale, footprint * scale);
+        let mut lv = 0u32;
+        let mut sc = 1.0f32;
+        for _ in 1..MIP_LEVELS {
+            let down = f >= 2.0;
+            f = if down { f * 0.5 } else { f };
+            sc = if down { sc * 0.5 } else { sc };
+            lv += u32::from(down);
+        }
+        let r2 = p[0] * p[0] + p[1] * p[1];
+        let lamp = 0.75 + 0.45 / (1.0 + r2 * (1.2 + 0.72 * r2));
+        let pool = if n2 > 0.5 { lamp } else { 1.0 };
+        let shade = if s == 0 {
+            sh[0]
+        } else if s == 1 {
+            sh[1]
+        } else if s == 2 {
+            sh[2]
+        } else if s == 3 {
+            sh[3]
+        } else if s == 4 {
+            sh[4]
+        } else if s == 5 {
+            sh[5]
+        } else {
+            sh[6]
+        };
+        let gi = ((shade * pool) * ((TONE_STEPS - 1) as f32 / TONE_MAX)) as i32;
+        tex[i] = id;
+        level[i] = lv;
+        tx[i] = fast_floor(u * sc);
+        ty[i] = fast_floor(w * sc);
+        gain[i] = gi.clamp(0, TONE_STEPS as i32 - 1) as u32;
+    }
+    inv_z[start..start + n].copy_from_slice(&k_out[..n]);
+    label[start..start + n].copy_from_slice(&label_out[..n]);
+    let Some(c) = color else { return };
+    for i in 0..n {
+        let lv = level[i] as usize;
+        let albedo = match tex[i] {
+            0 => env.wood.texel(lv, tx[i], ty[i]),
+            1 => env.concrete.texel(lv, tx[i], ty[i]),
+            2 => env.plaster.texel(lv, tx[i], ty[i]),
+            _ => [186, 186, 186],
+        };
+        let enc = apply_gain(albedo, tone.gain[gain[i] as usize]);
+        let px = 3 * (start + i);
+        c[px..px + 3].copy_from_slice(&enc);
+    }
+}
+
+/// [`render_background`]'s body, compiled once per target.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn render_background_impl(
     env: &Environment,
     tone: &ToneCurve,
     intr: &Intrinsics,
@@ -624,6 +915,7 @@ fn render_background(
     inv_z: &mut [f32],
     label: &mut [u8],
     screen: &mut Vec<ScreenPixel>,
+    use_lanes: bool,
 ) {
     let (w, h) = (intr.width as usize, intr.height as usize);
     let pixel_angle = (1.0 / intr.fx.min(intr.fy)) as f32;
@@ -658,19 +950,35 @@ fn render_background(
         );
         let in_cam = [(-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh)]
             .map(|(x, y)| cam_from_world * (s.pose * Point3::new(x, y, 0.0)));
-        let corners = in_cam.map(|p| intr.project(&p));
         if in_cam.iter().all(|p| p.z <= 0.0) {
             // The panel is wholly behind the camera (as from an eye-in-hand D405 looking down
             // at the object): no ray reaches it.
             (0..0, 0..0)
-        } else if pinhole && corners.iter().all(Option::is_some) {
-            // Only exact for a pinhole: a lens model can fold far off-axis points back into
-            // view, and distorted cameras are the fixed ones, whose background is rendered once.
-            let px = corners.map(|c| c.unwrap_or(Point2::origin()));
-            let lo_x = px.iter().map(|p| p.x).fold(f64::MAX, f64::min) - 4.0;
-            let hi_x = px.iter().map(|p| p.x).fold(f64::MIN, f64::max) + 4.0;
-            let lo_y = px.iter().map(|p| p.y).fold(f64::MAX, f64::min) - 4.0;
-            let hi_y = px.iter().map(|p| p.y).fold(f64::MIN, f64::max) + 4.0;
+        } else if pinhole {
+            // The part of the panel in front of the camera (the quad clipped at z = 1 nm), whose
+            // pinhole image is the hull of its corners' images. Only exact for a pinhole: a lens
+            // model can fold far off-axis points back into view, and distorted cameras are the
+            // fixed ones, whose background is rendered once.
+            const Z_MIN_M: f64 = 1e-9;
+            let mut clipped: Vec<Point3<f64>> = Vec::with_capacity(8);
+            for (k, &a) in in_cam.iter().enumerate() {
+                let b = in_cam[(k + 1) % 4];
+                if a.z >= Z_MIN_M {
+                    clipped.push(a);
+                }
+                if (a.z >= Z_MIN_M) != (b.z >= Z_MIN_M) {
+                    let f = (Z_MIN_M - a.z) / (b.z - a.z);
+                    clipped.push(a + (b - a) * f);
+                }
+            }
+            let px: Vec<(f64, f64)> = clipped
+                .iter()
+                .map(|p| (intr.fx * p.x / p.z + intr.cx, intr.fy * p.y / p.z + intr.cy))
+                .collect();
+            let lo_x = px.iter().map(|p| p.0).fold(f64::MAX, f64::min) - 4.0;
+            let hi_x = px.iter().map(|p| p.0).fold(f64::MIN, f64::max) + 4.0;
+            let lo_y = px.iter().map(|p| p.1).fold(f64::MAX, f64::min) - 4.0;
+            let hi_y = px.iter().map(|p| p.1).fold(f64::MIN, f64::max) + 4.0;
             let clamp = |v: f64, hi: usize| v.clamp(0.0, hi as f64) as usize;
             (
                 clamp(lo_y, h)..clamp(hi_y + 1.0, h),
@@ -680,78 +988,128 @@ fn render_background(
             (0..h, 0..w)
         }
     };
+    let lanes = (pinhole && use_lanes).then(|| LaneView {
+        o,
+        rm,
+        cx,
+        cy,
+        inv_fx,
+        inv_fy,
+        pixel_angle,
+        planes,
+        grazing_cos,
+    });
     for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            let rc = if pinhole {
-                [(x as f32 - cx) * inv_fx, (y as f32 - cy) * inv_fy, 1.0]
-            } else {
-                ray_of(x as f64, y as f64)
-            };
-            let d = [
-                rm[0][0] * rc[0] + rm[0][1] * rc[1] + rm[0][2],
-                rm[1][0] * rc[0] + rm[1][1] * rc[1] + rm[1][2],
-                rm[2][0] * rc[0] + rm[2][1] * rc[1] + rm[2][2],
-            ];
-            let hit = env.cast(
-                o,
-                d,
-                &planes,
-                screen_rows.contains(&y) && screen_cols.contains(&x),
-            );
-            inv_z[i] = hit.inv_t;
-            let mut l = hit.label;
-            if let Some(min_cos) = grazing_cos {
-                // cos = -n.d / |d| < min_cos, without the square root (min_cos >= 0).
-                let facing = -(hit.normal[0] * d[0] + hit.normal[1] * d[1] + hit.normal[2] * d[2]);
-                let len2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
-                if facing <= 0.0 || facing * facing < min_cos * min_cos * len2 {
-                    l |= LABEL_GRAZING;
+        // The row in up to three spans: pixels that cannot see the screen go by lanes (pinhole
+        // views), those that may see it one by one.
+        let (sx0, sx1) = if screen_rows.contains(&y) {
+            (screen_cols.start, screen_cols.end.max(screen_cols.start))
+        } else {
+            (w, w)
+        };
+        let spans = if lanes.is_some() {
+            [(0..sx0, false), (sx0..sx1, true), (sx1..w, false)]
+        } else {
+            [(0..w, true), (w..w, true), (w..w, true)]
+        };
+        for (span, one_by_one) in spans {
+            if let (false, Some(lv)) = (one_by_one, &lanes) {
+                let mut x = span.start;
+                while x < span.end {
+                    let n = (span.end - x).min(LANES);
+                    background_lanes(
+                        env,
+                        tone,
+                        lv,
+                        y,
+                        x,
+                        n,
+                        y * w + x,
+                        color.as_deref_mut(),
+                        inv_z,
+                        label,
+                    );
+                    x += n;
                 }
+                continue;
             }
-            label[i] = l;
-            if let Some(c) = color.as_deref_mut() {
-                // Pixel footprint on the surface: depth x pixel angle, widened for obliquity.
-                let footprint = 1.5 * hit.t * pixel_angle;
-                let enc = env.shade_hit(&hit, footprint, tone);
-                c[3 * i..3 * i + 3].copy_from_slice(&enc);
-                if hit.label == LABEL_SCREEN_DISPLAY {
-                    // Screen-local hit of the pixel centre and its derivatives along u and v
-                    // (the pixel-to-screen map is smooth at pixel scale), then 4 x 4 sub-samples.
-                    let local = |u: f64, v: f64| {
-                        let rs = ray_of(u, v);
-                        let ds = [0, 1, 2].map(|a| rm[a][0] * rs[0] + rm[a][1] * rs[1] + rm[a][2]);
-                        let n = env.screen_rot[2];
-                        let c0 = env.screen_center;
-                        let denom = n[0] * ds[0] + n[1] * ds[1] + n[2] * ds[2];
-                        let ts =
-                            (n[0] * (c0[0] - o[0]) + n[1] * (c0[1] - o[1]) + n[2] * (c0[2] - o[2]))
-                                / denom;
-                        let lp = env.to_screen([0, 1, 2].map(|a| o[a] + ts * ds[a]));
-                        [lp[0], lp[1]]
-                    };
-                    let (fx, fy) = (x as f64, y as f64);
-                    let l0 = local(fx, fy);
-                    let lu = local(fx + 1.0, fy);
-                    let lv = local(fx, fy + 1.0);
-                    let du = [lu[0] - l0[0], lu[1] - l0[1]];
-                    let dv = [lv[0] - l0[0], lv[1] - l0[1]];
-                    let hw = 0.4999 * env.screen.width_m as f32;
-                    let hh = 0.4999 * env.screen.height_m as f32;
-                    let mut texels = [0u32; SCREEN_SUBSAMPLES * SCREEN_SUBSAMPLES];
-                    for (k, t) in texels.iter_mut().enumerate() {
-                        let su =
-                            ((k % SCREEN_SUBSAMPLES) as f32 + 0.5) / SCREEN_SUBSAMPLES as f32 - 0.5;
-                        let sv =
-                            ((k / SCREEN_SUBSAMPLES) as f32 + 0.5) / SCREEN_SUBSAMPLES as f32 - 0.5;
-                        let px = (l0[0] + su * du[0] + sv * dv[0]).clamp(-hw, hw);
-                        let py = (l0[1] + su * du[1] + sv * dv[1]).clamp(-hh, hh);
-                        *t = env.display_texel(px, py).unwrap_or(0);
+            for x in span {
+                let i = y * w + x;
+                let rc = if pinhole {
+                    [(x as f32 - cx) * inv_fx, (y as f32 - cy) * inv_fy, 1.0]
+                } else {
+                    ray_of(x as f64, y as f64)
+                };
+                let d = [
+                    rm[0][0] * rc[0] + rm[0][1] * rc[1] + rm[0][2],
+                    rm[1][0] * rc[0] + rm[1][1] * rc[1] + rm[1][2],
+                    rm[2][0] * rc[0] + rm[2][1] * rc[1] + rm[2][2],
+                ];
+                let hit = env.cast(
+                    o,
+                    d,
+                    &planes,
+                    screen_rows.contains(&y) && screen_cols.contains(&x),
+                );
+                inv_z[i] = hit.inv_t;
+                let mut l = hit.label;
+                if let Some(min_cos) = grazing_cos {
+                    // cos = -n.d / |d| < min_cos, without the square root (min_cos >= 0).
+                    let facing =
+                        -(hit.normal[0] * d[0] + hit.normal[1] * d[1] + hit.normal[2] * d[2]);
+                    let len2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+                    if facing <= 0.0 || facing * facing < min_cos * min_cos * len2 {
+                        l |= LABEL_GRAZING;
                     }
-                    screen.push(ScreenPixel {
-                        pixel: i as u32,
-                        texels,
-                    });
+                }
+                label[i] = l;
+                if let Some(c) = color.as_deref_mut() {
+                    // Pixel footprint on the surface: depth x pixel angle, widened for obliquity.
+                    let footprint = 1.5 * hit.t * pixel_angle;
+                    let enc = env.shade_hit(&hit, footprint, tone);
+                    c[3 * i..3 * i + 3].copy_from_slice(&enc);
+                    if hit.label == LABEL_SCREEN_DISPLAY {
+                        // Screen-local hit of the pixel centre and its derivatives along u and v
+                        // (the pixel-to-screen map is smooth at pixel scale), then 4 x 4 sub-samples.
+                        let local = |u: f64, v: f64| {
+                            let rs = ray_of(u, v);
+                            let ds =
+                                [0, 1, 2].map(|a| rm[a][0] * rs[0] + rm[a][1] * rs[1] + rm[a][2]);
+                            let n = env.screen_rot[2];
+                            let c0 = env.screen_center;
+                            let denom = n[0] * ds[0] + n[1] * ds[1] + n[2] * ds[2];
+                            let ts = (n[0] * (c0[0] - o[0])
+                                + n[1] * (c0[1] - o[1])
+                                + n[2] * (c0[2] - o[2]))
+                                / denom;
+                            let lp = env.to_screen([0, 1, 2].map(|a| o[a] + ts * ds[a]));
+                            [lp[0], lp[1]]
+                        };
+                        let (fx, fy) = (x as f64, y as f64);
+                        let l0 = local(fx, fy);
+                        let lu = local(fx + 1.0, fy);
+                        let lv = local(fx, fy + 1.0);
+                        let du = [lu[0] - l0[0], lu[1] - l0[1]];
+                        let dv = [lv[0] - l0[0], lv[1] - l0[1]];
+                        let hw = 0.4999 * env.screen.width_m as f32;
+                        let hh = 0.4999 * env.screen.height_m as f32;
+                        let mut texels = [0u32; SCREEN_SUBSAMPLES * SCREEN_SUBSAMPLES];
+                        for (k, t) in texels.iter_mut().enumerate() {
+                            let su = ((k % SCREEN_SUBSAMPLES) as f32 + 0.5)
+                                / SCREEN_SUBSAMPLES as f32
+                                - 0.5;
+                            let sv = ((k / SCREEN_SUBSAMPLES) as f32 + 0.5)
+                                / SCREEN_SUBSAMPLES as f32
+                                - 0.5;
+                            let px = (l0[0] + su * du[0] + sv * dv[0]).clamp(-hw, hw);
+                            let py = (l0[1] + su * du[1] + sv * dv[1]).clamp(-hh, hh);
+                            *t = env.display_texel(px, py).unwrap_or(0);
+                        }
+                        screen.push(ScreenPixel {
+                            pixel: i as u32,
+                            texels,
+                        });
+                    }
                 }
             }
         }
@@ -2193,4 +2551,135 @@ pub fn bench_world(
         .map(|k| world.state_at(start + span_ns * k / n))
         .collect();
     bench_render(&mut renderer, &states, frames_per_camera)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::{capture_system_intrinsics, d405_depth_sensor, d405_intrinsics};
+    use crate::scene::look_at_opencv;
+
+    /// Renders the background of `intr` at `world_from_cam` as the renderer does (by lanes) and
+    /// pixel by pixel.
+    fn both_ways(
+        env: &Environment,
+        intr: &Intrinsics,
+        world_from_cam: &Isometry3<f64>,
+        grazing: Option<f32>,
+    ) -> [(Vec<u8>, Vec<f32>, Vec<u8>, usize); 2] {
+        let tone = ToneCurve::new();
+        let n = intr.width as usize * intr.height as usize;
+        [true, false].map(|lanes| {
+            let (mut color, mut inv_z, mut label) = (vec![0u8; 3 * n], vec![0f32; n], vec![0u8; n]);
+            let mut screen = Vec::new();
+            if lanes {
+                // As the renderer calls it: compiled for AVX2 where the processor has it.
+                render_background(
+                    env,
+                    &tone,
+                    intr,
+                    world_from_cam,
+                    grazing,
+                    Some(&mut color),
+                    &mut inv_z,
+                    &mut label,
+                    &mut screen,
+                );
+            } else {
+                render_background_impl(
+                    env,
+                    &tone,
+                    intr,
+                    world_from_cam,
+                    grazing,
+                    Some(&mut color),
+                    &mut inv_z,
+                    &mut label,
+                    &mut screen,
+                    false,
+                );
+            }
+            (color, inv_z, label, screen.len())
+        })
+    }
+
+    #[test]
+    fn the_background_by_lanes_equals_the_background_pixel_by_pixel() {
+        let layout = SceneLayout::default();
+        let env = Environment::new(layout.table, layout.screen, 11);
+        let d405 = d405_intrinsics();
+        let grazing = Some(d405_depth_sensor().min_incidence_cos as f32);
+        let top = layout.table.top_z_m;
+        // Eye-in-hand views around the object (table, floor, walls, the table's edge), a view
+        // up at the ceiling, and a capture-system camera that sees the screen (its rows mix
+        // lanes and pixel-by-pixel spans).
+        let views = [
+            (
+                Point3::new(0.0, -0.35, top + 0.12),
+                Point3::new(0.0, 0.0, top),
+            ),
+            (
+                Point3::new(0.3, -0.2, top + 0.4),
+                Point3::new(-0.2, 0.1, top),
+            ),
+            (
+                Point3::new(-0.1, -0.5, top + 0.05),
+                Point3::new(0.1, 0.6, top + 0.2),
+            ),
+            (
+                Point3::new(0.9, 0.4, top + 0.3),
+                Point3::new(1.6, 0.9, top - 0.4),
+            ),
+            (
+                Point3::new(0.0, 0.0, top + 0.5),
+                Point3::new(0.2, 0.1, top + 3.0),
+            ),
+        ];
+        // In front of the panel (the display faces local -z), looking along its face: half of
+        // it behind the camera.
+        let sp = layout.screen.pose;
+        let beside = sp * Point3::new(0.0, 0.0, -0.15);
+        let along = sp * Point3::new(1.0, 0.0, -0.15);
+        // Corners of the display in front of a camera at `pose`.
+        let in_front = |pose: &Isometry3<f64>| {
+            let c = pose.inverse();
+            let s = &layout.screen;
+            [(-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5)]
+                .iter()
+                .filter(|(x, y)| {
+                    (c * (s.pose * Point3::new(x * s.width_m, y * s.height_m, 0.0))).z > 0.0
+                })
+                .count()
+        };
+        let (mut compared, mut saw_screen) = (0, false);
+        for (eye, target) in views {
+            let pose = look_at_opencv(eye, target);
+            let [a, b] = both_ways(&env, &d405, &pose, grazing);
+            assert!(
+                a == b,
+                "lanes differ from pixels for the view from {eye} to {target}"
+            );
+            compared += 1;
+        }
+        let pose = look_at_opencv(beside, along);
+        assert!(
+            (1..=3).contains(&in_front(&pose)),
+            "the view is to see part of the panel"
+        );
+        let [a, b] = both_ways(&env, &d405, &pose, grazing);
+        assert!(a == b, "lanes differ from pixels beside the panel");
+        assert!(
+            a.3 > 0,
+            "the view beside the panel sees none of its display"
+        );
+        for hint in &layout.cameras {
+            let intr = capture_system_intrinsics();
+            let [a, b] = both_ways(&env, &intr, &hint.world_from_camera, None);
+            assert!(a == b, "lanes differ from pixels for {:?}", hint.camera);
+            saw_screen |= a.3 > 0;
+            compared += 1;
+        }
+        assert!(compared >= 10);
+        assert!(saw_screen, "no view saw the screen's display");
+    }
 }
