@@ -307,8 +307,14 @@ impl ToneCurve {
     /// encoded texel is one integer multiply per channel.
     #[inline]
     fn gain(&self, lin: f32) -> u32 {
+        self.gain[Self::gain_index(lin)]
+    }
+
+    /// The index of [`ToneCurve::gain`]'s table for `lin`.
+    #[inline(always)]
+    fn gain_index(lin: f32) -> usize {
         let i = (lin * ((TONE_STEPS - 1) as f32 / TONE_MAX)) as i32;
-        self.gain[i.clamp(0, TONE_STEPS as i32 - 1) as usize]
+        i.clamp(0, TONE_STEPS as i32 - 1) as usize
     }
 }
 
@@ -1198,6 +1204,13 @@ struct View {
     bg_depth_z: Vec<f32>,
     bg_depth_sigma: Vec<f32>,
     projected: Vec<ScreenVertex>,
+    /// Per pixel of a colour view, the object's triangle (index into the mesh) and the
+    /// perspective-correct barycentrics of the fragment that won the depth test, for
+    /// [`shade_object`]; sized on first use.
+    frag_triangle: Vec<u32>,
+    frag_weights: Vec<[f32; 3]>,
+    /// The pixels [`shade_object`] shades this frame.
+    object_pixels: Vec<u32>,
     world_from_view: Isometry3<f64>,
 }
 
@@ -1236,6 +1249,9 @@ impl View {
             bg_depth_z: Vec::new(),
             bg_depth_sigma: Vec::new(),
             projected: Vec::new(),
+            frag_triangle: Vec::new(),
+            frag_weights: Vec::new(),
+            object_pixels: Vec::new(),
             world_from_view: Isometry3::identity(),
         }
     }
@@ -1267,6 +1283,8 @@ struct Scratch {
     stick_triangles: Vec<[u32; 3]>,
     /// The object flattened onto the table along the key light (planar projected shadow).
     shadow_vertices: Vec<Point3<f64>>,
+    /// The triangles that cast it.
+    shadow_triangles: Vec<[u32; 3]>,
 }
 
 /// Cache of screen textures by displayed value.
@@ -1370,6 +1388,12 @@ pub struct LabRenderer {
     views: Vec<View>,
     /// Texture coordinates per object vertex: template (rest) positions, metres.
     object_uvw: Vec<[f32; 3]>,
+    /// The template's triangles if it is a closed, consistently oriented surface (so its shadow
+    /// is cast by the triangles that face the light alone), else empty.
+    closed_triangles: Vec<[u32; 3]>,
+    /// Shade the object per fragment as it is rasterized instead of once per pixel afterwards:
+    /// the same pixels, slower; the reference the tests compare against.
+    per_fragment_shading: bool,
     scratch: Scratch,
     textures: ScreenTextureCache,
     profile: Option<Profiler>,
@@ -1440,6 +1464,12 @@ impl LabRenderer {
             slots,
             views,
             object_uvw,
+            closed_triangles: if object_template.is_closed_manifold() {
+                object_template.triangles.clone()
+            } else {
+                Vec::new()
+            },
+            per_fragment_shading: false,
             scratch: Scratch::default(),
             textures: ScreenTextureCache {
                 entries: Vec::new(),
@@ -1693,9 +1723,13 @@ impl LabRenderer {
             )?;
         }
         compute_vertex_normals(&world.object_mesh_world, &mut self.scratch.normals);
+        let closed = !self.closed_triangles.is_empty()
+            && world.object_mesh_world.triangles == self.closed_triangles;
         flatten_shadow(
             &world.object_mesh_world,
             world.table.top_z_m,
+            closed,
+            &mut self.scratch.shadow_triangles,
             &mut self.scratch.shadow_vertices,
         );
         if let Some(robot) = &world.robot {
@@ -1724,7 +1758,7 @@ impl LabRenderer {
             prepare_background(&self.env, &self.tone, view);
             prof_mark(&mut self.profile, RenderPhase::Background);
             if view.color_out {
-                cast_shadow(view, &world.object_mesh_world, &self.scratch);
+                cast_shadow(view, &self.scratch);
                 prof_mark(&mut self.profile, RenderPhase::Shadow);
             }
             rasterize_object(
@@ -1734,6 +1768,7 @@ impl LabRenderer {
                 &self.scratch,
                 &self.tone,
                 self.config.object_albedo,
+                self.per_fragment_shading,
             );
             prof_mark(&mut self.profile, RenderPhase::Object);
             if view.color_out {
@@ -1987,8 +2022,15 @@ fn build_stick(stick: &StickState, s: &mut Scratch) {
     }
 }
 
-/// Projects the object's vertices onto the table plane along the key light (1 mm above it).
-fn flatten_shadow(mesh: &TriMesh, table_z: f64, out: &mut Vec<Point3<f64>>) {
+/// Projects the object's vertices onto the table plane along the key light (1 mm above it) and
+/// lists the triangles that cast the shadow (those facing the light, for a closed surface).
+fn flatten_shadow(
+    mesh: &TriMesh,
+    table_z: f64,
+    closed: bool,
+    triangles: &mut Vec<[u32; 3]>,
+    out: &mut Vec<Point3<f64>>,
+) {
     let l = LIGHTS[0].0;
     let l = Vector3::new(f64::from(l[0]), f64::from(l[1]), f64::from(l[2]));
     out.clear();
@@ -1997,10 +2039,20 @@ fn flatten_shadow(mesh: &TriMesh, table_z: f64, out: &mut Vec<Point3<f64>>) {
         let q = p - l * (h / l.z);
         Point3::new(q.x, q.y, table_z + 0.001)
     }));
+    // Every ray of the key light through a closed surface enters it through a triangle that
+    // faces the light, so those triangles alone cover the shadow (about half the triangles).
+    triangles.clear();
+    triangles.extend(mesh.triangles.iter().copied().filter(|t| {
+        if !closed {
+            return true;
+        }
+        let [a, b, c] = t.map(|i| mesh.vertices[i as usize]);
+        (b - a).cross(&(c - a)).dot(&l) > 0.0
+    }));
 }
 
 /// Darkens the table where the object blocks the key light (each pixel once; on the table only).
-fn cast_shadow(view: &mut View, mesh: &TriMesh, scratch: &Scratch) {
+fn cast_shadow(view: &mut View, scratch: &Scratch) {
     let mut projected = std::mem::take(&mut view.projected);
     project_points(view, &scratch.shadow_vertices, &mut projected);
     view.projected = projected;
@@ -2019,7 +2071,7 @@ fn cast_shadow(view: &mut View, mesh: &TriMesh, scratch: &Scratch) {
         label,
         ..
     } = view;
-    for tri in &mesh.triangles {
+    for tri in &scratch.shadow_triangles {
         let v = tri.map(|i| projected[i as usize]);
         rasterize_triangle(w, h, &v, Cull::None, inv_z, false, |idx, _, _| {
             if label[idx] & !LABEL_GRAZING == LABEL_TABLE {
@@ -2090,6 +2142,7 @@ fn rasterize_object(
     scratch: &Scratch,
     tone: &ToneCurve,
     albedo: [f32; 3],
+    per_fragment: bool,
 ) {
     let mesh = &world.object_mesh_world;
     let mut projected = std::mem::take(&mut view.projected);
@@ -2101,17 +2154,23 @@ fn rasterize_object(
     let (rot, trans) = cam_from_world_f32(&view.world_from_view);
     let min_cos = view.depth.map(|d| d.min_incidence_cos as f32);
     let color_out = view.color_out;
-    let View {
-        color,
-        inv_z,
-        label,
-        ..
-    } = view;
+    if color_out && view.frag_triangle.len() != w * h {
+        view.frag_triangle = vec![0; w * h];
+        view.frag_weights = vec![[0.0; 3]; w * h];
+    }
     let normals = &scratch.normals;
     // The two cell albedos, encoded: the light cells and the darker cells' greener tint.
     let albedo_enc = [[1.0, 1.1, 1.0], [1.0, 0.9, 1.0]]
         .map(|m: [f32; 3]| [0, 1, 2].map(|c| tone.map((albedo[c] * m[c]).min(1.0))));
-    for tri in &mesh.triangles {
+    let View {
+        color,
+        inv_z,
+        label,
+        frag_triangle,
+        frag_weights,
+        ..
+    } = view;
+    for (t, tri) in mesh.triangles.iter().enumerate() {
         let [i0, i1, i2] = tri.map(|i| i as usize);
         let v = [projected[i0], projected[i1], projected[i2]];
         let mut tri_label = LABEL_OBJECT;
@@ -2134,21 +2193,141 @@ fn rasterize_object(
                 tri_label |= LABEL_GRAZING;
             }
         }
-        let (n0, n1, n2) = (normals[i0], normals[i1], normals[i2]);
-        let albedo_enc = &albedo_enc;
-        let (t0, t1, t2) = (uvw[i0], uvw[i1], uvw[i2]);
-        rasterize_triangle(w, h, &v, Cull::Back, inv_z, true, |idx, b, _| {
-            label[idx] = tri_label;
-            if color_out {
+        // Colour is shaded once per pixel afterwards, from the fragment that won (or, as the
+        // tests' reference, per fragment as it arrives).
+        if color_out && per_fragment {
+            let (n0, n1, n2) = (normals[i0], normals[i1], normals[i2]);
+            let (t0, t1, t2) = (uvw[i0], uvw[i1], uvw[i2]);
+            rasterize_triangle(w, h, &v, Cull::Back, inv_z, true, |idx, b, _| {
+                label[idx] = tri_label;
                 let n = normalize3([0, 1, 2].map(|k| b[0] * n0[k] + b[1] * n1[k] + b[2] * n2[k]));
                 let t = [0, 1, 2].map(|k| b[0] * t0[k] + b[1] * t1[k] + b[2] * t2[k]);
                 let (parity, k) = object_texture(t);
                 let enc = apply_gain(albedo_enc[parity], tone.gain(k * lambert(n)));
                 color[3 * idx..3 * idx + 3].copy_from_slice(&enc);
+            });
+        } else if color_out {
+            rasterize_triangle(w, h, &v, Cull::Back, inv_z, true, |idx, b, _| {
+                label[idx] = tri_label;
+                frag_triangle[idx] = t as u32;
+                frag_weights[idx] = b;
+            });
+        } else {
+            rasterize_triangle(w, h, &v, Cull::Back, inv_z, true, |idx, _, _| {
+                label[idx] = tri_label;
+            });
+        }
+    }
+    if color_out && !per_fragment {
+        // The object's pixels: inside its projection's box, labelled as the object.
+        view.object_pixels.clear();
+        if let Some(r) = Rect::of_vertices(&projected, w, h) {
+            for y in r.y0..r.y1 {
+                for x in r.x0..r.x1 {
+                    let i = y * w + x;
+                    if view.label[i] & !LABEL_GRAZING == LABEL_OBJECT {
+                        view.object_pixels.push(i as u32);
+                    }
+                }
             }
-        });
+        }
+        // The two cell albedos, encoded: the light cells and the darker cells' greener tint.
+        let albedo_enc = [[1.0, 1.1, 1.0], [1.0, 0.9, 1.0]]
+            .map(|m: [f32; 3]| [0, 1, 2].map(|c| tone.map((albedo[c] * m[c]).min(1.0))));
+        shade_object(
+            view,
+            &mesh.triangles,
+            &scratch.normals,
+            uvw,
+            tone,
+            &albedo_enc,
+        );
     }
     view.projected = projected;
+}
+
+/// Shades the object's pixels of a colour view (`View::object_pixels`) from the fragments
+/// [`rasterize_object`] kept: interpolated normal and template position, the surface texture and
+/// the lights, as one fragment each, lane by lane so that it vectorises (compiled for AVX2 where
+/// the processor has it; the same operations, so the same pixels).
+fn shade_object(
+    view: &mut View,
+    triangles: &[[u32; 3]],
+    normals: &[[f32; 3]],
+    uvw: &[[f32; 3]],
+    tone: &ToneCurve,
+    albedo_enc: &[[u8; 3]; 2],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the processor has the features `shade_object_avx2` is compiled for.
+        #[allow(unsafe_code)]
+        unsafe {
+            shade_object_avx2(view, triangles, normals, uvw, tone, albedo_enc)
+        };
+        return;
+    }
+    shade_object_impl(view, triangles, normals, uvw, tone, albedo_enc);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn shade_object_avx2(
+    view: &mut View,
+    triangles: &[[u32; 3]],
+    normals: &[[f32; 3]],
+    uvw: &[[f32; 3]],
+    tone: &ToneCurve,
+    albedo_enc: &[[u8; 3]; 2],
+) {
+    shade_object_impl(view, triangles, normals, uvw, tone, albedo_enc);
+}
+
+#[inline(always)]
+fn shade_object_impl(
+    view: &mut View,
+    triangles: &[[u32; 3]],
+    normals: &[[f32; 3]],
+    uvw: &[[f32; 3]],
+    tone: &ToneCurve,
+    albedo_enc: &[[u8; 3]; 2],
+) {
+    let View {
+        color,
+        frag_triangle,
+        frag_weights,
+        object_pixels,
+        ..
+    } = view;
+    for chunk in object_pixels.chunks(LANES) {
+        // Gather: the interpolated normal and template position of each pixel's fragment.
+        let mut n = [[0.0f32; LANES]; 3];
+        let mut t = [[0.0f32; LANES]; 3];
+        for (i, &p) in chunk.iter().enumerate() {
+            let p = p as usize;
+            let [i0, i1, i2] = triangles[frag_triangle[p] as usize].map(|i| i as usize);
+            let b = frag_weights[p];
+            let (n0, n1, n2) = (normals[i0], normals[i1], normals[i2]);
+            let (t0, t1, t2) = (uvw[i0], uvw[i1], uvw[i2]);
+            for k in 0..3 {
+                n[k][i] = b[0] * n0[k] + b[1] * n1[k] + b[2] * n2[k];
+                t[k][i] = b[0] * t0[k] + b[1] * t1[k] + b[2] * t2[k];
+            }
+        }
+        let mut parity = [0usize; LANES];
+        let mut gain = [0usize; LANES];
+        for i in 0..LANES {
+            let nn = normalize3([n[0][i], n[1][i], n[2][i]]);
+            let (par, k) = object_texture([t[0][i], t[1][i], t[2][i]]);
+            parity[i] = par;
+            gain[i] = ToneCurve::gain_index(k * lambert(nn));
+        }
+        for (i, &p) in chunk.iter().enumerate() {
+            let enc = apply_gain(albedo_enc[parity[i]], tone.gain[gain[i]]);
+            let p = 3 * p as usize;
+            color[p..p + 3].copy_from_slice(&enc);
+        }
+    }
 }
 
 /// Procedural surface texture in template coordinates (metres): a 22 mm 3D checker of the albedo
@@ -2681,5 +2860,72 @@ mod tests {
         }
         assert!(compared >= 10);
         assert!(saw_screen, "no view saw the screen's display");
+    }
+
+    #[test]
+    fn a_closed_object_casts_the_same_shadow_from_its_light_facing_triangles_alone() {
+        use crate::world::WorldConfig;
+        let mut differing = 0usize;
+        let mut total = 0usize;
+        for object in ["sponge", "foam_dice"] {
+            let world = World::new(WorldConfig::new(object)).unwrap();
+            let mut culled = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+            assert!(
+                !culled.closed_triangles.is_empty(),
+                "{object}: the template is not closed"
+            );
+            let mut full = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+            full.closed_triangles.clear();
+            for index in [0u64, 60, 110] {
+                for id in CameraId::ALL {
+                    let a = culled.capture(&world, id, index).unwrap();
+                    let a = a.frame.color.unwrap();
+                    let (rgb, labels) = (a.rgb8.to_vec(), a.labels.to_vec());
+                    let b = full.capture(&world, id, index).unwrap();
+                    let b = b.frame.color.unwrap();
+                    assert!(
+                        labels == b.labels,
+                        "{object} {id} frame {index}: labels differ"
+                    );
+                    differing += rgb.iter().zip(b.rgb8).filter(|(x, y)| x != y).count();
+                    total += rgb.len();
+                }
+            }
+        }
+        assert_eq!(differing, 0, "of {total} colour bytes");
+    }
+
+    #[test]
+    fn the_object_shaded_once_per_pixel_equals_the_object_shaded_per_fragment() {
+        use crate::world::WorldConfig;
+        let mut object_pixels = 0usize;
+        for object in ["sponge", "foam_dice"] {
+            let world = World::new(WorldConfig::new(object)).unwrap();
+            let mut deferred = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+            let mut reference = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+            reference.per_fragment_shading = true;
+            for index in [0u64, 60, 110] {
+                for id in CameraId::ALL {
+                    let a = deferred.capture(&world, id, index).unwrap();
+                    let a = a.frame.color.unwrap();
+                    let (rgb, labels) = (a.rgb8.to_vec(), a.labels.to_vec());
+                    let b = reference.capture(&world, id, index).unwrap();
+                    let b = b.frame.color.unwrap();
+                    assert!(
+                        labels == b.labels,
+                        "{object} {id} frame {index}: labels differ"
+                    );
+                    assert!(rgb == b.rgb8, "{object} {id} frame {index}: colour differs");
+                    object_pixels += labels
+                        .iter()
+                        .filter(|&&l| l & !LABEL_GRAZING == LABEL_OBJECT)
+                        .count();
+                }
+            }
+        }
+        assert!(
+            object_pixels > 100_000,
+            "{object_pixels} object pixels compared"
+        );
     }
 }
