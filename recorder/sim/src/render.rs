@@ -728,13 +728,12 @@ struct LaneView {
 #[inline(always)]
 fn background_lanes(
     env: &Environment,
-    tone: &ToneCurve,
     v: &LaneView,
     y: usize,
     x0: usize,
     n: usize,
     start: usize,
-    color: Option<&mut [u8]>,
+    texels: &mut [TexelRef],
     inv_z: &mut [f32],
     label: &mut [u8],
 ) {
@@ -893,16 +892,48 @@ fn background_lanes(
     }
     inv_z[start..start + n].copy_from_slice(&k_out[..n]);
     label[start..start + n].copy_from_slice(&label_out[..n]);
-    let Some(c) = color else { return };
-    for i in 0..n {
-        let lv = level[i] as usize;
-        let albedo = match tex[i] {
-            0 => env.wood.texel(lv, tx[i], ty[i]),
-            1 => env.concrete.texel(lv, tx[i], ty[i]),
-            2 => env.plaster.texel(lv, tx[i], ty[i]),
+    for (i, r) in texels.iter_mut().take(n).enumerate() {
+        *r = TexelRef {
+            tex: tex[i],
+            level: level[i] as u8,
+            gain: gain[i] as u16,
+            x: tx[i],
+            y: ty[i],
+        };
+    }
+}
+
+/// A background pixel's colour as [`background_lanes`] leaves it for the lookups: the texture
+/// (0 wood, 1 concrete, 2 plaster, 3 the ceiling's grey), its level and texel, and the index of
+/// the tone gain.
+#[derive(Debug, Clone, Copy, Default)]
+struct TexelRef {
+    tex: u8,
+    level: u8,
+    gain: u16,
+    x: i32,
+    y: i32,
+}
+
+/// The colours of a span of pixels from their [`TexelRef`]s into `color` from pixel `start` on:
+/// a loop of independent lookups, so the texture reads overlap.
+#[inline(always)]
+fn shade_texels(
+    env: &Environment,
+    tone: &ToneCurve,
+    refs: &[TexelRef],
+    start: usize,
+    c: &mut [u8],
+) {
+    for (i, r) in refs.iter().enumerate() {
+        let lv = usize::from(r.level);
+        let albedo = match r.tex {
+            0 => env.wood.texel(lv, r.x, r.y),
+            1 => env.concrete.texel(lv, r.x, r.y),
+            2 => env.plaster.texel(lv, r.x, r.y),
             _ => [186, 186, 186],
         };
-        let enc = apply_gain(albedo, tone.gain[gain[i] as usize]);
+        let enc = apply_gain(albedo, tone.gain[usize::from(r.gain)]);
         let px = 3 * (start + i);
         c[px..px + 3].copy_from_slice(&enc);
     }
@@ -1005,6 +1036,7 @@ fn render_background_impl(
         planes,
         grazing_cos,
     });
+    let mut row_texels = vec![TexelRef::default(); if lanes.is_some() { w } else { 0 }];
     for y in 0..h {
         // The row in up to three spans: pixels that cannot see the screen go by lanes (pinhole
         // views), those that may see it one by one.
@@ -1025,17 +1057,19 @@ fn render_background_impl(
                     let n = (span.end - x).min(LANES);
                     background_lanes(
                         env,
-                        tone,
                         lv,
                         y,
                         x,
                         n,
                         y * w + x,
-                        color.as_deref_mut(),
+                        &mut row_texels[x..x + n],
                         inv_z,
                         label,
                     );
                     x += n;
+                }
+                if let Some(c) = color.as_deref_mut() {
+                    shade_texels(env, tone, &row_texels[span.clone()], y * w + span.start, c);
                 }
                 continue;
             }
@@ -2927,5 +2961,34 @@ mod tests {
             object_pixels > 100_000,
             "{object_pixels} object pixels compared"
         );
+    }
+
+    #[test]
+    fn depth_images_equal_the_depth_model_pixel_by_pixel() {
+        use crate::world::WorldConfig;
+        let world = World::new(WorldConfig::new("sponge")).unwrap();
+        let config = RenderConfig::builder().depth_noise(false).build().unwrap();
+        let mut r = LabRenderer::for_world(&world, config).unwrap();
+        let mut valid = 0usize;
+        for index in [0u64, 50, 100] {
+            for id in CameraId::ALL.into_iter().filter(|id| id.has_depth()) {
+                let cap = r.capture(&world, id, index).unwrap();
+                let got = cap.frame.depth.unwrap().depth_mm.to_vec();
+                let slot = r.slots.iter().find(|s| s.camera.id == id).unwrap();
+                let view = &r.views[slot.depth_view.unwrap()];
+                let model = DepthModel::of(&view.depth.unwrap());
+                let (w, h) = (view.intr.width as usize, view.intr.height as usize);
+                for y in 0..h {
+                    for x in 0..w {
+                        let want = model
+                            .valid_z(&view.inv_z, &view.label, w, h, x, y)
+                            .map_or(0, |z| depth_mm(z, 0.0, 0.0, false));
+                        assert_eq!(got[y * w + x], want, "{id} frame {index} pixel ({x}, {y})");
+                        valid += usize::from(want > 0);
+                    }
+                }
+            }
+        }
+        assert!(valid > 1_000_000, "{valid} valid depths compared");
     }
 }
