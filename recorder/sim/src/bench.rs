@@ -137,10 +137,7 @@ fn publish_capture(capture: &Capture<'_>, out: &mut Outputs) -> Result<(u64, u64
     if let Some(depth) = &capture.frame.depth {
         let t = Instant::now();
         let (w, h) = (depth.intrinsics.width, depth.intrinsics.height);
-        let mut data = Vec::with_capacity(depth.depth_mm.len() * 2);
-        for d in depth.depth_mm {
-            data.extend_from_slice(&d.to_le_bytes());
-        }
+        let data = depth.le_bytes();
         out.publish(&Image {
             header: Header::new(capture.color_timing.mid_exposure_ltc_ns, id.depth_frame()),
             height: h,

@@ -191,6 +191,27 @@ impl NoiseField {
     /// Writes `clean` plus colour noise (read from field offset `offset`, wrapping; saturating)
     /// into `out`, which must have the same length.
     pub fn add_color_noise(&self, clean: &[u8], out: &mut [u8], offset: u64) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the processor has the features `add_color_noise_avx2` is compiled for.
+            #[allow(unsafe_code)]
+            unsafe {
+                self.add_color_noise_avx2(clean, out, offset)
+            };
+            return;
+        }
+        self.add_color_noise_impl(clean, out, offset);
+    }
+
+    /// [`NoiseField::add_color_noise`] compiled for AVX2 (32 bytes at a time; the same bytes).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn add_color_noise_avx2(&self, clean: &[u8], out: &mut [u8], offset: u64) {
+        self.add_color_noise_impl(clean, out, offset);
+    }
+
+    #[inline(always)]
+    fn add_color_noise_impl(&self, clean: &[u8], out: &mut [u8], offset: u64) {
         debug_assert_eq!(clean.len(), out.len());
         let field = &self.color[..];
         let mut pos = (offset % field.len() as u64) as usize;

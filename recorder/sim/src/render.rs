@@ -1400,6 +1400,17 @@ pub struct DepthFrame<'a> {
     pub exposure_end_ltc_ns: i64,
 }
 
+impl DepthFrame<'_> {
+    /// The depth image as a `16UC1` message carries it: little-endian `u16`s, row-major.
+    pub fn le_bytes(&self) -> Vec<u8> {
+        let mut data = vec![0u8; 2 * self.depth_mm.len()];
+        for (o, d) in data.chunks_exact_mut(2).zip(self.depth_mm) {
+            o.copy_from_slice(&d.to_le_bytes());
+        }
+        data
+    }
+}
+
 /// The streams of one camera rendered by one call.
 #[derive(Debug, Clone, Copy)]
 pub struct CameraFrame<'a> {

@@ -210,10 +210,7 @@ impl Cameras {
             let (dstamp, dtimes) = stamp_of(stamping, &dt, ctx);
             let depth_frame = id.depth_frame();
             let (dw, dh) = (depth_info.width, depth_info.height);
-            let mut data = Vec::with_capacity(depth.depth_mm.len() * 2);
-            for d in depth.depth_mm {
-                data.extend_from_slice(&d.to_le_bytes());
-            }
+            let data = depth.le_bytes();
             ctx.publish(
                 depth_topic,
                 dtimes,
