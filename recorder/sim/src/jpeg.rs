@@ -221,19 +221,20 @@ fn category(v: i32) -> (u32, u32) {
     (nbits, bits)
 }
 
-/// Writes one block of quantized coefficients in zig-zag order (`mask`: the non-zero ones).
+/// Writes one block of quantized coefficients (`q` in the DCT's transposed layout) in zig-zag
+/// order (`mask`: the non-zero ones, bit k for zig-zag position k).
 #[inline(always)]
 fn encode_block(
     buf: &mut [u8],
     state: &mut Bits,
-    zz: &[i32; 64],
+    q: &[i32; 64],
     mask: u64,
     prev_dc: &mut i32,
     t: &Tables,
 ) {
     let mut b = *state;
-    let diff = zz[0] - *prev_dc;
-    *prev_dc = zz[0];
+    let diff = q[0] - *prev_dc;
+    *prev_dc = q[0];
     let (nbits, bits) = category(diff);
     let (code, len) = t.dc.codes[nbits as usize];
     b.put(buf, (code << nbits) | bits, len + nbits);
@@ -250,7 +251,7 @@ fn encode_block(
             b.put(buf, code, len);
             run -= 16;
         }
-        let (nbits, bits) = category(zz[k as usize]);
+        let (nbits, bits) = category(q[ZIGZAG_T[k as usize]]);
         let (code, len) = t.ac.codes[((run << 4) | nbits) as usize];
         b.put(buf, (code << nbits) | bits, len + nbits);
     }
@@ -306,9 +307,10 @@ fn dct_lanes(d: &mut [[f32; 8]; 8]) {
 }
 
 /// The quantized coefficients of the 8x8 block at column `x0` of the eight plane rows `rows`
-/// (each `stride` long), in zig-zag order; returns the mask of the non-zero ones.
+/// (each `stride` long), into `q` in the DCT's transposed layout; returns the mask of the
+/// non-zero ones in zig-zag order.
 #[inline(always)]
-fn transform_block(plane: &[f32], stride: usize, x0: usize, t: &Tables, zz: &mut [i32; 64]) -> u64 {
+fn transform_block(plane: &[f32], stride: usize, x0: usize, t: &Tables, q: &mut [i32; 64]) -> u64 {
     let mut b = [[0.0f32; 8]; 8];
     for (y, row) in b.iter_mut().enumerate() {
         row.copy_from_slice(&plane[y * stride + x0..y * stride + x0 + 8]);
@@ -323,29 +325,57 @@ fn transform_block(plane: &[f32], stride: usize, x0: usize, t: &Tables, zz: &mut
         }
     }
     dct_lanes(&mut tb);
-    let mut q = [0i32; 64];
     for ((qi, &c), &r) in q.iter_mut().zip(tb.as_flattened()).zip(&t.recip) {
         // Round to nearest: adding 1.5 * 2^23 leaves the rounded integer in the low mantissa
         // bits (|c * r| < 2^22). Unlike a float-to-int cast this vectorises on the baseline
         // target, which has neither a rounding instruction nor a non-saturating conversion.
         *qi = (c * r + 12_582_912.0).to_bits() as i32 - 0x4B40_0000;
     }
-    for (z, &i) in zz.iter_mut().zip(&ZIGZAG_T) {
-        *z = q[i];
-    }
-    // The non-zero mask: a byte per coefficient (vectorised), then the low bits of eight bytes
-    // gathered into one by a multiply (no carries: every partial product lands on its own bit).
+    // The non-zero mask in zig-zag order: a byte per coefficient (vectorised), the low bits of
+    // each eight bytes gathered into one by a multiply (no carries: every partial product lands
+    // on its own bit), and each byte's bits moved to their zig-zag positions by a table.
     let mut nz = [0u8; 64];
-    for (n, &z) in nz.iter_mut().zip(zz.iter()) {
+    for (n, &z) in nz.iter_mut().zip(q.iter()) {
         *n = u8::from(z != 0);
     }
     let mut mask = 0u64;
     for (i, c) in nz.chunks_exact(8).enumerate() {
         let w = u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]);
-        mask |= (w.wrapping_mul(0x0102_0408_1020_4080) >> 56) << (8 * i);
+        let byte = (w.wrapping_mul(0x0102_0408_1020_4080) >> 56) as usize;
+        mask |= ZIGZAG_MASK[i][byte];
     }
     mask
 }
+
+/// For byte `i` of the non-zero mask in the DCT's layout (coefficients `8 i .. 8 i + 8`) and its
+/// value, the same bits at their zig-zag positions.
+static ZIGZAG_MASK: [[u64; 256]; 8] = {
+    let mut zz_of = [0usize; 64];
+    let mut k = 0;
+    while k < 64 {
+        zz_of[ZIGZAG_T[k]] = k;
+        k += 1;
+    }
+    let mut t = [[0u64; 256]; 8];
+    let mut i = 0;
+    while i < 8 {
+        let mut v = 0;
+        while v < 256 {
+            let mut m = 0u64;
+            let mut b = 0;
+            while b < 8 {
+                if v & (1 << b) != 0 {
+                    m |= 1 << zz_of[8 * i + b];
+                }
+                b += 1;
+            }
+            t[i][v] = m;
+            v += 1;
+        }
+        i += 1;
+    }
+    t
+};
 
 /// [`ZIGZAG`] into the transposed layout of the DCT output: natural index `v * 8 + u` lives at
 /// `u * 8 + v`.
@@ -459,7 +489,7 @@ impl Scan<'_> {
         let mut cb = vec![0.0f32; 8 * half];
         let mut cr = vec![0.0f32; 8 * half];
         let mut planes = vec![0.0f32; 3 * padded];
-        let mut zz = [0i32; 64];
+        let mut q = [0i32; 64];
         for row in 0..mcu_rows {
             if row > 0 {
                 reserve(out, bits);
@@ -482,16 +512,16 @@ impl Scan<'_> {
             let mut dc = [0i32; 3];
             for m in 0..mcus_per_row {
                 for x0 in [16 * m, 16 * m + 8] {
-                    let mask = transform_block(&yp, padded, x0, self.luma, &mut zz);
+                    let mask = transform_block(&yp, padded, x0, self.luma, &mut q);
                     reserve(out, bits);
-                    encode_block(out, bits, &zz, mask, &mut dc[0], self.luma);
+                    encode_block(out, bits, &q, mask, &mut dc[0], self.luma);
                 }
-                let mask = transform_block(&cb, half, 8 * m, self.chroma, &mut zz);
+                let mask = transform_block(&cb, half, 8 * m, self.chroma, &mut q);
                 reserve(out, bits);
-                encode_block(out, bits, &zz, mask, &mut dc[1], self.chroma);
-                let mask = transform_block(&cr, half, 8 * m, self.chroma, &mut zz);
+                encode_block(out, bits, &q, mask, &mut dc[1], self.chroma);
+                let mask = transform_block(&cr, half, 8 * m, self.chroma, &mut q);
                 reserve(out, bits);
-                encode_block(out, bits, &zz, mask, &mut dc[2], self.chroma);
+                encode_block(out, bits, &q, mask, &mut dc[2], self.chroma);
             }
         }
     }
