@@ -64,8 +64,28 @@ pub struct SpeedCase {
     pub dropped: u64,
     /// Bytes written.
     pub bytes: u64,
+    /// CPU seconds the session took (this process and its device processes, from resolving
+    /// the plan to the end, startup and the closing summary included) per lab second: the cores
+    /// it needs, whatever else the machine runs. `None` where `/proc` is not readable.
+    pub cpu_per_lab_s: Option<f64>,
     /// Devices that failed.
     pub failed: Vec<String>,
+}
+
+/// CPU seconds of this process and of its children that have been waited for (user and
+/// system, from `/proc/self/stat`).
+fn process_tree_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // The fields after the command name (in parentheses, which may hold spaces): utime, stime,
+    // cutime and cstime are fields 14 to 17, so 12th to 15th after it.
+    let rest = &stat[stat.rfind(')')? + 1..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: u64 = fields
+        .get(11..15)?
+        .iter()
+        .map(|f| f.parse::<u64>().ok())
+        .sum::<Option<u64>>()?;
+    Some(ticks as f64 / rustix::param::clock_ticks_per_second() as f64)
 }
 
 fn now_ns() -> i64 {
@@ -83,6 +103,7 @@ fn run_case(
     dir: &std::path::Path,
     launcher: &dyn DeviceLauncher,
 ) -> Result<SpeedCase> {
+    let cpu_before = process_tree_cpu_s();
     let mut plan = config.plan();
     plan.sequences = Some(sequences);
     let (doc, worlds) = SessionDocument::resolve(
@@ -96,6 +117,7 @@ fn run_case(
     let stop = AtomicBool::new(false);
     let options = SessionOptions::new(doc, &out);
     let report: SessionReport = run_session(&options, &worlds, launcher, &stop, |_| {})?;
+    let cpu_s = process_tree_cpu_s().zip(cpu_before).map(|(a, b)| a - b);
     let _ = std::fs::remove_file(&out);
     Ok(SpeedCase {
         name: name.to_string(),
@@ -104,6 +126,9 @@ fn run_case(
         realtime_factor: report.realtime_factor(),
         dropped: report.dropped(),
         bytes: report.record.stats.bytes_written,
+        cpu_per_lab_s: cpu_s
+            .filter(|_| report.lab_s > 0.0)
+            .map(|c| c / report.lab_s),
         failed: report
             .failed_devices
             .iter()
@@ -163,23 +188,29 @@ pub fn speed_report(cases: &[SpeedCase], sequences: u32) -> Report {
         "simulated sessions paced to wall-clock time, {sequences} sequence(s) each, as `flexrec session` records them"
     ));
     sec.text(format!(
-        "{:<20} {:>8} {:>8} {:>10} {:>8} {:>9}",
-        "session", "lab s", "wall s", "x real", "dropped", "MB"
+        "{:<20} {:>8} {:>8} {:>10} {:>8} {:>9} {:>14}",
+        "session", "lab s", "wall s", "x real", "dropped", "MB", "CPU-s / lab-s"
     ));
     for c in cases {
         sec.text(format!(
-            "{:<20} {:>8.1} {:>8} {:>10} {:>8} {:>9.0}",
+            "{:<20} {:>8.1} {:>8} {:>10} {:>8} {:>9.0} {:>14}",
             c.name,
             c.lab_s,
             c.wall_s.map_or("-".into(), |w| format!("{w:.1}")),
             c.realtime_factor.map_or("-".into(), |f| format!("{f:.2}")),
             c.dropped,
-            c.bytes as f64 / 1e6
+            c.bytes as f64 / 1e6,
+            c.cpu_per_lab_s.map_or("-".into(), |f| format!("{f:.2}")),
         ));
         for f in &c.failed {
             sec.text(format!("  device failed: {f}"));
         }
     }
+    sec.text(format!(
+        "CPU-s / lab-s: the cores a session keeps busy (startup and closing summary included); \
+         real time needs fewer than this machine's {} and the rest of its load",
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    ));
     for c in cases {
         sec.figure(
             Figure::maybe(
