@@ -1,5 +1,6 @@
 //! Point clouds from depth images, built on a pool of threads: the registered colour image
-//! (decoded from JPEG when it is one), the deprojection and the logging of each cloud.
+//! (decoded from JPEG when it is one), the deprojection and the logging of each cloud; and the
+//! depth images themselves, RVL-encoded on the same threads.
 
 use crate::geometry::{ColorSource, ImageView, Intrinsics, deproject_depth};
 use flexrec_schemas::sensor_msgs::Image;
@@ -9,7 +10,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::SyncSender;
 
 /// A decoded image kept for registration: its pixels shared with the rerun component that
-/// logged them (no copy).
+/// logged them (no copy; a clone shares them too).
+#[derive(Clone)]
 pub(crate) struct Raster {
     pub(crate) width: u32,
     pub(crate) height: u32,
@@ -127,6 +129,28 @@ pub(crate) struct CloudJob {
     pub(crate) color: Option<ColorJob>,
 }
 
+/// One depth image to encode (RVL) and log as rerun's `EncodedDepthImage`.
+pub(crate) struct DepthJob {
+    pub(crate) entity: String,
+    pub(crate) log_time_ns: u64,
+    pub(crate) publish_time_ns: u64,
+    pub(crate) frame_index: i64,
+    pub(crate) depth: Raster,
+}
+
+/// Work for the `replay-cloud-N` threads.
+enum Work {
+    Cloud(CloudJob),
+    Depth(DepthJob),
+}
+
+fn run(rec: &rerun::RecordingStream, counts: &CloudCounts, work: Work) {
+    match work {
+        Work::Cloud(job) => build_and_log(rec, counts, job),
+        Work::Depth(job) => encode_and_log_depth(rec, job),
+    }
+}
+
 /// What the cloud threads did.
 #[derive(Default)]
 pub(crate) struct CloudCounts {
@@ -139,7 +163,7 @@ pub(crate) struct CloudCounts {
 /// The `replay-cloud-N` threads.
 pub(crate) struct CloudPool {
     rec: rerun::RecordingStream,
-    jobs: Option<SyncSender<CloudJob>>,
+    jobs: Option<SyncSender<Work>>,
     threads: Vec<std::thread::JoinHandle<()>>,
     pub(crate) counts: Arc<CloudCounts>,
 }
@@ -152,7 +176,7 @@ impl CloudPool {
         let (worker_rec, worker_counts) = (rec.clone(), counts.clone());
         let (tx, handles) =
             crate::workers::spawn("replay-cloud", threads, 2 * threads, move |job| {
-                build_and_log(&worker_rec, &worker_counts, job);
+                run(&worker_rec, &worker_counts, job);
                 true
             })?;
         Ok(Self {
@@ -165,15 +189,24 @@ impl CloudPool {
 
     /// Queues a cloud (waits while every thread is busy and the queue is full).
     pub(crate) fn submit(&self, job: CloudJob) {
-        let job = match &self.jobs {
-            Some(jobs) => match jobs.send(job) {
+        self.queue(Work::Cloud(job));
+    }
+
+    /// Queues a depth image (waits while every thread is busy and the queue is full).
+    pub(crate) fn submit_depth(&self, job: DepthJob) {
+        self.queue(Work::Depth(job));
+    }
+
+    fn queue(&self, work: Work) {
+        let work = match &self.jobs {
+            Some(jobs) => match jobs.send(work) {
                 Ok(()) => return,
                 Err(e) => e.0,
             },
-            None => job,
+            None => work,
         };
-        // The threads are gone: build it on this thread.
-        build_and_log(&self.rec, &self.counts, job);
+        // The threads are gone: do it on this thread.
+        run(&self.rec, &self.counts, work);
     }
 
     /// Waits for every queued cloud.
@@ -188,6 +221,29 @@ impl CloudPool {
 impl Drop for CloudPool {
     fn drop(&mut self) {
         self.finish();
+    }
+}
+
+/// RVL-encodes a depth image and logs it (lossless: the viewer decodes the recorded
+/// millimetres; a third of the bytes LZ4 leaves of them, for about the CPU time of LZ4).
+fn encode_and_log_depth(rec: &rerun::RecordingStream, job: DepthJob) {
+    let d = &job.depth;
+    let rvl = crate::rvl::encode(
+        d.data.as_slice(),
+        d.width,
+        d.height,
+        d.step as usize,
+        d.big_endian,
+    );
+    rec.set_timestamp_nanos_since_epoch(crate::inspect::SESSION_TIMELINE, job.log_time_ns as i64);
+    rec.set_timestamp_nanos_since_epoch(
+        crate::inspect::DEVICE_TIMELINE,
+        job.publish_time_ns as i64,
+    );
+    rec.set_time_sequence(crate::inspect::FRAME_TIMELINE, job.frame_index);
+    let image = rerun::EncodedDepthImage::new(rvl).with_media_type(rerun::MediaType::RVL);
+    if let Err(e) = rec.log(job.entity.as_str(), &image) {
+        tracing::error!(entity = %job.entity, "logging a depth image: {e}");
     }
 }
 

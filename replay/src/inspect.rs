@@ -23,7 +23,7 @@
 //! Timelines: `session_time` (log time, LTC timebase), `device_time` (publish time, the device
 //! clock) and `frame` (the session frame index at the LTC frame rate since the first message).
 
-use crate::clouds::{CloudJob, CloudPool, ColorFrame, ColorJob, Raster};
+use crate::clouds::{CloudJob, CloudPool, ColorFrame, ColorJob, DepthJob, Raster};
 use crate::geometry::{self, Intrinsics, TransformTree, WORLD_FRAME};
 use crate::{ReplayError, Result};
 use flexrec_schemas::RosMessage;
@@ -878,21 +878,15 @@ impl Inspector {
             "16UC1" | "mono16" => {
                 let raster =
                     Raster::new(img, 2).map_err(|reason| Self::message_error(msg, reason))?;
-                let (w, h) = (raster.width, raster.height);
-                let archetype = if raster.big_endian {
-                    // rerun's U16 depth is little-endian: swap.
-                    let swapped: Vec<u8> = raster
-                        .dense()
-                        .chunks_exact(2)
-                        .flat_map(|p| [p[1], p[0]])
-                        .collect();
-                    rerun::DepthImage::from_gray16(swapped, [w, h])
-                } else {
-                    rerun::DepthImage::from_gray16(raster.dense(), [w, h])
-                };
-                self.rec
-                    .log(image_entity, &archetype.with_meter(1000.0))
-                    .map_err(Self::err)?;
+                // Encoded (RVL) and logged by a cloud thread.
+                let frame_index = self.frame_index(msg.log_time_ns);
+                self.cloud_pool()?.submit_depth(DepthJob {
+                    entity: image_entity,
+                    log_time_ns: msg.log_time_ns,
+                    publish_time_ns: msg.publish_time_ns,
+                    frame_index,
+                    depth: raster.clone(),
+                });
                 self.stats.depth_images += 1;
                 self.stats.messages_logged += 1;
                 if self.options.point_clouds {
@@ -1011,15 +1005,20 @@ impl Inspector {
             stride: self.options.point_stride,
             color,
         };
+        self.cloud_pool()?.submit(job);
+        Ok(())
+    }
+
+    /// The cloud threads, started on first use.
+    fn cloud_pool(&mut self) -> Result<&CloudPool> {
         if self.clouds.is_none() {
             let pool = CloudPool::new(&self.rec, self.options.cloud_threads)
                 .map_err(|e| ReplayError::Rerun(format!("starting the cloud threads: {e}")))?;
             self.clouds = Some(pool);
         }
-        if let Some(pool) = &self.clouds {
-            pool.submit(job);
-        }
-        Ok(())
+        self.clouds
+            .as_ref()
+            .ok_or_else(|| ReplayError::Rerun("no cloud threads".into()))
     }
 
     /// Flushes pending work (held depth images, the whole tip path) and sends the blueprint.

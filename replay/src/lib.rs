@@ -19,6 +19,7 @@ pub mod play;
 pub mod plugin;
 pub mod rrd_sink;
 pub mod run;
+mod rvl;
 pub mod stiffness;
 pub mod thread_cpu;
 mod workers;

@@ -1,0 +1,231 @@
+//! RVL, the lossless depth codec of ROS 2's `compressed_depth_image_transport` (Wilson, "Fast
+//! Lossless Depth Image Compression", 2017), in the layout rerun's `EncodedDepthImage` reads
+//! (`application/rvl`): a 12-byte configuration header (format, two quantisation parameters,
+//! unused for 16-bit depth), width and height, then 32-bit little-endian words of 4-bit
+//! variable-length codes (3 value bits and a continuation bit each, the first nibble in a
+//! word's top bits): for each run, the count of zero pixels, the count of non-zero pixels, and
+//! every non-zero pixel as the zig-zag coded difference to the previous non-zero pixel.
+//!
+//! Noisy sensor depth changes by a few millimetres from pixel to pixel, so most pixels take one
+//! or two nibbles: a depth image shrinks to a third or less, where LZ4 (which needs repeated
+//! byte strings) saves a third, at about the same CPU time.
+
+/// The header before the code words: format (i32), two quantisation parameters (f32), width,
+/// height (u32), all little-endian.
+pub(crate) const HEADER_BYTES: usize = 20;
+
+/// Writes 4-bit codes into little-endian 32-bit words, the first code in the top bits.
+struct Nibbles {
+    out: Vec<u8>,
+    word: u32,
+    count: u32,
+}
+
+impl Nibbles {
+    #[inline(always)]
+    fn push(&mut self, nibble: u32) {
+        self.word = (self.word << 4) | nibble;
+        self.count += 1;
+        if self.count == 8 {
+            self.out.extend_from_slice(&self.word.to_le_bytes());
+            self.word = 0;
+            self.count = 0;
+        }
+    }
+
+    #[inline(always)]
+    fn value(&mut self, mut v: u32) {
+        loop {
+            let low = v & 0x7;
+            v >>= 3;
+            if v == 0 {
+                self.push(low);
+                return;
+            }
+            self.push(low | 0x8);
+        }
+    }
+
+    fn finish(mut self) -> Vec<u8> {
+        if self.count > 0 {
+            self.word <<= 4 * (8 - self.count);
+            self.out.extend_from_slice(&self.word.to_le_bytes());
+        }
+        self.out
+    }
+}
+
+/// RVL-encodes a 16-bit depth image of `height` rows of `step` bytes (`width` pixels each,
+/// little- or big-endian). The caller has checked that `data` holds `step * height` bytes and
+/// that `step >= 2 * width`.
+pub(crate) fn encode(
+    data: &[u8],
+    width: u32,
+    height: u32,
+    step: usize,
+    big_endian: bool,
+) -> Vec<u8> {
+    let (w, h) = (width as usize, height as usize);
+    // The runs go over the rows as one sequence of pixels: padded or big-endian rows are made
+    // one dense little-endian sequence first.
+    let dense: std::borrow::Cow<'_, [u8]> = if step == 2 * w && !big_endian {
+        std::borrow::Cow::Borrowed(&data[..2 * w * h])
+    } else {
+        let mut d = Vec::with_capacity(2 * w * h);
+        for v in 0..h {
+            let row = &data[v * step..v * step + 2 * w];
+            if big_endian {
+                d.extend(row.chunks_exact(2).flat_map(|p| [p[1], p[0]]));
+            } else {
+                d.extend_from_slice(row);
+            }
+        }
+        std::borrow::Cow::Owned(d)
+    };
+    let px = |i: usize| u16::from_le_bytes([dense[2 * i], dense[2 * i + 1]]);
+    // Noisy depth takes about 1.5 nibbles per pixel; the vector grows if it needs more.
+    let mut out = Vec::with_capacity(HEADER_BYTES + w * h);
+    out.extend_from_slice(&0i32.to_le_bytes());
+    out.extend_from_slice(&0f32.to_le_bytes());
+    out.extend_from_slice(&0f32.to_le_bytes());
+    out.extend_from_slice(&width.to_le_bytes());
+    out.extend_from_slice(&height.to_le_bytes());
+    let mut codes = Nibbles {
+        out,
+        word: 0,
+        count: 0,
+    };
+    let total = w * h;
+    let mut previous: i32 = 0;
+    let mut i = 0usize;
+    while i < total {
+        let zeros_from = i;
+        while i < total && px(i) == 0 {
+            i += 1;
+        }
+        codes.value((i - zeros_from) as u32);
+        let nonzero_from = i;
+        while i < total && px(i) != 0 {
+            i += 1;
+        }
+        codes.value((i - nonzero_from) as u32);
+        for j in nonzero_from..i {
+            let p = px(j) as i32;
+            let delta = p - previous;
+            previous = p;
+            codes.value(((delta << 1) ^ (delta >> 31)) as u32);
+        }
+    }
+    codes.finish()
+}
+
+/// Decodes what [`encode`] wrote: the width, height and pixels (for the tests; the viewer has
+/// its own decoder). `None` when the stream is malformed.
+#[cfg(test)]
+pub(crate) fn decode(bytes: &[u8]) -> Option<(u32, u32, Vec<u16>)> {
+    let word = |at: usize| -> Option<u32> {
+        Some(u32::from_le_bytes(bytes.get(at..at + 4)?.try_into().ok()?))
+    };
+    let width = word(12)?;
+    let height = word(16)?;
+    let total = width as usize * height as usize;
+    let mut at = HEADER_BYTES;
+    let (mut current, mut left) = (0u32, 0u32);
+    let mut nibble = || -> Option<u32> {
+        if left == 0 {
+            current = word(at)?;
+            at += 4;
+            left = 8;
+        }
+        let n = current >> 28;
+        current <<= 4;
+        left -= 1;
+        Some(n)
+    };
+    let mut value = || -> Option<u32> {
+        let (mut v, mut shift) = (0u32, 0u32);
+        loop {
+            let n = nibble()?;
+            v |= (n & 0x7) << shift;
+            if n & 0x8 == 0 {
+                return Some(v);
+            }
+            shift += 3;
+            if shift >= 32 {
+                return None;
+            }
+        }
+    };
+    let mut out = Vec::with_capacity(total);
+    let mut previous: i32 = 0;
+    while out.len() < total {
+        let zeros = value()? as usize;
+        let nonzeros = value()? as usize;
+        if out.len() + zeros + nonzeros > total || zeros + nonzeros == 0 {
+            return None;
+        }
+        out.resize(out.len() + zeros, 0);
+        for _ in 0..nonzeros {
+            let z = value()? as i32;
+            previous += (z >> 1) ^ -(z & 1);
+            out.push(u16::try_from(previous).ok()?);
+        }
+    }
+    Some((width, height, out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn le(pixels: &[u16]) -> Vec<u8> {
+        pixels.iter().flat_map(|p| p.to_le_bytes()).collect()
+    }
+
+    #[test]
+    fn round_trips_runs_noise_extremes_padding_and_byte_order() {
+        // Zero runs at both ends and inside, large jumps both ways, the largest value, and
+        // millimetre noise around a surface.
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut pixels = vec![0u16; 7];
+        pixels.extend([1, 65535, 1, 0, 0, 30000, 29999, 30001]);
+        for _ in 0..5000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let p = if x % 11 == 0 {
+                0
+            } else {
+                800 + (x >> 40) as u16 % 9
+            };
+            pixels.push(p);
+        }
+        pixels.extend([0u16; 13]);
+        let (w, h) = (pixels.len() as u32 / 5, 5u32);
+        let pixels = &pixels[..(w * h) as usize];
+        let encoded = encode(&le(pixels), w, h, 2 * w as usize, false);
+        assert_eq!(decode(&encoded), Some((w, h, pixels.to_vec())));
+        // Noisy depth costs a fraction of its 16 bits.
+        assert!(encoded.len() < pixels.len(), "{} bytes", encoded.len());
+
+        // Padded big-endian rows give the same stream.
+        let step = 2 * w as usize + 6;
+        let mut padded = vec![0xeeu8; step * h as usize];
+        for (v, row) in pixels.chunks(w as usize).enumerate() {
+            for (u, p) in row.iter().enumerate() {
+                padded[v * step + 2 * u..v * step + 2 * u + 2].copy_from_slice(&p.to_be_bytes());
+            }
+        }
+        assert_eq!(encode(&padded, w, h, step, true), encoded);
+    }
+
+    #[test]
+    fn empty_and_all_zero_images_round_trip() {
+        for (w, h) in [(1u32, 1u32), (64, 48)] {
+            let zeros = vec![0u16; (w * h) as usize];
+            let encoded = encode(&le(&zeros), w, h, 2 * w as usize, false);
+            assert_eq!(decode(&encoded), Some((w, h, zeros)));
+            assert!(encoded.len() <= HEADER_BYTES + 8);
+        }
+    }
+}
