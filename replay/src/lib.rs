@@ -10,6 +10,7 @@
 
 pub mod bench;
 mod clouds;
+mod direct_file;
 mod error;
 pub mod fuzz;
 pub mod geometry;

@@ -18,8 +18,7 @@ use re_protos::log_msg::v1alpha1::log_msg::Msg as TransportMsg;
 use rerun::log::LogMsg;
 use rerun::sink::{LogSink, SinkFlushError};
 use std::collections::{BTreeMap, HashMap};
-use std::fs::File;
-use std::io::{BufWriter, Write as _};
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::sync::{Arc, Mutex};
@@ -257,7 +256,7 @@ impl std::fmt::Debug for RrdFileSink {
 impl RrdFileSink {
     /// Creates `path`, writes the stream header and starts the threads.
     pub fn create(path: &Path, options: RrdSinkOptions) -> std::io::Result<Self> {
-        let mut file = BufWriter::with_capacity(1 << 20, File::create(path)?);
+        let mut file = crate::direct_file::OutFile::create(path)?;
         let mut header = Vec::new();
         StreamHeader {
             fourcc: RRD_FOURCC,
@@ -318,7 +317,7 @@ impl RrdFileSink {
 
 /// The state of the file being written.
 struct FileState {
-    file: BufWriter<File>,
+    file: crate::direct_file::OutFile,
     num_written: u64,
     manifests: HashMap<re_log_types::StoreId, RrdManifestBuilder>,
     failed: Option<String>,
@@ -386,7 +385,7 @@ impl FileState {
             .map_err(|e| e.to_string())?;
         self.file
             .write_all(&out)
-            .and_then(|()| self.file.flush())
+            .and_then(|()| self.file.finish())
             .map_err(|e| format!("writing the footer: {e}"))?;
         self.num_written += out.len() as u64;
         Ok(())
@@ -394,7 +393,7 @@ impl FileState {
 }
 
 fn write_loop(
-    file: BufWriter<File>,
+    file: crate::direct_file::OutFile,
     num_written: u64,
     rx: Receiver<ToWriter>,
     target: &str,
