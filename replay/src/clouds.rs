@@ -247,17 +247,53 @@ fn encode_and_log_depth(rec: &rerun::RecordingStream, job: DepthJob) {
     }
 }
 
+/// The colour of a registered JPEG as the cloud samples it: the eighth-size decode (every 8x8
+/// block's mean, [`crate::jpeg_dc`]) with the intrinsics scaled to it, else (a JPEG that decode
+/// does not handle, or of another size than its `camera_info`) the full decode.
+fn decode_for_cloud(
+    jpeg: &[u8],
+    intrinsics: &Intrinsics,
+) -> std::result::Result<(Raster, Intrinsics), String> {
+    match crate::jpeg_dc::decode_dc(jpeg) {
+        Ok(dc) if dc.full_width == intrinsics.width && dc.full_height == intrinsics.height => {
+            // Full-size pixel u lies in block floor(u / 8), whose centre is at 8 b + 3.5.
+            let scaled = Intrinsics {
+                fx: intrinsics.fx / 8.0,
+                fy: intrinsics.fy / 8.0,
+                cx: (intrinsics.cx - 3.5) / 8.0,
+                cy: (intrinsics.cy - 3.5) / 8.0,
+                width: dc.width,
+                height: dc.height,
+            };
+            let raster = Raster {
+                width: dc.width,
+                height: dc.height,
+                step: 3 * dc.width,
+                bytes_per_px: 3,
+                encoding: "rgb8".into(),
+                big_endian: false,
+                data: rerun::external::arrow::buffer::Buffer::from_vec(dc.rgb),
+            };
+            Ok((raster, scaled))
+        }
+        Ok(_) | Err(crate::jpeg_dc::DcError::Unsupported(_)) => {
+            decode_jpeg_rgb(jpeg).map(|r| (r, *intrinsics))
+        }
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 fn build_and_log(rec: &rerun::RecordingStream, counts: &CloudCounts, job: CloudJob) {
     let decoded;
     let color = match &job.color {
         None => None,
         Some(c) => {
-            let raster: Option<&Raster> = match &c.frame {
-                ColorFrame::Raster(r) => Some(r),
-                ColorFrame::Jpeg(bytes) => match decode_jpeg_rgb(bytes) {
+            let raster: Option<(&Raster, Intrinsics)> = match &c.frame {
+                ColorFrame::Raster(r) => Some((r, c.intrinsics)),
+                ColorFrame::Jpeg(bytes) => match decode_for_cloud(bytes, &c.intrinsics) {
                     Ok(r) => {
                         decoded = r;
-                        Some(&decoded)
+                        Some((&decoded.0, decoded.1))
                     }
                     Err(reason) => {
                         counts.undecodable.fetch_add(1, Ordering::Relaxed);
@@ -270,9 +306,9 @@ fn build_and_log(rec: &rerun::RecordingStream, counts: &CloudCounts, job: CloudJ
                     }
                 },
             };
-            raster.map(|r| ColorSource {
+            raster.map(|(r, intrinsics)| ColorSource {
                 color_in_depth: c.color_in_depth,
-                intrinsics: c.intrinsics,
+                intrinsics,
                 image: r.view(),
             })
         }

@@ -15,6 +15,7 @@ mod error;
 pub mod fuzz;
 pub mod geometry;
 pub mod inspect;
+mod jpeg_dc;
 pub mod layout;
 pub mod play;
 pub mod plugin;
