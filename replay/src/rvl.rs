@@ -17,39 +17,48 @@ pub(crate) const HEADER_BYTES: usize = 20;
 /// Writes 4-bit codes into little-endian 32-bit words, the first code in the top bits.
 struct Nibbles {
     out: Vec<u8>,
-    word: u32,
-    count: u32,
+    /// Codes not yet written, the latest in the low bits (bits above `bits` are stale).
+    acc: u64,
+    bits: u32,
 }
 
 impl Nibbles {
+    /// Appends `count` nibbles (at most 2), the first in the high bits of `code`.
     #[inline(always)]
-    fn push(&mut self, nibble: u32) {
-        self.word = (self.word << 4) | nibble;
-        self.count += 1;
-        if self.count == 8 {
-            self.out.extend_from_slice(&self.word.to_le_bytes());
-            self.word = 0;
-            self.count = 0;
+    fn put(&mut self, code: u32, count: u32) {
+        self.acc = (self.acc << (4 * count)) | u64::from(code);
+        self.bits += 4 * count;
+        if self.bits >= 32 {
+            self.bits -= 32;
+            let word = (self.acc >> self.bits) as u32;
+            self.out.extend_from_slice(&word.to_le_bytes());
         }
     }
 
+    /// Appends `v` as 3-bit groups, lowest first, each with a continuation bit.
     #[inline(always)]
     fn value(&mut self, mut v: u32) {
-        loop {
-            let low = v & 0x7;
-            v >>= 3;
-            if v == 0 {
-                self.push(low);
-                return;
+        if v < 8 {
+            self.put(v, 1);
+        } else if v < 64 {
+            self.put(((v & 7 | 8) << 4) | (v >> 3), 2);
+        } else {
+            loop {
+                let low = v & 0x7;
+                v >>= 3;
+                if v == 0 {
+                    self.put(low, 1);
+                    return;
+                }
+                self.put(low | 0x8, 1);
             }
-            self.push(low | 0x8);
         }
     }
 
     fn finish(mut self) -> Vec<u8> {
-        if self.count > 0 {
-            self.word <<= 4 * (8 - self.count);
-            self.out.extend_from_slice(&self.word.to_le_bytes());
+        if self.bits > 0 {
+            let word = (self.acc << (32 - self.bits)) as u32;
+            self.out.extend_from_slice(&word.to_le_bytes());
         }
         self.out
     }
@@ -66,24 +75,17 @@ pub(crate) fn encode(
     big_endian: bool,
 ) -> Vec<u8> {
     let (w, h) = (width as usize, height as usize);
-    // The runs go over the rows as one sequence of pixels: padded or big-endian rows are made
-    // one dense little-endian sequence first.
-    let dense: std::borrow::Cow<'_, [u8]> = if step == 2 * w && !big_endian {
-        std::borrow::Cow::Borrowed(&data[..2 * w * h])
-    } else {
-        let mut d = Vec::with_capacity(2 * w * h);
-        for v in 0..h {
-            let row = &data[v * step..v * step + 2 * w];
-            if big_endian {
-                d.extend(row.chunks_exact(2).flat_map(|p| [p[1], p[0]]));
-            } else {
-                d.extend_from_slice(row);
-            }
+    // The runs go over the rows as one sequence of pixels.
+    let mut px: Vec<u16> = Vec::with_capacity(w * h);
+    for v in 0..h {
+        let row = data[v * step..v * step + 2 * w].chunks_exact(2);
+        if big_endian {
+            px.extend(row.map(|p| u16::from_be_bytes([p[0], p[1]])));
+        } else {
+            px.extend(row.map(|p| u16::from_le_bytes([p[0], p[1]])));
         }
-        std::borrow::Cow::Owned(d)
-    };
-    let px = |i: usize| u16::from_le_bytes([dense[2 * i], dense[2 * i + 1]]);
-    // Noisy depth takes about 1.5 nibbles per pixel; the vector grows if it needs more.
+    }
+    // Noisy depth takes one or two nibbles per pixel; the vector grows if it needs more.
     let mut out = Vec::with_capacity(HEADER_BYTES + w * h);
     out.extend_from_slice(&0i32.to_le_bytes());
     out.extend_from_slice(&0f32.to_le_bytes());
@@ -92,29 +94,23 @@ pub(crate) fn encode(
     out.extend_from_slice(&height.to_le_bytes());
     let mut codes = Nibbles {
         out,
-        word: 0,
-        count: 0,
+        acc: 0,
+        bits: 0,
     };
-    let total = w * h;
     let mut previous: i32 = 0;
-    let mut i = 0usize;
-    while i < total {
-        let zeros_from = i;
-        while i < total && px(i) == 0 {
-            i += 1;
-        }
-        codes.value((i - zeros_from) as u32);
-        let nonzero_from = i;
-        while i < total && px(i) != 0 {
-            i += 1;
-        }
-        codes.value((i - nonzero_from) as u32);
-        for j in nonzero_from..i {
-            let p = px(j) as i32;
-            let delta = p - previous;
-            previous = p;
+    let mut rest: &[u16] = &px;
+    while !rest.is_empty() {
+        let zeros = rest.iter().position(|&p| p != 0).unwrap_or(rest.len());
+        codes.value(zeros as u32);
+        rest = &rest[zeros..];
+        let nonzeros = rest.iter().position(|&p| p == 0).unwrap_or(rest.len());
+        codes.value(nonzeros as u32);
+        for &p in &rest[..nonzeros] {
+            let delta = i32::from(p) - previous;
+            previous = i32::from(p);
             codes.value(((delta << 1) ^ (delta >> 31)) as u32);
         }
+        rest = &rest[nonzeros..];
     }
     codes.finish()
 }
