@@ -306,11 +306,38 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let options = flexrec_recorder::bench::speed::SpeedOptions::new()
                 .sequences(a.sequences)
                 .dir(a.dir.clone());
-            flexrec_recorder::bench::speed::speed_bench(
+            // The replay rows: the default rig's recording replayed to .rrd and converted by
+            // `rerun mcap convert`, before the file is removed.
+            let rerun = flexrec_replay::bench::rerun_cli();
+            let work = a.dir.clone().unwrap_or_else(std::env::temp_dir);
+            let mut replay = None;
+            let mut report = flexrec_recorder::bench::speed::speed_bench(
                 &options,
                 &crate::capture::ExeLauncher::current()?,
                 &mut |name| println!("bench speed: recording a session of the {name} ..."),
-            )?
+                &mut |name, file| {
+                    if name == flexrec_recorder::bench::speed::DEFAULT_RIG {
+                        println!(
+                            "bench speed: replaying it to .rrd{} ...",
+                            if rerun.is_some() {
+                                " and through `rerun mcap convert`"
+                            } else {
+                                ""
+                            }
+                        );
+                        replay = Some(flexrec_replay::bench::replay_speed(
+                            file,
+                            rerun.as_deref(),
+                            &work,
+                        ));
+                    }
+                },
+            )?;
+            match replay {
+                Some(r) => r?.add_to(&mut report),
+                None => anyhow::bail!("bench speed: the default rig recorded nothing to replay"),
+            }
+            report
         }
         BenchCommand::Replay(a) => {
             let work = std::env::temp_dir()

@@ -301,3 +301,215 @@ fn first_log_time(path: &Path) -> Result<u64> {
         }),
     }
 }
+
+/// Target of `flexrec bench speed`: CPU seconds of a replay to `.rrd` (the default output, every
+/// cloud coloured) per second of session.
+pub const REPLAY_CPU_PER_SESSION_S_TARGET: f64 = 0.5;
+/// Target: the replay's wall time at least this many times shorter than `rerun mcap convert`'s
+/// on the same file.
+pub const REPLAY_VS_RERUN_CONVERT_TARGET_X: f64 = 2.0;
+/// Target: the `.rrd` at most this many times the input's size.
+pub const RRD_TO_INPUT_TARGET: f64 = 1.0;
+
+/// What `rerun mcap convert` took on the same file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RerunConvert {
+    /// Wall time, s.
+    pub wall_s: f64,
+    /// CPU time of the process, s (`None` without `/proc`).
+    pub cpu_s: Option<f64>,
+    /// Size of its `.rrd`, bytes.
+    pub rrd_bytes: u64,
+}
+
+/// The replay rows of `flexrec bench speed`: one replay of a recording to `.rrd` with the
+/// default output, and `rerun mcap convert` of the same file, one after the other.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplaySpeed {
+    /// The recording.
+    pub input: PathBuf,
+    /// Its size, bytes.
+    pub input_bytes: u64,
+    /// Session duration the replay refers to, s ([`ReplaySummary::session_duration_s`]).
+    pub session_s: f64,
+    /// Wall time of the replay, s.
+    pub wall_s: f64,
+    /// CPU time of the replay, s (`None` without `/proc`).
+    pub cpu_s: Option<f64>,
+    /// Size of its `.rrd`, bytes.
+    pub rrd_bytes: u64,
+    /// Clouds logged and, of those, coloured.
+    pub clouds: (u64, u64),
+    /// `rerun mcap convert`, or why it was not run.
+    pub rerun: std::result::Result<RerunConvert, String>,
+}
+
+/// The `rerun` executable: on `PATH`, else in the virtualenv `.ci/setup` creates
+/// (`$FLEXREC_VENV`, default `/var/tmp/flexrec-venv`).
+pub fn rerun_cli() -> Option<PathBuf> {
+    let on_path = std::env::var_os("PATH")
+        .into_iter()
+        .flat_map(|p| std::env::split_paths(&p).collect::<Vec<_>>())
+        .map(|dir| dir.join("rerun"));
+    let venv = std::env::var_os("FLEXREC_VENV")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("/var/tmp/flexrec-venv"))
+        .join("bin/rerun");
+    on_path.chain([venv]).find(|p| p.is_file())
+}
+
+/// Measures the replay rows on `input` (see [`ReplaySpeed`]), writing the `.rrd` files into
+/// `work` (removed after); `rerun` is the rerun CLI (`None`: that row is skipped with a note).
+pub fn replay_speed(input: &Path, rerun: Option<&Path>, work: &Path) -> Result<ReplaySpeed> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |e: std::io::Error| ReplayError::Io { path, source: e }
+    };
+    std::fs::create_dir_all(work).map_err(io(work))?;
+    let input_bytes = std::fs::metadata(input).map_err(io(input))?.len();
+    // Both read the input from the page cache: read it once before.
+    {
+        use std::io::Read as _;
+        let mut f = std::fs::File::open(input).map_err(io(input))?;
+        let mut buf = vec![0u8; 8 << 20];
+        while f.read(&mut buf).map_err(io(input))? > 0 {}
+    }
+    let rrd = work.join("bench-speed-replay.rrd");
+    let cpu_before = process_cpu_s();
+    let started = Instant::now();
+    let stream = RerunTarget::Rrd {
+        path: rrd.clone(),
+        compression: RrdCompression::Auto,
+        encode_threads: None,
+    }
+    .open("flexrec")?;
+    let summary = Replay::new(input)
+        .rerun(stream, InspectOptions::new())
+        .run(&mut |_| {})?;
+    let wall_s = started.elapsed().as_secs_f64();
+    let cpu_s = process_cpu_s()
+        .zip(cpu_before)
+        .map(|(after, before)| after - before);
+    let rrd_bytes = std::fs::metadata(&rrd).map_err(io(&rrd))?.len();
+    let _ = std::fs::remove_file(&rrd);
+    let clouds = summary
+        .inspect
+        .as_ref()
+        .map_or((0, 0), |s| (s.point_clouds, s.colored_point_clouds));
+
+    let rerun = match rerun {
+        None => Err(
+            "the rerun CLI is not installed (`pip install rerun-sdk==0.36.3`, or `bash .ci/setup`)"
+                .to_string(),
+        ),
+        Some(exe) => {
+            let out = work.join("bench-speed-rerun.rrd");
+            let children_before = flexrec_base::cpu::children_cpu_s();
+            let started = Instant::now();
+            let status = std::process::Command::new(exe)
+                .args(["mcap", "convert"])
+                .arg(input)
+                .arg("-o")
+                .arg(&out)
+                .stdout(std::process::Stdio::null())
+                .stderr(std::process::Stdio::null())
+                .status();
+            let wall_s = started.elapsed().as_secs_f64();
+            let cpu_s = flexrec_base::cpu::children_cpu_s()
+                .zip(children_before)
+                .map(|(after, before)| after - before);
+            let result = match status {
+                Ok(s) if s.success() => std::fs::metadata(&out)
+                    .map(|m| RerunConvert {
+                        wall_s,
+                        cpu_s,
+                        rrd_bytes: m.len(),
+                    })
+                    .map_err(|e| format!("{} wrote no {}: {e}", exe.display(), out.display())),
+                Ok(s) => Err(format!("`{} mcap convert` failed ({s})", exe.display())),
+                Err(e) => Err(format!("could not run {}: {e}", exe.display())),
+            };
+            let _ = std::fs::remove_file(&out);
+            result
+        }
+    };
+    Ok(ReplaySpeed {
+        input: input.to_path_buf(),
+        input_bytes,
+        session_s: summary.session_duration_s(),
+        wall_s,
+        cpu_s,
+        rrd_bytes,
+        clouds,
+        rerun,
+    })
+}
+
+impl ReplaySpeed {
+    /// Adds the replay rows (a table and the figures with their targets) to `report`.
+    pub fn add_to(&self, report: &mut Report) {
+        const MIB: f64 = 1048576.0;
+        let sec = report.section(format!(
+            "replay of the default rig's recording to .rrd (default output: {} of {} clouds coloured), against `rerun mcap convert` of the same file",
+            self.clouds.1, self.clouds.0
+        ));
+        sec.text(format!(
+            "{:<24} {:>8} {:>8} {:>14} {:>10}",
+            "", "wall s", "CPU s", "CPU s/session s", ".rrd MiB"
+        ));
+        let cpu = |c: Option<f64>| c.map_or("-".to_string(), |c| format!("{c:.2}"));
+        let per_s =
+            |c: Option<f64>| c.map_or("-".to_string(), |c| format!("{:.3}", c / self.session_s));
+        sec.text(format!(
+            "{:<24} {:>8.2} {:>8} {:>14} {:>10.1}",
+            "flexrec replay --rrd",
+            self.wall_s,
+            cpu(self.cpu_s),
+            per_s(self.cpu_s),
+            self.rrd_bytes as f64 / MIB
+        ));
+        match &self.rerun {
+            Ok(r) => sec.text(format!(
+                "{:<24} {:>8.2} {:>8} {:>14} {:>10.1}",
+                "rerun mcap convert",
+                r.wall_s,
+                cpu(r.cpu_s),
+                per_s(r.cpu_s),
+                r.rrd_bytes as f64 / MIB
+            )),
+            Err(why) => sec.text(format!("rerun mcap convert: skipped, {why}")),
+        };
+        sec.text(format!(
+            "input {} ({:.1} MiB, session {:.2} s)",
+            self.input.display(),
+            self.input_bytes as f64 / MIB,
+            self.session_s
+        ));
+        sec.figure(
+            Figure::maybe(
+                "replay CPU per session second",
+                self.cpu_s.map(|c| c / self.session_s),
+                "s",
+                "no /proc CPU time on this system",
+            )
+            .target(Target::AtMost(REPLAY_CPU_PER_SESSION_S_TARGET)),
+        )
+        .figure(
+            Figure::maybe(
+                "replay speed against rerun mcap convert (wall)",
+                self.rerun.as_ref().ok().map(|r| r.wall_s / self.wall_s),
+                "x",
+                self.rerun.as_ref().err().map_or("", String::as_str),
+            )
+            .target(Target::AtLeast(REPLAY_VS_RERUN_CONVERT_TARGET_X)),
+        )
+        .figure(
+            Figure::new(
+                ".rrd size / input size",
+                self.rrd_bytes as f64 / self.input_bytes.max(1) as f64,
+                "",
+            )
+            .target(Target::AtMost(RRD_TO_INPUT_TARGET)),
+        );
+    }
+}

@@ -15,6 +15,9 @@ use std::sync::atomic::AtomicBool;
 /// `recorder/configs/small.toml`, built in so the bench runs from anywhere.
 pub const SMALL_CONFIG: &str = include_str!("../../configs/small.toml");
 
+/// Name of the default rig's case.
+pub const DEFAULT_RIG: &str = "default rig";
+
 /// Options of [`speed_bench`].
 #[derive(Debug, Clone)]
 pub struct SpeedOptions {
@@ -75,13 +78,15 @@ fn now_ns() -> i64 {
         .unwrap_or(0)
 }
 
-/// Records one session of `config` into `dir` and measures it; the file is removed after.
+/// Records one session of `config` into `dir` and measures it; `recorded` sees the file, which
+/// is removed after.
 fn run_case(
     name: &str,
     config: &SessionConfig,
     sequences: u32,
     dir: &std::path::Path,
     launcher: &dyn DeviceLauncher,
+    recorded: &mut dyn FnMut(&str, &std::path::Path),
 ) -> Result<SpeedCase> {
     let mut plan = config.plan();
     plan.sequences = Some(sequences);
@@ -96,6 +101,7 @@ fn run_case(
     let stop = AtomicBool::new(false);
     let options = SessionOptions::new(doc, &out);
     let report: SessionReport = run_session(&options, &worlds, launcher, &stop, |_| {})?;
+    recorded(name, &out);
     let _ = std::fs::remove_file(&out);
     Ok(SpeedCase {
         name: name.to_string(),
@@ -113,11 +119,13 @@ fn run_case(
 }
 
 /// Runs `flexrec bench speed` (see the module documentation); `progress` is told each case's
-/// name before it starts.
+/// name before it starts, `recorded` gets each case's name and recording before the file is
+/// removed (the replay rows are measured on the default rig's).
 pub fn speed_bench(
     opts: &SpeedOptions,
     launcher: &dyn DeviceLauncher,
     progress: &mut dyn FnMut(&str),
+    recorded: &mut dyn FnMut(&str, &std::path::Path),
 ) -> Result<Report> {
     let dir = match &opts.dir {
         Some(d) => d.clone(),
@@ -132,14 +140,14 @@ pub fn speed_bench(
         reason: message,
     })?;
     let cases = [
-        ("default rig", SessionConfig::default()),
+        (DEFAULT_RIG, SessionConfig::default()),
         ("configs/small.toml", small),
     ];
     let mut results = Vec::new();
     let mut failure = None;
     for (name, config) in &cases {
         progress(name);
-        match run_case(name, config, opts.sequences, &dir, launcher) {
+        match run_case(name, config, opts.sequences, &dir, launcher, recorded) {
             Ok(c) => results.push(c),
             Err(e) => {
                 failure = Some(e);
@@ -195,8 +203,5 @@ pub fn speed_report(cases: &[SpeedCase], sequences: u32) -> Report {
                 .target(Target::AtMost(0.0)),
         );
     }
-    sec.text(
-        "replay CPU-s per session-s and the ratio to `rerun mcap convert`: `flexrec bench replay` (issue 18 item 2)",
-    );
     report
 }

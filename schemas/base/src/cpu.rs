@@ -19,6 +19,22 @@ pub fn thread_cpu_s() -> Option<f64> {
     thread_cpu_ns().map(|ns| ns as f64 * 1e-9)
 }
 
+/// CPU time of this process's children that have ended and been waited for, s (`cutime` +
+/// `cstime`).
+pub fn children_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    stat_children_cpu_s(&stat)
+}
+
+/// cutime + cstime of a `/proc/.../stat` line, s.
+fn stat_children_cpu_s(stat: &str) -> Option<f64> {
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let cutime: f64 = fields.get(13)?.parse().ok()?;
+    let cstime: f64 = fields.get(14)?.parse().ok()?;
+    Some((cutime + cstime) / 100.0)
+}
+
 /// utime + stime of a `/proc/.../stat` line, s.
 fn stat_cpu_s(stat: &str) -> Option<f64> {
     // Fields after the parenthesised command name (which may hold spaces); utime and stime are
@@ -40,6 +56,9 @@ mod tests {
         let line = "1234 (flexrec (x) y) S 1 2 3 4 5 6 7 8 9 10 250 50 0 0 20 0 1 0";
         assert_eq!(stat_cpu_s(line), Some(3.0));
         assert_eq!(stat_cpu_s("garbage"), None);
+        let line = "1234 (flexrec (x) y) S 1 2 3 4 5 6 7 8 9 10 250 50 70 30 20 0 1 0";
+        assert_eq!(stat_children_cpu_s(line), Some(1.0));
+        assert_eq!(stat_children_cpu_s("garbage"), None);
     }
 
     #[test]
