@@ -2,7 +2,7 @@
 //! (decoded from JPEG when it is one), the deprojection and the logging of each cloud; and the
 //! depth images themselves, RVL-encoded on the same threads.
 
-use crate::geometry::{ColorSource, ImageView, Intrinsics, deproject_depth};
+use crate::geometry::{ColorSource, ImageView, Intrinsics, deproject_into};
 use flexrec_schemas::sensor_msgs::Image;
 use nalgebra::Isometry3;
 use std::sync::Arc;
@@ -313,7 +313,22 @@ fn build_and_log(rec: &rerun::RecordingStream, counts: &CloudCounts, job: CloudJ
             })
         }
     };
-    let cloud = match deproject_depth(&job.depth.view(), &job.intrinsics, job.stride, color) {
+    // The arrow arrays of the cloud, filled straight from the deprojection (rerun's own
+    // conversion from `[f32; 3]` and `Color` walks each point through an iterator chain).
+    let mut xyz: Vec<f32> = Vec::new();
+    let mut rgba: Vec<u32> = Vec::new();
+    let colored = match deproject_into(
+        &job.depth.view(),
+        &job.intrinsics,
+        job.stride,
+        color,
+        |p, rgb| {
+            xyz.extend_from_slice(&p);
+            if let Some([r, g, b]) = rgb {
+                rgba.push(u32::from_be_bytes([r, g, b, 255]));
+            }
+        },
+    ) {
         Ok(c) => c,
         Err(e) => {
             counts.undecodable.fetch_add(1, Ordering::Relaxed);
@@ -326,28 +341,56 @@ fn build_and_log(rec: &rerun::RecordingStream, counts: &CloudCounts, job: CloudJ
             return;
         }
     };
+    let n = xyz.len() / 3;
     rec.set_timestamp_nanos_since_epoch(crate::inspect::SESSION_TIMELINE, job.log_time_ns as i64);
     rec.set_timestamp_nanos_since_epoch(
         crate::inspect::DEVICE_TIMELINE,
         job.publish_time_ns as i64,
     );
     rec.set_time_sequence(crate::inspect::FRAME_TIMELINE, job.frame_index);
-    let mut points = rerun::Points3D::new(cloud.points_m.iter().copied()).with_radii([0.002]);
-    if !cloud.colors_rgb.is_empty() {
+    let points = match cloud_archetype(xyz, colored.then_some(rgba)) {
+        Ok(p) => p,
+        Err(e) => {
+            tracing::error!(entity = %job.entity, "building a cloud: {e}");
+            return;
+        }
+    };
+    if colored {
         counts.colored.fetch_add(1, Ordering::Relaxed);
-        points = points.with_colors(
-            cloud
-                .colors_rgb
-                .iter()
-                .map(|c| rerun::Color::from_rgb(c[0], c[1], c[2])),
-        );
     }
     if let Err(e) = rec.log(format!("{}/cloud", job.entity), &points) {
         tracing::error!(entity = %job.entity, "logging a cloud: {e}");
         return;
     }
     counts.clouds.fetch_add(1, Ordering::Relaxed);
-    counts
-        .points
-        .fetch_add(cloud.points_m.len() as u64, Ordering::Relaxed);
+    counts.points.fetch_add(n as u64, Ordering::Relaxed);
+}
+
+/// A `Points3D` of `xyz` (x, y, z per point, m) with one radius and, if given, a colour per point
+/// (`0xRRGGBBAA`), its arrays built from the vectors without a copy.
+fn cloud_archetype(
+    xyz: Vec<f32>,
+    rgba: Option<Vec<u32>>,
+) -> std::result::Result<rerun::Points3D, String> {
+    use rerun::external::arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, UInt32Array};
+    use rerun::external::arrow::datatypes::DataType;
+    use rerun::{Loggable as _, SerializedComponentBatch};
+    let DataType::FixedSizeList(item, 3) = rerun::components::Position3D::arrow_datatype() else {
+        return Err("rerun's Position3D is not a list of 3".into());
+    };
+    let positions =
+        FixedSizeListArray::try_new(item, 3, std::sync::Arc::new(Float32Array::from(xyz)), None)
+            .map_err(|e| e.to_string())?;
+    let mut points = rerun::Points3D::update_fields().with_radii([0.002]);
+    points.positions = Some(SerializedComponentBatch::new(
+        std::sync::Arc::new(positions) as ArrayRef,
+        rerun::Points3D::descriptor_positions(),
+    ));
+    if let Some(rgba) = rgba {
+        points.colors = Some(SerializedComponentBatch::new(
+            std::sync::Arc::new(UInt32Array::from(rgba)) as ArrayRef,
+            rerun::Points3D::descriptor_colors(),
+        ));
+    }
+    Ok(points)
 }

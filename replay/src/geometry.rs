@@ -278,6 +278,27 @@ pub fn deproject_depth(
     stride: usize,
     color: Option<ColorSource<'_>>,
 ) -> Result<DepthCloud, DepthFormatError> {
+    let mut cloud = DepthCloud::default();
+    let colored = deproject_into(depth, intrinsics, stride, color, |p, rgb| {
+        cloud.points_m.push(p);
+        if let Some(rgb) = rgb {
+            cloud.colors_rgb.push(rgb);
+        }
+    })?;
+    debug_assert!(!colored || cloud.colors_rgb.len() == cloud.points_m.len());
+    Ok(cloud)
+}
+
+/// The deprojection of [`deproject_depth`], handing each point (and its colour, when `color`
+/// is usable) to `point`; returns whether the points are coloured. With a colour image, points
+/// that project outside it are left out.
+pub(crate) fn deproject_into(
+    depth: &ImageView<'_>,
+    intrinsics: &Intrinsics,
+    stride: usize,
+    color: Option<ColorSource<'_>>,
+    mut point: impl FnMut([f32; 3], Option<[u8; 3]>),
+) -> Result<bool, DepthFormatError> {
     if depth.encoding != "16UC1" && depth.encoding != "mono16" {
         return Err(DepthFormatError(format!(
             "depth encoding `{}` is not 16UC1",
@@ -306,13 +327,23 @@ pub fn deproject_depth(
     });
     let stride = stride.max(1);
     let big_endian = depth.big_endian;
-    let depth_to_color = color.as_ref().map(|c| c.color_in_depth.inverse());
-    let mut cloud = DepthCloud::default();
-    cloud.points_m.reserve((w / stride + 1) * (h / stride + 1));
-    let (ifx, ify) = (1.0 / intrinsics.fx, 1.0 / intrinsics.fy);
+    // Per column and per row: the ray's x and y at unit depth.
+    let xs: Vec<f64> = (0..w)
+        .step_by(stride)
+        .map(|u| (u as f64 - intrinsics.cx) / intrinsics.fx)
+        .collect();
+    // Depth frame to colour frame as a matrix, and the colour intrinsics.
+    let to_color = color.as_ref().map(|c| {
+        let iso = c.color_in_depth.inverse();
+        (
+            iso.rotation.to_rotation_matrix().into_inner(),
+            iso.translation.vector,
+        )
+    });
     for v in (0..h).step_by(stride) {
         let row = &depth.data[v * step..v * step + 2 * w];
-        for u in (0..w).step_by(stride) {
+        let y1 = (v as f64 - intrinsics.cy) / intrinsics.fy;
+        for (&x1, u) in xs.iter().zip((0..w).step_by(stride)) {
             let bytes = [row[2 * u], row[2 * u + 1]];
             let depth_mm = if big_endian {
                 u16::from_be_bytes(bytes)
@@ -322,29 +353,37 @@ pub fn deproject_depth(
             if depth_mm == 0 {
                 continue;
             }
-            let z = depth_mm as f64 * 1e-3;
-            let x = (u as f64 - intrinsics.cx) * z * ifx;
-            let y = (v as f64 - intrinsics.cy) * z * ify;
-            if let (Some(c), Some(to_color)) = (&color, &depth_to_color) {
-                let in_color = to_color * Point3::new(x, y, z);
-                let rgb = c.intrinsics.project(&in_color).and_then(|(px, py)| {
-                    let (cu, cv) = (px.round(), py.round());
-                    (cu >= 0.0
-                        && cv >= 0.0
-                        && (cu as u32) < c.image.width
-                        && (cv as u32) < c.image.height)
-                        .then(|| {
-                            let at = cv as usize * c.image.step as usize + 3 * cu as usize;
-                            [c.image.data[at], c.image.data[at + 1], c.image.data[at + 2]]
-                        })
-                });
-                let Some(rgb) = rgb else { continue };
-                cloud.colors_rgb.push(rgb);
+            let z = f64::from(depth_mm) * 1e-3;
+            let (x, y) = (x1 * z, y1 * z);
+            let p = [x as f32, y as f32, z as f32];
+            match (&color, &to_color) {
+                (Some(c), Some((r, t))) => {
+                    let cz = r[(2, 0)] * x + r[(2, 1)] * y + r[(2, 2)] * z + t.z;
+                    if cz <= 1e-6 {
+                        continue;
+                    }
+                    let cx = r[(0, 0)] * x + r[(0, 1)] * y + r[(0, 2)] * z + t.x;
+                    let cy = r[(1, 0)] * x + r[(1, 1)] * y + r[(1, 2)] * z + t.y;
+                    let ci = &c.intrinsics;
+                    // The nearest pixel: floor(p + 0.5), inside the image.
+                    let pu = ci.fx * cx / cz + ci.cx + 0.5;
+                    let pv = ci.fy * cy / cz + ci.cy + 0.5;
+                    if !(pu >= 0.0 && pv >= 0.0) {
+                        continue;
+                    }
+                    let (cu, cv) = (pu as u64, pv as u64);
+                    if cu >= u64::from(c.image.width) || cv >= u64::from(c.image.height) {
+                        continue;
+                    }
+                    let at = cv as usize * c.image.step as usize + 3 * cu as usize;
+                    let px = &c.image.data[at..at + 3];
+                    point(p, Some([px[0], px[1], px[2]]));
+                }
+                _ => point(p, None),
             }
-            cloud.points_m.push([x as f32, y as f32, z as f32]);
         }
     }
-    Ok(cloud)
+    Ok(color.is_some())
 }
 
 #[cfg(test)]
