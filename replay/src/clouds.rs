@@ -315,8 +315,11 @@ fn build_and_log(rec: &rerun::RecordingStream, counts: &CloudCounts, job: CloudJ
     };
     // The arrow arrays of the cloud, filled straight from the deprojection (rerun's own
     // conversion from `[f32; 3]` and `Color` walks each point through an iterator chain).
-    let mut xyz: Vec<f32> = Vec::new();
-    let mut rgba: Vec<u32> = Vec::new();
+    let stride = job.stride.max(1);
+    let most =
+        (job.depth.width as usize).div_ceil(stride) * (job.depth.height as usize).div_ceil(stride);
+    let mut xyz: Vec<f32> = Vec::with_capacity(3 * most);
+    let mut rgba: Vec<u32> = Vec::with_capacity(if job.color.is_some() { most } else { 0 });
     let colored = match deproject_into(
         &job.depth.view(),
         &job.intrinsics,

@@ -49,6 +49,10 @@ pub(crate) struct DcImage {
 struct Huffman {
     /// Per 9-bit prefix: `(code length, symbol)`, length 0 for longer codes.
     fast: Vec<(u8, u8)>,
+    /// For an AC table, per 9-bit prefix: the bits to skip (the code and the coefficient's
+    /// value bits) and how many coefficients that covers (0: end of block), 0 bits for longer
+    /// codes.
+    skip: Vec<(u8, u8)>,
     /// Per code length 1..=16: the largest code of that length + 1 (0 when none), the first
     /// code and the index of its symbol.
     max_code: [u32; 17],
@@ -90,8 +94,21 @@ impl Huffman {
             max_code[len] = if n > 0 { code } else { 0 };
             code <<= 1;
         }
+        let skip = fast
+            .iter()
+            .map(|&(len, rs)| {
+                let (run, size) = (rs >> 4, rs & 15);
+                match (len, size, run) {
+                    (0, _, _) => (0, 0),
+                    (_, 0, 15) => (len, 16),
+                    (_, 0, _) => (len, 0),
+                    _ => (len + size, run + 1),
+                }
+            })
+            .collect();
         Ok(Self {
             fast,
+            skip,
             max_code,
             first_code,
             first_index,
@@ -123,6 +140,26 @@ impl<'a> Bits<'a> {
 
     #[inline(always)]
     fn fill(&mut self) {
+        if self.bits > 56 {
+            return;
+        }
+        // Eight bytes at once where none of them is FF (no stuffing, no marker).
+        if !self.stopped
+            && let Some(next) = self.data.get(self.at..self.at + 8)
+        {
+            let word = u64::from_be_bytes(next.try_into().unwrap_or([0xFF; 8]));
+            let inverted = !word;
+            let has_ff =
+                inverted.wrapping_sub(0x0101_0101_0101_0101) & !inverted & 0x8080_8080_8080_8080
+                    != 0;
+            if !has_ff {
+                let n = (64 - self.bits) / 8;
+                self.acc |= (word >> (64 - 8 * n)) << (64 - self.bits - 8 * n);
+                self.at += n as usize;
+                self.bits += 8 * n;
+                return;
+            }
+        }
         while self.bits <= 56 {
             let mut byte = 0u8;
             if !self.stopped {
@@ -460,6 +497,19 @@ fn decode_scan(
                     // The AC coefficients: decoded to be skipped.
                     let mut k = 1;
                     while k < 64 {
+                        if bits.bits < 32 {
+                            bits.fill();
+                        }
+                        let (skip, covers) = ac_table.skip[(bits.acc >> (64 - FAST_BITS)) as usize];
+                        if skip > 0 {
+                            bits.acc <<= skip;
+                            bits.bits -= u32::from(skip);
+                            if covers == 0 {
+                                break;
+                            }
+                            k += u32::from(covers);
+                            continue;
+                        }
                         let rs = bits.decode(ac_table)?;
                         let (run, s) = (u32::from(rs >> 4), u32::from(rs & 15));
                         if s == 0 {
