@@ -173,8 +173,10 @@ struct Job {
 }
 
 struct Encoded {
-    /// The message header and the protobuf message, as written.
+    /// The message header and the protobuf message, as written, but for ...
     bytes: Vec<u8>,
+    /// ... the Arrow payload, which follows them (empty for other messages).
+    payload: Vec<u8>,
     /// `byte_size_uncompressed` of the transport message (for the footer).
     uncompressed: u64,
     /// The chunk for the footer's manifest (data messages only).
@@ -189,7 +191,86 @@ enum ToWriter {
     Finish(u64),
 }
 
+/// An Arrow message as the SDK encodes it (`ToTransport` with the chosen compression, then the
+/// message header and the protobuf `ArrowMsg`), without its two whole-payload copies: the IPC
+/// stream is written into a vector sized for the batch (the SDK's grows from empty), and the
+/// payload is not copied into the protobuf bytes but written after them, as the `ArrowMsg`'s
+/// last field (protobuf fields may come in any order).
+fn encode_arrow(
+    chooser: &Chooser,
+    store_id: &re_log_types::StoreId,
+    msg: &re_log_types::ArrowMsg,
+    batch: re_sorbet::ChunkBatch,
+) -> std::result::Result<Encoded, String> {
+    use re_protos::external::prost::encoding::{WireType, encode_key, encode_varint};
+    let entity = batch.entity_path().to_string();
+    let arrow_bytes = msg.batch.get_array_memory_size();
+    let compression = chooser.choose(Some(&entity), arrow_bytes);
+    let mut ipc = Vec::with_capacity(arrow_bytes + (64 << 10));
+    {
+        let mut writer = rerun::external::arrow::ipc::writer::StreamWriter::try_new(
+            &mut ipc,
+            msg.batch.schema_ref().as_ref(),
+        )
+        .map_err(|e| format!("encoding a chunk: {e}"))?;
+        writer
+            .write(&msg.batch)
+            .and_then(|()| writer.finish())
+            .map_err(|e| format!("encoding a chunk: {e}"))?;
+    }
+    let uncompressed_size = ipc.len() as u64;
+    let payload = match compression {
+        Compression::LZ4 => re_log_encoding::external::lz4_flex::block::compress(&ipc),
+        Compression::Off => ipc,
+    };
+    if compression == Compression::LZ4 {
+        chooser.observe(&entity, uncompressed_size, payload.len() as u64);
+    }
+    let proto = re_protos::log_msg::v1alpha1::ArrowMsg {
+        store_id: Some(store_id.clone().into()),
+        chunk_id: Some(msg.chunk_id.into()),
+        compression: re_protos::common::v1alpha1::Compression::from(compression) as i32,
+        uncompressed_size,
+        encoding: re_protos::log_msg::v1alpha1::Encoding::ArrowIpc as i32,
+        payload: Default::default(),
+        is_static: re_sorbet::is_static_chunk(&msg.batch),
+    };
+    // Field 5, `payload`, length-delimited.
+    let mut payload_key = Vec::with_capacity(12);
+    encode_key(5, WireType::LengthDelimited, &mut payload_key);
+    encode_varint(payload.len() as u64, &mut payload_key);
+    let len = proto.encoded_len() + payload_key.len() + payload.len();
+    let mut bytes = Vec::with_capacity(MessageHeader::ENCODED_SIZE_BYTES + len - payload.len());
+    MessageHeader {
+        kind: MessageKind::ArrowMsg,
+        len: len as u64,
+    }
+    .to_rrd_bytes(&mut bytes)
+    .map_err(|e| e.to_string())?;
+    proto
+        .encode(&mut bytes)
+        .map_err(|e| format!("encoding a message: {e}"))?;
+    bytes.extend_from_slice(&payload_key);
+    let arrow = Some((
+        compression == Compression::LZ4,
+        uncompressed_size,
+        payload.len() as u64,
+    ));
+    Ok(Encoded {
+        bytes,
+        payload,
+        uncompressed: uncompressed_size,
+        manifest: Some((store_id.clone(), batch)),
+        arrow,
+    })
+}
+
 fn encode(chooser: &Chooser, msg: &LogMsg) -> std::result::Result<Encoded, String> {
+    if let LogMsg::ArrowMsg(store_id, arrow) = msg {
+        let batch = re_sorbet::ChunkBatch::try_from(&arrow.batch)
+            .map_err(|e| format!("not a rerun chunk: {e}"))?;
+        return encode_arrow(chooser, store_id, arrow, batch);
+    }
     let manifest = match msg {
         LogMsg::ArrowMsg(store_id, arrow) => {
             let batch = re_sorbet::ChunkBatch::try_from(&arrow.batch)
@@ -224,6 +305,7 @@ fn encode(chooser: &Chooser, msg: &LogMsg) -> std::result::Result<Encoded, Strin
         .map_err(|e| e.to_string())?;
     Ok(Encoded {
         bytes,
+        payload: Vec::new(),
         uncompressed: transport.byte_size_uncompressed(),
         manifest,
         arrow,
@@ -330,14 +412,14 @@ impl FileState {
         }
         let result = encoded.and_then(|e| {
             let header_len = MessageHeader::ENCODED_SIZE_BYTES as u64;
-            let span = re_span::Span::from_start_len(
-                self.num_written + header_len,
-                e.bytes.len() as u64 - header_len,
-            );
+            let total = (e.bytes.len() + e.payload.len()) as u64;
+            let span =
+                re_span::Span::from_start_len(self.num_written + header_len, total - header_len);
             self.file
                 .write_all(&e.bytes)
+                .and_then(|()| self.file.write_all(&e.payload))
                 .map_err(|err| format!("writing: {err}"))?;
-            self.num_written += e.bytes.len() as u64;
+            self.num_written += total;
             if let Some((store, batch)) = &e.manifest {
                 self.manifests
                     .entry(store.clone())
