@@ -14,7 +14,6 @@ use re_log_encoding::{
     RrdFooter, RrdManifestBuilder, Serializer, StreamFooter, StreamHeader, ToTransport as _,
 };
 use re_protos::external::prost::Message as _;
-use re_protos::log_msg::v1alpha1::log_msg::Msg as TransportMsg;
 use rerun::log::LogMsg;
 use rerun::sink::{LogSink, SinkFlushError};
 use std::collections::{BTreeMap, HashMap};
@@ -271,34 +270,10 @@ fn encode(chooser: &Chooser, msg: &LogMsg) -> std::result::Result<Encoded, Strin
             .map_err(|e| format!("not a rerun chunk: {e}"))?;
         return encode_arrow(chooser, store_id, arrow, batch);
     }
-    let manifest = match msg {
-        LogMsg::ArrowMsg(store_id, arrow) => {
-            let batch = re_sorbet::ChunkBatch::try_from(&arrow.batch)
-                .map_err(|e| format!("not a rerun chunk: {e}"))?;
-            Some((store_id.clone(), batch))
-        }
-        _ => None,
-    };
-    let entity = manifest
-        .as_ref()
-        .map(|(_, batch)| batch.entity_path().to_string());
-    let arrow_bytes = match msg {
-        LogMsg::ArrowMsg(_, arrow) => arrow.batch.get_array_memory_size(),
-        _ => 0,
-    };
-    let compression = chooser.choose(entity.as_deref(), arrow_bytes);
-    let transport = msg.to_transport(compression).map_err(|e| e.to_string())?;
-    let arrow = match &transport {
-        TransportMsg::ArrowMsg(a) => Some((
-            compression == Compression::LZ4,
-            a.uncompressed_size,
-            a.payload.len() as u64,
-        )),
-        _ => None,
-    };
-    if let (Some(entity), Some((true, ipc, payload))) = (&entity, arrow) {
-        chooser.observe(entity, ipc, payload);
-    }
+    // Store info and blueprint commands: small, encoded by the SDK.
+    let transport = msg
+        .to_transport(Compression::LZ4)
+        .map_err(|e| e.to_string())?;
     let mut bytes = Vec::new();
     transport
         .to_rrd_bytes(&mut bytes)
@@ -307,8 +282,8 @@ fn encode(chooser: &Chooser, msg: &LogMsg) -> std::result::Result<Encoded, Strin
         bytes,
         payload: Vec::new(),
         uncompressed: transport.byte_size_uncompressed(),
-        manifest,
-        arrow,
+        manifest: None,
+        arrow: None,
     })
 }
 
