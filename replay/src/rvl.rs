@@ -189,7 +189,7 @@ mod tests {
             x ^= x << 13;
             x ^= x >> 7;
             x ^= x << 17;
-            let p = if x % 11 == 0 {
+            let p = if x.is_multiple_of(11) {
                 0
             } else {
                 800 + (x >> 40) as u16 % 9
