@@ -8,7 +8,7 @@
 //! | --- | --- |
 //! | `world` | `ViewCoordinates` (right-handed, z up) |
 //! | `world/<frame chain>` e.g. `world/ee/d405_0_depth_optical` | `Transform3D` (static or per `/tf`) |
-//! | `…/<camera frame>/image` | `Pinhole`, `EncodedImage` (JPEG) / `Image` (rgb8) / `DepthImage` (mm) |
+//! | `…/<camera frame>/image` | `Pinhole`, `EncodedImage` (JPEG) / `Image` (rgb8) / `EncodedDepthImage` (mm, RVL) |
 //! | `…/<depth frame>/cloud` | `Points3D` deprojected from depth, coloured from the registered rgb8 image |
 //! | `world/ee_trail`, `world/ee_path` | `LineStrips3D`: trailing window of the stick tip, whole path at the end |
 //! | `world/wrench` | `Arrows3D` at the stick tip |
