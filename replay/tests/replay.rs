@@ -108,7 +108,8 @@ fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
         stats.contains("Footer manifest") && stats.contains("num_chunks_indexed"),
         "no footer index: {stats}"
     );
-    // Uncompressed, the file verifies too.
+    // Uncompressed, the file verifies too (and is larger: the clouds, meshes and D405 depth
+    // images are LZ4-compressed by default).
     let raw = h.dir().join("session-raw.rrd");
     run(
         Command::new(flexrec_bin())
@@ -116,7 +117,7 @@ fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
             .arg(&file)
             .arg("--rrd")
             .arg(&raw)
-            .args(["--rrd-compression", "off", "--no-clouds"]),
+            .args(["--rrd-compression", "off"]),
         &h,
     )?;
     run(Command::new(&rerun).args(["rrd", "verify"]).arg(&raw), &h)?;
@@ -131,7 +132,8 @@ fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
     for archetype in [
         "EncodedImage",
         "Image",
-        "DepthImage",
+        // Depth images RVL-encoded, decoded by the viewer.
+        "EncodedDepthImage",
         "Points3D",
         "Pinhole",
         "Transform3D",
