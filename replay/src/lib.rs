@@ -10,15 +10,18 @@
 
 pub mod bench;
 mod clouds;
+mod direct_file;
 mod error;
 pub mod fuzz;
 pub mod geometry;
 pub mod inspect;
+mod jpeg_dc;
 pub mod layout;
 pub mod play;
 pub mod plugin;
 pub mod rrd_sink;
 pub mod run;
+mod rvl;
 pub mod stiffness;
 pub mod thread_cpu;
 mod workers;

@@ -14,12 +14,10 @@ use re_log_encoding::{
     RrdFooter, RrdManifestBuilder, Serializer, StreamFooter, StreamHeader, ToTransport as _,
 };
 use re_protos::external::prost::Message as _;
-use re_protos::log_msg::v1alpha1::log_msg::Msg as TransportMsg;
 use rerun::log::LogMsg;
 use rerun::sink::{LogSink, SinkFlushError};
 use std::collections::{BTreeMap, HashMap};
-use std::fs::File;
-use std::io::{BufWriter, Write as _};
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::sync::{Arc, Mutex};
@@ -174,8 +172,10 @@ struct Job {
 }
 
 struct Encoded {
-    /// The message header and the protobuf message, as written.
+    /// The message header and the protobuf message, as written, but for ...
     bytes: Vec<u8>,
+    /// ... the Arrow payload, which follows them (empty for other messages).
+    payload: Vec<u8>,
     /// `byte_size_uncompressed` of the transport message (for the footer).
     uncompressed: u64,
     /// The chunk for the footer's manifest (data messages only).
@@ -190,44 +190,100 @@ enum ToWriter {
     Finish(u64),
 }
 
-fn encode(chooser: &Chooser, msg: &LogMsg) -> std::result::Result<Encoded, String> {
-    let manifest = match msg {
-        LogMsg::ArrowMsg(store_id, arrow) => {
-            let batch = re_sorbet::ChunkBatch::try_from(&arrow.batch)
-                .map_err(|e| format!("not a rerun chunk: {e}"))?;
-            Some((store_id.clone(), batch))
-        }
-        _ => None,
-    };
-    let entity = manifest
-        .as_ref()
-        .map(|(_, batch)| batch.entity_path().to_string());
-    let arrow_bytes = match msg {
-        LogMsg::ArrowMsg(_, arrow) => arrow.batch.get_array_memory_size(),
-        _ => 0,
-    };
-    let compression = chooser.choose(entity.as_deref(), arrow_bytes);
-    let transport = msg.to_transport(compression).map_err(|e| e.to_string())?;
-    let arrow = match &transport {
-        TransportMsg::ArrowMsg(a) => Some((
-            compression == Compression::LZ4,
-            a.uncompressed_size,
-            a.payload.len() as u64,
-        )),
-        _ => None,
-    };
-    if let (Some(entity), Some((true, ipc, payload))) = (&entity, arrow) {
-        chooser.observe(entity, ipc, payload);
+/// An Arrow message as the SDK encodes it (`ToTransport` with the chosen compression, then the
+/// message header and the protobuf `ArrowMsg`), without its two whole-payload copies: the IPC
+/// stream is written into a vector sized for the batch (the SDK's grows from empty), and the
+/// payload is not copied into the protobuf bytes but written after them, as the `ArrowMsg`'s
+/// last field (protobuf fields may come in any order).
+fn encode_arrow(
+    chooser: &Chooser,
+    store_id: &re_log_types::StoreId,
+    msg: &re_log_types::ArrowMsg,
+    batch: re_sorbet::ChunkBatch,
+) -> std::result::Result<Encoded, String> {
+    use re_protos::external::prost::encoding::{WireType, encode_key, encode_varint};
+    let entity = batch.entity_path().to_string();
+    let arrow_bytes = msg.batch.get_array_memory_size();
+    let compression = chooser.choose(Some(&entity), arrow_bytes);
+    let mut ipc = Vec::with_capacity(arrow_bytes + (64 << 10));
+    {
+        let mut writer = rerun::external::arrow::ipc::writer::StreamWriter::try_new(
+            &mut ipc,
+            msg.batch.schema_ref().as_ref(),
+        )
+        .map_err(|e| format!("encoding a chunk: {e}"))?;
+        writer
+            .write(&msg.batch)
+            .and_then(|()| writer.finish())
+            .map_err(|e| format!("encoding a chunk: {e}"))?;
     }
+    let uncompressed_size = ipc.len() as u64;
+    let payload = match compression {
+        Compression::LZ4 => re_log_encoding::external::lz4_flex::block::compress(&ipc),
+        Compression::Off => ipc,
+    };
+    if compression == Compression::LZ4 {
+        chooser.observe(&entity, uncompressed_size, payload.len() as u64);
+    }
+    let proto = re_protos::log_msg::v1alpha1::ArrowMsg {
+        store_id: Some(store_id.clone().into()),
+        chunk_id: Some(msg.chunk_id.into()),
+        compression: re_protos::common::v1alpha1::Compression::from(compression) as i32,
+        uncompressed_size,
+        encoding: re_protos::log_msg::v1alpha1::Encoding::ArrowIpc as i32,
+        payload: Default::default(),
+        is_static: re_sorbet::is_static_chunk(&msg.batch),
+    };
+    // Field 5, `payload`, length-delimited.
+    let mut payload_key = Vec::with_capacity(12);
+    encode_key(5, WireType::LengthDelimited, &mut payload_key);
+    encode_varint(payload.len() as u64, &mut payload_key);
+    let len = proto.encoded_len() + payload_key.len() + payload.len();
+    let mut bytes = Vec::with_capacity(MessageHeader::ENCODED_SIZE_BYTES + len - payload.len());
+    MessageHeader {
+        kind: MessageKind::ArrowMsg,
+        len: len as u64,
+    }
+    .to_rrd_bytes(&mut bytes)
+    .map_err(|e| e.to_string())?;
+    proto
+        .encode(&mut bytes)
+        .map_err(|e| format!("encoding a message: {e}"))?;
+    bytes.extend_from_slice(&payload_key);
+    let arrow = Some((
+        compression == Compression::LZ4,
+        uncompressed_size,
+        payload.len() as u64,
+    ));
+    Ok(Encoded {
+        bytes,
+        payload,
+        uncompressed: uncompressed_size,
+        manifest: Some((store_id.clone(), batch)),
+        arrow,
+    })
+}
+
+fn encode(chooser: &Chooser, msg: &LogMsg) -> std::result::Result<Encoded, String> {
+    if let LogMsg::ArrowMsg(store_id, arrow) = msg {
+        let batch = re_sorbet::ChunkBatch::try_from(&arrow.batch)
+            .map_err(|e| format!("not a rerun chunk: {e}"))?;
+        return encode_arrow(chooser, store_id, arrow, batch);
+    }
+    // Store info and blueprint commands: small, encoded by the SDK.
+    let transport = msg
+        .to_transport(Compression::LZ4)
+        .map_err(|e| e.to_string())?;
     let mut bytes = Vec::new();
     transport
         .to_rrd_bytes(&mut bytes)
         .map_err(|e| e.to_string())?;
     Ok(Encoded {
         bytes,
+        payload: Vec::new(),
         uncompressed: transport.byte_size_uncompressed(),
-        manifest,
-        arrow,
+        manifest: None,
+        arrow: None,
     })
 }
 
@@ -257,7 +313,7 @@ impl std::fmt::Debug for RrdFileSink {
 impl RrdFileSink {
     /// Creates `path`, writes the stream header and starts the threads.
     pub fn create(path: &Path, options: RrdSinkOptions) -> std::io::Result<Self> {
-        let mut file = BufWriter::with_capacity(1 << 20, File::create(path)?);
+        let mut file = crate::direct_file::OutFile::create(path)?;
         let mut header = Vec::new();
         StreamHeader {
             fourcc: RRD_FOURCC,
@@ -318,7 +374,7 @@ impl RrdFileSink {
 
 /// The state of the file being written.
 struct FileState {
-    file: BufWriter<File>,
+    file: crate::direct_file::OutFile,
     num_written: u64,
     manifests: HashMap<re_log_types::StoreId, RrdManifestBuilder>,
     failed: Option<String>,
@@ -331,14 +387,14 @@ impl FileState {
         }
         let result = encoded.and_then(|e| {
             let header_len = MessageHeader::ENCODED_SIZE_BYTES as u64;
-            let span = re_span::Span::from_start_len(
-                self.num_written + header_len,
-                e.bytes.len() as u64 - header_len,
-            );
+            let total = (e.bytes.len() + e.payload.len()) as u64;
+            let span =
+                re_span::Span::from_start_len(self.num_written + header_len, total - header_len);
             self.file
                 .write_all(&e.bytes)
+                .and_then(|()| self.file.write_all(&e.payload))
                 .map_err(|err| format!("writing: {err}"))?;
-            self.num_written += e.bytes.len() as u64;
+            self.num_written += total;
             if let Some((store, batch)) = &e.manifest {
                 self.manifests
                     .entry(store.clone())
@@ -386,7 +442,7 @@ impl FileState {
             .map_err(|e| e.to_string())?;
         self.file
             .write_all(&out)
-            .and_then(|()| self.file.flush())
+            .and_then(|()| self.file.finish())
             .map_err(|e| format!("writing the footer: {e}"))?;
         self.num_written += out.len() as u64;
         Ok(())
@@ -394,7 +450,7 @@ impl FileState {
 }
 
 fn write_loop(
-    file: BufWriter<File>,
+    file: crate::direct_file::OutFile,
     num_written: u64,
     rx: Receiver<ToWriter>,
     target: &str,
