@@ -1025,7 +1025,7 @@ fn render_background_impl(
             (0..h, 0..w)
         }
     };
-    let lanes = (pinhole && use_lanes).then(|| LaneView {
+    let lanes = (pinhole && use_lanes).then_some(LaneView {
         o,
         rm,
         cx,
@@ -2783,6 +2783,9 @@ mod tests {
     use crate::camera::{capture_system_intrinsics, d405_depth_sensor, d405_intrinsics};
     use crate::scene::look_at_opencv;
 
+    /// A rendered background: colour, inverse depth, labels and the number of screen pixels.
+    type Background = (Vec<u8>, Vec<f32>, Vec<u8>, usize);
+
     /// Renders the background of `intr` at `world_from_cam` as the renderer does (by lanes) and
     /// pixel by pixel.
     fn both_ways(
@@ -2790,7 +2793,7 @@ mod tests {
         intr: &Intrinsics,
         world_from_cam: &Isometry3<f64>,
         grazing: Option<f32>,
-    ) -> [(Vec<u8>, Vec<f32>, Vec<u8>, usize); 2] {
+    ) -> [Background; 2] {
         let tone = ToneCurve::new();
         let n = intr.width as usize * intr.height as usize;
         [true, false].map(|lanes| {
