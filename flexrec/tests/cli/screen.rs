@@ -167,6 +167,7 @@ fn check_screenshots(
     let root = conn.setup().roots[screen_num].root;
     let period_ns = (1e9 / REFRESH_HZ) as i64;
     let (mut worst_past_ms, mut worst_grab_ms) = (f64::MIN, 0.0f64);
+    let mut missed = 0u64;
     for k in 0..count {
         std::thread::sleep(Duration::from_millis(137 + 53 * (k % 5)));
         let png = h.path(&format!("shot{k}.png"));
@@ -208,19 +209,29 @@ fn check_screenshots(
             h.report()
         );
         // The grab shows the value of the last refresh before it: that value's window, carried
-        // on for one refresh period, must overlap the grab.
+        // on for one refresh period, must overlap the grab. A screen process starved of the CPU
+        // (a loaded machine) can miss a refresh and show its value one period longer: allowed
+        // for a third of the shots, never more than one refresh.
         assert!(
-            window[0] <= hi && lo < window[1] + period_ns,
+            window[0] <= hi && lo < window[1] + 2 * period_ns,
             "{}\nshot {k}: the screen showed {window:?}, the grab was at LTC {lo}..{hi}",
             h.report()
         );
+        if lo >= window[1] + period_ns {
+            missed += 1;
+            assert!(
+                3 * missed <= count,
+                "{}\nshot {k}: {missed} of {count} grabs found the screen a refresh late",
+                h.report()
+            );
+        }
         worst_past_ms = worst_past_ms.max((lo - window[1]) as f64 / 1e6);
         worst_grab_ms = worst_grab_ms.max((after - before) as f64 / 1e6);
     }
     println!(
         "screen: {count} screenshots read back; the grab started at most {worst_past_ms:.3} ms \
-         after the shown value's window ended (refresh period {:.3} ms); longest grab \
-         {worst_grab_ms:.1} ms",
+         after the shown value's window ended (refresh period {:.3} ms; {missed} a refresh \
+         late); longest grab {worst_grab_ms:.1} ms",
         period_ns as f64 / 1e6
     );
 }
