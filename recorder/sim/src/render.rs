@@ -1207,8 +1207,9 @@ impl Rect {
 /// share an imager as on the D405).
 ///
 /// The background (everything but the object, the stick and the screen's content) is cached per
-/// pose in `bg_*`; the working buffers equal the cache except inside `dirty`, the rectangle the
-/// previous frame drew into, which is restored before drawing the next frame.
+/// pose in `bg_*` (not for a camera on the move, whose every frame has another one); the working
+/// buffers equal the cache except inside `dirty`, the rectangle the previous frame drew into,
+/// which is restored before drawing the next frame.
 #[derive(Debug)]
 struct View {
     intr: Intrinsics,
@@ -1217,6 +1218,8 @@ struct View {
     /// `colour_optical_from_view_optical`: identity for colour views.
     color_from_view: Isometry3<f64>,
     cache_key: Option<(TablePlane, ScreenPlacement, Isometry3<f64>)>,
+    /// The lab and pose of the previous frame (cached or not).
+    last_key: Option<(TablePlane, ScreenPlacement, Isometry3<f64>)>,
     bg_color: Vec<u8>,
     bg_inv_z: Vec<f32>,
     bg_label: Vec<u8>,
@@ -1263,6 +1266,7 @@ impl View {
             depth,
             color_from_view,
             cache_key: None,
+            last_key: None,
             bg_color: vec![0; color_len],
             bg_inv_z: vec![0.0; n],
             bg_label: vec![0; n],
@@ -1767,21 +1771,29 @@ impl LabRenderer {
                 &mut slot.blend,
             )?;
         }
-        compute_vertex_normals(&world.object_mesh_world, &mut self.scratch.normals);
-        let closed = !self.closed_triangles.is_empty()
-            && world.object_mesh_world.triangles == self.closed_triangles;
-        flatten_shadow(
-            &world.object_mesh_world,
-            world.table.top_z_m,
-            closed,
-            &mut self.scratch.shadow_triangles,
-            &mut self.scratch.shadow_vertices,
-        );
-        if let Some(robot) = &world.robot {
-            build_stick(&robot.stick, &mut self.scratch);
-        } else {
-            self.scratch.stick_vertices.clear();
-            self.scratch.stick_triangles.clear();
+        // Normals, the shadow and the stick only shade colour: a depth-only pass (a Kinect's
+        // depth exposure) needs none of them.
+        let colour_pass = {
+            let slot = &self.slots[slot_index];
+            want_color || (want_depth && slot.depth_view == Some(slot.color_view))
+        };
+        if colour_pass {
+            compute_vertex_normals(&world.object_mesh_world, &mut self.scratch.normals);
+            let closed = !self.closed_triangles.is_empty()
+                && world.object_mesh_world.triangles == self.closed_triangles;
+            flatten_shadow(
+                &world.object_mesh_world,
+                world.table.top_z_m,
+                closed,
+                &mut self.scratch.shadow_triangles,
+                &mut self.scratch.shadow_vertices,
+            );
+            if let Some(robot) = &world.robot {
+                build_stick(&robot.stick, &mut self.scratch);
+            } else {
+                self.scratch.stick_vertices.clear();
+                self.scratch.stick_triangles.clear();
+            }
         }
         let world_from_color = self.slots[slot_index].camera.world_from_color(&ee);
         let frame_key = mix64(
@@ -1956,7 +1968,35 @@ pub struct Capture<'a> {
 fn prepare_background(env: &Environment, tone: &ToneCurve, view: &mut View) {
     let grazing = view.depth.map(|d| d.min_incidence_cos as f32);
     let key = (env.table, env.screen, view.world_from_view);
+    let previous = view.last_key.replace(key);
     if view.cache_key.as_ref() != Some(&key) {
+        view.bg_fresh = true;
+        view.bg_depth_z.clear();
+        view.bg_depth_sigma.clear();
+        view.dirty = None;
+        if previous.is_some_and(|p| p != key) {
+            // Moving (an eye-in-hand D405 as the robot goes): the next frame sees another
+            // background, so this one is not kept; it goes straight into the working buffers.
+            view.cache_key = None;
+            let color = if view.color_out {
+                Some(&mut view.color[..])
+            } else {
+                None
+            };
+            render_background(
+                env,
+                tone,
+                &view.intr,
+                &view.world_from_view,
+                grazing,
+                color,
+                &mut view.inv_z,
+                &mut view.label,
+                &mut view.screen,
+            );
+            return;
+        }
+        // The first frame, or the camera has stopped: kept for the frames that follow.
         let color = if view.color_out {
             Some(&mut view.bg_color[..])
         } else {
@@ -1974,15 +2014,11 @@ fn prepare_background(env: &Environment, tone: &ToneCurve, view: &mut View) {
             &mut view.screen,
         );
         view.cache_key = Some(key);
-        view.bg_fresh = true;
-        view.bg_depth_z.clear();
-        view.bg_depth_sigma.clear();
         if view.color_out {
             view.color.copy_from_slice(&view.bg_color);
         }
         view.inv_z.copy_from_slice(&view.bg_inv_z);
         view.label.copy_from_slice(&view.bg_label);
-        view.dirty = None;
         return;
     }
     view.bg_fresh = false;
