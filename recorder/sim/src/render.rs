@@ -1974,45 +1974,43 @@ fn prepare_background(env: &Environment, tone: &ToneCurve, view: &mut View) {
         view.bg_depth_z.clear();
         view.bg_depth_sigma.clear();
         view.dirty = None;
-        if previous.is_some_and(|p| p != key) {
-            // Moving (an eye-in-hand D405 as the robot goes): the next frame sees another
-            // background, so this one is not kept; it goes straight into the working buffers.
-            view.cache_key = None;
-            let color = if view.color_out {
-                Some(&mut view.color[..])
-            } else {
-                None
-            };
-            render_background(
-                env,
-                tone,
-                &view.intr,
-                &view.world_from_view,
-                grazing,
-                color,
-                &mut view.inv_z,
-                &mut view.label,
-                &mut view.screen,
-            );
-            return;
-        }
-        // The first frame, or the camera has stopped: kept for the frames that follow.
-        let color = if view.color_out {
-            Some(&mut view.bg_color[..])
+        // Moving (an eye-in-hand D405 as the robot goes): the next frame sees another
+        // background, so this one is not kept; it goes straight into the working buffers. The
+        // first frame, or a camera that has stopped, keeps it for the frames that follow.
+        let moving = previous.is_some_and(|p| p != key);
+        let View {
+            color,
+            inv_z,
+            label,
+            bg_color,
+            bg_inv_z,
+            bg_label,
+            screen,
+            color_out,
+            intr,
+            world_from_view,
+            ..
+        } = view;
+        let (c, z, l) = if moving {
+            (color, inv_z, label)
         } else {
-            None
+            (bg_color, bg_inv_z, bg_label)
         };
         render_background(
             env,
             tone,
-            &view.intr,
-            &view.world_from_view,
+            intr,
+            world_from_view,
             grazing,
-            color,
-            &mut view.bg_inv_z,
-            &mut view.bg_label,
-            &mut view.screen,
+            color_out.then_some(&mut c[..]),
+            z,
+            l,
+            screen,
         );
+        if moving {
+            view.cache_key = None;
+            return;
+        }
         view.cache_key = Some(key);
         if view.color_out {
             view.color.copy_from_slice(&view.bg_color);
