@@ -205,7 +205,7 @@ impl Default for ChunkPolicy {
     fn default() -> Self {
         Self {
             depth: Compression::Lz4,
-            raw_image: Compression::None,
+            raw_image: Compression::Lz4,
             jpeg: Compression::None,
             other: Compression::Lz4,
             zstd_level: 1,
@@ -228,9 +228,7 @@ impl ChunkPolicy {
         self.depth = c;
         self
     }
-    /// Raw colour images (rgb8). Default: none: a camera's colour carries its sensor noise in
-    /// every pixel, so LZ4 saves about 2% of a D405 stream for about a tenth of a core per
-    /// stream (`lz4` or `zstd` here when disk space matters more).
+    /// Raw colour images (rgb8). Default: LZ4.
     pub fn raw_image(mut self, c: Compression) -> Self {
         self.raw_image = c;
         self
