@@ -28,23 +28,24 @@ pub fn children_cpu_s() -> Option<f64> {
 
 /// cutime + cstime of a `/proc/.../stat` line, s.
 fn stat_children_cpu_s(stat: &str) -> Option<f64> {
-    let rest = stat.rsplit_once(')')?.1;
-    let fields: Vec<&str> = rest.split_whitespace().collect();
-    let cutime: f64 = fields.get(13)?.parse().ok()?;
-    let cstime: f64 = fields.get(14)?.parse().ok()?;
-    Some((cutime + cstime) / 100.0)
+    stat_ticks_s(stat, 13)
 }
 
 /// utime + stime of a `/proc/.../stat` line, s.
 fn stat_cpu_s(stat: &str) -> Option<f64> {
-    // Fields after the parenthesised command name (which may hold spaces); utime and stime are
-    // fields 14 and 15 of the line, 12 and 13 after the name.
+    stat_ticks_s(stat, 11)
+}
+
+/// The sum of the two clock-tick fields at `first` and `first + 1` after the parenthesised
+/// command name (which may hold spaces) of a `/proc/.../stat` line, s: utime and stime are
+/// fields 14 and 15 of the line (11 and 12 after the name), cutime and cstime 16 and 17.
+fn stat_ticks_s(stat: &str, first: usize) -> Option<f64> {
     let rest = stat.rsplit_once(')')?.1;
     let fields: Vec<&str> = rest.split_whitespace().collect();
-    let utime: f64 = fields.get(11)?.parse().ok()?;
-    let stime: f64 = fields.get(12)?.parse().ok()?;
+    let a: f64 = fields.get(first)?.parse().ok()?;
+    let b: f64 = fields.get(first + 1)?.parse().ok()?;
     // Clock ticks: 100 per second on Linux (USER_HZ).
-    Some((utime + stime) / 100.0)
+    Some((a + b) / 100.0)
 }
 
 #[cfg(test)]
