@@ -72,7 +72,8 @@ pub struct SessionReport {
     /// Wall-clock instant the devices were told to start streaming (the session's LTC start),
     /// ns since the Unix epoch.
     pub stream_start_unix_ns: i64,
-    /// Lab time the session covers (its LTC start to its end), s.
+    /// Lab time the session covers (its LTC start to its end; for an interrupted session, to
+    /// its last recorded sample), s.
     pub lab_s: f64,
 }
 
@@ -371,13 +372,21 @@ pub fn run_session(
                 .into_iter()
                 .filter(|(k, _)| !failed.iter().any(|(f, _)| f == k)),
         );
+        let planned_lab_s = (doc.end_ltc_ns - doc.plan.ltc_start_ns()) as f64 * 1e-9;
+        // An interrupted session covers the lab time up to its last recorded sample.
+        let lab_s = match (record.interrupted, record.stats.last_log_time_ns) {
+            (true, Some(last)) => {
+                ((last - doc.plan.ltc_start_ns()) as f64 * 1e-9).clamp(0.0, planned_lab_s)
+            }
+            _ => planned_lab_s,
+        };
         Ok(SessionReport {
             record,
             failed_devices: failed,
             recovered_devices: recovered,
             out: opts.out.clone(),
             stream_start_unix_ns: wall_start,
-            lab_s: (doc.end_ltc_ns - doc.plan.ltc_start_ns()) as f64 * 1e-9,
+            lab_s,
         })
     })
 }

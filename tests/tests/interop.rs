@@ -5,7 +5,7 @@
 //! `/var/tmp/flexrec-venv`).
 
 use anyhow::{Context, Result, bail};
-use flexrec_integration::{flexrec_bin, venv_tool};
+use flexrec_integration::{SMALL_RIG_TOML, flexrec_bin, session_lock, venv_tool};
 use flexrec_schemas::RosMessage;
 use flexrec_schemas::geometry_msgs::{Point, Vector3};
 use flexrec_schemas::mcap_io::{McapWriter, Qos, TapRecord, WriterOptions};
@@ -304,6 +304,7 @@ fn nominal_rate(topic: &str) -> Option<f64> {
 
 #[test]
 fn a_short_session_records_every_stream_at_its_rate_and_opens_in_outside_readers() -> Result<()> {
+    let _one = session_lock();
     let dir = tempfile::tempdir()?;
     let file = dir.path().join("session.mcap");
     let out = run(Command::new(flexrec_bin())
@@ -404,6 +405,13 @@ fn a_short_session_records_every_stream_at_its_rate_and_opens_in_outside_readers
     Ok(())
 }
 
+/// A configuration file in `dir` with the default rig's cameras shrunk (`SMALL_RIG_TOML`).
+fn small_rig_config(dir: &Path) -> Result<PathBuf> {
+    let config = dir.join("small.toml");
+    std::fs::write(&config, SMALL_RIG_TOML)?;
+    Ok(config)
+}
+
 fn wait_with_timeout(
     child: &mut std::process::Child,
     limit: std::time::Duration,
@@ -423,18 +431,16 @@ fn wait_with_timeout(
 
 #[test]
 fn killing_a_device_keeps_the_recording_going_and_records_the_gap() -> Result<()> {
+    let _one = session_lock();
     let dir = tempfile::tempdir()?;
     let file = dir.path().join("killed.mcap");
+    // The rig's devices and rates with small images: a 16 s full-size session needs 3.5 GB of
+    // disk, more than a CI machine's temporary directory may have.
+    let config = small_rig_config(dir.path())?;
     let mut session = Command::new(flexrec_bin())
-        .args([
-            "session",
-            "--object",
-            "sponge",
-            "--sequences",
-            "3",
-            "--duration",
-            "16",
-        ])
+        .args(["session", "--config"])
+        .arg(&config)
+        .args(["--object", "sponge", "--sequences", "3", "--duration", "16"])
         .arg("-o")
         .arg(&file)
         .stdout(std::process::Stdio::null())
@@ -491,12 +497,17 @@ fn killing_a_device_keeps_the_recording_going_and_records_the_gap() -> Result<()
 
 #[test]
 fn sigint_to_the_session_leaves_a_finalized_file() -> Result<()> {
+    let _one = session_lock();
     let dir = tempfile::tempdir()?;
     let file = dir.path().join("interrupted.mcap");
+    let config = small_rig_config(dir.path())?;
     let mut session = Command::new(flexrec_bin())
-        .args(["session", "--object", "plush_moon", "--sequences", "2"])
+        .args(["session", "--config"])
+        .arg(&config)
+        .args(["--object", "plush_moon", "--sequences", "2"])
         .arg("-o")
         .arg(&file)
+        .stdout(std::process::Stdio::piped())
         .spawn()?;
     std::thread::sleep(std::time::Duration::from_secs(8));
     assert!(
@@ -505,10 +516,25 @@ fn sigint_to_the_session_leaves_a_finalized_file() -> Result<()> {
             .success()
     );
     let status = wait_with_timeout(&mut session, std::time::Duration::from_secs(60));
+    let mut printed = String::new();
+    std::io::Read::read_to_string(&mut session.stdout.take().expect("stdout"), &mut printed)?;
+    eprintln!("--- session stdout:\n{printed}");
     assert!(
         status.success(),
         "session exited with {status} after SIGINT"
     );
+    // The closing line counts the lab time recorded up to the stop, not the planned 14.8 s.
+    let line = printed
+        .lines()
+        .find(|l| l.starts_with("real time:"))
+        .expect("the session prints its real-time factor");
+    let lab_s: f64 = line
+        .split('(')
+        .nth(1)
+        .and_then(|r| r.split(" s of lab time").next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no lab time in {line:?}"));
+    assert!(lab_s > 1.0 && lab_s < 12.0, "{line}");
     let info = info_json(&file);
     assert_eq!(info["finalized"], true);
     assert_eq!(
