@@ -1089,12 +1089,13 @@ mod pipeline_fixture {
     use flexrec_integration::{Harness, session_lock};
 
     /// One poke of the foam dice recorded, aligned and exported by `flexrec dataset make`, once
-    /// per test binary (the tests read it; none writes into it).
+    /// per test binary (the tests read it; none writes into it). It lives in Cargo's scratch
+    /// directory for integration tests under one fixed name, made again by each run, so runs
+    /// do not pile copies (about 0.6 GB each) up in the system's temporary directory.
     pub fn made_dataset() -> &'static Path {
         static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
         DIR.get_or_init(|| {
-            let dir =
-                std::env::temp_dir().join(format!("flexrec-recon-data-{}", std::process::id()));
+            let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("recon-made-dataset");
             let _ = std::fs::remove_dir_all(&dir);
             let h = Harness::new("dataset_make");
             let _one = session_lock();
