@@ -138,6 +138,54 @@ pub struct SessionArgs {
     /// writer, to check the recording against [default: none].
     #[arg(long, value_name = "DIR")]
     pub published_log: Option<PathBuf>,
+    /// Devices that run on other hosts, comma-separated (e.g. kinect-pc or kinect-pc,robot-pc):
+    /// the session waits for each (`flexrec host KIND --connect ...` there), hands it the
+    /// session over the link and records its streams into the same file.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        requires = "listen",
+        value_name = "DEVICES"
+    )]
+    pub remote: Vec<DeviceArg>,
+    /// Where the link to the remote hosts listens: tcp/ADDR:PORT (or tls/ADDR:PORT with
+    /// `[zenoh]` TLS files); repeatable.
+    #[arg(long, value_name = "ENDPOINT", requires = "remote")]
+    pub listen: Vec<String>,
+    /// How long a remote host may be unreachable before its devices count as dead, s.
+    #[arg(long, value_name = "S", default_value_t = flexrec_recorder::remote::DEFAULT_LINK_BUFFER_S)]
+    pub link_buffer_s: f64,
+    /// The link's speed to the remote hosts, Mbit/s: a plan whose remote streams need more
+    /// than 80% of it is refused, naming the streams.
+    #[arg(long, value_name = "MBPS", default_value_t = 1000.0)]
+    pub link_mbps: f64,
+    /// How long to wait for the remote hosts to connect before giving up, s.
+    #[arg(long, value_name = "S", default_value_t = 120.0)]
+    pub remote_timeout_s: f64,
+}
+
+/// Arguments of `flexrec host`.
+#[derive(Debug, clap::Args)]
+pub struct HostArgs {
+    /// The machines this host stands in for, comma-separated (e.g. kinect-pc).
+    #[arg(
+        value_enum,
+        value_delimiter = ',',
+        required = true,
+        value_name = "DEVICES"
+    )]
+    pub kinds: Vec<DeviceArg>,
+    /// The recorder's link endpoint: tcp/ADDR:PORT (as its `flexrec session --listen`);
+    /// repeatable. Retried until it answers.
+    #[arg(long, value_name = "ENDPOINT", required = true)]
+    pub connect: Vec<String>,
+    /// How long to wait for a session to launch this host's devices, s.
+    #[arg(long, value_name = "S", default_value_t = 600.0)]
+    pub wait_s: f64,
+    /// How long the recorder may be unreachable before the devices are stopped, s.
+    #[arg(long, value_name = "S", default_value_t = flexrec_recorder::remote::DEFAULT_LINK_BUFFER_S)]
+    pub link_buffer_s: f64,
 }
 
 /// Arguments of `flexrec device`.
@@ -152,10 +200,14 @@ pub struct DeviceArgs {
     #[arg(
         long,
         value_name = "FILE|-",
-        required_unless_present = "join",
+        required_unless_present_any = ["join", "connect"],
         requires = "domain"
     )]
     pub plan: Option<PathBuf>,
+    /// Run for a session on another host instead: connect to its link (tcp/ADDR:PORT), fetch
+    /// the session from it and send the streams up the link (as `flexrec host KIND --connect`).
+    #[arg(long, value_name = "ENDPOINT", conflicts_with_all = ["plan", "join"])]
+    pub connect: Vec<String>,
     /// Bus domain of the session (the writer's `--domain`).
     #[arg(long, requires = "plan")]
     pub domain: Option<String>,
@@ -404,7 +456,7 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    let out = args.out.unwrap_or_else(|| {
+    let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from(format!(
             "session-{}.mcap",
             chrono::Utc::now().format("%Y%m%dT%H%M%SZ")
@@ -450,6 +502,7 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         );
     }
     let stop = stop_flag()?;
+    let remote = remote_hosts(&args, &doc, &stop)?;
     let bar = progress_bar(total_s);
     let options = SessionOptions::new(doc.clone(), &out)
         .truth(args.truth.clone())
@@ -458,13 +511,20 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
             args.max_restarts
         } else {
             0
-        });
+        })
+        .start_lead(Duration::from_secs(if remote.is_some() { 5 } else { 2 }))
+        .link_status(remote.as_ref().map(|r| r.link_status()));
     let out_for_progress = out.clone();
     if let Some(dir) = &args.published_log {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let launcher = ExeLauncher::current()?.published_log(args.published_log.clone());
-    let report = run_session(&options, &worlds, &launcher, &stop, |stats| {
+    let exe = ExeLauncher::current()?.published_log(args.published_log.clone());
+    let remote_launcher = remote.as_ref().map(|r| r.launcher(&exe));
+    let launcher: &dyn DeviceLauncher = match &remote_launcher {
+        Some(l) => l,
+        None => &exe,
+    };
+    let report = run_session(&options, &worlds, launcher, &stop, |stats| {
         if let Some(t) = stats.last_log_time_ns {
             bar.set_position(((t - start).max(0) as f64 * 1e-6) as u64);
             let k = starts.iter().filter(|s| **s <= t).count().max(1);
@@ -498,6 +558,13 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
     for (device, status) in &report.failed_devices {
         println!("device {device} failed: {status}");
     }
+    if let Some(r) = &remote {
+        let links = r.link_status();
+        let links = links.lock().map(|l| l.clone()).unwrap_or_default();
+        for (host, figures) in links {
+            println!("{host}: {figures}");
+        }
+    }
     println!("{}", realtime_line(&report, args.fast));
     if report.record.interrupted {
         println!("interrupted: the file is finalized and valid up to the stop");
@@ -527,6 +594,141 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
             names.join(", "),
             out.display()
         );
+    }
+    Ok(())
+}
+
+/// The link to the remote hosts of `--remote`, once every one has connected (a countdown
+/// meanwhile); `None` for a session on this host alone.
+fn remote_hosts(
+    args: &SessionArgs,
+    doc: &SessionDocument,
+    stop: &AtomicBool,
+) -> anyhow::Result<Option<flexrec_recorder::remote::RemoteHosts>> {
+    if args.remote.is_empty() {
+        return Ok(None);
+    }
+    let hosts: Vec<DeviceKind> = args.remote.iter().map(|d| DeviceKind::from(*d)).collect();
+    for h in &hosts {
+        if !doc.devices.contains(h) {
+            let running: Vec<&str> = doc.devices.iter().map(|d| d.as_str()).collect();
+            anyhow::bail!(
+                "--remote {h}: this session does not run {h} (its devices: {})",
+                running.join(", ")
+            );
+        }
+    }
+    // Each remote host's planned rate against the link, with a fifth as headroom.
+    let budget_mbps = args.link_mbps * 0.8;
+    let mut too_much = Vec::new();
+    for h in &hosts {
+        let mbps = doc.planned_rate_of(*h) * 8.0 / 1e6;
+        println!(
+            "{h}: {mbps:.0} Mbit/s planned over the link ({:.0}% of {:.0} Mbit/s)",
+            100.0 * mbps / args.link_mbps,
+            args.link_mbps
+        );
+        if mbps > budget_mbps {
+            let mut streams: Vec<(f64, String)> = doc
+                .streams_of(*h)
+                .iter()
+                .map(|s| {
+                    let per = match s.class {
+                        flexrec_recorder::streams::StreamClass::Jpeg => s.max_bytes as f64 / 6.0,
+                        _ => s.max_bytes as f64,
+                    };
+                    (s.rate_hz * per * 8.0 / 1e6, s.topic.clone())
+                })
+                .collect();
+            streams.sort_by(|a, b| b.0.total_cmp(&a.0));
+            let named: Vec<String> = streams
+                .iter()
+                .take(4)
+                .map(|(m, t)| format!("{t} {m:.0} Mbit/s"))
+                .collect();
+            too_much.push(format!("{h} plans {mbps:.0} Mbit/s ({})", named.join(", ")));
+        }
+    }
+    if !too_much.is_empty() {
+        anyhow::bail!(
+            "the plan does not fit the {:.0} Mbit/s link with 20% headroom ({budget_mbps:.0} Mbit/s): {}; shrink the cameras (--config recorder/configs/small.toml), record fewer streams, or give the real link's speed with --link-mbps",
+            args.link_mbps,
+            too_much.join("; ")
+        );
+    }
+    let mut link =
+        flexrec_link::LinkConfig::new().outage(Duration::from_secs_f64(args.link_buffer_s));
+    for endpoint in &args.listen {
+        link = link.listen(endpoint);
+    }
+    let remote = flexrec_recorder::remote::RemoteHosts::open(&link, hosts)?
+        .link_buffer(Duration::from_secs_f64(args.link_buffer_s));
+    tracing::info!(
+        "the link listens on {}; waiting for the remote hosts",
+        args.listen.join(", ")
+    );
+    let bar = ProgressBar::new_spinner();
+    bar.enable_steady_tick(Duration::from_millis(100));
+    remote.wait_for_hosts(
+        Duration::from_secs_f64(args.remote_timeout_s),
+        stop,
+        |left, missing| {
+            let names: Vec<&str> = missing.iter().map(|h| h.as_str()).collect();
+            bar.set_message(format!(
+                "waiting for {} to connect ({left:.0} s left): start `flexrec host {} --connect ...` there",
+                names.join(", "),
+                names.join(",")
+            ));
+        },
+    )?;
+    bar.finish_and_clear();
+    let names: Vec<&str> = remote.hosts().iter().map(|h| h.as_str()).collect();
+    tracing::info!("remote hosts connected: {}", names.join(", "));
+    Ok(Some(remote))
+}
+
+/// `flexrec host`: this host's devices for a session recorded on another host.
+pub fn host(args: HostArgs) -> anyhow::Result<()> {
+    let kinds: Vec<DeviceKind> = args.kinds.iter().map(|d| DeviceKind::from(*d)).collect();
+    let mut link = flexrec_link::LinkConfig::new();
+    for endpoint in &args.connect {
+        link = link.connect(endpoint);
+    }
+    let opts = flexrec_recorder::remote::HostOptions::new(kinds.clone(), link)
+        .fetch_timeout(Duration::from_secs_f64(args.wait_s))
+        .link_buffer(Duration::from_secs_f64(args.link_buffer_s));
+    let stop = stop_flag()?;
+    let exe = ExeLauncher::current()?;
+    let bar = ProgressBar::new_spinner();
+    bar.enable_steady_tick(Duration::from_millis(100));
+    let names: Vec<&str> = kinds.iter().map(|k| k.as_str()).collect();
+    let endpoints = args.connect.join(", ");
+    let reports = flexrec_recorder::remote::run_host(&opts, &exe, &stop, |waited| {
+        bar.set_message(format!(
+            "{}: waiting for a session at {endpoints} ({:.0} of {:.0} s)",
+            names.join(", "),
+            waited.as_secs_f64(),
+            args.wait_s
+        ));
+    });
+    bar.finish_and_clear();
+    let reports = reports?;
+    let mut failed = Vec::new();
+    for r in &reports {
+        println!(
+            "{}: {} in session {}; {} samples ({:.1} MB) sent up the link",
+            r.device,
+            r.exit.status,
+            r.session,
+            r.uplink.samples,
+            r.uplink.bytes as f64 / 1e6
+        );
+        if !r.exit.success {
+            failed.push(r.device.as_str());
+        }
+    }
+    if !failed.is_empty() {
+        anyhow::bail!("device(s) {} failed", failed.join(", "));
     }
     Ok(())
 }
@@ -566,6 +768,14 @@ fn read_document(path: &Path) -> anyhow::Result<SessionDocument> {
 /// `flexrec device`.
 pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
     let kind = DeviceKind::from(args.kind);
+    if !args.connect.is_empty() {
+        return host(HostArgs {
+            kinds: vec![args.kind],
+            connect: args.connect,
+            wait_s: 600.0,
+            link_buffer_s: flexrec_recorder::remote::DEFAULT_LINK_BUFFER_S,
+        });
+    }
     let (doc, domain, mut wall_start, mut fast) = match (&args.plan, &args.domain) {
         (Some(plan), Some(domain)) => (read_document(plan)?, domain.clone(), None, false),
         _ => {

@@ -39,6 +39,10 @@ enum Command {
     Session(capture::SessionArgs),
     /// Run one device stand-in process (started by `flexrec session`).
     Device(capture::DeviceArgs),
+    /// Run this host's devices for a session recorded on another host (`flexrec session
+    /// --remote DEVICES --listen ENDPOINT` there): fetch the session over the link, start the
+    /// devices here, send their streams up.
+    Host(capture::HostArgs),
     /// Record a session's streams from the bus into an MCAP file.
     Record(capture::RecordArgs),
     /// Summarise an MCAP file: profile, time span, topics with counts, rates, gaps; metadata.
@@ -97,6 +101,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Session(args) => capture::session(args),
         Command::Device(args) => capture::device(args),
+        Command::Host(args) => capture::host(args),
         Command::Record(args) => capture::record_cmd(args),
         Command::Info(args) => info::run(args),
         Command::SampleLog(args) => sample::run(args),

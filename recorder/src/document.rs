@@ -161,6 +161,22 @@ impl SessionDocument {
             .sum::<f64>() as u64
     }
 
+    /// The data rate device `kind` plans to publish, estimated as [`Self::planned_bytes`]
+    /// estimates sizes (JPEG at a sixth of its bound, the rest at its bound), bytes/s.
+    pub fn planned_rate_of(&self, kind: DeviceKind) -> f64 {
+        self.streams
+            .iter()
+            .filter(|s| s.device == kind)
+            .map(|s| {
+                let per_message = match s.class {
+                    StreamClass::Jpeg => s.max_bytes as f64 / 6.0,
+                    _ => s.max_bytes as f64,
+                };
+                s.rate_hz * per_message
+            })
+            .sum()
+    }
+
     /// The document from its JSON `bytes`; `source` (a file, `stdin`, a recording) names it in
     /// errors.
     pub fn from_json(bytes: &[u8], source: &str) -> Result<Self> {

@@ -9,6 +9,9 @@ pub enum RecorderError {
     /// The bus failed.
     #[error("bus: {0}")]
     Bus(#[from] flexrec_bus::BusError),
+    /// The cross-host link failed.
+    #[error("link: {0}")]
+    Link(#[from] flexrec_link::LinkError),
     /// Encoding or writing the file failed.
     #[error("{0}")]
     Schemas(#[from] flexrec_schemas::Error),

@@ -1,7 +1,7 @@
 //! How a session starts its device processes: a small interface, so the library never names a
 //! command-line flag. The `flexrec` binary implements [`DeviceLauncher`] by running itself as
-//! `flexrec device`, handing the session document on standard input; a remote host will be a
-//! launcher that serves the document over the network.
+//! `flexrec device`, handing the session document on standard input; for devices on other hosts,
+//! [`crate::remote::RemoteLauncher`] serves the document over the link.
 
 use crate::document::SessionDocument;
 use crate::streams::DeviceKind;

@@ -18,6 +18,7 @@ mod error;
 pub mod fuzz;
 pub mod launcher;
 pub mod plan;
+pub mod remote;
 pub mod session;
 pub mod streams;
 pub mod writer;

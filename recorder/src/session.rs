@@ -20,6 +20,8 @@ pub struct SessionOptions {
     truth: Option<PathBuf>,
     realtime: bool,
     max_restarts: u32,
+    start_lead: Duration,
+    link_status: Option<crate::writer::LinkStatus>,
 }
 
 impl SessionOptions {
@@ -31,7 +33,21 @@ impl SessionOptions {
             truth: None,
             realtime: true,
             max_restarts: 0,
+            start_lead: Duration::from_secs(2),
+            link_status: None,
         }
+    }
+    /// How long after the launch the devices start streaming (the session's LTC start), time
+    /// for every process to build its world; devices on other hosts need longer. Default: 2 s.
+    pub fn start_lead(mut self, lead: Duration) -> Self {
+        self.start_lead = lead;
+        self
+    }
+    /// Entries added to the file's final stream status, filled while recording (the remote
+    /// hosts' link figures, [`crate::remote::RemoteHosts::link_status`]). Default: none.
+    pub fn link_status(mut self, status: Option<crate::writer::LinkStatus>) -> Self {
+        self.link_status = status;
+        self
     }
     /// Also write the ground truth as JSON to this file (never into the recording). Default: none.
     pub fn truth(mut self, path: Option<PathBuf>) -> Self {
@@ -214,12 +230,13 @@ pub fn run_session(
     let record_opts = record_options(doc, worlds, &opts.out, &domain)
         .sources_finished(devices_finished.clone())
         .device_failures(device_failures.clone())
-        .device_restarts(device_restarts.clone());
+        .device_restarts(device_restarts.clone())
+        .link_status(opts.link_status.clone());
     let document = doc.to_json();
     let max_restarts = if opts.realtime { opts.max_restarts } else { 0 };
 
-    // Devices start streaming two seconds from now, once every process has built its world.
-    let wall_start = unix_now_ns() + 2_000_000_000;
+    // Devices start streaming a little later, once every process has built its world.
+    let wall_start = unix_now_ns() + opts.start_lead.as_nanos() as i64;
     // What a device restarted by hand needs to join (`flexrec device KIND --join`).
     let join = serde_json::from_slice(&document).map(|document| JoinRecord {
         pid: std::process::id(),

@@ -33,9 +33,14 @@ pub struct RecordOptions {
     sources_finished: Option<std::sync::Arc<AtomicBool>>,
     device_failures: Option<DeviceFailures>,
     device_restarts: Option<DeviceFailures>,
+    link_status: Option<LinkStatus>,
     realtime: bool,
     lossless_bus: bool,
 }
+
+/// Entries the caller adds to the final stream status (the session's `link.<host>` figures of
+/// remote hosts), filled while recording.
+pub type LinkStatus = std::sync::Arc<std::sync::Mutex<BTreeMap<String, String>>>;
 
 /// One topic the writer records.
 #[derive(Debug, Clone, PartialEq)]
@@ -107,6 +112,7 @@ impl RecordOptions {
             sources_finished: None,
             device_failures: None,
             device_restarts: None,
+            link_status: None,
             realtime: true,
             lossless_bus: false,
         }
@@ -123,6 +129,12 @@ impl RecordOptions {
     /// none.
     pub fn device_restarts(mut self, restarts: DeviceFailures) -> Self {
         self.device_restarts = Some(restarts);
+        self
+    }
+    /// Entries the caller fills while recording (the figures of each remote host's link), added
+    /// to the final `flexrec.stream_status` as they are at the end. Default: none.
+    pub fn link_status(mut self, status: Option<LinkStatus>) -> Self {
+        self.link_status = status;
         self
     }
     /// Subscribe to every stream as reliable ([`RecordTopic::bus_topic`]) and never drop a
@@ -847,6 +859,10 @@ pub fn record(
     }
     for (topic, list) in outages {
         final_status.insert(format!("outage.{topic}"), list.join("; "));
+    }
+    if let Some(links) = &opts.link_status {
+        let links = links.lock().map(|l| l.clone()).unwrap_or_default();
+        final_status.extend(links);
     }
     final_status.insert("interrupted".into(), interrupted.to_string());
     mcap.add_metadata(STREAM_STATUS_METADATA, &final_status)?;

@@ -1649,3 +1649,448 @@ mod viewer {
         }
     }
 }
+
+/// Sessions across hosts: the Kinect PC in a network namespace of its own, joined to the
+/// recorder's by a veth link, its streams carried over zenoh.
+mod multi_host {
+    use flexrec_integration::{Harness, TwoHosts, session_lock};
+    use serde_json::Value;
+    use std::path::Path;
+    use std::process::{Child, Stdio};
+    use std::time::{Duration, Instant};
+
+    /// Full-size Kinects and capture-system cameras (align reads the sync screen in both), the
+    /// D405s small.
+    const RIG: &str = "[cameras.d405_0]\nwidth = 212\nheight = 120\ndepth_width = 212\ndepth_height = 120\n\
+[cameras.d405_1]\nwidth = 212\nheight = 120\ndepth_width = 212\ndepth_height = 120\n";
+
+    fn endpoint(hosts: &TwoHosts) -> String {
+        format!("tcp/{}:7447", hosts.addrs[0])
+    }
+
+    /// `flexrec host kinect-pc --connect ENDPOINT` on the remote host.
+    fn start_host(h: &Harness, hosts: &TwoHosts) -> Child {
+        start_host_with(h, hosts, &[])
+    }
+
+    /// [`start_host`] with more options.
+    fn start_host_with(h: &Harness, hosts: &TwoHosts, extra: &[&str]) -> Child {
+        let mut cmd = hosts.command(1, flexrec_integration::flexrec_bin());
+        cmd.current_dir(h.dir())
+            .args([
+                "host",
+                "kinect-pc",
+                "--connect",
+                &endpoint(hosts),
+                "--wait-s",
+                "90",
+            ])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        h.note(format!("started in the background: {cmd:?}"));
+        cmd.spawn().expect("start flexrec host")
+    }
+
+    /// Waits for the host process (at most `limit`), notes its output, returns whether it
+    /// succeeded.
+    fn finish_host(h: &Harness, mut child: Child, limit: Duration) -> bool {
+        let start = Instant::now();
+        while child.try_wait().expect("wait").is_none() {
+            if start.elapsed() > limit {
+                let _ = child.kill();
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let out = child.wait_with_output().expect("host output");
+        h.note(format!(
+            "--- flexrec host exited with {}\n--- stdout:\n{}\n--- stderr:\n{}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ));
+        out.status.success()
+    }
+
+    fn session_cmd(h: &Harness, hosts: &TwoHosts, out: &str) -> std::process::Command {
+        let mut cmd = hosts.command(0, flexrec_integration::flexrec_bin());
+        cmd.current_dir(h.dir()).args([
+            "session",
+            "--config",
+            "rig.toml",
+            "--remote",
+            "kinect-pc",
+            "--listen",
+            &endpoint(hosts),
+            "--remote-timeout-s",
+            "60",
+            "-o",
+            out,
+        ]);
+        cmd
+    }
+
+    fn info(h: &Harness, file: &str) -> Value {
+        let out = h.run(h.flexrec().args(["info", "--json", file]));
+        serde_json::from_slice(&out.stdout).expect("flexrec info --json prints JSON")
+    }
+
+    fn count(info: &Value, topic: &str) -> u64 {
+        info["topics"]
+            .as_array()
+            .and_then(|t| t.iter().find(|t| t["topic"] == topic))
+            .and_then(|t| t["message_count"].as_u64())
+            .unwrap_or(0)
+    }
+
+    /// A figure `name=value` of a `key=value ...` status line.
+    fn figure(line: &str, name: &str) -> Option<f64> {
+        line.split_whitespace()
+            .find_map(|kv| kv.strip_prefix(&format!("{name}=")))
+            .and_then(|v| v.parse().ok())
+    }
+
+    #[test]
+    fn a_session_with_the_kinect_pc_on_another_host_records_every_stream_and_aligns() {
+        let h = Harness::new("two_hosts");
+        let _one = session_lock();
+        let hosts = TwoHosts::new();
+        std::fs::write(
+            h.path("rig.toml"),
+            format!("[session]\nsequences = 1\nduration_s = 3.0\n{RIG}"),
+        )
+        .expect("write config");
+        let host = start_host(&h, &hosts);
+        let session = h.output(session_cmd(&h, &hosts, "two.mcap").args(["--truth", "truth.json"]));
+        let host_ok = finish_host(&h, host, Duration::from_secs(60));
+        if !session.status.success() || !host_ok {
+            panic!("{}", h.report());
+        }
+        let printed = String::from_utf8_lossy(&session.stdout);
+        let info = info(&h, "two.mcap");
+        assert_eq!(info["finalized"], true);
+        let topics = info["topics"].as_array().expect("topics");
+        assert!(
+            topics.len() >= 27,
+            "{} topics\n{}",
+            topics.len(),
+            h.report()
+        );
+        for t in topics {
+            let name = t["topic"].as_str().unwrap_or_default();
+            assert_eq!(t["sequence_gaps"], 0, "{name}: gaps\n{}", h.report());
+        }
+        // The Kinect PC's streams came over the link at their rate: 3 s at 30 Hz.
+        for topic in [
+            "/kinect_0/rgb/image_raw/compressed",
+            "/kinect_1/rgb/image_raw/compressed",
+            "/kinect_0/depth/image_raw",
+            "/kinect_1/depth/camera_info",
+        ] {
+            let n = count(&info, topic);
+            assert!(n.abs_diff(90) <= 2, "{topic}: {n} messages\n{}", h.report());
+        }
+        assert!(count(&info, "/robot/ee_pose").abs_diff(360) <= 4);
+        let status = &info["metadata"]["flexrec.stream_status"];
+        let link = status["link.kinect-pc"]
+            .as_str()
+            .unwrap_or_else(|| panic!("no link figures in {status}\n{}", h.report()));
+        let kinect_messages: u64 = topics
+            .iter()
+            .filter(|t| {
+                t["topic"]
+                    .as_str()
+                    .is_some_and(|n| n.starts_with("/kinect_"))
+            })
+            .map(|t| t["message_count"].as_u64().unwrap_or(0))
+            .sum();
+        assert_eq!(
+            figure(link, "samples"),
+            Some(kinect_messages as f64),
+            "{link}"
+        );
+        assert_eq!(figure(link, "malformed"), Some(0.0), "{link}");
+        assert!(
+            figure(link, "latency_p99_ms").is_some_and(|ms| ms > 0.0),
+            "{link}"
+        );
+        assert!(printed.contains("link.kinect-pc: samples="), "{printed}");
+
+        // The outside readers decode it all.
+        let out = h.run(
+            h.python()
+                .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_mcap.py"))
+                .arg("two.mcap"),
+        );
+        let decoded: Value = serde_json::from_slice(&out.stdout).expect("checker JSON");
+        for t in topics {
+            let name = t["topic"].as_str().unwrap_or_default();
+            for reader in ["mcap_ros2", "rosbags"] {
+                assert_eq!(
+                    decoded[reader][name], t["message_count"],
+                    "{reader} on {name}"
+                );
+            }
+        }
+        // And align puts the remote Kinect frames on the LTC timebase, as for one host.
+        let out =
+            h.run(
+                h.flexrec()
+                    .args(["align", "two.mcap", "-o", "two.aligned.mcap", "--json"]),
+            );
+        let report: Value = serde_json::from_slice(&out.stdout).expect("align JSON");
+        let truth: Value =
+            serde_json::from_slice(&std::fs::read(h.path("truth.json")).expect("truth"))
+                .expect("truth JSON");
+        let true_offset_s = truth[0]["clocks"]["kinect_clock"]["offset_ns"]
+            .as_f64()
+            .expect("offset")
+            * 1e-9;
+        let offset_s = report["offset_s"].as_f64().expect("offset_s");
+        assert!(
+            (offset_s - true_offset_s).abs() < 0.013,
+            "align on the two-host file: offset {offset_s} s against the true {true_offset_s} s: {report}"
+        );
+    }
+
+    #[test]
+    fn the_remote_device_process_killed_is_recorded_dead_and_the_rest_records_on() {
+        let h = Harness::new("two_hosts_kill");
+        let _one = session_lock();
+        let hosts = TwoHosts::new();
+        std::fs::write(
+            h.path("rig.toml"),
+            format!(
+                "[session]\nsequences = 2\nduration_s = 8.0\n{}",
+                flexrec_integration::SMALL_RIG_TOML
+            ),
+        )
+        .expect("write config");
+        let host = start_host(&h, &hosts);
+        let pattern = format!("device kinect-pc --domain flexrec_{}_", host.id());
+        let session = session_cmd(&h, &hosts, "killed.mcap")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start the session");
+        // Wait until the remote device streams, then kill it without warning.
+        let start = Instant::now();
+        let mut killed = false;
+        while start.elapsed() < Duration::from_secs(40) {
+            std::thread::sleep(Duration::from_millis(500));
+            if std::process::Command::new("pgrep")
+                .args(["-f", &pattern])
+                .output()
+                .is_ok_and(|o| o.status.success())
+            {
+                // The device builds its world, streams from the session's start (5 s after
+                // the launch for remote hosts), and has streamed for a while.
+                std::thread::sleep(Duration::from_secs(8));
+                killed = h
+                    .output(std::process::Command::new("pkill").args(["-KILL", "-f", &pattern]))
+                    .status
+                    .success();
+                break;
+            }
+        }
+        let out = session.wait_with_output().expect("session output");
+        h.note(format!(
+            "--- session exited with {}\n--- stdout:\n{}\n--- stderr:\n{}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ));
+        let host_ok = finish_host(&h, host, Duration::from_secs(30));
+        assert!(killed, "the remote device never ran\n{}", h.report());
+        assert_eq!(out.status.code(), Some(1), "{}", h.report());
+        assert!(
+            !host_ok,
+            "the host should report its device's death\n{}",
+            h.report()
+        );
+        let info = info(&h, "killed.mcap");
+        assert_eq!(info["finalized"], true);
+        let status = &info["metadata"]["flexrec.stream_status"];
+        assert!(
+            status["died.kinect-pc"].as_str().is_some(),
+            "death not recorded: {status}\n{}",
+            h.report()
+        );
+        let (kinect, mvs) = (
+            count(&info, "/kinect_0/rgb/image_raw/compressed"),
+            count(&info, "/mvs/mesh"),
+        );
+        let robot = count(&info, "/robot/ee_pose");
+        assert!(
+            mvs > 150 && robot.abs_diff(4 * mvs) <= 8,
+            "the capture system and the robot run to the end: {mvs} frames, {robot} poses\n{}",
+            h.report()
+        );
+        assert!(
+            kinect > 0 && kinect + 30 < mvs,
+            "the Kinect streams stop early: {kinect} of {mvs}\n{}",
+            h.report()
+        );
+    }
+
+    /// Starts the session of `rig.toml` with the Kinect PC remote, waits until the remote
+    /// device streams, takes the link down for `cut` and brings it back; returns the session's
+    /// and the host's exits.
+    fn session_with_a_cut(
+        h: &Harness,
+        hosts: &TwoHosts,
+        out: &str,
+        extra: &[&str],
+        cut: Duration,
+    ) -> (std::process::Output, bool) {
+        let host = start_host_with(h, hosts, extra);
+        let pattern = format!("device kinect-pc --domain flexrec_{}_", host.id());
+        let session = session_cmd(h, hosts, out)
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start the session");
+        let start = Instant::now();
+        let mut cut_done = false;
+        while start.elapsed() < Duration::from_secs(40) {
+            std::thread::sleep(Duration::from_millis(500));
+            if std::process::Command::new("pgrep")
+                .args(["-f", &pattern])
+                .output()
+                .is_ok_and(|o| o.status.success())
+            {
+                // The device builds its world, streams from the session's start (5 s after
+                // the launch for remote hosts), and has streamed for a while.
+                std::thread::sleep(Duration::from_secs(8));
+                h.note(format!("link down for {cut:?}"));
+                hosts.set_link(1, false);
+                std::thread::sleep(cut);
+                hosts.set_link(1, true);
+                h.note("link up");
+                cut_done = true;
+                break;
+            }
+        }
+        let out = session.wait_with_output().expect("session output");
+        h.note(format!(
+            "--- session exited with {}\n--- stdout:\n{}\n--- stderr:\n{}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ));
+        let host_ok = finish_host(h, host, Duration::from_secs(60));
+        assert!(cut_done, "the remote device never ran\n{}", h.report());
+        (out, host_ok)
+    }
+
+    #[test]
+    fn a_link_down_for_5_s_mid_session_loses_no_sample_and_records_the_outage() {
+        let h = Harness::new("two_hosts_cut");
+        let _one = session_lock();
+        let hosts = TwoHosts::new();
+        std::fs::write(
+            h.path("rig.toml"),
+            format!(
+                "[session]\nsequences = 3\nduration_s = 12.0\n{}",
+                flexrec_integration::SMALL_RIG_TOML
+            ),
+        )
+        .expect("write config");
+        let (out, host_ok) =
+            session_with_a_cut(&h, &hosts, "cut.mcap", &[], Duration::from_secs(5));
+        assert!(out.status.success() && host_ok, "{}", h.report());
+        let info = info(&h, "cut.mcap");
+        assert_eq!(info["finalized"], true);
+        for t in info["topics"].as_array().expect("topics") {
+            let name = t["topic"].as_str().unwrap_or_default();
+            assert_eq!(t["sequence_gaps"], 0, "{name}: gaps\n{}", h.report());
+        }
+        // Every Kinect frame arrived: as many as the capture system's (both 30 Hz, the same
+        // sequences), and each stream's published count is its received count.
+        let n = count(&info, "/kinect_0/rgb/image_raw/compressed");
+        let mvs = count(&info, "/mvs_0/image_raw/compressed");
+        assert!(
+            n > 300 && n.abs_diff(mvs) <= 2,
+            "{n} Kinect frames against {mvs} capture-system frames\n{}",
+            h.report()
+        );
+        let status = &info["metadata"]["flexrec.stream_status"];
+        for t in info["topics"].as_array().expect("topics") {
+            let name = t["topic"].as_str().unwrap_or_default();
+            if let Some(line) = status[name].as_str() {
+                assert_eq!(
+                    figure(line, "published"),
+                    figure(line, "received"),
+                    "{name}: {line}"
+                );
+            }
+        }
+        let status = &info["metadata"]["flexrec.stream_status"];
+        let link = status["link.kinect-pc"].as_str().unwrap_or_default();
+        assert_eq!(figure(link, "outages"), Some(1.0), "{link}\n{}", h.report());
+        let outage_s: f64 = link
+            .split("outage_list=")
+            .nth(1)
+            .and_then(|l| l.split('s').next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0.0);
+        assert!(
+            (4.5..9.0).contains(&outage_s),
+            "the outage lasted {outage_s} s: {link}"
+        );
+    }
+
+    #[test]
+    fn a_cut_longer_than_the_link_buffer_counts_the_gaps_and_the_session_goes_on() {
+        let h = Harness::new("two_hosts_long_cut");
+        let _one = session_lock();
+        let hosts = TwoHosts::new();
+        std::fs::write(
+            h.path("rig.toml"),
+            format!(
+                "[session]\nsequences = 3\nduration_s = 14.0\n{}",
+                flexrec_integration::SMALL_RIG_TOML
+            ),
+        )
+        .expect("write config");
+        let (out, _host_ok) = session_with_a_cut(
+            &h,
+            &hosts,
+            "long.mcap",
+            &["--link-buffer-s", "2"],
+            Duration::from_secs(8),
+        );
+        let info = info(&h, "long.mcap");
+        assert_eq!(info["finalized"], true, "{}", h.report());
+        let gaps = |prefix: &str| -> u64 {
+            info["topics"]
+                .as_array()
+                .expect("topics")
+                .iter()
+                .filter(|t| t["topic"].as_str().is_some_and(|n| n.starts_with(prefix)))
+                .map(|t| t["sequence_gaps"].as_u64().unwrap_or(0))
+                .sum()
+        };
+        assert!(gaps("/kinect_") > 0, "no gap counted\n{}", h.report());
+        assert_eq!(gaps("/robot/"), 0, "{}", h.report());
+        assert_eq!(gaps("/mvs/"), 0, "{}", h.report());
+        // The session went on to its end: the capture system's 14 s.
+        let (mvs, robot) = (count(&info, "/mvs/mesh"), count(&info, "/robot/ee_pose"));
+        assert!(
+            mvs > 300 && robot.abs_diff(4 * mvs) <= 8,
+            "{mvs} capture frames, {robot} poses\n{}",
+            h.report()
+        );
+        let status = &info["metadata"]["flexrec.stream_status"];
+        let kinect = status["/kinect_0/rgb/image_raw/compressed"]
+            .as_str()
+            .unwrap_or_default();
+        assert!(
+            figure(kinect, "gaps").is_some_and(|g| g > 0.0),
+            "the gap is in the stream status: {kinect}"
+        );
+        let _ = out;
+    }
+}

@@ -126,7 +126,7 @@ impl SampleTimes {
 }
 
 /// `CLOCK_REALTIME` now, ns since the Unix epoch (0 if the clock is before the epoch).
-pub(crate) fn wall_now_ns() -> i64 {
+pub fn wall_now_ns() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_nanos() as i64)

@@ -442,6 +442,33 @@ impl IoxPublisher {
         self.skipped = self.skipped.saturating_add(1);
     }
 
+    /// Sends a sample another publisher sent (on another host, carried here by a link) with its
+    /// header as it was: sequence number, device and log times, flags and publish wall time.
+    /// Sequence numbers skipped since the previous forward stay a gap the receiver counts.
+    /// Returns false, sending nothing, for a sample whose sequence number is not newer than the
+    /// last one forwarded (a duplicate or a late repeat).
+    pub fn forward(&mut self, header: &SampleHeader, payload: &[u8]) -> Result<bool, BusError> {
+        let next = self.next_seq();
+        if header.seq < next {
+            return Ok(false);
+        }
+        self.skipped = self.skipped.saturating_add(header.seq - next);
+        let len = payload.len();
+        let mut sample = self.loan_uninit(len)?;
+        *sample.user_header_mut() = SampleHeader {
+            seq: header.seq,
+            payload_len: len as u64,
+            ..*header
+        };
+        let sample = if len == 0 {
+            sample.write_from_fn(|_| 0u8)
+        } else {
+            sample.write_from_slice(payload)
+        };
+        self.send_stamped(sample, len, Some(header.publish_wall_ns))?;
+        Ok(true)
+    }
+
     /// The sequence number of the next sample.
     fn next_seq(&self) -> u64 {
         self.stats.published.saturating_add(self.skipped)
@@ -478,10 +505,22 @@ impl IoxPublisher {
         sample: SampleMut<Svc, [u8], SampleHeader>,
         len: usize,
     ) -> Result<u64, BusError> {
+        self.send_stamped(sample, len, None)
+    }
+
+    /// Sends `sample`, stamped with `publish_wall_ns` (a forwarded sample keeps its origin's)
+    /// or, when `None`, now.
+    fn send_stamped(
+        &mut self,
+        sample: SampleMut<Svc, [u8], SampleHeader>,
+        len: usize,
+        publish_wall_ns: Option<i64>,
+    ) -> Result<u64, BusError> {
         let seq = self.next_seq();
         let mut sample = sample;
         // Stamped as the sample is handed over, after its payload was written into the loan.
-        sample.user_header_mut().publish_wall_ns = crate::header::wall_now_ns();
+        sample.user_header_mut().publish_wall_ns =
+            publish_wall_ns.unwrap_or_else(crate::header::wall_now_ns);
         let delivered = sample.send().map_err(|e| BusError::Send {
             topic: self.spec.name().to_owned(),
             seq,

@@ -48,6 +48,7 @@ use std::time::Duration;
 pub use error::{BusError, ServiceMismatch};
 pub use header::{
     BUS_FLAGS_MASK, FLAG_LOG_TIME_VALID, FLAG_SOURCE_SEQ_VALID, SampleHeader, SampleTimes,
+    wall_now_ns,
 };
 pub use iox::{
     DomainCleanup, IoxAnnouncementListener, IoxAnnouncer, IoxPublisher, IoxReceiver, IoxTransport,

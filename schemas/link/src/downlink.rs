@@ -1,0 +1,315 @@
+//! The recording host's end: zenoh samples onto the local bus, headers unchanged.
+
+use crate::{LinkError, Result, key_topic, topic_key, wire};
+use flexrec_bus::{BusDomain, IoxPublisher, IoxTransport, Publisher, TopicSpec, Transport};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// At most this many latency readings are kept per link (about 20 min of the Kinect PC's
+/// streams); later samples are counted but not timed.
+const MAX_LATENCIES: usize = 1 << 20;
+
+/// What a [`Downlink`] received from one remote host.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LinkFigures {
+    /// Samples published onto the local bus.
+    pub samples: u64,
+    /// Bytes received (wire form).
+    pub bytes: u64,
+    /// Samples that were not a sample (bad header, wrong size): counted, logged, skipped.
+    pub malformed: u64,
+    /// Samples on a key under the prefix that names no topic of the link.
+    pub unknown_topic: u64,
+    /// Samples whose sequence number was not newer than the last one of their topic.
+    pub duplicates: u64,
+    /// Publish-to-forward latency of each sample, µs: this host's wall clock at the forward
+    /// minus the sending host's wall clock at its bus publish (so it includes the two clocks'
+    /// offset when they are not synchronised).
+    latencies_us: Vec<u32>,
+    /// The last sequence number forwarded, per topic.
+    pub last_seq: HashMap<String, u64>,
+    /// Silences of the link longer than [`OUTAGE_GAP`] while it carried streams.
+    pub outages: Vec<LinkOutage>,
+}
+
+/// A stretch without any sample arriving: the link (or the far host) was down.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkOutage {
+    /// This host's wall clock at the last sample before it, ns since the Unix epoch.
+    pub from_wall_ns: i64,
+    /// How long no sample arrived, s.
+    pub duration_s: f64,
+}
+
+/// A link that carries 30 Hz streams and delivers nothing for this long is counted as out.
+pub const OUTAGE_GAP: Duration = Duration::from_secs(1);
+
+impl LinkFigures {
+    /// The `q` quantile (0..=1) of the publish-to-forward latency, ms; `None` before a sample.
+    pub fn latency_ms(&self, q: f64) -> Option<f64> {
+        if self.latencies_us.is_empty() {
+            return None;
+        }
+        let mut sorted = self.latencies_us.clone();
+        sorted.sort_unstable();
+        let i = ((sorted.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
+        Some(sorted[i] as f64 * 1e-3)
+    }
+
+    /// One line for the file's stream status.
+    pub fn summary(&self) -> String {
+        let ms = |v: Option<f64>| v.map_or("unknown".to_string(), |v| format!("{v:.2}"));
+        let outages: Vec<String> = self
+            .outages
+            .iter()
+            .map(|o| format!("{:.2}s@{}", o.duration_s, o.from_wall_ns))
+            .collect();
+        format!(
+            "samples={} bytes={} latency_p50_ms={} latency_p99_ms={} malformed={} unknown_topic={} duplicates={} outages={} outage_list={}",
+            self.samples,
+            self.bytes,
+            ms(self.latency_ms(0.5)),
+            ms(self.latency_ms(0.99)),
+            self.malformed,
+            self.unknown_topic,
+            self.duplicates,
+            self.outages.len(),
+            if outages.is_empty() {
+                "none".to_string()
+            } else {
+                outages.join(",")
+            }
+        )
+    }
+}
+
+/// Subscribes to a remote host's topics and publishes every sample onto this host's bus with
+/// its header unchanged, on a thread of its own.
+#[derive(Debug)]
+pub struct Downlink {
+    name: String,
+    stop: Arc<AtomicBool>,
+    figures: Arc<Mutex<LinkFigures>>,
+    thread: Option<std::thread::JoinHandle<Result<()>>>,
+}
+
+/// How long after the writer subscribed to a new publisher it attaches (its next drain).
+const ATTACH_LINGER: Duration = Duration::from_millis(100);
+
+impl Downlink {
+    /// Creates the bus publishers of `topics` on `domain` (node `name`), waits until a receiver
+    /// (the writer) is attached to each, or `attach_timeout`, then subscribes to the topics' keys
+    /// under `prefix`: the sending side's publications match from then on.
+    pub fn start(
+        session: &zenoh::Session,
+        prefix: &str,
+        domain: &BusDomain,
+        name: &str,
+        topics: &[TopicSpec],
+        attach_timeout: Duration,
+    ) -> Result<Self> {
+        let transport = IoxTransport::new(domain, name)?;
+        let mut publishers: HashMap<String, IoxPublisher> = HashMap::new();
+        for t in topics {
+            topic_key(prefix, t.name())?;
+            publishers.insert(t.name().to_string(), transport.publisher(t)?);
+        }
+        let deadline = Instant::now() + attach_timeout;
+        loop {
+            let missing: Vec<&str> = publishers
+                .iter()
+                .filter(|(_, p)| p.receivers() == 0)
+                .map(|(t, _)| t.as_str())
+                .collect();
+            if missing.is_empty() {
+                break;
+            }
+            if Instant::now() >= deadline {
+                return Err(LinkError::Timeout {
+                    what: format!("the writer subscribing to {}", missing.join(", ")),
+                    waited_s: attach_timeout.as_secs_f64(),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        std::thread::sleep(ATTACH_LINGER);
+        let key = format!("{prefix}/**");
+        let subscriber = session
+            .declare_subscriber(key.clone())
+            .with(zenoh::handlers::FifoChannel::new(4096))
+            .wait()
+            .map_err(|e| LinkError::Zenoh {
+                what: "subscriber",
+                key: key.clone(),
+                reason: e.to_string(),
+            })?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let figures = Arc::new(Mutex::new(LinkFigures::default()));
+        let prefix = prefix.to_string();
+        let thread = std::thread::Builder::new()
+            .name(format!("downlink-{name}"))
+            .spawn({
+                let stop = stop.clone();
+                let figures = figures.clone();
+                let name = name.to_string();
+                move || {
+                    let _transport = transport;
+                    forward_loop(&name, &prefix, subscriber, publishers, &stop, &figures)
+                }
+            })
+            .map_err(|e| LinkError::Zenoh {
+                what: "thread",
+                key,
+                reason: e.to_string(),
+            })?;
+        Ok(Self {
+            name: name.to_string(),
+            stop,
+            figures,
+            thread: Some(thread),
+        })
+    }
+
+    /// The figures so far.
+    pub fn figures(&self) -> LinkFigures {
+        self.figures.lock().map(|f| f.clone()).unwrap_or_default()
+    }
+
+    /// Waits until every topic of `last_seq` has had its sample of that sequence number (or a
+    /// later one), or `timeout` passed; returns whether all had.
+    pub fn wait_for(&self, last_seq: &HashMap<String, u64>, timeout: Duration) -> bool {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let done = {
+                let f = self.figures();
+                last_seq
+                    .iter()
+                    .all(|(t, s)| f.last_seq.get(t).is_some_and(|l| l >= s))
+            };
+            if done {
+                return true;
+            }
+            if Instant::now() >= deadline {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// Stops forwarding and removes the bus publishers (the writer sees them leave); returns
+    /// the final figures.
+    pub fn finish(mut self) -> Result<LinkFigures> {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            t.join().map_err(|_| LinkError::Zenoh {
+                what: "thread",
+                key: self.name.clone(),
+                reason: "the downlink thread panicked".into(),
+            })??;
+        }
+        Ok(self.figures())
+    }
+}
+
+impl Drop for Downlink {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn forward_loop(
+    name: &str,
+    prefix: &str,
+    subscriber: zenoh::pubsub::Subscriber<
+        zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
+    >,
+    mut publishers: HashMap<String, IoxPublisher>,
+    stop: &AtomicBool,
+    figures: &Mutex<LinkFigures>,
+) -> Result<()> {
+    let mut warned = 0u32;
+    let mut last_arrival: Option<(Instant, i64)> = None;
+    while !stop.load(Ordering::Relaxed) {
+        let sample = match subscriber.recv_timeout(Duration::from_millis(50)) {
+            Ok(Some(s)) => s,
+            Ok(None) => continue,
+            Err(e) => {
+                tracing::debug!("downlink {name}: subscriber closed: {e}");
+                break;
+            }
+        };
+        let bytes = sample.payload().to_bytes();
+        let key = sample.key_expr().as_str();
+        let mut f = figures.lock().unwrap_or_else(|e| e.into_inner());
+        let now = (Instant::now(), flexrec_bus::wall_now_ns());
+        if let Some((at, wall)) = last_arrival {
+            let gap = now.0.duration_since(at);
+            if gap >= OUTAGE_GAP {
+                tracing::warn!(
+                    "downlink {name}: nothing arrived for {:.2} s; the link is back",
+                    gap.as_secs_f64()
+                );
+                f.outages.push(LinkOutage {
+                    from_wall_ns: wall,
+                    duration_s: gap.as_secs_f64(),
+                });
+            }
+        }
+        last_arrival = Some(now);
+        f.bytes += bytes.len() as u64;
+        let Some(topic) = key_topic(prefix, key) else {
+            f.unknown_topic += 1;
+            continue;
+        };
+        let Some(publisher) = publishers.get_mut(&topic) else {
+            f.unknown_topic += 1;
+            if warned < 5 {
+                warned += 1;
+                tracing::warn!(
+                    "downlink {name}: a sample on {key}, a topic this link does not carry; skipped and counted"
+                );
+            }
+            continue;
+        };
+        let (header, payload) = match wire::decode(&bytes) {
+            Ok(v) => v,
+            Err(e) => {
+                f.malformed += 1;
+                if warned < 5 {
+                    warned += 1;
+                    tracing::warn!(
+                        "downlink {name}: {key}: malformed sample ({e}); skipped and counted"
+                    );
+                }
+                continue;
+            }
+        };
+        match publisher.forward(&header, payload) {
+            Ok(true) => {
+                f.samples += 1;
+                f.last_seq.insert(topic, header.seq);
+                let latency_us = (flexrec_bus::wall_now_ns() - header.publish_wall_ns) / 1000;
+                if f.latencies_us.len() < MAX_LATENCIES {
+                    f.latencies_us
+                        .push(latency_us.clamp(0, u32::MAX as i64) as u32);
+                }
+            }
+            Ok(false) => f.duplicates += 1,
+            Err(e) => {
+                // A payload too large for the bus is the sender's bug, counted like bad bytes.
+                f.malformed += 1;
+                if warned < 5 {
+                    warned += 1;
+                    tracing::warn!("downlink {name}: {key}: {e}; skipped and counted");
+                }
+            }
+        }
+    }
+    Ok(())
+}

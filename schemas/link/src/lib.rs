@@ -1,0 +1,198 @@
+//! The cross-host hop: bus samples between hosts over zenoh.
+//!
+//! Devices keep publishing on their own host's iceoryx2 bus. On a sending host an [`Uplink`]
+//! receives a set of bus topics and puts every sample on zenoh, one key expression per topic
+//! (`<prefix>/<topic>`, [`topic_key`]), carrying the bus header (sequence number, device time,
+//! log time, flags, publish wall time) and the payload unchanged ([`wire`]). On the recording
+//! host a [`Downlink`] subscribes to those keys and publishes each sample onto the local bus with
+//! its header as it was, so the writer records it as if the device ran there, gaps included.
+//!
+//! Every publication blocks under congestion: the link pushes back into the uplink's spool,
+//! bounded in bytes, instead of losing a sample, and a link that is down for less than its
+//! outage ([`LinkConfig::outage`]) keeps its zenoh session, so what waited goes on in order.
+//! Camera images go at a lower priority than the reliable streams. Peers meet on explicit
+//! endpoints ([`LinkConfig`]); multicast scouting is off.
+
+mod downlink;
+mod error;
+mod uplink;
+pub mod wire;
+
+pub use downlink::{Downlink, LinkFigures, LinkOutage, OUTAGE_GAP};
+pub use error::LinkError;
+pub use uplink::{Uplink, UplinkReport};
+pub use zenoh;
+
+use std::path::PathBuf;
+use zenoh::Wait;
+
+/// `Result` with a [`LinkError`].
+pub type Result<T, E = LinkError> = std::result::Result<T, E>;
+
+/// The files of mutual TLS (`tls/` endpoints): both sides present a certificate signed by the
+/// root CA, and a peer without one gets no data and sends none.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TlsFiles {
+    /// The CA certificate (PEM) both sides' certificates must chain to.
+    pub root_ca: PathBuf,
+    /// This host's certificate (PEM).
+    pub cert: PathBuf,
+    /// This host's private key (PEM).
+    pub key: PathBuf,
+}
+
+/// Where a host's zenoh session listens and what it connects to.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LinkConfig {
+    listen: Vec<String>,
+    connect: Vec<String>,
+    tls: Option<TlsFiles>,
+    outage: std::time::Duration,
+}
+
+impl Default for LinkConfig {
+    fn default() -> Self {
+        Self {
+            listen: Vec::new(),
+            connect: Vec::new(),
+            tls: None,
+            outage: std::time::Duration::from_secs(10),
+        }
+    }
+}
+
+impl LinkConfig {
+    /// A session that neither listens nor connects (only this host's own peers).
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Listen on `endpoint` (`tcp/ADDR:PORT`, `tls/ADDR:PORT`). Default: nowhere.
+    pub fn listen(mut self, endpoint: impl Into<String>) -> Self {
+        self.listen.push(endpoint.into());
+        self
+    }
+    /// Connect to `endpoint`, retrying until it answers. Default: nothing.
+    pub fn connect(mut self, endpoint: impl Into<String>) -> Self {
+        self.connect.push(endpoint.into());
+        self
+    }
+    /// Mutual TLS for `tls/` endpoints. Default: none (a `tls/` endpoint then fails to open).
+    pub fn tls(mut self, files: Option<TlsFiles>) -> Self {
+        self.tls = files;
+        self
+    }
+    /// How long the link may be down without zenoh closing the session: the lease, and how
+    /// long a blocked publication waits for the link before zenoh gives up on it. Default: 10 s.
+    pub fn outage(mut self, outage: std::time::Duration) -> Self {
+        self.outage = outage;
+        self
+    }
+    /// The endpoints, for messages.
+    pub fn endpoints(&self) -> String {
+        let mut all: Vec<String> = self.listen.iter().map(|e| format!("listen {e}")).collect();
+        all.extend(self.connect.iter().map(|e| format!("connect {e}")));
+        if all.is_empty() {
+            "no endpoint".into()
+        } else {
+            all.join(", ")
+        }
+    }
+
+    /// The zenoh configuration: a peer on the explicit endpoints, no multicast scouting.
+    pub fn zenoh_config(&self) -> Result<zenoh::Config> {
+        let mut config = zenoh::Config::default();
+        let mut set = |key: &str, value: String| {
+            config
+                .insert_json5(key, &value)
+                .map_err(|e| LinkError::Config {
+                    key: key.to_string(),
+                    reason: e.to_string(),
+                })
+        };
+        let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
+        set("mode", "\"peer\"".into())?;
+        set("scouting/multicast/enabled", "false".into())?;
+        set("listen/endpoints", list(&self.listen))?;
+        set("connect/endpoints", list(&self.connect))?;
+        // A link that comes back within the outage keeps its session: nothing is re-sent,
+        // what waited goes on. TCP backs off its retransmissions while the link is down (the
+        // next try after a 10 s cut can be 6 s later), so the lease allows twice the outage
+        // and 5 s more.
+        let lease_ms = (2 * self.outage.as_millis() as u64 + 5_000).max(10_000);
+        set("transport/link/tx/lease", lease_ms.to_string())?;
+        set(
+            "transport/link/tx/queue/congestion_control/block/wait_before_close",
+            (lease_ms * 1_000).to_string(),
+        )?;
+        if let Some(tls) = &self.tls {
+            let path = |p: &PathBuf| serde_json::to_string(&p.display().to_string()).expect("str");
+            set("transport/link/tls/root_ca_certificate", path(&tls.root_ca))?;
+            set("transport/link/tls/listen_certificate", path(&tls.cert))?;
+            set("transport/link/tls/listen_private_key", path(&tls.key))?;
+            set("transport/link/tls/connect_certificate", path(&tls.cert))?;
+            set("transport/link/tls/connect_private_key", path(&tls.key))?;
+            set("transport/link/tls/enable_mtls", "true".into())?;
+            set("transport/link/tls/verify_name_on_connect", "false".into())?;
+        }
+        Ok(config)
+    }
+
+    /// Opens this host's zenoh session.
+    pub fn open(&self) -> Result<zenoh::Session> {
+        let config = self.zenoh_config()?;
+        zenoh::open(config).wait().map_err(|e| LinkError::Open {
+            endpoints: self.endpoints(),
+            reason: e.to_string(),
+        })
+    }
+}
+
+/// The key expression of ROS topic `topic` under `prefix`: `/kinect_0/rgb/image_raw` under
+/// `flexrec/s1/data` is `flexrec/s1/data/kinect_0/rgb/image_raw`.
+pub fn topic_key(prefix: &str, topic: &str) -> Result<String> {
+    let name = topic.trim_start_matches('/');
+    let key = format!("{prefix}/{name}");
+    zenoh::key_expr::KeyExpr::try_from(key.as_str()).map_err(|e| LinkError::Topic {
+        topic: topic.to_string(),
+        reason: e.to_string(),
+    })?;
+    Ok(key)
+}
+
+/// The ROS topic a key expression under `prefix` carries, if it is one.
+pub fn key_topic(prefix: &str, key: &str) -> Option<String> {
+    key.strip_prefix(prefix)
+        .and_then(|rest| rest.strip_prefix('/'))
+        .map(|name| format!("/{name}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn topics_map_onto_key_expressions_and_back() {
+        let key = topic_key("flexrec/s1/data", "/kinect_0/rgb/image_raw/compressed").unwrap();
+        assert_eq!(key, "flexrec/s1/data/kinect_0/rgb/image_raw/compressed");
+        assert_eq!(
+            key_topic("flexrec/s1/data", &key).as_deref(),
+            Some("/kinect_0/rgb/image_raw/compressed")
+        );
+        assert_eq!(key_topic("flexrec/s2/data", &key), None);
+        let err = topic_key("flexrec/s1/data", "/a/*/b")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("/a/*/b"), "{err}");
+    }
+
+    #[test]
+    fn the_configuration_names_a_bad_endpoint() {
+        let err = LinkConfig::new()
+            .listen("nonsense")
+            .zenoh_config()
+            .map(|_| ())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("listen/endpoints"), "{err}");
+    }
+}
