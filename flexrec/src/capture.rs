@@ -183,6 +183,10 @@ pub struct HostArgs {
     /// How long to wait for a session to launch this host's devices, s.
     #[arg(long, value_name = "S", default_value_t = 600.0)]
     pub wait_s: f64,
+    /// A configuration file whose `[zenoh]` table gives this host's TLS files (`tls_root_ca`,
+    /// `tls_cert`, `tls_key`) for `tls/` endpoints; its other tables are not used here.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
     /// How long the recorder may be unreachable before the devices are stopped, s.
     #[arg(long, value_name = "S", default_value_t = flexrec_recorder::remote::DEFAULT_LINK_BUFFER_S)]
     pub link_buffer_s: f64,
@@ -502,7 +506,8 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         );
     }
     let stop = stop_flag()?;
-    let remote = remote_hosts(&args, &doc, &stop)?;
+    let tls = link_tls(&config, args.config.as_deref())?;
+    let remote = remote_hosts(&args, &doc, &stop, tls)?;
     let bar = progress_bar(total_s);
     let options = SessionOptions::new(doc.clone(), &out)
         .truth(args.truth.clone())
@@ -604,6 +609,7 @@ fn remote_hosts(
     args: &SessionArgs,
     doc: &SessionDocument,
     stop: &AtomicBool,
+    tls: Option<flexrec_link::TlsFiles>,
 ) -> anyhow::Result<Option<flexrec_recorder::remote::RemoteHosts>> {
     if args.remote.is_empty() {
         return Ok(None);
@@ -656,8 +662,9 @@ fn remote_hosts(
             too_much.join("; ")
         );
     }
-    let mut link =
-        flexrec_link::LinkConfig::new().outage(Duration::from_secs_f64(args.link_buffer_s));
+    let mut link = flexrec_link::LinkConfig::new()
+        .outage(Duration::from_secs_f64(args.link_buffer_s))
+        .tls(tls);
     for endpoint in &args.listen {
         link = link.listen(endpoint);
     }
@@ -687,10 +694,27 @@ fn remote_hosts(
     Ok(Some(remote))
 }
 
+/// The TLS files of the configuration's `[zenoh]` table, relative to its file.
+fn link_tls(
+    config: &SessionConfig,
+    path: Option<&Path>,
+) -> anyhow::Result<Option<flexrec_link::TlsFiles>> {
+    let base = path
+        .and_then(|p| p.parent())
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    config.zenoh.tls(&base).with_context(|| match path {
+        Some(p) => format!("{}", p.display()),
+        None => "the configuration".into(),
+    })
+}
+
 /// `flexrec host`: this host's devices for a session recorded on another host.
 pub fn host(args: HostArgs) -> anyhow::Result<()> {
     let kinds: Vec<DeviceKind> = args.kinds.iter().map(|d| DeviceKind::from(*d)).collect();
-    let mut link = flexrec_link::LinkConfig::new();
+    let config = load_config(args.config.as_deref())?;
+    let tls = link_tls(&config, args.config.as_deref())?;
+    let mut link = flexrec_link::LinkConfig::new().tls(tls);
     for endpoint in &args.connect {
         link = link.connect(endpoint);
     }
@@ -772,6 +796,7 @@ pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
         return host(HostArgs {
             kinds: vec![args.kind],
             connect: args.connect,
+            config: None,
             wait_s: 600.0,
             link_buffer_s: flexrec_recorder::remote::DEFAULT_LINK_BUFFER_S,
         });

@@ -144,6 +144,58 @@ impl WriterSection {
     }
 }
 
+/// `[zenoh]`: the link to other hosts (sessions with `--remote`, `flexrec host`).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ZenohSection {
+    /// The CA certificate (PEM) both ends' certificates must chain to, for `tls/` endpoints.
+    pub tls_root_ca: Option<std::path::PathBuf>,
+    /// This host's certificate (PEM).
+    pub tls_cert: Option<std::path::PathBuf>,
+    /// This host's private key (PEM).
+    pub tls_key: Option<std::path::PathBuf>,
+}
+
+impl ZenohSection {
+    /// The TLS files, when all three are given (relative paths from `base`, the configuration
+    /// file's directory); an error names the missing or unreadable key.
+    pub fn tls(&self, base: &Path) -> Result<Option<flexrec_link::TlsFiles>> {
+        let keys = [
+            ("tls_root_ca", &self.tls_root_ca),
+            ("tls_cert", &self.tls_cert),
+            ("tls_key", &self.tls_key),
+        ];
+        if keys.iter().all(|(_, v)| v.is_none()) {
+            return Ok(None);
+        }
+        let mut paths = Vec::new();
+        for (key, value) in keys {
+            let Some(path) = value else {
+                return Err(RecorderError::Config {
+                    field: format!("[zenoh] {key}"),
+                    reason: "mutual TLS needs tls_root_ca, tls_cert and tls_key together".into(),
+                });
+            };
+            let path = if path.is_absolute() {
+                path.clone()
+            } else {
+                base.join(path)
+            };
+            if !path.is_file() {
+                return Err(RecorderError::Config {
+                    field: format!("[zenoh] {key}"),
+                    reason: format!("{} is not a readable file", path.display()),
+                });
+            }
+            paths.push(path);
+        }
+        let key = paths.pop().expect("three");
+        let cert = paths.pop().expect("three");
+        let root_ca = paths.pop().expect("three");
+        Ok(Some(flexrec_link::TlsFiles { root_ca, cert, key }))
+    }
+}
+
 /// The whole configuration file.
 #[derive(Debug, Clone, Default, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -163,6 +215,9 @@ pub struct SessionConfig {
     /// How the file is written.
     #[serde(default)]
     pub writer: WriterSection,
+    /// The link to other hosts.
+    #[serde(default)]
+    pub zenoh: ZenohSection,
 }
 
 impl SessionConfig {
@@ -221,6 +276,7 @@ impl SessionConfig {
                 mvs: enabled(DeviceKind::Mvs),
             },
             writer: WriterSection::from_policy(&doc.writer),
+            zenoh: Default::default(),
         }
     }
 

@@ -10,7 +10,7 @@ pub enum RecorderError {
     #[error("bus: {0}")]
     Bus(#[from] flexrec_bus::BusError),
     /// The cross-host link failed.
-    #[error("link: {0}")]
+    #[error(transparent)]
     Link(#[from] flexrec_link::LinkError),
     /// Encoding or writing the file failed.
     #[error("{0}")]

@@ -2093,4 +2093,162 @@ mod multi_host {
         );
         let _ = out;
     }
+
+    /// A CA, and a certificate with its key signed by it for each of `leaves` (name, IP), made
+    /// by the `openssl` command line in `dir`.
+    fn certificates(h: &Harness, ca: &str, leaves: &[(&str, &str)]) {
+        h.run(
+            std::process::Command::new("openssl")
+                .current_dir(h.dir())
+                .args([
+                    "req",
+                    "-x509",
+                    "-newkey",
+                    "rsa:2048",
+                    "-nodes",
+                    "-days",
+                    "2",
+                    "-keyout",
+                    &format!("{ca}.key"),
+                    "-out",
+                    &format!("{ca}.pem"),
+                    "-subj",
+                    &format!("/CN={ca}"),
+                ]),
+        );
+        for (name, ip) in leaves {
+            h.run(
+                std::process::Command::new("openssl")
+                    .current_dir(h.dir())
+                    .args([
+                        "req",
+                        "-newkey",
+                        "rsa:2048",
+                        "-nodes",
+                        "-keyout",
+                        &format!("{name}.key"),
+                        "-out",
+                        &format!("{name}.csr"),
+                        "-subj",
+                        &format!("/CN={name}"),
+                    ]),
+            );
+            std::fs::write(
+                h.path(&format!("{name}.ext")),
+                format!(
+                    "subjectAltName=IP:{ip}\nbasicConstraints=CA:FALSE\nkeyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n"
+                ),
+            )
+            .expect("write extensions");
+            h.run(
+                std::process::Command::new("openssl")
+                    .current_dir(h.dir())
+                    .args([
+                        "x509",
+                        "-req",
+                        "-in",
+                        &format!("{name}.csr"),
+                        "-CA",
+                        &format!("{ca}.pem"),
+                        "-CAkey",
+                        &format!("{ca}.key"),
+                        "-CAcreateserial",
+                        "-days",
+                        "2",
+                        "-out",
+                        &format!("{name}.pem"),
+                        "-extfile",
+                        &format!("{name}.ext"),
+                    ]),
+            );
+        }
+    }
+
+    fn zenoh_table(ca: &str, name: &str) -> String {
+        format!(
+            "[zenoh]\ntls_root_ca = \"{ca}.pem\"\ntls_cert = \"{name}.pem\"\ntls_key = \"{name}.key\"\n"
+        )
+    }
+
+    #[test]
+    fn a_session_over_tls_records_and_a_host_with_another_ca_gets_nothing() {
+        let h = Harness::new("two_hosts_tls");
+        let _one = session_lock();
+        let hosts = TwoHosts::new();
+        certificates(
+            &h,
+            "labca",
+            &[("recorder", &hosts.addrs[0]), ("kinect", &hosts.addrs[1])],
+        );
+        certificates(&h, "otherca", &[("rogue", &hosts.addrs[1])]);
+        std::fs::write(
+            h.path("rig.toml"),
+            format!(
+                "[session]\nsequences = 1\nduration_s = 3.0\n{}{}",
+                zenoh_table("labca", "recorder"),
+                flexrec_integration::SMALL_RIG_TOML
+            ),
+        )
+        .expect("write config");
+        std::fs::write(h.path("kinect.toml"), zenoh_table("labca", "kinect")).expect("write");
+        std::fs::write(h.path("rogue.toml"), zenoh_table("otherca", "rogue")).expect("write");
+        let tls = format!("tls/{}:7448", hosts.addrs[0]);
+        let session = |out: &str, timeout_s: &str| {
+            let mut cmd = hosts.command(0, flexrec_integration::flexrec_bin());
+            cmd.current_dir(h.dir()).args([
+                "session",
+                "--config",
+                "rig.toml",
+                "--remote",
+                "kinect-pc",
+                "--listen",
+                &tls,
+                "--remote-timeout-s",
+                timeout_s,
+                "-o",
+                out,
+            ]);
+            cmd
+        };
+        let host = |config: &str, wait_s: &str| {
+            let mut cmd = hosts.command(1, flexrec_integration::flexrec_bin());
+            cmd.current_dir(h.dir())
+                .args(["host", "kinect-pc", "--config", config, "--connect", &tls])
+                .args(["--wait-s", wait_s])
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped());
+            h.note(format!("started in the background: {cmd:?}"));
+            cmd.spawn().expect("start flexrec host")
+        };
+
+        // With certificates of the lab's CA on both ends: a session as over TCP.
+        let kinect = host("kinect.toml", "60");
+        let out = h.output(&mut session("tls.mcap", "60"));
+        let kinect_ok = finish_host(&h, kinect, Duration::from_secs(60));
+        assert!(out.status.success() && kinect_ok, "{}", h.report());
+        let info = info(&h, "tls.mcap");
+        let n = count(&info, "/kinect_0/depth/image_raw");
+        assert!(
+            n.abs_diff(90) <= 2,
+            "{n} Kinect depth frames over TLS\n{}",
+            h.report()
+        );
+        let link = info["metadata"]["flexrec.stream_status"]["link.kinect-pc"]
+            .as_str()
+            .unwrap_or_default();
+        assert!(figure(link, "samples").is_some_and(|s| s > 0.0), "{link}");
+
+        // A host whose certificate comes from another CA is refused: the session never sees
+        // it (and names it missing), the host never gets its launch.
+        let rogue = host("rogue.toml", "12");
+        let err = h.run_failing(&mut session("rogue.mcap", "8"));
+        let rogue_ok = finish_host(&h, rogue, Duration::from_secs(30));
+        assert!(
+            err.contains("no remote host connected") && err.contains("kinect-pc"),
+            "{err}\n{}",
+            h.report()
+        );
+        assert!(!rogue_ok, "the rogue host ran\n{}", h.report());
+        assert!(!h.path("rogue.mcap").exists(), "{}", h.report());
+    }
 }
