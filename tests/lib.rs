@@ -291,6 +291,32 @@ impl TwoHosts {
         assert!(status.success(), "ip link set {} failed", self.links[i]);
     }
 
+    /// Shapes what namespace `i` sends over its link to `rate` (`tc` token bucket, e.g.
+    /// `1gbit`), as a switch port of that speed would.
+    pub fn shape(&self, i: usize, rate: &str) {
+        let out = self
+            .command(i, "tc")
+            .args([
+                "qdisc",
+                "add",
+                "dev",
+                &self.links[i],
+                "root",
+                "tbf",
+                "rate",
+                rate,
+            ])
+            .args(["burst", "512kb", "latency", "100ms"])
+            .output()
+            .expect("tc (iproute2)");
+        assert!(
+            out.status.success(),
+            "tc on {}: {}",
+            self.links[i],
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+
     fn remove(&self) {
         for ns in &self.names {
             let _ = Command::new("ip")

@@ -1659,11 +1659,6 @@ mod multi_host {
     use std::process::{Child, Stdio};
     use std::time::{Duration, Instant};
 
-    /// Full-size Kinects and capture-system cameras (align reads the sync screen in both), the
-    /// D405s small.
-    const RIG: &str = "[cameras.d405_0]\nwidth = 212\nheight = 120\ndepth_width = 212\ndepth_height = 120\n\
-[cameras.d405_1]\nwidth = 212\nheight = 120\ndepth_width = 212\ndepth_height = 120\n";
-
     fn endpoint(hosts: &TwoHosts) -> String {
         format!("tcp/{}:7447", hosts.addrs[0])
     }
@@ -1751,14 +1746,18 @@ mod multi_host {
             .and_then(|v| v.parse().ok())
     }
 
+    /// The default rig, every camera at its full size, with the Kinect PC across a link
+    /// shaped to 1 Gbit/s both ways.
     #[test]
     fn a_session_with_the_kinect_pc_on_another_host_records_every_stream_and_aligns() {
         let h = Harness::new("two_hosts");
         let _one = session_lock();
         let hosts = TwoHosts::new();
+        hosts.shape(0, "1gbit");
+        hosts.shape(1, "1gbit");
         std::fs::write(
             h.path("rig.toml"),
-            format!("[session]\nsequences = 1\nduration_s = 3.0\n{RIG}"),
+            "[session]\nsequences = 1\nduration_s = 3.0\n",
         )
         .expect("write config");
         let host = start_host(&h, &hosts);
@@ -1780,6 +1779,16 @@ mod multi_host {
         for t in topics {
             let name = t["topic"].as_str().unwrap_or_default();
             assert_eq!(t["sequence_gaps"], 0, "{name}: gaps\n{}", h.report());
+        }
+        // Nothing dropped on any stream, on the bus or by the writer.
+        let status = &info["metadata"]["flexrec.stream_status"];
+        for t in topics {
+            let name = t["topic"].as_str().unwrap_or_default();
+            if let Some(line) = status[name].as_str() {
+                for counter in ["transport_dropped", "writer_dropped"] {
+                    assert_eq!(figure(line, counter), Some(0.0), "{name}: {line}");
+                }
+            }
         }
         // The Kinect PC's streams came over the link at their rate: 3 s at 30 Hz.
         for topic in [

@@ -151,6 +151,12 @@ impl LinkConfig {
 /// `flexrec/s1/data` is `flexrec/s1/data/kinect_0/rgb/image_raw`.
 pub fn topic_key(prefix: &str, topic: &str) -> Result<String> {
     let name = topic.trim_start_matches('/');
+    if let Some(c) = name.chars().find(|c| matches!(c, '*' | '$' | '?' | '#')) {
+        return Err(LinkError::Topic {
+            topic: topic.to_string(),
+            reason: format!("`{c}` would make it a wildcard or a selector"),
+        });
+    }
     let key = format!("{prefix}/{name}");
     zenoh::key_expr::KeyExpr::try_from(key.as_str()).map_err(|e| LinkError::Topic {
         topic: topic.to_string(),

@@ -1,0 +1,210 @@
+//! The link between two zenoh sessions of this process over TCP on the loopback, with the real
+//! iceoryx2 bus on both ends: samples cross with their headers unchanged, and what is not a
+//! sample is counted and skipped while the link goes on.
+
+use flexrec_bus::{
+    BusDomain, BusEvent, IoxTransport, Publisher, QosClass, Receiver, SampleHeader, SampleTimes,
+    TopicSpec, Transport,
+};
+use flexrec_link::zenoh::Wait;
+use flexrec_link::{Downlink, LinkConfig, Uplink, wire};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Two connected sessions: (listening, connecting).
+fn sessions() -> (flexrec_link::zenoh::Session, flexrec_link::zenoh::Session) {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let a = LinkConfig::new().listen(&endpoint).open().expect("listen");
+    let b = LinkConfig::new()
+        .connect(&endpoint)
+        .open()
+        .expect("connect");
+    (a, b)
+}
+
+fn domain(tag: &str) -> BusDomain {
+    BusDomain::new(&format!("fxlink_{}_{tag}", std::process::id())).expect("domain")
+}
+
+/// Receives from `receiver` until `n` samples arrived or `limit` passed.
+fn receive(
+    receiver: &mut impl Receiver,
+    n: usize,
+    limit: Duration,
+) -> Vec<(SampleHeader, Vec<u8>)> {
+    let start = Instant::now();
+    let mut got = Vec::new();
+    while got.len() < n && start.elapsed() < limit {
+        receiver
+            .wait(Duration::from_millis(50), |e| {
+                if let BusEvent::Sample {
+                    header, payload, ..
+                } = e
+                {
+                    got.push((header, payload.to_vec()));
+                }
+            })
+            .expect("receive");
+    }
+    got
+}
+
+#[test]
+fn a_device_sample_crosses_the_link_with_its_header_and_payload_unchanged() {
+    let (recorder, host) = sessions();
+    let topic = TopicSpec::new("/kinect_0/depth/image_raw", QosClass::Reliable { depth: 8 })
+        .expect("topic")
+        .initial_max_len(4096);
+    let (far, near) = (domain("far"), domain("near"));
+    // The recorder's end: a writer-like receiver, then the downlink publishing to it.
+    let writer = IoxTransport::new(&near, "writer").expect("bus");
+    let mut receiver = writer
+        .receiver(std::slice::from_ref(&topic))
+        .expect("receiver");
+    let downlink = Downlink::start(
+        &recorder,
+        "flexrec/t1/kinect-pc/data",
+        &near,
+        "link-kinect-pc",
+        std::slice::from_ref(&topic),
+        Duration::from_secs(10),
+    )
+    .expect("downlink");
+    // The device's host: the uplink, then a device publishing on that host's bus.
+    let uplink = Uplink::declare(
+        &host,
+        "flexrec/t1/kinect-pc/data",
+        std::slice::from_ref(&topic),
+    )
+    .expect("uplink");
+    uplink
+        .wait_matched(Duration::from_secs(10))
+        .expect("matched");
+    let host_bus = IoxTransport::new(&far, "uplink").expect("bus");
+    let device_bus = IoxTransport::new(&far, "kinect-pc").expect("bus");
+    let stop = AtomicBool::new(false);
+    let done = AtomicBool::new(false);
+    let report = std::thread::scope(|scope| {
+        let up =
+            scope.spawn(|| uplink.run(&host_bus, &stop, &|| done.load(Ordering::Relaxed), 1 << 20));
+        let mut publisher = device_bus.publisher(&topic).expect("publisher");
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while publisher.receivers() == 0 && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        for i in 0..3u8 {
+            let payload = vec![i; 1000 + i as usize];
+            publisher
+                .publish_bytes(
+                    &payload,
+                    SampleTimes::device(1_000 + i as i64).with_log_time(7_000 + i as i64),
+                )
+                .expect("publish");
+        }
+        done.store(true, Ordering::Relaxed);
+        up.join().expect("uplink thread").expect("uplink")
+    });
+    assert_eq!(report.samples, 3, "{report:?}");
+    let got = receive(&mut receiver, 3, Duration::from_secs(10));
+    assert_eq!(got.len(), 3, "samples received over the link");
+    for (i, (header, payload)) in got.iter().enumerate() {
+        assert_eq!(header.seq, i as u64);
+        assert_eq!(header.device_time_ns, 1_000 + i as i64);
+        assert_eq!(header.log_time_ns(), Some(7_000 + i as i64));
+        assert_eq!(payload, &vec![i as u8; 1000 + i]);
+    }
+    let figures = downlink.finish().expect("finish");
+    assert_eq!(figures.samples, 3);
+    assert_eq!(figures.malformed, 0);
+    assert!(figures.latency_ms(0.99).is_some());
+    drop((receiver, writer, host_bus, device_bus));
+    for d in [&far, &near] {
+        let r = flexrec_bus::remove_domain_files(d).expect("clean the bus domain");
+        assert_eq!(r.alive_nodes, 0, "{r:?}");
+    }
+}
+
+#[test]
+fn malformed_and_foreign_samples_are_counted_and_the_link_goes_on() {
+    let (recorder, peer) = sessions();
+    let topic = TopicSpec::new("/robot/ee_pose", QosClass::Reliable { depth: 8 }).expect("topic");
+    let near = domain("bad");
+    let writer = IoxTransport::new(&near, "writer").expect("bus");
+    let mut receiver = writer
+        .receiver(std::slice::from_ref(&topic))
+        .expect("receiver");
+    let prefix = "flexrec/t2/robot-pc/data";
+    let downlink = Downlink::start(
+        &recorder,
+        prefix,
+        &near,
+        "link-robot-pc",
+        std::slice::from_ref(&topic),
+        Duration::from_secs(10),
+    )
+    .expect("downlink");
+    let key = format!("{prefix}/robot/ee_pose");
+    let publisher = peer
+        .declare_publisher(key.clone())
+        .wait()
+        .expect("publisher");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !publisher
+        .matching_status()
+        .wait()
+        .expect("status")
+        .matching()
+        && Instant::now() < deadline
+    {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let good = |seq: u64| {
+        wire::encode(
+            &SampleHeader {
+                seq,
+                device_time_ns: 42,
+                ..Default::default()
+            },
+            b"\x00\x01\x00\x00pose",
+        )
+    };
+    let mut bad_magic = good(1);
+    bad_magic[..4].copy_from_slice(b"JUNK");
+    // A short one, one with another magic, a good one, its duplicate, one on a topic the
+    // link does not carry, and a good one again.
+    publisher.put(vec![1u8, 2, 3]).wait().expect("put");
+    publisher.put(bad_magic).wait().expect("put");
+    publisher.put(good(5)).wait().expect("put");
+    publisher.put(good(5)).wait().expect("put");
+    peer.put(format!("{prefix}/robot/unknown"), good(0))
+        .wait()
+        .expect("put");
+    publisher.put(good(6)).wait().expect("put");
+    let got = receive(&mut receiver, 2, Duration::from_secs(10));
+    let seqs: Vec<u64> = got.iter().map(|(h, _)| h.seq).collect();
+    assert_eq!(seqs, vec![5, 6], "only the good samples reach the bus");
+    assert_eq!(got[0].1, b"\x00\x01\x00\x00pose");
+    // Give the downlink a moment to count what came last.
+    std::thread::sleep(Duration::from_millis(200));
+    let f = downlink.finish().expect("finish");
+    assert_eq!(
+        (f.samples, f.malformed, f.duplicates, f.unknown_topic),
+        (2, 2, 1, 1),
+        "{f:?}"
+    );
+    // The sequence numbers the bus saw start at 5: the receiver counts the five before as
+    // missed.
+    assert_eq!(
+        receiver.stats()[0].missed_at_start,
+        5,
+        "{:?}",
+        receiver.stats()[0]
+    );
+    drop((receiver, writer));
+    flexrec_bus::remove_domain_files(&near).expect("clean the bus domain");
+}
