@@ -34,6 +34,10 @@ enum BenchCommand {
     /// Real-time factor and drops of a simulated session of the default rig and of
     /// recorder/configs/small.toml, paced to wall-clock time as `flexrec session` records them.
     Speed(SpeedArgs),
+    /// The Kinect PC's streams through the zenoh hop (another network namespace, a veth
+    /// link shaped by tc) against the same streams over iceoryx2 on one host: throughput and
+    /// publish-to-written latency as ratios. Needs root and iproute2.
+    Link(LinkArgs),
     /// Replay-to-.rrd speed (multiple of real time) and `play` timing error.
     Replay(ReplayArgs),
     /// The paper's mesh metrics: frames per second on one core against the 30 fps they score.
@@ -182,6 +186,97 @@ struct SpeedArgs {
     /// directory].
     #[arg(long)]
     dir: Option<PathBuf>,
+}
+
+/// Arguments of `flexrec bench link`.
+#[derive(Debug, clap::Args)]
+struct LinkArgs {
+    /// Lab time each of the four sessions records, s.
+    #[arg(long, default_value_t = 4.0)]
+    lab_s: f64,
+    /// The link's speed, as `tc` takes it (e.g. 1gbit, 100mbit).
+    #[arg(long, default_value = "1gbit")]
+    rate: String,
+    /// Directory for the recordings, each removed once measured [default: a temporary
+    /// directory].
+    #[arg(long)]
+    dir: Option<PathBuf>,
+    /// Internal: run the recorder's side, inside its namespace, the remote host's namespace
+    /// being this one.
+    #[arg(long, hide = true, requires = "listen")]
+    host_netns: Option<String>,
+    /// Internal: the link endpoint of the recorder's side.
+    #[arg(long, hide = true)]
+    listen: Option<String>,
+}
+
+/// `flexrec bench link`: sets up the two hosts and runs the recorder's side in its namespace
+/// (this executable again), which starts the remote host's `flexrec host` in the other.
+fn link_bench(a: &LinkArgs) -> anyhow::Result<Report> {
+    let exe = std::env::current_exe().context("locating the flexrec executable")?;
+    let dir = a
+        .dir
+        .clone()
+        .unwrap_or_else(|| flexrec_recorder::bench::link::scratch_dir(&std::env::temp_dir()));
+    if let (Some(ns), Some(listen)) = (&a.host_netns, &a.listen) {
+        let opts = flexrec_recorder::bench::link::LinkBenchOptions::new(&dir, listen)
+            .lab_s(a.lab_s)
+            .link(format!("{} (tc)", a.rate));
+        let child: std::cell::RefCell<Option<std::process::Child>> = Default::default();
+        let report = flexrec_recorder::bench::link::link_bench(
+            &opts,
+            &crate::capture::ExeLauncher::current()?,
+            &mut |endpoint| {
+                let c = std::process::Command::new("ip")
+                    .args(["netns", "exec", ns])
+                    .arg(&exe)
+                    .args(["--log", "warn", "host", "kinect-pc", "--connect", endpoint])
+                    .args(["--wait-s", "60"])
+                    .stdout(std::process::Stdio::null())
+                    .spawn()
+                    .map_err(|e| flexrec_recorder::RecorderError::Device {
+                        device: "kinect-pc".into(),
+                        reason: format!("starting flexrec host in namespace {ns}: {e}"),
+                    })?;
+                *child.borrow_mut() = Some(c);
+                Ok(())
+            },
+            &mut || {
+                if let Some(mut c) = child.borrow_mut().take() {
+                    let _ = c.wait();
+                }
+                Ok(())
+            },
+            &mut |case| println!("bench link: recording the Kinect PC, {case} ..."),
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+        return Ok(report?);
+    }
+    let hosts = flexrec_link::netns::TwoHosts::new();
+    hosts.shape(0, &a.rate);
+    hosts.shape(1, &a.rate);
+    println!(
+        "bench link: recorder in namespace {}, Kinect PC in {}, a veth link shaped to {}",
+        hosts.names[0], hosts.names[1], a.rate
+    );
+    let status = hosts
+        .command(0, &exe)
+        .args([
+            "bench",
+            "link",
+            "--lab-s",
+            &a.lab_s.to_string(),
+            "--rate",
+            &a.rate,
+        ])
+        .arg("--dir")
+        .arg(&dir)
+        .args(["--host-netns", &hosts.names[1]])
+        .args(["--listen", &format!("tcp/{}:7447", hosts.addrs[0])])
+        .status()
+        .context("running the recorder's side of the bench")?;
+    drop(hosts);
+    std::process::exit(status.code().unwrap_or(1));
 }
 
 /// Arguments of `flexrec bench replay`.
@@ -339,6 +434,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             report
         }
+        BenchCommand::Link(a) => link_bench(&a)?,
         BenchCommand::Replay(a) => {
             let work = std::env::temp_dir()
                 .join(format!("flexrec-bench-replay-src-{}", std::process::id()));

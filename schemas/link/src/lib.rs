@@ -15,6 +15,7 @@
 
 mod downlink;
 mod error;
+pub mod netns;
 mod uplink;
 pub mod wire;
 
