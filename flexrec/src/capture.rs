@@ -507,7 +507,8 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
     }
     let stop = stop_flag()?;
     let tls = link_tls(&config, args.config.as_deref())?;
-    let remote = remote_hosts(&args, &doc, &stop, tls)?;
+    let remote =
+        remote_hosts(&args, &doc, &stop, tls)?.map(|r| r.compression(config.remote.clone()));
     let bar = progress_bar(total_s);
     let options = SessionOptions::new(doc.clone(), &out)
         .truth(args.truth.clone())
@@ -657,7 +658,7 @@ fn remote_hosts(
     }
     if !too_much.is_empty() {
         anyhow::bail!(
-            "the plan does not fit the {:.0} Mbit/s link with 20% headroom ({budget_mbps:.0} Mbit/s): {}; shrink the cameras (--config recorder/configs/small.toml), record fewer streams, or give the real link's speed with --link-mbps",
+            "the plan does not fit the {:.0} Mbit/s link with 20% headroom ({budget_mbps:.0} Mbit/s): {}; compress the streams at the source (`[remote] compression_raw_image = \"lz4\"` and `compression_depth` in --config, then --link-mbps with what the link really carries), shrink the cameras (--config recorder/configs/small.toml), or run that device on the recorder's host",
             args.link_mbps,
             too_much.join("; ")
         );

@@ -144,6 +144,37 @@ impl WriterSection {
     }
 }
 
+/// `[remote]`: how streams that cross hosts travel (source compression on the device's host,
+/// decoded back on the recorder's before writing, so the file is the same).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RemoteSection {
+    /// `none`, `lz4` or `zstd` for every stream class.
+    pub compression: Option<flexrec_link::LinkCompression>,
+    /// Depth images.
+    pub compression_depth: Option<flexrec_link::LinkCompression>,
+    /// Raw colour images.
+    pub compression_raw_image: Option<flexrec_link::LinkCompression>,
+    /// JPEG images.
+    pub compression_jpeg: Option<flexrec_link::LinkCompression>,
+    /// Everything else.
+    pub compression_other: Option<flexrec_link::LinkCompression>,
+}
+
+impl RemoteSection {
+    /// The compression of stream class `class`: its own key, else `compression`, else none.
+    pub fn for_class(&self, class: crate::streams::StreamClass) -> flexrec_link::LinkCompression {
+        use crate::streams::StreamClass;
+        let own = match class {
+            StreamClass::Depth => self.compression_depth,
+            StreamClass::RawImage => self.compression_raw_image,
+            StreamClass::Jpeg => self.compression_jpeg,
+            _ => self.compression_other,
+        };
+        own.or(self.compression).unwrap_or_default()
+    }
+}
+
 /// `[zenoh]`: the link to other hosts (sessions with `--remote`, `flexrec host`).
 #[derive(Debug, Clone, Default, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -218,6 +249,9 @@ pub struct SessionConfig {
     /// The link to other hosts.
     #[serde(default)]
     pub zenoh: ZenohSection,
+    /// How streams cross hosts.
+    #[serde(default)]
+    pub remote: RemoteSection,
 }
 
 impl SessionConfig {
@@ -277,6 +311,7 @@ impl SessionConfig {
             },
             writer: WriterSection::from_policy(&doc.writer),
             zenoh: Default::default(),
+            remote: Default::default(),
         }
     }
 

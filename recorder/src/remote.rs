@@ -68,6 +68,9 @@ struct LaunchMessage {
     realtime: bool,
     join: bool,
     document: serde_json::Value,
+    /// How each topic's payloads cross the link.
+    #[serde(default)]
+    compression: HashMap<String, flexrec_link::LinkCompression>,
 }
 
 /// A remote host's report of its device's end.
@@ -100,6 +103,7 @@ pub struct RemoteHosts {
     link_buffer: Duration,
     fetch_timeout: Duration,
     status: Arc<Mutex<BTreeMap<String, String>>>,
+    compression: crate::config::RemoteSection,
 }
 
 impl RemoteHosts {
@@ -140,12 +144,20 @@ impl RemoteHosts {
             link_buffer: Duration::from_secs_f64(DEFAULT_LINK_BUFFER_S),
             fetch_timeout: Duration::from_secs(30),
             status: Default::default(),
+            compression: Default::default(),
         })
     }
 
     /// How long a host may be unreachable before its devices count as dead. Default: 10 s.
     pub fn link_buffer(mut self, buffer: Duration) -> Self {
         self.link_buffer = buffer;
+        self
+    }
+
+    /// How the remote streams cross the link, per stream class (`[remote]`). Default: none
+    /// compressed.
+    pub fn compression(mut self, section: crate::config::RemoteSection) -> Self {
+        self.compression = section;
         self
     }
 
@@ -283,6 +295,11 @@ impl DeviceLauncher for RemoteLauncher<'_> {
             wall_start_unix_ns: spec.wall_start_unix_ns,
             realtime: spec.realtime,
             join: spec.join,
+            compression: doc
+                .streams_of(host)
+                .iter()
+                .map(|s| (s.topic.clone(), h.compression.for_class(s.class)))
+                .collect(),
             document: serde_json::from_slice(spec.document).map_err(|e| {
                 RecorderError::Document {
                     source_name: "the session".into(),
@@ -601,7 +618,7 @@ fn run_one(
         spool_bytes as f64 / 1e6,
         opts.link_buffer.as_secs_f64()
     );
-    let uplink = Uplink::declare(session, &prefix, &topics)?;
+    let uplink = Uplink::declare(session, &prefix, &topics)?.compression(&m.compression);
     uplink.wait_matched(Duration::from_secs(30))?;
     // This host's own bus domain: the devices and the uplink meet there.
     let local_domain = format!(

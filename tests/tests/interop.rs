@@ -2002,7 +2002,7 @@ mod multi_host {
         std::fs::write(
             h.path("rig.toml"),
             format!(
-                "[session]\nsequences = 3\nduration_s = 12.0\n{}",
+                "[session]\nsequences = 3\nduration_s = 12.0\n[remote]\ncompression_depth = \"lz4\"\n{}",
                 flexrec_integration::SMALL_RIG_TOML
             ),
         )
@@ -2039,6 +2039,24 @@ mod multi_host {
         let status = &info["metadata"]["flexrec.stream_status"];
         let link = status["link.kinect-pc"].as_str().unwrap_or_default();
         assert_eq!(figure(link, "outages"), Some(1.0), "{link}\n{}", h.report());
+        // The depth images crossed LZ4-compressed and were written as the device sent them:
+        // fewer bytes on the link than the Kinect topics hold in the file.
+        let kinect_bytes: f64 = info["topics"]
+            .as_array()
+            .expect("topics")
+            .iter()
+            .filter(|t| {
+                t["topic"]
+                    .as_str()
+                    .is_some_and(|n| n.starts_with("/kinect_"))
+            })
+            .filter_map(|t| t["bytes"].as_f64())
+            .sum();
+        let link_bytes = figure(link, "bytes").unwrap_or(f64::MAX);
+        assert!(
+            link_bytes < 0.95 * kinect_bytes,
+            "{link_bytes} bytes on the link against {kinect_bytes} in the file"
+        );
         let outage_s: f64 = link
             .split("outage_list=")
             .nth(1)

@@ -290,7 +290,7 @@ fn forward_loop(
                 continue;
             }
         };
-        match publisher.forward(&header, payload) {
+        match publisher.forward(&header, &payload) {
             Ok(true) => {
                 f.samples += 1;
                 f.last_seq.insert(topic, header.seq);

@@ -19,6 +19,8 @@ pub mod netns;
 mod uplink;
 pub mod wire;
 
+pub use wire::LinkCompression;
+
 pub use downlink::{Downlink, LinkFigures, LinkOutage, OUTAGE_GAP};
 pub use error::LinkError;
 pub use uplink::{Uplink, UplinkReport};

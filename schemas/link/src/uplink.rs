@@ -1,6 +1,6 @@
 //! The sending host's end: bus topics out onto zenoh.
 
-use crate::{LinkError, Result, topic_key, wire};
+use crate::{LinkCompression, LinkError, Result, topic_key, wire};
 use flexrec_bus::{BusEvent, IoxTransport, QosClass, Receiver, TopicSpec, Transport};
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -107,6 +107,7 @@ pub struct Uplink {
     topics: Vec<TopicSpec>,
     publishers: Vec<zenoh::pubsub::Publisher<'static>>,
     keys: Vec<String>,
+    compression: Vec<LinkCompression>,
 }
 
 impl Uplink {
@@ -141,7 +142,20 @@ impl Uplink {
             topics: topics.to_vec(),
             publishers,
             keys,
+            compression: vec![LinkCompression::None; topics.len()],
         })
+    }
+
+    /// How each topic's payloads cross the link, by topic name (topics not named stay
+    /// uncompressed). Default: none compressed.
+    pub fn compression(
+        mut self,
+        by_topic: &std::collections::HashMap<String, LinkCompression>,
+    ) -> Self {
+        for (i, t) in self.topics.iter().enumerate() {
+            self.compression[i] = by_topic.get(t.name()).copied().unwrap_or_default();
+        }
+        self
     }
 
     /// Waits until every topic has a subscriber on the far side, or `timeout` passed (the error
@@ -212,7 +226,7 @@ impl Uplink {
                     else {
                         return;
                     };
-                    spool.push(topic, header.seq, wire::encode(&header, payload));
+                    spool.push(topic, header.seq, self.encode(topic, &header, payload));
                 });
                 if let Err(e) = waited {
                     break Err(e.into());
@@ -226,7 +240,7 @@ impl Uplink {
                             payload,
                         } = event
                         {
-                            spool.push(topic, header.seq, wire::encode(&header, payload));
+                            spool.push(topic, header.seq, self.encode(topic, &header, payload));
                         }
                     });
                     break Ok(());
@@ -247,6 +261,12 @@ impl Uplink {
             report.spool_peak_bytes = state.peak_bytes;
             outcome.map(|()| report)
         })
+    }
+
+    fn encode(&self, topic: usize, header: &flexrec_bus::SampleHeader, payload: &[u8]) -> Vec<u8> {
+        let mut out = Vec::new();
+        wire::encode_into(header, payload, self.compression[topic], &mut out);
+        out
     }
 
     /// Sends what the spool holds, in order, until it is closed and empty.
