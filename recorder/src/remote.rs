@@ -521,42 +521,57 @@ pub fn run_host(
                 .map_err(|e| zerr("liveliness token", &key, e))?,
         );
     }
-    // Fetch every device's launch first: they start together.
+    // Fetch every device's launch first (asking for all of them in each round, in whatever
+    // order the recorder offers them): they start together.
     let started = Instant::now();
-    let mut launches = Vec::new();
-    for host in &opts.hosts {
-        let key = launch_key(*host);
-        let message = loop {
-            if stop.load(Ordering::Relaxed) {
-                return Ok(Vec::new());
+    let mut launches: Vec<LaunchMessage> = Vec::new();
+    while launches.len() < opts.hosts.len() {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(Vec::new());
+        }
+        if started.elapsed() > opts.fetch_timeout {
+            let missing: Vec<&str> = opts
+                .hosts
+                .iter()
+                .filter(|h| !launches.iter().any(|m| m.host == **h))
+                .map(|h| h.as_str())
+                .collect();
+            return Err(RecorderError::Link(LinkError::Timeout {
+                what: format!(
+                    "a session launching {} at {}",
+                    missing.join(", "),
+                    opts.link.endpoints()
+                ),
+                waited_s: opts.fetch_timeout.as_secs_f64(),
+            }));
+        }
+        waiting(started.elapsed());
+        for host in &opts.hosts {
+            if launches.iter().any(|m| m.host == *host) {
+                continue;
             }
-            if started.elapsed() > opts.fetch_timeout {
-                return Err(RecorderError::Link(LinkError::Timeout {
-                    what: format!("a session launching {host} at {}", opts.link.endpoints()),
-                    waited_s: opts.fetch_timeout.as_secs_f64(),
-                }));
-            }
-            waiting(started.elapsed());
+            let key = launch_key(*host);
             let replies = session
                 .get(key.clone())
                 .timeout(Duration::from_millis(500))
                 .wait()
                 .map_err(|e| zerr("query", &key, e))?;
-            let mut found = None;
             while let Ok(reply) = replies.recv() {
-                if let Ok(sample) = reply.result() {
-                    match serde_json::from_slice::<LaunchMessage>(&sample.payload().to_bytes()) {
-                        Ok(m) => found = Some(m),
-                        Err(e) => tracing::warn!("{key}: a launch that is not one ({e})"),
+                let Ok(sample) = reply.result() else { continue };
+                match serde_json::from_slice::<LaunchMessage>(&sample.payload().to_bytes()) {
+                    Ok(m) if m.host == *host => {
+                        if !launches.iter().any(|l| l.host == *host) {
+                            launches.push(m);
+                        }
                     }
+                    Ok(_) => {}
+                    Err(e) => tracing::warn!("{key}: a launch that is not one ({e})"),
                 }
             }
-            if let Some(m) = found {
-                break m;
-            }
+        }
+        if launches.len() < opts.hosts.len() {
             std::thread::sleep(Duration::from_millis(100));
-        };
-        launches.push(message);
+        }
     }
     // The tokens stay declared while the devices run: the recorder watches them.
     let reports = std::thread::scope(|scope| -> Result<Vec<HostDeviceReport>> {
