@@ -1876,41 +1876,13 @@ mod multi_host {
             ),
         )
         .expect("write config");
-        let host = start_host(&h, &hosts);
-        let pattern = format!("device kinect-pc --domain flexrec_{}_", host.id());
-        let session = session_cmd(&h, &hosts, "killed.mcap")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("start the session");
-        // Wait until the remote device streams, then kill it without warning.
-        let start = Instant::now();
-        let mut killed = false;
-        while start.elapsed() < Duration::from_secs(40) {
-            std::thread::sleep(Duration::from_millis(500));
-            if std::process::Command::new("pgrep")
-                .args(["-f", &pattern])
-                .output()
-                .is_ok_and(|o| o.status.success())
-            {
-                // The device builds its world, streams from the session's start (5 s after
-                // the launch for remote hosts), and has streamed for a while.
-                std::thread::sleep(Duration::from_secs(8));
-                killed = h
-                    .output(std::process::Command::new("pkill").args(["-KILL", "-f", &pattern]))
+        // Once the remote device streams, kill it without warning.
+        let (out, host_ok, killed) =
+            session_with_event(&h, &hosts, "killed.mcap", &[], &mut |pattern| {
+                h.output(std::process::Command::new("pkill").args(["-KILL", "-f", pattern]))
                     .status
-                    .success();
-                break;
-            }
-        }
-        let out = session.wait_with_output().expect("session output");
-        h.note(format!(
-            "--- session exited with {}\n--- stdout:\n{}\n--- stderr:\n{}",
-            out.status,
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        ));
-        let host_ok = finish_host(&h, host, Duration::from_secs(30));
+                    .success()
+            });
         assert!(killed, "the remote device never ran\n{}", h.report());
         assert_eq!(out.status.code(), Some(1), "{}", h.report());
         assert!(
@@ -1944,15 +1916,16 @@ mod multi_host {
     }
 
     /// Starts the session of `rig.toml` with the Kinect PC remote, waits until the remote
-    /// device streams, takes the link down for `cut` and brings it back; returns the session's
-    /// and the host's exits.
-    fn session_with_a_cut(
+    /// device has streamed for a while, runs `event` (given a `pgrep -f` pattern of the remote
+    /// device's process) and waits for both ends; returns the session's output, whether the
+    /// host succeeded, and what `event` returned (false too when the device never ran).
+    fn session_with_event(
         h: &Harness,
         hosts: &TwoHosts,
         out: &str,
         extra: &[&str],
-        cut: Duration,
-    ) -> (std::process::Output, bool) {
+        event: &mut dyn FnMut(&str) -> bool,
+    ) -> (std::process::Output, bool, bool) {
         let host = start_host_with(h, hosts, extra);
         let pattern = format!("device kinect-pc --domain flexrec_{}_", host.id());
         let session = session_cmd(h, hosts, out)
@@ -1962,7 +1935,7 @@ mod multi_host {
             .spawn()
             .expect("start the session");
         let start = Instant::now();
-        let mut cut_done = false;
+        let mut done = false;
         while start.elapsed() < Duration::from_secs(40) {
             std::thread::sleep(Duration::from_millis(500));
             if std::process::Command::new("pgrep")
@@ -1973,12 +1946,7 @@ mod multi_host {
                 // The device builds its world, streams from the session's start (5 s after
                 // the launch for remote hosts), and has streamed for a while.
                 std::thread::sleep(Duration::from_secs(8));
-                h.note(format!("link down for {cut:?}"));
-                hosts.set_link(1, false);
-                std::thread::sleep(cut);
-                hosts.set_link(1, true);
-                h.note("link up");
-                cut_done = true;
+                done = event(&pattern);
                 break;
             }
         }
@@ -1990,6 +1958,25 @@ mod multi_host {
             String::from_utf8_lossy(&out.stderr)
         ));
         let host_ok = finish_host(h, host, Duration::from_secs(60));
+        (out, host_ok, done)
+    }
+
+    /// [`session_with_event`] taking the link down for `cut` and bringing it back.
+    fn session_with_a_cut(
+        h: &Harness,
+        hosts: &TwoHosts,
+        out: &str,
+        extra: &[&str],
+        cut: Duration,
+    ) -> (std::process::Output, bool) {
+        let (out, host_ok, cut_done) = session_with_event(h, hosts, out, extra, &mut |_| {
+            h.note(format!("link down for {cut:?}"));
+            hosts.set_link(1, false);
+            std::thread::sleep(cut);
+            hosts.set_link(1, true);
+            h.note("link up");
+            true
+        });
         assert!(cut_done, "the remote device never ran\n{}", h.report());
         (out, host_ok)
     }
