@@ -1659,6 +1659,18 @@ mod multi_host {
     use std::process::{Child, Stdio};
     use std::time::{Duration, Instant};
 
+    /// A harness, the session lock, the two hosts, and `rig.toml` holding `config`.
+    fn two_hosts(
+        name: &str,
+        config: &str,
+    ) -> (Harness, std::sync::MutexGuard<'static, ()>, TwoHosts) {
+        let h = Harness::new(name);
+        let lock = session_lock();
+        let hosts = TwoHosts::new();
+        std::fs::write(h.path("rig.toml"), config).expect("write config");
+        (h, lock, hosts)
+    }
+
     fn endpoint(hosts: &TwoHosts) -> String {
         format!("tcp/{}:7447", hosts.addrs[0])
     }
@@ -1750,16 +1762,10 @@ mod multi_host {
     /// shaped to 1 Gbit/s both ways.
     #[test]
     fn a_session_with_the_kinect_pc_on_another_host_records_every_stream_and_aligns() {
-        let h = Harness::new("two_hosts");
-        let _one = session_lock();
-        let hosts = TwoHosts::new();
+        let (h, _one, hosts) =
+            two_hosts("two_hosts", "[session]\nsequences = 1\nduration_s = 3.0\n");
         hosts.shape(0, "1gbit");
         hosts.shape(1, "1gbit");
-        std::fs::write(
-            h.path("rig.toml"),
-            "[session]\nsequences = 1\nduration_s = 3.0\n",
-        )
-        .expect("write config");
         let host = start_host(&h, &hosts);
         let session = h.output(session_cmd(&h, &hosts, "two.mcap").args(["--truth", "truth.json"]));
         let host_ok = finish_host(&h, host, Duration::from_secs(60));
@@ -1865,17 +1871,13 @@ mod multi_host {
 
     #[test]
     fn the_remote_device_process_killed_is_recorded_dead_and_the_rest_records_on() {
-        let h = Harness::new("two_hosts_kill");
-        let _one = session_lock();
-        let hosts = TwoHosts::new();
-        std::fs::write(
-            h.path("rig.toml"),
-            format!(
+        let (h, _one, hosts) = two_hosts(
+            "two_hosts_kill",
+            &format!(
                 "[session]\nsequences = 2\nduration_s = 8.0\n{}",
                 flexrec_integration::SMALL_RIG_TOML
             ),
-        )
-        .expect("write config");
+        );
         // Once the remote device streams, kill it without warning.
         let (out, host_ok, killed) =
             session_with_event(&h, &hosts, "killed.mcap", &[], &mut |pattern| {
@@ -1983,17 +1985,13 @@ mod multi_host {
 
     #[test]
     fn a_link_down_for_5_s_mid_session_loses_no_sample_and_records_the_outage() {
-        let h = Harness::new("two_hosts_cut");
-        let _one = session_lock();
-        let hosts = TwoHosts::new();
-        std::fs::write(
-            h.path("rig.toml"),
-            format!(
+        let (h, _one, hosts) = two_hosts(
+            "two_hosts_cut",
+            &format!(
                 "[session]\nsequences = 3\nduration_s = 12.0\n[remote]\ncompression_depth = \"lz4\"\n{}",
                 flexrec_integration::SMALL_RIG_TOML
             ),
-        )
-        .expect("write config");
+        );
         let (out, host_ok) =
             session_with_a_cut(&h, &hosts, "cut.mcap", &[], Duration::from_secs(5));
         assert!(out.status.success() && host_ok, "{}", h.report());
@@ -2058,17 +2056,13 @@ mod multi_host {
 
     #[test]
     fn a_cut_longer_than_the_link_buffer_counts_the_gaps_and_the_session_goes_on() {
-        let h = Harness::new("two_hosts_long_cut");
-        let _one = session_lock();
-        let hosts = TwoHosts::new();
-        std::fs::write(
-            h.path("rig.toml"),
-            format!(
+        let (h, _one, hosts) = two_hosts(
+            "two_hosts_long_cut",
+            &format!(
                 "[session]\nsequences = 3\nduration_s = 14.0\n{}",
                 flexrec_integration::SMALL_RIG_TOML
             ),
-        )
-        .expect("write config");
+        );
         let (out, _host_ok) = session_with_a_cut(
             &h,
             &hosts,
