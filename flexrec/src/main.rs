@@ -35,7 +35,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Run a simulated capture session end to end: every device process and the writer, on this host.
+    /// Run a simulated capture session end to end: every device process and the writer, on this
+    /// host (with --remote, some devices on other hosts over the link).
     Session(capture::SessionArgs),
     /// Run one device stand-in process (started by `flexrec session`).
     Device(capture::DeviceArgs),
