@@ -1721,6 +1721,18 @@ mod multi_host {
     }
 
     fn session_cmd(h: &Harness, hosts: &TwoHosts, out: &str) -> std::process::Command {
+        session_cmd_at(h, hosts, &endpoint(hosts), "60", out)
+    }
+
+    /// `flexrec session` of `rig.toml` on the recorder's host with the Kinect PC remote,
+    /// listening on `endpoint`, waiting `timeout_s` for the host.
+    fn session_cmd_at(
+        h: &Harness,
+        hosts: &TwoHosts,
+        endpoint: &str,
+        timeout_s: &str,
+        out: &str,
+    ) -> std::process::Command {
         let mut cmd = hosts.command(0, flexrec_integration::flexrec_bin());
         cmd.current_dir(h.dir()).args([
             "session",
@@ -1729,9 +1741,9 @@ mod multi_host {
             "--remote",
             "kinect-pc",
             "--listen",
-            &endpoint(hosts),
+            endpoint,
             "--remote-timeout-s",
-            "60",
+            timeout_s,
             "-o",
             out,
         ]);
@@ -2201,23 +2213,7 @@ mod multi_host {
         std::fs::write(h.path("kinect.toml"), zenoh_table("labca", "kinect")).expect("write");
         std::fs::write(h.path("rogue.toml"), zenoh_table("otherca", "rogue")).expect("write");
         let tls = format!("tls/{}:7448", hosts.addrs[0]);
-        let session = |out: &str, timeout_s: &str| {
-            let mut cmd = hosts.command(0, flexrec_integration::flexrec_bin());
-            cmd.current_dir(h.dir()).args([
-                "session",
-                "--config",
-                "rig.toml",
-                "--remote",
-                "kinect-pc",
-                "--listen",
-                &tls,
-                "--remote-timeout-s",
-                timeout_s,
-                "-o",
-                out,
-            ]);
-            cmd
-        };
+        let session = |out: &str, timeout_s: &str| session_cmd_at(&h, &hosts, &tls, timeout_s, out);
         let host = |config: &str, wait_s: &str| {
             let mut cmd = hosts.command(1, flexrec_integration::flexrec_bin());
             cmd.current_dir(h.dir())

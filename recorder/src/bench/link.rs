@@ -69,13 +69,6 @@ pub struct LinkCase {
     pub samples: u64,
 }
 
-fn now_ns() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as i64)
-        .unwrap_or(0)
-}
-
 /// The Kinect PC alone, every camera at its full size, `lab_s` of lab time.
 fn kinect_document(lab_s: f64) -> Result<(SessionDocument, Vec<flexrec_sim::World>)> {
     let mut config = SessionConfig::default();
@@ -89,7 +82,7 @@ fn kinect_document(lab_s: f64) -> Result<(SessionDocument, Vec<flexrec_sim::Worl
         &plan,
         &config.devices.enabled(),
         config.chunk_policy(),
-        now_ns(),
+        flexrec_bus::wall_now_ns(),
     )
 }
 
