@@ -565,9 +565,7 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         println!("device {device} failed: {status}");
     }
     if let Some(r) = &remote {
-        let links = r.link_status();
-        let links = links.lock().map(|l| l.clone()).unwrap_or_default();
-        for (host, figures) in links {
+        for (host, figures) in r.link_status().entries() {
             println!("{host}: {figures}");
         }
     }

@@ -25,8 +25,8 @@ use crate::{RecorderError, Result};
 use flexrec_bus::{BusDomain, IoxTransport, TopicSpec};
 use flexrec_link::zenoh::Wait;
 use flexrec_link::zenoh::sample::SampleKind;
-use flexrec_link::{Downlink, LinkConfig, LinkError, Uplink, UplinkReport, zenoh};
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use flexrec_link::{Downlink, LinkConfig, LinkError, LinkTopic, Uplink, UplinkReport, zenoh};
+use std::collections::{BTreeSet, HashMap};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -102,7 +102,7 @@ pub struct RemoteHosts {
     _presence: zenoh::pubsub::Subscriber<()>,
     link_buffer: Duration,
     fetch_timeout: Duration,
-    status: Arc<Mutex<BTreeMap<String, String>>>,
+    status: crate::writer::LinkStatus,
     compression: crate::config::RemoteSection,
 }
 
@@ -214,8 +214,8 @@ impl RemoteHosts {
     }
 
     /// The link figures per remote host (`link.<host>` entries for the file's final stream
-    /// status), filled as the remote devices end.
-    pub fn link_status(&self) -> Arc<Mutex<BTreeMap<String, String>>> {
+    /// status, filled as the remote devices end) and as they grow (for the live status).
+    pub fn link_status(&self) -> crate::writer::LinkStatus {
         self.status.clone()
     }
 
@@ -268,10 +268,15 @@ impl DeviceLauncher for RemoteLauncher<'_> {
             }
         }
         let doc = SessionDocument::from_json(spec.document, "the session")?;
-        let topics: Vec<TopicSpec> = doc
+        let topics: Vec<LinkTopic> = doc
             .streams_of(host)
             .iter()
-            .map(|s| s.bus_topic())
+            .map(|s| {
+                s.bus_topic().map(|spec| LinkTopic {
+                    spec,
+                    type_name: s.type_name.clone(),
+                })
+            })
             .collect::<std::result::Result<_, _>>()?;
         let domain = BusDomain::new(spec.domain)?;
         let prefix = data_prefix(spec.domain, host);
@@ -283,6 +288,11 @@ impl DeviceLauncher for RemoteLauncher<'_> {
             &topics,
             Duration::from_secs(30),
         )?;
+        h.status
+            .live
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(host.to_string(), downlink.live_figures());
         let status_key = status_key(spec.domain, host);
         let status = h
             .session
@@ -365,7 +375,7 @@ struct RemoteDevice {
     present: Arc<Mutex<BTreeSet<String>>>,
     lost_since: Option<Instant>,
     link_buffer: Duration,
-    link_status: Arc<Mutex<BTreeMap<String, String>>>,
+    link_status: crate::writer::LinkStatus,
     _queryable: zenoh::query::Queryable<()>,
     done: Option<DeviceExit>,
 }
@@ -383,8 +393,19 @@ impl RemoteDevice {
             }
             match downlink.finish() {
                 Ok(figures) => {
-                    let mut status = self.link_status.lock().unwrap_or_else(|e| e.into_inner());
-                    status.insert(format!("link.{}", self.host), figures.summary());
+                    self.link_status
+                        .entries
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .insert(format!("link.{}", self.host), figures.summary());
+                    // The link has ended: its last figures, no longer counting a silence.
+                    let mut last = figures;
+                    last.last_arrival = None;
+                    self.link_status
+                        .live
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .insert(self.host.to_string(), Arc::new(Mutex::new(last)));
                 }
                 Err(e) => tracing::warn!("remote host {}: {e}", self.host),
             }

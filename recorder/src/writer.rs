@@ -6,7 +6,7 @@ use crate::streams::{Stream, StreamClass, class_qos};
 use flexrec_bus::{
     BusDomain, BusEvent, IoxTransport, QosClass, Receiver, TopicSpec, TopicStats, Transport,
 };
-use flexrec_schemas::flexrec_msgs::{StreamCounters, StreamStatus};
+use flexrec_schemas::flexrec_msgs::{LinkCounters, StreamCounters, StreamStatus};
 use flexrec_schemas::mcap_chunked::{ChunkedOptions, ChunkedReport, ChunkedWriter};
 use flexrec_schemas::mcap_io::{Attachment, Compression, Qos, STREAM_STATUS_METADATA};
 use flexrec_schemas::std_msgs::Header;
@@ -15,6 +15,7 @@ use flexrec_schemas::topics;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// Options of [`record`].
@@ -38,9 +39,39 @@ pub struct RecordOptions {
     lossless_bus: bool,
 }
 
-/// Entries the caller adds to the final stream status (the session's `link.<host>` figures of
-/// remote hosts), filled while recording.
-pub type LinkStatus = std::sync::Arc<std::sync::Mutex<BTreeMap<String, String>>>;
+/// The figures of a session's remote hosts' links, filled by the session while recording.
+#[derive(Debug, Clone, Default)]
+pub struct LinkStatus {
+    /// `link.<host>` entries added to the final `flexrec.stream_status` as they are at the
+    /// end (set as each remote host ends).
+    pub entries: Arc<Mutex<BTreeMap<String, String>>>,
+    /// Each remote host's figures as they grow (its downlink's), put into the `links` of every
+    /// `/flexrec/stream_status` message.
+    pub live: Arc<Mutex<BTreeMap<String, Arc<Mutex<flexrec_link::LinkFigures>>>>>,
+}
+
+impl LinkStatus {
+    /// The `links` entries of a status message now: one per remote host, by host name.
+    pub fn counters(&self) -> Vec<LinkCounters> {
+        let live = self.live.lock().unwrap_or_else(|e| e.into_inner());
+        live.iter()
+            .map(|(host, figures)| {
+                figures
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .counters(host)
+            })
+            .collect()
+    }
+
+    /// The `link.<host>` entries so far.
+    pub fn entries(&self) -> BTreeMap<String, String> {
+        self.entries
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+}
 
 /// One topic the writer records.
 #[derive(Debug, Clone, PartialEq)]
@@ -625,6 +656,12 @@ pub fn record(
         .map(|s| s.bus_topic(opts.lossless_bus))
         .collect::<std::result::Result<Vec<_>, _>>()?;
     let mut receiver = transport.receiver(&specs)?;
+    let links_now = || {
+        opts.link_status
+            .as_ref()
+            .map(LinkStatus::counters)
+            .unwrap_or_default()
+    };
     let policy = opts.writer;
     let mut mcap = ChunkedWriter::create(
         &opts.out,
@@ -706,6 +743,7 @@ pub fn record(
                 let msg = StreamStatus {
                     header: Header::new(t, "flexrec"),
                     streams: stats.streams.clone(),
+                    links: links_now(),
                 };
                 mcap.write(status_topic, t as u64, t as u64, &msg)?;
             }
@@ -784,6 +822,7 @@ pub fn record(
             &StreamStatus {
                 header: Header::new(t, "flexrec"),
                 streams: stats.streams.clone(),
+                links: links_now(),
             },
         )?;
     }
@@ -861,8 +900,7 @@ pub fn record(
         final_status.insert(format!("outage.{topic}"), list.join("; "));
     }
     if let Some(links) = &opts.link_status {
-        let links = links.lock().map(|l| l.clone()).unwrap_or_default();
-        final_status.extend(links);
+        final_status.extend(links.entries());
     }
     final_status.insert("interrupted".into(), interrupted.to_string());
     mcap.add_metadata(STREAM_STATUS_METADATA, &final_status)?;

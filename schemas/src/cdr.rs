@@ -62,11 +62,28 @@ pub fn decode<M: RosMessage>(bytes: &[u8]) -> Result<M> {
         0x0000 => cdr_encoding::from_bytes::<M, BigEndian>(body),
         other => return Err(Error::CdrEncapsulation { kind: other }),
     };
-    decoded
-        .map(|(msg, _consumed)| msg)
-        .map_err(|source| Error::CdrDecode {
+    match decoded {
+        Ok((msg, _consumed)) => Ok(msg),
+        Err(source) => M::from_earlier_layout(bytes).ok_or(Error::CdrDecode {
             type_name: M::TYPE_NAME,
             len: bytes.len(),
             source,
-        })
+        }),
+    }
+}
+
+/// Decodes a CDR payload (header included) as `T` when `T`'s encoding is the whole payload:
+/// `None` when it does not decode or bytes are left over. For
+/// [`RosMessage::from_earlier_layout`].
+pub fn decode_whole<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Option<T> {
+    let body = bytes.get(4..)?;
+    let decoded = match u16::from_be_bytes([bytes[0], bytes[1]]) {
+        0x0001 => cdr_encoding::from_bytes::<T, LittleEndian>(body),
+        0x0000 => cdr_encoding::from_bytes::<T, BigEndian>(body),
+        _ => return None,
+    };
+    decoded
+        .ok()
+        .filter(|(_, consumed)| *consumed == body.len())
+        .map(|(msg, _)| msg)
 }

@@ -180,7 +180,7 @@ fn round_trip<M: crate::RosMessage>(payload: &[u8]) -> bool {
 pub type CdrType = (&'static str, fn(&[u8]) -> bool);
 
 /// The message types [`cdr`] picks from by the first input byte, with their round trip.
-pub const CDR_TYPES: [CdrType; 25] = {
+pub const CDR_TYPES: [CdrType; 26] = {
     use crate::msgs::*;
     [
         (
@@ -198,6 +198,10 @@ pub const CDR_TYPES: [CdrType; 25] = {
         (
             "flexrec_msgs/msg/StreamCounters",
             round_trip::<flexrec_msgs::StreamCounters>,
+        ),
+        (
+            "flexrec_msgs/msg/LinkCounters",
+            round_trip::<flexrec_msgs::LinkCounters>,
         ),
         (
             "flexrec_msgs/msg/StreamStatus",

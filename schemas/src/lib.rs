@@ -40,4 +40,11 @@ pub trait RosMessage: serde::Serialize + serde::de::DeserializeOwned {
         registry::schema_text(Self::TYPE_NAME)
             .unwrap_or_else(|e| panic!("built-in definition of {} is broken: {e}", Self::TYPE_NAME))
     }
+
+    /// A CDR payload (header included) of an earlier layout of this type, one that files
+    /// written before a field was appended hold, decoded: tried when the current layout does
+    /// not decode. `None` (the default) when there is none, or the payload is not one.
+    fn from_earlier_layout(_cdr: &[u8]) -> Option<Self> {
+        None
+    }
 }

@@ -101,6 +101,10 @@ pub const DEFINITIONS: &[(&str, &str)] = &[
         include_str!("../msg/flexrec_msgs/StreamCounters.msg"),
     ),
     (
+        "flexrec_msgs/LinkCounters",
+        include_str!("../msg/flexrec_msgs/LinkCounters.msg"),
+    ),
+    (
         "flexrec_msgs/StreamStatus",
         include_str!("../msg/flexrec_msgs/StreamStatus.msg"),
     ),

@@ -6,7 +6,7 @@
 use crate::mcap_io::{Attachment, Compression, McapWriter, Qos, WriterOptions};
 use crate::msgs::builtin_interfaces::Time;
 use crate::msgs::flexrec_msgs::{
-    Contact, Scalars, StreamCounters, StreamStatus, Timecode, TriangleMesh,
+    Contact, LinkCounters, Scalars, StreamCounters, StreamStatus, Timecode, TriangleMesh,
 };
 use crate::msgs::geometry_msgs::{
     Point, PointStamped, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Vector3,
@@ -592,6 +592,20 @@ pub fn write_sample_tapped<W: Write + Seek>(
                     &StreamStatus {
                         header: header(t, "flexrec"),
                         streams,
+                        // What a session across hosts adds: the Kinect PC's link.
+                        links: vec![LinkCounters {
+                            host: "kinect-pc".into(),
+                            samples: (i + 1) * 120,
+                            bytes: (i + 1) * 48_000_000,
+                            latency_p50_ms: 1.5,
+                            latency_p99_ms: 9.2,
+                            malformed: 0,
+                            unknown_topic: 0,
+                            duplicates: 0,
+                            outage_start: Vec::new(),
+                            outage_duration_s: Vec::new(),
+                            silent_s: 0.0,
+                        }],
                     },
                 )?;
             }

@@ -2064,6 +2064,58 @@ mod multi_host {
             (4.5..9.0).contains(&outage_s),
             "the outage lasted {outage_s} s: {link}"
         );
+        // The same figures live, in every /flexrec/stream_status message of the file: the
+        // silence shows while the link is down, the outage is listed once it is back, and the
+        // last message holds what the final status holds.
+        let statuses = stream_statuses(&h.path("cut.mcap"));
+        let links: Vec<_> = statuses
+            .iter()
+            .filter_map(|s| s.links.iter().find(|l| l.host == "kinect-pc"))
+            .collect();
+        assert!(
+            links.len() + 3 >= statuses.len() && links.len() > 10,
+            "{} of {} status messages carry the Kinect PC's link",
+            links.len(),
+            statuses.len()
+        );
+        assert!(
+            links.windows(2).all(|w| w[0].samples <= w[1].samples),
+            "the link's sample count goes back: {links:?}"
+        );
+        let silent = links.iter().map(|l| l.silent_s).fold(0.0, f64::max);
+        assert!(
+            (2.0..9.0).contains(&silent),
+            "the longest silence on the live status was {silent} s"
+        );
+        let last = links.last().expect("a link entry");
+        assert_eq!(last.outage_duration_s.len(), 1, "{last:?}");
+        assert_eq!(last.outage_start.len(), 1, "{last:?}");
+        assert!(
+            (last.outage_duration_s[0] - outage_s).abs() < 0.01,
+            "{last:?}"
+        );
+        assert_eq!(
+            Some(last.samples as f64),
+            figure(link, "samples"),
+            "{last:?}"
+        );
+        assert_eq!(Some(last.bytes as f64), figure(link, "bytes"), "{last:?}");
+        assert!(
+            last.latency_p99_ms.is_finite() && last.malformed == 0,
+            "{last:?}"
+        );
+        assert_eq!(last.silent_s, 0.0, "{last:?}");
+    }
+
+    /// Every `/flexrec/stream_status` message of `file`, decoded.
+    fn stream_statuses(file: &Path) -> Vec<flexrec_schemas::flexrec_msgs::StreamStatus> {
+        use flexrec_schemas::mcap_io::{McapReader, ReadFilter};
+        let reader = McapReader::open(file).expect("open the file");
+        reader
+            .messages(ReadFilter::new().topics([flexrec_schemas::topics::STREAM_STATUS.name()]))
+            .expect("read")
+            .map(|m| m.expect("reads").decode().expect("decodes"))
+            .collect()
     }
 
     #[test]

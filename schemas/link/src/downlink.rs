@@ -1,7 +1,9 @@
 //! The recording host's end: zenoh samples onto the local bus, headers unchanged.
 
-use crate::{LinkError, Result, key_topic, topic_key, wire};
-use flexrec_bus::{BusDomain, IoxPublisher, IoxTransport, Publisher, TopicSpec, Transport};
+use crate::{LinkError, LinkTopic, Result, key_topic, topic_key, wire};
+use flexrec_bus::{BusDomain, IoxPublisher, IoxTransport, Publisher, Transport};
+use flexrec_schemas::builtin_interfaces::Time;
+use flexrec_schemas::flexrec_msgs::LinkCounters;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -33,6 +35,8 @@ pub struct LinkFigures {
     pub last_seq: HashMap<String, u64>,
     /// Silences of the link longer than [`OUTAGE_GAP`] while it carried streams.
     pub outages: Vec<LinkOutage>,
+    /// When the last sample arrived (this host's monotonic clock).
+    pub last_arrival: Option<Instant>,
 }
 
 /// A stretch without any sample arriving: the link (or the far host) was down.
@@ -53,10 +57,39 @@ impl LinkFigures {
         if self.latencies_us.is_empty() {
             return None;
         }
-        let mut sorted = self.latencies_us.clone();
-        sorted.sort_unstable();
-        let i = ((sorted.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
-        Some(sorted[i] as f64 * 1e-3)
+        let mut values = self.latencies_us.clone();
+        let i = ((values.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
+        let (_, v, _) = values.select_nth_unstable(i);
+        Some(*v as f64 * 1e-3)
+    }
+
+    /// The figures as the `links` entry of `host` in `/flexrec/stream_status`.
+    pub fn counters(&self, host: &str) -> LinkCounters {
+        let silent_s = self
+            .last_arrival
+            .map_or(0.0, |at| at.elapsed().as_secs_f64());
+        LinkCounters {
+            host: host.to_string(),
+            samples: self.samples,
+            bytes: self.bytes,
+            latency_p50_ms: self.latency_ms(0.5).unwrap_or(f64::NAN),
+            latency_p99_ms: self.latency_ms(0.99).unwrap_or(f64::NAN),
+            malformed: self.malformed,
+            unknown_topic: self.unknown_topic,
+            duplicates: self.duplicates,
+            outage_start: self
+                .outages
+                .iter()
+                .map(|o| Time::from_ns(o.from_wall_ns))
+                .collect(),
+            outage_duration_s: self.outages.iter().map(|o| o.duration_s).collect(),
+            // Under a second is a sample still on its way, not a silence.
+            silent_s: if silent_s >= OUTAGE_GAP.as_secs_f64() {
+                silent_s
+            } else {
+                0.0
+            },
+        }
     }
 
     /// One line for the file's stream status.
@@ -102,26 +135,33 @@ const ATTACH_LINGER: Duration = Duration::from_millis(100);
 impl Downlink {
     /// Creates the bus publishers of `topics` on `domain` (node `name`), waits until a receiver
     /// (the writer) is attached to each, or `attach_timeout`, then subscribes to the topics' keys
-    /// under `prefix`: the sending side's publications match from then on.
+    /// under `prefix`: the sending side's publications match from then on. A payload that does
+    /// not decode as its topic's message type is counted as malformed and not forwarded.
     pub fn start(
         session: &zenoh::Session,
         prefix: &str,
         domain: &BusDomain,
         name: &str,
-        topics: &[TopicSpec],
+        topics: &[LinkTopic],
         attach_timeout: Duration,
     ) -> Result<Self> {
         let transport = IoxTransport::new(domain, name)?;
-        let mut publishers: HashMap<String, IoxPublisher> = HashMap::new();
+        let mut publishers: HashMap<String, Forward> = HashMap::new();
         for t in topics {
-            topic_key(prefix, t.name())?;
-            publishers.insert(t.name().to_string(), transport.publisher(t)?);
+            topic_key(prefix, t.spec.name())?;
+            publishers.insert(
+                t.spec.name().to_string(),
+                Forward {
+                    publisher: transport.publisher(&t.spec)?,
+                    type_name: t.type_name.clone(),
+                },
+            );
         }
         let deadline = Instant::now() + attach_timeout;
         loop {
             let missing: Vec<&str> = publishers
                 .iter()
-                .filter(|(_, p)| p.receivers() == 0)
+                .filter(|(_, p)| p.publisher.receivers() == 0)
                 .map(|(t, _)| t.as_str())
                 .collect();
             if missing.is_empty() {
@@ -178,6 +218,11 @@ impl Downlink {
         self.figures.lock().map(|f| f.clone()).unwrap_or_default()
     }
 
+    /// The figures as they grow, shared with the forwarding thread (for a live status).
+    pub fn live_figures(&self) -> Arc<Mutex<LinkFigures>> {
+        self.figures.clone()
+    }
+
     /// Waits until every topic of `last_seq` has had its sample of that sequence number (or a
     /// later one), or `timeout` passed; returns whether all had.
     pub fn wait_for(&self, last_seq: &HashMap<String, u64>, timeout: Duration) -> bool {
@@ -223,13 +268,19 @@ impl Drop for Downlink {
     }
 }
 
+/// A topic's bus publisher and the message type its payloads must decode as.
+struct Forward {
+    publisher: IoxPublisher,
+    type_name: String,
+}
+
 fn forward_loop(
     name: &str,
     prefix: &str,
     subscriber: zenoh::pubsub::Subscriber<
         zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
     >,
-    mut publishers: HashMap<String, IoxPublisher>,
+    mut publishers: HashMap<String, Forward>,
     stop: &AtomicBool,
     figures: &Mutex<LinkFigures>,
 ) -> Result<()> {
@@ -262,12 +313,17 @@ fn forward_loop(
             }
         }
         last_arrival = Some(now);
+        f.last_arrival = Some(now.0);
         f.bytes += bytes.len() as u64;
         let Some(topic) = key_topic(prefix, key) else {
             f.unknown_topic += 1;
             continue;
         };
-        let Some(publisher) = publishers.get_mut(&topic) else {
+        let Some(Forward {
+            publisher,
+            type_name,
+        }) = publishers.get_mut(&topic)
+        else {
             f.unknown_topic += 1;
             if warned < 5 {
                 warned += 1;
@@ -290,6 +346,16 @@ fn forward_loop(
                 continue;
             }
         };
+        if let Some(Err(e)) = flexrec_schemas::check_cdr(type_name, &payload) {
+            f.malformed += 1;
+            if warned < 5 {
+                warned += 1;
+                tracing::warn!(
+                    "downlink {name}: {key}: the payload is not a {type_name} ({e}); skipped and counted"
+                );
+            }
+            continue;
+        }
         match publisher.forward(&header, &payload) {
             Ok(true) => {
                 f.samples += 1;

@@ -29,6 +29,16 @@ pub use zenoh;
 use std::path::PathBuf;
 use zenoh::Wait;
 
+/// A topic a [`Downlink`] carries: its bus topic and the ROS 2 message type of its payloads
+/// (`pkg/msg/Type`; a type outside flexrec's message set is forwarded unchecked).
+#[derive(Debug, Clone)]
+pub struct LinkTopic {
+    /// The bus topic the downlink publishes on.
+    pub spec: flexrec_bus::TopicSpec,
+    /// The message type every payload must decode as.
+    pub type_name: String,
+}
+
 /// `Result` with a [`LinkError`].
 pub type Result<T, E = LinkError> = std::result::Result<T, E>;
 

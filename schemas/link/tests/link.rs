@@ -1,13 +1,15 @@
 //! The link between two zenoh sessions of this process over TCP on the loopback, with the real
 //! iceoryx2 bus on both ends: samples cross with their headers unchanged, and what is not a
-//! sample is counted and skipped while the link goes on.
+//! sample (or whose payload is not its topic's message) is counted and skipped while the link
+//! goes on.
 
 use flexrec_bus::{
     BusDomain, BusEvent, IoxTransport, Publisher, QosClass, Receiver, SampleHeader, SampleTimes,
     TopicSpec, Transport,
 };
 use flexrec_link::zenoh::Wait;
-use flexrec_link::{Downlink, LinkConfig, Uplink, wire};
+use flexrec_link::{Downlink, LinkConfig, LinkTopic, Uplink, wire};
+use flexrec_schemas::{cdr, geometry_msgs, sensor_msgs, std_msgs};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
@@ -28,6 +30,21 @@ fn sessions() -> (flexrec_link::zenoh::Session, flexrec_link::zenoh::Session) {
 
 fn domain(tag: &str) -> BusDomain {
     BusDomain::new(&format!("fxlink_{}_{tag}", std::process::id())).expect("domain")
+}
+
+/// A small 16-bit depth image filled with `i`, CDR-encoded.
+fn depth_image(i: u8) -> Vec<u8> {
+    let width = 500 + u32::from(i);
+    cdr::encode(&sensor_msgs::Image {
+        header: std_msgs::Header::new(i64::from(i), "kinect_0_depth"),
+        height: 1,
+        width,
+        encoding: "16UC1".into(),
+        is_bigendian: 0,
+        step: 2 * width,
+        data: vec![i; 2 * width as usize],
+    })
+    .expect("encode")
 }
 
 /// Receives from `receiver` until `n` samples arrived or `limit` passed.
@@ -70,7 +87,10 @@ fn a_device_sample_crosses_the_link_with_its_header_and_payload_unchanged() {
         "flexrec/t1/kinect-pc/data",
         &near,
         "link-kinect-pc",
-        std::slice::from_ref(&topic),
+        &[LinkTopic {
+            spec: topic.clone(),
+            type_name: "sensor_msgs/msg/Image".into(),
+        }],
         Duration::from_secs(10),
     )
     .expect("downlink");
@@ -98,7 +118,7 @@ fn a_device_sample_crosses_the_link_with_its_header_and_payload_unchanged() {
         }
         std::thread::sleep(Duration::from_millis(200));
         for i in 0..3u8 {
-            let payload = vec![i; 1000 + i as usize];
+            let payload = depth_image(i);
             publisher
                 .publish_bytes(
                     &payload,
@@ -116,8 +136,21 @@ fn a_device_sample_crosses_the_link_with_its_header_and_payload_unchanged() {
         assert_eq!(header.seq, i as u64);
         assert_eq!(header.device_time_ns, 1_000 + i as i64);
         assert_eq!(header.log_time_ns(), Some(7_000 + i as i64));
-        assert_eq!(payload, &vec![i as u8; 1000 + i]);
+        assert_eq!(payload, &depth_image(i as u8));
     }
+    // The live figures, as the writer puts them on /flexrec/stream_status.
+    let live = downlink
+        .live_figures()
+        .lock()
+        .expect("figures")
+        .counters("kinect-pc");
+    assert_eq!((live.host.as_str(), live.samples), ("kinect-pc", 3));
+    assert!(live.bytes > 3 * 1000, "{live:?}");
+    assert!(live.latency_p50_ms.is_finite() && live.latency_p50_ms >= 0.0);
+    assert!(
+        live.outage_start.is_empty() && live.silent_s == 0.0,
+        "{live:?}"
+    );
     let figures = downlink.finish().expect("finish");
     assert_eq!(figures.samples, 3);
     assert_eq!(figures.malformed, 0);
@@ -144,7 +177,10 @@ fn malformed_and_foreign_samples_are_counted_and_the_link_goes_on() {
         prefix,
         &near,
         "link-robot-pc",
-        std::slice::from_ref(&topic),
+        &[LinkTopic {
+            spec: topic.clone(),
+            type_name: "geometry_msgs/msg/PoseStamped".into(),
+        }],
         Duration::from_secs(10),
     )
     .expect("downlink");
@@ -163,22 +199,33 @@ fn malformed_and_foreign_samples_are_counted_and_the_link_goes_on() {
     {
         std::thread::sleep(Duration::from_millis(10));
     }
-    let good = |seq: u64| {
+    let pose = cdr::encode(&geometry_msgs::PoseStamped {
+        header: std_msgs::Header::new(42, "base"),
+        ..Default::default()
+    })
+    .expect("encode");
+    let sample = |seq: u64, payload: &[u8]| {
         wire::encode(
             &SampleHeader {
                 seq,
                 device_time_ns: 42,
                 ..Default::default()
             },
-            b"\x00\x01\x00\x00pose",
+            payload,
         )
     };
+    let good = |seq: u64| sample(seq, &pose);
     let mut bad_magic = good(1);
     bad_magic[..4].copy_from_slice(b"JUNK");
-    // A short one, one with another magic, a good one, its duplicate, one on a topic the
-    // link does not carry, and a good one again.
+    // A short one, one with another magic, one whose payload is not a PoseStamped (a right
+    // header and encapsulation, then four bytes), a good one, its duplicate, one on a topic
+    // the link does not carry, and a good one again.
     publisher.put(vec![1u8, 2, 3]).wait().expect("put");
     publisher.put(bad_magic).wait().expect("put");
+    publisher
+        .put(sample(4, b"\x00\x01\x00\x00pose"))
+        .wait()
+        .expect("put");
     publisher.put(good(5)).wait().expect("put");
     publisher.put(good(5)).wait().expect("put");
     peer.put(format!("{prefix}/robot/unknown"), good(0))
@@ -188,13 +235,13 @@ fn malformed_and_foreign_samples_are_counted_and_the_link_goes_on() {
     let got = receive(&mut receiver, 2, Duration::from_secs(10));
     let seqs: Vec<u64> = got.iter().map(|(h, _)| h.seq).collect();
     assert_eq!(seqs, vec![5, 6], "only the good samples reach the bus");
-    assert_eq!(got[0].1, b"\x00\x01\x00\x00pose");
+    assert_eq!(got[0].1, pose);
     // Give the downlink a moment to count what came last.
     std::thread::sleep(Duration::from_millis(200));
     let f = downlink.finish().expect("finish");
     assert_eq!(
         (f.samples, f.malformed, f.duplicates, f.unknown_topic),
-        (2, 2, 1, 1),
+        (2, 3, 1, 1),
         "{f:?}"
     );
     // The sequence numbers the bus saw start at 5: the receiver counts the five before as

@@ -1,5 +1,6 @@
 //! `flexrec_msgs`: the project's own messages.
 
+use super::builtin_interfaces::Time;
 use super::geometry_msgs::{Point, Vector3};
 use super::std_msgs::Header;
 use serde::{Deserialize, Serialize};
@@ -87,14 +88,67 @@ pub struct StreamCounters {
     pub alive: bool,
 }
 
-/// `flexrec_msgs/msg/StreamStatus`: per-stream delivery accounting.
+/// `flexrec_msgs/msg/LinkCounters`: figures of one remote host's link since it started.
 #[cfg_attr(test, derive(proptest_derive::Arbitrary))]
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct LinkCounters {
+    /// The remote host (device kind), e.g. `kinect-pc`.
+    pub host: String,
+    /// Samples the link delivered onto the recorder's bus.
+    pub samples: u64,
+    /// Bytes received over the link (wire form, after source compression).
+    pub bytes: u64,
+    /// Median publish-to-forward latency, ms (NaN before the first sample).
+    pub latency_p50_ms: f64,
+    /// 99th percentile of the publish-to-forward latency, ms (NaN before the first sample).
+    pub latency_p99_ms: f64,
+    /// Samples that were not a sample (bad header, wrong size, undecodable CDR).
+    pub malformed: u64,
+    /// Samples on a key that names no topic of the link.
+    pub unknown_topic: u64,
+    /// Samples whose sequence number was not newer than the last of their topic.
+    pub duplicates: u64,
+    /// The recorder host's wall clock at the last sample before each silence over 1 s.
+    pub outage_start: Vec<Time>,
+    /// How long each silence lasted, s (same order as `outage_start`).
+    pub outage_duration_s: Vec<f64>,
+    /// Seconds since the link last delivered a sample (0 while it flows).
+    pub silent_s: f64,
+}
+
+/// `flexrec_msgs/msg/StreamStatus`: per-stream delivery accounting.
+///
+/// Files written before `links` was added end the message after `streams`; they decode with
+/// `links` empty.
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct StreamStatus {
     /// Stamp (session timebase) and frame.
     pub header: Header,
     /// One entry per recorded stream.
     pub streams: Vec<StreamCounters>,
+    /// One entry per remote host of a session across hosts (empty on one host).
+    pub links: Vec<LinkCounters>,
+}
+
+/// `StreamStatus` as files written before `links` was added hold it.
+#[derive(Deserialize)]
+struct StreamStatusBeforeLinks {
+    header: Header,
+    streams: Vec<StreamCounters>,
+}
+
+impl crate::RosMessage for StreamStatus {
+    const TYPE_NAME: &'static str = "flexrec_msgs/msg/StreamStatus";
+
+    fn from_earlier_layout(cdr: &[u8]) -> Option<Self> {
+        let old: StreamStatusBeforeLinks = crate::cdr::decode_whole(cdr)?;
+        Some(Self {
+            header: old.header,
+            streams: old.streams,
+            links: Vec::new(),
+        })
+    }
 }
 
 /// `flexrec_msgs/msg/Scalars`: named scalar values of one instant (e.g. plugin outputs).
@@ -123,5 +177,5 @@ super::ros_message!(Timecode, "flexrec_msgs/msg/Timecode");
 super::ros_message!(Contact, "flexrec_msgs/msg/Contact");
 super::ros_message!(TriangleMesh, "flexrec_msgs/msg/TriangleMesh");
 super::ros_message!(StreamCounters, "flexrec_msgs/msg/StreamCounters");
-super::ros_message!(StreamStatus, "flexrec_msgs/msg/StreamStatus");
+super::ros_message!(LinkCounters, "flexrec_msgs/msg/LinkCounters");
 super::ros_message!(Scalars, "flexrec_msgs/msg/Scalars");

@@ -30,6 +30,7 @@ pub fn check_cdr(type_name: &str, data: &[u8]) -> Option<crate::Result<()>> {
     match type_name {
         "builtin_interfaces/msg/Time" => decodes::<builtin_interfaces::Time>(data),
         "flexrec_msgs/msg/Contact" => decodes::<flexrec_msgs::Contact>(data),
+        "flexrec_msgs/msg/LinkCounters" => decodes::<flexrec_msgs::LinkCounters>(data),
         "flexrec_msgs/msg/Scalars" => decodes::<flexrec_msgs::Scalars>(data),
         "flexrec_msgs/msg/StreamCounters" => decodes::<flexrec_msgs::StreamCounters>(data),
         "flexrec_msgs/msg/StreamStatus" => decodes::<flexrec_msgs::StreamStatus>(data),
@@ -65,6 +66,54 @@ mod tests {
     use crate::{RosMessage, cdr};
     use proptest::prelude::*;
 
+    /// A `StreamStatus` as written before `links` was added.
+    #[derive(serde::Serialize, serde::Deserialize)]
+    struct StreamStatusBeforeLinks {
+        header: std_msgs::Header,
+        streams: Vec<flexrec_msgs::StreamCounters>,
+    }
+    impl RosMessage for StreamStatusBeforeLinks {
+        const TYPE_NAME: &'static str = "flexrec_msgs/msg/StreamStatus";
+    }
+
+    #[test]
+    fn a_stream_status_from_before_links_decodes_with_no_links() {
+        let streams = vec![flexrec_msgs::StreamCounters {
+            topic: "/kinect_0/depth/image_raw".into(),
+            published: 30,
+            received: 29,
+            sequence_gaps: 1,
+            alive: true,
+            ..Default::default()
+        }];
+        let old = StreamStatusBeforeLinks {
+            header: std_msgs::Header::new(7, "flexrec"),
+            streams: streams.clone(),
+        };
+        let bytes = cdr::encode(&old).expect("encodes");
+        let status: flexrec_msgs::StreamStatus = cdr::decode(&bytes).expect("decodes");
+        assert_eq!(status.streams, streams);
+        assert_eq!(status.header.frame_id, "flexrec");
+        assert!(status.links.is_empty());
+        // The new layout still carries its links.
+        let link = flexrec_msgs::LinkCounters {
+            host: "kinect-pc".into(),
+            samples: 3,
+            outage_start: vec![builtin_interfaces::Time::from_ns(5_000_000_000)],
+            outage_duration_s: vec![5.2],
+            ..Default::default()
+        };
+        let new = flexrec_msgs::StreamStatus {
+            links: vec![link.clone()],
+            ..status
+        };
+        let back: flexrec_msgs::StreamStatus =
+            cdr::decode(&cdr::encode(&new).expect("encodes")).expect("decodes");
+        assert_eq!(back.links, vec![link]);
+        // A message cut inside `streams` is still an error.
+        assert!(cdr::decode::<flexrec_msgs::StreamStatus>(&bytes[..bytes.len() - 3]).is_err());
+    }
+
     fn round_trip<M: RosMessage + std::fmt::Debug>(msg: &M) -> Result<(), TestCaseError> {
         let bytes = cdr::encode(msg).map_err(|e| TestCaseError::fail(e.to_string()))?;
         prop_assert_eq!(&bytes[..4], &cdr::CDR_LE_HEADER[..]);
@@ -83,11 +132,17 @@ mod tests {
                     #[test]
                     fn $name(msg in any::<$ty>()) {
                         round_trip(&msg)?;
-                        // A truncated payload is an error, never a panic.
+                        // A truncated payload is an error, never a panic (unless the cut
+                        // leaves a whole message of an earlier layout of the type).
                         let bytes = cdr::encode(&msg).expect("encode");
                         for cut in [0, 3, 4, bytes.len() / 2, bytes.len() - 1] {
                             if cut < bytes.len() {
-                                prop_assert!(cdr::decode::<$ty>(&bytes[..cut]).is_err(), "prefix of {} bytes decoded", cut);
+                                let prefix = &bytes[..cut];
+                                prop_assert!(
+                                    cdr::decode::<$ty>(prefix).is_err()
+                                        || <$ty as RosMessage>::from_earlier_layout(prefix).is_some(),
+                                    "prefix of {} bytes decoded", cut
+                                );
                             }
                         }
                     }
@@ -120,6 +175,7 @@ mod tests {
         contact: flexrec_msgs::Contact,
         triangle_mesh: flexrec_msgs::TriangleMesh,
         stream_counters: flexrec_msgs::StreamCounters,
+        link_counters: flexrec_msgs::LinkCounters,
         stream_status: flexrec_msgs::StreamStatus,
         scalars: flexrec_msgs::Scalars,
     }
@@ -150,6 +206,7 @@ mod tests {
             <flexrec_msgs::Contact as RosMessage>::TYPE_NAME,
             <flexrec_msgs::TriangleMesh as RosMessage>::TYPE_NAME,
             <flexrec_msgs::StreamCounters as RosMessage>::TYPE_NAME,
+            <flexrec_msgs::LinkCounters as RosMessage>::TYPE_NAME,
             <flexrec_msgs::StreamStatus as RosMessage>::TYPE_NAME,
             <flexrec_msgs::Scalars as RosMessage>::TYPE_NAME,
         ];

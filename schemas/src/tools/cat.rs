@@ -228,6 +228,7 @@ fn decode_cdr(type_name: &str, data: &[u8]) -> Option<std::result::Result<Value,
         flexrec_msgs::Contact,
         flexrec_msgs::TriangleMesh,
         flexrec_msgs::StreamCounters,
+        flexrec_msgs::LinkCounters,
         flexrec_msgs::StreamStatus,
         flexrec_msgs::Scalars,
     );
