@@ -656,7 +656,7 @@ fn remote_hosts(
     }
     if !too_much.is_empty() {
         anyhow::bail!(
-            "the plan does not fit the {:.0} Mbit/s link with 20% headroom ({budget_mbps:.0} Mbit/s): {}; compress the streams at the source (`[remote] compression_raw_image = \"lz4\"` and `compression_depth` in --config, then --link-mbps with what the link really carries), shrink the cameras (--config recorder/configs/small.toml), or run that device on the recorder's host",
+            "the plan does not fit the {:.0} Mbit/s link with 20% headroom ({budget_mbps:.0} Mbit/s): {}; compress the depth at the source (`[remote] compression_depth = \"lz4\"` in --config: LZ4 makes a Kinect's depth about 1.5x and a D405's about 10x smaller, raw colour barely; then --link-mbps with what the link really carries), shrink the cameras (--config recorder/configs/small.toml), or run that device on the recorder's host",
             args.link_mbps,
             too_much.join("; ")
         );

@@ -31,7 +31,7 @@
 //!
 //! [writer]                    # chunk compression per stream class: none | lz4 | zstd
 //! compression_depth = "lz4"   # depth images (default lz4)
-//! compression_raw_image = "lz4" # raw colour images (default lz4)
+//! compression_raw_image = "none" # raw colour images (default none: LZ4 saves 2% of them)
 //! compression_jpeg = "none"   # JPEG images, already compressed (default none: stored as is)
 //! compression_other = "zstd"  # robot, timecode, camera info, meshes (default lz4)
 //! compression_level = 1       # level of the zstd classes

@@ -248,7 +248,9 @@ impl Default for ChunkPolicy {
     fn default() -> Self {
         Self {
             depth: Compression::Lz4,
-            raw_image: Compression::Lz4,
+            // A simulated (or real) sensor's raw colour is noise at the pixel level: LZ4 made
+            // the D405's frames 2% smaller for 0.1 CPU-s per camera and lab second.
+            raw_image: Compression::None,
             jpeg: Compression::None,
             other: Compression::Lz4,
             zstd_level: 1,
@@ -271,7 +273,7 @@ impl ChunkPolicy {
         self.depth = c;
         self
     }
-    /// Raw colour images (rgb8). Default: LZ4.
+    /// Raw colour images (rgb8). Default: none (LZ4 makes a sensor's noisy raw colour 2% smaller).
     pub fn raw_image(mut self, c: Compression) -> Self {
         self.raw_image = c;
         self

@@ -15,6 +15,7 @@ use flexrec_sim::camera::Camera;
 use flexrec_sim::clock::{FrameTiming, StreamKind};
 use flexrec_sim::render::LabRenderer;
 use flexrec_sim::{World, WorldState};
+use std::sync::mpsc;
 
 /// How a machine stamps its frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -28,10 +29,16 @@ pub(super) enum Stamping {
     LtcMapped,
 }
 
-/// The cameras of one machine with their renderer.
+/// The cameras of one machine, each rendered ahead on a thread of its own.
+///
+/// A camera's worker renders (and JPEG-encodes, where the camera sends JPEG) its next frame
+/// while the device waits for that frame's instant or publishes another camera's: the cameras of
+/// one machine render in parallel, and a frame is ready when it is due. Publishing stays on the
+/// device's thread, in the schedule's order. Each worker has a renderer of its own: a renderer
+/// keeps nothing of a frame but caches, so every frame is the one a single renderer makes.
 pub(super) struct Cameras {
     cameras: Vec<(Camera, CameraTopics)>,
-    renderer: LabRenderer,
+    workers: Vec<RenderWorker>,
     stamping: Stamping,
     device: DeviceKind,
 }
@@ -45,26 +52,231 @@ impl std::fmt::Debug for Cameras {
     }
 }
 
-impl Cameras {
-    /// The cameras of `device` in the document's rig.
-    pub(super) fn new(
+/// The render threads' nice value (see [`RenderWorker::start`]).
+const RENDER_NICE: i32 = 5;
+
+/// A frame of one camera as its worker made it: the payloads, ready to publish.
+struct Rendered {
+    world: usize,
+    index: u64,
+    /// `rgb8` pixels, or the JPEG of them where the camera sends JPEG.
+    color: Vec<u8>,
+    width: u32,
+    height: u32,
+    color_timing: FrameTiming,
+    /// Little-endian 16-bit depth and its timing, where the camera has depth.
+    depth: Option<(Vec<u8>, FrameTiming)>,
+    state: WorldState,
+}
+
+/// The thread that renders one camera's frames, one request ahead.
+struct RenderWorker {
+    requests: Option<mpsc::Sender<(usize, u64)>>,
+    /// `None` reports the warm-up done.
+    results: mpsc::Receiver<Result<Option<Rendered>>>,
+    /// The frame requested and not yet taken.
+    pending: Option<(usize, u64)>,
+    /// The camera's frames in schedule order `(world, index)`, and the next one to request.
+    order: Vec<(usize, u64)>,
+    next: usize,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl RenderWorker {
+    /// Starts the worker of `cam`; returns once its renderer is built and its static
+    /// background cast (so the first frames are not late), with its first frame requested.
+    fn start(
         doc: &SessionDocument,
         worlds: &[World],
-        device: DeviceKind,
-        stamping: Stamping,
+        cam: &Camera,
+        jpeg_topic: Option<String>,
+        order: Vec<(usize, u64)>,
     ) -> Result<Self> {
-        let first = worlds.first().ok_or_else(|| RecorderError::Device {
-            device: device.to_string(),
-            reason: "the session has no sequence".into(),
-        })?;
-        // The renderer holds the whole rig, so every machine's frames carry the same noise
-        // whichever cameras it renders.
+        let first = &worlds[0];
         let renderer = LabRenderer::new(
             doc.rig.clone(),
             first.layout(),
             first.template(),
             doc.plan.render_config()?,
         )?;
+        let worlds = worlds.to_vec();
+        let id = cam.id;
+        let (req_tx, req_rx) = mpsc::channel::<(usize, u64)>();
+        // Room for the warm-up report and one frame: the worker never waits to hand one over.
+        let (res_tx, res_rx) = mpsc::sync_channel::<Result<Option<Rendered>>>(2);
+        let thread = std::thread::Builder::new()
+            .name(format!("render-{id}"))
+            .spawn(move || {
+                // Rendering takes what the cores have left: the writer's file thread and the
+                // devices' publishing threads come first (nice 5 weighs a third of nice 0), so
+                // rendering threads outnumbering the cores never starve the recording.
+                if let Err(e) = rustix::process::setpriority_process(None, RENDER_NICE) {
+                    tracing::debug!("render-{id}: cannot lower its priority: {e}");
+                }
+                let mut renderer = renderer;
+                // A fixed camera's first frame ray-casts its static background through the
+                // lens model (hundreds of ms for a Kinect): done before streaming starts.
+                let warm = match worlds[0].frame_count(id) {
+                    0 => Ok(()),
+                    _ => renderer.capture(&worlds[0], id, 0).map(|_| ()),
+                };
+                let warm_failed = warm.is_err();
+                let _ = res_tx.send(warm.map(|()| None).map_err(RecorderError::from));
+                if warm_failed {
+                    return;
+                }
+                while let Ok((w, index)) = req_rx.recv() {
+                    let made = render(
+                        &mut renderer,
+                        &worlds[w],
+                        id,
+                        w,
+                        index,
+                        jpeg_topic.as_deref(),
+                    )
+                    .map(Some);
+                    if res_tx.send(made).is_err() {
+                        break;
+                    }
+                }
+            })
+            .map_err(|e| RecorderError::Device {
+                device: id.to_string(),
+                reason: format!("cannot start the render thread: {e}"),
+            })?;
+        let mut worker = Self {
+            requests: Some(req_tx),
+            results: res_rx,
+            pending: None,
+            order,
+            next: 0,
+            thread: Some(thread),
+        };
+        worker.receive(id)?;
+        if let Some(&first) = worker.order.first() {
+            worker.request(id, first)?;
+            worker.next = 1;
+        }
+        Ok(worker)
+    }
+
+    fn request(&mut self, id: CameraId, frame: (usize, u64)) -> Result<()> {
+        let gone = || RecorderError::Device {
+            device: id.to_string(),
+            reason: "the render thread ended".into(),
+        };
+        self.requests
+            .as_ref()
+            .ok_or_else(gone)?
+            .send(frame)
+            .map_err(|_| gone())?;
+        self.pending = Some(frame);
+        Ok(())
+    }
+
+    fn receive(&mut self, id: CameraId) -> Result<Option<Rendered>> {
+        self.pending = None;
+        self.results.recv().map_err(|_| RecorderError::Device {
+            device: id.to_string(),
+            reason: "the render thread ended".into(),
+        })?
+    }
+
+    /// Frame `index` of world `w`, then the camera's next frame requested.
+    fn take(&mut self, id: CameraId, w: usize, index: u64) -> Result<Rendered> {
+        let frame = loop {
+            if self.pending.is_none() {
+                self.request(id, (w, index))?;
+            }
+            // Another frame was ahead (the device passed over frames): render this one.
+            if let Some(made) = self.receive(id)?
+                && (made.world, made.index) == (w, index)
+            {
+                break made;
+            }
+        };
+        while self.next < self.order.len() && self.order[self.next] <= (w, index) {
+            self.next += 1;
+        }
+        if let Some(&next) = self.order.get(self.next) {
+            self.request(id, next)?;
+            self.next += 1;
+        }
+        Ok(frame)
+    }
+}
+
+impl Drop for RenderWorker {
+    fn drop(&mut self) {
+        // With both channels closed the worker ends after the frame it is making.
+        self.requests.take();
+        let (_, closed) = mpsc::sync_channel(1);
+        drop(std::mem::replace(&mut self.results, closed));
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Renders frame `index` of camera `id` in world `w` and makes its payloads (the JPEG, named
+/// for `jpeg_topic`'s errors, where the camera sends JPEG).
+fn render(
+    renderer: &mut LabRenderer,
+    world: &World,
+    id: CameraId,
+    w: usize,
+    index: u64,
+    jpeg_topic: Option<&str>,
+) -> Result<Rendered> {
+    // Colour and depth in one call: a D405's two images come from one render of its imager.
+    let capture = renderer.capture(world, id, index)?;
+    let color = capture.frame.color.ok_or_else(|| RecorderError::Device {
+        device: id.to_string(),
+        reason: format!("{id} rendered no colour"),
+    })?;
+    let (width, height) = (color.intrinsics.width, color.intrinsics.height);
+    let color_bytes = match jpeg_topic {
+        None => color.rgb8.to_vec(),
+        Some(topic) => {
+            let mut jpeg = Vec::with_capacity(color.rgb8.len() / 8);
+            flexrec_sim::camera::encode_onboard_jpeg(color.rgb8, width, height, &mut jpeg)
+                .map_err(|e| RecorderError::Jpeg {
+                    topic: topic.to_string(),
+                    reason: e.to_string(),
+                })?;
+            jpeg
+        }
+    };
+    let depth = match (capture.depth_timing, capture.frame.depth) {
+        (Some(t), Some(d)) => Some((d.le_bytes(), t)),
+        _ => None,
+    };
+    Ok(Rendered {
+        world: w,
+        index,
+        color: color_bytes,
+        width,
+        height,
+        color_timing: capture.color_timing,
+        depth,
+        state: capture.state,
+    })
+}
+
+impl Cameras {
+    /// The cameras of `device` in the document's rig, their workers started.
+    pub(super) fn new(
+        doc: &SessionDocument,
+        worlds: &[World],
+        device: DeviceKind,
+        stamping: Stamping,
+    ) -> Result<Self> {
+        if worlds.is_empty() {
+            return Err(RecorderError::Device {
+                device: device.to_string(),
+                reason: "the session has no sequence".into(),
+            });
+        }
         let cameras: Vec<(Camera, CameraTopics)> = doc
             .cameras_of(device)
             .into_iter()
@@ -73,22 +285,31 @@ impl Cameras {
                 (c, t)
             })
             .collect();
-        let mut renderer = renderer;
-        // A fixed camera's first frame ray-casts its static background through the lens model
-        // (hundreds of ms for a Kinect): do it now, before streaming starts, so the first frames
-        // are not late. The renderer keeps nothing of a frame but caches, so what it renders
-        // later is unchanged.
-        for (cam, _) in &cameras {
-            if first.frame_count(cam.id) > 0 {
-                renderer.capture(first, cam.id, 0)?;
-            }
-        }
-        Ok(Self {
+        let mut this = Self {
             cameras,
-            renderer,
+            workers: Vec::new(),
             stamping,
             device,
-        })
+        };
+        let schedule = this.schedule(doc, worlds)?;
+        // Built one after the other: each worker's renderer and warm-up run on its own thread,
+        // so they overlap.
+        let mut workers = Vec::with_capacity(this.cameras.len());
+        for (c, (cam, t)) in this.cameras.iter().enumerate() {
+            let mut order: Vec<(usize, u64)> = schedule
+                .iter()
+                .filter(|(_, _, slot, _)| *slot == c)
+                .map(|&(_, w, _, index)| (w, index))
+                .collect();
+            order.sort_unstable();
+            let jpeg = match &t.color {
+                ColorTopic::Jpeg(topic) => Some(topic.name().to_string()),
+                ColorTopic::Raw(_) => None,
+            };
+            workers.push(RenderWorker::start(doc, worlds, cam, jpeg, order)?);
+        }
+        this.workers = workers;
+        Ok(this)
     }
 
     /// Every published frame of every camera: `(LTC instant the frame is complete, world,
@@ -134,12 +355,12 @@ impl Cameras {
         Ok(())
     }
 
-    /// Renders and publishes frame `index` of the camera in slot `c` (colour, its calibration,
-    /// and depth with its calibration where the camera has depth); returns the colour timing and
-    /// the world at mid-exposure.
+    /// Publishes frame `index` of world `w` of the camera in slot `c` (colour, its calibration,
+    /// and depth with its calibration where the camera has depth), as its worker rendered it;
+    /// returns the colour timing and the world at mid-exposure.
     pub(super) fn publish_frame(
         &mut self,
-        world: &World,
+        w: usize,
         c: usize,
         index: u64,
         ctx: &mut DeviceContext<'_>,
@@ -148,16 +369,11 @@ impl Cameras {
         let id = cam.id;
         let device = self.device;
         let stamping = self.stamping;
-        // Colour and depth in one call: a D405's two images come from one render of its imager.
-        let capture = self.renderer.capture(world, id, index)?;
-        let timing = capture.color_timing;
+        let frame = self.workers[c].take(id, w, index)?;
+        let timing = frame.color_timing;
         let (stamp, times) = stamp_of(stamping, &timing, ctx);
         let frame_name = id.color_frame();
-        let color = capture.frame.color.ok_or_else(|| RecorderError::Device {
-            device: device.to_string(),
-            reason: format!("{id} rendered no colour"),
-        })?;
-        let (w, h) = (color.intrinsics.width, color.intrinsics.height);
+        let (w, h) = (frame.width, frame.height);
         let header = Header::new(stamp, frame_name.clone());
         match &t.color {
             ColorTopic::Raw(topic) => ctx.publish(
@@ -170,27 +386,18 @@ impl Cameras {
                     encoding: "rgb8".into(),
                     is_bigendian: 0,
                     step: w * 3,
-                    data: color.rgb8.to_vec(),
+                    data: frame.color,
                 },
             )?,
-            ColorTopic::Jpeg(topic) => {
-                let mut jpeg = Vec::with_capacity(color.rgb8.len() / 8);
-                flexrec_sim::camera::encode_onboard_jpeg(color.rgb8, w, h, &mut jpeg).map_err(
-                    |e| RecorderError::Jpeg {
-                        topic: topic.name().to_string(),
-                        reason: e.to_string(),
-                    },
-                )?;
-                ctx.publish(
-                    topic,
-                    times,
-                    &CompressedImage {
-                        header,
-                        format: "jpeg".into(),
-                        data: jpeg,
-                    },
-                )?;
-            }
+            ColorTopic::Jpeg(topic) => ctx.publish(
+                topic,
+                times,
+                &CompressedImage {
+                    header,
+                    format: "jpeg".into(),
+                    data: frame.color,
+                },
+            )?,
         }
         ctx.publish(
             &t.color_info,
@@ -201,7 +408,7 @@ impl Cameras {
             (cam.depth_camera_info(), &t.depth, &t.depth_info)
         {
             // Depth has its own exposure (the Kinect's is delayed after colour) and stamp.
-            let (Some(dt), Some(depth)) = (capture.depth_timing, capture.frame.depth) else {
+            let Some((data, dt)) = frame.depth else {
                 return Err(RecorderError::Device {
                     device: device.to_string(),
                     reason: format!("{id} rendered no depth"),
@@ -210,7 +417,6 @@ impl Cameras {
             let (dstamp, dtimes) = stamp_of(stamping, &dt, ctx);
             let depth_frame = id.depth_frame();
             let (dw, dh) = (depth_info.width, depth_info.height);
-            let data = depth.le_bytes();
             ctx.publish(
                 depth_topic,
                 dtimes,
@@ -230,7 +436,7 @@ impl Cameras {
                 &convert::camera_info(&depth_info, dstamp, &depth_frame),
             )?;
         }
-        Ok((timing, capture.state))
+        Ok((timing, frame.state))
     }
 }
 

@@ -173,7 +173,7 @@ impl Device for RobotPc {
                 index,
             } => self
                 .cameras
-                .publish_frame(&self.worlds[world], camera, index, ctx)
+                .publish_frame(world, camera, index, ctx)
                 .map(|_| ()),
         }
     }
@@ -223,8 +223,7 @@ impl Device for KinectPc {
             index,
         } = event
         {
-            self.cameras
-                .publish_frame(&self.worlds[world], camera, index, ctx)?;
+            self.cameras.publish_frame(world, camera, index, ctx)?;
         }
         Ok(())
     }
@@ -277,8 +276,7 @@ impl Device for Mvs {
         else {
             return Ok(());
         };
-        let w = &self.worlds[world];
-        let (timing, state) = self.cameras.publish_frame(w, camera, index, ctx)?;
+        let (timing, state) = self.cameras.publish_frame(world, camera, index, ctx)?;
         if self.cameras.id(camera) == CameraId::Mvs0 {
             let t = timing.mid_exposure_ltc_ns;
             let mesh = &state.object_mesh_world;
