@@ -325,35 +325,21 @@ fn forward_loop(
         }) = publishers.get_mut(&topic)
         else {
             f.unknown_topic += 1;
-            if warned < 5 {
-                warned += 1;
-                tracing::warn!(
-                    "downlink {name}: a sample on {key}, a topic this link does not carry; skipped and counted"
-                );
-            }
+            warn_skipped(&mut warned, name, key, "a topic this link does not carry");
             continue;
         };
         let (header, payload) = match wire::decode(&bytes) {
             Ok(v) => v,
             Err(e) => {
                 f.malformed += 1;
-                if warned < 5 {
-                    warned += 1;
-                    tracing::warn!(
-                        "downlink {name}: {key}: malformed sample ({e}); skipped and counted"
-                    );
-                }
+                warn_skipped(&mut warned, name, key, &format!("malformed sample ({e})"));
                 continue;
             }
         };
         if let Some(Err(e)) = flexrec_schemas::check_cdr(type_name, &payload) {
             f.malformed += 1;
-            if warned < 5 {
-                warned += 1;
-                tracing::warn!(
-                    "downlink {name}: {key}: the payload is not a {type_name} ({e}); skipped and counted"
-                );
-            }
+            let what = format!("the payload is not a {type_name} ({e})");
+            warn_skipped(&mut warned, name, key, &what);
             continue;
         }
         match publisher.forward(&header, &payload) {
@@ -370,12 +356,17 @@ fn forward_loop(
             Err(e) => {
                 // A payload too large for the bus is the sender's bug, counted like bad bytes.
                 f.malformed += 1;
-                if warned < 5 {
-                    warned += 1;
-                    tracing::warn!("downlink {name}: {key}: {e}; skipped and counted");
-                }
+                warn_skipped(&mut warned, name, key, &e.to_string());
             }
         }
     }
     Ok(())
+}
+
+/// Logs a sample the downlink skipped (and counted) for `why`, for the first few only.
+fn warn_skipped(warned: &mut u32, name: &str, key: &str, why: &str) {
+    if *warned < 5 {
+        *warned += 1;
+        tracing::warn!("downlink {name}: {key}: {why}; skipped and counted");
+    }
 }
