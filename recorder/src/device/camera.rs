@@ -83,8 +83,8 @@ struct RenderWorker {
 }
 
 impl RenderWorker {
-    /// Starts the worker of `cam`; returns once its renderer is built and its static
-    /// background cast (so the first frames are not late), with its first frame requested.
+    /// Starts the worker of `cam`: it builds its renderer and casts its camera's static
+    /// background (see [`RenderWorker::ready`]).
     fn start(
         doc: &SessionDocument,
         worlds: &[World],
@@ -92,13 +92,8 @@ impl RenderWorker {
         jpeg_topic: Option<String>,
         order: Vec<(usize, u64)>,
     ) -> Result<Self> {
-        let first = &worlds[0];
-        let renderer = LabRenderer::new(
-            doc.rig.clone(),
-            first.layout(),
-            first.template(),
-            doc.plan.render_config()?,
-        )?;
+        let render_config = doc.plan.render_config()?;
+        let rig = doc.rig.clone();
         let worlds = worlds.to_vec();
         let id = cam.id;
         let (req_tx, req_rx) = mpsc::channel::<(usize, u64)>();
@@ -113,18 +108,26 @@ impl RenderWorker {
                 if let Err(e) = rustix::process::setpriority_process(None, RENDER_NICE) {
                     tracing::debug!("render-{id}: cannot lower its priority: {e}");
                 }
-                let mut renderer = renderer;
+                let first = &worlds[0];
                 // A fixed camera's first frame ray-casts its static background through the
                 // lens model (hundreds of ms for a Kinect): done before streaming starts.
-                let warm = match worlds[0].frame_count(id) {
-                    0 => Ok(()),
-                    _ => renderer.capture(&worlds[0], id, 0).map(|_| ()),
+                let warm = LabRenderer::new(rig, first.layout(), first.template(), render_config)
+                    .and_then(|mut renderer| {
+                        if first.frame_count(id) > 0 {
+                            renderer.capture(first, id, 0)?;
+                        }
+                        Ok(renderer)
+                    });
+                let mut renderer = match warm {
+                    Ok(r) => {
+                        let _ = res_tx.send(Ok(None));
+                        r
+                    }
+                    Err(e) => {
+                        let _ = res_tx.send(Err(e.into()));
+                        return;
+                    }
                 };
-                let warm_failed = warm.is_err();
-                let _ = res_tx.send(warm.map(|()| None).map_err(RecorderError::from));
-                if warm_failed {
-                    return;
-                }
                 while let Ok((w, index)) = req_rx.recv() {
                     let made = render(
                         &mut renderer,
@@ -144,20 +147,25 @@ impl RenderWorker {
                 device: id.to_string(),
                 reason: format!("cannot start the render thread: {e}"),
             })?;
-        let mut worker = Self {
+        Ok(Self {
             requests: Some(req_tx),
             results: res_rx,
             pending: None,
             order,
             next: 0,
             thread: Some(thread),
-        };
-        worker.receive(id)?;
-        if let Some(&first) = worker.order.first() {
-            worker.request(id, first)?;
-            worker.next = 1;
+        })
+    }
+
+    /// Waits until the worker's renderer is built and its static background cast (so the
+    /// first frames are not late), then requests its first frame.
+    fn ready(&mut self, id: CameraId) -> Result<()> {
+        self.receive(id)?;
+        if let Some(&first) = self.order.first() {
+            self.request(id, first)?;
+            self.next = 1;
         }
-        Ok(worker)
+        Ok(())
     }
 
     fn request(&mut self, id: CameraId, frame: (usize, u64)) -> Result<()> {
@@ -292,8 +300,7 @@ impl Cameras {
             device,
         };
         let schedule = this.schedule(doc, worlds)?;
-        // Built one after the other: each worker's renderer and warm-up run on its own thread,
-        // so they overlap.
+        // Every worker builds its renderer and warms up on its own thread: they overlap.
         let mut workers = Vec::with_capacity(this.cameras.len());
         for (c, (cam, t)) in this.cameras.iter().enumerate() {
             let mut order: Vec<(usize, u64)> = schedule
@@ -307,6 +314,9 @@ impl Cameras {
                 ColorTopic::Raw(_) => None,
             };
             workers.push(RenderWorker::start(doc, worlds, cam, jpeg, order)?);
+        }
+        for (worker, (cam, _)) in workers.iter_mut().zip(&this.cameras) {
+            worker.ready(cam.id)?;
         }
         this.workers = workers;
         Ok(this)
