@@ -196,7 +196,7 @@ impl RenderWorker {
             if self.pending.is_none() {
                 self.request(id, (w, index))?;
             }
-            // Another frame was ahead (the device passed over frames): render this one.
+            // A frame the device passed over (it joined late) was made instead: render this one.
             if let Some(made) = self.receive(id)?
                 && (made.world, made.index) == (w, index)
             {
