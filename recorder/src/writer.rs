@@ -787,12 +787,9 @@ pub fn record(
             break;
         }
     }
-    // Final drain (skipped when the disk is full: nothing more fits).
-    let disk_was_full = mcap.disk_full().is_some();
+    // Final drain. On a full disk its samples go into chunks that the file thread counts as
+    // lost, so every sample received is either in the file or in `disk_full_lost.<topic>`.
     receiver.poll(|event| {
-        if disk_was_full {
-            return;
-        }
         if failed.is_none()
             && let Err(e) = on_event(event, &mut mcap, &mut ingest, &mut stats, streams)
         {

@@ -176,6 +176,7 @@ struct ClosedChunk {
 }
 
 /// A non-chunk record for the file thread, with what its index needs.
+#[derive(Clone)]
 enum Indexed {
     Schema,
     Channel,
@@ -197,8 +198,7 @@ pub struct ChunkTiming {
     pub closed_at: Instant,
     /// When the file thread started compressing it.
     pub started_at: Instant,
-    /// When its records were handed to the OS (written into the file's buffer and, at a flush,
-    /// to the file).
+    /// When its records were handed to the OS (written to the file).
     pub written_at: Instant,
     /// Uncompressed bytes.
     pub uncompressed_bytes: u64,
@@ -312,6 +312,9 @@ struct FileLayer {
     full: std::sync::Arc<std::sync::Mutex<Option<DiskFull>>>,
     /// [`ChunkedOptions::max_write_rate`] and when the file thread started.
     throttle: Option<(u64, std::time::Instant)>,
+    /// Records (metadata, attachments, schemas, channels) that came when the disk was full, or
+    /// did not fit: written after the data kept, before the summary (see [`Self::finish_or_cut`]).
+    tail: Vec<(Vec<u8>, Indexed)>,
 }
 
 impl FileLayer {
@@ -420,6 +423,10 @@ impl FileLayer {
     }
 
     /// Handles a job; a full disk cuts the file back (see [`Self::cut_back`]) instead of failing.
+    ///
+    /// Every job's bytes are flushed to the file before its checkpoint is taken, so a checkpoint
+    /// never counts bytes that were still in the buffer when the disk filled (a cut back to it
+    /// would leave a hole in the last chunk kept).
     fn handle_or_cut(&mut self, job: FileJob) -> Result<bool> {
         if self.is_full() {
             return self.handle_full(job);
@@ -429,24 +436,38 @@ impl FileLayer {
             FileJob::Chunk(c) => Some(c.chunk.counts.clone()),
             _ => None,
         };
-        match self.handle(job) {
+        let record = match &job {
+            FileJob::Record(bytes, kind) => Some((bytes.clone(), kind.clone())),
+            _ => None,
+        };
+        let messages_before = self.message_count;
+        let done = self.handle(job).and_then(|go_on| {
+            self.out.flush().map_err(|e| self.io(e))?;
+            Ok(go_on)
+        });
+        match done {
             Ok(go_on) => {
                 self.checkpoint();
                 Ok(go_on)
             }
             Err(Error::Io { source, .. }) if io_is_full(&source) => {
+                // A chunk that failed at the flush is in the counts already: the cut back
+                // counts it as lost.
+                let counted = self.message_count != messages_before;
                 self.cut_back(&source, false)?;
-                if let Some(counts) = counts {
+                if let Some(counts) = counts.filter(|_| !counted) {
                     self.note_lost(&counts);
                 }
+                // A record that did not fit is written at the end, where chunks make room.
+                self.tail.extend(record);
                 Ok(true)
             }
             Err(e) => Err(e),
         }
     }
 
-    /// After the disk filled: chunks are counted as lost; metadata, attachments and the summary
-    /// are still written where they fit (older chunks are cut to make room).
+    /// After the disk filled: chunks are counted as lost; metadata, attachments, schemas and
+    /// channels are kept for the end of the file, where older chunks are cut to make room.
     fn handle_full(&mut self, job: FileJob) -> Result<bool> {
         match job {
             FileJob::Chunk(closed) => {
@@ -458,23 +479,19 @@ impl FileLayer {
             }
             FileJob::Flush => Ok(true),
             FileJob::Finish => Ok(false),
-            job @ FileJob::Record(..) => {
-                match self.handle(job) {
-                    Ok(_) => self.checkpoint(),
-                    Err(Error::Io { source, .. }) if io_is_full(&source) => {
-                        self.cut_back(&source, false)?;
-                    }
-                    Err(e) => return Err(e),
-                }
+            FileJob::Record(bytes, kind) => {
+                self.tail.push((bytes, kind));
                 Ok(true)
             }
         }
     }
 
-    /// Writes the summary; on a full disk cuts back one checkpoint at a time until it fits.
+    /// Writes the records kept for the end and the summary; on a full disk cuts back one
+    /// checkpoint (about a chunk) at a time until both fit, so the metadata written last (the
+    /// recorder's final stream status) is never what gives way.
     fn finish_or_cut(mut self) -> Result<ChunkedReport> {
         loop {
-            match self.write_summary() {
+            match self.write_tail().and_then(|()| self.write_summary()) {
                 Ok(summary_len) => {
                     self.report.file_bytes = self.position + summary_len;
                     if let Ok(mut f) = self.full.lock()
@@ -500,6 +517,14 @@ impl FileLayer {
                 Err(e) => return Err(e),
             }
         }
+    }
+
+    /// Writes [`Self::tail`] after the data kept (again after each cut back).
+    fn write_tail(&mut self) -> Result<()> {
+        for (bytes, kind) in self.tail.clone() {
+            self.handle(FileJob::Record(bytes, kind))?;
+        }
+        Ok(())
     }
 
     fn io(&self, source: std::io::Error) -> Error {
@@ -797,12 +822,14 @@ impl ChunkedWriter {
             throttle: options
                 .max_write_rate
                 .map(|r| (r, std::time::Instant::now())),
+            tail: Vec::new(),
         };
         layer.put(MAGIC)?;
         let mut header = Vec::new();
         header.string(PROFILE);
         header.string(&options.library);
         layer.put(&record(op::HEADER, &header))?;
+        layer.out.flush().map_err(|e| layer.io(e))?;
         layer.checkpoint();
         // Schemas, channels, metadata and attachments share the queue with closed chunks, so
         // the file keeps the order they were written in; only chunks count against the bound.

@@ -754,3 +754,128 @@ fn a_summary_record_running_into_the_footer_has_its_strings_checked() {
         .to_string();
     assert!(err.contains("claims"), "{err}");
 }
+
+/// A tmpfs of `size` mounted at `dir` for the test's life (CI runs as root).
+struct Tmpfs(std::path::PathBuf);
+
+impl Tmpfs {
+    fn mount(dir: std::path::PathBuf, size: &str) -> Self {
+        std::fs::create_dir_all(&dir).unwrap();
+        let status = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o"])
+            .arg(format!("size={size}"))
+            .arg("tmpfs")
+            .arg(&dir)
+            .status()
+            .expect("running mount");
+        assert!(status.success(), "mounting a tmpfs needs root");
+        Self(dir)
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg(&self.0).status();
+    }
+}
+
+/// Bytes that no compression shrinks, from a counter-based generator.
+fn noise(seed: u64, n: usize) -> Vec<u8> {
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x as u8
+        })
+        .collect()
+}
+
+#[test]
+fn a_disk_filling_keeps_every_chunk_intact_and_the_metadata_written_last() {
+    use flexrec_schemas::mcap_chunked::{ChunkedOptions, ChunkedWriter};
+    use flexrec_schemas::sensor_msgs::CompressedImage;
+    let dir = tempfile::tempdir().unwrap();
+    // Chunk sizes against message sizes: chunks that stay in the writer's buffer, chunks larger
+    // than it, and a last record (the metadata) that may or may not fit in what is left.
+    for (case, (chunk_kib, message_bytes, compression)) in [
+        (64, 3_000, Compression::None),
+        (256, 9_000, Compression::Lz4),
+        (1024, 40_000, Compression::None),
+        (2048, 150_000, Compression::Zstd),
+        (16, 700, Compression::None),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let disk = Tmpfs::mount(dir.path().join(format!("disk{case}")), "3m");
+        let path = disk.0.join("full.mcap");
+        let mut w =
+            ChunkedWriter::create(&path, ChunkedOptions::new().chunk_size(chunk_kib * 1024))
+                .unwrap();
+        let a = w
+            .add_topic::<CompressedImage>("/a", Qos::BestEffort, compression)
+            .unwrap();
+        let b = w
+            .add_topic::<CompressedImage>("/b", Qos::Reliable, Compression::Lz4)
+            .unwrap();
+        let mut first = BTreeMap::new();
+        first.insert("object".to_string(), "sponge".to_string());
+        w.add_metadata("flexrec.session", &first).unwrap();
+        let mut written = 0u64;
+        let mut i = 0i64;
+        while w.disk_full().is_none() {
+            assert!(i < 100_000, "case {case}: the disk never filled");
+            for (channel, n) in [(a, message_bytes), (b, message_bytes / 3 + 17)] {
+                let msg = CompressedImage {
+                    header: Header::new(i, "cam"),
+                    format: "jpeg".into(),
+                    data: noise(
+                        (i as u64) << 1 | channel as u64,
+                        n + (i as usize * 37) % 500,
+                    ),
+                };
+                w.write(channel, 1_000 + i as u64, i as u64, &msg).unwrap();
+                written += 1;
+            }
+            if i % 10 == 9 {
+                w.flush().unwrap();
+            }
+            i += 1;
+        }
+        // A writer finding the disk full writes its final counts (a few KiB) and finishes.
+        let last: BTreeMap<String, String> = (0..200)
+            .map(|k| (format!("stream.{k:03}"), "x".repeat(40)))
+            .collect();
+        w.settle(std::time::Duration::from_secs(10)).unwrap();
+        w.add_metadata("flexrec.stream_status", &last).unwrap();
+        let report = w.finish().unwrap();
+        let full = report.disk_full.expect("the report says the disk filled");
+        assert_eq!(report.file_bytes, std::fs::metadata(&path).unwrap().len());
+        assert!(full.kept_messages > 0 && full.lost_total() > 0, "{full:?}");
+        assert_eq!(full.kept_messages + full.lost_total(), written, "{full:?}");
+        // Every chunk kept reads back with its CRC, through this crate and through the `mcap`
+        // crate, and both metadata records are there.
+        let d = flexrec_schemas::doctor::doctor(&path).unwrap();
+        assert!(d.is_clean() && d.finalized, "case {case}: {d:?}");
+        assert_eq!(d.messages, full.kept_messages, "case {case}");
+        let reader = McapReader::open(&path).unwrap();
+        let read: Vec<_> = reader
+            .messages(ReadFilter::new())
+            .unwrap()
+            .collect::<Result<_, _>>()
+            .unwrap();
+        assert_eq!(read.len() as u64, full.kept_messages);
+        let s = FileSummary::read(&reader, |_| {}).unwrap();
+        assert_eq!(s.metadata["flexrec.session"], first, "case {case}");
+        assert_eq!(s.metadata["flexrec.stream_status"], last, "case {case}");
+        let bytes = std::fs::read(&path).unwrap();
+        let stream = mcap::MessageStream::new_with_options(
+            &bytes,
+            mcap::read::Options::ValidateChunkCrcs.into(),
+        )
+        .unwrap();
+        assert_eq!(stream.count() as u64, full.kept_messages, "case {case}");
+    }
+}

@@ -295,11 +295,49 @@ fn a_disk_filling_mid_session_ends_it_with_a_finalized_file_and_one_message() {
     let kept = v["messages"].as_u64().unwrap();
     assert!(kept > 100, "only {kept} messages kept");
     assert!(line.contains(&format!("the {kept} messages")), "{line}");
-    // The final stream status records the full disk and what was not written.
-    let info = h.run(h.flexrec().arg("info").arg(&out_file));
-    let text = String::from_utf8_lossy(&info.stdout);
-    assert!(text.contains("disk_full: "), "{text}");
-    assert!(text.contains("disk_full_lost./robot/ee_pose"), "{text}");
+    // The final stream status records the full disk and what was not written: every sample
+    // the writer received is in the file or counted as lost to the full disk.
+    let info: serde_json::Value = serde_json::from_slice(
+        &h.run(h.flexrec().args(["info", "--json"]).arg(&out_file))
+            .stdout,
+    )
+    .expect("info --json");
+    let meta = &info["metadata"]["flexrec.stream_status"];
+    assert!(
+        meta["disk_full"]
+            .as_str()
+            .is_some_and(|s| s.contains("not written")),
+        "{meta:#}"
+    );
+    let kept_per_topic: std::collections::BTreeMap<String, u64> = info["topics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| {
+            (
+                t["topic"].as_str().unwrap().to_string(),
+                t["message_count"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    let mut lost_total = 0;
+    for (topic, [_, received, _, writer_dropped]) in stream_status(&info) {
+        let lost = meta[format!("disk_full_lost.{topic}")]
+            .as_str()
+            .map_or(0, |n| n.parse::<u64>().unwrap());
+        let kept = kept_per_topic.get(&topic).copied().unwrap_or(0);
+        assert_eq!(received - writer_dropped, kept + lost, "{topic}: {meta:#}");
+        lost_total += lost;
+    }
+    assert!(lost_total > 0, "{meta:#}");
+    // The error's count adds the recorder's own status messages that did not fit.
+    let in_line: u64 = line
+        .split(" messages that did not fit")
+        .next()
+        .and_then(|head| head.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no count of lost messages in {line}"));
+    assert!(in_line >= lost_total, "{lost_total} lost per topic: {line}");
     check_with_outside_readers(&h, &out_file);
 }
 
