@@ -706,6 +706,7 @@ impl McapReader {
             offset: 0,
             done: false,
             chunk: None,
+            spare: Vec::new(),
         })
     }
 
@@ -864,6 +865,8 @@ pub struct FileEvents {
     done: bool,
     /// The chunk whose records are being handed out.
     chunk: Option<ChunkCursor>,
+    /// The records buffer of the chunk read before, for the next one.
+    spare: Vec<u8>,
 }
 
 /// The records of one chunk, decompressed and checked, and how far they have been read.
@@ -876,8 +879,9 @@ struct ChunkCursor {
 const MAX_CHUNK_RECORDS: u64 = 1 << 30;
 
 impl ChunkCursor {
-    /// Decompresses and checks (size, CRC) the chunk record `body`.
-    fn open(body: &[u8]) -> std::result::Result<Self, String> {
+    /// Decompresses and checks (size, CRC) the chunk record `body` into `records` (a buffer
+    /// of an earlier chunk, reused).
+    fn open(body: &[u8], mut records: Vec<u8>) -> std::result::Result<Self, String> {
         let mcap::records::Record::Chunk { header, data } = parse_record(0x06, body)? else {
             return Err("a chunk record that is not a chunk".into());
         };
@@ -887,9 +891,13 @@ impl ChunkCursor {
                 header.uncompressed_size
             ));
         }
-        let records =
-            crate::doctor::decompress(&header.compression, &data, header.uncompressed_size)
-                .map_err(|e| format!("chunk: {e}"))?;
+        crate::doctor::decompress_into(
+            &header.compression,
+            &data,
+            header.uncompressed_size,
+            &mut records,
+        )
+        .map_err(|e| format!("chunk: {e}"))?;
         if records.len() as u64 != header.uncompressed_size {
             return Err(format!(
                 "chunk decompresses to {} bytes, its header says {}",
@@ -1080,7 +1088,11 @@ impl Iterator for FileEvents {
                         Ok(None) => continue,
                         Err(reason) => return Some(Err(self.corrupt(reason))),
                     },
-                    Ok(None) => self.chunk = None,
+                    Ok(None) => {
+                        if let Some(done) = self.chunk.take() {
+                            self.spare = done.records;
+                        }
+                    }
                     Err(reason) => return Some(Err(self.corrupt(reason))),
                 }
             }
@@ -1120,7 +1132,7 @@ impl Iterator for FileEvents {
                     }
                 }
                 mcap::sans_io::linear_reader::LinearReadEvent::Record { opcode: 0x06, data } => {
-                    match ChunkCursor::open(data) {
+                    match ChunkCursor::open(data, std::mem::take(&mut self.spare)) {
                         Ok(chunk) => self.chunk = Some(chunk),
                         Err(reason) => return Some(Err(self.corrupt(reason))),
                     }
