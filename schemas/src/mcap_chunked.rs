@@ -280,6 +280,11 @@ struct Checkpoint {
 /// Checkpoints kept (each about a chunk back): enough to make room for a summary.
 const CHECKPOINTS: usize = 64;
 
+/// Room a full disk's first cut back leaves, on top of the summary, for the metadata written
+/// after it (the recorder's final stream status: a few KiB) and the file system's block
+/// rounding, bytes.
+const FINISH_RESERVE: u64 = 64 * 1024;
+
 fn compression_name(c: Compression) -> &'static str {
     match c {
         Compression::None => "",
@@ -354,8 +359,30 @@ impl FileLayer {
         }
     }
 
+    /// Bytes the summary section (with DataEnd, the footer and the magic) takes at most, given
+    /// the records indexed so far.
+    fn summary_bytes_bound(&self) -> u64 {
+        let records: usize = [
+            &self.schemas,
+            &self.channels,
+            &self.chunk_indexes,
+            &self.attachment_indexes,
+            &self.metadata_indexes,
+        ]
+        .iter()
+        .flat_map(|list| list.iter().map(Vec::len))
+        .sum();
+        // Statistics (10 bytes per channel), summary offsets, DataEnd, footer, magic.
+        (records + 100 + 10 * self.channel_counts.len() + 7 * 26 + 13 + 29 + 8) as u64
+    }
+
     /// The disk is full: drop what is buffered, cut the file back to the newest checkpoint (or,
     /// with `older`, the one before it: to make room), and from now on discard chunks.
+    ///
+    /// The first time, the cut leaves room (in what the file had reached when the write
+    /// failed) for the summary, the records kept for the end and [`FINISH_RESERVE`] for the
+    /// metadata still to come, so that what [`ChunkedWriter::disk_full`] counts then is what
+    /// the finished file holds.
     fn cut_back(&mut self, source: &std::io::Error, older: bool) -> Result<()> {
         let failed_at = self.out.get_ref().metadata().map(|m| m.len()).unwrap_or(0);
         let file = self.out.get_ref().try_clone().map_err(|e| self.io(e))?;
@@ -364,6 +391,18 @@ impl FileLayer {
         let _ = old.into_parts();
         if older && self.checkpoints.len() > 1 {
             self.checkpoints.pop_back();
+        }
+        if !self.is_full() {
+            let tail: usize = self.tail.iter().map(|(bytes, _)| bytes.len()).sum();
+            let needed = self.summary_bytes_bound() + tail as u64 + FINISH_RESERVE;
+            while self.checkpoints.len() > 1
+                && self
+                    .checkpoints
+                    .back()
+                    .is_some_and(|cp| failed_at.saturating_sub(cp.position) < needed)
+            {
+                self.checkpoints.pop_back();
+            }
         }
         let Some(cp) = self.checkpoints.back().cloned() else {
             return Err(Error::Io {

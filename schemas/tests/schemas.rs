@@ -849,9 +849,17 @@ fn a_disk_filling_keeps_every_chunk_intact_and_the_metadata_written_last() {
             .map(|k| (format!("stream.{k:03}"), "x".repeat(40)))
             .collect();
         w.settle(std::time::Duration::from_secs(10)).unwrap();
+        let counted = w.disk_full().unwrap();
         w.add_metadata("flexrec.stream_status", &last).unwrap();
         let report = w.finish().unwrap();
         let full = report.disk_full.expect("the report says the disk filled");
+        // The first cut made room for the end: what the writer counted before its final
+        // metadata is what the file holds.
+        assert_eq!(
+            (counted.kept_messages, &counted.lost_messages),
+            (full.kept_messages, &full.lost_messages),
+            "case {case}"
+        );
         assert_eq!(report.file_bytes, std::fs::metadata(&path).unwrap().len());
         assert!(full.kept_messages > 0 && full.lost_total() > 0, "{full:?}");
         assert_eq!(full.kept_messages + full.lost_total(), written, "{full:?}");
