@@ -309,17 +309,7 @@ fn a_disk_filling_mid_session_ends_it_with_a_finalized_file_and_one_message() {
             .is_some_and(|s| s.contains("not written")),
         "{meta:#}"
     );
-    let kept_per_topic: std::collections::BTreeMap<String, u64> = info["topics"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|t| {
-            (
-                t["topic"].as_str().unwrap().to_string(),
-                t["message_count"].as_u64().unwrap(),
-            )
-        })
-        .collect();
+    let kept_per_topic = messages_per_topic(&info);
     let mut lost_total = 0;
     for (topic, [_, received, _, writer_dropped]) in stream_status(&info) {
         let lost = meta[format!("disk_full_lost.{topic}")]
@@ -472,6 +462,21 @@ fn doctor_and_recover_never_panic_on_mutated_files() {
 const SLOW_DISK_ENV: &str = "FLEXREC_SLOW_DISK_BYTES_PER_S";
 
 /// Per topic, the counters of the final `flexrec.stream_status` record (`published=90 ...`).
+/// Messages per topic in the file, from `flexrec info --json`.
+fn messages_per_topic(info: &serde_json::Value) -> std::collections::BTreeMap<String, u64> {
+    info["topics"]
+        .as_array()
+        .expect("info --json lists the topics")
+        .iter()
+        .map(|t| {
+            (
+                t["topic"].as_str().unwrap().to_string(),
+                t["message_count"].as_u64().unwrap(),
+            )
+        })
+        .collect()
+}
+
 fn stream_status(info: &serde_json::Value) -> std::collections::BTreeMap<String, [u64; 4]> {
     let status = info["metadata"]["flexrec.stream_status"]
         .as_object()
@@ -529,17 +534,7 @@ fn a_slow_disk_drops_camera_samples_counted_and_never_robot_or_timecode_samples(
             .stdout,
     )
     .expect("info --json");
-    let in_file: std::collections::BTreeMap<String, u64> = info["topics"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|t| {
-            (
-                t["topic"].as_str().unwrap().to_string(),
-                t["message_count"].as_u64().unwrap(),
-            )
-        })
-        .collect();
+    let in_file = messages_per_topic(&info);
     let status = stream_status(&info);
     let is_camera_image = |t: &str| t.contains("image_raw") || t.contains("image_rect_raw");
     let mut camera_drops = 0;
