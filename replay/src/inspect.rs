@@ -13,7 +13,7 @@
 //! | `world/ee_trail`, `world/ee_path` | `LineStrips3D`: trailing window of the stick tip, whole path at the end |
 //! | `world/wrench` | `Arrows3D` at the stick tip |
 //! | `world/contact` | `Points3D` while in contact |
-//! | `world/mesh` | `Mesh3D` ground-truth mesh per frame |
+//! | `world/mesh` | `Mesh3D` ground-truth mesh per frame (triangles only when they change: [`MeshLog`]) |
 //! | `world/sync_screen` | `LineStrips3D` outline of the sync screen (from `calibration.json`) |
 //! | `…/<static camera frame>/image/sync_screen` | `LineStrips2D`: where the screen is in that camera's image |
 //! | `plots/alignment/<camera>/{residual_ms,outlier_ms}` | `Scalars`: the alignment fit's residual per Kinect frame (aligned files) |
@@ -232,6 +232,8 @@ pub struct Inspector {
     calibration: Option<serde_json::Value>,
     /// The layout sent before the first message, if the calibration came first.
     early_layout: Option<crate::layout::Layout>,
+    /// What each mesh entity last logged of what changes rarely (its triangles).
+    meshes: MeshLog,
     stats: InspectStats,
 }
 
@@ -346,6 +348,7 @@ impl Inspector {
             topics: Vec::new(),
             calibration: None,
             early_layout: None,
+            meshes: MeshLog::default(),
             stats: InspectStats::default(),
         }
     }
@@ -366,6 +369,11 @@ impl Inspector {
     /// The recording stream everything is logged to.
     pub fn stream(&self) -> &rerun::RecordingStream {
         &self.rec
+    }
+
+    /// Logs a triangle mesh (world frame) at `entity` as [`MeshLog::log`] does.
+    pub fn log_mesh(&self, entity: &str, mesh: &TriangleMesh, rgb: [u8; 3]) -> Result<()> {
+        self.meshes.log(&self.rec, entity, mesh, rgb)
     }
 
     /// What was logged so far.
@@ -533,7 +541,8 @@ impl Inspector {
             t if t == flexrec_msgs::TriangleMesh::TYPE_NAME => {
                 let mesh: TriangleMesh = Self::decode(msg)?;
                 self.set_time(msg.log_time_ns, msg.publish_time_ns);
-                log_mesh(&self.rec, "world/mesh", &mesh, [200, 120, 60])?;
+                self.meshes
+                    .log(&self.rec, "world/mesh", &mesh, [200, 120, 60])?;
                 self.stats.meshes += 1;
             }
             t if t == flexrec_msgs::Scalars::TYPE_NAME => {
@@ -1111,36 +1120,92 @@ fn to_rerun_transform(iso: &Isometry3<f64>) -> rerun::Transform3D {
     )
 }
 
-/// Logs a triangle mesh (world frame) at `entity` with a uniform colour unless it has vertex colours.
-pub fn log_mesh(
-    rec: &rerun::RecordingStream,
-    entity: &str,
-    mesh: &TriangleMesh,
+/// The triangles (and colouring) each mesh entity last logged.
+///
+/// A deforming mesh keeps its triangles from frame to frame (the capture system's ground truth,
+/// a reconstruction plugin's template): they are logged with the first frame and again only when
+/// they change, and every other frame logs its vertex positions alone. The viewer joins each
+/// component at its latest time (latest-at), so every frame still shows the whole mesh; the
+/// indices (two thirds of a mesh's bytes) stop being repeated in the `.rrd`.
+#[derive(Debug, Default)]
+pub struct MeshLog {
+    logged: std::sync::Mutex<HashMap<String, MeshTopology>>,
+}
+
+/// What [`MeshLog`] last logged of one entity.
+#[derive(Debug, PartialEq)]
+struct MeshTopology {
+    vertices: usize,
+    triangles: Vec<u32>,
+    vertex_colors: bool,
     rgb: [u8; 3],
-) -> Result<()> {
-    let positions = mesh
-        .vertices
-        .iter()
-        .map(|p| [p.x as f32, p.y as f32, p.z as f32]);
-    let n = mesh.vertices.len() as u32;
-    let triangles: Vec<[u32; 3]> = mesh
-        .triangles
-        .chunks_exact(3)
-        .filter(|t| t.iter().all(|&i| i < n))
-        .map(|t| [t[0], t[1], t[2]])
-        .collect();
-    let mut archetype = rerun::Mesh3D::new(positions).with_triangle_indices(triangles);
-    if mesh.vertex_colors.len() == 3 * mesh.vertices.len() && !mesh.vertices.is_empty() {
-        archetype = archetype.with_vertex_colors(
-            mesh.vertex_colors
+}
+
+impl MeshLog {
+    /// Logs a triangle mesh (world frame) at `entity`, with a uniform colour `rgb` unless it has
+    /// vertex colours: the whole mesh (every other `Mesh3D` field cleared) the first time and
+    /// whenever its vertex count, triangles or colouring change, else its vertex positions (and
+    /// vertex colours) alone.
+    pub fn log(
+        &self,
+        rec: &rerun::RecordingStream,
+        entity: &str,
+        mesh: &TriangleMesh,
+        rgb: [u8; 3],
+    ) -> Result<()> {
+        let positions = mesh
+            .vertices
+            .iter()
+            .map(|p| [p.x as f32, p.y as f32, p.z as f32]);
+        let n = mesh.vertices.len();
+        let vertex_colors = mesh.vertex_colors.len() == 3 * n && n > 0;
+        let mut logged = self
+            .logged
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let same = logged.get(entity).is_some_and(|t| {
+            t.vertices == n
+                && t.vertex_colors == vertex_colors
+                && t.rgb == rgb
+                && t.triangles == mesh.triangles
+        });
+        let mut archetype = if same {
+            rerun::Mesh3D::update_fields().with_vertex_positions(positions)
+        } else {
+            let triangles: Vec<[u32; 3]> = mesh
+                .triangles
                 .chunks_exact(3)
-                .map(|c| rerun::Color::from_rgb(c[0], c[1], c[2])),
-        );
-    } else {
-        archetype = archetype.with_albedo_factor([rgb[0], rgb[1], rgb[2], 255]);
+                .filter(|t| t.iter().all(|&i| (i as usize) < n))
+                .map(|t| [t[0], t[1], t[2]])
+                .collect();
+            let full = rerun::Mesh3D::clear_fields()
+                .with_vertex_positions(positions)
+                .with_triangle_indices(triangles);
+            logged.insert(
+                entity.to_string(),
+                MeshTopology {
+                    vertices: n,
+                    triangles: mesh.triangles.clone(),
+                    vertex_colors,
+                    rgb,
+                },
+            );
+            if vertex_colors {
+                full
+            } else {
+                full.with_albedo_factor([rgb[0], rgb[1], rgb[2], 255])
+            }
+        };
+        if vertex_colors {
+            archetype = archetype.with_vertex_colors(
+                mesh.vertex_colors
+                    .chunks_exact(3)
+                    .map(|c| rerun::Color::from_rgb(c[0], c[1], c[2])),
+            );
+        }
+        rec.log(entity, &archetype)
+            .map_err(|e| ReplayError::Rerun(e.to_string()))
     }
-    rec.log(entity, &archetype)
-        .map_err(|e| ReplayError::Rerun(e.to_string()))
 }
 
 #[cfg(test)]

@@ -272,7 +272,7 @@ impl Replay {
                             process_bundle(
                                 plugin.as_mut(),
                                 bundle,
-                                inspector.as_ref().map(|i| i.stream()),
+                                inspector.as_ref(),
                                 writer.as_mut(),
                                 channels,
                                 &mut out_written,
@@ -317,7 +317,7 @@ impl Replay {
                 process_bundle(
                     plugin.as_mut(),
                     bundle,
-                    inspector.as_ref().map(|i| i.stream()),
+                    inspector.as_ref(),
                     writer.as_mut(),
                     channels,
                     &mut out_written,
@@ -330,7 +330,7 @@ impl Replay {
                 outputs,
                 last_log,
                 last_pub,
-                inspector.as_ref().map(|i| i.stream()),
+                inspector.as_ref(),
                 writer.as_mut(),
                 channels,
                 &mut out_written,
@@ -378,7 +378,7 @@ fn same_file(a: &Path, b: &Path) -> bool {
 fn process_bundle(
     plugin: &mut dyn Plugin,
     bundle: &Bundle<'_>,
-    rec: Option<&rerun::RecordingStream>,
+    inspector: Option<&crate::inspect::Inspector>,
     writer: Option<&mut McapWriter<BufWriter<File>>>,
     channels: &mut HashMap<String, (u16, u32)>,
     written: &mut u64,
@@ -391,7 +391,7 @@ fn process_bundle(
         outputs,
         f.log_time_ns(),
         f.reference.publish_time_ns,
-        rec,
+        inspector,
         writer,
         channels,
         written,
@@ -404,7 +404,7 @@ fn emit(
     mut outputs: Outputs,
     log_time_ns: u64,
     publish_time_ns: u64,
-    rec: Option<&rerun::RecordingStream>,
+    inspector: Option<&crate::inspect::Inspector>,
     writer: Option<&mut McapWriter<BufWriter<File>>>,
     channels: &mut HashMap<String, (u16, u32)>,
     written: &mut u64,
@@ -414,7 +414,8 @@ fn emit(
         return Ok(());
     }
     let rerun_err = |e: rerun::RecordingStreamError| ReplayError::Rerun(e.to_string());
-    if let Some(rec) = rec {
+    if let Some(inspector) = inspector {
+        let rec = inspector.stream();
         rec.set_timestamp_nanos_since_epoch(crate::inspect::SESSION_TIMELINE, log_time_ns as i64);
         rec.set_timestamp_nanos_since_epoch(
             crate::inspect::DEVICE_TIMELINE,
@@ -428,8 +429,7 @@ fn emit(
                         &rerun::Scalars::new([*value]),
                     )
                     .map_err(rerun_err)?,
-                OutputItem::Mesh { name, mesh } => crate::inspect::log_mesh(
-                    rec,
+                OutputItem::Mesh { name, mesh } => inspector.log_mesh(
                     &format!("world/plugins/{plugin}/{name}"),
                     mesh,
                     [90, 200, 120],

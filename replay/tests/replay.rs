@@ -92,7 +92,7 @@ fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
         .split(|c: char| !c.is_ascii_digit())
         .filter_map(|w| w.parse().ok())
         .collect();
-    let [_images, depth, clouds, coloured, _points, _meshes] = numbers[..] else {
+    let [_images, depth, clouds, coloured, _points, meshes] = numbers[..] else {
         anyhow::bail!("unexpected summary {line}");
     };
     assert!(depth >= 4 && clouds + 4 >= depth, "{line}");
@@ -160,6 +160,37 @@ fn replay_to_rrd_passes_rerun_verify_and_holds_every_entity() -> Result<()> {
     ] {
         assert!(printed.contains(entity), "rerun shows no entity {entity}");
     }
+    // The ground-truth mesh keeps its triangles: the first mesh logs them, every later one its
+    // vertex positions alone (the viewer joins the two at each time), so the chunks of
+    // `/world/mesh` hold one row of triangle indices and one row of positions per mesh.
+    let mesh_chunks: Vec<&str> = printed
+        .lines()
+        .filter(|l| l.contains(" - /world/mesh - "))
+        .collect();
+    let rows_of = |line: &str| -> u64 {
+        line.split(" with ")
+            .nth(1)
+            .and_then(|r| r.split(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or(0)
+    };
+    let with_indices: Vec<&&str> = mesh_chunks
+        .iter()
+        .filter(|l| l.contains("Mesh3D:triangle_indices"))
+        .collect();
+    assert!(
+        with_indices.len() == 1 && rows_of(with_indices[0]) == 1,
+        "triangle indices logged other than once: {with_indices:#?}"
+    );
+    let position_rows: u64 = mesh_chunks
+        .iter()
+        .filter(|l| l.contains("Mesh3D:vertex_positions"))
+        .map(|l| rows_of(l))
+        .sum();
+    assert!(
+        meshes > 1 && position_rows == meshes,
+        "{position_rows} rows of vertex positions for {meshes} meshes: {mesh_chunks:#?}"
+    );
     // Every cloud is coloured from its registered colour image: raw rgb8 (D405) and JPEG (Kinect).
     for cloud in [
         "/world/ee/d405_0_depth_optical/cloud",
