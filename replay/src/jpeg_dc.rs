@@ -6,7 +6,9 @@
 //! full decode: the colour of the patch the point stands for. Decoding in full spends most of
 //! its time in the inverse DCT, chroma upsampling, colour conversion and writing 2.7 MB per
 //! frame that the cloud then samples at 1 pixel in 40; this decode only walks the entropy-coded
-//! data, skipping the AC coefficients' values. Measured on the default session's Kinect frames
+//! data, skipping the AC coefficients' values: several symbols per table look-up where a 12-bit
+//! prefix holds them whole (the decode is bound by the chain from one look-up to the next), one
+//! at a time otherwise. Measured on the default session's Kinect frames
 //! (1280x720, 4:2:2, a restart marker per MCU row): see `flexrec bench replay`'s cloud threads.
 //! `zune-jpeg` (the full decoder) has no reduced-size output; `jpeg-decoder`'s `scale` decodes
 //! every coefficient and starts worker threads per image (slower than `zune-jpeg`, measured).
@@ -53,6 +55,9 @@ struct Huffman {
     /// value bits) and how many coefficients that covers (0: end of block), 0 bits for longer
     /// codes.
     skip: Vec<(u8, u8)>,
+    /// For an AC table, per [`MULTI_BITS`]-bit prefix: the whole symbols (codes and value bits)
+    /// it holds, skipped at once (see [`multi_entry`]); 0 where its first symbol is longer.
+    multi: Vec<u16>,
     /// Per code length 1..=16: the largest code of that length + 1 (0 when none), the first
     /// code and the index of its symbol.
     max_code: [u32; 17],
@@ -62,6 +67,8 @@ struct Huffman {
 }
 
 const FAST_BITS: u32 = 9;
+/// Bits of the multi-symbol skip table (two tables of 8 KiB stay in the L1 cache).
+const MULTI_BITS: u32 = 12;
 /// Larger images are left to the full decoder (the DC planes take 4 bytes per block).
 const MAX_PIXELS: u64 = 64 << 20;
 
@@ -106,15 +113,64 @@ impl Huffman {
                 }
             })
             .collect();
-        Ok(Self {
+        let mut table = Self {
             fast,
             skip,
+            multi: Vec::new(),
             max_code,
             first_code,
             first_index,
             symbols: symbols.to_vec(),
-        })
+        };
+        table.multi = (0..1u32 << MULTI_BITS)
+            .map(|p| multi_entry(&table, p))
+            .collect();
+        Ok(table)
     }
+}
+
+/// The AC symbols at the start of the [`MULTI_BITS`]-bit pattern `p` that fit in it whole (each
+/// a code and its value bits), up to and including an end of block: bits 0-4 the bits they
+/// take (0: the first does not fit), bits 5-11 the coefficients they cover (a zero run of 16
+/// covers 16), bit 15 set if the last one ends the block. Skipping them is what skipping them
+/// one at a time through [`Huffman::skip`] and [`Bits::decode`] does, in one step: the chain from
+/// one look-up to the next (shift, index, load) is what limits the decode.
+fn multi_entry(table: &Huffman, p: u32) -> u16 {
+    let (mut at, mut covers) = (0u32, 0u32);
+    'symbols: loop {
+        for len in 1..=16u32 {
+            if at + len > MULTI_BITS {
+                break 'symbols;
+            }
+            let code = (p >> (MULTI_BITS - at - len)) & ((1 << len) - 1);
+            if code < table.max_code[len as usize] {
+                let index = table.first_index[len as usize] as usize
+                    + (code - table.first_code[len as usize]) as usize;
+                let Some(&rs) = table.symbols.get(index) else {
+                    break 'symbols;
+                };
+                let (run, size) = (u32::from(rs >> 4), u32::from(rs & 15));
+                let cover = match (size, run) {
+                    (0, 15) => 16,
+                    (0, _) => 0,
+                    _ => run + 1,
+                };
+                // No entry covers a whole block: the decode takes one only inside the block
+                // (this also keeps a damaged table's one-bit codes from overflowing the field).
+                if at + len + size > MULTI_BITS || covers + cover > 63 {
+                    break 'symbols;
+                }
+                at += len + size;
+                if cover == 0 {
+                    return (at | covers << 5 | 1 << 15) as u16;
+                }
+                covers += cover;
+                continue 'symbols;
+            }
+        }
+        break;
+    }
+    (at | covers << 5) as u16
 }
 
 /// Reads the entropy-coded segment: bytes with `FF 00` stuffing, up to the next marker.
@@ -265,6 +321,11 @@ fn u16_at(d: &[u8], at: usize) -> Result<usize, DcError> {
 
 /// Decodes every block's DC coefficient of `jpeg` into a 1/8-size RGB picture.
 pub(crate) fn decode_dc(jpeg: &[u8]) -> Result<DcImage, DcError> {
+    decode_dc_with(jpeg, true)
+}
+
+/// [`decode_dc`], skipping AC symbols several at a time (`multi`) or one at a time.
+fn decode_dc_with(jpeg: &[u8], multi: bool) -> Result<DcImage, DcError> {
     if jpeg.get(..2) != Some(&[0xFF, 0xD8]) {
         return Err(DcError::Corrupt("no start-of-image marker"));
     }
@@ -411,6 +472,7 @@ pub(crate) fn decode_dc(jpeg: &[u8]) -> Result<DcImage, DcError> {
                     &dc_tables,
                     &ac_tables,
                     restart_interval,
+                    multi,
                 );
             }
             0xD9 => return Err(DcError::Corrupt("no scan")),
@@ -430,6 +492,7 @@ fn decode_scan(
     dc_tables: &[Option<Huffman>; 4],
     ac_tables: &[Option<Huffman>; 4],
     restart_interval: usize,
+    multi: bool,
 ) -> Result<DcImage, DcError> {
     let h_max = components.iter().map(|c| c.h).max().unwrap_or(1);
     let v_max = components.iter().map(|c| c.v).max().unwrap_or(1);
@@ -499,6 +562,21 @@ fn decode_scan(
                     while k < 64 {
                         if bits.bits < 32 {
                             bits.fill();
+                        }
+                        // Several symbols at once, where they all lie inside the block (a
+                        // block may end at its 63rd coefficient without an end of block).
+                        if multi {
+                            let e = ac_table.multi[(bits.acc >> (64 - MULTI_BITS)) as usize];
+                            let (n, covers) = (u32::from(e & 0x1F), u32::from(e >> 5 & 0x7F));
+                            if n > 0 && k + covers < 64 {
+                                bits.acc <<= n;
+                                bits.bits -= n;
+                                if e & 0x8000 != 0 {
+                                    break;
+                                }
+                                k += covers;
+                                continue;
+                            }
                         }
                         let (skip, covers) = ac_table.skip[(bits.acc >> (64 - FAST_BITS)) as usize];
                         if skip > 0 {
@@ -706,6 +784,69 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn skipping_symbols_several_at_a_time_decodes_as_one_at_a_time() {
+        // Noise of every strength (short codes, long codes, zero runs of 16, blocks that end at
+        // their last coefficient) at qualities from coarse to none, every sampling: the same
+        // picture both ways.
+        let (w, h) = (97usize, 61usize);
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut noisy = |amplitude: u64| -> Vec<u8> {
+            picture(w, h, true)
+                .iter()
+                .map(|&v| {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    let n = (x >> 40) % (2 * amplitude + 1);
+                    (u64::from(v) + n).saturating_sub(amplitude).min(255) as u8
+                })
+                .collect()
+        };
+        let mut cases = Vec::new();
+        for amplitude in [0u64, 2, 8, 40, 128] {
+            let rgb = noisy(amplitude);
+            for quality in [50u8, 90, 100] {
+                for sampling in [
+                    SamplingFactor::R_4_4_4,
+                    SamplingFactor::R_4_2_2,
+                    SamplingFactor::R_4_2_0,
+                ] {
+                    let mut out = Vec::new();
+                    let mut enc = Encoder::new(&mut out, quality);
+                    enc.set_sampling_factor(sampling);
+                    enc.set_restart_interval(7);
+                    enc.encode(&rgb, w as u16, h as u16, ColorType::Rgb)
+                        .unwrap();
+                    cases.push((amplitude, quality, sampling, out));
+                }
+            }
+        }
+        for (amplitude, quality, sampling, jpeg) in &cases {
+            let multi = decode_dc_with(jpeg, true);
+            assert!(multi.is_ok(), "{multi:?}");
+            assert_eq!(
+                multi,
+                decode_dc_with(jpeg, false),
+                "noise {amplitude} quality {quality} {sampling:?}"
+            );
+        }
+        // Damaged: never a panic, and where both decode it, the same picture. (Which error a
+        // damaged stream gives may differ: a restart marker is looked for where the bytes read
+        // ahead end, and the two read ahead differently.)
+        let good = &cases[2 * 9 + 4].3;
+        let mut both = 0;
+        for at in 0..good.len() {
+            let mut bad = good.clone();
+            bad[at] ^= 0x5a;
+            if let (Ok(a), Ok(b)) = (decode_dc_with(&bad, true), decode_dc_with(&bad, false)) {
+                assert_eq!(a, b, "byte {at} flipped");
+                both += 1;
+            }
+        }
+        assert!(both > 0, "no damaged stream decoded");
     }
 
     #[test]

@@ -14,54 +14,57 @@
 /// height (u32), all little-endian.
 pub(crate) const HEADER_BYTES: usize = 20;
 
-/// Writes 4-bit codes into little-endian 32-bit words, the first code in the top bits.
-struct Nibbles {
-    out: Vec<u8>,
-    /// Codes not yet written, the latest in the low bits (bits above `bits` are stale).
-    acc: u64,
-    bits: u32,
+/// Appends `count` nibbles (at most 2), the first in the high bits of `code`, to the codes
+/// not yet written (`acc`, the latest in the low bits; `bits` of them; bits above are stale),
+/// and a word to `out` when 32 bits are held. Free-standing, on locals, so that `acc` and
+/// `bits` stay in registers.
+#[inline(always)]
+fn put(out: &mut Vec<u8>, acc: &mut u64, bits: &mut u32, code: u32, count: u32) {
+    *acc = (*acc << (4 * count)) | u64::from(code);
+    *bits += 4 * count;
+    if *bits >= 32 {
+        *bits -= 32;
+        let word = (*acc >> *bits) as u32;
+        out.extend_from_slice(&word.to_le_bytes());
+    }
 }
 
-impl Nibbles {
-    /// Appends `count` nibbles (at most 2), the first in the high bits of `code`.
-    #[inline(always)]
-    fn put(&mut self, code: u32, count: u32) {
-        self.acc = (self.acc << (4 * count)) | u64::from(code);
-        self.bits += 4 * count;
-        if self.bits >= 32 {
-            self.bits -= 32;
-            let word = (self.acc >> self.bits) as u32;
-            self.out.extend_from_slice(&word.to_le_bytes());
-        }
-    }
-
-    /// Appends `v` as 3-bit groups, lowest first, each with a continuation bit.
-    #[inline(always)]
-    fn value(&mut self, mut v: u32) {
-        if v < 8 {
-            self.put(v, 1);
-        } else if v < 64 {
-            self.put(((v & 7 | 8) << 4) | (v >> 3), 2);
-        } else {
-            loop {
-                let low = v & 0x7;
-                v >>= 3;
-                if v == 0 {
-                    self.put(low, 1);
-                    return;
-                }
-                self.put(low | 0x8, 1);
+/// Appends `v` as 3-bit groups, lowest first, each with a continuation bit.
+#[inline(always)]
+fn value(out: &mut Vec<u8>, acc: &mut u64, bits: &mut u32, mut v: u32) {
+    if v < 8 {
+        put(out, acc, bits, v, 1);
+    } else if v < 64 {
+        put(out, acc, bits, ((v & 7 | 8) << 4) | (v >> 3), 2);
+    } else {
+        loop {
+            let low = v & 0x7;
+            v >>= 3;
+            if v == 0 {
+                put(out, acc, bits, low, 1);
+                return;
             }
+            put(out, acc, bits, low | 0x8, 1);
         }
     }
+}
 
-    fn finish(mut self) -> Vec<u8> {
-        if self.bits > 0 {
-            let word = (self.acc << (32 - self.bits)) as u32;
-            self.out.extend_from_slice(&word.to_le_bytes());
+/// The index of the first pixel of `px` that is (`zero`) or is not zero, or its length: eight
+/// pixels compared at a time (one vector compare), then the one found.
+#[inline(always)]
+fn first(px: &[u16], zero: bool) -> usize {
+    let mut chunks = px.chunks_exact(8);
+    let mut at = 0;
+    for c in &mut chunks {
+        if c.iter().fold(false, |any, &p| any | ((p == 0) == zero)) {
+            break;
         }
-        self.out
+        at += 8;
     }
+    at + px[at..]
+        .iter()
+        .position(|&p| (p == 0) == zero)
+        .unwrap_or(px.len() - at)
 }
 
 /// RVL-encodes a 16-bit depth image of `height` rows of `step` bytes (`width` pixels each,
@@ -92,27 +95,32 @@ pub(crate) fn encode(
     out.extend_from_slice(&0f32.to_le_bytes());
     out.extend_from_slice(&width.to_le_bytes());
     out.extend_from_slice(&height.to_le_bytes());
-    let mut codes = Nibbles {
-        out,
-        acc: 0,
-        bits: 0,
-    };
+    let (mut acc, mut bits) = (0u64, 0u32);
     let mut previous: i32 = 0;
     let mut rest: &[u16] = &px;
     while !rest.is_empty() {
-        let zeros = rest.iter().position(|&p| p != 0).unwrap_or(rest.len());
-        codes.value(zeros as u32);
+        let zeros = first(rest, false);
+        value(&mut out, &mut acc, &mut bits, zeros as u32);
         rest = &rest[zeros..];
-        let nonzeros = rest.iter().position(|&p| p == 0).unwrap_or(rest.len());
-        codes.value(nonzeros as u32);
+        let nonzeros = first(rest, true);
+        value(&mut out, &mut acc, &mut bits, nonzeros as u32);
         for &p in &rest[..nonzeros] {
             let delta = i32::from(p) - previous;
             previous = i32::from(p);
-            codes.value(((delta << 1) ^ (delta >> 31)) as u32);
+            value(
+                &mut out,
+                &mut acc,
+                &mut bits,
+                ((delta << 1) ^ (delta >> 31)) as u32,
+            );
         }
         rest = &rest[nonzeros..];
     }
-    codes.finish()
+    if bits > 0 {
+        let word = (acc << (32 - bits)) as u32;
+        out.extend_from_slice(&word.to_le_bytes());
+    }
+    out
 }
 
 /// Decodes what [`encode`] wrote: the width, height and pixels (for the tests; the viewer has
@@ -174,6 +182,109 @@ pub(crate) fn decode(bytes: &[u8]) -> Option<(u32, u32, Vec<u16>)> {
 mod tests {
     use super::*;
 
+    // The encoder before its state moved to locals and its run scans to eight pixels at a
+    // time, kept as the reference for the bytes.
+    /// Writes 4-bit codes into little-endian 32-bit words, the first code in the top bits.
+    struct RefNibbles {
+        out: Vec<u8>,
+        /// Codes not yet written, the latest in the low bits (bits above `bits` are stale).
+        acc: u64,
+        bits: u32,
+    }
+
+    impl RefNibbles {
+        /// Appends `count` nibbles (at most 2), the first in the high bits of `code`.
+        #[inline(always)]
+        fn put(&mut self, code: u32, count: u32) {
+            self.acc = (self.acc << (4 * count)) | u64::from(code);
+            self.bits += 4 * count;
+            if self.bits >= 32 {
+                self.bits -= 32;
+                let word = (self.acc >> self.bits) as u32;
+                self.out.extend_from_slice(&word.to_le_bytes());
+            }
+        }
+
+        /// Appends `v` as 3-bit groups, lowest first, each with a continuation bit.
+        #[inline(always)]
+        fn value(&mut self, mut v: u32) {
+            if v < 8 {
+                self.put(v, 1);
+            } else if v < 64 {
+                self.put(((v & 7 | 8) << 4) | (v >> 3), 2);
+            } else {
+                loop {
+                    let low = v & 0x7;
+                    v >>= 3;
+                    if v == 0 {
+                        self.put(low, 1);
+                        return;
+                    }
+                    self.put(low | 0x8, 1);
+                }
+            }
+        }
+
+        fn finish(mut self) -> Vec<u8> {
+            if self.bits > 0 {
+                let word = (self.acc << (32 - self.bits)) as u32;
+                self.out.extend_from_slice(&word.to_le_bytes());
+            }
+            self.out
+        }
+    }
+
+    /// RVL-encodes a 16-bit depth image of `height` rows of `step` bytes (`width` pixels each,
+    /// little- or big-endian). The caller has checked that `data` holds `step * height` bytes and
+    /// that `step >= 2 * width`.
+    fn reference_encode(
+        data: &[u8],
+        width: u32,
+        height: u32,
+        step: usize,
+        big_endian: bool,
+    ) -> Vec<u8> {
+        let (w, h) = (width as usize, height as usize);
+        // The runs go over the rows as one sequence of pixels.
+        let mut px: Vec<u16> = Vec::with_capacity(w * h);
+        for v in 0..h {
+            let row = data[v * step..v * step + 2 * w].chunks_exact(2);
+            if big_endian {
+                px.extend(row.map(|p| u16::from_be_bytes([p[0], p[1]])));
+            } else {
+                px.extend(row.map(|p| u16::from_le_bytes([p[0], p[1]])));
+            }
+        }
+        // Noisy depth takes one or two nibbles per pixel; the vector grows if it needs more.
+        let mut out = Vec::with_capacity(HEADER_BYTES + w * h);
+        out.extend_from_slice(&0i32.to_le_bytes());
+        out.extend_from_slice(&0f32.to_le_bytes());
+        out.extend_from_slice(&0f32.to_le_bytes());
+        out.extend_from_slice(&width.to_le_bytes());
+        out.extend_from_slice(&height.to_le_bytes());
+        let mut codes = RefNibbles {
+            out,
+            acc: 0,
+            bits: 0,
+        };
+        let mut previous: i32 = 0;
+        let mut rest: &[u16] = &px;
+        while !rest.is_empty() {
+            let zeros = rest.iter().position(|&p| p != 0).unwrap_or(rest.len());
+            codes.value(zeros as u32);
+            rest = &rest[zeros..];
+            let nonzeros = rest.iter().position(|&p| p == 0).unwrap_or(rest.len());
+            codes.value(nonzeros as u32);
+            for &p in &rest[..nonzeros] {
+                let delta = i32::from(p) - previous;
+                previous = i32::from(p);
+                codes.value(((delta << 1) ^ (delta >> 31)) as u32);
+            }
+            rest = &rest[nonzeros..];
+        }
+        codes.finish()
+    }
+
     fn le(pixels: &[u16]) -> Vec<u8> {
         pixels.iter().flat_map(|p| p.to_le_bytes()).collect()
     }
@@ -213,6 +324,62 @@ mod tests {
             }
         }
         assert_eq!(encode(&padded, w, h, step, true), encoded);
+    }
+
+    #[test]
+    fn writes_the_same_bytes_as_the_reference_encoder() {
+        // Depth-like images with zero runs of every length (shorter and longer than the eight
+        // pixels scanned at a time), noise of every size (one to six nibbles a pixel) and runs
+        // long enough for many-nibble counts, both byte orders.
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        for case in 0..48u32 {
+            let (w, h) = (1 + next() as u32 % 300, 1 + next() as u32 % 40);
+            let noise = [1u64, 4, 7, 16, 64, 600, 65536, 3][case as usize % 8];
+            let zero_every = [0u64, 3, 50, 1000][(case / 8) as usize % 4];
+            let zero_run = 1 + (case / 32) as u64 * 20;
+            let mut depth = 500i64;
+            let mut zeros_left = 0u64;
+            let pixels: Vec<u16> = (0..w * h)
+                .map(|_| {
+                    let r = next();
+                    if zero_every > 0 && r % zero_every == 0 {
+                        zeros_left = r >> 58 & (zero_run - 1).next_power_of_two();
+                    }
+                    if zeros_left > 0 || (zero_every > 0 && r % zero_every == 0) {
+                        zeros_left = zeros_left.saturating_sub(1);
+                        return 0;
+                    }
+                    depth = (depth + (r >> 20) as i64 % noise as i64 - (noise as i64 / 2))
+                        .clamp(1, 65535);
+                    depth as u16
+                })
+                .collect();
+            let big_endian = case % 2 == 1;
+            let bytes: Vec<u8> = pixels
+                .iter()
+                .flat_map(|p| {
+                    if big_endian {
+                        p.to_be_bytes()
+                    } else {
+                        p.to_le_bytes()
+                    }
+                })
+                .collect();
+            let step = 2 * w as usize;
+            let ours = encode(&bytes, w, h, step, big_endian);
+            assert_eq!(
+                ours,
+                reference_encode(&bytes, w, h, step, big_endian),
+                "case {case}: {w}x{h}, noise {noise}, zero every {zero_every}"
+            );
+            assert_eq!(decode(&ours), Some((w, h, pixels)), "case {case}");
+        }
     }
 
     #[test]

@@ -981,11 +981,32 @@ proptest! {
         let start = Timecode::from_frame_count(n, rate);
         let opts = EncoderOptions::new(sr, rate).start(start).user_bits(ub).start_offset_samples(offset)
             .speed(speed).invert(invert).analog(Some(AnalogModel::new().rise_time_us(30.0)));
-        let (audio, truth) = encode_duration(opts, 0.5).unwrap();
+        let (audio, truth) = encode_duration(opts.clone(), 0.5).unwrap();
+        // `truth` holds the frames complete with two samples to spare; the decoder may also
+        // finish the one whose closing transition is nearer the end than that, so decoded
+        // frames are looked up among every frame the audio starts.
+        let started = LtcEncoder::new(opts).unwrap().frames_before(audio.len() as f64);
         let mut log = Log::default();
         log.note(format!("{rate} {sr} start {start} speed {speed} offset {offset} chunk {chunk}"));
         let (dec, _) = decode_chunked(&log, DecoderOptions::new(sr).rate(Some(rate)), &audio, chunk);
-        let e = compare(&log, &dec, &truth, start);
+        let e = compare(&log, &dec, &started, start);
+        prop_assert!(dec.len() + 1 >= truth.len(), "{} of {}", dec.len(), truth.len());
+        prop_assert!(e.max() < 0.1, "max error {}", e.max());
+    }
+
+    #[test]
+    fn codec_round_trip_ending_two_samples_after_a_frame(chunk in 1usize..3000) {
+        // The case that found the decoder finishing a frame 2.02 samples before the end, which
+        // the complete frames leave out.
+        let rate = FrameRate::Fps2997Df;
+        let start = Timecode::from_frame_count(0, rate);
+        let opts = EncoderOptions::new(44_100, rate).start(start).start_offset_samples(7.705_039_069_552_88)
+            .speed(0.934_670_306_652_619_5).analog(Some(AnalogModel::new().rise_time_us(30.0)));
+        let (audio, truth) = encode_duration(opts.clone(), 0.5).unwrap();
+        let started = LtcEncoder::new(opts).unwrap().frames_before(audio.len() as f64);
+        let log = Log::default();
+        let (dec, _) = decode_chunked(&log, DecoderOptions::new(44_100).rate(Some(rate)), &audio, chunk);
+        let e = compare(&log, &dec, &started, start);
         prop_assert!(dec.len() + 1 >= truth.len(), "{} of {}", dec.len(), truth.len());
         prop_assert!(e.max() < 0.1, "max error {}", e.max());
     }

@@ -1240,9 +1240,21 @@ mod plugin {
                 .arg(h.path("pred.rrd")),
         );
         let printed = String::from_utf8_lossy(&printed.stdout);
+        // The template's triangles go with the first predicted mesh; every later one is its
+        // vertex positions and colours (the viewer joins them latest-at).
+        let mesh_lines: Vec<&str> = printed
+            .lines()
+            .filter(|l| l.contains("/world/plugins/recon/mesh - data columns: ["))
+            .collect();
         assert!(
-            printed.contains("/world/plugins/recon/mesh - data columns: [Mesh3D:triangle_indices Mesh3D:vertex_colors Mesh3D:vertex_positions]"),
-            "rerun shows no coloured predicted mesh"
+            mesh_lines.iter().any(|l| {
+                ["triangle_indices", "vertex_colors", "vertex_positions"]
+                    .iter()
+                    .all(|c| l.contains(&format!("Mesh3D:{c}")))
+            }) && mesh_lines.iter().any(|l| {
+                l.ends_with("data columns: [Mesh3D:vertex_colors Mesh3D:vertex_positions]")
+            }),
+            "rerun shows no coloured predicted mesh: {mesh_lines:#?}"
         );
         for plot in ["j", "template_j", "cd_ul1_mm", "template_cd_ul1_mm"] {
             let entity = format!("/plugins/recon/{plot} - data columns: [Scalars:scalars]");
