@@ -168,17 +168,26 @@ pub(crate) struct CloudPool {
     pub(crate) counts: Arc<CloudCounts>,
 }
 
+/// Jobs waiting per cloud thread: the file brings depth images in bursts (a chunk of them after
+/// a chunk of colour images), and a short queue left the threads idle between bursts while the
+/// logging thread waited for the reader.
+const CLOUD_QUEUE_PER_THREAD: usize = 8;
+
 impl CloudPool {
     /// Starts `threads` threads logging to `rec`.
     pub(crate) fn new(rec: &rerun::RecordingStream, threads: usize) -> std::io::Result<Self> {
         let threads = threads.max(1);
         let counts = Arc::new(CloudCounts::default());
         let (worker_rec, worker_counts) = (rec.clone(), counts.clone());
-        let (tx, handles) =
-            crate::workers::spawn("replay-cloud", threads, 2 * threads, move |job| {
+        let (tx, handles) = crate::workers::spawn(
+            "replay-cloud",
+            threads,
+            CLOUD_QUEUE_PER_THREAD * threads,
+            move |job| {
                 run(&worker_rec, &worker_counts, job);
                 true
-            })?;
+            },
+        )?;
         Ok(Self {
             rec: rec.clone(),
             jobs: Some(tx),

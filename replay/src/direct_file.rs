@@ -5,8 +5,8 @@
 //! 2-core VM (ext4), `dd` of 800 MiB took 1.56 s of system CPU buffered and 0.12 s with
 //! `oflag=direct`, and the `.rrd` writer thread spent 1.35 s of a replay's 8.4 s in that copy.
 //! With `O_DIRECT` the device reads the blocks from this process's buffer. Blocks go out whole
-//! and aligned from one aligned buffer; the last, partial block is written padded and the file
-//! cut to its length. Where the filesystem refuses `O_DIRECT` (tmpfs) the file is written
+//! and aligned from aligned buffers, written by a thread of their own while the next fills; the
+//! last, partial block is written padded and the file cut to its length. Where the filesystem refuses `O_DIRECT` (tmpfs) the file is written
 //! through the page cache as before.
 
 use std::fs::File;
@@ -38,7 +38,7 @@ impl OutFile {
             .custom_flags(rustix::fs::OFlags::DIRECT.bits() as i32)
             .open(path);
         match direct {
-            Ok(file) => Ok(Self::Direct(DirectFile::new(file))),
+            Ok(file) => Ok(Self::Direct(DirectFile::new(file)?)),
             Err(e) => {
                 tracing::debug!(
                     "{}: no O_DIRECT ({e}), writing through the page cache",
@@ -84,47 +84,146 @@ impl Write for OutFile {
     }
 }
 
-/// A file opened with `O_DIRECT`, written in aligned blocks from an aligned buffer.
-pub(crate) struct DirectFile {
-    file: File,
-    /// Backing store of the buffer; the buffer is `storage[start..start + BLOCK_BYTES]`.
+/// Blocks of the file in memory at once (16 MiB: one filling, up to three queued for or being
+/// written by the `rrd-io` thread): the writer
+/// fills the next block while the device takes the last, instead of waiting for each write
+/// (about 6 ms per block here), which held up the encoders and, behind them, the whole replay.
+const BLOCKS_IN_FLIGHT: usize = 4;
+
+/// A block-sized buffer aligned for `O_DIRECT`.
+struct AlignedBlock {
+    /// Backing store; the block is `storage[start..start + BLOCK_BYTES]`.
     storage: Vec<u8>,
     start: usize,
-    /// Bytes in the buffer.
+}
+
+impl AlignedBlock {
+    fn new() -> Self {
+        let storage = vec![0u8; BLOCK_BYTES + ALIGN];
+        let start = (ALIGN - storage.as_ptr() as usize % ALIGN) % ALIGN;
+        Self { storage, start }
+    }
+
+    fn bytes(&self, len: usize) -> &[u8] {
+        &self.storage[self.start..self.start + len]
+    }
+
+    fn bytes_mut(&mut self) -> &mut [u8] {
+        &mut self.storage[self.start..self.start + BLOCK_BYTES]
+    }
+}
+
+/// A file opened with `O_DIRECT`, written in aligned blocks: whole blocks by the `rrd-io`
+/// thread, the last, partial one (at a flush or the end) by the caller once the thread has
+/// written everything before it.
+pub(crate) struct DirectFile {
+    file: std::sync::Arc<File>,
+    /// The block being filled.
+    block: AlignedBlock,
+    /// Bytes in it.
     filled: usize,
-    /// File offset of the buffer's first byte (a multiple of `ALIGN`).
+    /// File offset of its first byte (a multiple of `ALIGN`).
     offset: u64,
+    /// Blocks free to fill next.
+    spare: Vec<AlignedBlock>,
+    /// Whole blocks to the I/O thread (`None` once it is told to end).
+    to_io: Option<std::sync::mpsc::SyncSender<(AlignedBlock, u64)>>,
+    /// Blocks back from it, with how their write went.
+    written: std::sync::mpsc::Receiver<(AlignedBlock, io::Result<()>)>,
+    /// Blocks sent and not yet back.
+    in_flight: usize,
+    io: Option<std::thread::JoinHandle<()>>,
 }
 
 impl DirectFile {
-    fn new(file: File) -> Self {
-        let storage = vec![0u8; BLOCK_BYTES + ALIGN];
-        let start = (ALIGN - storage.as_ptr() as usize % ALIGN) % ALIGN;
-        Self {
+    fn new(file: File) -> io::Result<Self> {
+        let file = std::sync::Arc::new(file);
+        let (to_io, blocks) =
+            std::sync::mpsc::sync_channel::<(AlignedBlock, u64)>(BLOCKS_IN_FLIGHT);
+        let (back, written) = std::sync::mpsc::channel();
+        let device = file.clone();
+        let io = std::thread::Builder::new()
+            .name("rrd-io".into())
+            .spawn(move || {
+                for (block, offset) in blocks {
+                    let result = device.write_all_at(block.bytes(BLOCK_BYTES), offset);
+                    if back.send((block, result)).is_err() {
+                        break;
+                    }
+                }
+                crate::thread_cpu::record_current();
+            })?;
+        Ok(Self {
             file,
-            storage,
-            start,
+            block: AlignedBlock::new(),
             filled: 0,
             offset: 0,
-        }
+            spare: Vec::new(),
+            to_io: Some(to_io),
+            written,
+            in_flight: 0,
+            io: Some(io),
+        })
     }
 
-    /// Writes the first `len` bytes of the buffer at the buffer's offset (`len` a multiple of
-    /// `ALIGN`).
-    fn write_block(&mut self, len: usize) -> io::Result<()> {
-        let block = &self.storage[self.start..self.start + len];
-        self.file.write_all_at(block, self.offset)
+    /// Takes back one written block; the first failed write is the error.
+    fn take_back(&mut self) -> io::Result<()> {
+        let (block, result) = self
+            .written
+            .recv()
+            .map_err(|_| io::Error::other("the rrd-io thread ended"))?;
+        self.in_flight -= 1;
+        self.spare.push(block);
+        result
+    }
+
+    /// Hands the full block to the I/O thread and starts the next.
+    fn send_block(&mut self) -> io::Result<()> {
+        let next = match self.spare.pop() {
+            Some(b) => b,
+            None if self.in_flight + 1 < BLOCKS_IN_FLIGHT => AlignedBlock::new(),
+            None => {
+                self.take_back()?;
+                self.spare.pop().unwrap_or_else(AlignedBlock::new)
+            }
+        };
+        let full = std::mem::replace(&mut self.block, next);
+        let to_io = self
+            .to_io
+            .as_ref()
+            .ok_or_else(|| io::Error::other("the rrd-io thread ended"))?;
+        to_io
+            .send((full, self.offset))
+            .map_err(|_| io::Error::other("the rrd-io thread ended"))?;
+        self.in_flight += 1;
+        self.offset += BLOCK_BYTES as u64;
+        self.filled = 0;
+        Ok(())
+    }
+
+    /// Waits until every whole block sent is written; the first failed write is the error.
+    fn drain(&mut self) -> io::Result<()> {
+        let mut first_error = None;
+        while self.in_flight > 0 {
+            if let Err(e) = self.take_back() {
+                first_error.get_or_insert(e);
+            }
+        }
+        first_error.map_or(Ok(()), Err)
     }
 
     /// Writes the buffered bytes padded to a whole block (the buffer keeps them: the next
-    /// full block rewrites that block) and cuts the file to its length.
+    /// full block rewrites that block) and cuts the file to its length, after every block
+    /// before them.
     fn write_partial(&mut self) -> io::Result<()> {
+        self.drain()?;
         if self.filled == 0 {
             return Ok(());
         }
         let padded = self.filled.div_ceil(ALIGN) * ALIGN;
-        self.storage[self.start + self.filled..self.start + padded].fill(0);
-        self.write_block(padded)?;
+        self.block.bytes_mut()[self.filled..padded].fill(0);
+        self.file
+            .write_all_at(self.block.bytes(padded), self.offset)?;
         self.file.set_len(self.offset + self.filled as u64)
     }
 
@@ -134,18 +233,26 @@ impl DirectFile {
     }
 }
 
+impl Drop for DirectFile {
+    fn drop(&mut self) {
+        // Ends the I/O thread once it has written what it holds.
+        self.to_io = None;
+        if let Some(io) = self.io.take() {
+            let _ = io.join();
+        }
+    }
+}
+
 impl Write for DirectFile {
     fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
         let room = BLOCK_BYTES - self.filled;
         let n = room.min(buf.len());
-        let at = self.start + self.filled;
-        self.storage[at..at + n].copy_from_slice(&buf[..n]);
+        let at = self.filled;
+        self.block.bytes_mut()[at..at + n].copy_from_slice(&buf[..n]);
         self.filled += n;
         if self.filled == BLOCK_BYTES {
-            self.write_block(BLOCK_BYTES)?;
-            self.offset += BLOCK_BYTES as u64;
             // (A partial block a flush wrote padded lay here: it is overwritten whole.)
-            self.filled = 0;
+            self.send_block()?;
         }
         Ok(n)
     }
