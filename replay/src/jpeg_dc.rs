@@ -18,6 +18,8 @@
 //! Anything else (progressive, arithmetic coding, 12-bit, CMYK, several scans) is
 //! [`DcError::Unsupported`]: the caller decodes those in full.
 
+use std::sync::Arc;
+
 /// Why an image was not decoded.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub(crate) enum DcError {
@@ -171,6 +173,38 @@ fn multi_entry(table: &Huffman, p: u32) -> u16 {
         break;
     }
     (at | covers << 5) as u16
+}
+
+/// Tables a thread keeps built: a camera's JPEGs carry the same tables in every frame, and the
+/// AC tables' multi-symbol look-ups take longer to build than a small frame to decode.
+const CACHED_TABLES: usize = 8;
+
+thread_local! {
+    /// The tables built last on this thread, each with its DHT counts and symbols.
+    static TABLES: std::cell::RefCell<Vec<(Vec<u8>, Arc<Huffman>)>> =
+        const { std::cell::RefCell::new(Vec::new()) };
+}
+
+impl Huffman {
+    /// [`Huffman::new`], or the table this thread built last from the same counts and symbols.
+    fn cached(counts: &[u8; 16], symbols: &[u8]) -> Result<Arc<Self>, DcError> {
+        let key: Vec<u8> = counts.iter().chain(symbols).copied().collect();
+        if let Some(table) = TABLES.with_borrow(|t| {
+            t.iter()
+                .find(|(k, _)| *k == key)
+                .map(|(_, table)| table.clone())
+        }) {
+            return Ok(table);
+        }
+        let table = Arc::new(Self::new(counts, symbols)?);
+        TABLES.with_borrow_mut(|t| {
+            if t.len() == CACHED_TABLES {
+                t.remove(0);
+            }
+            t.push((key, table.clone()));
+        });
+        Ok(table)
+    }
 }
 
 /// Reads the entropy-coded segment: bytes with `FF 00` stuffing, up to the next marker.
@@ -330,8 +364,8 @@ fn decode_dc_with(jpeg: &[u8], multi: bool) -> Result<DcImage, DcError> {
         return Err(DcError::Corrupt("no start-of-image marker"));
     }
     let mut quant = [[0u16; 64]; 4];
-    let mut dc_tables: [Option<Huffman>; 4] = [None, None, None, None];
-    let mut ac_tables: [Option<Huffman>; 4] = [None, None, None, None];
+    let mut dc_tables: [Option<Arc<Huffman>>; 4] = [None, None, None, None];
+    let mut ac_tables: [Option<Arc<Huffman>>; 4] = [None, None, None, None];
     let mut components: Vec<Component> = Vec::new();
     let (mut width, mut height) = (0u32, 0u32);
     let mut restart_interval = 0usize;
@@ -402,7 +436,7 @@ fn decode_dc_with(jpeg: &[u8], multi: bool) -> Result<DcImage, DcError> {
                     let symbols = s
                         .get(17..17 + total)
                         .ok_or(DcError::Corrupt("Huffman table"))?;
-                    let table = Huffman::new(&counts, symbols)?;
+                    let table = Huffman::cached(&counts, symbols)?;
                     let slot = usize::from(class_id & 15);
                     if slot > 3 {
                         return Err(DcError::Corrupt("Huffman table id"));
@@ -489,8 +523,8 @@ fn decode_scan(
     height: u32,
     components: &[Component],
     quant: &[[u16; 64]; 4],
-    dc_tables: &[Option<Huffman>; 4],
-    ac_tables: &[Option<Huffman>; 4],
+    dc_tables: &[Option<Arc<Huffman>>; 4],
+    ac_tables: &[Option<Arc<Huffman>>; 4],
     restart_interval: usize,
     multi: bool,
 ) -> Result<DcImage, DcError> {
@@ -847,6 +881,18 @@ mod tests {
             }
         }
         assert!(both > 0, "no damaged stream decoded");
+    }
+
+    #[test]
+    fn a_table_seen_again_is_not_built_again() {
+        let counts = [0u8, 2, 1, 3, 3, 2, 4, 3, 5, 5, 4, 4, 0, 0, 1, 0x7D];
+        let symbols: Vec<u8> = (1..=162).collect();
+        let a = Huffman::cached(&counts, &symbols).unwrap();
+        let b = Huffman::cached(&counts, &symbols).unwrap();
+        assert!(Arc::ptr_eq(&a, &b));
+        let mut other = symbols.clone();
+        other.swap(0, 1);
+        assert!(!Arc::ptr_eq(&a, &Huffman::cached(&counts, &other).unwrap()));
     }
 
     #[test]

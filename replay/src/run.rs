@@ -365,7 +365,7 @@ impl Replay {
 }
 
 /// Events the reader thread may decode ahead of the logging thread.
-const READ_AHEAD_EVENTS: usize = 32;
+const READ_AHEAD_EVENTS: usize = 96;
 
 fn same_file(a: &Path, b: &Path) -> bool {
     match (a.canonicalize(), b.canonicalize()) {
