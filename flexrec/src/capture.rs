@@ -394,6 +394,13 @@ impl DeviceLauncher for ExeLauncher {
         if std::env::var_os("FLEXREC_LOG").is_none() {
             cmd.args(["--log", "warn"]);
         }
+        // The devices render without transparent huge pages: mimalloc asks for them on its
+        // arenas, and every frame's buffers freed and taken again then cost the kernel a 2 MiB
+        // page to zero (ARCHITECTURE.md, the simulator's speed). Other commands keep them
+        // (training is faster with them). An inherited setting wins.
+        if std::env::var_os("MIMALLOC_ALLOW_THP").is_none() {
+            cmd.env("MIMALLOC_ALLOW_THP", "0");
+        }
         cmd.args(["device", spec.kind.as_str(), "--domain"])
             .arg(spec.domain)
             .args(["--plan", "-"])

@@ -4,9 +4,8 @@ use clap::{Parser, Subcommand};
 
 /// mimalloc as the allocator: training allocates and frees many large tensors per step, which
 /// glibc's allocator maps and unmaps each time (measured: 34% less time per robot training
-/// step, 16% per point-cloud step). Built without transparent huge pages (its `no_thp`
-/// feature): otherwise every page mimalloc frees and takes again is a 2 MiB page for the kernel
-/// to zero (ARCHITECTURE.md, the simulator's speed).
+/// step, 16% per point-cloud step). Device processes run it without transparent huge pages
+/// (`MIMALLOC_ALLOW_THP=0`, set by the session's launcher; ARCHITECTURE.md, the simulator's speed).
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
