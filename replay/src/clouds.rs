@@ -3,7 +3,7 @@
 //! depth images themselves, RVL-encoded on the same threads.
 
 use crate::geometry::{ColorSource, ImageView, Intrinsics, deproject_into};
-use flexrec_schemas::sensor_msgs::Image;
+use flexrec_schemas::sensor_msgs::SharedImage;
 use nalgebra::Isometry3;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -23,8 +23,9 @@ pub(crate) struct Raster {
 }
 
 impl Raster {
-    /// Takes the pixels of `img` (no copy), checking the row layout.
-    pub(crate) fn new(img: Image, bytes_per_px: u32) -> std::result::Result<Self, String> {
+    /// Takes the pixels of `img` (no copy: they stay in the buffer the file's chunk was read
+    /// into), checking the row layout.
+    pub(crate) fn new(img: SharedImage, bytes_per_px: u32) -> std::result::Result<Self, String> {
         let row = img.width as u64 * bytes_per_px as u64;
         let needed = img.step as u64 * img.height as u64;
         if (img.step as u64) < row || (img.data.len() as u64) < needed {
@@ -45,7 +46,7 @@ impl Raster {
             bytes_per_px,
             encoding: img.encoding,
             big_endian: img.is_bigendian != 0,
-            data: rerun::external::arrow::buffer::Buffer::from_vec(img.data),
+            data: rerun::external::arrow::buffer::Buffer::from(img.data),
         })
     }
 
@@ -104,8 +105,8 @@ pub(crate) fn decode_jpeg_rgb(jpeg: &[u8]) -> std::result::Result<Raster, String
 pub(crate) enum ColorFrame {
     /// Raw pixels (shared with the logged image).
     Raster(Arc<Raster>),
-    /// A JPEG, decoded by the cloud thread that needs it.
-    Jpeg(Arc<Vec<u8>>),
+    /// A JPEG, decoded by the cloud thread that needs it (shared with the logged image).
+    Jpeg(rerun::external::arrow::buffer::Buffer),
 }
 
 /// The registration of a colour camera to a depth camera.
@@ -299,7 +300,7 @@ fn build_and_log(rec: &rerun::RecordingStream, counts: &CloudCounts, job: CloudJ
         Some(c) => {
             let raster: Option<(&Raster, Intrinsics)> = match &c.frame {
                 ColorFrame::Raster(r) => Some((r, c.intrinsics)),
-                ColorFrame::Jpeg(bytes) => match decode_for_cloud(bytes, &c.intrinsics) {
+                ColorFrame::Jpeg(jpeg) => match decode_for_cloud(jpeg, &c.intrinsics) {
                     Ok(r) => {
                         decoded = r;
                         Some((&decoded.0, decoded.1))

@@ -17,8 +17,9 @@ use std::path::Path;
 /// Alignment of the buffer, file offsets and lengths `O_DIRECT` needs (the largest logical
 /// block size in use).
 const ALIGN: usize = 4096;
-/// Bytes handed to the device per write.
-const BLOCK_BYTES: usize = 4 << 20;
+/// Bytes handed to the device per write: one 16 MiB `pwrite` took 6.5 ms here (2.4 GB/s), where
+/// `dd oflag=direct` gives 0.7 GB/s in 4 MiB writes.
+const BLOCK_BYTES: usize = 16 << 20;
 
 /// The output file.
 pub(crate) enum OutFile {
@@ -84,11 +85,11 @@ impl Write for OutFile {
     }
 }
 
-/// Blocks of the file in memory at once (16 MiB: one filling, up to three queued for or being
+/// Blocks of the file in memory at once (48 MiB: one filling, up to two queued for or being
 /// written by the `rrd-io` thread): the writer
 /// fills the next block while the device takes the last, instead of waiting for each write
-/// (about 6 ms per block here), which held up the encoders and, behind them, the whole replay.
-const BLOCKS_IN_FLIGHT: usize = 4;
+/// (about 6.5 ms per block here), which held up the encoders and, behind them, the whole replay.
+const BLOCKS_IN_FLIGHT: usize = 3;
 
 /// A block-sized buffer aligned for `O_DIRECT`.
 struct AlignedBlock {
@@ -227,9 +228,12 @@ impl DirectFile {
         self.file.set_len(self.offset + self.filled as u64)
     }
 
+    /// Writes what is left. The file is not synced to stable storage (neither is the page-cache
+    /// path, nor the rerun SDK's file sink): once the writes return, every byte is the kernel's,
+    /// and a later reader sees them. A `sync_data` here waited 0.64 s for the device's cache
+    /// flush at the end of a 2.3 s replay.
     fn finish(&mut self) -> io::Result<()> {
-        self.write_partial()?;
-        self.file.sync_data()
+        self.write_partial()
     }
 }
 
@@ -275,7 +279,7 @@ mod tests {
         let mut expected = Vec::new();
         let mut x = 1u32;
         // Pieces of every size across several blocks, a flush in the middle of a block.
-        for i in 0..400usize {
+        for i in 0..1800usize {
             let piece: Vec<u8> = (0..(i * 7919 + 13) % 70_001)
                 .map(|_| {
                     x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);

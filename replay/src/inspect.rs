@@ -30,7 +30,7 @@ use flexrec_schemas::RosMessage;
 use flexrec_schemas::flexrec_msgs::{Contact, TriangleMesh};
 use flexrec_schemas::geometry_msgs::{PoseStamped, WrenchStamped};
 use flexrec_schemas::mcap_io::{Attachment, RawMessage};
-use flexrec_schemas::sensor_msgs::{CameraInfo, CompressedImage, Image};
+use flexrec_schemas::sensor_msgs::{CameraInfo, CompressedImage};
 use flexrec_schemas::tf2_msgs::TFMessage;
 use nalgebra::Isometry3;
 use std::collections::{HashMap, VecDeque};
@@ -794,11 +794,17 @@ impl Inspector {
 
     fn image(&mut self, msg: &RawMessage, may_wait: bool) -> Result<()> {
         let compressed = msg.channel.type_name() == CompressedImage::TYPE_NAME;
+        // The pixels stay in the buffer the file's chunk was read into, shared by every part
+        // of the replay that keeps them.
         let (frame_id, raw, jpeg) = if compressed {
-            let img: CompressedImage = Self::decode(msg)?;
+            let img = msg
+                .decode_compressed_image()
+                .map_err(|e| Self::message_error(msg, e.to_string()))?;
             (img.header.frame_id.clone(), None, Some(img))
         } else {
-            let img: Image = Self::decode(msg)?;
+            let img = msg
+                .decode_image()
+                .map_err(|e| Self::message_error(msg, e.to_string()))?;
             (img.header.frame_id.clone(), Some(img), None)
         };
         let entity = match self.entity_of(&frame_id) {
@@ -842,12 +848,12 @@ impl Inspector {
                 && depth_frame != frame_id
                 && self.intrinsics_by_frame.contains_key(&depth_frame);
             // Decoded by the cloud thread that needs it.
-            let kept = wanted.then(|| ColorFrame::Jpeg(std::sync::Arc::new(jpeg.data.clone())));
+            let blob = rerun::external::arrow::buffer::Buffer::from(jpeg.data);
+            let kept = wanted.then(|| ColorFrame::Jpeg(blob.clone()));
             self.rec
                 .log(
                     image_entity,
-                    &rerun::EncodedImage::from_file_contents(jpeg.data)
-                        .with_media_type(rerun::MediaType::JPEG),
+                    &rerun::EncodedImage::new(blob).with_media_type(rerun::MediaType::JPEG),
                 )
                 .map_err(Self::err)?;
             self.stats.images += 1;
@@ -1215,24 +1221,25 @@ mod tests {
     const MS: u64 = 1_000_000;
 
     fn color(tag: u8) -> ColorFrame {
-        ColorFrame::Jpeg(std::sync::Arc::new(vec![tag]))
+        ColorFrame::Jpeg(rerun::external::arrow::buffer::Buffer::from_vec(vec![tag]))
     }
 
     fn tag(frame: &ColorFrame) -> u8 {
         match frame {
-            ColorFrame::Jpeg(bytes) => bytes[0],
+            ColorFrame::Jpeg(jpeg) => jpeg[0],
             ColorFrame::Raster(_) => u8::MAX,
         }
     }
 
     fn depth(t_ns: u64) -> PendingDepth {
-        let img = Image {
+        let img = flexrec_schemas::sensor_msgs::SharedImage {
+            header: Default::default(),
             width: 2,
             height: 1,
             step: 4,
             encoding: "16UC1".into(),
-            data: vec![0; 4],
-            ..Image::default()
+            is_bigendian: 0,
+            data: vec![0; 4].into(),
         };
         PendingDepth {
             stamp: Stamp {

@@ -716,7 +716,7 @@ mod tests {
             sequence: 0,
             log_time_ns: t,
             publish_time_ns: t,
-            data: flexrec_schemas::cdr::encode(msg).expect("encode"),
+            data: flexrec_schemas::cdr::encode(msg).expect("encode").into(),
         }
     }
 

@@ -190,6 +190,14 @@ enum ToWriter {
     Finish(u64),
 }
 
+thread_local! {
+    /// An encoding thread's IPC stream of the message it compresses.
+    static IPC_SCRATCH: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// A scratch vector grown past this (by one huge message) is given back rather than kept.
+const MAX_SCRATCH_BYTES: usize = 64 << 20;
+
 /// An Arrow message as the SDK encodes it (`ToTransport` with the chosen compression, then the
 /// message header and the protobuf `ArrowMsg`), without its two whole-payload copies: the IPC
 /// stream is written into a vector sized for the batch (the SDK's grows from empty), and the
@@ -205,10 +213,10 @@ fn encode_arrow(
     let entity = batch.entity_path().to_string();
     let arrow_bytes = msg.batch.get_array_memory_size();
     let compression = chooser.choose(Some(&entity), arrow_bytes);
-    let mut ipc = Vec::with_capacity(arrow_bytes + (64 << 10));
-    {
+    let write_ipc = |ipc: &mut Vec<u8>| -> std::result::Result<u64, String> {
+        ipc.reserve(arrow_bytes + (64 << 10));
         let mut writer = rerun::external::arrow::ipc::writer::StreamWriter::try_new(
-            &mut ipc,
+            &mut *ipc,
             msg.batch.schema_ref().as_ref(),
         )
         .map_err(|e| format!("encoding a chunk: {e}"))?;
@@ -216,11 +224,25 @@ fn encode_arrow(
             .write(&msg.batch)
             .and_then(|()| writer.finish())
             .map_err(|e| format!("encoding a chunk: {e}"))?;
-    }
-    let uncompressed_size = ipc.len() as u64;
-    let payload = match compression {
-        Compression::LZ4 => re_log_encoding::external::lz4_flex::block::compress(&ipc),
-        Compression::Off => ipc,
+        Ok(ipc.len() as u64)
+    };
+    let (uncompressed_size, payload) = match compression {
+        // The IPC stream is only an input to LZ4 here: written into this thread's scratch
+        // vector, which keeps its pages from one message to the next.
+        Compression::LZ4 => IPC_SCRATCH.with_borrow_mut(|ipc| {
+            ipc.clear();
+            let size = write_ipc(ipc)?;
+            let payload = lz4_flex::block::compress(ipc);
+            if ipc.capacity() > MAX_SCRATCH_BYTES {
+                *ipc = Vec::new();
+            }
+            Ok::<_, String>((size, payload))
+        })?,
+        Compression::Off => {
+            let mut ipc = Vec::new();
+            let size = write_ipc(&mut ipc)?;
+            (size, ipc)
+        }
     };
     if compression == Compression::LZ4 {
         chooser.observe(&entity, uncompressed_size, payload.len() as u64);

@@ -72,6 +72,30 @@ pub fn decode<M: RosMessage>(bytes: &[u8]) -> Result<M> {
     }
 }
 
+/// Decodes a CDR payload (header included) as `T`, which may borrow from `bytes` (a `&[u8]`
+/// field is a slice of the payload, not a copy). `type_name` names `T` in the error.
+pub fn decode_borrowed<'de, T: serde::Deserialize<'de>>(
+    bytes: &'de [u8],
+    type_name: &'static str,
+) -> Result<T> {
+    if bytes.len() < 4 {
+        return Err(Error::CdrTooShort { len: bytes.len() });
+    }
+    let body = &bytes[4..];
+    let decoded = match u16::from_be_bytes([bytes[0], bytes[1]]) {
+        0x0001 => cdr_encoding::from_bytes::<T, LittleEndian>(body),
+        0x0000 => cdr_encoding::from_bytes::<T, BigEndian>(body),
+        other => return Err(Error::CdrEncapsulation { kind: other }),
+    };
+    decoded
+        .map(|(msg, _consumed)| msg)
+        .map_err(|source| Error::CdrDecode {
+            type_name,
+            len: bytes.len(),
+            source,
+        })
+}
+
 /// Decodes a CDR payload (header included) as `T` when `T`'s encoding is the whole payload:
 /// `None` when it does not decode or bytes are left over. For
 /// [`RosMessage::from_earlier_layout`].

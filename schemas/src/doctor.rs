@@ -337,6 +337,12 @@ pub(crate) fn decompress_into(
     }
     // Straight into the buffer: `resize` zero-fills only what it grows by.
     let size = size as usize;
+    if out.capacity() < size {
+        // Growing a reused buffer would copy its old contents first: start it afresh, with room
+        // for the somewhat larger chunks still to come.
+        out.clear();
+        out.reserve_exact(size + size / 8);
+    }
     out.resize(size, 0);
     let mut filled = 0;
     while filled < size {

@@ -2,8 +2,9 @@
 //!
 //! The writer registers each topic once (schema `ros2msg`, message encoding `cdr`, channel metadata
 //! `offered_qos_profiles`), then writes CDR payloads with the stream's own sequence number. The
-//! reader streams a file front to back through `mcap`'s sans-io linear reader, so it reads files
-//! without a summary section, and reports where a damaged file breaks.
+//! reader maps a file and walks its records front to back (chunks decompressed with `mcap`'s
+//! record parser), so it reads files without a summary section, and reports where a damaged
+//! file breaks.
 
 use crate::{Error, Result, RosMessage, cdr, registry};
 use std::collections::{BTreeMap, HashMap};
@@ -552,22 +553,41 @@ pub struct RawMessage {
     pub log_time_ns: u64,
     /// The device's own clock, ns.
     pub publish_time_ns: u64,
-    /// The CDR payload.
-    pub data: Vec<u8>,
+    /// The CDR payload. It shares the buffer of the chunk it was read from: cloning or slicing it
+    /// copies nothing (`Bytes::slice_ref` turns a borrowed part back into a shared one).
+    pub data: bytes::Bytes,
 }
 
 impl RawMessage {
     /// Decodes the payload as `M`, checking the channel's type.
     pub fn decode<M: RosMessage>(&self) -> Result<M> {
+        self.check_type(M::TYPE_NAME)?;
+        cdr::decode(&self.data)
+    }
+
+    /// Decodes a `sensor_msgs/msg/Image` payload with its pixels shared, not copied.
+    pub fn decode_image(&self) -> Result<crate::sensor_msgs::SharedImage> {
+        self.check_type(crate::sensor_msgs::Image::TYPE_NAME)?;
+        crate::sensor_msgs::SharedImage::decode(&self.data)
+    }
+
+    /// Decodes a `sensor_msgs/msg/CompressedImage` payload with the encoded image shared, not
+    /// copied.
+    pub fn decode_compressed_image(&self) -> Result<crate::sensor_msgs::SharedCompressedImage> {
+        self.check_type(crate::sensor_msgs::CompressedImage::TYPE_NAME)?;
+        crate::sensor_msgs::SharedCompressedImage::decode(&self.data)
+    }
+
+    fn check_type(&self, expected: &str) -> Result<()> {
         let found = self.channel.type_name();
-        if found != M::TYPE_NAME {
+        if found != expected {
             return Err(Error::ChannelType {
                 topic: self.channel.topic.clone(),
-                expected: M::TYPE_NAME.to_string(),
+                expected: expected.to_string(),
                 found: found.to_string(),
             });
         }
-        cdr::decode(&self.data)
+        Ok(())
     }
 }
 
@@ -683,30 +703,41 @@ impl McapReader {
         self.len == 0
     }
 
-    /// Every record of the file, front to back.
+    /// Every record of the file, front to back (up to the length the file has now).
     pub fn events(&self) -> Result<FileEvents> {
-        let file = File::open(&self.path).map_err(|source| Error::Io {
+        let io_err = |source| Error::Io {
             path: self.path.clone(),
             source,
-        })?;
+        };
+        let file = File::open(&self.path).map_err(io_err)?;
+        let len = file.metadata().map_err(io_err)?.len();
+        let map = if len == 0 {
+            None
+        } else {
+            // SAFETY: the mapping is read-only and only read through slices that are checked
+            // against its length; see `FileEvents` for a file truncated during the read.
+            #[allow(unsafe_code)]
+            let map = unsafe { memmap2::MmapOptions::new().map(&file) }.map_err(io_err)?;
+            // Read ahead aggressively; a failed hint changes nothing but speed.
+            let _ = map.advise(memmap2::Advice::Sequential);
+            Some(Arc::new(map))
+        };
+        let file = map
+            .clone()
+            .map(|map| bytes::Bytes::from_owner(SharedMap(map)))
+            .unwrap_or_default();
         Ok(FileEvents {
             path: self.path.clone(),
-            len: self.len,
+            map,
             file,
-            reader: mcap::sans_io::linear_reader::LinearReader::new_with_options(
-                mcap::sans_io::linear_reader::LinearReaderOptions::default()
-                    // Chunks come out whole and are opened here (`ChunkCursor`): the crate's
-                    // own descent into uncompressed chunks trusts the inner records' lengths.
-                    .with_emit_chunks(true)
-                    // A broken length field must not make the reader allocate it: no record is
-                    // longer than the file (or, inside a chunk, than 1 GiB).
-                    .with_record_length_limit((self.len as usize).max(1 << 30)),
-            ),
-            state: ReadState::default(),
+            len,
             offset: 0,
+            released: 0,
+            phase: Phase::StartMagic,
+            state: ReadState::default(),
             done: false,
             chunk: None,
-            spare: Vec::new(),
+            pool: BufferPool::default(),
         })
     }
 
@@ -855,33 +886,119 @@ pub fn check_record_strings(opcode: u8, body: &[u8]) -> std::result::Result<(), 
 }
 
 /// Iterator over the records of a file; see [`McapReader::events`].
+///
+/// The file is mapped read-only and its records are parsed in place: a chunk is decompressed
+/// straight from the page cache, with no `read(2)` copy into a buffer first. The pages behind the
+/// cursor leave the mapping as it moves on (they stay in the page cache), so the resident set does
+/// not grow with the file. An uncompressed chunk's messages share the mapping itself. The file is read up to the length it had when the iterator was made.
+/// As with any mapped file, another process truncating it during the read makes the kernel raise
+/// SIGBUS; flexrec only ever appends to a file it records.
 pub struct FileEvents {
     path: PathBuf,
+    /// The file, mapped (`None` when it is empty).
+    map: Option<Arc<memmap2::Mmap>>,
+    /// The same bytes, for records shared with the mapping (an uncompressed chunk's messages).
+    file: bytes::Bytes,
+    /// Length of the mapping.
     len: u64,
-    file: File,
-    reader: mcap::sans_io::linear_reader::LinearReader,
-    state: ReadState,
+    /// Where the next top-level record (or magic) starts.
     offset: u64,
+    /// Bytes before this offset have been released from the mapping.
+    released: u64,
+    phase: Phase,
+    state: ReadState,
     done: bool,
     /// The chunk whose records are being handed out.
     chunk: Option<ChunkCursor>,
-    /// The records buffer of the chunk read before, for the next one.
-    spare: Vec<u8>,
+    /// Records buffers of chunks whose messages are all gone, for the next chunks.
+    pool: BufferPool,
 }
 
-/// The records of one chunk, decompressed and checked, and how far they have been read.
+/// A mapped file as the owner of a `Bytes`.
+struct SharedMap(Arc<memmap2::Mmap>);
+
+impl AsRef<[u8]> for SharedMap {
+    fn as_ref(&self) -> &[u8] {
+        &self.0
+    }
+}
+
+/// What the reader expects next at the top level of the file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    StartMagic,
+    Records,
+    /// The footer was read; the closing magic follows.
+    EndMagic,
+}
+
+/// The mapping is trimmed behind the cursor in steps of this many bytes.
+const RELEASE_STEP: u64 = 32 << 20;
+
+/// The reason given for a file that ends before its closing magic.
+const TRUNCATED: &str =
+    "the file ends in the middle of a record (truncated: the recording did not finish)";
+
+/// The records of one chunk, decompressed and checked, and how far they have been read. The
+/// messages handed out share `records`.
 struct ChunkCursor {
-    records: Vec<u8>,
+    records: bytes::Bytes,
     pos: usize,
+}
+
+/// Decompressed chunk buffers given back when the last message sharing one is dropped, so a
+/// long read reuses a few buffers (already faulted in, no zero-fill) instead of allocating a
+/// fresh one per chunk.
+#[derive(Clone, Default)]
+struct BufferPool(Arc<std::sync::Mutex<Vec<Vec<u8>>>>);
+
+/// Buffers a [`BufferPool`] keeps: about as many chunks as a replay has in flight (read ahead,
+/// queued for the cloud threads, batched by the rerun SDK).
+const POOLED_BUFFERS: usize = 16;
+
+impl BufferPool {
+    fn take(&self) -> Vec<u8> {
+        self.0
+            .lock()
+            .ok()
+            .and_then(|mut buffers| buffers.pop())
+            .unwrap_or_default()
+    }
+}
+
+/// A chunk's records buffer, back to its pool when dropped.
+struct PooledBuffer {
+    data: Vec<u8>,
+    pool: BufferPool,
+}
+
+impl AsRef<[u8]> for PooledBuffer {
+    fn as_ref(&self) -> &[u8] {
+        &self.data
+    }
+}
+
+impl Drop for PooledBuffer {
+    fn drop(&mut self) {
+        let data = std::mem::take(&mut self.data);
+        if let Ok(mut buffers) = self.pool.0.lock()
+            && buffers.len() < POOLED_BUFFERS
+        {
+            buffers.push(data);
+        }
+    }
 }
 
 /// Largest uncompressed chunk the reader opens.
 const MAX_CHUNK_RECORDS: u64 = 1 << 30;
 
 impl ChunkCursor {
-    /// Decompresses and checks (size, CRC) the chunk record `body` into `records` (a buffer
-    /// of an earlier chunk, reused).
-    fn open(body: &[u8], mut records: Vec<u8>) -> std::result::Result<Self, String> {
+    /// Decompresses and checks (size, CRC) the chunk record `body` into a buffer of `pool`.
+    fn open(
+        body: &[u8],
+        file: &bytes::Bytes,
+        pool: &BufferPool,
+    ) -> std::result::Result<Self, String> {
         let mcap::records::Record::Chunk { header, data } = parse_record(0x06, body)? else {
             return Err("a chunk record that is not a chunk".into());
         };
@@ -891,13 +1008,26 @@ impl ChunkCursor {
                 header.uncompressed_size
             ));
         }
-        crate::doctor::decompress_into(
-            &header.compression,
-            &data,
-            header.uncompressed_size,
-            &mut records,
-        )
-        .map_err(|e| format!("chunk: {e}"))?;
+        let records = match data {
+            // An uncompressed chunk's records are the file's own bytes: shared, not copied.
+            std::borrow::Cow::Borrowed(stored) if header.compression.is_empty() => {
+                file.slice_ref(stored)
+            }
+            data => {
+                let mut records = pool.take();
+                crate::doctor::decompress_into(
+                    &header.compression,
+                    &data,
+                    header.uncompressed_size,
+                    &mut records,
+                )
+                .map_err(|e| format!("chunk: {e}"))?;
+                bytes::Bytes::from_owner(PooledBuffer {
+                    data: records,
+                    pool: pool.clone(),
+                })
+            }
+        };
         if records.len() as u64 != header.uncompressed_size {
             return Err(format!(
                 "chunk decompresses to {} bytes, its header says {}",
@@ -917,8 +1047,9 @@ impl ChunkCursor {
         Ok(Self { records, pos: 0 })
     }
 
-    /// The next record (opcode, body), `Ok(None)` at the chunk's end.
-    fn next_record(&mut self) -> std::result::Result<Option<(u8, &[u8])>, String> {
+    /// The next record (opcode, where its body lies in `records`), `Ok(None)` at the chunk's
+    /// end.
+    fn next_record(&mut self) -> std::result::Result<Option<(u8, std::ops::Range<usize>)>, String> {
         let left = self.records.len() - self.pos;
         if left == 0 {
             return Ok(None);
@@ -935,7 +1066,7 @@ impl ChunkCursor {
             ));
         }
         self.pos = at + 9 + n as usize;
-        Ok(Some((opcode, &self.records[at + 9..self.pos])))
+        Ok(Some((opcode, at + 9..self.pos)))
     }
 }
 
@@ -988,10 +1119,13 @@ impl FileEvents {
 }
 
 impl ReadState {
+    /// `data` is a record of the file or, with `chunk`, a part of that chunk's records (which
+    /// its message then shares).
     fn handle(
         &mut self,
         opcode: u8,
         data: &[u8],
+        chunk: Option<&bytes::Bytes>,
     ) -> std::result::Result<Option<FileEvent>, String> {
         use mcap::records::Record;
         let record = parse_record(opcode, data).map_err(|e| format!("bad record: {e}"))?;
@@ -1053,7 +1187,12 @@ impl ReadState {
                     sequence: header.sequence,
                     log_time_ns: header.log_time,
                     publish_time_ns: header.publish_time,
-                    data: data.into_owned(),
+                    data: match (data, chunk) {
+                        (std::borrow::Cow::Borrowed(payload), Some(records)) => {
+                            records.slice_ref(payload)
+                        }
+                        (data, _) => bytes::Bytes::from(data.into_owned()),
+                    },
                 }))
             }
             Record::Metadata(m) => Some(FileEvent::Metadata {
@@ -1073,6 +1212,32 @@ impl ReadState {
     }
 }
 
+impl FileEvents {
+    /// Drops the pages behind the cursor from the mapping once a step's worth has been read.
+    fn release_behind(&mut self) {
+        // One step stays mapped behind the cursor: messages of an uncompressed chunk read there
+        // are still being used, and would otherwise be faulted in again.
+        let end = self.offset.saturating_sub(RELEASE_STEP);
+        let end = end - end % RELEASE_STEP;
+        if end <= self.released {
+            return;
+        }
+        if let Some(map) = &self.map {
+            // SAFETY: the mapping is private and read-only: a dropped page that is read again
+            // (a message still shared from it) comes back from the file unchanged.
+            #[allow(unsafe_code)]
+            let _ = unsafe {
+                map.unchecked_advise_range(
+                    memmap2::UncheckedAdvice::DontNeed,
+                    self.released as usize,
+                    (end - self.released) as usize,
+                )
+            };
+            self.released = end;
+        }
+    }
+}
+
 impl Iterator for FileEvents {
     type Item = Result<FileEvent>;
 
@@ -1083,69 +1248,80 @@ impl Iterator for FileEvents {
         loop {
             if let Some(chunk) = self.chunk.as_mut() {
                 match chunk.next_record() {
-                    Ok(Some((opcode, data))) => match self.state.handle(opcode, data) {
-                        Ok(Some(event)) => return Some(Ok(event)),
-                        Ok(None) => continue,
-                        Err(reason) => return Some(Err(self.corrupt(reason))),
-                    },
-                    Ok(None) => {
-                        if let Some(done) = self.chunk.take() {
-                            self.spare = done.records;
+                    Ok(Some((opcode, body))) => {
+                        match self
+                            .state
+                            .handle(opcode, &chunk.records[body], Some(&chunk.records))
+                        {
+                            Ok(Some(event)) => return Some(Ok(event)),
+                            Ok(None) => continue,
+                            Err(reason) => return Some(Err(self.corrupt(reason))),
                         }
+                    }
+                    Ok(None) => {
+                        self.chunk = None;
+                        self.release_behind();
                     }
                     Err(reason) => return Some(Err(self.corrupt(reason))),
                 }
             }
-            let event = match self.reader.next_event() {
-                None => {
-                    self.done = true;
-                    return None;
+            let file: &[u8] = &self.file;
+            let at = self.offset as usize;
+            let left = &file[at..];
+            match self.phase {
+                Phase::StartMagic | Phase::EndMagic => {
+                    if left.len() < MCAP_MAGIC.len() {
+                        return Some(Err(self.corrupt(TRUNCATED.to_string())));
+                    }
+                    if left[..MCAP_MAGIC.len()] != MCAP_MAGIC {
+                        return Some(Err(self.corrupt(mcap::McapError::BadMagic.to_string())));
+                    }
+                    self.offset += MCAP_MAGIC.len() as u64;
+                    if self.phase == Phase::EndMagic {
+                        self.done = true;
+                        return None;
+                    }
+                    self.phase = Phase::Records;
+                    continue;
                 }
-                Some(Err(e)) => {
-                    let reason = match e {
-                        mcap::McapError::UnexpectedEof => {
-                            "the file ends in the middle of a record (truncated: the recording did not finish)".to_string()
-                        }
-                        other => other.to_string(),
-                    };
-                    return Some(Err(self.corrupt(reason)));
-                }
-                Some(Ok(event)) => event,
+                Phase::Records => {}
+            }
+            if left.len() < 9 {
+                return Some(Err(self.corrupt(TRUNCATED.to_string())));
+            }
+            let opcode = left[0];
+            let len = u64::from_le_bytes(left[1..9].try_into().unwrap_or([0; 8]));
+            // A broken length field must not be trusted: no record is longer than the file (or,
+            // inside a chunk, than 1 GiB).
+            if len > self.len.max(1 << 30) {
+                let reason = mcap::McapError::RecordTooLarge { opcode, len }.to_string();
+                return Some(Err(self.corrupt(reason)));
+            }
+            if len > (left.len() - 9) as u64 {
+                return Some(Err(self.corrupt(TRUNCATED.to_string())));
+            }
+            let body = &left[9..9 + len as usize];
+            // Straight from the mapping: a chunk is decompressed into its records buffer, any
+            // other record is copied once, into its event.
+            let handled = if opcode == 0x06 {
+                ChunkCursor::open(body, &self.file, &self.pool).map(|chunk| {
+                    self.chunk = Some(chunk);
+                    None
+                })
+            } else {
+                self.state.handle(opcode, body, None)
             };
-            match event {
-                mcap::sans_io::linear_reader::LinearReadEvent::ReadRequest(need) => {
-                    // Not much more than the file had left when opened: a corrupt length must
-                    // not make the reader allocate it (the reads then end at the end of the
-                    // file, which the reader reports as a truncated record).
-                    let left =
-                        usize::try_from(self.len.saturating_sub(self.offset)).unwrap_or(usize::MAX);
-                    let want = need.max(1 << 16).min(left.max(1 << 16));
-                    let buf = self.reader.insert(want);
-                    match self.file.read(buf) {
-                        Ok(n) => {
-                            self.offset += n as u64;
-                            self.reader.notify_read(n);
-                        }
-                        Err(e) => {
-                            return Some(Err(self.corrupt(format!("read error: {e}"))));
-                        }
+            match handled {
+                Ok(event) => {
+                    self.offset += 9 + len;
+                    if opcode == 0x02 {
+                        self.phase = Phase::EndMagic;
+                    }
+                    if let Some(event) = event {
+                        return Some(Ok(event));
                     }
                 }
-                mcap::sans_io::linear_reader::LinearReadEvent::Record { opcode: 0x06, data } => {
-                    match ChunkCursor::open(data, std::mem::take(&mut self.spare)) {
-                        Ok(chunk) => self.chunk = Some(chunk),
-                        Err(reason) => return Some(Err(self.corrupt(reason))),
-                    }
-                }
-                mcap::sans_io::linear_reader::LinearReadEvent::Record { opcode, data } => {
-                    // Straight from the reader's buffer: the record is copied once, into the
-                    // event.
-                    match self.state.handle(opcode, data) {
-                        Ok(Some(event)) => return Some(Ok(event)),
-                        Ok(None) => continue,
-                        Err(reason) => return Some(Err(self.corrupt(reason))),
-                    }
-                }
+                Err(reason) => return Some(Err(self.corrupt(reason))),
             }
         }
     }

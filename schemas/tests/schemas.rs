@@ -226,6 +226,100 @@ fn writer_and_reader_mirror_each_other() {
 }
 
 #[test]
+fn images_read_back_share_their_chunk_and_decode_as_the_owned_types() {
+    use flexrec_schemas::sensor_msgs::{CompressedImage, Image};
+    for compression in [Compression::Zstd, Compression::Lz4, Compression::None] {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("images.mcap");
+        let mut w = McapWriter::create(
+            &path,
+            WriterOptions::new()
+                .compression(compression)
+                .chunk_size(1 << 20),
+        )
+        .unwrap();
+        let raw = w.add_topic::<Image>("/depth", Qos::Reliable).unwrap();
+        let jpeg = w
+            .add_topic::<CompressedImage>("/color", Qos::Reliable)
+            .unwrap();
+        for i in 0..20u32 {
+            let image = Image {
+                header: Header::new(i64::from(i), "cam_depth_optical"),
+                height: 3,
+                width: 5 + i,
+                encoding: "16UC1".into(),
+                is_bigendian: 0,
+                step: 2 * (5 + i),
+                data: (0..6 * (5 + i)).map(|b| (b * 7 + i) as u8).collect(),
+            };
+            w.write(&raw, u64::from(i) * 10, 0, &image).unwrap();
+            let encoded = CompressedImage {
+                header: Header::new(i64::from(i), "cam_color_optical"),
+                format: "jpeg".into(),
+                data: vec![i as u8; 1 + i as usize],
+            };
+            w.write(&jpeg, u64::from(i) * 10 + 1, 0, &encoded).unwrap();
+        }
+        w.finish().unwrap();
+
+        let messages: Vec<_> = McapReader::open(&path)
+            .unwrap()
+            .messages(ReadFilter::new())
+            .unwrap()
+            .collect::<Result<_, _>>()
+            .unwrap();
+        assert_eq!(messages.len(), 40, "{compression:?}");
+        for m in &messages {
+            if m.channel.topic == "/depth" {
+                let owned: Image = m.decode().unwrap();
+                let shared = m.decode_image().unwrap();
+                assert_eq!(
+                    (
+                        &shared.header,
+                        shared.height,
+                        shared.width,
+                        &shared.encoding,
+                        shared.is_bigendian,
+                        shared.step,
+                        &shared.data[..]
+                    ),
+                    (
+                        &owned.header,
+                        owned.height,
+                        owned.width,
+                        &owned.encoding,
+                        owned.is_bigendian,
+                        owned.step,
+                        &owned.data[..]
+                    ),
+                    "{compression:?}"
+                );
+                // The pixels are a part of the payload, not a copy of it.
+                let payload = m.data.as_ptr_range();
+                assert!(payload.contains(&shared.data.as_ptr()), "{compression:?}");
+                // The wrong type names the topic.
+                let err = m.decode_compressed_image().unwrap_err();
+                assert!(err.to_string().contains("/depth"), "{err}");
+            } else {
+                let owned: CompressedImage = m.decode().unwrap();
+                let shared = m.decode_compressed_image().unwrap();
+                assert_eq!(shared.header, owned.header);
+                assert_eq!(shared.format, owned.format);
+                assert_eq!(&shared.data[..], &owned.data[..]);
+                assert!(m.data.as_ptr_range().contains(&shared.data.as_ptr()));
+            }
+        }
+        // One chunk: every payload lies in the one buffer the chunk was read into, in file order.
+        let starts: Vec<usize> = messages.iter().map(|m| m.data.as_ptr() as usize).collect();
+        let span = starts[39] - starts[0];
+        assert!(
+            starts.windows(2).all(|w| w[0] < w[1]) && span < 8 << 10,
+            "{compression:?}: payloads not in one chunk buffer: {starts:?}"
+        );
+    }
+}
+
+#[test]
 fn summary_counts_rates_gaps_metadata_and_attachments() {
     let dir = tempfile::tempdir().unwrap();
     for with_summary in [true, false] {

@@ -1129,7 +1129,7 @@ fn bad_calibrations_and_frames_are_errors_naming_the_field_or_the_frame() {
                 ids.insert(c.id, id);
             }
             FileEvent::Message(m) => {
-                let mut data = m.data.clone();
+                let mut data = m.data.to_vec();
                 if broken.is_none() && m.channel.topic == "/kinect_0/rgb/image_raw/compressed" {
                     // Keep the CDR framing, zero the JPEG bytes.
                     let soi = data

@@ -37,7 +37,7 @@ fn read(path: &Path) -> Contents {
                 m.sequence,
                 m.log_time_ns,
                 m.publish_time_ns,
-                m.data,
+                m.data.to_vec(),
             )),
             FileEvent::Metadata { name, values } => c.metadata.push((name, values)),
             FileEvent::Attachment(a) => c.attachments.push((a.name, a.media_type, a.data)),

@@ -53,7 +53,7 @@ pub fn load_payloads(file: &Path, streams: &[Stream]) -> Result<Payloads> {
         let offset = m.log_time_ns.saturating_sub(f) as i64;
         duration_ns = duration_ns.max(offset);
         bytes += m.data.len() as u64;
-        samples.push((index, offset, m.data));
+        samples.push((index, offset, m.data.to_vec()));
     }
     if samples.is_empty() {
         return Err(RecorderError::Config {

@@ -79,7 +79,7 @@ fn contents(file: &Path) -> Result<Contents> {
                     m.sequence,
                     m.log_time_ns,
                     m.publish_time_ns,
-                    m.data,
+                    m.data.to_vec(),
                 ));
             }
             FileEvent::Metadata { name, values } => {

@@ -37,6 +37,91 @@ pub struct CompressedImage {
     pub data: Vec<u8>,
 }
 
+/// An [`Image`] decoded without copying its pixels: `data` shares the buffer of the payload it
+/// was decoded from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SharedImage {
+    /// Capture instant (mid-exposure) and optical frame.
+    pub header: Header,
+    /// Rows.
+    pub height: u32,
+    /// Columns.
+    pub width: u32,
+    /// Pixel encoding, e.g. `rgb8`, `16UC1` (depth in mm).
+    pub encoding: String,
+    /// 1 if multi-byte pixels are big-endian.
+    pub is_bigendian: u8,
+    /// Bytes per row.
+    pub step: u32,
+    /// `step * height` bytes.
+    pub data: bytes::Bytes,
+}
+
+/// A [`CompressedImage`] decoded without copying the encoded image: `data` shares the buffer of
+/// the payload it was decoded from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SharedCompressedImage {
+    /// Capture instant (mid-exposure) and optical frame.
+    pub header: Header,
+    /// `jpeg` or `png`.
+    pub format: String,
+    /// The encoded image.
+    pub data: bytes::Bytes,
+}
+
+/// [`Image`]'s CDR layout with the pixels borrowed.
+#[derive(Deserialize)]
+struct ImageRef<'a> {
+    header: Header,
+    height: u32,
+    width: u32,
+    encoding: String,
+    is_bigendian: u8,
+    step: u32,
+    #[serde(borrow)]
+    data: &'a [u8],
+}
+
+/// [`CompressedImage`]'s CDR layout with the image borrowed.
+#[derive(Deserialize)]
+struct CompressedImageRef<'a> {
+    header: Header,
+    format: String,
+    #[serde(borrow)]
+    data: &'a [u8],
+}
+
+impl SharedImage {
+    /// Decodes the CDR `payload` of an [`Image`] (header included).
+    pub fn decode(payload: &bytes::Bytes) -> crate::Result<Self> {
+        use crate::RosMessage as _;
+        let r: ImageRef<'_> = crate::cdr::decode_borrowed(payload, Image::TYPE_NAME)?;
+        Ok(Self {
+            header: r.header,
+            height: r.height,
+            width: r.width,
+            encoding: r.encoding,
+            is_bigendian: r.is_bigendian,
+            step: r.step,
+            data: payload.slice_ref(r.data),
+        })
+    }
+}
+
+impl SharedCompressedImage {
+    /// Decodes the CDR `payload` of a [`CompressedImage`] (header included).
+    pub fn decode(payload: &bytes::Bytes) -> crate::Result<Self> {
+        use crate::RosMessage as _;
+        let r: CompressedImageRef<'_> =
+            crate::cdr::decode_borrowed(payload, CompressedImage::TYPE_NAME)?;
+        Ok(Self {
+            header: r.header,
+            format: r.format,
+            data: payload.slice_ref(r.data),
+        })
+    }
+}
+
 /// `sensor_msgs/msg/RegionOfInterest`.
 #[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
