@@ -659,7 +659,9 @@ fn decode_scan(
         // The DC coefficient is eight times the block's mean, less the level shift.
         (dc * i32::from(quant[c.quant][0]) + 4).div_euclid(8) + 128
     };
-    let clamp = |v: f32| v.round().clamp(0.0, 255.0) as u8;
+    // Nearest, halves up (the same as `round` once clamped at 0): `f32::round` is a libm call on
+    // baseline x86-64, a float-to-int conversion is one instruction.
+    let clamp = |v: f32| (v + 0.5).clamp(0.0, 255.0) as u8;
     let mut rgb = Vec::with_capacity(out_w * out_h * 3);
     for y in 0..out_h {
         for x in 0..out_w {

@@ -174,8 +174,8 @@ struct Job {
 struct Encoded {
     /// The message header and the protobuf message, as written, but for ...
     bytes: Vec<u8>,
-    /// ... the Arrow payload, which follows them (empty for other messages).
-    payload: Vec<u8>,
+    /// ... the Arrow payload, which follows them in these pieces (none for other messages).
+    payload: Vec<Vec<u8>>,
     /// `byte_size_uncompressed` of the transport message (for the footer).
     uncompressed: u64,
     /// The chunk for the footer's manifest (data messages only).
@@ -236,16 +236,16 @@ fn encode_arrow(
             if ipc.capacity() > MAX_SCRATCH_BYTES {
                 *ipc = Vec::new();
             }
-            Ok::<_, String>((size, payload))
+            Ok::<_, String>((size, vec![payload]))
         })?,
         Compression::Off => {
-            let mut ipc = Vec::new();
-            let size = write_ipc(&mut ipc)?;
-            (size, ipc)
+            let pieces = ipc_stream_pieces(&msg.batch)?;
+            (pieces.iter().map(|p| p.len() as u64).sum(), pieces)
         }
     };
+    let payload_len: usize = payload.iter().map(Vec::len).sum();
     if compression == Compression::LZ4 {
-        chooser.observe(&entity, uncompressed_size, payload.len() as u64);
+        chooser.observe(&entity, uncompressed_size, payload_len as u64);
     }
     let proto = re_protos::log_msg::v1alpha1::ArrowMsg {
         store_id: Some(store_id.clone().into()),
@@ -259,9 +259,9 @@ fn encode_arrow(
     // Field 5, `payload`, length-delimited.
     let mut payload_key = Vec::with_capacity(12);
     encode_key(5, WireType::LengthDelimited, &mut payload_key);
-    encode_varint(payload.len() as u64, &mut payload_key);
-    let len = proto.encoded_len() + payload_key.len() + payload.len();
-    let mut bytes = Vec::with_capacity(MessageHeader::ENCODED_SIZE_BYTES + len - payload.len());
+    encode_varint(payload_len as u64, &mut payload_key);
+    let len = proto.encoded_len() + payload_key.len() + payload_len;
+    let mut bytes = Vec::with_capacity(MessageHeader::ENCODED_SIZE_BYTES + len - payload_len);
     MessageHeader {
         kind: MessageKind::ArrowMsg,
         len: len as u64,
@@ -275,7 +275,7 @@ fn encode_arrow(
     let arrow = Some((
         compression == Compression::LZ4,
         uncompressed_size,
-        payload.len() as u64,
+        payload_len as u64,
     ));
     Ok(Encoded {
         bytes,
@@ -284,6 +284,53 @@ fn encode_arrow(
         manifest: Some((store_id.clone(), batch)),
         arrow,
     })
+}
+
+/// Alignment of the bodies `IpcWriteOptions::default()` writes.
+const IPC_ALIGNMENT: usize = 64;
+
+/// The Arrow IPC stream of `batch` (schema, dictionaries, the batch, end of stream) exactly as
+/// arrow's `StreamWriter` writes it, in three pieces: the messages before the batch's body, the
+/// body in the vector arrow built it in, and the end marker. An uncompressed message's pixels
+/// are then copied once, into the file's block, not first into one stream.
+fn ipc_stream_pieces(
+    batch: &rerun::external::arrow::array::RecordBatch,
+) -> std::result::Result<Vec<Vec<u8>>, String> {
+    use rerun::external::arrow::ipc::writer::{
+        CompressionContext, DictionaryTracker, IpcDataGenerator, IpcWriteOptions, write_message,
+    };
+    let failed = |e: rerun::external::arrow::error::ArrowError| format!("encoding a chunk: {e}");
+    // `StreamWriter::try_new`'s options: 64-byte alignment, metadata V5, no body compression.
+    let options = IpcWriteOptions::default();
+    let generator = IpcDataGenerator::default();
+    let mut tracker = DictionaryTracker::new(false);
+    let schema = generator.schema_to_bytes_with_dictionary_tracker(
+        batch.schema_ref().as_ref(),
+        &mut tracker,
+        &options,
+    );
+    let (dictionaries, mut encoded) = generator
+        .encode(
+            batch,
+            &mut tracker,
+            &options,
+            &mut CompressionContext::default(),
+        )
+        .map_err(failed)?;
+    let mut head = Vec::with_capacity(4096);
+    write_message(&mut head, schema, &options).map_err(failed)?;
+    for dictionary in dictionaries {
+        write_message(&mut head, dictionary, &options).map_err(failed)?;
+    }
+    let body = std::mem::take(&mut encoded.arrow_data);
+    if body.len() % IPC_ALIGNMENT != 0 {
+        return Err("encoding a chunk: Arrow data not aligned".into());
+    }
+    // The batch's message header; its body follows as the next piece.
+    write_message(&mut head, encoded, &options).map_err(failed)?;
+    // End of stream: the continuation marker and a zero length.
+    let end = vec![0xFF, 0xFF, 0xFF, 0xFF, 0, 0, 0, 0];
+    Ok(vec![head, body, end])
 }
 
 fn encode(chooser: &Chooser, msg: &LogMsg) -> std::result::Result<Encoded, String> {
@@ -409,12 +456,16 @@ impl FileState {
         }
         let result = encoded.and_then(|e| {
             let header_len = MessageHeader::ENCODED_SIZE_BYTES as u64;
-            let total = (e.bytes.len() + e.payload.len()) as u64;
+            let total = (e.bytes.len() + e.payload.iter().map(Vec::len).sum::<usize>()) as u64;
             let span =
                 re_span::Span::from_start_len(self.num_written + header_len, total - header_len);
             self.file
                 .write_all(&e.bytes)
-                .and_then(|()| self.file.write_all(&e.payload))
+                .and_then(|()| {
+                    e.payload
+                        .iter()
+                        .try_for_each(|piece| self.file.write_all(piece))
+                })
                 .map_err(|err| format!("writing: {err}"))?;
             self.num_written += total;
             if let Some((store, batch)) = &e.manifest {
@@ -683,6 +734,46 @@ mod tests {
             sizes[1].2 < sizes[0].2 && sizes[2].2 < sizes[0].2,
             "{sizes:?}"
         );
+    }
+
+    #[test]
+    fn ipc_pieces_are_the_bytes_of_arrow_s_stream_writer() {
+        use rerun::external::arrow::array::{
+            ArrayRef, BinaryArray, Int64Array, ListArray, RecordBatch, UInt8Array,
+        };
+        use rerun::external::arrow::buffer::OffsetBuffer;
+        use rerun::external::arrow::datatypes::{DataType, Field};
+        let pixels: Vec<u8> = (0..300_001u32).map(|i| (i * 31 % 251) as u8).collect();
+        let blob = ListArray::new(
+            Arc::new(Field::new_list_field(DataType::UInt8, false)),
+            OffsetBuffer::from_lengths([100_000, 0, 200_001]),
+            Arc::new(UInt8Array::from(pixels)),
+            None,
+        );
+        let names = BinaryArray::from_iter_values([b"a".as_slice(), b"", b"camera/color"]);
+        let columns: Vec<ArrayRef> = vec![
+            Arc::new(blob),
+            Arc::new(Int64Array::from(vec![Some(7), None, Some(-3)])),
+            Arc::new(names),
+        ];
+        let batch = RecordBatch::try_from_iter(["blob", "time", "name"].into_iter().zip(columns))
+            .unwrap();
+        // A slice too: arrow rebases its offsets and validity when it writes it.
+        for batch in [batch.clone(), batch.slice(1, 2)] {
+            let mut expected = Vec::new();
+            let mut writer = rerun::external::arrow::ipc::writer::StreamWriter::try_new(
+                &mut expected,
+                batch.schema_ref().as_ref(),
+            )
+            .unwrap();
+            writer.write(&batch).unwrap();
+            writer.finish().unwrap();
+            drop(writer);
+            let pieces = ipc_stream_pieces(&batch).unwrap();
+            assert_eq!(pieces.len(), 3);
+            assert!(pieces[1].len() >= 200_001, "the body is its own piece");
+            assert_eq!(pieces.concat(), expected);
+        }
     }
 
     #[test]
