@@ -17,9 +17,9 @@ use std::path::Path;
 /// Alignment of the buffer, file offsets and lengths `O_DIRECT` needs (the largest logical
 /// block size in use).
 const ALIGN: usize = 4096;
-/// Bytes handed to the device per write: one 16 MiB `pwrite` took 6.5 ms here (2.4 GB/s), where
-/// `dd oflag=direct` gives 0.7 GB/s in 4 MiB writes.
-const BLOCK_BYTES: usize = 16 << 20;
+/// Bytes handed to the device per write. 16 MiB writes were tried: `dd oflag=direct` is faster
+/// in them, but the replay was not, and three of them hold 32 MiB more.
+const BLOCK_BYTES: usize = 4 << 20;
 
 /// The output file.
 pub(crate) enum OutFile {
@@ -85,11 +85,11 @@ impl Write for OutFile {
     }
 }
 
-/// Blocks of the file in memory at once (48 MiB: one filling, up to two queued for or being
+/// Blocks of the file in memory at once (16 MiB: one filling, up to three queued for or being
 /// written by the `rrd-io` thread): the writer
 /// fills the next block while the device takes the last, instead of waiting for each write
-/// (about 6.5 ms per block here), which held up the encoders and, behind them, the whole replay.
-const BLOCKS_IN_FLIGHT: usize = 3;
+/// (about 6 ms per block here), which held up the encoders and, behind them, the whole replay.
+const BLOCKS_IN_FLIGHT: usize = 4;
 
 /// A block-sized buffer aligned for `O_DIRECT`.
 struct AlignedBlock {

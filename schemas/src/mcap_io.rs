@@ -890,9 +890,12 @@ pub fn check_record_strings(opcode: u8, body: &[u8]) -> std::result::Result<(), 
 /// The file is mapped read-only and its records are parsed in place: a chunk is decompressed
 /// straight from the page cache, with no `read(2)` copy into a buffer first. The pages behind the
 /// cursor leave the mapping as it moves on (they stay in the page cache), so the resident set does
-/// not grow with the file. An uncompressed chunk's messages share the mapping itself. The file is read up to the length it had when the iterator was made.
+/// not grow with the file. An uncompressed chunk's messages share the mapping itself. The file is
+/// read up to the length it had when the iterator was made.
+///
 /// As with any mapped file, another process truncating it during the read makes the kernel raise
-/// SIGBUS; flexrec only ever appends to a file it records.
+/// SIGBUS. A recording flexrec writes is only ever cut when its disk fills (back to its last
+/// whole chunk, `mcap_chunked`), so reading a live recording at that moment is the one case.
 pub struct FileEvents {
     path: PathBuf,
     /// The file, mapped (`None` when it is empty).
