@@ -756,8 +756,8 @@ mod tests {
             Arc::new(Int64Array::from(vec![Some(7), None, Some(-3)])),
             Arc::new(names),
         ];
-        let batch = RecordBatch::try_from_iter(["blob", "time", "name"].into_iter().zip(columns))
-            .unwrap();
+        let batch =
+            RecordBatch::try_from_iter(["blob", "time", "name"].into_iter().zip(columns)).unwrap();
         // A slice too: arrow rebases its offsets and validity when it writes it.
         for batch in [batch.clone(), batch.slice(1, 2)] {
             let mut expected = Vec::new();
