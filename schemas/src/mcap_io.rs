@@ -1320,6 +1320,10 @@ impl Iterator for FileEvents {
                     if opcode == 0x02 {
                         self.phase = Phase::EndMagic;
                     }
+                    // A file written without chunks is trimmed as it goes too.
+                    if self.chunk.is_none() {
+                        self.release_behind();
+                    }
                     if let Some(event) = event {
                         return Some(Ok(event));
                     }
