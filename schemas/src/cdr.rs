@@ -52,23 +52,9 @@ impl std::io::Write for CountingWriter {
 
 /// Decodes a CDR payload (header included), little- or big-endian.
 pub fn decode<M: RosMessage>(bytes: &[u8]) -> Result<M> {
-    if bytes.len() < 4 {
-        return Err(Error::CdrTooShort { len: bytes.len() });
-    }
-    let kind = u16::from_be_bytes([bytes[0], bytes[1]]);
-    let body = &bytes[4..];
-    let decoded = match kind {
-        0x0001 => cdr_encoding::from_bytes::<M, LittleEndian>(body),
-        0x0000 => cdr_encoding::from_bytes::<M, BigEndian>(body),
-        other => return Err(Error::CdrEncapsulation { kind: other }),
-    };
-    match decoded {
-        Ok((msg, _consumed)) => Ok(msg),
-        Err(source) => M::from_earlier_layout(bytes).ok_or(Error::CdrDecode {
-            type_name: M::TYPE_NAME,
-            len: bytes.len(),
-            source,
-        }),
+    match decode_borrowed::<M>(bytes, M::TYPE_NAME) {
+        Err(e @ Error::CdrDecode { .. }) => M::from_earlier_layout(bytes).ok_or(e),
+        other => other,
     }
 }
 
