@@ -175,7 +175,7 @@ struct Encoded {
     /// The message header and the protobuf message, as written, but for ...
     bytes: Vec<u8>,
     /// ... the Arrow payload, which follows them in these pieces (none for other messages).
-    payload: Vec<Vec<u8>>,
+    payload: Vec<Piece>,
     /// `byte_size_uncompressed` of the transport message (for the footer).
     uncompressed: u64,
     /// The chunk for the footer's manifest (data messages only).
@@ -213,37 +213,29 @@ fn encode_arrow(
     let entity = batch.entity_path().to_string();
     let arrow_bytes = msg.batch.get_array_memory_size();
     let compression = chooser.choose(Some(&entity), arrow_bytes);
-    let write_ipc = |ipc: &mut Vec<u8>| -> std::result::Result<u64, String> {
-        ipc.reserve(arrow_bytes + (64 << 10));
-        let mut writer = rerun::external::arrow::ipc::writer::StreamWriter::try_new(
-            &mut *ipc,
-            msg.batch.schema_ref().as_ref(),
-        )
-        .map_err(|e| format!("encoding a chunk: {e}"))?;
-        writer
-            .write(&msg.batch)
-            .and_then(|()| writer.finish())
-            .map_err(|e| format!("encoding a chunk: {e}"))?;
-        Ok(ipc.len() as u64)
-    };
     let (uncompressed_size, payload) = match compression {
         // The IPC stream is only an input to LZ4 here: written into this thread's scratch
         // vector, which keeps its pages from one message to the next.
         Compression::LZ4 => IPC_SCRATCH.with_borrow_mut(|ipc| {
+            let pieces = ipc_stream_pieces(&msg.batch)?;
             ipc.clear();
-            let size = write_ipc(ipc)?;
+            ipc.reserve(pieces.iter().map(|p| p.len()).sum());
+            for piece in &pieces {
+                ipc.extend_from_slice(piece);
+            }
             let payload = lz4_flex::block::compress(ipc);
+            let size = ipc.len() as u64;
             if ipc.capacity() > MAX_SCRATCH_BYTES {
                 *ipc = Vec::new();
             }
-            Ok::<_, String>((size, vec![payload]))
+            Ok::<_, String>((size, vec![Piece::from_vec(payload)]))
         })?,
         Compression::Off => {
             let pieces = ipc_stream_pieces(&msg.batch)?;
             (pieces.iter().map(|p| p.len() as u64).sum(), pieces)
         }
     };
-    let payload_len: usize = payload.iter().map(Vec::len).sum();
+    let payload_len: usize = payload.iter().map(|p| p.len()).sum();
     if compression == Compression::LZ4 {
         chooser.observe(&entity, uncompressed_size, payload_len as u64);
     }
@@ -289,15 +281,23 @@ fn encode_arrow(
 /// Alignment of the bodies `IpcWriteOptions::default()` writes.
 const IPC_ALIGNMENT: usize = 64;
 
+/// A piece of an encoded message's payload: a vector built for it, or a slice of an Arrow
+/// array's own buffer (the pixels of an image stay where the reader put them).
+type Piece = rerun::external::arrow::buffer::Buffer;
+
 /// The Arrow IPC stream of `batch` (schema, dictionaries, the batch, end of stream) exactly as
-/// arrow's `StreamWriter` writes it, in three pieces: the messages before the batch's body, the
-/// body in the vector arrow built it in, and the end marker. An uncompressed message's pixels
-/// are then copied once, into the file's block, not first into one stream.
+/// arrow's `StreamWriter` writes it, in pieces: the messages before the batch's body, the
+/// body's buffers as slices of the arrays' own buffers with the padding between them
+/// ([`ipc_body`]; arrow's encoder where it does not lay the columns out), and the end marker.
+/// An uncompressed message's pixels are then copied once, into the file's block: arrow builds
+/// each body in a vector that starts empty and grows by doubling, and those copies and the
+/// zeroed pages of each new vector were 5-9% of a replay's samples.
 fn ipc_stream_pieces(
     batch: &rerun::external::arrow::array::RecordBatch,
-) -> std::result::Result<Vec<Vec<u8>>, String> {
+) -> std::result::Result<Vec<Piece>, String> {
     use rerun::external::arrow::ipc::writer::{
-        CompressionContext, DictionaryTracker, IpcDataGenerator, IpcWriteOptions, write_message,
+        CompressionContext, DictionaryTracker, EncodedData, IpcDataGenerator, IpcWriteOptions,
+        write_message,
     };
     let failed = |e: rerun::external::arrow::error::ArrowError| format!("encoding a chunk: {e}");
     // `StreamWriter::try_new`'s options: 64-byte alignment, metadata V5, no body compression.
@@ -309,28 +309,265 @@ fn ipc_stream_pieces(
         &mut tracker,
         &options,
     );
-    let (dictionaries, mut encoded) = generator
-        .encode(
-            batch,
-            &mut tracker,
-            &options,
-            &mut CompressionContext::default(),
-        )
-        .map_err(failed)?;
     let mut head = Vec::with_capacity(4096);
     write_message(&mut head, schema, &options).map_err(failed)?;
-    for dictionary in dictionaries {
-        write_message(&mut head, dictionary, &options).map_err(failed)?;
+    let mut pieces = Vec::new();
+    match ipc_body(batch) {
+        Some(body) => {
+            let header = EncodedData {
+                ipc_message: body.message,
+                arrow_data: Vec::new(),
+            };
+            write_message(&mut head, header, &options).map_err(failed)?;
+            pieces.push(Piece::from_vec(head));
+            pieces.extend(body.pieces);
+        }
+        None => {
+            let (dictionaries, mut encoded) = generator
+                .encode(
+                    batch,
+                    &mut tracker,
+                    &options,
+                    &mut CompressionContext::default(),
+                )
+                .map_err(failed)?;
+            for dictionary in dictionaries {
+                write_message(&mut head, dictionary, &options).map_err(failed)?;
+            }
+            let body = std::mem::take(&mut encoded.arrow_data);
+            if body.len() % IPC_ALIGNMENT != 0 {
+                return Err("encoding a chunk: Arrow data not aligned".into());
+            }
+            // The batch's message header; its body follows as the next piece.
+            write_message(&mut head, encoded, &options).map_err(failed)?;
+            pieces.push(Piece::from_vec(head));
+            pieces.push(Piece::from_vec(body));
+        }
     }
-    let body = std::mem::take(&mut encoded.arrow_data);
-    if body.len() % IPC_ALIGNMENT != 0 {
-        return Err("encoding a chunk: Arrow data not aligned".into());
-    }
-    // The batch's message header; its body follows as the next piece.
-    write_message(&mut head, encoded, &options).map_err(failed)?;
     // End of stream: the continuation marker and a zero length.
-    let end = vec![0xFF, 0xFF, 0xFF, 0xFF, 0, 0, 0, 0];
-    Ok(vec![head, body, end])
+    pieces.push(Piece::from_vec(vec![0xFFu8, 0xFF, 0xFF, 0xFF, 0, 0, 0, 0]));
+    Ok(pieces)
+}
+
+/// A record batch's IPC message header (the flatbuffer) and its body in pieces.
+struct IpcBody {
+    message: Vec<u8>,
+    pieces: Vec<Piece>,
+}
+
+/// The batch's body as arrow-ipc 58's `IpcDataGenerator` lays it out without compression, at
+/// 64-byte alignment (its `record_batch_to_bytes` and `write_array_data`, rule for rule: the
+/// same buffers, truncated and sliced the same way, the same field nodes, the same flatbuffer),
+/// but as slices of the arrays' buffers. `None` where a column holds a type these rules are not
+/// written for here (dictionaries, unions, views, run-end encoding): arrow encodes those. The
+/// test `ipc_pieces_are_the_bytes_of_arrow_s_stream_writer` holds the bytes to arrow's.
+fn ipc_body(batch: &rerun::external::arrow::array::RecordBatch) -> Option<IpcBody> {
+    use rerun::external::arrow::array::Array as _;
+    use rerun::external::arrow::ipc;
+    let mut layout = BodyLayout::default();
+    for column in batch.columns() {
+        layout.array(&column.to_data(), column.len(), column.null_count())?;
+    }
+    // The tail's padding (the body is aligned already: every buffer is padded).
+    let mut fbb = flatbuffers::FlatBufferBuilder::new();
+    let buffers = fbb.create_vector(&layout.buffers);
+    let nodes = fbb.create_vector(&layout.nodes);
+    let root = {
+        let mut b = ipc::RecordBatchBuilder::new(&mut fbb);
+        b.add_length(batch.num_rows() as i64);
+        b.add_nodes(nodes);
+        b.add_buffers(buffers);
+        b.finish().as_union_value()
+    };
+    let mut message = ipc::MessageBuilder::new(&mut fbb);
+    message.add_version(ipc::MetadataVersion::V5);
+    message.add_header_type(ipc::MessageHeader::RecordBatch);
+    message.add_bodyLength(layout.offset);
+    message.add_header(root);
+    let root = message.finish();
+    fbb.finish(root, None);
+    Some(IpcBody {
+        message: fbb.finished_data().to_vec(),
+        pieces: layout.pieces,
+    })
+}
+
+/// What [`ipc_body`] has laid out so far.
+#[derive(Default)]
+struct BodyLayout {
+    nodes: Vec<rerun::external::arrow::ipc::FieldNode>,
+    buffers: Vec<rerun::external::arrow::ipc::Buffer>,
+    pieces: Vec<Piece>,
+    /// Body bytes so far.
+    offset: i64,
+}
+
+/// Zeros for the padding after each buffer.
+static IPC_PADDING: std::sync::LazyLock<Piece> =
+    std::sync::LazyLock::new(|| Piece::from_vec(vec![0u8; IPC_ALIGNMENT]));
+
+impl BodyLayout {
+    /// arrow-ipc's `write_buffer` without compression.
+    fn buffer(&mut self, buffer: Piece) {
+        let len = buffer.len();
+        self.buffers.push(rerun::external::arrow::ipc::Buffer::new(
+            self.offset,
+            len as i64,
+        ));
+        let pad = len.next_multiple_of(IPC_ALIGNMENT) - len;
+        if len > 0 {
+            self.pieces.push(buffer);
+        }
+        if pad > 0 {
+            self.pieces.push(IPC_PADDING.slice_with_length(0, pad));
+        }
+        self.offset += (len + pad) as i64;
+    }
+
+    /// arrow-ipc's `write_array_data` (metadata V5, no compression).
+    fn array(
+        &mut self,
+        data: &rerun::external::arrow::array::ArrayData,
+        num_rows: usize,
+        null_count: usize,
+    ) -> Option<()> {
+        use rerun::external::arrow::datatypes::DataType;
+        let data_type = data.data_type();
+        match data_type {
+            DataType::Null => {
+                self.nodes.push(rerun::external::arrow::ipc::FieldNode::new(
+                    num_rows as i64,
+                    num_rows as i64,
+                ));
+                return Some(());
+            }
+            DataType::Union(..)
+            | DataType::RunEndEncoded(..)
+            | DataType::Dictionary(..)
+            | DataType::BinaryView
+            | DataType::Utf8View
+            | DataType::ListView(_)
+            | DataType::LargeListView(_) => return None,
+            _ => {}
+        }
+        self.nodes.push(rerun::external::arrow::ipc::FieldNode::new(
+            num_rows as i64,
+            null_count as i64,
+        ));
+        // The validity bitmap: materialised only with nulls.
+        let nulls = match data.nulls() {
+            Some(n) if null_count > 0 => n.inner().sliced(),
+            _ => Piece::from_vec(Vec::<u8>::new()),
+        };
+        self.buffer(nulls);
+        match data_type {
+            DataType::Binary | DataType::Utf8 => {
+                let (offsets, start, len) = rebased_offsets::<i32>(data);
+                self.buffer(offsets);
+                self.buffer(values_slice(data, start, len));
+            }
+            DataType::LargeBinary | DataType::LargeUtf8 => {
+                let (offsets, start, len) = rebased_offsets::<i64>(data);
+                self.buffer(offsets);
+                self.buffer(values_slice(data, start, len));
+            }
+            t if t.is_numeric() || t.is_temporal() || matches!(t, DataType::FixedSizeBinary(_)) => {
+                if data.buffers().len() != 1 {
+                    return None;
+                }
+                self.buffer(truncated(data)?);
+            }
+            DataType::Boolean => {
+                let values = data.buffers().first()?;
+                self.buffer(values.bit_slice(data.offset(), data.len()));
+            }
+            DataType::List(_) | DataType::Map(..) | DataType::LargeList(_) => {
+                if data.child_data().len() != 1 {
+                    return None;
+                }
+                let (offsets, start, len) = if matches!(data_type, DataType::LargeList(_)) {
+                    rebased_offsets::<i64>(data)
+                } else {
+                    rebased_offsets::<i32>(data)
+                };
+                self.buffer(offsets);
+                let child = data.child_data()[0].slice(start, len);
+                return self.array(&child, child.len(), child.null_count());
+            }
+            DataType::FixedSizeList(_, size) => {
+                let size = *size as usize;
+                let child = data.child_data().first()?;
+                let child = child.slice(data.offset() * size, data.len() * size);
+                return self.array(&child, child.len(), child.null_count());
+            }
+            _ => {
+                for buffer in data.buffers() {
+                    self.buffer(buffer.clone());
+                }
+            }
+        }
+        // Nested children as they are (struct children are not sliced by arrow either).
+        for child in data.child_data() {
+            self.array(child, child.len(), child.null_count())?;
+        }
+        Some(())
+    }
+}
+
+/// arrow-ipc's `reencode_offsets` (through `get_byte_array_buffers` and
+/// `get_list_array_buffers`): the offsets of `data`'s rows, rebased to start at 0, with the
+/// start and length of what they span in the values or child.
+fn rebased_offsets<O: rerun::external::arrow::array::OffsetSizeTrait>(
+    data: &rerun::external::arrow::array::ArrayData,
+) -> (Piece, usize, usize) {
+    let size = std::mem::size_of::<O>();
+    if data.is_empty() {
+        // An empty array still has its one offset.
+        return (Piece::from_vec(vec![0u8; size]), 0, 0);
+    }
+    let all: &[O] = data.buffers()[0].typed_data::<O>();
+    let rows = &all[data.offset()..data.offset() + data.len() + 1];
+    let (first, last) = (rows[0], rows[data.len()]);
+    let offsets = if first.as_usize() == 0 {
+        data.buffers()[0].slice_with_length(data.offset() * size, (data.len() + 1) * size)
+    } else {
+        rows.iter().map(|x| *x - first).collect()
+    };
+    (offsets, first.as_usize(), (last - first).as_usize())
+}
+
+/// The values a byte array's rows span (`get_byte_array_buffers`; an empty array has none).
+fn values_slice(
+    data: &rerun::external::arrow::array::ArrayData,
+    start: usize,
+    len: usize,
+) -> Piece {
+    if data.is_empty() {
+        return Piece::from_vec(Vec::<u8>::new());
+    }
+    data.buffers()[1].slice_with_length(start, len)
+}
+
+/// arrow-ipc's `get_or_truncate_buffer`: a fixed-width buffer cut to the array's rows.
+fn truncated(data: &rerun::external::arrow::array::ArrayData) -> Option<Piece> {
+    use rerun::external::arrow::array::BufferSpec;
+    use rerun::external::arrow::array::layout;
+    let buffer = &data.buffers()[0];
+    let layout = layout(data.data_type());
+    let spec = layout.buffers.first()?;
+    let width = match spec {
+        BufferSpec::FixedWidth { byte_width, .. } => *byte_width,
+        _ => 0,
+    };
+    let min_length = data.len() * width;
+    let truncate =
+        *spec != BufferSpec::AlwaysNull && (data.offset() != 0 || min_length < buffer.len());
+    Some(if truncate {
+        let start = data.offset() * width;
+        buffer.slice_with_length(start, min_length.min(buffer.len() - start))
+    } else {
+        buffer.clone()
+    })
 }
 
 fn encode(chooser: &Chooser, msg: &LogMsg) -> std::result::Result<Encoded, String> {
@@ -456,7 +693,7 @@ impl FileState {
         }
         let result = encoded.and_then(|e| {
             let header_len = MessageHeader::ENCODED_SIZE_BYTES as u64;
-            let total = (e.bytes.len() + e.payload.iter().map(Vec::len).sum::<usize>()) as u64;
+            let total = (e.bytes.len() + e.payload.iter().map(|p| p.len()).sum::<usize>()) as u64;
             let span =
                 re_span::Span::from_start_len(self.num_written + header_len, total - header_len);
             self.file
@@ -739,41 +976,168 @@ mod tests {
     #[test]
     fn ipc_pieces_are_the_bytes_of_arrow_s_stream_writer() {
         use rerun::external::arrow::array::{
-            ArrayRef, BinaryArray, Int64Array, ListArray, RecordBatch, UInt8Array,
+            ArrayRef, BinaryArray, BooleanArray, DictionaryArray, FixedSizeBinaryArray,
+            FixedSizeListArray, Float32Array, Int64Array, LargeBinaryArray, ListArray, NullArray,
+            RecordBatch, StringArray, StructArray, UInt8Array,
         };
-        use rerun::external::arrow::buffer::OffsetBuffer;
-        use rerun::external::arrow::datatypes::{DataType, Field};
-        let pixels: Vec<u8> = (0..300_001u32).map(|i| (i * 31 % 251) as u8).collect();
-        let blob = ListArray::new(
-            Arc::new(Field::new_list_field(DataType::UInt8, false)),
-            OffsetBuffer::from_lengths([100_000, 0, 200_001]),
-            Arc::new(UInt8Array::from(pixels)),
-            None,
-        );
-        let names = BinaryArray::from_iter_values([b"a".as_slice(), b"", b"camera/color"]);
-        let columns: Vec<ArrayRef> = vec![
-            Arc::new(blob),
-            Arc::new(Int64Array::from(vec![Some(7), None, Some(-3)])),
-            Arc::new(names),
-        ];
-        let batch =
-            RecordBatch::try_from_iter(["blob", "time", "name"].into_iter().zip(columns)).unwrap();
-        // A slice too: arrow rebases its offsets and validity when it writes it.
-        for batch in [batch.clone(), batch.slice(1, 2)] {
+        use rerun::external::arrow::buffer::{NullBuffer, OffsetBuffer};
+        use rerun::external::arrow::datatypes::{DataType, Field, Int8Type};
+        // Where two encodings part (`None`: equal), without printing megabytes.
+        let parts = |a: &[u8], b: &[u8]| {
+            (a != b).then(|| {
+                let at = a.iter().zip(b).take_while(|(x, y)| x == y).count();
+                format!(
+                    "lengths {} and {}, first difference at byte {at}: {:?} / {:?}",
+                    a.len(),
+                    b.len(),
+                    &a[at.saturating_sub(16)..(at + 40).min(a.len())],
+                    &b[at.saturating_sub(16)..(at + 40).min(b.len())]
+                )
+            })
+        };
+        let arrow_bytes = |batch: &RecordBatch| {
             let mut expected = Vec::new();
             let mut writer = rerun::external::arrow::ipc::writer::StreamWriter::try_new(
                 &mut expected,
                 batch.schema_ref().as_ref(),
             )
             .unwrap();
-            writer.write(&batch).unwrap();
+            writer.write(batch).unwrap();
             writer.finish().unwrap();
             drop(writer);
+            expected
+        };
+        let pixels: Vec<u8> = (0..300_001u32).map(|i| (i * 31 % 251) as u8).collect();
+        let pixels = UInt8Array::from(pixels);
+        let pixel_data = pixels.values().inner().as_ptr() as usize;
+        let blob = ListArray::new(
+            Arc::new(Field::new_list_field(DataType::UInt8, false)),
+            OffsetBuffer::from_lengths([100_000, 0, 200_001]),
+            Arc::new(pixels),
+            Some(NullBuffer::from(vec![true, false, true])),
+        );
+        let names = BinaryArray::from_iter_values([b"a".as_slice(), b"", b"camera/color"]);
+        let xyz = Float32Array::from((0..9).map(|i| i as f32 * 0.5).collect::<Vec<_>>());
+        let positions = FixedSizeListArray::new(
+            Arc::new(Field::new_list_field(DataType::Float32, false)),
+            3,
+            Arc::new(xyz),
+            Some(NullBuffer::from(vec![true, true, false])),
+        );
+        let pair = StructArray::from(vec![
+            (
+                Arc::new(Field::new("flag", DataType::Boolean, true)),
+                Arc::new(BooleanArray::from(vec![Some(true), None, Some(false)])) as ArrayRef,
+            ),
+            (
+                Arc::new(Field::new("label", DataType::Utf8, false)),
+                Arc::new(StringArray::from(vec!["x", "yy", ""])) as ArrayRef,
+            ),
+        ]);
+        let columns: Vec<(&str, ArrayRef)> = vec![
+            ("blob", Arc::new(blob)),
+            (
+                "time",
+                Arc::new(Int64Array::from(vec![Some(7), None, Some(-3)])),
+            ),
+            ("name", Arc::new(names)),
+            ("positions", Arc::new(positions)),
+            ("pair", Arc::new(pair)),
+            (
+                "id",
+                Arc::new(
+                    FixedSizeBinaryArray::try_from_iter([[1u8; 16], [2; 16], [3; 16]].into_iter())
+                        .unwrap(),
+                ),
+            ),
+            (
+                "large",
+                Arc::new(LargeBinaryArray::from_iter_values([
+                    b"l".as_slice(),
+                    b"",
+                    b"mm",
+                ])),
+            ),
+            ("nothing", Arc::new(NullArray::new(3))),
+        ];
+        let batch = RecordBatch::try_from_iter(columns).unwrap();
+        // Slices too: arrow truncates buffers, rebases offsets and shifts validity when it
+        // writes them.
+        for batch in [
+            batch.clone(),
+            batch.slice(1, 2),
+            batch.slice(2, 1),
+            batch.slice(0, 0),
+        ] {
             let pieces = ipc_stream_pieces(&batch).unwrap();
-            assert_eq!(pieces.len(), 3);
-            assert!(pieces[1].len() >= 200_001, "the body is its own piece");
-            assert_eq!(pieces.concat(), expected);
+            let bytes: Vec<u8> = pieces.iter().flat_map(|p| p.iter().copied()).collect();
+            let differ = parts(&bytes, &arrow_bytes(&batch));
+            assert_eq!(differ, None, "{} rows", batch.num_rows());
         }
+        // The pixels are not copied: a piece lies in the image's own buffer.
+        let pieces = ipc_stream_pieces(&batch).unwrap();
+        assert!(
+            pieces
+                .iter()
+                .any(|p| p.len() >= 200_001 && p.as_ptr() as usize >= pixel_data),
+            "the pixels were copied"
+        );
+        // A dictionary column: arrow's encoder writes it (and its dictionary message).
+        let dict: DictionaryArray<Int8Type> = vec!["a", "b", "a"].into_iter().collect();
+        let batch = RecordBatch::try_from_iter([("dict", Arc::new(dict) as ArrayRef)]).unwrap();
+        assert!(ipc_body(&batch).is_none());
+        let pieces = ipc_stream_pieces(&batch).unwrap();
+        let bytes: Vec<u8> = pieces.iter().flat_map(|p| p.iter().copied()).collect();
+        assert_eq!(parts(&bytes, &arrow_bytes(&batch)), None);
+        // Every chunk rerun itself makes of what a replay logs.
+        let (rec, storage) = rerun::RecordingStreamBuilder::new("ipc-test")
+            .memory()
+            .unwrap();
+        log_frames(&rec, 2);
+        rec.log(
+            "cloud",
+            &rerun::Points3D::new([(0.0, 1.0, 2.0), (3.0, 4.0, 5.0)])
+                .with_colors([[255, 0, 0], [0, 255, 0]])
+                .with_radii([0.01]),
+        )
+        .unwrap();
+        rec.log(
+            "mesh",
+            &rerun::Mesh3D::new([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+                .with_triangle_indices([[0, 1, 2]]),
+        )
+        .unwrap();
+        rec.log(
+            "robot",
+            &rerun::Transform3D::from_translation_rotation(
+                [1.0, 2.0, 3.0],
+                rerun::Quaternion::from_xyzw([0.0, 0.0, 0.0, 1.0]),
+            ),
+        )
+        .unwrap();
+        rec.log("force", &rerun::Scalars::single(1.5)).unwrap();
+        rec.log(
+            "jpeg",
+            &rerun::EncodedImage::from_file_contents(vec![0xFF, 0xD8, 0xFF, 0xD9]),
+        )
+        .unwrap();
+        rec.flush_blocking().unwrap();
+        let mut batches = 0;
+        for msg in storage.take() {
+            if let LogMsg::ArrowMsg(_, arrow) = msg {
+                let pieces = ipc_stream_pieces(&arrow.batch).unwrap();
+                let bytes: Vec<u8> = pieces.iter().flat_map(|p| p.iter().copied()).collect();
+                let differ = parts(&bytes, &arrow_bytes(&arrow.batch));
+                assert_eq!(differ, None, "{:?}", arrow.batch.schema());
+                assert!(
+                    ipc_body(&arrow.batch).is_some(),
+                    "{:?}",
+                    arrow.batch.schema()
+                );
+                batches += 1;
+            }
+        }
+        assert!(batches >= 7, "{batches} chunks");
     }
 
     #[test]
