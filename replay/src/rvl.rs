@@ -14,7 +14,7 @@
 /// height (u32), all little-endian.
 pub(crate) const HEADER_BYTES: usize = 20;
 
-/// Appends `count` nibbles (at most 2), the first in the high bits of `code`, to the codes
+/// Appends `count` nibbles (at most 3), the first in the high bits of `code`, to the codes
 /// not yet written (`acc`, the latest in the low bits; `bits` of them; bits above are stale),
 /// and a word to `out` when 32 bits are held. Free-standing, on locals, so that `acc` and
 /// `bits` stay in registers.
@@ -29,23 +29,52 @@ fn put(out: &mut Vec<u8>, acc: &mut u64, bits: &mut u32, code: u32, count: u32) 
     }
 }
 
-/// Appends `v` as 3-bit groups, lowest first, each with a continuation bit.
-#[inline(always)]
-fn value(out: &mut Vec<u8>, acc: &mut u64, bits: &mut u32, mut v: u32) {
-    if v < 8 {
-        put(out, acc, bits, v, 1);
-    } else if v < 64 {
-        put(out, acc, bits, ((v & 7 | 8) << 4) | (v >> 3), 2);
-    } else {
+/// Values below this take one to three nibbles and are coded through [`SHORT_CODES`].
+const SHORT: u32 = 512;
+
+/// The codes of the values below [`SHORT`]: the nibbles (first in the high bits) in the low 12
+/// bits, their count above. Noisy depth differences fall on both sides of the one-nibble limit
+/// (8) from pixel to pixel, so a look-up instead of the two tests saves a mispredicted branch
+/// on most pixels.
+static SHORT_CODES: [u16; SHORT as usize] = short_codes();
+
+const fn short_codes() -> [u16; SHORT as usize] {
+    let mut table = [0u16; SHORT as usize];
+    let mut i = 0;
+    while i < SHORT as usize {
+        let (mut v, mut code, mut count) = (i as u32, 0u32, 0u32);
         loop {
             let low = v & 0x7;
             v >>= 3;
+            let nibble = if v == 0 { low } else { low | 0x8 };
+            code = (code << 4) | nibble;
+            count += 1;
             if v == 0 {
-                put(out, acc, bits, low, 1);
-                return;
+                break;
             }
-            put(out, acc, bits, low | 0x8, 1);
         }
+        table[i] = (code | (count << 12)) as u16;
+        i += 1;
+    }
+    table
+}
+
+/// Appends `v` as 3-bit groups, lowest first, each with a continuation bit.
+#[inline(always)]
+fn value(out: &mut Vec<u8>, acc: &mut u64, bits: &mut u32, mut v: u32) {
+    if v < SHORT {
+        let e = u32::from(SHORT_CODES[v as usize]);
+        put(out, acc, bits, e & 0xFFF, e >> 12);
+        return;
+    }
+    loop {
+        let low = v & 0x7;
+        v >>= 3;
+        if v == 0 {
+            put(out, acc, bits, low, 1);
+            return;
+        }
+        put(out, acc, bits, low | 0x8, 1);
     }
 }
 
@@ -193,7 +222,7 @@ mod tests {
     }
 
     impl RefNibbles {
-        /// Appends `count` nibbles (at most 2), the first in the high bits of `code`.
+        /// Appends `count` nibbles (at most 3), the first in the high bits of `code`.
         #[inline(always)]
         fn put(&mut self, code: u32, count: u32) {
             self.acc = (self.acc << (4 * count)) | u64::from(code);
