@@ -182,6 +182,10 @@ struct SpeedArgs {
     /// with the default rig, 1.4 GB).
     #[arg(long, default_value_t = 1)]
     sequences: u32,
+    /// Replays of the default rig's recording (each followed by `rerun mcap convert`); the
+    /// replay rows are their medians, each run is printed.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=20))]
+    replay_runs: u32,
     /// Directory for the recordings, each removed once measured [default: a temporary
     /// directory].
     #[arg(long)]
@@ -413,17 +417,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 &mut |name, file| {
                     if name == flexrec_recorder::bench::speed::DEFAULT_RIG {
                         println!(
-                            "bench speed: replaying it to .rrd{} ...",
+                            "bench speed: replaying it to .rrd{}, {} times ...",
                             if rerun.is_some() {
                                 " and through `rerun mcap convert`"
                             } else {
                                 ""
-                            }
+                            },
+                            a.replay_runs
                         );
                         replay = Some(flexrec_replay::bench::replay_speed(
                             file,
                             rerun.as_deref(),
                             &work,
+                            a.replay_runs as usize,
                         ));
                     }
                 },

@@ -322,8 +322,9 @@ pub struct RerunConvert {
     pub rrd_bytes: u64,
 }
 
-/// The replay rows of `flexrec bench speed`: one replay of a recording to `.rrd` with the
-/// default output, and `rerun mcap convert` of the same file, one after the other.
+/// The replay rows of `flexrec bench speed`: replays of a recording to `.rrd` with the default
+/// output, each followed by `rerun mcap convert` of the same file, and their medians (on a
+/// shared 2-core VM one replay's CPU time varied by a third from run to run).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReplaySpeed {
     /// The recording.
@@ -332,16 +333,31 @@ pub struct ReplaySpeed {
     pub input_bytes: u64,
     /// Session duration the replay refers to, s ([`ReplaySummary::session_duration_s`]).
     pub session_s: f64,
-    /// Wall time of the replay, s.
+    /// Median wall time of the replays, s.
     pub wall_s: f64,
-    /// CPU time of the replay, s (`None` without `/proc`).
+    /// Median CPU time of the replays, s (`None` without `/proc`).
     pub cpu_s: Option<f64>,
+    /// Each replay's wall and CPU time, s, in the order run.
+    pub runs: Vec<(f64, Option<f64>)>,
     /// Size of its `.rrd`, bytes.
     pub rrd_bytes: u64,
     /// Clouds logged and, of those, coloured.
     pub clouds: (u64, u64),
-    /// `rerun mcap convert`, or why it was not run.
+    /// `rerun mcap convert` (median wall and CPU time of its runs), or why it was not run.
     pub rerun: std::result::Result<RerunConvert, String>,
+    /// Each `rerun mcap convert` run's wall and CPU time, s.
+    pub rerun_runs: Vec<(f64, Option<f64>)>,
+}
+
+/// The median of `v` (the mean of the middle two for an even count); `None` when empty.
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(v[n / 2]),
+        _ => Some(0.5 * (v[n / 2 - 1] + v[n / 2])),
+    }
 }
 
 /// The `rerun` executable: on `PATH`, else in the virtualenv `.ci/setup` creates
@@ -358,9 +374,15 @@ pub fn rerun_cli() -> Option<PathBuf> {
     on_path.chain([venv]).find(|p| p.is_file())
 }
 
-/// Measures the replay rows on `input` (see [`ReplaySpeed`]), writing the `.rrd` files into
-/// `work` (removed after); `rerun` is the rerun CLI (`None`: that row is skipped with a note).
-pub fn replay_speed(input: &Path, rerun: Option<&Path>, work: &Path) -> Result<ReplaySpeed> {
+/// Measures the replay rows on `input` (see [`ReplaySpeed`]) in `runs` (at least 1) alternating
+/// passes of a replay and `rerun mcap convert`, writing the `.rrd` files into `work` (removed
+/// after); `rerun` is the rerun CLI (`None`: that row is skipped with a note).
+pub fn replay_speed(
+    input: &Path,
+    rerun: Option<&Path>,
+    work: &Path,
+    runs: usize,
+) -> Result<ReplaySpeed> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |e: std::io::Error| ReplayError::Io { path, source: e }
@@ -375,74 +397,101 @@ pub fn replay_speed(input: &Path, rerun: Option<&Path>, work: &Path) -> Result<R
         while f.read(&mut buf).map_err(io(input))? > 0 {}
     }
     let rrd = work.join("bench-speed-replay.rrd");
-    let cpu_before = process_cpu_s();
-    let started = Instant::now();
-    let stream = RerunTarget::Rrd {
-        path: rrd.clone(),
-        compression: RrdCompression::Auto,
-        encode_threads: None,
+    let (mut replays, mut converts) = (Vec::new(), Vec::new());
+    let (mut rrd_bytes, mut clouds, mut session_s) = (0, (0, 0), 0.0);
+    let mut rerun_failed = None;
+    for _ in 0..runs.max(1) {
+        let _ = std::fs::remove_file(&rrd);
+        let cpu_before = process_cpu_s();
+        let started = Instant::now();
+        let stream = RerunTarget::Rrd {
+            path: rrd.clone(),
+            compression: RrdCompression::Auto,
+            encode_threads: None,
+        }
+        .open("flexrec")?;
+        let summary = Replay::new(input)
+            .rerun(stream, InspectOptions::new())
+            .run(&mut |_| {})?;
+        let wall_s = started.elapsed().as_secs_f64();
+        let cpu_s = process_cpu_s()
+            .zip(cpu_before)
+            .map(|(after, before)| after - before);
+        replays.push((wall_s, cpu_s));
+        rrd_bytes = std::fs::metadata(&rrd).map_err(io(&rrd))?.len();
+        let _ = std::fs::remove_file(&rrd);
+        clouds = summary
+            .inspect
+            .as_ref()
+            .map_or((0, 0), |s| (s.point_clouds, s.colored_point_clouds));
+        session_s = summary.session_duration_s();
+        if let (Some(exe), None) = (rerun, &rerun_failed) {
+            match rerun_convert(exe, input, work) {
+                Ok(r) => converts.push(r),
+                Err(why) => rerun_failed = Some(why),
+            }
+        }
     }
-    .open("flexrec")?;
-    let summary = Replay::new(input)
-        .rerun(stream, InspectOptions::new())
-        .run(&mut |_| {})?;
-    let wall_s = started.elapsed().as_secs_f64();
-    let cpu_s = process_cpu_s()
-        .zip(cpu_before)
-        .map(|(after, before)| after - before);
-    let rrd_bytes = std::fs::metadata(&rrd).map_err(io(&rrd))?.len();
-    let _ = std::fs::remove_file(&rrd);
-    let clouds = summary
-        .inspect
-        .as_ref()
-        .map_or((0, 0), |s| (s.point_clouds, s.colored_point_clouds));
-
-    let rerun = match rerun {
-        None => Err(
+    let rerun = match (rerun, rerun_failed) {
+        (None, _) => Err(
             "the rerun CLI is not installed (`pip install rerun-sdk==0.36.3`, or `bash .ci/setup`)"
                 .to_string(),
         ),
-        Some(exe) => {
-            let out = work.join("bench-speed-rerun.rrd");
-            let children_before = flexrec_base::cpu::children_cpu_s();
-            let started = Instant::now();
-            let status = std::process::Command::new(exe)
-                .args(["mcap", "convert"])
-                .arg(input)
-                .arg("-o")
-                .arg(&out)
-                .stdout(std::process::Stdio::null())
-                .stderr(std::process::Stdio::null())
-                .status();
-            let wall_s = started.elapsed().as_secs_f64();
-            let cpu_s = flexrec_base::cpu::children_cpu_s()
-                .zip(children_before)
-                .map(|(after, before)| after - before);
-            let result = match status {
-                Ok(s) if s.success() => std::fs::metadata(&out)
-                    .map(|m| RerunConvert {
-                        wall_s,
-                        cpu_s,
-                        rrd_bytes: m.len(),
-                    })
-                    .map_err(|e| format!("{} wrote no {}: {e}", exe.display(), out.display())),
-                Ok(s) => Err(format!("`{} mcap convert` failed ({s})", exe.display())),
-                Err(e) => Err(format!("could not run {}: {e}", exe.display())),
-            };
-            let _ = std::fs::remove_file(&out);
-            result
-        }
+        (Some(_), Some(why)) => Err(why),
+        (Some(_), None) => Ok(RerunConvert {
+            wall_s: median(converts.iter().map(|r| r.wall_s).collect()).unwrap_or(0.0),
+            cpu_s: median(converts.iter().filter_map(|r| r.cpu_s).collect()),
+            rrd_bytes: converts.last().map_or(0, |r| r.rrd_bytes),
+        }),
     };
     Ok(ReplaySpeed {
         input: input.to_path_buf(),
         input_bytes,
-        session_s: summary.session_duration_s(),
-        wall_s,
-        cpu_s,
+        session_s,
+        wall_s: median(replays.iter().map(|r| r.0).collect()).unwrap_or(0.0),
+        cpu_s: median(replays.iter().filter_map(|r| r.1).collect()),
+        runs: replays,
         rrd_bytes,
         clouds,
         rerun,
+        rerun_runs: converts.iter().map(|r| (r.wall_s, r.cpu_s)).collect(),
     })
+}
+
+/// One `rerun mcap convert` of `input` into `work` (its output removed after).
+fn rerun_convert(
+    exe: &Path,
+    input: &Path,
+    work: &Path,
+) -> std::result::Result<RerunConvert, String> {
+    let out = work.join("bench-speed-rerun.rrd");
+    let children_before = flexrec_base::cpu::children_cpu_s();
+    let started = Instant::now();
+    let status = std::process::Command::new(exe)
+        .args(["mcap", "convert"])
+        .arg(input)
+        .arg("-o")
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status();
+    let wall_s = started.elapsed().as_secs_f64();
+    let cpu_s = flexrec_base::cpu::children_cpu_s()
+        .zip(children_before)
+        .map(|(after, before)| after - before);
+    let result = match status {
+        Ok(s) if s.success() => std::fs::metadata(&out)
+            .map(|m| RerunConvert {
+                wall_s,
+                cpu_s,
+                rrd_bytes: m.len(),
+            })
+            .map_err(|e| format!("{} wrote no {}: {e}", exe.display(), out.display())),
+        Ok(s) => Err(format!("`{} mcap convert` failed ({s})", exe.display())),
+        Err(e) => Err(format!("could not run {}: {e}", exe.display())),
+    };
+    let _ = std::fs::remove_file(&out);
+    result
 }
 
 impl ReplaySpeed {
@@ -462,7 +511,10 @@ impl ReplaySpeed {
             |c: Option<f64>| c.map_or("-".to_string(), |c| format!("{:.3}", c / self.session_s));
         sec.text(format!(
             "{:<24} {:>8.2} {:>8} {:>14} {:>10.1}",
-            "flexrec replay --rrd",
+            format!(
+                "flexrec replay --rrd{}",
+                if self.runs.len() > 1 { " *" } else { "" }
+            ),
             self.wall_s,
             cpu(self.cpu_s),
             per_s(self.cpu_s),
@@ -471,7 +523,10 @@ impl ReplaySpeed {
         match &self.rerun {
             Ok(r) => sec.text(format!(
                 "{:<24} {:>8.2} {:>8} {:>14} {:>10.1}",
-                "rerun mcap convert",
+                format!(
+                    "rerun mcap convert{}",
+                    if self.rerun_runs.len() > 1 { " *" } else { "" }
+                ),
                 r.wall_s,
                 cpu(r.cpu_s),
                 per_s(r.cpu_s),
@@ -479,6 +534,24 @@ impl ReplaySpeed {
             )),
             Err(why) => sec.text(format!("rerun mcap convert: skipped, {why}")),
         };
+        let each = |runs: &[(f64, Option<f64>)]| {
+            runs.iter()
+                .map(|(w, c)| format!("{w:.2}/{}", cpu(*c)))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        if self.runs.len() > 1 {
+            sec.text(format!(
+                "  * medians of {} alternating runs (wall s/CPU s each): replay {}{}",
+                self.runs.len(),
+                each(&self.runs),
+                if self.rerun_runs.is_empty() {
+                    String::new()
+                } else {
+                    format!("; rerun mcap convert {}", each(&self.rerun_runs))
+                }
+            ));
+        }
         sec.text(format!(
             "input {} ({:.1} MiB, session {:.2} s)",
             self.input.display(),
@@ -511,5 +584,18 @@ impl ReplaySpeed {
             )
             .target(Target::AtMost(RRD_TO_INPUT_TARGET)),
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::median;
+
+    #[test]
+    fn the_median_of_odd_and_even_counts_and_of_none() {
+        assert_eq!(median(vec![3.0, 1.0, 2.0]), Some(2.0));
+        assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), Some(2.5));
+        assert_eq!(median(vec![7.5]), Some(7.5));
+        assert_eq!(median(Vec::new()), None);
     }
 }
