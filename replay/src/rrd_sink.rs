@@ -368,7 +368,7 @@ fn ipc_body(batch: &rerun::external::arrow::array::RecordBatch) -> Option<IpcBod
     for column in batch.columns() {
         layout.array(&column.to_data(), column.len(), column.null_count())?;
     }
-    // The tail's padding (the body is aligned already: every buffer is padded).
+    // No padding after the last buffer: each is padded to the alignment already.
     let mut fbb = flatbuffers::FlatBufferBuilder::new();
     let buffers = fbb.create_vector(&layout.buffers);
     let nodes = fbb.create_vector(&layout.nodes);
@@ -1076,10 +1076,12 @@ mod tests {
         }
         // The pixels are not copied: a piece lies in the image's own buffer.
         let pieces = ipc_stream_pieces(&batch).unwrap();
+        let in_pixels = |p: &Piece| {
+            let at = p.as_ptr() as usize;
+            at >= pixel_data && at + p.len() <= pixel_data + 300_001
+        };
         assert!(
-            pieces
-                .iter()
-                .any(|p| p.len() >= 200_001 && p.as_ptr() as usize >= pixel_data),
+            pieces.iter().any(|p| p.len() >= 200_001 && in_pixels(p)),
             "the pixels were copied"
         );
         // A dictionary column: arrow's encoder writes it (and its dictionary message).
