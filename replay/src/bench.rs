@@ -6,7 +6,7 @@ use crate::inspect::{InspectOptions, RerunTarget};
 use crate::play::{self, PlayOptions};
 use crate::rrd_sink::RrdCompression;
 use crate::{Replay, ReplayError, ReplaySummary, Result, thread_cpu};
-use flexrec_base::bench::{Figure, Report, Target};
+use flexrec_base::bench::{Figure, Report, Target, quantile};
 use flexrec_base::cpu::process_cpu_s;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -349,17 +349,6 @@ pub struct ReplaySpeed {
     pub rerun_runs: Vec<(f64, Option<f64>)>,
 }
 
-/// The median of `v` (the mean of the middle two for an even count); `None` when empty.
-fn median(mut v: Vec<f64>) -> Option<f64> {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    match n {
-        0 => None,
-        _ if n % 2 == 1 => Some(v[n / 2]),
-        _ => Some(0.5 * (v[n / 2 - 1] + v[n / 2])),
-    }
-}
-
 /// The `rerun` executable: on `PATH`, else in the virtualenv `.ci/setup` creates
 /// (`$FLEXREC_VENV`, default `/var/tmp/flexrec-venv`).
 pub fn rerun_cli() -> Option<PathBuf> {
@@ -439,8 +428,12 @@ pub fn replay_speed(
         ),
         (Some(_), Some(why)) => Err(why),
         (Some(_), None) => Ok(RerunConvert {
-            wall_s: median(converts.iter().map(|r| r.wall_s).collect()).unwrap_or(0.0),
-            cpu_s: median(converts.iter().filter_map(|r| r.cpu_s).collect()),
+            wall_s: quantile(&converts.iter().map(|r| r.wall_s).collect::<Vec<_>>(), 0.5)
+                .unwrap_or(0.0),
+            cpu_s: quantile(
+                &converts.iter().filter_map(|r| r.cpu_s).collect::<Vec<_>>(),
+                0.5,
+            ),
             rrd_bytes: converts.last().map_or(0, |r| r.rrd_bytes),
         }),
     };
@@ -448,8 +441,8 @@ pub fn replay_speed(
         input: input.to_path_buf(),
         input_bytes,
         session_s,
-        wall_s: median(replays.iter().map(|r| r.0).collect()).unwrap_or(0.0),
-        cpu_s: median(replays.iter().filter_map(|r| r.1).collect()),
+        wall_s: quantile(&replays.iter().map(|r| r.0).collect::<Vec<_>>(), 0.5).unwrap_or(0.0),
+        cpu_s: quantile(&replays.iter().filter_map(|r| r.1).collect::<Vec<_>>(), 0.5),
         runs: replays,
         rrd_bytes,
         clouds,
@@ -584,18 +577,5 @@ impl ReplaySpeed {
             )
             .target(Target::AtMost(RRD_TO_INPUT_TARGET)),
         );
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::median;
-
-    #[test]
-    fn the_median_of_odd_and_even_counts_and_of_none() {
-        assert_eq!(median(vec![3.0, 1.0, 2.0]), Some(2.0));
-        assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), Some(2.5));
-        assert_eq!(median(vec![7.5]), Some(7.5));
-        assert_eq!(median(Vec::new()), None);
     }
 }
