@@ -268,13 +268,17 @@ impl DeviceLauncher for RemoteLauncher<'_> {
             }
         }
         let doc = SessionDocument::from_json(spec.document, "the session")?;
+        // On this host the downlink is each stream's one publisher and waits for the writer
+        // (lossless, `SessionOptions::linked_devices`): what the writer cannot take yet waits
+        // in the sending host's spool, so a burst after an outage is written, not dropped.
         let topics: Vec<LinkTopic> = doc
             .streams_of(host)
             .iter()
             .map(|s| {
-                s.bus_topic().map(|spec| LinkTopic {
+                s.bus_topic_lossless().map(|spec| LinkTopic {
                     spec,
                     type_name: s.type_name.clone(),
+                    max_bytes: s.max_bytes,
                 })
             })
             .collect::<std::result::Result<_, _>>()?;

@@ -13,6 +13,7 @@
 //! Hand-written because no crate reports where a file is broken: the `mcap` crate's readers stop
 //! at the first error, which is what `recover` uses; this walk goes on past any problem it can.
 
+use crate::decompress::{Codec, decompress};
 use crate::{Error, Result, registry};
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -295,74 +296,6 @@ fn read_up_to(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
     Ok(got)
 }
 
-pub(crate) fn decompress(
-    compression: &str,
-    data: &[u8],
-    size: u64,
-) -> std::result::Result<Vec<u8>, String> {
-    let mut out = Vec::new();
-    decompress_into(compression, data, size, &mut out)?;
-    Ok(out)
-}
-
-/// [`decompress`] into `out` (its contents replaced): a buffer reused from chunk to chunk is
-/// neither zero-filled again nor faulted in again by the kernel. At most `size + 1` bytes are
-/// produced, so a chunk that decompresses to more than its header says is caught by its length.
-pub(crate) fn decompress_into(
-    compression: &str,
-    data: &[u8],
-    size: u64,
-    out: &mut Vec<u8>,
-) -> std::result::Result<(), String> {
-    // The declared size is untrusted: reserve no more than a plausible expansion of `data`.
-    let plausible = (data.len() as u64).saturating_mul(256).max(1 << 16);
-    let failed = |e: std::io::Error| format!("{compression} decompression failed: {e}");
-    let mut decoder: Box<dyn Read + '_> = match compression {
-        "" => {
-            out.clear();
-            out.extend_from_slice(data);
-            return Ok(());
-        }
-        "lz4" => Box::new(lz4::Decoder::new(data).map_err(failed)?),
-        "zstd" => Box::new(zstd::stream::read::Decoder::new(data).map_err(failed)?),
-        other => return Err(format!("unknown chunk compression {other:?}")),
-    };
-    if size > plausible.min(1 << 28) {
-        out.clear();
-        decoder
-            .take(size.saturating_add(1))
-            .read_to_end(out)
-            .map_err(failed)?;
-        return Ok(());
-    }
-    // Straight into the buffer: `resize` zero-fills only what it grows by.
-    let size = size as usize;
-    if out.capacity() < size {
-        // Growing a reused buffer would copy its old contents first: start it afresh, with room
-        // for the somewhat larger chunks still to come.
-        out.clear();
-        out.reserve_exact(size + size / 8);
-    }
-    out.resize(size, 0);
-    let mut filled = 0;
-    while filled < size {
-        match decoder.read(&mut out[filled..]) {
-            Ok(0) => break,
-            Ok(n) => filled += n,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(failed(e)),
-        }
-    }
-    out.truncate(filled);
-    if filled == size {
-        let mut more = [0u8; 1];
-        if decoder.read(&mut more).map_err(failed)? == 1 {
-            out.push(more[0]);
-        }
-    }
-    Ok(())
-}
-
 impl Walk {
     fn at(&mut self, at: At, what: impl Into<String>) {
         self.report.problem(at.offset, at.inner, what);
@@ -593,34 +526,17 @@ impl Walk {
                 indexes_end: at.offset + total,
             },
         );
-        if header.uncompressed_size > MAX_RECORD {
-            self.at(
-                at,
-                format!(
-                    "chunk claims {} uncompressed bytes",
-                    header.uncompressed_size
-                ),
-            );
-            return;
-        }
-        let records = match decompress(&header.compression, data, header.uncompressed_size) {
+        // Exactly the size the header claims, or a problem (a claim past `MAX_RECORD` is one
+        // before anything is allocated).
+        let records = match Codec::of_mcap(&header.compression)
+            .and_then(|c| decompress(c, data, header.uncompressed_size, MAX_RECORD))
+        {
             Ok(r) => r,
             Err(e) => {
                 self.at(at, format!("chunk: {e}"));
                 return;
             }
         };
-        if records.len() as u64 != header.uncompressed_size {
-            self.at(
-                at,
-                format!(
-                    "chunk decompresses to {} bytes, its header says {}",
-                    records.len(),
-                    header.uncompressed_size
-                ),
-            );
-            return;
-        }
         if header.uncompressed_crc != 0 {
             let crc = crc32fast::hash(&records);
             if crc != header.uncompressed_crc {
@@ -1222,43 +1138,6 @@ const PRIMITIVES: &[&str] = &[
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn decompressing_into_a_reused_buffer_gives_the_data_and_catches_wrong_sizes() {
-        use std::io::Write;
-        let data: Vec<u8> = (0..5000u32).map(|i| (i % 7 + i / 900) as u8).collect();
-        let mut lz4 = lz4::EncoderBuilder::new().build(Vec::new()).unwrap();
-        lz4.write_all(&data).unwrap();
-        let (lz4, done) = lz4.finish();
-        done.unwrap();
-        let zstd = zstd::encode_all(&data[..], 1).unwrap();
-        for (name, packed) in [("lz4", &lz4), ("zstd", &zstd), ("", &data)] {
-            // A buffer holding more (an earlier, larger chunk) and one holding less.
-            for earlier in [vec![9u8; 8000], vec![9u8; 10]] {
-                let mut out = earlier;
-                decompress_into(name, packed, 5000, &mut out).unwrap();
-                assert_eq!(out, data, "{name}");
-            }
-            if name.is_empty() {
-                continue;
-            }
-            // A header claiming less or more than the data: one byte over, or what there is.
-            let mut out = vec![9u8; 8000];
-            decompress_into(name, packed, 4000, &mut out).unwrap();
-            assert_eq!(out.len(), 4001, "{name}");
-            assert_eq!(out[..], data[..4001], "{name}");
-            decompress_into(name, packed, 6000, &mut out).unwrap();
-            assert_eq!(out, data, "{name}");
-            // A size past any plausible expansion takes the bounded path, with the same result.
-            decompress_into(name, packed, 1 << 40, &mut out).unwrap();
-            assert_eq!(out, data, "{name}");
-            assert!(
-                decompress_into(name, &packed[..packed.len() / 2], 5000, &mut out).is_err()
-                    || out.len() < 5000
-            );
-        }
-        assert!(decompress_into("brotli", &data, 5000, &mut Vec::new()).is_err());
-    }
 
     #[test]
     fn every_flexrec_schema_parses() {

@@ -6,6 +6,7 @@
 //! - [`mcap_io`]: the typed MCAP writer and reader, session metadata and attachments.
 //! - [`mcap_chunked`]: the capture writer (chunk compression per channel, off the ingest thread).
 //! - [`doctor`]: the structural check of a file (`flexrec doctor`).
+//! - [`decompress`]: bounded decompression of chunks and link payloads (claims checked first).
 //! - [`summary`]: what `flexrec info` shows about a file.
 //! - [`lab`]: the lab's machines, cameras, frames and stick; [`topics`]: the typed topic catalogue.
 //! - [`sync_screen`]: the sync screen's layout (drawn by the simulator, read by the aligner).
@@ -13,6 +14,7 @@
 //! - [`fuzz`]: the fuzz targets' entry points over the input paths (also replayed by the tests).
 
 pub mod cdr;
+pub mod decompress;
 pub mod doctor;
 mod error;
 pub mod fuzz;

@@ -6,6 +6,7 @@
 //! record parser), so it reads files without a summary section, and reports where a damaged
 //! file breaks.
 
+use crate::decompress::{Codec, decompress_into};
 use crate::{Error, Result, RosMessage, cdr, registry};
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -1005,39 +1006,39 @@ impl ChunkCursor {
         let mcap::records::Record::Chunk { header, data } = parse_record(0x06, body)? else {
             return Err("a chunk record that is not a chunk".into());
         };
-        if header.uncompressed_size > MAX_CHUNK_RECORDS {
-            return Err(format!(
-                "chunk claims {} uncompressed bytes",
-                header.uncompressed_size
-            ));
-        }
         let records = match data {
             // An uncompressed chunk's records are the file's own bytes: shared, not copied.
             std::borrow::Cow::Borrowed(stored) if header.compression.is_empty() => {
+                if stored.len() as u64 != header.uncompressed_size {
+                    return Err(format!(
+                        "chunk holds {} bytes, its header says {}",
+                        stored.len(),
+                        header.uncompressed_size
+                    ));
+                }
                 file.slice_ref(stored)
             }
             data => {
+                // Exactly the size the header claims, or an error (a claim past
+                // `MAX_CHUNK_RECORDS` before anything is allocated).
                 let mut records = pool.take();
-                crate::doctor::decompress_into(
-                    &header.compression,
-                    &data,
-                    header.uncompressed_size,
-                    &mut records,
-                )
-                .map_err(|e| format!("chunk: {e}"))?;
+                Codec::of_mcap(&header.compression)
+                    .and_then(|codec| {
+                        decompress_into(
+                            codec,
+                            &data,
+                            header.uncompressed_size,
+                            MAX_CHUNK_RECORDS,
+                            &mut records,
+                        )
+                    })
+                    .map_err(|e| format!("chunk: {e}"))?;
                 bytes::Bytes::from_owner(PooledBuffer {
                     data: records,
                     pool: pool.clone(),
                 })
             }
         };
-        if records.len() as u64 != header.uncompressed_size {
-            return Err(format!(
-                "chunk decompresses to {} bytes, its header says {}",
-                records.len(),
-                header.uncompressed_size
-            ));
-        }
         if header.uncompressed_crc != 0 {
             let crc = crc32fast::hash(&records);
             if crc != header.uncompressed_crc {

@@ -137,6 +137,11 @@ impl Downlink {
     /// (the writer) is attached to each, or `attach_timeout`, then subscribes to the topics' keys
     /// under `prefix`: the sending side's publications match from then on. A payload that does
     /// not decode as its topic's message type is counted as malformed and not forwarded.
+    ///
+    /// On a reliable topic a forward waits while the writer's queue is full, so a burst (what
+    /// the sending host spooled during an outage) reaches the writer only as fast as it takes
+    /// it: the samples behind it wait in the subscriber's queue, then in zenoh's, then in the
+    /// sending host's spool, and none is overwritten on the bus.
     pub fn start(
         session: &zenoh::Session,
         prefix: &str,
@@ -154,6 +159,7 @@ impl Downlink {
                 Forward {
                     publisher: transport.publisher(&t.spec)?,
                     type_name: t.type_name.clone(),
+                    max_bytes: t.max_bytes,
                 },
             );
         }
@@ -272,6 +278,8 @@ impl Drop for Downlink {
 struct Forward {
     publisher: IoxPublisher,
     type_name: String,
+    /// The largest payload the topic carries, decompressed ([`LinkTopic::max_bytes`]).
+    max_bytes: usize,
 }
 
 fn forward_loop(
@@ -284,8 +292,12 @@ fn forward_loop(
     stop: &AtomicBool,
     figures: &Mutex<LinkFigures>,
 ) -> Result<()> {
+    let lock = || figures.lock().unwrap_or_else(|e| e.into_inner());
     let mut warned = 0u32;
-    let mut last_arrival: Option<(Instant, i64)> = None;
+    // When the loop last began to wait for a sample (this host's monotonic and wall clocks).
+    // A silence is the time spent waiting: a forward waits for the writer (the bus topics are
+    // reliable) while samples that have arrived queue behind it, and that is no outage.
+    let mut waiting_since: Option<(Instant, i64)> = None;
     while !stop.load(Ordering::Relaxed) {
         let sample = match subscriber.recv_timeout(Duration::from_millis(50)) {
             Ok(Some(s)) => s,
@@ -297,70 +309,117 @@ fn forward_loop(
         };
         let bytes = sample.payload().to_bytes();
         let key = sample.key_expr().as_str();
-        let mut f = figures.lock().unwrap_or_else(|e| e.into_inner());
-        let now = (Instant::now(), flexrec_bus::wall_now_ns());
-        if let Some((at, wall)) = last_arrival {
-            let gap = now.0.duration_since(at);
-            if gap >= OUTAGE_GAP {
-                tracing::warn!(
-                    "downlink {name}: nothing arrived for {:.2} s; the link is back",
-                    gap.as_secs_f64()
-                );
-                f.outages.push(LinkOutage {
-                    from_wall_ns: wall,
-                    duration_s: gap.as_secs_f64(),
-                });
+        let now = Instant::now();
+        {
+            let mut f = lock();
+            if let Some((at, wall)) = waiting_since {
+                let gap = now.duration_since(at);
+                if gap >= OUTAGE_GAP {
+                    tracing::warn!(
+                        "downlink {name}: nothing arrived for {:.2} s; the link is back",
+                        gap.as_secs_f64()
+                    );
+                    f.outages.push(LinkOutage {
+                        from_wall_ns: wall,
+                        duration_s: gap.as_secs_f64(),
+                    });
+                }
             }
+            f.last_arrival = Some(now);
+            f.bytes += bytes.len() as u64;
         }
-        last_arrival = Some(now);
-        f.last_arrival = Some(now.0);
-        f.bytes += bytes.len() as u64;
-        let Some(topic) = key_topic(prefix, key) else {
-            f.unknown_topic += 1;
-            continue;
-        };
-        let Some(Forward {
-            publisher,
-            type_name,
-        }) = publishers.get_mut(&topic)
-        else {
-            f.unknown_topic += 1;
-            warn_skipped(&mut warned, name, key, "a topic this link does not carry");
-            continue;
-        };
-        let (header, payload) = match wire::decode(&bytes) {
-            Ok(v) => v,
-            Err(e) => {
-                f.malformed += 1;
-                warn_skipped(&mut warned, name, key, &format!("malformed sample ({e})"));
-                continue;
-            }
-        };
-        if let Some(Err(e)) = flexrec_schemas::check_cdr(type_name, &payload) {
-            f.malformed += 1;
-            let what = format!("the payload is not a {type_name} ({e})");
-            warn_skipped(&mut warned, name, key, &what);
-            continue;
-        }
-        match publisher.forward(&header, &payload) {
-            Ok(true) => {
+        let forwarded = forward_one(name, prefix, key, &bytes, &mut publishers, &mut warned);
+        // The figures' lock is not held while the sample waits for the writer: the writer
+        // reads these figures for its status messages between its drains.
+        let done = Instant::now();
+        waiting_since = Some((done, flexrec_bus::wall_now_ns()));
+        let mut f = lock();
+        f.last_arrival = Some(done);
+        match forwarded {
+            Forwarded::Sent {
+                topic,
+                seq,
+                publish_wall_ns,
+            } => {
                 f.samples += 1;
-                f.last_seq.insert(topic, header.seq);
-                let latency_us = (flexrec_bus::wall_now_ns() - header.publish_wall_ns) / 1000;
+                f.last_seq.insert(topic, seq);
+                let latency_us = (flexrec_bus::wall_now_ns() - publish_wall_ns) / 1000;
                 if f.latencies_us.len() < MAX_LATENCIES {
                     f.latencies_us
                         .push(latency_us.clamp(0, u32::MAX as i64) as u32);
                 }
             }
-            Ok(false) => f.duplicates += 1,
-            Err(e) => {
-                // A payload too large for the bus is the sender's bug, counted like bad bytes.
-                f.malformed += 1;
-                warn_skipped(&mut warned, name, key, &e.to_string());
-            }
+            Forwarded::Duplicate => f.duplicates += 1,
+            Forwarded::UnknownTopic => f.unknown_topic += 1,
+            Forwarded::Malformed => f.malformed += 1,
         }
     }
     Ok(())
+}
+
+/// What became of one sample the link delivered.
+enum Forwarded {
+    /// Published onto the bus.
+    Sent {
+        topic: String,
+        seq: u64,
+        publish_wall_ns: i64,
+    },
+    /// Not newer than the last sample of its topic.
+    Duplicate,
+    /// On a key that names no topic of this link.
+    UnknownTopic,
+    /// Not a sample of its topic (bad header, bad payload, too large for the bus).
+    Malformed,
+}
+
+/// Checks the sample `bytes` that arrived on `key` and publishes it onto its topic's bus
+/// publisher, waiting for the writer when its queue is full.
+fn forward_one(
+    name: &str,
+    prefix: &str,
+    key: &str,
+    bytes: &[u8],
+    publishers: &mut HashMap<String, Forward>,
+    warned: &mut u32,
+) -> Forwarded {
+    let Some(topic) = key_topic(prefix, key) else {
+        return Forwarded::UnknownTopic;
+    };
+    let Some(Forward {
+        publisher,
+        type_name,
+        max_bytes,
+    }) = publishers.get_mut(&topic)
+    else {
+        warn_skipped(warned, name, key, "a topic this link does not carry");
+        return Forwarded::UnknownTopic;
+    };
+    let (header, payload) = match wire::decode(bytes, *max_bytes) {
+        Ok(v) => v,
+        Err(e) => {
+            warn_skipped(warned, name, key, &format!("malformed sample ({e})"));
+            return Forwarded::Malformed;
+        }
+    };
+    if let Some(Err(e)) = flexrec_schemas::check_cdr(type_name, &payload) {
+        let what = format!("the payload is not a {type_name} ({e})");
+        warn_skipped(warned, name, key, &what);
+        return Forwarded::Malformed;
+    }
+    match publisher.forward(&header, &payload) {
+        Ok(true) => Forwarded::Sent {
+            topic,
+            seq: header.seq,
+            publish_wall_ns: header.publish_wall_ns,
+        },
+        Ok(false) => Forwarded::Duplicate,
+        Err(e) => {
+            // A payload too large for the bus is the sender's bug, counted like bad bytes.
+            warn_skipped(warned, name, key, &e.to_string());
+            Forwarded::Malformed
+        }
+    }
 }
 
 /// Logs a sample the downlink skipped (and counted) for `why`, for the first few only.

@@ -29,14 +29,21 @@ pub use zenoh;
 use std::path::PathBuf;
 use zenoh::Wait;
 
-/// A topic a [`Downlink`] carries: its bus topic and the ROS 2 message type of its payloads
-/// (`pkg/msg/Type`; a type outside flexrec's message set is forwarded unchecked).
+/// A topic a [`Downlink`] carries: its bus topic, the ROS 2 message type of its payloads
+/// (`pkg/msg/Type`; a type outside flexrec's message set is forwarded unchecked) and the largest
+/// payload it carries.
 #[derive(Debug, Clone)]
 pub struct LinkTopic {
     /// The bus topic the downlink publishes on.
     pub spec: flexrec_bus::TopicSpec,
     /// The message type every payload must decode as.
     pub type_name: String,
+    /// The largest payload of the topic, in bytes, decompressed: the catalogue's largest
+    /// message of its stream (the session's stream table). A sample whose payload is larger,
+    /// or whose compressed payload claims to be, is refused before anything is allocated for
+    /// it ([`wire::decode`]), counted as malformed and logged; [`wire::MAX_PAYLOAD_LEN`] bounds
+    /// every topic whatever this says.
+    pub max_bytes: usize,
 }
 
 /// `Result` with a [`LinkError`].
@@ -54,6 +61,10 @@ pub struct TlsFiles {
     pub key: PathBuf,
 }
 
+/// The default of [`LinkConfig::max_message_bytes`]: 64 MiB, about twenty times the wire form of
+/// the catalogue's largest message (a 1280x800 RGB image, 3 MB).
+pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 64 << 20;
+
 /// Where a host's zenoh session listens and what it connects to.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LinkConfig {
@@ -61,6 +72,7 @@ pub struct LinkConfig {
     connect: Vec<String>,
     tls: Option<TlsFiles>,
     outage: std::time::Duration,
+    max_message_bytes: usize,
 }
 
 impl Default for LinkConfig {
@@ -70,6 +82,7 @@ impl Default for LinkConfig {
             connect: Vec::new(),
             tls: None,
             outage: std::time::Duration::from_secs(10),
+            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
         }
     }
 }
@@ -100,6 +113,18 @@ impl LinkConfig {
         self.outage = outage;
         self
     }
+    /// The largest zenoh message this session reassembles from a peer
+    /// (`transport/link/rx/max_message_size`; zenoh's own default is 1 GiB): a peer's larger
+    /// message is dropped by zenoh before it is put together, so no peer makes this host buffer
+    /// more for one message. Set it from the largest payload the session's topics carry,
+    /// `max_message_bytes(wire::max_message_len(largest))` ([`wire::max_message_len`]: the
+    /// sample header and compression's worst case, and zenoh's framing), for a bound of that
+    /// session. Default: [`DEFAULT_MAX_MESSAGE_BYTES`] (64 MiB). At least 64 KiB (a smaller value
+    /// is raised to it: zenoh's own batches are that size).
+    pub fn max_message_bytes(mut self, bytes: usize) -> Self {
+        self.max_message_bytes = bytes.max(1 << 16);
+        self
+    }
     /// The endpoints, for messages.
     pub fn endpoints(&self) -> String {
         let mut all: Vec<String> = self.listen.iter().map(|e| format!("listen {e}")).collect();
@@ -127,6 +152,12 @@ impl LinkConfig {
         set("scouting/multicast/enabled", "false".into())?;
         set("listen/endpoints", list(&self.listen))?;
         set("connect/endpoints", list(&self.connect))?;
+        // The peer's message is reassembled into at most this many bytes; larger ones are
+        // dropped by zenoh (every sample length inside is checked again by `wire::decode`).
+        set(
+            "transport/link/rx/max_message_size",
+            self.max_message_bytes.to_string(),
+        )?;
         // A link that comes back within the outage keeps its session: nothing is re-sent,
         // what waited goes on. TCP backs off its retransmissions while the link is down (the
         // next try after a 10 s cut can be 6 s later), so the lease allows twice the outage
@@ -202,6 +233,31 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("/a/*/b"), "{err}");
+    }
+
+    #[test]
+    fn the_configuration_bounds_the_messages_zenoh_reassembles() {
+        let size = |c: &LinkConfig| {
+            let config = c.zenoh_config().unwrap();
+            config
+                .get_json("transport/link/rx/max_message_size")
+                .unwrap()
+        };
+        assert_eq!(
+            size(&LinkConfig::new()),
+            DEFAULT_MAX_MESSAGE_BYTES.to_string()
+        );
+        let largest = 848 * 480 * 3 + 4096;
+        let bound = wire::max_message_len(largest);
+        assert!(bound > largest && bound < largest + (1 << 20), "{bound}");
+        assert_eq!(
+            size(&LinkConfig::new().max_message_bytes(bound)),
+            bound.to_string()
+        );
+        assert_eq!(
+            size(&LinkConfig::new().max_message_bytes(10)),
+            (1 << 16).to_string()
+        );
     }
 
     #[test]

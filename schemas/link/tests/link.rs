@@ -1,14 +1,14 @@
 //! The link between two zenoh sessions of this process over TCP on the loopback, with the real
 //! iceoryx2 bus on both ends: samples cross with their headers unchanged, and what is not a
-//! sample (or whose payload is not its topic's message) is counted and skipped while the link
-//! goes on.
+//! sample (or whose payload is not its topic's message, is larger than the topic carries, or
+//! claims a length it does not decode to) is counted and skipped while the link goes on.
 
 use flexrec_bus::{
     BusDomain, BusEvent, IoxTransport, Publisher, QosClass, Receiver, SampleHeader, SampleTimes,
     TopicSpec, Transport,
 };
 use flexrec_link::zenoh::Wait;
-use flexrec_link::{Downlink, LinkConfig, LinkTopic, Uplink, wire};
+use flexrec_link::{Downlink, LinkCompression, LinkConfig, LinkTopic, Uplink, wire};
 use flexrec_schemas::{cdr, geometry_msgs, sensor_msgs, std_msgs};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -90,6 +90,7 @@ fn a_device_sample_crosses_the_link_with_its_header_and_payload_unchanged() {
         &[LinkTopic {
             spec: topic.clone(),
             type_name: "sensor_msgs/msg/Image".into(),
+            max_bytes: 4096,
         }],
         Duration::from_secs(10),
     )
@@ -180,6 +181,7 @@ fn malformed_and_foreign_samples_are_counted_and_the_link_goes_on() {
         &[LinkTopic {
             spec: topic.clone(),
             type_name: "geometry_msgs/msg/PoseStamped".into(),
+            max_bytes: 4096,
         }],
         Duration::from_secs(10),
     )
@@ -217,11 +219,35 @@ fn malformed_and_foreign_samples_are_counted_and_the_link_goes_on() {
     let good = |seq: u64| sample(seq, &pose);
     let mut bad_magic = good(1);
     bad_magic[..4].copy_from_slice(b"JUNK");
-    // A short one, one with another magic, one whose payload is not a PoseStamped (a right
-    // header and encapsulation, then four bytes), a good one, its duplicate, one on a topic
-    // the link does not carry, and a good one again.
+    // What a hostile peer sends: a zstd payload claiming 4 GiB in front of four bytes, an LZ4
+    // payload claiming less than it decodes to, one cut short, and an uncompressed payload
+    // larger than the topic carries (4096 bytes).
+    let compressed = |seq: u64, c: LinkCompression| {
+        let mut out = Vec::new();
+        let header = SampleHeader {
+            seq,
+            ..Default::default()
+        };
+        wire::encode_into(&header, &pose, c, &mut out);
+        out
+    };
+    let mut bomb = compressed(2, LinkCompression::Zstd);
+    bomb.truncate(wire::HEADER_LEN);
+    bomb.extend_from_slice(&u32::MAX.to_le_bytes());
+    bomb.extend_from_slice(&[0x28, 0xB5, 0x2F, 0xFD]);
+    let mut lying = compressed(3, LinkCompression::Lz4);
+    lying[wire::HEADER_LEN..wire::HEADER_LEN + 4].copy_from_slice(&4u32.to_le_bytes());
+    let mut cut = compressed(3, LinkCompression::Zstd);
+    cut.truncate(cut.len() - 3);
+    let oversized = sample(3, &vec![0u8; 5000]);
+    // A short one, one with another magic, the hostile four, one whose payload is not a
+    // PoseStamped (a right header and encapsulation, then four bytes), a good one, its
+    // duplicate, one on a topic the link does not carry, and a good one again.
     publisher.put(vec![1u8, 2, 3]).wait().expect("put");
     publisher.put(bad_magic).wait().expect("put");
+    for hostile in [bomb, lying, cut, oversized] {
+        publisher.put(hostile).wait().expect("put");
+    }
     publisher
         .put(sample(4, b"\x00\x01\x00\x00pose"))
         .wait()
@@ -241,7 +267,7 @@ fn malformed_and_foreign_samples_are_counted_and_the_link_goes_on() {
     let f = downlink.finish().expect("finish");
     assert_eq!(
         (f.samples, f.malformed, f.duplicates, f.unknown_topic),
-        (2, 3, 1, 1),
+        (2, 7, 1, 1),
         "{f:?}"
     );
     // The sequence numbers the bus saw start at 5: the receiver counts the five before as
