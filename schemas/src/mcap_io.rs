@@ -715,8 +715,12 @@ impl McapReader {
         let map = if len == 0 {
             None
         } else {
-            // SAFETY: the mapping is read-only and only read through slices that are checked
-            // against its length; see `FileEvents` for a file truncated during the read.
+            // SAFETY: a mapped file is sound to read only while no other process writes or
+            // truncates it, which this reader cannot enforce: it relies on flexrec never
+            // rewriting a recording in place (the writer only appends; the one cut, back to the
+            // last whole chunk when the disk fills, makes the kernel raise SIGBUS in a reader
+            // past it, see `FileEvents`). Within that, the mapping is read-only and read only
+            // through slices checked against the length the file had when it was mapped.
             #[allow(unsafe_code)]
             let map = unsafe { memmap2::MmapOptions::new().map(&file) }.map_err(io_err)?;
             // Read ahead aggressively; a failed hint changes nothing but speed.
@@ -1227,8 +1231,12 @@ impl FileEvents {
             return;
         }
         if let Some(map) = &self.map {
-            // SAFETY: the mapping is private and read-only: a dropped page that is read again
-            // (a message still shared from it) comes back from the file unchanged.
+            // SAFETY: the mapping is read-only and shared (`MmapOptions::map`, MAP_SHARED), so
+            // it holds no dirty page and `DontNeed` discards nothing: it only drops this
+            // process's page-table entries. A page read again (a message still shared from the
+            // range) is faulted back in from the page cache, the file's bytes, which are the
+            // bytes read before under the condition every read of this mapping relies on (no
+            // other process rewrites the file, see where it is mapped).
             #[allow(unsafe_code)]
             let _ = unsafe {
                 map.unchecked_advise_range(
