@@ -195,7 +195,7 @@ struct SpeedArgs {
 /// Arguments of `flexrec bench link`.
 #[derive(Debug, clap::Args)]
 struct LinkArgs {
-    /// Lab time each of the four sessions records, s.
+    /// Lab time each of the four sessions without a cut records, s.
     #[arg(long, default_value_t = 4.0)]
     lab_s: f64,
     /// The link's speed, as `tc` takes it (e.g. 1gbit, 100mbit).
@@ -212,6 +212,13 @@ struct LinkArgs {
     /// Internal: the link endpoint of the recorder's side.
     #[arg(long, hide = true)]
     listen: Option<String>,
+    /// Also record a paced session whose link goes down for this long, two seconds into
+    /// streaming (0: no such case), s.
+    #[arg(long, default_value_t = 3.0)]
+    cut_s: f64,
+    /// Internal: the recorder's end of the link, which the cut case takes down.
+    #[arg(long, hide = true)]
+    cut_link: Option<String>,
 }
 
 /// `flexrec bench link`: sets up the two hosts and runs the recorder's side in its namespace
@@ -223,9 +230,12 @@ fn link_bench(a: &LinkArgs) -> anyhow::Result<Report> {
         .clone()
         .unwrap_or_else(|| flexrec_recorder::bench::link::scratch_dir(&std::env::temp_dir()));
     if let (Some(ns), Some(listen)) = (&a.host_netns, &a.listen) {
-        let opts = flexrec_recorder::bench::link::LinkBenchOptions::new(&dir, listen)
+        let mut opts = flexrec_recorder::bench::link::LinkBenchOptions::new(&dir, listen)
             .lab_s(a.lab_s)
             .link(format!("{} (tc)", a.rate));
+        if let Some(interface) = a.cut_link.as_ref().filter(|_| a.cut_s > 0.0) {
+            opts = opts.cut(interface, std::time::Duration::from_secs_f64(a.cut_s));
+        }
         let child: std::cell::RefCell<Option<std::process::Child>> = Default::default();
         let report = flexrec_recorder::bench::link::link_bench(
             &opts,
@@ -272,6 +282,10 @@ fn link_bench(a: &LinkArgs) -> anyhow::Result<Report> {
             &a.lab_s.to_string(),
             "--rate",
             &a.rate,
+            "--cut-s",
+            &a.cut_s.to_string(),
+            "--cut-link",
+            &hosts.links[0],
         ])
         .arg("--dir")
         .arg(&dir)

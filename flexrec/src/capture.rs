@@ -106,6 +106,13 @@ pub struct SessionArgs {
     /// Run the devices as fast as they can instead of at wall-clock pace (timestamps stay exact).
     #[arg(long)]
     pub fast: bool,
+    /// Let the simulated devices lose data as real ones would: camera streams go best effort
+    /// (the bus overwrites the oldest sample of a full queue, the writer refuses images while
+    /// its file is behind), each loss counted in flexrec.stream_status. Without it a simulated
+    /// session never drops: the devices wait for the writer, so a slow or busy machine makes
+    /// the session take longer (the real-time factor says by how much), never lose a sample.
+    #[arg(long)]
+    pub realtime: bool,
     /// Record even when the planned file size (printed before the start) exceeds the free
     /// space where the file goes (default: refuse, naming the options that shrink it).
     #[arg(long)]
@@ -456,6 +463,7 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         config.chunk_policy(),
         now_ns(),
     )?;
+    let doc = doc.lossless(!args.realtime);
     if let Some(path) = &args.write_plan {
         std::fs::write(path, doc.to_json())
             .with_context(|| format!("writing {}", path.display()))?;
@@ -512,6 +520,11 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
             "devices pace themselves on simulated time: where rendering is slower than real time they fall behind, and every timestamp stays exact"
         );
     }
+    if args.realtime {
+        tracing::info!(
+            "--realtime: camera streams are best effort; a writer that falls behind drops images (counted)"
+        );
+    }
     let stop = stop_flag()?;
     let tls = link_tls(&config, args.config.as_deref())?;
     let remote =
@@ -526,6 +539,7 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
             0
         })
         .start_lead(Duration::from_secs(if remote.is_some() { 5 } else { 2 }))
+        .linked_devices(remote.iter().flat_map(|r| r.hosts().to_vec()))
         .link_status(remote.as_ref().map(|r| r.link_status()));
     let out_for_progress = out.clone();
     if let Some(dir) = &args.published_log {
@@ -668,8 +682,17 @@ fn remote_hosts(
             too_much.join("; ")
         );
     }
+    // The largest zenoh message a peer may make this host reassemble: one sample of the largest
+    // payload the remote hosts' streams carry (the catalogue's bound), or the plan the hosts
+    // fetch, far smaller than 4 MiB.
+    let largest_payload = hosts
+        .iter()
+        .flat_map(|h| doc.streams_of(*h).iter().map(|s| s.max_bytes).collect::<Vec<_>>())
+        .max()
+        .unwrap_or(0);
     let mut link = flexrec_link::LinkConfig::new()
         .outage(Duration::from_secs_f64(args.link_buffer_s))
+        .max_message_bytes(flexrec_link::wire::max_message_len(largest_payload).max(4 << 20))
         .tls(tls);
     for endpoint in &args.listen {
         link = link.listen(endpoint);
@@ -720,7 +743,11 @@ pub fn host(args: HostArgs) -> anyhow::Result<()> {
     let kinds: Vec<DeviceKind> = args.kinds.iter().map(|d| DeviceKind::from(*d)).collect();
     let config = load_config(args.config.as_deref())?;
     let tls = link_tls(&config, args.config.as_deref())?;
-    let mut link = flexrec_link::LinkConfig::new().tls(tls);
+    // What the recorder sends this host is its plan (a document of some kilobytes) and the
+    // link's own traffic: no message of it comes near 16 MiB.
+    let mut link = flexrec_link::LinkConfig::new()
+        .max_message_bytes(16 << 20)
+        .tls(tls);
     for endpoint in &args.connect {
         link = link.connect(endpoint);
     }
@@ -879,6 +906,9 @@ pub fn record_cmd(args: RecordArgs) -> anyhow::Result<()> {
             now_ns(),
         )?,
     };
+    // Without a plan, the catalogue as real devices (and `flexrec play`) publish it: camera
+    // streams best effort, not the waiting bus of a simulated session.
+    let doc = if planned { doc } else { doc.lossless(false) };
     let options = if planned {
         flexrec_recorder::session::record_options(&doc, &worlds, &args.out, &args.domain)
     } else {
@@ -981,6 +1011,7 @@ fn record_from_play(args: &RecordArgs, stop: &AtomicBool) -> anyhow::Result<()> 
             type_name: t.type_name.clone(),
             class: t.class,
             qos,
+            lossless: false,
         });
     }
     let mut options =

@@ -120,7 +120,12 @@ impl SessionDocument {
                 });
             }
         }
-        let streams = session_streams(&devices, &rig, mvs_rate, robot);
+        let mut streams = session_streams(&devices, &rig, mvs_rate, robot);
+        // Simulated devices pace themselves on simulated time: they can wait for the writer,
+        // so a slow machine makes the session take longer instead of losing data.
+        for s in &mut streams {
+            s.lossless = true;
+        }
         let ltc_start = plan.ltc_start_ns();
         let doc = SessionDocument {
             format: DOCUMENT_FORMAT.to_string(),
@@ -137,6 +142,21 @@ impl SessionDocument {
             plan,
         };
         Ok((doc, worlds))
+    }
+
+    /// Whether every stream is [lossless](Stream::lossless) (a simulated session's default:
+    /// the devices wait for the writer) or only the classes that never drop (`false`, as real
+    /// devices behave: the camera streams drop, counted, when the writer falls behind).
+    pub fn lossless(mut self, on: bool) -> Self {
+        for s in &mut self.streams {
+            s.lossless = on;
+        }
+        self
+    }
+
+    /// Whether every stream of the session is [lossless](Stream::lossless).
+    pub fn is_lossless(&self) -> bool {
+        self.streams.iter().all(|s| s.lossless)
     }
 
     /// The size the recording will have, estimated from the stream table: every stream at its
@@ -268,6 +288,17 @@ impl SessionDocument {
         );
         m.insert("ltc_fps".into(), self.ltc_fps.clone());
         m.insert("simulated".into(), self.simulated.to_string());
+        // `lossless`: the devices waited for the writer, nothing could be dropped;
+        // `realtime`: camera streams were best effort, drops counted in flexrec.stream_status.
+        m.insert(
+            "bus_policy".into(),
+            if self.is_lossless() {
+                "lossless"
+            } else {
+                "realtime"
+            }
+            .into(),
+        );
         m.insert(
             "devices".into(),
             self.devices
@@ -510,7 +541,12 @@ mod tests {
         let meta = a.session_metadata();
         assert_eq!(meta["ltc_fps"], "30");
         assert_eq!(meta["simulated"], "true");
+        assert_eq!(meta["bus_policy"], "lossless");
         assert_eq!(meta["config_hash"], a.config_hash());
+        let realtime = a.clone().lossless(false);
+        assert_eq!(realtime.session_metadata()["bus_policy"], "realtime");
+        assert!(realtime.streams.iter().any(|s| s.droppable()));
+        assert!(a.streams.iter().all(|s| !s.droppable()));
     }
 
     #[test]

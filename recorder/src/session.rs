@@ -22,6 +22,7 @@ pub struct SessionOptions {
     max_restarts: u32,
     start_lead: Duration,
     link_status: Option<crate::writer::LinkStatus>,
+    linked_devices: Vec<DeviceKind>,
 }
 
 impl SessionOptions {
@@ -35,7 +36,16 @@ impl SessionOptions {
             max_restarts: 0,
             start_lead: Duration::from_secs(2),
             link_status: None,
+            linked_devices: Vec::new(),
         }
+    }
+    /// Devices that run on another host, whose streams a link's downlink publishes here: the
+    /// writer takes them as lossless ([`RecordOptions::lossless_topics`]), so the downlink
+    /// hands on what it carries, bursts after an outage included, only as fast as the writer
+    /// takes it, and the sending host's spool holds the rest. Default: none.
+    pub fn linked_devices(mut self, devices: impl IntoIterator<Item = DeviceKind>) -> Self {
+        self.linked_devices = devices.into_iter().collect();
+        self
     }
     /// How long after the launch the devices start streaming (the session's LTC start), time
     /// for every process to build its world; devices on other hosts need longer. Default: 2 s.
@@ -227,7 +237,13 @@ pub fn run_session(
         unix_now_ns() % 1_000_000
     );
     let device_restarts: crate::writer::DeviceFailures = Default::default();
+    let linked_topics = opts
+        .linked_devices
+        .iter()
+        .flat_map(|k| doc.streams_of(*k))
+        .map(|s| s.topic);
     let record_opts = record_options(doc, worlds, &opts.out, &domain)
+        .lossless_topics(linked_topics)
         .sources_finished(devices_finished.clone())
         .device_failures(device_failures.clone())
         .device_restarts(device_restarts.clone())

@@ -25,7 +25,20 @@ pub struct Stream {
     pub rate_hz: f64,
     /// Largest payload, bytes.
     pub max_bytes: usize,
+    /// Never lose a sample of this stream: the bus holds it back instead of overwriting it, and
+    /// the writer waits for its file instead of refusing it, so a publisher that outpaces the
+    /// writer waits ([`LOSSLESS_BLOCK_TIMEOUT`] at the most per sample). A simulated session
+    /// sets it on every stream (its devices pace themselves on simulated time, so waiting only
+    /// makes the session take longer); `flexrec session --realtime` clears it, and the camera
+    /// classes then drop (counted) as a real device's would.
+    #[serde(default)]
+    pub lossless: bool,
 }
+
+/// How long a publisher of a lossless stream waits for a writer whose queue stays full before
+/// it gives the sample up (counted as a delivery timeout): long enough for a busy machine's
+/// writer to catch up, short enough that a writer that died does not hold a device for long.
+pub const LOSSLESS_BLOCK_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
 
 /// The bus policy of a stream class: best effort for the droppable camera classes, reliable for
 /// the rest, with the class's queue depth.
@@ -41,13 +54,17 @@ const MESH_BYTES: usize = 1 << 20;
 impl Stream {
     /// Whether the stream may drop samples (counted) when the writer falls behind.
     pub fn droppable(&self) -> bool {
-        self.class.droppable()
+        self.class.droppable() && !self.lossless
     }
 
     /// The bus topic of this stream: policy and queue depth of its class
     /// ([`StreamClass::bus_queue_depth`], the one table every publisher and receiver uses),
-    /// reserving its largest payload.
+    /// reserving its largest payload; reliable at the same depth when the stream is
+    /// [lossless](Stream::lossless).
     pub fn bus_topic(&self) -> Result<TopicSpec, flexrec_bus::BusError> {
+        if self.lossless {
+            return self.bus_topic_lossless();
+        }
         Ok(TopicSpec::new(&self.topic, class_qos(self.class))?.initial_max_len(self.max_bytes))
     }
 
@@ -55,9 +72,10 @@ impl Stream {
     /// full, nothing is overwritten), queues as deep: for measuring lossless ingest, where a
     /// best-effort queue would let a fast publisher skip what the writer could not take.
     pub fn bus_topic_lossless(&self) -> Result<TopicSpec, flexrec_bus::BusError> {
-        let depth = self.bus_topic()?.qos().depth();
+        let depth = class_qos(self.class).depth();
         Ok(TopicSpec::new(&self.topic, QosClass::Reliable { depth })?
-            .initial_max_len(self.max_bytes))
+            .initial_max_len(self.max_bytes)
+            .block_timeout(LOSSLESS_BLOCK_TIMEOUT))
     }
 
     /// The QoS recorded in the file.
@@ -86,6 +104,7 @@ pub fn session_streams(
                 class: info.class,
                 rate_hz,
                 max_bytes,
+                lossless: false,
             });
         }
     }

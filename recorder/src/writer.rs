@@ -84,6 +84,9 @@ pub struct RecordTopic {
     pub class: StreamClass,
     /// The QoS written into the file's channel (`offered_qos_profiles`).
     pub qos: Qos,
+    /// Never drop a sample of this topic ([`Stream::lossless`]): subscribed to as reliable,
+    /// and the writer waits for its file instead of refusing a sample.
+    pub lossless: bool,
 }
 
 impl From<&Stream> for RecordTopic {
@@ -93,19 +96,21 @@ impl From<&Stream> for RecordTopic {
             type_name: s.type_name.clone(),
             class: s.class,
             qos: s.mcap_qos(),
+            lossless: s.lossless,
         }
     }
 }
 
 impl RecordTopic {
     /// The bus topic the writer subscribes to: the class's policy and queue depth, as every
-    /// publisher of the class uses them; `lossless` makes it reliable at the same depth.
+    /// publisher of the class uses them; `lossless` (or the topic's own
+    /// [`RecordTopic::lossless`]) makes it reliable at the same depth.
     pub fn bus_topic(
         &self,
         lossless: bool,
     ) -> std::result::Result<TopicSpec, flexrec_bus::BusError> {
         let qos = class_qos(self.class);
-        let qos = if lossless {
+        let qos = if lossless || self.lossless {
             QosClass::Reliable { depth: qos.depth() }
         } else {
             qos
@@ -170,10 +175,22 @@ impl RecordOptions {
     }
     /// Subscribe to every stream as reliable ([`RecordTopic::bus_topic`]) and never drop a
     /// sample when the file thread is behind (wait for it instead); the publishers must use the
-    /// lossless topics too. For measuring lossless ingest; a capture keeps camera streams best
-    /// effort so a slow writer never stalls a device. Default: off.
+    /// lossless topics too. For measuring lossless ingest (`flexrec bench record`); a session
+    /// says per stream ([`RecordTopic::lossless`]). Default: off.
     pub fn lossless_bus(mut self, on: bool) -> Self {
         self.lossless_bus = on;
+        self
+    }
+    /// Makes the topics named in `topics` [lossless](RecordTopic::lossless): their one
+    /// publisher waits for the writer (a link's downlink, whose sending host spools what
+    /// waits). Default: as each topic says.
+    pub fn lossless_topics<S: AsRef<str>>(mut self, topics: impl IntoIterator<Item = S>) -> Self {
+        let names: Vec<String> = topics.into_iter().map(|t| t.as_ref().to_string()).collect();
+        for s in &mut self.streams {
+            if names.contains(&s.topic) {
+                s.lossless = true;
+            }
+        }
         self
     }
     /// Receive at real-time priority (`SCHED_FIFO`, the lowest real-time level) so that a busy
@@ -702,7 +719,7 @@ pub fn record(
         droppable: opts
             .streams
             .iter()
-            .map(|s| s.class.droppable() && !opts.lossless_bus)
+            .map(|s| s.class.droppable() && !opts.lossless_bus && !s.lossless)
             .collect(),
         writer_dropped: vec![0; n],
         joined: vec![false; n],

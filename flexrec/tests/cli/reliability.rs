@@ -505,29 +505,45 @@ fn stream_status(info: &serde_json::Value) -> std::collections::BTreeMap<String,
     out
 }
 
-#[test]
-fn a_slow_disk_drops_camera_samples_counted_and_never_robot_or_timecode_samples() {
-    let h = Harness::new(
-        "a_slow_disk_drops_camera_samples_counted_and_never_robot_or_timecode_samples",
-    );
-    // 212x120 cameras (about 12 MB/s of images in all) onto a disk writing 2 MB/s; 1 MiB chunks
-    // so the backlog drains in a few seconds at the end.
-    let config = camera_config(&h, "slow.toml", "[writer]\nchunk_size_mib = 1\n", 212, 120);
+/// What a session on a slow disk left: per topic its published, received and dropped
+/// counts (`flexrec.stream_status`), the messages in the file, and what the devices published
+/// (their out-of-band logs).
+struct SlowDiskSession {
+    status: std::collections::BTreeMap<String, [u64; 4]>,
+    in_file: std::collections::BTreeMap<String, u64>,
+    sent: std::collections::BTreeMap<String, u64>,
+    info: serde_json::Value,
+    /// The session's real-time factor, from its `real time: N.NNx` line.
+    realtime_factor: f64,
+}
+
+/// Records a `duration_s` session of 212x120 cameras (about 12 MB/s of images in all) onto a
+/// disk writing `disk_bytes_per_s`, with 1 MiB chunks so the backlog drains in a few seconds at
+/// the end; `extra` are more `flexrec session` options. Checks the file with `doctor` and that
+/// every drop is counted: what the bus lost, what the writer refused, the rest is in the file.
+fn slow_disk_session(
+    h: &Harness,
+    disk_bytes_per_s: u64,
+    duration_s: &str,
+    extra: &[&str],
+) -> SlowDiskSession {
+    let config = camera_config(h, "slow.toml", "[writer]\nchunk_size_mib = 1\n", 212, 120);
     let file = h.path("slow.mcap");
     let published = h.path("published");
     let _guard = session_lock();
     let out = h.output(
         h.flexrec()
-            .env(SLOW_DISK_ENV, "2000000")
-            .args(["session", "--duration", "3", "--config"])
+            .env(SLOW_DISK_ENV, disk_bytes_per_s.to_string())
+            .args(["session", "--duration", duration_s, "--config"])
             .arg(&config)
+            .args(extra)
             .arg("--published-log")
             .arg(&published)
             .arg("--out")
             .arg(&file),
     );
     assert!(out.status.success(), "{}", h.report());
-    let (code, v) = doctor_json(&h, &file);
+    let (code, v) = doctor_json(h, &file);
     assert_eq!(code, 0, "{v:#}\n{}", h.report());
     let info: serde_json::Value = serde_json::from_slice(
         &h.run(h.flexrec().args(["info", "--json"]).arg(&file))
@@ -536,34 +552,16 @@ fn a_slow_disk_drops_camera_samples_counted_and_never_robot_or_timecode_samples(
     .expect("info --json");
     let in_file = messages_per_topic(&info);
     let status = stream_status(&info);
-    let is_camera_image = |t: &str| t.contains("image_raw") || t.contains("image_rect_raw");
-    let mut camera_drops = 0;
+    assert!(!status.is_empty(), "no stream status: {info:#}");
     for (topic, [published, received, transport_dropped, writer_dropped]) in &status {
         let kept = in_file.get(topic).copied().unwrap_or(0);
-        // Every drop is counted: what the bus lost, what the writer refused, the rest is in
-        // the file.
         assert_eq!(
             received + transport_dropped,
             *published,
             "{topic}: {status:?}"
         );
         assert_eq!(received - writer_dropped, kept, "{topic}: {status:?}");
-        if is_camera_image(topic) {
-            camera_drops += transport_dropped + writer_dropped;
-        } else {
-            assert_eq!(
-                (*transport_dropped, *writer_dropped),
-                (0, 0),
-                "{topic} lost samples on a slow disk: {status:?}"
-            );
-        }
     }
-    assert!(
-        camera_drops > 0,
-        "a 2 MB/s disk under 12 MB/s of images dropped nothing: {status:?}"
-    );
-    // Against what the devices published (out of band): every robot and timecode sample is in
-    // the file.
     let mut sent: std::collections::BTreeMap<String, u64> = Default::default();
     for entry in std::fs::read_dir(&published).unwrap() {
         let text = std::fs::read_to_string(entry.unwrap().path()).unwrap();
@@ -572,6 +570,55 @@ fn a_slow_disk_drops_camera_samples_counted_and_never_robot_or_timecode_samples(
             *sent.entry(topic.to_string()).or_default() += 1;
         }
     }
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let realtime_factor = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("real time: "))
+        .and_then(|l| l.split('x').next())
+        .and_then(|f| f.parse().ok())
+        .unwrap_or_else(|| panic!("no real-time line in {stdout}"));
+    SlowDiskSession {
+        status,
+        in_file,
+        sent,
+        info,
+        realtime_factor,
+    }
+}
+
+#[test]
+fn a_slow_disk_drops_camera_samples_counted_and_never_robot_or_timecode_samples() {
+    let h = Harness::new(
+        "a_slow_disk_drops_camera_samples_counted_and_never_robot_or_timecode_samples",
+    );
+    // `--realtime`: the cameras behave as real ones, best effort.
+    let s = slow_disk_session(&h, 2_000_000, "3", &["--realtime"]);
+    assert_eq!(
+        s.info["metadata"]["flexrec.session"]["bus_policy"], "realtime",
+        "{:#}",
+        s.info["metadata"]
+    );
+    let is_camera_image = |t: &str| t.contains("image_raw") || t.contains("image_rect_raw");
+    let mut camera_drops = 0;
+    for (topic, [_, _, transport_dropped, writer_dropped]) in &s.status {
+        if is_camera_image(topic) {
+            camera_drops += transport_dropped + writer_dropped;
+        } else {
+            assert_eq!(
+                (*transport_dropped, *writer_dropped),
+                (0, 0),
+                "{topic} lost samples on a slow disk: {:?}",
+                s.status
+            );
+        }
+    }
+    assert!(
+        camera_drops > 0,
+        "a 2 MB/s disk under 12 MB/s of images dropped nothing: {:?}",
+        s.status
+    );
+    // Against what the devices published (out of band): every robot and timecode sample is in
+    // the file.
     for topic in [
         "/robot/ee_pose",
         "/robot/wrench",
@@ -579,9 +626,49 @@ fn a_slow_disk_drops_camera_samples_counted_and_never_robot_or_timecode_samples(
         "/tf",
         "/ltc/timecode",
     ] {
-        assert!(sent[topic] > 80, "{topic}: {sent:?}");
-        assert_eq!(in_file.get(topic), sent.get(topic), "{topic}");
+        assert!(s.sent[topic] > 80, "{topic}: {:?}", s.sent);
+        assert_eq!(s.in_file.get(topic), s.sent.get(topic), "{topic}");
     }
+}
+
+#[test]
+fn a_simulated_session_on_a_slow_disk_takes_longer_and_drops_nothing() {
+    let h = Harness::new("a_simulated_session_on_a_slow_disk_takes_longer_and_drops_nothing");
+    // The session that drops camera images with --realtime (the test above), without it: the
+    // devices wait for the writer.
+    let s = slow_disk_session(&h, 2_000_000, "3", &[]);
+    assert_eq!(
+        s.info["metadata"]["flexrec.session"]["bus_policy"], "lossless",
+        "{:#}",
+        s.info["metadata"]
+    );
+    for (topic, [_, _, transport_dropped, writer_dropped]) in &s.status {
+        assert_eq!(
+            (*transport_dropped, *writer_dropped),
+            (0, 0),
+            "{topic}: {:?}\n{}",
+            s.status,
+            h.report()
+        );
+    }
+    // Every sample every device published is in the file, the cameras' included.
+    assert!(s.sent.len() >= s.status.len(), "{:?}", s.sent);
+    for (topic, n) in &s.sent {
+        assert_eq!(s.in_file.get(topic), Some(n), "{topic}: {:?}", s.in_file);
+    }
+    assert!(
+        s.sent["/kinect_0/rgb/image_raw/compressed"] >= 89,
+        "{:?}",
+        s.sent
+    );
+    // It fell behind real time, and said so: 36 MB of images do not fit a 2 MB/s disk in 3 s,
+    // and the writer took them only as fast as its file did.
+    assert!(
+        s.realtime_factor < 0.9,
+        "{}x real time on a disk slower than the images\n{}",
+        s.realtime_factor,
+        h.report()
+    );
 }
 
 /// Per topic, the sequence numbers of the messages in `file` in log-time order, read by the

@@ -5,7 +5,10 @@
 //! remote host in another, joined by a veth link that `tc` shapes to the link's speed). Each case
 //! records the Kinect PC alone twice: paced to wall-clock time, for the publish-to-written
 //! latency a session sees, and as fast as the device can render, for the throughput. The remote
-//! cases start the device on the other host through `host`, which runs `flexrec host` there.
+//! cases start the device on the other host through `host`, which runs `flexrec host` there. A
+//! last remote case, paced, takes the link down for a few seconds mid-session (`ip link set`
+//! on the recorder's end of the veth): what the sending host spooled meanwhile must reach the
+//! file, so the writer drops nothing.
 
 use crate::config::SessionConfig;
 use crate::document::SessionDocument;
@@ -17,7 +20,7 @@ use crate::{RecorderError, Result};
 use flexrec_base::bench::{Figure, Report, Target};
 use flexrec_link::LinkConfig;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 /// Options of [`link_bench`].
@@ -27,6 +30,7 @@ pub struct LinkBenchOptions {
     dir: PathBuf,
     listen: String,
     link: String,
+    cut: Option<(String, Duration)>,
 }
 
 impl LinkBenchOptions {
@@ -37,7 +41,14 @@ impl LinkBenchOptions {
             dir: dir.into(),
             listen: listen.into(),
             link: "1 Gbit/s".into(),
+            cut: None,
         }
+    }
+    /// Adds the case with a link cut: `interface` (this host's end of the link) goes down for
+    /// `down` two seconds into streaming. Default: no such case.
+    pub fn cut(mut self, interface: impl Into<String>, down: Duration) -> Self {
+        self.cut = Some((interface.into(), down));
+        self
     }
     /// Lab time each session records, s. Default: 4.
     pub fn lab_s(mut self, s: f64) -> Self {
@@ -65,6 +76,8 @@ pub struct LinkCase {
     pub latency_ms: (Option<f64>, Option<f64>),
     /// Samples lost on the bus, by the writer or over the link.
     pub dropped: u64,
+    /// How long the link was cut, s (`None`: not cut).
+    pub cut_s: Option<f64>,
     /// Samples written.
     pub samples: u64,
 }
@@ -86,28 +99,77 @@ fn kinect_document(lab_s: f64) -> Result<(SessionDocument, Vec<flexrec_sim::Worl
     )
 }
 
+/// Takes `interface` down for `down`, `after` the first sample was written, then up again.
+fn cut_link(interface: &str, after: Duration, down: Duration, streaming: &AtomicBool) {
+    while !streaming.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(after);
+    let set = |state: &str| match std::process::Command::new("ip")
+        .args(["link", "set", interface, state])
+        .status()
+    {
+        Ok(s) if s.success() => {}
+        Ok(s) => tracing::warn!("ip link set {interface} {state}: {s}"),
+        Err(e) => tracing::warn!("ip link set {interface} {state}: {e}"),
+    };
+    set("down");
+    std::thread::sleep(down);
+    set("up");
+}
+
 fn run_case(
     path: &'static str,
     paced: bool,
     opts: &LinkBenchOptions,
     launcher: &dyn DeviceLauncher,
     remote: Option<&RemoteHosts>,
+    cut: Option<&(String, Duration)>,
 ) -> Result<LinkCase> {
-    let (doc, worlds) = kinect_document(opts.lab_s)?;
+    // A cut case records long enough for the outage and what the spool holds after it.
+    let lab_s = match cut {
+        Some((_, down)) => opts.lab_s.max(down.as_secs_f64() + 6.0),
+        None => opts.lab_s,
+    };
+    let (doc, worlds) = kinect_document(lab_s)?;
     let out = opts.dir.join(format!(
-        "link-{}-{}.mcap",
+        "link-{}-{}{}.mcap",
         path.replace(' ', "_"),
-        if paced { "paced" } else { "fast" }
+        if paced { "paced" } else { "fast" },
+        if cut.is_some() { "-cut" } else { "" }
     ));
     let stop = AtomicBool::new(false);
     let options = SessionOptions::new(doc, &out)
         .realtime(paced)
         .start_lead(Duration::from_secs(if remote.is_some() { 5 } else { 2 }))
+        .linked_devices(remote.iter().flat_map(|r| r.hosts().to_vec()))
         .link_status(remote.map(|r| r.link_status()));
-    let report = match remote {
-        Some(r) => run_session(&options, &worlds, &r.launcher(launcher), &stop, |_| {})?,
-        None => run_session(&options, &worlds, launcher, &stop, |_| {})?,
-    };
+    let streaming = AtomicBool::new(false);
+    let report = std::thread::scope(|scope| {
+        if let Some((interface, down)) = cut {
+            std::thread::Builder::new()
+                .name("bench-link-cut".into())
+                .spawn_scoped(scope, || {
+                    cut_link(interface, Duration::from_secs(2), *down, &streaming)
+                })
+                .map_err(|e| RecorderError::Device {
+                    device: "bench-link-cut".into(),
+                    reason: e.to_string(),
+                })?;
+        }
+        let progress = |s: &crate::writer::RecordStats| {
+            if s.messages_written > 0 {
+                streaming.store(true, Ordering::Relaxed);
+            }
+        };
+        let report = match remote {
+            Some(r) => run_session(&options, &worlds, &r.launcher(launcher), &stop, progress),
+            None => run_session(&options, &worlds, launcher, &stop, progress),
+        };
+        // A session that failed before its first sample still lets the cut thread end.
+        streaming.store(true, Ordering::Relaxed);
+        report
+    })?;
     let _ = std::fs::remove_file(&out);
     if let Some((d, s)) = report.failed_devices.first() {
         return Err(RecorderError::Device {
@@ -124,6 +186,7 @@ fn run_case(
             .then(|| stats.bytes_written as f64 / stats.ingest_s / 1e6),
         latency_ms: (ms(0.5), ms(0.99)),
         dropped: report.dropped(),
+        cut_s: cut.map(|(_, d)| d.as_secs_f64()),
         samples: stats.messages_written,
     })
 }
@@ -152,30 +215,41 @@ pub fn link_bench(
                 "as fast as possible"
             }
         ));
-        cases.push(run_case("one host", paced, opts, launcher, None)?);
+        cases.push(run_case("one host", paced, opts, launcher, None, None)?);
     }
     let link = LinkConfig::new().listen(&opts.listen);
-    for paced in [true, false] {
+    let mut remote_cases = vec![(true, None), (false, None)];
+    if let Some(cut) = &opts.cut {
+        remote_cases.push((true, Some(cut)));
+    }
+    for (paced, cut) in remote_cases {
         progress(&format!(
-            "over the link, {}",
+            "over the link, {}{}",
             if paced {
                 "paced"
             } else {
                 "as fast as possible"
+            },
+            match cut {
+                Some((_, d)) => format!(", the link cut for {:.0} s", d.as_secs_f64()),
+                None => String::new(),
             }
         ));
         let remote = RemoteHosts::open(&link, vec![DeviceKind::KinectPc])?;
         host(&opts.listen)?;
         remote.wait_for_hosts(Duration::from_secs(60), &AtomicBool::new(false), |_, _| {})?;
-        let case = run_case("over the link", paced, opts, launcher, Some(&remote));
+        let case = run_case("over the link", paced, opts, launcher, Some(&remote), cut);
         wait_host()?;
         cases.push(case?);
     }
     Ok(link_report(&cases, &opts.link, opts.lab_s))
 }
 
+/// The case of `path` and pacing without a cut.
 fn find<'a>(cases: &'a [LinkCase], path: &str, paced: bool) -> Option<&'a LinkCase> {
-    cases.iter().find(|c| c.path == path && c.paced == paced)
+    cases
+        .iter()
+        .find(|c| c.path == path && c.paced == paced && c.cut_s.is_none())
 }
 
 /// The report of [`link_bench`]: each case, then the link's ratios to one host.
@@ -193,7 +267,11 @@ pub fn link_report(cases: &[LinkCase], link: &str, lab_s: f64) -> Report {
         sec.text(format!(
             "{:<14} {:<8} {:>10} {:>12} {:>12} {:>9} {:>8}",
             c.path,
-            if c.paced { "paced" } else { "fast" },
+            match (c.paced, c.cut_s) {
+                (_, Some(s)) => format!("cut {s:.0} s"),
+                (true, None) => "paced".into(),
+                (false, None) => "fast".into(),
+            },
             opt(c.throughput_mb_s, 1),
             opt(c.latency_ms.0, 2),
             opt(c.latency_ms.1, 2),
@@ -266,6 +344,19 @@ pub fn link_report(cases: &[LinkCase], link: &str, lab_s: f64) -> Report {
         )
         .target(Target::AtMost(0.0)),
     );
+    if let Some(c) = cases.iter().find(|c| c.cut_s.is_some()) {
+        sec.figure(
+            Figure::new(
+                format!(
+                    "samples dropped with the link cut for {:.0} s mid-session (paced; the sending host spools, the writer takes the backlog)",
+                    c.cut_s.unwrap_or_default()
+                ),
+                c.dropped as f64,
+                "",
+            )
+            .target(Target::AtMost(0.0)),
+        );
+    }
     report
 }
 

@@ -268,7 +268,10 @@ pub fn bench_document(
     plan.seed = Some(seed);
     plan.duration_s = duration_s;
     plan.ltc_start_ns = Some(1_773_480_600_000_000_000);
+    // The streams' own classes (camera streams best effort), as real devices publish them:
+    // the bench measures what the writer takes, not how long devices wait for it.
     SessionDocument::resolve(&plan, &DeviceKind::ALL, ChunkPolicy::default(), 0)
+        .map(|(doc, worlds)| (doc.lossless(false), worlds))
 }
 
 /// Records a short simulated session into `path` as fast as the devices run (for benches that
