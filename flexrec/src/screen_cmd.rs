@@ -15,10 +15,35 @@ pub struct Args {
     /// (tests and demos): its first sample is heard at start.
     #[arg(long, value_name = "FILE")]
     ltc_wav: Option<PathBuf>,
-    /// Decode the sync box's LTC live from this audio input (a device name as the audio
-    /// system lists it, or `default`; --ltc-channel picks the channel).
+    /// Decode the sync box's LTC live from this audio input: the device as the capture command
+    /// takes it (`default`, `hw:1,0`, `plughw:CARD=Device`; `arecord -L` lists them);
+    /// --ltc-channel picks the channel. The capture runs as a subprocess, by default
+    /// `arecord -q -D DEVICE -t raw -f S16_LE -r 48000 -c CHANNELS` (Debian's alsa-utils).
     #[arg(long, value_name = "DEVICE")]
     ltc_input: Option<String>,
+    /// With --ltc-input: the command that captures the input, run by `sh -c`, writing raw
+    /// signed 16-bit little-endian interleaved samples to its standard output; `{device}`,
+    /// `{rate}` and `{channels}` are replaced. For PipeWire:
+    /// `pw-record --target {device} --rate {rate} --channels {channels} --format s16 -`; for
+    /// PulseAudio: `parec -d {device} --rate {rate} --channels {channels} --format s16le --raw`.
+    #[arg(
+        long,
+        value_name = "CMD",
+        requires = "ltc_input",
+        default_value = flexrec_screen::DEFAULT_CAPTURE_COMMAND
+    )]
+    ltc_input_command: String,
+    /// With --ltc-input: the sample rate asked of the capture, Hz.
+    #[arg(
+        long,
+        value_name = "HZ",
+        default_value_t = 48_000,
+        requires = "ltc_input"
+    )]
+    ltc_input_rate: u32,
+    /// With --ltc-input: the channels asked of the capture [default: --ltc-channel + 1].
+    #[arg(long, value_name = "N", requires = "ltc_input")]
+    ltc_input_channels: Option<u16>,
     /// Take the LTC from the LTC reader's `/ltc/timecode` on this bus domain (same host: its
     /// samples carry this host's real-time clock at each frame's first edge).
     #[arg(long, value_name = "DOMAIN")]
@@ -63,10 +88,15 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let source = match (&args.ltc_wav, &args.bus, &args.ltc_input) {
-        (None, None, Some(device)) => TimeSourceSpec::Input {
+        (None, None, Some(device)) => TimeSourceSpec::Input(flexrec_screen::CaptureSpec {
             device: device.clone(),
             channel: args.ltc_channel,
-        },
+            channels: args
+                .ltc_input_channels
+                .unwrap_or(args.ltc_channel.saturating_add(1)),
+            rate_hz: args.ltc_input_rate,
+            command: args.ltc_input_command.clone(),
+        }),
         (Some(path), None, None) => TimeSourceSpec::Wav {
             path: path.clone(),
             channel: args.ltc_channel,

@@ -264,7 +264,7 @@ fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
     let _one = one_screen();
     let h = Harness::new("screen_screenshots");
     let Some((_xvfb, display)) = start_xvfb() else {
-        println!("skipped: Xvfb is not installed (.ci/setup installs it)");
+        flexrec_integration::skip_unless_ci("screen_screenshots", "Xvfb is not installed");
         return;
     };
     h.run(h.flexrec().args([
@@ -302,13 +302,69 @@ fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
 }
 
 #[test]
+fn the_screen_follows_live_audio_from_its_capture_command() {
+    let _one = one_screen();
+    let h = Harness::new("screen_live_input");
+    let Some((_xvfb, display)) = start_xvfb() else {
+        flexrec_integration::skip_unless_ci("screen_live_input", "Xvfb is not installed");
+        return;
+    };
+    h.run(h.flexrec().args([
+        "ltc",
+        "encode",
+        "--start",
+        "10:00:00:00",
+        "--duration",
+        "14",
+        "-o",
+        "ltc.wav",
+    ]));
+    // The live path as a sound card drives it: a capture subprocess that writes the libltc
+    // recording's samples as raw S16_LE at the real-time pace of its first sample being heard
+    // 1.5 s from now, read by the screen through `--ltc-input-command` (in stereo, the LTC on
+    // the second channel).
+    let start_ns = unix_now_ns() + 1_500_000_000;
+    let ltc_at = |host_ns: i64| {
+        LTC_START_S * 1_000_000_000 + (host_ns - start_ns)
+            - (LTC_OFFSET_SAMPLES / SAMPLE_RATE * 1e9).round() as i64
+    };
+    let python = flexrec_integration::venv_tool("python");
+    let script = flexrec_integration::repo_file("tests/python/live_capture.py");
+    let command = format!(
+        "{} {} {} {start_ns} {{rate}} {{channels}} 1",
+        python.display(),
+        script.display(),
+        h.path("ltc.wav").display(),
+    );
+    let (screen, corners) = start_screen(
+        &h,
+        &display,
+        &[
+            "--ltc-input",
+            "live-wav",
+            "--ltc-channel",
+            "1",
+            "--ltc-input-channels",
+            "2",
+            "--ltc-input-command",
+            &command,
+        ],
+    );
+    while unix_now_ns() < start_ns + 1_200_000_000 {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    check_screenshots(&h, &display, &corners, 12, ltc_at);
+    screen_ends(&h, screen);
+}
+
+#[test]
 fn the_screen_follows_the_ltc_readers_timecode_on_the_bus() {
     use flexrec_bus::{Publisher as _, Transport as _};
     use flexrec_schemas::topics::LTC_TIMECODE;
     let _one = one_screen();
     let h = Harness::new("screen_bus");
     let Some((_xvfb, display)) = start_xvfb() else {
-        println!("skipped: Xvfb is not installed (.ci/setup installs it)");
+        flexrec_integration::skip_unless_ci("screen_bus", "Xvfb is not installed");
         return;
     };
     let domain_name = format!("screen_test_{}", std::process::id());
@@ -401,10 +457,40 @@ fn an_audio_input_that_is_not_there_is_named_in_the_error() {
         "--duration-s",
         "1",
     ]));
+    // In CI `arecord` is there (.ci/setup) and refuses the card; elsewhere it may be missing.
     assert!(
-        err.contains("audio input no-such-sound-card") && err.contains("no such input"),
+        err.contains("audio input no-such-sound-card")
+            && (err.contains("no such input") || err.contains("alsa-utils")),
         "{err}"
     );
+    // A capture command that is not there, and one that writes nothing, are named.
+    let err = h.run_failing(h.flexrec().args([
+        "screen",
+        "--windowed",
+        "640x360",
+        "--ltc-input",
+        "card",
+        "--ltc-input-command",
+        "no-such-capture-tool -D {device}",
+        "--duration-s",
+        "1",
+    ]));
+    assert!(
+        err.contains("audio input card") && err.contains("no-such-capture-tool -D card"),
+        "{err}"
+    );
+    let err = h.run_failing(h.flexrec().args([
+        "screen",
+        "--windowed",
+        "640x360",
+        "--ltc-input",
+        "card",
+        "--ltc-channel",
+        "2",
+        "--ltc-input-channels",
+        "2",
+    ]));
+    assert!(err.contains("channel 2 requested"), "{err}");
     let err = h.run_failing(h.flexrec().args(["screen", "--ltc-wav", "missing.wav"]));
     assert!(err.contains("missing.wav"), "{err}");
 }

@@ -19,6 +19,7 @@ pub mod render;
 pub mod source;
 pub mod window;
 
+pub use input::{CaptureSpec, DEFAULT_CAPTURE_COMMAND};
 pub use render::ScreenRegion;
 pub use source::{SourceSnapshot, SourceState, TimeSource, TimeSourceSpec};
 pub use window::{ScreenOptions, ScreenStarted, run};

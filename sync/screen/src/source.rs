@@ -26,13 +26,9 @@ pub enum TimeSourceSpec {
         /// Host time of the first sample, ns since the Unix epoch; `None`: when it starts.
         start_host_ns: Option<i64>,
     },
-    /// An audio input (the sync box's LTC on a sound card), decoded live.
-    Input {
-        /// The input device's name as the audio system lists it, or `default`.
-        device: String,
-        /// Channel holding the LTC (0-based).
-        channel: u16,
-    },
+    /// An audio input (the sync box's LTC on a sound card), captured by a subprocess
+    /// (`arecord` by default) and decoded live.
+    Input(crate::input::CaptureSpec),
     /// The LTC reader's `/ltc/timecode` on the bus domain `domain` of this host: each sample's
     /// host time (the reader's clock at the frame's first edge, the host's real-time clock) and
     /// its LTC time.
@@ -53,7 +49,7 @@ impl TimeSourceSpec {
                     .to_string_lossy()
             ),
             TimeSourceSpec::Bus { domain } => format!("bus {domain} /ltc/timecode"),
-            TimeSourceSpec::Input { device, channel } => format!("input {device} ch {channel}"),
+            TimeSourceSpec::Input(c) => format!("input {} ch {}", c.device, c.channel),
         }
     }
 }
@@ -134,8 +130,8 @@ impl TimeSource {
                         source,
                     })?
             }
-            TimeSourceSpec::Input { device, channel } => {
-                crate::input::start(device, *channel, timebase, shared.clone(), stop.clone())?
+            TimeSourceSpec::Input(capture) => {
+                crate::input::start(capture, timebase, shared.clone(), stop.clone())?
             }
             TimeSourceSpec::Bus { domain } => {
                 let bus = BusListener::open(domain)?;
