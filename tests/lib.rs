@@ -60,6 +60,17 @@ pub const SMALL_RIG_TOML: &str = "[cameras.kinect_0]\nwidth = 320\nheight = 180\
 [cameras.d405_1]\nwidth = 212\nheight = 120\ndepth_width = 212\ndepth_height = 120\n\
 [cameras.mvs_0]\nwidth = 320\nheight = 180\n[cameras.mvs_1]\nwidth = 320\nheight = 180\n";
 
+/// A test whose prerequisite `missing` is absent: in CI (`CI=true`, where `.ci/setup` installs
+/// every prerequisite) that is a failure, never a pass; elsewhere the skip is printed as
+/// `skipped: ...` in the test's output, so it is seen. Returns so the caller can `return`.
+pub fn skip_unless_ci(test: &str, missing: &str) {
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("{test}: {missing}, and CI=true: .ci/setup should have provided it");
+    }
+    println!("skipped: {test}: {missing}");
+    eprintln!("skipped: {test}: {missing}");
+}
+
 /// Sessions record one at a time within a test binary (concurrent device processes on two cores
 /// would each fall far behind their pacing); hold the guard while recording.
 pub fn session_lock() -> MutexGuard<'static, ()> {

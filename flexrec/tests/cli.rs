@@ -393,7 +393,7 @@ fn a_session_that_does_not_fit_its_disk_is_refused_with_the_options_that_shrink_
         .status()
         .is_ok_and(|s| s.success());
     if !mounted {
-        eprintln!("skipped: mounting a tmpfs needs root");
+        flexrec_integration::skip_unless_ci("disk_space", "mounting a tmpfs needs root");
         return;
     }
     struct Unmount(std::path::PathBuf);

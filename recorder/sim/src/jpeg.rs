@@ -456,13 +456,14 @@ struct Scan<'a> {
 }
 
 impl Scan<'_> {
-    /// Codes every MCU row into `out` from `bits` on (restart markers between rows): with AVX2
-    /// and BMI2 where the processor has them (the same arithmetic in wider registers, so the
+    /// Codes every MCU row into `out` from `bits` on (restart markers between rows): with AVX2,
+    /// BMI1, BMI2 and LZCNT where the processor has all four (the same arithmetic in wider registers, so the
     /// same bytes), else on the baseline target.
     fn encode(&self, out: &mut Vec<u8>, bits: &mut Bits) {
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("bmi2") {
-            // SAFETY: the processor has the features `encode_avx2` is compiled for.
+        if crate::simd::avx2_bmi() {
+            // SAFETY: `simd::avx2_bmi` found every feature of the list `encode_avx2` is compiled
+            // for (avx2, bmi1, bmi2, lzcnt) on this processor.
             #[allow(unsafe_code)]
             unsafe {
                 self.encode_avx2(out, bits)
@@ -780,6 +781,13 @@ mod tests {
 
     #[test]
     fn the_avx2_build_writes_the_same_bytes_as_the_baseline_build() {
+        if !crate::simd::present_or_skip(
+            crate::simd::avx2_bmi,
+            "AVX2, BMI1, BMI2 and LZCNT",
+            "the_avx2_build_writes_the_same_bytes_as_the_baseline_build",
+        ) {
+            return;
+        }
         for (w, h) in [(1280, 720), (17, 9), (1, 1), (33, 31)] {
             let rgb = test_image(w, h, 5);
             let mut dispatched = Vec::new();

@@ -16,6 +16,7 @@ pub mod robot;
 pub mod scene;
 pub mod screen;
 pub mod shapes;
+pub mod simd;
 pub mod stiffness;
 pub mod truth;
 pub mod world;

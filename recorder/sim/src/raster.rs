@@ -192,8 +192,9 @@ impl NoiseField {
     /// into `out`, which must have the same length.
     pub fn add_color_noise(&self, clean: &[u8], out: &mut [u8], offset: u64) {
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the processor has the features `add_color_noise_avx2` is compiled for.
+        if crate::simd::avx2() {
+            // SAFETY: `simd::avx2` found AVX2, the one feature `add_color_noise_avx2` is
+            // compiled for, on this processor.
             #[allow(unsafe_code)]
             unsafe {
                 self.add_color_noise_avx2(clean, out, offset)
@@ -416,6 +417,30 @@ pub fn value_noise(x: f32, y: f32, period: f32, wrap_cells: i64, seed: u64) -> f
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_avx2_colour_noise_adds_the_same_bytes_as_the_baseline() {
+        if !crate::simd::present_or_skip(
+            crate::simd::avx2,
+            "AVX2",
+            "the_avx2_colour_noise_adds_the_same_bytes_as_the_baseline",
+        ) {
+            return;
+        }
+        let field = NoiseField::new(3, 2.5);
+        // Saturation at both ends, a length that is no multiple of 32 and offsets that wrap.
+        let clean: Vec<u8> = (0..100_003u32)
+            .map(|i| [0, 1, 128, 254, 255][i as usize % 5] ^ (i % 7) as u8)
+            .collect();
+        for offset in [0u64, 1, 12_345, COLOR_NOISE_LEN as u64 - 5, u64::MAX / 3] {
+            let mut dispatched = vec![0u8; clean.len()];
+            field.add_color_noise(&clean, &mut dispatched, offset);
+            let mut baseline = vec![0u8; clean.len()];
+            crate::simd::baseline(|| field.add_color_noise(&clean, &mut baseline, offset));
+            assert!(dispatched == baseline, "offset {offset}");
+            assert!(dispatched != clean, "offset {offset}: no noise added");
+        }
+    }
 
     fn v(x: f32, y: f32, z: f32) -> ScreenVertex {
         ScreenVertex {

@@ -639,8 +639,9 @@ fn render_background(
     screen: &mut Vec<ScreenPixel>,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the processor has the features `render_background_avx2` is compiled for.
+    if crate::simd::avx2() {
+        // SAFETY: `simd::avx2` found AVX2, the one feature `render_background_avx2` is
+        // compiled for, on this processor.
         #[allow(unsafe_code)]
         unsafe {
             render_background_avx2(
@@ -2338,8 +2339,9 @@ fn shade_object(
     albedo_enc: &[[u8; 3]; 2],
 ) {
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the processor has the features `shade_object_avx2` is compiled for.
+    if crate::simd::avx2() {
+        // SAFETY: `simd::avx2` found AVX2, the one feature `shade_object_avx2` is compiled
+        // for, on this processor.
         #[allow(unsafe_code)]
         unsafe {
             shade_object_avx2(view, triangles, normals, uvw, tone, albedo_enc)
