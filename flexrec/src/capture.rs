@@ -687,7 +687,12 @@ fn remote_hosts(
     // fetch, far smaller than 4 MiB.
     let largest_payload = hosts
         .iter()
-        .flat_map(|h| doc.streams_of(*h).iter().map(|s| s.max_bytes).collect::<Vec<_>>())
+        .flat_map(|h| {
+            doc.streams_of(*h)
+                .iter()
+                .map(|s| s.max_bytes)
+                .collect::<Vec<_>>()
+        })
         .max()
         .unwrap_or(0);
     let mut link = flexrec_link::LinkConfig::new()
