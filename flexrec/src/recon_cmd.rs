@@ -7,8 +7,9 @@ use flexrec_recon::eval::{EvalOptions, EvalReport, evaluate_files, plot_j_vs_def
 use flexrec_recon::export::{ExportOptions, export_dataset};
 use flexrec_recon::input::Sampling;
 use flexrec_recon::make::{MakeOptions, MakeStep, make_dataset};
-use flexrec_recon::model::{ArchConfig, InputKind, TrainConfig, TrainEvent};
-use flexrec_recon::training::{TrainOptions, TrainProgress, train_model};
+use flexrec_recon::model::{ArchConfig, Decoder, InputKind, TrainConfig, TrainEvent};
+use flexrec_recon::simset::{SimSetOptions, make_sim_dataset};
+use flexrec_recon::training::{TrainOptions, TrainProgress, select_epoch, train_model};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 
@@ -178,6 +179,45 @@ enum DatasetWhat {
     /// Record, align and export a whole simulated dataset (resumable: finished recordings are
     /// kept).
     Make(MakeArgs),
+    /// A robot-input training set straight from the simulator, no recording: many distinct
+    /// contact places per object, the export's layout without the clouds.
+    Sim(SimArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct SimArgs {
+    /// Output directory.
+    #[arg(short, long)]
+    out: PathBuf,
+    /// Objects: `all` or a comma-separated list.
+    #[arg(long, default_value = "all", value_delimiter = ',')]
+    objects: Vec<String>,
+    /// The held-out (test) objects, comma-separated.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "foam_cylinder,plush_dice,plush_volleyball,sponge"
+    )]
+    holdout: Vec<String>,
+    /// Contact places (simulated poking sequences) per training object, validation and test
+    /// places included.
+    #[arg(long, default_value_t = 60)]
+    places: usize,
+    /// Validation places per training object.
+    #[arg(long, default_value_t = 6)]
+    val_places: usize,
+    /// Test places per training object.
+    #[arg(long, default_value_t = 6)]
+    test_places: usize,
+    /// Places per held-out object (all test).
+    #[arg(long, default_value_t = 20)]
+    unseen_places: usize,
+    /// Keep every n-th in-contact capture frame of a place.
+    #[arg(long, default_value_t = 3)]
+    frame_stride: usize,
+    /// The first world seed (place j is simulated with seed + j).
+    #[arg(long, default_value_t = flexrec_recon::simset::DEFAULT_SEED)]
+    seed: u64,
 }
 
 #[derive(Debug, clap::Args)]
@@ -201,9 +241,57 @@ struct MakeArgs {
     export: ExportArgs,
 }
 
+/// `flexrec dataset sim`.
+fn dataset_sim(a: SimArgs) -> anyhow::Result<()> {
+    let objects = if a.objects.iter().any(|o| o == "all") {
+        Vec::new()
+    } else {
+        a.objects.clone()
+    };
+    let opts = SimSetOptions::new()
+        .objects(objects)
+        .holdout(a.holdout.clone())
+        .places(a.places)
+        .val_places(a.val_places)
+        .test_places(a.test_places)
+        .unseen_places(a.unseen_places)
+        .frame_stride(a.frame_stride)
+        .seed(a.seed);
+    let bar = fraction_bar("dataset sim");
+    let started = std::time::Instant::now();
+    let report = make_sim_dataset(&a.out, &opts, &mut |k, n, f| {
+        bar.set_message(format!("object {}/{n}", k + 1));
+        bar.set_position(((k as f64 + f) / n as f64 * 1000.0) as u64);
+    });
+    bar.finish_and_clear();
+    let report = report?;
+    let m = &report.manifest;
+    println!(
+        "wrote {} ({} objects)",
+        report.dir.join("manifest.json").display(),
+        m.objects.len()
+    );
+    for (part, n) in m.counts() {
+        println!("  {part}: {n} frames");
+    }
+    println!("  distinct contact places per object:");
+    for (object, n) in &m.contact_places {
+        println!("    {object:<20} {n}");
+    }
+    println!(
+        "{:.2} GB written, {:.1} min",
+        report.bytes as f64 / 1e9,
+        started.elapsed().as_secs_f64() / 60.0
+    );
+    Ok(())
+}
+
 /// `flexrec dataset`.
 pub fn dataset(args: DatasetCmd) -> anyhow::Result<()> {
-    let DatasetWhat::Make(a) = args.what;
+    let a = match args.what {
+        DatasetWhat::Make(a) => a,
+        DatasetWhat::Sim(a) => return dataset_sim(a),
+    };
     let objects = if a.objects.iter().any(|o| o == "all") {
         Vec::new()
     } else {
@@ -399,13 +487,36 @@ struct TrainArgs {
     /// RAYON_NUM_THREADS) [default: 2].
     #[arg(long)]
     threads: Option<usize>,
+    /// The decoder: `local-contact` (a per-vertex displacement around the contact, robot input
+    /// only) or `real-nvp` (the paper's flow) [default: local-contact for robot, real-nvp
+    /// otherwise].
+    #[arg(long)]
+    decoder: Option<Decoder>,
+    /// Hidden width of the local decoder's MLPs [default: 16].
+    #[arg(long)]
+    local_hidden: Option<usize>,
+    /// AdamW's decoupled weight decay [default: 0].
+    #[arg(long)]
+    weight_decay: Option<f64>,
+    /// Linear warm-up steps of the learning rate [default: 50].
+    #[arg(long)]
+    warmup_steps: Option<usize>,
 }
 
 /// `flexrec recon`.
 pub fn recon(args: ReconCmd) -> anyhow::Result<()> {
     let ReconWhat::Train(a) = args.what;
-    let arch = ArchConfig::builder(a.input).build()?;
-    // Every epoch's checkpoint goes to OUT.checkpoints/; OUT is the last one.
+    let decoder = a.decoder.unwrap_or(if a.input == InputKind::Robot {
+        Decoder::LocalContact
+    } else {
+        Decoder::RealNvp
+    });
+    let mut arch = ArchConfig::builder(a.input).decoder(decoder);
+    if let Some(h) = a.local_hidden {
+        arch = arch.local_hidden(h);
+    }
+    let arch = arch.build()?;
+    // Every epoch's checkpoint goes to OUT.checkpoints/; OUT is the one chosen on validation.
     let checkpoints = a.out.with_extension("checkpoints");
     let mut cfg = TrainConfig::builder()
         .epochs(a.epochs)
@@ -425,6 +536,12 @@ pub fn recon(args: ReconCmd) -> anyhow::Result<()> {
     }
     if let Some(t) = a.threads {
         cfg = cfg.threads(t);
+    }
+    if let Some(w) = a.weight_decay {
+        cfg = cfg.weight_decay(w);
+    }
+    if let Some(w) = a.warmup_steps {
+        cfg = cfg.warmup_steps(w);
     }
     let cfg = cfg.build()?;
     let bar = ProgressBar::new(1);
@@ -489,20 +606,47 @@ pub fn recon(args: ReconCmd) -> anyhow::Result<()> {
             checkpoints.display()
         )
     })?;
-    std::fs::copy(last, &a.out)
-        .with_context(|| format!("copying {} to {}", last.display(), a.out.display()))?;
-    println!(
-        "wrote {} ({} parameters, {} steps, {:.1} min)",
-        a.out.display(),
-        report.parameters,
-        report.steps,
-        started.elapsed().as_secs_f64() / 60.0
-    );
-    if let Some(last) = metrics.last() {
-        println!(
-            "last validation: J {:.4} (template {:.4}), CD_UL1 {:.2} mm (template {:.2})",
-            last.j, last.template_j, last.cd_ul1_mm, last.template_cd_ul1_mm
-        );
+    // Model selection: the template is candidate zero, every epoch a candidate; the epoch that
+    // closes the largest share of the validation J gap is kept, with its record in OUT.
+    match select_epoch(&metrics) {
+        Some(sel) => {
+            let chosen = checkpoints.join(format!("epoch-{:04}.safetensors", sel.epoch));
+            flexrec_recon::model::write_selected(&chosen, &a.out, &sel).with_context(|| {
+                format!("writing {} from {}", a.out.display(), chosen.display())
+            })?;
+            println!(
+                "wrote {} ({} parameters, {} steps, {:.1} min): epoch {} of {} kept, validation J {:.4} (template {:.4}), CD_UL1 {:.2} mm (template {:.2}); gap closed J {:.1} %, CD_UL1 {:.1} %",
+                a.out.display(),
+                report.parameters,
+                report.steps,
+                started.elapsed().as_secs_f64() / 60.0,
+                sel.epoch,
+                sel.candidates,
+                sel.j,
+                sel.template_j,
+                sel.cd_ul1_mm,
+                sel.template_cd_ul1_mm,
+                100.0 * sel.gap_closed_j,
+                100.0 * sel.gap_closed_cd
+            );
+            if !sel.beats_template {
+                println!(
+                    "warning: no epoch beats the undeformed template on validation; the file is flagged and `flexrec replay --plugin recon:{}` passes the template through",
+                    a.out.display()
+                );
+            }
+        }
+        None => {
+            std::fs::copy(last, &a.out)
+                .with_context(|| format!("copying {} to {}", last.display(), a.out.display()))?;
+            println!(
+                "wrote {} ({} parameters, {} steps, {:.1} min): the last epoch, not selected (no validation frames)",
+                a.out.display(),
+                report.parameters,
+                report.steps,
+                started.elapsed().as_secs_f64() / 60.0
+            );
+        }
     }
     Ok(())
 }

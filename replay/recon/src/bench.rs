@@ -140,17 +140,64 @@ const PAPER_TABLE: [PaperRow; 7] = [
     ),
 ];
 
-/// The paper's rate target for a model kind on its GPU, Hz.
+/// The rate target of a model kind on one core, frames/s (issue 33: robot 400, dense points
+/// 185, Kinect 60; the paper's RTX 4090 rates are 185 robot and 33 dense points).
 fn rate_target(kind: InputKind) -> Option<f64> {
     match kind {
-        InputKind::Robot => Some(185.0),
-        InputKind::Points => Some(33.0),
+        InputKind::Robot => Some(400.0),
+        InputKind::Points => Some(185.0),
+        InputKind::Kinect => Some(60.0),
         _ => None,
     }
 }
 
-/// Mean metrics of a model over examples.
+/// The accuracy targets of a model kind: shares of the `J` and `CD_UL1` gaps closed on
+/// held-out sequences and on the unseen objects, %, and the lowest share any one object may
+/// show, % (issue 33).
+struct AccuracyTargets {
+    held_out: f64,
+    unseen: f64,
+    worst_object: Option<f64>,
+}
+
+fn accuracy_targets(kind: InputKind) -> Option<AccuracyTargets> {
+    match kind {
+        InputKind::Robot => Some(AccuracyTargets {
+            held_out: 80.0,
+            unseen: 50.0,
+            worst_object: Some(-2.0),
+        }),
+        InputKind::Points => Some(AccuracyTargets {
+            held_out: 75.0,
+            unseen: 50.0,
+            worst_object: None,
+        }),
+        InputKind::Kinect => Some(AccuracyTargets {
+            held_out: 40.0,
+            unseen: 25.0,
+            worst_object: None,
+        }),
+        _ => None,
+    }
+}
+
+/// Sums of a model's metrics over frames (one object or a whole set).
+#[derive(Debug, Clone, Copy, Default)]
 struct Accuracy {
+    frames: usize,
+    j: f64,
+    cd: f64,
+    pfd: f64,
+    roi: f64,
+    roi_frames: usize,
+    tj: f64,
+    tcd: f64,
+    icd: f64,
+}
+
+/// Means of an [`Accuracy`].
+#[derive(Debug, Clone, Copy)]
+struct Means {
     frames: usize,
     j: f64,
     cd: f64,
@@ -161,26 +208,55 @@ struct Accuracy {
     icd: f64,
 }
 
+impl Accuracy {
+    fn merge(&mut self, o: &Accuracy) {
+        self.frames += o.frames;
+        self.j += o.j;
+        self.cd += o.cd;
+        self.pfd += o.pfd;
+        self.roi += o.roi;
+        self.roi_frames += o.roi_frames;
+        self.tj += o.tj;
+        self.tcd += o.tcd;
+        self.icd += o.icd;
+    }
+
+    fn means(&self) -> Means {
+        let n = self.frames.max(1) as f64;
+        Means {
+            frames: self.frames,
+            j: self.j / n,
+            cd: self.cd / n,
+            pfd: self.pfd / n,
+            roi: self.roi / self.roi_frames.max(1) as f64,
+            tj: self.tj / n,
+            tcd: self.tcd / n,
+            icd: self.icd / n,
+        }
+    }
+}
+
+impl Means {
+    /// Shares of the `J` and `CD_UL1` gaps closed, %.
+    fn gaps(&self) -> (f64, f64) {
+        (
+            100.0 * gap_closed(self.j, self.tj, 1.0),
+            100.0 * gap_closed(self.cd, self.tcd, self.icd),
+        )
+    }
+}
+
+/// Per object, a model's metrics over at most `max_frames` frames of `examples` (an even
+/// spread) whose object `keep` accepts.
 fn accuracy(
     model: &Reconstructor,
     examples: &crate::training::DatasetExamples,
     keep: &dyn Fn(&str) -> bool,
     max_frames: usize,
-) -> Result<Option<Accuracy>> {
+) -> Result<std::collections::BTreeMap<String, Accuracy>> {
     let opts = MetricOptions::default();
-    let mut acc = Accuracy {
-        frames: 0,
-        j: 0.0,
-        cd: 0.0,
-        pfd: 0.0,
-        roi: 0.0,
-        tj: 0.0,
-        tcd: 0.0,
-        icd: 0.0,
-    };
-    let mut roi_n = 0usize;
+    let mut out: std::collections::BTreeMap<String, Accuracy> = std::collections::BTreeMap::new();
     let mut prepared = std::collections::BTreeMap::new();
-    // An even spread over the set when it is larger than the budget.
     let idx: Vec<usize> = (0..examples.examples.len())
         .filter(|&i| keep(&examples.objects[i]))
         .collect();
@@ -204,35 +280,38 @@ fn accuracy(
         let contact = ex.contact.map(|c| Point3::new(c[0], c[1], c[2]));
         let m = ctx.evaluate(&pred, contact)?;
         let b = ctx.evaluate(&template, contact)?;
+        let acc = out.entry(examples.objects[i].clone()).or_default();
         acc.frames += 1;
         acc.j += m.j;
         acc.cd += m.cd_ul1_mm;
         acc.pfd += m.l_pfd;
         if let Some(r) = m.l_roi {
             acc.roi += r;
-            roi_n += 1;
+            acc.roi_frames += 1;
         }
         acc.tj += b.j;
         acc.tcd += b.cd_ul1_mm;
         acc.icd += ctx.evaluate(&gt, contact)?.cd_ul1_mm;
     }
-    if acc.frames == 0 {
-        return Ok(None);
+    Ok(out)
+}
+
+/// The dataset arrays a model of `kind` reads.
+fn arrays_read(kind: InputKind) -> &'static [&'static str] {
+    match kind {
+        InputKind::Robot => &["robot_history"],
+        InputKind::Points => &["synthetic_dense"],
+        InputKind::PointsSparse => &["synthetic_sparse"],
+        InputKind::Kinect => &["kinect_points"],
+        InputKind::RobotKinect => &["robot_history", "kinect_points"],
     }
-    let n = acc.frames as f64;
-    acc.j /= n;
-    acc.cd /= n;
-    acc.pfd /= n;
-    acc.roi /= roi_n.max(1) as f64;
-    acc.tj /= n;
-    acc.tcd /= n;
-    acc.icd /= n;
-    Ok(Some(acc))
 }
 
 /// Runs `flexrec bench recon` for every model `<kind>.safetensors` in `models`, on the exported
 /// dataset `data` (its test part: held-out sequences of the training objects, and, with an
-/// object split, the unseen objects), scoring at most `max_frames` frames per set.
+/// object split, the unseen objects), scoring at most `max_frames` frames per set: per model its
+/// rate on one and two cores, and per set and per object template against model `J` and
+/// `CD_UL1` and the share of the gap to a perfect prediction closed.
 pub fn recon_bench(models: &Path, data: &Path, max_frames: usize) -> Result<Report> {
     let manifest = Manifest::read(data)?;
     let unseen: Vec<String> = match &manifest.split.kind {
@@ -248,10 +327,30 @@ pub fn recon_bench(models: &Path, data: &Path, max_frames: usize) -> Result<Repo
         }
         found += 1;
         let model = Reconstructor::load(&path, Some(kind))?;
+        let sec = report.section(format!(
+            "model `{kind}`, {} decoder ({})",
+            model.arch().decoder,
+            path.display()
+        ));
+        if let Some(missing) = arrays_read(kind).iter().find(|a| !manifest.has_array(a)) {
+            sec.text(format!(
+                "skipped: the dataset holds no `{missing}` array for this input"
+            ));
+            continue;
+        }
+        sec.text(format!(
+            "model selection: {}",
+            crate::plugin::Validation::of(model.selection()).describe()
+        ));
         let test = load_examples(data, kind, Part::Test, None)?;
-        let sec = report.section(format!("model `{kind}` ({})", path.display()));
-        // Rate: end to end from a bundle's inputs to the full mesh, batch 1.
-        if let Some(ex) = test.examples.first() {
+        // Rate: end to end from a bundle's inputs to the full mesh, batch 1, on a frame in
+        // contact (the local decoder returns the template out of contact at once).
+        if let Some(ex) = test
+            .examples
+            .iter()
+            .find(|e| e.contact.is_some())
+            .or(test.examples.first())
+        {
             let obj = model.prepare(&ex.template);
             let rates = crate::model::measure_throughput(&model, &obj, &ex.history, 300, &[1, 2])?;
             for r in rates {
@@ -266,34 +365,43 @@ pub fn recon_bench(models: &Path, data: &Path, max_frames: usize) -> Result<Repo
                     r.encoder_median_ms,
                     (r.median_ms - r.encoder_median_ms).max(0.0)
                 ));
-                if let Some(t) = rate_target(kind) {
+                if r.threads == 1
+                    && let Some(t) = rate_target(kind)
+                {
                     f = f
                         .target(Target::AtLeast(t))
-                        .note("the paper's RTX 4090 rate");
+                        .note("issue 33's one-core target");
                 }
                 sec.figure(f);
             }
         } else {
             sec.text("no test frames for this input: rate not measured");
         }
-        for (label, keep, targeted) in [
+        let targets = accuracy_targets(kind);
+        let mut worst: Option<(String, f64)> = None;
+        for (label, keep, unseen_set) in [
             (
                 "held-out sequences",
                 Box::new(|o: &str| !unseen.iter().any(|u| u == o)) as Box<dyn Fn(&str) -> bool>,
-                true,
+                false,
             ),
             (
                 "unseen objects",
                 Box::new(|o: &str| unseen.iter().any(|u| u == o)),
-                false,
+                true,
             ),
         ] {
-            let Some(a) = accuracy(&model, &test, &*keep, max_frames)? else {
+            let per_object = accuracy(&model, &test, &*keep, max_frames)?;
+            if per_object.is_empty() {
                 sec.text(format!("{label}: no frames in the dataset's test part"));
                 continue;
-            };
-            let gj = gap_closed(a.j, a.tj, 1.0);
-            let gcd = gap_closed(a.cd, a.tcd, a.icd);
+            }
+            let mut all = Accuracy::default();
+            for a in per_object.values() {
+                all.merge(a);
+            }
+            let a = all.means();
+            let (gj, gcd) = a.gaps();
             sec.text(format!(
                 "{label} ({} frames): J {:.4} (template {:.4}), CD_UL1 {:.2} mm (template {:.2}, a perfect prediction {:.2}), L_PFD {:.3}e-3, L_ROI {:.3}e-3",
                 a.frames,
@@ -305,24 +413,46 @@ pub fn recon_bench(models: &Path, data: &Path, max_frames: usize) -> Result<Repo
                 a.pfd * 1e3,
                 a.roi * 1e3
             ));
-            let mut fj = Figure::new(
-                format!("{label}: share of the J gap closed"),
-                gj * 100.0,
-                "%",
-            );
-            let mut fc = Figure::new(
-                format!("{label}: share of the CD_UL1 gap closed"),
-                gcd * 100.0,
-                "%",
-            );
-            if targeted {
-                fj = fj.target(Target::AtLeast(50.0));
-                fc = fc.target(Target::AtLeast(50.0));
-            } else {
-                fj = fj.note("reported, not tuned to");
-                fc = fc.note("reported, not tuned to");
+            sec.text(format!(
+                "  {:<20} {:>6} {:>8} {:>10} {:>9} {:>11} {:>9} {:>8} {:>8}",
+                "object",
+                "frames",
+                "J",
+                "template J",
+                "CD mm",
+                "template CD",
+                "ideal CD",
+                "gap J",
+                "gap CD"
+            ));
+            for (object, acc) in &per_object {
+                let m = acc.means();
+                let (oj, ocd) = m.gaps();
+                sec.text(format!(
+                    "  {:<20} {:>6} {:>8.4} {:>10.4} {:>9.3} {:>11.3} {:>9.3} {:>7.1}% {:>7.1}%",
+                    object, m.frames, m.j, m.tj, m.cd, m.tcd, m.icd, oj, ocd
+                ));
+                let low = oj.min(ocd);
+                if worst.as_ref().is_none_or(|(_, w)| low < *w) {
+                    worst = Some((object.clone(), low));
+                }
+            }
+            let mut fj = Figure::new(format!("{label}: share of the J gap closed"), gj, "%");
+            let mut fc = Figure::new(format!("{label}: share of the CD_UL1 gap closed"), gcd, "%");
+            if let Some(t) = &targets {
+                let want = if unseen_set { t.unseen } else { t.held_out };
+                fj = fj.target(Target::AtLeast(want));
+                fc = fc.target(Target::AtLeast(want));
             }
             sec.figure(fj).figure(fc);
+        }
+        if let Some((object, low)) = worst {
+            let mut f = Figure::new("lowest share of a gap closed by any one object", low, "%")
+                .note(format!("{object}, J or CD_UL1"));
+            if let Some(w) = targets.as_ref().and_then(|t| t.worst_object) {
+                f = f.target(Target::AtLeast(w));
+            }
+            sec.figure(f);
         }
     }
     if found == 0 {

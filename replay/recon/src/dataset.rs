@@ -338,8 +338,16 @@ pub struct Manifest {
     pub sources: Vec<SourceEntry>,
     /// The arrays of every source directory.
     pub arrays: BTreeMap<String, ArraySpec>,
-    /// The first recording's calibration (every camera's parameters).
+    /// The first recording's calibration (every camera's parameters; null for a simulated
+    /// robot set).
     pub calibration: serde_json::Value,
+    /// Per object, the number of distinct contact places (rest contact and poke direction) its
+    /// frames come from. Manifests from before it have none.
+    #[serde(default)]
+    pub contact_places: BTreeMap<String, usize>,
+    /// How a set made without recordings was generated (`flexrec dataset sim`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub generator: Option<serde_json::Value>,
 }
 
 impl Manifest {
@@ -375,6 +383,12 @@ impl Manifest {
             }
         }
         out
+    }
+
+    /// Whether the source directories hold the array `name` (`gt_vertices`, `kinect_points`,
+    /// ...): a simulated robot set has no clouds.
+    pub fn has_array(&self, name: &str) -> bool {
+        self.arrays.contains_key(name)
     }
 
     /// The objects of one part.

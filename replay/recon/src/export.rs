@@ -352,6 +352,13 @@ pub fn export_dataset(
             entry.template_baseline = Some(BaselineSummary::of(&rows));
         }
     }
+    // Every simulated (and lab) sequence pokes one place: the distinct places of an object are
+    // its distinct (recording, sequence) pairs.
+    let mut contact_places: BTreeMap<String, usize> = BTreeMap::new();
+    for (h, frames) in heads.iter().zip(&collected) {
+        let seqs: BTreeSet<u32> = frames.iter().map(|f| f.sequence).collect();
+        *contact_places.entry(h.object.clone()).or_default() += seqs.len();
+    }
     let manifest = Manifest {
         format: DATASET_FORMAT.into(),
         created_by: format!("flexrec {}", env!("CARGO_PKG_VERSION")),
@@ -371,6 +378,8 @@ pub fn export_dataset(
             .first()
             .map(|h| h.calibration.raw.clone())
             .unwrap_or_default(),
+        contact_places,
+        generator: None,
     };
     let path = dir.join("manifest.json");
     std::fs::write(

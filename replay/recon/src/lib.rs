@@ -7,7 +7,8 @@
 //! - [`recording`]: what a recording says about itself (calibration, template, alignment).
 //! - [`input`]: the model's inputs from a replay bundle (shared by the export and the plugin).
 //! - [`export`], [`dataset`]: `flexrec export dataset` and the exported layout; [`make`]:
-//!   `flexrec dataset make`.
+//!   `flexrec dataset make`; [`simset`]: `flexrec dataset sim` (robot frames straight from the
+//!   simulator, many contact places per object).
 //! - [`eval`]: `flexrec eval` and the `eval` replay plugin.
 //! - [`bench`]: `flexrec bench eval` and `flexrec bench recon`.
 //! - [`model`]: the reconstruction network (training on the CPU, fast inference);
@@ -28,6 +29,7 @@ pub mod onnx;
 pub mod plugin;
 pub mod recording;
 pub mod sampling;
+pub mod simset;
 pub mod spatial;
 pub mod training;
 

@@ -54,6 +54,68 @@ impl ModelSource {
             Self::Onnx(m) => m.kind(),
         }
     }
+
+    /// What the model's selection record says (see [`crate::model::Selection`]): whether it
+    /// beat the undeformed template on validation data.
+    pub fn validation(&self) -> Validation {
+        match self {
+            Self::Native(m) => Validation::of(m.selection()),
+            Self::Onnx(_) => Validation::Unrecorded,
+        }
+    }
+}
+
+/// What a model's checkpoint says about its validation against the template.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Validation {
+    /// Chosen on validation data, and better than the template there.
+    BeatsTemplate(crate::model::Selection),
+    /// Chosen on validation data, and not better than the template there: the plugin passes the
+    /// template through instead of the model's meshes.
+    WorseThanTemplate(crate::model::Selection),
+    /// No record (an ONNX model, or a checkpoint from before model selection).
+    Unrecorded,
+}
+
+impl Validation {
+    /// What a selection record (or its absence) says.
+    pub fn of(selection: Option<&crate::model::Selection>) -> Self {
+        match selection {
+            Some(s) if s.beats_template => Validation::BeatsTemplate(s.clone()),
+            Some(s) => Validation::WorseThanTemplate(s.clone()),
+            None => Validation::Unrecorded,
+        }
+    }
+
+    /// One line for the plugin's summary.
+    pub fn describe(&self) -> String {
+        let figures = |s: &crate::model::Selection| {
+            format!(
+                "epoch {} of {}, {} validation frames: J {:.4} (template {:.4}), CD_UL1 {:.2} mm (template {:.2}); gap closed J {:.1} %, CD_UL1 {:.1} %",
+                s.epoch,
+                s.candidates,
+                s.validation_frames,
+                s.j,
+                s.template_j,
+                s.cd_ul1_mm,
+                s.template_cd_ul1_mm,
+                100.0 * s.gap_closed_j,
+                100.0 * s.gap_closed_cd
+            )
+        };
+        match self {
+            Validation::BeatsTemplate(s) => {
+                format!("beats the template on validation ({})", figures(s))
+            }
+            Validation::WorseThanTemplate(s) => format!(
+                "does NOT beat the undeformed template on validation ({}): the plugin outputs the template instead",
+                figures(s)
+            ),
+            Validation::Unrecorded => {
+                "no validation record in the model file: its meshes are passed on unchecked".into()
+            }
+        }
+    }
 }
 
 /// The reconstruction plugin, set up for one recording.
@@ -73,6 +135,7 @@ pub struct ReconPlugin {
     clouds: VecDeque<Cloud>,
     scored: Vec<(f64, f64, f64, f64)>,
     frames: u64,
+    validation: Validation,
 }
 
 impl std::fmt::Debug for ReconPlugin {
@@ -154,7 +217,20 @@ impl ReconPlugin {
             ModelSource::Onnx(_) => None,
         };
         let cloud = CloudOptions::default();
+        let validation = model.validation();
+        match &validation {
+            Validation::WorseThanTemplate(_) => tracing::warn!(
+                model_kind = %kind,
+                "the recon model {}",
+                validation.describe()
+            ),
+            Validation::Unrecorded => {
+                tracing::info!(model_kind = %kind, "{}", validation.describe())
+            }
+            Validation::BeatsTemplate(_) => {}
+        }
         Ok(Self {
+            validation,
             workspace: cloud.workspace(&template_mesh),
             unit: UnitCube::from_mesh(&template_mesh)?,
             ground_truth: head.topics.contains(mvs).then(|| mvs.to_string()),
@@ -252,6 +328,10 @@ impl ReconPlugin {
             clouds.insert(0, clouds[0].clone());
         }
         let history = History { robot, clouds };
+        if matches!(self.validation, Validation::WorseThanTemplate(_)) {
+            // Candidate zero won the model selection: the template is the better prediction.
+            return Ok(Some(self.template_mesh.vertices().to_vec()));
+        }
         let vertices = match &self.model {
             ModelSource::Native(m) => {
                 let prepared = self.prepared.as_ref().ok_or_else(|| ReconError::Input {
@@ -376,6 +456,7 @@ impl Plugin for ReconPlugin {
             ("model_kind".to_string(), self.model.kind().to_string()),
             ("reference".to_string(), self.reference.clone()),
             ("frames_scored_in_contact".to_string(), n.to_string()),
+            ("model_validation".to_string(), self.validation.describe()),
         ]);
         if n > 0 {
             m.insert("j_mean".into(), format!("{:.4}", mean(|s| s.0)));

@@ -56,6 +56,26 @@ pub fn load_examples(
             ),
         });
     }
+    let needed: &[&str] = match kind {
+        InputKind::Robot => &["robot_history"],
+        InputKind::Points => &["synthetic_dense"],
+        InputKind::PointsSparse => &["synthetic_sparse"],
+        InputKind::Kinect => &["kinect_points"],
+        InputKind::RobotKinect => &["robot_history", "kinect_points"],
+    };
+    if let Some(missing) = needed.iter().find(|a| !manifest.has_array(a)) {
+        return Err(ReconError::Input {
+            what: dir.join("manifest.json").display().to_string(),
+            reason: format!(
+                "holds no `{missing}` array, which a `{kind}` model reads ({})",
+                manifest
+                    .generator
+                    .as_ref()
+                    .map(|_| "a simulated robot set: make one with `flexrec dataset make` for the cloud inputs")
+                    .unwrap_or("export the recordings again")
+            ),
+        });
+    }
     let mut templates: BTreeMap<String, Arc<Template>> = BTreeMap::new();
     let mut out = DatasetExamples {
         examples: Vec::new(),
@@ -222,6 +242,8 @@ impl TrainOptions {
 pub struct EpochMetrics {
     /// Epoch (0-based).
     pub epoch: usize,
+    /// Validation frames scored.
+    pub frames: usize,
     /// Mean `J` of the predictions.
     pub j: f64,
     /// Mean `CD_UL1` of the predictions, mm.
@@ -329,13 +351,87 @@ fn validation_metrics(
     if n == 0 {
         return None;
     }
+    let frames = n;
     let n = n as f64;
     Some(EpochMetrics {
         epoch,
+        frames,
         j: j / n,
         cd_ul1_mm: cd / n,
         template_j: tj / n,
         template_cd_ul1_mm: tcd / n,
         ideal_cd_ul1_mm: icd / n,
     })
+}
+
+/// Model selection over the epochs' validation metrics: the undeformed template is candidate
+/// zero, each epoch a candidate; the epoch that closes the largest share of the template's
+/// validation `J` gap is kept (ties: the larger `CD_UL1` share). The record says whether it
+/// beats the template at all (both shares above 0); `None` without validation metrics.
+pub fn select_epoch(metrics: &[EpochMetrics]) -> Option<crate::model::Selection> {
+    let score = |m: &EpochMetrics| {
+        (
+            crate::eval::gap_closed(m.j, m.template_j, 1.0),
+            crate::eval::gap_closed(m.cd_ul1_mm, m.template_cd_ul1_mm, m.ideal_cd_ul1_mm),
+        )
+    };
+    // An undefined share (no gap) never wins.
+    let rank = |x: f64| if x.is_nan() { f64::NEG_INFINITY } else { x };
+    let best = metrics.iter().max_by(|a, b| {
+        let (sa, sb) = (score(a), score(b));
+        rank(sa.0)
+            .total_cmp(&rank(sb.0))
+            .then(rank(sa.1).total_cmp(&rank(sb.1)))
+    })?;
+    let (gj, gcd) = score(best);
+    Some(crate::model::Selection {
+        epoch: best.epoch + 1,
+        candidates: metrics.len(),
+        validation_frames: best.frames,
+        j: best.j,
+        template_j: best.template_j,
+        cd_ul1_mm: best.cd_ul1_mm,
+        template_cd_ul1_mm: best.template_cd_ul1_mm,
+        ideal_cd_ul1_mm: best.ideal_cd_ul1_mm,
+        gap_closed_j: gj,
+        gap_closed_cd: gcd,
+        beats_template: gj > 0.0 && gcd > 0.0,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn m(epoch: usize, j: f64, cd: f64) -> EpochMetrics {
+        EpochMetrics {
+            epoch,
+            frames: 10,
+            j,
+            cd_ul1_mm: cd,
+            template_j: 0.98,
+            template_cd_ul1_mm: 2.4,
+            ideal_cd_ul1_mm: 2.0,
+        }
+    }
+
+    #[test]
+    fn selection_keeps_the_best_epoch_and_flags_a_model_worse_than_the_template() {
+        // The best epoch is the middle one, not the last.
+        let s = select_epoch(&[m(0, 0.981, 2.35), m(1, 0.995, 2.1), m(2, 0.99, 2.2)])
+            .expect("a selection");
+        assert_eq!(s.epoch, 2);
+        assert_eq!(s.candidates, 3);
+        assert!((s.gap_closed_j - 0.75).abs() < 1e-9, "{s:?}");
+        assert!(s.beats_template);
+        // Every epoch worse than the template (candidate zero): flagged.
+        let s = select_epoch(&[m(0, 0.97, 2.6), m(1, 0.975, 2.5)]).expect("a selection");
+        assert_eq!(s.epoch, 2);
+        assert!(s.gap_closed_j < 0.0);
+        assert!(!s.beats_template);
+        // Better in J but worse in CD_UL1: not a model that beats the template.
+        let s = select_epoch(&[m(0, 0.99, 2.5)]).expect("a selection");
+        assert!(!s.beats_template);
+        assert!(select_epoch(&[]).is_none());
+    }
 }

@@ -1276,7 +1276,20 @@ mod plugin {
         assert!(frames >= 20, "{frames} frames scored");
         let j = all["j"]["mean"].as_f64().expect("J");
         let tj = all["template_j"]["mean"].as_f64().expect("template J");
-        assert!(j > tj, "J {j} is not above the template's {tj}");
+        // The recording is a session no training frame came from (the training set's places
+        // are simulated with seeds from 1 000 000 on; this one with the session's default
+        // seed, 0): the shipped robot model must close at least half the template's J gap on it.
+        let closed = (j - tj) / (1.0 - tj);
+        h.note(format!(
+            "J {j:.4}, template {tj:.4}: {:.1} % of the gap closed",
+            100.0 * closed
+        ));
+        assert!(
+            closed >= 0.5,
+            "J {j:.4} against the template's {tj:.4} closes {:.1} % of the gap (at least 50 %)\n{}",
+            100.0 * closed,
+            h.report()
+        );
         // Every predicted mesh is a valid mesh of the template's topology.
         let faces = flexrec_recon::recording::RecordingHead::read(&aligned)
             .expect("head")
@@ -1299,8 +1312,10 @@ mod plugin {
     fn the_shipped_robot_model_gives_the_same_vertices_through_onnx_runtime() {
         let h = Harness::new("recon_onnx");
         let data = made_dataset();
-        let model_path =
-            flexrec_recon::plugin::shipped_model(InputKind::Robot).expect("a shipped robot model");
+        // A Real-NVP robot model (the paper's flow, the architecture a lab's own PyTorch code
+        // exports): the shipped robot model is the local contact decoder, whose first-touch
+        // search has no ONNX form.
+        let model_path = repo_file("replay/recon/tests/fixtures/robot-real-nvp.safetensors");
         let aligned = data.join("recordings/foam_dice.aligned.mcap");
         let head = flexrec_recon::recording::RecordingHead::read(&aligned).expect("head");
         let model = Reconstructor::load(&model_path, Some(InputKind::Robot)).expect("loads");

@@ -4,7 +4,8 @@
 //! ([`FORMAT_VERSION`]), `input_kind`, `arch` (JSON of [`ArchConfig`]), `normalisation` (JSON:
 //! the frame rule and `force_scale`), `train_config` (JSON of [`TrainConfig`], or `null`),
 //! `epoch` (epochs completed), `global_step`, `seed`, `optimizer` (`adamw` or `none`),
-//! `adam_step`. Tensors: `param.<name>`, and with an optimiser `adam.m.<name>`,
+//! `adam_step`, and for a model chosen by validation `selection` (JSON of [`Selection`]).
+//! Tensors: `param.<name>`, and with an optimiser `adam.m.<name>`,
 //! `adam.v.<name>`, all f32.
 
 use std::collections::HashMap;
@@ -41,6 +42,39 @@ pub struct CheckpointInfo {
     pub global_step: usize,
     /// The seed the model was initialised with.
     pub seed: u64,
+    /// How the model was chosen on validation data, when it was (see [`write_selected`]).
+    pub selection: Option<Selection>,
+}
+
+/// The model selection record of a checkpoint: the undeformed template is candidate zero, every
+/// epoch's checkpoint a candidate, and the one with the largest share of the validation `J` gap
+/// closed is kept. `beats_template` is false when no epoch beat the template on validation: the
+/// reconstruction plugin then passes the template through and says so.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Selection {
+    /// The kept epoch (1-based; the checkpoint `epoch-NNNN.safetensors`).
+    pub epoch: usize,
+    /// Epochs that were candidates.
+    pub candidates: usize,
+    /// Validation frames scored.
+    pub validation_frames: usize,
+    /// Mean validation `J` of the kept epoch.
+    pub j: f64,
+    /// Mean validation `J` of the template.
+    pub template_j: f64,
+    /// Mean validation `CD_UL1` of the kept epoch, mm.
+    pub cd_ul1_mm: f64,
+    /// Mean validation `CD_UL1` of the template, mm.
+    pub template_cd_ul1_mm: f64,
+    /// Mean validation `CD_UL1` of a perfect prediction (the sampling floor), mm.
+    pub ideal_cd_ul1_mm: f64,
+    /// Share of the template's `J` gap to a perfect prediction closed (1 = perfect, below 0:
+    /// worse than the template).
+    pub gap_closed_j: f64,
+    /// Share of the template's `CD_UL1` gap closed.
+    pub gap_closed_cd: f64,
+    /// Whether the kept epoch beats the template on validation (`J` gap closed above 0).
+    pub beats_template: bool,
 }
 
 fn bad(path: &Path, expected: impl Into<String>, found: impl Into<String>) -> ReconError {
@@ -111,6 +145,9 @@ pub(crate) fn save(
         "adam_step".to_owned(),
         opt.map_or(0, |o| o.step).to_string(),
     );
+    if let Some(sel) = &info.selection {
+        meta.insert("selection".to_owned(), json(sel));
+    }
     let tensors = tensors
         .into_iter()
         .map(|(n, shape, data)| (n, Dtype::F32, shape, data))
@@ -257,6 +294,13 @@ fn parse_info(path: &Path, meta: &HashMap<String, String>) -> Result<CheckpointI
         v.parse()
             .map_err(|_| bad(path, format!("an integer {k}"), v.clone()))
     };
+    let selection = match meta.get("selection") {
+        Some(text) => Some(
+            serde_json::from_str(text)
+                .map_err(|e| bad(path, "a `selection` JSON object", e.to_string()))?,
+        ),
+        None => None,
+    };
     Ok(CheckpointInfo {
         format_version: FORMAT_VERSION,
         arch,
@@ -264,6 +308,7 @@ fn parse_info(path: &Path, meta: &HashMap<String, String>) -> Result<CheckpointI
         epoch: num("epoch")? as usize,
         global_step: num("global_step")? as usize,
         seed: num("seed")?,
+        selection,
     })
 }
 
@@ -282,6 +327,31 @@ fn header(path: &Path, bytes: &[u8]) -> Result<HashMap<String, String>> {
             "a header without metadata",
         )
     })
+}
+
+/// Copies the checkpoint `src` to `dst` (through a temporary file) with `selection` in its
+/// metadata; every tensor and every other metadata value is kept.
+pub fn write_selected(src: &Path, dst: &Path, selection: &Selection) -> Result<()> {
+    let bytes = read(src)?;
+    let mut meta = header(src, &bytes)?;
+    parse_info(src, &meta)?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| {
+        bad(
+            src,
+            "a safetensors file",
+            format!("unreadable tensors: {e}"),
+        )
+    })?;
+    let tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(name, v)| (name, v.dtype(), v.shape().to_vec(), v.data().to_vec()))
+        .collect();
+    meta.insert(
+        "selection".to_owned(),
+        serde_json::to_string(selection).unwrap_or_else(|_| "null".into()),
+    );
+    write_file(dst, &tensors, meta)
 }
 
 /// Reads and checks a checkpoint's metadata (the tensors are not checked).

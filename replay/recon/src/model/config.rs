@@ -7,6 +7,65 @@ use serde::{Deserialize, Serialize};
 use super::InputKind;
 use crate::{ReconError, Result};
 
+/// What deforms the template. The names ([`Decoder::name`]) are stable: they appear in
+/// checkpoints and on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Decoder {
+    /// The paper's conditional Real-NVP on the decimated template (`real-nvp`): every vertex
+    /// moves by a flow conditioned on the per-frame latent.
+    #[default]
+    RealNvp,
+    /// A per-vertex displacement conditioned on the vertex's relation to the contact, exactly
+    /// zero outside a window around it (`local-contact`, robot input only; see
+    /// [`super::local`]).
+    LocalContact,
+}
+
+impl Decoder {
+    /// Both decoders.
+    pub const ALL: [Decoder; 2] = [Decoder::RealNvp, Decoder::LocalContact];
+
+    /// The stable name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Decoder::RealNvp => "real-nvp",
+            Decoder::LocalContact => "local-contact",
+        }
+    }
+}
+
+impl std::fmt::Display for Decoder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Decoder {
+    type Err = ReconError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        Decoder::ALL
+            .into_iter()
+            .find(|d| d.name() == s)
+            .ok_or_else(|| ReconError::Config {
+                option: "decoder",
+                reason: format!(
+                    "unknown decoder {s:?}; known: {}",
+                    Decoder::ALL.map(Decoder::name).join(", ")
+                ),
+            })
+    }
+}
+
+fn default_local_hidden() -> usize {
+    16
+}
+
+fn default_local_window() -> f32 {
+    8.0
+}
+
 /// The architecture of a model: everything that fixes its parameter shapes and its outputs.
 /// Stored in every checkpoint. Build one with [`ArchConfig::builder`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -39,6 +98,16 @@ pub struct ArchConfig {
     pub decimate_to: usize,
     /// Forces are divided by this (N) before the robot encoder.
     pub force_scale: f32,
+    /// The decoder. Checkpoints from before the choice existed are Real-NVP.
+    #[serde(default)]
+    pub decoder: Decoder,
+    /// Hidden width of the local decoder's two per-vertex MLPs (two hidden layers each).
+    #[serde(default = "default_local_hidden")]
+    pub local_hidden: usize,
+    /// Radius of the local decoder's window, in predicted spreads: a vertex farther than
+    /// `local_window` spreads from the rest contact point does not move at all.
+    #[serde(default = "default_local_window")]
+    pub local_window: f32,
 }
 
 impl ArchConfig {
@@ -64,6 +133,9 @@ impl ArchConfig {
                 flow_hidden: 64,
                 decimate_to: 600,
                 force_scale: 20.0,
+                decoder: Decoder::RealNvp,
+                local_hidden: default_local_hidden(),
+                local_window: default_local_window(),
             },
         }
     }
@@ -82,6 +154,7 @@ impl ArchConfig {
             ("cloud_points", self.cloud_points),
             ("flow_blocks", self.flow_blocks),
             ("flow_hidden", self.flow_hidden),
+            ("local_hidden", self.local_hidden),
         ];
         for (option, v) in positive {
             if v == 0 {
@@ -95,6 +168,21 @@ impl ArchConfig {
             return Err(ReconError::Config {
                 option: "heads",
                 reason: format!("{} heads do not divide embed {}", self.heads, self.embed),
+            });
+        }
+        if self.decoder == Decoder::LocalContact && self.input_kind != InputKind::Robot {
+            return Err(ReconError::Config {
+                option: "decoder",
+                reason: format!(
+                    "the local-contact decoder reads the robot's contact; a `{}` model needs real-nvp",
+                    self.input_kind
+                ),
+            });
+        }
+        if !(self.local_window.is_finite() && self.local_window >= 1.0) {
+            return Err(ReconError::Config {
+                option: "local_window",
+                reason: format!("{} spreads: needs a finite value >= 1", self.local_window),
             });
         }
         if !(self.force_scale.is_finite() && self.force_scale > 0.0) {
@@ -154,6 +242,13 @@ setters!(ArchConfigBuilder,
     decimate_to: usize,
     /// Force normalisation (N). Default 20.
     force_scale: f32,
+    /// The decoder. Default Real-NVP (`flexrec recon train --input robot` picks local-contact).
+    decoder: Decoder,
+    /// Hidden width of the local decoder's MLPs. Default 16.
+    local_hidden: usize,
+    /// Window radius of the local decoder, in predicted spreads. Default 8 (the bulge around a
+    /// dent reaches about 5 spreads in the simulated lab).
+    local_window: f32,
 );
 
 impl ArchConfigBuilder {

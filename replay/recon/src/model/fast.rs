@@ -333,9 +333,12 @@ pub struct Reconstructor {
     options: InferenceOptions,
     robot: Option<(Dense, Vec<Vec<f32>>)>,
     points: Option<(FastPointEncoder, Vec<Vec<f32>>)>,
-    attention: FastAttention,
-    shape: (Dense, Dense, Dense),
+    attention: Option<FastAttention>,
+    shape: Option<(Dense, Dense, Dense)>,
     flow: Vec<FastCoupling>,
+    local: Option<super::local::FastLocal>,
+    /// How the checkpoint was chosen on validation data, if it was.
+    selection: Option<super::Selection>,
 }
 
 /// A template prepared for inference: normalisation, decimation, carry and the shape code,
@@ -346,6 +349,8 @@ pub struct PreparedObject {
     decimate_to: usize,
     geom: PreparedGeometry,
     shape_code: Vec<f32>,
+    /// What the local decoder precomputes per object (local-contact models only).
+    local: Option<super::local::LocalObject>,
 }
 
 impl PreparedObject {
@@ -374,8 +379,16 @@ fn rows(t: &candle_core::Tensor) -> Result<Vec<Vec<f32>>> {
 impl Reconstructor {
     /// Loads a checkpoint; with `expected`, a checkpoint of another input kind is refused.
     pub fn load(path: &Path, expected: Option<InputKind>) -> Result<Self> {
-        let (net, _, _) = checkpoint::load(path, expected)?;
-        Self::from_net(&net)
+        let (net, _, info) = checkpoint::load(path, expected)?;
+        let mut m = Self::from_net(&net)?;
+        m.selection = info.selection;
+        Ok(m)
+    }
+
+    /// How the checkpoint was chosen on validation data (none for a checkpoint written before
+    /// model selection, or by training without validation data).
+    pub fn selection(&self) -> Option<&super::Selection> {
+        self.selection.as_ref()
     }
 
     pub(crate) fn from_net(n: &Net) -> Result<Self> {
@@ -421,13 +434,25 @@ impl Reconstructor {
             options: InferenceOptions::default(),
             robot,
             points,
-            attention: FastAttention::from(&n.attention)?,
-            shape: (
-                Dense::from(&n.shape.l1)?,
-                Dense::from(&n.shape.l2)?,
-                Dense::from(&n.shape.l3)?,
-            ),
+            attention: n.attention.as_ref().map(FastAttention::from).transpose()?,
+            shape: n
+                .shape
+                .as_ref()
+                .map(|s| -> Result<_> {
+                    Ok((
+                        Dense::from(&s.l1)?,
+                        Dense::from(&s.l2)?,
+                        Dense::from(&s.l3)?,
+                    ))
+                })
+                .transpose()?,
             flow,
+            local: n
+                .local
+                .as_ref()
+                .map(super::local::FastLocal::from_net)
+                .transpose()?,
+            selection: None,
         })
     }
 
@@ -453,27 +478,64 @@ impl Reconstructor {
         &self.arch
     }
 
-    /// Prepares an object (decimation, carry, shape code); do it once per object.
+    /// Prepares an object (decimation, carry, shape code; for the local decoder its normals,
+    /// areas and extent); do it once per object.
     pub fn prepare(&self, template: &Arc<Template>) -> PreparedObject {
+        if self.local.is_some() {
+            return PreparedObject {
+                template: template.clone(),
+                decimate_to: 0,
+                geom: PreparedGeometry::new(template, 0),
+                shape_code: Vec::new(),
+                local: Some(super::local::LocalObject::new(template)),
+            };
+        }
         let geom = PreparedGeometry::new(template, self.arch.decimate_to);
-        let x = DMatrix::from_fn(3, geom.dec.len(), |r, c| geom.dec[c][r]);
-        let h = self.shape.1.apply(&self.shape.0.apply(&x, true), true);
-        let pooled: Vec<f32> = h
-            .row_iter()
-            .map(|r| r.iter().copied().fold(f32::NEG_INFINITY, f32::max))
-            .collect();
-        let shape_code = self.shape.2.apply_vec(&pooled);
+        let shape_code = match &self.shape {
+            Some(shape) => {
+                let x = DMatrix::from_fn(3, geom.dec.len(), |r, c| geom.dec[c][r]);
+                let h = shape.1.apply(&shape.0.apply(&x, true), true);
+                let pooled: Vec<f32> = h
+                    .row_iter()
+                    .map(|r| r.iter().copied().fold(f32::NEG_INFINITY, f32::max))
+                    .collect();
+                shape.2.apply_vec(&pooled)
+            }
+            None => Vec::new(),
+        };
         PreparedObject {
             template: template.clone(),
             decimate_to: self.arch.decimate_to,
             geom,
             shape_code,
+            local: None,
+        }
+    }
+
+    /// The local decoder's parts and the object's, or `None` for a Real-NVP model.
+    fn local_parts<'a>(
+        &'a self,
+        obj: &'a PreparedObject,
+    ) -> Result<Option<(&'a super::local::FastLocal, &'a super::local::LocalObject)>> {
+        match (&self.local, &obj.local) {
+            (Some(l), Some(o)) => Ok(Some((l, o))),
+            (None, _) => Ok(None),
+            (Some(_), None) => Err(ReconError::Input {
+                what: format!("object {}", obj.template.name()),
+                reason:
+                    "was prepared by a model without the local decoder; prepare it with this model"
+                        .into(),
+            }),
         }
     }
 
     /// The flow condition `[latent; shape code]` of one frame.
     fn condition(&self, obj: &PreparedObject, history: &History) -> Result<Vec<f32>> {
         history.validate(self.arch.input_kind, "history")?;
+        let attention = self.attention.as_ref().ok_or_else(|| ReconError::Config {
+            option: "decoder",
+            reason: format!("a {} model has no Real-NVP condition", self.arch.decoder),
+        })?;
         let frame = obj.geom.frame;
         let robot_tokens = match (&self.robot, &history.robot) {
             (Some((enc, pos)), Some(steps)) => Some(
@@ -505,10 +567,10 @@ impl Reconstructor {
             None => None,
         };
         let latent = match (robot_tokens, point_tokens) {
-            (Some(r), Some(p)) => self.attention.forward(&r, &p),
-            (Some(t), None) | (None, Some(t)) => self
-                .attention
-                .forward(std::slice::from_ref(&t[HISTORY - 1]), &t),
+            (Some(r), Some(p)) => attention.forward(&r, &p),
+            (Some(t), None) | (None, Some(t)) => {
+                attention.forward(std::slice::from_ref(&t[HISTORY - 1]), &t)
+            }
             (None, None) => {
                 return Err(ReconError::Input {
                     what: "history".into(),
@@ -572,6 +634,14 @@ impl Reconstructor {
 
     /// The deformed full-resolution vertices (unit frame) of one frame.
     fn predict_unit(&self, obj: &PreparedObject, history: &History) -> Result<Vec<[f32; 3]>> {
+        if let Some((local, lobj)) = self.local_parts(obj)? {
+            let frame = obj.geom.frame;
+            return Ok(local
+                .predict(lobj, history)?
+                .iter()
+                .map(|p| frame.to_unit([p.x, p.y, p.z]))
+                .collect());
+        }
         let cond = self.condition(obj, history)?;
         let biases: Vec<Vec<f32>> = self.flow.iter().map(|b| b.wc.apply_vec(&cond)).collect();
         let mut pts = if self.options.flow_on_full {
@@ -610,6 +680,9 @@ impl Reconstructor {
 
     /// The deformed template vertices (world, m), in the template's vertex order.
     pub fn predict(&self, obj: &PreparedObject, history: &History) -> Result<Vec<Point3<f64>>> {
+        if let Some((local, lobj)) = self.local_parts(obj)? {
+            return local.predict(lobj, history);
+        }
         let frame = obj.geom.frame;
         Ok(self
             .predict_unit(obj, history)?
@@ -676,9 +749,16 @@ pub fn measure_throughput(
             let mut enc = Vec::with_capacity(n);
             for _ in 0..n {
                 let t1 = Instant::now();
-                let cond = m.condition(obj, history)?;
-                let biases: Vec<Vec<f32>> = m.flow.iter().map(|b| b.wc.apply_vec(&cond)).collect();
-                std::hint::black_box(biases);
+                if let Some((local, lobj)) = m.local_parts(obj)? {
+                    // The local decoder's encoder: the contact (first touch, indentation,
+                    // stiffness) and the predicted spread.
+                    std::hint::black_box(local.encode(lobj, history)?);
+                } else {
+                    let cond = m.condition(obj, history)?;
+                    let biases: Vec<Vec<f32>> =
+                        m.flow.iter().map(|b| b.wc.apply_vec(&cond)).collect();
+                    std::hint::black_box(biases);
+                }
                 enc.push(t1.elapsed().as_secs_f64());
             }
             enc.sort_by(f64::total_cmp);
@@ -796,6 +876,7 @@ mod tests {
             epoch: 3,
             global_step: 7,
             seed: 3,
+            selection: None,
         };
         checkpoint::save(&path, &net, None, &info).unwrap();
         assert_eq!(checkpoint::read_checkpoint_info(&path).unwrap(), info);

@@ -16,6 +16,7 @@ mod config;
 mod fast;
 mod geom;
 mod knn;
+pub mod local;
 mod net;
 mod params;
 pub mod synthetic;
@@ -27,9 +28,10 @@ use std::str::FromStr;
 use std::sync::Arc;
 
 pub use checkpoint::{
-    CheckpointInfo, FORMAT_NAME, FORMAT_VERSION, OBJECT_FORMAT_NAME, read_checkpoint_info,
+    CheckpointInfo, FORMAT_NAME, FORMAT_VERSION, OBJECT_FORMAT_NAME, Selection,
+    read_checkpoint_info, write_selected,
 };
-pub use config::{ArchConfig, ArchConfigBuilder, TrainConfig, TrainConfigBuilder};
+pub use config::{ArchConfig, ArchConfigBuilder, Decoder, TrainConfig, TrainConfigBuilder};
 pub use fast::{InferenceOptions, PreparedObject, Reconstructor, Throughput, measure_throughput};
 pub(crate) use geom::fixed_subset;
 pub use geom::{Template, TriMesh, UnitFrame, icosphere};

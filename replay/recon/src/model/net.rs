@@ -75,7 +75,14 @@ pub(crate) struct Linear {
 }
 
 impl Linear {
-    fn new(p: &mut Params, name: &str, i: usize, o: usize, bias: bool, zero: bool) -> Result<Self> {
+    pub(crate) fn new(
+        p: &mut Params,
+        name: &str,
+        i: usize,
+        o: usize,
+        bias: bool,
+        zero: bool,
+    ) -> Result<Self> {
         let init = if zero { Init::Zeros } else { Init::FanIn(i) };
         let w = p.add(format!("{name}.weight"), &[o, i], init)?;
         let b = if bias {
@@ -296,9 +303,14 @@ pub(crate) struct Net {
     pub robot_pos: Option<Tensor>,
     pub points: Option<PointEncoder>,
     pub points_pos: Option<Tensor>,
-    pub attention: Attention,
-    pub shape: ShapeEncoder,
+    /// The attention block (Real-NVP models only).
+    pub attention: Option<Attention>,
+    /// The template shape encoder (Real-NVP models only).
+    pub shape: Option<ShapeEncoder>,
+    /// The coupling blocks (empty for the local decoder).
     pub flow: Vec<Coupling>,
+    /// The local contact decoder (local-contact models only).
+    pub local: Option<super::local::LocalNet>,
 }
 
 /// One batch, as tensors.
@@ -326,6 +338,21 @@ impl Net {
         arch.validate()?;
         let a = arch;
         let mut p = Params::new(seed);
+        if a.decoder == super::Decoder::LocalContact {
+            let local = super::local::LocalNet::new(&mut p, a)?;
+            return Ok(Self {
+                arch: arch.clone(),
+                params: p,
+                robot: None,
+                robot_pos: None,
+                points: None,
+                points_pos: None,
+                attention: None,
+                shape: None,
+                flow: Vec::new(),
+                local: Some(local),
+            });
+        }
         let d = a.embed;
         let (robot, robot_pos) = if a.input_kind.uses_robot() {
             (
@@ -391,14 +418,26 @@ impl Net {
             robot_pos,
             points,
             points_pos,
-            attention,
-            shape,
+            attention: Some(attention),
+            shape: Some(shape),
             flow,
+            local: None,
         })
+    }
+
+    fn real_nvp_parts(&self) -> Result<(&Attention, &ShapeEncoder)> {
+        match (&self.attention, &self.shape) {
+            (Some(a), Some(s)) => Ok((a, s)),
+            _ => Err(crate::ReconError::Config {
+                option: "decoder",
+                reason: format!("a {} model has no Real-NVP condition", self.arch.decoder),
+            }),
+        }
     }
 
     /// The per-example flow condition `[latent; shape code]`, `(B, embed + shape_code)`.
     pub fn condition(&self, batch: &BatchTensors) -> Result<Tensor> {
+        let (attention, shape) = self.real_nvp_parts()?;
         let robot_tokens = match (&self.robot, &self.robot_pos, &batch.robot) {
             (Some(enc), Some(pos), Some(r)) => Some(enc.forward_nd(r)?.broadcast_add(pos)?),
             _ => None,
@@ -416,10 +455,10 @@ impl Net {
         };
         let latent = match (robot_tokens, point_tokens) {
             // Cross-attention: every robot step queries the Kinect steps.
-            (Some(r), Some(p)) => self.attention.forward(&r, &p)?,
+            (Some(r), Some(p)) => attention.forward(&r, &p)?,
             // Self-attention pooled to the last token (only its query is needed).
             (Some(t), None) | (None, Some(t)) => {
-                self.attention.forward(&t.narrow(1, HISTORY - 1, 1)?, &t)?
+                attention.forward(&t.narrow(1, HISTORY - 1, 1)?, &t)?
             }
             (None, None) => {
                 return Err(crate::ReconError::Input {
@@ -431,7 +470,7 @@ impl Net {
         let codes = batch
             .templates
             .iter()
-            .map(|v| self.shape.forward(v))
+            .map(|v| shape.forward(v))
             .collect::<Result<Vec<_>>>()?;
         let codes = Tensor::cat(&codes, 0)?.index_select(&batch.template_of, 0)?;
         Ok(Tensor::cat(&[&latent, &codes], 1)?)

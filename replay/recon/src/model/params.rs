@@ -18,6 +18,8 @@ pub(crate) enum Init {
     Zeros,
     /// All ones.
     Ones,
+    /// These values (their count is the parameter's size).
+    Values(&'static [f32]),
 }
 
 /// Named trainable tensors, in creation order.
@@ -48,6 +50,15 @@ impl Params {
             Init::Uniform(b) => (0..n).map(|_| self.rng.random_range(-b..=b)).collect(),
             Init::Zeros => vec![0.0; n],
             Init::Ones => vec![1.0; n],
+            Init::Values(v) => {
+                if v.len() != n {
+                    return Err(crate::ReconError::Config {
+                        option: "parameter initialisation",
+                        reason: format!("{name}: {} values for {n} scalars", v.len()),
+                    });
+                }
+                v.to_vec()
+            }
         };
         let var = Var::from_tensor(&Tensor::from_vec(data, shape, &Device::Cpu)?)?;
         let t = var.as_tensor().clone();

@@ -556,7 +556,7 @@ impl Trainer<'_> {
     }
 }
 
-fn lr_at(cfg: &TrainConfig, step: usize, total: usize) -> f64 {
+pub(crate) fn lr_at(cfg: &TrainConfig, step: usize, total: usize) -> f64 {
     if step < cfg.warmup_steps {
         return cfg.lr * (step + 1) as f64 / cfg.warmup_steps as f64;
     }
@@ -600,6 +600,9 @@ pub fn train(
     }
     check_examples(train_set, arch, "training")?;
     check_examples(val_set, arch, "validation")?;
+    if arch.decoder == super::Decoder::LocalContact {
+        return super::local::train_local(arch, cfg, train_set, val_set, progress);
+    }
     let (net, mut opt, start_epoch, mut global_step) = match &cfg.resume_from {
         Some(path) => {
             let (net, opt, info) = checkpoint::load(path, Some(arch.input_kind))?;
@@ -752,6 +755,7 @@ pub fn train(
                     epoch: epoch + 1,
                     global_step,
                     seed: cfg.seed,
+                    selection: None,
                 };
                 checkpoint::save(&path, &net, Some(&opt), &info)?;
                 Some(path)
