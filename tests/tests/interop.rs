@@ -2127,12 +2127,17 @@ mod multi_host {
                 flexrec_integration::SMALL_RIG_TOML
             ),
         );
+        // A 1 s spool against a 5 s cut: the spool overflows (gaps), while the zenoh session
+        // outlives the cut (its lease is at least 10 s; TCP's backed-off retransmission after a
+        // 5 s cut comes by about 6 s), so the host is not lost and its streams go on. With an 8 s
+        // cut the retransmission could come after the lease, the session would close and the
+        // host be recorded lost instead: that is another test.
         let (out, _host_ok) = session_with_a_cut(
             &h,
             &hosts,
             "long.mcap",
-            &["--link-buffer-s", "2"],
-            Duration::from_secs(8),
+            &["--link-buffer-s", "1"],
+            Duration::from_secs(5),
         );
         let info = info(&h, "long.mcap");
         assert_eq!(info["finalized"], true, "{}", h.report());
