@@ -68,6 +68,10 @@ struct ReconBenchArgs {
     /// Frames scored per set at most (spread evenly over it).
     #[arg(long, default_value_t = 400)]
     max_frames: usize,
+    /// Draw the share of the J and CD_UL1 gaps each model closes, per object, as a bar chart
+    /// into this PNG.
+    #[arg(long, value_name = "FILE.png")]
+    plot: Option<PathBuf>,
 }
 
 /// Arguments of `flexrec bench ltc`.
@@ -500,7 +504,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 models.display(),
                 a.data.display()
             );
-            flexrec_recon::bench::recon_bench(&models, &a.data, a.max_frames)?
+            flexrec_recon::bench::recon_bench(&models, &a.data, a.max_frames, a.plot.as_deref())?
         }
     };
     finish(&report)

@@ -312,7 +312,13 @@ fn arrays_read(kind: InputKind) -> &'static [&'static str] {
 /// object split, the unseen objects), scoring at most `max_frames` frames per set: per model its
 /// rate on one and two cores, and per set and per object template against model `J` and
 /// `CD_UL1` and the share of the gap to a perfect prediction closed.
-pub fn recon_bench(models: &Path, data: &Path, max_frames: usize) -> Result<Report> {
+pub fn recon_bench(
+    models: &Path,
+    data: &Path,
+    max_frames: usize,
+    plot: Option<&Path>,
+) -> Result<Report> {
+    let mut bars: Vec<PlotBar> = Vec::new();
     let manifest = Manifest::read(data)?;
     let unseen: Vec<String> = match &manifest.split.kind {
         SplitKind::Object { holdout } => holdout.clone(),
@@ -432,6 +438,13 @@ pub fn recon_bench(models: &Path, data: &Path, max_frames: usize) -> Result<Repo
                     "  {:<20} {:>6} {:>8.4} {:>10.4} {:>9.3} {:>11.3} {:>9.3} {:>7.1}% {:>7.1}%",
                     object, m.frames, m.j, m.tj, m.cd, m.tcd, m.icd, oj, ocd
                 ));
+                bars.push(PlotBar {
+                    model: kind.to_string(),
+                    set: if unseen_set { "unseen" } else { "held-out" },
+                    object: object.clone(),
+                    gap_j: oj,
+                    gap_cd: ocd,
+                });
                 let low = oj.min(ocd);
                 if worst.as_ref().is_none_or(|(_, w)| low < *w) {
                     worst = Some((object.clone(), low));
@@ -461,6 +474,12 @@ pub fn recon_bench(models: &Path, data: &Path, max_frames: usize) -> Result<Repo
             reason: "holds no model (<kind>.safetensors)".into(),
         });
     }
+    if let Some(path) = plot {
+        plot_gaps(&bars, path)?;
+        report
+            .section("plot")
+            .text(format!("wrote {}", path.display()));
+    }
     let sec = report.section(
         "the paper's real-data table (different data: 18 real objects, an RTX 4090; not comparable with the simulated figures above)",
     );
@@ -475,4 +494,143 @@ pub fn recon_bench(models: &Path, data: &Path, max_frames: usize) -> Result<Repo
         ));
     }
     Ok(report)
+}
+
+/// One object's bars in the [`recon_bench`] plot.
+#[derive(Debug, Clone)]
+struct PlotBar {
+    model: String,
+    set: &'static str,
+    object: String,
+    gap_j: f64,
+    gap_cd: f64,
+}
+
+/// The shares of the `J` and `CD_UL1` gaps each model closes, per object (held-out places, then
+/// the unseen objects), as a labelled bar chart: one panel per model, the template at 0 % and a
+/// perfect prediction at 100 %.
+fn plot_gaps(bars: &[PlotBar], path: &Path) -> Result<()> {
+    use plotters::prelude::*;
+    crate::eval::register_plot_font()?;
+    let fail = |e: &dyn std::fmt::Display| ReconError::Input {
+        what: path.display().to_string(),
+        reason: format!("drawing the plot: {e}"),
+    };
+    let mut models: Vec<&str> = Vec::new();
+    for b in bars {
+        if !models.contains(&b.model.as_str()) {
+            models.push(&b.model);
+        }
+    }
+    if models.is_empty() {
+        return Err(ReconError::Input {
+            what: path.display().to_string(),
+            reason: "no model was scored: nothing to plot".into(),
+        });
+    }
+    let root = BitMapBackend::new(path, (1400, 1000 * models.len() as u32)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| fail(&e))?;
+    let panels = root.split_evenly((models.len(), 1));
+    for (model, area) in models.iter().zip(&panels) {
+        let rows: Vec<&PlotBar> = bars.iter().filter(|b| b.model == *model).collect();
+        let n = rows.len();
+        let lo = rows
+            .iter()
+            .map(|b| b.gap_j.min(b.gap_cd))
+            .fold(0.0f64, f64::min)
+            .max(-200.0);
+        let hi = rows
+            .iter()
+            .map(|b| b.gap_j.max(b.gap_cd))
+            .fold(100.0f64, f64::max)
+            .min(200.0);
+        // Three segments per object: its J bar, its CD_UL1 bar, a space.
+        let segments = 3 * n as i32;
+        let mut chart = ChartBuilder::on(area)
+            .caption(
+                format!("`{model}` model: share of the gap from the undeformed template to a perfect prediction closed, per object"),
+                ("sans-serif", 24),
+            )
+            .margin(20)
+            .x_label_area_size(70)
+            .y_label_area_size(250)
+            .build_cartesian_2d((lo - 5.0)..(hi + 45.0), (0..segments).into_segmented())
+            .map_err(|e| fail(&e))?;
+        let labels: Vec<String> = rows
+            .iter()
+            .map(|b| format!("{} ({})", b.object, b.set))
+            .collect();
+        chart
+            .configure_mesh()
+            .disable_y_mesh()
+            .y_labels(segments as usize)
+            .y_label_formatter(&|x| match x {
+                SegmentValue::CenterOf(k) if k % 3 == 0 => {
+                    labels.get((k / 3) as usize).cloned().unwrap_or_default()
+                }
+                _ => String::new(),
+            })
+            .y_desc("object (held-out: test places of a training object; unseen: never trained on)")
+            .x_desc(
+                "gap closed  [%]   (0 % = the undeformed template, 100 % = a perfect prediction)",
+            )
+            .axis_desc_style(("sans-serif", 17))
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(|e| fail(&e))?;
+        let j_color = RGBColor(31, 119, 180);
+        let cd_color = RGBColor(255, 127, 14);
+        let bar = |k: i32, v: f64, color: RGBColor| {
+            Rectangle::new(
+                [
+                    (0.0, SegmentValue::Exact(k)),
+                    (v.clamp(lo, hi), SegmentValue::Exact(k + 1)),
+                ],
+                color.filled(),
+            )
+        };
+        chart
+            .draw_series(
+                rows.iter()
+                    .enumerate()
+                    .map(|(i, b)| bar(3 * i as i32, b.gap_j, j_color)),
+            )
+            .map_err(|e| fail(&e))?
+            .label("share of the J gap closed")
+            .legend(move |(x, y)| {
+                Rectangle::new([(x - 8, y - 6), (x + 8, y + 6)], j_color.filled())
+            });
+        chart
+            .draw_series(
+                rows.iter()
+                    .enumerate()
+                    .map(|(i, b)| bar(3 * i as i32 + 1, b.gap_cd, cd_color)),
+            )
+            .map_err(|e| fail(&e))?
+            .label("share of the CD_UL1 gap closed")
+            .legend(move |(x, y)| {
+                Rectangle::new([(x - 8, y - 6), (x + 8, y + 6)], cd_color.filled())
+            });
+        chart
+            .draw_series(LineSeries::new(
+                [
+                    (0.0, SegmentValue::Exact(0)),
+                    (0.0, SegmentValue::Exact(segments)),
+                ],
+                BLACK.stroke_width(2),
+            ))
+            .map_err(|e| fail(&e))?
+            .label("the undeformed template (0 %)")
+            .legend(|(x, y)| PathElement::new([(x - 10, y), (x + 10, y)], BLACK.stroke_width(2)));
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 15))
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(|e| fail(&e))?;
+    }
+    root.present().map_err(|e| fail(&e))?;
+    Ok(())
 }

@@ -468,6 +468,11 @@ impl Plugin for EvalPlugin {
 }
 
 /// Registers the plots' font once per process.
+/// Registers the plots' font (for the other plots of this crate).
+pub(crate) fn register_plot_font() -> Result<()> {
+    register_font()
+}
+
 fn register_font() -> Result<()> {
     flexrec_sync::plot::register_font().map_err(|reason| ReconError::Input {
         what: "plot".into(),

@@ -1309,6 +1309,77 @@ mod plugin {
     }
 
     #[test]
+    fn a_simulated_robot_set_scores_the_shipped_model_per_object_and_plots_it() {
+        let h = Harness::new("recon_bench_sim");
+        // Two training objects and one unseen, a few places each: the command a user types.
+        h.run(h.flexrec().args([
+            "dataset",
+            "sim",
+            "--objects",
+            "foam_dice,printed_heart,sponge",
+            "--holdout",
+            "sponge",
+            "--places",
+            "5",
+            "--val-places",
+            "1",
+            "--test-places",
+            "2",
+            "--unseen-places",
+            "2",
+            "-o",
+            "set",
+        ]));
+        let manifest: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(h.path("set/manifest.json")).expect("the manifest"),
+        )
+        .expect("JSON");
+        assert_eq!(manifest["contact_places"]["foam_dice"], 5);
+        assert_eq!(manifest["contact_places"]["sponge"], 2);
+        let out =
+            h.output(
+                h.flexrec()
+                    .args(["bench", "recon", "--data", "set", "--plot", "bench.png"]),
+            );
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{}", h.report());
+        for object in ["foam_dice", "printed_heart", "sponge"] {
+            assert!(
+                text.lines().any(|l| l.trim_start().starts_with(object)),
+                "no row for {object}\n{text}"
+            );
+        }
+        // The shipped robot model on test places it never saw: more than half of each gap.
+        for set in ["held-out sequences", "unseen objects"] {
+            let share = |what: &str| -> f64 {
+                let line = text
+                    .lines()
+                    .find(|l| l.contains(&format!("{set}: share of the {what} gap closed")))
+                    .unwrap_or_else(|| panic!("no {set} {what} line\n{text}"));
+                line.split_whitespace()
+                    .find_map(|w| w.strip_suffix('%').and_then(|v| v.parse().ok()))
+                    .expect("a share")
+            };
+            assert!(share("J") > 50.0 && share("CD_UL1") > 50.0, "{set}\n{text}");
+        }
+        // The plot: blue and orange bars (Pillow reads it).
+        let ink = h.run(
+            std::process::Command::new(venv_tool("python"))
+                .arg(repo_file("tests/python/png_ink.py"))
+                .arg(h.path("bench.png"))
+                .arg("j=0.2,0.05,1,0.95:31,119,180,10")
+                .arg("cd=0.2,0.05,1,0.95:255,127,14,10"),
+        );
+        let ink: serde_json::Value = serde_json::from_slice(&ink.stdout).expect("JSON");
+        for bars in ["j", "cd"] {
+            assert!(
+                ink["share"][bars].as_f64().unwrap_or(0.0) > 0.02,
+                "no {bars} bars in bench.png: {ink}"
+            );
+        }
+    }
+
+    #[test]
     fn the_shipped_robot_model_gives_the_same_vertices_through_onnx_runtime() {
         let h = Harness::new("recon_onnx");
         let data = made_dataset();
