@@ -82,13 +82,13 @@ impl InferenceOptionsBuilder {
 
 /// A dense layer, `W: (out, in)` column-major.
 #[derive(Debug, Clone)]
-struct Dense {
+pub(crate) struct Dense {
     w: DMatrix<f32>,
     b: Vec<f32>,
 }
 
 impl Dense {
-    fn from(l: &net::Linear) -> Result<Self> {
+    pub(crate) fn from(l: &net::Linear) -> Result<Self> {
         let (o, i) = l.w.dims2()?;
         let w = DMatrix::from_row_slice(o, i, &l.w.flatten_all()?.to_vec1::<f32>()?);
         let b = match &l.b {
@@ -99,7 +99,7 @@ impl Dense {
     }
 
     /// `x: (in, n)` to `(out, n)`.
-    fn apply(&self, x: &DMatrix<f32>, relu: bool) -> DMatrix<f32> {
+    pub(crate) fn apply(&self, x: &DMatrix<f32>, relu: bool) -> DMatrix<f32> {
         let mut y = DMatrix::<f32>::zeros(self.w.nrows(), x.ncols());
         y.gemm(1.0, &self.w, x, 0.0);
         add_bias(&mut y, &self.b, relu);

@@ -49,9 +49,12 @@ use rand_chacha::ChaCha8Rng;
 
 use super::checkpoint::{self, CheckpointInfo};
 use super::config::{ArchConfig, TrainConfig};
+use super::fast::Dense;
 use super::geom::{Template, TriMesh};
-use super::net::{Linear, Net};
-use super::params::{AdamW, Init, Params};
+use super::net::Linear;
+#[cfg(test)]
+use super::net::Net;
+use super::params::{Init, Params};
 use super::train::{LossParts, TrainEvent, TrainReport, ValidationPrediction, lr_at};
 use super::{Example, HISTORY, History, InputKind, RobotStep, robot_layout};
 use crate::{ReconError, Result};
@@ -434,40 +437,6 @@ impl LocalNet {
     }
 }
 
-/// A dense layer of the fast path, `W: (out, in)`.
-#[derive(Debug, Clone)]
-struct Dense {
-    w: DMatrix<f32>,
-    b: Vec<f32>,
-}
-
-impl Dense {
-    fn from(l: &Linear) -> Result<Self> {
-        let (o, i) = l.w.dims2()?;
-        let w = DMatrix::from_row_slice(o, i, &l.w.flatten_all()?.to_vec1::<f32>()?);
-        let b = match &l.b {
-            Some(b) => b.to_vec1::<f32>()?,
-            None => vec![0.0; o],
-        };
-        Ok(Self { w, b })
-    }
-
-    /// `x: (in, n)` to `(out, n)`, with ReLU when asked.
-    fn apply(&self, x: &DMatrix<f32>, relu: bool) -> DMatrix<f32> {
-        let mut y = DMatrix::<f32>::zeros(self.w.nrows(), x.ncols());
-        y.gemm(1.0, &self.w, x, 0.0);
-        for mut col in y.column_iter_mut() {
-            for (v, bb) in col.iter_mut().zip(&self.b) {
-                *v += bb;
-                if relu && *v < 0.0 {
-                    *v = 0.0;
-                }
-            }
-        }
-        y
-    }
-}
-
 #[derive(Debug, Clone)]
 struct FastMlp([Dense; 3]);
 
@@ -834,34 +803,7 @@ pub(crate) fn train_local(
 ) -> Result<TrainReport> {
     check_correspondence(train_set, "training")?;
     check_correspondence(val_set, "validation")?;
-    let (net, mut opt, start_epoch, mut global_step) = match &cfg.resume_from {
-        Some(path) => {
-            let (net, opt, info) = checkpoint::load(path, Some(arch.input_kind))?;
-            if &info.arch != arch {
-                return Err(ReconError::Checkpoint {
-                    path: path.clone(),
-                    expected: format!(
-                        "architecture {}",
-                        serde_json::to_string(arch).unwrap_or_default()
-                    ),
-                    found: format!(
-                        "architecture {}",
-                        serde_json::to_string(&info.arch).unwrap_or_default()
-                    ),
-                });
-            }
-            let opt = match opt {
-                Some(o) => o,
-                None => AdamW::new(&net.params)?,
-            };
-            (net, opt, info.epoch, info.global_step)
-        }
-        None => {
-            let net = Net::new(arch, cfg.seed)?;
-            let opt = AdamW::new(&net.params)?;
-            (net, opt, 0, 0)
-        }
-    };
+    let (net, mut opt, start_epoch, mut global_step) = super::train::resume_or_start(arch, cfg)?;
     let local = net.local.as_ref().ok_or_else(|| ReconError::Config {
         option: "decoder",
         reason: "the network has no local decoder".into(),

@@ -603,35 +603,7 @@ pub fn train(
     if arch.decoder == super::Decoder::LocalContact {
         return super::local::train_local(arch, cfg, train_set, val_set, progress);
     }
-    let (net, mut opt, start_epoch, mut global_step) = match &cfg.resume_from {
-        Some(path) => {
-            let (net, opt, info) = checkpoint::load(path, Some(arch.input_kind))?;
-            if &info.arch != arch {
-                return Err(ReconError::Checkpoint {
-                    path: path.clone(),
-                    expected: format!(
-                        "architecture {}",
-                        serde_json::to_string(arch).unwrap_or_default()
-                    ),
-                    found: format!(
-                        "architecture {}",
-                        serde_json::to_string(&info.arch).unwrap_or_default()
-                    ),
-                });
-            }
-            let opt = match opt {
-                Some(o) => o,
-                None => AdamW::new(&net.params)?,
-            };
-            tracing::info!(path = %path.display(), epoch = info.epoch, "resuming");
-            (net, opt, info.epoch, info.global_step)
-        }
-        None => {
-            let net = Net::new(arch, cfg.seed)?;
-            let opt = AdamW::new(&net.params)?;
-            (net, opt, 0, 0)
-        }
-    };
+    let (net, mut opt, start_epoch, mut global_step) = resume_or_start(arch, cfg)?;
     if let Some(dir) = &cfg.checkpoint_dir {
         std::fs::create_dir_all(dir).map_err(|source| ReconError::Io {
             path: dir.clone(),
@@ -829,4 +801,42 @@ pub(crate) fn candle_predict(
                 .carry_vertices(o)
         })
         .collect())
+}
+
+/// The network, its optimiser state, the epoch and the step training starts from: the
+/// checkpoint `cfg` resumes from (refused when its architecture is not `arch`), or fresh
+/// parameters from `cfg`'s seed.
+pub(super) fn resume_or_start(
+    arch: &ArchConfig,
+    cfg: &TrainConfig,
+) -> Result<(Net, AdamW, usize, usize)> {
+    Ok(match &cfg.resume_from {
+        Some(path) => {
+            let (net, opt, info) = checkpoint::load(path, Some(arch.input_kind))?;
+            if &info.arch != arch {
+                return Err(ReconError::Checkpoint {
+                    path: path.clone(),
+                    expected: format!(
+                        "architecture {}",
+                        serde_json::to_string(arch).unwrap_or_default()
+                    ),
+                    found: format!(
+                        "architecture {}",
+                        serde_json::to_string(&info.arch).unwrap_or_default()
+                    ),
+                });
+            }
+            let opt = match opt {
+                Some(o) => o,
+                None => AdamW::new(&net.params)?,
+            };
+            tracing::info!(path = %path.display(), epoch = info.epoch, "resuming");
+            (net, opt, info.epoch, info.global_step)
+        }
+        None => {
+            let net = Net::new(arch, cfg.seed)?;
+            let opt = AdamW::new(&net.params)?;
+            (net, opt, 0, 0)
+        }
+    })
 }
