@@ -1,4 +1,5 @@
-//! `flexrec play` into `flexrec record --from-play`, with the real binary: both start orders, at
+//! `flexrec play` into `flexrec record --from-play` (and into a plain `flexrec record`), with the
+//! real binary: both start orders, at
 //! the recorded rate and four times it, and a looped playback of two passes. The copy must hold
 //! every message of the source (count, sequence numbers, payload bytes, log and publish times),
 //! its metadata and attachments plus a `flexrec.replay` record, nothing dropped, and one clock.
@@ -436,4 +437,80 @@ fn a_looped_playback_records_both_passes_without_a_loss_at_the_wrap() -> Result<
     // Both passes whole; the bus sequence went on across the wrap (no gap, nothing missed at
     // the start of the second pass), while the file keeps the recorded sequence numbers.
     check_copy(&h, &source, &copy, "4", 2)
+}
+
+/// A plain `flexrec record` (no plan, no `--from-play`) started first, then `flexrec play` at
+/// twice the rate: every played message is recorded, the single latched `/tf_static` included
+/// (a session's writer writes that topic itself, so the catalogue a plain recorder subscribes
+/// to did not hold it).
+#[test]
+fn a_plain_recorder_started_first_records_every_played_message_and_the_static_transforms()
+-> Result<()> {
+    let h = Harness::new("play_into_plain_record");
+    let source_file = tiny_session(&h)?;
+    let source = contents(&source_file)?;
+    ensure!(
+        source.topics.get("/tf_static").map(Vec::len) == Some(1),
+        "the source holds no single /tf_static"
+    );
+    let _one_at_a_time = flexrec_integration::session_lock();
+    let domain = unique_domain("plain");
+    let copy = h.path("plain.mcap");
+    let mut recorder = h
+        .flexrec()
+        .args(["record", "--domain", &domain, "-o"])
+        .arg(&copy)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()?;
+    let recorder_log = wait_for_line(&mut recorder, "no session plan", Duration::from_secs(30))?;
+    // The player waits for the recorder's receiver and its handshake, whenever it attaches.
+    let player = h
+        .flexrec()
+        .arg("play")
+        .arg(&source_file)
+        .args([
+            "--domain",
+            &domain,
+            "--rate",
+            "2",
+            "--wait-for-subscribers",
+            "1",
+        ])
+        .output()?;
+    let stopped = Command::new("kill")
+        .args(["-INT", &recorder.id().to_string()])
+        .status()?;
+    let recorded = recorder.wait_with_output()?;
+    let logs = format!(
+        "play: {}\n{}{}\nrecord: {}\n{}{}",
+        player.status,
+        String::from_utf8_lossy(&player.stdout),
+        String::from_utf8_lossy(&player.stderr),
+        recorded.status,
+        String::from_utf8_lossy(&recorded.stdout),
+        recorder_log.join().unwrap_or_default().join("\n"),
+    );
+    h.note(logs.clone());
+    ensure!(
+        player.status.success() && stopped.success() && recorded.status.success(),
+        "play or record failed:\n{logs}"
+    );
+    let copy = contents(&copy)?;
+    for (topic, messages) in expected_topics(&source, 1) {
+        let got = copy.topics.get(&topic).map_or(0, Vec::len);
+        ensure!(
+            got == messages.len(),
+            "{topic}: {got} of {} messages recorded\n{logs}",
+            messages.len()
+        );
+    }
+    ensure!(
+        copy.qos
+            .get("/tf_static")
+            .is_some_and(|q| q.contains("Latched")),
+        "/tf_static is not recorded as latched: {:?}",
+        copy.qos.get("/tf_static")
+    );
+    Ok(())
 }
