@@ -1,6 +1,6 @@
 //! `flexrec play` into `flexrec record --from-play` (and into a plain `flexrec record`), with the
-//! real binary: both start orders, at
-//! the recorded rate and four times it, and a looped playback of two passes. The copy must hold
+//! real binary: both start orders, at the recorded rate and four times it, and a looped playback
+//! of two passes. The copy must hold
 //! every message of the source (count, sequence numbers, payload bytes, log and publish times),
 //! its metadata and attachments plus a `flexrec.replay` record, nothing dropped, and one clock.
 
