@@ -460,7 +460,8 @@ impl Plugin for Finishing {
     }
 }
 
-fn npy_err(path: &Path, e: impl std::fmt::Display) -> ReconError {
+/// A `.npy` file that could not be written, as an I/O error naming it.
+pub(crate) fn npy_err(path: &Path, e: impl std::fmt::Display) -> ReconError {
     ReconError::Io {
         path: path.to_path_buf(),
         source: std::io::Error::other(e.to_string()),

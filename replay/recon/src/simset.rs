@@ -29,6 +29,7 @@ use crate::dataset::{
     ArraySpec, BaselineSummary, DATASET_FORMAT, Manifest, ObjectEntry, Part, SourceEntry, Split,
     SplitKind,
 };
+use crate::export::npy_err;
 use crate::input::{HISTORY, ROBOT_FEATURES};
 use crate::mesh::{Mesh, UnitCube};
 use crate::metrics::{GroundTruth, MetricOptions, Normalisation};
@@ -283,13 +284,6 @@ fn simulate_place(object: &str, seed: u64, place: u32, stride: usize) -> Result<
         });
     }
     Ok(Place { frames, key })
-}
-
-fn npy_err(path: &Path, e: impl std::fmt::Display) -> ReconError {
-    ReconError::Io {
-        path: path.to_path_buf(),
-        source: std::io::Error::other(e.to_string()),
-    }
 }
 
 fn write_npy<A: ndarray_npy::WritableElement, D: ndarray::Dimension>(
