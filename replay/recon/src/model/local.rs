@@ -43,9 +43,6 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use nalgebra::{DMatrix, Point3, Quaternion, UnitQuaternion, Vector3};
-use rand::SeedableRng;
-use rand::seq::SliceRandom;
-use rand_chacha::ChaCha8Rng;
 
 use super::checkpoint::{self, CheckpointInfo};
 use super::config::{ArchConfig, TrainConfig};
@@ -852,26 +849,14 @@ pub(crate) fn train_local(
             .count(),
         "training the local contact decoder"
     );
-    let mut report = TrainReport {
-        epochs: start_epoch,
-        steps: global_step,
-        step_losses: Vec::new(),
-        epoch_train_loss: Vec::new(),
-        epoch_validation: Vec::new(),
-        mean_step_seconds: 0.0,
-        parameters: net.params.count(),
-        last_checkpoint: None,
-    };
+    let mut report = TrainReport::starting(start_epoch, global_step, net.params.count());
     let mut step_time = 0.0;
     for epoch in start_epoch..cfg.epochs {
         if global_step >= stop_at {
             break;
         }
         let t_epoch = Instant::now();
-        let mut order: Vec<usize> = (0..train_set.len()).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(
-            cfg.seed.wrapping_add(epoch as u64 * 7919),
-        ));
+        let order = super::train::epoch_order(train_set.len(), cfg.seed, epoch);
         let (mut sum, mut count) = (0.0, 0usize);
         for (step, ids) in order.chunks(cfg.batch_size).enumerate() {
             if global_step >= stop_at {
@@ -1023,7 +1008,8 @@ mod tests {
     use super::*;
     use crate::model::synthetic;
     use crate::model::{ArchConfig, Decoder};
-    use rand::Rng;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
 
     /// A poke along +x into the `-x` side of `template` at height `z_m`, `depth_m` past the
     /// first touch, with `force_n` pushing the stick back: every history step the same.

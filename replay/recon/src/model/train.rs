@@ -111,6 +111,33 @@ pub struct TrainReport {
     pub last_checkpoint: Option<PathBuf>,
 }
 
+impl TrainReport {
+    /// The report of a run that starts at `epochs` and `steps` (a resumed run's) with
+    /// `parameters` trainable scalars.
+    pub(super) fn starting(epochs: usize, steps: usize, parameters: usize) -> Self {
+        Self {
+            epochs,
+            steps,
+            step_losses: Vec::new(),
+            epoch_train_loss: Vec::new(),
+            epoch_validation: Vec::new(),
+            mean_step_seconds: 0.0,
+            parameters,
+            last_checkpoint: None,
+        }
+    }
+}
+
+/// The order of the `n` training examples in `epoch`: a shuffle seeded by the run's seed and the
+/// epoch, so a resumed run sees the same batches as an uninterrupted one.
+pub(super) fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..n).collect();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(
+        seed.wrapping_add(epoch as u64 * 7919),
+    ));
+    order
+}
+
 /// A template prepared for training: geometry plus the loss samples as combinations of
 /// decimated vertices.
 #[derive(Debug)]
@@ -632,26 +659,14 @@ pub fn train(
         total_steps,
         "training"
     );
-    let mut report = TrainReport {
-        epochs: start_epoch,
-        steps: global_step,
-        step_losses: Vec::new(),
-        epoch_train_loss: Vec::new(),
-        epoch_validation: Vec::new(),
-        mean_step_seconds: 0.0,
-        parameters: net.params.count(),
-        last_checkpoint: None,
-    };
+    let mut report = TrainReport::starting(start_epoch, global_step, net.params.count());
     let mut step_time = 0.0;
     for epoch in start_epoch..cfg.epochs {
         if global_step >= stop_at {
             break;
         }
         let t_epoch = Instant::now();
-        let mut order: Vec<usize> = (0..train_set.len()).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(
-            cfg.seed.wrapping_add(epoch as u64 * 7919),
-        ));
+        let order = epoch_order(train_set.len(), cfg.seed, epoch);
         let mut sum = 0.0;
         let mut count = 0usize;
         for (step, ids) in order.chunks(cfg.batch_size).enumerate() {
