@@ -259,14 +259,8 @@ fn one_screen() -> std::sync::MutexGuard<'static, ()> {
     ONE.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-#[test]
-fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
-    let _one = one_screen();
-    let h = Harness::new("screen_screenshots");
-    let Some((_xvfb, display)) = start_xvfb() else {
-        flexrec_integration::skip_unless_ci("screen_screenshots", "Xvfb is not installed");
-        return;
-    };
+/// Writes `ltc.wav`: 14 s of LTC from 10:00:00:00 (`flexrec ltc encode`).
+fn encode_ltc_wav(h: &Harness) {
     h.run(h.flexrec().args([
         "ltc",
         "encode",
@@ -277,12 +271,27 @@ fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
         "-o",
         "ltc.wav",
     ]));
+}
+
+/// The LTC time, ns, that `ltc.wav` plays at `host_ns` when its first sample is heard at
+/// `start_ns` (its first frame begins a few samples in).
+fn ltc_of_wav_at(start_ns: i64, host_ns: i64) -> i64 {
+    LTC_START_S * 1_000_000_000 + (host_ns - start_ns)
+        - (LTC_OFFSET_SAMPLES / SAMPLE_RATE * 1e9).round() as i64
+}
+
+#[test]
+fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
+    let _one = one_screen();
+    let h = Harness::new("screen_screenshots");
+    let Some((_xvfb, display)) = start_xvfb() else {
+        flexrec_integration::skip_unless_ci("screen_screenshots", "Xvfb is not installed");
+        return;
+    };
+    encode_ltc_wav(&h);
     // The recording's first sample plays 1.5 s from now, on the host clock.
     let wav_start_ns = unix_now_ns() + 1_500_000_000;
-    let ltc_at = |host_ns: i64| {
-        LTC_START_S * 1_000_000_000 + (host_ns - wav_start_ns)
-            - (LTC_OFFSET_SAMPLES / SAMPLE_RATE * 1e9).round() as i64
-    };
+    let ltc_at = |host_ns: i64| ltc_of_wav_at(wav_start_ns, host_ns);
     let (screen, corners) = start_screen(
         &h,
         &display,
@@ -309,25 +318,13 @@ fn the_screen_follows_live_audio_from_its_capture_command() {
         flexrec_integration::skip_unless_ci("screen_live_input", "Xvfb is not installed");
         return;
     };
-    h.run(h.flexrec().args([
-        "ltc",
-        "encode",
-        "--start",
-        "10:00:00:00",
-        "--duration",
-        "14",
-        "-o",
-        "ltc.wav",
-    ]));
+    encode_ltc_wav(&h);
     // The live path as a sound card drives it: a capture subprocess that writes the libltc
     // recording's samples as raw S16_LE at the real-time pace of its first sample being heard
     // 1.5 s from now, read by the screen through `--ltc-input-command` (in stereo, the LTC on
     // the second channel).
     let start_ns = unix_now_ns() + 1_500_000_000;
-    let ltc_at = |host_ns: i64| {
-        LTC_START_S * 1_000_000_000 + (host_ns - start_ns)
-            - (LTC_OFFSET_SAMPLES / SAMPLE_RATE * 1e9).round() as i64
-    };
+    let ltc_at = |host_ns: i64| ltc_of_wav_at(start_ns, host_ns);
     let python = flexrec_integration::venv_tool("python");
     let script = flexrec_integration::repo_file("tests/python/live_capture.py");
     let command = format!(

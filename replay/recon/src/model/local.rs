@@ -586,6 +586,18 @@ struct Prepared {
     contact: Option<ContactFrame>,
 }
 
+impl Prepared {
+    /// `ex` against `object` (its template's [`LocalObject`]).
+    fn new(object: Arc<LocalObject>, ex: &Example) -> Self {
+        let contact = ex
+            .history
+            .robot
+            .as_ref()
+            .and_then(|s| contact_frame(&object, s));
+        Self { object, contact }
+    }
+}
+
 /// The trainer's view of the examples.
 struct LocalTrainer<'a> {
     local: &'a LocalNet,
@@ -822,12 +834,7 @@ pub(crate) fn train_local(
                 .entry(template_key(&ex.template))
                 .or_insert_with(|| Arc::new(LocalObject::new(&ex.template)))
                 .clone();
-            let contact = ex
-                .history
-                .robot
-                .as_ref()
-                .and_then(|s| contact_frame(&object, s));
-            Prepared { object, contact }
+            Prepared::new(object, ex)
         })
         .collect();
     let trainer = LocalTrainer { local, prepared };
@@ -971,15 +978,7 @@ pub(crate) fn candle_local_loss(net: &Net, examples: &[Example]) -> Result<Optio
     let local = net.local.as_ref().expect("a local net");
     let prepared: Vec<Prepared> = examples
         .iter()
-        .map(|ex| {
-            let object = Arc::new(LocalObject::new(&ex.template));
-            let contact = ex
-                .history
-                .robot
-                .as_ref()
-                .and_then(|s| contact_frame(&object, s));
-            Prepared { object, contact }
-        })
+        .map(|ex| Prepared::new(Arc::new(LocalObject::new(&ex.template)), ex))
         .collect();
     let batch: Vec<(&Example, &Prepared)> = examples.iter().zip(&prepared).collect();
     Ok(batch_loss(local, &batch)?.map(|(_, v)| v))
