@@ -179,8 +179,9 @@ enum DatasetWhat {
     /// Record, align and export a whole simulated dataset (resumable: finished recordings are
     /// kept).
     Make(MakeArgs),
-    /// A robot-input training set straight from the simulator, no recording: many distinct
-    /// contact places per object, the export's layout without the clouds.
+    /// A training set straight from the simulator, no recording: many distinct contact places
+    /// per object, the export's layout with the robot history and, with `--dense-points`, the
+    /// dense synthetic clouds (no Kinect clouds: they need the rendered depth of `make`).
     Sim(SimArgs),
 }
 
@@ -218,6 +219,10 @@ struct SimArgs {
     /// The first world seed (place j is simulated with seed + j).
     #[arg(long, default_value_t = flexrec_recon::simset::DEFAULT_SEED)]
     seed: u64,
+    /// Also write the dense synthetic clouds (5000 points sampled from each frame's simulated
+    /// surface) that the `points` models read: 60 kB more per frame.
+    #[arg(long)]
+    dense_points: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -256,7 +261,8 @@ fn dataset_sim(a: SimArgs) -> anyhow::Result<()> {
         .test_places(a.test_places)
         .unseen_places(a.unseen_places)
         .frame_stride(a.frame_stride)
-        .seed(a.seed);
+        .seed(a.seed)
+        .dense_points(a.dense_points);
     let bar = fraction_bar("dataset sim");
     let started = std::time::Instant::now();
     let report = make_sim_dataset(&a.out, &opts, &mut |k, n, f| {
@@ -488,8 +494,10 @@ struct TrainArgs {
     #[arg(long)]
     threads: Option<usize>,
     /// The decoder: `local-contact` (a per-vertex displacement around the contact, robot input
-    /// only) or `real-nvp` (the paper's flow) [default: local-contact for robot, real-nvp
-    /// otherwise].
+    /// only), `local-cloud` (the template moved along its normals where the frame's cloud
+    /// departs from a cloud of the undeformed template; points, points-sparse and kinect) or
+    /// `real-nvp` (the paper's flow) [default: local-contact for robot, local-cloud for points
+    /// and points-sparse, real-nvp otherwise].
     #[arg(long)]
     decoder: Option<Decoder>,
     /// Hidden width of the local decoder's MLPs [default: 16].
@@ -506,10 +514,10 @@ struct TrainArgs {
 /// `flexrec recon`.
 pub fn recon(args: ReconCmd) -> anyhow::Result<()> {
     let ReconWhat::Train(a) = args.what;
-    let decoder = a.decoder.unwrap_or(if a.input == InputKind::Robot {
-        Decoder::LocalContact
-    } else {
-        Decoder::RealNvp
+    let decoder = a.decoder.unwrap_or(match a.input {
+        InputKind::Robot => Decoder::LocalContact,
+        InputKind::Points | InputKind::PointsSparse => Decoder::LocalCloud,
+        InputKind::Kinect | InputKind::RobotKinect => Decoder::RealNvp,
     });
     let mut arch = ArchConfig::builder(a.input).decoder(decoder);
     if let Some(h) = a.local_hidden {

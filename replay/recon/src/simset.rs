@@ -1,5 +1,5 @@
-//! `flexrec dataset sim`: a robot-input training set straight from the simulator, with many
-//! distinct contact places per object and no recording at all.
+//! `flexrec dataset sim`: a training set of the robot and dense-point inputs straight from the
+//! simulator, with many distinct contact places per object and no recording at all.
 //!
 //! `flexrec dataset make` records, aligns and exports whole rendered sessions (29.8 GB of
 //! recordings for 18 objects and about 60 contact places). A model that reads only the robot
@@ -14,9 +14,11 @@
 //! instant. Only in-contact frames are kept, every `frame_stride`-th of each place.
 //!
 //! The layout is the export's ([`crate::export`]): `manifest.json`, `templates/<object>.obj` and
-//! per object `sources/<k>-<object>/*.npy`, without the cloud arrays (`kinect_points`,
-//! `synthetic_dense`, `synthetic_sparse`, `kinect_measured`: the manifest's `arrays` lists what
-//! is there). The template baseline is computed for the validation and test frames (NaN for the
+//! per object `sources/<k>-<object>/*.npy`, without the Kinect clouds (`kinect_points`,
+//! `kinect_measured`) and the sparse synthetic ones; the dense synthetic clouds
+//! (`synthetic_dense`, sampled from the simulated surface as the export samples the capture
+//! system's mesh) only with [`SimSetOptions::dense_points`] (the manifest's `arrays` lists
+//! what is there). The template baseline is computed for the validation and test frames (NaN for the
 //! training frames, which nothing scores). The manifest records the number of distinct contact
 //! places per object (`contact_places`) and how the set was generated (`generator`).
 //!
@@ -30,7 +32,7 @@ use crate::dataset::{
     SplitKind,
 };
 use crate::export::npy_err;
-use crate::input::{HISTORY, ROBOT_FEATURES};
+use crate::input::{DENSE_POINTS, HISTORY, ROBOT_FEATURES};
 use crate::mesh::{Mesh, UnitCube};
 use crate::metrics::{GroundTruth, MetricOptions, Normalisation};
 use crate::recording::write_obj;
@@ -61,6 +63,7 @@ pub struct SimSetOptions {
     unseen_places: usize,
     frame_stride: usize,
     seed: u64,
+    dense_points: bool,
     metrics: MetricOptions,
 }
 
@@ -75,6 +78,7 @@ impl Default for SimSetOptions {
             unseen_places: 20,
             frame_stride: 3,
             seed: DEFAULT_SEED,
+            dense_points: false,
             metrics: MetricOptions::default(),
         }
     }
@@ -123,6 +127,14 @@ impl SimSetOptions {
     /// The first world seed: place `j` is simulated with `seed + j`. Default [`DEFAULT_SEED`].
     pub fn seed(mut self, seed: u64) -> Self {
         self.seed = seed;
+        self
+    }
+    /// Also write the dense synthetic clouds (`synthetic_dense`: [`DENSE_POINTS`] points
+    /// sampled uniformly by area from each frame's simulated surface, as the export samples
+    /// them from the capture system's mesh), which the `points` models read. Default: off
+    /// (60 kB per frame).
+    pub fn dense_points(mut self, on: bool) -> Self {
+        self.dense_points = on;
         self
     }
     /// The metric options of the template baseline. Default: [`MetricOptions::default`].
@@ -432,6 +444,11 @@ pub fn make_sim_dataset(
         let in_contact = Array1::<u8>::ones(nf);
         let selected = Array1::<u8>::ones(nf);
         let mut split_code = Array1::<u8>::zeros(nf);
+        let mut dense = if opts.dense_points {
+            Array3::<f32>::zeros((nf, DENSE_POINTS, 3))
+        } else {
+            Array3::<f32>::zeros((0, DENSE_POINTS, 3))
+        };
         let mut counts = BTreeMap::<String, usize>::new();
         let mut scored = Vec::new();
         let metric_opts = opts
@@ -465,6 +482,18 @@ pub fn make_sim_dataset(
             let part = part_of(f.place as usize);
             split_code[row] = part.code();
             *counts.entry(part.name().to_string()).or_default() += 1;
+            if opts.dense_points {
+                let gt_mesh = template.with_vertices(f.gt.clone(), "simulated ground truth")?;
+                let seed = opts.seed
+                    ^ (f.log_time_ns as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+                    ^ ((f.place as u64) << 48);
+                let s = crate::sampling::sample_surface(&gt_mesh, DENSE_POINTS, seed ^ 1)?;
+                for (j, q) in s.points().iter().enumerate() {
+                    for c in 0..3 {
+                        dense[[row, j, c]] = q[c] as f32;
+                    }
+                }
+            }
             if part != Part::Train {
                 let gt_mesh = template.with_vertices(f.gt.clone(), "simulated ground truth")?;
                 let m = GroundTruth::new(&gt_mesh, &metric_opts)?
@@ -506,6 +535,9 @@ pub fn make_sim_dataset(
         write_npy(&out, "in_contact", &in_contact, &mut bytes)?;
         write_npy(&out, "selected", &selected, &mut bytes)?;
         write_npy(&out, "split", &split_code, &mut bytes)?;
+        if opts.dense_points {
+            write_npy(&out, "synthetic_dense", &dense, &mut bytes)?;
+        }
         objects_out.insert(
             object.clone(),
             ObjectEntry {
@@ -537,7 +569,7 @@ pub fn make_sim_dataset(
         robot_features: ROBOT_FEATURES,
         kinect_points: 0,
         kinect_sampling: Default::default(),
-        dense_points: 0,
+        dense_points: if opts.dense_points { DENSE_POINTS } else { 0 },
         sparse_points: 0,
         all_frames: false,
         seed: opts.seed,
@@ -550,7 +582,15 @@ pub fn make_sim_dataset(
         },
         objects: objects_out,
         sources,
-        arrays: sim_arrays(),
+        arrays: {
+            let mut a = sim_arrays();
+            if opts.dense_points
+                && let Some(d) = ArraySpec::catalogue(0, HISTORY).remove("synthetic_dense")
+            {
+                a.insert("synthetic_dense".into(), d);
+            }
+            a
+        },
         calibration: serde_json::Value::Null,
         contact_places,
         generator: Some(serde_json::json!({

@@ -20,17 +20,22 @@ pub enum Decoder {
     /// zero outside a window around it (`local-contact`, robot input only; see
     /// [`super::local`]).
     LocalContact,
+    /// The template moved along its normals where the frame's cloud departs from a cloud of the
+    /// undeformed template, through a learned per-vertex gate (`local-cloud`, point inputs
+    /// without the robot; see [`super::cloud`]).
+    LocalCloud,
 }
 
 impl Decoder {
     /// Both decoders.
-    pub const ALL: [Decoder; 2] = [Decoder::RealNvp, Decoder::LocalContact];
+    pub const ALL: [Decoder; 3] = [Decoder::RealNvp, Decoder::LocalContact, Decoder::LocalCloud];
 
     /// The stable name.
     pub fn name(self) -> &'static str {
         match self {
             Decoder::RealNvp => "real-nvp",
             Decoder::LocalContact => "local-contact",
+            Decoder::LocalCloud => "local-cloud",
         }
     }
 }
@@ -175,6 +180,20 @@ impl ArchConfig {
                 option: "decoder",
                 reason: format!(
                     "the local-contact decoder reads the robot's contact; a `{}` model needs real-nvp",
+                    self.input_kind
+                ),
+            });
+        }
+        if self.decoder == Decoder::LocalCloud
+            && !matches!(
+                self.input_kind,
+                InputKind::Points | InputKind::PointsSparse | InputKind::Kinect
+            )
+        {
+            return Err(ReconError::Config {
+                option: "decoder",
+                reason: format!(
+                    "the local-cloud decoder reads one point cloud; a `{}` model needs another",
                     self.input_kind
                 ),
             });

@@ -337,6 +337,7 @@ pub struct Reconstructor {
     shape: Option<(Dense, Dense, Dense)>,
     flow: Vec<FastCoupling>,
     local: Option<super::local::FastLocal>,
+    cloud: Option<super::cloud::FastCloud>,
     /// How the checkpoint was chosen on validation data, if it was.
     selection: Option<super::Selection>,
 }
@@ -351,6 +352,8 @@ pub struct PreparedObject {
     shape_code: Vec<f32>,
     /// What the local decoder precomputes per object (local-contact models only).
     local: Option<super::local::LocalObject>,
+    /// What the cloud decoder precomputes per object: its calibration (local-cloud models only).
+    cloud: Option<Arc<super::cloud::CloudObject>>,
 }
 
 impl PreparedObject {
@@ -452,6 +455,11 @@ impl Reconstructor {
                 .as_ref()
                 .map(super::local::FastLocal::from_net)
                 .transpose()?,
+            cloud: n
+                .cloud
+                .as_ref()
+                .map(|c| super::cloud::FastCloud::from_net(c, n.arch.input_kind))
+                .transpose()?,
             selection: None,
         })
     }
@@ -488,6 +496,30 @@ impl Reconstructor {
                 geom: PreparedGeometry::new(template, 0),
                 shape_code: Vec::new(),
                 local: Some(super::local::LocalObject::new(template)),
+                cloud: None,
+            };
+        }
+        if self.cloud.is_some() {
+            // The calibration samples the template; it fails only for a template without area,
+            // which `Template::new` refuses. Such an object then has no calibration, and
+            // predicting it is an error naming it.
+            let cloud =
+                super::cloud::CloudObject::new(template, self.arch.input_kind.nominal_points())
+                    .map_err(|e| {
+                        tracing::warn!(
+                            object = template.name(),
+                            "cannot calibrate the cloud decoder: {e}"
+                        )
+                    })
+                    .ok()
+                    .map(Arc::new);
+            return PreparedObject {
+                template: template.clone(),
+                decimate_to: 0,
+                geom: PreparedGeometry::new(template, 0),
+                shape_code: Vec::new(),
+                local: None,
+                cloud,
             };
         }
         let geom = PreparedGeometry::new(template, self.arch.decimate_to);
@@ -509,6 +541,7 @@ impl Reconstructor {
             geom,
             shape_code,
             local: None,
+            cloud: None,
         }
     }
 
@@ -525,6 +558,21 @@ impl Reconstructor {
                 reason:
                     "was prepared by a model without the local decoder; prepare it with this model"
                         .into(),
+            }),
+        }
+    }
+
+    /// The cloud decoder's parts and the object's, or `None` for another model.
+    fn cloud_parts<'a>(
+        &'a self,
+        obj: &'a PreparedObject,
+    ) -> Result<Option<(&'a super::cloud::FastCloud, &'a super::cloud::CloudObject)>> {
+        match (&self.cloud, &obj.cloud) {
+            (Some(c), Some(o)) => Ok(Some((c, o))),
+            (None, _) => Ok(None),
+            (Some(_), None) => Err(ReconError::Input {
+                what: format!("object {}", obj.template.name()),
+                reason: "has no cloud calibration: prepare it with this local-cloud model".into(),
             }),
         }
     }
@@ -634,10 +682,10 @@ impl Reconstructor {
 
     /// The deformed full-resolution vertices (unit frame) of one frame.
     fn predict_unit(&self, obj: &PreparedObject, history: &History) -> Result<Vec<[f32; 3]>> {
-        if let Some((local, lobj)) = self.local_parts(obj)? {
+        if self.local.is_some() || self.cloud.is_some() {
             let frame = obj.geom.frame;
-            return Ok(local
-                .predict(lobj, history)?
+            return Ok(self
+                .predict(obj, history)?
                 .iter()
                 .map(|p| frame.to_unit([p.x, p.y, p.z]))
                 .collect());
@@ -682,6 +730,9 @@ impl Reconstructor {
     pub fn predict(&self, obj: &PreparedObject, history: &History) -> Result<Vec<Point3<f64>>> {
         if let Some((local, lobj)) = self.local_parts(obj)? {
             return local.predict(lobj, history);
+        }
+        if let Some((cloud, cobj)) = self.cloud_parts(obj)? {
+            return cloud.predict(cobj, history);
         }
         let frame = obj.geom.frame;
         Ok(self
@@ -753,6 +804,13 @@ pub fn measure_throughput(
                     // The local decoder's encoder: the contact (first touch, indentation,
                     // stiffness) and the predicted spread.
                     std::hint::black_box(local.encode(lobj, history)?);
+                } else if let Some((_, cobj)) = m.cloud_parts(obj)? {
+                    // The cloud decoder's encoder: the per-vertex evidence of the frame's cloud.
+                    let cloud = history.clouds.last().ok_or_else(|| ReconError::Input {
+                        what: "history".into(),
+                        reason: "a local-cloud model needs a point cloud".into(),
+                    })?;
+                    std::hint::black_box(cobj.evidence(cloud));
                 } else {
                     let cond = m.condition(obj, history)?;
                     let biases: Vec<Vec<f32>> =

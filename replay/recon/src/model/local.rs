@@ -48,9 +48,7 @@ use super::checkpoint::{self, CheckpointInfo};
 use super::config::{ArchConfig, TrainConfig};
 use super::fast::Dense;
 use super::geom::{Template, TriMesh};
-use super::net::Linear;
-#[cfg(test)]
-use super::net::Net;
+use super::net::{Linear, Net};
 use super::params::{Init, Params};
 use super::train::{LossParts, TrainEvent, TrainReport, ValidationPrediction, lr_at};
 use super::{Example, HISTORY, History, InputKind, RobotStep, robot_layout};
@@ -149,6 +147,21 @@ impl LocalObject {
     /// The template's vertices, world frame.
     pub fn vertices(&self) -> &[Point3<f64>] {
         &self.vertices
+    }
+
+    /// The template's unit vertex normals (area-weighted), world frame.
+    pub fn normals(&self) -> &[Vector3<f64>] {
+        &self.normals
+    }
+
+    /// The template's triangles.
+    pub fn triangles(&self) -> &[[u32; 3]] {
+        &self.triangles
+    }
+
+    /// The object's name.
+    pub fn name(&self) -> &str {
+        &self.name
     }
 
     /// The smallest side of the template's bounding box, m.
@@ -369,7 +382,7 @@ fn window(x_r: f32, c: f32) -> f32 {
     if q > 0.0 { q * q } else { 0.0 }
 }
 
-fn sigmoid(x: f32) -> f32 {
+pub(super) fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
@@ -385,7 +398,7 @@ pub(crate) struct LocalNet {
     window: f32,
 }
 
-fn mlp(p: &mut Params, name: &str, inputs: usize, hidden: usize) -> Result<[Linear; 3]> {
+pub(super) fn mlp(p: &mut Params, name: &str, inputs: usize, hidden: usize) -> Result<[Linear; 3]> {
     Ok([
         Linear::new(p, &format!("{name}.l1"), inputs, hidden, true, false)?,
         Linear::new(p, &format!("{name}.l2"), hidden, hidden, true, false)?,
@@ -393,14 +406,14 @@ fn mlp(p: &mut Params, name: &str, inputs: usize, hidden: usize) -> Result<[Line
     ])
 }
 
-fn mlp_forward(l: &[Linear; 3], x: &Tensor) -> Result<Tensor> {
+pub(super) fn mlp_forward(l: &[Linear; 3], x: &Tensor) -> Result<Tensor> {
     let h = l[0].forward(x)?.relu()?;
     let h = l[1].forward(&h)?.relu()?;
     l[2].forward(&h)
 }
 
 /// `1 / (1 + exp(-x))` with candle's differentiable operations.
-fn sigmoid_t(x: &Tensor) -> Result<Tensor> {
+pub(super) fn sigmoid_t(x: &Tensor) -> Result<Tensor> {
     Ok((x.neg()?.exp()? + 1.0)?.recip()?)
 }
 
@@ -435,10 +448,10 @@ impl LocalNet {
 }
 
 #[derive(Debug, Clone)]
-struct FastMlp([Dense; 3]);
+pub(super) struct FastMlp([Dense; 3]);
 
 impl FastMlp {
-    fn from(l: &[Linear; 3]) -> Result<Self> {
+    pub(super) fn from(l: &[Linear; 3]) -> Result<Self> {
         Ok(Self([
             Dense::from(&l[0])?,
             Dense::from(&l[1])?,
@@ -447,7 +460,7 @@ impl FastMlp {
     }
 
     /// One output per column of `x`.
-    fn apply(&self, x: &DMatrix<f32>) -> Vec<f32> {
+    pub(super) fn apply(&self, x: &DMatrix<f32>) -> Vec<f32> {
         let h = self.0[1].apply(&self.0[0].apply(x, true), true);
         self.0[2].apply(&h, false).as_slice().to_vec()
     }
@@ -601,7 +614,10 @@ impl Prepared {
 /// The trainer's view of the examples.
 struct LocalTrainer<'a> {
     local: &'a LocalNet,
+    /// The training frames' then the validation frames'.
     prepared: Vec<Prepared>,
+    train_set: &'a [Example],
+    val_set: &'a [Example],
 }
 
 /// The differentiable loss of a batch (mean squared vertex error, mm²) and its value.
@@ -728,7 +744,7 @@ fn batch_loss(local: &LocalNet, batch: &[(&Example, &Prepared)]) -> Result<Optio
 
 /// The mean squared vertex error (mm²) of a prediction; `None` without a per-vertex
 /// correspondence.
-fn vertex_mse_mm2(pred: &[Point3<f64>], gt: &TriMesh) -> f64 {
+pub(super) fn vertex_mse_mm2(pred: &[Point3<f64>], gt: &TriMesh) -> f64 {
     let n = pred.len().max(1) as f64;
     pred.iter()
         .zip(&gt.vertices)
@@ -737,8 +753,38 @@ fn vertex_mse_mm2(pred: &[Point3<f64>], gt: &TriMesh) -> f64 {
         / n
 }
 
+impl EpochTrainer for LocalTrainer<'_> {
+    fn train_len(&self) -> usize {
+        self.train_set.len()
+    }
+
+    fn has_validation(&self) -> bool {
+        !self.val_set.is_empty()
+    }
+
+    fn batch_loss(&self, ids: &[usize]) -> Result<Option<(Tensor, f64)>> {
+        let batch: Vec<(&Example, &Prepared)> = ids
+            .iter()
+            .map(|&i| (&self.train_set[i], &self.prepared[i]))
+            .collect();
+        batch_loss(self.local, &batch)
+    }
+
+    fn validate(&self) -> Result<Vec<ValidationPrediction>> {
+        let fast = FastLocal::from_net(self.local)?;
+        self.predict_validation(&fast, self.val_set, self.train_set.len())
+    }
+
+    fn summary(&self) -> String {
+        format!(
+            "spread θ {:?}",
+            self.local.spread.to_vec1::<f32>().unwrap_or_default()
+        )
+    }
+}
+
 impl LocalTrainer<'_> {
-    fn validate(
+    fn predict_validation(
         &self,
         fast: &FastLocal,
         set: &[Example],
@@ -777,7 +823,7 @@ impl LocalTrainer<'_> {
     }
 }
 
-fn check_correspondence(set: &[Example], what: &str) -> Result<()> {
+pub(super) fn check_correspondence(set: &[Example], what: &str) -> Result<()> {
     for (i, ex) in set.iter().enumerate() {
         let (nt, ng) = (
             ex.template.mesh().vertices.len(),
@@ -787,7 +833,7 @@ fn check_correspondence(set: &[Example], what: &str) -> Result<()> {
             return Err(ReconError::Input {
                 what: format!("{what} example {i} ({})", ex.template.name()),
                 reason: format!(
-                    "the local-contact decoder trains on the per-vertex correspondence: the ground truth has {ng} vertices, the template {nt}"
+                    "the local decoders train on the per-vertex correspondence: the ground truth has {ng} vertices, the template {nt}"
                 ),
             });
         }
@@ -795,7 +841,7 @@ fn check_correspondence(set: &[Example], what: &str) -> Result<()> {
     Ok(())
 }
 
-fn template_key(t: &Arc<Template>) -> usize {
+pub(super) fn template_key(t: &Arc<Template>) -> usize {
     Arc::as_ptr(t) as usize
 }
 
@@ -812,7 +858,7 @@ pub(crate) fn train_local(
 ) -> Result<TrainReport> {
     check_correspondence(train_set, "training")?;
     check_correspondence(val_set, "validation")?;
-    let (net, mut opt, start_epoch, mut global_step) = super::train::resume_or_start(arch, cfg)?;
+    let (net, mut opt, start_epoch, global_step) = super::train::resume_or_start(arch, cfg)?;
     let local = net.local.as_ref().ok_or_else(|| ReconError::Config {
         option: "decoder",
         reason: "the network has no local decoder".into(),
@@ -837,8 +883,60 @@ pub(crate) fn train_local(
             Prepared::new(object, ex)
         })
         .collect();
-    let trainer = LocalTrainer { local, prepared };
-    let steps_per_epoch = train_set.len().div_ceil(cfg.batch_size);
+    let trainer = LocalTrainer {
+        local,
+        prepared,
+        train_set,
+        val_set,
+    };
+    tracing::info!(
+        in_contact = trainer
+            .prepared
+            .iter()
+            .filter(|p| p.contact.is_some())
+            .count(),
+        "training the local contact decoder"
+    );
+    run_epochs(
+        &net,
+        &mut opt,
+        arch,
+        cfg,
+        (start_epoch, global_step),
+        &trainer,
+        progress,
+    )
+}
+
+/// What a per-vertex decoder gives the epoch loop it shares with the others ([`run_epochs`]).
+pub(super) trait EpochTrainer {
+    /// Training frames.
+    fn train_len(&self) -> usize;
+    /// Whether there is validation data.
+    fn has_validation(&self) -> bool;
+    /// The differentiable loss of the training frames `ids` and its value; `None` when the
+    /// batch holds nothing to learn from.
+    fn batch_loss(&self, ids: &[usize]) -> Result<Option<(Tensor, f64)>>;
+    /// The current parameters' predictions of every validation frame.
+    fn validate(&self) -> Result<Vec<ValidationPrediction>>;
+    /// The learned scalars worth a log line at the end of an epoch.
+    fn summary(&self) -> String;
+}
+
+/// The epoch loop of the per-vertex decoders: AdamW with the cosine schedule, per-epoch
+/// validation (the predicted meshes go to the [`TrainEvent::Validation`] hook; the loss is the
+/// vertex error) and a checkpoint per epoch; `(start_epoch, global_step)` continues a run.
+pub(super) fn run_epochs(
+    net: &Net,
+    opt: &mut super::params::AdamW,
+    arch: &ArchConfig,
+    cfg: &TrainConfig,
+    (start_epoch, mut global_step): (usize, usize),
+    trainer: &dyn EpochTrainer,
+    progress: &mut dyn FnMut(TrainEvent<'_>),
+) -> Result<TrainReport> {
+    let n_train = trainer.train_len();
+    let steps_per_epoch = n_train.div_ceil(cfg.batch_size);
     let total_steps = steps_per_epoch * cfg.epochs;
     let stop_at = if cfg.max_steps > 0 {
         total_steps.min(cfg.max_steps)
@@ -849,12 +947,8 @@ pub(crate) fn train_local(
         parameters = net.params.count(),
         steps_per_epoch,
         total_steps,
-        in_contact = trainer
-            .prepared
-            .iter()
-            .filter(|p| p.contact.is_some())
-            .count(),
-        "training the local contact decoder"
+        decoder = %arch.decoder,
+        "training"
     );
     let mut report = TrainReport::starting(start_epoch, global_step, net.params.count());
     let mut step_time = 0.0;
@@ -863,19 +957,15 @@ pub(crate) fn train_local(
             break;
         }
         let t_epoch = Instant::now();
-        let order = super::train::epoch_order(train_set.len(), cfg.seed, epoch);
+        let order = super::train::epoch_order(n_train, cfg.seed, epoch);
         let (mut sum, mut count) = (0.0, 0usize);
         for (step, ids) in order.chunks(cfg.batch_size).enumerate() {
             if global_step >= stop_at {
                 break;
             }
             let t0 = Instant::now();
-            let batch: Vec<(&Example, &Prepared)> = ids
-                .iter()
-                .map(|&i| (&train_set[i], &trainer.prepared[i]))
-                .collect();
             let lr = lr_at(cfg, global_step, total_steps);
-            let loss = match batch_loss(trainer.local, &batch)? {
+            let loss = match trainer.batch_loss(ids)? {
                 Some((tensor, value)) => {
                     if !value.is_finite() {
                         return Err(ReconError::Diverged {
@@ -896,7 +986,7 @@ pub(crate) fn train_local(
                     }
                     value
                 }
-                // A batch with no frame in contact: nothing to learn from.
+                // A batch with nothing to learn from.
                 None => 0.0,
             };
             step_time += t0.elapsed().as_secs_f64();
@@ -915,12 +1005,9 @@ pub(crate) fn train_local(
             });
         }
         let train_loss = sum / count.max(1) as f64;
-        let validation = if val_set.is_empty() {
-            None
-        } else {
-            let fast = FastLocal::from_net(trainer.local)?;
-            let preds = trainer.validate(&fast, val_set, train_set.len())?;
-            let nv = preds.len() as f64;
+        let validation = if trainer.has_validation() {
+            let preds = trainer.validate()?;
+            let nv = preds.len().max(1) as f64;
             let mean = LossParts {
                 pfd: 0.0,
                 roi: 0.0,
@@ -933,6 +1020,8 @@ pub(crate) fn train_local(
             });
             report.epoch_validation.push(mean);
             Some(mean)
+        } else {
+            None
         };
         report.epochs = epoch + 1;
         report.steps = global_step;
@@ -949,12 +1038,12 @@ pub(crate) fn train_local(
                     seed: cfg.seed,
                     selection: None,
                 };
-                checkpoint::save(&path, &net, Some(&opt), &info)?;
+                checkpoint::save(&path, net, Some(opt), &info)?;
                 Some(path)
             }
             None => None,
         };
-        tracing::info!(epoch, train_loss, val = ?validation.map(|v| v.total), theta = ?trainer.local.spread.to_vec1::<f32>().ok(), "epoch done");
+        tracing::info!(epoch, train_loss, val = ?validation.map(|v| v.total), learned = %trainer.summary(), "epoch done");
         progress(TrainEvent::Epoch {
             epoch,
             train_loss,

@@ -12,6 +12,7 @@
 //! outputs are mapped back to world metres.
 
 mod checkpoint;
+pub mod cloud;
 mod config;
 mod fast;
 mod geom;

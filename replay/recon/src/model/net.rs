@@ -311,6 +311,8 @@ pub(crate) struct Net {
     pub flow: Vec<Coupling>,
     /// The local contact decoder (local-contact models only).
     pub local: Option<super::local::LocalNet>,
+    /// The local cloud decoder (local-cloud models only).
+    pub cloud: Option<super::cloud::CloudNet>,
 }
 
 /// One batch, as tensors.
@@ -338,6 +340,22 @@ impl Net {
         arch.validate()?;
         let a = arch;
         let mut p = Params::new(seed);
+        if a.decoder == super::Decoder::LocalCloud {
+            let cloud = super::cloud::CloudNet::new(&mut p, a)?;
+            return Ok(Self {
+                arch: arch.clone(),
+                params: p,
+                robot: None,
+                robot_pos: None,
+                points: None,
+                points_pos: None,
+                attention: None,
+                shape: None,
+                flow: Vec::new(),
+                local: None,
+                cloud: Some(cloud),
+            });
+        }
         if a.decoder == super::Decoder::LocalContact {
             let local = super::local::LocalNet::new(&mut p, a)?;
             return Ok(Self {
@@ -351,6 +369,7 @@ impl Net {
                 shape: None,
                 flow: Vec::new(),
                 local: Some(local),
+                cloud: None,
             });
         }
         let d = a.embed;
@@ -422,6 +441,7 @@ impl Net {
             shape: Some(shape),
             flow,
             local: None,
+            cloud: None,
         })
     }
 

@@ -627,8 +627,14 @@ pub fn train(
     }
     check_examples(train_set, arch, "training")?;
     check_examples(val_set, arch, "validation")?;
-    if arch.decoder == super::Decoder::LocalContact {
-        return super::local::train_local(arch, cfg, train_set, val_set, progress);
+    match arch.decoder {
+        super::Decoder::LocalContact => {
+            return super::local::train_local(arch, cfg, train_set, val_set, progress);
+        }
+        super::Decoder::LocalCloud => {
+            return super::cloud::train_cloud(arch, cfg, train_set, val_set, progress);
+        }
+        super::Decoder::RealNvp => {}
     }
     let (net, mut opt, start_epoch, mut global_step) = resume_or_start(arch, cfg)?;
     if let Some(dir) = &cfg.checkpoint_dir {

@@ -1,0 +1,656 @@
+//! The local cloud decoder (`local-cloud`): the template moved along its normals to where the
+//! observed cloud puts its surface, vertex by vertex, only where the cloud departs from what a
+//! cloud of the undeformed template would show.
+//!
+//! **The per-vertex evidence.** For template vertex `i` (world position `v`, unit normal `n`)
+//! and the frame's cloud (the last of the history), the raw offset `o = mean_j (q_j - v)·n`
+//! over the [`CLOUD_NEIGHBOURS`] cloud points `q_j` nearest `v`, searched again
+//! [`PROJECTION_STEPS`] times around `v + o n` (at a dent the points nearest `v` lie on its rim;
+//! the search walks down the normal to its floor), and `d1` the distance from `v + o n` to the
+//! nearest point. A cloud of the *undeformed* template gives `o ≠ 0` too: curvature biases it and the
+//! sampling scatters it. Both are measured once per object ([`CloudObject::new`]): the
+//! template is sampled [`CALIBRATION_DRAWS`] times with the kind's nominal point count, the
+//! same offset computed each time, its mean `b_i` and standard deviation `σ_i` kept. A frame's
+//! evidence is then `s = o - b_i` (the offset the deformation explains) and `z = s / σ_i` (how
+//! far outside the sampling's own scatter it is). A cloud of another size `m` scales `b_i` and
+//! `σ_i` by `sqrt(nominal / m)` (the point spacing).
+//!
+//! **The learned gate.** The vertex moves by `g · λ · s` along `n`, with `g = sigmoid(MLP(|z|,
+//! s / h, d1 / h))` (`h` the nominal point spacing, `sqrt(area / nominal)`; each input clipped
+//! to ±[`FEATURE_CLIP`]) and `λ` one learned gain. The gate learns to keep consistent offsets
+//! (a dent, a bulge) and to drop the sampling's scatter; where the cloud agrees with the
+//! template (`s` ≈ 0) the vertex does not move whatever the gate says, and where no point is
+//! near (`d1` large: a side no camera sees) the gate learns to close. Every feature is
+//! invariant to rotations and translations of the object with its cloud.
+//!
+//! Training ([`train_cloud`]) fits, per vertex, where the template's normal line meets the
+//! ground-truth surface (found from the per-vertex correspondence `(gt_i - v_i)·n_i` by
+//! [`TARGET_STEPS`] closest-point steps on the ground-truth mesh): the mean over each frame's
+//! vertices of `(g λ s - t_i)²` in mm². The vertex's own normal component `(gt_i - v_i)·n_i`
+//! would be the wrong target: at a dent's flank the simulated vertices slide along the poke,
+//! and fitting them shrank the offsets the surface needs (measured: 89 % of the `J` gap for
+//! that oracle, 97 % for the normal line's). The paper's losses stay as the validation metrics
+//! ([`crate::training`]).
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use nalgebra::{DMatrix, Point3};
+
+use super::config::{ArchConfig, TrainConfig};
+use super::geom::{Template, TriMesh};
+use super::knn::PointIndex;
+use super::local::{
+    EpochTrainer, FastMlp, LocalObject, check_correspondence, mlp, mlp_forward, run_epochs,
+    sigmoid, sigmoid_t, template_key, vertex_mse_mm2,
+};
+use super::net::Linear;
+use super::params::{Init, Params};
+use super::train::{LossParts, TrainEvent, TrainReport, ValidationPrediction};
+use super::{Example, History, InputKind};
+use crate::mesh::Mesh;
+use crate::{ReconError, Result};
+
+/// Cloud points averaged per vertex.
+pub const CLOUD_NEIGHBOURS: usize = 4;
+/// Times the neighbours are searched again around the surface point the last offset gives.
+pub const PROJECTION_STEPS: usize = 3;
+/// Samplings of the undeformed template that measure each vertex's offset bias and scatter.
+pub const CALIBRATION_DRAWS: u64 = 16;
+/// The calibration's first sampling seed (fixed: a prepared object is the same every time).
+const CALIBRATION_SEED: u64 = 0x00C1_0DCA_1100;
+/// The gate's inputs are clipped to this magnitude.
+pub const FEATURE_CLIP: f32 = 20.0;
+/// Inputs of the gate MLP: `|z|`, `s / h`, `d1 / h`.
+const GATE_INPUTS: usize = 3;
+/// The smallest scatter a vertex is credited with, in point spacings (a vertex whose
+/// calibration offsets agree exactly would otherwise turn any offset into an infinite `z`).
+const MIN_SCATTER_SPACINGS: f64 = 1e-3;
+
+/// What the cloud decoder needs of one template, computed once per object (world frame).
+#[derive(Debug, Clone)]
+pub struct CloudObject {
+    geometry: Arc<LocalObject>,
+    /// The nominal cloud size the calibration was made with.
+    nominal_points: usize,
+    /// `sqrt(area / nominal_points)`, m.
+    spacing_m: f64,
+    /// The undeformed template's mean raw offset per vertex, m.
+    bias_m: Vec<f64>,
+    /// Its standard deviation per vertex, m.
+    scatter_m: Vec<f64>,
+}
+
+/// Raw offsets `o` and nearest distances `d1` (m) of every vertex of `obj` against `cloud`.
+fn raw_offsets(obj: &LocalObject, cloud: &[[f32; 3]]) -> (Vec<f64>, Vec<f64>) {
+    let index = PointIndex::new(cloud);
+    let mut near = Vec::with_capacity(CLOUD_NEIGHBOURS);
+    let n = obj.vertices().len();
+    let (mut o, mut d1) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let point = |j: u32| {
+        let p = cloud[j as usize];
+        Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
+    };
+    for (v, nrm) in obj.vertices().iter().zip(obj.normals()) {
+        // The points nearest the vertex, then nearest where their mean offset puts the surface
+        // along the normal: at a dent the points nearest the vertex lie on the dent's rim, the
+        // ones along the normal on its floor.
+        let mut s = 0.0;
+        for _ in 0..=PROJECTION_STEPS {
+            let q = v + nrm * s;
+            index.nearest_n(
+                &[q.x as f32, q.y as f32, q.z as f32],
+                CLOUD_NEIGHBOURS,
+                &mut near,
+            );
+            if near.is_empty() {
+                break;
+            }
+            s = near.iter().map(|&j| (point(j) - v).dot(nrm)).sum::<f64>() / near.len() as f64;
+        }
+        o.push(s);
+        d1.push(match near.first() {
+            Some(&j) => (point(j) - (v + nrm * s)).norm(),
+            None => f64::INFINITY,
+        });
+    }
+    (o, d1)
+}
+
+impl CloudObject {
+    /// The template's geometry and its calibration for clouds of `nominal_points` points.
+    pub fn new(template: &Template, nominal_points: usize) -> Result<Self> {
+        let geometry = Arc::new(LocalObject::new(template));
+        let mesh = Mesh::new(
+            geometry.vertices().to_vec(),
+            geometry.triangles().to_vec(),
+            format!("template {}", geometry.name()),
+        )?;
+        let nominal_points = nominal_points.max(1);
+        let n = geometry.vertices().len();
+        let (mut sum, mut sum2) = (vec![0.0; n], vec![0.0; n]);
+        let mut area = 0.0;
+        for t in geometry.triangles() {
+            let [a, b, c] = t.map(|i| geometry.vertices()[i as usize]);
+            area += 0.5 * (b - a).cross(&(c - a)).norm();
+        }
+        for draw in 0..CALIBRATION_DRAWS {
+            let s =
+                crate::sampling::sample_surface(&mesh, nominal_points, CALIBRATION_SEED + draw)?;
+            let cloud: Vec<[f32; 3]> = s
+                .points()
+                .iter()
+                .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+                .collect();
+            let (o, _) = raw_offsets(&geometry, &cloud);
+            for i in 0..n {
+                sum[i] += o[i];
+                sum2[i] += o[i] * o[i];
+            }
+        }
+        let k = CALIBRATION_DRAWS as f64;
+        let spacing_m = (area / nominal_points as f64).sqrt();
+        let bias_m: Vec<f64> = sum.iter().map(|s| s / k).collect();
+        let scatter_m = sum2
+            .iter()
+            .zip(&bias_m)
+            .map(|(s2, b)| {
+                ((s2 / k - b * b).max(0.0) * k / (k - 1.0))
+                    .sqrt()
+                    .max(MIN_SCATTER_SPACINGS * spacing_m)
+            })
+            .collect();
+        Ok(Self {
+            geometry,
+            nominal_points,
+            spacing_m,
+            bias_m,
+            scatter_m,
+        })
+    }
+
+    /// The template's vertices, world frame.
+    pub fn vertices(&self) -> &[Point3<f64>] {
+        self.geometry.vertices()
+    }
+
+    /// The nominal point spacing, m.
+    pub fn spacing_m(&self) -> f64 {
+        self.spacing_m
+    }
+
+    /// The calibration of vertex `i`: the undeformed template's mean offset and its scatter, m.
+    pub fn calibration(&self, i: usize) -> (f64, f64) {
+        (self.bias_m[i], self.scatter_m[i])
+    }
+
+    /// The evidence of `cloud`: per vertex the offset `s` (m) and the gate's inputs.
+    pub fn evidence(&self, cloud: &[[f32; 3]]) -> Evidence {
+        let (o, d1) = raw_offsets(&self.geometry, cloud);
+        let scale = (self.nominal_points as f64 / cloud.len().max(1) as f64).sqrt();
+        let h = self.spacing_m * scale;
+        let clip = |x: f64| (x as f32).clamp(-FEATURE_CLIP, FEATURE_CLIP);
+        let n = o.len();
+        let mut offset_m = Vec::with_capacity(n);
+        let mut inputs = Vec::with_capacity(n * GATE_INPUTS);
+        for i in 0..n {
+            let s = o[i] - self.bias_m[i] * scale;
+            let z = s / (self.scatter_m[i] * scale);
+            offset_m.push(s);
+            inputs.extend([clip(z.abs()), clip(s / h), clip(d1[i] / h)]);
+        }
+        Evidence { offset_m, inputs }
+    }
+}
+
+/// A frame's per-vertex evidence ([`CloudObject::evidence`]).
+#[derive(Debug, Clone)]
+pub struct Evidence {
+    /// `s` per vertex, m.
+    pub offset_m: Vec<f64>,
+    /// The gate's inputs, [`GATE_INPUTS`] per vertex, vertex-major.
+    pub inputs: Vec<f32>,
+}
+
+/// The learned parts: the gate MLP and the gain.
+#[derive(Debug)]
+pub struct CloudNet {
+    gate: [Linear; 3],
+    /// `λ`, `(1,)`.
+    gain: Tensor,
+}
+
+impl CloudNet {
+    /// Fresh parameters for `arch` in `p`.
+    pub(crate) fn new(p: &mut Params, arch: &ArchConfig) -> Result<Self> {
+        Ok(Self {
+            gate: mlp(p, "cloud.gate", GATE_INPUTS, arch.local_hidden)?,
+            gain: p.add("cloud.gain".into(), &[1], Init::Ones)?,
+        })
+    }
+}
+
+/// The cloud decoder's inference path (no autograd).
+#[derive(Debug, Clone)]
+pub struct FastCloud {
+    gate: FastMlp,
+    gain: f32,
+    kind: InputKind,
+}
+
+impl FastCloud {
+    pub(crate) fn from_net(n: &CloudNet, kind: InputKind) -> Result<Self> {
+        Ok(Self {
+            gate: FastMlp::from(&n.gate)?,
+            gain: n.gain.to_vec1::<f32>()?[0],
+            kind,
+        })
+    }
+
+    /// The gain `λ`.
+    pub fn gain(&self) -> f32 {
+        self.gain
+    }
+
+    /// The deformed template (world, m), in the template's vertex order.
+    pub fn predict(&self, obj: &CloudObject, history: &History) -> Result<Vec<Point3<f64>>> {
+        history.validate(self.kind, "history")?;
+        let cloud = history.clouds.last().ok_or_else(|| ReconError::Input {
+            what: "history".into(),
+            reason: "a local-cloud model needs a point cloud".into(),
+        })?;
+        let out = self.displace(obj, &obj.evidence(cloud));
+        if let Some(i) = out
+            .iter()
+            .position(|p| !p.coords.iter().all(|v| v.is_finite()))
+        {
+            return Err(ReconError::Mesh {
+                what: "prediction".into(),
+                reason: format!("vertex {i} of {} is not finite", obj.geometry.name()),
+            });
+        }
+        Ok(out)
+    }
+
+    fn displace(&self, obj: &CloudObject, ev: &Evidence) -> Vec<Point3<f64>> {
+        let n = ev.offset_m.len();
+        let x = DMatrix::from_column_slice(GATE_INPUTS, n, &ev.inputs);
+        let gate = self.gate.apply(&x);
+        obj.vertices()
+            .iter()
+            .zip(obj.geometry.normals())
+            .zip(ev.offset_m.iter().zip(&gate))
+            .map(|((v, nrm), (&s, &g))| v + nrm * (f64::from(sigmoid(g) * self.gain) * s))
+            .collect()
+    }
+}
+
+/// Closest-point steps that move a vertex's target from `(gt_i - v_i)·n_i` to where its normal
+/// line meets the ground-truth surface (each step shrinks the error by the factor `1 - (m·n)²`
+/// for a surface of normal `m`).
+const TARGET_STEPS: usize = 4;
+
+/// One example prepared for training: its object, evidence and normal targets.
+struct Prepared {
+    object: Arc<CloudObject>,
+    evidence: Evidence,
+    /// Per vertex, where the template's normal line meets the ground-truth surface, mm along
+    /// the normal.
+    target_mm: Vec<f32>,
+}
+
+impl Prepared {
+    fn new(object: Arc<CloudObject>, ex: &Example) -> Result<Self> {
+        let cloud = ex.history.clouds.last().ok_or_else(|| ReconError::Input {
+            what: format!("example of {}", ex.template.name()),
+            reason: "a local-cloud model needs a point cloud".into(),
+        })?;
+        let evidence = object.evidence(cloud);
+        let gt = Mesh::new(
+            ex.ground_truth.vertices.clone(),
+            ex.ground_truth.triangles.clone(),
+            format!("ground truth of {}", ex.template.name()),
+        )?;
+        let index = crate::spatial::MeshIndex::new(&gt)?;
+        let target_mm = object
+            .vertices()
+            .iter()
+            .zip(object.geometry.normals())
+            .zip(&ex.ground_truth.vertices)
+            .map(|((v, n), g)| {
+                let mut t = (g - v).dot(n);
+                for _ in 0..TARGET_STEPS {
+                    t = (index.closest_point(&(v + n * t)).point - v).dot(n);
+                }
+                (t * 1e3) as f32
+            })
+            .collect();
+        Ok(Self {
+            object,
+            evidence,
+            target_mm,
+        })
+    }
+}
+
+struct CloudTrainer<'a> {
+    net: &'a CloudNet,
+    kind: InputKind,
+    /// The training frames' then the validation frames'.
+    prepared: Vec<Prepared>,
+    train_set: &'a [Example],
+    val_set: &'a [Example],
+}
+
+impl EpochTrainer for CloudTrainer<'_> {
+    fn train_len(&self) -> usize {
+        self.train_set.len()
+    }
+
+    fn has_validation(&self) -> bool {
+        !self.val_set.is_empty()
+    }
+
+    fn batch_loss(&self, ids: &[usize]) -> Result<Option<(Tensor, f64)>> {
+        if ids.is_empty() {
+            return Ok(None);
+        }
+        let (mut inputs, mut offset, mut target, mut weight) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for &i in ids {
+            let p = &self.prepared[i];
+            let nv = p.target_mm.len();
+            inputs.extend_from_slice(&p.evidence.inputs);
+            offset.extend(p.evidence.offset_m.iter().map(|&s| (s * 1e3) as f32));
+            target.extend_from_slice(&p.target_mm);
+            weight.extend(std::iter::repeat_n(1.0 / (nv * ids.len()) as f32, nv));
+        }
+        let n = offset.len();
+        let dev = &Device::Cpu;
+        let x = Tensor::from_vec(inputs, (n, GATE_INPUTS), dev)?;
+        let gate = sigmoid_t(&mlp_forward(&self.net.gate, &x)?)?;
+        let pred = gate
+            .mul(&Tensor::from_vec(offset, (n, 1), dev)?)?
+            .broadcast_mul(&self.net.gain)?;
+        let err = (pred - Tensor::from_vec(target, (n, 1), dev)?)?.sqr()?;
+        let loss = err
+            .mul(&Tensor::from_vec(weight, (n, 1), dev)?)?
+            .sum_all()?;
+        let value = f64::from(loss.to_scalar::<f32>()?);
+        Ok(Some((loss, value)))
+    }
+
+    fn validate(&self) -> Result<Vec<ValidationPrediction>> {
+        let fast = FastCloud::from_net(self.net, self.kind)?;
+        let offset = self.train_set.len();
+        self.val_set
+            .iter()
+            .enumerate()
+            .map(|(i, ex)| {
+                let p = &self.prepared[offset + i];
+                let vertices = fast.displace(&p.object, &p.evidence);
+                let mse = vertex_mse_mm2(&vertices, &ex.ground_truth);
+                Ok(ValidationPrediction {
+                    example: i,
+                    mesh: TriMesh {
+                        vertices,
+                        triangles: ex.template.mesh().triangles.clone(),
+                    },
+                    loss: LossParts {
+                        pfd: 0.0,
+                        roi: 0.0,
+                        distance: mse.sqrt(),
+                        total: mse,
+                    },
+                })
+            })
+            .collect()
+    }
+
+    fn summary(&self) -> String {
+        format!(
+            "gain {:?}",
+            self.net.gain.to_vec1::<f32>().unwrap_or_default()
+        )
+    }
+}
+
+/// Trains a local-cloud model (see [`super::train`], which calls this for such an `arch`):
+/// AdamW on the normal component of the per-vertex error (mm²) in the epoch loop the local
+/// decoders share. `resume_from` continues a run.
+pub(crate) fn train_cloud(
+    arch: &ArchConfig,
+    cfg: &TrainConfig,
+    train_set: &[Example],
+    val_set: &[Example],
+    progress: &mut dyn FnMut(TrainEvent<'_>),
+) -> Result<TrainReport> {
+    check_correspondence(train_set, "training")?;
+    check_correspondence(val_set, "validation")?;
+    let (net, mut opt, start_epoch, global_step) = super::train::resume_or_start(arch, cfg)?;
+    let cloud = net.cloud.as_ref().ok_or_else(|| ReconError::Config {
+        option: "decoder",
+        reason: "the network has no cloud decoder".into(),
+    })?;
+    if let Some(dir) = &cfg.checkpoint_dir {
+        std::fs::create_dir_all(dir).map_err(|source| ReconError::Io {
+            path: dir.clone(),
+            source,
+        })?;
+    }
+    let nominal = arch.input_kind.nominal_points();
+    let mut objects: HashMap<usize, Arc<CloudObject>> = HashMap::new();
+    let all: Vec<&Example> = train_set.iter().chain(val_set).collect();
+    let mut object_of = Vec::with_capacity(all.len());
+    for ex in &all {
+        let object = match objects.get(&template_key(&ex.template)) {
+            Some(o) => o.clone(),
+            None => {
+                let o = Arc::new(CloudObject::new(&ex.template, nominal)?);
+                objects.insert(template_key(&ex.template), o.clone());
+                o
+            }
+        };
+        object_of.push(object);
+    }
+    // The evidence and targets, on `cfg.threads` threads.
+    let threads = cfg.threads.max(1);
+    let chunk = all.len().div_ceil(threads).max(1);
+    let parts: Vec<Result<Vec<Prepared>>> = std::thread::scope(|s| {
+        let handles: Vec<_> = all
+            .chunks(chunk)
+            .zip(object_of.chunks(chunk))
+            .enumerate()
+            .map(|(k, (exs, objs))| {
+                std::thread::Builder::new()
+                    .name(format!("recon-cloud-prep-{k}"))
+                    .spawn_scoped(s, move || {
+                        exs.iter()
+                            .zip(objs)
+                            .map(|(ex, o)| Prepared::new(o.clone(), ex))
+                            .collect::<Result<Vec<_>>>()
+                    })
+                    .expect("spawning a preparation thread")
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a preparation thread panicked"))
+            .collect()
+    });
+    let mut prepared = Vec::with_capacity(all.len());
+    for p in parts {
+        prepared.extend(p?);
+    }
+    tracing::info!(
+        objects = objects.len(),
+        frames = prepared.len(),
+        "training the local cloud decoder"
+    );
+    let trainer = CloudTrainer {
+        net: cloud,
+        kind: arch.input_kind,
+        prepared,
+        train_set,
+        val_set,
+    };
+    run_epochs(
+        &net,
+        &mut opt,
+        arch,
+        cfg,
+        (start_epoch, global_step),
+        &trainer,
+        progress,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::synthetic;
+
+    #[test]
+    fn the_calibration_centres_an_undeformed_cloud_and_a_dent_stands_out() {
+        let t = synthetic::ellipsoid_template("ellipsoid", [0.05, 0.04, 0.03], 3).expect("t");
+        let obj = CloudObject::new(&t, 2000).expect("object");
+        // A fresh sampling of the undeformed template: the evidence stays within the scatter.
+        let mesh = Mesh::new(
+            t.mesh().vertices.clone(),
+            t.mesh().triangles.clone(),
+            "template",
+        )
+        .expect("mesh");
+        let s = crate::sampling::sample_surface(&mesh, 2000, 7).expect("samples");
+        let cloud: Vec<[f32; 3]> = s
+            .points()
+            .iter()
+            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+            .collect();
+        let ev = obj.evidence(&cloud);
+        let z: Vec<f32> = ev.inputs.chunks(GATE_INPUTS).map(|c| c[0]).collect();
+        let mean_z = z.iter().sum::<f32>() / z.len() as f32;
+        assert!(mean_z < 1.5, "mean |z| {mean_z} on an undeformed cloud");
+        // A synthetic dent: the vertices near the contact see offsets far beyond the scatter.
+        let ex = &synthetic::examples(&t, [0.05, 0.04, 0.03], 3, InputKind::Points, 1, 2000, 3)[0];
+        let ev = obj.evidence(ex.history.clouds.last().expect("cloud"));
+        let c = ex.contact.expect("contact");
+        let c = Point3::new(c[0], c[1], c[2]);
+        let nearest = obj
+            .vertices()
+            .iter()
+            .enumerate()
+            .min_by(|a, b| (a.1 - c).norm().total_cmp(&(b.1 - c).norm()))
+            .map(|(i, _)| i)
+            .expect("a vertex");
+        assert!(
+            ev.inputs[nearest * GATE_INPUTS] > 5.0,
+            "|z| {} at the dent",
+            ev.inputs[nearest * GATE_INPUTS]
+        );
+        assert!(
+            ev.offset_m[nearest] < -1e-3,
+            "offset {}",
+            ev.offset_m[nearest]
+        );
+    }
+
+    /// Frames of `template` dented by a Gaussian bump at a random place (the ground truth keeps
+    /// the template's topology), each with a dense cloud sampled from its deformed surface.
+    fn dented(template: &Arc<Template>, n: usize, seed: u64) -> Vec<Example> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mesh = template.mesh();
+        (0..n)
+            .map(|k| {
+                let c = mesh.vertices[rng.random_range(0..mesh.vertices.len())];
+                let centre = Point3::new(0.0, 0.0, 0.03);
+                let inward = (centre - c).normalize();
+                let depth = rng.random_range(0.002..0.012);
+                let sigma = 0.012;
+                let vertices: Vec<Point3<f64>> = mesh
+                    .vertices
+                    .iter()
+                    .map(|&p| {
+                        let g = (-(p - c).norm_squared() / (2.0 * sigma * sigma)).exp();
+                        p + inward * (depth * g)
+                    })
+                    .collect();
+                let gt = TriMesh {
+                    vertices: vertices.clone(),
+                    triangles: mesh.triangles.clone(),
+                };
+                let m = Mesh::new(vertices, mesh.triangles.clone(), "gt").expect("mesh");
+                let s = crate::sampling::sample_surface(&m, 5000, seed * 1000 + k as u64)
+                    .expect("samples");
+                let cloud: crate::model::Cloud = s
+                    .points()
+                    .iter()
+                    .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+                    .collect::<Vec<_>>()
+                    .into();
+                Example {
+                    template: template.clone(),
+                    history: History {
+                        robot: None,
+                        clouds: vec![cloud; crate::model::HISTORY],
+                    },
+                    ground_truth: Arc::new(gt),
+                    contact: Some([c.x, c.y, c.z]),
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn training_learns_to_follow_the_dent_and_to_ignore_the_scatter() {
+        let t = synthetic::ellipsoid_template("ellipsoid", [0.05, 0.04, 0.03], 3).expect("t");
+        let train = dented(&t, 24, 1);
+        let val = dented(&t, 6, 2);
+        let arch = ArchConfig::builder(InputKind::Points)
+            .decoder(super::super::Decoder::LocalCloud)
+            .build()
+            .expect("arch");
+        let dir = tempfile::tempdir().expect("tempdir");
+        let cfg = TrainConfig::builder()
+            .checkpoint_dir(dir.path())
+            .epochs(8)
+            .batch_size(4)
+            .lr(0.02)
+            .warmup_steps(4)
+            .build()
+            .expect("cfg");
+        let mut last = Vec::new();
+        let report = crate::model::train(&arch, &cfg, &train, &val, &mut |e| {
+            if let TrainEvent::Validation { predictions, .. } = e {
+                last = predictions.iter().map(|p| p.loss.total).collect();
+            }
+        })
+        .expect("training");
+        assert_eq!(report.epochs, 8);
+        // Scored as the template: the mean squared vertex error of predicting no deformation.
+        let template_mse: f64 = val
+            .iter()
+            .map(|ex| vertex_mse_mm2(&t.mesh().vertices, &ex.ground_truth))
+            .sum::<f64>()
+            / val.len() as f64;
+        let model_mse = last.iter().sum::<f64>() / last.len() as f64;
+        assert!(
+            model_mse < 0.5 * template_mse,
+            "model {model_mse} mm² against the template's {template_mse} mm²"
+        );
+        // The checkpoint, loaded as the plugin loads it, predicts what validation scored.
+        let path = report.last_checkpoint.expect("a checkpoint");
+        let model =
+            crate::model::Reconstructor::load(&path, Some(InputKind::Points)).expect("load");
+        let obj = model.prepare(&t);
+        let out = model.predict(&obj, &val[0].history).expect("prediction");
+        let mse = vertex_mse_mm2(&out, &val[0].ground_truth);
+        assert!(
+            (mse - last[0]).abs() <= 1e-6 * last[0].max(1e-9),
+            "{mse} vs {}",
+            last[0]
+        );
+    }
+}
