@@ -35,8 +35,9 @@ enum BenchCommand {
     /// recorder/configs/small.toml, paced to wall-clock time as `flexrec session` records them.
     Speed(SpeedArgs),
     /// The Kinect PC's streams through the zenoh hop (another network namespace, a veth
-    /// link shaped by tc) against the same streams over iceoryx2 on one host: throughput and
-    /// publish-to-written latency as ratios. Needs root and iproute2.
+    /// link shaped by tc, plain TCP chosen as with --insecure) against the same streams over
+    /// iceoryx2 on one host: throughput and publish-to-written latency as ratios. Needs root
+    /// and iproute2.
     Link(LinkArgs),
     /// Replay-to-.rrd speed (multiple of real time) and `play` timing error.
     Replay(ReplayArgs),
@@ -248,7 +249,8 @@ fn link_bench(a: &LinkArgs) -> anyhow::Result<Report> {
                 let c = std::process::Command::new("ip")
                     .args(["netns", "exec", ns])
                     .arg(&exe)
-                    .args(["--log", "warn", "host", "kinect-pc", "--connect", endpoint])
+                    .args(["--log", "warn", "host", "kinect-pc", "--insecure"])
+                    .args(["--connect", endpoint])
                     .args(["--wait-s", "60"])
                     .stdout(std::process::Stdio::null())
                     .spawn()

@@ -156,10 +156,19 @@ pub struct SessionArgs {
         value_name = "DEVICES"
     )]
     pub remote: Vec<DeviceArg>,
-    /// Where the link to the remote hosts listens: tcp/ADDR:PORT (or tls/ADDR:PORT with
-    /// `[zenoh]` TLS files); repeatable.
+    /// Where the link to the remote hosts listens: tls/ADDR:PORT, with this host's TLS files
+    /// in the `[zenoh]` table of --config (tls_root_ca, tls_cert, tls_key); repeatable. Only
+    /// certificates of that CA whose common name is invited publish into the session: each
+    /// --remote host's own name (kinect-pc), or the names `[zenoh.certificate_names]` gives
+    /// it (`kinect-pc = ["kinect.lab"]`). Other peers are refused, logged and counted in the
+    /// file's flexrec.link record. tcp/ADDR:PORT only with --insecure.
     #[arg(long, value_name = "ENDPOINT", requires = "remote")]
     pub listen: Vec<String>,
+    /// Allow plain tcp/ endpoints: no peer is authenticated, so any host that reaches the port
+    /// can publish into the session and read the plan. Warned about at the start and recorded
+    /// in the file's flexrec.link record. For a closed network or a test bench only.
+    #[arg(long, requires = "remote")]
+    pub insecure: bool,
     /// How long a remote host may be unreachable before its devices count as dead, s.
     #[arg(long, value_name = "S", default_value_t = flexrec_recorder::remote::DEFAULT_LINK_BUFFER_S)]
     pub link_buffer_s: f64,
@@ -183,15 +192,22 @@ pub struct HostArgs {
         value_name = "DEVICES"
     )]
     pub kinds: Vec<DeviceArg>,
-    /// The recorder's link endpoint: tcp/ADDR:PORT (as its `flexrec session --listen`);
-    /// repeatable. Retried until it answers.
+    /// The recorder's link endpoint, as its `flexrec session --listen`: tls/ADDR:PORT with
+    /// this host's TLS files in the `[zenoh]` table of --config (a certificate of the lab's CA
+    /// whose common name the session invites: the host's own name, kinect-pc, unless the
+    /// recorder's `[zenoh.certificate_names]` says otherwise); tcp/ADDR:PORT only with
+    /// --insecure. Repeatable; retried until it answers.
     #[arg(long, value_name = "ENDPOINT", required = true)]
     pub connect: Vec<String>,
+    /// Allow a plain tcp/ endpoint: the recorder is not authenticated and the link is not
+    /// encrypted (the recorder must be started with --insecure too). Warned about at start.
+    #[arg(long)]
+    pub insecure: bool,
     /// How long to wait for a session to launch this host's devices, s.
     #[arg(long, value_name = "S", default_value_t = 600.0)]
     pub wait_s: f64,
     /// A configuration file whose `[zenoh]` table gives this host's TLS files (`tls_root_ca`,
-    /// `tls_cert`, `tls_key`) for `tls/` endpoints; its other tables are not used here.
+    /// `tls_cert`, `tls_key`) for tls/ endpoints; its other tables are not used here.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// How long the recorder may be unreachable before the devices are stopped, s.
@@ -215,10 +231,17 @@ pub struct DeviceArgs {
         requires = "domain"
     )]
     pub plan: Option<PathBuf>,
-    /// Run for a session on another host instead: connect to its link (tcp/ADDR:PORT), fetch
-    /// the session from it and send the streams up the link (as `flexrec host KIND --connect`).
+    /// Run for a session on another host instead: connect to its link, fetch the session from
+    /// it and send the streams up the link (as `flexrec host KIND --connect`, whose --config
+    /// gives the TLS files of a tls/ endpoint).
     #[arg(long, value_name = "ENDPOINT", conflicts_with_all = ["plan", "join"])]
     pub connect: Vec<String>,
+    /// With --connect: a configuration file whose `[zenoh]` table gives the TLS files.
+    #[arg(long, value_name = "FILE", requires = "connect")]
+    pub config: Option<PathBuf>,
+    /// With --connect: allow a plain tcp/ endpoint (as `flexrec host --insecure`).
+    #[arg(long, requires = "connect")]
+    pub insecure: bool,
     /// Bus domain of the session (the writer's `--domain`).
     #[arg(long, requires = "plan")]
     pub domain: Option<String>,
@@ -527,8 +550,8 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
     }
     let stop = stop_flag()?;
     let tls = link_tls(&config, args.config.as_deref())?;
-    let remote =
-        remote_hosts(&args, &doc, &stop, tls)?.map(|r| r.compression(config.remote.clone()));
+    let remote = remote_hosts(&args, &config, &doc, &stop, tls)?
+        .map(|r| r.compression(config.remote.clone()));
     let bar = progress_bar(total_s);
     let options = SessionOptions::new(doc.clone(), &out)
         .truth(args.truth.clone())
@@ -589,6 +612,15 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         for (host, figures) in r.link_status().entries() {
             println!("{host}: {figures}");
         }
+        let record = r.link_status().link_record();
+        let get = |k: &str| record.get(k).map_or("0", String::as_str);
+        println!(
+            "link: {}; refused peers: {} ({}), {} in the TLS handshake (flexrec.link in the file)",
+            get("security"),
+            get("refused"),
+            get("refused_peers"),
+            get("handshake_refused")
+        );
     }
     println!("{}", realtime_line(&report, args.fast));
     if report.record.interrupted {
@@ -627,6 +659,7 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
 /// meanwhile); `None` for a session on this host alone.
 fn remote_hosts(
     args: &SessionArgs,
+    config: &SessionConfig,
     doc: &SessionDocument,
     stop: &AtomicBool,
     tls: Option<flexrec_link::TlsFiles>,
@@ -695,15 +728,42 @@ fn remote_hosts(
         })
         .max()
         .unwrap_or(0);
+    // Only the invited hosts' certificate names publish into the session.
+    let invited = config
+        .zenoh
+        .invited(&hosts)
+        .with_context(|| match &args.config {
+            Some(p) => p.display().to_string(),
+            None => "the configuration".into(),
+        })?;
     let mut link = flexrec_link::LinkConfig::new()
         .outage(Duration::from_secs_f64(args.link_buffer_s))
         .max_message_bytes(flexrec_link::wire::max_message_len(largest_payload).max(4 << 20))
-        .tls(tls);
+        .tls(tls)
+        .insecure(args.insecure)
+        .admit(invited.values().flatten().cloned());
     for endpoint in &args.listen {
         link = link.listen(endpoint);
     }
     let remote = flexrec_recorder::remote::RemoteHosts::open(&link, hosts)?
         .link_buffer(Duration::from_secs_f64(args.link_buffer_s));
+    {
+        let status = remote.link_status();
+        let mut security = status.security.lock().unwrap_or_else(|e| e.into_inner());
+        for (host, names) in &invited {
+            security.insert(format!("invited.{host}"), names.join(","));
+        }
+    }
+    if !args.insecure {
+        let names: Vec<String> = invited
+            .iter()
+            .map(|(h, n)| format!("{h} as {}", n.join(" or ")))
+            .collect();
+        tracing::info!(
+            "the link admits certificates of the [zenoh] CA named: {}",
+            names.join("; ")
+        );
+    }
     tracing::info!(
         "the link listens on {}; waiting for the remote hosts",
         args.listen.join(", ")
@@ -752,7 +812,8 @@ pub fn host(args: HostArgs) -> anyhow::Result<()> {
     // link's own traffic: no message of it comes near 16 MiB.
     let mut link = flexrec_link::LinkConfig::new()
         .max_message_bytes(16 << 20)
-        .tls(tls);
+        .tls(tls)
+        .insecure(args.insecure);
     for endpoint in &args.connect {
         link = link.connect(endpoint);
     }
@@ -834,7 +895,8 @@ pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
         return host(HostArgs {
             kinds: vec![args.kind],
             connect: args.connect,
-            config: None,
+            insecure: args.insecure,
+            config: args.config,
             wait_s: 600.0,
             link_buffer_s: flexrec_recorder::remote::DEFAULT_LINK_BUFFER_S,
         });

@@ -95,11 +95,22 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::new(&cli.log))
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .init();
+    {
+        use tracing_subscriber::Layer;
+        use tracing_subscriber::layer::SubscriberExt;
+        use tracing_subscriber::util::SubscriberInitExt;
+        // The log as --log filters it, and beside it the count of TLS handshakes the link
+        // refused (zenoh's warnings, counted whatever --log shows).
+        tracing_subscriber::registry()
+            .with(
+                tracing_subscriber::fmt::layer()
+                    .with_writer(std::io::stderr)
+                    .with_target(false)
+                    .with_filter(tracing_subscriber::EnvFilter::new(&cli.log)),
+            )
+            .with(flexrec_link::handshake_refusals_layer())
+            .init();
+    }
     let result = match cli.command {
         Command::Session(args) => capture::session(args),
         Command::Device(args) => capture::device(args),

@@ -185,9 +185,49 @@ pub struct ZenohSection {
     pub tls_cert: Option<std::path::PathBuf>,
     /// This host's private key (PEM).
     pub tls_key: Option<std::path::PathBuf>,
+    /// The certificate common names each remote host may show, `[zenoh.certificate_names]`
+    /// (`kinect-pc = ["kinect-pc.lab"]`): a session admits only the names of the hosts it
+    /// runs remotely (`--remote`). A host without an entry shows its own name (`kinect-pc`).
+    #[serde(default)]
+    pub certificate_names: std::collections::BTreeMap<String, Vec<String>>,
 }
 
 impl ZenohSection {
+    /// The certificate names admitted for each of `hosts` ([`ZenohSection::certificate_names`]);
+    /// an error names an entry for a machine the lab does not have, or an empty name.
+    pub fn invited(
+        &self,
+        hosts: &[DeviceKind],
+    ) -> Result<std::collections::BTreeMap<DeviceKind, Vec<String>>> {
+        for (key, names) in &self.certificate_names {
+            let field = format!("[zenoh.certificate_names] {key}");
+            if !DeviceKind::ALL.iter().any(|k| k.as_str() == key) {
+                let all: Vec<&str> = DeviceKind::ALL.iter().map(|k| k.as_str()).collect();
+                return Err(RecorderError::Config {
+                    field,
+                    reason: format!("not a machine of the lab (one of {})", all.join(", ")),
+                });
+            }
+            if names.is_empty() || names.iter().any(|n| n.trim().is_empty()) {
+                return Err(RecorderError::Config {
+                    field,
+                    reason: "give at least one certificate name, none empty".into(),
+                });
+            }
+        }
+        Ok(hosts
+            .iter()
+            .map(|h| {
+                let names = self
+                    .certificate_names
+                    .get(h.as_str())
+                    .cloned()
+                    .unwrap_or_else(|| vec![h.as_str().to_string()]);
+                (*h, names)
+            })
+            .collect())
+    }
+
     /// The TLS files, when all three are given (relative paths from `base`, the configuration
     /// file's directory); an error names the missing or unreadable key.
     pub fn tls(&self, base: &Path) -> Result<Option<flexrec_link::TlsFiles>> {

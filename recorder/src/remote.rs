@@ -100,6 +100,7 @@ pub struct RemoteHosts {
     hosts: Vec<DeviceKind>,
     present: Arc<Mutex<BTreeSet<String>>>,
     _presence: zenoh::pubsub::Subscriber<()>,
+    _peers: flexrec_link::PeerWatch,
     link_buffer: Duration,
     fetch_timeout: Duration,
     status: crate::writer::LinkStatus,
@@ -107,9 +108,42 @@ pub struct RemoteHosts {
 }
 
 impl RemoteHosts {
-    /// Opens the link (`config`, usually `--listen`) for the devices of `hosts`.
+    /// Opens the link (`config`, usually `--listen`) for the devices of `hosts`, and watches
+    /// who connects ([`flexrec_link::PeerWatch`]): the `flexrec.link` record of the file says
+    /// how peers were authenticated and which were refused.
     pub fn open(config: &LinkConfig, hosts: Vec<DeviceKind>) -> Result<Self> {
         let session = config.open()?;
+        let peers = flexrec_link::PeerWatch::start(&session, config)?;
+        let mut security = std::collections::BTreeMap::new();
+        security.insert(
+            "security".to_string(),
+            if config.is_insecure() {
+                "insecure: plain TCP allowed by --insecure, its peers are not authenticated"
+            } else {
+                "mutual TLS: only the invited certificate names publish into the session"
+            }
+            .to_string(),
+        );
+        security.insert("endpoints".to_string(), config.endpoints());
+        security.insert(
+            "hosts".to_string(),
+            hosts
+                .iter()
+                .map(|h| h.as_str())
+                .collect::<Vec<_>>()
+                .join(","),
+        );
+        security.insert(
+            "certificate_names".to_string(),
+            config
+                .admitted()
+                .map_or_else(|| "any of the CA".to_string(), |n| n.join(",")),
+        );
+        let status = crate::writer::LinkStatus {
+            security: Arc::new(Mutex::new(security)),
+            peers: Some(peers.log()),
+            ..Default::default()
+        };
         let present: Arc<Mutex<BTreeSet<String>>> = Default::default();
         let key = "flexrec/hosts/*";
         let presence = session
@@ -141,9 +175,10 @@ impl RemoteHosts {
             hosts,
             present,
             _presence: presence,
+            _peers: peers,
             link_buffer: Duration::from_secs_f64(DEFAULT_LINK_BUFFER_S),
             fetch_timeout: Duration::from_secs(30),
-            status: Default::default(),
+            status,
             compression: Default::default(),
         })
     }

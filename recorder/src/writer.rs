@@ -8,7 +8,9 @@ use flexrec_bus::{
 };
 use flexrec_schemas::flexrec_msgs::{LinkCounters, StreamCounters, StreamStatus};
 use flexrec_schemas::mcap_chunked::{ChunkedOptions, ChunkedReport, ChunkedWriter};
-use flexrec_schemas::mcap_io::{Attachment, Compression, Qos, STREAM_STATUS_METADATA};
+use flexrec_schemas::mcap_io::{
+    Attachment, Compression, LINK_METADATA, Qos, STREAM_STATUS_METADATA,
+};
 use flexrec_schemas::std_msgs::Header;
 use flexrec_schemas::tf2_msgs::TFMessage;
 use flexrec_schemas::topics;
@@ -48,6 +50,11 @@ pub struct LinkStatus {
     /// Each remote host's figures as they grow (its downlink's), put into the `links` of every
     /// `/flexrec/stream_status` message.
     pub live: Arc<Mutex<BTreeMap<String, Arc<Mutex<flexrec_link::LinkFigures>>>>>,
+    /// How the link authenticates its peers (`security`, `endpoints`, `invited`), the start of
+    /// the `flexrec.link` metadata record.
+    pub security: Arc<Mutex<BTreeMap<String, String>>>,
+    /// The peers the link admitted and refused, for the rest of that record.
+    pub peers: Option<flexrec_link::PeerLog>,
 }
 
 impl LinkStatus {
@@ -62,6 +69,41 @@ impl LinkStatus {
                     .counters(host)
             })
             .collect()
+    }
+
+    /// The `flexrec.link` metadata record as it is now: [`LinkStatus::security`], then
+    /// `admitted` (links of invited peers), `refused` (peers whose certificate name is not
+    /// invited), `refused_peers` (`name@address`, comma-separated, or `none`) and
+    /// `handshake_refused` (connections refused in the TLS handshake: no certificate of the
+    /// CA); empty without a link.
+    pub fn link_record(&self) -> BTreeMap<String, String> {
+        let mut record = self
+            .security
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone();
+        if let Some(peers) = &self.peers {
+            let refused = peers.refused();
+            record.insert("admitted".into(), peers.admitted().to_string());
+            record.insert("refused".into(), refused.len().to_string());
+            record.insert(
+                "refused_peers".into(),
+                if refused.is_empty() {
+                    "none".into()
+                } else {
+                    refused
+                        .iter()
+                        .map(|p| p.to_string())
+                        .collect::<Vec<_>>()
+                        .join(",")
+                },
+            );
+            record.insert(
+                "handshake_refused".into(),
+                peers.handshake_refused().to_string(),
+            );
+        }
+        record
     }
 
     /// The `link.<host>` entries so far.
@@ -917,6 +959,10 @@ pub fn record(
     }
     if let Some(links) = &opts.link_status {
         final_status.extend(links.entries());
+        let record = links.link_record();
+        if !record.is_empty() {
+            mcap.add_metadata(LINK_METADATA, &record)?;
+        }
     }
     final_status.insert("interrupted".into(), interrupted.to_string());
     mcap.add_metadata(STREAM_STATUS_METADATA, &final_status)?;

@@ -27,6 +27,10 @@ pub const MESSAGE_ENCODING: &str = "cdr";
 pub const SESSION_METADATA: &str = "flexrec.session";
 /// Name of the final drop-accounting metadata record.
 pub const STREAM_STATUS_METADATA: &str = "flexrec.stream_status";
+/// Name of the link metadata record of a session with remote hosts: how the link authenticated
+/// its peers (mutual TLS and the invited certificate names, or plain TCP by `--insecure`) and
+/// the peers it refused.
+pub const LINK_METADATA: &str = "flexrec.link";
 /// Name of the alignment metadata record written by `flexrec align`.
 pub const ALIGNMENT_METADATA: &str = "flexrec.alignment";
 

@@ -1671,6 +1671,8 @@ mod multi_host {
         (h, lock, hosts)
     }
 
+    /// The plain TCP endpoint of the tests of cuts and kills, chosen explicitly (`--insecure`
+    /// on both ends: the two namespaces exist on this machine only).
     fn endpoint(hosts: &TwoHosts) -> String {
         format!("tcp/{}:7447", hosts.addrs[0])
     }
@@ -1687,6 +1689,7 @@ mod multi_host {
             .args([
                 "host",
                 "kinect-pc",
+                "--insecure",
                 "--connect",
                 &endpoint(hosts),
                 "--wait-s",
@@ -1721,7 +1724,9 @@ mod multi_host {
     }
 
     fn session_cmd(h: &Harness, hosts: &TwoHosts, out: &str) -> std::process::Command {
-        session_cmd_at(h, hosts, &endpoint(hosts), "60", out)
+        let mut cmd = session_cmd_at(h, hosts, &endpoint(hosts), "60", out);
+        cmd.arg("--insecure");
+        cmd
     }
 
     /// `flexrec session` of `rig.toml` on the recorder's host with the Kinect PC remote,
@@ -1843,6 +1848,20 @@ mod multi_host {
             "{link}"
         );
         assert!(printed.contains("link.kinect-pc: samples="), "{printed}");
+        // Plain TCP was an explicit choice: warned about at the start, recorded in the file.
+        let stderr = String::from_utf8_lossy(&session.stderr);
+        assert!(
+            stderr.contains("plain TCP on tcp/") && stderr.contains("--insecure"),
+            "{stderr}"
+        );
+        let record = &info["metadata"]["flexrec.link"];
+        assert!(
+            record["security"]
+                .as_str()
+                .is_some_and(|s| s.starts_with("insecure")),
+            "{record}"
+        );
+        assert_eq!(record["hosts"], "kinect-pc", "{record}");
 
         // The outside readers decode it all.
         let out = h.run(
@@ -2247,6 +2266,112 @@ mod multi_host {
         )
     }
 
+    /// `flexrec host kinect-pc --config CONFIG --connect ENDPOINT` on the remote host, waiting
+    /// `wait_s` for its launch.
+    fn tls_host(
+        h: &Harness,
+        hosts: &TwoHosts,
+        config: &str,
+        endpoint: &str,
+        wait_s: &str,
+    ) -> Child {
+        let mut cmd = hosts.command(1, flexrec_integration::flexrec_bin());
+        cmd.current_dir(h.dir())
+            .args([
+                "host",
+                "kinect-pc",
+                "--config",
+                config,
+                "--connect",
+                endpoint,
+            ])
+            .args(["--wait-s", wait_s])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        h.note(format!("started in the background: {cmd:?}"));
+        cmd.spawn().expect("start flexrec host")
+    }
+
+    /// Stops a host process that has no session to run (its launch never came) and returns
+    /// what it printed, noted in the report.
+    fn stop_host(h: &Harness, mut child: Child) -> String {
+        let _ = child.kill();
+        let out = child.wait_with_output().expect("host output");
+        let printed = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        h.note(format!(
+            "--- refused host stopped ({})\n{printed}",
+            out.status
+        ));
+        printed
+    }
+
+    /// The lab's CA with certificates for the recorder, the invited Kinect PC (`kinect-pc`, the
+    /// name the session invites by default) and a stranger, and the configurations using them:
+    /// `rig.toml` (the recorder's, small rig, 3 s), `kinect.toml`, `stranger.toml`.
+    fn lab_certificates(h: &Harness, hosts: &TwoHosts) {
+        certificates(
+            h,
+            "labca",
+            &[
+                ("recorder", &hosts.addrs[0]),
+                ("kinect-pc", &hosts.addrs[1]),
+                ("stranger", &hosts.addrs[1]),
+            ],
+        );
+        std::fs::write(
+            h.path("rig.toml"),
+            format!(
+                "[session]\nsequences = 1\nduration_s = 3.0\n{}{}",
+                zenoh_table("labca", "recorder"),
+                flexrec_integration::SMALL_RIG_TOML
+            ),
+        )
+        .expect("write config");
+        std::fs::write(h.path("kinect.toml"), zenoh_table("labca", "kinect-pc")).expect("write");
+        std::fs::write(h.path("stranger.toml"), zenoh_table("labca", "stranger")).expect("write");
+    }
+
+    /// The invited host's streams are in `info` once each: the link forwarded exactly the
+    /// Kinect messages the file holds, and none twice (a second `flexrec host kinect-pc` that
+    /// got the launch would stream the same sequence numbers again, counted as duplicates).
+    fn only_the_invited_host_streamed(h: &Harness, info: &Value) {
+        let n = count(info, "/kinect_0/depth/image_raw");
+        assert!(
+            n.abs_diff(90) <= 2,
+            "{n} Kinect depth frames\n{}",
+            h.report()
+        );
+        let topics = info["topics"].as_array().expect("topics");
+        for t in topics {
+            let name = t["topic"].as_str().unwrap_or_default();
+            assert_eq!(t["sequence_gaps"], 0, "{name}: gaps\n{}", h.report());
+        }
+        let kinect_messages: u64 = topics
+            .iter()
+            .filter(|t| {
+                t["topic"]
+                    .as_str()
+                    .is_some_and(|n| n.starts_with("/kinect_"))
+            })
+            .map(|t| t["message_count"].as_u64().unwrap_or(0))
+            .sum();
+        let link = info["metadata"]["flexrec.stream_status"]["link.kinect-pc"]
+            .as_str()
+            .unwrap_or_default();
+        assert_eq!(
+            figure(link, "samples"),
+            Some(kinect_messages as f64),
+            "{link}"
+        );
+        assert_eq!(figure(link, "duplicates"), Some(0.0), "{link}");
+        assert_eq!(figure(link, "unknown_topic"), Some(0.0), "{link}");
+        assert_eq!(figure(link, "malformed"), Some(0.0), "{link}");
+    }
+
     #[test]
     fn a_session_over_tls_records_and_a_host_with_another_ca_gets_nothing() {
         let h = Harness::new("two_hosts_tls");
@@ -2258,10 +2383,12 @@ mod multi_host {
             &[("recorder", &hosts.addrs[0]), ("kinect", &hosts.addrs[1])],
         );
         certificates(&h, "otherca", &[("rogue", &hosts.addrs[1])]);
+        // The Kinect PC's certificate is named `kinect`, not its host name: the recorder's
+        // configuration maps the host to it.
         std::fs::write(
             h.path("rig.toml"),
             format!(
-                "[session]\nsequences = 1\nduration_s = 3.0\n{}{}",
+                "[session]\nsequences = 1\nduration_s = 3.0\n{}[zenoh.certificate_names]\nkinect-pc = [\"kinect\"]\n{}",
                 zenoh_table("labca", "recorder"),
                 flexrec_integration::SMALL_RIG_TOML
             ),
@@ -2271,37 +2398,37 @@ mod multi_host {
         std::fs::write(h.path("rogue.toml"), zenoh_table("otherca", "rogue")).expect("write");
         let tls = format!("tls/{}:7448", hosts.addrs[0]);
         let session = |out: &str, timeout_s: &str| session_cmd_at(&h, &hosts, &tls, timeout_s, out);
-        let host = |config: &str, wait_s: &str| {
-            let mut cmd = hosts.command(1, flexrec_integration::flexrec_bin());
-            cmd.current_dir(h.dir())
-                .args(["host", "kinect-pc", "--config", config, "--connect", &tls])
-                .args(["--wait-s", wait_s])
-                .stdout(Stdio::piped())
-                .stderr(Stdio::piped());
-            h.note(format!("started in the background: {cmd:?}"));
-            cmd.spawn().expect("start flexrec host")
-        };
+
+        // Plain TCP without the explicit choice is refused at once, naming the endpoint.
+        let tcp = format!("tcp/{}:7449", hosts.addrs[0]);
+        let err = h.run_failing(&mut session_cmd_at(&h, &hosts, &tcp, "5", "tcp.mcap"));
+        assert!(
+            err.contains(&tcp) && err.contains("--insecure"),
+            "{err}\n{}",
+            h.report()
+        );
+        assert!(!h.path("tcp.mcap").exists(), "{}", h.report());
 
         // With certificates of the lab's CA on both ends: a session as over TCP.
-        let kinect = host("kinect.toml", "60");
+        let kinect = tls_host(&h, &hosts, "kinect.toml", &tls, "60");
         let out = h.output(&mut session("tls.mcap", "60"));
         let kinect_ok = finish_host(&h, kinect, Duration::from_secs(60));
         assert!(out.status.success() && kinect_ok, "{}", h.report());
         let info = info(&h, "tls.mcap");
-        let n = count(&info, "/kinect_0/depth/image_raw");
+        only_the_invited_host_streamed(&h, &info);
+        let record = &info["metadata"]["flexrec.link"];
         assert!(
-            n.abs_diff(90) <= 2,
-            "{n} Kinect depth frames over TLS\n{}",
-            h.report()
+            record["security"]
+                .as_str()
+                .is_some_and(|s| s.starts_with("mutual TLS")),
+            "{record}"
         );
-        let link = info["metadata"]["flexrec.stream_status"]["link.kinect-pc"]
-            .as_str()
-            .unwrap_or_default();
-        assert!(figure(link, "samples").is_some_and(|s| s > 0.0), "{link}");
+        assert_eq!(record["invited.kinect-pc"], "kinect", "{record}");
+        assert_eq!(record["refused"], "0", "{record}");
 
-        // A host whose certificate comes from another CA is refused: the session never sees
-        // it (and names it missing), the host never gets its launch.
-        let rogue = host("rogue.toml", "12");
+        // A host whose certificate comes from another CA is refused in the TLS handshake: the
+        // session never sees it (and names it missing), the host never gets its launch.
+        let rogue = tls_host(&h, &hosts, "rogue.toml", &tls, "12");
         let err = h.run_failing(&mut session("rogue.mcap", "8"));
         let rogue_ok = finish_host(&h, rogue, Duration::from_secs(30));
         assert!(
@@ -2311,5 +2438,151 @@ mod multi_host {
         );
         assert!(!rogue_ok, "the rogue host ran\n{}", h.report());
         assert!(!h.path("rogue.mcap").exists(), "{}", h.report());
+    }
+
+    /// A stranger with a certificate of the lab's CA, named `stranger`, runs `flexrec host
+    /// kinect-pc` beside the invited Kinect PC: it would fetch the launch and stream the same
+    /// topics if it were admitted. The session refuses it by name (logged with its address,
+    /// counted in `flexrec.link`), and the file holds the invited host's streams only.
+    #[test]
+    fn a_stranger_with_a_certificate_of_the_lab_ca_is_refused_and_nothing_of_it_is_recorded() {
+        let h = Harness::new("two_hosts_stranger");
+        let _one = session_lock();
+        let hosts = TwoHosts::new();
+        lab_certificates(&h, &hosts);
+        let tls = format!("tls/{}:7448", hosts.addrs[0]);
+        let stranger = tls_host(&h, &hosts, "stranger.toml", &tls, "120");
+        let kinect = tls_host(&h, &hosts, "kinect.toml", &tls, "60");
+        let out = h.output(&mut session_cmd_at(&h, &hosts, &tls, "60", "stranger.mcap"));
+        let kinect_ok = finish_host(&h, kinect, Duration::from_secs(60));
+        let stranger_said = stop_host(&h, stranger);
+        assert!(out.status.success() && kinect_ok, "{}", h.report());
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        let refused_at = format!("refused peer stranger@tls/{}:", hosts.addrs[1]);
+        assert!(stderr.contains(&refused_at), "{stderr}\n{}", h.report());
+        assert!(
+            !stranger_said.contains("sent up the link")
+                && !stranger_said.contains("starting for session"),
+            "the stranger got the launch: {stranger_said}"
+        );
+        let info = info(&h, "stranger.mcap");
+        assert_eq!(info["finalized"], true);
+        only_the_invited_host_streamed(&h, &info);
+        let record = &info["metadata"]["flexrec.link"];
+        assert!(
+            record["refused"]
+                .as_str()
+                .and_then(|n| n.parse::<u64>().ok())
+                .is_some_and(|n| n >= 1),
+            "{record}\n{}",
+            h.report()
+        );
+        let peers = record["refused_peers"].as_str().unwrap_or_default();
+        assert!(
+            peers
+                .split(',')
+                .all(|p| p.starts_with(&format!("stranger@tls/{}:", hosts.addrs[1]))),
+            "{record}"
+        );
+        assert_eq!(record["invited.kinect-pc"], "kinect-pc", "{record}");
+        assert_eq!(record["admitted"], "1", "{record}");
+    }
+
+    /// Beside the invited Kinect PC, `flexrec host kinect-pc` over plain TCP to the session's
+    /// TLS port (no TLS, so no certificate) and a TLS client that shows no certificate
+    /// (`openssl s_client`): both are refused in the handshake (logged, counted in
+    /// `flexrec.link`), and the file holds the invited host's streams only.
+    #[test]
+    fn a_peer_without_a_certificate_is_refused_and_nothing_of_it_is_recorded() {
+        let h = Harness::new("two_hosts_no_certificate");
+        let _one = session_lock();
+        let hosts = TwoHosts::new();
+        lab_certificates(&h, &hosts);
+        let port = "7448";
+        let tls = format!("tls/{}:{port}", hosts.addrs[0]);
+        let mut plain = hosts.command(1, flexrec_integration::flexrec_bin());
+        plain
+            .current_dir(h.dir())
+            .args(["host", "kinect-pc", "--insecure", "--wait-s", "120"])
+            .args(["--connect", &format!("tcp/{}:{port}", hosts.addrs[0])])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        h.note(format!("started in the background: {plain:?}"));
+        let plain = plain.spawn().expect("start flexrec host");
+        let kinect = tls_host(&h, &hosts, "kinect.toml", &tls, "60");
+        let session = session_cmd_at(&h, &hosts, &tls, "60", "bare.mcap")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start the session");
+        // A TLS client with the lab's CA and no certificate, until it reaches the listener.
+        let deadline = Instant::now() + Duration::from_secs(40);
+        let mut reached = false;
+        while !reached && Instant::now() < deadline {
+            let out = hosts
+                .command(1, "openssl")
+                .current_dir(h.dir())
+                .args([
+                    "s_client",
+                    "-connect",
+                    &format!("{}:{port}", hosts.addrs[0]),
+                ])
+                .args(["-CAfile", "labca.pem"])
+                .stdin(Stdio::null())
+                .output()
+                .expect("openssl s_client");
+            let said = String::from_utf8_lossy(&out.stdout).to_string()
+                + &String::from_utf8_lossy(&out.stderr);
+            reached = said.contains("CONNECTED(");
+            if reached {
+                h.note(format!(
+                    "--- openssl s_client without a certificate:\n{said}"
+                ));
+            } else {
+                std::thread::sleep(Duration::from_millis(200));
+            }
+        }
+        assert!(
+            reached,
+            "the session's listener never answered\n{}",
+            h.report()
+        );
+        let out = session.wait_with_output().expect("session output");
+        h.note(format!(
+            "--- session exited with {}\n--- stdout:\n{}\n--- stderr:\n{}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ));
+        let kinect_ok = finish_host(&h, kinect, Duration::from_secs(60));
+        let plain_said = stop_host(&h, plain);
+        assert!(out.status.success() && kinect_ok, "{}", h.report());
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            stderr.contains("peer sent no certificates"),
+            "the handshake refusal of the client without a certificate is not logged\n{}",
+            h.report()
+        );
+        assert!(
+            !plain_said.contains("sent up the link")
+                && !plain_said.contains("starting for session"),
+            "the plain TCP host got the launch: {plain_said}"
+        );
+        let info = info(&h, "bare.mcap");
+        assert_eq!(info["finalized"], true);
+        only_the_invited_host_streamed(&h, &info);
+        let record = &info["metadata"]["flexrec.link"];
+        // At least the TLS client and one try of the plain TCP host; no link was opened for
+        // either, so none is among the peers refused by name.
+        assert!(
+            record["handshake_refused"]
+                .as_str()
+                .and_then(|n| n.parse::<u64>().ok())
+                .is_some_and(|n| n >= 2),
+            "{record}\n{}",
+            h.report()
+        );
+        assert_eq!(record["refused"], "0", "{record}");
+        assert_eq!(record["admitted"], "1", "{record}");
     }
 }

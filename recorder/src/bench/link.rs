@@ -9,6 +9,9 @@
 //! last remote case, paced, takes the link down for a few seconds mid-session (`ip link set`
 //! on the recorder's end of the veth): what the sending host spooled meanwhile must reach the
 //! file, so the writer drops nothing.
+//!
+//! The hop is plain TCP, chosen explicitly (`--insecure` on both ends): the two namespaces
+//! exist only on this machine, and the figures measure zenoh's transport without TLS.
 
 use crate::config::SessionConfig;
 use crate::document::SessionDocument;
@@ -34,7 +37,8 @@ pub struct LinkBenchOptions {
 }
 
 impl LinkBenchOptions {
-    /// Recordings in `dir`, the link listening on `listen` (`tcp/ADDR:PORT` on this host).
+    /// Recordings in `dir`, the link listening on `listen` (`tcp/ADDR:PORT` on this host, plain
+    /// TCP allowed explicitly: [`LinkConfig::insecure`]).
     pub fn new(dir: impl Into<PathBuf>, listen: impl Into<String>) -> Self {
         Self {
             lab_s: 4.0,
@@ -217,7 +221,8 @@ pub fn link_bench(
         ));
         cases.push(run_case("one host", paced, opts, launcher, None, None)?);
     }
-    let link = LinkConfig::new().listen(&opts.listen);
+    // Plain TCP between the bench's own namespaces, by choice ([`LinkConfig::insecure`]).
+    let link = LinkConfig::new().insecure(true).listen(&opts.listen);
     let mut remote_cases = vec![(true, None), (false, None)];
     if let Some(cut) = &opts.cut {
         remote_cases.push((true, Some(cut)));
@@ -256,7 +261,7 @@ fn find<'a>(cases: &'a [LinkCase], path: &str, paced: bool) -> Option<&'a LinkCa
 pub fn link_report(cases: &[LinkCase], link: &str, lab_s: f64) -> Report {
     let mut report = Report::new("bench link");
     let sec = report.section(format!(
-        "the Kinect PC's streams (two Kinects at full size, {lab_s:.0} s of lab time per session): on the recorder's host over iceoryx2, and from another network namespace through the zenoh hop over a veth link shaped to {link}"
+        "the Kinect PC's streams (two Kinects at full size, {lab_s:.0} s of lab time per session): on the recorder's host over iceoryx2, and from another network namespace through the zenoh hop (plain TCP, --insecure) over a veth link shaped to {link}"
     ));
     sec.text(format!(
         "{:<14} {:<8} {:>10} {:>12} {:>12} {:>9} {:>8}",

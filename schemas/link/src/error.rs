@@ -11,6 +11,22 @@ pub enum LinkError {
         /// zenoh's message.
         reason: String,
     },
+    /// A plain TCP endpoint without the explicit choice of an unauthenticated link.
+    #[error(
+        "link endpoint {endpoint}: plain TCP authenticates no peer (any host that reaches the port could publish into the session); use a tls/ endpoint with the [zenoh] TLS files, or pass --insecure to choose plain TCP"
+    )]
+    Insecure {
+        /// The endpoint.
+        endpoint: String,
+    },
+    /// A TLS endpoint without the TLS files.
+    #[error(
+        "link endpoint {endpoint}: tls/ needs this host's TLS files (tls_root_ca, tls_cert and tls_key in the [zenoh] table of --config)"
+    )]
+    NoTlsFiles {
+        /// The endpoint.
+        endpoint: String,
+    },
     /// The zenoh session could not be opened (endpoint in use, unreachable, bad certificate).
     #[error("opening the link ({endpoints}): {reason}")]
     Open {

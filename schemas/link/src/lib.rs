@@ -11,11 +11,22 @@
 //! bounded in bytes, instead of losing a sample, and a link that is down for less than its
 //! outage ([`LinkConfig::outage`]) keeps its zenoh session, so what waited goes on in order.
 //! Camera images go at a lower priority than the reliable streams. Peers meet on explicit
-//! endpoints ([`LinkConfig`]); multicast scouting is off.
+//! endpoints ([`LinkConfig`]); multicast and gossip scouting are off.
+//!
+//! A zenoh peer names itself (its zenoh id is whatever it says), so who may publish into a
+//! session is decided by mutual TLS and an access list: on `tls/` endpoints both ends show a
+//! certificate of the lab's CA, and a session that admits a list of certificate names
+//! ([`LinkConfig::admit`]) runs zenoh's access control with every message denied by default and
+//! allowed only to peers whose certificate's common name is on the list. A peer with another
+//! name keeps its TLS link but nothing it sends is routed and nothing is sent to it; a peer
+//! without a certificate of the CA never gets past the handshake. [`PeerWatch`] logs and counts
+//! every refused peer. Plain `tcp/` endpoints authenticate nobody and are refused unless the
+//! configuration says so explicitly ([`LinkConfig::insecure`]).
 
 mod downlink;
 mod error;
 pub mod netns;
+mod peers;
 mod uplink;
 pub mod wire;
 
@@ -23,6 +34,10 @@ pub use wire::LinkCompression;
 
 pub use downlink::{Downlink, LinkFigures, LinkOutage, OUTAGE_GAP};
 pub use error::LinkError;
+pub use peers::{
+    HandshakeRefusals, PeerLog, PeerWatch, RefusedPeer, handshake_refusals,
+    handshake_refusals_layer,
+};
 pub use uplink::{Uplink, UplinkReport};
 pub use zenoh;
 
@@ -50,7 +65,8 @@ pub struct LinkTopic {
 pub type Result<T, E = LinkError> = std::result::Result<T, E>;
 
 /// The files of mutual TLS (`tls/` endpoints): both sides present a certificate signed by the
-/// root CA, and a peer without one gets no data and sends none.
+/// root CA, and a peer without one is refused in the TLS handshake. Which of the CA's
+/// certificates a session admits is [`LinkConfig::admit`].
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TlsFiles {
     /// The CA certificate (PEM) both sides' certificates must chain to.
@@ -71,6 +87,8 @@ pub struct LinkConfig {
     listen: Vec<String>,
     connect: Vec<String>,
     tls: Option<TlsFiles>,
+    insecure: bool,
+    admit: Option<Vec<String>>,
     outage: std::time::Duration,
     max_message_bytes: usize,
 }
@@ -81,6 +99,8 @@ impl Default for LinkConfig {
             listen: Vec::new(),
             connect: Vec::new(),
             tls: None,
+            insecure: false,
+            admit: None,
             outage: std::time::Duration::from_secs(10),
             max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
         }
@@ -92,7 +112,8 @@ impl LinkConfig {
     pub fn new() -> Self {
         Self::default()
     }
-    /// Listen on `endpoint` (`tcp/ADDR:PORT`, `tls/ADDR:PORT`). Default: nowhere.
+    /// Listen on `endpoint` (`tls/ADDR:PORT`; `tcp/ADDR:PORT` only with
+    /// [`LinkConfig::insecure`]). Default: nowhere.
     pub fn listen(mut self, endpoint: impl Into<String>) -> Self {
         self.listen.push(endpoint.into());
         self
@@ -102,10 +123,50 @@ impl LinkConfig {
         self.connect.push(endpoint.into());
         self
     }
-    /// Mutual TLS for `tls/` endpoints. Default: none (a `tls/` endpoint then fails to open).
+    /// Mutual TLS for `tls/` endpoints. Default: none (a `tls/` endpoint is then refused,
+    /// [`LinkError::NoTlsFiles`]).
     pub fn tls(mut self, files: Option<TlsFiles>) -> Self {
         self.tls = files;
         self
+    }
+    /// Allow plain `tcp/` endpoints: no peer is authenticated, so any host that reaches the
+    /// port may publish into the session and read what it sends. Without it a `tcp/` endpoint
+    /// is refused ([`LinkError::Insecure`]). With an access list ([`LinkConfig::admit`]) the
+    /// plain TCP peers are admitted as well, TLS peers still by name. Default: off.
+    pub fn insecure(mut self, on: bool) -> Self {
+        self.insecure = on;
+        self
+    }
+    /// Whether plain `tcp/` endpoints are allowed ([`LinkConfig::insecure`]).
+    pub fn is_insecure(&self) -> bool {
+        self.insecure
+    }
+    /// Admit only peers whose TLS certificate's common name is one of `names` (zenoh's access
+    /// control, every message of any other peer denied both ways); plain TCP peers only with
+    /// [`LinkConfig::insecure`]. An empty list admits no TLS peer. Default: no access list
+    /// (every peer that passes the TLS handshake is admitted).
+    pub fn admit(mut self, names: impl IntoIterator<Item = impl Into<String>>) -> Self {
+        let mut names: Vec<String> = names.into_iter().map(Into::into).collect();
+        names.sort();
+        names.dedup();
+        self.admit = Some(names);
+        self
+    }
+    /// The certificate names admitted ([`LinkConfig::admit`]); `None` without an access list.
+    pub fn admitted(&self) -> Option<&[String]> {
+        self.admit.as_deref()
+    }
+    /// Whether a peer whose link came over `protocol` (`tls`, `tcp`) with the certificate name
+    /// `name` is admitted: what the access list lets through.
+    pub fn admits(&self, protocol: &str, name: Option<&str>) -> bool {
+        match protocol {
+            "tcp" => self.insecure,
+            "tls" => match &self.admit {
+                None => true,
+                Some(names) => name.is_some_and(|n| names.iter().any(|a| a == n)),
+            },
+            _ => false,
+        }
     }
     /// How long the link may be down without zenoh closing the session: the lease, and how
     /// long a blocked publication waits for the link before zenoh gives up on it. Default: 10 s.
@@ -136,8 +197,63 @@ impl LinkConfig {
         }
     }
 
-    /// The zenoh configuration: a peer on the explicit endpoints, no multicast scouting.
+    /// Refuses a `tcp/` endpoint without [`LinkConfig::insecure`] and a `tls/` one without
+    /// the TLS files, naming the endpoint.
+    fn check_endpoints(&self) -> Result<()> {
+        for endpoint in self.listen.iter().chain(&self.connect) {
+            let scheme = endpoint.split('/').next().unwrap_or_default();
+            if scheme == "tcp" && !self.insecure {
+                return Err(LinkError::Insecure {
+                    endpoint: endpoint.clone(),
+                });
+            }
+            if scheme == "tls" && self.tls.is_none() {
+                return Err(LinkError::NoTlsFiles {
+                    endpoint: endpoint.clone(),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The access control of [`LinkConfig::admit`]: every message denied, both ways, except
+    /// to and from the admitted certificate names (and plain TCP peers when insecure).
+    fn access_control(&self) -> Option<serde_json::Value> {
+        let names = self.admit.as_ref()?;
+        let mut subjects = Vec::new();
+        if !names.is_empty() {
+            subjects.push(serde_json::json!({ "id": "invited", "cert_common_names": names }));
+        }
+        if self.insecure {
+            subjects.push(serde_json::json!({ "id": "plain-tcp", "link_protocols": ["tcp"] }));
+        }
+        let ids: Vec<&str> = subjects.iter().filter_map(|s| s["id"].as_str()).collect();
+        let mut acl = serde_json::json!({
+            "enabled": true,
+            "default_permission": "deny",
+        });
+        if !ids.is_empty() {
+            acl["rules"] = serde_json::json!([{
+                "id": "everything",
+                "messages": [
+                    "put", "delete", "declare_subscriber", "query", "declare_queryable",
+                    "reply", "liveliness_token", "declare_liveliness_subscriber",
+                    "liveliness_query"
+                ],
+                "flows": ["ingress", "egress"],
+                "permission": "allow",
+                "key_exprs": ["**"],
+            }]);
+            acl["policies"] = serde_json::json!([{ "rules": ["everything"], "subjects": ids }]);
+            acl["subjects"] = serde_json::Value::Array(subjects);
+        }
+        Some(acl)
+    }
+
+    /// The zenoh configuration: a peer on the explicit endpoints, no multicast or gossip
+    /// scouting, the access list as zenoh's access control.
     pub fn zenoh_config(&self) -> Result<zenoh::Config> {
+        self.check_endpoints()?;
         let mut config = zenoh::Config::default();
         let mut set = |key: &str, value: String| {
             config
@@ -150,6 +266,8 @@ impl LinkConfig {
         let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
         set("mode", "\"peer\"".into())?;
         set("scouting/multicast/enabled", "false".into())?;
+        // A peer's gossip would make this host connect to whatever locators it names.
+        set("scouting/gossip/enabled", "false".into())?;
         set("listen/endpoints", list(&self.listen))?;
         set("connect/endpoints", list(&self.connect))?;
         // The peer's message is reassembled into at most this many bytes; larger ones are
@@ -178,12 +296,32 @@ impl LinkConfig {
             set("transport/link/tls/enable_mtls", "true".into())?;
             set("transport/link/tls/verify_name_on_connect", "false".into())?;
         }
+        if let Some(acl) = self.access_control() {
+            set("access_control", acl.to_string())?;
+        }
         Ok(config)
     }
 
-    /// Opens this host's zenoh session.
+    /// The plain TCP endpoints (allowed by [`LinkConfig::insecure`]).
+    pub fn plain_tcp_endpoints(&self) -> Vec<&str> {
+        self.listen
+            .iter()
+            .chain(&self.connect)
+            .filter(|e| e.starts_with("tcp/"))
+            .map(String::as_str)
+            .collect()
+    }
+
+    /// Opens this host's zenoh session; warns when it has plain TCP endpoints.
     pub fn open(&self) -> Result<zenoh::Session> {
         let config = self.zenoh_config()?;
+        let plain = self.plain_tcp_endpoints();
+        if !plain.is_empty() {
+            tracing::warn!(
+                "link: plain TCP on {} (--insecure): no peer is authenticated, any host that reaches it can publish into the session and read what it sends",
+                plain.join(", ")
+            );
+        }
         zenoh::open(config).wait().map_err(|e| LinkError::Open {
             endpoints: self.endpoints(),
             reason: e.to_string(),

@@ -1,27 +1,38 @@
-//! The link between two zenoh sessions of this process over TCP on the loopback, with the real
-//! iceoryx2 bus on both ends: samples cross with their headers unchanged, and what is not a
-//! sample (or whose payload is not its topic's message, is larger than the topic carries, or
-//! claims a length it does not decode to) is counted and skipped while the link goes on.
+//! The link between zenoh sessions of this process on the loopback, with the real iceoryx2 bus
+//! on both ends: samples cross with their headers unchanged, and what is not a sample (or whose
+//! payload is not its topic's message, is larger than the topic carries, or claims a length it
+//! does not decode to) is counted and skipped while the link goes on. Over mutual TLS with an
+//! access list, only the invited certificate name publishes into the session: a stranger with
+//! a certificate of the same CA and a peer without any certificate are refused and counted.
+//! The other tests choose plain TCP explicitly (`insecure`).
 
 use flexrec_bus::{
     BusDomain, BusEvent, IoxTransport, Publisher, QosClass, Receiver, SampleHeader, SampleTimes,
     TopicSpec, Transport,
 };
 use flexrec_link::zenoh::Wait;
-use flexrec_link::{Downlink, LinkCompression, LinkConfig, LinkTopic, Uplink, wire};
+use flexrec_link::{Downlink, LinkCompression, LinkConfig, LinkTopic, TlsFiles, Uplink, wire};
 use flexrec_schemas::{cdr, geometry_msgs, sensor_msgs, std_msgs};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-/// Two connected sessions: (listening, connecting).
-fn sessions() -> (flexrec_link::zenoh::Session, flexrec_link::zenoh::Session) {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
         .expect("a free port")
-        .port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let a = LinkConfig::new().listen(&endpoint).open().expect("listen");
+        .port()
+}
+
+/// Two sessions connected over plain TCP, chosen explicitly: (listening, connecting).
+fn sessions() -> (flexrec_link::zenoh::Session, flexrec_link::zenoh::Session) {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let a = LinkConfig::new()
+        .insecure(true)
+        .listen(&endpoint)
+        .open()
+        .expect("listen");
     let b = LinkConfig::new()
+        .insecure(true)
         .connect(&endpoint)
         .open()
         .expect("connect");
@@ -278,6 +289,287 @@ fn malformed_and_foreign_samples_are_counted_and_the_link_goes_on() {
         "{:?}",
         receiver.stats()[0]
     );
+    drop((receiver, writer));
+    flexrec_bus::remove_domain_files(&near).expect("clean the bus domain");
+}
+
+/// Runs `openssl` with `args` in `dir`, panicking with its output when it fails.
+fn openssl(dir: &std::path::Path, args: &[&str]) {
+    let out = std::process::Command::new("openssl")
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("openssl (from .ci/setup)");
+    assert!(
+        out.status.success(),
+        "openssl {}: {}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// A CA `ca` in `dir` and, for each of `names`, a certificate of that common name signed by it
+/// (for 127.0.0.1) and its key: `<name>.pem`, `<name>.key`.
+fn certificates(dir: &std::path::Path, ca: &str, names: &[&str]) {
+    let (ca_key, ca_pem) = (format!("{ca}.key"), format!("{ca}.pem"));
+    let ca_subject = format!("/CN={ca}");
+    openssl(
+        dir,
+        &[
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-days",
+            "2",
+            "-keyout",
+            &ca_key,
+            "-out",
+            &ca_pem,
+            "-subj",
+            &ca_subject,
+        ],
+    );
+    for name in names {
+        let (key, csr, pem, ext) = (
+            format!("{name}.key"),
+            format!("{name}.csr"),
+            format!("{name}.pem"),
+            format!("{name}.ext"),
+        );
+        let subject = format!("/CN={name}");
+        openssl(
+            dir,
+            &[
+                "req", "-newkey", "rsa:2048", "-nodes", "-keyout", &key, "-out", &csr, "-subj",
+                &subject,
+            ],
+        );
+        std::fs::write(
+            dir.join(&ext),
+            "subjectAltName=IP:127.0.0.1\nbasicConstraints=CA:FALSE\nkeyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n",
+        )
+        .expect("write the extensions");
+        openssl(
+            dir,
+            &[
+                "x509",
+                "-req",
+                "-in",
+                &csr,
+                "-CA",
+                &ca_pem,
+                "-CAkey",
+                &ca_key,
+                "-CAcreateserial",
+                "-days",
+                "2",
+                "-out",
+                &pem,
+                "-extfile",
+                &ext,
+            ],
+        );
+    }
+}
+
+fn tls_files(dir: &std::path::Path, ca: &str, name: &str) -> TlsFiles {
+    TlsFiles {
+        root_ca: dir.join(format!("{ca}.pem")),
+        cert: dir.join(format!("{name}.pem")),
+        key: dir.join(format!("{name}.key")),
+    }
+}
+
+/// Waits until `done()` or `limit` passed; returns whether it became true.
+fn wait_until(limit: Duration, mut done: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + limit;
+    while !done() {
+        if Instant::now() >= deadline {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    true
+}
+
+#[test]
+fn plain_tcp_needs_the_explicit_choice_and_tls_its_files() {
+    let err = LinkConfig::new()
+        .listen("tcp/127.0.0.1:7447")
+        .open()
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("tcp/127.0.0.1:7447") && err.contains("--insecure"),
+        "{err}"
+    );
+    let err = LinkConfig::new()
+        .connect("tls/127.0.0.1:7447")
+        .open()
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("tls/127.0.0.1:7447") && err.contains("tls_cert"),
+        "{err}"
+    );
+}
+
+/// The recorder admits the certificate name `kinect-pc`. A stranger with a certificate of the
+/// same CA named `stranger` connects and publishes on the session's keys, and so does a peer
+/// with the CA but no certificate of its own: the bus sees the invited host's samples only, the
+/// stranger is refused by name and address, and the peer without a certificate is refused in
+/// the handshake, counted.
+#[test]
+fn only_the_invited_certificate_name_publishes_into_the_session() {
+    use tracing_subscriber::Layer;
+    use tracing_subscriber::layer::SubscriberExt;
+    // The test's output shows the link's warnings (the refusals among them).
+    let _ = tracing::subscriber::set_global_default(
+        tracing_subscriber::registry()
+            .with(flexrec_link::handshake_refusals_layer())
+            .with(
+                tracing_subscriber::fmt::layer()
+                    .with_test_writer()
+                    .with_filter(tracing_subscriber::filter::LevelFilter::WARN),
+            ),
+    );
+    let dir = tempfile::tempdir().expect("scratch directory");
+    certificates(dir.path(), "labca", &["recorder", "kinect-pc", "stranger"]);
+    let endpoint = format!("tls/127.0.0.1:{}", free_port());
+    let recorder_config = LinkConfig::new()
+        .listen(&endpoint)
+        .tls(Some(tls_files(dir.path(), "labca", "recorder")))
+        .admit(["kinect-pc"]);
+    let recorder = recorder_config.open().expect("listen");
+    let watch = flexrec_link::PeerWatch::start(&recorder, &recorder_config).expect("watch");
+    let topic = TopicSpec::new("/robot/ee_pose", QosClass::Reliable { depth: 8 }).expect("topic");
+    let near = domain("acl");
+    let writer = IoxTransport::new(&near, "writer").expect("bus");
+    let mut receiver = writer
+        .receiver(std::slice::from_ref(&topic))
+        .expect("receiver");
+    let prefix = "flexrec/t3/kinect-pc/data";
+    let downlink = Downlink::start(
+        &recorder,
+        prefix,
+        &near,
+        "link-kinect-pc",
+        &[LinkTopic {
+            spec: topic.clone(),
+            type_name: "geometry_msgs/msg/PoseStamped".into(),
+            max_bytes: 4096,
+        }],
+        Duration::from_secs(10),
+    )
+    .expect("downlink");
+    let key = format!("{prefix}/robot/ee_pose");
+    let pose = |seq: u64| {
+        let payload = cdr::encode(&geometry_msgs::PoseStamped {
+            header: std_msgs::Header::new(seq as i64, "base"),
+            ..Default::default()
+        })
+        .expect("encode");
+        wire::encode(
+            &SampleHeader {
+                seq,
+                device_time_ns: seq as i64,
+                ..Default::default()
+            },
+            &payload,
+        )
+    };
+    let peer = |name: &str| {
+        LinkConfig::new()
+            .connect(&endpoint)
+            .tls(Some(tls_files(dir.path(), "labca", name)))
+            .open()
+            .expect("connect")
+    };
+
+    // The stranger: a certificate of the lab's CA, a name the session does not invite.
+    let stranger = peer("stranger");
+    assert!(
+        wait_until(Duration::from_secs(20), || !watch.refused().is_empty()),
+        "the stranger's link never came"
+    );
+    let refused = watch.refused();
+    assert_eq!(refused.len(), 1, "{refused:?}");
+    assert_eq!(refused[0].name.as_deref(), Some("stranger"), "{refused:?}");
+    assert!(
+        refused[0].address.starts_with("tls/127.0.0.1:"),
+        "{refused:?}"
+    );
+    let stranger_pub = stranger.declare_publisher(key.clone()).wait().expect("pub");
+    // The session's subscriber is never declared to it: it sees no one to publish to.
+    assert!(
+        !stranger_pub
+            .matching_status()
+            .wait()
+            .expect("status")
+            .matching()
+    );
+    // A peer without a certificate: the lab's CA to check the recorder, nothing to show.
+    let mut bare = flexrec_link::zenoh::Config::default();
+    for (k, v) in [
+        ("mode", "\"peer\"".to_string()),
+        ("scouting/multicast/enabled", "false".into()),
+        ("connect/endpoints", format!("[\"{endpoint}\"]")),
+        (
+            "transport/link/tls/root_ca_certificate",
+            format!("\"{}\"", dir.path().join("labca.pem").display()),
+        ),
+        ("transport/link/tls/verify_name_on_connect", "false".into()),
+    ] {
+        bare.insert_json5(k, &v).expect("config");
+    }
+    let bare = flexrec_link::zenoh::open(bare).wait().expect("open");
+    assert!(
+        wait_until(
+            Duration::from_secs(20),
+            || flexrec_link::handshake_refusals() > 0
+        ),
+        "the peer without a certificate was not refused in the handshake"
+    );
+
+    // The invited host, then the stranger and the peer without a certificate publishing on the
+    // same key with sequence numbers the host never reaches.
+    let kinect = peer("kinect-pc");
+    let publisher = kinect.declare_publisher(key.clone()).wait().expect("pub");
+    assert!(
+        wait_until(Duration::from_secs(20), || publisher
+            .matching_status()
+            .wait()
+            .expect("status")
+            .matching()),
+        "the invited host never saw the session's subscriber"
+    );
+    for seq in 0..3 {
+        stranger
+            .put(key.clone(), pose(100 + seq))
+            .wait()
+            .expect("put");
+        bare.put(key.clone(), pose(200 + seq)).wait().expect("put");
+        publisher.put(pose(seq)).wait().expect("put");
+    }
+    stranger.put(key.clone(), pose(103)).wait().expect("put");
+    // The host's last sample comes after everything the others sent.
+    publisher.put(pose(3)).wait().expect("put");
+    let got = receive(&mut receiver, 4, Duration::from_secs(10));
+    let seqs: Vec<u64> = got.iter().map(|(h, _)| h.seq).collect();
+    assert_eq!(seqs, vec![0, 1, 2, 3], "only the invited host's samples");
+    let f = downlink.finish().expect("finish");
+    assert_eq!(
+        (f.samples, f.malformed, f.duplicates, f.unknown_topic),
+        (4, 0, 0, 0),
+        "{f:?}"
+    );
+    // The stranger came once and was refused once; the invited host was admitted.
+    assert_eq!(watch.refused().len(), 1, "{:?}", watch.refused());
+    assert_eq!(watch.admitted(), 1);
     drop((receiver, writer));
     flexrec_bus::remove_domain_files(&near).expect("clean the bus domain");
 }
