@@ -43,7 +43,9 @@ enum Command {
     Device(capture::DeviceArgs),
     /// Run this host's devices for a session recorded on another host (`flexrec session
     /// --remote DEVICES --listen ENDPOINT` there): fetch the session over the link, start the
-    /// devices here, send their streams up.
+    /// devices here, send their streams up. The link is mutual TLS (--config with a `[zenoh]`
+    /// table of this host's certificate, named as the session invites it); plain TCP only
+    /// with --insecure.
     Host(capture::HostArgs),
     /// Record a session's streams from the bus into an MCAP file.
     Record(capture::RecordArgs),
