@@ -5,9 +5,9 @@
 //! **The per-vertex evidence.** For template vertex `i` (world position `v`, unit normal `n`)
 //! and the frame's cloud (the last of the history), the raw offset `o = mean_j (q_j - v)·n`
 //! over the [`CLOUD_NEIGHBOURS`] cloud points `q_j` nearest `v`, searched again
-//! [`PROJECTION_STEPS`] times around `v + o n` (at a dent the points nearest `v` lie on its rim;
-//! the search walks down the normal to its floor), and `d1` the distance from `v + o n` to the
-//! nearest point. A cloud of the *undeformed* template gives `o ≠ 0` too: curvature biases it and the
+//! [`PROJECTION_STEPS`] times around `v + o n` where that first offset departs from the
+//! undeformed template's (at a dent the points nearest `v` lie on its rim; the search walks
+//! down the normal to its floor), and `d1` the distance from `v + o n` to the nearest point. A cloud of the *undeformed* template gives `o ≠ 0` too: curvature biases it and the
 //! sampling scatters it. Both are measured once per object ([`CloudObject::new`]): the
 //! template is sampled [`CALIBRATION_DRAWS`] times with the kind's nominal point count, the
 //! same offset computed each time, its mean `b_i` and standard deviation `σ_i` kept. A frame's
@@ -56,6 +56,10 @@ use crate::{ReconError, Result};
 pub const CLOUD_NEIGHBOURS: usize = 4;
 /// Times the neighbours are searched again around the surface point the last offset gives.
 pub const PROJECTION_STEPS: usize = 3;
+/// The search down the normal runs for a vertex whose first offset departs from the undeformed
+/// template's by more than this many scatters (about a tenth of the vertices of a poked frame;
+/// the others keep the first offset, which is as good where nothing moved).
+pub const REFINE_Z: f64 = 2.0;
 /// Samplings of the undeformed template that measure each vertex's offset bias and scatter.
 pub const CALIBRATION_DRAWS: u64 = 16;
 /// The calibration's first sampling seed (fixed: a prepared object is the same every time).
@@ -76,14 +80,54 @@ pub struct CloudObject {
     nominal_points: usize,
     /// `sqrt(area / nominal_points)`, m.
     spacing_m: f64,
-    /// The undeformed template's mean raw offset per vertex, m.
+    /// The first search's calibration (the points nearest the vertex).
+    first: Calibration,
+    /// The offset's calibration (after the search down the normal where it runs).
+    refined: Calibration,
+}
+
+/// The undeformed template's offset per vertex: its mean and standard deviation over the
+/// calibration's samplings, m.
+#[derive(Debug, Clone)]
+struct Calibration {
     bias_m: Vec<f64>,
-    /// Its standard deviation per vertex, m.
     scatter_m: Vec<f64>,
 }
 
+impl Calibration {
+    fn of(draws: &[Vec<f64>], floor_m: f64) -> Self {
+        let n = draws.first().map_or(0, Vec::len);
+        let k = draws.len() as f64;
+        let bias_m: Vec<f64> = (0..n)
+            .map(|i| draws.iter().map(|d| d[i]).sum::<f64>() / k)
+            .collect();
+        let scatter_m = (0..n)
+            .map(|i| {
+                let var = draws.iter().map(|d| (d[i] - bias_m[i]).powi(2)).sum::<f64>()
+                    / (k - 1.0).max(1.0);
+                var.sqrt().max(floor_m)
+            })
+            .collect();
+        Self { bias_m, scatter_m }
+    }
+
+    /// Whether offset `o` of vertex `i` lies more than `z` scatters from its bias (both scaled
+    /// by `scale`).
+    fn departs(&self, i: usize, o: f64, scale: f64, z: f64) -> bool {
+        (o - self.bias_m[i] * scale).abs() > z * self.scatter_m[i] * scale
+    }
+}
+
 /// Raw offsets `o` and nearest distances `d1` (m) of every vertex of `obj` against `cloud`.
-fn raw_offsets(obj: &LocalObject, cloud: &[[f32; 3]]) -> (Vec<f64>, Vec<f64>) {
+/// With `first` (and the cloud-size `scale`), the search down the normal runs only for the
+/// vertices whose first offset departs from that calibration by more than [`REFINE_Z`]
+/// scatters: elsewhere the surface is where the template's is, and the first offset stands.
+/// Without it, only the first search runs (the calibration's first pass).
+fn raw_offsets(
+    obj: &LocalObject,
+    cloud: &[[f32; 3]],
+    first: Option<(&Calibration, f64)>,
+) -> (Vec<f64>, Vec<f64>) {
     let index = PointIndex::new(cloud);
     let mut near = Vec::with_capacity(CLOUD_NEIGHBOURS);
     let n = obj.vertices().len();
@@ -92,12 +136,18 @@ fn raw_offsets(obj: &LocalObject, cloud: &[[f32; 3]]) -> (Vec<f64>, Vec<f64>) {
         let p = cloud[j as usize];
         Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
     };
-    for (v, nrm) in obj.vertices().iter().zip(obj.normals()) {
+    for (i, (v, nrm)) in obj.vertices().iter().zip(obj.normals()).enumerate() {
         // The points nearest the vertex, then nearest where their mean offset puts the surface
         // along the normal: at a dent the points nearest the vertex lie on the dent's rim, the
         // ones along the normal on its floor.
         let mut s = 0.0;
-        for _ in 0..=PROJECTION_STEPS {
+        for step in 0..=PROJECTION_STEPS {
+            if step == 1 {
+                match first {
+                    Some((cal, scale)) if cal.departs(i, s, scale, REFINE_Z) => {}
+                    _ => break,
+                }
+            }
             let q = v + nrm * s;
             index.nearest_n(
                 &[q.x as f32, q.y as f32, q.z as f32],
@@ -119,7 +169,9 @@ fn raw_offsets(obj: &LocalObject, cloud: &[[f32; 3]]) -> (Vec<f64>, Vec<f64>) {
 }
 
 impl CloudObject {
-    /// The template's geometry and its calibration for clouds of `nominal_points` points.
+    /// The template's geometry and its calibration for clouds of `nominal_points` points: the
+    /// first search's offsets over [`CALIBRATION_DRAWS`] samplings, then the refined offsets
+    /// (which depend on the first calibration) over the same samplings.
     pub fn new(template: &Template, nominal_points: usize) -> Result<Self> {
         let geometry = Arc::new(LocalObject::new(template));
         let mesh = Mesh::new(
@@ -128,45 +180,42 @@ impl CloudObject {
             format!("template {}", geometry.name()),
         )?;
         let nominal_points = nominal_points.max(1);
-        let n = geometry.vertices().len();
-        let (mut sum, mut sum2) = (vec![0.0; n], vec![0.0; n]);
         let mut area = 0.0;
         for t in geometry.triangles() {
             let [a, b, c] = t.map(|i| geometry.vertices()[i as usize]);
             area += 0.5 * (b - a).cross(&(c - a)).norm();
         }
-        for draw in 0..CALIBRATION_DRAWS {
-            let s =
-                crate::sampling::sample_surface(&mesh, nominal_points, CALIBRATION_SEED + draw)?;
-            let cloud: Vec<[f32; 3]> = s
-                .points()
-                .iter()
-                .map(|p| [p.x as f32, p.y as f32, p.z as f32])
-                .collect();
-            let (o, _) = raw_offsets(&geometry, &cloud);
-            for i in 0..n {
-                sum[i] += o[i];
-                sum2[i] += o[i] * o[i];
-            }
-        }
-        let k = CALIBRATION_DRAWS as f64;
         let spacing_m = (area / nominal_points as f64).sqrt();
-        let bias_m: Vec<f64> = sum.iter().map(|s| s / k).collect();
-        let scatter_m = sum2
-            .iter()
-            .zip(&bias_m)
-            .map(|(s2, b)| {
-                ((s2 / k - b * b).max(0.0) * k / (k - 1.0))
-                    .sqrt()
-                    .max(MIN_SCATTER_SPACINGS * spacing_m)
+        let floor_m = MIN_SCATTER_SPACINGS * spacing_m;
+        let clouds = (0..CALIBRATION_DRAWS)
+            .map(|draw| {
+                let s = crate::sampling::sample_surface(
+                    &mesh,
+                    nominal_points,
+                    CALIBRATION_SEED + draw,
+                )?;
+                Ok(s.points()
+                    .iter()
+                    .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+                    .collect::<Vec<_>>())
             })
+            .collect::<Result<Vec<_>>>()?;
+        let first_draws: Vec<Vec<f64>> = clouds
+            .iter()
+            .map(|c| raw_offsets(&geometry, c, None).0)
             .collect();
+        let first = Calibration::of(&first_draws, floor_m);
+        let refined_draws: Vec<Vec<f64>> = clouds
+            .iter()
+            .map(|c| raw_offsets(&geometry, c, Some((&first, 1.0))).0)
+            .collect();
+        let refined = Calibration::of(&refined_draws, floor_m);
         Ok(Self {
             geometry,
             nominal_points,
             spacing_m,
-            bias_m,
-            scatter_m,
+            first,
+            refined,
         })
     }
 
@@ -182,21 +231,21 @@ impl CloudObject {
 
     /// The calibration of vertex `i`: the undeformed template's mean offset and its scatter, m.
     pub fn calibration(&self, i: usize) -> (f64, f64) {
-        (self.bias_m[i], self.scatter_m[i])
+        (self.refined.bias_m[i], self.refined.scatter_m[i])
     }
 
     /// The evidence of `cloud`: per vertex the offset `s` (m) and the gate's inputs.
     pub fn evidence(&self, cloud: &[[f32; 3]]) -> Evidence {
-        let (o, d1) = raw_offsets(&self.geometry, cloud);
         let scale = (self.nominal_points as f64 / cloud.len().max(1) as f64).sqrt();
+        let (o, d1) = raw_offsets(&self.geometry, cloud, Some((&self.first, scale)));
         let h = self.spacing_m * scale;
         let clip = |x: f64| (x as f32).clamp(-FEATURE_CLIP, FEATURE_CLIP);
         let n = o.len();
         let mut offset_m = Vec::with_capacity(n);
         let mut inputs = Vec::with_capacity(n * GATE_INPUTS);
         for i in 0..n {
-            let s = o[i] - self.bias_m[i] * scale;
-            let z = s / (self.scatter_m[i] * scale);
+            let s = o[i] - self.refined.bias_m[i] * scale;
+            let z = s / (self.refined.scatter_m[i] * scale);
             offset_m.push(s);
             inputs.extend([clip(z.abs()), clip(s / h), clip(d1[i] / h)]);
         }
@@ -290,6 +339,8 @@ impl FastCloud {
 /// line meets the ground-truth surface (each step shrinks the error by the factor `1 - (m·n)²`
 /// for a surface of normal `m`).
 const TARGET_STEPS: usize = 4;
+/// Vertices that moved less than this (m) skip the closest-point steps.
+const TARGET_MIN_MOVE_M: f64 = 1e-4;
 
 /// One example prepared for training: its object, evidence and normal targets.
 struct Prepared {
@@ -320,7 +371,14 @@ impl Prepared {
             .zip(&ex.ground_truth.vertices)
             .map(|((v, n), g)| {
                 let mut t = (g - v).dot(n);
-                for _ in 0..TARGET_STEPS {
+                // A vertex that moved less than this keeps its own normal component: the
+                // closest-point steps could change it by less than a tenth of that.
+                let steps = if (g - v).norm() < TARGET_MIN_MOVE_M {
+                    0
+                } else {
+                    TARGET_STEPS
+                };
+                for _ in 0..steps {
                     t = (index.closest_point(&(v + n * t)).point - v).dot(n);
                 }
                 (t * 1e3) as f32
