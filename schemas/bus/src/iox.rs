@@ -5,6 +5,15 @@
 //! service per domain wakes receivers: a publisher notifies it after every sample that reached a receiver,
 //! and the receiver sleeps on an iceoryx2 `WaitSet` until then, so an idle receiver costs no CPU.
 //!
+//! A latched topic ([`TopicSpec::latched`], ROS 2 transient local) is a service with a history: the
+//! publisher keeps its newest samples and iceoryx2 hands them to a subscriber when the publisher
+//! connects to it. iceoryx2 connects a publisher to new subscribers only when it sends or is told
+//! to update its connections, and a latched topic may never send again, so each latched publisher
+//! has a thread (`bus-latch`) that updates its connections every [`LATCH_REFRESH`] and wakes the
+//! receivers when a subscriber arrived. A subscriber connected before a sample was sent gets it
+//! once, as it is sent (iceoryx2 delivers the history only on a new connection). The history lives
+//! in the publisher's shared memory: it ends with the publisher.
+//!
 //! Ports use the `ipc_threadsafe` service type: the same inter-process shared-memory transport as `ipc`,
 //! with ports that are `Send`, so a device may create its publisher on one thread and run it on another.
 //!
@@ -65,6 +74,9 @@ const WAKE_MAX_LISTENERS: usize = 16;
 const MAX_LOANED: usize = 2;
 /// Samples a receiver holds at once (one is handed to the handler at a time).
 const MAX_BORROWED: usize = 2;
+/// How often a latched topic's publisher looks for receivers that subscribed since, to hand
+/// them its history.
+pub const LATCH_REFRESH: Duration = Duration::from_millis(20);
 
 /// The iceoryx2 transport of one process in one domain: owns the process's bus node.
 #[derive(Debug)]
@@ -137,7 +149,7 @@ impl IoxTransport {
             .enable_safe_overflow(spec.qos().overwrites_oldest())
             .subscriber_max_buffer_size(depth)
             .subscriber_max_borrowed_samples(MAX_BORROWED)
-            .history_size(0)
+            .history_size(spec.history())
             .max_publishers(spec.publisher_limit())
             .max_subscribers(spec.subscriber_limit())
             .open_or_create()
@@ -196,8 +208,12 @@ impl IoxTransport {
                     config.subscriber_max_borrowed_samples().to_string(),
                     MAX_BORROWED.to_string(),
                 )
-            } else if config.history_size() != 0 {
-                ("history", config.history_size().to_string(), "0".to_owned())
+            } else if config.history_size() < spec.history() {
+                (
+                    "history (samples kept for late receivers)",
+                    config.history_size().to_string(),
+                    spec.history().to_string(),
+                )
             } else {
                 return None;
             };
@@ -342,8 +358,24 @@ impl Transport for IoxTransport {
                     .map_err(|e| port_err("listener", format!("{e:?}")))?;
             }
         }
+        let publisher = Arc::new(publisher);
+        let latch = if spec.history() > 0 {
+            let notifier = wake
+                .notifier_builder()
+                .create()
+                .map_err(|e| port_err("notifier", format!("{e:?}")))?;
+            Some(LatchKeeper::spawn(
+                spec.name(),
+                Arc::clone(&publisher),
+                self.open_topic(spec)?,
+                notifier,
+            )?)
+        } else {
+            None
+        };
         tracing::debug!(topic = spec.name(), node = %self.node_name, "bus publisher ready");
         Ok(IoxPublisher {
+            _latch: latch,
             spec: spec.clone(),
             service,
             publisher,
@@ -417,12 +449,78 @@ impl Transport for IoxTransport {
     }
 }
 
+/// The thread of a latched publisher that hands its history to receivers that subscribe later
+/// (see the module documentation). Stopped and joined when dropped.
+#[derive(Debug)]
+struct LatchKeeper {
+    stop: Option<std::sync::mpsc::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl LatchKeeper {
+    fn spawn(
+        topic: &str,
+        publisher: Arc<IoxPublisherPort>,
+        service: PubSubService,
+        notifier: Notifier<Svc>,
+    ) -> Result<Self, BusError> {
+        use iceoryx2::port::update_connections::UpdateConnections as _;
+        let (stop, stopped) = std::sync::mpsc::channel::<()>();
+        let name = topic.to_owned();
+        let thread = std::thread::Builder::new()
+            .name("bus-latch".into())
+            .spawn(move || {
+                let mut known = 0;
+                let mut warned = false;
+                while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+                    stopped.recv_timeout(LATCH_REFRESH)
+                {
+                    // Counted first: every subscriber counted is connected by the update below.
+                    let receivers = service.dynamic_config().number_of_subscribers();
+                    if let Err(e) = publisher.update_connections() {
+                        if !warned {
+                            tracing::warn!(topic = %name, "cannot hand a latched topic's history to a new receiver: {e:?}");
+                            warned = true;
+                        }
+                        continue;
+                    }
+                    if receivers > known
+                        && let Err(e) = notifier.notify()
+                    {
+                        tracing::warn!(topic = %name, "cannot wake the receivers of a latched topic: {e:?}");
+                    }
+                    known = receivers;
+                }
+            })
+            .map_err(|e| BusError::CreatePort {
+                topic: topic.to_owned(),
+                port: "latched history thread",
+                reason: e.to_string(),
+            })?;
+        Ok(Self {
+            stop: Some(stop),
+            thread: Some(thread),
+        })
+    }
+}
+
+impl Drop for LatchKeeper {
+    fn drop(&mut self) {
+        drop(self.stop.take());
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
 /// A publisher of one topic. Sequence numbers start at 0 and grow by one per sample sent.
 #[derive(Debug)]
 pub struct IoxPublisher {
+    /// First, so that the thread ends before the ports it uses are dropped.
+    _latch: Option<LatchKeeper>,
     spec: TopicSpec,
     service: PubSubService,
-    publisher: IoxPublisherPort,
+    publisher: Arc<IoxPublisherPort>,
     _wake: EventService,
     notifier: Notifier<Svc>,
     _attached: (EventService, Listener<Svc>),

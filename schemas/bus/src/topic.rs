@@ -104,6 +104,7 @@ pub struct TopicSpec {
     max_publishers: usize,
     max_subscribers: usize,
     block_timeout: std::time::Duration,
+    history: usize,
 }
 
 impl TopicSpec {
@@ -125,7 +126,34 @@ impl TopicSpec {
             max_publishers: 2,
             max_subscribers: 2,
             block_timeout: std::time::Duration::from_secs(1),
+            history: 0,
         })
+    }
+
+    /// A latched topic (ROS 2 durability transient local, history depth `history`): each
+    /// publisher keeps its newest `history` samples and hands them to every receiver that
+    /// subscribes later, while the publisher lives; a receiver that was there already gets each
+    /// sample once, as it is sent. For state published once or rarely (static transforms). At
+    /// most the queue depth (a receiver's queue must hold the history); 0 is volatile, the
+    /// default.
+    pub fn latched(mut self, history: usize) -> Result<Self, BusError> {
+        if history > self.qos.depth() {
+            return Err(BusError::InvalidSpec {
+                topic: self.name,
+                reason: format!(
+                    "a history of {history} samples does not fit the receiver queue of {}",
+                    self.qos.depth()
+                ),
+            });
+        }
+        self.history = history;
+        Ok(self)
+    }
+
+    /// Samples a publisher keeps for receivers that subscribe later: 0 unless
+    /// [latched](TopicSpec::latched).
+    pub fn history(&self) -> usize {
+        self.history
     }
 
     /// Payload bytes a publisher reserves per sample up front; larger samples grow the reservation (to the
@@ -262,6 +290,15 @@ mod tests {
         }
         let e = TopicSpec::new("/a", QosClass::BestEffort { depth: 0 }).unwrap_err();
         assert!(e.to_string().contains("depth"), "{e}");
+        let e = TopicSpec::new("/tf_static", QosClass::Reliable { depth: 2 })
+            .unwrap()
+            .latched(3)
+            .unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains("/tf_static") && msg.contains("history of 3") && msg.contains("of 2"),
+            "{msg}"
+        );
     }
 
     #[test]

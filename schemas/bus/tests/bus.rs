@@ -617,6 +617,123 @@ fn an_announcement_reaches_listeners_that_start_before_and_after_it() -> anyhow:
     Ok(())
 }
 
+/// Receives from `receiver` until `done` holds for the sequence numbers and payloads received so
+/// far, or fails after a deadline.
+fn receive_until(
+    receiver: &mut IoxReceiver,
+    got: &mut Vec<(u64, Vec<u8>)>,
+    done: impl Fn(&[(u64, Vec<u8>)]) -> bool,
+) -> anyhow::Result<()> {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !done(got) {
+        ensure!(
+            Instant::now() < deadline,
+            "timed out; received {:?}",
+            got.iter().map(|s| s.0).collect::<Vec<_>>()
+        );
+        receiver.wait(Duration::from_millis(100), |event| {
+            if let BusEvent::Sample {
+                header, payload, ..
+            } = event
+            {
+                got.push((header.seq, payload.to_vec()));
+            }
+        })?;
+    }
+    Ok(())
+}
+
+#[test]
+fn a_latched_topic_reaches_late_receivers_and_early_ones_exactly_once() -> anyhow::Result<()> {
+    let domain = unique_domain("latched");
+    let spec = TopicSpec::new("/tf_static", QosClass::Reliable { depth: 8 })?
+        .max_subscribers(3)
+        .latched(1)?;
+    let rig = IoxTransport::new(&domain, "rig")?;
+    let mut publisher = rig.publisher(&spec)?;
+    let early_transport = IoxTransport::new(&domain, "early")?;
+    let mut early = early_transport.receiver(std::slice::from_ref(&spec))?;
+    let seqs = |got: &[(u64, Vec<u8>)]| got.iter().map(|s| s.0).collect::<Vec<_>>();
+    let payload = |seq: u64| format!("static transforms, version {seq}").into_bytes();
+    publisher.publish_bytes(&payload(0), SampleTimes::device(0))?;
+    let mut early_got = Vec::new();
+    receive_until(&mut early, &mut early_got, |g| !g.is_empty())?;
+
+    // Subscribed after the only sample, and the publisher sends nothing more: the history
+    // reaches it all the same.
+    let late_transport = IoxTransport::new(&domain, "late")?;
+    let mut late = late_transport.receiver(std::slice::from_ref(&spec))?;
+    let mut late_got = Vec::new();
+    receive_until(&mut late, &mut late_got, |g| !g.is_empty())?;
+    assert_eq!(late_got, vec![(0, payload(0))]);
+
+    // The next sample reaches both once; a duplicate of the first would be queued before it.
+    publisher.publish_bytes(&payload(1), SampleTimes::device(1))?;
+    receive_until(&mut early, &mut early_got, |g| g.iter().any(|s| s.0 == 1))?;
+    receive_until(&mut late, &mut late_got, |g| g.iter().any(|s| s.0 == 1))?;
+    assert_eq!(early_got, vec![(0, payload(0)), (1, payload(1))]);
+    assert_eq!(seqs(&late_got), vec![0, 1]);
+
+    // A history of one: a receiver subscribing now gets the newest sample only.
+    let third_transport = IoxTransport::new(&domain, "third")?;
+    let mut third = third_transport.receiver(std::slice::from_ref(&spec))?;
+    let mut third_got = Vec::new();
+    receive_until(&mut third, &mut third_got, |g| !g.is_empty())?;
+    publisher.publish_bytes(&payload(2), SampleTimes::device(2))?;
+    receive_until(&mut third, &mut third_got, |g| g.iter().any(|s| s.0 == 2))?;
+    assert_eq!(third_got, vec![(1, payload(1)), (2, payload(2))]);
+    receive_until(&mut early, &mut early_got, |g| g.iter().any(|s| s.0 == 2))?;
+    assert_eq!(seqs(&early_got), vec![0, 1, 2]);
+    assert_eq!(early.stats()[0].gaps, 0);
+    assert_eq!(third.stats()[0].gaps, 0);
+
+    // A volatile topic keeps nothing for a receiver that subscribes after a sample.
+    let volatile = TopicSpec::new("/tf", QosClass::Reliable { depth: 8 })?;
+    let mut volatile_publisher = rig.publisher(&volatile)?;
+    volatile_publisher.publish_bytes(&payload(0), SampleTimes::device(0))?;
+    let mut volatile_late = late_transport.receiver(std::slice::from_ref(&volatile))?;
+    volatile_publisher.publish_bytes(&payload(1), SampleTimes::device(1))?;
+    let mut volatile_got = Vec::new();
+    receive_until(&mut volatile_late, &mut volatile_got, |g| {
+        g.iter().any(|s| s.0 == 1)
+    })?;
+    assert_eq!(seqs(&volatile_got), vec![1]);
+    Ok(())
+}
+
+#[test]
+fn a_latched_topic_and_a_volatile_service_of_the_same_name_are_told_apart() -> anyhow::Result<()> {
+    let domain = unique_domain("latched_qos");
+    let volatile = TopicSpec::new("/tf_static", QosClass::Reliable { depth: 512 })?;
+    let latched = volatile.clone().latched(1)?;
+    // A process that created the topic without a history: a latched publisher cannot keep its
+    // sample there, and says so.
+    let old = IoxTransport::new(&domain, "old_build")?;
+    let _volatile_receiver = old.receiver(std::slice::from_ref(&volatile))?;
+    let player = IoxTransport::new(&domain, "player")?;
+    let err = player.publisher(&latched).unwrap_err();
+    assert!(matches!(err, BusError::ServiceMismatch(_)), "{err:?}");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("/tf_static")
+            && msg.contains("history (samples kept for late receivers) 0")
+            && msg.contains("needs 1"),
+        "{msg}"
+    );
+    // The other way round, a receiver that asks for no history opens a latched topic (and gets
+    // the history all the same).
+    let other = unique_domain("latched_open");
+    let rig = IoxTransport::new(&other, "rig")?;
+    let mut publisher = rig.publisher(&latched)?;
+    publisher.publish_bytes(b"rig", SampleTimes::device(0))?;
+    let reader = IoxTransport::new(&other, "reader")?;
+    let mut receiver = reader.receiver(std::slice::from_ref(&volatile))?;
+    let mut got = Vec::new();
+    receive_until(&mut receiver, &mut got, |g| !g.is_empty())?;
+    assert_eq!(got, vec![(0, b"rig".to_vec())]);
+    Ok(())
+}
+
 #[test]
 fn publishers_wait_for_receivers_that_subscribe_after_them() -> anyhow::Result<()> {
     let domain = unique_domain("late_receiver");
