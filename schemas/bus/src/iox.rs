@@ -364,11 +364,18 @@ impl Transport for IoxTransport {
                 .notifier_builder()
                 .create()
                 .map_err(|e| port_err("notifier", format!("{e:?}")))?;
+            let (port, service) = (Arc::clone(&publisher), self.open_topic(spec)?);
             Some(LatchKeeper::spawn(
                 spec.name(),
-                Arc::clone(&publisher),
-                self.open_topic(spec)?,
-                notifier,
+                move || {
+                    use iceoryx2::port::update_connections::UpdateConnections as _;
+                    // Counted first: every subscriber counted is connected by the update.
+                    let receivers = service.dynamic_config().number_of_subscribers();
+                    port.update_connections()
+                        .map(|()| receivers)
+                        .map_err(|e| format!("{e:?}"))
+                },
+                Some(notifier),
             )?)
         } else {
             None
@@ -458,13 +465,14 @@ struct LatchKeeper {
 }
 
 impl LatchKeeper {
+    /// Runs `refresh` (update the publisher's connections, return the receivers it counted
+    /// before) every [`LATCH_REFRESH`], and wakes the receivers through `notifier` when more
+    /// receivers were counted than the last time.
     fn spawn(
         topic: &str,
-        publisher: Arc<IoxPublisherPort>,
-        service: PubSubService,
-        notifier: Notifier<Svc>,
+        mut refresh: impl FnMut() -> Result<usize, String> + Send + 'static,
+        notifier: Option<Notifier<Svc>>,
     ) -> Result<Self, BusError> {
-        use iceoryx2::port::update_connections::UpdateConnections as _;
         let (stop, stopped) = std::sync::mpsc::channel::<()>();
         let name = topic.to_owned();
         let thread = std::thread::Builder::new()
@@ -475,16 +483,18 @@ impl LatchKeeper {
                 while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
                     stopped.recv_timeout(LATCH_REFRESH)
                 {
-                    // Counted first: every subscriber counted is connected by the update below.
-                    let receivers = service.dynamic_config().number_of_subscribers();
-                    if let Err(e) = publisher.update_connections() {
-                        if !warned {
-                            tracing::warn!(topic = %name, "cannot hand a latched topic's history to a new receiver: {e:?}");
-                            warned = true;
+                    let receivers = match refresh() {
+                        Ok(n) => n,
+                        Err(e) => {
+                            if !warned {
+                                tracing::warn!(topic = %name, "cannot hand a latched topic's history to a new receiver: {e}");
+                                warned = true;
+                            }
+                            continue;
                         }
-                        continue;
-                    }
+                    };
                     if receivers > known
+                        && let Some(notifier) = &notifier
                         && let Err(e) = notifier.notify()
                     {
                         tracing::warn!(topic = %name, "cannot wake the receivers of a latched topic: {e:?}");
@@ -1464,9 +1474,9 @@ impl IoxTransport {
     }
 
     /// Publishes `bytes` as the domain's announcement `name` (for example what a player is about to
-    /// publish): every listener gets it, also one that starts listening later, while the
-    /// returned announcer lives and is [`refreshed`](IoxAnnouncer::refresh). One announcer per name
-    /// and domain.
+    /// publish): every listener gets it, also one that starts listening later (within
+    /// [`LATCH_REFRESH`], or at once on [`IoxAnnouncer::refresh`]), while the returned announcer
+    /// lives. One announcer per name and domain.
     pub fn announce(&self, name: &str, bytes: &[u8]) -> Result<IoxAnnouncer, BusError> {
         let service = self.open_announce(name)?;
         let topic = format!("announcement {name}");
@@ -1502,7 +1512,21 @@ impl IoxTransport {
             seq: 0,
             reason: format!("{e:?}"),
         })?;
+        let publisher = Arc::new(publisher);
+        let (port, counted) = (Arc::clone(&publisher), self.open_announce(name)?);
+        let keeper = LatchKeeper::spawn(
+            &topic,
+            move || {
+                use iceoryx2::port::update_connections::UpdateConnections as _;
+                let listeners = counted.dynamic_config().number_of_subscribers();
+                port.update_connections()
+                    .map(|()| listeners)
+                    .map_err(|e| format!("{e:?}"))
+            },
+            None,
+        )?;
         Ok(IoxAnnouncer {
+            _keeper: keeper,
             topic,
             service,
             publisher,
@@ -1534,9 +1558,11 @@ impl IoxTransport {
 /// The sending end of a domain's announcement.
 #[derive(Debug)]
 pub struct IoxAnnouncer {
+    /// First, so that the thread ends before the port it uses is dropped.
+    _keeper: LatchKeeper,
     topic: String,
     service: AnnounceService,
-    publisher: iceoryx2::port::publisher::Publisher<Svc, [u8], ()>,
+    publisher: Arc<iceoryx2::port::publisher::Publisher<Svc, [u8], ()>>,
 }
 
 impl IoxAnnouncer {

@@ -609,6 +609,17 @@ fn an_announcement_reaches_listeners_that_start_before_and_after_it() -> anyhow:
     assert_eq!(announcer.listeners(), 2);
     announcer.refresh()?;
     assert_eq!(late.try_take()?.as_deref(), Some(&text[..]));
+    // Without a refresh, the announcer's own thread hands it over.
+    let later = late_transport.announcement_listener("play")?;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let got = loop {
+        if let Some(got) = later.try_take()? {
+            break got;
+        }
+        ensure!(Instant::now() < deadline, "the later listener got nothing");
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    assert_eq!(got, text);
     let err = late_transport.announce("play", b"x").unwrap_err();
     assert!(
         err.to_string().contains("another process announces play"),
