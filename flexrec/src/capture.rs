@@ -922,20 +922,21 @@ pub fn record_cmd(args: RecordArgs) -> anyhow::Result<()> {
              calibration or static transforms (give --plan FILE for a session, --from-play for \
              what flexrec play plays)"
         );
-        // The catalogue's streams and the latched static transforms: a session's writer writes
+        // The catalogue's streams and its latched topics: a session's writer writes
         // `/tf_static` itself, but `flexrec play` and a lab's own devices publish it on the
-        // bus, once, before anything else.
+        // bus, once, and the bus keeps it for a recorder that subscribes later.
         let mut topics: Vec<flexrec_recorder::writer::RecordTopic> =
             doc.streams.iter().map(Into::into).collect();
-        let tf_static = flexrec_schemas::topics::TF_STATIC.info();
-        if !topics.iter().any(|t| t.topic == tf_static.name) {
-            topics.push(flexrec_recorder::writer::RecordTopic {
-                topic: tf_static.name.clone(),
-                type_name: tf_static.type_name.clone(),
-                class: tf_static.class,
-                qos: flexrec_schemas::mcap_io::Qos::Latched,
-                lossless: false,
-            });
+        for latched in flexrec_schemas::topics::latched_topics() {
+            if !topics.iter().any(|t| t.topic == latched.name) {
+                topics.push(flexrec_recorder::writer::RecordTopic {
+                    topic: latched.name.clone(),
+                    type_name: latched.type_name.clone(),
+                    class: latched.class,
+                    qos: latched.qos(),
+                    lossless: false,
+                });
+            }
         }
         flexrec_recorder::writer::RecordOptions::from_topics(&args.out, &args.domain, topics)
             .chunk_policy(doc.writer)

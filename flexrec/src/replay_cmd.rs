@@ -235,11 +235,19 @@ pub struct PlayArgs {
     /// Bus domain to publish on.
     #[arg(long, default_value = play::DEFAULT_DOMAIN)]
     pub domain: String,
+    /// After the last message, stay on the bus until Ctrl-C: the latched topics' newest samples
+    /// (`/tf_static`) and the announcement stay there for a recorder that starts later. Without
+    /// it they end with the player, and a recorder started afterwards gets nothing.
+    #[arg(long)]
+    pub hold: bool,
 }
 
 /// Builds the play options of `args` (bounds need the file's first log time and frame rate).
 pub fn play_options(args: &PlayArgs) -> anyhow::Result<PlayOptions> {
-    let mut options = PlayOptions::new().rate(args.rate).looped(args.looped);
+    let mut options = PlayOptions::new()
+        .rate(args.rate)
+        .looped(args.looped)
+        .hold(args.hold);
     if let Some(n) = args.passes {
         options = options.passes(n);
     }

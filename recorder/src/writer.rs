@@ -103,7 +103,8 @@ impl From<&Stream> for RecordTopic {
 
 impl RecordTopic {
     /// The bus topic the writer subscribes to: the class's policy and queue depth, as every
-    /// publisher of the class uses them; `lossless` (or the topic's own
+    /// publisher of the class uses them, and a latched topic's history
+    /// ([`topics::latched_history_of_channel`]); `lossless` (or the topic's own
     /// [`RecordTopic::lossless`]) makes it reliable at the same depth.
     pub fn bus_topic(
         &self,
@@ -115,7 +116,8 @@ impl RecordTopic {
         } else {
             qos
         };
-        TopicSpec::new(&self.topic, qos)
+        TopicSpec::new(&self.topic, qos)?
+            .latched(topics::latched_history_of_channel(&self.topic, self.qos))
     }
 }
 
@@ -708,8 +710,11 @@ pub fn record(
         mcap.attach(a)?;
     }
     if let Some((t, tf)) = &opts.tf_static {
-        let topic =
-            mcap.add_topic::<TFMessage>(topics::TF_STATIC.name(), Qos::Latched, policy.other)?;
+        let topic = mcap.add_topic::<TFMessage>(
+            topics::TF_STATIC.name(),
+            topics::TF_STATIC.qos(),
+            policy.other,
+        )?;
         mcap.write(topic, *t as u64, *t as u64, tf)?;
     }
 

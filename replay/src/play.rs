@@ -3,7 +3,9 @@
 //! Each topic becomes a bus topic with the policy and queue depth of its stream class (the
 //! catalogue's, or for other topics one inferred from the type and recorded QoS:
 //! [`flexrec_schemas::topics::class_of_channel`]), the same table devices and `flexrec record`
-//! use, so their services agree whichever process starts first. Its initial payload reservation
+//! use, so their services agree whichever process starts first. A latched topic (`/tf_static`,
+//! or any channel recorded transient local: [`latched_history_of_channel`]) keeps its newest
+//! sample for receivers that subscribe later, while the player runs. Its initial payload reservation
 //! is the topic's largest payload in the file (found by a first pass, [`plan`]). A receiver that
 //! wants to subscribe builds the same specs with [`plan`].
 //!
@@ -21,7 +23,7 @@ use flexrec_bus::{
 use flexrec_schemas::mcap_io::{
     Attachment, FileEvent, McapReader, Qos, RawMessage, ReadFilter, STREAM_STATUS_METADATA, qos_of,
 };
-use flexrec_schemas::topics::{StreamClass, class_of_channel};
+use flexrec_schemas::topics::{StreamClass, class_of_channel, latched_history_of_channel};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -50,6 +52,7 @@ pub struct PlayOptions {
     realtime: bool,
     passes: Option<u64>,
     wait_for_subscribers: Option<usize>,
+    hold: bool,
 }
 
 impl Default for PlayOptions {
@@ -64,6 +67,7 @@ impl Default for PlayOptions {
             realtime: true,
             passes: None,
             wait_for_subscribers: None,
+            hold: false,
         }
     }
 }
@@ -96,6 +100,14 @@ impl PlayOptions {
     /// --from-play`).
     pub fn wait_for_subscribers(mut self, n: usize) -> Self {
         self.wait_for_subscribers = Some(n);
+        self
+    }
+    /// After the last message, keep the publishers (and with them the latched topics' newest
+    /// samples, such as `/tf_static`, and the announcement) on the bus until `stop` is set, so a
+    /// receiver that subscribes after playback still gets them; without it they end with
+    /// [`play`]. Default: false.
+    pub fn hold(mut self, on: bool) -> Self {
+        self.hold = on;
         self
     }
     /// Only messages with log time >= `ns` (session timebase). Default: from the first message.
@@ -221,6 +233,7 @@ pub fn plan(path: &Path, options: &PlayOptions) -> Result<PlayPlan> {
     for (topic, (qos, type_name, max_len, messages)) in sizes {
         let class = class_of_channel(&topic, &type_name, qos);
         let spec = TopicSpec::new(&topic, class_qos(class))
+            .and_then(|spec| spec.latched(latched_history_of_channel(&topic, qos)))
             .map_err(|source| ReplayError::Bus {
                 topic: topic.clone(),
                 source,
@@ -676,6 +689,26 @@ pub fn play(
             topic: domain.to_string(),
             source,
         })?;
+    }
+    if options.hold && !stop.load(Ordering::Relaxed) {
+        let latched: Vec<&str> = plan
+            .topics
+            .iter()
+            .filter(|(_, p)| p.spec.history() > 0)
+            .map(|(t, _)| t.as_str())
+            .collect();
+        tracing::info!(
+            "played {} samples; holding the latched topics ({}) on bus domain {domain} for              receivers that start later, until stopped",
+            summary.published,
+            if latched.is_empty() {
+                "none".to_string()
+            } else {
+                latched.join(", ")
+            }
+        );
+        while !stop.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
     Ok(finish(summary))
 }

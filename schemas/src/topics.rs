@@ -86,11 +86,17 @@ impl StreamClass {
     }
 }
 
+/// Samples a latched topic's publisher keeps for receivers that subscribe later (ROS 2
+/// transient local with history depth 1, as `tf2_ros`'s static broadcaster offers
+/// `/tf_static`): the newest message holds the whole state.
+pub const LATCHED_HISTORY: usize = 1;
+
 /// A topic carrying messages of type `M`.
 #[derive(Debug)]
 pub struct TopicDef<M> {
     name: Cow<'static, str>,
     class: StreamClass,
+    latched_history: usize,
     _type: PhantomData<fn(M)>,
 }
 
@@ -99,6 +105,7 @@ impl<M> Clone for TopicDef<M> {
         Self {
             name: self.name.clone(),
             class: self.class,
+            latched_history: self.latched_history,
             _type: PhantomData,
         }
     }
@@ -106,7 +113,9 @@ impl<M> Clone for TopicDef<M> {
 
 impl<M> PartialEq for TopicDef<M> {
     fn eq(&self, other: &Self) -> bool {
-        self.name == other.name && self.class == other.class
+        self.name == other.name
+            && self.class == other.class
+            && self.latched_history == other.latched_history
     }
 }
 
@@ -116,6 +125,19 @@ impl<M: RosMessage> TopicDef<M> {
         Self {
             name: Cow::Borrowed(name),
             class,
+            latched_history: 0,
+            _type: PhantomData,
+        }
+    }
+
+    /// A latched topic with a fixed name: state published once or rarely, which a receiver
+    /// that subscribes later still gets ([`LATCHED_HISTORY`] samples; ROS 2 durability
+    /// transient local). Recorded with [`Qos::Latched`].
+    pub const fn latched(name: &'static str, class: StreamClass) -> Self {
+        Self {
+            name: Cow::Borrowed(name),
+            class,
+            latched_history: LATCHED_HISTORY,
             _type: PhantomData,
         }
     }
@@ -125,6 +147,7 @@ impl<M: RosMessage> TopicDef<M> {
         Self {
             name: Cow::Owned(name),
             class,
+            latched_history: 0,
             _type: PhantomData,
         }
     }
@@ -144,12 +167,25 @@ impl<M: RosMessage> TopicDef<M> {
         self.class
     }
 
+    /// Samples its publishers keep for receivers that subscribe later: 0 for a volatile
+    /// topic, [`LATCHED_HISTORY`] for a [latched](TopicDef::latched) one.
+    pub fn latched_history(&self) -> usize {
+        self.latched_history
+    }
+
+    /// The QoS the topic is recorded with: [`Qos::Latched`] for a latched topic, else its
+    /// class's.
+    pub fn qos(&self) -> Qos {
+        self.info().qos()
+    }
+
     /// The untyped description (for tables of mixed types).
     pub fn info(&self) -> TopicInfo {
         TopicInfo {
             name: self.name.to_string(),
             type_name: M::TYPE_NAME.to_string(),
             class: self.class,
+            latched_history: self.latched_history,
         }
     }
 }
@@ -163,6 +199,21 @@ pub struct TopicInfo {
     pub type_name: String,
     /// Its class.
     pub class: StreamClass,
+    /// Samples its publishers keep for receivers that subscribe later (0: volatile).
+    #[serde(default)]
+    pub latched_history: usize,
+}
+
+impl TopicInfo {
+    /// The QoS the topic is recorded with: [`Qos::Latched`] for a latched topic, else its
+    /// class's.
+    pub fn qos(&self) -> Qos {
+        if self.latched_history > 0 {
+            Qos::Latched
+        } else {
+            self.class.qos()
+        }
+    }
 }
 
 /// The robot PC's own streams (120 Hz).
@@ -185,8 +236,9 @@ pub const LTC_TIMECODE: TopicDef<Timecode> =
     TopicDef::fixed("/ltc/timecode", StreamClass::Timecode);
 /// The capture system's ground-truth mesh of the object (per capture-system frame).
 pub const MVS_MESH: TopicDef<TriangleMesh> = TopicDef::fixed("/mvs/mesh", StreamClass::Mesh);
-/// Static transforms of the rig (latched).
-pub const TF_STATIC: TopicDef<TFMessage> = TopicDef::fixed("/tf_static", StreamClass::Meta);
+/// Static transforms of the rig, latched: published once, and a receiver that subscribes later
+/// still gets them.
+pub const TF_STATIC: TopicDef<TFMessage> = TopicDef::latched("/tf_static", StreamClass::Meta);
 /// The writer's per-stream counters, once a second.
 pub const STREAM_STATUS: TopicDef<StreamStatus> =
     TopicDef::fixed("/flexrec/stream_status", StreamClass::Meta);
@@ -330,11 +382,9 @@ pub fn device_topics(device: DeviceKind, cameras: &[CameraId], robot: bool) -> V
     v
 }
 
-/// The class of a recorded channel: the catalogue's for a catalogue topic, otherwise from its
-/// message type and recorded QoS (best-effort images are camera classes, meshes are `Mesh`,
-/// anything else reliable is `Meta`, anything else best effort `RawImage`).
-pub fn class_of_channel(topic: &str, type_name: &str, qos: Qos) -> StreamClass {
-    let fixed = [
+/// The catalogue's topics of fixed name.
+fn fixed_topics() -> [TopicInfo; 9] {
+    [
         robot::EE_POSE.info(),
         robot::WRENCH.info(),
         robot::CONTACT.info(),
@@ -344,7 +394,35 @@ pub fn class_of_channel(topic: &str, type_name: &str, qos: Qos) -> StreamClass {
         TF_STATIC.info(),
         STREAM_STATUS.info(),
         ALIGNMENT_RESIDUALS.info(),
-    ];
+    ]
+}
+
+/// The catalogue's latched topics (`/tf_static`): a recorder subscribes to them whatever else
+/// it records, since a lab's devices and `flexrec play` publish them once, before anything else.
+pub fn latched_topics() -> Vec<TopicInfo> {
+    fixed_topics()
+        .into_iter()
+        .filter(|t| t.latched_history > 0)
+        .collect()
+}
+
+/// The history a recorded channel's bus topic keeps for receivers that subscribe later: the
+/// catalogue's for a catalogue topic, [`LATCHED_HISTORY`] for any other channel recorded
+/// latched (durability transient local), else 0. Players and recorders both size the topic
+/// from this, so their services agree.
+pub fn latched_history_of_channel(topic: &str, qos: Qos) -> usize {
+    match fixed_topics().iter().find(|i| i.name == topic) {
+        Some(info) => info.latched_history,
+        None if qos == Qos::Latched => LATCHED_HISTORY,
+        None => 0,
+    }
+}
+
+/// The class of a recorded channel: the catalogue's for a catalogue topic, otherwise from its
+/// message type and recorded QoS (best-effort images are camera classes, meshes are `Mesh`,
+/// anything else reliable is `Meta`, anything else best effort `RawImage`).
+pub fn class_of_channel(topic: &str, type_name: &str, qos: Qos) -> StreamClass {
+    let fixed = fixed_topics();
     if let Some(info) = fixed.iter().find(|i| i.name == topic) {
         return info.class;
     }
@@ -420,6 +498,24 @@ mod tests {
     }
 
     use super::*;
+
+    #[test]
+    fn static_transforms_are_the_latched_topics_of_the_catalogue() {
+        assert_eq!(latched_topics(), vec![TF_STATIC.info()]);
+        assert_eq!(TF_STATIC.qos(), Qos::Latched);
+        assert_eq!(TF_STATIC.latched_history(), LATCHED_HISTORY);
+        assert_eq!(robot::TF.qos(), Qos::Reliable);
+        assert_eq!(latched_history_of_channel("/tf_static", Qos::Reliable), 1);
+        assert_eq!(latched_history_of_channel("/tf", Qos::Reliable), 0);
+        assert_eq!(latched_history_of_channel("/lab/map", Qos::Latched), 1);
+        assert_eq!(latched_history_of_channel("/lab/map", Qos::Reliable), 0);
+        // Tables written before the field existed read as volatile.
+        let old: TopicInfo = serde_json::from_str(
+            r#"{"name":"/tf","type_name":"tf2_msgs/msg/TFMessage","class":"robot"}"#,
+        )
+        .expect("an older topic table");
+        assert_eq!(old.latched_history, 0);
+    }
 
     #[test]
     fn every_camera_topic_maps_back_to_its_camera() {
