@@ -8,6 +8,7 @@ use anyhow::{Context, Result, bail, ensure};
 use flexrec_integration::{Harness, venv_tool};
 use flexrec_schemas::mcap_io::{Attachment, FileEvent, McapReader, qos_of};
 use std::collections::BTreeMap;
+use std::fmt::Write as _;
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -100,10 +101,26 @@ fn wait_for_line(
     needle: &str,
     timeout: Duration,
 ) -> Result<std::thread::JoinHandle<Vec<String>>> {
+    let wait = !needle.is_empty();
+    let needle = needle.to_string();
+    wait_for_line_where(
+        child,
+        move |line| wait && line.contains(&needle),
+        wait,
+        timeout,
+    )
+}
+
+/// Waits (when `wait`) until `child`'s standard error has printed a line for which `found`
+/// holds; the lines go on being collected into the returned handle's buffer.
+fn wait_for_line_where(
+    child: &mut Child,
+    found: impl Fn(&str) -> bool + Send + 'static,
+    wait: bool,
+    timeout: Duration,
+) -> Result<std::thread::JoinHandle<Vec<String>>> {
     let stderr = child.stderr.take().context("stderr not piped")?;
     let (tx, rx) = std::sync::mpsc::channel();
-    let needle_is_empty = needle.is_empty();
-    let needle = needle.to_string();
     let reader = std::thread::Builder::new()
         .name("child-stderr".into())
         .spawn(move || {
@@ -113,7 +130,7 @@ fn wait_for_line(
                 .lines()
                 .map_while(|l| l.ok())
             {
-                if !told && line.contains(&needle) {
+                if !told && found(&line) {
                     told = true;
                     let _ = tx.send(());
                 }
@@ -121,7 +138,7 @@ fn wait_for_line(
             }
             lines
         })?;
-    if !needle_is_empty {
+    if wait {
         rx.recv_timeout(timeout)
             .context("the child never printed what it waits for")?;
     }
@@ -240,6 +257,14 @@ fn check_copy(
 ) -> Result<()> {
     let copy = contents(copy_file)?;
     let expected = expected_topics(source, passes);
+    check_messages(source, &copy, passes)?;
+    check_metadata(h, source, &copy, copy_file, rate, passes, &expected)
+}
+
+/// Checks that `copy` holds every message of `source` played `passes` times, each once and as
+/// it was (sequence, log and publish time, payload), with the source's QoS per topic.
+fn check_messages(source: &Contents, copy: &Contents, passes: usize) -> Result<()> {
+    let expected = expected_topics(source, passes);
     let got: BTreeMap<String, Vec<Record>> = copy
         .topics
         .iter()
@@ -281,6 +306,20 @@ fn check_copy(
             source.qos[topic]
         );
     }
+    Ok(())
+}
+
+/// The rest of [`check_copy`]: metadata, attachments, delivery counters, one clock, `flexrec
+/// info` and the outside readers.
+fn check_metadata(
+    h: &Harness,
+    source: &Contents,
+    copy: &Contents,
+    copy_file: &Path,
+    rate: &str,
+    passes: usize,
+    expected: &BTreeMap<String, Vec<Record>>,
+) -> Result<()> {
     // Metadata: the source's (but its delivery counters), plus the replay record.
     for (name, values) in &source.metadata {
         if name == "flexrec.stream_status" {
@@ -326,7 +365,7 @@ fn check_copy(
     );
     // Nothing dropped on the replay's bus hop, every sample received.
     let status = &copy.metadata["flexrec.stream_status"];
-    for (topic, want) in &expected {
+    for (topic, want) in expected {
         let line = status
             .get(topic)
             .with_context(|| format!("no status for {topic}"))?;
@@ -382,7 +421,7 @@ fn check_copy(
         report["errors"]
     );
     for reader in ["mcap_ros2", "rosbags"] {
-        for (topic, want) in &expected {
+        for (topic, want) in expected {
             ensure!(
                 report[reader][topic] == want.len(),
                 "outside reader {reader}: {topic} {} != {}",
@@ -439,13 +478,32 @@ fn a_looped_playback_records_both_passes_without_a_loss_at_the_wrap() -> Result<
     check_copy(&h, &source, &copy, "4", 2)
 }
 
-/// A plain `flexrec record` (no plan, no `--from-play`) started first, then `flexrec play` at
-/// twice the rate: every played message is recorded, the single latched `/tf_static` included
-/// (a session's writer writes that topic itself, so the catalogue a plain recorder subscribes
-/// to did not hold it).
+/// Sends SIGINT to `child` (how a user stops `flexrec record` and a holding `flexrec play`).
+fn interrupt(child: &Child) -> Result<()> {
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()?;
+    ensure!(status.success(), "kill -INT {} failed", child.id());
+    Ok(())
+}
+
+/// The `N` of a recorder's progress line (`... MB, N messages, D dropped`).
+fn messages_in_progress_line(line: &str) -> Option<u64> {
+    let before = line
+        .split(" messages, ")
+        .next()
+        .filter(|b| b.len() < line.len())?;
+    before.rsplit(' ').next()?.parse().ok()
+}
+
+/// A plain `flexrec record` (no plan, no `--from-play`) and `flexrec play`, in both orders at
+/// the recorded rate and twice it: every played message is recorded once and as it was, the
+/// single latched `/tf_static` included (a session's writer writes that topic itself, so the
+/// catalogue of a plain recorder did not hold it before it was marked latched there), with the
+/// transient-local QoS of the source.
 #[test]
-fn a_plain_recorder_started_first_records_every_played_message_and_the_static_transforms()
--> Result<()> {
+fn a_plain_recorder_records_every_played_message_once_in_both_orders_at_rate_1_and_2() -> Result<()>
+{
     let h = Harness::new("play_into_plain_record");
     let source_file = tiny_session(&h)?;
     let source = contents(&source_file)?;
@@ -453,64 +511,230 @@ fn a_plain_recorder_started_first_records_every_played_message_and_the_static_tr
         source.topics.get("/tf_static").map(Vec::len) == Some(1),
         "the source holds no single /tf_static"
     );
-    let _one_at_a_time = flexrec_integration::session_lock();
-    let domain = unique_domain("plain");
-    let copy = h.path("plain.mcap");
-    let mut recorder = h
-        .flexrec()
-        .args(["record", "--domain", &domain, "-o"])
-        .arg(&copy)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()?;
-    let recorder_log = wait_for_line(&mut recorder, "no session plan", Duration::from_secs(30))?;
-    // The player waits for the recorder's receiver and its handshake, whenever it attaches.
-    let player = h
-        .flexrec()
-        .arg("play")
-        .arg(&source_file)
-        .args([
-            "--domain",
-            &domain,
-            "--rate",
-            "2",
-            "--wait-for-subscribers",
-            "1",
-        ])
-        .output()?;
-    let stopped = Command::new("kill")
-        .args(["-INT", &recorder.id().to_string()])
-        .status()?;
-    let recorded = recorder.wait_with_output()?;
-    let logs = format!(
-        "play: {}\n{}{}\nrecord: {}\n{}{}",
-        player.status,
-        String::from_utf8_lossy(&player.stdout),
-        String::from_utf8_lossy(&player.stderr),
-        recorded.status,
-        String::from_utf8_lossy(&recorded.stdout),
-        recorder_log.join().unwrap_or_default().join("\n"),
-    );
-    h.note(logs.clone());
     ensure!(
-        player.status.success() && stopped.success() && recorded.status.success(),
-        "play or record failed:\n{logs}"
-    );
-    let copy = contents(&copy)?;
-    for (topic, messages) in expected_topics(&source, 1) {
-        let got = copy.topics.get(&topic).map_or(0, Vec::len);
-        ensure!(
-            got == messages.len(),
-            "{topic}: {got} of {} messages recorded\n{logs}",
-            messages.len()
-        );
-    }
-    ensure!(
-        copy.qos
+        source
+            .qos
             .get("/tf_static")
             .is_some_and(|q| q.contains("Latched")),
-        "/tf_static is not recorded as latched: {:?}",
-        copy.qos.get("/tf_static")
+        "the source's /tf_static is not latched: {:?}",
+        source.qos.get("/tf_static")
     );
+    for (order, rate) in [
+        (Order::RecordFirst, "2"),
+        (Order::PlayFirst, "1"),
+        (Order::PlayFirst, "2"),
+        (Order::RecordFirst, "1"),
+    ] {
+        let name = format!("plain_{order:?}_rate{rate}").to_lowercase();
+        let _one_at_a_time = flexrec_integration::session_lock();
+        let domain = unique_domain(&name);
+        let copy_file = h.path(&format!("{name}.mcap"));
+        let record_cmd = || {
+            let mut cmd = h.flexrec();
+            cmd.args(["record", "--domain", &domain, "-o"])
+                .arg(&copy_file)
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped());
+            cmd
+        };
+        // The player waits for the recorder's receiver and its handshake, whenever it attaches.
+        let play_cmd = || {
+            let mut cmd = h.flexrec();
+            cmd.arg("play")
+                .arg(&source_file)
+                .args(["--domain", &domain, "--rate", rate])
+                .args(["--wait-for-subscribers", "1"])
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped());
+            cmd
+        };
+        let (recorder, recorder_log, player) = match order {
+            Order::RecordFirst => {
+                let mut recorder = record_cmd().spawn()?;
+                let log = wait_for_line(&mut recorder, "no session plan", Duration::from_secs(30))?;
+                (recorder, log, play_cmd().output()?)
+            }
+            Order::PlayFirst => {
+                let mut player = play_cmd().spawn()?;
+                let player_log = wait_for_line(
+                    &mut player,
+                    "waiting for 1 subscriber",
+                    Duration::from_secs(30),
+                )?;
+                let mut recorder = record_cmd().spawn()?;
+                let log = wait_for_line(&mut recorder, "", Duration::from_secs(30))?;
+                let mut out = player.wait_with_output()?;
+                out.stderr = player_log
+                    .join()
+                    .unwrap_or_default()
+                    .join("\n")
+                    .into_bytes();
+                (recorder, log, out)
+            }
+        };
+        interrupt(&recorder)?;
+        let recorded = recorder.wait_with_output()?;
+        let recorder_stdout = String::from_utf8_lossy(&recorded.stdout).to_string();
+        let logs = format!(
+            "{name}: play: {}\n{}{}\nrecord: {}\n{recorder_stdout}{}",
+            player.status,
+            String::from_utf8_lossy(&player.stdout),
+            String::from_utf8_lossy(&player.stderr),
+            recorded.status,
+            recorder_log.join().unwrap_or_default().join("\n"),
+        );
+        h.note(logs.clone());
+        ensure!(
+            player.status.success() && recorded.status.success(),
+            "play or record failed:\n{logs}"
+        );
+        ensure!(
+            recorder_stdout.contains(" 0 dropped)"),
+            "{name}: {recorder_stdout}"
+        );
+        let copy = contents(&copy_file)?;
+        check_messages(&source, &copy, 1).with_context(|| format!("{name}\n{logs}"))?;
+        let messages: usize = expected_topics(&source, 1).values().map(Vec::len).sum();
+        eprintln!("{name}: {messages} messages recorded once each, /tf_static included");
+    }
+    Ok(())
+}
+
+/// Recorders that start after `flexrec play --hold` has published everything still get the
+/// latched `/tf_static`, once, from the bus's history (ROS 2 transient local), and nothing of
+/// the volatile topics, whose samples went by before they subscribed: a plain `flexrec record`
+/// and a `flexrec record --from-play`, which also gets the player's announcement late. At the
+/// recorded rate and twice it.
+#[test]
+fn recorders_started_after_playback_get_the_latched_static_transforms_once() -> Result<()> {
+    let h = Harness::new("late_recorder_latched");
+    let source_file = tiny_session(&h)?;
+    let source = contents(&source_file)?;
+    let tf_static = source
+        .topics
+        .get("/tf_static")
+        .filter(|m| m.len() == 1)
+        .context("the source holds no single /tf_static")?
+        .clone();
+    for rate in ["1", "2"] {
+        let name = format!("late_rate{rate}");
+        let _one_at_a_time = flexrec_integration::session_lock();
+        let domain = unique_domain(&name);
+        // Nobody subscribed: the player plays at once, then holds.
+        let mut player = h
+            .flexrec()
+            .arg("play")
+            .arg(&source_file)
+            .args(["--domain", &domain, "--rate", rate, "--hold"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()?;
+        let player_log = wait_for_line(
+            &mut player,
+            "holding the latched topics",
+            Duration::from_secs(60),
+        )?;
+        let mut recorders = Vec::new();
+        for (kind, extra) in [("plain", None), ("from_play", Some("--from-play"))] {
+            let file = h.path(&format!("{name}_{kind}.mcap"));
+            let mut cmd = h.flexrec();
+            cmd.arg("record")
+                .args(extra)
+                .args(["--domain", &domain, "-o"]);
+            let mut recorder = cmd
+                .arg(&file)
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped())
+                .spawn()?;
+            // Its progress line counts a message written: the history reached it.
+            let log = wait_for_line_where(
+                &mut recorder,
+                |line| messages_in_progress_line(line).is_some_and(|n| n > 0),
+                true,
+                Duration::from_secs(60),
+            )
+            .with_context(|| format!("{name}: the {kind} recorder wrote nothing"))?;
+            recorders.push((kind, file, recorder, log));
+        }
+        let mut logs = String::new();
+        let mut ok = true;
+        let mut files = Vec::new();
+        for (kind, file, recorder, log) in recorders {
+            interrupt(&recorder)?;
+            let out = recorder.wait_with_output()?;
+            ok &= out.status.success();
+            let _ = write!(
+                logs,
+                "record {kind}: {}\n{}{}\n",
+                out.status,
+                String::from_utf8_lossy(&out.stdout),
+                log.join().unwrap_or_default().join("\n")
+            );
+            files.push((kind, file));
+        }
+        interrupt(&player)?;
+        let played = player.wait_with_output()?;
+        let _ = write!(
+            logs,
+            "play: {}\n{}{}",
+            played.status,
+            String::from_utf8_lossy(&played.stdout),
+            player_log.join().unwrap_or_default().join("\n")
+        );
+        h.note(format!("{name}:\n{logs}"));
+        ensure!(
+            ok && played.status.success(),
+            "{name}: play or record failed:\n{logs}"
+        );
+        for (kind, file) in &files {
+            let copy = contents(file)?;
+            let got = copy.topics.get("/tf_static").cloned().unwrap_or_default();
+            ensure!(
+                got == tf_static,
+                "{name} {kind}: /tf_static {:?} != the source's {:?}\n{logs}",
+                got.iter()
+                    .map(|m| (m.0, m.1, m.3.len()))
+                    .collect::<Vec<_>>(),
+                tf_static
+                    .iter()
+                    .map(|m| (m.0, m.1, m.3.len()))
+                    .collect::<Vec<_>>()
+            );
+            ensure!(
+                copy.qos
+                    .get("/tf_static")
+                    .is_some_and(|q| q.contains("Latched")),
+                "{name} {kind}: /tf_static recorded as {:?}",
+                copy.qos.get("/tf_static")
+            );
+            let others: Vec<(&String, usize)> = copy
+                .topics
+                .iter()
+                .filter(|(t, _)| *t != "/tf_static" && *t != STATUS)
+                .map(|(t, m)| (t, m.len()))
+                .collect();
+            ensure!(
+                others.is_empty(),
+                "{name} {kind}: volatile topics published before it subscribed reached it: {others:?}"
+            );
+            let status = copy
+                .metadata
+                .get("flexrec.stream_status")
+                .and_then(|s| s.get("/tf_static"))
+                .with_context(|| format!("{name} {kind}: no status for /tf_static"))?;
+            ensure!(
+                status.contains("received=1 ") && status.contains("gaps=0 "),
+                "{name} {kind}: {status}"
+            );
+            if *kind == "from_play" {
+                ensure!(
+                    copy.metadata.contains_key("flexrec.replay")
+                        && copy.attachments.len() == source.attachments.len(),
+                    "{name}: the late --from-play recorder missed the announcement"
+                );
+            }
+            eprintln!("{name} {kind}: /tf_static once from the history, nothing else");
+        }
+    }
     Ok(())
 }
