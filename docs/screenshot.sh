@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # Regenerates docs/viewer.png: records a short poke session, aligns it, replays it live and
 # streams it into the rerun viewer (the pinned wheel, from the virtualenv .ci/setup creates),
-# rendering under Xvfb with mesa's software Vulkan driver. Run from anywhere; takes about three minutes.
+# rendering under Xvfb with mesa's software Vulkan driver. Run from anywhere; takes about three
+# minutes after the build. The binary is README command 1's: cargo's `target/` of the workspace,
+# or $CARGO_TARGET_DIR when it is set (as the README's `F=${CARGO_TARGET_DIR:-target}/release/flexrec`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-/var/tmp/flexrec-target}"
 cargo build --release -p flexrec
-F="$CARGO_TARGET_DIR/release/flexrec"
+F="$(realpath "${CARGO_TARGET_DIR:-target}")/release/flexrec"
 venv="${FLEXREC_VENV:-/var/tmp/flexrec-venv}"
 work="$(mktemp -d)"
 trap 'kill "${xvfb:-0}" 2>/dev/null || true; rm -rf "$work"' EXIT
