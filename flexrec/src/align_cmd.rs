@@ -12,7 +12,8 @@ pub struct Args {
     /// Input MCAP (never modified).
     #[arg(required_unless_present = "read_image")]
     pub input: Option<PathBuf>,
-    /// Output MCAP (the residual plot goes next to it, `<output>.align.png`).
+    /// Output MCAP. The residual plot goes next to it, its extension replaced by `.align.png`
+    /// (`-o s.aligned.mcap` writes `s.aligned.align.png`).
     #[arg(short, long, required_unless_present = "read_image")]
     pub output: Option<PathBuf>,
     /// Print the report (or the --read-image reading) as JSON on stdout.

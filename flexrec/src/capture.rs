@@ -48,8 +48,8 @@ pub struct PlanArgs {
     /// The sync screen's delay from frame buffer to photons, ms [default: 23.5].
     #[arg(long, value_name = "MS")]
     pub screen_latency_ms: Option<f64>,
-    /// The sync screen's display refresh rate, Hz [default: 240]; the rest of the display
-    /// (clock error, phase, jitter, predicted latency) is set in the config's `[screen]`.
+    /// The sync screen's display refresh rate, Hz [default: 240]; its phase, jitter and
+    /// predicted latency are set in the config's `[screen]` (docs/configuration.md).
     #[arg(long, value_name = "HZ")]
     pub screen_refresh_hz: Option<f64>,
     /// Error of the sync screen's refresh clock against LTC, ppm [default: 0, locked].
@@ -117,7 +117,8 @@ pub struct SessionArgs {
     /// space where the file goes (default: refuse, naming the options that shrink it).
     #[arg(long)]
     pub skip_space_check: bool,
-    /// Session configuration: TOML ([session], [devices], [writer], [cameras.NAME]), a session
+    /// Session configuration: TOML ([session], [screen], [devices], [writer], [cameras.NAME],
+    /// and for --remote [remote] and [zenoh]; every key in docs/configuration.md), a session
     /// document (the `session.json` every recording carries) or a recording (its document);
     /// command-line options win.
     #[arg(long, value_name = "FILE")]

@@ -72,7 +72,7 @@ enum Command {
     /// Benchmarks that print measured speed and accuracy against their targets.
     Bench(bench::Args),
     /// Replay a recording: log it to rerun (--rrd/--spawn/--connect) and/or run plugins
-    /// (--plugin stiffness [--out OUT.mcap]).
+    /// (--plugin stiffness|recon[:MODEL]|eval[:TOPIC] [--out OUT.mcap]).
     Replay(replay_cmd::ReplayArgs),
     /// Republish a recording onto the iceoryx2 bus at the recorded timing (like `ros2 bag play`).
     Play(replay_cmd::PlayArgs),

@@ -25,15 +25,19 @@ pub struct ReplayArgs {
     /// Same as `--rrd-compression off`.
     #[arg(long, requires = "rrd", conflicts_with = "rrd_compression")]
     pub rrd_uncompressed: bool,
-    /// Spawn a rerun viewer (`rerun` on PATH) and stream to it.
+    /// Spawn a rerun viewer and stream to it: `rerun` on PATH, else the one in the virtualenv
+    /// `bash .ci/setup` creates ($FLEXREC_VENV/bin/rerun, default /var/tmp/flexrec-venv/bin/rerun).
     #[arg(long)]
     pub spawn: bool,
     /// Stream to a running rerun viewer, e.g. `rerun+http://127.0.0.1:9876/proxy`.
     #[arg(long, value_name = "URL")]
     pub connect: Option<String>,
     /// Run a plugin (repeatable): `stiffness`; `recon[:MODEL]` (the reconstruction model:
-    /// a flexrec `.safetensors` model, default the shipped one for the file's inputs); `eval[:TOPIC]`
-    /// (per-frame metrics of a mesh topic against the ground truth, default `/plugins/recon/mesh`).
+    /// a flexrec `.safetensors` model as `flexrec recon train` writes it, or an `.onnx` model
+    /// following the contract of replay/recon/src/onnx.rs, run through the ONNX Runtime library,
+    /// `pip install onnxruntime==1.31.1` or FLEXREC_ONNXRUNTIME=PATH/libonnxruntime.so; default
+    /// the shipped model for the file's inputs); `eval[:TOPIC]` (per-frame metrics of a mesh
+    /// topic against the ground truth, default `/plugins/recon/mesh`).
     #[arg(long = "plugin", value_name = "NAME")]
     pub plugins: Vec<String>,
     /// Write a copy of the input with every plugin output added to this MCAP file.
@@ -62,8 +66,8 @@ pub struct ReplayArgs {
 }
 
 /// The plugin `spec` (`NAME` or `NAME:ARGUMENT`) for replaying `file`: `stiffness`,
-/// `recon[:MODEL]` (a flexrec model file; default: the shipped model for the inputs the file
-/// has) or `eval[:TOPIC]` (default topic `/plugins/recon/mesh`).
+/// `recon[:MODEL]` (a flexrec `.safetensors` model or an `.onnx` model; default: the shipped
+/// model for the inputs the file has) or `eval[:TOPIC]` (default topic `/plugins/recon/mesh`).
 pub fn plugin(
     spec: &str,
     file: &std::path::Path,

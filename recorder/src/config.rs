@@ -38,6 +38,17 @@
 //! chunk_size_mib = 4
 //! # compression = "zstd"      # every class at once; the per-class keys above win
 //!
+//! [remote]                    # --remote sessions: compression on the link, none | lz4 | zstd
+//! compression_depth = "lz4"   # per class as in [writer] (default none: the file is the same)
+//! # compression = "lz4"       # every class at once; the per-class keys win
+//!
+//! [zenoh]                     # the link's mutual TLS (--remote sessions, flexrec host)
+//! tls_root_ca = "labca.pem"   # the lab's CA; paths relative to this file
+//! tls_cert = "recorder.pem"   # this host's certificate and key
+//! tls_key = "recorder.key"
+//!
+//! [zenoh.certificate_names]   # names a remote host's certificate may carry (default: its own)
+//! kinect-pc = ["kinect.lab"]
 //!
 //! [cameras.d405_0]            # kinect_0 kinect_1 d405_0 d405_1 mvs_0 mvs_1
 //! width = 424                 # colour resolution (intrinsics scaled with it)
@@ -440,6 +451,48 @@ impl SessionConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The annotated example of `docs/configuration.md` is a configuration this code reads, with
+    /// the values its comments give.
+    #[test]
+    fn the_documented_configuration_parses_with_its_values() {
+        let page = include_str!("../../docs/configuration.md");
+        let start = page.find("```toml\n").expect("a toml block") + "```toml\n".len();
+        let end = start + page[start..].find("```").expect("the block's end");
+        let c = SessionConfig::parse(&page[start..end]).unwrap();
+        let plan = c.plan();
+        assert_eq!(plan.object.as_deref(), Some("foam_dice"));
+        assert_eq!(plan.sequences, Some(2));
+        assert_eq!(plan.screen.refresh_hz, Some(144.0));
+        assert_eq!(plan.screen.jitter_us, Some(50.0));
+        assert_eq!(plan.cameras["d405_0"].rate_hz, Some(15.0));
+        let plan = plan.filled(1_773_480_600_000_000_000).unwrap();
+        let worlds = plan.worlds().unwrap();
+        let rig = plan
+            .rig(&worlds)
+            .expect("the documented cameras are the rig's");
+        let d405 = rig
+            .iter()
+            .find(|cam| cam.id.as_str() == "d405_0")
+            .expect("d405_0");
+        assert_eq!((d405.color.width, d405.frame_rate_hz), (424, 15.0));
+        assert_eq!(
+            c.chunk_policy()
+                .for_class(crate::streams::StreamClass::Robot),
+            Compression::Zstd
+        );
+        assert_eq!(
+            c.remote.for_class(crate::streams::StreamClass::Depth),
+            flexrec_link::LinkCompression::Lz4
+        );
+        assert_eq!(
+            c.remote.for_class(crate::streams::StreamClass::Jpeg),
+            flexrec_link::LinkCompression::None
+        );
+        assert_eq!(c.zenoh.tls_root_ca.as_deref(), Some(Path::new("labca.pem")));
+        let invited = c.zenoh.invited(&[DeviceKind::KinectPc]).unwrap();
+        assert!(format!("{invited:?}").contains("kinect.lab"), "{invited:?}");
+    }
 
     #[test]
     fn full_file_parses() {

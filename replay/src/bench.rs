@@ -350,17 +350,9 @@ pub struct ReplaySpeed {
 }
 
 /// The `rerun` executable: on `PATH`, else in the virtualenv `.ci/setup` creates
-/// (`$FLEXREC_VENV`, default `/var/tmp/flexrec-venv`).
+/// (`$FLEXREC_VENV`, default `/var/tmp/flexrec-venv`); see [`crate::inspect::find_rerun_with`].
 pub fn rerun_cli() -> Option<PathBuf> {
-    let on_path = std::env::var_os("PATH")
-        .into_iter()
-        .flat_map(|p| std::env::split_paths(&p).collect::<Vec<_>>())
-        .map(|dir| dir.join("rerun"));
-    let venv = std::env::var_os("FLEXREC_VENV")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("/var/tmp/flexrec-venv"))
-        .join("bin/rerun");
-    on_path.chain([venv]).find(|p| p.is_file())
+    crate::inspect::find_rerun_with(&|name| std::env::var_os(name)).ok()
 }
 
 /// Measures the replay rows on `input` (see [`ReplaySpeed`]) in `runs` (at least 1) alternating

@@ -34,7 +34,8 @@ use flexrec_schemas::sensor_msgs::{CameraInfo, CompressedImage};
 use flexrec_schemas::tf2_msgs::TFMessage;
 use nalgebra::Isometry3;
 use std::collections::{HashMap, VecDeque};
-use std::path::PathBuf;
+use std::ffi::OsString;
+use std::path::{Path, PathBuf};
 
 /// Name of the session-timebase timeline (message log time).
 pub const SESSION_TIMELINE: &str = "session_time";
@@ -55,7 +56,7 @@ pub enum RerunTarget {
         /// Encoding threads (`None`: the default of [`crate::rrd_sink::RrdSinkOptions`]).
         encode_threads: Option<usize>,
     },
-    /// Spawn a rerun viewer (the `rerun` executable on `PATH`) and stream to it.
+    /// Spawn a rerun viewer (the executable [`find_rerun_with`] finds in the environment) and stream to it.
     Spawn,
     /// Stream to a running viewer or server at this gRPC URL
     /// (e.g. `rerun+http://127.0.0.1:9876/proxy`).
@@ -89,11 +90,63 @@ impl RerunTarget {
                     .buffered()
                     .inspect(|rec| rec.set_sink(Box::new(sink)))
             }
-            RerunTarget::Spawn => builder.spawn(),
+            RerunTarget::Spawn => {
+                let viewer =
+                    find_rerun_with(&|name| std::env::var_os(name)).map_err(ReplayError::Rerun)?;
+                let options = rerun::SpawnOptions {
+                    executable_path: Some(viewer.to_string_lossy().into_owned()),
+                    ..Default::default()
+                };
+                builder.spawn_opts(&options)
+            }
             RerunTarget::Connect(url) => builder.connect_grpc_opts(url.clone()),
         };
         stream.map_err(|e| ReplayError::Rerun(format!("opening {self:?}: {e}")))
     }
+}
+
+/// The virtualenv `.ci/setup` creates (its `rerun-sdk` wheel puts the viewer in `bin/rerun`),
+/// searched when `FLEXREC_VENV` is not set.
+pub const DEFAULT_VENV: &str = "/var/tmp/flexrec-venv";
+
+/// Whether `path` is a file someone may execute.
+fn is_executable(path: &Path) -> bool {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::metadata(path).is_ok_and(|m| m.is_file() && m.permissions().mode() & 0o111 != 0)
+}
+
+/// The rerun viewer executable: `rerun` in a directory of `PATH`, else `bin/rerun` of the
+/// virtualenv `.ci/setup` creates (`$FLEXREC_VENV`, default [`DEFAULT_VENV`]). The environment
+/// is read through `var`. The error says where it looked and how to install the viewer.
+pub fn find_rerun_with(
+    var: &dyn Fn(&str) -> Option<OsString>,
+) -> std::result::Result<PathBuf, String> {
+    let on_path = var("PATH")
+        .map(|p| std::env::split_paths(&p).collect::<Vec<_>>())
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|dir| !dir.as_os_str().is_empty())
+        .map(|dir| dir.join("rerun"))
+        .find(|p| is_executable(p));
+    if let Some(found) = on_path {
+        return Ok(found);
+    }
+    let venv = var("FLEXREC_VENV")
+        .filter(|v| !v.is_empty())
+        .map_or_else(|| PathBuf::from(DEFAULT_VENV), PathBuf::from);
+    let in_venv = venv.join("bin/rerun");
+    if is_executable(&in_venv) {
+        return Ok(in_venv);
+    }
+    let version = rerun::external::re_build_info::CrateVersion::LOCAL;
+    Err(format!(
+        "no rerun viewer to spawn: `rerun` is not on PATH and {} does not exist; install the \
+         viewer this build logs for with `pip install rerun-sdk=={version}` (or `bash .ci/setup`, \
+         which puts it in {}; FLEXREC_VENV names another virtualenv), or write the replay to a \
+         file with --rrd OUT.rrd and open it later with `rerun OUT.rrd`",
+        in_venv.display(),
+        venv.join("bin").display()
+    ))
 }
 
 /// Options of an [`Inspector`].
@@ -1304,5 +1357,81 @@ mod tests {
         let span = reg.colors.back().unwrap().0 - reg.colors.front().unwrap().0;
         assert!(span <= MAX_HELD_SPAN_NS, "{span} ns held");
         assert!(reg.colors.len() <= MAX_HELD_PER_CAMERA);
+    }
+
+    /// Writes an executable (mode 0755, or `mode`) script at `dir/name`.
+    fn script(dir: &Path, name: &str, mode: u32) -> PathBuf {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::create_dir_all(dir).unwrap();
+        let path = dir.join(name);
+        std::fs::write(&path, "#!/bin/sh\n").unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
+        path
+    }
+
+    fn env(vars: Vec<(&'static str, OsString)>) -> impl Fn(&str) -> Option<OsString> {
+        move |name| {
+            vars.iter()
+                .find(|(n, _)| *n == name)
+                .map(|(_, v)| v.clone())
+        }
+    }
+
+    #[test]
+    fn the_viewer_is_found_on_path_first_then_in_the_virtualenv() {
+        let tmp = tempfile::tempdir().unwrap();
+        let bin_a = tmp.path().join("a");
+        let bin_b = tmp.path().join("b");
+        let venv = tmp.path().join("venv");
+        std::fs::create_dir_all(&bin_a).unwrap();
+        let in_venv = script(&venv.join("bin"), "rerun", 0o755);
+        let on_path = script(&bin_b, "rerun", 0o755);
+        let path = std::env::join_paths([&bin_a, &bin_b]).unwrap();
+
+        // PATH wins: the first directory holding an executable `rerun`.
+        let both = env(vec![
+            ("PATH", path.clone()),
+            ("FLEXREC_VENV", venv.clone().into()),
+        ]);
+        assert_eq!(find_rerun_with(&both).unwrap(), on_path);
+
+        // Not on PATH: the virtualenv's.
+        let venv_only = env(vec![
+            ("PATH", bin_a.clone().into()),
+            ("FLEXREC_VENV", venv.clone().into()),
+        ]);
+        assert_eq!(find_rerun_with(&venv_only).unwrap(), in_venv);
+
+        // A `rerun` that is not executable does not count.
+        let not_exec = script(&bin_a, "rerun", 0o644);
+        assert!(not_exec.is_file());
+        assert_eq!(find_rerun_with(&venv_only).unwrap(), in_venv);
+    }
+
+    #[test]
+    fn a_missing_viewer_is_an_error_that_says_where_it_looked_and_what_to_install() {
+        let tmp = tempfile::tempdir().unwrap();
+        let venv = tmp.path().join("no-venv");
+        let none = env(vec![
+            ("PATH", tmp.path().as_os_str().to_owned()),
+            ("FLEXREC_VENV", venv.clone().into()),
+        ]);
+        let err = find_rerun_with(&none).unwrap_err();
+        let version = rerun::external::re_build_info::CrateVersion::LOCAL.to_string();
+        for part in [
+            "not on PATH".to_owned(),
+            venv.join("bin/rerun").display().to_string(),
+            format!("pip install rerun-sdk=={version}"),
+            "bash .ci/setup".to_owned(),
+            "--rrd OUT.rrd".to_owned(),
+        ] {
+            assert!(err.contains(&part), "{part:?} missing from: {err}");
+        }
+        // Without FLEXREC_VENV the default virtualenv is the one named.
+        let unset = env(vec![("PATH", tmp.path().as_os_str().to_owned())]);
+        match find_rerun_with(&unset) {
+            Ok(found) => assert_eq!(found, Path::new(DEFAULT_VENV).join("bin/rerun")),
+            Err(err) => assert!(err.contains(&format!("{DEFAULT_VENV}/bin/rerun")), "{err}"),
+        }
     }
 }

@@ -618,3 +618,34 @@ fn bad_play_announcements_are_refused_saying_what_is_wrong() {
         assert!(err.contains(wanted), "`{wanted}` not in: {err}");
     }
 }
+
+/// `replay --spawn` on a machine without the viewer: neither on `PATH` nor in the virtualenv, the
+/// command fails naming where it looked, what to install and the `--rrd` way around.
+#[test]
+fn replay_spawn_without_a_viewer_says_where_it_looked_and_what_to_install() {
+    let h = Harness::new("replay-spawn-no-viewer");
+    let sample = flexrec_integration::repo_file("sample-logs/flexrec-sample.mcap");
+    let empty_bin = h.path("bin");
+    std::fs::create_dir_all(&empty_bin).expect("a scratch bin directory");
+    let venv = h.path("no-venv");
+    let err = h.run_failing(
+        h.flexrec()
+            .arg("replay")
+            .arg(&sample)
+            .arg("--spawn")
+            .env("PATH", &empty_bin)
+            .env("FLEXREC_VENV", &venv),
+    );
+    for part in [
+        "no rerun viewer to spawn".to_owned(),
+        venv.join("bin/rerun").display().to_string(),
+        "pip install rerun-sdk==".to_owned(),
+        "--rrd OUT.rrd".to_owned(),
+    ] {
+        assert!(
+            err.contains(&part),
+            "{part:?} missing from: {err}\n{}",
+            h.report()
+        );
+    }
+}
