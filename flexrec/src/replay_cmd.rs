@@ -35,7 +35,8 @@ pub struct ReplayArgs {
     /// Run a plugin (repeatable): `stiffness`; `recon[:MODEL]` (the reconstruction model:
     /// a flexrec `.safetensors` model as `flexrec recon train` writes it, or an `.onnx` model
     /// following the contract of replay/recon/src/onnx.rs, run through the ONNX Runtime library,
-    /// `pip install onnxruntime==1.31.1` or FLEXREC_ONNXRUNTIME=PATH/libonnxruntime.so; default
+    /// `pip install onnxruntime==1.31.1` or FLEXREC_ONNXRUNTIME=PATH/libonnxruntime.so; or an
+    /// input's name, `robot`, `points`, `kinect`, ..., for that input's shipped model; default
     /// the shipped model for the file's inputs); `eval[:TOPIC]` (per-frame metrics of a mesh
     /// topic against the ground truth, default `/plugins/recon/mesh`).
     #[arg(long = "plugin", value_name = "NAME")]
@@ -66,8 +67,9 @@ pub struct ReplayArgs {
 }
 
 /// The plugin `spec` (`NAME` or `NAME:ARGUMENT`) for replaying `file`: `stiffness`,
-/// `recon[:MODEL]` (a flexrec `.safetensors` model or an `.onnx` model; default: the shipped
-/// model for the inputs the file has) or `eval[:TOPIC]` (default topic `/plugins/recon/mesh`).
+/// `recon[:MODEL]` (a flexrec `.safetensors` model, an `.onnx` model, or `robot`, `points`,
+/// `kinect`, ... for that input's shipped model; default: the shipped model for the inputs the
+/// file has) or `eval[:TOPIC]` (default topic `/plugins/recon/mesh`).
 pub fn plugin(
     spec: &str,
     file: &std::path::Path,
@@ -79,6 +81,13 @@ pub fn plugin(
     Ok(match name {
         "recon" => {
             let model = match arg {
+                // `recon:KIND`: the shipped model of that input (a file of that name wins).
+                Some(kind)
+                    if !std::path::Path::new(kind).exists()
+                        && let Ok(kind) = kind.parse::<flexrec_recon::model::InputKind>() =>
+                {
+                    flexrec_recon::plugin::shipped_model(kind)?
+                }
                 Some(path) => std::path::PathBuf::from(path),
                 None => {
                     let head = flexrec_recon::recording::RecordingHead::read(file)?;

@@ -1306,6 +1306,37 @@ mod plugin {
         }
         let png = std::fs::read(h.path("eval.png")).expect("the plot");
         assert!(png.starts_with(b"\x89PNG"), "eval.png is not a PNG");
+        // The shipped dense-point model on the same session (its clouds are sampled from the
+        // capture system's meshes in the file): it too must close at least half the J gap.
+        h.run(
+            h.flexrec()
+                .args(["replay", "--plugin", "recon:points", "--out", "pred-points.mcap"])
+                .arg(&aligned),
+        );
+        let out = h.run(h.flexrec().args([
+            "eval",
+            "pred-points.mcap",
+            "--pred",
+            "/plugins/recon/mesh",
+            "--json",
+        ]));
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+        let all = &report["all"];
+        let (j, tj) = (
+            all["j"]["mean"].as_f64().expect("J"),
+            all["template_j"]["mean"].as_f64().expect("template J"),
+        );
+        let closed = (j - tj) / (1.0 - tj);
+        h.note(format!(
+            "points: J {j:.4}, template {tj:.4}: {:.1} % of the gap closed",
+            100.0 * closed
+        ));
+        assert!(
+            closed >= 0.5,
+            "the points model: J {j:.4} against the template's {tj:.4} closes {:.1} % of the gap (at least 50 %)\n{}",
+            100.0 * closed,
+            h.report()
+        );
     }
 
     #[test]
