@@ -4,11 +4,22 @@ use crate::{LinkError, LinkTopic, Result, key_topic, topic_key, wire};
 use flexrec_bus::{BusDomain, IoxPublisher, IoxTransport, Publisher, Transport};
 use flexrec_schemas::builtin_interfaces::Time;
 use flexrec_schemas::flexrec_msgs::LinkCounters;
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
+
+/// The most bytes (wire form) of samples the link has delivered that wait for the forwarding
+/// thread: past it zenoh's delivery waits (as a full bounded queue makes it), which pushes back
+/// to the sender, so a peer that sends faster than the downlink checks and forwards makes this
+/// host hold no more than this (and one message of at most zenoh's `max_message_size`).
+pub const INBOX_BYTES: usize = 64 << 20;
+
+/// What a sample waiting in the inbox is counted as on top of its payload, bytes: its key
+/// expression, its fields and zenoh's buffer of it (so a flood of empty samples is bounded too,
+/// to at most 65 536 of them).
+const INBOX_SAMPLE_OVERHEAD: usize = 1024;
 
 /// At most this many latency readings are kept per link (about 20 min of the Kinect PC's
 /// streams); later samples are counted but not timed.
@@ -183,9 +194,13 @@ impl Downlink {
         }
         std::thread::sleep(ATTACH_LINGER);
         let key = format!("{prefix}/**");
+        let inbox = Arc::new(Inbox::new(INBOX_BYTES));
         let subscriber = session
             .declare_subscriber(key.clone())
-            .with(zenoh::handlers::FifoChannel::new(4096))
+            .callback({
+                let inbox = inbox.clone();
+                move |sample| inbox.push(sample)
+            })
             .wait()
             .map_err(|e| LinkError::Zenoh {
                 what: "subscriber",
@@ -203,7 +218,11 @@ impl Downlink {
                 let name = name.to_string();
                 move || {
                     let _transport = transport;
-                    forward_loop(&name, &prefix, subscriber, publishers, &stop, &figures)
+                    let outcome = forward_loop(&name, &prefix, &inbox, publishers, &stop, &figures);
+                    // A delivery waiting for room returns, then no more come.
+                    inbox.close();
+                    drop(subscriber);
+                    outcome
                 }
             })
             .map_err(|e| LinkError::Zenoh {
@@ -282,30 +301,104 @@ struct Forward {
     max_bytes: usize,
 }
 
+/// The samples zenoh delivered, waiting for the forwarding thread: a queue bounded in bytes
+/// ([`INBOX_BYTES`]) whose push waits for room.
+struct Inbox {
+    state: Mutex<InboxState>,
+    /// Signalled when a sample arrives or the inbox closes.
+    arrived: Condvar,
+    /// Signalled when the forwarding thread takes a sample or the inbox closes.
+    taken: Condvar,
+    budget: usize,
+}
+
+#[derive(Default)]
+struct InboxState {
+    queue: VecDeque<zenoh::sample::Sample>,
+    bytes: usize,
+    closed: bool,
+}
+
+impl Inbox {
+    fn new(budget: usize) -> Self {
+        Self {
+            state: Mutex::default(),
+            arrived: Condvar::new(),
+            taken: Condvar::new(),
+            budget,
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, InboxState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Queues `sample`, waiting while the queue holds samples and `sample` would take it past
+    /// its budget; drops it once the inbox is closed.
+    fn push(&self, sample: zenoh::sample::Sample) {
+        let len = sample.payload().len() + INBOX_SAMPLE_OVERHEAD;
+        let mut s = self.lock();
+        while !s.closed && !s.queue.is_empty() && s.bytes + len > self.budget {
+            s = self
+                .taken
+                .wait_timeout(s, Duration::from_millis(50))
+                .map(|(g, _)| g)
+                .unwrap_or_else(|e| e.into_inner().0);
+        }
+        if s.closed {
+            return;
+        }
+        s.bytes += len;
+        s.queue.push_back(sample);
+        drop(s);
+        self.arrived.notify_one();
+    }
+
+    /// The oldest sample, waiting up to `timeout` for one.
+    fn pop(&self, timeout: Duration) -> Option<zenoh::sample::Sample> {
+        let mut s = self.lock();
+        if s.queue.is_empty() && !s.closed {
+            s = self
+                .arrived
+                .wait_timeout(s, timeout)
+                .map(|(g, _)| g)
+                .unwrap_or_else(|e| e.into_inner().0);
+        }
+        let sample = s.queue.pop_front()?;
+        s.bytes -= sample.payload().len() + INBOX_SAMPLE_OVERHEAD;
+        drop(s);
+        self.taken.notify_all();
+        Some(sample)
+    }
+
+    fn close(&self) {
+        let mut s = self.lock();
+        s.closed = true;
+        s.queue.clear();
+        s.bytes = 0;
+        drop(s);
+        self.taken.notify_all();
+        self.arrived.notify_all();
+    }
+}
+
 fn forward_loop(
     name: &str,
     prefix: &str,
-    subscriber: zenoh::pubsub::Subscriber<
-        zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
-    >,
+    inbox: &Inbox,
     mut publishers: HashMap<String, Forward>,
     stop: &AtomicBool,
     figures: &Mutex<LinkFigures>,
 ) -> Result<()> {
     let lock = || figures.lock().unwrap_or_else(|e| e.into_inner());
-    let mut warned = 0u32;
+    let mut warned = SkipLog::default();
     // When the loop last began to wait for a sample (this host's monotonic and wall clocks).
     // A silence is the time spent waiting: a forward waits for the writer (the bus topics are
     // reliable) while samples that have arrived queue behind it, and that is no outage.
     let mut waiting_since: Option<(Instant, i64)> = None;
     while !stop.load(Ordering::Relaxed) {
-        let sample = match subscriber.recv_timeout(Duration::from_millis(50)) {
-            Ok(Some(s)) => s,
-            Ok(None) => continue,
-            Err(e) => {
-                tracing::debug!("downlink {name}: subscriber closed: {e}");
-                break;
-            }
+        let Some(sample) = inbox.pop(Duration::from_millis(50)) else {
+            continue;
         };
         let bytes = sample.payload().to_bytes();
         let key = sample.key_expr().as_str();
@@ -381,7 +474,7 @@ fn forward_one(
     key: &str,
     bytes: &[u8],
     publishers: &mut HashMap<String, Forward>,
-    warned: &mut u32,
+    warned: &mut SkipLog,
 ) -> Forwarded {
     let Some(topic) = key_topic(prefix, key) else {
         return Forwarded::UnknownTopic;
@@ -395,18 +488,13 @@ fn forward_one(
         warn_skipped(warned, name, key, "a topic this link does not carry");
         return Forwarded::UnknownTopic;
     };
-    let (header, payload) = match wire::decode(bytes, *max_bytes) {
+    let (header, payload) = match check_sample(bytes, *max_bytes, type_name) {
         Ok(v) => v,
-        Err(e) => {
-            warn_skipped(warned, name, key, &format!("malformed sample ({e})"));
+        Err(why) => {
+            warn_skipped(warned, name, key, &why);
             return Forwarded::Malformed;
         }
     };
-    if let Some(Err(e)) = flexrec_schemas::check_cdr(type_name, &payload) {
-        let what = format!("the payload is not a {type_name} ({e})");
-        warn_skipped(warned, name, key, &what);
-        return Forwarded::Malformed;
-    }
     match publisher.forward(&header, &payload) {
         Ok(true) => Forwarded::Sent {
             topic,
@@ -422,10 +510,63 @@ fn forward_one(
     }
 }
 
-/// Logs a sample the downlink skipped (and counted) for `why`, for the first few only.
-fn warn_skipped(warned: &mut u32, name: &str, key: &str, why: &str) {
-    if *warned < 5 {
-        *warned += 1;
+/// The header and payload of the sample `bytes` of a topic of message type `type_name` whose
+/// payloads are at most `max_bytes` long, or why it is not one: every check the downlink makes
+/// before it publishes a sample onto the bus (the wire form with its lengths bounded, then the
+/// payload decoded as the topic's type, which bounds every count and string length inside it
+/// by the payload's own length).
+pub(crate) fn check_sample<'a>(
+    bytes: &'a [u8],
+    max_bytes: usize,
+    type_name: &str,
+) -> std::result::Result<(flexrec_bus::SampleHeader, std::borrow::Cow<'a, [u8]>), String> {
+    let (header, payload) =
+        wire::decode(bytes, max_bytes).map_err(|e| format!("malformed sample ({e})"))?;
+    if let Some(Err(e)) = flexrec_schemas::check_cdr(type_name, &payload) {
+        return Err(format!("the payload is not a {type_name} ({e})"));
+    }
+    Ok((header, payload))
+}
+
+/// The skipped samples' log lines: the first few each, then one line at most every
+/// [`SKIP_LOG_EVERY`] for those skipped since (a peer sending junk fills no log).
+#[derive(Debug)]
+struct SkipLog {
+    lines: u32,
+    unlogged: u64,
+    last_line: Instant,
+}
+
+impl Default for SkipLog {
+    fn default() -> Self {
+        Self {
+            lines: 0,
+            unlogged: 0,
+            last_line: Instant::now(),
+        }
+    }
+}
+
+/// How often at most a downlink logs the samples it skipped after its first few.
+const SKIP_LOG_EVERY: Duration = Duration::from_secs(5);
+
+/// Logs a sample that arrived on `key` and the downlink `name` skipped (and counted) for
+/// `why`: the first five each, then a line at most every [`SKIP_LOG_EVERY`] with the count
+/// skipped since and the last one's key and reason.
+fn warn_skipped(log: &mut SkipLog, name: &str, key: &str, why: &str) {
+    if log.lines < 5 {
+        log.lines += 1;
+        log.last_line = Instant::now();
         tracing::warn!("downlink {name}: {key}: {why}; skipped and counted");
+        return;
+    }
+    log.unlogged += 1;
+    if log.last_line.elapsed() >= SKIP_LOG_EVERY {
+        tracing::warn!(
+            "downlink {name}: {} more samples skipped and counted, the last on {key}: {why}",
+            log.unlogged
+        );
+        log.unlogged = 0;
+        log.last_line = Instant::now();
     }
 }

@@ -15,13 +15,14 @@
 
 mod downlink;
 mod error;
+pub mod fuzz;
 pub mod netns;
 mod uplink;
 pub mod wire;
 
 pub use wire::LinkCompression;
 
-pub use downlink::{Downlink, LinkFigures, LinkOutage, OUTAGE_GAP};
+pub use downlink::{Downlink, INBOX_BYTES, LinkFigures, LinkOutage, OUTAGE_GAP};
 pub use error::LinkError;
 pub use uplink::{Uplink, UplinkReport};
 pub use zenoh;

@@ -281,3 +281,58 @@ fn malformed_and_foreign_samples_are_counted_and_the_link_goes_on() {
     drop((receiver, writer));
     flexrec_bus::remove_domain_files(&near).expect("clean the bus domain");
 }
+
+/// The seeds of the `link_wire` corpus are the samples `flexrec_link::fuzz::seeds` encodes
+/// (`FLEXREC_WRITE_FUZZ_SEEDS=1` writes them there), and the whole corpus (seeds, what the
+/// fuzzer grew, the inputs that made it fail) runs through the target's entry function without
+/// a panic.
+#[test]
+fn fuzz_corpus_of_the_link_wire_format_runs_without_a_panic() {
+    let dir = flexrec_schemas::fuzz::corpus_dir("link_wire");
+    let seeds = flexrec_link::fuzz::seeds();
+    assert!(seeds.len() > 20, "{} seeds", seeds.len());
+    for (name, data) in &seeds {
+        let path = dir.join(format!("seed-{name}"));
+        if std::env::var_os("FLEXREC_WRITE_FUZZ_SEEDS").is_some() {
+            std::fs::create_dir_all(&dir).expect("corpus directory");
+            std::fs::write(&path, data).expect("write a seed");
+        }
+        let committed = std::fs::read(&path).unwrap_or_else(|e| {
+            panic!(
+                "{}: {e} (FLEXREC_WRITE_FUZZ_SEEDS=1 writes it)",
+                path.display()
+            )
+        });
+        assert!(
+            &committed == data,
+            "{} is not what the encoder writes",
+            path.display()
+        );
+    }
+    let n = flexrec_schemas::fuzz::replay_corpus("link_wire", flexrec_link::fuzz::link_wire);
+    assert!(n >= seeds.len());
+    // The honest seeds are accepted, the hostile ones refused: the corpus reaches both sides.
+    let accepted = |name: &str| {
+        let data = &seeds.iter().find(|(n, _)| n == name).expect(name).1;
+        let max = flexrec_link::fuzz::MAX_LENS[usize::from(data[0] & 7)];
+        wire::decode(&data[1..], max).is_ok()
+    };
+    for honest in [
+        "depth-none",
+        "depth-lz4",
+        "depth-zstd",
+        "pose-zstd",
+        "timecode-lz4",
+    ] {
+        assert!(accepted(honest), "{honest}");
+    }
+    for hostile in [
+        "depth-zstd-4gib",
+        "depth-lz4-less",
+        "bomb-zstd",
+        "bomb-lz4",
+        "depth-none-cut44",
+    ] {
+        assert!(!accepted(hostile), "{hostile}");
+    }
+}
