@@ -218,6 +218,53 @@ impl SessionDocument {
         Ok(doc)
     }
 
+    /// Checks that this document is the one its own plan resolves to (the rig, the sequences,
+    /// the stream table up to each stream's [lossless](Stream::lossless) flag, the static
+    /// transforms and the calibration), so a document from another host claims no camera size,
+    /// stream, rate or message size the plan does not give: every size in it is then bounded by
+    /// the plan's checked settings. `source` names the document in the error.
+    pub fn check_resolves(&self, source: &str) -> Result<()> {
+        let (fresh, _worlds) = Self::resolve(&self.plan, &self.devices, self.writer, 0)?;
+        // Through JSON as `self` came, so the floats compare as printed.
+        let fresh = Self::from_json(&serde_json::to_vec(&fresh).unwrap_or_default(), source)?;
+        let streams = |d: &Self| -> Vec<Stream> {
+            d.streams
+                .iter()
+                .cloned()
+                .map(|s| Stream {
+                    lossless: false,
+                    ..s
+                })
+                .collect()
+        };
+        let differs = if fresh.rig != self.rig {
+            Some("rig")
+        } else if fresh.sequences != self.sequences {
+            Some("sequences")
+        } else if fresh.end_ltc_ns != self.end_ltc_ns {
+            Some("end_ltc_ns")
+        } else if streams(&fresh) != streams(self) {
+            Some("streams")
+        } else if fresh.static_transforms != self.static_transforms {
+            Some("static_transforms")
+        } else if fresh.calibration != self.calibration {
+            Some("calibration")
+        } else if fresh.ltc_fps != self.ltc_fps || fresh.simulated != self.simulated {
+            Some("ltc_fps")
+        } else {
+            None
+        };
+        match differs {
+            None => Ok(()),
+            Some(field) => Err(RecorderError::Document {
+                source_name: source.to_string(),
+                reason: format!(
+                    "its `{field}` is not what its plan resolves to (another flexrec version, or a forged document)"
+                ),
+            }),
+        }
+    }
+
     /// The document as pretty-printed JSON (what `session.json` holds).
     pub fn to_json(&self) -> Vec<u8> {
         // Every field is plain data: serialising cannot fail.

@@ -69,3 +69,30 @@ pub fn bus_sample(data: &[u8]) {
     let _ = stats.dropped();
     let _ = latency.quantile_s(0.99);
 }
+
+/// The link's handshake, both ends: the first byte picks the device kind (and whether the rest
+/// is read as the launch its host fetches, the plan fetch, or as the status report and the
+/// liveliness key the recording host reads). See `remote`'s `read_launch`.
+pub fn link_handshake(data: &[u8]) {
+    use crate::streams::DeviceKind;
+    let Some((&pick, bytes)) = data.split_first() else {
+        return;
+    };
+    let host = DeviceKind::ALL[usize::from(pick >> 1) % DeviceKind::ALL.len()];
+    if pick & 1 == 0 {
+        crate::remote::fuzz::launch(bytes, host);
+    } else {
+        crate::remote::fuzz::status(bytes, host);
+    }
+}
+
+/// The seeds of the `link_handshake` corpus (`fuzz/corpus/link_handshake/seed-*`), by name.
+pub fn link_handshake_seeds() -> Vec<(String, Vec<u8>)> {
+    crate::remote::fuzz::seeds()
+}
+
+/// Whether the launch of device `host` in `bytes` is accepted by its host (`Err`: why not), as
+/// `flexrec host` reads the reply to its plan fetch.
+pub fn read_launch(bytes: &[u8], host: crate::streams::DeviceKind) -> crate::Result<bool> {
+    crate::remote::fuzz::accepted(bytes, host)
+}

@@ -23,6 +23,9 @@ use std::collections::BTreeMap;
 
 /// Pause between two sequences of a session, ns.
 pub const SEQUENCE_GAP_NS: i64 = 1_000_000_000;
+/// The most sequences a session may have (an object's own count is 3 to 8): the worlds of every
+/// sequence are built before a session starts.
+pub const MAX_SEQUENCES: u32 = 1000;
 /// The object recorded when none is named.
 pub const DEFAULT_OBJECT: &str = "sponge";
 
@@ -203,6 +206,14 @@ impl SessionPlan {
         {
             return Err(config_err("sequences", "must be at least 1, got 0"));
         }
+        if let Some(n) = self.sequences
+            && n > MAX_SEQUENCES
+        {
+            return Err(config_err(
+                "sequences",
+                format!("{n} is more than the {MAX_SEQUENCES} a session may have"),
+            ));
+        }
         if let Some(d) = self.duration_s
             && !(d.is_finite() && d > 0.0)
         {
@@ -298,7 +309,7 @@ impl SessionPlan {
             flexrec_base::LinearClock::new(self.kinect_offset_ns(), self.kinect_drift_ppm(), start);
         let robot =
             flexrec_base::LinearClock::new(base.robot_offset_ns, base.robot_drift_ppm, start);
-        let mut worlds = Vec::with_capacity(self.sequences() as usize);
+        let mut worlds = Vec::new();
         let mut t = start;
         for k in 0..self.sequences() {
             let clocks = base

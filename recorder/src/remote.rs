@@ -73,6 +73,223 @@ struct LaunchMessage {
     compression: HashMap<String, flexrec_link::LinkCompression>,
 }
 
+/// A launch a host fetched, checked: its message, its session document (as the device gets
+/// it, and read) and the bus topics of the host's streams.
+#[derive(Debug)]
+struct Launch {
+    message: LaunchMessage,
+    document: Vec<u8>,
+    doc: SessionDocument,
+    topics: Vec<TopicSpec>,
+}
+
+/// The launch of device `host` in `bytes`, a reply to the host's plan fetch (from whatever peer
+/// answered): `None` when it is another host's. Every size in it is checked before the host
+/// acts on it: the session's name must be a bus domain (it goes into key expressions), its
+/// document must be the one its plan resolves to (so the rig, the streams and their message
+/// sizes are the plan's, within its checked ranges), and the host's streams must be bus topics
+/// of at most [`flexrec_link::wire::MAX_PAYLOAD_LEN`] a message.
+fn read_launch(bytes: &[u8], host: DeviceKind) -> Result<Option<Launch>> {
+    let source = format!("the launch of {host}");
+    let message: LaunchMessage =
+        serde_json::from_slice(bytes).map_err(|e| RecorderError::Document {
+            source_name: source.clone(),
+            reason: e.to_string(),
+        })?;
+    if message.host != host {
+        return Ok(None);
+    }
+    BusDomain::new(&message.session)?;
+    let document = serde_json::to_vec(&message.document).expect("a JSON value serialises");
+    let doc = SessionDocument::from_json(&document, &source)?;
+    doc.check_resolves(&source)?;
+    let streams = doc.streams_of(host);
+    if streams.is_empty() {
+        return Err(RecorderError::Document {
+            source_name: source,
+            reason: format!("the session has no stream of {host}"),
+        });
+    }
+    if let Some(s) = streams
+        .iter()
+        .find(|s| s.max_bytes > flexrec_link::wire::MAX_PAYLOAD_LEN)
+    {
+        return Err(RecorderError::Document {
+            source_name: source,
+            reason: format!(
+                "{}: messages of {} bytes, more than the link carries ({})",
+                s.topic,
+                s.max_bytes,
+                flexrec_link::wire::MAX_PAYLOAD_LEN
+            ),
+        });
+    }
+    let topics = streams
+        .iter()
+        .map(|s| s.bus_topic())
+        .collect::<std::result::Result<_, _>>()?;
+    Ok(Some(Launch {
+        message,
+        document,
+        doc,
+        topics,
+    }))
+}
+
+/// The uplink spool of device `host`: the link buffer's worth of the device's planned rate,
+/// with a quarter as headroom (what a link down for that long leaves waiting), bytes.
+fn spool_bytes(doc: &SessionDocument, host: DeviceKind, link_buffer: Duration) -> usize {
+    let rate = doc.planned_rate_of(host);
+    (rate * link_buffer.as_secs_f64() * 1.25) as usize
+}
+
+/// The status report of device `host` in `bytes` (from whatever peer published it on the
+/// host's status key): `None` when it is another device's.
+fn read_status(bytes: &[u8], host: DeviceKind) -> std::result::Result<Option<HostStatus>, String> {
+    let status: HostStatus = serde_json::from_slice(bytes).map_err(|e| e.to_string())?;
+    Ok((status.device == host).then_some(status))
+}
+
+/// The device kind whose waiting host the liveliness key `key` (`flexrec/hosts/<h>`) announces.
+fn presence_host(key: &str) -> Option<&'static str> {
+    let name = key.strip_prefix("flexrec/hosts/")?;
+    DeviceKind::ALL
+        .iter()
+        .map(|k| k.as_str())
+        .find(|k| *k == name)
+}
+
+/// The handshake's inputs as the two ends read them, for the `link_handshake` fuzz target
+/// ([`crate::fuzz::link_handshake`]).
+pub(crate) mod fuzz {
+    use super::*;
+
+    /// `bytes` as the launch a host of device `host` fetched, then what the host works out of
+    /// it before it starts the device: its uplink spool.
+    pub fn launch(bytes: &[u8], host: DeviceKind) {
+        if let Ok(Some(launch)) = read_launch(bytes, host) {
+            assert_eq!(launch.topics.len(), launch.doc.streams_of(host).len());
+            let spool = spool_bytes(&launch.doc, host, Duration::from_secs(10));
+            let _ = (spool, data_prefix(&launch.message.session, host));
+        }
+    }
+
+    /// The seeds of the `link_handshake` corpus, by name, each behind the byte
+    /// [`crate::fuzz::link_handshake`] reads first: the launches a recorder offers (a one-sequence
+    /// session of every device, as `RemoteLauncher` writes them), the reports and liveliness keys
+    /// a host sends, and forgeries of each (a plan of four billion sequences, a stream claiming
+    /// a terabyte a message, a camera of a million pixels a side, a session named as a
+    /// wildcard).
+    pub fn seeds() -> Vec<(String, Vec<u8>)> {
+        let mut plan = crate::plan::SessionPlan::new("sponge", flexrec_sim::Protocol::Poke);
+        plan.sequences = Some(1);
+        plan.duration_s = Some(1.0);
+        plan.ltc_start_ns = Some(1_773_480_600_000_000_000);
+        let (doc, _) = SessionDocument::resolve(
+            &plan,
+            &DeviceKind::ALL,
+            crate::writer::ChunkPolicy::default(),
+            0,
+        )
+        .expect("the seeds' session resolves");
+        let pick = |host: DeviceKind, status: bool| -> u8 {
+            let k = DeviceKind::ALL.iter().position(|k| *k == host).unwrap_or(0) as u8;
+            k << 1 | u8::from(status)
+        };
+        let launch = |host: DeviceKind, doc: &SessionDocument, session: &str| {
+            let message = LaunchMessage {
+                session: session.to_string(),
+                host,
+                wall_start_unix_ns: 1_773_480_605_000_000_000,
+                realtime: true,
+                join: false,
+                document: serde_json::to_value(doc).expect("a document serialises"),
+                compression: doc
+                    .streams_of(host)
+                    .iter()
+                    .map(|s| (s.topic.clone(), flexrec_link::LinkCompression::Lz4))
+                    .collect(),
+            };
+            serde_json::to_vec(&message).expect("a launch serialises")
+        };
+        let mut out = Vec::new();
+        let mut push = |name: String, pick: u8, bytes: &[u8]| {
+            let mut data = vec![pick];
+            data.extend_from_slice(bytes);
+            out.push((name, data));
+        };
+        for host in DeviceKind::ALL {
+            push(
+                format!("launch-{host}"),
+                pick(host, false),
+                &launch(host, &doc, "flexrec_seed"),
+            );
+            let status = HostStatus {
+                device: host,
+                success: true,
+                status: "exit status: 0".into(),
+                last_seq: doc
+                    .streams_of(host)
+                    .iter()
+                    .map(|s| (s.topic.clone(), 29))
+                    .collect(),
+            };
+            push(
+                format!("status-{host}"),
+                pick(host, true),
+                &serde_json::to_vec(&status).expect("a status serialises"),
+            );
+            push(
+                format!("presence-{host}"),
+                pick(host, true),
+                host_token(host).as_bytes(),
+            );
+        }
+        let host = DeviceKind::KinectPc;
+        let mut many = doc.clone();
+        many.plan.sequences = Some(u32::MAX);
+        let mut huge = doc.clone();
+        if let Some(s) = huge.streams.iter_mut().find(|s| s.device == host) {
+            s.max_bytes = 1 << 40;
+        }
+        let mut wide = doc.clone();
+        if let Some(c) = wide.rig.iter_mut().find(|c| c.id.device() == host) {
+            c.color.width = 1 << 20;
+            c.color.height = 1 << 20;
+        }
+        for (name, forged, session) in [
+            ("launch-forged-sequences", &many, "flexrec_seed"),
+            ("launch-forged-stream-size", &huge, "flexrec_seed"),
+            ("launch-forged-camera-size", &wide, "flexrec_seed"),
+            ("launch-forged-session-name", &doc, "**"),
+        ] {
+            push(
+                name.into(),
+                pick(host, false),
+                &launch(host, forged, session),
+            );
+        }
+        out
+    }
+
+    /// Whether [`read_launch`] accepts `bytes` as the launch of `host` (`false`: another host's).
+    pub fn accepted(bytes: &[u8], host: DeviceKind) -> Result<bool> {
+        read_launch(bytes, host).map(|l| l.is_some())
+    }
+
+    /// `bytes` as the status report of device `host`, and as a liveliness key.
+    pub fn status(bytes: &[u8], host: DeviceKind) {
+        if let Ok(Some(status)) = read_status(bytes, host) {
+            assert_eq!(status.device, host);
+        }
+        if let Ok(key) = std::str::from_utf8(bytes)
+            && let Some(name) = presence_host(key)
+        {
+            assert!(key.ends_with(name));
+        }
+    }
+}
+
 /// A remote host's report of its device's end.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 struct HostStatus {
@@ -119,7 +336,9 @@ impl RemoteHosts {
             .callback({
                 let present = present.clone();
                 move |sample| {
-                    let Some(host) = sample.key_expr().as_str().rsplit('/').next() else {
+                    // Only the device kinds' names: a peer declaring tokens of other names
+                    // grows no set.
+                    let Some(host) = presence_host(sample.key_expr().as_str()) else {
                         return;
                     };
                     let mut p = present.lock().unwrap_or_else(|e| e.into_inner());
@@ -425,8 +644,8 @@ impl RunningDevice for RemoteDevice {
         }
         while let Ok(Some(sample)) = self.status.try_recv() {
             let bytes = sample.payload().to_bytes();
-            match serde_json::from_slice::<HostStatus>(&bytes) {
-                Ok(s) if s.device == self.host => {
+            match read_status(&bytes, self.host) {
+                Ok(Some(s)) => {
                     let exit = DeviceExit {
                         success: s.success,
                         status: format!("{} (on its host)", s.status),
@@ -434,7 +653,7 @@ impl RunningDevice for RemoteDevice {
                     self.finish(&s.last_seq, exit);
                     return Ok(self.done.clone());
                 }
-                Ok(_) => {}
+                Ok(None) => {}
                 Err(e) => tracing::warn!(
                     "remote host {}: a status report that is not one ({e}); ignored",
                     self.host
@@ -549,7 +768,7 @@ pub fn run_host(
     // Fetch every device's launch first (asking for all of them in each round, in whatever
     // order the recorder offers them): they start together.
     let started = Instant::now();
-    let mut launches: Vec<LaunchMessage> = Vec::new();
+    let mut launches: Vec<Launch> = Vec::new();
     while launches.len() < opts.hosts.len() {
         if stop.load(Ordering::Relaxed) {
             return Ok(Vec::new());
@@ -558,7 +777,7 @@ pub fn run_host(
             let missing: Vec<&str> = opts
                 .hosts
                 .iter()
-                .filter(|h| !launches.iter().any(|m| m.host == **h))
+                .filter(|h| !launches.iter().any(|m| m.message.host == **h))
                 .map(|h| h.as_str())
                 .collect();
             return Err(RecorderError::Link(LinkError::Timeout {
@@ -572,7 +791,7 @@ pub fn run_host(
         }
         waiting(started.elapsed());
         for host in &opts.hosts {
-            if launches.iter().any(|m| m.host == *host) {
+            if launches.iter().any(|m| m.message.host == *host) {
                 continue;
             }
             let key = launch_key(*host);
@@ -583,14 +802,14 @@ pub fn run_host(
                 .map_err(|e| zerr("query", &key, e))?;
             while let Ok(reply) = replies.recv() {
                 let Ok(sample) = reply.result() else { continue };
-                match serde_json::from_slice::<LaunchMessage>(&sample.payload().to_bytes()) {
-                    Ok(m) if m.host == *host => {
-                        if !launches.iter().any(|l| l.host == *host) {
-                            launches.push(m);
+                match read_launch(&sample.payload().to_bytes(), *host) {
+                    Ok(Some(launch)) => {
+                        if !launches.iter().any(|l| l.message.host == *host) {
+                            launches.push(launch);
                         }
                     }
-                    Ok(_) => {}
-                    Err(e) => tracing::warn!("{key}: a launch that is not one ({e})"),
+                    Ok(None) => {}
+                    Err(e) => tracing::warn!("{key}: a launch that is not one ({e}); ignored"),
                 }
             }
         }
@@ -605,7 +824,7 @@ pub fn run_host(
             .map(|m| {
                 let session = &session;
                 std::thread::Builder::new()
-                    .name(format!("host-{}", m.host))
+                    .name(format!("host-{}", m.message.host))
                     .spawn_scoped(scope, move || run_one(session, m, opts, local, stop))
             })
             .collect::<std::result::Result<_, _>>()
@@ -634,24 +853,21 @@ pub fn run_host(
 
 fn run_one(
     session: &zenoh::Session,
-    m: LaunchMessage,
+    launch: Launch,
     opts: &HostOptions,
     local: &dyn DeviceLauncher,
     stop: &AtomicBool,
 ) -> Result<HostDeviceReport> {
+    let Launch {
+        message: m,
+        document,
+        doc,
+        topics,
+    } = launch;
     let host = m.host;
-    let document = serde_json::to_vec(&m.document).expect("a JSON value serialises");
-    let doc = SessionDocument::from_json(&document, "the recorder's launch")?;
-    let topics: Vec<TopicSpec> = doc
-        .streams_of(host)
-        .iter()
-        .map(|s| s.bus_topic())
-        .collect::<std::result::Result<_, _>>()?;
     let prefix = data_prefix(&m.session, host);
-    // The spool holds the link buffer's worth of the device's planned rate, with a quarter
-    // as headroom: what a link down for that long leaves waiting.
+    let spool_bytes = spool_bytes(&doc, host, opts.link_buffer);
     let rate = doc.planned_rate_of(host);
-    let spool_bytes = (rate * opts.link_buffer.as_secs_f64() * 1.25) as usize;
     tracing::info!(
         "device {host}: {:.1} MB/s planned; the uplink spool holds up to {:.0} MB ({:.0} s of it)",
         rate / 1e6,

@@ -185,6 +185,69 @@ fn fuzz_corpora_of_configurations_and_bus_samples_run_without_a_panic() {
     }
 }
 
+/// The seeds of the `link_handshake` corpus are the launches, reports and keys
+/// `flexrec_recorder::fuzz::link_handshake_seeds` writes (`FLEXREC_WRITE_FUZZ_SEEDS=1` writes
+/// them there); the whole corpus runs through the target without a panic; a host accepts the
+/// recorder's own launches and refuses every forged one naming what is wrong, before it acts on
+/// any size in it.
+#[test]
+fn fuzz_corpus_of_the_link_handshake_runs_and_forged_launches_are_refused() {
+    use flexrec_recorder::streams::DeviceKind;
+    let dir = flexrec_schemas::fuzz::corpus_dir("link_handshake");
+    let seeds = flexrec_recorder::fuzz::link_handshake_seeds();
+    for (name, data) in &seeds {
+        let path = dir.join(format!("seed-{name}"));
+        if std::env::var_os("FLEXREC_WRITE_FUZZ_SEEDS").is_some() {
+            std::fs::create_dir_all(&dir).expect("corpus directory");
+            std::fs::write(&path, data).expect("write a seed");
+        }
+        let committed = std::fs::read(&path).unwrap_or_else(|e| {
+            panic!(
+                "{}: {e} (FLEXREC_WRITE_FUZZ_SEEDS=1 writes it)",
+                path.display()
+            )
+        });
+        assert!(
+            &committed == data,
+            "{} is not what the code writes",
+            path.display()
+        );
+    }
+    let n = flexrec_schemas::fuzz::replay_corpus(
+        "link_handshake",
+        flexrec_recorder::fuzz::link_handshake,
+    );
+    assert!(n >= seeds.len());
+    let seed = |name: &str| &seeds.iter().find(|(n, _)| n == name).expect(name).1[1..];
+    for host in DeviceKind::ALL {
+        let launch = seed(&format!("launch-{host}"));
+        assert!(
+            flexrec_recorder::fuzz::read_launch(launch, host).expect("the recorder's launch"),
+            "{host}"
+        );
+        if host != DeviceKind::KinectPc {
+            assert!(!flexrec_recorder::fuzz::read_launch(launch, DeviceKind::KinectPc).unwrap());
+        }
+    }
+    for (name, names) in [
+        ("launch-forged-sequences", "sequences"),
+        ("launch-forged-stream-size", "`streams`"),
+        ("launch-forged-camera-size", "`rig`"),
+        ("launch-forged-session-name", "**"),
+    ] {
+        let started = std::time::Instant::now();
+        let err = flexrec_recorder::fuzz::read_launch(seed(name), DeviceKind::KinectPc)
+            .expect_err(name)
+            .to_string();
+        assert!(err.contains(names), "{name}: {err}");
+        assert!(
+            started.elapsed() < std::time::Duration::from_secs(30),
+            "{name}: {:?}",
+            started.elapsed()
+        );
+    }
+}
+
 #[test]
 fn a_device_refuses_to_join_a_session_run_as_fast_as_possible() {
     // Joining means passing over what was due before now; a session run as fast as possible has
