@@ -447,6 +447,7 @@ fn forward_loop(
             Forwarded::Malformed => f.malformed += 1,
         }
     }
+    warned.flush(name);
     Ok(())
 }
 
@@ -543,6 +544,19 @@ impl Default for SkipLog {
             lines: 0,
             unlogged: 0,
             last_line: Instant::now(),
+        }
+    }
+}
+
+impl SkipLog {
+    /// Logs the count of the samples skipped since the last line, if any.
+    fn flush(&mut self, name: &str) {
+        if self.unlogged > 0 {
+            tracing::warn!(
+                "downlink {name}: {} more samples skipped and counted before it ended",
+                self.unlogged
+            );
+            self.unlogged = 0;
         }
     }
 }
