@@ -2313,3 +2313,316 @@ mod multi_host {
         assert!(!h.path("rogue.mcap").exists(), "{}", h.report());
     }
 }
+
+/// A host of a multi-host session gone bad: while the real remote host streams, a peer on that
+/// host's network sends junk on its data keys (decompression bombs, lengths that lie, samples
+/// cut short; `flexrec-hostile-peer`). Real processes in two network namespaces.
+mod hostile_peer {
+    use flexrec_integration::{Harness, TwoHosts, session_lock};
+    use serde_json::Value;
+    use std::collections::BTreeMap;
+    use std::process::{Child, Command, Stdio};
+    use std::time::{Duration, Instant};
+
+    /// The options of `flexrec session` and `flexrec host` that let the link run on plain TCP
+    /// (the endpoints here are `tcp/`). Nothing is needed yet.
+    const PLAIN_TCP: &[&str] = &[];
+
+    /// Junk samples the hostile peer sends, and over how long from the launch, s: the remote
+    /// device streams from about 5 s after its launch for the session's 10 s, so the junk
+    /// overlaps its streams and ends well before them (the downlink counts until the host
+    /// reports its device's end).
+    const JUNK: usize = 3000;
+    const JUNK_SPREAD_S: &str = "8";
+
+    /// How much more the recording process may hold at its peak with the hostile peer than
+    /// without, KiB: what the junk is allowed to cost (refused claims cost nothing, a bomb
+    /// claiming a topic's largest message costs that message once, the downlink's inbox holds
+    /// at most `flexrec_link::INBOX_BYTES`).
+    const HOSTILE_EXTRA_KIB: u64 = 48 << 10;
+
+    /// What one session of the Kinect PC on the remote host gave.
+    struct Run {
+        info: Value,
+        /// The session's `link.kinect-pc` figures.
+        link: String,
+        /// The recording process's peak resident memory (`VmHWM`), KiB.
+        peak_kib: u64,
+        /// The session's log.
+        log: String,
+        /// What the hostile peer says it sent, per kind (`sent` the total).
+        sent: BTreeMap<String, u64>,
+    }
+
+    fn endpoint(hosts: &TwoHosts) -> String {
+        format!("tcp/{}:7447", hosts.addrs[0])
+    }
+
+    /// The process `ip netns exec` runs as `child` (it execs in place; a forking `ip` has it
+    /// as its child).
+    fn recording_pid(child: &Child) -> u32 {
+        let pid = child.id();
+        let comm = std::fs::read_to_string(format!("/proc/{pid}/comm")).unwrap_or_default();
+        if comm.trim() == "flexrec" {
+            return pid;
+        }
+        std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children"))
+            .ok()
+            .and_then(|c| c.split_whitespace().next().and_then(|p| p.parse().ok()))
+            .unwrap_or(pid)
+    }
+
+    /// `VmHWM` of process `pid`, KiB (`None` once it is gone or not yet `flexrec`).
+    fn vm_hwm_kib(pid: u32) -> Option<u64> {
+        let comm = std::fs::read_to_string(format!("/proc/{pid}/comm")).ok()?;
+        if comm.trim() != "flexrec" {
+            return None;
+        }
+        std::fs::read_to_string(format!("/proc/{pid}/status"))
+            .ok()?
+            .lines()
+            .find_map(|l| l.strip_prefix("VmHWM:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+    }
+
+    fn log_to(h: &Harness, cmd: &mut Command, name: &str) {
+        let file = std::fs::File::create(h.path(name)).expect("a log file");
+        cmd.stdout(file.try_clone().expect("log file")).stderr(file);
+    }
+
+    fn read(h: &Harness, name: &str) -> String {
+        std::fs::read_to_string(h.path(name)).unwrap_or_default()
+    }
+
+    /// Waits for `child` (at most `limit`), killing it past that; whether it succeeded.
+    fn finish(mut child: Child, limit: Duration) -> bool {
+        let start = Instant::now();
+        loop {
+            if let Some(status) = child.try_wait().expect("wait") {
+                return status.success();
+            }
+            if start.elapsed() > limit {
+                let _ = child.kill();
+                let _ = child.wait();
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    /// One session of `rig.toml` with the Kinect PC on the remote host, and with the hostile
+    /// peer on that host's network when `hostile`.
+    fn session(h: &Harness, out: &str, hostile: bool) -> Run {
+        let hosts = TwoHosts::new();
+        let endpoint = endpoint(&hosts);
+        let tag = out.trim_end_matches(".mcap");
+        let mut host = hosts.command(1, flexrec_integration::flexrec_bin());
+        host.current_dir(h.dir())
+            .args([
+                "host",
+                "kinect-pc",
+                "--connect",
+                &endpoint,
+                "--wait-s",
+                "90",
+            ])
+            .args(PLAIN_TCP);
+        log_to(h, &mut host, &format!("{tag}.host.log"));
+        h.note(format!("started in the background: {host:?}"));
+        let host = host.spawn().expect("start flexrec host");
+        let mut session = hosts.command(0, flexrec_integration::flexrec_bin());
+        session
+            .current_dir(h.dir())
+            .args(["session", "--config", "rig.toml", "--remote", "kinect-pc"])
+            .args(["--listen", &endpoint, "--remote-timeout-s", "60", "-o", out])
+            .args(PLAIN_TCP);
+        log_to(h, &mut session, &format!("{tag}.session.log"));
+        h.note(format!("started in the background: {session:?}"));
+        let mut session = session.spawn().expect("start the session");
+        let peer = hostile.then(|| {
+            let mut peer = hosts.command(1, env!("CARGO_BIN_EXE_flexrec-hostile-peer"));
+            peer.current_dir(h.dir())
+                .args([&endpoint, "kinect-pc", &JUNK.to_string(), JUNK_SPREAD_S])
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped());
+            h.note(format!("started in the background: {peer:?}"));
+            peer.spawn().expect("start the hostile peer")
+        });
+        // The peak of the recording process, read until it ends (VmHWM only grows).
+        let mut peak_kib = 0;
+        let start = Instant::now();
+        let session_ok = loop {
+            if let Some(status) = session.try_wait().expect("wait") {
+                break status.success();
+            }
+            if let Some(kib) = vm_hwm_kib(recording_pid(&session)) {
+                peak_kib = peak_kib.max(kib);
+            }
+            if start.elapsed() > Duration::from_secs(240) {
+                let _ = session.kill();
+                let _ = session.wait();
+                break false;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let host_ok = finish(host, Duration::from_secs(60));
+        let mut sent = BTreeMap::new();
+        if let Some(peer) = peer {
+            let out = peer.wait_with_output().expect("the hostile peer's output");
+            let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+            h.note(format!(
+                "--- hostile peer exited with {}\n--- stdout:\n{stdout}\n--- stderr:\n{}",
+                out.status,
+                String::from_utf8_lossy(&out.stderr)
+            ));
+            assert!(out.status.success(), "{}", h.report());
+            for line in stdout.lines() {
+                if let Some((k, v)) = line.split_once('=') {
+                    sent.insert(k.to_string(), v.parse().expect("a count"));
+                }
+            }
+        }
+        let log = read(h, &format!("{tag}.session.log"));
+        h.note(format!(
+            "--- {tag}: session ok {session_ok}, host ok {host_ok}, peak {peak_kib} KiB\n--- session log:\n{log}\n--- host log:\n{}",
+            read(h, &format!("{tag}.host.log"))
+        ));
+        assert!(session_ok && host_ok, "{}", h.report());
+        let out = h.run(h.flexrec().args(["info", "--json", out]));
+        let info: Value = serde_json::from_slice(&out.stdout).expect("flexrec info --json");
+        let link = info["metadata"]["flexrec.stream_status"]["link.kinect-pc"]
+            .as_str()
+            .unwrap_or_else(|| panic!("no link figures\n{}", h.report()))
+            .to_string();
+        assert!(peak_kib > 0, "no VmHWM read\n{}", h.report());
+        Run {
+            info,
+            link,
+            peak_kib,
+            log,
+            sent,
+        }
+    }
+
+    /// Message count and sequence gaps of every Kinect topic.
+    fn kinect_topics(info: &Value) -> BTreeMap<String, (u64, u64)> {
+        info["topics"]
+            .as_array()
+            .expect("topics")
+            .iter()
+            .filter_map(|t| {
+                let name = t["topic"].as_str()?;
+                name.starts_with("/kinect_").then(|| {
+                    (
+                        name.to_string(),
+                        (
+                            t["message_count"].as_u64().unwrap_or(0),
+                            t["sequence_gaps"].as_u64().unwrap_or(u64::MAX),
+                        ),
+                    )
+                })
+            })
+            .collect()
+    }
+
+    /// A figure `name=value` of a `key=value ...` status line.
+    fn figure(line: &str, name: &str) -> Option<u64> {
+        line.split_whitespace()
+            .find_map(|kv| kv.strip_prefix(&format!("{name}=")))
+            .and_then(|v| v.parse().ok())
+    }
+
+    #[test]
+    fn a_hostile_peer_on_the_link_costs_no_honest_message_and_bounded_memory() {
+        let h = Harness::new("hostile_peer");
+        let _one = session_lock();
+        std::fs::write(
+            h.path("rig.toml"),
+            format!(
+                "[session]\nsequences = 2\nduration_s = 10.0\n{}",
+                flexrec_integration::SMALL_RIG_TOML
+            ),
+        )
+        .expect("write config");
+        let clean = session(&h, "clean.mcap", false);
+        let hostile = session(&h, "hostile.mcap", true);
+        h.note(format!(
+            "peak resident memory of the recording process: {} KiB without the hostile peer, {} KiB with it",
+            clean.peak_kib, hostile.peak_kib
+        ));
+        println!(
+            "recording process VmHWM: {} KiB clean, {} KiB with {} junk samples",
+            clean.peak_kib, hostile.peak_kib, JUNK
+        );
+        // Every honest message is in the file: the same Kinect messages as without the peer,
+        // every sequence number (no gap), and every one came over the link.
+        let (want, got) = (kinect_topics(&clean.info), kinect_topics(&hostile.info));
+        assert!(want.len() >= 4, "{want:?}\n{}", h.report());
+        assert_eq!(got, want, "{}", h.report());
+        for (topic, (count, gaps)) in &got {
+            assert!(
+                *count >= 250 && *gaps == 0,
+                "{topic}: {count} messages, {gaps} gaps"
+            );
+        }
+        let kinect_messages: u64 = got.values().map(|(n, _)| n).sum();
+        assert_eq!(
+            figure(&hostile.link, "samples"),
+            Some(kinect_messages),
+            "{}",
+            hostile.link
+        );
+        assert_eq!(figure(&clean.link, "malformed"), Some(0), "{}", clean.link);
+        // Every junk sample was refused and counted as malformed, none taken for another
+        // topic or a duplicate.
+        assert_eq!(
+            hostile.sent.get("sent"),
+            Some(&(JUNK as u64)),
+            "{}",
+            h.report()
+        );
+        assert_eq!(
+            figure(&hostile.link, "malformed"),
+            Some(JUNK as u64),
+            "{}\n{}",
+            hostile.link,
+            h.report()
+        );
+        for counter in ["unknown_topic", "duplicates"] {
+            assert_eq!(figure(&hostile.link, counter), Some(0), "{}", hostile.link);
+        }
+        // Logged with the host's link and the topic's key: the first ones each, the rest as
+        // counts.
+        let logged: Vec<&str> = hostile
+            .log
+            .lines()
+            .filter(|l| {
+                l.contains("downlink link-kinect-pc: ") && l.contains("/kinect-pc/data/kinect_")
+            })
+            .collect();
+        assert!(
+            logged
+                .iter()
+                .filter(|l| l.contains("skipped and counted"))
+                .count()
+                >= 5,
+            "{}",
+            h.report()
+        );
+        assert!(
+            logged
+                .iter()
+                .any(|l| l.contains("more samples skipped and counted")),
+            "{}",
+            h.report()
+        );
+        // The memory the junk cost the recording process.
+        assert!(
+            hostile.peak_kib <= clean.peak_kib + HOSTILE_EXTRA_KIB,
+            "peak {} KiB with the hostile peer, {} KiB without\n{}",
+            hostile.peak_kib,
+            clean.peak_kib,
+            h.report()
+        );
+    }
+}
