@@ -25,6 +25,7 @@
 
 mod downlink;
 mod error;
+pub mod fuzz;
 pub mod netns;
 mod peers;
 mod uplink;
@@ -32,7 +33,7 @@ pub mod wire;
 
 pub use wire::LinkCompression;
 
-pub use downlink::{Downlink, LinkFigures, LinkOutage, OUTAGE_GAP};
+pub use downlink::{Downlink, INBOX_BYTES, LinkFigures, LinkOutage, OUTAGE_GAP};
 pub use error::LinkError;
 pub use peers::{
     HandshakeRefusals, PeerLog, PeerWatch, RefusedPeer, handshake_refusals,
