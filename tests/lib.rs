@@ -71,6 +71,136 @@ pub fn skip_unless_ci(test: &str, missing: &str) {
     eprintln!("skipped: {test}: {missing}");
 }
 
+/// How often [`wait_for`] and [`wait_until`] look again.
+const POLL: std::time::Duration = std::time::Duration::from_millis(20);
+
+/// Polls `condition` until it gives a value and returns it, or fails the test saying it waited
+/// `timeout` for `what`. The timeout is a bound for a machine under load, not a figure: set it
+/// generously (tens of seconds) and let the event end the wait.
+pub fn wait_for<T>(
+    timeout: std::time::Duration,
+    what: &str,
+    mut condition: impl FnMut() -> Option<T>,
+) -> T {
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        if let Some(v) = condition() {
+            return v;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "waited {timeout:?} for {what}"
+        );
+        std::thread::sleep(POLL);
+    }
+}
+
+/// [`wait_for`] a condition that holds or not.
+pub fn wait_until(timeout: std::time::Duration, what: &str, mut condition: impl FnMut() -> bool) {
+    wait_for(timeout, what, || condition().then_some(()));
+}
+
+/// The lines a child process writes to one of its pipes, read by a thread of their own (so the
+/// child never blocks on a full pipe) and kept: to wait for one (a status line that says the
+/// process reached a point), and for the failure report.
+#[derive(Debug)]
+pub struct Lines {
+    name: String,
+    shared: std::sync::Arc<(Mutex<LinesSoFar>, std::sync::Condvar)>,
+    reader: Option<std::thread::JoinHandle<()>>,
+}
+
+#[derive(Debug, Default)]
+struct LinesSoFar {
+    lines: Vec<String>,
+    closed: bool,
+}
+
+impl Lines {
+    /// Reads `pipe` (a child's `stdout` or `stderr`, taken from it) line by line; `name` says
+    /// which in messages.
+    pub fn read(name: &str, pipe: impl std::io::Read + Send + 'static) -> Self {
+        use std::io::BufRead as _;
+        let shared =
+            std::sync::Arc::new((Mutex::new(LinesSoFar::default()), std::sync::Condvar::new()));
+        let reader = {
+            let shared = shared.clone();
+            std::thread::spawn(move || {
+                let (state, changed) = &*shared;
+                for line in std::io::BufReader::new(pipe).lines().map_while(Result::ok) {
+                    state
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .lines
+                        .push(line);
+                    changed.notify_all();
+                }
+                state.lock().unwrap_or_else(|e| e.into_inner()).closed = true;
+                changed.notify_all();
+            })
+        };
+        Self {
+            name: name.to_string(),
+            shared,
+            reader: Some(reader),
+        }
+    }
+
+    /// Waits for the first line for which `matches` holds and returns it; fails the test saying
+    /// it waited for `what` (and showing the lines so far) when `timeout` passes first or the
+    /// pipe closes without such a line.
+    pub fn wait_for_line(
+        &self,
+        timeout: std::time::Duration,
+        what: &str,
+        matches: impl Fn(&str) -> bool,
+    ) -> String {
+        let deadline = std::time::Instant::now() + timeout;
+        let (state, changed) = &*self.shared;
+        let mut s = state.lock().unwrap_or_else(|e| e.into_inner());
+        loop {
+            if let Some(line) = s.lines.iter().find(|l| matches(l)) {
+                return line.clone();
+            }
+            let now = std::time::Instant::now();
+            assert!(
+                !s.closed,
+                "{} closed before {what}; its lines:\n{}",
+                self.name,
+                s.lines.join("\n")
+            );
+            assert!(
+                now < deadline,
+                "waited {timeout:?} on {} for {what}; its lines:\n{}",
+                self.name,
+                s.lines.join("\n")
+            );
+            s = changed
+                .wait_timeout(s, deadline - now)
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
+        }
+    }
+
+    /// Every line so far.
+    pub fn so_far(&self) -> Vec<String> {
+        let (state, _) = &*self.shared;
+        state
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .lines
+            .clone()
+    }
+
+    /// Every line, once the pipe has closed (the child has exited).
+    pub fn all(mut self) -> Vec<String> {
+        if let Some(reader) = self.reader.take() {
+            let _ = reader.join();
+        }
+        self.so_far()
+    }
+}
+
 /// Sessions record one at a time within a test binary (concurrent device processes on two cores
 /// would each fall far behind their pacing); hold the guard while recording.
 pub fn session_lock() -> MutexGuard<'static, ()> {

@@ -14,6 +14,24 @@ fn sample() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../sample-logs/flexrec-sample.mcap")
 }
 
+/// Messages of a sample topic at `hz` (0: once) over the sample's duration.
+fn sample_topic_count(hz: f64) -> u64 {
+    use flexrec_schemas::sample::SAMPLE_DURATION_NS;
+    if hz == 0.0 {
+        1
+    } else {
+        (hz * SAMPLE_DURATION_NS as f64 / 1e9).round() as u64
+    }
+}
+
+/// Messages in the sample file: every topic's count, from the sample's topic list.
+fn sample_message_count() -> u64 {
+    flexrec_schemas::sample::SAMPLE_TOPICS
+        .iter()
+        .map(|(_, _, hz)| sample_topic_count(*hz))
+        .sum()
+}
+
 #[test]
 fn info_lists_every_sample_topic_with_type_count_and_rate() {
     let h = Harness::new("info_lists_every_sample_topic_with_type_count_and_rate");
@@ -22,21 +40,9 @@ fn info_lists_every_sample_topic_with_type_count_and_rate() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("profile:     ros2"));
     assert!(text.contains("TC 10:00:00:00"), "start timecode missing");
-    for (topic, ty, count, rate) in
-        flexrec_schemas::sample::SAMPLE_TOPICS
-            .iter()
-            .map(|(t, ty, hz)| {
-                (
-                    *t,
-                    *ty,
-                    if *hz == 0.0 {
-                        1
-                    } else {
-                        (hz * 2.0).round() as u64
-                    },
-                    *hz,
-                )
-            })
+    for (topic, ty, count, rate) in flexrec_schemas::sample::SAMPLE_TOPICS
+        .iter()
+        .map(|(t, ty, hz)| (*t, *ty, sample_topic_count(*hz), *hz))
     {
         let line = text
             .lines()
@@ -67,7 +73,7 @@ fn info_json_is_machine_readable() {
     assert!(out.status.success());
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("valid JSON");
     assert_eq!(v["profile"], "ros2");
-    assert_eq!(v["message_count"], 1423);
+    assert_eq!(v["message_count"], sample_message_count());
     assert_eq!(v["start_timecode"], "10:00:00:00");
     assert_eq!(
         v["topics"].as_array().unwrap().len(),

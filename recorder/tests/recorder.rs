@@ -3,12 +3,12 @@
 //! document, its hash, the calibration and the static transforms; the writer's counters add up.
 
 use flexrec_bus::{BusDomain, IoxTransport, Publisher, SampleTimes, Transport};
-use flexrec_integration::Harness;
+use flexrec_integration::{Harness, wait_until};
 use flexrec_recorder::bench::bench_document;
 use flexrec_recorder::document::{DOCUMENT_ATTACHMENT, SessionDocument};
 use flexrec_recorder::session::record_options;
 use flexrec_recorder::writer::record;
-use flexrec_schemas::flexrec_msgs::{Contact, StreamStatus};
+use flexrec_schemas::flexrec_msgs::{Contact, StreamCounters, StreamStatus};
 use flexrec_schemas::geometry_msgs::{Wrench, WrenchStamped};
 use flexrec_schemas::mcap_io::{
     FileEvent, McapReader, ReadFilter, SESSION_METADATA, STREAM_STATUS_METADATA,
@@ -17,9 +17,9 @@ use flexrec_schemas::std_msgs::Header;
 use flexrec_schemas::tf2_msgs::TFMessage;
 use flexrec_schemas::{cdr, topics};
 use std::collections::BTreeMap;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 const SAMPLES: u64 = 300;
 
@@ -48,15 +48,30 @@ fn published_samples_land_in_the_file_with_their_sequence_times_and_the_document
     let domain = format!("flexrec_wtest_{}", std::process::id());
     let out = h.path("rec.mcap");
     let finished = Arc::new(AtomicBool::new(false));
+    // The writer's counters every 20 ms: the test waits on them for what the writer has seen.
     let options = record_options(&doc, &worlds, &out, &domain)
         .sources_finished(finished.clone())
-        .join_timeout(Duration::from_secs(20));
+        .join_timeout(Duration::from_secs(60))
+        .status_period(Duration::from_millis(20));
+    let counters: Mutex<Vec<StreamCounters>> = Mutex::new(Vec::new());
+    let writer_sees = |what: &str, holds: &dyn Fn(&StreamCounters) -> bool| {
+        wait_until(Duration::from_secs(60), what, || {
+            let c = counters.lock().unwrap_or_else(|e| e.into_inner());
+            [topics::robot::WRENCH.name(), topics::robot::CONTACT.name()]
+                .iter()
+                .all(|t| c.iter().any(|s| s.topic == *t && holds(s)))
+        })
+    };
     let stop = AtomicBool::new(false);
     let t0 = doc.plan.ltc_start_ns();
     let report = std::thread::scope(|s| {
         let writer = std::thread::Builder::new()
             .name("writer".into())
-            .spawn_scoped(s, || record(options, &stop, |_| {}))
+            .spawn_scoped(s, || {
+                record(options, &stop, |stats| {
+                    *counters.lock().unwrap_or_else(|e| e.into_inner()) = stats.streams.clone();
+                })
+            })
             .expect("writer thread");
         // A device: two of the robot PC's streams, published as it publishes them.
         let bus = IoxTransport::new(&BusDomain::new(&domain).expect("domain"), "robot-pc")
@@ -75,12 +90,12 @@ fn published_samples_land_in_the_file_with_their_sequence_times_and_the_document
         let mut contacts = bus
             .publisher(&spec(topics::robot::CONTACT.name()))
             .expect("publisher");
-        let deadline = Instant::now() + Duration::from_secs(20);
-        while wrenches.receivers() == 0 || contacts.receivers() == 0 {
-            assert!(Instant::now() < deadline, "the writer never subscribed");
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        std::thread::sleep(Duration::from_millis(250));
+        wait_until(
+            Duration::from_secs(60),
+            "the writer to subscribe to both topics",
+            || wrenches.receivers() > 0 && contacts.receivers() > 0,
+        );
+        writer_sees("the writer to see both publishers join", &|s| s.alive);
         for i in 0..SAMPLES {
             let times =
                 SampleTimes::device(5_000 + i as i64).with_log_time(t0 + i as i64 * 8_333_333);
@@ -91,7 +106,13 @@ fn published_samples_land_in_the_file_with_their_sequence_times_and_the_document
                 .publish_bytes(&cdr::encode(&contact(i)).expect("encode"), times)
                 .expect("publish");
         }
-        std::thread::sleep(Duration::from_millis(300));
+        for p in [&wrenches, &contacts] {
+            assert_eq!(p.stats().sent_without_receiver, 0, "{:?}", p.topic());
+        }
+        writer_sees(
+            &format!("the writer to receive the {SAMPLES} samples of each topic"),
+            &|s| s.received == SAMPLES,
+        );
         drop((wrenches, contacts));
         finished.store(true, Ordering::Relaxed);
         writer.join().expect("writer thread")
@@ -162,11 +183,24 @@ fn published_samples_land_in_the_file_with_their_sequence_times_and_the_document
     let status = &metadata[STREAM_STATUS_METADATA];
     h.note(format!("{STREAM_STATUS_METADATA}: {status:?}"));
     for topic in [topics::robot::WRENCH.name(), topics::robot::CONTACT.name()] {
-        let line = &status[topic];
-        assert!(
-            line.contains(&format!("published={SAMPLES}"))
-                && line.contains(&format!("received={SAMPLES}"))
-                && line.contains("gaps=0"),
+        let line = status
+            .get(topic)
+            .unwrap_or_else(|| panic!("no counters of {topic} in {status:?}"));
+        let field = |name: &str| -> u64 {
+            line.split_whitespace()
+                .find_map(|kv| kv.strip_prefix(&format!("{name}=")))
+                .and_then(|n| n.parse().ok())
+                .unwrap_or_else(|| panic!("{topic}: no {name} in {line:?}"))
+        };
+        assert_eq!(
+            [
+                field("published"),
+                field("received"),
+                field("gaps"),
+                field("transport_dropped"),
+                field("writer_dropped"),
+            ],
+            [SAMPLES, SAMPLES, 0, 0, 0],
             "{topic}: {line}"
         );
     }

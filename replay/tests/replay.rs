@@ -401,14 +401,15 @@ fn play_republishes_onto_the_bus_at_the_recorded_timing() -> Result<()> {
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()?;
-    let mut received: Vec<(u64, Instant)> = Vec::new();
-    let deadline = Instant::now() + Duration::from_secs(30);
+    // Per sample: its log time and the wall-clock instant play handed it to the bus.
+    let mut received: Vec<(u64, i64)> = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(60);
     while received.len() < expected.len() && Instant::now() < deadline {
         receiver.wait(Duration::from_millis(50), |event| {
             if let BusEvent::Sample { header, .. } = event
                 && let Some(t) = header.log_time_ns()
             {
-                received.push((t as u64, Instant::now()));
+                received.push((t as u64, header.publish_wall_ns));
             }
         })?;
     }
@@ -428,14 +429,35 @@ fn play_republishes_onto_the_bus_at_the_recorded_timing() -> Result<()> {
         got, want,
         "the bus did not carry every recorded sample once"
     );
-    // Wall-clock spacing follows the recorded spacing (first to last sample).
-    let (t0, w0) = received.first().copied().expect("samples");
-    let (t1, w1) = received.last().copied().expect("samples");
-    let recorded_s = (t1 - t0) as f64 * 1e-9;
-    let played_s = (w1 - w0).as_secs_f64();
+    // Wall-clock spacing follows the recorded spacing: the least-squares slope of the instants
+    // play sent the samples at against their log times is 1 (2 at --rate 0.5, near 0 as fast
+    // as possible). A slope over every sample, not the span of two of them, so that the few
+    // samples a loaded machine makes late do not decide it.
+    let n = received.len() as f64;
+    let (t0, w0) = received[0];
+    let points: Vec<(f64, f64)> = received
+        .iter()
+        .map(|(t, w)| {
+            (
+                (*t as i64 - t0 as i64) as f64 * 1e-9,
+                (*w - w0) as f64 * 1e-9,
+            )
+        })
+        .collect();
+    let (mean_t, mean_w) = points
+        .iter()
+        .fold((0.0, 0.0), |(a, b), (t, w)| (a + t / n, b + w / n));
+    let (cov, var) = points.iter().fold((0.0, 0.0), |(c, v), (t, w)| {
+        (c + (t - mean_t) * (w - mean_w), v + (t - mean_t).powi(2))
+    });
+    let slope = cov / var;
+    let recorded_s = points.iter().map(|p| p.0).fold(f64::MIN, f64::max)
+        - points.iter().map(|p| p.0).fold(f64::MAX, f64::min);
     assert!(
-        (played_s - recorded_s).abs() < 0.05,
-        "played over {played_s:.3} s, recorded over {recorded_s:.3} s"
+        recorded_s > 0.5 && (slope - 1.0).abs() < 0.05,
+        "{} samples over {recorded_s:.3} s of log time played at {slope:.4} s of wall clock per \
+         s of log time",
+        received.len()
     );
     Ok(())
 }

@@ -2,8 +2,7 @@
 //! window at known host instants show the LTC of those instants, to within one refresh period
 //! and the grab's own duration.
 
-use flexrec_integration::Harness;
-use std::io::BufRead as _;
+use flexrec_integration::{Harness, Lines, wait_until};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -62,11 +61,11 @@ fn start_xvfb() -> Option<(Killed, String)> {
         .expect("start Xvfb");
     let xvfb = Killed(child);
     let socket = format!("/tmp/.X11-unix/X{n}");
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while !Path::new(&socket).exists() {
-        assert!(Instant::now() < deadline, "Xvfb did not open {socket}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_until(
+        Duration::from_secs(60),
+        &format!("Xvfb to open {socket}"),
+        || Path::new(&socket).exists(),
+    );
     Some((xvfb, name))
 }
 
@@ -119,27 +118,17 @@ fn start_screen(h: &Harness, display: &str, source_args: &[&str]) -> (Killed, St
     h.note(format!("started {cmd:?}"));
     let mut screen = Killed(cmd.spawn().expect("start flexrec screen"));
     // Its start lines: the parameters and the screen region in the window.
-    let stdout = screen.0.stdout.take().expect("stdout");
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(stdout)
-            .lines()
-            .map_while(Result::ok)
-        {
-            let _ = tx.send(line);
-        }
+    let stdout = Lines::read(
+        "flexrec screen's standard output",
+        screen.0.stdout.take().expect("stdout"),
+    );
+    let region = stdout.wait_for_line(Duration::from_secs(60), "the screen region", |l| {
+        l.contains("screenshot): ")
     });
-    let mut corners = None;
-    let mut printed = Vec::new();
-    while corners.is_none() {
-        let line = rx
-            .recv_timeout(Duration::from_secs(20))
-            .unwrap_or_else(|e| panic!("{}\nno screen region printed: {e}", h.report()));
-        if let Some((_, c)) = line.rsplit_once("screenshot): ") {
-            corners = Some(c.trim().to_string());
-        }
-        printed.push(line);
-    }
+    let corners = region
+        .rsplit_once("screenshot): ")
+        .map(|(_, c)| c.trim().to_string());
+    let printed = stdout.so_far();
     h.note(format!("flexrec screen printed: {printed:?}"));
     assert!(
         printed[0].starts_with("screen parameters: {\"marker_rate_hz\":60,\"marker_cells\":8,"),
@@ -169,6 +158,8 @@ fn check_screenshots(
     let (mut worst_past_ms, mut worst_grab_ms) = (f64::MIN, 0.0f64);
     let mut missed = 0u64;
     for k in 0..count {
+        // Not a wait for anything: the grabs fall at uneven steps, so they sample the screen at
+        // every phase of its refresh rather than at one.
         std::thread::sleep(Duration::from_millis(137 + 53 * (k % 5)));
         let png = h.path(&format!("shot{k}.png"));
         let before = unix_now_ns();
@@ -236,6 +227,37 @@ fn check_screenshots(
     );
 }
 
+/// Waits until the screen shows a value `flexrec align --read-image` reads (before its time
+/// source has locked it shows none), grabbing a screenshot every few tens of milliseconds.
+fn wait_for_a_readable_screen(h: &Harness, display: &str, corners: &str) {
+    let (conn, screen_num) = x11rb::connect(Some(display)).expect("connect to Xvfb");
+    let root = conn.setup().roots[screen_num].root;
+    let png = h.path("waiting.png");
+    let mut grabs = 0;
+    let started = Instant::now();
+    wait_until(
+        Duration::from_secs(60),
+        "the screen to show a readable value (its time source locked)",
+        || {
+            grabs += 1;
+            grab_png(&conn, root, &png);
+            let out = Command::new(flexrec_integration::flexrec_bin())
+                .args(["align", "--read-image"])
+                .arg(&png)
+                .args(["--corners", corners, "--marker-rate-hz", "60", "--json"])
+                .output()
+                .expect("run flexrec align");
+            out.status.success()
+                && serde_json::from_slice::<serde_json::Value>(&out.stdout)
+                    .is_ok_and(|r| r["marker"].is_object())
+        },
+    );
+    h.note(format!(
+        "the screen showed a readable value after {grabs} grabs, {:.2} s",
+        started.elapsed().as_secs_f64()
+    ));
+}
+
 /// Waits for the screen to end by itself (`--duration-s`) and checks that it says so.
 fn screen_ends(h: &Harness, mut screen: Killed) {
     let status = screen
@@ -273,6 +295,16 @@ fn encode_ltc_wav(h: &Harness) {
     ]));
 }
 
+/// Waits until a recording whose first sample is heard at host instant `start_ns` has played
+/// `played_ns`.
+fn recording_played(start_ns: i64, played_ns: i64) {
+    wait_until(
+        Duration::from_secs(60),
+        &format!("{played_ns} ns of the recording to play"),
+        || unix_now_ns() >= start_ns + played_ns,
+    );
+}
+
 /// The LTC time, ns, that `ltc.wav` plays at `host_ns` when its first sample is heard at
 /// `start_ns` (its first frame begins a few samples in).
 fn ltc_of_wav_at(start_ns: i64, host_ns: i64) -> i64 {
@@ -302,10 +334,10 @@ fn screenshots_of_the_screen_read_back_the_ltc_of_their_instant() {
             &wav_start_ns.to_string(),
         ],
     );
-    // Grabs from 1.2 s into the recording (the clock fit needs 8 frames).
-    while unix_now_ns() < wav_start_ns + 1_200_000_000 {
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    // Grabs once the screen shows the LTC (its clock fit needs 8 frames) and the fit spans 1.2 s
+    // of the recording.
+    wait_for_a_readable_screen(&h, &display, &corners);
+    recording_played(wav_start_ns, 1_200_000_000);
     check_screenshots(&h, &display, &corners, 12, ltc_at);
     screen_ends(&h, screen);
 }
@@ -347,9 +379,8 @@ fn the_screen_follows_live_audio_from_its_capture_command() {
             &command,
         ],
     );
-    while unix_now_ns() < start_ns + 1_200_000_000 {
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    wait_for_a_readable_screen(&h, &display, &corners);
+    recording_played(start_ns, 1_200_000_000);
     check_screenshots(&h, &display, &corners, 12, ltc_at);
     screen_ends(&h, screen);
 }
@@ -376,8 +407,9 @@ fn the_screen_follows_the_ltc_readers_timecode_on_the_bus() {
     // time of day, stamped with the host clock at each frame's first edge.
     const LTC_AHEAD_NS: i64 = (3 * 3600 + 25 * 60) * 1_000_000_000 + 123_456_789;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let frames_sent = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let reader = {
-        let (stop, domain) = (stop.clone(), domain.clone());
+        let (stop, domain, frames_sent) = (stop.clone(), domain.clone(), frames_sent.clone());
         std::thread::spawn(move || {
             let transport = flexrec_bus::IoxTransport::new(&domain, "ltc_reader").expect("node");
             let mut publisher = transport.publisher(&spec).expect("publisher");
@@ -409,8 +441,11 @@ fn the_screen_follows_the_ltc_readers_timecode_on_the_bus() {
                         },
                     )
                     .expect("publish");
+                frames_sent.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 // The frame becomes known a frame after its first edge.
                 next = host_ns + 2 * frame_ns;
+                // Paced as a reader is, at the frame rate in real time (the pace is what the
+                // screen follows, not a wait for anything).
                 let wait = next - unix_now_ns();
                 if wait > 0 {
                     std::thread::sleep(Duration::from_nanos(wait as u64));
@@ -418,27 +453,42 @@ fn the_screen_follows_the_ltc_readers_timecode_on_the_bus() {
             }
         })
     };
-    // Whatever happens: the reader stops and the domain's files go.
-    struct StopReader(
-        std::sync::Arc<std::sync::atomic::AtomicBool>,
-        flexrec_bus::BusDomain,
-    );
-    impl Drop for StopReader {
-        fn drop(&mut self) {
-            self.0.store(true, std::sync::atomic::Ordering::Relaxed);
-            std::thread::sleep(Duration::from_millis(100));
-            let _ = flexrec_bus::iox::remove_domain_files(&self.1);
+    // Whatever happens: the reader stops (and has let go of the domain) before the domain's
+    // files go.
+    struct StopReader {
+        stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+        reader: Option<std::thread::JoinHandle<()>>,
+        domain: flexrec_bus::BusDomain,
+    }
+    impl StopReader {
+        fn join(&mut self) -> std::thread::Result<()> {
+            self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            self.reader.take().map_or(Ok(()), |r| r.join())
         }
     }
-    let _stop_reader = StopReader(stop.clone(), domain.clone());
-    std::thread::sleep(Duration::from_millis(300));
+    impl Drop for StopReader {
+        fn drop(&mut self) {
+            let _ = self.join();
+            let _ = flexrec_bus::iox::remove_domain_files(&self.domain);
+        }
+    }
+    let mut reader = StopReader {
+        stop,
+        reader: Some(reader),
+        domain: domain.clone(),
+    };
+    // The reader is on the bus before the screen looks for it.
+    wait_until(
+        Duration::from_secs(60),
+        "the LTC reader's first frame",
+        || frames_sent.load(std::sync::atomic::Ordering::Relaxed) > 0,
+    );
     let (screen, corners) = start_screen(&h, &display, &["--bus", &domain_name]);
-    std::thread::sleep(Duration::from_millis(1500));
+    wait_for_a_readable_screen(&h, &display, &corners);
     check_screenshots(&h, &display, &corners, 8, |host_ns| {
         (host_ns + LTC_AHEAD_NS).rem_euclid(86_400_000_000_000)
     });
     screen_ends(&h, screen);
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
     reader.join().expect("reader thread");
 }
 
