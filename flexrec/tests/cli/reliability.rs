@@ -817,10 +817,13 @@ fn check_resumed_kinect_session(h: &Harness, file: &Path, published: &Path, rest
     }
 }
 
-/// Starts `session` (a `flexrec session` command, with its own options) for 6 s of lab time
+/// Starts `session` (a `flexrec session` command, with its own options) for 12 s of lab time
 /// with `config`, recording to `file` with the devices' published logs in `published`; SIGKILLs
-/// the Kinect PC two seconds into streaming and returns the running session and the lines of
-/// its standard error.
+/// the Kinect PC one second into its streaming and returns the running session and the lines of
+/// its standard error. The session runs in real time: the Kinect PC that comes back (restarted,
+/// or joined by hand) skips to the session's time of now, so it needs lab time left to stream
+/// in, and on a loaded machine both the killed device (behind its schedule when it dies) and
+/// the one that comes back (starting up) take seconds.
 fn session_killing_the_kinect_pc(
     h: &Harness,
     mut session: Command,
@@ -829,7 +832,7 @@ fn session_killing_the_kinect_pc(
     published: &Path,
 ) -> (std::process::Child, Lines) {
     let mut session = session
-        .args(["--duration", "6", "--config"])
+        .args(["--duration", "12", "--config"])
         .arg(config)
         .arg("--published-log")
         .arg(published)
@@ -843,8 +846,8 @@ fn session_killing_the_kinect_pc(
         "the session's standard error",
         session.stderr.take().expect("piped"),
     );
-    // Two seconds into streaming (60 Kinect frames of 4 topics each, two cameras).
-    wait_for_lines(&published.join("kinect-pc.tsv"), 8 * 60);
+    // One second into streaming (30 Kinect frames of 4 topics each, two cameras).
+    wait_for_lines(&published.join("kinect-pc.tsv"), 8 * 30);
     let pid = device_pid(session.id(), "kinect-pc").expect("the Kinect PC's process");
     h.note(format!("killing the Kinect PC, pid {pid}"));
     assert!(
