@@ -817,13 +817,15 @@ fn check_resumed_kinect_session(h: &Harness, file: &Path, published: &Path, rest
     }
 }
 
-/// Starts `session` (a `flexrec session` command, with its own options) for 12 s of lab time
+/// Starts `session` (a `flexrec session` command, with its own options) for 6 s of lab time
 /// with `config`, recording to `file` with the devices' published logs in `published`; SIGKILLs
 /// the Kinect PC one second into its streaming and returns the running session and the lines of
-/// its standard error. The session runs in real time: the Kinect PC that comes back (restarted,
-/// or joined by hand) skips to the session's time of now, so it needs lab time left to stream
-/// in, and on a loaded machine both the killed device (behind its schedule when it dies) and
-/// the one that comes back (starting up) take seconds.
+/// its standard error. 6 s stay inside the first sequence (6.1 s; a second of no frames
+/// follows it), so the outage's duration is its missing frames' periods. The session runs in
+/// real time and the Kinect PC that comes back (restarted, or joined by hand) skips to the
+/// session's time of now: it needs lab time left to stream in, which a loaded machine eats
+/// from both ends (the killed device behind its schedule, the new one starting up), so the
+/// kill comes early.
 fn session_killing_the_kinect_pc(
     h: &Harness,
     mut session: Command,
@@ -832,7 +834,7 @@ fn session_killing_the_kinect_pc(
     published: &Path,
 ) -> (std::process::Child, Lines) {
     let mut session = session
-        .args(["--duration", "12", "--config"])
+        .args(["--duration", "6", "--config"])
         .arg(config)
         .arg("--published-log")
         .arg(published)
