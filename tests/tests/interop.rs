@@ -2598,8 +2598,10 @@ mod hostile_peer {
     use std::time::{Duration, Instant};
 
     /// The options of `flexrec session` and `flexrec host` that let the link run on plain TCP
-    /// (the endpoints here are `tcp/`). Nothing is needed yet.
-    const PLAIN_TCP: &[&str] = &[];
+    /// (the endpoints here are `tcp/`): the explicit choice. Without the certificates of mutual
+    /// TLS there is no access list, so the hostile peer reaches the session's keys, as an
+    /// invited host gone bad would.
+    const PLAIN_TCP: &[&str] = &["--insecure"];
 
     /// Junk samples the hostile peer sends, and over how long from the launch, s: the remote
     /// device streams from about 5 s after its launch for the session's 10 s, so the junk

@@ -1310,7 +1310,13 @@ mod plugin {
         // capture system's meshes in the file): it too must close at least half the J gap.
         h.run(
             h.flexrec()
-                .args(["replay", "--plugin", "recon:points", "--out", "pred-points.mcap"])
+                .args([
+                    "replay",
+                    "--plugin",
+                    "recon:points",
+                    "--out",
+                    "pred-points.mcap",
+                ])
                 .arg(&aligned),
         );
         let out = h.run(h.flexrec().args([

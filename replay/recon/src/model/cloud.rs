@@ -103,7 +103,10 @@ impl Calibration {
             .collect();
         let scatter_m = (0..n)
             .map(|i| {
-                let var = draws.iter().map(|d| (d[i] - bias_m[i]).powi(2)).sum::<f64>()
+                let var = draws
+                    .iter()
+                    .map(|d| (d[i] - bias_m[i]).powi(2))
+                    .sum::<f64>()
                     / (k - 1.0).max(1.0);
                 var.sqrt().max(floor_m)
             })
