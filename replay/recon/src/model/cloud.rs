@@ -42,8 +42,8 @@ use super::config::{ArchConfig, TrainConfig};
 use super::geom::{Template, TriMesh};
 use super::knn::PointIndex;
 use super::local::{
-    EpochTrainer, FastMlp, LocalObject, check_correspondence, mlp, mlp_forward, run_epochs,
-    sigmoid, sigmoid_t, template_key, vertex_mse_mm2,
+    EpochTrainer, FastMlp, LocalObject, mlp, mlp_forward, run_epochs, sigmoid, sigmoid_t,
+    start_training, template_key, vertex_mse_mm2,
 };
 use super::net::Linear;
 use super::params::{Init, Params};
@@ -487,19 +487,11 @@ pub(crate) fn train_cloud(
     val_set: &[Example],
     progress: &mut dyn FnMut(TrainEvent<'_>),
 ) -> Result<TrainReport> {
-    check_correspondence(train_set, "training")?;
-    check_correspondence(val_set, "validation")?;
-    let (net, mut opt, start_epoch, global_step) = super::train::resume_or_start(arch, cfg)?;
+    let (net, mut opt, start_epoch, global_step) = start_training(arch, cfg, train_set, val_set)?;
     let cloud = net.cloud.as_ref().ok_or_else(|| ReconError::Config {
         option: "decoder",
         reason: "the network has no cloud decoder".into(),
     })?;
-    if let Some(dir) = &cfg.checkpoint_dir {
-        std::fs::create_dir_all(dir).map_err(|source| ReconError::Io {
-            path: dir.clone(),
-            source,
-        })?;
-    }
     let nominal = arch.input_kind.nominal_points();
     let mut objects: HashMap<usize, Arc<CloudObject>> = HashMap::new();
     let all: Vec<&Example> = train_set.iter().chain(val_set).collect();

@@ -845,6 +845,27 @@ pub(super) fn template_key(t: &Arc<Template>) -> usize {
     Arc::as_ptr(t) as usize
 }
 
+/// What a per-vertex decoder's training starts with: both sets checked for the per-vertex
+/// correspondence, the network and optimiser (fresh, or resumed from `cfg.resume_from`) with
+/// the epoch and step they are at, and the checkpoint directory made.
+pub(super) fn start_training(
+    arch: &ArchConfig,
+    cfg: &TrainConfig,
+    train_set: &[Example],
+    val_set: &[Example],
+) -> Result<(Net, super::params::AdamW, usize, usize)> {
+    check_correspondence(train_set, "training")?;
+    check_correspondence(val_set, "validation")?;
+    let started = super::train::resume_or_start(arch, cfg)?;
+    if let Some(dir) = &cfg.checkpoint_dir {
+        std::fs::create_dir_all(dir).map_err(|source| ReconError::Io {
+            path: dir.clone(),
+            source,
+        })?;
+    }
+    Ok(started)
+}
+
 /// Trains a local-contact model (see [`super::train`], which calls this for such an `arch`):
 /// AdamW on the mean squared vertex error (mm²) with the cosine schedule, per-epoch validation
 /// (the predicted meshes go to the [`TrainEvent::Validation`] hook; the loss is the vertex
@@ -856,19 +877,11 @@ pub(crate) fn train_local(
     val_set: &[Example],
     progress: &mut dyn FnMut(TrainEvent<'_>),
 ) -> Result<TrainReport> {
-    check_correspondence(train_set, "training")?;
-    check_correspondence(val_set, "validation")?;
-    let (net, mut opt, start_epoch, global_step) = super::train::resume_or_start(arch, cfg)?;
+    let (net, mut opt, start_epoch, global_step) = start_training(arch, cfg, train_set, val_set)?;
     let local = net.local.as_ref().ok_or_else(|| ReconError::Config {
         option: "decoder",
         reason: "the network has no local decoder".into(),
     })?;
-    if let Some(dir) = &cfg.checkpoint_dir {
-        std::fs::create_dir_all(dir).map_err(|source| ReconError::Io {
-            path: dir.clone(),
-            source,
-        })?;
-    }
     // Per object its geometry; per example its contact (both fixed: they do not depend on the
     // parameters).
     let mut objects: HashMap<usize, Arc<LocalObject>> = HashMap::new();

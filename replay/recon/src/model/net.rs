@@ -340,8 +340,13 @@ impl Net {
         arch.validate()?;
         let a = arch;
         let mut p = Params::new(seed);
-        if a.decoder == super::Decoder::LocalCloud {
-            let cloud = super::cloud::CloudNet::new(&mut p, a)?;
+        // The per-vertex decoders have none of the flow's parts.
+        let (local, cloud) = match a.decoder {
+            super::Decoder::LocalContact => (Some(super::local::LocalNet::new(&mut p, a)?), None),
+            super::Decoder::LocalCloud => (None, Some(super::cloud::CloudNet::new(&mut p, a)?)),
+            super::Decoder::RealNvp => (None, None),
+        };
+        if local.is_some() || cloud.is_some() {
             return Ok(Self {
                 arch: arch.clone(),
                 params: p,
@@ -352,24 +357,8 @@ impl Net {
                 attention: None,
                 shape: None,
                 flow: Vec::new(),
-                local: None,
-                cloud: Some(cloud),
-            });
-        }
-        if a.decoder == super::Decoder::LocalContact {
-            let local = super::local::LocalNet::new(&mut p, a)?;
-            return Ok(Self {
-                arch: arch.clone(),
-                params: p,
-                robot: None,
-                robot_pos: None,
-                points: None,
-                points_pos: None,
-                attention: None,
-                shape: None,
-                flow: Vec::new(),
-                local: Some(local),
-                cloud: None,
+                local,
+                cloud,
             });
         }
         let d = a.embed;
