@@ -210,7 +210,11 @@ pub(crate) mod fuzz {
                     .map(|s| (s.topic.clone(), flexrec_link::LinkCompression::Lz4))
                     .collect(),
             };
-            serde_json::to_vec(&message).expect("a launch serialises")
+            // The compression table in topic order, so a seed is the same from run to run.
+            let mut value = serde_json::to_value(&message).expect("a launch serialises");
+            let sorted: std::collections::BTreeMap<_, _> = message.compression.iter().collect();
+            value["compression"] = serde_json::to_value(sorted).expect("a table serialises");
+            serde_json::to_vec(&value).expect("a launch serialises")
         };
         let mut out = Vec::new();
         let mut push = |name: String, pick: u8, bytes: &[u8]| {
@@ -234,10 +238,13 @@ pub(crate) mod fuzz {
                     .map(|s| (s.topic.clone(), 29))
                     .collect(),
             };
+            let mut value = serde_json::to_value(&status).expect("a status serialises");
+            let sorted: std::collections::BTreeMap<_, _> = status.last_seq.iter().collect();
+            value["last_seq"] = serde_json::to_value(sorted).expect("a table serialises");
             push(
                 format!("status-{host}"),
                 pick(host, true),
-                &serde_json::to_vec(&status).expect("a status serialises"),
+                &serde_json::to_vec(&value).expect("a status serialises"),
             );
             push(
                 format!("presence-{host}"),
