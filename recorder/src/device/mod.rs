@@ -292,13 +292,47 @@ pub fn run_device(opts: &DeviceOptions, stop: &AtomicBool) -> Result<DeviceRepor
                 .into(),
         });
     }
-    let worlds = doc.worlds()?;
-    match opts.kind {
-        DeviceKind::RobotPc => run_loop(RobotPc::new(doc, worlds)?, opts, stop),
-        DeviceKind::KinectPc => run_loop(KinectPc::new(doc, worlds)?, opts, stop),
-        DeviceKind::LtcReader => run_loop(LtcReader::new(doc, &worlds), opts, stop),
-        DeviceKind::Mvs => run_loop(Mvs::new(doc, worlds)?, opts, stop),
-    }
+    // A device whose session process is gone stops, wherever it is: building its world,
+    // waiting for the writer, or held in a lossless send that the dead writer will never take
+    // (each of its topics would otherwise wait out its block timeout).
+    let watching = AtomicBool::new(true);
+    std::thread::scope(|s| {
+        if let Some(parent) = opts.parent {
+            let watching = &watching;
+            std::thread::Builder::new()
+                .name("device-parent-watch".into())
+                .spawn_scoped(s, move || {
+                    while watching.load(Ordering::Relaxed) {
+                        if std::os::unix::process::parent_id() != parent {
+                            tracing::warn!(
+                                "device {}: the session process that started it is gone; stopping",
+                                opts.kind
+                            );
+                            stop.store(true, Ordering::Relaxed);
+                            flexrec_bus::abandon_blocked_sends();
+                            return;
+                        }
+                        std::thread::sleep(Duration::from_millis(50));
+                    }
+                })
+                .map_err(|e| RecorderError::Device {
+                    device: opts.kind.to_string(),
+                    reason: format!("cannot start the parent watch: {e}"),
+                })?;
+        }
+        let run = || -> Result<DeviceReport> {
+            let worlds = doc.worlds()?;
+            match opts.kind {
+                DeviceKind::RobotPc => run_loop(RobotPc::new(doc, worlds)?, opts, stop),
+                DeviceKind::KinectPc => run_loop(KinectPc::new(doc, worlds)?, opts, stop),
+                DeviceKind::LtcReader => run_loop(LtcReader::new(doc, &worlds), opts, stop),
+                DeviceKind::Mvs => run_loop(Mvs::new(doc, worlds)?, opts, stop),
+            }
+        };
+        let report = run();
+        watching.store(false, Ordering::Relaxed);
+        report
+    })
 }
 
 /// The generic device loop: publishers, the writer handshake, pacing, stop handling and LTC.

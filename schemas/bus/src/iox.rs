@@ -302,7 +302,10 @@ impl Transport for IoxTransport {
             .set_backpressure_handler(move |info: &BackpressureInfo| {
                 // Once a receiver has stalled past the timeout, later samples do not wait for it again
                 // until one gets through to every receiver (see `IoxPublisher::send`).
-                if is_wedged.load(Ordering::Relaxed) || info.elapsed_time >= block_timeout {
+                if is_wedged.load(Ordering::Relaxed)
+                    || info.elapsed_time >= block_timeout
+                    || SENDS_ABANDONED.load(Ordering::Relaxed)
+                {
                     is_wedged.store(true, Ordering::Relaxed);
                     timeouts.fetch_add(1, Ordering::Relaxed);
                     BackpressureAction::DiscardData
@@ -521,6 +524,17 @@ impl Drop for LatchKeeper {
             let _ = thread.join();
         }
     }
+}
+
+/// Set once the process gives its sends up ([`abandon_blocked_sends`]).
+static SENDS_ABANDONED: AtomicBool = AtomicBool::new(false);
+
+/// Makes every reliable send of this process that waits for a full receiver queue give its
+/// sample up at once (counted as a delivery timeout), now and from now on: for a device process
+/// whose session is gone, whose writer will never take the samples a lossless publisher would
+/// otherwise wait for, [`TopicSpec::block_timeout`] per topic.
+pub fn abandon_blocked_sends() {
+    SENDS_ABANDONED.store(true, Ordering::Relaxed);
 }
 
 /// A publisher of one topic. Sequence numbers start at 0 and grow by one per sample sent.
