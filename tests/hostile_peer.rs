@@ -45,8 +45,10 @@ fn main() {
     };
     let samples: usize = samples.parse().expect("SAMPLES is a count");
     let seconds: f64 = seconds.parse().expect("SECONDS is a number");
+    // Plain TCP, as the session under test runs it (`--insecure`): no certificate is needed.
     let session = LinkConfig::new()
         .connect(endpoint)
+        .insecure(true)
         .open()
         .unwrap_or_else(|e| panic!("{e}"));
     let (domain, streams) = fetch_launch(&session, host);
