@@ -39,15 +39,15 @@ use candle_core::{Device, Tensor};
 use nalgebra::{DMatrix, Point3};
 
 use super::config::{ArchConfig, TrainConfig};
-use super::geom::{Template, TriMesh};
+use super::geom::Template;
 use super::knn::PointIndex;
 use super::local::{
     EpochTrainer, FastMlp, LocalObject, mlp, mlp_forward, run_epochs, sigmoid, sigmoid_t,
-    start_training, template_key, vertex_mse_mm2,
+    start_training, template_key, vertex_prediction,
 };
 use super::net::Linear;
 use super::params::{Init, Params};
-use super::train::{LossParts, TrainEvent, TrainReport, ValidationPrediction};
+use super::train::{TrainEvent, TrainReport, ValidationPrediction};
 use super::{Example, History, InputKind};
 use crate::mesh::Mesh;
 use crate::{ReconError, Result};
@@ -451,20 +451,7 @@ impl EpochTrainer for CloudTrainer<'_> {
             .map(|(i, ex)| {
                 let p = &self.prepared[offset + i];
                 let vertices = fast.displace(&p.object, &p.evidence);
-                let mse = vertex_mse_mm2(&vertices, &ex.ground_truth);
-                Ok(ValidationPrediction {
-                    example: i,
-                    mesh: TriMesh {
-                        vertices,
-                        triangles: ex.template.mesh().triangles.clone(),
-                    },
-                    loss: LossParts {
-                        pfd: 0.0,
-                        roi: 0.0,
-                        distance: mse.sqrt(),
-                        total: mse,
-                    },
-                })
+                Ok(vertex_prediction(i, ex, vertices))
             })
             .collect()
     }
@@ -561,6 +548,8 @@ pub(crate) fn train_cloud(
 
 #[cfg(test)]
 mod tests {
+    use super::super::geom::TriMesh;
+    use super::super::local::vertex_mse_mm2;
     use super::*;
     use crate::model::synthetic;
 

@@ -744,6 +744,29 @@ fn batch_loss(local: &LocalNet, batch: &[(&Example, &Prepared)]) -> Result<Optio
 
 /// The mean squared vertex error (mm²) of a prediction; `None` without a per-vertex
 /// correspondence.
+/// The validation record of `vertices` predicted for validation example `i` (`ex`): the mesh
+/// and its mean squared vertex error (mm², its root as the distance).
+pub(super) fn vertex_prediction(
+    i: usize,
+    ex: &Example,
+    vertices: Vec<Point3<f64>>,
+) -> ValidationPrediction {
+    let mse = vertex_mse_mm2(&vertices, &ex.ground_truth);
+    ValidationPrediction {
+        example: i,
+        mesh: TriMesh {
+            vertices,
+            triangles: ex.template.mesh().triangles.clone(),
+        },
+        loss: LossParts {
+            pfd: 0.0,
+            roi: 0.0,
+            distance: mse.sqrt(),
+            total: mse,
+        },
+    }
+}
+
 pub(super) fn vertex_mse_mm2(pred: &[Point3<f64>], gt: &TriMesh) -> f64 {
     let n = pred.len().max(1) as f64;
     pred.iter()
@@ -804,20 +827,7 @@ impl LocalTrainer<'_> {
                         },
                     ),
                 };
-                let mse = vertex_mse_mm2(&vertices, &ex.ground_truth);
-                Ok(ValidationPrediction {
-                    example: i,
-                    mesh: TriMesh {
-                        vertices,
-                        triangles: ex.template.mesh().triangles.clone(),
-                    },
-                    loss: LossParts {
-                        pfd: 0.0,
-                        roi: 0.0,
-                        distance: mse.sqrt(),
-                        total: mse,
-                    },
-                })
+                Ok(vertex_prediction(i, ex, vertices))
             })
             .collect()
     }
