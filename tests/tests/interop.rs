@@ -2611,10 +2611,13 @@ mod hostile_peer {
     const JUNK_SPREAD_S: &str = "8";
 
     /// How much more the recording process may hold at its peak with the hostile peer than
-    /// without, KiB: what the junk is allowed to cost (refused claims cost nothing, a bomb
-    /// claiming a topic's largest message costs that message once, the downlink's inbox holds
-    /// at most `flexrec_link::INBOX_BYTES`).
-    const HOSTILE_EXTRA_KIB: u64 = 48 << 10;
+    /// without, KiB: what the junk is allowed to cost. Refused claims cost nothing; a bomb
+    /// claiming a topic's largest message costs that message once; the downlink's inbox holds
+    /// at most `flexrec_link::INBOX_BYTES` (64 MiB) of samples waiting to be checked, which a
+    /// peer sending faster than the checks may fill; 32 MiB more for one decompression buffer
+    /// and the allocator's slack. Measured here: +15 MiB and +67 MiB in two runs (the clean
+    /// run's own peak varies by about 30 MiB from run to run).
+    const HOSTILE_EXTRA_KIB: u64 = ((flexrec_link::INBOX_BYTES as u64) >> 10) + (32 << 10);
 
     /// What one session of the Kinect PC on the remote host gave.
     struct Run {
