@@ -28,8 +28,9 @@
 //! [`TARGET_STEPS`] closest-point steps on the ground-truth mesh): the mean over each frame's
 //! vertices of `(g λ s - t_i)²` in mm². The vertex's own normal component `(gt_i - v_i)·n_i`
 //! would be the wrong target: at a dent's flank the simulated vertices slide along the poke,
-//! and fitting them shrank the offsets the surface needs (measured: 89 % of the `J` gap for
-//! that oracle, 97 % for the normal line's). The paper's losses stay as the validation metrics
+//! and fitting them shrank the offsets the surface needs (a one-off measurement with oracle
+//! offsets, see the models README: 89 % of the `J` gap for that target, 97 % for the normal
+//! line's). The paper's losses stay as the validation metrics
 //! ([`crate::training`]).
 
 use std::collections::HashMap;
