@@ -100,6 +100,29 @@ pub fn wait_until(timeout: std::time::Duration, what: &str, mut condition: impl 
     wait_for(timeout, what, || condition().then_some(()));
 }
 
+/// How many samples of `topic` a device's published log (`--published-log`: one line per
+/// sample, topic first, tab-separated) holds so far; 0 while the file is not there. The device
+/// flushes it every 100 ms, so this lags what it published by at most that.
+pub fn published_count(log: &Path, topic: &str) -> usize {
+    std::fs::read_to_string(log)
+        .map(|text| {
+            text.lines()
+                .filter(|l| l.split('\t').next() == Some(topic))
+                .count()
+        })
+        .unwrap_or(0)
+}
+
+/// Waits (at most `timeout`) until a device's published log holds `n` samples of `topic`: the
+/// device has streamed that long, whatever the load of the machine.
+pub fn wait_for_published(log: &Path, topic: &str, n: usize, timeout: std::time::Duration) {
+    wait_until(
+        timeout,
+        &format!("{n} samples of {topic} in {}", log.display()),
+        || published_count(log, topic) >= n,
+    );
+}
+
 /// The lines a child process writes to one of its pipes, read by a thread of their own (so the
 /// child never blocks on a full pipe) and kept: to wait for one (a status line that says the
 /// process reached a point), and for the failure report.

@@ -214,6 +214,12 @@ pub struct HostArgs {
     /// How long the recorder may be unreachable before the devices are stopped, s.
     #[arg(long, value_name = "S", default_value_t = flexrec_recorder::remote::DEFAULT_LINK_BUFFER_S)]
     pub link_buffer_s: f64,
+    /// Each of this host's devices also writes every sample it publishes to DIR/<device>.tsv
+    /// (topic, sequence, publish wall time, log time), as `flexrec session --published-log`
+    /// does: what this host sent, to check the recording on the other host against
+    /// [default: none].
+    #[arg(long, value_name = "DIR")]
+    pub published_log: Option<PathBuf>,
 }
 
 /// Arguments of `flexrec device`.
@@ -259,8 +265,9 @@ pub struct DeviceArgs {
     #[arg(long)]
     pub fast: bool,
     /// Write every published sample to FILE (tab-separated topic, sequence, publish wall time
-    /// ns, log time ns) [default: none].
-    #[arg(long, value_name = "FILE")]
+    /// ns, log time ns) [default: none]. With --connect, `flexrec host --published-log DIR`
+    /// does this.
+    #[arg(long, value_name = "FILE", conflicts_with = "connect")]
     pub published_log: Option<PathBuf>,
     /// Stop when the process that started this device exits (a session starts its devices
     /// so: an orphan of a killed session ends by itself).
@@ -822,7 +829,10 @@ pub fn host(args: HostArgs) -> anyhow::Result<()> {
         .fetch_timeout(Duration::from_secs_f64(args.wait_s))
         .link_buffer(Duration::from_secs_f64(args.link_buffer_s));
     let stop = stop_flag()?;
-    let exe = ExeLauncher::current()?;
+    if let Some(dir) = &args.published_log {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let exe = ExeLauncher::current()?.published_log(args.published_log.clone());
     let bar = ProgressBar::new_spinner();
     bar.enable_steady_tick(Duration::from_millis(100));
     let names: Vec<&str> = kinds.iter().map(|k| k.as_str()).collect();
@@ -900,6 +910,7 @@ pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
             config: args.config,
             wait_s: 600.0,
             link_buffer_s: flexrec_recorder::remote::DEFAULT_LINK_BUFFER_S,
+            published_log: None,
         });
     }
     let (doc, domain, mut wall_start, mut fast) = match (&args.plan, &args.domain) {

@@ -227,26 +227,8 @@ fn fuzz_corpora_of_configurations_and_bus_samples_run_without_a_panic() {
 #[test]
 fn fuzz_corpus_of_the_link_handshake_runs_and_forged_launches_are_refused() {
     use flexrec_recorder::streams::DeviceKind;
-    let dir = flexrec_schemas::fuzz::corpus_dir("link_handshake");
     let seeds = flexrec_recorder::fuzz::link_handshake_seeds();
-    for (name, data) in &seeds {
-        let path = dir.join(format!("seed-{name}"));
-        if std::env::var_os("FLEXREC_WRITE_FUZZ_SEEDS").is_some() {
-            std::fs::create_dir_all(&dir).expect("corpus directory");
-            std::fs::write(&path, data).expect("write a seed");
-        }
-        let committed = std::fs::read(&path).unwrap_or_else(|e| {
-            panic!(
-                "{}: {e} (FLEXREC_WRITE_FUZZ_SEEDS=1 writes it)",
-                path.display()
-            )
-        });
-        assert!(
-            &committed == data,
-            "{} is not what the code writes",
-            path.display()
-        );
-    }
+    flexrec_schemas::fuzz::check_seeds("link_handshake", &seeds);
     let n = flexrec_schemas::fuzz::replay_corpus(
         "link_handshake",
         flexrec_recorder::fuzz::link_handshake,

@@ -64,6 +64,35 @@ pub fn corpus_dir(target: &str) -> PathBuf {
         .join(target)
 }
 
+/// Checks that every seed the code makes for `target` (`seeds`: name and bytes) is committed in
+/// its corpus as `seed-<name>`, byte for byte, so the corpus follows the format it fuzzes;
+/// with `FLEXREC_WRITE_FUZZ_SEEDS` set it writes them there first. Panics naming the file that
+/// is missing or stale.
+pub fn check_seeds(target: &str, seeds: &[(String, Vec<u8>)]) {
+    let dir = corpus_dir(target);
+    let write = std::env::var_os("FLEXREC_WRITE_FUZZ_SEEDS").is_some();
+    for (name, data) in seeds {
+        let path = dir.join(format!("seed-{name}"));
+        if write {
+            std::fs::create_dir_all(&dir)
+                .unwrap_or_else(|e| panic!("creating {}: {e}", dir.display()));
+            std::fs::write(&path, data)
+                .unwrap_or_else(|e| panic!("writing {}: {e}", path.display()));
+        }
+        let committed = std::fs::read(&path).unwrap_or_else(|e| {
+            panic!(
+                "{}: {e} (FLEXREC_WRITE_FUZZ_SEEDS=1 writes it)",
+                path.display()
+            )
+        });
+        assert!(
+            &committed == data,
+            "{} is not what the code makes (FLEXREC_WRITE_FUZZ_SEEDS=1 rewrites it)",
+            path.display()
+        );
+    }
+}
+
 /// Runs `entry` on every file of `target`'s corpus, as the fuzzer would; panics naming every
 /// input that panicked (and when the corpus is missing or empty). Returns the inputs run.
 pub fn replay_corpus(target: &str, entry: fn(&[u8])) -> usize {

@@ -437,17 +437,26 @@ fn killing_a_device_keeps_the_recording_going_and_records_the_gap() -> Result<()
     // The rig's devices and rates with small images: a 16 s full-size session needs 3.5 GB of
     // disk, more than a CI machine's temporary directory may have.
     let config = small_rig_config(dir.path())?;
+    let published = dir.path().join("published");
     let mut session = Command::new(flexrec_bin())
         .args(["session", "--config"])
         .arg(&config)
         .args(["--object", "sponge", "--sequences", "3", "--duration", "16"])
+        .arg("--published-log")
+        .arg(&published)
         .arg("-o")
         .arg(&file)
         .stdout(std::process::Stdio::null())
         .spawn()?;
     let pattern = format!("device kinect-pc --domain flexrec_{}_", session.id());
-    // Let the devices stream for a while, then kill the Kinect PC without warning.
-    std::thread::sleep(std::time::Duration::from_secs(6));
+    // Let the Kinects stream for 2 s of lab time (60 frames), then kill the Kinect PC without
+    // warning.
+    flexrec_integration::wait_for_published(
+        &published.join("kinect-pc.tsv"),
+        "/kinect_0/rgb/image_raw/compressed",
+        60,
+        std::time::Duration::from_secs(120),
+    );
     let killed = run(Command::new("pkill").args(["-KILL", "-f", &pattern]));
     assert!(
         killed.status.success(),
@@ -505,11 +514,19 @@ fn sigint_to_the_session_leaves_a_finalized_file() -> Result<()> {
         .args(["session", "--config"])
         .arg(&config)
         .args(["--object", "plush_moon", "--sequences", "2"])
+        .arg("--published-log")
+        .arg(dir.path().join("published"))
         .arg("-o")
         .arg(&file)
         .stdout(std::process::Stdio::piped())
         .spawn()?;
-    std::thread::sleep(std::time::Duration::from_secs(8));
+    // Interrupt once the robot PC has streamed 3 s of lab time (360 poses), whatever the load.
+    flexrec_integration::wait_for_published(
+        &dir.path().join("published/robot-pc.tsv"),
+        "/robot/ee_pose",
+        360,
+        std::time::Duration::from_secs(120),
+    );
     assert!(
         run(Command::new("kill").args(["-INT", &session.id().to_string()]))
             .status
@@ -1695,12 +1712,17 @@ mod multi_host {
                 "--wait-s",
                 "90",
             ])
+            .args(["--published-log", REMOTE_PUBLISHED])
             .args(extra)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
         h.note(format!("started in the background: {cmd:?}"));
         cmd.spawn().expect("start flexrec host")
     }
+
+    /// Where the remote host's devices log what they publish (`flexrec host --published-log`),
+    /// in the test's directory.
+    const REMOTE_PUBLISHED: &str = "published-remote";
 
     /// Waits for the host process (at most `limit`), notes its output, returns whether it
     /// succeeded.
@@ -1967,21 +1989,18 @@ mod multi_host {
             .stderr(Stdio::piped())
             .spawn()
             .expect("start the session");
-        let start = Instant::now();
+        // The device builds its world and streams from the session's start (5 s after the
+        // launch for remote hosts): the event comes once it has streamed 3 s of lab time.
+        let log = h.dir().join(REMOTE_PUBLISHED).join("kinect-pc.tsv");
+        let topic = "/kinect_0/rgb/image_raw/compressed";
+        let deadline = Instant::now() + Duration::from_secs(90);
         let mut done = false;
-        while start.elapsed() < Duration::from_secs(40) {
-            std::thread::sleep(Duration::from_millis(500));
-            if std::process::Command::new("pgrep")
-                .args(["-f", &pattern])
-                .output()
-                .is_ok_and(|o| o.status.success())
-            {
-                // The device builds its world, streams from the session's start (5 s after
-                // the launch for remote hosts), and has streamed for a while.
-                std::thread::sleep(Duration::from_secs(8));
+        while Instant::now() < deadline {
+            if flexrec_integration::published_count(&log, topic) >= 90 {
                 done = event(&pattern);
                 break;
             }
+            std::thread::sleep(Duration::from_millis(50));
         }
         let out = session.wait_with_output().expect("session output");
         h.note(format!(

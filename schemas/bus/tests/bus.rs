@@ -127,11 +127,17 @@ fn run_role(role: &str) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        ["ticks_forever", domain] => {
+        ["ticks_forever", domain, rest @ ..] => {
             let transport = IoxTransport::new(&BusDomain::new(domain)?, "kinect_0")?;
             let mut publisher = transport.publisher(&tick_topic())?;
             for seq in 0.. {
                 publisher.publish_bytes(&u64::to_le_bytes(seq), SampleTimes::device(seq as i64))?;
+                // `ticks_forever:DOMAIN:FILE` says when every resource of the peer exists.
+                if seq == 0
+                    && let [ready] = rest
+                {
+                    std::fs::write(ready, b"publishing")?;
+                }
                 std::thread::sleep(Duration::from_millis(5));
             }
             Ok(())
@@ -799,7 +805,8 @@ fn publishers_wait_for_receivers_that_subscribe_after_them() -> anyhow::Result<(
 fn reliable_publisher_gives_up_on_a_wedged_receiver_after_the_block_timeout() -> anyhow::Result<()>
 {
     let domain = unique_domain("wedged");
-    let timeout = Duration::from_millis(100);
+    // Long enough that scheduling delays on a loaded machine stay small against it.
+    let timeout = Duration::from_millis(500);
     let spec =
         TopicSpec::new("/timecode/ltc", QosClass::Reliable { depth: 2 })?.block_timeout(timeout);
     let writer = IoxTransport::new(&domain, "writer")?;
@@ -823,9 +830,12 @@ fn reliable_publisher_gives_up_on_a_wedged_receiver_after_the_block_timeout() ->
     }
     let blocked = start.elapsed();
     // Two fit the queue; the third waited the block timeout and was given up, the next two were given up
-    // at once (three waits would take at least 300 ms).
+    // at once (three waits would take at least three timeouts).
     assert_eq!(publisher.stats().delivery_timeouts, 3);
-    assert!(blocked >= timeout && blocked < 3 * timeout, "{blocked:?}");
+    assert!(
+        blocked >= timeout && blocked < timeout * 5 / 2,
+        "{blocked:?}"
+    );
     take(&mut receiver)?;
     // The receiver took samples again: the next full queue makes the publisher wait again.
     publisher.publish_bytes(&5u64.to_le_bytes(), SampleTimes::device(0))?;
@@ -865,9 +875,9 @@ fn reliable_publisher_starting_at_full_speed_loses_nothing() -> anyhow::Result<(
             })?;
             Ok(seqs)
         })?;
-    // The receiver has not attached to this publisher yet; creating it waits for the attach, so sending
-    // at full speed right away must not overflow the two-sample queue.
-    std::thread::sleep(Duration::from_millis(50));
+    // The receiver has not attached to this publisher yet (its thread may not even run yet);
+    // creating it waits for the attach, so sending at full speed right away must not overflow
+    // the two-sample queue.
     let device = IoxTransport::new(&domain, "ur5")?;
     let mut publisher = device.publisher(&spec)?;
     for seq in 0..COUNT {
@@ -906,18 +916,20 @@ fn stale_domains_of_killed_processes_are_removed_and_live_ones_kept() -> anyhow:
     let live = BusDomain::new(&format!("{}_live", dead.name()))?;
     let live_transport = IoxTransport::new(&live, "writer")?;
     let mut live_receiver = live_transport.receiver(&[tick_topic()])?;
-    let mut child = spawn_peer(&format!("ticks_forever:{}", dead.name()))?;
+    let ready = std::env::temp_dir().join(format!("{}.ready", dead.name()));
+    let mut child = spawn_peer(&format!(
+        "ticks_forever:{}:{}",
+        dead.name(),
+        ready.display()
+    ))?;
     let deadline = Instant::now() + Duration::from_secs(20);
-    while domain_files(&dead.file_prefix()) - domain_files(&live.file_prefix()) < 4 {
-        ensure!(
-            Instant::now() < deadline,
-            "the peer never created its files"
-        );
+    while !ready.exists() {
+        ensure!(Instant::now() < deadline, "the peer never published");
         std::thread::sleep(Duration::from_millis(20));
     }
-    std::thread::sleep(Duration::from_millis(200));
     child.kill()?;
     child.wait()?;
+    std::fs::remove_file(&ready)?;
     let live_before = domain_files(&live.file_prefix());
     let dead_before = domain_files(&dead.file_prefix()) - live_before;
     ensure!(dead_before > 0, "the killed peer left no files");

@@ -124,11 +124,13 @@ fn a_device_sample_crosses_the_link_with_its_header_and_payload_unchanged() {
         let up =
             scope.spawn(|| uplink.run(&host_bus, &stop, &|| done.load(Ordering::Relaxed), 1 << 20));
         let mut publisher = device_bus.publisher(&topic).expect("publisher");
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while publisher.receivers() == 0 && Instant::now() < deadline {
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        std::thread::sleep(Duration::from_millis(200));
+        // The uplink's bus receiver subscribed before this publisher existed: the start-up
+        // handshake returns once it has attached, so nothing published after it is missed.
+        assert_eq!(
+            flexrec_bus::handshake(&[&publisher], 1, Duration::from_secs(10)).expect("handshake"),
+            1,
+            "the uplink never attached to the device's publisher"
+        );
         for i in 0..3u8 {
             let payload = depth_image(i);
             publisher
@@ -273,8 +275,19 @@ fn malformed_and_foreign_samples_are_counted_and_the_link_goes_on() {
     let seqs: Vec<u64> = got.iter().map(|(h, _)| h.seq).collect();
     assert_eq!(seqs, vec![5, 6], "only the good samples reach the bus");
     assert_eq!(got[0].1, pose);
-    // Give the downlink a moment to count what came last.
-    std::thread::sleep(Duration::from_millis(200));
+    // The foreign sample came from another publisher, so it may be counted after the last good
+    // one arrived: wait for the live figures to hold every sample sent.
+    let live = downlink.live_figures();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let f = live.lock().expect("figures").clone();
+        if f.samples + f.malformed + f.duplicates + f.unknown_topic >= 11
+            || Instant::now() > deadline
+        {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
     let f = downlink.finish().expect("finish");
     assert_eq!(
         (f.samples, f.malformed, f.duplicates, f.unknown_topic),
@@ -580,27 +593,9 @@ fn only_the_invited_certificate_name_publishes_into_the_session() {
 /// a panic.
 #[test]
 fn fuzz_corpus_of_the_link_wire_format_runs_without_a_panic() {
-    let dir = flexrec_schemas::fuzz::corpus_dir("link_wire");
     let seeds = flexrec_link::fuzz::seeds();
     assert!(seeds.len() > 20, "{} seeds", seeds.len());
-    for (name, data) in &seeds {
-        let path = dir.join(format!("seed-{name}"));
-        if std::env::var_os("FLEXREC_WRITE_FUZZ_SEEDS").is_some() {
-            std::fs::create_dir_all(&dir).expect("corpus directory");
-            std::fs::write(&path, data).expect("write a seed");
-        }
-        let committed = std::fs::read(&path).unwrap_or_else(|e| {
-            panic!(
-                "{}: {e} (FLEXREC_WRITE_FUZZ_SEEDS=1 writes it)",
-                path.display()
-            )
-        });
-        assert!(
-            &committed == data,
-            "{} is not what the encoder writes",
-            path.display()
-        );
-    }
+    flexrec_schemas::fuzz::check_seeds("link_wire", &seeds);
     let n = flexrec_schemas::fuzz::replay_corpus("link_wire", flexrec_link::fuzz::link_wire);
     assert!(n >= seeds.len());
     // The honest seeds are accepted, the hostile ones refused: the corpus reaches both sides.
