@@ -44,6 +44,9 @@ pub const DEVICE_TIMELINE: &str = "device_time";
 /// Name of the frame-index timeline.
 pub const FRAME_TIMELINE: &str = "frame";
 
+/// Colour of a plugin's mesh without vertex colours of its own.
+pub const PLUGIN_MESH_RGB: [u8; 3] = [90, 200, 120];
+
 /// Where the rerun stream goes.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum RerunTarget {
@@ -279,6 +282,8 @@ pub struct Inspector {
     robot_plotted: bool,
     /// Whether a plugin's scalars were plotted.
     plugins_plotted: bool,
+    /// A plugin's mesh was logged (its 3D view is in the layout since).
+    plugin_meshes: bool,
     /// Topics of the file's channels, in file order.
     topics: Vec<String>,
     /// `calibration.json`, once read.
@@ -398,6 +403,7 @@ impl Inspector {
             alignment_plotted: false,
             robot_plotted: false,
             plugins_plotted: false,
+            plugin_meshes: false,
             topics: Vec::new(),
             calibration: None,
             early_layout: None,
@@ -425,8 +431,21 @@ impl Inspector {
     }
 
     /// Logs a triangle mesh (world frame) at `entity` as [`MeshLog::log`] does.
-    pub fn log_mesh(&self, entity: &str, mesh: &TriangleMesh, rgb: [u8; 3]) -> Result<()> {
-        self.meshes.log(&self.rec, entity, mesh, rgb)
+    /// A plugin's mesh (`world/plugins/...`) puts the plugins' 3D view into the layout, at once.
+    pub fn log_mesh(&mut self, entity: &str, mesh: &TriangleMesh, rgb: [u8; 3]) -> Result<()> {
+        self.meshes.log(&self.rec, entity, mesh, rgb)?;
+        self.plugin_mesh_seen(entity)
+    }
+
+    fn plugin_mesh_seen(&mut self, entity: &str) -> Result<()> {
+        if self.plugin_meshes || !entity.starts_with("world/plugins/") {
+            return Ok(());
+        }
+        self.plugin_meshes = true;
+        if self.options.blueprint && self.blueprint_sent {
+            self.send_blueprint()?;
+        }
+        Ok(())
     }
 
     /// What was logged so far.
@@ -594,8 +613,20 @@ impl Inspector {
             t if t == flexrec_msgs::TriangleMesh::TYPE_NAME => {
                 let mesh: TriangleMesh = Self::decode(msg)?;
                 self.set_time(msg.log_time_ns, msg.publish_time_ns);
-                self.meshes
-                    .log(&self.rec, "world/mesh", &mesh, [200, 120, 60])?;
+                // The capture system's mesh is the scene's; a plugin's output read back from a
+                // file (`/plugins/<plugin>/<name>`) goes where the live plugin logs it.
+                match topic.strip_prefix("/plugins/") {
+                    Some(rest) => {
+                        let entity = format!("world/plugins/{rest}");
+                        self.meshes
+                            .log(&self.rec, &entity, &mesh, PLUGIN_MESH_RGB)?;
+                        self.plugin_mesh_seen(&entity)?;
+                    }
+                    None => {
+                        self.meshes
+                            .log(&self.rec, "world/mesh", &mesh, [200, 120, 60])?;
+                    }
+                }
                 self.stats.meshes += 1;
             }
             t if t == flexrec_msgs::Scalars::TYPE_NAME => {
@@ -1147,6 +1178,7 @@ impl Inspector {
             robot: self.robot_plotted || early.is_some_and(|l| l.robot),
             plugins: self.plugins_plotted || early.is_some_and(|l| l.plugins),
             alignment: self.alignment_plotted || early.is_some_and(|l| l.alignment),
+            plugin_meshes: self.plugin_meshes || early.is_some_and(|l| l.plugin_meshes),
             eye: self
                 .calibration
                 .as_ref()

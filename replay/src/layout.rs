@@ -5,7 +5,10 @@
 //! `calibration.json`; flexrec writes both before the data), so the viewer shows it while the
 //! data streams in. The 3D view leaves out the depth images (they stay in their camera views;
 //! in 3D rerun would draw each as a colormapped depth cloud over the coloured point clouds) and
-//! its eye looks at the object's rest pose from the side of the first Kinect.
+//! its eye looks at the object's rest pose from the side of the first Kinect. A file or replay
+//! with a plugin's meshes (`/plugins/<plugin>/mesh`, the reconstruction coloured by its
+//! distance to the ground truth) gets a second 3D view beside the scene, with the same eye:
+//! the prediction there, the ground truth in the scene.
 
 use crate::{ReplayError, Result};
 use flexrec_schemas::topics::{self, ColorTopic};
@@ -35,6 +38,8 @@ pub struct Layout {
     pub plugins: bool,
     /// The alignment residual plot.
     pub alignment: bool,
+    /// The plugins' meshes in a 3D view of their own, beside the scene.
+    pub plugin_meshes: bool,
     /// The 3D eye, when the calibration places the object.
     pub eye: Option<Eye>,
 }
@@ -91,6 +96,10 @@ impl Layout {
                 .into_iter()
                 .any(|t| t.starts_with("/plugins/") && t.ends_with("/scalars")),
             alignment: has(topics::ALIGNMENT_RESIDUALS.name()),
+            plugin_meshes: topics
+                .clone()
+                .into_iter()
+                .any(|t| t.starts_with("/plugins/") && t.ends_with("/mesh")),
             eye: Self::eye(calibration),
         }
     }
@@ -133,6 +142,7 @@ impl Layout {
             && (self.robot || !seen.robot)
             && (self.plugins || !seen.plugins)
             && (self.alignment || !seen.alignment)
+            && (self.plugin_meshes || !seen.plugin_meshes)
     }
 
     /// Sends the layout to `rec` as its blueprint.
@@ -169,7 +179,8 @@ impl Layout {
         if self.plugins {
             plot_views.push(TimeSeriesView::new("plugins").with_origin("plugins").into());
         }
-        // Depth images stay in their camera views.
+        // Depth images stay in their camera views; the plugins' meshes go to their own view.
+        let world = flexrec_schemas::lab::WORLD_FRAME;
         let contents: Vec<String> = std::iter::once("+ $origin/**".to_string())
             .chain(
                 self.images
@@ -177,19 +188,40 @@ impl Layout {
                     .filter(|e| e.contains("_depth_optical/"))
                     .map(|e| format!("- /{e}")),
             )
+            .chain(self.plugin_meshes.then(|| format!("- /{world}/plugins/**")))
             .collect();
-        let scene: ContainerLike = Spatial3DView::new("scene")
-            .with_origin(flexrec_schemas::lab::WORLD_FRAME)
-            .with_contents(contents)
-            .into();
-        let scene_path = match &scene {
-            ContainerLike::View(v) => Some(v.blueprint_path()),
-            _ => None,
+        let scene_view = Spatial3DView::new(if self.plugin_meshes {
+            "scene (ground truth)"
+        } else {
+            "scene"
+        })
+        .with_origin(world)
+        .with_contents(contents);
+        let mut top: Vec<ContainerLike> = vec![scene_view.into()];
+        if self.plugin_meshes {
+            top.push(
+                Spatial3DView::new("reconstruction (green: on the ground truth, red: 10 mm off)")
+                    .with_origin(world)
+                    .with_contents([format!("+ /{world}/plugins/**")])
+                    .into(),
+            );
+        }
+        let views_3d: Vec<_> = top
+            .iter()
+            .filter_map(|v| match v {
+                ContainerLike::View(v) => Some(v.blueprint_path()),
+                _ => None,
+            })
+            .collect();
+        let top: ContainerLike = if top.len() == 1 {
+            top.remove(0)
+        } else {
+            Horizontal::new(top).into()
         };
         let left = if plot_views.is_empty() {
-            Vertical::new([scene])
+            Vertical::new([top])
         } else {
-            Vertical::new([scene, ContainerLike::from(Grid::new(plot_views))])
+            Vertical::new([top, ContainerLike::from(Grid::new(plot_views))])
                 .with_row_shares([0.62, 0.38])
         };
         let root = Horizontal::new([ContainerLike::from(left), Grid::new(camera_views).into()])
@@ -204,7 +236,7 @@ impl Layout {
                     .with_timeline(crate::inspect::SESSION_TIMELINE)
                     .with_state(PanelState::Expanded),
             );
-        let (Some(eye), Some(scene_path)) = (self.eye, scene_path) else {
+        let Some(eye) = self.eye else {
             return blueprint
                 .send(rec, BlueprintActivation::default())
                 .map_err(rerun_err);
@@ -247,15 +279,17 @@ impl Layout {
             .memory()
             .map_err(rerun_err)?;
         eye_stream.set_time_sequence("blueprint", 0);
-        eye_stream
-            .log(
-                format!("{scene_path}/EyeControls3D"),
-                &rerun::external::re_sdk_types::blueprint::archetypes::EyeControls3D::new()
-                    .with_position(eye.position)
-                    .with_look_target(eye.target)
-                    .with_eye_up([0.0, 0.0, 1.0]),
-            )
-            .map_err(rerun_err)?;
+        for view_path in &views_3d {
+            eye_stream
+                .log(
+                    format!("{view_path}/EyeControls3D"),
+                    &rerun::external::re_sdk_types::blueprint::archetypes::EyeControls3D::new()
+                        .with_position(eye.position)
+                        .with_look_target(eye.target)
+                        .with_eye_up([0.0, 0.0, 1.0]),
+                )
+                .map_err(rerun_err)?;
+        }
         eye_stream.flush_blocking().map_err(rerun_err)?;
         msgs.extend(eye_storage.take().into_iter().filter(|m| {
             m.store_id() == &blueprint_id && matches!(m, re_log_types::LogMsg::ArrowMsg(..))
@@ -293,7 +327,7 @@ mod tests {
                 "world/ee/d405_0_color_optical/image"
             ]
         );
-        assert!(!l.robot && !l.plugins && !l.alignment);
+        assert!(!l.robot && !l.plugins && !l.alignment && !l.plugin_meshes);
         let eye = l.eye.expect("an eye");
         assert_eq!(eye.target, [0.5, 0.0, 0.05]);
         // Towards kinect_0 (+x), 0.8 m away, raised.
@@ -303,5 +337,14 @@ mod tests {
         assert!(!l.covers(&seen));
         assert!(l.covers(&Layout::default()));
         assert_eq!(Layout::eye(&serde_json::json!({})), None);
+        // A file with a plugin's mesh and scalars (`flexrec replay --plugin recon --out`): its
+        // 3D view and its plots.
+        let with_plugin = topics
+            .iter()
+            .copied()
+            .chain(["/plugins/recon/mesh", "/plugins/recon/scalars"]);
+        let p = Layout::predict(with_plugin, &calibration);
+        assert!(p.plugin_meshes && p.plugins);
+        assert!(!l.covers(&p) && p.covers(&l));
     }
 }

@@ -272,7 +272,7 @@ impl Replay {
                             process_bundle(
                                 plugin.as_mut(),
                                 bundle,
-                                inspector.as_ref(),
+                                inspector.as_mut(),
                                 writer.as_mut(),
                                 channels,
                                 &mut out_written,
@@ -317,7 +317,7 @@ impl Replay {
                 process_bundle(
                     plugin.as_mut(),
                     bundle,
-                    inspector.as_ref(),
+                    inspector.as_mut(),
                     writer.as_mut(),
                     channels,
                     &mut out_written,
@@ -330,7 +330,7 @@ impl Replay {
                 outputs,
                 last_log,
                 last_pub,
-                inspector.as_ref(),
+                inspector.as_mut(),
                 writer.as_mut(),
                 channels,
                 &mut out_written,
@@ -378,7 +378,7 @@ fn same_file(a: &Path, b: &Path) -> bool {
 fn process_bundle(
     plugin: &mut dyn Plugin,
     bundle: &Bundle<'_>,
-    inspector: Option<&crate::inspect::Inspector>,
+    inspector: Option<&mut crate::inspect::Inspector>,
     writer: Option<&mut McapWriter<BufWriter<File>>>,
     channels: &mut HashMap<String, (u16, u32)>,
     written: &mut u64,
@@ -404,7 +404,7 @@ fn emit(
     mut outputs: Outputs,
     log_time_ns: u64,
     publish_time_ns: u64,
-    inspector: Option<&crate::inspect::Inspector>,
+    inspector: Option<&mut crate::inspect::Inspector>,
     writer: Option<&mut McapWriter<BufWriter<File>>>,
     channels: &mut HashMap<String, (u16, u32)>,
     written: &mut u64,
@@ -415,7 +415,7 @@ fn emit(
     }
     let rerun_err = |e: rerun::RecordingStreamError| ReplayError::Rerun(e.to_string());
     if let Some(inspector) = inspector {
-        let rec = inspector.stream();
+        let rec = inspector.stream().clone();
         rec.set_timestamp_nanos_since_epoch(crate::inspect::SESSION_TIMELINE, log_time_ns as i64);
         rec.set_timestamp_nanos_since_epoch(
             crate::inspect::DEVICE_TIMELINE,
@@ -432,7 +432,7 @@ fn emit(
                 OutputItem::Mesh { name, mesh } => inspector.log_mesh(
                     &format!("world/plugins/{plugin}/{name}"),
                     mesh,
-                    [90, 200, 120],
+                    crate::inspect::PLUGIN_MESH_RGB,
                 )?,
                 OutputItem::Message { .. } => {}
             }
