@@ -9,7 +9,7 @@ use flexrec_bus::{
 use flexrec_schemas::flexrec_msgs::{LinkCounters, StreamCounters, StreamStatus};
 use flexrec_schemas::mcap_chunked::{ChunkedOptions, ChunkedReport, ChunkedWriter};
 use flexrec_schemas::mcap_io::{
-    Attachment, Compression, LINK_METADATA, Qos, STREAM_STATUS_METADATA,
+    Attachment, Compression, DEVICE_CONTRACT_METADATA, LINK_METADATA, Qos, STREAM_STATUS_METADATA,
 };
 use flexrec_schemas::std_msgs::Header;
 use flexrec_schemas::tf2_msgs::TFMessage;
@@ -703,6 +703,31 @@ fn on_event(
     Ok(())
 }
 
+/// The `flexrec.device_contract` metadata record every recording of the writer carries: the
+/// version of the device contract (`docs/device-contract.md`,
+/// [`flexrec_bus::DEVICE_CONTRACT_VERSION`]) its samples arrived by, the bus sample header it
+/// read (iceoryx2 type name and size) and the session document format devices are handed.
+pub fn device_contract_record() -> BTreeMap<String, String> {
+    let mut record = BTreeMap::new();
+    record.insert(
+        "version".to_string(),
+        flexrec_bus::DEVICE_CONTRACT_VERSION.to_string(),
+    );
+    record.insert(
+        "sample_header".to_string(),
+        format!(
+            "{} ({} bytes)",
+            flexrec_bus::sample_header_type_name(),
+            std::mem::size_of::<flexrec_bus::SampleHeader>()
+        ),
+    );
+    record.insert(
+        "session_document".to_string(),
+        crate::document::DOCUMENT_FORMAT.to_string(),
+    );
+    record
+}
+
 /// Records until every publisher has left (or died), or `stop` is set. `progress` is called
 /// about every status period. The calling thread receives from the bus and copies each sample
 /// into its chunk; the chunked writer's `mcap-chunks` thread compresses and writes the chunks.
@@ -745,9 +770,14 @@ pub fn record(
     }
     let status_topic =
         mcap.add_topic::<StreamStatus>(topics::STREAM_STATUS.name(), Qos::Reliable, policy.other)?;
+    // The contract is this writer's own record: one copied from a played file names the
+    // contract that file was recorded under, not the one its samples arrived by here.
     for (name, values) in &opts.metadata {
-        mcap.add_metadata(name, values)?;
+        if name != DEVICE_CONTRACT_METADATA {
+            mcap.add_metadata(name, values)?;
+        }
     }
+    mcap.add_metadata(DEVICE_CONTRACT_METADATA, &device_contract_record())?;
     for a in &opts.attachments {
         mcap.attach(a)?;
     }

@@ -11,7 +11,8 @@ use flexrec_recorder::writer::record;
 use flexrec_schemas::flexrec_msgs::{Contact, StreamCounters, StreamStatus};
 use flexrec_schemas::geometry_msgs::{Wrench, WrenchStamped};
 use flexrec_schemas::mcap_io::{
-    FileEvent, McapReader, ReadFilter, SESSION_METADATA, STREAM_STATUS_METADATA,
+    DEVICE_CONTRACT_METADATA, FileEvent, McapReader, ReadFilter, SESSION_METADATA,
+    STREAM_STATUS_METADATA,
 };
 use flexrec_schemas::std_msgs::Header;
 use flexrec_schemas::tf2_msgs::TFMessage;
@@ -179,6 +180,14 @@ fn published_samples_land_in_the_file_with_their_sequence_times_and_the_document
         serde_json::from_slice(&attachments["calibration.json"]).expect("calibration JSON");
     assert_eq!(calibration, doc.calibration);
     assert!(attachments.contains_key("template_sponge.obj"));
+    // The device contract the samples arrived by (docs/device-contract.md).
+    let contract = &metadata[DEVICE_CONTRACT_METADATA];
+    assert_eq!(contract["version"], flexrec_bus::DEVICE_CONTRACT_VERSION);
+    assert_eq!(
+        contract["sample_header"],
+        "flexrec_bus::header::SampleHeader (48 bytes)"
+    );
+    assert_eq!(contract["session_document"], "flexrec-session/1");
     // The final counters: what was published was received, nothing lost.
     let status = &metadata[STREAM_STATUS_METADATA];
     h.note(format!("{STREAM_STATUS_METADATA}: {status:?}"));

@@ -31,6 +31,10 @@ pub const STREAM_STATUS_METADATA: &str = "flexrec.stream_status";
 /// its peers (mutual TLS and the invited certificate names, or plain TCP by `--insecure`) and
 /// the peers it refused.
 pub const LINK_METADATA: &str = "flexrec.link";
+/// Name of the metadata record every recording of the bus carries: the device contract
+/// (`docs/device-contract.md`) its devices published under (`version`), the bus sample header
+/// (`sample_header`) and the session document format (`session_document`).
+pub const DEVICE_CONTRACT_METADATA: &str = "flexrec.device_contract";
 /// Name of the alignment metadata record written by `flexrec align`.
 pub const ALIGNMENT_METADATA: &str = "flexrec.alignment";
 

@@ -2,6 +2,13 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+/// The version of the device contract (`docs/device-contract.md`): what a process built outside
+/// this workspace must do to publish into a session, from the session document it is handed,
+/// through the bus services and this header's layout, to the payload's encoding. Raised whenever
+/// any of it changes in a way such a process would notice; every recording names it in its
+/// `flexrec.device_contract` metadata record.
+pub const DEVICE_CONTRACT_VERSION: &str = "1";
+
 /// `flags` bit: `log_time_ns` holds a session-timebase time.
 pub const FLAG_LOG_TIME_VALID: u32 = 1;
 
@@ -51,6 +58,13 @@ impl SampleHeader {
     pub fn source_seq(&self) -> Option<u32> {
         (self.flags & FLAG_SOURCE_SEQ_VALID != 0).then_some(self.source_seq)
     }
+}
+
+/// The name iceoryx2 knows [`SampleHeader`] by, which the user header of every topic's service
+/// is declared with and a publisher of another language must declare too: the `ZeroCopySend`
+/// derive's default, Rust's own name of the type (`flexrec_bus::header::SampleHeader`).
+pub fn sample_header_type_name() -> &'static str {
+    std::any::type_name::<SampleHeader>()
 }
 
 /// The meaningful payload of a received sample: the first `header.payload_len` bytes of the
@@ -154,5 +168,34 @@ mod tests {
         assert_eq!((h.seq, h.source_seq()), (3, Some(41)));
         assert_eq!(std::mem::size_of::<SampleHeader>(), 48);
         assert!(h.publish_wall_ns > 1_700_000_000_000_000_000);
+    }
+
+    /// The layout `docs/device-contract.md` gives for device contract 1: a change here is a
+    /// change of the contract, and of its version.
+    #[test]
+    fn the_header_layout_is_the_device_contracts() {
+        use std::mem::{align_of, offset_of, size_of};
+        assert_eq!(DEVICE_CONTRACT_VERSION, "1");
+        assert_eq!(
+            sample_header_type_name(),
+            "flexrec_bus::header::SampleHeader"
+        );
+        assert_eq!(
+            (size_of::<SampleHeader>(), align_of::<SampleHeader>()),
+            (48, 8)
+        );
+        assert_eq!(
+            [
+                offset_of!(SampleHeader, seq),
+                offset_of!(SampleHeader, device_time_ns),
+                offset_of!(SampleHeader, log_time_ns),
+                offset_of!(SampleHeader, payload_len),
+                offset_of!(SampleHeader, flags),
+                offset_of!(SampleHeader, source_seq),
+                offset_of!(SampleHeader, publish_wall_ns),
+            ],
+            [0, 8, 16, 24, 32, 36, 40]
+        );
+        assert_eq!((FLAG_LOG_TIME_VALID, FLAG_SOURCE_SEQ_VALID), (1, 2));
     }
 }
