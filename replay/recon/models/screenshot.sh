@@ -27,7 +27,7 @@ with open(sys.argv[1], "rb") as f:
     reader = make_reader(f, decoder_factories=[DecoderFactory()])
     first = reader.get_summary().statistics.message_start_time
     best = max(
-        (m.ros_msg.normal_force_n, m.message.log_time)
+        (m.decoded_message.normal_force_n, m.message.log_time)
         for m in reader.iter_decoded_messages(topics=["/robot/contact"])
     )
 print(f"{(best[1] - first) / 1e9 + 0.05:.3f}")

@@ -346,6 +346,10 @@ impl Transport for IoxTransport {
             let deadline = Instant::now() + spec.reliable_block_timeout();
             let mut acks = 0u64;
             while acks < receivers as u64 {
+                // A process that gave its sends up (its session is gone) does not wait either.
+                if SENDS_ABANDONED.load(Ordering::Relaxed) {
+                    break;
+                }
                 let left = deadline.saturating_duration_since(Instant::now());
                 if left.is_zero() {
                     tracing::warn!(
@@ -357,7 +361,10 @@ impl Transport for IoxTransport {
                     break;
                 }
                 attached_listener
-                    .timed_wait(|activation| acks += activation.count, left)
+                    .timed_wait(
+                        |activation| acks += activation.count,
+                        left.min(ABANDON_CHECK),
+                    )
                     .map_err(|e| port_err("listener", format!("{e:?}")))?;
             }
         }
@@ -525,6 +532,10 @@ impl Drop for LatchKeeper {
         }
     }
 }
+
+/// How often a new reliable publisher waiting for its receivers' acknowledgements looks whether
+/// the process gave its sends up.
+const ABANDON_CHECK: Duration = Duration::from_millis(50);
 
 /// Set once the process gives its sends up ([`abandon_blocked_sends`]).
 static SENDS_ABANDONED: AtomicBool = AtomicBool::new(false);

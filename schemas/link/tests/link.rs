@@ -124,13 +124,14 @@ fn a_device_sample_crosses_the_link_with_its_header_and_payload_unchanged() {
         let up =
             scope.spawn(|| uplink.run(&host_bus, &stop, &|| done.load(Ordering::Relaxed), 1 << 20));
         let mut publisher = device_bus.publisher(&topic).expect("publisher");
-        // The uplink's bus receiver subscribed before this publisher existed: the start-up
-        // handshake returns once it has attached, so nothing published after it is missed.
-        assert_eq!(
-            flexrec_bus::handshake(&[&publisher], 1, Duration::from_secs(10)).expect("handshake"),
-            1,
-            "the uplink never attached to the device's publisher"
-        );
+        // The uplink creates its bus receiver in its own thread: wait until it is there, then
+        // the start-up handshake returns once it has attached, so nothing published after it
+        // is missed. (Asserted after the scope: a panic here would wait for the uplink forever.)
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while publisher.receivers() == 0 && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let acks = flexrec_bus::handshake(&[&publisher], 1, Duration::from_secs(10));
         for i in 0..3u8 {
             let payload = depth_image(i);
             publisher
@@ -141,8 +142,14 @@ fn a_device_sample_crosses_the_link_with_its_header_and_payload_unchanged() {
                 .expect("publish");
         }
         done.store(true, Ordering::Relaxed);
-        up.join().expect("uplink thread").expect("uplink")
+        (up.join().expect("uplink thread").expect("uplink"), acks)
     });
+    let (report, acks) = report;
+    assert_eq!(
+        acks.expect("handshake"),
+        1,
+        "the uplink never attached to the device's publisher"
+    );
     assert_eq!(report.samples, 3, "{report:?}");
     let got = receive(&mut receiver, 3, Duration::from_secs(10));
     assert_eq!(got.len(), 3, "samples received over the link");
