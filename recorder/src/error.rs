@@ -58,8 +58,8 @@ pub enum RecorderError {
         /// What was found.
         reason: String,
     },
-    /// JPEG encoding failed.
-    #[error("JPEG encoding of {topic} failed: {reason}")]
+    /// Rendering a frame of a JPEG stream, or coding it, failed.
+    #[error("rendering or JPEG encoding of {topic} failed: {reason}")]
     Jpeg {
         /// The topic.
         topic: String,

@@ -20,9 +20,7 @@ pub struct CameraCost {
     /// The rate the camera streams at, Hz.
     pub rate_hz: f64,
     /// Wall time per frame of each render phase (indexed like [`RenderPhase::ALL`]), ms.
-    pub phase_ms: [f64; 9],
-    /// Wall time per frame of the on-board JPEG encoder (Kinect, capture system), ms.
-    pub jpeg_ms: f64,
+    pub phase_ms: [f64; 10],
     /// Wall time per frame of serialising the images into their CDR messages (the copies into
     /// the bus sample), ms.
     pub cdr_ms: f64,
@@ -30,6 +28,9 @@ pub struct CameraCost {
     pub wall_ms: f64,
     /// Thread CPU time per frame, ms, where the OS reports it.
     pub cpu_ms: Option<f64>,
+    /// Where the camera delivers JPEG: the share of its MCUs copied from the coded background
+    /// ([`LabRenderer::capture_jpeg`]) rather than coded, and the bytes of coded MCUs kept.
+    pub jpeg_reuse: Option<(f64, usize)>,
 }
 
 impl CameraCost {
@@ -97,11 +98,33 @@ fn schema_error(e: flexrec_schemas::Error) -> crate::SimError {
     }
 }
 
-/// Encodes and serialises a captured frame as the camera's device publishes it; returns the
-/// JPEG and CDR times, ns.
-fn publish_capture(capture: &Capture<'_>, out: &mut Outputs) -> Result<(u64, u64)> {
+/// Whether `id`'s device delivers its colour as JPEG (made by [`LabRenderer::capture_jpeg`]).
+fn delivers_jpeg(id: CameraId) -> bool {
+    matches!(topics::camera(id).color, ColorTopic::Jpeg(_))
+}
+
+/// Captures frame `index` of `id` as its device does (the colour coded on board where the camera
+/// delivers JPEG, into `jpeg`).
+fn capture<'r>(
+    renderer: &'r mut LabRenderer,
+    world: &World,
+    id: CameraId,
+    index: u64,
+    jpeg: &mut Vec<u8>,
+) -> Result<Capture<'r>> {
+    jpeg.clear();
+    Ok(if delivers_jpeg(id) {
+        renderer.capture_jpeg(world, id, index, jpeg)?
+    } else {
+        renderer.capture(world, id, index)?
+    })
+}
+
+/// Serialises a captured frame (and its JPEG, where the camera delivers one) as the camera's
+/// device publishes it; returns the CDR time, ns.
+fn publish_capture(capture: &Capture<'_>, jpeg: &mut Vec<u8>, out: &mut Outputs) -> Result<u64> {
     let id = capture.frame.camera;
-    let (mut jpeg_ns, mut cdr_ns) = (0u64, 0u64);
+    let mut cdr_ns = 0u64;
     let header = Header::new(capture.color_timing.mid_exposure_ltc_ns, id.color_frame());
     if let Some(color) = &capture.frame.color {
         let (w, h) = (color.intrinsics.width, color.intrinsics.height);
@@ -121,16 +144,12 @@ fn publish_capture(capture: &Capture<'_>, out: &mut Outputs) -> Result<(u64, u64
             }
             ColorTopic::Jpeg(_) => {
                 let t = Instant::now();
-                let mut jpeg = Vec::with_capacity(color.rgb8.len() / 8);
-                crate::camera::encode_onboard_jpeg(color.rgb8, w, h, &mut jpeg)?;
-                let t2 = Instant::now();
-                jpeg_ns += (t2 - t).as_nanos() as u64;
                 out.publish(&CompressedImage {
                     header: header.clone(),
                     format: "jpeg".into(),
-                    data: jpeg,
+                    data: std::mem::take(jpeg),
                 })?;
-                cdr_ns += t2.elapsed().as_nanos() as u64;
+                cdr_ns += t.elapsed().as_nanos() as u64;
             }
         }
     }
@@ -149,7 +168,7 @@ fn publish_capture(capture: &Capture<'_>, out: &mut Outputs) -> Result<(u64, u64
         })?;
         cdr_ns += t.elapsed().as_nanos() as u64;
     }
-    Ok((jpeg_ns, cdr_ns))
+    Ok(cdr_ns)
 }
 
 /// Makes `frames` frames of every camera of `renderer` as their devices do (capture, encode,
@@ -167,15 +186,19 @@ pub fn capture_bench(
         .map(|c| (c.id, c.frame_rate_hz))
         .collect();
     let mut out = Outputs::default();
+    let mut jpeg = Vec::new();
     for (id, _) in &ids {
-        let c = renderer.capture(world, *id, 0)?;
-        publish_capture(&c, &mut out)?;
+        let c = capture(renderer, world, *id, 0, &mut jpeg)?;
+        publish_capture(&c, &mut jpeg, &mut out)?;
+    }
+    for (id, _) in &ids {
+        renderer.take_jpeg_counts(*id);
     }
     renderer.set_profiling(true);
     let start = world.protocol_start_ltc_ns() - world.session_start_ltc_ns();
     let span = world.protocol_duration_s() * 1e9;
     let mut phases = vec![PhaseTimes::default(); ids.len()];
-    let mut extra = vec![(0u64, 0u64, 0u64); ids.len()];
+    let mut extra = vec![(0u64, 0u64); ids.len()];
     let mut cpu = vec![Some(0u64); ids.len()];
     for k in 0..frames {
         let t_ns = start as f64 + span * k as f64 / frames as f64;
@@ -184,20 +207,28 @@ pub fn capture_bench(
             let index = ((t_ns * 1e-9 * rate) as u64).min(count.saturating_sub(1));
             let cpu0 = flexrec_base::cpu::thread_cpu_ns();
             let t0 = Instant::now();
-            let capture = renderer.capture(world, id, index)?;
-            let (jpeg, cdr) = publish_capture(&capture, &mut out)?;
+            let captured = capture(renderer, world, id, index, &mut jpeg)?;
+            let cdr = publish_capture(&captured, &mut jpeg, &mut out)?;
             let wall = t0.elapsed().as_nanos() as u64;
             cpu[j] = match (cpu[j], cpu0, flexrec_base::cpu::thread_cpu_ns()) {
                 (Some(acc), Some(a), Some(b)) => Some(acc + b.saturating_sub(a)),
                 _ => None,
             };
             phases[j].add(&renderer.take_profile());
-            extra[j].0 += jpeg;
-            extra[j].1 += cdr;
-            extra[j].2 += wall;
+            extra[j].0 += cdr;
+            extra[j].1 += wall;
         }
     }
     renderer.set_profiling(false);
+    let reuse: Vec<Option<(f64, usize)>> = ids
+        .iter()
+        .map(|(id, _)| {
+            renderer.take_jpeg_counts(*id).map(|(c, kept)| {
+                let all = (c.copied + c.coded).max(1) as f64;
+                (c.copied as f64 / all, kept)
+            })
+        })
+        .collect();
     let per_frame = |ns: u64| ns as f64 * 1e-6 / frames as f64;
     let cameras = ids
         .iter()
@@ -207,10 +238,10 @@ pub fn capture_bench(
             frames,
             rate_hz,
             phase_ms: RenderPhase::ALL.map(|p| per_frame(phases[j].get(p))),
-            jpeg_ms: per_frame(extra[j].0),
-            cdr_ms: per_frame(extra[j].1),
-            wall_ms: per_frame(extra[j].2),
+            cdr_ms: per_frame(extra[j].0),
+            wall_ms: per_frame(extra[j].1),
             cpu_ms: cpu[j].map(per_frame),
+            jpeg_reuse: reuse[j],
         })
         .collect();
     Ok(CaptureBench { cameras })
@@ -238,8 +269,8 @@ pub fn sim_report(bench: &CaptureBench, object: &str, frames: usize) -> Report {
         head += &format!(" {:>8}", p.name());
     }
     head += &format!(
-        " {:>8} {:>8} {:>8} {:>8} {:>8}",
-        "jpeg", "cdr", "frame", "cores", "x real"
+        " {:>8} {:>8} {:>8} {:>8}",
+        "cdr", "frame", "cores", "x real"
     );
     sec.text(head);
     for c in &bench.cameras {
@@ -249,14 +280,23 @@ pub fn sim_report(bench: &CaptureBench, object: &str, frames: usize) -> Report {
             line += &format!(" {:>8.2}", v * s);
         }
         line += &format!(
-            " {:>8.2} {:>8.2} {:>8.2} {:>8.3} {:>8.2}",
-            c.jpeg_ms * s,
+            " {:>8.2} {:>8.2} {:>8.3} {:>8.2}",
             c.cdr_ms * s,
             c.frame_ms(),
             c.cores(),
             1.0 / c.cores().max(1e-12)
         );
         sec.text(line);
+    }
+    for c in &bench.cameras {
+        if let Some((share, kept)) = c.jpeg_reuse {
+            sec.text(format!(
+                "{}: {:.1}% of the JPEG's MCUs copied from the coded background ({:.1} MB kept)",
+                c.camera.as_str(),
+                100.0 * share,
+                kept as f64 / 1e6
+            ));
+        }
     }
     let cpu_known = bench.cameras.iter().all(|c| c.cpu_ms.is_some());
     sec.figure(Figure::new(

@@ -158,9 +158,10 @@ struct Bits {
 const BLOCK_BYTES_MAX: usize = 512;
 
 impl Bits {
-    /// Appends the low `len` bits of `bits` (len <= 32).
+    /// Appends the low `len` bits of `bits` (len <= 32), byte-stuffed where `STUFF` (the scan as
+    /// written) or not (the bit strings the MCU cache keeps).
     #[inline(always)]
-    fn put(&mut self, buf: &mut [u8], bits: u32, len: u32) {
+    fn put<const STUFF: bool>(&mut self, buf: &mut [u8], bits: u32, len: u32) {
         self.acc = (self.acc << len) | u64::from(bits);
         self.n += len;
         if self.n >= 32 {
@@ -168,7 +169,7 @@ impl Bits {
             let word = (self.acc >> self.n) as u32;
             // A 0xFF byte in `word` is a zero byte in `!word`.
             let inv = !word;
-            if inv.wrapping_sub(0x0101_0101) & !inv & 0x8080_8080 == 0 {
+            if !STUFF || inv.wrapping_sub(0x0101_0101) & !inv & 0x8080_8080 == 0 {
                 buf[self.pos..self.pos + 4].copy_from_slice(&word.to_be_bytes());
                 self.pos += 4;
             } else {
@@ -193,7 +194,7 @@ impl Bits {
     fn flush(&mut self, buf: &mut [u8]) {
         let pad = (8 - self.n % 8) % 8;
         if pad > 0 {
-            self.put(buf, (1 << pad) - 1, pad);
+            self.put::<true>(buf, (1 << pad) - 1, pad);
         }
         while self.n >= 8 {
             self.n -= 8;
@@ -224,7 +225,7 @@ fn category(v: i32) -> (u32, u32) {
 /// Writes one block of quantized coefficients (`q` in the DCT's transposed layout) in zig-zag
 /// order (`mask`: the non-zero ones, bit k for zig-zag position k).
 #[inline(always)]
-fn encode_block(
+fn encode_block<const STUFF: bool>(
     buf: &mut [u8],
     state: &mut Bits,
     q: &[i32; 64],
@@ -237,7 +238,7 @@ fn encode_block(
     *prev_dc = q[0];
     let (nbits, bits) = category(diff);
     let (code, len) = t.dc.codes[nbits as usize];
-    b.put(buf, (code << nbits) | bits, len + nbits);
+    b.put::<STUFF>(buf, (code << nbits) | bits, len + nbits);
     // The AC coefficients that are not zero.
     let mut mask = mask & !1;
     let mut last = 0u32;
@@ -248,16 +249,16 @@ fn encode_block(
         last = k;
         while run >= 16 {
             let (code, len) = t.ac.codes[0xF0];
-            b.put(buf, code, len);
+            b.put::<STUFF>(buf, code, len);
             run -= 16;
         }
         let (nbits, bits) = category(q[ZIGZAG_T[k as usize]]);
         let (code, len) = t.ac.codes[((run << 4) | nbits) as usize];
-        b.put(buf, (code << nbits) | bits, len + nbits);
+        b.put::<STUFF>(buf, (code << nbits) | bits, len + nbits);
     }
     if last < 63 {
         let (code, len) = t.ac.codes[0x00];
-        b.put(buf, code, len);
+        b.put::<STUFF>(buf, code, len);
     }
     *state = b;
 }
@@ -390,8 +391,9 @@ const ZIGZAG_T: [usize; 64] = {
     t
 };
 
-/// Converts the eight image rows `y0..y0 + 8` (the last row repeated below the image, the last
-/// column to the right) to level-shifted Y at full and Cb, Cr at half horizontal resolution.
+/// Converts columns `x0..x1` (even, at most `padded`) of the eight image rows `y0..y0 + 8` (the
+/// last row repeated below the image, the last column to the right) to level-shifted Y at full
+/// and Cb, Cr at half horizontal resolution; the rest of the row buffers is left as it was.
 /// Each row goes through planar `f32` red, green and blue (`planes`, `3 * padded` long) so that
 /// the conversions run over contiguous lanes and vectorise.
 #[allow(clippy::too_many_arguments)]
@@ -401,6 +403,7 @@ fn convert_rows(
     width: usize,
     height: usize,
     y0: usize,
+    (x0, x1): (usize, usize),
     padded: usize,
     planes: &mut [f32],
     yp: &mut [f32],
@@ -410,14 +413,15 @@ fn convert_rows(
     let half = padded / 2;
     let (red, rest) = planes.split_at_mut(padded);
     let (green, blue) = rest.split_at_mut(padded);
+    let inside = x1.min(width).max(x0);
     for j in 0..8 {
         let src = (y0 + j).min(height - 1);
         let line = &rgb[src * width * 3..(src + 1) * width * 3];
-        for (((px, r), g), b) in line
+        for (((px, r), g), b) in line[3 * x0.min(width)..3 * inside.min(width)]
             .chunks_exact(3)
-            .zip(red.iter_mut())
-            .zip(green.iter_mut())
-            .zip(blue.iter_mut())
+            .zip(red[x0..].iter_mut())
+            .zip(green[x0..].iter_mut())
+            .zip(blue[x0..].iter_mut())
         {
             *r = f32::from(px[0]);
             *g = f32::from(px[1]);
@@ -425,18 +429,23 @@ fn convert_rows(
         }
         // The padding repeats the last column.
         let last = &line[3 * (width - 1)..];
-        for x in width..padded {
+        for x in inside..x1 {
             red[x] = f32::from(last[0]);
             green[x] = f32::from(last[1]);
             blue[x] = f32::from(last[2]);
         }
-        let yrow = &mut yp[j * padded..(j + 1) * padded];
-        for (((yy, &r), &g), &b) in yrow.iter_mut().zip(&*red).zip(&*green).zip(&*blue) {
+        let yrow = &mut yp[j * padded + x0..j * padded + x1];
+        for (((yy, &r), &g), &b) in yrow
+            .iter_mut()
+            .zip(&red[x0..x1])
+            .zip(&green[x0..x1])
+            .zip(&blue[x0..x1])
+        {
             *yy = 0.299 * r + 0.587 * g + 0.114 * b - 128.0;
         }
         let cbrow = &mut cb[j * half..(j + 1) * half];
         let crrow = &mut cr[j * half..(j + 1) * half];
-        for p in 0..half {
+        for p in x0 / 2..x1 / 2 {
             let rs = red[2 * p] + red[2 * p + 1];
             let gs = green[2 * p] + green[2 * p + 1];
             let bs = blue[2 * p] + blue[2 * p + 1];
@@ -504,6 +513,7 @@ impl Scan<'_> {
                 w,
                 h,
                 row * 8,
+                (0, padded),
                 padded,
                 &mut planes,
                 &mut yp,
@@ -515,14 +525,209 @@ impl Scan<'_> {
                 for x0 in [16 * m, 16 * m + 8] {
                     let mask = transform_block(&yp, padded, x0, self.luma, &mut q);
                     reserve(out, bits);
-                    encode_block(out, bits, &q, mask, &mut dc[0], self.luma);
+                    encode_block::<true>(out, bits, &q, mask, &mut dc[0], self.luma);
                 }
                 let mask = transform_block(&cb, half, 8 * m, self.chroma, &mut q);
                 reserve(out, bits);
-                encode_block(out, bits, &q, mask, &mut dc[1], self.chroma);
+                encode_block::<true>(out, bits, &q, mask, &mut dc[1], self.chroma);
                 let mask = transform_block(&cr, half, 8 * m, self.chroma, &mut q);
                 reserve(out, bits);
-                encode_block(out, bits, &q, mask, &mut dc[2], self.chroma);
+                encode_block::<true>(out, bits, &q, mask, &mut dc[2], self.chroma);
+            }
+        }
+    }
+}
+
+impl Scan<'_> {
+    /// [`Scan::encode`] reusing `cache` as `plan` allows: with AVX2, BMI1, BMI2 and LZCNT where
+    /// the processor has all four, else on the baseline target.
+    fn encode_cached(
+        &self,
+        out: &mut Vec<u8>,
+        bits: &mut Bits,
+        plan: &RowPlan<'_>,
+        cache: &mut McuCache,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if crate::simd::avx2_bmi() {
+            // SAFETY: `simd::avx2_bmi` found every feature of the list `encode_cached_avx2` is
+            // compiled for (avx2, bmi1, bmi2, lzcnt) on this processor.
+            #[allow(unsafe_code)]
+            unsafe {
+                self.encode_cached_avx2(out, bits, plan, cache)
+            };
+            return;
+        }
+        self.encode_rows_cached(out, bits, plan, cache);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,bmi1,bmi2,lzcnt")]
+    fn encode_cached_avx2(
+        &self,
+        out: &mut Vec<u8>,
+        bits: &mut Bits,
+        plan: &RowPlan<'_>,
+        cache: &mut McuCache,
+    ) {
+        self.encode_rows_cached(out, bits, plan, cache);
+    }
+
+    #[inline(always)]
+    fn encode_rows_cached(
+        &self,
+        out: &mut Vec<u8>,
+        bits: &mut Bits,
+        plan: &RowPlan<'_>,
+        cache: &mut McuCache,
+    ) {
+        let (w, h) = (self.width, self.height);
+        let mcus_per_row = w.div_ceil(16);
+        let mcu_rows = h.div_ceil(8);
+        let padded = mcus_per_row * 16;
+        let half = padded / 2;
+        let McuCache {
+            rows,
+            row_bits,
+            mcu_start,
+            planes,
+            yp,
+            cb,
+            cr,
+            counts,
+            ..
+        } = cache;
+        planes.resize(3 * padded, 0.0);
+        yp.resize(8 * padded, 0.0);
+        cb.resize(8 * half, 0.0);
+        cr.resize(8 * half, 0.0);
+        mcu_start.resize(mcus_per_row + 1, 0);
+        let mut to_keep: Vec<(usize, [i32; 3])> = Vec::with_capacity(mcus_per_row);
+        let mut q = [0i32; 64];
+        for row in 0..mcu_rows {
+            if row > 0 {
+                reserve(out, bits);
+                out[bits.pos] = 0xFF;
+                out[bits.pos + 1] = 0xD0 + ((row - 1) % 8) as u8;
+                bits.pos += 2;
+            }
+            let dirty = &plan.dirty[row * mcus_per_row..(row + 1) * mcus_per_row];
+            let slot = plan.slots[row].map(|s| s as usize);
+            if let Some(s) = slot
+                && rows.len() <= s
+            {
+                rows.resize_with(s + 1, CachedRow::default);
+            }
+            let mut kept = slot.map(|s| &mut rows[s]);
+            if let Some(k) = kept.as_mut()
+                && k.mcus.len() != mcus_per_row
+            {
+                k.mcus = vec![None; mcus_per_row];
+            }
+            let all_clean = kept.is_some() && !dirty.contains(&true);
+            // A whole row kept: its bytes as written.
+            if all_clean && let Some(whole) = kept.as_ref().and_then(|k| k.whole.as_ref()) {
+                if out.len() < bits.pos + whole.len() + BLOCK_BYTES_MAX {
+                    out.resize(bits.pos + whole.len() + (1 << 16), 0);
+                }
+                out[bits.pos..bits.pos + whole.len()].copy_from_slice(whole);
+                bits.pos += whole.len();
+                counts.copied += mcus_per_row as u64;
+                continue;
+            }
+            // An MCU's kept bits hold where it and its predecessor show the slot's content.
+            let reusable = |m: usize| !dirty[m] && (m == 0 || !dirty[m - 1]);
+            let cached = |k: &Option<&mut CachedRow>, m: usize| {
+                k.as_ref().and_then(|k| k.mcus[m]).filter(|_| reusable(m))
+            };
+            let first = (0..mcus_per_row).find(|&m| cached(&kept, m).is_none());
+            let last = (0..mcus_per_row)
+                .rev()
+                .find(|&m| cached(&kept, m).is_none());
+            if let (Some(first), Some(last)) = (first, last) {
+                convert_rows(
+                    self.rgb8,
+                    w,
+                    h,
+                    row * 8,
+                    (16 * first, 16 * (last + 1)),
+                    padded,
+                    planes,
+                    yp,
+                    cb,
+                    cr,
+                );
+            }
+            // The row's bits without stuffing, MCU by MCU.
+            let mut raw = Bits {
+                acc: 0,
+                n: 0,
+                pos: 0,
+            };
+            let mut dc = [0i32; 3];
+            to_keep.clear();
+            for m in 0..mcus_per_row {
+                mcu_start[m] = 8 * raw.pos + raw.n as usize;
+                if let Some(c) = cached(&kept, m)
+                    && let Some(k) = kept.as_ref()
+                {
+                    copy_bits::<false>(
+                        &mut raw,
+                        row_bits,
+                        &k.arena,
+                        8 * c.byte as usize,
+                        c.bits as usize,
+                    );
+                    dc = c.dc;
+                    counts.copied += 1;
+                    continue;
+                }
+                for x0 in [16 * m, 16 * m + 8] {
+                    let mask = transform_block(yp, padded, x0, self.luma, &mut q);
+                    reserve(row_bits, &raw);
+                    encode_block::<false>(row_bits, &mut raw, &q, mask, &mut dc[0], self.luma);
+                }
+                let mask = transform_block(cb, half, 8 * m, self.chroma, &mut q);
+                reserve(row_bits, &raw);
+                encode_block::<false>(row_bits, &mut raw, &q, mask, &mut dc[1], self.chroma);
+                let mask = transform_block(cr, half, 8 * m, self.chroma, &mut q);
+                reserve(row_bits, &raw);
+                encode_block::<false>(row_bits, &mut raw, &q, mask, &mut dc[2], self.chroma);
+                counts.coded += 1;
+                // Kept for the next image where it shows the slot's content after a
+                // predecessor that does.
+                if kept.as_ref().is_some_and(|k| k.mcus[m].is_none()) && reusable(m) {
+                    to_keep.push((m, dc));
+                }
+            }
+            mcu_start[mcus_per_row] = 8 * raw.pos + raw.n as usize;
+            finish_raw(row_bits, &mut raw);
+            if let Some(k) = kept.as_mut() {
+                for &(m, dc) in &to_keep {
+                    let mut arena = Bits {
+                        acc: 0,
+                        n: 0,
+                        pos: k.arena_len,
+                    };
+                    let byte = arena.pos as u32;
+                    let (start, len) = (mcu_start[m], mcu_start[m + 1] - mcu_start[m]);
+                    copy_bits::<false>(&mut arena, &mut k.arena, row_bits, start, len);
+                    finish_raw(&mut k.arena, &mut arena);
+                    k.arena_len = arena.pos;
+                    k.mcus[m] = Some(CachedMcu {
+                        byte,
+                        bits: len as u32,
+                        dc,
+                    });
+                }
+            }
+            // Into the file, stuffed, padded to the restart marker.
+            let row_start = bits.pos;
+            copy_bits::<true>(bits, out, row_bits, 0, mcu_start[mcus_per_row]);
+            reserve(out, bits);
+            bits.flush(out);
+            if all_clean && let Some(k) = kept.as_mut() {
+                k.whole = Some(out[row_start..bits.pos].to_vec());
             }
         }
     }
@@ -551,6 +756,32 @@ pub fn encode_rgb_422(
     quality: u8,
     out: &mut Vec<u8>,
 ) -> Result<(), SimError> {
+    let (luma, chroma) = start_image(rgb8, width, height, quality, out)?;
+    let scan = Scan {
+        rgb8,
+        width: width as usize,
+        height: height as usize,
+        luma: &luma,
+        chroma: &chroma,
+    };
+    let mut bits = Bits {
+        acc: 0,
+        n: 0,
+        pos: out.len(),
+    };
+    scan.encode(out, &mut bits);
+    end_image(out, bits);
+    Ok(())
+}
+
+/// Checks the image, writes the headers up to the scan's and returns the tables.
+fn start_image(
+    rgb8: &[u8],
+    width: u32,
+    height: u32,
+    quality: u8,
+    out: &mut Vec<u8>,
+) -> Result<(Tables, Tables), SimError> {
     let bad = |message: String| SimError::InvalidConfig {
         field: "colour image",
         value: format!("{width}x{height}, {} bytes", rgb8.len()),
@@ -602,7 +833,187 @@ pub fn encode_rgb_422(
     dht(out, 0x11, &CHROMA_AC_BITS, &CHROMA_AC_VALUES);
     segment(out, 0xDD, &(mcus_per_row as u16).to_be_bytes());
     segment(out, 0xDA, &[3, 1, 0x00, 2, 0x11, 3, 0x11, 0, 63, 0]);
+    Ok((luma, chroma))
+}
 
+/// Writes out what the scan holds and the end-of-image marker.
+fn end_image(out: &mut Vec<u8>, mut bits: Bits) {
+    reserve(out, &bits);
+    bits.flush(out);
+    out.truncate(bits.pos);
+    out.extend_from_slice(&[0xFF, 0xD9]);
+}
+
+/// Which parts of an image repeat content seen before, for [`encode_rgb_422_cached`].
+#[derive(Debug, Clone, Copy)]
+pub struct RowPlan<'a> {
+    /// Per row of MCUs (8 pixel rows each, top to bottom): the slot of [`McuCache`] that holds
+    /// the coded MCUs of the content this row's clean MCUs show, or `None` (nothing of the row
+    /// is kept). A slot must name the same pixels every time it is given for a clean MCU, and
+    /// slots are small numbers (the cache grows to the largest one given).
+    pub slots: &'a [Option<u32>],
+    /// Per MCU, row-major (rows of MCUs times MCUs per row): whether the MCU may show other
+    /// pixels than its row's slot content (it is coded from the image and not kept).
+    pub dirty: &'a [bool],
+}
+
+/// The bits of one clean MCU as coded after a clean predecessor (or first in its row).
+#[derive(Debug, Clone, Copy)]
+struct CachedMcu {
+    /// Byte offset of its bits in the slot's arena (each MCU starts on a byte).
+    byte: u32,
+    /// Length in bits.
+    bits: u32,
+    /// The DC predictors after it (Y, Cb, Cr).
+    dc: [i32; 3],
+}
+
+/// What one slot of [`McuCache`] holds: MCUs one at a time as they are first coded clean, and
+/// the whole row as written (stuffed, padded to its restart marker) once it was coded all clean.
+#[derive(Debug, Clone, Default)]
+struct CachedRow {
+    /// The kept MCUs' bits, `arena_len` bytes and spare room after them.
+    arena: Vec<u8>,
+    arena_len: usize,
+    mcus: Vec<Option<CachedMcu>>,
+    whole: Option<Vec<u8>>,
+}
+
+/// Counts of [`McuCache`]'s work since it was made or last asked.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct McuCacheCounts {
+    /// MCUs transformed and coded from the image.
+    pub coded: u64,
+    /// MCUs whose kept bits were copied (as part of a row or on their own).
+    pub copied: u64,
+}
+
+/// Coded MCUs of image content that recurs (a fixed camera's static background under one of a
+/// few noise patterns), kept per slot so that [`encode_rgb_422_cached`] copies their bits
+/// instead of transforming and coding them again. The file is byte for byte the one
+/// [`encode_rgb_422`] writes for the same pixels: every row starts afresh after its restart
+/// marker, and an MCU's kept bits are only used after a predecessor with the same content (the
+/// DC coefficients are coded as differences along the row).
+#[derive(Debug, Clone, Default)]
+pub struct McuCache {
+    /// Image size and quality the kept bits are for.
+    format: Option<(usize, usize, u8)>,
+    rows: Vec<CachedRow>,
+    /// One row's bits, unstuffed, before they go to the file.
+    row_bits: Vec<u8>,
+    mcu_start: Vec<usize>,
+    planes: Vec<f32>,
+    yp: Vec<f32>,
+    cb: Vec<f32>,
+    cr: Vec<f32>,
+    counts: McuCacheCounts,
+}
+
+impl McuCache {
+    /// An empty cache.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Forgets every kept MCU (the content behind the slots changed).
+    pub fn clear(&mut self) {
+        self.rows.clear();
+    }
+
+    /// Bytes of coded data kept.
+    pub fn kept_bytes(&self) -> usize {
+        self.rows
+            .iter()
+            .map(|r| r.arena.capacity() + r.whole.as_ref().map_or(0, Vec::capacity))
+            .sum()
+    }
+
+    /// The counts since the last call, reset.
+    pub fn take_counts(&mut self) -> McuCacheCounts {
+        std::mem::take(&mut self.counts)
+    }
+}
+
+/// Copies `len` bits of `src` from bit `start` on (most significant bit first; `src` at least 8
+/// bytes longer than the last byte read) into the coder `dst` over `buf`.
+#[inline(always)]
+fn copy_bits<const STUFF: bool>(
+    dst: &mut Bits,
+    buf: &mut Vec<u8>,
+    src: &[u8],
+    start: usize,
+    len: usize,
+) {
+    // Stuffing at most doubles the bytes.
+    let need = dst.pos + 2 * (len / 8) + BLOCK_BYTES_MAX;
+    if buf.len() < need {
+        buf.resize(need.max(2 * buf.len()), 0);
+    }
+    let mut b = *dst;
+    let end = start + len;
+    let mut bit = start;
+    let word_at = |bit: usize| {
+        let i = bit >> 3;
+        let w = u64::from_be_bytes(src[i..i + 8].try_into().expect("eight bytes"));
+        w << (bit & 7)
+    };
+    while bit + 32 <= end {
+        b.put::<STUFF>(buf, (word_at(bit) >> 32) as u32, 32);
+        bit += 32;
+    }
+    let rest = (end - bit) as u32;
+    if rest > 0 {
+        b.put::<STUFF>(buf, (word_at(bit) >> (64 - rest)) as u32, rest);
+    }
+    *dst = b;
+}
+
+/// Writes out the bits a coder without stuffing holds, zero-padded to a byte, and leaves 8
+/// spare bytes after them (for [`copy_bits`]'s reads).
+fn finish_raw(buf: &mut Vec<u8>, bits: &mut Bits) {
+    let n = bits.n;
+    if n > 0 {
+        let pad = (8 - n % 8) % 8;
+        let v = (bits.acc << pad) as u32 & (((1u64 << (n + pad)) - 1) as u32);
+        for k in (0..(n + pad) / 8).rev() {
+            buf[bits.pos] = (v >> (8 * k)) as u8;
+            bits.pos += 1;
+        }
+    }
+    bits.acc = 0;
+    bits.n = 0;
+    if buf.len() < bits.pos + 8 {
+        buf.resize(bits.pos + 8, 0);
+    }
+}
+
+/// [`encode_rgb_422`] for images whose rows repeat content seen before (`plan`): the MCUs
+/// `cache` holds for a row's slot are copied where they are clean, the rest is transformed and
+/// coded, and clean MCUs coded afresh are kept for the next image. The same bytes as
+/// [`encode_rgb_422`] of `rgb8`, if the plan is true to the pixels.
+pub fn encode_rgb_422_cached(
+    rgb8: &[u8],
+    width: u32,
+    height: u32,
+    quality: u8,
+    out: &mut Vec<u8>,
+    plan: &RowPlan<'_>,
+    cache: &mut McuCache,
+) -> Result<(), SimError> {
+    let (w, h) = (width as usize, height as usize);
+    let (mcus, rows) = (w.div_ceil(16), h.div_ceil(8));
+    if plan.slots.len() != rows || plan.dirty.len() != rows * mcus {
+        return Err(SimError::InvalidConfig {
+            field: "JPEG row plan",
+            value: format!("{} rows, {} MCUs", plan.slots.len(), plan.dirty.len()),
+            message: format!("a {width}x{height} image has {rows} rows of {mcus} MCUs"),
+        });
+    }
+    let (luma, chroma) = start_image(rgb8, width, height, quality, out)?;
+    if cache.format != Some((w, h, quality)) {
+        cache.clear();
+        cache.format = Some((w, h, quality));
+    }
     let scan = Scan {
         rgb8,
         width: w,
@@ -615,11 +1026,8 @@ pub fn encode_rgb_422(
         n: 0,
         pos: out.len(),
     };
-    scan.encode(out, &mut bits);
-    reserve(out, &bits);
-    bits.flush(out);
-    out.truncate(bits.pos);
-    out.extend_from_slice(&[0xFF, 0xD9]);
+    scan.encode_cached(out, &mut bits, plan, cache);
+    end_image(out, bits);
     Ok(())
 }
 
@@ -827,6 +1235,122 @@ mod tests {
             baseline.extend_from_slice(&[0xFF, 0xD9]);
             assert!(baseline == dispatched, "{w}x{h}: the two builds differ");
         }
+    }
+
+    /// Frames whose rows show one of a few background patterns, with rectangles drawn over
+    /// them, coded through the MCU cache: every frame's bytes are those of the plain encoder,
+    /// the cache copies most MCUs once it is warm, and it does so on both builds of the scan.
+    #[test]
+    fn the_mcu_cache_writes_the_bytes_of_the_plain_encoder() {
+        for (w, h) in [(1280usize, 720usize), (33, 31), (200, 64)] {
+            let patterns: Vec<Vec<u8>> = (0..3).map(|p| test_image(w, h, 11 + p)).collect();
+            let (mcus, rows) = (w.div_ceil(16), h.div_ceil(8));
+            let mut caches = [McuCache::new(), McuCache::new()];
+            let mut copied_late = 0;
+            let mut coded_late = 0;
+            for frame in 0..24u64 {
+                let mut rgb = vec![0u8; w * h * 3];
+                let mut slots = vec![None; rows];
+                for (row, slot) in slots.iter_mut().enumerate() {
+                    let key = mix64(frame << 20 ^ row as u64);
+                    let p = (key % 3) as usize;
+                    let (a, b) = (8 * row * w * 3, ((8 * row + 8).min(h)) * w * 3);
+                    rgb[a..b].copy_from_slice(&patterns[p][a..b]);
+                    // Now and then a row of the background's patterns is not declared.
+                    *slot = (key % 11 != 0).then_some((row * 3 + p) as u32);
+                }
+                // Two rectangles of other content, moving from frame to frame.
+                let over = test_image(w, h, 1000 + frame);
+                let mut dirty = vec![false; rows * mcus];
+                let rects = [
+                    (
+                        (frame as usize * 37) % w,
+                        (frame as usize * 13) % h,
+                        w / 3 + 1,
+                        h / 4 + 1,
+                    ),
+                    ((w / 2 + frame as usize * 5) % w, h / 2, 9, 17),
+                ];
+                for (x0, y0, rw, rh) in rects {
+                    let (x1, y1) = ((x0 + rw).min(w), (y0 + rh).min(h));
+                    for y in y0..y1 {
+                        rgb[(y * w + x0) * 3..(y * w + x1) * 3]
+                            .copy_from_slice(&over[(y * w + x0) * 3..(y * w + x1) * 3]);
+                    }
+                    for row in y0 / 8..y1.div_ceil(8) {
+                        for m in x0 / 16..x1.div_ceil(16) {
+                            dirty[row * mcus + m] = true;
+                        }
+                    }
+                }
+                let mut plain = vec![0x5A];
+                encode_rgb_422(&rgb, w as u32, h as u32, 90, &mut plain).unwrap();
+                let plan = RowPlan {
+                    slots: &slots,
+                    dirty: &dirty,
+                };
+                for (k, cache) in caches.iter_mut().enumerate() {
+                    let mut cached = vec![0x5A];
+                    let mut run = || {
+                        encode_rgb_422_cached(
+                            &rgb,
+                            w as u32,
+                            h as u32,
+                            90,
+                            &mut cached,
+                            &plan,
+                            cache,
+                        )
+                    };
+                    if k == 0 {
+                        run().unwrap();
+                    } else {
+                        crate::simd::baseline(run).unwrap();
+                    }
+                    assert!(
+                        cached == plain,
+                        "{w}x{h}, frame {frame}, build {k}: the cached coding differs"
+                    );
+                    let counts = cache.take_counts();
+                    assert_eq!(counts.coded + counts.copied, (rows * mcus) as u64);
+                    if frame >= 12 && k == 0 {
+                        copied_late += counts.copied;
+                        coded_late += counts.coded;
+                    }
+                }
+            }
+            // (The rectangles cover most of the small images.)
+            assert!(
+                copied_late > if w >= 1280 { 2 * coded_late } else { 0 },
+                "{w}x{h}: {copied_late} MCUs copied, {coded_late} coded once warm"
+            );
+            assert!(caches[0].kept_bytes() > 0);
+            caches[0].clear();
+            assert_eq!(caches[0].kept_bytes(), 0);
+        }
+    }
+
+    #[test]
+    fn a_row_plan_of_the_wrong_size_is_an_error() {
+        let rgb = test_image(32, 16, 1);
+        let mut out = Vec::new();
+        let mut cache = McuCache::new();
+        let slots = [None; 2];
+        let dirty = [false; 3];
+        let e = encode_rgb_422_cached(
+            &rgb,
+            32,
+            16,
+            90,
+            &mut out,
+            &RowPlan {
+                slots: &slots,
+                dirty: &dirty,
+            },
+            &mut cache,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("2 rows of 2 MCUs"), "{e}");
     }
 
     #[test]

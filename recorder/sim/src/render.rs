@@ -87,11 +87,13 @@ pub enum RenderPhase {
     ColorNoise,
     /// The depth image: invalidation, flying pixels, range noise, millimetres.
     Depth,
+    /// The on-board JPEG of the colour image ([`LabRenderer::capture_jpeg`]).
+    Jpeg,
 }
 
 impl RenderPhase {
     /// Every phase, in render order.
-    pub const ALL: [RenderPhase; 9] = [
+    pub const ALL: [RenderPhase; 10] = [
         RenderPhase::World,
         RenderPhase::Geometry,
         RenderPhase::Background,
@@ -101,6 +103,7 @@ impl RenderPhase {
         RenderPhase::Stick,
         RenderPhase::ColorNoise,
         RenderPhase::Depth,
+        RenderPhase::Jpeg,
     ];
 
     /// Short name for tables.
@@ -115,6 +118,7 @@ impl RenderPhase {
             RenderPhase::Stick => "stick",
             RenderPhase::ColorNoise => "noise",
             RenderPhase::Depth => "depth",
+            RenderPhase::Jpeg => "jpeg",
         }
     }
 }
@@ -123,7 +127,7 @@ impl RenderPhase {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct PhaseTimes {
     /// Indexed like [`RenderPhase::ALL`].
-    pub wall_ns: [u64; 9],
+    pub wall_ns: [u64; 10],
 }
 
 impl PhaseTimes {
@@ -1250,6 +1254,76 @@ struct View {
     /// The pixels [`shade_object`] shades this frame.
     object_pixels: Vec<u32>,
     world_from_view: Isometry3<f64>,
+    /// For a colour view whose camera delivers JPEG ([`LabRenderer::capture_jpeg`]): the coded
+    /// MCUs of its background and this frame's plan of the rows.
+    jpeg: Option<Box<JpegRows>>,
+}
+
+/// Noise patterns a static MCU row of a JPEG camera's background draws from, one per frame at
+/// random: each row's coded MCUs are kept for each pattern, so that a fixed camera's unchanged
+/// background is coded once per pattern rather than once per frame. The probability that a
+/// pixel of the background shows the same noise in two frames is 1 / 16; within a frame the
+/// noise is as before (one field read at positions no other pixel of the frame reads, except
+/// where two rows' patterns overlap in the field, at another pixel and channel).
+pub const STATIC_NOISE_PATTERNS: u64 = 16;
+
+/// The on-board JPEG encoder's memory of a fixed colour view ([`View::jpeg`]).
+#[derive(Debug, Default)]
+struct JpegRows {
+    cache: crate::jpeg::McuCache,
+    /// Per MCU row of the last frame: its cache slot (`row * STATIC_NOISE_PATTERNS +
+    /// pattern`), `None` where the background was not the cached one.
+    slots: Vec<Option<u32>>,
+    /// Per MCU of the last frame: whether it may differ from its row's background (drawn into,
+    /// the screen's content).
+    dirty: Vec<bool>,
+    /// The bounding rectangle of the screen's display pixels, whose content changes every frame.
+    screen: Option<Rect>,
+}
+
+impl JpegRows {
+    /// Plans the rows of a frame of a `w` x `h` view: static (slot and noise pattern per row,
+    /// from `frame_key`) where `background_cached`, with the MCUs that meet `drawn` or the
+    /// screen dirty; every row unplanned otherwise.
+    fn plan(
+        &mut self,
+        w: usize,
+        h: usize,
+        background_cached: bool,
+        drawn: Option<Rect>,
+        frame_key: u64,
+    ) {
+        let (mcus, rows) = (w.div_ceil(16), h.div_ceil(8));
+        self.slots.clear();
+        self.dirty.clear();
+        if !background_cached {
+            self.slots.resize(rows, None);
+            self.dirty.resize(rows * mcus, true);
+            return;
+        }
+        let meets = |r: &Option<Rect>, row: usize, m: usize| {
+            r.is_some_and(|r| {
+                r.y0 < 8 * row + 8 && 8 * row < r.y1 && r.x0 < 16 * m + 16 && 16 * m < r.x1
+            })
+        };
+        for row in 0..rows {
+            let pattern =
+                mix64(frame_key ^ ((row as u64) << 32) ^ 0x7061_7474) % STATIC_NOISE_PATTERNS;
+            self.slots
+                .push(Some((row as u64 * STATIC_NOISE_PATTERNS + pattern) as u32));
+            for m in 0..mcus {
+                self.dirty
+                    .push(meets(&drawn, row, m) || meets(&self.screen, row, m));
+            }
+        }
+    }
+
+    /// The colour noise field offset of the pattern of slot `slot` of view `view` (the
+    /// pattern's noise image, read at the pixel's position).
+    fn pattern_offset(seed: u64, view: usize, slot: u32) -> u64 {
+        let pattern = u64::from(slot) % STATIC_NOISE_PATTERNS;
+        mix64(seed ^ 0x6a70_6567_7061_7474 ^ ((view as u64) << 40) ^ pattern)
+    }
 }
 
 impl View {
@@ -1292,6 +1366,7 @@ impl View {
             frag_weights: Vec::new(),
             object_pixels: Vec::new(),
             world_from_view: Isometry3::identity(),
+            jpeg: None,
         }
     }
 
@@ -1841,11 +1916,31 @@ impl LabRenderer {
                 prof_mark(&mut self.profile, RenderPhase::Screen);
                 blend_stick(view, &self.scratch);
                 prof_mark(&mut self.profile, RenderPhase::Stick);
-                self.noise.add_color_noise(
-                    &view.color,
-                    &mut view.out_color,
-                    mix64(frame_key ^ 0xc0),
-                );
+                let offset = mix64(frame_key ^ 0xc0);
+                match view.jpeg.as_mut() {
+                    None => self
+                        .noise
+                        .add_color_noise(&view.color, &mut view.out_color, offset),
+                    Some(j) => {
+                        // Row by row: a row of the cached background draws one of the static
+                        // patterns, any other the frame's noise, at the pixel's position.
+                        let (w, h) = (view.intr.width as usize, view.intr.height as usize);
+                        j.plan(w, h, view.cache_key.is_some(), view.dirty, frame_key);
+                        for (row, slot) in j.slots.iter().enumerate() {
+                            let a = 3 * w * 8 * row;
+                            let b = (3 * w * (8 * row + 8)).min(3 * w * h);
+                            let base = match slot {
+                                Some(s) => JpegRows::pattern_offset(self.config.seed, vid, *s),
+                                None => offset,
+                            };
+                            self.noise.add_color_noise(
+                                &view.color[a..b],
+                                &mut view.out_color[a..b],
+                                base.wrapping_add(a as u64),
+                            );
+                        }
+                    }
+                }
                 prof_mark(&mut self.profile, RenderPhase::ColorNoise);
             }
             if let Some(d) = view.depth {
@@ -1872,6 +1967,77 @@ impl LabRenderer {
         camera: CameraId,
         index: u64,
     ) -> Result<Capture<'_>, SimError> {
+        let parts = self.capture_views(world, camera, index)?;
+        Ok(self.capture_of(parts))
+    }
+
+    /// [`LabRenderer::capture`] with the colour image also coded as the camera's on-board
+    /// encoder delivers it, into `jpeg` (appended): the bytes
+    /// [`crate::camera::encode_onboard_jpeg`] writes for the frame's colour image. From the
+    /// first call on, the camera's colour view keeps the coded MCUs of its background (a fixed
+    /// camera's) and copies them where a frame's pixels are the background's: each row of the
+    /// background then shows one of [`STATIC_NOISE_PATTERNS`] noise patterns, drawn per frame,
+    /// instead of noise of its own, which is what makes its coded MCUs recur.
+    pub fn capture_jpeg(
+        &mut self,
+        world: &World,
+        camera: CameraId,
+        index: u64,
+        jpeg: &mut Vec<u8>,
+    ) -> Result<Capture<'_>, SimError> {
+        let slot = self
+            .slots
+            .iter()
+            .position(|s| s.camera.id == camera)
+            .ok_or_else(|| SimError::UnknownCamera(camera.as_str().to_string()))?;
+        let cv = self.slots[slot].color_view;
+        if self.views[cv].jpeg.is_none() {
+            // The background is cast again (and the screen's pixels found with it).
+            self.views[cv].jpeg = Some(Box::default());
+            self.views[cv].cache_key = None;
+            self.views[cv].last_key = None;
+        }
+        let parts = self.capture_views(world, camera, index)?;
+        prof_start(&mut self.profile);
+        let view = &mut self.views[cv];
+        let (w, h) = (view.intr.width, view.intr.height);
+        let rows = view.jpeg.as_deref_mut().expect("set above");
+        crate::jpeg::encode_rgb_422_cached(
+            &view.out_color,
+            w,
+            h,
+            crate::camera::ONBOARD_JPEG_QUALITY,
+            jpeg,
+            &crate::jpeg::RowPlan {
+                slots: &rows.slots,
+                dirty: &rows.dirty,
+            },
+            &mut rows.cache,
+        )?;
+        prof_mark(&mut self.profile, RenderPhase::Jpeg);
+        Ok(self.capture_of(parts))
+    }
+
+    /// The on-board encoder's work for `camera` since the last call ([`LabRenderer::capture_jpeg`]),
+    /// and the bytes of coded MCUs it keeps; `None` before the camera's first JPEG.
+    pub fn take_jpeg_counts(
+        &mut self,
+        camera: CameraId,
+    ) -> Option<(crate::jpeg::McuCacheCounts, usize)> {
+        let slot = self.slots.iter().position(|s| s.camera.id == camera)?;
+        let rows = self.views[self.slots[slot].color_view]
+            .jpeg
+            .as_deref_mut()?;
+        Some((rows.cache.take_counts(), rows.cache.kept_bytes()))
+    }
+
+    /// Renders the views of frame `index` of `camera` ([`LabRenderer::capture`]).
+    fn capture_views(
+        &mut self,
+        world: &World,
+        camera: CameraId,
+        index: u64,
+    ) -> Result<CaptureParts, SimError> {
         let has_depth = self
             .camera(camera)
             .ok_or_else(|| SimError::UnknownCamera(camera.as_str().to_string()))?
@@ -1930,24 +2096,53 @@ impl LabRenderer {
                     .1
             }
         };
-        let mut frame = self.frame_of(
+        Ok(CaptureParts {
             slot,
-            Some(cw),
-            depth_timing.as_ref().map(window),
+            color_window: cw,
             world_from_color,
-        );
-        if held && let Some(d) = frame.depth.as_mut() {
-            let v = &self.views[self.slots[slot].color_view];
-            d.depth_mm = &v.held_depth_mm;
-            d.labels = &v.held_label;
-        }
-        Ok(Capture {
-            frame,
+            held,
             color_timing,
             depth_timing,
             state,
         })
     }
+
+    /// The capture of rendered views.
+    fn capture_of(&self, parts: CaptureParts) -> Capture<'_> {
+        let window = |t: &FrameTiming| (t.exposure_start_ltc_ns, t.exposure_end_ltc_ns);
+        let slot = parts.slot;
+        let mut frame = self.frame_of(
+            slot,
+            Some(parts.color_window),
+            parts.depth_timing.as_ref().map(window),
+            parts.world_from_color,
+        );
+        if parts.held
+            && let Some(d) = frame.depth.as_mut()
+        {
+            let v = &self.views[self.slots[slot].color_view];
+            d.depth_mm = &v.held_depth_mm;
+            d.labels = &v.held_label;
+        }
+        Capture {
+            frame,
+            color_timing: parts.color_timing,
+            depth_timing: parts.depth_timing,
+            state: parts.state,
+        }
+    }
+}
+
+/// What [`LabRenderer::capture_views`] rendered.
+struct CaptureParts {
+    slot: usize,
+    color_window: (i64, i64),
+    world_from_color: Isometry3<f64>,
+    /// Whether the depth image is the held one (one imager, two exposures).
+    held: bool,
+    color_timing: FrameTiming,
+    depth_timing: Option<FrameTiming>,
+    state: WorldState,
 }
 
 /// One frame of a camera as its device captures it ([`LabRenderer::capture`]).
@@ -1968,6 +2163,7 @@ pub struct Capture<'a> {
 /// else restoring only the rectangle the previous frame drew into.
 fn prepare_background(env: &Environment, tone: &ToneCurve, view: &mut View) {
     let grazing = view.depth.map(|d| d.min_incidence_cos as f32);
+    let w = view.intr.width as usize;
     let key = (env.table, env.screen, view.world_from_view);
     let previous = view.last_key.replace(key);
     if view.cache_key.as_ref() != Some(&key) {
@@ -2008,6 +2204,21 @@ fn prepare_background(env: &Environment, tone: &ToneCurve, view: &mut View) {
             l,
             screen,
         );
+        if let Some(j) = view.jpeg.as_mut() {
+            j.cache.clear();
+            j.screen = view.screen.iter().fold(None, |r, p| {
+                let (x, y) = (p.pixel as usize % w, p.pixel as usize / w);
+                Some(Rect::union(
+                    r,
+                    Rect {
+                        x0: x,
+                        y0: y,
+                        x1: x + 1,
+                        y1: y + 1,
+                    },
+                ))
+            });
+        }
         if moving {
             view.cache_key = None;
             return;
@@ -2022,7 +2233,6 @@ fn prepare_background(env: &Environment, tone: &ToneCurve, view: &mut View) {
     }
     view.bg_fresh = false;
     if let Some(r) = view.dirty.take() {
-        let w = view.intr.width as usize;
         for y in r.y0..r.y1 {
             let (a, b) = (y * w + r.x0, y * w + r.x1);
             view.inv_z[a..b].copy_from_slice(&view.bg_inv_z[a..b]);
@@ -3040,5 +3250,165 @@ mod tests {
             }
         }
         assert!(valid > 1_000_000, "{valid} valid depths compared");
+    }
+
+    /// The JPEG cameras' frames through [`LabRenderer::capture_jpeg`] over a poke: each JPEG is
+    /// byte for byte the plain encoder's of the frame's colour image (so the row plan is true to
+    /// the pixels), and once the coded background is warm most MCUs are copied.
+    #[test]
+    fn capture_jpeg_writes_the_plain_encoders_bytes_and_reuses_the_background() {
+        use crate::world::WorldConfig;
+        let world = World::new(WorldConfig::new("sponge")).unwrap();
+        let mut r = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+        let start = world.frame_count(CameraId::Kinect0) / 3;
+        for id in [CameraId::Kinect0, CameraId::Mvs1] {
+            let mut jpeg = Vec::new();
+            let mut late = crate::jpeg::McuCacheCounts::default();
+            for index in start..start + 80 {
+                jpeg.clear();
+                let cap = r.capture_jpeg(&world, id, index, &mut jpeg).unwrap();
+                let color = cap.frame.color.unwrap();
+                let mut plain = Vec::new();
+                crate::camera::encode_onboard_jpeg(
+                    color.rgb8,
+                    color.intrinsics.width,
+                    color.intrinsics.height,
+                    &mut plain,
+                )
+                .unwrap();
+                assert!(jpeg == plain, "{id} frame {index}: the JPEG differs");
+                let (counts, _) = r.take_jpeg_counts(id).unwrap();
+                if index >= start + 60 {
+                    late.coded += counts.coded;
+                    late.copied += counts.copied;
+                }
+            }
+            let share = late.copied as f64 / (late.copied + late.coded) as f64;
+            eprintln!("{id}: {:.1}% of the MCUs copied once warm", 100.0 * share);
+            assert!(share > 0.6, "{id}: {:.1}% copied", 100.0 * share);
+        }
+    }
+
+    /// Colour noise statistics of a fixed JPEG camera over consecutive frames: the static
+    /// patterns of [`LabRenderer::capture_jpeg`] against fresh noise every frame
+    /// ([`LabRenderer::capture`]). Per pixel and channel the noise has the same mean and sigma,
+    /// neighbours stay uncorrelated, and a pixel's noise in consecutive frames correlates by
+    /// about the chance that its row draws the same pattern (1 / 16) instead of not at all.
+    #[test]
+    fn static_noise_patterns_keep_the_noise_statistics_within_bounds() {
+        use crate::world::WorldConfig;
+        let world = World::new(WorldConfig::new("sponge")).unwrap();
+        let id = CameraId::Mvs0;
+        let start = world.frame_count(id) / 3;
+        let frames = 24u64;
+        let stats = |patterns: bool| {
+            let mut r = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+            let cv = r
+                .slots
+                .iter()
+                .find(|s| s.camera.id == id)
+                .unwrap()
+                .color_view;
+            let mut jpeg = Vec::new();
+            // Noise per sample, NaN where the clean value is near the ends (clamped noise).
+            let mut noise: Vec<Vec<f32>> = Vec::new();
+            for index in start..start + frames {
+                if patterns {
+                    r.capture_jpeg(&world, id, index, &mut jpeg).unwrap();
+                } else {
+                    r.capture(&world, id, index).unwrap();
+                }
+                let v = &r.views[cv];
+                noise.push(
+                    v.color
+                        .iter()
+                        .zip(&v.out_color)
+                        .map(|(&c, &o)| {
+                            if (16..240).contains(&c) {
+                                f32::from(o) - f32::from(c)
+                            } else {
+                                f32::NAN
+                            }
+                        })
+                        .collect(),
+                );
+            }
+            let w3 = 3 * r.views[cv].intr.width as usize;
+            let corr = |pairs: &mut dyn Iterator<Item = (f32, f32)>| {
+                let (mut n, mut sab, mut saa, mut sbb) = (0f64, 0f64, 0f64, 0f64);
+                for (a, b) in pairs.filter(|(a, b)| a.is_finite() && b.is_finite()) {
+                    let (a, b) = (f64::from(a), f64::from(b));
+                    n += 1.0;
+                    sab += a * b;
+                    saa += a * a;
+                    sbb += b * b;
+                }
+                sab / (saa * sbb).sqrt().max(1e-12) * (n / n.max(1.0))
+            };
+            let all: Vec<f64> = noise
+                .iter()
+                .flatten()
+                .filter(|v| v.is_finite())
+                .map(|&v| f64::from(v))
+                .collect();
+            let mean = all.iter().sum::<f64>() / all.len() as f64;
+            let sigma =
+                (all.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / all.len() as f64).sqrt();
+            let horizontal = corr(
+                &mut noise
+                    .iter()
+                    .flat_map(|f| f.iter().zip(&f[3..]).map(|(&a, &b)| (a, b))),
+            );
+            let vertical = corr(
+                &mut noise
+                    .iter()
+                    .flat_map(|f| f.iter().zip(&f[w3..]).map(|(&a, &b)| (a, b))),
+            );
+            let temporal = corr(
+                &mut noise
+                    .windows(2)
+                    .flat_map(|p| p[0].iter().zip(&p[1]).map(|(&a, &b)| (a, b))),
+            );
+            (mean, sigma, horizontal, vertical, temporal)
+        };
+        let old = stats(false);
+        let new = stats(true);
+        eprintln!(
+            "fresh noise: mean {:.4} sigma {:.4} corr x {:.4} y {:.4} t {:.4}",
+            old.0, old.1, old.2, old.3, old.4
+        );
+        eprintln!(
+            "patterns:    mean {:.4} sigma {:.4} corr x {:.4} y {:.4} t {:.4}",
+            new.0, new.1, new.2, new.3, new.4
+        );
+        assert!(
+            (new.0 - old.0).abs() < 0.02,
+            "mean {} against {}",
+            new.0,
+            old.0
+        );
+        assert!(
+            (new.1 - old.1).abs() < 0.02,
+            "sigma {} against {}",
+            new.1,
+            old.1
+        );
+        for (what, n, o) in [("horizontal", new.2, old.2), ("vertical", new.3, old.3)] {
+            assert!(
+                n.abs() < 0.01 && o.abs() < 0.01,
+                "{what} correlation {n} against {o}"
+            );
+        }
+        assert!(
+            old.4.abs() < 0.01,
+            "fresh noise correlates in time: {}",
+            old.4
+        );
+        let chance = 1.0 / STATIC_NOISE_PATTERNS as f64;
+        assert!(
+            (0.5 * chance..chance + 0.02).contains(&new.4),
+            "temporal correlation {} against the chance of a repeated pattern {chance}",
+            new.4
+        );
     }
 }

@@ -236,8 +236,19 @@ fn render(
     index: u64,
     jpeg_topic: Option<&str>,
 ) -> Result<Rendered> {
-    // Colour and depth in one call: a D405's two images come from one render of its imager.
-    let capture = renderer.capture(world, id, index)?;
+    // Colour and depth in one call: a D405's two images come from one render of its imager. A
+    // camera that delivers JPEG has its colour coded on board as the renderer makes it (the
+    // renderer keeps the coded MCUs of a fixed camera's background).
+    let mut jpeg = Vec::new();
+    let capture = match jpeg_topic {
+        None => renderer.capture(world, id, index)?,
+        Some(topic) => renderer
+            .capture_jpeg(world, id, index, &mut jpeg)
+            .map_err(|e| RecorderError::Jpeg {
+                topic: topic.to_string(),
+                reason: e.to_string(),
+            })?,
+    };
     let color = capture.frame.color.ok_or_else(|| RecorderError::Device {
         device: id.to_string(),
         reason: format!("{id} rendered no colour"),
@@ -245,15 +256,7 @@ fn render(
     let (width, height) = (color.intrinsics.width, color.intrinsics.height);
     let color_bytes = match jpeg_topic {
         None => color.rgb8.to_vec(),
-        Some(topic) => {
-            let mut jpeg = Vec::with_capacity(color.rgb8.len() / 8);
-            flexrec_sim::camera::encode_onboard_jpeg(color.rgb8, width, height, &mut jpeg)
-                .map_err(|e| RecorderError::Jpeg {
-                    topic: topic.to_string(),
-                    reason: e.to_string(),
-                })?;
-            jpeg
-        }
+        Some(_) => jpeg,
     };
     let depth = match (capture.depth_timing, capture.frame.depth) {
         (Some(t), Some(d)) => Some((d.le_bytes(), t)),
