@@ -195,6 +195,165 @@ struct SpeedArgs {
     /// directory].
     #[arg(long)]
     dir: Option<PathBuf>,
+    /// Another flexrec executable (e.g. a build of the main branch) to compare with: the
+    /// default rig's `flexrec session` is run by this executable and by BINARY in turn (as
+    /// child processes, alternating A B B A ...), and the bench prints each one's CPU-seconds
+    /// per lab-second and their ratio.
+    #[arg(long, value_name = "BINARY")]
+    baseline: Option<PathBuf>,
+    /// Sessions each executable runs in the comparison with --baseline.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=10))]
+    baseline_runs: u32,
+}
+
+/// One `flexrec session` run as a child process by one executable.
+#[derive(Debug, Clone)]
+struct ChildSession {
+    /// Lab time recorded, s (from the session's closing line).
+    lab_s: f64,
+    /// Streaming wall time, s (the same line).
+    wall_s: f64,
+    /// Samples dropped (the same line).
+    dropped: u64,
+    /// CPU seconds of the session's process and its device processes (user and system).
+    cpu_s: f64,
+}
+
+/// Reads `real time: F x (L s of lab time recorded in W s), D dropped` from a session's output.
+fn parse_realtime_line(output: &str) -> Option<(f64, f64, u64)> {
+    let line = output
+        .lines()
+        .rev()
+        .find(|l| l.starts_with("real time: "))?;
+    let lab = line.split_once('(')?.1.split_once(" s of lab time")?.0;
+    let wall = line.split_once("recorded in ")?.1.split_once(" s)")?.0;
+    let dropped = line.split_once("), ")?.1.split_once(" dropped")?.0;
+    Some((lab.parse().ok()?, wall.parse().ok()?, dropped.parse().ok()?))
+}
+
+/// Runs `exe session --sequences N --out FILE` as a child process and measures it.
+fn child_session(exe: &Path, sequences: u32, out: &Path) -> anyhow::Result<ChildSession> {
+    let cpu_before = flexrec_base::cpu::children_cpu_s()
+        .context("bench speed --baseline: no CPU time of child processes on this system")?;
+    let output = std::process::Command::new(exe)
+        .arg("session")
+        .arg("--sequences")
+        .arg(sequences.to_string())
+        .arg("--out")
+        .arg(out)
+        .stdin(std::process::Stdio::null())
+        .output()
+        .with_context(|| format!("starting {}", exe.display()))?;
+    let cpu_s = flexrec_base::cpu::children_cpu_s().unwrap_or(cpu_before) - cpu_before;
+    let _ = std::fs::remove_file(out);
+    let text = String::from_utf8_lossy(&output.stdout);
+    if !output.status.success() {
+        let err = String::from_utf8_lossy(&output.stderr);
+        let tail: Vec<&str> = err.lines().rev().take(5).collect();
+        anyhow::bail!(
+            "{} session failed ({}): {}",
+            exe.display(),
+            output.status,
+            tail.into_iter().rev().collect::<Vec<_>>().join(" | ")
+        );
+    }
+    let (lab_s, wall_s, dropped) = parse_realtime_line(&text).with_context(|| {
+        format!(
+            "{} session printed no `real time: ... s of lab time recorded in ... s, ... dropped` line",
+            exe.display()
+        )
+    })?;
+    Ok(ChildSession {
+        lab_s,
+        wall_s,
+        dropped,
+        cpu_s,
+    })
+}
+
+/// The comparison of `flexrec bench speed --baseline`: `runs` sessions of the default rig by
+/// this executable and by `baseline`, alternating (A B B A A B ...), added to `report`.
+fn baseline_comparison(
+    report: &mut Report,
+    baseline: &Path,
+    runs: u32,
+    sequences: u32,
+    dir: &Path,
+) -> anyhow::Result<()> {
+    use flexrec_base::bench::{Figure, Target};
+    let this = std::env::current_exe().context("finding this executable")?;
+    if !baseline.is_file() {
+        anyhow::bail!(
+            "bench speed --baseline {}: no such file",
+            baseline.display()
+        );
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut results: [Vec<ChildSession>; 2] = [Vec::new(), Vec::new()];
+    for k in 0..2 * runs as usize {
+        // A B B A A B ...: each executable as often first as second in a pair.
+        let which = (k + k / 2) % 2;
+        let exe = if which == 0 { &this } else { baseline };
+        println!(
+            "bench speed: default rig by {} ({} of {}) ...",
+            exe.display(),
+            results[which].len() + 1,
+            runs
+        );
+        let out = dir.join(format!("baseline-{k}.mcap"));
+        results[which].push(child_session(exe, sequences, &out)?);
+    }
+    let sec = report.section(format!(
+        "CPU per lab second of the default rig, {sequences} sequence(s), this build against {} (child processes, alternating)",
+        baseline.display()
+    ));
+    sec.text(format!(
+        "{:<10} {:>4} {:>8} {:>8} {:>8} {:>8} {:>8} {:>14}",
+        "build", "run", "lab s", "wall s", "x real", "dropped", "CPU s", "CPU-s / lab-s"
+    ));
+    let per_lab = |c: &ChildSession| c.cpu_s / c.lab_s.max(1e-9);
+    for (which, name) in [(0, "this"), (1, "baseline")] {
+        for (i, c) in results[which].iter().enumerate() {
+            sec.text(format!(
+                "{:<10} {:>4} {:>8.1} {:>8.1} {:>8.2} {:>8} {:>8.2} {:>14.3}",
+                name,
+                i + 1,
+                c.lab_s,
+                c.wall_s,
+                c.lab_s / c.wall_s.max(1e-9),
+                c.dropped,
+                c.cpu_s,
+                per_lab(c)
+            ));
+        }
+    }
+    let median = |which: usize| {
+        let v: Vec<f64> = results[which].iter().map(per_lab).collect();
+        flexrec_base::bench::quantile(&v, 0.5)
+    };
+    let (ours, theirs) = (median(0), median(1));
+    sec.figure(Figure::maybe(
+        "default rig: CPU-s per lab-s, this build (median)",
+        ours,
+        "CPU-s / lab-s",
+        "no session ran",
+    ))
+    .figure(Figure::maybe(
+        "default rig: CPU-s per lab-s, baseline (median)",
+        theirs,
+        "CPU-s / lab-s",
+        "no session ran",
+    ))
+    .figure(
+        Figure::maybe(
+            "default rig: CPU per lab second, this build / baseline",
+            ours.zip(theirs).map(|(a, b)| a / b.max(1e-12)),
+            "",
+            "no session ran",
+        )
+        .target(Target::AtMost(0.67)),
+    );
+    Ok(())
 }
 
 /// Arguments of `flexrec bench link`.
@@ -458,6 +617,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 Some(r) => r?.add_to(&mut report),
                 None => anyhow::bail!("bench speed: the default rig recorded nothing to replay"),
             }
+            if let Some(baseline) = &a.baseline {
+                let dir = work.join(format!("flexrec-bench-baseline-{}", std::process::id()));
+                let r =
+                    baseline_comparison(&mut report, baseline, a.baseline_runs, a.sequences, &dir);
+                let _ = std::fs::remove_dir_all(&dir);
+                r?;
+            }
             report
         }
         BenchCommand::Link(a) => link_bench(&a)?,
@@ -585,5 +751,20 @@ impl FeederLauncher for ExeFeeder {
                 reason: format!("could not start {}: {e}", self.exe.display()),
             })?;
         Ok(Box::new(child))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_sessions_closing_line_parses() {
+        let out = "attachments:\n  session.json\nreal time: 0.30x (4.0 s of lab time recorded in 13.3 s), 7 dropped (target 1.00x, 0 dropped)\n";
+        assert_eq!(parse_realtime_line(out), Some((4.0, 13.3, 7)));
+        assert_eq!(
+            parse_realtime_line("real time: unknown (no sample was recorded)"),
+            None
+        );
     }
 }
