@@ -179,7 +179,9 @@ impl NoiseField {
         let color = (0..COLOR_NOISE_LEN)
             .map(|_| {
                 let n: f32 = StandardNormal.sample(&mut rng);
-                (n * color_sigma_dn).round().clamp(-127.0, 127.0) as i8
+                // Rounded half up without a libm call (the baseline target has no rounding
+                // instruction).
+                fast_floor(n * color_sigma_dn + 0.5).clamp(-127, 127) as i8
             })
             .collect();
         let normal = (0..NORMAL_NOISE_LEN)

@@ -354,48 +354,16 @@ fn lambert(n: [f32; 3]) -> f32 {
     s
 }
 
-/// The static lab seen by the cameras.
-#[derive(Debug, Clone)]
-struct Environment {
-    table: TablePlane,
-    screen: ScreenPlacement,
-    floor_z: f32,
-    /// Rows of `screen_from_world` rotation.
-    screen_rot: [[f32; 3]; 3],
-    screen_center: [f32; 3],
+/// The room's textures: the table's wood, the floor's concrete, the walls' plaster.
+#[derive(Debug)]
+struct LabTextures {
     wood: Texture,
     concrete: Texture,
     plaster: Texture,
-    /// Lambert factors of the plane surfaces: floor, ceiling, walls -x, +x, -y, +y, table, screen front.
-    shade: [f32; 8],
-    tex_w: usize,
-    tex_h: usize,
 }
 
-/// Reciprocal distances from a ray origin to the planes along their axes: room walls x and y
-/// (`[-, +]` side), floor and ceiling, the table top.
-#[derive(Debug, Clone, Copy)]
-struct PlaneInverses {
-    x: [f32; 2],
-    y: [f32; 2],
-    z: [f32; 2],
-    top: f32,
-}
-
-/// What a background ray hits.
-#[derive(Debug, Clone, Copy)]
-struct Hit {
-    t: f32,
-    /// `1 / t`.
-    inv_t: f32,
-    label: u8,
-    normal: [f32; 3],
-    point: [f32; 3],
-    shade: f32,
-}
-
-impl Environment {
-    fn new(table: TablePlane, screen: ScreenPlacement, seed: u64) -> Self {
+impl LabTextures {
+    fn new(seed: u64) -> Self {
         // 512 x 512 texels of 2 mm: the table's wood repeats every 1.024 m. Planks 128 mm wide
         // along x with dark joints; growth-ring streaks along each plank, gently warped.
         let wood = Texture::from_fn(512, 512, |x, y| {
@@ -433,12 +401,96 @@ impl Environment {
             let g = 0.92 + 0.08 * n;
             [0.55 * g, 0.58 * g, 0.60 * g]
         });
+        let textures = LabTextures {
+            wood,
+            concrete,
+            plaster,
+        };
         debug_assert!(
-            [&wood, &concrete, &plaster]
+            [&textures.wood, &textures.concrete, &textures.plaster]
                 .iter()
                 .all(|t| t.level_count() == MIP_LEVELS),
             "background_lanes unrolls the mip choice for {MIP_LEVELS} levels"
         );
+        textures
+    }
+}
+
+/// The textures of every renderer of this process, by seed, while one holds them.
+static LAB_TEXTURES: SharedCache<u64, LabTextures> = std::sync::Mutex::new(Vec::new());
+/// The sensor noise fields of every renderer of this process, by seed and colour sigma bits.
+static NOISE_FIELDS: SharedCache<(u64, u32), NoiseField> = std::sync::Mutex::new(Vec::new());
+
+/// Values that every renderer of the process shares (each device process renders its cameras
+/// on threads of their own, each with a renderer, from the same seed): built by the first that
+/// needs one, dropped with the last holder.
+type SharedCache<K, T> = std::sync::Mutex<Vec<(K, std::sync::Weak<T>)>>;
+
+/// The value of `key` in `cache`, made by `make` when no holder is left. The lock is held while
+/// it is made, so threads that start together build it once.
+fn shared<K: PartialEq + Copy, T>(
+    cache: &SharedCache<K, T>,
+    key: K,
+    make: impl FnOnce() -> T,
+) -> std::sync::Arc<T> {
+    let mut entries = cache
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    entries.retain(|(_, w)| w.strong_count() > 0);
+    if let Some(v) = entries
+        .iter()
+        .find(|(k, _)| *k == key)
+        .and_then(|(_, w)| w.upgrade())
+    {
+        return v;
+    }
+    let v = std::sync::Arc::new(make());
+    entries.push((key, std::sync::Arc::downgrade(&v)));
+    v
+}
+
+/// The static lab seen by the cameras.
+#[derive(Debug, Clone)]
+struct Environment {
+    table: TablePlane,
+    screen: ScreenPlacement,
+    floor_z: f32,
+    /// Rows of `screen_from_world` rotation.
+    screen_rot: [[f32; 3]; 3],
+    screen_center: [f32; 3],
+    /// The room's textures, shared by every renderer of the process with the same seed.
+    textures: std::sync::Arc<LabTextures>,
+    /// Lambert factors of the plane surfaces: floor, ceiling, walls -x, +x, -y, +y, table, screen front.
+    shade: [f32; 8],
+    tex_w: usize,
+    tex_h: usize,
+}
+
+/// Reciprocal distances from a ray origin to the planes along their axes: room walls x and y
+/// (`[-, +]` side), floor and ceiling, the table top.
+#[derive(Debug, Clone, Copy)]
+struct PlaneInverses {
+    x: [f32; 2],
+    y: [f32; 2],
+    z: [f32; 2],
+    top: f32,
+}
+
+/// What a background ray hits.
+#[derive(Debug, Clone, Copy)]
+struct Hit {
+    t: f32,
+    /// `1 / t`.
+    inv_t: f32,
+    label: u8,
+    normal: [f32; 3],
+    point: [f32; 3],
+    shade: f32,
+}
+
+impl Environment {
+    fn new(table: TablePlane, screen: ScreenPlacement, seed: u64) -> Self {
+        let textures = shared(&LAB_TEXTURES, seed, || LabTextures::new(seed));
         let rot = screen.pose.rotation.to_rotation_matrix();
         let m = rot.matrix().transpose();
         let screen_rot = [0, 1, 2].map(|r| [0, 1, 2].map(|c| m[(r, c)] as f32));
@@ -463,9 +515,7 @@ impl Environment {
             floor_z: (table.top_z_m - table.height_above_floor_m) as f32,
             screen_rot,
             screen_center: [c.x as f32, c.y as f32, c.z as f32],
-            wood,
-            concrete,
-            plaster,
+            textures,
             shade,
             tex_w,
             tex_h,
@@ -601,16 +651,21 @@ impl Environment {
     fn shade_hit(&self, h: &Hit, footprint_m: f32, tone: &ToneCurve) -> [u8; 3] {
         let p = h.point;
         let albedo = match h.label {
-            LABEL_TABLE => self
-                .wood
-                .sample(p[0] * 500.0, p[1] * 500.0, footprint_m * 500.0),
-            LABEL_FLOOR => self
-                .concrete
-                .sample(p[0] * 250.0, p[1] * 250.0, footprint_m * 250.0),
+            LABEL_TABLE => {
+                self.textures
+                    .wood
+                    .sample(p[0] * 500.0, p[1] * 500.0, footprint_m * 500.0)
+            }
+            LABEL_FLOOR => {
+                self.textures
+                    .concrete
+                    .sample(p[0] * 250.0, p[1] * 250.0, footprint_m * 250.0)
+            }
             LABEL_CEILING => [186, 186, 186],
             LABEL_WALL => {
                 let along = if h.normal[0] != 0.0 { p[1] } else { p[0] };
-                self.plaster
+                self.textures
+                    .plaster
                     .sample(along * 200.0, p[2] * 200.0, footprint_m * 200.0)
             }
             LABEL_SCREEN_FRAME => [52, 52, 56],
@@ -933,9 +988,9 @@ fn shade_texels(
     for (i, r) in refs.iter().enumerate() {
         let lv = usize::from(r.level);
         let albedo = match r.tex {
-            0 => env.wood.texel(lv, r.x, r.y),
-            1 => env.concrete.texel(lv, r.x, r.y),
-            2 => env.plaster.texel(lv, r.x, r.y),
+            0 => env.textures.wood.texel(lv, r.x, r.y),
+            1 => env.textures.concrete.texel(lv, r.x, r.y),
+            2 => env.textures.plaster.texel(lv, r.x, r.y),
             _ => [186, 186, 186],
         };
         let enc = apply_gain(albedo, tone.gain[usize::from(r.gain)]);
@@ -1508,7 +1563,7 @@ pub struct LabRenderer {
     config: RenderConfig,
     env: Environment,
     tone: ToneCurve,
-    noise: NoiseField,
+    noise: std::sync::Arc<NoiseField>,
     slots: Vec<CameraSlot>,
     views: Vec<View>,
     /// Texture coordinates per object vertex: template (rest) positions, metres.
@@ -1582,7 +1637,11 @@ impl LabRenderer {
             .map(|p| [p.x as f32, p.y as f32, p.z as f32])
             .collect();
         Ok(LabRenderer {
-            noise: NoiseField::new(config.seed, config.color_noise_sigma_dn),
+            noise: shared(
+                &NOISE_FIELDS,
+                (config.seed, config.color_noise_sigma_dn.to_bits()),
+                || NoiseField::new(config.seed, config.color_noise_sigma_dn),
+            ),
             env: Environment::new(layout.table, layout.screen, config.seed),
             tone: ToneCurve::new(),
             config,
