@@ -2846,14 +2846,47 @@ fn finalize_depth(
             0.0
         }
     };
-    let full = |out: &mut [u16], y: usize, xs: std::ops::Range<usize>| {
-        for x in xs {
+    let mut row_normals = vec![0.0f32; w];
+    let mut full = |out: &mut [u16], y: usize, xs: std::ops::Range<usize>| {
+        let pixel = |out: &mut [u16], x: usize| {
             let i = y * w + x;
             out[i] = match model.valid_z(inv_z, label, w, h, x, y) {
                 Some(z) => depth_mm(z, s0 + s2 * z * z, noise_at(i), with_noise),
                 None => 0,
             };
+        };
+        // Inside the image (every pixel has four neighbours) lane by lane, at the borders
+        // one by one.
+        let inner = xs.start.max(1)..xs.end.min(w - 1);
+        if y == 0 || y + 1 == h || inner.is_empty() {
+            xs.for_each(|x| pixel(out, x));
+            return;
         }
+        (xs.start..inner.start).for_each(|x| pixel(out, x));
+        let (a, n) = (y * w + inner.start, inner.len());
+        let normals = &mut row_normals[..n];
+        if with_noise {
+            let (n0, n1) = noise.normals(offset.wrapping_add(a), n);
+            normals[..n0.len()].copy_from_slice(n0);
+            normals[n0.len()..].copy_from_slice(n1);
+        } else {
+            normals.fill(0.0);
+        }
+        depth_lanes(
+            &model,
+            (s0, s2, with_noise),
+            [
+                &inv_z[a - w..a - w + n],
+                &inv_z[a - 1..a - 1 + n],
+                &inv_z[a..a + n],
+                &inv_z[a + 1..a + 1 + n],
+                &inv_z[a + w..a + w + n],
+            ],
+            &label[a..a + n],
+            normals,
+            &mut out[a..a + n],
+        );
+        (inner.end..xs.end).for_each(|x| pixel(out, x));
     };
     match fast {
         None => {
@@ -2903,6 +2936,73 @@ fn finalize_depth(
                 }
             }
         }
+    }
+}
+
+/// Depths of a run of pixels inside the image (each with four neighbours) by the per-pixel model
+/// ([`DepthModel::valid_z`], [`depth_mm`]): compiled for AVX2 where the processor has it (the
+/// same arithmetic in wider registers, so the same values), else for the baseline.
+/// `rows` are the inverse depths above, left of, at, right of and below the run's pixels.
+fn depth_lanes(
+    model: &DepthModel,
+    noise: (f32, f32, bool),
+    rows: [&[f32]; 5],
+    label: &[u8],
+    normals: &[f32],
+    out: &mut [u16],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::simd::avx2() {
+        // SAFETY: `simd::avx2` found AVX2, the one feature `depth_lanes_avx2` is compiled for,
+        // on this processor.
+        #[allow(unsafe_code)]
+        unsafe {
+            depth_lanes_avx2(model, noise, rows, label, normals, out)
+        };
+        return;
+    }
+    depth_lanes_impl(model, noise, rows, label, normals, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn depth_lanes_avx2(
+    model: &DepthModel,
+    noise: (f32, f32, bool),
+    rows: [&[f32]; 5],
+    label: &[u8],
+    normals: &[f32],
+    out: &mut [u16],
+) {
+    depth_lanes_impl(model, noise, rows, label, normals, out);
+}
+
+/// [`depth_lanes`]: every condition of [`DepthModel::valid_z`] evaluated for every pixel and
+/// combined without branches, the depth computed for all and kept where they hold.
+#[inline(always)]
+fn depth_lanes_impl(
+    model: &DepthModel,
+    (s0, s2, with_noise): (f32, f32, bool),
+    [up, left, here, right, down]: [&[f32]; 5],
+    label: &[u8],
+    normals: &[f32],
+    out: &mut [u16],
+) {
+    let n = out.len();
+    let (up, left, here, right, down) = (&up[..n], &left[..n], &here[..n], &right[..n], &down[..n]);
+    let (label, normals) = (&label[..n], &normals[..n]);
+    for x in 0..n {
+        let iz = here[x];
+        let jumps = |nb: f32| (iz - nb).abs() > model.jump * nb;
+        let edge = jumps(left[x]) | jumps(right[x]) | jumps(up[x]) | jumps(down[x]);
+        let z = 1.0 / iz;
+        let valid = (label[x] & LABEL_GRAZING == 0)
+            & (iz > 0.0)
+            & (z >= model.min_z)
+            & (z <= model.max_z)
+            & !edge;
+        let mm = depth_mm(z, s0 + s2 * z * z, normals[x], with_noise);
+        out[x] = if valid { mm } else { 0 };
     }
 }
 
@@ -3469,5 +3569,69 @@ mod tests {
             "temporal correlation {} against the chance of a repeated pattern {chance}",
             new.4
         );
+    }
+
+    /// The depth rows by lanes (both builds) give the per-pixel model's depths, noise included,
+    /// on rendered frames of every depth camera.
+    #[test]
+    fn depth_by_lanes_equals_the_depth_model_with_noise() {
+        use crate::world::WorldConfig;
+        let world = World::new(WorldConfig::new("sponge")).unwrap();
+        let mut r = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+        let mut compared = 0usize;
+        for id in CameraId::ALL.into_iter().filter(|id| id.has_depth()) {
+            r.capture(&world, id, 60).unwrap();
+            let slot = r.slots.iter().find(|s| s.camera.id == id).unwrap();
+            let view = &r.views[slot.depth_view.unwrap()];
+            let d = view.depth.unwrap();
+            let model = DepthModel::of(&d);
+            let (s0, s2) = (d.noise_sigma_0_m as f32, d.noise_sigma_z2_per_m as f32);
+            let (w, h) = (view.intr.width as usize, view.intr.height as usize);
+            for y in 1..h - 1 {
+                let (a, n) = (y * w + 1, w - 2);
+                let normals: Vec<f32> = (a..a + n).map(|i| r.noise.normal(i * 7)).collect();
+                let want: Vec<u16> = (1..w - 1)
+                    .map(|x| {
+                        model
+                            .valid_z(&view.inv_z, &view.label, w, h, x, y)
+                            .map_or(0, |z| depth_mm(z, s0 + s2 * z * z, normals[x - 1], true))
+                    })
+                    .collect();
+                let rows = [
+                    &view.inv_z[a - w..a - w + n],
+                    &view.inv_z[a - 1..a - 1 + n],
+                    &view.inv_z[a..a + n],
+                    &view.inv_z[a + 1..a + 1 + n],
+                    &view.inv_z[a + w..a + w + n],
+                ];
+                let mut got = vec![0u16; n];
+                depth_lanes(
+                    &model,
+                    (s0, s2, true),
+                    rows,
+                    &view.label[a..a + n],
+                    &normals,
+                    &mut got,
+                );
+                assert!(got == want, "{id} row {y}: lanes differ from the model");
+                let mut base = vec![0u16; n];
+                crate::simd::baseline(|| {
+                    depth_lanes(
+                        &model,
+                        (s0, s2, true),
+                        rows,
+                        &view.label[a..a + n],
+                        &normals,
+                        &mut base,
+                    )
+                });
+                assert!(
+                    base == want,
+                    "{id} row {y}: the baseline build differs from the model"
+                );
+                compared += want.iter().filter(|&&v| v > 0).count();
+            }
+        }
+        assert!(compared > 500_000, "{compared} valid depths compared");
     }
 }
