@@ -666,6 +666,8 @@ impl Scan<'_> {
             };
             let mut dc = [0i32; 3];
             to_keep.clear();
+            // `m` also names the MCU's dirty flag, kept bits and the bits to keep.
+            #[allow(clippy::needless_range_loop)]
             for m in 0..mcus_per_row {
                 mcu_start[m] = 8 * raw.pos + raw.n as usize;
                 if let Some(c) = cached(&kept, m)
@@ -1257,7 +1259,7 @@ mod tests {
                     let (a, b) = (8 * row * w * 3, ((8 * row + 8).min(h)) * w * 3);
                     rgb[a..b].copy_from_slice(&patterns[p][a..b]);
                     // Now and then a row of the background's patterns is not declared.
-                    *slot = (key % 11 != 0).then_some((row * 3 + p) as u32);
+                    *slot = (!key.is_multiple_of(11)).then_some((row * 3 + p) as u32);
                 }
                 // Two rectangles of other content, moving from frame to frame.
                 let over = test_image(w, h, 1000 + frame);
