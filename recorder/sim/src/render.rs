@@ -87,11 +87,13 @@ pub enum RenderPhase {
     ColorNoise,
     /// The depth image: invalidation, flying pixels, range noise, millimetres.
     Depth,
+    /// The on-board JPEG of the colour image ([`LabRenderer::capture_jpeg`]).
+    Jpeg,
 }
 
 impl RenderPhase {
     /// Every phase, in render order.
-    pub const ALL: [RenderPhase; 9] = [
+    pub const ALL: [RenderPhase; 10] = [
         RenderPhase::World,
         RenderPhase::Geometry,
         RenderPhase::Background,
@@ -101,6 +103,7 @@ impl RenderPhase {
         RenderPhase::Stick,
         RenderPhase::ColorNoise,
         RenderPhase::Depth,
+        RenderPhase::Jpeg,
     ];
 
     /// Short name for tables.
@@ -115,6 +118,7 @@ impl RenderPhase {
             RenderPhase::Stick => "stick",
             RenderPhase::ColorNoise => "noise",
             RenderPhase::Depth => "depth",
+            RenderPhase::Jpeg => "jpeg",
         }
     }
 }
@@ -123,7 +127,7 @@ impl RenderPhase {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct PhaseTimes {
     /// Indexed like [`RenderPhase::ALL`].
-    pub wall_ns: [u64; 9],
+    pub wall_ns: [u64; 10],
 }
 
 impl PhaseTimes {
@@ -350,48 +354,16 @@ fn lambert(n: [f32; 3]) -> f32 {
     s
 }
 
-/// The static lab seen by the cameras.
-#[derive(Debug, Clone)]
-struct Environment {
-    table: TablePlane,
-    screen: ScreenPlacement,
-    floor_z: f32,
-    /// Rows of `screen_from_world` rotation.
-    screen_rot: [[f32; 3]; 3],
-    screen_center: [f32; 3],
+/// The room's textures: the table's wood, the floor's concrete, the walls' plaster.
+#[derive(Debug)]
+struct LabTextures {
     wood: Texture,
     concrete: Texture,
     plaster: Texture,
-    /// Lambert factors of the plane surfaces: floor, ceiling, walls -x, +x, -y, +y, table, screen front.
-    shade: [f32; 8],
-    tex_w: usize,
-    tex_h: usize,
 }
 
-/// Reciprocal distances from a ray origin to the planes along their axes: room walls x and y
-/// (`[-, +]` side), floor and ceiling, the table top.
-#[derive(Debug, Clone, Copy)]
-struct PlaneInverses {
-    x: [f32; 2],
-    y: [f32; 2],
-    z: [f32; 2],
-    top: f32,
-}
-
-/// What a background ray hits.
-#[derive(Debug, Clone, Copy)]
-struct Hit {
-    t: f32,
-    /// `1 / t`.
-    inv_t: f32,
-    label: u8,
-    normal: [f32; 3],
-    point: [f32; 3],
-    shade: f32,
-}
-
-impl Environment {
-    fn new(table: TablePlane, screen: ScreenPlacement, seed: u64) -> Self {
+impl LabTextures {
+    fn new(seed: u64) -> Self {
         // 512 x 512 texels of 2 mm: the table's wood repeats every 1.024 m. Planks 128 mm wide
         // along x with dark joints; growth-ring streaks along each plank, gently warped.
         let wood = Texture::from_fn(512, 512, |x, y| {
@@ -429,12 +401,96 @@ impl Environment {
             let g = 0.92 + 0.08 * n;
             [0.55 * g, 0.58 * g, 0.60 * g]
         });
+        let textures = LabTextures {
+            wood,
+            concrete,
+            plaster,
+        };
         debug_assert!(
-            [&wood, &concrete, &plaster]
+            [&textures.wood, &textures.concrete, &textures.plaster]
                 .iter()
                 .all(|t| t.level_count() == MIP_LEVELS),
             "background_lanes unrolls the mip choice for {MIP_LEVELS} levels"
         );
+        textures
+    }
+}
+
+/// The textures of every renderer of this process, by seed, while one holds them.
+static LAB_TEXTURES: SharedCache<u64, LabTextures> = std::sync::Mutex::new(Vec::new());
+/// The sensor noise fields of every renderer of this process, by seed and colour sigma bits.
+static NOISE_FIELDS: SharedCache<(u64, u32), NoiseField> = std::sync::Mutex::new(Vec::new());
+
+/// Values that every renderer of the process shares (each device process renders its cameras
+/// on threads of their own, each with a renderer, from the same seed): built by the first that
+/// needs one, dropped with the last holder.
+type SharedCache<K, T> = std::sync::Mutex<Vec<(K, std::sync::Weak<T>)>>;
+
+/// The value of `key` in `cache`, made by `make` when no holder is left. The lock is held while
+/// it is made, so threads that start together build it once.
+fn shared<K: PartialEq + Copy, T>(
+    cache: &SharedCache<K, T>,
+    key: K,
+    make: impl FnOnce() -> T,
+) -> std::sync::Arc<T> {
+    let mut entries = cache
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    entries.retain(|(_, w)| w.strong_count() > 0);
+    if let Some(v) = entries
+        .iter()
+        .find(|(k, _)| *k == key)
+        .and_then(|(_, w)| w.upgrade())
+    {
+        return v;
+    }
+    let v = std::sync::Arc::new(make());
+    entries.push((key, std::sync::Arc::downgrade(&v)));
+    v
+}
+
+/// The static lab seen by the cameras.
+#[derive(Debug, Clone)]
+struct Environment {
+    table: TablePlane,
+    screen: ScreenPlacement,
+    floor_z: f32,
+    /// Rows of `screen_from_world` rotation.
+    screen_rot: [[f32; 3]; 3],
+    screen_center: [f32; 3],
+    /// The room's textures, shared by every renderer of the process with the same seed.
+    textures: std::sync::Arc<LabTextures>,
+    /// Lambert factors of the plane surfaces: floor, ceiling, walls -x, +x, -y, +y, table, screen front.
+    shade: [f32; 8],
+    tex_w: usize,
+    tex_h: usize,
+}
+
+/// Reciprocal distances from a ray origin to the planes along their axes: room walls x and y
+/// (`[-, +]` side), floor and ceiling, the table top.
+#[derive(Debug, Clone, Copy)]
+struct PlaneInverses {
+    x: [f32; 2],
+    y: [f32; 2],
+    z: [f32; 2],
+    top: f32,
+}
+
+/// What a background ray hits.
+#[derive(Debug, Clone, Copy)]
+struct Hit {
+    t: f32,
+    /// `1 / t`.
+    inv_t: f32,
+    label: u8,
+    normal: [f32; 3],
+    point: [f32; 3],
+    shade: f32,
+}
+
+impl Environment {
+    fn new(table: TablePlane, screen: ScreenPlacement, seed: u64) -> Self {
+        let textures = shared(&LAB_TEXTURES, seed, || LabTextures::new(seed));
         let rot = screen.pose.rotation.to_rotation_matrix();
         let m = rot.matrix().transpose();
         let screen_rot = [0, 1, 2].map(|r| [0, 1, 2].map(|c| m[(r, c)] as f32));
@@ -459,9 +515,7 @@ impl Environment {
             floor_z: (table.top_z_m - table.height_above_floor_m) as f32,
             screen_rot,
             screen_center: [c.x as f32, c.y as f32, c.z as f32],
-            wood,
-            concrete,
-            plaster,
+            textures,
             shade,
             tex_w,
             tex_h,
@@ -597,16 +651,21 @@ impl Environment {
     fn shade_hit(&self, h: &Hit, footprint_m: f32, tone: &ToneCurve) -> [u8; 3] {
         let p = h.point;
         let albedo = match h.label {
-            LABEL_TABLE => self
-                .wood
-                .sample(p[0] * 500.0, p[1] * 500.0, footprint_m * 500.0),
-            LABEL_FLOOR => self
-                .concrete
-                .sample(p[0] * 250.0, p[1] * 250.0, footprint_m * 250.0),
+            LABEL_TABLE => {
+                self.textures
+                    .wood
+                    .sample(p[0] * 500.0, p[1] * 500.0, footprint_m * 500.0)
+            }
+            LABEL_FLOOR => {
+                self.textures
+                    .concrete
+                    .sample(p[0] * 250.0, p[1] * 250.0, footprint_m * 250.0)
+            }
             LABEL_CEILING => [186, 186, 186],
             LABEL_WALL => {
                 let along = if h.normal[0] != 0.0 { p[1] } else { p[0] };
-                self.plaster
+                self.textures
+                    .plaster
                     .sample(along * 200.0, p[2] * 200.0, footprint_m * 200.0)
             }
             LABEL_SCREEN_FRAME => [52, 52, 56],
@@ -929,9 +988,9 @@ fn shade_texels(
     for (i, r) in refs.iter().enumerate() {
         let lv = usize::from(r.level);
         let albedo = match r.tex {
-            0 => env.wood.texel(lv, r.x, r.y),
-            1 => env.concrete.texel(lv, r.x, r.y),
-            2 => env.plaster.texel(lv, r.x, r.y),
+            0 => env.textures.wood.texel(lv, r.x, r.y),
+            1 => env.textures.concrete.texel(lv, r.x, r.y),
+            2 => env.textures.plaster.texel(lv, r.x, r.y),
             _ => [186, 186, 186],
         };
         let enc = apply_gain(albedo, tone.gain[usize::from(r.gain)]);
@@ -1250,6 +1309,76 @@ struct View {
     /// The pixels [`shade_object`] shades this frame.
     object_pixels: Vec<u32>,
     world_from_view: Isometry3<f64>,
+    /// For a colour view whose camera delivers JPEG ([`LabRenderer::capture_jpeg`]): the coded
+    /// MCUs of its background and this frame's plan of the rows.
+    jpeg: Option<Box<JpegRows>>,
+}
+
+/// Noise patterns a static MCU row of a JPEG camera's background draws from, one per frame at
+/// random: each row's coded MCUs are kept for each pattern, so that a fixed camera's unchanged
+/// background is coded once per pattern rather than once per frame. The probability that a
+/// pixel of the background shows the same noise in two frames is 1 / 16; within a frame the
+/// noise is as before (one field read at positions no other pixel of the frame reads, except
+/// where two rows' patterns overlap in the field, at another pixel and channel).
+pub const STATIC_NOISE_PATTERNS: u64 = 16;
+
+/// The on-board JPEG encoder's memory of a fixed colour view ([`View::jpeg`]).
+#[derive(Debug, Default)]
+struct JpegRows {
+    cache: crate::jpeg::McuCache,
+    /// Per MCU row of the last frame: its cache slot (`row * STATIC_NOISE_PATTERNS +
+    /// pattern`), `None` where the background was not the cached one.
+    slots: Vec<Option<u32>>,
+    /// Per MCU of the last frame: whether it may differ from its row's background (drawn into,
+    /// the screen's content).
+    dirty: Vec<bool>,
+    /// The bounding rectangle of the screen's display pixels, whose content changes every frame.
+    screen: Option<Rect>,
+}
+
+impl JpegRows {
+    /// Plans the rows of a frame of a `w` x `h` view: static (slot and noise pattern per row,
+    /// from `frame_key`) where `background_cached`, with the MCUs that meet `drawn` or the
+    /// screen dirty; every row unplanned otherwise.
+    fn plan(
+        &mut self,
+        w: usize,
+        h: usize,
+        background_cached: bool,
+        drawn: Option<Rect>,
+        frame_key: u64,
+    ) {
+        let (mcus, rows) = (w.div_ceil(16), h.div_ceil(8));
+        self.slots.clear();
+        self.dirty.clear();
+        if !background_cached {
+            self.slots.resize(rows, None);
+            self.dirty.resize(rows * mcus, true);
+            return;
+        }
+        let meets = |r: &Option<Rect>, row: usize, m: usize| {
+            r.is_some_and(|r| {
+                r.y0 < 8 * row + 8 && 8 * row < r.y1 && r.x0 < 16 * m + 16 && 16 * m < r.x1
+            })
+        };
+        for row in 0..rows {
+            let pattern =
+                mix64(frame_key ^ ((row as u64) << 32) ^ 0x7061_7474) % STATIC_NOISE_PATTERNS;
+            self.slots
+                .push(Some((row as u64 * STATIC_NOISE_PATTERNS + pattern) as u32));
+            for m in 0..mcus {
+                self.dirty
+                    .push(meets(&drawn, row, m) || meets(&self.screen, row, m));
+            }
+        }
+    }
+
+    /// The colour noise field offset of the pattern of slot `slot` of view `view` (the
+    /// pattern's noise image, read at the pixel's position).
+    fn pattern_offset(seed: u64, view: usize, slot: u32) -> u64 {
+        let pattern = u64::from(slot) % STATIC_NOISE_PATTERNS;
+        mix64(seed ^ 0x6a70_6567_7061_7474 ^ ((view as u64) << 40) ^ pattern)
+    }
 }
 
 impl View {
@@ -1292,6 +1421,7 @@ impl View {
             frag_weights: Vec::new(),
             object_pixels: Vec::new(),
             world_from_view: Isometry3::identity(),
+            jpeg: None,
         }
     }
 
@@ -1433,7 +1563,7 @@ pub struct LabRenderer {
     config: RenderConfig,
     env: Environment,
     tone: ToneCurve,
-    noise: NoiseField,
+    noise: std::sync::Arc<NoiseField>,
     slots: Vec<CameraSlot>,
     views: Vec<View>,
     /// Texture coordinates per object vertex: template (rest) positions, metres.
@@ -1507,7 +1637,11 @@ impl LabRenderer {
             .map(|p| [p.x as f32, p.y as f32, p.z as f32])
             .collect();
         Ok(LabRenderer {
-            noise: NoiseField::new(config.seed, config.color_noise_sigma_dn),
+            noise: shared(
+                &NOISE_FIELDS,
+                (config.seed, config.color_noise_sigma_dn.to_bits()),
+                || NoiseField::new(config.seed, config.color_noise_sigma_dn),
+            ),
             env: Environment::new(layout.table, layout.screen, config.seed),
             tone: ToneCurve::new(),
             config,
@@ -1841,11 +1975,31 @@ impl LabRenderer {
                 prof_mark(&mut self.profile, RenderPhase::Screen);
                 blend_stick(view, &self.scratch);
                 prof_mark(&mut self.profile, RenderPhase::Stick);
-                self.noise.add_color_noise(
-                    &view.color,
-                    &mut view.out_color,
-                    mix64(frame_key ^ 0xc0),
-                );
+                let offset = mix64(frame_key ^ 0xc0);
+                match view.jpeg.as_mut() {
+                    None => self
+                        .noise
+                        .add_color_noise(&view.color, &mut view.out_color, offset),
+                    Some(j) => {
+                        // Row by row: a row of the cached background draws one of the static
+                        // patterns, any other the frame's noise, at the pixel's position.
+                        let (w, h) = (view.intr.width as usize, view.intr.height as usize);
+                        j.plan(w, h, view.cache_key.is_some(), view.dirty, frame_key);
+                        for (row, slot) in j.slots.iter().enumerate() {
+                            let a = 3 * w * 8 * row;
+                            let b = (3 * w * (8 * row + 8)).min(3 * w * h);
+                            let base = match slot {
+                                Some(s) => JpegRows::pattern_offset(self.config.seed, vid, *s),
+                                None => offset,
+                            };
+                            self.noise.add_color_noise(
+                                &view.color[a..b],
+                                &mut view.out_color[a..b],
+                                base.wrapping_add(a as u64),
+                            );
+                        }
+                    }
+                }
                 prof_mark(&mut self.profile, RenderPhase::ColorNoise);
             }
             if let Some(d) = view.depth {
@@ -1872,6 +2026,77 @@ impl LabRenderer {
         camera: CameraId,
         index: u64,
     ) -> Result<Capture<'_>, SimError> {
+        let parts = self.capture_views(world, camera, index)?;
+        Ok(self.capture_of(parts))
+    }
+
+    /// [`LabRenderer::capture`] with the colour image also coded as the camera's on-board
+    /// encoder delivers it, into `jpeg` (appended): the bytes
+    /// [`crate::camera::encode_onboard_jpeg`] writes for the frame's colour image. From the
+    /// first call on, the camera's colour view keeps the coded MCUs of its background (a fixed
+    /// camera's) and copies them where a frame's pixels are the background's: each row of the
+    /// background then shows one of [`STATIC_NOISE_PATTERNS`] noise patterns, drawn per frame,
+    /// instead of noise of its own, which is what makes its coded MCUs recur.
+    pub fn capture_jpeg(
+        &mut self,
+        world: &World,
+        camera: CameraId,
+        index: u64,
+        jpeg: &mut Vec<u8>,
+    ) -> Result<Capture<'_>, SimError> {
+        let slot = self
+            .slots
+            .iter()
+            .position(|s| s.camera.id == camera)
+            .ok_or_else(|| SimError::UnknownCamera(camera.as_str().to_string()))?;
+        let cv = self.slots[slot].color_view;
+        if self.views[cv].jpeg.is_none() {
+            // The background is cast again (and the screen's pixels found with it).
+            self.views[cv].jpeg = Some(Box::default());
+            self.views[cv].cache_key = None;
+            self.views[cv].last_key = None;
+        }
+        let parts = self.capture_views(world, camera, index)?;
+        prof_start(&mut self.profile);
+        let view = &mut self.views[cv];
+        let (w, h) = (view.intr.width, view.intr.height);
+        let rows = view.jpeg.as_deref_mut().expect("set above");
+        crate::jpeg::encode_rgb_422_cached(
+            &view.out_color,
+            w,
+            h,
+            crate::camera::ONBOARD_JPEG_QUALITY,
+            jpeg,
+            &crate::jpeg::RowPlan {
+                slots: &rows.slots,
+                dirty: &rows.dirty,
+            },
+            &mut rows.cache,
+        )?;
+        prof_mark(&mut self.profile, RenderPhase::Jpeg);
+        Ok(self.capture_of(parts))
+    }
+
+    /// The on-board encoder's work for `camera` since the last call ([`LabRenderer::capture_jpeg`]),
+    /// and the bytes of coded MCUs it keeps; `None` before the camera's first JPEG.
+    pub fn take_jpeg_counts(
+        &mut self,
+        camera: CameraId,
+    ) -> Option<(crate::jpeg::McuCacheCounts, usize)> {
+        let slot = self.slots.iter().position(|s| s.camera.id == camera)?;
+        let rows = self.views[self.slots[slot].color_view]
+            .jpeg
+            .as_deref_mut()?;
+        Some((rows.cache.take_counts(), rows.cache.kept_bytes()))
+    }
+
+    /// Renders the views of frame `index` of `camera` ([`LabRenderer::capture`]).
+    fn capture_views(
+        &mut self,
+        world: &World,
+        camera: CameraId,
+        index: u64,
+    ) -> Result<CaptureParts, SimError> {
         let has_depth = self
             .camera(camera)
             .ok_or_else(|| SimError::UnknownCamera(camera.as_str().to_string()))?
@@ -1930,24 +2155,53 @@ impl LabRenderer {
                     .1
             }
         };
-        let mut frame = self.frame_of(
+        Ok(CaptureParts {
             slot,
-            Some(cw),
-            depth_timing.as_ref().map(window),
+            color_window: cw,
             world_from_color,
-        );
-        if held && let Some(d) = frame.depth.as_mut() {
-            let v = &self.views[self.slots[slot].color_view];
-            d.depth_mm = &v.held_depth_mm;
-            d.labels = &v.held_label;
-        }
-        Ok(Capture {
-            frame,
+            held,
             color_timing,
             depth_timing,
             state,
         })
     }
+
+    /// The capture of rendered views.
+    fn capture_of(&self, parts: CaptureParts) -> Capture<'_> {
+        let window = |t: &FrameTiming| (t.exposure_start_ltc_ns, t.exposure_end_ltc_ns);
+        let slot = parts.slot;
+        let mut frame = self.frame_of(
+            slot,
+            Some(parts.color_window),
+            parts.depth_timing.as_ref().map(window),
+            parts.world_from_color,
+        );
+        if parts.held
+            && let Some(d) = frame.depth.as_mut()
+        {
+            let v = &self.views[self.slots[slot].color_view];
+            d.depth_mm = &v.held_depth_mm;
+            d.labels = &v.held_label;
+        }
+        Capture {
+            frame,
+            color_timing: parts.color_timing,
+            depth_timing: parts.depth_timing,
+            state: parts.state,
+        }
+    }
+}
+
+/// What [`LabRenderer::capture_views`] rendered.
+struct CaptureParts {
+    slot: usize,
+    color_window: (i64, i64),
+    world_from_color: Isometry3<f64>,
+    /// Whether the depth image is the held one (one imager, two exposures).
+    held: bool,
+    color_timing: FrameTiming,
+    depth_timing: Option<FrameTiming>,
+    state: WorldState,
 }
 
 /// One frame of a camera as its device captures it ([`LabRenderer::capture`]).
@@ -1968,6 +2222,7 @@ pub struct Capture<'a> {
 /// else restoring only the rectangle the previous frame drew into.
 fn prepare_background(env: &Environment, tone: &ToneCurve, view: &mut View) {
     let grazing = view.depth.map(|d| d.min_incidence_cos as f32);
+    let w = view.intr.width as usize;
     let key = (env.table, env.screen, view.world_from_view);
     let previous = view.last_key.replace(key);
     if view.cache_key.as_ref() != Some(&key) {
@@ -2008,6 +2263,21 @@ fn prepare_background(env: &Environment, tone: &ToneCurve, view: &mut View) {
             l,
             screen,
         );
+        if let Some(j) = view.jpeg.as_mut() {
+            j.cache.clear();
+            j.screen = view.screen.iter().fold(None, |r, p| {
+                let (x, y) = (p.pixel as usize % w, p.pixel as usize / w);
+                Some(Rect::union(
+                    r,
+                    Rect {
+                        x0: x,
+                        y0: y,
+                        x1: x + 1,
+                        y1: y + 1,
+                    },
+                ))
+            });
+        }
         if moving {
             view.cache_key = None;
             return;
@@ -2022,7 +2292,6 @@ fn prepare_background(env: &Environment, tone: &ToneCurve, view: &mut View) {
     }
     view.bg_fresh = false;
     if let Some(r) = view.dirty.take() {
-        let w = view.intr.width as usize;
         for y in r.y0..r.y1 {
             let (a, b) = (y * w + r.x0, y * w + r.x1);
             view.inv_z[a..b].copy_from_slice(&view.bg_inv_z[a..b]);
@@ -2577,14 +2846,47 @@ fn finalize_depth(
             0.0
         }
     };
-    let full = |out: &mut [u16], y: usize, xs: std::ops::Range<usize>| {
-        for x in xs {
+    let mut row_normals = vec![0.0f32; w];
+    let mut full = |out: &mut [u16], y: usize, xs: std::ops::Range<usize>| {
+        let pixel = |out: &mut [u16], x: usize| {
             let i = y * w + x;
             out[i] = match model.valid_z(inv_z, label, w, h, x, y) {
                 Some(z) => depth_mm(z, s0 + s2 * z * z, noise_at(i), with_noise),
                 None => 0,
             };
+        };
+        // Inside the image (every pixel has four neighbours) lane by lane, at the borders
+        // one by one.
+        let inner = xs.start.max(1)..xs.end.min(w - 1);
+        if y == 0 || y + 1 == h || inner.is_empty() {
+            xs.for_each(|x| pixel(out, x));
+            return;
         }
+        (xs.start..inner.start).for_each(|x| pixel(out, x));
+        let (a, n) = (y * w + inner.start, inner.len());
+        let normals = &mut row_normals[..n];
+        if with_noise {
+            let (n0, n1) = noise.normals(offset.wrapping_add(a), n);
+            normals[..n0.len()].copy_from_slice(n0);
+            normals[n0.len()..].copy_from_slice(n1);
+        } else {
+            normals.fill(0.0);
+        }
+        depth_lanes(
+            &model,
+            (s0, s2, with_noise),
+            [
+                &inv_z[a - w..a - w + n],
+                &inv_z[a - 1..a - 1 + n],
+                &inv_z[a..a + n],
+                &inv_z[a + 1..a + 1 + n],
+                &inv_z[a + w..a + w + n],
+            ],
+            &label[a..a + n],
+            normals,
+            &mut out[a..a + n],
+        );
+        (inner.end..xs.end).for_each(|x| pixel(out, x));
     };
     match fast {
         None => {
@@ -2634,6 +2936,73 @@ fn finalize_depth(
                 }
             }
         }
+    }
+}
+
+/// Depths of a run of pixels inside the image (each with four neighbours) by the per-pixel model
+/// ([`DepthModel::valid_z`], [`depth_mm`]): compiled for AVX2 where the processor has it (the
+/// same arithmetic in wider registers, so the same values), else for the baseline.
+/// `rows` are the inverse depths above, left of, at, right of and below the run's pixels.
+fn depth_lanes(
+    model: &DepthModel,
+    noise: (f32, f32, bool),
+    rows: [&[f32]; 5],
+    label: &[u8],
+    normals: &[f32],
+    out: &mut [u16],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::simd::avx2() {
+        // SAFETY: `simd::avx2` found AVX2, the one feature `depth_lanes_avx2` is compiled for,
+        // on this processor.
+        #[allow(unsafe_code)]
+        unsafe {
+            depth_lanes_avx2(model, noise, rows, label, normals, out)
+        };
+        return;
+    }
+    depth_lanes_impl(model, noise, rows, label, normals, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn depth_lanes_avx2(
+    model: &DepthModel,
+    noise: (f32, f32, bool),
+    rows: [&[f32]; 5],
+    label: &[u8],
+    normals: &[f32],
+    out: &mut [u16],
+) {
+    depth_lanes_impl(model, noise, rows, label, normals, out);
+}
+
+/// [`depth_lanes`]: every condition of [`DepthModel::valid_z`] evaluated for every pixel and
+/// combined without branches, the depth computed for all and kept where they hold.
+#[inline(always)]
+fn depth_lanes_impl(
+    model: &DepthModel,
+    (s0, s2, with_noise): (f32, f32, bool),
+    [up, left, here, right, down]: [&[f32]; 5],
+    label: &[u8],
+    normals: &[f32],
+    out: &mut [u16],
+) {
+    let n = out.len();
+    let (up, left, here, right, down) = (&up[..n], &left[..n], &here[..n], &right[..n], &down[..n]);
+    let (label, normals) = (&label[..n], &normals[..n]);
+    for x in 0..n {
+        let iz = here[x];
+        let jumps = |nb: f32| (iz - nb).abs() > model.jump * nb;
+        let edge = jumps(left[x]) | jumps(right[x]) | jumps(up[x]) | jumps(down[x]);
+        let z = 1.0 / iz;
+        let valid = (label[x] & LABEL_GRAZING == 0)
+            & (iz > 0.0)
+            & (z >= model.min_z)
+            & (z <= model.max_z)
+            & !edge;
+        let mm = depth_mm(z, s0 + s2 * z * z, normals[x], with_noise);
+        out[x] = if valid { mm } else { 0 };
     }
 }
 
@@ -3040,5 +3409,229 @@ mod tests {
             }
         }
         assert!(valid > 1_000_000, "{valid} valid depths compared");
+    }
+
+    /// The JPEG cameras' frames through [`LabRenderer::capture_jpeg`] over a poke: each JPEG is
+    /// byte for byte the plain encoder's of the frame's colour image (so the row plan is true to
+    /// the pixels), and once the coded background is warm most MCUs are copied.
+    #[test]
+    fn capture_jpeg_writes_the_plain_encoders_bytes_and_reuses_the_background() {
+        use crate::world::WorldConfig;
+        let world = World::new(WorldConfig::new("sponge")).unwrap();
+        let mut r = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+        let start = world.frame_count(CameraId::Kinect0) / 3;
+        for id in [CameraId::Kinect0, CameraId::Mvs1] {
+            let mut jpeg = Vec::new();
+            let mut late = crate::jpeg::McuCacheCounts::default();
+            for index in start..start + 80 {
+                jpeg.clear();
+                let cap = r.capture_jpeg(&world, id, index, &mut jpeg).unwrap();
+                let color = cap.frame.color.unwrap();
+                let mut plain = Vec::new();
+                crate::camera::encode_onboard_jpeg(
+                    color.rgb8,
+                    color.intrinsics.width,
+                    color.intrinsics.height,
+                    &mut plain,
+                )
+                .unwrap();
+                assert!(jpeg == plain, "{id} frame {index}: the JPEG differs");
+                let (counts, _) = r.take_jpeg_counts(id).unwrap();
+                if index >= start + 60 {
+                    late.coded += counts.coded;
+                    late.copied += counts.copied;
+                }
+            }
+            let share = late.copied as f64 / (late.copied + late.coded) as f64;
+            eprintln!("{id}: {:.1}% of the MCUs copied once warm", 100.0 * share);
+            assert!(share > 0.6, "{id}: {:.1}% copied", 100.0 * share);
+        }
+    }
+
+    /// Colour noise statistics of a fixed JPEG camera over consecutive frames: the static
+    /// patterns of [`LabRenderer::capture_jpeg`] against fresh noise every frame
+    /// ([`LabRenderer::capture`]). Per pixel and channel the noise has the same mean and sigma,
+    /// neighbours stay uncorrelated, and a pixel's noise in consecutive frames correlates by
+    /// about the chance that its row draws the same pattern (1 / 16) instead of not at all.
+    #[test]
+    fn static_noise_patterns_keep_the_noise_statistics_within_bounds() {
+        use crate::world::WorldConfig;
+        let world = World::new(WorldConfig::new("sponge")).unwrap();
+        let id = CameraId::Mvs0;
+        let start = world.frame_count(id) / 3;
+        let frames = 24u64;
+        let stats = |patterns: bool| {
+            let mut r = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+            let cv = r
+                .slots
+                .iter()
+                .find(|s| s.camera.id == id)
+                .unwrap()
+                .color_view;
+            let mut jpeg = Vec::new();
+            // Noise per sample, NaN where the clean value is near the ends (clamped noise).
+            let mut noise: Vec<Vec<f32>> = Vec::new();
+            for index in start..start + frames {
+                if patterns {
+                    r.capture_jpeg(&world, id, index, &mut jpeg).unwrap();
+                } else {
+                    r.capture(&world, id, index).unwrap();
+                }
+                let v = &r.views[cv];
+                noise.push(
+                    v.color
+                        .iter()
+                        .zip(&v.out_color)
+                        .map(|(&c, &o)| {
+                            if (16..240).contains(&c) {
+                                f32::from(o) - f32::from(c)
+                            } else {
+                                f32::NAN
+                            }
+                        })
+                        .collect(),
+                );
+            }
+            let w3 = 3 * r.views[cv].intr.width as usize;
+            let corr = |pairs: &mut dyn Iterator<Item = (f32, f32)>| {
+                let (mut n, mut sab, mut saa, mut sbb) = (0f64, 0f64, 0f64, 0f64);
+                for (a, b) in pairs.filter(|(a, b)| a.is_finite() && b.is_finite()) {
+                    let (a, b) = (f64::from(a), f64::from(b));
+                    n += 1.0;
+                    sab += a * b;
+                    saa += a * a;
+                    sbb += b * b;
+                }
+                sab / (saa * sbb).sqrt().max(1e-12) * (n / n.max(1.0))
+            };
+            let all: Vec<f64> = noise
+                .iter()
+                .flatten()
+                .filter(|v| v.is_finite())
+                .map(|&v| f64::from(v))
+                .collect();
+            let mean = all.iter().sum::<f64>() / all.len() as f64;
+            let sigma =
+                (all.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / all.len() as f64).sqrt();
+            let horizontal = corr(
+                &mut noise
+                    .iter()
+                    .flat_map(|f| f.iter().zip(&f[3..]).map(|(&a, &b)| (a, b))),
+            );
+            let vertical = corr(
+                &mut noise
+                    .iter()
+                    .flat_map(|f| f.iter().zip(&f[w3..]).map(|(&a, &b)| (a, b))),
+            );
+            let temporal = corr(
+                &mut noise
+                    .windows(2)
+                    .flat_map(|p| p[0].iter().zip(&p[1]).map(|(&a, &b)| (a, b))),
+            );
+            (mean, sigma, horizontal, vertical, temporal)
+        };
+        let old = stats(false);
+        let new = stats(true);
+        eprintln!(
+            "fresh noise: mean {:.4} sigma {:.4} corr x {:.4} y {:.4} t {:.4}",
+            old.0, old.1, old.2, old.3, old.4
+        );
+        eprintln!(
+            "patterns:    mean {:.4} sigma {:.4} corr x {:.4} y {:.4} t {:.4}",
+            new.0, new.1, new.2, new.3, new.4
+        );
+        assert!(
+            (new.0 - old.0).abs() < 0.02,
+            "mean {} against {}",
+            new.0,
+            old.0
+        );
+        assert!(
+            (new.1 - old.1).abs() < 0.02,
+            "sigma {} against {}",
+            new.1,
+            old.1
+        );
+        for (what, n, o) in [("horizontal", new.2, old.2), ("vertical", new.3, old.3)] {
+            assert!(
+                n.abs() < 0.01 && o.abs() < 0.01,
+                "{what} correlation {n} against {o}"
+            );
+        }
+        assert!(
+            old.4.abs() < 0.01,
+            "fresh noise correlates in time: {}",
+            old.4
+        );
+        let chance = 1.0 / STATIC_NOISE_PATTERNS as f64;
+        assert!(
+            (0.5 * chance..chance + 0.02).contains(&new.4),
+            "temporal correlation {} against the chance of a repeated pattern {chance}",
+            new.4
+        );
+    }
+
+    /// The depth rows by lanes (both builds) give the per-pixel model's depths, noise included,
+    /// on rendered frames of every depth camera.
+    #[test]
+    fn depth_by_lanes_equals_the_depth_model_with_noise() {
+        use crate::world::WorldConfig;
+        let world = World::new(WorldConfig::new("sponge")).unwrap();
+        let mut r = LabRenderer::for_world(&world, RenderConfig::default()).unwrap();
+        let mut compared = 0usize;
+        for id in CameraId::ALL.into_iter().filter(|id| id.has_depth()) {
+            r.capture(&world, id, 60).unwrap();
+            let slot = r.slots.iter().find(|s| s.camera.id == id).unwrap();
+            let view = &r.views[slot.depth_view.unwrap()];
+            let d = view.depth.unwrap();
+            let model = DepthModel::of(&d);
+            let (s0, s2) = (d.noise_sigma_0_m as f32, d.noise_sigma_z2_per_m as f32);
+            let (w, h) = (view.intr.width as usize, view.intr.height as usize);
+            for y in 1..h - 1 {
+                let (a, n) = (y * w + 1, w - 2);
+                let normals: Vec<f32> = (a..a + n).map(|i| r.noise.normal(i * 7)).collect();
+                let want: Vec<u16> = (1..w - 1)
+                    .map(|x| {
+                        model
+                            .valid_z(&view.inv_z, &view.label, w, h, x, y)
+                            .map_or(0, |z| depth_mm(z, s0 + s2 * z * z, normals[x - 1], true))
+                    })
+                    .collect();
+                let rows = [
+                    &view.inv_z[a - w..a - w + n],
+                    &view.inv_z[a - 1..a - 1 + n],
+                    &view.inv_z[a..a + n],
+                    &view.inv_z[a + 1..a + 1 + n],
+                    &view.inv_z[a + w..a + w + n],
+                ];
+                let mut got = vec![0u16; n];
+                depth_lanes(
+                    &model,
+                    (s0, s2, true),
+                    rows,
+                    &view.label[a..a + n],
+                    &normals,
+                    &mut got,
+                );
+                assert!(got == want, "{id} row {y}: lanes differ from the model");
+                let mut base = vec![0u16; n];
+                crate::simd::baseline(|| {
+                    depth_lanes(
+                        &model,
+                        (s0, s2, true),
+                        rows,
+                        &view.label[a..a + n],
+                        &normals,
+                        &mut base,
+                    )
+                });
+                assert!(
+                    base == want,
+                    "{id} row {y}: the baseline build differs from the model"
+                );
+                compared += want.iter().filter(|&&v| v > 0).count();
+            }
+        }
+        assert!(compared > 500_000, "{compared} valid depths compared");
     }
 }
