@@ -181,7 +181,8 @@ enum DatasetWhat {
     Make(MakeArgs),
     /// A training set straight from the simulator, no recording: many distinct contact places
     /// per object, the export's layout with the robot history and, with `--dense-points`, the
-    /// dense synthetic clouds (no Kinect clouds: they need the rendered depth of `make`).
+    /// dense synthetic clouds, with `--kinect-points` the Kinect clouds (only the Kinects' depth
+    /// is rendered).
     Sim(SimArgs),
 }
 
@@ -223,6 +224,12 @@ struct SimArgs {
     /// surface) that the `points` models read: 60 kB more per frame.
     #[arg(long)]
     dense_points: bool,
+    /// Also write the Kinect clouds the `kinect` and `robot+kinect` models read: both Kinects'
+    /// depth at each frame rendered by the simulator (a recorded session's rig, noise and
+    /// calibration), fused, cropped and resampled to 5000 points as the export does: 60 kB more
+    /// per frame, about 30 ms of rendering.
+    #[arg(long, visible_alias = "kinect")]
+    kinect_points: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -262,7 +269,8 @@ fn dataset_sim(a: SimArgs) -> anyhow::Result<()> {
         .unseen_places(a.unseen_places)
         .frame_stride(a.frame_stride)
         .seed(a.seed)
-        .dense_points(a.dense_points);
+        .dense_points(a.dense_points)
+        .kinect_points(a.kinect_points);
     let bar = fraction_bar("dataset sim");
     let started = std::time::Instant::now();
     let report = make_sim_dataset(&a.out, &opts, &mut |k, n, f| {

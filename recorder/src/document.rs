@@ -437,7 +437,8 @@ fn static_transforms(rig: &[Camera], stamp_ns: i64) -> TFMessage {
 
 /// `calibration.json`: every camera's intrinsics, distortion and pose (in `world`, or on the end
 /// effector `ee`), the sync screen's corners, and where the object's template rests in the world.
-fn calibration(
+/// `flexrec dataset sim` writes the same for the Kinect clouds it renders without recording.
+pub fn calibration(
     rig: &[Camera],
     world: &World,
     screen: &flexrec_schemas::sync_screen::ScreenParams,

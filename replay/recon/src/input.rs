@@ -429,6 +429,10 @@ impl CloudOptions {
     pub fn sampling_kind(&self) -> Sampling {
         self.sampling
     }
+    /// The largest time between a depth image and the frame, ns.
+    pub fn max_skew(&self) -> u64 {
+        self.max_skew_ns
+    }
 
     /// The workspace box: the template's bounding box (world frame) grown by the margin, above
     /// the table.
@@ -476,19 +480,32 @@ pub fn kinect_cloud(
             cam.deproject_into(image, workspace, &mut points)?;
         }
     }
+    Ok(fused_cloud(&points, workspace, opts, seed))
+}
+
+/// The fused points of a frame (both Kinects' depth deprojected into the world and cropped to
+/// `workspace`, as [`DepthCamera::deproject_into`] makes them) brought to the cloud's fixed
+/// count: what [`kinect_cloud`] makes of a replayed frame, and `flexrec dataset sim` of the
+/// depth it renders.
+pub fn fused_cloud(
+    points: &[Point3<f64>],
+    workspace: &Aabb,
+    opts: &CloudOptions,
+    seed: u64,
+) -> KinectCloud {
     let measured = points.len();
     let chosen = if points.is_empty() {
         vec![workspace.center(); opts.points]
     } else {
-        resample(&points, opts.points, opts.sampling, seed)
+        resample(points, opts.points, opts.sampling, seed)
     };
-    Ok(KinectCloud {
+    KinectCloud {
         points: chosen
             .iter()
             .map(|p| [p.x as f32, p.y as f32, p.z as f32])
             .collect(),
         measured,
-    })
+    }
 }
 
 /// `points` brought to exactly `n`: sampled down (see [`Sampling`]) or, when fewer, all of them

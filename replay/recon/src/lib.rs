@@ -29,6 +29,7 @@ pub mod onnx;
 pub mod plugin;
 pub mod recording;
 pub mod sampling;
+pub mod simkinect;
 pub mod simset;
 pub mod spatial;
 pub mod training;

@@ -14,11 +14,14 @@
 //! instant. Only in-contact frames are kept, every `frame_stride`-th of each place.
 //!
 //! The layout is the export's ([`crate::export`]): `manifest.json`, `templates/<object>.obj` and
-//! per object `sources/<k>-<object>/*.npy`, without the Kinect clouds (`kinect_points`,
-//! `kinect_measured`) and the sparse synthetic ones; the dense synthetic clouds
-//! (`synthetic_dense`, sampled from the simulated surface as the export samples the capture
-//! system's mesh) only with [`SimSetOptions::dense_points`] (the manifest's `arrays` lists
-//! what is there). The template baseline is computed for the validation and test frames (NaN for the
+//! per object `sources/<k>-<object>/*.npy`, without the sparse synthetic clouds; the dense
+//! synthetic clouds (`synthetic_dense`, sampled from the simulated surface as the export samples
+//! the capture system's mesh) only with [`SimSetOptions::dense_points`], the Kinect clouds
+//! (`kinect_points`, `kinect_measured`: only the two Kinects' depth rendered at each frame and
+//! fused as the export fuses a recording's, [`crate::simkinect`]) only with
+//! [`SimSetOptions::kinect_points`] (the manifest's `arrays` lists what is there). Every row's
+//! history is the row itself: the robot steps are stored per row, and a cloud history holds the
+//! frame's own cloud at every step (the local decoders read the current frame's only). The template baseline is computed for the validation and test frames (NaN for the
 //! training frames, which nothing scores). The manifest records the number of distinct contact
 //! places per object (`contact_places`) and how the set was generated (`generator`).
 //!
@@ -32,11 +35,14 @@ use crate::dataset::{
     SplitKind,
 };
 use crate::export::npy_err;
-use crate::input::{DENSE_POINTS, HISTORY, ROBOT_FEATURES};
+use crate::input::{CloudOptions, DENSE_POINTS, HISTORY, KinectCloud, ROBOT_FEATURES};
 use crate::mesh::{Mesh, UnitCube};
 use crate::metrics::{GroundTruth, MetricOptions, Normalisation};
 use crate::recording::write_obj;
+use crate::simkinect::SimKinects;
 use crate::{ReconError, Result};
+use flexrec_recorder::plan::SessionPlan;
+use flexrec_recorder::sim::Protocol;
 use flexrec_recorder::sim::clock::StreamKind;
 use flexrec_recorder::sim::robot::RobotSample;
 use flexrec_recorder::sim::{CameraId, World, WorldConfig, objects};
@@ -64,6 +70,7 @@ pub struct SimSetOptions {
     frame_stride: usize,
     seed: u64,
     dense_points: bool,
+    kinect_points: bool,
     metrics: MetricOptions,
 }
 
@@ -79,6 +86,7 @@ impl Default for SimSetOptions {
             frame_stride: 3,
             seed: DEFAULT_SEED,
             dense_points: false,
+            kinect_points: false,
             metrics: MetricOptions::default(),
         }
     }
@@ -135,6 +143,15 @@ impl SimSetOptions {
     /// (60 kB per frame).
     pub fn dense_points(mut self, on: bool) -> Self {
         self.dense_points = on;
+        self
+    }
+    /// Also write the Kinect clouds (`kinect_points`, `kinect_measured`): both Kinects' depth
+    /// at each frame rendered by the simulator's renderer (the rig, intrinsics, poses and noise
+    /// model of a recorded session; [`crate::simkinect`]), deprojected, fused, cropped and
+    /// resampled to [`DENSE_POINTS`] points as the export does, which the `kinect` and
+    /// `robot+kinect` models read. Default: off (60 kB per frame).
+    pub fn kinect_points(mut self, on: bool) -> Self {
+        self.kinect_points = on;
         self
     }
     /// The metric options of the template baseline. Default: [`MetricOptions::default`].
@@ -236,6 +253,7 @@ struct SimFrame {
     robot: [[f32; ROBOT_FEATURES]; HISTORY],
     contact: Point3<f64>,
     gt: Vec<Point3<f64>>,
+    kinect: Option<KinectCloud>,
 }
 
 /// A place's kept frames, its rest contact and poke direction.
@@ -244,7 +262,19 @@ struct Place {
     key: ([i64; 3], [i64; 3]),
 }
 
-fn simulate_place(object: &str, seed: u64, place: u32, stride: usize) -> Result<Place> {
+/// The seed of the random choices of a frame's clouds (the dense sampling, the Kinect cloud's
+/// resampling).
+fn frame_seed(set_seed: u64, log_time_ns: i64, place: u32) -> u64 {
+    set_seed ^ (log_time_ns as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (u64::from(place) << 48)
+}
+
+fn simulate_place(
+    object: &str,
+    seed: u64,
+    place: u32,
+    stride: usize,
+    mut kinects: Option<(&mut SimKinects, u64)>,
+) -> Result<Place> {
     let what = format!("simulated {object} (seed {seed})");
     let world = World::new(WorldConfig::new(object).seed(seed).sequence_index(0))
         .map_err(sim_err(what.clone()))?;
@@ -287,12 +317,17 @@ fn simulate_place(object: &str, seed: u64, place: u32, stride: usize) -> Result<
             let back = HISTORY - 1 - k;
             robot_step_at(&samples, instants[i.saturating_sub(back)])
         });
+        let kinect = match kinects.as_mut() {
+            Some((k, set_seed)) => Some(k.cloud_at(&world, t, frame_seed(*set_seed, t, place))?),
+            None => None,
+        };
         frames.push(SimFrame {
             place,
             log_time_ns: t,
             robot,
             contact: contact.point_world,
             gt: state.object_mesh_world.vertices,
+            kinect,
         });
     }
     Ok(Place { frames, key })
@@ -376,6 +411,7 @@ pub fn make_sim_dataset(
     let mut sources = Vec::new();
     let mut split_objects = BTreeMap::new();
     let mut contact_places = BTreeMap::new();
+    let mut calibration = serde_json::Value::Null;
     for (k, object) in names.iter().enumerate() {
         let held = opts.holdout.contains(object);
         let count = if held {
@@ -402,6 +438,21 @@ pub fn make_sim_dataset(
             .object_mesh_world;
         let template = Mesh::new(rest.vertices, rest.triangles, format!("{object} template"))?;
         let unit = UnitCube::from_mesh(&template)?;
+        // The Kinects of a session of this object recorded with the set's seed: one renderer
+        // for all its places (the static background is ray-cast once; each frame's noise is
+        // keyed by its exposure instant, as in a recording).
+        let mut kinects = if opts.kinect_points {
+            let mut plan = SessionPlan::new(object, Protocol::Poke);
+            plan.seed = Some(opts.seed);
+            let plan = plan.filled(world.session_start_ltc_ns())?;
+            let k = SimKinects::new(&plan, &world, &template, CloudOptions::default())?;
+            if calibration.is_null() {
+                calibration = k.calibration().raw.clone();
+            }
+            Some(k)
+        } else {
+            None
+        };
         let rel = format!("templates/{object}.obj");
         std::fs::write(
             dir.join(&rel),
@@ -420,6 +471,7 @@ pub fn make_sim_dataset(
                 opts.seed + place as u64,
                 place as u32,
                 opts.frame_stride,
+                kinects.as_mut().map(|k| (k, opts.seed)),
             )?;
             keys.insert(p.key);
             parts
@@ -449,6 +501,12 @@ pub fn make_sim_dataset(
         } else {
             Array3::<f32>::zeros((0, DENSE_POINTS, 3))
         };
+        let mut kinect = if opts.kinect_points {
+            Array3::<f32>::zeros((nf, DENSE_POINTS, 3))
+        } else {
+            Array3::<f32>::zeros((0, DENSE_POINTS, 3))
+        };
+        let mut kinect_measured = Array1::<i32>::zeros(if opts.kinect_points { nf } else { 0 });
         let mut counts = BTreeMap::<String, usize>::new();
         let mut scored = Vec::new();
         let metric_opts = opts
@@ -482,11 +540,17 @@ pub fn make_sim_dataset(
             let part = part_of(f.place as usize);
             split_code[row] = part.code();
             *counts.entry(part.name().to_string()).or_default() += 1;
+            if let Some(cloud) = &f.kinect {
+                for (j, q) in cloud.points.iter().enumerate() {
+                    for c in 0..3 {
+                        kinect[[row, j, c]] = q[c];
+                    }
+                }
+                kinect_measured[row] = cloud.measured as i32;
+            }
             if opts.dense_points {
                 let gt_mesh = template.with_vertices(f.gt.clone(), "simulated ground truth")?;
-                let seed = opts.seed
-                    ^ (f.log_time_ns as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
-                    ^ ((f.place as u64) << 48);
+                let seed = frame_seed(opts.seed, f.log_time_ns, f.place);
                 let s = crate::sampling::sample_surface(&gt_mesh, DENSE_POINTS, seed ^ 1)?;
                 for (j, q) in s.points().iter().enumerate() {
                     for c in 0..3 {
@@ -538,6 +602,10 @@ pub fn make_sim_dataset(
         if opts.dense_points {
             write_npy(&out, "synthetic_dense", &dense, &mut bytes)?;
         }
+        if opts.kinect_points {
+            write_npy(&out, "kinect_points", &kinect, &mut bytes)?;
+            write_npy(&out, "kinect_measured", &kinect_measured, &mut bytes)?;
+        }
         objects_out.insert(
             object.clone(),
             ObjectEntry {
@@ -567,8 +635,8 @@ pub fn make_sim_dataset(
         created_by: format!("flexrec {} (dataset sim)", env!("CARGO_PKG_VERSION")),
         history: HISTORY,
         robot_features: ROBOT_FEATURES,
-        kinect_points: 0,
-        kinect_sampling: Default::default(),
+        kinect_points: if opts.kinect_points { DENSE_POINTS } else { 0 },
+        kinect_sampling: CloudOptions::default().sampling_kind(),
         dense_points: if opts.dense_points { DENSE_POINTS } else { 0 },
         sparse_points: 0,
         all_frames: false,
@@ -584,14 +652,20 @@ pub fn make_sim_dataset(
         sources,
         arrays: {
             let mut a = sim_arrays();
-            if opts.dense_points
-                && let Some(d) = ArraySpec::catalogue(0, HISTORY).remove("synthetic_dense")
-            {
-                a.insert("synthetic_dense".into(), d);
+            let mut all = ArraySpec::catalogue(DENSE_POINTS, HISTORY);
+            let wanted = [
+                (opts.dense_points, "synthetic_dense"),
+                (opts.kinect_points, "kinect_points"),
+                (opts.kinect_points, "kinect_measured"),
+            ];
+            for (on, name) in wanted {
+                if on && let Some(d) = all.remove(name) {
+                    a.insert(name.into(), d);
+                }
             }
             a
         },
-        calibration: serde_json::Value::Null,
+        calibration,
         contact_places,
         generator: Some(serde_json::json!({
             "command": "flexrec dataset sim",
@@ -603,6 +677,11 @@ pub fn make_sim_dataset(
             "frame_stride": opts.frame_stride,
             "frames": "capture-system (mvs_0) mid-exposure instants, in contact only",
             "robot": "robot samples interpolated at the frame instants (positions and wrenches linearly, orientations by slerp, contact from the nearest sample)",
+            "kinect": if opts.kinect_points {
+                serde_json::json!("both Kinects' depth frames nearest each frame instant, rendered by the simulator (the rig, noise model and render seed of a session of the object recorded with the set's seed), deprojected with the calibration above, fused, cropped and resampled as the export does; every history step holds the frame's own cloud")
+            } else {
+                serde_json::Value::Null
+            },
         })),
     };
     let path = dir.join("manifest.json");
@@ -691,5 +770,52 @@ mod tests {
         )
         .expect_err("no clouds");
         assert!(e.to_string().contains("synthetic_dense"), "{e}");
+    }
+
+    #[test]
+    fn a_simulated_kinect_set_loads_as_kinect_examples_with_measured_clouds() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let opts = SimSetOptions::new()
+            .objects(vec!["foam_dice".into()])
+            .holdout(Vec::new())
+            .places(3)
+            .val_places(1)
+            .test_places(1)
+            .frame_stride(12)
+            .kinect_points(true);
+        make_sim_dataset(dir.path(), &opts, &mut |_, _, _| {}).expect("made");
+        let m = Manifest::read(dir.path()).expect("manifest");
+        assert!(m.has_array("kinect_points") && m.has_array("kinect_measured"));
+        assert_eq!(m.kinect_points, DENSE_POINTS);
+        // The calibration of the rendered Kinects, as a recording carries it.
+        let cal =
+            crate::input::Calibration::parse(&serde_json::to_vec(&m.calibration).expect("json"))
+                .expect("a calibration");
+        assert_eq!(cal.kinect_depth.len(), 2);
+        let src = dir.path().join(&m.sources[0].dir);
+        let measured: Array1<i32> =
+            ndarray_npy::read_npy(src.join("kinect_measured.npy")).expect("read");
+        assert!(
+            measured.iter().all(|&n| n as usize > DENSE_POINTS),
+            "{measured:?}"
+        );
+        for kind in [
+            crate::model::InputKind::Kinect,
+            crate::model::InputKind::RobotKinect,
+        ] {
+            let train = crate::training::load_examples(dir.path(), kind, Part::Train, None)
+                .expect("examples");
+            assert!(!train.examples.is_empty());
+            for ex in &train.examples {
+                ex.history
+                    .validate(kind, "example")
+                    .expect("a full history");
+                // The cloud lies within the workspace around the object, not at its centre.
+                let cloud = ex.history.clouds.last().expect("a cloud");
+                let distinct: BTreeSet<[u32; 3]> =
+                    cloud.iter().map(|p| p.map(f32::to_bits)).collect();
+                assert_eq!(distinct.len(), DENSE_POINTS);
+            }
+        }
     }
 }

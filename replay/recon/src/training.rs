@@ -71,7 +71,7 @@ pub fn load_examples(
                 manifest
                     .generator
                     .as_ref()
-                    .map(|_| "a simulated robot set: make one with `flexrec dataset make` for the cloud inputs")
+                    .map(|_| "a simulated set without it: make one with `flexrec dataset sim --dense-points` (points) or `--kinect-points` (kinect, robot+kinect)")
                     .unwrap_or("export the recordings again")
             ),
         });

@@ -1481,6 +1481,137 @@ mod plugin {
     }
 }
 
+// ---------------------------------------------------------------------------------------------
+// Kinect clouds without a recording (`flexrec dataset sim --kinect-points`) against the export of
+// a recorded, aligned session of the same world.
+
+mod sim_kinect {
+    use super::*;
+    use flexrec_integration::Harness;
+    use flexrec_recon::input::CloudOptions;
+    use flexrec_recon::make::{MAKE_DEVICES, MakeOptions, object_plan};
+    use flexrec_recon::simkinect::SimKinects;
+    use flexrec_recorder::document::SessionDocument;
+    use flexrec_recorder::writer::ChunkPolicy;
+    use ndarray::{Array1, Array2, Array3};
+
+    fn npy<A: ndarray_npy::ReadableElement, D: ndarray::Dimension>(
+        dir: &Path,
+        name: &str,
+    ) -> ndarray::Array<A, D> {
+        let path = dir.join(format!("{name}.npy"));
+        ndarray_npy::read_npy(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+    }
+
+    #[test]
+    fn a_simulated_kinect_cloud_is_what_the_export_makes_of_the_recorded_frame() {
+        let h = Harness::new("sim_kinect");
+        let data = super::pipeline_fixture::made_dataset();
+        let aligned = data.join("recordings/foam_dice.aligned.mcap");
+        let head = flexrec_recon::recording::RecordingHead::read(&aligned).expect("head");
+        let manifest = flexrec_recon::dataset::Manifest::read(data).expect("manifest");
+        let src = data.join(&manifest.sources[0].dir);
+        // The session as `flexrec dataset make --objects foam_dice --sequences 1` planned it.
+        let plan = object_plan("foam_dice", 0, &MakeOptions::new().sequences(Some(1)));
+        let (doc, worlds) =
+            SessionDocument::resolve(&plan, &MAKE_DEVICES, ChunkPolicy::default(), 0)
+                .expect("the plan resolves");
+        let mut kinects = SimKinects::new(
+            &doc.plan,
+            &worlds[0],
+            &head.template_world,
+            CloudOptions::default(),
+        )
+        .expect("the Kinects");
+        // The calibration it makes is the one the recording carries.
+        let (made, recorded) = (
+            &kinects.calibration().kinect_depth,
+            &head.calibration.kinect_depth,
+        );
+        assert_eq!(made.len(), 2);
+        assert_eq!(made.len(), recorded.len());
+        for (a, b) in made.iter().zip(recorded) {
+            assert_eq!((a.camera, a.width, a.height), (b.camera, b.width, b.height));
+            let d = a.world_from_depth.inverse() * b.world_from_depth;
+            assert!(
+                d.translation.vector.norm() < 1e-9 && d.rotation.angle() < 1e-9,
+                "{}: poses differ by {d}",
+                a.camera
+            );
+        }
+        let kinect: Array3<f32> = npy(&src, "kinect_points");
+        let measured: Array1<i32> = npy(&src, "kinect_measured");
+        let log_time: Array1<i64> = npy(&src, "log_time_ns");
+        let selected: Array1<u8> = npy(&src, "selected");
+        let gt: Array3<f32> = npy(&src, "gt_vertices");
+        let faces: Array2<i32> = npy(&src, "gt_faces");
+        let triangles: Vec<[u32; 3]> = faces
+            .outer_iter()
+            .map(|f| [f[0] as u32, f[1] as u32, f[2] as u32])
+            .collect();
+        let rows: Vec<usize> = (0..selected.len())
+            .filter(|&r| selected[r] == 1)
+            .step_by(4)
+            .collect();
+        assert!(rows.len() >= 5, "{} frames", rows.len());
+        let (mut identical, mut worst_count, mut off_surface) = (0usize, 0.0f64, Vec::new());
+        for &r in &rows {
+            let t = log_time[r];
+            // The export's resampling seed of this frame (export seed 0, first recording).
+            let seed = (t as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            let cloud = kinects.cloud_at(&worlds[0], t, seed).expect("a cloud");
+            let exported: Vec<[f32; 3]> = kinect
+                .index_axis(ndarray::Axis(0), r)
+                .outer_iter()
+                .map(|p| [p[0], p[1], p[2]])
+                .collect();
+            if cloud.points == exported && cloud.measured == measured[r] as usize {
+                identical += 1;
+            }
+            worst_count = worst_count
+                .max((cloud.measured as f64 / f64::from(measured[r].max(1)) - 1.0).abs());
+            // Whatever the comparison, the points lie on the frame's surface within the depth
+            // noise (about 1.2 mm at 1 m, voxel centroids average it down).
+            let vertices = gt
+                .index_axis(ndarray::Axis(0), r)
+                .outer_iter()
+                .map(|v| Point3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])))
+                .collect();
+            let mesh = Mesh::new(vertices, triangles.clone(), "ground truth").expect("mesh");
+            let index = MeshIndex::new(&mesh).expect("index");
+            let mut d: Vec<f64> = cloud
+                .points
+                .iter()
+                .map(|p| {
+                    let p = Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+                    index.distance_squared(&p).sqrt() * 1e3
+                })
+                .collect();
+            d.sort_by(f64::total_cmp);
+            off_surface.push((d[d.len() / 2], d[d.len() * 95 / 100]));
+        }
+        h.note(format!(
+            "{identical} of {} frames identical to the export's clouds; measured counts within {:.2} %; (median, 95th percentile) distance to the surface, mm: {off_surface:?}",
+            rows.len(),
+            100.0 * worst_count
+        ));
+        for (median, p95) in &off_surface {
+            assert!(
+                *median < 1.0 && *p95 < 3.0,
+                "{median} / {p95} mm off the surface"
+            );
+        }
+        // The recording's Kinect images are the renderer's, bit for bit, wherever the aligned
+        // file's nearest depth frame is the one whose mid-exposure is nearest the frame.
+        assert!(
+            identical * 10 >= rows.len() * 9,
+            "{identical} of {} frames identical\n{}",
+            rows.len(),
+            h.report()
+        );
+    }
+}
+
 /// The template OBJ a recording carries (`template_<object>.obj`): a line that is no vertex or
 /// face, or a face index outside the mesh (any `i64`, negative counting from the end), is an
 /// error naming the file and the line, never a panic.
