@@ -7,7 +7,9 @@ use flexrec_recon::eval::{EvalOptions, EvalReport, evaluate_files, plot_j_vs_def
 use flexrec_recon::export::{ExportOptions, export_dataset};
 use flexrec_recon::input::Sampling;
 use flexrec_recon::make::{MakeOptions, MakeStep, make_dataset};
-use flexrec_recon::model::{ArchConfig, Decoder, InputKind, TrainConfig, TrainEvent};
+use flexrec_recon::model::{
+    ArchConfig, CloudCalibration, Decoder, InputKind, TrainConfig, TrainEvent,
+};
 use flexrec_recon::simset::{SimSetOptions, make_sim_dataset};
 use flexrec_recon::training::{TrainOptions, TrainProgress, select_epoch, train_model};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -503,11 +505,21 @@ struct TrainArgs {
     threads: Option<usize>,
     /// The decoder: `local-contact` (a per-vertex displacement around the contact, robot input
     /// only), `local-cloud` (the template moved along its normals where the frame's cloud
-    /// departs from a cloud of the undeformed template; points, points-sparse and kinect) or
-    /// `real-nvp` (the paper's flow) [default: local-contact for robot, local-cloud for points
-    /// and points-sparse, real-nvp otherwise].
+    /// departs from a cloud of the undeformed template; points, points-sparse and kinect),
+    /// `local-fusion` (the robot model's prediction moved toward the Kinect cloud where it sees
+    /// the surface; robot+kinect) or `real-nvp` (the paper's flow) [default: local-contact for
+    /// robot, local-cloud for points, points-sparse and kinect, local-fusion for robot+kinect].
     #[arg(long)]
     decoder: Option<Decoder>,
+    /// How a cloud decoder calibrates on the undeformed template: `uniform` (sampled by area,
+    /// as a dense synthetic cloud) or `kinect` (seen by the dataset's Kinects, with their
+    /// noise) [default: kinect for kinect and robot+kinect, uniform otherwise].
+    #[arg(long)]
+    cloud_calibration: Option<CloudCalibration>,
+    /// The trained local-contact robot model a local-fusion model starts from (its robot
+    /// decoder is kept fixed) [default: the shipped robot model].
+    #[arg(long, value_name = "ROBOT.safetensors")]
+    robot_model: Option<PathBuf>,
     /// Hidden width of the local decoder's MLPs [default: 16].
     #[arg(long)]
     local_hidden: Option<usize>,
@@ -524,10 +536,31 @@ pub fn recon(args: ReconCmd) -> anyhow::Result<()> {
     let ReconWhat::Train(a) = args.what;
     let decoder = a.decoder.unwrap_or(match a.input {
         InputKind::Robot => Decoder::LocalContact,
-        InputKind::Points | InputKind::PointsSparse => Decoder::LocalCloud,
-        InputKind::Kinect | InputKind::RobotKinect => Decoder::RealNvp,
+        InputKind::Points | InputKind::PointsSparse | InputKind::Kinect => Decoder::LocalCloud,
+        InputKind::RobotKinect => Decoder::LocalFusion,
     });
-    let mut arch = ArchConfig::builder(a.input).decoder(decoder);
+    let calibration = a.cloud_calibration.unwrap_or(match a.input {
+        InputKind::Kinect | InputKind::RobotKinect => CloudCalibration::Kinect,
+        _ => CloudCalibration::Uniform,
+    });
+    let mut arch = ArchConfig::builder(a.input)
+        .decoder(decoder)
+        .cloud_calibration(calibration);
+    // A fused model's robot decoder is the robot model's, with its sizes.
+    let robot_model = if decoder == Decoder::LocalFusion {
+        let path = match &a.robot_model {
+            Some(p) => p.clone(),
+            None => flexrec_recon::plugin::shipped_model(InputKind::Robot)?,
+        };
+        let info = flexrec_recon::model::read_checkpoint_info(&path)
+            .with_context(|| format!("reading the robot model {}", path.display()))?;
+        arch = arch
+            .local_hidden(info.arch.local_hidden)
+            .local_window(info.arch.local_window);
+        Some(path)
+    } else {
+        None
+    };
     if let Some(h) = a.local_hidden {
         arch = arch.local_hidden(h);
     }
@@ -540,6 +573,9 @@ pub fn recon(args: ReconCmd) -> anyhow::Result<()> {
         .checkpoint_dir(checkpoints.clone());
     if let Some(r) = &a.resume {
         cfg = cfg.resume_from(r.clone());
+    }
+    if let Some(r) = &robot_model {
+        cfg = cfg.init_local_from(r.clone());
     }
     if let Some(n) = a.max_steps {
         cfg = cfg.max_steps(n);

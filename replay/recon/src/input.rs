@@ -247,6 +247,158 @@ impl DepthCamera {
     }
 }
 
+/// A depth sensor's measurement model: the noise along the optical axis and the returns it
+/// drops (the simulator's Azure Kinect, `flexrec_sim::camera::kinect_depth_sensor`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DepthNoise {
+    /// Noise standard deviation at zero range, m.
+    pub sigma_0_m: f64,
+    /// Its growth with the square of the range, m per m².
+    pub sigma_z2_per_m: f64,
+    /// A surface seen at a smaller cosine of incidence returns nothing.
+    pub min_incidence_cos: f64,
+    /// A pixel whose 4-neighbour's depth differs by more than this fraction returns nothing
+    /// (the flying-pixel filter at depth edges).
+    pub edge_jump_fraction: f64,
+}
+
+impl Default for DepthNoise {
+    fn default() -> Self {
+        let d = flexrec_recorder::sim::camera::kinect_depth_sensor();
+        Self {
+            sigma_0_m: d.noise_sigma_0_m,
+            sigma_z2_per_m: d.noise_sigma_z2_per_m,
+            min_incidence_cos: d.min_incidence_cos,
+            edge_jump_fraction: d.edge_jump_fraction,
+        }
+    }
+}
+
+/// What depth cameras see of a mesh alone (no table, no room): per camera, the depth along the
+/// optical axis of every pixel whose ray meets the mesh at a valid incidence, ray-cast once;
+/// [`MeshDepthView::cloud`] then draws noisy images of it and fuses them as
+/// [`kinect_cloud`] fuses recorded ones. The cloud decoder calibrates on the undeformed
+/// template seen this way.
+#[derive(Debug, Clone)]
+pub struct MeshDepthView {
+    cameras: Vec<DepthCamera>,
+    /// Per camera, the true depth of each pixel, m (0: no return).
+    depth_m: Vec<Vec<f32>>,
+    noise: DepthNoise,
+}
+
+impl MeshDepthView {
+    /// Ray-casts `mesh` from `cameras`.
+    pub fn new(mesh: &Mesh, cameras: &[DepthCamera], noise: DepthNoise) -> Result<Self> {
+        use parry3d_f64::math::Vector;
+        use parry3d_f64::query::{Ray, RayCast};
+        let shape = parry3d_f64::shape::TriMesh::new(
+            mesh.vertices()
+                .iter()
+                .map(|p| Vector::new(p.x, p.y, p.z))
+                .collect(),
+            mesh.triangles().to_vec(),
+        )
+        .map_err(|e| ReconError::Mesh {
+            what: mesh.name().to_string(),
+            reason: format!("cannot be ray-cast: {e}"),
+        })?;
+        let mut depth_m = Vec::with_capacity(cameras.len());
+        for cam in cameras {
+            let (w, h) = (cam.width as usize, cam.height as usize);
+            let rot = cam.world_from_depth.rotation;
+            let t = cam.world_from_depth.translation.vector;
+            let origin = Vector::new(t.x, t.y, t.z);
+            let mut z = vec![0f32; w * h];
+            for (i, zi) in z.iter_mut().enumerate() {
+                let [rx, ry] = cam.rays[i];
+                // A ray of unit depth along the optical axis: its time of impact is the depth.
+                let d = rot * Vector3::new(f64::from(rx), f64::from(ry), 1.0);
+                let ray = Ray::new(origin, Vector::new(d.x, d.y, d.z));
+                let Some(hit) = shape.cast_local_ray_and_get_normal(&ray, 100.0, false) else {
+                    continue;
+                };
+                let n = Vector3::new(hit.normal.x, hit.normal.y, hit.normal.z);
+                if n.dot(&d).abs() / d.norm() < noise.min_incidence_cos {
+                    continue;
+                }
+                *zi = hit.time_of_impact as f32;
+            }
+            // The flying-pixel filter: a depth edge (the mesh's silhouette against the room
+            // behind it, which lies far beyond) returns nothing.
+            let jump = noise.edge_jump_fraction as f32;
+            let mut kept = z.clone();
+            for y in 0..h {
+                for x in 0..w {
+                    let i = y * w + x;
+                    let zi = z[i];
+                    if zi == 0.0 {
+                        continue;
+                    }
+                    let edge = |n: usize| z[n] == 0.0 || (z[n] - zi).abs() > jump * z[n];
+                    if (x > 0 && edge(i - 1))
+                        || (x + 1 < w && edge(i + 1))
+                        || (y > 0 && edge(i - w))
+                        || (y + 1 < h && edge(i + w))
+                    {
+                        kept[i] = 0.0;
+                    }
+                }
+            }
+            depth_m.push(kept);
+        }
+        Ok(Self {
+            cameras: cameras.to_vec(),
+            depth_m,
+            noise,
+        })
+    }
+
+    /// Pixels that return a depth, all cameras.
+    pub fn returns(&self) -> usize {
+        self.depth_m
+            .iter()
+            .map(|d| d.iter().filter(|&&z| z > 0.0).count())
+            .sum()
+    }
+
+    /// One noisy measurement of the mesh (range noise, millimetre quantisation, as a `16UC1`
+    /// image), deprojected, fused, cropped to `workspace` and resampled as a recorded frame's.
+    pub fn cloud(&self, workspace: &Aabb, opts: &CloudOptions, seed: u64) -> Result<KinectCloud> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut normal = || {
+            // Box-Muller.
+            let u1: f64 = rng.random_range(f64::EPSILON..1.0);
+            let u2: f64 = rng.random_range(0.0..1.0);
+            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        };
+        let mut points = Vec::new();
+        for (cam, depth) in self.cameras.iter().zip(&self.depth_m) {
+            let mut data = vec![0u8; 2 * depth.len()];
+            for (o, &z) in data.chunks_exact_mut(2).zip(depth) {
+                if z <= 0.0 {
+                    continue;
+                }
+                let z = f64::from(z);
+                let sigma = self.noise.sigma_0_m + self.noise.sigma_z2_per_m * z * z;
+                let mm = ((z + sigma * normal()) * 1000.0 + 0.5).clamp(1.0, 65535.0) as u16;
+                o.copy_from_slice(&mm.to_le_bytes());
+            }
+            let image = Image {
+                header: Default::default(),
+                height: cam.height,
+                width: cam.width,
+                encoding: "16UC1".into(),
+                is_bigendian: 0,
+                step: cam.width * 2,
+                data,
+            };
+            cam.deproject_into(&image, workspace, &mut points)?;
+        }
+        Ok(fused_cloud(&points, workspace, opts, seed))
+    }
+}
+
 /// Robot samples a stream may buffer while its frames wait (over two minutes at 120 Hz).
 pub const MAX_BUFFERED: usize = 16_384;
 
@@ -628,6 +780,47 @@ mod tests {
         let few = resample(&pts[..10], 64, Sampling::Voxel, 1);
         assert_eq!(few.len(), 64);
         assert!(few.iter().all(|p| pts[..10].contains(p)));
+    }
+
+    /// A calibration with one depth camera at `eye` looking along `+x` (optical `z`), image
+    /// `x` along world `-y` and image `y` along world `-z`.
+    fn one_camera(eye: [f64; 3]) -> Calibration {
+        // The rotation taking optical axes (x right, y down, z forward) to world (-y, -z, +x).
+        let q = UnitQuaternion::from_matrix(&nalgebra::Matrix3::new(
+            0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0,
+        ));
+        let json = serde_json::json!({"cameras": {"kinect_0": {"depth": {
+            "width": 160, "height": 120, "k": [120.0, 0.0, 79.5, 0.0, 120.0, 59.5, 0.0, 0.0, 1.0],
+            "d": [0.0, 0.0, 0.0, 0.0, 0.0],
+            "pose": {"translation": eye, "rotation_xyzw": [q.i, q.j, q.k, q.w]}}}}});
+        Calibration::parse(&serde_json::to_vec(&json).expect("json")).expect("calibration")
+    }
+
+    #[test]
+    fn a_mesh_seen_by_a_depth_camera_gives_points_on_its_near_faces_within_the_noise() {
+        let cube = Mesh::cuboid([-0.05, -0.05, 0.0], [0.05, 0.05, 0.1], "cube").expect("cube");
+        let cal = one_camera([-0.8, 0.0, 0.05]);
+        let view =
+            MeshDepthView::new(&cube, &cal.kinect_depth, DepthNoise::default()).expect("ray-cast");
+        assert!(view.returns() > 500, "{} returns", view.returns());
+        let opts = CloudOptions::default().points(1000);
+        let ws = opts.workspace(&cube);
+        let a = view.cloud(&ws, &opts, 1).expect("a cloud");
+        assert_eq!(a.points.len(), 1000);
+        assert!(a.measured > 1000, "{} measured", a.measured);
+        // Only the face towards the camera (x = -0.05) is seen, within the range noise (about
+        // 1 mm at 0.75 m), with no point at the silhouette's flying pixels.
+        let worst = a
+            .points
+            .iter()
+            .map(|p| (f64::from(p[0]) + 0.05).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 0.006, "a point {worst} m off the near face");
+        let mean = a.points.iter().map(|p| f64::from(p[0]) + 0.05).sum::<f64>() / 1000.0;
+        assert!(mean.abs() < 5e-4, "mean offset {mean} m");
+        // Another draw is another noise realisation; the same seed the same cloud.
+        assert_eq!(a, view.cloud(&ws, &opts, 1).expect("a cloud"));
+        assert_ne!(a, view.cloud(&ws, &opts, 2).expect("a cloud"));
     }
 
     #[test]

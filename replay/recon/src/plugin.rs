@@ -156,7 +156,8 @@ pub fn default_model_kind(head: &RecordingHead) -> InputKind {
         .any(|c| head.topics.contains(&c.topic));
     let has_robot = head.topics.contains(topics::robot::WRENCH.name());
     match (has_robot, has_kinect && head.aligned) {
-        (true, _) => InputKind::Robot,
+        (true, true) => InputKind::RobotKinect,
+        (true, false) => InputKind::Robot,
         (false, true) => InputKind::Kinect,
         (false, false) => InputKind::Points,
     }
@@ -205,12 +206,13 @@ impl ReconPlugin {
         }
         let template_mesh = head.template_world.clone();
         let (vertices, triangles) = template_mesh.clone().into_parts();
-        let template = Template::new(
+        let template = Template::with_depth_cameras(
             head.object.clone(),
             TriMesh {
                 vertices,
                 triangles,
             },
+            head.calibration.kinect_depth.clone(),
         )?;
         let prepared = match &model {
             ModelSource::Native(m) => Some(m.prepare(&template)),

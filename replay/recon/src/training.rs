@@ -77,6 +77,20 @@ pub fn load_examples(
         });
     }
     let mut templates: BTreeMap<String, Arc<Template>> = BTreeMap::new();
+    // The Kinects of the manifest's calibration observe every object (a Kinect-calibrated
+    // cloud decoder calibrates on what they see of its template).
+    let kinects = if manifest.calibration.is_null() {
+        Vec::new()
+    } else {
+        crate::input::Calibration::parse(
+            &serde_json::to_vec(&manifest.calibration).unwrap_or_default(),
+        )
+        .map_err(|e| ReconError::Input {
+            what: dir.join("manifest.json").display().to_string(),
+            reason: format!("its calibration: {e}"),
+        })?
+        .kinect_depth
+    };
     let mut out = DatasetExamples {
         examples: Vec::new(),
         baseline: Vec::new(),
@@ -113,12 +127,13 @@ pub fn load_examples(
                 })?;
                 let mesh = crate::recording::parse_obj(&text, &path.display().to_string())?;
                 let (vertices, triangles) = mesh.into_parts();
-                let t = Template::new(
+                let t = Template::with_depth_cameras(
                     source.object.clone(),
                     TriMesh {
                         vertices,
                         triangles,
                     },
+                    kinects.clone(),
                 )?;
                 templates.insert(source.object.clone(), t.clone());
                 t

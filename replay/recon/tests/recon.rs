@@ -1595,6 +1595,7 @@ mod sim_kinect {
             rows.len(),
             100.0 * worst_count
         ));
+        eprintln!("{}", h.report());
         for (median, p95) in &off_surface {
             assert!(
                 *median < 1.0 && *p95 < 3.0,
@@ -1607,6 +1608,133 @@ mod sim_kinect {
             identical * 10 >= rows.len() * 9,
             "{identical} of {} frames identical\n{}",
             rows.len(),
+            h.report()
+        );
+    }
+
+    /// Mean squared vertex error (mm²) of `model` over `set`'s frames (the simulated ground
+    /// truth has the template's topology).
+    fn vertex_mse_mm2(
+        model: Option<&flexrec_recon::model::Reconstructor>,
+        set: &flexrec_recon::training::DatasetExamples,
+    ) -> f64 {
+        let mut prepared = std::collections::HashMap::new();
+        let mut sum = 0.0;
+        for ex in &set.examples {
+            let pred = match model {
+                Some(m) => {
+                    let obj = prepared
+                        .entry(ex.template.name().to_string())
+                        .or_insert_with(|| m.prepare(&ex.template));
+                    m.predict(obj, &ex.history).expect("a prediction")
+                }
+                None => ex.template.mesh().vertices.clone(),
+            };
+            let n = pred.len() as f64;
+            sum += pred
+                .iter()
+                .zip(&ex.ground_truth.vertices)
+                .map(|(p, g)| (p - g).norm_squared() * 1e6)
+                .sum::<f64>()
+                / n;
+        }
+        sum / set.examples.len().max(1) as f64
+    }
+
+    #[test]
+    fn kinect_and_fused_models_train_on_a_simulated_kinect_set_and_beat_what_they_start_from() {
+        use flexrec_recon::dataset::Part;
+        use flexrec_recon::model::{CloudCalibration, Decoder, InputKind, Reconstructor};
+        let h = Harness::new("sim_kinect_train");
+        h.run(h.flexrec().args([
+            "dataset",
+            "sim",
+            "--objects",
+            "foam_dice,printed_heart,sponge",
+            "--holdout",
+            "sponge",
+            "--places",
+            "6",
+            "--val-places",
+            "1",
+            "--test-places",
+            "2",
+            "--unseen-places",
+            "2",
+            "--frame-stride",
+            "4",
+            "--kinect-points",
+            "-o",
+            "set",
+        ]));
+        for (input, out) in [
+            ("kinect", "kinect.safetensors"),
+            ("robot+kinect", "fused.safetensors"),
+        ] {
+            h.run(h.flexrec().args([
+                "recon",
+                "train",
+                "--data",
+                "set",
+                "--input",
+                input,
+                "--epochs",
+                "3",
+                "--lr",
+                "0.01",
+                "--batch-size",
+                "8",
+                "--warmup-steps",
+                "5",
+                "-o",
+                out,
+            ]));
+        }
+        let kinect = Reconstructor::load(&h.path("kinect.safetensors"), Some(InputKind::Kinect))
+            .expect("the Kinect model");
+        assert_eq!(kinect.arch().decoder, Decoder::LocalCloud);
+        assert_eq!(kinect.arch().cloud_calibration, CloudCalibration::Kinect);
+        let fused = Reconstructor::load(&h.path("fused.safetensors"), Some(InputKind::RobotKinect))
+            .expect("the fused model");
+        assert_eq!(fused.arch().decoder, Decoder::LocalFusion);
+        let robot = Reconstructor::load(
+            &flexrec_recon::plugin::shipped_model(InputKind::Robot).expect("the robot model"),
+            Some(InputKind::Robot),
+        )
+        .expect("the shipped robot model");
+        let test_kinect = flexrec_recon::training::load_examples(
+            &h.path("set"),
+            InputKind::Kinect,
+            Part::Test,
+            None,
+        )
+        .expect("test frames");
+        let test_fused = flexrec_recon::training::load_examples(
+            &h.path("set"),
+            InputKind::RobotKinect,
+            Part::Test,
+            None,
+        )
+        .expect("test frames");
+        let template = vertex_mse_mm2(None, &test_kinect);
+        let k = vertex_mse_mm2(Some(&kinect), &test_kinect);
+        let r = vertex_mse_mm2(Some(&robot), &test_fused);
+        let f = vertex_mse_mm2(Some(&fused), &test_fused);
+        h.note(format!(
+            "{} test frames, vertex error mm²: template {template:.4}, kinect {k:.4}, robot {r:.4}, robot+kinect {f:.4}",
+            test_kinect.examples.len()
+        ));
+        eprintln!("{}", h.report());
+        // The Kinect model moves the template toward the deformed surface it sees; the fused
+        // model starts as the robot model and keeps at least its accuracy.
+        assert!(
+            k < template,
+            "kinect {k} mm² against the template's {template}\n{}",
+            h.report()
+        );
+        assert!(
+            f <= 1.01 * r,
+            "robot+kinect {f} mm² against the robot's {r}\n{}",
             h.report()
         );
     }

@@ -39,7 +39,7 @@ use std::sync::Arc;
 use candle_core::{Device, Tensor};
 use nalgebra::{DMatrix, Point3};
 
-use super::config::{ArchConfig, TrainConfig};
+use super::config::{ArchConfig, CloudCalibration, TrainConfig};
 use super::geom::Template;
 use super::knn::PointIndex;
 use super::local::{
@@ -72,6 +72,13 @@ const GATE_INPUTS: usize = 3;
 /// The smallest scatter a vertex is credited with, in point spacings (a vertex whose
 /// calibration offsets agree exactly would otherwise turn any offset into an infinite `z`).
 const MIN_SCATTER_SPACINGS: f64 = 1e-3;
+/// A vertex is seen where the calibration's clouds of the undeformed template see it (in at
+/// least half of them) and a cloud point lies within this many point spacings of the vertex
+/// or of the surface point its offset gives (at a dent's floor the points lie below the
+/// vertex, at the offset); elsewhere (a side no camera sees, a part the deformation hides)
+/// it gets no evidence and does not move. A dense cloud sampled from the whole surface sees
+/// every vertex; a Kinect cloud only what the two Kinects see.
+pub const COVERAGE_SPACINGS: f64 = 3.0;
 
 /// What the cloud decoder needs of one template, computed once per object (world frame).
 #[derive(Debug, Clone)]
@@ -85,6 +92,8 @@ pub struct CloudObject {
     first: Calibration,
     /// The offset's calibration (after the search down the normal where it runs).
     refined: Calibration,
+    /// Per vertex, whether the calibration's clouds see it.
+    seen: Vec<bool>,
 }
 
 /// The undeformed template's offset per vertex: its mean and standard deviation over the
@@ -96,23 +105,34 @@ struct Calibration {
 }
 
 impl Calibration {
-    fn of(draws: &[Vec<f64>], floor_m: f64) -> Self {
-        let n = draws.first().map_or(0, Vec::len);
-        let k = draws.len() as f64;
-        let bias_m: Vec<f64> = (0..n)
-            .map(|i| draws.iter().map(|d| d[i]).sum::<f64>() / k)
-            .collect();
-        let scatter_m = (0..n)
-            .map(|i| {
-                let var = draws
-                    .iter()
-                    .map(|d| (d[i] - bias_m[i]).powi(2))
-                    .sum::<f64>()
-                    / (k - 1.0).max(1.0);
-                var.sqrt().max(floor_m)
-            })
-            .collect();
-        Self { bias_m, scatter_m }
+    /// The mean and scatter of each vertex's offset over the draws that see it (`(offsets,
+    /// seen)` per draw); a vertex no draw sees gets no bias and the median scatter of the
+    /// others.
+    fn of(draws: &[(Vec<f64>, Vec<bool>)], floor_m: f64) -> Self {
+        let n = draws.first().map_or(0, |d| d.0.len());
+        let mut bias_m = vec![0.0; n];
+        let mut scatter_m: Vec<Option<f64>> = vec![None; n];
+        for i in 0..n {
+            let seen: Vec<f64> = draws.iter().filter(|d| d.1[i]).map(|d| d.0[i]).collect();
+            if seen.is_empty() {
+                continue;
+            }
+            let k = seen.len() as f64;
+            bias_m[i] = seen.iter().sum::<f64>() / k;
+            let var =
+                seen.iter().map(|o| (o - bias_m[i]).powi(2)).sum::<f64>() / (k - 1.0).max(1.0);
+            scatter_m[i] = Some(var.sqrt().max(floor_m));
+        }
+        let mut known: Vec<f64> = scatter_m.iter().flatten().copied().collect();
+        known.sort_by(f64::total_cmp);
+        let typical = known.get(known.len() / 2).copied().unwrap_or(floor_m);
+        Self {
+            bias_m,
+            scatter_m: scatter_m
+                .into_iter()
+                .map(|s| s.unwrap_or(typical))
+                .collect(),
+        }
     }
 
     /// Whether offset `o` of vertex `i` lies more than `z` scatters from its bias (both scaled
@@ -122,7 +142,8 @@ impl Calibration {
     }
 }
 
-/// Raw offsets `o` and nearest distances `d1` (m) of every vertex of `obj` against `cloud`.
+/// Raw offsets `o`, nearest distances `d1` (m, from the surface point the offset gives) and
+/// `d0` (m, from the vertex itself) of every vertex of `obj` against `cloud`.
 /// With `first` (and the cloud-size `scale`), the search down the normal runs only for the
 /// vertices whose first offset departs from that calibration by more than [`REFINE_Z`]
 /// scatters: elsewhere the surface is where the template's is, and the first offset stands.
@@ -131,11 +152,15 @@ fn raw_offsets(
     obj: &LocalObject,
     cloud: &[[f32; 3]],
     first: Option<(&Calibration, f64)>,
-) -> (Vec<f64>, Vec<f64>) {
+) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     let index = PointIndex::new(cloud);
     let mut near = Vec::with_capacity(CLOUD_NEIGHBOURS);
     let n = obj.vertices().len();
-    let (mut o, mut d1) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let (mut o, mut d1, mut d0) = (
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+    );
     let point = |j: u32| {
         let p = cloud[j as usize];
         Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
@@ -161,7 +186,13 @@ fn raw_offsets(
             if near.is_empty() {
                 break;
             }
+            if step == 0 {
+                d0.push((point(near[0]) - v).norm());
+            }
             s = near.iter().map(|&j| (point(j) - v).dot(nrm)).sum::<f64>() / near.len() as f64;
+        }
+        if d0.len() < o.len() + 1 {
+            d0.push(f64::INFINITY);
         }
         o.push(s);
         d1.push(match near.first() {
@@ -169,7 +200,7 @@ fn raw_offsets(
             None => f64::INFINITY,
         });
     }
-    (o, d1)
+    (o, d1, d0)
 }
 
 impl CloudObject {
@@ -177,6 +208,17 @@ impl CloudObject {
     /// first search's offsets over [`CALIBRATION_DRAWS`] samplings, then the refined offsets
     /// (which depend on the first calibration) over the same samplings.
     pub fn new(template: &Template, nominal_points: usize) -> Result<Self> {
+        Self::calibrated(template, nominal_points, CloudCalibration::Uniform)
+    }
+
+    /// The template's geometry and its calibration for clouds of `nominal_points` points, made
+    /// as `how` says: uniform samplings ([`CloudObject::new`]), or the clouds the template's
+    /// depth cameras measure of it ([`crate::input::MeshDepthView`], with the sensor's noise).
+    pub fn calibrated(
+        template: &Template,
+        nominal_points: usize,
+        how: CloudCalibration,
+    ) -> Result<Self> {
         let geometry = Arc::new(LocalObject::new(template));
         let mesh = Mesh::new(
             geometry.vertices().to_vec(),
@@ -191,35 +233,78 @@ impl CloudObject {
         }
         let spacing_m = (area / nominal_points as f64).sqrt();
         let floor_m = MIN_SCATTER_SPACINGS * spacing_m;
-        let clouds = (0..CALIBRATION_DRAWS)
-            .map(|draw| {
-                let s = crate::sampling::sample_surface(
+        let clouds: Vec<Vec<[f32; 3]>> = match how {
+            CloudCalibration::Uniform => (0..CALIBRATION_DRAWS)
+                .map(|draw| {
+                    let s = crate::sampling::sample_surface(
+                        &mesh,
+                        nominal_points,
+                        CALIBRATION_SEED + draw,
+                    )?;
+                    Ok(s.points()
+                        .iter()
+                        .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+                        .collect::<Vec<_>>())
+                })
+                .collect::<Result<Vec<_>>>()?,
+            CloudCalibration::Kinect => {
+                if template.depth_cameras().is_empty() {
+                    return Err(ReconError::Input {
+                        what: format!("template {}", template.name()),
+                        reason: "a Kinect-calibrated cloud model needs the depth cameras that observe the object (the recording's or dataset's calibration)".into(),
+                    });
+                }
+                let view = crate::input::MeshDepthView::new(
                     &mesh,
-                    nominal_points,
-                    CALIBRATION_SEED + draw,
+                    template.depth_cameras(),
+                    crate::input::DepthNoise::default(),
                 )?;
-                Ok(s.points()
-                    .iter()
-                    .map(|p| [p.x as f32, p.y as f32, p.z as f32])
-                    .collect::<Vec<_>>())
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let first_draws: Vec<Vec<f64>> = clouds
+                let opts = crate::input::CloudOptions::default().points(nominal_points);
+                let workspace = opts.workspace(&mesh);
+                (0..CALIBRATION_DRAWS)
+                    .map(|draw| {
+                        Ok(view
+                            .cloud(&workspace, &opts, CALIBRATION_SEED + draw)?
+                            .points)
+                    })
+                    .collect::<Result<Vec<_>>>()?
+            }
+        };
+        // What the calibration's clouds cover: a vertex no draw sees gets no bias and the
+        // typical scatter (at inference it is unseen too, unless the deformation shows it).
+        let first_draws: Vec<(Vec<f64>, Vec<bool>)> = clouds
             .iter()
-            .map(|c| raw_offsets(&geometry, c, None).0)
+            .map(|c| {
+                let (o, _, d0) = raw_offsets(&geometry, c, None);
+                let seen = d0
+                    .iter()
+                    .map(|&d| d <= COVERAGE_SPACINGS * spacing_m)
+                    .collect();
+                (o, seen)
+            })
             .collect();
         let first = Calibration::of(&first_draws, floor_m);
-        let refined_draws: Vec<Vec<f64>> = clouds
+        let refined_draws: Vec<(Vec<f64>, Vec<bool>)> = clouds
             .iter()
-            .map(|c| raw_offsets(&geometry, c, Some((&first, 1.0))).0)
+            .zip(&first_draws)
+            .map(|(c, (_, seen))| {
+                (
+                    raw_offsets(&geometry, c, Some((&first, 1.0))).0,
+                    seen.clone(),
+                )
+            })
             .collect();
         let refined = Calibration::of(&refined_draws, floor_m);
+        let seen = (0..geometry.vertices().len())
+            .map(|i| 2 * first_draws.iter().filter(|d| d.1[i]).count() >= first_draws.len())
+            .collect();
         Ok(Self {
             geometry,
             nominal_points,
             spacing_m,
             first,
             refined,
+            seen,
         })
     }
 
@@ -228,9 +313,19 @@ impl CloudObject {
         self.geometry.vertices()
     }
 
+    /// The template's unit vertex normals, world frame.
+    pub fn normals(&self) -> &[nalgebra::Vector3<f64>] {
+        self.geometry.normals()
+    }
+
     /// The nominal point spacing, m.
     pub fn spacing_m(&self) -> f64 {
         self.spacing_m
+    }
+
+    /// Whether the calibration's clouds of the undeformed template see vertex `i`.
+    pub fn seen(&self, i: usize) -> bool {
+        self.seen[i]
     }
 
     /// The calibration of vertex `i`: the undeformed template's mean offset and its scatter, m.
@@ -241,13 +336,19 @@ impl CloudObject {
     /// The evidence of `cloud`: per vertex the offset `s` (m) and the gate's inputs.
     pub fn evidence(&self, cloud: &[[f32; 3]]) -> Evidence {
         let scale = (self.nominal_points as f64 / cloud.len().max(1) as f64).sqrt();
-        let (o, d1) = raw_offsets(&self.geometry, cloud, Some((&self.first, scale)));
+        let (o, d1, d0) = raw_offsets(&self.geometry, cloud, Some((&self.first, scale)));
         let h = self.spacing_m * scale;
         let clip = |x: f64| (x as f32).clamp(-FEATURE_CLIP, FEATURE_CLIP);
         let n = o.len();
         let mut offset_m = Vec::with_capacity(n);
         let mut inputs = Vec::with_capacity(n * GATE_INPUTS);
         for i in 0..n {
+            if !self.seen[i] || d0[i].min(d1[i]) > COVERAGE_SPACINGS * h {
+                // Not seen: no evidence, whatever the gate makes of it.
+                offset_m.push(0.0);
+                inputs.extend([0.0, 0.0, FEATURE_CLIP]);
+                continue;
+            }
             let s = o[i] - self.refined.bias_m[i] * scale;
             let z = s / (self.refined.scatter_m[i] * scale);
             offset_m.push(s);
@@ -362,38 +463,54 @@ impl Prepared {
             reason: "a local-cloud model needs a point cloud".into(),
         })?;
         let evidence = object.evidence(cloud);
-        let gt = Mesh::new(
-            ex.ground_truth.vertices.clone(),
-            ex.ground_truth.triangles.clone(),
-            format!("ground truth of {}", ex.template.name()),
-        )?;
-        let index = crate::spatial::MeshIndex::new(&gt)?;
-        let target_mm = object
-            .vertices()
-            .iter()
-            .zip(object.geometry.normals())
-            .zip(&ex.ground_truth.vertices)
-            .map(|((v, n), g)| {
-                let mut t = (g - v).dot(n);
-                // A vertex that moved less than this keeps its own normal component: the
-                // closest-point steps could change it by less than a tenth of that.
-                let steps = if (g - v).norm() < TARGET_MIN_MOVE_M {
-                    0
-                } else {
-                    TARGET_STEPS
-                };
-                for _ in 0..steps {
-                    t = (index.closest_point(&(v + n * t)).point - v).dot(n);
-                }
-                (t * 1e3) as f32
-            })
-            .collect();
+        let target_mm = normal_line_targets(&object, ex)?;
         Ok(Self {
             object,
             evidence,
             target_mm,
         })
     }
+}
+
+/// Per vertex of `object`, where its normal line meets `ex`'s ground-truth surface, mm along
+/// the normal (from the per-vertex correspondence by [`TARGET_STEPS`] closest-point steps).
+pub(super) fn normal_line_targets(object: &CloudObject, ex: &Example) -> Result<Vec<f32>> {
+    normal_line_targets_from(object, object.vertices(), ex)
+}
+
+/// Per vertex of `object`, where the line through `starts[i]` along the template's normal
+/// meets `ex`'s ground-truth surface, mm along the normal from `starts[i]` (from the
+/// per-vertex correspondence by [`TARGET_STEPS`] closest-point steps).
+pub(super) fn normal_line_targets_from(
+    object: &CloudObject,
+    starts: &[Point3<f64>],
+    ex: &Example,
+) -> Result<Vec<f32>> {
+    let gt = Mesh::new(
+        ex.ground_truth.vertices.clone(),
+        ex.ground_truth.triangles.clone(),
+        format!("ground truth of {}", ex.template.name()),
+    )?;
+    let index = crate::spatial::MeshIndex::new(&gt)?;
+    Ok(starts
+        .iter()
+        .zip(object.geometry.normals())
+        .zip(&ex.ground_truth.vertices)
+        .map(|((v, n), g)| {
+            let mut t = (g - v).dot(n);
+            // A vertex that moved less than this keeps its own normal component: the
+            // closest-point steps could change it by less than a tenth of that.
+            let steps = if (g - v).norm() < TARGET_MIN_MOVE_M {
+                0
+            } else {
+                TARGET_STEPS
+            };
+            for _ in 0..steps {
+                t = (index.closest_point(&(v + n * t)).point - v).dot(n);
+            }
+            (t * 1e3) as f32
+        })
+        .collect())
 }
 
 struct CloudTrainer<'a> {
@@ -488,7 +605,11 @@ pub(crate) fn train_cloud(
         let object = match objects.get(&template_key(&ex.template)) {
             Some(o) => o.clone(),
             None => {
-                let o = Arc::new(CloudObject::new(&ex.template, nominal)?);
+                let o = Arc::new(CloudObject::calibrated(
+                    &ex.template,
+                    nominal,
+                    arch.cloud_calibration,
+                )?);
                 objects.insert(template_key(&ex.template), o.clone());
                 o
             }

@@ -24,11 +24,20 @@ pub enum Decoder {
     /// undeformed template, through a learned per-vertex gate (`local-cloud`, point inputs
     /// without the robot; see [`super::cloud`]).
     LocalCloud,
+    /// The robot's local-contact prediction moved along the template's normals toward the
+    /// Kinect cloud where it sees the surface, through a learned per-vertex gate
+    /// (`local-fusion`, robot+kinect only; see [`super::fusion`]).
+    LocalFusion,
 }
 
 impl Decoder {
     /// Both decoders.
-    pub const ALL: [Decoder; 3] = [Decoder::RealNvp, Decoder::LocalContact, Decoder::LocalCloud];
+    pub const ALL: [Decoder; 4] = [
+        Decoder::RealNvp,
+        Decoder::LocalContact,
+        Decoder::LocalCloud,
+        Decoder::LocalFusion,
+    ];
 
     /// The stable name.
     pub fn name(self) -> &'static str {
@@ -36,6 +45,7 @@ impl Decoder {
             Decoder::RealNvp => "real-nvp",
             Decoder::LocalContact => "local-contact",
             Decoder::LocalCloud => "local-cloud",
+            Decoder::LocalFusion => "local-fusion",
         }
     }
 }
@@ -59,6 +69,45 @@ impl std::str::FromStr for Decoder {
                     "unknown decoder {s:?}; known: {}",
                     Decoder::ALL.map(Decoder::name).join(", ")
                 ),
+            })
+    }
+}
+
+/// How the cloud decoder measures the bias and scatter of its evidence on the undeformed
+/// template. The names are stable: they appear in checkpoints and on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CloudCalibration {
+    /// Sampled uniformly by area with the kind's point count, as a dense synthetic cloud is
+    /// (`uniform`).
+    #[default]
+    Uniform,
+    /// Seen by the template's depth cameras as the Kinects measure it: ray-cast from their
+    /// poses, with the sensor's range noise, dropped returns and millimetre depth, fused and
+    /// resampled as a recorded frame (`kinect`; the template must carry its cameras).
+    Kinect,
+}
+
+impl CloudCalibration {
+    /// The stable name.
+    pub fn name(self) -> &'static str {
+        match self {
+            CloudCalibration::Uniform => "uniform",
+            CloudCalibration::Kinect => "kinect",
+        }
+    }
+}
+
+impl std::str::FromStr for CloudCalibration {
+    type Err = ReconError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        [CloudCalibration::Uniform, CloudCalibration::Kinect]
+            .into_iter()
+            .find(|c| c.name() == s)
+            .ok_or_else(|| ReconError::Config {
+                option: "cloud_calibration",
+                reason: format!("unknown calibration {s:?}; known: uniform, kinect"),
             })
     }
 }
@@ -113,6 +162,10 @@ pub struct ArchConfig {
     /// `local_window` spreads from the rest contact point does not move at all.
     #[serde(default = "default_local_window")]
     pub local_window: f32,
+    /// How the cloud decoder calibrates on the undeformed template. Checkpoints from before
+    /// the choice existed are uniform.
+    #[serde(default)]
+    pub cloud_calibration: CloudCalibration,
 }
 
 impl ArchConfig {
@@ -141,6 +194,7 @@ impl ArchConfig {
                 decoder: Decoder::RealNvp,
                 local_hidden: default_local_hidden(),
                 local_window: default_local_window(),
+                cloud_calibration: CloudCalibration::Uniform,
             },
         }
     }
@@ -194,6 +248,15 @@ impl ArchConfig {
                 option: "decoder",
                 reason: format!(
                     "the local-cloud decoder reads one point cloud; a `{}` model needs another",
+                    self.input_kind
+                ),
+            });
+        }
+        if self.decoder == Decoder::LocalFusion && self.input_kind != InputKind::RobotKinect {
+            return Err(ReconError::Config {
+                option: "decoder",
+                reason: format!(
+                    "the local-fusion decoder reads the robot and the Kinect cloud; a `{}` model needs another",
                     self.input_kind
                 ),
             });
@@ -268,6 +331,8 @@ setters!(ArchConfigBuilder,
     /// Window radius of the local decoder, in predicted spreads. Default 8 (the bulge around a
     /// dent reaches about 5 spreads in the simulated lab).
     local_window: f32,
+    /// How the cloud decoder calibrates on the undeformed template. Default uniform.
+    cloud_calibration: CloudCalibration,
 );
 
 impl ArchConfigBuilder {
@@ -320,6 +385,10 @@ pub struct TrainConfig {
     pub checkpoint_dir: Option<PathBuf>,
     /// Checkpoint to resume from.
     pub resume_from: Option<PathBuf>,
+    /// The trained local-contact robot model a local-fusion model starts from (its robot
+    /// decoder, kept fixed). Checkpoints from before it have none.
+    #[serde(default)]
+    pub init_local_from: Option<PathBuf>,
 }
 
 impl TrainConfig {
@@ -345,6 +414,7 @@ impl TrainConfig {
                 max_steps: 0,
                 checkpoint_dir: None,
                 resume_from: None,
+                init_local_from: None,
             },
         }
     }
@@ -432,6 +502,12 @@ impl TrainConfigBuilder {
     /// Directory for the per-epoch checkpoints `epoch-NNNN.safetensors`. Default: none.
     pub fn checkpoint_dir(mut self, dir: impl Into<PathBuf>) -> Self {
         self.cfg.checkpoint_dir = Some(dir.into());
+        self
+    }
+
+    /// The local-contact robot model a local-fusion model starts from. Default: none.
+    pub fn init_local_from(mut self, path: impl Into<PathBuf>) -> Self {
+        self.cfg.init_local_from = Some(path.into());
         self
     }
 

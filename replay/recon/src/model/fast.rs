@@ -338,6 +338,7 @@ pub struct Reconstructor {
     flow: Vec<FastCoupling>,
     local: Option<super::local::FastLocal>,
     cloud: Option<super::cloud::FastCloud>,
+    fusion: Option<super::fusion::FastFusion>,
     /// How the checkpoint was chosen on validation data, if it was.
     selection: Option<super::Selection>,
 }
@@ -460,6 +461,11 @@ impl Reconstructor {
                 .as_ref()
                 .map(|c| super::cloud::FastCloud::from_net(c, n.arch.input_kind))
                 .transpose()?,
+            fusion: n
+                .fusion
+                .as_ref()
+                .map(super::fusion::FastFusion::from_net)
+                .transpose()?,
             selection: None,
         })
     }
@@ -489,7 +495,7 @@ impl Reconstructor {
     /// Prepares an object (decimation, carry, shape code; for the local decoder its normals,
     /// areas and extent); do it once per object.
     pub fn prepare(&self, template: &Arc<Template>) -> PreparedObject {
-        if self.local.is_some() {
+        if self.local.is_some() && self.fusion.is_none() {
             return PreparedObject {
                 template: template.clone(),
                 decimate_to: 0,
@@ -499,26 +505,32 @@ impl Reconstructor {
                 cloud: None,
             };
         }
-        if self.cloud.is_some() {
+        if self.cloud.is_some() || self.fusion.is_some() {
             // The calibration samples the template; it fails only for a template without area,
             // which `Template::new` refuses. Such an object then has no calibration, and
             // predicting it is an error naming it.
-            let cloud =
-                super::cloud::CloudObject::new(template, self.arch.input_kind.nominal_points())
-                    .map_err(|e| {
-                        tracing::warn!(
-                            object = template.name(),
-                            "cannot calibrate the cloud decoder: {e}"
-                        )
-                    })
-                    .ok()
-                    .map(Arc::new);
+            let cloud = super::cloud::CloudObject::calibrated(
+                template,
+                self.arch.input_kind.nominal_points(),
+                self.arch.cloud_calibration,
+            )
+            .map_err(|e| {
+                tracing::warn!(
+                    object = template.name(),
+                    "cannot calibrate the cloud decoder: {e}"
+                )
+            })
+            .ok()
+            .map(Arc::new);
             return PreparedObject {
                 template: template.clone(),
                 decimate_to: 0,
                 geom: PreparedGeometry::new(template, 0),
                 shape_code: Vec::new(),
-                local: None,
+                local: self
+                    .fusion
+                    .is_some()
+                    .then(|| super::local::LocalObject::new(template)),
                 cloud,
             };
         }
@@ -560,6 +572,11 @@ impl Reconstructor {
                         .into(),
             }),
         }
+    }
+
+    /// The fusion gate, for a local-fusion model.
+    pub fn fusion(&self) -> Option<&super::fusion::FastFusion> {
+        self.fusion.as_ref()
     }
 
     /// The cloud decoder's parts and the object's, or `None` for another model.
@@ -728,6 +745,16 @@ impl Reconstructor {
 
     /// The deformed template vertices (world, m), in the template's vertex order.
     pub fn predict(&self, obj: &PreparedObject, history: &History) -> Result<Vec<Point3<f64>>> {
+        if let Some(fusion) = &self.fusion {
+            let (Some((local, lobj)), Some(cobj)) = (self.local_parts(obj)?, &obj.cloud) else {
+                return Err(ReconError::Input {
+                    what: format!("object {}", obj.template.name()),
+                    reason: "has no cloud calibration: prepare it with this local-fusion model"
+                        .into(),
+                });
+            };
+            return fusion.predict(local, lobj, cobj, history);
+        }
         if let Some((local, lobj)) = self.local_parts(obj)? {
             return local.predict(lobj, history);
         }

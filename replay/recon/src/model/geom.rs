@@ -106,6 +106,9 @@ pub struct Template {
     name: String,
     mesh: TriMesh,
     frame: UnitFrame,
+    /// The depth cameras that observe the object (the recording's or dataset's Kinects), for
+    /// a cloud decoder that calibrates on what they see of it; empty when unknown.
+    depth_cameras: Vec<crate::input::DepthCamera>,
 }
 
 impl Template {
@@ -114,7 +117,29 @@ impl Template {
         let name = name.into();
         mesh.validate(&format!("template {name}"))?;
         let frame = UnitFrame::of_points(&mesh.vertices);
-        Ok(Arc::new(Self { name, mesh, frame }))
+        Ok(Arc::new(Self {
+            name,
+            mesh,
+            frame,
+            depth_cameras: Vec::new(),
+        }))
+    }
+
+    /// A template observed by `cameras` (world frame, as `calibration.json` places them).
+    pub fn with_depth_cameras(
+        name: impl Into<String>,
+        mesh: TriMesh,
+        cameras: Vec<crate::input::DepthCamera>,
+    ) -> Result<Arc<Self>> {
+        let t = Self::new(name, mesh)?;
+        let mut t = Arc::unwrap_or_clone(t);
+        t.depth_cameras = cameras;
+        Ok(Arc::new(t))
+    }
+
+    /// The depth cameras that observe the object (empty when unknown).
+    pub fn depth_cameras(&self) -> &[crate::input::DepthCamera] {
+        &self.depth_cameras
     }
 
     /// The object's name.

@@ -15,6 +15,7 @@ mod checkpoint;
 pub mod cloud;
 mod config;
 mod fast;
+pub mod fusion;
 mod geom;
 mod knn;
 pub mod local;
@@ -32,7 +33,9 @@ pub use checkpoint::{
     CheckpointInfo, FORMAT_NAME, FORMAT_VERSION, OBJECT_FORMAT_NAME, Selection,
     read_checkpoint_info, write_selected,
 };
-pub use config::{ArchConfig, ArchConfigBuilder, Decoder, TrainConfig, TrainConfigBuilder};
+pub use config::{
+    ArchConfig, ArchConfigBuilder, CloudCalibration, Decoder, TrainConfig, TrainConfigBuilder,
+};
 pub use fast::{InferenceOptions, PreparedObject, Reconstructor, Throughput, measure_throughput};
 pub(crate) use geom::fixed_subset;
 pub use geom::{Template, TriMesh, UnitFrame, icosphere};

@@ -313,6 +313,8 @@ pub(crate) struct Net {
     pub local: Option<super::local::LocalNet>,
     /// The local cloud decoder (local-cloud models only).
     pub cloud: Option<super::cloud::CloudNet>,
+    /// The fusion gate (local-fusion models only; their robot decoder is `local`).
+    pub fusion: Option<super::fusion::FusionNet>,
 }
 
 /// One batch, as tensors.
@@ -341,10 +343,19 @@ impl Net {
         let a = arch;
         let mut p = Params::new(seed);
         // The per-vertex decoders have none of the flow's parts.
-        let (local, cloud) = match a.decoder {
-            super::Decoder::LocalContact => (Some(super::local::LocalNet::new(&mut p, a)?), None),
-            super::Decoder::LocalCloud => (None, Some(super::cloud::CloudNet::new(&mut p, a)?)),
-            super::Decoder::RealNvp => (None, None),
+        let (local, cloud, fusion) = match a.decoder {
+            super::Decoder::LocalContact => {
+                (Some(super::local::LocalNet::new(&mut p, a)?), None, None)
+            }
+            super::Decoder::LocalCloud => {
+                (None, Some(super::cloud::CloudNet::new(&mut p, a)?), None)
+            }
+            super::Decoder::LocalFusion => (
+                Some(super::local::LocalNet::new(&mut p, a)?),
+                None,
+                Some(super::fusion::FusionNet::new(&mut p, a)?),
+            ),
+            super::Decoder::RealNvp => (None, None, None),
         };
         if local.is_some() || cloud.is_some() {
             return Ok(Self {
@@ -359,6 +370,7 @@ impl Net {
                 flow: Vec::new(),
                 local,
                 cloud,
+                fusion,
             });
         }
         let d = a.embed;
@@ -431,6 +443,7 @@ impl Net {
             flow,
             local: None,
             cloud: None,
+            fusion: None,
         })
     }
 

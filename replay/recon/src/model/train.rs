@@ -634,6 +634,9 @@ pub fn train(
         super::Decoder::LocalCloud => {
             return super::cloud::train_cloud(arch, cfg, train_set, val_set, progress);
         }
+        super::Decoder::LocalFusion => {
+            return super::fusion::train_fusion(arch, cfg, train_set, val_set, progress);
+        }
         super::Decoder::RealNvp => {}
     }
     let (net, mut opt, start_epoch, mut global_step) = resume_or_start(arch, cfg)?;
