@@ -7,7 +7,9 @@ use flexrec_recon::eval::{EvalOptions, EvalReport, evaluate_files, plot_j_vs_def
 use flexrec_recon::export::{ExportOptions, export_dataset};
 use flexrec_recon::input::Sampling;
 use flexrec_recon::make::{MakeOptions, MakeStep, make_dataset};
-use flexrec_recon::model::{ArchConfig, Decoder, InputKind, TrainConfig, TrainEvent};
+use flexrec_recon::model::{
+    ArchConfig, CloudCalibration, Decoder, InputKind, TrainConfig, TrainEvent,
+};
 use flexrec_recon::simset::{SimSetOptions, make_sim_dataset};
 use flexrec_recon::training::{TrainOptions, TrainProgress, select_epoch, train_model};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -181,7 +183,8 @@ enum DatasetWhat {
     Make(MakeArgs),
     /// A training set straight from the simulator, no recording: many distinct contact places
     /// per object, the export's layout with the robot history and, with `--dense-points`, the
-    /// dense synthetic clouds (no Kinect clouds: they need the rendered depth of `make`).
+    /// dense synthetic clouds, with `--kinect-points` the Kinect clouds (only the Kinects' depth
+    /// is rendered).
     Sim(SimArgs),
 }
 
@@ -223,6 +226,12 @@ struct SimArgs {
     /// surface) that the `points` models read: 60 kB more per frame.
     #[arg(long)]
     dense_points: bool,
+    /// Also write the Kinect clouds the `kinect` and `robot+kinect` models read: both Kinects'
+    /// depth at each frame rendered by the simulator (a recorded session's rig, noise and
+    /// calibration), fused, cropped and resampled to 5000 points as the export does: 60 kB more
+    /// per frame, about 30 ms of rendering.
+    #[arg(long, visible_alias = "kinect")]
+    kinect_points: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -262,7 +271,8 @@ fn dataset_sim(a: SimArgs) -> anyhow::Result<()> {
         .unseen_places(a.unseen_places)
         .frame_stride(a.frame_stride)
         .seed(a.seed)
-        .dense_points(a.dense_points);
+        .dense_points(a.dense_points)
+        .kinect_points(a.kinect_points);
     let bar = fraction_bar("dataset sim");
     let started = std::time::Instant::now();
     let report = make_sim_dataset(&a.out, &opts, &mut |k, n, f| {
@@ -495,11 +505,21 @@ struct TrainArgs {
     threads: Option<usize>,
     /// The decoder: `local-contact` (a per-vertex displacement around the contact, robot input
     /// only), `local-cloud` (the template moved along its normals where the frame's cloud
-    /// departs from a cloud of the undeformed template; points, points-sparse and kinect) or
-    /// `real-nvp` (the paper's flow) [default: local-contact for robot, local-cloud for points
-    /// and points-sparse, real-nvp otherwise].
+    /// departs from a cloud of the undeformed template; points, points-sparse and kinect),
+    /// `local-fusion` (the robot model's prediction moved toward the Kinect cloud where it sees
+    /// the surface; robot+kinect) or `real-nvp` (the paper's flow) [default: local-contact for
+    /// robot, local-cloud for points, points-sparse and kinect, local-fusion for robot+kinect].
     #[arg(long)]
     decoder: Option<Decoder>,
+    /// How a cloud decoder calibrates on the undeformed template: `uniform` (sampled by area,
+    /// as a dense synthetic cloud) or `kinect` (seen by the dataset's Kinects, with their
+    /// noise) [default: kinect for kinect and robot+kinect, uniform otherwise].
+    #[arg(long)]
+    cloud_calibration: Option<CloudCalibration>,
+    /// The trained local-contact robot model a local-fusion model starts from (its robot
+    /// decoder is kept fixed) [default: the shipped robot model].
+    #[arg(long, value_name = "ROBOT.safetensors")]
+    robot_model: Option<PathBuf>,
     /// Hidden width of the local decoder's MLPs [default: 16].
     #[arg(long)]
     local_hidden: Option<usize>,
@@ -516,10 +536,31 @@ pub fn recon(args: ReconCmd) -> anyhow::Result<()> {
     let ReconWhat::Train(a) = args.what;
     let decoder = a.decoder.unwrap_or(match a.input {
         InputKind::Robot => Decoder::LocalContact,
-        InputKind::Points | InputKind::PointsSparse => Decoder::LocalCloud,
-        InputKind::Kinect | InputKind::RobotKinect => Decoder::RealNvp,
+        InputKind::Points | InputKind::PointsSparse | InputKind::Kinect => Decoder::LocalCloud,
+        InputKind::RobotKinect => Decoder::LocalFusion,
     });
-    let mut arch = ArchConfig::builder(a.input).decoder(decoder);
+    let calibration = a.cloud_calibration.unwrap_or(match a.input {
+        InputKind::Kinect | InputKind::RobotKinect => CloudCalibration::Kinect,
+        _ => CloudCalibration::Uniform,
+    });
+    let mut arch = ArchConfig::builder(a.input)
+        .decoder(decoder)
+        .cloud_calibration(calibration);
+    // A fused model's robot decoder is the robot model's, with its sizes.
+    let robot_model = if decoder == Decoder::LocalFusion {
+        let path = match &a.robot_model {
+            Some(p) => p.clone(),
+            None => flexrec_recon::plugin::shipped_model(InputKind::Robot)?,
+        };
+        let info = flexrec_recon::model::read_checkpoint_info(&path)
+            .with_context(|| format!("reading the robot model {}", path.display()))?;
+        arch = arch
+            .local_hidden(info.arch.local_hidden)
+            .local_window(info.arch.local_window);
+        Some(path)
+    } else {
+        None
+    };
     if let Some(h) = a.local_hidden {
         arch = arch.local_hidden(h);
     }
@@ -532,6 +573,9 @@ pub fn recon(args: ReconCmd) -> anyhow::Result<()> {
         .checkpoint_dir(checkpoints.clone());
     if let Some(r) = &a.resume {
         cfg = cfg.resume_from(r.clone());
+    }
+    if let Some(r) = &robot_model {
+        cfg = cfg.init_local_from(r.clone());
     }
     if let Some(n) = a.max_steps {
         cfg = cfg.max_steps(n);
