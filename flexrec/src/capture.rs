@@ -258,12 +258,6 @@ pub struct DeviceArgs {
     /// the one SESSION names (its bus domain, its process id, or its join record file).
     #[arg(long, value_name = "SESSION", num_args = 0..=1, default_missing_value = "")]
     pub join: Option<String>,
-    /// With --join: resume at this LTC instant (ns) instead of wall-clock now, the events due
-    /// before it numbered but not sent. A session restarting a device passes the instant it
-    /// has recorded up to, which a session behind real time (devices waiting for the writer)
-    /// has not reached in wall-clock terms [default: wall-clock now].
-    #[arg(long, value_name = "NS", requires = "join", allow_hyphen_values = true)]
-    pub join_at_ltc_ns: Option<i64>,
     /// Wall-clock instant (ns since the Unix epoch) of the session's LTC start [default: now].
     #[arg(long)]
     pub wall_start_unix_ns: Option<i64>,
@@ -455,9 +449,6 @@ impl DeviceLauncher for ExeLauncher {
         }
         if spec.join {
             cmd.arg("--join");
-            if let Some(t) = spec.join_at_ltc_ns {
-                cmd.arg(format!("--join-at-ltc-ns={t}"));
-            }
         }
         cmd.arg("--exit-with-parent");
         if let Some(dir) = &self.published_log {
@@ -950,8 +941,7 @@ pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
         .realtime(!fast)
         .published_log(args.published_log.clone())
         .exit_with_parent(parent)
-        .join(args.join.is_some())
-        .join_at_ltc_ns(args.join_at_ltc_ns);
+        .join(args.join.is_some());
     if let Some(w) = wall_start {
         options = options.wall_start_unix_ns(w);
     }

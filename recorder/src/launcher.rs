@@ -26,9 +26,6 @@ pub struct LaunchSpec<'a> {
     /// The session is already streaming: a restarted device joins it
     /// ([`crate::device::DeviceOptions::join`]).
     pub join: bool,
-    /// With `join`: the LTC instant the session has recorded up to, where the device resumes
-    /// ([`crate::device::DeviceOptions::join_at_ltc_ns`]); `None` resumes at wall-clock now.
-    pub join_at_ltc_ns: Option<i64>,
 }
 
 /// How a device process ended.

@@ -962,7 +962,6 @@ fn run_one(
                 reason: e.to_string(),
             })?;
         let spec = LaunchSpec {
-            join_at_ltc_ns: None,
             kind: host,
             document: &document,
             domain: &local_domain,

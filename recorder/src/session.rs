@@ -267,19 +267,6 @@ pub fn run_session(
         Ok(Err(e)) => tracing::warn!("no join record for restarted devices: {e}"),
         Err(e) => tracing::warn!("no join record for restarted devices: {e}"),
     }
-    // The newest LTC time the writer has written (the devices' event clock), where a restarted
-    // device resumes.
-    let recorded_up_to = std::sync::Arc::new(std::sync::atomic::AtomicI64::new(i64::MIN));
-    let progress = {
-        let recorded_up_to = recorded_up_to.clone();
-        let mut progress = progress;
-        move |stats: &RecordStats| {
-            if let Some(t) = stats.last_ltc_time_ns {
-                recorded_up_to.fetch_max(t, Ordering::Relaxed);
-            }
-            progress(stats)
-        }
-    };
     let record_thread = std::thread::Builder::new().name("writer".into());
     std::thread::scope(|scope| -> Result<SessionReport> {
         let writer = record_thread
@@ -299,7 +286,6 @@ pub fn run_session(
                 wall_start_unix_ns: wall_start,
                 realtime: opts.realtime,
                 join: false,
-                join_at_ltc_ns: None,
             };
             match launcher.launch(&spec) {
                 Ok(child) => children.push((kind, child)),
@@ -345,8 +331,6 @@ pub fn run_session(
                                 wall_start_unix_ns: wall_start,
                                 realtime: opts.realtime,
                                 join: true,
-                                join_at_ltc_ns: Some(recorded_up_to.load(Ordering::Relaxed))
-                                    .filter(|t| *t != i64::MIN),
                             };
                             match launcher.launch(&spec) {
                                 Ok(c) => {

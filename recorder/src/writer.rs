@@ -457,9 +457,6 @@ pub struct RecordStats {
     pub elapsed_s: f64,
     /// Newest log time written, ns.
     pub last_log_time_ns: Option<i64>,
-    /// Newest session-timebase (LTC) time written, ns: of the samples whose header carries one
-    /// (a free-running device clock's samples, the Kinects' before `align`, do not).
-    pub last_ltc_time_ns: Option<i64>,
     /// Latest wall-clock instant a device published a sample that was written, ns since the
     /// Unix epoch.
     pub last_publish_unix_ns: Option<i64>,
@@ -587,8 +584,6 @@ pub struct MessageFields {
     pub publish_time_ns: u64,
     /// The header's session-timebase time (else device time) as sent, ns.
     pub header_log_time_ns: i64,
-    /// The header's session-timebase time, when it carries one, ns.
-    pub header_ltc_time_ns: Option<i64>,
     /// The publisher's wall clock at the send, ns.
     pub publish_wall_ns: i64,
 }
@@ -602,7 +597,6 @@ impl MessageFields {
             log_time_ns: log_ns.max(0) as u64,
             publish_time_ns: header.device_time_ns.max(0) as u64,
             header_log_time_ns: log_ns,
-            header_ltc_time_ns: header.log_time_ns(),
             publish_wall_ns: header.publish_wall_ns,
         }
     }
@@ -679,9 +673,6 @@ fn on_event(
             stats.messages_written += 1;
             let log_ns = record.header_log_time_ns;
             stats.last_log_time_ns = Some(stats.last_log_time_ns.map_or(log_ns, |l| l.max(log_ns)));
-            if let Some(t) = record.header_ltc_time_ns {
-                stats.last_ltc_time_ns = Some(stats.last_ltc_time_ns.map_or(t, |l| l.max(t)));
-            }
         }
         BusEvent::PublisherJoined { topic, .. } => {
             ingest.joined[topic] = true;

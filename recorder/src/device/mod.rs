@@ -117,7 +117,6 @@ pub struct DeviceOptions {
     published_log: Option<std::path::PathBuf>,
     parent: Option<u32>,
     join: bool,
-    join_at_ltc_ns: Option<i64>,
 }
 
 impl DeviceOptions {
@@ -133,7 +132,6 @@ impl DeviceOptions {
             published_log: None,
             parent: None,
             join: false,
-            join_at_ltc_ns: None,
         }
     }
     /// Also write every published sample to this file, one line each (`topic`, sequence,
@@ -168,15 +166,6 @@ impl DeviceOptions {
     /// wall-clock pacing: [`run_device`] refuses to join as fast as possible. Default: false.
     pub fn join(mut self, join: bool) -> Self {
         self.join = join;
-        self
-    }
-    /// With [`DeviceOptions::join`]: resume at this LTC instant (ns, the session's event clock)
-    /// instead of at wall-clock now; what is due before it is numbered, not sent. A session
-    /// whose devices wait for its writer runs behind real time, and its wall-clock "now" lies
-    /// ahead of what it has recorded: a restarted device resumes where the recording is.
-    /// Default: none (wall-clock now).
-    pub fn join_at_ltc_ns(mut self, t: Option<i64>) -> Self {
-        self.join_at_ltc_ns = t;
         self
     }
     /// How long to wait for the writer to subscribe before streaming. Default: 60 s.
@@ -431,15 +420,11 @@ fn run_loop<D: Device>(
 
     let wall_start = opts.wall_start_unix_ns.unwrap_or_else(unix_now_ns);
     // A joining device starts with the first event due from now on.
-    // Where it resumes, on the session's event clock: given by the session, or wall-clock now.
-    let join_ltc_ns = opts.join.then(|| {
-        opts.join_at_ltc_ns
-            .unwrap_or_else(|| session_start + (unix_now_ns() - wall_start))
-    });
-    if let Some(t0) = join_ltc_ns {
+    let join_wall_ns = opts.join.then(unix_now_ns);
+    if let Some(now) = join_wall_ns {
         tracing::info!(
-            "device {kind}: joining the running session {:.2} s of lab time after its start; events due before that are numbered, not sent",
-            (t0 - session_start) as f64 * 1e-9
+            "device {kind}: joining the running session {:.2} s after its start; events due before now are numbered, not sent",
+            (now - wall_start) as f64 * 1e-9
         );
     }
     let mut report = DeviceReport::default();
@@ -460,7 +445,7 @@ fn run_loop<D: Device>(
             }
         }
         let due = wall_start + (t - session_start);
-        let skipping = join_ltc_ns.is_some_and(|t0| t < t0);
+        let skipping = join_wall_ns.is_some_and(|now| due < now);
         if opts.realtime && !skipping {
             let now = unix_now_ns();
             if due > now {

@@ -155,9 +155,11 @@ pub fn default_model_kind(head: &RecordingHead) -> InputKind {
         .iter()
         .any(|c| head.topics.contains(&c.topic));
     let has_robot = head.topics.contains(topics::robot::WRENCH.name());
+    // Robot data gets the robot model even where aligned Kinect clouds are there too: the
+    // shipped robot+kinect model scores the same (within 0.1 points of J) at a tenth of the
+    // rate (`--plugin recon:robot+kinect` picks it).
     match (has_robot, has_kinect && head.aligned) {
-        (true, true) => InputKind::RobotKinect,
-        (true, false) => InputKind::Robot,
+        (true, _) => InputKind::Robot,
         (false, true) => InputKind::Kinect,
         (false, false) => InputKind::Points,
     }
