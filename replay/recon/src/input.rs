@@ -790,7 +790,7 @@ mod tests {
             0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0,
         ));
         let json = serde_json::json!({"cameras": {"kinect_0": {"depth": {
-            "width": 160, "height": 120, "k": [120.0, 0.0, 79.5, 0.0, 120.0, 59.5, 0.0, 0.0, 1.0],
+            "width": 640, "height": 480, "k": [480.0, 0.0, 319.5, 0.0, 480.0, 239.5, 0.0, 0.0, 1.0],
             "d": [0.0, 0.0, 0.0, 0.0, 0.0],
             "pose": {"translation": eye, "rotation_xyzw": [q.i, q.j, q.k, q.w]}}}}});
         Calibration::parse(&serde_json::to_vec(&json).expect("json")).expect("calibration")
@@ -802,7 +802,8 @@ mod tests {
         let cal = one_camera([-0.8, 0.0, 0.05]);
         let view =
             MeshDepthView::new(&cube, &cal.kinect_depth, DepthNoise::default()).expect("ray-cast");
-        assert!(view.returns() > 500, "{} returns", view.returns());
+        // The near face spans about 64 x 64 pixels.
+        assert!(view.returns() > 2500, "{} returns", view.returns());
         let opts = CloudOptions::default().points(1000);
         let ws = opts.workspace(&cube);
         let a = view.cloud(&ws, &opts, 1).expect("a cloud");
