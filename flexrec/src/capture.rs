@@ -253,8 +253,10 @@ pub struct DeviceArgs {
     #[arg(long, requires = "plan")]
     pub domain: Option<String>,
     /// Join a session that is already running, as a device restarted after it died: its
-    /// streams resume from now with their sequence numbers continuing, and the outage is
-    /// recorded. Without `--plan`, the session is found on this host: the only one running, or
+    /// streams resume at the session's now with their sequence numbers continuing after the
+    /// newest sample the file holds, and the outage is recorded. (A session that runs slower
+    /// than real time is behind the wall clock: the device resumes where the session is, from
+    /// the lag its predecessor had.) Without `--plan`, the session is found on this host: the only one running, or
     /// the one SESSION names (its bus domain, its process id, or its join record file).
     #[arg(long, value_name = "SESSION", num_args = 0..=1, default_missing_value = "")]
     pub join: Option<String>,
@@ -937,11 +939,18 @@ pub fn device(args: DeviceArgs) -> anyhow::Result<()> {
     let parent = args
         .exit_with_parent
         .then(std::os::unix::process::parent_id);
-    let mut options = flexrec_recorder::device::DeviceOptions::new(kind, doc, domain)
+    let mut options = flexrec_recorder::device::DeviceOptions::new(kind, doc, domain.clone())
         .realtime(!fast)
         .published_log(args.published_log.clone())
         .exit_with_parent(parent)
         .join(args.join.is_some());
+    if args.join.is_some() {
+        // Restarted by the session or joined by hand: the session's record on this host says
+        // where the file holds this device's streams.
+        if let Some(record) = flexrec_recorder::launcher::JoinRecord::of_domain(&domain) {
+            options = options.resume_after(record.resume_of(kind));
+        }
+    }
     if let Some(w) = wall_start {
         options = options.wall_start_unix_ns(w);
     }

@@ -96,6 +96,24 @@ pub struct JoinRecord {
     pub out: PathBuf,
     /// The session document.
     pub document: serde_json::Value,
+    /// Per device that died: where its streams stood in the file, so that the device started
+    /// again resumes after them ([`ResumeAfter`]). Filled when the session notices the death.
+    #[serde(default)]
+    pub resume: std::collections::BTreeMap<String, std::collections::BTreeMap<String, ResumeAfter>>,
+}
+
+/// The newest sample the writer received on one topic: a device that joins again numbers on
+/// after `seq`, and it runs as far behind wall-clock pacing as its predecessor did when it
+/// published that sample (`publish_wall_ns` against the sample's schedule), so on a machine
+/// that runs the session slower than real time it resumes where the session is, not where the
+/// wall clock is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct ResumeAfter {
+    /// Bus sequence number of the newest sample received.
+    pub seq: u64,
+    /// When its publisher sent it, ns since the Unix epoch (the sample header's
+    /// `publish_wall_ns`).
+    pub publish_wall_ns: i64,
 }
 
 impl JoinRecord {
@@ -124,6 +142,18 @@ impl JoinRecord {
         std::fs::write(&tmp, json).map_err(|e| io(&tmp, e))?;
         std::fs::rename(&tmp, &path).map_err(|e| io(&path, e))?;
         Ok(path)
+    }
+
+    /// The record of the session on bus domain `domain`, if it has one on this host.
+    pub fn of_domain(domain: &str) -> Option<JoinRecord> {
+        let bytes = std::fs::read(Self::path_of(domain)).ok()?;
+        serde_json::from_slice(&bytes).ok()
+    }
+
+    /// Where the recording holds the streams of device `kind` that died (see
+    /// [`JoinRecord::resume`]); empty for a device that has not died.
+    pub fn resume_of(&self, kind: DeviceKind) -> std::collections::BTreeMap<String, ResumeAfter> {
+        self.resume.get(kind.as_str()).cloned().unwrap_or_default()
     }
 
     /// Removes the record of the session on `domain` (nothing if there is none).

@@ -237,6 +237,7 @@ pub fn run_session(
         unix_now_ns() % 1_000_000
     );
     let device_restarts: crate::writer::DeviceFailures = Default::default();
+    let newest_samples = crate::writer::NewestSamples::default();
     let linked_topics = opts
         .linked_devices
         .iter()
@@ -247,6 +248,7 @@ pub fn run_session(
         .sources_finished(devices_finished.clone())
         .device_failures(device_failures.clone())
         .device_restarts(device_restarts.clone())
+        .newest_samples(newest_samples.clone())
         .link_status(opts.link_status.clone());
     let document = doc.to_json();
     let max_restarts = if opts.realtime { opts.max_restarts } else { 0 };
@@ -254,18 +256,26 @@ pub fn run_session(
     // Devices start streaming a little later, once every process has built its world.
     let wall_start = unix_now_ns() + opts.start_lead.as_nanos() as i64;
     // What a device restarted by hand needs to join (`flexrec device KIND --join`).
-    let join = serde_json::from_slice(&document).map(|document| JoinRecord {
-        pid: std::process::id(),
-        domain: domain.clone(),
-        wall_start_unix_ns: wall_start,
-        realtime: opts.realtime,
-        out: opts.out.clone(),
-        document,
-    });
-    match join.map(|j| j.write()) {
-        Ok(Ok(path)) => tracing::debug!("join record {}", path.display()),
-        Ok(Err(e)) => tracing::warn!("no join record for restarted devices: {e}"),
-        Err(e) => tracing::warn!("no join record for restarted devices: {e}"),
+    let mut join = match serde_json::from_slice(&document) {
+        Ok(document) => Some(JoinRecord {
+            pid: std::process::id(),
+            domain: domain.clone(),
+            wall_start_unix_ns: wall_start,
+            realtime: opts.realtime,
+            out: opts.out.clone(),
+            document,
+            resume: Default::default(),
+        }),
+        Err(e) => {
+            tracing::warn!("no join record for restarted devices: {e}");
+            None
+        }
+    };
+    if let Some(j) = &join {
+        match j.write() {
+            Ok(path) => tracing::debug!("join record {}", path.display()),
+            Err(e) => tracing::warn!("no join record for restarted devices: {e}"),
+        }
     }
     let record_thread = std::thread::Builder::new().name("writer".into());
     std::thread::scope(|scope| -> Result<SessionReport> {
@@ -316,6 +326,17 @@ pub fn run_session(
                         if exit.success || stop.load(Ordering::Relaxed) {
                             running[i] = false;
                             continue;
+                        }
+                        // Where its streams stand in the file, for the process that joins
+                        // again (restarted here, or by hand).
+                        if let Some(j) = join.as_mut() {
+                            let topics: Vec<String> =
+                                doc.streams_of(*kind).into_iter().map(|s| s.topic).collect();
+                            j.resume
+                                .insert(kind.to_string(), settled_resume(&newest_samples, &topics));
+                            if let Err(e) = j.write() {
+                                tracing::warn!("updating the join record: {e}");
+                            }
                         }
                         let restarts = restarted.iter().filter(|(k, _)| k == kind).count();
                         if restarts < max_restarts as usize && !writer.is_finished() {
@@ -439,4 +460,32 @@ pub fn check_disk_space(doc: &SessionDocument, out: &Path) -> Result<()> {
         });
     }
     Ok(())
+}
+
+/// The newest sample of each of `topics` in the file once the writer has taken what a dead
+/// publisher left in shared memory: the table stops changing (for 100 ms; at most 1 s).
+fn settled_resume(
+    newest: &crate::writer::NewestSamples,
+    topics: &[String],
+) -> std::collections::BTreeMap<String, crate::launcher::ResumeAfter> {
+    let now = || {
+        topics
+            .iter()
+            .filter_map(|t| newest.get(t).map(|n| (t.clone(), n)))
+            .collect::<std::collections::BTreeMap<_, _>>()
+    };
+    let deadline = std::time::Instant::now() + Duration::from_secs(1);
+    let mut last = now();
+    let mut stable_since = std::time::Instant::now();
+    while std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+        let next = now();
+        if next != last {
+            last = next;
+            stable_since = std::time::Instant::now();
+        } else if stable_since.elapsed() >= Duration::from_millis(100) {
+            break;
+        }
+    }
+    last
 }

@@ -14,7 +14,7 @@ use flexrec_schemas::mcap_io::{
 use flexrec_schemas::std_msgs::Header;
 use flexrec_schemas::tf2_msgs::TFMessage;
 use flexrec_schemas::topics;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -36,6 +36,7 @@ pub struct RecordOptions {
     sources_finished: Option<std::sync::Arc<AtomicBool>>,
     device_failures: Option<DeviceFailures>,
     device_restarts: Option<DeviceFailures>,
+    newest_samples: Option<NewestSamples>,
     link_status: Option<LinkStatus>,
     realtime: bool,
     lossless_bus: bool,
@@ -166,6 +167,35 @@ impl RecordTopic {
 /// Devices whose process failed, as `(device, how)`, filled by whoever supervises them.
 pub type DeviceFailures = std::sync::Arc<std::sync::Mutex<Vec<(String, String)>>>;
 
+/// The newest sample the writer has received on each topic, kept up to date while it records
+/// ([`RecordOptions::newest_samples`]): whoever supervises the devices reads it when one dies,
+/// so the device started again resumes after what the file already holds.
+#[derive(Debug, Clone, Default)]
+pub struct NewestSamples(
+    std::sync::Arc<std::sync::Mutex<HashMap<String, crate::launcher::ResumeAfter>>>,
+);
+
+impl NewestSamples {
+    /// The newest sample received on `topic`, if any.
+    pub fn get(&self, topic: &str) -> Option<crate::launcher::ResumeAfter> {
+        self.0
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(topic)
+            .copied()
+    }
+
+    fn set(&self, topic: &str, newest: crate::launcher::ResumeAfter) {
+        let mut map = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        match map.get_mut(topic) {
+            Some(n) => *n = newest,
+            None => {
+                map.insert(topic.to_string(), newest);
+            }
+        }
+    }
+}
+
 impl RecordOptions {
     /// Record `streams` from bus domain `domain` into `out`.
     pub fn new(out: impl Into<PathBuf>, domain: impl Into<String>, streams: Vec<Stream>) -> Self {
@@ -192,6 +222,7 @@ impl RecordOptions {
             sources_finished: None,
             device_failures: None,
             device_restarts: None,
+            newest_samples: None,
             link_status: None,
             realtime: true,
             lossless_bus: false,
@@ -209,6 +240,12 @@ impl RecordOptions {
     /// none.
     pub fn device_restarts(mut self, restarts: DeviceFailures) -> Self {
         self.device_restarts = Some(restarts);
+        self
+    }
+    /// A table the writer keeps up to date with the newest sample it received on each topic
+    /// (sequence number and publish wall time). Default: none.
+    pub fn newest_samples(mut self, newest: NewestSamples) -> Self {
+        self.newest_samples = Some(newest);
         self
     }
     /// Entries the caller fills while recording (the figures of each remote host's link), added
@@ -546,6 +583,8 @@ struct Ingest {
     newest: Vec<Option<(u64, i64)>>,
     /// Per topic: a publisher died or a new one joined since the newest sample.
     publisher_changed: Vec<bool>,
+    /// [`RecordOptions::newest_samples`], shared.
+    shared_newest: Option<NewestSamples>,
     outages: Vec<Outage>,
 }
 
@@ -643,6 +682,15 @@ fn on_event(
                 ingest.outages.push(outage);
             }
             ingest.newest[topic] = Some((header.seq, log_ns));
+            if let Some(shared) = &ingest.shared_newest {
+                shared.set(
+                    &streams[topic].topic,
+                    crate::launcher::ResumeAfter {
+                        seq: header.seq,
+                        publish_wall_ns: header.publish_wall_ns,
+                    },
+                );
+            }
             // The file thread is behind by every chunk it may queue: a best-effort sample is
             // dropped (and counted) rather than making the never-drop streams wait behind it.
             if ingest.droppable[topic] && mcap.backlog_full() {
@@ -806,6 +854,7 @@ pub fn record(
         last_sample: None,
         newest: vec![None; n],
         publisher_changed: vec![false; n],
+        shared_newest: opts.newest_samples.clone(),
         outages: Vec::new(),
     };
     let mut stats = RecordStats::default();

@@ -831,9 +831,9 @@ fn check_resumed_kinect_session(h: &Harness, file: &Path, published: &Path, rest
 /// its standard error. 6 s stay inside the first sequence (6.1 s; a second of no frames
 /// follows it), so the outage's duration is its missing frames' periods. The session runs in
 /// real time and the Kinect PC that comes back (restarted, or joined by hand) skips to the
-/// session's time of now: it needs lab time left to stream in, which a loaded machine eats
-/// from both ends (the killed device behind its schedule, the new one starting up), so the
-/// kill comes early.
+/// session's time of now (on a loaded machine, behind the wall clock by the lag its predecessor
+/// had): it needs lab time left to stream in, which its start-up eats, so the kill comes
+/// early.
 fn session_killing_the_kinect_pc(
     h: &Harness,
     mut session: Command,

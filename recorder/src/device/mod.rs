@@ -117,6 +117,7 @@ pub struct DeviceOptions {
     published_log: Option<std::path::PathBuf>,
     parent: Option<u32>,
     join: bool,
+    resume_after: std::collections::BTreeMap<String, crate::launcher::ResumeAfter>,
 }
 
 impl DeviceOptions {
@@ -132,6 +133,7 @@ impl DeviceOptions {
             published_log: None,
             parent: None,
             join: false,
+            resume_after: Default::default(),
         }
     }
     /// Also write every published sample to this file, one line each (`topic`, sequence,
@@ -166,6 +168,19 @@ impl DeviceOptions {
     /// wall-clock pacing: [`run_device`] refuses to join as fast as possible. Default: false.
     pub fn join(mut self, join: bool) -> Self {
         self.join = join;
+        self
+    }
+    /// With [`DeviceOptions::join`]: the newest sample of each topic the recording already
+    /// holds from this device's predecessor (the session's join record keeps them). The device
+    /// numbers on after them and, from the predecessor's lag behind its schedule when it sent
+    /// them, resumes where the session is rather than where the wall clock is (on a machine
+    /// that runs the session slower than real time the two differ by seconds). Default: none
+    /// (resume at the wall clock's now).
+    pub fn resume_after(
+        mut self,
+        resume: std::collections::BTreeMap<String, crate::launcher::ResumeAfter>,
+    ) -> Self {
+        self.resume_after = resume;
         self
     }
     /// How long to wait for the writer to subscribe before streaming. Default: 60 s.
@@ -419,12 +434,32 @@ fn run_loop<D: Device>(
     };
 
     let wall_start = opts.wall_start_unix_ns.unwrap_or_else(unix_now_ns);
-    // A joining device starts with the first event due from now on.
+    // A joining device starts with the first event due from now on: first past what the file
+    // holds of its predecessor, then at the session's now (the wall clock's, less the lag the
+    // predecessor had).
     let join_wall_ns = opts.join.then(unix_now_ns);
+    let mut resume_pending: Vec<(String, crate::launcher::ResumeAfter)> = if opts.join {
+        opts.resume_after
+            .iter()
+            .filter(|(topic, _)| publishers.by_topic.contains_key(topic.as_str()))
+            .map(|(t, r)| (t.clone(), *r))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let mut session_lag_ns = 0i64;
     if let Some(now) = join_wall_ns {
         tracing::info!(
-            "device {kind}: joining the running session {:.2} s after its start; events due before now are numbered, not sent",
-            (now - wall_start) as f64 * 1e-9
+            "device {kind}: joining the running session {:.2} s after its start; events due before now are numbered, not sent{}",
+            (now - wall_start) as f64 * 1e-9,
+            if resume_pending.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " (resuming after the recording's newest sample on {} topics)",
+                    resume_pending.len()
+                )
+            }
         );
     }
     let mut report = DeviceReport::default();
@@ -445,7 +480,8 @@ fn run_loop<D: Device>(
             }
         }
         let due = wall_start + (t - session_start);
-        let skipping = join_wall_ns.is_some_and(|now| due < now);
+        let skipping = !resume_pending.is_empty()
+            || join_wall_ns.is_some_and(|now| due + session_lag_ns < now);
         if opts.realtime && !skipping {
             let now = unix_now_ns();
             if due > now {
@@ -468,6 +504,28 @@ fn run_loop<D: Device>(
             device.skip(event, &mut ctx)?;
         } else {
             device.handle(event, &mut ctx)?;
+        }
+        if !resume_pending.is_empty() {
+            // Past a topic's newest recorded sample: its predecessor sent that one this late
+            // against its schedule.
+            resume_pending.retain(|(topic, r)| {
+                let next = publishers
+                    .by_topic
+                    .get(topic.as_str())
+                    .map_or(u64::MAX, |p| p.next_sequence());
+                if next > r.seq {
+                    session_lag_ns = session_lag_ns.max(r.publish_wall_ns - due);
+                    false
+                } else {
+                    true
+                }
+            });
+            if resume_pending.is_empty() && session_lag_ns > 0 {
+                tracing::info!(
+                    "device {kind}: the session runs {:.2} s behind the wall clock; resuming there",
+                    session_lag_ns as f64 * 1e-9
+                );
+            }
         }
     }
     // Samples live in this process's shared memory until the writer has taken them: stay until

@@ -607,6 +607,11 @@ impl IoxPublisher {
         self.stats.published.saturating_add(self.skipped)
     }
 
+    /// The sequence number the next sample sent or skipped gets.
+    pub fn next_sequence(&self) -> u64 {
+        self.next_seq()
+    }
+
     fn check_len(&self, len: usize) -> Result<(), BusError> {
         if len > MAX_PAYLOAD_LEN {
             return Err(BusError::PayloadTooLarge {
