@@ -25,7 +25,8 @@ enum BenchCommand {
     Align(AlignArgs),
     /// Capture path: writer CPU share, drops and latency in real time; bus ingest against an in-process writer.
     Record(RecordArgs),
-    /// Kill anywhere: SIGKILL a session or one of its devices at seeded random instants,
+    /// Kill anywhere: SIGKILL a session or one of its devices at seeded random instants of its
+    /// streaming (drawn from the devices' first published sample on),
     /// recover, check the file against what the devices published, and that nothing is left.
     Crash(CrashArgs),
     /// Render rate of every simulated camera against the 30 Hz it needs, and where each

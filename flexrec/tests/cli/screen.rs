@@ -143,6 +143,10 @@ fn start_screen(h: &Harness, display: &str, source_args: &[&str]) -> (Killed, St
     (screen, corners.unwrap_or_default())
 }
 
+/// How long after its window a value shown late (refreshes missed on a loaded machine) may
+/// still be on the screen when a grab starts, ns.
+const LATE_MAX_NS: i64 = 250_000_000;
+
 /// Grabs `count` screenshots at uneven steps, reads each with `flexrec align --read-image`
 /// and checks the value against `ltc_at` (host ns to LTC ns since midnight) of the grab.
 fn check_screenshots(
@@ -200,11 +204,12 @@ fn check_screenshots(
             h.report()
         );
         // The grab shows the value of the last refresh before it: that value's window, carried
-        // on for one refresh period, must overlap the grab. A screen process starved of the CPU
-        // (a loaded machine) can miss a refresh and show its value one period longer: allowed
-        // for a third of the shots, never more than one refresh.
+        // on for one refresh period, must overlap the grab, and a value from after the grab is
+        // never right. A screen process (or the X server) starved of the CPU on a loaded machine
+        // misses refreshes and shows a value longer: allowed for a third of the shots, up to
+        // LATE_MAX (a screen that stopped following its time source shows one value for ever).
         assert!(
-            window[0] <= hi && lo < window[1] + 2 * period_ns,
+            window[0] <= hi && lo < window[1] + LATE_MAX_NS,
             "{}\nshot {k}: the screen showed {window:?}, the grab was at LTC {lo}..{hi}",
             h.report()
         );

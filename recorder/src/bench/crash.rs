@@ -211,6 +211,15 @@ fn read_published(dir: &Path) -> Result<Vec<(String, u32, i64)>> {
     Ok(out)
 }
 
+/// Whether any device's published log in `dir` has a line yet (they flush every 100 ms).
+fn any_published(dir: &Path) -> bool {
+    std::fs::read_dir(dir).is_ok_and(|entries| {
+        entries
+            .flatten()
+            .any(|e| e.metadata().is_ok_and(|m| m.len() > 0))
+    })
+}
+
 /// Runs the kill points; `progress` sees each as it ends.
 pub fn crash_bench(
     opts: &CrashOptions,
@@ -267,12 +276,23 @@ fn kill_point(
         .spawn()
         .map_err(io(&opts.exe))?;
     let session_pid = child.id();
-    // Devices stream from about 2.2 s after the start until the lab time has passed.
-    let span = opts.duration_s + 0.6;
-    let at_s = 2.4 + rng.next_f64() * span;
+    // Devices stream from their first published sample (about 2.2 s after the start on a
+    // quiet machine, seconds later on a loaded one, whose devices take longer to build their
+    // worlds) until the lab time has passed: the kill falls in that span, drawn from when the
+    // devices' published logs show the first sample.
+    let span = opts.duration_s + 0.4;
+    let after_first_s = 0.2 + rng.next_f64() * span;
     let kill_session = rng.next_below(2) == 0;
     let pick = rng.next_u64();
-    while started.elapsed().as_secs_f64() < at_s {
+    let streaming = Instant::now() + Duration::from_secs(60);
+    while !any_published(&published_dir) && Instant::now() < streaming {
+        if let Ok(Some(_)) = child.try_wait() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let first = Instant::now();
+    while first.elapsed().as_secs_f64() < after_first_s {
         if let Ok(Some(_)) = child.try_wait() {
             break;
         }
