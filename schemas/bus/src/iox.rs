@@ -407,6 +407,27 @@ impl Transport for IoxTransport {
     }
 
     fn receiver(&self, specs: &[TopicSpec]) -> Result<IoxReceiver, BusError> {
+        // The wake listener and the acknowledgement notifier exist before any subscriber: a
+        // publisher that sees this receiver subscribed may say hello at once (the start-up
+        // handshake), and a hello sent before the listener exists is heard by no one.
+        let wake = self.open_event(WAKE_SERVICE, WAKE_SERVICE)?;
+        let listener = wake
+            .listener_builder()
+            .create()
+            .map_err(|e| BusError::CreatePort {
+                topic: WAKE_SERVICE.to_owned(),
+                port: "listener",
+                reason: format!("{e:?}"),
+            })?;
+        let attached = self.open_event(ATTACHED_SERVICE, ATTACHED_SERVICE)?;
+        let ack = attached
+            .notifier_builder()
+            .create()
+            .map_err(|e| BusError::CreatePort {
+                topic: ATTACHED_SERVICE.to_owned(),
+                port: "notifier",
+                reason: format!("{e:?}"),
+            })?;
         let mut ports = Vec::with_capacity(specs.len());
         let mut stats = Vec::with_capacity(specs.len());
         for spec in specs {
@@ -428,24 +449,6 @@ impl Transport for IoxTransport {
                 known: Vec::new(),
             });
         }
-        let wake = self.open_event(WAKE_SERVICE, WAKE_SERVICE)?;
-        let listener = wake
-            .listener_builder()
-            .create()
-            .map_err(|e| BusError::CreatePort {
-                topic: WAKE_SERVICE.to_owned(),
-                port: "listener",
-                reason: format!("{e:?}"),
-            })?;
-        let attached = self.open_event(ATTACHED_SERVICE, ATTACHED_SERVICE)?;
-        let ack = attached
-            .notifier_builder()
-            .create()
-            .map_err(|e| BusError::CreatePort {
-                topic: ATTACHED_SERVICE.to_owned(),
-                port: "notifier",
-                reason: format!("{e:?}"),
-            })?;
         Ok(IoxReceiver {
             wake: Wake {
                 _service: wake,
