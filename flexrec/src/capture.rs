@@ -494,7 +494,9 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         config.chunk_policy(),
         now_ns(),
     )?;
-    let doc = doc.lossless(!args.realtime);
+    let doc = doc
+        .lossless(!args.realtime)
+        .with_external(config.external_devices()?)?;
     if let Some(path) = &args.write_plan {
         std::fs::write(path, doc.to_json())
             .with_context(|| format!("writing {}", path.display()))?;
@@ -569,7 +571,15 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         } else {
             0
         })
-        .start_lead(Duration::from_secs(if remote.is_some() { 5 } else { 2 }))
+        // Devices on other hosts, and a lab's own devices (a Python driver takes a second or
+        // two to import its libraries), need longer to be ready.
+        .start_lead(Duration::from_secs(
+            if remote.is_some() || !doc.external.is_empty() {
+                5
+            } else {
+                2
+            },
+        ))
         .linked_devices(remote.iter().flat_map(|r| r.hosts().to_vec()))
         .link_status(remote.as_ref().map(|r| r.link_status()));
     let out_for_progress = out.clone();
@@ -616,6 +626,15 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
     for (device, status) in &report.failed_devices {
         println!("device {device} failed: {status}");
     }
+    for (device, status) in &report.failed_external {
+        println!("device {device} failed: {status}");
+    }
+    for (topic, r) in &report.record.rejected {
+        println!(
+            "{topic}: refused {} malformed, {} out-of-order and {} unknown-device samples (rejected.{topic} in flexrec.stream_status)",
+            r.malformed, r.out_of_order, r.unknown_device
+        );
+    }
     if let Some(r) = &remote {
         for (host, figures) in r.link_status().entries() {
             println!("{host}: {figures}");
@@ -645,11 +664,15 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         .died
         .iter()
         .filter(|(d, _)| !recovered.contains(d));
-    if !report.failed_devices.is_empty() || still_dead.clone().next().is_some() {
+    if !report.failed_devices.is_empty()
+        || !report.failed_external.is_empty()
+        || still_dead.clone().next().is_some()
+    {
         let names: Vec<String> = report
             .failed_devices
             .iter()
             .map(|(d, _)| d.to_string())
+            .chain(report.failed_external.iter().map(|(d, _)| d.clone()))
             .chain(still_dead.map(|(d, _)| d.clone()))
             .collect::<std::collections::BTreeSet<_>>()
             .into_iter()
@@ -999,8 +1022,7 @@ pub fn record_cmd(args: RecordArgs) -> anyhow::Result<()> {
         // The catalogue's streams and its latched topics: a session's writer writes
         // `/tf_static` itself, but `flexrec play` and a lab's own devices publish it on the
         // bus, once, and the bus keeps it for a recorder that subscribes later.
-        let mut topics: Vec<flexrec_recorder::writer::RecordTopic> =
-            doc.streams.iter().map(Into::into).collect();
+        let mut topics: Vec<flexrec_recorder::writer::RecordTopic> = doc.record_topics();
         for latched in flexrec_schemas::topics::latched_topics() {
             if !topics.iter().any(|t| t.topic == latched.name) {
                 topics.push(flexrec_recorder::writer::RecordTopic {
@@ -1009,6 +1031,7 @@ pub fn record_cmd(args: RecordArgs) -> anyhow::Result<()> {
                     class: latched.class,
                     qos: latched.qos(),
                     lossless: false,
+                    checked_device: None,
                 });
             }
         }
@@ -1107,6 +1130,7 @@ fn record_from_play(args: &RecordArgs, stop: &AtomicBool) -> anyhow::Result<()> 
             class: t.class,
             qos,
             lossless: false,
+            checked_device: None,
         });
     }
     let mut options =

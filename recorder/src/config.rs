@@ -303,6 +303,13 @@ pub struct SessionConfig {
     /// How streams cross hosts.
     #[serde(default)]
     pub remote: RemoteSection,
+    /// A lab's own devices, `[[device]]` with `external = true` ([`crate::external`]).
+    #[serde(default)]
+    pub device: Vec<crate::external::DeviceEntry>,
+    /// The directory of the file this configuration was read from: the commands of external
+    /// devices run there.
+    #[serde(skip)]
+    pub base_dir: Option<std::path::PathBuf>,
 }
 
 impl SessionConfig {
@@ -341,10 +348,29 @@ impl SessionConfig {
             let doc = SessionDocument::from_json(text.as_bytes(), &name)?;
             return Ok(Self::from_document(&doc));
         }
-        Self::parse(&text).map_err(|reason| RecorderError::ConfigFile {
+        let mut config = Self::parse(&text).map_err(|reason| RecorderError::ConfigFile {
             path: path.to_path_buf(),
             reason,
-        })
+        })?;
+        config.base_dir = Some(
+            path.parent()
+                .filter(|p| !p.as_os_str().is_empty())
+                .map(Path::to_path_buf)
+                .unwrap_or_else(|| ".".into()),
+        )
+        .map(|p| std::fs::canonicalize(&p).unwrap_or(p));
+        Ok(config)
+    }
+
+    /// The external devices of `[[device]]`, resolved; an error names the entry and field.
+    pub fn external_devices(&self) -> Result<Vec<crate::external::ExternalDevice>> {
+        self.device
+            .iter()
+            .enumerate()
+            .map(|(i, d)| {
+                crate::external::ExternalDevice::from_entry(d, i, self.base_dir.as_deref())
+            })
+            .collect()
     }
 
     /// The configuration a session document was resolved from.
@@ -363,6 +389,8 @@ impl SessionConfig {
             writer: WriterSection::from_policy(&doc.writer),
             zenoh: Default::default(),
             remote: Default::default(),
+            device: doc.external.iter().map(|d| d.entry()).collect(),
+            base_dir: None,
         }
     }
 
@@ -389,6 +417,9 @@ impl SessionConfig {
         }
         .check()
         .map_err(|e| e.to_string())?;
+        for (i, d) in config.device.iter().enumerate() {
+            crate::external::ExternalDevice::from_entry(d, i, None).map_err(|e| e.to_string())?;
+        }
         if config.devices.enabled().is_empty() {
             return Err("[devices]: every device is disabled, nothing would be recorded".into());
         }

@@ -7,9 +7,11 @@
 //! the same settings, and `flexrec session --config session.json` records the same session again.
 
 use crate::convert;
+use crate::external::ExternalDevice;
 use crate::plan::SessionPlan;
 use crate::streams::{DeviceKind, Stream, session_streams};
 use crate::writer::ChunkPolicy;
+use crate::writer::RecordTopic;
 use crate::{RecorderError, Result};
 use flexrec_base::LinearClock;
 use flexrec_schemas::lab::{EE_FRAME, WORLD_FRAME};
@@ -74,6 +76,10 @@ pub struct SessionDocument {
     pub static_transforms: TFMessage,
     /// The calibration, as attached to the recording (`calibration.json`).
     pub calibration: serde_json::Value,
+    /// A lab's own devices and their topics (`[[device]]` entries with `external = true`,
+    /// [`crate::external`]); absent from a document without any.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub external: Vec<ExternalDevice>,
 }
 
 impl SessionDocument {
@@ -140,8 +146,34 @@ impl SessionDocument {
             sequences,
             streams,
             plan,
+            external: Vec::new(),
         };
         Ok((doc, worlds))
+    }
+
+    /// The document with the lab's own devices `external` added; an error names a device or
+    /// topic that collides with another.
+    pub fn with_external(mut self, external: Vec<ExternalDevice>) -> Result<Self> {
+        let builtin: Vec<&str> = self.streams.iter().map(|s| s.topic.as_str()).collect();
+        crate::external::check_devices(&external, &builtin)?;
+        self.external = external;
+        Ok(self)
+    }
+
+    /// The external device named `name`.
+    pub fn external_device(&self, name: &str) -> Option<&ExternalDevice> {
+        self.external.iter().find(|d| d.name == name)
+    }
+
+    /// Every topic the writer records: the built-in streams, then the external devices' topics.
+    pub fn record_topics(&self) -> Vec<RecordTopic> {
+        let mut out: Vec<RecordTopic> = self.streams.iter().map(RecordTopic::from).collect();
+        for d in &self.external {
+            for t in &d.topics {
+                out.push(RecordTopic::external(&d.name, t));
+            }
+        }
+        out
     }
 
     /// Whether every stream is [lossless](Stream::lossless) (a simulated session's default:
@@ -164,11 +196,25 @@ impl SessionDocument {
     /// at their full size (LZ4 gains little on sensor noise), JPEG at a sixth of their bound
     /// (what the simulated cameras' frames take), everything else at its bound. Bytes.
     pub fn planned_bytes(&self) -> u64 {
-        let recorded_s: f64 = self
-            .sequences
+        let recorded_s = self.recorded_s();
+        let external: f64 = self
+            .external
+            .iter()
+            .flat_map(|d| &d.topics)
+            .map(|t| t.rate_hz * recorded_s * t.max_bytes as f64)
+            .sum();
+        self.planned_builtin_bytes(recorded_s) + external as u64
+    }
+
+    /// The lab time the session records, s.
+    fn recorded_s(&self) -> f64 {
+        self.sequences
             .iter()
             .map(|s| (s.end_ltc_ns.min(self.end_ltc_ns) - s.start_ltc_ns).max(0) as f64 * 1e-9)
-            .sum();
+            .sum()
+    }
+
+    fn planned_builtin_bytes(&self, recorded_s: f64) -> u64 {
         self.streams
             .iter()
             .map(|s| {
@@ -215,6 +261,13 @@ impl SessionDocument {
             });
         }
         doc.plan.check()?;
+        let builtin: Vec<&str> = doc.streams.iter().map(|s| s.topic.as_str()).collect();
+        crate::external::check_devices(&doc.external, &builtin).map_err(|e| {
+            RecorderError::Document {
+                source_name: source.to_string(),
+                reason: e.to_string(),
+            }
+        })?;
         Ok(doc)
     }
 

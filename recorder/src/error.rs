@@ -50,6 +50,18 @@ pub enum RecorderError {
         /// What happened.
         reason: String,
     },
+    /// An external device of the session did not join in time.
+    #[error(
+        "device {device} did not join the session within {timeout_s} s: no publisher on {missing} (the file holds what the other devices recorded until then)"
+    )]
+    DeviceJoin {
+        /// The device's name (its `[[device]]` entry).
+        device: String,
+        /// How long the session waited, s.
+        timeout_s: f64,
+        /// Its topics that had no publisher, comma-separated.
+        missing: String,
+    },
     /// No running session (or more than one) to join.
     #[error("joining a running session ({dir}): {reason}")]
     Join {

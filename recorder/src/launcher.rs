@@ -96,6 +96,10 @@ pub struct JoinRecord {
     pub out: PathBuf,
     /// The session document.
     pub document: serde_json::Value,
+    /// The device contract the session speaks ([`flexrec_bus::DEVICE_CONTRACT_VERSION`]): a
+    /// device of another contract version refuses to join.
+    #[serde(default)]
+    pub contract_version: String,
 }
 
 impl JoinRecord {

@@ -15,6 +15,7 @@ pub mod convert;
 pub mod device;
 pub mod document;
 mod error;
+pub mod external;
 pub mod fuzz;
 pub mod launcher;
 pub mod plan;

@@ -90,6 +90,8 @@ pub struct SessionReport {
     pub record: RecordReport,
     /// Devices that exited with an error and did not come back, with their exit status.
     pub failed_devices: Vec<(DeviceKind, String)>,
+    /// External devices the session started that exited with an error, with their exit status.
+    pub failed_external: Vec<(String, String)>,
     /// Devices that died and came back (restarted by the session, or joined again by hand),
     /// with how they had ended; their outages are in `record.outages`.
     pub recovered_devices: Vec<(DeviceKind, String)>,
@@ -153,7 +155,7 @@ pub fn record_options(
     out: impl Into<PathBuf>,
     domain: &str,
 ) -> RecordOptions {
-    let mut options = RecordOptions::new(out, domain, doc.streams.clone())
+    let mut options = RecordOptions::from_topics(out, domain, doc.record_topics())
         .chunk_policy(doc.writer)
         .metadata(SESSION_METADATA, doc.session_metadata())
         .tf_static(doc.plan.ltc_start_ns(), doc.static_transforms.clone());
@@ -242,7 +244,9 @@ pub fn run_session(
         .iter()
         .flat_map(|k| doc.streams_of(*k))
         .map(|s| s.topic);
+    let joined: crate::writer::JoinedTopics = Default::default();
     let record_opts = record_options(doc, worlds, &opts.out, &domain)
+        .joined(joined.clone())
         .lossless_topics(linked_topics)
         .sources_finished(devices_finished.clone())
         .device_failures(device_failures.clone())
@@ -261,11 +265,30 @@ pub fn run_session(
         realtime: opts.realtime,
         out: opts.out.clone(),
         document,
+        contract_version: flexrec_bus::DEVICE_CONTRACT_VERSION.to_string(),
     });
-    match join.map(|j| j.write()) {
-        Ok(Ok(path)) => tracing::debug!("join record {}", path.display()),
-        Ok(Err(e)) => tracing::warn!("no join record for restarted devices: {e}"),
-        Err(e) => tracing::warn!("no join record for restarted devices: {e}"),
+    let join_path = match join.map(|j| j.write()) {
+        Ok(Ok(path)) => {
+            tracing::debug!("join record {}", path.display());
+            Some(path)
+        }
+        Ok(Err(e)) => {
+            tracing::warn!("no join record for restarted devices: {e}");
+            None
+        }
+        Err(e) => {
+            tracing::warn!("no join record for restarted devices: {e}");
+            None
+        }
+    };
+    if join_path.is_none() && !doc.external.is_empty() {
+        JoinRecord::remove(&domain);
+        return Err(RecorderError::Device {
+            device: doc.external[0].name.clone(),
+            reason:
+                "the session could not write its join record, which external devices find it by"
+                    .into(),
+        });
     }
     let record_thread = std::thread::Builder::new().name("writer".into());
     std::thread::scope(|scope| -> Result<SessionReport> {
@@ -301,12 +324,113 @@ pub fn run_session(
                 }
             }
         }
+        let mut external = Vec::new();
+        for d in &doc.external {
+            match start_external(d, join_path.as_deref()) {
+                Ok(Some(child)) => external.push(ExternalChild {
+                    name: d.name.clone(),
+                    child,
+                    running: true,
+                }),
+                Ok(None) => tracing::info!(
+                    "waiting up to {:.0} s for device {} to join by itself",
+                    d.join_timeout_s,
+                    d.name
+                ),
+                Err(e) => {
+                    for (_, c) in &mut children {
+                        c.kill();
+                    }
+                    for c in &mut external {
+                        c.kill();
+                    }
+                    devices_finished.store(true, Ordering::Relaxed);
+                    let _ = writer.join();
+                    JoinRecord::remove(&domain);
+                    return Err(e);
+                }
+            }
+        }
+        let launched = std::time::Instant::now();
+        let mut waiting_for: Vec<&crate::external::ExternalDevice> = doc.external.iter().collect();
+        let session_end = std::time::Instant::now()
+            + opts.start_lead
+            + Duration::from_nanos((doc.end_ltc_ns - doc.plan.ltc_start_ns()).max(0) as u64);
+        let mut failed_external = Vec::new();
         let mut failed = Vec::new();
         let mut restarted: Vec<(DeviceKind, String)> = Vec::new();
         let mut running: Vec<bool> = vec![true; children.len()];
         // Wait for the devices; restart one that dies (if asked to); if the session is stopped,
         // stop them too.
-        while running.iter().any(|r| *r) {
+        while running.iter().any(|r| *r) || external.iter().any(|c| c.running) {
+            // Every external device joins in time (each of its topics has had its publisher),
+            // or the session ends with an error naming it.
+            let joined_now = joined.lock().map(|j| j.clone()).unwrap_or_default();
+            waiting_for.retain(|d| d.topics.iter().any(|t| !joined_now.contains_key(&t.topic)));
+            if let Some(late) = waiting_for
+                .iter()
+                .find(|d| launched.elapsed() > d.join_timeout())
+                .filter(|_| !stop.load(Ordering::Relaxed))
+            {
+                let missing: Vec<&str> = late
+                    .topics
+                    .iter()
+                    .filter(|t| !joined_now.contains_key(&t.topic))
+                    .map(|t| t.topic.as_str())
+                    .collect();
+                tracing::error!(
+                    "device {} did not join within {:.0} s (no publisher on {}): ending the session",
+                    late.name,
+                    late.join_timeout_s,
+                    missing.join(", ")
+                );
+                for (_, c) in &mut children {
+                    c.kill();
+                }
+                for c in &mut external {
+                    c.kill();
+                }
+                devices_finished.store(true, Ordering::Relaxed);
+                let _ = writer.join();
+                JoinRecord::remove(&domain);
+                return Err(RecorderError::DeviceJoin {
+                    device: late.name.clone(),
+                    timeout_s: late.join_timeout_s,
+                    missing: missing.join(", "),
+                });
+            }
+            for c in external.iter_mut().filter(|c| c.running) {
+                match c.child.try_wait() {
+                    Ok(Some(status)) => {
+                        c.running = false;
+                        if !status.success() && !stop.load(Ordering::Relaxed) {
+                            tracing::error!("device {} exited with {status}", c.name);
+                            if let Ok(mut f) = device_failures.lock() {
+                                f.push((c.name.clone(), status.to_string()));
+                            }
+                            failed_external.push((c.name.clone(), status.to_string()));
+                        }
+                    }
+                    Ok(None) if stop.load(Ordering::Relaxed) || writer.is_finished() => {
+                        tracing::info!("stopping device {}", c.name);
+                        c.kill();
+                    }
+                    // The session's schedule is over and the device has had its grace period.
+                    Ok(None) if std::time::Instant::now() > session_end + EXTERNAL_GRACE => {
+                        tracing::warn!(
+                            "device {} is still running {:.0} s after the session's end: stopping it",
+                            c.name,
+                            EXTERNAL_GRACE.as_secs_f64()
+                        );
+                        c.kill();
+                    }
+                    Ok(None) => {}
+                    Err(e) => {
+                        tracing::error!("device {}: {e}", c.name);
+                        c.running = false;
+                    }
+                }
+            }
             for (i, (kind, child)) in children.iter_mut().enumerate() {
                 if !running[i] {
                     continue;
@@ -416,11 +540,67 @@ pub fn run_session(
         Ok(SessionReport {
             record,
             failed_devices: failed,
+            failed_external,
             recovered_devices: recovered,
             out: opts.out.clone(),
             stream_start_unix_ns: wall_start,
             lab_s,
         })
+    })
+}
+
+/// How long an external device the session started may run on after the session's planned end
+/// before the session ends it.
+pub const EXTERNAL_GRACE: Duration = Duration::from_secs(10);
+
+/// An external device process the session started.
+struct ExternalChild {
+    name: String,
+    child: std::process::Child,
+    running: bool,
+}
+
+impl ExternalChild {
+    fn kill(&mut self) {
+        if self.running {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+            self.running = false;
+        }
+    }
+}
+
+/// Starts external device `d` when it has a command: in its working directory, with
+/// [`crate::external::SESSION_ENV`] naming the session's join record `join` and
+/// [`crate::external::DEVICE_ENV`] its name. `None` for a device that joins by itself.
+fn start_external(
+    d: &crate::external::ExternalDevice,
+    join: Option<&Path>,
+) -> Result<Option<std::process::Child>> {
+    let Some(command) = &d.command else {
+        return Ok(None);
+    };
+    let mut cmd = std::process::Command::new(&command[0]);
+    cmd.args(&command[1..])
+        .env(crate::external::DEVICE_ENV, &d.name)
+        .stdin(std::process::Stdio::null());
+    if let Some(join) = join {
+        cmd.env(crate::external::SESSION_ENV, join);
+    }
+    if let Some(dir) = &d.workdir {
+        cmd.current_dir(dir);
+    }
+    tracing::info!("starting device {}: {}", d.name, command.join(" "));
+    cmd.spawn().map(Some).map_err(|e| RecorderError::Device {
+        device: d.name.clone(),
+        reason: format!(
+            "could not start {:?}{}: {e}",
+            command[0],
+            d.workdir
+                .as_ref()
+                .map(|w| format!(" in {}", w.display()))
+                .unwrap_or_default()
+        ),
     })
 }
 

@@ -39,7 +39,12 @@ pub struct RecordOptions {
     link_status: Option<LinkStatus>,
     realtime: bool,
     lossless_bus: bool,
+    joined: Option<JoinedTopics>,
 }
+
+/// The topics that have had a publisher so far, each with the bus node name of its first
+/// publisher, filled by the writer as publishers join.
+pub type JoinedTopics = Arc<Mutex<BTreeMap<String, String>>>;
 
 /// The figures of a session's remote hosts' links, filled by the session while recording.
 #[derive(Debug, Clone, Default)]
@@ -129,6 +134,11 @@ pub struct RecordTopic {
     /// Never drop a sample of this topic ([`Stream::lossless`]): subscribed to as reliable,
     /// and the writer waits for its file instead of refusing a sample.
     pub lossless: bool,
+    /// The external device that publishes it ([`crate::external`]), whose samples the writer
+    /// checks before writing them: a payload that does not decode as `type_name`, a sequence
+    /// number not above the publisher's last one, or a publisher whose bus node is not this
+    /// device is refused, counted and logged. `None` for flexrec's own devices.
+    pub checked_device: Option<String>,
 }
 
 impl From<&Stream> for RecordTopic {
@@ -139,11 +149,28 @@ impl From<&Stream> for RecordTopic {
             class: s.class,
             qos: s.mcap_qos(),
             lossless: s.lossless,
+            checked_device: None,
         }
     }
 }
 
 impl RecordTopic {
+    /// Topic `t` of external device `device`.
+    pub fn external(device: &str, t: &crate::external::ExternalTopic) -> Self {
+        Self {
+            topic: t.topic.clone(),
+            type_name: t.type_name.clone(),
+            class: t.class,
+            qos: if t.droppable() {
+                Qos::BestEffort
+            } else {
+                Qos::Reliable
+            },
+            lossless: t.drop_class == crate::external::DropClass::NeverDrop,
+            checked_device: Some(device.to_string()),
+        }
+    }
+
     /// The bus topic the writer subscribes to: the class's policy and queue depth, as every
     /// publisher of the class uses them, and a latched topic's history
     /// ([`topics::latched_history_of_channel`]); `lossless` (or the topic's own
@@ -195,7 +222,19 @@ impl RecordOptions {
             link_status: None,
             realtime: true,
             lossless_bus: false,
+            joined: None,
         }
+    }
+    /// A map the writer fills with every topic that gets a publisher, and the publisher's node
+    /// name (the session waits on it for its external devices to join). Default: none.
+    pub fn joined(mut self, joined: JoinedTopics) -> Self {
+        self.joined = Some(joined);
+        self
+    }
+    /// Adds `topics` to the recorded ones.
+    pub fn topics(mut self, topics: impl IntoIterator<Item = RecordTopic>) -> Self {
+        self.streams.extend(topics);
+        self
     }
     /// A list the caller fills with the devices whose process failed (the session does, from
     /// their exit status): each becomes a `died.<device>` entry of the final status, also when the
@@ -506,6 +545,8 @@ pub struct RecordReport {
     pub outages: Vec<Outage>,
     /// Whether the recording was interrupted (stop flag or signal).
     pub interrupted: bool,
+    /// Topics of external devices with refused samples.
+    pub rejected: Vec<(String, Rejected)>,
 }
 
 fn wall_now_ns() -> i64 {
@@ -547,6 +588,64 @@ struct Ingest {
     /// Per topic: a publisher died or a new one joined since the newest sample.
     publisher_changed: Vec<bool>,
     outages: Vec<Outage>,
+    /// Per topic: samples of an external device refused.
+    rejected: Vec<Rejected>,
+    /// Per topic: connected publishers whose node is not the topic's declared device.
+    foreign_publishers: Vec<usize>,
+    /// Publishers of an external device's topic whose node is not that device: node, topic.
+    unknown_devices: Vec<(String, String)>,
+    joined_topics: Option<JoinedTopics>,
+}
+
+/// Samples of an external device's topic the writer refused, by reason.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Rejected {
+    /// The payload does not decode as the topic's declared type.
+    pub malformed: u64,
+    /// The sequence number is not above the publisher's last one.
+    pub out_of_order: u64,
+    /// Sent while a publisher of another node than the declared device was on the topic.
+    pub unknown_device: u64,
+}
+
+impl Rejected {
+    fn total(&self) -> u64 {
+        self.malformed + self.out_of_order + self.unknown_device
+    }
+}
+
+/// Why an external device's sample is refused, or `None` when it is written.
+fn refusal(
+    topic: &RecordTopic,
+    ingest: &Ingest,
+    index: usize,
+    header: &flexrec_bus::SampleHeader,
+    payload: &[u8],
+) -> Option<(&'static str, String)> {
+    topic.checked_device.as_ref()?;
+    if ingest.foreign_publishers[index] > 0 {
+        return Some((
+            "unknown_device",
+            "a publisher of another bus node than the declared device is on the topic".into(),
+        ));
+    }
+    if !ingest.publisher_changed[index]
+        && let Some((last, _)) = ingest.newest[index]
+        && header.seq <= last
+    {
+        return Some((
+            "out_of_order",
+            format!("sequence {} is not above the last one, {last}", header.seq),
+        ));
+    }
+    match flexrec_schemas::msgs::check_cdr(&topic.type_name, payload) {
+        Some(Ok(())) => None,
+        Some(Err(e)) => Some(("malformed", e.to_string())),
+        None => Some((
+            "malformed",
+            format!("{} is not a type of flexrec's message set", topic.type_name),
+        )),
+    }
 }
 
 fn counters_from(
@@ -623,6 +722,29 @@ fn on_event(
             payload,
         } => {
             let received_wall_ns = wall_now_ns();
+            if let Some((reason, detail)) =
+                refusal(&streams[topic], ingest, topic, &header, payload)
+            {
+                let r = &mut ingest.rejected[topic];
+                match reason {
+                    "unknown_device" => r.unknown_device += 1,
+                    "out_of_order" => r.out_of_order += 1,
+                    _ => r.malformed += 1,
+                }
+                let n = r.total();
+                // The first few, then one in a thousand: a device sending garbage at 1 kHz must
+                // not flood the log.
+                if n <= 5 || n.is_multiple_of(1000) {
+                    tracing::warn!(
+                        device = streams[topic].checked_device.as_deref().unwrap_or(""),
+                        topic = %streams[topic].topic,
+                        seq = header.seq,
+                        refused = n,
+                        "sample refused ({reason}): {detail}"
+                    );
+                }
+                return Ok(());
+            }
             let log_ns = header.log_time_ns().unwrap_or(header.device_time_ns);
             if std::mem::take(&mut ingest.publisher_changed[topic])
                 && let Some((seq, from)) = ingest.newest[topic]
@@ -674,16 +796,40 @@ fn on_event(
             let log_ns = record.header_log_time_ns;
             stats.last_log_time_ns = Some(stats.last_log_time_ns.map_or(log_ns, |l| l.max(log_ns)));
         }
-        BusEvent::PublisherJoined { topic, .. } => {
+        BusEvent::PublisherJoined { topic, peer } => {
             ingest.joined[topic] = true;
             ingest.alive_publishers[topic] += 1;
             ingest.publisher_changed[topic] = true;
+            if let Some(device) = &streams[topic].checked_device
+                && peer.node_name != *device
+            {
+                ingest.foreign_publishers[topic] += 1;
+                tracing::error!(
+                    device = %device,
+                    topic = %streams[topic].topic,
+                    node = %peer.node_name,
+                    "a publisher of bus node {:?} (pid {:?}) joined a topic of device {device}: the topic's samples are refused while it is connected",
+                    peer.node_name,
+                    peer.pid
+                );
+                let entry = (peer.node_name.clone(), streams[topic].topic.clone());
+                if !ingest.unknown_devices.contains(&entry) {
+                    ingest.unknown_devices.push(entry);
+                }
+            } else if let Some(joined) = &ingest.joined_topics
+                && let Ok(mut j) = joined.lock()
+            {
+                j.entry(streams[topic].topic.clone())
+                    .or_insert(peer.node_name.clone());
+            }
         }
-        BusEvent::PublisherLeft { topic, .. } => {
-            ingest.alive_publishers[topic] = ingest.alive_publishers[topic].saturating_sub(1)
+        BusEvent::PublisherLeft { topic, peer } => {
+            ingest.alive_publishers[topic] = ingest.alive_publishers[topic].saturating_sub(1);
+            forget_foreign(ingest, &streams[topic], topic, &peer.node_name);
         }
         BusEvent::PublisherDied { topic, peer } => {
             ingest.alive_publishers[topic] = ingest.alive_publishers[topic].saturating_sub(1);
+            forget_foreign(ingest, &streams[topic], topic, &peer.node_name);
             ingest.publisher_changed[topic] = true;
             let device = if peer.node_name.is_empty() {
                 "unknown device".to_string()
@@ -701,6 +847,13 @@ fn on_event(
         BusEvent::Tick => {}
     }
     Ok(())
+}
+
+/// A publisher of node `node` left topic `index`: one foreign publisher fewer if it was one.
+fn forget_foreign(ingest: &mut Ingest, topic: &RecordTopic, index: usize, node: &str) {
+    if topic.checked_device.as_deref().is_some_and(|d| d != node) {
+        ingest.foreign_publishers[index] = ingest.foreign_publishers[index].saturating_sub(1);
+    }
 }
 
 /// The `flexrec.device_contract` metadata record every recording of the writer carries: the
@@ -807,6 +960,10 @@ pub fn record(
         newest: vec![None; n],
         publisher_changed: vec![false; n],
         outages: Vec::new(),
+        rejected: vec![Rejected::default(); n],
+        foreign_publishers: vec![0; n],
+        unknown_devices: Vec::new(),
+        joined_topics: opts.joined.clone(),
     };
     let mut stats = RecordStats::default();
     let mut sources_finished_at: Option<Instant> = None;
@@ -958,6 +1115,26 @@ pub fn record(
     for (device, topic) in &ingest.died {
         final_status.insert(format!("died.{device}"), format!("noticed on {topic}"));
     }
+    for (s, r) in opts.streams.iter().zip(&ingest.rejected) {
+        if r.total() > 0 {
+            final_status.insert(
+                format!("rejected.{}", s.topic),
+                format!(
+                    "malformed={} out_of_order={} unknown_device={}",
+                    r.malformed, r.out_of_order, r.unknown_device
+                ),
+            );
+        }
+    }
+    for (node, topic) in &ingest.unknown_devices {
+        final_status
+            .entry(format!("unknown_device.{node}"))
+            .and_modify(|v| {
+                v.push(',');
+                v.push_str(topic)
+            })
+            .or_insert_with(|| topic.clone());
+    }
     if let Some(failures) = &opts.device_failures {
         let failures = failures.lock().map(|f| f.clone()).unwrap_or_default();
         for (device, how) in failures {
@@ -1029,5 +1206,12 @@ pub fn record(
         died: ingest.died,
         outages: ingest.outages,
         interrupted,
+        rejected: opts
+            .streams
+            .iter()
+            .zip(ingest.rejected)
+            .filter(|(_, r)| r.total() > 0)
+            .map(|(s, r)| (s.topic.clone(), r))
+            .collect(),
     })
 }

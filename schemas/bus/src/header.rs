@@ -7,7 +7,7 @@ use iceoryx2::prelude::ZeroCopySend;
 /// through the bus services and this header's layout, to the payload's encoding. Raised whenever
 /// any of it changes in a way such a process would notice; every recording names it in its
 /// `flexrec.device_contract` metadata record.
-pub const DEVICE_CONTRACT_VERSION: &str = "1";
+pub const DEVICE_CONTRACT_VERSION: &str = "2";
 
 /// `flags` bit: `log_time_ns` holds a session-timebase time.
 pub const FLAG_LOG_TIME_VALID: u32 = 1;
@@ -23,6 +23,7 @@ pub const BUS_FLAGS_MASK: u32 = 0xffff;
 /// The per-sample header. `#[repr(C)]` and free of pointers, so it lives in shared memory next to the payload.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[repr(C)]
+#[type_name("flexrec_bus::header::SampleHeader")]
 pub struct SampleHeader {
     /// Stream sequence number: per publisher, starts at 0, +1 per sample sent.
     pub seq: u64,
@@ -61,10 +62,19 @@ impl SampleHeader {
 }
 
 /// The name iceoryx2 knows [`SampleHeader`] by, which the user header of every topic's service
-/// is declared with and a publisher of another language must declare too: the `ZeroCopySend`
-/// derive's default, Rust's own name of the type (`flexrec_bus::header::SampleHeader`).
+/// is declared with and a publisher of another language must declare too. Set explicitly on the
+/// type (`#[type_name]`), so it stays whatever module the struct is in and whatever name the
+/// compiler gives it.
+pub const SAMPLE_HEADER_TYPE_NAME: &str = "flexrec_bus::header::SampleHeader";
+
+/// [`SAMPLE_HEADER_TYPE_NAME`], as the `ZeroCopySend` implementation gives it to iceoryx2.
+#[allow(unsafe_code)]
 pub fn sample_header_type_name() -> &'static str {
-    std::any::type_name::<SampleHeader>()
+    // SAFETY: `ZeroCopySend::type_name` is unsafe only because whoever relies on the name must
+    // guarantee that every definition of that name has the same memory layout; reading the name
+    // requires nothing. The layout is the one `docs/device-contract.md` gives, pinned by the
+    // test `the_header_layout_is_the_device_contracts`.
+    unsafe { <SampleHeader as ZeroCopySend>::type_name() }
 }
 
 /// The meaningful payload of a received sample: the first `header.payload_len` bytes of the
@@ -170,12 +180,13 @@ mod tests {
         assert!(h.publish_wall_ns > 1_700_000_000_000_000_000);
     }
 
-    /// The layout `docs/device-contract.md` gives for device contract 1: a change here is a
-    /// change of the contract, and of its version.
+    /// The layout `docs/device-contract.md` gives for device contract 2 (the same as 1's): a
+    /// change here is a change of the contract, and of its version.
     #[test]
     fn the_header_layout_is_the_device_contracts() {
         use std::mem::{align_of, offset_of, size_of};
-        assert_eq!(DEVICE_CONTRACT_VERSION, "1");
+        assert_eq!(DEVICE_CONTRACT_VERSION, "2");
+        assert_eq!(sample_header_type_name(), SAMPLE_HEADER_TYPE_NAME);
         assert_eq!(
             sample_header_type_name(),
             "flexrec_bus::header::SampleHeader"

@@ -48,7 +48,7 @@ use std::time::Duration;
 pub use error::{BusError, ServiceMismatch};
 pub use header::{
     BUS_FLAGS_MASK, DEVICE_CONTRACT_VERSION, FLAG_LOG_TIME_VALID, FLAG_SOURCE_SEQ_VALID,
-    SampleHeader, SampleTimes, sample_header_type_name, wall_now_ns,
+    SAMPLE_HEADER_TYPE_NAME, SampleHeader, SampleTimes, sample_header_type_name, wall_now_ns,
 };
 pub use iox::{
     DomainCleanup, IoxAnnouncementListener, IoxAnnouncer, IoxPublisher, IoxReceiver, IoxTransport,
