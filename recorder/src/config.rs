@@ -523,6 +523,55 @@ mod tests {
         assert_eq!(c.zenoh.tls_root_ca.as_deref(), Some(Path::new("labca.pem")));
         let invited = c.zenoh.invited(&[DeviceKind::KinectPc]).unwrap();
         assert!(format!("{invited:?}").contains("kinect.lab"), "{invited:?}");
+        let external = c.external_devices().unwrap();
+        assert_eq!(external.len(), 1);
+        let ft = &external[0];
+        assert_eq!(
+            (ft.name.as_str(), ft.join_timeout_s, ft.topics[0].rate_hz),
+            ("ft-sensor", 30.0, 1000.0)
+        );
+        assert_eq!(
+            (ft.topics[0].queue_depth, ft.topics[0].safe_overflow),
+            (512, false)
+        );
+    }
+
+    /// A session document with external devices gives them back, with their bus settings, and
+    /// the same document again.
+    #[test]
+    fn external_devices_travel_in_the_document_and_back() {
+        let c = SessionConfig::parse(
+            "[session]\nsequences = 1\nltc_start_ns = 1773480600000000000\n[devices]\nrobot_pc = false\nkinect_pc = false\nmvs = false\n\
+             [[device]]\nname = \"cam\"\nexternal = true\ncommand = [\"cam\"]\n[[device.topic]]\ntopic = \"/cam/image\"\ntype = \"sensor_msgs/msg/Image\"\nclass = \"bounded\"\nrate_hz = 30\nmax_bytes = 1000000\n",
+        )
+        .unwrap();
+        let (doc, _) =
+            SessionDocument::resolve(&c.plan(), &c.devices.enabled(), c.chunk_policy(), 0).unwrap();
+        let doc = doc.with_external(c.external_devices().unwrap()).unwrap();
+        let back = SessionDocument::from_json(&doc.to_json(), "test").unwrap();
+        assert_eq!(back, doc);
+        let topics = back.record_topics();
+        let cam = topics.iter().find(|t| t.topic == "/cam/image").unwrap();
+        assert_eq!(cam.checked_device.as_deref(), Some("cam"));
+        assert!(!cam.lossless);
+        assert!(doc.planned_bytes() > 30 * 1_000_000);
+        let again = SessionConfig::from_document(&back);
+        assert_eq!(again.external_devices().unwrap(), back.external);
+        // A document whose topic asks for other bus settings than its declaration is refused.
+        let mut forged = doc.clone();
+        forged.external[0].topics[0].queue_depth = 4096;
+        let e = SessionDocument::from_json(&forged.to_json(), "forged.json").unwrap_err();
+        assert!(e.to_string().contains("forged.json"), "{e}");
+        // Nor may an external topic take a built-in one.
+        let mut taken = c.device.clone();
+        taken[0].topics[0].topic = "/ltc/timecode".into();
+        let devices: Vec<_> = taken
+            .iter()
+            .enumerate()
+            .map(|(i, d)| crate::external::ExternalDevice::from_entry(d, i, None).unwrap())
+            .collect();
+        let e = doc.clone().with_external(devices).unwrap_err().to_string();
+        assert!(e.contains("/ltc/timecode"), "{e}");
     }
 
     #[test]

@@ -156,6 +156,7 @@ pub fn record_options(
     domain: &str,
 ) -> RecordOptions {
     let mut options = RecordOptions::from_topics(out, domain, doc.record_topics())
+        .report_other_topics(!doc.external.is_empty())
         .chunk_policy(doc.writer)
         .metadata(SESSION_METADATA, doc.session_metadata())
         .tf_static(doc.plan.ltc_start_ns(), doc.static_transforms.clone());

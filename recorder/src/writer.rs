@@ -40,6 +40,7 @@ pub struct RecordOptions {
     realtime: bool,
     lossless_bus: bool,
     joined: Option<JoinedTopics>,
+    report_other_topics: bool,
 }
 
 /// The topics that have had a publisher so far, each with the bus node name of its first
@@ -223,7 +224,16 @@ impl RecordOptions {
             realtime: true,
             lossless_bus: false,
             joined: None,
+            report_other_topics: false,
         }
+    }
+    /// Look for topics of the domain that a process publishes but no stream of the recording
+    /// has (a device publishing a topic nobody declared), every status period: each is logged
+    /// once and named in the final status (`unknown_topic.<topic>`), never recorded. Default:
+    /// off.
+    pub fn report_other_topics(mut self, on: bool) -> Self {
+        self.report_other_topics = on;
+        self
     }
     /// A map the writer fills with every topic that gets a publisher, and the publisher's node
     /// name (the session waits on it for its external devices to join). Default: none.
@@ -726,14 +736,15 @@ fn on_event(
                 refusal(&streams[topic], ingest, topic, &header, payload)
             {
                 let r = &mut ingest.rejected[topic];
-                match reason {
-                    "unknown_device" => r.unknown_device += 1,
-                    "out_of_order" => r.out_of_order += 1,
-                    _ => r.malformed += 1,
-                }
-                let n = r.total();
-                // The first few, then one in a thousand: a device sending garbage at 1 kHz must
-                // not flood the log.
+                let count = match reason {
+                    "unknown_device" => &mut r.unknown_device,
+                    "out_of_order" => &mut r.out_of_order,
+                    _ => &mut r.malformed,
+                };
+                *count += 1;
+                let n = *count;
+                // The first few of each reason, then one in a thousand: a device sending
+                // garbage at 1 kHz must not flood the log.
                 if n <= 5 || n.is_multiple_of(1000) {
                     tracing::warn!(
                         device = streams[topic].checked_device.as_deref().unwrap_or(""),
@@ -847,6 +858,35 @@ fn on_event(
         BusEvent::Tick => {}
     }
     Ok(())
+}
+
+/// Adds the domain's topics that live nodes opened but the recording has no stream of to
+/// `seen`, logging each the first time.
+fn note_other_topics(
+    transport: &IoxTransport,
+    specs: &[TopicSpec],
+    seen: &mut BTreeMap<String, std::collections::BTreeSet<String>>,
+) {
+    let others = match transport.other_topics(specs) {
+        Ok(o) => o,
+        Err(e) => {
+            tracing::debug!("{e}");
+            return;
+        }
+    };
+    for other in others.into_iter().filter(|o| !o.nodes.is_empty()) {
+        let nodes = seen.entry(other.topic.clone()).or_default();
+        for node in other.nodes {
+            if nodes.insert(node.clone()) {
+                tracing::error!(
+                    topic = %other.topic,
+                    node = %node,
+                    "bus node {node} opened topic {} that no device of the session declares: it is not recorded",
+                    other.topic
+                );
+            }
+        }
+    }
 }
 
 /// A publisher of node `node` left topic `index`: one foreign publisher fewer if it was one.
@@ -965,6 +1005,7 @@ pub fn record(
         unknown_devices: Vec::new(),
         joined_topics: opts.joined.clone(),
     };
+    let mut other_topics: BTreeMap<String, std::collections::BTreeSet<String>> = BTreeMap::new();
     let mut stats = RecordStats::default();
     let mut sources_finished_at: Option<Instant> = None;
     let mut next_status = Instant::now() + opts.status_period;
@@ -986,6 +1027,9 @@ pub fn record(
         let now = Instant::now();
         if now >= next_status {
             next_status = now + opts.status_period;
+            if opts.report_other_topics {
+                note_other_topics(&transport, &specs, &mut other_topics);
+            }
             let alive: Vec<bool> = ingest.alive_publishers.iter().map(|a| *a > 0).collect();
             stats.streams = counters_from(receiver.stats(), &ingest.writer_dropped, &alive);
             stats.elapsed_s = ingest
@@ -1125,6 +1169,15 @@ pub fn record(
                 ),
             );
         }
+    }
+    if opts.report_other_topics {
+        note_other_topics(&transport, &specs, &mut other_topics);
+    }
+    for (topic, nodes) in &other_topics {
+        final_status.insert(
+            format!("unknown_topic.{topic}"),
+            nodes.iter().cloned().collect::<Vec<_>>().join(","),
+        );
     }
     for (node, topic) in &ingest.unknown_devices {
         final_status

@@ -1469,6 +1469,64 @@ pub fn handshake(
     Ok(acks)
 }
 
+/// A topic of the domain that someone opened but the caller does not receive
+/// ([`IoxTransport::other_topics`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct OtherTopic {
+    /// The topic (the service name without its `flexrec` prefix).
+    pub topic: String,
+    /// The names of the live nodes on its service.
+    pub nodes: Vec<String>,
+}
+
+impl IoxTransport {
+    /// The topic services of this domain other than `known`'s and the bus's own (`~` names):
+    /// what a process published under a topic the caller does not record. A service whose
+    /// details cannot be read (being created or removed) is left out.
+    pub fn other_topics(&self, known: &[TopicSpec]) -> Result<Vec<OtherTopic>, BusError> {
+        use iceoryx2::service::Service as _;
+        let known: Vec<String> = known.iter().map(TopicSpec::service_name).collect();
+        let mut out = Vec::new();
+        Svc::list(&self.config, |service| {
+            let name = service.static_details.name().as_str();
+            let pubsub = matches!(
+                service.static_details.messaging_pattern(),
+                iceoryx2::service::static_config::messaging_pattern::MessagingPattern::PublishSubscribe(_)
+            );
+            if pubsub
+                && !name.contains('~')
+                && !known.iter().any(|k| k == name)
+                && let Some(topic) = name.strip_prefix(crate::topic::SERVICE_PREFIX)
+            {
+                let nodes = service
+                    .dynamic_details
+                    .as_ref()
+                    .map(|d| {
+                        d.nodes
+                            .iter()
+                            .filter_map(|n| match n {
+                                NodeState::Alive(view) => Some(peer_info(view.details()).node_name),
+                                _ => None,
+                            })
+                            .filter(|n| n != &self.node_name)
+                            .collect()
+                    })
+                    .unwrap_or_default();
+                out.push(OtherTopic {
+                    topic: topic.to_owned(),
+                    nodes,
+                });
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| BusError::Liveness {
+            domain: self.domain.name().to_owned(),
+            reason: format!("listing the domain's services: {e:?}"),
+        })?;
+        Ok(out)
+    }
+}
+
 /// The service name of a domain's announcement `name`.
 fn announce_service(name: &str) -> String {
     format!("flexrec/~announce/{name}")

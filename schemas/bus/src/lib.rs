@@ -52,8 +52,8 @@ pub use header::{
 };
 pub use iox::{
     DomainCleanup, IoxAnnouncementListener, IoxAnnouncer, IoxPublisher, IoxReceiver, IoxTransport,
-    MAX_PAYLOAD_LEN, abandon_blocked_sends, handshake, receiver_nodes, remove_domain_files,
-    remove_stale_domains,
+    MAX_PAYLOAD_LEN, OtherTopic, abandon_blocked_sends, handshake, receiver_nodes,
+    remove_domain_files, remove_stale_domains,
 };
 pub use stats::{PublisherStats, TopicStats};
 pub use topic::{BusDomain, MAX_DOMAIN_LEN, MAX_TOPIC_LEN, QosClass, TopicSpec};

@@ -222,9 +222,12 @@ impl TopicSpec {
     /// `flexrec/kinect_0/color/image_raw/compressed`). The domain separates sessions, so it is not repeated
     /// here.
     pub fn service_name(&self) -> String {
-        format!("flexrec{}", self.name)
+        format!("{SERVICE_PREFIX}{}", self.name)
     }
 }
+
+/// What every topic's service name starts with, followed by the topic.
+pub const SERVICE_PREFIX: &str = "flexrec";
 
 fn validate_topic(name: &str) -> Result<(), BusError> {
     let err = |reason| BusError::InvalidTopic {

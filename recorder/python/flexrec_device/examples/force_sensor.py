@@ -58,6 +58,8 @@ def main() -> None:
                 ),
             )
             wrench.publish(msg, device_time_ns=due)
+            if wrench.published % 1000 == 0:
+                print(f"{device.name}: {wrench.published} samples", flush=True)
         print(f"{device.name}: {wrench.published} samples on {topic}, last sequence {wrench.seq - 1}")
 
 

@@ -314,9 +314,13 @@ class Device:
     def running(self) -> bool:
         """False once stopped (a signal, `stop()`), once the session's end has passed on the wall
         clock (a session paced to it), or once the session's process is gone."""
-        if self._stop.is_set():
-            return False
         if self.realtime and time.time_ns() >= self.end_unix_ns:
+            return False
+        return self._alive()
+
+    def _alive(self) -> bool:
+        """Not stopped, and the session's process still runs (looked at every 100 ms)."""
+        if self._stop.is_set():
             return False
         now = time.monotonic()
         if now >= self._next_session_check:
@@ -334,7 +338,7 @@ class Device:
         sequence number. Ends when the device is stopped or the session is gone."""
         period_ns = 1e9 / rate_hz
         k = 0
-        while self.running:
+        while self._alive():
             due = self.wall_start_unix_ns + int(round(k * period_ns))
             if self.ltc_ns(due) >= self.end_ltc_ns:
                 return
