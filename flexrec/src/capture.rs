@@ -650,6 +650,29 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         );
     }
     println!("{}", realtime_line(&report, args.fast));
+    let ms = |q: f64, h: &flexrec_recorder::writer::LatencyHistogram| {
+        h.quantile_s(q)
+            .map_or_else(|| "-".to_string(), |s| format!("{:.2}", s * 1e3))
+    };
+    for e in &stats.external {
+        println!(
+            "{} ({}): {} messages, {} Hz, {} MB/s, publish-to-written p50 {} ms, p99 {} ms",
+            e.topic,
+            e.device,
+            e.messages,
+            e.rate_hz().map_or("-".into(), |r| format!("{r:.2}")),
+            e.mb_per_s().map_or("-".into(), |r| format!("{r:.1}")),
+            ms(0.5, &e.latency),
+            ms(0.99, &e.latency)
+        );
+    }
+    if !stats.external.is_empty() {
+        println!(
+            "flexrec's own devices: publish-to-written p50 {} ms, p99 {} ms",
+            ms(0.5, &stats.builtin_latency),
+            ms(0.99, &stats.builtin_latency)
+        );
+    }
     if report.record.interrupted {
         println!("interrupted: the file is finalized and valid up to the stop");
         return Ok(());

@@ -514,6 +514,10 @@ pub struct RecordStats {
     pub latency: LatencyHistogram,
     /// Publish-to-received latency: until the writer's receive callback holds the sample.
     pub transport_latency: LatencyHistogram,
+    /// Publish-to-written latency of the samples of flexrec's own devices alone.
+    pub builtin_latency: LatencyHistogram,
+    /// Per topic of an external device: publish-to-written latency and payload bytes written.
+    pub external: Vec<ExternalTopicStats>,
     /// Close-to-file latency of each chunk: from closing it until the file thread has
     /// compressed it and handed it to the OS (filled at the end).
     pub chunk_latency: LatencyHistogram,
@@ -521,6 +525,39 @@ pub struct RecordStats {
     /// closed right after the last sample: the ingest time of an as-fast-as-possible run (filled
     /// at the end), s.
     pub ingest_s: f64,
+}
+
+/// What the writer measured of one external device's topic.
+#[derive(Debug, Clone, Default)]
+pub struct ExternalTopicStats {
+    /// The topic.
+    pub topic: String,
+    /// The device.
+    pub device: String,
+    /// Publish-to-written latency.
+    pub latency: LatencyHistogram,
+    /// Payload bytes written.
+    pub bytes: u64,
+    /// Messages written.
+    pub messages: u64,
+    /// Wall-clock instants (ns since the Unix epoch) the first and the last sample written were
+    /// published.
+    pub first_publish_ns: Option<i64>,
+    /// See `first_publish_ns`.
+    pub last_publish_ns: Option<i64>,
+}
+
+impl ExternalTopicStats {
+    /// Messages per second between the first and the last sample's publish instants.
+    pub fn rate_hz(&self) -> Option<f64> {
+        let span = (self.last_publish_ns? - self.first_publish_ns?) as f64 * 1e-9;
+        (span > 0.0 && self.messages > 1).then(|| (self.messages - 1) as f64 / span)
+    }
+    /// Payload megabytes (1e6) per second over the same span.
+    pub fn mb_per_s(&self) -> Option<f64> {
+        let rate = self.rate_hz()?;
+        Some(self.bytes as f64 / self.messages as f64 * rate / 1e6)
+    }
 }
 
 /// A stream's outage: its publisher went away (a device died) and a later one carried on with
@@ -605,6 +642,8 @@ struct Ingest {
     /// Publishers of an external device's topic whose node is not that device: node, topic.
     unknown_devices: Vec<(String, String)>,
     joined_topics: Option<JoinedTopics>,
+    /// Per topic: its index in [`RecordStats::external`], for an external device's topic.
+    external_index: Vec<Option<usize>>,
 }
 
 /// Samples of an external device's topic the writer refused, by reason.
@@ -796,7 +835,19 @@ fn on_event(
                     .last_publish_unix_ns
                     .map_or(header.publish_wall_ns, |t| t.max(header.publish_wall_ns)),
             );
-            stats.latency.add(record.latency_ns(wall_now_ns()));
+            let latency_ns = record.latency_ns(wall_now_ns());
+            stats.latency.add(latency_ns);
+            match ingest.external_index[topic] {
+                Some(k) => {
+                    let e = &mut stats.external[k];
+                    e.latency.add(latency_ns);
+                    e.bytes += payload.len() as u64;
+                    e.messages += 1;
+                    e.first_publish_ns.get_or_insert(header.publish_wall_ns);
+                    e.last_publish_ns = Some(header.publish_wall_ns);
+                }
+                None => stats.builtin_latency.add(latency_ns),
+            }
             stats
                 .transport_latency
                 .add(record.latency_ns(received_wall_ns));
@@ -1004,9 +1055,22 @@ pub fn record(
         foreign_publishers: vec![0; n],
         unknown_devices: Vec::new(),
         joined_topics: opts.joined.clone(),
+        external_index: Vec::with_capacity(n),
     };
-    let mut other_topics: BTreeMap<String, std::collections::BTreeSet<String>> = BTreeMap::new();
     let mut stats = RecordStats::default();
+    for s in &opts.streams {
+        ingest
+            .external_index
+            .push(s.checked_device.as_ref().map(|device| {
+                stats.external.push(ExternalTopicStats {
+                    topic: s.topic.clone(),
+                    device: device.clone(),
+                    ..Default::default()
+                });
+                stats.external.len() - 1
+            }));
+    }
+    let mut other_topics: BTreeMap<String, std::collections::BTreeSet<String>> = BTreeMap::new();
     let mut sources_finished_at: Option<Instant> = None;
     let mut next_status = Instant::now() + opts.status_period;
     let mut next_flush = Instant::now() + opts.flush_period;
