@@ -53,12 +53,15 @@ def main() -> None:
         base = np.zeros((h, w, 3), dtype=np.uint8)
         base[..., 0] = np.linspace(0, 255, w, dtype=np.uint8)[None, :]
         base[..., 1] = np.linspace(0, 255, h, dtype=np.uint8)[:, None]
-        frame = np.empty_like(base)
+        # One frame buffer: each frame repaints only the bar's old and new columns.
+        frame = base.copy()
+        bar = None
         device.start()
         for k, due in device.ticks(rate_hz, late_s=args.max_late_s, publishers=[image]):
-            np.copyto(frame, base)
-            x = (k * 16) % w
-            frame[:, x : x + 16, 2] = 255
+            if bar is not None:
+                frame[:, bar : bar + 16] = base[:, bar : bar + 16]
+            bar = (k * 16) % w
+            frame[:, bar : bar + 16, 2] = 255
             msg = image.type(
                 header=device.header(device.ltc_ns(due), args.frame_id),
                 height=h,

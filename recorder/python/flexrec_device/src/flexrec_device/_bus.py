@@ -10,6 +10,7 @@ import ctypes
 import time
 
 import iceoryx2 as iox
+import numpy as np
 
 #: The iceoryx2 type name of the sample header (`SAMPLE_HEADER_TYPE_NAME`,
 #: schemas/bus/src/header.rs).
@@ -177,10 +178,10 @@ class BusPublisher:
         header.payload_len = n
         header.source_seq = 0
         if n:
-            # A read-only buffer (bytes) is passed as it is; a writable one (rosbags' numpy
-            # array) without a copy.
-            source = bytes(data) if data.readonly else (ctypes.c_char * n).from_buffer(data)
-            ctypes.memmove(sample.payload_ptr, source, n)
+            # The source's address without a copy, read-only buffers (rosbags' serialised
+            # messages) included.
+            source = np.frombuffer(data, dtype=np.uint8)
+            ctypes.memmove(sample.payload_ptr, source.ctypes.data, n)
         # Stamped after the payload was written: publish-to-written latency starts here.
         header.publish_wall_ns = time.time_ns()
         receivers = sample.assume_init().send()
