@@ -202,6 +202,18 @@ fn a_python_camera_and_force_sensor_record_every_message_and_outside_readers_dec
         .unwrap_or(0.0);
     assert!((z - (-9.81 + 0.2999)).abs() < 1e-9, "{z}");
     h.run(h.flexrec().args(["doctor", "devices.mcap"]));
+    // The replay logs the camera's frames to rerun like a built-in camera's.
+    let replay = h.run(
+        h.flexrec()
+            .args(["replay", "devices.mcap", "--rrd", "devices.rrd"]),
+    );
+    let replay = String::from_utf8_lossy(&replay.stdout);
+    assert!(
+        replay
+            .lines()
+            .any(|l| l.starts_with("rerun:") && l.contains(&format!(" {frames} images"))),
+        "{replay}"
+    );
 }
 
 #[test]
