@@ -118,7 +118,9 @@ pub struct SessionArgs {
     #[arg(long)]
     pub skip_space_check: bool,
     /// Session configuration: TOML ([session], [screen], [devices], [writer], [cameras.NAME],
-    /// and for --remote [remote] and [zenoh]; every key in docs/configuration.md), a session
+    /// [[device]] for the lab's own devices (started by the session or joining by themselves,
+    /// waited for, their samples checked; docs/device-contract.md), and for --remote [remote]
+    /// and [zenoh]; every key in docs/configuration.md), a session
     /// document (the `session.json` every recording carries) or a recording (its document);
     /// command-line options win.
     #[arg(long, value_name = "FILE")]
