@@ -437,3 +437,44 @@ fn the_readme_example_of_an_own_device_records() {
         h.report()
     );
 }
+
+/// The Python package states the contract of this build: its version and the header's iceoryx2
+/// type name are the Rust side's, and it pins the iceoryx2 wheel of the crate's release.
+#[test]
+fn the_python_package_speaks_this_builds_device_contract() {
+    let read = |path: &str| std::fs::read_to_string(repo_file(path)).expect(path);
+    let init = read("recorder/python/flexrec_device/src/flexrec_device/__init__.py");
+    let bus = read("recorder/python/flexrec_device/src/flexrec_device/_bus.py");
+    assert!(
+        init.contains(&format!(
+            "CONTRACT_VERSION = \"{}\"",
+            flexrec_bus::DEVICE_CONTRACT_VERSION
+        )),
+        "flexrec_device.CONTRACT_VERSION is not {}",
+        flexrec_bus::DEVICE_CONTRACT_VERSION
+    );
+    assert!(
+        bus.contains(&format!(
+            "SAMPLE_HEADER_TYPE_NAME = \"{}\"",
+            flexrec_bus::SAMPLE_HEADER_TYPE_NAME
+        )),
+        "the Python header's type name is not {}",
+        flexrec_bus::SAMPLE_HEADER_TYPE_NAME
+    );
+    assert_eq!(
+        flexrec_bus::sample_header_type_name(),
+        flexrec_bus::SAMPLE_HEADER_TYPE_NAME
+    );
+    let pyproject = read("recorder/python/flexrec_device/pyproject.toml");
+    let lock = read("Cargo.lock");
+    let iceoryx2 = lock
+        .split("[[package]]")
+        .find(|p| p.contains("name = \"iceoryx2\"\n"))
+        .and_then(|p| p.lines().find_map(|l| l.strip_prefix("version = ")))
+        .map(|v| v.trim_matches('"').to_string())
+        .expect("iceoryx2 in Cargo.lock");
+    assert!(
+        pyproject.contains(&format!("\"iceoryx2=={iceoryx2}\"")),
+        "the package pins the wheel of the crate's release, {iceoryx2}"
+    );
+}
