@@ -118,7 +118,9 @@ pub struct SessionArgs {
     #[arg(long)]
     pub skip_space_check: bool,
     /// Session configuration: TOML ([session], [screen], [devices], [writer], [cameras.NAME],
-    /// and for --remote [remote] and [zenoh]; every key in docs/configuration.md), a session
+    /// [[device]] for the lab's own devices (started by the session or joining by themselves,
+    /// waited for, their samples checked; docs/device-contract.md), and for --remote [remote]
+    /// and [zenoh]; every key in docs/configuration.md), a session
     /// document (the `session.json` every recording carries) or a recording (its document);
     /// command-line options win.
     #[arg(long, value_name = "FILE")]
@@ -496,7 +498,9 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         config.chunk_policy(),
         now_ns(),
     )?;
-    let doc = doc.lossless(!args.realtime);
+    let doc = doc
+        .lossless(!args.realtime)
+        .with_external(config.external_devices()?)?;
     if let Some(path) = &args.write_plan {
         std::fs::write(path, doc.to_json())
             .with_context(|| format!("writing {}", path.display()))?;
@@ -571,7 +575,15 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         } else {
             0
         })
-        .start_lead(Duration::from_secs(if remote.is_some() { 5 } else { 2 }))
+        // Devices on other hosts, and a lab's own devices (a Python driver takes a second or
+        // two to import its libraries), need longer to be ready.
+        .start_lead(Duration::from_secs(
+            if remote.is_some() || !doc.external.is_empty() {
+                5
+            } else {
+                2
+            },
+        ))
         .linked_devices(remote.iter().flat_map(|r| r.hosts().to_vec()))
         .link_status(remote.as_ref().map(|r| r.link_status()));
     let out_for_progress = out.clone();
@@ -618,6 +630,15 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
     for (device, status) in &report.failed_devices {
         println!("device {device} failed: {status}");
     }
+    for (device, status) in &report.failed_external {
+        println!("device {device} failed: {status}");
+    }
+    for (topic, r) in &report.record.rejected {
+        println!(
+            "{topic}: refused {} malformed, {} out-of-order and {} unknown-device samples (rejected.{topic} in flexrec.stream_status)",
+            r.malformed, r.out_of_order, r.unknown_device
+        );
+    }
     if let Some(r) = &remote {
         for (host, figures) in r.link_status().entries() {
             println!("{host}: {figures}");
@@ -633,6 +654,29 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         );
     }
     println!("{}", realtime_line(&report, args.fast));
+    let ms = |q: f64, h: &flexrec_recorder::writer::LatencyHistogram| {
+        h.quantile_s(q)
+            .map_or_else(|| "-".to_string(), |s| format!("{:.2}", s * 1e3))
+    };
+    for e in &stats.external {
+        println!(
+            "{} ({}): {} messages, {} Hz, {} MB/s, publish-to-written p50 {} ms, p99 {} ms",
+            e.topic,
+            e.device,
+            e.messages,
+            e.rate_hz().map_or("-".into(), |r| format!("{r:.2}")),
+            e.mb_per_s().map_or("-".into(), |r| format!("{r:.1}")),
+            ms(0.5, &e.latency),
+            ms(0.99, &e.latency)
+        );
+    }
+    if !stats.external.is_empty() {
+        println!(
+            "flexrec's own devices: publish-to-written p50 {} ms, p99 {} ms",
+            ms(0.5, &stats.builtin_latency),
+            ms(0.99, &stats.builtin_latency)
+        );
+    }
     if report.record.interrupted {
         println!("interrupted: the file is finalized and valid up to the stop");
         return Ok(());
@@ -647,11 +691,15 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         .died
         .iter()
         .filter(|(d, _)| !recovered.contains(d));
-    if !report.failed_devices.is_empty() || still_dead.clone().next().is_some() {
+    if !report.failed_devices.is_empty()
+        || !report.failed_external.is_empty()
+        || still_dead.clone().next().is_some()
+    {
         let names: Vec<String> = report
             .failed_devices
             .iter()
             .map(|(d, _)| d.to_string())
+            .chain(report.failed_external.iter().map(|(d, _)| d.clone()))
             .chain(still_dead.map(|(d, _)| d.clone()))
             .collect::<std::collections::BTreeSet<_>>()
             .into_iter()
@@ -1008,8 +1056,7 @@ pub fn record_cmd(args: RecordArgs) -> anyhow::Result<()> {
         // The catalogue's streams and its latched topics: a session's writer writes
         // `/tf_static` itself, but `flexrec play` and a lab's own devices publish it on the
         // bus, once, and the bus keeps it for a recorder that subscribes later.
-        let mut topics: Vec<flexrec_recorder::writer::RecordTopic> =
-            doc.streams.iter().map(Into::into).collect();
+        let mut topics: Vec<flexrec_recorder::writer::RecordTopic> = doc.record_topics();
         for latched in flexrec_schemas::topics::latched_topics() {
             if !topics.iter().any(|t| t.topic == latched.name) {
                 topics.push(flexrec_recorder::writer::RecordTopic {
@@ -1018,6 +1065,7 @@ pub fn record_cmd(args: RecordArgs) -> anyhow::Result<()> {
                     class: latched.class,
                     qos: latched.qos(),
                     lossless: false,
+                    checked_device: None,
                 });
             }
         }
@@ -1116,6 +1164,7 @@ fn record_from_play(args: &RecordArgs, stop: &AtomicBool) -> anyhow::Result<()> 
             class: t.class,
             qos,
             lossless: false,
+            checked_device: None,
         });
     }
     let mut options =

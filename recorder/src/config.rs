@@ -303,6 +303,13 @@ pub struct SessionConfig {
     /// How streams cross hosts.
     #[serde(default)]
     pub remote: RemoteSection,
+    /// A lab's own devices, `[[device]]` with `external = true` ([`crate::external`]).
+    #[serde(default)]
+    pub device: Vec<crate::external::DeviceEntry>,
+    /// The directory of the file this configuration was read from: the commands of external
+    /// devices run there.
+    #[serde(skip)]
+    pub base_dir: Option<std::path::PathBuf>,
 }
 
 impl SessionConfig {
@@ -341,10 +348,29 @@ impl SessionConfig {
             let doc = SessionDocument::from_json(text.as_bytes(), &name)?;
             return Ok(Self::from_document(&doc));
         }
-        Self::parse(&text).map_err(|reason| RecorderError::ConfigFile {
+        let mut config = Self::parse(&text).map_err(|reason| RecorderError::ConfigFile {
             path: path.to_path_buf(),
             reason,
-        })
+        })?;
+        config.base_dir = Some(
+            path.parent()
+                .filter(|p| !p.as_os_str().is_empty())
+                .map(Path::to_path_buf)
+                .unwrap_or_else(|| ".".into()),
+        )
+        .map(|p| std::fs::canonicalize(&p).unwrap_or(p));
+        Ok(config)
+    }
+
+    /// The external devices of `[[device]]`, resolved; an error names the entry and field.
+    pub fn external_devices(&self) -> Result<Vec<crate::external::ExternalDevice>> {
+        self.device
+            .iter()
+            .enumerate()
+            .map(|(i, d)| {
+                crate::external::ExternalDevice::from_entry(d, i, self.base_dir.as_deref())
+            })
+            .collect()
     }
 
     /// The configuration a session document was resolved from.
@@ -363,6 +389,8 @@ impl SessionConfig {
             writer: WriterSection::from_policy(&doc.writer),
             zenoh: Default::default(),
             remote: Default::default(),
+            device: doc.external.iter().map(|d| d.entry()).collect(),
+            base_dir: None,
         }
     }
 
@@ -389,6 +417,9 @@ impl SessionConfig {
         }
         .check()
         .map_err(|e| e.to_string())?;
+        for (i, d) in config.device.iter().enumerate() {
+            crate::external::ExternalDevice::from_entry(d, i, None).map_err(|e| e.to_string())?;
+        }
         if config.devices.enabled().is_empty() {
             return Err("[devices]: every device is disabled, nothing would be recorded".into());
         }
@@ -492,6 +523,55 @@ mod tests {
         assert_eq!(c.zenoh.tls_root_ca.as_deref(), Some(Path::new("labca.pem")));
         let invited = c.zenoh.invited(&[DeviceKind::KinectPc]).unwrap();
         assert!(format!("{invited:?}").contains("kinect.lab"), "{invited:?}");
+        let external = c.external_devices().unwrap();
+        assert_eq!(external.len(), 1);
+        let ft = &external[0];
+        assert_eq!(
+            (ft.name.as_str(), ft.join_timeout_s, ft.topics[0].rate_hz),
+            ("ft-sensor", 30.0, 1000.0)
+        );
+        assert_eq!(
+            (ft.topics[0].queue_depth, ft.topics[0].safe_overflow),
+            (512, false)
+        );
+    }
+
+    /// A session document with external devices gives them back, with their bus settings, and
+    /// the same document again.
+    #[test]
+    fn external_devices_travel_in_the_document_and_back() {
+        let c = SessionConfig::parse(
+            "[session]\nsequences = 1\nltc_start_ns = 1773480600000000000\n[devices]\nrobot_pc = false\nkinect_pc = false\nmvs = false\n\
+             [[device]]\nname = \"cam\"\nexternal = true\ncommand = [\"cam\"]\n[[device.topic]]\ntopic = \"/cam/image\"\ntype = \"sensor_msgs/msg/Image\"\nclass = \"bounded\"\nrate_hz = 30\nmax_bytes = 1000000\n",
+        )
+        .unwrap();
+        let (doc, _) =
+            SessionDocument::resolve(&c.plan(), &c.devices.enabled(), c.chunk_policy(), 0).unwrap();
+        let doc = doc.with_external(c.external_devices().unwrap()).unwrap();
+        let back = SessionDocument::from_json(&doc.to_json(), "test").unwrap();
+        assert_eq!(back, doc);
+        let topics = back.record_topics();
+        let cam = topics.iter().find(|t| t.topic == "/cam/image").unwrap();
+        assert_eq!(cam.checked_device.as_deref(), Some("cam"));
+        assert!(!cam.lossless);
+        assert!(doc.planned_bytes() > 30 * 1_000_000);
+        let again = SessionConfig::from_document(&back);
+        assert_eq!(again.external_devices().unwrap(), back.external);
+        // A document whose topic asks for other bus settings than its declaration is refused.
+        let mut forged = doc.clone();
+        forged.external[0].topics[0].queue_depth = 4096;
+        let e = SessionDocument::from_json(&forged.to_json(), "forged.json").unwrap_err();
+        assert!(e.to_string().contains("forged.json"), "{e}");
+        // Nor may an external topic take a built-in one.
+        let mut taken = c.device.clone();
+        taken[0].topics[0].topic = "/ltc/timecode".into();
+        let devices: Vec<_> = taken
+            .iter()
+            .enumerate()
+            .map(|(i, d)| crate::external::ExternalDevice::from_entry(d, i, None).unwrap())
+            .collect();
+        let e = doc.clone().with_external(devices).unwrap_err().to_string();
+        assert!(e.contains("/ltc/timecode"), "{e}");
     }
 
     #[test]

@@ -100,6 +100,10 @@ pub struct JoinRecord {
     /// again resumes after them ([`ResumeAfter`]). Filled when the session notices the death.
     #[serde(default)]
     pub resume: std::collections::BTreeMap<String, std::collections::BTreeMap<String, ResumeAfter>>,
+    /// The device contract the session speaks ([`flexrec_bus::DEVICE_CONTRACT_VERSION`]): a
+    /// device of another contract version refuses to join.
+    #[serde(default)]
+    pub contract_version: String,
 }
 
 /// The newest sample the writer received on one topic: a device that joins again numbers on

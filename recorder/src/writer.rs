@@ -40,7 +40,13 @@ pub struct RecordOptions {
     link_status: Option<LinkStatus>,
     realtime: bool,
     lossless_bus: bool,
+    joined: Option<JoinedTopics>,
+    report_other_topics: bool,
 }
+
+/// The topics that have had a publisher so far, each with the bus node name of its first
+/// publisher, filled by the writer as publishers join.
+pub type JoinedTopics = Arc<Mutex<BTreeMap<String, String>>>;
 
 /// The figures of a session's remote hosts' links, filled by the session while recording.
 #[derive(Debug, Clone, Default)]
@@ -130,6 +136,11 @@ pub struct RecordTopic {
     /// Never drop a sample of this topic ([`Stream::lossless`]): subscribed to as reliable,
     /// and the writer waits for its file instead of refusing a sample.
     pub lossless: bool,
+    /// The external device that publishes it ([`crate::external`]), whose samples the writer
+    /// checks before writing them: a payload that does not decode as `type_name`, a sequence
+    /// number not above the publisher's last one, or a publisher whose bus node is not this
+    /// device is refused, counted and logged. `None` for flexrec's own devices.
+    pub checked_device: Option<String>,
 }
 
 impl From<&Stream> for RecordTopic {
@@ -140,11 +151,28 @@ impl From<&Stream> for RecordTopic {
             class: s.class,
             qos: s.mcap_qos(),
             lossless: s.lossless,
+            checked_device: None,
         }
     }
 }
 
 impl RecordTopic {
+    /// Topic `t` of external device `device`.
+    pub fn external(device: &str, t: &crate::external::ExternalTopic) -> Self {
+        Self {
+            topic: t.topic.clone(),
+            type_name: t.type_name.clone(),
+            class: t.class,
+            qos: if t.droppable() {
+                Qos::BestEffort
+            } else {
+                Qos::Reliable
+            },
+            lossless: t.drop_class == crate::external::DropClass::NeverDrop,
+            checked_device: Some(device.to_string()),
+        }
+    }
+
     /// The bus topic the writer subscribes to: the class's policy and queue depth, as every
     /// publisher of the class uses them, and a latched topic's history
     /// ([`topics::latched_history_of_channel`]); `lossless` (or the topic's own
@@ -226,7 +254,28 @@ impl RecordOptions {
             link_status: None,
             realtime: true,
             lossless_bus: false,
+            joined: None,
+            report_other_topics: false,
         }
+    }
+    /// Look for topics of the domain that a process publishes but no stream of the recording
+    /// has (a device publishing a topic nobody declared), every status period: each is logged
+    /// once and named in the final status (`unknown_topic.<topic>`), never recorded. Default:
+    /// off.
+    pub fn report_other_topics(mut self, on: bool) -> Self {
+        self.report_other_topics = on;
+        self
+    }
+    /// A map the writer fills with every topic that gets a publisher, and the publisher's node
+    /// name (the session waits on it for its external devices to join). Default: none.
+    pub fn joined(mut self, joined: JoinedTopics) -> Self {
+        self.joined = Some(joined);
+        self
+    }
+    /// Adds `topics` to the recorded ones.
+    pub fn topics(mut self, topics: impl IntoIterator<Item = RecordTopic>) -> Self {
+        self.streams.extend(topics);
+        self
     }
     /// A list the caller fills with the devices whose process failed (the session does, from
     /// their exit status): each becomes a `died.<device>` entry of the final status, also when the
@@ -502,6 +551,10 @@ pub struct RecordStats {
     pub latency: LatencyHistogram,
     /// Publish-to-received latency: until the writer's receive callback holds the sample.
     pub transport_latency: LatencyHistogram,
+    /// Publish-to-written latency of the samples of flexrec's own devices alone.
+    pub builtin_latency: LatencyHistogram,
+    /// Per topic of an external device: publish-to-written latency and payload bytes written.
+    pub external: Vec<ExternalTopicStats>,
     /// Close-to-file latency of each chunk: from closing it until the file thread has
     /// compressed it and handed it to the OS (filled at the end).
     pub chunk_latency: LatencyHistogram,
@@ -509,6 +562,39 @@ pub struct RecordStats {
     /// closed right after the last sample: the ingest time of an as-fast-as-possible run (filled
     /// at the end), s.
     pub ingest_s: f64,
+}
+
+/// What the writer measured of one external device's topic.
+#[derive(Debug, Clone, Default)]
+pub struct ExternalTopicStats {
+    /// The topic.
+    pub topic: String,
+    /// The device.
+    pub device: String,
+    /// Publish-to-written latency.
+    pub latency: LatencyHistogram,
+    /// Payload bytes written.
+    pub bytes: u64,
+    /// Messages written.
+    pub messages: u64,
+    /// Wall-clock instants (ns since the Unix epoch) the first and the last sample written were
+    /// published.
+    pub first_publish_ns: Option<i64>,
+    /// See `first_publish_ns`.
+    pub last_publish_ns: Option<i64>,
+}
+
+impl ExternalTopicStats {
+    /// Messages per second between the first and the last sample's publish instants.
+    pub fn rate_hz(&self) -> Option<f64> {
+        let span = (self.last_publish_ns? - self.first_publish_ns?) as f64 * 1e-9;
+        (span > 0.0 && self.messages > 1).then(|| (self.messages - 1) as f64 / span)
+    }
+    /// Payload megabytes (1e6) per second over the same span.
+    pub fn mb_per_s(&self) -> Option<f64> {
+        let rate = self.rate_hz()?;
+        Some(self.bytes as f64 / self.messages as f64 * rate / 1e6)
+    }
 }
 
 /// A stream's outage: its publisher went away (a device died) and a later one carried on with
@@ -543,6 +629,8 @@ pub struct RecordReport {
     pub outages: Vec<Outage>,
     /// Whether the recording was interrupted (stop flag or signal).
     pub interrupted: bool,
+    /// Topics of external devices with refused samples.
+    pub rejected: Vec<(String, Rejected)>,
 }
 
 fn wall_now_ns() -> i64 {
@@ -586,6 +674,66 @@ struct Ingest {
     /// [`RecordOptions::newest_samples`], shared.
     shared_newest: Option<NewestSamples>,
     outages: Vec<Outage>,
+    /// Per topic: samples of an external device refused.
+    rejected: Vec<Rejected>,
+    /// Per topic: connected publishers whose node is not the topic's declared device.
+    foreign_publishers: Vec<usize>,
+    /// Publishers of an external device's topic whose node is not that device: node, topic.
+    unknown_devices: Vec<(String, String)>,
+    joined_topics: Option<JoinedTopics>,
+    /// Per topic: its index in [`RecordStats::external`], for an external device's topic.
+    external_index: Vec<Option<usize>>,
+}
+
+/// Samples of an external device's topic the writer refused, by reason.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Rejected {
+    /// The payload does not decode as the topic's declared type.
+    pub malformed: u64,
+    /// The sequence number is not above the publisher's last one.
+    pub out_of_order: u64,
+    /// Sent while a publisher of another node than the declared device was on the topic.
+    pub unknown_device: u64,
+}
+
+impl Rejected {
+    fn total(&self) -> u64 {
+        self.malformed + self.out_of_order + self.unknown_device
+    }
+}
+
+/// Why an external device's sample is refused, or `None` when it is written.
+fn refusal(
+    topic: &RecordTopic,
+    ingest: &Ingest,
+    index: usize,
+    header: &flexrec_bus::SampleHeader,
+    payload: &[u8],
+) -> Option<(&'static str, String)> {
+    topic.checked_device.as_ref()?;
+    if ingest.foreign_publishers[index] > 0 {
+        return Some((
+            "unknown_device",
+            "a publisher of another bus node than the declared device is on the topic".into(),
+        ));
+    }
+    if !ingest.publisher_changed[index]
+        && let Some((last, _)) = ingest.newest[index]
+        && header.seq <= last
+    {
+        return Some((
+            "out_of_order",
+            format!("sequence {} is not above the last one, {last}", header.seq),
+        ));
+    }
+    match flexrec_schemas::msgs::check_cdr(&topic.type_name, payload) {
+        Some(Ok(())) => None,
+        Some(Err(e)) => Some(("malformed", e.to_string())),
+        None => Some((
+            "malformed",
+            format!("{} is not a type of flexrec's message set", topic.type_name),
+        )),
+    }
 }
 
 fn counters_from(
@@ -662,6 +810,30 @@ fn on_event(
             payload,
         } => {
             let received_wall_ns = wall_now_ns();
+            if let Some((reason, detail)) =
+                refusal(&streams[topic], ingest, topic, &header, payload)
+            {
+                let r = &mut ingest.rejected[topic];
+                let count = match reason {
+                    "unknown_device" => &mut r.unknown_device,
+                    "out_of_order" => &mut r.out_of_order,
+                    _ => &mut r.malformed,
+                };
+                *count += 1;
+                let n = *count;
+                // The first few of each reason, then one in a thousand: a device sending
+                // garbage at 1 kHz must not flood the log.
+                if n <= 5 || n.is_multiple_of(1000) {
+                    tracing::warn!(
+                        device = streams[topic].checked_device.as_deref().unwrap_or(""),
+                        topic = %streams[topic].topic,
+                        seq = header.seq,
+                        refused = n,
+                        "sample refused ({reason}): {detail}"
+                    );
+                }
+                return Ok(());
+            }
             let log_ns = header.log_time_ns().unwrap_or(header.device_time_ns);
             if std::mem::take(&mut ingest.publisher_changed[topic])
                 && let Some((seq, from)) = ingest.newest[topic]
@@ -711,7 +883,19 @@ fn on_event(
                     .last_publish_unix_ns
                     .map_or(header.publish_wall_ns, |t| t.max(header.publish_wall_ns)),
             );
-            stats.latency.add(record.latency_ns(wall_now_ns()));
+            let latency_ns = record.latency_ns(wall_now_ns());
+            stats.latency.add(latency_ns);
+            match ingest.external_index[topic] {
+                Some(k) => {
+                    let e = &mut stats.external[k];
+                    e.latency.add(latency_ns);
+                    e.bytes += payload.len() as u64;
+                    e.messages += 1;
+                    e.first_publish_ns.get_or_insert(header.publish_wall_ns);
+                    e.last_publish_ns = Some(header.publish_wall_ns);
+                }
+                None => stats.builtin_latency.add(latency_ns),
+            }
             stats
                 .transport_latency
                 .add(record.latency_ns(received_wall_ns));
@@ -722,16 +906,40 @@ fn on_event(
             let log_ns = record.header_log_time_ns;
             stats.last_log_time_ns = Some(stats.last_log_time_ns.map_or(log_ns, |l| l.max(log_ns)));
         }
-        BusEvent::PublisherJoined { topic, .. } => {
+        BusEvent::PublisherJoined { topic, peer } => {
             ingest.joined[topic] = true;
             ingest.alive_publishers[topic] += 1;
             ingest.publisher_changed[topic] = true;
+            if let Some(device) = &streams[topic].checked_device
+                && peer.node_name != *device
+            {
+                ingest.foreign_publishers[topic] += 1;
+                tracing::error!(
+                    device = %device,
+                    topic = %streams[topic].topic,
+                    node = %peer.node_name,
+                    "a publisher of bus node {:?} (pid {:?}) joined a topic of device {device}: the topic's samples are refused while it is connected",
+                    peer.node_name,
+                    peer.pid
+                );
+                let entry = (peer.node_name.clone(), streams[topic].topic.clone());
+                if !ingest.unknown_devices.contains(&entry) {
+                    ingest.unknown_devices.push(entry);
+                }
+            } else if let Some(joined) = &ingest.joined_topics
+                && let Ok(mut j) = joined.lock()
+            {
+                j.entry(streams[topic].topic.clone())
+                    .or_insert(peer.node_name.clone());
+            }
         }
-        BusEvent::PublisherLeft { topic, .. } => {
-            ingest.alive_publishers[topic] = ingest.alive_publishers[topic].saturating_sub(1)
+        BusEvent::PublisherLeft { topic, peer } => {
+            ingest.alive_publishers[topic] = ingest.alive_publishers[topic].saturating_sub(1);
+            forget_foreign(ingest, &streams[topic], topic, &peer.node_name);
         }
         BusEvent::PublisherDied { topic, peer } => {
             ingest.alive_publishers[topic] = ingest.alive_publishers[topic].saturating_sub(1);
+            forget_foreign(ingest, &streams[topic], topic, &peer.node_name);
             ingest.publisher_changed[topic] = true;
             let device = if peer.node_name.is_empty() {
                 "unknown device".to_string()
@@ -749,6 +957,42 @@ fn on_event(
         BusEvent::Tick => {}
     }
     Ok(())
+}
+
+/// Adds the domain's topics that live nodes opened but the recording has no stream of to
+/// `seen`, logging each the first time.
+fn note_other_topics(
+    transport: &IoxTransport,
+    specs: &[TopicSpec],
+    seen: &mut BTreeMap<String, std::collections::BTreeSet<String>>,
+) {
+    let others = match transport.other_topics(specs) {
+        Ok(o) => o,
+        Err(e) => {
+            tracing::debug!("{e}");
+            return;
+        }
+    };
+    for other in others.into_iter().filter(|o| !o.nodes.is_empty()) {
+        let nodes = seen.entry(other.topic.clone()).or_default();
+        for node in other.nodes {
+            if nodes.insert(node.clone()) {
+                tracing::error!(
+                    topic = %other.topic,
+                    node = %node,
+                    "bus node {node} opened topic {} that no device of the session declares: it is not recorded",
+                    other.topic
+                );
+            }
+        }
+    }
+}
+
+/// A publisher of node `node` left topic `index`: one foreign publisher fewer if it was one.
+fn forget_foreign(ingest: &mut Ingest, topic: &RecordTopic, index: usize, node: &str) {
+    if topic.checked_device.as_deref().is_some_and(|d| d != node) {
+        ingest.foreign_publishers[index] = ingest.foreign_publishers[index].saturating_sub(1);
+    }
 }
 
 /// The `flexrec.device_contract` metadata record every recording of the writer carries: the
@@ -856,8 +1100,26 @@ pub fn record(
         publisher_changed: vec![false; n],
         shared_newest: opts.newest_samples.clone(),
         outages: Vec::new(),
+        rejected: vec![Rejected::default(); n],
+        foreign_publishers: vec![0; n],
+        unknown_devices: Vec::new(),
+        joined_topics: opts.joined.clone(),
+        external_index: Vec::with_capacity(n),
     };
     let mut stats = RecordStats::default();
+    for s in &opts.streams {
+        ingest
+            .external_index
+            .push(s.checked_device.as_ref().map(|device| {
+                stats.external.push(ExternalTopicStats {
+                    topic: s.topic.clone(),
+                    device: device.clone(),
+                    ..Default::default()
+                });
+                stats.external.len() - 1
+            }));
+    }
+    let mut other_topics: BTreeMap<String, std::collections::BTreeSet<String>> = BTreeMap::new();
     let mut sources_finished_at: Option<Instant> = None;
     let mut next_status = Instant::now() + opts.status_period;
     let mut next_flush = Instant::now() + opts.flush_period;
@@ -878,6 +1140,9 @@ pub fn record(
         let now = Instant::now();
         if now >= next_status {
             next_status = now + opts.status_period;
+            if opts.report_other_topics {
+                note_other_topics(&transport, &specs, &mut other_topics);
+            }
             let alive: Vec<bool> = ingest.alive_publishers.iter().map(|a| *a > 0).collect();
             stats.streams = counters_from(receiver.stats(), &ingest.writer_dropped, &alive);
             stats.elapsed_s = ingest
@@ -1007,6 +1272,35 @@ pub fn record(
     for (device, topic) in &ingest.died {
         final_status.insert(format!("died.{device}"), format!("noticed on {topic}"));
     }
+    for (s, r) in opts.streams.iter().zip(&ingest.rejected) {
+        if r.total() > 0 {
+            final_status.insert(
+                format!("rejected.{}", s.topic),
+                format!(
+                    "malformed={} out_of_order={} unknown_device={}",
+                    r.malformed, r.out_of_order, r.unknown_device
+                ),
+            );
+        }
+    }
+    if opts.report_other_topics {
+        note_other_topics(&transport, &specs, &mut other_topics);
+    }
+    for (topic, nodes) in &other_topics {
+        final_status.insert(
+            format!("unknown_topic.{topic}"),
+            nodes.iter().cloned().collect::<Vec<_>>().join(","),
+        );
+    }
+    for (node, topic) in &ingest.unknown_devices {
+        final_status
+            .entry(format!("unknown_device.{node}"))
+            .and_modify(|v| {
+                v.push(',');
+                v.push_str(topic)
+            })
+            .or_insert_with(|| topic.clone());
+    }
     if let Some(failures) = &opts.device_failures {
         let failures = failures.lock().map(|f| f.clone()).unwrap_or_default();
         for (device, how) in failures {
@@ -1078,5 +1372,12 @@ pub fn record(
         died: ingest.died,
         outages: ingest.outages,
         interrupted,
+        rejected: opts
+            .streams
+            .iter()
+            .zip(ingest.rejected)
+            .filter(|(_, r)| r.total() > 0)
+            .map(|(s, r)| (s.topic.clone(), r))
+            .collect(),
     })
 }

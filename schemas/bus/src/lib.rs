@@ -48,12 +48,12 @@ use std::time::Duration;
 pub use error::{BusError, ServiceMismatch};
 pub use header::{
     BUS_FLAGS_MASK, DEVICE_CONTRACT_VERSION, FLAG_LOG_TIME_VALID, FLAG_SOURCE_SEQ_VALID,
-    SampleHeader, SampleTimes, sample_header_type_name, wall_now_ns,
+    SAMPLE_HEADER_TYPE_NAME, SampleHeader, SampleTimes, sample_header_type_name, wall_now_ns,
 };
 pub use iox::{
     DomainCleanup, IoxAnnouncementListener, IoxAnnouncer, IoxPublisher, IoxReceiver, IoxTransport,
-    MAX_PAYLOAD_LEN, abandon_blocked_sends, handshake, receiver_nodes, remove_domain_files,
-    remove_stale_domains,
+    MAX_PAYLOAD_LEN, OtherTopic, abandon_blocked_sends, handshake, receiver_nodes,
+    remove_domain_files, remove_stale_domains,
 };
 pub use stats::{PublisherStats, TopicStats};
 pub use topic::{BusDomain, MAX_DOMAIN_LEN, MAX_TOPIC_LEN, QosClass, TopicSpec};
