@@ -23,6 +23,7 @@ pub struct SessionOptions {
     start_lead: Duration,
     link_status: Option<crate::writer::LinkStatus>,
     linked_devices: Vec<DeviceKind>,
+    live: Option<std::sync::Arc<std::sync::Mutex<Option<flexrec_schemas::live::LiveTap>>>>,
 }
 
 impl SessionOptions {
@@ -37,7 +38,15 @@ impl SessionOptions {
             start_lead: Duration::from_secs(2),
             link_status: None,
             linked_devices: Vec::new(),
+            live: None,
         }
+    }
+    /// A live tap over the document's streams, in their order (the topics of
+    /// [`record_options`]): the writer offers it every sample it has written
+    /// ([`RecordOptions::live_tap`]). Default: none.
+    pub fn live_tap(mut self, tap: flexrec_schemas::live::LiveTap) -> Self {
+        self.live = Some(std::sync::Arc::new(std::sync::Mutex::new(Some(tap))));
+        self
     }
     /// Devices that run on another host, whose streams a link's downlink publishes here: the
     /// writer takes them as lossless ([`RecordOptions::lossless_topics`]), so the downlink
@@ -248,6 +257,14 @@ pub fn run_session(
         .device_failures(device_failures.clone())
         .device_restarts(device_restarts.clone())
         .link_status(opts.link_status.clone());
+    let live = opts
+        .live
+        .as_ref()
+        .and_then(|slot| slot.lock().unwrap_or_else(|e| e.into_inner()).take());
+    let record_opts = match live {
+        Some(tap) => record_opts.live_tap(tap),
+        None => record_opts,
+    };
     let document = doc.to_json();
     let max_restarts = if opts.realtime { opts.max_restarts } else { 0 };
 

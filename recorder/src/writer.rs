@@ -7,6 +7,7 @@ use flexrec_bus::{
     BusDomain, BusEvent, IoxTransport, QosClass, Receiver, TopicSpec, TopicStats, Transport,
 };
 use flexrec_schemas::flexrec_msgs::{LinkCounters, StreamCounters, StreamStatus};
+use flexrec_schemas::live::{LIVE_METADATA, LiveTap, TapReport};
 use flexrec_schemas::mcap_chunked::{ChunkedOptions, ChunkedReport, ChunkedWriter};
 use flexrec_schemas::mcap_io::{
     Attachment, Compression, DEVICE_CONTRACT_METADATA, LINK_METADATA, Qos, STREAM_STATUS_METADATA,
@@ -39,7 +40,13 @@ pub struct RecordOptions {
     link_status: Option<LinkStatus>,
     realtime: bool,
     lossless_bus: bool,
+    live: Option<LiveTapSlot>,
 }
+
+/// A [`LiveTap`] handed to [`record`] through its (cloneable) options: taken out once, when
+/// recording starts.
+#[derive(Debug, Clone)]
+struct LiveTapSlot(Arc<Mutex<Option<LiveTap>>>);
 
 /// The figures of a session's remote hosts' links, filled by the session while recording.
 #[derive(Debug, Clone, Default)]
@@ -195,7 +202,28 @@ impl RecordOptions {
             link_status: None,
             realtime: true,
             lossless_bus: false,
+            live: None,
         }
+    }
+    /// The topics recorded, in the writer's order (a [`LiveTap`] given to
+    /// [`RecordOptions::live_tap`] has these topics in this order).
+    pub fn topics(&self) -> &[RecordTopic] {
+        &self.streams
+    }
+    /// The attachments written at the start.
+    pub fn attachments(&self) -> &[Attachment] {
+        &self.attachments
+    }
+    /// The static transforms written on `/tf_static`, with their log time, ns.
+    pub fn static_transforms(&self) -> Option<&(i64, TFMessage)> {
+        self.tf_static.as_ref()
+    }
+    /// A live tap over [`RecordOptions::topics`]: every sample, once written into its chunk,
+    /// is offered to it ([`LiveTap::offer`], which never blocks), and its counters become the
+    /// recording's `flexrec.live` metadata record and [`RecordReport::live`]. Default: none.
+    pub fn live_tap(mut self, tap: LiveTap) -> Self {
+        self.live = Some(LiveTapSlot(Arc::new(Mutex::new(Some(tap)))));
+        self
     }
     /// A list the caller fills with the devices whose process failed (the session does, from
     /// their exit status): each becomes a `died.<device>` entry of the final status, also when the
@@ -506,6 +534,8 @@ pub struct RecordReport {
     pub outages: Vec<Outage>,
     /// Whether the recording was interrupted (stop flag or signal).
     pub interrupted: bool,
+    /// What the live tap forwarded and skipped, when it had one ([`RecordOptions::live_tap`]).
+    pub live: Option<TapReport>,
 }
 
 fn wall_now_ns() -> i64 {
@@ -547,6 +577,8 @@ struct Ingest {
     /// Per topic: a publisher died or a new one joined since the newest sample.
     publisher_changed: Vec<bool>,
     outages: Vec<Outage>,
+    /// The live tap, offered every sample once it is in its chunk.
+    live: Option<LiveTap>,
 }
 
 fn counters_from(
@@ -671,6 +703,15 @@ fn on_event(
             ingest.last_sample = Some(now);
             stats.bytes_written += payload.len() as u64;
             stats.messages_written += 1;
+            if let Some(tap) = &mut ingest.live {
+                tap.offer(
+                    topic,
+                    record.sequence,
+                    record.log_time_ns,
+                    record.publish_time_ns,
+                    payload,
+                );
+            }
             let log_ns = record.header_log_time_ns;
             stats.last_log_time_ns = Some(stats.last_log_time_ns.map_or(log_ns, |l| l.max(log_ns)));
         }
@@ -807,6 +848,10 @@ pub fn record(
         newest: vec![None; n],
         publisher_changed: vec![false; n],
         outages: Vec::new(),
+        live: opts
+            .live
+            .as_ref()
+            .and_then(|slot| slot.0.lock().unwrap_or_else(|e| e.into_inner()).take()),
     };
     let mut stats = RecordStats::default();
     let mut sources_finished_at: Option<Instant> = None;
@@ -1001,6 +1046,10 @@ pub fn record(
     }
     final_status.insert("interrupted".into(), interrupted.to_string());
     mcap.add_metadata(STREAM_STATUS_METADATA, &final_status)?;
+    let live = ingest.live.take().map(|tap| tap.report());
+    if let Some(live) = &live {
+        mcap.add_metadata(LIVE_METADATA, &live.metadata())?;
+    }
     let report = mcap.finish()?;
     for c in &report.chunks {
         stats.chunk_latency.add(
@@ -1029,5 +1078,6 @@ pub fn record(
         died: ingest.died,
         outages: ingest.outages,
         interrupted,
+        live,
     })
 }

@@ -504,6 +504,8 @@ pub struct PlaySummary {
     pub timing_error_us: Vec<f64>,
     /// Why reading stopped early (damaged input), if it did.
     pub stopped: Option<String>,
+    /// What the live tap forwarded and skipped ([`play_with_tap`]).
+    pub live: Option<flexrec_schemas::live::TapReport>,
 }
 
 impl PlaySummary {
@@ -528,6 +530,24 @@ pub fn play(
     stop: &AtomicBool,
     on_sample: &mut dyn FnMut(&str, u64),
 ) -> Result<PlaySummary> {
+    play_with_tap(path, domain, options, stop, on_sample, &mut |_| Ok(None))
+}
+
+/// [`play`] with a live tap: `make_tap` is given the plan once it is read and may return a tap
+/// over the plan's topics in their order ([`PlayPlan::topics`]); each published sample is then
+/// offered to it ([`flexrec_schemas::live::LiveTap::offer`], which never blocks). An error of
+/// `make_tap` (its reason) ends the playback before anything is published.
+pub fn play_with_tap(
+    path: &Path,
+    domain: &str,
+    options: &PlayOptions,
+    stop: &AtomicBool,
+    on_sample: &mut dyn FnMut(&str, u64),
+    make_tap: &mut dyn FnMut(
+        &PlayPlan,
+    )
+        -> std::result::Result<Option<flexrec_schemas::live::LiveTap>, String>,
+) -> Result<PlaySummary> {
     if !(options.rate.is_finite() && options.rate > 0.0) {
         return Err(ReplayError::Option {
             option: "--rate",
@@ -540,8 +560,44 @@ pub fn play(
         source,
     })?;
     let plan = plan(path, options)?;
+    let mut tap = make_tap(&plan).map_err(|reason| ReplayError::Option {
+        option: "--live",
+        value: path.display().to_string(),
+        reason,
+    })?;
+    let mut summary = play_plan(
+        path,
+        domain,
+        &bus_domain,
+        plan,
+        options,
+        stop,
+        on_sample,
+        &mut tap,
+    )?;
+    summary.live = tap.map(|t| t.report());
+    Ok(summary)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn play_plan(
+    path: &Path,
+    domain: &str,
+    bus_domain: &flexrec_bus::BusDomain,
+    plan: PlayPlan,
+    options: &PlayOptions,
+    stop: &AtomicBool,
+    on_sample: &mut dyn FnMut(&str, u64),
+    tap: &mut Option<flexrec_schemas::live::LiveTap>,
+) -> Result<PlaySummary> {
+    let tap_index: BTreeMap<&str, usize> = plan
+        .topics
+        .keys()
+        .enumerate()
+        .map(|(i, t)| (t.as_str(), i))
+        .collect();
     let transport =
-        IoxTransport::new(&bus_domain, "flexrec_play").map_err(|source| ReplayError::Bus {
+        IoxTransport::new(bus_domain, "flexrec_play").map_err(|source| ReplayError::Bus {
             topic: domain.to_string(),
             source,
         })?;
@@ -667,6 +723,11 @@ pub fn play(
             };
             summary.timing_error_us.push(error_us);
             summary.published += 1;
+            if let Some(tap) = tap
+                && let Some(i) = tap_index.get(m.channel.topic.as_str())
+            {
+                tap.offer(*i, m.sequence, m.log_time_ns, m.publish_time_ns, &m.data);
+            }
             on_sample(&m.channel.topic, m.log_time_ns);
         }
         drop(rx);

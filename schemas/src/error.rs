@@ -112,6 +112,16 @@ pub enum Error {
         /// The regex compiler's message.
         reason: String,
     },
+    /// An option's value is not one flexrec accepts.
+    #[error("{option} {value:?}: {reason}")]
+    OptionValue {
+        /// The option (`--live-rate`).
+        option: &'static str,
+        /// The value as given.
+        value: String,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// A time window selects nothing of a file, or is empty.
     #[error("{path}: {reason}")]
     Window {

@@ -11,6 +11,7 @@
 //! - [`lab`]: the lab's machines, cameras, frames and stick; [`topics`]: the typed topic catalogue.
 //! - [`sync_screen`]: the sync screen's layout (drawn by the simulator, read by the aligner).
 //! - [`tools`]: the toolbelt over files: filter, merge, cat.
+//! - [`live`]: the live tap, a never-blocking copy of what a recorder took in, for a viewer.
 //! - [`fuzz`]: the fuzz targets' entry points over the input paths (also replayed by the tests).
 
 pub mod cdr;
@@ -19,6 +20,7 @@ pub mod doctor;
 mod error;
 pub mod fuzz;
 pub mod lab;
+pub mod live;
 pub mod mcap_chunked;
 pub mod mcap_io;
 pub mod msgs;
