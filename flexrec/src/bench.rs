@@ -41,6 +41,9 @@ enum BenchCommand {
     Link(LinkArgs),
     /// Replay-to-.rrd speed (multiple of real time) and `play` timing error.
     Replay(ReplayArgs),
+    /// What a connected live client (`--live`) costs a session of the default rig: CPU,
+    /// publish-to-written p50/p99 and drops, with and without, alternating.
+    Live(LiveBenchArgs),
     /// The paper's mesh metrics: frames per second on one core against the 30 fps they score.
     Eval(EvalBenchArgs),
     /// Reconstruction models: inference rate on 1 and 2 cores, accuracy on held-out sequences
@@ -178,6 +181,22 @@ struct SimArgs {
     /// Frames per camera, spread over a poke sequence.
     #[arg(long, default_value_t = 90)]
     frames: usize,
+}
+
+/// Arguments of `flexrec bench live`.
+#[derive(Debug, clap::Args)]
+struct LiveBenchArgs {
+    /// Sessions of each kind (without a live view, with a client watching), alternating
+    /// (A B B A ...).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=10))]
+    runs: u32,
+    /// Sequences per session (one poke of the default object is about 6 s of lab time).
+    #[arg(long, default_value_t = 1)]
+    sequences: u32,
+    /// Directory for the recordings, each removed once measured [default: a temporary
+    /// directory].
+    #[arg(long)]
+    dir: Option<PathBuf>,
 }
 
 /// Arguments of `flexrec bench speed`.
@@ -658,6 +677,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let _ = std::fs::remove_dir_all(&work);
             r?
         }
+        BenchCommand::Live(a) => flexrec_live::bench::live_bench(
+            &flexrec_live::bench::LiveBenchOptions::new()
+                .runs(a.runs)
+                .sequences(a.sequences)
+                .dir(a.dir.clone()),
+            &crate::capture::ExeLauncher::current()?,
+            &mut |what| println!("bench live: {what}"),
+        )?,
         BenchCommand::Eval(a) => {
             println!("bench eval: scoring simulated pokes ...");
             flexrec_recon::bench::eval_bench(a.rounds)?

@@ -180,6 +180,8 @@ pub struct SessionArgs {
     /// How long to wait for the remote hosts to connect before giving up, s.
     #[arg(long, value_name = "S", default_value_t = 120.0)]
     pub remote_timeout_s: f64,
+    #[command(flatten)]
+    pub live: crate::live::LiveArgs,
 }
 
 /// Arguments of `flexrec host`.
@@ -325,6 +327,8 @@ pub struct RecordArgs {
     /// Output file.
     #[arg(short, long)]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub live: crate::live::LiveArgs,
 }
 
 fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
@@ -572,6 +576,17 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
         .start_lead(Duration::from_secs(if remote.is_some() { 5 } else { 2 }))
         .linked_devices(remote.iter().flat_map(|r| r.hosts().to_vec()))
         .link_status(remote.as_ref().map(|r| r.link_status()));
+    // The writer's topics, attachments and static transforms, as `run_session` records them.
+    let preview = flexrec_recorder::session::record_options(&doc, &worlds, &out, "live");
+    let live = crate::live::start(
+        &args.live,
+        crate::live::tap_topics(&preview),
+        crate::live::statics(&preview)?,
+    )?;
+    let (options, live_server) = match live {
+        Some(l) => (options.live_tap(l.tap), Some(l.server)),
+        None => (options, None),
+    };
     let out_for_progress = out.clone();
     if let Some(dir) = &args.published_log {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -597,6 +612,12 @@ pub fn session(args: SessionArgs) -> anyhow::Result<()> {
     let stats = &report.record.stats;
     println!("wrote {} ({})", out.display(), describe(stats, &out));
     crate::info::show(&out)?;
+    if let Some(server) = live_server {
+        println!(
+            "{}",
+            crate::live::summary_line(report.record.live.as_ref(), &server.stop())
+        );
+    }
     for (device, topic) in &report.record.died {
         println!(
             "device {device} died (noticed on {topic}); its gap is recorded in flexrec.stream_status"
@@ -1015,6 +1036,7 @@ pub fn record_cmd(args: RecordArgs) -> anyhow::Result<()> {
         flexrec_recorder::writer::RecordOptions::from_topics(&args.out, &args.domain, topics)
             .chunk_policy(doc.writer)
     };
+    let (options, live) = with_live(&args.live, options)?;
     let report = record(options, &stop, |s| {
         tracing::info!("{}", describe(s, &args.out))
     })?;
@@ -1023,8 +1045,27 @@ pub fn record_cmd(args: RecordArgs) -> anyhow::Result<()> {
             .iter()
             .any(|s| s.topic == topic && s.droppable())
     };
-    finish_record(&args.out, &report, &droppable);
+    finish_record(&args.out, &report, &droppable, live);
     Ok(())
+}
+
+/// Starts the live view of `args` over `options`' topics and hands its tap to the writer.
+fn with_live(
+    args: &crate::live::LiveArgs,
+    options: flexrec_recorder::writer::RecordOptions,
+) -> anyhow::Result<(
+    flexrec_recorder::writer::RecordOptions,
+    Option<flexrec_live::LiveServer>,
+)> {
+    let live = crate::live::start(
+        args,
+        crate::live::tap_topics(&options),
+        crate::live::statics(&options)?,
+    )?;
+    Ok(match live {
+        Some(l) => (options.live_tap(l.tap), Some(l.server)),
+        None => (options, None),
+    })
 }
 
 /// Prints what a finished recording wrote and, per topic, what it lost.
@@ -1032,6 +1073,7 @@ fn finish_record(
     out: &Path,
     report: &flexrec_recorder::writer::RecordReport,
     droppable: &dyn Fn(&str) -> bool,
+    live: Option<flexrec_live::LiveServer>,
 ) {
     let drops = drop_lines(&report.stats, droppable);
     println!(
@@ -1047,6 +1089,12 @@ fn finish_record(
     );
     for line in drops {
         println!("  {line}");
+    }
+    if let Some(server) = live {
+        println!(
+            "{}",
+            crate::live::summary_line(report.live.as_ref(), &server.stop())
+        );
     }
 }
 
@@ -1118,6 +1166,7 @@ fn record_from_play(args: &RecordArgs, stop: &AtomicBool) -> anyhow::Result<()> 
     for a in attachments {
         options = options.attachment(a);
     }
+    let (options, live) = with_live(&args.live, options)?;
     let report = record(options, stop, |s| {
         tracing::info!("{}", describe(s, &args.out))
     })?;
@@ -1128,6 +1177,6 @@ fn record_from_play(args: &RecordArgs, stop: &AtomicBool) -> anyhow::Result<()> 
             .iter()
             .any(|t| t.topic == topic && t.class.droppable())
     };
-    finish_record(&args.out, &report, &droppable);
+    finish_record(&args.out, &report, &droppable, live);
     Ok(())
 }

@@ -14,6 +14,7 @@ mod bench;
 mod capture;
 mod doctor;
 mod info;
+mod live;
 mod ltc;
 mod progress;
 mod recon_cmd;

@@ -253,6 +253,8 @@ pub struct PlayArgs {
     /// it they end with the player, and a recorder started afterwards gets nothing.
     #[arg(long)]
     pub hold: bool,
+    #[command(flatten)]
+    pub live: crate::live::LiveArgs,
 }
 
 /// Builds the play options of `args` (bounds need the file's first log time and frame rate).
@@ -312,10 +314,45 @@ pub fn play_cmd(args: PlayArgs) -> anyhow::Result<()> {
             .context("installing the Ctrl-C handler")?;
     }
     let mut count = 0u64;
-    let summary = play::play(&args.file, &args.domain, &options, &stop, &mut |_, _| {
-        count += 1
-    })
+    let mut live_server = None;
+    let summary = play::play_with_tap(
+        &args.file,
+        &args.domain,
+        &options,
+        &stop,
+        &mut |_, _| count += 1,
+        &mut |plan| {
+            let topics = plan
+                .topics
+                .iter()
+                .map(|(topic, t)| {
+                    flexrec_schemas::live::TapTopic::new(
+                        topic,
+                        &t.type_name,
+                        t.class,
+                        t.qos == flexrec_schemas::mcap_io::Qos::Latched,
+                    )
+                })
+                .collect();
+            let statics = flexrec_live::StaticData {
+                tf_static: None,
+                attachments: plan.attachments.clone(),
+            };
+            let live =
+                crate::live::start(&args.live, topics, statics).map_err(|e| format!("{e:#}"))?;
+            Ok(live.map(|l| {
+                live_server = Some(l.server);
+                l.tap
+            }))
+        },
+    )
     .with_context(|| format!("playing {}", args.file.display()))?;
+    if let Some(server) = live_server {
+        println!(
+            "{}",
+            crate::live::summary_line(summary.live.as_ref(), &server.stop())
+        );
+    }
     println!(
         "published {} samples on domain {} in {} pass(es); timing error p50 {:.0} us, p99 {:.0} us",
         summary.published,

@@ -3,6 +3,8 @@
 use flexrec_integration::Harness;
 use std::path::{Path, PathBuf};
 
+#[path = "cli/live.rs"]
+mod live;
 #[path = "cli/reliability.rs"]
 mod reliability;
 #[path = "cli/screen.rs"]

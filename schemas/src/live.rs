@@ -175,7 +175,7 @@ impl TapRates {
         let rate = match value {
             "all" => TapRate::All,
             v => match v.parse::<f64>() {
-                Ok(hz) if hz == 0.0 => TapRate::Off,
+                Ok(0.0) => TapRate::Off,
                 Ok(hz) if hz.is_finite() && hz > 0.0 => TapRate::Hz(hz),
                 _ => {
                     return Err(bad(format!(

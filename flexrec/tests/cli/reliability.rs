@@ -31,7 +31,7 @@ fn records(bytes: &[u8]) -> (Vec<Rec>, Vec<Rec>) {
     (data, summary)
 }
 
-fn doctor_json(h: &Harness, file: &Path) -> (i32, serde_json::Value) {
+pub(super) fn doctor_json(h: &Harness, file: &Path) -> (i32, serde_json::Value) {
     let out = h.output(h.flexrec().args(["doctor", "--json"]).arg(file));
     let code = out.status.code().unwrap_or(-1);
     let json = serde_json::from_slice(&out.stdout).unwrap_or(serde_json::Value::Null);
@@ -189,7 +189,13 @@ fn a_truncated_file_is_unfinished_for_doctor_and_clean_once_recovered() {
 
 /// A session configuration `name` in the test's directory: `head`, then every camera (and its
 /// depth) at `width` x `height`.
-fn camera_config(h: &Harness, name: &str, head: &str, width: u32, height: u32) -> PathBuf {
+pub(super) fn camera_config(
+    h: &Harness,
+    name: &str,
+    head: &str,
+    width: u32,
+    height: u32,
+) -> PathBuf {
     let mut toml = String::from(head);
     for (camera, depth) in [
         ("kinect_0", true),
@@ -473,7 +479,9 @@ const SLOW_DISK_ENV: &str = "FLEXREC_SLOW_DISK_BYTES_PER_S";
 
 /// Per topic, the counters of the final `flexrec.stream_status` record (`published=90 ...`).
 /// Messages per topic in the file, from `flexrec info --json`.
-fn messages_per_topic(info: &serde_json::Value) -> std::collections::BTreeMap<String, u64> {
+pub(super) fn messages_per_topic(
+    info: &serde_json::Value,
+) -> std::collections::BTreeMap<String, u64> {
     info["topics"]
         .as_array()
         .expect("info --json lists the topics")
@@ -510,7 +518,9 @@ fn stream_status_of_every_topic<'a>(
     status
 }
 
-fn stream_status(info: &serde_json::Value) -> std::collections::BTreeMap<String, [u64; 4]> {
+pub(super) fn stream_status(
+    info: &serde_json::Value,
+) -> std::collections::BTreeMap<String, [u64; 4]> {
     let status = info["metadata"]["flexrec.stream_status"]
         .as_object()
         .expect("a flexrec.stream_status record");
