@@ -7,6 +7,7 @@ use flexrec_bus::{
     BusDomain, BusEvent, IoxTransport, QosClass, Receiver, TopicSpec, TopicStats, Transport,
 };
 use flexrec_schemas::flexrec_msgs::{LinkCounters, StreamCounters, StreamStatus};
+use flexrec_schemas::live::{LIVE_METADATA, LiveTap, TapReport};
 use flexrec_schemas::mcap_chunked::{ChunkedOptions, ChunkedReport, ChunkedWriter};
 use flexrec_schemas::mcap_io::{
     Attachment, Compression, DEVICE_CONTRACT_METADATA, LINK_METADATA, Qos, STREAM_STATUS_METADATA,
@@ -42,11 +43,17 @@ pub struct RecordOptions {
     lossless_bus: bool,
     joined: Option<JoinedTopics>,
     report_other_topics: bool,
+    live: Option<LiveTapSlot>,
 }
 
 /// The topics that have had a publisher so far, each with the bus node name of its first
 /// publisher, filled by the writer as publishers join.
 pub type JoinedTopics = Arc<Mutex<BTreeMap<String, String>>>;
+
+/// A [`LiveTap`] handed to [`record`] through its (cloneable) options: taken out once, when
+/// recording starts.
+#[derive(Debug, Clone)]
+struct LiveTapSlot(Arc<Mutex<Option<LiveTap>>>);
 
 /// The figures of a session's remote hosts' links, filled by the session while recording.
 #[derive(Debug, Clone, Default)]
@@ -256,6 +263,7 @@ impl RecordOptions {
             lossless_bus: false,
             joined: None,
             report_other_topics: false,
+            live: None,
         }
     }
     /// Look for topics of the domain that a process publishes but no stream of the recording
@@ -273,8 +281,28 @@ impl RecordOptions {
         self
     }
     /// Adds `topics` to the recorded ones.
-    pub fn topics(mut self, topics: impl IntoIterator<Item = RecordTopic>) -> Self {
+    pub fn add_topics(mut self, topics: impl IntoIterator<Item = RecordTopic>) -> Self {
         self.streams.extend(topics);
+        self
+    }
+    /// The topics recorded, in the writer's order (a [`LiveTap`] given to
+    /// [`RecordOptions::live_tap`] has these topics in this order).
+    pub fn topics(&self) -> &[RecordTopic] {
+        &self.streams
+    }
+    /// The attachments written at the start.
+    pub fn attachments(&self) -> &[Attachment] {
+        &self.attachments
+    }
+    /// The static transforms written on `/tf_static`, with their log time, ns.
+    pub fn static_transforms(&self) -> Option<&(i64, TFMessage)> {
+        self.tf_static.as_ref()
+    }
+    /// A live tap over [`RecordOptions::topics`]: every sample, once written into its chunk,
+    /// is offered to it ([`LiveTap::offer`], which never blocks), and its counters become the
+    /// recording's `flexrec.live` metadata record and [`RecordReport::live`]. Default: none.
+    pub fn live_tap(mut self, tap: LiveTap) -> Self {
+        self.live = Some(LiveTapSlot(Arc::new(Mutex::new(Some(tap)))));
         self
     }
     /// A list the caller fills with the devices whose process failed (the session does, from
@@ -631,6 +659,8 @@ pub struct RecordReport {
     pub interrupted: bool,
     /// Topics of external devices with refused samples.
     pub rejected: Vec<(String, Rejected)>,
+    /// What the live tap forwarded and skipped, when it had one ([`RecordOptions::live_tap`]).
+    pub live: Option<TapReport>,
 }
 
 fn wall_now_ns() -> i64 {
@@ -683,6 +713,8 @@ struct Ingest {
     joined_topics: Option<JoinedTopics>,
     /// Per topic: its index in [`RecordStats::external`], for an external device's topic.
     external_index: Vec<Option<usize>>,
+    /// The live tap, offered every sample once it is in its chunk.
+    live: Option<LiveTap>,
 }
 
 /// Samples of an external device's topic the writer refused, by reason.
@@ -903,6 +935,15 @@ fn on_event(
             ingest.last_sample = Some(now);
             stats.bytes_written += payload.len() as u64;
             stats.messages_written += 1;
+            if let Some(tap) = &mut ingest.live {
+                tap.offer(
+                    topic,
+                    record.sequence,
+                    record.log_time_ns,
+                    record.publish_time_ns,
+                    payload,
+                );
+            }
             let log_ns = record.header_log_time_ns;
             stats.last_log_time_ns = Some(stats.last_log_time_ns.map_or(log_ns, |l| l.max(log_ns)));
         }
@@ -1105,6 +1146,10 @@ pub fn record(
         unknown_devices: Vec::new(),
         joined_topics: opts.joined.clone(),
         external_index: Vec::with_capacity(n),
+        live: opts
+            .live
+            .as_ref()
+            .and_then(|slot| slot.0.lock().unwrap_or_else(|e| e.into_inner()).take()),
     };
     let mut stats = RecordStats::default();
     for s in &opts.streams {
@@ -1344,6 +1389,10 @@ pub fn record(
     }
     final_status.insert("interrupted".into(), interrupted.to_string());
     mcap.add_metadata(STREAM_STATUS_METADATA, &final_status)?;
+    let live = ingest.live.take().map(|tap| tap.report());
+    if let Some(live) = &live {
+        mcap.add_metadata(LIVE_METADATA, &live.metadata())?;
+    }
     let report = mcap.finish()?;
     for c in &report.chunks {
         stats.chunk_latency.add(
@@ -1379,5 +1428,6 @@ pub fn record(
             .filter(|(_, r)| r.total() > 0)
             .map(|(s, r)| (s.topic.clone(), r))
             .collect(),
+        live,
     })
 }
