@@ -123,6 +123,30 @@ struct AlignArgs {
     /// error is drawn within +-100 ppm).
     #[arg(long, value_delimiter = ',', default_values_t = flexrec_recorder::bench::align::REFRESH_RATES_HZ)]
     refresh_hz: Vec<u32>,
+    /// How each session's display refresh phase is drawn; every session runs in each case
+    /// given: `random` (uniform over the period) and `worst` (the marker row changes as far from
+    /// every camera's exposure as the cameras' phases allow: at 60 Hz no exposure spans a change
+    /// of the row).
+    #[arg(long, value_delimiter = ',', default_values_t = [AlignPhase::Random, AlignPhase::Worst])]
+    phase: Vec<AlignPhase>,
+}
+
+/// A `flexrec bench align --phase` case.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum AlignPhase {
+    /// Uniform over the refresh period.
+    Random,
+    /// Farthest from every camera's exposure.
+    Worst,
+}
+
+impl std::fmt::Display for AlignPhase {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            AlignPhase::Random => "random",
+            AlignPhase::Worst => "worst",
+        })
+    }
 }
 
 /// Arguments of `flexrec bench record`.
@@ -515,10 +539,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             r?
         }
         BenchCommand::Align(a) => {
-            let bar = ProgressBar::new(a.sessions as u64);
+            let bar = ProgressBar::new((a.sessions * a.phase.len().max(1)) as u64);
             bar.set_style(
                 ProgressStyle::with_template(
-                    "bench align [{bar:30}] {pos}/{len} sessions, {elapsed}",
+                    "bench align [{bar:30}] {pos}/{len} session runs, {elapsed}",
                 )
                 .unwrap_or_else(|_| ProgressStyle::default_bar()),
             );
@@ -530,7 +554,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .misread_share(a.misread_share)
                     .seed(a.seed)
                     .object(a.object)
-                    .refresh_rates_hz(a.refresh_hz),
+                    .refresh_rates_hz(a.refresh_hz)
+                    .phases(
+                        a.phase
+                            .iter()
+                            .map(|p| match p {
+                                AlignPhase::Random => {
+                                    flexrec_recorder::bench::align::PhaseCase::Random
+                                }
+                                AlignPhase::Worst => {
+                                    flexrec_recorder::bench::align::PhaseCase::Worst
+                                }
+                            })
+                            .collect(),
+                    ),
                 // Each session's line is in the report; the bar only counts.
                 &mut |done, _, _| bar.set_position(done as u64),
             );

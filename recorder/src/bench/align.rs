@@ -4,6 +4,12 @@
 //! (its clock within +-100 ppm, phase, latency, the latency the screen program predicts; the
 //! refresh rates {60, 120, 144, 240} Hz dealt equally often in random order, so that each has
 //! its share of sessions); the figures are given over all sessions and per refresh rate.
+//!
+//! Each session runs in every phase case asked for ([`PhaseCase`]): the display's refresh phase
+//! drawn at random, and the worst phase, chosen against the session's own cameras so that the
+//! exposures of the screen's marker row by both the Kinects and the capture system lie as far
+//! inside one displayed value as the phases allow (at 60 Hz: no exposure spans a change of the
+//! marker row; a 30 Hz camera keeps that phase against a 60 Hz display for minutes).
 
 use crate::{RecorderError, Result};
 use flexrec_base::bench::{Figure, Report, Target, quantile};
@@ -27,11 +33,32 @@ pub struct AlignBenchOptions {
     seed: u64,
     object: String,
     refresh_rates_hz: Vec<u32>,
+    phases: Vec<PhaseCase>,
+}
+
+/// How a session's display refresh phase is drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PhaseCase {
+    /// Uniformly over the refresh period.
+    Random,
+    /// The phase that keeps the cameras' exposures of the marker row farthest from its changes.
+    Worst,
+}
+
+impl PhaseCase {
+    /// The case's name in the report.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PhaseCase::Random => "random phase",
+            PhaseCase::Worst => "worst phase",
+        }
+    }
 }
 
 impl Default for AlignBenchOptions {
     fn default() -> Self {
         Self {
+            phases: vec![PhaseCase::Random, PhaseCase::Worst],
             refresh_rates_hz: REFRESH_RATES_HZ.to_vec(),
             sessions: 16,
             seconds: 24.0,
@@ -52,6 +79,13 @@ impl AlignBenchOptions {
     pub fn refresh_rates_hz(mut self, rates: Vec<u32>) -> Self {
         if !rates.is_empty() {
             self.refresh_rates_hz = rates;
+        }
+        self
+    }
+    /// Phase cases every session runs in. Default: random and worst.
+    pub fn phases(mut self, phases: Vec<PhaseCase>) -> Self {
+        if !phases.is_empty() {
+            self.phases = phases;
         }
         self
     }
@@ -130,13 +164,24 @@ struct SessionResult {
     blended: usize,
     decoded: usize,
     refresh_hz: u32,
+    case: PhaseCase,
 }
 
 /// Refresh rates the sessions' displays are drawn from, Hz.
 pub const REFRESH_RATES_HZ: [u32; 4] = [60, 120, 144, 240];
-/// Refresh rates whose figures carry the accuracy targets (at 60 Hz half the frames see no
-/// change: the figures are reported only).
+/// Refresh rates whose random-phase figures carry the accuracy targets of [`Targets::RandomPhase`].
 const TARGET_RATES_HZ: [u32; 2] = [144, 240];
+
+/// The accuracy targets a section of figures carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Targets {
+    /// Random phase at 144 and 240 Hz: median 0.5 ms, p99 2 ms, median drift error 0.5 ppm,
+    /// 95% intervals covering the truth in 95% of the sessions.
+    RandomPhase,
+    /// The worst phase at every rate: median 0.5 ms, p99 2 ms, every session's drift within
+    /// 5 ppm.
+    WorstPhase,
+}
 
 /// Paints a rectangle over part of the screen's bounding box (occlusion) or all of it (glare).
 fn corrupt(rgb: &mut [u8], width: usize, bbox: [usize; 4], rng: &mut ChaCha8Rng) {
@@ -156,6 +201,65 @@ fn corrupt(rgb: &mut [u8], width: usize, bbox: [usize; 4], rng: &mut ChaCha8Rng)
             rgb[i..i + 3].copy_from_slice(&c);
         }
     }
+}
+
+/// The worst refresh phase for the session in `world` on a display timed like `display` (its
+/// phase aside), LTC ns: the glass instant of a change of the marker row that lies as far from
+/// every camera's exposure of that row at mid-session as the cameras' phases allow (the largest
+/// smallest margin between an exposure's end and the change next to it). Over a 12 s session a
+/// Kinect drifting 500 ppm moves 3 ms from there and a display 100 ppm off 0.6 ms, so at 60 Hz,
+/// where an 8 ms exposure leaves 8.7 ms of a 16.7 ms value free, most of the session's frames
+/// keep the margin's sign.
+fn worst_phase_ns(
+    world: &World,
+    display: &SyncScreenTiming,
+    seconds: f64,
+) -> std::result::Result<i64, flexrec_sim::SimError> {
+    let period_ns = 1e9 / (display.refresh_hz() * (1.0 + display.clock_ppm() * 1e-6));
+    let start = world.session_start_ltc_ns();
+    // (centre of the exposure of the marker row, ns since the session start; exposure, ns).
+    let mut exposures = Vec::new();
+    for cam in [
+        CameraId::Kinect0,
+        CameraId::Kinect1,
+        CameraId::Mvs0,
+        CameraId::Mvs1,
+    ] {
+        let n = (world.frame_count(cam) as f64).min(seconds * 30.0) as u64;
+        let t = world.clocks().frame_timing(cam, StreamKind::Color, n / 2)?;
+        let centre =
+            0.5 * ((t.exposure_start_ltc_ns - start) + (t.exposure_end_ltc_ns - start)) as f64;
+        exposures.push((
+            centre,
+            (t.exposure_end_ltc_ns - t.exposure_start_ltc_ns) as f64,
+        ));
+    }
+    let circular = |a: f64, b: f64| {
+        let d = (a - b).rem_euclid(period_ns);
+        d.min(period_ns - d)
+    };
+    let steps = 2000;
+    let (mut best, mut best_margin) = (0.0, f64::MIN);
+    for i in 0..steps {
+        let b = period_ns * i as f64 / steps as f64;
+        let margin = exposures
+            .iter()
+            .map(|&(c, e)| circular(b, c) - 0.5 * e)
+            .fold(f64::MAX, f64::min);
+        if margin > best_margin {
+            (best, best_margin) = (b, margin);
+        }
+    }
+    // The change at `best` nearest the first Kinect's mid-session exposure.
+    let c = exposures[0].0;
+    let change = c + (best - c).rem_euclid(period_ns);
+    tracing::debug!(
+        "worst phase: the marker row changes {:.3} ms into the {:.3} ms period, {:.3} ms clear of every exposure",
+        best * 1e-6,
+        period_ns * 1e-6,
+        best_margin * 1e-6
+    );
+    Ok(start + change.round() as i64)
 }
 
 /// Runs `flexrec bench align`; `progress` gets (sessions done, sessions, that session's line).
@@ -202,219 +306,245 @@ pub fn align_bench(
         } else {
             0
         };
-        let screen_timing = SyncScreenTiming::builder()
-            .refresh_hz(refresh_hz)
-            .clock_ppm(rng.random_range(-100.0..100.0))
-            .latency_ns(latency_ns)
-            .predicted_latency_ns(predicted_ns)
-            .jitter_ns(20_000.0)
-            .refresh_phase_ns(rng.random_range(0..1_000_000_000 / i64::from(refresh_hz)))
-            .build()?;
-        let marker_rate = screen_timing.marker_rate_hz();
-        let mut renderer = LabRenderer::for_world(
-            &world,
-            RenderConfig::builder()
-                .screen_timing(screen_timing)
-                .build()?,
-        )?;
-        let corners = world
-            .layout()
-            .screen
-            .corners_world()
-            .map(|p| [p.x, p.y, p.z]);
-        let screen = ScreenCorners {
-            corners_world_m: corners,
-        };
-        let cams = [
-            CameraId::Kinect0,
-            CameraId::Kinect1,
-            CameraId::Mvs0,
-            CameraId::Mvs1,
-        ];
-        let mut kinect_obs = Vec::new();
-        let mut mvs_obs = Vec::new();
-        let mut truth = Vec::new(); // (device_ts, true mid LTC)
-        for (ci, &cam) in cams.iter().enumerate() {
-            let camera = renderer
-                .camera(cam)
-                .ok_or_else(|| bench_err(s, "rig", format!("no camera {cam}")))?
-                .clone();
-            let model = camera_model(&camera);
-            let mut reader = CameraReader::new(cam.as_str(), &model, &screen)
-                .map_err(|e| bench_err(s, "screen reader", e))?;
-            let bbox = {
-                let px: Vec<[f64; 2]> = corners
-                    .iter()
-                    .filter_map(|c| model.project_world(*c))
-                    .collect();
-                let lo_x = px.iter().map(|p| p[0]).fold(f64::MAX, f64::min).max(0.0) as usize;
-                let hi_x = px.iter().map(|p| p[0]).fold(0.0, f64::max) as usize;
-                let lo_y = px.iter().map(|p| p[1]).fold(f64::MAX, f64::min).max(0.0) as usize;
-                let hi_y = px.iter().map(|p| p[1]).fold(0.0, f64::max) as usize;
-                [
-                    lo_x,
-                    lo_y,
-                    hi_x.min(model.width as usize),
-                    hi_y.min(model.height as usize),
-                ]
+        let display_ppm = rng.random_range(-100.0..100.0);
+        let random_phase_ns = rng.random_range(0..1_000_000_000 / i64::from(refresh_hz));
+        for &case in &opts.phases {
+            let timing = |phase_ns: i64| {
+                SyncScreenTiming::builder()
+                    .refresh_hz(refresh_hz)
+                    .clock_ppm(display_ppm)
+                    .latency_ns(latency_ns)
+                    .predicted_latency_ns(predicted_ns)
+                    .jitter_ns(20_000.0)
+                    .refresh_phase_ns(phase_ns)
+                    .build()
             };
-            let n = (world.frame_count(cam) as f64).min(opts.seconds * 30.0) as u64;
-            for idx in 0..n {
-                let (timing, state) = world.state_for_frame(cam, StreamKind::Color, idx)?;
-                let frame = renderer.render_stream(
-                    cam,
-                    StreamKind::Color,
-                    &state,
-                    timing.exposure_start_ltc_ns,
-                    timing.exposure_end_ltc_ns,
-                )?;
-                let color = frame
-                    .color
-                    .ok_or_else(|| bench_err(s, "render", format!("{cam} rendered no colour")))?;
-                let (w, h) = (
-                    color.intrinsics.width as usize,
-                    color.intrinsics.height as usize,
-                );
-                let mut rgb = color.rgb8.to_vec();
-                if rng.random_bool(opts.occluded_share) {
-                    corrupt(&mut rgb, w, bbox, &mut rng);
+            let screen_timing = match case {
+                PhaseCase::Random => timing(random_phase_ns)?,
+                PhaseCase::Worst => {
+                    let probe = timing(0)?;
+                    timing(
+                        worst_phase_ns(&world, &probe, opts.seconds)
+                            .map_err(|e| bench_err(s, "worst phase", e))?,
+                    )?
                 }
-                let mut jpeg = Vec::with_capacity(rgb.len() / 8);
-                flexrec_sim::camera::encode_onboard_jpeg(&rgb, w as u32, h as u32, &mut jpeg)
-                    .map_err(|e| bench_err(s, "jpeg", e))?;
-                let t = std::time::Instant::now();
-                let reading = reader
-                    .read_jpeg(&jpeg)
+            };
+            let marker_rate = screen_timing.marker_rate_hz();
+            let mut renderer = LabRenderer::for_world(
+                &world,
+                RenderConfig::builder()
+                    .screen_timing(screen_timing)
+                    .build()?,
+            )?;
+            let corners = world
+                .layout()
+                .screen
+                .corners_world()
+                .map(|p| [p.x, p.y, p.z]);
+            let screen = ScreenCorners {
+                corners_world_m: corners,
+            };
+            let cams = [
+                CameraId::Kinect0,
+                CameraId::Kinect1,
+                CameraId::Mvs0,
+                CameraId::Mvs1,
+            ];
+            let mut kinect_obs = Vec::new();
+            let mut mvs_obs = Vec::new();
+            let mut truth = Vec::new(); // (device_ts, true mid LTC)
+            for (ci, &cam) in cams.iter().enumerate() {
+                let camera = renderer
+                    .camera(cam)
+                    .ok_or_else(|| bench_err(s, "rig", format!("no camera {cam}")))?
+                    .clone();
+                let model = camera_model(&camera);
+                let mut reader = CameraReader::new(cam.as_str(), &model, &screen)
                     .map_err(|e| bench_err(s, "screen reader", e))?;
-                let is_kinect = cam.is_kinect();
-                if is_kinect {
-                    read_seconds += t.elapsed().as_secs_f64();
-                    kinect_reads += 1;
-                    kinect_total += 1;
-                    truth.push((timing.device_timestamp_ns, timing.mid_exposure_ltc_ns));
-                }
-                if let ScreenReading::Read(mut d) = reading {
-                    if is_kinect {
-                        kinect_decoded += 1;
+                let bbox = {
+                    let px: Vec<[f64; 2]> = corners
+                        .iter()
+                        .filter_map(|c| model.project_world(*c))
+                        .collect();
+                    let lo_x = px.iter().map(|p| p[0]).fold(f64::MAX, f64::min).max(0.0) as usize;
+                    let hi_x = px.iter().map(|p| p[0]).fold(0.0, f64::max) as usize;
+                    let lo_y = px.iter().map(|p| p[1]).fold(f64::MAX, f64::min).max(0.0) as usize;
+                    let hi_y = px.iter().map(|p| p[1]).fold(0.0, f64::max) as usize;
+                    [
+                        lo_x,
+                        lo_y,
+                        hi_x.min(model.width as usize),
+                        hi_y.min(model.height as usize),
+                    ]
+                };
+                let n = (world.frame_count(cam) as f64).min(opts.seconds * 30.0) as u64;
+                for idx in 0..n {
+                    let (timing, state) = world.state_for_frame(cam, StreamKind::Color, idx)?;
+                    let frame = renderer.render_stream(
+                        cam,
+                        StreamKind::Color,
+                        &state,
+                        timing.exposure_start_ltc_ns,
+                        timing.exposure_end_ltc_ns,
+                    )?;
+                    let color = frame.color.ok_or_else(|| {
+                        bench_err(s, "render", format!("{cam} rendered no colour"))
+                    })?;
+                    let (w, h) = (
+                        color.intrinsics.width as usize,
+                        color.intrinsics.height as usize,
+                    );
+                    let mut rgb = color.rgb8.to_vec();
+                    if rng.random_bool(opts.occluded_share) {
+                        corrupt(&mut rgb, w, bbox, &mut rng);
                     }
-                    if rng.random_bool(opts.misread_share) {
-                        let shift = [1, -1, 30, -30, 300][rng.random_range(0..5)];
-                        d.frame_index += shift;
-                    }
-                    let o = Observation {
-                        camera: ci,
-                        stamp_ns: timing.device_timestamp_ns,
-                        decoded: d,
-                    };
+                    let mut jpeg = Vec::with_capacity(rgb.len() / 8);
+                    flexrec_sim::camera::encode_onboard_jpeg(&rgb, w as u32, h as u32, &mut jpeg)
+                        .map_err(|e| bench_err(s, "jpeg", e))?;
+                    let t = std::time::Instant::now();
+                    let reading = reader
+                        .read_jpeg(&jpeg)
+                        .map_err(|e| bench_err(s, "screen reader", e))?;
+                    let is_kinect = cam.is_kinect();
                     if is_kinect {
-                        kinect_obs.push(o)
-                    } else {
-                        mvs_obs.push(o)
+                        read_seconds += t.elapsed().as_secs_f64();
+                        kinect_reads += 1;
+                        kinect_total += 1;
+                        truth.push((timing.device_timestamp_ns, timing.mid_exposure_ltc_ns));
+                    }
+                    if let ScreenReading::Read(mut d) = reading {
+                        if is_kinect {
+                            kinect_decoded += 1;
+                        }
+                        if rng.random_bool(opts.misread_share) {
+                            let shift = [1, -1, 30, -30, 300][rng.random_range(0..5)];
+                            d.frame_index += shift;
+                        }
+                        let o = Observation {
+                            camera: ci,
+                            stamp_ns: timing.device_timestamp_ns,
+                            decoded: d,
+                        };
+                        if is_kinect {
+                            kinect_obs.push(o)
+                        } else {
+                            mvs_obs.push(o)
+                        }
                     }
                 }
             }
-        }
-        // As the aligner does: t0 is the first capture-system frame seen.
-        let t0 = mvs_obs
-            .iter()
-            .map(|o| o.stamp_ns)
-            .min()
-            .unwrap_or(world.session_start_ltc_ns());
-        let blended = kinect_obs
-            .iter()
-            .filter(|o| o.decoded.subframe.is_some_and(|sf| sf.count >= 2))
-            .count();
-        type Evaluation = (Vec<f64>, f64, bool, bool, (f64, f64), String);
-        let evaluate = |fit_opts: FitOptions| -> std::result::Result<Evaluation, flexrec_sync::align::AlignError> {
-            let delay = fit::display_delay(&mvs_obs, t0, &fit_opts)?;
-            let f = fit::fit_clock(&kinect_obs, delay, t0, &fit_opts)?;
-            tracing::debug!(
-                "display delay {:.3} ms ({}, display clock {:?} ppm fitted), exposures {:.3} / {:.3} ms, offset {:.6} s, drift {:.2} ppm",
-                f.display_delay.delay_ns * 1e-6,
-                f.display_delay.method,
-                f.display_delay.timeline.as_ref().map(|t| t.refresh_ppm),
-                f.exposure_ns * 1e-6,
-                f.display_delay.exposure_ns * 1e-6,
-                f.offset_ns * 1e-9,
-                f.drift_ppm
-            );
-            let errors = truth
+            // As the aligner does: t0 is the first capture-system frame seen.
+            let t0 = mvs_obs
                 .iter()
-                .map(|&(dev, ltc)| (f.ltc_time_ns(dev) - ltc).abs() as f64)
-                .collect();
-            // The truth's offset refers to the session start; the fit's to t0 (first mvs frame).
-            let true_offset_at_t0 =
-                offset_ns as f64 + drift_ppm * 1e-6 * (t0 - world.session_start_ltc_ns()) as f64;
-            let off_cov = (f.offset_ns - true_offset_at_t0).abs() <= 1.96 * f.offset_sigma_ns;
-            let dr_cov = (f.drift_ppm - drift_ppm).abs() <= 1.96 * f.drift_sigma_ppm;
-            Ok((
-                errors,
-                (f.drift_ppm - drift_ppm).abs(),
-                off_cov,
-                dr_cov,
-                (1.96 * f.offset_sigma_ns, 1.96 * f.drift_sigma_ppm),
-                f.method,
-            ))
-        };
-        let fit_options = FitOptions::default()
-            .marker_rate_hz(marker_rate)
-            .display_clock_tolerance_ppm(screen_timing.params().display_clock_tolerance_ppm);
-        let (errors, de, oc, dc, half_widths, method) =
-            evaluate(fit_options).map_err(|e| bench_err(s, "sub-frame fit", e))?;
-        let (berrors, bde, _, _, _, _) = evaluate(fit_options.use_blends(false))
-            .map_err(|e| bench_err(s, "frame-level fit", e))?;
-        let line = format!(
-            "session {s}: offset {:+.3} s drift {:+.1} ppm, display {refresh_hz} Hz {:+.1} ppm latency {:.1} ms (predicted {:.1}) -> {method} ({blended} with a marker change of {} decoded Kinect frames, {} capture-system), median |error| {:.3} ms (frame-level {:.3}), drift error {:.2} ppm",
-            offset_ns as f64 * 1e-9,
-            drift_ppm,
-            screen_timing.clock_ppm(),
-            latency_ns as f64 * 1e-6,
-            predicted_ns as f64 * 1e-6,
-            kinect_obs.len(),
-            mvs_obs.len(),
-            q(&errors, 0.5) * 1e-6,
-            q(&berrors, 0.5) * 1e-6,
-            de
-        );
-        progress(s + 1, opts.sessions, &line);
-        session_lines.push(line);
-        results.push(SessionResult {
-            errors_ns: errors,
-            baseline_errors_ns: berrors,
-            drift_error_ppm: de,
-            baseline_drift_error_ppm: bde,
-            offset_covered: oc,
-            drift_covered: dc,
-            half_widths,
-            method,
-            blended,
-            decoded: kinect_obs.len(),
-            refresh_hz,
-        });
+                .map(|o| o.stamp_ns)
+                .min()
+                .unwrap_or(world.session_start_ltc_ns());
+            let blended = kinect_obs
+                .iter()
+                .filter(|o| o.decoded.subframe.is_some_and(|sf| sf.count >= 2))
+                .count();
+            type Evaluation = (Vec<f64>, f64, bool, bool, (f64, f64), String);
+            let evaluate = |fit_opts: FitOptions| -> std::result::Result<Evaluation, flexrec_sync::align::AlignError> {
+                let delay = fit::display_delay(&mvs_obs, t0, &fit_opts)?;
+                let f = fit::fit_clock(&kinect_obs, delay, t0, &fit_opts)?;
+                tracing::debug!(
+                    "display delay {:.3} ms ({}, display clock {:?} ppm fitted), exposures {:.3} / {:.3} ms, offset {:.6} s, drift {:.2} ppm",
+                    f.display_delay.delay_ns * 1e-6,
+                    f.display_delay.method,
+                    f.display_delay.timeline.as_ref().map(|t| t.refresh_ppm),
+                    f.exposure_ns * 1e-6,
+                    f.display_delay.exposure_ns * 1e-6,
+                    f.offset_ns * 1e-9,
+                    f.drift_ppm
+                );
+                let errors = truth
+                    .iter()
+                    .map(|&(dev, ltc)| (f.ltc_time_ns(dev) - ltc).abs() as f64)
+                    .collect();
+                // The truth's offset refers to the session start; the fit's to t0 (first mvs frame).
+                let true_offset_at_t0 =
+                    offset_ns as f64 + drift_ppm * 1e-6 * (t0 - world.session_start_ltc_ns()) as f64;
+                let off_cov = (f.offset_ns - true_offset_at_t0).abs() <= 1.96 * f.offset_sigma_ns;
+                let dr_cov = (f.drift_ppm - drift_ppm).abs() <= 1.96 * f.drift_sigma_ppm;
+                Ok((
+                    errors,
+                    (f.drift_ppm - drift_ppm).abs(),
+                    off_cov,
+                    dr_cov,
+                    (1.96 * f.offset_sigma_ns, 1.96 * f.drift_sigma_ppm),
+                    f.method,
+                ))
+            };
+            let fit_options = FitOptions::default()
+                .marker_rate_hz(marker_rate)
+                .display_clock_tolerance_ppm(screen_timing.params().display_clock_tolerance_ppm);
+            let (errors, de, oc, dc, half_widths, method) =
+                evaluate(fit_options).map_err(|e| bench_err(s, "sub-frame fit", e))?;
+            let (berrors, bde, _, _, _, _) = evaluate(fit_options.use_blends(false))
+                .map_err(|e| bench_err(s, "frame-level fit", e))?;
+            let line = format!(
+                "session {s} ({}): offset {:+.3} s drift {:+.1} ppm, display {refresh_hz} Hz {:+.1} ppm latency {:.1} ms (predicted {:.1}) -> {method} ({blended} with a marker change of {} decoded Kinect frames, {} capture-system), median |error| {:.3} ms (frame-level {:.3}), drift error {:.2} ppm",
+                case.as_str(),
+                offset_ns as f64 * 1e-9,
+                drift_ppm,
+                screen_timing.clock_ppm(),
+                latency_ns as f64 * 1e-6,
+                predicted_ns as f64 * 1e-6,
+                kinect_obs.len(),
+                mvs_obs.len(),
+                q(&errors, 0.5) * 1e-6,
+                q(&berrors, 0.5) * 1e-6,
+                de
+            );
+            progress(results.len() + 1, opts.sessions * opts.phases.len(), &line);
+            session_lines.push(line);
+            results.push(SessionResult {
+                errors_ns: errors,
+                baseline_errors_ns: berrors,
+                drift_error_ppm: de,
+                baseline_drift_error_ppm: bde,
+                offset_covered: oc,
+                drift_covered: dc,
+                half_widths,
+                method,
+                blended,
+                decoded: kinect_obs.len(),
+                refresh_hz,
+                case,
+            });
+        }
     }
     let mut report = Report::new("bench align");
     let sec = report.section("sessions");
     for l in session_lines {
         sec.text(l);
     }
-    summary(&mut report, opts, &results, "all sessions", false);
+    summary(&mut report, opts, &results, "all sessions", None);
     let mut rates = opts.refresh_rates_hz.clone();
     rates.sort_unstable();
     rates.dedup();
-    for hz in rates {
-        let at: Vec<SessionResult> = results
-            .iter()
-            .filter(|r| r.refresh_hz == hz)
-            .cloned()
-            .collect();
-        if !at.is_empty() {
-            summary(
-                &mut report,
-                opts,
-                &at,
-                &format!("display at {hz} Hz"),
-                TARGET_RATES_HZ.contains(&hz),
-            );
+    for &case in &opts.phases {
+        for &hz in &rates {
+            let at: Vec<SessionResult> = results
+                .iter()
+                .filter(|r| r.refresh_hz == hz && r.case == case)
+                .cloned()
+                .collect();
+            if !at.is_empty() {
+                let targets = match case {
+                    PhaseCase::Random => TARGET_RATES_HZ
+                        .contains(&hz)
+                        .then_some(Targets::RandomPhase),
+                    PhaseCase::Worst => Some(Targets::WorstPhase),
+                };
+                summary(
+                    &mut report,
+                    opts,
+                    &at,
+                    &format!("display at {hz} Hz, {}", case.as_str()),
+                    targets,
+                );
+            }
         }
     }
     let reads_per_s = (read_seconds > 0.0).then(|| kinect_reads as f64 / read_seconds);
@@ -446,9 +576,23 @@ fn summary(
     opts: &AlignBenchOptions,
     results: &[SessionResult],
     title: &str,
-    targets: bool,
+    targets: Option<Targets>,
 ) {
-    let target = |f: Figure, t: Target| if targets { f.target(t) } else { f };
+    let target = |f: Figure, t: Target| if targets.is_some() { f.target(t) } else { f };
+    let random_target = |f: Figure, t: Target| {
+        if targets == Some(Targets::RandomPhase) {
+            f.target(t)
+        } else {
+            f
+        }
+    };
+    let worst_target = |f: Figure, t: Target| {
+        if targets == Some(Targets::WorstPhase) {
+            f.target(t)
+        } else {
+            f
+        }
+    };
     let all: Vec<f64> = results
         .iter()
         .flat_map(|r| r.errors_ns.iter().copied())
@@ -503,7 +647,7 @@ fn summary(
         "ms",
         "no frames",
     ))
-    .figure(target(
+    .figure(random_target(
         Figure::maybe(
             "median |drift error|, sub-frame",
             quantile(&drift, 0.5),
@@ -518,17 +662,20 @@ fn summary(
         "ppm",
         "no sessions",
     ))
-    .figure(Figure::maybe(
-        "max |drift error|, sub-frame",
-        quantile(&drift, 1.0),
-        "ppm",
-        "no sessions",
+    .figure(worst_target(
+        Figure::maybe(
+            "max |drift error|, sub-frame",
+            quantile(&drift, 1.0),
+            "ppm",
+            "no sessions",
+        ),
+        Target::AtMost(5.0),
     ))
-    .figure(target(
+    .figure(random_target(
         Figure::new("95% interval covers offset", oc * 100.0, "%"),
         Target::AtLeast(95.0),
     ))
-    .figure(target(
+    .figure(random_target(
         Figure::new("95% interval covers drift", dc * 100.0, "%"),
         Target::AtLeast(95.0),
     ))
