@@ -337,13 +337,7 @@ pub fn run_session(
             match launcher.launch(&spec) {
                 Ok(child) => children.push((kind, child)),
                 Err(e) => {
-                    // Stop what was started; the writer ends with what it has.
-                    for (_, c) in &mut children {
-                        c.kill();
-                    }
-                    devices_finished.store(true, Ordering::Relaxed);
-                    let _ = writer.join();
-                    JoinRecord::remove(&domain);
+                    abort(&mut children, &mut [], &devices_finished, writer, &domain);
                     return Err(e);
                 }
             }
@@ -362,15 +356,13 @@ pub fn run_session(
                     d.name
                 ),
                 Err(e) => {
-                    for (_, c) in &mut children {
-                        c.kill();
-                    }
-                    for c in &mut external {
-                        c.kill();
-                    }
-                    devices_finished.store(true, Ordering::Relaxed);
-                    let _ = writer.join();
-                    JoinRecord::remove(&domain);
+                    abort(
+                        &mut children,
+                        &mut external,
+                        &devices_finished,
+                        writer,
+                        &domain,
+                    );
                     return Err(e);
                 }
             }
@@ -408,15 +400,13 @@ pub fn run_session(
                     late.join_timeout_s,
                     missing.join(", ")
                 );
-                for (_, c) in &mut children {
-                    c.kill();
-                }
-                for c in &mut external {
-                    c.kill();
-                }
-                devices_finished.store(true, Ordering::Relaxed);
-                let _ = writer.join();
-                JoinRecord::remove(&domain);
+                abort(
+                    &mut children,
+                    &mut external,
+                    &devices_finished,
+                    writer,
+                    &domain,
+                );
                 return Err(RecorderError::DeviceJoin {
                     device: late.name.clone(),
                     timeout_s: late.join_timeout_s,
@@ -589,6 +579,26 @@ pub fn run_session(
 pub const EXTERNAL_GRACE: Duration = Duration::from_secs(10);
 
 /// An external device process the session started.
+/// Ends a session that cannot go on: stops every device process started so far, lets the
+/// writer end with what it has, and removes the join record.
+fn abort<T>(
+    children: &mut [(DeviceKind, Box<dyn RunningDevice>)],
+    external: &mut [ExternalChild],
+    devices_finished: &AtomicBool,
+    writer: std::thread::ScopedJoinHandle<'_, T>,
+    domain: &str,
+) {
+    for (_, c) in children {
+        c.kill();
+    }
+    for c in external {
+        c.kill();
+    }
+    devices_finished.store(true, Ordering::Relaxed);
+    let _ = writer.join();
+    JoinRecord::remove(domain);
+}
+
 struct ExternalChild {
     name: String,
     child: std::process::Child,

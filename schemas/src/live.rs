@@ -518,25 +518,17 @@ impl LiveFeed {
 
     /// One more client watches topic `topic` (ignored out of range).
     pub fn watch(&self, topic: usize) {
-        if let Some(w) = self.shared.watchers.get(topic) {
-            w.fetch_add(1, Ordering::Relaxed);
-        }
+        self.control().watch(topic);
     }
 
     /// One client fewer watches topic `topic`.
     pub fn unwatch(&self, topic: usize) {
-        if let Some(w) = self.shared.watchers.get(topic) {
-            let _ = w.fetch_update(Ordering::Relaxed, Ordering::Relaxed, |n| n.checked_sub(1));
-        }
+        self.control().unwatch(topic);
     }
 
     /// Sets an entry of the tap's report (and so of the recording's [`LIVE_METADATA`] record).
     pub fn note(&self, key: &str, value: impl Into<String>) {
-        self.shared
-            .notes
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .insert(key.to_string(), value.into());
+        self.control().note(key, value);
     }
 
     /// A handle that can watch, unwatch and note from another thread than the one receiving.
