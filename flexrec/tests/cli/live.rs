@@ -258,10 +258,14 @@ fn a_foxglove_client_watches_a_session_live_and_the_recording_loses_nothing() {
     let plain = h.output(session_cmd(&h, &config, &plain_file).stdout(Stdio::null()));
     assert!(plain.status.success(), "{}", h.report());
     let plain_info = info_json(&h, &plain_file);
-    let (with, without) = (
-        messages_per_topic(&live_info),
-        messages_per_topic(&plain_info),
-    );
+    // Every recorded stream; not the writer's own status messages, one per second of wall
+    // time, whose count follows how long each session took on this machine.
+    let data = |info: &serde_json::Value| {
+        let mut m = messages_per_topic(info);
+        m.remove("/flexrec/stream_status");
+        m
+    };
+    let (with, without) = (data(&live_info), data(&plain_info));
     assert_eq!(
         with,
         without,
